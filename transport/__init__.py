@@ -1,0 +1,1 @@
+"""The only place where bytes, keys and sockets appear: codec, link shaping and the Zenoh bus."""

@@ -1,0 +1,1 @@
+"""RGB-D datasets behind one interface (:class:`udon_mesh.data.frame.RGBDDataset`)."""
