@@ -52,7 +52,8 @@ class LossConfig:
     sdf: float = 1000.0
     free_space: float = 10.0
     smooth: float = 1e-6
-    smooth_cube_voxels: int = 32  # side of the random sub-cube (in finest-level voxels) for the TV term
+    smooth_points: int = 16  # samples per side of the random TV sub-cube (Co-SLAM smooth_pts 32; 16 on CPU)
+    smooth_spacing: float = 0.1  # metres between sub-cube samples (Co-SLAM smooth_vox 0.1)
     smooth_every: int = 1  # apply the smoothness term every k-th step
     rgb_missing_depth: float = 0.1  # relative rgb weight for pixels without depth
 

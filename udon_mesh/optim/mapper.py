@@ -1,0 +1,142 @@
+"""One agent's mapper: the training loop for the grid Theta and the uncertainty counters (Eq. 4).
+
+:class:`Mapper` implements :class:`udon_mesh.optim.problem.LocalProblem`, so consensus agents drive it
+without knowing about rays. Each primal step is one readable pass:
+sample rays -> render -> L_obj -> backward -> counters -> consensus gradient -> Adam step.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from udon_mesh.config import MapConfig
+from udon_mesh.data.frame import Frame, SceneBounds
+from udon_mesh.map.decoders import Decoders, load_decoders
+from udon_mesh.map.field import NeuralField
+from udon_mesh.optim.keyframes import KeyframeBuffer
+from udon_mesh.optim.losses import reconstruction_losses, smoothness_loss
+from udon_mesh.optim.problem import ConsensusTerm
+from udon_mesh.optim.rays import RayBatch, frame_rays, sample_depths
+from udon_mesh.optim.render import render_rays
+
+
+class Mapper:
+    """Trains one hash grid from posed RGB-D frames with frozen decoders.
+
+    ``train_decoders=True`` also optimises the decoders (used only by ``tools/pretrain_decoders.py``).
+    """
+
+    def __init__(
+        self,
+        cfg: MapConfig,
+        bounds: SceneBounds,
+        decoders: Decoders | None = None,
+        *,
+        grid_seed: int = 0,
+        train_decoders: bool = False,
+    ) -> None:
+        self.cfg = cfg
+        self.device = torch.device(cfg.mapper.device)
+        grid_dim = cfg.grid.n_levels * cfg.grid.n_features
+        decoders = decoders if decoders is not None else load_decoders(cfg.decoder, grid_dim)
+        self.field = NeuralField(cfg, bounds, decoders, seed=grid_seed).to(self.device)
+        self.field.decoders.requires_grad_(train_decoders)
+        self.theta = self.field.grid.table  # [P, F] the learned map
+        self.counters = torch.zeros(self.theta.shape, dtype=torch.int32, device=self.device)  # u_i, Eq. (4)
+        params = [{"params": [self.theta]}]
+        if train_decoders:
+            params.append({"params": list(self.field.decoders.parameters())})
+        m = cfg.mapper
+        self.optimizer = torch.optim.Adam(params, lr=m.lr, betas=m.betas, eps=m.eps)
+        self.generator = torch.Generator().manual_seed(m.seed)
+        self.keyframes = KeyframeBuffer(m.keyframe_pixel_fraction, self.device)
+        self.current: RayBatch | None = None
+        self.frames_seen = 0
+        self.steps = 0
+
+    # -- data ---------------------------------------------------------------------------------------
+    def add_frame(self, frame: Frame) -> None:
+        """Make ``frame`` the current frame; every ``keyframe_every``-th frame also feeds the keyframe buffer."""
+        rays = frame_rays(frame, self.device)
+        self.current = rays
+        if self.frames_seen % self.cfg.mapper.keyframe_every == 0:
+            self.keyframes.add(rays, self.generator)
+        self.frames_seen += 1
+
+    def sample_batch(self) -> RayBatch:
+        """``rays_per_step`` rays: a share from the current frame, the rest from all keyframe rays."""
+        if self.current is None:
+            raise RuntimeError("Mapper.primal_step called before any frame was added")
+        m = self.cfg.mapper
+        n_kf = len(self.keyframes)
+        n_cur = m.rays_per_step if n_kf == 0 else int(round(m.rays_per_step * m.current_frame_fraction))
+        cur_idx = torch.randint(len(self.current), (n_cur,), generator=self.generator).to(self.device)
+        parts = [self.current.index(cur_idx)]
+        kf = self.keyframes.sample(m.rays_per_step - n_cur, self.generator)
+        if kf is not None:
+            parts.append(kf)
+        return RayBatch.cat(parts)
+
+    # -- the training loop ---------------------------------------------------------------------------
+    def objective(self, rays: RayBatch) -> dict[str, torch.Tensor]:
+        """L_obj terms on a batch: render and compare (plus the smoothness term)."""
+        r = self.cfg.render
+        z = sample_depths(rays.depth, r, self.generator)  # [R, S]
+        out = render_rays(self.field, rays, z)
+        terms = reconstruction_losses(out, rays, self.cfg.loss, r.truncation)
+        if self.cfg.loss.smooth > 0 and self.steps % self.cfg.loss.smooth_every == 0:
+            terms["smooth"] = smoothness_loss(self.field.grid, self.field.bounds, self.cfg.loss, self.generator)
+        return terms
+
+    def primal_step(self, consensus: ConsensusTerm | None = None) -> dict[str, float]:
+        """One Adam step on L_obj + consensus (the contract of ``LocalProblem.primal_step``).
+
+        The objective is differentiated once by autograd; the consensus term's gradient is closed-form and is
+        added to it, so the step sees grad L_obj + grad consensus exactly once each.
+        """
+        # 1. sample rays and evaluate the reconstruction objective
+        rays = self.sample_batch()
+        terms = self.objective(rays)
+        loss = torch.stack(list(terms.values())).sum()
+        # 2. gradient of L_obj alone
+        self.optimizer.zero_grad(set_to_none=False)
+        loss.backward()
+        grad = self.theta.grad  # [P, F]
+        # 3. uncertainty counters, Eq. (4): +1 where the objective gradient is non-zero
+        self.counters += (grad != 0).to(torch.int32)
+        # 4. consensus terms (closed form): add their gradient
+        stats = {"reconstruction": float(loss.detach()), "dual": 0.0, "l2": 0.0}
+        stats.update({k: float(v.detach()) for k, v in terms.items()})
+        if consensus is not None:
+            values, cgrad = consensus.value_and_grad(self.theta.detach())
+            grad.add_(cgrad)
+            stats.update(values)
+        # 5. optimiser step
+        self.optimizer.step()
+        self.steps += 1
+        return stats
+
+    # -- state ---------------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "theta": self.theta.detach().cpu().clone(),
+            "counters": self.counters.cpu().clone(),
+            "optimizer": self.optimizer.state_dict(),
+            "generator": self.generator.get_state(),
+            "keyframes": self.keyframes.state_dict(),
+            "current": None if self.current is None else {f: getattr(self.current, f).cpu() for f in ("origins", "dirs", "rgb", "depth")},
+            "frames_seen": self.frames_seen,
+            "steps": self.steps,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        with torch.no_grad():
+            self.theta.copy_(state["theta"].to(self.device))
+        self.counters.copy_(state["counters"].to(self.device))
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.generator.set_state(state["generator"])
+        self.keyframes.load_state_dict(state["keyframes"])
+        cur = state["current"]
+        self.current = None if cur is None else RayBatch(**{k: v.to(self.device) for k, v in cur.items()})
+        self.frames_seen = int(state["frames_seen"])
+        self.steps = int(state["steps"])

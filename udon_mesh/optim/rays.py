@@ -1,0 +1,71 @@
+"""Camera rays of RGB-D pixels and the sample depths along them (Co-SLAM's sampling recipe)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from udon_mesh.config import RenderConfig
+from udon_mesh.data.frame import Frame
+
+
+@dataclass
+class RayBatch:
+    """R rays with their measurements. Directions have unit camera-z, so a sample at t lies at depth t."""
+
+    origins: torch.Tensor  # [R, 3] world
+    dirs: torch.Tensor  # [R, 3] world, camera-z component 1
+    rgb: torch.Tensor  # [R, 3] in [0, 1]
+    depth: torch.Tensor  # [R] metres, 0 = missing
+
+    def __len__(self) -> int:
+        return self.origins.shape[0]
+
+    def index(self, idx: torch.Tensor) -> "RayBatch":
+        return RayBatch(self.origins[idx], self.dirs[idx], self.rgb[idx], self.depth[idx])
+
+    @staticmethod
+    def cat(batches: list["RayBatch"]) -> "RayBatch":
+        return RayBatch(*(torch.cat([getattr(b, f) for b in batches]) for f in ("origins", "dirs", "rgb", "depth")))
+
+
+def frame_rays(frame: Frame, device: torch.device | str = "cpu") -> RayBatch:
+    """Every pixel of ``frame`` as a ray, row-major (pixel v*W + u)."""
+    k = frame.intrinsics
+    v, u = np.meshgrid(np.arange(k.height), np.arange(k.width), indexing="ij")  # [H, W]
+    cam = np.stack([(u - k.cx) / k.fx, (v - k.cy) / k.fy, np.ones_like(u, dtype=np.float64)], -1)  # [H, W, 3]
+    rot, trans = frame.c2w[:3, :3], frame.c2w[:3, 3]
+    dirs = cam.reshape(-1, 3) @ rot.T  # [H*W, 3]
+    origins = np.broadcast_to(trans, dirs.shape)
+    return RayBatch(
+        origins=torch.as_tensor(np.ascontiguousarray(origins), dtype=torch.float32, device=device),
+        dirs=torch.as_tensor(dirs, dtype=torch.float32, device=device),
+        rgb=torch.as_tensor(frame.rgb.reshape(-1, 3), dtype=torch.float32, device=device),
+        depth=torch.as_tensor(frame.depth.reshape(-1), dtype=torch.float32, device=device),
+    )
+
+
+def sample_depths(depth: torch.Tensor, cfg: RenderConfig, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Sorted sample depths [R, S] with S = n_stratified + n_surface.
+
+    ``n_stratified`` jittered samples between ``near`` and the batch's far plane (max depth + margin), plus
+    ``n_surface`` evenly spaced samples within +-``surface_range`` of the measured depth; rays without depth get
+    their surface samples spread over [near, far] instead (Co-SLAM ``render_rays``).
+    """
+    n_rays, device = depth.shape[0], depth.device
+    valid = depth > 0
+    far = (depth.max() if bool(valid.any()) else torch.tensor(1.0, device=device)) + cfg.far_margin
+    near = torch.tensor(cfg.near, device=device)
+    bins = torch.linspace(0.0, 1.0, cfg.n_stratified + 1, device=device)  # [S1 + 1]
+    lo, hi = bins[:-1], bins[1:]
+    jitter = torch.rand(n_rays, cfg.n_stratified, device=device, generator=generator)  # [R, S1]
+    t = lo + (hi - lo) * jitter  # [R, S1] in [0, 1)
+    z_strat = near + (far - near) * t  # [R, S1]
+    offsets = torch.linspace(-cfg.surface_range, cfg.surface_range, cfg.n_surface, device=device)  # [S2]
+    z_surf = depth[:, None] + offsets  # [R, S2]
+    spread = torch.linspace(float(cfg.near), 1.0, cfg.n_surface, device=device) * far
+    z_surf = torch.where(valid[:, None], z_surf, spread.expand(n_rays, -1)).clamp_min(cfg.near)
+    z, _ = torch.sort(torch.cat([z_strat, z_surf], dim=1), dim=1)  # [R, S]
+    return z
