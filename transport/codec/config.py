@@ -1,0 +1,83 @@
+"""The codec's typed configuration and the team key it signs with."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from udon_mesh.errors import ConfigError
+
+SCHEMA_VERSIONS = (1,)  # envelope schema versions this codec speaks (docs/wire-format.md)
+QUANTIZE_MODES = ("none", "fp16")
+MIN_KEY_BYTES = 16  # HMAC-SHA256 keys shorter than this are refused (RFC 2104 advises >= the 32-byte output)
+
+
+@dataclass(frozen=True)
+class CodecConfig:
+    """How one team encodes its messages; every agent of a team must use the same values."""
+
+    team: str = "udon"  # team name, in every envelope; messages of other teams are rejected
+    schema_version: int = 1  # envelope schema written (and the only one read); see SCHEMA_VERSIONS
+    quantize: str = "none"  # "none": exact float32 maps; "fp16": float16 of (theta - initial), bound in wire-format.md
+    max_message_bytes: int = 32 * 2**20  # longest accepted message; a full fp32 snapshot of a dense 1.9M x 2 map
+    # compresses to ~13 MB, so 32 MiB leaves room while bounding what a peer can make us hold
+    max_decompressed_bytes: int = 64 * 2**20  # longest accepted decompressed payload (a dense map needs <= ~40 MB)
+    zstd_level: int = 3  # zstd's default level: ~fastest that still compresses index and counter sections well
+    history_versions: int = 32  # a sender can delta against any of its last this-many encoded versions
+    history_bytes: int = 64 * 2**20  # ... as long as their undo log fits in this many bytes (sender and receiver)
+
+    def __post_init__(self) -> None:
+        if not self.team or not self.team.isascii() or "/" in self.team:
+            raise ValueError(f"team must be a non-empty ASCII name without '/', got {self.team!r}")
+        if self.schema_version not in SCHEMA_VERSIONS:
+            raise ValueError(f"schema_version {self.schema_version} is unknown; this codec speaks {SCHEMA_VERSIONS}")
+        if self.quantize not in QUANTIZE_MODES:
+            raise ValueError(f"quantize must be one of {QUANTIZE_MODES}, got {self.quantize!r}")
+        if self.max_message_bytes < 1024 or self.max_decompressed_bytes < 1024:
+            raise ValueError("max_message_bytes and max_decompressed_bytes must be at least 1024")
+        if not 1 <= self.zstd_level <= 22:
+            raise ValueError(f"zstd_level must be in 1..22, got {self.zstd_level}")
+        if not 1 <= self.history_versions <= 64:
+            raise ValueError(f"history_versions must be in 1..64, got {self.history_versions}")
+        if self.history_bytes < 0:
+            raise ValueError(f"history_bytes must be >= 0, got {self.history_bytes}")
+
+
+def load_team_key(key_file: str | None, key_env: str | None) -> bytes:
+    """The team's HMAC key: the bytes of ``key_file``, or of environment variable ``key_env`` (UTF-8).
+
+    Exactly one source must be named (agents.toml ``team_key_file`` / ``team_key_env``). Leading and trailing
+    ASCII whitespace is stripped (so ``echo secret > key`` works); at least 16 bytes must remain.
+    Make a key with ``python -c "import secrets; print(secrets.token_hex(32))" > team.key``.
+    """
+    if key_file and key_env:
+        raise ConfigError(
+            f"both team_key_file ({key_file!r}) and team_key_env ({key_env!r}) are set; keep only one in agents.toml"
+        )
+    if key_file:
+        path = Path(key_file).expanduser()
+        try:
+            key = path.read_bytes().strip()
+        except FileNotFoundError:
+            raise ConfigError(f"team key file {str(path)!r} does not exist; create it or fix team_key_file") from None
+        except OSError as err:
+            raise ConfigError(f"cannot read team key file {str(path)!r}: {err.strerror}") from None
+        where = f"team key file {str(path)!r}"
+    elif key_env:
+        value = os.environ.get(key_env)
+        if value is None:
+            raise ConfigError(f"environment variable {key_env!r} (team_key_env) is not set; export the team key")
+        key = value.encode("utf-8").strip()
+        where = f"environment variable {key_env!r}"
+    else:
+        raise ConfigError(
+            "no team key: set team_key_file (a file holding the key) or team_key_env (a variable holding it) "
+            "in agents.toml; every agent of the team needs the same key"
+        )
+    if len(key) < MIN_KEY_BYTES:
+        raise ConfigError(
+            f"{where} holds {len(key)} bytes; a team key needs at least {MIN_KEY_BYTES} "
+            "(e.g. `python -c \"import secrets; print(secrets.token_hex(32))\"`)"
+        )
+    return key

@@ -1,0 +1,85 @@
+"""What a receiver says about a message it will not apply: :class:`Rejected`, :class:`NeedSnapshot`, and a log."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+# Every reason code a ``Rejected`` can carry, with what it means (docs/wire-format.md, "Rejections").
+REASONS: dict[str, str] = {
+    "oversize": "the message is longer than CodecConfig.max_message_bytes",
+    "truncated": "the message is too short to hold an envelope and its 32-byte signature",
+    "bad_signature": "the HMAC-SHA256 tag does not match (wrong team key, or the bytes were altered)",
+    "bad_envelope": "the signed bytes are not a msgpack envelope with the documented fields and types",
+    "unknown_schema": "the envelope's schema version is not one this codec speaks",
+    "wrong_team": "the envelope names another team",
+    "unknown_kind": "the envelope's kind is not a known message kind",
+    "wrong_kind": "a known kind, but not the one the caller asked to decode",
+    "wrong_sender": "the envelope's sender differs from the sender in the Zenoh key",
+    "replay": "the same message (map version, or control sequence number) was already accepted",
+    "stale": "older than what was already accepted from this sender",
+    "bad_body": "a control message body does not match its kind's schema",
+    "bad_payload": "a map payload is malformed (fields, section lengths, varints, base or window)",
+    "wrong_initial": "the sender's initial map (version 0) differs from ours: different seed or grid config",
+    "bad_shape": "the map's [P, F] shape differs from ours",
+    "bad_dtype": "an unknown value or counter encoding",
+    "oversize_decompressed": "the payload would decompress beyond CodecConfig.max_decompressed_bytes",
+    "bad_compression": "the zstd frame is corrupt, or decompresses to a different length than declared",
+    "index_range": "a changed-element index lies outside the [P, F] map",
+    "index_order": "changed-element indices are not strictly increasing",
+    "non_finite": "a NaN or Inf parameter value",
+    "counter_range": "a counter would leave the int32 range",
+}
+
+
+class Rejected(Exception):
+    """A message that is refused; the receiver's state is unchanged. ``reason_code`` is a key of ``REASONS``."""
+
+    def __init__(self, reason_code: str, detail: str):
+        assert reason_code in REASONS, reason_code
+        super().__init__(f"{reason_code}: {detail}")
+        self.reason_code = reason_code
+        self.detail = detail
+
+
+class NeedSnapshot(Exception):
+    """An authentic, well-formed map delta whose base version this receiver does not hold.
+
+    Nothing was applied. Send ``MapReceiver.snapshot_request_for(sender)`` to the sender (its snapshot queryable);
+    its reply, or any later delta against a version we still hold, brings the replica up to date.
+    """
+
+    def __init__(self, sender: int, version: int, base: int):
+        super().__init__(
+            f"agent {sender}'s map version {version} is a delta against version {base}, which we do not hold; "
+            "ask the sender for a snapshot"
+        )
+        self.sender = sender
+        self.version = version
+        self.base = base
+
+
+class RejectionLog:
+    """Counts rejections per (peer, reason) so a driver logs each kind of trouble once and reports the rest."""
+
+    def __init__(self) -> None:
+        self._counts: Counter[tuple[int, str]] = Counter()
+
+    def first_time(self, peer: int, reason: str) -> bool:
+        """Count one rejection of ``peer``'s message for ``reason``; True when it is the first such one."""
+        self._counts[(peer, reason)] += 1
+        return self._counts[(peer, reason)] == 1
+
+    def count(self, peer: int | None = None, reason: str | None = None) -> int:
+        """How many rejections were counted, optionally only for one peer and/or one reason."""
+        return sum(
+            n
+            for (p, r), n in self._counts.items()
+            if (peer is None or p == peer) and (reason is None or r == reason)
+        )
+
+    def as_dict(self) -> dict[str, dict[str, int]]:
+        """``{str(peer): {reason: count}}``: plain values, ready for a status message."""
+        out: dict[str, dict[str, int]] = {}
+        for (p, r), n in sorted(self._counts.items()):
+            out.setdefault(str(p), {})[r] = n
+        return out
