@@ -7,6 +7,8 @@ sample rays -> render -> L_obj -> backward -> counters -> consensus gradient -> 
 
 from __future__ import annotations
 
+import copy
+
 import torch
 
 from udon_mesh.config import MapConfig
@@ -121,7 +123,7 @@ class Mapper:
         return {
             "theta": self.theta.detach().cpu().clone(),
             "counters": self.counters.cpu().clone(),
-            "optimizer": self.optimizer.state_dict(),
+            "optimizer": copy.deepcopy(self.optimizer.state_dict()),  # detached from live Adam moments
             "generator": self.generator.get_state(),
             "keyframes": self.keyframes.state_dict(),
             "current": None if self.current is None else {f: getattr(self.current, f).cpu() for f in ("origins", "dirs", "rgb", "depth")},

@@ -1,0 +1,142 @@
+"""Unit tests of the map core: one-blob, decoders and their file, rendering weights, Mapper counters (Eq. 4)."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from udon_mesh.config import DecoderConfig, MapConfig
+from udon_mesh.data.frame import Frame, Intrinsics, SceneBounds
+from udon_mesh.errors import DecoderFileError
+from udon_mesh.map.decoders import Decoders, load_decoders, save_decoders
+from udon_mesh.map.oneblob import OneBlob
+from udon_mesh.optim.mapper import Mapper
+from udon_mesh.optim.rays import sample_depths
+from udon_mesh.optim.render import sdf_to_weights
+
+BOUNDS = SceneBounds((-2.0, -2.0, -1.0), (2.0, 2.0, 3.0))
+SMALL = MapConfig()
+SMALL = replace(SMALL, grid=replace(SMALL.grid, log2_table_size=12, voxel_size=0.1),
+                mapper=replace(SMALL.mapper, rays_per_step=256))
+
+
+def wall_frame(index=0, depth_m=2.0):
+    k = Intrinsics(40.0, 40.0, 31.5, 23.5, 64, 48)
+    rgb = np.zeros((48, 64, 3), np.float32)
+    rgb[..., 0] = (np.arange(64)[None, :] // 8) % 2
+    depth = np.full((48, 64), depth_m, np.float32)
+    depth[:4] = 0.0  # a strip without depth
+    return Frame(index, rgb, depth, np.eye(4), k)
+
+
+def test_oneblob_shape_and_peak():
+    enc = OneBlob(16)
+    x = torch.tensor([[0.0, 0.5, 1.0], [0.03125, 0.25, 0.75]])
+    out = enc(x)
+    assert out.shape == (2, 48)
+    # the bin whose centre is nearest to the coordinate has the largest value
+    assert int(out[1, :16].argmax()) == 0 and int(out[1, 16:32].argmax()) == 3 and int(out[1, 32:].argmax()) == 11
+
+
+def test_decoder_shapes():
+    dec = Decoders(DecoderConfig(), grid_dim=32)
+    with torch.no_grad():
+        sdf, rgb = dec(torch.randn(5, 48), torch.randn(5, 32))
+    assert sdf.shape == (5,) and rgb.shape == (5, 3)
+    assert all(m.bias is None for m in dec.modules() if isinstance(m, torch.nn.Linear))
+    assert float(rgb.min()) >= 0.0 and float(rgb.max()) <= 1.0
+
+
+def test_decoder_file_round_trip_and_mismatch(tmp_path):
+    dec = Decoders(DecoderConfig(), grid_dim=32)
+    path = tmp_path / "dec.pt"
+    save_decoders(dec, path, meta={"note": "test"})
+    back = load_decoders(DecoderConfig(), 32, path)
+    assert torch.equal(back.geometry[0].weight, dec.geometry[0].weight)
+    assert not any(p.requires_grad for p in back.parameters())
+    with pytest.raises(DecoderFileError, match="hidden: file has 32, config needs 16"):
+        load_decoders(DecoderConfig(hidden=16), 32, path)
+    with pytest.raises(DecoderFileError, match="grid_dim"):
+        load_decoders(DecoderConfig(), 24, path)
+    with pytest.raises(DecoderFileError, match="not found"):
+        load_decoders(DecoderConfig(), 32, tmp_path / "missing.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a torch file")
+    with pytest.raises(DecoderFileError, match="unreadable"):
+        load_decoders(DecoderConfig(), 32, tmp_path / "junk.pt")
+
+
+def test_packaged_decoders_match_default_config():
+    cfg = MapConfig()
+    dec = load_decoders(cfg.decoder, cfg.grid.n_levels * cfg.grid.n_features)
+    assert dec.meta.get("train_scenes"), "packaged decoders must record their training scenes"
+
+
+def test_weights_peak_at_surface_and_render_depth():
+    tr = 0.1
+    depth = torch.tensor([1.0, 2.5])
+    z = torch.linspace(0.05, 4.0, 400).expand(2, -1)
+    sdf = (depth[:, None] - z) / tr  # analytic plane SDF in truncation units
+    w = sdf_to_weights(sdf, z, tr)
+    assert torch.allclose(w.sum(1), torch.ones(2), atol=1e-5)
+    assert torch.allclose((w * z).sum(1), depth, atol=0.01)
+
+
+def test_sample_depths_sorted_and_near_surface():
+    cfg = MapConfig().render
+    d = torch.tensor([1.0, 0.0, 3.0])
+    z = sample_depths(d, cfg, torch.Generator().manual_seed(0))
+    assert z.shape == (3, cfg.n_stratified + cfg.n_surface)
+    assert bool((z[:, 1:] >= z[:, :-1]).all())
+    near = ((z[0] - 1.0).abs() <= cfg.surface_range + 1e-6).sum()
+    assert int(near) >= cfg.n_surface
+
+
+class OnesTerm:
+    """A consensus term with gradient 1 everywhere (so any leak into the counters would show)."""
+
+    def value_and_grad(self, theta):
+        return {"dual": float(theta.sum()), "l2": 0.0}, torch.ones_like(theta)
+
+
+def _mapper(seed=0):
+    dec = Decoders(SMALL.decoder, SMALL.grid.n_levels * SMALL.grid.n_features)
+    torch.manual_seed(0)
+    for p in dec.parameters():
+        torch.nn.init.normal_(p, std=0.3)
+    m = Mapper(SMALL, BOUNDS, dec, grid_seed=seed)
+    m.add_frame(wall_frame())
+    return m
+
+
+def test_counters_count_steps_with_nonzero_objective_gradient():
+    m = _mapper()
+    expected = torch.zeros_like(m.counters)
+    for _ in range(4):
+        m.primal_step(None)
+        expected += (m.theta.grad != 0).to(torch.int32)  # grad after the step = grad of L_obj (no consensus)
+    assert torch.equal(m.counters, expected)
+    assert int(m.counters.max()) <= 4 and int((m.counters > 0).sum()) > 0
+    assert int((m.counters == 0).sum()) > 0  # unobserved parameters stay at zero
+
+
+def test_counters_ignore_the_consensus_gradient():
+    plain, with_term = _mapper(), _mapper()
+    plain.primal_step(None)
+    stats = with_term.primal_step(OnesTerm())
+    assert torch.equal(plain.counters, with_term.counters)
+    assert stats["dual"] != 0.0
+    # the consensus gradient did reach the optimiser: the maps differ everywhere, even where L_obj is silent
+    silent = plain.counters == 0
+    assert bool((plain.theta[silent] != with_term.theta[silent]).all())
+
+
+def test_mapper_state_round_trip_continues_identically():
+    a = _mapper()
+    for _ in range(2):
+        a.primal_step(None)
+    state = a.state_dict()
+    b = _mapper(seed=5)
+    b.load_state_dict(state)
+    sa, sb = a.primal_step(None), b.primal_step(None)
+    assert sa == sb and torch.equal(a.theta, b.theta) and torch.equal(a.counters, b.counters)
