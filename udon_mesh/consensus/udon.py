@@ -1,0 +1,102 @@
+"""UDON (paper Sec. IV-C, Algorithm 1): one dual per edge, uncertainty-weighted consensus with heard peers only.
+
+Choices, checked against the authors' code (labicon/UDON ``main.py``, ``edge_based: True``, ``AUQ_CADMM``):
+
+* Update order: the maps are exchanged first, then the dual update Eq. (6) uses Theta_i^t (the agent's map at
+  the start of the round, the one it just sent) and the Theta_j^t just received, then B primal steps. This
+  is Algorithm 1 and also what the code does (``theta_i_k`` is taken before the primal loop), so the
+  "Theta^{t+1}" written in Eq. (6) means the exchanged maps.
+* rho and the weights: the code scales the weights of Eq. (5) into [rho/1000, rho] and uses them *in place
+  of* rho * W in Eqs. (6) and (7): the dual step is 2 W_ij (W_ij + W_ji)^-1 W_ji (Theta_i - Theta_j) and the
+  penalty ||.||^2_{W_ij}, without a further factor rho. Read literally with weights of size rho, Eqs. (6), (7)
+  would be O(rho^2) = 1e-8 and the consensus inert; we follow the code (``ConsensusConfig`` beta_l, beta_u are
+  absolute weights, defaulting to rho/1000, rho).
+* Weights are computed once per round from u_i^t and the u_j^t in the message, and held for the B steps
+  (W^t in Eqs. 6, 7). The code recomputes W for every primal step from its live counters, which grow during
+  the B steps, and its in-process driver hands u_j over by reference, so a peer that already stepped this
+  round shows u_j^{t+1}; we do neither.
+* The code adds 1e-8 to W_ij + W_ji; our weights are clamped to >= beta_l > 0, so no epsilon is needed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from types import MappingProxyType
+from typing import NamedTuple
+
+import torch
+
+from udon_mesh.consensus.base import ConsensusAgent, QuadraticTerm, sum_diagonals
+from udon_mesh.consensus.config import ConsensusConfig
+from udon_mesh.consensus.messages import MapMessage
+from udon_mesh.consensus.weights import uncertainty_weights
+from udon_mesh.optim.problem import LocalProblem
+
+
+class WeightedEdge(NamedTuple):
+    """The per-edge quantities of Eqs. (6), (7) for edge (i, j) at the start of a round (all [P, F])."""
+
+    weight: torch.Tensor  # W_ij, Eq. (5)
+    coupling: torch.Tensor  # W_ij (W_ij + W_ji)^-1 W_ji
+    diff: torch.Tensor  # Theta_i^t - Theta_j^t
+    target: torch.Tensor  # (W_ij + W_ji)^-1 (W_ij Theta_i^t + W_ji Theta_j^t), the Eq. (7) target
+
+
+def weighted_edge(
+    theta_i: torch.Tensor, u_i: torch.Tensor, msg: MapMessage, beta_l: float, beta_u: float
+) -> WeightedEdge:
+    """Weights (Eq. 5) and the derived edge quantities from agent i's map/counters and j's message.
+
+    The dual step of Eq. (6) is then ``2 * coupling * diff``.
+    """
+    w_ij, w_ji = uncertainty_weights(u_i, msg.counters, beta_l, beta_u)  # [P, F] each
+    diff = theta_i - msg.theta  # [P, F]
+    share_j = w_ji.div_(w_ij + w_ji)  # W_ji (W_ij + W_ji)^-1, in (0, 1); reuses w_ji's storage
+    target = torch.addcmul(theta_i, share_j, diff, value=-1.0)  # Theta_i - share_j (Theta_i - Theta_j)
+    coupling = share_j.mul_(w_ij)  # reuses the storage again
+    return WeightedEdge(w_ij, coupling, diff, target)
+
+
+class UdonAgent(ConsensusAgent):
+    """UDON: dual p_(i,j) per edge keyed by peer id (Eq. 6), primal Eq. (7) over the peers heard this round.
+
+    A silent edge's dual is left untouched (bit-exactly) and neither its dual nor its quadratic term enters
+    the primal objective; a dual is created at zero on first contact (Algorithm 1 initialises all at 0).
+    """
+
+    name = "udon"
+
+    def __init__(self, agent_id: int, problem: LocalProblem, cfg: ConsensusConfig) -> None:
+        super().__init__(agent_id, problem, cfg)
+        self._duals: dict[int, torch.Tensor] = {}  # p_(i,j) [P, F] per peer j
+
+    @property
+    def duals(self) -> Mapping[int, torch.Tensor]:
+        """Read-only view of the per-edge duals p_(i,j), keyed by peer id."""
+        return MappingProxyType(self._duals)
+
+    def _begin_round(self, inbox: dict[int, MapMessage]) -> QuadraticTerm | None:
+        if not inbox:
+            return None
+        beta_l, beta_u = self.cfg.weight_bounds
+        theta = self.problem.theta.detach()  # Theta_i^t; read before the primal steps change it
+        counters = self.problem.counters  # u_i^t
+        duals, targets = [], []
+        for peer, msg in inbox.items():
+            edge = weighted_edge(theta, counters, msg, beta_l, beta_u)
+            dual = self._duals.get(peer)
+            if dual is None:
+                dual = self._duals[peer] = torch.zeros_like(theta)
+            dual.addcmul_(edge.coupling, edge.diff, value=2.0)  # Eq. (6)
+            duals.append(dual)
+            targets.append((edge.weight, edge.target))
+        return QuadraticTerm.from_targets(sum_diagonals(duals), targets)  # Eq. (7)
+
+    def _dual_norm(self) -> float:
+        return float(sum(float(torch.linalg.vector_norm(p)) ** 2 for p in self._duals.values()) ** 0.5)
+
+    def _algorithm_state(self) -> dict:
+        return {"duals": {peer: p.clone() for peer, p in self._duals.items()}}
+
+    def _load_algorithm_state(self, state: dict) -> None:
+        self._duals = {int(peer): self._own(p) for peer, p in state["duals"].items()}
