@@ -14,6 +14,7 @@ import pytest
 import trimesh
 from PIL import Image
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
 from udon_mesh.cli.data import app
@@ -101,70 +102,71 @@ def pose_text(c2w: np.ndarray) -> str:
     return "\n".join(" ".join(f"{x:.9f}" for x in row) for row in c2w) + "\n"
 
 
-# --- writers of each layout -------------------------------------------------------------------------------------
+# --- writers of each layout: frames are (rgb [H, W, 3], depth [H, W] metres, c2w [4, 4]) ------------------------
 
 
-def write_replica(root: Path, poses: np.ndarray) -> Path:
+def room_frames(n: int = N_FRAMES) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    return [(*render_room(c2w), c2w) for c2w in room_poses(n)]
+
+
+def write_replica(root: Path, frames, intr: Intrinsics = INTR) -> Path:
     (root / "results").mkdir(parents=True)
     lines = []
-    for k, c2w in enumerate(poses):
-        rgb, depth = render_room(c2w)
+    for k, (rgb, depth, c2w) in enumerate(frames):
         save_rgb(root / "results" / f"frame{k:06d}.jpg", rgb)
         save_depth(root / "results" / f"depth{k:06d}.png", depth, 6553.5)
         lines.append(" ".join(f"{x:.9f}" for x in c2w.ravel()))
     (root / "traj.txt").write_text("\n".join(lines) + "\n")
-    cam = {"w": W, "h": H, "fx": INTR.fx, "fy": INTR.fy, "cx": INTR.cx, "cy": INTR.cy, "scale": 6553.5}
+    cam = {"w": intr.width, "h": intr.height, "fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy,
+           "scale": 6553.5}
     (root / "cam_params.json").write_text(json.dumps({"camera": cam}))
     return root
 
 
-def write_scannet(root: Path, poses: np.ndarray, depth_ext: str = "png") -> Path:
+def write_scannet(root: Path, frames, intr: Intrinsics = INTR, depth_ext: str = "png") -> Path:
     for sub in ("color", "depth", "pose", "intrinsic"):
         (root / sub).mkdir(parents=True)
-    for k, c2w in enumerate(poses):
-        rgb, depth = render_room(c2w)
-        save_rgb(root / "color" / f"{k}.jpg", rgb, size=(2 * W, 2 * H))  # SensReader colour is larger than depth
+    for k, (rgb, depth, c2w) in enumerate(frames):
+        size = (2 * intr.width, 2 * intr.height)  # SensReader colour is larger than depth
+        save_rgb(root / "color" / f"{k}.jpg", rgb, size=size)
         save_depth(root / "depth" / f"{k}.{depth_ext}", depth, 1000.0)
         (root / "pose" / f"{k}.txt").write_text(pose_text(c2w))
     k4 = np.eye(4)
-    k4[:3, :3] = INTR.matrix()
+    k4[:3, :3] = intr.matrix()
     (root / "intrinsic" / "intrinsic_depth.txt").write_text(pose_text(k4))
     return root
 
 
-def write_tum(root: Path, poses: np.ndarray) -> Path:
-    from scipy.spatial.transform import Rotation
-
+def write_tum(root: Path, frames, intr: Intrinsics = INTR) -> Path:
+    """TUM layout (intrinsics are not stored: TUM has no intrinsics file)."""
     (root / "rgb").mkdir(parents=True)
     (root / "depth").mkdir()
     rgb_lines, depth_lines, gt_lines = ["# color images"], ["# depth maps"], ["# timestamp tx ty tz qx qy qz qw"]
-    for k, c2w in enumerate(poses):
+    for k, (rgb, depth, c2w) in enumerate(frames):
         t = 1305031100.0 + k / 30.0
-        rgb, depth = render_room(c2w)
         save_rgb(root / "rgb" / f"{t:.6f}.png", rgb)
         save_depth(root / "depth" / f"{t + 0.012:.6f}.png", depth, 5000.0)
         rgb_lines.append(f"{t:.6f} rgb/{t:.6f}.png")
         depth_lines.append(f"{t + 0.012:.6f} depth/{t + 0.012:.6f}.png")
         q = Rotation.from_matrix(c2w[:3, :3]).as_quat()  # x y z w
         gt_lines.append(f"{t - 0.004:.4f} " + " ".join(f"{x:.9f}" for x in (*c2w[:3, 3], *q)))
-    t_late = 1305031100.0 + len(poses) / 30.0 + 1.0  # a colour frame without depth or pose nearby
-    save_rgb(root / "rgb" / f"{t_late:.6f}.png", render_room(poses[0])[0])
+    t_late = 1305031100.0 + len(frames) / 30.0 + 1.0  # a colour frame without depth or pose nearby
+    save_rgb(root / "rgb" / f"{t_late:.6f}.png", frames[0][0])
     rgb_lines.append(f"{t_late:.6f} rgb/{t_late:.6f}.png")
     for name, lines in (("rgb.txt", rgb_lines), ("depth.txt", depth_lines), ("groundtruth.txt", gt_lines)):
         (root / name).write_text("\n".join(lines) + "\n")
     return root
 
 
-def write_7scenes(root: Path, poses: np.ndarray) -> Path:
+def write_7scenes(root: Path, frames, intr: Intrinsics = INTR) -> Path:
     root.mkdir(parents=True)
-    for k, c2w in enumerate(poses):
-        rgb, depth = render_room(c2w)
+    for k, (rgb, depth, c2w) in enumerate(frames):
         save_rgb(root / f"frame-{k:06d}.color.png", rgb)
         raw = np.round(depth * 1000.0).astype(np.uint16)
         raw[0, :5] = 65535  # Kinect "no depth"
         Image.fromarray(raw).save(root / f"frame-{k:06d}.depth.png")
         (root / f"frame-{k:06d}.pose.txt").write_text(pose_text(c2w))
-    (root / "camera-intrinsics.txt").write_text(pose_text(INTR.matrix()))
+    (root / "camera-intrinsics.txt").write_text(pose_text(intr.matrix()))
     return root
 
 
@@ -174,7 +176,7 @@ RGB_TOLERANCE = {"replica": 0.06, "scannet": 0.08, "tum": 0.01, "7scenes": 0.01}
 
 
 def make(tmp_path: Path, kind: str) -> Path:
-    return WRITERS[kind](tmp_path / kind, room_poses())
+    return WRITERS[kind](tmp_path / kind, room_frames())
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -219,7 +221,7 @@ def test_7scenes_invalid_depth_value_is_missing(tmp_path):
 
 
 def test_scannet_resizes_colour_and_accepts_pgm(tmp_path):
-    ds = ScanNetDataset(write_scannet(tmp_path / "s", room_poses(), depth_ext="pgm"))
+    ds = ScanNetDataset(write_scannet(tmp_path / "s", room_frames(), depth_ext="pgm"))
     f = ds[2]
     assert f.rgb.shape == (H, W, 3)
     assert wall_distance(backproject(f.depth, f.intrinsics, f.c2w)).max() < 5e-3
@@ -359,7 +361,7 @@ def test_tum_skips_unmatched_colour_frames(tmp_path):
 
 
 def test_tum_intrinsics_default_by_sensor_in_folder_name(tmp_path):
-    root = write_tum(tmp_path / "rgbd_dataset_freiburg2_xyz", room_poses())
+    root = write_tum(tmp_path / "rgbd_dataset_freiburg2_xyz", room_frames())
     with pytest.warns(DataWarning), pytest.raises(DataError, match=r"is 40x30 but the intrinsics are for 640x480"):
         TUMDataset(root)  # freiburg2 intrinsics are for 640x480 images
     assert TUM_INTRINSICS["freiburg2"].fx == 520.9
@@ -503,6 +505,28 @@ def test_named_synthetic_variant(tmp_path):
     assert ds.seed == 3 and ds.size == (4.0, 3.5, 2.5)
 
 
+@pytest.mark.skipif(not HAVE_SYNTHETIC, reason="udon_mesh.data.synthetic (SyntheticRoom) is not in the tree yet")
+@pytest.mark.parametrize("kind", sorted(WRITERS))
+def test_synthetic_room_saved_in_every_layout(tmp_path, kind):
+    from udon_mesh.data.synthetic import SyntheticRoom
+
+    room = SyntheticRoom(n_frames=4, width=40, height=30, cache_dir=tmp_path / "cache")
+    k = room.intrinsics
+    root = WRITERS[kind](tmp_path / kind, [(f.rgb, f.depth, f.c2w) for f in room], k)
+    options = ImageOptions(IntrinsicsConfig(k.fx, k.fy, k.cx, k.cy)) if kind == "tum" else ImageOptions()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DataWarning)  # TUM: the fixture's unmatched colour frame
+        ds = CLASSES[kind](root, options=options)
+    assert len(ds) == 4 and ds.intrinsics == k
+    np.testing.assert_allclose(ds.poses(), room.poses(), atol=1e-6)
+    for i in (0, 3):
+        a, b = ds[i], room[i]
+        both = (a.depth > 0) & (b.depth > 0)
+        assert both.mean() > 0.95
+        np.testing.assert_allclose(a.depth[both], b.depth[both], atol=1e-3)  # mm quantisation
+        assert np.abs(a.rgb - b.rgb).mean() < RGB_TOLERANCE[kind]
+
+
 @pytest.mark.skipif(not (HAVE_SYNTHETIC and HAVE_REPLICA_WRITER),
                     reason="udon_mesh.data.synthetic / replica_writer are not in the tree yet")
 def test_synthetic_room_saved_as_replica_round_trips(tmp_path):
@@ -519,6 +543,7 @@ def test_synthetic_room_saved_as_replica_round_trips(tmp_path):
         a, b = ds[i], room[i]
         np.testing.assert_allclose(a.depth, b.depth, atol=2.0 / 6553.5)
         assert np.abs(a.rgb - b.rgb).mean() < 0.05
+    assert len(ds.gt_mesh().faces) == len(room.gt_mesh().faces)  # the writer's mesh.ply is found
 
 
 # ---------------------------------------------------------------------------------------------------------------
