@@ -2,18 +2,19 @@
 
 The room is split along its long (x) axis into zones A (x fraction ~0.2), B (~0.5) and C (~0.8). In order:
 
-1. a ground robot (camera at ~0.4 m, pitched up a few degrees) circles zone A's centre looking outwards at the
-   -x wall, both side walls and the furniture in front of them (low, obstructed views under tables);
-2. it is lifted to handheld height (~1.5 m) on the way to zone B;
+1. a ground robot (camera at ~0.4 m, nodding between -8 and +12 deg) circles zone A's centre looking outwards
+   at the +y, -x and -y walls and the furniture in front of them (low, obstructed views under tables);
+2. it is lifted to handheld height (~1.5 m) on the way to zone B, looking down at the floor on the -y side;
 3. handheld, it half-circles zone B looking outwards from the -y wall over -x (zone A's upper walls and
-   ceiling) to the +y wall, alternately up at the ceiling and down at furniture tops;
-4. it walks on to zone C and sweeps +y wall -> +x wall -> -y wall handheld;
-5. it is lowered to ground height and sweeps back -y -> +y at 0.4 m.
+   ceiling) to the +y wall, alternately up at the ceiling (+40 deg) and down at floor and furniture (-45 deg);
+4. it walks on to zone C (looking at the +y side), sweeps +y wall -> +x wall -> -y wall, and last looks back
+   -x, down and up, at the floor and ceiling between zones B and C;
+5. it is lowered to ground height and sweeps -y -> +x -> +y at 0.4 m.
 
-Transfers between zones look sideways at the nearest wall, and no segment looks back across the whole room.
+Transfers between zones look sideways at the nearest wall; zones A and B never look towards +x.
 
-Split into N contiguous chunks, the agents therefore see different parts of the room (zone A low / zone B high
-/ zone C for N = 3), with overlaps where views reach into the neighbouring zone. Frames are spaced at equal
+Split into N contiguous chunks, the agents therefore see different parts of the room (for N = 3: zone A from the
+ground and the lift / zone B handheld and the walk to C / zone C handheld and from the ground), with overlaps where views reach into the neighbouring zone. Frames are spaced at equal
 "effort" sqrt(|dp|^2 + (KAPPA dangle)^2) along the curve, so translation and rotation per frame are bounded.
 Poses depend only on the room size and the frame count (not on the scene seed).
 """
