@@ -13,9 +13,10 @@ The room is split along its long (x) axis into zones A (x fraction ~0.2), B (~0.
 
 Transfers between zones look sideways at the nearest wall; zones A and B never look towards +x.
 
-Split into N contiguous chunks, the agents therefore see different parts of the room (for N = 3: zone A from the
-ground and the lift / zone B handheld and the walk to C / zone C handheld and from the ground), with overlaps where views reach into the neighbouring zone. Frames are spaced at equal
-"effort" sqrt(|dp|^2 + (KAPPA dangle)^2) along the curve, so translation and rotation per frame are bounded.
+Split into N contiguous chunks, the agents therefore see different parts of the room (for N = 3: zone A from
+the ground and the lift / zone B handheld and the walk to C / zone C handheld and from the ground), with overlaps
+where views reach into the neighbouring zone. Frames are spaced at equal "effort" sqrt(|dp|^2 + (KAPPA dangle)^2)
+along the curve, so translation and rotation per frame are bounded.
 Poses depend only on the room size and the frame count (not on the scene seed).
 """
 
