@@ -23,7 +23,7 @@ class CodecConfig:
     max_message_bytes: int = 32 * 2**20  # longest accepted message; a full fp32 snapshot of a dense 1.9M x 2 map
     # compresses to ~13 MB, so 32 MiB leaves room while bounding what a peer can make us hold
     max_decompressed_bytes: int = 64 * 2**20  # longest accepted decompressed payload (a dense map needs <= ~40 MB)
-    zstd_level: int = 3  # zstd's default level: ~fastest that still compresses index and counter sections well
+    zstd_level: int = 1  # same ratio as level 3 on the byte-planed sections (bench_codec), about twice as fast
     history_versions: int = 32  # a sender can delta against any of its last this-many encoded versions
     history_bytes: int = 64 * 2**20  # ... as long as their undo log fits in this many bytes (sender and receiver)
 
@@ -36,8 +36,8 @@ class CodecConfig:
             raise ValueError(f"quantize must be one of {QUANTIZE_MODES}, got {self.quantize!r}")
         if self.max_message_bytes < 1024 or self.max_decompressed_bytes < 1024:
             raise ValueError("max_message_bytes and max_decompressed_bytes must be at least 1024")
-        if not 1 <= self.zstd_level <= 22:
-            raise ValueError(f"zstd_level must be in 1..22, got {self.zstd_level}")
+        if not 1 <= self.zstd_level <= 19:  # 20..22 need windows beyond what receivers accept
+            raise ValueError(f"zstd_level must be in 1..19, got {self.zstd_level}")
         if not 1 <= self.history_versions <= 64:
             raise ValueError(f"history_versions must be in 1..64, got {self.history_versions}")
         if self.history_bytes < 0:

@@ -20,7 +20,7 @@ from transport.codec.errors import Rejected
 
 TAG_BYTES = 32
 MAP_KINDS = ("map", "snapshot")  # bodies are map payloads, checked by MapReceiver
-MAX_AGENT_ID = 2**16 - 1
+MAX_AGENT_ID = 10**9 - 1  # as in transport/keys.py
 MAX_HELD = 65  # versions listed in an ack: a sender's history window (<= 64) plus its current version
 _ENVELOPE_KEYS = {"schema", "team", "sender", "kind", "version", "seq", "ts", "body"}
 
@@ -105,7 +105,7 @@ _COUNT = _int(0, 2**63 - 1)
 _HELD_SCHEMA = {"target": (_AGENT, True), "epoch": (_COUNT, True), "version": (_COUNT, True), "held": (_versions, True)}
 _LINK_SCHEMA = {
     "src": (_AGENT, True),  # edge src -> dst (agent IDs)
-    "dst": (_AGENT, True),
+    "dst": (lambda v: None if v is None else _AGENT(v), True),  # None: every edge to and from src
     "success": (_num(0.0, 1.0), False),  # probability that one message crosses the edge
     "rate_bytes_per_s": (_num(0.0, 1e12, none_ok=True), False),  # None: unlimited
     "latency_s": (_num(0.0, 3600.0), False),

@@ -27,7 +27,6 @@ REASONS: dict[str, str] = {
     "index_range": "a changed-element index lies outside the [P, F] map",
     "index_order": "changed-element indices are not strictly increasing",
     "non_finite": "a NaN or Inf parameter value",
-    "counter_range": "a counter would leave the int32 range",
 }
 
 
