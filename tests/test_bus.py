@@ -1,0 +1,174 @@
+"""ZenohBus over real Zenoh sessions on loopback: keys, config, discovery, large payloads, snapshots, errors.
+
+Peers are separate processes (tests/procs/bus_peer.py) that report their state as JSON on their status key;
+the test listens with its own bus and waits on liveliness and those status messages, never on bare sleeps.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import signal
+
+import numpy as np
+import pytest
+import zenoh
+
+from procs.harness import Children, endpoint, free_port, wait_until
+from transport import keys
+from transport.bus import TransportError, ZenohBus
+from transport.config import TransportConfig, load_transport_config
+from udon_mesh.errors import ConfigError
+
+pytestmark = pytest.mark.timeout(60)
+TEAM = "bustest"
+BIG = 8_000_000  # bytes: fragmented by Zenoh; must arrive intact with congestion control BLOCK
+
+
+class Observer:
+    """The test's own bus (agent 90): listens on a port the peers connect to, collects their latest state."""
+
+    def __init__(self, port: int):
+        self.cfg = TransportConfig(team=TEAM, listen=(endpoint(port),))
+        self.bus = ZenohBus(self.cfg, 90, receive=("status",)).open()
+        self.state: dict[int, dict] = {}
+
+    def poll(self, timeout: float) -> None:
+        self.bus.wait(timeout)
+        for item in self.bus.poll():
+            self.state[item.sender] = json.loads(item.payload)
+
+    def of(self, agent: int) -> dict:
+        return self.state.get(agent, {})
+
+    def close(self) -> None:
+        self.bus.close()
+
+
+@pytest.fixture
+def net(tmp_path):
+    obs_port = free_port()
+    obs = Observer(obs_port)
+    kids = Children(tmp_path)
+    yield obs, kids, endpoint(obs_port)
+    kids.close()
+    obs.close()
+
+
+def start_peer(kids: Children, agent: int, *connect: str, **opts) -> str:
+    ep = endpoint(free_port())
+    extra = [x for k, v in opts.items() for x in (f"--{k.replace('_', '-')}", str(v))]
+    kids.start(f"peer{agent}", "bus_peer.py", "--team", TEAM, "--id", str(agent), "--listen", ep,
+               "--connect", *connect, *extra)
+    return ep
+
+
+# -- keys and config (no network) ------------------------------------------------------------------------------
+def test_keys_round_trip():
+    assert keys.map_msg("t", 2, 1) == "udon/t/map/2/1"
+    assert keys.parse("udon/t/map/2/1") == keys.Key("t", "map", sender=1, recipient=2)
+    assert keys.parse(keys.ack("t", 3, 4)) == keys.Key("t", "ack", sender=4, recipient=3)
+    assert keys.parse(keys.alive("t", 0)) == keys.Key("t", "alive", 0)
+    assert keys.parse(keys.ctl_link("t", 2, None)) == keys.Key("t", "ctl_link", 2, None)
+    assert keys.parse(keys.ctl_link("t", 2, 5)).recipient == 5
+    assert keys.parse(keys.policy("t", 7)).kind == "policy"
+    assert zenoh.KeyExpr(keys.ctl_link_all("t")).intersects(keys.ctl_link("t", 1, None))
+    assert zenoh.KeyExpr(keys.map_for("t", 2)).includes(keys.map_msg("t", 2, 9))
+    for bad in ("udon/t/map/2", "udon/t/map/x/1", "other/t/alive/1", "udon/t/alive/01", "udon/t/alive/70000",
+                "udon/t/nope/1"):
+        with pytest.raises(keys.BadKey):
+            keys.parse(bad)
+    with pytest.raises(ConfigError, match="team name"):
+        keys.alive("a/b", 1)
+    with pytest.raises(ConfigError, match="agent id"):
+        keys.alive("t", keys.OPERATOR_ID)
+
+
+def test_transport_config_toml_and_zenoh_config(tmp_path):
+    (tmp_path / "z.json5").write_text('{ transport: { link: { tx: { lease: 3000 } } } }')
+    (tmp_path / "agents.toml").write_text(
+        '[transport]\nteam = "lab"\nlisten = ["tcp/127.0.0.1:7700"]\nzenoh_config = "z.json5"\n'
+        'key_file = "team.key"\n[other]\nx = 1\n')
+    cfg = load_transport_config(tmp_path / "agents.toml")
+    assert cfg.team == "lab" and cfg.zenoh_config == str(tmp_path / "z.json5")
+    conf = cfg.zenoh_config_object()
+
+    def get(key):
+        return json.loads(conf.get_json(key))
+
+    assert get("listen/endpoints") == ["tcp/127.0.0.1:7700"]
+    assert get("scouting/multicast/enabled") is False and get("scouting/gossip/enabled") is True
+    assert get("transport/link/tx/lease") == 3000
+    with pytest.raises(ConfigError, match="team key file"):
+        cfg.team_key()
+    (tmp_path / "team.key").write_text("0123456789abcdef0123\n")
+    assert cfg.team_key() == b"0123456789abcdef0123"
+    default = TransportConfig().zenoh_config_object()
+    assert json.loads(default.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+    (tmp_path / "z2.json5").write_text('{ listen: { endpoints: ["tcp/127.0.0.1:7800"] } }')
+    from_file = TransportConfig(zenoh_config=str(tmp_path / "z2.json5")).zenoh_config_object()
+    assert json.loads(from_file.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7800"]  # the file's, kept
+    (tmp_path / "bad.toml").write_text('[transport]\nlisten = "tcp/127.0.0.1:1"\n')
+    with pytest.raises(ConfigError, match=r"'transport.listen' must be an array"):
+        load_transport_config(tmp_path / "bad.toml")
+    (tmp_path / "bad2.toml").write_text('[transport]\nmulticast = true\n')
+    with pytest.raises(ConfigError, match=r"unknown key 'transport.multicast'"):
+        load_transport_config(tmp_path / "bad2.toml")
+    with pytest.raises(ConfigError, match="bad listen endpoint"):
+        TransportConfig(listen=("127.0.0.1:7447",)).zenoh_config_object()
+
+
+def test_open_errors_name_the_endpoint_and_the_fix():
+    port = free_port()
+    cfg = TransportConfig(team=TEAM, listen=(endpoint(port),))
+    with ZenohBus(cfg, 1):
+        with pytest.raises(TransportError, match=rf"cannot listen on tcp/127.0.0.1:{port}: the port is already in "
+                                                 r"use.*--listen"):
+            ZenohBus(cfg, 2).open()
+    with pytest.raises(TransportError, match="tcp/<ip>:<port>|check the endpoints"):
+        ZenohBus(TransportConfig(team=TEAM, listen=("tcp/localhost:notaport",)), 1).open()
+
+
+# -- processes --------------------------------------------------------------------------------------------------
+def test_two_peers_discover_each_other_and_exchange_8_mb(net):
+    obs, kids, obs_ep = net
+    ep2 = start_peer(kids, 2, obs_ep)
+    start_peer(kids, 1, obs_ep, ep2, send_to=2, size=BIG)  # sends once it sees 2 alive
+    want = hashlib.sha256(np.random.default_rng(1).bytes(BIG)).hexdigest()
+    try:
+        assert obs.bus.wait_for_peers({1, 2}, timeout=20), "peers did not appear via liveliness"
+        got = wait_until(lambda: [m for m in obs.of(2).get("maps", []) if m[0] == 1], 30, "peer 2 to get the map",
+                         obs.poll)
+        assert got == [[1, BIG, want]]
+        assert obs.of(1)["sent"] == want and 2 in obs.of(1)["peers"] and 1 in obs.of(2)["peers"]
+        # the snapshot queryable answers, and the request payload reaches the peer's thread
+        assert obs.bus.get_snapshot(2, timeout=5, request=b"hold v0") == b"snapshot of 2"
+        wait_until(lambda: [90, "hold v0"] in obs.of(2).get("requests", []), 10, "the snapshot request", obs.poll)
+        assert obs.bus.get_snapshot(7, timeout=0.5) is None  # nobody serves agent 7
+    except AssertionError:
+        print(kids.logs())
+        raise
+
+
+def test_late_joiner_is_discovered_and_a_leaver_is_noticed(net):
+    obs, kids, obs_ep = net
+    ep1 = start_peer(kids, 1, obs_ep)
+    ep2 = start_peer(kids, 2, obs_ep, ep1)
+    try:
+        wait_until(lambda: 2 in obs.of(1).get("peers", []) and 1 in obs.of(2).get("peers", []), 20,
+                   "peers 1 and 2 to see each other", obs.poll)
+        start_peer(kids, 3, ep2)  # knows only peer 2: gossip introduces it to the others
+        for agent in (1, 2):
+            wait_until(lambda a=agent: 3 in obs.of(a).get("peers", []), 20, f"peer {agent} to see the late joiner",
+                       obs.poll)
+        kids.kill("peer3", signal.SIGKILL)  # a crash: no clean undeclare, the TCP links just close
+        for agent in (1, 2):
+            wait_until(lambda a=agent: ["left", 3] in obs.of(a).get("events", []), 20,
+                       f"peer {agent} to notice that 3 left", obs.poll)
+            assert 3 not in obs.of(agent)["peers"]
+        assert 3 not in obs.bus.peers()
+        kids.stop("peer2")  # a clean exit
+        wait_until(lambda: ["left", 2] in obs.of(1).get("events", []), 20, "peer 1 to notice that 2 left", obs.poll)
+    except AssertionError:
+        print(kids.logs())
+        raise

@@ -1,0 +1,368 @@
+"""ZenohBus: one Zenoh session of a team member, with liveliness discovery and byte-level queues.
+
+Zenoh callbacks only enqueue (bounded queues, drop-oldest with a counter); the owner drains them with
+:meth:`ZenohBus.poll` on its own thread and does all decoding there. Payloads are opaque bytes (the codec
+makes them); this module knows keys and QoS, nothing about their content.
+"""
+
+from __future__ import annotations
+
+import itertools
+import re
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Callable, Iterable
+
+import zenoh
+
+from transport import keys
+from transport.config import TransportConfig, short_zenoh_error
+from udon_mesh.errors import UdonError
+
+Provider = Callable[[], "bytes | None"]  # returns pre-encoded bytes; called on a Zenoh thread, must be cheap
+
+RECEIVABLE = ("map", "ack", "status", "ctl_link")
+AGENT_RECEIVES = ("map", "ack", "ctl_link")
+QUEUE_SIZES = {  # items per queue (map messages can be MBs each)
+    "map": 32, "ack": 1024, "status": 1024, "ctl_link": 256, "policy": 256, "snapshot_request": 256,
+}
+
+# QoS per kind. Map messages are large and fragmented: DROP would silently lose them under load, so BLOCK.
+# Small control traffic runs at a higher priority so it never waits behind map fragments.
+_QOS = {
+    "map": dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA),
+    "ack": dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.INTERACTIVE_HIGH),
+    "ctl_link": dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.INTERACTIVE_HIGH),
+    "status": dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA_HIGH),
+}
+
+
+class TransportError(UdonError):
+    """The Zenoh session cannot be opened or used (endpoint in use, bad address, closed session)."""
+
+
+@dataclass(frozen=True)
+class Received:
+    """One message taken off a subscriber queue."""
+
+    kind: str  # "map" | "ack" | "status" | "ctl_link" | "policy" (a reply) | "snapshot_request" (a query's payload)
+    key: keys.Key  # parsed key: key.sender is the agent it comes from (the edge source for ctl_link)
+    payload: bytes
+    time: float  # time.monotonic() when the callback enqueued it
+
+    @property
+    def sender(self) -> int:
+        return self.key.sender
+
+
+@dataclass(frozen=True)
+class PeerEvent:
+    """A team member's liveliness token appeared (joined=True) or disappeared (its session ended or died)."""
+
+    agent: int
+    joined: bool
+    time: float
+
+
+class ZenohBus:
+    """A Zenoh session for agent ``agent_id`` (None: an observer such as udon-link, with no token)."""
+
+    def __init__(self, cfg: TransportConfig, agent_id: int | None, *, receive: Iterable[str] = AGENT_RECEIVES,
+                 snapshot_provider: Provider | None = None, policy_provider: Provider | None = None,
+                 queue_sizes: dict[str, int] | None = None):
+        self.cfg = cfg
+        self.me = None if agent_id is None else keys.check_id(agent_id)
+        self.team = cfg.team
+        self._receive = tuple(receive)
+        unknown = set(self._receive) - set(RECEIVABLE)
+        if unknown:
+            raise ValueError(f"cannot receive {sorted(unknown)}; choose from {RECEIVABLE}")
+        if self.me is None and ({"map", "ack"} & set(self._receive) or snapshot_provider):
+            raise ValueError("an observer bus (agent_id=None) cannot receive map/ack or serve snapshots")
+        self._snapshot_provider = snapshot_provider
+        self._policy_provider = policy_provider
+        sizes = {**QUEUE_SIZES, **(queue_sizes or {})}
+        queued = (*self._receive, "policy", "snapshot_request")  # replies to ask_policy(); snapshot queries
+        self._queues: dict[str, deque[tuple[int, Received]]] = {k: deque() for k in queued}
+        self._sizes = {k: sizes[k] for k in queued}
+        self.overflow = {k: 0 for k in queued}  # items dropped because a queue was full
+        self.malformed = 0  # samples whose key is not in the layout
+        self._events: deque[PeerEvent] = deque(maxlen=4096)
+        self._peers: set[int] = set()
+        self._seq = itertools.count()
+        self._cond = threading.Condition()
+        self._session: zenoh.Session | None = None
+        self._declared: list = []  # subscribers, queryables, token: undeclared in reverse order on close
+        self._publishers: dict[str, zenoh.Publisher] = {}
+
+    # -- lifetime --------------------------------------------------------------------------------------------
+    def __enter__(self) -> ZenohBus:
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def open(self) -> ZenohBus:
+        conf = self.cfg.zenoh_config_object()
+        try:
+            self._session = zenoh.open(conf)
+        except zenoh.ZError as err:
+            raise TransportError(_open_error(self.cfg, err)) from None
+        try:
+            self._declare_all()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def close(self) -> None:
+        """Undeclare everything (token last-declared first), then close the session. Idempotent."""
+        for pub in self._publishers.values():
+            _quietly(pub.undeclare)
+        self._publishers.clear()
+        while self._declared:
+            _quietly(self._declared.pop().undeclare)
+        if self._session is not None:
+            _quietly(self._session.close)
+            self._session = None
+
+    def _declare_all(self) -> None:
+        s, team = self._session, self.team
+        assert s is not None
+        subs = {
+            "map": lambda: keys.map_for(team, self.me),
+            "ack": lambda: keys.ack_for(team, self.me),
+            "status": lambda: keys.status_all(team),
+            "ctl_link": lambda: keys.ctl_link_all(team),
+        }
+        for kind in self._receive:
+            self._declared.append(s.declare_subscriber(subs[kind](), self._on_sample_of(kind)))
+        if self._snapshot_provider is not None:
+            key = keys.snapshot(team, self.me)
+            self._declared.append(s.declare_queryable(key, self._on_query_of(key, self._snapshot_provider,
+                                                                             requests=True)))
+        if self._policy_provider is not None and self.me is not None:
+            key = keys.policy(team, self.me)
+            self._declared.append(s.declare_queryable(key, self._on_query_of(key, self._policy_provider)))
+        self._declared.append(s.liveliness().declare_subscriber(keys.alive_all(team), self._on_alive, history=True))
+        if self.me is not None:  # declared last: a peer that sees the token already sees our subscribers
+            self._declared.append(s.liveliness().declare_token(keys.alive(team, self.me)))
+
+    # -- callbacks (Zenoh threads: enqueue only) -------------------------------------------------------------
+    def _on_sample_of(self, kind: str) -> Callable[[zenoh.Sample], None]:
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = self._key_of(sample, kind)
+            if key is not None:
+                self._enqueue(Received(kind, key, sample.payload.to_bytes(), time.monotonic()))
+
+        return on_sample
+
+    def _on_policy_reply(self, reply: zenoh.Reply) -> None:
+        sample = reply.ok
+        key = None if sample is None else self._key_of(sample, "policy")
+        if key is not None:
+            self._enqueue(Received("policy", key, sample.payload.to_bytes(), time.monotonic()))
+
+    def _key_of(self, sample: zenoh.Sample, kind: str) -> keys.Key | None:
+        """The sample's parsed key if it is a ``kind`` key of the layout, else None (counted as malformed)."""
+        try:
+            key = keys.parse(str(sample.key_expr))
+        except keys.BadKey:
+            key = None
+        if key is None or key.kind != kind:
+            with self._cond:
+                self.malformed += 1
+            return None
+        return key
+
+    def _enqueue(self, item: Received) -> None:
+        with self._cond:
+            q = self._queues[item.kind]
+            if len(q) >= self._sizes[item.kind]:
+                q.popleft()
+                self.overflow[item.kind] += 1
+            q.append((next(self._seq), item))
+            self._cond.notify_all()
+
+    def _on_query_of(self, key: str, provider: Provider, *, requests: bool = False) -> Callable[[zenoh.Query], None]:
+        """Reply with ``provider()``; with ``requests``, also enqueue the query's payload (a snapshot request
+        from the agent named by the selector parameter ``from``)."""
+
+        def on_query(query: zenoh.Query) -> None:
+            if requests and query.payload is not None:
+                requester = _requester(query)
+                if requester is None:
+                    with self._cond:
+                        self.malformed += 1
+                else:
+                    req_key = keys.Key(self.team, "snapshot_request", sender=requester, recipient=self.me)
+                    self._enqueue(Received("snapshot_request", req_key, query.payload.to_bytes(), time.monotonic()))
+            payload = provider()
+            if payload is None:
+                query.reply_err(b"not available yet")
+            else:
+                query.reply(key, payload)  # our concrete key, also for wildcard queries
+
+        return on_query
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        try:
+            key = keys.parse(str(sample.key_expr))
+        except keys.BadKey:
+            return
+        if key.sender == self.me:
+            return
+        joined = sample.kind == zenoh.SampleKind.PUT
+        with self._cond:
+            if joined == (key.sender in self._peers):
+                return  # duplicate (history replay racing a live event)
+            (self._peers.add if joined else self._peers.discard)(key.sender)
+            self._events.append(PeerEvent(key.sender, joined, time.monotonic()))
+            self._cond.notify_all()
+
+    # -- receiving (owner's thread) --------------------------------------------------------------------------
+    def peers(self) -> set[int]:
+        """Team members whose liveliness token is currently visible (self excluded)."""
+        with self._cond:
+            return set(self._peers)
+
+    def events(self) -> list[PeerEvent]:
+        """Join/leave events since the last call, oldest first."""
+        with self._cond:
+            out = list(self._events)
+            self._events.clear()
+        return out
+
+    def poll(self) -> list[Received]:
+        """Every queued message, in arrival order."""
+        with self._cond:
+            items = [it for q in self._queues.values() for it in q]
+            for q in self._queues.values():
+                q.clear()
+        return [item for _, item in sorted(items, key=lambda it: it[0])]
+
+    def wait(self, timeout: float) -> bool:
+        """Block until a message or a peer event is queued (True) or ``timeout`` seconds pass (False)."""
+        with self._cond:
+            return self._cond.wait_for(self._pending, timeout)
+
+    def _pending(self) -> bool:
+        return bool(self._events) or any(self._queues.values())
+
+    def wait_for_peers(self, agents: Iterable[int], timeout: float) -> bool:
+        """Block until every agent in ``agents`` is alive (True) or ``timeout`` passes (False)."""
+        want = set(agents)
+        with self._cond:
+            return self._cond.wait_for(lambda: want <= self._peers, timeout)
+
+    # -- sending ---------------------------------------------------------------------------------------------
+    def publish_map(self, to: int, payload: bytes) -> None:
+        """Send a map message to agent ``to`` (reliable, BLOCK: may wait while the TX queue is full)."""
+        self._put("map", keys.map_msg(self.team, to, self._sender()), payload)
+
+    def publish_ack(self, to: int, payload: bytes) -> None:
+        self._put("ack", keys.ack(self.team, to, self._sender()), payload)
+
+    def publish_status(self, payload: bytes) -> None:
+        self._put("status", keys.status(self.team, self._sender()), payload)
+
+    def publish_ctl(self, src: int, dst: int | None, payload: bytes) -> None:
+        """A link-policy update about edge ``src -> dst`` (``dst=None``: every edge of ``src``)."""
+        self._put("ctl_link", keys.ctl_link(self.team, src, dst), payload)
+
+    def _sender(self) -> int:
+        if self.me is None:
+            raise ValueError("an observer bus (agent_id=None) cannot publish agent messages")
+        return self.me
+
+    def _put(self, kind: str, key: str, payload: bytes) -> None:
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self._open_session().declare_publisher(key, reliability=zenoh.Reliability.RELIABLE, **_QOS[kind])
+            self._publishers[key] = pub
+        try:
+            pub.put(payload)
+        except zenoh.ZError as err:
+            raise TransportError(f"cannot publish on {key}: {short_zenoh_error(err)}") from None
+
+    # -- queries ---------------------------------------------------------------------------------------------
+    def get_snapshot(self, peer: int, timeout: float, request: bytes | None = None) -> bytes | None:
+        """Agent ``peer``'s latest snapshot bytes, or None if it does not answer within ``timeout`` seconds.
+
+        ``request`` (e.g. the codec's snapshot_request) travels as the query payload; ``peer`` receives it as
+        ``Received(kind="snapshot_request")`` from us. Blocks the calling thread up to ``timeout``.
+        """
+        selector = keys.snapshot(self.team, peer) + (f"?from={self.me}" if self.me is not None else "")
+        for _, payload in self._query(selector, "snapshot", timeout, everyone=False, payload=request):
+            return payload
+        return None
+
+    def ask_policy(self, peer: int | None, timeout: float = 2.0) -> None:
+        """Ask ``peer`` (None: every agent) for its link table without blocking; replies arrive via poll()
+        as ``Received(kind="policy")``."""
+        selector = keys.policy_all(self.team) if peer is None else keys.policy(self.team, peer)
+        try:
+            self._open_session().get(selector, self._on_policy_reply, timeout=timeout,
+                                     target=zenoh.QueryTarget.ALL,
+                                     consolidation=zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE))
+        except zenoh.ZError as err:
+            raise TransportError(f"query {selector} failed: {short_zenoh_error(err)}") from None
+
+    def query_policies(self, timeout: float) -> dict[int, bytes]:
+        """The link table (encoded) of every agent that answers within ``timeout`` seconds, by agent id."""
+        return dict(self._query(keys.policy_all(self.team), "policy", timeout, everyone=True))
+
+    def _query(self, selector: str, kind: str, timeout: float, *, everyone: bool,
+               payload: bytes | None = None) -> list[tuple[int, bytes]]:
+        """(agent, payload) of each reply to a ``get`` whose replies carry ``kind`` keys."""
+        extra: dict = {} if payload is None else {"payload": payload}
+        if everyone:
+            extra.update(target=zenoh.QueryTarget.ALL,
+                         consolidation=zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE))
+        out = []
+        try:
+            for reply in self._open_session().get(selector, timeout=timeout, **extra):
+                sample = reply.ok
+                key = None if sample is None else self._key_of(sample, kind)
+                if key is not None:
+                    out.append((key.sender, sample.payload.to_bytes()))
+        except zenoh.ZError as err:
+            raise TransportError(f"query {selector} failed: {short_zenoh_error(err)}") from None
+        return out
+
+    def _open_session(self) -> zenoh.Session:
+        if self._session is None:
+            raise TransportError("the Zenoh session is closed; use the bus inside its `with` block")
+        return self._session
+
+
+def _open_error(cfg: TransportConfig, err: Exception) -> str:
+    text = short_zenoh_error(err)
+    endpoints = ", ".join(cfg.listen) or "the default listen endpoint"
+    if "Address already in use" in str(err) or "address already in use" in str(err).lower():
+        match = re.search(r"bound to (\S+?):?\s*\[", str(err))
+        where = match.group(1) if match else endpoints
+        return (f"cannot listen on {where}: the port is already in use (is another agent with this endpoint "
+                "running?); stop it or pass another --listen, e.g. --listen tcp/127.0.0.1:0 for any free port")
+    if "invalid socket address" in str(err) or "Can not create a new TCP listener" in str(err):
+        return (f"cannot open a Zenoh session on listen={list(cfg.listen)} connect={list(cfg.connect)}: {text}; "
+                "write endpoints as tcp/<ip>:<port>, e.g. tcp/127.0.0.1:7447 (use an IP address, not a host name)")
+    return (f"cannot open the Zenoh session (listen={list(cfg.listen)}, connect={list(cfg.connect)}): {text}; "
+            "check the endpoints and transport.zenoh_config")
+
+
+def _requester(query: zenoh.Query) -> int | None:
+    text = query.parameters.get("from")
+    try:
+        return keys.check_id(int(text)) if text is not None else None
+    except (ValueError, UdonError):
+        return None
+
+
+def _quietly(fn: Callable[[], object]) -> None:
+    try:
+        fn()
+    except zenoh.ZError:
+        pass  # already undeclared, or the session is gone

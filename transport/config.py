@@ -1,0 +1,153 @@
+"""Transport configuration (the ``[transport]`` table of agents.toml) and the Zenoh config built from it."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import zenoh
+
+from transport import keys
+from transport.codec import load_team_key
+from transport.link import LinkTable
+from udon_mesh.conf_parse import parse_dataclass
+from udon_mesh.errors import ConfigError
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:0"  # loopback, any free port: nothing leaves the machine unless configured
+
+
+@dataclass(frozen=True)
+class TransportConfig:
+    """How an agent (or udon-link) joins its team's Zenoh network."""
+
+    team: str = "udon"  # team name; every key starts with udon/<team>/ (letters, digits, '-', '_')
+    mode: str = "peer"  # "peer" (agents talk directly, no server) or "client" (through a Zenoh router)
+    listen: tuple[str, ...] = ()  # endpoints to listen on, e.g. "tcp/0.0.0.0:7447"; () = tcp/127.0.0.1:0
+    connect: tuple[str, ...] = ()  # endpoints of other agents or routers, e.g. "tcp/192.168.1.12:7447"
+    multicast_scouting: bool = False  # UDP multicast discovery on the LAN (off: explicit endpoints only)
+    gossip: bool = True  # peers tell each other the endpoints they know (one connect endpoint is enough)
+    zenoh_config: str | None = None  # JSON5 Zenoh config merged first (TLS, user/password, routers, ...)
+    key_file: str | None = None  # file holding the team key that signs every message
+    key_env: str = "UDON_TEAM_KEY"  # environment variable holding the team key when key_file is not set
+
+    def __post_init__(self) -> None:
+        keys.check_team(self.team)
+        if self.mode not in ("peer", "client"):
+            raise ValueError(f"mode must be 'peer' or 'client', got {self.mode!r}")
+        if self.mode == "client" and not self.connect and self.zenoh_config is None:
+            raise ValueError("mode 'client' needs the router's endpoint in 'connect' (or a zenoh_config file)")
+
+    def with_endpoints(self, listen: Sequence[str] | None = None, connect: Sequence[str] | None = None,
+                       team: str | None = None) -> TransportConfig:
+        """A copy with command-line overrides applied (None keeps the configured value)."""
+        return dataclasses.replace(
+            self,
+            listen=self.listen if listen is None else tuple(listen),
+            connect=self.connect if connect is None else tuple(connect),
+            team=self.team if team is None else team,
+        )
+
+    def zenoh_config_object(self) -> zenoh.Config:
+        """The :class:`zenoh.Config`: the JSON5 file (if any), then this config's fields on top.
+
+        ``listen`` / ``connect`` override the file's endpoints only when non-empty; with neither set the session
+        listens on loopback only. Scouting and mode always come from here.
+        """
+        if self.zenoh_config is not None:
+            path = Path(self.zenoh_config)
+            if not path.is_file():
+                raise ConfigError(f"zenoh_config file {path} does not exist; fix transport.zenoh_config")
+            try:
+                conf = zenoh.Config.from_file(str(path))
+            except zenoh.ZError as err:
+                raise ConfigError(f"{path}: not a valid Zenoh JSON5 config: {short_zenoh_error(err)}") from None
+        else:
+            conf = zenoh.Config()
+        listen = list(self.listen)
+        if not listen and not _file_sets(conf, "listen/endpoints"):
+            listen = [DEFAULT_LISTEN]
+        _insert(conf, "mode", self.mode)
+        if listen:
+            _insert(conf, "listen/endpoints", listen, what="listen endpoint")
+        if self.connect:
+            _insert(conf, "connect/endpoints", list(self.connect), what="connect endpoint")
+        _insert(conf, "scouting/multicast/enabled", self.multicast_scouting)
+        _insert(conf, "scouting/gossip/enabled", self.gossip)
+        return conf
+
+    def team_key(self) -> bytes:
+        """The team key that signs every message: the bytes of ``key_file`` if set, else of ``key_env``."""
+        return load_team_key(self.key_file, None if self.key_file else self.key_env)
+
+
+def load_transport_config(path: str | Path | None) -> TransportConfig:
+    """The ``[transport]`` table of an agents.toml (defaults when ``path`` is None or the table is absent).
+
+    Relative ``zenoh_config`` / ``key_file`` paths are resolved against the file's folder.
+    """
+    if path is None:
+        return TransportConfig()
+    return transport_config_from_dict(_read_toml(path).get("transport", {}), file=path)
+
+
+def load_link_table(path: str | Path | None) -> LinkTable:
+    """The initial link table: the ``[links]`` table of an agents.toml (``default`` policy, ``edges`` array,
+    see LinkTable.from_dict); a perfect default link when ``path`` is None or the table is absent."""
+    if path is None:
+        return LinkTable()
+    try:
+        return LinkTable.from_dict(_read_toml(path).get("links", {}), where="links")
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}") from None
+
+
+def _read_toml(path: str | Path) -> dict:
+    path = Path(path)
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} does not exist; pass --config PATH to an agents.toml") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: not valid TOML: {err}") from None
+
+
+def transport_config_from_dict(data: dict, *, file: str | Path | None = None) -> TransportConfig:
+    """Strict parse of a ``[transport]`` table (for a caller that has read the TOML already)."""
+    cfg = parse_dataclass(TransportConfig, data, where="transport", file=file)
+    if file is None:
+        return cfg
+    base = Path(file).parent
+    return dataclasses.replace(
+        cfg,
+        zenoh_config=None if cfg.zenoh_config is None else str(base / cfg.zenoh_config),
+        key_file=None if cfg.key_file is None else str(base / cfg.key_file),
+    )
+
+
+def _file_sets(conf: zenoh.Config, key: str) -> bool:
+    value = json.loads(conf.get_json(key))  # get_json returns JSON text
+    if isinstance(value, dict):  # per-mode form {"peer": [...], "router": [...]}: the zenoh default
+        return False
+    return bool(value)
+
+
+def _insert(conf: zenoh.Config, key: str, value: object, *, what: str | None = None) -> None:
+    try:
+        conf.insert_json5(key, json.dumps(value))
+    except zenoh.ZError as err:
+        if what is None:
+            raise ConfigError(f"cannot set Zenoh option {key}={value!r}: {short_zenoh_error(err)}") from None
+        raise ConfigError(f"bad {what} in {value!r}: {short_zenoh_error(err)}; write <protocol>/<address>:<port>, "
+                          "e.g. tcp/127.0.0.1:7447 or tcp/[::1]:7447") from None
+
+
+def short_zenoh_error(err: Exception) -> str:
+    """A Zenoh error without its Rust source locations."""
+    text = str(err)
+    for marker in (" at /", " at src/"):
+        text = text.split(marker)[0]
+    return text.replace('Json5Err(Message { msg: "', "").strip()

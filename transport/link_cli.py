@@ -1,0 +1,398 @@
+"""``udon-link``: change and watch the team's link policies, talking to the agents over the control keys only.
+
+A change reads the newest link table from the live agents (their policy queryables), edits it, publishes it with
+a bumped version on ``udon/<team>/ctl/link/<from>/<to>`` (signed as ``keys.OPERATOR_ID``) and waits until every
+live agent serves the new version. ``status`` shows the agents' status messages.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import typer
+from rich.console import Console, Group
+from rich.live import Live
+from rich.table import Table
+
+from transport import keys
+from transport.bus import ZenohBus
+from transport.codec import Codec, CodecConfig, Rejected
+from transport.config import TransportConfig, load_link_table, load_transport_config
+from transport.link import LinkPolicy, LinkTable, parse_duration, parse_rate
+from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
+from udon_mesh.errors import UdonError
+
+SETTLE_S = 0.3  # after the first agent appears, wait until no new one appeared for this long (gossip fills in)
+
+app = typer.Typer(help="Shape the links between running agents (success, bandwidth, latency, cuts) and watch them.",
+                  no_args_is_help=True)
+
+TEAM_OPTION = typer.Option(None, "--team", help="Team name (default: transport.team of agents.toml, else 'udon').")
+CONNECT_OPTION = typer.Option(
+    None, "--connect", "-e", help="Endpoint of any running agent, e.g. tcp/127.0.0.1:7447 (repeatable)."
+)
+TIMEOUT_OPTION = typer.Option(5.0, "--timeout", help="Seconds to wait for agents to answer.")
+BOTH_OPTION = typer.Option(False, "--both", "-b", help="Apply to both directions (SRC->DST and DST->SRC).")
+SRC_ARG = typer.Argument(..., help="Sending agent id.")
+DST_ARG = typer.Argument(..., help="Receiving agent id.")
+AGENT_ARG = typer.Argument(..., help="Agent id.")
+JSON_OPTION = typer.Option(False, "--json", help="Print JSON instead of a table.")
+
+
+@dataclass(frozen=True)
+class LinkCliConfig:
+    """What every udon-link command needs."""
+
+    transport: TransportConfig  # team, endpoints, key
+    default: LinkPolicy  # the agents' default edge policy ([links] of the same agents.toml)
+    timeout_s: float  # how long to wait for agents
+
+
+class LinkController:
+    """udon-link's end of the control protocol: an observer bus and a codec that signs as the operator."""
+
+    def __init__(self, cfg: LinkCliConfig, *, statuses: bool = False):
+        self.cfg = cfg
+        self.codec = Codec(CodecConfig(team=cfg.transport.team), cfg.transport.team_key(), keys.OPERATOR_ID)
+        self.bus = ZenohBus(cfg.transport, None, receive=("status",) if statuses else ())
+        self.tables: dict[int, LinkTable] = {}  # latest table decoded from each agent
+        self.status: dict[int, dict[str, Any]] = {}  # latest status body of each agent
+        self.rejected: dict[str, int] = {}  # reason code -> messages refused by our codec
+
+    def __enter__(self) -> LinkController:
+        self.bus.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.bus.close()
+
+    def agents(self) -> set[int]:
+        """Wait for the live agents (at least one, then until the set settles); UdonError if none shows up."""
+        deadline = time.monotonic() + self.cfg.timeout_s
+        if not self._wait_any(deadline):
+            t = self.cfg.transport
+            raise UdonError(f"no agent of team '{t.team}' reachable within {self.cfg.timeout_s:g}s "
+                            f"(connect={list(t.connect)}); pass --connect tcp/<host>:<port> with the listen endpoint "
+                            "of any running agent, and check --team / transport.team")
+        seen = self.bus.peers()
+        while time.monotonic() < deadline:
+            self.bus.wait(SETTLE_S)
+            self.bus.events()
+            if self.bus.peers() == seen:
+                break
+            seen = self.bus.peers()
+        return seen
+
+    def _wait_any(self, deadline: float) -> bool:
+        while not self.bus.peers():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            self.bus.wait(left)
+            self.bus.events()
+        return True
+
+    def read_tables(self) -> dict[int, LinkTable]:
+        """Every live agent's current table (an unchanged table comes back as a replay: the cached copy)."""
+        for agent, payload in self.bus.query_policies(timeout=min(2.0, self.cfg.timeout_s)).items():
+            try:
+                env = self.codec.decode_control(payload, sender=agent, kind="link_table")
+            except Rejected as err:
+                if err.reason_code not in ("replay", "stale"):
+                    self._reject(err)
+                continue
+            self.tables[agent] = LinkTable.from_edges(env.body["edges"], default=self.cfg.default, version=env.version)
+        return self.tables
+
+    def newest(self) -> LinkTable:
+        tables = self.read_tables()
+        if not tables:
+            raise UdonError("the agents are alive but none answered the policy query" + self._why())
+        return max(tables.values(), key=lambda t: (t.version, t.digest()))
+
+    def change(self, edit: Callable[[LinkTable, set[int]], None], src: int, dst: int | None) -> tuple[LinkTable, set[int]]:
+        """Apply ``edit(table, known_agents)`` to the newest table, publish it, wait until the live agents serve
+        it; returns the new table and the agents that did not confirm."""
+        alive = self.agents()
+        base = self.newest()
+        new = base.copy()
+        edit(new, alive | base.agents())
+        new.version = base.version + 1
+        payload = self.codec.encode_control("link_table", {"edges": new.edges()}, version=new.version)
+        deadline = time.monotonic() + self.cfg.timeout_s
+        while True:
+            self.bus.publish_ctl(src, dst, payload)  # re-sent until confirmed: agents ignore the replays
+            tables = self.read_tables()
+            missing = {a for a in self.bus.peers() if a not in tables or new.newer_than(tables[a])}
+            if not missing or time.monotonic() > deadline:
+                return new, missing
+            self.bus.wait(0.2)
+
+    def collect_status(self, wait_s: float, *, early: bool = True) -> dict[int, dict[str, Any]]:
+        """Read status messages for ``wait_s`` seconds (with ``early``: until every live agent has reported)."""
+        deadline = time.monotonic() + wait_s
+        while True:
+            self.poll_status()
+            if early and self.status and self.bus.peers() <= set(self.status):
+                return self.status
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return self.status
+            self.bus.wait(min(left, 0.2))
+
+    def poll_status(self) -> None:
+        self.bus.events()
+        for item in self.bus.poll():
+            try:
+                env = self.codec.decode_control(item.payload, sender=item.sender, kind="status")
+            except Rejected as err:
+                self._reject(err)
+                continue
+            self.status[item.sender] = {**env.body, "_received": time.time()}
+
+    def _reject(self, err: Rejected) -> None:
+        self.rejected[err.reason_code] = self.rejected.get(err.reason_code, 0) + 1
+
+    def _why(self) -> str:
+        if not self.rejected:
+            return f" within {self.cfg.timeout_s:g}s; try a longer --timeout"
+        reasons = ", ".join(f"{r} x{n}" for r, n in sorted(self.rejected.items()))
+        hint = (": udon-link's team key differs from the agents' (set the same key: transport.key_file or "
+                f"${self.cfg.transport.key_env})") if "bad_signature" in self.rejected else ""
+        return f"; their answers were refused ({reasons}){hint}"
+
+
+# -- building the config --------------------------------------------------------------------------------------
+def build_config(config: Path | None, team: str | None, connect: list[str] | None, timeout: float) -> LinkCliConfig:
+    path = default_config_path(config)
+    transport = load_transport_config(path).with_endpoints(connect=connect or None, team=team)
+    if not transport.connect and not transport.multicast_scouting and transport.zenoh_config is None:
+        raise UdonError("udon-link does not know where the agents are: pass --connect tcp/<host>:<port> (the listen "
+                        "endpoint of any running agent) or set transport.connect in agents.toml")
+    if timeout <= 0:
+        raise UdonError(f"--timeout must be > 0 seconds, got {timeout}")
+    return LinkCliConfig(transport, load_link_table(path).default, timeout)
+
+
+def run_change(cfg: LinkCliConfig, edit: Callable[[LinkTable, set[int]], None], src: int, dst: int | None,
+               what: str, console: Console) -> None:
+    """Apply ``edit`` through the agents, then print the policy of every edge touching ``src`` (and ``dst``)."""
+    with LinkController(cfg) as ctl:
+        new, missing = ctl.change(edit, src, dst)
+    console.print(f"{what}: policy version {new.version}")
+    for (s, d), pol in sorted(new.overrides.items()):
+        if {s, d} == {src, dst} or (dst is None and src in (s, d)):
+            console.print(f"  {s} -> {d}: {pol.describe()}")
+    if missing:
+        raise UdonError(f"agents {sorted(missing)} did not confirm version {new.version} within {cfg.timeout_s:g}s; "
+                        "they adopt it when they next hear from udon-link or a peer (re-run `udon-link show`)")
+
+
+def _edges(src: int, dst: int, both: bool) -> list[tuple[int, int]]:
+    keys.check_id(src), keys.check_id(dst)
+    if src == dst:
+        raise UdonError(f"an edge joins two different agents, got {src} -> {dst}")
+    return [(src, dst), (dst, src)] if both else [(src, dst)]
+
+
+# -- commands ---------------------------------------------------------------------------------------------------
+@app.command("set")
+@user_errors
+def set_cmd(
+    src: int = SRC_ARG,
+    dst: int = DST_ARG,
+    success: float | None = typer.Option(None, "--success", "-p", help="Delivery probability per message, 0..1."),
+    rate: str | None = typer.Option(None, "--rate", "-r", help="Bandwidth, e.g. 200kB/s, 2Mbit/s, or 'unlimited'."),
+    latency: str | None = typer.Option(None, "--latency", "-l", help="One-way latency, e.g. 50ms."),
+    both: bool = BOTH_OPTION,
+    config: Path | None = CONFIG_OPTION,
+    team: str | None = TEAM_OPTION,
+    connect: list[str] | None = CONNECT_OPTION,
+    timeout: float = TIMEOUT_OPTION,
+) -> None:
+    """Change the policy of edge SRC->DST (options left out keep their current value)."""
+    changes: dict[str, Any] = {}
+    if success is not None:
+        changes["success"] = success
+    if rate is not None:
+        changes["rate_bytes_per_s"] = None if rate == "unlimited" else parse_rate(rate)
+    if latency is not None:
+        changes["latency_s"] = parse_duration(latency)
+    if not changes:
+        raise UdonError("nothing to set: give --success, --rate and/or --latency")
+    try:
+        LinkPolicy(**changes)
+    except ValueError as err:
+        raise UdonError(str(err)) from None
+    edges = _edges(src, dst, both)
+
+    def edit(table: LinkTable, _agents: set[int]) -> None:
+        for s, d in edges:
+            table.set(s, d, **changes)
+
+    run_change(build_config(config, team, connect, timeout), edit, src, dst, f"{_edge_names(edges)} set", Console())
+
+
+def _edge_command(name: str, doc: str, apply: Callable[[LinkTable, int, int], None]) -> None:
+    @app.command(name, help=doc)
+    @user_errors
+    def command(src: int = SRC_ARG, dst: int = DST_ARG, both: bool = BOTH_OPTION,
+                config: Path | None = CONFIG_OPTION, team: str | None = TEAM_OPTION,
+                connect: list[str] | None = CONNECT_OPTION, timeout: float = TIMEOUT_OPTION) -> None:
+        edges = _edges(src, dst, both)
+
+        def edit(table: LinkTable, _agents: set[int]) -> None:
+            for s, d in edges:
+                apply(table, s, d)
+
+        run_change(build_config(config, team, connect, timeout), edit, src, dst, f"{_edge_names(edges)} {name}",
+                   Console())
+
+
+_edge_command("drop", "Cut edge SRC->DST (every message is lost).", LinkTable.drop)
+_edge_command("restore", "Bring edge SRC->DST back up (its success/rate/latency stay).", LinkTable.restore)
+_edge_command("reset", "Forget the overrides of edge SRC->DST (back to the default policy).", LinkTable.reset)
+
+
+def _agent_command(name: str, doc: str, apply: Callable[[LinkTable, int, set[int]], None]) -> None:
+    @app.command(name, help=doc)
+    @user_errors
+    def command(agent: int = AGENT_ARG, config: Path | None = CONFIG_OPTION, team: str | None = TEAM_OPTION,
+                connect: list[str] | None = CONNECT_OPTION, timeout: float = TIMEOUT_OPTION) -> None:
+        keys.check_id(agent)
+        run_change(build_config(config, team, connect, timeout), lambda t, others: apply(t, agent, others), agent,
+                   None, f"agent {agent} {name}", Console())
+
+
+_agent_command("partition", "Cut AGENT off: every edge between it and every agent known now goes down.",
+               LinkTable.partition)
+_agent_command("heal", "Undo `partition AGENT`: every edge between it and the known agents comes back up.",
+               LinkTable.heal)
+
+
+@app.command()
+@user_errors
+def show(as_json: bool = JSON_OPTION, config: Path | None = CONFIG_OPTION, team: str | None = TEAM_OPTION,
+         connect: list[str] | None = CONNECT_OPTION, timeout: float = TIMEOUT_OPTION) -> None:
+    """Print the current policy table (the newest any live agent holds) and each agent's version."""
+    with LinkController(build_config(config, team, connect, timeout)) as ctl:
+        ctl.agents()
+        table = ctl.newest()
+        versions = {a: t.version for a, t in sorted(ctl.tables.items())}
+    if as_json:
+        print(json.dumps({**table.to_dict(), "agents": {str(a): v for a, v in versions.items()}}))
+        return
+    out = Table(title=f"link policy v{table.version} (default: {table.default.describe()})")
+    for col in ("edge", "policy"):
+        out.add_column(col)
+    for (s, d), pol in sorted(table.overrides.items()):
+        out.add_row(f"{s} -> {d}", pol.describe())
+    console = Console()
+    console.print(out)
+    console.print("agents: " + ", ".join(f"{a} (v{v})" for a, v in versions.items()))
+
+
+@app.command()
+@user_errors
+def status(
+    watch: bool = typer.Option(True, "--watch/--once", help="Refresh a live table (default) or print one and exit."),
+    interval: float = typer.Option(1.0, "--interval", help="Seconds between refreshes with --watch."),
+    as_json: bool = JSON_OPTION,
+    config: Path | None = CONFIG_OPTION,
+    team: str | None = TEAM_OPTION,
+    connect: list[str] | None = CONNECT_OPTION,
+    timeout: float = TIMEOUT_OPTION,
+) -> None:
+    """Edges (policy, messages offered / delivered / dropped / rejected, bytes, last contact) and agents
+    (alive, round, frames mapped), from the agents' status messages."""
+    cfg = build_config(config, team, connect, timeout)
+    console = Console()
+    with LinkController(cfg, statuses=True) as ctl:
+        ctl.agents()
+        ctl.collect_status(cfg.timeout_s)
+        if not ctl.status:
+            raise UdonError("the agents are alive but sent no status message" + ctl._why())
+        if as_json:
+            print(json.dumps(status_rows(ctl.status, ctl.bus.peers())))
+        elif not watch:
+            console.print(render_status(ctl.status, ctl.bus.peers(), ctl.rejected))
+        else:
+            with Live(render_status(ctl.status, ctl.bus.peers(), ctl.rejected), console=console,
+                      auto_refresh=False) as live:
+                while True:
+                    ctl.collect_status(interval, early=False)
+                    live.update(render_status(ctl.status, ctl.bus.peers(), ctl.rejected), refresh=True)
+
+
+# -- status rendering -------------------------------------------------------------------------------------------
+def status_rows(status: dict[int, dict[str, Any]], alive: set[int]) -> dict[str, Any]:
+    """Plain rows: agents and directed edges, merging the sender's and the receiver's view of each edge."""
+    now = time.time()
+    agents = [{"agent": a, "alive": a in alive, "round": st.get("round"), "frames": st.get("frames"),
+               "policy_version": st.get("policy_version"), "peers": st.get("peers", []),
+               "bytes_in": st.get("bytes_in"), "bytes_out": st.get("bytes_out"),
+               "age_s": now - st["_received"] if st else None}
+              for a, st in sorted({**{a: {} for a in alive}, **status}.items())]
+    edges: dict[tuple[int, int], dict[str, Any]] = {}
+    for a, st in status.items():
+        for e in st.get("edges_out", []):
+            edges.setdefault((a, e["dst"]), {}).update({k: v for k, v in e.items() if k != "dst"})
+        for e in st.get("edges_in", []):
+            row = edges.setdefault((e["src"], a), {})
+            row.update({k: v for k, v in e.items() if k != "src"})
+    rows = [{"src": s, "dst": d, **row} for (s, d), row in sorted(edges.items())]
+    return {"agents": agents, "edges": rows}
+
+
+def render_status(status: dict[int, dict[str, Any]], alive: set[int], rejected: dict[str, int]) -> Group:
+    data = status_rows(status, alive)
+    agents = Table(title="agents")
+    for col in ("agent", "alive", "round", "frames", "policy", "peers", "bytes in", "bytes out", "status age"):
+        agents.add_column(col)
+    for a in data["agents"]:
+        agents.add_row(str(a["agent"]), "yes" if a["alive"] else "[red]no[/]", _opt(a["round"]), _opt(a["frames"]),
+                       _opt(a["policy_version"], "v"), ",".join(map(str, a["peers"])), _bytes(a["bytes_in"]),
+                       _bytes(a["bytes_out"]), "-" if a["age_s"] is None else f"{a['age_s']:.1f}s")
+    edges = Table(title="edges (sender's policy and counters; receiver's received / blocked / rejected)")
+    for col in ("edge", "policy", "offered", "delivered", "dropped", "replaced", "received", "blocked", "rejected",
+                "bytes sent", "last contact"):
+        edges.add_column(col)
+    for e in data["edges"]:
+        pol = LinkPolicy.from_dict(e["policy"]).describe() if "policy" in e else "?"
+        age = e.get("last_contact_age_s")
+        edges.add_row(f"{e['src']} -> {e['dst']}", pol, *(str(e.get(k, "-")) for k in (
+            "offered", "delivered", "dropped", "replaced", "received", "blocked", "rejected")),
+            _bytes(e.get("bytes_delivered")), "-" if age is None else f"{age:.1f}s ago")
+    parts: list[Any] = [agents, edges]
+    if rejected:
+        parts.append(f"[yellow]refused by udon-link: {rejected}[/]")
+    return Group(*parts)
+
+
+def _opt(value: Any, prefix: str = "") -> str:
+    return "-" if value is None else f"{prefix}{value}"
+
+
+def _bytes(n: Any) -> str:
+    if n is None:
+        return "-"
+    for unit, scale in (("MB", 1e6), ("kB", 1e3)):
+        if n >= scale:
+            return f"{n / scale:.1f}{unit}"
+    return f"{n}B"
+
+
+def _edge_names(edges: list[tuple[int, int]]) -> str:
+    return " and ".join(f"{s}->{d}" for s, d in edges)
+
+
+def entrypoint() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    entrypoint()

@@ -1,0 +1,271 @@
+"""Node: an agent's shaped endpoint on the team network (bus + per-edge link shaping + control + stats).
+
+Outgoing map and ack messages pass through one :class:`transport.link.Link` per edge (driven by
+``time.monotonic()``), so success / rate / latency / up are applied on the SENDING side before publishing.
+Receivers also drop what arrives on an edge that their table marks down, so a partition holds even against a
+peer that still runs an older policy.
+
+Policy: every agent keeps the newest :class:`LinkTable` it has seen (ordered by version, then digest) and
+serves it on ``udon/<team>/policy/<me>``; udon-link publishes whole tables on ``udon/<team>/ctl/link/...``; a
+starting agent asks each peer it sees join for its table and adopts the newest. All of it is signed by the codec
+(kind ``link_table``; udon-link signs as ``keys.OPERATOR_ID``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from transport import keys
+from transport.bus import PeerEvent, Provider, Received, ZenohBus
+from transport.codec import Codec, Rejected, RejectionLog
+from transport.config import TransportConfig
+from transport.link import Link, LinkPolicy, LinkTable
+from udon_mesh.errors import ConfigError, UdonError
+
+BENIGN = ("replay", "stale")  # the same or an older table again: nothing to do, not a fault
+DELIVERABLE = ("map", "ack", "snapshot_request")  # what poll() hands to the daemon
+
+
+@dataclass
+class IncomingStats:
+    """What this agent received from one peer."""
+
+    maps: int = 0  # map messages handed to the daemon
+    acks: int = 0  # ack messages handed to the daemon
+    requests: int = 0  # snapshot requests handed to the daemon
+    bytes_received: int = 0  # everything received from the peer (also snapshots we fetched)
+    blocked: int = 0  # dropped on arrival because our table marks the edge peer -> me down
+    last_contact: float | None = None  # time.time() of the last message from the peer or its (re)appearance
+
+
+class Node:
+    """The daemon's view of the network. Use from ONE thread (the agent's); Zenoh callbacks only enqueue."""
+
+    def __init__(self, cfg: TransportConfig, agent_id: int, codec: Codec, *, table: LinkTable | None = None,
+                 seed: int = 0, snapshot_provider: Provider | None = None, status_period_s: float = 1.0):
+        keys.check_id(agent_id)
+        if codec.cfg.team != cfg.team:
+            raise ConfigError(f"the codec's team {codec.cfg.team!r} differs from transport.team {cfg.team!r}; "
+                              "use one team name for both")
+        if codec.agent_id != agent_id:
+            raise ValueError(f"the codec signs as agent {codec.agent_id}, the node is agent {agent_id}")
+        self.me = agent_id
+        self.codec = codec
+        self.table = (table or LinkTable()).copy()
+        self.rejections = RejectionLog()  # per (peer, reason); the daemon adds the map rejections it sees
+        self._seed = seed
+        self._status_period_s = status_period_s
+        self._last_status = -float("inf")
+        self._links: dict[tuple[int, str], Link] = {}  # (peer, "map" | "ack") -> outgoing link
+        self._incoming: dict[int, IncomingStats] = {}
+        self._events: deque[PeerEvent] = deque(maxlen=4096)
+        self._bytes_out = 0
+        self._policy_bytes = self._encode_table()
+        self.bus = ZenohBus(cfg, agent_id, snapshot_provider=snapshot_provider,
+                            policy_provider=lambda: self._policy_bytes)
+
+    # -- lifetime --------------------------------------------------------------------------------------------
+    def __enter__(self) -> Node:
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def open(self) -> Node:
+        self.bus.open()
+        return self
+
+    def close(self) -> None:
+        self.bus.close()
+
+    # -- sending ---------------------------------------------------------------------------------------------
+    def send_map(self, peer: int, payload: bytes) -> None:
+        """Offer a map message to edge me -> ``peer`` (it may be delayed, replaced by a newer one, or lost)."""
+        now = time.monotonic()
+        self._link(peer, "map", now).offer(payload, now)
+        self._flush(now)
+
+    def send_ack(self, peer: int, payload: bytes) -> None:
+        """Offer an ack to ``peer``: lost with the edge's success probability, delayed by its latency, never
+        rate-limited (acks are tiny and must not replace queued maps)."""
+        now = time.monotonic()
+        self._link(peer, "ack", now).offer(payload, now)
+        self._flush(now)
+
+    def get_snapshot(self, peer: int, timeout: float, request: bytes | None = None) -> bytes | None:
+        """``peer``'s snapshot (blocking up to ``timeout``), or None; None at once if the edge is down either way."""
+        if not (self.table.policy(self.me, peer).up and self.table.policy(peer, self.me).up):
+            return None
+        data = self.bus.get_snapshot(peer, timeout, request)
+        if data is not None:
+            self._contact(peer, len(data))
+        return data
+
+    def publish_status(self, round_no: int, frames: int = 0, *, losses: dict[str, float] | None = None,
+                       extra: dict[str, Any] | None = None, force: bool = False) -> bool:
+        """Publish a status message (at most every ``status_period_s`` unless ``force``); True if sent."""
+        now = time.monotonic()
+        if not force and now - self._last_status < self._status_period_s:
+            return False
+        self._last_status = now
+        self.bus.publish_status(self.codec.encode_control("status", self.status_body(round_no, frames, losses, extra)))
+        return True
+
+    # -- receiving -------------------------------------------------------------------------------------------
+    def poll(self, timeout: float = 0.0) -> list[Received]:
+        """Map, ack and snapshot-request messages received since the last call (control is handled here).
+
+        Waits up to ``timeout`` seconds when nothing is pending, waking early for a message, a peer event or
+        an outgoing link's next delivery. Also publishes whatever the links release by now.
+        """
+        now = time.monotonic()
+        self._flush(now)
+        if timeout > 0:
+            wake = self.next_send_time()
+            wait = timeout if wake is None else max(0.0, min(timeout, wake - now))
+            self.bus.wait(wait)
+            self._flush(time.monotonic())
+        for event in self.bus.events():
+            self._events.append(event)
+            if event.joined:
+                self._contact(event.agent, 0)
+                self.bus.ask_policy(event.agent)
+        out = []
+        for item in self.bus.poll():
+            if item.kind == "ctl_link":
+                self._on_table(item.payload, keys.OPERATOR_ID)
+            elif item.kind == "policy":
+                self._on_table(item.payload, item.sender)
+            elif item.kind in DELIVERABLE:
+                if not self.table.policy(item.sender, self.me).up:
+                    self._in(item.sender).blocked += 1
+                    continue
+                stats = self._in(item.sender)
+                if item.kind == "map":
+                    stats.maps += 1
+                elif item.kind == "ack":
+                    stats.acks += 1
+                else:
+                    stats.requests += 1
+                self._contact(item.sender, len(item.payload))
+                out.append(item)
+        return out
+
+    def peers(self) -> set[int]:
+        """Agents currently alive (liveliness), self excluded."""
+        return self.bus.peers()
+
+    def events(self) -> list[PeerEvent]:
+        """Join/leave events seen by poll() since the last call."""
+        out = list(self._events)
+        self._events.clear()
+        return out
+
+    def note_rejected(self, peer: int, reason: str) -> bool:
+        """Record that the daemon rejected a message of ``peer`` (codec reason code); True the first time."""
+        return self.rejections.first_time(peer, reason)
+
+    def next_send_time(self) -> float | None:
+        """Monotonic time of the next delivery a link holds back (None: nothing pending)."""
+        times = [t for link in self._links.values() if (t := link.next_event_time()) is not None]
+        return min(times) if times else None
+
+    # -- stats -----------------------------------------------------------------------------------------------
+    def status_body(self, round_no: int, frames: int = 0, losses: dict[str, float] | None = None,
+                    extra: dict[str, Any] | None = None) -> dict[str, Any]:
+        """The body of a codec ``status`` message: the codec's fields plus ``edges_out`` / ``edges_in``."""
+        now, wall = time.monotonic(), time.time()
+        out_edges = []
+        for peer in sorted({p for p, _ in self._links}):
+            link, ack = self._links.get((peer, "map")), self._links.get((peer, "ack"))
+            s = link.stats if link else None
+            out_edges.append({
+                "dst": peer,
+                "policy": self.table.policy(self.me, peer).to_dict(),
+                **({k: v for k, v in s.to_dict().items() if k != "last_delivery_time"} if s else {}),
+                "queued_bytes": link.queued_bytes if link else 0,
+                "in_flight": link.in_flight if link else 0,
+                "last_sent_age_s": None if s is None or s.last_delivery_time is None
+                else max(0.0, now - s.last_delivery_time),
+                "acks_offered": ack.stats.offered if ack else 0,
+                "acks_dropped": ack.stats.dropped if ack else 0,
+            })
+        in_edges = [{
+            "src": peer, "received": st.maps, "acks_received": st.acks, "requests": st.requests,
+            "bytes_received": st.bytes_received, "blocked": st.blocked,
+            "rejected": self.rejections.count(peer),
+            "last_contact_age_s": None if st.last_contact is None else max(0.0, wall - st.last_contact),
+        } for peer, st in sorted(self._incoming.items())]
+        body = {
+            "round": int(round_no),
+            "frames": int(frames),
+            "last_contact": {str(p): st.last_contact for p, st in self._incoming.items() if st.last_contact},
+            "bytes_in": sum(st.bytes_received for st in self._incoming.values()),
+            "bytes_out": self._bytes_out,
+            "rejections": self.rejections.as_dict(),
+            "policy_version": self.table.version,
+            "peers": sorted(self.peers()),
+            "edges_out": out_edges,
+            "edges_in": in_edges,
+        }
+        if losses:
+            body["losses"] = {k: float(v) for k, v in losses.items()}
+        body.update(extra or {})
+        return body
+
+    # -- internals -------------------------------------------------------------------------------------------
+    def _link(self, peer: int, kind: str, now: float) -> Link:
+        link = self._links.get((peer, kind))
+        if link is None:
+            keys.check_id(peer)
+            rng = np.random.default_rng([self._seed, self.me, peer, 0 if kind == "map" else 1])
+            link = self._links[(peer, kind)] = Link(self._shape(peer, kind), seed=rng, now=now)
+        return link
+
+    def _shape(self, peer: int, kind: str) -> LinkPolicy:
+        pol = self.table.policy(self.me, peer)
+        return pol if kind == "map" else dataclasses.replace(pol, rate_bytes_per_s=None)
+
+    def _flush(self, now: float) -> None:
+        for (peer, kind), link in self._links.items():
+            for payload in link.poll(now):
+                (self.bus.publish_map if kind == "map" else self.bus.publish_ack)(peer, payload)
+                self._bytes_out += len(payload)
+
+    def _in(self, peer: int) -> IncomingStats:
+        return self._incoming.setdefault(peer, IncomingStats())
+
+    def _contact(self, peer: int, nbytes: int) -> None:
+        stats = self._in(peer)
+        stats.bytes_received += nbytes
+        stats.last_contact = time.time()
+
+    def _encode_table(self) -> bytes:
+        return self.codec.encode_control("link_table", {"edges": self.table.edges()}, version=self.table.version)
+
+    def _on_table(self, payload: bytes, sender: int) -> None:
+        try:
+            env = self.codec.decode_control(payload, sender=sender, kind="link_table")
+            table = LinkTable.from_edges(env.body["edges"], default=self.table.default, version=env.version)
+        except Rejected as err:
+            if err.reason_code not in BENIGN:
+                self.rejections.first_time(sender, err.reason_code)
+            return
+        except UdonError:  # a signed table with an impossible policy (e.g. success > 1)
+            self.rejections.first_time(sender, "bad_body")
+            return
+        if table.newer_than(self.table):
+            self._adopt(table)
+
+    def _adopt(self, table: LinkTable) -> None:
+        now = time.monotonic()
+        self.table = table
+        self._policy_bytes = self._encode_table()
+        for (peer, kind), link in self._links.items():
+            link.set_policy(self._shape(peer, kind), now)
