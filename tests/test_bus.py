@@ -74,7 +74,7 @@ def test_keys_round_trip():
     assert keys.parse(keys.policy("t", 7)).kind == "policy"
     assert zenoh.KeyExpr(keys.ctl_link_all("t")).intersects(keys.ctl_link("t", 1, None))
     assert zenoh.KeyExpr(keys.map_for("t", 2)).includes(keys.map_msg("t", 2, 9))
-    for bad in ("udon/t/map/2", "udon/t/map/x/1", "other/t/alive/1", "udon/t/alive/01", "udon/t/alive/70000",
+    for bad in ("udon/t/map/2", "udon/t/map/x/1", "other/t/alive/1", "udon/t/alive/01", "udon/t/alive/1000000000",
                 "udon/t/nope/1"):
         with pytest.raises(keys.BadKey):
             keys.parse(bad)

@@ -14,10 +14,10 @@ from udon_mesh.errors import ConfigError
 
 PREFIX = "udon"
 ALL = "all"  # the <to> of a control key that concerns every edge of <from> (partition / heal)
-OPERATOR_ID = 65535  # the sender id udon-link signs control messages with (codec's MAX_AGENT_ID); no agent uses it
-MAX_AGENT_ID = OPERATOR_ID - 1
+OPERATOR_ID = 10**9 - 1  # the sender id udon-link signs control messages with (the codec's MAX_AGENT_ID)
+MAX_AGENT_ID = OPERATOR_ID - 1  # agents use 0..MAX_AGENT_ID
 _TEAM = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
-_ID = re.compile(r"^(0|[1-9][0-9]{0,4})$")
+_ID = re.compile(r"^(0|[1-9][0-9]{0,8})$")
 
 
 class BadKey(ValueError):
