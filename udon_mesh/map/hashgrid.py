@@ -1,0 +1,317 @@
+"""Multi-resolution hash-grid encoding V_Theta (Instant-NGP, Mueller et al. 2022, as used by Co-SLAM).
+
+Layout (all levels in one table ``HashGrid.table`` [P, F], level l in rows ``level_offsets[l]:level_offsets[l+1]``):
+
+- L = ``n_levels`` levels, resolution ``res_l = floor(base * b**l)`` with growth ``b = (finest / base)**(1/(L-1))``
+  and ``finest = max(bounds.extent) / voxel_size`` (b is clamped to >= 1, so levels never get coarser).
+- A level whose dense grid of corners fits into the table size T, ``(res_l + 1)**3 <= T``, is stored densely
+  (``(res_l + 1)**3`` rows rounded up to a multiple of 8): corner (x, y, z) -> row ``x + y*s + z*s*s``, s = res_l + 1.
+  Finer levels are hashed into T rows: ``(x*1 ^ y*2654435761 ^ z*805459861) mod T`` (uint32 arithmetic).
+
+Lookup convention (shared with ``benchmarks/reference_hashgrid.py`` and ``hashgrid_cpu.cpp``):
+
+- ``xn = clamp((x - lo) / extent, 0, 1)`` in float32 (points outside the bounds read the boundary cells);
+- in level l: ``p = xn * res_l``, cell corner ``c = min(floor(p), res_l - 1)``, fraction ``f = p - c`` in [0, 1];
+  corners of the cell are ``c + (i, j, k)`` for i, j, k in {0, 1}, so every corner lies in [0, res_l];
+- trilinear interpolation of the 8 corner features; the output is level-major ``[N, L*F]``;
+- a NaN coordinate gives NaN features (both backends), never an out-of-range read.
+
+Backends (``GridConfig.backend``), one class: ``"torch"`` is vectorised PyTorch over all levels at once and runs on
+any device; ``"cpp"`` is the OpenMP CPU kernel in ``hashgrid_cpu.cpp``, JIT-compiled once per machine; ``"auto"``
+picks ``"cpp"`` for CPU tensors when the kernel builds (else ``"torch"`` with one warning) and ``"torch"`` for
+CUDA tensors. Both backends give the table gradient exactly zero in every row no point touched.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import platform
+import shutil
+import sys
+import threading
+import warnings
+from pathlib import Path
+from types import ModuleType
+
+import torch
+from torch import nn
+from torch.autograd.function import once_differentiable
+from torch.utils import cpp_extension
+
+from udon_mesh.config import GridConfig
+from udon_mesh.data.frame import SceneBounds
+from udon_mesh.errors import ConfigError, UdonError
+
+HASH_PRIMES = (1, 2654435761, 805459861)  # Instant-NGP spatial hash, one prime per axis
+BACKENDS = ("auto", "cpp", "torch")
+_INIT_RANGE = 1e-4  # Instant-NGP / tcnn: table initialised uniform(-1e-4, 1e-4)
+
+_KERNEL_SOURCE = Path(__file__).with_name("hashgrid_cpu.cpp")
+_KERNEL_CFLAGS = ["-O3", "-fopenmp", "-ffp-contract=off"]  # no FMA contraction: same float rounding as torch
+_KERNEL_LDFLAGS = ["-fopenmp"]
+_COMPILE_SECONDS = 30  # measured: ~30 s on a 2-core machine; only shown in the "compiling" message
+
+
+class KernelBuildError(UdonError):
+    """The compiled CPU kernel of the hash grid could not be built or loaded."""
+
+
+# --------------------------------------------------------------------------------------------------- layout
+
+
+def _grid_resolutions(cfg: GridConfig, bounds: SceneBounds) -> list[int]:
+    """Per-level resolutions ``floor(base * b**l)``, l = 0..L-1 (see module docstring), non-decreasing."""
+    finest = float(max(bounds.extent)) / cfg.voxel_size
+    levels = cfg.n_levels
+    growth = math.exp(math.log(finest / cfg.base_resolution) / (levels - 1)) if levels > 1 else 1.0
+    growth = max(growth, 1.0)
+    # the 1e-9 guard keeps floor() from turning an exact finest resolution (300.0) into 299 by rounding error
+    return [int(math.floor(cfg.base_resolution * growth**level * (1.0 + 1e-9))) for level in range(levels)]
+
+
+def _level_sizes(resolutions: list[int], table_size: int) -> list[int]:
+    """Rows per level: ``(res+1)**3`` rounded up to a multiple of 8 for dense levels, ``table_size`` if hashed."""
+    return [-(-((r + 1) ** 3) // 8) * 8 if (r + 1) ** 3 <= table_size else table_size for r in resolutions]
+
+
+def _check_config(cfg: GridConfig) -> None:
+    if cfg.n_levels < 1 or cfg.n_features < 1 or cfg.base_resolution < 1 or cfg.voxel_size <= 0:
+        raise ConfigError(
+            f"grid config needs n_levels, n_features, base_resolution >= 1 and voxel_size > 0, got {cfg}; "
+            "fix the [grid] section"
+        )
+    if not 3 <= cfg.log2_table_size <= 30:
+        raise ConfigError(f"grid.log2_table_size = {cfg.log2_table_size} is outside [3, 30]; Co-SLAM uses 16")
+    if cfg.backend not in BACKENDS:
+        raise ConfigError(f"unknown grid.backend {cfg.backend!r}; choose one of {', '.join(BACKENDS)}")
+
+
+# ------------------------------------------------------------------------------------------- compiled kernel
+
+_kernel_lock = threading.Lock()
+_kernel: ModuleType | None = None
+_kernel_error: KernelBuildError | None = None
+_fallback_warned = False
+
+
+def _kernel_name() -> str:
+    """Extension name: changes with the source, the flags, torch and python, so builds never go stale."""
+    key = hashlib.sha256(_KERNEL_SOURCE.read_bytes())
+    key.update(repr((_KERNEL_CFLAGS, _KERNEL_LDFLAGS, torch.__version__, sys.version, platform.machine())).encode())
+    return f"udon_hashgrid_cpu_{key.hexdigest()[:12]}"
+
+
+def _kernel_build_dir() -> Path:
+    """Deterministic build folder: ``$TORCH_EXTENSIONS_DIR`` (or torch's default root) / udon_mesh / <name>."""
+    root = os.environ.get("TORCH_EXTENSIONS_DIR") or cpp_extension.get_default_build_root()
+    return Path(root) / "udon_mesh" / _kernel_name()
+
+
+def _build_kernel() -> ModuleType:
+    name = _kernel_name()
+    build_dir = _kernel_build_dir()
+    if not (build_dir / f"{name}{cpp_extension.LIB_EXT}").exists():
+        compiler = os.environ.get("CXX", "c++")
+        if shutil.which(compiler) is None:
+            raise KernelBuildError(f"no C++ compiler: {compiler!r} is not on PATH (install g++ or set CXX)")
+        if not cpp_extension.is_ninja_available():
+            try:
+                import ninja  # the pip package, a dependency of udon-mesh; its binary may be off PATH
+
+                os.environ["PATH"] = ninja.BIN_DIR + os.pathsep + os.environ.get("PATH", "")
+            except ImportError as err:
+                raise KernelBuildError("ninja is not installed; `pip install ninja`") from err
+        print(f"compiling hash-grid CPU kernel (once, ~{_COMPILE_SECONDS} s) in {build_dir}", file=sys.stderr)
+    build_dir.mkdir(parents=True, exist_ok=True)
+    # torch's load() holds a lock file in build_dir while it builds, so concurrent processes build once;
+    # with the library present it only re-runs ninja (a no-op) and imports it.
+    return cpp_extension.load(
+        name=name,
+        sources=[str(_KERNEL_SOURCE)],
+        extra_cflags=_KERNEL_CFLAGS,
+        extra_ldflags=_KERNEL_LDFLAGS,
+        build_directory=str(build_dir),
+        verbose=False,
+    )
+
+
+def load_cpu_kernel() -> ModuleType:
+    """The compiled CPU kernel (built on first call per machine, cached per process); raises KernelBuildError."""
+    global _kernel, _kernel_error
+    with _kernel_lock:
+        if _kernel is None and _kernel_error is None:
+            try:
+                _kernel = _build_kernel()
+            except KernelBuildError as err:
+                _kernel_error = err
+            except Exception as err:  # compiler / linker / import failures all mean "no kernel here"
+                reason = " ".join(str(err).split())[:500]
+                _kernel_error = KernelBuildError(
+                    f"building the hash-grid CPU kernel failed ({type(err).__name__}: {reason}); "
+                    f"check the compiler, or set grid.backend = 'torch'"
+                )
+        if _kernel_error is not None:
+            raise _kernel_error
+        return _kernel
+
+
+def _kernel_or_none() -> ModuleType | None:
+    """The kernel for backend "auto", or None after one warning that says why it is not used."""
+    global _fallback_warned
+    try:
+        return load_cpu_kernel()
+    except KernelBuildError as err:
+        if not _fallback_warned:
+            _fallback_warned = True
+            warnings.warn(f"hash grid uses the slower pure-PyTorch path on CPU: {err}", RuntimeWarning, stacklevel=3)
+        return None
+
+
+# ---------------------------------------------------------------------------------------- torch backend
+
+
+def _torch_cells(xn: torch.Tensor, levels: torch.Tensor, n_dense: int, hash_mask: int):
+    """Corner rows and weights of every point in every level, all levels at once.
+
+    xn [N, 3] float32 in [0, 1]; levels [L, 3] int64 (res, offset, stride) ->
+    rows [N, L, 8] int64, weights [N, L, 8] float32 (corner k: bit 0 -> x+1, bit 1 -> y+1, bit 2 -> z+1).
+    """
+    n = xn.shape[0]
+    res = levels[:, 0].to(xn.dtype)  # [L]
+    pos = xn[:, None, :] * res[None, :, None]  # [N, L, 3]
+    corner = torch.minimum(pos.floor(), (res - 1)[None, :, None]).nan_to_num_(0.0)  # [N, L, 3]; NaN reads 0
+    frac = pos - corner  # [N, L, 3]
+    c = corner.long()
+    cc = torch.stack((c, c + 1), dim=-1)  # [N, L, 3, 2] corner coordinate per axis
+    cx, cy, cz = cc.unbind(2)  # each [N, L, 2]
+    s = levels[:n_dense, 2][None, :, None]  # [1, Ld, 1] dense strides
+    dense = (
+        cz[:, :n_dense, :, None, None] * (s * s)[..., None, None]
+        + (cy[:, :n_dense] * s)[:, :, None, :, None]
+        + cx[:, :n_dense, None, None, :]
+    )  # [N, Ld, 2(z), 2(y), 2(x)]
+    hashed = (
+        (cz[:, n_dense:, :, None, None] * HASH_PRIMES[2])
+        ^ (cy[:, n_dense:, None, :, None] * HASH_PRIMES[1])
+        ^ cx[:, n_dense:, None, None, :]
+    ) & hash_mask  # [N, Lh, 2, 2, 2]
+    rows = torch.cat((dense, hashed), dim=1).reshape(n, -1, 8) + levels[:, 1][None, :, None]  # [N, L, 8]
+    ww = torch.stack((1 - frac, frac), dim=-1)  # [N, L, 3, 2]
+    wx, wy, wz = ww.unbind(2)  # each [N, L, 2]
+    weights = (wz[..., :, None, None] * wy[..., None, :, None]) * wx[..., None, None, :]  # [N, L, 2, 2, 2]
+    return rows, weights.reshape(n, -1, 8)
+
+
+class _TorchEncode(torch.autograd.Function):
+    """Vectorised PyTorch lookup; backward scatters with index_add_ (zero in untouched rows)."""
+
+    @staticmethod
+    def forward(ctx, xn, table, levels, n_dense: int, hash_mask: int):
+        rows, weights = _torch_cells(xn, levels, n_dense, hash_mask)  # [N, L, 8] each
+        feats = table[rows]  # [N, L, 8, F]
+        out = (feats * weights[..., None]).sum(dim=2)  # [N, L, F]
+        ctx.save_for_backward(rows, weights)
+        ctx.table_shape = table.shape
+        return out.reshape(xn.shape[0], -1)  # [N, L*F]
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):
+        rows, weights = ctx.saved_tensors
+        n_rows, n_feat = ctx.table_shape
+        g = grad_out.reshape(rows.shape[0], rows.shape[1], 1, n_feat) * weights[..., None]  # [N, L, 8, F]
+        grad_table = torch.zeros(n_rows, n_feat, dtype=g.dtype, device=g.device)
+        grad_table.index_add_(0, rows.reshape(-1), g.reshape(-1, n_feat))
+        return None, grad_table, None, None, None
+
+
+class _CppEncode(torch.autograd.Function):
+    """Compiled CPU kernel; backward recomputes the cells instead of storing them."""
+
+    @staticmethod
+    def forward(ctx, xn, table, levels, hash_mask: int, kernel: ModuleType):
+        ctx.save_for_backward(xn, levels)
+        ctx.hash_mask, ctx.kernel, ctx.table_shape = hash_mask, kernel, table.shape
+        return kernel.forward(xn, table, levels, hash_mask)  # [N, L*F]
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):
+        xn, levels = ctx.saved_tensors
+        n_rows, n_feat = ctx.table_shape
+        grad_table = ctx.kernel.backward(xn, grad_out.contiguous(), levels, ctx.hash_mask, n_rows, n_feat)
+        return None, grad_table, None, None, None
+
+
+# ------------------------------------------------------------------------------------------------ module
+
+
+class HashGrid(nn.Module):
+    """V_Theta: world points [N, 3] -> multi-resolution features [N, L*F] (level-major); see the module docstring.
+
+    Attributes: ``table`` [P, F] parameter (all levels), ``level_offsets`` [L+1] buffer (level l owns rows
+    ``level_offsets[l]:level_offsets[l+1]``), ``resolutions`` (L ints), ``n_dense`` (levels 0..n_dense-1 are
+    dense, the rest hashed), ``output_dim`` = L*F. The state_dict holds ``table`` and ``level_offsets``.
+    Thread-safe for concurrent forwards from several Python threads (the kernel releases the GIL).
+    """
+
+    def __init__(self, cfg: GridConfig, bounds: SceneBounds, seed: int = 0) -> None:
+        super().__init__()
+        _check_config(cfg)
+        self.cfg = cfg
+        self.backend = cfg.backend
+        table_size = 2**cfg.log2_table_size  # T
+        self.hash_mask = table_size - 1
+        self.resolutions = _grid_resolutions(cfg, bounds)  # [L] ints, non-decreasing
+        sizes = _level_sizes(self.resolutions, table_size)
+        self.n_dense = sum((r + 1) ** 3 <= table_size for r in self.resolutions)  # dense levels come first
+        offsets = [0]
+        for size in sizes:
+            offsets.append(offsets[-1] + size)
+        self.output_dim = cfg.n_levels * cfg.n_features
+
+        gen = torch.Generator().manual_seed(seed)
+        table = torch.rand(offsets[-1], cfg.n_features, generator=gen) * (2 * _INIT_RANGE) - _INIT_RANGE
+        self.table = nn.Parameter(table)  # [P, F]
+        self.register_buffer("level_offsets", torch.tensor(offsets, dtype=torch.long))  # [L+1]
+        strides = [r + 1 if level < self.n_dense else 0 for level, r in enumerate(self.resolutions)]
+        levels = torch.tensor(list(zip(self.resolutions, offsets[:-1], strides)), dtype=torch.long)
+        self.register_buffer("_levels", levels, persistent=False)  # [L, 3] (res, offset, stride; 0 = hashed)
+        self.register_buffer("_lo", torch.tensor(bounds.lo, dtype=torch.float32), persistent=False)  # [3]
+        self.register_buffer("_extent", torch.tensor(bounds.extent, dtype=torch.float32), persistent=False)  # [3]
+        if self.backend == "cpp":
+            load_cpu_kernel()  # fail now, with the reason, rather than at the first step
+
+    def backend_for(self, device: torch.device | str) -> str:
+        """The backend that ``forward`` uses for tensors on ``device``: ``"cpp"`` or ``"torch"``."""
+        device = torch.device(device)
+        if self.backend == "torch":
+            return "torch"
+        if self.backend == "cpp":
+            if device.type != "cpu":
+                raise ConfigError(
+                    f"grid.backend = 'cpp' runs on CPU tensors only, got {device}; set grid.backend = 'auto'"
+                )
+            return "cpp"
+        return "cpp" if device.type == "cpu" and _kernel_or_none() is not None else "torch"
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        """World points x [N, 3] metres -> [N, 3] float32 in [0, 1] (clamped at the bounds)."""
+        return ((x.to(torch.float32) - self._lo) / self._extent).clamp(0.0, 1.0)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """World points x [N, 3] (no gradient) -> features [N, L*F], level 0 first; differentiable in ``table``."""
+        if x.dim() != 2 or x.shape[1] != 3:
+            raise ValueError(f"HashGrid expects points of shape [N, 3], got {list(x.shape)}")
+        xn = self.normalize(x.detach()).contiguous()  # [N, 3]
+        if self.backend_for(x.device) == "cpp":
+            return _CppEncode.apply(xn, self.table, self._levels, self.hash_mask, load_cpu_kernel())
+        return _TorchEncode.apply(xn, self.table, self._levels, self.n_dense, self.hash_mask)
+
+    def extra_repr(self) -> str:
+        return (
+            f"levels={len(self.resolutions)}, features={self.cfg.n_features}, res={self.resolutions[0]}.."
+            f"{self.resolutions[-1]}, dense_levels={self.n_dense}, rows={self.table.shape[0]}, backend={self.backend}"
+        )
