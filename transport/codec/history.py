@@ -26,18 +26,26 @@ class Step:
         return self.idx.nbytes + self.theta.nbytes + self.counters.nbytes
 
 
+def differs(ta: np.ndarray, ca: np.ndarray, tb: np.ndarray, cb: np.ndarray) -> np.ndarray:
+    """bool [N]: theta differs bit for bit (so -0.0 != 0.0), or the counter differs."""
+    return (ta.view(np.uint32) != tb.view(np.uint32)) | (ca != cb)
+
+
 class Scratch:
-    """Full-size work buffers for :meth:`UndoLog.rebuild` ([P * F] each), shared by all logs of one owner."""
+    """Full-size work buffers ([P * F] each), reused: fresh full-size temporaries cost more than the work."""
 
     def __init__(self, size: int):
         self.mask = np.zeros(size, bool)  # kept all-False between uses
         self.theta = np.empty(size, np.float32)
         self.counters = np.empty(size, np.int32)
+        self._a, self._b = np.empty(size, bool), np.empty(size, bool)
 
-
-def differs(ta: np.ndarray, ca: np.ndarray, tb: np.ndarray, cb: np.ndarray) -> np.ndarray:
-    """bool [N]: theta differs bit for bit (so -0.0 != 0.0), or the counter differs."""
-    return (ta.view(np.uint32) != tb.view(np.uint32)) | (ca != cb)
+    def changed(self, ta: np.ndarray, ca: np.ndarray, tb: np.ndarray, cb: np.ndarray) -> np.ndarray:
+        """Sorted indices (int64) where full-size maps differ bit for bit (theta float32, or float16 codes)."""
+        bits = f"u{ta.itemsize}"
+        np.not_equal(ta.view(bits), tb.view(bits), out=self._a)
+        np.not_equal(ca, cb, out=self._b)
+        return np.flatnonzero(np.logical_or(self._a, self._b, out=self._a))
 
 
 class UndoLog:

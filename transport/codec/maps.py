@@ -64,13 +64,8 @@ def _dequantize(theta0: np.ndarray, h: np.ndarray) -> np.ndarray:
     return q
 
 
-class MapSender:
-    """Encodes one local agent's map for each peer, as a delta against a version that peer holds.
-
-    ``initial``: the common version-0 map (every agent builds the same one from the team seed). The first
-    ``encode`` of a version copies it; later encodes of that version (for other peers) reuse the copy.
-    Not thread-safe: call it from the agent's thread.
-    """
+class _MapEnd:
+    """What both ends of map messages share: the codec, the common initial map (version 0), work buffers."""
 
     def __init__(self, codec: Codec, initial: MapMessage):
         if initial.version != 0:
@@ -80,14 +75,27 @@ class MapSender:
         t0, c0 = _flat(initial, "initial map", None)
         self._t0, self._c0 = t0.copy(), c0.copy()  # [P * F]
         self._init = _fingerprint(self._t0, self._c0, self._shape)
-        self.epoch = secrets.randbits(63)  # names this sender's versions; a restarted sender gets a new one
         self._zstd = Zstd(codec.cfg.zstd_level)
-        self._log = UndoLog()
         self._scratch = Scratch(self._t0.size)
+
+
+class MapSender(_MapEnd):
+    """Encodes one local agent's map for each peer, as a delta against a version that peer holds.
+
+    ``initial``: the common version-0 map (every agent builds the same one from the team seed). The sender
+    keeps its own copy of the newest version it encoded (as receivers rebuild it) and an undo log of older ones;
+    encoding the same version for several peers reuses that copy. Not thread-safe: use it from the agent's thread.
+    """
+
+    def __init__(self, codec: Codec, initial: MapMessage):
+        super().__init__(codec, initial)
+        self.epoch = secrets.randbits(63)  # names this sender's versions; a restarted sender gets a new one
+        self._log = UndoLog()
         self._version = 0
         self._t, self._c = self._t0.copy(), self._c0.copy()  # current version as receivers rebuild it (updated)
         # float16 [P * F] of (theta - theta0) when the current version is quantised (then _t == dequantised _h)
         self._h = np.zeros(self._t0.size, np.float16) if codec.cfg.quantize == "fp16" else None
+        self._tin = self._t0.copy()  # fp16: the newest input theta, exact (where the next one moved)
         self._acked: dict[int, tuple[int, int, frozenset[int]]] = {}  # peer -> (ack seq, version, held versions)
         # the last step's indices and the current values there (theta, counters, fp16 codes): saves gathers
         self._fresh: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None] | None = None
@@ -141,32 +149,43 @@ class MapSender:
             raise ValueError(f"map version {msg.version} after version {self._version}: versions must increase")
         what = f"map version {msg.version}"
         t, c = _flat(msg, what, self._shape, check_finite=False)  # checked below where it changed
-        h = None
+        if self._h is not None:  # fp16, current version quantised: look only where the input moved
+            moved = self._scratch.changed(t, c, self._tin, self._c)
+            with np.errstate(over="ignore", invalid="ignore"):
+                h = (t[moved] - self._t0[moved]).astype(np.float16)
+            if np.isfinite(h).all():
+                self._commit(msg.version, moved, _dequantize(self._t0[moved], h), c[moved], h)
+                self._tin[moved] = t[moved]
+                return
+        h_all = None  # the general path: the whole reconstruction, compared with the current one
         if self._codec.cfg.quantize == "fp16":
-            with np.errstate(over="ignore", invalid="ignore"):  # overflow and NaN are handled below
-                h = (t - self._t0).astype(np.float16)  # [P * F]
-        changed = None
-        if h is not None and self._h is not None:  # both quantised: compare the 2-byte codes
-            changed = np.flatnonzero((h.view(np.uint16) != self._h.view(np.uint16)) | (c != self._c))
-            if np.isfinite(h[changed]).all():  # a non-finite code always differs from the previous one
-                new_t = _dequantize(self._t0[changed], h[changed])
-            else:
-                changed = None
-        if h is not None and changed is None and not np.isfinite(h).all():
             if not np.isfinite(t).all():
                 raise ValueError(f"{what}: theta holds NaN or Inf; refusing to send it")
-            h = None  # some |theta - theta0| > 65504: this version goes exactly, as float32
-        if changed is None:
-            target = t if h is None else _dequantize(self._t0, h)
-            changed = np.flatnonzero(differs(self._t, self._c, target, c))
-            new_t = target[changed]
-            if not np.isfinite(new_t).all():
-                raise ValueError(f"{what}: theta holds NaN or Inf; refusing to send it")
-        new_c = c[changed]
-        self._log.push(Step(self._version, changed, self._t[changed], self._c[changed]))
+            with np.errstate(over="ignore"):
+                h_all = (t - self._t0).astype(np.float16)  # [P * F]
+            if not np.isfinite(h_all).all():
+                h_all = None  # some |theta - theta0| > 65504: this version goes exactly, as float32
+        target = t if h_all is None else _dequantize(self._t0, h_all)
+        changed = self._scratch.changed(self._t, self._c, target, c)
+        new_t = target[changed]
+        if not np.isfinite(new_t).all():  # a NaN differs from every value before it
+            raise ValueError(f"{what}: theta holds NaN or Inf; refusing to send it")
+        self._commit(msg.version, changed, new_t, c[changed], None if h_all is None else h_all[changed])
+        self._h = h_all
+        if h_all is not None:
+            self._tin = t.copy()
+
+    def _commit(
+        self, version: int, changed: np.ndarray, new_t: np.ndarray, new_c: np.ndarray, new_h: np.ndarray | None
+    ) -> None:
+        """Move the current version to ``version`` (new values at ``changed``), logging the step back."""
+        if self._version > 0:  # version 0 needs no step: it is rebuilt from the initial map
+            self._log.push(Step(self._version, changed, self._t[changed], self._c[changed]))
         self._t[changed], self._c[changed] = new_t, new_c
-        self._version, self._h = msg.version, h
-        self._fresh = (changed, new_t, new_c, None if h is None else h[changed])
+        if new_h is not None and self._h is not None:
+            self._h[changed] = new_h
+        self._version = version
+        self._fresh = (changed, new_t, new_c, new_h)
         cfg = self._codec.cfg
         self._log.trim(max_steps=cfg.history_versions, max_bytes=cfg.history_bytes)
 
@@ -183,7 +202,7 @@ class MapSender:
         if base in self._log.versions():
             where, t_b, c_b = self._log.rebuild(base, self._t, self._c, none, self._scratch)
         else:  # version 0, no longer in the log: compare with the initial map
-            where = np.flatnonzero(differs(self._t, self._c, self._t0, self._c0))
+            where = self._scratch.changed(self._t, self._c, self._t0, self._c0)
             t_b, c_b = self._t0[where], self._c0[where]
         if self._fresh is not None and where is self._fresh[0]:
             t_v, c_v, h_v = self._fresh[1:]
@@ -245,19 +264,13 @@ class _Payload:
     blob: bytes
 
 
-class MapReceiver:
-    """Holds one local agent's replicas of its peers' maps, and applies their map messages to them."""
+class MapReceiver(_MapEnd):
+    """Holds one local agent's replicas of its peers' maps, and applies their map messages to them.
+
+    Not thread-safe: use it from the agent's thread."""
 
     def __init__(self, codec: Codec, initial: MapMessage):
-        if initial.version != 0:
-            raise ValueError(f"the initial map must be version 0, got {initial.version}")
-        self._codec = codec
-        self._shape: tuple[int, int] = tuple(initial.theta.shape)  # type: ignore[assignment]
-        t0, c0 = _flat(initial, "initial map", None)
-        self._t0, self._c0 = t0.copy(), c0.copy()  # [P * F]
-        self._init = _fingerprint(self._t0, self._c0, self._shape)
-        self._zstd = Zstd(codec.cfg.zstd_level)
-        self._scratch = Scratch(self._t0.size)
+        super().__init__(codec, initial)
         self._replicas: dict[int, _Replica] = {}
 
     def decode(self, data: bytes, *, sender: int) -> MapMessage:
@@ -292,7 +305,7 @@ class MapReceiver:
             pos = np.searchsorted(where, idx)
         else:  # version 0, outside our log: compare our copy with the initial map
             mask = self._scratch.mask
-            mask[np.flatnonzero(differs(cur_t, cur_c, self._t0, self._c0))] = True
+            mask[self._scratch.changed(cur_t, cur_c, self._t0, self._c0)] = True
             mask[idx] = True
             where = np.flatnonzero(mask)
             mask[where] = False
@@ -309,7 +322,7 @@ class MapReceiver:
             self._replicas[env.sender] = r
         if r.epoch != p.epoch:  # the sender restarted: its old versions are no bases any more
             r.log.clear()
-        else:
+        elif r.version > 0:  # version 0 needs no step: it is rebuilt from the initial map
             r.log.push(Step(r.version, step_idx, t_cur[changed], c_cur[changed]))
         r.theta[step_idx], r.counters[step_idx] = new_t[changed], new_c[changed]
         r.epoch, r.version = p.epoch, env.version
