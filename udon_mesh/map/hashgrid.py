@@ -35,6 +35,7 @@ import warnings
 from pathlib import Path
 from types import ModuleType
 
+import numpy as np
 import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
@@ -228,21 +229,21 @@ class _TorchEncode(torch.autograd.Function):
 
 
 class _CppEncode(torch.autograd.Function):
-    """Compiled CPU kernel; backward recomputes the cells instead of storing them."""
+    """Compiled CPU kernel on world points (it normalises them itself); backward recomputes the cells."""
 
     @staticmethod
-    def forward(ctx, xn, table, levels, hash_mask: int, kernel: ModuleType):
-        ctx.save_for_backward(xn, levels)
+    def forward(ctx, x, box, table, levels, hash_mask: int, kernel: ModuleType):
+        ctx.save_for_backward(x, box, levels)
         ctx.hash_mask, ctx.kernel, ctx.table_shape = hash_mask, kernel, table.shape
-        return kernel.forward(xn, table, levels, hash_mask)  # [N, L*F]
+        return kernel.forward(x, box, table, levels, hash_mask)  # [N, L*F]
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out):
-        xn, levels = ctx.saved_tensors
+        x, box, levels = ctx.saved_tensors
         n_rows, n_feat = ctx.table_shape
-        grad_table = ctx.kernel.backward(xn, grad_out.contiguous(), levels, ctx.hash_mask, n_rows, n_feat)
-        return None, grad_table, None, None, None
+        grad_table = ctx.kernel.backward(x, box, grad_out.contiguous(), levels, ctx.hash_mask, n_rows, n_feat)
+        return None, None, grad_table, None, None, None
 
 
 # ------------------------------------------------------------------------------------------------ module
@@ -279,8 +280,8 @@ class HashGrid(nn.Module):
         strides = [r + 1 if level < self.n_dense else 0 for level, r in enumerate(self.resolutions)]
         levels = torch.tensor(list(zip(self.resolutions, offsets[:-1], strides)), dtype=torch.long)
         self.register_buffer("_levels", levels, persistent=False)  # [L, 3] (res, offset, stride; 0 = hashed)
-        self.register_buffer("_lo", torch.tensor(bounds.lo, dtype=torch.float32), persistent=False)  # [3]
-        self.register_buffer("_extent", torch.tensor(bounds.extent, dtype=torch.float32), persistent=False)  # [3]
+        box = torch.tensor(np.stack([bounds.lo, bounds.extent]), dtype=torch.float32)  # [2, 3] (lo, extent)
+        self.register_buffer("_box", box, persistent=False)
         if self.backend == "cpp":
             load_cpu_kernel()  # fail now, with the reason, rather than at the first step
 
@@ -299,15 +300,17 @@ class HashGrid(nn.Module):
 
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
         """World points x [N, 3] metres -> [N, 3] float32 in [0, 1] (clamped at the bounds)."""
-        return ((x.to(torch.float32) - self._lo) / self._extent).clamp(0.0, 1.0)
+        return ((x.to(torch.float32) - self._box[0]) / self._box[1]).clamp(0.0, 1.0)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """World points x [N, 3] (no gradient) -> features [N, L*F], level 0 first; differentiable in ``table``."""
         if x.dim() != 2 or x.shape[1] != 3:
             raise ValueError(f"HashGrid expects points of shape [N, 3], got {list(x.shape)}")
-        xn = self.normalize(x.detach()).contiguous()  # [N, 3]
+        x = x.detach()
         if self.backend_for(x.device) == "cpp":
-            return _CppEncode.apply(xn, self.table, self._levels, self.hash_mask, load_cpu_kernel())
+            x = x.to(torch.float32).contiguous()  # [N, 3]; the kernel applies `normalize` itself
+            return _CppEncode.apply(x, self._box, self.table, self._levels, self.hash_mask, load_cpu_kernel())
+        xn = self.normalize(x)  # [N, 3]
         return _TorchEncode.apply(xn, self.table, self._levels, self.n_dense, self.hash_mask)
 
     def extra_repr(self) -> str:

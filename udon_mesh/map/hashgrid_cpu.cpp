@@ -2,8 +2,9 @@
 //
 // Compiled on first use by udon_mesh/map/hashgrid.py (torch.utils.cpp_extension.load); that module documents
 // the conventions, which this file follows exactly:
-//   - xn [N, 3] float32 positions normalised to [0, 1]; in level l the position is p = xn * res_l,
-//     the cell corner c = min(floor(p), res_l - 1), the fraction f = p - c (so corners lie in [0, res_l]).
+//   - x [N, 3] float32 world points, box [2, 3] float32 = (lo, extent): xn = clamp((x - lo) / extent, 0, 1)
+//     (float32, sub then div, as HashGrid.normalize); in level l the position is p = xn * res_l, the cell corner
+//     c = min(floor(p), res_l - 1), the fraction f = p - c (so corners lie in [0, res_l]).
 //   - corner k of a cell (k = 0..7): bit 0 -> x + 1, bit 1 -> y + 1, bit 2 -> z + 1;
 //     weight w_k = (w_z * w_y) * w_x with w_d = f_d for the +1 corner and 1 - f_d otherwise.
 //   - level table row: dense levels (stride s = res + 1) row = x + y * s + z * s^2; hashed levels (stride 0)
@@ -19,7 +20,8 @@
 //
 // Forward splits points over threads. Backward splits levels over threads: levels own disjoint table rows, so
 // there are no races, atomics or per-thread buffers, and every row is summed in point order -> the gradient is
-// bit-identical for any number of threads.
+// bit-identical for any number of threads. Each call is one OpenMP parallel region (normalisation and the
+// zeroing of the gradient happen inside it): on a busy machine every extra region costs a thread wake-up.
 
 #include <torch/extension.h>
 
@@ -47,13 +49,19 @@ namespace {
 
 constexpr uint32_t kPrimeY = 2654435761u;  // Instant-NGP spatial hash primes (x uses 1)
 constexpr uint32_t kPrimeZ = 805459861u;
-constexpr int kBatch = 64;         // points per SIMD batch
+constexpr int kBatch = 64;           // points per SIMD batch
 constexpr int64_t kMaxChunk = 8192;  // points per forward work item (levels loop inside: tables stay in cache)
 
 struct Level {
   int32_t res;     // grid resolution of the level (cells per axis)
   int32_t offset;  // first row of the level in the concatenated table
   int32_t stride;  // res + 1 for a dense level, 0 for a hashed level
+  int32_t end;     // one past the last row of the level
+};
+
+struct Box {
+  float lo[3];      // world coordinates of the box corner
+  float extent[3];  // side lengths
 };
 
 // The 8 corners of the cells of one batch of points in one level: element offsets row * F and weights.
@@ -62,9 +70,9 @@ struct Cells {
   float w[8][kBatch];
 };
 
-// Fills cells for points xn[0..m) (m <= kBatch) of one level. NaN positions read row 0 with NaN weights.
-UDON_CLONES void locate(const float* __restrict xn, int m, const Level lv, uint32_t hash_mask, int n_feat,
-                        Cells& cells) {
+// Fills cells for world points x[0..m) (m <= kBatch) in one level. NaN coordinates read row 0 with NaN weights.
+UDON_CLONES void locate(const float* __restrict x, int m, const Box& box, const Level lv, uint32_t hash_mask,
+                        int n_feat, Cells& cells) {
   const float res = static_cast<float>(lv.res);
   const float top = static_cast<float>(lv.res - 1);
   const int32_t s = lv.stride;
@@ -72,7 +80,10 @@ UDON_CLONES void locate(const float* __restrict xn, int m, const Level lv, uint3
     int32_t c[3];
     float wlo[3], whi[3];
     for (int d = 0; d < 3; ++d) {
-      const float p = xn[3 * i + d] * res;
+      float xn = (x[3 * i + d] - box.lo[d]) / box.extent[d];
+      xn = xn < 0.0f ? 0.0f : xn;  // clamp to [0, 1], NaN stays NaN (like torch.clamp)
+      xn = xn > 1.0f ? 1.0f : xn;
+      const float p = xn * res;
       float q = p > 0.0f ? p : 0.0f;  // p >= 0 for clamped input; this also maps NaN to 0
       q = q < top ? q : top;
       c[d] = static_cast<int32_t>(q);  // = min(floor(p), res - 1) since q >= 0
@@ -132,7 +143,7 @@ UDON_SCALAR void scatter(const Cells& cells, int m, const float* __restrict grad
 
 // Forward over all points and levels: points split over threads in chunks, levels inside a chunk.
 template <int kF>
-void forward_all(const float* xn, int64_t n, const std::vector<Level>& levels, uint32_t hash_mask,
+void forward_all(const float* x, int64_t n, const Box& box, const std::vector<Level>& levels, uint32_t hash_mask,
                  const float* table, int n_feat, float* out) {
   const int64_t n_levels = static_cast<int64_t>(levels.size()), row_len = n_levels * n_feat;
   const int threads = at::get_num_threads();
@@ -146,7 +157,7 @@ void forward_all(const float* xn, int64_t n, const std::vector<Level>& levels, u
     for (int64_t l = 0; l < n_levels; ++l)
       for (int64_t i = c * chunk; i < end; i += kBatch) {
         const int m = static_cast<int>(std::min<int64_t>(kBatch, end - i));
-        locate(xn + 3 * i, m, levels[l], hash_mask, n_feat, cells);
+        locate(x + 3 * i, m, box, levels[l], hash_mask, n_feat, cells);
         gather<kF>(cells, m, table, n_feat, out + i * row_len + l * n_feat, row_len);
       }
   }
@@ -154,15 +165,17 @@ void forward_all(const float* xn, int64_t n, const std::vector<Level>& levels, u
 
 // Backward: levels split over threads (disjoint table rows), points in order inside a level.
 template <int kF>
-void backward_all(const float* xn, int64_t n, const std::vector<Level>& levels, uint32_t hash_mask,
+void backward_all(const float* x, int64_t n, const Box& box, const std::vector<Level>& levels, uint32_t hash_mask,
                   const float* grad_out, int n_feat, float* grad_table) {
   const int64_t n_levels = static_cast<int64_t>(levels.size()), row_len = n_levels * n_feat;
 #pragma omp parallel for schedule(dynamic, 1) num_threads(at::get_num_threads())
   for (int64_t l = 0; l < n_levels; ++l) {
+    const Level lv = levels[l];
+    std::fill(grad_table + int64_t{lv.offset} * n_feat, grad_table + int64_t{lv.end} * n_feat, 0.0f);
     Cells cells;
     for (int64_t i = 0; i < n; i += kBatch) {
       const int m = static_cast<int>(std::min<int64_t>(kBatch, n - i));
-      locate(xn + 3 * i, m, levels[l], hash_mask, n_feat, cells);
+      locate(x + 3 * i, m, box, lv, hash_mask, n_feat, cells);
       scatter<kF>(cells, m, grad_out + i * row_len + l * n_feat, n_feat, row_len, grad_table);
     }
   }
@@ -177,57 +190,68 @@ void backward_all(const float* xn, int64_t n, const std::vector<Level>& levels, 
     default: FN<0>(__VA_ARGS__); break; \
   }
 
-std::vector<Level> read_levels(const torch::Tensor& levels) {
-  TORCH_CHECK(levels.device().is_cpu() && levels.dtype() == torch::kInt64 && levels.dim() == 2 &&
-                  levels.size(1) == 3,
-              "levels must be an int64 CPU tensor [L, 3] (res, offset, stride)");
-  const auto lv = levels.contiguous();
-  const int64_t* p = lv.data_ptr<int64_t>();
-  std::vector<Level> out(lv.size(0));
-  for (size_t l = 0; l < out.size(); ++l)
-    out[l] = Level{static_cast<int32_t>(p[3 * l]), static_cast<int32_t>(p[3 * l + 1]),
-                   static_cast<int32_t>(p[3 * l + 2])};
-  return out;
-}
-
 void check_f32(const torch::Tensor& t, const char* what) {
   TORCH_CHECK(t.device().is_cpu() && t.dtype() == torch::kFloat32 && t.dim() == 2 && t.is_contiguous(), what,
               " must be a contiguous 2-D float32 CPU tensor");
 }
 
-// xn [N, 3] float32 in [0, 1], table [P, F] float32 (P * F < 2^31) -> features [N, L * F] (level-major).
-torch::Tensor encode_forward(torch::Tensor xn, torch::Tensor table, torch::Tensor levels, int64_t hash_mask) {
-  check_f32(xn, "xn");
+Box read_box(const torch::Tensor& box) {
+  check_f32(box, "box");
+  TORCH_CHECK(box.size(0) == 2 && box.size(1) == 3, "box must be [2, 3] (lo, extent)");
+  const float* p = box.data_ptr<float>();
+  return Box{{p[0], p[1], p[2]}, {p[3], p[4], p[5]}};
+}
+
+// levels [L, 3] int64 (res, offset, stride), offsets increasing from 0, the last level ending at n_rows.
+std::vector<Level> read_levels(const torch::Tensor& levels, int64_t n_rows, int64_t n_feat) {
+  TORCH_CHECK(levels.device().is_cpu() && levels.dtype() == torch::kInt64 && levels.dim() == 2 &&
+                  levels.size(1) == 3 && levels.size(0) > 0,
+              "levels must be an int64 CPU tensor [L, 3] (res, offset, stride)");
+  TORCH_CHECK(n_rows * n_feat < (int64_t{1} << 31), "table too large for 32-bit offsets");
+  const auto lv = levels.contiguous();
+  const int64_t* p = lv.data_ptr<int64_t>();
+  const int64_t n_levels = lv.size(0);
+  std::vector<Level> out(n_levels);
+  for (int64_t l = 0; l < n_levels; ++l) {
+    const int64_t end = l + 1 < n_levels ? p[3 * (l + 1) + 1] : n_rows;
+    TORCH_CHECK(p[3 * l] >= 1 && (l > 0 || p[1] == 0) && p[3 * l + 1] <= end && end <= n_rows,
+                "levels: resolutions must be >= 1 and offsets increase from 0 to the table size");
+    out[l] = Level{static_cast<int32_t>(p[3 * l]), static_cast<int32_t>(p[3 * l + 1]),
+                   static_cast<int32_t>(p[3 * l + 2]), static_cast<int32_t>(end)};
+  }
+  return out;
+}
+
+// x [N, 3] float32 world points, box [2, 3], table [P, F] float32 -> features [N, L * F] (level-major).
+torch::Tensor encode_forward(torch::Tensor x, torch::Tensor box, torch::Tensor table, torch::Tensor levels,
+                             int64_t hash_mask) {
+  check_f32(x, "x");
   check_f32(table, "table");
-  TORCH_CHECK(xn.size(1) == 3, "xn must be [N, 3]");
-  TORCH_CHECK(table.numel() < (int64_t{1} << 31), "table too large for 32-bit offsets");
-  const auto lv = read_levels(levels);
-  const int64_t n = xn.size(0), n_levels = static_cast<int64_t>(lv.size());
+  TORCH_CHECK(x.size(1) == 3, "x must be [N, 3]");
+  const Box b = read_box(box);
   const int n_feat = static_cast<int>(table.size(1));
-  const int64_t row_len = n_levels * n_feat;
+  const auto lv = read_levels(levels, table.size(0), n_feat);
+  const int64_t n = x.size(0), row_len = static_cast<int64_t>(lv.size()) * n_feat;
   auto out = torch::empty({n, row_len}, table.options());
   if (n > 0)
-    UDON_BY_FEATURES(forward_all, xn.data_ptr<float>(), n, lv, static_cast<uint32_t>(hash_mask),
+    UDON_BY_FEATURES(forward_all, x.data_ptr<float>(), n, b, lv, static_cast<uint32_t>(hash_mask),
                      table.data_ptr<float>(), n_feat, out.data_ptr<float>())
   return out;
 }
 
 // grad_out [N, L * F] float32 -> grad_table [n_rows, n_feat], exactly zero in every row no point touched.
-torch::Tensor encode_backward(torch::Tensor xn, torch::Tensor grad_out, torch::Tensor levels, int64_t hash_mask,
-                              int64_t n_rows, int64_t n_feat) {
-  check_f32(xn, "xn");
+torch::Tensor encode_backward(torch::Tensor x, torch::Tensor box, torch::Tensor grad_out, torch::Tensor levels,
+                              int64_t hash_mask, int64_t n_rows, int64_t n_feat) {
+  check_f32(x, "x");
   check_f32(grad_out, "grad_out");
-  const auto lv = read_levels(levels);
-  const int64_t n = xn.size(0), n_levels = static_cast<int64_t>(lv.size());
-  const int64_t row_len = n_levels * n_feat;
-  TORCH_CHECK(xn.size(1) == 3 && grad_out.size(0) == n && grad_out.size(1) == row_len,
-              "xn must be [N, 3] and grad_out [N, L * F]");
-  TORCH_CHECK(n_rows * n_feat < (int64_t{1} << 31), "table too large for 32-bit offsets");
-  auto grad_table = torch::zeros({n_rows, n_feat}, grad_out.options());
-  const int nf = static_cast<int>(n_feat);
-  if (n > 0)
-    UDON_BY_FEATURES(backward_all, xn.data_ptr<float>(), n, lv, static_cast<uint32_t>(hash_mask),
-                     grad_out.data_ptr<float>(), nf, grad_table.data_ptr<float>())
+  const Box b = read_box(box);
+  const auto lv = read_levels(levels, n_rows, n_feat);
+  const int64_t n = x.size(0), row_len = static_cast<int64_t>(lv.size()) * n_feat;
+  TORCH_CHECK(x.size(1) == 3 && grad_out.size(0) == n && grad_out.size(1) == row_len,
+              "x must be [N, 3] and grad_out [N, L * F]");
+  auto grad_table = torch::empty({n_rows, n_feat}, grad_out.options());  // zeroed level by level below
+  UDON_BY_FEATURES(backward_all, x.data_ptr<float>(), n, b, lv, static_cast<uint32_t>(hash_mask),
+                   grad_out.data_ptr<float>(), static_cast<int>(n_feat), grad_table.data_ptr<float>())
   return grad_table;
 }
 
@@ -235,9 +259,9 @@ torch::Tensor encode_backward(torch::Tensor xn, torch::Tensor grad_out, torch::T
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "udon-mesh hash-grid encoding, CPU kernel";
-  m.def("forward", &encode_forward, "hash-grid features [N, L*F]", py::arg("xn"), py::arg("table"),
+  m.def("forward", &encode_forward, "hash-grid features [N, L*F]", py::arg("x"), py::arg("box"), py::arg("table"),
         py::arg("levels"), py::arg("hash_mask"), py::call_guard<py::gil_scoped_release>());
-  m.def("backward", &encode_backward, "gradient of the table [P, F]", py::arg("xn"), py::arg("grad_out"),
-        py::arg("levels"), py::arg("hash_mask"), py::arg("n_rows"), py::arg("n_feat"),
+  m.def("backward", &encode_backward, "gradient of the table [P, F]", py::arg("x"), py::arg("box"),
+        py::arg("grad_out"), py::arg("levels"), py::arg("hash_mask"), py::arg("n_rows"), py::arg("n_feat"),
         py::call_guard<py::gil_scoped_release>());
 }
