@@ -34,7 +34,8 @@ class Rejected(Exception):
     """A message that is refused; the receiver's state is unchanged. ``reason_code`` is a key of ``REASONS``."""
 
     def __init__(self, reason_code: str, detail: str):
-        assert reason_code in REASONS, reason_code
+        if reason_code not in REASONS:
+            raise ValueError(f"unknown rejection reason {reason_code!r}; use one of {', '.join(REASONS)}")
         super().__init__(f"{reason_code}: {detail}")
         self.reason_code = reason_code
         self.detail = detail

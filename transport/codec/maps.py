@@ -95,7 +95,7 @@ class MapSender(_MapEnd):
         self._t, self._c = self._t0.copy(), self._c0.copy()  # current version as receivers rebuild it (updated)
         # float16 [P * F] of (theta - theta0) when the current version is quantised (then _t == dequantised _h)
         self._h = np.zeros(self._t0.size, np.float16) if codec.cfg.quantize == "fp16" else None
-        self._tin = self._t0.copy()  # fp16: the newest input theta, exact (where the next one moved)
+        self._tin = self._t0.copy() if self._h is not None else None  # fp16: the newest input theta, exact
         self._acked: dict[int, tuple[int, int, frozenset[int]]] = {}  # peer -> (ack seq, version, held versions)
         # the last step's indices and the current values there (theta, counters, fp16 codes): saves gathers
         self._fresh: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None] | None = None
