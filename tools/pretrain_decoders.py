@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 import typer
 
-from udon_mesh.config import MapConfig, MapperConfig
+from udon_mesh.config import MapConfig
 from udon_mesh.data.synthetic import SyntheticRoom
 from udon_mesh.map.decoders import Decoders, save_decoders
 from udon_mesh.optim.mapper import Mapper
@@ -37,11 +37,14 @@ def main(
     steps_per_frame: int = typer.Option(10, help="Primal steps per streamed frame."),
     seed: int = typer.Option(1234, help="Seed of the decoder initialisation and ray sampling."),
     threads: int = typer.Option(2, help="torch CPU threads."),
+    rays: int = typer.Option(1024, help="Rays per step (the decoders do not depend on it)."),
+    log2_table: int = typer.Option(14, help="Throwaway grid's log2 table size (the decoders only see its features)."),
 ) -> None:
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
     base = MapConfig()
-    cfg = replace(base, mapper=replace(base.mapper, seed=seed))
+    cfg = replace(base, mapper=replace(base.mapper, seed=seed, rays_per_step=rays),
+                  grid=replace(base.grid, log2_table_size=log2_table))
     decoders = Decoders(cfg.decoder, cfg.grid.n_levels * cfg.grid.n_features)
     start = time.time()
     log = []
@@ -69,6 +72,8 @@ def main(
         "stride": stride,
         "steps_per_frame": steps_per_frame,
         "seed": seed,
+        "rays": rays,
+        "log2_table": log2_table,
         "wall_s": round(time.time() - start, 1),
         "torch": torch.__version__,
         "map_config": asdict(cfg),

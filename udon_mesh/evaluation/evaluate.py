@@ -66,37 +66,49 @@ def mesh_field(field: NeuralField, bounds: SceneBounds, voxel: float, mask_fn=No
     return extract_mesh(field.sdf_metres, bounds, voxel, color_fn=field.color, mask_fn=mask_fn, device=device)
 
 
-def trajectory_max_depth(dataset: RGBDDataset, indices: Sequence[int], stride: int) -> float:
-    """Largest measured depth over every ``stride``-th of the frames (metres)."""
-    return float(max(float(dataset[i].depth.max()) for i in list(indices)[::stride]))
+def trajectory_max_depth(dataset: RGBDDataset, indices: Sequence[int]) -> float:
+    """Largest measured depth over the frames ``indices`` (metres)."""
+    return float(max(float(dataset[i].depth.max()) for i in indices))
+
+
+class Scorer:
+    """Scores fields against one dataset and trajectory; the culled GT and the mask are computed once.
+
+    ``indices``: the evaluated trajectory (frames of the dataset). Metrics are None without a GT mesh.
+    """
+
+    def __init__(self, dataset: RGBDDataset, indices: Sequence[int], cfg: EvalConfig) -> None:
+        self.dataset, self.cfg = dataset, cfg
+        self.used = list(indices)[:: cfg.cull_stride]  # frames used for masking and culling
+        poses = dataset.poses()[self.used]
+        self.mask_fn = None
+        if cfg.mask_unobserved:
+            max_depth = trajectory_max_depth(dataset, self.used) + 0.1
+            self.mask_fn = frustum_mask_fn(poses, dataset.intrinsics, max_depth)
+        gt = dataset.gt_mesh()
+        self.gt = None
+        if gt is not None:
+            self.gt = gt if cfg.cull_gt == "none" else cull_mesh(
+                gt, poses, dataset.intrinsics, depth_fn=lambda j: dataset[self.used[j]].depth, mode=cfg.cull_gt
+            )
+
+    def mesh(self, field: NeuralField) -> trimesh.Trimesh:
+        return mesh_field(field, self.dataset.bounds, self.cfg.mesh_voxel, self.mask_fn)
+
+    def metrics(self, mesh: trimesh.Trimesh) -> dict | None:
+        if self.gt is None:
+            return None
+        c = self.cfg
+        return reconstruction_metrics(mesh, self.gt, n_samples=c.n_samples, threshold=c.threshold, seed=c.seed)
+
+    def score(self, field: NeuralField) -> tuple[trimesh.Trimesh, dict | None]:
+        """(mesh, metrics or None) of ``field``."""
+        mesh = self.mesh(field)
+        return mesh, self.metrics(mesh)
 
 
 def evaluate_field(
     field: NeuralField, dataset: RGBDDataset, indices: Sequence[int], cfg: EvalConfig
 ) -> tuple[trimesh.Trimesh, dict | None]:
-    """Mesh ``field`` and, when the dataset has a GT mesh, score it against the GT culled to ``indices``.
-
-    Returns (mesh, metrics or None).
-    """
-    indices = list(indices)
-    used = indices[:: cfg.cull_stride]
-    poses = dataset.poses()[used]
-    mask_fn = None
-    if cfg.mask_unobserved:
-        max_depth = trajectory_max_depth(dataset, indices, cfg.cull_stride) + 0.1
-        mask_fn = frustum_mask_fn(poses, dataset.intrinsics, max_depth)
-    mesh = mesh_field(field, dataset.bounds, cfg.mesh_voxel, mask_fn)
-    gt = dataset.gt_mesh()
-    if gt is None:
-        return mesh, None
-    gt_culled = cull_gt_mesh(gt, dataset, indices, cfg)
-    return mesh, reconstruction_metrics(mesh, gt_culled, n_samples=cfg.n_samples, threshold=cfg.threshold, seed=cfg.seed)
-
-
-def cull_gt_mesh(gt: trimesh.Trimesh, dataset: RGBDDataset, indices: Sequence[int], cfg: EvalConfig) -> trimesh.Trimesh:
-    """The GT mesh culled to what frames ``indices`` could observe (see module docstring)."""
-    used = list(indices)[:: cfg.cull_stride]
-    if cfg.cull_gt == "none":
-        return gt
-    poses = dataset.poses()[used]
-    return cull_mesh(gt, poses, dataset.intrinsics, depth_fn=lambda j: dataset[used[j]].depth, mode=cfg.cull_gt)
+    """Mesh ``field`` and score it against the GT culled to ``indices`` (see :class:`Scorer`)."""
+    return Scorer(dataset, indices, cfg).score(field)

@@ -1,0 +1,54 @@
+"""`udon bench EXPERIMENT`: the paper's experiments on the simulator (JSON, a markdown table, PNG plots)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import typer
+from rich.console import Console
+
+from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
+from udon_mesh.data.registry import open_dataset
+from udon_mesh.errors import UdonError
+from udon_mesh.sim.experiments import EXPERIMENTS, PROFILES, run_experiment
+
+
+def bench_command(
+    experiment: str = typer.Argument(..., help=f"One of: {', '.join(EXPERIMENTS)} (Table I, Fig. 3, Fig. 4, Fig. 6)."),
+    profile: str = typer.Option("cpu", "--profile", help=f"Compute budget: {', '.join(PROFILES)}."),
+    quick: bool = typer.Option(False, "--quick", help="Same as --profile quick: tiny scene, checks the machinery only."),
+    methods: str = typer.Option(None, "--methods", help="Comma-separated subset of methods (default: the paper's)."),
+    trials: int = typer.Option(None, "--trials", help="Trials per setting (default: the profile's)."),
+    dataset: str = typer.Option("synthetic-room", "--dataset", "-d", help="Dataset (default: the built-in scene)."),
+    out: Path = typer.Option(Path("runs/bench"), "--out", "-o", help="Output folder."),
+    config: Path = CONFIG_OPTION,
+) -> None:
+    """Run one of the paper's experiments with the same map, data and compute budget for every method."""
+    name = "quick" if quick else profile
+    if name not in PROFILES:
+        raise UdonError(f"unknown profile {name!r}; choose one of: {', '.join(PROFILES)}")
+    prof = PROFILES[name]
+    if trials is not None:
+        if trials < 1:
+            raise UdonError(f"--trials must be >= 1, got {trials}")
+        prof = replace(prof, trials=trials)
+    ds = open_dataset(dataset, config_path=default_config_path(config),
+                      synthetic_kwargs=prof.synthetic if dataset == "synthetic-room" else None)
+    console = Console(stderr=True)
+
+    def on_run(k: int, n: int, r: dict) -> None:
+        m = r["metrics"]["mean"]
+        console.print(f"[{k}/{n}] {r['group']} {r['method']} seed {r['seed']}: completion "
+                      f"{m['completion_ratio']:.1f}% artifacts {m['artifacts_cm'] or float('nan'):.2f} cm "
+                      f"({r['metrics']['wall_s']:.0f} s)")
+
+    ms = tuple(x.strip() for x in methods.split(",")) if methods else None
+    run_experiment(experiment, prof, ds, out, ms, on_run)
+    folder = out / experiment
+    Console().print((folder / "table.md").read_text())
+    Console().print(f"results: {folder / 'results.json'}\ntable: {folder / 'table.md'}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("bench")(user_errors(bench_command))

@@ -1,0 +1,89 @@
+"""Typed configuration of a simulated team run (``udon sim``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from udon_mesh.config import MapConfig
+from udon_mesh.consensus.config import ConsensusConfig
+from udon_mesh.consensus.factory import METHODS
+from udon_mesh.data.splits import SplitConfig
+from udon_mesh.errors import ConfigError
+from udon_mesh.evaluation.evaluate import EvalConfig
+
+GRAPHS = ("complete", "ring", "line", "edges")
+
+
+@dataclass(frozen=True)
+class Partition:
+    """Agent ``agent`` is cut off from everyone between simulated times ``start_s`` and ``end_s``."""
+
+    agent: int
+    start_s: float
+    end_s: float
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """N agents in one process, each with its own map and frames, over a per-edge link model."""
+
+    method: str = "udon"  # one of udon_mesh.consensus.factory.METHODS
+    n_agents: int = 3  # UDON Table I: 3 agents
+    success_rate: float = 0.01  # per attempt, every directed edge (paper: 1%)
+    rate_bytes_per_s: float | None = None  # bandwidth cap per directed edge (bytes per simulated second)
+    latency_s: float = 0.0  # added latency per message, simulated seconds
+    graph: str = "complete"  # "complete" | "ring" | "line" | "edges"
+    edges: tuple[tuple[int, int], ...] = ()  # undirected edges when graph = "edges"
+    partitions: tuple[Partition, ...] = ()  # scheduled cut-offs
+    speeds: tuple[float, ...] = ()  # rounds per simulated second per agent (default 1.0 each)
+    extra_rounds: int = 0  # rounds after an agent's last frame (mapping continues over its keyframes)
+    split: SplitConfig = field(default_factory=SplitConfig)  # how the trajectory is divided among agents
+    seed: int = 0  # one seed for links, ray sampling and the common initial map
+    quantize: str = "none"  # codec value coding: "none" (exact float32) | "fp16"
+    team_key: str = "udon-sim-team-key-0123456789abcdef"  # HMAC key of the simulated team (>= 16 bytes)
+    consensus_distance_every: int = 10  # rounds between consensus-distance samples (0: never)
+    consensus: ConsensusConfig = field(default_factory=ConsensusConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ConfigError(f"unknown method {self.method!r}; choose one of: {', '.join(METHODS)}")
+        if not 1 <= self.n_agents <= 64:
+            raise ConfigError(f"--agents must be between 1 and 64, got {self.n_agents}")
+        if self.method not in ("centralized", "none") and self.n_agents < 2:
+            raise ConfigError(f"method {self.method!r} needs at least 2 agents (got {self.n_agents})")
+        if not 0.0 <= self.success_rate <= 1.0:
+            raise ConfigError(f"--success-rate must be a probability in [0, 1] (e.g. 0.01 for 1%), got {self.success_rate}")
+        if self.graph not in GRAPHS:
+            raise ConfigError(f"unknown graph {self.graph!r}; choose one of: {', '.join(GRAPHS)}")
+        if self.graph == "edges" and not self.edges:
+            raise ConfigError("graph 'edges' needs an edge list, e.g. --edges 0-1,1-2")
+        for a, b in self.edges:
+            if not (0 <= a < self.n_agents and 0 <= b < self.n_agents) or a == b:
+                raise ConfigError(f"edge {a}-{b} is not between two different agents 0..{self.n_agents - 1}")
+        if self.speeds and (len(self.speeds) != self.n_agents or min(self.speeds) <= 0):
+            raise ConfigError(f"--speeds needs {self.n_agents} positive values (rounds per simulated second)")
+        if self.extra_rounds < 0:
+            raise ConfigError(f"--extra-rounds must be >= 0, got {self.extra_rounds}")
+        for p in self.partitions:
+            if not 0 <= p.agent < self.n_agents or p.end_s <= p.start_s:
+                raise ConfigError(f"partition {p} needs an agent 0..{self.n_agents - 1} and end_s > start_s")
+
+
+def neighbours(cfg: SimConfig) -> dict[int, list[int]]:
+    """Agent -> sorted neighbour list of the communication graph."""
+    n = cfg.n_agents
+    if cfg.graph == "complete":
+        pairs = [(a, b) for a in range(n) for b in range(a + 1, n)]
+    elif cfg.graph == "ring":
+        pairs = [(a, (a + 1) % n) for a in range(n)] if n > 2 else [(0, 1)] if n == 2 else []
+    elif cfg.graph == "line":
+        pairs = [(a, a + 1) for a in range(n - 1)]
+    else:
+        pairs = list(cfg.edges)
+    out: dict[int, set[int]] = {i: set() for i in range(n)}
+    for a, b in pairs:
+        out[a].add(b)
+        out[b].add(a)
+    return {i: sorted(v) for i, v in out.items()}

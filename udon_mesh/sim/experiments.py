@@ -1,0 +1,146 @@
+"""The paper's experiments on the simulator (``udon bench ...``): Table I, Fig. 3 (rates), Fig. 4 (agents), Fig. 6 (losses).
+
+Each experiment is a list of simulator runs with the same map, data and compute budget for every method
+(same rounds, same B primal steps per round, same rays per step); only the algorithm differs. Results go to
+``out/<experiment>/``: results.json (every run's metrics), table.md, and PNG plots.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Callable
+
+from udon_mesh.config import MapConfig
+from udon_mesh.consensus.config import ConsensusConfig
+from udon_mesh.data.frame import RGBDDataset
+from udon_mesh.errors import UdonError
+from udon_mesh.evaluation.evaluate import EvalConfig
+from udon_mesh.evaluation.plots import bar_charts_all_metrics, plot_losses
+from udon_mesh.evaluation.tables import mean_std, metrics_markdown
+from udon_mesh.sim.config import SimConfig
+from udon_mesh.sim.run import simulate
+
+EXPERIMENTS = ("table1", "rates", "agents", "losses")
+BASELINES = ("none", "cadmm", "macim", "ramen", "udon")
+METRICS = ("artifacts_cm", "holes_cm", "completion_ratio")
+
+
+@dataclass(frozen=True)
+class Profile:
+    """Compute budget shared by every method of an experiment."""
+
+    name: str
+    synthetic: dict  # SyntheticRoom options of the dataset
+    rays_per_step: int
+    primal_steps: int  # B
+    log2_table_size: int
+    extra_rounds: int
+    trials: int
+    mesh_voxel: float
+    n_samples: int
+
+
+PROFILES = {
+    # checks the machinery in seconds (tests, CI): tiny scene, tiny grid, few steps; not a quality result
+    "quick": Profile("quick", {"n_frames": 24, "width": 48, "height": 36}, 96, 2, 12, 0, 1, 0.1, 20_000),
+    # what fits a 2-core CPU: the default scene, a smaller batch and B
+    "cpu": Profile("cpu", {}, 512, 5, 16, 0, 3, 0.04, 200_000),
+    # the paper's settings on the default scene (B = 10, 2048 rays): hours on 2 cores
+    "paper": Profile("paper", {}, 2048, 10, 16, 0, 3, 0.04, 200_000),
+}
+
+
+def base_config(profile: Profile, method: str, n_agents: int, success: float, seed: int) -> SimConfig:
+    m = MapConfig()
+    map_cfg = replace(m, grid=replace(m.grid, log2_table_size=profile.log2_table_size),
+                      mapper=replace(m.mapper, rays_per_step=profile.rays_per_step))
+    return SimConfig(
+        method=method, n_agents=n_agents, success_rate=success, seed=seed, extra_rounds=profile.extra_rounds,
+        consensus=ConsensusConfig(primal_steps=profile.primal_steps), map=map_cfg,
+        eval=EvalConfig(mesh_voxel=profile.mesh_voxel, n_samples=profile.n_samples),
+    )
+
+
+def plan(experiment: str, profile: Profile, methods: tuple[str, ...] | None = None) -> list[dict]:
+    """The runs of ``experiment``: dicts with group, method, n_agents, success, seed."""
+    trials = range(profile.trials)
+    if experiment == "table1":
+        ms = methods or (*BASELINES, "centralized")
+        return [dict(group="1%", method=m, n_agents=3, success=0.01, seed=s) for m in ms for s in trials]
+    if experiment == "rates":
+        ms = methods or BASELINES
+        return [dict(group=f"{r:.0%}", method=m, n_agents=3, success=r, seed=s)
+                for r in (0.2, 0.1, 0.05, 0.01) for m in ms for s in trials]
+    if experiment == "agents":
+        ms = methods or ("macim", "udon")
+        return [dict(group=f"{n} agents", method=m, n_agents=n, success=0.05, seed=s)
+                for n in (4, 6, 8) for m in ms for s in trials]
+    if experiment == "losses":
+        ms = methods or ("cadmm", "ramen", "udon")
+        return [dict(group="1%", method=m, n_agents=3, success=0.01, seed=0) for m in ms]
+    raise UdonError(f"unknown experiment {experiment!r}; choose one of: {', '.join(EXPERIMENTS)}")
+
+
+def run_experiment(
+    experiment: str, profile: Profile, dataset: RGBDDataset, out: Path,
+    methods: tuple[str, ...] | None = None, on_run: Callable[[int, int, dict], None] | None = None,
+) -> dict:
+    """Run every planned simulation, then write results.json, table.md and plots into ``out/experiment``."""
+    runs = plan(experiment, profile, methods)
+    folder = out / experiment
+    folder.mkdir(parents=True, exist_ok=True)
+    results = []
+    for k, r in enumerate(runs):
+        cfg = base_config(profile, r["method"], r["n_agents"], r["success"], r["seed"])
+        run_dir = folder / "runs" / f"{r['group'].replace(' ', '_').replace('%', 'pct')}_{r['method']}_seed{r['seed']}"
+        metrics = simulate(cfg, dataset, run_dir, write_report=False)
+        results.append({**r, "metrics": metrics, "dir": str(run_dir)})
+        if on_run is not None:
+            on_run(k + 1, len(runs), results[-1])
+    summary = summarize(experiment, profile, results)
+    (folder / "results.json").write_text(json.dumps({"profile": profile.__dict__, "summary": summary,
+                                                     "runs": results}, indent=2, default=str) + "\n")
+    write_tables_and_plots(experiment, folder, summary, results)
+    return summary
+
+
+def summarize(experiment: str, profile: Profile, results: list[dict]) -> dict:
+    """(group, method) -> mean/std over trials of each agent-mean metric, plus communication totals."""
+    cells: dict[str, dict] = {}
+    for key in sorted({(r["group"], r["method"]) for r in results}, key=str):
+        rows = [r["metrics"]["mean"] for r in results if (r["group"], r["method"]) == key]
+        stats = mean_std(rows, METRICS)
+        ms = [r["metrics"] for r in results if (r["group"], r["method"]) == key]
+        cells[f"{key[0]}|{key[1]}"] = {
+            "group": key[0], "method": key[1], "trials": len(rows),
+            **{k: {"mean": stats[k].mean, "std": stats[k].std} for k in METRICS},
+            "bytes_sent": sum(m["bytes_sent"] for m in ms) / len(ms),
+            "messages_delivered": sum(m["messages_delivered"] for m in ms) / len(ms),
+        }
+    return cells
+
+
+def write_tables_and_plots(experiment: str, folder: Path, summary: dict, results: list[dict]) -> None:
+    groups = list(dict.fromkeys(c["group"] for c in summary.values()))
+    methods = list(dict.fromkeys(c["method"] for c in summary.values()))
+    lines = [f"# udon bench {experiment}", ""]
+    for g in groups:
+        rows = {c["method"]: {k: (c[k]["mean"], c[k]["std"]) if c[k]["mean"] is not None else None for k in METRICS}
+                for c in summary.values() if c["group"] == g}
+        lines += [f"## {g}", "", metrics_markdown(rows), ""]
+    (folder / "table.md").write_text("\n".join(lines))
+    if experiment in ("rates", "agents", "table1"):
+        values = {(c["group"], c["method"]): {k: (c[k]["mean"], c[k]["std"]) if c[k]["mean"] is not None else None
+                                              for k in METRICS} for c in summary.values()}
+        bar_charts_all_metrics(groups, methods, values, folder / "bars.png", title=f"udon bench {experiment}")
+    if experiment == "losses":
+        import csv
+
+        series: dict[str, dict[str, list[float]]] = {}
+        for r in results:
+            with open(Path(r["dir"]) / "losses.csv") as f:
+                rows = [row for row in csv.DictReader(f) if row["agent"] == "0"]
+            series[r["method"]] = {k: [float(row[k]) for row in rows] for k in ("reconstruction", "dual", "l2")}
+        plot_losses(series, folder / "losses.png", title="Agent 0 primal losses at 1% success")

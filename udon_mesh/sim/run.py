@@ -1,0 +1,133 @@
+"""``udon sim``'s job: simulate a team, score every agent's map and the fused map, write the results.
+
+Writes into ``out``: metrics.json, losses.csv, consensus_distance.csv, meshes/agent_<i>.ply, meshes/fused.ply,
+config.json and report.md (with pictures).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Callable
+
+import torch
+
+from udon_mesh.consensus.fusion import fuse_maps
+from udon_mesh.data.frame import RGBDDataset
+from udon_mesh.evaluation.evaluate import Scorer
+from udon_mesh.evaluation.meshing import save_ply
+from udon_mesh.evaluation.tables import mean_std
+from udon_mesh.map.field import NeuralField
+from udon_mesh.sim.config import SimConfig
+from udon_mesh.sim.simulator import SimResult, Simulator
+
+METRICS = ("artifacts_cm", "holes_cm", "completion_ratio")
+
+
+def fused_field(result: SimResult, cfg: SimConfig) -> NeuralField:
+    """A field holding the uncertainty-weighted fusion of every agent's map (Eq. 7's target, N agents)."""
+    beta_l, beta_u = cfg.consensus.weight_bounds
+    theta = fuse_maps([a.mapper.theta.detach() for a in result.agents], [a.mapper.counters for a in result.agents],
+                      beta_l, beta_u)
+    field = result.agents[0].mapper.field
+    fused = NeuralField(field.cfg, field.bounds, field.decoders).to(theta.device)
+    with torch.no_grad():
+        fused.grid.table.copy_(theta)
+    return fused
+
+
+def simulate(
+    cfg: SimConfig, dataset: RGBDDataset, out: Path | None = None, progress: Callable[[int, int], None] | None = None,
+    write_report: bool = True,
+) -> dict:
+    """Run the team, score it and (when ``out`` is given) write every output. Returns the metrics dict."""
+    torch.set_num_threads(2)
+    start = time.time()
+    result = Simulator(cfg, dataset).run(progress)
+    sim_s = time.time() - start
+    scorer = Scorer(dataset, range(len(dataset)), cfg.eval)  # the whole team's trajectory
+    meshes, per_agent = {}, []
+    for a in result.agents:
+        mesh, m = scorer.score(a.mapper.field)
+        meshes[f"agent {a.agent_id}"] = mesh
+        per_agent.append({k: (m or {}).get(k) for k in METRICS})
+    fused_metrics = None
+    if len(result.agents) > 1:
+        mesh, fm = scorer.score(fused_field(result, cfg))
+        meshes["fused"] = mesh
+        fused_metrics = {k: (fm or {}).get(k) for k in METRICS}
+    stats = mean_std(per_agent, METRICS)
+    metrics = {
+        "method": cfg.method,
+        "n_agents": cfg.n_agents,
+        "success_rate": cfg.success_rate,
+        "seed": cfg.seed,
+        "per_agent": per_agent,
+        "mean": {k: stats[k].mean for k in METRICS},
+        "std": {k: stats[k].std for k in METRICS},
+        "fused": fused_metrics if fused_metrics is not None else per_agent[0],
+        "bytes_sent": result.bytes_sent,
+        "bytes_control": result.bytes_control,
+        "bytes_raw_fp32": result.bytes_raw_fp32,
+        "messages_sent": result.messages_sent,
+        "messages_delivered": result.messages_delivered,
+        "bytes_per_sent_message": _per(result.bytes_sent, result.messages_sent),
+        "bytes_per_delivered_message": _per(sum(e.bytes_delivered for e in result.edges.values()),
+                                            result.messages_delivered),
+        "raw_bytes_per_message": result.bytes_raw_fp32 // max(1, result.messages_sent),
+        "compression_vs_raw_fp32": _per(result.bytes_raw_fp32, result.bytes_sent),
+        "rounds": [a.agent.round for a in result.agents],
+        "primal_steps": [a.mapper.steps for a in result.agents],
+        "codec_s": round(result.codec_s, 3),
+        "mapping_s": round(result.mapping_s, 3),
+        "wall_s": round(time.time() - start, 2),
+        "sim_wall_s": round(sim_s, 2),
+    }
+    if out is not None:
+        write_outputs(out, cfg, metrics, result, meshes, write_report)
+    return metrics
+
+
+def _per(a: float, b: float) -> float | None:
+    return round(a / b, 3) if b else None
+
+
+def write_outputs(out: Path, cfg: SimConfig, metrics: dict, result: SimResult, meshes: dict, report: bool) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2, default=str) + "\n")
+    with open(out / "losses.csv", "w", newline="") as f:
+        cols = ["agent", "round", "time_s", "reconstruction", "dual", "l2", "dual_norm", "heard"]
+        w = csv.DictWriter(f, fieldnames=cols)
+        w.writeheader()
+        w.writerows(result.losses)
+    with open(out / "consensus_distance.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["time_s", "consensus_distance"])
+        w.writerows(result.consensus_distance)
+    (out / "meshes").mkdir(exist_ok=True)
+    for name, mesh in meshes.items():
+        save_ply(mesh, out / "meshes" / f"{name.replace(' ', '_')}.ply")
+    if report:
+        from udon_mesh.evaluation.report import write_report  # matplotlib is heavy; only when reporting
+
+        rows = {f"agent {i}": m for i, m in enumerate(metrics["per_agent"])}
+        if len(result.agents) > 1:
+            rows["fused"] = metrics["fused"]
+        edges = [
+            {"src": e.src, "dst": e.dst, "policy": f"success {cfg.success_rate:g}", "offered": e.offered,
+             "delivered": e.delivered, "dropped": e.offered - e.delivered - e.rejected, "rejected": e.rejected,
+             "bytes": e.bytes_offered, "last_contact_s": None if e.last_delivery_s is None else
+             max(0.0, result.losses[-1]["time_s"] - e.last_delivery_s)}
+            for e in result.edges.values()
+        ]
+        losses: dict[str, dict[str, list[float]]] = {}
+        for row in result.losses:
+            series = losses.setdefault(f"agent {row['agent']}", {"reconstruction": [], "dual": [], "l2": []})
+            for k in series:
+                series[k].append(row[k])
+        write_report(out, title=f"udon sim: {cfg.method}, {cfg.n_agents} agents, {100 * cfg.success_rate:g}% success",
+                     metrics=rows, edges=edges, losses=losses, meshes=meshes)
