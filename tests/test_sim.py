@@ -1,0 +1,110 @@
+"""Simulator and experiment machinery on a tiny scene: every method runs, same seed same numbers, bad input."""
+
+from dataclasses import replace
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from udon_mesh.cli.main import app
+from udon_mesh.config import DecoderConfig, MapConfig
+from udon_mesh.consensus.config import ConsensusConfig
+from udon_mesh.consensus.factory import METHODS
+from udon_mesh.data.synthetic import SyntheticRoom
+from udon_mesh.errors import ConfigError
+from udon_mesh.evaluation.evaluate import EvalConfig
+from udon_mesh.map.decoders import Decoders, save_decoders
+from udon_mesh.sim.config import Partition, SimConfig, neighbours
+from udon_mesh.sim.simulator import Simulator
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sim")
+    torch.manual_seed(0)
+    dec_path = root / "dec.pt"
+    save_decoders(Decoders(DecoderConfig(), 32), dec_path, meta={"train_scenes": ["random init, tests only"]})
+    ds = SyntheticRoom(n_frames=9, width=32, height=24, cache_dir=root / "cache")
+    m = MapConfig()
+    map_cfg = replace(m, grid=replace(m.grid, log2_table_size=11), decoder=replace(m.decoder, path=str(dec_path)),
+                      mapper=replace(m.mapper, rays_per_step=48))
+    return ds, map_cfg, dec_path, root
+
+
+def cfg_for(map_cfg, method, **kw):
+    base = dict(method=method, n_agents=3, success_rate=0.5, seed=1, consensus=ConsensusConfig(primal_steps=1),
+                map=map_cfg, eval=EvalConfig(mesh_voxel=0.2, n_samples=2000, cull_stride=3))
+    base.update(kw)
+    return SimConfig(**base)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_every_method_runs(tiny, method):
+    ds, map_cfg, _, _ = tiny
+    result = Simulator(cfg_for(map_cfg, method), ds).run()
+    n_expected = 1 if method == "centralized" else 3
+    assert len(result.agents) == n_expected
+    assert all(torch.isfinite(a.mapper.theta).all() for a in result.agents)
+    assert sum(a.mapper.steps for a in result.agents) == 9  # same compute budget: 9 frames x B = 1
+    if method in ("none", "centralized"):
+        assert result.messages_sent == 0
+    else:
+        assert result.messages_sent > 0 and 0 < result.messages_delivered <= result.messages_sent
+        assert result.bytes_sent > 0 and result.bytes_raw_fp32 > result.bytes_sent
+
+
+def test_same_seed_same_numbers_bit_for_bit(tiny):
+    ds, map_cfg, _, _ = tiny
+    a = Simulator(cfg_for(map_cfg, "udon"), ds).run()
+    b = Simulator(cfg_for(map_cfg, "udon"), ds).run()
+    assert a.losses == b.losses and a.bytes_sent == b.bytes_sent
+    assert all(torch.equal(x.mapper.theta, y.mapper.theta) for x, y in zip(a.agents, b.agents))
+    c = Simulator(cfg_for(map_cfg, "udon", seed=2), ds).run()
+    assert c.losses != a.losses
+
+
+def test_partition_blocks_an_agent(tiny):
+    ds, map_cfg, _, _ = tiny
+    cfg = cfg_for(map_cfg, "udon", success_rate=1.0, partitions=(Partition(2, 0.0, 100.0),))
+    result = Simulator(cfg, ds).run()
+    for (src, dst), e in result.edges.items():
+        if 2 in (src, dst):
+            assert e.delivered == 0
+        else:
+            assert e.delivered > 0
+
+
+def test_graphs():
+    assert neighbours(SimConfig(n_agents=4, graph="ring"))[0] == [1, 3]
+    assert neighbours(SimConfig(n_agents=4, graph="line"))[0] == [1]
+    assert neighbours(SimConfig(n_agents=3, graph="edges", edges=((0, 2),)))[1] == []
+    assert neighbours(SimConfig(n_agents=3))[1] == [0, 2]
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(method="admm"), "unknown method 'admm'"),
+        (dict(n_agents=0), "between 1 and 64"),
+        (dict(method="udon", n_agents=1), "at least 2 agents"),
+        (dict(success_rate=5.0), "probability"),
+        (dict(graph="star"), "unknown graph"),
+        (dict(graph="edges"), "needs an edge list"),
+        (dict(speeds=(1.0,)), "needs 3 positive"),
+    ],
+)
+def test_bad_config_is_a_clear_error(kwargs, match):
+    with pytest.raises(ConfigError, match=match):
+        SimConfig(**kwargs)
+
+
+def test_cli_sim_writes_outputs_and_bad_input_is_clean(tiny, tmp_path, monkeypatch):
+    ds, _, dec_path, root = tiny
+    monkeypatch.setenv("UDON_CACHE", str(root / "cli-cache"))
+    runner = CliRunner()
+    bad = runner.invoke(app, ["sim", "--method", "nope", "--out", str(tmp_path / "x")])
+    assert bad.exit_code == 2 and "unknown method 'nope'" in bad.output and "Traceback" not in bad.output
+    bad = runner.invoke(app, ["sim", "--success-rate", "-1", "--out", str(tmp_path / "x")])
+    assert bad.exit_code == 2 and "probability" in bad.output
+    bad = runner.invoke(app, ["sim", "--dataset", "no-such-scene", "--out", str(tmp_path / "x")])
+    assert bad.exit_code == 2 and "no-such-scene" in bad.output
