@@ -8,6 +8,7 @@ Both are 2 layers with 32 hidden units, ReLU, no bias (Co-SLAM). They are pretra
 
 from __future__ import annotations
 
+import json
 from importlib import resources
 from pathlib import Path
 
@@ -67,7 +68,7 @@ def save_decoders(decoders: Decoders, path: str | Path, meta: dict | None = None
         "shapes": decoders.shape_signature(),
         "geometry": {k: v.detach().cpu() for k, v in decoders.geometry.state_dict().items()},
         "color": {k: v.detach().cpu() for k, v in decoders.color.state_dict().items()},
-        "meta": meta or {},
+        "meta": json.loads(json.dumps(meta or {}, default=str)),  # plain JSON values only (weights_only loads)
     }
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
