@@ -1,0 +1,123 @@
+"""Helpers of tests/test_agent_daemon.py: a tiny team config, spawning udon-agent, watching its status messages."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+
+from procs.harness import Children, endpoint
+from transport.bus import ZenohBus
+from transport.codec import Codec, CodecConfig, Rejected
+from transport.config import TransportConfig
+from udon_mesh.config import DecoderConfig, GridConfig
+from udon_mesh.map.decoders import Decoders, save_decoders
+
+KEY = "agent-test-team-key-0123456789abcdef"
+WATCHER_ID = 900  # the test's own codec id (it only reads status messages)
+
+TINY_TOML = """\
+[transport]
+team = "{team}"
+
+[team]
+n_agents = {n_agents}
+method = "udon"
+seed = 3
+
+[mapping]
+rays_per_step = 128
+primal_steps = 2
+decoders = "decoders.pt"
+
+[mapping.grid]
+log2_table_size = 12
+
+[checkpoint]
+dir = "checkpoints"
+every_rounds = {every}
+
+[daemon]
+threads = 1
+round_period_s = {period}
+status_period_s = 0.2
+log_period_s = 0.5
+snapshot_every_rounds = 2
+
+[datasets.tiny]
+kind = "synthetic-room"
+n_frames = 30
+width = 64
+height = 48
+"""
+
+
+def write_team(folder: Path, team: str, *, n_agents: int = 3, every: int = 5, period: float = 0.15) -> Path:
+    """agents.toml of a tiny team (4096-entry grid, 128 rays, B = 2) and random decoders next to it."""
+    grid = GridConfig()
+    torch.manual_seed(0)
+    save_decoders(Decoders(DecoderConfig(), grid.n_levels * grid.n_features), folder / "decoders.pt",
+                  meta={"note": "random decoders for tests"})
+    path = folder / "agents.toml"
+    path.write_text(TINY_TOML.format(team=team, n_agents=n_agents, every=every, period=period))
+    return path
+
+
+def start_agent(kids: Children, config: Path, agent: int, listen: str, *connect: str, extra: tuple[str, ...] = ()):
+    """Spawn `udon-agent --id AGENT -d tiny --log-json` (its output goes to <logdir>/agent<AGENT>.log)."""
+    args = ["--id", str(agent), "--dataset", "tiny", "--config", str(config), "--listen", listen, "--log-json",
+            "--duration", "150"]  # a hard upper bound on its life, whatever happens to the test
+    for ep in connect:
+        args += ["--connect", ep]
+    return kids.start(f"agent{agent}", "agent_cli.py", *args, *extra)
+
+
+def events(kids: Children, agent: int, name: str) -> list[dict]:
+    """The JSON events named ``name`` in agent ``agent``'s log so far."""
+    out = []
+    path = kids.logdir / f"agent{agent}.log"
+    for line in path.read_text(errors="replace").splitlines() if path.exists() else []:
+        if line.startswith("{"):
+            try:
+                obj = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if obj.get("event") == name:
+                out.append(obj)
+    return out
+
+
+class StatusWatcher:
+    """The test's observer on the team network: liveliness and the agents' signed status messages."""
+
+    def __init__(self, team: str, port: int):
+        self.bus = ZenohBus(TransportConfig(team=team, listen=(endpoint(port),)), None, receive=("status",)).open()
+        self.codec = Codec(CodecConfig(team=team), KEY.encode(), WATCHER_ID)
+        self.status: dict[int, dict] = {}
+
+    def poll(self, timeout: float) -> None:
+        self.bus.wait(timeout)
+        for item in self.bus.poll():
+            try:
+                self.status[item.sender] = self.codec.decode_control(item.payload, sender=item.sender,
+                                                                     kind="status").body
+            except Rejected:
+                pass
+
+    def get(self, agent: int, key: str, default=None):
+        return self.status.get(agent, {}).get(key, default)
+
+    def round(self, agent: int) -> int:
+        return self.get(agent, "round", -1)
+
+    def applied(self, agent: int, peer: int | None = None) -> int:
+        """Maps agent ``agent`` applied from ``peer`` (None: from everyone)."""
+        got = self.get(agent, "maps_applied", {})
+        return sum(got.values()) if peer is None else got.get(str(peer), 0)
+
+    def forget(self, agent: int) -> None:
+        self.status.pop(agent, None)
+
+    def close(self) -> None:
+        self.bus.close()

@@ -1,0 +1,348 @@
+"""The team configuration: the whole agents.toml parsed into typed dataclasses, and one daemon's run config.
+
+Sections (full schema with every key, default and source: docs/agents-toml.md)::
+
+    [team]        name, n_agents, method, seed, split        -> TeamSection
+    [mapping]     rays_per_step, primal_steps (B), rho, lr... -> MappingSection (+ [mapping.grid] -> GridConfig)
+    [codec]       quantize, zstd_level, limits, history       -> transport.codec.CodecConfig
+    [checkpoint]  dir, every_rounds                           -> CheckpointSection
+    [daemon]      threads, pacing, status/log periods, ...    -> DaemonSection
+    [[agents]]    id, listen, connect, device, frame_rate     -> AgentEntry (one per robot, all optional)
+    [datasets.*]  udon_mesh.data.registry.DatasetEntry
+    [transport]   transport.config.TransportConfig
+    [links]       transport.link.LinkTable (initial link policy)
+
+Unknown sections and keys and wrong types are :class:`ConfigError` naming the key and the file. Relative paths
+written in agents.toml are relative to its folder; paths given on the command line to the current folder.
+"""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from transport import keys
+from transport.codec import CodecConfig
+from transport.config import TransportConfig, load_link_table, transport_config_from_dict
+from transport.link import LinkTable
+from udon_mesh.agent.checkpoint import checkpoint_path
+from udon_mesh.conf_parse import parse_dataclass
+from udon_mesh.config import GridConfig, MapConfig, MapperConfig
+from udon_mesh.consensus.config import ConsensusConfig
+from udon_mesh.consensus.factory import METHODS
+from udon_mesh.data.registry import DatasetEntry, load_dataset_entries
+from udon_mesh.data.splits import SplitConfig
+from udon_mesh.errors import ConfigError
+
+# sections read by other tools from the same file; parsed there, skipped here
+FOREIGN_SECTIONS = ("collect",)
+SILENT_METHODS = ("none", "centralized")  # methods whose agents never exchange maps
+_DEVICE = re.compile(r"^(cpu|cuda(:[0-9]+)?)$")
+
+
+@dataclass(frozen=True)
+class TeamSection:
+    """``[team]``: who the team is and which algorithm it runs (the same on every robot)."""
+
+    name: str | None = None  # team name in every Zenoh key; None: transport.team (default "udon")
+    n_agents: int = 3  # robots in the team, ids 0..n_agents-1 (UDON Table I: 3 agents)
+    method: str = "udon"  # consensus method, one of udon_mesh.consensus.factory.METHODS
+    seed: int = 0  # team seed: the common initial map Theta_initial (grid_seed) and ray sampling
+    split: SplitConfig = field(default_factory=SplitConfig)  # how the trajectory is divided among the robots
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; choose one of: {', '.join(METHODS)}")
+        if not 1 <= self.n_agents <= keys.MAX_AGENT_ID + 1:
+            raise ValueError(f"n_agents must be at least 1, got {self.n_agents}")
+        if self.name is not None:
+            _value_error(keys.check_team, self.name)
+
+
+@dataclass(frozen=True)
+class MappingSection:
+    """``[mapping]``: overrides of the map and training defaults (udon_mesh.config, consensus.config)."""
+
+    rays_per_step: int = MapperConfig.rays_per_step  # rays per primal step (Co-SLAM n_rays_h 2048)
+    primal_steps: int = ConsensusConfig.primal_steps  # B of Algorithm 1 (UDON/RAMEN `mapping.iters: 10`)
+    rho: float = ConsensusConfig.rho  # consensus step size (UDON/RAMEN `multi_agents.rho: 0.0001`)
+    beta_l: float | None = None  # lower Eq. (5) weight; None: rho / 1000 (UDON code)
+    beta_u: float | None = None  # upper Eq. (5) weight; None: rho (UDON code)
+    lr: float = MapperConfig.lr  # Adam learning rate of the grid (Co-SLAM 0.01)
+    keyframe_every: int = MapperConfig.keyframe_every  # every k-th frame is a keyframe (Co-SLAM 5)
+    keyframe_pixel_fraction: float = MapperConfig.keyframe_pixel_fraction  # pixels kept per keyframe (Co-SLAM 5%)
+    current_frame_fraction: float = MapperConfig.current_frame_fraction  # batch share of the newest frame
+    decoders: str | None = None  # decoders.pt (relative to agents.toml); None: the packaged decoders
+    grid: GridConfig = field(default_factory=GridConfig)  # [mapping.grid]: the hash grid, same on every robot
+
+    def __post_init__(self) -> None:
+        for name in ("rays_per_step", "keyframe_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be > 0 (Co-SLAM 0.01), got {self.lr}")
+        for name in ("keyframe_pixel_fraction", "current_frame_fraction"):
+            if not 0.0 < getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in (0, 1], got {getattr(self, name)}")
+        self.consensus()  # rho / beta / B range checks
+
+    def consensus(self) -> ConsensusConfig:
+        return ConsensusConfig(rho=self.rho, beta_l=self.beta_l, beta_u=self.beta_u, primal_steps=self.primal_steps)
+
+
+@dataclass(frozen=True)
+class CheckpointSection:
+    """``[checkpoint]``: where and how often each agent writes ``agent_<id>.ckpt``."""
+
+    dir: str | None = None  # folder (relative to agents.toml); None: runs/<team>/checkpoints in the current folder
+    every_rounds: int = 25  # K: write every K rounds (and on SIGINT/SIGTERM); 0: only on exit
+
+    def __post_init__(self) -> None:
+        if self.every_rounds < 0:
+            raise ValueError(f"every_rounds must be >= 0 (0: only on exit), got {self.every_rounds}")
+
+
+@dataclass(frozen=True)
+class DaemonSection:
+    """``[daemon]``: how an udon-agent process paces itself and reports."""
+
+    threads: int = 2  # torch CPU threads (as udon map / udon sim)
+    round_period_s: float = 0.0  # minimum seconds per round (0: rounds back to back, as fast as it maps)
+    status_period_s: float = 1.0  # seconds between status messages on udon/<team>/status/<id>
+    log_period_s: float = 1.0  # at most one round line per this many seconds (every round when rounds are slower)
+    snapshot_every_rounds: int = 5  # re-encode the snapshot served on udon/<team>/snapshot/<id> every k rounds
+    snapshot_timeout_s: float = 2.0  # how long a snapshot fetch (after NeedSnapshot) waits for the peer
+    rounds: int | None = None  # stop once the agent has completed this many rounds (None: run until stopped)
+    duration_s: float | None = None  # stop after this many seconds of this process (None: run until stopped)
+
+    def __post_init__(self) -> None:
+        if self.threads < 1:
+            raise ValueError(f"threads must be >= 1, got {self.threads}")
+        for name in ("round_period_s", "status_period_s", "log_period_s", "snapshot_timeout_s"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0 seconds, got {getattr(self, name)}")
+        if self.snapshot_every_rounds < 1:
+            raise ValueError(f"snapshot_every_rounds must be >= 1, got {self.snapshot_every_rounds}")
+        if self.rounds is not None and self.rounds < 0:
+            raise ValueError(f"rounds must be >= 0, got {self.rounds}")
+        if self.duration_s is not None and not self.duration_s > 0:
+            raise ValueError(f"duration_s must be > 0 seconds, got {self.duration_s}")
+
+
+@dataclass(frozen=True)
+class AgentEntry:
+    """One ``[[agents]]`` table: what differs per robot. A robot without an entry uses the defaults."""
+
+    id: int  # agent id, 0..team.n_agents-1
+    listen: tuple[str, ...] = ()  # endpoints it listens on; () = transport.listen
+    connect: tuple[str, ...] = ()  # endpoints it connects to; () = transport.connect
+    device: str = "cpu"  # "cpu", "cuda" or "cuda:N"
+    frame_rate: float | None = None  # camera frames per second; None: one new frame per round (as fast as it maps)
+
+    def __post_init__(self) -> None:
+        _value_error(keys.check_id, self.id)
+        _value_error(check_device, self.device)
+        if self.frame_rate is not None and not self.frame_rate > 0:
+            raise ValueError(f"frame_rate must be > 0 frames per second (or left out), got {self.frame_rate}")
+
+
+@dataclass(frozen=True)
+class TeamConfig:
+    """The whole agents.toml, parsed and checked."""
+
+    team: TeamSection = field(default_factory=TeamSection)
+    mapping: MappingSection = field(default_factory=MappingSection)
+    codec: CodecConfig = field(default_factory=CodecConfig)  # its team is the team name
+    checkpoint: CheckpointSection = field(default_factory=CheckpointSection)
+    daemon: DaemonSection = field(default_factory=DaemonSection)
+    agents: tuple[AgentEntry, ...] = ()
+    datasets: dict[str, DatasetEntry] = field(default_factory=dict)
+    transport: TransportConfig = field(default_factory=TransportConfig)  # its team is the team name
+    links: LinkTable = field(default_factory=LinkTable)
+    file: str | None = None  # the agents.toml it came from (None: built-in defaults)
+
+    @property
+    def name(self) -> str:
+        """The team name (team.name, else transport.team)."""
+        return self.transport.team
+
+    def entry(self, agent_id: int) -> AgentEntry:
+        """Agent ``agent_id``'s ``[[agents]]`` entry (defaults when it has none); ConfigError when out of range."""
+        check_agent_id(agent_id, self)
+        return next((a for a in self.agents if a.id == agent_id), AgentEntry(id=agent_id))
+
+    def map_config(self, agent_id: int, device: str = "cpu") -> MapConfig:
+        """Agent ``agent_id``'s MapConfig: the defaults with [mapping] applied; ray seed = seed * 1000 + id (as
+        the simulator)."""
+        m, base = self.mapping, MapConfig()
+        return replace(
+            base,
+            grid=m.grid,
+            decoder=replace(base.decoder, path=m.decoders),
+            mapper=replace(base.mapper, rays_per_step=m.rays_per_step, lr=m.lr, keyframe_every=m.keyframe_every,
+                           keyframe_pixel_fraction=m.keyframe_pixel_fraction,
+                           current_frame_fraction=m.current_frame_fraction,
+                           seed=self.team.seed * 1000 + agent_id, device=device),
+        )
+
+    def consensus_config(self) -> ConsensusConfig:
+        return self.mapping.consensus()
+
+    def checkpoint_dir(self) -> Path:
+        """[checkpoint].dir (relative to agents.toml), else runs/<team>/checkpoints in the current folder."""
+        if self.checkpoint.dir is None:
+            return Path("runs") / self.name / "checkpoints"
+        return _relative_to_file(self.checkpoint.dir, self.file)
+
+    def describe(self, agent_id: int, device: str = "cpu") -> dict[str, Any]:
+        """Plain dict of what defines agent ``agent_id``'s map and team (stored in checkpoints and reports)."""
+        return {
+            "team": {**asdict(self.team), "name": self.name},
+            "map": asdict(self.map_config(agent_id, device)),
+            "consensus": asdict(self.consensus_config()),
+            "codec": asdict(self.codec),
+            "file": self.file,
+        }
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    """Everything one udon-agent process runs with: the team config plus this robot's choices."""
+
+    team: TeamConfig
+    agent_id: int
+    dataset: str  # a [datasets.NAME] of agents.toml, the built-in synthetic-room, or a folder
+    transport: TransportConfig  # team name and this robot's endpoints applied
+    device: str = "cpu"
+    frame_rate: float | None = None  # frames per second; None: one frame per round
+    checkpoint_path: Path = Path("agent.ckpt")
+    rounds: int | None = None  # stop once this many rounds are completed
+    duration_s: float | None = None  # stop after this many seconds of this process
+    log_json: bool = False  # one JSON object per line on stdout instead of human lines on stderr
+
+
+def daemon_config(team: TeamConfig, agent_id: int, dataset: str, *, listen: list[str] | None = None,
+                  connect: list[str] | None = None, device: str | None = None, frame_rate: float | None = None,
+                  rounds: int | None = None, duration_s: float | None = None,
+                  checkpoint_dir: str | Path | None = None, log_json: bool = False) -> DaemonConfig:
+    """Agent ``agent_id``'s run config; command-line values (not None) override agents.toml."""
+    entry = team.entry(agent_id)
+    transport = team.transport.with_endpoints(
+        listen=listen if listen else (entry.listen or None), connect=connect if connect else (entry.connect or None))
+    device = check_device(device) if device is not None else entry.device
+    if frame_rate is not None and not frame_rate > 0:
+        raise ConfigError(f"--frame-rate must be > 0 frames per second, got {frame_rate}")
+    if rounds is not None and rounds < 0:
+        raise ConfigError(f"--rounds must be >= 0, got {rounds}")
+    if duration_s is not None and not duration_s > 0:
+        raise ConfigError(f"--duration must be > 0 seconds, got {duration_s}")
+    folder = Path(checkpoint_dir) if checkpoint_dir is not None else team.checkpoint_dir()
+    return DaemonConfig(
+        team=team, agent_id=agent_id, dataset=dataset, transport=transport, device=device,
+        frame_rate=frame_rate if frame_rate is not None else entry.frame_rate,
+        checkpoint_path=checkpoint_path(folder, agent_id),
+        rounds=rounds if rounds is not None else team.daemon.rounds,
+        duration_s=duration_s if duration_s is not None else team.daemon.duration_s,
+        log_json=log_json,
+    )
+
+
+# -- parsing ---------------------------------------------------------------------------------------------------
+_SECTIONS = ("team", "mapping", "codec", "checkpoint", "daemon", "agents", "datasets", "transport", "links")
+
+
+def load_team_config(path: str | Path | None) -> TeamConfig:
+    """Parse the agents.toml at ``path`` (None: built-in defaults) strictly; ConfigError names key and file."""
+    if path is None:
+        return TeamConfig()
+    path = Path(path)
+    try:
+        doc = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} does not exist; pass --config PATH to an agents.toml") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(f"cannot read config file {path} ({err})") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path} is not valid TOML ({err})") from None
+    return team_config_from_dict(doc, file=path)
+
+
+def team_config_from_dict(doc: dict[str, Any], *, file: str | Path) -> TeamConfig:
+    """:func:`load_team_config` for a document already read (``file`` names it in errors, anchors paths)."""
+    unknown = sorted(set(doc) - set(_SECTIONS) - set(FOREIGN_SECTIONS))
+    if unknown:
+        raise ConfigError(f"{file}: unknown section [{unknown[0]}]; known sections are: {', '.join(_SECTIONS)} "
+                          "(docs/agents-toml.md)")
+    team = parse_dataclass(TeamSection, doc.get("team", {}), where="team", file=file)
+    mapping = parse_dataclass(MappingSection, doc.get("mapping", {}), where="mapping", file=file)
+    if mapping.decoders is not None:
+        mapping = replace(mapping, decoders=str(_relative_to_file(mapping.decoders, file)))
+    codec_table = doc.get("codec", {})
+    if isinstance(codec_table, dict) and "team" in codec_table:
+        raise ConfigError(f"{file}: 'codec.team' is not a setting: the codec signs with the team name "
+                          "(team.name or transport.team); remove it")
+    codec = parse_dataclass(CodecConfig, codec_table, where="codec", file=file)
+    checkpoint = parse_dataclass(CheckpointSection, doc.get("checkpoint", {}), where="checkpoint", file=file)
+    daemon = parse_dataclass(DaemonSection, doc.get("daemon", {}), where="daemon", file=file)
+    agents = _agent_entries(doc.get("agents", []), team, file)
+    transport_table = doc.get("transport", {})
+    transport = transport_config_from_dict(transport_table, file=file)
+    if team.name is not None:
+        if isinstance(transport_table, dict) and "team" in transport_table and transport.team != team.name:
+            raise ConfigError(f"{file}: team.name = {team.name!r} but transport.team = {transport.team!r}; "
+                              "they name the same thing: keep one of them (or make them equal)")
+        transport = replace(transport, team=team.name)
+    return TeamConfig(
+        team=team, mapping=mapping, codec=replace(codec, team=transport.team), checkpoint=checkpoint, daemon=daemon,
+        agents=agents, datasets=load_dataset_entries(doc, Path(file)), transport=transport,
+        links=load_link_table(file), file=str(file),
+    )
+
+
+def _agent_entries(value: Any, team: TeamSection, file: str | Path) -> tuple[AgentEntry, ...]:
+    if not isinstance(value, list):
+        raise ConfigError(f"{file}: 'agents' must be an array of tables: write each robot as an [[agents]] table")
+    entries = tuple(parse_dataclass(AgentEntry, t, where=f"agents[{i}]", file=file) for i, t in enumerate(value))
+    seen: set[int] = set()
+    for i, entry in enumerate(entries):
+        if entry.id in seen:
+            raise ConfigError(f"{file}: 'agents[{i}].id' = {entry.id} appears twice; give every robot its own id")
+        seen.add(entry.id)
+        if entry.id >= team.n_agents:
+            raise ConfigError(f"{file}: 'agents[{i}].id' = {entry.id} is out of range for team.n_agents = "
+                              f"{team.n_agents} (ids 0..{team.n_agents - 1}); raise team.n_agents or fix the id")
+    return entries
+
+
+def check_agent_id(agent_id: int, team: TeamConfig) -> int:
+    """``agent_id`` if it is a valid id of ``team``, else ConfigError saying what to change."""
+    keys.check_id(agent_id)
+    n = team.team.n_agents
+    if agent_id >= n:
+        where = f"team.n_agents in {team.file}" if team.file else "the default team.n_agents (no agents.toml)"
+        raise ConfigError(f"agent id {agent_id} is out of range: the team has {n} agents (ids 0..{n - 1}, "
+                          f"{where}); pick another --id or raise team.n_agents")
+    return agent_id
+
+
+def check_device(device: str) -> str:
+    """``device`` if it names a torch device this daemon supports ("cpu", "cuda", "cuda:N")."""
+    if not isinstance(device, str) or not _DEVICE.match(device):
+        raise ConfigError(f"device {device!r} is not supported; use cpu, cuda or cuda:N")
+    return device
+
+
+def _value_error(check, value: Any) -> None:
+    """Run a ConfigError-raising check inside __post_init__ as ValueError, so parse_dataclass names the key."""
+    try:
+        check(value)
+    except ConfigError as err:
+        raise ValueError(str(err)) from None
+
+
+def _relative_to_file(value: str, file: str | Path | None) -> Path:
+    path = Path(value).expanduser()
+    return path if path.is_absolute() or file is None else Path(file).parent / path
