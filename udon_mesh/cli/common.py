@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import functools
 import sys
+import time
 from pathlib import Path
 from typing import Callable, TypeVar
 
 import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from udon_mesh.errors import UdonError
 
@@ -47,3 +49,38 @@ def default_config_path(path: Path | None) -> Path | None:
 
 def eprint(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
+
+
+class ProgressLog:
+    """Progress for long jobs: a rich bar on a terminal, otherwise one plain line per ``every`` fraction."""
+
+    def __init__(self, label: str, every: float = 0.05) -> None:
+        self.label, self.every, self._next = label, every, 0.0
+        self.tty = sys.stderr.isatty()
+        self._bar = None
+        if self.tty:
+            self._bar = Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(),
+                                 TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+                                 transient=False)
+            self._task = self._bar.add_task(label, total=None, info="")
+        self._start = None
+
+    def __enter__(self) -> "ProgressLog":
+        self._start = time.time()
+        if self._bar is not None:
+            self._bar.__enter__()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._bar is not None:
+            self._bar.__exit__(*exc)
+
+    def update(self, done: int, total: int, info: str = "") -> None:
+        if self._bar is not None:
+            self._bar.update(self._task, completed=done, total=total, info=info)
+            return
+        frac = done / max(1, total)
+        if frac >= self._next or done == total:
+            elapsed = time.time() - (self._start or time.time())
+            eprint(f"{self.label}: {done}/{total} ({100 * frac:.0f}%) {info} [{elapsed:.0f} s]")
+            self._next = frac + self.every

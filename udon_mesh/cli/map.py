@@ -9,8 +9,8 @@ from pathlib import Path
 
 import torch
 import typer
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from udon_mesh.cli.common import ProgressLog
 from udon_mesh.config import MapConfig
 from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.errors import UdonError
@@ -68,19 +68,13 @@ def run(cfg: MapRunConfig, dataset: RGBDDataset, progress: bool = True) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     mapper = Mapper(cfg.map, dataset.bounds)
     start = time.time()
-    total = len(indices) * cfg.steps_per_frame + cfg.final_steps
-    with Progress(
-        TextColumn("[bold]mapping"), BarColumn(), TextColumn("{task.completed}/{task.total} steps"),
-        TextColumn("loss {task.fields[loss]:.4f}"), TimeElapsedColumn(), TimeRemainingColumn(),
-        disable=not progress, transient=False,
-    ) as bar:
-        task = bar.add_task("map", total=total, loss=float("nan"))
+    with ProgressLog("mapping") as bar:
 
         def on_step(step: int, total: int, stats: dict[str, float]) -> None:
             if step % 10 == 0 or step == total:
-                bar.update(task, completed=step, loss=stats["reconstruction"])
+                bar.update(step, total, f"loss {stats['reconstruction']:.4f}")
 
-        map_frames(mapper, dataset, indices, cfg.steps_per_frame, cfg.final_steps, on_step)
+        map_frames(mapper, dataset, indices, cfg.steps_per_frame, cfg.final_steps, on_step if progress else None)
     train_s = time.time() - start
     mesh, metrics = evaluate_field(mapper.field, dataset, indices, cfg.eval)
     save_ply(mesh, out / "mesh.ply")

@@ -7,9 +7,8 @@ from pathlib import Path
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
+from udon_mesh.cli.common import CONFIG_OPTION, ProgressLog, default_config_path, user_errors
 from udon_mesh.config import MapConfig
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import METHODS
@@ -92,12 +91,8 @@ def sim_command(
         eval=EvalConfig(mesh_voxel=mesh_voxel),
     )
     ds = open_dataset(dataset, config_path=config_path, downscale=downscale)
-    console = Console(stderr=True)
-    with Progress(TextColumn(f"[bold]{method}"), BarColumn(), MofNCompleteColumn(), TextColumn("rounds"),
-                  TimeElapsedColumn(), TimeRemainingColumn(), console=console) as bar:
-        task = bar.add_task("sim", total=None)
-        metrics = simulate(cfg, ds, out, progress=lambda d, t: bar.update(task, completed=d, total=t),
-                           write_report=not no_report)
+    with ProgressLog(f"sim {method}") as bar:
+        metrics = simulate(cfg, ds, out, progress=lambda d, t: bar.update(d, t, "rounds"), write_report=not no_report)
     rows = {f"agent {i}": m for i, m in enumerate(metrics["per_agent"])}
     rows["mean"] = metrics["mean"]
     if agents > 1 and method != "centralized":
