@@ -61,7 +61,7 @@ def parse_frames(spec: str | None, n: int, stride: int = 1) -> list[int]:
 
 
 def run(cfg: MapRunConfig, dataset: RGBDDataset, progress: bool = True) -> dict:
-    """Map ``dataset`` frames per ``cfg``; write mesh.ply, metrics.json and config.json into ``cfg.out``."""
+    """Map ``dataset`` frames per ``cfg``; write mesh.ply, map.pt (theta, counters), metrics.json, config.json."""
     torch.set_num_threads(cfg.threads)
     indices = parse_frames(cfg.frames, len(dataset), cfg.stride)
     out = Path(cfg.out)
@@ -78,6 +78,7 @@ def run(cfg: MapRunConfig, dataset: RGBDDataset, progress: bool = True) -> dict:
     train_s = time.time() - start
     mesh, metrics = evaluate_field(mapper.field, dataset, indices, cfg.eval)
     save_ply(mesh, out / "mesh.ply")
+    torch.save({"theta": mapper.theta.detach().cpu(), "counters": mapper.counters.cpu()}, out / "map.pt")
     result = {
         **(metrics or {"artifacts_cm": None, "holes_cm": None, "completion_ratio": None}),
         "iterations": mapper.steps,

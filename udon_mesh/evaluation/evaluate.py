@@ -2,9 +2,10 @@
 
 What is compared:
 - The reconstruction is meshed by marching cubes over the scene bounds at ``mesh_voxel``. With
-  ``mask_unobserved`` (default), grid points outside every camera frustum of the evaluated trajectory (within
-  the frames' depth range) are invalid, so surfaces the field hallucinates where no camera ever looked are
-  dropped; floaters inside the observed frusta still count as artifacts.
+  ``mask_unobserved`` (default), a grid point is valid only if some frame of the evaluated trajectory saw it:
+  inside that frame's frustum and in front of (or at most ``mask_margin`` behind) the depth it measured there.
+  Surfaces the field makes where no camera looked (behind walls, inside furniture) are dropped, as Co-SLAM
+  culls its meshes; floaters in observed free space still count as artifacts.
 - The ground truth is culled to what the evaluated trajectory could observe (frustum + occlusion from the
   frames' depth maps, every ``cull_stride``-th frame; ``cull_gt="none"`` switches it off).
 For several agents, "the evaluated trajectory" is the whole team's trajectory: every agent's map is scored
@@ -36,25 +37,36 @@ class EvalConfig:
     threshold: float = 0.05  # completion-ratio distance, metres (paper: 5 cm)
     cull_gt: str = "frustum+occlusion"  # "frustum+occlusion" | "frustum" | "none"
     cull_stride: int = 5  # every k-th frame of the trajectory is used for culling and masking
-    mask_unobserved: bool = True  # drop reconstruction outside every camera frustum
+    mask_unobserved: bool = True  # drop reconstruction in space no frame observed (frustum + occlusion)
+    mask_margin: float = 0.15  # metres behind a measured surface that still count as observed
     seed: int = 0  # surface-sampling seed
 
 
-def frustum_mask_fn(poses: np.ndarray, intrinsics: Intrinsics, max_depth: float) -> Callable[[torch.Tensor], torch.Tensor]:
-    """Points [N, 3] -> bool [N]: inside the frustum of at least one pose (0 < z <= max_depth, on the image)."""
+def observed_mask_fn(
+    poses: np.ndarray, intrinsics: Intrinsics, depths: list[np.ndarray], margin: float
+) -> Callable[[torch.Tensor], torch.Tensor]:
+    """Points [N, 3] -> bool [N]: seen by at least one frame, i.e. inside its frustum and in front of (or at most
+    ``margin`` behind) the surface its depth map measured at that pixel. Pixels without depth see nothing.
+
+    This is the reconstruction-side counterpart of the GT culling (frustum + occlusion).
+    """
     w2c = torch.as_tensor(np.linalg.inv(poses), dtype=torch.float32)  # [n, 4, 4]
+    depth_maps = torch.as_tensor(np.stack(depths), dtype=torch.float32)  # [n, H, W]
     k = intrinsics
 
     def mask(points: torch.Tensor) -> torch.Tensor:
         pts = points.to(torch.float32).cpu()
         seen = torch.zeros(pts.shape[0], dtype=torch.bool)
-        for m in w2c:
+        for m, depth in zip(w2c, depth_maps):
             cam = pts @ m[:3, :3].T + m[:3, 3]  # [N, 3]
             z = cam[:, 2]
             zc = z.clamp_min(1e-6)
-            u = cam[:, 0] / zc * k.fx + k.cx
-            v = cam[:, 1] / zc * k.fy + k.cy
-            seen |= (z > 0) & (z <= max_depth) & (u >= -0.5) & (u < k.width - 0.5) & (v >= -0.5) & (v < k.height - 0.5)
+            u = torch.round(cam[:, 0] / zc * k.fx + k.cx)
+            v = torch.round(cam[:, 1] / zc * k.fy + k.cy)
+            inside = (z > 0) & (u >= 0) & (u <= k.width - 1) & (v >= 0) & (v <= k.height - 1)
+            d = torch.zeros_like(z)
+            d[inside] = depth[v[inside].long(), u[inside].long()]
+            seen |= inside & (d > 0) & (z <= d + margin)
         return seen.to(points.device)
 
     return mask
@@ -64,11 +76,6 @@ def mesh_field(field: NeuralField, bounds: SceneBounds, voxel: float, mask_fn=No
     """Marching cubes of the field's zero level with vertex colours from the colour decoder."""
     device = field.grid.table.device
     return extract_mesh(field.sdf_metres, bounds, voxel, color_fn=field.color, mask_fn=mask_fn, device=device)
-
-
-def trajectory_max_depth(dataset: RGBDDataset, indices: Sequence[int]) -> float:
-    """Largest measured depth over the frames ``indices`` (metres)."""
-    return float(max(float(dataset[i].depth.max()) for i in indices))
 
 
 class Scorer:
@@ -83,8 +90,8 @@ class Scorer:
         poses = dataset.poses()[self.used]
         self.mask_fn = None
         if cfg.mask_unobserved:
-            max_depth = trajectory_max_depth(dataset, self.used) + 0.1
-            self.mask_fn = frustum_mask_fn(poses, dataset.intrinsics, max_depth)
+            depths = [dataset[i].depth for i in self.used]
+            self.mask_fn = observed_mask_fn(poses, dataset.intrinsics, depths, cfg.mask_margin)
         gt = dataset.gt_mesh()
         self.gt = None
         if gt is not None:

@@ -1,0 +1,67 @@
+"""CLI smoke runs of `udon map` and `udon bench --quick`, and clean errors for bad input."""
+
+import json
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from udon_mesh.cli.main import app
+from udon_mesh.config import DecoderConfig
+from udon_mesh.map.decoders import Decoders, save_decoders
+
+runner = CliRunner()
+
+
+@pytest.fixture()
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("UDON_CACHE", str(tmp_path / "cache"))
+    return tmp_path
+
+
+def test_udon_map_smoke_writes_mesh_and_metrics(cache):
+    out = cache / "map"
+    res = runner.invoke(app, ["map", "--frames", "0:3", "--steps-per-frame", "3", "--rays", "128",
+                              "--mesh-voxel", "0.15", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["iterations"] == 9 and metrics["frames"] == 3
+    assert set(metrics) >= {"artifacts_cm", "holes_cm", "completion_ratio", "iterations", "wall_s"}
+    assert 0.0 <= metrics["completion_ratio"] <= 100.0
+    assert (out / "mesh.ply").stat().st_size > 0
+    saved = torch.load(out / "map.pt", weights_only=True)
+    assert saved["counters"].dtype == torch.int32 and int(saved["counters"].max()) <= 9
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--frames", "5:5"], "selects no frames"),
+        (["--frames", "abc"], "--frames must look like A:B"),
+        (["--dataset", "no-such-scene"], "no-such-scene"),
+        (["--decoders", "/nonexistent/decoders.pt"], "not found"),
+    ],
+)
+def test_udon_map_bad_input_is_one_clean_error(cache, args, message):
+    res = runner.invoke(app, ["map", "--out", str(cache / "bad"), *args])
+    assert res.exit_code == 2, res.output
+    assert message in res.output and "Traceback" not in res.output
+
+
+def test_udon_map_refuses_mismatched_decoders(cache):
+    path = cache / "dec.pt"
+    save_decoders(Decoders(DecoderConfig(hidden=16), 32), path)
+    res = runner.invoke(app, ["map", "--frames", "0:1", "--decoders", str(path), "--out", str(cache / "x")])
+    assert res.exit_code == 2 and "does not match the map config" in res.output and "hidden" in res.output
+
+
+def test_udon_bench_quick_runs_the_machinery(cache):
+    out = cache / "bench"
+    res = runner.invoke(app, ["bench", "losses", "--quick", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    results = json.loads((out / "losses" / "results.json").read_text())
+    assert {r["method"] for r in results["runs"]} == {"cadmm", "ramen", "udon"}
+    assert (out / "losses" / "losses.png").stat().st_size > 0
+    assert "udon" in (out / "losses" / "table.md").read_text()
+    bad = runner.invoke(app, ["bench", "table9", "--quick", "--out", str(out)])
+    assert bad.exit_code == 2 and "unknown experiment" in bad.output
