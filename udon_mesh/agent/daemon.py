@@ -64,7 +64,10 @@ class Network(threading.Thread):
         self._snapshot_timeout_s = snapshot_timeout_s
         self._poll_s = poll_s
         self._out: queue.SimpleQueue = queue.SimpleQueue()  # (action, peer, payload) from the agent thread
-        self._in: queue.SimpleQueue = queue.SimpleQueue()  # Received | PeerEvent | SnapshotReply
+        self._in: queue.SimpleQueue = queue.SimpleQueue()  # acks, snapshot requests, PeerEvent, SnapshotReply
+        self._maps: dict[int, Received] = {}  # the newest map of each peer not taken yet (older ones are useless)
+        self._maps_lock = threading.Lock()
+        self.superseded = 0  # maps replaced by a newer one of the same peer before the agent took them
         self._status: tuple[int, int, dict, dict] | None = None  # (round, frames, losses, extra), newest only
         self._halt = threading.Event()
 
@@ -90,13 +93,20 @@ class Network(threading.Thread):
         return self.node.peers()  # the bus guards its peer set with a lock
 
     def take(self) -> list[Received | PeerEvent | SnapshotReply]:
-        """Everything that arrived since the last call, in arrival order."""
+        """What arrived since the last call, in arrival order, then the newest map of each peer.
+
+        Only a peer's newest map matters (the agent keeps the newest per peer, and the sender deltas against
+        versions we acked, i.e. ones we decoded), so older maps of the same peer are never decoded."""
         out = []
         while True:
             try:
                 out.append(self._in.get_nowait())
             except queue.Empty:
-                return out
+                break
+        with self._maps_lock:
+            out.extend(self._maps.values())
+            self._maps.clear()
+        return out
 
     def stop(self) -> None:
         """Send what is queued, publish a last status, and end the thread."""
@@ -110,7 +120,12 @@ class Network(threading.Thread):
             while not self._halt.is_set():
                 self._send_queued()
                 for item in self.node.poll(timeout=self._poll_s):
-                    self._in.put(item)
+                    if item.kind == "map":
+                        with self._maps_lock:
+                            self.superseded += item.sender in self._maps
+                            self._maps[item.sender] = item
+                    else:
+                        self._in.put(item)
                 for event in self.node.events():
                     self._in.put(event)
                 self._publish_status(force=False)
@@ -180,7 +195,6 @@ class AgentDaemon:
         self.snapshots = 0  # peer snapshots fetched and applied
         self.rejections = RejectionLog()  # codec rejections of peer messages (first one of each kind is logged)
         self.checkpoint_round: int | None = None  # round of the last checkpoint written or loaded
-        self.last_stats: RoundStats | None = None
         self._snapshot: bytes | None = None  # what the snapshot queryable serves (pre-encoded)
         self._snapshot_wait: set[int] = set()  # peers whose snapshot we asked for
         self._signals: queue.SimpleQueue = queue.SimpleQueue()  # stop requests (safe to put from a signal handler)
@@ -273,7 +287,6 @@ class AgentDaemon:
             self.cursor += 1
         # 4. consensus round: dual updates for the peers heard (Eq. 6), B primal steps (Eq. 7), counters (Eq. 4)
         stats = a.local_step()
-        self.last_stats = stats
         # 5. serve a fresh snapshot every few rounds, report, checkpoint every K rounds
         if a.round == 1 or a.round % self.cfg.team.daemon.snapshot_every_rounds == 0:
             self._snapshot = self.sender.encode_snapshot(self._current_message())
@@ -342,7 +355,8 @@ class AgentDaemon:
                            peer=event.agent)
 
     def _ack_replicas(self) -> None:
-        """After a resume: tell each peer we hold a replica of which version we hold (its bases)."""
+        """After a resume: tell every peer whose replica we restored which of its versions we hold, so that its
+        next map is a delta against one of them."""
         for peer in self.receiver.state_dict()["replicas"]:
             ack = self.receiver.ack_for(peer)
             if ack is not None:
@@ -370,6 +384,7 @@ class AgentDaemon:
             "maps_applied": {str(p): n for p, n in sorted(self.maps_applied.items())},
             "maps_sent": {str(p): n for p, n in sorted(self.maps_sent.items())},
             "snapshots": self.snapshots,
+            "maps_superseded": net.superseded,
             "rejected": rejected,
             "checkpoint_round": self.checkpoint_round,
             "device": self.cfg.device,

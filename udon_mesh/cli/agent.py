@@ -26,17 +26,17 @@ app = typer.Typer(add_completion=False)
 def agent_command(
     agent_id: int = typer.Option(..., "--id", "-i", help="This robot's agent id (0..team.n_agents-1)."),
     dataset: str = typer.Option("synthetic-room", "--dataset", "-d",
-                                help="Dataset name (agents.toml [datasets.NAME]), folder, or synthetic-room."),
+                                help="Dataset name (agents.toml \\[datasets.NAME]), folder, or synthetic-room."),
     config: Path = CONFIG_OPTION,
     listen: list[str] = LISTEN_OPTION,
     connect: list[str] = CONNECT_OPTION,
-    device: str = typer.Option(None, "--device", help="cpu, cuda or cuda:N (default: [[agents]].device, else cpu)."),
+    device: str = typer.Option(None, "--device", help="cpu, cuda or cuda:N (default: \\[\\[agents]].device, else cpu)."),
     frame_rate: float = typer.Option(None, "--frame-rate",
                                      help="Camera frames per second (default: one new frame per round)."),
     rounds: int = typer.Option(None, "--rounds", help="Stop once this many rounds are completed (counting resumed ones)."),
     duration: str = typer.Option(None, "--duration", help="Stop after this long, e.g. 90 (seconds), 90s or 5min."),
     checkpoint_dir: Path = typer.Option(None, "--checkpoint-dir",
-                                        help="Checkpoint folder (default: [checkpoint].dir, else runs/<team>/checkpoints)."),
+                                        help="Checkpoint folder (default: \\[checkpoint].dir, else runs/<team>/checkpoints)."),
     log_json: bool = typer.Option(False, "--log-json", help="One JSON object per line on stdout instead of text lines."),
 ) -> None:
     """Run one robot of the team until SIGINT/SIGTERM (then write a checkpoint), --rounds or --duration.
