@@ -25,14 +25,21 @@ from udon_mesh.agent.config import daemon_config, load_team_config
 from udon_mesh.agent.daemon import AgentDaemon
 from udon_mesh.agent.status import StatusLog
 from udon_mesh.cli.agent import app as agent_app
+from udon_mesh.data.registry import open_dataset
 
 TEAM = "agenttest"
 
 
+@pytest.fixture(scope="session")
+def frame_cache(tmp_path_factory):
+    """One rendered-frame cache for every test here (the tiny room renders the same frames each time)."""
+    return tmp_path_factory.mktemp("udon-cache")
+
+
 @pytest.fixture(autouse=True)
-def env(monkeypatch, tmp_path):
+def env(monkeypatch, frame_cache):
     monkeypatch.setenv("UDON_TEAM_KEY", KEY)
-    monkeypatch.setenv("UDON_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("UDON_CACHE", str(frame_cache))
 
 
 def link(*args: str):
@@ -44,7 +51,7 @@ def test_team_discovery_restart_partition_and_sigterm(tmp_path):
     config = write_team(tmp_path, TEAM, n_agents=3, every=5)
     watch_port = free_port()
     watcher = StatusWatcher(TEAM, watch_port)
-    kids = Children(tmp_path, child_env(UDON_TEAM_KEY=KEY, UDON_CACHE=str(tmp_path / "cache")))
+    kids = Children(tmp_path, child_env(UDON_TEAM_KEY=KEY))  # UDON_CACHE: the env fixture's
     wep, ep = endpoint(watch_port), [endpoint(free_port()) for _ in range(3)]
     connect = {0: (wep,), 1: (wep, ep[0]), 2: (wep, ep[0])}
     ckpt = {i: tmp_path / "checkpoints" / f"agent_{i}.ckpt" for i in range(3)}
@@ -80,47 +87,42 @@ def test_team_discovery_restart_partition_and_sigterm(tmp_path):
         wait(lambda: watcher.applied(2, 0) > 0 and watcher.applied(2, 1) > 0 and watcher.applied(0, 2) > 0
              and watcher.applied(1, 2) > 0, 60, "the late joiner 2 to exchange maps with 0 and 1")
 
-        # 3. kill -9 of agent 1 after a checkpoint; the others keep mapping; the same command resumes it
+        # 3. udon-link partition 1 cuts it off: its deliveries stop growing, the others' go on
+        res = link("partition", "1", "--config", str(config), "--connect", ep[0], "--timeout", "15")
+        assert res.exit_code == 0, res.output
+        cut = int(res.output.split("policy version ")[1].split()[0])
+        advance([1], 2)  # maps that passed before the cut are applied by now
+        frozen = (watcher.applied(1), watcher.applied(0, 1), watcher.applied(2, 1))
+        between = watcher.applied(0, 2)
+        advance([0, 1, 2], 3)
+        assert (watcher.applied(1), watcher.applied(0, 1), watcher.applied(2, 1)) == frozen
+        assert watcher.applied(0, 2) > between and watcher.get(1, "policy_version") == cut
+
+        # 4. kill -9 of agent 1 after a checkpoint; the others keep mapping; the same command resumes it, and it
+        #    adopts the cut from its peers (the policy survives the restart)
         wait(lambda: (watcher.get(1, "checkpoint_round") or 0) >= 5, 30, "agent 1's first checkpoint")
         kids.kill("agent1", signal.SIGKILL)
         saved = read_checkpoint_map(ckpt[1])
         assert saved.round >= 5 and saved.agent_id == 1 and saved.team == TEAM
         wait(lambda: 1 not in watcher.bus.peers(), 20, "agent 1 to disappear")
-        advance([0, 2], 3)
+        advance([0, 2], 2)
         watcher.forget(1)
         start_agent(kids, config, 1, ep[1], *connect[1])
-        wait(lambda: watcher.round(1) >= 0, 60, "the restarted agent 1 to report")
+        wait(lambda: watcher.get(1, "policy_version") == cut, 60, "the restarted agent 1 to adopt the cut")
         assert watcher.round(1) >= saved.round, "resumed from its checkpoint, not from round 0"
         resumed = events(kids, 1, "resumed")
         assert resumed and resumed[-1]["round"] == saved.round and resumed[-1]["continue_round"] >= saved.round
-        before = watcher.applied(1)
-        wait(lambda: watcher.applied(1, 0) > 0 and watcher.applied(1) > before + 2 and watcher.applied(0, 1) > 0,
-             40, "the restarted agent 1 to receive again")
+        frozen = watcher.applied(1)
+        advance([1], 3)
+        assert watcher.applied(1) == frozen
 
-        # 4. udon-link partition 2 cuts it off; its deliveries stop growing
-        res = link("partition", "2", "--config", str(config), "--connect", ep[0])
+        # 5. heal restores the exchange with the restarted agent, both ways
+        res = link("heal", "1", "--config", str(config), "--connect", ep[0], "--timeout", "15")
         assert res.exit_code == 0, res.output
-        part_version = int(res.output.split("policy version ")[1].split()[0])
-        advance([2], 2)  # maps already queued before the cut are applied by now
-        frozen = (watcher.applied(2), watcher.applied(0, 2), watcher.applied(1, 2))
-        advance([0, 1, 2], 4)
-        assert (watcher.applied(2), watcher.applied(0, 2), watcher.applied(1, 2)) == frozen
-        assert watcher.applied(0, 1) > 0 and watcher.get(2, "policy_version") == part_version
-
-        # the policy survives a restart of the cut-off agent: it adopts it from its peers
-        kids.kill("agent2", signal.SIGKILL)
-        wait(lambda: 2 not in watcher.bus.peers(), 20, "agent 2 to disappear")
-        watcher.forget(2)
-        start_agent(kids, config, 2, ep[2], *connect[2])
-        wait(lambda: watcher.get(2, "policy_version") == part_version, 60, "the restarted agent 2 to adopt the cut")
-        frozen = watcher.applied(2)
-        advance([2], 4)
-        assert watcher.applied(2) == frozen
-
-        # 5. heal restores the exchange
-        res = link("heal", "2", "--config", str(config), "--connect", ep[0])
-        assert res.exit_code == 0, res.output
-        wait(lambda: watcher.applied(2) > frozen + 1, 40, "agent 2 to receive again after heal")
+        sent_to = (watcher.applied(0, 1), watcher.applied(2, 1))
+        wait(lambda: watcher.applied(1, 0) and watcher.applied(1, 2) and watcher.applied(1) > frozen + 2
+             and watcher.applied(0, 1) > sent_to[0] and watcher.applied(2, 1) > sent_to[1], 40,
+             "agent 1 and its peers to exchange maps again after heal")
 
         # 6. SIGTERM: a final checkpoint of the last round, exit 0, quickly
         last = watcher.round(0)
@@ -180,6 +182,19 @@ def test_resume_restores_the_whole_state_in_process(tmp_path):
     again.checkpoint(clean=False)
     third = AgentDaemon(cfg, log=log)
     assert third.resume() and third.agent.round == 4 + team.checkpoint.every_rounds
+
+
+def test_frame_rate_paces_the_stream_and_mapping_goes_on(tmp_path):
+    team = load_team_config(write_team(tmp_path, TEAM, n_agents=2, every=0, period=0.0))
+    # one frame every 20 s: the first arrives at once, the rounds after it map without a new frame
+    cfg = daemon_config(team, 1, "tiny", listen=[endpoint(free_port())], frame_rate=0.05, rounds=3)
+    out = io.StringIO()
+    began = time.monotonic()
+    summary = AgentDaemon(cfg, log=StatusLog(1, json_lines=True, stream=out, period_s=0.0)).run()
+    assert time.monotonic() - began < 20, "too slow a machine for this test"
+    assert (summary["frames"], summary["round"]) == (1, 3)
+    rounds = [e for e in map(json.loads, out.getvalue().splitlines()) if e["event"] == "round"]
+    assert [(e["round"], e["frames"], e["frames_total"]) for e in rounds] == [(1, 1, 15), (2, 1, 15), (3, 1, 15)]
 
 
 @pytest.mark.parametrize("args, match", [
