@@ -101,9 +101,13 @@ def test_defaults_without_a_file_match_the_map_and_consensus_defaults():
     assert cfg.checkpoint_dir() == Path("runs/udon/checkpoints")
 
 
-def test_the_repository_agents_toml_parses():
+def test_the_repository_agents_toml_and_its_team_example_parse(tmp_path):
     cfg = load_team_config(REPO / "agents.toml")
     assert "synthetic-room" in cfg.datasets
+    team_part = (REPO / "agents.toml").read_text().split("# The team (udon-agent")[1]
+    example = [line[4:] for line in team_part.splitlines() if line.startswith("#   ")]
+    cfg = load_team_config(write(tmp_path, "\n".join(example) + "\n"))
+    assert cfg.name == "lab" and cfg.entry(0).frame_rate == 5.0 and cfg.mapping.grid.log2_table_size == 16
 
 
 def test_daemon_config_command_line_beats_agents_toml(tmp_path):
