@@ -1,0 +1,450 @@
+"""``udon-collect``'s job: fetch the team's maps, score each one and their fusion, write meshes, metrics, report.
+
+Writes into ``out``::
+
+    meshes/agent_<id>.ply, meshes/fused.ply   marching cubes of each map and of the fused map
+    metrics.json                              per agent, mean and fused metrics, progress, per-edge counters
+    report.md, figures/                       metrics table, communication table, loss curves, mesh pictures
+    status.jsonl                              loss history from the status messages (live; kept across restarts)
+
+Every file is replaced atomically, so a refresh never leaves a half-written mesh or report behind. The fused map
+is the uncertainty-weighted fusion of every collected map (``consensus.fusion.fuse_maps``, the N-agent form of
+the Eq. (7) consensus target). Maps are scored over the whole team trajectory (``evaluation.evaluate.Scorer``);
+a dataset without a ground-truth mesh gets meshes and a report without metrics.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+import tomllib
+import warnings
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import psutil
+import torch
+import trimesh
+
+from transport.codec import CodecConfig
+from transport.config import TransportConfig
+from udon_mesh.agent.checkpoint import CheckpointMap
+from udon_mesh.agent.config import TeamConfig, load_team_config
+from udon_mesh.collect.sources import AgentMap, CheckpointSource, LiveSource, NoAgentsError, StatusBook
+from udon_mesh.conf_parse import parse_dataclass
+from udon_mesh.config import MapConfig
+from udon_mesh.consensus.config import ConsensusConfig
+from udon_mesh.consensus.fusion import fuse_maps
+from udon_mesh.consensus.messages import MapMessage
+from udon_mesh.data.frame import RGBDDataset
+from udon_mesh.data.registry import open_dataset
+from udon_mesh.data.splits import SplitConfig, agent_frames
+from udon_mesh.errors import ConfigError, UdonError
+from udon_mesh.evaluation.evaluate import EvalConfig, Scorer
+from udon_mesh.evaluation.meshing import save_ply
+from udon_mesh.evaluation.plots import atomic_output
+from udon_mesh.evaluation.report import write_report
+from udon_mesh.evaluation.tables import mean_std
+from udon_mesh.map.decoders import Decoders, load_decoders
+from udon_mesh.map.field import NeuralField
+from udon_mesh.map.hashgrid import HashGrid
+
+METRICS = ("artifacts_cm", "holes_cm", "completion_ratio")
+FUSED = "fused"
+HISTORY_FILE = "status.jsonl"
+OBSERVER_LISTEN = "tcp/127.0.0.1:0"  # the collector listens on loopback, any free port (override: --listen)
+STATUS_WAIT_S = 5.0  # how long a collection waits for a status message of each live agent
+
+
+@dataclass(frozen=True)
+class TeamView:
+    """What the collector must know about the team it observes (the same for every agent of the team)."""
+
+    name: str  # team name (Zenoh keys, checkpoint headers)
+    method: str  # consensus method
+    n_agents: int  # robots in the team, ids 0..n_agents-1
+    seed: int  # team seed: the common initial map is the hash grid drawn from it
+    split: SplitConfig  # how the trajectory is divided (the team trajectory is the union of the shares)
+    map: MapConfig  # grid and decoders, to turn a table back into a field
+    weight_bounds: tuple[float, float]  # (beta_l, beta_u) of Eq. (5), for the fusion
+    codec: CodecConfig  # the team's codec settings (limits), to decode snapshots
+
+    @staticmethod
+    def from_team_config(team: TeamConfig) -> TeamView:
+        return TeamView(team.name, team.team.method, team.team.n_agents, team.team.seed, team.team.split,
+                        team.map_config(0), team.consensus_config().weight_bounds, team.codec)
+
+    @staticmethod
+    def from_checkpoint(ck: CheckpointMap) -> TeamView:
+        """The view a checkpoint header describes (``TeamConfig.describe()``), for collecting without agents.toml."""
+        d = ck.config
+        try:
+            t = d["team"]
+            consensus = parse_dataclass(ConsensusConfig, d["consensus"], where="config.consensus")
+            codec = parse_dataclass(CodecConfig, d["codec"], where="config.codec")
+            return TeamView(t["name"], t["method"], int(t["n_agents"]), int(t["seed"]),
+                            parse_dataclass(SplitConfig, t["split"], where="config.team.split"),
+                            parse_dataclass(MapConfig, d["map"], where="config.map"), consensus.weight_bounds, codec)
+        except (KeyError, TypeError, ConfigError) as err:
+            raise ConfigError(f"the checkpoint of agent {ck.agent_id} does not describe its team ({err}); pass "
+                              "--config with the agents.toml the agents ran with") from None
+
+    def team_frames(self, n_frames: int) -> list[int]:
+        """The whole team's trajectory: every frame some agent reads, in order."""
+        return sorted({f for i in range(self.n_agents) for f in agent_frames(n_frames, self.n_agents, i, self.split)})
+
+
+@dataclass(frozen=True)
+class CollectResult:
+    """What one collection wrote."""
+
+    metrics: dict[str, Any]  # the content of metrics.json
+    rows: dict[str, dict[str, Any]]  # metrics table rows ("agent <i>", "mean", "fused"); {} without ground truth
+    meshes: dict[str, Path]  # name ("agent <i>", "fused") -> PLY file
+    metrics_path: Path
+    report_path: Path | None
+    notes: list[str]
+
+
+def idle_cores(sample_s: float = 0.5) -> int:
+    """CPU cores idle right now (sampled over ``sample_s``), at least 1: the torch threads for scoring.
+
+    More OpenMP threads than free cores spin against the other processes: on 2 cores at load 12 (agents and
+    other jobs), a collection took 17 s with 2 threads and 7 s with 1.
+    """
+    n = os.cpu_count() or 1
+    busy = psutil.cpu_percent(interval=sample_s) / 100.0 * n
+    return max(1, min(n, int(n - busy + 0.5)))
+
+
+def initial_map(view: TeamView, dataset: RGBDDataset) -> MapMessage:
+    """The team's common Theta_initial (version 0): the hash grid drawn from the team seed, zero counters."""
+    table = HashGrid(view.map.grid, dataset.bounds, seed=view.seed).table.detach()  # [P, F]
+    return MapMessage(0, 0, table.clone(), torch.zeros(table.shape, dtype=torch.int32))
+
+
+class Collector:
+    """Scores maps of one team on one dataset and writes the results into ``out`` (no network, no parsing).
+
+    The culled ground truth, the observation mask and the decoders are prepared once and reused by every
+    refresh.
+    """
+
+    def __init__(self, view: TeamView, dataset: RGBDDataset, out: str | Path, eval_cfg: EvalConfig = EvalConfig(),
+                 decoders: Decoders | None = None, report: bool = True):
+        self.view, self.dataset, self.out, self.eval_cfg, self.report = view, dataset, Path(out), eval_cfg, report
+        grid_dim = view.map.grid.n_levels * view.map.grid.n_features
+        self.decoders = decoders if decoders is not None else load_decoders(view.map.decoder, grid_dim)
+        self.frames = view.team_frames(len(dataset))
+        self._scorer: Scorer | None = None
+        self._field: NeuralField | None = None
+
+    @property
+    def scorer(self) -> Scorer:
+        if self._scorer is None:
+            self._scorer = Scorer(self.dataset, self.frames, self.eval_cfg)  # culls the GT once
+        return self._scorer
+
+    @property
+    def has_ground_truth(self) -> bool:
+        return self.scorer.gt is not None
+
+    def _field_of(self, theta: torch.Tensor) -> NeuralField:
+        if self._field is None:
+            self._field = NeuralField(self.view.map, self.dataset.bounds, self.decoders)
+        table = self._field.grid.table
+        if tuple(theta.shape) != tuple(table.shape):
+            raise ConfigError(
+                f"a collected map has shape {list(theta.shape)} but the config gives {list(table.shape)}; collect "
+                "with the agents.toml the agents run with ([mapping.grid] and the dataset bounds must match)")
+        with torch.no_grad():
+            table.copy_(theta)
+        return self._field
+
+    def fused_theta(self, maps: list[AgentMap]) -> torch.Tensor:
+        """sum_k W_k Theta_k / sum_k W_k over the collected maps, float32 [P, F] (Eq. 7 target, N agents)."""
+        beta_l, beta_u = self.view.weight_bounds
+        return fuse_maps([m.theta for m in maps], [m.counters for m in maps], beta_l, beta_u)
+
+    def write(self, maps: list[AgentMap], *, source: str, edges: list[dict] | None = None,
+              losses: dict | None = None, notes: list[str] | None = None, title: str | None = None,
+              progress: Callable[[str], None] | None = None) -> CollectResult:
+        """Mesh and score ``maps`` (and their fusion when there are several), write every output file.
+
+        ``source``: where the maps came from (metrics.json, report title); ``edges``: rows of the communication
+        table (``StatusBook.edges``); ``losses``: loss curves (``StatusBook.losses``); ``notes``: report notes.
+        """
+        if not maps:
+            raise NoAgentsError("no map to collect")
+        say = progress or (lambda _msg: None)
+        notes = list(notes or [])
+        maps = sorted(maps, key=lambda m: m.agent_id)
+        meshes: dict[str, trimesh.Trimesh] = {}
+        scores: dict[str, dict | None] = {}
+        for m in maps:
+            say(f"meshing agent {m.agent_id}")
+            meshes[f"agent {m.agent_id}"], scores[f"agent {m.agent_id}"] = self._score(m.theta)
+        if len(maps) > 1:
+            say("meshing the fused map")
+            meshes[FUSED], scores[FUSED] = self._score(self.fused_theta(maps))
+        missing = sorted(set(range(self.view.n_agents)) - {m.agent_id for m in maps})
+        if missing:
+            notes.append(f"no map from agent(s) {', '.join(map(str, missing))} of {self.view.n_agents}; the fused map "
+                         "combines the others only")
+        has_gt = self.has_ground_truth
+        if not has_gt:
+            notes.append(f"dataset {self.dataset.name!r} has no ground-truth mesh: metrics skipped (meshes and "
+                         "this report are still written)")
+        per_agent = {str(m.agent_id): _agent_row(m, scores[f"agent {m.agent_id}"]) for m in maps}
+        stats = mean_std([scores[f"agent {m.agent_id}"] or {} for m in maps], METRICS)
+        metrics = {
+            "team": self.view.name, "method": self.view.method, "n_agents": self.view.n_agents,
+            "dataset": self.dataset.name, "source": source, "collected_at": time.time(),
+            "has_ground_truth": has_gt, "agents": per_agent,
+            "mean": {k: stats[k].mean for k in METRICS} if has_gt else None,
+            "std": {k: stats[k].std for k in METRICS} if has_gt else None,
+            "fused": _pick(scores.get(FUSED)) if FUSED in scores else None,
+            "edges": edges or [], "notes": notes,
+        }
+        self.out.mkdir(parents=True, exist_ok=True)
+        paths = {}
+        for name, mesh in meshes.items():
+            paths[name] = self.out / "meshes" / f"{name.replace(' ', '_')}.ply"
+            with atomic_output(paths[name]) as tmp:
+                save_ply(mesh, tmp)
+        metrics["meshes"] = {name: str(p) for name, p in paths.items()}
+        metrics_path = self.out / "metrics.json"
+        with atomic_output(metrics_path) as tmp:
+            tmp.write_text(json.dumps(metrics, indent=2, default=_plain) + "\n")
+        rows: dict[str, dict[str, Any]] = {}
+        if has_gt:
+            rows = {f"agent {m.agent_id}": _pick(scores[f"agent {m.agent_id}"]) for m in maps}
+            if len(maps) > 1:
+                rows["mean"] = {k: stats[k] for k in METRICS}
+                rows[FUSED] = metrics["fused"]
+        report = None
+        if self.report:
+            say("writing the report")
+            title = title or (f"udon-collect: team {self.view.name}, {self.view.method}, {len(maps)} of "
+                              f"{self.view.n_agents} agents ({source})")
+            report = write_report(self.out, title=title, metrics=rows, edges=edges, losses=losses, meshes=meshes,
+                                  trajectories=self._trajectories(maps), notes=[_progress_note(maps)] + notes)
+        return CollectResult(metrics, rows, paths, metrics_path, report, notes)
+
+    def _score(self, theta: torch.Tensor) -> tuple[trimesh.Trimesh, dict | None]:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*empty mesh.*")  # an untrained map meshes to nothing
+            mesh = self.scorer.mesh(self._field_of(theta))
+        return mesh, self.scorer.metrics(mesh)
+
+    def _trajectories(self, maps: list[AgentMap]) -> list[np.ndarray]:
+        """Camera positions [n, 3] of the frames each agent has mapped so far (all of its share when unknown)."""
+        poses, n = self.dataset.poses(), len(self.dataset)
+        out = []
+        for m in maps:
+            if m.agent_id >= self.view.n_agents:
+                continue
+            share = agent_frames(n, self.view.n_agents, m.agent_id, self.view.split)
+            share = share[: m.frames] if m.frames is not None else share
+            if share:
+                out.append(poses[share, :3, 3])
+        return out
+
+
+def _pick(scores: dict | None) -> dict[str, float | None] | None:
+    return None if scores is None else {k: scores.get(k) for k in METRICS}
+
+
+def _agent_row(m: AgentMap, scores: dict | None) -> dict[str, Any]:
+    return {"round": m.round, "frames": m.frames, "version": m.version, "source": m.source,
+            "age_s": round(max(0.0, time.time() - m.time), 1), **(_pick(scores) or {})}
+
+
+def _progress_note(maps: list[AgentMap]) -> str:
+    parts = [f"agent {m.agent_id}: round {m.round if m.round is not None else '?'}, "
+             f"{m.frames if m.frames is not None else '?'} frames" for m in maps]
+    return "Collected " + "; ".join(parts) + "."
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, Path):
+        return str(value)
+    if hasattr(value, "_asdict"):
+        return value._asdict()
+    raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
+
+
+# -- the udon-collect run --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class CollectSection:
+    """``[collect]`` of agents.toml: defaults of udon-collect (command-line options win)."""
+
+    out: str | None = None  # output folder (relative to agents.toml); None: runs/<team>/collect
+    dataset: str | None = None  # dataset the agents map; None: the checkpoints' dataset, else synthetic-room
+    timeout_s: float = 10.0  # seconds to wait for agents and for each snapshot answer
+    mesh_voxel: float | None = None  # marching-cubes voxel in metres; None: EvalConfig's 0.04
+    n_samples: int | None = None  # surface samples per mesh for the metrics; None: EvalConfig's 200000
+
+    def __post_init__(self) -> None:
+        if not self.timeout_s > 0:
+            raise ValueError(f"timeout_s must be > 0 seconds, got {self.timeout_s}")
+        if self.mesh_voxel is not None and not self.mesh_voxel > 0:
+            raise ValueError(f"mesh_voxel must be > 0 metres, got {self.mesh_voxel}")
+        if self.n_samples is not None and self.n_samples < 1:
+            raise ValueError(f"n_samples must be >= 1, got {self.n_samples}")
+
+
+def load_collect_section(path: str | Path | None) -> CollectSection:
+    """The ``[collect]`` table of the agents.toml at ``path`` (defaults when None or absent); ``out`` is made
+    relative to the file's folder."""
+    if path is None:
+        return CollectSection()
+    try:
+        doc = tomllib.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
+        raise ConfigError(f"cannot read {path} ({err})") from None
+    section = parse_dataclass(CollectSection, doc.get("collect", {}), where="collect", file=path)
+    if section.out is not None and not Path(section.out).expanduser().is_absolute():
+        section = replace(section, out=str(Path(path).parent / Path(section.out).expanduser()))
+    return section
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """One udon-collect invocation, built by the CLI. None: the ``[collect]`` value of the team's agents.toml,
+    else the default."""
+
+    team: TeamConfig  # the team's agents.toml, parsed (built-in defaults when none was given)
+    dataset: str | None = None  # dataset the agents map; else [collect], the agents' own word, synthetic-room
+    out: Path | None = None  # output folder; else [collect] out, else runs/<team>/collect
+    checkpoints: Path | None = None  # read agent_<id>.ckpt files from this folder instead of collecting live
+    listen: tuple[str, ...] = ()  # the observer's listen endpoints; () = tcp/127.0.0.1:0
+    connect: tuple[str, ...] = ()  # endpoints of running agents; () = transport.connect + [[agents]] listen
+    watch_s: float | None = None  # refresh every this many seconds until interrupted; None: collect once
+    timeout_s: float | None = None  # seconds to wait for agents to appear and to answer a snapshot query
+    mesh_voxel: float | None = None  # marching-cubes voxel, metres (EvalConfig: 0.04)
+    n_samples: int | None = None  # surface samples per mesh for the metrics (EvalConfig: 200000)
+    report: bool = True  # write report.md and its pictures
+
+    def __post_init__(self) -> None:
+        if self.watch_s is not None and not self.watch_s > 0:
+            raise ConfigError(f"--watch must be a positive number of seconds, got {self.watch_s}")
+        if self.timeout_s is not None and not self.timeout_s > 0:
+            raise ConfigError(f"--timeout must be a positive number of seconds, got {self.timeout_s}")
+        if self.mesh_voxel is not None and not self.mesh_voxel > 0:
+            raise ConfigError(f"--mesh-voxel must be a positive number of metres, got {self.mesh_voxel}")
+        if self.n_samples is not None and self.n_samples < 1:
+            raise ConfigError(f"--samples must be >= 1, got {self.n_samples}")
+
+
+@dataclass(frozen=True)
+class _Resolved:
+    """A CollectConfig with the [collect] section and the defaults applied."""
+
+    team: TeamConfig
+    dataset: str | None
+    out: Path
+    timeout_s: float
+    eval: EvalConfig
+
+
+def _resolve(cfg: CollectConfig, team: TeamConfig) -> _Resolved:
+    section = load_collect_section(team.file)
+    base = EvalConfig()
+    out = cfg.out or (Path(section.out) if section.out else Path("runs") / team.name / "collect")
+    return _Resolved(team, cfg.dataset or section.dataset, Path(out), cfg.timeout_s or section.timeout_s,
+                     replace(base, mesh_voxel=cfg.mesh_voxel or section.mesh_voxel or base.mesh_voxel,
+                             n_samples=cfg.n_samples or section.n_samples or base.n_samples))
+
+
+def observer_transport(team: TeamConfig) -> TransportConfig:
+    """The collector's transport: the team's, listening on a free loopback port (never on an agent's port) and
+    connecting to transport.connect plus every endpoint the [[agents]] tables listen on."""
+    t = team.transport
+    listed = [e for a in team.agents for e in a.listen if not e.endswith(":0") and e not in t.connect]
+    return t.with_endpoints(listen=[OBSERVER_LISTEN], connect=[*t.connect, *dict.fromkeys(listed)])
+
+
+def run(cfg: CollectConfig, on_result: Callable[[CollectResult], None] | None = None,
+        say: Callable[[str], None] | None = None) -> CollectResult:
+    """Collect once (or every ``watch_s`` seconds until KeyboardInterrupt); returns the last result.
+
+    ``on_result`` is called with every result as it is written; ``say`` with one-line progress messages.
+    """
+    say = say or (lambda _msg: None)
+    torch.set_num_threads(idle_cores())
+    if cfg.checkpoints is not None:
+        return _run_checkpoints(cfg, on_result, say)
+    return _run_live(cfg, on_result, say)
+
+
+def _dataset(name: str, team: TeamConfig) -> RGBDDataset:
+    """The dataset ``name`` as the agents open it (a [datasets.NAME] of their agents.toml, synthetic-room, a path)."""
+    return open_dataset(name, config_path=None if team.file is None else Path(team.file))
+
+
+def _run_checkpoints(cfg: CollectConfig, on_result, say) -> CollectResult:
+    team = cfg.team
+    source = CheckpointSource(cfg.checkpoints, team=None if team.file is None else team.name)
+    maps = source.fetch()
+    first = source.headers[maps[0].agent_id]
+    view = None
+    if team.file is None:  # no agents.toml given: the one the checkpoints were written with, else their headers
+        written_with = first.config.get("file")
+        if written_with and Path(written_with).is_file():
+            team = load_team_config(written_with)
+        else:
+            view = TeamView.from_checkpoint(first)
+    r = _resolve(cfg, team)
+    collector = Collector(view or TeamView.from_team_config(team), _dataset(r.dataset or first.dataset, team), r.out,
+                          r.eval, report=cfg.report)
+    while True:
+        result = collector.write(maps, source=f"checkpoints in {cfg.checkpoints}", notes=source.notes, progress=say)
+        if on_result:
+            on_result(result)
+        if cfg.watch_s is None:
+            return result
+        _sleep_until(time.monotonic() + cfg.watch_s)
+        maps = source.fetch()
+
+
+def _run_live(cfg: CollectConfig, on_result, say) -> CollectResult:
+    r = _resolve(cfg, cfg.team)
+    view = TeamView.from_team_config(r.team)
+    transport = observer_transport(r.team)
+    if cfg.listen or cfg.connect:
+        transport = transport.with_endpoints(listen=cfg.listen or None, connect=cfg.connect or None)
+    book = StatusBook(r.out / HISTORY_FILE)
+    with LiveSource(transport, view.codec, transport.team_key(), book=book) as live:
+        say("waiting for agents")
+        agents = live.wait_for_agents(r.timeout_s, expected=set(range(view.n_agents)))
+        live.wait_for_status(min(r.timeout_s, STATUS_WAIT_S))  # progress and edges (about one a second each)
+        name = r.dataset or book.common_value("dataset") or "synthetic-room"
+        collector = Collector(view, _dataset(name, r.team), r.out, r.eval, report=cfg.report)
+        live.initial = initial_map(view, collector.dataset)
+        while True:
+            say(f"fetching the snapshots of agents {', '.join(map(str, sorted(agents)))}")
+            maps = live.fetch(r.timeout_s)
+            if not maps:
+                raise NoAgentsError(f"agents {sorted(agents)} are alive but none answered the snapshot query within "
+                                    f"{r.timeout_s:g} s ({'; '.join(live.notes)}); an agent serves its snapshot "
+                                    "after its first round: retry in a moment or raise --timeout")
+            result = collector.write(maps, source="live", edges=book.edges(), losses=book.losses(),
+                                     notes=live.notes, progress=say)
+            if on_result:
+                on_result(result)
+            if cfg.watch_s is None:
+                return result
+            deadline = time.monotonic() + cfg.watch_s
+            while (left := deadline - time.monotonic()) > 0:
+                live.pump(min(left, 1.0))
+            agents = live.agents()
+
+
+def _sleep_until(deadline: float) -> None:
+    while (left := deadline - time.monotonic()) > 0:
+        time.sleep(min(left, 1.0))
+
