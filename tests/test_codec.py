@@ -79,6 +79,19 @@ def fp16_view(theta: np.ndarray, theta0: np.ndarray) -> np.ndarray:
     return np.where(h == 0, theta0, q)
 
 
+def lattice_view(theta: np.ndarray, theta0: np.ndarray, step: float) -> np.ndarray:
+    """The lattice reconstruction of docs/wire-format.md: L(rint((theta - theta0) / step)), theta0 where code 0."""
+    s = np.float32(step)
+    code = np.rint((theta.astype(np.float64) - theta0.astype(np.float64)) / np.float64(s))
+    q = (theta0 + (code.astype(np.float32) * s)).astype(np.float32)
+    return np.where(code == 0, theta0, q)
+
+
+def counter_view(counters: np.ndarray, step: int) -> np.ndarray:
+    """Counters on the counter lattice: step * floor((u + step // 2) / step)."""
+    return (step * ((counters.astype(np.int64) + step // 2) // step)).astype(np.int32)
+
+
 def same_bits(a: torch.Tensor | np.ndarray, b: np.ndarray) -> bool:
     a = a.numpy() if isinstance(a, torch.Tensor) else a
     return a.shape == b.shape and np.array_equal(a.view(np.uint32), b.astype(np.float32).view(np.uint32))
@@ -101,19 +114,24 @@ def planes(a: np.ndarray) -> bytes:
     return a.view(np.uint8).reshape(a.size, a.itemsize).T.tobytes()
 
 
-def forge(data: bytes, idx, values, dcounts, coding: str = "f32", zstd_blob: bytes | None = None) -> bytes:
-    """Replace a map frame's payload with the given changed elements, encoded as the docs say."""
-    idx = np.asarray(idx, np.int64)
-    dtype = {"f32": "<f4", "f16d": "<f2"}[coding]
-    raw = (
-        planes(np.diff(idx, prepend=-1).astype("<u4"))
-        + planes(np.asarray(values, dtype))
-        + planes(np.asarray(dcounts, "<i4").view("<u4"))
-    )
+def zigzag(d) -> np.ndarray:
+    d = np.asarray(d, np.int64)
+    return ((d << 1) ^ (d >> 63)).astype("<u4")
+
+
+def forge(data: bytes, idx, values, dcounts, coding: str = "f32", zstd_blob: bytes | None = None, **fields) -> bytes:
+    """Replace a map frame's payload with the given changed elements, encoded as the docs say: counter residuals
+    in two blocks (feature 0, then the others minus their row's feature-0 difference when it is listed)."""
+    idx, d = np.asarray(idx, np.int64), np.asarray(dcounts, np.int64)
+    value_bytes = planes(zigzag(values)) if coding == "lat" else planes(np.asarray(values, {"f32": "<f4", "f16d": "<f2"}[coding]))
+    first = idx % F == 0
+    head = {int(e): int(x) for e, x in zip(idx[first], d[first])}
+    rest = [int(x) - head.get(int(e) - int(e) % F, 0) for e, x in zip(idx[~first], d[~first])]
+    raw = planes(np.diff(idx, prepend=-1).astype("<u4")) + value_bytes + planes(zigzag([*d[first], *rest]))
     blob = zstd_blob if zstd_blob is not None else zstandard.ZstdCompressor().compress(raw)
 
     def mutate(env):
-        env["body"].update(nnz=int(idx.size), values=coding, zstd=blob)
+        env["body"].update(nnz=int(idx.size), values=coding, zstd=blob, **fields)
 
     return resign(data, mutate)
 
@@ -235,6 +253,7 @@ def test_deltas_against_initial_and_acked_bases_reconstruct_exactly():
     m1 = truth.step(1)
     d1 = sender.encode(2, m1)
     assert peek(d1)["body"]["base"] == 0 and peek(d1)["kind"] == "map"
+    assert sender.encode(3, m1) == d1  # peers with the same base get the same message
     out = receiver.decode(d1, sender=1)
     assert out.version == 1 and same_bits(out.theta, truth.theta) and torch.equal(out.counters, m1.counters)
     ack(sender, cs, receiver)
@@ -319,6 +338,118 @@ def test_fp16_overflow_sends_that_version_exactly():
     assert same_bits(receiver.decode(data, sender=1).theta, fp16_view(truth.theta, truth.theta0))
 
 
+@pytest.mark.parametrize("counter_step", [1, 16])
+def test_lattice_stays_within_its_bound_and_does_not_accumulate(counter_step):
+    cfg = CodecConfig(quantize="lattice", lattice_step=1e-3, counter_step=counter_step)
+    cs, cr, sender, receiver = pair(cfg)
+    truth, step = Truth(1, seed=2), np.float32(1e-3)
+    for v in range(1, 41):
+        data = sender.encode(2, truth.step(v))
+        body = peek(data)["body"]
+        assert body["values"] == "lat" and body["step"] == float(step)
+        assert body["counters"] == ("lat" if counter_step > 1 else "i32zd")
+        assert body.get("counter_step", 1) == counter_step
+        out = receiver.decode(data, sender=1)
+        assert same_bits(out.theta, lattice_view(truth.theta, truth.theta0, step))  # the documented rule
+        d, t0 = np.abs(truth.theta - truth.theta0).astype(np.float64), np.abs(truth.theta0).astype(np.float64)
+        bound = step / 2 + 2.0**-22 * (d + t0 + step)  # docs/wire-format.md
+        assert (np.abs(out.theta.numpy() - truth.theta) <= bound).all(), v
+        assert np.array_equal(out.counters.numpy(), counter_view(truth.counters, counter_step))
+        assert np.abs(out.counters.numpy() - truth.counters).max() <= counter_step // 2
+        if v % 3:
+            ack(sender, cs, receiver)
+    exact = pair()[2].encode(2, truth.message(1))
+    assert len(pair(cfg)[2].encode(2, truth.message(1))) < 0.6 * len(exact)
+
+
+def test_lattice_sends_only_elements_whose_code_changed():
+    cs, cr, sender, receiver = pair(CodecConfig(quantize="lattice", lattice_step=0.5, counter_step=1))
+    truth = Truth(1, seed=13)
+    receiver.decode(sender.encode(2, truth.step(1)), sender=1)
+    ack(sender, cs, receiver)
+    before = lattice_view(truth.theta, truth.theta0, 0.5)
+    truth.theta += np.float32(1e-4)  # every value moves a little; almost no code changes
+    data = sender.encode(2, truth.message(2))
+    now = lattice_view(truth.theta, truth.theta0, 0.5)
+    assert peek(data)["body"]["nnz"] == int((now != before).sum()) < 0.05 * truth.theta.size
+    assert same_bits(receiver.decode(data, sender=1).theta, now)
+
+
+def test_lattice_out_of_range_sends_that_version_exactly():
+    cfg = CodecConfig(quantize="lattice", lattice_step=1e-3, counter_step=1)
+    cs, cr, sender, receiver = pair(cfg)
+    truth = Truth(1, seed=3)
+    truth.theta[0, 0] = 2.0**21 * 1e-3 * 1.01  # beyond 2^21 steps
+    data = sender.encode(2, truth.message(1))
+    assert peek(data)["body"]["values"] == "f32" and "step" not in peek(data)["body"]
+    assert same_bits(receiver.decode(data, sender=1).theta, truth.theta)
+    ack(sender, cs, receiver)
+    truth.theta[0, 0] = 0.5
+    data = sender.encode(2, truth.message(2))  # back on the lattice, against an off-lattice base: still exact
+    assert peek(data)["body"]["values"] == "lat" and peek(data)["body"]["base"] == 1
+    assert same_bits(receiver.decode(data, sender=1).theta, lattice_view(truth.theta, truth.theta0, 1e-3))
+
+
+def test_forged_lattice_deltas_follow_the_docs_and_bad_ones_are_refused():
+    cfg = CodecConfig(quantize="lattice", lattice_step=0.25, counter_step=4)
+    cs, cr, sender, receiver = pair(cfg)
+    truth = Truth(1, seed=14)
+    receiver.decode(sender.encode(2, truth.step(1)), sender=1)
+    ack(sender, cs, receiver)
+    v2 = sender.encode(2, truth.step(2))
+    base = receiver.replica(1)
+    t0 = initial(1).theta.numpy().reshape(-1)
+    bt, bc = base.theta.numpy().reshape(-1), base.counters.numpy().reshape(-1).astype(np.int64)
+    idx = [0, 1, 9]
+    code_b = np.rint((bt[idx].astype(np.float64) - t0[idx]) / 0.25)
+    ccode_b = (bc[idx] + 2) // 4
+    frame = forge(v2, idx, [3, -2, 0], [1, 1, 7], coding="lat")  # code and counter-code differences
+    out = receiver.decode(frame, sender=1)
+    want = np.where(code_b + [3, -2, 0] == 0, t0[idx], t0[idx] + (code_b + [3, -2, 0]).astype(np.float32) * np.float32(0.25))
+    assert same_bits(out.theta.numpy().reshape(-1)[idx], want.astype(np.float32))
+    assert out.counters.numpy().reshape(-1)[idx].tolist() == (4 * (ccode_b + [1, 1, 7])).tolist()
+    fresh = MapReceiver(Codec(cfg, KEY, 2), initial(1))
+    fresh.decode(sender.encode_snapshot(truth.step(3)), sender=1)
+    assert sender.on_ack(cs.open(fresh.ack_for(1), sender=2))
+    v4 = sender.encode(2, truth.step(4))
+    assert peek(v4)["body"]["base"] == 3
+    bad = {
+        "bad_payload": [
+            resign(v4, lambda e: e["body"].update(step=float("nan"))),
+            resign(v4, lambda e: e["body"].update(step=0.1)),  # not a float32 value
+            resign(v4, lambda e: e["body"].update(step=4.0)),
+            resign(v4, lambda e: e["body"].pop("step")),
+            resign(v4, lambda e: e["body"].update(counter_step=0)),
+            resign(v4, lambda e: e["body"].pop("counter_step")),
+            resign(v4, lambda e: e["body"].update(values="f32")),  # a step without lattice values
+            forge(v4, [0], [2**22], [0], coding="lat"),  # a code beyond 2^21
+        ],
+        "bad_dtype": [resign(v4, lambda e: (e["body"].pop("counter_step"), e["body"].update(counters="i64")))],
+    }
+    before = fresh.replica(1)
+    for reason, frames in bad.items():
+        for f in frames:
+            rejected(reason, fresh.decode, f, sender=1)
+            assert_untouched(fresh, before)
+    assert fresh.decode(v4, sender=1).version == 4
+
+
+def test_packed_history_rebuilds_old_bases_exactly():
+    for cfg in (CodecConfig(), CodecConfig(quantize="lattice", lattice_step=1e-3)):
+        cs, cr, sender, receiver = pair(cfg)
+        truth = Truth(1, seed=15)
+        receiver.decode(sender.encode(2, truth.step(1, frac=0.5, revert=0.2)), sender=1)
+        ack(sender, cs, receiver)  # the receiver holds version 1 and never hears of the next 40
+        for v in range(2, 42):
+            msg = truth.step(v, frac=0.5, revert=0.2)
+        data = sender.encode(2, msg)
+        assert peek(data)["body"]["base"] == 1
+        view = truth.theta if cfg.quantize == "none" else lattice_view(truth.theta, truth.theta0, 1e-3)
+        counters = counter_view(truth.counters, cfg.counter_step if cfg.quantize == "lattice" else 1)
+        out = receiver.decode(data, sender=1)
+        assert same_bits(out.theta, view) and np.array_equal(out.counters.numpy(), counters)
+
+
 def test_sender_refuses_unusable_maps():
     cs, cr, sender, receiver = pair()
     truth = Truth(1, seed=4)
@@ -341,10 +472,11 @@ def test_sender_refuses_unusable_maps():
 
 @pytest.mark.parametrize(
     "quantize,loss,history",
-    [("none", 0.0, 32), ("none", 0.8, 32), ("fp16", 0.9, 32), ("none", 0.95, 3), ("none", 0.5, 2)],
+    [("none", 0.0, 32), ("none", 0.8, 32), ("fp16", 0.9, 32), ("lattice", 0.9, 64), ("none", 0.95, 3),
+     ("none", 0.5, 2)],
 )
 def test_any_loss_reorder_or_duplication_never_corrupts_a_replica(quantize, loss, history):
-    cfg = CodecConfig(quantize=quantize, history_versions=history)
+    cfg = CodecConfig(quantize=quantize, history_versions=history, lattice_step=1e-3)
     rng = np.random.default_rng(int(loss * 100) + history)
     cs = Codec(cfg, KEY, 1)
     sender, truth = MapSender(cs, initial(1)), Truth(1, seed=6)
@@ -358,8 +490,9 @@ def test_any_loss_reorder_or_duplication_never_corrupts_a_replica(quantize, loss
 
     for now in range(1, 61):
         msg = truth.step(now, frac=0.05, revert=0.05)
-        views[now] = (fp16_view(truth.theta, truth.theta0) if quantize == "fp16" else truth.theta.copy(),
-                      truth.counters.copy())
+        view = {"fp16": fp16_view, "lattice": lambda t, t0: lattice_view(t, t0, 1e-3)}.get(quantize)
+        views[now] = (truth.theta.copy() if view is None else view(truth.theta, truth.theta0),
+                      counter_view(truth.counters, cfg.counter_step) if quantize == "lattice" else truth.counters.copy())
         for p in peers:
             if sender.acked_version(p) < now:
                 data = sender.encode(p, msg)
@@ -505,9 +638,11 @@ def test_map_rejections_have_their_reason_and_change_nothing(held):
     rejected("bad_shape", MapReceiver(Codec(CodecConfig(), KEY, 2), initial(1, P * 2)).decode, v1, sender=1)
     assert receiver.decode(v2, sender=1).version == 2  # the genuine message still applies
     # a well-formed forged delta applies exactly what it says: the format is what the docs describe
-    ok = forge(resign(v2, lambda e: e.update(version=3)), [1, 6], [0.25, -0.5], [2, -1])
+    base_c = receiver.replica(1).counters.reshape(-1).clone()
+    ok = forge(resign(v2, lambda e: e.update(version=3)), [1, 6, 7], [0.25, -0.5, 1.0], [2, -1, 5])
     out = receiver.decode(ok, sender=1)
-    assert out.theta.reshape(-1)[[1, 6]].tolist() == [0.25, -0.5]
+    assert out.theta.reshape(-1)[[1, 6, 7]].tolist() == [0.25, -0.5, 1.0]
+    assert (out.counters.reshape(-1)[[1, 6, 7]] - base_c[[1, 6, 7]]).tolist() == [2, -1, 5]
 
 
 def rle_bomb(size: int, with_size: bool) -> bytes:
@@ -621,8 +756,22 @@ def test_load_team_key(tmp_path, monkeypatch):
 
 def test_config_validation():
     for bad in (dict(quantize="int8"), dict(schema_version=7), dict(zstd_level=22), dict(team="a/b"),
-                dict(history_versions=0), dict(max_message_bytes=10)):
+                dict(history_versions=0), dict(max_message_bytes=10), dict(lattice_step=float("nan")),
+                dict(lattice_step=0.0), dict(lattice_step=2.0), dict(counter_step=0)):
         with pytest.raises(ValueError):
             CodecConfig(**bad)
     with pytest.raises(ValueError):
         Codec(CodecConfig(), b"short", 1)
+
+
+def test_lattice_codes_round_trip_at_the_documented_limits():
+    from transport.codec.quantize import lattice_recover, lattice_values
+
+    rng = np.random.default_rng(16)
+    for step in (2.0**-20, 1e-3, 0.2, 1.0):
+        s = np.float32(step)
+        lim = 2**21
+        codes = np.concatenate([rng.integers(-lim, lim + 1, 100_000), [-lim, lim, 0, 1, -1]])
+        theta0 = (rng.uniform(-1, 1, codes.size) * lim * float(s)).astype(np.float32)
+        theta0[:3] = np.float32(lim * float(s)) * np.float32(np.sign(rng.normal()))  # |theta0| at the limit
+        assert np.array_equal(lattice_recover(theta0, lattice_values(theta0, codes, s), s), codes), step

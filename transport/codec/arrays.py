@@ -69,3 +69,39 @@ class Zstd:
         if len(out) != size:
             raise Rejected("bad_compression", f"decompressed {len(out)} bytes, {size} declared")
         return np.frombuffer(out, np.uint8)
+
+
+def rows_predict(idx: np.ndarray, d: np.ndarray, features: int) -> np.ndarray:
+    """Counter differences ``d`` (int32 [K], element order) -> residuals (int32 [K], wrapping) in two blocks:
+    first the elements of feature 0 as they are, then the others minus the difference of their row's feature 0
+    (0 when that element is not listed). The F features of a row are touched together, so the second block is
+    mostly zeros (docs/wire-format.md, "Map payload")."""
+    first = idx % features == 0
+    rest = ~first
+    with np.errstate(over="ignore"):
+        return np.concatenate([d[first], d[rest] - _row_first(idx, d, rest, features)]).astype(np.int32)
+
+
+def rows_unpredict(idx: np.ndarray, res: np.ndarray, features: int) -> np.ndarray:
+    """Inverse of :func:`rows_predict`: the counter differences (int32 [K]) in element order."""
+    first = idx % features == 0
+    rest = ~first
+    n_first = int(first.sum())
+    d = np.empty(idx.size, np.int32)
+    d[first] = res[:n_first]
+    with np.errstate(over="ignore"):
+        d[rest] = res[n_first:] + _row_first(idx, d, rest, features)
+    return d
+
+
+def _row_first(idx: np.ndarray, d: np.ndarray, rest: np.ndarray, features: int) -> np.ndarray:
+    """For the elements ``rest`` (bool [K]): ``d`` of their row's feature-0 element if listed, else 0 (int32).
+    Sorted indices put that element at most ``features - 1`` places before, so no search is needed."""
+    pos = np.flatnonzero(rest)  # [R]
+    heads = idx[pos] - idx[pos] % features
+    out = np.zeros(pos.size, np.int32)
+    for back in range(1, features):
+        cand = np.maximum(pos - back, 0)
+        hit = idx[cand] == heads
+        out[hit] = d[cand[hit]]
+    return out

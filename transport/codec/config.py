@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -9,7 +10,8 @@ from pathlib import Path
 from udon_mesh.errors import ConfigError
 
 SCHEMA_VERSIONS = (1,)  # envelope schema versions this codec speaks (docs/wire-format.md)
-QUANTIZE_MODES = ("none", "fp16")
+QUANTIZE_MODES = ("none", "fp16", "lattice")
+MAX_LATTICE_CODE = 2**21  # |theta - theta0| / lattice_step beyond this cannot be sent on the lattice (wire-format.md)
 MIN_KEY_BYTES = 16  # HMAC-SHA256 keys shorter than this are refused (RFC 2104 advises >= the 32-byte output)
 
 
@@ -19,12 +21,15 @@ class CodecConfig:
 
     team: str = "udon"  # team name, in every envelope; messages of other teams are rejected
     schema_version: int = 1  # envelope schema written (and the only one read); see SCHEMA_VERSIONS
-    quantize: str = "none"  # "none": exact float32 maps; "fp16": float16 of (theta - initial), bound in wire-format.md
+    quantize: str = "none"  # "none": exact float32 maps; "fp16": float16 of (theta - initial); "lattice": theta
+    # rounded to theta0 + lattice_step * integer (error <= lattice_step / 2, not accumulating); bounds in wire-format.md
+    lattice_step: float = 0.2  # lattice spacing of theta; bench_compression: <= 0.3 moves completion by <= 0.2 points
+    counter_step: int = 32  # lattice mode only: counters sent as multiples of this (error <= counter_step / 2)
     max_message_bytes: int = 32 * 2**20  # longest accepted message; a full fp32 snapshot of a dense 1.9M x 2 map
     # compresses to ~13 MB, so 32 MiB leaves room while bounding what a peer can make us hold
     max_decompressed_bytes: int = 64 * 2**20  # longest accepted decompressed payload (a dense map needs <= ~40 MB)
     zstd_level: int = 1  # same ratio as level 3 on the byte-planed sections (bench_codec), about twice as fast
-    history_versions: int = 32  # a sender can delta against any of its last this-many encoded versions
+    history_versions: int = 64  # a sender can delta against any of its last this-many encoded versions
     history_bytes: int = 64 * 2**20  # ... as long as their undo log fits in this many bytes (sender and receiver)
 
     def __post_init__(self) -> None:
@@ -34,6 +39,10 @@ class CodecConfig:
             raise ValueError(f"schema_version {self.schema_version} is unknown; this codec speaks {SCHEMA_VERSIONS}")
         if self.quantize not in QUANTIZE_MODES:
             raise ValueError(f"quantize must be one of {QUANTIZE_MODES}, got {self.quantize!r}")
+        if not (math.isfinite(self.lattice_step) and 2**-60 <= self.lattice_step <= 1.0):
+            raise ValueError(f"lattice_step must be a finite number in [2**-60, 1], got {self.lattice_step}")
+        if not 1 <= self.counter_step <= 2**20:
+            raise ValueError(f"counter_step must be in [1, 2**20], got {self.counter_step}")
         if self.max_message_bytes < 1024 or self.max_decompressed_bytes < 1024:
             raise ValueError("max_message_bytes and max_decompressed_bytes must be at least 1024")
         if not 1 <= self.zstd_level <= 19:  # 20..22 need windows beyond what receivers accept

@@ -2,7 +2,9 @@
 
 A step records, for the elements where version ``v`` differs from the next version held, ``v``'s values. Applying
 the steps from the newest back to ``v`` turns the current map into version ``v`` at those elements only, so a
-delta against ``v`` costs O(changed elements), never a full copy per retained version.
+delta against ``v`` costs O(changed elements), never a full copy per retained version. Steps older than the
+newest are packed (zstd of byte planes, values as differences to the next version), since on real maps a round
+changes most elements (docs/wire-format.md, "Bases").
 """
 
 from __future__ import annotations
@@ -10,6 +12,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from transport.codec.arrays import Zstd, planes_decode, planes_encode, zigzag_decode, zigzag_encode
+from transport.codec.quantize import lattice_recover, lattice_values
 
 
 @dataclass(frozen=True)
@@ -20,6 +25,7 @@ class Step:
     idx: np.ndarray  # int64 [K], sorted flat element indices into [P * F]
     theta: np.ndarray  # float32 [K], version's theta at idx
     counters: np.ndarray  # int32 [K], version's counters at idx
+    codes: np.ndarray | None = None  # int32 [K]: lattice codes of version minus those of the next (both on it)
 
     @property
     def nbytes(self) -> int:
@@ -48,11 +54,40 @@ class Scratch:
         return np.flatnonzero(np.logical_or(self._a, self._b, out=self._a))
 
 
-class UndoLog:
-    """Steps back from the current version of one map, oldest first; bounded in count and bytes."""
+@dataclass(frozen=True)
+class PackedStep:
+    """A :class:`Step` compressed once a newer one exists: one zstd frame of byte planes, values as differences
+    from the next version (lattice codes when both versions are on the lattice there, else float32 bits)."""
 
-    def __init__(self) -> None:
-        self.steps: list[Step] = []
+    version: int
+    size: int  # K, the step's elements
+    lattice: bool  # theta as lattice-code differences (else the float32 values themselves)
+    blob: bytes
+
+    @property
+    def nbytes(self) -> int:
+        return len(self.blob)
+
+
+class Lattice:
+    """The theta lattice of quantize = "lattice" (theta0 + step * code): steps with ``codes`` pack tightly."""
+
+    def __init__(self, theta0: np.ndarray, step: np.float32):
+        self.theta0, self.step = theta0, step  # float32 [P * F], float32
+
+
+class UndoLog:
+    """Steps back from the current version of one map, oldest first; bounded in count and bytes.
+
+    The newest step is kept as is (a delta against the previous version needs it, every round); older ones are
+    packed (``PackedStep``: a lattice step costs ~1-2 bits per element instead of 16 bytes), so the log reaches
+    dozens of versions back even when every round changes most of the map.
+    """
+
+    def __init__(self, zstd: Zstd, lattice: Lattice | None = None) -> None:
+        self.steps: list[Step | PackedStep] = []
+        self._zstd, self._lattice = zstd, lattice
+        self._next: tuple[np.ndarray, np.ndarray] | None = None  # the next version's values at steps[-1].idx
 
     def versions(self) -> list[int]:
         """Versions that :meth:`rebuild` can produce, oldest first (the current version is not among them)."""
@@ -62,12 +97,17 @@ class UndoLog:
     def nbytes(self) -> int:
         return sum(s.nbytes for s in self.steps)
 
-    def push(self, step: Step) -> None:
+    def push(self, step: Step, theta_next: np.ndarray, counters_next: np.ndarray) -> None:
+        """Log ``step``; ``theta_next``/``counters_next`` [K] are the next version's values at ``step.idx``."""
         assert not self.steps or step.version > self.steps[-1].version
+        if self.steps and self._next is not None:
+            self.steps[-1] = self._pack(self.steps[-1], *self._next)  # type: ignore[arg-type]
         self.steps.append(step)
+        self._next = (theta_next, counters_next)
 
     def clear(self) -> None:
         self.steps.clear()
+        self._next = None
 
     def trim(self, *, before: int = 0, max_steps: int, max_bytes: int) -> None:
         """Forget versions older than ``before``, then the oldest until ``max_steps`` and ``max_bytes`` hold."""
@@ -75,6 +115,8 @@ class UndoLog:
         total = sum(s.nbytes for s in steps)
         while steps and (len(steps) > max_steps or total > max_bytes):
             total -= steps.pop(0).nbytes
+        if not steps:
+            self._next = None
         self.steps = steps
 
     def rebuild(
@@ -85,18 +127,64 @@ class UndoLog:
         Returns ``(S, theta_v, counters_v)``: sorted indices S (int64 [M]) covering every element where ``version``
         differs from the current map, plus ``extra`` (sorted int64); and ``version``'s values at S.
         """
-        first = self.versions().index(version)
-        steps = self.steps[first:]
+        steps = self.steps[self.versions().index(version) :]
         if len(steps) == 1 and not extra.size:  # the usual case: the base is the previous version
-            return steps[0].idx, steps[0].theta, steps[0].counters
+            return steps[0].idx, steps[0].theta, steps[0].counters  # type: ignore[union-attr]
+        unpacked = [self._unpack(s) if isinstance(s, PackedStep) else s for s in steps]
         mask = scratch.mask
-        for s in steps:
-            mask[s.idx] = True
+        for s in unpacked:
+            mask[s[1] if isinstance(s, tuple) else s.idx] = True
         mask[extra] = True
         where = np.flatnonzero(mask)  # [M]
         mask[where] = False
         t, c = scratch.theta, scratch.counters
         t[where], c[where] = theta[where], counters[where]
-        for s in reversed(steps):  # newest first, so the oldest step (closest to `version`) writes last
-            t[s.idx], c[s.idx] = s.theta, s.counters
+        for s in reversed(unpacked):  # newest first, so the oldest step (closest to `version`) writes last
+            self._apply(s, t, c)
         return where, t[where], c[where]
+
+    def rebuild_full(self, version: int, theta: np.ndarray, counters: np.ndarray) -> None:
+        """Turn the full current map ``theta``/``counters`` (flat [P * F], modified in place) into ``version``."""
+        for s in reversed(self.steps[self.versions().index(version) :]):
+            self._apply(self._unpack(s) if isinstance(s, PackedStep) else s, theta, counters)
+
+    # ---- packing ---------------------------------------------------------------------------------------------
+
+    def _pack(self, s: Step, theta_next: np.ndarray, counters_next: np.ndarray) -> PackedStep:
+        codes, lat = s.codes, self._lattice
+        if codes is None and lat is not None:  # a receiver's step: on the lattice if both versions round-trip
+            t0 = lat.theta0[s.idx]
+            old, new = lattice_recover(t0, s.theta, lat.step), lattice_recover(t0, theta_next, lat.step)
+            if all(np.array_equal(lattice_values(t0, c, lat.step).view(np.uint32), v.view(np.uint32))
+                   for c, v in ((old, s.theta), (new, theta_next))):
+                codes = (old - new).astype(np.int32)
+        on_lattice = codes is not None and lat is not None
+        values = zigzag_encode(codes) if on_lattice else s.theta  # type: ignore[arg-type]
+        gaps = np.diff(s.idx, prepend=-1).astype(np.uint32)
+        dcount = zigzag_encode(s.counters - counters_next)  # int32, wrapping
+        raw = b"".join((planes_encode(gaps), planes_encode(values), planes_encode(dcount)))
+        return PackedStep(s.version, s.idx.size, on_lattice, self._zstd.compress(raw))
+
+    def _unpack(self, p: PackedStep) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, bool]:
+        """(version, idx int64 [K], theta values or code differences, counter differences int32 [K], lattice)."""
+        k = p.size
+        raw = self._zstd.decompress(p.blob, 12 * k)
+        idx = np.cumsum(planes_decode(raw[: 4 * k], "<u4", k), dtype=np.int64) - 1
+        values = planes_decode(raw[4 * k : 8 * k], "<u4" if p.lattice else "<f4", k)
+        dcount = zigzag_decode(planes_decode(raw[8 * k :], "<u4", k))
+        return p.version, idx, values, dcount, p.lattice
+
+    def _apply(self, s: Step | tuple, t: np.ndarray, c: np.ndarray) -> None:
+        """Write one step's version into the full-size ``t``/``c`` (which hold the next version at its elements)."""
+        if isinstance(s, Step):
+            t[s.idx], c[s.idx] = s.theta, s.counters
+            return
+        _, idx, values, dcount, on_lattice = s
+        if on_lattice:
+            lat = self._lattice
+            t0 = lat.theta0[idx]  # type: ignore[union-attr]
+            code = lattice_recover(t0, t[idx], lat.step) + zigzag_decode(values)  # type: ignore[union-attr]
+            t[idx] = lattice_values(t0, code, lat.step)  # type: ignore[union-attr]
+        else:
+            t[idx] = values
+        c[idx] = c[idx] + dcount  # int32, wrapping: exactly the step's counters

@@ -17,16 +17,36 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from transport.codec.arrays import Zstd, planes_decode, planes_encode, zigzag_decode, zigzag_encode
+from transport.codec.arrays import (
+    Zstd,
+    planes_decode,
+    planes_encode,
+    rows_predict,
+    rows_unpredict,
+    zigzag_decode,
+    zigzag_encode,
+)
+from transport.codec.config import MAX_LATTICE_CODE
+from transport.codec.quantize import (
+    counter_codes,
+    counter_values,
+    dequantize_fp16,
+    lattice_codes,
+    lattice_recover,
+    lattice_values,
+)
 from transport.codec.envelope import MAP_KINDS, MAX_HELD, Codec, Envelope
 from transport.codec.errors import NeedSnapshot, Rejected
-from transport.codec.history import Scratch, Step, UndoLog, differs
+from transport.codec.history import Lattice, Scratch, Step, UndoLog, differs
 from udon_mesh.consensus.messages import MapMessage
 from udon_mesh.errors import CheckpointError, ConfigError
 
 _PAYLOAD_KEYS = {"epoch", "base", "window", "init", "shape", "values", "counters", "nnz", "zstd"}
-_VALUE_DTYPES = {"f32": "<f4", "f16d": "<f2"}  # exact float32 theta | float16 of (theta - initial theta)
-_COUNTER_CODING = "i32zd"  # zigzag of the int32 counter differences against the base (wrapping), uint32 planes
+# exact float32 theta | float16 of (theta - initial theta) | zigzag of lattice-code differences against the base
+_VALUE_DTYPES = {"f32": "<f4", "f16d": "<f2", "lat": "<u4"}
+# zigzag of the int32 counter differences against the base (wrapping) | of counter-lattice code differences
+_COUNTER_CODINGS = ("i32zd", "lat")
+_LATTICE_FIELDS = {"step": "values", "counter_step": "counters"}  # body key present iff that section is "lat"
 _INDEX_BYTES = 4  # index gaps as uint32 planes
 _COUNTER_BYTES = 4
 
@@ -57,13 +77,6 @@ def _fingerprint(theta: np.ndarray, counters: np.ndarray, shape: tuple[int, int]
     return h.digest()
 
 
-def _dequantize(theta0: np.ndarray, h: np.ndarray) -> np.ndarray:
-    """theta0 + h in float32, and exactly theta0 where h == 0 (the rule both ends apply)."""
-    q = theta0 + h.astype(np.float32)
-    np.copyto(q, theta0, where=h == 0)
-    return q
-
-
 class _MapEnd:
     """What both ends of map messages share: the codec, the common initial map (version 0), work buffers."""
 
@@ -77,6 +90,13 @@ class _MapEnd:
         self._init = _fingerprint(self._t0, self._c0, self._shape)
         self._zstd = Zstd(codec.cfg.zstd_level)
         self._scratch = Scratch(self._t0.size)
+        step = np.float32(codec.cfg.lattice_step)
+        # lattice-coded undo steps need R(L(c)) == c, true when |theta0| <= 2^21 step (docs/wire-format.md)
+        lattice = codec.cfg.quantize == "lattice" and float(np.abs(self._t0).max(initial=0.0)) <= MAX_LATTICE_CODE * step
+        self._lattice = Lattice(self._t0, step) if lattice else None
+
+    def _new_log(self) -> UndoLog:
+        return UndoLog(self._zstd, self._lattice)
 
 
 class MapSender(_MapEnd):
@@ -90,15 +110,26 @@ class MapSender(_MapEnd):
     def __init__(self, codec: Codec, initial: MapMessage):
         super().__init__(codec, initial)
         self.epoch = secrets.randbits(63)  # names this sender's versions; a restarted sender gets a new one
-        self._log = UndoLog()
+        self._log = self._new_log()
+        # full copies of older versions that peers' deltas are against (base version -> theta, counters [P * F]):
+        # rebuilt once from the packed log when a peer's base changes, dropped when no peer uses them
+        self._bases: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._version = 0
         self._t, self._c = self._t0.copy(), self._c0.copy()  # current version as receivers rebuild it (updated)
-        # float16 [P * F] of (theta - theta0) when the current version is quantised (then _t == dequantised _h)
-        self._h = np.zeros(self._t0.size, np.float16) if codec.cfg.quantize == "fp16" else None
-        self._tin = self._t0.copy() if self._h is not None else None  # fp16: the newest input theta, exact
+        mode = codec.cfg.quantize
+        self._step = np.float32(codec.cfg.lattice_step) if mode == "lattice" else None
+        self._cstep = codec.cfg.counter_step if mode == "lattice" else 1  # counters on multiples of it (1: exact)
+        # fp16: float16 [P * F] of (theta - theta0) of the current version (then _t == dequantised _h)
+        self._h = np.zeros(self._t0.size, np.float16) if mode == "fp16" else None
+        self._quantized = mode != "none"  # the current version is quantised (version 0 is, by definition)
+        self._tin = self._t0.copy() if self._quantized else None  # quantised: the newest input theta, exact
+        self._cin = self._c0.copy() if self._cstep > 1 else None  # counter lattice: the newest input counters
+        # lattice: int32 [P * F] codes of the current version (then _t == lattice_values(_codes)); version 0: all 0
+        self._codes = np.zeros(self._t0.size, np.int32) if mode == "lattice" else None
         self._acked: dict[int, tuple[int, int, frozenset[int]]] = {}  # peer -> (ack seq, version, held versions)
         # the last step's indices and the current values there (theta, counters, fp16 codes): saves gathers
         self._fresh: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None] | None = None
+        self._sealed: dict[int, bytes] = {}  # base -> the current version's "map" message (peers sharing a base)
 
     @property
     def version(self) -> int:
@@ -109,7 +140,10 @@ class MapSender(_MapEnd):
         """Kind "map": ``msg`` as a delta against the newest version ``peer`` acked that is still in our history
         (version 0 when none). ``msg.version`` must be >= every version encoded before."""
         self._advance(msg)
-        return self._seal("map", self._base_for(peer))
+        base = self._base_for(peer)
+        if base not in self._sealed:
+            self._sealed[base] = self._seal("map", base)
+        return self._sealed[base]
 
     def encode_snapshot(self, msg: MapMessage | None = None) -> bytes:
         """Kind "snapshot": ``msg`` (default: the newest encoded version) against version 0; any receiver applies it."""
@@ -149,45 +183,90 @@ class MapSender(_MapEnd):
             raise ValueError(f"map version {msg.version} after version {self._version}: versions must increase")
         what = f"map version {msg.version}"
         t, c = _flat(msg, what, self._shape, check_finite=False)  # checked below where it changed
-        if self._h is not None:  # fp16, current version quantised: look only where the input moved
-            moved = self._scratch.changed(t, c, self._tin, self._c)
-            with np.errstate(over="ignore", invalid="ignore"):
-                h = (t[moved] - self._t0[moved]).astype(np.float16)
-            if np.isfinite(h).all():
-                self._commit(msg.version, moved, _dequantize(self._t0[moved], h), c[moved], h)
+        if self._quantized:  # the current version is quantised: look only where the input moved
+            moved = self._scratch.changed(t, c, self._tin, self._c if self._cin is None else self._cin)
+            q = self._quantize(self._t0[moved], t[moved])
+            if q is not None:
+                target, h, codes = q  # only where the quantised value or the counter changed is there a new value
+                c_moved = c[moved] if self._cin is None else self._counters(c[moved])
+                keep = differs(target, c_moved, self._t[moved], self._c[moved])
+                changed = moved[keep]
+                self._commit(msg.version, changed, target[keep], c_moved[keep], None if h is None else h[keep],
+                             None if codes is None else codes[keep])
                 self._tin[moved] = t[moved]
+                if self._cin is not None:
+                    self._cin[moved] = c[moved]
                 return
-        h_all = None  # the general path: the whole reconstruction, compared with the current one
-        if self._codec.cfg.quantize == "fp16":
+        if self._cin is not None:
+            self._cin = c.copy()
+            c = self._counters(c)
+        q_all = None  # the general path: the whole reconstruction, compared with the current one
+        if self._codec.cfg.quantize != "none":
             if not np.isfinite(t).all():
                 raise ValueError(f"{what}: theta holds NaN or Inf; refusing to send it")
-            with np.errstate(over="ignore"):
-                h_all = (t - self._t0).astype(np.float16)  # [P * F]
-            if not np.isfinite(h_all).all():
-                h_all = None  # some |theta - theta0| > 65504: this version goes exactly, as float32
-        target = t if h_all is None else _dequantize(self._t0, h_all)
+            q_all = self._quantize(self._t0, t)  # None: out of range, this version goes exactly, as float32
+        target = t if q_all is None else q_all[0]
         changed = self._scratch.changed(self._t, self._c, target, c)
         new_t = target[changed]
         if not np.isfinite(new_t).all():  # a NaN differs from every value before it
             raise ValueError(f"{what}: theta holds NaN or Inf; refusing to send it")
-        self._commit(msg.version, changed, new_t, c[changed], None if h_all is None else h_all[changed])
-        self._h = h_all
-        if h_all is not None:
-            self._tin = t.copy()
+        h_all, codes_all = (None, None) if q_all is None else q_all[1:]
+        self._commit(msg.version, changed, new_t, c[changed], None if h_all is None else h_all[changed],
+                     None if codes_all is None or not self._quantized else codes_all[changed])
+        self._h, self._quantized = h_all, q_all is not None
+        self._tin = t.copy() if self._quantized else None
+        if self._codes is not None and codes_all is not None:
+            self._codes = codes_all.astype(np.int32)
+
+    def _counters(self, c: np.ndarray) -> np.ndarray:
+        """Counters [K] on the counter lattice (int32)."""
+        return counter_values(counter_codes(c, self._cstep), self._cstep)
+
+    def _quantize(self, theta0: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, ...] | None:
+        """(reconstruction float32 [K], fp16 codes or None, lattice codes int64 or None) of ``theta`` [K]; None if it
+        cannot be quantised (NaN/Inf, or out of range: |theta - theta0| > 65504 for fp16, > 2**21 steps)."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            if self._step is not None:
+                if not np.isfinite(theta).all():
+                    return None
+                codes = lattice_codes(theta0, theta, self._step)
+                return None if codes is None else (lattice_values(theta0, codes, self._step), None, codes)
+            h = (theta - theta0).astype(np.float16)
+        return (dequantize_fp16(theta0, h), h, None) if np.isfinite(h).all() else None
 
     def _commit(
-        self, version: int, changed: np.ndarray, new_t: np.ndarray, new_c: np.ndarray, new_h: np.ndarray | None
+        self, version: int, changed: np.ndarray, new_t: np.ndarray, new_c: np.ndarray, new_h: np.ndarray | None,
+        new_codes: np.ndarray | None = None,
     ) -> None:
-        """Move the current version to ``version`` (new values at ``changed``), logging the step back."""
+        """Move the current version to ``version`` (new values at ``changed``), logging the step back.
+        ``new_codes``: lattice codes at ``changed`` when both versions are on the lattice (the step packs them)."""
+        step_codes = None
+        if new_codes is not None and self._codes is not None:
+            if self._lattice is not None:
+                step_codes = (self._codes[changed] - new_codes).astype(np.int32)
+            self._codes[changed] = new_codes
         if self._version > 0:  # version 0 needs no step: it is rebuilt from the initial map
-            self._log.push(Step(self._version, changed, self._t[changed], self._c[changed]))
+            self._log.push(Step(self._version, changed, self._t[changed], self._c[changed], step_codes), new_t, new_c)
         self._t[changed], self._c[changed] = new_t, new_c
         if new_h is not None and self._h is not None:
             self._h[changed] = new_h
         self._version = version
         self._fresh = (changed, new_t, new_c, new_h)
+        self._sealed = {}
         cfg = self._codec.cfg
         self._log.trim(max_steps=cfg.history_versions, max_bytes=cfg.history_bytes)
+        kept = set(self._log.versions())
+        self._bases = {v: full for v, full in self._bases.items() if v in kept}
+
+    def _base_copy(self, base: int) -> tuple[np.ndarray, np.ndarray]:
+        """Full theta/counters of logged version ``base``; keeps copies only of bases some peer uses now."""
+        if base not in self._bases:
+            t, c = self._t.copy(), self._c.copy()
+            self._log.rebuild_full(base, t, c)
+            self._bases[base] = (t, c)
+        in_use = {self._base_for(p) for p in self._acked} | {base}
+        self._bases = {v: full for v, full in self._bases.items() if v in in_use}
+        return self._bases[base]
 
     def _base_for(self, peer: int) -> int:
         acked = self._acked.get(peer)
@@ -198,9 +277,13 @@ class MapSender(_MapEnd):
 
     def _seal(self, kind: str, base: int) -> bytes:
         cfg = self._codec.cfg
-        none = np.empty(0, np.int64)
-        if base in self._log.versions():
-            where, t_b, c_b = self._log.rebuild(base, self._t, self._c, none, self._scratch)
+        versions = self._log.versions()
+        if versions and base == versions[-1]:  # the previous version: its undo step says where and what
+            where, t_b, c_b = self._log.rebuild(base, self._t, self._c, np.empty(0, np.int64), self._scratch)
+        elif base in versions:  # older: compare with a full copy of it, rebuilt once per base
+            full = self._base_copy(base)
+            where = self._scratch.changed(self._t, self._c, *full)
+            t_b, c_b = full[0][where], full[1][where]
         else:  # version 0, no longer in the log: compare with the initial map
             where = self._scratch.changed(self._t, self._c, self._t0, self._c0)
             t_b, c_b = self._t0[where], self._c0[where]
@@ -210,12 +293,21 @@ class MapSender(_MapEnd):
             t_v, c_v, h_v = self._t[where], self._c[where], None if self._h is None else self._h[where]
         changed = differs(t_v, c_v, t_b, c_b)
         idx = where[changed]  # int64 [K] sorted
+        extra = {}
         if self._h is not None:
             values, coding = planes_encode(h_v[changed]), "f16d"  # type: ignore[index]
+        elif self._step is not None and self._quantized:  # lattice-code differences against the base
+            d = self._codes[idx] - lattice_recover(self._t0[idx], t_b[changed], self._step)  # type: ignore[index]
+            values, coding, extra = planes_encode(zigzag_encode(d)), "lat", {"step": float(self._step)}
         else:
             values, coding = planes_encode(t_v[changed]), "f32"
         gaps = planes_encode(np.diff(idx, prepend=-1).astype(np.uint32))  # >= 1; idx = cumsum(gaps) - 1
-        counters = planes_encode(zigzag_encode(c_v[changed] - c_b[changed]))  # int32, wrapping
+        if self._cstep > 1:  # counter-lattice code differences
+            d = counter_codes(c_v[changed], self._cstep) - counter_codes(c_b[changed], self._cstep)
+            c_coding, extra["counter_step"] = "lat", self._cstep
+        else:
+            d, c_coding = c_v[changed] - c_b[changed], "i32zd"  # int32, wrapping
+        counters = planes_encode(zigzag_encode(rows_predict(idx, d.astype(np.int32), self._shape[1])))
         raw = b"".join((gaps, values, counters))
         if len(raw) > cfg.max_decompressed_bytes:
             raise ConfigError(
@@ -230,9 +322,10 @@ class MapSender(_MapEnd):
             "init": self._init,
             "shape": list(self._shape),
             "values": coding,
-            "counters": _COUNTER_CODING,
+            "counters": c_coding,
             "nnz": int(idx.size),
             "zstd": self._zstd.compress(raw),
+            **extra,
         }
         data = self._codec.seal(kind, body, version=self._version)
         if len(data) > cfg.max_message_bytes:
@@ -262,6 +355,9 @@ class _Payload:
     coding: str
     nnz: int
     blob: bytes
+    step: np.float32 | None  # values "lat": the lattice step
+    counter_coding: str
+    counter_step: int  # counters "lat": the counter-lattice step (else 1)
 
 
 class MapReceiver(_MapEnd):
@@ -312,18 +408,31 @@ class MapReceiver(_MapEnd):
             t_b, c_b, pos = self._t0[where], self._c0[where], np.searchsorted(where, idx)
         if p.base != cur_v:
             t_cur, c_cur = cur_t[where], cur_c[where]
+        if p.coding == "lat":  # the version's codes: the base's (recovered from its bits) plus the differences
+            t0 = self._t0[idx]
+            codes = lattice_recover(t0, t_b[pos], p.step) + values  # type: ignore[arg-type]
+            if p.nnz and int(np.abs(codes).max()) > MAX_LATTICE_CODE:
+                raise Rejected("bad_payload", f"a lattice code beyond +-{MAX_LATTICE_CODE}")
+            values = lattice_values(t0, codes, p.step)  # type: ignore[arg-type]
+        if p.counter_coding == "lat":
+            ccodes = counter_codes(c_b[pos], p.counter_step) + dcount
+            if p.nnz and int(np.abs(ccodes).max()) > (2**31 - 1) // p.counter_step:
+                raise Rejected("bad_payload", "a counter-lattice code beyond the int32 range")
+            new_counts = counter_values(ccodes, p.counter_step)
+        else:
+            new_counts = c_b[pos] + dcount  # int32, wrapping like the sender's difference
         new_t, new_c = t_b.copy(), c_b.copy()
-        new_t[pos], new_c[pos] = values, c_b[pos] + dcount  # int32, wrapping like the sender's difference
+        new_t[pos], new_c[pos] = values, new_counts
         # ---- every check passed: commit ----
         changed = differs(t_cur, c_cur, new_t, new_c)
         step_idx = where[changed]
         if r is None:
-            r = _Replica(p.epoch, 0, self._t0.copy(), self._c0.copy(), UndoLog())
+            r = _Replica(p.epoch, 0, self._t0.copy(), self._c0.copy(), self._new_log())
             self._replicas[env.sender] = r
         if r.epoch != p.epoch:  # the sender restarted: its old versions are no bases any more
             r.log.clear()
         elif r.version > 0:  # version 0 needs no step: it is rebuilt from the initial map
-            r.log.push(Step(r.version, step_idx, t_cur[changed], c_cur[changed]))
+            r.log.push(Step(r.version, step_idx, t_cur[changed], c_cur[changed]), new_t[changed], new_c[changed])
         r.theta[step_idx], r.counters[step_idx] = new_t[changed], new_c[changed]
         r.epoch, r.version = p.epoch, env.version
         r.log.trim(before=p.window, max_steps=MAX_HELD - 1, max_bytes=self._codec.cfg.history_bytes)
@@ -369,7 +478,7 @@ class MapReceiver(_MapEnd):
                 t, c = _flat(msg, f"checkpointed replica of agent {s}", self._shape)
             except ValueError as err:
                 raise CheckpointError(f"{err}; the checkpoint does not match this map configuration") from None
-            replicas[int(s)] = _Replica(int(d["epoch"]), msg.version, t.copy(), c.copy(), UndoLog())
+            replicas[int(s)] = _Replica(int(d["epoch"]), msg.version, t.copy(), c.copy(), self._new_log())
         self._replicas = replicas
 
     # ---- internals --------------------------------------------------------------------------------------------
@@ -390,8 +499,9 @@ class MapReceiver(_MapEnd):
     def _parse(self, env: Envelope) -> _Payload:
         """Check the payload's fields against our map and limits (no decompression yet)."""
         b = env.body
-        if set(b) != _PAYLOAD_KEYS:
-            raise Rejected("bad_payload", f"fields {sorted(b)[:12]}; expected {sorted(_PAYLOAD_KEYS)}")
+        keys = _PAYLOAD_KEYS | {k for k, coding in _LATTICE_FIELDS.items() if b.get(coding) == "lat"}
+        if set(b) != keys:
+            raise Rejected("bad_payload", f"fields {sorted(b)[:12]}; expected {sorted(keys)}")
         ints = ("epoch", "base", "window", "nnz")
         if any(isinstance(b[k], bool) or not isinstance(b[k], int) or not 0 <= b[k] < 2**63 for k in ints):
             raise Rejected("bad_payload", f"{', '.join(ints)} must be integers in [0, 2**63)")
@@ -401,8 +511,15 @@ class MapReceiver(_MapEnd):
             raise Rejected("bad_shape", f"map shape {b['shape']!r}; ours is {list(self._shape)}")
         if b["init"] != self._init:
             raise Rejected("wrong_initial", "the sender's initial map differs; check the team seed and grid config")
-        if not isinstance(b["values"], str) or b["values"] not in _VALUE_DTYPES or b["counters"] != _COUNTER_CODING:
+        if not isinstance(b["values"], str) or b["values"] not in _VALUE_DTYPES or b["counters"] not in _COUNTER_CODINGS:
             raise Rejected("bad_dtype", f"values {b['values']!r}, counters {b['counters']!r}")
+        step, cstep = b.get("step"), b.get("counter_step", 1)
+        if step is not None:
+            if not isinstance(step, float) or not 2**-60 <= step <= 1.0 or float(np.float32(step)) != step:
+                raise Rejected("bad_payload", f"lattice step {step!r}: must be a float32 value in [2**-60, 1]")
+            step = np.float32(step)
+        if isinstance(cstep, bool) or not isinstance(cstep, int) or not 1 <= cstep <= 2**20:
+            raise Rejected("bad_payload", f"counter_step {cstep!r}: must be an integer in [1, 2**20]")
         if not b["base"] < env.version or b["window"] > env.version or (env.kind == "snapshot" and b["base"] != 0):
             raise Rejected("bad_payload", f"base {b['base']}, window {b['window']} for version {env.version}")
         if b["base"] != 0 and b["base"] < b["window"]:
@@ -412,14 +529,15 @@ class MapReceiver(_MapEnd):
             raise Rejected("oversize_decompressed", f"{nnz} changed elements need more than {limit} bytes")
         if nnz > self._t0.size:
             raise Rejected("bad_payload", f"{nnz} changed elements in a map of {self._t0.size}")
-        return _Payload(b["epoch"], b["base"], b["window"], b["values"], nnz, b["zstd"])
+        return _Payload(b["epoch"], b["base"], b["window"], b["values"], nnz, b["zstd"], step, b["counters"], cstep)
 
     @staticmethod
     def _element_bytes(coding: str) -> int:
         return _INDEX_BYTES + np.dtype(_VALUE_DTYPES[coding]).itemsize + _COUNTER_BYTES
 
     def _sections(self, p: _Payload) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Decompress and check: indices (int64 [K]), new theta values (float32 [K]), counter deltas (int32 [K])."""
+        """Decompress and check: indices (int64 [K]), new theta values (float32 [K]; "lat": the int64 lattice-code
+        differences against the base), counter differences (int32 [K]: of counters, or "lat" of their codes)."""
         n_val = p.nnz * np.dtype(_VALUE_DTYPES[p.coding]).itemsize
         raw = self._zstd.decompress(p.blob, p.nnz * self._element_bytes(p.coding))
         gaps = planes_decode(raw[: _INDEX_BYTES * p.nnz], "<u4", p.nnz)
@@ -429,10 +547,13 @@ class MapReceiver(_MapEnd):
         if p.nnz and int(idx[-1]) >= self._t0.size:
             raise Rejected("index_range", f"index {int(idx[-1])} >= {self._t0.size} elements")
         coded = planes_decode(raw[_INDEX_BYTES * p.nnz : _INDEX_BYTES * p.nnz + n_val], _VALUE_DTYPES[p.coding], p.nnz)
+        residuals = zigzag_decode(planes_decode(raw[_INDEX_BYTES * p.nnz + n_val :], "<u4", p.nnz))
+        dcount = rows_unpredict(idx, residuals, self._shape[1])
+        if p.coding == "lat":
+            return idx, zigzag_decode(coded).astype(np.int64), dcount
         if not np.isfinite(coded).all():
             raise Rejected("non_finite", f"{int((~np.isfinite(coded)).sum())} NaN/Inf values")
-        values = coded if p.coding == "f32" else _dequantize(self._t0[idx], coded)
+        values = coded if p.coding == "f32" else dequantize_fp16(self._t0[idx], coded)
         if not np.isfinite(values).all():
             raise Rejected("non_finite", "a dequantised value overflows float32")
-        dcount = zigzag_decode(planes_decode(raw[_INDEX_BYTES * p.nnz + n_val :], "<u4", p.nnz))
         return idx, values, dcount

@@ -7,7 +7,8 @@ ties by agent id, so a run is a pure function of its config and seed.
 
 Maps travel as ``transport.codec`` bytes through ``transport.link.Link`` (success draw, token-bucket bandwidth,
 latency, up/down); acks travel back on a separate small control link of each edge with the same policy, so a
-queued map is never replaced by an ack.
+queued map is never replaced by an ack. Every round each agent re-announces what it holds of each neighbour's map
+(one ack attempt per neighbour, docs/wire-format.md "Bases"), so senders learn recent bases even on lossy links.
 """
 
 from __future__ import annotations
@@ -161,8 +162,11 @@ class Simulator:
                 self._on_control(a, j, data)
             for data in self.map_links[(j, a.agent_id)].poll(now):
                 self._on_map(a, j, data, now)
+        # 3. re-announce what we hold of each neighbour's map (one ack attempt per neighbour per round)
+        for j in peers:
+            self._reply(a, j, a.receiver.ack_for(j), now)
         self.codec_s += time.perf_counter() - t0
-        # 3. a new frame arrives, 4. consensus round (Eq. 5-7, B primal steps, Eq. 4 counters)
+        # 4. a new frame arrives, 5. consensus round (Eq. 5-7, B primal steps, Eq. 4 counters)
         t1 = time.perf_counter()
         if a.cursor < len(a.frames):
             a.mapper.add_frame(self.dataset[a.frames[a.cursor]])
@@ -198,7 +202,6 @@ class Simulator:
         e.last_delivery_s = now
         self.messages_delivered += 1
         a.agent.receive(j, msg)
-        self._reply(a, j, a.receiver.ack_for(j), now)
 
     def _on_control(self, a: SimAgent, j: int, data: bytes) -> None:
         try:

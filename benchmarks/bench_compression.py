@@ -1,0 +1,254 @@
+"""Map-message sizes of every codec scheme on real maps, and what the lossy schemes do to the map; prints JSON.
+
+Run: ``.venv/bin/python benchmarks/bench_compression.py`` (about 10 minutes on one busy core).
+
+1. Train: one agent's share of the default synthetic room (agent 0 of 3, its first ``--frames`` frames) with the
+   real :class:`Mapper`, ``--steps-per-frame`` primal steps per frame (one round = one frame, as in ``udon sim``),
+   ``--rays`` rays per step, default grid. theta/counters are saved at the rounds the measurements need
+   (cached in ``--cache``; a second run skips the training).
+2. Sizes: for every scheme, the encoded bytes of version T as a delta against version T - k (the receiver holds
+   T - k and acked it), for k in ``--distances``, and against version 0 (no ack ever arrived); encode and
+   decode wall-clock ms. ``raw`` = P * F * 4 bytes of theta + P * F * 4 bytes of counters (what RAMEN/UDON's
+   code sends); every ratio is raw / message bytes.
+3. Quality: the map of the last round decoded through each lossy scheme, its error against the exact map (max,
+   RMS, the documented bound), and the map meshed and scored like ``udon sim`` (Scorer on the agent's frames,
+   mesh voxel 0.04 m, 100000 samples) next to the exact map.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import platform
+import statistics
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from transport.codec import Codec, CodecConfig, MapReceiver, MapSender
+from udon_mesh.config import MapConfig
+from udon_mesh.consensus.messages import MapMessage
+from udon_mesh.data.registry import open_dataset
+from udon_mesh.data.splits import SplitConfig, agent_frames
+from udon_mesh.evaluation.evaluate import EvalConfig, Scorer
+from udon_mesh.map.decoders import default_decoder_path, load_decoders
+from udon_mesh.map.field import NeuralField
+from udon_mesh.optim.mapper import Mapper
+
+KEY = b"benchmark-team-key-0123456789abcdef"
+METRICS = ("artifacts_cm", "holes_cm", "completion_ratio")
+
+
+def map_config(rays: int) -> MapConfig:
+    base = MapConfig()
+    return replace(base, mapper=replace(base.mapper, rays_per_step=rays))
+
+
+def train(args: argparse.Namespace, dataset, frames: list[int], rounds: list[int]) -> dict:
+    """Train and return ``{"snapshots": {round: (theta, counters)}, "theta0", "step_ms", ...}`` (cached)."""
+    key = json.dumps({"frames": frames, "B": args.steps_per_frame, "rays": args.rays,
+                      "decoders": hashlib.sha1(default_decoder_path().read_bytes()).hexdigest()}, sort_keys=True)
+    path = Path(args.cache) / f"maps-{hashlib.sha1(key.encode()).hexdigest()[:12]}.npz"
+    if path.is_file():
+        z = np.load(path)
+        if all(f"theta_{r}" in z for r in rounds):
+            snaps = {r: (z[f"theta_{r}"], z[f"counters_{r}"]) for r in rounds}
+            return {"snapshots": snaps, "theta0": z["theta0"], "step_ms": float(z["step_ms"]), "cached": str(path)}
+    mapper = Mapper(map_config(args.rays), dataset.bounds, grid_seed=0)  # the team's common initial map
+    theta0 = mapper.theta.detach().numpy().copy()
+    snaps, spent, steps = {}, 0.0, 0
+    for r, frame in enumerate(frames, start=1):
+        mapper.add_frame(dataset[frame])
+        start = time.perf_counter()
+        for _ in range(args.steps_per_frame):
+            mapper.primal_step(None)
+        spent += time.perf_counter() - start
+        steps += args.steps_per_frame
+        if r in rounds:
+            snaps[r] = (mapper.theta.detach().numpy().copy(), mapper.counters.numpy().copy())
+    step_ms = 1e3 * spent / steps
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {f"{n}_{r}": a for r, (t, c) in snaps.items() for n, a in (("theta", t), ("counters", c))}
+    np.savez(path, theta0=theta0, step_ms=step_ms, **arrays)
+    return {"snapshots": snaps, "theta0": theta0, "step_ms": step_ms, "cached": None}
+
+
+def parse_scheme(text: str) -> tuple[str, CodecConfig]:
+    """"none" | "fp16" | "lattice:STEP[:COUNTER_STEP]" (counter step 1 = exact counters)."""
+    mode, *params = text.split(":")
+    if mode != "lattice":
+        return text, CodecConfig(quantize=mode)
+    step, cstep = float(params[0]), int(params[1]) if len(params) > 1 else 1
+    return text, CodecConfig(quantize="lattice", lattice_step=step, counter_step=cstep)
+
+
+def message(version: int, theta: np.ndarray, counters: np.ndarray) -> MapMessage:
+    return MapMessage(1, version, torch.from_numpy(theta.copy()), torch.from_numpy(counters.copy()))
+
+
+def cpu_ms(fn):
+    """(result, CPU ms of this process, wall ms): CPU time is the steadier number on a shared machine."""
+    cpu, wall = time.process_time(), time.perf_counter()
+    out = fn()
+    return out, (time.process_time() - cpu) * 1e3, (time.perf_counter() - wall) * 1e3
+
+
+def measure_delta(cfg: CodecConfig, initial: MapMessage, base: tuple | None, target: tuple) -> dict:
+    """Bytes of ``target`` (version, theta, counters) as a delta against ``base`` (None: the receiver holds only
+    version 0), and the decoded map."""
+    cs = Codec(cfg, KEY, 1)
+    sender, receiver = MapSender(cs, initial), MapReceiver(Codec(cfg, KEY, 2), initial)
+    if base is not None:
+        receiver.decode(sender.encode(2, message(*base)), sender=1)
+        sender.on_ack(cs.open(receiver.ack_for(1), sender=2))
+    data = sender.encode(2, message(*target))
+    return {"bytes": len(data), "nnz": cs.open(data, sender=1).body["nnz"], "decoded": receiver.decode(data, sender=1)}
+
+
+def measure_round(cfg: CodecConfig, initial: MapMessage, snaps: dict, versions: list[int]) -> dict:
+    """One round of a sender with two peers in steady state, as in ``udon sim``: the newest of ``versions`` is
+    encoded for a peer that acked the previous one and for a peer that acked only the first (older base), after
+    the earlier versions went out (so the undo log packs a step, as every round); then each peer decodes."""
+    cs = Codec(cfg, KEY, 1)
+    sender = MapSender(cs, initial)
+    near, far = MapReceiver(Codec(cfg, KEY, 2), initial), MapReceiver(Codec(cfg, KEY, 3), initial)
+    for v in versions[:-1]:
+        m = message(v, *snaps[v])
+        near.decode(sender.encode(2, m), sender=1)
+        sender.on_ack(cs.open(near.ack_for(1), sender=2))
+        if v == versions[0]:
+            far.decode(sender.encode(3, m), sender=1)
+            sender.on_ack(cs.open(far.ack_for(1), sender=3))
+    msg = message(versions[-1], *snaps[versions[-1]])
+    (a, b), enc_cpu, enc_wall = cpu_ms(lambda: (sender.encode(2, msg), sender.encode(3, msg)))
+    _, dec_cpu, dec_wall = cpu_ms(lambda: (near.decode(a, sender=1), far.decode(b, sender=1)))
+    return {"bases": [versions[-2], versions[0]], "encode_both_cpu_ms": round(enc_cpu, 1),
+            "encode_both_wall_ms": round(enc_wall, 1), "decode_each_cpu_ms": round(dec_cpu / 2, 1),
+            "decode_each_wall_ms": round(dec_wall / 2, 1)}
+
+
+def iteration_cpu_ms(dataset, frame: int, args: argparse.Namespace) -> float:
+    """CPU ms of one round's B primal steps (after 3 warm-up steps), measured here, next to the codec's."""
+    mapper = Mapper(map_config(args.rays), dataset.bounds, grid_seed=0)
+    mapper.add_frame(dataset[frame])
+    for _ in range(3):
+        mapper.primal_step(None)
+    _, cpu, _ = cpu_ms(lambda: [mapper.primal_step(None) for _ in range(args.steps_per_frame)])
+    return cpu
+
+
+def error_stats(name: str, cfg: CodecConfig, theta0: np.ndarray, exact: tuple, decoded: MapMessage) -> dict:
+    """How far the decoded map is from the exact one, next to the documented bound (docs/wire-format.md)."""
+    t, c = exact
+    q, qc = decoded.theta.numpy().astype(np.float64), decoded.counters.numpy().astype(np.int64)
+    err = np.abs(q - t)
+    out = {"theta_max_abs_error": float(err.max()), "theta_rms_error": float(np.sqrt(np.mean(err**2))),
+           "counters_max_abs_error": int(np.abs(qc - c).max())}
+    d, t0 = np.abs(t.astype(np.float64) - theta0), np.abs(theta0.astype(np.float64))
+    if cfg.quantize == "lattice":
+        s = float(np.float32(cfg.lattice_step))
+        bound = s / 2 + 2.0**-22 * (d + t0 + s)
+        out.update(theta_bound=f"step/2 = {s / 2:g} (+ float32 rounding)", counters_bound=cfg.counter_step // 2)
+    elif cfg.quantize == "fp16":
+        bound = (2.0**-11 + 2.0**-23) * d + 2.0**-23 * np.abs(t) + 2.0**-24
+        out.update(theta_bound="(2^-11 + 2^-23)|theta - theta0| + 2^-23|theta| + 2^-24", counters_bound=0)
+    else:
+        bound = np.zeros_like(err)
+    out["worst_error_over_bound"] = float(np.max(err / np.maximum(bound, 1e-30))) if bound.any() else 0.0
+    return out
+
+
+def score(scorer: Scorer, field: NeuralField, theta: np.ndarray) -> dict:
+    with torch.no_grad():
+        field.grid.table.copy_(torch.from_numpy(np.ascontiguousarray(theta, np.float32)))
+    _, m = scorer.score(field)
+    return {k: round(float(m[k]), 3) for k in METRICS}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=100, help="frames (= rounds) of agent 0's share to train on")
+    parser.add_argument("--agents", type=int, default=3, help="the team size whose share of the room is used")
+    parser.add_argument("--steps-per-frame", type=int, default=10, help="B, primal steps per round")
+    parser.add_argument("--rays", type=int, default=512)
+    parser.add_argument("--distances", type=int, nargs="*", default=[1, 5, 20, 60], help="base distances k")
+    parser.add_argument("--targets", type=int, nargs="*", default=[70, 100], help="versions T measured")
+    parser.add_argument("--schemes", nargs="*", default=["none", "fp16", "lattice:0.05:1", "lattice:0.1:1",
+                        "lattice:0.1:16", "lattice:0.2:16", "lattice:0.2:32", "lattice:0.3:32"],
+                        help='"none", "fp16", "lattice:STEP[:COUNTER_STEP]"')
+    parser.add_argument("--cache", default="/tmp/udon-bench-compression", help="folder for the trained maps")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+
+    dataset = open_dataset("synthetic-room")
+    frames = agent_frames(len(dataset), args.agents, 0, SplitConfig())[: args.frames]
+    last = max(args.targets)
+    round_versions = sorted({last - max(args.distances), last - 5, last - 1, last})  # see measure_round
+    rounds = sorted({t - k for t in args.targets for k in args.distances if t - k > 0} | {*args.targets, *round_versions})
+    start = time.perf_counter()
+    trained = train(args, dataset, frames, rounds)
+    train_s = time.perf_counter() - start
+    snaps, theta0 = trained["snapshots"], trained["theta0"]
+    initial = MapMessage(1, 0, torch.from_numpy(theta0.copy()), torch.zeros(theta0.shape, dtype=torch.int32))
+    raw = theta0.size * 8
+    iteration_ms = iteration_cpu_ms(dataset, frames[-1], args)
+
+    cfg_eval = EvalConfig(mesh_voxel=0.04, n_samples=100_000)
+    scorer = Scorer(dataset, frames, cfg_eval)
+    cfg_map = map_config(args.rays)
+    grid_dim = cfg_map.grid.n_levels * cfg_map.grid.n_features
+    field = NeuralField(cfg_map, dataset.bounds, load_decoders(cfg_map.decoder, grid_dim))
+    exact_scores = score(scorer, field, snaps[last][0])
+
+    schemes = {}
+    for text in args.schemes:
+        name, cfg = parse_scheme(text)
+        rows = {}
+        for k in [*args.distances, 0]:
+            per_target = []
+            for t in args.targets:
+                base = None if k == 0 else (t - k, *snaps[t - k])
+                r = measure_delta(cfg, initial, base, (t, *snaps[t]))
+                per_target.append(r)
+                if k == 0 and t == last:
+                    decoded = r["decoded"]
+            mean_bytes = statistics.mean(r["bytes"] for r in per_target)
+            rows["vs_version_0" if k == 0 else f"k={k}"] = {
+                "bytes": [r["bytes"] for r in per_target], "ratio": round(raw / mean_bytes, 1),
+                "changed_share": [round(r["nnz"] / theta0.size, 3) for r in per_target]}
+        entry = {"deltas": rows, "round": measure_round(cfg, initial, snaps, round_versions)}
+        # a round of `udon sim` encodes for both peers; at 5% success a decode happens in 1 round of 10
+        per_round = entry["round"]["encode_both_cpu_ms"] + entry["round"]["decode_each_cpu_ms"]
+        entry["codec_cpu_share_of_iteration"] = {"every_round_a_decode": round(per_round / iteration_ms, 3),
+                                                  "one_decode_in_10_rounds": round(
+            (entry["round"]["encode_both_cpu_ms"] + entry["round"]["decode_each_cpu_ms"] / 10) / iteration_ms, 3)}
+        if cfg.quantize != "none":
+            entry["error"] = error_stats(name, cfg, theta0, snaps[last], decoded)
+            entry["scores"] = score(scorer, field, decoded.theta.numpy())
+            entry["completion_ratio_change"] = round(entry["scores"]["completion_ratio"] - exact_scores["completion_ratio"], 3)
+        schemes[name] = entry
+        print(json.dumps({name: {k: v["ratio"] for k, v in rows.items()}}), flush=True)
+
+    print(json.dumps({
+        "map": {"rows": int(theta0.shape[0]), "features": int(theta0.shape[1]), "raw_bytes": raw},
+        "training": {"frames": len(frames), "steps_per_frame": args.steps_per_frame, "rays": args.rays,
+                     "wall_ms_per_primal_step": round(trained["step_ms"], 1),
+                     "iteration_cpu_ms": round(iteration_ms, 1),
+                     "wall_s": round(train_s, 1), "cached": trained["cached"]},
+        "targets": args.targets,
+        "exact_map_scores": exact_scores,
+        "schemes": schemes,
+        "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "load_1min": os.getloadavg()[0],
+                    "threads": args.threads},
+        "config": {"eval": asdict(cfg_eval)},
+    }, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,54 @@
+"""Value quantisers of map payloads: float16 of (theta - theta0), and the lattice theta0 + step * integer code.
+
+Both ends apply exactly these functions (numpy float32/float64 arithmetic, round half to even), so a receiver's
+replica is bit for bit what the sender computed. Error bounds: docs/wire-format.md, "Reconstruction".
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from transport.codec.config import MAX_LATTICE_CODE
+
+
+def dequantize_fp16(theta0: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """theta0 + h in float32, and exactly theta0 where h == 0 (the rule both ends apply)."""
+    q = theta0 + h.astype(np.float32)
+    np.copyto(q, theta0, where=h == 0)
+    return q
+
+
+def lattice_codes(theta0: np.ndarray, theta: np.ndarray, step: np.float32) -> np.ndarray | None:
+    """Nearest lattice codes rint((theta - theta0) / step), int64 [K], computed in float64; None when some
+    |code| > MAX_LATTICE_CODE (that version goes as exact float32). ``theta`` must be finite."""
+    r = np.rint((theta.astype(np.float64) - theta0) / np.float64(step))
+    if r.size and float(np.abs(r).max()) > MAX_LATTICE_CODE:
+        return None
+    return r.astype(np.int64)
+
+
+def lattice_values(theta0: np.ndarray, codes: np.ndarray, step: np.float32) -> np.ndarray:
+    """float32(theta0 + float32(float32(code) * step)), exactly theta0 where code == 0 (both ends' rule)."""
+    q = theta0 + codes.astype(np.float32) * step  # float32 throughout (step is a float32 scalar)
+    np.copyto(q, theta0, where=codes == 0)
+    return q
+
+
+def lattice_recover(theta0: np.ndarray, q: np.ndarray, step: np.float32) -> np.ndarray:
+    """The code of each float32 value ``q`` (int64 [K]): rint((q - theta0) / step) in float64, clipped to
+    +-MAX_LATTICE_CODE. Inverts :func:`lattice_values` exactly (wire-format.md); both ends apply it to the
+    same base bits, so a delta is exact even against a base that is not on the lattice."""
+    r = np.rint((q.astype(np.float64) - theta0) / np.float64(step))
+    return np.clip(r, -MAX_LATTICE_CODE, MAX_LATTICE_CODE, out=r).astype(np.int64)
+
+
+def counter_codes(counters: np.ndarray, step: int) -> np.ndarray:
+    """Nearest counter-lattice codes floor((u + step // 2) / step), int64 [K], clipped to +-MAX // step
+    (MAX = 2**31 - 1, so code * step is an int32 and code differences fit an int32)."""
+    lim = (2**31 - 1) // step
+    return np.clip((counters.astype(np.int64) + step // 2) // step, -lim, lim)
+
+
+def counter_values(codes: np.ndarray, step: int) -> np.ndarray:
+    """int32 [K] counters ``code * step`` of codes within :func:`counter_codes`' range."""
+    return (codes * step).astype(np.int32)
