@@ -121,6 +121,30 @@ def test_collect_from_checkpoints_with_and_without_config(tmp_path, monkeypatch)
     assert res.exit_code == 2 and "no agent checkpoint" in res.output and "Traceback" not in res.output
 
 
+def test_status_book_edges_and_history_survive_a_restart(tmp_path):
+    history = tmp_path / "status.jsonl"
+    book = StatusBook(history, "t")
+    policy = {"success": 0.05, "rate_bytes_per_s": None, "latency_s": 0.0, "up": True}
+    out0 = {"dst": 1, "policy": policy, "offered": 10, "delivered": 2, "dropped": 8, "bytes_delivered": 4000,
+            "last_sent_age_s": 3.0}
+    in1 = {"src": 0, "received": 2, "rejected": 1, "last_contact_age_s": 1.5}
+    now = time.time()
+    for rnd in (1, 2, 2, 3):  # a repeated round is recorded once
+        book.add(0, {"round": rnd, "frames": rnd, "losses": {"reconstruction": 1.0 / rnd, "dual": 0.0, "l2": 0.0,
+                                                            "dual_norm": 5.0}, "edges_out": [out0]}, now)
+    book.add(1, {"round": 1, "frames": 1, "edges_in": [in1]}, now - 2.0)
+    assert book.losses() == {"agent 0": {"reconstruction": [1.0, 0.5, 1 / 3], "dual": [0.0] * 3, "l2": [0.0] * 3}}
+    [edge] = book.edges(now)
+    assert edge["policy"] == "up p=0.05 unlimited 0ms" and (edge["offered"], edge["dropped"], edge["bytes"]) == \
+        (10, 8, 4000)
+    assert (edge["delivered"], edge["rejected"]) == (2, 1)  # what the receiver says arrived and refused
+    assert edge["last_contact_s"] == pytest.approx(3.5)  # its age in the receiver's status, plus that status's age
+    assert book.progress() == {0: (3, 3), 1: (1, 1)}
+    history.write_text(history.read_text() + '{"team": "t", "agent": 0, "rou')  # a collector killed mid-line
+    assert StatusBook(history, "t").losses() == book.losses()  # a restarted collector keeps the curves
+    assert StatusBook(history, "another-team").losses() is None
+
+
 class NoGroundTruth(FrameSubset):
     """The tiny room without its mesh, as a dataset without ground truth (TUM, 7-Scenes) looks."""
 

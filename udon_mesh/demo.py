@@ -439,7 +439,7 @@ def run_demo(cfg: DemoConfig, *, progress: ProgressLine | None = None) -> DemoRe
     team_cfg = load_team_config(config)  # the file we wrote must parse (a bug here is ours, not the user's)
     _prepare_kernel(line)
     team = Team(config, cfg.n_agents, out / "logs", cfg.threads)
-    book = StatusBook(out / HISTORY_FILE)
+    book = StatusBook(out / HISTORY_FILE, team_name)
     timings: dict[str, float] = {}
 
     def result(code: int, reason: str, collected: CollectResult | None = None) -> DemoResult:

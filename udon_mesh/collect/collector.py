@@ -417,7 +417,7 @@ def _run_live(cfg: CollectConfig, on_result, say) -> CollectResult:
     transport = observer_transport(r.team)
     if cfg.listen or cfg.connect:
         transport = transport.with_endpoints(listen=cfg.listen or None, connect=cfg.connect or None)
-    book = StatusBook(r.out / HISTORY_FILE)
+    book = StatusBook(r.out / HISTORY_FILE, r.team.name)
     with LiveSource(transport, view.codec, transport.team_key(), book=book) as live:
         say("waiting for agents")
         agents = live.wait_for_agents(r.timeout_s, expected=set(range(view.n_agents)))

@@ -101,11 +101,13 @@ class StatusEntry:
 class StatusBook:
     """Status messages of the team: the newest per agent, and each agent's loss history (one entry per round).
 
-    ``history_file``: JSON lines ``{"agent", "time", "round", "frames", "losses"}`` appended as statuses arrive
-    and read back on start, so a collector restarted on the same folder keeps the earlier curves.
+    ``history_file``: JSON lines ``{"team", "agent", "time", "round", "frames", "losses"}`` appended as statuses
+    arrive; the lines of ``team`` are read back on start, so a collector restarted on the same folder keeps the
+    earlier curves (and a folder reused by another team does not mix them in).
     """
 
     history_file: Path | None = None
+    team: str | None = None
     latest: dict[int, StatusEntry] = field(default_factory=dict)
     history: dict[int, dict[int, dict[str, float]]] = field(default_factory=dict)  # agent -> round -> losses
 
@@ -114,8 +116,9 @@ class StatusBook:
             for line in self.history_file.read_text().splitlines():
                 try:
                     row = json.loads(line)
-                    self._remember(int(row["agent"]), int(row["round"]), row.get("losses") or {})
-                except (ValueError, KeyError, TypeError):
+                    if row.get("team") == self.team:
+                        self._remember(int(row["agent"]), int(row["round"]), row.get("losses") or {})
+                except (ValueError, KeyError, TypeError, AttributeError):
                     continue  # a torn last line of a killed collector
 
     def add(self, agent: int, body: dict[str, Any], received: float | None = None) -> None:
@@ -125,7 +128,7 @@ class StatusBook:
         losses = {k: float(v) for k, v in (body.get("losses") or {}).items() if k in LOSS_KEYS}
         if self._remember(agent, int(body["round"]), losses) and self.history_file is not None:
             self.history_file.parent.mkdir(parents=True, exist_ok=True)
-            row = {"agent": agent, "time": round(received, 3), "round": int(body["round"]),
+            row = {"team": self.team, "agent": agent, "time": round(received, 3), "round": int(body["round"]),
                    "frames": int(body.get("frames", 0)), "losses": losses}
             with open(self.history_file, "a") as f:
                 f.write(json.dumps(row) + "\n")
