@@ -10,6 +10,7 @@ from rich.console import Console
 
 from udon_mesh.cli import bench as bench_cli
 from udon_mesh.cli import data as data_cli
+from udon_mesh.cli import demo as demo_cli
 from udon_mesh.cli import sim as sim_cli
 from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
 from udon_mesh.cli.map import MapRunConfig, run as run_map
@@ -25,6 +26,7 @@ app = typer.Typer(
 app.add_typer(data_cli.app, name="data")
 sim_cli.register(app)
 bench_cli.register(app)
+demo_cli.register(app)
 
 
 @app.command("map")
