@@ -80,8 +80,8 @@ class Profile:
 
 PROFILES = {
     # 3 agents x 1 torch thread, one new frame per round (10 steps of 2048 rays, 0.16 s each on a free core).
-    # Measured on 2 cores shared with other jobs (load ~10): ~6 s per round, 38-41 of each agent's 50 frames in
-    # 240 s, fused map 1.7 cm artifacts / 96 % completion; scoring 4 meshes took ~5 min at that load
+    # Measured on 2 cores shared with other jobs (load 12-15): 6-7 s per round, 35-39 of each agent's 50 frames
+    # in 240 s, fused map 1.8 cm artifacts / 94 % completion, 5 min in all (start 11 s, scoring 46 s)
     "default": Profile(n_frames=150, width=160, height=120, log2_table_size=16, rays_per_step=2048, primal_steps=10,
                        mesh_voxel=0.04, n_samples=200_000, duration_s=240.0, checkpoint_every=25),
     # seconds-long smoke runs (tests, CI): a tiny room and map
