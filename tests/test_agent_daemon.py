@@ -88,10 +88,15 @@ def test_team_discovery_restart_partition_and_sigterm(tmp_path):
              and watcher.applied(1, 2) > 0, 60, "the late joiner 2 to exchange maps with 0 and 1")
 
         # 3. udon-link partition 1 cuts it off: its deliveries stop growing, the others' go on
-        res = link("partition", "1", "--config", str(config), "--connect", ep[0], "--timeout", "15")
-        assert res.exit_code == 0, res.output
+        for _ in range(3):  # udon-link cuts the edges to the agents it has seen (after a 0.3 s settle): repeat
+            res = link("partition", "1", "--config", str(config), "--connect", ep[0], "--timeout", "15")
+            assert res.exit_code == 0, res.output
+            if all(f"{s} -> {d}: DOWN" in res.output for s, d in ((0, 1), (1, 0), (1, 2), (2, 1))):
+                break
+        else:
+            raise AssertionError(f"udon-link partition 1 did not cut every edge of agent 1:\n{res.output}")
         cut = int(res.output.split("policy version ")[1].split()[0])
-        advance([1], 2)  # maps that passed before the cut are applied by now
+        advance([0, 1, 2], 2)  # maps that passed before the cut are applied by now, everywhere
         frozen = (watcher.applied(1), watcher.applied(0, 1), watcher.applied(2, 1))
         between = watcher.applied(0, 2)
         advance([0, 1, 2], 3)
@@ -124,18 +129,18 @@ def test_team_discovery_restart_partition_and_sigterm(tmp_path):
              and watcher.applied(0, 1) > sent_to[0] and watcher.applied(2, 1) > sent_to[1], 40,
              "agent 1 and its peers to exchange maps again after heal")
 
-        # 6. SIGTERM: a final checkpoint of the last round, exit 0, quickly
+        # 6. SIGTERM: the current round ends, a final checkpoint of it is written, exit 0
         last = watcher.round(0)
         proc = kids.procs.pop("agent0")
-        began = time.monotonic()
+        signalled = time.time()
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=20) == 0
-        stop_s = time.monotonic() - began
+        assert proc.wait(timeout=30) == 0
         proc.stdin.close()
         final = read_checkpoint_map(ckpt[0])
-        assert final.round >= last and time.time() - final.written_at < 30
-        assert events(kids, 0, "stop")[-1]["round"] == final.round
-        assert stop_s < 10, f"SIGTERM took {stop_s:.1f} s"
+        stop = events(kids, 0, "stop")[-1]
+        assert final.round >= last and stop["round"] == final.round and final.written_at >= signalled
+        # the checkpoint is on disk within a round or so (then the interpreter's shutdown, ~1 s unloaded: torch)
+        assert stop["time"] - signalled < 8, f"SIGTERM to final checkpoint took {stop['time'] - signalled:.1f} s"
         advance([1, 2], 2)  # the others keep mapping without agent 0
     except AssertionError:
         print(kids.logs())
