@@ -25,7 +25,6 @@ from udon_mesh.agent.config import daemon_config, load_team_config
 from udon_mesh.agent.daemon import AgentDaemon
 from udon_mesh.agent.status import StatusLog
 from udon_mesh.cli.agent import app as agent_app
-from udon_mesh.data.registry import open_dataset
 
 TEAM = "agenttest"
 
