@@ -87,11 +87,17 @@ class TransportConfig:
 def load_transport_config(path: str | Path | None) -> TransportConfig:
     """The ``[transport]`` table of an agents.toml (defaults when ``path`` is None or the table is absent).
 
-    Relative ``zenoh_config`` / ``key_file`` paths are resolved against the file's folder.
+    Relative ``zenoh_config`` / ``key_file`` paths are resolved against the file's folder. When the file names
+    its team only in ``[team] name`` (as ``udon demo`` writes it), that is the transport team too.
     """
     if path is None:
         return TransportConfig()
-    return transport_config_from_dict(_read_toml(path).get("transport", {}), file=path)
+    doc = _read_toml(path)
+    table = dict(doc.get("transport", {}))
+    team_name = doc.get("team", {}).get("name") if isinstance(doc.get("team"), dict) else None
+    if "team" not in table and isinstance(team_name, str):
+        table["team"] = team_name
+    return transport_config_from_dict(table, file=path)
 
 
 def load_link_table(path: str | Path | None) -> LinkTable:

@@ -32,13 +32,12 @@ from udon_mesh.agent.config import SILENT_METHODS, DaemonConfig, TeamConfig
 from udon_mesh.agent.status import RoundRow, StatusLog, format_bytes
 from udon_mesh.consensus.base import ConsensusAgent, RoundStats
 from udon_mesh.consensus.factory import make_agent
-from udon_mesh.consensus.messages import MapMessage
+from udon_mesh.consensus.messages import MapMessage, initial_map as team_initial_map
 from udon_mesh.data.frame import RGBDDataset, SceneBounds
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import agent_frames
 from udon_mesh.errors import CheckpointError, UdonError
 from udon_mesh.map.decoders import Decoders, load_decoders
-from udon_mesh.map.hashgrid import HashGrid
 from udon_mesh.optim.mapper import Mapper
 
 BENIGN = ("replay", "stale")  # a duplicate or an older map than the one we hold: not worth a log line
@@ -483,8 +482,7 @@ class AgentDaemon:
 def initial_map(team: TeamConfig, bounds: SceneBounds) -> MapMessage:
     """Theta_initial (version 0, counters 0): every agent of ``team`` starts from it (Algorithm 1), and every
     reader of its map messages and snapshots (MapReceiver) needs it; drawn from the team seed and the grid."""
-    table = HashGrid(team.mapping.grid, bounds, seed=team.team.seed).table.detach()  # [P, F]
-    return MapMessage(0, 0, table.clone(), torch.zeros(table.shape, dtype=torch.int32))
+    return team_initial_map(team.mapping.grid, bounds, team.team.seed)
 
 
 def check_device(device: str) -> None:

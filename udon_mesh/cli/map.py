@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
-import typer
 
 from udon_mesh.cli.common import ProgressLog
 from udon_mesh.config import MapConfig

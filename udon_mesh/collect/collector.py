@@ -20,7 +20,7 @@ import os
 import time
 import tomllib
 import warnings
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -38,11 +38,11 @@ from udon_mesh.conf_parse import parse_dataclass
 from udon_mesh.config import MapConfig
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.fusion import fuse_maps
-from udon_mesh.consensus.messages import MapMessage
+from udon_mesh.consensus.messages import MapMessage, initial_map as team_initial_map
 from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import SplitConfig, agent_frames
-from udon_mesh.errors import ConfigError, UdonError
+from udon_mesh.errors import ConfigError
 from udon_mesh.evaluation.evaluate import EvalConfig, Scorer
 from udon_mesh.evaluation.meshing import save_ply
 from udon_mesh.evaluation.plots import atomic_output
@@ -50,7 +50,6 @@ from udon_mesh.evaluation.report import write_report
 from udon_mesh.evaluation.tables import mean_std
 from udon_mesh.map.decoders import Decoders, load_decoders
 from udon_mesh.map.field import NeuralField
-from udon_mesh.map.hashgrid import HashGrid
 
 METRICS = ("artifacts_cm", "holes_cm", "completion_ratio")
 FUSED = "fused"
@@ -122,8 +121,7 @@ def idle_cores(sample_s: float = 0.5) -> int:
 
 def initial_map(view: TeamView, dataset: RGBDDataset) -> MapMessage:
     """The team's common Theta_initial (version 0): the hash grid drawn from the team seed, zero counters."""
-    table = HashGrid(view.map.grid, dataset.bounds, seed=view.seed).table.detach()  # [P, F]
-    return MapMessage(0, 0, table.clone(), torch.zeros(table.shape, dtype=torch.int32))
+    return team_initial_map(view.map.grid, dataset.bounds, view.seed)
 
 
 class Collector:

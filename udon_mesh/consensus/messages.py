@@ -6,6 +6,10 @@ from dataclasses import dataclass
 
 import torch
 
+from udon_mesh.config import GridConfig
+from udon_mesh.data.frame import SceneBounds
+from udon_mesh.map.hashgrid import HashGrid
+
 
 @dataclass(frozen=True)
 class MapMessage:
@@ -20,3 +24,10 @@ class MapMessage:
     version: int
     theta: torch.Tensor
     counters: torch.Tensor
+
+
+def initial_map(grid: GridConfig, bounds: SceneBounds, seed: int) -> MapMessage:
+    """Theta_initial (version 0, zero counters): every agent of a team starts from it (Algorithm 1), and every
+    reader of the team's map messages and snapshots (``MapReceiver``) needs it. Drawn from the team seed."""
+    table = HashGrid(grid, bounds, seed=seed).table.detach()  # [P, F]
+    return MapMessage(0, 0, table.clone(), torch.zeros(table.shape, dtype=torch.int32))
