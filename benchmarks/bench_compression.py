@@ -112,11 +112,13 @@ def measure_delta(cfg: CodecConfig, initial: MapMessage, base: tuple | None, tar
 
 def measure_round(cfg: CodecConfig, initial: MapMessage, snaps: dict, versions: list[int]) -> dict:
     """One round of a sender with two peers in steady state, as in ``udon sim``: the newest of ``versions`` is
-    encoded for a peer that acked the previous one and for a peer that acked only the first (older base), after
-    the earlier versions went out (so the undo log packs a step, as every round); then each peer decodes."""
+    encoded for a peer that acked the previous one and for a peer that acked only the first (an older base, whose
+    full copy the sender built when it first used it: timed apart), after the earlier versions went out (so the
+    undo log packs a step, as every round); then each peer decodes its message."""
     cs = Codec(cfg, KEY, 1)
     sender = MapSender(cs, initial)
     near, far = MapReceiver(Codec(cfg, KEY, 2), initial), MapReceiver(Codec(cfg, KEY, 3), initial)
+    first_use = None
     for v in versions[:-1]:
         m = message(v, *snaps[v])
         near.decode(sender.encode(2, m), sender=1)
@@ -124,12 +126,15 @@ def measure_round(cfg: CodecConfig, initial: MapMessage, snaps: dict, versions: 
         if v == versions[0]:
             far.decode(sender.encode(3, m), sender=1)
             sender.on_ack(cs.open(far.ack_for(1), sender=3))
+        elif first_use is None:
+            _, first_use, _ = cpu_ms(lambda: sender.encode(3, m))  # builds the copy of the far base
     msg = message(versions[-1], *snaps[versions[-1]])
     (a, b), enc_cpu, enc_wall = cpu_ms(lambda: (sender.encode(2, msg), sender.encode(3, msg)))
     _, dec_cpu, dec_wall = cpu_ms(lambda: (near.decode(a, sender=1), far.decode(b, sender=1)))
     return {"bases": [versions[-2], versions[0]], "encode_both_cpu_ms": round(enc_cpu, 1),
             "encode_both_wall_ms": round(enc_wall, 1), "decode_each_cpu_ms": round(dec_cpu / 2, 1),
-            "decode_each_wall_ms": round(dec_wall / 2, 1)}
+            "decode_each_wall_ms": round(dec_wall / 2, 1),
+            "far_encode_building_its_base_copy_cpu_ms": round(first_use or 0.0, 1)}
 
 
 def iteration_cpu_ms(dataset, frame: int, args: argparse.Namespace) -> float:

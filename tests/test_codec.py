@@ -80,9 +80,10 @@ def fp16_view(theta: np.ndarray, theta0: np.ndarray) -> np.ndarray:
 
 
 def lattice_view(theta: np.ndarray, theta0: np.ndarray, step: float) -> np.ndarray:
-    """The lattice reconstruction of docs/wire-format.md: L(rint((theta - theta0) / step)), theta0 where code 0."""
+    """The lattice reconstruction of docs/wire-format.md: L(c), c = rint(float32(theta - theta0) * float32(1 / step)),
+    theta0 where c == 0."""
     s = np.float32(step)
-    code = np.rint((theta.astype(np.float64) - theta0.astype(np.float64)) / np.float64(s))
+    code = np.rint((theta - theta0).astype(np.float32) * np.float32(1.0 / float(s)))
     q = (theta0 + (code.astype(np.float32) * s)).astype(np.float32)
     return np.where(code == 0, theta0, q)
 

@@ -76,32 +76,36 @@ def rows_predict(idx: np.ndarray, d: np.ndarray, features: int) -> np.ndarray:
     first the elements of feature 0 as they are, then the others minus the difference of their row's feature 0
     (0 when that element is not listed). The F features of a row are touched together, so the second block is
     mostly zeros (docs/wire-format.md, "Map payload")."""
-    first = idx % features == 0
-    rest = ~first
+    feature = _feature(idx, features)
+    first = feature == 0
     with np.errstate(over="ignore"):
-        return np.concatenate([d[first], d[rest] - _row_first(idx, d, rest, features)]).astype(np.int32)
+        res = d - _row_heads(idx, feature, d, features)
+    return np.concatenate([res[first], res[~first]])
 
 
 def rows_unpredict(idx: np.ndarray, res: np.ndarray, features: int) -> np.ndarray:
     """Inverse of :func:`rows_predict`: the counter differences (int32 [K]) in element order."""
-    first = idx % features == 0
-    rest = ~first
+    feature = _feature(idx, features)
+    first = feature == 0
     n_first = int(first.sum())
-    d = np.empty(idx.size, np.int32)
-    d[first] = res[:n_first]
+    d = np.zeros(idx.size, np.int32)
+    d[first] = res[:n_first]  # the others stay 0 here, so _row_heads reads only feature-0 differences
+    rest = ~first
     with np.errstate(over="ignore"):
-        d[rest] = res[n_first:] + _row_first(idx, d, rest, features)
+        d[rest] = res[n_first:] + _row_heads(idx, feature, d, features)[rest]
     return d
 
 
-def _row_first(idx: np.ndarray, d: np.ndarray, rest: np.ndarray, features: int) -> np.ndarray:
-    """For the elements ``rest`` (bool [K]): ``d`` of their row's feature-0 element if listed, else 0 (int32).
-    Sorted indices put that element at most ``features - 1`` places before, so no search is needed."""
-    pos = np.flatnonzero(rest)  # [R]
-    heads = idx[pos] - idx[pos] % features
-    out = np.zeros(pos.size, np.int32)
-    for back in range(1, features):
-        cand = np.maximum(pos - back, 0)
-        hit = idx[cand] == heads
-        out[hit] = d[cand[hit]]
+def _feature(idx: np.ndarray, features: int) -> np.ndarray:
+    return idx & (features - 1) if features & (features - 1) == 0 else idx % features
+
+
+def _row_heads(idx: np.ndarray, feature: np.ndarray, d: np.ndarray, features: int) -> np.ndarray:
+    """int32 [K]: ``d`` of each element's row's feature-0 element when that one is listed and is not the element
+    itself, else 0. Sorted indices put it at most ``features - 1`` places before: shifts, no search."""
+    heads = idx - feature
+    out = np.zeros(idx.size, np.int32)
+    for back in range(1, min(features, idx.size)):
+        hit = idx[:-back] == heads[back:]  # [K - back]: element k - back is element k's row head
+        out[back:] = np.where(hit, d[:-back], out[back:])
     return out

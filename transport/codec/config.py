@@ -23,7 +23,7 @@ class CodecConfig:
     schema_version: int = 1  # envelope schema written (and the only one read); see SCHEMA_VERSIONS
     quantize: str = "none"  # "none": exact float32 maps; "fp16": float16 of (theta - initial); "lattice": theta
     # rounded to theta0 + lattice_step * integer (error <= lattice_step / 2, not accumulating); bounds in wire-format.md
-    lattice_step: float = 0.2  # lattice spacing of theta; bench_compression: <= 0.3 moves completion by <= 0.2 points
+    lattice_step: float = 0.2  # theta lattice spacing; bench_compression: <= 0.2 keeps completion within 0.12 points
     counter_step: int = 32  # lattice mode only: counters sent as multiples of this (error <= counter_step / 2)
     max_message_bytes: int = 32 * 2**20  # longest accepted message; a full fp32 snapshot of a dense 1.9M x 2 map
     # compresses to ~13 MB, so 32 MiB leaves room while bounding what a peer can make us hold

@@ -111,9 +111,9 @@ class MapSender(_MapEnd):
         super().__init__(codec, initial)
         self.epoch = secrets.randbits(63)  # names this sender's versions; a restarted sender gets a new one
         self._log = self._new_log()
-        # full copies of older versions that peers' deltas are against (base version -> theta, counters [P * F]):
-        # rebuilt once from the packed log when a peer's base changes, dropped when no peer uses them
-        self._bases: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # full copies of older versions that peers' deltas are against (base version -> theta, counters [P * F],
+        # lattice codes or None): rebuilt once from the packed log when a peer's base changes, dropped when unused
+        self._bases: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray | None]] = {}
         self._version = 0
         self._t, self._c = self._t0.copy(), self._c0.copy()  # current version as receivers rebuild it (updated)
         mode = codec.cfg.quantize
@@ -122,8 +122,7 @@ class MapSender(_MapEnd):
         # fp16: float16 [P * F] of (theta - theta0) of the current version (then _t == dequantised _h)
         self._h = np.zeros(self._t0.size, np.float16) if mode == "fp16" else None
         self._quantized = mode != "none"  # the current version is quantised (version 0 is, by definition)
-        self._tin = self._t0.copy() if self._quantized else None  # quantised: the newest input theta, exact
-        self._cin = self._c0.copy() if self._cstep > 1 else None  # counter lattice: the newest input counters
+        self._tin = self._t0.copy() if mode == "fp16" else None  # fp16: the newest input theta, exact
         # lattice: int32 [P * F] codes of the current version (then _t == lattice_values(_codes)); version 0: all 0
         self._codes = np.zeros(self._t0.size, np.int32) if mode == "lattice" else None
         self._acked: dict[int, tuple[int, int, frozenset[int]]] = {}  # peer -> (ack seq, version, held versions)
@@ -183,23 +182,23 @@ class MapSender(_MapEnd):
             raise ValueError(f"map version {msg.version} after version {self._version}: versions must increase")
         what = f"map version {msg.version}"
         t, c = _flat(msg, what, self._shape, check_finite=False)  # checked below where it changed
-        if self._quantized:  # the current version is quantised: look only where the input moved
-            moved = self._scratch.changed(t, c, self._tin, self._c if self._cin is None else self._cin)
+        if self._cstep > 1:
+            c = self._counters(c)
+        if self._quantized and self._codes is not None:  # lattice: new values only where a code or counter moved
+            codes = lattice_codes(self._t0, t, self._step)  # type: ignore[arg-type]
+            if codes is not None:
+                changed = self._scratch.changed(codes, c, self._codes, self._c)
+                new_t = lattice_values(self._t0[changed], codes[changed], self._step)  # type: ignore[arg-type]
+                self._commit(msg.version, changed, new_t, c[changed], None, codes[changed])
+                return
+        elif self._quantized:  # fp16, current version quantised: look only where the input moved
+            moved = self._scratch.changed(t, c, self._tin, self._c)
             q = self._quantize(self._t0[moved], t[moved])
             if q is not None:
-                target, h, codes = q  # only where the quantised value or the counter changed is there a new value
-                c_moved = c[moved] if self._cin is None else self._counters(c[moved])
-                keep = differs(target, c_moved, self._t[moved], self._c[moved])
-                changed = moved[keep]
-                self._commit(msg.version, changed, target[keep], c_moved[keep], None if h is None else h[keep],
-                             None if codes is None else codes[keep])
+                target, h, _ = q
+                self._commit(msg.version, moved, target, c[moved], h)
                 self._tin[moved] = t[moved]
-                if self._cin is not None:
-                    self._cin[moved] = c[moved]
                 return
-        if self._cin is not None:
-            self._cin = c.copy()
-            c = self._counters(c)
         q_all = None  # the general path: the whole reconstruction, compared with the current one
         if self._codec.cfg.quantize != "none":
             if not np.isfinite(t).all():
@@ -214,16 +213,16 @@ class MapSender(_MapEnd):
         self._commit(msg.version, changed, new_t, c[changed], None if h_all is None else h_all[changed],
                      None if codes_all is None or not self._quantized else codes_all[changed])
         self._h, self._quantized = h_all, q_all is not None
-        self._tin = t.copy() if self._quantized else None
-        if self._codes is not None and codes_all is not None:
-            self._codes = codes_all.astype(np.int32)
+        self._tin = t.copy() if h_all is not None else None
+        if codes_all is not None:
+            self._codes = codes_all
 
     def _counters(self, c: np.ndarray) -> np.ndarray:
         """Counters [K] on the counter lattice (int32)."""
         return counter_values(counter_codes(c, self._cstep), self._cstep)
 
     def _quantize(self, theta0: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, ...] | None:
-        """(reconstruction float32 [K], fp16 codes or None, lattice codes int64 or None) of ``theta`` [K]; None if it
+        """(reconstruction float32 [K], fp16 codes or None, lattice codes int32 or None) of ``theta`` [K]; None if it
         cannot be quantised (NaN/Inf, or out of range: |theta - theta0| > 65504 for fp16, > 2**21 steps)."""
         with np.errstate(over="ignore", invalid="ignore"):
             if self._step is not None:
@@ -258,12 +257,13 @@ class MapSender(_MapEnd):
         kept = set(self._log.versions())
         self._bases = {v: full for v, full in self._bases.items() if v in kept}
 
-    def _base_copy(self, base: int) -> tuple[np.ndarray, np.ndarray]:
+    def _base_copy(self, base: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Full theta/counters of logged version ``base``; keeps copies only of bases some peer uses now."""
         if base not in self._bases:
             t, c = self._t.copy(), self._c.copy()
             self._log.rebuild_full(base, t, c)
-            self._bases[base] = (t, c)
+            codes = None if self._step is None else lattice_recover(self._t0, t, self._step).astype(np.int32)
+            self._bases[base] = (t, c, codes)
         in_use = {self._base_for(p) for p in self._acked} | {base}
         self._bases = {v: full for v, full in self._bases.items() if v in in_use}
         return self._bases[base]
@@ -278,15 +278,21 @@ class MapSender(_MapEnd):
     def _seal(self, kind: str, base: int) -> bytes:
         cfg = self._codec.cfg
         versions = self._log.versions()
+        base_codes = None  # lattice codes of the base at `where` (None: recover them from its values)
         if versions and base == versions[-1]:  # the previous version: its undo step says where and what
             where, t_b, c_b = self._log.rebuild(base, self._t, self._c, np.empty(0, np.int64), self._scratch)
+            step = self._log.steps[-1]
+            if getattr(step, "codes", None) is not None:
+                base_codes = self._codes[where] + step.codes  # type: ignore[index, union-attr]
         elif base in versions:  # older: compare with a full copy of it, rebuilt once per base
-            full = self._base_copy(base)
-            where = self._scratch.changed(self._t, self._c, *full)
-            t_b, c_b = full[0][where], full[1][where]
+            t_full, c_full, codes_full = self._base_copy(base)
+            where = self._scratch.changed(self._t, self._c, t_full, c_full)
+            t_b, c_b = t_full[where], c_full[where]
+            base_codes = None if codes_full is None else codes_full[where]
         else:  # version 0, no longer in the log: compare with the initial map
             where = self._scratch.changed(self._t, self._c, self._t0, self._c0)
             t_b, c_b = self._t0[where], self._c0[where]
+            base_codes = np.zeros(where.size, np.int32)
         if self._fresh is not None and where is self._fresh[0]:
             t_v, c_v, h_v = self._fresh[1:]
         else:
@@ -297,7 +303,8 @@ class MapSender(_MapEnd):
         if self._h is not None:
             values, coding = planes_encode(h_v[changed]), "f16d"  # type: ignore[index]
         elif self._step is not None and self._quantized:  # lattice-code differences against the base
-            d = self._codes[idx] - lattice_recover(self._t0[idx], t_b[changed], self._step)  # type: ignore[index]
+            b_codes = lattice_recover(self._t0[idx], t_b[changed], self._step) if base_codes is None else base_codes[changed]
+            d = self._codes[idx].astype(np.int64) - b_codes  # type: ignore[index]
             values, coding, extra = planes_encode(zigzag_encode(d)), "lat", {"step": float(self._step)}
         else:
             values, coding = planes_encode(t_v[changed]), "f32"

@@ -19,12 +19,14 @@ def dequantize_fp16(theta0: np.ndarray, h: np.ndarray) -> np.ndarray:
 
 
 def lattice_codes(theta0: np.ndarray, theta: np.ndarray, step: np.float32) -> np.ndarray | None:
-    """Nearest lattice codes rint((theta - theta0) / step), int64 [K], computed in float64; None when some
-    |code| > MAX_LATTICE_CODE (that version goes as exact float32). ``theta`` must be finite."""
-    r = np.rint((theta.astype(np.float64) - theta0) / np.float64(step))
-    if r.size and float(np.abs(r).max()) > MAX_LATTICE_CODE:
+    """Nearest lattice codes rint(float32(theta - theta0) * float32(1 / step)), int32 [K], in float32 (the
+    bound in wire-format.md allows for its rounding); None when some |code| > MAX_LATTICE_CODE or is NaN (that
+    version goes as exact float32)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        r = np.rint((theta - theta0) * np.float32(1.0 / float(step)))  # float32 [K]
+    if r.size and not float(np.abs(r).max()) <= MAX_LATTICE_CODE:
         return None
-    return r.astype(np.int64)
+    return r.astype(np.int32)
 
 
 def lattice_values(theta0: np.ndarray, codes: np.ndarray, step: np.float32) -> np.ndarray:
