@@ -448,6 +448,9 @@ def run_demo(cfg: DemoConfig, *, progress: ProgressLine | None = None) -> DemoRe
         _write_summary(out, cfg, res, team.pids())
         return res
 
+    # Ctrl-C must stop the demo even when SIGINT was ignored in the parent (e.g. a shell's background job):
+    # Python leaves an inherited SIG_IGN in place, so install the KeyboardInterrupt handler explicitly.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     with _handling((signal.SIGTERM, signal.SIGHUP), _raise_interrupted):  # SIGINT: KeyboardInterrupt
         try:
             try:
