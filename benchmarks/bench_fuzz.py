@@ -1,0 +1,372 @@
+"""Fuzz a live udon-agent over Zenoh with bad messages; prints one JSON object.
+
+Run: ``.venv/bin/python benchmarks/bench_fuzz.py --messages 10000`` (~130 s on 2 busy cores; --messages 300: ~30 s).
+
+1. A tiny team in a run folder (agents.toml: 2 agents, a 48 x 36 synthetic room of 12 frames, a 4096-entry grid,
+   64 rays, B = 2, a team key file). A reference ``udon-agent --id 0 --rounds R`` runs with no peers; at the same
+   time (they never see each other: explicit loopback endpoints, multicast off) the same agent runs again with a
+   fresh checkpoint folder, connected to this process's raw Zenoh session.
+2. This process publishes ``--messages`` bad messages to it: on map/0/<k>, ack/0/<k>, ctl/link/<a>/<b> and as
+   snapshot queries (snapshot/0?from=<k>). Each starts from a real message (agent 1's map deltas and snapshot,
+   acks, snapshot requests, link tables, status) and is truncated, bit-flipped, extended, re-signed with a wrong
+   key, replaced by garbage, oversized, or changed and re-signed with the team key (forged sender, schema, team,
+   kind, envelope fields, replays and older seq of accepted control messages, version 0, payload fields, shapes,
+   dtypes, zstd bombs, NaN / Inf, index order and range). Key senders are ids the agent does not run: 1 (in the
+   team) and 2..32 on map keys, so that one round can take one map of each.
+3. The messages come from tests/procs/fuzz_messages.py: a shadow of the agent's receiving state (the same codec
+   calls as AgentDaemon and Node) gives each its expected reason; a message it would accept (or answer with a
+   snapshot fetch) is not sent. Pacing: a batch has
+   at most one map per key sender (Network keeps only the newest map of each peer) and then waits until the
+   agent's status message counts it, so no queue can drop anything (ZenohBus: 32 maps, 1024 acks).
+4. Checks: exit 0; the final checkpoint's theta and counters torch.equal to the reference's; the rejections in
+   the agent's last status equal the expected ones per (peer, reason). Messages the agent leaves uncounted by
+   design (replayed or older link tables: transport.node.BENIGN; keys outside the layout: ZenohBus.malformed,
+   which no status reports) are sent as a few probes and listed apart.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import queue
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import Counter
+from contextlib import ExitStack
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import zenoh
+
+from transport import keys
+from transport.codec import REASONS, Codec, Rejected
+from transport.config import TransportConfig
+from udon_mesh.agent.checkpoint import CheckpointMap, read_checkpoint_map
+from udon_mesh.agent.config import TeamConfig, load_team_config
+from udon_mesh.agent.daemon import initial_map
+from udon_mesh.data.registry import open_dataset
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests"))
+from procs.fuzz_messages import AGENT, PER_BATCH, Forger, Msg  # noqa: E402
+
+TEAM = "fuzz"
+
+TEAM_TOML = """\
+[transport]
+team = "{team}"
+key_file = "team.key"
+
+[team]
+n_agents = 2
+method = "udon"
+seed = 7
+
+[mapping]
+rays_per_step = 64
+primal_steps = 2
+
+[mapping.grid]
+log2_table_size = 12
+
+[codec]
+max_message_bytes = 4194304  # a dense snapshot of this map is ~1 MB; every oversize message costs 4 MiB
+
+[checkpoint]
+every_rounds = 0  # only the final one
+
+[daemon]
+threads = 1
+status_period_s = 0.05  # the fuzzer paces itself on the status messages' rejection counters
+log_period_s = 2.0
+
+[datasets.tiny]
+kind = "synthetic-room"
+n_frames = 12
+width = 48
+height = 36
+"""
+
+
+@dataclass(frozen=True)
+class FuzzConfig:
+    """One fuzz run."""
+
+    messages: int = 10_000  # bad messages to publish, the probes of uncounted kinds included
+    out: Path | None = None  # run folder (agents.toml, key, logs, checkpoints); None: a new temporary one (kept)
+    seed: int = 0  # the fuzzer's seed (the agents' seeds are in agents.toml)
+    rounds: int | None = None  # agent rounds; None: 6 per batch + 60 (a paced batch takes ~3 rounds)
+    probe_every: int = 2  # one probe of an uncounted kind every this many batches (0: none)
+    batch_timeout_s: float = 60.0  # longest wait for the agent to count one batch
+
+
+# -- the wire and the agents ----------------------------------------------------------------------------------------
+class Wire:
+    """This process's raw Zenoh session on the team's loopback network. It declares no liveliness token, so the
+    agent never takes it for a peer; it publishes bad bytes, asks snapshot queries, reads agent 0's status."""
+
+    def __init__(self, team: TeamConfig, key: bytes, listen: str):
+        self.team = team.name
+        self.session = zenoh.open(TransportConfig(team=self.team, listen=(listen,)).zenoh_config_object())
+        self.alive = threading.Event()
+        self.status: dict = {}  # the newest status body of agent 0
+        self._inbox: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+        self._codec = Codec(team.codec, key, 900)  # reads status messages only
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._declared = [
+            self.session.declare_subscriber(keys.status(self.team, AGENT), self._on_status),
+            self.session.liveliness().declare_subscriber(keys.alive(self.team, AGENT), self._on_alive, history=True),
+        ]
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        self._inbox.put(sample.payload.to_bytes())
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        (self.alive.set if sample.kind == zenoh.SampleKind.PUT else self.alive.clear)()
+
+    def send(self, msg: Msg) -> None:
+        if msg.channel in ("query", "badquery"):
+            for _ in self.session.get(msg.key, payload=msg.payload, timeout=5.0):
+                pass  # the agent's snapshot, or "not available yet"
+            return
+        pub = self._pubs.get(msg.key)
+        if pub is None:  # reliable and BLOCK, as the agents' own map publishers: nothing is lost on our side
+            pub = self._pubs[msg.key] = self.session.declare_publisher(
+                msg.key, reliability=zenoh.Reliability.RELIABLE, congestion_control=zenoh.CongestionControl.BLOCK)
+        pub.put(msg.payload)
+
+    def poll(self, timeout: float) -> None:
+        """Wait up to ``timeout`` seconds for status messages; keep the newest."""
+        try:
+            items = [self._inbox.get(timeout=timeout)]
+        except queue.Empty:
+            return
+        while not self._inbox.empty():
+            items.append(self._inbox.get_nowait())
+        for data in items:
+            try:
+                self.status = self._codec.decode_control(data, sender=AGENT, kind="status").body
+            except Rejected:
+                pass  # older than one already read (status goes with congestion control DROP)
+
+    def counted(self) -> Counter:
+        """(peer, reason) -> rejections, as the newest status message reports them (Node.rejections)."""
+        return Counter({(int(p), r): n for p, reasons in self.status.get("rejections", {}).items()
+                        for r, n in reasons.items()})
+
+    def close(self) -> None:
+        for pub in self._pubs.values():
+            pub.undeclare()
+        for item in reversed(self._declared):
+            item.undeclare()
+        self.session.close()
+
+
+class AgentProcess:
+    """``udon-agent ARGS`` as a child process, its output in ``<folder>/<name>.log``; killed if still running."""
+
+    def __init__(self, folder: Path, name: str, args: list[str]):
+        exe = Path(sys.executable).with_name("udon-agent")
+        self.cmd = ([str(exe)] if exe.exists() else [sys.executable, "-m", "udon_mesh.cli.agent"]) + args
+        self.log = folder / f"{name}.log"
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, (str(REPO), os.environ.get("PYTHONPATH"))))}
+        with open(self.log, "wb") as out:
+            self.proc = subprocess.Popen(self.cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                         env=env, cwd=folder)
+
+    def __enter__(self) -> AgentProcess:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+    def events(self, name: str) -> list[dict]:
+        out = []
+        for line in self.log.read_text(errors="replace").splitlines():
+            if line.startswith("{"):
+                try:
+                    event = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                if event.get("event") == name:
+                    out.append(event)
+        return out
+
+    def tail(self, n: int = 3000) -> str:
+        return self.log.read_text(errors="replace")[-n:]
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def write_team(folder: Path) -> Path:
+    (folder / "team.key").write_text("fuzz-team-key-" + os.urandom(16).hex() + "\n")
+    path = folder / "agents.toml"
+    path.write_text(TEAM_TOML.format(team=TEAM))
+    return path
+
+
+# -- the run --------------------------------------------------------------------------------------------------------
+def fuzz_agent(wire: Wire, forger: Forger, agent: AgentProcess, cfg: FuzzConfig) -> dict:
+    """Wait for the agent, publish the primers, then the batches, each once the agent counted the one before."""
+    deadline = time.monotonic() + 300
+    while not (wire.alive.is_set() and wire.status.get("round", 0) >= 1):
+        if agent.proc.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError(f"the fuzzed agent did not come up (exit {agent.proc.poll()}):\n{agent.tail()}")
+        wire.poll(0.2)
+    for msg in (primers := forger.make_primers()):
+        wire.send(msg)
+    expected: Counter = Counter()  # (peer, reason) the agent must count
+    uncounted, labels, channels = Counter(), Counter(), Counter()
+    sent, batches, stalls, stopped_early = 0, 0, [], False
+    began, first_round = time.monotonic(), wire.status["round"]
+    for batch in forger.batches(cfg.messages, cfg.probe_every):
+        for msg in batch:
+            wire.send(msg)
+            sent += 1
+            labels[f"{msg.channel}:{msg.label}"] += 1
+            channels[msg.channel] += 1
+            if msg.outcome.startswith("uncounted:"):
+                uncounted[f"{msg.channel}:{msg.label} ({msg.outcome.split(':', 1)[1]})"] += 1
+            else:
+                expected[(msg.peer, msg.outcome)] += 1
+        batches += 1
+        want, limit = sum(expected.values()), time.monotonic() + cfg.batch_timeout_s
+        while sum(wire.counted().values()) < want:
+            if agent.proc.poll() is not None:
+                stopped_early = True
+                break
+            if time.monotonic() > limit:
+                stalls.append(batches)
+                break
+            wire.poll(0.1)
+        if stopped_early:
+            break
+    return {"sent": sent, "expected": expected, "uncounted": uncounted, "labels": labels, "channels": channels,
+            "batches": batches, "stalls": stalls, "stopped_early": stopped_early, "primers": len(primers),
+            "fuzz_s": time.monotonic() - began, "agent_rounds": (first_round, wire.status["round"])}
+
+
+def final_map(checkpoint_dir: Path) -> CheckpointMap | None:
+    """The map in agent 0's final checkpoint under ``checkpoint_dir`` (None: it wrote none)."""
+    try:
+        return read_checkpoint_map(checkpoint_dir / f"agent_{AGENT}.ckpt")
+    except FileNotFoundError:
+        return None
+
+
+def by_reason(counts: Counter) -> dict[str, int]:
+    out: Counter = Counter()
+    for (_, reason), n in counts.items():
+        out[reason] += n
+    return dict(sorted(out.items()))
+
+
+def run(cfg: FuzzConfig) -> dict:
+    """Reference run and fuzzed run of agent 0 (concurrently: they never meet), then the checks (module doc)."""
+    began = time.monotonic()
+    folder = Path(cfg.out) if cfg.out else Path(tempfile.mkdtemp(prefix="bench_fuzz_"))
+    folder.mkdir(parents=True, exist_ok=True)
+    config = write_team(folder)
+    team = load_team_config(config)
+    key = team.transport.team_key()
+    n_batches = -(-cfg.messages // sum(PER_BATCH.values()))
+    rounds = cfg.rounds or 6 * n_batches + 60
+    lifetime = 120 + rounds  # --duration (s): a hard bound on each agent's life (a round takes ~0.05 s)
+    wire_ep = free_endpoint()
+    common = ["--id", str(AGENT), "--dataset", "tiny", "--config", str(config), "--rounds", str(rounds),
+              "--log-json", "--duration", str(lifetime)]
+    with ExitStack() as stack:  # the agents are stopped and the session closed, whatever happens
+        wire = Wire(team, key, wire_ep)
+        stack.callback(wire.close)
+        ref = stack.enter_context(AgentProcess(folder, "reference", common + [
+            "--listen", free_endpoint(), "--checkpoint-dir", str(folder / "reference")]))
+        fuzzed = stack.enter_context(AgentProcess(folder, "fuzzed", common + [
+            "--listen", free_endpoint(), "--connect", wire_ep, "--checkpoint-dir", str(folder / "fuzzed")]))
+        dataset = open_dataset("tiny", config_path=team.file)
+        forger = Forger(team, key, initial_map(team, dataset.bounds), cfg.seed)
+        stats = fuzz_agent(wire, forger, fuzzed, cfg)
+        deadline = time.monotonic() + lifetime
+        while fuzzed.proc.poll() is None and time.monotonic() < deadline:
+            wire.poll(0.2)  # its last status (sent as it stops) has the final counters
+        wire.poll(1.0)
+        agent_exit = fuzzed.proc.poll()
+        reference_exit = ref.proc.wait(timeout=max(1.0, deadline - time.monotonic()))
+    counted = wire.counted()
+    ref_map, fuz_map = (final_map(folder / run_name) for run_name in ("reference", "fuzzed"))
+    identical = (ref_map is not None and fuz_map is not None and ref_map.round == fuz_map.round
+                 and torch.equal(ref_map.theta, fuz_map.theta) and torch.equal(ref_map.counters, fuz_map.counters))
+    # the only queue drop an agent reports: maps replaced by a newer one of the same peer before the agent took
+    # them (Network.superseded); ZenohBus.overflow is in no status, but every message counted means none happened
+    rejected, dropped = sum(counted.values()), int(wire.status.get("maps_superseded", 0))
+    uncounted = dict(sorted(stats["uncounted"].items()))
+    unaccounted = stats["sent"] - dropped - sum(uncounted.values())
+    return {
+        "sent": stats["sent"],
+        "rejected": rejected,
+        "dropped_by_queue": dropped,
+        "uncounted_by_design": uncounted,
+        "rejected_equals_sent_minus_dropped": rejected == stats["sent"] - dropped,
+        "rejected_equals_sent_minus_dropped_and_uncounted": rejected == unaccounted,
+        "counted_as_expected": counted == stats["expected"],
+        "count_mismatches": {f"{p}/{r}": counted[(p, r)] - stats["expected"][(p, r)]  # peer/reason: counted - expected
+                             for p, r in sorted(set(counted) | set(stats["expected"]))
+                             if counted[(p, r)] != stats["expected"][(p, r)]},
+        "by_reason": by_reason(counted),
+        "expected_by_reason": by_reason(stats["expected"]),
+        "reasons_never_seen": sorted(set(REASONS) - set(by_reason(counted))),
+        "map_identical": identical,
+        "agent_exit": agent_exit,
+        "reference_exit": reference_exit,
+        "rounds": rounds,
+        "final_round": {"reference": ref_map and ref_map.round, "fuzzed": fuz_map and fuz_map.round},
+        "wall_s": round(time.monotonic() - began, 1),
+        "fuzz_s": round(stats["fuzz_s"], 1),
+        "batches": stats["batches"],
+        "agent_rounds_while_fuzzing": stats["agent_rounds"][1] - stats["agent_rounds"][0],
+        "stalled_batches": stats["stalls"],
+        "agent_stopped_before_the_fuzzer": stats["stopped_early"],
+        "primers_accepted": stats["primers"],
+        "sent_by_channel": dict(sorted(stats["channels"].items())),
+        "sent_by_mutation": dict(sorted(stats["labels"].items())),
+        "made_but_not_sent": dict(sorted(forger.filtered.items())),
+        "agent_log": {"rejected_events": sorted({e["reason"] for e in fuzzed.events("rejected")}),
+                      "stop": [e.get("reason") for e in fuzzed.events("stop")],
+                      "traceback": "Traceback" in fuzzed.log.read_text(errors="replace")},
+        "run_folder": str(folder),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--messages", type=int, default=FuzzConfig.messages)
+    ap.add_argument("--out", type=Path, default=None, help="run folder (default: a temporary one, kept)")
+    ap.add_argument("--seed", type=int, default=FuzzConfig.seed)
+    ap.add_argument("--rounds", type=int, default=None, help="agent rounds (default: 6 per batch + 60)")
+    ap.add_argument("--probe-every", type=int, default=FuzzConfig.probe_every)
+    args = ap.parse_args()
+    torch.set_num_threads(1)  # the agents have the cores
+    res = run(FuzzConfig(messages=args.messages, out=args.out, seed=args.seed, rounds=args.rounds,
+                         probe_every=args.probe_every))
+    print(json.dumps({"command": " ".join(["python", *sys.argv]), **res}, indent=2))
+    ok = res["agent_exit"] == 0 and res["map_identical"] and res["counted_as_expected"]
+    sys.exit(0 if ok else 1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,494 @@
+"""The bad messages of benchmarks/bench_fuzz.py (a fuzzer of a live udon-agent), and what the agent does with each.
+
+:class:`Forger` makes them from real valid messages of each channel the agent listens to (map/0/<k>, ack/0/<k>,
+ctl/link/<a>/<b>, snapshot queries): truncated, bit-flipped, extended, oversized, garbage, re-signed with a wrong
+key, or changed and re-signed with the team key (forged sender, schema, team, kind, envelope fields, replays and
+older seq of accepted control messages, version 0, map payload fields, shapes, dtypes, zstd bombs, NaN / Inf, index
+order and range, link-table bodies). :class:`Shadow` drives the same codec calls as AgentDaemon and Node on a copy
+of the agent's receiving state, so each message carries the reason the agent must count it under; a message the
+agent would accept (or answer with a snapshot fetch) is never handed out.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import struct
+from collections import Counter
+from dataclasses import dataclass
+from typing import Callable, Iterator
+
+import msgpack
+import numpy as np
+import torch
+import zstandard
+
+from transport import keys
+from transport.codec import MAP_KINDS, Codec, MapReceiver, MapSender, NeedSnapshot, Rejected
+from transport.codec.arrays import planes_encode, zigzag_encode
+from transport.link import LinkTable
+from transport.node import BENIGN
+from udon_mesh.agent.config import TeamConfig
+from udon_mesh.agent.daemon import CONTROL_KINDS
+from udon_mesh.consensus.messages import MapMessage
+from udon_mesh.errors import UdonError
+
+AGENT = 0  # the agent under fuzz
+OPERATOR = keys.OPERATOR_ID  # link tables are signed (and their rejections booked) as udon-link
+SENDERS = {"map": tuple(range(1, 33)), "ack": tuple(range(1, 9)), "query": (1, 2), "ctl": (OPERATOR,)}
+PER_BATCH = {"map": 32, "ack": 16, "ctl": 6, "query": 2}  # <= one map per key sender; 32 = ZenohBus map queue
+OVERSIZE_EVERY = 250  # every 250th message is 4 MiB + 1..1024 bytes
+WRONG_KEY = b"not-the-team-key-0123456789abcdef"
+TAG = 32  # HMAC-SHA256 tag bytes (docs/wire-format.md)
+JUNK = (None, -1, 0, 2**62, 2**64 - 1, "x", b"\0" * 16, [1], {"a": 1}, 1.5, True, float("nan"), float("inf"), "map")
+SENDABLE_NOT = ("accepted", "adopted", "need_snapshot")  # outcomes that would change state or fetch a snapshot
+
+
+@dataclass(frozen=True)
+class Msg:
+    """One bad message and what the shadow says the agent will do with it."""
+
+    channel: str  # map | ack | ctl | query (counted) or badkey | badquery (outside the key layout)
+    key: str  # Zenoh key (query: selector)
+    peer: int  # who the agent books a rejection under (the key's sender; link tables: OPERATOR)
+    payload: bytes
+    label: str  # the mutation
+    outcome: str  # a REASONS code, or "uncounted:<why>"
+
+
+# -- bytes ---------------------------------------------------------------------------------------------------------
+def sign(packed: bytes, key: bytes) -> bytes:
+    return packed + hmac.new(key, packed, hashlib.sha256).digest()
+
+
+def resign(data: bytes, mutate: Callable[[dict], object], key: bytes) -> bytes:
+    """``data`` with its envelope changed by ``mutate`` and signed again, as a key holder could."""
+    env = msgpack.unpackb(data[:-TAG], raw=False)
+    mutate(env)
+    return sign(msgpack.packb(env, use_bin_type=True), key)
+
+
+def rle_bomb(total: int, stated: int | None) -> bytes:
+    """A valid zstd frame (RFC 8878) of ``total`` zero bytes in 128 KiB RLE blocks (4 bytes each) whose header
+    states ``stated`` bytes (None: no size)."""
+    block = 1 << 17
+    frame = bytearray(struct.pack("<I", 0xFD2FB528) + bytes([0x00 if stated is None else 0xC0, 10 << 3]))
+    if stated is not None:
+        frame += struct.pack("<Q", stated)
+    n = max(1, total // block)
+    for i in range(n):
+        frame += struct.pack("<I", (block << 3) | (1 << 1) | int(i == n - 1))[:3] + b"\0"
+    return bytes(frame)
+
+
+def real_maps(team: TeamConfig, key: bytes, initial: MapMessage, rng: np.random.Generator) -> list[bytes]:
+    """Agent 1's map as it would send it to agent 0: version 1 (delta against 0), its snapshot, and version 2 as
+    a delta against version 1 (after agent 0 acked 1). 5% of rows move by N(0, 1e-2) per version."""
+    sender = MapSender(Codec(team.codec, key, 1), initial)
+    theta, counters = initial.theta.clone(), initial.counters.clone()  # [P, F]
+    out = []
+    for version in (1, 2):
+        rows = torch.from_numpy(rng.random(theta.shape[0]) < 0.05)  # [P]
+        theta[rows] += torch.from_numpy(rng.normal(0, 1e-2, (int(rows.sum()), theta.shape[1])).astype(np.float32))
+        counters[rows] += version
+        out.append(sender.encode(AGENT, MapMessage(1, version, theta.clone(), counters.clone())))
+        if version == 1:
+            out.append(sender.encode_snapshot())
+            receiver = MapReceiver(Codec(team.codec, key, AGENT), initial)
+            receiver.decode(out[0], sender=1)
+            assert sender.on_ack(Codec(team.codec, key, 1).open(receiver.ack_for(1), sender=AGENT))
+    return out
+
+
+# -- what the agent does with a message -----------------------------------------------------------------------------
+class Shadow:
+    """The agent's receiving state, driven by the same codec calls as AgentDaemon (maps, acks, snapshot requests)
+    and Node (link tables). Only accepted messages change it; the fuzzer sends none but its primers."""
+
+    def __init__(self, team: TeamConfig, key: bytes, initial: MapMessage):
+        self._initial = initial
+        self.codec = Codec(team.codec, key, AGENT)  # AgentDaemon.codec
+        self.receiver = MapReceiver(self.codec, initial)
+        self.node_codec = Codec(team.codec, key, AGENT)  # Node.codec
+        self.table = team.links.copy()
+
+    def outcome(self, channel: str, peer: int, data: bytes, *, commit: bool = False) -> str:
+        """A REASONS code (rejected and counted), "uncounted:<why>", "accepted", "adopted" (a newer link table) or
+        "need_snapshot"; the last three change nothing here unless ``commit``."""
+        saved = self.codec.state_dict(), self.node_codec.state_dict()
+        out = self._outcome(channel, peer, data)
+        if out in SENDABLE_NOT and not commit:
+            self.codec.load_state_dict(saved[0])
+            self.node_codec.load_state_dict(saved[1])
+            if channel == "map":
+                self.receiver = MapReceiver(self.codec, self._initial)
+        return out
+
+    def _outcome(self, channel: str, peer: int, data: bytes) -> str:
+        if channel in ("badkey", "badquery"):
+            return "uncounted:malformed"  # ZenohBus.malformed: counted, but in no status message
+        try:
+            if channel == "map":  # AgentDaemon._on_map
+                self.receiver.receive(self.codec.open(data, sender=peer, kinds=MAP_KINDS))
+            elif channel in ("ack", "query"):  # AgentDaemon._on_incoming
+                self.codec.open(data, sender=peer, kinds=CONTROL_KINDS)
+            else:  # Node._on_table
+                env = self.node_codec.decode_control(data, sender=OPERATOR, kind="link_table")
+                try:
+                    table = LinkTable.from_edges(env.body["edges"], default=self.table.default, version=env.version)
+                except UdonError:  # as Node: booked bad_body, though the codec already took its seq
+                    return "bad_body"
+                return "adopted" if table.newer_than(self.table) else "accepted"
+        except NeedSnapshot:
+            return "need_snapshot"
+        except Rejected as err:
+            if channel == "ctl" and err.reason_code in BENIGN:
+                return f"uncounted:{err.reason_code}"
+            return err.reason_code
+        return "accepted"
+
+
+# -- bad messages ---------------------------------------------------------------------------------------------------
+class Forger:
+    """Bad messages for agent 0, each made from a real valid message of its channel (see the module docstring)."""
+
+    def __init__(self, team: TeamConfig, key: bytes, initial: MapMessage, seed: int):
+        self.team, self.key, self.cfg = team.name, key, team.codec
+        self.rng = np.random.default_rng(seed)
+        self.shape = tuple(initial.theta.shape)  # [P, F]
+        self.n = initial.theta.numel()
+        self.shadow = Shadow(team, key, initial)
+        self._codecs: dict[int, Codec] = {}
+        self._maps = real_maps(team, key, initial, self.rng)
+        self._as: dict[tuple[int, int], bytes] = {}  # (map index, sender) -> that map re-signed as the sender
+        self.primers: dict[tuple[str, int], bytes] = {}  # (channel, peer) -> accepted control message
+        self.made = 0  # bad messages made
+        self.filtered: Counter[str] = Counter()  # "channel:label->outcome" made but not sent
+        generic = ("truncate_short", "truncate", "bitflip", "extend", "wrong_key", "garbage", "forged_sender",
+                   "schema", "team", "kind", "envelope", "junk", "wrong_kind")
+        body = {"map": ("version_zero", "body_keys", "body_types", "shape", "initial", "dtype", "lattice_step",
+                        "base_window", "nnz_bomb", "nnz_over", "zstd_truncate", "zstd_flip", "zstd_bomb",
+                        "zstd_length", "non_finite", "index_range", "index_order", "lattice_code"),
+                "ack": ("control_body", "replay", "stale"), "query": ("control_body", "replay", "stale"),
+                "ctl": ("table_body", "table_edge", "table_signer")}
+        self.labels = {ch: generic + extra for ch, extra in body.items()}
+
+    def codec(self, agent: int) -> Codec:
+        if agent not in self._codecs:
+            self._codecs[agent] = Codec(self.cfg, self.key, agent)
+        return self._codecs[agent]
+
+    def pick(self, seq):
+        return seq[int(self.rng.integers(len(seq)))]
+
+    def key_of(self, channel: str, peer: int) -> str:
+        if channel == "map":
+            return keys.map_msg(self.team, AGENT, peer)
+        if channel == "ack":
+            return keys.ack(self.team, AGENT, peer)
+        if channel == "query":
+            return f"{keys.snapshot(self.team, AGENT)}?from={peer}"
+        return keys.ctl_link(self.team, int(self.rng.integers(0, 3)), self.pick((None, 0, 1, 2)))
+
+    # valid messages of each channel, from ``peer``
+    def valid(self, channel: str, peer: int) -> bytes:
+        if channel == "map":
+            i = int(self.rng.integers(len(self._maps)))
+            if (i, peer) not in self._as:
+                self._as[(i, peer)] = resign(self._maps[i], lambda e: e.update(sender=peer), self.key)
+            return self._as[(i, peer)]
+        if channel == "ack":
+            return self.codec(peer).encode_control("ack", self.held(), version=3)
+        if channel == "query":
+            return self.codec(peer).encode_control("snapshot_request", self.held(), version=3)
+        edge = {"src": 1, "dst": AGENT, "success": 0.5, "rate_bytes_per_s": 1e6, "latency_s": 0.01, "up": True}
+        version = int(self.rng.integers(1, 99))  # newer than the agent's table: never sent as it is
+        return self.codec(OPERATOR).encode_control("link_table", {"edges": [edge]}, version=version)
+
+    def held(self) -> dict:
+        return {"target": AGENT, "epoch": int(self.rng.integers(0, 2**62)), "version": 3, "held": [1, 2, 3]}
+
+    def make_primers(self) -> list[Msg]:
+        """One accepted control message per control channel and sender, so that their replays exist. A link
+        table of version 0 without edges is the agent's own table again: accepted, not adopted."""
+        out = []
+        for channel, kind in (("ack", "ack"), ("query", "snapshot_request"), ("ctl", "link_table")):
+            for peer in SENDERS[channel]:
+                if channel == "ctl":
+                    data = self.codec(OPERATOR).encode_control("link_table", {"edges": []}, version=0)
+                else:
+                    data = self.codec(peer).encode_control(kind, self.held(), version=3)
+                outcome = self.shadow.outcome(channel, peer, data, commit=True)
+                assert outcome == "accepted", (channel, outcome)
+                self.primers[(channel, peer)] = data
+                out.append(Msg(channel, self.key_of(channel, peer), peer, data, "primer", outcome))
+        return out
+
+    # one bad message
+    def make(self, channel: str, peer: int) -> Msg:
+        self.made += 1
+        for _ in range(100):
+            label = "oversize" if self.made % OVERSIZE_EVERY == 0 else self.pick(self.labels[channel])
+            if label in ("replay", "stale") and (channel, peer) not in self.primers:
+                continue
+            data = getattr(self, f"_m_{label}")(self.valid(channel, peer), channel, peer)
+            outcome = self.shadow.outcome(channel, peer, data)
+            if outcome not in SENDABLE_NOT:
+                return Msg(channel, self.key_of(channel, peer), peer, data, label, outcome)
+            self.filtered[f"{channel}:{label}->{outcome}"] += 1
+        raise RuntimeError(f"no bad {channel} message after 100 tries: {self.filtered}")
+
+    def probe(self) -> Msg:
+        """A message the agent rejects without counting it where a status message shows it."""
+        what = self.pick(("ctl_replay", "ctl_stale", "badkey", "badquery"))
+        if what in ("ctl_replay", "ctl_stale"):
+            primer = self.primers[("ctl", OPERATOR)]
+            data = primer if what == "ctl_replay" else resign(primer, lambda e: e.update(
+                seq=e["seq"] - int(self.rng.integers(1, 10**6))), self.key)
+            return Msg("ctl", self.key_of("ctl", OPERATOR), OPERATOR, data, what,
+                       self.shadow.outcome("ctl", OPERATOR, data))
+        data = self.valid("map", 1)[: int(self.rng.integers(1, 200))]
+        if what == "badkey":  # ids keys.parse refuses
+            bad_id, kind = self.pick(("x", "01", "-1", str(OPERATOR), str(10**9))), self.pick(("map", "ack"))
+            return Msg("badkey", f"udon/{self.team}/{kind}/{AGENT}/{bad_id}", -1, data, what, "uncounted:malformed")
+        # no requester the bus can read (it parses `from` with int(): "01" or "+1" would be agent 1)
+        bad_from = self.pick(("", "x", "-1", "1.0", str(OPERATOR), str(10**9)))
+        selector = keys.snapshot(self.team, AGENT) + self.pick(("", f"?from={bad_from}", "?to=1"))
+        return Msg("badquery", selector, -1, data, what, "uncounted:malformed")
+
+    def batches(self, total: int, probe_every: int) -> Iterator[list[Msg]]:
+        """Batches of bad messages, ``total`` in all: PER_BATCH per channel (one map per key sender) in a random
+        order, made in the order they are sent (a link table that only LinkTable refuses still moves the seq
+        the agent's Node holds, so their order matters)."""
+        made, b = 0, 0
+        slots = [(ch, SENDERS[ch][i % len(SENDERS[ch])]) for ch, n in PER_BATCH.items() for i in range(n)]
+        while made < total:
+            batch = [self.make(*slots[i]) for i in self.rng.permutation(len(slots))[: total - made]]
+            if probe_every and b % probe_every == probe_every - 1 and len(batch) < total - made:
+                batch.append(self.probe())
+            made, b = made + len(batch), b + 1
+            yield batch
+
+    # -- mutations: (a valid message of the channel, channel, peer) -> bad bytes ------------------------------------
+    def _m_truncate_short(self, src, ch, peer):
+        return src[: int(self.rng.integers(1 if ch == "query" else 0, TAG + 1))]  # a query needs a payload
+
+    def _m_truncate(self, src, ch, peer):
+        return src[: int(self.rng.integers(TAG + 1, len(src)))]
+
+    def _m_bitflip(self, src, ch, peer):
+        out = bytearray(src)
+        for i in self.rng.choice(len(out), int(self.rng.integers(1, 9)), replace=False):
+            out[i] ^= 1 << int(self.rng.integers(8))
+        return bytes(out)
+
+    def _m_extend(self, src, ch, peer):
+        return src + self.rng.bytes(int(self.rng.integers(1, 65)))
+
+    def _m_oversize(self, src, ch, peer):  # one byte to 1 KiB past max_message_bytes
+        return src + bytes(self.cfg.max_message_bytes - len(src) + int(self.rng.integers(1, 1025)))
+
+    def _m_wrong_key(self, src, ch, peer):
+        return resign(src, lambda e: None, WRONG_KEY)
+
+    def _m_garbage(self, src, ch, peer):
+        return self.rng.bytes(int(self.rng.integers(1, 4096)))
+
+    def _m_forged_sender(self, src, ch, peer):  # the key names one sender, the envelope another
+        other = self.pick([a for a in (AGENT, 1, 2, 5, 99, OPERATOR) if a != peer])
+        return resign(src, lambda e: e.update(sender=other), self.key)
+
+    def _m_schema(self, src, ch, peer):
+        return resign(src, lambda e: e.update(schema=self.pick((0, 2, 99, 2**40, "1", None, -1, 1.5))), self.key)
+
+    def _m_team(self, src, ch, peer):
+        return resign(src, lambda e: e.update(team=self.pick(("rivals", "", self.team.upper(), 7, None))), self.key)
+
+    def _m_kind(self, src, ch, peer):
+        return resign(src, lambda e: e.update(kind=self.pick(("bogus", "MAP", "", "ack ", "k" * 300))), self.key)
+
+    def _m_envelope(self, src, ch, peer):
+        env = msgpack.unpackb(src[:-TAG], raw=False)
+        choice = int(self.rng.integers(9))
+        if choice == 0:
+            env.pop(self.pick(sorted(env)))
+        elif choice == 1:
+            env["extra"] = 1
+        elif choice == 2:
+            env[self.pick(("ts", "seq", "version", "sender"))] = self.pick((-1, 2**63, 2**64 - 1, "1", 1.0, [1]))
+        elif choice == 3:
+            env["body"] = self.pick(([1, 2], "body", None, b"\0"))
+        elif choice == 4:
+            return sign(b"\xc1" + src[1:-TAG], self.key)  # 0xc1: a byte msgpack never uses
+        elif choice == 5:
+            return sign(msgpack.packb(list(env.values()), use_bin_type=True), self.key)  # not a map
+        elif choice == 6:
+            return sign(src[:-TAG] + b"\x00", self.key)  # trailing data
+        elif choice == 7:
+            return sign(b"\x91" * 5000 + b"\xc0", self.key)  # 5000 nested arrays
+        else:
+            return sign(b"\xdf\xff\xff\xff\xff", self.key)  # a map header claiming 2^32 - 1 entries
+        return sign(msgpack.packb(env, use_bin_type=True), self.key)
+
+    def _m_junk(self, src, ch, peer):  # as tests/test_codec.py's fuzz loop: one field of envelope or body := junk
+        def mutate(env):
+            where = env["body"] if self.rng.random() < 0.6 and env["body"] else env
+            where[self.pick(sorted(where))] = self.pick(JUNK)
+
+        return resign(src, mutate, self.key)
+
+    def _m_wrong_kind(self, src, ch, peer):  # a real message of a kind this key does not carry, from the peer
+        signer = self.codec(peer)
+        if ch == "map":
+            return self.pick((lambda: signer.encode_control("ack", self.held(), version=3),
+                              lambda: signer.encode_control("snapshot_request", self.held()),
+                              lambda: signer.encode_control("status", {"round": 3, "frames": 1}),
+                              lambda: signer.encode_control("link_query", {"src": 1})))()
+        if ch == "ctl":
+            return self.pick((lambda: resign(self._maps[0], lambda e: e.update(sender=OPERATOR), self.key),
+                              lambda: signer.encode_control("link_ctl", {"src": 1, "dst": None, "up": False}),
+                              lambda: signer.encode_control("status", {"round": 3})))()
+        return self.pick((lambda: resign(self._maps[0], lambda e: e.update(sender=peer), self.key),
+                          lambda: signer.encode_control("status", {"round": 3}),
+                          lambda: signer.encode_control("link_table", {"edges": []})))()
+
+    # map payloads (docs/wire-format.md, "Map payload"); versions stay >= 1, newer than the nothing the agent holds
+    def _body(self, src, mutate):
+        return resign(src, lambda e: mutate(e["body"], e), self.key)
+
+    def _m_version_zero(self, src, ch, peer):
+        return resign(src, lambda e: e.update(version=0), self.key)
+
+    def _m_body_keys(self, src, ch, peer):
+        return self._body(src, lambda b, e: b.pop(self.pick(sorted(b))) if self.rng.random() < 0.5
+                          else b.update(extra=self.pick(JUNK)))
+
+    def _m_body_types(self, src, ch, peer):
+        field, value = self.pick((("epoch", -1), ("base", 2**63), ("nnz", True), ("zstd", "x"), ("init", [1] * 16),
+                                  ("window", 1.5), ("nnz", -5), ("epoch", None)))
+        return self._body(src, lambda b, e: b.update({field: value}))
+
+    def _m_shape(self, src, ch, peer):
+        p, f = self.shape
+        shape = self.pick(([p, f + 1], [f, p], [p], "x", [p, f, 1], [-p, f], [p * 2, f], None))
+        return self._body(src, lambda b, e: b.update(shape=shape))
+
+    def _m_initial(self, src, ch, peer):
+        return self._body(src, lambda b, e: b.update(init=self.rng.bytes(self.pick((16, 15, 0)))))
+
+    def _m_dtype(self, src, ch, peer):
+        if self.rng.random() < 0.5:
+            return self._body(src, lambda b, e: b.update(values=self.pick(("f64", "i8", "F32", 7, None))))
+        return self._body(src, lambda b, e: b.update(counters=self.pick(("i64", "", None, "I32ZD"))))
+
+    def _m_lattice_step(self, src, ch, peer):
+        step = self.pick((2.0, 0.0, -0.5, float("nan"), float("inf"), 1e-30, 0.1, "0.2"))
+        return self._body(src, lambda b, e: b.update(values="lat", step=step))
+
+    def _m_base_window(self, src, ch, peer):
+        def mutate(b, e):
+            v = e["version"]
+            b.update(self.pick(({"base": v}, {"base": v + 5}, {"window": v + 1}, {"base": 1, "window": 2},
+                                {"base": 1} if e["kind"] == "snapshot" else {"base": v, "window": 0})))
+            if "base" in b and b["base"] >= 1 and self.rng.random() < 0.5:
+                e["version"] = b["base"] + 2  # base < version, but not held (NeedSnapshot: filtered) or < window
+        return self._body(src, mutate)
+
+    def _m_nnz_bomb(self, src, ch, peer):
+        return self._body(src, lambda b, e: b.update(nnz=self.pick((10**9, 2**62, self.n * 1000))))
+
+    def _m_nnz_over(self, src, ch, peer):
+        return self._body(src, lambda b, e: b.update(nnz=self.n + int(self.rng.integers(1, 1000))))
+
+    def _m_zstd_truncate(self, src, ch, peer):
+        return self._body(src, lambda b, e: b.update(zstd=b["zstd"][: int(self.rng.integers(0, len(b["zstd"])))]))
+
+    def _m_zstd_flip(self, src, ch, peer):
+        def mutate(b, e):
+            z = bytearray(b["zstd"])
+            z[int(self.rng.integers(len(z)))] ^= 1 << int(self.rng.integers(8))
+            b["zstd"] = bytes(z)
+        return self._body(src, mutate)
+
+    def _m_zstd_bomb(self, src, ch, peer):  # 1 GiB of zeros in ~32 kB; the header states 1 GiB, nothing, or the truth
+        def mutate(b, e):
+            size = b["nnz"] * 12 if b["values"] != "f16d" else b["nnz"] * 10
+            b["zstd"] = rle_bomb(2**30, self.pick((2**30, None, size)))
+        return self._body(src, mutate)
+
+    def _m_zstd_length(self, src, ch, peer):  # a sound frame of the wrong length
+        def mutate(b, e):
+            size = b["nnz"] * 12 + int(self.pick((-12, -1, 1, 12, 4096)))
+            b["zstd"] = zstandard.ZstdCompressor(write_checksum=True).compress(bytes(max(0, size)))
+        return self._body(src, mutate)
+
+    def forge(self, src, idx, values, dcounts, coding="f32", **fields) -> bytes:
+        """``src`` with its payload replaced by changed elements ``idx`` [K] (gaps may be 0), their values and
+        counter differences, as byte planes in one zstd frame."""
+        gaps = np.diff(np.asarray(idx, np.int64), prepend=-1).astype("<u4")
+        if coding == "lat":
+            vals = zigzag_encode(np.asarray(values))  # lattice-code differences
+        else:
+            vals = np.asarray(values, {"f32": "<f4", "f16d": "<f2"}[coding])
+        raw = planes_encode(gaps) + planes_encode(vals) + planes_encode(zigzag_encode(np.asarray(dcounts, np.int32)))
+        blob = zstandard.ZstdCompressor(write_checksum=True).compress(raw)
+        return self._body(src, lambda b, e: b.update(nnz=len(idx), values=coding, zstd=blob, **fields))
+
+    def _some_idx(self, k: int) -> np.ndarray:
+        return np.sort(self.rng.choice(self.n, k, replace=False))
+
+    def _m_non_finite(self, src, ch, peer):
+        k = int(self.rng.integers(1, 64))
+        values = self.rng.normal(0, 1e-2, k)
+        values[int(self.rng.integers(k))] = self.pick((np.nan, np.inf, -np.inf))
+        return self.forge(src, self._some_idx(k), values, np.ones(k, np.int32), self.pick(("f32", "f16d")))
+
+    def _m_index_range(self, src, ch, peer):
+        k = int(self.rng.integers(1, 64))
+        idx = self._some_idx(k)
+        idx[-1] = self.n + int(self.rng.integers(0, 2**20))
+        return self.forge(src, idx, np.zeros(k), np.ones(k, np.int32))
+
+    def _m_index_order(self, src, ch, peer):  # an index listed twice: a gap of 0
+        k = int(self.rng.integers(2, 64))
+        idx = self._some_idx(k)
+        j = int(self.rng.integers(1, k))
+        idx[j] = idx[j - 1]
+        return self.forge(src, idx, np.zeros(k), np.ones(k, np.int32))
+
+    def _m_lattice_code(self, src, ch, peer):  # lattice codes beyond +-2^21 steps
+        k = int(self.rng.integers(1, 64))
+        codes = np.full(k, 2**21 + int(self.rng.integers(1, 2**20)), np.int64) * self.pick((1, -1))
+        return self.forge(src, self._some_idx(k), codes.astype(np.int32), np.ones(k, np.int32), "lat", step=0.25)
+
+    # control bodies (ack / snapshot_request, link_table)
+    def _m_control_body(self, src, ch, peer):
+        def mutate(b, e):
+            field = self.pick(sorted(b) + ["extra"])
+            if self.rng.random() < 0.3:
+                b.pop(field, None)
+            else:
+                b[field] = self.pick((-1, 10**9, "0", None, float("nan"), float("inf"), 1.5, list(range(66)),
+                                      ["a"], [-1], {"a": [[[[[1]]]]]}))
+        return self._body(src, mutate)
+
+    def _m_replay(self, src, ch, peer):
+        return self.primers[(ch, peer)]
+
+    def _m_stale(self, src, ch, peer):
+        return resign(self.primers[(ch, peer)], lambda e: e.update(seq=e["seq"] - int(self.rng.integers(1, 10**6))),
+                      self.key)
+
+    def _m_table_body(self, src, ch, peer):
+        edges = self.pick(("x", [1], None, [{"src": 1}], [{"src": 1, "dst": 0, "extra": 1}] * 2,
+                           [{"src": 1, "dst": 0}] * 4097))
+        return self._body(src, lambda b, e: b.update(edges=edges))
+
+    def _m_table_edge(self, src, ch, peer):  # one edge field out of range (the schema), or an edge LinkTable refuses
+        field, value = self.pick((("success", 2.0), ("success", float("nan")), ("latency_s", -1.0),
+                                  ("latency_s", 1e9), ("rate_bytes_per_s", -5.0), ("rate_bytes_per_s", 0.0),
+                                  ("up", "yes"), ("src", -1), ("dst", 1), ("dst", None), ("src", 10**9)))
+        return self._body(src, lambda b, e: b["edges"][0].update({field: value}))
+
+    def _m_table_signer(self, src, ch, peer):  # a link table signed by an agent, not by udon-link
+        return self.codec(self.pick((AGENT, 1, 2))).encode_control("link_table", {"edges": []}, version=9)

@@ -1,0 +1,55 @@
+"""A live udon-agent under a few hundred bad messages over loopback Zenoh (benchmarks/bench_fuzz.py, small).
+
+One module-scoped run: a reference agent and a fuzzed agent (real `udon-agent` processes, tiny map), the fuzzer
+on a raw Zenoh session in this process, paced on the agent's signed status messages (never on sleeps). Every
+process is stopped by the benchmark's own clean-up, also when it fails.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+from bench_fuzz import FuzzConfig, run  # noqa: E402
+
+pytestmark = pytest.mark.timeout(180)
+MESSAGES = 300  # >= procs.fuzz_messages.OVERSIZE_EVERY, so one oversize message is among them
+
+
+@pytest.fixture(scope="module")
+def fuzzed(tmp_path_factory):
+    old = os.environ.get("UDON_CACHE")
+    os.environ["UDON_CACHE"] = str(tmp_path_factory.mktemp("cache"))
+    try:
+        yield run(FuzzConfig(messages=MESSAGES, out=tmp_path_factory.mktemp("fuzz"), seed=5))
+    finally:
+        if old is None:
+            os.environ.pop("UDON_CACHE", None)
+        else:
+            os.environ["UDON_CACHE"] = old
+
+
+def test_agent_survives_with_the_reference_map_and_counts_each_rejection_under_its_reason(fuzzed):
+    res = fuzzed
+    assert res["agent_exit"] == 0 and res["reference_exit"] == 0, res["run_folder"]
+    assert not res["agent_log"]["traceback"] and res["agent_log"]["stop"] == [f"{res['rounds']} rounds done"]
+    assert res["sent"] == MESSAGES and not res["agent_stopped_before_the_fuzzer"] and not res["stalled_batches"]
+    assert res["map_identical"], res["final_round"]
+    assert res["dropped_by_queue"] == 0
+    # per (peer, reason) exactly what the codec says of each message; the probes of uncounted kinds apart
+    assert res["counted_as_expected"], (res["by_reason"], res["expected_by_reason"])
+    assert res["uncounted_by_design"] and res["rejected"] == res["sent"] - sum(res["uncounted_by_design"].values())
+    deep = {"oversize", "truncated", "bad_signature", "wrong_sender", "replay", "stale", "bad_body", "bad_payload",
+            "bad_compression", "non_finite", "index_range", "index_order", "oversize_decompressed", "bad_shape"}
+    assert deep <= set(res["by_reason"]), sorted(deep - set(res["by_reason"]))
+
+
+@pytest.mark.xfail(strict=True, reason="replayed / older link tables (transport.node.BENIGN) and keys outside the "
+                   "layout (ZenohBus.malformed) are rejected without showing in any status message")
+def test_every_rejected_message_shows_in_the_status(fuzzed):
+    assert fuzzed["rejected"] == fuzzed["sent"] - fuzzed["dropped_by_queue"]
