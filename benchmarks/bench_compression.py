@@ -110,41 +110,46 @@ def measure_delta(cfg: CodecConfig, initial: MapMessage, base: tuple | None, tar
     return {"bytes": len(data), "nnz": cs.open(data, sender=1).body["nnz"], "decoded": receiver.decode(data, sender=1)}
 
 
-def measure_round(cfg: CodecConfig, initial: MapMessage, snaps: dict, versions: list[int]) -> dict:
+def measure_round(cfg: CodecConfig, initial: MapMessage, snaps: dict, versions: list[int], iterate) -> dict:
     """One round of a sender with two peers in steady state, as in ``udon sim``: the newest of ``versions`` is
     encoded for a peer that acked the previous one and for a peer that acked only the first (an older base, whose
-    full copy the sender built when it first used it: timed apart), after the earlier versions went out (so the
-    undo log packs a step, as every round); then each peer decodes its message."""
-    cs = Codec(cfg, KEY, 1)
-    sender = MapSender(cs, initial)
-    near, far = MapReceiver(Codec(cfg, KEY, 2), initial), MapReceiver(Codec(cfg, KEY, 3), initial)
-    first_use = None
-    for v in versions[:-1]:
-        m = message(v, *snaps[v])
-        near.decode(sender.encode(2, m), sender=1)
-        sender.on_ack(cs.open(near.ack_for(1), sender=2))
-        if v == versions[0]:
-            far.decode(sender.encode(3, m), sender=1)
-            sender.on_ack(cs.open(far.ack_for(1), sender=3))
-        elif first_use is None:
-            _, first_use, _ = cpu_ms(lambda: sender.encode(3, m))  # builds the copy of the far base
-    msg = message(versions[-1], *snaps[versions[-1]])
-    (a, b), enc_cpu, enc_wall = cpu_ms(lambda: (sender.encode(2, msg), sender.encode(3, msg)))
-    _, dec_cpu, dec_wall = cpu_ms(lambda: (near.decode(a, sender=1), far.decode(b, sender=1)))
-    return {"bases": [versions[-2], versions[0]], "encode_both_cpu_ms": round(enc_cpu, 1),
-            "encode_both_wall_ms": round(enc_wall, 1), "decode_each_cpu_ms": round(dec_cpu / 2, 1),
-            "decode_each_wall_ms": round(dec_wall / 2, 1),
-            "far_encode_building_its_base_copy_cpu_ms": round(first_use or 0.0, 1)}
+    full copy the sender built in an earlier round), after the earlier versions went out (so the undo log packs a
+    step, as every round); then each peer decodes its message. ``iterate()`` runs a round's B mapping steps; it is
+    timed right before the codec, and everything is the minimum CPU time of two repetitions (shared machine)."""
+    runs = []
+    for _ in range(2):
+        _, it_cpu, _ = cpu_ms(iterate)
+        cs = Codec(cfg, KEY, 1)
+        sender = MapSender(cs, initial)
+        near, far = MapReceiver(Codec(cfg, KEY, 2), initial), MapReceiver(Codec(cfg, KEY, 3), initial)
+        for v in versions[:-1]:
+            m = message(v, *snaps[v])
+            near.decode(sender.encode(2, m), sender=1)
+            far_data = sender.encode(3, m)
+            if v == versions[0]:
+                far.decode(far_data, sender=1)
+                sender.on_ack(cs.open(far.ack_for(1), sender=3))
+            sender.on_ack(cs.open(near.ack_for(1), sender=2))
+        msg = message(versions[-1], *snaps[versions[-1]])
+        (a, b), enc, _ = cpu_ms(lambda: (sender.encode(2, msg), sender.encode(3, msg)))
+        _, dec_near, _ = cpu_ms(lambda: near.decode(a, sender=1))
+        _, dec_far, _ = cpu_ms(lambda: far.decode(b, sender=1))
+        runs.append((it_cpu, enc, dec_near, dec_far))
+    it_cpu, enc, dec_near, dec_far = (min(r[i] for r in runs) for i in range(4))
+    return {"bases": [versions[-2], versions[0]], "iteration_cpu_ms": round(it_cpu, 1),
+            "encode_both_cpu_ms": round(enc, 1), "decode_near_cpu_ms": round(dec_near, 1),
+            "decode_far_cpu_ms": round(dec_far, 1),
+            # udon sim encodes for both peers every round; at 5% success each peer's map arrives 1 round in 20
+            "codec_share_of_iteration_at_5pct": round((enc + 0.1 * (dec_near + dec_far) / 2) / it_cpu, 3)}
 
 
-def iteration_cpu_ms(dataset, frame: int, args: argparse.Namespace) -> float:
-    """CPU ms of one round's B primal steps (after 3 warm-up steps), measured here, next to the codec's."""
+def iteration(dataset, frame: int, args: argparse.Namespace):
+    """A callable running one round's B primal steps on a mapper that has seen ``frame`` (after a warm-up)."""
     mapper = Mapper(map_config(args.rays), dataset.bounds, grid_seed=0)
     mapper.add_frame(dataset[frame])
     for _ in range(3):
         mapper.primal_step(None)
-    _, cpu, _ = cpu_ms(lambda: [mapper.primal_step(None) for _ in range(args.steps_per_frame)])
-    return cpu
+    return lambda: [mapper.primal_step(None) for _ in range(args.steps_per_frame)]
 
 
 def error_stats(name: str, cfg: CodecConfig, theta0: np.ndarray, exact: tuple, decoded: MapMessage) -> dict:
@@ -202,7 +207,7 @@ def main() -> None:
     snaps, theta0 = trained["snapshots"], trained["theta0"]
     initial = MapMessage(1, 0, torch.from_numpy(theta0.copy()), torch.zeros(theta0.shape, dtype=torch.int32))
     raw = theta0.size * 8
-    iteration_ms = iteration_cpu_ms(dataset, frames[-1], args)
+    iterate = iteration(dataset, frames[-1], args)
 
     cfg_eval = EvalConfig(mesh_voxel=0.04, n_samples=100_000)
     scorer = Scorer(dataset, frames, cfg_eval)
@@ -227,12 +232,7 @@ def main() -> None:
             rows["vs_version_0" if k == 0 else f"k={k}"] = {
                 "bytes": [r["bytes"] for r in per_target], "ratio": round(raw / mean_bytes, 1),
                 "changed_share": [round(r["nnz"] / theta0.size, 3) for r in per_target]}
-        entry = {"deltas": rows, "round": measure_round(cfg, initial, snaps, round_versions)}
-        # a round of `udon sim` encodes for both peers; at 5% success a decode happens in 1 round of 10
-        per_round = entry["round"]["encode_both_cpu_ms"] + entry["round"]["decode_each_cpu_ms"]
-        entry["codec_cpu_share_of_iteration"] = {"every_round_a_decode": round(per_round / iteration_ms, 3),
-                                                  "one_decode_in_10_rounds": round(
-            (entry["round"]["encode_both_cpu_ms"] + entry["round"]["decode_each_cpu_ms"] / 10) / iteration_ms, 3)}
+        entry = {"deltas": rows, "round": measure_round(cfg, initial, snaps, round_versions, iterate)}
         if cfg.quantize != "none":
             entry["error"] = error_stats(name, cfg, theta0, snaps[last], decoded)
             entry["scores"] = score(scorer, field, decoded.theta.numpy())
@@ -244,7 +244,6 @@ def main() -> None:
         "map": {"rows": int(theta0.shape[0]), "features": int(theta0.shape[1]), "raw_bytes": raw},
         "training": {"frames": len(frames), "steps_per_frame": args.steps_per_frame, "rays": args.rays,
                      "wall_ms_per_primal_step": round(trained["step_ms"], 1),
-                     "iteration_cpu_ms": round(iteration_ms, 1),
                      "wall_s": round(train_s, 1), "cached": trained["cached"]},
         "targets": args.targets,
         "exact_map_scores": exact_scores,
