@@ -417,6 +417,8 @@ def test_forged_lattice_deltas_follow_the_docs_and_bad_ones_are_refused():
     bad = {
         "bad_payload": [
             resign(v4, lambda e: e["body"].update(step=float("nan"))),
+            resign(v4, lambda e: e["body"].update(step=None)),
+            resign(v4, lambda e: e["body"].update(counter_step=None)),
             resign(v4, lambda e: e["body"].update(step=0.1)),  # not a float32 value
             resign(v4, lambda e: e["body"].update(step=4.0)),
             resign(v4, lambda e: e["body"].pop("step")),
@@ -589,16 +591,20 @@ def test_receiver_checkpoint_round_trip():
 # ---- maps: rejections leave the replica untouched -----------------------------------------------------------------
 
 
-@pytest.fixture()
-def held():
+def holding(cfg: CodecConfig = CodecConfig()):
     """A receiver holding version 1 of agent 1's map, and the frame of version 2 (a delta against version 1)."""
-    cs, cr, sender, receiver = pair()
+    cs, cr, sender, receiver = pair(cfg)
     truth = Truth(1, seed=10)
     v1 = sender.encode(2, truth.step(1))
     receiver.decode(v1, sender=1)
     ack(sender, cs, receiver)
     v2 = sender.encode(2, truth.step(2))
     return receiver, v1, v2
+
+
+@pytest.fixture()
+def held():
+    return holding()
 
 
 def assert_untouched(receiver: MapReceiver, before: MapMessage) -> None:
@@ -681,8 +687,9 @@ def test_zstd_bomb_is_refused_quickly_without_allocating(held):
     assert_untouched(receiver, before)
 
 
-def test_fuzzed_messages_raise_only_rejected_or_need_snapshot(held):
-    receiver, v1, v2 = held
+@pytest.mark.parametrize("quantize", ["none", "lattice"])
+def test_fuzzed_messages_raise_only_rejected_or_need_snapshot(quantize):
+    receiver, v1, v2 = holding(CodecConfig(quantize=quantize, lattice_step=1e-3, counter_step=4))
     rng = np.random.default_rng(11)
     control = Codec(CodecConfig(), KEY, 1).encode_control("status", CONTROL_BODIES["status"])
     junk = [None, -1, 0, 2**62, 2**63 + 5, "x", b"\0" * 16, [400, 2], [1], {"a": 1}, 1.5, True, "f16d"]

@@ -520,8 +520,8 @@ class MapReceiver(_MapEnd):
             raise Rejected("wrong_initial", "the sender's initial map differs; check the team seed and grid config")
         if not isinstance(b["values"], str) or b["values"] not in _VALUE_DTYPES or b["counters"] not in _COUNTER_CODINGS:
             raise Rejected("bad_dtype", f"values {b['values']!r}, counters {b['counters']!r}")
-        step, cstep = b.get("step"), b.get("counter_step", 1)
-        if step is not None:
+        step, cstep = b.get("step"), b.get("counter_step", 1)  # present exactly with "lat" (keys checked above)
+        if b["values"] == "lat":
             if not isinstance(step, float) or not 2**-60 <= step <= 1.0 or float(np.float32(step)) != step:
                 raise Rejected("bad_payload", f"lattice step {step!r}: must be a float32 value in [2**-60, 1]")
             step = np.float32(step)
