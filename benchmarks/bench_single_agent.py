@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from dataclasses import replace
 
 from udon_mesh.cli.map import MapRunConfig, run
@@ -34,7 +33,7 @@ def main() -> None:
         final_steps=args.final_steps, threads=2,
         map=replace(base, mapper=replace(base.mapper, rays_per_step=args.rays, seed=args.seed)),
     )
-    result = run(cfg, SyntheticRoom(), progress=sys.stderr.isatty())
+    result = run(cfg, SyntheticRoom())  # progress lines on stderr
     result["targets"] = {
         "completion_ratio>=90": result["completion_ratio"] >= 90.0,
         "artifacts_cm<=3": result["artifacts_cm"] <= 3.0,
