@@ -297,23 +297,25 @@ class MapSender(_MapEnd):
             t_v, c_v, h_v = self._fresh[1:]
         else:
             t_v, c_v, h_v = self._t[where], self._c[where], None if self._h is None else self._h[where]
-        changed = differs(t_v, c_v, t_b, c_b)
-        idx = where[changed]  # int64 [K] sorted
+        if self._h is not None:  # fp16 steps also list moved inputs whose float16 code stayed: keep what differs
+            keep = differs(t_v, c_v, t_b, c_b)
+            where, t_v, c_v, t_b, c_b, h_v = where[keep], t_v[keep], c_v[keep], t_b[keep], c_b[keep], h_v[keep]
+        idx = where  # int64 [K] sorted; every path above lists only elements that differ from the base
         extra = {}
         if self._h is not None:
-            values, coding = planes_encode(h_v[changed]), "f16d"  # type: ignore[index]
+            values, coding = planes_encode(h_v), "f16d"
         elif self._step is not None and self._quantized:  # lattice-code differences against the base
-            b_codes = lattice_recover(self._t0[idx], t_b[changed], self._step) if base_codes is None else base_codes[changed]
+            b_codes = lattice_recover(self._t0[idx], t_b, self._step) if base_codes is None else base_codes
             d = self._codes[idx].astype(np.int64) - b_codes  # type: ignore[index]
             values, coding, extra = planes_encode(zigzag_encode(d)), "lat", {"step": float(self._step)}
         else:
-            values, coding = planes_encode(t_v[changed]), "f32"
+            values, coding = planes_encode(t_v), "f32"
         gaps = planes_encode(np.diff(idx, prepend=-1).astype(np.uint32))  # >= 1; idx = cumsum(gaps) - 1
         if self._cstep > 1:  # counter-lattice code differences
-            d = counter_codes(c_v[changed], self._cstep) - counter_codes(c_b[changed], self._cstep)
+            d = counter_codes(c_v, self._cstep) - counter_codes(c_b, self._cstep)
             c_coding, extra["counter_step"] = "lat", self._cstep
         else:
-            d, c_coding = c_v[changed] - c_b[changed], "i32zd"  # int32, wrapping
+            d, c_coding = c_v - c_b, "i32zd"  # int32, wrapping
         counters = planes_encode(zigzag_encode(rows_predict(idx, d.astype(np.int32), self._shape[1])))
         raw = b"".join((gaps, values, counters))
         if len(raw) > cfg.max_decompressed_bytes:
