@@ -200,7 +200,8 @@ def main() -> None:
     frames = agent_frames(len(dataset), args.agents, 0, SplitConfig())[: args.frames]
     last = max(args.targets)
     round_versions = sorted({last - max(args.distances), last - 5, last - 1, last})  # see measure_round
-    rounds = sorted({t - k for t in args.targets for k in args.distances if t - k > 0} | {*args.targets, *round_versions})
+    bases = {t - k for t in args.targets for k in args.distances if t - k > 0}
+    rounds = sorted(bases | {*args.targets, *round_versions})
     start = time.perf_counter()
     trained = train(args, dataset, frames, rounds)
     train_s = time.perf_counter() - start
@@ -236,7 +237,8 @@ def main() -> None:
         if cfg.quantize != "none":
             entry["error"] = error_stats(name, cfg, theta0, snaps[last], decoded)
             entry["scores"] = score(scorer, field, decoded.theta.numpy())
-            entry["completion_ratio_change"] = round(entry["scores"]["completion_ratio"] - exact_scores["completion_ratio"], 3)
+            change = entry["scores"]["completion_ratio"] - exact_scores["completion_ratio"]
+            entry["completion_ratio_change"] = round(change, 3)
         schemes[name] = entry
         print(json.dumps({name: {k: v["ratio"] for k, v in rows.items()}}), flush=True)
 

@@ -124,7 +124,8 @@ def forge(data: bytes, idx, values, dcounts, coding: str = "f32", zstd_blob: byt
     """Replace a map frame's payload with the given changed elements, encoded as the docs say: counter residuals
     in two blocks (feature 0, then the others minus their row's feature-0 difference when it is listed)."""
     idx, d = np.asarray(idx, np.int64), np.asarray(dcounts, np.int64)
-    value_bytes = planes(zigzag(values)) if coding == "lat" else planes(np.asarray(values, {"f32": "<f4", "f16d": "<f2"}[coding]))
+    dtype = {"f32": "<f4", "f16d": "<f2"}.get(coding)
+    value_bytes = planes(zigzag(values)) if coding == "lat" else planes(np.asarray(values, dtype))
     first = idx % F == 0
     head = {int(e): int(x) for e, x in zip(idx[first], d[first])}
     rest = [int(x) - head.get(int(e) - int(e) % F, 0) for e, x in zip(idx[~first], d[~first])]
@@ -406,7 +407,8 @@ def test_forged_lattice_deltas_follow_the_docs_and_bad_ones_are_refused():
     ccode_b = (bc[idx] + 2) // 4
     frame = forge(v2, idx, [3, -2, 0], [1, 1, 7], coding="lat")  # code and counter-code differences
     out = receiver.decode(frame, sender=1)
-    want = np.where(code_b + [3, -2, 0] == 0, t0[idx], t0[idx] + (code_b + [3, -2, 0]).astype(np.float32) * np.float32(0.25))
+    code = code_b + [3, -2, 0]
+    want = np.where(code == 0, t0[idx], t0[idx] + code.astype(np.float32) * np.float32(0.25))
     assert same_bits(out.theta.numpy().reshape(-1)[idx], want.astype(np.float32))
     assert out.counters.numpy().reshape(-1)[idx].tolist() == (4 * (ccode_b + [1, 1, 7])).tolist()
     fresh = MapReceiver(Codec(cfg, KEY, 2), initial(1))
@@ -494,8 +496,8 @@ def test_any_loss_reorder_or_duplication_never_corrupts_a_replica(quantize, loss
     for now in range(1, 61):
         msg = truth.step(now, frac=0.05, revert=0.05)
         view = {"fp16": fp16_view, "lattice": lambda t, t0: lattice_view(t, t0, 1e-3)}.get(quantize)
-        views[now] = (truth.theta.copy() if view is None else view(truth.theta, truth.theta0),
-                      counter_view(truth.counters, cfg.counter_step) if quantize == "lattice" else truth.counters.copy())
+        counters = counter_view(truth.counters, cfg.counter_step) if quantize == "lattice" else truth.counters.copy()
+        views[now] = (truth.theta.copy() if view is None else view(truth.theta, truth.theta0), counters)
         for p in peers:
             if sender.acked_version(p) < now:
                 data = sender.encode(p, msg)

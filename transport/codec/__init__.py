@@ -16,7 +16,8 @@ Byte layout and the base-selection protocol: docs/wire-format.md.
 from transport.codec.config import CodecConfig, load_team_key
 from transport.codec.envelope import CONTROL_SCHEMAS, KINDS, MAP_KINDS, Codec, Envelope
 from transport.codec.errors import REASONS, NeedSnapshot, Rejected, RejectionLog
-from transport.codec.maps import MapReceiver, MapSender
+from transport.codec.receiver import MapReceiver
+from transport.codec.sender import MapSender
 
 __all__ = [
     "CONTROL_SCHEMAS",

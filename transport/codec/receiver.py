@@ -1,0 +1,255 @@
+"""The receiving end of map messages: :class:`MapReceiver` (one per local agent, one replica per peer).
+
+Every check of docs/wire-format.md ("Map payload") happens before anything is applied; a replica moves to a new
+version in one step, or not at all.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from transport.codec.arrays import planes_decode, rows_unpredict, zigzag_decode
+from transport.codec.config import MAX_LATTICE_CODE
+from transport.codec.envelope import MAP_KINDS, MAX_HELD, Codec, Envelope
+from transport.codec.errors import NeedSnapshot, Rejected
+from transport.codec.history import Step, UndoLog, differs
+from transport.codec.maps import (
+    _COUNTER_BYTES,
+    _COUNTER_CODINGS,
+    _INDEX_BYTES,
+    _LATTICE_FIELDS,
+    _PAYLOAD_KEYS,
+    _VALUE_DTYPES,
+    _flat,
+    _MapEnd,
+)
+from transport.codec.quantize import counter_codes, counter_values, dequantize_fp16, lattice_recover, lattice_values
+from udon_mesh.consensus.messages import MapMessage
+from udon_mesh.errors import CheckpointError
+
+
+@dataclass
+class _Replica:
+    """Our copy of one peer's map. ``theta``/``counters`` are ours alone (callers get copies)."""
+
+    epoch: int
+    version: int
+    theta: np.ndarray  # float32 [P * F]
+    counters: np.ndarray  # int32 [P * F]
+    log: UndoLog
+
+
+@dataclass(frozen=True)
+class _Payload:
+    epoch: int
+    base: int
+    window: int
+    coding: str
+    nnz: int
+    blob: bytes
+    step: np.float32 | None  # values "lat": the lattice step
+    counter_coding: str
+    counter_step: int  # counters "lat": the counter-lattice step (else 1)
+
+
+class MapReceiver(_MapEnd):
+    """Holds one local agent's replicas of its peers' maps, and applies their map messages to them.
+
+    Not thread-safe: use it from the agent's thread."""
+
+    def __init__(self, codec: Codec, initial: MapMessage):
+        super().__init__(codec, initial)
+        self._replicas: dict[int, _Replica] = {}
+
+    def decode(self, data: bytes, *, sender: int) -> MapMessage:
+        """Apply a "map" or "snapshot" message from ``sender`` (named by the Zenoh key); return the new replica.
+
+        Raises :class:`Rejected` or :class:`NeedSnapshot`, and then changes nothing. On success the replica
+        moves to the message's version at once. The returned tensors are the caller's own copies."""
+        return self.receive(self._codec.open(data, sender=sender, kinds=MAP_KINDS))
+
+    def receive(self, env: Envelope) -> MapMessage:
+        """``decode`` for an envelope already opened with ``Codec.open``."""
+        if env.kind not in MAP_KINDS:
+            raise Rejected("wrong_kind", f"a {env.kind} message given to MapReceiver")
+        r = self._replicas.get(env.sender)
+        cur_v, cur_t, cur_c = (r.version, r.theta, r.counters) if r else (0, self._t0, self._c0)
+        if env.version <= cur_v:
+            what = "replay" if env.version == cur_v else "stale"
+            raise Rejected(what, f"agent {env.sender}'s map version {env.version}; we hold version {cur_v}")
+        p = self._parse(env)
+        same_epoch = r is not None and r.epoch == p.epoch
+        if p.base not in (0, cur_v) and not (same_epoch and p.base in r.log.versions()):  # type: ignore[union-attr]
+            raise NeedSnapshot(env.sender, env.version, p.base)
+        if p.base == cur_v and p.base != 0 and not same_epoch:
+            raise NeedSnapshot(env.sender, env.version, p.base)
+        idx, values, dcount = self._sections(p)
+        # base values around idx: S covers idx and everything where the base differs from our current copy
+        if p.base == cur_v:
+            where, pos = idx, slice(None)
+            t_b, c_b = t_cur, c_cur = cur_t[idx], cur_c[idx]
+        elif r is not None and p.base in r.log.versions():
+            where, t_b, c_b = r.log.rebuild(p.base, cur_t, cur_c, idx, self._scratch)
+            pos = np.searchsorted(where, idx)
+        else:  # version 0, outside our log: compare our copy with the initial map
+            mask = self._scratch.mask
+            mask[self._scratch.changed(cur_t, cur_c, self._t0, self._c0)] = True
+            mask[idx] = True
+            where = np.flatnonzero(mask)
+            mask[where] = False
+            t_b, c_b, pos = self._t0[where], self._c0[where], np.searchsorted(where, idx)
+        if p.base != cur_v:
+            t_cur, c_cur = cur_t[where], cur_c[where]
+        if p.coding == "lat":  # the version's codes: the base's (recovered from its bits) plus the differences
+            t0 = self._t0[idx]
+            codes = lattice_recover(t0, t_b[pos], p.step) + values  # type: ignore[arg-type]
+            if p.nnz and int(np.abs(codes).max()) > MAX_LATTICE_CODE:
+                raise Rejected("bad_payload", f"a lattice code beyond +-{MAX_LATTICE_CODE}")
+            values = lattice_values(t0, codes, p.step)  # type: ignore[arg-type]
+        if p.counter_coding == "lat":
+            ccodes = counter_codes(c_b[pos], p.counter_step) + dcount
+            if p.nnz and int(np.abs(ccodes).max()) > (2**31 - 1) // p.counter_step:
+                raise Rejected("bad_payload", "a counter-lattice code beyond the int32 range")
+            new_counts = counter_values(ccodes, p.counter_step)
+        else:
+            new_counts = c_b[pos] + dcount  # int32, wrapping like the sender's difference
+        new_t, new_c = t_b.copy(), c_b.copy()
+        new_t[pos], new_c[pos] = values, new_counts
+        # ---- every check passed: commit ----
+        changed = differs(t_cur, c_cur, new_t, new_c)
+        step_idx = where[changed]
+        if r is None:
+            r = _Replica(p.epoch, 0, self._t0.copy(), self._c0.copy(), self._new_log())
+            self._replicas[env.sender] = r
+        if r.epoch != p.epoch:  # the sender restarted: its old versions are no bases any more
+            r.log.clear()
+        elif r.version > 0:  # version 0 needs no step: it is rebuilt from the initial map
+            r.log.push(Step(r.version, step_idx, t_cur[changed], c_cur[changed]), new_t[changed], new_c[changed])
+        r.theta[step_idx], r.counters[step_idx] = new_t[changed], new_c[changed]
+        r.epoch, r.version = p.epoch, env.version
+        r.log.trim(before=p.window, max_steps=MAX_HELD - 1, max_bytes=self._codec.cfg.history_bytes)
+        return self._message(env.sender, r)
+
+    def ack_for(self, sender: int) -> bytes | None:
+        """An "ack" telling ``sender`` which of its versions we hold; None before any of its maps was applied."""
+        r = self._replicas.get(sender)
+        if r is None:
+            return None
+        return self._codec.encode_control("ack", self._held(sender, r), version=r.version)
+
+    def snapshot_request_for(self, sender: int) -> bytes:
+        """A "snapshot_request" for ``sender``'s snapshot queryable (after :class:`NeedSnapshot`)."""
+        r = self._replicas.get(sender)
+        body = self._held(sender, r) if r else {"target": sender, "epoch": 0, "version": 0, "held": []}
+        return self._codec.encode_control("snapshot_request", body, version=body["version"])
+
+    def replica(self, sender: int) -> MapMessage | None:
+        """A copy of our replica of ``sender``'s map; None before any of its maps was applied."""
+        r = self._replicas.get(sender)
+        return self._message(sender, r) if r else None
+
+    def version(self, sender: int) -> int:
+        """The version of ``sender``'s map we hold (0: only the initial map)."""
+        r = self._replicas.get(sender)
+        return r.version if r else 0
+
+    def state_dict(self) -> dict:
+        """Replicas for a checkpoint: ``{"replicas": {sender: {"epoch", "version", "theta", "counters"}}}``."""
+        return {
+            "replicas": {
+                s: {"epoch": r.epoch, "version": r.version, **self._tensors(r)} for s, r in self._replicas.items()
+            }
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore replicas saved by ``state_dict`` (history is not saved: bases restart from the replica)."""
+        replicas = {}
+        for s, d in state["replicas"].items():
+            msg = MapMessage(int(s), int(d["version"]), d["theta"], d["counters"])
+            try:
+                t, c = _flat(msg, f"checkpointed replica of agent {s}", self._shape)
+            except ValueError as err:
+                raise CheckpointError(f"{err}; the checkpoint does not match this map configuration") from None
+            replicas[int(s)] = _Replica(int(d["epoch"]), msg.version, t.copy(), c.copy(), self._new_log())
+        self._replicas = replicas
+
+    # ---- internals --------------------------------------------------------------------------------------------
+
+    def _held(self, sender: int, r: _Replica) -> dict:
+        held = sorted({*r.log.versions(), r.version})[-MAX_HELD:]
+        return {"target": sender, "epoch": r.epoch, "version": r.version, "held": held}
+
+    def _tensors(self, r: _Replica) -> dict[str, torch.Tensor]:
+        return {
+            "theta": torch.from_numpy(r.theta.reshape(self._shape).copy()),
+            "counters": torch.from_numpy(r.counters.reshape(self._shape).copy()),
+        }
+
+    def _message(self, sender: int, r: _Replica) -> MapMessage:
+        return MapMessage(sender, r.version, **self._tensors(r))
+
+    def _parse(self, env: Envelope) -> _Payload:
+        """Check the payload's fields against our map and limits (no decompression yet)."""
+        b = env.body
+        keys = _PAYLOAD_KEYS | {k for k, coding in _LATTICE_FIELDS.items() if b.get(coding) == "lat"}
+        if set(b) != keys:
+            raise Rejected("bad_payload", f"fields {sorted(b)[:12]}; expected {sorted(keys)}")
+        ints = ("epoch", "base", "window", "nnz")
+        if any(isinstance(b[k], bool) or not isinstance(b[k], int) or not 0 <= b[k] < 2**63 for k in ints):
+            raise Rejected("bad_payload", f"{', '.join(ints)} must be integers in [0, 2**63)")
+        if not isinstance(b["init"], bytes) or not isinstance(b["zstd"], bytes):
+            raise Rejected("bad_payload", "init and zstd must be binary")
+        if b["shape"] != list(self._shape):
+            raise Rejected("bad_shape", f"map shape {b['shape']!r}; ours is {list(self._shape)}")
+        if b["init"] != self._init:
+            raise Rejected("wrong_initial", "the sender's initial map differs; check the team seed and grid config")
+        known = isinstance(b["values"], str) and b["values"] in _VALUE_DTYPES and b["counters"] in _COUNTER_CODINGS
+        if not known:
+            raise Rejected("bad_dtype", f"values {b['values']!r}, counters {b['counters']!r}")
+        step, cstep = b.get("step"), b.get("counter_step", 1)  # present exactly with "lat" (keys checked above)
+        if b["values"] == "lat":
+            if not isinstance(step, float) or not 2**-60 <= step <= 1.0 or float(np.float32(step)) != step:
+                raise Rejected("bad_payload", f"lattice step {step!r}: must be a float32 value in [2**-60, 1]")
+            step = np.float32(step)
+        if isinstance(cstep, bool) or not isinstance(cstep, int) or not 1 <= cstep <= 2**20:
+            raise Rejected("bad_payload", f"counter_step {cstep!r}: must be an integer in [1, 2**20]")
+        if not b["base"] < env.version or b["window"] > env.version or (env.kind == "snapshot" and b["base"] != 0):
+            raise Rejected("bad_payload", f"base {b['base']}, window {b['window']} for version {env.version}")
+        if b["base"] != 0 and b["base"] < b["window"]:
+            raise Rejected("bad_payload", f"base {b['base']} is older than the sender's window {b['window']}")
+        nnz, limit = b["nnz"], self._codec.cfg.max_decompressed_bytes
+        if nnz * self._element_bytes(b["values"]) > limit:
+            raise Rejected("oversize_decompressed", f"{nnz} changed elements need more than {limit} bytes")
+        if nnz > self._t0.size:
+            raise Rejected("bad_payload", f"{nnz} changed elements in a map of {self._t0.size}")
+        return _Payload(b["epoch"], b["base"], b["window"], b["values"], nnz, b["zstd"], step, b["counters"], cstep)
+
+    @staticmethod
+    def _element_bytes(coding: str) -> int:
+        return _INDEX_BYTES + np.dtype(_VALUE_DTYPES[coding]).itemsize + _COUNTER_BYTES
+
+    def _sections(self, p: _Payload) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Decompress and check: indices (int64 [K]), new theta values (float32 [K]; "lat": the int64 lattice-code
+        differences against the base), counter differences (int32 [K]: of counters, or "lat" of their codes)."""
+        n_val = p.nnz * np.dtype(_VALUE_DTYPES[p.coding]).itemsize
+        raw = self._zstd.decompress(p.blob, p.nnz * self._element_bytes(p.coding))
+        gaps = planes_decode(raw[: _INDEX_BYTES * p.nnz], "<u4", p.nnz)
+        if p.nnz and int(gaps.min()) == 0:
+            raise Rejected("index_order", "changed-element indices repeat or go backwards")
+        idx = np.cumsum(gaps, dtype=np.int64) - 1
+        if p.nnz and int(idx[-1]) >= self._t0.size:
+            raise Rejected("index_range", f"index {int(idx[-1])} >= {self._t0.size} elements")
+        coded = planes_decode(raw[_INDEX_BYTES * p.nnz : _INDEX_BYTES * p.nnz + n_val], _VALUE_DTYPES[p.coding], p.nnz)
+        residuals = zigzag_decode(planes_decode(raw[_INDEX_BYTES * p.nnz + n_val :], "<u4", p.nnz))
+        dcount = rows_unpredict(idx, residuals, self._shape[1])
+        if p.coding == "lat":
+            return idx, zigzag_decode(coded).astype(np.int64), dcount
+        if not np.isfinite(coded).all():
+            raise Rejected("non_finite", f"{int((~np.isfinite(coded)).sum())} NaN/Inf values")
+        values = coded if p.coding == "f32" else dequantize_fp16(self._t0[idx], coded)
+        if not np.isfinite(values).all():
+            raise Rejected("non_finite", "a dequantised value overflows float32")
+        return idx, values, dcount

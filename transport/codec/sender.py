@@ -1,0 +1,273 @@
+"""The sending end of map messages: :class:`MapSender` (one per local agent, shared by all its peers).
+
+It keeps its newest encoded version as receivers rebuild it (exact, fp16 or on the lattice), an undo log of older
+versions, what each peer acked, and full copies of the older bases peers' deltas are against (docs/wire-format.md,
+"Bases").
+"""
+
+from __future__ import annotations
+
+import secrets
+
+import numpy as np
+
+from transport.codec.arrays import planes_encode, rows_predict, zigzag_encode
+from transport.codec.envelope import Codec, Envelope
+from transport.codec.history import Step, differs
+from transport.codec.maps import _flat, _MapEnd
+from transport.codec.quantize import (
+    counter_codes,
+    counter_values,
+    dequantize_fp16,
+    lattice_codes,
+    lattice_recover,
+    lattice_values,
+)
+from udon_mesh.consensus.messages import MapMessage
+from udon_mesh.errors import ConfigError
+
+
+class MapSender(_MapEnd):
+    """Encodes one local agent's map for each peer, as a delta against a version that peer holds.
+
+    ``initial``: the common version-0 map (every agent builds the same one from the team seed). The sender
+    keeps its own copy of the newest version it encoded (as receivers rebuild it) and an undo log of older ones;
+    encoding the same version for several peers reuses that copy. Not thread-safe: use it from the agent's thread.
+    """
+
+    def __init__(self, codec: Codec, initial: MapMessage):
+        super().__init__(codec, initial)
+        self.epoch = secrets.randbits(63)  # names this sender's versions; a restarted sender gets a new one
+        self._log = self._new_log()
+        # full copies of older versions that peers' deltas are against (base version -> theta, counters [P * F],
+        # lattice codes or None): rebuilt once from the packed log when a peer's base changes, dropped when unused
+        self._bases: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray | None]] = {}
+        self._version = 0
+        self._t, self._c = self._t0.copy(), self._c0.copy()  # current version as receivers rebuild it (updated)
+        mode = codec.cfg.quantize
+        self._step = np.float32(codec.cfg.lattice_step) if mode == "lattice" else None
+        self._cstep = codec.cfg.counter_step if mode == "lattice" else 1  # counters on multiples of it (1: exact)
+        # fp16: float16 [P * F] of (theta - theta0) of the current version (then _t == dequantised _h)
+        self._h = np.zeros(self._t0.size, np.float16) if mode == "fp16" else None
+        self._quantized = mode != "none"  # the current version is quantised (version 0 is, by definition)
+        self._tin = self._t0.copy() if mode == "fp16" else None  # fp16: the newest input theta, exact
+        # lattice: int32 [P * F] codes of the current version (then _t == lattice_values(_codes)); version 0: all 0
+        self._codes = np.zeros(self._t0.size, np.int32) if mode == "lattice" else None
+        self._acked: dict[int, tuple[int, int, frozenset[int]]] = {}  # peer -> (ack seq, version, held versions)
+        # the last step's indices and the current values there (theta, counters, fp16 codes): saves gathers
+        self._fresh: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None] | None = None
+        self._sealed: dict[int, bytes] = {}  # base -> the current version's "map" message (peers sharing a base)
+
+    @property
+    def version(self) -> int:
+        """The newest version encoded so far (0: none)."""
+        return self._version
+
+    def encode(self, peer: int, msg: MapMessage) -> bytes:
+        """Kind "map": ``msg`` as a delta against the newest version ``peer`` acked that is still in our history
+        (version 0 when none). ``msg.version`` must be >= every version encoded before."""
+        self._advance(msg)
+        base = self._base_for(peer)
+        if base not in self._sealed:
+            self._sealed[base] = self._seal("map", base)
+        return self._sealed[base]
+
+    def encode_snapshot(self, msg: MapMessage | None = None) -> bytes:
+        """Kind "snapshot": ``msg`` (default: the newest encoded version) against version 0; any receiver applies it."""
+        if msg is not None:
+            self._advance(msg)
+        if self._version == 0:
+            raise ValueError("no map version >= 1 was encoded yet; there is nothing to snapshot")
+        return self._seal("snapshot", 0)
+
+    def on_ack(self, env: Envelope) -> bool:
+        """Learn what ``env.sender`` holds from an "ack" or "snapshot_request" envelope; False if not about us."""
+        if env.kind not in ("ack", "snapshot_request") or env.body["target"] != self._codec.agent_id:
+            return False
+        prev = self._acked.get(env.sender)
+        if prev is not None and env.seq <= prev[0]:
+            return False  # an older ack (or request) than one already seen
+        if env.body["epoch"] != self.epoch:  # it holds versions of a previous life of ours: useless as bases
+            self._acked[env.sender] = (env.seq, 0, frozenset())
+        else:
+            self._acked[env.sender] = (env.seq, env.body["version"], frozenset(env.body["held"]))
+        return True
+
+    def acked_version(self, peer: int) -> int:
+        """The newest of our versions ``peer`` is known to hold (0: only the initial map); skip sending if >=."""
+        acked = self._acked.get(peer)
+        return acked[1] if acked else 0
+
+    # ---- internals --------------------------------------------------------------------------------------------
+
+    def _advance(self, msg: MapMessage) -> None:
+        """Make ``msg`` the current version (once per version), logging the step back to the previous one."""
+        if msg.sender != self._codec.agent_id:
+            raise ValueError(f"message of agent {msg.sender} given to agent {self._codec.agent_id}'s MapSender")
+        if msg.version == self._version and msg.version > 0:
+            return
+        if msg.version <= self._version:
+            raise ValueError(f"map version {msg.version} after version {self._version}: versions must increase")
+        what = f"map version {msg.version}"
+        t, c = _flat(msg, what, self._shape, check_finite=False)  # checked below where it changed
+        if self._cstep > 1:
+            c = self._counters(c)
+        if self._quantized and self._codes is not None:  # lattice: new values only where a code or counter moved
+            codes = lattice_codes(self._t0, t, self._step)  # type: ignore[arg-type]
+            if codes is not None:
+                changed = self._scratch.changed(codes, c, self._codes, self._c)
+                new_t = lattice_values(self._t0[changed], codes[changed], self._step)  # type: ignore[arg-type]
+                self._commit(msg.version, changed, new_t, c[changed], None, codes[changed])
+                return
+        elif self._quantized:  # fp16, current version quantised: look only where the input moved
+            moved = self._scratch.changed(t, c, self._tin, self._c)
+            q = self._quantize(self._t0[moved], t[moved])
+            if q is not None:
+                target, h, _ = q
+                self._commit(msg.version, moved, target, c[moved], h)
+                self._tin[moved] = t[moved]
+                return
+        q_all = None  # the general path: the whole reconstruction, compared with the current one
+        if self._codec.cfg.quantize != "none":
+            if not np.isfinite(t).all():
+                raise ValueError(f"{what}: theta holds NaN or Inf; refusing to send it")
+            q_all = self._quantize(self._t0, t)  # None: out of range, this version goes exactly, as float32
+        target = t if q_all is None else q_all[0]
+        changed = self._scratch.changed(self._t, self._c, target, c)
+        new_t = target[changed]
+        if not np.isfinite(new_t).all():  # a NaN differs from every value before it
+            raise ValueError(f"{what}: theta holds NaN or Inf; refusing to send it")
+        h_all, codes_all = (None, None) if q_all is None else q_all[1:]
+        self._commit(msg.version, changed, new_t, c[changed], None if h_all is None else h_all[changed],
+                     None if codes_all is None or not self._quantized else codes_all[changed])
+        self._h, self._quantized = h_all, q_all is not None
+        self._tin = t.copy() if h_all is not None else None
+        if codes_all is not None:
+            self._codes = codes_all
+
+    def _counters(self, c: np.ndarray) -> np.ndarray:
+        """Counters [K] on the counter lattice (int32)."""
+        return counter_values(counter_codes(c, self._cstep), self._cstep)
+
+    def _quantize(self, theta0: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, ...] | None:
+        """(reconstruction float32 [K], fp16 codes or None, lattice codes int32 or None) of ``theta`` [K]; None if it
+        cannot be quantised (NaN/Inf, or out of range: |theta - theta0| > 65504 for fp16, > 2**21 steps)."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            if self._step is not None:
+                if not np.isfinite(theta).all():
+                    return None
+                codes = lattice_codes(theta0, theta, self._step)
+                return None if codes is None else (lattice_values(theta0, codes, self._step), None, codes)
+            h = (theta - theta0).astype(np.float16)
+        return (dequantize_fp16(theta0, h), h, None) if np.isfinite(h).all() else None
+
+    def _commit(
+        self, version: int, changed: np.ndarray, new_t: np.ndarray, new_c: np.ndarray, new_h: np.ndarray | None,
+        new_codes: np.ndarray | None = None,
+    ) -> None:
+        """Move the current version to ``version`` (new values at ``changed``), logging the step back.
+        ``new_codes``: lattice codes at ``changed`` when both versions are on the lattice (the step packs them)."""
+        step_codes = None
+        if new_codes is not None and self._codes is not None:
+            if self._lattice is not None:
+                step_codes = (self._codes[changed] - new_codes).astype(np.int32)
+            self._codes[changed] = new_codes
+        if self._version > 0:  # version 0 needs no step: it is rebuilt from the initial map
+            self._log.push(Step(self._version, changed, self._t[changed], self._c[changed], step_codes), new_t, new_c)
+        self._t[changed], self._c[changed] = new_t, new_c
+        if new_h is not None and self._h is not None:
+            self._h[changed] = new_h
+        self._version = version
+        self._fresh = (changed, new_t, new_c, new_h)
+        self._sealed = {}
+        cfg = self._codec.cfg
+        self._log.trim(max_steps=cfg.history_versions, max_bytes=cfg.history_bytes)
+        kept = set(self._log.versions())
+        self._bases = {v: full for v, full in self._bases.items() if v in kept}
+
+    def _base_copy(self, base: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Full theta/counters of logged version ``base``; keeps copies only of bases some peer uses now."""
+        if base not in self._bases:
+            t, c = self._t.copy(), self._c.copy()
+            self._log.rebuild_full(base, t, c)
+            codes = None if self._step is None else lattice_recover(self._t0, t, self._step).astype(np.int32)
+            self._bases[base] = (t, c, codes)
+        in_use = {self._base_for(p) for p in self._acked} | {base}
+        self._bases = {v: full for v, full in self._bases.items() if v in in_use}
+        return self._bases[base]
+
+    def _base_for(self, peer: int) -> int:
+        acked = self._acked.get(peer)
+        if acked is None:
+            return 0
+        usable = set(self._log.versions())
+        return max((v for v in acked[2] if v in usable and v < self._version), default=0)
+
+    def _seal(self, kind: str, base: int) -> bytes:
+        cfg = self._codec.cfg
+        versions = self._log.versions()
+        base_codes = None  # lattice codes of the base at `where` (None: recover them from its values)
+        if versions and base == versions[-1]:  # the previous version: its undo step says where and what
+            where, t_b, c_b = self._log.rebuild(base, self._t, self._c, np.empty(0, np.int64), self._scratch)
+            step = self._log.steps[-1]
+            if getattr(step, "codes", None) is not None:
+                base_codes = self._codes[where] + step.codes  # type: ignore[index, union-attr]
+        elif base in versions:  # older: compare with a full copy of it, rebuilt once per base
+            t_full, c_full, codes_full = self._base_copy(base)
+            where = self._scratch.changed(self._t, self._c, t_full, c_full)
+            t_b, c_b = t_full[where], c_full[where]
+            base_codes = None if codes_full is None else codes_full[where]
+        else:  # version 0, no longer in the log: compare with the initial map
+            where = self._scratch.changed(self._t, self._c, self._t0, self._c0)
+            t_b, c_b = self._t0[where], self._c0[where]
+            base_codes = np.zeros(where.size, np.int32)
+        if self._fresh is not None and where is self._fresh[0]:
+            t_v, c_v, h_v = self._fresh[1:]
+        else:
+            t_v, c_v, h_v = self._t[where], self._c[where], None if self._h is None else self._h[where]
+        if self._h is not None:  # fp16 steps also list moved inputs whose float16 code stayed: keep what differs
+            keep = differs(t_v, c_v, t_b, c_b)
+            where, t_v, c_v, t_b, c_b, h_v = where[keep], t_v[keep], c_v[keep], t_b[keep], c_b[keep], h_v[keep]
+        idx = where  # int64 [K] sorted; every path above lists only elements that differ from the base
+        extra = {}
+        if self._h is not None:
+            values, coding = planes_encode(h_v), "f16d"
+        elif self._step is not None and self._quantized:  # lattice-code differences against the base
+            b_codes = lattice_recover(self._t0[idx], t_b, self._step) if base_codes is None else base_codes
+            d = self._codes[idx].astype(np.int64) - b_codes  # type: ignore[index]
+            values, coding, extra = planes_encode(zigzag_encode(d)), "lat", {"step": float(self._step)}
+        else:
+            values, coding = planes_encode(t_v), "f32"
+        gaps = planes_encode(np.diff(idx, prepend=-1).astype(np.uint32))  # >= 1; idx = cumsum(gaps) - 1
+        if self._cstep > 1:  # counter-lattice code differences
+            d = counter_codes(c_v, self._cstep) - counter_codes(c_b, self._cstep)
+            c_coding, extra["counter_step"] = "lat", self._cstep
+        else:
+            d, c_coding = c_v - c_b, "i32zd"  # int32, wrapping
+        counters = planes_encode(zigzag_encode(rows_predict(idx, d.astype(np.int32), self._shape[1])))
+        raw = b"".join((gaps, values, counters))
+        if len(raw) > cfg.max_decompressed_bytes:
+            raise ConfigError(
+                f"map version {self._version} needs {len(raw)} decompressed bytes > max_decompressed_bytes "
+                f"{cfg.max_decompressed_bytes}; raise it for the whole team"
+            )
+        versions = self._log.versions()
+        body = {
+            "epoch": self.epoch,
+            "base": base,
+            "window": versions[0] if versions else self._version,
+            "init": self._init,
+            "shape": list(self._shape),
+            "values": coding,
+            "counters": c_coding,
+            "nnz": int(idx.size),
+            "zstd": self._zstd.compress(raw),
+            **extra,
+        }
+        data = self._codec.seal(kind, body, version=self._version)
+        if len(data) > cfg.max_message_bytes:
+            raise ConfigError(
+                f"map version {self._version} encodes to {len(data)} bytes > max_message_bytes "
+                f"{cfg.max_message_bytes}; raise it for the whole team, or set quantize = 'fp16'"
+            )
+        return data
