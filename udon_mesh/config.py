@@ -6,7 +6,7 @@ UDON = the paper in ``shared/seed/udon_paper.tex`` and its authors' configs.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 
 @dataclass(frozen=True)
@@ -83,3 +83,13 @@ class MapConfig:
     render: RenderConfig = field(default_factory=RenderConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     mapper: MapperConfig = field(default_factory=MapperConfig)
+
+
+def map_config_with(decoders: str | None = None, rays_per_step: int | None = None, **mapper: object) -> MapConfig:
+    """The default MapConfig with the options every CLI exposes: a decoder file, rays per step, and any
+    other ``MapperConfig`` field (device, seed, ...). ``None`` keeps the default."""
+    base = MapConfig()
+    changes = {k: v for k, v in mapper.items() if v is not None}
+    if rays_per_step is not None:
+        changes["rays_per_step"] = rays_per_step
+    return replace(base, decoder=replace(base.decoder, path=decoders), mapper=replace(base.mapper, **changes))

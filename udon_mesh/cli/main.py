@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 
 import typer
@@ -14,7 +13,7 @@ from udon_mesh.cli import demo as demo_cli
 from udon_mesh.cli import sim as sim_cli
 from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
 from udon_mesh.cli.map import MapRunConfig, run as run_map
-from udon_mesh.config import MapConfig
+from udon_mesh.config import map_config_with
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.evaluation.evaluate import EvalConfig
 
@@ -51,12 +50,7 @@ def map_command(
 ) -> None:
     """Train one agent's map (the centralized reference when given every frame); write mesh.ply and metrics.json."""
     config_path = default_config_path(config)
-    base = MapConfig()
-    map_cfg = replace(
-        base,
-        decoder=replace(base.decoder, path=str(decoders) if decoders else None),
-        mapper=replace(base.mapper, device=device, seed=seed, rays_per_step=rays or base.mapper.rays_per_step),
-    )
+    map_cfg = map_config_with(str(decoders) if decoders else None, rays, device=device, seed=seed)
     cfg = MapRunConfig(
         dataset=dataset, out=str(out), frames=frames, stride=stride, steps_per_frame=steps_per_frame,
         final_steps=final_steps, threads=threads, config_path=str(config_path) if config_path else None, kind=kind,

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 
 import typer
 from rich.console import Console
 
 from udon_mesh.cli.common import CONFIG_OPTION, ProgressLog, default_config_path, user_errors
-from udon_mesh.config import MapConfig
+from udon_mesh.config import map_config_with
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import METHODS
 from udon_mesh.data.registry import open_dataset
@@ -72,12 +71,7 @@ def sim_command(
 ) -> None:
     """Simulate a team: per-edge lossy links, real codec bytes; writes metrics.json, losses.csv, meshes, report."""
     config_path = default_config_path(config)
-    base = MapConfig()
-    map_cfg = replace(
-        base,
-        decoder=replace(base.decoder, path=str(decoders) if decoders else None),
-        mapper=replace(base.mapper, rays_per_step=rays or base.mapper.rays_per_step),
-    )
+    map_cfg = map_config_with(str(decoders) if decoders else None, rays)
     try:
         speed_values = tuple(float(s) for s in speeds.split(",")) if speeds else ()
     except ValueError:
