@@ -18,10 +18,10 @@ Run: ``.venv/bin/python benchmarks/bench_fuzz.py --messages 10000`` (~130 s on 2
    snapshot fetch) is not sent. Pacing: a batch has
    at most one map per key sender (Network keeps only the newest map of each peer) and then waits until the
    agent's status message counts it, so no queue can drop anything (ZenohBus: 32 maps, 1024 acks).
-4. Checks: exit 0; the final checkpoint's theta and counters torch.equal to the reference's; the rejections in
-   the agent's last status equal the expected ones per (peer, reason). Messages the agent leaves uncounted by
-   design (replayed or older link tables: transport.node.BENIGN; keys outside the layout: ZenohBus.malformed,
-   which no status reports) are sent as a few probes and listed apart.
+4. Checks: exit 0; the final checkpoint's theta and counters torch.equal to the reference's; the agent's last
+   status accounts for every message: ``rejections`` equal the expected ones per (peer, reason), ``ignored`` the
+   replayed or older link tables (transport.node.BENIGN, sent as a few probes), ``malformed_keys`` the probes on
+   keys outside the layout.
 """
 
 from __future__ import annotations
@@ -98,11 +98,11 @@ height = 36
 class FuzzConfig:
     """One fuzz run."""
 
-    messages: int = 10_000  # bad messages to publish, the probes of uncounted kinds included
+    messages: int = 10_000  # bad messages to publish, the probes (old link tables, bad keys) included
     out: Path | None = None  # run folder (agents.toml, key, logs, checkpoints); None: a new temporary one (kept)
     seed: int = 0  # the fuzzer's seed (the agents' seeds are in agents.toml)
     rounds: int | None = None  # agent rounds; None: 6 per batch + 60 (a paced batch takes ~3 rounds)
-    probe_every: int = 2  # one probe of an uncounted kind every this many batches (0: none)
+    probe_every: int = 2  # one probe (old link table or bad key) every this many batches (0: none)
     batch_timeout_s: float = 60.0  # longest wait for the agent to count one batch
 
 
@@ -155,10 +155,16 @@ class Wire:
             except Rejected:
                 pass  # older than one already read (status goes with congestion control DROP)
 
-    def counted(self) -> Counter:
-        """(peer, reason) -> rejections, as the newest status message reports them (Node.rejections)."""
-        return Counter({(int(p), r): n for p, reasons in self.status.get("rejections", {}).items()
+    def counted(self, field: str = "rejections") -> Counter:
+        """(peer, reason) -> messages, as the newest status message reports them under ``field``
+        (``rejections``: Node.rejections; ``ignored``: Node.ignored)."""
+        return Counter({(int(p), r): n for p, reasons in self.status.get(field, {}).items()
                         for r, n in reasons.items()})
+
+    def accounted(self) -> int:
+        """Messages the newest status books anywhere: rejected, ignored or on a malformed key."""
+        return (sum(self.counted().values()) + sum(self.counted("ignored").values())
+                + int(self.status.get("malformed_keys", 0)))
 
     def close(self) -> None:
         for pub in self._pubs.values():
@@ -232,7 +238,8 @@ def fuzz_agent(wire: Wire, forger: Forger, agent: AgentProcess, cfg: FuzzConfig)
     for msg in (primers := forger.make_primers()):
         wire.send(msg)
     expected: Counter = Counter()  # (peer, reason) the agent must count
-    uncounted, labels, channels = Counter(), Counter(), Counter()
+    ignored, labels, channels = Counter(), Counter(), Counter()  # (peer, reason) of old link tables
+    malformed = 0  # probes on keys outside the layout
     sent, batches, stalls, stopped_early = 0, 0, [], False
     began, first_round = time.monotonic(), wire.status["round"]
     for batch in forger.batches(cfg.messages, cfg.probe_every):
@@ -241,13 +248,15 @@ def fuzz_agent(wire: Wire, forger: Forger, agent: AgentProcess, cfg: FuzzConfig)
             sent += 1
             labels[f"{msg.channel}:{msg.label}"] += 1
             channels[msg.channel] += 1
-            if msg.outcome.startswith("uncounted:"):
-                uncounted[f"{msg.channel}:{msg.label} ({msg.outcome.split(':', 1)[1]})"] += 1
+            if msg.outcome.startswith("ignored:"):
+                ignored[(msg.peer, msg.outcome.split(":", 1)[1])] += 1
+            elif msg.outcome == "malformed":
+                malformed += 1
             else:
                 expected[(msg.peer, msg.outcome)] += 1
         batches += 1
-        want, limit = sum(expected.values()), time.monotonic() + cfg.batch_timeout_s
-        while sum(wire.counted().values()) < want:
+        want, limit = sum(expected.values()) + sum(ignored.values()) + malformed, time.monotonic() + cfg.batch_timeout_s
+        while wire.accounted() < want:
             if agent.proc.poll() is not None:
                 stopped_early = True
                 break
@@ -257,7 +266,7 @@ def fuzz_agent(wire: Wire, forger: Forger, agent: AgentProcess, cfg: FuzzConfig)
             wire.poll(0.1)
         if stopped_early:
             break
-    return {"sent": sent, "expected": expected, "uncounted": uncounted, "labels": labels, "channels": channels,
+    return {"sent": sent, "expected": expected, "ignored": ignored, "malformed": malformed, "labels": labels, "channels": channels,
             "batches": batches, "stalls": stalls, "stopped_early": stopped_early, "primers": len(primers),
             "fuzz_s": time.monotonic() - began, "agent_rounds": (first_round, wire.status["round"])}
 
@@ -311,19 +320,21 @@ def run(cfg: FuzzConfig) -> dict:
     ref_map, fuz_map = (final_map(folder / run_name) for run_name in ("reference", "fuzzed"))
     identical = (ref_map is not None and fuz_map is not None and ref_map.round == fuz_map.round
                  and torch.equal(ref_map.theta, fuz_map.theta) and torch.equal(ref_map.counters, fuz_map.counters))
-    # the only queue drop an agent reports: maps replaced by a newer one of the same peer before the agent took
-    # them (Network.superseded); ZenohBus.overflow is in no status, but every message counted means none happened
-    rejected, dropped = sum(counted.values()), int(wire.status.get("maps_superseded", 0))
-    uncounted = dict(sorted(stats["uncounted"].items()))
-    unaccounted = stats["sent"] - dropped - sum(uncounted.values())
+    ignored, malformed = wire.counted("ignored"), int(wire.status.get("malformed_keys", 0))
+    # queue drops: maps replaced by a newer one of the same peer before the agent took them (Network.superseded)
+    # and items a full ZenohBus queue let go (status "queue_overflow")
+    dropped = int(wire.status.get("maps_superseded", 0)) + sum(wire.status.get("queue_overflow", {}).values())
+    rejected = sum(counted.values())
     return {
         "sent": stats["sent"],
         "rejected": rejected,
+        "ignored": sum(ignored.values()),
+        "malformed_keys": malformed,
         "dropped_by_queue": dropped,
-        "uncounted_by_design": uncounted,
-        "rejected_equals_sent_minus_dropped": rejected == stats["sent"] - dropped,
-        "rejected_equals_sent_minus_dropped_and_uncounted": rejected == unaccounted,
+        "every_message_accounted": rejected + sum(ignored.values()) + malformed + dropped == stats["sent"],
         "counted_as_expected": counted == stats["expected"],
+        "ignored_as_expected": ignored == stats["ignored"],
+        "malformed_as_expected": malformed == stats["malformed"],
         "count_mismatches": {f"{p}/{r}": counted[(p, r)] - stats["expected"][(p, r)]  # peer/reason: counted - expected
                              for p, r in sorted(set(counted) | set(stats["expected"]))
                              if counted[(p, r)] != stats["expected"][(p, r)]},
@@ -364,7 +375,8 @@ def main() -> None:
     res = run(FuzzConfig(messages=args.messages, out=args.out, seed=args.seed, rounds=args.rounds,
                          probe_every=args.probe_every))
     print(json.dumps({"command": " ".join(["python", *sys.argv]), **res}, indent=2))
-    ok = res["agent_exit"] == 0 and res["map_identical"] and res["counted_as_expected"]
+    ok = (res["agent_exit"] == 0 and res["map_identical"] and res["counted_as_expected"]
+          and res["every_message_accounted"])
     sys.exit(0 if ok else 1)
 
 

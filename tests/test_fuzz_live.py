@@ -41,15 +41,16 @@ def test_agent_survives_with_the_reference_map_and_counts_each_rejection_under_i
     assert res["sent"] == MESSAGES and not res["agent_stopped_before_the_fuzzer"] and not res["stalled_batches"]
     assert res["map_identical"], res["final_round"]
     assert res["dropped_by_queue"] == 0
-    # per (peer, reason) exactly what the codec says of each message; the probes of uncounted kinds apart
+    # per (peer, reason) exactly what the codec says of each message
     assert res["counted_as_expected"], (res["by_reason"], res["expected_by_reason"])
-    assert res["uncounted_by_design"] and res["rejected"] == res["sent"] - sum(res["uncounted_by_design"].values())
     deep = {"oversize", "truncated", "bad_signature", "wrong_sender", "replay", "stale", "bad_body", "bad_payload",
             "bad_compression", "non_finite", "index_range", "index_order", "oversize_decompressed", "bad_shape"}
     assert deep <= set(res["by_reason"]), sorted(deep - set(res["by_reason"]))
 
 
-@pytest.mark.xfail(strict=True, reason="replayed / older link tables (transport.node.BENIGN) and keys outside the "
-                   "layout (ZenohBus.malformed) are rejected without showing in any status message")
-def test_every_rejected_message_shows_in_the_status(fuzzed):
-    assert fuzzed["rejected"] == fuzzed["sent"] - fuzzed["dropped_by_queue"]
+def test_every_message_shows_in_the_status_as_rejected_ignored_or_malformed(fuzzed):
+    res = fuzzed
+    assert res["ignored"] > 0 and res["malformed_keys"] > 0, "the probes (old link tables, bad keys) were not sent"
+    assert res["ignored_as_expected"] and res["malformed_as_expected"], (res["ignored"], res["malformed_keys"])
+    assert res["every_message_accounted"], (res["sent"], res["rejected"], res["ignored"], res["malformed_keys"],
+                                            res["dropped_by_queue"])

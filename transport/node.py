@@ -59,6 +59,7 @@ class Node:
         self.codec = codec
         self.table = (table or LinkTable()).copy()
         self.rejections = RejectionLog()  # per (peer, reason); the daemon adds the map rejections it sees
+        self.ignored = RejectionLog()  # link tables seen before (BENIGN reasons): harmless, but still reported
         self._seed = seed
         self._status_period_s = status_period_s
         self._last_status = -float("inf")
@@ -179,7 +180,13 @@ class Node:
     # -- stats -----------------------------------------------------------------------------------------------
     def status_body(self, round_no: int, frames: int = 0, losses: dict[str, float] | None = None,
                     extra: dict[str, Any] | None = None) -> dict[str, Any]:
-        """The body of a codec ``status`` message: the codec's fields plus ``edges_out`` / ``edges_in``."""
+        """The body of a codec ``status`` message: the codec's fields plus ``edges_out`` / ``edges_in``.
+
+        Every message that reached this agent and was not used shows in one of: ``rejections`` (per peer and
+        reason), ``ignored`` (link tables it had already seen: replays and older versions, which peers re-serve
+        in normal operation), ``malformed_keys`` (samples on keys outside the layout, whose sender is unknown) or
+        ``queue_overflow`` (per kind: dropped because the agent's thread fell behind).
+        """
         now, wall = time.monotonic(), time.time()
         out_edges = []
         for peer in sorted({p for p, _ in self._links}):
@@ -209,6 +216,9 @@ class Node:
             "bytes_in": sum(st.bytes_received for st in self._incoming.values()),
             "bytes_out": self._bytes_out,
             "rejections": self.rejections.as_dict(),
+            "ignored": self.ignored.as_dict(),
+            "malformed_keys": self.bus.malformed,
+            "queue_overflow": {k: n for k, n in sorted(self.bus.overflow.items()) if n},
             "policy_version": self.table.version,
             "peers": sorted(self.peers()),
             "edges_out": out_edges,
@@ -254,8 +264,7 @@ class Node:
             env = self.codec.decode_control(payload, sender=sender, kind="link_table")
             table = LinkTable.from_edges(env.body["edges"], default=self.table.default, version=env.version)
         except Rejected as err:
-            if err.reason_code not in BENIGN:
-                self.rejections.first_time(sender, err.reason_code)
+            (self.ignored if err.reason_code in BENIGN else self.rejections).first_time(sender, err.reason_code)
             return
         except UdonError:  # a signed table with an impossible policy (e.g. success > 1)
             self.rejections.first_time(sender, "bad_body")

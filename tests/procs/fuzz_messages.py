@@ -53,7 +53,7 @@ class Msg:
     peer: int  # who the agent books a rejection under (the key's sender; link tables: OPERATOR)
     payload: bytes
     label: str  # the mutation
-    outcome: str  # a REASONS code, or "uncounted:<why>"
+    outcome: str  # a REASONS code (status "rejections"), "ignored:<reason>" (status "ignored") or "malformed"
 
 
 # -- bytes ---------------------------------------------------------------------------------------------------------
@@ -113,7 +113,8 @@ class Shadow:
         self.table = team.links.copy()
 
     def outcome(self, channel: str, peer: int, data: bytes, *, commit: bool = False) -> str:
-        """A REASONS code (rejected and counted), "uncounted:<why>", "accepted", "adopted" (a newer link table) or
+        """A REASONS code (rejected, counted in status ``rejections``), "ignored:<reason>" (a link table seen before,
+        status ``ignored``), "malformed" (a key outside the layout, status ``malformed_keys``), "accepted", "adopted" (a newer link table) or
         "need_snapshot"; the last three change nothing here unless ``commit``."""
         saved = self.codec.state_dict(), self.node_codec.state_dict()
         out = self._outcome(channel, peer, data)
@@ -126,7 +127,7 @@ class Shadow:
 
     def _outcome(self, channel: str, peer: int, data: bytes) -> str:
         if channel in ("badkey", "badquery"):
-            return "uncounted:malformed"  # ZenohBus.malformed: counted, but in no status message
+            return "malformed"  # ZenohBus.malformed, status "malformed_keys"
         try:
             if channel == "map":  # AgentDaemon._on_map
                 self.receiver.receive(self.codec.open(data, sender=peer, kinds=MAP_KINDS))
@@ -143,7 +144,7 @@ class Shadow:
             return "need_snapshot"
         except Rejected as err:
             if channel == "ctl" and err.reason_code in BENIGN:
-                return f"uncounted:{err.reason_code}"
+                return f"ignored:{err.reason_code}"  # Node.ignored
             return err.reason_code
         return "accepted"
 
@@ -239,7 +240,8 @@ class Forger:
         raise RuntimeError(f"no bad {channel} message after 100 tries: {self.filtered}")
 
     def probe(self) -> Msg:
-        """A message the agent rejects without counting it where a status message shows it."""
+        """A message the agent rejects without booking it under ``rejections``: an old link table (``ignored``) or a
+        key outside the layout (``malformed_keys``)."""
         what = self.pick(("ctl_replay", "ctl_stale", "badkey", "badquery"))
         if what in ("ctl_replay", "ctl_stale"):
             primer = self.primers[("ctl", OPERATOR)]
@@ -250,11 +252,11 @@ class Forger:
         data = self.valid("map", 1)[: int(self.rng.integers(1, 200))]
         if what == "badkey":  # ids keys.parse refuses
             bad_id, kind = self.pick(("x", "01", "-1", str(OPERATOR), str(10**9))), self.pick(("map", "ack"))
-            return Msg("badkey", f"udon/{self.team}/{kind}/{AGENT}/{bad_id}", -1, data, what, "uncounted:malformed")
+            return Msg("badkey", f"udon/{self.team}/{kind}/{AGENT}/{bad_id}", -1, data, what, "malformed")
         # no requester the bus can read (it parses `from` with int(): "01" or "+1" would be agent 1)
         bad_from = self.pick(("", "x", "-1", "1.0", str(OPERATOR), str(10**9)))
         selector = keys.snapshot(self.team, AGENT) + self.pick(("", f"?from={bad_from}", "?to=1"))
-        return Msg("badquery", selector, -1, data, what, "uncounted:malformed")
+        return Msg("badquery", selector, -1, data, what, "malformed")
 
     def batches(self, total: int, probe_every: int) -> Iterator[list[Msg]]:
         """Batches of bad messages, ``total`` in all: PER_BATCH per channel (one map per key sender) in a random
