@@ -133,6 +133,10 @@ class MapReceiver(_MapEnd):
         r.log.trim(before=p.window, max_steps=MAX_HELD - 1, max_bytes=self._codec.cfg.history_bytes)
         return self._message(env.sender, r)
 
+    def senders(self) -> list[int]:
+        """The agents whose map we hold a replica of."""
+        return sorted(self._replicas)
+
     def ack_for(self, sender: int) -> bytes | None:
         """An "ack" telling ``sender`` which of its versions we hold; None before any of its maps was applied."""
         r = self._replicas.get(sender)

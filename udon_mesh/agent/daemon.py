@@ -280,6 +280,10 @@ class AgentDaemon:
         # 2. take what arrived: maps, acks, snapshot requests and answers, peers joining and leaving
         for item in net.take():
             self._on_incoming(item)
+        #    and re-announce what we hold of each live peer's map (one ack attempt per peer per round, as the
+        #    simulator does: on a lossy link the sender learns a recent base even when the ack after a map is lost)
+        if self.communicates:
+            self._ack_replicas(net.peers())
         # 3. a new frame arrives (when the camera has one: frame_rate, else every round)
         if self.cursor < len(self.frames) and self._frame_due():
             self.mapper.add_frame(self.dataset[self.frames[self.cursor]])
@@ -353,10 +357,12 @@ class AgentDaemon:
             self.log.event("peer_left", f"peer {event.agent} left (its duals and replica are kept)",
                            peer=event.agent)
 
-    def _ack_replicas(self) -> None:
-        """After a resume: tell every peer whose replica we restored which of its versions we hold, so that its
-        next map is a delta against one of them."""
-        for peer in self.receiver.state_dict()["replicas"]:
+    def _ack_replicas(self, peers: set[int] | None = None) -> None:
+        """Tell every peer whose map we hold (only those in ``peers`` if given) which of its versions we hold, so
+        that its next map is a delta against one of them (after a resume, and every round: wire-format "Bases")."""
+        for peer in self.receiver.senders():
+            if peers is not None and peer not in peers:
+                continue
             ack = self.receiver.ack_for(peer)
             if ack is not None:
                 self._net.send_ack(peer, ack)
