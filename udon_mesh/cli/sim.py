@@ -59,7 +59,9 @@ def sim_command(
     dataset: str = typer.Option("synthetic-room", "--dataset", "-d", help="Dataset name (agents.toml), folder, or synthetic-room."),
     downscale: float = typer.Option(None, "--downscale", help="Shrink images (e.g. 4 for real data on CPU)."),
     seed: int = typer.Option(0, "--seed", help="Seed of links, sampling and the initial map."),
-    quantize: str = typer.Option("none", "--quantize", help="Map value coding on the wire: none (exact) or fp16."),
+    quantize: str = typer.Option("none", "--quantize", help="Map value coding on the wire: none (exact float32), "
+                                  "fp16 (float16 of the change since the initial map) or lattice (initial map + 0.2 x integer, counters in steps of 32: the 20x setting; "
+                                  "error bounds in docs/wire-format.md)."),
     rho: float = typer.Option(1e-4, "--rho", help="Consensus step size rho (UDON/RAMEN configs: 1e-4)."),
     primal_steps: int = typer.Option(10, "--primal-steps", "-B", help="Primal steps per round (B in Algorithm 1)."),
     rays: int = typer.Option(None, "--rays", help="Rays per primal step (default 2048)."),

@@ -39,7 +39,7 @@ class SimConfig:
     extra_rounds: int = 0  # rounds after an agent's last frame (mapping continues over its keyframes)
     split: SplitConfig = field(default_factory=SplitConfig)  # how the trajectory is divided among agents
     seed: int = 0  # one seed for links, ray sampling and the common initial map
-    quantize: str = "none"  # codec value coding: "none" (exact float32) | "fp16"
+    quantize: str = "none"  # codec value coding: "none" (exact float32) | "fp16" | "lattice" (CodecConfig)
     team_key: str = "udon-sim-team-key-0123456789abcdef"  # HMAC key of the simulated team (>= 16 bytes)
     consensus_distance_every: int = 10  # rounds between consensus-distance samples (0: never)
     consensus: ConsensusConfig = field(default_factory=ConsensusConfig)
