@@ -65,3 +65,13 @@ def test_udon_bench_quick_runs_the_machinery(cache):
     assert "udon" in (out / "losses" / "table.md").read_text()
     bad = runner.invoke(app, ["bench", "table9", "--quick", "--out", str(out)])
     assert bad.exit_code == 2 and "unknown experiment" in bad.output
+    # --resume takes the finished runs as they are (same config and dataset), and simulates a changed one again
+    stamp = out / "losses" / "runs" / "1pct_udon_seed0" / "experiment_run.json"
+    doctored = json.loads(stamp.read_text())
+    doctored["config"]["seed"] = 99
+    stamp.write_text(json.dumps(doctored))
+    again = runner.invoke(app, ["bench", "losses", "--quick", "--resume", "--out", str(out)])
+    assert again.exit_code == 0, again.output
+    reused = {r["method"]: r["reused"] for r in json.loads((out / "losses" / "results.json").read_text())["runs"]}
+    assert reused == {"cadmm": True, "ramen": True, "udon": False}
+    assert json.loads(stamp.read_text())["config"]["seed"] == 0

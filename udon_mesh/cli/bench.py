@@ -22,6 +22,9 @@ def bench_command(
     trials: int = typer.Option(None, "--trials", help="Trials per setting (default: the profile's)."),
     dataset: str = typer.Option("synthetic-room", "--dataset", "-d", help="Dataset (default: the built-in scene)."),
     out: Path = typer.Option(Path("runs/bench"), "--out", "-o", help="Output folder."),
+    resume: bool = typer.Option(False, "--resume", help="Reuse runs already finished in the output folder with the "
+                                "same config and dataset (after an interruption, or more --trials); the simulator "
+                                "is deterministic, but code changes since are not detected."),
     config: Path = CONFIG_OPTION,
 ) -> None:
     """Run one of the paper's experiments with the same map, data and compute budget for every method."""
@@ -41,10 +44,10 @@ def bench_command(
         m = r["metrics"]["mean"]
         console.print(f"[{k}/{n}] {r['group']} {r['method']} seed {r['seed']}: completion "
                       f"{m['completion_ratio']:.1f}% artifacts {m['artifacts_cm'] or float('nan'):.2f} cm "
-                      f"({r['metrics']['wall_s']:.0f} s)")
+                      f"({'reused' if r['reused'] else format(r['metrics']['wall_s'], '.0f') + ' s'})")
 
     ms = tuple(x.strip() for x in methods.split(",")) if methods else None
-    run_experiment(experiment, prof, ds, out, ms, on_run)
+    run_experiment(experiment, prof, ds, out, ms, on_run, resume=resume)
     folder = out / experiment
     Console().print((folder / "table.md").read_text())
     Console().print(f"results: {folder / 'results.json'}\ntable: {folder / 'table.md'}")

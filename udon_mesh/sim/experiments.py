@@ -8,7 +8,7 @@ Each experiment is a list of simulator runs with the same map, data and compute 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -25,6 +25,7 @@ from udon_mesh.sim.run import simulate
 EXPERIMENTS = ("table1", "rates", "agents", "losses")
 BASELINES = ("none", "cadmm", "macim", "ramen", "udon")
 METRICS = ("artifacts_cm", "holes_cm", "completion_ratio")
+STAMP_FILE = "experiment_run.json"  # in a run's folder, written once the run finished: its config and dataset
 
 
 @dataclass(frozen=True)
@@ -83,11 +84,35 @@ def plan(experiment: str, profile: Profile, methods: tuple[str, ...] | None = No
     raise UdonError(f"unknown experiment {experiment!r}; choose one of: {', '.join(EXPERIMENTS)}")
 
 
+def run_stamp(cfg: SimConfig, dataset: RGBDDataset) -> dict:
+    """What identifies a run for ``resume``: the whole simulator config and the dataset (name, frames, bounds)."""
+    b = dataset.bounds
+    return {"config": json.loads(json.dumps(asdict(cfg), default=str)),
+            "dataset": {"name": dataset.name, "frames": len(dataset),
+                        "bounds": [[float(v) for v in b.lo], [float(v) for v in b.hi]]}}
+
+
+def finished_run(run_dir: Path, stamp: dict) -> dict | None:
+    """The metrics of a run in ``run_dir`` that finished with exactly ``stamp``, else None."""
+    try:
+        if json.loads((run_dir / STAMP_FILE).read_text()) != stamp:
+            return None
+        return json.loads((run_dir / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
 def run_experiment(
     experiment: str, profile: Profile, dataset: RGBDDataset, out: Path,
     methods: tuple[str, ...] | None = None, on_run: Callable[[int, int, dict], None] | None = None,
+    resume: bool = False,
 ) -> dict:
-    """Run every planned simulation, then write results.json, table.md and plots into ``out/experiment``."""
+    """Run every planned simulation, then write results.json, table.md and plots into ``out/experiment``.
+
+    With ``resume``, a run whose folder holds the metrics of a finished run with the same config and dataset
+    (``STAMP_FILE``) is taken as it is instead of simulated again: the simulator is deterministic for a config,
+    so this only saves time; it cannot tell whether the code changed since (delete the folder then).
+    """
     runs = plan(experiment, profile, methods)
     folder = out / experiment
     folder.mkdir(parents=True, exist_ok=True)
@@ -95,8 +120,14 @@ def run_experiment(
     for k, r in enumerate(runs):
         cfg = base_config(profile, r["method"], r["n_agents"], r["success"], r["seed"])
         run_dir = folder / "runs" / f"{r['group'].replace(' ', '_').replace('%', 'pct')}_{r['method']}_seed{r['seed']}"
-        metrics = simulate(cfg, dataset, run_dir, write_report=False)
-        results.append({**r, "metrics": metrics, "dir": str(run_dir)})
+        stamp = run_stamp(cfg, dataset)
+        metrics = finished_run(run_dir, stamp) if resume else None
+        reused = metrics is not None
+        if metrics is None:
+            (run_dir / STAMP_FILE).unlink(missing_ok=True)
+            metrics = simulate(cfg, dataset, run_dir, write_report=False)
+            (run_dir / STAMP_FILE).write_text(json.dumps(stamp, indent=2) + "\n")
+        results.append({**r, "metrics": metrics, "dir": str(run_dir), "reused": reused})
         if on_run is not None:
             on_run(k + 1, len(runs), results[-1])
     summary = summarize(experiment, profile, results)
