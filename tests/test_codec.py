@@ -745,6 +745,16 @@ def test_rejection_log_counts_and_says_first_time():
     assert log.as_dict() == {"2": {"bad_signature": 1, "replay": 2}, "3": {"replay": 1}}
 
 
+def test_rejection_log_stays_bounded_under_made_up_peer_ids():
+    log = RejectionLog(max_peers=3)
+    for peer in range(1000):  # anyone can publish on map/0/<any id>: the ids are not authenticated
+        log.first_time(peer, "bad_signature")
+    log.first_time(1, "replay")  # a peer counted one by one stays so
+    assert log.count() == 1001 and log.count(peer=1) == 2
+    assert log.as_dict() == {"0": {"bad_signature": 1}, "1": {"bad_signature": 1, "replay": 1},
+                             "2": {"bad_signature": 1}, "other": {"bad_signature": 997}}
+
+
 def test_load_team_key(tmp_path, monkeypatch):
     path = tmp_path / "team.key"
     path.write_text("s3cret-s3cret-s3cret\n")

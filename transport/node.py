@@ -24,6 +24,7 @@ import numpy as np
 from transport import keys
 from transport.bus import PeerEvent, Provider, Received, ZenohBus
 from transport.codec import Codec, Rejected, RejectionLog
+from transport.codec.errors import MAX_TRACKED_PEERS, OTHER_PEERS
 from transport.config import TransportConfig
 from transport.link import Link, LinkPolicy, LinkTable
 from udon_mesh.errors import ConfigError, UdonError
@@ -249,7 +250,14 @@ class Node:
                 self._bytes_out += len(payload)
 
     def _in(self, peer: int) -> IncomingStats:
-        return self._incoming.setdefault(peer, IncomingStats())
+        """``peer``'s stats; peers beyond the first MAX_TRACKED_PEERS share one entry, OTHER_PEERS (key ids are
+        unauthenticated, so a flood of made-up ids must not grow the status message)."""
+        stats = self._incoming.get(peer)
+        if stats is None:
+            if len(self._incoming) >= MAX_TRACKED_PEERS:
+                peer = OTHER_PEERS
+            stats = self._incoming.setdefault(peer, IncomingStats())
+        return stats
 
     def _contact(self, peer: int, nbytes: int) -> None:
         stats = self._in(peer)

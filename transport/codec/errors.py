@@ -58,14 +58,30 @@ class NeedSnapshot(Exception):
         self.base = base
 
 
-class RejectionLog:
-    """Counts rejections per (peer, reason) so a driver logs each kind of trouble once and reports the rest."""
+OTHER_PEERS = -1  # RejectionLog books peers beyond its first ``max_peers`` here (status key "other")
+MAX_TRACKED_PEERS = 256  # distinct peers counted one by one; keys name any id, so a flood must not grow this
 
-    def __init__(self) -> None:
+
+class RejectionLog:
+    """Counts rejections per (peer, reason) so a driver logs each kind of trouble once and reports the rest.
+
+    The peer is whoever the key expression names, before any signature is checked, so anyone on the network can
+    make up ids: the first ``max_peers`` distinct peers are counted one by one, later ones together under
+    :data:`OTHER_PEERS` (status key ``"other"``), which keeps memory and the status message bounded.
+    """
+
+    def __init__(self, max_peers: int = MAX_TRACKED_PEERS) -> None:
         self._counts: Counter[tuple[int, str]] = Counter()
+        self._peers: set[int] = set()
+        self._max_peers = max_peers
 
     def first_time(self, peer: int, reason: str) -> bool:
         """Count one rejection of ``peer``'s message for ``reason``; True when it is the first such one."""
+        if peer not in self._peers:
+            if len(self._peers) < self._max_peers:
+                self._peers.add(peer)
+            else:
+                peer = OTHER_PEERS
         self._counts[(peer, reason)] += 1
         return self._counts[(peer, reason)] == 1
 
@@ -81,5 +97,5 @@ class RejectionLog:
         """``{str(peer): {reason: count}}``: plain values, ready for a status message."""
         out: dict[str, dict[str, int]] = {}
         for (p, r), n in sorted(self._counts.items()):
-            out.setdefault(str(p), {})[r] = n
+            out.setdefault("other" if p == OTHER_PEERS else str(p), {})[r] = n
         return out
