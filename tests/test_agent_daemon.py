@@ -87,13 +87,9 @@ def test_team_discovery_restart_partition_and_sigterm(tmp_path):
              and watcher.applied(1, 2) > 0, 60, "the late joiner 2 to exchange maps with 0 and 1")
 
         # 3. udon-link partition 1 cuts it off: its deliveries stop growing, the others' go on
-        for _ in range(3):  # udon-link cuts the edges to the agents it has seen (after a 0.3 s settle): repeat
-            res = link("partition", "1", "--config", str(config), "--connect", ep[0], "--timeout", "15")
-            assert res.exit_code == 0, res.output
-            if all(f"{s} -> {d}: DOWN" in res.output for s, d in ((0, 1), (1, 0), (1, 2), (2, 1))):
-                break
-        else:
-            raise AssertionError(f"udon-link partition 1 did not cut every edge of agent 1:\n{res.output}")
+        res = link("partition", "1", "--config", str(config), "--connect", ep[0], "--timeout", "15")
+        assert res.exit_code == 0, res.output
+        assert all(f"{s} -> {d}: DOWN" in res.output for s, d in ((0, 1), (1, 0), (1, 2), (2, 1))), res.output
         cut = int(res.output.split("policy version ")[1].split()[0])
         advance([0, 1, 2], 2)  # maps that passed before the cut are applied by now, everywhere
         frozen = (watcher.applied(1), watcher.applied(0, 1), watcher.applied(2, 1))

@@ -21,8 +21,9 @@ from transport.bus import ZenohBus
 from transport.codec import Codec, CodecConfig, Rejected
 from transport.config import TransportConfig
 from transport.link import LinkPolicy, LinkTable
-from transport.link_cli import app
+from transport.link_cli import app, build_config
 from transport.node import Node
+from udon_mesh.errors import UdonError
 
 pytestmark = pytest.mark.timeout(90)
 TEAM = "linktest"
@@ -172,3 +173,17 @@ def test_wrong_team_key_is_reported(tmp_path):
     with Node(TransportConfig(team=TEAM, listen=(ep,)), 1, codec):
         res = run_cli("show", "--team", TEAM, "--connect", ep, "--timeout", "3")
     assert res.exit_code == 2 and "bad_signature" in res.output and "team key differs" in res.output
+
+
+def test_partition_knows_the_team_from_agents_toml_not_only_the_agents_seen(tmp_path):
+    """`udon-link partition` cuts the edges to every agent the agents.toml declares, also those not seen yet."""
+    config = tmp_path / "agents.toml"
+    config.write_text(f'[team]\nn_agents = 4\n\n[transport]\nteam = "{TEAM}"\nconnect = ["tcp/127.0.0.1:1"]\n')
+    cfg = build_config(config, None, None, 5.0)
+    assert cfg.team_agents == frozenset({0, 1, 2, 3})
+    table = LinkTable()
+    table.partition(2, cfg.team_agents)
+    assert all(not table.policy(a, b).up for a, b in ((2, 0), (0, 2), (2, 3), (3, 2), (1, 2)))
+    config.write_text('[team]\nn_agents = "four"\n')
+    with pytest.raises(UdonError, match="team.n_agents"):
+        build_config(config, None, ["tcp/127.0.0.1:1"], 5.0)

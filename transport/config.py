@@ -111,6 +111,20 @@ def load_link_table(path: str | Path | None) -> LinkTable:
         raise ConfigError(f"{path}: {err}") from None
 
 
+def load_team_agents(path: str | Path | None) -> frozenset[int]:
+    """The agent ids ``[team] n_agents`` of an agents.toml declares (0 .. n_agents-1); empty when ``path`` is None
+    or the key is absent (then only agents seen alive are known)."""
+    if path is None:
+        return frozenset()
+    team = _read_toml(path).get("team", {})
+    n = team.get("n_agents") if isinstance(team, dict) else None
+    if n is None:
+        return frozenset()
+    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= keys.MAX_AGENT_ID + 1:
+        raise ConfigError(f"{path}: 'team.n_agents' = {n!r} must be a positive integer")
+    return frozenset(range(n))
+
+
 def _read_toml(path: str | Path) -> dict:
     path = Path(path)
     try:

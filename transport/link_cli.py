@@ -21,7 +21,7 @@ from rich.table import Table
 from transport import keys
 from transport.bus import ZenohBus
 from transport.codec import Codec, CodecConfig, Rejected
-from transport.config import TransportConfig, load_link_table, load_transport_config
+from transport.config import TransportConfig, load_link_table, load_team_agents, load_transport_config
 from transport.link import LinkPolicy, LinkTable, parse_duration, parse_rate
 from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
 from udon_mesh.errors import UdonError
@@ -50,6 +50,7 @@ class LinkCliConfig:
     transport: TransportConfig  # team, endpoints, key
     default: LinkPolicy  # the agents' default edge policy ([links] of the same agents.toml)
     timeout_s: float  # how long to wait for agents
+    team_agents: frozenset[int] = frozenset()  # ids the agents.toml declares ([team] n_agents), alive or not
 
 
 class LinkController:
@@ -120,7 +121,7 @@ class LinkController:
         alive = self.agents()
         base = self.newest()
         new = base.copy()
-        edit(new, alive | base.agents())
+        edit(new, alive | base.agents() | self.cfg.team_agents)  # partition/heal: every agent known
         new.version = base.version + 1
         payload = self.codec.encode_control("link_table", {"edges": new.edges()}, version=new.version)
         deadline = time.monotonic() + self.cfg.timeout_s
@@ -175,7 +176,7 @@ def build_config(config: Path | None, team: str | None, connect: list[str] | Non
                         "endpoint of any running agent) or set transport.connect in agents.toml")
     if timeout <= 0:
         raise UdonError(f"--timeout must be > 0 seconds, got {timeout}")
-    return LinkCliConfig(transport, load_link_table(path).default, timeout)
+    return LinkCliConfig(transport, load_link_table(path).default, timeout, load_team_agents(path))
 
 
 def run_change(cfg: LinkCliConfig, edit: Callable[[LinkTable, set[int]], None], src: int, dst: int | None,
@@ -268,9 +269,10 @@ def _agent_command(name: str, doc: str, apply: Callable[[LinkTable, int, set[int
                    None, f"agent {agent} {name}", Console())
 
 
-_agent_command("partition", "Cut AGENT off: every edge between it and every agent known now goes down.",
+_agent_command("partition", "Cut AGENT off: every edge between it and every other agent goes down (the agents.toml's team.n_agents ids "
+               "and any other agent seen alive or named in the current policy).",
                LinkTable.partition)
-_agent_command("heal", "Undo `partition AGENT`: every edge between it and the known agents comes back up.",
+_agent_command("heal", "Undo `partition AGENT`: every edge between it and the other agents (as for partition) comes back up.",
                LinkTable.heal)
 
 
