@@ -24,14 +24,7 @@ CUDA tensors. Both backends give the table gradient exactly zero in every row no
 
 from __future__ import annotations
 
-import hashlib
 import math
-import os
-import platform
-import shutil
-import sys
-import threading
-import warnings
 from pathlib import Path
 from types import ModuleType
 
@@ -39,11 +32,13 @@ import numpy as np
 import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
-from torch.utils import cpp_extension
 
 from udon_mesh.config import GridConfig
 from udon_mesh.data.frame import SceneBounds
-from udon_mesh.errors import ConfigError, UdonError
+from udon_mesh.errors import ConfigError
+from udon_mesh.jit import JitExtension, KernelBuildError
+
+__all__ = ["BACKENDS", "HASH_PRIMES", "HashGrid", "KernelBuildError", "load_cpu_kernel"]  # KernelBuildError: jit.py
 
 HASH_PRIMES = (1, 2654435761, 805459861)  # Instant-NGP spatial hash, one prime per axis
 BACKENDS = ("auto", "cpp", "torch")
@@ -53,10 +48,6 @@ _KERNEL_SOURCE = Path(__file__).with_name("hashgrid_cpu.cpp")
 _KERNEL_CFLAGS = ["-O3", "-fopenmp", "-ffp-contract=off"]  # no FMA contraction: same float rounding as torch
 _KERNEL_LDFLAGS = ["-fopenmp"]
 _COMPILE_SECONDS = 30  # measured: ~30 s on a 2-core machine; only shown in the "compiling" message
-
-
-class KernelBuildError(UdonError):
-    """The compiled CPU kernel of the hash grid could not be built or loaded."""
 
 
 # --------------------------------------------------------------------------------------------------- layout
@@ -91,83 +82,20 @@ def _check_config(cfg: GridConfig) -> None:
 
 # ------------------------------------------------------------------------------------------- compiled kernel
 
-_kernel_lock = threading.Lock()
-_kernel: ModuleType | None = None
-_kernel_error: KernelBuildError | None = None
-_fallback_warned = False
-
-
-def _kernel_name() -> str:
-    """Extension name: changes with the source, the flags, torch and python, so builds never go stale."""
-    key = hashlib.sha256(_KERNEL_SOURCE.read_bytes())
-    key.update(repr((_KERNEL_CFLAGS, _KERNEL_LDFLAGS, torch.__version__, sys.version, platform.machine())).encode())
-    return f"udon_hashgrid_cpu_{key.hexdigest()[:12]}"
-
-
-def _kernel_build_dir() -> Path:
-    """Deterministic build folder: ``$TORCH_EXTENSIONS_DIR`` (or torch's default root) / udon_mesh / <name>."""
-    root = os.environ.get("TORCH_EXTENSIONS_DIR") or cpp_extension.get_default_build_root()
-    return Path(root) / "udon_mesh" / _kernel_name()
-
-
-def _build_kernel() -> ModuleType:
-    name = _kernel_name()
-    build_dir = _kernel_build_dir()
-    if not (build_dir / f"{name}{cpp_extension.LIB_EXT}").exists():
-        compiler = os.environ.get("CXX", "c++")
-        if shutil.which(compiler) is None:
-            raise KernelBuildError(f"no C++ compiler: {compiler!r} is not on PATH (install g++ or set CXX)")
-        if not cpp_extension.is_ninja_available():
-            try:
-                import ninja  # the pip package, a dependency of udon-mesh; its binary may be off PATH
-
-                os.environ["PATH"] = ninja.BIN_DIR + os.pathsep + os.environ.get("PATH", "")
-            except ImportError as err:
-                raise KernelBuildError("ninja is not installed; `pip install ninja`") from err
-        print(f"compiling hash-grid CPU kernel (once, ~{_COMPILE_SECONDS} s) in {build_dir}", file=sys.stderr)
-    build_dir.mkdir(parents=True, exist_ok=True)
-    # torch's load() holds a lock file in build_dir while it builds, so concurrent processes build once;
-    # with the library present it only re-runs ninja (a no-op) and imports it.
-    return cpp_extension.load(
-        name=name,
-        sources=[str(_KERNEL_SOURCE)],
-        extra_cflags=_KERNEL_CFLAGS,
-        extra_ldflags=_KERNEL_LDFLAGS,
-        build_directory=str(build_dir),
-        verbose=False,
-    )
+_EXTENSION = JitExtension(
+    "udon_hashgrid_cpu", _KERNEL_SOURCE, _KERNEL_CFLAGS, _KERNEL_LDFLAGS, what="hash-grid CPU kernel",
+    hint="check the compiler, or set grid.backend = 'torch'", compile_seconds=_COMPILE_SECONDS,
+)
 
 
 def load_cpu_kernel() -> ModuleType:
     """The compiled CPU kernel (built on first call per machine, cached per process); raises KernelBuildError."""
-    global _kernel, _kernel_error
-    with _kernel_lock:
-        if _kernel is None and _kernel_error is None:
-            try:
-                _kernel = _build_kernel()
-            except KernelBuildError as err:
-                _kernel_error = err
-            except Exception as err:  # compiler / linker / import failures all mean "no kernel here"
-                reason = " ".join(str(err).split())[:500]
-                _kernel_error = KernelBuildError(
-                    f"building the hash-grid CPU kernel failed ({type(err).__name__}: {reason}); "
-                    f"check the compiler, or set grid.backend = 'torch'"
-                )
-        if _kernel_error is not None:
-            raise _kernel_error
-        return _kernel
+    return _EXTENSION.load()
 
 
 def _kernel_or_none() -> ModuleType | None:
     """The kernel for backend "auto", or None after one warning that says why it is not used."""
-    global _fallback_warned
-    try:
-        return load_cpu_kernel()
-    except KernelBuildError as err:
-        if not _fallback_warned:
-            _fallback_warned = True
-            warnings.warn(f"hash grid uses the slower pure-PyTorch path on CPU: {err}", RuntimeWarning, stacklevel=3)
-        return None
+    return _EXTENSION.load_or_none("hash grid uses the slower pure-PyTorch path on CPU")
 
 
 # ---------------------------------------------------------------------------------------- torch backend

@@ -1,0 +1,111 @@
+"""C++ extensions compiled on first use (torch.utils.cpp_extension), once per machine, cached per process.
+
+The hash grid (``udon_mesh/map/hashgrid_cpu.cpp``) and the map codec (``transport/codec/codec_cpu.cpp``) each
+have one :class:`JitExtension`. Its name changes with the source, the flags, torch, python and the machine, so a
+build never goes stale; it lives in ``$TORCH_EXTENSIONS_DIR`` (or torch's default root) / udon_mesh / <name>.
+Callers that have a pure Python path use :meth:`JitExtension.load_or_none`, which warns once and returns None
+when the build fails (no compiler, no ninja, ...).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import platform
+import shutil
+import sys
+import threading
+import warnings
+from pathlib import Path
+from types import ModuleType
+
+import torch
+from torch.utils import cpp_extension
+
+from udon_mesh.errors import UdonError
+
+
+class KernelBuildError(UdonError):
+    """A compiled CPU kernel could not be built or loaded."""
+
+
+class JitExtension:
+    """One C++ source file built into a Python module the first time :meth:`load` is called."""
+
+    def __init__(
+        self, prefix: str, source: Path, cflags: list[str], ldflags: list[str], *, what: str, hint: str,
+        compile_seconds: int,
+    ) -> None:
+        self.prefix, self.source = prefix, source  # module name prefix; the .cpp file
+        self.cflags, self.ldflags = cflags, ldflags
+        self.what = what  # "hash-grid CPU kernel": named in messages
+        self.hint = hint  # what to do when the build fails ("check the compiler, or set ...")
+        self.compile_seconds = compile_seconds  # measured on a 2-core machine; only shown while compiling
+        self._lock = threading.Lock()
+        self._module: ModuleType | None = None
+        self._error: KernelBuildError | None = None
+        self._warned = False
+
+    def name(self) -> str:
+        """Extension name: changes with the source, the flags, torch and python, so builds never go stale."""
+        key = hashlib.sha256(self.source.read_bytes())
+        key.update(repr((self.cflags, self.ldflags, torch.__version__, sys.version, platform.machine())).encode())
+        return f"{self.prefix}_{key.hexdigest()[:12]}"
+
+    def build_dir(self) -> Path:
+        """Deterministic build folder: ``$TORCH_EXTENSIONS_DIR`` (or torch's default root) / udon_mesh / <name>."""
+        root = os.environ.get("TORCH_EXTENSIONS_DIR") or cpp_extension.get_default_build_root()
+        return Path(root) / "udon_mesh" / self.name()
+
+    def load(self) -> ModuleType:
+        """The compiled module (built on first call per machine, cached per process); raises KernelBuildError."""
+        with self._lock:
+            if self._module is None and self._error is None:
+                try:
+                    self._module = self._build()
+                except KernelBuildError as err:
+                    self._error = err
+                except Exception as err:  # compiler / linker / import failures all mean "no kernel here"
+                    reason = " ".join(str(err).split())[:500]
+                    self._error = KernelBuildError(
+                        f"building the {self.what} failed ({type(err).__name__}: {reason}); {self.hint}"
+                    )
+            if self._error is not None:
+                raise self._error
+            return self._module  # type: ignore[return-value]
+
+    def load_or_none(self, fallback: str) -> ModuleType | None:
+        """The module, or None after one warning "``fallback``: <why>" (``fallback`` names the slower path)."""
+        try:
+            return self.load()
+        except KernelBuildError as err:
+            if not self._warned:
+                self._warned = True
+                warnings.warn(f"{fallback}: {err}", RuntimeWarning, stacklevel=3)
+            return None
+
+    def _build(self) -> ModuleType:
+        name, build_dir = self.name(), self.build_dir()
+        if not (build_dir / f"{name}{cpp_extension.LIB_EXT}").exists():
+            compiler = os.environ.get("CXX", "c++")
+            if shutil.which(compiler) is None:
+                raise KernelBuildError(f"no C++ compiler: {compiler!r} is not on PATH (install g++ or set CXX)")
+            if not cpp_extension.is_ninja_available():
+                try:
+                    import ninja  # the pip package, a dependency of udon-mesh; its binary may be off PATH
+
+                    os.environ["PATH"] = ninja.BIN_DIR + os.pathsep + os.environ.get("PATH", "")
+                except ImportError as err:
+                    raise KernelBuildError("ninja is not installed; `pip install ninja`") from err
+            print(f"compiling {self.what} (once, ~{self.compile_seconds} s) in {build_dir}", file=sys.stderr)
+        build_dir.mkdir(parents=True, exist_ok=True)
+        # torch's load() holds a lock file in build_dir while it builds, so concurrent processes build once;
+        # with the library present it only re-runs ninja (a no-op) and imports it.
+        return cpp_extension.load(
+            name=name,
+            sources=[str(self.source)],
+            extra_cflags=self.cflags,
+            extra_ldflags=self.ldflags,
+            build_directory=str(build_dir),
+            verbose=False,
+        )
