@@ -11,6 +11,7 @@ from udon_mesh.errors import ConfigError
 
 SCHEMA_VERSIONS = (1,)  # envelope schema versions this codec speaks (docs/wire-format.md)
 QUANTIZE_MODES = ("none", "fp16", "lattice")
+CODEC_BACKENDS = ("auto", "cpp", "numpy")  # the per-element passes: compiled (codec_cpu.cpp) or numpy
 MAX_LATTICE_CODE = 2**21  # |theta - theta0| / lattice_step beyond this cannot be sent on the lattice (wire-format.md)
 MIN_KEY_BYTES = 16  # HMAC-SHA256 keys shorter than this are refused (RFC 2104 advises >= the 32-byte output)
 
@@ -31,6 +32,8 @@ class CodecConfig:
     zstd_level: int = 1  # same ratio as level 3 on the byte-planed sections (bench_codec), about twice as fast
     history_versions: int = 64  # a sender can delta against any of its last this-many encoded versions
     history_bytes: int = 64 * 2**20  # ... as long as their undo log fits in this many bytes (sender and receiver)
+    backend: str = "auto"  # this agent's own choice, no byte changes: "auto" (compiled kernel when it builds, else
+    # numpy after one warning), "cpp" (compiled, or an error) or "numpy" (transport/codec/kernels.py)
 
     def __post_init__(self) -> None:
         if not self.team or not self.team.isascii() or "/" in self.team:
@@ -51,6 +54,8 @@ class CodecConfig:
             raise ValueError(f"history_versions must be in 1..64, got {self.history_versions}")
         if self.history_bytes < 0:
             raise ValueError(f"history_bytes must be >= 0, got {self.history_bytes}")
+        if self.backend not in CODEC_BACKENDS:
+            raise ValueError(f"backend must be one of {CODEC_BACKENDS}, got {self.backend!r}")
 
 
 def load_team_key(key_file: str | None, key_env: str | None) -> bytes:

@@ -13,8 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from transport.codec.arrays import Zstd, planes_decode, planes_encode, zigzag_decode, zigzag_encode
-from transport.codec.quantize import lattice_recover, lattice_values
+from transport.codec.arrays import Zstd, zigzag_decode
+from transport.codec.kernels import NumpyKernels
+from transport.codec.quantize import lattice_values
 
 
 @dataclass(frozen=True)
@@ -44,14 +45,6 @@ class Scratch:
         self.mask = np.zeros(size, bool)  # kept all-False between uses
         self.theta = np.empty(size, np.float32)
         self.counters = np.empty(size, np.int32)
-        self._a, self._b = np.empty(size, bool), np.empty(size, bool)
-
-    def changed(self, ta: np.ndarray, ca: np.ndarray, tb: np.ndarray, cb: np.ndarray) -> np.ndarray:
-        """Sorted indices (int64) where full-size maps differ bit for bit (theta float32, or float16 codes)."""
-        bits = f"u{ta.itemsize}"
-        np.not_equal(ta.view(bits), tb.view(bits), out=self._a)
-        np.not_equal(ca, cb, out=self._b)
-        return np.flatnonzero(np.logical_or(self._a, self._b, out=self._a))
 
 
 @dataclass(frozen=True)
@@ -84,9 +77,9 @@ class UndoLog:
     dozens of versions back even when every round changes most of the map.
     """
 
-    def __init__(self, zstd: Zstd, lattice: Lattice | None = None) -> None:
+    def __init__(self, zstd: Zstd, kernels: NumpyKernels, lattice: Lattice | None = None) -> None:
         self.steps: list[Step | PackedStep] = []
-        self._zstd, self._lattice = zstd, lattice
+        self._zstd, self._k, self._lattice = zstd, kernels, lattice
         self._next: tuple[np.ndarray, np.ndarray] | None = None  # the next version's values at steps[-1].idx
 
     def versions(self) -> list[int]:
@@ -153,25 +146,17 @@ class UndoLog:
     def _pack(self, s: Step, theta_next: np.ndarray, counters_next: np.ndarray) -> PackedStep:
         codes, lat = s.codes, self._lattice
         if codes is None and lat is not None:  # a receiver's step: on the lattice if both versions round-trip
-            t0 = lat.theta0[s.idx]
-            old, new = lattice_recover(t0, s.theta, lat.step), lattice_recover(t0, theta_next, lat.step)
-            if all(np.array_equal(lattice_values(t0, c, lat.step).view(np.uint32), v.view(np.uint32))
-                   for c, v in ((old, s.theta), (new, theta_next))):
-                codes = (old - new).astype(np.int32)
+            codes = self._k.step_codes(lat.theta0, s.idx, s.theta, theta_next, lat.step)
         on_lattice = codes is not None and lat is not None
-        values = zigzag_encode(codes) if on_lattice else s.theta  # type: ignore[arg-type]
-        gaps = np.diff(s.idx, prepend=-1).astype(np.uint32)
-        dcount = zigzag_encode(s.counters - counters_next)  # int32, wrapping
-        raw = b"".join((planes_encode(gaps), planes_encode(values), planes_encode(dcount)))
+        # gaps, values (zigzag of code differences, or float32), zigzag(counters - next counters), int32 wrapping
+        raw = self._k.pack(s.idx, codes if on_lattice else s.theta, s.counters, counters_next,  # type: ignore[arg-type]
+                           features=1, rows=False, zigzag_values=on_lattice)
         return PackedStep(s.version, s.idx.size, on_lattice, self._zstd.compress(raw))
 
     def _unpack(self, p: PackedStep) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, bool]:
         """(version, idx int64 [K], theta values or code differences, counter differences int32 [K], lattice)."""
-        k = p.size
-        raw = self._zstd.decompress(p.blob, 12 * k)
-        idx = np.cumsum(planes_decode(raw[: 4 * k], "<u4", k), dtype=np.int64) - 1
-        values = planes_decode(raw[4 * k : 8 * k], "<u4" if p.lattice else "<f4", k)
-        dcount = zigzag_decode(planes_decode(raw[8 * k :], "<u4", k))
+        raw = self._zstd.decompress(p.blob, 12 * p.size)
+        idx, values, dcount = self._k.unpack(raw, p.size, "<u4" if p.lattice else "<f4", features=1, rows=False)
         return p.version, idx, values, dcount, p.lattice
 
     def _apply(self, s: Step | tuple, t: np.ndarray, c: np.ndarray) -> None:
@@ -183,7 +168,7 @@ class UndoLog:
         if on_lattice:
             lat = self._lattice
             t0 = lat.theta0[idx]  # type: ignore[union-attr]
-            code = lattice_recover(t0, t[idx], lat.step) + zigzag_decode(values)  # type: ignore[union-attr]
+            code = self._k.recover(t0, t[idx], lat.step) + zigzag_decode(values)  # type: ignore[union-attr]
             t[idx] = lattice_values(t0, code, lat.step)  # type: ignore[union-attr]
         else:
             t[idx] = values

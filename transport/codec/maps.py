@@ -20,6 +20,7 @@ from transport.codec.arrays import Zstd
 from transport.codec.config import MAX_LATTICE_CODE
 from transport.codec.envelope import Codec
 from transport.codec.history import Lattice, Scratch, UndoLog
+from transport.codec.kernels import kernels_for
 from udon_mesh.consensus.messages import MapMessage
 
 _PAYLOAD_KEYS = {"epoch", "base", "window", "init", "shape", "values", "counters", "nnz", "zstd"}
@@ -71,6 +72,7 @@ class _MapEnd:
         self._init = _fingerprint(self._t0, self._c0, self._shape)
         self._zstd = Zstd(codec.cfg.zstd_level)
         self._scratch = Scratch(self._t0.size)
+        self._k = kernels_for(codec.cfg.backend, self._t0.size)  # numpy or compiled per-element passes
         step = np.float32(codec.cfg.lattice_step)
         # lattice-coded undo steps need R(L(c)) == c, true when |theta0| <= 2^21 step (docs/wire-format.md)
         t0_max = float(np.abs(self._t0).max(initial=0.0))
@@ -78,4 +80,4 @@ class _MapEnd:
         self._lattice = Lattice(self._t0, step) if lattice else None
 
     def _new_log(self) -> UndoLog:
-        return UndoLog(self._zstd, self._lattice)
+        return UndoLog(self._zstd, self._k, self._lattice)

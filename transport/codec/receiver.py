@@ -11,11 +11,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from transport.codec.arrays import planes_decode, rows_unpredict, zigzag_decode
-from transport.codec.config import MAX_LATTICE_CODE
 from transport.codec.envelope import MAP_KINDS, MAX_HELD, Codec, Envelope
 from transport.codec.errors import NeedSnapshot, Rejected
-from transport.codec.history import Step, UndoLog, differs
+from transport.codec.history import Step, UndoLog
 from transport.codec.maps import (
     _COUNTER_BYTES,
     _COUNTER_CODINGS,
@@ -26,7 +24,7 @@ from transport.codec.maps import (
     _flat,
     _MapEnd,
 )
-from transport.codec.quantize import counter_codes, counter_values, dequantize_fp16, lattice_recover, lattice_values
+from transport.codec.quantize import dequantize_fp16
 from udon_mesh.consensus.messages import MapMessage
 from udon_mesh.errors import CheckpointError
 
@@ -86,49 +84,36 @@ class MapReceiver(_MapEnd):
             raise NeedSnapshot(env.sender, env.version, p.base)
         if p.base == cur_v and p.base != 0 and not same_epoch:
             raise NeedSnapshot(env.sender, env.version, p.base)
-        idx, values, dcount = self._sections(p)
-        # base values around idx: S covers idx and everything where the base differs from our current copy
-        if p.base == cur_v:
-            where, pos = idx, slice(None)
-            t_b, c_b = t_cur, c_cur = cur_t[idx], cur_c[idx]
-        elif r is not None and p.base in r.log.versions():
-            where, t_b, c_b = r.log.rebuild(p.base, cur_t, cur_c, idx, self._scratch)
+        idx, coded, dcount = self._sections(p)
+        # the base around idx: base_t / base_c [M] hold it at the elements S (`where`: idx and everything where
+        # the base differs from our current copy), idx[i] is S[pos[i]]; full maps when the base is one we hold
+        rebuilt = p.base != cur_v and r is not None and p.base in r.log.versions()
+        if rebuilt:
+            where, base_t, base_c = r.log.rebuild(p.base, cur_t, cur_c, idx, self._scratch)  # type: ignore[union-attr]
             pos = np.searchsorted(where, idx)
-        else:  # version 0, outside our log: compare our copy with the initial map
-            mask = self._scratch.mask
-            mask[self._scratch.changed(cur_t, cur_c, self._t0, self._c0)] = True
-            mask[idx] = True
-            where = np.flatnonzero(mask)
-            mask[where] = False
-            t_b, c_b, pos = self._t0[where], self._c0[where], np.searchsorted(where, idx)
-        if p.base != cur_v:
-            t_cur, c_cur = cur_t[where], cur_c[where]
-        if p.coding == "lat":  # the version's codes: the base's (recovered from its bits) plus the differences
-            t0 = self._t0[idx]
-            codes = lattice_recover(t0, t_b[pos], p.step) + values  # type: ignore[arg-type]
-            if p.nnz and int(np.abs(codes).max()) > MAX_LATTICE_CODE:
-                raise Rejected("bad_payload", f"a lattice code beyond +-{MAX_LATTICE_CODE}")
-            values = lattice_values(t0, codes, p.step)  # type: ignore[arg-type]
-        if p.counter_coding == "lat":
-            ccodes = counter_codes(c_b[pos], p.counter_step) + dcount
-            if p.nnz and int(np.abs(ccodes).max()) > (2**31 - 1) // p.counter_step:
-                raise Rejected("bad_payload", "a counter-lattice code beyond the int32 range")
-            new_counts = counter_values(ccodes, p.counter_step)
-        else:
-            new_counts = c_b[pos] + dcount  # int32, wrapping like the sender's difference
-        new_t, new_c = t_b.copy(), c_b.copy()
-        new_t[pos], new_c[pos] = values, new_counts
-        # ---- every check passed: commit ----
-        changed = differs(t_cur, c_cur, new_t, new_c)
-        step_idx = where[changed]
+        else:  # the current version (the usual case), or version 0 outside our log: the initial map
+            base_t, base_c, pos = (cur_t, cur_c, idx) if p.base == cur_v else (self._t0, self._c0, idx)
+        values, counts = self._k.reconstruct(  # raises Rejected for codes beyond the lattice
+            self._t0, idx, base_t, base_c, pos, coded, dcount, step=p.step if p.coding == "lat" else None,
+            counter_step=p.counter_step if p.counter_coding == "lat" else None,
+        )
+        # ---- every check passed: commit (the replica moves where the new version differs from it) ----
         if r is None:
             r = _Replica(p.epoch, 0, self._t0.copy(), self._c0.copy(), self._new_log())
             self._replicas[env.sender] = r
+        if rebuilt:
+            new_t, new_c = base_t.copy(), base_c.copy()
+            new_t[pos], new_c[pos] = values, counts
+            d = self._k.commit(r.theta, r.counters, where, new_t, new_c)
+        elif p.base == cur_v:
+            d = self._k.commit(r.theta, r.counters, idx, values, counts)
+        else:
+            d = self._k.commit_onto(r.theta, r.counters, self._t0, self._c0, idx, values, counts)
+        assert d is not None  # (no finiteness check asked)
         if r.epoch != p.epoch:  # the sender restarted: its old versions are no bases any more
             r.log.clear()
         elif r.version > 0:  # version 0 needs no step: it is rebuilt from the initial map
-            r.log.push(Step(r.version, step_idx, t_cur[changed], c_cur[changed]), new_t[changed], new_c[changed])
-        r.theta[step_idx], r.counters[step_idx] = new_t[changed], new_c[changed]
+            r.log.push(Step(r.version, d.idx, d.old_t, d.old_c), d.new_t, d.new_c)
         r.epoch, r.version = p.epoch, env.version
         r.log.trim(before=p.window, max_steps=MAX_HELD - 1, max_bytes=self._codec.cfg.history_bytes)
         return self._message(env.sender, r)
@@ -236,21 +221,14 @@ class MapReceiver(_MapEnd):
         return _INDEX_BYTES + np.dtype(_VALUE_DTYPES[coding]).itemsize + _COUNTER_BYTES
 
     def _sections(self, p: _Payload) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Decompress and check: indices (int64 [K]), new theta values (float32 [K]; "lat": the int64 lattice-code
-        differences against the base), counter differences (int32 [K]: of counters, or "lat" of their codes)."""
-        n_val = p.nnz * np.dtype(_VALUE_DTYPES[p.coding]).itemsize
+        """Decompress and check: indices (int64 [K]), coded values ([K]: "lat" the zigzag uint32 lattice-code
+        differences against the base, else the new theta, float32), counter differences (int32 [K]: of
+        counters, or "lat" of their codes)."""
         raw = self._zstd.decompress(p.blob, p.nnz * self._element_bytes(p.coding))
-        gaps = planes_decode(raw[: _INDEX_BYTES * p.nnz], "<u4", p.nnz)
-        if p.nnz and int(gaps.min()) == 0:
-            raise Rejected("index_order", "changed-element indices repeat or go backwards")
-        idx = np.cumsum(gaps, dtype=np.int64) - 1
-        if p.nnz and int(idx[-1]) >= self._t0.size:
-            raise Rejected("index_range", f"index {int(idx[-1])} >= {self._t0.size} elements")
-        coded = planes_decode(raw[_INDEX_BYTES * p.nnz : _INDEX_BYTES * p.nnz + n_val], _VALUE_DTYPES[p.coding], p.nnz)
-        residuals = zigzag_decode(planes_decode(raw[_INDEX_BYTES * p.nnz + n_val :], "<u4", p.nnz))
-        dcount = rows_unpredict(idx, residuals, self._shape[1])
+        idx, coded, dcount = self._k.unpack(raw, p.nnz, _VALUE_DTYPES[p.coding], features=self._shape[1],
+                                            size=self._t0.size)
         if p.coding == "lat":
-            return idx, zigzag_decode(coded).astype(np.int64), dcount
+            return idx, coded, dcount
         if not np.isfinite(coded).all():
             raise Rejected("non_finite", f"{int((~np.isfinite(coded)).sum())} NaN/Inf values")
         values = coded if p.coding == "f32" else dequantize_fp16(self._t0[idx], coded)

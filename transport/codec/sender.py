@@ -11,16 +11,15 @@ import secrets
 
 import numpy as np
 
-from transport.codec.arrays import planes_encode, rows_predict, zigzag_encode
 from transport.codec.envelope import Codec, Envelope
 from transport.codec.history import Step, differs
+from transport.codec.kernels import Delta
 from transport.codec.maps import _flat, _MapEnd
 from transport.codec.quantize import (
     counter_codes,
     counter_values,
     dequantize_fp16,
     lattice_codes,
-    lattice_recover,
     lattice_values,
 )
 from udon_mesh.consensus.messages import MapMessage
@@ -110,17 +109,24 @@ class MapSender(_MapEnd):
             raise ValueError(f"map version {msg.version} after version {self._version}: versions must increase")
         what = f"map version {msg.version}"
         t, c = _flat(msg, what, self._shape, check_finite=False)  # checked below where it changed
+        if self._quantized and self._codes is not None:  # lattice: new values only where a code or counter moved
+            delta = self._k.advance_lattice(
+                self._t, self._c, self._codes, t, c, self._t0, self._step,  # type: ignore[arg-type]
+                self._cstep, step_codes=self._lattice is not None,
+            )
+            if delta is not None:
+                self._log_step(msg.version, delta, None)
+                return
         if self._cstep > 1:
             c = self._counters(c)
-        if self._quantized and self._codes is not None:  # lattice: new values only where a code or counter moved
-            codes = lattice_codes(self._t0, t, self._step)  # type: ignore[arg-type]
-            if codes is not None:
-                changed = self._scratch.changed(codes, c, self._codes, self._c)
-                new_t = lattice_values(self._t0[changed], codes[changed], self._step)  # type: ignore[arg-type]
-                self._commit(msg.version, changed, new_t, c[changed], None, codes[changed])
-                return
-        elif self._quantized:  # fp16, current version quantised: look only where the input moved
-            moved = self._scratch.changed(t, c, self._tin, self._c)
+        if self._codec.cfg.quantize == "none":  # exact: the new values wherever they differ
+            delta = self._k.commit(self._t, self._c, None, t, c, check_finite=True)
+            if delta is None:  # a NaN differs from every value before it
+                raise ValueError(f"{what}: theta holds NaN or Inf; refusing to send it")
+            self._log_step(msg.version, delta, None)
+            return
+        if self._quantized and self._codes is None:  # fp16, current version quantised: look where the input moved
+            moved = self._k.changed(t, c, self._tin, self._c)
             q = self._quantize(self._t0[moved], t[moved])
             if q is not None:
                 target, h, _ = q
@@ -133,7 +139,7 @@ class MapSender(_MapEnd):
                 raise ValueError(f"{what}: theta holds NaN or Inf; refusing to send it")
             q_all = self._quantize(self._t0, t)  # None: out of range, this version goes exactly, as float32
         target = t if q_all is None else q_all[0]
-        changed = self._scratch.changed(self._t, self._c, target, c)
+        changed = self._k.changed(self._t, self._c, target, c)
         new_t = target[changed]
         if not np.isfinite(new_t).all():  # a NaN differs from every value before it
             raise ValueError(f"{what}: theta holds NaN or Inf; refusing to send it")
@@ -172,13 +178,18 @@ class MapSender(_MapEnd):
             if self._lattice is not None:
                 step_codes = (self._codes[changed] - new_codes).astype(np.int32)
             self._codes[changed] = new_codes
-        if self._version > 0:  # version 0 needs no step: it is rebuilt from the initial map
-            self._log.push(Step(self._version, changed, self._t[changed], self._c[changed], step_codes), new_t, new_c)
+        delta = Delta(changed, self._t[changed], self._c[changed], new_t, new_c, step_codes)
         self._t[changed], self._c[changed] = new_t, new_c
+        self._log_step(version, delta, new_h)
+
+    def _log_step(self, version: int, d: Delta, new_h: np.ndarray | None) -> None:
+        """The current version (already moved to ``version`` at ``d.idx``) is ``version``; log the step back."""
+        if self._version > 0:  # version 0 needs no step: it is rebuilt from the initial map
+            self._log.push(Step(self._version, d.idx, d.old_t, d.old_c, d.step_codes), d.new_t, d.new_c)
         if new_h is not None and self._h is not None:
-            self._h[changed] = new_h
+            self._h[d.idx] = new_h
         self._version = version
-        self._fresh = (changed, new_t, new_c, new_h)
+        self._fresh = (d.idx, d.new_t, d.new_c, new_h)
         self._sealed = {}
         cfg = self._codec.cfg
         self._log.trim(max_steps=cfg.history_versions, max_bytes=cfg.history_bytes)
@@ -190,7 +201,7 @@ class MapSender(_MapEnd):
         if base not in self._bases:
             t, c = self._t.copy(), self._c.copy()
             self._log.rebuild_full(base, t, c)
-            codes = None if self._step is None else lattice_recover(self._t0, t, self._step).astype(np.int32)
+            codes = None if self._step is None else self._k.recover(self._t0, t, self._step).astype(np.int32)
             self._bases[base] = (t, c, codes)
         in_use = {self._base_for(p) for p in self._acked} | {base}
         self._bases = {v: full for v, full in self._bases.items() if v in in_use}
@@ -204,23 +215,28 @@ class MapSender(_MapEnd):
         return max((v for v in acked[2] if v in usable and v < self._version), default=0)
 
     def _seal(self, kind: str, base: int) -> bytes:
-        cfg = self._codec.cfg
         versions = self._log.versions()
-        base_codes = None  # lattice codes of the base at `where` (None: recover them from its values)
-        if versions and base == versions[-1]:  # the previous version: its undo step says where and what
-            where, t_b, c_b = self._log.rebuild(base, self._t, self._c, np.empty(0, np.int64), self._scratch)
-            step = self._log.steps[-1]
-            if getattr(step, "codes", None) is not None:
-                base_codes = self._codes[where] + step.codes  # type: ignore[index, union-attr]
-        elif base in versions:  # older: compare with a full copy of it, rebuilt once per base
-            t_full, c_full, codes_full = self._base_copy(base)
-            where = self._scratch.changed(self._t, self._c, t_full, c_full)
-            t_b, c_b = t_full[where], c_full[where]
-            base_codes = None if codes_full is None else codes_full[where]
-        else:  # version 0, no longer in the log: compare with the initial map
-            where = self._scratch.changed(self._t, self._c, self._t0, self._c0)
-            t_b, c_b = self._t0[where], self._c0[where]
-            base_codes = np.zeros(where.size, np.int32)
+        lattice = self._step is not None and self._quantized  # values as lattice-code differences to the base
+        extra: dict = {"step": float(self._step)} if lattice else {}  # type: ignore[arg-type]
+        if self._cstep > 1:
+            extra["counter_step"] = self._cstep
+        if not versions or base != versions[-1]:
+            # an older base (a full copy of it, rebuilt once) or version 0 outside the log (the initial map):
+            # every element where the current version differs, read from the full maps by the kernel
+            t_full, c_full, codes_full = self._base_copy(base) if base in versions else (self._t0, self._c0, None)
+            where = self._k.changed(self._t, self._c, t_full, c_full)
+            if self._h is not None:
+                values, values_base = self._h, None
+            elif lattice:
+                values, values_base = self._codes, codes_full  # None: version 0, whose codes are all 0
+            else:
+                values, values_base = self._t, None
+            raw = self._k.pack(where, values, self._c, c_full, features=self._shape[1], counter_step=self._cstep,
+                               values_base=values_base, zigzag_values=lattice, gather=True)
+            return self._sealed_message(kind, base, where, raw, lattice, extra)
+        # the previous version: its undo step says where and what
+        where, t_b, c_b = self._log.rebuild(base, self._t, self._c, np.empty(0, np.int64), self._scratch)
+        step = self._log.steps[-1]
         if self._fresh is not None and where is self._fresh[0]:
             t_v, c_v, h_v = self._fresh[1:]
         else:
@@ -228,24 +244,27 @@ class MapSender(_MapEnd):
         if self._h is not None:  # fp16 steps also list moved inputs whose float16 code stayed: keep what differs
             keep = differs(t_v, c_v, t_b, c_b)
             where, t_v, c_v, t_b, c_b, h_v = where[keep], t_v[keep], c_v[keep], t_b[keep], c_b[keep], h_v[keep]
-        idx = where  # int64 [K] sorted; every path above lists only elements that differ from the base
-        extra = {}
+        values_base = None  # every path lists only elements that differ from the base
         if self._h is not None:
-            values, coding = planes_encode(h_v), "f16d"
-        elif self._step is not None and self._quantized:  # lattice-code differences against the base
-            b_codes = lattice_recover(self._t0[idx], t_b, self._step) if base_codes is None else base_codes
-            d = self._codes[idx].astype(np.int64) - b_codes  # type: ignore[index]
-            values, coding, extra = planes_encode(zigzag_encode(d)), "lat", {"step": float(self._step)}
+            values = h_v
+        elif lattice and getattr(step, "codes", None) is not None:
+            values = -step.codes  # type: ignore[union-attr]  # current codes minus the base's (step: base - current)
+        elif lattice:  # the base's codes from its float32 bits
+            values = self._codes[where]  # type: ignore[index]
+            values_base = self._k.recover(self._t0[where], t_b, self._step).astype(np.int32)  # type: ignore[arg-type]
         else:
-            values, coding = planes_encode(t_v), "f32"
-        gaps = planes_encode(np.diff(idx, prepend=-1).astype(np.uint32))  # >= 1; idx = cumsum(gaps) - 1
-        if self._cstep > 1:  # counter-lattice code differences
-            d = counter_codes(c_v, self._cstep) - counter_codes(c_b, self._cstep)
-            c_coding, extra["counter_step"] = "lat", self._cstep
-        else:
-            d, c_coding = c_v - c_b, "i32zd"  # int32, wrapping
-        counters = planes_encode(zigzag_encode(rows_predict(idx, d.astype(np.int32), self._shape[1])))
-        raw = b"".join((gaps, values, counters))
+            values = t_v
+        raw = self._k.pack(where, values, c_v, c_b, features=self._shape[1], counter_step=self._cstep,
+                           values_base=values_base, zigzag_values=lattice)
+        return self._sealed_message(kind, base, where, raw, lattice, extra)
+
+    def _sealed_message(
+        self, kind: str, base: int, idx: np.ndarray, raw: bytes | np.ndarray, lattice: bool, extra: dict
+    ) -> bytes:
+        """Compress the sections ``raw`` of the delta listing ``idx`` against ``base``, and sign the envelope."""
+        cfg = self._codec.cfg
+        coding = "lat" if lattice else "f16d" if self._h is not None else "f32"
+        c_coding = "lat" if self._cstep > 1 else "i32zd"
         if len(raw) > cfg.max_decompressed_bytes:
             raise ConfigError(
                 f"map version {self._version} needs {len(raw)} decompressed bytes > max_decompressed_bytes "

@@ -1,0 +1,665 @@
+// Per-element passes of the map codec on the CPU: byte planes, row residuals, lattice codes, diffs of full maps.
+//
+// Compiled on first use by transport/codec/kernels.py (udon_mesh/jit.py: torch.utils.cpp_extension). The numpy
+// methods of kernels.NumpyKernels are the reference: every function here returns bit for bit what its numpy
+// twin returns (tests/test_codec_kernels.py), so a message does not depend on which backend wrote it. Layouts and
+// rounding rules are those of docs/wire-format.md:
+//   - a section of K values of s bytes is stored as s byte planes (byte b of value k at b * K + k, little endian);
+//   - zigzag(r) = (r << 1) ^ (r >> 31) on int32, wrapping; index gaps gap_0 = e_0 + 1, gap_k = e_k - e_(k-1);
+//   - row residuals: first the differences of feature-0 elements, then the others minus their row's feature-0
+//     difference (0 when that element is not listed);
+//   - lattice L(c) = float32(theta0 + float32(float32(c) * step)) (theta0 where c == 0), codes
+//     rint(float32(theta - theta0) * float32(1 / step)) in float32, R(x) = clip(rint((double(x) - double(theta0))
+//     / double(step)), -2^21, 2^21); counter codes floor((u + S / 2) / S) clipped to +-(2^31 - 1) / S.
+// No FMA contraction and no fast-math (-ffp-contract=off), round-to-nearest-even as numpy's rint. Single-threaded:
+// the codec runs next to the mapper on the same cores. Every function releases the GIL while it loops.
+
+#include <pybind11/numpy.h>
+#include <pybind11/pybind11.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <memory>
+#include <stdexcept>
+#include <string>
+#include <type_traits>
+#include <vector>
+
+namespace py = pybind11;
+
+namespace {
+
+constexpr int64_t kMaxCode = int64_t(1) << 21;  // MAX_LATTICE_CODE (transport/codec/config.py)
+constexpr int64_t kInt32Max = 2147483647;
+
+// ---- argument checks: 1-D, C-contiguous, expected item size and length (no silent conversions) --------------
+
+const void* data_of(const py::array& a, int64_t n, int itemsize, const char* name) {
+  if (a.ndim() != 1 || (n >= 0 && a.shape(0) != n) || a.itemsize() != itemsize ||
+      !(a.flags() & py::array::c_style)) {
+    throw std::invalid_argument(std::string(name) + ": expected a contiguous 1-D array of " +
+                                std::to_string(n) + " items of " + std::to_string(itemsize) + " bytes");
+  }
+  return a.data();
+}
+
+template <typename T>
+const T* in(const py::array& a, int64_t n, const char* name) {
+  return static_cast<const T*>(data_of(a, n, sizeof(T), name));
+}
+
+template <typename T>
+T* inout(py::array& a, int64_t n, const char* name) {
+  data_of(a, n, sizeof(T), name);
+  if (!a.writeable()) throw std::invalid_argument(std::string(name) + ": must be writeable");
+  return static_cast<T*>(a.mutable_data());
+}
+
+template <typename T>
+py::array_t<T> out(int64_t n) {
+  return py::array_t<T>(static_cast<py::ssize_t>(n));
+}
+
+// Outputs are allocated at their largest size and filled in one pass; then cut to the k items written (realloc:
+// no copy, and pages never written were never touched).
+template <typename T>
+void shrink(py::array_t<T>& a, int64_t k) {
+  a.resize(std::vector<py::ssize_t>{static_cast<py::ssize_t>(k)}, false);
+}
+
+// ---- element rules -------------------------------------------------------------------------------------------
+
+inline uint32_t zigzag(int32_t r) { return (uint32_t(r) << 1) ^ uint32_t(r >> 31); }
+inline int32_t unzigzag(uint32_t z) { return int32_t(z >> 1) ^ -int32_t(z & 1u); }
+inline int32_t wrap_sub(int32_t a, int32_t b) { return int32_t(uint32_t(a) - uint32_t(b)); }
+inline int32_t wrap_add(int32_t a, int32_t b) { return int32_t(uint32_t(a) + uint32_t(b)); }
+
+inline uint32_t bits(float f) {
+  uint32_t u;
+  std::memcpy(&u, &f, 4);
+  return u;
+}
+
+inline float lattice_value(float t0, int64_t code, float step) {
+  return code == 0 ? t0 : t0 + float(code) * step;
+}
+
+// Round half to even, as numpy's rint, without a libm call (nearbyint saves and restores the FP environment):
+// adding and subtracting 1.5 * 2^23 (2^52) rounds |x| < 2^22 (2^51) in the default rounding mode; larger values
+// are integers already or beyond every lattice bound (the callers clip or refuse them), NaN stays NaN.
+inline float rint_f(float x) {
+  return std::fabs(x) < 4194304.0f ? (x + 12582912.0f) - 12582912.0f : x;
+}
+inline double rint_d(double x) {
+  return std::fabs(x) < 2251799813685248.0 ? (x + 6755399441055744.0) - 6755399441055744.0 : x;
+}
+
+// R(q) = clip(rint((double(q) - double(t0)) / double(step)), +-2^21). A division costs ~4x a product, so the
+// quotient is first taken as x * (1 / step): its error against the division's result is < 2^-29 for quotients
+// within +-(2^21 + 2) (relative 2^-52), so the two round to the same integer unless the product lies within 1e-6
+// of a half-integer, where the division decides; beyond +-(2^21 + 2) both clip to the same bound. q and t0 are
+// finite on every path (replicas and sender copies hold checked values); NaN would give 0.
+struct Recover {
+  double step, inv;
+  explicit Recover(float s) : step(double(s)), inv(1.0 / double(s)) {}
+  int64_t operator()(float t0, float q) const {
+    const double x = double(q) - double(t0), f = x * inv;
+    double r = rint_d(f);
+    if (std::fabs(std::fabs(f - r) - 0.5) < 1e-6 && std::fabs(f) < double(kMaxCode) + 2.0) r = rint_d(x / step);
+    r = r < -double(kMaxCode) ? -double(kMaxCode) : r > double(kMaxCode) ? double(kMaxCode) : r;
+    return r == r ? int64_t(r) : 0;
+  }
+};
+
+// Counter-lattice codes floor((u + S / 2) / S), clipped to +-(2^31 - 1) / S, for one step S in [1, 2^20]. Integer
+// division costs ~40 cycles, so: a shift when S is a power of two (the default 32), else a float64 division, which
+// is exact here (|u + S / 2| < 2^32, so the rounding error of the quotient, <= 2^-21, stays below 1 / S, the
+// distance of a non-integer quotient from the integers).
+struct CounterLattice {
+  int64_t step, half, lim;
+  int shift = -1;  // log2(step) when step is a power of two
+  explicit CounterLattice(int64_t s) : step(s), half(s / 2), lim(kInt32Max / s) {
+    if ((s & (s - 1)) == 0) {
+      shift = 0;
+      while ((int64_t(1) << shift) < s) ++shift;
+    }
+  }
+  int64_t code(int32_t u) const {
+    const int64_t a = int64_t(u) + half;
+    int64_t c = a >> (shift >= 0 ? shift : 0);
+    if (shift < 0) {  // floor of the float64 quotient, without a libm call
+      const double q = double(a) / double(step);
+      c = int64_t(q);
+      c -= double(c) > q;
+    }
+    return c < -lim ? -lim : c > lim ? lim : c;
+  }
+};
+
+// Byte planes, a block at a time: n values x go to (come from) items at..at+n of a section of k values. Each
+// plane is one sequential stream (simple loops the compiler vectorises); element-at-a-time writes to all planes at
+// once would keep a dozen streams open.
+constexpr int64_t kBlock = 1024;  // elements per block: the block buffers stay in L1
+
+inline void planes_put(uint8_t* sec, int64_t k, int64_t at, const uint32_t* x, int64_t n) {
+  for (int b = 0; b < 4; ++b) {
+    uint8_t* p = sec + b * k + at;
+    const int shift = 8 * b;
+    for (int64_t i = 0; i < n; ++i) p[i] = uint8_t(x[i] >> shift);
+  }
+}
+inline void planes_put(uint8_t* sec, int64_t k, int64_t at, const uint16_t* x, int64_t n) {
+  uint8_t *p0 = sec + at, *p1 = sec + k + at;
+  for (int64_t i = 0; i < n; ++i) p0[i] = uint8_t(x[i]);
+  for (int64_t i = 0; i < n; ++i) p1[i] = uint8_t(x[i] >> 8);
+}
+inline void planes_get(const uint8_t* sec, int64_t k, int64_t at, uint32_t* x, int64_t n) {
+  const uint8_t *p0 = sec + at, *p1 = p0 + k, *p2 = p1 + k, *p3 = p2 + k;
+  for (int64_t i = 0; i < n; ++i) {
+    x[i] = uint32_t(p0[i]) | uint32_t(p1[i]) << 8 | uint32_t(p2[i]) << 16 | uint32_t(p3[i]) << 24;
+  }
+}
+inline void planes_get(const uint8_t* sec, int64_t k, int64_t at, uint16_t* x, int64_t n) {
+  const uint8_t *p0 = sec + at, *p1 = p0 + k;
+  for (int64_t i = 0; i < n; ++i) x[i] = uint16_t(p0[i] | p1[i] << 8);
+}
+
+// Elements of feature 0 among idx[0..k).
+inline int64_t count_first(const int64_t* idx, int64_t k, int64_t features) {
+  int64_t n = 0;
+  if ((features & (features - 1)) == 0) {
+    const int64_t mask = features - 1;
+    for (int64_t i = 0; i < k; ++i) n += (idx[i] & mask) == 0;
+  } else {
+    for (int64_t i = 0; i < k; ++i) n += idx[i] % features == 0;
+  }
+  return n;
+}
+
+// The row head of sorted elements: the feature-0 element of a row, if listed, is the latest feature-0 element
+// seen before the row's others (the next multiple of F lies beyond the row), so one (index, d) pair is enough.
+struct RowHead {
+  int64_t e = -1;
+  int32_t d = 0;
+  int32_t of(int64_t row_start) const { return e == row_start ? d : 0; }
+};
+
+// ---- full maps -----------------------------------------------------------------------------------------------
+
+// Sorted indices (int64) where a != b bit for bit (4-byte values) or ca != cb.
+py::array_t<int64_t> changed(const py::array& a, const py::array& ca, const py::array& b, const py::array& cb) {
+  const int64_t n = a.ndim() == 1 ? a.shape(0) : -1;
+  const uint32_t* pa = in<uint32_t>(a, n, "a");
+  const uint32_t* pb = in<uint32_t>(b, n, "b");
+  const int32_t* pca = in<int32_t>(ca, n, "ca");
+  const int32_t* pcb = in<int32_t>(cb, n, "cb");
+  auto idx = out<int64_t>(n);
+  int64_t* o = idx.mutable_data();
+  int64_t k = 0;
+  {
+    py::gil_scoped_release release;
+    for (int64_t e = 0; e < n; ++e) {
+      o[k] = e;  // kept only where something differs
+      k += (pa[e] != pb[e]) | (pca[e] != pcb[e]);
+    }
+  }
+  shrink(idx, k);
+  return idx;
+}
+
+// The elements of `idx` (all N when idx is None) where new_t / new_c differ from rep_t / rep_c (bits, counters):
+// (status, indices, old theta, old counters, new theta, new counters), and rep_t / rep_c take the new values
+// there. status 1: check_finite and a new value there is NaN/Inf; nothing is returned or changed then.
+py::tuple commit(py::array rep_t, py::array rep_c, const py::object& idx_obj, const py::array& new_t,
+                 const py::array& new_c, bool check_finite) {
+  const int64_t n = rep_t.ndim() == 1 ? rep_t.shape(0) : -1;
+  float* rt = inout<float>(rep_t, n, "rep_t");
+  int32_t* rc = inout<int32_t>(rep_c, n, "rep_c");
+  const bool all = idx_obj.is_none();
+  const py::array idx_a = all ? py::array(out<int64_t>(0)) : idx_obj.cast<py::array>();
+  const int64_t m = all ? n : (idx_a.ndim() == 1 ? idx_a.shape(0) : -1);
+  const int64_t* idx = all ? nullptr : in<int64_t>(idx_a, m, "idx");
+  const float* nt = in<float>(new_t, m, "new_t");
+  const int32_t* nc = in<int32_t>(new_c, m, "new_c");
+  auto o_idx = out<int64_t>(m);
+  auto o_ot = out<float>(m);
+  auto o_oc = out<int32_t>(m);
+  auto o_nt = out<float>(m);
+  auto o_nc = out<int32_t>(m);
+  int64_t* pi = o_idx.mutable_data();
+  float *pot = o_ot.mutable_data(), *pnt = o_nt.mutable_data();
+  int32_t *poc = o_oc.mutable_data(), *pnc = o_nc.mutable_data();
+  int64_t k = 0;
+  bool bad = false;
+  {
+    py::gil_scoped_release release;
+    if (!all) {
+      for (int64_t i = 0; i < m; ++i) {
+        if (idx[i] < 0 || idx[i] >= n) throw std::out_of_range("idx beyond the map");
+      }
+    }
+    for (int64_t i = 0; i < m; ++i) {  // every element is written at k, and kept when it moved (no branch)
+      const int64_t e = all ? i : idx[i];
+      const bool moved = (bits(rt[e]) != bits(nt[i])) | (rc[e] != nc[i]);
+      bad |= moved & check_finite & !std::isfinite(nt[i]);
+      pi[k] = e, pot[k] = rt[e], poc[k] = rc[e], pnt[k] = nt[i], pnc[k] = nc[i];
+      k += moved;
+    }
+    if (!bad) {
+      for (int64_t j = 0; j < k; ++j) rt[pi[j]] = pnt[j], rc[pi[j]] = pnc[j];
+    }
+  }
+  if (bad) return py::make_tuple(1, py::none(), py::none(), py::none(), py::none(), py::none());
+  shrink(o_idx, k), shrink(o_ot, k), shrink(o_oc, k), shrink(o_nt, k), shrink(o_nc, k);
+  return py::make_tuple(0, o_idx, o_ot, o_oc, o_nt, o_nc);
+}
+
+// commit for the version that is base_t / base_c (full maps) everywhere but idx (sorted), where it is new_t /
+// new_c: one pass over the map, no union of indices built. Returns what commit returns (status always 0).
+py::tuple commit_onto(py::array rep_t, py::array rep_c, const py::array& base_t, const py::array& base_c,
+                      const py::array& idx_a, const py::array& new_t, const py::array& new_c) {
+  const int64_t n = rep_t.ndim() == 1 ? rep_t.shape(0) : -1;
+  float* rt = inout<float>(rep_t, n, "rep_t");
+  int32_t* rc = inout<int32_t>(rep_c, n, "rep_c");
+  const float* bt = in<float>(base_t, n, "base_t");
+  const int32_t* bc = in<int32_t>(base_c, n, "base_c");
+  const int64_t m = idx_a.ndim() == 1 ? idx_a.shape(0) : -1;
+  const int64_t* idx = in<int64_t>(idx_a, m, "idx");
+  const float* nt = in<float>(new_t, m, "new_t");
+  const int32_t* nc = in<int32_t>(new_c, m, "new_c");
+  auto o_idx = out<int64_t>(n);
+  auto o_ot = out<float>(n);
+  auto o_oc = out<int32_t>(n);
+  auto o_nt = out<float>(n);
+  auto o_nc = out<int32_t>(n);
+  int64_t* pi = o_idx.mutable_data();
+  float *pot = o_ot.mutable_data(), *pnt = o_nt.mutable_data();
+  int32_t *poc = o_oc.mutable_data(), *pnc = o_nc.mutable_data();
+  int64_t k = 0;
+  {
+    py::gil_scoped_release release;
+    for (int64_t i = 0; i < m; ++i) {
+      if (idx[i] < 0 || idx[i] >= n || (i > 0 && idx[i] <= idx[i - 1])) throw std::invalid_argument("idx unsorted");
+    }
+    int64_t p = 0;
+    for (int64_t e = 0; e < n; ++e) {
+      float vt = bt[e];
+      int32_t vc = bc[e];
+      if (p < m && idx[p] == e) vt = nt[p], vc = nc[p], ++p;
+      pi[k] = e, pot[k] = rt[e], poc[k] = rc[e], pnt[k] = vt, pnc[k] = vc;
+      k += (bits(rt[e]) != bits(vt)) | (rc[e] != vc);
+    }
+    for (int64_t j = 0; j < k; ++j) rt[pi[j]] = pnt[j], rc[pi[j]] = pnc[j];
+  }
+  shrink(o_idx, k), shrink(o_ot, k), shrink(o_oc, k), shrink(o_nt, k), shrink(o_nc, k);
+  return py::make_tuple(0, o_idx, o_ot, o_oc, o_nt, o_nc);
+}
+
+// A sender's new version on the lattice: codes of t, counters of c on the counter lattice (counter_step > 1),
+// compared with the current codes / counters. (status, indices, old theta, old counters, new theta, new counters,
+// step codes = old code - new code or None) for the elements that moved; cur_* take the new version there.
+// status 1: some |code| > 2^21 or NaN (the version cannot go on the lattice); nothing is changed then.
+py::tuple advance_lattice(py::array cur_t, py::array cur_c, py::array cur_codes, const py::array& t,
+                          const py::array& c_in, const py::array& t0, float inv_step, float step,
+                          int64_t counter_step, bool step_codes) {
+  const int64_t n = cur_t.ndim() == 1 ? cur_t.shape(0) : -1;
+  float* ct = inout<float>(cur_t, n, "cur_t");
+  int32_t* cc = inout<int32_t>(cur_c, n, "cur_c");
+  int32_t* ck = inout<int32_t>(cur_codes, n, "cur_codes");
+  const float* pt = in<float>(t, n, "t");
+  const int32_t* pc = in<int32_t>(c_in, n, "c");
+  const float* p0 = in<float>(t0, n, "t0");
+  const float lim = float(kMaxCode);
+  const CounterLattice cl(counter_step > 1 ? counter_step : 1);
+  auto o_idx = out<int64_t>(n);
+  auto o_ot = out<float>(n);
+  auto o_oc = out<int32_t>(n);
+  auto o_nt = out<float>(n);
+  auto o_nc = out<int32_t>(n);
+  auto o_sc = out<int32_t>(step_codes ? n : 0);
+  std::unique_ptr<int32_t[]> new_codes(new int32_t[n > 0 ? n : 1]);  // for the update after the last check
+  int64_t* pi = o_idx.mutable_data();
+  float *pot = o_ot.mutable_data(), *pnt = o_nt.mutable_data();
+  int32_t *poc = o_oc.mutable_data(), *pnc = o_nc.mutable_data(), *psc = o_sc.mutable_data();
+  int32_t* pk = new_codes.get();
+  int64_t k = 0;
+  bool ok = true;
+  {
+    py::gil_scoped_release release;
+    for (int64_t e = 0; e < n; ++e) {
+      const float r = rint_f((pt[e] - p0[e]) * inv_step);
+      if (!(std::fabs(r) <= lim)) {  // NaN too
+        ok = false;
+        break;
+      }
+      const int32_t code = int32_t(r);
+      const int32_t count = counter_step > 1 ? int32_t(cl.code(pc[e]) * counter_step) : pc[e];
+      pi[k] = e, pot[k] = ct[e], poc[k] = cc[e], pnt[k] = lattice_value(p0[e], code, step), pnc[k] = count;
+      if (step_codes) psc[k] = ck[e] - code;
+      pk[k] = code;
+      k += (code != ck[e]) | (count != cc[e]);  // written at k always, kept when it moved (no branch)
+    }
+    if (ok) {
+      for (int64_t j = 0; j < k; ++j) ck[pi[j]] = pk[j], ct[pi[j]] = pnt[j], cc[pi[j]] = pnc[j];
+    }
+  }
+  if (!ok) return py::make_tuple(1, py::none(), py::none(), py::none(), py::none(), py::none(), py::none());
+  shrink(o_idx, k), shrink(o_ot, k), shrink(o_oc, k), shrink(o_nt, k), shrink(o_nc, k);
+  if (step_codes) shrink(o_sc, k);
+  return py::make_tuple(0, o_idx, o_ot, o_oc, o_nt, o_nc, step_codes ? py::object(o_sc) : py::none());
+}
+
+// ---- payload sections ------------------------------------------------------------------------------------------
+
+// gaps ‖ values ‖ zigzag(counter residuals), each as byte planes (uint8 [K * (8 + s)]). Element i is idx[i]; the
+// value and counter arrays hold it at position i, or at idx[i] when `gather` (then they are full maps).
+//   values: s = its item size (2 or 4); with values_base (int32): zigzag(values - values_base) (lattice-code
+//   differences, wrapping); else zigzag(values) when zigzag_values (int32), else the raw bits.
+//   counters: d = code(c_new) - code(c_base) when counter_step > 1, else c_new - c_base (int32, wrapping); row
+//   residuals of d when `rows`, else d.
+enum ValueMode { kRaw2, kRaw4, kZigzag, kZigzagDiff };
+
+struct PackArgs {
+  const int64_t* idx;
+  int64_t k, src, features, counter_step;
+  const void* values;
+  const int32_t *values_base, *c_new, *c_base;
+  bool rows;
+  uint8_t* out;
+};
+
+template <bool Gather, int VM>
+bool pack_impl(const PackArgs& a) {  // false: an index beyond the full maps
+  using V = typename std::conditional<VM == kRaw2, uint16_t, uint32_t>::type;
+  constexpr int64_t vb = sizeof(V);
+  const int64_t k = a.k, F = a.features;
+  const int64_t* idx = a.idx;
+  const V* pv = static_cast<const V*>(a.values);
+  const int32_t *cn = a.c_new, *cb = a.c_base, *pvb = a.values_base;
+  const CounterLattice cl(a.counter_step > 1 ? a.counter_step : 1);
+  const bool lat = a.counter_step > 1;
+  uint8_t *gs = a.out, *vs = a.out + 4 * k, *cs = a.out + (4 + vb) * k;
+  const bool pow2 = (F & (F - 1)) == 0;
+  uint32_t gaps[kBlock], res0[kBlock], res1[kBlock];
+  V vals[kBlock];
+  int64_t prev = -1, p0 = 0, p1 = a.rows ? count_first(idx, k, F) : 0;
+  RowHead head;
+  for (int64_t s0 = 0; s0 < k; s0 += kBlock) {
+    const int64_t nb = std::min(kBlock, k - s0);
+    int64_t n0 = 0, n1 = 0;
+    for (int64_t j = 0; j < nb; ++j) {
+      const int64_t i = s0 + j, e = idx[i];
+      if (Gather && uint64_t(e) >= uint64_t(a.src)) return false;
+      const int64_t s = Gather ? e : i;
+      gaps[j] = uint32_t(e - prev);
+      prev = e;
+      if constexpr (VM == kZigzagDiff) {
+        vals[j] = zigzag(wrap_sub(int32_t(pv[s]), pvb[s]));
+      } else if constexpr (VM == kZigzag) {
+        vals[j] = zigzag(int32_t(pv[s]));
+      } else {
+        vals[j] = pv[s];
+      }
+      const int32_t d = lat ? int32_t(cl.code(cn[s]) - cl.code(cb[s])) : wrap_sub(cn[s], cb[s]);
+      if (!a.rows) {
+        res0[n0++] = zigzag(d);
+        continue;
+      }
+      const int64_t f = pow2 ? (e & (F - 1)) : e % F;
+      if (f == 0) {
+        res0[n0++] = zigzag(d);
+        head.e = e, head.d = d;
+      } else {
+        res1[n1++] = zigzag(wrap_sub(d, head.of(e - f)));
+      }
+    }
+    planes_put(gs, k, s0, gaps, nb);
+    planes_put(vs, k, s0, vals, nb);
+    if (a.rows) {
+      planes_put(cs, k, p0, res0, n0);
+      planes_put(cs, k, p1, res1, n1);
+      p0 += n0, p1 += n1;
+    } else {
+      planes_put(cs, k, s0, res0, nb);
+    }
+  }
+  return true;
+}
+
+py::array_t<uint8_t> pack(const py::array& idx_a, const py::array& values, const py::object& values_base,
+                          bool zigzag_values, const py::array& c_new, const py::array& c_base, int64_t counter_step,
+                          int64_t features, bool rows, bool gather) {
+  const int64_t k = idx_a.ndim() == 1 ? idx_a.shape(0) : -1;
+  if (values.ndim() != 1 || c_new.ndim() != 1 || c_base.ndim() != 1) throw std::invalid_argument("1-D arrays");
+  const int64_t src = gather ? values.shape(0) : k;
+  const int vb = int(values.itemsize());
+  if (vb != 2 && vb != 4) throw std::invalid_argument("values: 2- or 4-byte items");
+  const bool with_base = !values_base.is_none();
+  if ((with_base || zigzag_values) && vb != 4) throw std::invalid_argument("zigzag values need 4-byte items");
+  if (features < 1 || counter_step < 1) throw std::invalid_argument("features and counter_step >= 1");
+  const py::array base_a = with_base ? values_base.cast<py::array>() : py::array(out<int32_t>(0));
+  PackArgs a{in<int64_t>(idx_a, k, "idx"), k, src, features, counter_step, data_of(values, src, vb, "values"),
+             with_base ? in<int32_t>(base_a, src, "values_base") : nullptr, in<int32_t>(c_new, src, "c_new"),
+             in<int32_t>(c_base, src, "c_base"), rows, nullptr};
+  auto result = out<uint8_t>(k * (8 + vb));
+  a.out = result.mutable_data();
+  const int vm = vb == 2 ? kRaw2 : with_base ? kZigzagDiff : zigzag_values ? kZigzag : kRaw4;
+  bool ok;
+  {
+    py::gil_scoped_release release;
+    switch (vm + 4 * gather) {
+      case kRaw2: ok = pack_impl<false, kRaw2>(a); break;
+      case kRaw4: ok = pack_impl<false, kRaw4>(a); break;
+      case kZigzag: ok = pack_impl<false, kZigzag>(a); break;
+      case kZigzagDiff: ok = pack_impl<false, kZigzagDiff>(a); break;
+      case 4 + kRaw2: ok = pack_impl<true, kRaw2>(a); break;
+      case 4 + kRaw4: ok = pack_impl<true, kRaw4>(a); break;
+      case 4 + kZigzag: ok = pack_impl<true, kZigzag>(a); break;
+      default: ok = pack_impl<true, kZigzagDiff>(a); break;
+    }
+  }
+  if (!ok) throw std::out_of_range("idx beyond the full maps");
+  return result;
+}
+
+// Inverse of pack: (status, idx int64 [K], values (uint32 or uint16 bits) [K], d int32 [K]) from raw sections.
+// status 1: a gap of 0 (index_order); 2: the last index >= n (index_range); then only idx (status 2) is given.
+template <typename V>
+void unpack_rest(const uint8_t* r, const int64_t* idx, int64_t k, int64_t F, bool rows, V* values, int32_t* d) {
+  constexpr int64_t vb = sizeof(V);
+  const uint8_t *vs = r + 4 * k, *cs = r + (4 + vb) * k;
+  const bool pow2 = (F & (F - 1)) == 0;
+  uint32_t res0[kBlock], res1[kBlock];
+  int64_t p0 = 0, p1 = rows ? count_first(idx, k, F) : 0;
+  RowHead head;
+  for (int64_t s0 = 0; s0 < k; s0 += kBlock) {
+    const int64_t nb = std::min(kBlock, k - s0);
+    planes_get(vs, k, s0, values + s0, nb);
+    if (!rows) {
+      planes_get(cs, k, s0, res0, nb);
+      for (int64_t j = 0; j < nb; ++j) d[s0 + j] = unzigzag(res0[j]);
+      continue;
+    }
+    const int64_t n0 = count_first(idx + s0, nb, F);
+    planes_get(cs, k, p0, res0, n0);
+    planes_get(cs, k, p1, res1, nb - n0);
+    p0 += n0, p1 += nb - n0;
+    int64_t a = 0, b = 0;
+    for (int64_t j = 0; j < nb; ++j) {
+      const int64_t e = idx[s0 + j], f = pow2 ? (e & (F - 1)) : e % F;
+      if (f == 0) {
+        d[s0 + j] = unzigzag(res0[a++]);
+        head.e = e, head.d = d[s0 + j];
+      } else {
+        d[s0 + j] = wrap_add(unzigzag(res1[b++]), head.of(e - f));
+      }
+    }
+  }
+}
+
+py::tuple unpack(const py::array& raw, int64_t k, int64_t vb, int64_t features, bool rows, int64_t n) {
+  if (vb != 2 && vb != 4) throw std::invalid_argument("values: 2- or 4-byte items");
+  if (features < 1 || k < 0) throw std::invalid_argument("features >= 1, k >= 0");
+  const uint8_t* r = in<uint8_t>(raw, k * (8 + vb), "raw");
+  auto o_idx = out<int64_t>(k);
+  int64_t* idx = o_idx.mutable_data();
+  int status = 0;
+  {
+    py::gil_scoped_release release;
+    uint32_t gaps[kBlock];
+    int64_t sum = -1;
+    bool zero = false;
+    for (int64_t s0 = 0; s0 < k; s0 += kBlock) {
+      const int64_t nb = std::min(kBlock, k - s0);
+      planes_get(r, k, s0, gaps, nb);
+      for (int64_t j = 0; j < nb; ++j) {
+        zero |= gaps[j] == 0;
+        sum += gaps[j];
+        idx[s0 + j] = sum;
+      }
+    }
+    status = zero ? 1 : (k > 0 && idx[k - 1] >= n) ? 2 : 0;
+  }
+  if (status) return py::make_tuple(status, status == 2 ? py::object(o_idx) : py::none(), py::none(), py::none());
+  py::array values = vb == 4 ? py::array(out<uint32_t>(k)) : py::array(out<uint16_t>(k));
+  auto o_d = out<int32_t>(k);
+  void* pv = values.mutable_data();
+  int32_t* d = o_d.mutable_data();
+  {
+    py::gil_scoped_release release;
+    if (vb == 4) {
+      unpack_rest(r, idx, k, features, rows, static_cast<uint32_t*>(pv), d);
+    } else {
+      unpack_rest(r, idx, k, features, rows, static_cast<uint16_t*>(pv), d);
+    }
+  }
+  return py::make_tuple(0, o_idx, values, o_d);
+}
+
+// A receiver's new values at idx [K] from the base (base_t / base_c at base_idx[i]) and the decoded sections:
+// theta = L(R(base) + unzigzag(coded)) with `lattice`, else the float32 bits of coded; counters
+// S * (code(base) + d) with `counter_lattice` (S = counter_step), else base + d (int32, wrapping).
+// (status, theta float32 [K], counters int32 [K]); status 1: a lattice code beyond 2^21, 2: a counter code beyond
+// (2^31 - 1) / S (in that order, as the numpy path checks them); the arrays are None then.
+py::tuple reconstruct(const py::array& t0, const py::array& idx_a, const py::array& base_t, const py::array& base_c,
+                      const py::array& base_idx_a, const py::array& coded, const py::array& d_a, bool lattice,
+                      float step, bool counter_lattice, int64_t counter_step) {
+  const int64_t k = idx_a.ndim() == 1 ? idx_a.shape(0) : -1;
+  const int64_t n = t0.shape(0), m = base_t.shape(0);
+  const float* p0 = in<float>(t0, n, "t0");
+  const int64_t* idx = in<int64_t>(idx_a, k, "idx");
+  const float* bt = in<float>(base_t, m, "base_t");
+  const int32_t* bc = in<int32_t>(base_c, m, "base_c");
+  const int64_t* bi = in<int64_t>(base_idx_a, k, "base_idx");
+  const uint32_t* pc = in<uint32_t>(coded, k, "coded");
+  const int32_t* pd = in<int32_t>(d_a, k, "d");
+  if (counter_step < 1) throw std::invalid_argument("counter_step >= 1");
+  auto o_t = out<float>(k);
+  auto o_c = out<int32_t>(k);
+  float* ot = o_t.mutable_data();
+  int32_t* oc = o_c.mutable_data();
+  bool bad_value = false, bad_counter = false;
+  {
+    py::gil_scoped_release release;
+    for (int64_t i = 0; i < k; ++i) {
+      if (idx[i] < 0 || idx[i] >= n || bi[i] < 0 || bi[i] >= m) throw std::out_of_range("index beyond the maps");
+    }
+    const Recover recover(step);
+    const CounterLattice cl(counter_step);
+    for (int64_t i = 0; i < k; ++i) {
+      const int64_t e = idx[i], s = bi[i];
+      if (lattice) {
+        const int64_t code = recover(p0[e], bt[s]) + unzigzag(pc[i]);
+        bad_value |= code > kMaxCode || code < -kMaxCode;
+        ot[i] = lattice_value(p0[e], code, step);
+      } else {
+        std::memcpy(ot + i, pc + i, 4);
+      }
+      if (counter_lattice) {
+        const int64_t code = cl.code(bc[s]) + pd[i];
+        bad_counter |= code > cl.lim || code < -cl.lim;
+        oc[i] = int32_t(code * counter_step);
+      } else {
+        oc[i] = wrap_add(bc[s], pd[i]);
+      }
+    }
+  }
+  const int status = bad_value ? 1 : bad_counter ? 2 : 0;
+  if (status) return py::make_tuple(status, py::none(), py::none());
+  return py::make_tuple(0, o_t, o_c);
+}
+
+// Lattice codes of an undo step (old minus new, int32 [K]) when both versions' values at idx are on the lattice
+// (L(R(x)) == x bit for bit), else None.
+py::object step_codes(const py::array& t0, const py::array& idx_a, const py::array& old_t, const py::array& new_t,
+                      float step) {
+  const int64_t k = idx_a.ndim() == 1 ? idx_a.shape(0) : -1;
+  const int64_t n = t0.shape(0);
+  const float* p0 = in<float>(t0, n, "t0");
+  const int64_t* idx = in<int64_t>(idx_a, k, "idx");
+  const float* po = in<float>(old_t, k, "old_t");
+  const float* pn = in<float>(new_t, k, "new_t");
+  auto codes = out<int32_t>(k);
+  int32_t* o = codes.mutable_data();
+  bool on = true;
+  {
+    py::gil_scoped_release release;
+    for (int64_t i = 0; i < k; ++i) {
+      if (idx[i] < 0 || idx[i] >= n) throw std::out_of_range("idx beyond the map");
+    }
+    const Recover recover(step);
+    for (int64_t i = 0; i < k && on; ++i) {
+      const float z = p0[idx[i]];
+      const int64_t a = recover(z, po[i]), b = recover(z, pn[i]);
+      on = bits(lattice_value(z, a, step)) == bits(po[i]) && bits(lattice_value(z, b, step)) == bits(pn[i]);
+      o[i] = int32_t(a - b);
+    }
+  }
+  return on ? py::object(codes) : py::object(py::none());
+}
+
+// R(q) of every element: int64 [N] (clipped to +-2^21).
+py::array_t<int64_t> recover_all(const py::array& t0, const py::array& q, float step) {
+  const int64_t n = t0.ndim() == 1 ? t0.shape(0) : -1;
+  const float* p0 = in<float>(t0, n, "t0");
+  const float* pq = in<float>(q, n, "q");
+  auto codes = out<int64_t>(n);
+  int64_t* o = codes.mutable_data();
+  {
+    py::gil_scoped_release release;
+    const Recover rec(step);
+    for (int64_t e = 0; e < n; ++e) o[e] = rec(p0[e], pq[e]);
+  }
+  return codes;
+}
+
+}  // namespace
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.doc() = "udon-mesh map codec, CPU kernels (the reference is transport/codec/kernels.py: NumpyKernels)";
+  m.def("changed", &changed, py::arg("a").noconvert(), py::arg("ca").noconvert(), py::arg("b").noconvert(),
+        py::arg("cb").noconvert());
+  m.def("commit", &commit, py::arg("rep_t").noconvert(), py::arg("rep_c").noconvert(), py::arg("idx"),
+        py::arg("new_t").noconvert(), py::arg("new_c").noconvert(), py::arg("check_finite"));
+  m.def("commit_onto", &commit_onto, py::arg("rep_t").noconvert(), py::arg("rep_c").noconvert(),
+        py::arg("base_t").noconvert(), py::arg("base_c").noconvert(), py::arg("idx").noconvert(),
+        py::arg("new_t").noconvert(), py::arg("new_c").noconvert());
+  m.def("advance_lattice", &advance_lattice, py::arg("cur_t").noconvert(), py::arg("cur_c").noconvert(),
+        py::arg("cur_codes").noconvert(), py::arg("t").noconvert(), py::arg("c").noconvert(),
+        py::arg("t0").noconvert(), py::arg("inv_step"), py::arg("step"), py::arg("counter_step"),
+        py::arg("step_codes"));
+  m.def("pack", &pack, py::arg("idx").noconvert(), py::arg("values").noconvert(), py::arg("values_base"),
+        py::arg("zigzag_values"), py::arg("c_new").noconvert(), py::arg("c_base").noconvert(),
+        py::arg("counter_step"), py::arg("features"), py::arg("rows"), py::arg("gather"));
+  m.def("unpack", &unpack, py::arg("raw").noconvert(), py::arg("k"), py::arg("value_bytes"), py::arg("features"),
+        py::arg("rows"), py::arg("n"));
+  m.def("reconstruct", &reconstruct, py::arg("t0").noconvert(), py::arg("idx").noconvert(),
+        py::arg("base_t").noconvert(), py::arg("base_c").noconvert(), py::arg("base_idx").noconvert(),
+        py::arg("coded").noconvert(), py::arg("d").noconvert(), py::arg("lattice"), py::arg("step"),
+        py::arg("counter_lattice"), py::arg("counter_step"));
+  m.def("step_codes", &step_codes, py::arg("t0").noconvert(), py::arg("idx").noconvert(),
+        py::arg("old_t").noconvert(), py::arg("new_t").noconvert(), py::arg("step"));
+  m.def("recover", &recover_all, py::arg("t0").noconvert(), py::arg("q").noconvert(), py::arg("step"));
+}
