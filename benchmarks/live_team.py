@@ -1,0 +1,294 @@
+"""A team of real udon-agent processes on loopback, for the survival benchmarks (bench_soak, bench_recovery).
+
+The run folder gets an agents.toml (one ``[[agents]]`` table per robot: an explicit ``tcp/127.0.0.1:<port>``
+listen endpoint and a connect to every other robot's; multicast scouting off, the TransportConfig default), a
+team key, ``logs/agent_<id>.log`` and ``checkpoints/``. Each agent runs udon demo's command line
+(``udon-agent --id I --config agents.toml --dataset demo-room``) with ``--log-json``, as its own process group
+with PR_SET_PDEATHSIG (udon_mesh.demo.Team), so a benchmark that dies takes its agents along; :class:`Team`
+adds starting one agent again (the same command: it resumes from its checkpoint) and ``kill -9`` of one.
+:class:`Monitor` is udon-collect's read-only observer (LiveSource): liveliness, status messages, snapshots.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import psutil
+import torch
+
+from udon_mesh import demo
+from udon_mesh.agent.config import TeamConfig, load_team_config
+from udon_mesh.collect.collector import TeamView, initial_map, observer_transport
+from udon_mesh.collect.sources import LiveSource
+from udon_mesh.data.frame import RGBDDataset
+from udon_mesh.data.registry import open_dataset
+from udon_mesh.map.hashgrid import KernelBuildError, load_cpu_kernel
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@dataclass(frozen=True)
+class TeamSettings:
+    """The team, scene and map of a survival run (written into its agents.toml)."""
+
+    n_agents: int = 3
+    success: float = 1.0  # per-message delivery probability of every directed edge ([links.default])
+    seed: int = 0  # team seed: initial map, ray sampling, link draws
+    n_frames: int = 30  # frames of the synthetic room (split evenly: each agent streams n_frames / n_agents)
+    width: int = 64  # image size in pixels (udon demo's "quick" profile)
+    height: int = 48
+    log2_table_size: int = 12  # hash-grid entries per level (4096; Co-SLAM: 16)
+    rays_per_step: int = 128  # rays per primal step (Co-SLAM: 2048)
+    primal_steps: int = 10  # B of Algorithm 1 (UDON: 10; with B = 2 at 100 % success the duals grow every round)
+    round_period_s: float = 0.5  # minimum seconds per round: bounds the CPU the team takes from a shared machine
+    checkpoint_every: int = 10  # K: rounds between periodic checkpoints
+    status_period_s: float = 0.5  # seconds between status messages
+    snapshot_every_rounds: int = 1  # the served snapshot is this many rounds old at most
+    threads: int = 1  # torch threads per agent
+
+    def describe(self) -> dict[str, Any]:
+        """The settings as the JSON reports them."""
+        return {"agents": self.n_agents, "success_rate": self.success, "scene": f"synthetic room, {self.n_frames} "
+                f"frames of {self.width} x {self.height} ({self.n_frames // self.n_agents} per agent)",
+                "grid_entries_per_level": 2 ** self.log2_table_size, "rays_per_step": self.rays_per_step,
+                "primal_steps": self.primal_steps, "round_period_s": self.round_period_s,
+                "checkpoint_every_rounds": self.checkpoint_every, "torch_threads_per_agent": self.threads}
+
+
+TEAM_TOML = """\
+# Written by benchmarks/live_team.py. The maps again: udon-collect --config THIS_FILE --from-checkpoints checkpoints
+[team]
+name = "{team}"
+n_agents = {s.n_agents}
+method = "udon"
+seed = {s.seed}
+
+[mapping]
+rays_per_step = {s.rays_per_step}
+primal_steps = {s.primal_steps}
+
+[mapping.grid]
+log2_table_size = {s.log2_table_size}
+
+[checkpoint]
+dir = "checkpoints"
+every_rounds = {s.checkpoint_every}
+
+[daemon]
+threads = {s.threads}
+round_period_s = {s.round_period_s!r}
+status_period_s = {s.status_period_s!r}
+log_period_s = 10.0
+snapshot_every_rounds = {s.snapshot_every_rounds}
+
+[transport]
+key_file = "team.key"
+
+[links.default]
+success = {s.success!r}
+
+{agents}\
+[datasets.{dataset}]
+kind = "synthetic-room"
+n_frames = {s.n_frames}
+width = {s.width}
+height = {s.height}
+"""
+
+
+def write_team(folder: Path, settings: TeamSettings, prefix: str) -> TeamConfig:
+    """agents.toml (a run-unique team name ``<prefix>-<date>-<time>-<random>``, free loopback ports) and team.key
+    in ``folder``; returns the parsed config."""
+    folder.mkdir(parents=True, exist_ok=True)
+    team = demo.run_name().replace("demo", prefix, 1)
+    listen = demo.endpoints(demo.free_ports(settings.n_agents))
+    q = json.dumps  # a TOML array of plain strings is also valid JSON
+    agents = "".join(f"[[agents]]\nid = {i}\nlisten = {q([ep])}\nconnect = {q([e for e in listen if e != ep])}\n\n"
+                     for i, ep in enumerate(listen))
+    (folder / "team.key").write_text(os.urandom(32).hex() + "\n")
+    path = folder / "agents.toml"
+    path.write_text(TEAM_TOML.format(team=team, s=settings, agents=agents, dataset=demo.DATASET))
+    return load_team_config(path)
+
+
+def prepare(team: TeamConfig) -> RGBDDataset:
+    """Build the hash-grid kernel and render the room once here, so that N agents starting together do neither."""
+    try:
+        load_cpu_kernel()
+    except KernelBuildError as err:
+        say(f"{err}; the agents use the slower pure-PyTorch path")
+    return open_dataset(demo.DATASET, config_path=Path(team.file))
+
+
+class Team(demo.Team):
+    """udon demo's agent processes (start, check, stop with SIGTERM then SIGKILL), plus :meth:`start_agent` of
+    one agent (again) and :meth:`kill` of one."""
+
+    def __init__(self, team: TeamConfig, threads: int):
+        config = Path(team.file).resolve()
+        super().__init__(config, team.team.n_agents, config.parent / "logs", threads)
+
+    def start(self) -> None:
+        for i in range(self.n_agents):
+            self.start_agent(i)
+
+    def start_agent(self, agent_id: int) -> subprocess.Popen:
+        """Spawn agent ``agent_id`` (its command never changes: a restart resumes from its checkpoint)."""
+        self.logs.mkdir(parents=True, exist_ok=True)
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, (str(REPO), os.environ.get("PYTHONPATH")))),
+               "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": str(self.threads), "MKL_NUM_THREADS": str(self.threads),
+               "OMP_WAIT_POLICY": "PASSIVE", "COLUMNS": "200"}
+        log = self.logs / f"agent_{agent_id}.log"
+        with open(log, "ab") as f:
+            proc = subprocess.Popen(demo.agent_command(agent_id, self.config) + ["--log-json"],
+                                    stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT, env=env,
+                                    cwd=self.config.parent, start_new_session=True,
+                                    preexec_fn=demo._die_with_parent)
+        self.agents = sorted([a for a in self.agents if a.agent_id != agent_id]
+                             + [demo.AgentProcess(agent_id, proc, log)], key=lambda a: a.agent_id)
+        return proc
+
+    def process(self, agent_id: int) -> subprocess.Popen:
+        return next(a.proc for a in self.agents if a.agent_id == agent_id)
+
+    def kill(self, agent_id: int, sig: int = signal.SIGKILL) -> int:
+        """Send ``sig`` to agent ``agent_id``'s process group, reap it and forget it (:meth:`check` no longer
+        looks at it); returns its exit status."""
+        proc = self.process(agent_id)
+        demo._signal_group(proc, sig)
+        code = proc.wait(timeout=30)
+        self.agents = [a for a in self.agents if a.agent_id != agent_id]
+        return code
+
+    def command(self, agent_id: int) -> str:
+        return " ".join(demo.agent_command(agent_id, self.config) + ["--log-json"])
+
+    def events(self, agent_id: int, name: str) -> list[dict]:
+        """The JSON events ``name`` of agent ``agent_id``'s log so far (every run of it: the log is appended)."""
+        out = []
+        for line in (self.logs / f"agent_{agent_id}.log").read_text(errors="replace").splitlines():
+            if line.startswith("{"):
+                try:
+                    event = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                if event.get("event") == name:
+                    out.append(event)
+        return out
+
+    def close(self) -> None:
+        """Stop whatever still runs (SIGTERM, 15 s, SIGKILL of every group): the ExitStack callback."""
+        if any(a.proc.poll() is None for a in self.agents):
+            self.stop(15.0)
+
+
+def usage(pid: int) -> tuple[int, float] | None:
+    """(resident memory in bytes, CPU seconds user + system) of process ``pid`` (psutil; the RSS is VmRSS on
+    Linux); None when it is gone."""
+    try:
+        proc = psutil.Process(pid)
+        with proc.oneshot():
+            cpu = proc.cpu_times()
+            return proc.memory_info().rss, cpu.user + cpu.system
+    except psutil.Error:
+        return None
+
+
+class Monitor:
+    """The benchmark's read-only observer of the team: liveliness, status messages and snapshots (LiveSource,
+    as udon-collect). Use in a ``with`` block."""
+
+    def __init__(self, team: TeamConfig, dataset: RGBDDataset):
+        transport = observer_transport(team)  # connects to every [[agents]] listen endpoint
+        view = TeamView.from_team_config(team)
+        self.live = LiveSource(transport, view.codec, transport.team_key(), initial=initial_map(view, dataset))
+
+    def __enter__(self) -> Monitor:
+        self.live.__enter__()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.live.__exit__(*exc)
+
+    def alive(self) -> set[int]:
+        return self.live.agents()
+
+    def pump(self, timeout: float) -> None:
+        self.live.pump(timeout)
+
+    def status(self, agent: int) -> dict[str, Any]:
+        """The newest status body of ``agent`` ({} before the first)."""
+        entry = self.live.book.latest.get(agent)
+        return {} if entry is None else entry.body
+
+    def round(self, agent: int) -> int:
+        return int(self.status(agent).get("round", -1))
+
+    def applied(self, agent: int, peer: int | None = None) -> int:
+        """Maps ``agent`` applied from ``peer`` (None: from everyone), as its status reports."""
+        got = self.status(agent).get("maps_applied", {})
+        return sum(got.values()) if peer is None else int(got.get(str(peer), 0))
+
+    def loss(self, agent: int, after_round: int, last_round: int) -> dict[str, Any]:
+        """Mean reconstruction loss of ``agent`` over its rounds in (after_round, last_round] that a status
+        message reported (one per status period: about one per round here)."""
+        rows = [v["reconstruction"] for r, v in self.live.book.history.get(agent, {}).items()
+                if after_round < r <= last_round and "reconstruction" in v]
+        return {"mean": statistics.fmean(rows) if rows else None, "rounds": len(rows),
+                "from_round": after_round + 1, "to_round": last_round}
+
+    def forget(self, agent: int) -> None:
+        """Drop ``agent``'s newest status (it restarts: wait for the new process's)."""
+        self.live.book.latest.pop(agent, None)
+
+    def wait(self, cond: Callable[[], Any], timeout: float, what: str, check: Callable[[], None]) -> float:
+        """Pump status messages until ``cond()`` is true; ``check()`` runs in between (it raises when an agent
+        died). Returns the seconds waited; TimeoutError naming ``what`` after ``timeout``."""
+        began = time.monotonic()
+        while not cond():
+            check()
+            if time.monotonic() - began > timeout:
+                raise TimeoutError(f"timed out after {timeout:g} s waiting for {what}")
+            self.pump(0.2)
+        return time.monotonic() - began
+
+    def thetas(self, agents: set[int], timeout: float = 5.0) -> dict[int, torch.Tensor]:
+        """The snapshot map Theta_i (float32 [P, F]) of each of ``agents`` that answers."""
+        return {m.agent_id: m.theta for m in self.live.fetch(timeout, agents=agents)}
+
+
+def pairwise_rms(thetas: dict[int, torch.Tensor]) -> dict[tuple[int, int], float]:
+    """RMS(Theta_i - Theta_j) = sqrt(mean over every [P, F] table entry of the squared difference), for each pair
+    i < j of ``thetas`` (Simulator.consensus_distance's terms, here between live agents' snapshots)."""
+    ids = sorted(thetas)
+    return {(i, j): math.sqrt(float(((thetas[i].double() - thetas[j].double()) ** 2).mean()))
+            for n, i in enumerate(ids) for j in ids[n + 1:]}
+
+
+def consensus_distance(pairs: dict[tuple[int, int], float]) -> float | None:
+    """Mean of :func:`pairwise_rms` over the pairs; None with fewer than two maps."""
+    return statistics.fmean(pairs.values()) if pairs else None
+
+
+def distance_to_others(pairs: dict[tuple[int, int], float]) -> dict[int, float]:
+    """Agent -> mean RMS distance of its map to every other map of ``pairs``."""
+    out: dict[int, list[float]] = {}
+    for (i, j), d in pairs.items():
+        out.setdefault(i, []).append(d)
+        out.setdefault(j, []).append(d)
+    return {a: statistics.fmean(v) for a, v in sorted(out.items())}
+
+
+def say(text: str) -> None:
+    """A progress line on stderr (stdout carries only the JSON)."""
+    print(f"[{time.strftime('%H:%M:%S')}] {text}", file=sys.stderr, flush=True)
