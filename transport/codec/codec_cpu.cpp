@@ -29,6 +29,17 @@
 
 namespace py = pybind11;
 
+// The element-wise lattice loops are built for AVX-512, AVX2 and baseline x86-64, picked at load time (as in
+// udon_mesh/map/hashgrid_cpu.cpp), so one build vectorises them on any x86-64 CPU.
+#if defined(__x86_64__) && defined(__has_attribute)
+#if __has_attribute(target_clones)
+#define UDON_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
+#endif
+#endif
+#ifndef UDON_CLONES
+#define UDON_CLONES
+#endif
+
 namespace {
 
 constexpr int64_t kMaxCode = int64_t(1) << 21;  // MAX_LATTICE_CODE (transport/codec/config.py)
@@ -82,36 +93,33 @@ inline uint32_t bits(float f) {
   return u;
 }
 
-inline float lattice_value(float t0, int64_t code, float step) {
-  return code == 0 ? t0 : t0 + float(code) * step;
-}
-
 // Round half to even, as numpy's rint, without a libm call (nearbyint saves and restores the FP environment):
 // adding and subtracting 1.5 * 2^23 (2^52) rounds |x| < 2^22 (2^51) in the default rounding mode; larger values
 // are integers already or beyond every lattice bound (the callers clip or refuse them), NaN stays NaN.
+// (Both sides are computed before the choice, so the compiler may vectorise the select.)
 inline float rint_f(float x) {
-  return std::fabs(x) < 4194304.0f ? (x + 12582912.0f) - 12582912.0f : x;
+  const float y = (x + 12582912.0f) - 12582912.0f;
+  return std::fabs(x) < 4194304.0f ? y : x;
 }
 inline double rint_d(double x) {
-  return std::fabs(x) < 2251799813685248.0 ? (x + 6755399441055744.0) - 6755399441055744.0 : x;
+  const double y = (x + 6755399441055744.0) - 6755399441055744.0;
+  return std::fabs(x) < 2251799813685248.0 ? y : x;
 }
 
-// R(q) = clip(rint((double(q) - double(t0)) / double(step)), +-2^21). A division costs ~4x a product, so the
-// quotient is first taken as x * (1 / step): its error against the division's result is < 2^-29 for quotients
-// within +-(2^21 + 2) (relative 2^-52), so the two round to the same integer unless the product lies within 1e-6
-// of a half-integer, where the division decides; beyond +-(2^21 + 2) both clip to the same bound. q and t0 are
-// finite on every path (replicas and sender copies hold checked values); NaN would give 0.
-struct Recover {
-  double step, inv;
-  explicit Recover(float s) : step(double(s)), inv(1.0 / double(s)) {}
-  int64_t operator()(float t0, float q) const {
-    const double x = double(q) - double(t0), f = x * inv;
-    double r = rint_d(f);
-    if (std::fabs(std::fabs(f - r) - 0.5) < 1e-6 && std::fabs(f) < double(kMaxCode) + 2.0) r = rint_d(x / step);
-    r = r < -double(kMaxCode) ? -double(kMaxCode) : r > double(kMaxCode) ? double(kMaxCode) : r;
-    return r == r ? int64_t(r) : 0;
-  }
-};
+// R(q) = clip(rint((double(q) - double(t0)) / double(step)), +-2^21), as an int32. q and t0 are finite on every
+// path (replicas and sender copies hold checked values); NaN would give 0. Written to vectorise: no branch.
+inline int32_t recover32(float t0, float q, double step) {
+  double r = rint_d((double(q) - double(t0)) / step);
+  r = r == r ? r : 0.0;
+  r = r < -double(kMaxCode) ? -double(kMaxCode) : r;
+  r = r > double(kMaxCode) ? double(kMaxCode) : r;
+  return int32_t(r);
+}
+
+inline float lattice_value32(float t0, int32_t code, float step) {
+  const float v = t0 + float(code) * step;
+  return code == 0 ? t0 : v;
+}
 
 // Counter-lattice codes floor((u + S / 2) / S), clipped to +-(2^31 - 1) / S, for one step S in [1, 2^20]. Integer
 // division costs ~40 cycles, so: a shift when S is a power of two (the default 32), else a float64 division, which
@@ -136,7 +144,25 @@ struct CounterLattice {
     }
     return c < -lim ? -lim : c > lim ? lim : c;
   }
+  // code() for a power-of-two step in int32 arithmetic: u = (u >> s) * S + (u & (S - 1)), so
+  // floor((u + S / 2) / S) = (u >> s) + (((u & (S - 1)) + S / 2) >> s), with no overflow (it vectorises)
+  int32_t code_pow2(int32_t u) const {
+    const int32_t mask = int32_t(step - 1), h = int32_t(half), l = int32_t(lim);
+    const int32_t c = (u >> shift) + (((u & mask) + h) >> shift);
+    return c < -l ? -l : c > l ? l : c;
+  }
 };
+
+// How a loop reads counters: as they are, on a power-of-two counter lattice, or on another counter lattice.
+enum CounterMode { kPlain, kPow2, kOther };
+
+template <int CM>
+inline int32_t counter_code_of(const CounterLattice& cl, int32_t u) {
+  if constexpr (CM == kPow2) return cl.code_pow2(u);
+  return int32_t(cl.code(u));
+}
+
+inline int counter_mode(bool lattice, const CounterLattice& cl) { return !lattice ? kPlain : cl.shift >= 0 ? kPow2 : kOther; }
 
 // Byte planes, a block at a time: n values x go to (come from) items at..at+n of a section of k values. Each
 // plane is one sequential stream (simple loops the compiler vectorises); element-at-a-time writes to all planes at
@@ -297,6 +323,49 @@ py::tuple commit_onto(py::array rep_t, py::array rep_c, const py::array& base_t,
   return py::make_tuple(0, o_idx, o_ot, o_oc, o_nt, o_nc);
 }
 
+// One block of advance_lattice: codes, counters and values of the new version and whether each moved; false if
+// a code is beyond 2^21 or NaN.
+struct AdvanceBlock {
+  int32_t code[kBlock], count[kBlock];
+  float value[kBlock];
+  int32_t moved[kBlock];
+};
+
+template <int CM>
+inline bool advance_block_t(const float* t, const float* t0, const int32_t* c_in, const int32_t* ck, const int32_t* cc,
+                            float inv_step, float step, const CounterLattice& cl, AdvanceBlock& b, int64_t n) {
+  const float lim = float(kMaxCode);
+  const int32_t s = int32_t(cl.step);
+  int32_t bad = 0;  // (int32 masks throughout, no bools: the loop vectorises)
+  for (int64_t j = 0; j < n; ++j) {
+    const float r = rint_f((t[j] - t0[j]) * inv_step);
+    const int32_t in_range = std::fabs(r) <= lim ? -1 : 0;  // 0 for NaN too
+    bad |= ~in_range;
+    const int32_t code = int32_t(in_range ? r : 0.0f);
+    int32_t count = c_in[j];
+    if constexpr (CM != kPlain) count = counter_code_of<CM>(cl, count) * s;
+    b.code[j] = code, b.count[j] = count, b.value[j] = lattice_value32(t0[j], code, step);
+    b.moved[j] = (code ^ ck[j]) | (count ^ cc[j]);  // nonzero: moved
+  }
+  return bad == 0;
+}
+UDON_CLONES bool advance_block_plain(const float* t, const float* t0, const int32_t* c_in, const int32_t* ck,
+                                     const int32_t* cc, float inv_step, float step, const CounterLattice& cl,
+                                     AdvanceBlock& b, int64_t n) {
+  return advance_block_t<kPlain>(t, t0, c_in, ck, cc, inv_step, step, cl, b, n);
+}
+UDON_CLONES bool advance_block_pow2(const float* t, const float* t0, const int32_t* c_in, const int32_t* ck,
+                                    const int32_t* cc, float inv_step, float step, const CounterLattice& cl,
+                                    AdvanceBlock& b, int64_t n) {
+  return advance_block_t<kPow2>(t, t0, c_in, ck, cc, inv_step, step, cl, b, n);
+}
+bool advance_block(const float* t, const float* t0, const int32_t* c_in, const int32_t* ck, const int32_t* cc,
+                   float inv_step, float step, const CounterLattice& cl, int cm, AdvanceBlock& b, int64_t n) {
+  if (cm == kPlain) return advance_block_plain(t, t0, c_in, ck, cc, inv_step, step, cl, b, n);
+  if (cm == kPow2) return advance_block_pow2(t, t0, c_in, ck, cc, inv_step, step, cl, b, n);
+  return advance_block_t<kOther>(t, t0, c_in, ck, cc, inv_step, step, cl, b, n);
+}
+
 // A sender's new version on the lattice: codes of t, counters of c on the counter lattice (counter_step > 1),
 // compared with the current codes / counters. (status, indices, old theta, old counters, new theta, new counters,
 // step codes = old code - new code or None) for the elements that moved; cur_* take the new version there.
@@ -311,7 +380,6 @@ py::tuple advance_lattice(py::array cur_t, py::array cur_c, py::array cur_codes,
   const float* pt = in<float>(t, n, "t");
   const int32_t* pc = in<int32_t>(c_in, n, "c");
   const float* p0 = in<float>(t0, n, "t0");
-  const float lim = float(kMaxCode);
   const CounterLattice cl(counter_step > 1 ? counter_step : 1);
   auto o_idx = out<int64_t>(n);
   auto o_ot = out<float>(n);
@@ -328,18 +396,18 @@ py::tuple advance_lattice(py::array cur_t, py::array cur_c, py::array cur_codes,
   bool ok = true;
   {
     py::gil_scoped_release release;
-    for (int64_t e = 0; e < n; ++e) {
-      const float r = rint_f((pt[e] - p0[e]) * inv_step);
-      if (!(std::fabs(r) <= lim)) {  // NaN too
-        ok = false;
-        break;
+    AdvanceBlock b;
+    const int cm = counter_mode(counter_step > 1, cl);
+    for (int64_t s0 = 0; s0 < n && ok; s0 += kBlock) {
+      const int64_t nb = std::min(kBlock, n - s0);
+      ok = advance_block(pt + s0, p0 + s0, pc + s0, ck + s0, cc + s0, inv_step, step, cl, cm, b, nb);
+      for (int64_t j = 0; j < nb; ++j) {  // every element is written at k, and kept when it moved (no branch)
+        const int64_t e = s0 + j;
+        pi[k] = e, pot[k] = ct[e], poc[k] = cc[e], pnt[k] = b.value[j], pnc[k] = b.count[j];
+        if (step_codes) psc[k] = ck[e] - b.code[j];
+        pk[k] = b.code[j];
+        k += b.moved[j] != 0;
       }
-      const int32_t code = int32_t(r);
-      const int32_t count = counter_step > 1 ? int32_t(cl.code(pc[e]) * counter_step) : pc[e];
-      pi[k] = e, pot[k] = ct[e], poc[k] = cc[e], pnt[k] = lattice_value(p0[e], code, step), pnc[k] = count;
-      if (step_codes) psc[k] = ck[e] - code;
-      pk[k] = code;
-      k += (code != ck[e]) | (count != cc[e]);  // written at k always, kept when it moved (no branch)
     }
     if (ok) {
       for (int64_t j = 0; j < k; ++j) ck[pi[j]] = pk[j], ct[pi[j]] = pnt[j], cc[pi[j]] = pnc[j];
@@ -543,6 +611,75 @@ py::tuple unpack(const py::array& raw, int64_t k, int64_t vb, int64_t features, 
 // S * (code(base) + d) with `counter_lattice` (S = counter_step), else base + d (int32, wrapping).
 // (status, theta float32 [K], counters int32 [K]); status 1: a lattice code beyond 2^21, 2: a counter code beyond
 // (2^31 - 1) / S (in that order, as the numpy path checks them); the arrays are None then.
+// reconstruct's loop on one block, its inputs gathered (theta0, base theta and counters at each element): bit 0
+// of the result: a lattice code beyond 2^21, bit 1: a counter code beyond the range.
+template <bool Lattice, int CM>
+inline int reconstruct_t(const float* z, const float* bt, const int32_t* bc, const uint32_t* pc, const int32_t* pd,
+                         float step, const CounterLattice& cl, float* ot, int32_t* oc, int64_t n) {
+  const double ds = step;
+  const int32_t lim = int32_t(cl.lim), s = int32_t(cl.step);
+  int32_t bad_value = 0, bad_counter = 0;
+  for (int64_t i = 0; i < n; ++i) {
+    if constexpr (Lattice) {  // |difference| > 2^23 is beyond the range whatever the base: clamped, no overflow
+      int32_t d = unzigzag(pc[i]);
+      d = d < -(1 << 23) ? -(1 << 23) : d > (1 << 23) ? (1 << 23) : d;
+      const int32_t code = recover32(z[i], bt[i], ds) + d;
+      bad_value |= (code > kMaxCode ? 1 : 0) | (code < -kMaxCode ? 1 : 0);
+      ot[i] = lattice_value32(z[i], code, step);
+    } else {
+      std::memcpy(ot + i, pc + i, 4);
+    }
+    if constexpr (CM == kPlain) {
+      oc[i] = wrap_add(bc[i], pd[i]);
+    } else {  // codes within the range times S are int32s (wrapping only where the message is refused)
+      const int64_t code = int64_t(counter_code_of<CM>(cl, bc[i])) + pd[i];
+      bad_counter |= (code > lim ? 1 : 0) | (code < -lim ? 1 : 0);
+      oc[i] = int32_t(uint32_t(code) * uint32_t(s));
+    }
+  }
+  return (bad_value != 0) | (bad_counter != 0) << 1;
+}
+
+#define UDON_RECONSTRUCT(NAME, LAT, CM)                                                                        \
+  UDON_CLONES int NAME(const float* z, const float* bt, const int32_t* bc, const uint32_t* pc, const int32_t* pd, \
+                       float step, const CounterLattice& cl, float* ot, int32_t* oc, int64_t n) {                \
+    return reconstruct_t<LAT, CM>(z, bt, bc, pc, pd, step, cl, ot, oc, n);                                     \
+  }
+UDON_RECONSTRUCT(reconstruct_lat_plain, true, kPlain)
+UDON_RECONSTRUCT(reconstruct_lat_pow2, true, kPow2)
+UDON_RECONSTRUCT(reconstruct_f32_plain, false, kPlain)
+UDON_RECONSTRUCT(reconstruct_f32_pow2, false, kPow2)
+#undef UDON_RECONSTRUCT
+
+int reconstruct_loop(const float* p0, const int64_t* idx, const float* bt, const int32_t* bc, const int64_t* bi,
+                     const uint32_t* pc, const int32_t* pd, bool lattice, float step, int cm, const CounterLattice& cl,
+                     float* ot, int32_t* oc, int64_t k) {
+  float z[kBlock], t[kBlock];
+  int32_t c[kBlock];
+  int bad = 0;
+  for (int64_t s0 = 0; s0 < k; s0 += kBlock) {
+    const int64_t nb = std::min(kBlock, k - s0);
+    if (lattice) {
+      for (int64_t j = 0; j < nb; ++j) z[j] = p0[idx[s0 + j]], t[j] = bt[bi[s0 + j]];
+    }
+    for (int64_t j = 0; j < nb; ++j) c[j] = bc[bi[s0 + j]];
+    const uint32_t* x = pc + s0;
+    const int32_t* d = pd + s0;
+    float* o = ot + s0;
+    int32_t* q = oc + s0;
+    if (lattice) {
+      bad |= cm == kPlain  ? reconstruct_lat_plain(z, t, c, x, d, step, cl, o, q, nb)
+             : cm == kPow2 ? reconstruct_lat_pow2(z, t, c, x, d, step, cl, o, q, nb)
+                           : reconstruct_t<true, kOther>(z, t, c, x, d, step, cl, o, q, nb);
+    } else {
+      bad |= cm == kPlain  ? reconstruct_f32_plain(z, t, c, x, d, step, cl, o, q, nb)
+             : cm == kPow2 ? reconstruct_f32_pow2(z, t, c, x, d, step, cl, o, q, nb)
+                           : reconstruct_t<false, kOther>(z, t, c, x, d, step, cl, o, q, nb);
+    }
+  }
+  return bad;
+}
+
 py::tuple reconstruct(const py::array& t0, const py::array& idx_a, const py::array& base_t, const py::array& base_c,
                       const py::array& base_idx_a, const py::array& coded, const py::array& d_a, bool lattice,
                       float step, bool counter_lattice, int64_t counter_step) {
@@ -566,29 +703,38 @@ py::tuple reconstruct(const py::array& t0, const py::array& idx_a, const py::arr
     for (int64_t i = 0; i < k; ++i) {
       if (idx[i] < 0 || idx[i] >= n || bi[i] < 0 || bi[i] >= m) throw std::out_of_range("index beyond the maps");
     }
-    const Recover recover(step);
     const CounterLattice cl(counter_step);
-    for (int64_t i = 0; i < k; ++i) {
-      const int64_t e = idx[i], s = bi[i];
-      if (lattice) {
-        const int64_t code = recover(p0[e], bt[s]) + unzigzag(pc[i]);
-        bad_value |= code > kMaxCode || code < -kMaxCode;
-        ot[i] = lattice_value(p0[e], code, step);
-      } else {
-        std::memcpy(ot + i, pc + i, 4);
-      }
-      if (counter_lattice) {
-        const int64_t code = cl.code(bc[s]) + pd[i];
-        bad_counter |= code > cl.lim || code < -cl.lim;
-        oc[i] = int32_t(code * counter_step);
-      } else {
-        oc[i] = wrap_add(bc[s], pd[i]);
-      }
-    }
+    const int bad = reconstruct_loop(p0, idx, bt, bc, bi, pc, pd, lattice, step, counter_mode(counter_lattice, cl),
+                                     cl, ot, oc, k);
+    bad_value = bad & 1, bad_counter = bad & 2;
   }
   const int status = bad_value ? 1 : bad_counter ? 2 : 0;
   if (status) return py::make_tuple(status, py::none(), py::none());
   return py::make_tuple(0, o_t, o_c);
+}
+
+UDON_CLONES int step_codes_block(const float* z, const float* po, const float* pn, float step, int32_t* o,
+                                 int64_t n) {
+  const double ds = step;
+  uint32_t off = 0;  // nonzero: some value is off the lattice
+  for (int64_t i = 0; i < n; ++i) {
+    const int32_t a = recover32(z[i], po[i], ds), b = recover32(z[i], pn[i], ds);
+    off |= (bits(lattice_value32(z[i], a, step)) ^ bits(po[i])) | (bits(lattice_value32(z[i], b, step)) ^ bits(pn[i]));
+    o[i] = a - b;
+  }
+  return off != 0;
+}
+
+bool step_codes_loop(const float* p0, const int64_t* idx, const float* po, const float* pn, float step, int32_t* o,
+                     int64_t k) {
+  float z[kBlock];  // theta0 at the block's elements: the gather apart, the arithmetic vectorises
+  int off = 0;
+  for (int64_t s0 = 0; s0 < k && !off; s0 += kBlock) {
+    const int64_t nb = std::min(kBlock, k - s0);
+    for (int64_t j = 0; j < nb; ++j) z[j] = p0[idx[s0 + j]];
+    off |= step_codes_block(z, po + s0, pn + s0, step, o + s0, nb);
+  }
+  return !off;
 }
 
 // Lattice codes of an undo step (old minus new, int32 [K]) when both versions' values at idx are on the lattice
@@ -609,15 +755,14 @@ py::object step_codes(const py::array& t0, const py::array& idx_a, const py::arr
     for (int64_t i = 0; i < k; ++i) {
       if (idx[i] < 0 || idx[i] >= n) throw std::out_of_range("idx beyond the map");
     }
-    const Recover recover(step);
-    for (int64_t i = 0; i < k && on; ++i) {
-      const float z = p0[idx[i]];
-      const int64_t a = recover(z, po[i]), b = recover(z, pn[i]);
-      on = bits(lattice_value(z, a, step)) == bits(po[i]) && bits(lattice_value(z, b, step)) == bits(pn[i]);
-      o[i] = int32_t(a - b);
-    }
+    on = step_codes_loop(p0, idx, po, pn, step, o, k);
   }
   return on ? py::object(codes) : py::object(py::none());
+}
+
+UDON_CLONES void recover_loop(const float* p0, const float* pq, float step, int64_t* o, int64_t n) {
+  const double ds = step;
+  for (int64_t e = 0; e < n; ++e) o[e] = recover32(p0[e], pq[e], ds);
 }
 
 // R(q) of every element: int64 [N] (clipped to +-2^21).
@@ -629,8 +774,7 @@ py::array_t<int64_t> recover_all(const py::array& t0, const py::array& q, float 
   int64_t* o = codes.mutable_data();
   {
     py::gil_scoped_release release;
-    const Recover rec(step);
-    for (int64_t e = 0; e < n; ++e) o[e] = rec(p0[e], pq[e]);
+    recover_loop(p0, pq, step, o, n);
   }
   return codes;
 }

@@ -29,7 +29,8 @@ from transport.codec.quantize import counter_codes, counter_values, lattice_code
 from udon_mesh.jit import JitExtension
 
 _EXTENSION = JitExtension(
-    "udon_codec_cpu", Path(__file__).with_name("codec_cpu.cpp"), ["-O3", "-ffp-contract=off"], [],
+    # no FMA contraction (the float rounding of numpy); no traps (selects vectorise; results are the same)
+    "udon_codec_cpu", Path(__file__).with_name("codec_cpu.cpp"), ["-O3", "-ffp-contract=off", "-fno-trapping-math"], [],
     what="map-codec CPU kernel", hint="check the compiler, or set codec.backend = 'numpy'", compile_seconds=30,
 )
 
