@@ -191,6 +191,41 @@ def test_advance_lattice(cpp, counter_step, step):
     assert out["cpp"][0] is None  # (`big`, and `nan` above, are refused)
 
 
+def float16_edges() -> np.ndarray:
+    """float32 values around every rounding boundary of float16: subnormals, ties, the largest values, overflow."""
+    h = np.arange(0, 0x7C00, dtype=np.uint16)  # every finite non-negative half
+    lo = h.view(np.float16).astype(np.float32)
+    hi = np.append(h[1:], np.uint16(0x7C00)).view(np.float16).astype(np.float32)
+    mid = ((lo.astype(np.float64) + hi) / 2).astype(np.float32)  # ties (exact in float32)
+    near = np.concatenate([np.nextafter(mid, np.float32(0)), np.nextafter(mid, np.float32(np.inf))])
+    pos = np.concatenate([lo, mid, near, np.float32([1e-30, 2.0**-25, 65519.0, 65504.0])])
+    return np.concatenate([pos, -pos]).astype(np.float32)
+
+
+def test_advance_fp16(cpp):
+    rng = np.random.default_rng(8)
+    d = float16_edges()
+    n = d.size
+    t0 = np.where(rng.random(n) < 0.5, 0.0, rng.uniform(-1e-4, 1e-4, n)).astype(np.float32)
+    t = (t0 + d).astype(np.float32)
+    tin = np.where(rng.random(n) < 0.3, t, thetas(rng, n, t0)).astype(np.float32)  # some inputs stay
+    c = counters(rng, n)
+    cur_c = np.where(rng.random(n) < 0.5, c, counters(rng, n)).astype(np.int32)
+    cur_h = rng.normal(0, 1, n).astype(np.float16)
+    cur_t = dequantize(t0, cur_h)
+    for theta in (np.clip(t, -65000, 65000).astype(np.float32), t):  # t itself holds values that overflow
+        out = {}
+        for k in (REF, cpp):
+            a, b, hh, ti = cur_t.copy(), cur_c.copy(), cur_h.copy(), tin.copy()
+            out[k.name] = (k.advance_fp16(a, b, hh, ti, theta, c, t0), a, b, hh, ti)
+        same(out["numpy"], out["cpp"])
+    assert out["cpp"][0] is None and out["cpp"][4].tobytes() == tin.tobytes()  # overflow: refused, untouched
+
+
+def dequantize(t0: np.ndarray, h: np.ndarray) -> np.ndarray:
+    return np.where(h == 0, t0, t0 + h.astype(np.float32)).astype(np.float32)
+
+
 VALUE_CASES = ["f32", "f16", "zigzag", "zigzag_diff"]
 
 
@@ -228,6 +263,10 @@ def test_pack_and_unpack(cpp, features, case):
                 for rows in (True, False):
                     raw = agree(cpp, lambda k: k.pack(idx, **args, features=features, counter_step=counter_step,
                                                       rows=rows))
+                    if not gather:  # only the elements at some positions
+                        pos = np.flatnonzero(rng.random(idx.size) < 0.5)
+                        agree(cpp, lambda k: k.pack(idx, **args, features=features, counter_step=counter_step,
+                                                    rows=rows, positions=pos))
                     buf = np.frombuffer(bytes(memoryview(raw)), np.uint8)
                     dtype = "<f2" if case == "f16" else "<f4" if case == "f32" else "<u4"
                     got = agree(cpp, lambda k: k.unpack(buf, idx.size, dtype, features=features, rows=rows, size=n))

@@ -162,7 +162,9 @@ inline int32_t counter_code_of(const CounterLattice& cl, int32_t u) {
   return int32_t(cl.code(u));
 }
 
-inline int counter_mode(bool lattice, const CounterLattice& cl) { return !lattice ? kPlain : cl.shift >= 0 ? kPow2 : kOther; }
+inline int counter_mode(bool lattice, const CounterLattice& cl) {
+  return !lattice ? kPlain : cl.shift >= 0 ? kPow2 : kOther;
+}
 
 // Byte planes, a block at a time: n values x go to (come from) items at..at+n of a section of k values. Each
 // plane is one sequential stream (simple loops the compiler vectorises); element-at-a-time writes to all planes at
@@ -419,6 +421,87 @@ py::tuple advance_lattice(py::array cur_t, py::array cur_c, py::array cur_codes,
   return py::make_tuple(0, o_idx, o_ot, o_oc, o_nt, o_nc, step_codes ? py::object(o_sc) : py::none());
 }
 
+// float32 -> float16 bits as numpy's astype (IEEE round to nearest even, subnormals, overflow to Inf); NaN gives a
+// quiet NaN (its payload is not numpy's, but every caller refuses non-finite codes).
+inline uint16_t half_of(float f) {
+  const uint32_t x = bits(f), sign = (x >> 16) & 0x8000u, ax = x & 0x7fffffffu;
+  if (ax >= 0x7f800000u) return uint16_t(sign | (ax > 0x7f800000u ? 0x7e00u : 0x7c00u));
+  if (ax >= 0x477ff000u) return uint16_t(sign | 0x7c00u);  // >= 65520 rounds to Inf
+  if (ax < 0x38800000u) {  // below 2^-14: a subnormal half, m * 2^-24 (scaling by 2^24 is exact)
+    float v;
+    std::memcpy(&v, &ax, 4);
+    return uint16_t(sign | uint32_t(rint_f(v * 16777216.0f)));  // 1024 is the smallest normal, as it should be
+  }
+  const uint32_t m = ax & 0x7fffffu;
+  uint32_t h = (((ax >> 23) - 112u) << 10) | (m >> 13);
+  const uint32_t rest = m & 0x1fffu;
+  h += (rest > 0x1000u) | ((rest == 0x1000u) & (h & 1u));  // a carry into the exponent is right, up to Inf
+  return uint16_t(sign | h);
+}
+
+inline float float_of_half(uint16_t h) {  // exact
+  const uint32_t sign = uint32_t(h & 0x8000u) << 16, e = (h >> 10) & 0x1fu, m = h & 0x3ffu;
+  if (e == 0) {
+    const float v = float(m) * 5.9604644775390625e-08f;  // m * 2^-24
+    return sign ? -v : v;
+  }
+  const uint32_t x = sign | (e == 31 ? 0x7f800000u | (m << 13) : ((e + 112u) << 23) | (m << 13));
+  float v;
+  std::memcpy(&v, &x, 4);
+  return v;
+}
+
+// A sender's new version in fp16 mode, where its input moved (bits or counter) against the last input tin:
+// h = float16(t - t0), theta = t0 + float32(h) (t0 where h is 0). (status, indices, old theta, old counters, new
+// theta, new counters, h) for those elements; cur_t / cur_c / cur_h / tin take the new version there. status 1:
+// some h is not finite there (that version goes another way); nothing is changed then.
+py::tuple advance_fp16(py::array cur_t, py::array cur_c, py::array cur_h, py::array tin, const py::array& t,
+                       const py::array& c, const py::array& t0) {
+  const int64_t n = cur_t.ndim() == 1 ? cur_t.shape(0) : -1;
+  float* ct = inout<float>(cur_t, n, "cur_t");
+  int32_t* cc = inout<int32_t>(cur_c, n, "cur_c");
+  uint16_t* ch = inout<uint16_t>(cur_h, n, "cur_h");
+  float* ti = inout<float>(tin, n, "tin");
+  const float* pt = in<float>(t, n, "t");
+  const int32_t* pc = in<int32_t>(c, n, "c");
+  const float* p0 = in<float>(t0, n, "t0");
+  auto o_idx = out<int64_t>(n);
+  auto o_ot = out<float>(n);
+  auto o_oc = out<int32_t>(n);
+  auto o_nt = out<float>(n);
+  auto o_nc = out<int32_t>(n);
+  auto o_h = out<uint16_t>(n);
+  int64_t* pi = o_idx.mutable_data();
+  float *pot = o_ot.mutable_data(), *pnt = o_nt.mutable_data();
+  int32_t *poc = o_oc.mutable_data(), *pnc = o_nc.mutable_data();
+  uint16_t* ph = o_h.mutable_data();
+  int64_t k = 0;
+  bool ok = true;
+  {
+    py::gil_scoped_release release;
+    for (int64_t e = 0; e < n; ++e) {
+      if ((bits(pt[e]) == bits(ti[e])) & (pc[e] == cc[e])) continue;
+      const uint16_t h = half_of(pt[e] - p0[e]);
+      if ((h & 0x7c00u) == 0x7c00u) {  // Inf or NaN
+        ok = false;
+        break;
+      }
+      const float q = (h & 0x7fffu) == 0 ? p0[e] : p0[e] + float_of_half(h);
+      pi[k] = e, pot[k] = ct[e], poc[k] = cc[e], pnt[k] = q, pnc[k] = pc[e], ph[k] = h;
+      ++k;
+    }
+    if (ok) {
+      for (int64_t j = 0; j < k; ++j) {
+        const int64_t e = pi[j];
+        ct[e] = pnt[j], cc[e] = pnc[j], ch[e] = ph[j], ti[e] = pt[e];
+      }
+    }
+  }
+  if (!ok) return py::make_tuple(1, py::none(), py::none(), py::none(), py::none(), py::none(), py::none());
+  shrink(o_idx, k), shrink(o_ot, k), shrink(o_oc, k), shrink(o_nt, k), shrink(o_nc, k), shrink(o_h, k);
+  return py::make_tuple(0, o_idx, o_ot, o_oc, o_nt, o_nc, o_h);
+}
+
 // ---- payload sections ------------------------------------------------------------------------------------------
 
 // gaps ‖ values ‖ zigzag(counter residuals), each as byte planes (uint8 [K * (8 + s)]). Element i is idx[i]; the
@@ -430,15 +513,19 @@ py::tuple advance_lattice(py::array cur_t, py::array cur_c, py::array cur_codes,
 enum ValueMode { kRaw2, kRaw4, kZigzag, kZigzagDiff };
 
 struct PackArgs {
-  const int64_t* idx;
+  const int64_t* idx;  // element indices [K]
   int64_t k, src, features, counter_step;
   const void* values;
   const int32_t *values_base, *c_new, *c_base;
   bool rows;
   uint8_t* out;
+  const int64_t* pos = nullptr;  // Source == kAt: where element i's values are
 };
 
-template <bool Gather, int VM>
+// Where element i's values are: at i, at its index (full maps), or at pos[i].
+enum Source { kOwn, kGather, kAt };
+
+template <int Src, int VM>
 bool pack_impl(const PackArgs& a) {  // false: an index beyond the full maps
   using V = typename std::conditional<VM == kRaw2, uint16_t, uint32_t>::type;
   constexpr int64_t vb = sizeof(V);
@@ -459,8 +546,8 @@ bool pack_impl(const PackArgs& a) {  // false: an index beyond the full maps
     int64_t n0 = 0, n1 = 0;
     for (int64_t j = 0; j < nb; ++j) {
       const int64_t i = s0 + j, e = idx[i];
-      if (Gather && uint64_t(e) >= uint64_t(a.src)) return false;
-      const int64_t s = Gather ? e : i;
+      const int64_t s = Src == kGather ? e : Src == kAt ? a.pos[i] : i;
+      if (Src != kOwn && uint64_t(s) >= uint64_t(a.src)) return false;
       gaps[j] = uint32_t(e - prev);
       prev = e;
       if constexpr (VM == kZigzagDiff) {
@@ -498,34 +585,53 @@ bool pack_impl(const PackArgs& a) {  // false: an index beyond the full maps
 
 py::array_t<uint8_t> pack(const py::array& idx_a, const py::array& values, const py::object& values_base,
                           bool zigzag_values, const py::array& c_new, const py::array& c_base, int64_t counter_step,
-                          int64_t features, bool rows, bool gather) {
-  const int64_t k = idx_a.ndim() == 1 ? idx_a.shape(0) : -1;
+                          int64_t features, bool rows, bool gather, const py::object& positions) {
+  const bool at = !positions.is_none();
+  if (at && gather) throw std::invalid_argument("positions or gather, not both");
+  const py::array pos_a = at ? positions.cast<py::array>() : py::array(out<int64_t>(0));
+  const int64_t n_idx = idx_a.ndim() == 1 ? idx_a.shape(0) : -1;
+  const int64_t k = at ? (pos_a.ndim() == 1 ? pos_a.shape(0) : -1) : n_idx;
   if (values.ndim() != 1 || c_new.ndim() != 1 || c_base.ndim() != 1) throw std::invalid_argument("1-D arrays");
-  const int64_t src = gather ? values.shape(0) : k;
+  const int64_t src = gather ? values.shape(0) : n_idx;
+  const int64_t* pos = at ? in<int64_t>(pos_a, k, "positions") : nullptr;
+  std::vector<int64_t> selected;  // the listed elements' indices, with positions
+  const int64_t* idx = in<int64_t>(idx_a, n_idx, "idx");
+  if (at) {
+    selected.resize(k);
+    for (int64_t i = 0; i < k; ++i) {
+      if (uint64_t(pos[i]) >= uint64_t(n_idx)) throw std::out_of_range("positions beyond idx");
+      selected[i] = idx[pos[i]];
+    }
+    idx = selected.data();
+  }
   const int vb = int(values.itemsize());
   if (vb != 2 && vb != 4) throw std::invalid_argument("values: 2- or 4-byte items");
   const bool with_base = !values_base.is_none();
   if ((with_base || zigzag_values) && vb != 4) throw std::invalid_argument("zigzag values need 4-byte items");
   if (features < 1 || counter_step < 1) throw std::invalid_argument("features and counter_step >= 1");
   const py::array base_a = with_base ? values_base.cast<py::array>() : py::array(out<int32_t>(0));
-  PackArgs a{in<int64_t>(idx_a, k, "idx"), k, src, features, counter_step, data_of(values, src, vb, "values"),
+  PackArgs a{idx, k, src, features, counter_step, data_of(values, src, vb, "values"),
              with_base ? in<int32_t>(base_a, src, "values_base") : nullptr, in<int32_t>(c_new, src, "c_new"),
-             in<int32_t>(c_base, src, "c_base"), rows, nullptr};
+             in<int32_t>(c_base, src, "c_base"), rows, nullptr, pos};
   auto result = out<uint8_t>(k * (8 + vb));
   a.out = result.mutable_data();
   const int vm = vb == 2 ? kRaw2 : with_base ? kZigzagDiff : zigzag_values ? kZigzag : kRaw4;
   bool ok;
   {
     py::gil_scoped_release release;
-    switch (vm + 4 * gather) {
-      case kRaw2: ok = pack_impl<false, kRaw2>(a); break;
-      case kRaw4: ok = pack_impl<false, kRaw4>(a); break;
-      case kZigzag: ok = pack_impl<false, kZigzag>(a); break;
-      case kZigzagDiff: ok = pack_impl<false, kZigzagDiff>(a); break;
-      case 4 + kRaw2: ok = pack_impl<true, kRaw2>(a); break;
-      case 4 + kRaw4: ok = pack_impl<true, kRaw4>(a); break;
-      case 4 + kZigzag: ok = pack_impl<true, kZigzag>(a); break;
-      default: ok = pack_impl<true, kZigzagDiff>(a); break;
+    switch (vm + 4 * (gather ? kGather : at ? kAt : kOwn)) {
+      case kRaw2: ok = pack_impl<kOwn, kRaw2>(a); break;
+      case kRaw4: ok = pack_impl<kOwn, kRaw4>(a); break;
+      case kZigzag: ok = pack_impl<kOwn, kZigzag>(a); break;
+      case kZigzagDiff: ok = pack_impl<kOwn, kZigzagDiff>(a); break;
+      case 4 + kRaw2: ok = pack_impl<kGather, kRaw2>(a); break;
+      case 4 + kRaw4: ok = pack_impl<kGather, kRaw4>(a); break;
+      case 4 + kZigzag: ok = pack_impl<kGather, kZigzag>(a); break;
+      case 4 + kZigzagDiff: ok = pack_impl<kGather, kZigzagDiff>(a); break;
+      case 8 + kRaw2: ok = pack_impl<kAt, kRaw2>(a); break;
+      case 8 + kRaw4: ok = pack_impl<kAt, kRaw4>(a); break;
+      case 8 + kZigzag: ok = pack_impl<kAt, kZigzag>(a); break;
+      default: ok = pack_impl<kAt, kZigzagDiff>(a); break;
     }
   }
   if (!ok) throw std::out_of_range("idx beyond the full maps");
@@ -794,9 +900,12 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::arg("cur_codes").noconvert(), py::arg("t").noconvert(), py::arg("c").noconvert(),
         py::arg("t0").noconvert(), py::arg("inv_step"), py::arg("step"), py::arg("counter_step"),
         py::arg("step_codes"));
+  m.def("advance_fp16", &advance_fp16, py::arg("cur_t").noconvert(), py::arg("cur_c").noconvert(),
+        py::arg("cur_h").noconvert(), py::arg("tin").noconvert(), py::arg("t").noconvert(), py::arg("c").noconvert(),
+        py::arg("t0").noconvert());
   m.def("pack", &pack, py::arg("idx").noconvert(), py::arg("values").noconvert(), py::arg("values_base"),
         py::arg("zigzag_values"), py::arg("c_new").noconvert(), py::arg("c_base").noconvert(),
-        py::arg("counter_step"), py::arg("features"), py::arg("rows"), py::arg("gather"));
+        py::arg("counter_step"), py::arg("features"), py::arg("rows"), py::arg("gather"), py::arg("positions"));
   m.def("unpack", &unpack, py::arg("raw").noconvert(), py::arg("k"), py::arg("value_bytes"), py::arg("features"),
         py::arg("rows"), py::arg("n"));
   m.def("reconstruct", &reconstruct, py::arg("t0").noconvert(), py::arg("idx").noconvert(),

@@ -33,11 +33,6 @@ class Step:
         return self.idx.nbytes + self.theta.nbytes + self.counters.nbytes
 
 
-def differs(ta: np.ndarray, ca: np.ndarray, tb: np.ndarray, cb: np.ndarray) -> np.ndarray:
-    """bool [N]: theta differs bit for bit (so -0.0 != 0.0), or the counter differs."""
-    return (ta.view(np.uint32) != tb.view(np.uint32)) | (ca != cb)
-
-
 class Scratch:
     """Full-size work buffers ([P * F] each), reused: fresh full-size temporaries cost more than the work."""
 

@@ -25,7 +25,14 @@ from transport.codec.arrays import (
 )
 from transport.codec.config import CODEC_BACKENDS, MAX_LATTICE_CODE
 from transport.codec.errors import Rejected
-from transport.codec.quantize import counter_codes, counter_values, lattice_codes, lattice_recover, lattice_values
+from transport.codec.quantize import (
+    counter_codes,
+    counter_values,
+    dequantize_fp16,
+    lattice_codes,
+    lattice_recover,
+    lattice_values,
+)
 from udon_mesh.jit import JitExtension
 
 _EXTENSION = JitExtension(
@@ -120,10 +127,28 @@ class NumpyKernels:
         cur_t[moved], cur_c[moved] = new_t, new_c
         return Delta(moved, old_t, old_c, new_t, new_c, sc)
 
+    def advance_fp16(
+        self, cur_t: np.ndarray, cur_c: np.ndarray, cur_h: np.ndarray, tin: np.ndarray, t: np.ndarray, c: np.ndarray,
+        t0: np.ndarray,
+    ) -> tuple[Delta, np.ndarray] | None:
+        """A sender's new version ``t``/``c`` [N] in fp16 mode, where the input moved against the previous input
+        ``tin``: h = float16(t - t0), theta = t0 + h (t0 where h is 0). Moves ``cur_t``/``cur_c``/``cur_h``
+        (float16) and ``tin`` in place there; (the step, h there). None (nothing changed) when some h is not
+        finite: that version goes another way."""
+        moved = self.changed(t, c, tin, cur_c)
+        with np.errstate(over="ignore", invalid="ignore"):
+            h = (t[moved] - t0[moved]).astype(np.float16)
+        if not np.isfinite(h).all():
+            return None
+        new_t, new_c = dequantize_fp16(t0[moved], h), c[moved]
+        old_t, old_c = cur_t[moved], cur_c[moved]
+        cur_t[moved], cur_c[moved], cur_h[moved], tin[moved] = new_t, new_c, h, t[moved]
+        return Delta(moved, old_t, old_c, new_t, new_c), h
+
     def pack(
         self, idx: np.ndarray, values: np.ndarray, c_new: np.ndarray, c_base: np.ndarray, *, features: int,
         counter_step: int = 1, rows: bool = True, values_base: np.ndarray | None = None,
-        zigzag_values: bool = False, gather: bool = False,
+        zigzag_values: bool = False, gather: bool = False, positions: np.ndarray | None = None,
     ) -> bytes | np.ndarray:
         """Sections gaps ‖ values ‖ counters of elements ``idx`` (int64 [K], sorted), byte planes each
         (docs/wire-format.md, "Map payload").
@@ -132,7 +157,11 @@ class NumpyKernels:
         values_base), wrapping (lattice-code differences); with ``zigzag_values`` zigzag(values) (int32).
         Counters: d = counter codes of ``c_new`` - those of ``c_base`` (``counter_step`` > 1), else c_new - c_base
         (int32, wrapping); their row residuals when ``rows`` (map payloads), else d itself (undo steps).
-        ``gather``: the value and counter arrays are full maps [N], read at ``idx``; else they are [K]."""
+        ``gather``: the value and counter arrays are full maps [N], read at ``idx``; else they are [K], and with
+        ``positions`` (int64 [K']) only the elements at those positions are listed."""
+        if positions is not None:
+            idx, values, c_new, c_base = idx[positions], values[positions], c_new[positions], c_base[positions]
+            values_base = None if values_base is None else values_base[positions]
         if gather:
             values, c_new, c_base = values[idx], c_new[idx], c_base[idx]
             values_base = None if values_base is None else values_base[idx]
@@ -231,12 +260,16 @@ class CompiledKernels(NumpyKernels):
         )
         return None if status else Delta(*arrays)
 
+    def advance_fp16(self, cur_t, cur_c, cur_h, tin, t, c, t0):
+        status, *arrays, h = self._n.advance_fp16(cur_t, cur_c, cur_h.view(np.uint16), tin, t, c, t0)
+        return None if status else (Delta(*arrays), h.view(np.float16))
+
     def pack(self, idx, values, c_new, c_base, *, features, counter_step=1, rows=True, values_base=None,
-             zigzag_values=False, gather=False):
+             zigzag_values=False, gather=False, positions=None):
         if values.dtype == np.float16:
             values = values.view(np.uint16)
         return self._n.pack(idx, values, values_base, zigzag_values, c_new, c_base, counter_step, features, rows,
-                            gather)
+                            gather, positions)
 
     def unpack(self, raw, k, value_dtype, *, features, rows=True, size=2**62):
         dt = np.dtype(value_dtype)

@@ -12,7 +12,7 @@ import secrets
 import numpy as np
 
 from transport.codec.envelope import Codec, Envelope
-from transport.codec.history import Step, differs
+from transport.codec.history import Step
 from transport.codec.kernels import Delta
 from transport.codec.maps import _flat, _MapEnd
 from transport.codec.quantize import (
@@ -126,12 +126,9 @@ class MapSender(_MapEnd):
             self._log_step(msg.version, delta, None)
             return
         if self._quantized and self._codes is None:  # fp16, current version quantised: look where the input moved
-            moved = self._k.changed(t, c, self._tin, self._c)
-            q = self._quantize(self._t0[moved], t[moved])
-            if q is not None:
-                target, h, _ = q
-                self._commit(msg.version, moved, target, c[moved], h)
-                self._tin[moved] = t[moved]
+            fp16 = self._k.advance_fp16(self._t, self._c, self._h, self._tin, t, c, self._t0)  # type: ignore[arg-type]
+            if fp16 is not None:
+                self._log_step(msg.version, *fp16)
                 return
         q_all = None  # the general path: the whole reconstruction, compared with the current one
         if self._codec.cfg.quantize != "none":
@@ -180,14 +177,15 @@ class MapSender(_MapEnd):
             self._codes[changed] = new_codes
         delta = Delta(changed, self._t[changed], self._c[changed], new_t, new_c, step_codes)
         self._t[changed], self._c[changed] = new_t, new_c
+        if new_h is not None and self._h is not None:
+            self._h[changed] = new_h
         self._log_step(version, delta, new_h)
 
     def _log_step(self, version: int, d: Delta, new_h: np.ndarray | None) -> None:
-        """The current version (already moved to ``version`` at ``d.idx``) is ``version``; log the step back."""
+        """The current maps (already moved at ``d.idx``; ``new_h``: their fp16 codes there) are ``version``;
+        log the step back."""
         if self._version > 0:  # version 0 needs no step: it is rebuilt from the initial map
             self._log.push(Step(self._version, d.idx, d.old_t, d.old_c, d.step_codes), d.new_t, d.new_c)
-        if new_h is not None and self._h is not None:
-            self._h[d.idx] = new_h
         self._version = version
         self._fresh = (d.idx, d.new_t, d.new_c, new_h)
         self._sealed = {}
@@ -233,7 +231,7 @@ class MapSender(_MapEnd):
                 values, values_base = self._t, None
             raw = self._k.pack(where, values, self._c, c_full, features=self._shape[1], counter_step=self._cstep,
                                values_base=values_base, zigzag_values=lattice, gather=True)
-            return self._sealed_message(kind, base, where, raw, lattice, extra)
+            return self._sealed_message(kind, base, where.size, raw, lattice, extra)
         # the previous version: its undo step says where and what
         where, t_b, c_b = self._log.rebuild(base, self._t, self._c, np.empty(0, np.int64), self._scratch)
         step = self._log.steps[-1]
@@ -241,13 +239,13 @@ class MapSender(_MapEnd):
             t_v, c_v, h_v = self._fresh[1:]
         else:
             t_v, c_v, h_v = self._t[where], self._c[where], None if self._h is None else self._h[where]
-        if self._h is not None:  # fp16 steps also list moved inputs whose float16 code stayed: keep what differs
-            keep = differs(t_v, c_v, t_b, c_b)
-            where, t_v, c_v, t_b, c_b, h_v = where[keep], t_v[keep], c_v[keep], t_b[keep], c_b[keep], h_v[keep]
+        if self._h is not None:  # fp16 steps also list moved inputs whose float16 code stayed: list what differs
+            keep = self._k.changed(t_v, c_v, t_b, c_b)  # positions in the step
+            raw = self._k.pack(where, h_v, c_v, c_b, features=self._shape[1],  # type: ignore[arg-type]
+                               counter_step=self._cstep, positions=keep)
+            return self._sealed_message(kind, base, keep.size, raw, lattice, extra)
         values_base = None  # every path lists only elements that differ from the base
-        if self._h is not None:
-            values = h_v
-        elif lattice and getattr(step, "codes", None) is not None:
+        if lattice and getattr(step, "codes", None) is not None:
             values = -step.codes  # type: ignore[union-attr]  # current codes minus the base's (step: base - current)
         elif lattice:  # the base's codes from its float32 bits
             values = self._codes[where]  # type: ignore[index]
@@ -256,12 +254,12 @@ class MapSender(_MapEnd):
             values = t_v
         raw = self._k.pack(where, values, c_v, c_b, features=self._shape[1], counter_step=self._cstep,
                            values_base=values_base, zigzag_values=lattice)
-        return self._sealed_message(kind, base, where, raw, lattice, extra)
+        return self._sealed_message(kind, base, where.size, raw, lattice, extra)
 
     def _sealed_message(
-        self, kind: str, base: int, idx: np.ndarray, raw: bytes | np.ndarray, lattice: bool, extra: dict
+        self, kind: str, base: int, nnz: int, raw: bytes | np.ndarray, lattice: bool, extra: dict
     ) -> bytes:
-        """Compress the sections ``raw`` of the delta listing ``idx`` against ``base``, and sign the envelope."""
+        """Compress the sections ``raw`` of the delta listing ``nnz`` elements against ``base``; sign the envelope."""
         cfg = self._codec.cfg
         coding = "lat" if lattice else "f16d" if self._h is not None else "f32"
         c_coding = "lat" if self._cstep > 1 else "i32zd"
@@ -279,7 +277,7 @@ class MapSender(_MapEnd):
             "shape": list(self._shape),
             "values": coding,
             "counters": c_coding,
-            "nnz": int(idx.size),
+            "nnz": int(nnz),
             "zstd": self._zstd.compress(raw),
             **extra,
         }
