@@ -124,10 +124,12 @@ def test_team_discovery_restart_partition_and_sigterm(tmp_path):
              and watcher.applied(0, 1) > sent_to[0] and watcher.applied(2, 1) > sent_to[1], 40,
              "agent 1 and its peers to exchange maps again after heal")
 
-        # 6. SIGTERM: the current round ends, a final checkpoint of it is written, exit 0
+        # 6. SIGTERM: the current round ends, a final checkpoint of it is written, exit 0; a second SIGTERM at
+        #    once (what a dying multi-threaded parent's PR_SET_PDEATHSIG sends) does not abort that
         last = watcher.round(0)
         proc = kids.procs.pop("agent0")
         signalled = time.time()
+        proc.send_signal(signal.SIGTERM)
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=30) == 0
         proc.stdin.close()

@@ -41,6 +41,7 @@ from udon_mesh.optim.mapper import Mapper
 
 BENIGN = ("replay", "stale")  # a duplicate or an older map than the one we hold: not worth a log line
 CONTROL_KINDS = ("ack", "snapshot_request")
+ABORT_AFTER_S = 1.0  # a second SIGINT/SIGTERM this long after the first aborts without the final checkpoint
 
 
 class AgentDaemon:
@@ -390,18 +391,23 @@ def check_device(device: str) -> None:
 
 
 def run(cfg: DaemonConfig, *, handle_signals: bool = True) -> dict[str, Any]:
-    """The udon-agent process: build the daemon, stop it cleanly on SIGINT/SIGTERM (a second signal aborts
-    without a checkpoint), run it. Returns the summary of AgentDaemon.run()."""
+    """The udon-agent process: build the daemon, stop it cleanly on SIGINT/SIGTERM (a second signal at least
+    ABORT_AFTER_S later aborts without a checkpoint), run it. Returns the summary of AgentDaemon.run().
+
+    Signals that come together count once: when a multi-threaded parent (``udon demo``) dies, Linux sends the
+    parent-death SIGTERM once per exiting thread, and that must still end in a final checkpoint."""
     torch.set_num_threads(cfg.team.daemon.threads)
     daemon = AgentDaemon(cfg)
     if handle_signals:
-        received: list[int] = []
+        first: list[float] = []  # monotonic time of the first stop signal
 
         def on_signal(signum: int, _frame: Any) -> None:
-            received.append(signum)
-            if len(received) > 1:
+            now = time.monotonic()
+            if first and now - first[0] >= ABORT_AFTER_S:
                 raise KeyboardInterrupt
-            daemon.request_stop(signal.Signals(signum).name)
+            if not first:
+                first.append(now)
+                daemon.request_stop(signal.Signals(signum).name)
 
         previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
