@@ -7,7 +7,8 @@ peer that still runs an older policy.
 
 Policy: every agent keeps the newest :class:`LinkTable` it has seen (ordered by version, then digest) and
 serves it on ``udon/<team>/policy/<me>``; udon-link publishes whole tables on ``udon/<team>/ctl/link/...``; a
-starting agent asks each peer it sees join for its table and adopts the newest. All of it is signed by the codec
+starting agent asks each peer it sees join for its table and adopts the newest, and every agent asks all live
+peers again every POLICY_REFRESH_S, so a change it missed reaches it anyway. All of it is signed by the codec
 (kind ``link_table``; udon-link signs as ``keys.OPERATOR_ID``).
 """
 
@@ -30,6 +31,7 @@ from transport.link import Link, LinkPolicy, LinkTable
 from udon_mesh.errors import ConfigError, UdonError
 
 BENIGN = ("replay", "stale")  # the same or an older table again: nothing to do, not a fault
+POLICY_REFRESH_S = 10.0  # ask every live peer for its table this often, so a missed udon-link change is repaired
 DELIVERABLE = ("map", "ack", "snapshot_request")  # what poll() hands to the daemon
 
 
@@ -64,6 +66,7 @@ class Node:
         self._seed = seed
         self._status_period_s = status_period_s
         self._last_status = -float("inf")
+        self._last_policy_ask = time.monotonic()
         self._links: dict[tuple[int, str], Link] = {}  # (peer, "map" | "ack") -> outgoing link
         self._incoming: dict[int, IncomingStats] = {}
         self._events: deque[PeerEvent] = deque(maxlen=4096)
@@ -138,12 +141,17 @@ class Node:
             if event.joined:
                 self._contact(event.agent, 0)
                 self.bus.ask_policy(event.agent)
+        if time.monotonic() - self._last_policy_ask >= POLICY_REFRESH_S:  # a change we missed (we were down, or
+            self._last_policy_ask = time.monotonic()  # its publication was lost) reaches us from any peer
+            if self.peers():
+                self.bus.ask_policy(None)
         out = []
         for item in self.bus.poll():
             if item.kind == "ctl_link":
                 self._on_table(item.payload, keys.OPERATOR_ID)
             elif item.kind == "policy":
-                self._on_table(item.payload, item.sender)
+                if item.sender != self.me:  # policy/* also reaches our own queryable
+                    self._on_table(item.payload, item.sender)
             elif item.kind in DELIVERABLE:
                 if not self.table.policy(item.sender, self.me).up:
                     self._in(item.sender).blocked += 1
