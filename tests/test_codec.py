@@ -455,6 +455,19 @@ def test_packed_history_rebuilds_old_bases_exactly():
         assert same_bits(out.theta, view) and np.array_equal(out.counters.numpy(), counters)
 
 
+def test_history_of_a_small_map_is_capped_by_its_size():
+    assert CodecConfig().history_cap(10**9) == 64 * 2**20  # a large map: history_bytes
+    assert CodecConfig().history_cap(1000) == 5 * 1000 * 8  # a small map: five raw maps
+    cfg = CodecConfig(history_maps=1.0)  # room for about one raw map: one packed step of an all-changed map
+    cs, cr, sender, receiver = pair(cfg)
+    truth = Truth(1, seed=15)
+    receiver.decode(sender.encode(2, truth.step(1, frac=1.0, revert=0.0)), sender=1)
+    ack(sender, cs, receiver)  # the receiver holds version 1
+    for v in range(2, 6):  # every element changes each version: the log cannot keep version 1
+        sender.encode(3, truth.step(v, frac=1.0, revert=0.0))
+    assert peek(sender.encode(2, truth.step(6, frac=1.0, revert=0.0)))["body"]["base"] == 0
+
+
 def test_sender_refuses_unusable_maps():
     cs, cr, sender, receiver = pair()
     truth = Truth(1, seed=4)

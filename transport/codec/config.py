@@ -32,8 +32,15 @@ class CodecConfig:
     zstd_level: int = 1  # same ratio as level 3 on the byte-planed sections (bench_codec), about twice as fast
     history_versions: int = 64  # a sender can delta against any of its last this-many encoded versions
     history_bytes: int = 64 * 2**20  # ... as long as their undo log fits in this many bytes (sender and receiver)
+    history_maps: float = 5.0  # ... and in this many raw maps (theta + counters as float32 + int32, P * F * 8 bytes):
+    # a small map keeps a small log (8 agents of a 65k x 2 map: ~5 MB per log, not 64 MiB; bench_soak)
     backend: str = "auto"  # this agent's own choice, no byte changes: "auto" (compiled kernel when it builds, else
     # numpy after one warning), "cpp" (compiled, or an error) or "numpy" (transport/codec/kernels.py)
+
+    def history_cap(self, elements: int) -> int:
+        """Bytes an undo log may hold for a map of ``elements`` (P * F) values: history_bytes, or history_maps raw
+        maps if that is less."""
+        return min(self.history_bytes, int(self.history_maps * elements * 8))
 
     def __post_init__(self) -> None:
         if not self.team or not self.team.isascii() or "/" in self.team:
@@ -54,6 +61,8 @@ class CodecConfig:
             raise ValueError(f"history_versions must be in 1..64, got {self.history_versions}")
         if self.history_bytes < 0:
             raise ValueError(f"history_bytes must be >= 0, got {self.history_bytes}")
+        if not (math.isfinite(self.history_maps) and self.history_maps >= 0):
+            raise ValueError(f"history_maps must be a finite number >= 0, got {self.history_maps}")
         if self.backend not in CODEC_BACKENDS:
             raise ValueError(f"backend must be one of {CODEC_BACKENDS}, got {self.backend!r}")
 

@@ -115,7 +115,7 @@ class MapReceiver(_MapEnd):
         elif r.version > 0:  # version 0 needs no step: it is rebuilt from the initial map
             r.log.push(Step(r.version, d.idx, d.old_t, d.old_c), d.new_t, d.new_c)
         r.epoch, r.version = p.epoch, env.version
-        r.log.trim(before=p.window, max_steps=MAX_HELD - 1, max_bytes=self._codec.cfg.history_bytes)
+        r.log.trim(before=p.window, max_steps=MAX_HELD - 1, max_bytes=self._codec.cfg.history_cap(self._t0.size))
         return self._message(env.sender, r)
 
     def senders(self) -> list[int]:

@@ -190,7 +190,7 @@ class MapSender(_MapEnd):
         self._fresh = (d.idx, d.new_t, d.new_c, new_h)
         self._sealed = {}
         cfg = self._codec.cfg
-        self._log.trim(max_steps=cfg.history_versions, max_bytes=cfg.history_bytes)
+        self._log.trim(max_steps=cfg.history_versions, max_bytes=cfg.history_cap(self._t0.size))
         kept = set(self._log.versions())
         self._bases = {v: full for v, full in self._bases.items() if v in kept}
 
