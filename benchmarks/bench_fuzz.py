@@ -50,6 +50,7 @@ from transport.config import TransportConfig
 from udon_mesh.agent.checkpoint import CheckpointMap, read_checkpoint_map
 from udon_mesh.agent.config import TeamConfig, load_team_config
 from udon_mesh.agent.daemon import initial_map
+from udon_mesh.agent.status import read_events
 from udon_mesh.data.registry import open_dataset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -199,16 +200,7 @@ class AgentProcess:
                 self.proc.wait()
 
     def events(self, name: str) -> list[dict]:
-        out = []
-        for line in self.log.read_text(errors="replace").splitlines():
-            if line.startswith("{"):
-                try:
-                    event = json.loads(line)
-                except json.JSONDecodeError:
-                    continue
-                if event.get("event") == name:
-                    out.append(event)
-        return out
+        return read_events(self.log, name)
 
     def tail(self, n: int = 3000) -> str:
         return self.log.read_text(errors="replace")[-n:]

@@ -28,6 +28,7 @@ import torch
 
 from udon_mesh import demo
 from udon_mesh.agent.config import TeamConfig, load_team_config
+from udon_mesh.agent.status import read_events
 from udon_mesh.collect.collector import TeamView, initial_map, observer_transport
 from udon_mesh.collect.sources import LiveSource
 from udon_mesh.data.frame import RGBDDataset
@@ -175,16 +176,7 @@ class Team(demo.Team):
 
     def events(self, agent_id: int, name: str) -> list[dict]:
         """The JSON events ``name`` of agent ``agent_id``'s log so far (every run of it: the log is appended)."""
-        out = []
-        for line in (self.logs / f"agent_{agent_id}.log").read_text(errors="replace").splitlines():
-            if line.startswith("{"):
-                try:
-                    event = json.loads(line)
-                except json.JSONDecodeError:
-                    continue
-                if event.get("event") == name:
-                    out.append(event)
-        return out
+        return read_events(self.logs / f"agent_{agent_id}.log", name)
 
     def close(self) -> None:
         """Stop whatever still runs (SIGTERM, 15 s, SIGKILL of every group): the ExitStack callback."""

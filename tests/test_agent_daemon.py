@@ -23,7 +23,7 @@ from transport.link_cli import app as link_app
 from udon_mesh.agent.checkpoint import read_checkpoint_map
 from udon_mesh.agent.config import daemon_config, load_team_config
 from udon_mesh.agent.daemon import AgentDaemon
-from udon_mesh.agent.status import StatusLog
+from udon_mesh.agent.status import StatusLog, read_events
 from udon_mesh.cli.agent import app as agent_app
 
 TEAM = "agenttest"
@@ -226,3 +226,12 @@ def test_port_in_use_is_a_clear_error(tmp_path):
         res = CliRunner().invoke(agent_app, ["--id", "0", "-d", "tiny", "-c", str(config), "--listen",
                                              endpoint(port), "--rounds", "1"])
     assert res.exit_code == 2 and "already in use" in res.output and "Traceback" not in res.output, res.output
+
+
+def test_read_events_skips_human_lines_and_a_line_cut_short(tmp_path):
+    log = tmp_path / "agent.log"
+    log.write_text('agent 1 | round 3\n{"event": "start", "round": 0}\n[1, 2]\n{"event": "round", "round": 1}\n'
+                   '{"event": "stop", "rou')
+    assert [e["event"] for e in read_events(log)] == ["start", "round"]
+    assert read_events(log, "round") == [{"event": "round", "round": 1}]
+    assert read_events(tmp_path / "missing.log") == []

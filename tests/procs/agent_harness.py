@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import torch
@@ -11,6 +10,7 @@ from procs.harness import Children, endpoint
 from transport.bus import ZenohBus
 from transport.codec import Codec, CodecConfig, Rejected
 from transport.config import TransportConfig
+from udon_mesh.agent.status import read_events
 from udon_mesh.config import DecoderConfig, GridConfig
 from udon_mesh.map.decoders import Decoders, save_decoders
 
@@ -75,17 +75,7 @@ def start_agent(kids: Children, config: Path, agent: int, listen: str, *connect:
 
 def events(kids: Children, agent: int, name: str) -> list[dict]:
     """The JSON events named ``name`` in agent ``agent``'s log so far."""
-    out = []
-    path = kids.logdir / f"agent{agent}.log"
-    for line in path.read_text(errors="replace").splitlines() if path.exists() else []:
-        if line.startswith("{"):
-            try:
-                obj = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if obj.get("event") == name:
-                out.append(obj)
-    return out
+    return read_events(kids.logdir / f"agent{agent}.log", name)
 
 
 class StatusWatcher:

@@ -16,6 +16,7 @@ import json
 import sys
 import time
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any, TextIO
 
 
@@ -103,3 +104,23 @@ def format_bytes(n: float) -> str:
         if n >= scale:
             return f"{n / scale:.1f}{unit}"
     return f"{int(n)}B"
+
+
+def read_events(path: Path, name: str | None = None) -> list[dict[str, Any]]:
+    """The ``--log-json`` events in the log file ``path`` (only those named ``name`` if given), in order; lines
+    that are not JSON objects (human output, a line cut short by a kill) are skipped; [] if there is no file."""
+    try:
+        lines = Path(path).read_text(errors="replace").splitlines()
+    except FileNotFoundError:
+        return []
+    out = []
+    for line in lines:
+        if not line.startswith("{"):
+            continue
+        try:
+            event = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(event, dict) and (name is None or event.get("event") == name):
+            out.append(event)
+    return out
