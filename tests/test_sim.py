@@ -15,6 +15,7 @@ from udon_mesh.errors import ConfigError
 from udon_mesh.evaluation.evaluate import EvalConfig
 from udon_mesh.map.decoders import Decoders, save_decoders
 from udon_mesh.sim.config import Partition, SimConfig, neighbours
+from udon_mesh.sim.experiments import PROFILES, base_config, equal_rounds_extra
 from udon_mesh.sim.simulator import Simulator
 
 
@@ -108,3 +109,10 @@ def test_cli_sim_writes_outputs_and_bad_input_is_clean(tiny, tmp_path, monkeypat
     assert bad.exit_code == 2 and "probability" in bad.output
     bad = runner.invoke(app, ["sim", "--dataset", "no-such-scene", "--out", str(tmp_path / "x")])
     assert bad.exit_code == 2 and "no-such-scene" in bad.output
+
+
+def test_agents_experiment_gives_every_team_size_the_rounds_per_agent_of_table_one():
+    assert [equal_rounds_extra(300, n) for n in (3, 4, 6, 8)] == [0, 25, 50, 63]  # 100 rounds per agent each
+    assert equal_rounds_extra(24, 2) == 0  # a smaller team already has more rounds per agent
+    cfg = base_config(PROFILES["cpu"], "udon", 8, 0.05, 0, equal_rounds_extra(300, 8))
+    assert cfg.extra_rounds == 63 and cfg.consensus.primal_steps == PROFILES["cpu"].primal_steps

@@ -1,8 +1,10 @@
 """The paper's experiments on the simulator (``udon bench ...``): Table I, Fig. 3 (rates), Fig. 4 (agents), Fig. 6 (losses).
 
 Each experiment is a list of simulator runs with the same map, data and compute budget for every method
-(same rounds, same B primal steps per round, same rays per step); only the algorithm differs. Results go to
-``out/<experiment>/``: results.json (every run's metrics), table.md, and PNG plots.
+(same rounds, same B primal steps per round, same rays per step); only the algorithm differs. In ``agents`` the
+trajectory is split among more agents, so each team size also gets the rounds per agent of Table I's 3-agent
+team (extra rounds over its keyframes after its last frame): team sizes differ in agents, not in time.
+Results go to ``out/<experiment>/``: results.json (every run's metrics), table.md, and PNG plots.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from udon_mesh.sim.run import simulate
 EXPERIMENTS = ("table1", "rates", "agents", "losses")
 BASELINES = ("none", "cadmm", "macim", "ramen", "udon")
 METRICS = ("artifacts_cm", "holes_cm", "completion_ratio")
+REFERENCE_TEAM = 3  # agents in Table I; the agents experiment gives every team size that team's rounds per agent
 STAMP_FILE = "experiment_run.json"  # in a run's folder, written once the run finished: its config and dataset
 
 
@@ -53,15 +56,25 @@ PROFILES = {
 }
 
 
-def base_config(profile: Profile, method: str, n_agents: int, success: float, seed: int) -> SimConfig:
+def base_config(profile: Profile, method: str, n_agents: int, success: float, seed: int,
+                extra_rounds: int = 0) -> SimConfig:
+    """The simulator config of one run: the profile's budget; ``extra_rounds`` on top of the profile's."""
     m = MapConfig()
     map_cfg = replace(m, grid=replace(m.grid, log2_table_size=profile.log2_table_size),
                       mapper=replace(m.mapper, rays_per_step=profile.rays_per_step))
     return SimConfig(
-        method=method, n_agents=n_agents, success_rate=success, seed=seed, extra_rounds=profile.extra_rounds,
+        method=method, n_agents=n_agents, success_rate=success, seed=seed,
+        extra_rounds=profile.extra_rounds + extra_rounds,
         consensus=ConsensusConfig(primal_steps=profile.primal_steps), map=map_cfg,
         eval=EvalConfig(mesh_voxel=profile.mesh_voxel, n_samples=profile.n_samples),
     )
+
+
+def equal_rounds_extra(n_frames: int, n_agents: int) -> int:
+    """Extra rounds that give every agent of an ``n_agents`` team at least as many rounds as an agent of Table I's
+    team of REFERENCE_TEAM: the trajectory is split among the agents, so a larger team has fewer frames (and
+    rounds) per agent; the agents experiment compares team sizes at the same time per agent instead."""
+    return max(0, -(-n_frames // REFERENCE_TEAM) - n_frames // n_agents)
 
 
 def plan(experiment: str, profile: Profile, methods: tuple[str, ...] | None = None) -> list[dict]:
@@ -118,7 +131,8 @@ def run_experiment(
     folder.mkdir(parents=True, exist_ok=True)
     results = []
     for k, r in enumerate(runs):
-        cfg = base_config(profile, r["method"], r["n_agents"], r["success"], r["seed"])
+        cfg = base_config(profile, r["method"], r["n_agents"], r["success"], r["seed"],
+                          equal_rounds_extra(len(dataset), r["n_agents"]) if experiment == "agents" else 0)
         run_dir = folder / "runs" / f"{r['group'].replace(' ', '_').replace('%', 'pct')}_{r['method']}_seed{r['seed']}"
         stamp = run_stamp(cfg, dataset)
         metrics = finished_run(run_dir, stamp) if resume else None
