@@ -15,6 +15,7 @@ import platform
 import shutil
 import sys
 import threading
+import time
 import warnings
 from pathlib import Path
 from types import ModuleType
@@ -23,6 +24,9 @@ import torch
 from torch.utils import cpp_extension
 
 from udon_mesh.errors import UdonError
+
+
+STALE_LOCK_FACTOR = 20  # a build lock older than this many expected build times was left by a killed build
 
 
 class KernelBuildError(UdonError):
@@ -84,6 +88,16 @@ class JitExtension:
                 warnings.warn(f"{fallback}: {err}", RuntimeWarning, stacklevel=3)
             return None
 
+    def _clear_stale_lock(self, lock: Path) -> None:
+        try:
+            age = time.time() - lock.stat().st_mtime
+        except FileNotFoundError:
+            return
+        if age > STALE_LOCK_FACTOR * self.compile_seconds:
+            print(f"removing a stale build lock of the {self.what} ({age:.0f} s old, left by a killed build): {lock}",
+                  file=sys.stderr)
+            lock.unlink(missing_ok=True)
+
     def _build(self) -> ModuleType:
         name, build_dir = self.name(), self.build_dir()
         if not (build_dir / f"{name}{cpp_extension.LIB_EXT}").exists():
@@ -100,7 +114,9 @@ class JitExtension:
             print(f"compiling {self.what} (once, ~{self.compile_seconds} s) in {build_dir}", file=sys.stderr)
         build_dir.mkdir(parents=True, exist_ok=True)
         # torch's load() holds a lock file in build_dir while it builds, so concurrent processes build once;
-        # with the library present it only re-runs ninja (a no-op) and imports it.
+        # with the library present it only re-runs ninja (a no-op) and imports it. A build killed with SIGKILL
+        # leaves its lock behind, and torch would wait on it for ever: a lock far older than a build is stale.
+        self._clear_stale_lock(build_dir / "lock")
         return cpp_extension.load(
             name=name,
             sources=[str(self.source)],
