@@ -6,7 +6,11 @@ import os
 import time
 from pathlib import Path
 
-from udon_mesh.jit import STALE_LOCK_FACTOR, JitExtension
+import pytest
+from torch.utils import cpp_extension
+
+from udon_mesh.jit import STALE_LOCK_FACTOR, JitExtension, KernelBuildError
+from udon_mesh.map import hashgrid
 
 
 def test_a_lock_left_by_a_killed_build_is_removed_and_a_fresh_one_kept(tmp_path, capsys):
@@ -20,3 +24,17 @@ def test_a_lock_left_by_a_killed_build_is_removed_and_a_fresh_one_kept(tmp_path,
     ext._clear_stale_lock(lock)
     assert not lock.exists() and "stale build lock of the test kernel" in capsys.readouterr().err
     ext._clear_stale_lock(lock)  # no lock: nothing to do
+
+
+def test_a_built_library_is_imported_without_running_ninja(monkeypatch):
+    """Another checkout (another source path) must not make ninja rebuild, and hold the lock, for everyone."""
+    built = hashgrid._EXTENSION
+    try:
+        built.load()
+    except KernelBuildError:
+        pytest.skip("the hash-grid kernel cannot be built here (no compiler): nothing to import")
+    fresh = JitExtension(built.prefix, built.source, built.cflags, built.ldflags, what="copy", hint="",
+                         compile_seconds=1)
+    monkeypatch.setattr(cpp_extension, "load", lambda **_: pytest.fail("ninja ran for a library already built"))
+    module = fresh.load()
+    assert module.__name__ == built.name() and module.__file__ == str(built.build_dir() / f"{built.name()}{cpp_extension.LIB_EXT}")

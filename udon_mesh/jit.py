@@ -10,6 +10,7 @@ when the build fails (no compiler, no ninja, ...).
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import os
 import platform
 import shutil
@@ -100,7 +101,13 @@ class JitExtension:
 
     def _build(self) -> ModuleType:
         name, build_dir = self.name(), self.build_dir()
-        if not (build_dir / f"{name}{cpp_extension.LIB_EXT}").exists():
+        library = build_dir / f"{name}{cpp_extension.LIB_EXT}"
+        if library.exists() and not (build_dir / "lock").exists():
+            # built before: the name fixes source, flags, torch and python, so import it as it is. Running ninja
+            # again would rebuild whenever another checkout (another source path, a newer mtime) last wrote the
+            # build file, taking the lock for a minute from every other process of the team.
+            return _import_library(name, library)
+        if not library.exists():
             compiler = os.environ.get("CXX", "c++")
             if shutil.which(compiler) is None:
                 raise KernelBuildError(f"no C++ compiler: {compiler!r} is not on PATH (install g++ or set CXX)")
@@ -125,3 +132,13 @@ class JitExtension:
             build_directory=str(build_dir),
             verbose=False,
         )
+
+
+def _import_library(name: str, library: Path) -> ModuleType:
+    """Import the extension module ``name`` from its built ``library`` (torch is imported: its symbols resolve)."""
+    spec = importlib.util.spec_from_file_location(name, library)
+    if spec is None or spec.loader is None:
+        raise KernelBuildError(f"cannot import {library}: not a Python extension module")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
