@@ -1,0 +1,170 @@
+"""The codec's share of an agent's iteration, next to the real mapping round; prints one JSON object.
+
+Run: ``.venv/bin/python benchmarks/bench_codec_share.py`` (cpu profile: ``--rays 512 -B 5``, the default; the
+issue's defaults: ``--rays 2048 -B 10``). About 2 minutes at the defaults (5 at 2048 rays) on one busy core.
+
+Share (issue 5), per agent per round::
+
+    share = CPU(encode every map message the agent sends + decode every map message it receives + its acks)
+            / CPU(the agent's mapping round: UdonAgent.local_step, B primal steps)
+
+Agent 0 of a 3-agent team (complete graph, 2 peers) maps its share of the default synthetic room with the real
+:class:`Mapper` and :class:`UdonAgent` (default map: 16 levels, 2^16-row tables, 818688 x 2 parameters). Every
+round, as in ``udon sim``: its map is encoded for both peers (one ``MapSender``; peers on the same base share one
+message), each message crosses a link that delivers a share ``--success`` of what it is offered and the peer
+decodes it; each peer re-acks every round over a link of the same success rate. Deliveries are evenly spaced
+(every 1/success-th offer, the four links staggered) rather than drawn, so a window of a few dozen rounds already
+holds the long-run number of deliveries and bases. By symmetry the peers' decodes of agent 0's messages stand for
+what agent 0 decodes from them (same map sizes, same link), so "decode" sums the decodes of that round's delivered
+messages and "ack" the peers' two ``ack_for`` plus agent 0 opening the delivered acks. Rounds before
+``--warmup`` are not counted (early maps change few elements); shares are sums over the counted rounds (a round
+with a delivery costs more than the median round). CPU time is this process's (``time.process_time``) with
+``--threads`` torch threads (default 1, so mapping and codec are each one core's work); wall times and the load
+average are printed alongside.
+``--backend numpy`` measures the codec without its compiled kernels (CodecConfig.backend).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from transport.codec import Codec, CodecConfig, MapReceiver, MapSender
+from udon_mesh.config import map_config_with
+from udon_mesh.consensus.config import ConsensusConfig
+from udon_mesh.consensus.factory import make_agent
+from udon_mesh.consensus.messages import MapMessage
+from udon_mesh.data.registry import open_dataset
+from udon_mesh.data.splits import SplitConfig, agent_frames
+from udon_mesh.optim.mapper import Mapper
+
+KEY = b"benchmark-team-key-0123456789abcdef"
+PEERS = (1, 2)
+# link -> phase: at 5% peer 1 gets maps in rounds 5, 25, 45, ... and its acks arrive 5 rounds later; peer 2: 15, 35, ...
+PHASES = {("map", 1): 0.75, ("ack", 1): 0.5, ("map", 2): 0.25, ("ack", 2): 0.0}
+
+
+def delivers(success: float, r: int, phase: float) -> bool:
+    """Whether the link's offer of round ``r`` arrives: evenly spaced, a share ``success`` of all offers."""
+    return success > 0 and np.floor(r * success + phase) > np.floor((r - 1) * success + phase)
+
+
+def timed(fn):
+    """(result, CPU ms of this process, wall ms)."""
+    cpu, wall = time.process_time(), time.perf_counter()
+    out = fn()
+    return out, (time.process_time() - cpu) * 1e3, (time.perf_counter() - wall) * 1e3
+
+
+class Team:
+    """Agent 0's ``MapSender`` and its two peers' ``MapReceiver`` for one quantize mode and link success rate."""
+
+    def __init__(self, quantize: str, success: float, initial: MapMessage, backend: str):
+        cfg = CodecConfig(quantize=quantize, backend=backend)
+        self.quantize, self.success = quantize, success
+        self.codec = Codec(cfg, KEY, 0)
+        self.sender = MapSender(self.codec, initial)
+        self.peers = {j: (Codec(cfg, KEY, j), MapReceiver(Codec(cfg, KEY, j), initial)) for j in PEERS}
+        self.rows: list[dict] = []  # one per counted round
+
+    def round(self, msg: MapMessage, delivered: dict, count: bool) -> None:
+        """Encode ``msg`` for both peers, deliver and decode, re-ack; ``delivered[(kind, j)]``: link draws."""
+        row = {"encode_cpu": 0.0, "decode_cpu": 0.0, "ack_cpu": 0.0, "encode_wall": 0.0, "decode_wall": 0.0,
+               "messages": 0, "decoded": 0, "bytes": []}
+        sent: dict[int, bytes] = {}
+        for j in PEERS:
+            data, cpu, wall = timed(lambda: self.sender.encode(j, msg))
+            row["encode_cpu"] += cpu
+            row["encode_wall"] += wall
+            row["messages"] += data not in sent.values()
+            row["bytes"].append(len(data))
+            sent[j] = data
+        for j in PEERS:
+            if delivered[("map", j)]:
+                _, cpu, wall = timed(lambda: self.peers[j][1].decode(sent[j], sender=0))
+                row["decode_cpu"] += cpu
+                row["decode_wall"] += wall
+                row["decoded"] += 1
+        for j in PEERS:  # every peer re-announces what it holds, every round
+            ack, cpu, _ = timed(lambda: self.peers[j][1].ack_for(0))
+            row["ack_cpu"] += cpu
+            if ack is not None and delivered[("ack", j)]:
+                _, cpu, _ = timed(lambda: self.sender.on_ack(self.codec.open(ack, sender=j)))
+                row["ack_cpu"] += cpu
+        if count:
+            self.rows.append(row)
+
+    def summary(self, mapping_cpu: list[float]) -> dict:
+        rows = self.rows
+        codec = [r["encode_cpu"] + r["decode_cpu"] + r["ack_cpu"] for r in rows]
+        decodes = [r["decode_cpu"] / r["decoded"] for r in rows if r["decoded"]]
+        return {
+            "quantize": self.quantize,
+            "success": self.success,
+            "share": round(sum(codec) / sum(mapping_cpu), 4),
+            "share_of_median_round": round(statistics.median(codec) / statistics.median(mapping_cpu), 4),
+            "encode_cpu_ms_per_round": round(statistics.mean(r["encode_cpu"] for r in rows), 2),
+            "decode_cpu_ms_per_round": round(statistics.mean(r["decode_cpu"] for r in rows), 2),
+            "ack_cpu_ms_per_round": round(statistics.mean(r["ack_cpu"] for r in rows), 2),
+            "encode_wall_ms_per_round": round(statistics.mean(r["encode_wall"] for r in rows), 2),
+            "decode_cpu_ms_per_message": round(statistics.median(decodes), 2) if decodes else None,
+            "messages_per_round": round(statistics.mean(r["messages"] for r in rows), 2),
+            "decoded_per_round": round(statistics.mean(r["decoded"] for r in rows), 2),
+            "median_message_bytes": int(statistics.median(b for r in rows for b in r["bytes"])),
+        }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rays", type=int, default=512, help="rays per primal step (cpu profile; the default: 2048)")
+    parser.add_argument("-B", "--primal-steps", type=int, default=5, help="B, primal steps per round")
+    parser.add_argument("--rounds", type=int, default=50, help="rounds run (agent 0 has 100 frames)")
+    parser.add_argument("--warmup", type=int, default=30, help="first rounds not counted")
+    parser.add_argument("--success", type=float, nargs="*", default=[0.05, 1.0], help="link success rates")
+    parser.add_argument("--modes", nargs="*", default=["none", "fp16", "lattice"], help="quantize modes")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads of the mapping round")
+    parser.add_argument("--backend", default="auto", help="codec kernels: auto, cpp or numpy (CodecConfig.backend)")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+
+    dataset = open_dataset("synthetic-room")
+    frames = agent_frames(len(dataset), 3, 0, SplitConfig())
+    mapper = Mapper(map_config_with(rays_per_step=args.rays), dataset.bounds, grid_seed=0)
+    agent = make_agent("udon", 0, mapper, ConsensusConfig(primal_steps=args.primal_steps))
+    initial = MapMessage(0, 0, mapper.theta.detach().clone(), mapper.counters.clone())
+    teams = [Team(q, p, initial, args.backend) for p in args.success for q in args.modes]
+    mapping_cpu, mapping_wall = [], []
+    for r in range(args.rounds):
+        count = r >= args.warmup
+        if r > 0:  # round 0: the map is still the initial one, which every peer holds (as udon sim)
+            msg = agent.make_message(PEERS[0])
+            for team in teams:
+                team.round(msg, {(kind, j): delivers(team.success, r, phase) for (kind, j), phase in PHASES.items()},
+                           count)
+        mapper.add_frame(dataset[frames[r % len(frames)]])
+        _, cpu, wall = timed(agent.local_step)
+        if count:
+            mapping_cpu.append(cpu)
+            mapping_wall.append(wall)
+    print(json.dumps({
+        "definition": "per agent per round: CPU(encode sent + decode received + acks) / CPU(local_step, B steps)",
+        "map": {"rows": int(mapper.theta.shape[0]), "features": int(mapper.theta.shape[1])},
+        "rays": args.rays, "B": args.primal_steps, "rounds": args.rounds, "warmup": args.warmup,
+        "codec_kernels": teams[0].sender._k.name if teams else None,  # "cpp" or "numpy"
+        "mapping_cpu_ms_per_round": round(statistics.median(mapping_cpu), 1),
+        "mapping_wall_ms_per_round": round(statistics.median(mapping_wall), 1),
+        "results": [team.summary(mapping_cpu) for team in teams],
+        "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
+                    "load_average": [round(x, 2) for x in os.getloadavg()], "threads": args.threads},
+    }, indent=1))
+
+
+if __name__ == "__main__":
+    main()
