@@ -42,7 +42,7 @@ class JitExtension:
         compile_seconds: int,
     ) -> None:
         self.prefix, self.source = prefix, source  # module name prefix; the .cpp file
-        self.cflags, self.ldflags = cflags, ldflags
+        self.cflags, self.ldflags = list(cflags), list(ldflags)  # our own copies: see _build
         self.what = what  # "hash-grid CPU kernel": named in messages
         self.hint = hint  # what to do when the build fails ("check the compiler, or set ...")
         self.compile_seconds = compile_seconds  # measured on a 2-core machine; only shown while compiling
@@ -127,8 +127,8 @@ class JitExtension:
         return cpp_extension.load(
             name=name,
             sources=[str(self.source)],
-            extra_cflags=self.cflags,
-            extra_ldflags=self.ldflags,
+            extra_cflags=list(self.cflags),  # copies: torch appends its own flags to these lists, which would
+            extra_ldflags=list(self.ldflags),  # change name() (and so the build folder) after a build
             build_directory=str(build_dir),
             verbose=False,
         )
