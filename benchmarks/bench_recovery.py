@@ -62,7 +62,7 @@ from live_team import (
     Monitor, Team, TeamSettings, consensus_distance, distance_to_others, pairwise_rms, prepare, say, write_team,
 )
 from udon_mesh.agent.checkpoint import checkpoint_path, read_checkpoint_map
-from udon_mesh.demo import AgentFailed
+from udon_mesh.processes import AgentFailed
 from udon_mesh.evaluation.plots import plot_consensus_distance
 
 
@@ -343,7 +343,7 @@ def run(cfg: RecoveryConfig) -> dict[str, Any]:
         stack.callback(team.close)
         team.start()
         tl = Timeline(mon, team, cfg)
-        out["agent_commands"] = [team.command(i) for i in range(n)]
+        out["agent_commands"] = [" ".join(team.command(i)) for i in range(n)]
         try:
             out["warmup"] = warm_up(tl, n, cfg)
             out["threshold"] = threshold = out["warmup"]["d_before"] * (1 + cfg.tolerance)

@@ -41,7 +41,7 @@ import torch
 
 from live_team import Monitor, Team, TeamSettings, prepare, say, usage, write_team
 from udon_mesh.agent.checkpoint import checkpoint_path, read_checkpoint_map
-from udon_mesh.demo import AgentFailed
+from udon_mesh.processes import AgentFailed
 from udon_mesh.errors import CheckpointError
 from udon_mesh.evaluation.plots import plot_consensus_distance
 
@@ -172,7 +172,7 @@ def run(cfg: SoakConfig) -> dict[str, Any]:
         team = Team(team_cfg, settings.threads)
         stack.callback(team.close)
         team.start()
-        out["agent_command"] = team.command(0)
+        out["agent_command"] = " ".join(team.command(0))
         try:
             out["startup_s"] = round(wait_for_team(mon, team, n, cfg.startup_timeout_s), 1)
             say(f"all {n} agents up after {out['startup_s']} s; soaking for {cfg.duration_s:g} s")

@@ -4,7 +4,7 @@ The run folder gets an agents.toml (one ``[[agents]]`` table per robot: an expli
 listen endpoint and a connect to every other robot's; multicast scouting off, the TransportConfig default), a
 team key, ``logs/agent_<id>.log`` and ``checkpoints/``. Each agent runs udon demo's command line
 (``udon-agent --id I --config agents.toml --dataset demo-room``) with ``--log-json``, as its own process group
-with PR_SET_PDEATHSIG (udon_mesh.demo.Team), so a benchmark that dies takes its agents along; :class:`Team`
+with PR_SET_PDEATHSIG (udon_mesh.processes.Team), so a benchmark that dies takes its agents along; :class:`Team`
 adds starting one agent again (the same command: it resumes from its checkpoint) and ``kill -9`` of one.
 :class:`Monitor` is udon-collect's read-only observer (LiveSource): liveliness, status messages, snapshots.
 """
@@ -14,9 +14,7 @@ from __future__ import annotations
 import json
 import math
 import os
-import signal
 import statistics
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -26,7 +24,7 @@ from typing import Any, Callable
 import psutil
 import torch
 
-from udon_mesh import demo
+from udon_mesh import demo, processes
 from udon_mesh.agent.config import TeamConfig, load_team_config
 from udon_mesh.agent.status import read_events
 from udon_mesh.collect.collector import TeamView, initial_map, observer_transport
@@ -35,7 +33,6 @@ from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.map.hashgrid import KernelBuildError, load_cpu_kernel
 
-REPO = Path(__file__).resolve().parents[1]
 
 
 @dataclass(frozen=True)
@@ -112,7 +109,7 @@ def write_team(folder: Path, settings: TeamSettings, prefix: str) -> TeamConfig:
     in ``folder``; returns the parsed config."""
     folder.mkdir(parents=True, exist_ok=True)
     team = demo.run_name().replace("demo", prefix, 1)
-    listen = demo.endpoints(demo.free_ports(settings.n_agents))
+    listen = processes.endpoints(processes.free_ports(settings.n_agents))
     q = json.dumps  # a TOML array of plain strings is also valid JSON
     agents = "".join(f"[[agents]]\nid = {i}\nlisten = {q([ep])}\nconnect = {q([e for e in listen if e != ep])}\n\n"
                      for i, ep in enumerate(listen))
@@ -131,48 +128,14 @@ def prepare(team: TeamConfig) -> RGBDDataset:
     return open_dataset(demo.DATASET, config_path=Path(team.file))
 
 
-class Team(demo.Team):
-    """udon demo's agent processes (start, check, stop with SIGTERM then SIGKILL), plus :meth:`start_agent` of
-    one agent (again) and :meth:`kill` of one."""
+class Team(processes.Team):
+    """udon demo's agent processes (start, restart or kill one, stop with SIGTERM then SIGKILL) with --log-json,
+    plus the events of their logs."""
 
     def __init__(self, team: TeamConfig, threads: int):
         config = Path(team.file).resolve()
-        super().__init__(config, team.team.n_agents, config.parent / "logs", threads)
-
-    def start(self) -> None:
-        for i in range(self.n_agents):
-            self.start_agent(i)
-
-    def start_agent(self, agent_id: int) -> subprocess.Popen:
-        """Spawn agent ``agent_id`` (its command never changes: a restart resumes from its checkpoint)."""
-        self.logs.mkdir(parents=True, exist_ok=True)
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, (str(REPO), os.environ.get("PYTHONPATH")))),
-               "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": str(self.threads), "MKL_NUM_THREADS": str(self.threads),
-               "OMP_WAIT_POLICY": "PASSIVE", "COLUMNS": "200"}
-        log = self.logs / f"agent_{agent_id}.log"
-        with open(log, "ab") as f:
-            proc = subprocess.Popen(demo.agent_command(agent_id, self.config) + ["--log-json"],
-                                    stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT, env=env,
-                                    cwd=self.config.parent, start_new_session=True,
-                                    preexec_fn=demo._die_with_parent)
-        self.agents = sorted([a for a in self.agents if a.agent_id != agent_id]
-                             + [demo.AgentProcess(agent_id, proc, log)], key=lambda a: a.agent_id)
-        return proc
-
-    def process(self, agent_id: int) -> subprocess.Popen:
-        return next(a.proc for a in self.agents if a.agent_id == agent_id)
-
-    def kill(self, agent_id: int, sig: int = signal.SIGKILL) -> int:
-        """Send ``sig`` to agent ``agent_id``'s process group, reap it and forget it (:meth:`check` no longer
-        looks at it); returns its exit status."""
-        proc = self.process(agent_id)
-        demo._signal_group(proc, sig)
-        code = proc.wait(timeout=30)
-        self.agents = [a for a in self.agents if a.agent_id != agent_id]
-        return code
-
-    def command(self, agent_id: int) -> str:
-        return " ".join(demo.agent_command(agent_id, self.config) + ["--log-json"])
+        super().__init__(config, team.team.n_agents, config.parent / "logs", threads, dataset=demo.DATASET,
+                         extra_args=("--log-json",))
 
     def events(self, agent_id: int, name: str) -> list[dict]:
         """The JSON events ``name`` of agent ``agent_id``'s log so far (every run of it: the log is appended)."""

@@ -28,7 +28,8 @@ from udon_mesh.collect.sources import AgentMap, LiveSource, StatusBook
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import FrameSubset, agent_frames
 from udon_mesh.evaluation.evaluate import EvalConfig
-from udon_mesh.demo import DATASET, DemoConfig, Team, endpoints, free_ports, write_run_files
+from udon_mesh.demo import DATASET, DemoConfig, write_run_files
+from udon_mesh.processes import Team, endpoints, free_ports
 from udon_mesh.optim.mapper import Mapper
 
 REPO = Path(__file__).resolve().parents[1]
@@ -193,7 +194,7 @@ def start_collector(config: Path, out: Path, log: Path, *args: str) -> subproces
 def test_live_collection_survives_collector_sigkill_and_restart(tmp_path):
     config = write_team(tmp_path / "run")
     team_cfg = load_team_config(config)
-    team = Team(config, N_AGENTS, tmp_path / "logs", threads=1)
+    team = Team(config, N_AGENTS, tmp_path / "logs", threads=1, dataset=DATASET)
     out = tmp_path / "out"
     view = TeamView.from_team_config(team_cfg)
     book = StatusBook()

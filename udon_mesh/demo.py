@@ -20,25 +20,18 @@ PR_SET_PDEATHSIG on Linux). :class:`DemoResult.exit_code` says what happened (``
 
 from __future__ import annotations
 
-import ctypes
 import datetime as dt
 import json
 import os
 import secrets
 import signal
-import socket
-import subprocess
 import sys
-import threading
 import time
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Iterator
 
 import torch
 
-import udon_mesh
 from udon_mesh.agent.config import SILENT_METHODS, TeamConfig, load_team_config
 from udon_mesh.collect.collector import (
     HISTORY_FILE, CollectResult, Collector, TeamView, idle_cores, initial_map, load_collect_section,
@@ -49,9 +42,10 @@ from udon_mesh.consensus.factory import METHODS
 from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import agent_frames
-from udon_mesh.errors import ConfigError, UdonError
+from udon_mesh.errors import ConfigError
 from udon_mesh.evaluation.evaluate import EvalConfig
 from udon_mesh.map.hashgrid import KernelBuildError, load_cpu_kernel
+from udon_mesh.processes import AgentFailed, Team, endpoints, free_ports, handling_signals
 
 EXIT_OK = 0  # the run finished and the report is written
 EXIT_FAILED = 1  # an agent failed to start, crashed or exited early, or the collection failed
@@ -59,7 +53,6 @@ EXIT_INTERRUPTED = 130  # Ctrl-C (128 + SIGINT)
 EXIT_TERMINATED = 143  # SIGTERM or SIGHUP of the demo (128 + SIGTERM)
 DATASET = "demo-room"  # the [datasets.*] name the run's agents.toml gives the synthetic room
 MAX_AGENTS = 16  # processes on one machine; beyond this a laptop only thrashes
-_PR_SET_PDEATHSIG = 1  # prctl option (linux/prctl.h)
 
 
 @dataclass(frozen=True)
@@ -145,10 +138,6 @@ class DemoResult:
     timings: dict[str, float] = field(default_factory=dict)  # seconds: startup_s, mapping_s, fetch_s, collect_s
 
 
-class AgentFailed(UdonError):
-    """An agent process failed to start, crashed or exited before the demo stopped it."""
-
-
 class Interrupted(Exception):
     """The demo received SIGINT, SIGTERM or SIGHUP."""
 
@@ -161,24 +150,6 @@ class Interrupted(Exception):
 def run_name() -> str:
     """A team name no earlier or concurrent run uses: date, time and 24 random bits."""
     return f"demo-{dt.datetime.now():%Y%m%d-%H%M%S}-{secrets.token_hex(3)}"
-
-
-def free_ports(n: int) -> list[int]:
-    """``n`` distinct TCP ports on 127.0.0.1 that were free a moment ago (all held open until all are picked)."""
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
-def endpoints(ports: list[int]) -> list[str]:
-    return [f"tcp/127.0.0.1:{p}" for p in ports]
 
 
 AGENTS_TOML = """\
@@ -248,131 +219,6 @@ def write_run_files(cfg: DemoConfig, out: Path, team: str, listen: list[str]) ->
     return path
 
 
-# -- agent processes ---------------------------------------------------------------------------------------------
-def agent_command(agent_id: int, config: Path) -> list[str]:
-    """The udon-agent command line of one robot (the console script next to this Python, else its module)."""
-    script = Path(sys.executable).with_name("udon-agent")
-    args = ["--id", str(agent_id), "--config", str(config), "--dataset", DATASET]
-    if script.is_file() and os.access(script, os.X_OK):
-        return [str(script), *args]
-    return [sys.executable, "-m", "udon_mesh.cli.agent", *args]
-
-
-def _die_with_parent() -> None:  # runs in the child between fork and exec
-    if sys.platform.startswith("linux"):
-        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-
-
-@dataclass
-class AgentProcess:
-    """One spawned udon-agent, leader of its own process group."""
-
-    agent_id: int
-    proc: subprocess.Popen
-    log: Path
-
-    def log_tail(self, n: int = 12) -> str:
-        try:
-            lines = self.log.read_text(errors="replace").splitlines()
-        except OSError:
-            return ""
-        return "\n".join(f"    {line}" for line in lines[-n:])
-
-
-class Team:
-    """The demo's agent processes: start, watch for early exits, stop (SIGTERM, grace, SIGKILL) every group."""
-
-    def __init__(self, config: Path, n_agents: int, logs: Path, threads: int):
-        self.config, self.n_agents, self.logs, self.threads = config, n_agents, logs, threads
-        self.agents: list[AgentProcess] = []
-        self.interrupted: int | None = None  # a signal the demo received while stop() ran
-
-    def start(self) -> None:
-        self.logs.mkdir(parents=True, exist_ok=True)
-        env = dict(os.environ)
-        package_root = str(Path(udon_mesh.__file__).resolve().parents[1])
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
-        env.update(PYTHONUNBUFFERED="1", OMP_NUM_THREADS=str(self.threads), MKL_NUM_THREADS=str(self.threads),
-                   COLUMNS="200")
-        for i in range(self.n_agents):
-            log = self.logs / f"agent_{i}.log"
-            with open(log, "ab") as f:
-                proc = subprocess.Popen(agent_command(i, self.config), stdin=subprocess.DEVNULL, stdout=f,
-                                        stderr=subprocess.STDOUT, env=env, cwd=self.config.parent,
-                                        start_new_session=True, preexec_fn=_die_with_parent)
-            self.agents.append(AgentProcess(i, proc, log))
-
-    def pids(self) -> dict[int, int]:
-        return {a.agent_id: a.proc.pid for a in self.agents}
-
-    def check(self) -> None:
-        """AgentFailed naming the first agent that has exited (the demo stops agents; none may leave by itself)."""
-        for a in self.agents:
-            code = a.proc.poll()
-            if code is not None:
-                how = f"was killed by {signal.Signals(-code).name}" if code < 0 else f"exited with status {code}"
-                raise AgentFailed(f"agent {a.agent_id} (pid {a.proc.pid}) {how}; the last lines of {a.log}:\n"
-                                  f"{a.log_tail()}")
-
-    def stop(self, grace_s: float) -> dict[int, int]:
-        """SIGTERM every process group, SIGKILL what is left after ``grace_s``; returns agent -> exit status.
-
-        Signals to the demo meanwhile cannot cut this short: a SIGINT, SIGTERM or SIGHUP only skips the rest of
-        the grace period, and is remembered in :attr:`interrupted` for the caller."""
-        with _deferred_signals() as received:
-            for a in self.agents:
-                _signal_group(a.proc, signal.SIGTERM)
-            deadline = time.monotonic() + grace_s
-            for a in self.agents:
-                while not received and a.proc.poll() is None and time.monotonic() < deadline:
-                    try:
-                        a.proc.wait(timeout=0.2)
-                    except subprocess.TimeoutExpired:
-                        pass
-            codes = {}
-            for a in self.agents:
-                _signal_group(a.proc, signal.SIGKILL)  # also whatever an agent started (compilers), even if it left
-                try:
-                    codes[a.agent_id] = a.proc.wait(timeout=10)
-                except subprocess.TimeoutExpired:  # not reaped after SIGKILL: only an uninterruptible kernel wait
-                    codes[a.agent_id] = -int(signal.SIGKILL)
-            if received:
-                self.interrupted = received[0]
-        return codes
-
-
-def _signal_group(proc: subprocess.Popen, sig: int) -> None:
-    try:
-        os.killpg(proc.pid, sig)  # start_new_session: the group id is the child's pid
-    except (ProcessLookupError, PermissionError):
-        pass
-
-
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
-
-
-@contextmanager
-def _handling(signals: tuple[int, ...], handler) -> Iterator[None]:
-    """``handler`` for ``signals`` within the block (only the main thread can set handlers; elsewhere: none)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = {s: signal.signal(s, handler) for s in signals}
-    try:
-        yield
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
-
-
-@contextmanager
-def _deferred_signals() -> Iterator[list[int]]:
-    """Within the block, SIGINT / SIGTERM / SIGHUP are only recorded in the yielded list."""
-    received: list[int] = []
-    with _handling(STOP_SIGNALS, lambda signum, _frame: received.append(signum)):
-        yield received
-
-
 def _raise_interrupted(signum: int, _frame) -> None:
     raise Interrupted(signum)
 
@@ -438,7 +284,7 @@ def run_demo(cfg: DemoConfig, *, progress: ProgressLine | None = None) -> DemoRe
     config = write_run_files(cfg, out, team_name, endpoints(ports)).resolve()
     team_cfg = load_team_config(config)  # the file we wrote must parse (a bug here is ours, not the user's)
     _prepare_kernel(line)
-    team = Team(config, cfg.n_agents, out / "logs", cfg.threads)
+    team = Team(config, cfg.n_agents, out / "logs", cfg.threads, dataset=DATASET)
     book = StatusBook(out / HISTORY_FILE, team_name)
     timings: dict[str, float] = {}
 
@@ -451,7 +297,7 @@ def run_demo(cfg: DemoConfig, *, progress: ProgressLine | None = None) -> DemoRe
     # Ctrl-C must stop the demo even when SIGINT was ignored in the parent (e.g. a shell's background job):
     # Python leaves an inherited SIG_IGN in place, so install the KeyboardInterrupt handler explicitly.
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    with _handling((signal.SIGTERM, signal.SIGHUP), _raise_interrupted):  # SIGINT: KeyboardInterrupt
+    with handling_signals((signal.SIGTERM, signal.SIGHUP), _raise_interrupted):  # SIGINT: KeyboardInterrupt
         try:
             try:
                 team.start()
