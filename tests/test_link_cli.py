@@ -11,6 +11,7 @@ import json
 import shutil
 import subprocess
 import sys
+import time
 
 import pytest
 from typer.testing import CliRunner
@@ -22,6 +23,7 @@ from transport.codec import Codec, CodecConfig, Rejected
 from transport.config import TransportConfig
 from transport.link import LinkPolicy, LinkTable
 from transport.link_cli import app, build_config
+from transport import node as node_module
 from transport.node import Node
 from udon_mesh.errors import UdonError
 
@@ -149,6 +151,26 @@ def test_receivers_block_a_down_edge_even_if_the_sender_does_not(tmp_path):
         wait_until(lambda: n2._in(1).blocked >= 1 or n2.poll(), 10, "node 2 to block", lambda t: n2.bus.wait(t))
         assert n2._in(1).maps == 0 and n2.status_body(0)["edges_in"][0]["blocked"] == 1
         assert n2.get_snapshot(1, timeout=1) is None  # a down edge: no snapshot either
+
+
+def test_a_policy_change_an_agent_missed_reaches_it_through_the_refresh(monkeypatch):
+    """Node 1 holds a newer table node 2 never heard of (as after a lost udon-link publication): node 2 adopts it
+    from node 1's policy queryable within the refresh period, with no join event and no udon-link."""
+    monkeypatch.setattr(node_module, "POLICY_REFRESH_S", 0.5)
+    ep1, ep2 = endpoint(free_port()), endpoint(free_port())
+    c1, c2 = (Codec(CodecConfig(team=TEAM), KEY.encode(), i) for i in (1, 2))
+    with Node(TransportConfig(team=TEAM, listen=(ep1,)), 1, c1) as n1, \
+            Node(TransportConfig(team=TEAM, listen=(ep2,), connect=(ep1,)), 2, c2) as n2:
+        assert n1.bus.wait_for_peers({2}, 10) and n2.bus.wait_for_peers({1}, 10)
+        settle = time.monotonic() + 1.0  # the join events, and the policy queries they start, are answered
+        while time.monotonic() < settle:
+            n1.poll(0.1), n2.poll(0.1)
+        assert n2.table.version == 0
+        newer = LinkTable(version=7)
+        newer.drop(1, 2)
+        n1._adopt(newer)  # served on policy/1 from now on; published nowhere
+        wait_until(lambda: n2.table.version == 7, 10, "node 2 to adopt version 7", n2.poll)
+        assert not n2.table.policy(1, 2).up and n2.status_body(0)["policy_version"] == 7
 
 
 def test_errors_say_how_to_connect(tmp_path):
