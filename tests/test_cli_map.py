@@ -75,3 +75,11 @@ def test_udon_bench_quick_runs_the_machinery(cache):
     reused = {r["method"]: r["reused"] for r in json.loads((out / "losses" / "results.json").read_text())["runs"]}
     assert reused == {"cadmm": True, "ramen": True, "udon": False}
     assert json.loads(stamp.read_text())["config"]["seed"] == 0
+    # --extra-rounds is a larger budget for every method: a new config, so nothing is reused
+    longer = runner.invoke(app, ["bench", "losses", "--quick", "--extra-rounds", "2", "--methods", "udon",
+                                 "--resume", "--out", str(out)])
+    assert longer.exit_code == 0, longer.output
+    (run,) = json.loads((out / "losses" / "results.json").read_text())["runs"]
+    assert not run["reused"] and run["metrics"]["rounds"] == [8 + 2] * 3  # 24 frames / 3 agents, + 2
+    bad = runner.invoke(app, ["bench", "losses", "--quick", "--extra-rounds", "-1", "--out", str(out)])
+    assert bad.exit_code == 2 and "--extra-rounds must be >= 0" in bad.output

@@ -20,6 +20,9 @@ def bench_command(
     quick: bool = typer.Option(False, "--quick", help="Same as --profile quick: tiny scene, checks the machinery only."),
     methods: str = typer.Option(None, "--methods", help="Comma-separated subset of methods (default: the paper's)."),
     trials: int = typer.Option(None, "--trials", help="Trials per setting (default: the profile's)."),
+    extra_rounds: int = typer.Option(None, "--extra-rounds", help="Rounds every agent maps on after its last frame, "
+                                     "the same for every method (default: the profile's, 0): a larger compute "
+                                     "budget, e.g. 200 gives a 3-agent team 300 rounds per agent."),
     dataset: str = typer.Option("synthetic-room", "--dataset", "-d", help="Dataset (default: the built-in scene)."),
     out: Path = typer.Option(Path("runs/bench"), "--out", "-o", help="Output folder."),
     resume: bool = typer.Option(False, "--resume", help="Reuse runs already finished in the output folder with the "
@@ -36,6 +39,10 @@ def bench_command(
         if trials < 1:
             raise UdonError(f"--trials must be >= 1, got {trials}")
         prof = replace(prof, trials=trials)
+    if extra_rounds is not None:
+        if extra_rounds < 0:
+            raise UdonError(f"--extra-rounds must be >= 0, got {extra_rounds}")
+        prof = replace(prof, extra_rounds=extra_rounds)
     ds = open_dataset(dataset, config_path=default_config_path(config),
                       synthetic_kwargs=prof.synthetic if dataset == "synthetic-room" else None)
     console = Console(stderr=True)
