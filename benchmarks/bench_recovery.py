@@ -1,16 +1,14 @@
-"""How fast a live team recovers from a kill -9 and from a partition; prints one JSON object.
+"""How a live team survives a late join, a kill -9 and a partition; prints one JSON object.
 
-Run: ``.venv/bin/python benchmarks/bench_recovery.py`` (defaults: 3 agents, 100 % success; 6-10 min on 2 cores,
-most of it the two bounded waits), or a short check:
-``--warmup-rounds 20 --outage 8 --hold 15 --recovery-bound 90 --heal-bound 90`` (~3-4 min on 2 busy cores).
+Run: ``.venv/bin/python benchmarks/bench_recovery.py`` (defaults: 3 agents, 100 % success; ~20 min on 2 cores:
+the disturbed team ~10 min, then the control team as long), or a short check: ``--warmup-rounds 20 --outage 8
+--hold 15 --recovery-bound 60 --heal-bound 60 --no-control`` (~4 min).
 
 The team: ``--agents`` udon-agent processes (benchmarks/live_team.py: real processes, real Zenoh on loopback,
 explicit endpoints, multicast off) on a 30-frame synthetic room of 64 x 48 (10 frames per agent: every agent has
 streamed its share before the warm-up ends, so what the map does below is consensus, not new frames), a
-4096-entry grid, 128 rays, B = 10 (UDON's; with B = 2 at 100 % success the duals grow every round and the
-distance climbs without a plateau), one round per 0.5 s at most, a checkpoint every 10 rounds, every edge at
-``--success-rate`` (100 % by default: the distance then settles at a plateau, so "back at its level before" is
-a clear event, and what the kill and the partition do is not hidden by lost messages).
+4096-entry grid, 128 rays, B = 10 (UDON's), one round per 0.5 s at most, a checkpoint every 10 rounds, every
+edge at ``--success-rate`` (100 % by default: what the failures do is not hidden by lost messages).
 
 The measure: the consensus distance, the mean over agent pairs i < j of RMS(Theta_i - Theta_j) over every entry
 of the [P, F] hash-grid table (the simulator's consensus_distance), between the snapshot maps of the live
@@ -18,50 +16,61 @@ agents, fetched by a read-only observer in this process (LiveSource, as udon-col
 ``--sample-period`` seconds; also each agent's mean distance to the others. Entries no agent has touched stay at
 the common initial map and count as 0: compare distances within one run, not across map sizes.
 
-Phases (t = seconds since the agents were started):
+The distance is not stationary: it grows as the maps train, also in a team nothing happens to (measured: 0.13
+after 60 rounds, 0.19 after 400). So "the maps agree again" is judged two ways: against the literal pre-crash
+value (threshold = d_before x (1 + tolerance)), and against a **control team**: the same settings, seeds and
+late join, started afresh after the disturbed run and left alone until its agent ``ref`` (the lowest id that
+is not killed) has done as many rounds; "recovered" = the distance is within the tolerance of the control's at
+the same round of agent ``ref`` (the median of the control's samples within 10 rounds). The exit status uses the
+control (the pre-crash threshold with ``--no-control``).
 
-a. warm-up: until every agent has done ``--warmup-rounds`` rounds and applied maps of every peer.
-   d_before = the mean distance of the last 3 samples of the warm-up; threshold = d_before x (1 + tolerance).
+Phases (t = seconds since the team's observer started):
+
+a. warm-up: agents 0..n-2 start, the last one ``--late-join`` s later; until every agent has done
+   ``--warmup-rounds`` rounds, applied maps of every peer, and the late joiner has caught up: its completion
+   ratio (udon-collect's scoring of its snapshot against the room's GT over the team's trajectory, probed every
+   10 s) is within 1 point of the least complete other agent's (seconds from its first round reported; a
+   distance cannot tell: a map still at the initial state is about as far from each map as they are apart).
+   d_before = the mean distance of the last 3 samples of the warm-up.
 b. kill -9 of agent ``--kill`` right after its status reports a new checkpoint; the others map on for
    ``--outage`` s (their rounds must advance); the same command starts it again. Reported: its last checkpoint
    round, the round it resumed from and continued at, rounds lost, seconds from restart to its first round, and
-   the recovery time: seconds from that first round until the distance of all agents is <= threshold (also
-   counted from the restart and from the kill; failure if not within ``--recovery-bound`` s).
+   the recovery time: seconds from that first round until the distance of all agents is back (both measures;
+   the whole ``--recovery-bound`` window is observed).
 c. ``udon-link partition`` of agent ``--partition`` (its edges to every other agent go down; run again if an
    agent's status does not show the new policy) for ``--hold`` s: everyone must keep mapping and the exchange
    with the cut agent must stop; its reconstruction loss (status messages, mean over rounds) before / during /
    after the cut; the distance at the cut and at heal. Then ``udon-link heal``: seconds until the distance is
-   below its value at heal and until it is <= threshold (failure if not within ``--heal-bound`` s).
+   below its value at heal and until it is back (both measures, over the ``--heal-bound`` window).
 
-Output: the measures, the time series (t, distance, live agents, event, distance of each agent to the others)
-and recovery.png in the run folder (distance over time, events marked). Exit status 1 when a recovery does not
-happen in its bound, an agent crashed or exited non-zero after SIGTERM, did not resume from its checkpoint, the
-others stopped mapping, or the partition did not stop the exchange.
+Output: the measures, the time series (t, distance, live agents, rounds, pair distances, event, distance of each
+agent to the others), the control's series, and recovery.png in the run folder (distance over time, the control
+at the same round, events marked). Exit status 1 when a recovery does not happen in its bound, an agent crashed
+or exited non-zero after SIGTERM, did not resume from its checkpoint, the others stopped mapping, or the
+partition did not stop the exchange.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
 import signal
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
-from contextlib import ExitStack
+from contextlib import ExitStack, contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import torch
 
-from live_team import (
-    Monitor, Team, TeamSettings, consensus_distance, distance_to_others, pairwise_rms, prepare, say, write_team,
-)
+from live_team import Monitor, Team, TeamSettings, Timeline, first_after, prepare, say, write_team
 from udon_mesh.agent.checkpoint import checkpoint_path, read_checkpoint_map
+from udon_mesh.agent.config import TeamConfig
+from udon_mesh.collect.collector import Collector, TeamView
 from udon_mesh.processes import AgentFailed
 from udon_mesh.evaluation.plots import plot_consensus_distance
 
@@ -73,6 +82,8 @@ class RecoveryConfig:
     agents: int = 3
     success_rate: float = 1.0  # every edge; 1.0: nothing is lost but what the kill and the partition take
     warmup_rounds: int = 60  # R: every agent has done this many rounds (and applied maps of every peer)
+    late_join_s: float = 20.0  # the last agent starts this many seconds after the others (0: all together)
+    probe_period_s: float = 10.0  # seconds between completion-ratio probes of the late joiner's catch-up
     kill: int = 1  # the agent killed with SIGKILL and restarted
     outage_s: float = 30.0  # seconds it stays dead (the others map on)
     recovery_bound_s: float = 180.0  # from its first round after the restart, for the distance to reach the threshold
@@ -83,100 +94,56 @@ class RecoveryConfig:
     sample_period_s: float = 1.0  # seconds between distance samples
     round_period_s: float = 0.5  # minimum seconds per agent round
     startup_timeout_s: float = 300.0  # for every agent to come up (torch import on busy cores)
+    control: bool = True  # then an undisturbed team (same settings, same late join) for the same rounds
     out: Path | None = None  # run folder; None: a new temporary one (kept)
 
 
-class Timeline:
-    """Distance samples and events of the run (t: seconds since the agents were started)."""
-
-    def __init__(self, monitor: Monitor, team: Team, cfg: RecoveryConfig):
-        self.monitor, self.team, self.cfg = monitor, team, cfg
-        self.t0 = time.monotonic()
-        self.samples: list[dict[str, Any]] = []  # {"t", "distance", "live", "event", "to_others"}
-        self.events: list[dict[str, Any]] = []  # {"t", "event", "distance"}
-        self._pending: list[str] = []  # events that the next sample carries
-
-    def now(self) -> float:
-        return round(time.monotonic() - self.t0, 2)
-
-    def mark(self, event: str) -> float:
-        """Note ``event`` now (the next sample carries it too); returns its t."""
-        t = self.now()
-        last = self.samples[-1]["distance"] if self.samples else None
-        self.events.append({"t": t, "event": event, "distance": last})
-        self._pending.append(event)
-        say(f"t={t:.1f}s {event} (distance {_fmt(last)})")
-        return t
-
-    def sample(self) -> dict[str, Any]:
-        """Fetch the live agents' snapshots and record their consensus distance."""
-        live = self.monitor.alive()
-        thetas = self.monitor.thetas(live, timeout=2.0) if live else {}
-        pairs = pairwise_rms(thetas)
-        row = {"t": self.now(), "distance": consensus_distance(pairs), "live": sorted(thetas),
-               "event": ", ".join(self._pending) or None,
-               "to_others": {str(a): round(d, 6) for a, d in distance_to_others(pairs).items()}}
-        self._pending = []
-        self.samples.append(row)
-        return row
-
-    def run_until(self, done: Callable[[dict[str, Any]], bool], bound_s: float) -> float | None:
-        """Sample every sample period (status messages pumped meanwhile) until ``done(sample)``; the seconds it
-        took, or None after ``bound_s``."""
-        began = time.monotonic()
-        while True:
-            fresh = self.samples and not self._pending and self.now() - self.samples[-1]["t"] < 0.3
-            row = self.samples[-1] if fresh else self.sample()
-            if done(row):
-                return round(time.monotonic() - began, 2)
-            if time.monotonic() - began > bound_s:
-                return None
-            deadline = time.monotonic() + self.cfg.sample_period_s
-            while (left := deadline - time.monotonic()) > 0:
-                self.team.check()
-                self.monitor.pump(min(left, 0.25))
-
-    def run_for(self, seconds: float) -> None:
-        began = time.monotonic()
-        self.run_until(lambda _row: time.monotonic() - began >= seconds, seconds + 60)
-
-    def run_process(self, cmd: list[str], log: Path) -> tuple[int, str]:
-        """Run ``cmd`` (output into ``log``), sampling meanwhile; (exit status, output). Killed on any way out."""
-        with open(log, "wb") as f:
-            proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT, env=_env())
-        try:
-            self.run_until(lambda _row: proc.poll() is not None, 120)
-            code = proc.wait(timeout=10)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-        return code, log.read_text(errors="replace")
-
-
-def _fmt(value: float | None) -> str:
-    return "-" if value is None else f"{value:.3g}"
-
-
 # -- the phases ---------------------------------------------------------------------------------------------------
-def warm_up(tl: Timeline, n: int, cfg: RecoveryConfig) -> dict[str, Any]:
-    """a. every agent up, R rounds done, maps of every peer applied; d_before."""
-    mon = tl.monitor
+def warm_up(tl: Timeline, n: int, cfg: RecoveryConfig, collector: Collector) -> dict[str, Any]:
+    """a. agents 0..n-2 up, the last one ``late_join_s`` later; R rounds done, maps of every peer applied, the
+    late joiner caught up (its completion ratio within 1 point of the least complete other's); d_before."""
+    mon, team, late = tl.monitor, tl.team, n - 1
     began = time.monotonic()
-    mon.wait(lambda: mon.alive() == set(range(n)), cfg.startup_timeout_s, "every agent's liveliness", tl.team.check)
+    first = set(range(n)) if cfg.late_join_s <= 0 else set(range(late))
+    mon.wait(lambda: first <= mon.alive(), cfg.startup_timeout_s, "the first agents' liveliness", team.check)
     up_s = time.monotonic() - began
-    tl.mark("all up")
+    tl.mark("all up" if len(first) == n else f"agents 0-{late - 1} up")
+    if len(first) < n:
+        tl.run_for(cfg.late_join_s)
+        team.start_agent(late)
+        tl.mark(f"late joiner {late} started")
+    if tl.run_until(lambda _row: mon.round(late) >= 0, cfg.startup_timeout_s) is None:
+        raise TimeoutError(f"agent {late} sent no status within {cfg.startup_timeout_s:g} s")
+    t_first = tl.mark(f"agent {late} mapping")
+    probes: list[dict[str, Any]] = []  # {"t", "completion": {agent: %}}, one per probe period
     everyone = [(i, j) for i in range(n) for j in range(n) if i != j]
-    took = tl.run_until(lambda _row: all(mon.round(i) >= cfg.warmup_rounds for i in range(n))
-                        and all(mon.applied(i, j) > 0 for i, j in everyone), cfg.startup_timeout_s)
-    if took is None:
-        raise TimeoutError(f"the warm-up ({cfg.warmup_rounds} rounds, maps of every peer) did not end within "
-                           f"{cfg.startup_timeout_s:g} s")
+
+    def ready(_row: dict[str, Any]) -> bool:
+        if not (probes and caught_up(probes[-1]["completion"], late)) and (
+                not probes or tl.now() - probes[-1]["t"] >= cfg.probe_period_s):
+            thetas = mon.thetas(mon.alive(), timeout=2.0)
+            probes.append({"t": tl.now(), "completion": {str(a): round(collector.score(th)[1]["completion_ratio"], 2)
+                                                         for a, th in sorted(thetas.items())}})
+        return (caught_up(probes[-1]["completion"], late) and all(mon.round(i) >= cfg.warmup_rounds for i in range(n))
+                and all(mon.applied(i, j) > 0 for i, j in everyone))
+
+    if tl.run_until(ready, cfg.startup_timeout_s) is None:
+        raise TimeoutError(f"the warm-up ({cfg.warmup_rounds} rounds, maps of every peer, the late joiner caught "
+                           f"up) did not end within {cfg.startup_timeout_s:g} s: completion {probes[-1]}")
     d_before = statistics.fmean([s["distance"] for s in tl.samples if len(s["live"]) == n][-3:])
     tl.mark("warm-up done")
+    done = next(p for p in probes if caught_up(p["completion"], late))
     return {"startup_s": round(up_s, 1), "warmup_s": round(time.monotonic() - began, 1), "d_before": d_before,
+            "late_joiner": {"agent": late, "started_after_s": cfg.late_join_s, "caught_up_s": round(done["t"] - t_first, 1),
+                            "completion_probes": [{**p, "t": round(p["t"] - t_first, 1)} for p in probes]},
             "rounds": {str(i): mon.round(i) for i in range(n)},
             "frames": {str(i): f"{mon.status(i).get('frames')}/{mon.status(i).get('frames_total')}" for i in range(n)}}
+
+
+def caught_up(completion: dict[str, float], late: int) -> bool:
+    """The late joiner's completion ratio (%) is within 1 point of the least complete other agent's."""
+    others = [c for a, c in completion.items() if a != str(late)]
+    return str(late) in completion and bool(others) and completion[str(late)] >= min(others) - 1.0
 
 
 def kill_and_restart(tl: Timeline, n: int, threshold: float, cfg: RecoveryConfig, ckpt_dir: Path) -> dict[str, Any]:
@@ -207,14 +174,12 @@ def kill_and_restart(tl: Timeline, n: int, threshold: float, cfg: RecoveryConfig
     def recovered(row: dict[str, Any]) -> bool:
         return len(row["live"]) == n and row["distance"] <= threshold
 
-    took = None
-    if tl.run_until(recovered, cfg.recovery_bound_s) is not None:
-        took = first_after(tl, t_back, recovered)
-        tl.mark(f"recovered ({took:.0f} s after agent {k} was back)")
+    tl.run_for(cfg.recovery_bound_s)  # the whole window, also for the comparison with the control team
+    took = first_after(tl, t_back, recovered)
     resumed = team.events(k, "resumed")
     after = [s["distance"] for s in tl.samples if s["t"] >= t_restart and len(s["live"]) == n]
     return {
-        "agent": k, "t_kill": t_kill, "t_restart": t_restart,
+        "agent": k, "t_kill": t_kill, "t_restart": t_restart, "t_back": t_back,
         "last_round_before_kill": last_round, "last_checkpoint_round": saved.round,
         "resumed_from_round": resumed[-1]["round"] if resumed else None,
         "continued_at_round": resumed[-1]["continue_round"] if resumed else None,
@@ -294,8 +259,7 @@ def partition_and_heal(tl: Timeline, n: int, threshold: float, cfg: RecoveryConf
     def back(row: dict[str, Any]) -> bool:
         return len(row["live"]) == n and row["distance"] <= threshold
 
-    if tl.run_until(back, max(0.0, cfg.heal_bound_s - (time.monotonic() - healed))) is not None:
-        tl.mark(f"reconverged ({first_after(tl, t_heal, back):.0f} s after heal)")
+    tl.run_for(max(0.0, cfg.heal_bound_s - (time.monotonic() - healed)))  # the whole window (the control team)
     tl.run_for(min(10.0, cfg.hold_s / 2))  # rounds after heal for the loss "after"
     held = heal_round - cut_round
     loss = {"before": mon.loss(p, cut_round - held, cut_round), "during": mon.loss(p, cut_round, heal_round),
@@ -319,57 +283,135 @@ def partition_and_heal(tl: Timeline, n: int, threshold: float, cfg: RecoveryConf
     }
 
 
-def first_after(tl: Timeline, t0: float, done: Callable[[dict[str, Any]], bool]) -> float | None:
-    """Seconds from ``t0`` to the first sample at or after it for which ``done(sample)``; None if none is."""
-    return next((round(s["t"] - t0, 1) for s in tl.samples if s["t"] >= t0 and done(s)), None)
-
-
 # -- the run -----------------------------------------------------------------------------------------------------
-def run(cfg: RecoveryConfig) -> dict[str, Any]:
-    """The three phases (module doc); every agent is stopped on every way out."""
-    began = time.monotonic()
-    folder = Path(cfg.out) if cfg.out else Path(tempfile.mkdtemp(prefix="bench_recovery_"))
-    settings = TeamSettings(n_agents=cfg.agents, success=cfg.success_rate, round_period_s=cfg.round_period_s)
-    team_cfg = write_team(folder, settings, "recovery")
-    n, config = cfg.agents, Path(team_cfg.file)
+def team_settings(cfg: RecoveryConfig) -> TeamSettings:
+    return TeamSettings(n_agents=cfg.agents, success=cfg.success_rate, round_period_s=cfg.round_period_s)
+
+
+@contextmanager
+def team_run(cfg: RecoveryConfig, folder: Path, prefix: str) -> Iterator[tuple[Timeline, TeamConfig, Collector, dict]]:
+    """A team of ``cfg.agents`` in ``folder`` (agents 0..n-2 started; warm_up starts the late joiner) with its
+    observer, timeline and scorer (udon-collect's, against the room's GT over the team trajectory); on every way
+    out the agents get SIGTERM and their exit codes go into the dict."""
+    settings = team_settings(cfg)
+    team_cfg = write_team(folder, settings, prefix)
     dataset = prepare(team_cfg)
-    out: dict[str, Any] = {"config": {**asdict(cfg), "out": str(folder)}, "team": settings.describe(),
-                           "distance": "mean over agent pairs i < j of RMS(Theta_i - Theta_j) over every [P, F] "
-                                       "hash-grid entry, from the live agents' snapshots"}
-    connect = team_cfg.entry(next(i for i in range(n) if i != cfg.partition)).listen[0]
+    ended: dict[str, Any] = {}
     with ExitStack() as stack:  # the agents are stopped and the observer closed, whatever happens
         mon = stack.enter_context(Monitor(team_cfg, dataset))
         team = Team(team_cfg, settings.threads)
         stack.callback(team.close)
-        team.start()
-        tl = Timeline(mon, team, cfg)
-        out["agent_commands"] = [" ".join(team.command(i)) for i in range(n)]
+        for i in range(cfg.agents if cfg.late_join_s <= 0 else cfg.agents - 1):
+            team.start_agent(i)
+        tl = Timeline(mon, team, cfg.sample_period_s)
+        collector = Collector(TeamView.from_team_config(team_cfg), dataset, folder / "collect", report=False)
         try:
-            out["warmup"] = warm_up(tl, n, cfg)
+            yield tl, team_cfg, collector, ended
+        finally:
+            tl.mark("stop (SIGTERM)")
+            ended["exit_codes"] = {str(a): c for a, c in team.stop(30.0).items()}
+
+
+def run(cfg: RecoveryConfig) -> dict[str, Any]:
+    """The three phases (module doc), then the control team; every agent is stopped on every way out."""
+    began = time.monotonic()
+    folder = Path(cfg.out) if cfg.out else Path(tempfile.mkdtemp(prefix="bench_recovery_"))
+    n, ref_agent = cfg.agents, min(i for i in range(cfg.agents) if i != cfg.kill)
+    out: dict[str, Any] = {"config": {**asdict(cfg), "out": str(folder)},
+                           "distance": "mean over agent pairs i < j of RMS(Theta_i - Theta_j) over every [P, F] "
+                                       "hash-grid entry, from the live agents' snapshots"}
+    with team_run(cfg, folder, "recovery") as (tl, team_cfg, collector, ended):
+        out["team"] = team_settings(cfg).describe()
+        out["agent_commands"] = [" ".join(tl.team.command(i)) for i in range(n)]
+        connect = team_cfg.entry(next(i for i in range(n) if i != cfg.partition)).listen[0]
+        try:
+            out["warmup"] = warm_up(tl, n, cfg, collector)
             out["threshold"] = threshold = out["warmup"]["d_before"] * (1 + cfg.tolerance)
             out["kill"] = kill_and_restart(tl, n, threshold, cfg, team_cfg.checkpoint_dir())
-            out["partition"] = partition_and_heal(tl, n, threshold, cfg, config, connect)
-            team.check()
+            out["partition"] = partition_and_heal(tl, n, threshold, cfg, Path(team_cfg.file), connect)
+            tl.team.check()
             out["all_alive"] = True
         except (TimeoutError, AgentFailed, RuntimeError) as err:
             out["error"] = str(err)
             out["all_alive"] = not isinstance(err, AgentFailed)
             say(f"failed: {err}")
-        tl.mark("stop (SIGTERM)")
-        codes = team.stop(30.0)
-    out["exit_codes"] = {str(a): c for a, c in codes.items()}
-    out["all_exit_zero"] = bool(codes) and all(c == 0 for c in codes.values())
+    out["exit_codes"] = ended["exit_codes"]
+    out["all_exit_zero"] = bool(ended["exit_codes"]) and all(c == 0 for c in ended["exit_codes"].values())
+    reference = None
+    if cfg.control and "error" not in out:
+        until = tl.samples[-1]["rounds"].get(str(ref_agent), 0)
+        say(f"control: an undisturbed team until agent {ref_agent} has done {until} rounds")
+        try:
+            out["control"] = control_run(cfg, folder / "control", ref_agent, until, time.monotonic() - began)
+            reference = control_reference(out["control"]["series"], ref_agent)
+            compare_with_control(out, tl, reference, cfg)
+        except (TimeoutError, AgentFailed) as err:
+            out["error"] = f"control team: {err}"
+            say(f"failed: {out['error']}")
     out["events"] = tl.events
     out["series"] = tl.samples
-    out["plot"] = str(plot(tl, out.get("threshold"), folder / "recovery.png"))
+    out["plot"] = str(plot(tl, out.get("threshold"), reference, folder / "recovery.png"))
     out["run_folder"] = str(folder)
     out["wall_s"] = round(time.monotonic() - began, 1)
     return out
 
 
-def plot(tl: Timeline, threshold: float | None, path: Path) -> Path:
+def control_run(cfg: RecoveryConfig, folder: Path, ref_agent: int, until_round: int, bound_s: float) -> dict:
+    """The same team, scene and late join, left alone until agent ``ref_agent`` has done ``until_round`` rounds:
+    how far apart the maps drift on their own (the distance grows with training, also without any failure)."""
+    with team_run(cfg, folder, "control") as (tl, _team_cfg, collector, ended):
+        warmup = warm_up(tl, cfg.agents, cfg, collector)
+        if tl.run_until(lambda _row: tl.monitor.round(ref_agent) >= until_round, bound_s) is None:
+            say(f"control: agent {ref_agent} did not reach round {until_round} within {bound_s:.0f} s")
+    return {"run_folder": str(folder), "warmup": warmup, "until_round": until_round, "exit_codes": ended["exit_codes"],
+            "series": [{"t": s["t"], "rounds": s["rounds"], "distance": s["distance"]} for s in tl.samples
+                       if len(s["live"]) == cfg.agents]}
+
+
+def control_reference(series: list[dict], ref_agent: int, window: int = 10) -> Callable[[dict], float | None]:
+    """sample -> the control team's distance at the sample's round of ``ref_agent`` (the median of the control
+    samples within ``window`` rounds of it), None outside the control's rounds."""
+    points = [(s["rounds"][str(ref_agent)], s["distance"]) for s in series if str(ref_agent) in s["rounds"]]
+
+    def at(row: dict[str, Any]) -> float | None:
+        r = row.get("rounds", {}).get(str(ref_agent))
+        near = [d for rr, d in points if r is not None and abs(rr - r) <= window]
+        return statistics.median(near) if near else None
+
+    return at
+
+
+def compare_with_control(out: dict[str, Any], tl: Timeline, reference: Callable[[dict], float | None],
+                         cfg: RecoveryConfig) -> None:
+    """Recovery and reconvergence against the control team at the same round (within the tolerance)."""
+    n = cfg.agents
+
+    def agrees(row: dict[str, Any]) -> bool:
+        ref = reference(row)
+        return len(row["live"]) == n and ref is not None and row["distance"] <= ref * (1 + cfg.tolerance)
+
+    kill, part = out["kill"], out["partition"]
+    before = [s for s in tl.samples if s["t"] < kill["t_kill"] and len(s["live"]) == n][-3:]
+    kill["control_distance_at_kill"] = _mean_or_none([reference(s) for s in before])
+    took = first_after(tl, kill["t_back"], agrees)
+    kill["recovery_vs_control_s"] = took
+    kill["recovered_vs_control"] = took is not None and took <= cfg.recovery_bound_s
+    took = first_after(tl, part["t_heal"], agrees)
+    part["reconverged_vs_control_s"] = took
+    part["reconverged_vs_control"] = took is not None and took <= cfg.heal_bound_s
+    part["control_distance_at_end"] = _mean_or_none([reference(s) for s in tl.samples[-5:]])
+
+
+def _mean_or_none(values: list[float | None]) -> float | None:
+    got = [v for v in values if v is not None]
+    return statistics.fmean(got) if got else None
+
+
+def plot(tl: Timeline, threshold: float | None, reference: Callable[[dict], float | None] | None, path: Path) -> Path:
     times = [s["t"] for s in tl.samples]
     lines = {"consensus distance (live agents)": [s["distance"] for s in tl.samples]}
+    if reference is not None:
+        lines["undisturbed team at the same round"] = [reference(s) for s in tl.samples]
     for a in range(tl.team.n_agents):
         lines[f"agent {a} to the others"] = [s["to_others"].get(str(a)) for s in tl.samples]
     if threshold is not None:
@@ -378,18 +420,14 @@ def plot(tl: Timeline, threshold: float | None, path: Path) -> Path:
                                    title="bench_recovery: consensus distance over time", log_y="linear")
 
 
-def _env() -> dict[str, str]:
-    """The environment of udon-link: this repository on PYTHONPATH, wide lines (its edge list is parsed)."""
-    return {**os.environ, "COLUMNS": "200", "PYTHONPATH": os.pathsep.join(
-        filter(None, (str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH"))))}
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     d = RecoveryConfig()
     ap.add_argument("--agents", type=int, default=d.agents)
     ap.add_argument("--success-rate", type=float, default=d.success_rate)
     ap.add_argument("--warmup-rounds", type=int, default=d.warmup_rounds)
+    ap.add_argument("--late-join", type=float, default=d.late_join_s,
+                    help="seconds after the others that the last agent starts (0: together)")
     ap.add_argument("--kill", type=int, default=d.kill, help="agent to kill -9 and restart")
     ap.add_argument("--outage", type=float, default=d.outage_s, help="seconds it stays dead")
     ap.add_argument("--recovery-bound", type=float, default=d.recovery_bound_s)
@@ -399,6 +437,8 @@ def main() -> None:
     ap.add_argument("--tolerance", type=float, default=d.tolerance)
     ap.add_argument("--sample-period", type=float, default=d.sample_period_s)
     ap.add_argument("--round-period", type=float, default=d.round_period_s)
+    ap.add_argument("--no-control", action="store_true",
+                    help="skip the undisturbed control team (then only the pre-crash threshold is checked)")
     ap.add_argument("--out", type=Path, default=None, help="run folder (default: a temporary one, kept)")
     args = ap.parse_args()
     if not (args.agents >= 2 and 0 <= args.kill < args.agents and 0 <= args.partition < args.agents):
@@ -409,12 +449,14 @@ def main() -> None:
         agents=args.agents, success_rate=args.success_rate, warmup_rounds=args.warmup_rounds, kill=args.kill,
         outage_s=args.outage, recovery_bound_s=args.recovery_bound, partition=args.partition, hold_s=args.hold,
         heal_bound_s=args.heal_bound, tolerance=args.tolerance, sample_period_s=args.sample_period,
-        round_period_s=args.round_period, out=args.out))
+        round_period_s=args.round_period, late_join_s=args.late_join, control=not args.no_control, out=args.out))
     print(json.dumps({"command": " ".join(["python", *sys.argv]), **res}, indent=2))
     kill, part = res.get("kill", {}), res.get("partition", {})
-    ok = ("error" not in res and res["all_alive"] and res["all_exit_zero"] and kill.get("recovered")
+    which = "_vs_control" if "control" in res else ""  # without a control: the pre-crash threshold
+    ok = ("error" not in res and res["all_alive"] and res["all_exit_zero"] and kill.get("recovered" + which)
           and kill.get("resumed_from_last_checkpoint") and kill.get("others_kept_mapping")
-          and part.get("reconverged") and part.get("all_kept_mapping") and part.get("exchange_with_cut_agent_stopped"))
+          and part.get("reconverged" + which) and part.get("all_kept_mapping")
+          and part.get("exchange_with_cut_agent_stopped"))
     sys.exit(0 if ok else 1)
 
 

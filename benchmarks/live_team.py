@@ -6,7 +6,8 @@ team key, ``logs/agent_<id>.log`` and ``checkpoints/``. Each agent runs udon dem
 (``udon-agent --id I --config agents.toml --dataset demo-room``) with ``--log-json``, as its own process group
 with PR_SET_PDEATHSIG (udon_mesh.processes.Team), so a benchmark that dies takes its agents along; :class:`Team`
 adds starting one agent again (the same command: it resumes from its checkpoint) and ``kill -9`` of one.
-:class:`Monitor` is udon-collect's read-only observer (LiveSource): liveliness, status messages, snapshots.
+:class:`Monitor` is udon-collect's read-only observer (LiveSource): liveliness, status messages, snapshots;
+:class:`Timeline` samples the consensus distance of the live agents and notes events.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import json
 import math
 import os
 import statistics
+import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -247,3 +249,88 @@ def distance_to_others(pairs: dict[tuple[int, int], float]) -> dict[int, float]:
 def say(text: str) -> None:
     """A progress line on stderr (stdout carries only the JSON)."""
     print(f"[{time.strftime('%H:%M:%S')}] {text}", file=sys.stderr, flush=True)
+
+
+class Timeline:
+    """Distance samples and events of the run (t: seconds since the agents were started)."""
+
+    def __init__(self, monitor: Monitor, team: Team, sample_period_s: float):
+        self.monitor, self.team, self.sample_period_s = monitor, team, sample_period_s
+        self.t0 = time.monotonic()
+        self.samples: list[dict[str, Any]] = []  # {"t", "distance", "live", "event", "rounds", "pairs", "to_others"}
+        self.events: list[dict[str, Any]] = []  # {"t", "event", "distance"}
+        self._pending: list[str] = []  # events that the next sample carries
+
+    def now(self) -> float:
+        return round(time.monotonic() - self.t0, 2)
+
+    def mark(self, event: str) -> float:
+        """Note ``event`` now (the next sample carries it too); returns its t."""
+        t = self.now()
+        last = self.samples[-1]["distance"] if self.samples else None
+        self.events.append({"t": t, "event": event, "distance": last})
+        self._pending.append(event)
+        say(f"t={t:.1f}s {event} (distance {_fmt(last)})")
+        return t
+
+    def sample(self) -> dict[str, Any]:
+        """Fetch the live agents' snapshots and record their consensus distance."""
+        live = self.monitor.alive()
+        thetas = self.monitor.thetas(live, timeout=2.0) if live else {}
+        pairs = pairwise_rms(thetas)
+        row = {"t": self.now(), "distance": consensus_distance(pairs), "live": sorted(thetas),
+               "event": ", ".join(self._pending) or None,
+               "rounds": {str(a): self.monitor.round(a) for a in sorted(thetas)},
+               "pairs": {f"{i}-{j}": round(d, 6) for (i, j), d in pairs.items()},
+               "to_others": {str(a): round(d, 6) for a, d in distance_to_others(pairs).items()}}
+        self._pending = []
+        self.samples.append(row)
+        return row
+
+    def run_until(self, done: Callable[[dict[str, Any]], bool], bound_s: float) -> float | None:
+        """Sample every sample period (status messages pumped meanwhile) until ``done(sample)``; the seconds it
+        took, or None after ``bound_s``."""
+        began = time.monotonic()
+        while True:
+            fresh = self.samples and not self._pending and self.now() - self.samples[-1]["t"] < 0.3
+            row = self.samples[-1] if fresh else self.sample()
+            if done(row):
+                return round(time.monotonic() - began, 2)
+            if time.monotonic() - began > bound_s:
+                return None
+            deadline = time.monotonic() + self.sample_period_s
+            while (left := deadline - time.monotonic()) > 0:
+                self.team.check()
+                self.monitor.pump(min(left, 0.25))
+
+    def run_for(self, seconds: float) -> None:
+        began = time.monotonic()
+        self.run_until(lambda _row: time.monotonic() - began >= seconds, seconds + 60)
+
+    def run_process(self, cmd: list[str], log: Path) -> tuple[int, str]:
+        """Run ``cmd`` (output into ``log``), sampling meanwhile; (exit status, output). Killed on any way out."""
+        with open(log, "wb") as f:
+            proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT, env=tool_env())
+        try:
+            self.run_until(lambda _row: proc.poll() is not None, 120)
+            code = proc.wait(timeout=10)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        return code, log.read_text(errors="replace")
+
+
+def _fmt(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3g}"
+
+
+def first_after(tl: Timeline, t0: float, done: Callable[[dict[str, Any]], bool]) -> float | None:
+    """Seconds from ``t0`` to the first sample at or after it for which ``done(sample)``; None if none is."""
+    return next((round(s["t"] - t0, 1) for s in tl.samples if s["t"] >= t0 and done(s)), None)
+
+
+def tool_env() -> dict[str, str]:
+    """The environment of udon-link: this repository on PYTHONPATH, wide lines (its edge list is parsed)."""
+    return {**os.environ, "COLUMNS": "200", "PYTHONPATH": os.pathsep.join(
+        filter(None, (str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH"))))}

@@ -184,10 +184,10 @@ class Collector:
         scores: dict[str, dict | None] = {}
         for m in maps:
             say(f"meshing agent {m.agent_id}")
-            meshes[f"agent {m.agent_id}"], scores[f"agent {m.agent_id}"] = self._score(m.theta)
+            meshes[f"agent {m.agent_id}"], scores[f"agent {m.agent_id}"] = self.score(m.theta)
         if len(maps) > 1:
             say("meshing the fused map")
-            meshes[FUSED], scores[FUSED] = self._score(self.fused_theta(maps))
+            meshes[FUSED], scores[FUSED] = self.score(self.fused_theta(maps))
         missing = sorted(set(range(self.view.n_agents)) - {m.agent_id for m in maps})
         if missing:
             notes.append(f"no map from agent(s) {', '.join(map(str, missing))} of {self.view.n_agents}; the fused map "
@@ -232,7 +232,8 @@ class Collector:
                                   trajectories=self._trajectories(maps), notes=[_progress_note(maps)] + notes)
         return CollectResult(metrics, rows, paths, metrics_path, report, notes)
 
-    def _score(self, theta: torch.Tensor) -> tuple[trimesh.Trimesh, dict | None]:
+    def score(self, theta: torch.Tensor) -> tuple[trimesh.Trimesh, dict | None]:
+        """The mesh of map ``theta`` [P, F] and its metrics against the culled GT (None: the dataset has none)."""
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=".*empty mesh.*")  # an untrained map meshes to nothing
             mesh = self.scorer.mesh(self._field_of(theta))
