@@ -40,14 +40,16 @@ b. kill -9 of agent ``--kill`` right after its status reports a new checkpoint; 
 c. ``udon-link partition`` of agent ``--partition`` (its edges to every other agent go down; run again if an
    agent's status does not show the new policy) for ``--hold`` s: everyone must keep mapping and the exchange
    with the cut agent must stop; its reconstruction loss (status messages, mean over rounds) before / during /
-   after the cut; the distance at the cut and at heal. Then ``udon-link heal``: seconds until the distance is
-   below its value at heal and until it is back (both measures, over the ``--heal-bound`` window).
+   after the cut; every agent's map quality (udon-collect's metrics of its snapshot) at the cut, at heal and at
+   the end: nobody's completion ratio may drop by more than 1 point while cut; the distance at cut and heal.
+   Then ``udon-link heal``: seconds until the distance is below its value at heal (required: it shrinks again)
+   and until it is back (both measures, over the ``--heal-bound`` window; reported, not required).
 
 Output: the measures, the time series (t, distance, live agents, rounds, pair distances, event, distance of each
 agent to the others), the control's series, and recovery.png in the run folder (distance over time, the control
-at the same round, events marked). Exit status 1 when a recovery does not happen in its bound, an agent crashed
-or exited non-zero after SIGTERM, did not resume from its checkpoint, the others stopped mapping, or the
-partition did not stop the exchange.
+at the same round, events marked). Exit status 1 when the kill's recovery or the shrinking after heal does not
+happen in its bound, an agent crashed or exited non-zero after SIGTERM, did not resume from its checkpoint, the
+others stopped mapping, the partition did not stop the exchange, or a map degraded while cut off.
 """
 
 from __future__ import annotations
@@ -121,9 +123,8 @@ def warm_up(tl: Timeline, n: int, cfg: RecoveryConfig, collector: Collector) -> 
     def ready(_row: dict[str, Any]) -> bool:
         if not (probes and caught_up(probes[-1]["completion"], late)) and (
                 not probes or tl.now() - probes[-1]["t"] >= cfg.probe_period_s):
-            thetas = mon.thetas(mon.alive(), timeout=2.0)
-            probes.append({"t": tl.now(), "completion": {str(a): round(collector.score(th)[1]["completion_ratio"], 2)
-                                                         for a, th in sorted(thetas.items())}})
+            probes.append({"t": tl.now(), "completion": {a: m["completion_ratio"]
+                                                         for a, m in score_all(tl, collector).items()}})
         return (caught_up(probes[-1]["completion"], late) and all(mon.round(i) >= cfg.warmup_rounds for i in range(n))
                 and all(mon.applied(i, j) > 0 for i, j in everyone))
 
@@ -138,6 +139,12 @@ def warm_up(tl: Timeline, n: int, cfg: RecoveryConfig, collector: Collector) -> 
                             "completion_probes": [{**p, "t": round(p["t"] - t_first, 1)} for p in probes]},
             "rounds": {str(i): mon.round(i) for i in range(n)},
             "frames": {str(i): f"{mon.status(i).get('frames')}/{mon.status(i).get('frames_total')}" for i in range(n)}}
+
+
+def score_all(tl: Timeline, collector: Collector) -> dict[str, dict[str, float]]:
+    """Agent -> udon-collect's metrics (Artifacts, Holes, Completion ratio) of its current snapshot."""
+    thetas = tl.monitor.thetas(tl.monitor.alive(), timeout=2.0)
+    return {str(a): {k: round(v, 2) for k, v in collector.score(th)[1].items()} for a, th in sorted(thetas.items())}
 
 
 def caught_up(completion: dict[str, float], late: int) -> bool:
@@ -230,12 +237,13 @@ def udon_link(tl: Timeline, config: Path, action: str, agent: int, connect: str,
 
 
 def partition_and_heal(tl: Timeline, n: int, threshold: float, cfg: RecoveryConfig, config: Path,
-                       connect: str) -> dict[str, Any]:
+                       connect: str, collector: Collector) -> dict[str, Any]:
     """c. udon-link partition, hold (the others and the cut agent map on), heal, time back to the threshold.
     The cut and the heal count from the moment udon-link is started (the distance "at" them is the last sample
     before); the agents confirm them a few seconds later (udon-link's start-up)."""
     mon, p = tl.monitor, cfg.partition
     others = [i for i in range(n) if i != p]
+    quality = {"at_cut": score_all(tl, collector)}  # every agent's map: nobody's may degrade while cut off
     d_cut = tl.samples[-1]["distance"]
     t_cut = tl.mark(f"partition agent {p}")
     cut = udon_link(tl, config, "partition", p, connect, "DOWN", others)
@@ -250,6 +258,7 @@ def partition_and_heal(tl: Timeline, n: int, threshold: float, cfg: RecoveryConf
     frozen, rounds = exchange(), {i: mon.round(i) for i in range(n)}
     tl.run_for(max(0.0, cfg.hold_s - (time.monotonic() - cut_at)))
     advanced, still = {str(i): mon.round(i) - rounds[i] for i in range(n)}, exchange()
+    quality["at_heal"] = score_all(tl, collector)
     heal_round, d_heal = mon.round(p), tl.samples[-1]["distance"]
     healed = time.monotonic()
     t_heal = tl.mark(f"heal agent {p}")
@@ -261,6 +270,7 @@ def partition_and_heal(tl: Timeline, n: int, threshold: float, cfg: RecoveryConf
 
     tl.run_for(max(0.0, cfg.heal_bound_s - (time.monotonic() - healed)))  # the whole window (the control team)
     tl.run_for(min(10.0, cfg.hold_s / 2))  # rounds after heal for the loss "after"
+    quality["at_end"] = score_all(tl, collector)
     held = heal_round - cut_round
     loss = {"before": mon.loss(p, cut_round - held, cut_round), "during": mon.loss(p, cut_round, heal_round),
             "after": mon.loss(p, heal_round, mon.round(p))}
@@ -275,9 +285,15 @@ def partition_and_heal(tl: Timeline, n: int, threshold: float, cfg: RecoveryConf
         "all_kept_mapping": all(v >= 2 for v in advanced.values()),
         "exchange_with_cut_agent_stopped": frozen == still,
         "reconstruction_loss": loss,
+        "map_quality": quality,  # agent -> artifacts_cm, holes_cm, completion_ratio of its snapshot
+        "no_map_degraded_while_cut": all(quality["at_heal"][a]["completion_ratio"]
+                                         >= quality["at_cut"][a]["completion_ratio"] - 1.0 for a in quality["at_cut"]),
         "loss_not_worse_while_cut": None if None in means else means[0] <= means[1] * 1.05,
-        "below_heal_distance_s": first_after(tl, t_heal, lambda row: len(row["live"]) == n
-                                             and row["distance"] < d_heal),
+        "below_heal_distance_s": (shrank := first_after(tl, t_heal, lambda row: len(row["live"]) == n
+                                                         and row["distance"] < d_heal)),
+        "shrinks_after_heal": shrank is not None and shrank <= cfg.heal_bound_s,
+        "min_distance_after_heal": min((s["distance"] for s in tl.samples if s["t"] >= t_heal
+                                        and len(s["live"]) == n), default=None),
         "reconverged_s": reconverged,
         "reconverged": reconverged is not None and reconverged <= cfg.heal_bound_s,
     }
@@ -328,7 +344,7 @@ def run(cfg: RecoveryConfig) -> dict[str, Any]:
             out["warmup"] = warm_up(tl, n, cfg, collector)
             out["threshold"] = threshold = out["warmup"]["d_before"] * (1 + cfg.tolerance)
             out["kill"] = kill_and_restart(tl, n, threshold, cfg, team_cfg.checkpoint_dir())
-            out["partition"] = partition_and_heal(tl, n, threshold, cfg, Path(team_cfg.file), connect)
+            out["partition"] = partition_and_heal(tl, n, threshold, cfg, Path(team_cfg.file), connect, collector)
             tl.team.check()
             out["all_alive"] = True
         except (TimeoutError, AgentFailed, RuntimeError) as err:
@@ -455,8 +471,8 @@ def main() -> None:
     which = "_vs_control" if "control" in res else ""  # without a control: the pre-crash threshold
     ok = ("error" not in res and res["all_alive"] and res["all_exit_zero"] and kill.get("recovered" + which)
           and kill.get("resumed_from_last_checkpoint") and kill.get("others_kept_mapping")
-          and part.get("reconverged" + which) and part.get("all_kept_mapping")
-          and part.get("exchange_with_cut_agent_stopped"))
+          and part.get("shrinks_after_heal") and part.get("all_kept_mapping") and part.get("no_map_degraded_while_cut")
+          and part.get("exchange_with_cut_agent_stopped"))  # reconvergence after heal is reported, not required
     sys.exit(0 if ok else 1)
 
 

@@ -1,0 +1,88 @@
+"""Where an agent's Artifacts come from: space its own frames observed, or space only its peers observed.
+
+Run: ``.venv/bin/python benchmarks/artifacts_by_view.py RUN_DIR [RUN_DIR ...]`` on ``udon sim`` / ``udon bench``
+run folders (config.json, metrics.json, meshes/agent_<i>.ply; synthetic-room runs, or ``--dataset NAME``);
+prints one JSON object (a list of runs) and a table on stderr.
+
+Artifacts (paper; NICE-SLAM accuracy) is the mean distance from samples of an agent's mesh to the nearest
+ground-truth sample. This script redoes that computation as ``evaluation.metrics.reconstruction_metrics`` does
+(the run's EvalConfig: the GT culled to the team's trajectory, the same sample counts and seeds, the saved mesh)
+and splits the mean into two additive parts by where each mesh sample lies: inside the space the agent's *own*
+frames observed (frustum + occlusion, ``evaluation.evaluate.observed_mask_fn``, every ``cull_stride``-th own
+frame) or only in space its peers' frames observed. ``artifacts_cm`` = ``own_cm`` + ``peer_only_cm``. Also the
+share of samples more than 5 cm from the GT in each part. ``check_artifacts_cm`` is metrics.json's value for
+the agent: the two differ only by the PLY round trip of the mesh.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+
+from udon_mesh.data.registry import open_dataset
+from udon_mesh.data.splits import SplitConfig, agent_frames
+from udon_mesh.evaluation.evaluate import EvalConfig, Scorer, observed_mask_fn
+from udon_mesh.evaluation.metrics import nearest_distances, sample_surface
+
+FAR_M = 0.05  # "far" samples: beyond the completion tolerance
+
+
+def split_run(run: Path, dataset_name: str) -> dict:
+    cfg = json.loads((run / "config.json").read_text())
+    metrics = json.loads((run / "metrics.json").read_text())
+    ev = EvalConfig(**cfg["eval"])
+    split = SplitConfig(mode=cfg["split"]["mode"], ranges=tuple(tuple(r) for r in cfg["split"]["ranges"]),
+                        stride=cfg["split"]["stride"])
+    ds = open_dataset(dataset_name)
+    scorer = Scorer(ds, range(len(ds)), ev)  # the simulator's: the whole team's trajectory
+    gt_rng = np.random.default_rng(np.random.SeedSequence(ev.seed).spawn(2)[1])
+    gt_pts = sample_surface(scorer.gt, ev.n_samples, gt_rng)  # [n, 3], as reconstruction_metrics
+    n = cfg["n_agents"]
+    agents = []
+    for a in range(n):
+        own = agent_frames(len(ds), n, a, split)[:: ev.cull_stride]
+        seen = observed_mask_fn(ds.poses()[own], ds.intrinsics, [ds[i].depth for i in own], ev.mask_margin)
+        mesh = trimesh.load(run / "meshes" / f"agent_{a}.ply", process=False)
+        rec_rng = np.random.default_rng(np.random.SeedSequence(ev.seed).spawn(2)[0])
+        pts = sample_surface(mesh, ev.n_samples, rec_rng)  # [n, 3]
+        d = nearest_distances(pts, gt_pts)  # [n] metres
+        in_own = seen(torch.as_tensor(pts)).numpy()  # [n] bool
+        agents.append({
+            "agent": a, "artifacts_cm": float(d.mean() * 100), "own_cm": float((d * in_own).mean() * 100),
+            "peer_only_cm": float((d * ~in_own).mean() * 100), "own_share": float(in_own.mean()),
+            "far_own_pct": float(np.mean((d > FAR_M) & in_own) * 100),
+            "far_peer_only_pct": float(np.mean((d > FAR_M) & ~in_own) * 100),
+            "check_artifacts_cm": metrics["per_agent"][a]["artifacts_cm"],
+        })
+    keys = [k for k in agents[0] if k != "agent"]
+    return {"run": str(run), "method": cfg["method"], "seed": cfg["seed"], "rounds": metrics.get("rounds"),
+            "messages_delivered": metrics.get("messages_delivered"), "agents": agents,
+            "mean": {k: statistics.fmean(x[k] for x in agents) for k in keys}}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", type=Path, help="udon sim run folders")
+    ap.add_argument("--dataset", default="synthetic-room", help="the runs' dataset (default: the built-in scene)")
+    args = ap.parse_args()
+    missing = [str(r) for r in args.runs if not (r / "config.json").is_file() or not (r / "meshes").is_dir()]
+    if missing:
+        sys.exit(f"not a finished udon sim run folder (config.json, meshes/): {', '.join(missing)}")
+    out = [split_run(r, args.dataset) for r in args.runs]
+    for r in out:
+        m = r["mean"]
+        print(f"{Path(r['run']).name:28s} artifacts {m['artifacts_cm']:5.2f} cm = own view {m['own_cm']:.2f} + "
+              f"peer-only {m['peer_only_cm']:.2f} | > 5 cm: own {m['far_own_pct']:.1f} %, peer-only "
+              f"{m['far_peer_only_pct']:.1f} % (metrics.json {m['check_artifacts_cm']:.2f})", file=sys.stderr)
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
