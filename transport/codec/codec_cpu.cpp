@@ -25,6 +25,7 @@
 #include <stdexcept>
 #include <string>
 #include <type_traits>
+#include <utility>
 #include <vector>
 
 namespace py = pybind11;
@@ -79,6 +80,35 @@ template <typename T>
 void shrink(py::array_t<T>& a, int64_t k) {
   a.resize(std::vector<py::ssize_t>{static_cast<py::ssize_t>(k)}, false);
 }
+
+// What a version changed, as commit / commit_onto / advance_* return it: indices, old and new theta and counters,
+// allocated for `cap` elements and cut to the k kept. put() writes slot k; the caller advances k when it keeps it.
+struct Changes {
+  py::array_t<int64_t> idx;
+  py::array_t<float> old_t;
+  py::array_t<int32_t> old_c;
+  py::array_t<float> new_t;
+  py::array_t<int32_t> new_c;
+  int64_t* pi;
+  float *pot, *pnt;
+  int32_t *poc, *pnc;
+
+  explicit Changes(int64_t cap)
+      : idx(out<int64_t>(cap)), old_t(out<float>(cap)), old_c(out<int32_t>(cap)), new_t(out<float>(cap)),
+        new_c(out<int32_t>(cap)), pi(idx.mutable_data()), pot(old_t.mutable_data()), pnt(new_t.mutable_data()),
+        poc(old_c.mutable_data()), pnc(new_c.mutable_data()) {}
+
+  void put(int64_t k, int64_t e, float ot, int32_t oc, float nt, int32_t nc) {
+    pi[k] = e, pot[k] = ot, poc[k] = oc, pnt[k] = nt, pnc[k] = nc;
+  }
+
+  // (0, indices, old theta, old counters, new theta, new counters, extra...), each cut to k (needs the GIL).
+  template <typename... Extra>
+  py::tuple result(int64_t k, Extra&&... extra) {
+    shrink(idx, k), shrink(old_t, k), shrink(old_c, k), shrink(new_t, k), shrink(new_c, k);
+    return py::make_tuple(0, idx, old_t, old_c, new_t, new_c, std::forward<Extra>(extra)...);
+  }
+};
 
 // ---- element rules -------------------------------------------------------------------------------------------
 
@@ -251,14 +281,7 @@ py::tuple commit(py::array rep_t, py::array rep_c, const py::object& idx_obj, co
   const int64_t* idx = all ? nullptr : in<int64_t>(idx_a, m, "idx");
   const float* nt = in<float>(new_t, m, "new_t");
   const int32_t* nc = in<int32_t>(new_c, m, "new_c");
-  auto o_idx = out<int64_t>(m);
-  auto o_ot = out<float>(m);
-  auto o_oc = out<int32_t>(m);
-  auto o_nt = out<float>(m);
-  auto o_nc = out<int32_t>(m);
-  int64_t* pi = o_idx.mutable_data();
-  float *pot = o_ot.mutable_data(), *pnt = o_nt.mutable_data();
-  int32_t *poc = o_oc.mutable_data(), *pnc = o_nc.mutable_data();
+  Changes ch(m);
   int64_t k = 0;
   bool bad = false;
   {
@@ -272,16 +295,15 @@ py::tuple commit(py::array rep_t, py::array rep_c, const py::object& idx_obj, co
       const int64_t e = all ? i : idx[i];
       const bool moved = (bits(rt[e]) != bits(nt[i])) | (rc[e] != nc[i]);
       bad |= moved & check_finite & !std::isfinite(nt[i]);
-      pi[k] = e, pot[k] = rt[e], poc[k] = rc[e], pnt[k] = nt[i], pnc[k] = nc[i];
+      ch.put(k, e, rt[e], rc[e], nt[i], nc[i]);
       k += moved;
     }
     if (!bad) {
-      for (int64_t j = 0; j < k; ++j) rt[pi[j]] = pnt[j], rc[pi[j]] = pnc[j];
+      for (int64_t j = 0; j < k; ++j) rt[ch.pi[j]] = ch.pnt[j], rc[ch.pi[j]] = ch.pnc[j];
     }
   }
   if (bad) return py::make_tuple(1, py::none(), py::none(), py::none(), py::none(), py::none());
-  shrink(o_idx, k), shrink(o_ot, k), shrink(o_oc, k), shrink(o_nt, k), shrink(o_nc, k);
-  return py::make_tuple(0, o_idx, o_ot, o_oc, o_nt, o_nc);
+  return ch.result(k);
 }
 
 // commit for the version that is base_t / base_c (full maps) everywhere but idx (sorted), where it is new_t /
@@ -297,14 +319,7 @@ py::tuple commit_onto(py::array rep_t, py::array rep_c, const py::array& base_t,
   const int64_t* idx = in<int64_t>(idx_a, m, "idx");
   const float* nt = in<float>(new_t, m, "new_t");
   const int32_t* nc = in<int32_t>(new_c, m, "new_c");
-  auto o_idx = out<int64_t>(n);
-  auto o_ot = out<float>(n);
-  auto o_oc = out<int32_t>(n);
-  auto o_nt = out<float>(n);
-  auto o_nc = out<int32_t>(n);
-  int64_t* pi = o_idx.mutable_data();
-  float *pot = o_ot.mutable_data(), *pnt = o_nt.mutable_data();
-  int32_t *poc = o_oc.mutable_data(), *pnc = o_nc.mutable_data();
+  Changes ch(n);
   int64_t k = 0;
   {
     py::gil_scoped_release release;
@@ -316,13 +331,12 @@ py::tuple commit_onto(py::array rep_t, py::array rep_c, const py::array& base_t,
       float vt = bt[e];
       int32_t vc = bc[e];
       if (p < m && idx[p] == e) vt = nt[p], vc = nc[p], ++p;
-      pi[k] = e, pot[k] = rt[e], poc[k] = rc[e], pnt[k] = vt, pnc[k] = vc;
+      ch.put(k, e, rt[e], rc[e], vt, vc);
       k += (bits(rt[e]) != bits(vt)) | (rc[e] != vc);
     }
-    for (int64_t j = 0; j < k; ++j) rt[pi[j]] = pnt[j], rc[pi[j]] = pnc[j];
+    for (int64_t j = 0; j < k; ++j) rt[ch.pi[j]] = ch.pnt[j], rc[ch.pi[j]] = ch.pnc[j];
   }
-  shrink(o_idx, k), shrink(o_ot, k), shrink(o_oc, k), shrink(o_nt, k), shrink(o_nc, k);
-  return py::make_tuple(0, o_idx, o_ot, o_oc, o_nt, o_nc);
+  return ch.result(k);
 }
 
 // One block of advance_lattice: codes, counters and values of the new version and whether each moved; false if
@@ -383,16 +397,10 @@ py::tuple advance_lattice(py::array cur_t, py::array cur_c, py::array cur_codes,
   const int32_t* pc = in<int32_t>(c_in, n, "c");
   const float* p0 = in<float>(t0, n, "t0");
   const CounterLattice cl(counter_step > 1 ? counter_step : 1);
-  auto o_idx = out<int64_t>(n);
-  auto o_ot = out<float>(n);
-  auto o_oc = out<int32_t>(n);
-  auto o_nt = out<float>(n);
-  auto o_nc = out<int32_t>(n);
+  Changes ch(n);
   auto o_sc = out<int32_t>(step_codes ? n : 0);
   std::unique_ptr<int32_t[]> new_codes(new int32_t[n > 0 ? n : 1]);  // for the update after the last check
-  int64_t* pi = o_idx.mutable_data();
-  float *pot = o_ot.mutable_data(), *pnt = o_nt.mutable_data();
-  int32_t *poc = o_oc.mutable_data(), *pnc = o_nc.mutable_data(), *psc = o_sc.mutable_data();
+  int32_t* psc = o_sc.mutable_data();
   int32_t* pk = new_codes.get();
   int64_t k = 0;
   bool ok = true;
@@ -405,20 +413,19 @@ py::tuple advance_lattice(py::array cur_t, py::array cur_c, py::array cur_codes,
       ok = advance_block(pt + s0, p0 + s0, pc + s0, ck + s0, cc + s0, inv_step, step, cl, cm, b, nb);
       for (int64_t j = 0; j < nb; ++j) {  // every element is written at k, and kept when it moved (no branch)
         const int64_t e = s0 + j;
-        pi[k] = e, pot[k] = ct[e], poc[k] = cc[e], pnt[k] = b.value[j], pnc[k] = b.count[j];
+        ch.put(k, e, ct[e], cc[e], b.value[j], b.count[j]);
         if (step_codes) psc[k] = ck[e] - b.code[j];
         pk[k] = b.code[j];
         k += b.moved[j] != 0;
       }
     }
     if (ok) {
-      for (int64_t j = 0; j < k; ++j) ck[pi[j]] = pk[j], ct[pi[j]] = pnt[j], cc[pi[j]] = pnc[j];
+      for (int64_t j = 0; j < k; ++j) ck[ch.pi[j]] = pk[j], ct[ch.pi[j]] = ch.pnt[j], cc[ch.pi[j]] = ch.pnc[j];
     }
   }
   if (!ok) return py::make_tuple(1, py::none(), py::none(), py::none(), py::none(), py::none(), py::none());
-  shrink(o_idx, k), shrink(o_ot, k), shrink(o_oc, k), shrink(o_nt, k), shrink(o_nc, k);
   if (step_codes) shrink(o_sc, k);
-  return py::make_tuple(0, o_idx, o_ot, o_oc, o_nt, o_nc, step_codes ? py::object(o_sc) : py::none());
+  return ch.result(k, step_codes ? py::object(o_sc) : py::none());
 }
 
 // float32 -> float16 bits as numpy's astype (IEEE round to nearest even, subnormals, overflow to Inf); NaN gives a
@@ -465,15 +472,8 @@ py::tuple advance_fp16(py::array cur_t, py::array cur_c, py::array cur_h, py::ar
   const float* pt = in<float>(t, n, "t");
   const int32_t* pc = in<int32_t>(c, n, "c");
   const float* p0 = in<float>(t0, n, "t0");
-  auto o_idx = out<int64_t>(n);
-  auto o_ot = out<float>(n);
-  auto o_oc = out<int32_t>(n);
-  auto o_nt = out<float>(n);
-  auto o_nc = out<int32_t>(n);
+  Changes changes(n);
   auto o_h = out<uint16_t>(n);
-  int64_t* pi = o_idx.mutable_data();
-  float *pot = o_ot.mutable_data(), *pnt = o_nt.mutable_data();
-  int32_t *poc = o_oc.mutable_data(), *pnc = o_nc.mutable_data();
   uint16_t* ph = o_h.mutable_data();
   int64_t k = 0;
   bool ok = true;
@@ -487,19 +487,20 @@ py::tuple advance_fp16(py::array cur_t, py::array cur_c, py::array cur_h, py::ar
         break;
       }
       const float q = (h & 0x7fffu) == 0 ? p0[e] : p0[e] + float_of_half(h);
-      pi[k] = e, pot[k] = ct[e], poc[k] = cc[e], pnt[k] = q, pnc[k] = pc[e], ph[k] = h;
+      changes.put(k, e, ct[e], cc[e], q, pc[e]);
+      ph[k] = h;
       ++k;
     }
     if (ok) {
       for (int64_t j = 0; j < k; ++j) {
-        const int64_t e = pi[j];
-        ct[e] = pnt[j], cc[e] = pnc[j], ch[e] = ph[j], ti[e] = pt[e];
+        const int64_t e = changes.pi[j];
+        ct[e] = changes.pnt[j], cc[e] = changes.pnc[j], ch[e] = ph[j], ti[e] = pt[e];
       }
     }
   }
   if (!ok) return py::make_tuple(1, py::none(), py::none(), py::none(), py::none(), py::none(), py::none());
-  shrink(o_idx, k), shrink(o_ot, k), shrink(o_oc, k), shrink(o_nt, k), shrink(o_nc, k), shrink(o_h, k);
-  return py::make_tuple(0, o_idx, o_ot, o_oc, o_nt, o_nc, o_h);
+  shrink(o_h, k);
+  return changes.result(k, o_h);
 }
 
 // ---- payload sections ------------------------------------------------------------------------------------------
