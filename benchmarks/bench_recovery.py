@@ -120,12 +120,14 @@ def warm_up(tl: Timeline, n: int, cfg: RecoveryConfig, collector: Collector) -> 
     probes: list[dict[str, Any]] = []  # {"t", "completion": {agent: %}}, one per probe period
     everyone = [(i, j) for i in range(n) for j in range(n) if i != j]
 
+    def caught() -> bool:  # the newest probe shows it caught up (probing stops then)
+        return bool(probes) and caught_up(probes[-1]["completion"], late)
+
     def ready(_row: dict[str, Any]) -> bool:
-        if not (probes and caught_up(probes[-1]["completion"], late)) and (
-                not probes or tl.now() - probes[-1]["t"] >= cfg.probe_period_s):
+        if not caught() and (not probes or tl.now() - probes[-1]["t"] >= cfg.probe_period_s):
             probes.append({"t": tl.now(), "completion": {a: m["completion_ratio"]
                                                          for a, m in score_all(tl, collector).items()}})
-        return (caught_up(probes[-1]["completion"], late) and all(mon.round(i) >= cfg.warmup_rounds for i in range(n))
+        return (caught() and all(mon.round(i) >= cfg.warmup_rounds for i in range(n))
                 and all(mon.applied(i, j) > 0 for i, j in everyone))
 
     if tl.run_until(ready, cfg.startup_timeout_s) is None:
