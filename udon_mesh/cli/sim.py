@@ -64,6 +64,9 @@ def sim_command(
                                   "error bounds in docs/wire-format.md)."),
     rho: float = typer.Option(1e-4, "--rho", help="Consensus step size rho (UDON/RAMEN configs: 1e-4)."),
     primal_steps: int = typer.Option(10, "--primal-steps", "-B", help="Primal steps per round (B in Algorithm 1)."),
+    silent_edges: str = typer.Option("drop", "--silent-edges", help="UDON only: drop (the paper) leaves an edge not "
+                                     "heard this round out of the primal objective; hold keeps its frozen dual and "
+                                     "its quadratic term towards the peer's last received map."),
     rays: int = typer.Option(None, "--rays", help="Rays per primal step (default 2048)."),
     mesh_voxel: float = typer.Option(0.04, "--mesh-voxel", help="Marching-cubes voxel size in metres."),
     decoders: Path = typer.Option(None, "--decoders", help="Decoder file (default: packaged)."),
@@ -83,7 +86,7 @@ def sim_command(
         rate_bytes_per_s=parse_rate(rate) if rate else None, latency_s=parse_duration(latency), graph=graph,
         edges=parse_edges(edges), partitions=parse_partitions(partition), speeds=speed_values,
         extra_rounds=extra_rounds, seed=seed, quantize=quantize,
-        consensus=ConsensusConfig(rho=rho, primal_steps=primal_steps), map=map_cfg,
+        consensus=ConsensusConfig(rho=rho, primal_steps=primal_steps, silent_edges=silent_edges), map=map_cfg,
         eval=EvalConfig(mesh_voxel=mesh_voxel),
     )
     ds = open_dataset(dataset, config_path=config_path, downscale=downscale)

@@ -12,6 +12,13 @@ from dataclasses import dataclass
 from udon_mesh.errors import ConfigError
 
 
+SILENT_EDGES: dict[str, str] = {
+    "drop": "the paper's Eq. (7): an edge not heard this round leaves the primal objective (dual kept, unused)",
+    "hold": "an edge not heard this round keeps its frozen dual and its quadratic term towards the peer's last "
+    "received map (edge-based asynchronous ADMM); its dual still moves only when the edge is live",
+}
+
+
 class ConsensusConfigError(ConfigError, ValueError):
     """A ``ConsensusConfig`` field is out of range.
 
@@ -33,6 +40,7 @@ class ConsensusConfig:
     beta_l: float | None = None  # lower end of the Eq. (5) weight range; None -> rho / 1000 (authors' code, a_1)
     beta_u: float | None = None  # upper end of the Eq. (5) weight range; None -> rho (authors' code, b_1)
     primal_steps: int = 10  # B of Algorithm 1, primal steps per round; UDON/RAMEN configs `mapping.iters: 10`
+    silent_edges: str = "drop"  # UDON only, what a round does with an edge not heard this round (SILENT_EDGES)
 
     def __post_init__(self) -> None:
         if not _positive_number(self.rho):
@@ -51,6 +59,10 @@ class ConsensusConfig:
         steps = self.primal_steps
         if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
             raise ConsensusConfigError(f"primal_steps (B) must be an integer >= 1 (UDON uses 10), got {steps!r}")
+        if self.silent_edges not in SILENT_EDGES:
+            raise ConsensusConfigError(
+                f"silent_edges must be one of {', '.join(SILENT_EDGES)} (the paper: drop), got {self.silent_edges!r}"
+            )
 
     @property
     def weight_bounds(self) -> tuple[float, float]:

@@ -16,6 +16,14 @@ Choices, checked against the authors' code (labicon/UDON ``main.py``, ``edge_bas
   the B steps, and its in-process driver hands u_j over by reference, so a peer that already stepped this
   round shows u_j^{t+1}; we do neither.
 * The code adds 1e-8 to W_ij + W_ji; our weights are clamped to >= beta_l > 0, so no epsilon is needed.
+
+Silent edges (``ConsensusConfig.silent_edges``). ``"drop"`` (default) is the paper: Eq. (7) sums over the peers
+heard this round only. ``"hold"`` is our option, not the paper's: every edge ever heard stays in Eq. (7) with
+its dual (frozen while silent) and its quadratic term towards the peer's last received map and counters, as
+in edge-based asynchronous ADMM, where inactive edges keep their latest neighbour values; Eq. (6) still runs
+only for edges heard this round. Why: with "drop", an edge that goes silent for long (a partition, a crashed
+peer) takes its dual out of the balance it had reached with the local loss and the other edges, and the map
+drifts where it knew the scene only from that peer (measured in README, "Survival").
 """
 
 from __future__ import annotations
@@ -60,8 +68,10 @@ def weighted_edge(
 class UdonAgent(ConsensusAgent):
     """UDON: dual p_(i,j) per edge keyed by peer id (Eq. 6), primal Eq. (7) over the peers heard this round.
 
-    A silent edge's dual is left untouched (bit-exactly) and neither its dual nor its quadratic term enters
-    the primal objective; a dual is created at zero on first contact (Algorithm 1 initialises all at 0).
+    A silent edge's dual is left untouched (bit-exactly); a dual is created at zero on first contact
+    (Algorithm 1 initialises all at 0). With ``silent_edges="drop"`` (the paper) neither a silent edge's dual
+    nor its quadratic term enters the primal objective; with ``"hold"`` both do, the quadratic term built from
+    the peer's last received message (see the module docstring).
     """
 
     name = "udon"
@@ -69,6 +79,7 @@ class UdonAgent(ConsensusAgent):
     def __init__(self, agent_id: int, problem: LocalProblem, cfg: ConsensusConfig) -> None:
         super().__init__(agent_id, problem, cfg)
         self._duals: dict[int, torch.Tensor] = {}  # p_(i,j) [P, F] per peer j
+        self._held: dict[int, MapMessage] = {}  # "hold": the last message received from each peer
 
     @property
     def duals(self) -> Mapping[int, torch.Tensor]:
@@ -76,18 +87,23 @@ class UdonAgent(ConsensusAgent):
         return MappingProxyType(self._duals)
 
     def _begin_round(self, inbox: dict[int, MapMessage]) -> QuadraticTerm | None:
-        if not inbox:
+        edges = inbox  # peer -> the message the edge's terms are built from, ascending peer id
+        if self.cfg.silent_edges == "hold":
+            self._held.update(inbox)
+            edges = dict(sorted(self._held.items()))
+        if not edges:
             return None
         beta_l, beta_u = self.cfg.weight_bounds
         theta = self.problem.theta.detach()  # Theta_i^t; read before the primal steps change it
         counters = self.problem.counters  # u_i^t
         duals, targets = [], []
-        for peer, msg in inbox.items():
+        for peer, msg in edges.items():
             edge = weighted_edge(theta, counters, msg, beta_l, beta_u)
             dual = self._duals.get(peer)
             if dual is None:
                 dual = self._duals[peer] = torch.zeros_like(theta)
-            dual.addcmul_(edge.coupling, edge.diff, value=2.0)  # Eq. (6)
+            if peer in inbox:  # a live edge: Eq. (6); a held silent edge keeps its dual as it is
+                dual.addcmul_(edge.coupling, edge.diff, value=2.0)
             duals.append(dual)
             targets.append((edge.weight, edge.target))
         return QuadraticTerm.from_targets(sum_diagonals(duals), targets)  # Eq. (7)
@@ -96,7 +112,16 @@ class UdonAgent(ConsensusAgent):
         return float(sum(float(torch.linalg.vector_norm(p)) ** 2 for p in self._duals.values()) ** 0.5)
 
     def _algorithm_state(self) -> dict:
-        return {"duals": {peer: p.clone() for peer, p in self._duals.items()}}
+        held = {
+            peer: {"version": m.version, "theta": m.theta.clone(), "counters": m.counters.clone()}
+            for peer, m in self._held.items()
+        }
+        return {"duals": {peer: p.clone() for peer, p in self._duals.items()}, "held": held}
 
     def _load_algorithm_state(self, state: dict) -> None:
         self._duals = {int(peer): self._own(p) for peer, p in state["duals"].items()}
+        self._held = {}
+        if self.cfg.silent_edges == "hold":  # a "drop" agent ignores held maps (a "hold" one then rebuilds them)
+            for peer, m in state.get("held", {}).items():
+                counters = m["counters"].to(self.problem.theta.device, copy=True)
+                self._held[int(peer)] = MapMessage(int(peer), int(m["version"]), self._own(m["theta"]), counters)
