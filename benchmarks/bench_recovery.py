@@ -96,6 +96,7 @@ class RecoveryConfig:
     sample_period_s: float = 1.0  # seconds between distance samples
     round_period_s: float = 0.5  # minimum seconds per agent round
     startup_timeout_s: float = 300.0  # for every agent to come up (torch import on busy cores)
+    silent_edges: str = "drop"  # UDON's [mapping] silent_edges: drop (the paper) or anchor
     control: bool = True  # then an undisturbed team (same settings, same late join) for the same rounds
     out: Path | None = None  # run folder; None: a new temporary one (kept)
 
@@ -303,7 +304,8 @@ def partition_and_heal(tl: Timeline, n: int, threshold: float, cfg: RecoveryConf
 
 # -- the run -----------------------------------------------------------------------------------------------------
 def team_settings(cfg: RecoveryConfig) -> TeamSettings:
-    return TeamSettings(n_agents=cfg.agents, success=cfg.success_rate, round_period_s=cfg.round_period_s)
+    return TeamSettings(n_agents=cfg.agents, success=cfg.success_rate, round_period_s=cfg.round_period_s,
+                        silent_edges=cfg.silent_edges)
 
 
 @contextmanager
@@ -455,6 +457,8 @@ def main() -> None:
     ap.add_argument("--tolerance", type=float, default=d.tolerance)
     ap.add_argument("--sample-period", type=float, default=d.sample_period_s)
     ap.add_argument("--round-period", type=float, default=d.round_period_s)
+    ap.add_argument("--silent-edges", choices=("drop", "anchor"), default=d.silent_edges,
+                    help="UDON's [mapping] silent_edges: drop (the paper) or anchor (docs/agents-toml.md)")
     ap.add_argument("--no-control", action="store_true",
                     help="skip the undisturbed control team (then only the pre-crash threshold is checked)")
     ap.add_argument("--out", type=Path, default=None, help="run folder (default: a temporary one, kept)")
@@ -467,7 +471,8 @@ def main() -> None:
         agents=args.agents, success_rate=args.success_rate, warmup_rounds=args.warmup_rounds, kill=args.kill,
         outage_s=args.outage, recovery_bound_s=args.recovery_bound, partition=args.partition, hold_s=args.hold,
         heal_bound_s=args.heal_bound, tolerance=args.tolerance, sample_period_s=args.sample_period,
-        round_period_s=args.round_period, late_join_s=args.late_join, control=not args.no_control, out=args.out))
+        round_period_s=args.round_period, late_join_s=args.late_join, silent_edges=args.silent_edges,
+        control=not args.no_control, out=args.out))
     print(json.dumps({"command": " ".join(["python", *sys.argv]), **res}, indent=2))
     kill, part = res.get("kill", {}), res.get("partition", {})
     which = "_vs_control" if "control" in res else ""  # without a control: the pre-crash threshold

@@ -55,6 +55,7 @@ class TeamSettings:
     status_period_s: float = 0.5  # seconds between status messages
     snapshot_every_rounds: int = 1  # the served snapshot is this many rounds old at most
     threads: int = 1  # torch threads per agent
+    silent_edges: str = "drop"  # UDON's [mapping] silent_edges (the paper: drop)
 
     def describe(self) -> dict[str, Any]:
         """The settings as the JSON reports them."""
@@ -62,7 +63,8 @@ class TeamSettings:
                 f"frames of {self.width} x {self.height} ({self.n_frames // self.n_agents} per agent)",
                 "grid_entries_per_level": 2 ** self.log2_table_size, "rays_per_step": self.rays_per_step,
                 "primal_steps": self.primal_steps, "round_period_s": self.round_period_s,
-                "checkpoint_every_rounds": self.checkpoint_every, "torch_threads_per_agent": self.threads}
+                "checkpoint_every_rounds": self.checkpoint_every, "torch_threads_per_agent": self.threads,
+                "silent_edges": self.silent_edges}
 
 
 TEAM_TOML = """\
@@ -76,6 +78,7 @@ seed = {s.seed}
 [mapping]
 rays_per_step = {s.rays_per_step}
 primal_steps = {s.primal_steps}
+silent_edges = "{s.silent_edges}"
 
 [mapping.grid]
 log2_table_size = {s.log2_table_size}

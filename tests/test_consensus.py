@@ -39,6 +39,18 @@ def team(method: str, targets, masks, inits, cfg: ConsensusConfig) -> dict[int, 
     }
 
 
+def assert_same_state(a, b) -> None:
+    """Nested dicts of tensors and numbers are equal (tensors bit-exactly)."""
+    if isinstance(a, dict):
+        assert a.keys() == b.keys()
+        for key in a:
+            assert_same_state(a[key], b[key])
+    elif isinstance(a, torch.Tensor):
+        assert torch.equal(a, b)
+    else:
+        assert a == b
+
+
 def theta(agent: ConsensusAgent) -> torch.Tensor:
     return agent.problem.theta.detach()
 
@@ -292,6 +304,76 @@ def test_udon_fills_each_agents_unobserved_half_from_the_other():
     assert float(errors["none"][0].mean()) > 0.5
 
 
+# -- silent_edges = "anchor" ---------------------------------------------------------------------------
+def test_anchor_keeps_a_silent_edges_quadratic_term_from_its_last_message():
+    cfg = ConsensusConfig(rho=1.0, beta_l=BL, beta_u=BU, primal_steps=1, silent_edges="anchor")
+    g = torch.Generator().manual_seed(13)
+    problem = QuadraticProblem(torch.zeros(5, 2), torch.ones(5, 2), init=torch.randn(5, 2, generator=g))
+    problem.counters.copy_(torch.randint(0, 9, (5, 2), generator=g, dtype=torch.int32))
+    agent = make_agent("udon", 0, problem, cfg)
+    msgs = {j: MapMessage(j, 0, torch.randn(5, 2, generator=g), torch.randint(0, 9, (5, 2), generator=g))
+            for j in (1, 2)}
+    for j, m in msgs.items():
+        agent.receive(j, m)
+    agent.local_step()
+    p02 = agent.duals[2].clone()
+    # round 1: only 1 is heard; 2's quadratic term comes from its round-0 message, its dual stays frozen and out
+    fresh = MapMessage(1, 1, torch.randn(5, 2, generator=g), torch.randint(0, 9, (5, 2), generator=g))
+    theta_0, u_0 = theta(agent).clone(), problem.counters.clone()
+    p01 = agent.duals[1].double().clone()
+    agent.receive(1, fresh)
+    stats = agent.local_step()
+    assert stats.heard == (1,) and torch.equal(agent.duals[2], p02)
+    w1, step1, target1 = hand_edge(theta_0, u_0, fresh.theta, fresh.counters)
+    w2, _, target2 = hand_edge(theta_0, u_0, msgs[2].theta, msgs[2].counters)
+    assert torch.allclose(agent.duals[1].double(), p01 + step1, rtol=1e-5, atol=1e-7)
+    x = torch.randn(5, 2, generator=g, dtype=torch.float64, requires_grad=True)
+    value = (x * (p01 + step1)).sum() + (w1 * (x - target1) ** 2).sum() + (w2 * (x - target2) ** 2).sum()
+    (auto,) = torch.autograd.grad(value, x)
+    values, grad = problem.last_term.value_and_grad(x.detach().float())
+    assert values["dual"] + values["l2"] == pytest.approx(float(value.detach()), rel=1e-5)
+    assert torch.allclose(grad.double(), auto, rtol=1e-4, atol=1e-6)
+    # nobody heard: both quadratic terms, no dual at all
+    agent.local_step()
+    assert problem.last_term is not None and problem.last_term.linear is None
+
+
+def test_anchor_is_drop_exactly_while_every_edge_is_heard():
+    g = torch.Generator().manual_seed(14)
+    targets = [torch.randn(8, 2, generator=g) for _ in range(3)]
+    masks = [(torch.rand(8, 2, generator=g) > 0.3).float() for _ in range(3)]
+    maps = {}
+    for mode in ("drop", "anchor"):
+        cfg = ConsensusConfig(rho=1.0, beta_l=BL, beta_u=BU, primal_steps=2, silent_edges=mode)
+        agents = team("udon", targets, masks, [None] * 3, cfg)
+        run_rounds(agents, 5)
+        maps[mode] = [theta(a).clone() for a in agents.values()]
+    assert all(torch.equal(a, b) for a, b in zip(maps["drop"], maps["anchor"]))
+
+
+def test_anchor_keeps_what_a_silent_peer_taught():
+    """Agent 0 sees the second half of the entries weakly and biased (+1, like hash collisions with its own
+    scene); agent 1 sees everything. Consensus brings 0's second half to 1's values; then the edge goes silent
+    for good. The paper's drop lets 0 slide to its own biased optimum; anchor keeps most of what 1 taught."""
+    g = torch.Generator().manual_seed(12)
+    truth = torch.randn(16, 2, generator=g)
+    weak = torch.ones(16, 2)
+    weak[8:] = 0.05
+    biased = truth.clone()
+    biased[8:] += 1.0
+    errors = {}
+    for mode in ("drop", "anchor"):
+        cfg = ConsensusConfig(rho=1.0, beta_l=BL, beta_u=BU, primal_steps=10, silent_edges=mode)
+        agents = team("udon", [biased, truth], [weak, torch.ones(16, 2)], [None] * 2, cfg)
+        run_rounds(agents, 100)
+        before = float((theta(agents[0]) - truth)[8:].abs().mean())
+        run_rounds(agents, 100, link=lambda r, i, j: False)
+        errors[mode] = (before, float((theta(agents[0]) - truth)[8:].abs().mean()))
+    assert errors["drop"][0] < 0.1 and errors["anchor"][0] < 0.1  # taught (the same run so far)
+    assert errors["drop"][1] > 0.8  # forgotten: at its own biased values
+    assert errors["anchor"][1] < 0.4
+
+
 # -- factory, messages, state ------------------------------------------------------------------------
 def test_every_method_runs_through_the_factory():
     g = torch.Generator().manual_seed(7)
@@ -320,7 +402,9 @@ def test_unknown_method_names_the_valid_ones():
 def test_config_validation_and_defaults():
     assert ConsensusConfig().weight_bounds == pytest.approx((1e-7, 1e-4))
     assert ConsensusConfig(rho=1e-2, beta_l=1e-3).weight_bounds == pytest.approx((1e-3, 1e-2))
-    for bad in (dict(rho=0.0), dict(rho=float("nan")), dict(beta_l=2e-4), dict(primal_steps=0), dict(beta_u=-1.0)):
+    assert ConsensusConfig().silent_edges == "drop"  # the paper
+    for bad in (dict(rho=0.0), dict(rho=float("nan")), dict(beta_l=2e-4), dict(primal_steps=0), dict(beta_u=-1.0),
+                dict(silent_edges="hold")):
         with pytest.raises(ConfigError):
             ConsensusConfig(**bad)
 
@@ -348,9 +432,10 @@ def test_receive_keeps_the_newest_version_and_messages_are_cached_copies():
         agent.receive(1, MapMessage(1, 5, torch.ones(3, 2), torch.zeros(3, 2, dtype=torch.int32)))
 
 
-@pytest.mark.parametrize("method", ["udon", "ramen", "cadmm", "macim"])
-def test_state_dict_round_trip_continues_identically(method):
-    cfg = ConsensusConfig(rho=0.5, beta_l=BL, beta_u=BU, primal_steps=2)
+@pytest.mark.parametrize("method,silent", [("udon", "drop"), ("udon", "anchor"), ("ramen", "drop"),
+                                           ("cadmm", "drop"), ("macim", "drop")])
+def test_state_dict_round_trip_continues_identically(method, silent):
+    cfg = ConsensusConfig(rho=0.5, beta_l=BL, beta_u=BU, primal_steps=2, silent_edges=silent)
     g = torch.Generator().manual_seed(8)
     targets = [torch.randn(6, 2, generator=g) for _ in range(3)]
     masks = [(torch.rand(6, 2, generator=g) > 0.4).float() for _ in range(3)]
@@ -381,11 +466,6 @@ def test_state_dict_round_trip_continues_identically(method):
         assert torch.equal(theta(agents[i]), theta(clones[i]))
         sa, sc = agents[i].state_dict()["algorithm"], clones[i].state_dict()["algorithm"]
         assert sa.keys() == sc.keys()
-        for key in sa:
-            va, vc = sa[key], sc[key]
-            if isinstance(va, dict):
-                assert va.keys() == vc.keys() and all(torch.equal(va[k], vc[k]) for k in va)
-            else:
-                assert torch.equal(va, vc)
+        assert_same_state(sa, sc)
     with pytest.raises(CheckpointError):
         make_agent("none", 0, QuadraticProblem(targets[0], masks[0]), cfg).load_state_dict(agents[0].state_dict())

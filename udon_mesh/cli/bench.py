@@ -9,6 +9,7 @@ import typer
 from rich.console import Console
 
 from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
+from udon_mesh.consensus.config import SILENT_EDGES
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.errors import UdonError
 from udon_mesh.sim.experiments import EXPERIMENTS, PROFILES, run_experiment
@@ -23,6 +24,9 @@ def bench_command(
     extra_rounds: int = typer.Option(None, "--extra-rounds", help="Rounds every agent maps on after its last frame, "
                                      "the same for every method (default: the profile's, 0): a larger compute "
                                      "budget, e.g. 200 gives a 3-agent team 300 rounds per agent."),
+    silent_edges: str = typer.Option("drop", "--silent-edges", help="UDON only: drop (the paper) or anchor (a silent "
+                                     "edge keeps its quadratic term towards the peer's last received map; udon sim "
+                                     "--help). Use its own --out: the tables still say 'udon'."),
     dataset: str = typer.Option("synthetic-room", "--dataset", "-d", help="Dataset (default: the built-in scene)."),
     out: Path = typer.Option(Path("runs/bench"), "--out", "-o", help="Output folder."),
     resume: bool = typer.Option(False, "--resume", help="Reuse runs already finished in the output folder with the "
@@ -43,6 +47,9 @@ def bench_command(
         if extra_rounds < 0:
             raise UdonError(f"--extra-rounds must be >= 0, got {extra_rounds}")
         prof = replace(prof, extra_rounds=extra_rounds)
+    if silent_edges not in SILENT_EDGES:
+        raise UdonError(f"--silent-edges must be one of {', '.join(SILENT_EDGES)}, got {silent_edges!r}")
+    prof = replace(prof, silent_edges=silent_edges)
     ds = open_dataset(dataset, config_path=default_config_path(config),
                       synthetic_kwargs=prof.synthetic if dataset == "synthetic-room" else None)
     console = Console(stderr=True)

@@ -13,9 +13,9 @@ from udon_mesh.errors import ConfigError
 
 
 SILENT_EDGES: dict[str, str] = {
-    "drop": "the paper's Eq. (7): an edge not heard this round leaves the primal objective (dual kept, unused)",
-    "hold": "an edge not heard this round keeps its frozen dual and its quadratic term towards the peer's last "
-    "received map (edge-based asynchronous ADMM); its dual still moves only when the edge is live",
+    "drop": "the paper's Eq. (7): an edge not heard this round leaves the primal objective (its dual is kept)",
+    "anchor": "an edge not heard this round keeps its quadratic term of Eq. (7), built from the peer's last "
+    "received map and counters; its dual stays frozen and out of the objective, as with drop",
 }
 
 

@@ -18,12 +18,14 @@ Choices, checked against the authors' code (labicon/UDON ``main.py``, ``edge_bas
 * The code adds 1e-8 to W_ij + W_ji; our weights are clamped to >= beta_l > 0, so no epsilon is needed.
 
 Silent edges (``ConsensusConfig.silent_edges``). ``"drop"`` (default) is the paper: Eq. (7) sums over the peers
-heard this round only. ``"hold"`` is our option, not the paper's: every edge ever heard stays in Eq. (7) with
-its dual (frozen while silent) and its quadratic term towards the peer's last received map and counters, as
-in edge-based asynchronous ADMM, where inactive edges keep their latest neighbour values; Eq. (6) still runs
-only for edges heard this round. Why: with "drop", an edge that goes silent for long (a partition, a crashed
-peer) takes its dual out of the balance it had reached with the local loss and the other edges, and the map
-drifts where it knew the scene only from that peer (measured in README, "Survival").
+heard this round only. ``"anchor"`` is our option, not the paper's: an edge not heard this round still leaves
+its dual out of Eq. (7) (the dual stays frozen, as in the paper), but keeps its quadratic term, built as Eq. (7)
+writes it from Theta_i^t, u_i^t and the peer's *last received* map and counters. Eq. (6) still runs only for
+edges heard this round, so at 100 % delivery "anchor" is "drop" exactly. Why: under "drop" an agent whose edge
+is silent for long (a partition, a crashed peer, or just 99 % loss) trains on its own data alone where it knew
+the scene from that peer, and its map there degrades (README, "Survival"). Keeping the frozen dual in the
+objective as well (edge-based asynchronous ADMM) was measured to run away: a dual caught mid-oscillation pushes
+with constant force against a quadratic of weight at most rho.
 """
 
 from __future__ import annotations
@@ -68,10 +70,10 @@ def weighted_edge(
 class UdonAgent(ConsensusAgent):
     """UDON: dual p_(i,j) per edge keyed by peer id (Eq. 6), primal Eq. (7) over the peers heard this round.
 
-    A silent edge's dual is left untouched (bit-exactly); a dual is created at zero on first contact
-    (Algorithm 1 initialises all at 0). With ``silent_edges="drop"`` (the paper) neither a silent edge's dual
-    nor its quadratic term enters the primal objective; with ``"hold"`` both do, the quadratic term built from
-    the peer's last received message (see the module docstring).
+    A silent edge's dual is left untouched (bit-exactly) and out of the primal objective; a dual is created at
+    zero on first contact (Algorithm 1 initialises all at 0). A silent edge's quadratic term is left out too with
+    ``silent_edges="drop"`` (the paper), and built from the peer's last received message with ``"anchor"``
+    (see the module docstring).
     """
 
     name = "udon"
@@ -79,7 +81,7 @@ class UdonAgent(ConsensusAgent):
     def __init__(self, agent_id: int, problem: LocalProblem, cfg: ConsensusConfig) -> None:
         super().__init__(agent_id, problem, cfg)
         self._duals: dict[int, torch.Tensor] = {}  # p_(i,j) [P, F] per peer j
-        self._held: dict[int, MapMessage] = {}  # "hold": the last message received from each peer
+        self._last: dict[int, MapMessage] = {}  # "anchor": the last message received from each peer
 
     @property
     def duals(self) -> Mapping[int, torch.Tensor]:
@@ -87,10 +89,10 @@ class UdonAgent(ConsensusAgent):
         return MappingProxyType(self._duals)
 
     def _begin_round(self, inbox: dict[int, MapMessage]) -> QuadraticTerm | None:
-        edges = inbox  # peer -> the message the edge's terms are built from, ascending peer id
-        if self.cfg.silent_edges == "hold":
-            self._held.update(inbox)
-            edges = dict(sorted(self._held.items()))
+        edges = inbox  # peer -> the message its edge's terms are built from, ascending peer id
+        if self.cfg.silent_edges == "anchor":
+            self._last.update(inbox)
+            edges = dict(sorted(self._last.items()))
         if not edges:
             return None
         beta_l, beta_u = self.cfg.weight_bounds
@@ -102,26 +104,26 @@ class UdonAgent(ConsensusAgent):
             dual = self._duals.get(peer)
             if dual is None:
                 dual = self._duals[peer] = torch.zeros_like(theta)
-            if peer in inbox:  # a live edge: Eq. (6); a held silent edge keeps its dual as it is
+            if peer in inbox:  # a live edge: Eq. (6), and its dual enters Eq. (7)
                 dual.addcmul_(edge.coupling, edge.diff, value=2.0)
-            duals.append(dual)
+                duals.append(dual)
             targets.append((edge.weight, edge.target))
-        return QuadraticTerm.from_targets(sum_diagonals(duals), targets)  # Eq. (7)
+        return QuadraticTerm.from_targets(sum_diagonals(duals) if duals else None, targets)  # Eq. (7)
 
     def _dual_norm(self) -> float:
         return float(sum(float(torch.linalg.vector_norm(p)) ** 2 for p in self._duals.values()) ** 0.5)
 
     def _algorithm_state(self) -> dict:
-        held = {
+        last = {
             peer: {"version": m.version, "theta": m.theta.clone(), "counters": m.counters.clone()}
-            for peer, m in self._held.items()
+            for peer, m in self._last.items()
         }
-        return {"duals": {peer: p.clone() for peer, p in self._duals.items()}, "held": held}
+        return {"duals": {peer: p.clone() for peer, p in self._duals.items()}, "last": last}
 
     def _load_algorithm_state(self, state: dict) -> None:
         self._duals = {int(peer): self._own(p) for peer, p in state["duals"].items()}
-        self._held = {}
-        if self.cfg.silent_edges == "hold":  # a "drop" agent ignores held maps (a "hold" one then rebuilds them)
-            for peer, m in state.get("held", {}).items():
+        self._last = {}
+        if self.cfg.silent_edges == "anchor":  # a "drop" agent does not keep them (an "anchor" one starts afresh)
+            for peer, m in state.get("last", {}).items():
                 counters = m["counters"].to(self.problem.theta.device, copy=True)
-                self._held[int(peer)] = MapMessage(int(peer), int(m["version"]), self._own(m["theta"]), counters)
+                self._last[int(peer)] = MapMessage(int(peer), int(m["version"]), self._own(m["theta"]), counters)

@@ -44,6 +44,7 @@ class Profile:
     trials: int
     mesh_voxel: float
     n_samples: int
+    silent_edges: str = "drop"  # UDON's ConsensusConfig.silent_edges (the paper: drop)
 
 
 PROFILES = {
@@ -65,7 +66,7 @@ def base_config(profile: Profile, method: str, n_agents: int, success: float, se
     return SimConfig(
         method=method, n_agents=n_agents, success_rate=success, seed=seed,
         extra_rounds=profile.extra_rounds + extra_rounds,
-        consensus=ConsensusConfig(primal_steps=profile.primal_steps), map=map_cfg,
+        consensus=ConsensusConfig(primal_steps=profile.primal_steps, silent_edges=profile.silent_edges), map=map_cfg,
         eval=EvalConfig(mesh_voxel=profile.mesh_voxel, n_samples=profile.n_samples),
     )
 
