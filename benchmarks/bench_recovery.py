@@ -73,6 +73,7 @@ from live_team import Monitor, Team, TeamSettings, Timeline, first_after, prepar
 from udon_mesh.agent.checkpoint import checkpoint_path, read_checkpoint_map
 from udon_mesh.agent.config import TeamConfig
 from udon_mesh.collect.collector import Collector, TeamView
+from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.processes import AgentFailed
 from udon_mesh.evaluation.plots import plot_consensus_distance
 
@@ -96,7 +97,7 @@ class RecoveryConfig:
     sample_period_s: float = 1.0  # seconds between distance samples
     round_period_s: float = 0.5  # minimum seconds per agent round
     startup_timeout_s: float = 300.0  # for every agent to come up (torch import on busy cores)
-    silent_edges: str = "drop"  # UDON's [mapping] silent_edges: drop (the paper) or anchor
+    silent_edges: str = ConsensusConfig.silent_edges  # UDON's [mapping] silent_edges: anchor (ours) or drop (the paper)
     control: bool = True  # then an undisturbed team (same settings, same late join) for the same rounds
     out: Path | None = None  # run folder; None: a new temporary one (kept)
 
@@ -458,7 +459,8 @@ def main() -> None:
     ap.add_argument("--sample-period", type=float, default=d.sample_period_s)
     ap.add_argument("--round-period", type=float, default=d.round_period_s)
     ap.add_argument("--silent-edges", choices=("drop", "anchor"), default=d.silent_edges,
-                    help="UDON's [mapping] silent_edges: drop (the paper) or anchor (docs/agents-toml.md)")
+                    help="UDON's [mapping] silent_edges: anchor (ours, the default) or drop (the paper; "
+                    "docs/agents-toml.md)")
     ap.add_argument("--no-control", action="store_true",
                     help="skip the undisturbed control team (then only the pre-crash threshold is checked)")
     ap.add_argument("--out", type=Path, default=None, help="run folder (default: a temporary one, kept)")

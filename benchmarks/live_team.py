@@ -31,6 +31,7 @@ from udon_mesh.agent.config import TeamConfig, load_team_config
 from udon_mesh.agent.status import read_events
 from udon_mesh.collect.collector import TeamView, initial_map, observer_transport
 from udon_mesh.collect.sources import LiveSource
+from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.map.hashgrid import KernelBuildError, load_cpu_kernel
@@ -55,7 +56,7 @@ class TeamSettings:
     status_period_s: float = 0.5  # seconds between status messages
     snapshot_every_rounds: int = 1  # the served snapshot is this many rounds old at most
     threads: int = 1  # torch threads per agent
-    silent_edges: str = "drop"  # UDON's [mapping] silent_edges (the paper: drop)
+    silent_edges: str = ConsensusConfig.silent_edges  # UDON's [mapping] silent_edges (anchor; the paper: drop)
 
     def describe(self) -> dict[str, Any]:
         """The settings as the JSON reports them."""

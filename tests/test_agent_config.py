@@ -235,3 +235,16 @@ def test_save_refuses_what_the_collector_could_not_read(tmp_path):
         with pytest.raises(ValueError, match="refusing to write checkpoint"):
             save_checkpoint(tmp_path / "agent_2.ckpt", broken)
     assert not list(tmp_path.iterdir())
+
+
+def test_docs_agents_toml_lists_every_key():
+    """docs/agents-toml.md has a table row for every key the typed sections accept (docs true to the code)."""
+    import dataclasses
+
+    from udon_mesh.agent.config import AgentEntry, CheckpointSection, DaemonSection, MappingSection, TeamSection
+    from udon_mesh.config import GridConfig
+
+    doc = (REPO / "docs" / "agents-toml.md").read_text()
+    for cls in (TeamSection, MappingSection, CheckpointSection, DaemonSection, AgentEntry, GridConfig):
+        missing = [f.name for f in dataclasses.fields(cls) if f.name != "grid" and f"| `{f.name}` |" not in doc]
+        assert not missing, f"{cls.__name__} keys missing from docs/agents-toml.md: {missing}"

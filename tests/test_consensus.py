@@ -215,7 +215,7 @@ def test_udon_term_built_by_the_agent_is_eq7_over_heard_peers():
 
 
 def test_silent_edge_keeps_its_dual_exactly_and_by_peer_id():
-    cfg = ConsensusConfig(rho=1.0, beta_l=BL, beta_u=BU, primal_steps=2)
+    cfg = ConsensusConfig(rho=1.0, beta_l=BL, beta_u=BU, primal_steps=2, silent_edges="drop")  # the paper
     g = torch.Generator().manual_seed(4)
     targets = [torch.randn(8, 2, generator=g) for _ in range(3)]
     masks = [(torch.rand(8, 2, generator=g) > 0.3).float() for _ in range(3)]  # counters differ per entry
@@ -402,7 +402,7 @@ def test_unknown_method_names_the_valid_ones():
 def test_config_validation_and_defaults():
     assert ConsensusConfig().weight_bounds == pytest.approx((1e-7, 1e-4))
     assert ConsensusConfig(rho=1e-2, beta_l=1e-3).weight_bounds == pytest.approx((1e-3, 1e-2))
-    assert ConsensusConfig().silent_edges == "drop"  # the paper
+    assert ConsensusConfig().silent_edges == "anchor"  # ours; "drop" is the paper's
     for bad in (dict(rho=0.0), dict(rho=float("nan")), dict(beta_l=2e-4), dict(primal_steps=0), dict(beta_u=-1.0),
                 dict(silent_edges="hold")):
         with pytest.raises(ConfigError):

@@ -71,7 +71,7 @@ class MappingSection:
     rho: float = ConsensusConfig.rho  # consensus step size (UDON/RAMEN `multi_agents.rho: 0.0001`)
     beta_l: float | None = None  # lower Eq. (5) weight; None: rho / 1000 (UDON code)
     beta_u: float | None = None  # upper Eq. (5) weight; None: rho (UDON code)
-    silent_edges: str = ConsensusConfig.silent_edges  # UDON: "drop" (the paper) or "anchor" (consensus.config)
+    silent_edges: str = ConsensusConfig.silent_edges  # UDON: "anchor" or "drop" (the paper; consensus.config)
     lr: float = MapperConfig.lr  # Adam learning rate of the grid (Co-SLAM 0.01)
     keyframe_every: int = MapperConfig.keyframe_every  # every k-th frame is a keyframe (Co-SLAM 5)
     keyframe_pixel_fraction: float = MapperConfig.keyframe_pixel_fraction  # pixels kept per keyframe (Co-SLAM 5%)

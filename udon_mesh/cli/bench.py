@@ -24,9 +24,10 @@ def bench_command(
     extra_rounds: int = typer.Option(None, "--extra-rounds", help="Rounds every agent maps on after its last frame, "
                                      "the same for every method (default: the profile's, 0): a larger compute "
                                      "budget, e.g. 200 gives a 3-agent team 300 rounds per agent."),
-    silent_edges: str = typer.Option("drop", "--silent-edges", help="UDON only: drop (the paper) or anchor (a silent "
-                                     "edge keeps its quadratic term towards the peer's last received map; udon sim "
-                                     "--help). Use its own --out: the tables still say 'udon'."),
+    silent_edges: str = typer.Option("drop", "--silent-edges", help="UDON only: drop (the paper's Eq. 7, the default "
+                                     "here: these are the paper's experiments) or anchor (our default elsewhere: a "
+                                     "silent edge keeps its quadratic term towards the peer's last received map; "
+                                     "udon sim --help). Use its own --out: the tables still say 'udon'."),
     dataset: str = typer.Option("synthetic-room", "--dataset", "-d", help="Dataset (default: the built-in scene)."),
     out: Path = typer.Option(Path("runs/bench"), "--out", "-o", help="Output folder."),
     resume: bool = typer.Option(False, "--resume", help="Reuse runs already finished in the output folder with the "

@@ -64,9 +64,10 @@ def sim_command(
                                   "error bounds in docs/wire-format.md)."),
     rho: float = typer.Option(1e-4, "--rho", help="Consensus step size rho (UDON/RAMEN configs: 1e-4)."),
     primal_steps: int = typer.Option(10, "--primal-steps", "-B", help="Primal steps per round (B in Algorithm 1)."),
-    silent_edges: str = typer.Option("drop", "--silent-edges", help="UDON only: drop (the paper) leaves an edge not "
-                                     "heard this round out of the primal objective; anchor keeps its quadratic term, "
-                                     "built from the peer's last received map (its dual stays frozen and out)."),
+    silent_edges: str = typer.Option(ConsensusConfig.silent_edges, "--silent-edges", help="UDON only: anchor (ours) "
+                                     "keeps an edge not heard this round in the primal objective by its quadratic "
+                                     "term, built from the peer's last received map (its dual stays frozen and out); "
+                                     "drop (the paper's Eq. 7) leaves it out."),
     rays: int = typer.Option(None, "--rays", help="Rays per primal step (default 2048)."),
     mesh_voxel: float = typer.Option(0.04, "--mesh-voxel", help="Marching-cubes voxel size in metres."),
     decoders: Path = typer.Option(None, "--decoders", help="Decoder file (default: packaged)."),

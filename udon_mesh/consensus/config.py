@@ -40,7 +40,7 @@ class ConsensusConfig:
     beta_l: float | None = None  # lower end of the Eq. (5) weight range; None -> rho / 1000 (authors' code, a_1)
     beta_u: float | None = None  # upper end of the Eq. (5) weight range; None -> rho (authors' code, b_1)
     primal_steps: int = 10  # B of Algorithm 1, primal steps per round; UDON/RAMEN configs `mapping.iters: 10`
-    silent_edges: str = "drop"  # UDON only, what a round does with an edge not heard this round (SILENT_EDGES)
+    silent_edges: str = "anchor"  # UDON only: an edge not heard this round (SILENT_EDGES; the paper: "drop")
 
     def __post_init__(self) -> None:
         if not _positive_number(self.rho):

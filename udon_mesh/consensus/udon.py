@@ -17,8 +17,8 @@ Choices, checked against the authors' code (labicon/UDON ``main.py``, ``edge_bas
   round shows u_j^{t+1}; we do neither.
 * The code adds 1e-8 to W_ij + W_ji; our weights are clamped to >= beta_l > 0, so no epsilon is needed.
 
-Silent edges (``ConsensusConfig.silent_edges``). ``"drop"`` (default) is the paper: Eq. (7) sums over the peers
-heard this round only. ``"anchor"`` is our option, not the paper's: an edge not heard this round still leaves
+Silent edges (``ConsensusConfig.silent_edges``). ``"drop"`` is the paper: Eq. (7) sums over the peers heard
+this round only (``udon bench`` runs it). ``"anchor"``, our default and not the paper's: an edge not heard this round still leaves
 its dual out of Eq. (7) (the dual stays frozen, as in the paper), but keeps its quadratic term, built as Eq. (7)
 writes it from Theta_i^t, u_i^t and the peer's *last received* map and counters. Eq. (6) still runs only for
 edges heard this round, so at 100 % delivery "anchor" is "drop" exactly. Why: under "drop" an agent whose edge
