@@ -42,13 +42,14 @@ c. ``udon-link partition`` of agent ``--partition`` (its edges to every other ag
    with the cut agent must stop; its reconstruction loss (status messages, mean over rounds) before / during /
    after the cut; every agent's map quality (udon-collect's metrics of its snapshot) at the cut, at heal and at
    the end: nobody's completion ratio may drop by more than 1 point while cut; the distance at cut and heal.
-   Then ``udon-link heal``: seconds until the distance is below its value at heal (required: it shrinks again)
-   and until it is back (both measures, over the ``--heal-bound`` window; reported, not required).
+   Then ``udon-link heal``: seconds until the distance is below its value at heal (required: it shrinks again,
+   unless it is within the tolerance of the control's after heal: a distance that did not grow while cut need
+   not shrink) and until it is back (both measures, over the ``--heal-bound`` window; reported, not required).
 
 Output: the measures, the time series (t, distance, live agents, rounds, pair distances, event, distance of each
 agent to the others), the control's series, and recovery.png in the run folder (distance over time, the control
-at the same round, events marked). Exit status 1 when the kill's recovery or the shrinking after heal does not
-happen in its bound, an agent crashed or exited non-zero after SIGTERM, did not resume from its checkpoint, the
+at the same round, events marked). Exit status 1 when the kill's recovery or the shrinking after heal (or agreement
+with the control) does not happen in its bound, an agent crashed or exited non-zero after SIGTERM, did not resume from its checkpoint, the
 others stopped mapping, the partition did not stop the exchange, or a map degraded while cut off.
 """
 
@@ -420,6 +421,8 @@ def compare_with_control(out: dict[str, Any], tl: Timeline, reference: Callable[
     took = first_after(tl, part["t_heal"], agrees)
     part["reconverged_vs_control_s"] = took
     part["reconverged_vs_control"] = took is not None and took <= cfg.heal_bound_s
+    # the maps agree after heal when the distance shrinks again, or when it never grew beyond the control's
+    part["agrees_after_heal"] = part["shrinks_after_heal"] or part["reconverged_vs_control"]
     part["control_distance_at_end"] = _mean_or_none([reference(s) for s in tl.samples[-5:]])
 
 
@@ -480,7 +483,8 @@ def main() -> None:
     which = "_vs_control" if "control" in res else ""  # without a control: the pre-crash threshold
     ok = ("error" not in res and res["all_alive"] and res["all_exit_zero"] and kill.get("recovered" + which)
           and kill.get("resumed_from_last_checkpoint") and kill.get("others_kept_mapping")
-          and part.get("shrinks_after_heal") and part.get("all_kept_mapping") and part.get("no_map_degraded_while_cut")
+          and part.get("agrees_after_heal", part.get("shrinks_after_heal")) and part.get("all_kept_mapping")
+          and part.get("no_map_degraded_while_cut")
           and part.get("exchange_with_cut_agent_stopped"))  # reconvergence after heal is reported, not required
     sys.exit(0 if ok else 1)
 
