@@ -8,7 +8,8 @@ The team: ``--agents`` udon-agent processes (benchmarks/live_team.py: real proce
 explicit endpoints, multicast off) on a 30-frame synthetic room of 64 x 48 (10 frames per agent: every agent has
 streamed its share before the warm-up ends, so what the map does below is consensus, not new frames), a
 4096-entry grid, 128 rays, B = 10 (UDON's), one round per 0.5 s at most, a checkpoint every 10 rounds, every
-edge at ``--success-rate`` (100 % by default: what the failures do is not hidden by lost messages).
+edge at ``--success-rate`` (100 % by default: what the failures do is not hidden by lost messages), UDON with
+``--silent-edges`` (default anchor, the daemons' default; drop: the paper's Eq. 7).
 
 The measure: the consensus distance, the mean over agent pairs i < j of RMS(Theta_i - Theta_j) over every entry
 of the [P, F] hash-grid table (the simulator's consensus_distance), between the snapshot maps of the live
@@ -48,9 +49,10 @@ c. ``udon-link partition`` of agent ``--partition`` (its edges to every other ag
 
 Output: the measures, the time series (t, distance, live agents, rounds, pair distances, event, distance of each
 agent to the others), the control's series, and recovery.png in the run folder (distance over time, the control
-at the same round, events marked). Exit status 1 when the kill's recovery or the shrinking after heal (or agreement
-with the control) does not happen in its bound, an agent crashed or exited non-zero after SIGTERM, did not resume from its checkpoint, the
-others stopped mapping, the partition did not stop the exchange, or a map degraded while cut off.
+at the same round, events marked). Exit status 1 when the kill's recovery or the shrinking after heal (or the
+agreement with the control) does not happen in its bound, an agent crashed or exited non-zero after SIGTERM, did
+not resume from its checkpoint, the others stopped mapping, the partition did not stop the exchange, or a map
+degraded while cut off.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""UDON (paper Sec. IV-C, Algorithm 1): one dual per edge, uncertainty-weighted consensus with heard peers only.
+"""UDON (paper Sec. IV-C, Algorithm 1): one dual per edge, uncertainty-weighted consensus; silent edges anchored.
 
 Choices, checked against the authors' code (labicon/UDON ``main.py``, ``edge_based: True``, ``AUQ_CADMM``):
 
@@ -18,14 +18,15 @@ Choices, checked against the authors' code (labicon/UDON ``main.py``, ``edge_bas
 * The code adds 1e-8 to W_ij + W_ji; our weights are clamped to >= beta_l > 0, so no epsilon is needed.
 
 Silent edges (``ConsensusConfig.silent_edges``). ``"drop"`` is the paper: Eq. (7) sums over the peers heard
-this round only (``udon bench`` runs it). ``"anchor"``, our default and not the paper's: an edge not heard this round still leaves
-its dual out of Eq. (7) (the dual stays frozen, as in the paper), but keeps its quadratic term, built as Eq. (7)
-writes it from Theta_i^t, u_i^t and the peer's *last received* map and counters. Eq. (6) still runs only for
-edges heard this round, so at 100 % delivery "anchor" is "drop" exactly. Why: under "drop" an agent whose edge
-is silent for long (a partition, a crashed peer, or just 99 % loss) trains on its own data alone where it knew
-the scene from that peer, and its map there degrades (README, "Survival"). Keeping the frozen dual in the
-objective as well (edge-based asynchronous ADMM) was measured to run away: a dual caught mid-oscillation pushes
-with constant force against a quadratic of weight at most rho.
+this round only (``udon bench`` runs it). ``"anchor"``, our default and not the paper's: an edge not heard this
+round still leaves its dual out of Eq. (7) (the dual stays frozen, as in the paper), but keeps its quadratic
+term, built as Eq. (7) writes it from Theta_i^t, u_i^t and the peer's *last received* map and counters. Eq. (6)
+still runs only for edges heard this round, so when every edge is heard every round "anchor" is "drop" exactly.
+Why: under "drop" an agent whose edge is silent for long (a partition, a crashed peer, or just 99 % loss)
+trains on its own data alone where it knew the scene from that peer, and its map there degrades. Keeping the
+frozen dual in the objective as well (edge-based asynchronous ADMM) was measured to run away: a dual caught
+mid-oscillation pushes with constant force against a quadratic of weight at most rho. Figures: README, "UDON's
+silent edges".
 """
 
 from __future__ import annotations
@@ -69,6 +70,8 @@ def weighted_edge(
 
 class UdonAgent(ConsensusAgent):
     """UDON: dual p_(i,j) per edge keyed by peer id (Eq. 6), primal Eq. (7) over the peers heard this round.
+
+    With ``silent_edges="anchor"`` (the default) Eq. (7) also holds the quadratic terms of the silent edges.
 
     A silent edge's dual is left untouched (bit-exactly) and out of the primal objective; a dual is created at
     zero on first contact (Algorithm 1 initialises all at 0). A silent edge's quadratic term is left out too with
