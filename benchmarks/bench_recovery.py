@@ -76,7 +76,7 @@ from live_team import Monitor, Team, TeamSettings, Timeline, first_after, prepar
 from udon_mesh.agent.checkpoint import checkpoint_path, read_checkpoint_map
 from udon_mesh.agent.config import TeamConfig
 from udon_mesh.collect.collector import Collector, TeamView
-from udon_mesh.consensus.config import ConsensusConfig
+from udon_mesh.consensus.config import SILENT_EDGES, ConsensusConfig
 from udon_mesh.processes import AgentFailed
 from udon_mesh.evaluation.plots import plot_consensus_distance
 
@@ -463,7 +463,7 @@ def main() -> None:
     ap.add_argument("--tolerance", type=float, default=d.tolerance)
     ap.add_argument("--sample-period", type=float, default=d.sample_period_s)
     ap.add_argument("--round-period", type=float, default=d.round_period_s)
-    ap.add_argument("--silent-edges", choices=("drop", "anchor"), default=d.silent_edges,
+    ap.add_argument("--silent-edges", choices=SILENT_EDGES, default=d.silent_edges,
                     help="UDON's [mapping] silent_edges: anchor (ours, the default) or drop (the paper; "
                     "docs/agents-toml.md)")
     ap.add_argument("--no-control", action="store_true",

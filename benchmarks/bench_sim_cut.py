@@ -22,6 +22,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from live_team import TeamSettings
 from udon_mesh.config import MapConfig
 from udon_mesh.consensus.config import SILENT_EDGES, ConsensusConfig
 from udon_mesh.consensus.factory import METHODS
@@ -30,14 +31,15 @@ from udon_mesh.evaluation.evaluate import EvalConfig
 from udon_mesh.sim.config import Partition, SimConfig
 from udon_mesh.sim.run import simulate
 
-FRAMES_PER_AGENT = 10  # 30 frames among 3 agents
+TEAM = TeamSettings()  # bench_recovery's team (3 agents, 30 frames, 4096-entry grid, 128 rays, B = 10)
+FRAMES_PER_AGENT = TEAM.n_frames // TEAM.n_agents
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--method", default="udon", choices=METHODS)
-    p.add_argument("--silent-edges", default=ConsensusConfig.silent_edges, choices=tuple(SILENT_EDGES))
-    p.add_argument("--success-rate", type=float, default=1.0)
+    p.add_argument("--silent-edges", default=ConsensusConfig.silent_edges, choices=SILENT_EDGES)
+    p.add_argument("--success-rate", type=float, default=TEAM.success)
     p.add_argument("--end", type=int, default=400, help="rounds every agent maps (>= 10: its frames come first)")
     p.add_argument("--cut", type=int, default=None, help="round from which the agent is cut off (default: never)")
     p.add_argument("--agent", type=int, default=2, help="the agent cut off")
@@ -47,16 +49,18 @@ def main() -> None:
     if args.end < FRAMES_PER_AGENT or (args.cut is not None and not 0 <= args.cut < args.end):
         p.error(f"need --end >= {FRAMES_PER_AGENT} and 0 <= --cut < --end")
     m = MapConfig()
-    map_cfg = replace(m, grid=replace(m.grid, log2_table_size=12), mapper=replace(m.mapper, rays_per_step=128))
+    map_cfg = replace(m, grid=replace(m.grid, log2_table_size=TEAM.log2_table_size),
+                      mapper=replace(m.mapper, rays_per_step=TEAM.rays_per_step))
     cuts = () if args.cut is None else (Partition(args.agent, float(args.cut), float(args.end) + 1.0),)
     cfg = SimConfig(
-        method=args.method, n_agents=3, success_rate=args.success_rate, seed=args.seed,
+        method=args.method, n_agents=TEAM.n_agents, success_rate=args.success_rate, seed=args.seed,
         extra_rounds=args.end - FRAMES_PER_AGENT, partitions=cuts,
-        consensus=ConsensusConfig(primal_steps=10, silent_edges=args.silent_edges), map=map_cfg,
+        consensus=ConsensusConfig(primal_steps=TEAM.primal_steps, silent_edges=args.silent_edges), map=map_cfg,
         eval=EvalConfig(mesh_voxel=0.04, n_samples=200_000),
     )
     began = time.perf_counter()
-    metrics = simulate(cfg, SyntheticRoom(n_frames=30, width=64, height=48), args.out, write_report=False)
+    room = SyntheticRoom(n_frames=TEAM.n_frames, width=TEAM.width, height=TEAM.height)
+    metrics = simulate(cfg, room, args.out, write_report=False)
     print(json.dumps({
         "method": args.method, "silent_edges": args.silent_edges, "success_rate": args.success_rate,
         "end_round": args.end, "cut": None if args.cut is None else {"agent": args.agent, "from_round": args.cut},

@@ -296,15 +296,14 @@ class AgentDaemon:
             f"team '{t.team}' ({self._method_label()}, {self.cfg.team.team.n_agents} agents) | dataset "
             f"{self.cfg.dataset}: {frames} | map {list(self.mapper.theta.shape)} on {self.cfg.device} | listen "
             f"{list(t.listen) or ['tcp/127.0.0.1:0']} connect {list(t.connect)} | checkpoint {self.cfg.checkpoint_path}",
-            team=t.team, method=self.method, silent_edges=self.cfg.team.consensus_config().silent_edges,
-            frames=len(self.frames),
+            team=t.team, method=self.method, silent_edges=self.agent.cfg.silent_edges, frames=len(self.frames),
             listen=list(t.listen), connect=list(t.connect), checkpoint=str(self.cfg.checkpoint_path))
 
     def _method_label(self) -> str:
         """The method as the logs name it: UDON with its silent-edge rule (anchor or the paper's drop)."""
         if self.method != "udon":
             return self.method
-        return f"udon, silent edges: {self.cfg.team.consensus_config().silent_edges}"
+        return f"udon, silent edges: {self.agent.cfg.silent_edges}"
 
     # -- checkpoints ---------------------------------------------------------------------------------------------
     def checkpoint(self, *, clean: bool) -> tuple[str, int, float]:

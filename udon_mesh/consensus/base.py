@@ -243,10 +243,7 @@ class ConsensusAgent(ABC):
             "agent_id": self.agent_id,
             "round": self._round,
             "last_version": dict(self._last_version),
-            "inbox": {
-                peer: {"version": m.version, "theta": m.theta.clone(), "counters": m.counters.clone()}
-                for peer, m in self._inbox.items()
-            },
+            "inbox": {peer: message_state(m) for peer, m in self._inbox.items()},
             "algorithm": self._algorithm_state(),
             "problem": self.problem.state_dict(),
         }
@@ -265,11 +262,7 @@ class ConsensusAgent(ABC):
         self.problem.load_state_dict(state["problem"])
         self._round = int(state["round"])
         self._last_version = {int(p): int(v) for p, v in state["last_version"].items()}
-        self._inbox = {}
-        for peer, m in state["inbox"].items():
-            peer = int(peer)
-            counters = m["counters"].to(self.problem.theta.device, copy=True)
-            self._inbox[peer] = MapMessage(peer, int(m["version"]), self._own(m["theta"]), counters)
+        self._inbox = {int(peer): self._own_message(int(peer), m) for peer, m in state["inbox"].items()}
         self._message = None
         self._load_algorithm_state(state["algorithm"])
 
@@ -283,3 +276,13 @@ class ConsensusAgent(ABC):
         """A private float copy of a loaded [P, F] tensor on the map's device."""
         theta = self.problem.theta
         return tensor.to(device=theta.device, dtype=theta.dtype, copy=True)
+
+    def _own_message(self, peer: int, state: dict) -> MapMessage:
+        """The message of ``peer`` saved by :func:`message_state`, as private copies on the map's device."""
+        counters = state["counters"].to(self.problem.theta.device, copy=True)
+        return MapMessage(peer, int(state["version"]), self._own(state["theta"]), counters)
+
+
+def message_state(msg: MapMessage) -> dict:
+    """A received message for a checkpoint: {"version", "theta", "counters"} (copies; the sender is the key)."""
+    return {"version": msg.version, "theta": msg.theta.clone(), "counters": msg.counters.clone()}

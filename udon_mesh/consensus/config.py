@@ -12,11 +12,7 @@ from dataclasses import dataclass
 from udon_mesh.errors import ConfigError
 
 
-SILENT_EDGES: dict[str, str] = {
-    "drop": "the paper's Eq. (7): an edge not heard this round leaves the primal objective (its dual is kept)",
-    "anchor": "an edge not heard this round keeps its quadratic term of Eq. (7), built from the peer's last "
-    "received map and counters; its dual stays frozen and out of the objective, as with drop",
-}
+SILENT_EDGES = ("anchor", "drop")  # UDON's rules for an edge not heard this round (udon.py's docstring)
 
 
 class ConsensusConfigError(ConfigError, ValueError):

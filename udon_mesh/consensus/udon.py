@@ -37,7 +37,7 @@ from typing import NamedTuple
 
 import torch
 
-from udon_mesh.consensus.base import ConsensusAgent, QuadraticTerm, sum_diagonals
+from udon_mesh.consensus.base import ConsensusAgent, QuadraticTerm, message_state, sum_diagonals
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.messages import MapMessage
 from udon_mesh.consensus.weights import uncertainty_weights
@@ -117,16 +117,10 @@ class UdonAgent(ConsensusAgent):
         return float(sum(float(torch.linalg.vector_norm(p)) ** 2 for p in self._duals.values()) ** 0.5)
 
     def _algorithm_state(self) -> dict:
-        last = {
-            peer: {"version": m.version, "theta": m.theta.clone(), "counters": m.counters.clone()}
-            for peer, m in self._last.items()
-        }
-        return {"duals": {peer: p.clone() for peer, p in self._duals.items()}, "last": last}
+        return {"duals": {peer: p.clone() for peer, p in self._duals.items()},
+                "last": {peer: message_state(m) for peer, m in self._last.items()}}
 
     def _load_algorithm_state(self, state: dict) -> None:
         self._duals = {int(peer): self._own(p) for peer, p in state["duals"].items()}
-        self._last = {}
-        if self.cfg.silent_edges == "anchor":  # a "drop" agent does not keep them (an "anchor" one starts afresh)
-            for peer, m in state.get("last", {}).items():
-                counters = m["counters"].to(self.problem.theta.device, copy=True)
-                self._last[int(peer)] = MapMessage(int(peer), int(m["version"]), self._own(m["theta"]), counters)
+        last = state.get("last", {}) if self.cfg.silent_edges == "anchor" else {}  # drop keeps none
+        self._last = {int(peer): self._own_message(int(peer), m) for peer, m in last.items()}
