@@ -317,25 +317,38 @@ def test_anchor_keeps_a_silent_edges_quadratic_term_from_its_last_message():
         agent.receive(j, m)
     agent.local_step()
     p02 = agent.duals[2].clone()
-    # round 1: only 1 is heard; 2's quadratic term comes from its round-0 message, its dual stays frozen and out
+    # round 1: only 1 is heard; 2's quadratic term comes from its round-0 message; with an edge silent every dual
+    # stays frozen (1's too) and out of Eq. (7)
     fresh = MapMessage(1, 1, torch.randn(5, 2, generator=g), torch.randint(0, 9, (5, 2), generator=g))
     theta_0, u_0 = theta(agent).clone(), problem.counters.clone()
-    p01 = agent.duals[1].double().clone()
+    p01 = agent.duals[1].clone()
     agent.receive(1, fresh)
     stats = agent.local_step()
-    assert stats.heard == (1,) and torch.equal(agent.duals[2], p02)
-    w1, step1, target1 = hand_edge(theta_0, u_0, fresh.theta, fresh.counters)
+    assert stats.heard == (1,) and torch.equal(agent.duals[2], p02) and torch.equal(agent.duals[1], p01)
+    w1, _, target1 = hand_edge(theta_0, u_0, fresh.theta, fresh.counters)
     w2, _, target2 = hand_edge(theta_0, u_0, msgs[2].theta, msgs[2].counters)
-    assert torch.allclose(agent.duals[1].double(), p01 + step1, rtol=1e-5, atol=1e-7)
     x = torch.randn(5, 2, generator=g, dtype=torch.float64, requires_grad=True)
-    value = (x * (p01 + step1)).sum() + (w1 * (x - target1) ** 2).sum() + (w2 * (x - target2) ** 2).sum()
+    value = (w1 * (x - target1) ** 2).sum() + (w2 * (x - target2) ** 2).sum()
     (auto,) = torch.autograd.grad(value, x)
+    assert problem.last_term.linear is None
     values, grad = problem.last_term.value_and_grad(x.detach().float())
-    assert values["dual"] + values["l2"] == pytest.approx(float(value.detach()), rel=1e-5)
+    assert values["l2"] == pytest.approx(float(value.detach()), rel=1e-5)
     assert torch.allclose(grad.double(), auto, rtol=1e-4, atol=1e-6)
-    # nobody heard: both quadratic terms, no dual at all
+    # nobody heard: both quadratic terms, no dual
     agent.local_step()
     assert problem.last_term is not None and problem.last_term.linear is None
+    # both heard again: both duals take their Eq. (6) step and enter Eq. (7), as in the paper
+    back = {j: MapMessage(j, 2, torch.randn(5, 2, generator=g), torch.randint(0, 9, (5, 2), generator=g))
+            for j in (1, 2)}
+    for j, m in back.items():
+        agent.receive(j, m)
+    theta_2, u_2 = theta(agent).clone(), problem.counters.clone()
+    before = {j: agent.duals[j].double().clone() for j in (1, 2)}
+    agent.local_step()
+    for j, m in back.items():
+        _, step, _ = hand_edge(theta_2, u_2, m.theta, m.counters)
+        assert torch.allclose(agent.duals[j].double(), before[j] + step, rtol=1e-5, atol=1e-7)
+    assert torch.allclose(problem.last_term.linear, agent.duals[1] + agent.duals[2])
 
 
 def test_anchor_is_drop_exactly_while_every_edge_is_heard():

@@ -19,12 +19,17 @@ Choices, checked against the authors' code (labicon/UDON ``main.py``, ``edge_bas
 
 Silent edges (``ConsensusConfig.silent_edges``). ``"drop"`` is the paper: Eq. (7) sums over the peers heard
 this round only (``udon bench`` runs it). ``"anchor"``, our default and not the paper's: an edge not heard this
-round still leaves its dual out of Eq. (7) (the dual stays frozen, as in the paper), but keeps its quadratic
-term, built as Eq. (7) writes it from Theta_i^t, u_i^t and the peer's *last received* map and counters. Eq. (6)
-still runs only for edges heard this round, so when every edge is heard every round "anchor" is "drop" exactly.
+round keeps its quadratic term, built as Eq. (7) writes it from Theta_i^t, u_i^t and the peer's *last received*
+map and counters, and its dual stays frozen, as in the paper. In a round where some edge is silent the live
+edges' duals are frozen and left out too, so that round's Eq. (7) is the weighted penalty towards the peers'
+(fresh or last) maps alone: at a consensus point the duals balance the local gradient only as a set
+(grad L_i + sum_j p_(i,j) = 0), so the live ones alone push the map off that point; and a live dual that kept
+its Eq. (6) steps while out of the objective would sum up the disagreement with nothing pushing back, and hit
+the map at once when the silent edge comes back. When every edge is heard every round "anchor" is "drop"
+exactly.
 Why: under "drop" an agent whose edge is silent for long (a partition, a crashed peer, or just 99 % loss)
 trains on its own data alone where it knew the scene from that peer, and its map there degrades. Keeping the
-frozen dual in the objective as well (edge-based asynchronous ADMM) was measured to run away: a dual caught
+frozen duals in the objective as well (edge-based asynchronous ADMM) was measured to run away: a dual caught
 mid-oscillation pushes with constant force against a quadratic of weight at most rho. Figures: README, "UDON's
 silent edges".
 """
@@ -75,8 +80,8 @@ class UdonAgent(ConsensusAgent):
 
     A silent edge's dual is left untouched (bit-exactly) and out of the primal objective; a dual is created at
     zero on first contact (Algorithm 1 initialises all at 0). A silent edge's quadratic term is left out too with
-    ``silent_edges="drop"`` (the paper), and built from the peer's last received message with ``"anchor"``
-    (see the module docstring).
+    ``silent_edges="drop"`` (the paper), and built from the peer's last received message with ``"anchor"``,
+    which then also freezes the live edges' duals and leaves them out of that round (see the module docstring).
     """
 
     name = "udon"
@@ -101,13 +106,14 @@ class UdonAgent(ConsensusAgent):
         beta_l, beta_u = self.cfg.weight_bounds
         theta = self.problem.theta.detach()  # Theta_i^t; read before the primal steps change it
         counters = self.problem.counters  # u_i^t
+        every_edge_heard = all(peer in inbox for peer in edges)  # always so under "drop"
         duals, targets = [], []
         for peer, msg in edges.items():
             edge = weighted_edge(theta, counters, msg, beta_l, beta_u)
             dual = self._duals.get(peer)
             if dual is None:
                 dual = self._duals[peer] = torch.zeros_like(theta)
-            if peer in inbox:  # a live edge: Eq. (6), and its dual enters Eq. (7)
+            if every_edge_heard:  # Eq. (6), and the dual enters Eq. (7); else every dual stays frozen and out
                 dual.addcmul_(edge.coupling, edge.diff, value=2.0)
                 duals.append(dual)
             targets.append((edge.weight, edge.target))
