@@ -66,7 +66,7 @@ def sim_command(
     primal_steps: int = typer.Option(10, "--primal-steps", "-B", help="Primal steps per round (B in Algorithm 1)."),
     silent_edges: str = typer.Option(ConsensusConfig.silent_edges, "--silent-edges", help="UDON only: anchor (ours) "
                                      "keeps an edge not heard this round in the primal objective by its quadratic "
-                                     "term, built from the peer's last received map; in such a round every dual, the "
+                                     "term, built from the peer's last received map (in such a round every dual, the "
                                      "live edges' too, stays frozen and out of it); "
                                      "drop (the paper's Eq. 7) leaves it out."),
     rays: int = typer.Option(None, "--rays", help="Rays per primal step (default 2048)."),
