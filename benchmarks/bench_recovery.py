@@ -42,7 +42,9 @@ c. ``udon-link partition`` of agent ``--partition`` (its edges to every other ag
    agent's status does not show the new policy) for ``--hold`` s: everyone must keep mapping and the exchange
    with the cut agent must stop; its reconstruction loss (status messages, mean over rounds) before / during /
    after the cut; every agent's map quality (udon-collect's metrics of its snapshot) at the cut, at heal and at
-   the end: nobody's completion ratio may drop by more than 1 point while cut; the distance at cut and heal.
+   the end: nobody's completion ratio may drop by more than 1 point while cut (the control team's maps are
+   scored at the same rounds of agent ``ref``: their change over those rounds is reported beside it, not
+   required); the distance at cut and heal.
    Then ``udon-link heal``: seconds until the distance is below its value at heal (required: it shrinks again,
    unless it is within the tolerance of the control's after heal: a distance that did not grow while cut need
    not shrink) and until it is back (both measures, over the ``--heal-bound`` window; reported, not required).
@@ -250,6 +252,7 @@ def partition_and_heal(tl: Timeline, n: int, threshold: float, cfg: RecoveryConf
     before); the agents confirm them a few seconds later (udon-link's start-up)."""
     mon, p = tl.monitor, cfg.partition
     others = [i for i in range(n) if i != p]
+    rounds_at = {"at_cut": {str(i): mon.round(i) for i in range(n)}}  # the control team is scored there too
     quality = {"at_cut": score_all(tl, collector)}  # every agent's map: nobody's may degrade while cut off
     d_cut = tl.samples[-1]["distance"]
     t_cut = tl.mark(f"partition agent {p}")
@@ -265,6 +268,7 @@ def partition_and_heal(tl: Timeline, n: int, threshold: float, cfg: RecoveryConf
     frozen, rounds = exchange(), {i: mon.round(i) for i in range(n)}
     tl.run_for(max(0.0, cfg.hold_s - (time.monotonic() - cut_at)))
     advanced, still = {str(i): mon.round(i) - rounds[i] for i in range(n)}, exchange()
+    rounds_at["at_heal"] = {str(i): mon.round(i) for i in range(n)}
     quality["at_heal"] = score_all(tl, collector)
     heal_round, d_heal = mon.round(p), tl.samples[-1]["distance"]
     healed = time.monotonic()
@@ -293,6 +297,7 @@ def partition_and_heal(tl: Timeline, n: int, threshold: float, cfg: RecoveryConf
         "exchange_with_cut_agent_stopped": frozen == still,
         "reconstruction_loss": loss,
         "map_quality": quality,  # agent -> artifacts_cm, holes_cm, completion_ratio of its snapshot
+        "map_quality_rounds": rounds_at,  # agent -> its round when the maps were scored
         "no_map_degraded_while_cut": all(quality["at_heal"][a]["completion_ratio"]
                                          >= quality["at_cut"][a]["completion_ratio"] - 1.0 for a in quality["at_cut"]),
         "loss_not_worse_while_cut": None if None in means else means[0] <= means[1] * 1.05,
@@ -366,7 +371,8 @@ def run(cfg: RecoveryConfig) -> dict[str, Any]:
         until = tl.samples[-1]["rounds"].get(str(ref_agent), 0)
         say(f"control: an undisturbed team until agent {ref_agent} has done {until} rounds")
         try:
-            out["control"] = control_run(cfg, folder / "control", ref_agent, until, time.monotonic() - began)
+            probes = {name: rounds[str(ref_agent)] for name, rounds in out["partition"]["map_quality_rounds"].items()}
+            out["control"] = control_run(cfg, folder / "control", ref_agent, until, time.monotonic() - began, probes)
             reference = control_reference(out["control"]["series"], ref_agent)
             compare_with_control(out, tl, reference, cfg)
         except (TimeoutError, AgentFailed) as err:
@@ -380,14 +386,22 @@ def run(cfg: RecoveryConfig) -> dict[str, Any]:
     return out
 
 
-def control_run(cfg: RecoveryConfig, folder: Path, ref_agent: int, until_round: int, bound_s: float) -> dict:
+def control_run(cfg: RecoveryConfig, folder: Path, ref_agent: int, until_round: int, bound_s: float,
+                probes: dict[str, int]) -> dict:
     """The same team, scene and late join, left alone until agent ``ref_agent`` has done ``until_round`` rounds:
-    how far apart the maps drift on their own (the distance grows with training, also without any failure)."""
+    how far apart the maps drift on their own (the distance grows with training, also without any failure), and
+    how their quality changes on its own: every map is scored when ``ref_agent`` reaches each round of ``probes``
+    (name -> round: the disturbed team's rounds at the cut and at heal)."""
+    quality: dict[str, dict] = {}
     with team_run(cfg, folder, "control") as (tl, _team_cfg, collector, ended):
         warmup = warm_up(tl, cfg.agents, cfg, collector)
+        for name, at_round in sorted(probes.items(), key=lambda item: item[1]):
+            if tl.run_until(lambda _row, r=at_round: tl.monitor.round(ref_agent) >= r, bound_s) is not None:
+                quality[name] = score_all(tl, collector)
         if tl.run_until(lambda _row: tl.monitor.round(ref_agent) >= until_round, bound_s) is None:
             say(f"control: agent {ref_agent} did not reach round {until_round} within {bound_s:.0f} s")
     return {"run_folder": str(folder), "warmup": warmup, "until_round": until_round, "exit_codes": ended["exit_codes"],
+            "map_quality": quality, "map_quality_round_of_agent": {"agent": ref_agent, **probes},
             "series": [{"t": s["t"], "rounds": s["rounds"], "distance": s["distance"]} for s in tl.samples
                        if len(s["live"]) == cfg.agents]}
 
@@ -426,6 +440,17 @@ def compare_with_control(out: dict[str, Any], tl: Timeline, reference: Callable[
     # the maps agree after heal when the distance shrinks again, or when it never grew beyond the control's
     part["agrees_after_heal"] = part["shrinks_after_heal"] or part["reconverged_vs_control"]
     part["control_distance_at_end"] = _mean_or_none([reference(s) for s in tl.samples[-5:]])
+    # what the cut did to each map's completion, beside what the same rounds did to the undisturbed team's
+    part["completion_change_while_cut"] = completion_change(part["map_quality"])
+    part["control_completion_change"] = completion_change(out["control"]["map_quality"])
+
+
+def completion_change(quality: dict[str, dict]) -> dict[str, float] | None:
+    """Agent -> completion ratio at heal minus at the cut (points), None without both scorings."""
+    if not {"at_cut", "at_heal"} <= quality.keys():
+        return None
+    return {a: round(quality["at_heal"][a]["completion_ratio"] - q["completion_ratio"], 2)
+            for a, q in quality["at_cut"].items() if a in quality["at_heal"]}
 
 
 def _mean_or_none(values: list[float | None]) -> float | None:
