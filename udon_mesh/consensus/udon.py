@@ -28,10 +28,11 @@ its Eq. (6) steps while out of the objective would sum up the disagreement with 
 the map at once when the silent edge comes back. When every edge is heard every round "anchor" is "drop"
 exactly.
 Why: under "drop" an agent whose edge is silent for long (a partition, a crashed peer, or just 99 % loss)
-trains on its own data alone where it knew the scene from that peer, and its map there degrades. Keeping the
-frozen duals in the objective as well (edge-based asynchronous ADMM) was measured to run away: a dual caught
-mid-oscillation pushes with constant force against a quadratic of weight at most rho. Figures: README, "UDON's
-silent edges".
+trains on its own data alone where it knew the scene from that peer, and its map there degrades. Keeping
+frozen duals in the objective was measured worse: the silent edges' with the live ones stepping (edge-based
+asynchronous ADMM) runs away, a dual caught mid-oscillation pushing with constant force against a quadratic of
+weight at most rho; all of them frozen inflates the surfaces (more artifacts). Figures: README, "UDON's silent
+edges".
 """
 
 from __future__ import annotations
