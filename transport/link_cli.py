@@ -109,6 +109,16 @@ class LinkController:
             self.tables[agent] = LinkTable.from_edges(env.body["edges"], default=self.cfg.default, version=env.version)
         return self.tables
 
+    def read_all(self, agents: set[int]) -> dict[int, LinkTable]:
+        """:meth:`read_tables` again until each of ``agents`` has answered or the timeout passes (an agent that
+        just (re)started may miss a query while its queryable reaches the others)."""
+        deadline = time.monotonic() + self.cfg.timeout_s
+        self.read_tables()
+        while not agents <= self.tables.keys() and time.monotonic() < deadline:
+            time.sleep(SETTLE_S)
+            self.read_tables()
+        return self.tables
+
     def newest(self) -> LinkTable:
         tables = self.read_tables()
         if not tables:
@@ -282,7 +292,7 @@ def show(as_json: bool = JSON_OPTION, config: Path | None = CONFIG_OPTION, team:
          connect: list[str] | None = CONNECT_OPTION, timeout: float = TIMEOUT_OPTION) -> None:
     """Print the current policy table (the newest any live agent holds) and each agent's version."""
     with LinkController(build_config(config, team, connect, timeout)) as ctl:
-        ctl.agents()
+        ctl.read_all(ctl.agents())
         table = ctl.newest()
         versions = {a: t.version for a, t in sorted(ctl.tables.items())}
     if as_json:
