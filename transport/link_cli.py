@@ -119,8 +119,9 @@ class LinkController:
             self.read_tables()
         return self.tables
 
-    def newest(self) -> LinkTable:
-        tables = self.read_tables()
+    def newest(self, agents: set[int] = frozenset()) -> LinkTable:
+        """The newest table the live agents hold, once each of ``agents`` has answered (or the timeout passed)."""
+        tables = self.read_all(agents)
         if not tables:
             raise UdonError("the agents are alive but none answered the policy query" + self._why())
         return max(tables.values(), key=lambda t: (t.version, t.digest()))
@@ -292,8 +293,7 @@ def show(as_json: bool = JSON_OPTION, config: Path | None = CONFIG_OPTION, team:
          connect: list[str] | None = CONNECT_OPTION, timeout: float = TIMEOUT_OPTION) -> None:
     """Print the current policy table (the newest any live agent holds) and each agent's version."""
     with LinkController(build_config(config, team, connect, timeout)) as ctl:
-        ctl.read_all(ctl.agents())
-        table = ctl.newest()
+        table = ctl.newest(ctl.agents())
         versions = {a: t.version for a, t in sorted(ctl.tables.items())}
     if as_json:
         print(json.dumps({**table.to_dict(), "agents": {str(a): v for a, v in versions.items()}}))
