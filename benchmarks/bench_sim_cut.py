@@ -4,15 +4,15 @@
     python benchmarks/bench_sim_cut.py --silent-edges anchor --end 400 --cut 300 --out runs/sim_cut/anchor
     python benchmarks/bench_sim_cut.py --silent-edges drop --end 400 --cut 300 --out runs/sim_cut/drop
     python benchmarks/bench_sim_cut.py --end 300 --out runs/sim_cut/at_cut          # never cut: the maps at the cut
-    python benchmarks/bench_sim_cut.py --end 500 --cut 300 --heal 400 --out runs/sim_cut/healed   # 100 rounds after heal
+    python benchmarks/bench_sim_cut.py --end 500 --cut 300 --heal 400 --out runs/sim_cut/healed  # scored after heal
 
 The team of ``benchmarks/bench_recovery.py`` (3 agents, a 30-frame 64 x 48 synthetic room, 10 frames each, a
 4096-entry grid, 128 rays, B = 10, every edge at ``--success-rate``, 100 % by default) in the simulator: every
-agent maps for ``--end`` rounds, and agent ``--agent`` is cut off from round ``--cut`` to round ``--heal`` (default:
-the end; simulated seconds = rounds). Each agent's map is scored against the room's ground truth at the end (the simulator's
-metrics.json, 200k samples, 4 cm marching cubes). A run without ``--cut`` to the cut's round gives the maps at
-the cut, one without ``--cut`` to ``--end`` the never-cut control. Prints one JSON object; ~4 min per run on
-1 core.
+agent maps for ``--end`` rounds, and agent ``--agent`` is cut off from round ``--cut`` to round ``--heal``
+(default: the end; simulated seconds = rounds). Each agent's map is scored against the room's ground truth at
+the end (the simulator's metrics.json, 200k samples, 4 cm marching cubes). A run without ``--cut`` to the cut's
+round gives the maps at the cut, one without ``--cut`` to ``--end`` the never-cut control. Prints one JSON
+object; ~4 min per run on 1 core.
 """
 
 from __future__ import annotations
@@ -66,9 +66,10 @@ def main() -> None:
     began = time.perf_counter()
     room = SyntheticRoom(n_frames=TEAM.n_frames, width=TEAM.width, height=TEAM.height)
     metrics = simulate(cfg, room, args.out, write_report=False)
+    cut = None if args.cut is None else {"agent": args.agent, "from_round": args.cut, "heal_round": args.heal}
     print(json.dumps({
         "method": args.method, "silent_edges": args.silent_edges, "success_rate": args.success_rate,
-        "end_round": args.end, "cut": None if args.cut is None else {"agent": args.agent, "from_round": args.cut, "heal_round": args.heal},
+        "end_round": args.end, "cut": cut,
         "per_agent": [{k: round(v, 2) for k, v in a.items() if isinstance(v, float)} for a in metrics["per_agent"]],
         "wall_s": round(time.perf_counter() - began, 1), "out": str(args.out),
     }, indent=2))
