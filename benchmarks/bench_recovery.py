@@ -33,12 +33,7 @@ a. warm-up: agents 0..n-2 start, the last one ``--late-join`` s later; until eve
    10 s) is within 1 point of the least complete other agent's (seconds from its first round reported; a
    distance cannot tell: a map still at the initial state is about as far from each map as they are apart).
    d_before = the mean distance of the last 3 samples of the warm-up.
-b. kill -9 of agent ``--kill`` right after its status reports a new checkpoint; the others map on for
-   ``--outage`` s (their rounds must advance); the same command starts it again. Reported: its last checkpoint
-   round, the round it resumed from and continued at, rounds lost, seconds from restart to its first round, and
-   the recovery time: seconds from that first round until the distance of all agents is back (both measures;
-   the whole ``--recovery-bound`` window is observed).
-c. ``udon-link partition`` of agent ``--partition`` (its edges to every other agent go down; run again if an
+b. ``udon-link partition`` of agent ``--partition`` (its edges to every other agent go down; run again if an
    agent's status does not show the new policy) for ``--hold`` s: everyone must keep mapping and the exchange
    with the cut agent must stop; its reconstruction loss (status messages, mean over rounds) before / during /
    after the cut; every agent's map quality (udon-collect's metrics of its snapshot) at the cut, at heal and at
@@ -48,6 +43,18 @@ c. ``udon-link partition`` of agent ``--partition`` (its edges to every other ag
    Then ``udon-link heal``: seconds until the distance is below its value at heal (required: it shrinks again,
    unless it is within the tolerance of the control's after heal: a distance that did not grow while cut need
    not shrink) and until it is back (both measures, over the ``--heal-bound`` window; reported, not required).
+
+   The partition comes first (``--kill-first``: the other order). Measured after the kill, the cut started from
+   what the kill and restart had left in the maps at 100 %: surfaces grown (artifacts 3.8 cm, completion 1.5-2
+   points above the control team's at the same rounds), which the cut's rounds then shrank back to the control's
+   level; the change while cut measured the kill's aftermath as much as the cut.
+
+c. kill -9 of agent ``--kill`` right after its status reports a new checkpoint; the others map on for
+   ``--outage`` s (their rounds must advance); the same command starts it again. Reported: its last checkpoint
+   round, the round it resumed from and continued at, rounds lost, seconds from restart to its first round, and
+   the recovery time: seconds from that first round until the distance of all agents is back (both measures;
+   the whole ``--recovery-bound`` window is observed); every map's quality before the kill and at the end of that
+   window, and its difference from the control team's at the same rounds (reported, not required).
 
 Output: the measures, the time series (t, distance, live agents, rounds, pair distances, event, distance of each
 agent to the others), the control's series, and recovery.png in the run folder (distance over time, the control
@@ -104,6 +111,8 @@ class RecoveryConfig:
     startup_timeout_s: float = 300.0  # for every agent to come up (torch import on busy cores)
     silent_edges: str = ConsensusConfig.silent_edges  # UDON's [mapping] silent_edges: anchor (ours) or drop (the paper)
     control: bool = True  # then an undisturbed team (same settings, same late join) for the same rounds
+    kill_first: bool = False  # the kill before the partition (the order until Dec 2026: the cut then starts
+    # from what the kill left in the maps)
     out: Path | None = None  # run folder; None: a new temporary one (kept)
 
 
@@ -162,10 +171,14 @@ def caught_up(completion: dict[str, float], late: int) -> bool:
     return str(late) in completion and bool(others) and completion[str(late)] >= min(others) - 1.0
 
 
-def kill_and_restart(tl: Timeline, n: int, threshold: float, cfg: RecoveryConfig, ckpt_dir: Path) -> dict[str, Any]:
-    """b. kill -9 after a fresh checkpoint, outage, restart with the same command, recovery time."""
+def kill_and_restart(tl: Timeline, n: int, threshold: float, cfg: RecoveryConfig, ckpt_dir: Path,
+                     collector: Collector) -> dict[str, Any]:
+    """c. kill -9 after a fresh checkpoint, outage, restart with the same command, recovery time; every map
+    scored before the kill and at the end of the recovery window."""
     mon, team, k = tl.monitor, tl.team, cfg.kill
     others = [i for i in range(n) if i != k]
+    rounds_at = {"before_kill": {str(i): mon.round(i) for i in range(n)}}  # the control team is scored there too
+    quality = {"before_kill": score_all(tl, collector)}
     before = mon.status(k).get("checkpoint_round") or 0
     mon.wait(lambda: (mon.status(k).get("checkpoint_round") or 0) > before, 120, f"agent {k}'s next checkpoint",
              team.check)
@@ -191,6 +204,8 @@ def kill_and_restart(tl: Timeline, n: int, threshold: float, cfg: RecoveryConfig
         return len(row["live"]) == n and row["distance"] <= threshold
 
     tl.run_for(cfg.recovery_bound_s)  # the whole window, also for the comparison with the control team
+    rounds_at["after_recovery"] = {str(i): mon.round(i) for i in range(n)}
+    quality["after_recovery"] = score_all(tl, collector)
     took = first_after(tl, t_back, recovered)
     resumed = team.events(k, "resumed")
     after = [s["distance"] for s in tl.samples if s["t"] >= t_restart and len(s["live"]) == n]
@@ -210,6 +225,8 @@ def kill_and_restart(tl: Timeline, n: int, threshold: float, cfg: RecoveryConfig
         "recovery_s_from_restart": None if took is None else round(back - restarted + took, 1),
         "recovery_s_from_kill": None if took is None else round(back - killed + took, 1),
         "recovered": took is not None,
+        "map_quality": quality,  # agent -> artifacts_cm, holes_cm, completion_ratio of its snapshot
+        "map_quality_rounds": rounds_at,  # agent -> its round when the maps were scored
     }
 
 
@@ -247,7 +264,7 @@ def udon_link(tl: Timeline, config: Path, action: str, agent: int, connect: str,
 
 def partition_and_heal(tl: Timeline, n: int, threshold: float, cfg: RecoveryConfig, config: Path,
                        connect: str, collector: Collector) -> dict[str, Any]:
-    """c. udon-link partition, hold (the others and the cut agent map on), heal, time back to the threshold.
+    """b. udon-link partition, hold (the others and the cut agent map on), heal, time back to the threshold.
     The cut and the heal count from the moment udon-link is started (the distance "at" them is the last sample
     before); the agents confirm them a few seconds later (udon-link's start-up)."""
     mon, p = tl.monitor, cfg.partition
@@ -356,8 +373,11 @@ def run(cfg: RecoveryConfig) -> dict[str, Any]:
         try:
             out["warmup"] = warm_up(tl, n, cfg, collector)
             out["threshold"] = threshold = out["warmup"]["d_before"] * (1 + cfg.tolerance)
-            out["kill"] = kill_and_restart(tl, n, threshold, cfg, team_cfg.checkpoint_dir())
-            out["partition"] = partition_and_heal(tl, n, threshold, cfg, Path(team_cfg.file), connect, collector)
+            phases = {"partition": lambda: partition_and_heal(tl, n, threshold, cfg, Path(team_cfg.file), connect,
+                                                              collector),
+                      "kill": lambda: kill_and_restart(tl, n, threshold, cfg, team_cfg.checkpoint_dir(), collector)}
+            for name in (("kill", "partition") if cfg.kill_first else ("partition", "kill")):
+                out[name] = phases[name]()
             tl.team.check()
             out["all_alive"] = True
         except (TimeoutError, AgentFailed, RuntimeError) as err:
@@ -371,7 +391,8 @@ def run(cfg: RecoveryConfig) -> dict[str, Any]:
         until = tl.samples[-1]["rounds"].get(str(ref_agent), 0)
         say(f"control: an undisturbed team until agent {ref_agent} has done {until} rounds")
         try:
-            probes = {name: rounds[str(ref_agent)] for name, rounds in out["partition"]["map_quality_rounds"].items()}
+            probes = {name: rounds[str(ref_agent)] for phase in ("partition", "kill")
+                      for name, rounds in out[phase]["map_quality_rounds"].items()}
             out["control"] = control_run(cfg, folder / "control", ref_agent, until, time.monotonic() - began, probes)
             reference = control_reference(out["control"]["series"], ref_agent)
             compare_with_control(out, tl, reference, cfg)
@@ -443,6 +464,15 @@ def compare_with_control(out: dict[str, Any], tl: Timeline, reference: Callable[
     # what the cut did to each map's completion, beside what the same rounds did to the undisturbed team's
     part["completion_change_while_cut"] = completion_change(part["map_quality"])
     part["control_completion_change"] = completion_change(out["control"]["map_quality"])
+    # what the kill left in the maps: each map minus the control team's at the same round of agent ref
+    kill["map_quality_minus_control"] = quality_minus(kill["map_quality"], out["control"]["map_quality"])
+
+
+def quality_minus(quality: dict[str, dict], control: dict[str, dict]) -> dict[str, dict]:
+    """Probe -> agent -> metric -> this team's value minus the control team's (same agent, same probe)."""
+    return {probe: {a: {k: round(v - control[probe][a][k], 2) for k, v in m.items() if k in control[probe].get(a, {})}
+                    for a, m in maps.items() if a in control[probe]}
+            for probe, maps in quality.items() if probe in control}
 
 
 def completion_change(quality: dict[str, dict]) -> dict[str, float] | None:
@@ -491,6 +521,9 @@ def main() -> None:
     ap.add_argument("--silent-edges", choices=SILENT_EDGES, default=d.silent_edges,
                     help="UDON's [mapping] silent_edges: anchor (ours, the default) or drop (the paper; "
                     "docs/agents-toml.md)")
+    ap.add_argument("--kill-first", action="store_true",
+                    help="the kill -9 before the partition (default: the partition first, on a team only the "
+                    "late join has touched; each disturbance is then measured from an undisturbed team)")
     ap.add_argument("--no-control", action="store_true",
                     help="skip the undisturbed control team (then only the pre-crash threshold is checked)")
     ap.add_argument("--out", type=Path, default=None, help="run folder (default: a temporary one, kept)")
@@ -504,7 +537,7 @@ def main() -> None:
         outage_s=args.outage, recovery_bound_s=args.recovery_bound, partition=args.partition, hold_s=args.hold,
         heal_bound_s=args.heal_bound, tolerance=args.tolerance, sample_period_s=args.sample_period,
         round_period_s=args.round_period, late_join_s=args.late_join, silent_edges=args.silent_edges,
-        control=not args.no_control, out=args.out))
+        control=not args.no_control, kill_first=args.kill_first, out=args.out))
     print(json.dumps({"command": " ".join(["python", *sys.argv]), **res}, indent=2))
     kill, part = res.get("kill", {}), res.get("partition", {})
     which = "_vs_control" if "control" in res else ""  # without a control: the pre-crash threshold
