@@ -71,6 +71,9 @@ def main() -> None:
         "method": args.method, "silent_edges": args.silent_edges, "success_rate": args.success_rate,
         "end_round": args.end, "cut": cut,
         "per_agent": [{k: round(v, 2) for k, v in a.items() if isinstance(v, float)} for a in metrics["per_agent"]],
+        "theta_norm": metrics["theta_norm"],
+        "edge_duals": [{k: (round(v, 5) if isinstance(v, float) else v) for k, v in e.items()}
+                       for e in metrics["edge_duals"]],
         "wall_s": round(time.perf_counter() - began, 1), "out": str(args.out),
     }, indent=2))
 

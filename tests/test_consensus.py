@@ -14,6 +14,7 @@ from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import METHODS, make_agent
 from udon_mesh.consensus.fusion import fuse_maps
 from udon_mesh.consensus.messages import MapMessage
+from udon_mesh.consensus.udon import edge_dual_balance
 from udon_mesh.consensus.weights import uncertainty_weights
 from udon_mesh.errors import CheckpointError, ConfigError, UdonError
 
@@ -482,3 +483,12 @@ def test_state_dict_round_trip_continues_identically(method, silent):
         assert_same_state(sa, sc)
     with pytest.raises(CheckpointError):
         make_agent("none", 0, QuadraticProblem(targets[0], masks[0]), cfg).load_state_dict(agents[0].state_dict())
+
+
+def test_edge_dual_balance_measures_how_far_an_edges_two_duals_are_from_cancelling():
+    a = torch.tensor([[3.0, 0.0], [0.0, 4.0]])  # |a| = 5
+    duals = {0: {1: a, 2: a}, 1: {0: -a}, 2: {0: a}, 3: {}}  # edge 0-1 cancels, 0-2 adds up, 1-2 has no duals
+    rows = edge_dual_balance(duals)
+    assert [r["edge"] for r in rows] == [[0, 1], [0, 2]]
+    assert rows[0] == {"edge": [0, 1], "norm_ij": 5.0, "norm_ji": 5.0, "norm_sum": 0.0}
+    assert rows[1]["norm_sum"] == pytest.approx(10.0)

@@ -16,6 +16,7 @@ from udon_mesh.evaluation.evaluate import EvalConfig
 from udon_mesh.map.decoders import Decoders, save_decoders
 from udon_mesh.sim.config import Partition, SimConfig, neighbours
 from udon_mesh.sim.experiments import PROFILES, base_config, equal_rounds_extra
+from udon_mesh.sim.run import simulate
 from udon_mesh.sim.simulator import Simulator
 
 
@@ -116,3 +117,13 @@ def test_agents_experiment_gives_every_team_size_the_rounds_per_agent_of_table_o
     assert equal_rounds_extra(24, 2) == 0  # a smaller team already has more rounds per agent
     cfg = base_config(PROFILES["cpu"], "udon", 8, 0.05, 0, equal_rounds_extra(300, 8))
     assert cfg.extra_rounds == 63 and cfg.consensus.primal_steps == PROFILES["cpu"].primal_steps
+
+
+def test_simulate_reports_each_edges_duals_and_the_map_norms(tiny):
+    ds, map_cfg, _, _ = tiny
+    metrics = simulate(cfg_for(map_cfg, "udon", success_rate=1.0), ds)
+    rows = metrics["edge_duals"]
+    assert [r["edge"] for r in rows] == [[0, 1], [0, 2], [1, 2]]
+    assert all(r["norm_ij"] > 0 and r["norm_ji"] > 0 and r["norm_sum"] >= 0 for r in rows)
+    assert len(metrics["theta_norm"]) == 3 and all(n > 0 for n in metrics["theta_norm"])
+    assert simulate(cfg_for(map_cfg, "macim"), ds)["edge_duals"] == []  # no duals

@@ -16,6 +16,7 @@ from typing import Callable
 import torch
 
 from udon_mesh.consensus.fusion import fuse_maps
+from udon_mesh.consensus.udon import UdonAgent, edge_dual_balance
 from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.evaluation.evaluate import Scorer
 from udon_mesh.evaluation.meshing import save_ply
@@ -80,6 +81,10 @@ def simulate(
         "raw_bytes_per_message": result.bytes_raw_fp32 // max(1, result.messages_sent),
         "compression_vs_raw_fp32": _per(result.bytes_raw_fp32, result.bytes_sent),
         "rounds": [a.agent.round for a in result.agents],
+        "theta_norm": [round(float(torch.linalg.vector_norm(a.mapper.theta.detach())), 3) for a in result.agents],
+        # UDON: |p_ij|, |p_ji|, |p_ij + p_ji| per edge (the steps of an edge's two ends cancel only when matched)
+        "edge_duals": edge_dual_balance({a.agent_id: a.agent.duals for a in result.agents
+                                         if isinstance(a.agent, UdonAgent)}),
         "primal_steps": [a.mapper.steps for a in result.agents],
         "codec_s": round(result.codec_s, 3),
         "mapping_s": round(result.mapping_s, 3),
