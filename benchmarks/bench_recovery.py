@@ -44,10 +44,8 @@ b. ``udon-link partition`` of agent ``--partition`` (its edges to every other ag
    unless it is within the tolerance of the control's after heal: a distance that did not grow while cut need
    not shrink) and until it is back (both measures, over the ``--heal-bound`` window; reported, not required).
 
-   The partition comes first (``--kill-first``: the other order). Measured after the kill, the cut started from
-   what the kill and restart had left in the maps at 100 %: surfaces grown (artifacts 3.8 cm, completion 1.5-2
-   points above the control team's at the same rounds), which the cut's rounds then shrank back to the control's
-   level; the change while cut measured the kill's aftermath as much as the cut.
+   The partition comes first, on a team only the late join has touched (``--kill-first``: the order of the runs
+   before 2026-12-14, where the cut started from what the kill had left in the maps).
 
 c. kill -9 of agent ``--kill`` right after its status reports a new checkpoint; the others map on for
    ``--outage`` s (their rounds must advance); the same command starts it again. Reported: its last checkpoint
@@ -111,8 +109,7 @@ class RecoveryConfig:
     startup_timeout_s: float = 300.0  # for every agent to come up (torch import on busy cores)
     silent_edges: str = ConsensusConfig.silent_edges  # UDON's [mapping] silent_edges: anchor (ours) or drop (the paper)
     control: bool = True  # then an undisturbed team (same settings, same late join) for the same rounds
-    kill_first: bool = False  # the kill before the partition (the order until Dec 2026: the cut then starts
-    # from what the kill left in the maps)
+    kill_first: bool = False  # the kill before the partition (the runs before 2026-12-14)
     out: Path | None = None  # run folder; None: a new temporary one (kept)
 
 
@@ -214,7 +211,7 @@ def kill_and_restart(tl: Timeline, n: int, threshold: float, cfg: RecoveryConfig
         "last_round_before_kill": last_round, "last_checkpoint_round": saved.round,
         "resumed_from_round": resumed[-1]["round"] if resumed else None,
         "continued_at_round": resumed[-1]["continue_round"] if resumed else None,
-        "rounds_lost": last_round - saved.round,
+        "rounds_lost": max(0, last_round - saved.round),  # the status read before the kill can lag its checkpoint
         "resumed_from_last_checkpoint": bool(resumed) and resumed[-1]["round"] == saved.round,
         "liveliness_gone_s": round(gone_s, 2),
         "others_rounds_during_outage": advanced,
@@ -523,7 +520,7 @@ def main() -> None:
                     "docs/agents-toml.md)")
     ap.add_argument("--kill-first", action="store_true",
                     help="the kill -9 before the partition (default: the partition first, on a team only the "
-                    "late join has touched; each disturbance is then measured from an undisturbed team)")
+                    "late join has touched)")
     ap.add_argument("--no-control", action="store_true",
                     help="skip the undisturbed control team (then only the pre-crash threshold is checked)")
     ap.add_argument("--out", type=Path, default=None, help="run folder (default: a temporary one, kept)")
