@@ -1,5 +1,6 @@
 """Simulator and experiment machinery on a tiny scene: every method runs, same seed same numbers, bad input."""
 
+import json
 from dataclasses import replace
 
 import pytest
@@ -110,6 +111,8 @@ def test_cli_sim_writes_outputs_and_bad_input_is_clean(tiny, tmp_path, monkeypat
     assert bad.exit_code == 2 and "probability" in bad.output
     bad = runner.invoke(app, ["sim", "--dataset", "no-such-scene", "--out", str(tmp_path / "x")])
     assert bad.exit_code == 2 and "no-such-scene" in bad.output
+    bad = runner.invoke(app, ["sim", "--frames", "5:2", "--out", str(tmp_path / "x")])
+    assert bad.exit_code == 2 and "selects no frames" in bad.output and "Traceback" not in bad.output
 
 
 def test_agents_experiment_gives_every_team_size_the_rounds_per_agent_of_table_one():
@@ -127,3 +130,16 @@ def test_simulate_reports_each_edges_duals_and_the_map_norms(tiny):
     assert all(r["norm_ij"] > 0 and r["norm_ji"] > 0 and r["norm_sum"] >= 0 for r in rows)
     assert len(metrics["theta_norm"]) == 3 and all(n > 0 for n in metrics["theta_norm"])
     assert simulate(cfg_for(map_cfg, "macim"), ds)["edge_duals"] == []  # no duals
+
+
+def test_cli_sim_frames_picks_the_trajectory_the_team_shares_out(tiny, tmp_path, monkeypatch):
+    _, _, _, root = tiny
+    monkeypatch.setenv("UDON_CACHE", str(root / "cli-cache"))
+    out = tmp_path / "sim"
+    res = CliRunner().invoke(app, ["sim", "--frames", "0:12", "--stride", "2", "--agents", "2", "--rays", "32",
+                                   "-B", "1", "--success-rate", "1.0", "--mesh-voxel", "0.2", "--no-report",
+                                   "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["rounds"] == [3, 3]  # frames 0, 2, ..., 10 split between two agents, one round per frame
+    assert [e["edge"] for e in metrics["edge_duals"]] == [[0, 1]]

@@ -8,10 +8,12 @@ import typer
 from rich.console import Console
 
 from udon_mesh.cli.common import CONFIG_OPTION, ProgressLog, default_config_path, user_errors
+from udon_mesh.cli.map import parse_frames
 from udon_mesh.config import map_config_with
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import METHODS
 from udon_mesh.data.registry import open_dataset
+from udon_mesh.data.splits import FrameSubset
 from udon_mesh.errors import UdonError
 from udon_mesh.evaluation.evaluate import EvalConfig
 from udon_mesh.evaluation.tables import metrics_rich_table
@@ -57,6 +59,9 @@ def sim_command(
     speeds: str = typer.Option(None, "--speeds", help="Rounds per simulated second per agent, e.g. 1,1,0.5."),
     extra_rounds: int = typer.Option(0, "--extra-rounds", help="Rounds after an agent's last frame."),
     dataset: str = typer.Option("synthetic-room", "--dataset", "-d", help="Dataset name (agents.toml), folder, or synthetic-room."),
+    frames: str = typer.Option(None, "--frames", help="Frame range A:B of the dataset (B exclusive) that the team "
+                               "shares out and is scored on. Default: every frame."),
+    stride: int = typer.Option(1, "--stride", help="Use every k-th frame of the range."),
     downscale: float = typer.Option(None, "--downscale", help="Shrink images (e.g. 4 for real data on CPU)."),
     seed: int = typer.Option(0, "--seed", help="Seed of links, sampling and the initial map."),
     quantize: str = typer.Option("none", "--quantize", help="Map value coding on the wire: none (exact float32), "
@@ -92,6 +97,8 @@ def sim_command(
         eval=EvalConfig(mesh_voxel=mesh_voxel),
     )
     ds = open_dataset(dataset, config_path=config_path, downscale=downscale)
+    if frames is not None or stride != 1:
+        ds = FrameSubset(ds, parse_frames(frames, len(ds), stride))
     with ProgressLog(f"sim {method}") as bar:
         metrics = simulate(cfg, ds, out, progress=lambda d, t: bar.update(d, t, "rounds"), write_report=not no_report)
     rows = {f"agent {i}": m for i, m in enumerate(metrics["per_agent"])}
