@@ -46,6 +46,8 @@ def main() -> None:
     p.add_argument("--heal", type=int, default=None, help="round at which the cut heals (default: never)")
     p.add_argument("--agent", type=int, default=2, help="the agent cut off")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--symmetric-links", action="store_true",
+                   help="an edge's two directions deliver or lose a round's maps together (SimConfig.symmetric_links)")
     p.add_argument("--out", type=Path, required=True, help="run folder (metrics.json, meshes, losses.csv)")
     args = p.parse_args()
     if args.end < FRAMES_PER_AGENT or (args.cut is not None and not 0 <= args.cut < args.end):
@@ -59,6 +61,7 @@ def main() -> None:
     cuts = () if args.cut is None else (Partition(args.agent, float(args.cut), heal),)
     cfg = SimConfig(
         method=args.method, n_agents=TEAM.n_agents, success_rate=args.success_rate, seed=args.seed,
+        symmetric_links=args.symmetric_links,
         extra_rounds=args.end - FRAMES_PER_AGENT, partitions=cuts,
         consensus=ConsensusConfig(primal_steps=TEAM.primal_steps, silent_edges=args.silent_edges), map=map_cfg,
         eval=EvalConfig(mesh_voxel=0.04, n_samples=200_000),
@@ -69,6 +72,7 @@ def main() -> None:
     cut = None if args.cut is None else {"agent": args.agent, "from_round": args.cut, "heal_round": args.heal}
     print(json.dumps({
         "method": args.method, "silent_edges": args.silent_edges, "success_rate": args.success_rate,
+        "symmetric_links": args.symmetric_links,
         "end_round": args.end, "cut": cut,
         "per_agent": [{k: round(v, 2) for k, v in a.items() if isinstance(v, float)} for a in metrics["per_agent"]],
         "theta_norm": metrics["theta_norm"],

@@ -143,3 +143,15 @@ def test_cli_sim_frames_picks_the_trajectory_the_team_shares_out(tiny, tmp_path,
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["rounds"] == [3, 3]  # frames 0, 2, ..., 10 split between two agents, one round per frame
     assert [e["edge"] for e in metrics["edge_duals"]] == [[0, 1]]
+
+
+def test_symmetric_links_deliver_or_lose_an_edges_two_maps_of_a_round_together(tiny):
+    ds, map_cfg, _, _ = tiny
+
+    def delivered(result):  # per directed edge: how many of its maps arrived
+        return {e: s.delivered for e, s in result.edges.items()}
+
+    sym = delivered(Simulator(cfg_for(map_cfg, "macim", symmetric_links=True), ds).run())
+    assert all(sym[(i, j)] == sym[(j, i)] for i, j in sym)
+    indep = delivered(Simulator(cfg_for(map_cfg, "macim"), ds).run())
+    assert any(indep[(i, j)] != indep[(j, i)] for i, j in indep)  # independent draws (same seed) differ

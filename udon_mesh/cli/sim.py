@@ -53,6 +53,9 @@ def sim_command(
     success_rate: float = typer.Option(0.01, "--success-rate", "-s", help="Per-attempt delivery probability of every edge (0.01 = 1%)."),
     rate: str = typer.Option(None, "--rate", help="Bandwidth cap per edge in bytes per simulated second, e.g. 200kB/s."),
     latency: str = typer.Option("0ms", "--latency", help="Added latency per message, e.g. 50ms."),
+    symmetric_links: bool = typer.Option(False, "--symmetric-links", help="An edge's two directions deliver or "
+                                         "lose a round's maps together (shared success draws; equal speeds, no "
+                                         "--rate)."),
     graph: str = typer.Option("complete", "--graph", help="complete, ring, line or edges (with --edges)."),
     edges: str = typer.Option(None, "--edges", help="Explicit undirected edges, e.g. 0-1,1-2."),
     partition: str = typer.Option(None, "--partition", help="Scheduled cut-offs AGENT@START:END in simulated seconds (1 round = 1 s)."),
@@ -90,7 +93,8 @@ def sim_command(
         raise UdonError(f"--speeds must be comma-separated numbers, got {speeds!r}") from None
     cfg = SimConfig(
         method=method, n_agents=agents, success_rate=success_rate,
-        rate_bytes_per_s=parse_rate(rate) if rate else None, latency_s=parse_duration(latency), graph=graph,
+        rate_bytes_per_s=parse_rate(rate) if rate else None, latency_s=parse_duration(latency),
+        symmetric_links=symmetric_links, graph=graph,
         edges=parse_edges(edges), partitions=parse_partitions(partition), speeds=speed_values,
         extra_rounds=extra_rounds, seed=seed, quantize=quantize,
         consensus=ConsensusConfig(rho=rho, primal_steps=primal_steps, silent_edges=silent_edges), map=map_cfg,

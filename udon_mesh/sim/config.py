@@ -32,6 +32,9 @@ class SimConfig:
     success_rate: float = 0.01  # per attempt, every directed edge (paper: 1%)
     rate_bytes_per_s: float | None = None  # bandwidth cap per directed edge (bytes per simulated second)
     latency_s: float = 0.0  # added latency per message, simulated seconds
+    # an edge's two directions share their success draws (fading hits both ways): with equal speeds and no rate
+    # cap, the two maps an edge carries in a round arrive together or are lost together
+    symmetric_links: bool = False
     graph: str = "complete"  # "complete" | "ring" | "line" | "edges"
     edges: tuple[tuple[int, int], ...] = ()  # undirected edges when graph = "edges"
     partitions: tuple[Partition, ...] = ()  # scheduled cut-offs

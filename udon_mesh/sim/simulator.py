@@ -116,7 +116,8 @@ class Simulator:
         for i, peers in self.graph.items():
             for j in peers:
                 s = cfg.seed * 100_003 + 1000 * i + j
-                self.map_links[(i, j)] = Link(base, seed=s)
+                s_map = cfg.seed * 100_003 + 1000 * min(i, j) + max(i, j) if cfg.symmetric_links else s
+                self.map_links[(i, j)] = Link(base, seed=s_map)
                 self.ctl_links[(i, j)] = Link(replace(base, rate_bytes_per_s=None), seed=s + 7_919_000)
                 self.edges[(i, j)] = EdgeStats(i, j)
         self.raw_message_bytes = 2 * 4 * initial.theta.numel()  # float32 theta + 32-bit counters
