@@ -16,19 +16,21 @@ Choices, checked against the authors' code (labicon/UDON ``main.py``, ``edge_bas
   the B steps, and its in-process driver hands u_j over by reference, so a peer that already stepped this
   round shows u_j^{t+1}; we do neither.
 * The code adds 1e-8 to W_ij + W_ji; our weights are clamped to >= beta_l > 0, so no epsilon is needed.
-* The two ends of an edge do not step on the same pair of maps, here as in the authors' sequential driver: in
-  the simulator agent 0 runs round t before agent 1, so agent 0 pairs Theta_0^t with Theta_1^(t-1) and agent 1
-  pairs Theta_1^t with Theta_0^t (the daemons' rounds interleave the same way in time). The steps then do not
-  cancel: p_(0,1) + p_(1,0) sums agent 1's own moves, 2 C (Theta_1 - Theta_1^0), and levels off (bench_recovery's
-  team in the simulator, ``benchmarks/bench_sim_cut.py --end 400``: |p_(i,j) + p_(j,i)| = 0.0027-0.0028 against
-  |p_(i,j)| = 0.0075-0.0099; ``edge_dual_balance`` below, in ``udon sim``'s metrics.json). At 90 % success the
-  ends also step in different rounds and the sum outgrows the duals (0.0081-0.0083 against 0.0059-0.0069, the
-  maps' norm 206 against 80; README, "Between 1 % and 100 %"). Making them cancel was tried and not kept: the
-  lower id mirrored the higher id's pair one round later (its own map at the version the peer acked, from the
-  sender's history) and the sums were 0 to 1e-9, but the duals grew twentyfold in 400 rounds and the surfaces
-  swelled (artifacts 3.2-4.8 cm, completion 75.9-77.8 %, against 2.7 cm and 78.5-78.9 % as here): the follower's
-  dual acts a round late. What the sum does as kept: the agent that runs first carries an extra
-  2 C (Theta_j - Theta_j^0) in its dual, near consensus a pull towards the initial map of weight ~C <= rho.
+* The two ends of an edge do not step on the same pair of maps, here as in the authors' sequential driver: in the
+  simulator agent 0 runs round t before agent 1, so agent 0 pairs Theta_0^t with Theta_1^(t-1) and agent 1 pairs
+  Theta_1^t with Theta_0^t (the daemons' rounds interleave the same way in time). The steps then do not cancel:
+  p_(0,1) + p_(1,0) sums agent 1's own moves, 2 C (Theta_1 - Theta_1^0), and levels off (bench_recovery's team in
+  the simulator, ``benchmarks/bench_sim_cut.py --end 400``: |p_(i,j) + p_(j,i)| = 0.0027-0.0028 against |p_(i,j)|
+  = 0.0075-0.0099; ``edge_dual_balance`` below, in ``udon sim``'s metrics.json). At 90 % success the ends also
+  step in different rounds and the sum outgrows the duals (0.0081-0.0083 against 0.0059-0.0069, the maps' norm 206
+  against 80), which swells the surfaces; with ``udon sim --symmetric-links`` both ends of an edge hear each other
+  in the same rounds and "drop" at 90 % is as good as at 100 % (README, "Between 1 % and 100 %"). Making the pairs
+  cancel was tried and not kept: the lower id mirrored the higher id's pair one round later (its own map at the
+  version the peer acked, from the sender's history) and the sums were 0 to 1e-9, but the duals grew twentyfold in
+  400 rounds and the surfaces swelled (artifacts 3.2-4.8 cm, completion 75.9-77.8 %, against 2.7 cm and 78.5-78.9
+  % as here): the follower's dual acts a round late. What the sum does as kept: the agent that runs first carries
+  an extra 2 C (Theta_j - Theta_j^0) in its dual, near consensus a pull towards the initial map of weight ~C <=
+  rho.
 
 Silent edges (``ConsensusConfig.silent_edges``). ``"drop"`` is the paper: Eq. (7) sums over the peers heard
 this round only (``udon bench`` runs it). ``"anchor"``, our default and not the paper's: an edge not heard this
