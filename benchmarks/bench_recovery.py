@@ -162,6 +162,11 @@ def score_all(tl: Timeline, collector: Collector) -> dict[str, dict[str, float]]
     return {str(a): {k: round(v, 2) for k, v in collector.score(th)[1].items()} for a, th in sorted(thetas.items())}
 
 
+def rounds_now(mon: Monitor, n: int) -> dict[str, int]:
+    """Agent -> the round its newest status reports (where the maps are scored: the control team's too)."""
+    return {str(i): mon.round(i) for i in range(n)}
+
+
 def caught_up(completion: dict[str, float], late: int) -> bool:
     """The late joiner's completion ratio (%) is within 1 point of the least complete other agent's."""
     others = [c for a, c in completion.items() if a != str(late)]
@@ -174,7 +179,7 @@ def kill_and_restart(tl: Timeline, n: int, threshold: float, cfg: RecoveryConfig
     scored before the kill and at the end of the recovery window."""
     mon, team, k = tl.monitor, tl.team, cfg.kill
     others = [i for i in range(n) if i != k]
-    rounds_at = {"before_kill": {str(i): mon.round(i) for i in range(n)}}  # the control team is scored there too
+    rounds_at = {"before_kill": rounds_now(mon, n)}  # the control team is scored there too
     quality = {"before_kill": score_all(tl, collector)}
     before = mon.status(k).get("checkpoint_round") or 0
     mon.wait(lambda: (mon.status(k).get("checkpoint_round") or 0) > before, 120, f"agent {k}'s next checkpoint",
@@ -201,7 +206,7 @@ def kill_and_restart(tl: Timeline, n: int, threshold: float, cfg: RecoveryConfig
         return len(row["live"]) == n and row["distance"] <= threshold
 
     tl.run_for(cfg.recovery_bound_s)  # the whole window, also for the comparison with the control team
-    rounds_at["after_recovery"] = {str(i): mon.round(i) for i in range(n)}
+    rounds_at["after_recovery"] = rounds_now(mon, n)
     quality["after_recovery"] = score_all(tl, collector)
     took = first_after(tl, t_back, recovered)
     resumed = team.events(k, "resumed")
@@ -266,7 +271,7 @@ def partition_and_heal(tl: Timeline, n: int, threshold: float, cfg: RecoveryConf
     before); the agents confirm them a few seconds later (udon-link's start-up)."""
     mon, p = tl.monitor, cfg.partition
     others = [i for i in range(n) if i != p]
-    rounds_at = {"at_cut": {str(i): mon.round(i) for i in range(n)}}  # the control team is scored there too
+    rounds_at = {"at_cut": rounds_now(mon, n)}  # the control team is scored there too
     quality = {"at_cut": score_all(tl, collector)}  # every agent's map: nobody's may degrade while cut off
     d_cut = tl.samples[-1]["distance"]
     t_cut = tl.mark(f"partition agent {p}")
@@ -282,7 +287,7 @@ def partition_and_heal(tl: Timeline, n: int, threshold: float, cfg: RecoveryConf
     frozen, rounds = exchange(), {i: mon.round(i) for i in range(n)}
     tl.run_for(max(0.0, cfg.hold_s - (time.monotonic() - cut_at)))
     advanced, still = {str(i): mon.round(i) - rounds[i] for i in range(n)}, exchange()
-    rounds_at["at_heal"] = {str(i): mon.round(i) for i in range(n)}
+    rounds_at["at_heal"] = rounds_now(mon, n)
     quality["at_heal"] = score_all(tl, collector)
     heal_round, d_heal = mon.round(p), tl.samples[-1]["distance"]
     healed = time.monotonic()
@@ -370,11 +375,11 @@ def run(cfg: RecoveryConfig) -> dict[str, Any]:
         try:
             out["warmup"] = warm_up(tl, n, cfg, collector)
             out["threshold"] = threshold = out["warmup"]["d_before"] * (1 + cfg.tolerance)
-            phases = {"partition": lambda: partition_and_heal(tl, n, threshold, cfg, Path(team_cfg.file), connect,
-                                                              collector),
-                      "kill": lambda: kill_and_restart(tl, n, threshold, cfg, team_cfg.checkpoint_dir(), collector)}
-            for name in (("kill", "partition") if cfg.kill_first else ("partition", "kill")):
-                out[name] = phases[name]()
+            if cfg.kill_first:
+                out["kill"] = kill_and_restart(tl, n, threshold, cfg, team_cfg.checkpoint_dir(), collector)
+            out["partition"] = partition_and_heal(tl, n, threshold, cfg, Path(team_cfg.file), connect, collector)
+            if not cfg.kill_first:
+                out["kill"] = kill_and_restart(tl, n, threshold, cfg, team_cfg.checkpoint_dir(), collector)
             tl.team.check()
             out["all_alive"] = True
         except (TimeoutError, AgentFailed, RuntimeError) as err:
@@ -409,7 +414,7 @@ def control_run(cfg: RecoveryConfig, folder: Path, ref_agent: int, until_round: 
     """The same team, scene and late join, left alone until agent ``ref_agent`` has done ``until_round`` rounds:
     how far apart the maps drift on their own (the distance grows with training, also without any failure), and
     how their quality changes on its own: every map is scored when ``ref_agent`` reaches each round of ``probes``
-    (name -> round: the disturbed team's rounds at the cut and at heal)."""
+    (name -> round: the disturbed team's rounds at the cut, at heal, before the kill and after its recovery)."""
     quality: dict[str, dict] = {}
     with team_run(cfg, folder, "control") as (tl, _team_cfg, collector, ended):
         warmup = warm_up(tl, cfg.agents, cfg, collector)
@@ -467,9 +472,12 @@ def compare_with_control(out: dict[str, Any], tl: Timeline, reference: Callable[
 
 def quality_minus(quality: dict[str, dict], control: dict[str, dict]) -> dict[str, dict]:
     """Probe -> agent -> metric -> this team's value minus the control team's (same agent, same probe)."""
-    return {probe: {a: {k: round(v - control[probe][a][k], 2) for k, v in m.items() if k in control[probe].get(a, {})}
-                    for a, m in maps.items() if a in control[probe]}
-            for probe, maps in quality.items() if probe in control}
+    out = {}
+    for probe in sorted(quality.keys() & control.keys()):
+        mine, theirs = quality[probe], control[probe]
+        out[probe] = {a: {k: round(v - theirs[a][k], 2) for k, v in mine[a].items() if k in theirs[a]}
+                      for a in sorted(mine.keys() & theirs.keys())}
+    return out
 
 
 def completion_change(quality: dict[str, dict]) -> dict[str, float] | None:

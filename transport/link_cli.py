@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -109,7 +110,7 @@ class LinkController:
             self.tables[agent] = LinkTable.from_edges(env.body["edges"], default=self.cfg.default, version=env.version)
         return self.tables
 
-    def read_all(self, agents: set[int]) -> dict[int, LinkTable]:
+    def read_all(self, agents: AbstractSet[int]) -> dict[int, LinkTable]:
         """:meth:`read_tables` again until each of ``agents`` has answered or the timeout passes (an agent that
         just (re)started may miss a query while its queryable reaches the others)."""
         deadline = time.monotonic() + self.cfg.timeout_s
@@ -119,7 +120,7 @@ class LinkController:
             self.read_tables()
         return self.tables
 
-    def newest(self, agents: set[int] = frozenset()) -> LinkTable:
+    def newest(self, agents: AbstractSet[int] = frozenset()) -> LinkTable:
         """The newest table the live agents hold, once each of ``agents`` has answered (or the timeout passed)."""
         tables = self.read_all(agents)
         if not tables:
