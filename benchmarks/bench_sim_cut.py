@@ -29,7 +29,7 @@ from udon_mesh.consensus.config import SILENT_EDGES, ConsensusConfig
 from udon_mesh.consensus.factory import METHODS
 from udon_mesh.data.synthetic import SyntheticRoom
 from udon_mesh.evaluation.evaluate import EvalConfig
-from udon_mesh.sim.config import Partition, SimConfig
+from udon_mesh.sim.config import SCHEDULES, Partition, SimConfig
 from udon_mesh.sim.run import simulate
 
 TEAM = TeamSettings()  # bench_recovery's team (3 agents, 30 frames, 4096-entry grid, 128 rays, B = 10)
@@ -48,6 +48,8 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--symmetric-links", action="store_true",
                    help="an edge's two directions deliver or lose a round's maps together (SimConfig.symmetric_links)")
+    p.add_argument("--schedule", default=SimConfig.schedule, choices=SCHEDULES,
+                   help="rounds at the same simulated time: sequential or synchronous (SimConfig.schedule)")
     p.add_argument("--out", type=Path, required=True, help="run folder (metrics.json, meshes, losses.csv)")
     args = p.parse_args()
     if args.end < FRAMES_PER_AGENT or (args.cut is not None and not 0 <= args.cut < args.end):
@@ -61,7 +63,7 @@ def main() -> None:
     cuts = () if args.cut is None else (Partition(args.agent, float(args.cut), heal),)
     cfg = SimConfig(
         method=args.method, n_agents=TEAM.n_agents, success_rate=args.success_rate, seed=args.seed,
-        symmetric_links=args.symmetric_links,
+        symmetric_links=args.symmetric_links, schedule=args.schedule,
         extra_rounds=args.end - FRAMES_PER_AGENT, partitions=cuts,
         consensus=ConsensusConfig(primal_steps=TEAM.primal_steps, silent_edges=args.silent_edges), map=map_cfg,
         eval=EvalConfig(mesh_voxel=0.04, n_samples=200_000),
@@ -72,7 +74,7 @@ def main() -> None:
     cut = None if args.cut is None else {"agent": args.agent, "from_round": args.cut, "heal_round": args.heal}
     print(json.dumps({
         "method": args.method, "silent_edges": args.silent_edges, "success_rate": args.success_rate,
-        "symmetric_links": args.symmetric_links,
+        "symmetric_links": args.symmetric_links, "schedule": args.schedule,
         "end_round": args.end, "cut": cut,
         "per_agent": [{k: round(v, 2) for k, v in a.items() if isinstance(v, float)} for a in metrics["per_agent"]],
         "theta_norm": metrics["theta_norm"],

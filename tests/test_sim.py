@@ -111,6 +111,8 @@ def test_cli_sim_writes_outputs_and_bad_input_is_clean(tiny, tmp_path, monkeypat
     assert bad.exit_code == 2 and "probability" in bad.output
     bad = runner.invoke(app, ["sim", "--dataset", "no-such-scene", "--out", str(tmp_path / "x")])
     assert bad.exit_code == 2 and "no-such-scene" in bad.output
+    bad = runner.invoke(app, ["sim", "--schedule", "jacobi", "--out", str(tmp_path / "x")])
+    assert bad.exit_code == 2 and "sequential, synchronous" in bad.output and "Traceback" not in bad.output
     bad = runner.invoke(app, ["sim", "--frames", "5:2", "--out", str(tmp_path / "x")])
     assert bad.exit_code == 2 and "selects no frames" in bad.output and "Traceback" not in bad.output
 
@@ -143,6 +145,23 @@ def test_cli_sim_frames_picks_the_trajectory_the_team_shares_out(tiny, tmp_path,
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["rounds"] == [3, 3]  # frames 0, 2, ..., 10 split between two agents, one round per frame
     assert [e["edge"] for e in metrics["edge_duals"]] == [[0, 1]]
+
+
+def test_a_synchronous_schedule_pairs_the_same_two_maps_at_both_ends_of_an_edge(tiny):
+    """At 100 % with equal speeds both ends of an edge step on (Theta_i^t, Theta_j^t): Eq. (6)'s two steps are
+    negatives of each other, so the edge's duals cancel to rounding; in the sequential schedule they do not."""
+    ds, map_cfg, _, _ = tiny
+    for schedule in ("synchronous", "sequential"):
+        metrics = simulate(cfg_for(map_cfg, "udon", success_rate=1.0, schedule=schedule), ds)
+        assert metrics["rounds"] == [3, 3, 3]
+        ratios = [r["norm_sum"] / r["norm_ij"] for r in metrics["edge_duals"]]
+        assert len(ratios) == 3 and all(r["norm_ij"] > 0 for r in metrics["edge_duals"])
+        if schedule == "synchronous":
+            assert max(ratios) < 1e-5, ratios
+        else:
+            assert min(ratios) > 0.01, ratios
+    with pytest.raises(ConfigError, match="schedule"):
+        cfg_for(map_cfg, "udon", schedule="jacobi")
 
 
 def test_symmetric_links_deliver_or_lose_an_edges_two_maps_of_a_round_together(tiny):

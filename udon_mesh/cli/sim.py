@@ -56,6 +56,10 @@ def sim_command(
     symmetric_links: bool = typer.Option(False, "--symmetric-links", help="An edge's two directions deliver or "
                                          "lose a round's maps together (shared success draws; equal speeds, no "
                                          "--rate)."),
+    schedule: str = typer.Option("sequential", "--schedule", help="Rounds at the same simulated time: sequential "
+                                 "(one after the other by agent id, as the authors' driver: agent 1 already hears "
+                                 "agent 0's map of this round) or synchronous (all send, then each receives and "
+                                 "steps, Algorithm 1 read literally: both ends of an edge pair the same two maps)."),
     graph: str = typer.Option("complete", "--graph", help="complete, ring, line or edges (with --edges)."),
     edges: str = typer.Option(None, "--edges", help="Explicit undirected edges, e.g. 0-1,1-2."),
     partition: str = typer.Option(None, "--partition", help="Scheduled cut-offs AGENT@START:END in simulated seconds (1 round = 1 s)."),
@@ -94,7 +98,7 @@ def sim_command(
     cfg = SimConfig(
         method=method, n_agents=agents, success_rate=success_rate,
         rate_bytes_per_s=parse_rate(rate) if rate else None, latency_s=parse_duration(latency),
-        symmetric_links=symmetric_links, graph=graph,
+        symmetric_links=symmetric_links, schedule=schedule, graph=graph,
         edges=parse_edges(edges), partitions=parse_partitions(partition), speeds=speed_values,
         extra_rounds=extra_rounds, seed=seed, quantize=quantize,
         consensus=ConsensusConfig(rho=rho, primal_steps=primal_steps, silent_edges=silent_edges), map=map_cfg,

@@ -12,6 +12,7 @@ from udon_mesh.errors import ConfigError
 from udon_mesh.evaluation.evaluate import EvalConfig
 
 GRAPHS = ("complete", "ring", "line", "edges")
+SCHEDULES = ("sequential", "synchronous")  # what rounds at the same simulated time do (simulator.py)
 
 
 @dataclass(frozen=True)
@@ -35,6 +36,9 @@ class SimConfig:
     # an edge's two directions share their success draws (fading hits both ways): with equal speeds and no rate
     # cap, the two maps an edge carries in a round arrive together or are lost together
     symmetric_links: bool = False
+    # rounds at the same simulated time: "sequential" (one after the other by agent id, as the authors' driver) or
+    # "synchronous" (all of them send, then each receives and steps: Algorithm 1's round read literally)
+    schedule: str = "sequential"
     graph: str = "complete"  # "complete" | "ring" | "line" | "edges"
     edges: tuple[tuple[int, int], ...] = ()  # undirected edges when graph = "edges"
     partitions: tuple[Partition, ...] = ()  # scheduled cut-offs
@@ -58,6 +62,8 @@ class SimConfig:
             raise ConfigError(f"method {self.method!r} needs at least 2 agents (got {self.n_agents})")
         if not 0.0 <= self.success_rate <= 1.0:
             raise ConfigError(f"--success-rate must be a probability in [0, 1] (e.g. 0.01 for 1%), got {self.success_rate}")
+        if self.schedule not in SCHEDULES:
+            raise ConfigError(f"unknown schedule {self.schedule!r}; choose one of: {', '.join(SCHEDULES)}")
         if self.graph not in GRAPHS:
             raise ConfigError(f"unknown graph {self.graph!r}; choose one of: {', '.join(GRAPHS)}")
         if self.graph == "edges" and not self.edges:

@@ -3,7 +3,11 @@
 Each agent follows Algorithm 1 every round: send Theta_i, u_i to every neighbour (one attempt per edge per
 round, as in the paper), take what the links delivered, consensus round (dual updates, B primal steps).
 Rounds are events on a simulated clock (agent i's k-th round happens at k / speed_i), processed in time order,
-ties by agent id, so a run is a pure function of its config and seed.
+ties by agent id, so a run is a pure function of its config and seed. ``SimConfig.schedule`` says what a tie
+means: ``"sequential"`` (the default, as the authors' driver) runs the tied rounds one after the other, so agent
+1 already hears agent 0's map of this round while agent 0 heard agent 1's of the last one; ``"synchronous"`` (the
+paper's Algorithm 1 read literally) first lets every tied agent send, then each receives and steps, so with
+equal speeds both ends of an edge pair the same two maps of a round.
 
 Maps travel as ``transport.codec`` bytes through ``transport.link.Link`` (success draw, token-bucket bandwidth,
 latency, up/down); acks travel back on a separate small control link of each edge with the same policy, so a
@@ -138,13 +142,12 @@ class Simulator:
                 ctl = self.ctl_links[(i, j)]
                 ctl.set_policy(replace(ctl.policy, up=up), now)
 
-    # -- one round of Algorithm 1 for agent i ------------------------------------------------------------
-    def _round(self, a: SimAgent, now: float) -> RoundStats:
-        peers = self.graph[a.agent_id]
-        # 1. send Theta_i^t, u_i^t to every neighbour (one attempt per edge per round); at round 0 the map is
-        #    still Theta_initial, which every peer holds, so there is nothing to send yet
+    # -- one round of Algorithm 1 for agent i: _send, then _receive_and_step -------------------------------
+    def _send(self, a: SimAgent, now: float) -> None:
+        """1. Theta_i^t, u_i^t to every neighbour (one attempt per edge per round); at round 0 the map is still
+        Theta_initial, which every peer holds, so there is nothing to send yet."""
         t0 = time.perf_counter()
-        for j in peers if a.agent.round > 0 else []:
+        for j in self.graph[a.agent_id] if a.agent.round > 0 else []:
             msg = a.agent.make_message(j)
             if j in a.snapshot_wanted:
                 data = a.sender.encode_snapshot(msg)
@@ -157,6 +160,12 @@ class Simulator:
             e.bytes_offered += len(data)
             self.messages_sent += 1
             self.bytes_sent += len(data)
+        self.codec_s += time.perf_counter() - t0
+
+    def _receive_and_step(self, a: SimAgent, now: float) -> RoundStats:
+        """2.-5. of the round: take what the links delivered, ack, a new frame, the consensus round."""
+        peers = self.graph[a.agent_id]
+        t0 = time.perf_counter()
         # 2. receive what the links delivered by now
         for j in peers:
             for data in self.ctl_links[(j, a.agent_id)].poll(now):
@@ -228,18 +237,28 @@ class Simulator:
         events = [(0.0, a.agent_id) for a in self.agents if a.rounds_total > 0]
         heapq.heapify(events)
         done, every = 0, self.cfg.consensus_distance_every
+        synchronous = self.cfg.schedule == "synchronous"
         while events:
             now, i = heapq.heappop(events)
-            a = self.agents[i]
+            tied = [i]  # the rounds that happen at this simulated time, ascending agent id
+            while synchronous and events and events[0][0] == now:
+                tied.append(heapq.heappop(events)[1])
             self._sync_policies(now)
-            self._round(a, now)
-            done += 1
-            if a.agent.round < a.rounds_total:
-                heapq.heappush(events, (a.agent.round / a.speed, i))
-            if every and i == 0 and a.agent.round % every == 0:
-                self.distance.append((now, self.consensus_distance()))
-            if progress is not None:
-                progress(done, total)
+            if synchronous:
+                for i in tied:
+                    self._send(self.agents[i], now)
+            for i in tied:
+                a = self.agents[i]
+                if not synchronous:
+                    self._send(a, now)
+                self._receive_and_step(a, now)
+                done += 1
+                if a.agent.round < a.rounds_total:
+                    heapq.heappush(events, (a.agent.round / a.speed, i))
+                if every and i == 0 and a.agent.round % every == 0:
+                    self.distance.append((now, self.consensus_distance()))
+                if progress is not None:
+                    progress(done, total)
         return SimResult(
             agents=self.agents, edges=self.edges, losses=self.losses, consensus_distance=self.distance,
             messages_sent=self.messages_sent, messages_delivered=self.messages_delivered,
