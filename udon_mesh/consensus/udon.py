@@ -30,7 +30,9 @@ Choices, checked against the authors' code (labicon/UDON ``main.py``, ``edge_bas
   400 rounds and the surfaces swelled (artifacts 3.2-4.8 cm, completion 75.9-77.8 %, against 2.7 cm and 78.5-78.9
   % as here): the follower's dual acts a round late. What the sum does as kept: the agent that runs first carries
   an extra 2 C (Theta_j - Theta_j^0) in its dual, near consensus a pull towards the initial map of weight ~C <=
-  rho.
+  rho. ``udon sim --schedule synchronous`` makes both ends step on the same two maps (the sums then cancel); with
+  it a cut costs our anchor 0.15 points instead of 0.6-1.1, and unmatched steps at 90 % (independent links) make
+  both anchor and a frozen-dual rule run away (README, "Matched steps in the simulator").
 
 Silent edges (``ConsensusConfig.silent_edges``). ``"drop"`` is the paper: Eq. (7) sums over the peers heard
 this round only (``udon bench`` runs it). ``"anchor"``, our default and not the paper's: an edge not heard this
