@@ -244,13 +244,10 @@ class Simulator:
             while synchronous and events and events[0][0] == now:
                 tied.append(heapq.heappop(events)[1])
             self._sync_policies(now)
-            if synchronous:
-                for i in tied:
-                    self._send(self.agents[i], now)
+            for i in tied:  # sequential: one round, so this is send then receive for it
+                self._send(self.agents[i], now)
             for i in tied:
                 a = self.agents[i]
-                if not synchronous:
-                    self._send(a, now)
                 self._receive_and_step(a, now)
                 done += 1
                 if a.agent.round < a.rounds_total:
