@@ -57,6 +57,9 @@ class TeamSettings:
     snapshot_every_rounds: int = 1  # the served snapshot is this many rounds old at most
     threads: int = 1  # torch threads per agent
     silent_edges: str = ConsensusConfig.silent_edges  # UDON's [mapping] silent_edges (anchor; the paper: drop)
+    matched_steps: bool = False  # UDON's [mapping] matched_steps; it needs schedule = "synchronous"
+    schedule: str = "free"  # [daemon] schedule: "free" or "synchronous" (rounds on the clock's round_period_s slots)
+    listen_s: float = 0.05  # [daemon] listen_s: with "synchronous", seconds from sending to taking the peers' maps
 
     def describe(self) -> dict[str, Any]:
         """The settings as the JSON reports them."""
@@ -65,7 +68,8 @@ class TeamSettings:
                 "grid_entries_per_level": 2 ** self.log2_table_size, "rays_per_step": self.rays_per_step,
                 "primal_steps": self.primal_steps, "round_period_s": self.round_period_s,
                 "checkpoint_every_rounds": self.checkpoint_every, "torch_threads_per_agent": self.threads,
-                "silent_edges": self.silent_edges}
+                "silent_edges": self.silent_edges, "matched_steps": self.matched_steps, "schedule": self.schedule,
+                "listen_s": self.listen_s}
 
 
 TEAM_TOML = """\
@@ -80,6 +84,7 @@ seed = {s.seed}
 rays_per_step = {s.rays_per_step}
 primal_steps = {s.primal_steps}
 silent_edges = "{s.silent_edges}"
+matched_steps = {matched}
 
 [mapping.grid]
 log2_table_size = {s.log2_table_size}
@@ -91,6 +96,8 @@ every_rounds = {s.checkpoint_every}
 [daemon]
 threads = {s.threads}
 round_period_s = {s.round_period_s!r}
+schedule = "{s.schedule}"
+listen_s = {s.listen_s!r}
 status_period_s = {s.status_period_s!r}
 log_period_s = 10.0
 snapshot_every_rounds = {s.snapshot_every_rounds}
@@ -121,7 +128,8 @@ def write_team(folder: Path, settings: TeamSettings, prefix: str) -> TeamConfig:
                      for i, ep in enumerate(listen))
     (folder / "team.key").write_text(os.urandom(32).hex() + "\n")
     path = folder / "agents.toml"
-    path.write_text(TEAM_TOML.format(team=team, s=settings, agents=agents, dataset=demo.DATASET))
+    path.write_text(TEAM_TOML.format(team=team, s=settings, agents=agents, dataset=demo.DATASET,
+                                    matched=str(settings.matched_steps).lower()))
     return load_team_config(path)
 
 

@@ -20,7 +20,7 @@ from typer.testing import CliRunner
 from procs.agent_harness import KEY, StatusWatcher, events, start_agent, write_team
 from procs.harness import Children, child_env, endpoint, free_port, wait_until
 from transport.link_cli import app as link_app
-from udon_mesh.agent.checkpoint import read_checkpoint_map
+from udon_mesh.agent.checkpoint import load_checkpoint, read_checkpoint_map
 from udon_mesh.agent.config import daemon_config, load_team_config
 from udon_mesh.agent.daemon import AgentDaemon
 from udon_mesh.agent.status import StatusLog, read_events
@@ -235,3 +235,29 @@ def test_read_events_skips_human_lines_and_a_line_cut_short(tmp_path):
     assert [e["event"] for e in read_events(log)] == ["start", "round"]
     assert read_events(log, "round") == [{"event": "round", "round": 1}]
     assert read_events(tmp_path / "missing.log") == []
+
+
+@pytest.mark.timeout(120)
+def test_synchronous_rounds_with_matched_steps_keep_the_duals_opposite(tmp_path):
+    """Two daemons on the synchronous schedule (rounds on the wall clock's 0.3 s slots, peers' maps taken 0.1 s
+    after sending) with matched steps: step records cross on the ack key, and the two duals of the edge end
+    opposite (measured: 1e-9 against 0.016; the free schedule leaves 0.3-0.7 of |p|), up to a step one end may
+    have taken in a last round the other did not see."""
+    config = write_team(tmp_path, TEAM, n_agents=2, every=0, period=0.3)
+    text = config.read_text().replace("[mapping]\n", "[mapping]\nmatched_steps = true\n")
+    config.write_text(text.replace("[daemon]\n", '[daemon]\nschedule = "synchronous"\nlisten_s = 0.1\n'))
+    kids = Children(tmp_path, child_env(UDON_TEAM_KEY=KEY))
+    ep = [endpoint(free_port()) for _ in range(2)]
+    try:
+        procs = [start_agent(kids, config, i, ep[i], ep[1 - i], extra=("--rounds", "40")) for i in range(2)]
+        wait_until(lambda: all(p.poll() is not None for p in procs), 100, "both agents to finish 40 rounds", time.sleep)
+        assert [p.returncode for p in procs] == [0, 0], kids.logs()
+    finally:
+        kids.close()
+    states = [load_checkpoint(tmp_path / "checkpoints" / f"agent_{i}.ckpt", expect={})["agent"]["algorithm"]
+              for i in range(2)]
+    p01, p10 = states[0]["duals"][1], states[1]["duals"][0]
+    assert all(len(s["taken"][1 - i]) >= 10 for i, s in enumerate(states)), "too few rounds heard both ways"
+    assert all(s["record_round"][1 - i] >= 30 for i, s in enumerate(states)), "step records did not arrive"
+    assert float(p01.norm()) > 0
+    assert float((p01 + p10).norm()) < 0.1 * float(p01.norm()), (float((p01 + p10).norm()), float(p01.norm()))

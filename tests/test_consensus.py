@@ -492,3 +492,89 @@ def test_edge_dual_balance_measures_how_far_an_edges_two_duals_are_from_cancelli
     assert [r["edge"] for r in rows] == [[0, 1], [0, 2]]
     assert rows[0] == {"edge": [0, 1], "norm_ij": 5.0, "norm_ji": 5.0, "norm_sum": 0.0}
     assert rows[1]["norm_sum"] == pytest.approx(10.0)
+
+
+def run_matched(agents: dict[int, ConsensusAgent], rounds: int, link, records=lambda r, i, j: True) -> None:
+    """run_rounds, then after each round every agent's step record to each peer (delivered where records(...))."""
+    for _ in range(rounds):
+        r = next(iter(agents.values())).round
+        run_rounds(agents, 1, lambda _r, i, j: link(r, i, j))
+        for i in agents:
+            for j in agents:
+                if i != j and records(r, i, j):
+                    agents[j].receive_steps(i, agents[i].step_record(j))
+
+
+def edge_sums(agents) -> list[float]:
+    """|p_(i,j) + p_(j,i)| / |p_(i,j)| for every edge."""
+    rows = edge_dual_balance({i: a.duals for i, a in agents.items()})
+    return [r["norm_sum"] / r["norm_ij"] for r in rows if r["norm_ij"] > 0]
+
+
+@pytest.mark.parametrize("silent_edges", ["anchor", "drop"])
+def test_matched_steps_keep_exactly_the_steps_both_ends_took(silent_edges):
+    """Lossy maps and lossy step records: once the records get through, every edge's two duals are opposite
+    (each kept step was taken by both ends on the same two maps); without matching they are not."""
+    g = torch.Generator().manual_seed(3)
+    targets = [torch.randn(16, 2, generator=g) for _ in range(3)]
+    masks = [(torch.rand(16, 2, generator=g) > 0.4).float() for _ in range(3)]
+    draws = torch.rand(40, 3, 3, generator=g)  # [round, i, j]
+    lossy = lambda r, i, j: bool(draws[r, i, j] < 0.8)  # noqa: E731
+    sums = {}
+    for matched in (True, False):
+        cfg = ConsensusConfig(rho=1.0, beta_l=BL, beta_u=BU, primal_steps=2, silent_edges=silent_edges,
+                              matched_steps=matched)
+        agents = team("udon", targets, masks, [None] * 3, cfg)
+        run_matched(agents, 30, lossy, records=lambda r, i, j: bool(draws[r + 5, j, i] < 0.8))
+        run_matched(agents, 1, lambda r, i, j: False)  # one more round without maps; its records all arrive
+        sums[matched] = edge_sums(agents)
+        if matched:
+            assert all(not pending for a in agents.values() for pending in a._tentative.values())
+    assert len(sums[True]) == 3 and max(sums[True]) < 1e-5, sums
+    assert min(sums[False]) > 0.05, sums
+
+
+def test_a_step_the_peer_did_not_take_is_undone_by_its_record_or_after_the_window():
+    from udon_mesh.consensus.messages import STEP_WINDOW
+    g = torch.Generator().manual_seed(4)
+    targets = [torch.randn(8, 2, generator=g) for _ in range(2)]
+    cfg = ConsensusConfig(rho=1.0, beta_l=BL, beta_u=BU, primal_steps=1, matched_steps=True)
+    agents = team("udon", targets, [torch.ones(8, 2)] * 2, [None] * 2, cfg)
+    run_rounds(agents, 2)  # rounds 0 and 1 exchanged both ways: both ends took those steps
+    run_rounds(agents, 1, lambda r, i, j: i == 1)  # round 2: only 0 hears 1 (and steps); 1 hears nothing
+    assert agents[0].step_record(1).pairs == ((0, 0), (1, 1), (2, 2))
+    assert agents[1].step_record(0).pairs == ((0, 0), (1, 1))
+    before = agents[0].duals[1].clone()
+    agents[0].receive_steps(1, agents[1].step_record(0))  # 1's round 2 is over and has no step (2, 2): undone
+    assert not torch.equal(agents[0].duals[1], before)
+    assert torch.allclose(agents[0].duals[1], -agents[1].duals[0], atol=1e-7)
+    agents[1].receive_steps(0, agents[0].step_record(1))  # confirms 1's steps of rounds 0, 1; nothing to undo
+    assert torch.allclose(agents[0].duals[1], -agents[1].duals[0], atol=1e-7)
+    # a step never resolved by a record: subtracted again once it is older than STEP_WINDOW rounds
+    run_rounds(agents, 1, lambda r, i, j: i == 1)
+    held = agents[0].duals[1].clone()
+    run_rounds(agents, STEP_WINDOW + 1, lambda r, i, j: False)
+    assert not torch.equal(agents[0].duals[1], held)
+    assert torch.allclose(agents[0].duals[1], -agents[1].duals[0], atol=1e-7)
+    with pytest.raises(UdonError, match="claims sender"):
+        agents[0].receive_steps(1, agents[0].step_record(1))
+
+
+def test_matched_steps_pending_state_survives_a_checkpoint():
+    g = torch.Generator().manual_seed(5)
+    targets = [torch.randn(8, 2, generator=g) for _ in range(2)]
+    cfg = ConsensusConfig(rho=1.0, beta_l=BL, beta_u=BU, primal_steps=1, matched_steps=True)
+    agents = team("udon", targets, [torch.ones(8, 2)] * 2, [None] * 2, cfg)
+    run_rounds(agents, 3)
+    state = agents[0].state_dict()
+    assert state["algorithm"]["tentative"][1]  # steps not yet confirmed by a record
+    copy = make_agent("udon", 0, QuadraticProblem(targets[0], torch.ones(8, 2)), cfg)
+    copy.load_state_dict(state)
+    again = copy.state_dict()["algorithm"]
+    assert [(a, b) for a, b, _ in again["tentative"][1]] == [(a, b) for a, b, _ in state["algorithm"]["tentative"][1]]
+    assert all(torch.equal(x[2], y[2]) for x, y in zip(again["tentative"][1], state["algorithm"]["tentative"][1]))
+    assert again["taken"] == state["algorithm"]["taken"] and again["record_round"] == state["algorithm"]["record_round"]
+    record = agents[1].step_record(0)
+    for a in (agents[0], copy):
+        a.receive_steps(1, record)
+    assert torch.equal(copy.duals[1], agents[0].duals[1]) and not copy._tentative[1]

@@ -11,6 +11,7 @@ from udon_mesh.cli.main import app
 from udon_mesh.config import DecoderConfig, MapConfig
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import METHODS
+from udon_mesh.consensus.udon import edge_dual_balance
 from udon_mesh.data.synthetic import SyntheticRoom
 from udon_mesh.errors import ConfigError
 from udon_mesh.evaluation.evaluate import EvalConfig
@@ -162,6 +163,26 @@ def test_a_synchronous_schedule_pairs_the_same_two_maps_at_both_ends_of_an_edge(
             assert min(ratios) > 0.01, ratios
     with pytest.raises(ConfigError, match="schedule"):
         cfg_for(map_cfg, "udon", schedule="jacobi")
+
+
+def test_matched_steps_keep_an_edges_duals_opposite_on_lossy_links(tiny):
+    """At 90 % success with independent links the two ends of an edge often do not both step in a round; with
+    matched steps (records on the control links) the steps only one end took are undone, so the duals cancel."""
+    ds, map_cfg, _, _ = tiny
+    for matched in (True, False):
+        cfg = cfg_for(map_cfg, "udon", success_rate=0.9, schedule="synchronous", extra_rounds=5,
+                      consensus=ConsensusConfig(primal_steps=1, silent_edges="drop", matched_steps=matched))
+        result = Simulator(cfg, ds).run()
+        rows = edge_dual_balance({a.agent_id: a.agent.duals for a in result.agents})
+        ratios = [r["norm_sum"] / r["norm_ij"] for r in rows]
+        assert len(ratios) == 3 and all(r["norm_ij"] > 0 for r in rows)
+        if matched:
+            assert max(ratios) < 1e-5, ratios
+            assert sum(e.delivered for e in result.edges.values()) < sum(e.offered for e in result.edges.values())
+        else:  # some edge had a round in which only one end stepped
+            assert max(ratios) > 0.01, ratios
+    with pytest.raises(ConfigError, match="--schedule synchronous"):
+        cfg_for(map_cfg, "udon", consensus=ConsensusConfig(matched_steps=True))
 
 
 def test_symmetric_links_deliver_or_lose_an_edges_two_maps_of_a_round_together(tiny):

@@ -72,6 +72,9 @@ class MappingSection:
     beta_l: float | None = None  # lower Eq. (5) weight; None: rho / 1000 (UDON code)
     beta_u: float | None = None  # upper Eq. (5) weight; None: rho (UDON code)
     silent_edges: str = ConsensusConfig.silent_edges  # UDON: "anchor" or "drop" (the paper; consensus.config)
+    # UDON: keep an edge's dual step only when both ends took it for the same two maps (needs [daemon] schedule =
+    # "synchronous"; consensus.config)
+    matched_steps: bool = ConsensusConfig.matched_steps
     lr: float = MapperConfig.lr  # Adam learning rate of the grid (Co-SLAM 0.01)
     keyframe_every: int = MapperConfig.keyframe_every  # every k-th frame is a keyframe (Co-SLAM 5)
     keyframe_pixel_fraction: float = MapperConfig.keyframe_pixel_fraction  # pixels kept per keyframe (Co-SLAM 5%)
@@ -92,7 +95,7 @@ class MappingSection:
 
     def consensus(self) -> ConsensusConfig:
         return ConsensusConfig(rho=self.rho, beta_l=self.beta_l, beta_u=self.beta_u, primal_steps=self.primal_steps,
-                               silent_edges=self.silent_edges)
+                               silent_edges=self.silent_edges, matched_steps=self.matched_steps)
 
 
 @dataclass(frozen=True)
@@ -107,12 +110,20 @@ class CheckpointSection:
             raise ValueError(f"every_rounds must be >= 0 (0: only on exit), got {self.every_rounds}")
 
 
+DAEMON_SCHEDULES = ("free", "synchronous")  # [daemon] schedule
+
+
 @dataclass(frozen=True)
 class DaemonSection:
     """``[daemon]``: how an udon-agent process paces itself and reports."""
 
     threads: int = 2  # torch CPU threads (as udon map / udon sim)
     round_period_s: float = 0.0  # minimum seconds per round (0: rounds back to back, as fast as it maps)
+    # "free": each round starts when the last one (and its round_period_s) is over; "synchronous": rounds start on
+    # the wall clock's multiples of round_period_s, so every agent sends in the same slot, and take the peers' maps
+    # listen_s after sending (the simulator's schedule = "synchronous"; clocks kept in step, e.g. by NTP)
+    schedule: str = "free"
+    listen_s: float = 0.05  # "synchronous": seconds between sending a round's maps and taking the peers'
     status_period_s: float = 1.0  # seconds between status messages on udon/<team>/status/<id>
     log_period_s: float = 1.0  # at most one round line per this many seconds (every round when rounds are slower)
     snapshot_every_rounds: int = 5  # re-encode the snapshot served on udon/<team>/snapshot/<id> every k rounds
@@ -123,9 +134,14 @@ class DaemonSection:
     def __post_init__(self) -> None:
         if self.threads < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
-        for name in ("round_period_s", "status_period_s", "log_period_s", "snapshot_timeout_s"):
+        for name in ("round_period_s", "status_period_s", "log_period_s", "snapshot_timeout_s", "listen_s"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0 seconds, got {getattr(self, name)}")
+        if self.schedule not in DAEMON_SCHEDULES:
+            raise ValueError(f"schedule must be one of {', '.join(DAEMON_SCHEDULES)}, got {self.schedule!r}")
+        if self.schedule == "synchronous" and not self.listen_s < self.round_period_s:
+            raise ValueError(f'schedule = "synchronous" needs round_period_s > listen_s (the slot each round starts '
+                             f"in, e.g. 0.5), got round_period_s = {self.round_period_s} and listen_s = {self.listen_s}")
         if self.snapshot_every_rounds < 1:
             raise ValueError(f"snapshot_every_rounds must be >= 1, got {self.snapshot_every_rounds}")
         if self.rounds is not None and self.rounds < 0:
@@ -297,6 +313,9 @@ def team_config_from_dict(doc: dict[str, Any], *, file: str | Path) -> TeamConfi
             raise ConfigError(f"{file}: team.name = {team.name!r} but transport.team = {transport.team!r}; "
                               "they name the same thing: keep one of them (or make them equal)")
         transport = replace(transport, team=team.name)
+    if mapping.matched_steps and daemon.schedule != "synchronous":
+        raise ConfigError(f"{file}: mapping.matched_steps = true needs [daemon] schedule = \"synchronous\" (rounds on "
+                          "a common clock; otherwise the two ends of an edge never step on the same two maps)")
     return TeamConfig(
         team=team, mapping=mapping, codec=replace(codec, team=transport.team), checkpoint=checkpoint, daemon=daemon,
         agents=agents, datasets=load_dataset_entries(doc, Path(file)), transport=transport,

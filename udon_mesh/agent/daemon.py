@@ -23,7 +23,8 @@ from typing import Any
 import torch
 
 from transport.bus import PeerEvent, Received
-from transport.codec import MAP_KINDS, Codec, MapReceiver, MapSender, NeedSnapshot, Rejected, RejectionLog
+from transport.codec import (MAP_KINDS, Codec, MapReceiver, MapSender, NeedSnapshot, Rejected, RejectionLog,
+                             decode_steps, encode_steps)
 from transport.node import Node
 from udon_mesh.agent.checkpoint import load_checkpoint, save_checkpoint, set_aside
 from udon_mesh.agent.config import SILENT_METHODS, DaemonConfig, TeamConfig
@@ -40,7 +41,7 @@ from udon_mesh.map.decoders import Decoders, load_decoders
 from udon_mesh.optim.mapper import Mapper
 
 BENIGN = ("replay", "stale")  # a duplicate or an older map than the one we hold: not worth a log line
-CONTROL_KINDS = ("ack", "snapshot_request")
+CONTROL_KINDS = ("ack", "snapshot_request", "steps")  # envelopes that come on the ack key
 ABORT_AFTER_S = 1.0  # a second SIGINT/SIGTERM this long after the first aborts without the final checkpoint
 
 
@@ -144,11 +145,21 @@ class AgentDaemon:
         return self._stop_reason is not None
 
     def _pace(self, began: float) -> None:
-        """Wait out ``round_period_s`` (woken early by a stop request)."""
-        left = self.cfg.team.daemon.round_period_s - (time.monotonic() - began)
-        if left > 0 and self._stop_reason is None:
+        """Wait out ``round_period_s``, or with the synchronous schedule until the wall clock's next multiple of
+        it (the next common slot; a round that overran skips to the one after)."""
+        d = self.cfg.team.daemon
+        if d.schedule == "synchronous":
+            now = time.time()
+            left = (math.floor(now / d.round_period_s) + 1) * d.round_period_s - now
+        else:
+            left = d.round_period_s - (time.monotonic() - began)
+        self._wait(left)
+
+    def _wait(self, seconds: float) -> None:
+        """Sleep ``seconds`` unless a stop request comes first."""
+        if seconds > 0 and self._stop_reason is None:
             try:
-                self._stop_reason = self._signals.get(timeout=left)
+                self._stop_reason = self._signals.get(timeout=seconds)
             except queue.Empty:
                 pass
 
@@ -164,7 +175,10 @@ class AgentDaemon:
             for peer in sorted(net.peers()):
                 net.send_map(peer, self.sender.encode(peer, a.make_message(peer)))
                 self.maps_sent[peer] = self.maps_sent.get(peer, 0) + 1
-        # 2. take what arrived: maps, acks, snapshot requests and answers, peers joining and leaving
+        # 2. take what arrived: maps, acks, snapshot requests and answers, peers joining and leaving (with the
+        #    synchronous schedule first give the peers' maps of this slot listen_s to come)
+        if self.cfg.team.daemon.schedule == "synchronous":
+            self._wait(self.cfg.team.daemon.listen_s)
         for item in net.take():
             self._on_incoming(item)
         #    and re-announce what we hold of each live peer's map (one ack attempt per peer per round, as the
@@ -177,6 +191,11 @@ class AgentDaemon:
             self.cursor += 1
         # 4. consensus round: dual updates for the peers heard (Eq. 6), B primal steps (Eq. 7), counters (Eq. 4)
         stats = a.local_step()
+        #    UDON's matched steps: tell each live peer which steps this round took on its edge (ack key)
+        for peer in sorted(net.peers()) if self.communicates else ():
+            record = a.step_record(peer)
+            if record is not None:
+                net.send_ack(peer, encode_steps(self.codec, peer, record))
         # 5. serve a fresh snapshot every few rounds, report, checkpoint every K rounds
         if a.round == 1 or a.round % self.cfg.team.daemon.snapshot_every_rounds == 0:
             self._snapshot = self.sender.encode_snapshot(self._current_message())
@@ -208,9 +227,13 @@ class AgentDaemon:
                 self._on_map(item.peer, item.data, snapshot=True)
         elif item.kind == "map":
             self._on_map(item.sender, item.payload)
-        elif item.kind in CONTROL_KINDS:
+        elif item.kind in ("ack", "snapshot_request"):  # bus kinds; the envelope says which control it is
             try:
-                self.sender.on_ack(self.codec.open(item.payload, sender=item.sender, kinds=CONTROL_KINDS))
+                env = self.codec.open(item.payload, sender=item.sender, kinds=CONTROL_KINDS)
+                if env.kind != "steps":
+                    self.sender.on_ack(env)
+                elif (record := decode_steps(env, self.me)) is not None and self.communicates:
+                    self.agent.receive_steps(item.sender, record)
             except Rejected as err:
                 self._rejected(item.sender, err)
 

@@ -81,6 +81,10 @@ def sim_command(
                                      "term, built from the peer's last received map (in such a round every dual, the "
                                      "live edges' too, stays frozen and out of it); "
                                      "drop (the paper's Eq. 7) leaves it out."),
+    matched_steps: bool = typer.Option(False, "--matched-steps", help="UDON only: an edge's dual step counts only "
+                                       "when both ends took it for the same two maps (each end tells the other "
+                                       "which steps it took; a step the peer did not take is undone). Needs "
+                                       "--schedule synchronous."),
     rays: int = typer.Option(None, "--rays", help="Rays per primal step (default 2048)."),
     mesh_voxel: float = typer.Option(0.04, "--mesh-voxel", help="Marching-cubes voxel size in metres."),
     decoders: Path = typer.Option(None, "--decoders", help="Decoder file (default: packaged)."),
@@ -101,7 +105,8 @@ def sim_command(
         symmetric_links=symmetric_links, schedule=schedule, graph=graph,
         edges=parse_edges(edges), partitions=parse_partitions(partition), speeds=speed_values,
         extra_rounds=extra_rounds, seed=seed, quantize=quantize,
-        consensus=ConsensusConfig(rho=rho, primal_steps=primal_steps, silent_edges=silent_edges), map=map_cfg,
+        consensus=ConsensusConfig(rho=rho, primal_steps=primal_steps, silent_edges=silent_edges,
+                                  matched_steps=matched_steps), map=map_cfg,
         eval=EvalConfig(mesh_voxel=mesh_voxel),
     )
     ds = open_dataset(dataset, config_path=config_path, downscale=downscale)

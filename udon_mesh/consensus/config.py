@@ -37,6 +37,9 @@ class ConsensusConfig:
     beta_u: float | None = None  # upper end of the Eq. (5) weight range; None -> rho (authors' code, b_1)
     primal_steps: int = 10  # B of Algorithm 1, primal steps per round; UDON/RAMEN configs `mapping.iters: 10`
     silent_edges: str = "anchor"  # UDON only: an edge not heard this round (SILENT_EDGES; the paper: "drop")
+    # UDON only: an edge's Eq. (6) step is tentative until the peer's StepRecord shows it took the same step (the
+    # same pair of map versions), and undone when it shows it did not; needs rounds on a common clock (udon.py)
+    matched_steps: bool = False
 
     def __post_init__(self) -> None:
         if not _positive_number(self.rho):
@@ -59,6 +62,8 @@ class ConsensusConfig:
             raise ConsensusConfigError(
                 f"silent_edges must be one of {', '.join(SILENT_EDGES)} (the paper: drop), got {self.silent_edges!r}"
             )
+        if not isinstance(self.matched_steps, bool):
+            raise ConsensusConfigError(f"matched_steps must be true or false, got {self.matched_steps!r}")
 
     @property
     def weight_bounds(self) -> tuple[float, float]:

@@ -26,6 +26,23 @@ class MapMessage:
     counters: torch.Tensor
 
 
+STEP_WINDOW = 64  # rounds a StepRecord covers; a tentative step unresolved for longer is undone
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """Which Eq. (6) steps agent ``sender`` took on its edge to the recipient (UDON's matched steps, udon.py).
+
+    ``round``: rounds the sender has completed, so its steps for its versions below ``round`` are final.
+    ``pairs``: (sender's map version, recipient's map version) of every step it took on this edge for its versions
+    in ``[round - STEP_WINDOW, round)``, oldest first.
+    """
+
+    sender: int
+    round: int
+    pairs: tuple[tuple[int, int], ...]
+
+
 def initial_map(grid: GridConfig, bounds: SceneBounds, seed: int) -> MapMessage:
     """Theta_initial (version 0, zero counters): every agent of a team starts from it (Algorithm 1), and every
     reader of the team's map messages and snapshots (``MapReceiver``) needs it. Drawn from the team seed."""

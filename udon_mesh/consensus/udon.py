@@ -62,8 +62,9 @@ import torch
 
 from udon_mesh.consensus.base import ConsensusAgent, QuadraticTerm, message_state, sum_diagonals
 from udon_mesh.consensus.config import ConsensusConfig
-from udon_mesh.consensus.messages import MapMessage
+from udon_mesh.consensus.messages import STEP_WINDOW, MapMessage, StepRecord
 from udon_mesh.consensus.weights import uncertainty_weights
+from udon_mesh.errors import UdonError
 from udon_mesh.optim.problem import LocalProblem
 
 
@@ -108,6 +109,11 @@ class UdonAgent(ConsensusAgent):
         super().__init__(agent_id, problem, cfg)
         self._duals: dict[int, torch.Tensor] = {}  # p_(i,j) [P, F] per peer j
         self._last: dict[int, MapMessage] = {}  # "anchor": the last message received from each peer
+        # matched_steps: peer -> (own version, peer version) -> the Eq. (6) step added to p_(i,j), until the peer's
+        # StepRecord confirms it (it took the same step) or shows it did not (the step is subtracted again)
+        self._tentative: dict[int, dict[tuple[int, int], torch.Tensor]] = {}
+        self._taken: dict[int, list[tuple[int, int]]] = {}  # matched_steps: (own, peer version) of steps taken
+        self._record_round: dict[int, int] = {}  # matched_steps: the newest StepRecord.round seen per peer
 
     @property
     def duals(self) -> Mapping[int, torch.Tensor]:
@@ -121,6 +127,8 @@ class UdonAgent(ConsensusAgent):
             edges = dict(sorted(self._last.items()))
         if not edges:
             return None
+        if self.cfg.matched_steps:
+            self._expire()
         beta_l, beta_u = self.cfg.weight_bounds
         theta = self.problem.theta.detach()  # Theta_i^t; read before the primal steps change it
         counters = self.problem.counters  # u_i^t
@@ -132,22 +140,74 @@ class UdonAgent(ConsensusAgent):
             if dual is None:
                 dual = self._duals[peer] = torch.zeros_like(theta)
             if every_edge_heard:  # Eq. (6), and the dual enters Eq. (7); else every dual stays frozen and out
-                dual.addcmul_(edge.coupling, edge.diff, value=2.0)
+                if self.cfg.matched_steps:
+                    step = edge.coupling.mul_(edge.diff).mul_(2.0)  # reuses the coupling's storage
+                    dual.add_(step)
+                    self._tentative.setdefault(peer, {})[(self._round, msg.version)] = step
+                    self._taken.setdefault(peer, []).append((self._round, msg.version))
+                else:
+                    dual.addcmul_(edge.coupling, edge.diff, value=2.0)
                 duals.append(dual)
             targets.append((edge.weight, edge.target))
         return QuadraticTerm.from_targets(sum_diagonals(duals) if duals else None, targets)  # Eq. (7)
+
+    # -- matched steps ----------------------------------------------------------------------------------------
+    def step_record(self, peer: int) -> StepRecord | None:
+        """With matched_steps: the steps taken on the edge to ``peer`` in the last STEP_WINDOW rounds."""
+        if not self.cfg.matched_steps:
+            return None
+        since = self._round - STEP_WINDOW
+        pairs = tuple(p for p in self._taken.get(int(peer), ()) if p[0] >= since)
+        return StepRecord(self.agent_id, self._round, pairs)
+
+    def receive_steps(self, peer: int, record: StepRecord) -> None:
+        """Keep each tentative step on the edge to ``peer`` that ``record`` shows the peer took too (same pair of
+        versions); subtract each one for whose peer version the record is final and shows no such step."""
+        peer = int(peer)
+        if not self.cfg.matched_steps:
+            return
+        if record.sender != peer:
+            raise UdonError(f"agent {self.agent_id}: step record from peer {peer} claims sender {record.sender}")
+        if record.round <= self._record_round.get(peer, -1):
+            return  # not newer than one already taken
+        self._record_round[peer] = record.round
+        theirs = set(record.pairs)  # (peer version, own version)
+        pending = self._tentative.get(peer, {})
+        for (own, theirs_v), step in list(pending.items()):
+            if (theirs_v, own) in theirs:
+                del pending[(own, theirs_v)]  # both ends took it: final
+            elif theirs_v < record.round:  # the peer's round theirs_v is over and it did not take this step
+                self._duals[peer].sub_(step)
+                del pending[(own, theirs_v)]
+
+    def _expire(self) -> None:
+        """Undo tentative steps older than STEP_WINDOW rounds (no record resolved them); forget old pairs."""
+        since = self._round - STEP_WINDOW
+        for peer, pending in self._tentative.items():
+            for key in [k for k in pending if k[0] < since]:
+                self._duals[peer].sub_(pending.pop(key))
+        for peer, taken in self._taken.items():
+            self._taken[peer] = [p for p in taken if p[0] >= since]
 
     def _dual_norm(self) -> float:
         return float(sum(float(torch.linalg.vector_norm(p)) ** 2 for p in self._duals.values()) ** 0.5)
 
     def _algorithm_state(self) -> dict:
         return {"duals": {peer: p.clone() for peer, p in self._duals.items()},
-                "last": {peer: message_state(m) for peer, m in self._last.items()}}
+                "last": {peer: message_state(m) for peer, m in self._last.items()},
+                "tentative": {peer: [[own, theirs, step.clone()] for (own, theirs), step in pending.items()]
+                              for peer, pending in self._tentative.items()},
+                "taken": {peer: [list(p) for p in taken] for peer, taken in self._taken.items()},
+                "record_round": dict(self._record_round)}
 
     def _load_algorithm_state(self, state: dict) -> None:
         self._duals = {int(peer): self._own(p) for peer, p in state["duals"].items()}
         last = state.get("last", {}) if self.cfg.silent_edges == "anchor" else {}  # drop keeps none
         self._last = {int(peer): self._own_message(int(peer), m) for peer, m in last.items()}
+        self._tentative = {int(peer): {(int(own), int(theirs)): self._own(step) for own, theirs, step in pending}
+                           for peer, pending in state.get("tentative", {}).items()}
+        self._taken = {int(peer): [(int(a), int(b)) for a, b in taken] for peer, taken in state.get("taken", {}).items()}
+        self._record_round = {int(peer): int(r) for peer, r in state.get("record_round", {}).items()}
 
 
 def edge_dual_balance(duals: Mapping[int, Mapping[int, torch.Tensor]]) -> list[dict]:

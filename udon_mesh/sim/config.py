@@ -64,6 +64,9 @@ class SimConfig:
             raise ConfigError(f"--success-rate must be a probability in [0, 1] (e.g. 0.01 for 1%), got {self.success_rate}")
         if self.schedule not in SCHEDULES:
             raise ConfigError(f"unknown schedule {self.schedule!r}; choose one of: {', '.join(SCHEDULES)}")
+        if self.consensus.matched_steps and self.schedule != "synchronous":
+            raise ConfigError("matched steps need rounds on a common clock: use --schedule synchronous (with the "
+                              "sequential schedule the two ends of an edge never step on the same two maps)")
         if self.graph not in GRAPHS:
             raise ConfigError(f"unknown graph {self.graph!r}; choose one of: {', '.join(GRAPHS)}")
         if self.graph == "edges" and not self.edges:

@@ -13,6 +13,7 @@ Maps travel as ``transport.codec`` bytes through ``transport.link.Link`` (succes
 latency, up/down); acks travel back on a separate small control link of each edge with the same policy, so a
 queued map is never replaced by an ack. Every round each agent re-announces what it holds of each neighbour's map
 (one ack attempt per neighbour, docs/wire-format.md "Bases"), so senders learn recent bases even on lossy links.
+With UDON's ``matched_steps`` each agent also sends each neighbour its step record after the round, on that link.
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ from typing import Callable
 
 import torch
 
-from transport.codec import MAP_KINDS, Codec, CodecConfig, MapReceiver, MapSender, NeedSnapshot, Rejected
+from transport.codec import (MAP_KINDS, Codec, CodecConfig, MapReceiver, MapSender, NeedSnapshot, Rejected,
+                             decode_steps, encode_steps)
 from transport.link import Link, LinkPolicy
 from udon_mesh.consensus.base import ConsensusAgent, RoundStats
 from udon_mesh.consensus.factory import make_agent
@@ -183,6 +185,11 @@ class Simulator:
             a.cursor += 1
         stats = a.agent.local_step()
         self.mapping_s += time.perf_counter() - t1
+        # 6. UDON's matched steps: tell each neighbour which steps this round took on its edge (control link)
+        for j in peers:
+            record = a.agent.step_record(j)
+            if record is not None:
+                self._reply(a, j, encode_steps(a.codec, j, record), now)
         self.losses.append(
             {"agent": a.agent_id, "round": stats.round, "time_s": round(now, 6), "reconstruction": stats.reconstruction,
              "dual": stats.dual, "l2": stats.l2, "dual_norm": stats.dual_norm, "heard": len(stats.heard)}
@@ -221,6 +228,14 @@ class Simulator:
             return
         if env.kind in ("ack", "snapshot_request") and a.sender.on_ack(env) and env.kind == "snapshot_request":
             a.snapshot_wanted.add(j)
+        elif env.kind == "steps":
+            try:
+                record = decode_steps(env, a.agent_id)
+            except Rejected:
+                self.edges[(j, a.agent_id)].rejected += 1
+                return
+            if record is not None:
+                a.agent.receive_steps(j, record)
 
     # -- the run -------------------------------------------------------------------------------------
     def consensus_distance(self) -> float:
