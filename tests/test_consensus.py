@@ -556,6 +556,7 @@ def test_a_step_the_peer_did_not_take_is_undone_by_its_record_or_after_the_windo
     run_rounds(agents, STEP_WINDOW + 1, lambda r, i, j: False)
     assert not torch.equal(agents[0].duals[1], held)
     assert torch.allclose(agents[0].duals[1], -agents[1].duals[0], atol=1e-7)
+    assert agents[0].step_counts() == {"kept": 2, "undone": 2, "pending": 0}  # (0, 0), (1, 1); (2, 2), (3, 3)
     with pytest.raises(UdonError, match="claims sender"):
         agents[0].receive_steps(1, agents[0].step_record(1))
 

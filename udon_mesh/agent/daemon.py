@@ -304,6 +304,8 @@ class AgentDaemon:
             "checkpoint_round": self.checkpoint_round,
             "device": self.cfg.device,
         }
+        if (steps := self.agent.step_counts()) is not None:  # UDON's matched steps
+            extra["dual_steps"] = steps
         net.set_status(stats.round + 1, self.cursor, losses, extra)
         self.log.round(RoundRow(
             round=stats.round + 1, frames=self.cursor, frames_total=len(self.frames), losses=losses,

@@ -196,6 +196,10 @@ class ConsensusAgent(ABC):
         """Take ``peer``'s :class:`StepRecord` (ignored by methods that keep none)."""
         return None
 
+    def step_counts(self) -> dict[str, int] | None:
+        """Matched steps: {"kept", "undone", "pending"} counts of tentative dual steps; None without them."""
+        return None
+
     def _check_message(self, peer: int, msg: MapMessage) -> None:
         if peer == self.agent_id or msg.sender == self.agent_id:
             raise UdonError(

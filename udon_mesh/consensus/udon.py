@@ -33,6 +33,15 @@ Choices, checked against the authors' code (labicon/UDON ``main.py``, ``edge_bas
   rho. ``udon sim --schedule synchronous`` makes both ends step on the same two maps (the sums then cancel); with
   it a cut costs our anchor 0.15 points instead of 0.6-1.1, and unmatched steps at 90 % (independent links) make
   both anchor and a frozen-dual rule run away (README, "Matched steps in the simulator").
+* ``ConsensusConfig.matched_steps`` (off by default; the paper and the authors' driver have no such thing) makes
+  each Eq. (6) step tentative: the agent remembers it by the pair (own version, peer version) and after every
+  round tells each peer which pairs it stepped on (:class:`StepRecord`, a signed "steps" message); a tentative
+  step the peer's record also names is kept, one whose peer version the record shows final and unnamed is
+  subtracted again, and one no record resolves within STEP_WINDOW rounds too. Both ends keep exactly the steps
+  both took, so p_(i,j) + p_(j,i) = 0 whatever the links lose (the steps of the last rounds aside, until their
+  records arrive). It needs both ends to step on the same two maps, i.e. rounds on a common clock: the
+  simulator's ``schedule = "synchronous"`` or the daemons' ``[daemon] schedule = "synchronous"``; on unaligned
+  rounds nearly every step would be undone.
 
 Silent edges (``ConsensusConfig.silent_edges``). ``"drop"`` is the paper: Eq. (7) sums over the peers heard
 this round only (``udon bench`` runs it). ``"anchor"``, our default and not the paper's: an edge not heard this
@@ -114,6 +123,7 @@ class UdonAgent(ConsensusAgent):
         self._tentative: dict[int, dict[tuple[int, int], torch.Tensor]] = {}
         self._taken: dict[int, list[tuple[int, int]]] = {}  # matched_steps: (own, peer version) of steps taken
         self._record_round: dict[int, int] = {}  # matched_steps: the newest StepRecord.round seen per peer
+        self._resolved = {"kept": 0, "undone": 0}  # matched_steps: tentative steps resolved so far (this process)
 
     @property
     def duals(self) -> Mapping[int, torch.Tensor]:
@@ -176,9 +186,17 @@ class UdonAgent(ConsensusAgent):
         for (own, theirs_v), step in list(pending.items()):
             if (theirs_v, own) in theirs:
                 del pending[(own, theirs_v)]  # both ends took it: final
+                self._resolved["kept"] += 1
             elif theirs_v < record.round:  # the peer's round theirs_v is over and it did not take this step
                 self._duals[peer].sub_(step)
                 del pending[(own, theirs_v)]
+                self._resolved["undone"] += 1
+
+    def step_counts(self) -> dict[str, int] | None:
+        """With matched_steps: tentative steps kept and undone so far (this process) and still pending."""
+        if not self.cfg.matched_steps:
+            return None
+        return {**self._resolved, "pending": sum(len(p) for p in self._tentative.values())}
 
     def _expire(self) -> None:
         """Undo tentative steps older than STEP_WINDOW rounds (no record resolved them); forget old pairs."""
@@ -186,6 +204,7 @@ class UdonAgent(ConsensusAgent):
         for peer, pending in self._tentative.items():
             for key in [k for k in pending if k[0] < since]:
                 self._duals[peer].sub_(pending.pop(key))
+                self._resolved["undone"] += 1
         for peer, taken in self._taken.items():
             self._taken[peer] = [p for p in taken if p[0] >= since]
 
