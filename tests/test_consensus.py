@@ -505,6 +505,15 @@ def run_matched(agents: dict[int, ConsensusAgent], rounds: int, link, records=la
                     agents[j].receive_steps(i, agents[i].step_record(j))
 
 
+def exchange_records(agents: dict[int, ConsensusAgent], times: int) -> None:
+    """Every agent's step record to every other, delivered, ``times`` times (no rounds run)."""
+    for _ in range(times):
+        for i in agents:
+            for j in agents:
+                if i != j:
+                    agents[j].receive_steps(i, agents[i].step_record(j))
+
+
 def edge_sums(agents) -> list[float]:
     """|p_(i,j) + p_(j,i)| / |p_(i,j)| for every edge."""
     rows = edge_dual_balance({i: a.duals for i, a in agents.items()})
@@ -540,6 +549,7 @@ def test_a_step_the_peer_did_not_take_is_undone_by_its_record_or_after_the_windo
     targets = [torch.randn(8, 2, generator=g) for _ in range(2)]
     cfg = ConsensusConfig(rho=1.0, beta_l=BL, beta_u=BU, primal_steps=1, matched_steps=True)
     agents = team("udon", targets, [torch.ones(8, 2)] * 2, [None] * 2, cfg)
+    exchange_records(agents, 2)  # each adopts the other's life and learns that it was adopted
     run_rounds(agents, 2)  # rounds 0 and 1 exchanged both ways: both ends took those steps
     run_rounds(agents, 1, lambda r, i, j: i == 1)  # round 2: only 0 hears 1 (and steps); 1 hears nothing
     assert agents[0].step_record(1).pairs == ((0, 0), (1, 1), (2, 2))
@@ -566,6 +576,7 @@ def test_matched_steps_pending_state_survives_a_checkpoint():
     targets = [torch.randn(8, 2, generator=g) for _ in range(2)]
     cfg = ConsensusConfig(rho=1.0, beta_l=BL, beta_u=BU, primal_steps=1, matched_steps=True)
     agents = team("udon", targets, [torch.ones(8, 2)] * 2, [None] * 2, cfg)
+    exchange_records(agents, 2)
     run_rounds(agents, 3)
     state = agents[0].state_dict()
     assert state["algorithm"]["tentative"][1]  # steps not yet confirmed by a record
@@ -579,3 +590,28 @@ def test_matched_steps_pending_state_survives_a_checkpoint():
     for a in (agents[0], copy):
         a.receive_steps(1, record)
     assert torch.equal(copy.duals[1], agents[0].duals[1]) and not copy._tentative[1]
+
+
+def test_a_restart_that_lost_steps_starts_both_ends_duals_afresh():
+    """Agent 0 resumes from a checkpoint older than steps agent 1 kept: after restart_duals its next record shows a
+    new life, agent 1 zeroes its dual for 0, and 0 steps again only once 1's record shows it adopted that life."""
+    g = torch.Generator().manual_seed(6)
+    targets = [torch.randn(8, 2, generator=g) for _ in range(2)]
+    cfg = ConsensusConfig(rho=1.0, beta_l=BL, beta_u=BU, primal_steps=1, matched_steps=True)
+    agents = team("udon", targets, [torch.ones(8, 2)] * 2, [None] * 2, cfg)
+    assert not agents[0].step_record(1).peer_life  # nothing adopted yet: no step either end would keep
+    run_rounds(agents, 1)
+    assert not any(float(p.abs().sum()) for a in agents.values() for p in a.duals.values())
+    exchange_records(agents, 2)
+    run_matched(agents, 4, lambda r, i, j: True)
+    saved = agents[0].state_dict()
+    run_matched(agents, 3, lambda r, i, j: True)  # steps agent 1 confirms, then 0 is killed and resumed
+    agents[0].load_state_dict(saved)
+    agents[0].restart_duals()
+    assert float(agents[0].duals[1].abs().sum()) == 0 and float(agents[1].duals[0].abs().sum()) > 0
+    run_matched(agents, 1, lambda r, i, j: True)  # 0 does not step (not adopted); 1 does, then sees the new life
+    assert float(agents[1].duals[0].abs().sum()) == 0 == float(agents[0].duals[1].abs().sum())  # and zeroes
+    assert agents[0].step_record(1).peer_life == agents[1].step_record(0).life
+    run_matched(agents, 4, lambda r, i, j: True)
+    assert float(agents[0].duals[1].abs().sum()) > 0
+    assert max(edge_sums(agents)) < 1e-5, edge_sums(agents)

@@ -134,8 +134,10 @@ CONTROL_SCHEMAS: dict[str, tuple[dict[str, tuple[Callable[[Any], str | None], bo
     # receiver -> sender's queryable: "send me a snapshot; I hold `held`" (same fields as ack)
     "snapshot_request": (_HELD_SCHEMA, True),
     # UDON's matched steps, sender -> target: "my rounds below `round` are final; on our edge I took Eq. (6) steps
-    # for these [my version, your version] pairs" (udon_mesh.consensus.messages.StepRecord)
-    "steps": ({"target": (_AGENT, True), "round": (_COUNT, True), "pairs": (_pairs, True)}, True),
+    # for these [my version, your version] pairs; my duals' life is `life`, yours that I count from `peer_life`"
+    # (udon_mesh.consensus.messages.StepRecord)
+    "steps": ({"target": (_AGENT, True), "round": (_COUNT, True), "pairs": (_pairs, True), "life": (_COUNT, True),
+               "peer_life": (_COUNT, True)}, True),
     "status": (
         {
             "round": (_COUNT, True),

@@ -13,7 +13,8 @@ def encode_steps(codec: Codec, target: int, record: StepRecord) -> bytes:
     """``record`` (made by ``codec``'s own agent for its edge to ``target``) as a signed "steps" message."""
     if record.sender != codec.agent_id:
         raise ValueError(f"step record of agent {record.sender} given to agent {codec.agent_id}'s codec")
-    body = {"target": int(target), "round": int(record.round), "pairs": [[int(a), int(b)] for a, b in record.pairs]}
+    body = {"target": int(target), "round": int(record.round), "pairs": [[int(a), int(b)] for a, b in record.pairs],
+            "life": int(record.life), "peer_life": int(record.peer_life)}
     return codec.encode_control("steps", body, version=record.round)
 
 
@@ -29,4 +30,6 @@ def decode_steps(env: Envelope, me: int) -> StepRecord | None:
     pairs = tuple((a, b) for a, b in body["pairs"])
     if any(a >= body["round"] for a, _ in pairs):
         raise Rejected("bad_body", f"step record of round {body['round']} lists a step of a later version")
-    return StepRecord(env.sender, body["round"], pairs)
+    if body["life"] == 0:
+        raise Rejected("bad_body", "step record with life 0 (a life is a non-zero id)")
+    return StepRecord(env.sender, body["round"], pairs, body["life"], body["peer_life"])

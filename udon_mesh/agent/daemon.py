@@ -394,6 +394,9 @@ class AgentDaemon:
             # versions they already hold; continue past them so peers take our next map at once
             agent_state = {**agent_state, "round": int(agent_state["round"]) + self.cfg.team.checkpoint.every_rounds}
         self.agent.load_state_dict(agent_state)
+        if not data["clean"] and self.communicates:
+            # the peers may have confirmed dual steps of the rounds lost (matched steps): start the duals afresh
+            self.agent.restart_duals()
         self.receiver.load_state_dict(data["codec"]["receiver"])
         self.codec.load_state_dict(data["codec"]["codec"])
         self.cursor = int(data["cursor"])

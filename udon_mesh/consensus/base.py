@@ -196,6 +196,10 @@ class ConsensusAgent(ABC):
         """Take ``peer``'s :class:`StepRecord` (ignored by methods that keep none)."""
         return None
 
+    def restart_duals(self) -> None:
+        """Matched steps: after a resume that lost rounds, start the duals afresh with the peers (else nothing)."""
+        return None
+
     def step_counts(self) -> dict[str, int] | None:
         """Matched steps: {"kept", "undone", "pending"} counts of tentative dual steps; None without them."""
         return None

@@ -36,11 +36,15 @@ class StepRecord:
     ``round``: rounds the sender has completed, so its steps for its versions below ``round`` are final.
     ``pairs``: (sender's map version, recipient's map version) of every step it took on this edge for its versions
     in ``[round - STEP_WINDOW, round)``, oldest first.
+    ``life``: the sender's dual life (a random id, new whenever its duals start from zero); ``peer_life``: the
+    recipient's life the sender's dual for it counts from (0: none yet).
     """
 
     sender: int
     round: int
     pairs: tuple[tuple[int, int], ...]
+    life: int
+    peer_life: int
 
 
 def initial_map(grid: GridConfig, bounds: SceneBounds, seed: int) -> MapMessage:

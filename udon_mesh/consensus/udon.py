@@ -63,6 +63,7 @@ edges".
 
 from __future__ import annotations
 
+import secrets
 from collections.abc import Mapping
 from types import MappingProxyType
 from typing import NamedTuple
@@ -124,6 +125,12 @@ class UdonAgent(ConsensusAgent):
         self._taken: dict[int, list[tuple[int, int]]] = {}  # matched_steps: (own, peer version) of steps taken
         self._record_round: dict[int, int] = {}  # matched_steps: the newest StepRecord.round seen per peer
         self._resolved = {"kept": 0, "undone": 0}  # matched_steps: tentative steps resolved so far (this process)
+        # matched_steps, the duals' "life": a random id drawn when this agent's duals start from zero (a new agent,
+        # or a resume that lost steps). A peer that sees a new life zeroes its own dual for us too, and we step on
+        # an edge only once the peer's record shows it adopted our current life (so both ends start together).
+        self._life = new_life()
+        self._peer_life: dict[int, int] = {}  # the life of each peer our dual for it counts from
+        self._adopted: dict[int, bool] = {}  # whether each peer's dual for us counts from our current life
 
     @property
     def duals(self) -> Mapping[int, torch.Tensor]:
@@ -150,7 +157,9 @@ class UdonAgent(ConsensusAgent):
             if dual is None:
                 dual = self._duals[peer] = torch.zeros_like(theta)
             if every_edge_heard:  # Eq. (6), and the dual enters Eq. (7); else every dual stays frozen and out
-                if self.cfg.matched_steps:
+                if self.cfg.matched_steps and not self._adopted.get(peer, False):
+                    pass  # the peer's dual for us does not count from our life yet: no step either end keeps
+                elif self.cfg.matched_steps:
                     step = edge.coupling.mul_(edge.diff).mul_(2.0)  # reuses the coupling's storage
                     dual.add_(step)
                     self._tentative.setdefault(peer, {})[(self._round, msg.version)] = step
@@ -168,7 +177,7 @@ class UdonAgent(ConsensusAgent):
             return None
         since = self._round - STEP_WINDOW
         pairs = tuple(p for p in self._taken.get(int(peer), ()) if p[0] >= since)
-        return StepRecord(self.agent_id, self._round, pairs)
+        return StepRecord(self.agent_id, self._round, pairs, self._life, self._peer_life.get(int(peer), 0))
 
     def receive_steps(self, peer: int, record: StepRecord) -> None:
         """Keep each tentative step on the edge to ``peer`` that ``record`` shows the peer took too (same pair of
@@ -178,6 +187,13 @@ class UdonAgent(ConsensusAgent):
             return
         if record.sender != peer:
             raise UdonError(f"agent {self.agent_id}: step record from peer {peer} claims sender {record.sender}")
+        if record.life != self._peer_life.get(peer):  # the peer's duals start afresh (or first contact): so do ours
+            if peer in self._duals:
+                self._duals[peer].zero_()
+            self._tentative[peer], self._taken[peer] = {}, []
+            self._peer_life[peer] = record.life
+            self._record_round.pop(peer, None)
+        self._adopted[peer] = record.peer_life == self._life
         if record.round <= self._record_round.get(peer, -1):
             return  # not newer than one already taken
         self._record_round[peer] = record.round
@@ -191,6 +207,17 @@ class UdonAgent(ConsensusAgent):
                 self._duals[peer].sub_(step)
                 del pending[(own, theirs_v)]
                 self._resolved["undone"] += 1
+
+    def restart_duals(self) -> None:
+        """Start every dual afresh under a new life (a resume from a checkpoint older than steps the peers may have
+        confirmed: they zero their duals for us when our next record shows the new life, and we step again on an
+        edge once that peer's record shows it did)."""
+        if not self.cfg.matched_steps:
+            return
+        for dual in self._duals.values():
+            dual.zero_()
+        self._tentative, self._taken, self._adopted = {}, {}, {}
+        self._life = new_life()
 
     def step_counts(self) -> dict[str, int] | None:
         """With matched_steps: tentative steps kept and undone so far (this process) and still pending."""
@@ -217,7 +244,8 @@ class UdonAgent(ConsensusAgent):
                 "tentative": {peer: [[own, theirs, step.clone()] for (own, theirs), step in pending.items()]
                               for peer, pending in self._tentative.items()},
                 "taken": {peer: [list(p) for p in taken] for peer, taken in self._taken.items()},
-                "record_round": dict(self._record_round)}
+                "record_round": dict(self._record_round), "life": self._life,
+                "peer_life": dict(self._peer_life), "adopted": dict(self._adopted)}
 
     def _load_algorithm_state(self, state: dict) -> None:
         self._duals = {int(peer): self._own(p) for peer, p in state["duals"].items()}
@@ -227,6 +255,14 @@ class UdonAgent(ConsensusAgent):
                            for peer, pending in state.get("tentative", {}).items()}
         self._taken = {int(peer): [(int(a), int(b)) for a, b in taken] for peer, taken in state.get("taken", {}).items()}
         self._record_round = {int(peer): int(r) for peer, r in state.get("record_round", {}).items()}
+        self._life = int(state.get("life", self._life))
+        self._peer_life = {int(peer): int(v) for peer, v in state.get("peer_life", {}).items()}
+        self._adopted = {int(peer): bool(v) for peer, v in state.get("adopted", {}).items()}
+
+
+def new_life() -> int:
+    """A random id in [1, 2^62) for a start of an agent's duals (matched steps; 0 means "none")."""
+    return secrets.randbelow(2**62 - 1) + 1
 
 
 def edge_dual_balance(duals: Mapping[int, Mapping[int, torch.Tensor]]) -> list[dict]:
