@@ -186,6 +186,22 @@ def test_resume_restores_the_whole_state_in_process(tmp_path):
     assert third.resume() and third.agent.round == 4 + team.checkpoint.every_rounds
 
 
+def test_a_resume_that_lost_rounds_starts_a_new_dual_life_with_matched_steps(tmp_path):
+    config = write_team(tmp_path, TEAM, n_agents=2, every=0, period=0.2)
+    text = config.read_text().replace("[mapping]\n", "[mapping]\nmatched_steps = true\n")
+    config.write_text(text.replace("[daemon]\n", '[daemon]\nschedule = "synchronous"\n'))
+    cfg = daemon_config(load_team_config(config), 0, "tiny", listen=[endpoint(free_port())], rounds=2)
+    log = StatusLog(0, json_lines=True, stream=io.StringIO())
+    first = AgentDaemon(cfg, log=log)
+    first.run()
+    life = first.agent.step_record(1).life
+    clean = AgentDaemon(cfg, log=log)
+    assert clean.resume() and clean.agent.step_record(1).life == life  # nothing lost: the same duals go on
+    clean.checkpoint(clean=False)
+    killed = AgentDaemon(cfg, log=log)
+    assert killed.resume() and killed.agent.step_record(1).life != life  # peers will zero theirs for it
+
+
 def test_frame_rate_paces_the_stream_and_mapping_goes_on(tmp_path):
     team = load_team_config(write_team(tmp_path, TEAM, n_agents=2, every=0, period=0.0))
     # one frame every 20 s: the first arrives at once, the rounds after it map without a new frame

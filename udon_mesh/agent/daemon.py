@@ -4,7 +4,9 @@ The same agent class and the same round as the in-process simulator (udon_mesh/s
 the daemon sends Theta_i, u_i (MapSender bytes) to every live peer (none at round 0: the map is still the common
 Theta_initial), takes what arrived (maps -> MapReceiver -> agent.receive, acks and snapshot requests ->
 MapSender.on_ack, NeedSnapshot -> fetch the peer's snapshot), streams in its next frame when one is due, and
-runs ``agent.local_step()`` (dual updates, B primal steps). After its frames it keeps mapping its keyframes.
+runs ``agent.local_step()`` (dual updates, B primal steps); with UDON's matched steps it then sends each peer its
+step record. After its frames it keeps mapping its keyframes. ``[daemon] schedule = "synchronous"`` starts the
+rounds on the wall clock's multiples of ``round_period_s`` and takes the peers' maps ``listen_s`` after sending.
 
 Two threads. The agent thread (the caller of :meth:`AgentDaemon.run`) owns the map, the consensus agent and
 the map codec; the network thread owns the :class:`transport.node.Node` (with its own codec for status and
