@@ -202,6 +202,20 @@ def test_a_resume_that_lost_rounds_starts_a_new_dual_life_with_matched_steps(tmp
     assert killed.resume() and killed.agent.step_record(1).life != life  # peers will zero theirs for it
 
 
+def test_synchronous_rounds_say_when_a_peers_clock_is_too_far_off(tmp_path):
+    config = write_team(tmp_path, TEAM, n_agents=2, every=0, period=0.3)
+    config.write_text(config.read_text().replace("[daemon]\n", '[daemon]\nschedule = "synchronous"\nlisten_s = 0.1\n'))
+    out = io.StringIO()
+    daemon = AgentDaemon(daemon_config(load_team_config(config), 0, "tiny", listen=[endpoint(free_port())]),
+                         log=StatusLog(0, json_lines=True, stream=out, period_s=0.0))
+    daemon.check_slot_timing(1, time.time() - 0.02, time.monotonic())  # 20 ms: fine
+    daemon.check_slot_timing(1, time.time() + 0.5, time.monotonic())  # peer 1's clock 0.5 s ahead
+    daemon.check_slot_timing(1, time.time() + 0.5, time.monotonic())  # said once
+    said = [e for e in map(json.loads, out.getvalue().splitlines()) if e["event"] == "slot_timing"]
+    assert len(said) == 1 and said[0]["peer"] == 1 and -0.6 < said[0]["delay_s"] < -0.4
+    assert "listen_s = 0.1" in said[0]["message"] and "NTP" in said[0]["message"]
+
+
 def test_frame_rate_paces_the_stream_and_mapping_goes_on(tmp_path):
     team = load_team_config(write_team(tmp_path, TEAM, n_agents=2, every=0, period=0.0))
     # one frame every 20 s: the first arrives at once, the rounds after it map without a new frame

@@ -86,6 +86,7 @@ class AgentDaemon:
         self.checkpoint_round: int | None = None  # round of the last checkpoint written or loaded
         self._snapshot: bytes | None = None  # what the snapshot queryable serves (pre-encoded)
         self._snapshot_wait: set[int] = set()  # peers whose snapshot we asked for
+        self._timing_warned: set[int] = set()  # synchronous schedule: peers whose maps came outside listen_s
         self._signals: queue.SimpleQueue = queue.SimpleQueue()  # stop requests (safe to put from a signal handler)
         self._stop_reason: str | None = None
         self._net: Network | None = None
@@ -228,7 +229,7 @@ class AgentDaemon:
             if item.data is not None:
                 self._on_map(item.peer, item.data, snapshot=True)
         elif item.kind == "map":
-            self._on_map(item.sender, item.payload)
+            self._on_map(item.sender, item.payload, arrived=item.time)
         elif item.kind in ("ack", "snapshot_request"):  # bus kinds; the envelope says which control it is
             try:
                 env = self.codec.open(item.payload, sender=item.sender, kinds=CONTROL_KINDS)
@@ -239,9 +240,12 @@ class AgentDaemon:
             except Rejected as err:
                 self._rejected(item.sender, err)
 
-    def _on_map(self, peer: int, data: bytes, *, snapshot: bool = False) -> None:
+    def _on_map(self, peer: int, data: bytes, *, snapshot: bool = False, arrived: float | None = None) -> None:
         try:
-            msg = self.receiver.receive(self.codec.open(data, sender=peer, kinds=MAP_KINDS))
+            env = self.codec.open(data, sender=peer, kinds=MAP_KINDS)
+            if arrived is not None:
+                self.check_slot_timing(peer, env.timestamp, arrived)
+            msg = self.receiver.receive(env)
         except NeedSnapshot:  # a delta against a version we do not hold (we or it restarted): get its snapshot
             if peer not in self._snapshot_wait and not snapshot:
                 self._snapshot_wait.add(peer)
@@ -258,6 +262,21 @@ class AgentDaemon:
         ack = self.receiver.ack_for(peer)
         if ack is not None:
             self._net.send_ack(peer, ack)
+
+    def check_slot_timing(self, peer: int, stamped: float, arrived: float) -> None:
+        """Synchronous schedule: say once per peer when its map arrived more than listen_s from the moment its clock
+        stamped it (``stamped``: the envelope's wall-clock time; ``arrived``: time.monotonic() at receipt), i.e. when
+        the two clocks or the link are too far apart for both ends to pair the maps of the same slot."""
+        d = self.cfg.team.daemon
+        if d.schedule != "synchronous" or peer in self._timing_warned:
+            return
+        delay = time.time() - (time.monotonic() - arrived) - stamped  # our clock at arrival minus the peer's stamp
+        if abs(delay) > d.listen_s:
+            self._timing_warned.add(peer)
+            self.log.event("slot_timing", f"peer {peer}'s map arrived {delay:+.3f} s after its clock stamped it, more "
+                           f"than listen_s = {d.listen_s:g} s: the two ends cannot pair the maps of a slot, so their "
+                           "dual steps are undone (synchronise the clocks, e.g. NTP, or raise listen_s)",
+                           peer=peer, delay_s=round(delay, 4))
 
     def _on_peer(self, event: PeerEvent) -> None:
         if event.joined:
