@@ -21,7 +21,8 @@ def encode_steps(codec: Codec, target: int, record: StepRecord) -> bytes:
 def decode_steps(env: Envelope, me: int) -> StepRecord | None:
     """The :class:`StepRecord` in an opened "steps" envelope; None when it is about another agent's edge.
 
-    Raises Rejected("bad_body") when a pair names a version of the sender that its record says is not final yet."""
+    Raises Rejected("bad_body") when a pair names a version of the sender that its record says is not final yet, or
+    when the life is 0 (lives are non-zero ids; 0 only ever means "none" in ``peer_life``)."""
     if env.kind != "steps":
         raise ValueError(f"not a steps message: {env.kind}")
     body = env.body
