@@ -117,6 +117,8 @@ class AgentDaemon:
             self._net.start()
             try:
                 self._ack_replicas()
+                if self.cfg.team.daemon.schedule == "synchronous":
+                    self._pace(time.monotonic())  # the first round starts on a slot too
                 while not self._should_stop(start):
                     began = time.monotonic()
                     self.round()
