@@ -130,7 +130,7 @@ class UdonAgent(ConsensusAgent):
         # an edge only once the peer's record shows it adopted our current life (so both ends start together).
         self._life = new_life()
         self._peer_life: dict[int, int] = {}  # the life of each peer our dual for it counts from
-        self._adopted: dict[int, bool] = {}  # whether each peer's dual for us counts from our current life
+        self._counted_from: dict[int, int] = {}  # per peer, the life of ours its dual for us counts from (its record)
 
     @property
     def duals(self) -> Mapping[int, torch.Tensor]:
@@ -157,15 +157,13 @@ class UdonAgent(ConsensusAgent):
             if dual is None:
                 dual = self._duals[peer] = torch.zeros_like(theta)
             if every_edge_heard:  # Eq. (6), and the dual enters Eq. (7); else every dual stays frozen and out
-                if self.cfg.matched_steps and not self._adopted.get(peer, False):
-                    pass  # the peer's dual for us does not count from our life yet: no step either end keeps
-                elif self.cfg.matched_steps:
+                if not self.cfg.matched_steps:
+                    dual.addcmul_(edge.coupling, edge.diff, value=2.0)
+                elif self._counted_from.get(peer) == self._life:  # else no step the peer would keep
                     step = edge.coupling.mul_(edge.diff).mul_(2.0)  # reuses the coupling's storage
                     dual.add_(step)
                     self._tentative.setdefault(peer, {})[(self._round, msg.version)] = step
                     self._taken.setdefault(peer, []).append((self._round, msg.version))
-                else:
-                    dual.addcmul_(edge.coupling, edge.diff, value=2.0)
                 duals.append(dual)
             targets.append((edge.weight, edge.target))
         return QuadraticTerm.from_targets(sum_diagonals(duals) if duals else None, targets)  # Eq. (7)
@@ -193,7 +191,7 @@ class UdonAgent(ConsensusAgent):
             self._tentative[peer], self._taken[peer] = {}, []
             self._peer_life[peer] = record.life
             self._record_round.pop(peer, None)
-        self._adopted[peer] = record.peer_life == self._life
+        self._counted_from[peer] = record.peer_life
         if record.round <= self._record_round.get(peer, -1):
             return  # not newer than one already taken
         self._record_round[peer] = record.round
@@ -216,8 +214,8 @@ class UdonAgent(ConsensusAgent):
             return
         for dual in self._duals.values():
             dual.zero_()
-        self._tentative, self._taken, self._adopted = {}, {}, {}
-        self._life = new_life()
+        self._tentative, self._taken = {}, {}
+        self._life = new_life()  # no peer counts from it yet
 
     def step_counts(self) -> dict[str, int] | None:
         """With matched_steps: tentative steps kept and undone so far (this process) and still pending."""
@@ -245,7 +243,7 @@ class UdonAgent(ConsensusAgent):
                               for peer, pending in self._tentative.items()},
                 "taken": {peer: [list(p) for p in taken] for peer, taken in self._taken.items()},
                 "record_round": dict(self._record_round), "life": self._life,
-                "peer_life": dict(self._peer_life), "adopted": dict(self._adopted)}
+                "peer_life": dict(self._peer_life), "counted_from": dict(self._counted_from)}
 
     def _load_algorithm_state(self, state: dict) -> None:
         self._duals = {int(peer): self._own(p) for peer, p in state["duals"].items()}
@@ -257,7 +255,7 @@ class UdonAgent(ConsensusAgent):
         self._record_round = {int(peer): int(r) for peer, r in state.get("record_round", {}).items()}
         self._life = int(state.get("life", self._life))
         self._peer_life = {int(peer): int(v) for peer, v in state.get("peer_life", {}).items()}
-        self._adopted = {int(peer): bool(v) for peer, v in state.get("adopted", {}).items()}
+        self._counted_from = {int(peer): int(v) for peer, v in state.get("counted_from", {}).items()}
 
 
 def new_life() -> int:
