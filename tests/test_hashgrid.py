@@ -162,6 +162,21 @@ def test_nan_points_give_nan_features_not_a_crash(backend):
 
 
 @pytest.mark.skipif(not HAS_CXX, reason="no C++ compiler")
+def test_cpp_drops_zero_gradient_rows_but_nan_points_still_poison():
+    """The kernel skips points with an all-zero gradient row; a NaN point still gives NaN (0 * NaN), as torch."""
+    x = points(2000, seed=3)
+    x[8] = torch.tensor([float("nan"), 1.0, 1.0])
+    grad_out = torch.randn(x.shape[0], 32, generator=torch.Generator().manual_seed(4))
+    grad_out[::2] = 0.0  # every other point adds nothing, the NaN point (8) included
+    grad_out[1::4] = 0.0
+    _, grad_torch = forward_backward(grid("torch"), x, grad_out)
+    _, grad = forward_backward(grid("cpp"), x, grad_out)
+    assert grad.isnan().any() and torch.equal(grad.isnan(), grad_torch.isnan())
+    torch.testing.assert_close(grad, grad_torch, rtol=1e-5, atol=1e-6, equal_nan=True)
+    assert torch.equal(grad != 0, grad_torch != 0)
+
+
+@pytest.mark.skipif(not HAS_CXX, reason="no C++ compiler")
 def test_cpp_backward_is_bit_identical_across_threads():
     g = grid("cpp")
     x = points(3000, seed=7)

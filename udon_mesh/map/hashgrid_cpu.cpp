@@ -12,13 +12,15 @@
 //     plus the level's offset into the concatenated table [P, F].
 //   - levels [L, 3] int64 = (res, offset, stride) per level.
 //
-// Points go in batches of kBatch: `locate` computes the corners of a batch structure-of-arrays, which the
-// compiler vectorises (built for AVX-512, AVX2 and baseline x86-64, picked at load time by target_clones, so
-// one build runs on any x86-64 CPU); `gather` / `scatter` then run scalar per point (vectorised gathers are
-// emulated and slower). No FMA contraction (-ffp-contract=off): positions and weights round exactly as in
-// the PyTorch path.
+// Points go in batches of kBatch: `normalise` writes the normalised coordinates structure-of-arrays (once per
+// point for all levels) and `locate` computes the corners of a batch from them, both in loops the compiler
+// vectorises (built for AVX-512, AVX2 and baseline x86-64, picked at load time by target_clones, so one build
+// runs on any x86-64 CPU); `gather` / `scatter` then run scalar per point (vectorised gathers are emulated and
+// slower), the forward prefetching the next batch's corners. No FMA contraction (-ffp-contract=off): positions
+// and weights round exactly as in the PyTorch path.
 //
-// Forward splits points over threads. Backward splits levels over threads: levels own disjoint table rows, so
+// Forward splits points over threads. Backward first drops the points that add nothing (an all-zero gradient
+// row, e.g. samples behind the surface), then splits levels over threads: levels own disjoint table rows, so
 // there are no races, atomics or per-thread buffers, and every row is summed in point order -> the gradient is
 // bit-identical for any number of threads. Each call is one OpenMP parallel region (normalisation and the
 // zeroing of the gradient happen inside it): on a busy machine every extra region costs a thread wake-up.
@@ -51,6 +53,7 @@ constexpr uint32_t kPrimeY = 2654435761u;  // Instant-NGP spatial hash primes (x
 constexpr uint32_t kPrimeZ = 805459861u;
 constexpr int kBatch = 64;           // points per SIMD batch
 constexpr int64_t kMaxChunk = 8192;  // points per forward work item (levels loop inside: tables stay in cache)
+constexpr int64_t kBlock = 4096;     // points per work item of the backward's search for non-zero gradient rows
 
 struct Level {
   int32_t res;     // grid resolution of the level (cells per axis)
@@ -70,42 +73,61 @@ struct Cells {
   float w[8][kBatch];
 };
 
-// Fills cells for world points x[0..m) (m <= kBatch) in one level. NaN coordinates read row 0 with NaN weights.
-UDON_CLONES void locate(const float* __restrict x, int m, const Box& box, const Level lv, uint32_t hash_mask,
+// Normalised coordinates of points x[0..m) as structure of arrays: xs[d * stride + i] = clamp((x - lo) / extent,
+// 0, 1) (float32, sub then div, as HashGrid.normalize; NaN stays NaN like torch.clamp). Vectorised by the compiler.
+UDON_CLONES void normalise(const float* __restrict x, int64_t m, const Box& box, float* __restrict xs,
+                           int64_t stride) {
+  for (int d = 0; d < 3; ++d) {
+    const float lo = box.lo[d], extent = box.extent[d];
+    float* __restrict out = xs + d * stride;
+    for (int64_t i = 0; i < m; ++i) {
+      float xn = (x[3 * i + d] - lo) / extent;
+      xn = xn < 0.0f ? 0.0f : xn;
+      out[i] = xn > 1.0f ? 1.0f : xn;
+    }
+  }
+}
+
+// Fills cells for m <= kBatch points in one level from their normalised coordinates (xs[d * stride + i]).
+// NaN coordinates read the level's first corner cell with NaN weights. Every loop runs over the points of the
+// batch (structure of arrays), so the compiler vectorises them.
+UDON_CLONES void locate(const float* __restrict xs, int64_t stride, int m, const Level lv, uint32_t hash_mask,
                         int n_feat, Cells& cells) {
   const float res = static_cast<float>(lv.res);
   const float top = static_cast<float>(lv.res - 1);
-  const int32_t s = lv.stride;
-  for (int i = 0; i < m; ++i) {
-    int32_t c[3];
-    float wlo[3], whi[3];
-    for (int d = 0; d < 3; ++d) {
-      float xn = (x[3 * i + d] - box.lo[d]) / box.extent[d];
-      xn = xn < 0.0f ? 0.0f : xn;  // clamp to [0, 1], NaN stays NaN (like torch.clamp)
-      xn = xn > 1.0f ? 1.0f : xn;
-      const float p = xn * res;
+  int32_t c[3][kBatch];
+  float wlo[3][kBatch], whi[3][kBatch];
+  for (int d = 0; d < 3; ++d)
+    for (int i = 0; i < m; ++i) {
+      const float p = xs[d * stride + i] * res;
       float q = p > 0.0f ? p : 0.0f;  // p >= 0 for clamped input; this also maps NaN to 0
       q = q < top ? q : top;
-      c[d] = static_cast<int32_t>(q);  // = min(floor(p), res - 1) since q >= 0
-      const float f = p - static_cast<float>(c[d]);
-      wlo[d] = 1.0f - f;
-      whi[d] = f;
+      const int32_t ci = static_cast<int32_t>(q);  // = min(floor(p), res - 1) since q >= 0
+      const float f = p - static_cast<float>(ci);
+      c[d][i] = ci;
+      wlo[d][i] = 1.0f - f;
+      whi[d][i] = f;
     }
-    const float wzy[4] = {wlo[2] * wlo[1], wlo[2] * whi[1], whi[2] * wlo[1], whi[2] * whi[1]};
-    for (int k = 0; k < 8; ++k) cells.w[k][i] = wzy[k >> 1] * ((k & 1) ? whi[0] : wlo[0]);
-    if (s > 0) {
-      const int32_t base = lv.offset + c[0] + c[1] * s + c[2] * s * s;
-      for (int k = 0; k < 8; ++k)
-        cells.elem[k][i] = (base + (k & 1) + ((k >> 1) & 1) * s + (k >> 2) * s * s) * n_feat;
-    } else {
-      const uint32_t hx = static_cast<uint32_t>(c[0]);
-      const uint32_t hy0 = static_cast<uint32_t>(c[1]) * kPrimeY, hy1 = hy0 + kPrimeY;
-      const uint32_t hz0 = static_cast<uint32_t>(c[2]) * kPrimeZ, hz1 = hz0 + kPrimeZ;
-      for (int k = 0; k < 8; ++k) {
-        const uint32_t h = (hx + (k & 1)) ^ ((k & 2) ? hy1 : hy0) ^ ((k & 4) ? hz1 : hz0);
-        cells.elem[k][i] = (lv.offset + static_cast<int32_t>(h & hash_mask)) * n_feat;
+  for (int k = 0; k < 8; ++k) {
+    const float* __restrict wz = (k & 4) ? whi[2] : wlo[2];
+    const float* __restrict wy = (k & 2) ? whi[1] : wlo[1];
+    const float* __restrict wx = (k & 1) ? whi[0] : wlo[0];
+    for (int i = 0; i < m; ++i) cells.w[k][i] = (wz[i] * wy[i]) * wx[i];
+  }
+  if (lv.stride > 0) {
+    const int32_t s = lv.stride;
+    for (int k = 0; k < 8; ++k) {
+      const int32_t corner = lv.offset + (k & 1) + ((k >> 1) & 1) * s + (k >> 2) * s * s;
+      for (int i = 0; i < m; ++i) cells.elem[k][i] = (corner + c[0][i] + c[1][i] * s + c[2][i] * s * s) * n_feat;
+    }
+  } else {
+    for (int k = 0; k < 8; ++k)
+      for (int i = 0; i < m; ++i) {
+        const uint32_t hx = static_cast<uint32_t>(c[0][i]) + (k & 1);
+        const uint32_t hy = (static_cast<uint32_t>(c[1][i]) + ((k >> 1) & 1)) * kPrimeY;
+        const uint32_t hz = (static_cast<uint32_t>(c[2][i]) + (k >> 2)) * kPrimeZ;
+        cells.elem[k][i] = (lv.offset + static_cast<int32_t>((hx ^ hy ^ hz) & hash_mask)) * n_feat;
       }
-    }
   }
 }
 
@@ -126,19 +148,26 @@ UDON_SCALAR void gather(const Cells& cells, int m, const float* __restrict table
   }
 }
 
-// grad_table[corner k] += w_k * grad_out[i, l*F + f] for the m points of a batch, in point order.
+// grad_table[corner k] += w_k * grad_out[idx[i], l*F + f] for the m points of a batch, in point order
+// (grad_out already points at level l's columns).
 template <int kF>
-UDON_SCALAR void scatter(const Cells& cells, int m, const float* __restrict grad_out, int n_feat_rt,
-                         int64_t row_len, float* __restrict grad_table) {
+UDON_SCALAR void scatter(const Cells& cells, int m, const int32_t* __restrict idx, const float* __restrict grad_out,
+                         int n_feat_rt, int64_t row_len, float* __restrict grad_table) {
   const int n_feat = kF > 0 ? kF : n_feat_rt;
   for (int i = 0; i < m; ++i) {
-    const float* g = grad_out + i * row_len;
+    const float* g = grad_out + idx[i] * row_len;
     for (int k = 0; k < 8; ++k) {
       float* t = grad_table + cells.elem[k][i];
       const float w = cells.w[k][i];
       for (int f = 0; f < n_feat; ++f) t[f] += w * g[f];
     }
   }
+}
+
+// Asks the cache for the corner rows of a batch (measured: forward 10 % faster; the backward is not faster).
+void prefetch(const Cells& cells, int m, const float* table) {
+  for (int k = 0; k < 8; ++k)
+    for (int i = 0; i < m; ++i) __builtin_prefetch(table + cells.elem[k][i]);
 }
 
 // Forward over all points and levels: points split over threads in chunks, levels inside a chunk.
@@ -152,31 +181,75 @@ void forward_all(const float* x, int64_t n, const Box& box, const std::vector<Le
   const int64_t n_chunks = (n + chunk - 1) / chunk;
 #pragma omp parallel for schedule(dynamic, 1) num_threads(threads)
   for (int64_t c = 0; c < n_chunks; ++c) {
-    Cells cells;
-    const int64_t end = std::min(n, (c + 1) * chunk);
-    for (int64_t l = 0; l < n_levels; ++l)
-      for (int64_t i = c * chunk; i < end; i += kBatch) {
-        const int m = static_cast<int>(std::min<int64_t>(kBatch, end - i));
-        locate(x + 3 * i, m, box, levels[l], hash_mask, n_feat, cells);
-        gather<kF>(cells, m, table, n_feat, out + i * row_len + l * n_feat, row_len);
+    Cells cells[2];
+    const int64_t begin = c * chunk, len = std::min(n, begin + chunk) - begin;
+    std::vector<float> xs(3 * len);  // normalised once for all levels, [3][len]
+    normalise(x + 3 * begin, len, box, xs.data(), len);
+    for (int64_t l = 0; l < n_levels; ++l) {
+      locate(xs.data(), len, static_cast<int>(std::min<int64_t>(kBatch, len)), levels[l], hash_mask, n_feat, cells[0]);
+      for (int64_t i = 0, t = 0; i < len; i += kBatch, t ^= 1) {
+        if (i + kBatch < len) {  // the next batch's corners load while this batch is summed
+          const int next = static_cast<int>(std::min<int64_t>(kBatch, len - i - kBatch));
+          locate(xs.data() + i + kBatch, len, next, levels[l], hash_mask, n_feat, cells[t ^ 1]);
+          prefetch(cells[t ^ 1], next, table);
+        }
+        const int m = static_cast<int>(std::min<int64_t>(kBatch, len - i));
+        gather<kF>(cells[t], m, table, n_feat, out + (begin + i) * row_len + l * n_feat, row_len);
       }
+    }
   }
 }
 
-// Backward: levels split over threads (disjoint table rows), points in order inside a level.
+// The points of block b (kBlock points from b * kBlock) that add to the gradient, into idx; their count. A point
+// adds nothing when its gradient row is all zero, unless a coordinate is NaN (NaN weights * 0 = NaN, as in torch).
+int64_t active_points(const float* x, const float* grad_out, int64_t n, int64_t row_len, int64_t b, int32_t* idx) {
+  int64_t count = 0;
+  for (int64_t i = b * kBlock; i < std::min(n, (b + 1) * kBlock); ++i) {
+    const float* g = grad_out + i * row_len;
+    bool any = x[3 * i] != x[3 * i] || x[3 * i + 1] != x[3 * i + 1] || x[3 * i + 2] != x[3 * i + 2];
+    for (int64_t f = 0; f < row_len; ++f) any |= g[f] != 0.0f;  // NaN counts as non-zero
+    if (any) idx[count++] = static_cast<int32_t>(i);
+  }
+  return count;
+}
+
+// Backward: levels split over threads (disjoint table rows), points in order inside a level. Points that add
+// nothing (an all-zero gradient row: samples behind the surface) are dropped first, so the sums are unchanged.
 template <int kF>
 void backward_all(const float* x, int64_t n, const Box& box, const std::vector<Level>& levels, uint32_t hash_mask,
                   const float* grad_out, int n_feat, float* grad_table) {
   const int64_t n_levels = static_cast<int64_t>(levels.size()), row_len = n_levels * n_feat;
-#pragma omp parallel for schedule(dynamic, 1) num_threads(at::get_num_threads())
-  for (int64_t l = 0; l < n_levels; ++l) {
-    const Level lv = levels[l];
-    std::fill(grad_table + int64_t{lv.offset} * n_feat, grad_table + int64_t{lv.end} * n_feat, 0.0f);
-    Cells cells;
-    for (int64_t i = 0; i < n; i += kBatch) {
-      const int m = static_cast<int>(std::min<int64_t>(kBatch, n - i));
-      locate(x + 3 * i, m, box, lv, hash_mask, n_feat, cells);
-      scatter<kF>(cells, m, grad_out + i * row_len + l * n_feat, n_feat, row_len, grad_table);
+  const int64_t n_blocks = (n + kBlock - 1) / kBlock;
+  std::vector<int64_t> start(n_blocks + 1, 0);  // block b's active points go to [start[b], start[b + 1])
+  std::vector<int32_t> scratch(n), active(n);  // per-block, then compacted indices of the active points
+  std::vector<float> xs(3 * n);  // normalised coordinates of the active points, [3][n]
+#pragma omp parallel num_threads(at::get_num_threads())
+  {
+#pragma omp for schedule(static)
+    for (int64_t b = 0; b < n_blocks; ++b)
+      start[b + 1] = active_points(x, grad_out, n, row_len, b, scratch.data() + b * kBlock);
+#pragma omp single
+    for (int64_t b = 0; b < n_blocks; ++b) start[b + 1] += start[b];
+#pragma omp for schedule(static)
+    for (int64_t b = 0; b < n_blocks; ++b) {
+      const int64_t m = start[b + 1] - start[b];
+      int32_t* dst = active.data() + start[b];
+      std::copy(scratch.data() + b * kBlock, scratch.data() + b * kBlock + m, dst);
+      std::vector<float> picked(3 * m);  // [m, 3] world points of the block's active points
+      for (int64_t j = 0; j < m; ++j) std::copy(x + 3 * int64_t{dst[j]}, x + 3 * int64_t{dst[j]} + 3, &picked[3 * j]);
+      normalise(picked.data(), m, box, xs.data() + start[b], n);
+    }
+    const int64_t n_active = start[n_blocks];
+#pragma omp for schedule(dynamic, 1)
+    for (int64_t l = 0; l < n_levels; ++l) {
+      const Level lv = levels[l];
+      std::fill(grad_table + int64_t{lv.offset} * n_feat, grad_table + int64_t{lv.end} * n_feat, 0.0f);
+      Cells cells;
+      for (int64_t j = 0; j < n_active; j += kBatch) {
+        const int m = static_cast<int>(std::min<int64_t>(kBatch, n_active - j));
+        locate(xs.data() + j, n, m, lv, hash_mask, n_feat, cells);
+        scatter<kF>(cells, m, active.data() + j, grad_out + l * n_feat, n_feat, row_len, grad_table);
+      }
     }
   }
 }
@@ -249,6 +322,7 @@ torch::Tensor encode_backward(torch::Tensor x, torch::Tensor box, torch::Tensor 
   const int64_t n = x.size(0), row_len = static_cast<int64_t>(lv.size()) * n_feat;
   TORCH_CHECK(x.size(1) == 3 && grad_out.size(0) == n && grad_out.size(1) == row_len,
               "x must be [N, 3] and grad_out [N, L * F]");
+  TORCH_CHECK(n < (int64_t{1} << 31), "backward takes fewer than 2^31 points");
   auto grad_table = torch::empty({n_rows, n_feat}, grad_out.options());  // zeroed level by level below
   UDON_BY_FEATURES(backward_all, x.data_ptr<float>(), n, b, lv, static_cast<uint32_t>(hash_mask),
                    grad_out.data_ptr<float>(), static_cast<int>(n_feat), grad_table.data_ptr<float>())
