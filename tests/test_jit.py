@@ -7,9 +7,10 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 from torch.utils import cpp_extension
 
-from udon_mesh.jit import STALE_LOCK_FACTOR, JitExtension, KernelBuildError
+from udon_mesh.jit import STALE_LOCK_FACTOR, JitExtension, KernelBuildError, kernel_threads, kernels_only
 from udon_mesh.map import hashgrid
 
 
@@ -38,3 +39,21 @@ def test_a_built_library_is_imported_without_running_ninja(monkeypatch):
     monkeypatch.setattr(cpp_extension, "load", lambda **_: pytest.fail("ninja ran for a library already built"))
     module = fresh.load()
     assert module.__name__ == built.name() and module.__file__ == str(built.build_dir() / f"{built.name()}{cpp_extension.LIB_EXT}")
+
+
+def test_kernels_only_hands_the_pool_to_kernels_and_restores_it():
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert kernel_threads() == 2
+        with kernels_only():
+            assert torch.get_num_threads() == 1 and kernel_threads() == 2
+            with kernels_only():  # nested: still the outer pool
+                assert torch.get_num_threads() == 1 and kernel_threads() == 2
+            assert torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 2 and kernel_threads() == 2
+        with pytest.raises(RuntimeError), kernels_only():
+            raise RuntimeError("a failing step")
+        assert torch.get_num_threads() == 2 and kernel_threads() == 2
+    finally:
+        torch.set_num_threads(threads)

@@ -42,7 +42,7 @@ def test_oneblob_shape_and_peak():
 def test_decoder_shapes():
     dec = Decoders(DecoderConfig(), grid_dim=32)
     with torch.no_grad():
-        sdf, rgb = dec(torch.randn(5, 48), torch.randn(5, 32))
+        sdf, rgb = dec(torch.rand(5, 3), torch.randn(5, 32))
     assert sdf.shape == (5,) and rgb.shape == (5, 3)
     assert all(m.bias is None for m in dec.modules() if isinstance(m, torch.nn.Linear))
     assert float(rgb.min()) >= 0.0 and float(rgb.max()) <= 1.0

@@ -29,6 +29,8 @@ class DecoderConfig:
     hidden: int = 32  # Co-SLAM hidden_dim 32
     geo_features: int = 15  # Co-SLAM geo_feat_dim 15
     path: str | None = None  # None: the packaged udon_mesh/assets/decoders.pt
+    backend: str = "auto"  # "auto" | "cpp" (one-blob + both decoders fused in a compiled CPU kernel, frozen
+    #                        decoders only) | "torch" (pure PyTorch, any device; the reference, and trains decoders)
 
 
 @dataclass(frozen=True)

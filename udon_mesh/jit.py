@@ -5,6 +5,9 @@ have one :class:`JitExtension`. Its name changes with the source, the flags, tor
 build never goes stale; it lives in ``$TORCH_EXTENSIONS_DIR`` (or torch's default root) / udon_mesh / <name>.
 Callers that have a pure Python path use :meth:`JitExtension.load_or_none`, which warns once and returns None
 when the build fails (no compiler, no ninja, ...).
+
+Threads: a kernel runs on :func:`kernel_threads` threads, torch's intra-op count unless :func:`kernels_only` holds
+the pool for the compiled kernels alone (a mapping step, see there).
 """
 
 from __future__ import annotations
@@ -18,6 +21,8 @@ import sys
 import threading
 import time
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from types import ModuleType
 
@@ -28,6 +33,35 @@ from udon_mesh.errors import UdonError
 
 
 STALE_LOCK_FACTOR = 20  # a build lock older than this many expected build times was left by a killed build
+_POOL = threading.local()  # .threads: the pool size held by kernels_only on this thread (0 or absent: none)
+
+
+def kernel_threads() -> int:
+    """Threads for a compiled kernel called now on this thread: those held by :func:`kernels_only`, else torch's."""
+    return getattr(_POOL, "threads", 0) or torch.get_num_threads()
+
+
+@contextmanager
+def kernels_only() -> Iterator[None]:
+    """Inside, torch's own ops run on the calling thread and only the compiled kernels use torch's thread count.
+
+    On a machine busy with other work every OpenMP parallel region waits for each pool thread to be scheduled,
+    and a mapping step opens ~140 of them, nearly all for element-wise ops over ~88k values that take tens of
+    microseconds. Measured (2 threads, load average 12-14, benchmarks/bench_mapping_step.py settings): 3.66 s
+    per step with every op parallel, 1.13 s with the small ops on one thread. Only this thread's settings
+    change (OpenMP's and MKL's thread counts are per thread); nesting is harmless.
+    """
+    threads = torch.get_num_threads()
+    if threads == 1 or getattr(_POOL, "threads", 0):
+        yield
+        return
+    _POOL.threads = threads
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+        _POOL.threads = 0
 
 
 class KernelBuildError(UdonError):

@@ -9,7 +9,6 @@ from udon_mesh.config import MapConfig
 from udon_mesh.data.frame import SceneBounds
 from udon_mesh.map.decoders import Decoders
 from udon_mesh.map.hashgrid import HashGrid
-from udon_mesh.map.oneblob import OneBlob
 
 
 class NeuralField(nn.Module):
@@ -20,15 +19,18 @@ class NeuralField(nn.Module):
         self.cfg = cfg
         self.bounds = bounds
         self.grid = HashGrid(cfg.grid, bounds, seed=seed)
-        self.oneblob = OneBlob(cfg.decoder.oneblob_bins)
         self.decoders = decoders
         self.truncation = cfg.render.truncation
 
     def forward(self, x: torch.Tensor, with_color: bool = True):
         """x [N, 3] world metres -> (s [N] SDF in truncation units, rgb [N, 3] or None)."""
-        blob = self.oneblob(self.grid.normalize(x))  # [N, 3B]
+        x = x.detach()
         feats = self.grid(x)  # [N, L*F]
-        return self.decoders(blob, feats, with_color=with_color)
+        return self.decoders(self.grid.normalize(x), feats, with_color=with_color)  # xn [N, 3] in [0, 1]
+
+    def compiled(self, device: torch.device | str) -> bool:
+        """Whether both the grid and the decoders run compiled CPU kernels for tensors on ``device``."""
+        return self.grid.backend_for(device) == "cpp" and self.decoders.backend_for(device) == "cpp"
 
     @torch.no_grad()
     def sdf_metres(self, x: torch.Tensor) -> torch.Tensor:

@@ -36,7 +36,7 @@ from torch.autograd.function import once_differentiable
 from udon_mesh.config import GridConfig
 from udon_mesh.data.frame import SceneBounds
 from udon_mesh.errors import ConfigError
-from udon_mesh.jit import JitExtension, KernelBuildError
+from udon_mesh.jit import JitExtension, KernelBuildError, kernel_threads
 
 __all__ = ["BACKENDS", "HASH_PRIMES", "HashGrid", "KernelBuildError", "load_cpu_kernel"]  # KernelBuildError: jit.py
 
@@ -163,14 +163,15 @@ class _CppEncode(torch.autograd.Function):
     def forward(ctx, x, box, table, levels, hash_mask: int, kernel: ModuleType):
         ctx.save_for_backward(x, box, levels)
         ctx.hash_mask, ctx.kernel, ctx.table_shape = hash_mask, kernel, table.shape
-        return kernel.forward(x, box, table, levels, hash_mask)  # [N, L*F]
+        return kernel.forward(x, box, table, levels, hash_mask, kernel_threads())  # [N, L*F]
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out):
         x, box, levels = ctx.saved_tensors
         n_rows, n_feat = ctx.table_shape
-        grad_table = ctx.kernel.backward(x, box, grad_out.contiguous(), levels, ctx.hash_mask, n_rows, n_feat)
+        grad_out = grad_out.contiguous()
+        grad_table = ctx.kernel.backward(x, box, grad_out, levels, ctx.hash_mask, n_rows, n_feat, kernel_threads())
         return None, None, grad_table, None, None, None
 
 

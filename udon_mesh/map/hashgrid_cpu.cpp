@@ -173,9 +173,8 @@ void prefetch(const Cells& cells, int m, const float* table) {
 // Forward over all points and levels: points split over threads in chunks, levels inside a chunk.
 template <int kF>
 void forward_all(const float* x, int64_t n, const Box& box, const std::vector<Level>& levels, uint32_t hash_mask,
-                 const float* table, int n_feat, float* out) {
+                 const float* table, int n_feat, float* out, int threads) {
   const int64_t n_levels = static_cast<int64_t>(levels.size()), row_len = n_levels * n_feat;
-  const int threads = at::get_num_threads();
   // at least two work items per thread (load balance), whole batches, at most kMaxChunk points
   const int64_t chunk = std::min(kMaxChunk, ((n + 2 * threads - 1) / (2 * threads) + kBatch - 1) / kBatch * kBatch);
   const int64_t n_chunks = (n + chunk - 1) / chunk;
@@ -217,13 +216,13 @@ int64_t active_points(const float* x, const float* grad_out, int64_t n, int64_t 
 // nothing (an all-zero gradient row: samples behind the surface) are dropped first, so the sums are unchanged.
 template <int kF>
 void backward_all(const float* x, int64_t n, const Box& box, const std::vector<Level>& levels, uint32_t hash_mask,
-                  const float* grad_out, int n_feat, float* grad_table) {
+                  const float* grad_out, int n_feat, float* grad_table, int threads) {
   const int64_t n_levels = static_cast<int64_t>(levels.size()), row_len = n_levels * n_feat;
   const int64_t n_blocks = (n + kBlock - 1) / kBlock;
   std::vector<int64_t> start(n_blocks + 1, 0);  // block b's active points go to [start[b], start[b + 1])
   std::vector<int32_t> scratch(n), active(n);  // per-block, then compacted indices of the active points
   std::vector<float> xs(3 * n);  // normalised coordinates of the active points, [3][n]
-#pragma omp parallel num_threads(at::get_num_threads())
+#pragma omp parallel num_threads(threads)
   {
 #pragma omp for schedule(static)
     for (int64_t b = 0; b < n_blocks; ++b)
@@ -297,7 +296,8 @@ std::vector<Level> read_levels(const torch::Tensor& levels, int64_t n_rows, int6
 
 // x [N, 3] float32 world points, box [2, 3], table [P, F] float32 -> features [N, L * F] (level-major).
 torch::Tensor encode_forward(torch::Tensor x, torch::Tensor box, torch::Tensor table, torch::Tensor levels,
-                             int64_t hash_mask) {
+                             int64_t hash_mask, int64_t threads) {
+  TORCH_CHECK(threads >= 1, "threads must be >= 1");
   check_f32(x, "x");
   check_f32(table, "table");
   TORCH_CHECK(x.size(1) == 3, "x must be [N, 3]");
@@ -308,13 +308,14 @@ torch::Tensor encode_forward(torch::Tensor x, torch::Tensor box, torch::Tensor t
   auto out = torch::empty({n, row_len}, table.options());
   if (n > 0)
     UDON_BY_FEATURES(forward_all, x.data_ptr<float>(), n, b, lv, static_cast<uint32_t>(hash_mask),
-                     table.data_ptr<float>(), n_feat, out.data_ptr<float>())
+                     table.data_ptr<float>(), n_feat, out.data_ptr<float>(), static_cast<int>(threads))
   return out;
 }
 
 // grad_out [N, L * F] float32 -> grad_table [n_rows, n_feat], exactly zero in every row no point touched.
 torch::Tensor encode_backward(torch::Tensor x, torch::Tensor box, torch::Tensor grad_out, torch::Tensor levels,
-                              int64_t hash_mask, int64_t n_rows, int64_t n_feat) {
+                              int64_t hash_mask, int64_t n_rows, int64_t n_feat, int64_t threads) {
+  TORCH_CHECK(threads >= 1, "threads must be >= 1");
   check_f32(x, "x");
   check_f32(grad_out, "grad_out");
   const Box b = read_box(box);
@@ -325,7 +326,8 @@ torch::Tensor encode_backward(torch::Tensor x, torch::Tensor box, torch::Tensor 
   TORCH_CHECK(n < (int64_t{1} << 31), "backward takes fewer than 2^31 points");
   auto grad_table = torch::empty({n_rows, n_feat}, grad_out.options());  // zeroed level by level below
   UDON_BY_FEATURES(backward_all, x.data_ptr<float>(), n, b, lv, static_cast<uint32_t>(hash_mask),
-                   grad_out.data_ptr<float>(), static_cast<int>(n_feat), grad_table.data_ptr<float>())
+                   grad_out.data_ptr<float>(), static_cast<int>(n_feat), grad_table.data_ptr<float>(),
+                   static_cast<int>(threads))
   return grad_table;
 }
 
@@ -334,8 +336,8 @@ torch::Tensor encode_backward(torch::Tensor x, torch::Tensor box, torch::Tensor 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "udon-mesh hash-grid encoding, CPU kernel";
   m.def("forward", &encode_forward, "hash-grid features [N, L*F]", py::arg("x"), py::arg("box"), py::arg("table"),
-        py::arg("levels"), py::arg("hash_mask"), py::call_guard<py::gil_scoped_release>());
+        py::arg("levels"), py::arg("hash_mask"), py::arg("threads"), py::call_guard<py::gil_scoped_release>());
   m.def("backward", &encode_backward, "gradient of the table [P, F]", py::arg("x"), py::arg("box"),
         py::arg("grad_out"), py::arg("levels"), py::arg("hash_mask"), py::arg("n_rows"), py::arg("n_feat"),
-        py::call_guard<py::gil_scoped_release>());
+        py::arg("threads"), py::call_guard<py::gil_scoped_release>());
 }
