@@ -7,12 +7,14 @@ sample rays -> render -> L_obj -> backward -> counters -> consensus gradient -> 
 
 from __future__ import annotations
 
+import contextlib
 import copy
 
 import torch
 
 from udon_mesh.config import MapConfig
 from udon_mesh.data.frame import Frame, SceneBounds
+from udon_mesh.jit import kernels_only
 from udon_mesh.map.decoders import Decoders, load_decoders
 from udon_mesh.map.field import NeuralField
 from udon_mesh.optim.keyframes import KeyframeBuffer
@@ -49,7 +51,8 @@ class Mapper:
         if train_decoders:
             params.append({"params": list(self.field.decoders.parameters())})
         m = cfg.mapper
-        self.optimizer = torch.optim.Adam(params, lr=m.lr, betas=m.betas, eps=m.eps)
+        fused = self.device.type in ("cpu", "cuda")  # one pass over Theta per step instead of about eight
+        self.optimizer = torch.optim.Adam(params, lr=m.lr, betas=m.betas, eps=m.eps, fused=fused)
         self.generator = torch.Generator().manual_seed(m.seed)
         self.keyframes = KeyframeBuffer(m.keyframe_pixel_fraction, self.device)
         self.current: RayBatch | None = None
@@ -96,16 +99,18 @@ class Mapper:
         The objective is differentiated once by autograd; the consensus term's gradient is closed-form and is
         added to it, so the step sees grad L_obj + grad consensus exactly once each.
         """
-        # 1. sample rays and evaluate the reconstruction objective
-        rays = self.sample_batch()
-        terms = self.objective(rays)
-        loss = torch.stack(list(terms.values())).sum()
-        # 2. gradient of L_obj alone
-        self.optimizer.zero_grad(set_to_none=False)
-        loss.backward()
+        self.optimizer.zero_grad(set_to_none=True)  # backward then hands its table gradient over without a copy
+        # with the field in compiled kernels, torch's remaining (small) ops run on this thread: the kernels get the pool
+        with kernels_only() if self.field.compiled(self.device) else contextlib.nullcontext():
+            # 1. sample rays and evaluate the reconstruction objective
+            rays = self.sample_batch()
+            terms = self.objective(rays)
+            loss = torch.stack(list(terms.values())).sum()
+            # 2. gradient of L_obj alone
+            loss.backward()
         grad = self.theta.grad  # [P, F]
         # 3. uncertainty counters, Eq. (4): +1 where the objective gradient is non-zero
-        self.counters += (grad != 0).to(torch.int32)
+        self.counters.add_(grad != 0)
         # 4. consensus terms (closed form): add their gradient
         stats = {"reconstruction": float(loss.detach()), "dual": 0.0, "l2": 0.0}
         stats.update({k: float(v.detach()) for k, v in terms.items()})
