@@ -11,8 +11,9 @@ from udon_mesh.data.frame import Frame, Intrinsics, SceneBounds
 from udon_mesh.errors import DecoderFileError
 from udon_mesh.map.decoders import Decoders, load_decoders, save_decoders
 from udon_mesh.map.oneblob import OneBlob
+from udon_mesh.optim.keyframes import KeyframeBuffer
 from udon_mesh.optim.mapper import Mapper
-from udon_mesh.optim.rays import sample_depths
+from udon_mesh.optim.rays import RayBatch, frame_rays, sample_depths
 from udon_mesh.optim.render import sdf_to_weights
 
 BOUNDS = SceneBounds((-2.0, -2.0, -1.0), (2.0, 2.0, 3.0))
@@ -140,3 +141,45 @@ def test_mapper_state_round_trip_continues_identically():
     b.load_state_dict(state)
     sa, sb = a.primal_step(None), b.primal_step(None)
     assert sa == sb and torch.equal(a.theta, b.theta) and torch.equal(a.counters, b.counters)
+
+
+def _float_keyframes(frames, fraction, seed):
+    """The plain float32 layout the buffer replaces: every kept ray with its own origin (the reference)."""
+    gen = torch.Generator().manual_seed(seed)
+    kept = []
+    for rays in frames:
+        idx = torch.randperm(len(rays), generator=gen)[: max(1, int(round(len(rays) * fraction)))]
+        kept.append(rays.index(idx))
+    return RayBatch.cat(kept), gen
+
+
+def _same_rays(a, b):
+    return all(torch.equal(getattr(a, f), getattr(b, f)) for f in ("origins", "dirs", "rgb", "depth"))
+
+
+@pytest.mark.parametrize("eight_bit", [True, False], ids=["8-bit colours", "float colours"])
+def test_keyframe_buffer_samples_exactly_the_float32_rays(eight_bit):
+    frames = []
+    for i in range(3):
+        f = wall_frame(i, depth_m=1.5 + i)
+        f.c2w[:3, 3] = [0.1 * i, -0.2, 0.3]
+        f.rgb[:] = np.random.default_rng(i).integers(0, 256, f.rgb.shape) / np.float32(255.0)
+        if not eight_bit and i == 1:
+            f.rgb[:] *= np.float32(0.999)  # not codes / 255: the buffer keeps float32 colours, for every keyframe
+        frames.append(frame_rays(f))
+    want, gen_want = _float_keyframes(frames, 0.05, seed=7)
+    buf, gen = KeyframeBuffer(0.05), torch.Generator().manual_seed(7)
+    for rays in frames:
+        buf.add(rays, gen)
+    assert buf._merged().rgb.dtype == (torch.uint8 if eight_bit else torch.float32)
+    for n in (5, 300):
+        idx = torch.randint(len(want), (n,), generator=gen_want)
+        assert _same_rays(buf.sample(n, gen), want.index(idx))
+    back = KeyframeBuffer(0.05)
+    back.load_state_dict(buf.state_dict())
+    old_layout = KeyframeBuffer(0.05)  # a checkpoint written before the compact layout
+    old_layout.load_state_dict({"rays": {f: getattr(want, f) for f in ("origins", "dirs", "rgb", "depth")},
+                                "n_keyframes": 3})
+    for other in (back, old_layout):
+        g1, g2 = torch.Generator().manual_seed(1), torch.Generator().manual_seed(1)
+        assert len(other) == len(want) and _same_rays(other.sample(64, g1), buf.sample(64, g2))
