@@ -1,9 +1,13 @@
 #!/usr/bin/env python
 """Mapping iteration time: ms per primal step of one agent at the default ray batch on the default scene.
 
-    python benchmarks/bench_mapping_step.py [--rays 2048] [--steps 30] [--threads 2]
+    python benchmarks/bench_mapping_step.py [--rays 2048] [--steps 30] [--threads 2] [--variants cpp,grid-cpp,torch]
 
-Prints JSON: ms per step (median of repeats), the grid backend and size, and the machine's load average.
+Variants (the field's backends): ``cpp`` = compiled grid and fused decoder kernels (the default config),
+``grid-cpp`` = compiled grid, PyTorch decoders, ``torch`` = pure PyTorch (the reference). Every variant maps the
+same frames with the same seeds in this one process, one step each in turn, so bursts of load from other
+processes hit them alike. Prints JSON: ms per step (median over steps) per variant, each variant's ratio to
+every slower one, and the machine's load average before and after.
 """
 
 from __future__ import annotations
@@ -21,34 +25,54 @@ from udon_mesh.config import MapConfig
 from udon_mesh.data.synthetic import SyntheticRoom
 from udon_mesh.optim.mapper import Mapper
 
+VARIANTS = {"cpp": ("cpp", "cpp"), "grid-cpp": ("cpp", "torch"), "torch": ("torch", "torch")}  # (grid, decoders)
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--rays", type=int, default=2048)
-    p.add_argument("--steps", type=int, default=30)
-    p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--threads", type=int, default=2)
-    args = p.parse_args()
-    torch.set_num_threads(args.threads)
+
+def make_mapper(variant: str, rays: int, ds: SyntheticRoom) -> Mapper:
+    grid_backend, decoder_backend = VARIANTS[variant]
     base = MapConfig()
-    cfg = replace(base, mapper=replace(base.mapper, rays_per_step=args.rays))
-    ds = SyntheticRoom()
+    cfg = replace(
+        base, grid=replace(base.grid, backend=grid_backend), decoder=replace(base.decoder, backend=decoder_backend),
+        mapper=replace(base.mapper, rays_per_step=rays),
+    )
     mapper = Mapper(cfg, ds.bounds)
     for i in range(0, 50, 5):  # a few keyframes, as mid-run
         mapper.add_frame(ds[i])
     for _ in range(5):  # warm-up (kernel load, allocator)
         mapper.primal_step(None)
-    times = []
-    for _ in range(args.repeats):
-        t = time.perf_counter()
-        for _ in range(args.steps):
+    return mapper
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--rays", type=int, default=2048)
+    p.add_argument("--steps", type=int, default=30, help="timed steps per variant")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--variants", default="cpp,grid-cpp,torch", help=f"comma-separated, of {', '.join(VARIANTS)}")
+    args = p.parse_args()
+    variants = args.variants.split(",")
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        p.error(f"unknown variant(s) {', '.join(unknown)}; choose from {', '.join(VARIANTS)}")
+    torch.set_num_threads(args.threads)
+    load_before = os.getloadavg()[0]
+    ds = SyntheticRoom()
+    mappers = {v: make_mapper(v, args.rays, ds) for v in variants}
+    times: dict[str, list[float]] = {v: [] for v in variants}
+    for _ in range(args.steps):
+        for v, mapper in mappers.items():
+            t = time.perf_counter()
             mapper.primal_step(None)
-        times.append(1000 * (time.perf_counter() - t) / args.steps)
+            times[v].append(1000 * (time.perf_counter() - t))
+    ms = {v: statistics.median(t) for v, t in times.items()}
+    render = MapConfig().render
     print(json.dumps({
-        "ms_per_step": round(statistics.median(times), 1), "ms_per_step_all": [round(x, 1) for x in times],
-        "rays_per_step": args.rays, "points_per_step": args.rays * (cfg.render.n_stratified + cfg.render.n_surface),
-        "threads": args.threads, "grid_rows": mapper.theta.shape[0], "backend": mapper.field.grid.backend_for("cpu"),
-        "load_average_1min": round(os.getloadavg()[0], 2),
+        "ms_per_step": {v: round(x, 1) for v, x in ms.items()},
+        "ms_per_step_quartiles": {v: [round(q, 1) for q in statistics.quantiles(t, n=4)] for v, t in times.items()},
+        "ratio": {f"{a}/{b}": round(ms[a] / ms[b], 3) for a in ms for b in ms if ms[a] < ms[b]},
+        "rays_per_step": args.rays, "points_per_step": args.rays * (render.n_stratified + render.n_surface),
+        "threads": args.threads, "grid_rows": next(iter(mappers.values())).theta.shape[0],
+        "load_average_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],
     }, indent=2))
 
 

@@ -4,7 +4,7 @@
 Target (issue 2): completion ratio >= 90 %, artifacts <= 3 cm, holes <= 3 cm within 10 minutes on 2 CPU cores.
 Prints one JSON object (metrics, wall time, whether each target was met).
 
-    python benchmarks/bench_single_agent.py [--steps-per-frame 10] [--final-steps 300] [--out runs/bench_single]
+    python benchmarks/bench_single_agent.py [--steps-per-frame 10] [--final-steps 300] [--threads 2] [--out ...]
 """
 
 from __future__ import annotations
@@ -25,12 +25,13 @@ def main() -> None:
     p.add_argument("--rays", type=int, default=2048)
     p.add_argument("--stride", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2, help="torch threads (the target is for 2)")
     p.add_argument("--out", default="runs/bench_single")
     args = p.parse_args()
     base = MapConfig()
     cfg = MapRunConfig(
         dataset="synthetic-room", out=args.out, stride=args.stride, steps_per_frame=args.steps_per_frame,
-        final_steps=args.final_steps, threads=2,
+        final_steps=args.final_steps, threads=args.threads,
         map=replace(base, mapper=replace(base.mapper, rays_per_step=args.rays, seed=args.seed)),
     )
     result = run(cfg, SyntheticRoom())  # progress lines on stderr
