@@ -37,10 +37,12 @@ import numpy as np
 import torch
 
 from transport.codec import Codec, CodecConfig, MapReceiver, MapSender
-from udon_mesh.config import map_config_with
+from dataclasses import replace
+
+from udon_mesh.config import MapConfig
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import make_agent
-from udon_mesh.consensus.messages import MapMessage
+from transport.messages import MapMessage
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import SplitConfig, agent_frames
 from udon_mesh.optim.mapper import Mapper
@@ -136,7 +138,7 @@ def main() -> None:
 
     dataset = open_dataset("synthetic-room")
     frames = agent_frames(len(dataset), 3, 0, SplitConfig())
-    mapper = Mapper(map_config_with(rays_per_step=args.rays), dataset.bounds, grid_seed=0)
+    mapper = Mapper(replace(MapConfig(), mapper=replace(MapConfig().mapper, rays_per_step=args.rays)), dataset.bounds, grid_seed=0)
     agent = make_agent("udon", 0, mapper, ConsensusConfig(primal_steps=args.primal_steps))
     initial = MapMessage(0, 0, mapper.theta.detach().clone(), mapper.counters.clone())
     teams = [Team(q, p, initial, args.backend) for p in args.success for q in args.modes]

@@ -49,6 +49,7 @@ from transport.codec import REASONS, Codec, Rejected
 from transport.config import TransportConfig
 from udon_mesh.agent.checkpoint import CheckpointMap, read_checkpoint_map
 from udon_mesh.agent.config import TeamConfig, load_team_config
+from udon_mesh.agent.team_file import write_team_file
 from udon_mesh.agent.daemon import initial_map
 from udon_mesh.agent.status import read_events
 from udon_mesh.data.registry import open_dataset
@@ -59,40 +60,16 @@ from procs.fuzz_messages import AGENT, PER_BATCH, Forger, Msg  # noqa: E402
 
 TEAM = "fuzz"
 
-TEAM_TOML = """\
-[transport]
-team = "{team}"
-key_file = "team.key"
-
-[team]
-n_agents = 2
-method = "udon"
-seed = 7
-
-[mapping]
-rays_per_step = 64
-primal_steps = 2
-
-[mapping.grid]
-log2_table_size = 12
-
-[codec]
-max_message_bytes = 4194304  # a dense snapshot of this map is ~1 MB; every oversize message costs 4 MiB
-
-[checkpoint]
-every_rounds = 0  # only the final one
-
-[daemon]
-threads = 1
-status_period_s = 0.05  # the fuzzer paces itself on the status messages' rejection counters
-log_period_s = 2.0
-
-[datasets.tiny]
-kind = "synthetic-room"
-n_frames = 12
-width = 48
-height = 36
-"""
+TEAM_SECTIONS = {
+    "transport": {"team": TEAM},
+    "team": {"n_agents": 2, "method": "udon", "seed": 7},
+    "map": {"mapper": {"rays_per_step": 64}, "grid": {"log2_table_size": 12}},
+    "consensus": {"primal_steps": 2},
+    "codec": {"max_message_bytes": 4194304},  # a dense snapshot of this map is ~1 MB; an oversize message 4 MiB
+    "checkpoint": {"every_rounds": 0},  # only the final one
+    "daemon": {"threads": 1, "status_period_s": 0.05, "log_period_s": 2.0},  # paced on the status messages
+    "datasets": {"tiny": {"kind": "synthetic-room", "n_frames": 12, "width": 48, "height": 36}},
+}
 
 
 @dataclass(frozen=True)
@@ -132,10 +109,6 @@ class Wire:
         (self.alive.set if sample.kind == zenoh.SampleKind.PUT else self.alive.clear)()
 
     def send(self, msg: Msg) -> None:
-        if msg.channel in ("query", "badquery"):
-            for _ in self.session.get(msg.key, payload=msg.payload, timeout=5.0):
-                pass  # the agent's snapshot, or "not available yet"
-            return
         pub = self._pubs.get(msg.key)
         if pub is None:  # reliable and BLOCK, as the agents' own map publishers: nothing is lost on our side
             pub = self._pubs[msg.key] = self.session.declare_publisher(
@@ -213,10 +186,7 @@ def free_endpoint() -> str:
 
 
 def write_team(folder: Path) -> Path:
-    (folder / "team.key").write_text("fuzz-team-key-" + os.urandom(16).hex() + "\n")
-    path = folder / "agents.toml"
-    path.write_text(TEAM_TOML.format(team=TEAM))
-    return path
+    return Path(write_team_file(folder, TEAM_SECTIONS).file)
 
 
 # -- the run --------------------------------------------------------------------------------------------------------

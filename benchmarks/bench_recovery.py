@@ -107,8 +107,7 @@ class RecoveryConfig:
     sample_period_s: float = 1.0  # seconds between distance samples
     round_period_s: float = 0.5  # minimum seconds per agent round
     startup_timeout_s: float = 300.0  # for every agent to come up (torch import on busy cores)
-    silent_edges: str = ConsensusConfig.silent_edges  # UDON's [mapping] silent_edges: anchor (ours) or drop (the paper)
-    matched_steps: bool = False  # UDON's matched steps, on the synchronous schedule ([daemon] schedule)
+    silent_edges: str = ConsensusConfig.silent_edges  # UDON's [consensus] silent_edges: anchor (ours) or drop (the paper)
     control: bool = True  # then an undisturbed team (same settings, same late join) for the same rounds
     kill_first: bool = False  # the kill before the partition (the runs before 2026-12-14)
     out: Path | None = None  # run folder; None: a new temporary one (kept)
@@ -242,7 +241,7 @@ def udon_link(tl: Timeline, config: Path, action: str, agent: int, connect: str,
     3 times, as an operator would. Returns the version, the seconds, and the agents that missed each run."""
     mon, n = tl.monitor, len(others) + 1
     exe = Path(sys.executable).with_name("udon-link")
-    cmd = ([str(exe)] if exe.exists() else [sys.executable, "-m", "transport.link_cli"]) + [
+    cmd = ([str(exe)] if exe.exists() else [sys.executable, "-m", "udon_mesh.cli.link"]) + [
         action, str(agent), "--config", str(config), "--connect", connect, "--timeout", "15"]
     edges = [(agent, o) for o in others] + [(o, agent) for o in others]
     began, missed = time.monotonic(), []
@@ -334,8 +333,7 @@ def partition_and_heal(tl: Timeline, n: int, threshold: float, cfg: RecoveryConf
 # -- the run -----------------------------------------------------------------------------------------------------
 def team_settings(cfg: RecoveryConfig) -> TeamSettings:
     return TeamSettings(n_agents=cfg.agents, success=cfg.success_rate, round_period_s=cfg.round_period_s,
-                        silent_edges=cfg.silent_edges, matched_steps=cfg.matched_steps,
-                        schedule="synchronous" if cfg.matched_steps else "free")
+                        silent_edges=cfg.silent_edges)
 
 
 @contextmanager
@@ -526,11 +524,8 @@ def main() -> None:
     ap.add_argument("--sample-period", type=float, default=d.sample_period_s)
     ap.add_argument("--round-period", type=float, default=d.round_period_s)
     ap.add_argument("--silent-edges", choices=SILENT_EDGES, default=d.silent_edges,
-                    help="UDON's [mapping] silent_edges: anchor (ours, the default) or drop (the paper; "
+                    help="UDON's [consensus] silent_edges: anchor (ours, the default) or drop (the paper; "
                     "docs/agents-toml.md)")
-    ap.add_argument("--matched-steps", action="store_true",
-                    help="UDON's matched steps ([mapping] matched_steps) on the synchronous schedule ([daemon] "
-                    "schedule = \"synchronous\": rounds on the wall clock's --round-period slots)")
     ap.add_argument("--kill-first", action="store_true",
                     help="the kill -9 before the partition (default: the partition first, on a team only the "
                     "late join has touched)")
@@ -546,8 +541,7 @@ def main() -> None:
         agents=args.agents, success_rate=args.success_rate, warmup_rounds=args.warmup_rounds, kill=args.kill,
         outage_s=args.outage, recovery_bound_s=args.recovery_bound, partition=args.partition, hold_s=args.hold,
         heal_bound_s=args.heal_bound, tolerance=args.tolerance, sample_period_s=args.sample_period,
-        round_period_s=args.round_period, late_join_s=args.late_join, silent_edges=args.silent_edges,
-        matched_steps=args.matched_steps, control=not args.no_control, kill_first=args.kill_first, out=args.out))
+        round_period_s=args.round_period, late_join_s=args.late_join, silent_edges=args.silent_edges, control=not args.no_control, kill_first=args.kill_first, out=args.out))
     print(json.dumps({"command": " ".join(["python", *sys.argv]), **res}, indent=2))
     kill, part = res.get("kill", {}), res.get("partition", {})
     which = "_vs_control" if "control" in res else ""  # without a control: the pre-crash threshold

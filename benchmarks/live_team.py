@@ -27,7 +27,8 @@ import psutil
 import torch
 
 from udon_mesh import demo, processes
-from udon_mesh.agent.config import TeamConfig, load_team_config
+from udon_mesh.agent.config import TeamConfig
+from udon_mesh.agent.team_file import write_team_file
 from udon_mesh.agent.status import read_events
 from udon_mesh.collect.collector import TeamView, initial_map, observer_transport
 from udon_mesh.collect.sources import LiveSource
@@ -56,10 +57,7 @@ class TeamSettings:
     status_period_s: float = 0.5  # seconds between status messages
     snapshot_every_rounds: int = 1  # the served snapshot is this many rounds old at most
     threads: int = 1  # torch threads per agent
-    silent_edges: str = ConsensusConfig.silent_edges  # UDON's [mapping] silent_edges (anchor; the paper: drop)
-    matched_steps: bool = False  # UDON's [mapping] matched_steps; it needs schedule = "synchronous"
-    schedule: str = "free"  # [daemon] schedule: "free" or "synchronous" (rounds on the clock's round_period_s slots)
-    listen_s: float = 0.05  # [daemon] listen_s: with "synchronous", seconds from sending to taking the peers' maps
+    silent_edges: str = ConsensusConfig.silent_edges  # UDON's [consensus] silent_edges (anchor; the paper: drop)
 
     def describe(self) -> dict[str, Any]:
         """The settings as the JSON reports them."""
@@ -68,69 +66,31 @@ class TeamSettings:
                 "grid_entries_per_level": 2 ** self.log2_table_size, "rays_per_step": self.rays_per_step,
                 "primal_steps": self.primal_steps, "round_period_s": self.round_period_s,
                 "checkpoint_every_rounds": self.checkpoint_every, "torch_threads_per_agent": self.threads,
-                "silent_edges": self.silent_edges, "matched_steps": self.matched_steps, "schedule": self.schedule,
-                "listen_s": self.listen_s}
+                "silent_edges": self.silent_edges}
 
 
-TEAM_TOML = """\
-# Written by benchmarks/live_team.py. The maps again: udon-collect --config THIS_FILE --from-checkpoints checkpoints
-[team]
-name = "{team}"
-n_agents = {s.n_agents}
-method = "udon"
-seed = {s.seed}
-
-[mapping]
-rays_per_step = {s.rays_per_step}
-primal_steps = {s.primal_steps}
-silent_edges = "{s.silent_edges}"
-matched_steps = {matched}
-
-[mapping.grid]
-log2_table_size = {s.log2_table_size}
-
-[checkpoint]
-dir = "checkpoints"
-every_rounds = {s.checkpoint_every}
-
-[daemon]
-threads = {s.threads}
-round_period_s = {s.round_period_s!r}
-schedule = "{s.schedule}"
-listen_s = {s.listen_s!r}
-status_period_s = {s.status_period_s!r}
-log_period_s = 10.0
-snapshot_every_rounds = {s.snapshot_every_rounds}
-
-[transport]
-key_file = "team.key"
-
-[links.default]
-success = {s.success!r}
-
-{agents}\
-[datasets.{dataset}]
-kind = "synthetic-room"
-n_frames = {s.n_frames}
-width = {s.width}
-height = {s.height}
-"""
+def team_sections(s: TeamSettings, team: str) -> dict:
+    """The run's agents.toml tables."""
+    return {
+        "team": {"name": team, "n_agents": s.n_agents, "method": "udon", "seed": s.seed},
+        "map": {"mapper": {"rays_per_step": s.rays_per_step}, "grid": {"log2_table_size": s.log2_table_size}},
+        "consensus": {"primal_steps": s.primal_steps, "silent_edges": s.silent_edges},
+        "checkpoint": {"dir": "checkpoints", "every_rounds": s.checkpoint_every},
+        "daemon": {"threads": s.threads, "round_period_s": s.round_period_s, "status_period_s": s.status_period_s,
+                   "log_period_s": 10.0, "snapshot_every_rounds": s.snapshot_every_rounds},
+        "links": {"default": {"success": s.success}},
+        "datasets": {demo.DATASET: {"kind": "synthetic-room", "n_frames": s.n_frames, "width": s.width,
+                                    "height": s.height}},
+    }
 
 
 def write_team(folder: Path, settings: TeamSettings, prefix: str) -> TeamConfig:
     """agents.toml (a run-unique team name ``<prefix>-<date>-<time>-<random>``, free loopback ports) and team.key
     in ``folder``; returns the parsed config."""
-    folder.mkdir(parents=True, exist_ok=True)
     team = demo.run_name().replace("demo", prefix, 1)
     listen = processes.endpoints(processes.free_ports(settings.n_agents))
-    q = json.dumps  # a TOML array of plain strings is also valid JSON
-    agents = "".join(f"[[agents]]\nid = {i}\nlisten = {q([ep])}\nconnect = {q([e for e in listen if e != ep])}\n\n"
-                     for i, ep in enumerate(listen))
-    (folder / "team.key").write_text(os.urandom(32).hex() + "\n")
-    path = folder / "agents.toml"
-    path.write_text(TEAM_TOML.format(team=team, s=settings, agents=agents, dataset=demo.DATASET,
-                                    matched=str(settings.matched_steps).lower()))
-    return load_team_config(path)
+    header = "Written by benchmarks/live_team.py. The maps again: udon-collect --config THIS_FILE --from-checkpoints checkpoints"
+    return write_team_file(folder, team_sections(settings, team), listen=listen, header=header)
 
 
 def prepare(team: TeamConfig) -> RGBDDataset:

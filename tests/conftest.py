@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from transport.codec.kernels import kernels_for
-from udon_mesh.jit import KernelBuildError
+from udon_common.jit import KernelBuildError
 from udon_mesh.map.hashgrid import load_cpu_kernel
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
@@ -25,15 +26,19 @@ method = "ramen"
 seed = 7
 split = { mode = "chunks", stride = 2 }
 
-[mapping]
+[map.mapper]
 rays_per_step = 512
+lr = 0.005
+
+[map.decoder]
+path = "models/decoders.pt"
+
+[map.grid]
+log2_table_size = 14
+
+[consensus]
 primal_steps = 4
 rho = 2e-4
-lr = 0.005
-decoders = "models/decoders.pt"
-
-[mapping.grid]
-log2_table_size = 14
 
 [codec]
 quantize = "fp16"
@@ -79,11 +84,11 @@ def test_full_file_parses_into_typed_sections(tmp_path):
     assert (cfg.team.n_agents, cfg.team.method, cfg.team.seed, cfg.team.split.stride) == (4, "ramen", 7, 2)
     assert cfg.codec.quantize == "fp16" and cfg.links.default.success == 0.5
     assert cfg.checkpoint_dir() == tmp_path / "ckpt" and cfg.checkpoint.every_rounds == 10
-    assert cfg.mapping.decoders == str(tmp_path / "models" / "decoders.pt")
+    assert cfg.map.decoder.path == str(tmp_path / "models" / "decoders.pt")
     assert cfg.datasets["tiny"].n_frames == 30
     m = cfg.map_config(2, "cuda:0")
     assert (m.mapper.rays_per_step, m.mapper.lr, m.mapper.seed, m.mapper.device) == (512, 0.005, 7002, "cuda:0")
-    assert m.grid.log2_table_size == 14 and m.decoder.path == cfg.mapping.decoders
+    assert m.grid.log2_table_size == 14 and m.decoder.path == cfg.map.decoder.path
     c = cfg.consensus_config()
     assert (c.rho, c.primal_steps) == (2e-4, 4) and c.weight_bounds == pytest.approx((2e-7, 2e-4))
     assert cfg.entry(2).frame_rate == 5.0 and cfg.entry(1).device == "cpu"  # agent 1 has no entry: defaults
@@ -107,7 +112,7 @@ def test_the_repository_agents_toml_and_its_team_example_parse(tmp_path):
     team_part = (REPO / "agents.toml").read_text().split("# The team (udon-agent")[1]
     example = [line[4:] for line in team_part.splitlines() if line.startswith("#   ")]
     cfg = load_team_config(write(tmp_path, "\n".join(example) + "\n"))
-    assert cfg.name == "lab" and cfg.entry(0).frame_rate == 5.0 and cfg.mapping.grid.log2_table_size == 16
+    assert cfg.name == "lab" and cfg.entry(0).frame_rate == 5.0 and cfg.map.grid.log2_table_size == 16
 
 
 def test_daemon_config_command_line_beats_agents_toml(tmp_path):
@@ -132,17 +137,16 @@ def test_daemon_config_command_line_beats_agents_toml(tmp_path):
     ("[team]\nmethod = \"admm\"\n", r"'team': unknown method 'admm'; choose one of: udon"),
     ("[team]\nn_agents = \"3\"\n", r"'team.n_agents' must be an integer"),
     ("[team]\nname = \"a/b\"\n", r"team name 'a/b' must be 1-64 letters"),
-    ("[mapping]\nrho = -1.0\n", r"'mapping': rho must be a positive finite number"),
-    ("[mapping]\nprimal_steps = 1.5\n", r"'mapping.primal_steps' must be an integer"),
-    ("[mapping.grid]\nlog2_table_sise = 12\n", r"unknown key 'mapping.grid.log2_table_sise'"),
+    ("[consensus]\nrho = -1.0\n", r"'consensus': rho must be a positive finite number"),
+    ("[consensus]\nprimal_steps = 1.5\n", r"'consensus.primal_steps' must be an integer"),
+    ("[map.grid]\nlog2_table_sise = 12\n", r"unknown key 'map.grid.log2_table_sise'"),
+    ("[map.mapper]\nlr = 0.0\n", r"'map.mapper': lr must be > 0"),
+    ("[map.mapper]\nseed = 3\n", r"'map.mapper.seed' is not a setting of the file: the ray seed is team.seed"),
+    ("[mapping]\nrho = 1e-4\n", r"\[mapping\] is now \[map.mapper\]"),
     ("[codec]\nteam = \"x\"\n", r"'codec.team' is not a setting"),
     ("[codec]\nquantize = \"int8\"\n", r"'codec': quantize must be one of"),
     ("[checkpoint]\nevery_rounds = -1\n", r"'checkpoint': every_rounds must be >= 0"),
     ("[daemon]\nthreads = 0\n", r"'daemon': threads must be >= 1"),
-    ("[daemon]\nschedule = \"lockstep\"\n", r"'daemon': schedule must be one of free, synchronous"),
-    ("[daemon]\nschedule = \"synchronous\"\n", r"needs round_period_s > listen_s"),
-    ("[mapping]\nmatched_steps = true\n", r"matched_steps = true needs \[daemon\] schedule = \"synchronous\""),
-    ("[mapping]\nmatched_steps = 1\n", r"'mapping.matched_steps' must be"),
     ("agents = 3\n", r"'agents' must be an array of tables"),
     ("[[agents]]\nlisten = []\n", r"'agents\[0\]'.*id"),
     ("[[agents]]\nid = 1\ndevice = \"tpu\"\n", r"'agents\[0\]': device 'tpu' is not supported"),
@@ -241,14 +245,13 @@ def test_save_refuses_what_the_collector_could_not_read(tmp_path):
     assert not list(tmp_path.iterdir())
 
 
-def test_docs_agents_toml_lists_every_key():
-    """docs/agents-toml.md has a table row for every key the typed sections accept (docs true to the code)."""
-    import dataclasses
-
-    from udon_mesh.agent.config import AgentEntry, CheckpointSection, DaemonSection, MappingSection, TeamSection
-    from udon_mesh.config import GridConfig
+def test_docs_agents_toml_is_generated_from_the_config_dataclasses():
+    """docs/agents-toml.md is what `python -m udon_mesh.agent.reference` prints (docs true to the code), and every
+    key a section accepts has a row."""
+    from udon_mesh.agent.reference import SECTIONS, reference
 
     doc = (REPO / "docs" / "agents-toml.md").read_text()
-    for cls in (TeamSection, MappingSection, CheckpointSection, DaemonSection, AgentEntry, GridConfig):
-        missing = [f.name for f in dataclasses.fields(cls) if f.name != "grid" and f"| `{f.name}` |" not in doc]
+    assert doc == reference(), "regenerate it: python -m udon_mesh.agent.reference > docs/agents-toml.md"
+    for _, cls, hidden in SECTIONS:
+        missing = [f.name for f in dataclasses.fields(cls) if f.name not in hidden and f"| `{f.name}` |" not in doc]
         assert not missing, f"{cls.__name__} keys missing from docs/agents-toml.md: {missing}"

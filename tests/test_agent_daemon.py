@@ -19,7 +19,7 @@ from typer.testing import CliRunner
 
 from procs.agent_harness import KEY, StatusWatcher, events, start_agent, write_team
 from procs.harness import Children, child_env, endpoint, free_port, wait_until
-from transport.link_cli import app as link_app
+from udon_mesh.cli.link import app as link_app
 from udon_mesh.agent.checkpoint import load_checkpoint, read_checkpoint_map
 from udon_mesh.agent.config import daemon_config, load_team_config
 from udon_mesh.agent.daemon import AgentDaemon
@@ -186,36 +186,6 @@ def test_resume_restores_the_whole_state_in_process(tmp_path):
     assert third.resume() and third.agent.round == 4 + team.checkpoint.every_rounds
 
 
-def test_a_resume_that_lost_rounds_starts_a_new_dual_life_with_matched_steps(tmp_path):
-    config = write_team(tmp_path, TEAM, n_agents=2, every=0, period=0.2)
-    text = config.read_text().replace("[mapping]\n", "[mapping]\nmatched_steps = true\n")
-    config.write_text(text.replace("[daemon]\n", '[daemon]\nschedule = "synchronous"\n'))
-    cfg = daemon_config(load_team_config(config), 0, "tiny", listen=[endpoint(free_port())], rounds=2)
-    log = StatusLog(0, json_lines=True, stream=io.StringIO())
-    first = AgentDaemon(cfg, log=log)
-    first.run()
-    life = first.agent.step_record(1).life
-    clean = AgentDaemon(cfg, log=log)
-    assert clean.resume() and clean.agent.step_record(1).life == life  # nothing lost: the same duals go on
-    clean.checkpoint(clean=False)
-    killed = AgentDaemon(cfg, log=log)
-    assert killed.resume() and killed.agent.step_record(1).life != life  # peers will zero theirs for it
-
-
-def test_synchronous_rounds_say_when_a_peers_clock_is_too_far_off(tmp_path):
-    config = write_team(tmp_path, TEAM, n_agents=2, every=0, period=0.3)
-    config.write_text(config.read_text().replace("[daemon]\n", '[daemon]\nschedule = "synchronous"\nlisten_s = 0.1\n'))
-    out = io.StringIO()
-    daemon = AgentDaemon(daemon_config(load_team_config(config), 0, "tiny", listen=[endpoint(free_port())]),
-                         log=StatusLog(0, json_lines=True, stream=out, period_s=0.0))
-    daemon.check_slot_timing(1, time.time() - 0.02, time.monotonic())  # 20 ms: fine
-    daemon.check_slot_timing(1, time.time() + 0.5, time.monotonic())  # peer 1's clock 0.5 s ahead
-    daemon.check_slot_timing(1, time.time() + 0.5, time.monotonic())  # said once
-    said = [e for e in map(json.loads, out.getvalue().splitlines()) if e["event"] == "slot_timing"]
-    assert len(said) == 1 and said[0]["peer"] == 1 and -0.6 < said[0]["delay_s"] < -0.4
-    assert "listen_s = 0.1" in said[0]["message"] and "NTP" in said[0]["message"]
-
-
 def test_frame_rate_paces_the_stream_and_mapping_goes_on(tmp_path):
     team = load_team_config(write_team(tmp_path, TEAM, n_agents=2, every=0, period=0.0))
     # one frame every 20 s: the first arrives at once, the rounds after it map without a new frame
@@ -267,27 +237,3 @@ def test_read_events_skips_human_lines_and_a_line_cut_short(tmp_path):
     assert read_events(tmp_path / "missing.log") == []
 
 
-@pytest.mark.timeout(120)
-def test_synchronous_rounds_with_matched_steps_keep_the_duals_opposite(tmp_path):
-    """Two daemons on the synchronous schedule (rounds on the wall clock's 0.3 s slots, peers' maps taken 0.1 s
-    after sending) with matched steps: step records cross on the ack key, and the two duals of the edge end
-    opposite (measured: 1e-9 against 0.016; the free schedule leaves 0.3-0.7 of |p|), up to a step one end may
-    have taken in a last round the other did not see."""
-    config = write_team(tmp_path, TEAM, n_agents=2, every=0, period=0.3)
-    text = config.read_text().replace("[mapping]\n", "[mapping]\nmatched_steps = true\n")
-    config.write_text(text.replace("[daemon]\n", '[daemon]\nschedule = "synchronous"\nlisten_s = 0.1\n'))
-    kids = Children(tmp_path, child_env(UDON_TEAM_KEY=KEY))
-    ep = [endpoint(free_port()) for _ in range(2)]
-    try:
-        procs = [start_agent(kids, config, i, ep[i], ep[1 - i], extra=("--rounds", "40")) for i in range(2)]
-        wait_until(lambda: all(p.poll() is not None for p in procs), 100, "both agents to finish 40 rounds", time.sleep)
-        assert [p.returncode for p in procs] == [0, 0], kids.logs()
-    finally:
-        kids.close()
-    states = [load_checkpoint(tmp_path / "checkpoints" / f"agent_{i}.ckpt", expect={})["agent"]["algorithm"]
-              for i in range(2)]
-    p01, p10 = states[0]["duals"][1], states[1]["duals"][0]
-    assert all(len(s["taken"][1 - i]) >= 10 for i, s in enumerate(states)), "too few rounds heard both ways"
-    assert all(s["record_round"][1 - i] >= 30 for i, s in enumerate(states)), "step records did not arrive"
-    assert float(p01.norm()) > 0
-    assert float((p01 + p10).norm()) < 0.1 * float(p01.norm()), (float((p01 + p10).norm()), float(p01.norm()))

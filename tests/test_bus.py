@@ -141,9 +141,8 @@ def test_two_peers_discover_each_other_and_exchange_8_mb(net):
                          obs.poll)
         assert got == [[1, BIG, want]]
         assert obs.of(1)["sent"] == want and 2 in obs.of(1)["peers"] and 1 in obs.of(2)["peers"]
-        # the snapshot queryable answers, and the request payload reaches the peer's thread
-        assert obs.bus.get_snapshot(2, timeout=5, request=b"hold v0") == b"snapshot of 2"
-        wait_until(lambda: [90, "hold v0"] in obs.of(2).get("requests", []), 10, "the snapshot request", obs.poll)
+        # the snapshot queryable answers
+        assert obs.bus.get_snapshot(2, timeout=5) == b"snapshot of 2"
         assert obs.bus.get_snapshot(7, timeout=0.5) is None  # nobody serves agent 7
     except AssertionError:
         print(kids.logs())

@@ -26,11 +26,9 @@ from transport.codec import (
     NeedSnapshot,
     Rejected,
     RejectionLog,
-    decode_steps,
-    encode_steps,
     load_team_key,
 )
-from udon_mesh.consensus.messages import MapMessage, StepRecord
+from transport.messages import MapMessage
 from udon_mesh.errors import CheckpointError, ConfigError
 
 pytestmark = pytest.mark.timeout(60)
@@ -172,7 +170,6 @@ CONTROL_BODIES = {
     },
     "link_ctl": {"src": 1, "dst": None, "success": 0.1, "rate_bytes_per_s": 2e5, "latency_s": 0.05, "up": True},
     "link_query": {"src": 1},
-    "steps": {"target": 3, "round": 12, "pairs": [[10, 9], [11, 11]], "life": 77, "peer_life": 0},
     "link_table": {"edges": [{"src": 1, "dst": 2, "success": 1.0, "rate_bytes_per_s": None}]},
 }
 
@@ -195,10 +192,6 @@ def test_bad_control_bodies_are_refused_on_both_ends():
         ("link_ctl", {"src": 1, "dst": 2, "latency_s": float("nan")}),
         ("status", {"round": True}),
         ("status", {"round": 1, "x": float("inf")}),
-        ("steps", {"target": 3, "round": 5, "pairs": [[1, 2, 3]], "life": 1, "peer_life": 0}),
-        ("steps", {"target": 3, "round": 5, "pairs": [[1, -2]], "life": 1, "peer_life": 0}),
-        ("steps", {"target": 3, "round": 99, "pairs": [[i, i] for i in range(65)], "life": 1, "peer_life": 0}),
-        ("steps", {"target": 3, "round": 5, "pairs": []}),  # no lives
     ]
     good = a.encode_control("status", {"round": 1})
     for kind, body in bad:
@@ -208,19 +201,6 @@ def test_bad_control_bodies_are_refused_on_both_ends():
         rejected("bad_body", b.open, forged, sender=1)
     with pytest.raises(ValueError):
         a.encode_control("map", {})
-
-
-def test_step_records_round_trip_and_are_checked():
-    a, b = Codec(CodecConfig(), KEY, 1), Codec(CodecConfig(), KEY, 2)
-    record = StepRecord(sender=1, round=12, pairs=((10, 9), (11, 11)), life=2**62 - 1, peer_life=5)
-    assert decode_steps(b.open(encode_steps(a, 2, record), sender=1), me=2) == record
-    assert decode_steps(b.open(encode_steps(a, 3, record), sender=1), me=2) is None  # about agent 3's edge
-    with pytest.raises(ValueError, match="agent 4"):
-        encode_steps(a, 2, StepRecord(sender=4, round=1, pairs=(), life=1, peer_life=0))
-    early = a.encode_control("steps", {"target": 2, "round": 11, "pairs": [[11, 3]], "life": 1, "peer_life": 0})
-    rejected("bad_body", decode_steps, b.open(early, sender=1), me=2)  # version 11 is not final at round 11
-    lifeless = a.encode_control("steps", {"target": 2, "round": 11, "pairs": [], "life": 0, "peer_life": 0})
-    rejected("bad_body", decode_steps, b.open(lifeless, sender=1), me=2)
 
 
 def test_control_replays_and_older_sequence_numbers_are_refused():

@@ -21,7 +21,7 @@ import zstandard
 from transport.codec import Codec, CodecConfig, MapReceiver, MapSender, NeedSnapshot, Rejected
 from transport.codec.kernels import Delta, NumpyKernels, kernels_for
 from transport.codec.quantize import lattice_values
-from udon_mesh.consensus.messages import MapMessage
+from transport.messages import MapMessage
 
 HAS_CXX = shutil.which(os.environ.get("CXX", "c++")) is not None
 REPO = Path(__file__).resolve().parents[1]
@@ -454,8 +454,8 @@ def test_without_compiler_auto_falls_back_to_numpy_with_one_warning(tmp_path):
         import warnings, numpy as np, torch
         from transport.codec import Codec, CodecConfig, MapReceiver, MapSender
         from transport.codec.kernels import kernels_for
-        from udon_mesh.consensus.messages import MapMessage
-        from udon_mesh.jit import KernelBuildError
+        from transport.messages import MapMessage
+        from udon_common.jit import KernelBuildError
         init = MapMessage(0, 0, torch.zeros(8, 2), torch.zeros(8, 2, dtype=torch.int32))
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")

@@ -13,7 +13,7 @@ from udon_mesh.consensus.base import ConsensusAgent, QuadraticTerm
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import METHODS, make_agent
 from udon_mesh.consensus.fusion import fuse_maps
-from udon_mesh.consensus.messages import MapMessage
+from transport.messages import MapMessage
 from udon_mesh.consensus.udon import edge_dual_balance
 from udon_mesh.consensus.weights import uncertainty_weights
 from udon_mesh.errors import CheckpointError, ConfigError, UdonError
@@ -494,124 +494,9 @@ def test_edge_dual_balance_measures_how_far_an_edges_two_duals_are_from_cancelli
     assert rows[1]["norm_sum"] == pytest.approx(10.0)
 
 
-def run_matched(agents: dict[int, ConsensusAgent], rounds: int, link, records=lambda r, i, j: True) -> None:
-    """run_rounds, then after each round every agent's step record to each peer (delivered where records(...))."""
-    for _ in range(rounds):
-        r = next(iter(agents.values())).round
-        run_rounds(agents, 1, lambda _r, i, j: link(r, i, j))
-        for i in agents:
-            for j in agents:
-                if i != j and records(r, i, j):
-                    agents[j].receive_steps(i, agents[i].step_record(j))
-
-
-def exchange_records(agents: dict[int, ConsensusAgent], times: int) -> None:
-    """Every agent's step record to every other, delivered, ``times`` times (no rounds run)."""
-    for _ in range(times):
-        for i in agents:
-            for j in agents:
-                if i != j:
-                    agents[j].receive_steps(i, agents[i].step_record(j))
-
-
 def edge_sums(agents) -> list[float]:
     """|p_(i,j) + p_(j,i)| / |p_(i,j)| for every edge."""
     rows = edge_dual_balance({i: a.duals for i, a in agents.items()})
     return [r["norm_sum"] / r["norm_ij"] for r in rows if r["norm_ij"] > 0]
 
 
-@pytest.mark.parametrize("silent_edges", ["anchor", "drop"])
-def test_matched_steps_keep_exactly_the_steps_both_ends_took(silent_edges):
-    """Lossy maps and lossy step records: once the records get through, every edge's two duals are opposite
-    (each kept step was taken by both ends on the same two maps); without matching they are not."""
-    g = torch.Generator().manual_seed(3)
-    targets = [torch.randn(16, 2, generator=g) for _ in range(3)]
-    masks = [(torch.rand(16, 2, generator=g) > 0.4).float() for _ in range(3)]
-    draws = torch.rand(40, 3, 3, generator=g)  # [round, i, j]
-    lossy = lambda r, i, j: bool(draws[r, i, j] < 0.8)  # noqa: E731
-    sums = {}
-    for matched in (True, False):
-        cfg = ConsensusConfig(rho=1.0, beta_l=BL, beta_u=BU, primal_steps=2, silent_edges=silent_edges,
-                              matched_steps=matched)
-        agents = team("udon", targets, masks, [None] * 3, cfg)
-        run_matched(agents, 30, lossy, records=lambda r, i, j: bool(draws[r + 5, j, i] < 0.8))
-        run_matched(agents, 1, lambda r, i, j: False)  # one more round without maps; its records all arrive
-        sums[matched] = edge_sums(agents)
-        if matched:
-            assert all(not pending for a in agents.values() for pending in a._tentative.values())
-    assert len(sums[True]) == 3 and max(sums[True]) < 1e-5, sums
-    assert min(sums[False]) > 0.05, sums
-
-
-def test_a_step_the_peer_did_not_take_is_undone_by_its_record_or_after_the_window():
-    from udon_mesh.consensus.messages import STEP_WINDOW
-    g = torch.Generator().manual_seed(4)
-    targets = [torch.randn(8, 2, generator=g) for _ in range(2)]
-    cfg = ConsensusConfig(rho=1.0, beta_l=BL, beta_u=BU, primal_steps=1, matched_steps=True)
-    agents = team("udon", targets, [torch.ones(8, 2)] * 2, [None] * 2, cfg)
-    exchange_records(agents, 2)  # each adopts the other's life and learns that it was adopted
-    run_rounds(agents, 2)  # rounds 0 and 1 exchanged both ways: both ends took those steps
-    run_rounds(agents, 1, lambda r, i, j: i == 1)  # round 2: only 0 hears 1 (and steps); 1 hears nothing
-    assert agents[0].step_record(1).pairs == ((0, 0), (1, 1), (2, 2))
-    assert agents[1].step_record(0).pairs == ((0, 0), (1, 1))
-    before = agents[0].duals[1].clone()
-    agents[0].receive_steps(1, agents[1].step_record(0))  # 1's round 2 is over and has no step (2, 2): undone
-    assert not torch.equal(agents[0].duals[1], before)
-    assert torch.allclose(agents[0].duals[1], -agents[1].duals[0], atol=1e-7)
-    agents[1].receive_steps(0, agents[0].step_record(1))  # confirms 1's steps of rounds 0, 1; nothing to undo
-    assert torch.allclose(agents[0].duals[1], -agents[1].duals[0], atol=1e-7)
-    # a step never resolved by a record: subtracted again once it is older than STEP_WINDOW rounds
-    run_rounds(agents, 1, lambda r, i, j: i == 1)
-    held = agents[0].duals[1].clone()
-    run_rounds(agents, STEP_WINDOW + 1, lambda r, i, j: False)
-    assert not torch.equal(agents[0].duals[1], held)
-    assert torch.allclose(agents[0].duals[1], -agents[1].duals[0], atol=1e-7)
-    assert agents[0].step_counts() == {"kept": 2, "undone": 2, "pending": 0}  # (0, 0), (1, 1); (2, 2), (3, 3)
-    with pytest.raises(UdonError, match="claims sender"):
-        agents[0].receive_steps(1, agents[0].step_record(1))
-
-
-def test_matched_steps_pending_state_survives_a_checkpoint():
-    g = torch.Generator().manual_seed(5)
-    targets = [torch.randn(8, 2, generator=g) for _ in range(2)]
-    cfg = ConsensusConfig(rho=1.0, beta_l=BL, beta_u=BU, primal_steps=1, matched_steps=True)
-    agents = team("udon", targets, [torch.ones(8, 2)] * 2, [None] * 2, cfg)
-    exchange_records(agents, 2)
-    run_rounds(agents, 3)
-    state = agents[0].state_dict()
-    assert state["algorithm"]["tentative"][1]  # steps not yet confirmed by a record
-    copy = make_agent("udon", 0, QuadraticProblem(targets[0], torch.ones(8, 2)), cfg)
-    copy.load_state_dict(state)
-    again = copy.state_dict()["algorithm"]
-    assert [(a, b) for a, b, _ in again["tentative"][1]] == [(a, b) for a, b, _ in state["algorithm"]["tentative"][1]]
-    assert all(torch.equal(x[2], y[2]) for x, y in zip(again["tentative"][1], state["algorithm"]["tentative"][1]))
-    assert again["taken"] == state["algorithm"]["taken"] and again["record_round"] == state["algorithm"]["record_round"]
-    record = agents[1].step_record(0)
-    for a in (agents[0], copy):
-        a.receive_steps(1, record)
-    assert torch.equal(copy.duals[1], agents[0].duals[1]) and not copy._tentative[1]
-
-
-def test_a_restart_that_lost_steps_starts_both_ends_duals_afresh():
-    """Agent 0 resumes from a checkpoint older than steps agent 1 kept: after restart_duals its next record shows a
-    new life, agent 1 zeroes its dual for 0, and 0 steps again only once 1's record shows it adopted that life."""
-    g = torch.Generator().manual_seed(6)
-    targets = [torch.randn(8, 2, generator=g) for _ in range(2)]
-    cfg = ConsensusConfig(rho=1.0, beta_l=BL, beta_u=BU, primal_steps=1, matched_steps=True)
-    agents = team("udon", targets, [torch.ones(8, 2)] * 2, [None] * 2, cfg)
-    assert not agents[0].step_record(1).peer_life  # nothing adopted yet: no step either end would keep
-    run_rounds(agents, 1)
-    assert not any(float(p.abs().sum()) for a in agents.values() for p in a.duals.values())
-    exchange_records(agents, 2)
-    run_matched(agents, 4, lambda r, i, j: True)
-    saved = agents[0].state_dict()
-    run_matched(agents, 3, lambda r, i, j: True)  # steps agent 1 confirms, then 0 is killed and resumed
-    agents[0].load_state_dict(saved)
-    agents[0].restart_duals()
-    assert float(agents[0].duals[1].abs().sum()) == 0 and float(agents[1].duals[0].abs().sum()) > 0
-    run_matched(agents, 1, lambda r, i, j: True)  # 0 does not step (not adopted); 1 does, then sees the new life
-    assert float(agents[1].duals[0].abs().sum()) == 0 == float(agents[0].duals[1].abs().sum())  # and zeroes
-    assert agents[0].step_record(1).peer_life == agents[1].step_record(0).life
-    run_matched(agents, 4, lambda r, i, j: True)
-    assert float(agents[0].duals[1].abs().sum()) > 0
-    assert max(edge_sums(agents)) < 1e-5, edge_sums(agents)

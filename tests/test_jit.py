@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from torch.utils import cpp_extension
 
-from udon_mesh.jit import STALE_LOCK_FACTOR, JitExtension, KernelBuildError
+from udon_common.jit import STALE_LOCK_FACTOR, JitExtension, KernelBuildError
 from udon_mesh.map import hashgrid
 
 

@@ -22,7 +22,7 @@ from transport.bus import ZenohBus
 from transport.codec import Codec, CodecConfig, Rejected
 from transport.config import TransportConfig
 from transport.link import LinkPolicy, LinkTable
-from transport.link_cli import app, build_config
+from udon_mesh.cli.link import app, build_config
 from transport import node as node_module
 from transport.node import Node
 from udon_mesh.errors import UdonError
@@ -84,7 +84,7 @@ def test_set_status_restart_and_partition(tmp_path):
 
         # udon-link set, as a real process through the console entry point
         exe = shutil.which("udon-link", path=str(REPO / ".venv" / "bin")) or ""
-        cmd = [exe] if exe else [sys.executable, "-m", "transport.link_cli"]
+        cmd = [exe] if exe else [sys.executable, "-m", "udon_mesh.cli.link"]
         res = subprocess.run([*cmd, "set", "1", "2", "--success", "0.05", "--rate", "200kB/s", "--latency", "50ms",
                               "--team", TEAM, "--connect", ep1], capture_output=True, text=True, timeout=40,
                              env=child_env(UDON_TEAM_KEY=KEY))

@@ -113,7 +113,7 @@ def test_cli_sim_writes_outputs_and_bad_input_is_clean(tiny, tmp_path, monkeypat
     bad = runner.invoke(app, ["sim", "--dataset", "no-such-scene", "--out", str(tmp_path / "x")])
     assert bad.exit_code == 2 and "no-such-scene" in bad.output
     bad = runner.invoke(app, ["sim", "--schedule", "jacobi", "--out", str(tmp_path / "x")])
-    assert bad.exit_code == 2 and "sequential, synchronous" in bad.output and "Traceback" not in bad.output
+    assert bad.exit_code == 2 and "asynchronous, synchronous" in bad.output and "Traceback" not in bad.output
     bad = runner.invoke(app, ["sim", "--frames", "5:2", "--out", str(tmp_path / "x")])
     assert bad.exit_code == 2 and "selects no frames" in bad.output and "Traceback" not in bad.output
 
@@ -150,9 +150,9 @@ def test_cli_sim_frames_picks_the_trajectory_the_team_shares_out(tiny, tmp_path,
 
 def test_a_synchronous_schedule_pairs_the_same_two_maps_at_both_ends_of_an_edge(tiny):
     """At 100 % with equal speeds both ends of an edge step on (Theta_i^t, Theta_j^t): Eq. (6)'s two steps are
-    negatives of each other, so the edge's duals cancel to rounding; in the sequential schedule they do not."""
+    negatives of each other, so the edge's duals cancel to rounding; in the asynchronous schedule they do not."""
     ds, map_cfg, _, _ = tiny
-    for schedule in ("synchronous", "sequential"):
+    for schedule in ("synchronous", "asynchronous"):
         metrics = simulate(cfg_for(map_cfg, "udon", success_rate=1.0, schedule=schedule), ds)
         assert metrics["rounds"] == [3, 3, 3]
         ratios = [r["norm_sum"] / r["norm_ij"] for r in metrics["edge_duals"]]
@@ -163,26 +163,6 @@ def test_a_synchronous_schedule_pairs_the_same_two_maps_at_both_ends_of_an_edge(
             assert min(ratios) > 0.01, ratios
     with pytest.raises(ConfigError, match="schedule"):
         cfg_for(map_cfg, "udon", schedule="jacobi")
-
-
-def test_matched_steps_keep_an_edges_duals_opposite_on_lossy_links(tiny):
-    """At 90 % success with independent links the two ends of an edge often do not both step in a round; with
-    matched steps (records on the control links) the steps only one end took are undone, so the duals cancel."""
-    ds, map_cfg, _, _ = tiny
-    for matched in (True, False):
-        cfg = cfg_for(map_cfg, "udon", success_rate=0.9, schedule="synchronous", extra_rounds=5,
-                      consensus=ConsensusConfig(primal_steps=1, silent_edges="drop", matched_steps=matched))
-        result = Simulator(cfg, ds).run()
-        rows = edge_dual_balance({a.agent_id: a.agent.duals for a in result.agents})
-        ratios = [r["norm_sum"] / r["norm_ij"] for r in rows]
-        assert len(ratios) == 3 and all(r["norm_ij"] > 0 for r in rows)
-        if matched:
-            assert max(ratios) < 1e-5, ratios
-            assert sum(e.delivered for e in result.edges.values()) < sum(e.offered for e in result.edges.values())
-        else:  # some edge had a round in which only one end stepped
-            assert max(ratios) > 0.01, ratios
-    with pytest.raises(ConfigError, match="--schedule synchronous"):
-        cfg_for(map_cfg, "udon", consensus=ConsensusConfig(matched_steps=True))
 
 
 def test_symmetric_links_deliver_or_lose_an_edges_two_maps_of_a_round_together(tiny):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from udon_mesh.conf_parse import parse_dataclass
+from udon_common.conf import parse_dataclass
 from udon_mesh.data.frame import Frame, Intrinsics, RGBDDataset, SceneBounds
 from udon_mesh.data.splits import FrameSubset, SplitConfig, agent_frames, agent_view, all_agent_frames, parse_ranges
 from udon_mesh.errors import ConfigError, DataError

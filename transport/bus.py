@@ -19,14 +19,14 @@ import zenoh
 
 from transport import keys
 from transport.config import TransportConfig, short_zenoh_error
-from udon_mesh.errors import UdonError
+from udon_common.errors import UdonError
 
 Provider = Callable[[], "bytes | None"]  # returns pre-encoded bytes; called on a Zenoh thread, must be cheap
 
 RECEIVABLE = ("map", "ack", "status", "ctl_link")
 AGENT_RECEIVES = ("map", "ack", "ctl_link")
 QUEUE_SIZES = {  # items per queue (map messages can be MBs each)
-    "map": 32, "ack": 1024, "status": 1024, "ctl_link": 256, "policy": 256, "snapshot_request": 256,
+    "map": 32, "ack": 1024, "status": 1024, "ctl_link": 256, "policy": 256,
 }
 
 # QoS per kind. Map messages are large and fragmented: DROP would silently lose them under load, so BLOCK.
@@ -47,7 +47,7 @@ class TransportError(UdonError):
 class Received:
     """One message taken off a subscriber queue."""
 
-    kind: str  # "map" | "ack" | "status" | "ctl_link" | "policy" (a reply) | "snapshot_request" (a query's payload)
+    kind: str  # "map" | "ack" | "status" | "ctl_link" | "policy" (a reply to ask_policy)
     key: keys.Key  # parsed key: key.sender is the agent it comes from (the edge source for ctl_link)
     payload: bytes
     time: float  # time.monotonic() when the callback enqueued it
@@ -84,7 +84,7 @@ class ZenohBus:
         self._snapshot_provider = snapshot_provider
         self._policy_provider = policy_provider
         sizes = {**QUEUE_SIZES, **(queue_sizes or {})}
-        queued = (*self._receive, "policy", "snapshot_request")  # replies to ask_policy(); snapshot queries
+        queued = (*self._receive, "policy")  # and the replies to ask_policy()
         self._queues: dict[str, deque[tuple[int, Received]]] = {k: deque() for k in queued}
         self._sizes = {k: sizes[k] for k in queued}
         self.overflow = {k: 0 for k in queued}  # items dropped because a queue was full
@@ -141,8 +141,7 @@ class ZenohBus:
             self._declared.append(s.declare_subscriber(subs[kind](), self._on_sample_of(kind)))
         if self._snapshot_provider is not None:
             key = keys.snapshot(team, self.me)
-            self._declared.append(s.declare_queryable(key, self._on_query_of(key, self._snapshot_provider,
-                                                                             requests=True)))
+            self._declared.append(s.declare_queryable(key, self._on_query_of(key, self._snapshot_provider)))
         if self._policy_provider is not None and self.me is not None:
             key = keys.policy(team, self.me)
             self._declared.append(s.declare_queryable(key, self._on_query_of(key, self._policy_provider)))
@@ -186,19 +185,10 @@ class ZenohBus:
             q.append((next(self._seq), item))
             self._cond.notify_all()
 
-    def _on_query_of(self, key: str, provider: Provider, *, requests: bool = False) -> Callable[[zenoh.Query], None]:
-        """Reply with ``provider()``; with ``requests``, also enqueue the query's payload (a snapshot request
-        from the agent named by the selector parameter ``from``)."""
+    def _on_query_of(self, key: str, provider: Provider) -> Callable[[zenoh.Query], None]:
+        """Reply with ``provider()`` (pre-encoded bytes), or an error reply while there is nothing to serve."""
 
         def on_query(query: zenoh.Query) -> None:
-            if requests and query.payload is not None:
-                requester = _requester(query)
-                if requester is None:
-                    with self._cond:
-                        self.malformed += 1
-                else:
-                    req_key = keys.Key(self.team, "snapshot_request", sender=requester, recipient=self.me)
-                    self._enqueue(Received("snapshot_request", req_key, query.payload.to_bytes(), time.monotonic()))
             payload = provider()
             if payload is None:
                 query.reply_err(b"not available yet")
@@ -288,14 +278,10 @@ class ZenohBus:
             raise TransportError(f"cannot publish on {key}: {short_zenoh_error(err)}") from None
 
     # -- queries ---------------------------------------------------------------------------------------------
-    def get_snapshot(self, peer: int, timeout: float, request: bytes | None = None) -> bytes | None:
-        """Agent ``peer``'s latest snapshot bytes, or None if it does not answer within ``timeout`` seconds.
-
-        ``request`` (e.g. the codec's snapshot_request) travels as the query payload; ``peer`` receives it as
-        ``Received(kind="snapshot_request")`` from us. Blocks the calling thread up to ``timeout``.
-        """
-        selector = keys.snapshot(self.team, peer) + (f"?from={self.me}" if self.me is not None else "")
-        for _, payload in self._query(selector, "snapshot", timeout, everyone=False, payload=request):
+    def get_snapshot(self, peer: int, timeout: float) -> bytes | None:
+        """Agent ``peer``'s latest snapshot bytes, or None if it does not answer within ``timeout`` seconds (blocks
+        the calling thread up to ``timeout``; observers such as udon-collect use it)."""
+        for _, payload in self._query(keys.snapshot(self.team, peer), "snapshot", timeout, everyone=False):
             return payload
         return None
 
@@ -314,10 +300,9 @@ class ZenohBus:
         """The link table (encoded) of every agent that answers within ``timeout`` seconds, by agent id."""
         return dict(self._query(keys.policy_all(self.team), "policy", timeout, everyone=True))
 
-    def _query(self, selector: str, kind: str, timeout: float, *, everyone: bool,
-               payload: bytes | None = None) -> list[tuple[int, bytes]]:
+    def _query(self, selector: str, kind: str, timeout: float, *, everyone: bool) -> list[tuple[int, bytes]]:
         """(agent, payload) of each reply to a ``get`` whose replies carry ``kind`` keys."""
-        extra: dict = {} if payload is None else {"payload": payload}
+        extra: dict = {}
         if everyone:
             extra.update(target=zenoh.QueryTarget.ALL,
                          consolidation=zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE))
@@ -351,14 +336,6 @@ def _open_error(cfg: TransportConfig, err: Exception) -> str:
                 "write endpoints as tcp/<ip>:<port>, e.g. tcp/127.0.0.1:7447 (use an IP address, not a host name)")
     return (f"cannot open the Zenoh session (listen={list(cfg.listen)}, connect={list(cfg.connect)}): {text}; "
             "check the endpoints and transport.zenoh_config")
-
-
-def _requester(query: zenoh.Query) -> int | None:
-    text = query.parameters.get("from")
-    try:
-        return keys.check_id(int(text)) if text is not None else None
-    except (ValueError, UdonError):
-        return None
 
 
 def _quietly(fn: Callable[[], object]) -> None:

@@ -14,8 +14,8 @@ import zenoh
 from transport import keys
 from transport.codec import load_team_key
 from transport.link import LinkTable
-from udon_mesh.conf_parse import parse_dataclass
-from udon_mesh.errors import ConfigError
+from udon_common.conf import parse_dataclass
+from udon_common.errors import ConfigError
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"  # loopback, any free port: nothing leaves the machine unless configured
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from udon_mesh.errors import ConfigError
+from udon_common.errors import ConfigError
 
 PREFIX = "udon"
 ALL = "all"  # the <to> of a control key that concerns every edge of <from> (partition / heal)

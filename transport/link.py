@@ -26,8 +26,8 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from udon_mesh.conf_parse import parse_dataclass
-from udon_mesh.errors import ConfigError
+from udon_common.conf import parse_dataclass
+from udon_common.errors import ConfigError
 
 BURST_S = 1.0  # bucket capacity in seconds of traffic (a 1 s burst, see the module docstring)
 

@@ -28,11 +28,11 @@ from transport.codec import Codec, Rejected, RejectionLog
 from transport.codec.errors import MAX_TRACKED_PEERS, OTHER_PEERS
 from transport.config import TransportConfig
 from transport.link import Link, LinkPolicy, LinkTable
-from udon_mesh.errors import ConfigError, UdonError
+from udon_common.errors import ConfigError, UdonError
 
 BENIGN = ("replay", "stale")  # the same or an older table again: nothing to do, not a fault
 POLICY_REFRESH_S = 10.0  # ask every live peer for its table this often, so a missed udon-link change is repaired
-DELIVERABLE = ("map", "ack", "snapshot_request")  # what poll() hands to the daemon
+DELIVERABLE = ("map", "ack")  # what poll() hands to the daemon
 
 
 @dataclass
@@ -40,8 +40,7 @@ class IncomingStats:
     """What this agent received from one peer."""
 
     maps: int = 0  # map messages handed to the daemon
-    acks: int = 0  # ack messages handed to the daemon
-    requests: int = 0  # snapshot requests handed to the daemon
+    acks: int = 0  # control messages (acks, snapshot requests) handed to the daemon
     bytes_received: int = 0  # everything received from the peer (also snapshots we fetched)
     blocked: int = 0  # dropped on arrival because our table marks the edge peer -> me down
     last_contact: float | None = None  # time.time() of the last message from the peer or its (re)appearance
@@ -103,11 +102,11 @@ class Node:
         self._link(peer, "ack", now).offer(payload, now)
         self._flush(now)
 
-    def get_snapshot(self, peer: int, timeout: float, request: bytes | None = None) -> bytes | None:
+    def get_snapshot(self, peer: int, timeout: float) -> bytes | None:
         """``peer``'s snapshot (blocking up to ``timeout``), or None; None at once if the edge is down either way."""
         if not (self.table.policy(self.me, peer).up and self.table.policy(peer, self.me).up):
             return None
-        data = self.bus.get_snapshot(peer, timeout, request)
+        data = self.bus.get_snapshot(peer, timeout)
         if data is not None:
             self._contact(peer, len(data))
         return data
@@ -124,7 +123,7 @@ class Node:
 
     # -- receiving -------------------------------------------------------------------------------------------
     def poll(self, timeout: float = 0.0) -> list[Received]:
-        """Map, ack and snapshot-request messages received since the last call (control is handled here).
+        """Map and control (ack key) messages received since the last call (control is handled here).
 
         Waits up to ``timeout`` seconds when nothing is pending, waking early for a message, a peer event or
         an outgoing link's next delivery. Also publishes whatever the links release by now.
@@ -159,10 +158,8 @@ class Node:
                 stats = self._in(item.sender)
                 if item.kind == "map":
                     stats.maps += 1
-                elif item.kind == "ack":
-                    stats.acks += 1
                 else:
-                    stats.requests += 1
+                    stats.acks += 1
                 self._contact(item.sender, len(item.payload))
                 out.append(item)
         return out
@@ -213,7 +210,7 @@ class Node:
                 "acks_dropped": ack.stats.dropped if ack else 0,
             })
         in_edges = [{
-            "src": peer, "received": st.maps, "acks_received": st.acks, "requests": st.requests,
+            "src": peer, "received": st.maps, "acks_received": st.acks,
             "bytes_received": st.bytes_received, "blocked": st.blocked,
             "rejected": self.rejections.count(peer),
             "last_contact_age_s": None if st.last_contact is None else max(0.0, wall - st.last_contact),

@@ -33,6 +33,7 @@ from pathlib import Path
 import torch
 
 from udon_mesh.agent.config import SILENT_METHODS, TeamConfig, load_team_config
+from udon_mesh.agent.team_file import write_team_file
 from udon_mesh.collect.collector import (
     HISTORY_FILE, CollectResult, Collector, TeamView, idle_cores, initial_map, load_collect_section,
     observer_transport,
@@ -57,7 +58,7 @@ MAX_AGENTS = 16  # processes on one machine; beyond this a laptop only thrashes
 
 @dataclass(frozen=True)
 class Profile:
-    """Scene, map and scoring sizes of a demo run (the [datasets], [mapping] and [collect] of its agents.toml)."""
+    """Scene, map and scoring sizes of a demo run (the [datasets], [map], [consensus] and [collect] of its agents.toml)."""
 
     n_frames: int  # frames of the synthetic room's camera path (split evenly among the agents)
     width: int  # image size in pixels
@@ -95,7 +96,7 @@ class DemoConfig:
     out: Path | None = None  # output folder; None: runs/demo/<team>
     seed: int = 0  # team seed (initial map, ray sampling, link draws)
     threads: int = 1  # torch threads per agent process
-    startup_timeout_s: float = 180.0  # for every agent to come up (the first run on a machine compiles a kernel)
+    startup_timeout_s: float = 180.0  # seconds for every agent to come up (a first run on a machine compiles kernels)
     grace_s: float = 15.0  # after SIGTERM, before SIGKILL (an agent writes its final checkpoint meanwhile)
     snapshot_timeout_s: float = 10.0  # per snapshot query at the end
 
@@ -152,71 +153,27 @@ def run_name() -> str:
     return f"demo-{dt.datetime.now():%Y%m%d-%H%M%S}-{secrets.token_hex(3)}"
 
 
-AGENTS_TOML = """\
-# Written by `udon demo` for run {team} ({when}). To look at the run again:
-#   udon-collect --config THIS_FILE --from-checkpoints checkpoints
-
-[team]
-name = "{team}"
-n_agents = {n_agents}
-method = "{method}"
-seed = {seed}
-
-[mapping]
-rays_per_step = {p.rays_per_step}
-primal_steps = {p.primal_steps}
-
-[mapping.grid]
-log2_table_size = {p.log2_table_size}
-
-[checkpoint]
-dir = "checkpoints"
-every_rounds = {p.checkpoint_every}
-
-[daemon]
-threads = {threads}
-
-[transport]
-key_file = "team.key"
-
-[links.default]
-success = {success!r}
-
-{agents}\
-[datasets.{dataset}]
-kind = "synthetic-room"
-n_frames = {p.n_frames}
-width = {p.width}
-height = {p.height}
-
-[collect]
-dataset = "{dataset}"
-out = "."
-mesh_voxel = {p.mesh_voxel!r}
-n_samples = {p.n_samples}
-"""
-
-
-def agents_toml(cfg: DemoConfig, team: str, listen: list[str]) -> str:
-    """The run's agents.toml: the team, the profile's map and scene, one [[agents]] table per process."""
-    q = json.dumps  # a TOML array of plain strings is also valid JSON
-    agents = "".join(f"[[agents]]\nid = {i}\nlisten = {q([ep])}\nconnect = {q([e for e in listen if e != ep])}\n\n"
-                     for i, ep in enumerate(listen))
-    return AGENTS_TOML.format(team=team, when=f"{dt.datetime.now():%Y-%m-%d %H:%M:%S}", n_agents=cfg.n_agents,
-                              method=cfg.method, seed=cfg.seed, p=cfg.settings, threads=cfg.threads,
-                              success=cfg.success_rate, agents=agents, dataset=DATASET)
+def team_sections(cfg: DemoConfig, team: str) -> dict:
+    """The run's agents.toml tables: the team, the profile's map and scene, the links, what udon-collect reads."""
+    p = cfg.settings
+    return {
+        "team": {"name": team, "n_agents": cfg.n_agents, "method": cfg.method, "seed": cfg.seed},
+        "map": {"mapper": {"rays_per_step": p.rays_per_step}, "grid": {"log2_table_size": p.log2_table_size}},
+        "consensus": {"primal_steps": p.primal_steps},
+        "checkpoint": {"dir": "checkpoints", "every_rounds": p.checkpoint_every},
+        "daemon": {"threads": cfg.threads},
+        "links": {"default": {"success": cfg.success_rate}},
+        "datasets": {DATASET: {"kind": "synthetic-room", "n_frames": p.n_frames, "width": p.width,
+                               "height": p.height}},
+        "collect": {"dataset": DATASET, "out": ".", "mesh_voxel": p.mesh_voxel, "n_samples": p.n_samples},
+    }
 
 
 def write_run_files(cfg: DemoConfig, out: Path, team: str, listen: list[str]) -> Path:
     """agents.toml and team.key (a fresh random key, mode 0600) in ``out``; returns the agents.toml path."""
-    out.mkdir(parents=True, exist_ok=True)
-    key = out / "team.key"
-    fd = os.open(key, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(secrets.token_hex(32) + "\n")
-    path = out / "agents.toml"
-    path.write_text(agents_toml(cfg, team, listen))
-    return path
+    header = (f"Written by `udon demo` for run {team} ({dt.datetime.now():%Y-%m-%d %H:%M:%S}). To look at the run "
+              "again:\n  udon-collect --config THIS_FILE --from-checkpoints checkpoints")
+    return Path(write_team_file(out, team_sections(cfg, team), listen=listen, header=header).file)
 
 
 def _raise_interrupted(signum: int, _frame) -> None:

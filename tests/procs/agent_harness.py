@@ -11,47 +11,12 @@ from transport.bus import ZenohBus
 from transport.codec import Codec, CodecConfig, Rejected
 from transport.config import TransportConfig
 from udon_mesh.agent.status import read_events
+from udon_mesh.agent.team_file import write_team_file
 from udon_mesh.config import DecoderConfig, GridConfig
 from udon_mesh.map.decoders import Decoders, save_decoders
 
 KEY = "agent-test-team-key-0123456789abcdef"
 WATCHER_ID = 900  # the test's own codec id (it only reads status messages)
-
-TINY_TOML = """\
-[transport]
-team = "{team}"
-
-[team]
-n_agents = {n_agents}
-method = "udon"
-seed = 3
-
-[mapping]
-rays_per_step = 128
-primal_steps = 2
-decoders = "decoders.pt"
-
-[mapping.grid]
-log2_table_size = 12
-
-[checkpoint]
-dir = "checkpoints"
-every_rounds = {every}
-
-[daemon]
-threads = 1
-round_period_s = {period}
-status_period_s = 0.2
-log_period_s = 0.5
-snapshot_every_rounds = 2
-
-[datasets.tiny]
-kind = "synthetic-room"
-n_frames = 30
-width = 64
-height = 48
-"""
-
 
 def write_team(folder: Path, team: str, *, n_agents: int = 3, every: int = 5, period: float = 0.15) -> Path:
     """agents.toml of a tiny team (4096-entry grid, 128 rays, B = 2) and random decoders next to it."""
@@ -59,9 +24,17 @@ def write_team(folder: Path, team: str, *, n_agents: int = 3, every: int = 5, pe
     torch.manual_seed(0)
     save_decoders(Decoders(DecoderConfig(), grid.n_levels * grid.n_features), folder / "decoders.pt",
                   meta={"note": "random decoders for tests"})
-    path = folder / "agents.toml"
-    path.write_text(TINY_TOML.format(team=team, n_agents=n_agents, every=every, period=period))
-    return path
+    sections = {
+        "transport": {"team": team},
+        "team": {"n_agents": n_agents, "method": "udon", "seed": 3},
+        "map": {"mapper": {"rays_per_step": 128}, "grid": {"log2_table_size": 12}, "decoder": {"path": "decoders.pt"}},
+        "consensus": {"primal_steps": 2},
+        "checkpoint": {"dir": "checkpoints", "every_rounds": every},
+        "daemon": {"threads": 1, "round_period_s": period, "status_period_s": 0.2, "log_period_s": 0.5,
+                   "snapshot_every_rounds": 2},
+        "datasets": {"tiny": {"kind": "synthetic-room", "n_frames": 30, "width": 64, "height": 48}},
+    }
+    return Path(write_team_file(folder, sections, key=False).file)
 
 
 def start_agent(kids: Children, config: Path, agent: int, listen: str, *connect: str, extra: tuple[str, ...] = ()):

@@ -1,6 +1,6 @@
 """A byte-level ZenohBus peer for tests/test_bus.py.
 
-It reports its whole state (peers, join/leave events, maps received with their SHA-256, snapshot requests) as
+It reports its whole state (peers, join/leave events, maps received with their SHA-256) as
 JSON on its status key every 0.1 s, so the test reads the latest state instead of racing single events.
 Optionally sends one map of ``--size`` deterministic bytes to ``--send-to`` once that peer is alive.
 """
@@ -30,7 +30,7 @@ def main() -> None:
     args = ap.parse_args()
     done = stdin_closed_flag()
     cfg = TransportConfig(team=args.team, listen=(args.listen,), connect=tuple(args.connect))
-    state = {"id": args.id, "peers": [], "events": [], "maps": [], "requests": [], "sent": None}
+    state = {"id": args.id, "peers": [], "events": [], "maps": [], "sent": None}
     big = payload(args.id, args.size) if args.send_to is not None else b""
     end = time.monotonic() + args.max_s
     with ZenohBus(cfg, args.id, receive=("map",), snapshot_provider=lambda: f"snapshot of {args.id}".encode()) as bus:
@@ -42,8 +42,6 @@ def main() -> None:
             for item in bus.poll():
                 if item.kind == "map":
                     state["maps"].append([item.sender, len(item.payload), hashlib.sha256(item.payload).hexdigest()])
-                elif item.kind == "snapshot_request":
-                    state["requests"].append([item.sender, item.payload.decode()])
             state["peers"] = sorted(bus.peers())
             if args.send_to is not None and state["sent"] is None and args.send_to in bus.peers():
                 bus.publish_map(args.send_to, big)

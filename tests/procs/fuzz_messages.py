@@ -1,12 +1,12 @@
 """The bad messages of benchmarks/bench_fuzz.py (a fuzzer of a live udon-agent), and what the agent does with each.
 
 :class:`Forger` makes them from real valid messages of each channel the agent listens to (map/0/<k>, ack/0/<k>,
-ctl/link/<a>/<b>, snapshot queries): truncated, bit-flipped, extended, oversized, garbage, re-signed with a wrong
+ctl/link/<a>/<b>): truncated, bit-flipped, extended, oversized, garbage, re-signed with a wrong
 key, or changed and re-signed with the team key (forged sender, schema, team, kind, envelope fields, replays and
 older seq of accepted control messages, version 0, map payload fields, shapes, dtypes, zstd bombs, NaN / Inf, index
-order and range, link-table bodies). :class:`Shadow` drives the same codec calls as AgentDaemon and Node on a copy
-of the agent's receiving state, so each message carries the reason the agent must count it under; a message the
-agent would accept (or answer with a snapshot fetch) is never handed out.
+order and range, link-table bodies). :class:`Shadow` drives the agent's own peer protocol (udon_mesh.exchange) and
+Node's codec calls on a copy of the agent's receiving state, so each message carries the reason the agent must count
+it under; a message the agent would accept (or answer with a snapshot request) is never handed out.
 """
 
 from __future__ import annotations
@@ -24,19 +24,19 @@ import torch
 import zstandard
 
 from transport import keys
-from transport.codec import MAP_KINDS, Codec, MapReceiver, MapSender, NeedSnapshot, Rejected
+from transport.codec import Codec, MapReceiver, MapSender, Rejected
 from transport.codec.arrays import planes_encode, zigzag_encode
 from transport.link import LinkTable
 from transport.node import BENIGN
 from udon_mesh.agent.config import TeamConfig
-from udon_mesh.agent.daemon import CONTROL_KINDS
-from udon_mesh.consensus.messages import MapMessage
+from transport.messages import MapMessage
 from udon_mesh.errors import UdonError
+from udon_mesh.exchange import PeerProtocol
 
 AGENT = 0  # the agent under fuzz
 OPERATOR = keys.OPERATOR_ID  # link tables are signed (and their rejections booked) as udon-link
-SENDERS = {"map": tuple(range(1, 33)), "ack": tuple(range(1, 9)), "query": (1, 2), "ctl": (OPERATOR,)}
-PER_BATCH = {"map": 32, "ack": 16, "ctl": 6, "query": 2}  # <= one map per key sender; 32 = ZenohBus map queue
+SENDERS = {"map": tuple(range(1, 33)), "ack": tuple(range(1, 9)), "ctl": (OPERATOR,)}
+PER_BATCH = {"map": 32, "ack": 18, "ctl": 6}  # <= one map per key sender; 32 = ZenohBus map queue
 OVERSIZE_EVERY = 250  # every 250th message is 4 MiB + 1..1024 bytes
 WRONG_KEY = b"not-the-team-key-0123456789abcdef"
 TAG = 32  # HMAC-SHA256 tag bytes (docs/wire-format.md)
@@ -48,8 +48,8 @@ SENDABLE_NOT = ("accepted", "adopted", "need_snapshot")  # outcomes that would c
 class Msg:
     """One bad message and what the shadow says the agent will do with it."""
 
-    channel: str  # map | ack | ctl | query (counted) or badkey | badquery (outside the key layout)
-    key: str  # Zenoh key (query: selector)
+    channel: str  # map | ack | ctl (counted) or badkey (outside the key layout)
+    key: str  # Zenoh key
     peer: int  # who the agent books a rejection under (the key's sender; link tables: OPERATOR)
     payload: bytes
     label: str  # the mutation
@@ -102,13 +102,12 @@ def real_maps(team: TeamConfig, key: bytes, initial: MapMessage, rng: np.random.
 
 # -- what the agent does with a message -----------------------------------------------------------------------------
 class Shadow:
-    """The agent's receiving state, driven by the same codec calls as AgentDaemon (maps, acks, snapshot requests)
-    and Node (link tables). Only accepted messages change it; the fuzzer sends none but its primers."""
+    """The agent's receiving state: its peer protocol (maps, acks, snapshot requests, as AgentDaemon) and Node's
+    codec (link tables). Only accepted messages change it; the fuzzer sends none but its primers."""
 
     def __init__(self, team: TeamConfig, key: bytes, initial: MapMessage):
-        self._initial = initial
-        self.codec = Codec(team.codec, key, AGENT)  # AgentDaemon.codec
-        self.receiver = MapReceiver(self.codec, initial)
+        self._initial, self._codec_cfg, self._key = initial, team.codec, key
+        self.protocol = PeerProtocol(Codec(team.codec, key, AGENT), initial)  # AgentDaemon's member.protocol
         self.node_codec = Codec(team.codec, key, AGENT)  # Node.codec
         self.table = team.links.copy()
 
@@ -116,37 +115,31 @@ class Shadow:
         """A REASONS code (rejected, counted in status ``rejections``), "ignored:<reason>" (a link table seen before,
         status ``ignored``), "malformed" (a key outside the layout, status ``malformed_keys``), "accepted", "adopted" (a newer link table) or
         "need_snapshot"; the last three change nothing here unless ``commit``."""
-        saved = self.codec.state_dict(), self.node_codec.state_dict()
+        saved = self.protocol.state_dict(), self.node_codec.state_dict()
         out = self._outcome(channel, peer, data)
         if out in SENDABLE_NOT and not commit:
-            self.codec.load_state_dict(saved[0])
+            self.protocol = PeerProtocol(Codec(self._codec_cfg, self._key, AGENT), self._initial)
+            self.protocol.load_state_dict(saved[0])
             self.node_codec.load_state_dict(saved[1])
-            if channel == "map":
-                self.receiver = MapReceiver(self.codec, self._initial)
         return out
 
     def _outcome(self, channel: str, peer: int, data: bytes) -> str:
-        if channel in ("badkey", "badquery"):
+        if channel == "badkey":
             return "malformed"  # ZenohBus.malformed, status "malformed_keys"
-        try:
-            if channel == "map":  # AgentDaemon._on_map
-                self.receiver.receive(self.codec.open(data, sender=peer, kinds=MAP_KINDS))
-            elif channel in ("ack", "query"):  # AgentDaemon._on_incoming
-                self.codec.open(data, sender=peer, kinds=CONTROL_KINDS)
-            else:  # Node._on_table
-                env = self.node_codec.decode_control(data, sender=OPERATOR, kind="link_table")
-                try:
-                    table = LinkTable.from_edges(env.body["edges"], default=self.table.default, version=env.version)
-                except UdonError:  # as Node: booked bad_body, though the codec already took its seq
-                    return "bad_body"
-                return "adopted" if table.newer_than(self.table) else "accepted"
-        except NeedSnapshot:
-            return "need_snapshot"
+        if channel in ("map", "ack"):  # AgentDaemon: the member's protocol
+            incoming = self.protocol.receive(peer, "map" if channel == "map" else "control", data, 0.0)
+            if incoming.rejection is not None:
+                return incoming.rejection.reason_code
+            return "need_snapshot" if incoming.replies else "accepted"
+        try:  # Node._on_table
+            env = self.node_codec.decode_control(data, sender=OPERATOR, kind="link_table")
         except Rejected as err:
-            if channel == "ctl" and err.reason_code in BENIGN:
-                return f"ignored:{err.reason_code}"  # Node.ignored
-            return err.reason_code
-        return "accepted"
+            return f"ignored:{err.reason_code}" if err.reason_code in BENIGN else err.reason_code  # Node.ignored
+        try:
+            table = LinkTable.from_edges(env.body["edges"], default=self.table.default, version=env.version)
+        except UdonError:  # as Node: booked bad_body, though the codec already took its seq
+            return "bad_body"
+        return "adopted" if table.newer_than(self.table) else "accepted"
 
 
 # -- bad messages ---------------------------------------------------------------------------------------------------
@@ -164,13 +157,14 @@ class Forger:
         self._as: dict[tuple[int, int], bytes] = {}  # (map index, sender) -> that map re-signed as the sender
         self.primers: dict[tuple[str, int], bytes] = {}  # (channel, peer) -> accepted control message
         self.made = 0  # bad messages made
+        self.probes = 0  # probes made
         self.filtered: Counter[str] = Counter()  # "channel:label->outcome" made but not sent
         generic = ("truncate_short", "truncate", "bitflip", "extend", "wrong_key", "garbage", "forged_sender",
                    "schema", "team", "kind", "envelope", "junk", "wrong_kind")
         body = {"map": ("version_zero", "body_keys", "body_types", "shape", "initial", "dtype", "lattice_step",
                         "base_window", "nnz_bomb", "nnz_over", "zstd_truncate", "zstd_flip", "zstd_bomb",
                         "zstd_length", "non_finite", "index_range", "index_order", "lattice_code"),
-                "ack": ("control_body", "replay", "stale"), "query": ("control_body", "replay", "stale"),
+                "ack": ("control_body", "replay", "stale"),
                 "ctl": ("table_body", "table_edge", "table_signer")}
         self.labels = {ch: generic + extra for ch, extra in body.items()}
 
@@ -187,8 +181,6 @@ class Forger:
             return keys.map_msg(self.team, AGENT, peer)
         if channel == "ack":
             return keys.ack(self.team, AGENT, peer)
-        if channel == "query":
-            return f"{keys.snapshot(self.team, AGENT)}?from={peer}"
         return keys.ctl_link(self.team, int(self.rng.integers(0, 3)), self.pick((None, 0, 1, 2)))
 
     # valid messages of each channel, from ``peer``
@@ -198,10 +190,9 @@ class Forger:
             if (i, peer) not in self._as:
                 self._as[(i, peer)] = resign(self._maps[i], lambda e: e.update(sender=peer), self.key)
             return self._as[(i, peer)]
-        if channel == "ack":
-            return self.codec(peer).encode_control("ack", self.held(), version=3)
-        if channel == "query":
-            return self.codec(peer).encode_control("snapshot_request", self.held(), version=3)
+        if channel == "ack":  # acks and snapshot requests come on the ack key
+            kind = self.pick(("ack", "ack", "snapshot_request"))
+            return self.codec(peer).encode_control(kind, self.held(), version=3)
         edge = {"src": 1, "dst": AGENT, "success": 0.5, "rate_bytes_per_s": 1e6, "latency_s": 0.01, "up": True}
         version = int(self.rng.integers(1, 99))  # newer than the agent's table: never sent as it is
         return self.codec(OPERATOR).encode_control("link_table", {"edges": [edge]}, version=version)
@@ -213,7 +204,7 @@ class Forger:
         """One accepted control message per control channel and sender, so that their replays exist. A link
         table of version 0 without edges is the agent's own table again: accepted, not adopted."""
         out = []
-        for channel, kind in (("ack", "ack"), ("query", "snapshot_request"), ("ctl", "link_table")):
+        for channel, kind in (("ack", "ack"), ("ctl", "link_table")):
             for peer in SENDERS[channel]:
                 if channel == "ctl":
                     data = self.codec(OPERATOR).encode_control("link_table", {"edges": []}, version=0)
@@ -242,7 +233,8 @@ class Forger:
     def probe(self) -> Msg:
         """A message the agent rejects without booking it under ``rejections``: an old link table (``ignored``) or a
         key outside the layout (``malformed_keys``)."""
-        what = self.pick(("ctl_replay", "ctl_stale", "badkey", "badquery"))
+        what = ("ctl_replay", "badkey", "ctl_stale")[self.probes % 3]  # in turn: each kind shows in a short run
+        self.probes += 1
         if what in ("ctl_replay", "ctl_stale"):
             primer = self.primers[("ctl", OPERATOR)]
             data = primer if what == "ctl_replay" else resign(primer, lambda e: e.update(
@@ -250,13 +242,8 @@ class Forger:
             return Msg("ctl", self.key_of("ctl", OPERATOR), OPERATOR, data, what,
                        self.shadow.outcome("ctl", OPERATOR, data))
         data = self.valid("map", 1)[: int(self.rng.integers(1, 200))]
-        if what == "badkey":  # ids keys.parse refuses
-            bad_id, kind = self.pick(("x", "01", "-1", str(OPERATOR), str(10**9))), self.pick(("map", "ack"))
-            return Msg("badkey", f"udon/{self.team}/{kind}/{AGENT}/{bad_id}", -1, data, what, "malformed")
-        # no requester the bus can read (it parses `from` with int(): "01" or "+1" would be agent 1)
-        bad_from = self.pick(("", "x", "-1", "1.0", str(OPERATOR), str(10**9)))
-        selector = keys.snapshot(self.team, AGENT) + self.pick(("", f"?from={bad_from}", "?to=1"))
-        return Msg("badquery", selector, -1, data, what, "malformed")
+        bad_id, kind = self.pick(("x", "01", "-1", str(OPERATOR), str(10**9))), self.pick(("map", "ack"))  # ids
+        return Msg("badkey", f"udon/{self.team}/{kind}/{AGENT}/{bad_id}", -1, data, what, "malformed")  # keys refuses
 
     def batches(self, total: int, probe_every: int) -> Iterator[list[Msg]]:
         """Batches of bad messages, ``total`` in all: PER_BATCH per channel (one map per key sender) in a random
@@ -273,7 +260,7 @@ class Forger:
 
     # -- mutations: (a valid message of the channel, channel, peer) -> bad bytes ------------------------------------
     def _m_truncate_short(self, src, ch, peer):
-        return src[: int(self.rng.integers(1 if ch == "query" else 0, TAG + 1))]  # a query needs a payload
+        return src[: int(self.rng.integers(0, TAG + 1))]
 
     def _m_truncate(self, src, ch, peer):
         return src[: int(self.rng.integers(TAG + 1, len(src)))]

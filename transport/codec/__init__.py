@@ -8,7 +8,6 @@ Typical use by a driver (the in-process simulator or the Zenoh daemon), for loca
     env = codec.open(data, sender=peer_from_key)                      # bytes in: Rejected on anything wrong
     if env.kind in MAP_KINDS:     agent.receive(peer, receiver.receive(env)); bus.put(receiver.ack_for(peer))
     elif env.kind in ("ack", "snapshot_request"): sender.on_ack(env)
-    elif env.kind == "steps":     agent.receive_steps(peer, decode_steps(env, i))  # UDON's matched steps
     else:                         handle(env.kind, env.body)          # status, link_ctl, link_query, link_table
 
 Byte layout and the base-selection protocol: docs/wire-format.md.
@@ -19,7 +18,6 @@ from transport.codec.envelope import CONTROL_SCHEMAS, KINDS, MAP_KINDS, Codec, E
 from transport.codec.errors import REASONS, NeedSnapshot, Rejected, RejectionLog
 from transport.codec.receiver import MapReceiver
 from transport.codec.sender import MapSender
-from transport.codec.steps import decode_steps, encode_steps
 
 __all__ = [
     "CONTROL_SCHEMAS",
@@ -34,7 +32,5 @@ __all__ = [
     "NeedSnapshot",
     "Rejected",
     "RejectionLog",
-    "decode_steps",
-    "encode_steps",
     "load_team_key",
 ]

@@ -7,7 +7,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from udon_mesh.errors import ConfigError
+from udon_common.errors import ConfigError
 
 SCHEMA_VERSIONS = (1,)  # envelope schema versions this codec speaks (docs/wire-format.md)
 QUANTIZE_MODES = ("none", "fp16", "lattice")
@@ -22,20 +22,22 @@ class CodecConfig:
 
     team: str = "udon"  # team name, in every envelope; messages of other teams are rejected
     schema_version: int = 1  # envelope schema written (and the only one read); see SCHEMA_VERSIONS
-    quantize: str = "none"  # "none": exact float32 maps; "fp16": float16 of (theta - initial); "lattice": theta
-    # rounded to theta0 + lattice_step * integer (error <= lattice_step / 2, not accumulating); bounds in wire-format.md
+    # map values on the wire: "none" (exact float32), "fp16" (float16 of theta - Theta_initial) or "lattice" (theta
+    # rounded to Theta_initial + lattice_step x integer: error <= lattice_step / 2, never accumulating; wire-format.md)
+    quantize: str = "none"
     lattice_step: float = 0.2  # theta lattice spacing; bench_compression: <= 0.2 keeps completion within 0.12 points
     counter_step: int = 32  # lattice mode only: counters sent as multiples of this (error <= counter_step / 2)
-    max_message_bytes: int = 32 * 2**20  # longest accepted message; a full fp32 snapshot of a dense 1.9M x 2 map
-    # compresses to ~13 MB, so 32 MiB leaves room while bounding what a peer can make us hold
+    # longest accepted message (a full float32 snapshot of a dense 1.9M x 2 map compresses to ~13 MB)
+    max_message_bytes: int = 32 * 2**20
     max_decompressed_bytes: int = 64 * 2**20  # longest accepted decompressed payload (a dense map needs <= ~40 MB)
     zstd_level: int = 1  # same ratio as level 3 on the byte-planed sections (bench_codec), about twice as fast
     history_versions: int = 64  # a sender can delta against any of its last this-many encoded versions
     history_bytes: int = 64 * 2**20  # ... as long as their undo log fits in this many bytes (sender and receiver)
-    history_maps: float = 5.0  # ... and in this many raw maps (theta + counters as float32 + int32, P * F * 8 bytes):
-    # a small map keeps a small log (8 agents of a 65k x 2 map: ~5 MB per log, not 64 MiB; bench_soak)
-    backend: str = "auto"  # this agent's own choice, no byte changes: "auto" (compiled kernel when it builds, else
-    # numpy after one warning), "cpp" (compiled, or an error) or "numpy" (transport/codec/kernels.py)
+    # ... and in this many raw maps (theta + counters as float32 + int32, P * F * 8 bytes): a small map keeps a small log
+    history_maps: float = 5.0
+    # this agent's own choice, no byte changes: "auto" (compiled kernel when it builds, else numpy after one warning),
+    # "cpp" (compiled, or an error) or "numpy" (transport/codec/kernels.py)
+    backend: str = "auto"
 
     def history_cap(self, elements: int) -> int:
         """Bytes an undo log may hold for a map of ``elements`` (P * F) values: history_bytes, or history_maps raw

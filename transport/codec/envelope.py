@@ -22,7 +22,6 @@ TAG_BYTES = 32
 MAP_KINDS = ("map", "snapshot")  # bodies are map payloads, checked by MapReceiver
 MAX_AGENT_ID = 10**9 - 1  # as in transport/keys.py
 MAX_HELD = 65  # versions listed in an ack: a sender's history window (<= 64) plus its current version
-MAX_STEP_PAIRS = 64  # pairs in a "steps" message: one per round of udon_mesh.consensus.messages.STEP_WINDOW
 _ENVELOPE_KEYS = {"schema", "team", "sender", "kind", "version", "seq", "ts", "body"}
 
 
@@ -73,13 +72,6 @@ def _versions(v: Any) -> str | None:
         return f"must be a list of at most {MAX_HELD} versions"
     bad = [x for x in v if _int(0, 2**63 - 1)(x)]
     return f"has non-version entries {bad[:3]}" if bad else None
-
-
-def _pairs(v: Any) -> str | None:
-    if not isinstance(v, list) or len(v) > MAX_STEP_PAIRS:
-        return f"must be a list of at most {MAX_STEP_PAIRS} version pairs"
-    bad = [x for x in v if not isinstance(x, list) or len(x) != 2 or any(_int(0, 2**63 - 1)(e) for e in x)]
-    return f"has entries that are not [version, version]: {bad[:3]}" if bad else None
 
 
 def _plain(v: Any, depth: int = 0) -> str | None:
@@ -133,11 +125,6 @@ CONTROL_SCHEMAS: dict[str, tuple[dict[str, tuple[Callable[[Any], str | None], bo
     "ack": (_HELD_SCHEMA, True),
     # receiver -> sender's queryable: "send me a snapshot; I hold `held`" (same fields as ack)
     "snapshot_request": (_HELD_SCHEMA, True),
-    # UDON's matched steps, sender -> target: "my rounds below `round` are final; on our edge I took Eq. (6) steps
-    # for these [my version, your version] pairs; my duals' life is `life`, yours that I count from `peer_life`"
-    # (udon_mesh.consensus.messages.StepRecord)
-    "steps": ({"target": (_AGENT, True), "round": (_COUNT, True), "pairs": (_pairs, True), "life": (_COUNT, True),
-               "peer_life": (_COUNT, True)}, True),
     "status": (
         {
             "round": (_COUNT, True),

@@ -33,7 +33,7 @@ from transport.codec.quantize import (
     lattice_recover,
     lattice_values,
 )
-from udon_mesh.jit import JitExtension
+from udon_common.jit import JitExtension
 
 _EXTENSION = JitExtension(
     # no FMA contraction (the float rounding of numpy); no traps (selects vectorise; results are the same)

@@ -21,7 +21,7 @@ from transport.codec.config import MAX_LATTICE_CODE
 from transport.codec.envelope import Codec
 from transport.codec.history import Lattice, Scratch, UndoLog
 from transport.codec.kernels import kernels_for
-from udon_mesh.consensus.messages import MapMessage
+from transport.messages import MapMessage
 
 _PAYLOAD_KEYS = {"epoch", "base", "window", "init", "shape", "values", "counters", "nnz", "zstd"}
 # exact float32 theta | float16 of (theta - initial theta) | zigzag of lattice-code differences against the base

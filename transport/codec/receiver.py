@@ -25,8 +25,8 @@ from transport.codec.maps import (
     _MapEnd,
 )
 from transport.codec.quantize import dequantize_fp16
-from udon_mesh.consensus.messages import MapMessage
-from udon_mesh.errors import CheckpointError
+from transport.messages import MapMessage
+from udon_common.errors import CheckpointError
 
 
 @dataclass

@@ -22,8 +22,8 @@ from transport.codec.quantize import (
     lattice_codes,
     lattice_values,
 )
-from udon_mesh.consensus.messages import MapMessage
-from udon_mesh.errors import ConfigError
+from transport.messages import MapMessage
+from udon_common.errors import ConfigError
 
 
 class MapSender(_MapEnd):

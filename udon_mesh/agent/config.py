@@ -3,7 +3,8 @@
 Sections (full schema with every key, default and source: docs/agents-toml.md)::
 
     [team]        name, n_agents, method, seed, split        -> TeamSection
-    [mapping]     rays_per_step, primal_steps (B), rho, lr... -> MappingSection (+ [mapping.grid] -> GridConfig)
+    [map.*]       grid, decoder, render, loss, mapper         -> udon_mesh.config.MapConfig (the same on every robot)
+    [consensus]   rho, primal_steps (B), silent_edges, ...    -> udon_mesh.consensus.config.ConsensusConfig
     [codec]       quantize, zstd_level, limits, history       -> transport.codec.CodecConfig
     [checkpoint]  dir, every_rounds                           -> CheckpointSection
     [daemon]      threads, pacing, status/log periods, ...    -> DaemonSection
@@ -13,7 +14,8 @@ Sections (full schema with every key, default and source: docs/agents-toml.md)::
     [links]       transport.link.LinkTable (initial link policy)
 
 Unknown sections and keys and wrong types are :class:`ConfigError` naming the key and the file. Relative paths
-written in agents.toml are relative to its folder; paths given on the command line to the current folder.
+written in agents.toml are relative to its folder; paths given on the command line to the current folder. The
+reference (docs/agents-toml.md) is generated from these dataclasses: ``udon_mesh.agent.reference``.
 """
 
 from __future__ import annotations
@@ -29,8 +31,8 @@ from transport.codec import CodecConfig
 from transport.config import TransportConfig, load_link_table, transport_config_from_dict
 from transport.link import LinkTable
 from udon_mesh.agent.checkpoint import checkpoint_path
-from udon_mesh.conf_parse import parse_dataclass
-from udon_mesh.config import GridConfig, MapConfig, MapperConfig
+from udon_common.conf import parse_dataclass
+from udon_mesh.config import MapConfig
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import METHODS
 from udon_mesh.data.registry import DatasetEntry, load_dataset_entries
@@ -45,11 +47,11 @@ _DEVICE = re.compile(r"^(cpu|cuda(:[0-9]+)?)$")
 
 @dataclass(frozen=True)
 class TeamSection:
-    """``[team]``: who the team is and which algorithm it runs (the same on every robot)."""
+    """Who the team is and which algorithm it runs (the same on every robot)."""
 
-    name: str | None = None  # team name in every Zenoh key; None: transport.team (default "udon")
+    name: str | None = None  # team name in every Zenoh key; unset: transport.team (default "udon")
     n_agents: int = 3  # robots in the team, ids 0..n_agents-1 (UDON Table I: 3 agents)
-    method: str = "udon"  # consensus method, one of udon_mesh.consensus.factory.METHODS
+    method: str = "udon"  # consensus method: udon, ramen, cadmm, macim, none or centralized
     seed: int = 0  # team seed: the common initial map Theta_initial (grid_seed) and ray sampling
     split: SplitConfig = field(default_factory=SplitConfig)  # how the trajectory is divided among the robots
 
@@ -63,46 +65,10 @@ class TeamSection:
 
 
 @dataclass(frozen=True)
-class MappingSection:
-    """``[mapping]``: overrides of the map and training defaults (udon_mesh.config, consensus.config)."""
-
-    rays_per_step: int = MapperConfig.rays_per_step  # rays per primal step (Co-SLAM n_rays_h 2048)
-    primal_steps: int = ConsensusConfig.primal_steps  # B of Algorithm 1 (UDON/RAMEN `mapping.iters: 10`)
-    rho: float = ConsensusConfig.rho  # consensus step size (UDON/RAMEN `multi_agents.rho: 0.0001`)
-    beta_l: float | None = None  # lower Eq. (5) weight; None: rho / 1000 (UDON code)
-    beta_u: float | None = None  # upper Eq. (5) weight; None: rho (UDON code)
-    silent_edges: str = ConsensusConfig.silent_edges  # UDON: "anchor" or "drop" (the paper; consensus.config)
-    # UDON: keep an edge's dual step only when both ends took it for the same two maps (needs [daemon] schedule =
-    # "synchronous"; consensus.config)
-    matched_steps: bool = ConsensusConfig.matched_steps
-    lr: float = MapperConfig.lr  # Adam learning rate of the grid (Co-SLAM 0.01)
-    keyframe_every: int = MapperConfig.keyframe_every  # every k-th frame is a keyframe (Co-SLAM 5)
-    keyframe_pixel_fraction: float = MapperConfig.keyframe_pixel_fraction  # pixels kept per keyframe (Co-SLAM 5%)
-    current_frame_fraction: float = MapperConfig.current_frame_fraction  # batch share of the newest frame
-    decoders: str | None = None  # decoders.pt (relative to agents.toml); None: the packaged decoders
-    grid: GridConfig = field(default_factory=GridConfig)  # [mapping.grid]: the hash grid, same on every robot
-
-    def __post_init__(self) -> None:
-        for name in ("rays_per_step", "keyframe_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not self.lr > 0:
-            raise ValueError(f"lr must be > 0 (Co-SLAM 0.01), got {self.lr}")
-        for name in ("keyframe_pixel_fraction", "current_frame_fraction"):
-            if not 0.0 < getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must be in (0, 1], got {getattr(self, name)}")
-        self.consensus()  # rho / beta / B range checks
-
-    def consensus(self) -> ConsensusConfig:
-        return ConsensusConfig(rho=self.rho, beta_l=self.beta_l, beta_u=self.beta_u, primal_steps=self.primal_steps,
-                               silent_edges=self.silent_edges, matched_steps=self.matched_steps)
-
-
-@dataclass(frozen=True)
 class CheckpointSection:
-    """``[checkpoint]``: where and how often each agent writes ``agent_<id>.ckpt``."""
+    """Where and how often each agent writes ``agent_<id>.ckpt`` (udon_mesh/agent/checkpoint.py)."""
 
-    dir: str | None = None  # folder (relative to agents.toml); None: runs/<team>/checkpoints in the current folder
+    dir: str | None = None  # folder (relative to agents.toml); unset: runs/<team>/checkpoints in the current folder
     every_rounds: int = 25  # K: write every K rounds (and on SIGINT/SIGTERM); 0: only on exit
 
     def __post_init__(self) -> None:
@@ -110,38 +76,24 @@ class CheckpointSection:
             raise ValueError(f"every_rounds must be >= 0 (0: only on exit), got {self.every_rounds}")
 
 
-DAEMON_SCHEDULES = ("free", "synchronous")  # [daemon] schedule
-
-
 @dataclass(frozen=True)
 class DaemonSection:
-    """``[daemon]``: how an udon-agent process paces itself and reports."""
+    """How an udon-agent process paces itself and reports."""
 
     threads: int = 2  # torch CPU threads (as udon map / udon sim)
     round_period_s: float = 0.0  # minimum seconds per round (0: rounds back to back, as fast as it maps)
-    # "free": each round starts when the last one (and its round_period_s) is over; "synchronous": rounds start on
-    # the wall clock's multiples of round_period_s, so every agent sends in the same slot, and take the peers' maps
-    # listen_s after sending (the simulator's schedule = "synchronous"; clocks kept in step, e.g. by NTP)
-    schedule: str = "free"
-    listen_s: float = 0.05  # "synchronous": seconds between sending a round's maps and taking the peers'
     status_period_s: float = 1.0  # seconds between status messages on udon/<team>/status/<id>
     log_period_s: float = 1.0  # at most one round line per this many seconds (every round when rounds are slower)
     snapshot_every_rounds: int = 5  # re-encode the snapshot served on udon/<team>/snapshot/<id> every k rounds
-    snapshot_timeout_s: float = 2.0  # how long a snapshot fetch (after NeedSnapshot) waits for the peer
-    rounds: int | None = None  # stop once the agent has completed this many rounds (None: run until stopped)
-    duration_s: float | None = None  # stop after this many seconds of this process (None: run until stopped)
+    rounds: int | None = None  # stop once the agent has completed this many rounds (unset: run until stopped)
+    duration_s: float | None = None  # stop after this many seconds of this process (unset: run until stopped)
 
     def __post_init__(self) -> None:
         if self.threads < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
-        for name in ("round_period_s", "status_period_s", "log_period_s", "snapshot_timeout_s", "listen_s"):
+        for name in ("round_period_s", "status_period_s", "log_period_s"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0 seconds, got {getattr(self, name)}")
-        if self.schedule not in DAEMON_SCHEDULES:
-            raise ValueError(f"schedule must be one of {', '.join(DAEMON_SCHEDULES)}, got {self.schedule!r}")
-        if self.schedule == "synchronous" and not self.listen_s < self.round_period_s:
-            raise ValueError(f'schedule = "synchronous" needs round_period_s > listen_s (the slot each round starts '
-                             f"in, e.g. 0.5), got round_period_s = {self.round_period_s} and listen_s = {self.listen_s}")
         if self.snapshot_every_rounds < 1:
             raise ValueError(f"snapshot_every_rounds must be >= 1, got {self.snapshot_every_rounds}")
         if self.rounds is not None and self.rounds < 0:
@@ -172,7 +124,8 @@ class TeamConfig:
     """The whole agents.toml, parsed and checked."""
 
     team: TeamSection = field(default_factory=TeamSection)
-    mapping: MappingSection = field(default_factory=MappingSection)
+    map: MapConfig = field(default_factory=MapConfig)  # the map and its training (ray seed and device per robot)
+    consensus: ConsensusConfig = field(default_factory=ConsensusConfig)
     codec: CodecConfig = field(default_factory=CodecConfig)  # its team is the team name
     checkpoint: CheckpointSection = field(default_factory=CheckpointSection)
     daemon: DaemonSection = field(default_factory=DaemonSection)
@@ -193,21 +146,12 @@ class TeamConfig:
         return next((a for a in self.agents if a.id == agent_id), AgentEntry(id=agent_id))
 
     def map_config(self, agent_id: int, device: str = "cpu") -> MapConfig:
-        """Agent ``agent_id``'s MapConfig: the defaults with [mapping] applied; ray seed = seed * 1000 + id (as
-        the simulator)."""
-        m, base = self.mapping, MapConfig()
-        return replace(
-            base,
-            grid=m.grid,
-            decoder=replace(base.decoder, path=m.decoders),
-            mapper=replace(base.mapper, rays_per_step=m.rays_per_step, lr=m.lr, keyframe_every=m.keyframe_every,
-                           keyframe_pixel_fraction=m.keyframe_pixel_fraction,
-                           current_frame_fraction=m.current_frame_fraction,
-                           seed=self.team.seed * 1000 + agent_id, device=device),
-        )
+        """Agent ``agent_id``'s MapConfig: [map] with the ray seed team.seed * 1000 + id (as the simulator) and
+        ``device``."""
+        return replace(self.map, mapper=replace(self.map.mapper, seed=self.team.seed * 1000 + agent_id, device=device))
 
     def consensus_config(self) -> ConsensusConfig:
-        return self.mapping.consensus()
+        return self.consensus
 
     def checkpoint_dir(self) -> Path:
         """[checkpoint].dir (relative to agents.toml), else runs/<team>/checkpoints in the current folder."""
@@ -269,7 +213,8 @@ def daemon_config(team: TeamConfig, agent_id: int, dataset: str, *, listen: list
 
 
 # -- parsing ---------------------------------------------------------------------------------------------------
-_SECTIONS = ("team", "mapping", "codec", "checkpoint", "daemon", "agents", "datasets", "transport", "links")
+_SECTIONS = ("team", "map", "consensus", "codec", "checkpoint", "daemon", "agents", "datasets", "transport", "links")
+DRIVER_SET = {"seed": "the ray seed is team.seed * 1000 + the agent id", "device": "set [[agents]] device or --device"}
 
 
 def load_team_config(path: str | Path | None) -> TeamConfig:
@@ -291,13 +236,15 @@ def load_team_config(path: str | Path | None) -> TeamConfig:
 def team_config_from_dict(doc: dict[str, Any], *, file: str | Path) -> TeamConfig:
     """:func:`load_team_config` for a document already read (``file`` names it in errors, anchors paths)."""
     unknown = sorted(set(doc) - set(_SECTIONS) - set(FOREIGN_SECTIONS))
+    if "mapping" in unknown:
+        raise ConfigError(f"{file}: [mapping] is now [map.mapper] (rays_per_step, lr, keyframes...), [map.grid] and "
+                          "[consensus] (rho, primal_steps, silent_edges); see docs/agents-toml.md")
     if unknown:
         raise ConfigError(f"{file}: unknown section [{unknown[0]}]; known sections are: {', '.join(_SECTIONS)} "
                           "(docs/agents-toml.md)")
     team = parse_dataclass(TeamSection, doc.get("team", {}), where="team", file=file)
-    mapping = parse_dataclass(MappingSection, doc.get("mapping", {}), where="mapping", file=file)
-    if mapping.decoders is not None:
-        mapping = replace(mapping, decoders=str(_relative_to_file(mapping.decoders, file)))
+    map_cfg = _map_section(doc.get("map", {}), file)
+    consensus = parse_dataclass(ConsensusConfig, doc.get("consensus", {}), where="consensus", file=file)
     codec_table = doc.get("codec", {})
     if isinstance(codec_table, dict) and "team" in codec_table:
         raise ConfigError(f"{file}: 'codec.team' is not a setting: the codec signs with the team name "
@@ -313,14 +260,23 @@ def team_config_from_dict(doc: dict[str, Any], *, file: str | Path) -> TeamConfi
             raise ConfigError(f"{file}: team.name = {team.name!r} but transport.team = {transport.team!r}; "
                               "they name the same thing: keep one of them (or make them equal)")
         transport = replace(transport, team=team.name)
-    if mapping.matched_steps and daemon.schedule != "synchronous":
-        raise ConfigError(f"{file}: mapping.matched_steps = true needs [daemon] schedule = \"synchronous\" (rounds on "
-                          "a common clock; otherwise the two ends of an edge never step on the same two maps)")
     return TeamConfig(
-        team=team, mapping=mapping, codec=replace(codec, team=transport.team), checkpoint=checkpoint, daemon=daemon,
+        team=team, map=map_cfg, consensus=consensus, codec=replace(codec, team=transport.team), checkpoint=checkpoint, daemon=daemon,
         agents=agents, datasets=load_dataset_entries(doc, Path(file)), transport=transport,
         links=load_link_table(file), file=str(file),
     )
+
+
+def _map_section(table: Any, file: str | Path) -> MapConfig:
+    """[map] and its sub-tables; the driver-set mapper keys are refused, a decoder path is relative to the file."""
+    mapper = table.get("mapper", {}) if isinstance(table, dict) else {}
+    for key, why in DRIVER_SET.items():
+        if isinstance(mapper, dict) and key in mapper:
+            raise ConfigError(f"{file}: 'map.mapper.{key}' is not a setting of the file: {why}")
+    cfg = parse_dataclass(MapConfig, table, where="map", file=file)
+    if cfg.decoder.path is not None:
+        cfg = replace(cfg, decoder=replace(cfg.decoder, path=str(_relative_to_file(cfg.decoder.path, file))))
+    return cfg
 
 
 def _agent_entries(value: Any, team: TeamSection, file: str | Path) -> tuple[AgentEntry, ...]:

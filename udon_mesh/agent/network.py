@@ -1,41 +1,31 @@
 """The agent's network thread: owns the :class:`transport.node.Node` and only moves bytes.
 
-The agent thread (AgentDaemon) hands it map and ack bytes and snapshot requests through a queue and reads what
-arrived through another, so link shaping, udon-link policy changes and status messages keep their timing however
-long a mapping round takes. Snapshot fetches (blocking Zenoh queries) run here too, never on the agent thread.
+The agent thread (AgentDaemon) hands it map and control bytes through a queue and reads what arrived through
+another, so link shaping, udon-link policy changes and status messages keep their timing however long a mapping
+round takes.
 """
 
 from __future__ import annotations
 
 import queue
 import threading
-from dataclasses import dataclass
 from typing import Any
 
 from transport.bus import PeerEvent, Received
 from transport.node import Node
 
 
-@dataclass(frozen=True)
-class SnapshotReply:
-    """The answer of ``peer``'s snapshot queryable (None: no answer in time, or the edge is down)."""
-
-    peer: int
-    data: bytes | None
-
-
 class Network(threading.Thread):
     """The network thread: owns the Node; the agent thread hands it bytes and reads what arrived."""
 
-    def __init__(self, node: Node, *, snapshot_timeout_s: float, poll_s: float = 0.05) -> None:
+    def __init__(self, node: Node, *, poll_s: float = 0.05) -> None:
         super().__init__(name=f"udon-agent-{node.me}-network", daemon=True)
         self.node = node
         self.error: BaseException | None = None
         self.bytes_in = self.bytes_out = 0  # Node's totals, refreshed with every status message
-        self._snapshot_timeout_s = snapshot_timeout_s
         self._poll_s = poll_s
         self._out: queue.SimpleQueue = queue.SimpleQueue()  # (action, peer, payload) from the agent thread
-        self._in: queue.SimpleQueue = queue.SimpleQueue()  # acks, snapshot requests, PeerEvent, SnapshotReply
+        self._in: queue.SimpleQueue = queue.SimpleQueue()  # control messages and PeerEvents
         self._maps: dict[int, Received] = {}  # the newest map of each peer not taken yet (older ones are useless)
         self._maps_lock = threading.Lock()
         self.superseded = 0  # maps replaced by a newer one of the same peer before the agent took them
@@ -49,10 +39,6 @@ class Network(threading.Thread):
     def send_ack(self, peer: int, data: bytes) -> None:
         self._out.put(("ack", peer, data))
 
-    def fetch_snapshot(self, peer: int, request: bytes) -> None:
-        """Ask ``peer``'s snapshot queryable; the answer comes back through :meth:`take` as SnapshotReply."""
-        self._out.put(("snapshot", peer, request))
-
     def note_rejected(self, peer: int, reason: str) -> None:
         self._out.put(("rejected", peer, reason))
 
@@ -63,7 +49,7 @@ class Network(threading.Thread):
     def peers(self) -> set[int]:
         return self.node.peers()  # the bus guards its peer set with a lock
 
-    def take(self) -> list[Received | PeerEvent | SnapshotReply]:
+    def take(self) -> list[Received | PeerEvent]:
         """What arrived since the last call, in arrival order, then the newest map of each peer.
 
         Only a peer's newest map matters (the agent keeps the newest per peer, and the sender deltas against
@@ -115,8 +101,6 @@ class Network(threading.Thread):
                 self.node.send_map(peer, payload)
             elif action == "ack":
                 self.node.send_ack(peer, payload)
-            elif action == "snapshot":
-                self._in.put(SnapshotReply(peer, self.node.get_snapshot(peer, self._snapshot_timeout_s, payload)))
             else:
                 self.node.note_rejected(peer, payload)
 

@@ -8,31 +8,34 @@ import typer
 from rich.console import Console
 
 from udon_mesh.cli.common import eprint, user_errors
+from udon_mesh.cli.options import ConfigOptions, Opt
 from udon_mesh.consensus.factory import METHODS
 from udon_mesh.demo import EXIT_OK, PROFILES, DemoConfig, run_demo
 from udon_mesh.evaluation.tables import metrics_rich_table
 
 
-def demo_command(
-    agents: int = typer.Option(3, "--agents", "-n", help="Agent processes to start."),
-    success_rate: float = typer.Option(0.05, "--success-rate", "-s",
-                                       help="Delivery probability of every message on every edge (0.05 = 5%)."),
-    method: str = typer.Option("udon", "--method", "-m", help=f"One of: {', '.join(METHODS)}."),
-    duration: float = typer.Option(None, "--duration", "-t", help="Seconds of mapping once every agent is up "
-                                   f"(default: {', '.join(f'{k} {p.duration_s:g}' for k, p in PROFILES.items())})."),
-    out: Path = typer.Option(None, "--out", "-o", help="Output folder (default: runs/demo/<run name>)."),
-    profile: str = typer.Option("default", "--profile", "-p", help=f"Scene and map sizes: {', '.join(PROFILES)} "
-                                "(quick: a tiny room and map, seconds per run)."),
-    seed: int = typer.Option(0, "--seed", help="Team seed (initial map, ray sampling, link draws)."),
-    threads: int = typer.Option(1, "--threads", help="torch threads per agent process."),
-    startup_timeout: float = typer.Option(180.0, "--startup-timeout", help="Seconds for every agent to come up."),
-) -> None:
+DEMO_OPTIONS = ConfigOptions(DemoConfig, {
+    "n_agents": Opt("--agents", "-n"),
+    "success_rate": Opt("--success-rate", "-s"),
+    "method": Opt("--method", "-m", help=f"Consensus method: {', '.join(METHODS)}."),
+    "duration_s": Opt("--duration", "-t", help="Seconds of mapping once every agent is up (default: "
+                      f"{', '.join(f'{k} {p.duration_s:g}' for k, p in PROFILES.items())})."),
+    "out": Opt("--out", "-o", parse=Path, help="Output folder (default: runs/demo/<run name>)."),
+    "profile": Opt("--profile", "-p", help=f"Scene and map sizes: {', '.join(PROFILES)} (quick: a tiny room and "
+                   "map, seconds per run)."),
+    "seed": Opt("--seed"),
+    "threads": Opt("--threads"),
+    "startup_timeout_s": Opt("--startup-timeout"),
+})
+
+
+@DEMO_OPTIONS.command
+def demo_command(cfg: DemoConfig) -> None:
     """Start a team of agents on loopback (the built-in synthetic room, lossy links), map, then score and report.
 
     Exit status: 0 done, 1 an agent failed or the collection failed, 130 Ctrl-C, 143 SIGTERM/SIGHUP, 2 bad options.
     """
-    cfg = DemoConfig(n_agents=agents, success_rate=success_rate, method=method, profile=profile, duration_s=duration,
-                     out=out, seed=seed, threads=threads, startup_timeout_s=startup_timeout)
+    agents, method, success_rate = cfg.n_agents, cfg.method, cfg.success_rate
     result = run_demo(cfg)
     console = Console()
     if result.collected is not None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import typer
@@ -13,9 +14,8 @@ from udon_mesh.cli import demo as demo_cli
 from udon_mesh.cli import sim as sim_cli
 from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
 from udon_mesh.cli.map import MapRunConfig, run as run_map
-from udon_mesh.config import map_config_with
+from udon_mesh.cli.options import ConfigOptions, Opt
 from udon_mesh.data.registry import open_dataset
-from udon_mesh.evaluation.evaluate import EvalConfig
 
 app = typer.Typer(
     help="udon-mesh: multi-robot neural implicit mapping (UDON) over lossy, low-bandwidth links.",
@@ -28,35 +28,38 @@ bench_cli.register(app)
 demo_cli.register(app)
 
 
+MAP_OPTIONS = ConfigOptions(MapRunConfig, {
+    "dataset": Opt("--dataset", "-d"),
+    "out": Opt("--out", "-o"),
+    "frames": Opt("--frames"),
+    "stride": Opt("--stride"),
+    "steps_per_frame": Opt("--steps-per-frame"),
+    "final_steps": Opt("--final-steps"),
+    "map.mapper.rays_per_step": Opt("--rays"),
+    "eval.mesh_voxel": Opt("--mesh-voxel"),
+    "kind": Opt("--kind"),
+    "downscale": Opt("--downscale"),
+    "map.decoder.path": Opt("--decoders"),
+    "map.mapper.device": Opt("--device"),
+    "threads": Opt("--threads"),
+    "map.mapper.seed": Opt("--seed", help="Seed of grid initialisation and ray sampling."),
+})
+
+
 @app.command("map")
 @user_errors
+@MAP_OPTIONS.command
 def map_command(
-    dataset: str = typer.Option("synthetic-room", "--dataset", "-d", help="Dataset name (agents.toml), folder, or synthetic-room."),
-    out: Path = typer.Option(Path("runs/map"), "--out", "-o", help="Output folder for mesh.ply and metrics.json."),
-    frames: str = typer.Option(None, "--frames", help="Frame range A:B (B exclusive). Default: every frame."),
-    stride: int = typer.Option(1, "--stride", help="Use every k-th frame of the range."),
-    steps_per_frame: int = typer.Option(10, "--steps-per-frame", help="Primal steps per streamed frame."),
-    final_steps: int = typer.Option(0, "--final-steps", help="Extra steps over the keyframe rays at the end."),
-    rays: int = typer.Option(None, "--rays", help="Rays per step (default 2048, Co-SLAM)."),
-    mesh_voxel: float = typer.Option(0.04, "--mesh-voxel", help="Marching-cubes voxel size in metres."),
+    cfg: MapRunConfig,
     no_cull: bool = typer.Option(False, "--no-cull", help="Score against the whole GT mesh (no frustum/occlusion culling)."),
-    kind: str = typer.Option(None, "--kind", help="Layout of a dataset folder (default: detected)."),
-    downscale: float = typer.Option(None, "--downscale", help="Shrink images and intrinsics (e.g. 4 for real data on CPU)."),
-    decoders: Path = typer.Option(None, "--decoders", help="Decoder file (default: the packaged pretrained decoders)."),
-    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
-    threads: int = typer.Option(2, "--threads", help="torch CPU threads."),
-    seed: int = typer.Option(0, "--seed", help="Seed of grid initialisation and ray sampling."),
     config: Path = CONFIG_OPTION,
 ) -> None:
     """Train one agent's map (the centralized reference when given every frame); write mesh.ply and metrics.json."""
     config_path = default_config_path(config)
-    map_cfg = map_config_with(str(decoders) if decoders else None, rays, device=device, seed=seed)
-    cfg = MapRunConfig(
-        dataset=dataset, out=str(out), frames=frames, stride=stride, steps_per_frame=steps_per_frame,
-        final_steps=final_steps, threads=threads, config_path=str(config_path) if config_path else None, kind=kind,
-        downscale=downscale, map=map_cfg, eval=EvalConfig(mesh_voxel=mesh_voxel, cull_gt="none" if no_cull else "frustum+occlusion"),
-    )
-    ds = open_dataset(dataset, config_path=config_path, kind=kind, downscale=downscale)
+    cfg = replace(cfg, config_path=str(config_path) if config_path else None,
+                  eval=replace(cfg.eval, cull_gt="none" if no_cull else cfg.eval.cull_gt))
+    dataset, out = cfg.dataset, Path(cfg.out)
+    ds = open_dataset(dataset, config_path=config_path, kind=cfg.kind, downscale=cfg.downscale)
     result = run_map(cfg, ds)
     console = Console()
     if result["has_ground_truth"]:

@@ -23,18 +23,18 @@ from udon_mesh.optim.train import map_frames
 class MapRunConfig:
     """One single-agent mapping run."""
 
-    dataset: str = "synthetic-room"  # name in agents.toml, a folder, or the built-in synthetic-room
-    out: str = "runs/map"
-    frames: str | None = None  # "A:B" (python slice, B exclusive) or None for every frame
+    dataset: str = "synthetic-room"  # dataset name (agents.toml), a folder, or the built-in synthetic-room
+    out: str = "runs/map"  # output folder for mesh.ply, map.pt and metrics.json
+    frames: str | None = None  # frame range A:B (B exclusive); unset: every frame
     stride: int = 1  # use every k-th frame of the range
-    steps_per_frame: int = 10  # primal steps per streamed frame
-    final_steps: int = 0  # extra steps over the keyframe buffer after the last frame
+    steps_per_frame: int = 10  # primal steps per streamed frame (the single-agent counterpart of B)
+    final_steps: int = 0  # extra steps over the keyframe rays after the last frame
     threads: int = 2  # torch CPU threads
     config_path: str | None = None  # agents.toml
-    kind: str | None = None  # dataset kind when `dataset` is a folder
-    downscale: float | None = None  # image downscale factor
-    map: MapConfig = field(default_factory=MapConfig)
-    eval: EvalConfig = field(default_factory=EvalConfig)
+    kind: str | None = None  # layout of a dataset folder; unset: detected
+    downscale: float | None = None  # shrink images and intrinsics by this factor (e.g. 4 for real data on CPU)
+    map: MapConfig = field(default_factory=MapConfig)  # the map and its training
+    eval: EvalConfig = field(default_factory=EvalConfig)  # how the map is meshed and scored
 
 
 def parse_frames(spec: str | None, n: int, stride: int = 1) -> list[int]:

@@ -9,13 +9,11 @@ from rich.console import Console
 
 from udon_mesh.cli.common import CONFIG_OPTION, ProgressLog, default_config_path, user_errors
 from udon_mesh.cli.map import parse_frames
-from udon_mesh.config import map_config_with
-from udon_mesh.consensus.config import ConsensusConfig
+from udon_mesh.cli.options import ConfigOptions, Opt
 from udon_mesh.consensus.factory import METHODS
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import FrameSubset
 from udon_mesh.errors import UdonError
-from udon_mesh.evaluation.evaluate import EvalConfig
 from udon_mesh.evaluation.tables import metrics_rich_table
 from udon_mesh.sim.config import Partition, SimConfig
 from udon_mesh.sim.run import simulate
@@ -47,71 +45,58 @@ def parse_partitions(text: str | None) -> tuple[Partition, ...]:
     return tuple(out)
 
 
+def parse_speeds(text: str) -> tuple[float, ...]:
+    """ "1,1,0.5" -> (1.0, 1.0, 0.5)."""
+    try:
+        return tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise UdonError(f"--speeds must be comma-separated numbers, got {text!r}") from None
+
+
+SIM_OPTIONS = ConfigOptions(SimConfig, {
+    "method": Opt("--method", "-m", help=f"Consensus method: {', '.join(METHODS)}."),
+    "n_agents": Opt("--agents", "-n"),
+    "success_rate": Opt("--success-rate", "-s"),
+    "rate_bytes_per_s": Opt("--rate", parse=parse_rate, help="Bandwidth cap per edge, e.g. 200kB/s (per simulated "
+                            "second; default unlimited)."),
+    "latency_s": Opt("--latency", parse=parse_duration, help="Added latency per message, e.g. 50ms."),
+    "symmetric_links": Opt("--symmetric-links"),
+    "schedule": Opt("--schedule"),
+    "graph": Opt("--graph"),
+    "edges": Opt("--edges", parse=parse_edges, help="Undirected edges for --graph edges, e.g. 0-1,1-2."),
+    "partitions": Opt("--partition", parse=parse_partitions, help="Scheduled cut-offs AGENT@START:END in simulated "
+                      "seconds (1 round = 1 s), comma-separated."),
+    "speeds": Opt("--speeds", parse=parse_speeds, help="Rounds per simulated second per agent, e.g. 1,1,0.5."),
+    "extra_rounds": Opt("--extra-rounds"),
+    "seed": Opt("--seed"),
+    "quantize": Opt("--quantize"),
+    "consensus.rho": Opt("--rho"),
+    "consensus.primal_steps": Opt("--primal-steps", "-B"),
+    "consensus.silent_edges": Opt("--silent-edges"),
+    "map.mapper.rays_per_step": Opt("--rays"),
+    "map.decoder.path": Opt("--decoders"),
+    "eval.mesh_voxel": Opt("--mesh-voxel"),
+})
+
+
+@SIM_OPTIONS.command
 def sim_command(
-    method: str = typer.Option("udon", "--method", "-m", help=f"One of: {', '.join(METHODS)}."),
-    agents: int = typer.Option(3, "--agents", "-n", help="Number of agents."),
-    success_rate: float = typer.Option(0.01, "--success-rate", "-s", help="Per-attempt delivery probability of every edge (0.01 = 1%)."),
-    rate: str = typer.Option(None, "--rate", help="Bandwidth cap per edge in bytes per simulated second, e.g. 200kB/s."),
-    latency: str = typer.Option("0ms", "--latency", help="Added latency per message, e.g. 50ms."),
-    symmetric_links: bool = typer.Option(False, "--symmetric-links", help="An edge's two directions deliver or "
-                                         "lose a round's maps together (shared success draws; equal speeds, no "
-                                         "--rate)."),
-    schedule: str = typer.Option("sequential", "--schedule", help="Rounds at the same simulated time: sequential "
-                                 "(one after the other by agent id, as the authors' driver: agent 1 already hears "
-                                 "agent 0's map of this round) or synchronous (all send, then each receives and "
-                                 "steps, Algorithm 1 read literally: both ends of an edge pair the same two maps)."),
-    graph: str = typer.Option("complete", "--graph", help="complete, ring, line or edges (with --edges)."),
-    edges: str = typer.Option(None, "--edges", help="Explicit undirected edges, e.g. 0-1,1-2."),
-    partition: str = typer.Option(None, "--partition", help="Scheduled cut-offs AGENT@START:END in simulated seconds (1 round = 1 s)."),
-    speeds: str = typer.Option(None, "--speeds", help="Rounds per simulated second per agent, e.g. 1,1,0.5."),
-    extra_rounds: int = typer.Option(0, "--extra-rounds", help="Rounds after an agent's last frame."),
+    cfg: SimConfig,
     dataset: str = typer.Option("synthetic-room", "--dataset", "-d", help="Dataset name (agents.toml), folder, or synthetic-room."),
     frames: str = typer.Option(None, "--frames", help="Frame range A:B of the dataset (B exclusive) that the team "
                                "shares out and is scored on. Default: every frame."),
     stride: int = typer.Option(1, "--stride", help="Use every k-th frame of the range."),
     downscale: float = typer.Option(None, "--downscale", help="Shrink images (e.g. 4 for real data on CPU)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of links, sampling and the initial map."),
-    quantize: str = typer.Option("none", "--quantize", help="Map value coding on the wire: none (exact float32), "
-                                  "fp16 (float16 of the change since the initial map) or lattice (initial map + 0.2 x integer, counters in steps of 32: the 20x setting; "
-                                  "error bounds in docs/wire-format.md)."),
-    rho: float = typer.Option(1e-4, "--rho", help="Consensus step size rho (UDON/RAMEN configs: 1e-4)."),
-    primal_steps: int = typer.Option(10, "--primal-steps", "-B", help="Primal steps per round (B in Algorithm 1)."),
-    silent_edges: str = typer.Option(ConsensusConfig.silent_edges, "--silent-edges", help="UDON only: anchor (ours) "
-                                     "keeps an edge not heard this round in the primal objective by its quadratic "
-                                     "term, built from the peer's last received map (in such a round every dual, the "
-                                     "live edges' too, stays frozen and out of it); "
-                                     "drop (the paper's Eq. 7) leaves it out."),
-    matched_steps: bool = typer.Option(False, "--matched-steps", help="UDON only: an edge's dual step counts only "
-                                       "when both ends took it for the same two maps (each end tells the other "
-                                       "which steps it took; a step the peer did not take is undone). Needs "
-                                       "--schedule synchronous."),
-    rays: int = typer.Option(None, "--rays", help="Rays per primal step (default 2048)."),
-    mesh_voxel: float = typer.Option(0.04, "--mesh-voxel", help="Marching-cubes voxel size in metres."),
-    decoders: Path = typer.Option(None, "--decoders", help="Decoder file (default: packaged)."),
     out: Path = typer.Option(Path("runs/sim"), "--out", "-o", help="Output folder."),
     no_report: bool = typer.Option(False, "--no-report", help="Skip report.md and its pictures."),
     config: Path = CONFIG_OPTION,
 ) -> None:
     """Simulate a team: per-edge lossy links, real codec bytes; writes metrics.json, losses.csv, meshes, report."""
     config_path = default_config_path(config)
-    map_cfg = map_config_with(str(decoders) if decoders else None, rays)
-    try:
-        speed_values = tuple(float(s) for s in speeds.split(",")) if speeds else ()
-    except ValueError:
-        raise UdonError(f"--speeds must be comma-separated numbers, got {speeds!r}") from None
-    cfg = SimConfig(
-        method=method, n_agents=agents, success_rate=success_rate,
-        rate_bytes_per_s=parse_rate(rate) if rate else None, latency_s=parse_duration(latency),
-        symmetric_links=symmetric_links, schedule=schedule, graph=graph,
-        edges=parse_edges(edges), partitions=parse_partitions(partition), speeds=speed_values,
-        extra_rounds=extra_rounds, seed=seed, quantize=quantize,
-        consensus=ConsensusConfig(rho=rho, primal_steps=primal_steps, silent_edges=silent_edges,
-                                  matched_steps=matched_steps), map=map_cfg,
-        eval=EvalConfig(mesh_voxel=mesh_voxel),
-    )
     ds = open_dataset(dataset, config_path=config_path, downscale=downscale)
     if frames is not None or stride != 1:
         ds = FrameSubset(ds, parse_frames(frames, len(ds), stride))
+    method, agents, success_rate = cfg.method, cfg.n_agents, cfg.success_rate
     with ProgressLog(f"sim {method}") as bar:
         metrics = simulate(cfg, ds, out, progress=lambda d, t: bar.update(d, t, "rounds"), write_report=not no_report)
     rows = {f"agent {i}": m for i, m in enumerate(metrics["per_agent"])}

@@ -34,11 +34,12 @@ from transport.config import TransportConfig
 from udon_mesh.agent.checkpoint import CheckpointMap
 from udon_mesh.agent.config import TeamConfig, load_team_config
 from udon_mesh.collect.sources import AgentMap, CheckpointSource, LiveSource, NoAgentsError, StatusBook
-from udon_mesh.conf_parse import parse_dataclass
+from udon_common.conf import parse_dataclass
 from udon_mesh.config import MapConfig
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.fusion import fuse_maps
-from udon_mesh.consensus.messages import MapMessage, initial_map as team_initial_map
+from transport.messages import MapMessage
+from udon_mesh.exchange import initial_map as team_initial_map
 from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import SplitConfig, agent_frames
@@ -157,7 +158,7 @@ class Collector:
         if tuple(theta.shape) != tuple(table.shape):
             raise ConfigError(
                 f"a collected map has shape {list(theta.shape)} but the config gives {list(table.shape)}; collect "
-                "with the agents.toml the agents run with ([mapping.grid] and the dataset bounds must match)")
+                "with the agents.toml the agents run with ([map.grid] and the dataset bounds must match)")
         with torch.no_grad():
             table.copy_(theta)
         return self._field

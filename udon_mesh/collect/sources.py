@@ -24,7 +24,7 @@ from transport.config import TransportConfig
 from transport.keys import OPERATOR_ID
 from transport.link import LinkPolicy
 from udon_mesh.agent.checkpoint import CheckpointMap, read_checkpoint_map
-from udon_mesh.consensus.messages import MapMessage
+from transport.messages import MapMessage
 from udon_mesh.errors import CheckpointError, UdonError
 
 LOSS_KEYS = ("reconstruction", "dual", "l2")  # the loss components the report plots (plots.LOSS_PANELS)
@@ -314,7 +314,7 @@ class LiveSource:
                 if err.reason_code == "wrong_initial":
                     raise UdonError(
                         f"agent {agent}'s map starts from another initial map than the one built from this config; "
-                        "collect with the agents.toml the agents run with (same [team] seed, [mapping] grid and "
+                        "collect with the agents.toml the agents run with (same [team] seed, [map.grid] and "
                         "dataset)") from None
                 self.notes.append(f"agent {agent}'s snapshot was refused ({err})")
         return maps

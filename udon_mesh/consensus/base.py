@@ -5,8 +5,6 @@ A driver (the simulator or the Zenoh daemon) runs every round as::
     msg = agent.make_message(peer)      # for each peer it can reach; one cached copy per round
     agent.receive(peer, msg)            # on the receiving side, for each message that got through
     stats = agent.local_step()          # dual updates (heard peers) -> B primal steps -> round += 1
-    rec = agent.step_record(peer)       # UDON with matched_steps: the steps taken on that edge, else None
-    agent.receive_steps(peer, rec)      # on the receiving side: confirms or undoes its own tentative steps
 
 Subclasses only say what a round does with the messages heard (``_begin_round``) and which extra state
 they keep. Gradients: the problem differentiates L_obj once by autograd and adds the closed-form gradient of
@@ -24,8 +22,8 @@ from typing import ClassVar
 
 import torch
 
+from transport.messages import MapMessage
 from udon_mesh.consensus.config import ConsensusConfig
-from udon_mesh.consensus.messages import MapMessage, StepRecord
 from udon_mesh.errors import CheckpointError, UdonError
 from udon_mesh.optim.problem import ConsensusTerm, LocalProblem
 
@@ -187,22 +185,6 @@ class ConsensusAgent(ABC):
                 counters=self.problem.counters.clone(),
             )
         return self._message
-
-    def step_record(self, peer: int) -> StepRecord | None:
-        """What to tell ``peer`` about the dual steps taken on our edge (None: this method keeps no such record)."""
-        return None
-
-    def receive_steps(self, peer: int, record: StepRecord) -> None:
-        """Take ``peer``'s :class:`StepRecord` (ignored by methods that keep none)."""
-        return None
-
-    def restart_duals(self) -> None:
-        """Matched steps: after a resume that lost rounds, start the duals afresh with the peers (else nothing)."""
-        return None
-
-    def step_counts(self) -> dict[str, int] | None:
-        """Matched steps: {"kept", "undone", "pending"} counts of tentative dual steps; None without them."""
-        return None
 
     def _check_message(self, peer: int, msg: MapMessage) -> None:
         if peer == self.agent_id or msg.sender == self.agent_id:

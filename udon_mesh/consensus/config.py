@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from udon_mesh.errors import ConfigError
 
 
-SILENT_EDGES = ("anchor", "drop")  # UDON's rules for an edge not heard this round (udon.py's docstring)
+SILENT_EDGES = ("anchor", "drop")  # UDON's rules for an edge not heard this round (consensus/silent_edges.py)
 
 
 class ConsensusConfigError(ConfigError, ValueError):
@@ -32,14 +32,13 @@ class ConsensusConfig:
     already carry the step size (see ``udon.py``).
     """
 
-    rho: float = 1e-4  # step size rho of Eqs. (1), (2); UDON/RAMEN configs `multi_agents.rho: 0.0001`
-    beta_l: float | None = None  # lower end of the Eq. (5) weight range; None -> rho / 1000 (authors' code, a_1)
-    beta_u: float | None = None  # upper end of the Eq. (5) weight range; None -> rho (authors' code, b_1)
-    primal_steps: int = 10  # B of Algorithm 1, primal steps per round; UDON/RAMEN configs `mapping.iters: 10`
-    silent_edges: str = "anchor"  # UDON only: an edge not heard this round (SILENT_EDGES; the paper: "drop")
-    # UDON only: an edge's Eq. (6) step is tentative until the peer's StepRecord shows it took the same step (the
-    # same pair of map versions), and undone when it shows it did not; needs rounds on a common clock (udon.py)
-    matched_steps: bool = False
+    rho: float = 1e-4  # consensus step size rho, Eqs. (1), (2) (UDON/RAMEN configs multi_agents.rho)
+    beta_l: float | None = None  # lower end of the Eq. (5) weights; unset: rho / 1000 (UDON code a_1)
+    beta_u: float | None = None  # upper end of the Eq. (5) weights; unset: rho (UDON code b_1)
+    primal_steps: int = 10  # B of Algorithm 1: primal steps per round (UDON/RAMEN configs mapping.iters)
+    # UDON: an edge not heard this round; anchor (ours) keeps its Eq. (7) term from the peer's last map, drop is the
+    # paper's (consensus/silent_edges.py)
+    silent_edges: str = "anchor"
 
     def __post_init__(self) -> None:
         if not _positive_number(self.rho):
@@ -62,8 +61,6 @@ class ConsensusConfig:
             raise ConsensusConfigError(
                 f"silent_edges must be one of {', '.join(SILENT_EDGES)} (the paper: drop), got {self.silent_edges!r}"
             )
-        if not isinstance(self.matched_steps, bool):
-            raise ConsensusConfigError(f"matched_steps must be true or false, got {self.matched_steps!r}")
 
     @property
     def weight_bounds(self) -> tuple[float, float]:

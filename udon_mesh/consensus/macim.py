@@ -10,7 +10,7 @@ import torch
 
 from udon_mesh.consensus.base import ConsensusAgent, QuadraticTerm
 from udon_mesh.consensus.config import ConsensusConfig
-from udon_mesh.consensus.messages import MapMessage
+from transport.messages import MapMessage
 from udon_mesh.optim.problem import LocalProblem
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from udon_mesh.consensus.base import ConsensusAgent
-from udon_mesh.consensus.messages import MapMessage
+from transport.messages import MapMessage
 
 
 class NoCommAgent(ConsensusAgent):

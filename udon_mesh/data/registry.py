@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from udon_mesh.conf_parse import parse_dataclass
+from udon_common.conf import parse_dataclass
 from udon_mesh.data.frame import RGBDDataset, SceneBounds
 from udon_mesh.data.images import ImageOptions, IntrinsicsConfig
 from udon_mesh.data.replica import ReplicaDataset

@@ -12,7 +12,7 @@ from udon_mesh.errors import ConfigError
 from udon_mesh.evaluation.evaluate import EvalConfig
 
 GRAPHS = ("complete", "ring", "line", "edges")
-SCHEDULES = ("sequential", "synchronous")  # what rounds at the same simulated time do (simulator.py)
+SCHEDULES = ("asynchronous", "synchronous")  # what rounds at the same simulated time do (simulator.py)
 
 
 @dataclass(frozen=True)
@@ -28,30 +28,30 @@ class Partition:
 class SimConfig:
     """N agents in one process, each with its own map and frames, over a per-edge link model."""
 
-    method: str = "udon"  # one of udon_mesh.consensus.factory.METHODS
-    n_agents: int = 3  # UDON Table I: 3 agents
-    success_rate: float = 0.01  # per attempt, every directed edge (paper: 1%)
+    method: str = "udon"  # consensus method (udon_mesh.consensus.factory.METHODS)
+    n_agents: int = 3  # robots in the team (UDON Table I: 3)
+    success_rate: float = 0.01  # delivery probability of every message on every edge (UDON Table I: 1 %)
     rate_bytes_per_s: float | None = None  # bandwidth cap per directed edge (bytes per simulated second)
     latency_s: float = 0.0  # added latency per message, simulated seconds
     # an edge's two directions share their success draws (fading hits both ways): with equal speeds and no rate
     # cap, the two maps an edge carries in a round arrive together or are lost together
     symmetric_links: bool = False
-    # rounds at the same simulated time: "sequential" (one after the other by agent id, as the authors' driver) or
-    # "synchronous" (all of them send, then each receives and steps: Algorithm 1's round read literally)
-    schedule: str = "sequential"
-    graph: str = "complete"  # "complete" | "ring" | "line" | "edges"
+    # rounds at the same simulated time: "asynchronous" (one after the other by agent id; each takes what arrived by
+    # its start, as the daemons' rounds do) or "synchronous" (all of them send, then each receives and steps)
+    schedule: str = "asynchronous"
+    graph: str = "complete"  # communication graph: complete, ring, line or edges (an explicit list)
     edges: tuple[tuple[int, int], ...] = ()  # undirected edges when graph = "edges"
     partitions: tuple[Partition, ...] = ()  # scheduled cut-offs
     speeds: tuple[float, ...] = ()  # rounds per simulated second per agent (default 1.0 each)
     extra_rounds: int = 0  # rounds after an agent's last frame (mapping continues over its keyframes)
     split: SplitConfig = field(default_factory=SplitConfig)  # how the trajectory is divided among agents
-    seed: int = 0  # one seed for links, ray sampling and the common initial map
-    quantize: str = "none"  # codec value coding: "none" (exact float32) | "fp16" | "lattice" (CodecConfig)
+    seed: int = 0  # one seed for the links, ray sampling and the common initial map
+    quantize: str = "none"  # map values on the wire: none (exact float32), fp16 or lattice (CodecConfig.quantize)
     team_key: str = "udon-sim-team-key-0123456789abcdef"  # HMAC key of the simulated team (>= 16 bytes)
     consensus_distance_every: int = 10  # rounds between consensus-distance samples (0: never)
-    consensus: ConsensusConfig = field(default_factory=ConsensusConfig)
-    map: MapConfig = field(default_factory=MapConfig)
-    eval: EvalConfig = field(default_factory=EvalConfig)
+    consensus: ConsensusConfig = field(default_factory=ConsensusConfig)  # the consensus updates
+    map: MapConfig = field(default_factory=MapConfig)  # every agent's map and its training
+    eval: EvalConfig = field(default_factory=EvalConfig)  # how the maps are meshed and scored
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -64,9 +64,6 @@ class SimConfig:
             raise ConfigError(f"--success-rate must be a probability in [0, 1] (e.g. 0.01 for 1%), got {self.success_rate}")
         if self.schedule not in SCHEDULES:
             raise ConfigError(f"unknown schedule {self.schedule!r}; choose one of: {', '.join(SCHEDULES)}")
-        if self.consensus.matched_steps and self.schedule != "synchronous":
-            raise ConfigError("matched steps need rounds on a common clock: use --schedule synchronous (with the "
-                              "sequential schedule the two ends of an edge never step on the same two maps)")
         if self.graph not in GRAPHS:
             raise ConfigError(f"unknown graph {self.graph!r}; choose one of: {', '.join(GRAPHS)}")
         if self.graph == "edges" and not self.edges:

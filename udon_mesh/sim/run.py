@@ -82,7 +82,7 @@ def simulate(
         "compression_vs_raw_fp32": _per(result.bytes_raw_fp32, result.bytes_sent),
         "rounds": [a.agent.round for a in result.agents],
         "theta_norm": [round(float(torch.linalg.vector_norm(a.mapper.theta.detach())), 3) for a in result.agents],
-        # UDON: |p_ij|, |p_ji|, |p_ij + p_ji| per edge (the steps of an edge's two ends cancel only when matched)
+        # UDON: |p_ij|, |p_ji|, |p_ij + p_ji| per edge (they cancel when both ends step on the same two maps)
         "edge_duals": edge_dual_balance({a.agent_id: a.agent.duals for a in result.agents
                                          if isinstance(a.agent, UdonAgent)}),
         "primal_steps": [a.mapper.steps for a in result.agents],

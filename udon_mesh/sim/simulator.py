@@ -1,19 +1,12 @@
-"""Deterministic in-process multi-agent simulator: N consensus agents, real codec bytes, a link model per edge.
+"""Deterministic in-process multi-agent simulator: N team members, real codec bytes, a link model per edge.
 
-Each agent follows Algorithm 1 every round: send Theta_i, u_i to every neighbour (one attempt per edge per
-round, as in the paper), take what the links delivered, consensus round (dual updates, B primal steps).
-Rounds are events on a simulated clock (agent i's k-th round happens at k / speed_i), processed in time order,
-ties by agent id, so a run is a pure function of its config and seed. ``SimConfig.schedule`` says what a tie
-means: ``"sequential"`` (the default, as the authors' driver) runs the tied rounds one after the other, so agent
-1 already hears agent 0's map of this round while agent 0 heard agent 1's of the last one; ``"synchronous"`` (the
-paper's Algorithm 1 read literally) first lets every tied agent send, then each receives and steps, so with
-equal speeds both ends of an edge pair the same two maps of a round.
-
-Maps travel as ``transport.codec`` bytes through ``transport.link.Link`` (success draw, token-bucket bandwidth,
-latency, up/down); acks travel back on a separate small control link of each edge with the same policy, so a
-queued map is never replaced by an ack. Every round each agent re-announces what it holds of each neighbour's map
-(one ack attempt per neighbour, docs/wire-format.md "Bases"), so senders learn recent bases even on lossy links.
-With UDON's ``matched_steps`` each agent also sends each neighbour its step record after the round, on that link.
+A driver of the peer protocol (``udon_mesh.exchange``), like the Zenoh daemon: it supplies a simulated clock and the
+link model (``transport.link.Link``: success draw, token-bucket bandwidth, latency, up/down), one map link and one
+small control link per directed edge with the same policy. Agent i's k-th round happens at k / speed_i; rounds are
+processed in time order, ties by agent id, so a run is a pure function of its config and seed.
+``SimConfig.schedule`` says what tied rounds do: ``"asynchronous"`` runs them one after the other (each round takes
+what arrived by its start, as the daemons' free-running rounds do), ``"synchronous"`` lets every tied member send
+before any receives, so with equal speeds both ends of an edge pair the same two maps of a round.
 """
 
 from __future__ import annotations
@@ -25,14 +18,14 @@ from typing import Callable
 
 import torch
 
-from transport.codec import (MAP_KINDS, Codec, CodecConfig, MapReceiver, MapSender, NeedSnapshot, Rejected,
-                             decode_steps, encode_steps)
+from transport.codec import Codec, CodecConfig
 from transport.link import Link, LinkPolicy
-from udon_mesh.consensus.base import ConsensusAgent, RoundStats
+from transport.messages import MapMessage
+from udon_mesh.consensus.base import RoundStats
 from udon_mesh.consensus.factory import make_agent
-from udon_mesh.consensus.messages import MapMessage
 from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.data.splits import agent_frames
+from udon_mesh.exchange import CONTROL, MAP, Arrival, Outgoing, PeerProtocol, TeamMember
 from udon_mesh.map.decoders import Decoders, load_decoders
 from udon_mesh.optim.mapper import Mapper
 from udon_mesh.sim.config import SimConfig, neighbours
@@ -55,20 +48,11 @@ class EdgeStats:
 
 
 @dataclass
-class SimAgent:
-    """One simulated robot: its frames, mapper, consensus agent and codec state."""
+class SimAgent(TeamMember):
+    """One simulated robot: a team member with a round rate and a number of rounds to run."""
 
-    agent_id: int
-    frames: list[int]
-    mapper: Mapper
-    agent: ConsensusAgent
-    codec: Codec
-    sender: MapSender
-    receiver: MapReceiver
-    speed: float = 1.0
-    cursor: int = 0  # frames consumed
+    speed: float = 1.0  # rounds per simulated second
     rounds_total: int = 0
-    snapshot_wanted: set[int] = field(default_factory=set)  # peers that asked us for a full snapshot
 
 
 @dataclass
@@ -111,25 +95,21 @@ class Simulator:
                 initial = MapMessage(0, 0, mapper.theta.detach().clone(), mapper.counters.clone())
             codec = Codec(codec_cfg, key, i, clock=lambda: 0.0)
             speed = cfg.speeds[i] if cfg.speeds else 1.0
-            sa = SimAgent(i, frames, mapper, agent, codec, MapSender(codec, initial), MapReceiver(codec, initial), speed)
-            sa.rounds_total = len(frames) + cfg.extra_rounds
+            sa = SimAgent(i, frames, mapper, agent, PeerProtocol(codec, initial), communicates=bool(self.graph[i]),
+                          speed=speed, rounds_total=len(frames) + cfg.extra_rounds)
             self.agents.append(sa)
         base = LinkPolicy(success=cfg.success_rate, rate_bytes_per_s=cfg.rate_bytes_per_s, latency_s=cfg.latency_s)
         self.base_policy = base
-        self.map_links: dict[tuple[int, int], Link] = {}
-        self.ctl_links: dict[tuple[int, int], Link] = {}
-        self.edges: dict[tuple[int, int], EdgeStats] = {}
+        self.links: dict[tuple[int, int, str], Link] = {}  # (src, dst, channel) -> the link of that directed edge
         for i, peers in self.graph.items():
             for j in peers:
                 s = cfg.seed * 100_003 + 1000 * i + j
                 s_map = cfg.seed * 100_003 + 1000 * min(i, j) + max(i, j) if cfg.symmetric_links else s
-                self.map_links[(i, j)] = Link(base, seed=s_map)
-                self.ctl_links[(i, j)] = Link(replace(base, rate_bytes_per_s=None), seed=s + 7_919_000)
-                self.edges[(i, j)] = EdgeStats(i, j)
+                self.links[(i, j, MAP)] = Link(base, seed=s_map)
+                self.links[(i, j, CONTROL)] = Link(replace(base, rate_bytes_per_s=None), seed=s + 7_919_000)
         self.raw_message_bytes = 2 * 4 * initial.theta.numel()  # float32 theta + 32-bit counters
         self.losses: list[dict] = []
         self.distance: list[tuple[float, float]] = []
-        self.messages_sent = self.messages_delivered = self.bytes_sent = self.bytes_control = 0
         self.codec_s = self.mapping_s = 0.0
 
     # -- links ---------------------------------------------------------------------------------------
@@ -137,105 +117,49 @@ class Simulator:
         return not any(p.agent in (i, j) and p.start_s <= now < p.end_s for p in self.cfg.partitions)
 
     def _sync_policies(self, now: float) -> None:
-        for (i, j), link in self.map_links.items():
+        for (i, j, _), link in self.links.items():
             up = self._edge_up(i, j, now)
             if link.policy.up != up:
                 link.set_policy(replace(link.policy, up=up), now)
-                ctl = self.ctl_links[(i, j)]
-                ctl.set_policy(replace(ctl.policy, up=up), now)
 
-    # -- one round of Algorithm 1 for agent i: _send, then _receive_and_step -------------------------------
+    def _offer(self, src: int, items: list[Outgoing], now: float) -> None:
+        for out in items:
+            self.links[(src, out.peer, out.channel)].offer(out.data, now)
+
+    # -- one round of Algorithm 1 for member a: _send, then _receive_and_step (the peer protocol does the rest) ------
     def _send(self, a: SimAgent, now: float) -> None:
-        """1. Theta_i^t, u_i^t to every neighbour (one attempt per edge per round); at round 0 the map is still
-        Theta_initial, which every peer holds, so there is nothing to send yet."""
+        """1. Theta_i^t, u_i^t to every neighbour (one attempt per edge per round)."""
         t0 = time.perf_counter()
-        for j in self.graph[a.agent_id] if a.agent.round > 0 else []:
-            msg = a.agent.make_message(j)
-            if j in a.snapshot_wanted:
-                data = a.sender.encode_snapshot(msg)
-                a.snapshot_wanted.discard(j)
-            else:
-                data = a.sender.encode(j, msg)
-            self.map_links[(a.agent_id, j)].offer(data, now)
-            e = self.edges[(a.agent_id, j)]
-            e.offered += 1
-            e.bytes_offered += len(data)
-            self.messages_sent += 1
-            self.bytes_sent += len(data)
+        self._offer(a.agent_id, a.send(self.graph[a.agent_id]), now)
         self.codec_s += time.perf_counter() - t0
 
     def _receive_and_step(self, a: SimAgent, now: float) -> RoundStats:
-        """2.-5. of the round: take what the links delivered, ack, a new frame, the consensus round."""
+        """2.-5. of the round: take what the links delivered by now (acks, then maps, per neighbour), re-announce what
+        we hold, a new frame, the consensus round."""
         peers = self.graph[a.agent_id]
         t0 = time.perf_counter()
-        # 2. receive what the links delivered by now
-        for j in peers:
-            for data in self.ctl_links[(j, a.agent_id)].poll(now):
-                self._on_control(a, j, data)
-            for data in self.map_links[(j, a.agent_id)].poll(now):
-                self._on_map(a, j, data, now)
-        # 3. re-announce what we hold of each neighbour's map (one ack attempt per neighbour per round)
-        for j in peers:
-            self._reply(a, j, a.receiver.ack_for(j), now)
+        arrivals = [Arrival(j, channel, data) for j in peers for channel in (CONTROL, MAP)
+                    for data in self.links[(j, a.agent_id, channel)].poll(now)]
+        self._offer(a.agent_id, a.receive(arrivals, peers, now), now)
         self.codec_s += time.perf_counter() - t0
-        # 4. a new frame arrives, 5. consensus round (Eq. 5-7, B primal steps, Eq. 4 counters)
         t1 = time.perf_counter()
-        if a.cursor < len(a.frames):
-            a.mapper.add_frame(self.dataset[a.frames[a.cursor]])
-            a.cursor += 1
-        stats = a.agent.local_step()
+        stats = a.step(self.dataset)
         self.mapping_s += time.perf_counter() - t1
-        # 6. UDON's matched steps: tell each neighbour which steps this round took on its edge (control link)
-        for j in peers:
-            record = a.agent.step_record(j)
-            if record is not None:
-                self._reply(a, j, encode_steps(a.codec, j, record), now)
         self.losses.append(
             {"agent": a.agent_id, "round": stats.round, "time_s": round(now, 6), "reconstruction": stats.reconstruction,
              "dual": stats.dual, "l2": stats.l2, "dual_norm": stats.dual_norm, "heard": len(stats.heard)}
         )
         return stats
 
-    def _reply(self, a: SimAgent, j: int, data: bytes | None, now: float) -> None:
-        if data is not None:
-            self.ctl_links[(a.agent_id, j)].offer(data, now)
-            self.bytes_control += len(data)
-
-    def _on_map(self, a: SimAgent, j: int, data: bytes, now: float) -> None:
-        e = self.edges[(j, a.agent_id)]
-        try:
-            env = a.codec.open(data, sender=j)
-            if env.kind not in MAP_KINDS:
-                raise Rejected("wrong_kind", f"{env.kind} on the map link")
-            msg = a.receiver.receive(env)
-        except NeedSnapshot:
-            self._reply(a, j, a.receiver.snapshot_request_for(j), now)
-            return
-        except Rejected:
-            e.rejected += 1
-            return
-        e.delivered += 1
-        e.bytes_delivered += len(data)
-        e.last_delivery_s = now
-        self.messages_delivered += 1
-        a.agent.receive(j, msg)
-
-    def _on_control(self, a: SimAgent, j: int, data: bytes) -> None:
-        try:
-            env = a.codec.open(data, sender=j)
-        except Rejected:
-            self.edges[(j, a.agent_id)].rejected += 1
-            return
-        if env.kind in ("ack", "snapshot_request") and a.sender.on_ack(env) and env.kind == "snapshot_request":
-            a.snapshot_wanted.add(j)
-        elif env.kind == "steps":
-            try:
-                record = decode_steps(env, a.agent_id)
-            except Rejected:
-                self.edges[(j, a.agent_id)].rejected += 1
-                return
-            if record is not None:
-                a.agent.receive_steps(j, record)
+    def edge_stats(self) -> dict[tuple[int, int], EdgeStats]:
+        """What crossed every directed edge, from both ends' protocol counters."""
+        out = {}
+        for (i, j, channel) in self.links:
+            if channel == MAP:
+                sent, got = self.agents[i].protocol.peer(j), self.agents[j].protocol.peer(i)
+                out[(i, j)] = EdgeStats(i, j, sent.maps_sent, got.maps_applied, got.rejected, sent.bytes_sent,
+                                        got.bytes_applied, got.last_applied)
+        return out
 
     # -- the run -------------------------------------------------------------------------------------
     def consensus_distance(self) -> float:
@@ -259,7 +183,7 @@ class Simulator:
             while synchronous and events and events[0][0] == now:
                 tied.append(heapq.heappop(events)[1])
             self._sync_policies(now)
-            for i in tied:  # sequential: one round, so this is send then receive for it
+            for i in tied:  # asynchronous: one round, so this is send then receive for it
                 self._send(self.agents[i], now)
             for i in tied:
                 a = self.agents[i]
@@ -271,11 +195,13 @@ class Simulator:
                     self.distance.append((now, self.consensus_distance()))
                 if progress is not None:
                     progress(done, total)
+        edges = self.edge_stats()
+        sides = [s for a in self.agents for s in a.protocol.stats.values()]
+        sent = sum(s.maps_sent for s in sides)
         return SimResult(
-            agents=self.agents, edges=self.edges, losses=self.losses, consensus_distance=self.distance,
-            messages_sent=self.messages_sent, messages_delivered=self.messages_delivered,
-            bytes_sent=self.bytes_sent, bytes_control=self.bytes_control,
-            bytes_raw_fp32=self.messages_sent * self.raw_message_bytes,
-            codec_s=self.codec_s, mapping_s=self.mapping_s,
+            agents=self.agents, edges=edges, losses=self.losses, consensus_distance=self.distance,
+            messages_sent=sent, messages_delivered=sum(s.maps_applied for s in sides),
+            bytes_sent=sum(s.bytes_sent for s in sides), bytes_control=sum(s.control_bytes for s in sides),
+            bytes_raw_fp32=sent * self.raw_message_bytes, codec_s=self.codec_s, mapping_s=self.mapping_s,
         )
 

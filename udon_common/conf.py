@@ -1,14 +1,20 @@
-"""Strict TOML/dict -> frozen dataclass parsing with errors that name the key, the file and the fix."""
+"""Strict TOML/dict -> frozen dataclass parsing with errors that name the key, the file and the fix; field docs."""
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+import functools
+import inspect
+import io
+import textwrap
+import tokenize
 import types
 import typing
 from pathlib import Path
 from typing import Any, TypeVar
 
-from udon_mesh.errors import ConfigError
+from udon_common.errors import ConfigError
 
 T = TypeVar("T")
 
@@ -95,3 +101,44 @@ def _coerce(hint: Any, value: Any, *, where: str, file: str | Path | None) -> An
             raise ConfigError(f"{_loc(file)}'{where}' must be a string, got {value!r}")
         return value
     return value
+
+
+# -- field documentation: the comment on each field is its one-line doc (CLI help, docs/agents-toml.md) ----------
+@functools.cache
+def field_docs(cls: type) -> dict[str, str]:
+    """Field name -> its doc: the ``# comment`` at the end of the field's line, after any full-line comments right
+    above it (joined). Read from the class's source, so the dataclass is the only place a setting is described."""
+    try:
+        source = textwrap.dedent(inspect.getsource(cls))
+    except (OSError, TypeError):
+        return {}
+    comments: dict[int, tuple[str, bool]] = {}  # line -> (comment text, alone on its line)
+    for tok in tokenize.generate_tokens(io.StringIO(source).readline):
+        if tok.type == tokenize.COMMENT:
+            alone = not tok.line[: tok.start[1]].strip()
+            comments[tok.start[0]] = (tok.string.lstrip("#").strip(), alone)
+    docs: dict[str, str] = {}
+    cls_node = ast.parse(source).body[0]
+    for node in getattr(cls_node, "body", []):
+        if not (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)):
+            continue
+        above, line = [], node.lineno - 1
+        while line in comments and comments[line][1]:
+            above.insert(0, comments[line][0])
+            line -= 1
+        trailing = comments.get(node.end_lineno or node.lineno)
+        parts = above + ([trailing[0]] if trailing and not trailing[1] else [])
+        docs[node.target.id] = " ".join(p for p in parts if p)
+    return docs
+
+
+def type_name(hint: Any) -> str:
+    """A short readable name of a field's type: ``int``, ``float or none``, ``array of int``, ``table``."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join("none" if a is type(None) else type_name(a) for a in args)
+    if origin in (tuple, list):
+        return f"array of {type_name(args[0])}" if args else "array"
+    if origin is dict or dataclasses.is_dataclass(hint):
+        return "table"
+    return {int: "int", float: "float", str: "string", bool: "bool"}.get(hint, getattr(hint, "__name__", str(hint)))

@@ -1,16 +1,11 @@
-"""``udon-link``: change and watch the team's link policies, talking to the agents over the control keys only.
-
-A change reads the newest link table from the live agents (their policy queryables), edits it, publishes it with
-a bumped version on ``udon/<team>/ctl/link/<from>/<to>`` (signed as ``keys.OPERATOR_ID``) and waits until every
-live agent serves the new version. ``status`` shows the agents' status messages.
+"""``udon-link``: change and watch the team's link policies, talking to the agents over the control keys only
+(``transport.control``: read the newest table from the live agents, publish an edited one, wait until they serve it).
 """
 
 from __future__ import annotations
 
 import json
 import time
-from collections.abc import Set as AbstractSet
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -20,14 +15,11 @@ from rich.live import Live
 from rich.table import Table
 
 from transport import keys
-from transport.bus import ZenohBus
-from transport.codec import Codec, CodecConfig, Rejected
-from transport.config import TransportConfig, load_link_table, load_team_agents, load_transport_config
+from transport.config import load_link_table, load_team_agents, load_transport_config
+from transport.control import ControlConfig, LinkController, status_rows
 from transport.link import LinkPolicy, LinkTable, parse_duration, parse_rate
 from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
 from udon_mesh.errors import UdonError
-
-SETTLE_S = 0.3  # after the first agent appears, wait until no new one appeared for this long (gossip fills in)
 
 app = typer.Typer(help="Shape the links between running agents (success, bandwidth, latency, cuts) and watch them.",
                   no_args_is_help=True)
@@ -44,143 +36,8 @@ AGENT_ARG = typer.Argument(..., help="Agent id.")
 JSON_OPTION = typer.Option(False, "--json", help="Print JSON instead of a table.")
 
 
-@dataclass(frozen=True)
-class LinkCliConfig:
-    """What every udon-link command needs."""
-
-    transport: TransportConfig  # team, endpoints, key
-    default: LinkPolicy  # the agents' default edge policy ([links] of the same agents.toml)
-    timeout_s: float  # how long to wait for agents
-    team_agents: frozenset[int] = frozenset()  # ids the agents.toml declares ([team] n_agents), alive or not
-
-
-class LinkController:
-    """udon-link's end of the control protocol: an observer bus and a codec that signs as the operator."""
-
-    def __init__(self, cfg: LinkCliConfig, *, statuses: bool = False):
-        self.cfg = cfg
-        self.codec = Codec(CodecConfig(team=cfg.transport.team), cfg.transport.team_key(), keys.OPERATOR_ID)
-        self.bus = ZenohBus(cfg.transport, None, receive=("status",) if statuses else ())
-        self.tables: dict[int, LinkTable] = {}  # latest table decoded from each agent
-        self.status: dict[int, dict[str, Any]] = {}  # latest status body of each agent
-        self.rejected: dict[str, int] = {}  # reason code -> messages refused by our codec
-
-    def __enter__(self) -> LinkController:
-        self.bus.open()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.bus.close()
-
-    def agents(self) -> set[int]:
-        """Wait for the live agents (at least one, then until the set settles); UdonError if none shows up."""
-        deadline = time.monotonic() + self.cfg.timeout_s
-        if not self._wait_any(deadline):
-            t = self.cfg.transport
-            raise UdonError(f"no agent of team '{t.team}' reachable within {self.cfg.timeout_s:g}s "
-                            f"(connect={list(t.connect)}); pass --connect tcp/<host>:<port> with the listen endpoint "
-                            "of any running agent, and check --team / transport.team")
-        seen = self.bus.peers()
-        while time.monotonic() < deadline:
-            self.bus.wait(SETTLE_S)
-            self.bus.events()
-            if self.bus.peers() == seen:
-                break
-            seen = self.bus.peers()
-        return seen
-
-    def _wait_any(self, deadline: float) -> bool:
-        while not self.bus.peers():
-            left = deadline - time.monotonic()
-            if left <= 0:
-                return False
-            self.bus.wait(left)
-            self.bus.events()
-        return True
-
-    def read_tables(self) -> dict[int, LinkTable]:
-        """Every live agent's current table (an unchanged table comes back as a replay: the cached copy)."""
-        for agent, payload in self.bus.query_policies(timeout=min(2.0, self.cfg.timeout_s)).items():
-            try:
-                env = self.codec.decode_control(payload, sender=agent, kind="link_table")
-            except Rejected as err:
-                if err.reason_code not in ("replay", "stale"):
-                    self._reject(err)
-                continue
-            self.tables[agent] = LinkTable.from_edges(env.body["edges"], default=self.cfg.default, version=env.version)
-        return self.tables
-
-    def read_all(self, agents: AbstractSet[int]) -> dict[int, LinkTable]:
-        """:meth:`read_tables` again until each of ``agents`` has answered or the timeout passes (an agent that
-        just (re)started may miss a query while its queryable reaches the others)."""
-        deadline = time.monotonic() + self.cfg.timeout_s
-        self.read_tables()
-        while not agents <= self.tables.keys() and time.monotonic() < deadline:
-            time.sleep(SETTLE_S)
-            self.read_tables()
-        return self.tables
-
-    def newest(self, agents: AbstractSet[int] = frozenset()) -> LinkTable:
-        """The newest table the live agents hold, once each of ``agents`` has answered (or the timeout passed)."""
-        tables = self.read_all(agents)
-        if not tables:
-            raise UdonError("the agents are alive but none answered the policy query" + self._why())
-        return max(tables.values(), key=lambda t: (t.version, t.digest()))
-
-    def change(self, edit: Callable[[LinkTable, set[int]], None], src: int, dst: int | None) -> tuple[LinkTable, set[int]]:
-        """Apply ``edit(table, known_agents)`` to the newest table, publish it, wait until the live agents serve
-        it; returns the new table and the agents that did not confirm."""
-        alive = self.agents()
-        base = self.newest()
-        new = base.copy()
-        edit(new, alive | base.agents() | self.cfg.team_agents)  # partition/heal: every agent known
-        new.version = base.version + 1
-        payload = self.codec.encode_control("link_table", {"edges": new.edges()}, version=new.version)
-        deadline = time.monotonic() + self.cfg.timeout_s
-        while True:
-            self.bus.publish_ctl(src, dst, payload)  # re-sent until confirmed: agents ignore the replays
-            tables = self.read_tables()
-            missing = {a for a in self.bus.peers() if a not in tables or new.newer_than(tables[a])}
-            if not missing or time.monotonic() > deadline:
-                return new, missing
-            self.bus.wait(0.2)
-
-    def collect_status(self, wait_s: float, *, early: bool = True) -> dict[int, dict[str, Any]]:
-        """Read status messages for ``wait_s`` seconds (with ``early``: until every live agent has reported)."""
-        deadline = time.monotonic() + wait_s
-        while True:
-            self.poll_status()
-            if early and self.status and self.bus.peers() <= set(self.status):
-                return self.status
-            left = deadline - time.monotonic()
-            if left <= 0:
-                return self.status
-            self.bus.wait(min(left, 0.2))
-
-    def poll_status(self) -> None:
-        self.bus.events()
-        for item in self.bus.poll():
-            try:
-                env = self.codec.decode_control(item.payload, sender=item.sender, kind="status")
-            except Rejected as err:
-                self._reject(err)
-                continue
-            self.status[item.sender] = {**env.body, "_received": time.time()}
-
-    def _reject(self, err: Rejected) -> None:
-        self.rejected[err.reason_code] = self.rejected.get(err.reason_code, 0) + 1
-
-    def _why(self) -> str:
-        if not self.rejected:
-            return f" within {self.cfg.timeout_s:g}s; try a longer --timeout"
-        reasons = ", ".join(f"{r} x{n}" for r, n in sorted(self.rejected.items()))
-        hint = (": udon-link's team key differs from the agents' (set the same key: transport.key_file or "
-                f"${self.cfg.transport.key_env})") if "bad_signature" in self.rejected else ""
-        return f"; their answers were refused ({reasons}){hint}"
-
-
 # -- building the config --------------------------------------------------------------------------------------
-def build_config(config: Path | None, team: str | None, connect: list[str] | None, timeout: float) -> LinkCliConfig:
+def build_config(config: Path | None, team: str | None, connect: list[str] | None, timeout: float) -> ControlConfig:
     path = default_config_path(config)
     transport = load_transport_config(path).with_endpoints(connect=connect or None, team=team)
     if not transport.connect and not transport.multicast_scouting and transport.zenoh_config is None:
@@ -188,10 +45,10 @@ def build_config(config: Path | None, team: str | None, connect: list[str] | Non
                         "endpoint of any running agent) or set transport.connect in agents.toml")
     if timeout <= 0:
         raise UdonError(f"--timeout must be > 0 seconds, got {timeout}")
-    return LinkCliConfig(transport, load_link_table(path).default, timeout, load_team_agents(path))
+    return ControlConfig(transport, load_link_table(path).default, timeout, load_team_agents(path))
 
 
-def run_change(cfg: LinkCliConfig, edit: Callable[[LinkTable, set[int]], None], src: int, dst: int | None,
+def run_change(cfg: ControlConfig, edit: Callable[[LinkTable, set[int]], None], src: int, dst: int | None,
                what: str, console: Console) -> None:
     """Apply ``edit`` through the agents, then print the policy of every edge touching ``src`` (and ``dst``)."""
     with LinkController(cfg) as ctl:
@@ -342,25 +199,6 @@ def status(
 
 
 # -- status rendering -------------------------------------------------------------------------------------------
-def status_rows(status: dict[int, dict[str, Any]], alive: set[int]) -> dict[str, Any]:
-    """Plain rows: agents and directed edges, merging the sender's and the receiver's view of each edge."""
-    now = time.time()
-    agents = [{"agent": a, "alive": a in alive, "round": st.get("round"), "frames": st.get("frames"),
-               "policy_version": st.get("policy_version"), "peers": st.get("peers", []),
-               "bytes_in": st.get("bytes_in"), "bytes_out": st.get("bytes_out"),
-               "age_s": now - st["_received"] if st else None}
-              for a, st in sorted({**{a: {} for a in alive}, **status}.items())]
-    edges: dict[tuple[int, int], dict[str, Any]] = {}
-    for a, st in status.items():
-        for e in st.get("edges_out", []):
-            edges.setdefault((a, e["dst"]), {}).update({k: v for k, v in e.items() if k != "dst"})
-        for e in st.get("edges_in", []):
-            row = edges.setdefault((e["src"], a), {})
-            row.update({k: v for k, v in e.items() if k != "src"})
-    rows = [{"src": s, "dst": d, **row} for (s, d), row in sorted(edges.items())]
-    return {"agents": agents, "edges": rows}
-
-
 def render_status(status: dict[int, dict[str, Any]], alive: set[int], rejected: dict[str, int]) -> Group:
     data = status_rows(status, alive)
     agents = Table(title="agents")

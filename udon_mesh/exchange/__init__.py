@@ -1,0 +1,8 @@
+"""The peer protocol, once for both drivers: per peer what it holds (bases, acks), snapshots, what to send whom."""
+
+from udon_mesh.exchange.initial import initial_map
+from udon_mesh.exchange.member import Arrival, TeamMember
+from udon_mesh.exchange.protocol import CONTROL, MAP, Incoming, Outgoing, PeerProtocol, PeerStats
+
+__all__ = ["CONTROL", "MAP", "Arrival", "Incoming", "Outgoing", "PeerProtocol", "PeerStats", "TeamMember",
+           "initial_map"]

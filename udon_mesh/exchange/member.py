@@ -1,0 +1,90 @@
+"""One robot of a team in a round of Algorithm 1: its frames, mapper, consensus agent and peer protocol (no I/O).
+
+Both drivers run every round of every member the same way; they supply only the clock and the transport::
+
+    transport.send(member.send(peers))                          # 1. Theta_i^t, u_i^t to every reachable peer
+    transport.send(member.receive(transport.arrived(), peers, now))  # 2. take what arrived; 3. acks
+    stats = member.step(dataset)                                # 4. a new frame; 5. dual updates + B primal steps
+
+``udon_mesh.sim.simulator`` (simulated clock, link model in process) and ``udon_mesh.agent.daemon`` (wall clock,
+Zenoh) are those two drivers; the simulator's synchronous schedule lets every member of a time slot send before any
+receives.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+
+from transport.codec import Rejected
+
+from udon_mesh.consensus.base import ConsensusAgent, RoundStats
+from udon_mesh.data.frame import RGBDDataset
+from udon_mesh.exchange.protocol import Outgoing, PeerProtocol
+from udon_mesh.optim.mapper import Mapper
+
+
+@dataclass(frozen=True)
+class Arrival:
+    """A message the transport delivered: from ``peer`` on ``channel`` (protocol.MAP | protocol.CONTROL)."""
+
+    peer: int
+    channel: str
+    data: bytes
+
+
+@dataclass
+class TeamMember:
+    """Agent ``agent_id``: streams ``frames`` of a dataset into its mapper and exchanges maps with its peers."""
+
+    agent_id: int
+    frames: Sequence[int]  # dataset indices of this member's share of the trajectory, in order
+    mapper: Mapper
+    agent: ConsensusAgent
+    protocol: PeerProtocol
+    communicates: bool = True  # False for methods that never exchange maps (none, centralized)
+    cursor: int = 0  # frames of ``frames`` streamed in so far
+    # called for each refused message: (peer, the rejection, first of its peer and reason); the daemon logs them
+    on_rejected: Callable[[int, Rejected, bool], None] | None = None
+
+    # -- 1. send ---------------------------------------------------------------------------------------------
+    def send(self, peers: Iterable[int]) -> list[Outgoing]:
+        """Theta_i^t, u_i^t for every peer; nothing at round 0 (the map is still Theta_initial, which every peer
+        holds) or for a member that does not communicate."""
+        if not self.communicates or self.agent.round == 0:
+            return []
+        peers = list(peers)
+        if not peers:
+            return []
+        return self.protocol.maps(self.agent.make_message(peers[0]), peers)
+
+    # -- 2. receive, 3. acks ---------------------------------------------------------------------------------
+    def receive(self, arrivals: Iterable[Arrival], peers: Iterable[int], now: float) -> list[Outgoing]:
+        """Hand what arrived to the protocol (maps that apply go on to the agent), then re-announce what we hold
+        of each peer's map. Returns the replies and acks to send."""
+        if not self.communicates:
+            return []
+        out: list[Outgoing] = []
+        for item in arrivals:
+            incoming = self.protocol.receive(item.peer, item.channel, item.data, now)
+            if incoming.message is not None:
+                self.agent.receive(item.peer, incoming.message)
+            elif incoming.rejection is not None and self.on_rejected is not None:
+                self.on_rejected(item.peer, incoming.rejection, incoming.first)
+            out.extend(incoming.replies)
+        out.extend(self.protocol.acks(peers))
+        return out
+
+    # -- 4. a new frame, 5. the consensus round --------------------------------------------------------------
+    def step(self, dataset: RGBDDataset, *, frame_due: bool = True) -> RoundStats:
+        """Stream in the next frame (if any is left and one is due), then dual updates for the peers heard (Eq. 6),
+        B primal steps (Eq. 7) and the counters (Eq. 4)."""
+        if self.cursor < len(self.frames) and frame_due:
+            self.mapper.add_frame(dataset[self.frames[self.cursor]])
+            self.cursor += 1
+        return self.agent.local_step()
+
+    @property
+    def streaming(self) -> bool:
+        """True while frames of this member's share are left to stream in."""
+        return self.cursor < len(self.frames)
