@@ -3,7 +3,8 @@
 Conventions (all loaders convert to these):
 - ``rgb``: float32 [H, W, 3] in [0, 1].
 - ``depth``: float32 [H, W] in metres; 0 means "no measurement".
-- ``c2w``: float64 [4, 4] camera-to-world, OpenCV camera axes (x right, y down, z forward), metres.
+- ``c2w``: float64 [4, 4] camera-to-world, OpenCV camera axes (x right, y down, z forward), metres; rigid (its
+  3x3 part a rotation: :func:`rigid` replaces a nearly orthonormal one read from a file by the nearest rotation).
 - pixel (u, v) centre maps to the camera ray ((u - cx) / fx, (v - cy) / fy, 1).
 """
 
@@ -13,6 +14,18 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
+
+
+def rigid(c2w: np.ndarray) -> np.ndarray:
+    """[..., 4, 4] poses with each 3x3 part replaced by its nearest rotation (polar factor, U V^T of its SVD).
+
+    Pose files print rotations that are orthonormal only to ~1e-4 (7-Scenes: 1.5e-4), which scales and shears
+    the rays; a unit quaternion (a tf transform in a bag) can carry only the rigid pose. Expects det > 0.
+    """
+    out = np.array(c2w, dtype=np.float64)
+    u, _, vt = np.linalg.svd(out[..., :3, :3])
+    out[..., :3, :3] = u @ vt
+    return out
 
 
 @dataclass(frozen=True)

@@ -17,13 +17,14 @@ import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import trimesh
 from PIL import Image
 
 from udon_mesh.data.bounds import bounds_from_depth, sample_indices
-from udon_mesh.data.frame import Frame, Intrinsics, RGBDDataset, SceneBounds
+from udon_mesh.data.frame import Frame, Intrinsics, RGBDDataset, SceneBounds, rigid
 from udon_mesh.errors import ConfigError, DataError
 
 MIN_MEDIAN_DEPTH = 0.05  # metres; a smaller median depth means the depth scale is wrong
@@ -88,8 +89,8 @@ class ImageOptions:
 class FrameSource:
     """Where one frame lives on disk, and its pose."""
 
-    rgb: Path  # colour image
-    depth: Path  # depth image (raw units; divided by the dataset's depth scale)
+    rgb: Path | Any  # colour image file (or a format's own reference, e.g. a message in a bag)
+    depth: Path | Any  # depth image (raw units; divided by the dataset's depth scale)
     c2w: np.ndarray  # [4, 4] float64 camera-to-world, OpenCV axes, metres
     pose_source: str  # where the pose was read, for messages ("traj.txt line 12", "pose/12.txt")
 
@@ -313,6 +314,7 @@ class PosedImageDataset(RGBDDataset):
     ``default_intrinsics`` (of the full-size depth image; called only when ``options`` give none) and
     ``default_depth_scale`` are the format's. Every depth image must have the intrinsics' size. Colour images
     must have the same size, unless ``resize_rgb_to_depth`` (ScanNet: 1296x968 colour, 640x480 depth).
+    A format whose images are not files (a bag) overrides ``_read_rgb``, ``_read_depth_raw`` and ``_image_size``.
     """
 
     def __init__(
@@ -330,7 +332,7 @@ class PosedImageDataset(RGBDDataset):
         self.name = name
         sources = drop_invalid_poses(sources, name)
         if options.intrinsics is not None:  # a size not given is that of the depth images
-            intrinsics = options.intrinsics.resolve(*image_size(sources[0].depth))
+            intrinsics = options.intrinsics.resolve(*self._image_size(sources[0].depth))
         else:
             intrinsics = default_intrinsics()
         depth_scale = default_depth_scale if options.depth_scale is None else options.depth_scale
@@ -357,7 +359,7 @@ class PosedImageDataset(RGBDDataset):
         self._intrinsics = crop_intrinsics(intrinsics, self._crop_edge)
         if self._downscale != 1.0:
             self._intrinsics = self._intrinsics.scaled(self._downscale)
-        self._poses = np.stack([s.c2w for s in self._sources]).astype(np.float64)  # [n, 4, 4]
+        self._poses = rigid(np.stack([s.c2w for s in self._sources]))  # [n, 4, 4]
         self._check_depth_scale()
 
     # --- RGBDDataset ---------------------------------------------------------------------------------------------
@@ -369,7 +371,7 @@ class PosedImageDataset(RGBDDataset):
         i = self._index(i)
         src = self._sources[i]
         depth = self._read_depth_metres(src)  # [H0, W0] full resolution
-        rgb = read_rgb(src.rgb)  # [h, w, 3]
+        rgb = self._read_rgb(src.rgb)  # [h, w, 3]
         if rgb.shape[:2] != depth.shape:
             if not self._resize_rgb:
                 raise DataError(
@@ -433,8 +435,20 @@ class PosedImageDataset(RGBDDataset):
             raise IndexError(f"frame {i} is out of range for dataset '{self.name}' with {n} frames")
         return i % n
 
+    def _read_rgb(self, ref: Path) -> np.ndarray:
+        """[H, W, 3] float32 in [0, 1] of the colour image ``ref`` (a file here)."""
+        return read_rgb(ref)
+
+    def _read_depth_raw(self, ref: Path) -> np.ndarray:
+        """[H, W] float32 raw depth of the depth image ``ref`` (a file here)."""
+        return read_depth_raw(ref)
+
+    def _image_size(self, ref: Path) -> tuple[int, int]:
+        """(width, height) of the depth image ``ref``."""
+        return image_size(ref)
+
     def _read_depth_metres(self, src: FrameSource) -> np.ndarray:
-        raw = read_depth_raw(src.depth)  # [H0, W0]
+        raw = self._read_depth_raw(src.depth)  # [H0, W0]
         want = (self._raw_intrinsics.height, self._raw_intrinsics.width)
         if raw.shape != want:
             raise DataError(

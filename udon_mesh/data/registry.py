@@ -17,25 +17,28 @@ from udon_mesh.conf_parse import parse_dataclass
 from udon_mesh.data.frame import RGBDDataset, SceneBounds
 from udon_mesh.data.images import ImageOptions, IntrinsicsConfig
 from udon_mesh.data.replica import ReplicaDataset
+from udon_mesh.data.rosbag import BAG_SUFFIXES, RosbagConfig, RosbagDataset, is_bag
 from udon_mesh.data.scannet import ScanNetDataset
 from udon_mesh.data.sevenscenes import SevenScenesDataset
 from udon_mesh.data.tum import TUMDataset
 from udon_mesh.errors import ConfigError, DataError
 
 SYNTHETIC = "synthetic-room"
-FILE_KINDS = {"replica": ReplicaDataset, "scannet": ScanNetDataset, "tum": TUMDataset, "7scenes": SevenScenesDataset}
+FILE_KINDS = {"replica": ReplicaDataset, "scannet": ScanNetDataset, "tum": TUMDataset, "7scenes": SevenScenesDataset,
+              "rosbag": RosbagDataset}
 KINDS = (*FILE_KINDS, SYNTHETIC)
 _SYNTHETIC_KEYS = ("seed", "size", "n_frames", "width", "height", "depth_noise")  # SyntheticRoom options
 _MESH_KINDS = ("replica", "scannet")  # formats that come with a ground-truth mesh
-_FILE_ONLY_KEYS = ("path", "depth_scale", "intrinsics", "crop_edge", "bounds", "mesh", "time_tolerance")
+_FILE_ONLY_KEYS = ("path", "depth_scale", "intrinsics", "crop_edge", "bounds", "mesh", "time_tolerance", "bag")
+_TIMED_KINDS = ("tum", "rosbag")  # formats that pair colour, depth and poses by timestamp
 
 
 @dataclass(frozen=True)
 class DatasetEntry:
     """One ``[datasets.NAME]`` table of agents.toml."""
 
-    kind: str  # "replica" | "scannet" | "tum" | "7scenes" | "synthetic-room"
-    path: str | None = None  # scene folder; relative to the folder of agents.toml (file kinds only, required)
+    kind: str  # "replica" | "scannet" | "tum" | "7scenes" | "rosbag" | "synthetic-room"
+    path: str | None = None  # scene folder or bag; relative to the folder of agents.toml (file kinds only, required)
     depth_scale: float | None = None  # raw depth units per metre; None: the format's (6553.5, 1000, 5000, 1000)
     intrinsics: IntrinsicsConfig | None = None  # of the full-size depth image; None: from the data or defaults
     crop_edge: int = 0  # pixels removed from every border before downscaling (Co-SLAM ScanNet: 10)
@@ -43,7 +46,8 @@ class DatasetEntry:
     bounds: tuple[tuple[float, ...], ...] | None = None  # [[x_lo, y_lo, z_lo], [x_hi, y_hi, z_hi]] metres
     bounds_margin: float = 0.1  # metres added around the depth back-projection when `bounds` is not given
     mesh: str | None = None  # ground-truth mesh file (relative to agents.toml); None: the format's usual place
-    time_tolerance: float | None = None  # TUM only: max seconds between paired colour, depth, pose (0.08)
+    time_tolerance: float | None = None  # tum, rosbag: max seconds between paired colour, depth, pose (0.08)
+    bag: RosbagConfig | None = None  # rosbag only: topics and tf frames; None: those of TUM RGB-D's bags
     seed: int | None = None  # synthetic-room only: scene seed (default 0)
     size: tuple[float, float, float] | None = None  # synthetic-room only: room size x, y, z metres
     n_frames: int | None = None  # synthetic-room only: trajectory length
@@ -64,8 +68,10 @@ class DatasetEntry:
             given = [k for k in _SYNTHETIC_KEYS if getattr(self, k) is not None]
             if given:
                 raise ValueError(f"`{given[0]}` applies only to kind = {SYNTHETIC!r}")
-            if self.time_tolerance is not None and self.kind != "tum":
-                raise ValueError("`time_tolerance` applies only to kind = 'tum'")
+            if self.time_tolerance is not None and self.kind not in _TIMED_KINDS:
+                raise ValueError(f"`time_tolerance` applies only to kinds {', '.join(_TIMED_KINDS)}")
+            if self.bag is not None and self.kind != "rosbag":
+                raise ValueError("`bag` (topics and frames) applies only to kind = 'rosbag'")
             if self.mesh is not None and self.kind not in _MESH_KINDS:
                 raise ValueError(f"`mesh` applies only to kinds {', '.join(_MESH_KINDS)} (the others have no mesh)")
         if self.downscale < 1.0:
@@ -110,8 +116,14 @@ def read_dataset_entries(config_path: Path) -> dict[str, DatasetEntry]:
 
 
 def detect_kind(path: Path) -> str:
-    """Which layout the folder ``path`` holds: "replica", "scannet", "tum" or "7scenes"."""
+    """Which layout ``path`` holds: "replica", "scannet", "tum", "7scenes" (folders) or "rosbag" (a .bag, .db3
+    or .mcap file, or a ROS 2 bag folder)."""
     path = Path(path)
+    if is_bag(path):
+        return "rosbag"
+    if path.is_file():
+        raise DataError(f"cannot tell what {path} holds: a dataset file must be a bag ({', '.join(BAG_SUFFIXES)}); "
+                        "other formats are folders")
     if not path.is_dir():
         raise DataError(f"dataset folder {path} does not exist")
     if (path / "results").is_dir() and (path / "traj.txt").is_file():
@@ -124,7 +136,8 @@ def detect_kind(path: Path) -> str:
         return "7scenes"
     raise DataError(
         f"cannot tell the layout of {path}: expected results/ + traj.txt (Replica), color/ depth/ pose/ "
-        "(ScanNet), rgb.txt + depth.txt (TUM RGB-D) or frame-NNNNNN.pose.txt files (7-Scenes); "
+        "(ScanNet), rgb.txt + depth.txt (TUM RGB-D), frame-NNNNNN.pose.txt files (7-Scenes) or metadata.yaml "
+        "(a ROS 2 bag); "
         f"pass --kind ({', '.join(FILE_KINDS)}) or fix the folder"
     )
 
@@ -145,7 +158,7 @@ def open_entry(
         return room
     where = f"{config_file}: 'datasets.{name}" if config_file else "dataset"
     path = _resolve(entry.path, base_dir)
-    if not path.is_dir():
+    if not (path.exists() if entry.kind == "rosbag" else path.is_dir()):
         raise DataError(
             f"{where}.path' = {entry.path!r} does not exist (resolved to {path.resolve()}); fix the path"
             f"{' (relative paths start at the folder of agents.toml)' if config_file else ''} or get the data"
@@ -164,8 +177,10 @@ def open_entry(
     kwargs: dict[str, Any] = {"name": name, "options": options}
     if entry.kind in _MESH_KINDS:
         kwargs["mesh"] = mesh
-    if entry.kind == "tum":
+    if entry.kind in _TIMED_KINDS:
         kwargs["time_tolerance"] = entry.time_tolerance
+    if entry.kind == "rosbag":
+        kwargs["topics"] = entry.bag or RosbagConfig()
     return FILE_KINDS[entry.kind](path, **kwargs)
 
 
@@ -203,16 +218,17 @@ def open_dataset(
             raise ConfigError(f"kind {SYNTHETIC!r} renders its own frames and takes no path; drop --kind")
         return _open_synthetic(DatasetEntry(kind=SYNTHETIC), downscale, synthetic_kwargs)
     path = Path(name_or_path).expanduser()
-    if not path.is_dir():
+    if not (path.is_dir() or is_bag(path) or (kind == "rosbag" and path.is_file())):
         known = ", ".join(sorted({*entries, SYNTHETIC}))
         where = f"in {config_path}" if config_path is not None else "(no agents.toml was given: --config)"
         raise DataError(
             f"dataset {name_or_path!r} is neither a dataset name {where} nor an existing folder; known names: "
             f"{known}. Add a [datasets.{path.name or name_or_path}] table with `kind` and `path` to agents.toml, "
-            "or pass the folder of the scene"
+            f"or pass the folder of the scene or a bag ({', '.join(BAG_SUFFIXES)})"
         )
     entry = DatasetEntry(kind=kind or detect_kind(path), path=str(path))
-    return open_entry(path.resolve().name, entry, base_dir=Path.cwd(), downscale=downscale)
+    name = path.resolve().stem if path.is_file() else path.resolve().name
+    return open_entry(name, entry, base_dir=Path.cwd(), downscale=downscale)
 
 
 def _open_synthetic(entry: DatasetEntry, downscale: float | None, overrides: dict | None) -> RGBDDataset:

@@ -56,8 +56,8 @@ class TUMDataset(PosedImageDataset):
         rgb_t, rgb_files = _read_file_list(path / "rgb.txt", path)
         depth_t, depth_files = _read_file_list(path / "depth.txt", path)
         pose_t, pose_rows, pose_lines = _read_groundtruth(path / "groundtruth.txt")
-        j = _nearest(depth_t, rgb_t)  # [n_rgb] index of the nearest depth image
-        k = _nearest(pose_t, rgb_t)  # [n_rgb] index of the nearest pose
+        j = nearest_index(depth_t, rgb_t)  # [n_rgb] index of the nearest depth image
+        k = nearest_index(pose_t, rgb_t)  # [n_rgb] index of the nearest pose
         ok = (np.abs(depth_t[j] - rgb_t) <= tol) & (np.abs(pose_t[k] - rgb_t) <= tol)  # [n_rgb]
         if not ok.any():
             raise DataError(
@@ -141,7 +141,7 @@ def _read_groundtruth(path: Path) -> tuple[np.ndarray, np.ndarray, list[int]]:
     return data[:, 0], data[:, 1:], [r[0] for r in rows]
 
 
-def _nearest(sorted_t: np.ndarray, t: np.ndarray) -> np.ndarray:
+def nearest_index(sorted_t: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Index into ``sorted_t`` [m] of the nearest value to each of ``t`` [n]."""
     right = np.clip(np.searchsorted(sorted_t, t), 1, len(sorted_t) - 1) if len(sorted_t) > 1 else np.zeros(len(t), int)
     left = np.maximum(right - 1, 0)
