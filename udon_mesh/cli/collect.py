@@ -4,6 +4,7 @@
     udon-collect --config agents.toml --watch 30             # refresh every 30 s until Ctrl-C
     udon-collect --from-checkpoints runs/lab/checkpoints     # from disk (no agent needs to run)
     udon-collect --connect tcp/192.168.1.11:7447 --out runs/lab/collect
+    udon-collect --config agents.toml --viewer               # and a live web page at http://127.0.0.1:8080
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from rich.console import Console
 from udon_mesh.agent.config import load_team_config
 from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, eprint, user_errors
 from udon_mesh.collect.collector import CollectConfig, CollectResult, run
+from udon_mesh.collect.viewer import ViewerConfig
 from udon_mesh.evaluation.tables import metrics_rich_table
 
 app = typer.Typer(help="Collect the team's maps: per-agent and fused meshes, metrics and a report.",
@@ -41,12 +43,18 @@ def collect_command(
     mesh_voxel: float = typer.Option(None, "--mesh-voxel", help="Marching-cubes voxel size in metres (default 0.04)."),
     samples: int = typer.Option(None, "--samples", help="Surface samples per mesh for the metrics (default 200000)."),
     no_report: bool = typer.Option(False, "--no-report", help="Skip report.md and its pictures."),
+    viewer: bool = typer.Option(False, "--viewer", help="Serve a live web page of the maps, trajectories, links "
+                                "and metrics (refreshed every 5 s unless --watch is given; Ctrl-C stops)."),
+    viewer_port: int = typer.Option(8080, "--viewer-port", help="Port of the viewer page."),
+    viewer_host: str = typer.Option("127.0.0.1", "--viewer-host", help="Interface of the viewer page "
+                                    "(0.0.0.0: reachable from other machines)."),
 ) -> None:
     """Fetch every agent's map, write meshes/agent_<id>.ply, meshes/fused.ply, metrics.json and report.md."""
     team = load_team_config(default_config_path(config))
     cfg = CollectConfig(team=team, dataset=dataset, out=out, checkpoints=from_checkpoints, listen=tuple(listen or ()),
                         connect=tuple(connect or ()), watch_s=watch, timeout_s=timeout, mesh_voxel=mesh_voxel,
-                        n_samples=samples, report=not no_report)
+                        n_samples=samples, report=not no_report,
+                        viewer=ViewerConfig(host=viewer_host, port=viewer_port) if viewer else None)
     console = Console()
 
     def show(result: CollectResult) -> None:
@@ -60,7 +68,7 @@ def collect_command(
     try:
         run(cfg, on_result=show, say=lambda msg: eprint(f"udon-collect: {msg}"))
     except KeyboardInterrupt:
-        if watch is None:
+        if watch is None and not viewer:
             raise
         eprint("udon-collect: stopped")  # the normal end of --watch
 

@@ -15,7 +15,7 @@ from rich.table import Table
 
 from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
 from udon_mesh.conf_parse import parse_dataclass
-from udon_mesh.data.bounds import sample_indices
+from udon_mesh.data.bounds import sample_indices, up_axis
 from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.data.images import DataWarning
 from udon_mesh.data.registry import KINDS, open_dataset
@@ -169,11 +169,9 @@ def _top_view_axes(poses: np.ndarray) -> tuple[tuple[int, int], str]:
 
     Up is the world axis closest to the cameras' mean up direction (-y of OpenCV camera axes).
     """
-    up = -poses[:, :3, 1].mean(axis=0)  # [3]
-    u = int(np.argmax(np.abs(up)))
+    u, sign = up_axis(poses)
     a, b = (u + 1) % 3, (u + 2) % 3  # right-handed: (a, b, u) is a cyclic permutation of (x, y, z)
-    sign = "+" if up[u] >= 0 else "-"
-    return ((a, b) if sign == "+" else (b, a)), f"{sign}{AXES[u]}"
+    return ((a, b) if sign > 0 else (b, a)), f"{'+' if sign > 0 else '-'}{AXES[u]}"
 
 
 def _split_config(ranges: str | None, stride: int) -> SplitConfig:

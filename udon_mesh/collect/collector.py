@@ -34,12 +34,13 @@ from transport.config import TransportConfig
 from udon_mesh.agent.checkpoint import CheckpointMap
 from udon_mesh.agent.config import TeamConfig, load_team_config
 from udon_mesh.collect.sources import AgentMap, CheckpointSource, LiveSource, NoAgentsError, StatusBook
+from udon_mesh.collect.viewer import MapViewer, ViewerConfig
 from udon_mesh.conf_parse import parse_dataclass
 from udon_mesh.config import MapConfig
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.fusion import fuse_maps
 from udon_mesh.consensus.messages import MapMessage, initial_map as team_initial_map
-from udon_mesh.data.frame import RGBDDataset
+from udon_mesh.data.frame import RGBDDataset, SceneBounds
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import SplitConfig, agent_frames
 from udon_mesh.errors import ConfigError
@@ -106,6 +107,9 @@ class CollectResult:
     metrics_path: Path
     report_path: Path | None
     notes: list[str]
+    surfaces: dict[str, trimesh.Trimesh]  # name -> the mesh itself (what the PLY files hold), for the viewer
+    trajectories: dict[int, np.ndarray]  # agent -> [n, 4, 4] camera-to-world of the frames it has mapped
+    bounds: SceneBounds  # the world box the maps cover
 
 
 def idle_cores(sample_s: float = 0.5) -> int:
@@ -223,14 +227,17 @@ class Collector:
             if len(maps) > 1:
                 rows["mean"] = {k: stats[k] for k in METRICS}
                 rows[FUSED] = metrics["fused"]
+        trajectories = self.trajectories(maps)
         report = None
         if self.report:
             say("writing the report")
             title = title or (f"udon-collect: team {self.view.name}, {self.view.method}, {len(maps)} of "
                               f"{self.view.n_agents} agents ({source})")
             report = write_report(self.out, title=title, metrics=rows, edges=edges, losses=losses, meshes=meshes,
-                                  trajectories=self._trajectories(maps), notes=[_progress_note(maps)] + notes)
-        return CollectResult(metrics, rows, paths, metrics_path, report, notes)
+                                  trajectories=[p[:, :3, 3] for p in trajectories.values()],
+                                  notes=[_progress_note(maps)] + notes)
+        return CollectResult(metrics, rows, paths, metrics_path, report, notes, meshes, trajectories,
+                             self.dataset.bounds)
 
     def score(self, theta: torch.Tensor) -> tuple[trimesh.Trimesh, dict | None]:
         """The mesh of map ``theta`` [P, F] and its metrics against the culled GT (None: the dataset has none)."""
@@ -239,17 +246,17 @@ class Collector:
             mesh = self.scorer.mesh(self._field_of(theta))
         return mesh, self.scorer.metrics(mesh)
 
-    def _trajectories(self, maps: list[AgentMap]) -> list[np.ndarray]:
-        """Camera positions [n, 3] of the frames each agent has mapped so far (all of its share when unknown)."""
+    def trajectories(self, maps: list[AgentMap]) -> dict[int, np.ndarray]:
+        """Agent -> camera poses [n, 4, 4] of the frames it has mapped so far (all of its share when unknown)."""
         poses, n = self.dataset.poses(), len(self.dataset)
-        out = []
+        out = {}
         for m in maps:
             if m.agent_id >= self.view.n_agents:
                 continue
             share = agent_frames(n, self.view.n_agents, m.agent_id, self.view.split)
             share = share[: m.frames] if m.frames is not None else share
             if share:
-                out.append(poses[share, :3, 3])
+                out[m.agent_id] = poses[share]
         return out
 
 
@@ -327,6 +334,7 @@ class CollectConfig:
     mesh_voxel: float | None = None  # marching-cubes voxel, metres (EvalConfig: 0.04)
     n_samples: int | None = None  # surface samples per mesh for the metrics (EvalConfig: 200000)
     report: bool = True  # write report.md and its pictures
+    viewer: ViewerConfig | None = None  # serve the live viewer page (collection.viewer); None: no page
 
     def __post_init__(self) -> None:
         if self.watch_s is not None and not self.watch_s > 0:
@@ -375,9 +383,18 @@ def run(cfg: CollectConfig, on_result: Callable[[CollectResult], None] | None = 
     """
     say = say or (lambda _msg: None)
     torch.set_num_threads(idle_cores())
-    if cfg.checkpoints is not None:
-        return _run_checkpoints(cfg, on_result, say)
-    return _run_live(cfg, on_result, say)
+    collect = _run_checkpoints if cfg.checkpoints is not None else _run_live
+    if cfg.viewer is None:
+        return collect(cfg, on_result, say)
+    with MapViewer(cfg.viewer, title="udon-collect") as viewer:
+        say(f"viewer at {viewer.url}")
+
+        def show(result: CollectResult) -> None:
+            viewer.show(result)
+            if on_result:
+                on_result(result)
+
+        return collect(replace(cfg, watch_s=cfg.watch_s or cfg.viewer.refresh_s), show, say)
 
 
 def _dataset(name: str, team: TeamConfig) -> RGBDDataset:

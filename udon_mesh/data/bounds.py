@@ -12,6 +12,14 @@ from udon_mesh.errors import DataError
 BOUNDS_PERCENTILE = 0.5  # per axis, the lowest and highest 0.5 % of points are ignored (flying pixels, windows)
 
 
+def up_axis(poses: np.ndarray) -> tuple[int, int]:
+    """(index, sign +1 / -1) of the world axis closest to the cameras' mean up direction (-y of OpenCV camera
+    axes) over ``poses`` [n, 4, 4]: +z for ScanNet and the synthetic room, -y for 7-Scenes."""
+    up = -poses[:, :3, 1].mean(axis=0)  # [3]
+    u = int(np.argmax(np.abs(up)))
+    return u, 1 if up[u] >= 0 else -1
+
+
 def sample_indices(n: int, k: int) -> list[int]:
     """Up to ``k`` frame indices spread evenly over [0, n), first and last included."""
     if n <= k:
