@@ -23,6 +23,7 @@ from udon_mesh.config import map_config_with
 from udon_mesh.data import ros_messages as rm
 from udon_mesh.data.images import DataWarning
 from udon_mesh.data.registry import detect_kind, open_dataset
+from udon_mesh.data.ros_cdr import CDR_TYPES as T, decode, encode
 from udon_mesh.data.rosbag import RosbagConfig, RosbagDataset
 from udon_mesh.data.rosbag_writer import BagSink, BagWriteConfig, write_bag
 from udon_mesh.data.synthetic import SyntheticRoom
@@ -307,3 +308,24 @@ def test_bag_keys_belong_to_rosbag_entries(tmp_path):
     toml.write_text('[datasets.x]\nkind = "tum"\npath = "."\nbag = { rgb = "/c" }\n')
     line = _one_error(data("info", "x", "--config", str(toml)))
     assert "`bag` (topics and frames) applies only to kind = 'rosbag'" in line
+
+
+# -- CDR, the live stream's encoding -------------------------------------------------------------------------------
+def test_cdr_round_trips_the_live_messages():
+    rgb = np.random.default_rng(1).integers(0, 256, (4, 6, 3), dtype=np.uint8)
+    pose = _pose([0.2, -0.1, 0.4], [1.0, 2.0, 3.0])
+    image = rm.image_message(T, rgb, "rgb8", 5 * 10**9 + 7, "cam")
+    back = decode(encode(image), rm.IMAGE)
+    assert rm.stamp_ns(back.header) == 5 * 10**9 + 7 and np.array_equal(rm.colour_array(back), rgb)
+    depth = rm.image_message(T, np.array([[1.5, np.nan]], np.float32), "32FC1", 0, "cam")
+    assert np.array_equal(rm.depth_array(decode(encode(depth), rm.IMAGE))[0], [[1.5, np.nan]], equal_nan=True)
+    info = rm.camera_info_message(T, 500.0, 501.0, 319.5, 239.5, 640, 480, 0, "cam")
+    assert rm.camera_matrix(decode(encode(info), rm.CAMERA_INFO)) == (500.0, 501.0, 319.5, 239.5, 640, 480)
+    posed = decode(encode(rm.pose_stamped_message(T, pose, 0, "world")), rm.POSE_TYPES[0])
+    np.testing.assert_allclose(rm.pose_of(posed), pose, atol=1e-12)
+    tf = decode(encode(rm.tf_message(T, [("world", "cam", pose)], 0)), rm.TF_TYPES[0])
+    np.testing.assert_allclose(rm.transform_of(tf.transforms[0].transform), pose, atol=1e-12)
+    with pytest.raises(ValueError, match="are not a CDR sensor_msgs/msg/Image"):
+        decode(encode(image)[:20], rm.IMAGE)
+    with pytest.raises(ValueError, match="not one of the live stream's"):
+        decode(b"", "std_msgs/msg/String")

@@ -20,6 +20,7 @@ PR_SET_PDEATHSIG on Linux). :class:`DemoResult.exit_code` says what happened (``
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import json
 import os
@@ -38,6 +39,7 @@ from udon_mesh.collect.collector import (
     observer_transport,
 )
 from udon_mesh.collect.sources import AgentMap, CheckpointSource, LiveSource, NoAgentsError, StatusBook
+from udon_mesh.collect.viewer import MapViewer, ViewerConfig
 from udon_mesh.consensus.factory import METHODS
 from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.data.registry import open_dataset
@@ -53,6 +55,7 @@ EXIT_INTERRUPTED = 130  # Ctrl-C (128 + SIGINT)
 EXIT_TERMINATED = 143  # SIGTERM or SIGHUP of the demo (128 + SIGTERM)
 DATASET = "demo-room"  # the [datasets.*] name the run's agents.toml gives the synthetic room
 MAX_AGENTS = 16  # processes on one machine; beyond this a laptop only thrashes
+VIEWER_FETCH_S = 1.0  # per snapshot query of a viewer refresh (an agent still starting is skipped, not awaited)
 
 
 @dataclass(frozen=True)
@@ -98,6 +101,7 @@ class DemoConfig:
     startup_timeout_s: float = 180.0  # for every agent to come up (the first run on a machine compiles a kernel)
     grace_s: float = 15.0  # after SIGTERM, before SIGKILL (an agent writes its final checkpoint meanwhile)
     snapshot_timeout_s: float = 10.0  # per snapshot query at the end
+    viewer: ViewerConfig | None = None  # serve the live viewer page while the agents map; None: no page
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -275,7 +279,25 @@ def _clock(seconds: float) -> str:
 
 # -- the run -----------------------------------------------------------------------------------------------------
 def run_demo(cfg: DemoConfig, *, progress: ProgressLine | None = None) -> DemoResult:
-    """Run the demo (see the module docstring); never leaves a process behind, whatever happens."""
+    """Run the demo (see the module docstring); never leaves a process behind, whatever happens. With
+    ``cfg.viewer`` a live viewer page shows the maps while the agents map, then the report's, until Ctrl-C."""
+    if cfg.viewer is None:
+        return _run_demo(cfg, progress, None)
+    line = progress or ProgressLine()
+    with MapViewer(cfg.viewer, title="udon demo") as viewer:
+        line.say(f"udon demo: viewer at {viewer.url}")
+        res = _run_demo(cfg, line, viewer)
+        if res.collected is not None:
+            viewer.show(res.collected)
+        if res.exit_code == EXIT_OK:
+            line.say(f"udon demo: the viewer stays open at {viewer.url}; Ctrl-C closes it")
+            with contextlib.suppress(KeyboardInterrupt):
+                while True:
+                    time.sleep(1.0)
+        return res
+
+
+def _run_demo(cfg: DemoConfig, progress: ProgressLine | None, viewer: MapViewer | None) -> DemoResult:
     line = progress or ProgressLine()
     began = time.monotonic()
     team_name = run_name()
@@ -303,7 +325,7 @@ def run_demo(cfg: DemoConfig, *, progress: ProgressLine | None = None) -> DemoRe
                 team.start()
                 _write_summary(out, cfg, None, team.pids())
                 dataset = open_dataset(DATASET, config_path=config)
-                maps = _observe(cfg, team_cfg, dataset, team, book, line, timings)
+                maps = _observe(cfg, team_cfg, dataset, team, book, line, timings, viewer)
             finally:
                 codes = _stop(team, cfg.grace_s)  # every way out of the block stops the agents first
                 line.done()
@@ -349,8 +371,9 @@ def _prepare_kernel(line: ProgressLine) -> None:
 
 
 def _observe(cfg: DemoConfig, team_cfg: TeamConfig, dataset: RGBDDataset, team: Team, book: StatusBook,
-             line: ProgressLine, timings: dict[str, float]) -> list[AgentMap]:
-    """Wait for the agents, show progress for the mapping time, fetch their snapshots; AgentFailed on an exit.
+             line: ProgressLine, timings: dict[str, float], viewer: MapViewer | None) -> list[AgentMap]:
+    """Wait for the agents, show progress for the mapping time (and the maps in ``viewer`` every refresh_s),
+    fetch their snapshots; AgentFailed on an exit.
 
     ``timings`` gets "startup_s" (spawn to every agent alive), "mapping_s" and "fetch_s"."""
     n = cfg.n_agents
@@ -371,17 +394,23 @@ def _observe(cfg: DemoConfig, team_cfg: TeamConfig, dataset: RGBDDataset, team: 
             line.show(f"demo starting {_clock(time.monotonic() - start)} | {len(live.agents())}/{n} agents up")
         timings["startup_s"] = time.monotonic() - start
         line.say(f"udon demo: all {n} agents up after {timings['startup_s']:.1f} s; mapping for {cfg.mapping_s:g} s")
-        start = time.monotonic()
+        start = shown = time.monotonic()
+        live.initial = initial_map(view, dataset)
+        collector = None if viewer is None else Collector(view, dataset, team.logs.parent / "live",
+                                                          _eval_config(team_cfg.file), report=False)
         while (elapsed := time.monotonic() - start) < cfg.mapping_s:  # 2. map, showing progress
             team.check()
             live.pump(min(1.0, max(0.0, cfg.mapping_s - elapsed)))
             line.show(progress_text(elapsed, cfg.mapping_s, book, shares, live.agents()))
+            if viewer is not None and time.monotonic() - shown >= cfg.viewer.refresh_s:
+                shown = time.monotonic()
+                if snapshots := live.fetch(VIEWER_FETCH_S):  # none until the agents' first rounds
+                    viewer.show(collector.write(snapshots, source="live", edges=book.edges()))
         team.check()
         line.show(progress_text(cfg.mapping_s, cfg.mapping_s, book, shares, live.agents()), force=True)
         timings["mapping_s"] = time.monotonic() - start
         line.say("udon demo: fetching the agents' snapshots")  # 3. their maps, while they still run
         start = time.monotonic()
-        live.initial = initial_map(view, dataset)
         maps = live.fetch(cfg.snapshot_timeout_s, agents=set(range(n)))
         timings["fetch_s"] = time.monotonic() - start
         for note in live.notes:
@@ -405,15 +434,19 @@ def _collect(cfg: DemoConfig, team_cfg: TeamConfig, config: Path, dataset: RGBDD
         notes += [f"agent {m.agent_id}: no live snapshot at the end; using its final checkpoint" for m in extra]
     if not maps:
         raise NoAgentsError("no agent served a snapshot or wrote a checkpoint; see the agents' logs")
-    section = load_collect_section(config)
-    eval_cfg = EvalConfig(mesh_voxel=section.mesh_voxel or EvalConfig.mesh_voxel,
-                          n_samples=section.n_samples or EvalConfig.n_samples)
-    collector = Collector(TeamView.from_team_config(team_cfg), dataset, config.parent, eval_cfg)
+    collector = Collector(TeamView.from_team_config(team_cfg), dataset, config.parent, _eval_config(config))
     line.say("udon demo: scoring the maps and writing the report")
     title = (f"udon demo: {cfg.n_agents} agents, {cfg.method}, {100 * cfg.success_rate:g}% success, "
              f"{cfg.mapping_s:g} s (team {team_cfg.name})")
     return collector.write(maps, source="live", edges=book.edges(), losses=book.losses(), notes=notes, title=title,
                            progress=lambda msg: line.say(f"udon demo: {msg}"))
+
+
+def _eval_config(config: Path) -> EvalConfig:
+    """Meshing and scoring sizes of the run's [collect] table."""
+    section = load_collect_section(config)
+    return EvalConfig(mesh_voxel=section.mesh_voxel or EvalConfig.mesh_voxel,
+                      n_samples=section.n_samples or EvalConfig.n_samples)
 
 
 def _write_summary(out: Path, cfg: DemoConfig, res: DemoResult | None, pids: dict[int, int]) -> None:

@@ -8,6 +8,7 @@ import typer
 from rich.console import Console
 
 from udon_mesh.cli.common import eprint, user_errors
+from udon_mesh.collect.viewer import ViewerConfig
 from udon_mesh.consensus.factory import METHODS
 from udon_mesh.demo import EXIT_OK, PROFILES, DemoConfig, run_demo
 from udon_mesh.evaluation.tables import metrics_rich_table
@@ -26,13 +27,17 @@ def demo_command(
     seed: int = typer.Option(0, "--seed", help="Team seed (initial map, ray sampling, link draws)."),
     threads: int = typer.Option(1, "--threads", help="torch threads per agent process."),
     startup_timeout: float = typer.Option(180.0, "--startup-timeout", help="Seconds for every agent to come up."),
+    viewer: bool = typer.Option(False, "--viewer", help="Serve a live web page of the maps at --viewer-port while "
+                                "the agents map; it stays open after the report until Ctrl-C."),
+    viewer_port: int = typer.Option(8080, "--viewer-port", help="Port of the viewer page (on 127.0.0.1)."),
 ) -> None:
     """Start a team of agents on loopback (the built-in synthetic room, lossy links), map, then score and report.
 
     Exit status: 0 done, 1 an agent failed or the collection failed, 130 Ctrl-C, 143 SIGTERM/SIGHUP, 2 bad options.
     """
     cfg = DemoConfig(n_agents=agents, success_rate=success_rate, method=method, profile=profile, duration_s=duration,
-                     out=out, seed=seed, threads=threads, startup_timeout_s=startup_timeout)
+                     out=out, seed=seed, threads=threads, startup_timeout_s=startup_timeout,
+                     viewer=ViewerConfig(port=viewer_port) if viewer else None)
     result = run_demo(cfg)
     console = Console()
     if result.collected is not None:

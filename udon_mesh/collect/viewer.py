@@ -134,8 +134,9 @@ class MapViewer:
         box.on_update(lambda _event, layer=name: self.set_visible(layer, self._toggles[layer].value))
 
     def _set_nodes(self, layer: str, nodes: list[Any]) -> None:
+        names = {n.name for n in nodes}
         for old in self._nodes.get(layer, []):
-            if all(old is not n for n in nodes):
+            if old.name not in names:  # a node of the same name was replaced by its new one already
                 old.remove()
         visible = self._toggles[layer].value
         for node in nodes:
