@@ -79,7 +79,7 @@ def browser_page(url: str, ready: str):
 
 def shot(page, path: Path) -> np.ndarray:
     """A screenshot [H, W, 3] int (also saved at ``path`` to look at when a test fails)."""
-    png = page.screenshot()
+    png = page.screenshot(timeout=180_000)  # the first frame with a new kind of node can take long in software
     path.write_bytes(png)
     return np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
 
