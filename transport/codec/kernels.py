@@ -300,7 +300,7 @@ class CompiledKernels(NumpyKernels):
 
 def kernels_for(backend: str, size: int) -> NumpyKernels:
     """The kernels ``backend`` names ("auto": compiled when it builds, else numpy after one warning); ``size``:
-    elements of the map. "cpp" raises ``KernelBuildError`` (udon_mesh.jit) when the kernel cannot be built."""
+    elements of the map. "cpp" raises ``KernelBuildError`` (udon_common.jit) when the kernel cannot be built."""
     if backend not in CODEC_BACKENDS:
         raise ValueError(f"unknown codec backend {backend!r}; choose one of {', '.join(CODEC_BACKENDS)}")
     if backend == "numpy":

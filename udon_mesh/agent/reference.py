@@ -23,6 +23,7 @@ from udon_mesh.config import DecoderConfig, GridConfig, LossConfig, MapperConfig
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.data.images import IntrinsicsConfig
 from udon_mesh.data.registry import DatasetEntry
+from udon_mesh.data.rosbag import RosbagConfig
 from udon_mesh.data.splits import SplitConfig
 
 # (table as written in agents.toml, its dataclass, fields the file cannot set)
@@ -41,6 +42,7 @@ SECTIONS: tuple[tuple[str, type, tuple[str, ...]], ...] = (
     ("[[agents]]", AgentEntry, ()),
     ("[datasets.NAME]", DatasetEntry, ()),
     ("[datasets.NAME.intrinsics]", IntrinsicsConfig, ()),
+    ("[datasets.NAME.bag]", RosbagConfig, ()),
     ("[transport]", TransportConfig, ()),
     ("[links.default], [[links.edges]]", LinkPolicy, ()),
 )

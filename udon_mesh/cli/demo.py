@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import typer
@@ -9,6 +10,7 @@ from rich.console import Console
 
 from udon_mesh.cli.common import eprint, user_errors
 from udon_mesh.cli.options import ConfigOptions, Opt
+from udon_mesh.collect.viewer import ViewerConfig
 from udon_mesh.consensus.factory import METHODS
 from udon_mesh.demo import EXIT_OK, PROFILES, DemoConfig, run_demo
 from udon_mesh.evaluation.tables import metrics_rich_table
@@ -30,12 +32,18 @@ DEMO_OPTIONS = ConfigOptions(DemoConfig, {
 
 
 @DEMO_OPTIONS.command
-def demo_command(cfg: DemoConfig) -> None:
+def demo_command(
+    cfg: DemoConfig,
+    viewer: bool = typer.Option(False, "--viewer", help="Serve a live web page of the maps at --viewer-port while "
+                                "the agents map; it stays open after the report until Ctrl-C."),
+    viewer_port: int = typer.Option(8080, "--viewer-port", help="Port of the viewer page (on 127.0.0.1)."),
+) -> None:
     """Start a team of agents on loopback (the built-in synthetic room, lossy links), map, then score and report.
 
     Exit status: 0 done, 1 an agent failed or the collection failed, 130 Ctrl-C, 143 SIGTERM/SIGHUP, 2 bad options.
     """
     agents, method, success_rate = cfg.n_agents, cfg.method, cfg.success_rate
+    cfg = replace(cfg, viewer=ViewerConfig(port=viewer_port) if viewer else None)
     result = run_demo(cfg)
     console = Console()
     if result.collected is not None:

@@ -19,7 +19,7 @@ class ConsensusConfigError(ConfigError, ValueError):
     """A ``ConsensusConfig`` field is out of range.
 
     It is a :class:`ConfigError` (printed without traceback) and a ``ValueError``, so
-    ``conf_parse.parse_dataclass`` can prefix the file and key it came from.
+    ``udon_common.conf.parse_dataclass`` can prefix the file and key it came from.
     """
 
 
