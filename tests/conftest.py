@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import pytest
 
-from transport.codec.kernels import kernels_for
 from udon_common.jit import KernelBuildError
 from udon_mesh.map.hashgrid import load_cpu_kernel
 
 
 @pytest.fixture(scope="session", autouse=True)
 def compiled_kernels():
-    """Build the compiled CPU kernels (hash grid, map codec) once, before the first test, in this process: the
+    """Build the compiled CPU kernel of the hash grid once, before the first test, in this process: the
     agent and peer processes the multi-process tests start then load them from the build cache instead of
     compiling them (~1 min on 2 cores) inside a test's time limit. Where they cannot be built, the code falls
     back to its numpy / torch path and the tests of the kernels themselves say why."""
@@ -19,4 +18,3 @@ def compiled_kernels():
         load_cpu_kernel()
     except KernelBuildError:
         pass
-    kernels_for("auto", 1)

@@ -1,65 +1,120 @@
-"""The peer protocol (udon_mesh.exchange) on its own: two members over an in-memory wire, as both drivers use it."""
+"""The peer protocol (udon_mesh.exchange) on its own: members over an in-memory wire, as both drivers use it."""
 
 from __future__ import annotations
 
+import numpy as np
+import pytest
 import torch
 
 from transport.codec import Codec, CodecConfig
 from transport.messages import MapMessage
-from udon_mesh.exchange import CONTROL, MAP, Outgoing, PeerProtocol
+from udon_mesh.exchange import CONTROL, MAP, Outgoing, PeerProtocol, Weights
+from udon_mesh.exchange.budget import edge_budget
 
 KEY = b"exchange-test-key-0123456789abcdef"
+SHAPE = (512, 2)
 
 
 def initial() -> MapMessage:
     g = torch.Generator().manual_seed(0)
-    return MapMessage(0, 0, torch.randn(64, 2, generator=g), torch.zeros(64, 2, dtype=torch.int32))
+    return MapMessage(0, 0, torch.randn(*SHAPE, generator=g) * 0.1, torch.zeros(*SHAPE, dtype=torch.int32))
 
 
-def protocol(agent: int, init: MapMessage, quantize: str = "none") -> PeerProtocol:
-    return PeerProtocol(Codec(CodecConfig(quantize=quantize), KEY, agent), init)  # wall-clock seq, as the daemons
+def protocol(agent: int, init: MapMessage, quantize: str = "lattice", budget=None, weights=None) -> PeerProtocol:
+    codec = Codec(CodecConfig(quantize=quantize), KEY, agent)  # wall-clock sequence numbers, as the daemons'
+    return PeerProtocol(codec, init, (lambda peer: budget), weights)
 
 
 def version(init: MapMessage, sender: int, v: int) -> MapMessage:
+    """Version ``v`` of ``sender``'s map: a random walk away from the initial map, counters growing."""
     g = torch.Generator().manual_seed(100 * sender + v)
-    theta = init.theta + 0.01 * v * torch.randn(init.theta.shape, generator=g)
-    return MapMessage(sender, v, theta, torch.full(init.theta.shape, v, dtype=torch.int32))
+    theta = init.theta + 0.3 * v * torch.randn(init.theta.shape, generator=g)
+    return MapMessage(sender, v, theta, torch.full(init.theta.shape, 40 * v, dtype=torch.int32))
 
 
 def deliver(dst: PeerProtocol, src: int, items: list[Outgoing], now: float = 0.0) -> list:
-    """Hand ``items`` (from ``src``) to ``dst``; returns the Incoming results."""
     return [dst.receive(src, out.channel, out.data, now) for out in items]
 
 
-def test_maps_acks_and_bases_reach_the_senders_map_exactly():
+def coded(p: PeerProtocol) -> np.ndarray:
+    """The sender's current map as receivers rebuild it."""
+    return p.sender.theta.reshape(SHAPE)
+
+
+@pytest.mark.parametrize("quantize", ["none", "fp16", "lattice"])
+def test_unlimited_messages_bring_the_replica_to_the_senders_map(quantize):
     init = initial()
-    a, b = protocol(0, init), protocol(1, init)
-    for v in range(1, 6):
+    a, b = protocol(0, init, quantize), protocol(1, init, quantize)
+    for v in range(1, 5):
         sent = a.maps(version(init, 0, v), [1])
         assert [o.channel for o in sent] == [MAP] and a.peer(1).maps_sent == v
         [got] = deliver(b, 0, sent, now=float(v))
-        assert got.message is not None and got.message.version == v
-        assert torch.equal(got.message.theta, version(init, 0, v).theta)
-        acks = b.acks([0])
-        assert [o.channel for o in acks] == [CONTROL]
-        deliver(a, 1, acks)
-        assert a.sender.acked_version(1) == v  # the next map is a delta against what b holds
+        assert np.array_equal(got.message.theta.numpy(), coded(a)) and got.message.version == v
+        deliver(a, 1, b.acks([0]))
+        assert a.sender.owed(1).idx.size == 0  # nothing owed once the ack arrived
+    if quantize == "none":
+        assert torch.equal(b.receiver.replica(0).theta, version(init, 0, 4).theta)  # exact
     stats = b.peer(0)
-    assert (stats.maps_applied, stats.rejected, stats.last_applied) == (5, 0, 5.0)
-    assert stats.bytes_applied == a.peer(1).bytes_sent
+    assert (stats.maps_applied, stats.rejected, stats.last_applied) == (4, 0, 4.0)
 
 
-def test_a_receiver_that_lost_its_replica_asks_for_a_snapshot_and_gets_one_next():
+def test_a_budget_is_respected_to_the_byte_and_what_is_left_out_comes_later():
+    init = initial()
+    budget = 400  # the whole map takes ~700 bytes, an empty message ~200
+    a, b = protocol(0, init, budget=budget), protocol(1, init)
+    target = version(init, 0, 1)
+    sizes = []
+    for v in range(1, 40):  # the map stays at version 1's values: every round sends more of what is owed
+        msg = MapMessage(0, v, target.theta, target.counters)
+        sent = a.maps(msg, [1])
+        sizes.append(len(sent[0].data))
+        deliver(b, 0, sent)
+        deliver(a, 1, b.acks([0]))
+        if a.sender.owed(1).idx.size == 0:
+            break
+    assert max(sizes) <= budget and len(sizes) > 3  # several messages, none over the budget
+    assert np.array_equal(b.receiver.replica(0).theta.numpy(), coded(a))  # converged to the sender's map
+
+
+def test_lost_messages_and_lost_acks_only_delay_convergence():
+    init = initial()
+    a, b = protocol(0, init, budget=400), protocol(1, init)
+    rng = np.random.default_rng(1)
+    target = version(init, 0, 3)
+    for v in range(1, 400):
+        sent = a.maps(MapMessage(0, v, target.theta, target.counters), [1])
+        if rng.random() < 0.3:
+            deliver(b, 0, sent)
+        if rng.random() < 0.3:
+            deliver(a, 1, b.acks([0]))
+    assert np.array_equal(b.receiver.replica(0).theta.numpy(), coded(a))
+
+
+def test_the_budget_sends_first_where_the_receiver_is_uncertain_and_the_sender_is_not():
+    init = initial()
+    weights = Weights(1e-7, 1e-4)
+    a, b = protocol(0, init, budget=400, weights=weights), protocol(1, init)
+    b_map = MapMessage(1, 1, init.theta.clone(), torch.zeros(*SHAPE, dtype=torch.int32))
+    b_map.counters[:256] = 3000  # the receiver observed the first half well (better than a: Eq. 5 is relative)
+    deliver(a, 1, b.maps(b_map, [0]))  # a learns b's counters
+    mine = version(init, 0, 1)
+    sent = a.maps(MapMessage(0, 1, mine.theta, torch.full(SHAPE, 1000, dtype=torch.int32)), [1])
+    [got] = deliver(b, 0, sent)
+    changed = np.flatnonzero((got.message.theta != init.theta).any(dim=1).numpy())
+    assert changed.size > 0 and (changed >= 256).mean() > 0.9  # rows b is uncertain about come first
+
+
+def test_a_restarted_receiver_gets_the_whole_map_again():
     init = initial()
     a, b = protocol(0, init), protocol(1, init)
     deliver(b, 0, a.maps(version(init, 0, 1), [1]))
     deliver(a, 1, b.acks([0]))
-    fresh = protocol(1, init)  # b restarted without its replica
-    [need] = deliver(fresh, 0, a.maps(version(init, 0, 2), [1]))  # a delta against version 1: not held
-    assert need.message is None and [o.channel for o in need.replies] == [CONTROL]
-    deliver(a, 1, list(need.replies))  # the snapshot request
-    [snap] = deliver(fresh, 0, a.maps(version(init, 0, 3), [1]))
-    assert snap.message is not None and snap.message.version == 3 and fresh.peer(0).snapshots_applied == 1
+    assert a.sender.owed(1).idx.size == 0
+    fresh = protocol(1, init)  # b restarted without its replica: a new life
+    deliver(fresh, 0, a.maps(version(init, 0, 2), [1]))
+    deliver(a, 1, fresh.acks([0]))  # its ack names the new life: a starts its shadow of b afresh
+    deliver(fresh, 0, a.maps(version(init, 0, 3), [1]))
+    assert np.array_equal(fresh.receiver.replica(0).theta.numpy(), coded(a))
 
 
 def test_bad_bytes_are_counted_rejections_that_change_nothing():
@@ -81,6 +136,16 @@ def test_state_dict_round_trip_keeps_replicas_and_counters():
     a, b = protocol(0, init), protocol(1, init)
     deliver(b, 0, a.maps(version(init, 0, 1), [1]))
     resumed = protocol(1, init)
-    resumed.load_state_dict(b.state_dict())
+    resumed.load_state_dict(b.state_dict(), clean=True)
     assert resumed.receiver.version(0) == 1 and resumed.peer(0).maps_applied == 1
+    assert resumed.receiver.life == b.receiver.life
     assert torch.equal(resumed.receiver.replica(0).theta, b.receiver.replica(0).theta)
+    killed = protocol(1, init)
+    killed.load_state_dict(b.state_dict(), clean=False)  # it may lack what it acked: a new life, no replicas
+    assert killed.receiver.life != b.receiver.life and killed.receiver.senders() == []
+
+
+def test_edge_budget_comes_from_the_config_else_the_rate():
+    assert edge_budget(64_000, 1e6, 1.0) == 64_000
+    assert edge_budget(None, 32_000, 0.5) == 12_800  # 80 % of 16 kB
+    assert edge_budget(None, None, 1.0) is None

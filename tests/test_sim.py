@@ -149,11 +149,12 @@ def test_cli_sim_frames_picks_the_trajectory_the_team_shares_out(tiny, tmp_path,
 
 
 def test_a_synchronous_schedule_pairs_the_same_two_maps_at_both_ends_of_an_edge(tiny):
-    """At 100 % with equal speeds both ends of an edge step on (Theta_i^t, Theta_j^t): Eq. (6)'s two steps are
-    negatives of each other, so the edge's duals cancel to rounding; in the asynchronous schedule they do not."""
+    """At 100 % with equal speeds and exact coding both ends of an edge step on (Theta_i^t, Theta_j^t): Eq. (6)'s two
+    steps are negatives of each other, so the edge's duals cancel to rounding; in the asynchronous schedule they do
+    not. (With the lattice coding each end pairs its exact map with the other's coded one: no exact cancelling.)"""
     ds, map_cfg, _, _ = tiny
     for schedule in ("synchronous", "asynchronous"):
-        metrics = simulate(cfg_for(map_cfg, "udon", success_rate=1.0, schedule=schedule), ds)
+        metrics = simulate(cfg_for(map_cfg, "udon", success_rate=1.0, schedule=schedule, quantize="none"), ds)
         assert metrics["rounds"] == [3, 3, 3]
         ratios = [r["norm_sum"] / r["norm_ij"] for r in metrics["edge_duals"]]
         assert len(ratios) == 3 and all(r["norm_ij"] > 0 for r in metrics["edge_duals"])

@@ -13,7 +13,7 @@ import zenoh
 
 from transport import keys
 from transport.codec import load_team_key
-from transport.link import LinkTable
+from transport.link import parse_size, LinkTable
 from udon_common.conf import parse_dataclass
 from udon_common.errors import ConfigError
 
@@ -33,13 +33,26 @@ class TransportConfig:
     zenoh_config: str | None = None  # JSON5 Zenoh config merged first (TLS, user/password, routers, ...)
     key_file: str | None = None  # file holding the team key that signs every message
     key_env: str = "UDON_TEAM_KEY"  # environment variable holding the team key when key_file is not set
+    # bytes per map message on every edge, e.g. "64kB", the most useful entries first (per edge: [links] budget_bytes);
+    # unset: 80 % of what the edge's declared rate carries in a round, else unlimited
+    map_budget: str | None = None
 
     def __post_init__(self) -> None:
         keys.check_team(self.team)
+        if self.map_budget is not None:
+            try:
+                parse_size(self.map_budget)
+            except ConfigError as err:
+                raise ValueError(f"map_budget: {err}") from None
         if self.mode not in ("peer", "client"):
             raise ValueError(f"mode must be 'peer' or 'client', got {self.mode!r}")
         if self.mode == "client" and not self.connect and self.zenoh_config is None:
             raise ValueError("mode 'client' needs the router's endpoint in 'connect' (or a zenoh_config file)")
+
+    @property
+    def map_budget_bytes(self) -> int | None:
+        """``map_budget`` in bytes (None: unset)."""
+        return None if self.map_budget is None else parse_size(self.map_budget)
 
     def with_endpoints(self, listen: Sequence[str] | None = None, connect: Sequence[str] | None = None,
                        team: str | None = None) -> TransportConfig:

@@ -40,8 +40,11 @@ class LinkPolicy:
     rate_bytes_per_s: float | None = None  # bandwidth cap in bytes/s; None = unlimited
     latency_s: float = 0.0  # seconds between leaving the bucket and arriving
     up: bool = True  # False: the edge drops every message (partition / cut link)
+    budget_bytes: int | None = None  # bytes per map message on this edge; unset: [transport] map_budget, else the rate's
 
     def __post_init__(self) -> None:
+        if self.budget_bytes is not None and not self.budget_bytes > 0:
+            raise ValueError(f"budget_bytes must be > 0 (or unset), got {self.budget_bytes}")
         if not 0.0 <= self.success <= 1.0:
             raise ValueError(f"success must be a probability in [0, 1], got {self.success}")
         if self.rate_bytes_per_s is not None and not self.rate_bytes_per_s > 0:
@@ -331,6 +334,7 @@ _RATE_UNITS = {  # bytes per second per unit
     "bit/s": 1 / 8, "kbit/s": 1e3 / 8, "Mbit/s": 1e6 / 8, "Gbit/s": 1e9 / 8,
 }
 _DURATION_UNITS = {"us": 1e-6, "ms": 1e-3, "s": 1.0, "min": 60.0}
+_SIZE_UNITS = {"B": 1, "kB": 1000, "KB": 1000, "MB": 10**6, "GB": 10**9, "KiB": 1024, "MiB": 1024**2}
 _NUMBER_UNIT = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*([A-Za-z/]+)\s*$")
 
 
@@ -342,6 +346,16 @@ def parse_rate(text: str) -> float:
     if value <= 0:
         raise ConfigError(f"rate {text!r} must be > 0; leave the rate out for an unlimited link")
     return value * _RATE_UNITS[unit]
+
+
+def parse_size(text: str) -> int:
+    """``"64kB"`` -> 64000 bytes (a bare number is bytes). Units: B, kB, MB, GB, KiB, MiB."""
+    if isinstance(text, str) and text.strip().isdigit():
+        return int(text)
+    value, unit = _split(text, "size", "64kB or 1MB")
+    if unit not in _SIZE_UNITS:
+        raise ConfigError(f"unknown size unit '{unit}' in {text!r}; use one of {', '.join(_SIZE_UNITS)}")
+    return int(value * _SIZE_UNITS[unit])
 
 
 def parse_duration(text: str) -> float:

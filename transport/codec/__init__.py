@@ -4,10 +4,11 @@ Typical use by a driver (the in-process simulator or the Zenoh daemon), for loca
 
     codec = Codec(cfg, load_team_key(key_file, key_env), agent_id=i)
     sender, receiver = MapSender(codec, initial), MapReceiver(codec, initial)
-    bus.put(peer, sender.encode(peer, agent.make_message(peer)))     # bytes out
+    sender.advance(agent.make_message(peer))
+    bus.put(peer, sender.encode(peer, sender.owed(peer).idx))        # bytes out: the entries the peer lacks
     env = codec.open(data, sender=peer_from_key)                      # bytes in: Rejected on anything wrong
     if env.kind in MAP_KINDS:     agent.receive(peer, receiver.receive(env)); bus.put(receiver.ack_for(peer))
-    elif env.kind in ("ack", "snapshot_request"): sender.on_ack(env)
+    elif env.kind == "ack":       sender.on_ack(env)
     else:                         handle(env.kind, env.body)          # status, link_ctl, link_query, link_table
 
 Byte layout and the base-selection protocol: docs/wire-format.md.
@@ -15,9 +16,9 @@ Byte layout and the base-selection protocol: docs/wire-format.md.
 
 from transport.codec.config import CodecConfig, load_team_key
 from transport.codec.envelope import CONTROL_SCHEMAS, KINDS, MAP_KINDS, Codec, Envelope
-from transport.codec.errors import REASONS, NeedSnapshot, Rejected, RejectionLog
+from transport.codec.errors import REASONS, Rejected, RejectionLog
 from transport.codec.receiver import MapReceiver
-from transport.codec.sender import MapSender
+from transport.codec.sender import MapSender, Owed
 
 __all__ = [
     "CONTROL_SCHEMAS",
@@ -29,7 +30,7 @@ __all__ = [
     "Envelope",
     "MapReceiver",
     "MapSender",
-    "NeedSnapshot",
+    "Owed",
     "Rejected",
     "RejectionLog",
     "load_team_key",

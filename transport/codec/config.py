@@ -9,9 +9,8 @@ from pathlib import Path
 
 from udon_common.errors import ConfigError
 
-SCHEMA_VERSIONS = (1,)  # envelope schema versions this codec speaks (docs/wire-format.md)
+SCHEMA_VERSIONS = (2,)  # envelope schema versions this codec speaks (docs/wire-format.md)
 QUANTIZE_MODES = ("none", "fp16", "lattice")
-CODEC_BACKENDS = ("auto", "cpp", "numpy")  # the per-element passes: compiled (codec_cpu.cpp) or numpy
 MAX_LATTICE_CODE = 2**21  # |theta - theta0| / lattice_step beyond this cannot be sent on the lattice (wire-format.md)
 MIN_KEY_BYTES = 16  # HMAC-SHA256 keys shorter than this are refused (RFC 2104 advises >= the 32-byte output)
 
@@ -21,28 +20,23 @@ class CodecConfig:
     """How one team encodes its messages; every agent of a team must use the same values."""
 
     team: str = "udon"  # team name, in every envelope; messages of other teams are rejected
-    schema_version: int = 1  # envelope schema written (and the only one read); see SCHEMA_VERSIONS
-    # map values on the wire: "none" (exact float32), "fp16" (float16 of theta - Theta_initial) or "lattice" (theta
-    # rounded to Theta_initial + lattice_step x integer: error <= lattice_step / 2, never accumulating; wire-format.md)
-    quantize: str = "none"
-    lattice_step: float = 0.2  # theta lattice spacing; bench_compression: <= 0.2 keeps completion within 0.12 points
-    counter_step: int = 32  # lattice mode only: counters sent as multiples of this (error <= counter_step / 2)
+    schema_version: int = 2  # envelope schema written (and the only one read); see SCHEMA_VERSIONS
+    # map values on the wire: "lattice" (theta rounded to Theta_initial + lattice_step x integer: error <=
+    # lattice_step / 2, never accumulating), "fp16" (float16 of theta - Theta_initial) or "none" (exact float32)
+    quantize: str = "lattice"
+    lattice_step: float = 0.2  # lattice theta spacing (docs/results.md: the completion it costs)
+    counter_step: int = 32  # lattice mode: counters sent as multiples of this (error <= counter_step / 2)
     # longest accepted message (a full float32 snapshot of a dense 1.9M x 2 map compresses to ~13 MB)
     max_message_bytes: int = 32 * 2**20
     max_decompressed_bytes: int = 64 * 2**20  # longest accepted decompressed payload (a dense map needs <= ~40 MB)
     zstd_level: int = 1  # same ratio as level 3 on the byte-planed sections (bench_codec), about twice as fast
-    history_versions: int = 64  # a sender can delta against any of its last this-many encoded versions
-    history_bytes: int = 64 * 2**20  # ... as long as their undo log fits in this many bytes (sender and receiver)
-    # ... and in this many raw maps (theta + counters as float32 + int32, P * F * 8 bytes): a small map keeps a small log
-    history_maps: float = 5.0
-    # this agent's own choice, no byte changes: "auto" (compiled kernel when it builds, else numpy after one warning),
-    # "cpp" (compiled, or an error) or "numpy" (transport/codec/kernels.py)
-    backend: str = "auto"
+    pending_versions: int = 64  # per peer, unacknowledged messages kept to learn from its acks (older: re-sent)
+    # ... as long as they hold at most this many raw maps of entries (16 bytes each): memory per peer
+    pending_maps: float = 2.0
 
-    def history_cap(self, elements: int) -> int:
-        """Bytes an undo log may hold for a map of ``elements`` (P * F) values: history_bytes, or history_maps raw
-        maps if that is less."""
-        return min(self.history_bytes, int(self.history_maps * elements * 8))
+    def pending_cap(self, elements: int) -> int:
+        """Bytes a sender keeps of unacknowledged messages per peer, for a map of ``elements`` (P * F) values."""
+        return int(self.pending_maps * elements * 16)
 
     def __post_init__(self) -> None:
         if not self.team or not self.team.isascii() or "/" in self.team:
@@ -59,14 +53,10 @@ class CodecConfig:
             raise ValueError("max_message_bytes and max_decompressed_bytes must be at least 1024")
         if not 1 <= self.zstd_level <= 19:  # 20..22 need windows beyond what receivers accept
             raise ValueError(f"zstd_level must be in 1..19, got {self.zstd_level}")
-        if not 1 <= self.history_versions <= 64:
-            raise ValueError(f"history_versions must be in 1..64, got {self.history_versions}")
-        if self.history_bytes < 0:
-            raise ValueError(f"history_bytes must be >= 0, got {self.history_bytes}")
-        if not (math.isfinite(self.history_maps) and self.history_maps >= 0):
-            raise ValueError(f"history_maps must be a finite number >= 0, got {self.history_maps}")
-        if self.backend not in CODEC_BACKENDS:
-            raise ValueError(f"backend must be one of {CODEC_BACKENDS}, got {self.backend!r}")
+        if not 1 <= self.pending_versions <= 64:
+            raise ValueError(f"pending_versions must be in 1..64, got {self.pending_versions}")
+        if not (math.isfinite(self.pending_maps) and self.pending_maps >= 0):
+            raise ValueError(f"pending_maps must be a finite number >= 0, got {self.pending_maps}")
 
 
 def load_team_key(key_file: str | None, key_env: str | None) -> bytes:

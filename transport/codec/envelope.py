@@ -21,7 +21,7 @@ from transport.codec.errors import Rejected
 TAG_BYTES = 32
 MAP_KINDS = ("map", "snapshot")  # bodies are map payloads, checked by MapReceiver
 MAX_AGENT_ID = 10**9 - 1  # as in transport/keys.py
-MAX_HELD = 65  # versions listed in an ack: a sender's history window (<= 64) plus its current version
+MAX_HELD = 65  # versions listed in an ack: the ones a receiver applied last, newest included
 _ENVELOPE_KEYS = {"schema", "team", "sender", "kind", "version", "seq", "ts", "body"}
 
 
@@ -31,7 +31,7 @@ class Envelope:
 
     kind: str
     sender: int  # agent ID, equal to the sender named by the Zenoh key
-    version: int  # map/snapshot: the map version; ack/snapshot_request: the newest version held; else 0
+    version: int  # map/snapshot: the map version; ack: the newest version applied; else 0
     seq: int  # strictly increasing per sending codec (microseconds since the epoch, bumped when needed)
     timestamp: float  # sender's wall clock, seconds since the epoch (informational)
     body: dict
@@ -102,7 +102,8 @@ def _map_of(check_value: Callable[[Any], str | None]) -> Callable[[Any], str | N
 
 _AGENT = _int(0, MAX_AGENT_ID)
 _COUNT = _int(0, 2**63 - 1)
-_HELD_SCHEMA = {"target": (_AGENT, True), "epoch": (_COUNT, True), "version": (_COUNT, True), "held": (_versions, True)}
+_ACK_SCHEMA = {"target": (_AGENT, True), "epoch": (_COUNT, True), "life": (_COUNT, True), "version": (_COUNT, True),
+               "held": (_versions, True)}
 _LINK_SCHEMA = {
     "src": (_AGENT, True),  # edge src -> dst (agent IDs)
     "dst": (lambda v: None if v is None else _AGENT(v), True),  # None: every edge to and from src
@@ -110,6 +111,7 @@ _LINK_SCHEMA = {
     "rate_bytes_per_s": (_num(0.0, 1e12, none_ok=True), False),  # None: unlimited
     "latency_s": (_num(0.0, 3600.0), False),
     "up": (_bool, False),
+    "budget_bytes": (lambda v: None if v is None else _int(1, 2**40)(v), False),  # None: the team's or the rate's
 }
 
 
@@ -121,10 +123,9 @@ def _edges(v: Any) -> str | None:
 
 # kind -> (schema, closed): closed schemas refuse unknown fields; status also carries extra plain fields.
 CONTROL_SCHEMAS: dict[str, tuple[dict[str, tuple[Callable[[Any], str | None], bool]], bool]] = {
-    # receiver -> sender: "I hold versions `held` of your map (epoch `epoch`), newest `version`"
-    "ack": (_HELD_SCHEMA, True),
-    # receiver -> sender's queryable: "send me a snapshot; I hold `held`" (same fields as ack)
-    "snapshot_request": (_HELD_SCHEMA, True),
+    # receiver -> sender: "of your map (epoch `epoch`) I applied versions `held`, newest `version`; my state's life
+    # is `life`" (docs/wire-format.md, "Acks")
+    "ack": (_ACK_SCHEMA, True),
     "status": (
         {
             "round": (_COUNT, True),

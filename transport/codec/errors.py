@@ -1,4 +1,4 @@
-"""What a receiver says about a message it will not apply: :class:`Rejected`, :class:`NeedSnapshot`, and a log."""
+"""What a receiver says about a message it will not apply: :class:`Rejected`, and a log of them."""
 
 from __future__ import annotations
 
@@ -18,14 +18,14 @@ REASONS: dict[str, str] = {
     "replay": "the same message (map version, or control sequence number) was already accepted",
     "stale": "older than what was already accepted from this sender",
     "bad_body": "a control message body does not match its kind's schema",
-    "bad_payload": "a map payload is malformed (fields, section lengths, varints, base or window)",
+    "bad_payload": "a map payload is malformed (fields, counts, steps, lattice codes)",
     "wrong_initial": "the sender's initial map (version 0) differs from ours: different seed or grid config",
     "bad_shape": "the map's [P, F] shape differs from ours",
     "bad_dtype": "an unknown value or counter encoding",
     "oversize_decompressed": "the payload would decompress beyond CodecConfig.max_decompressed_bytes",
     "bad_compression": "the zstd frame is corrupt, or decompresses to a different length than declared",
-    "index_range": "a changed-element index lies outside the [P, F] map",
-    "index_order": "changed-element indices are not strictly increasing",
+    "index_range": "an entry index lies outside the [P, F] map",
+    "index_order": "entry indices are not strictly increasing",
     "non_finite": "a NaN or Inf parameter value",
 }
 
@@ -39,23 +39,6 @@ class Rejected(Exception):
         super().__init__(f"{reason_code}: {detail}")
         self.reason_code = reason_code
         self.detail = detail
-
-
-class NeedSnapshot(Exception):
-    """An authentic, well-formed map delta whose base version this receiver does not hold.
-
-    Nothing was applied. Send ``MapReceiver.snapshot_request_for(sender)`` to the sender (its snapshot queryable);
-    its reply, or any later delta against a version we still hold, brings the replica up to date.
-    """
-
-    def __init__(self, sender: int, version: int, base: int):
-        super().__init__(
-            f"agent {sender}'s map version {version} is a delta against version {base}, which we do not hold; "
-            "ask the sender for a snapshot"
-        )
-        self.sender = sender
-        self.version = version
-        self.base = base
 
 
 OTHER_PEERS = -1  # RejectionLog books peers beyond its first ``max_peers`` here (status key "other")

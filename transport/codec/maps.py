@@ -1,12 +1,13 @@
-"""Map messages as sparse zstd deltas: what :class:`MapSender` (sender.py) and :class:`MapReceiver` (receiver.py)
-share — payload constants, the initial map (version 0), work buffers. One pair per local agent.
+"""Map messages as sparse sets of entries: what :class:`MapSender` (sender.py) and :class:`MapReceiver`
+(receiver.py) share — the entry coding, the payload sections, the initial map (version 0).
 
-Protocol (docs/wire-format.md, "Bases"): a sender keeps an undo log of its last ``history_versions`` encoded
-versions and deltas against the newest of them that the peer has acked holding (else against version 0, the
-common initial map). Each message announces the oldest version the sender can still rebuild (``window``); the
-receiver keeps undo steps for what it received down to that version, so any base the sender may pick is one the
-receiver still holds, whatever was lost, duplicated or reordered. A base it lacks anyway (it restarted) raises
-:class:`NeedSnapshot`; the snapshot is a delta against version 0, which every receiver holds.
+A map message lists K entries e (flat index into the [P, F] map) with their *absolute* value code and counter,
+never a difference: applying it overwrites those entries of the receiver's replica, whatever else the replica
+holds. A receiver applies a sender's messages in increasing version order, so its replica is the last value each
+entry was sent with, and a message that got lost costs nothing but the entries it carried. The sender keeps, per
+peer, the state that peer holds as far as its acks tell (the *shadow*), and owes it every entry where its map
+differs from that shadow; which of them fill the next message's byte budget is the caller's choice
+(``udon_mesh.exchange``). Layout: docs/wire-format.md, "Map payload".
 """
 
 from __future__ import annotations
@@ -16,26 +17,23 @@ import hashlib
 import numpy as np
 import torch
 
-from transport.codec.arrays import Zstd
+from transport.codec.arrays import Zstd, planes_decode, planes_encode, rows_predict, rows_unpredict, zigzag_decode, zigzag_encode
 from transport.codec.config import MAX_LATTICE_CODE
 from transport.codec.envelope import Codec
-from transport.codec.history import Lattice, Scratch, UndoLog
-from transport.codec.kernels import kernels_for
+from transport.codec.errors import Rejected
+from transport.codec.quantize import counter_codes, counter_values, dequantize_fp16, lattice_codes, lattice_values
 from transport.messages import MapMessage
 
-_PAYLOAD_KEYS = {"epoch", "base", "window", "init", "shape", "values", "counters", "nnz", "zstd"}
-# exact float32 theta | float16 of (theta - initial theta) | zigzag of lattice-code differences against the base
-_VALUE_DTYPES = {"f32": "<f4", "f16d": "<f2", "lat": "<u4"}
-# zigzag of the int32 counter differences against the base (wrapping) | of counter-lattice code differences
-_COUNTER_CODINGS = ("i32zd", "lat")
-_LATTICE_FIELDS = {"step": "values", "counter_step": "counters"}  # body key present iff that section is "lat"
-_INDEX_BYTES = 4  # index gaps as uint32 planes
-_COUNTER_BYTES = 4
+PAYLOAD_KEYS = {"epoch", "init", "shape", "values", "counters", "nnz", "zstd"}
+# value codings: exact float32 | float16 of (theta - theta0) | zigzag of the absolute lattice code
+VALUE_DTYPES = {"f32": "<f4", "f16d": "<f2", "lat": "<u4"}
+COUNTER_CODINGS = ("i32z", "lat")  # zigzag of the absolute counter | of its counter-lattice code (row residuals)
+LATTICE_FIELDS = {"step": "values", "counter_step": "counters"}  # body key present iff that section is "lat"
+INDEX_BYTES = COUNTER_BYTES = 4
+CODINGS = {"none": "f32", "fp16": "f16d", "lattice": "lat"}  # CodecConfig.quantize -> value coding
 
 
-def _flat(
-    msg: MapMessage, what: str, shape: tuple[int, int] | None, *, check_finite: bool = True
-) -> tuple[np.ndarray, np.ndarray]:
+def flat(msg: MapMessage, what: str, shape: tuple[int, int] | None) -> tuple[np.ndarray, np.ndarray]:
     """``msg``'s theta (float32 [P * F]) and counters (int32 [P * F]) as numpy views; ValueError if unusable."""
     theta, counters = msg.theta.detach().cpu(), msg.counters.detach().cpu()
     if theta.dtype != torch.float32 or counters.dtype != torch.int32:
@@ -45,12 +43,10 @@ def _flat(
     t, c = theta.contiguous().numpy().reshape(-1), counters.contiguous().numpy().reshape(-1)
     if t.size >= 2**32:
         raise ValueError(f"{what}: {t.size} parameters; the wire format indexes at most 2**32 - 1")
-    if check_finite and not np.isfinite(t).all():
-        raise ValueError(f"{what}: theta holds NaN or Inf")
     return t, c
 
 
-def _fingerprint(theta: np.ndarray, counters: np.ndarray, shape: tuple[int, int]) -> bytes:
+def fingerprint(theta: np.ndarray, counters: np.ndarray, shape: tuple[int, int]) -> bytes:
     """16-byte BLAKE2b of the initial map, so agents built from different seeds or grids notice."""
     h = hashlib.blake2b(digest_size=16)
     h.update(np.asarray(shape, "<i8").tobytes())
@@ -59,25 +55,132 @@ def _fingerprint(theta: np.ndarray, counters: np.ndarray, shape: tuple[int, int]
     return h.digest()
 
 
-class _MapEnd:
-    """What both ends of map messages share: the codec, the common initial map (version 0), work buffers."""
+class EntryCoding:
+    """How an entry is coded: its value as a 32-bit code and its counter as an int32 code.
+
+    ``value_codes``/``counter_codes`` quantise a whole map once per version; ``values``/``counts`` turn codes back
+    into what a receiver holds (both ends apply exactly these functions, so replicas are bit for bit what the
+    sender computed). Codes are compared to find what a peer is owed: equal codes, equal entries."""
+
+    def __init__(self, values: str, counters: str, step: float, counter_step: int, theta0: np.ndarray):
+        self.coding, self.counter_coding = values, counters  # VALUE_DTYPES, COUNTER_CODINGS keys
+        self.step = np.float32(step) if values == "lat" else None
+        self.cstep = int(counter_step) if counters == "lat" else 1
+        self.t0 = theta0
+
+    @classmethod
+    def from_config(cls, quantize: str, lattice_step: float, counter_step: int, theta0: np.ndarray) -> EntryCoding:
+        """The coding a sender of CodecConfig ``quantize`` writes (lattice: counters on their lattice too)."""
+        lattice = quantize == "lattice" and counter_step > 1
+        return cls(CODINGS[quantize], "lat" if lattice else "i32z", lattice_step, counter_step, theta0)
+
+    @classmethod
+    def from_body(cls, body: dict, theta0: np.ndarray) -> EntryCoding:
+        """The coding a (checked) map body declares."""
+        return cls(body["values"], body["counters"], body.get("step", 1.0), body.get("counter_step", 1), theta0)
+
+    def value_codes(self, theta: np.ndarray, idx: np.ndarray | None = None) -> np.ndarray:
+        """uint32 [K] codes of ``theta`` (at ``idx`` of the map; None: all). ValueError for NaN/Inf or a value the
+        coding cannot hold (beyond 2^21 lattice steps, or a float16 overflow)."""
+        t0 = self.t0 if idx is None else self.t0[idx]
+        if not np.isfinite(theta).all():
+            raise ValueError("theta holds NaN or Inf; refusing to send it")
+        if self.coding == "f32":
+            return theta.astype(np.float32, copy=True).view(np.uint32)
+        if self.coding == "f16d":
+            with np.errstate(over="ignore"):
+                h = (theta - t0).astype(np.float16)
+            if not np.isfinite(h).all():
+                raise ValueError("theta - theta0 overflows float16; use quantize = 'none' or 'lattice'")
+            return h.view(np.uint16).astype(np.uint32)
+        codes = lattice_codes(t0, theta, self.step)
+        if codes is None:
+            raise ValueError(f"theta lies beyond {MAX_LATTICE_CODE} lattice steps of theta0; raise lattice_step")
+        return codes.view(np.uint32)
+
+    def counter_codes(self, counters: np.ndarray) -> np.ndarray:
+        """int32 [K] counter codes (the counters, or their counter-lattice codes)."""
+        if self.cstep == 1:
+            return counters.astype(np.int32, copy=True)
+        return counter_codes(counters, self.cstep).astype(np.int32)
+
+    def values(self, codes: np.ndarray, idx: np.ndarray | None = None) -> np.ndarray:
+        """float32 [K] theta a receiver holds for uint32 ``codes`` (at ``idx``; None: all)."""
+        t0 = self.t0 if idx is None else self.t0[idx]
+        if self.coding == "f32":
+            return codes.view(np.float32).copy()
+        if self.coding == "f16d":
+            return dequantize_fp16(t0, codes.astype(np.uint16).view(np.float16))
+        return lattice_values(t0, codes.view(np.int32), self.step)
+
+    def counts(self, ccodes: np.ndarray) -> np.ndarray:
+        """int32 [K] counters for counter codes."""
+        return ccodes.astype(np.int32, copy=True) if self.cstep == 1 else counter_values(ccodes, self.cstep)
+
+    def body_fields(self) -> dict:
+        """The coding's fields of a map body (docs/wire-format.md)."""
+        out: dict = {"values": self.coding, "counters": self.counter_coding}
+        if self.coding == "lat":
+            out["step"] = float(self.step)
+        if self.counter_coding == "lat":
+            out["counter_step"] = self.cstep
+        return out
+
+
+def pack(idx: np.ndarray, vcodes: np.ndarray, ccodes: np.ndarray, coding: str, features: int) -> bytes:
+    """The K entries (sorted int64 indices, their value and counter codes) as the payload's three sections."""
+    gaps = np.diff(idx, prepend=-1).astype(np.uint32)  # all >= 1
+    if coding == "f16d":
+        values = vcodes.astype(np.uint16)
+    elif coding == "lat":
+        values = zigzag_encode(vcodes.view(np.int32))
+    else:
+        values = vcodes.astype(np.uint32)
+    counts = zigzag_encode(rows_predict(idx, ccodes.astype(np.int32), features))
+    return planes_encode(gaps) + planes_encode(values) + planes_encode(counts)
+
+
+def unpack(raw: np.ndarray, k: int, coding: str, features: int, size: int) -> tuple[np.ndarray, ...]:
+    """Inverse of :func:`pack`, checked: (idx int64 [K], value codes uint32 [K], counter codes int32 [K])."""
+    vbytes = np.dtype(VALUE_DTYPES[coding]).itemsize
+    gaps = planes_decode(raw[: INDEX_BYTES * k], "<u4", k)
+    if k and int(gaps.min()) == 0:
+        raise Rejected("index_order", "an index gap of 0: indices must be strictly increasing")
+    idx = np.cumsum(gaps, dtype=np.int64) - 1
+    if k and int(idx[-1]) >= size:
+        raise Rejected("index_range", f"entry {int(idx[-1])} of a map of {size}")
+    values = planes_decode(raw[INDEX_BYTES * k: (INDEX_BYTES + vbytes) * k], f"<u{vbytes}", k)  # the raw bits
+    counts = planes_decode(raw[(INDEX_BYTES + vbytes) * k:], "<u4", k)
+    ccodes = rows_unpredict(idx, zigzag_decode(counts), features)
+    if coding == "lat":
+        codes = zigzag_decode(values)
+        if k and int(np.abs(codes.astype(np.int64)).max()) > MAX_LATTICE_CODE:
+            raise Rejected("bad_payload", f"a lattice code beyond +-{MAX_LATTICE_CODE}")
+        return idx, codes.view(np.uint32), ccodes
+    return idx, values.astype(np.uint32), ccodes
+
+
+def entry_bytes(coding: str) -> int:
+    """Decompressed bytes per entry of a payload in ``coding``."""
+    return INDEX_BYTES + np.dtype(VALUE_DTYPES[coding]).itemsize + COUNTER_BYTES
+
+
+class MapEnd:
+    """What both ends of map messages share: the codec, the common initial map (version 0), the entry coding."""
 
     def __init__(self, codec: Codec, initial: MapMessage):
         if initial.version != 0:
             raise ValueError(f"the initial map must be version 0, got {initial.version}")
         self._codec = codec
         self._shape: tuple[int, int] = tuple(initial.theta.shape)  # type: ignore[assignment]
-        t0, c0 = _flat(initial, "initial map", None)
+        t0, c0 = flat(initial, "initial map", None)
         self._t0, self._c0 = t0.copy(), c0.copy()  # [P * F]
-        self._init = _fingerprint(self._t0, self._c0, self._shape)
+        self._init = fingerprint(self._t0, self._c0, self._shape)
         self._zstd = Zstd(codec.cfg.zstd_level)
-        self._scratch = Scratch(self._t0.size)
-        self._k = kernels_for(codec.cfg.backend, self._t0.size)  # numpy or compiled per-element passes
-        step = np.float32(codec.cfg.lattice_step)
-        # lattice-coded undo steps need R(L(c)) == c, true when |theta0| <= 2^21 step (docs/wire-format.md)
-        t0_max = float(np.abs(self._t0).max(initial=0.0))
-        lattice = codec.cfg.quantize == "lattice" and t0_max <= MAX_LATTICE_CODE * step
-        self._lattice = Lattice(self._t0, step) if lattice else None
+        cfg = codec.cfg
+        self._coding = EntryCoding.from_config(cfg.quantize, cfg.lattice_step, cfg.counter_step, self._t0)
 
-    def _new_log(self) -> UndoLog:
-        return UndoLog(self._zstd, self._k, self._lattice)
+    @property
+    def size(self) -> int:
+        """Entries of the map (P * F)."""
+        return self._t0.size

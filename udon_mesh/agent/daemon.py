@@ -35,9 +35,10 @@ from udon_mesh.consensus.factory import make_agent
 from udon_mesh.data.frame import RGBDDataset, SceneBounds
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import agent_frames
-from udon_mesh.errors import CheckpointError, UdonError
+from udon_mesh.errors import CheckpointError, ConfigError, UdonError
 from udon_mesh.exchange import CONTROL, MAP, Arrival, Outgoing, PeerProtocol, TeamMember
 from udon_mesh.exchange import initial_map as team_initial_map
+from udon_mesh.exchange.budget import edge_budget
 from udon_mesh.map.decoders import Decoders, load_decoders
 from udon_mesh.optim.mapper import Mapper
 
@@ -78,14 +79,31 @@ class AgentDaemon:
         self._stop_reason: str | None = None
         self._net: Network | None = None
         self._stream_start, self._stream_cursor = 0.0, 0  # when (monotonic) and at which cursor streaming began
+        self._round_s = max(cfg.team.daemon.round_period_s, 0.1)  # seconds per round (moving average): budgets
+        self._check_budget()
 
     def _build(self) -> None:
         """A fresh team member: mapper, consensus agent, peer protocol (also after a rejected checkpoint)."""
         mapper = Mapper(self.map_cfg, self.dataset.bounds, self.decoders, grid_seed=self.cfg.team.team.seed)
         agent: ConsensusAgent = make_agent(self.method, self.me, mapper, self.cfg.team.consensus_config())
-        protocol = PeerProtocol(Codec(self.cfg.team.codec, self.key, self.me), self.initial)
+        codec = Codec(self.cfg.team.codec, self.key, self.me)
+        protocol = PeerProtocol.for_agent(codec, self.initial, agent, self.budget)
         self.member = TeamMember(self.me, self.frames, mapper, agent, protocol,
                                  communicates=self.method not in SILENT_METHODS, on_rejected=self._rejected)
+
+    def budget(self, peer: int) -> int | None:
+        """Bytes per map message to ``peer``: its edge's budget_bytes, else [transport] map_budget, else 80 % of what
+        the edge's rate carries in a round (exchange/budget.py), else unlimited."""
+        policy = (self.cfg.team.links if self._net is None else self._net.node.table).policy(self.me, peer)
+        explicit = policy.budget_bytes if policy.budget_bytes is not None else self.cfg.transport.map_budget_bytes
+        return edge_budget(explicit, policy.rate_bytes_per_s, self._round_s)
+
+    def _check_budget(self) -> None:
+        smallest, budget = self.protocol.smallest_message(), self.cfg.transport.map_budget_bytes
+        if budget is not None and budget < smallest:
+            raise ConfigError(f"{self.cfg.team.file or 'agents.toml'}: [transport] map_budget = "
+                              f"{self.cfg.transport.map_budget!r} holds no map message; the smallest budget that "
+                              f"works is {smallest} bytes")
 
     @property
     def mapper(self) -> Mapper:
@@ -174,7 +192,9 @@ class AgentDaemon:
         stats = m.step(self.dataset, frame_due=self._frame_due())  # 4. a frame when due, 5. the consensus round
         if self.agent.round == 1 or self.agent.round % self.cfg.team.daemon.snapshot_every_rounds == 0:
             self._snapshot = self.protocol.sender.encode_snapshot(self._current_message())
-        self._report(stats, time.monotonic() - began)
+        round_s = time.monotonic() - began
+        self._round_s = 0.9 * self._round_s + 0.1 * max(round_s, self.cfg.team.daemon.round_period_s)
+        self._report(stats, round_s)
         every = self.cfg.team.checkpoint.every_rounds
         if every and self.agent.round % every == 0:
             path, size, seconds = self.checkpoint(clean=False)
@@ -239,7 +259,8 @@ class AgentDaemon:
             "heard": list(stats.heard),
             "maps_applied": {str(p): st.maps_applied for p, st in per_peer if st.maps_applied},
             "maps_sent": {str(p): st.maps_sent for p, st in per_peer if st.maps_sent},
-            "snapshots": sum(st.snapshots_applied for _, st in per_peer),
+            "map_budget": {str(p): self.budget(p) for p, st in per_peer if st.maps_sent},  # bytes per message
+            "entries_owed": {str(p): st.entries_owed for p, st in per_peer if st.maps_sent},
             "maps_superseded": net.superseded,
             "rejected": rejected,
             "checkpoint_round": self.checkpoint_round,
@@ -329,7 +350,7 @@ class AgentDaemon:
             # versions they already hold; continue past them so peers take our next map at once
             agent_state = {**agent_state, "round": int(agent_state["round"]) + self.cfg.team.checkpoint.every_rounds}
         self.agent.load_state_dict(agent_state)
-        self.protocol.load_state_dict(data["protocol"])
+        self.protocol.load_state_dict(data["protocol"], clean=bool(data["clean"]))
         self.member.cursor = int(data["cursor"])
         self.checkpoint_round = int(data["round"])
 

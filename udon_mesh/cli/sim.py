@@ -17,7 +17,7 @@ from udon_mesh.errors import UdonError
 from udon_mesh.evaluation.tables import metrics_rich_table
 from udon_mesh.sim.config import Partition, SimConfig
 from udon_mesh.sim.run import simulate
-from transport.link import parse_duration, parse_rate
+from transport.link import parse_duration, parse_rate, parse_size
 
 
 def parse_edges(text: str | None) -> tuple[tuple[int, int], ...]:
@@ -60,6 +60,9 @@ SIM_OPTIONS = ConfigOptions(SimConfig, {
     "rate_bytes_per_s": Opt("--rate", parse=parse_rate, help="Bandwidth cap per edge, e.g. 200kB/s (per simulated "
                             "second; default unlimited)."),
     "latency_s": Opt("--latency", parse=parse_duration, help="Added latency per message, e.g. 50ms."),
+    "map_budget": Opt("--budget", parse=parse_size, help="Bytes per map message on every edge, e.g. 64kB, filled with "
+                      "the most useful entries first (default: 80 % of what --rate carries in a round, else "
+                      "unlimited)."),
     "symmetric_links": Opt("--symmetric-links"),
     "schedule": Opt("--schedule"),
     "graph": Opt("--graph"),

@@ -19,7 +19,7 @@ from typing import Any
 import torch
 
 from transport.bus import ZenohBus
-from transport.codec import Codec, CodecConfig, MapReceiver, NeedSnapshot, Rejected
+from transport.codec import Codec, CodecConfig, MapReceiver, Rejected
 from transport.config import TransportConfig
 from transport.keys import OPERATOR_ID
 from transport.link import LinkPolicy
@@ -332,9 +332,6 @@ class LiveSource:
                 if err.reason_code not in ("replay", "stale") or attempt:
                     raise
                 del self._receivers[agent]  # the agent restarted with lower versions: start over
-                continue
-            except NeedSnapshot:  # cannot happen for a snapshot (a delta against version 0); start over
-                del self._receivers[agent]
                 continue
             entry = self.book.latest.get(agent)
             rnd = None if entry is None else int(entry.body["round"])

@@ -138,6 +138,7 @@ class ConsensusAgent(ABC):
     """One agent's consensus state around its :class:`LocalProblem`; no I/O (see the module docstring)."""
 
     name: ClassVar[str]
+    weighs_uncertainty: ClassVar[bool] = False  # its consensus terms use the Eq. (5) weights (UDON, RAMEN)
 
     def __init__(self, agent_id: int, problem: LocalProblem, cfg: ConsensusConfig) -> None:
         self.agent_id = int(agent_id)

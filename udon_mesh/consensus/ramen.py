@@ -21,6 +21,7 @@ class RamenAgent(CadmmAgent):
     """RAMEN: the aggregate dual of C-ADMM with UDON's uncertainty-weighted edge terms."""
 
     name = "ramen"
+    weighs_uncertainty = True
 
     def _edge_update(
         self, dual: torch.Tensor, theta: torch.Tensor, msg: MapMessage

@@ -58,6 +58,7 @@ class UdonAgent(ConsensusAgent):
     """
 
     name = "udon"
+    weighs_uncertainty = True
 
     def __init__(self, agent_id: int, problem: LocalProblem, cfg: ConsensusConfig) -> None:
         super().__init__(agent_id, problem, cfg)

@@ -1,8 +1,9 @@
-"""The peer protocol, once for both drivers: per peer what it holds (bases, acks), snapshots, what to send whom."""
+"""The peer protocol, once for both drivers: per peer what it holds (acks), what it is owed, the byte budget."""
 
+from udon_mesh.exchange.budget import Weights
 from udon_mesh.exchange.initial import initial_map
 from udon_mesh.exchange.member import Arrival, TeamMember
 from udon_mesh.exchange.protocol import CONTROL, MAP, Incoming, Outgoing, PeerProtocol, PeerStats
 
 __all__ = ["CONTROL", "MAP", "Arrival", "Incoming", "Outgoing", "PeerProtocol", "PeerStats", "TeamMember",
-           "initial_map"]
+           "Weights", "initial_map"]

@@ -60,8 +60,8 @@ class TeamMember:
 
     # -- 2. receive, 3. acks ---------------------------------------------------------------------------------
     def receive(self, arrivals: Iterable[Arrival], peers: Iterable[int], now: float) -> list[Outgoing]:
-        """Hand what arrived to the protocol (maps that apply go on to the agent), then re-announce what we hold
-        of each peer's map. Returns the replies and acks to send."""
+        """Hand what arrived to the protocol (maps that apply go on to the agent), then tell each peer what we hold
+        of its map. Returns the acks to send."""
         if not self.communicates:
             return []
         out: list[Outgoing] = []
@@ -71,7 +71,6 @@ class TeamMember:
                 self.agent.receive(item.peer, incoming.message)
             elif incoming.rejection is not None and self.on_rejected is not None:
                 self.on_rejected(item.peer, incoming.rejection, incoming.first)
-            out.extend(incoming.replies)
         out.extend(self.protocol.acks(peers))
         return out
 

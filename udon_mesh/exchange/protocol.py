@@ -1,28 +1,32 @@
 """The peer protocol of one team member, I/O-free: what it sends each peer, and what it does with what arrives.
 
-An edge has two channels: ``MAP`` (map messages, large, rate-limited by the link) and ``CONTROL`` (acks and
-snapshot requests, small). Per round of Algorithm 1 a driver (the simulator or the Zenoh daemon) does::
+An edge has two channels: ``MAP`` (map messages, large, rate-limited by the link) and ``CONTROL`` (acks, small).
+Per round of Algorithm 1 a driver (the simulator or the Zenoh daemon) does::
 
-    out = protocol.maps(message, peers)                  # 1. Theta_i, u_i to every peer, as sparse deltas
+    out = protocol.maps(message, peers)                  # 1. Theta_i, u_i to every peer, within its byte budget
     inc = protocol.receive(peer, channel, data, now)     # 2. each message that arrived: a map for the agent,
-                                                         #    an ack for our sender, replies to send back
-    out = protocol.acks(peers)                           # 3. what we hold of each peer's map
+                                                         #    or an ack for our sender
+    out = protocol.acks(peers)                           # 3. which of each peer's versions we applied
 
-and moves the returned bytes over its transport. Bases (docs/wire-format.md): a map is a delta against the
-newest of our versions the peer acked holding, else version 0, the common initial map; a receiver that lacks the
-base asks for a snapshot (``snapshot_request`` on the control channel) and gets one as its next map.
+and moves the returned bytes over its transport. A map message carries the entries the peer is owed (where our map
+differs from what its acks say it holds), the most useful first when the edge has a byte budget (``budget.py``);
+what does not fit stays owed. A receiver that restarted starts with a new life, and its senders start its shadow
+afresh from the initial map (docs/wire-format.md, "Map payload").
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 
-from transport.codec import MAP_KINDS, Codec, MapReceiver, MapSender, NeedSnapshot, Rejected, RejectionLog
+from transport.codec import MAP_KINDS, Codec, MapReceiver, MapSender, Rejected, RejectionLog
 from transport.messages import MapMessage
+from udon_mesh.consensus.base import ConsensusAgent
+from udon_mesh.exchange.budget import Weights, fill, priority
 
 MAP, CONTROL = "map", "control"  # the two channels of an edge
-CONTROL_KINDS = ("ack", "snapshot_request")  # envelope kinds on the control channel
+CONTROL_KINDS = ("ack",)  # envelope kinds on the control channel
+Budget = Callable[[int], "int | None"]  # peer -> bytes per map message (None: unlimited)
 
 
 @dataclass(frozen=True)
@@ -37,10 +41,9 @@ class Outgoing:
 @dataclass(frozen=True)
 class Incoming:
     """What one arrived message did: ``message`` for the consensus agent (a map applied to our replica of the
-    peer's), ``replies`` to send back, or ``rejection`` (``first``: the first of its peer and reason)."""
+    peer's), or ``rejection`` (``first``: the first of its peer and reason)."""
 
     message: MapMessage | None = None
-    replies: tuple[Outgoing, ...] = ()
     rejection: Rejected | None = None
     first: bool = False
 
@@ -51,47 +54,66 @@ class PeerStats:
 
     maps_sent: int = 0  # map messages handed to the transport for the peer
     bytes_sent: int = 0
-    control_sent: int = 0  # acks and snapshot requests for the peer
+    entries_sent: int = 0  # map entries in them
+    entries_owed: int = 0  # entries the peer lacked when the last message was made (sent or not)
+    control_sent: int = 0  # acks for the peer
     control_bytes: int = 0
     maps_applied: int = 0  # the peer's map messages decoded and handed to the agent
     bytes_applied: int = 0
-    snapshots_applied: int = 0  # of those, snapshots (a delta against version 0 on request)
     rejected: int = 0  # the peer's messages refused (any reason, any channel)
     last_applied: float | None = None  # driver clock time of the last map applied
 
 
 @dataclass
 class PeerProtocol:
-    """One member's end of the exchange with all its peers: a MapSender, a MapReceiver and per-peer state."""
+    """One member's end of the exchange with all its peers: a MapSender, a MapReceiver and per-peer state.
+
+    ``budget``: bytes per map message for each peer (None: unlimited); ``weights``: the Eq. (5) range when the
+    method weighs by uncertainty (the budget's priority, ``budget.py``), None for largest change first."""
 
     codec: Codec
     initial: MapMessage  # version 0, the common initial map
+    budget: Budget = lambda peer: None
+    weights: Weights | None = None
     sender: MapSender = field(init=False)
     receiver: MapReceiver = field(init=False)
     rejections: RejectionLog = field(init=False, default_factory=RejectionLog)  # per peer and reason
     stats: dict[int, PeerStats] = field(init=False, default_factory=dict)
-    _snapshot_wanted: set[int] = field(init=False, default_factory=set)  # peers that asked for a snapshot
 
     def __post_init__(self) -> None:
-        self.sender = MapSender(self.codec, self.initial)  # a new epoch per process: peers re-base on it
+        self.sender = MapSender(self.codec, self.initial)  # a new epoch per process: peers start our replica afresh
         self.receiver = MapReceiver(self.codec, self.initial)
+
+    @classmethod
+    def for_agent(cls, codec: Codec, initial: MapMessage, agent: ConsensusAgent, budget: Budget) -> PeerProtocol:
+        """The protocol of ``agent``'s member: the budget's priority weighs by uncertainty if the method does."""
+        weights = Weights(*agent.cfg.weight_bounds) if agent.weighs_uncertainty else None
+        return cls(codec, initial, budget, weights)
+
+    def smallest_message(self) -> int:
+        """Bytes of a map message without entries: the smallest budget that works."""
+        return self.sender.empty_message_bytes()
 
     def peer(self, peer: int) -> PeerStats:
         return self.stats.setdefault(peer, PeerStats())
 
     # -- 1. send ---------------------------------------------------------------------------------------------
     def maps(self, message: MapMessage, peers: Iterable[int]) -> list[Outgoing]:
-        """``message`` for each of ``peers``, as a delta against a version it holds (a snapshot if it asked)."""
+        """``message`` for each of ``peers``: the entries it is owed, within its budget."""
+        self.sender.advance(message)
+        ours = message.counters.detach().cpu().numpy().reshape(-1)
         out = []
         for peer in peers:
-            if peer in self._snapshot_wanted:
-                data = self.sender.encode_snapshot(message)
-                self._snapshot_wanted.discard(peer)
-            else:
-                data = self.sender.encode(peer, message)
+            owed = self.sender.owed(peer)
+            budget = self.budget(peer)
+            prio = None if budget is None else priority(owed, ours, self.receiver.counters(peer), self.weights)
             stats = self.peer(peer)
+            guess = stats.bytes_sent / max(stats.entries_sent, 1) if stats.entries_sent else 4.0
+            data = fill(self.sender, peer, owed, prio, budget, guess)
             stats.maps_sent += 1
             stats.bytes_sent += len(data)
+            stats.entries_sent += self.sender.last_entries
+            stats.entries_owed = int(owed.idx.size)
             out.append(Outgoing(peer, MAP, data))
         return out
 
@@ -100,46 +122,43 @@ class PeerProtocol:
         """Handle one message of ``peer`` (named by the transport) that arrived on ``channel`` at ``now``."""
         try:
             if channel == MAP:
-                return self._on_map(peer, self.codec.open(data, sender=peer, kinds=MAP_KINDS), len(data), now)
-            env = self.codec.open(data, sender=peer, kinds=CONTROL_KINDS)
-        except NeedSnapshot:  # a delta against a version we do not hold (we or it restarted)
-            return Incoming(replies=(self._control(peer, self.receiver.snapshot_request_for(peer)),))
+                message = self.receiver.receive(self.codec.open(data, sender=peer, kinds=MAP_KINDS))
+            else:
+                self.sender.on_ack(self.codec.open(data, sender=peer, kinds=CONTROL_KINDS))
+                return Incoming()
         except Rejected as err:
             self.peer(peer).rejected += 1
             return Incoming(rejection=err, first=self.rejections.first_time(peer, err.reason_code))
-        if self.sender.on_ack(env) and env.kind == "snapshot_request":
-            self._snapshot_wanted.add(peer)
-        return Incoming()
-
-    def _on_map(self, peer: int, env, nbytes: int, now: float) -> Incoming:
-        message = self.receiver.receive(env)  # raises NeedSnapshot / Rejected, and then changes nothing
         stats = self.peer(peer)
         stats.maps_applied += 1
-        stats.bytes_applied += nbytes
-        stats.snapshots_applied += env.kind == "snapshot"
+        stats.bytes_applied += len(data)
         stats.last_applied = now
         return Incoming(message=message)
 
     # -- 3. re-announce --------------------------------------------------------------------------------------
     def acks(self, peers: Iterable[int]) -> list[Outgoing]:
-        """An ack for each of ``peers`` whose map we hold: which of its versions we hold, so its next map is a delta
-        against one of them (one per peer per round: on a lossy link the sender still learns a recent base)."""
-        return [self._control(peer, ack) for peer in peers if (ack := self.receiver.ack_for(peer)) is not None]
-
-    def _control(self, peer: int, data: bytes) -> Outgoing:
-        stats = self.peer(peer)
-        stats.control_sent += 1
-        stats.control_bytes += len(data)
-        return Outgoing(peer, CONTROL, data)
+        """An ack for each of ``peers`` whose map we hold: which of its versions we applied, so it knows what we
+        hold (one per peer per round: on a lossy link the sender still learns it)."""
+        out = []
+        for peer in peers:
+            ack = self.receiver.ack_for(peer)
+            if ack is not None:
+                stats = self.peer(peer)
+                stats.control_sent += 1
+                stats.control_bytes += len(ack)
+                out.append(Outgoing(peer, CONTROL, ack))
+        return out
 
     # -- state -----------------------------------------------------------------------------------------------
     def state_dict(self) -> dict:
         """What a resume needs: the codec's sequence state, our replicas of the peers' maps and the counters (the
-        sender starts a new epoch in every process, so its history is not saved)."""
+        sender starts a new epoch in every process, so its shadows are not saved)."""
         return {"codec": self.codec.state_dict(), "receiver": self.receiver.state_dict(),
                 "stats": {peer: asdict(st) for peer, st in self.stats.items()}}
 
-    def load_state_dict(self, state: dict) -> None:
-        self.receiver.load_state_dict(state["receiver"])
+    def load_state_dict(self, state: dict, *, clean: bool = True) -> None:
+        """``clean``: the state was saved on a clean stop (we hold everything we acked), else our receiver starts
+        a new life (the peers send us their maps afresh)."""
+        self.receiver.load_state_dict(state["receiver"], same_life=clean)
         self.codec.load_state_dict(state["codec"])
         self.stats = {int(peer): PeerStats(**st) for peer, st in state["stats"].items()}

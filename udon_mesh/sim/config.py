@@ -32,6 +32,9 @@ class SimConfig:
     n_agents: int = 3  # robots in the team (UDON Table I: 3)
     success_rate: float = 0.01  # delivery probability of every message on every edge (UDON Table I: 1 %)
     rate_bytes_per_s: float | None = None  # bandwidth cap per directed edge (bytes per simulated second)
+    # bytes per map message on every edge, the most useful entries first; unset: 80 % of what the rate carries in a
+    # round, or unlimited without a rate (udon_mesh/exchange/budget.py)
+    map_budget: int | None = None
     latency_s: float = 0.0  # added latency per message, simulated seconds
     # an edge's two directions share their success draws (fading hits both ways): with equal speeds and no rate
     # cap, the two maps an edge carries in a round arrive together or are lost together
@@ -46,7 +49,7 @@ class SimConfig:
     extra_rounds: int = 0  # rounds after an agent's last frame (mapping continues over its keyframes)
     split: SplitConfig = field(default_factory=SplitConfig)  # how the trajectory is divided among agents
     seed: int = 0  # one seed for the links, ray sampling and the common initial map
-    quantize: str = "none"  # map values on the wire: none (exact float32), fp16 or lattice (CodecConfig.quantize)
+    quantize: str = "lattice"  # map values on the wire: lattice, fp16 or none (exact float32; CodecConfig.quantize)
     team_key: str = "udon-sim-team-key-0123456789abcdef"  # HMAC key of the simulated team (>= 16 bytes)
     consensus_distance_every: int = 10  # rounds between consensus-distance samples (0: never)
     consensus: ConsensusConfig = field(default_factory=ConsensusConfig)  # the consensus updates
@@ -73,6 +76,8 @@ class SimConfig:
                 raise ConfigError(f"edge {a}-{b} is not between two different agents 0..{self.n_agents - 1}")
         if self.speeds and (len(self.speeds) != self.n_agents or min(self.speeds) <= 0):
             raise ConfigError(f"--speeds needs {self.n_agents} positive values (rounds per simulated second)")
+        if self.map_budget is not None and self.map_budget < 1:
+            raise ConfigError(f"--budget must be a positive number of bytes (e.g. 64kB), got {self.map_budget}")
         if self.extra_rounds < 0:
             raise ConfigError(f"--extra-rounds must be >= 0, got {self.extra_rounds}")
         for p in self.partitions:

@@ -11,6 +11,7 @@ before any receives, so with equal speeds both ends of an edge pair the same two
 
 from __future__ import annotations
 
+import functools
 import heapq
 import time
 from dataclasses import dataclass, field, replace
@@ -24,8 +25,10 @@ from transport.messages import MapMessage
 from udon_mesh.consensus.base import RoundStats
 from udon_mesh.consensus.factory import make_agent
 from udon_mesh.data.frame import RGBDDataset
+from udon_mesh.errors import ConfigError
 from udon_mesh.data.splits import agent_frames
 from udon_mesh.exchange import CONTROL, MAP, Arrival, Outgoing, PeerProtocol, TeamMember
+from udon_mesh.exchange.budget import edge_budget
 from udon_mesh.map.decoders import Decoders, load_decoders
 from udon_mesh.optim.mapper import Mapper
 from udon_mesh.sim.config import SimConfig, neighbours
@@ -93,10 +96,15 @@ class Simulator:
             agent = make_agent(cfg.method, i, mapper, cfg.consensus)
             if initial is None:
                 initial = MapMessage(0, 0, mapper.theta.detach().clone(), mapper.counters.clone())
-            codec = Codec(codec_cfg, key, i, clock=lambda: 0.0)
+            codec = Codec(codec_cfg, key, i, clock=lambda: 0.0)  # deterministic bytes
             speed = cfg.speeds[i] if cfg.speeds else 1.0
-            sa = SimAgent(i, frames, mapper, agent, PeerProtocol(codec, initial), communicates=bool(self.graph[i]),
-                          speed=speed, rounds_total=len(frames) + cfg.extra_rounds)
+            budget = functools.partial(edge_budget, cfg.map_budget, cfg.rate_bytes_per_s, 1.0 / speed)
+            protocol = PeerProtocol.for_agent(codec, initial, agent, lambda peer, b=budget: b())
+            if budget() is not None and budget() < protocol.smallest_message():
+                raise ConfigError(f"a map budget of {budget()} bytes (--budget, or 80 % of --rate per round) holds no "
+                                  f"map message: the smallest works with {protocol.smallest_message()} bytes")
+            sa = SimAgent(i, frames, mapper, agent, protocol, communicates=bool(self.graph[i]), speed=speed,
+                          rounds_total=len(frames) + cfg.extra_rounds)
             self.agents.append(sa)
         base = LinkPolicy(success=cfg.success_rate, rate_bytes_per_s=cfg.rate_bytes_per_s, latency_s=cfg.latency_s)
         self.base_policy = base

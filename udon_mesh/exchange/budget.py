@@ -1,0 +1,85 @@
+"""Which owed entries fill a map message's byte budget: the most useful to the receiver first (no I/O).
+
+A peer is owed every entry where our map differs from what it holds (``MapSender.owed``). With a budget, the
+entries go in order of priority until the encoded message would exceed it; the rest stay owed and go later
+(error feedback), so on a link that delivers, the peer's copy reaches our map. Priority of entry e:
+
+    share_e * |theta_e - theta_peer_e|,   share_e = W_ij,e / (W_ij,e + W_ji,e)   (Eq. 5, our u_i, the peer's u_j)
+
+i.e. how far the peer's Eq. (7) target for our edge would move: large where we are certain and it is not, and
+where its copy is far from ours. Methods without uncertainty weights (C-ADMM, MACIM) use share = 1: largest
+change first.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from transport.codec import MapSender, Owed
+from udon_mesh.consensus.weights import uncertainty_weights
+
+MAX_TRIES = 6  # encodes per message to land under the budget (the first guess usually does)
+RATE_SHARE = 0.8  # of a link's rate x round time: the budget derived from a declared rate leaves room for acks
+
+
+@dataclass(frozen=True)
+class Weights:
+    """The Eq. (5) weight range of a method that weighs by uncertainty (ConsensusConfig.weight_bounds)."""
+
+    beta_l: float
+    beta_u: float
+
+
+def edge_budget(explicit: int | None, rate_bytes_per_s: float | None, round_s: float) -> int | None:
+    """An edge's bytes per map message: the configured one, else what its declared rate carries in a round
+    (``RATE_SHARE`` of rate x ``round_s``), else None (unlimited)."""
+    if explicit is not None:
+        return int(explicit)
+    if rate_bytes_per_s is not None and round_s > 0:
+        return int(RATE_SHARE * rate_bytes_per_s * round_s)
+    return None
+
+
+def priority(owed: Owed, ours: np.ndarray, theirs: np.ndarray | None, weights: Weights | None) -> np.ndarray:
+    """float32 [K] priority of the owed entries. ``ours``/``theirs``: int32 [P * F] counters (theirs: our replica
+    of the peer's map, None before we heard it: it observed nothing we know of)."""
+    if weights is None:
+        return owed.distance
+    u_i = torch.from_numpy(ours)
+    u_j = torch.zeros_like(u_i) if theirs is None else torch.from_numpy(np.array(theirs))  # a writable copy
+    w_ij, w_ji = uncertainty_weights(u_i, u_j, weights.beta_l, weights.beta_u)
+    idx = torch.from_numpy(owed.idx)
+    share = (w_ij[idx] / (w_ij[idx] + w_ji[idx])).numpy()
+    return owed.distance * share
+
+
+def fill(sender: MapSender, peer: int, owed: Owed, prio: np.ndarray | None, budget: int | None,
+         guess: float) -> bytes:
+    """The map message for ``peer``: every owed entry without a budget, else the highest-priority ones whose
+    message fits ``budget`` bytes. ``guess``: bytes per entry of the last message (the first size tried)."""
+    if budget is None or owed.idx.size == 0:
+        return sender.encode(peer, owed.idx)
+    whole = sender.encode(peer, owed.idx) if owed.idx.size * guess <= budget else None
+    if whole is not None and len(whole) <= budget:
+        return whole
+    k = max(1, min(owed.idx.size, int(budget / max(guess, 0.5))))
+    for attempt in range(MAX_TRIES + 64):
+        data = sender.encode(peer, top(owed.idx, prio, k))
+        if len(data) <= budget or k == 0:
+            return data
+        # shrink by the overshoot (a few tries), then halve: k = 0 fits any budget that holds an empty message
+        k = max(0, int(k * budget / len(data) * 0.97) - 1) if attempt < MAX_TRIES else k // 2
+    raise AssertionError("unreachable: k reaches 0")
+
+
+def top(idx: np.ndarray, prio: np.ndarray | None, k: int) -> np.ndarray:
+    """The ``k`` entries of ``idx`` with the highest priority (ties: lower index), sorted by index."""
+    if k >= idx.size:
+        return idx
+    if prio is None:
+        return idx[:k]
+    chosen = np.argpartition(-prio, k - 1)[:k] if k > 0 else np.empty(0, np.int64)
+    return np.sort(idx[chosen])
