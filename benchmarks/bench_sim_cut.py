@@ -48,7 +48,7 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--symmetric-links", action="store_true",
                    help="an edge's two directions deliver or lose a round's maps together (SimConfig.symmetric_links)")
-    p.add_argument("--schedule", default=SimConfig.schedule, choices=SCHEDULES,
+    p.add_argument("--schedule", default="asynchronous", choices=SCHEDULES,  # the daemons' rounds
                    help="rounds at the same simulated time: asynchronous or synchronous (SimConfig.schedule)")
     p.add_argument("--out", type=Path, required=True, help="run folder (metrics.json, meshes, losses.csv)")
     args = p.parse_args()

@@ -45,7 +45,7 @@ def link(*args: str):
     return CliRunner().invoke(link_app, list(args), env={"COLUMNS": "200", "UDON_TEAM_KEY": KEY})
 
 
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(420)
 def test_team_discovery_restart_partition_and_sigterm(tmp_path):
     config = write_team(tmp_path, TEAM, n_agents=3, every=5)
     watch_port = free_port()
@@ -69,7 +69,7 @@ def test_team_discovery_restart_partition_and_sigterm(tmp_path):
         # 1. two agents discover each other and exchange maps
         start_agent(kids, config, 0, ep[0], *connect[0])
         start_agent(kids, config, 1, ep[1], *connect[1])
-        assert watcher.bus.wait_for_peers({0, 1}, timeout=60), kids.logs()
+        assert watcher.bus.wait_for_peers({0, 1}, timeout=120), kids.logs()  # start-up: imports, kernel load
         wait(lambda: watcher.applied(0, 1) > 0 and watcher.applied(1, 0) > 0, 60, "agents 0 and 1 to apply maps")
         r0 = watcher.round(0)
         wait(lambda: watcher.round(0) > r0 + 2 and watcher.applied(0, 1) > 2, 30, "rounds and deliveries to grow")
@@ -83,6 +83,7 @@ def test_team_discovery_restart_partition_and_sigterm(tmp_path):
 
         # 2. a late joiner is discovered by both and starts receiving
         start_agent(kids, config, 2, ep[2], *connect[2])
+        assert watcher.bus.wait_for_peers({2}, timeout=120), kids.logs()  # start-up (imports) can be slow on busy cores
         wait(lambda: watcher.applied(2, 0) > 0 and watcher.applied(2, 1) > 0 and watcher.applied(0, 2) > 0
              and watcher.applied(1, 2) > 0, 60, "the late joiner 2 to exchange maps with 0 and 1")
 

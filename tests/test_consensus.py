@@ -500,3 +500,15 @@ def edge_sums(agents) -> list[float]:
     return [r["norm_sum"] / r["norm_ij"] for r in rows if r["norm_ij"] > 0]
 
 
+
+
+def test_macim_pulls_only_towards_the_peers_heard_this_round():
+    """The authors' MACIM_cc_loss: rho ||Theta - Theta_j||^2 for the peers heard this round; nothing in a round that
+    heard nobody (no memory of earlier maps)."""
+    z = torch.zeros(8, 2)
+    agent = make_agent("macim", 0, QuadraticProblem(z, torch.ones_like(z), z), ConsensusConfig(rho=0.5))
+    peer_map = MapMessage(1, 1, torch.ones(8, 2), torch.zeros(8, 2, dtype=torch.int32))
+    term = agent._begin_round({1: peer_map})
+    _, grad = term.value_and_grad(torch.zeros_like(peer_map.theta))
+    assert torch.allclose(grad, torch.full_like(grad, -1.0))  # 2 rho (0 - 1)
+    assert agent._begin_round({}) is None  # the next round heard nobody: L_obj alone

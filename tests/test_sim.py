@@ -36,7 +36,8 @@ def tiny(tmp_path_factory):
 
 
 def cfg_for(map_cfg, method, **kw):
-    base = dict(method=method, n_agents=3, success_rate=0.5, seed=1, consensus=ConsensusConfig(primal_steps=1),
+    base = dict(method=method, n_agents=3, success_rate=0.5, seed=1,
+                consensus=ConsensusConfig(primal_steps=1, silent_edges="drop"),
                 map=map_cfg, eval=EvalConfig(mesh_voxel=0.2, n_samples=2000, cull_stride=3))
     base.update(kw)
     return SimConfig(**base)
@@ -174,5 +175,35 @@ def test_symmetric_links_deliver_or_lose_an_edges_two_maps_of_a_round_together(t
 
     sym = delivered(Simulator(cfg_for(map_cfg, "macim", symmetric_links=True), ds).run())
     assert all(sym[(i, j)] == sym[(j, i)] for i, j in sym)
-    indep = delivered(Simulator(cfg_for(map_cfg, "macim"), ds).run())
+    indep = delivered(Simulator(cfg_for(map_cfg, "macim", symmetric_links=False), ds).run())
     assert any(indep[(i, j)] != indep[(j, i)] for i, j in indep)  # independent draws (same seed) differ
+
+
+def test_a_byte_budget_caps_every_map_message_and_the_rest_comes_later(tiny):
+    """--budget: every map message the links saw fits the budget, the budget binds, and the team still learns from
+    its peers (its maps differ from no communication)."""
+    ds, map_cfg, _, _ = tiny
+    budget = 3000
+    # exact coding: this tiny run moves the map by less than half a lattice step (nothing would be owed)
+    sim = Simulator(cfg_for(map_cfg, "udon", success_rate=1.0, map_budget=budget, extra_rounds=4, quantize="none"), ds)
+    sizes = []
+    for (i, j, channel), link in sim.links.items():
+        offer = link.offer
+        link.offer = lambda data, now, offer=offer, ch=channel: (sizes.append((ch, len(data))), offer(data, now))[1]
+    result = sim.run()
+    map_sizes = [n for ch, n in sizes if ch == "map"]
+    assert map_sizes and max(map_sizes) <= budget
+    lonely = Simulator(cfg_for(map_cfg, "none", success_rate=1.0, extra_rounds=4), ds).run()
+    assert not torch.equal(result.agents[0].mapper.theta, lonely.agents[0].mapper.theta)
+    assert max(map_sizes) > 0.8 * budget  # the budget bound: the first messages left entries out for later
+
+
+def test_the_default_driver_is_the_authors_and_a_collapsing_combination_is_refused(tiny):
+    ds, map_cfg, _, _ = tiny
+    cfg = SimConfig()
+    assert (cfg.schedule, cfg.symmetric_links, cfg.consensus.silent_edges) == ("synchronous", True, "drop")
+    anchor = ConsensusConfig(primal_steps=1, silent_edges="anchor")
+    with pytest.raises(ConfigError, match="collapse"):
+        cfg_for(map_cfg, "udon", consensus=anchor)  # synchronous + anchor on lossy links
+    cfg_for(map_cfg, "udon", consensus=anchor, schedule="asynchronous")  # the daemons' rounds: fine
+    cfg_for(map_cfg, "udon", consensus=anchor, success_rate=1.0)  # anchor is drop when every edge is heard

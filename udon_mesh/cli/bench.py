@@ -28,6 +28,10 @@ def bench_command(
                                      "here: these are the paper's experiments) or anchor (our default elsewhere: a "
                                      "silent edge keeps its quadratic term towards the peer's last received map; "
                                      "udon sim --help). Use its own --out: the tables still say 'udon'."),
+    schedule: str = typer.Option("synchronous", "--schedule", help="synchronous (the authors' driver: every map of a "
+                                 "round exchanged before anyone steps) or asynchronous (the daemons' rounds)."),
+    draws: str = typer.Option("edge", "--draws", help="edge: one success draw per undirected edge and round (the "
+                              "authors' driver); direction: each direction of an edge drawn on its own."),
     dataset: str = typer.Option("synthetic-room", "--dataset", "-d", help="Dataset (default: the built-in scene)."),
     out: Path = typer.Option(Path("runs/bench"), "--out", "-o", help="Output folder."),
     resume: bool = typer.Option(False, "--resume", help="Reuse runs already finished in the output folder with the "
@@ -50,7 +54,9 @@ def bench_command(
         prof = replace(prof, extra_rounds=extra_rounds)
     if silent_edges not in SILENT_EDGES:
         raise UdonError(f"--silent-edges must be one of {', '.join(SILENT_EDGES)}, got {silent_edges!r}")
-    prof = replace(prof, silent_edges=silent_edges)
+    if draws not in ("edge", "direction"):
+        raise UdonError(f"--draws must be edge or direction, got {draws!r}")
+    prof = replace(prof, silent_edges=silent_edges, schedule=schedule, symmetric_links=draws == "edge")
     ds = open_dataset(dataset, config_path=default_config_path(config),
                       synthetic_kwargs=prof.synthetic if dataset == "synthetic-room" else None)
     console = Console(stderr=True)

@@ -277,3 +277,36 @@ def plot_consensus_distance(
         ax.set_title(title)
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+def plot_rate_quality(
+    series: Mapping[str, Sequence[tuple[float, float]]],
+    references: Mapping[str, float],
+    path: str | Path,
+    ylabel: str = "completion ratio (%)",
+    title: str | None = None,
+) -> Path:
+    """Quality against bytes per delivered message (log x): ``series[label]`` = [(bytes, value), ...], one line
+    each; ``references[label]`` = a value drawn as a dashed horizontal line (e.g. no communication)."""
+    colors = colors_for(list(series) + list(references))
+    fig = Figure(figsize=(8, 4.5), dpi=DPI)
+    ax = fig.add_subplot(1, 1, 1)
+    for label, points in series.items():
+        pts = sorted((x, y) for x, y in points if x and y is not None and np.isfinite(x) and np.isfinite(y))
+        if pts:
+            ax.plot([x for x, _ in pts], [y for _, y in pts], marker="o", color=colors[label], label=str(label))
+    for label, y in references.items():
+        if y is not None and np.isfinite(y):
+            ax.axhline(y, color=colors[label], linestyle="--", linewidth=1.0, label=str(label))
+    ax.set_xscale("log")
+    ax.set_xlabel("bytes per delivered map message")
+    ax.set_ylabel(ylabel)
+    ax.grid(True, alpha=0.3, which="both")
+    if series or references:
+        ax.legend(loc="lower right", fontsize=8)
+    else:
+        _no_data(ax)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    return save_figure(fig, path)

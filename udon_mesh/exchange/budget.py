@@ -59,20 +59,26 @@ def priority(owed: Owed, ours: np.ndarray, theirs: np.ndarray | None, weights: W
 def fill(sender: MapSender, peer: int, owed: Owed, prio: np.ndarray | None, budget: int | None,
          guess: float) -> bytes:
     """The map message for ``peer``: every owed entry without a budget, else the highest-priority ones whose
-    message fits ``budget`` bytes. ``guess``: bytes per entry of the last message (the first size tried)."""
-    if budget is None or owed.idx.size == 0:
+    message fits ``budget`` bytes, as many as a few encodes find. ``guess``: bytes per entry of the last message
+    (the first size tried)."""
+    n = owed.idx.size
+    if budget is None or n == 0:
         return sender.encode(peer, owed.idx)
-    whole = sender.encode(peer, owed.idx) if owed.idx.size * guess <= budget else None
-    if whole is not None and len(whole) <= budget:
-        return whole
-    k = max(1, min(owed.idx.size, int(budget / max(guess, 0.5))))
+    fits, k, best = 0, max(1, min(n, int(budget / max(guess, 0.5)))), None
     for attempt in range(MAX_TRIES + 64):
         data = sender.encode(peer, top(owed.idx, prio, k))
-        if len(data) <= budget or k == 0:
-            return data
-        # shrink by the overshoot (a few tries), then halve: k = 0 fits any budget that holds an empty message
-        k = max(0, int(k * budget / len(data) * 0.97) - 1) if attempt < MAX_TRIES else k // 2
-    raise AssertionError("unreachable: k reaches 0")
+        if len(data) <= budget:
+            fits, best = k, data
+            if k == n or len(data) > 0.95 * budget or attempt >= MAX_TRIES:
+                break
+            k = min(n, max(k + 1, int(k * budget / len(data) * 0.97)))  # room left: take more
+        else:  # shrink by the overshoot (a few tries), then halve; k = 0 fits any budget holding an empty message
+            k = max(fits, int(k * budget / len(data) * 0.97) - 1) if attempt < MAX_TRIES else (fits + k) // 2
+            if k == fits and best is not None:
+                break
+    if best is None or sender.last_entries != fits:  # the last encode was not the one kept: encode it again
+        best = sender.encode(peer, top(owed.idx, prio, fits))
+    return best
 
 
 def top(idx: np.ndarray, prio: np.ndarray | None, k: int) -> np.ndarray:

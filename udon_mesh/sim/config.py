@@ -26,7 +26,10 @@ class Partition:
 
 @dataclass(frozen=True)
 class SimConfig:
-    """N agents in one process, each with its own map and frames, over a per-edge link model."""
+    """N agents in one process, each with its own map and frames, over a per-edge link model.
+
+    The defaults are the UDON authors' driver: synchronous rounds (every map of a round exchanged before anyone
+    steps) with one success draw per undirected edge, and the paper's UDON (silent edges dropped)."""
 
     method: str = "udon"  # consensus method (udon_mesh.consensus.factory.METHODS)
     n_agents: int = 3  # robots in the team (UDON Table I: 3)
@@ -36,12 +39,13 @@ class SimConfig:
     # round, or unlimited without a rate (udon_mesh/exchange/budget.py)
     map_budget: int | None = None
     latency_s: float = 0.0  # added latency per message, simulated seconds
-    # an edge's two directions share their success draws (fading hits both ways): with equal speeds and no rate
-    # cap, the two maps an edge carries in a round arrive together or are lost together
-    symmetric_links: bool = False
-    # rounds at the same simulated time: "asynchronous" (one after the other by agent id; each takes what arrived by
-    # its start, as the daemons' rounds do) or "synchronous" (all of them send, then each receives and steps)
-    schedule: str = "asynchronous"
+    # an edge's two directions share their success draws (one draw per undirected edge and round, as the authors'
+    # driver): with equal speeds and no rate cap, the two maps of an edge arrive together or are lost together
+    symmetric_links: bool = True
+    # rounds at the same simulated time: "synchronous" (all of them send, then each receives and steps, as the
+    # authors' driver) or "asynchronous" (one after the other by agent id; each takes what arrived by its start, as
+    # the daemons' rounds do)
+    schedule: str = "synchronous"
     graph: str = "complete"  # communication graph: complete, ring, line or edges (an explicit list)
     edges: tuple[tuple[int, int], ...] = ()  # undirected edges when graph = "edges"
     partitions: tuple[Partition, ...] = ()  # scheduled cut-offs
@@ -52,7 +56,7 @@ class SimConfig:
     quantize: str = "lattice"  # map values on the wire: lattice, fp16 or none (exact float32; CodecConfig.quantize)
     team_key: str = "udon-sim-team-key-0123456789abcdef"  # HMAC key of the simulated team (>= 16 bytes)
     consensus_distance_every: int = 10  # rounds between consensus-distance samples (0: never)
-    consensus: ConsensusConfig = field(default_factory=ConsensusConfig)  # the consensus updates
+    consensus: ConsensusConfig = field(default_factory=lambda: ConsensusConfig(silent_edges="drop"))  # the updates
     map: MapConfig = field(default_factory=MapConfig)  # every agent's map and its training
     eval: EvalConfig = field(default_factory=EvalConfig)  # how the maps are meshed and scored
 
@@ -67,6 +71,12 @@ class SimConfig:
             raise ConfigError(f"--success-rate must be a probability in [0, 1] (e.g. 0.01 for 1%), got {self.success_rate}")
         if self.schedule not in SCHEDULES:
             raise ConfigError(f"unknown schedule {self.schedule!r}; choose one of: {', '.join(SCHEDULES)}")
+        anchor = self.method == "udon" and self.consensus.silent_edges == "anchor"
+        if anchor and self.schedule == "synchronous" and 0.0 < self.success_rate < 1.0:
+            raise ConfigError("UDON's anchor rule on the synchronous schedule is measured to collapse on lossy links "
+                              "(artifacts ~20 cm at 90 % success: one end of an edge freezes its dual while the other "
+                              "steps; docs/design/dual-pairing.md): use --silent-edges drop (the paper's) or "
+                              "--schedule asynchronous (the daemons' rounds)")
         if self.graph not in GRAPHS:
             raise ConfigError(f"unknown graph {self.graph!r}; choose one of: {', '.join(GRAPHS)}")
         if self.graph == "edges" and not self.edges:

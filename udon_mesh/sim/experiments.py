@@ -1,4 +1,5 @@
-"""The paper's experiments on the simulator (``udon bench ...``): Table I, Fig. 3 (rates), Fig. 4 (agents), Fig. 6 (losses).
+"""The experiments on the simulator (``udon bench ...``): the paper's Table I, Fig. 3 (rates), Fig. 4 (agents), Fig. 6
+(losses), and ``bandwidth`` (map quality against bytes per message under per-message byte budgets).
 
 Each experiment is a list of simulator runs with the same map, data and compute budget for every method
 (same rounds, same B primal steps per round, same rays per step); only the algorithm differs. In ``agents`` the
@@ -19,12 +20,13 @@ from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.errors import UdonError
 from udon_mesh.evaluation.evaluate import EvalConfig
-from udon_mesh.evaluation.plots import bar_charts_all_metrics, plot_losses
+from udon_mesh.evaluation.plots import bar_charts_all_metrics, plot_losses, plot_rate_quality
 from udon_mesh.evaluation.tables import mean_std, metrics_markdown
 from udon_mesh.sim.config import SimConfig
 from udon_mesh.sim.run import simulate
 
-EXPERIMENTS = ("table1", "rates", "agents", "losses")
+EXPERIMENTS = ("table1", "rates", "agents", "losses", "bandwidth")
+BUDGETS = (4_000, 16_000, 64_000, 256_000, 1_000_000, None)  # bandwidth: bytes per map message (None: unlimited)
 BASELINES = ("none", "cadmm", "macim", "ramen", "udon")
 METRICS = ("artifacts_cm", "holes_cm", "completion_ratio")
 REFERENCE_TEAM = 3  # agents in Table I; the agents experiment gives every team size that team's rounds per agent
@@ -45,6 +47,8 @@ class Profile:
     mesh_voxel: float
     n_samples: int
     silent_edges: str = "drop"  # UDON's ConsensusConfig.silent_edges (the paper: drop)
+    schedule: str = SimConfig.schedule  # the authors' driver: synchronous rounds
+    symmetric_links: bool = SimConfig.symmetric_links  # the authors' driver: one success draw per undirected edge
 
 
 PROFILES = {
@@ -58,14 +62,16 @@ PROFILES = {
 
 
 def base_config(profile: Profile, method: str, n_agents: int, success: float, seed: int,
-                extra_rounds: int = 0) -> SimConfig:
-    """The simulator config of one run: the profile's budget; ``extra_rounds`` on top of the profile's."""
+                extra_rounds: int = 0, budget: int | None = None, quantize: str = SimConfig.quantize) -> SimConfig:
+    """The simulator config of one run: the profile's compute budget; ``extra_rounds`` on top of the profile's;
+    ``budget`` bytes per map message (None: unlimited) and the codec's value coding."""
     m = MapConfig()
     map_cfg = replace(m, grid=replace(m.grid, log2_table_size=profile.log2_table_size),
                       mapper=replace(m.mapper, rays_per_step=profile.rays_per_step))
     return SimConfig(
         method=method, n_agents=n_agents, success_rate=success, seed=seed,
-        extra_rounds=profile.extra_rounds + extra_rounds,
+        extra_rounds=profile.extra_rounds + extra_rounds, map_budget=budget, quantize=quantize,
+        schedule=profile.schedule, symmetric_links=profile.symmetric_links,
         consensus=ConsensusConfig(primal_steps=profile.primal_steps, silent_edges=profile.silent_edges), map=map_cfg,
         eval=EvalConfig(mesh_voxel=profile.mesh_voxel, n_samples=profile.n_samples),
     )
@@ -95,7 +101,30 @@ def plan(experiment: str, profile: Profile, methods: tuple[str, ...] | None = No
     if experiment == "losses":
         ms = methods or ("cadmm", "ramen", "udon")
         return [dict(group="1%", method=m, n_agents=3, success=0.01, seed=0) for m in ms]
+    if experiment == "bandwidth":
+        return bandwidth_plan(methods or ("udon", "macim"), trials)
     raise UdonError(f"unknown experiment {experiment!r}; choose one of: {', '.join(EXPERIMENTS)}")
+
+
+def bandwidth_plan(methods: tuple[str, ...], trials: range) -> list[dict]:
+    """Every method at every budget, at 5 % and 1 % success; references: no communication and exact-float32 UDON
+    without a budget (the paper's message)."""
+    runs = []
+    for rate in (0.05, 0.01):
+        for s in trials:
+            for b in BUDGETS:
+                runs += [dict(group=f"{rate:.0%} {_size(b)}", method=m, n_agents=3, success=rate, seed=s, budget=b)
+                         for m in methods]
+            runs.append(dict(group=f"{rate:.0%} none", method="none", n_agents=3, success=rate, seed=s))
+            runs.append(dict(group=f"{rate:.0%} exact", method="udon", n_agents=3, success=rate, seed=s,
+                             quantize="none", label="udon-exact-fp32"))
+    return runs
+
+
+def _size(budget: int | None) -> str:
+    if budget is None:
+        return "unlimited"
+    return f"{budget // 1000} kB" if budget < 1_000_000 else f"{budget // 1_000_000} MB"
 
 
 def run_stamp(cfg: SimConfig, dataset: RGBDDataset) -> dict:
@@ -133,8 +162,10 @@ def run_experiment(
     results = []
     for k, r in enumerate(runs):
         cfg = base_config(profile, r["method"], r["n_agents"], r["success"], r["seed"],
-                          equal_rounds_extra(len(dataset), r["n_agents"]) if experiment == "agents" else 0)
-        run_dir = folder / "runs" / f"{r['group'].replace(' ', '_').replace('%', 'pct')}_{r['method']}_seed{r['seed']}"
+                          equal_rounds_extra(len(dataset), r["n_agents"]) if experiment == "agents" else 0,
+                          budget=r.get("budget"), quantize=r.get("quantize", SimConfig.quantize))
+        name = f"{r['group']}_{r.get('label', r['method'])}_seed{r['seed']}"
+        run_dir = folder / "runs" / name.replace(" ", "_").replace("%", "pct")
         stamp = run_stamp(cfg, dataset)
         metrics = finished_run(run_dir, stamp) if resume else None
         reused = metrics is not None
@@ -146,10 +177,19 @@ def run_experiment(
         if on_run is not None:
             on_run(k + 1, len(runs), results[-1])
     summary = summarize(experiment, profile, results)
-    (folder / "results.json").write_text(json.dumps({"profile": profile.__dict__, "summary": summary,
-                                                     "runs": results}, indent=2, default=str) + "\n")
+    doc = {"profile": profile.__dict__, "summary": summary, "runs": results}
+    if experiment == "bandwidth":
+        doc["rows"] = bandwidth_rows(results)
+    (folder / "results.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
     write_tables_and_plots(experiment, folder, summary, results)
     return summary
+
+
+def bandwidth_rows(results: list[dict]) -> list[dict]:
+    """One row per run: method, success rate, budget, bytes per delivered message, mean and fused metrics, seed."""
+    return [{"method": r.get("label", r["method"]), "success_rate": r["success"], "budget_bytes": r.get("budget"),
+             "bytes_per_delivered_message": r["metrics"]["bytes_per_delivered_message"],
+             "mean": r["metrics"]["mean"], "fused": r["metrics"]["fused"], "seed": r["seed"]} for r in results]
 
 
 def summarize(experiment: str, profile: Profile, results: list[dict]) -> dict:
@@ -164,8 +204,38 @@ def summarize(experiment: str, profile: Profile, results: list[dict]) -> dict:
             **{k: {"mean": stats[k].mean, "std": stats[k].std} for k in METRICS},
             "bytes_sent": sum(m["bytes_sent"] for m in ms) / len(ms),
             "messages_delivered": sum(m["messages_delivered"] for m in ms) / len(ms),
+            "bytes_per_delivered_message": _mean([m["bytes_per_delivered_message"] for m in ms]),
+            "fused_completion": _mean([m["fused"]["completion_ratio"] for m in ms]),
         }
     return cells
+
+
+def write_bandwidth(folder: Path, summary: dict) -> None:
+    """bandwidth.png: mean completion against bytes per delivered message, per method and success rate; the
+    references (no communication, exact-float32 UDON) as dashed lines; and a bytes column in table.md."""
+    series: dict[str, list[tuple[float, float]]] = {}
+    refs: dict[str, float] = {}
+    for c in summary.values():
+        rate, what = c["group"].split(" ", 1)
+        value = c["completion_ratio"]["mean"]
+        if what in ("none", "exact"):
+            refs[f"{'no communication' if what == 'none' else 'UDON exact fp32, unlimited'} @ {rate}"] = value
+        else:
+            series.setdefault(f"{c['method']} @ {rate}", []).append((c["bytes_per_delivered_message"], value))
+    plot_rate_quality(series, refs, folder / "bandwidth.png", title="Completion against bytes per message")
+    lines = ["", "## bytes per delivered message", "", "| group | method | bytes | mean completion | fused completion |",
+             "| --- | --- | ---: | ---: | ---: |"]
+    for c in summary.values():
+        b, m, f = c["bytes_per_delivered_message"], c["completion_ratio"]["mean"], c["fused_completion"]
+        lines.append(f"| {c['group']} | {c['method']} | {'-' if b is None else f'{b:,.0f}'} | "
+                     f"{'-' if m is None else f'{m:.2f}'} | {'-' if f is None else f'{f:.2f}'} |")
+    with open(folder / "table.md", "a") as out:
+        out.write("\n".join(lines) + "\n")
+
+
+def _mean(values: list) -> float | None:
+    values = [v for v in values if v is not None]
+    return sum(values) / len(values) if values else None
 
 
 def write_tables_and_plots(experiment: str, folder: Path, summary: dict, results: list[dict]) -> None:
@@ -181,6 +251,8 @@ def write_tables_and_plots(experiment: str, folder: Path, summary: dict, results
         values = {(c["group"], c["method"]): {k: (c[k]["mean"], c[k]["std"]) if c[k]["mean"] is not None else None
                                               for k in METRICS} for c in summary.values()}
         bar_charts_all_metrics(groups, methods, values, folder / "bars.png", title=f"udon bench {experiment}")
+    if experiment == "bandwidth":
+        write_bandwidth(folder, summary)
     if experiment == "losses":
         import csv
 
