@@ -83,3 +83,19 @@ def test_udon_bench_quick_runs_the_machinery(cache):
     assert not run["reused"] and run["metrics"]["rounds"] == [8 + 2] * 3  # 24 frames / 3 agents, + 2
     bad = runner.invoke(app, ["bench", "losses", "--quick", "--extra-rounds", "-1", "--out", str(out)])
     assert bad.exit_code == 2 and "--extra-rounds must be >= 0" in bad.output
+
+
+def test_udon_bench_bandwidth_quick_writes_rows_table_and_plot(cache):
+    out = cache / "bw"
+    res = runner.invoke(app, ["bench", "bandwidth", "--quick", "--methods", "udon", "--budgets", "16kB",
+                              "--rates", "0.5", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    rows = json.loads((out / "bandwidth" / "results.json").read_text())["rows"]
+    assert {(r["method"], r["budget_bytes"]) for r in rows} == {("udon", 16000), ("none", None), ("udon-exact-fp32", None)}
+    assert all({"bytes_per_delivered_message", "mean", "fused", "seed", "success_rate"} <= r.keys() for r in rows)
+    budgeted = next(r for r in rows if r["budget_bytes"] == 16000)
+    assert budgeted["bytes_per_delivered_message"] is not None and budgeted["bytes_per_delivered_message"] <= 16000
+    assert "bytes per delivered message" in (out / "bandwidth" / "table.md").read_text()
+    assert (out / "bandwidth" / "bandwidth.png").stat().st_size > 0
+    bad = runner.invoke(app, ["bench", "bandwidth", "--quick", "--budgets", "lots", "--out", str(out)])
+    assert bad.exit_code == 2 and "error:" in bad.output and "Traceback" not in bad.output

@@ -12,7 +12,8 @@ from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
 from udon_mesh.consensus.config import SILENT_EDGES
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.errors import UdonError
-from udon_mesh.sim.experiments import EXPERIMENTS, PROFILES, run_experiment
+from transport.link import parse_size
+from udon_mesh.sim.experiments import BUDGETS, EXPERIMENTS, PROFILES, run_experiment
 
 
 def bench_command(
@@ -32,6 +33,10 @@ def bench_command(
                                  "round exchanged before anyone steps) or asynchronous (the daemons' rounds)."),
     draws: str = typer.Option("edge", "--draws", help="edge: one success draw per undirected edge and round (the "
                               "authors' driver); direction: each direction of an edge drawn on its own."),
+    budgets: str = typer.Option(None, "--budgets", help="bandwidth only: comma-separated bytes per map message, e.g. "
+                                "16kB,64kB,unlimited (default: 4kB,16kB,64kB,256kB,1MB,unlimited)."),
+    rates: str = typer.Option(None, "--rates", help="rates and bandwidth: comma-separated success rates, e.g. "
+                              "0.05,0.01 (default: the experiment's)."),
     dataset: str = typer.Option("synthetic-room", "--dataset", "-d", help="Dataset (default: the built-in scene)."),
     out: Path = typer.Option(Path("runs/bench"), "--out", "-o", help="Output folder."),
     resume: bool = typer.Option(False, "--resume", help="Reuse runs already finished in the output folder with the "
@@ -68,10 +73,30 @@ def bench_command(
                       f"({'reused' if r['reused'] else format(r['metrics']['wall_s'], '.0f') + ' s'})")
 
     ms = tuple(x.strip() for x in methods.split(",")) if methods else None
-    run_experiment(experiment, prof, ds, out, ms, on_run, resume=resume)
+    run_experiment(experiment, prof, ds, out, ms, on_run, resume=resume, budgets=parse_budgets(budgets),
+                   rates=parse_rates(rates))
     folder = out / experiment
     Console().print((folder / "table.md").read_text())
     Console().print(f"results: {folder / 'results.json'}\ntable: {folder / 'table.md'}")
+
+
+def parse_budgets(text: str | None) -> tuple[int | None, ...]:
+    """ "16kB,unlimited" -> (16000, None); None -> the default budgets."""
+    if not text:
+        return BUDGETS
+    return tuple(None if b.strip() == "unlimited" else parse_size(b.strip()) for b in text.split(","))
+
+
+def parse_rates(text: str | None) -> tuple[float, ...] | None:
+    if not text:
+        return None
+    try:
+        rates = tuple(float(r) for r in text.split(","))
+    except ValueError:
+        raise UdonError(f"--rates must be comma-separated probabilities, e.g. 0.05,0.01; got {text!r}") from None
+    if not all(0.0 <= r <= 1.0 for r in rates):
+        raise UdonError(f"--rates must be probabilities in [0, 1], got {text!r}")
+    return rates
 
 
 def register(app: typer.Typer) -> None:

@@ -84,8 +84,10 @@ def equal_rounds_extra(n_frames: int, n_agents: int) -> int:
     return max(0, -(-n_frames // REFERENCE_TEAM) - n_frames // n_agents)
 
 
-def plan(experiment: str, profile: Profile, methods: tuple[str, ...] | None = None) -> list[dict]:
-    """The runs of ``experiment``: dicts with group, method, n_agents, success, seed."""
+def plan(experiment: str, profile: Profile, methods: tuple[str, ...] | None = None,
+         budgets: tuple[int | None, ...] = BUDGETS, rates: tuple[float, ...] | None = None) -> list[dict]:
+    """The runs of ``experiment``: dicts with group, method, n_agents, success, seed (bandwidth: and budget).
+    ``rates``: the success rates of ``rates`` and ``bandwidth`` (default: the paper's / 5 % and 1 %)."""
     trials = range(profile.trials)
     if experiment == "table1":
         ms = methods or (*BASELINES, "centralized")
@@ -93,7 +95,7 @@ def plan(experiment: str, profile: Profile, methods: tuple[str, ...] | None = No
     if experiment == "rates":
         ms = methods or BASELINES
         return [dict(group=f"{r:.0%}", method=m, n_agents=3, success=r, seed=s)
-                for r in (0.2, 0.1, 0.05, 0.01) for m in ms for s in trials]
+                for r in rates or (0.2, 0.1, 0.05, 0.01) for m in ms for s in trials]
     if experiment == "agents":
         ms = methods or ("macim", "udon")
         return [dict(group=f"{n} agents", method=m, n_agents=n, success=0.05, seed=s)
@@ -102,17 +104,18 @@ def plan(experiment: str, profile: Profile, methods: tuple[str, ...] | None = No
         ms = methods or ("cadmm", "ramen", "udon")
         return [dict(group="1%", method=m, n_agents=3, success=0.01, seed=0) for m in ms]
     if experiment == "bandwidth":
-        return bandwidth_plan(methods or ("udon", "macim"), trials)
+        return bandwidth_plan(methods or ("udon", "macim"), trials, budgets, rates or (0.05, 0.01))
     raise UdonError(f"unknown experiment {experiment!r}; choose one of: {', '.join(EXPERIMENTS)}")
 
 
-def bandwidth_plan(methods: tuple[str, ...], trials: range) -> list[dict]:
-    """Every method at every budget, at 5 % and 1 % success; references: no communication and exact-float32 UDON
-    without a budget (the paper's message)."""
+def bandwidth_plan(methods: tuple[str, ...], trials: range, budgets: tuple[int | None, ...],
+                   rates: tuple[float, ...]) -> list[dict]:
+    """Every method at every budget and success rate; references: no communication and exact-float32 UDON without
+    a budget (the paper's message)."""
     runs = []
-    for rate in (0.05, 0.01):
+    for rate in rates:
         for s in trials:
-            for b in BUDGETS:
+            for b in budgets:
                 runs += [dict(group=f"{rate:.0%} {_size(b)}", method=m, n_agents=3, success=rate, seed=s, budget=b)
                          for m in methods]
             runs.append(dict(group=f"{rate:.0%} none", method="none", n_agents=3, success=rate, seed=s))
@@ -148,7 +151,7 @@ def finished_run(run_dir: Path, stamp: dict) -> dict | None:
 def run_experiment(
     experiment: str, profile: Profile, dataset: RGBDDataset, out: Path,
     methods: tuple[str, ...] | None = None, on_run: Callable[[int, int, dict], None] | None = None,
-    resume: bool = False,
+    resume: bool = False, budgets: tuple[int | None, ...] = BUDGETS, rates: tuple[float, ...] | None = None,
 ) -> dict:
     """Run every planned simulation, then write results.json, table.md and plots into ``out/experiment``.
 
@@ -156,7 +159,7 @@ def run_experiment(
     (``STAMP_FILE``) is taken as it is instead of simulated again: the simulator is deterministic for a config,
     so this only saves time; it cannot tell whether the code changed since (delete the folder then).
     """
-    runs = plan(experiment, profile, methods)
+    runs = plan(experiment, profile, methods, budgets, rates)
     folder = out / experiment
     folder.mkdir(parents=True, exist_ok=True)
     results = []
