@@ -1,65 +1,9 @@
-"""How a live team survives a late join, a kill -9 and a partition; prints one JSON object.
+"""How a live team survives a late join, a partition and its heal, a kill -9 and the restart; prints one JSON object.
 
-Run: ``.venv/bin/python benchmarks/bench_recovery.py`` (defaults: 3 agents, 100 % success; ~20 min on 2 cores:
-the disturbed team ~10 min, then the control team as long), or a short check: ``--warmup-rounds 20 --outage 8
---hold 15 --recovery-bound 60 --heal-bound 60 --no-control`` (~4 min).
-
-The team: ``--agents`` udon-agent processes (benchmarks/live_team.py: real processes, real Zenoh on loopback,
-explicit endpoints, multicast off) on a 30-frame synthetic room of 64 x 48 (10 frames per agent: every agent has
-streamed its share before the warm-up ends, so what the map does below is consensus, not new frames), a
-4096-entry grid, 128 rays, B = 10 (UDON's), one round per 0.5 s at most, a checkpoint every 10 rounds, every
-edge at ``--success-rate`` (100 % by default: what the failures do is not hidden by lost messages), UDON with
-``--silent-edges`` (default anchor, the daemons' default; drop: the paper's Eq. 7).
-
-The measure: the consensus distance, the mean over agent pairs i < j of RMS(Theta_i - Theta_j) over every entry
-of the [P, F] hash-grid table (the simulator's consensus_distance), between the snapshot maps of the live
-agents, fetched by a read-only observer in this process (LiveSource, as udon-collect does) every
-``--sample-period`` seconds; also each agent's mean distance to the others. Entries no agent has touched stay at
-the common initial map and count as 0: compare distances within one run, not across map sizes.
-
-The distance is not stationary: it grows as the maps train, also in a team nothing happens to (measured: 0.13
-after 60 rounds, 0.19 after 400). So "the maps agree again" is judged two ways: against the literal pre-crash
-value (threshold = d_before x (1 + tolerance)), and against a **control team**: the same settings, seeds and
-late join, started afresh after the disturbed run and left alone until its agent ``ref`` (the lowest id that
-is not killed) has done as many rounds; "recovered" = the distance is within the tolerance of the control's at
-the same round of agent ``ref`` (the median of the control's samples within 10 rounds). The exit status uses the
-control (the pre-crash threshold with ``--no-control``).
-
-Phases (t = seconds since the team's observer started):
-
-a. warm-up: agents 0..n-2 start, the last one ``--late-join`` s later; until every agent has done
-   ``--warmup-rounds`` rounds, applied maps of every peer, and the late joiner has caught up: its completion
-   ratio (udon-collect's scoring of its snapshot against the room's GT over the team's trajectory, probed every
-   10 s) is within 1 point of the least complete other agent's (seconds from its first round reported; a
-   distance cannot tell: a map still at the initial state is about as far from each map as they are apart).
-   d_before = the mean distance of the last 3 samples of the warm-up.
-b. ``udon-link partition`` of agent ``--partition`` (its edges to every other agent go down; run again if an
-   agent's status does not show the new policy) for ``--hold`` s: everyone must keep mapping and the exchange
-   with the cut agent must stop; its reconstruction loss (status messages, mean over rounds) before / during /
-   after the cut; every agent's map quality (udon-collect's metrics of its snapshot) at the cut, at heal and at
-   the end: nobody's completion ratio may drop by more than 1 point while cut (the control team's maps are
-   scored at the same rounds of agent ``ref``: their change over those rounds is reported beside it, not
-   required); the distance at cut and heal.
-   Then ``udon-link heal``: seconds until the distance is below its value at heal (required: it shrinks again,
-   unless it is within the tolerance of the control's after heal: a distance that did not grow while cut need
-   not shrink) and until it is back (both measures, over the ``--heal-bound`` window; reported, not required).
-
-   The partition comes first, on a team only the late join has touched (``--kill-first``: the order of the runs
-   before 2026-12-14, where the cut started from what the kill had left in the maps).
-
-c. kill -9 of agent ``--kill`` right after its status reports a new checkpoint; the others map on for
-   ``--outage`` s (their rounds must advance); the same command starts it again. Reported: its last checkpoint
-   round, the round it resumed from and continued at, rounds lost, seconds from restart to its first round, and
-   the recovery time: seconds from that first round until the distance of all agents is back (both measures;
-   the whole ``--recovery-bound`` window is observed); every map's quality before the kill and at the end of that
-   window, and its difference from the control team's at the same rounds (reported, not required).
-
-Output: the measures, the time series (t, distance, live agents, rounds, pair distances, event, distance of each
-agent to the others), the control's series, and recovery.png in the run folder (distance over time, the control
-at the same round, events marked). Exit status 1 when the kill's recovery or the shrinking after heal (or the
-agreement with the control) does not happen in its bound, an agent crashed or exited non-zero after SIGTERM, did
-not resume from its checkpoint, the others stopped mapping, the partition did not stop the exchange, or a map
-degraded while cut off.
+Run: ``python benchmarks/bench_recovery.py`` (3 agents, 100 % success; ~20 min on 2 cores: the disturbed team,
+then an undisturbed control team as long), or a short check: ``--warmup-rounds 20 --outage 8 --hold 15
+--recovery-bound 60 --heal-bound 60 --no-control`` (~4 min). The team, the measures, the phases and the exit
+status: docs/design/survival.md ("What the benchmark does").
 """
 
 from __future__ import annotations

@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from udon_mesh.data.frame import Frame, Intrinsics, RGBDDataset, SceneBounds
-from udon_mesh.data.synthetic_scene import Scene, furnished_room
+from udon_mesh.data.synthetic_layout import furnished_room
+from udon_mesh.data.synthetic_scene import Scene
 from udon_mesh.data.synthetic_trajectory import CameraPath, room_path
 from udon_mesh.errors import ConfigError
 
