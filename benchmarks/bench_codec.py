@@ -23,8 +23,8 @@ import torch
 import zstandard
 
 from transport.codec import Codec, CodecConfig, MapReceiver, MapSender
-from udon_mesh.config import GridConfig
 from transport.messages import MapMessage
+from udon_mesh.config import GridConfig
 from udon_mesh.data.frame import SceneBounds
 from udon_mesh.map.hashgrid import HashGrid
 

@@ -32,17 +32,16 @@ import os
 import platform
 import statistics
 import time
+from dataclasses import replace
 
 import numpy as np
 import torch
 
 from transport.codec import Codec, CodecConfig, MapReceiver, MapSender
-from dataclasses import replace
-
+from transport.messages import MapMessage
 from udon_mesh.config import MapConfig
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import make_agent
-from transport.messages import MapMessage
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import SplitConfig, agent_frames
 from udon_mesh.optim.mapper import Mapper

@@ -31,8 +31,8 @@ import numpy as np
 import torch
 
 from transport.codec import Codec, CodecConfig, MapReceiver, MapSender
-from udon_mesh.config import MapConfig
 from transport.messages import MapMessage
+from udon_mesh.config import MapConfig
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import SplitConfig, agent_frames
 from udon_mesh.evaluation.evaluate import EvalConfig, Scorer

@@ -20,10 +20,10 @@ import time
 
 import torch
 
+from transport.messages import MapMessage
 from udon_mesh.config import MapConfig
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import make_agent
-from transport.messages import MapMessage
 from udon_mesh.data.synthetic import SyntheticRoom
 from udon_mesh.optim.mapper import Mapper
 

@@ -49,9 +49,9 @@ from transport.codec import REASONS, Codec, Rejected
 from transport.config import TransportConfig
 from udon_mesh.agent.checkpoint import CheckpointMap, read_checkpoint_map
 from udon_mesh.agent.config import TeamConfig, load_team_config
-from udon_mesh.agent.team_file import write_team_file
 from udon_mesh.agent.daemon import initial_map
 from udon_mesh.agent.status import read_events
+from udon_mesh.agent.team_file import write_team_file
 from udon_mesh.data.registry import open_dataset
 
 REPO = Path(__file__).resolve().parents[1]

@@ -15,20 +15,21 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import torch
-
 from live_team import Monitor, Team, TeamSettings, Timeline, first_after, prepare, say, write_team
+
 from udon_mesh.agent.checkpoint import checkpoint_path, read_checkpoint_map
 from udon_mesh.agent.config import TeamConfig
 from udon_mesh.collect.collector import Collector, TeamView
 from udon_mesh.consensus.config import SILENT_EDGES, ConsensusConfig
-from udon_mesh.processes import AgentFailed
 from udon_mesh.evaluation.plots import plot_consensus_distance
+from udon_mesh.processes import AgentFailed
 
 
 @dataclass(frozen=True)

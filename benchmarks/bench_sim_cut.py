@@ -24,6 +24,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from live_team import TeamSettings
+
 from udon_mesh.config import MapConfig
 from udon_mesh.consensus.config import SILENT_EDGES, ConsensusConfig
 from udon_mesh.consensus.factory import METHODS

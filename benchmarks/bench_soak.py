@@ -38,12 +38,12 @@ from pathlib import Path
 from typing import Any
 
 import torch
-
 from live_team import Monitor, Team, TeamSettings, prepare, say, usage, write_team
+
 from udon_mesh.agent.checkpoint import checkpoint_path, read_checkpoint_map
-from udon_mesh.processes import AgentFailed
 from udon_mesh.errors import CheckpointError
 from udon_mesh.evaluation.plots import plot_consensus_distance
+from udon_mesh.processes import AgentFailed
 
 MB = 1e6
 

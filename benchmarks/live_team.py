@@ -12,31 +12,30 @@ adds starting one agent again (the same command: it resumes from its checkpoint)
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import psutil
 import torch
 
 from udon_mesh import demo, processes
 from udon_mesh.agent.config import TeamConfig
-from udon_mesh.agent.team_file import write_team_file
 from udon_mesh.agent.status import read_events
+from udon_mesh.agent.team_file import write_team_file
 from udon_mesh.collect.collector import TeamView, initial_map, observer_transport
 from udon_mesh.collect.sources import LiveSource
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.map.hashgrid import KernelBuildError, load_cpu_kernel
-
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,13 @@ import pytest
 import torch
 
 from udon_mesh.agent.checkpoint import (
-    FORMAT, CheckpointMap, checkpoint_path, load_checkpoint, read_checkpoint_map, save_checkpoint, set_aside,
+    FORMAT,
+    CheckpointMap,
+    checkpoint_path,
+    load_checkpoint,
+    read_checkpoint_map,
+    save_checkpoint,
+    set_aside,
 )
 from udon_mesh.agent.config import TeamConfig, daemon_config, load_team_config
 from udon_mesh.config import MapConfig

@@ -15,16 +15,16 @@ import socket
 import time
 
 import pytest
-from typer.testing import CliRunner
-
 from procs.agent_harness import KEY, StatusWatcher, events, start_agent, write_team
 from procs.harness import Children, child_env, endpoint, free_port, wait_until
-from udon_mesh.cli.link import app as link_app
-from udon_mesh.agent.checkpoint import load_checkpoint, read_checkpoint_map
+from typer.testing import CliRunner
+
+from udon_mesh.agent.checkpoint import read_checkpoint_map
 from udon_mesh.agent.config import daemon_config, load_team_config
 from udon_mesh.agent.daemon import AgentDaemon
 from udon_mesh.agent.status import StatusLog, read_events
 from udon_mesh.cli.agent import app as agent_app
+from udon_mesh.cli.link import app as link_app
 
 TEAM = "agenttest"
 

@@ -13,8 +13,8 @@ import signal
 import numpy as np
 import pytest
 import zenoh
-
 from procs.harness import Children, endpoint, free_port, wait_until
+
 from transport import keys
 from transport.bus import TransportError, ZenohBus
 from transport.config import TransportConfig, load_transport_config

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from procs.quick_team import N_AGENTS, train_checkpoints, write_team
 from typer.testing import CliRunner
 
 from udon_mesh.agent.checkpoint import checkpoint_path
@@ -26,12 +27,10 @@ from udon_mesh.collect.collector import Collector, TeamView, observer_transport
 from udon_mesh.collect.sources import AgentMap, LiveSource, StatusBook
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import FrameSubset
-from udon_mesh.evaluation.evaluate import EvalConfig
 from udon_mesh.demo import DATASET
+from udon_mesh.evaluation.evaluate import EvalConfig
 from udon_mesh.optim.mapper import Mapper
 from udon_mesh.processes import Team
-
-from procs.quick_team import N_AGENTS, train_checkpoints, write_team
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -7,13 +7,13 @@ import math
 
 import pytest
 import torch
-
 from quadratic_problem import QuadraticProblem
+
+from transport.messages import MapMessage
 from udon_mesh.consensus.base import ConsensusAgent, QuadraticTerm
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import METHODS, make_agent
 from udon_mesh.consensus.fusion import fuse_maps
-from transport.messages import MapMessage
 from udon_mesh.consensus.udon import edge_dual_balance
 from udon_mesh.consensus.weights import uncertainty_weights
 from udon_mesh.errors import CheckpointError, ConfigError, UdonError
@@ -206,7 +206,7 @@ def test_udon_term_built_by_the_agent_is_eq7_over_heard_peers():
     agent.local_step()
     x = torch.randn(5, 2, generator=g, dtype=torch.float64, requires_grad=True)
     value = 0.0
-    for j, m in msgs.items():
+    for m in msgs.values():
         w, step, target = hand_edge(theta_0, u_0, m.theta, m.counters)
         value = value + (x * step).sum() + (w * (x - target) ** 2).sum()
     (auto,) = torch.autograd.grad(value, x)

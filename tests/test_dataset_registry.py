@@ -9,18 +9,6 @@ import warnings
 import numpy as np
 import pytest
 from PIL import Image
-from scipy.spatial import cKDTree
-from typer.testing import CliRunner
-
-from udon_mesh.cli.data import app
-from udon_mesh.data.bounds import backproject
-from udon_mesh.data.frame import Intrinsics
-from udon_mesh.data.images import DataWarning, ImageOptions, IntrinsicsConfig
-from udon_mesh.data.registry import DatasetEntry, load_dataset_entries, open_dataset
-from udon_mesh.data.replica import ReplicaDataset
-from udon_mesh.data.sevenscenes import SevenScenesDataset
-from udon_mesh.errors import ConfigError, DataError
-
 from room_layouts import (
     CLASSES,
     HAVE_REPLICA_WRITER,
@@ -34,7 +22,17 @@ from room_layouts import (
     make,
     write_config,
 )
+from scipy.spatial import cKDTree
+from typer.testing import CliRunner
 
+from udon_mesh.cli.data import app
+from udon_mesh.data.bounds import backproject
+from udon_mesh.data.frame import Intrinsics
+from udon_mesh.data.images import DataWarning, ImageOptions, IntrinsicsConfig
+from udon_mesh.data.registry import DatasetEntry, load_dataset_entries, open_dataset
+from udon_mesh.data.replica import ReplicaDataset
+from udon_mesh.data.sevenscenes import SevenScenesDataset
+from udon_mesh.errors import ConfigError, DataError
 
 
 def test_named_dataset_with_relative_path(tmp_path, monkeypatch):

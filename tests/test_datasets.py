@@ -9,27 +9,16 @@ import numpy as np
 import pytest
 import trimesh
 from PIL import Image
-
-from udon_mesh.data.bounds import backproject
-from udon_mesh.data.frame import Intrinsics
-from udon_mesh.data.images import DataWarning, ImageOptions, IntrinsicsConfig
-from udon_mesh.data.registry import detect_kind, open_dataset
-from udon_mesh.data.replica import ReplicaDataset
-from udon_mesh.data.scannet import ScanNetDataset
-from udon_mesh.data.sevenscenes import SevenScenesDataset
-from udon_mesh.data.tum import TUM_INTRINSICS, TUMDataset
-from udon_mesh.errors import DataError
-
 from room_layouts import (
     CLASSES,
-    H,
     INTR,
     N_FRAMES,
     RGB_TOLERANCE,
     ROOM_HI,
     ROOM_LO,
-    W,
     WRITERS,
+    H,
+    W,
     make,
     pose_text,
     render_room,
@@ -42,6 +31,15 @@ from room_layouts import (
     write_tum,
 )
 
+from udon_mesh.data.bounds import backproject
+from udon_mesh.data.frame import Intrinsics
+from udon_mesh.data.images import DataWarning, ImageOptions, IntrinsicsConfig
+from udon_mesh.data.registry import detect_kind, open_dataset
+from udon_mesh.data.replica import ReplicaDataset
+from udon_mesh.data.scannet import ScanNetDataset
+from udon_mesh.data.sevenscenes import SevenScenesDataset
+from udon_mesh.data.tum import TUM_INTRINSICS, TUMDataset
+from udon_mesh.errors import DataError
 
 
 @pytest.mark.parametrize("kind", sorted(WRITERS))

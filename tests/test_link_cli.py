@@ -14,17 +14,17 @@ import sys
 import time
 
 import pytest
+from procs.harness import REPO, Children, child_env, endpoint, free_port, wait_until
 from typer.testing import CliRunner
 
-from procs.harness import REPO, Children, child_env, endpoint, free_port, wait_until
 from transport import keys
+from transport import node as node_module
 from transport.bus import ZenohBus
 from transport.codec import Codec, CodecConfig, Rejected
 from transport.config import TransportConfig
 from transport.link import LinkPolicy, LinkTable
-from udon_mesh.cli.link import app, build_config
-from transport import node as node_module
 from transport.node import Node
+from udon_mesh.cli.link import app, build_config
 from udon_mesh.errors import UdonError
 
 pytestmark = pytest.mark.timeout(90)

@@ -18,12 +18,14 @@ from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
 from udon_mesh.cli.data import app as data_app
-from udon_mesh.cli.map import MapRunConfig, run as map_run
+from udon_mesh.cli.map import MapRunConfig
+from udon_mesh.cli.map import run as map_run
 from udon_mesh.config import map_config_with
 from udon_mesh.data import ros_messages as rm
 from udon_mesh.data.images import DataWarning
 from udon_mesh.data.registry import detect_kind, open_dataset
-from udon_mesh.data.ros_cdr import CDR_TYPES as T, decode, encode
+from udon_mesh.data.ros_cdr import CDR_TYPES as T
+from udon_mesh.data.ros_cdr import decode, encode
 from udon_mesh.data.rosbag import RosbagConfig, RosbagDataset
 from udon_mesh.data.rosbag_writer import BagSink, BagWriteConfig, write_bag
 from udon_mesh.data.synthetic import SyntheticRoom

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import pytest
 import torch
-
 from quadratic_problem import QuadraticProblem
 from test_consensus import BL, BU, hand_edge, run_rounds, team, theta
+
 from transport.messages import MapMessage
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import make_agent

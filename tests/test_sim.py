@@ -11,7 +11,6 @@ from udon_mesh.cli.main import app
 from udon_mesh.config import DecoderConfig, MapConfig
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import METHODS
-from udon_mesh.consensus.udon import edge_dual_balance
 from udon_mesh.data.synthetic import SyntheticRoom
 from udon_mesh.errors import ConfigError
 from udon_mesh.evaluation.evaluate import EvalConfig
@@ -187,7 +186,7 @@ def test_a_byte_budget_caps_every_map_message_and_the_rest_comes_later(tiny):
     # exact coding: this tiny run moves the map by less than half a lattice step (nothing would be owed)
     sim = Simulator(cfg_for(map_cfg, "udon", success_rate=1.0, map_budget=budget, extra_rounds=4, quantize="none"), ds)
     sizes = []
-    for (i, j, channel), link in sim.links.items():
+    for (_, _, channel), link in sim.links.items():
         offer = link.offer
         link.offer = lambda data, now, offer=offer, ch=channel: (sizes.append((ch, len(data))), offer(data, now))[1]
     result = sim.run()

@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from procs.harness import free_port
+from procs.quick_team import train_checkpoints, write_team
 
 from udon_mesh.agent.config import load_team_config
 from udon_mesh.collect.collector import Collector, TeamView
@@ -24,9 +26,6 @@ from udon_mesh.collect.viewer import MapViewer, ViewerConfig
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.demo import DATASET
 from udon_mesh.evaluation.evaluate import EvalConfig
-
-from procs.harness import free_port
-from procs.quick_team import train_checkpoints, write_team
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 try:

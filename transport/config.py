@@ -5,15 +5,15 @@ from __future__ import annotations
 import dataclasses
 import json
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import zenoh
 
 from transport import keys
 from transport.codec import load_team_key
-from transport.link import parse_size, LinkTable
+from transport.link import LinkTable, parse_size
 from udon_common.conf import parse_dataclass
 from udon_common.errors import ConfigError
 

@@ -8,9 +8,10 @@ a bumped version on ``udon/<team>/ctl/link/<from>/<to>`` and waits until every l
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from collections.abc import Set as AbstractSet
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 from transport import keys
 from transport.bus import ZenohBus

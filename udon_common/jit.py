@@ -26,7 +26,6 @@ from torch.utils import cpp_extension
 
 from udon_common.errors import UdonError
 
-
 STALE_LOCK_FACTOR = 20  # a build lock older than this many expected build times was left by a killed build
 
 

@@ -36,7 +36,13 @@ import torch
 from udon_mesh.agent.config import SILENT_METHODS, TeamConfig, load_team_config
 from udon_mesh.agent.team_file import write_team_file
 from udon_mesh.collect.collector import (
-    HISTORY_FILE, CollectResult, Collector, TeamView, idle_cores, initial_map, load_collect_section,
+    HISTORY_FILE,
+    Collector,
+    CollectResult,
+    TeamView,
+    idle_cores,
+    initial_map,
+    load_collect_section,
     observer_transport,
 )
 from udon_mesh.collect.sources import AgentMap, CheckpointSource, LiveSource, NoAgentsError, StatusBook

@@ -15,8 +15,8 @@ import hashlib
 import hmac
 import struct
 from collections import Counter
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Callable, Iterator
 
 import msgpack
 import numpy as np
@@ -27,9 +27,9 @@ from transport import keys
 from transport.codec import Codec, MapReceiver, MapSender, Rejected
 from transport.codec.arrays import planes_encode, zigzag_encode
 from transport.link import LinkTable
+from transport.messages import MapMessage
 from transport.node import BENIGN
 from udon_mesh.agent.config import TeamConfig
-from transport.messages import MapMessage
 from udon_mesh.errors import UdonError
 from udon_mesh.exchange import PeerProtocol
 

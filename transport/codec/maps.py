@@ -17,7 +17,15 @@ import hashlib
 import numpy as np
 import torch
 
-from transport.codec.arrays import Zstd, planes_decode, planes_encode, rows_predict, rows_unpredict, zigzag_decode, zigzag_encode
+from transport.codec.arrays import (
+    Zstd,
+    planes_decode,
+    planes_encode,
+    rows_predict,
+    rows_unpredict,
+    zigzag_decode,
+    zigzag_encode,
+)
 from transport.codec.config import MAX_LATTICE_CODE
 from transport.codec.envelope import Codec
 from transport.codec.errors import Rejected

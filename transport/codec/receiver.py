@@ -17,7 +17,15 @@ import torch
 from transport.codec.envelope import MAP_KINDS, MAX_HELD, Codec, Envelope
 from transport.codec.errors import Rejected
 from transport.codec.maps import (
-    COUNTER_CODINGS, LATTICE_FIELDS, PAYLOAD_KEYS, VALUE_DTYPES, EntryCoding, MapEnd, entry_bytes, flat, unpack,
+    COUNTER_CODINGS,
+    LATTICE_FIELDS,
+    PAYLOAD_KEYS,
+    VALUE_DTYPES,
+    EntryCoding,
+    MapEnd,
+    entry_bytes,
+    flat,
+    unpack,
 )
 from transport.messages import MapMessage
 from udon_common.errors import CheckpointError

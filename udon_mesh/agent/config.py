@@ -30,8 +30,8 @@ from transport import keys
 from transport.codec import CodecConfig
 from transport.config import TransportConfig, load_link_table, transport_config_from_dict
 from transport.link import LinkTable
-from udon_mesh.agent.checkpoint import checkpoint_path
 from udon_common.conf import parse_dataclass
+from udon_mesh.agent.checkpoint import checkpoint_path
 from udon_mesh.config import MapConfig
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import METHODS

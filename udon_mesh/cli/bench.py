@@ -8,11 +8,11 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
+from transport.link import parse_size
 from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
 from udon_mesh.consensus.config import SILENT_EDGES
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.errors import UdonError
-from transport.link import parse_size
 from udon_mesh.sim.experiments import BUDGETS, EXPERIMENTS, PROFILES, run_experiment
 
 

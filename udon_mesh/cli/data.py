@@ -13,8 +13,8 @@ from matplotlib.patches import Rectangle
 from rich.console import Console
 from rich.table import Table
 
-from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
 from udon_common.conf import parse_dataclass
+from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
 from udon_mesh.data.bounds import sample_indices, up_axis
 from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.data.images import DataWarning

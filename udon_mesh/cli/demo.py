@@ -15,7 +15,6 @@ from udon_mesh.consensus.factory import METHODS
 from udon_mesh.demo import EXIT_OK, PROFILES, DemoConfig, run_demo
 from udon_mesh.evaluation.tables import metrics_rich_table
 
-
 DEMO_OPTIONS = ConfigOptions(DemoConfig, {
     "n_agents": Opt("--agents", "-n"),
     "success_rate": Opt("--success-rate", "-s"),

@@ -13,7 +13,8 @@ from udon_mesh.cli import data as data_cli
 from udon_mesh.cli import demo as demo_cli
 from udon_mesh.cli import sim as sim_cli
 from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
-from udon_mesh.cli.map import MapRunConfig, run as run_map
+from udon_mesh.cli.map import MapRunConfig
+from udon_mesh.cli.map import run as run_map
 from udon_mesh.cli.options import ConfigOptions, Opt
 from udon_mesh.data.registry import open_dataset
 

@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
+from transport.link import parse_duration, parse_rate, parse_size
 from udon_mesh.cli.common import CONFIG_OPTION, ProgressLog, default_config_path, user_errors
 from udon_mesh.cli.map import parse_frames
 from udon_mesh.cli.options import ConfigOptions, Opt
@@ -17,7 +18,6 @@ from udon_mesh.errors import UdonError
 from udon_mesh.evaluation.tables import metrics_rich_table
 from udon_mesh.sim.config import Partition, SimConfig
 from udon_mesh.sim.run import simulate
-from transport.link import parse_duration, parse_rate, parse_size
 
 
 def parse_edges(text: str | None) -> tuple[tuple[int, int], ...]:

@@ -5,8 +5,15 @@
 """
 
 from udon_mesh.collect.collector import (
-    CollectConfig, CollectResult, Collector, CollectSection, TeamView, initial_map, load_collect_section,
-    observer_transport, run,
+    CollectConfig,
+    Collector,
+    CollectResult,
+    CollectSection,
+    TeamView,
+    initial_map,
+    load_collect_section,
+    observer_transport,
+    run,
 )
 from udon_mesh.collect.sources import AgentMap, CheckpointSource, LiveSource, NoAgentsError, StatusBook
 

@@ -20,9 +20,10 @@ import os
 import time
 import tomllib
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import psutil
@@ -31,16 +32,15 @@ import trimesh
 
 from transport.codec import CodecConfig
 from transport.config import TransportConfig
+from transport.messages import MapMessage
+from udon_common.conf import parse_dataclass
 from udon_mesh.agent.checkpoint import CheckpointMap
 from udon_mesh.agent.config import TeamConfig, load_team_config
 from udon_mesh.collect.sources import AgentMap, CheckpointSource, LiveSource, NoAgentsError, StatusBook
 from udon_mesh.collect.viewer import MapViewer, ViewerConfig
-from udon_common.conf import parse_dataclass
 from udon_mesh.config import MapConfig
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.fusion import fuse_maps
-from transport.messages import MapMessage
-from udon_mesh.exchange import initial_map as team_initial_map
 from udon_mesh.data.frame import RGBDDataset, SceneBounds
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import SplitConfig, agent_frames
@@ -50,6 +50,7 @@ from udon_mesh.evaluation.meshing import save_ply
 from udon_mesh.evaluation.plots import atomic_output
 from udon_mesh.evaluation.report import write_report
 from udon_mesh.evaluation.tables import mean_std
+from udon_mesh.exchange import initial_map as team_initial_map
 from udon_mesh.map.decoders import Decoders, load_decoders
 from udon_mesh.map.field import NeuralField
 

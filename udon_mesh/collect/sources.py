@@ -23,8 +23,8 @@ from transport.codec import Codec, CodecConfig, MapReceiver, Rejected
 from transport.config import TransportConfig
 from transport.keys import OPERATOR_ID
 from transport.link import LinkPolicy
-from udon_mesh.agent.checkpoint import CheckpointMap, read_checkpoint_map
 from transport.messages import MapMessage
+from udon_mesh.agent.checkpoint import CheckpointMap, read_checkpoint_map
 from udon_mesh.errors import CheckpointError, UdonError
 
 LOSS_KEYS = ("reconstruction", "dual", "l2")  # the loss components the report plots (plots.LOSS_PANELS)

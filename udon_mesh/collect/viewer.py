@@ -60,7 +60,7 @@ class MapViewer:
         try:
             self.server = viser.ViserServer(host=cfg.host, port=cfg.port, label=title, verbose=False)
         except OSError as err:
-            raise UdonError(f"cannot serve the viewer on {cfg.host}:{cfg.port} ({err}); pick another --viewer-port")
+            raise UdonError(f"cannot serve the viewer on {cfg.host}:{cfg.port} ({err}); pick another --viewer-port") from None
         gui = self.server.gui
         self._status = gui.add_markdown(f"**{title}**: waiting for the first snapshot")
         self._folder = gui.add_folder("Layers")  # a checkbox per map (and the trajectories) as they arrive

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import torch
 
+from transport.messages import MapMessage
 from udon_mesh.consensus.base import ConsensusAgent, QuadraticTerm
 from udon_mesh.consensus.config import ConsensusConfig
-from transport.messages import MapMessage
 from udon_mesh.optim.problem import LocalProblem
 
 

@@ -11,7 +11,6 @@ from dataclasses import dataclass
 
 from udon_mesh.errors import ConfigError
 
-
 SILENT_EDGES = ("anchor", "drop")  # UDON's rules for an edge not heard this round (consensus/silent_edges.py)
 
 

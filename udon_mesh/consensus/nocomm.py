@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from udon_mesh.consensus.base import ConsensusAgent
 from transport.messages import MapMessage
+from udon_mesh.consensus.base import ConsensusAgent
 
 
 class NoCommAgent(ConsensusAgent):

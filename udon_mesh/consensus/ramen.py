@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import torch
 
-from udon_mesh.consensus.cadmm import CadmmAgent
 from transport.messages import MapMessage
+from udon_mesh.consensus.cadmm import CadmmAgent
 from udon_mesh.consensus.udon import weighted_edge
 
 

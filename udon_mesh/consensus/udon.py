@@ -19,9 +19,9 @@ from typing import NamedTuple
 
 import torch
 
+from transport.messages import MapMessage
 from udon_mesh.consensus.base import ConsensusAgent, QuadraticTerm, message_state, sum_diagonals
 from udon_mesh.consensus.config import ConsensusConfig
-from transport.messages import MapMessage
 from udon_mesh.consensus.silent_edges import make_silent_edge_rule
 from udon_mesh.consensus.weights import uncertainty_weights
 from udon_mesh.optim.problem import LocalProblem

@@ -39,7 +39,7 @@ class Intrinsics:
     width: int
     height: int
 
-    def scaled(self, factor: float) -> "Intrinsics":
+    def scaled(self, factor: float) -> Intrinsics:
         """Intrinsics of the image downscaled by ``factor`` (e.g. 4 -> a quarter of the width)."""
         w, h = int(round(self.width / factor)), int(round(self.height / factor))
         sx, sy = w / self.width, h / self.height
@@ -58,7 +58,7 @@ class SceneBounds:
     hi: tuple[float, float, float]
 
     def __post_init__(self) -> None:
-        if len(self.lo) != 3 or len(self.hi) != 3 or any(h <= l for l, h in zip(self.lo, self.hi)):
+        if len(self.lo) != 3 or len(self.hi) != 3 or any(hi <= lo for lo, hi in zip(self.lo, self.hi)):
             raise ValueError(f"scene bounds need lo < hi on every axis, got lo={self.lo} hi={self.hi}")
 
     @property

@@ -13,7 +13,6 @@ import numpy as np
 
 from udon_mesh.data.synthetic_scene import Material, Scene, Solid, box, cylinder
 
-
 PALETTE = (
     (0.80, 0.25, 0.20), (0.20, 0.45, 0.75), (0.25, 0.60, 0.30), (0.90, 0.75, 0.20), (0.55, 0.30, 0.65),
     (0.95, 0.55, 0.15), (0.15, 0.65, 0.65), (0.70, 0.70, 0.72), (0.45, 0.30, 0.20), (0.85, 0.45, 0.60),

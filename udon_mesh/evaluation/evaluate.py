@@ -14,8 +14,8 @@ against the scene the team observed, as in the paper's tables.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import numpy as np
 import torch

@@ -17,7 +17,6 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
 from transport.codec import Rejected
-
 from udon_mesh.consensus.base import ConsensusAgent, RoundStats
 from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.exchange.protocol import Outgoing, PeerProtocol

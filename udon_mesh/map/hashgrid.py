@@ -33,10 +33,10 @@ import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
 
+from udon_common.jit import JitExtension, KernelBuildError
 from udon_mesh.config import GridConfig
 from udon_mesh.data.frame import SceneBounds
 from udon_mesh.errors import ConfigError
-from udon_common.jit import JitExtension, KernelBuildError
 
 __all__ = ["BACKENDS", "HASH_PRIMES", "HashGrid", "KernelBuildError", "load_cpu_kernel"]  # KernelBuildError: jit.py
 

@@ -23,11 +23,11 @@ class RayBatch:
     def __len__(self) -> int:
         return self.origins.shape[0]
 
-    def index(self, idx: torch.Tensor) -> "RayBatch":
+    def index(self, idx: torch.Tensor) -> RayBatch:
         return RayBatch(self.origins[idx], self.dirs[idx], self.rgb[idx], self.depth[idx])
 
     @staticmethod
-    def cat(batches: list["RayBatch"]) -> "RayBatch":
+    def cat(batches: list[RayBatch]) -> RayBatch:
         return RayBatch(*(torch.cat([getattr(b, f) for b in batches]) for f in ("origins", "dirs", "rgb", "depth")))
 
 

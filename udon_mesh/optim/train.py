@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.optim.mapper import Mapper

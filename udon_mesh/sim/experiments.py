@@ -11,9 +11,9 @@ Results go to ``out/<experiment>/``: results.json (every run's metrics), table.m
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Callable
 
 from udon_mesh.config import MapConfig
 from udon_mesh.consensus.config import ConsensusConfig

@@ -14,8 +14,8 @@ from __future__ import annotations
 import functools
 import heapq
 import time
-from dataclasses import dataclass, field, replace
-from typing import Callable
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -25,8 +25,8 @@ from transport.messages import MapMessage
 from udon_mesh.consensus.base import RoundStats
 from udon_mesh.consensus.factory import make_agent
 from udon_mesh.data.frame import RGBDDataset
-from udon_mesh.errors import ConfigError
 from udon_mesh.data.splits import agent_frames
+from udon_mesh.errors import ConfigError
 from udon_mesh.exchange import CONTROL, MAP, Arrival, Outgoing, PeerProtocol, TeamMember
 from udon_mesh.exchange.budget import edge_budget
 from udon_mesh.map.decoders import Decoders, load_decoders
