@@ -66,7 +66,8 @@ class LinkPolicy:
         if not self.up:
             return "DOWN"
         rate = "unlimited" if self.rate_bytes_per_s is None else format_rate(self.rate_bytes_per_s)
-        return f"up p={self.success:g} {rate} {self.latency_s * 1000:g}ms"
+        budget = "" if self.budget_bytes is None else f" {self.budget_bytes}B/msg"
+        return f"up p={self.success:g} {rate} {self.latency_s * 1000:g}ms{budget}"
 
 
 @dataclass

@@ -17,7 +17,7 @@ from rich.table import Table
 from transport import keys
 from transport.config import load_link_table, load_team_agents, load_transport_config
 from transport.control import ControlConfig, LinkController, status_rows
-from transport.link import LinkPolicy, LinkTable, parse_duration, parse_rate
+from transport.link import LinkPolicy, LinkTable, parse_duration, parse_rate, parse_size
 from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
 from udon_mesh.errors import UdonError
 
@@ -78,6 +78,8 @@ def set_cmd(
     success: float | None = typer.Option(None, "--success", "-p", help="Delivery probability per message, 0..1."),
     rate: str | None = typer.Option(None, "--rate", "-r", help="Bandwidth, e.g. 200kB/s, 2Mbit/s, or 'unlimited'."),
     latency: str | None = typer.Option(None, "--latency", "-l", help="One-way latency, e.g. 50ms."),
+    budget: str | None = typer.Option(None, "--budget", help="Bytes per map message on the edge, e.g. 16kB, or "
+                                      "'team' for the team's (\\[transport] map_budget, else from the rate)."),
     both: bool = BOTH_OPTION,
     config: Path | None = CONFIG_OPTION,
     team: str | None = TEAM_OPTION,
@@ -92,8 +94,10 @@ def set_cmd(
         changes["rate_bytes_per_s"] = None if rate == "unlimited" else parse_rate(rate)
     if latency is not None:
         changes["latency_s"] = parse_duration(latency)
+    if budget is not None:
+        changes["budget_bytes"] = None if budget == "team" else parse_size(budget)
     if not changes:
-        raise UdonError("nothing to set: give --success, --rate and/or --latency")
+        raise UdonError("nothing to set: give --success, --rate, --latency and/or --budget")
     try:
         LinkPolicy(**changes)
     except ValueError as err:

@@ -66,7 +66,8 @@ class ConfigOptions:
         for part in path.split(".")[1:]:
             default = getattr(default, part)
         doc = opt.help or field_docs(owner).get(name, "")
-        names = [opt.name] + ([opt.short] if opt.short else [])
+        long = opt.name if hint is not bool or "/" in opt.name else f"{opt.name}/--no-{opt.name[2:]}"  # on and off
+        names = [long] + ([opt.short] if opt.short else [])
         if opt.parse is not None:  # given as text; None keeps the default
             return inspect.Parameter(_param_name(path), inspect.Parameter.KEYWORD_ONLY, annotation=str | None,
                                      default=typer.Option(None, *names, help=_help(doc, default)))
