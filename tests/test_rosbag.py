@@ -6,7 +6,6 @@ from __future__ import annotations
 import io
 import os
 import warnings
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +19,7 @@ from typer.testing import CliRunner
 from udon_mesh.cli.data import app as data_app
 from udon_mesh.cli.map import MapRunConfig
 from udon_mesh.cli.map import run as map_run
-from udon_mesh.config import map_config_with
+from udon_mesh.config import GridConfig, MapConfig, MapperConfig
 from udon_mesh.data import ros_messages as rm
 from udon_mesh.data.images import DataWarning
 from udon_mesh.data.registry import detect_kind, open_dataset
@@ -86,8 +85,7 @@ def test_bag_of_7scenes_frames_reads_back_bit_identical(kitchen, tmp_path, cfg, 
 def test_bag_of_7scenes_frames_maps_to_the_same_map(kitchen, tmp_path):
     """Same frames, same seed: `udon map` trains the same hash grid from the folder and from its bag."""
     bag = write_bag(open_dataset(str(kitchen)), tmp_path / "kitchen.bag")
-    mc = map_config_with(rays_per_step=256)
-    mc = replace(mc, grid=replace(mc.grid, log2_table_size=12))
+    mc = MapConfig(grid=GridConfig(log2_table_size=12), mapper=MapperConfig(rays_per_step=256))
     maps = {}
     for name, path in (("folder", kitchen), ("bag", bag)):
         cfg = MapRunConfig(out=str(tmp_path / name), steps_per_frame=2, threads=1, map=mc,
