@@ -1,8 +1,7 @@
 """How a live team survives a late join, a partition and its heal, a kill -9 and the restart; prints one JSON object.
 
-Run: ``python benchmarks/bench_recovery.py`` (3 agents, 100 % success; ~20 min on 2 cores), or a short check:
-``--warmup-rounds 20 --outage 8 --hold 15 --recovery-bound 60 --heal-bound 60 --no-control`` (~4 min). The team,
-the measures, the phases and the exit status: docs/design/survival.md ("What the benchmark does").
+Run: ``python benchmarks/bench_recovery.py`` (3 agents, 100 % success; ~20 min on 2 cores); a short check and
+the team, measures, phases and exit status: docs/design/survival.md ("What the benchmark does").
 """
 
 from __future__ import annotations
