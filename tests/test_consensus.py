@@ -7,13 +7,13 @@ import math
 
 import pytest
 import torch
-
 from quadratic_problem import QuadraticProblem
+
+from transport.messages import MapMessage
 from udon_mesh.consensus.base import ConsensusAgent, QuadraticTerm
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import METHODS, make_agent
 from udon_mesh.consensus.fusion import fuse_maps
-from udon_mesh.consensus.messages import MapMessage
 from udon_mesh.consensus.udon import edge_dual_balance
 from udon_mesh.consensus.weights import uncertainty_weights
 from udon_mesh.errors import CheckpointError, ConfigError, UdonError
@@ -206,7 +206,7 @@ def test_udon_term_built_by_the_agent_is_eq7_over_heard_peers():
     agent.local_step()
     x = torch.randn(5, 2, generator=g, dtype=torch.float64, requires_grad=True)
     value = 0.0
-    for j, m in msgs.items():
+    for m in msgs.values():
         w, step, target = hand_edge(theta_0, u_0, m.theta, m.counters)
         value = value + (x * step).sum() + (w * (x - target) ** 2).sum()
     (auto,) = torch.autograd.grad(value, x)
@@ -306,89 +306,6 @@ def test_udon_fills_each_agents_unobserved_half_from_the_other():
 
 
 # -- silent_edges = "anchor" ---------------------------------------------------------------------------
-def test_anchor_keeps_a_silent_edges_quadratic_term_from_its_last_message():
-    cfg = ConsensusConfig(rho=1.0, beta_l=BL, beta_u=BU, primal_steps=1, silent_edges="anchor")
-    g = torch.Generator().manual_seed(13)
-    problem = QuadraticProblem(torch.zeros(5, 2), torch.ones(5, 2), init=torch.randn(5, 2, generator=g))
-    problem.counters.copy_(torch.randint(0, 9, (5, 2), generator=g, dtype=torch.int32))
-    agent = make_agent("udon", 0, problem, cfg)
-    msgs = {j: MapMessage(j, 0, torch.randn(5, 2, generator=g), torch.randint(0, 9, (5, 2), generator=g))
-            for j in (1, 2)}
-    for j, m in msgs.items():
-        agent.receive(j, m)
-    agent.local_step()
-    p02 = agent.duals[2].clone()
-    # round 1: only 1 is heard; 2's quadratic term comes from its round-0 message; with an edge silent every dual
-    # stays frozen (1's too) and out of Eq. (7)
-    fresh = MapMessage(1, 1, torch.randn(5, 2, generator=g), torch.randint(0, 9, (5, 2), generator=g))
-    theta_0, u_0 = theta(agent).clone(), problem.counters.clone()
-    p01 = agent.duals[1].clone()
-    agent.receive(1, fresh)
-    stats = agent.local_step()
-    assert stats.heard == (1,) and torch.equal(agent.duals[2], p02) and torch.equal(agent.duals[1], p01)
-    w1, _, target1 = hand_edge(theta_0, u_0, fresh.theta, fresh.counters)
-    w2, _, target2 = hand_edge(theta_0, u_0, msgs[2].theta, msgs[2].counters)
-    x = torch.randn(5, 2, generator=g, dtype=torch.float64, requires_grad=True)
-    value = (w1 * (x - target1) ** 2).sum() + (w2 * (x - target2) ** 2).sum()
-    (auto,) = torch.autograd.grad(value, x)
-    assert problem.last_term.linear is None
-    values, grad = problem.last_term.value_and_grad(x.detach().float())
-    assert values["l2"] == pytest.approx(float(value.detach()), rel=1e-5)
-    assert torch.allclose(grad.double(), auto, rtol=1e-4, atol=1e-6)
-    # nobody heard: both quadratic terms, no dual
-    agent.local_step()
-    assert problem.last_term is not None and problem.last_term.linear is None
-    # both heard again: both duals take their Eq. (6) step and enter Eq. (7), as in the paper
-    back = {j: MapMessage(j, 2, torch.randn(5, 2, generator=g), torch.randint(0, 9, (5, 2), generator=g))
-            for j in (1, 2)}
-    for j, m in back.items():
-        agent.receive(j, m)
-    theta_2, u_2 = theta(agent).clone(), problem.counters.clone()
-    before = {j: agent.duals[j].double().clone() for j in (1, 2)}
-    agent.local_step()
-    for j, m in back.items():
-        _, step, _ = hand_edge(theta_2, u_2, m.theta, m.counters)
-        assert torch.allclose(agent.duals[j].double(), before[j] + step, rtol=1e-5, atol=1e-7)
-    assert torch.allclose(problem.last_term.linear, agent.duals[1] + agent.duals[2])
-
-
-def test_anchor_is_drop_exactly_while_every_edge_is_heard():
-    g = torch.Generator().manual_seed(14)
-    targets = [torch.randn(8, 2, generator=g) for _ in range(3)]
-    masks = [(torch.rand(8, 2, generator=g) > 0.3).float() for _ in range(3)]
-    maps = {}
-    for mode in ("drop", "anchor"):
-        cfg = ConsensusConfig(rho=1.0, beta_l=BL, beta_u=BU, primal_steps=2, silent_edges=mode)
-        agents = team("udon", targets, masks, [None] * 3, cfg)
-        run_rounds(agents, 5)
-        maps[mode] = [theta(a).clone() for a in agents.values()]
-    assert all(torch.equal(a, b) for a, b in zip(maps["drop"], maps["anchor"]))
-
-
-def test_anchor_keeps_what_a_silent_peer_taught():
-    """Agent 0 sees the second half of the entries weakly and biased (+1, like hash collisions with its own
-    scene); agent 1 sees everything. Consensus brings 0's second half to 1's values; then the edge goes silent
-    for good. The paper's drop lets 0 slide to its own biased optimum; anchor keeps most of what 1 taught."""
-    g = torch.Generator().manual_seed(12)
-    truth = torch.randn(16, 2, generator=g)
-    weak = torch.ones(16, 2)
-    weak[8:] = 0.05
-    biased = truth.clone()
-    biased[8:] += 1.0
-    errors = {}
-    for mode in ("drop", "anchor"):
-        cfg = ConsensusConfig(rho=1.0, beta_l=BL, beta_u=BU, primal_steps=10, silent_edges=mode)
-        agents = team("udon", [biased, truth], [weak, torch.ones(16, 2)], [None] * 2, cfg)
-        run_rounds(agents, 100)
-        before = float((theta(agents[0]) - truth)[8:].abs().mean())
-        run_rounds(agents, 100, link=lambda r, i, j: False)
-        errors[mode] = (before, float((theta(agents[0]) - truth)[8:].abs().mean()))
-    assert errors["drop"][0] < 0.1 and errors["anchor"][0] < 0.1  # taught (the same run so far)
-    assert errors["drop"][1] > 0.8  # forgotten: at its own biased values
-    assert errors["anchor"][1] < 0.4
-
-
-# -- factory, messages, state ------------------------------------------------------------------------
 def test_every_method_runs_through_the_factory():
     g = torch.Generator().manual_seed(7)
     targets = [torch.randn(6, 2, generator=g) for _ in range(3)]
@@ -494,124 +411,21 @@ def test_edge_dual_balance_measures_how_far_an_edges_two_duals_are_from_cancelli
     assert rows[1]["norm_sum"] == pytest.approx(10.0)
 
 
-def run_matched(agents: dict[int, ConsensusAgent], rounds: int, link, records=lambda r, i, j: True) -> None:
-    """run_rounds, then after each round every agent's step record to each peer (delivered where records(...))."""
-    for _ in range(rounds):
-        r = next(iter(agents.values())).round
-        run_rounds(agents, 1, lambda _r, i, j: link(r, i, j))
-        for i in agents:
-            for j in agents:
-                if i != j and records(r, i, j):
-                    agents[j].receive_steps(i, agents[i].step_record(j))
-
-
-def exchange_records(agents: dict[int, ConsensusAgent], times: int) -> None:
-    """Every agent's step record to every other, delivered, ``times`` times (no rounds run)."""
-    for _ in range(times):
-        for i in agents:
-            for j in agents:
-                if i != j:
-                    agents[j].receive_steps(i, agents[i].step_record(j))
-
-
 def edge_sums(agents) -> list[float]:
     """|p_(i,j) + p_(j,i)| / |p_(i,j)| for every edge."""
     rows = edge_dual_balance({i: a.duals for i, a in agents.items()})
     return [r["norm_sum"] / r["norm_ij"] for r in rows if r["norm_ij"] > 0]
 
 
-@pytest.mark.parametrize("silent_edges", ["anchor", "drop"])
-def test_matched_steps_keep_exactly_the_steps_both_ends_took(silent_edges):
-    """Lossy maps and lossy step records: once the records get through, every edge's two duals are opposite
-    (each kept step was taken by both ends on the same two maps); without matching they are not."""
-    g = torch.Generator().manual_seed(3)
-    targets = [torch.randn(16, 2, generator=g) for _ in range(3)]
-    masks = [(torch.rand(16, 2, generator=g) > 0.4).float() for _ in range(3)]
-    draws = torch.rand(40, 3, 3, generator=g)  # [round, i, j]
-    lossy = lambda r, i, j: bool(draws[r, i, j] < 0.8)  # noqa: E731
-    sums = {}
-    for matched in (True, False):
-        cfg = ConsensusConfig(rho=1.0, beta_l=BL, beta_u=BU, primal_steps=2, silent_edges=silent_edges,
-                              matched_steps=matched)
-        agents = team("udon", targets, masks, [None] * 3, cfg)
-        run_matched(agents, 30, lossy, records=lambda r, i, j: bool(draws[r + 5, j, i] < 0.8))
-        run_matched(agents, 1, lambda r, i, j: False)  # one more round without maps; its records all arrive
-        sums[matched] = edge_sums(agents)
-        if matched:
-            assert all(not pending for a in agents.values() for pending in a._tentative.values())
-    assert len(sums[True]) == 3 and max(sums[True]) < 1e-5, sums
-    assert min(sums[False]) > 0.05, sums
 
 
-def test_a_step_the_peer_did_not_take_is_undone_by_its_record_or_after_the_window():
-    from udon_mesh.consensus.messages import STEP_WINDOW
-    g = torch.Generator().manual_seed(4)
-    targets = [torch.randn(8, 2, generator=g) for _ in range(2)]
-    cfg = ConsensusConfig(rho=1.0, beta_l=BL, beta_u=BU, primal_steps=1, matched_steps=True)
-    agents = team("udon", targets, [torch.ones(8, 2)] * 2, [None] * 2, cfg)
-    exchange_records(agents, 2)  # each adopts the other's life and learns that it was adopted
-    run_rounds(agents, 2)  # rounds 0 and 1 exchanged both ways: both ends took those steps
-    run_rounds(agents, 1, lambda r, i, j: i == 1)  # round 2: only 0 hears 1 (and steps); 1 hears nothing
-    assert agents[0].step_record(1).pairs == ((0, 0), (1, 1), (2, 2))
-    assert agents[1].step_record(0).pairs == ((0, 0), (1, 1))
-    before = agents[0].duals[1].clone()
-    agents[0].receive_steps(1, agents[1].step_record(0))  # 1's round 2 is over and has no step (2, 2): undone
-    assert not torch.equal(agents[0].duals[1], before)
-    assert torch.allclose(agents[0].duals[1], -agents[1].duals[0], atol=1e-7)
-    agents[1].receive_steps(0, agents[0].step_record(1))  # confirms 1's steps of rounds 0, 1; nothing to undo
-    assert torch.allclose(agents[0].duals[1], -agents[1].duals[0], atol=1e-7)
-    # a step never resolved by a record: subtracted again once it is older than STEP_WINDOW rounds
-    run_rounds(agents, 1, lambda r, i, j: i == 1)
-    held = agents[0].duals[1].clone()
-    run_rounds(agents, STEP_WINDOW + 1, lambda r, i, j: False)
-    assert not torch.equal(agents[0].duals[1], held)
-    assert torch.allclose(agents[0].duals[1], -agents[1].duals[0], atol=1e-7)
-    assert agents[0].step_counts() == {"kept": 2, "undone": 2, "pending": 0}  # (0, 0), (1, 1); (2, 2), (3, 3)
-    with pytest.raises(UdonError, match="claims sender"):
-        agents[0].receive_steps(1, agents[0].step_record(1))
-
-
-def test_matched_steps_pending_state_survives_a_checkpoint():
-    g = torch.Generator().manual_seed(5)
-    targets = [torch.randn(8, 2, generator=g) for _ in range(2)]
-    cfg = ConsensusConfig(rho=1.0, beta_l=BL, beta_u=BU, primal_steps=1, matched_steps=True)
-    agents = team("udon", targets, [torch.ones(8, 2)] * 2, [None] * 2, cfg)
-    exchange_records(agents, 2)
-    run_rounds(agents, 3)
-    state = agents[0].state_dict()
-    assert state["algorithm"]["tentative"][1]  # steps not yet confirmed by a record
-    copy = make_agent("udon", 0, QuadraticProblem(targets[0], torch.ones(8, 2)), cfg)
-    copy.load_state_dict(state)
-    again = copy.state_dict()["algorithm"]
-    assert [(a, b) for a, b, _ in again["tentative"][1]] == [(a, b) for a, b, _ in state["algorithm"]["tentative"][1]]
-    assert all(torch.equal(x[2], y[2]) for x, y in zip(again["tentative"][1], state["algorithm"]["tentative"][1]))
-    assert again["taken"] == state["algorithm"]["taken"] and again["record_round"] == state["algorithm"]["record_round"]
-    record = agents[1].step_record(0)
-    for a in (agents[0], copy):
-        a.receive_steps(1, record)
-    assert torch.equal(copy.duals[1], agents[0].duals[1]) and not copy._tentative[1]
-
-
-def test_a_restart_that_lost_steps_starts_both_ends_duals_afresh():
-    """Agent 0 resumes from a checkpoint older than steps agent 1 kept: after restart_duals its next record shows a
-    new life, agent 1 zeroes its dual for 0, and 0 steps again only once 1's record shows it adopted that life."""
-    g = torch.Generator().manual_seed(6)
-    targets = [torch.randn(8, 2, generator=g) for _ in range(2)]
-    cfg = ConsensusConfig(rho=1.0, beta_l=BL, beta_u=BU, primal_steps=1, matched_steps=True)
-    agents = team("udon", targets, [torch.ones(8, 2)] * 2, [None] * 2, cfg)
-    assert not agents[0].step_record(1).peer_life  # nothing adopted yet: no step either end would keep
-    run_rounds(agents, 1)
-    assert not any(float(p.abs().sum()) for a in agents.values() for p in a.duals.values())
-    exchange_records(agents, 2)
-    run_matched(agents, 4, lambda r, i, j: True)
-    saved = agents[0].state_dict()
-    run_matched(agents, 3, lambda r, i, j: True)  # steps agent 1 confirms, then 0 is killed and resumed
-    agents[0].load_state_dict(saved)
-    agents[0].restart_duals()
-    assert float(agents[0].duals[1].abs().sum()) == 0 and float(agents[1].duals[0].abs().sum()) > 0
-    run_matched(agents, 1, lambda r, i, j: True)  # 0 does not step (not adopted); 1 does, then sees the new life
-    assert float(agents[1].duals[0].abs().sum()) == 0 == float(agents[0].duals[1].abs().sum())  # and zeroes
-    assert agents[0].step_record(1).peer_life == agents[1].step_record(0).life
-    run_matched(agents, 4, lambda r, i, j: True)
-    assert float(agents[0].duals[1].abs().sum()) > 0
-    assert max(edge_sums(agents)) < 1e-5, edge_sums(agents)
+def test_macim_pulls_only_towards_the_peers_heard_this_round():
+    """The authors' MACIM_cc_loss: rho ||Theta - Theta_j||^2 for the peers heard this round; nothing in a round that
+    heard nobody (no memory of earlier maps)."""
+    z = torch.zeros(8, 2)
+    agent = make_agent("macim", 0, QuadraticProblem(z, torch.ones_like(z), z), ConsensusConfig(rho=0.5))
+    peer_map = MapMessage(1, 1, torch.ones(8, 2), torch.zeros(8, 2, dtype=torch.int32))
+    term = agent._begin_round({1: peer_map})
+    _, grad = term.value_and_grad(torch.zeros_like(peer_map.theta))
+    assert torch.allclose(grad, torch.full_like(grad, -1.0))  # 2 rho (0 - 1)
+    assert agent._begin_round({}) is None  # the next round heard nobody: L_obj alone

@@ -1,4 +1,4 @@
-"""udon_mesh.jit: the build-lock handling around torch's JIT builds (no compiler run here)."""
+"""udon_common.jit: the build-lock handling around torch's JIT builds (no compiler run here)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch.utils import cpp_extension
 
-from udon_mesh.jit import STALE_LOCK_FACTOR, JitExtension, KernelBuildError, kernel_threads, kernels_only
+from udon_common.jit import STALE_LOCK_FACTOR, JitExtension, KernelBuildError, kernel_threads, kernels_only
 from udon_mesh.map import hashgrid
 
 

@@ -11,7 +11,6 @@ from udon_mesh.cli.main import app
 from udon_mesh.config import DecoderConfig, MapConfig
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import METHODS
-from udon_mesh.consensus.udon import edge_dual_balance
 from udon_mesh.data.synthetic import SyntheticRoom
 from udon_mesh.errors import ConfigError
 from udon_mesh.evaluation.evaluate import EvalConfig
@@ -36,7 +35,8 @@ def tiny(tmp_path_factory):
 
 
 def cfg_for(map_cfg, method, **kw):
-    base = dict(method=method, n_agents=3, success_rate=0.5, seed=1, consensus=ConsensusConfig(primal_steps=1),
+    base = dict(method=method, n_agents=3, success_rate=0.5, seed=1,
+                consensus=ConsensusConfig(primal_steps=1, silent_edges="drop"),
                 map=map_cfg, eval=EvalConfig(mesh_voxel=0.2, n_samples=2000, cull_stride=3))
     base.update(kw)
     return SimConfig(**base)
@@ -113,7 +113,7 @@ def test_cli_sim_writes_outputs_and_bad_input_is_clean(tiny, tmp_path, monkeypat
     bad = runner.invoke(app, ["sim", "--dataset", "no-such-scene", "--out", str(tmp_path / "x")])
     assert bad.exit_code == 2 and "no-such-scene" in bad.output
     bad = runner.invoke(app, ["sim", "--schedule", "jacobi", "--out", str(tmp_path / "x")])
-    assert bad.exit_code == 2 and "sequential, synchronous" in bad.output and "Traceback" not in bad.output
+    assert bad.exit_code == 2 and "asynchronous, synchronous" in bad.output and "Traceback" not in bad.output
     bad = runner.invoke(app, ["sim", "--frames", "5:2", "--out", str(tmp_path / "x")])
     assert bad.exit_code == 2 and "selects no frames" in bad.output and "Traceback" not in bad.output
 
@@ -149,11 +149,12 @@ def test_cli_sim_frames_picks_the_trajectory_the_team_shares_out(tiny, tmp_path,
 
 
 def test_a_synchronous_schedule_pairs_the_same_two_maps_at_both_ends_of_an_edge(tiny):
-    """At 100 % with equal speeds both ends of an edge step on (Theta_i^t, Theta_j^t): Eq. (6)'s two steps are
-    negatives of each other, so the edge's duals cancel to rounding; in the sequential schedule they do not."""
+    """At 100 % with equal speeds and exact coding both ends of an edge step on (Theta_i^t, Theta_j^t): Eq. (6)'s two
+    steps are negatives of each other, so the edge's duals cancel to rounding; in the asynchronous schedule they do
+    not. (With the lattice coding each end pairs its exact map with the other's coded one: no exact cancelling.)"""
     ds, map_cfg, _, _ = tiny
-    for schedule in ("synchronous", "sequential"):
-        metrics = simulate(cfg_for(map_cfg, "udon", success_rate=1.0, schedule=schedule), ds)
+    for schedule in ("synchronous", "asynchronous"):
+        metrics = simulate(cfg_for(map_cfg, "udon", success_rate=1.0, schedule=schedule, quantize="none"), ds)
         assert metrics["rounds"] == [3, 3, 3]
         ratios = [r["norm_sum"] / r["norm_ij"] for r in metrics["edge_duals"]]
         assert len(ratios) == 3 and all(r["norm_ij"] > 0 for r in metrics["edge_duals"])
@@ -165,26 +166,6 @@ def test_a_synchronous_schedule_pairs_the_same_two_maps_at_both_ends_of_an_edge(
         cfg_for(map_cfg, "udon", schedule="jacobi")
 
 
-def test_matched_steps_keep_an_edges_duals_opposite_on_lossy_links(tiny):
-    """At 90 % success with independent links the two ends of an edge often do not both step in a round; with
-    matched steps (records on the control links) the steps only one end took are undone, so the duals cancel."""
-    ds, map_cfg, _, _ = tiny
-    for matched in (True, False):
-        cfg = cfg_for(map_cfg, "udon", success_rate=0.9, schedule="synchronous", extra_rounds=5,
-                      consensus=ConsensusConfig(primal_steps=1, silent_edges="drop", matched_steps=matched))
-        result = Simulator(cfg, ds).run()
-        rows = edge_dual_balance({a.agent_id: a.agent.duals for a in result.agents})
-        ratios = [r["norm_sum"] / r["norm_ij"] for r in rows]
-        assert len(ratios) == 3 and all(r["norm_ij"] > 0 for r in rows)
-        if matched:
-            assert max(ratios) < 1e-5, ratios
-            assert sum(e.delivered for e in result.edges.values()) < sum(e.offered for e in result.edges.values())
-        else:  # some edge had a round in which only one end stepped
-            assert max(ratios) > 0.01, ratios
-    with pytest.raises(ConfigError, match="--schedule synchronous"):
-        cfg_for(map_cfg, "udon", consensus=ConsensusConfig(matched_steps=True))
-
-
 def test_symmetric_links_deliver_or_lose_an_edges_two_maps_of_a_round_together(tiny):
     ds, map_cfg, _, _ = tiny
 
@@ -193,5 +174,35 @@ def test_symmetric_links_deliver_or_lose_an_edges_two_maps_of_a_round_together(t
 
     sym = delivered(Simulator(cfg_for(map_cfg, "macim", symmetric_links=True), ds).run())
     assert all(sym[(i, j)] == sym[(j, i)] for i, j in sym)
-    indep = delivered(Simulator(cfg_for(map_cfg, "macim"), ds).run())
+    indep = delivered(Simulator(cfg_for(map_cfg, "macim", symmetric_links=False), ds).run())
     assert any(indep[(i, j)] != indep[(j, i)] for i, j in indep)  # independent draws (same seed) differ
+
+
+def test_a_byte_budget_caps_every_map_message_and_the_rest_comes_later(tiny):
+    """--budget: every map message the links saw fits the budget, the budget binds, and the team still learns from
+    its peers (its maps differ from no communication)."""
+    ds, map_cfg, _, _ = tiny
+    budget = 3000
+    # exact coding: this tiny run moves the map by less than half a lattice step (nothing would be owed)
+    sim = Simulator(cfg_for(map_cfg, "udon", success_rate=1.0, map_budget=budget, extra_rounds=4, quantize="none"), ds)
+    sizes = []
+    for (_, _, channel), link in sim.links.items():
+        offer = link.offer
+        link.offer = lambda data, now, offer=offer, ch=channel: (sizes.append((ch, len(data))), offer(data, now))[1]
+    result = sim.run()
+    map_sizes = [n for ch, n in sizes if ch == "map"]
+    assert map_sizes and max(map_sizes) <= budget
+    lonely = Simulator(cfg_for(map_cfg, "none", success_rate=1.0, extra_rounds=4), ds).run()
+    assert not torch.equal(result.agents[0].mapper.theta, lonely.agents[0].mapper.theta)
+    assert max(map_sizes) > 0.8 * budget  # the budget bound: the first messages left entries out for later
+
+
+def test_the_default_driver_is_the_authors_and_a_collapsing_combination_is_refused(tiny):
+    ds, map_cfg, _, _ = tiny
+    cfg = SimConfig()
+    assert (cfg.schedule, cfg.symmetric_links, cfg.consensus.silent_edges) == ("synchronous", True, "drop")
+    anchor = ConsensusConfig(primal_steps=1, silent_edges="anchor")
+    with pytest.raises(ConfigError, match="collapse"):
+        cfg_for(map_cfg, "udon", consensus=anchor)  # synchronous + anchor on lossy links
+    cfg_for(map_cfg, "udon", consensus=anchor, schedule="asynchronous")  # the daemons' rounds: fine
+    cfg_for(map_cfg, "udon", consensus=anchor, success_rate=1.0)  # anchor is drop when every edge is heard

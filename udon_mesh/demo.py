@@ -20,6 +20,7 @@ PR_SET_PDEATHSIG on Linux). :class:`DemoResult.exit_code` says what happened (``
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import json
 import os
@@ -33,11 +34,19 @@ from pathlib import Path
 import torch
 
 from udon_mesh.agent.config import SILENT_METHODS, TeamConfig, load_team_config
+from udon_mesh.agent.team_file import write_team_file
 from udon_mesh.collect.collector import (
-    HISTORY_FILE, CollectResult, Collector, TeamView, idle_cores, initial_map, load_collect_section,
+    HISTORY_FILE,
+    Collector,
+    CollectResult,
+    TeamView,
+    idle_cores,
+    initial_map,
+    load_collect_section,
     observer_transport,
 )
 from udon_mesh.collect.sources import AgentMap, CheckpointSource, LiveSource, NoAgentsError, StatusBook
+from udon_mesh.collect.viewer import MapViewer, ViewerConfig
 from udon_mesh.consensus.factory import METHODS
 from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.data.registry import open_dataset
@@ -53,11 +62,12 @@ EXIT_INTERRUPTED = 130  # Ctrl-C (128 + SIGINT)
 EXIT_TERMINATED = 143  # SIGTERM or SIGHUP of the demo (128 + SIGTERM)
 DATASET = "demo-room"  # the [datasets.*] name the run's agents.toml gives the synthetic room
 MAX_AGENTS = 16  # processes on one machine; beyond this a laptop only thrashes
+VIEWER_FETCH_S = 1.0  # per snapshot query of a viewer refresh (an agent still starting is skipped, not awaited)
 
 
 @dataclass(frozen=True)
 class Profile:
-    """Scene, map and scoring sizes of a demo run (the [datasets], [mapping] and [collect] of its agents.toml)."""
+    """Scene, map and scoring sizes of a demo run (the [datasets], [map], [consensus] and [collect] of its agents.toml)."""
 
     n_frames: int  # frames of the synthetic room's camera path (split evenly among the agents)
     width: int  # image size in pixels
@@ -95,9 +105,10 @@ class DemoConfig:
     out: Path | None = None  # output folder; None: runs/demo/<team>
     seed: int = 0  # team seed (initial map, ray sampling, link draws)
     threads: int = 1  # torch threads per agent process
-    startup_timeout_s: float = 180.0  # for every agent to come up (the first run on a machine compiles a kernel)
+    startup_timeout_s: float = 180.0  # seconds for every agent to come up (a first run on a machine compiles kernels)
     grace_s: float = 15.0  # after SIGTERM, before SIGKILL (an agent writes its final checkpoint meanwhile)
     snapshot_timeout_s: float = 10.0  # per snapshot query at the end
+    viewer: ViewerConfig | None = None  # serve the live viewer page while the agents map; None: no page
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -152,71 +163,27 @@ def run_name() -> str:
     return f"demo-{dt.datetime.now():%Y%m%d-%H%M%S}-{secrets.token_hex(3)}"
 
 
-AGENTS_TOML = """\
-# Written by `udon demo` for run {team} ({when}). To look at the run again:
-#   udon-collect --config THIS_FILE --from-checkpoints checkpoints
-
-[team]
-name = "{team}"
-n_agents = {n_agents}
-method = "{method}"
-seed = {seed}
-
-[mapping]
-rays_per_step = {p.rays_per_step}
-primal_steps = {p.primal_steps}
-
-[mapping.grid]
-log2_table_size = {p.log2_table_size}
-
-[checkpoint]
-dir = "checkpoints"
-every_rounds = {p.checkpoint_every}
-
-[daemon]
-threads = {threads}
-
-[transport]
-key_file = "team.key"
-
-[links.default]
-success = {success!r}
-
-{agents}\
-[datasets.{dataset}]
-kind = "synthetic-room"
-n_frames = {p.n_frames}
-width = {p.width}
-height = {p.height}
-
-[collect]
-dataset = "{dataset}"
-out = "."
-mesh_voxel = {p.mesh_voxel!r}
-n_samples = {p.n_samples}
-"""
-
-
-def agents_toml(cfg: DemoConfig, team: str, listen: list[str]) -> str:
-    """The run's agents.toml: the team, the profile's map and scene, one [[agents]] table per process."""
-    q = json.dumps  # a TOML array of plain strings is also valid JSON
-    agents = "".join(f"[[agents]]\nid = {i}\nlisten = {q([ep])}\nconnect = {q([e for e in listen if e != ep])}\n\n"
-                     for i, ep in enumerate(listen))
-    return AGENTS_TOML.format(team=team, when=f"{dt.datetime.now():%Y-%m-%d %H:%M:%S}", n_agents=cfg.n_agents,
-                              method=cfg.method, seed=cfg.seed, p=cfg.settings, threads=cfg.threads,
-                              success=cfg.success_rate, agents=agents, dataset=DATASET)
+def team_sections(cfg: DemoConfig, team: str) -> dict:
+    """The run's agents.toml tables: the team, the profile's map and scene, the links, what udon-collect reads."""
+    p = cfg.settings
+    return {
+        "team": {"name": team, "n_agents": cfg.n_agents, "method": cfg.method, "seed": cfg.seed},
+        "map": {"mapper": {"rays_per_step": p.rays_per_step}, "grid": {"log2_table_size": p.log2_table_size}},
+        "consensus": {"primal_steps": p.primal_steps},
+        "checkpoint": {"dir": "checkpoints", "every_rounds": p.checkpoint_every},
+        "daemon": {"threads": cfg.threads},
+        "links": {"default": {"success": cfg.success_rate}},
+        "datasets": {DATASET: {"kind": "synthetic-room", "n_frames": p.n_frames, "width": p.width,
+                               "height": p.height}},
+        "collect": {"dataset": DATASET, "out": ".", "mesh_voxel": p.mesh_voxel, "n_samples": p.n_samples},
+    }
 
 
 def write_run_files(cfg: DemoConfig, out: Path, team: str, listen: list[str]) -> Path:
     """agents.toml and team.key (a fresh random key, mode 0600) in ``out``; returns the agents.toml path."""
-    out.mkdir(parents=True, exist_ok=True)
-    key = out / "team.key"
-    fd = os.open(key, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(secrets.token_hex(32) + "\n")
-    path = out / "agents.toml"
-    path.write_text(agents_toml(cfg, team, listen))
-    return path
+    header = (f"Written by `udon demo` for run {team} ({dt.datetime.now():%Y-%m-%d %H:%M:%S}). To look at the run "
+              "again:\n  udon-collect --config THIS_FILE --from-checkpoints checkpoints")
+    return Path(write_team_file(out, team_sections(cfg, team), listen=listen, header=header).file)
 
 
 def _raise_interrupted(signum: int, _frame) -> None:
@@ -275,7 +242,25 @@ def _clock(seconds: float) -> str:
 
 # -- the run -----------------------------------------------------------------------------------------------------
 def run_demo(cfg: DemoConfig, *, progress: ProgressLine | None = None) -> DemoResult:
-    """Run the demo (see the module docstring); never leaves a process behind, whatever happens."""
+    """Run the demo (see the module docstring); never leaves a process behind, whatever happens. With
+    ``cfg.viewer`` a live viewer page shows the maps while the agents map, then the report's, until Ctrl-C."""
+    if cfg.viewer is None:
+        return _run_demo(cfg, progress, None)
+    line = progress or ProgressLine()
+    with MapViewer(cfg.viewer, title="udon demo") as viewer:
+        line.say(f"udon demo: viewer at {viewer.url}")
+        res = _run_demo(cfg, line, viewer)
+        if res.collected is not None:
+            viewer.show(res.collected)
+        if res.exit_code == EXIT_OK:
+            line.say(f"udon demo: the viewer stays open at {viewer.url}; Ctrl-C closes it")
+            with contextlib.suppress(KeyboardInterrupt):
+                while True:
+                    time.sleep(1.0)
+        return res
+
+
+def _run_demo(cfg: DemoConfig, progress: ProgressLine | None, viewer: MapViewer | None) -> DemoResult:
     line = progress or ProgressLine()
     began = time.monotonic()
     team_name = run_name()
@@ -303,7 +288,7 @@ def run_demo(cfg: DemoConfig, *, progress: ProgressLine | None = None) -> DemoRe
                 team.start()
                 _write_summary(out, cfg, None, team.pids())
                 dataset = open_dataset(DATASET, config_path=config)
-                maps = _observe(cfg, team_cfg, dataset, team, book, line, timings)
+                maps = _observe(cfg, team_cfg, dataset, team, book, line, timings, viewer)
             finally:
                 codes = _stop(team, cfg.grace_s)  # every way out of the block stops the agents first
                 line.done()
@@ -349,8 +334,9 @@ def _prepare_kernel(line: ProgressLine) -> None:
 
 
 def _observe(cfg: DemoConfig, team_cfg: TeamConfig, dataset: RGBDDataset, team: Team, book: StatusBook,
-             line: ProgressLine, timings: dict[str, float]) -> list[AgentMap]:
-    """Wait for the agents, show progress for the mapping time, fetch their snapshots; AgentFailed on an exit.
+             line: ProgressLine, timings: dict[str, float], viewer: MapViewer | None) -> list[AgentMap]:
+    """Wait for the agents, show progress for the mapping time (and the maps in ``viewer`` every refresh_s),
+    fetch their snapshots; AgentFailed on an exit.
 
     ``timings`` gets "startup_s" (spawn to every agent alive), "mapping_s" and "fetch_s"."""
     n = cfg.n_agents
@@ -371,17 +357,23 @@ def _observe(cfg: DemoConfig, team_cfg: TeamConfig, dataset: RGBDDataset, team: 
             line.show(f"demo starting {_clock(time.monotonic() - start)} | {len(live.agents())}/{n} agents up")
         timings["startup_s"] = time.monotonic() - start
         line.say(f"udon demo: all {n} agents up after {timings['startup_s']:.1f} s; mapping for {cfg.mapping_s:g} s")
-        start = time.monotonic()
+        start = shown = time.monotonic()
+        live.initial = initial_map(view, dataset)
+        collector = None if viewer is None else Collector(view, dataset, team.logs.parent / "live",
+                                                          _eval_config(team_cfg.file), report=False)
         while (elapsed := time.monotonic() - start) < cfg.mapping_s:  # 2. map, showing progress
             team.check()
             live.pump(min(1.0, max(0.0, cfg.mapping_s - elapsed)))
             line.show(progress_text(elapsed, cfg.mapping_s, book, shares, live.agents()))
+            if viewer is not None and time.monotonic() - shown >= cfg.viewer.refresh_s:
+                shown = time.monotonic()
+                if snapshots := live.fetch(VIEWER_FETCH_S):  # none until the agents' first rounds
+                    viewer.show(collector.write(snapshots, source="live", edges=book.edges()))
         team.check()
         line.show(progress_text(cfg.mapping_s, cfg.mapping_s, book, shares, live.agents()), force=True)
         timings["mapping_s"] = time.monotonic() - start
         line.say("udon demo: fetching the agents' snapshots")  # 3. their maps, while they still run
         start = time.monotonic()
-        live.initial = initial_map(view, dataset)
         maps = live.fetch(cfg.snapshot_timeout_s, agents=set(range(n)))
         timings["fetch_s"] = time.monotonic() - start
         for note in live.notes:
@@ -405,15 +397,19 @@ def _collect(cfg: DemoConfig, team_cfg: TeamConfig, config: Path, dataset: RGBDD
         notes += [f"agent {m.agent_id}: no live snapshot at the end; using its final checkpoint" for m in extra]
     if not maps:
         raise NoAgentsError("no agent served a snapshot or wrote a checkpoint; see the agents' logs")
-    section = load_collect_section(config)
-    eval_cfg = EvalConfig(mesh_voxel=section.mesh_voxel or EvalConfig.mesh_voxel,
-                          n_samples=section.n_samples or EvalConfig.n_samples)
-    collector = Collector(TeamView.from_team_config(team_cfg), dataset, config.parent, eval_cfg)
+    collector = Collector(TeamView.from_team_config(team_cfg), dataset, config.parent, _eval_config(config))
     line.say("udon demo: scoring the maps and writing the report")
     title = (f"udon demo: {cfg.n_agents} agents, {cfg.method}, {100 * cfg.success_rate:g}% success, "
              f"{cfg.mapping_s:g} s (team {team_cfg.name})")
     return collector.write(maps, source="live", edges=book.edges(), losses=book.losses(), notes=notes, title=title,
                            progress=lambda msg: line.say(f"udon demo: {msg}"))
+
+
+def _eval_config(config: Path) -> EvalConfig:
+    """Meshing and scoring sizes of the run's [collect] table."""
+    section = load_collect_section(config)
+    return EvalConfig(mesh_voxel=section.mesh_voxel or EvalConfig.mesh_voxel,
+                      n_samples=section.n_samples or EvalConfig.n_samples)
 
 
 def _write_summary(out: Path, cfg: DemoConfig, res: DemoResult | None, pids: dict[int, int]) -> None:

@@ -4,11 +4,11 @@ Typical use by a driver (the in-process simulator or the Zenoh daemon), for loca
 
     codec = Codec(cfg, load_team_key(key_file, key_env), agent_id=i)
     sender, receiver = MapSender(codec, initial), MapReceiver(codec, initial)
-    bus.put(peer, sender.encode(peer, agent.make_message(peer)))     # bytes out
+    sender.advance(agent.make_message(peer))
+    bus.put(peer, sender.encode(peer, sender.owed(peer).idx))        # bytes out: the entries the peer lacks
     env = codec.open(data, sender=peer_from_key)                      # bytes in: Rejected on anything wrong
     if env.kind in MAP_KINDS:     agent.receive(peer, receiver.receive(env)); bus.put(receiver.ack_for(peer))
-    elif env.kind in ("ack", "snapshot_request"): sender.on_ack(env)
-    elif env.kind == "steps":     agent.receive_steps(peer, decode_steps(env, i))  # UDON's matched steps
+    elif env.kind == "ack":       sender.on_ack(env)
     else:                         handle(env.kind, env.body)          # status, link_ctl, link_query, link_table
 
 Byte layout and the base-selection protocol: docs/wire-format.md.
@@ -16,10 +16,9 @@ Byte layout and the base-selection protocol: docs/wire-format.md.
 
 from transport.codec.config import CodecConfig, load_team_key
 from transport.codec.envelope import CONTROL_SCHEMAS, KINDS, MAP_KINDS, Codec, Envelope
-from transport.codec.errors import REASONS, NeedSnapshot, Rejected, RejectionLog
+from transport.codec.errors import REASONS, Rejected, RejectionLog
 from transport.codec.receiver import MapReceiver
-from transport.codec.sender import MapSender
-from transport.codec.steps import decode_steps, encode_steps
+from transport.codec.sender import MapSender, Owed
 
 __all__ = [
     "CONTROL_SCHEMAS",
@@ -31,10 +30,8 @@ __all__ = [
     "Envelope",
     "MapReceiver",
     "MapSender",
-    "NeedSnapshot",
+    "Owed",
     "Rejected",
     "RejectionLog",
-    "decode_steps",
-    "encode_steps",
     "load_team_key",
 ]

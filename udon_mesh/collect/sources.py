@@ -19,12 +19,12 @@ from typing import Any
 import torch
 
 from transport.bus import ZenohBus
-from transport.codec import Codec, CodecConfig, MapReceiver, NeedSnapshot, Rejected
+from transport.codec import Codec, CodecConfig, MapReceiver, Rejected
 from transport.config import TransportConfig
 from transport.keys import OPERATOR_ID
 from transport.link import LinkPolicy
+from transport.messages import MapMessage
 from udon_mesh.agent.checkpoint import CheckpointMap, read_checkpoint_map
-from udon_mesh.consensus.messages import MapMessage
 from udon_mesh.errors import CheckpointError, UdonError
 
 LOSS_KEYS = ("reconstruction", "dual", "l2")  # the loss components the report plots (plots.LOSS_PANELS)
@@ -314,7 +314,7 @@ class LiveSource:
                 if err.reason_code == "wrong_initial":
                     raise UdonError(
                         f"agent {agent}'s map starts from another initial map than the one built from this config; "
-                        "collect with the agents.toml the agents run with (same [team] seed, [mapping] grid and "
+                        "collect with the agents.toml the agents run with (same [team] seed, [map.grid] and "
                         "dataset)") from None
                 self.notes.append(f"agent {agent}'s snapshot was refused ({err})")
         return maps
@@ -332,9 +332,6 @@ class LiveSource:
                 if err.reason_code not in ("replay", "stale") or attempt:
                     raise
                 del self._receivers[agent]  # the agent restarted with lower versions: start over
-                continue
-            except NeedSnapshot:  # cannot happen for a snapshot (a delta against version 0); start over
-                del self._receivers[agent]
                 continue
             entry = self.book.latest.get(agent)
             rnd = None if entry is None else int(entry.body["round"])

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from transport.messages import MapMessage
 from udon_mesh.consensus.base import ConsensusAgent
-from udon_mesh.consensus.messages import MapMessage
 
 
 class NoCommAgent(ConsensusAgent):

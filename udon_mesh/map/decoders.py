@@ -24,9 +24,9 @@ import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
 
+from udon_common.jit import JitExtension, kernel_threads
 from udon_mesh.config import DecoderConfig
 from udon_mesh.errors import ConfigError, DecoderFileError
-from udon_mesh.jit import JitExtension, kernel_threads
 from udon_mesh.map.oneblob import OneBlob
 
 FILE_FORMAT = "udon-decoders"

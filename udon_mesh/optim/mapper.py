@@ -12,9 +12,9 @@ import copy
 
 import torch
 
+from udon_common.jit import kernels_only
 from udon_mesh.config import MapConfig
 from udon_mesh.data.frame import Frame, SceneBounds
-from udon_mesh.jit import kernels_only
 from udon_mesh.map.decoders import Decoders, load_decoders
 from udon_mesh.map.field import NeuralField
 from udon_mesh.optim.keyframes import KeyframeBuffer
