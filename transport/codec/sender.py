@@ -36,6 +36,11 @@ class _Shadow:
     values: np.ndarray  # uint32 [P * F] value codes
     counts: np.ndarray  # int32 [P * F] counter codes
     pending: OrderedDict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]  # version -> (idx, value codes, counters)
+    # bool [P * F]: entries of messages whose fate we no longer track: the peer may have applied one without our
+    # knowing (forgotten while unacknowledged, or its copy reaches a new life of the peer), so they stay owed until
+    # an acknowledged message carries them
+    unsure: np.ndarray
+    settled: np.ndarray  # bool [P * F]: entries of messages that left ``pending`` (acknowledged or forgotten)
     pending_bytes: int = 0
     acked: int = 0  # newest version its acks say it holds
     ack_seq: int = -1  # sequence number of the newest ack taken
@@ -93,13 +98,14 @@ class MapSender(MapEnd):
     def owed(self, peer: int) -> Owed:
         """The entries ``peer`` lacks of the current version, and how far its copy is from ours there."""
         s = self._shadow(peer)
-        idx = np.flatnonzero((self._values != s.values) | (self._counts != s.counts))
+        idx = np.flatnonzero((self._values != s.values) | (self._counts != s.counts) | s.unsure)
         theirs = self._coding.values(s.values[idx], idx)
         return Owed(idx, np.abs(self._theta[idx] - theirs))
 
     def encode(self, peer: int, idx: np.ndarray | None = None) -> bytes:
         """Kind "map": the current version's entries ``idx`` (sorted int64; None: every owed entry) for ``peer``.
-        They stay owed until the peer's ack lists this version."""
+        They stay owed until the peer's ack lists this version. Send only the last message encoded for a peer at a
+        version (a budget's tries re-encode it): the peer's ack of the version is taken to mean that one."""
         if self._version == 0:
             raise ValueError("no map version >= 1 was given yet (advance); there is nothing to send")
         idx = self.owed(peer).idx if idx is None else np.asarray(idx, np.int64)
@@ -141,9 +147,11 @@ class MapSender(MapEnd):
         body = env.body
         if body["epoch"] != self.epoch or body["life"] != s.life:
             # it holds another life of ours (it will start afresh with our next message), or it restarted: its
-            # copy is the initial map plus whichever of our pending messages its acks list from now on
+            # copy is the initial map plus whichever of our pending messages its acks list from now on, plus maybe
+            # a late copy of one that left ``pending`` (so those entries are owed until an acked message has them)
             s.life = body["life"]
             s.values, s.counts = self._initial_values.copy(), self._initial_counts.copy()
+            s.unsure |= s.settled
             s.acked = 0
             if body["epoch"] != self.epoch:
                 return True
@@ -151,8 +159,10 @@ class MapSender(MapEnd):
         for v in [v for v in s.pending if v <= body["version"]]:  # ascending: the order the peer applied them
             idx, values, counts = s.pending.pop(v)
             s.pending_bytes -= 16 * idx.size
+            s.settled[idx] = True
             if v in held:
                 s.values[idx], s.counts[idx] = values, counts
+                s.unsure[idx] = False
         s.acked = max(s.acked, body["version"])
         return True
 
@@ -169,15 +179,19 @@ class MapSender(MapEnd):
         return s
 
     def _fresh_shadow(self, life: int) -> _Shadow:
-        return _Shadow(life, self._initial_values.copy(), self._initial_counts.copy(), OrderedDict())
+        none = np.zeros(self.size, bool)
+        return _Shadow(life, self._initial_values.copy(), self._initial_counts.copy(), OrderedDict(), none,
+                       none.copy())
 
     def _trim(self, s: _Shadow) -> None:
-        """Forget the oldest unacked messages beyond the window (their entries stay owed: they are re-sent)."""
+        """Forget the oldest unacked messages beyond the window; their entries stay owed (re-sent) until an acked
+        message carries them, since the peer may have applied a forgotten one."""
         cfg = self._codec.cfg
         cap = cfg.pending_cap(self.size)
         while s.pending and (len(s.pending) > min(cfg.pending_versions, MAX_HELD - 1) or s.pending_bytes > cap):
             _, (idx, _, _) = s.pending.popitem(last=False)
             s.pending_bytes -= 16 * idx.size
+            s.unsure[idx] = s.settled[idx] = True
 
     def _seal(self, kind: str, idx: np.ndarray, values: np.ndarray, counts: np.ndarray) -> bytes:
         c = self._coding
