@@ -117,7 +117,7 @@ class MapReceiver(MapEnd):
         """Restore what ``state_dict`` saved. ``same_life``: keep the saved life (a clean stop: we hold all we
         acked); else a new one, and no replicas (we may lack entries we acked: the senders start afresh)."""
         if not same_life:
-            self._replicas = {}
+            self._replicas, self.life = {}, secrets.randbits(62) + 1
             return
         replicas = {}
         for s, d in state["replicas"].items():
