@@ -141,7 +141,8 @@ class MapReceiver(MapEnd):
             raise Rejected("bad_payload", "epoch and nnz must be integers in [0, 2**63)")
         if not isinstance(b["init"], bytes) or not isinstance(b["zstd"], bytes):
             raise Rejected("bad_payload", "init and zstd must be binary")
-        if b["shape"] != list(self._shape):
+        shape = b["shape"]
+        if not isinstance(shape, list) or any(type(n) is not int for n in shape) or shape != list(self._shape):
             raise Rejected("bad_shape", f"map shape {b['shape']!r}; ours is {list(self._shape)}")
         if b["init"] != self._init:
             raise Rejected("wrong_initial", "the sender's initial map differs; check the team seed and grid config")
