@@ -7,14 +7,14 @@ team key, never with the codec's own helpers, so these tests also check the docu
 
 from __future__ import annotations
 
-import hashlib
-import hmac
-
 import msgpack
 import pytest
 
+from codec_cases import rejected
 from transport.codec import CONTROL_SCHEMAS, KINDS, Codec, CodecConfig, Rejected, RejectionLog, load_team_key
 from udon_common.errors import ConfigError
+from wire_doc import envelope, sign
+from wire_doc import frame as doc_frame
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -37,26 +37,12 @@ def codec(agent: int, cfg: CodecConfig = CodecConfig(), key: bytes = KEY) -> Cod
     return Codec(cfg, key, agent, clock=clock())
 
 
-def sign(packed: bytes, key: bytes = KEY) -> bytes:
-    return packed + hmac.new(key, packed, hashlib.sha256).digest()
-
-
-def envelope(kind: str, body, *, sender: int = 1, version: int = 0, seq: int = 1_700_000_000_500_000,
-             ts: float = NOW, schema=2, team="udon") -> dict:
-    """The envelope map of wire-format.md, keys in the documented order."""
-    return {"schema": schema, "team": team, "sender": sender, "kind": kind, "version": version, "seq": seq,
-            "ts": ts, "body": body}
-
-
 def frame(env: dict, key: bytes = KEY) -> bytes:
-    return sign(msgpack.packb(env, use_bin_type=True), key)
+    return doc_frame(env, key)
 
 
-def rejected(reason: str, fn, *args, **kwargs) -> Rejected:
-    with pytest.raises(Rejected) as info:
-        fn(*args, **kwargs)
-    assert info.value.reason_code == reason, str(info.value)
-    return info.value
+def signed(packed: bytes) -> bytes:
+    return sign(packed, KEY)
 
 
 CONTROL_BODIES = {
@@ -209,29 +195,29 @@ def test_envelope_field_rejections_in_the_documented_order():
     env = good_status()
     cases = {
         "bad_envelope": [
-            sign(b"\xc1" * 10),  # not msgpack
-            sign(msgpack.packb(env) + b"\x00"),  # trailing data
-            sign(msgpack.packb(list(env.values()))),  # not a map
-            sign(msgpack.packb({**env, "extra": 1})),
-            sign(msgpack.packb({k: v for k, v in env.items() if k != "ts"})),
-            sign(msgpack.packb({**env, "team": 7})),
-            sign(msgpack.packb({**env, "sender": "1"})),
-            sign(msgpack.packb({**env, "version": True})),
-            sign(msgpack.packb({**env, "seq": 1.5})),
-            sign(msgpack.packb({**env, "seq": -1})),
-            sign(msgpack.packb({**env, "version": 2**63})),
-            sign(msgpack.packb({**env, "ts": 1})),
-            sign(msgpack.packb({**env, "body": [1]})),
-            sign(msgpack.packb({**env, "body": {"round": 1, "x": msgpack.ExtType(1, b"x")}})),  # no ext types
-            sign(msgpack.packb({**env, "body": {"round": 1, "x": "s" * (64 * 1024 + 1)}})),  # str <= 64 KiB
-            sign(msgpack.packb({**env, "body": {"round": 1, "x": [0] * 65537}})),  # arrays <= 65536
-            sign(msgpack.packb({**env, "body": {"round": 1, "x": {str(i): 0 for i in range(4097)}}})),  # maps
-            sign(b"\x91" * 5000 + b"\xc0"),  # nested 5000 deep
-            sign(b"\xdf\xff\xff\xff\xff"),  # a map header claiming 2^32 - 1 entries
-            sign(msgpack.packb({**env, "body": {"round": 1, "x": {1: 2}}})),  # map keys are str
+            signed(b"\xc1" * 10),  # not msgpack
+            signed(msgpack.packb(env) + b"\x00"),  # trailing data
+            signed(msgpack.packb(list(env.values()))),  # not a map
+            signed(msgpack.packb({**env, "extra": 1})),
+            signed(msgpack.packb({k: v for k, v in env.items() if k != "ts"})),
+            signed(msgpack.packb({**env, "team": 7})),
+            signed(msgpack.packb({**env, "sender": "1"})),
+            signed(msgpack.packb({**env, "version": True})),
+            signed(msgpack.packb({**env, "seq": 1.5})),
+            signed(msgpack.packb({**env, "seq": -1})),
+            signed(msgpack.packb({**env, "version": 2**63})),
+            signed(msgpack.packb({**env, "ts": 1})),
+            signed(msgpack.packb({**env, "body": [1]})),
+            signed(msgpack.packb({**env, "body": {"round": 1, "x": msgpack.ExtType(1, b"x")}})),  # no ext types
+            signed(msgpack.packb({**env, "body": {"round": 1, "x": "s" * (64 * 1024 + 1)}})),  # str <= 64 KiB
+            signed(msgpack.packb({**env, "body": {"round": 1, "x": [0] * 65537}})),  # arrays <= 65536
+            signed(msgpack.packb({**env, "body": {"round": 1, "x": {str(i): 0 for i in range(4097)}}})),  # maps
+            signed(b"\x91" * 5000 + b"\xc0"),  # nested 5000 deep
+            signed(b"\xdf\xff\xff\xff\xff"),  # a map header claiming 2^32 - 1 entries
+            signed(msgpack.packb({**env, "body": {"round": 1, "x": {1: 2}}})),  # map keys are str
         ],
         "unknown_schema": [frame(good_status(schema=s)) for s in (1, 3, "2", None, True)]
-        + [sign(msgpack.packb({k: v for k, v in good_status(schema=3).items() if k != "ts"}))],  # schema first
+        + [signed(msgpack.packb({k: v for k, v in good_status(schema=3).items() if k != "ts"}))],  # schema first
         "wrong_team": [frame(good_status(team="other")), frame({**good_status(team="other"), "kind": "teleport"})],
         "unknown_kind": [frame(envelope(k, {"round": 1})) for k in ("teleport", "MAP", "", "snapshot_request")]
         + [frame(envelope("teleport", {"round": 1}, sender=4))],  # unknown_kind before wrong_sender

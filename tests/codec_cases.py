@@ -1,0 +1,74 @@
+"""What the codec tests share: ``rejected``, and a small seeded map of agent 1 with map bodies of it forged from
+docs/wire-format.md (tests/wire_doc.py)."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+import torch
+
+from transport.codec import Codec, CodecConfig, MapReceiver, Rejected
+from transport.messages import MapMessage
+from wire_doc import envelope, fingerprint, map_body
+from wire_doc import frame as doc_frame
+
+KEY = b"map-codec-test-key-0123456789abcdef"
+P, F = 64, 2
+N = P * F
+EPOCH, OTHER = 1234567, 7654321  # sender epochs of forged messages
+SEQ = itertools.count(1_700_000_000_000_000)
+
+
+def theta0_of(rows: int = P, features: int = F) -> np.ndarray:
+    return np.random.default_rng(1234).uniform(-1e-4, 1e-4, (rows, features)).astype(np.float32)
+
+
+def initial(theta0: np.ndarray | None = None) -> MapMessage:
+    t = theta0_of() if theta0 is None else theta0
+    return MapMessage(1, 0, torch.from_numpy(t.copy()), torch.zeros(t.shape, dtype=torch.int32))
+
+
+INIT = fingerprint(theta0_of())
+
+
+def body(idx=(1, 2, 6), values=(0.5, -2.0, 1.0), counters=(3, 1, 1), *, epoch=EPOCH, init=INIT, shape=(P, F),
+         **kw) -> dict:
+    """A map body of agent 1's map (default: three f32 entries)."""
+    return map_body(idx, values, counters, epoch=epoch, init=init, shape=shape, **kw)
+
+
+def change(**fields) -> dict:
+    """The default body with some of its fields replaced."""
+    return {**body(), **fields}
+
+
+def frame(b: dict, version: int, kind: str = "map", sender: int = 1) -> bytes:
+    return doc_frame(envelope(kind, b, sender=sender, version=version, seq=next(SEQ)), KEY)
+
+
+def same_bits(a, b) -> bool:
+    a, b = (np.asarray(x.numpy() if isinstance(x, torch.Tensor) else x, np.float32).reshape(-1) for x in (a, b))
+    return np.array_equal(a.view(np.uint32), b.view(np.uint32))
+
+
+def rejected(reason: str, fn, *args, **kwargs) -> None:
+    with pytest.raises(Rejected) as info:
+        fn(*args, **kwargs)
+    assert info.value.reason_code == reason, str(info.value)
+
+
+def receiver(cfg: CodecConfig = CodecConfig(), init: MapMessage | None = None, agent: int = 2) -> MapReceiver:
+    return MapReceiver(Codec(cfg, KEY, agent), init or initial())
+
+
+def state(r: MapReceiver) -> tuple:
+    st = r.state_dict()
+    return st["life"], {s: (d["epoch"], d["version"], d["applied"], d["theta"].numpy().tobytes(),
+                            d["counters"].numpy().tobytes()) for s, d in st["replicas"].items()}
+
+
+def message(version: int, theta: np.ndarray, counters: np.ndarray, shape=(P, F)) -> MapMessage:
+    return MapMessage(1, version, torch.from_numpy(np.array(theta, np.float32).reshape(shape)),
+                      torch.from_numpy(np.array(counters, np.int32).reshape(shape)))

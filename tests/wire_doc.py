@@ -1,0 +1,184 @@
+"""docs/wire-format.md (schema 2) written down once more, without the codec: frames, envelopes, map payloads.
+
+tests/test_envelope.py, tests/test_map_codec.py and tests/procs/fuzz_messages.py forge messages with these helpers
+and read the codec's own messages back with them, so the codec and its documentation cannot drift apart silently.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import struct
+
+import msgpack
+import numpy as np
+import zstandard
+
+TAG = 32  # HMAC-SHA256 tag bytes
+ENVELOPE_KEYS = ("schema", "team", "sender", "kind", "version", "seq", "ts", "body")  # in the documented order
+VALUE_BYTES = {"f32": 4, "f16d": 2, "lat": 4}  # s, bytes of one entry's value section
+
+
+# ---- frames and envelopes ----------------------------------------------------------------------------------------
+
+
+def sign(packed: bytes, key: bytes) -> bytes:
+    """frame = envelope ‖ HMAC-SHA256(team key, envelope)."""
+    return packed + hmac.new(key, packed, hashlib.sha256).digest()
+
+
+def envelope(kind: str, body, *, sender: int = 1, version: int = 0, seq: int = 1_700_000_000_500_000,
+             ts: float = 1.7e9, schema=2, team="udon") -> dict:
+    """The envelope map, keys in the documented order."""
+    return dict(zip(ENVELOPE_KEYS, (schema, team, sender, kind, version, seq, ts, body)))
+
+
+def frame(env: dict, key: bytes) -> bytes:
+    return sign(msgpack.packb(env, use_bin_type=True), key)
+
+
+def resign(data: bytes, mutate, key: bytes) -> bytes:
+    """``data`` with its envelope changed by ``mutate(env)`` and signed again, as a team member could."""
+    env = msgpack.unpackb(data[:-TAG], raw=False)
+    mutate(env)
+    return frame(env, key)
+
+
+def peek(data: bytes) -> dict:
+    """The envelope of a frame, unverified."""
+    return msgpack.unpackb(data[:-TAG], raw=False)
+
+
+# ---- map payloads ------------------------------------------------------------------------------------------------
+
+
+def fingerprint(theta0: np.ndarray, counters0: np.ndarray | None = None) -> bytes:
+    """``init``: BLAKE2b-128 of int64 LE [P, F] ‖ theta0 as <f4 ‖ counters0 as <i4 (zero by default)."""
+    h = hashlib.blake2b(digest_size=16)
+    c0 = np.zeros(theta0.shape, "<i4") if counters0 is None else counters0.astype("<i4")
+    for part in (np.array(theta0.shape, "<i8"), theta0.astype("<f4"), c0):
+        h.update(part.tobytes())
+    return h.digest()
+
+
+def planes(a: np.ndarray) -> bytes:
+    """Little-endian values cut into their bytes, written plane by plane."""
+    return a.view(np.uint8).reshape(a.size, a.itemsize).T.tobytes()
+
+
+def unplanes(buf: bytes, dtype: str, k: int) -> np.ndarray:
+    return np.frombuffer(buf, np.uint8).reshape(np.dtype(dtype).itemsize, k).T.copy().view(dtype).reshape(k)
+
+
+def zigzag(x) -> np.ndarray:
+    d = np.asarray(x, np.int64)
+    return (((d << 1) ^ (d >> 63)) & 0xFFFFFFFF).astype("<u4")
+
+
+def unzigzag(z: np.ndarray) -> np.ndarray:
+    z = z.astype(np.int64)
+    return (z >> 1) ^ -(z & 1)
+
+
+def wrap32(x) -> np.ndarray:
+    """int32 wrapping of integers."""
+    return (np.asarray(x, np.int64) + 2**31) % 2**32 - 2**31
+
+
+def residuals(idx: np.ndarray, u: np.ndarray, features: int) -> np.ndarray:
+    """Row residuals: feature-0 entries' u in index order, then the others' u - u_head (0: head not listed)."""
+    first = idx % features == 0
+    head = dict(zip(idx[first].tolist(), u[first].tolist()))
+    rest = [x - head.get(e - e % features, 0) for e, x in zip(idx[~first].tolist(), u[~first].tolist())]
+    return wrap32([*u[first].tolist(), *rest])
+
+
+def wire_values(values, coding: str) -> np.ndarray:
+    """The value section's K values: float32 theta (f32), float16 codes (f16d), zigzag lattice codes (lat)."""
+    return {"f32": lambda v: np.asarray(v, "<f4"), "f16d": lambda v: np.asarray(v, "<f2"), "lat": zigzag}[coding](
+        values)
+
+
+def sections(idx, values, u, features: int, coding: str = "f32") -> bytes:
+    """The decompressed payload: gaps, values, counts. Forged indices may go backwards: their gaps wrap."""
+    idx = np.asarray(idx, np.int64)
+    gaps = (np.diff(idx, prepend=-1) & 0xFFFFFFFF).astype("<u4")
+    return planes(gaps) + planes(wire_values(values, coding)) + planes(zigzag(residuals(
+        idx, np.asarray(u, np.int64), features)))
+
+
+def zstd(raw: bytes, **kw) -> bytes:
+    """One zstd frame with content size and checksum in its header."""
+    return zstandard.ZstdCompressor(write_checksum=True, **kw).compress(raw)
+
+
+def rle(total: int, stated: int | None, window_log: int = 20) -> bytes:
+    """A valid zstd frame (RFC 8878) of ``total`` zero bytes in RLE blocks (4 bytes per 128 KiB) whose header
+    states ``stated`` bytes (None: no size) and a window of 2^window_log bytes."""
+    block = min(1 << 17, 1 << window_log, total) or 1
+    out = bytearray(struct.pack("<I", 0xFD2FB528) + bytes([0x00 if stated is None else 0xC0, (window_log - 10) << 3]))
+    out += b"" if stated is None else struct.pack("<Q", stated)
+    n = max(1, -(-total // block))
+    for i in range(n):
+        size = min(block, total - i * block) if total else 0
+        out += struct.pack("<I", (size << 3) | (1 << 1) | int(i == n - 1))[:3] + b"\0"
+    return bytes(out)
+
+
+def map_body(idx, values, counters, *, coding="f32", ccoding="i32z", step=0.25, cstep=4, epoch: int, init: bytes,
+             shape: tuple[int, int], blob: bytes | None = None) -> dict:
+    """A map body of K entries: ``values`` as :func:`wire_values` takes them, ``counters`` the counter codes u."""
+    b = {"epoch": epoch, "init": init, "shape": list(shape), "values": coding, "counters": ccoding,
+         "nnz": len(idx), "zstd": zstd(sections(idx, values, counters, shape[1], coding)) if blob is None else blob}
+    if coding == "lat":
+        b["step"] = step
+    if ccoding == "lat":
+        b["counter_step"] = cstep
+    return b
+
+
+def read_map(data: bytes) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray]:
+    """A map frame parsed by the doc: (envelope, indices int64 [K], raw value bits [K], counter codes u [K])."""
+    env = peek(data)
+    b = env["body"]
+    k, s, features = b["nnz"], VALUE_BYTES[b["values"]], b["shape"][1]
+    raw = zstandard.ZstdDecompressor().decompress(b["zstd"])
+    assert len(raw) == k * (8 + s) and zstandard.get_frame_parameters(b["zstd"]).content_size == len(raw)
+    idx = np.cumsum(unplanes(raw[: 4 * k], "<u4", k), dtype=np.int64) - 1
+    bits = unplanes(raw[4 * k: (4 + s) * k], f"<u{s}", k)
+    r = unzigzag(unplanes(raw[(4 + s) * k:], "<u4", k))
+    first = idx % features == 0
+    u = np.zeros(k, np.int64)
+    u[first] = r[: first.sum()]
+    head = dict(zip(idx[first].tolist(), u[first].tolist()))
+    u[~first] = wrap32([x + head.get(e - e % features, 0) for e, x in zip(idx[~first].tolist(), r[first.sum():])])
+    return env, idx, bits, u
+
+
+# ---- what a receiver holds ---------------------------------------------------------------------------------------
+
+
+def fp16_view(theta: np.ndarray, theta0: np.ndarray) -> np.ndarray:
+    """theta0 + float32(h), h = float16(theta - theta0); theta0 exactly where h == 0."""
+    h = (theta - theta0).astype(np.float16)
+    return np.where(h == 0, theta0, (theta0 + h.astype(np.float32)).astype(np.float32))
+
+
+def lattice_codes(theta: np.ndarray, theta0: np.ndarray, step: float) -> np.ndarray:
+    """c = rint(float32(theta - theta0) * float32(1 / step)), in float32."""
+    inverse = np.float32(1.0 / float(np.float32(step)))
+    return np.rint((theta - theta0).astype(np.float32) * inverse)
+
+
+def lattice_view(theta: np.ndarray, theta0: np.ndarray, step: float) -> np.ndarray:
+    """L(c) = float32(theta0 + float32(float32(c) * step)), theta0 exactly where c == 0."""
+    c = lattice_codes(theta, theta0, step)
+    return np.where(c == 0, theta0, (theta0 + (c.astype(np.float32) * np.float32(step))).astype(np.float32))
+
+
+def counter_view(u, step: int) -> np.ndarray:
+    """Counters as sent: exactly (step 1, i32z), else step * floor((u + step // 2) / step), clipped."""
+    if step == 1:
+        return np.asarray(u).astype(np.int32)
+    lim = (2**31 - 1) // step
+    return (step * np.clip((np.asarray(u, np.int64) + step // 2) // step, -lim, lim)).astype(np.int32)
