@@ -216,7 +216,7 @@ def test_envelope_field_rejections_in_the_documented_order():
             signed(b"\xdf\xff\xff\xff\xff"),  # a map header claiming 2^32 - 1 entries
             signed(msgpack.packb({**env, "body": {"round": 1, "x": {1: 2}}})),  # map keys are str
         ],
-        "unknown_schema": [frame(good_status(schema=s)) for s in (1, 3, "2", None, True)]
+        "unknown_schema": [frame(good_status(schema=s)) for s in (1, 3, "2", None, True, 2.0)]
         + [signed(msgpack.packb({k: v for k, v in good_status(schema=3).items() if k != "ts"}))],  # schema first
         "wrong_team": [frame(good_status(team="other")), frame({**good_status(team="other"), "kind": "teleport"})],
         "unknown_kind": [frame(envelope(k, {"round": 1})) for k in ("teleport", "MAP", "", "snapshot_request")]

@@ -247,7 +247,7 @@ class Codec:
         if not isinstance(env, dict):
             raise Rejected("bad_envelope", f"the envelope is a {type(env).__name__}, not a map")
         schema = env.get("schema")
-        if schema != cfg.schema_version or isinstance(schema, bool):
+        if type(schema) is not int or schema != cfg.schema_version:  # not 2.0 or True either
             raise Rejected("unknown_schema", f"schema {schema!r}; this agent speaks {cfg.schema_version}")
         if set(env) != _ENVELOPE_KEYS:
             raise Rejected("bad_envelope", f"fields {sorted(env)}; expected {sorted(_ENVELOPE_KEYS)}")
