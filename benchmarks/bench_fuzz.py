@@ -6,18 +6,17 @@ Run: ``.venv/bin/python benchmarks/bench_fuzz.py --messages 10000`` (~130 s on 2
    64 rays, B = 2, a team key file). A reference ``udon-agent --id 0 --rounds R`` runs with no peers; at the same
    time (they never see each other: explicit loopback endpoints, multicast off) the same agent runs again with a
    fresh checkpoint folder, connected to this process's raw Zenoh session.
-2. This process publishes ``--messages`` bad messages to it: on map/0/<k>, ack/0/<k>, ctl/link/<a>/<b> and as
-   snapshot queries (snapshot/0?from=<k>). Each starts from a real message (agent 1's map deltas and snapshot,
-   acks, snapshot requests, link tables, status) and is truncated, bit-flipped, extended, re-signed with a wrong
-   key, replaced by garbage, oversized, or changed and re-signed with the team key (forged sender, schema, team,
-   kind, envelope fields, replays and older seq of accepted control messages, version 0, payload fields, shapes,
-   dtypes, zstd bombs, NaN / Inf, index order and range). Key senders are ids the agent does not run: 1 (in the
-   team) and 2..32 on map keys, so that one round can take one map of each.
+2. This process publishes ``--messages`` bad messages to it: on map/0/<k>, ack/0/<k> and ctl/link/<a>/<b>. Each
+   starts from a real message (agent 1's map messages and snapshot, acks, link tables, status) and is truncated,
+   bit-flipped, extended, re-signed with a wrong key, replaced by garbage, oversized, or changed and re-signed with
+   the team key (forged sender, schema, team, kind, envelope fields, replays and older seq of accepted control
+   messages, payload fields, shapes, dtypes, lattice steps, entry counts, zstd frames and bombs, NaN / Inf, index
+   order and range, lattice codes). Key senders are ids the agent does not run: 1 (in the team) and 2..32 on map
+   keys, so that one round can take one map of each.
 3. The messages come from tests/procs/fuzz_messages.py: a shadow of the agent's receiving state (the same codec
-   calls as AgentDaemon and Node) gives each its expected reason; a message it would accept (or answer with a
-   snapshot fetch) is not sent. Pacing: a batch has
-   at most one map per key sender (Network keeps only the newest map of each peer) and then waits until the
-   agent's status message counts it, so no queue can drop anything (ZenohBus: 32 maps, 1024 acks).
+   calls as AgentDaemon and Node) gives each its expected reason; a message it would accept is not sent. Pacing:
+   a batch has at most one map per key sender (Network keeps only the newest map of each peer) and then waits
+   until the agent's status message counts it, so no queue can drop anything (ZenohBus: 32 maps, 1024 acks).
 4. Checks: exit 0; the final checkpoint's theta and counters torch.equal to the reference's; the agent's last
    status accounts for every message: ``rejections`` equal the expected ones per (peer, reason), ``ignored`` the
    replayed or older link tables (transport.node.BENIGN, sent as a few probes), ``malformed_keys`` the probes on

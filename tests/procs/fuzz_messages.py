@@ -3,35 +3,32 @@
 :class:`Forger` makes them from real valid messages of each channel the agent listens to (map/0/<k>, ack/0/<k>,
 ctl/link/<a>/<b>): truncated, bit-flipped, extended, oversized, garbage, re-signed with a wrong
 key, or changed and re-signed with the team key (forged sender, schema, team, kind, envelope fields, replays and
-older seq of accepted control messages, version 0, map payload fields, shapes, dtypes, zstd bombs, NaN / Inf, index
-order and range, link-table bodies). :class:`Shadow` drives the agent's own peer protocol (udon_mesh.exchange) and
-Node's codec calls on a copy of the agent's receiving state, so each message carries the reason the agent must count
-it under; a message the agent would accept (or answer with a snapshot request) is never handed out.
+older seq of accepted control messages, map payload fields, shapes, dtypes, lattice steps, entry counts, zstd
+frames and bombs, NaN / Inf, index order and range, lattice codes, link-table bodies), forged as
+docs/wire-format.md says (tests/wire_doc.py). :class:`Shadow` drives the agent's own peer protocol
+(udon_mesh.exchange) and Node's codec calls on a copy of the agent's receiving state, so each message carries the
+reason the agent must count it under; a message the agent would accept is never handed out.
 """
 
 from __future__ import annotations
 
-import hashlib
-import hmac
-import struct
 from collections import Counter
 from dataclasses import dataclass
-from typing import Callable, Iterator
+from typing import Iterator
 
 import msgpack
 import numpy as np
 import torch
-import zstandard
 
 from transport import keys
 from transport.codec import Codec, MapReceiver, MapSender, Rejected
-from transport.codec.arrays import planes_encode, zigzag_encode
 from transport.link import LinkTable
 from transport.node import BENIGN
 from udon_mesh.agent.config import TeamConfig
 from transport.messages import MapMessage
 from udon_mesh.errors import UdonError
 from udon_mesh.exchange import PeerProtocol
+from wire_doc import TAG, VALUE_BYTES, resign, rle, sections, sign, zstd
 
 AGENT = 0  # the agent under fuzz
 OPERATOR = keys.OPERATOR_ID  # link tables are signed (and their rejections booked) as udon-link
@@ -39,9 +36,8 @@ SENDERS = {"map": tuple(range(1, 33)), "ack": tuple(range(1, 9)), "ctl": (OPERAT
 PER_BATCH = {"map": 32, "ack": 18, "ctl": 6}  # <= one map per key sender; 32 = ZenohBus map queue
 OVERSIZE_EVERY = 250  # every 250th message is 4 MiB + 1..1024 bytes
 WRONG_KEY = b"not-the-team-key-0123456789abcdef"
-TAG = 32  # HMAC-SHA256 tag bytes (docs/wire-format.md)
 JUNK = (None, -1, 0, 2**62, 2**64 - 1, "x", b"\0" * 16, [1], {"a": 1}, 1.5, True, float("nan"), float("inf"), "map")
-SENDABLE_NOT = ("accepted", "adopted", "need_snapshot")  # outcomes that would change state or fetch a snapshot
+SENDABLE_NOT = ("accepted", "adopted")  # outcomes that would change the agent's state
 
 
 @dataclass(frozen=True)
@@ -56,42 +52,19 @@ class Msg:
     outcome: str  # a REASONS code (status "rejections"), "ignored:<reason>" (status "ignored") or "malformed"
 
 
-# -- bytes ---------------------------------------------------------------------------------------------------------
-def sign(packed: bytes, key: bytes) -> bytes:
-    return packed + hmac.new(key, packed, hashlib.sha256).digest()
-
-
-def resign(data: bytes, mutate: Callable[[dict], object], key: bytes) -> bytes:
-    """``data`` with its envelope changed by ``mutate`` and signed again, as a key holder could."""
-    env = msgpack.unpackb(data[:-TAG], raw=False)
-    mutate(env)
-    return sign(msgpack.packb(env, use_bin_type=True), key)
-
-
-def rle_bomb(total: int, stated: int | None) -> bytes:
-    """A valid zstd frame (RFC 8878) of ``total`` zero bytes in 128 KiB RLE blocks (4 bytes each) whose header
-    states ``stated`` bytes (None: no size)."""
-    block = 1 << 17
-    frame = bytearray(struct.pack("<I", 0xFD2FB528) + bytes([0x00 if stated is None else 0xC0, 10 << 3]))
-    if stated is not None:
-        frame += struct.pack("<Q", stated)
-    n = max(1, total // block)
-    for i in range(n):
-        frame += struct.pack("<I", (block << 3) | (1 << 1) | int(i == n - 1))[:3] + b"\0"
-    return bytes(frame)
-
-
 def real_maps(team: TeamConfig, key: bytes, initial: MapMessage, rng: np.random.Generator) -> list[bytes]:
-    """Agent 1's map as it would send it to agent 0: version 1 (delta against 0), its snapshot, and version 2 as
-    a delta against version 1 (after agent 0 acked 1). 5% of rows move by N(0, 1e-2) per version."""
+    """Agent 1's map as it would send it to agent 0: version 1 (what differs from the initial map), its snapshot,
+    and version 2 (what changed since, after agent 0 acked 1). 5% of rows move by N(0, 0.5) per version (beyond
+    the default lattice step, so that entries change) and their counters grow."""
     sender = MapSender(Codec(team.codec, key, 1), initial)
     theta, counters = initial.theta.clone(), initial.counters.clone()  # [P, F]
     out = []
     for version in (1, 2):
         rows = torch.from_numpy(rng.random(theta.shape[0]) < 0.05)  # [P]
-        theta[rows] += torch.from_numpy(rng.normal(0, 1e-2, (int(rows.sum()), theta.shape[1])).astype(np.float32))
-        counters[rows] += version
-        out.append(sender.encode(AGENT, MapMessage(1, version, theta.clone(), counters.clone())))
+        theta[rows] += torch.from_numpy(rng.normal(0, 0.5, (int(rows.sum()), theta.shape[1])).astype(np.float32))
+        counters[rows] += 40 * version
+        sender.advance(MapMessage(1, version, theta.clone(), counters.clone()))
+        out.append(sender.encode(AGENT))
         if version == 1:
             out.append(sender.encode_snapshot())
             receiver = MapReceiver(Codec(team.codec, key, AGENT), initial)
@@ -102,8 +75,8 @@ def real_maps(team: TeamConfig, key: bytes, initial: MapMessage, rng: np.random.
 
 # -- what the agent does with a message -----------------------------------------------------------------------------
 class Shadow:
-    """The agent's receiving state: its peer protocol (maps, acks, snapshot requests, as AgentDaemon) and Node's
-    codec (link tables). Only accepted messages change it; the fuzzer sends none but its primers."""
+    """The agent's receiving state: its peer protocol (maps and acks, as AgentDaemon) and Node's codec (link
+    tables). Only accepted messages change it; the fuzzer sends none but its primers."""
 
     def __init__(self, team: TeamConfig, key: bytes, initial: MapMessage):
         self._initial, self._codec_cfg, self._key = initial, team.codec, key
@@ -113,8 +86,8 @@ class Shadow:
 
     def outcome(self, channel: str, peer: int, data: bytes, *, commit: bool = False) -> str:
         """A REASONS code (rejected, counted in status ``rejections``), "ignored:<reason>" (a link table seen before,
-        status ``ignored``), "malformed" (a key outside the layout, status ``malformed_keys``), "accepted", "adopted" (a newer link table) or
-        "need_snapshot"; the last three change nothing here unless ``commit``."""
+        status ``ignored``), "malformed" (a key outside the layout, status ``malformed_keys``), "accepted" or
+        "adopted" (a newer link table); the last two change nothing here unless ``commit``."""
         saved = self.protocol.state_dict(), self.node_codec.state_dict()
         out = self._outcome(channel, peer, data)
         if out in SENDABLE_NOT and not commit:
@@ -130,7 +103,7 @@ class Shadow:
             incoming = self.protocol.receive(peer, "map" if channel == "map" else "control", data, 0.0)
             if incoming.rejection is not None:
                 return incoming.rejection.reason_code
-            return "need_snapshot" if incoming.replies else "accepted"
+            return "accepted"
         try:  # Node._on_table
             env = self.node_codec.decode_control(data, sender=OPERATOR, kind="link_table")
         except Rejected as err:
@@ -161,9 +134,9 @@ class Forger:
         self.filtered: Counter[str] = Counter()  # "channel:label->outcome" made but not sent
         generic = ("truncate_short", "truncate", "bitflip", "extend", "wrong_key", "garbage", "forged_sender",
                    "schema", "team", "kind", "envelope", "junk", "wrong_kind")
-        body = {"map": ("version_zero", "body_keys", "body_types", "shape", "initial", "dtype", "lattice_step",
-                        "base_window", "nnz_bomb", "nnz_over", "zstd_truncate", "zstd_flip", "zstd_bomb",
-                        "zstd_length", "non_finite", "index_range", "index_order", "lattice_code"),
+        body = {"map": ("body_keys", "body_types", "shape", "initial", "dtype", "lattice_step", "nnz_bomb",
+                        "nnz_over", "zstd_truncate", "zstd_flip", "zstd_bomb", "zstd_length", "non_finite",
+                        "index_range", "index_order", "lattice_code"),
                 "ack": ("control_body", "replay", "stale"),
                 "ctl": ("table_body", "table_edge", "table_signer")}
         self.labels = {ch: generic + extra for ch, extra in body.items()}
@@ -190,15 +163,16 @@ class Forger:
             if (i, peer) not in self._as:
                 self._as[(i, peer)] = resign(self._maps[i], lambda e: e.update(sender=peer), self.key)
             return self._as[(i, peer)]
-        if channel == "ack":  # acks and snapshot requests come on the ack key
-            kind = self.pick(("ack", "ack", "snapshot_request"))
-            return self.codec(peer).encode_control(kind, self.held(), version=3)
+        if channel == "ack":
+            return self.codec(peer).encode_control("ack", self.held(), version=3)
         edge = {"src": 1, "dst": AGENT, "success": 0.5, "rate_bytes_per_s": 1e6, "latency_s": 0.01, "up": True}
         version = int(self.rng.integers(1, 99))  # newer than the agent's table: never sent as it is
         return self.codec(OPERATOR).encode_control("link_table", {"edges": [edge]}, version=version)
 
     def held(self) -> dict:
-        return {"target": AGENT, "epoch": int(self.rng.integers(0, 2**62)), "version": 3, "held": [1, 2, 3]}
+        """An ack body for the agent's map (its sender's epoch is new to it: the ack only resets a shadow)."""
+        return {"target": AGENT, "epoch": int(self.rng.integers(0, 2**62)), "life": int(self.rng.integers(1, 2**62)),
+                "version": 3, "held": [1, 2, 3]}
 
     def make_primers(self) -> list[Msg]:
         """One accepted control message per control channel and sender, so that their replays exist. A link
@@ -288,7 +262,7 @@ class Forger:
         return resign(src, lambda e: e.update(sender=other), self.key)
 
     def _m_schema(self, src, ch, peer):
-        return resign(src, lambda e: e.update(schema=self.pick((0, 2, 99, 2**40, "1", None, -1, 1.5))), self.key)
+        return resign(src, lambda e: e.update(schema=self.pick((0, 1, 3, 99, 2**40, "2", None, -1, 2.0))), self.key)
 
     def _m_team(self, src, ch, peer):
         return resign(src, lambda e: e.update(team=self.pick(("rivals", "", self.team.upper(), 7, None))), self.key)
@@ -330,7 +304,6 @@ class Forger:
         signer = self.codec(peer)
         if ch == "map":
             return self.pick((lambda: signer.encode_control("ack", self.held(), version=3),
-                              lambda: signer.encode_control("snapshot_request", self.held()),
                               lambda: signer.encode_control("status", {"round": 3, "frames": 1}),
                               lambda: signer.encode_control("link_query", {"src": 1})))()
         if ch == "ctl":
@@ -341,47 +314,37 @@ class Forger:
                           lambda: signer.encode_control("status", {"round": 3}),
                           lambda: signer.encode_control("link_table", {"edges": []})))()
 
-    # map payloads (docs/wire-format.md, "Map payload"); versions stay >= 1, newer than the nothing the agent holds
+    # map payloads (docs/wire-format.md, "Map payload"); the agent holds no replica of the key senders' maps
     def _body(self, src, mutate):
         return resign(src, lambda e: mutate(e["body"], e), self.key)
-
-    def _m_version_zero(self, src, ch, peer):
-        return resign(src, lambda e: e.update(version=0), self.key)
 
     def _m_body_keys(self, src, ch, peer):
         return self._body(src, lambda b, e: b.pop(self.pick(sorted(b))) if self.rng.random() < 0.5
                           else b.update(extra=self.pick(JUNK)))
 
     def _m_body_types(self, src, ch, peer):
-        field, value = self.pick((("epoch", -1), ("base", 2**63), ("nnz", True), ("zstd", "x"), ("init", [1] * 16),
-                                  ("window", 1.5), ("nnz", -5), ("epoch", None)))
+        field, value = self.pick((("epoch", -1), ("epoch", 2**63), ("nnz", True), ("zstd", "x"), ("init", [1] * 16),
+                                  ("nnz", 1.5), ("nnz", -5), ("epoch", None), ("init", "x" * 16)))
         return self._body(src, lambda b, e: b.update({field: value}))
 
     def _m_shape(self, src, ch, peer):
         p, f = self.shape
-        shape = self.pick(([p, f + 1], [f, p], [p], "x", [p, f, 1], [-p, f], [p * 2, f], None))
+        shape = self.pick(([p, f + 1], [f, p], [p], "x", [p, f, 1], [-p, f], [p * 2, f], None, [float(p), f]))
         return self._body(src, lambda b, e: b.update(shape=shape))
 
     def _m_initial(self, src, ch, peer):
         return self._body(src, lambda b, e: b.update(init=self.rng.bytes(self.pick((16, 15, 0)))))
 
-    def _m_dtype(self, src, ch, peer):
+    def _m_dtype(self, src, ch, peer):  # an unknown coding of one section (without that section's lattice step)
         if self.rng.random() < 0.5:
-            return self._body(src, lambda b, e: b.update(values=self.pick(("f64", "i8", "F32", 7, None))))
-        return self._body(src, lambda b, e: b.update(counters=self.pick(("i64", "", None, "I32ZD"))))
+            return self._body(src, lambda b, e: (b.pop("step", None),
+                                                 b.update(values=self.pick(("f64", "i8", "F32", 7, None)))))
+        return self._body(src, lambda b, e: (b.pop("counter_step", None),
+                                             b.update(counters=self.pick(("i64", "", None, "I32Z", "i32zd")))))
 
     def _m_lattice_step(self, src, ch, peer):
         step = self.pick((2.0, 0.0, -0.5, float("nan"), float("inf"), 1e-30, 0.1, "0.2"))
         return self._body(src, lambda b, e: b.update(values="lat", step=step))
-
-    def _m_base_window(self, src, ch, peer):
-        def mutate(b, e):
-            v = e["version"]
-            b.update(self.pick(({"base": v}, {"base": v + 5}, {"window": v + 1}, {"base": 1, "window": 2},
-                                {"base": 1} if e["kind"] == "snapshot" else {"base": v, "window": 0})))
-            if "base" in b and b["base"] >= 1 and self.rng.random() < 0.5:
-                e["version"] = b["base"] + 2  # base < version, but not held (NeedSnapshot: filtered) or < window
-        return self._body(src, mutate)
 
     def _m_nnz_bomb(self, src, ch, peer):
         return self._body(src, lambda b, e: b.update(nnz=self.pick((10**9, 2**62, self.n * 1000))))
@@ -401,27 +364,25 @@ class Forger:
 
     def _m_zstd_bomb(self, src, ch, peer):  # 1 GiB of zeros in ~32 kB; the header states 1 GiB, nothing, or the truth
         def mutate(b, e):
-            size = b["nnz"] * 12 if b["values"] != "f16d" else b["nnz"] * 10
-            b["zstd"] = rle_bomb(2**30, self.pick((2**30, None, size)))
+            b["zstd"] = rle(2**30, self.pick((2**30, None, b["nnz"] * (8 + VALUE_BYTES[b["values"]]))))
         return self._body(src, mutate)
 
     def _m_zstd_length(self, src, ch, peer):  # a sound frame of the wrong length
         def mutate(b, e):
-            size = b["nnz"] * 12 + int(self.pick((-12, -1, 1, 12, 4096)))
-            b["zstd"] = zstandard.ZstdCompressor(write_checksum=True).compress(bytes(max(0, size)))
+            size = b["nnz"] * (8 + VALUE_BYTES[b["values"]]) + int(self.pick((-12, -1, 1, 12, 4096)))
+            b["zstd"] = zstd(bytes(max(0, size)))
         return self._body(src, mutate)
 
-    def forge(self, src, idx, values, dcounts, coding="f32", **fields) -> bytes:
-        """``src`` with its payload replaced by changed elements ``idx`` [K] (gaps may be 0), their values and
-        counter differences, as byte planes in one zstd frame."""
-        gaps = np.diff(np.asarray(idx, np.int64), prepend=-1).astype("<u4")
-        if coding == "lat":
-            vals = zigzag_encode(np.asarray(values))  # lattice-code differences
-        else:
-            vals = np.asarray(values, {"f32": "<f4", "f16d": "<f2"}[coding])
-        raw = planes_encode(gaps) + planes_encode(vals) + planes_encode(zigzag_encode(np.asarray(dcounts, np.int32)))
-        blob = zstandard.ZstdCompressor(write_checksum=True).compress(raw)
-        return self._body(src, lambda b, e: b.update(nnz=len(idx), values=coding, zstd=blob, **fields))
+    def forge(self, src, idx, values, counters, coding="f32", step=0.25) -> bytes:
+        """``src`` with its payload replaced by entries ``idx`` [K] (gaps may be 0), their values (``coding``) and
+        counter codes, as the doc's sections in one zstd frame (a ``step`` with lattice values, else none)."""
+        raw = sections(idx, values, counters, self.shape[1], coding)
+
+        def mutate(b, e):
+            b.update(nnz=len(idx), values=coding, zstd=zstd(raw))
+            b.pop("step", None)
+            b.update({"step": step} if coding == "lat" else {})
+        return self._body(src, mutate)
 
     def _some_idx(self, k: int) -> np.ndarray:
         return np.sort(self.rng.choice(self.n, k, replace=False))
@@ -448,9 +409,9 @@ class Forger:
     def _m_lattice_code(self, src, ch, peer):  # lattice codes beyond +-2^21 steps
         k = int(self.rng.integers(1, 64))
         codes = np.full(k, 2**21 + int(self.rng.integers(1, 2**20)), np.int64) * self.pick((1, -1))
-        return self.forge(src, self._some_idx(k), codes.astype(np.int32), np.ones(k, np.int32), "lat", step=0.25)
+        return self.forge(src, self._some_idx(k), codes, np.ones(k, np.int32), "lat")
 
-    # control bodies (ack / snapshot_request, link_table)
+    # control bodies (ack, link_table)
     def _m_control_body(self, src, ch, peer):
         def mutate(b, e):
             field = self.pick(sorted(b) + ["extra"])
