@@ -4,8 +4,11 @@ Run: ``.venv/bin/python benchmarks/bench_codec.py`` (defaults: 1.9M rows x 2 fea
 HashGrid for the ScanNet scene0000 bounds at 0.02 m with 2^17-row levels, padded with hashed rows to --rows).
 Each round a "camera box" touches the grid the way rendering does: a spatially coherent block of every dense
 level and, through the hash, scattered rows of every hashed level (about --touch of all rows); touched values
-move by N(0, 1e-2) and their counters grow by 1..8. Timings are medians over rounds after --warmup rounds,
-as wall-clock and as this process's CPU time (the second is steadier on a shared machine).
+move by N(0, 1e-2) and their counters grow by 1..8. Per coding (quantize none / fp16 / lattice): the message
+of each version to a peer that acked the one before (what changed since), to a peer that acks every --lag versions,
+and the snapshot (every entry that differs from the initial map); encode (owed entries + encode) and decode times
+are medians over rounds after --warmup rounds, as wall-clock and as this process's CPU time (the second is steadier
+on a shared machine). The loss simulation drops every map and every ack with the given probability.
 ``raw`` is theta + counters as plain float32 + int32 (P * F * 8 bytes); every ratio is raw / message bytes.
 """
 
@@ -99,61 +102,75 @@ def median(xs: list[float]) -> float:
     return round(statistics.median(xs), 2) if xs else float("nan")
 
 
-def measure_deltas(grid: SyntheticGrid, versions: list, quantize: str, warmup: int, lag: int) -> dict:
-    """Delta against the previous version (its ack arrived), and size against ``lag`` versions back."""
-    cfg = CodecConfig(quantize=quantize)
-    cs, cr = Codec(cfg, KEY, 1), Codec(cfg, KEY, 2)
+def pair(cfg: CodecConfig, grid: SyntheticGrid) -> tuple[Codec, MapSender, MapMessage]:
+    """Agent 1's codec and MapSender for the grid's initial map."""
+    cs = Codec(cfg, KEY, 1)
     initial = message(0, grid.theta0, np.zeros_like(grid.theta0, dtype=np.int32))
-    sender, receiver = MapSender(cs, initial), MapReceiver(cr, initial)
+    return cs, MapSender(cs, initial), initial
+
+
+def measure_messages(grid: SyntheticGrid, versions: list, quantize: str, warmup: int, lag: int) -> dict:
+    """Each version to a peer that acked the one before, to a peer that acks every ``lag`` versions, snapshot."""
+    cfg = CodecConfig(quantize=quantize)
+    cs, sender, initial = pair(cfg, grid)
+    receiver = MapReceiver(Codec(cfg, KEY, 2), initial)
     lagging = MapReceiver(Codec(cfg, KEY, 3), initial)  # acks only every `lag` versions
-    sizes, lag_sizes, enc, dec, enc_cpu, dec_cpu = [], [], [], [], [], []
+    sizes, entries, lag_sizes, enc, dec, enc_cpu, dec_cpu = [], [], [], [], [], [], []
     for i, (version, theta, counters, _) in enumerate(versions):
-        msg = message(version, theta, counters)
-        data, e_ms, e_cpu = timed(lambda: sender.encode(2, msg))
+        sender.advance(message(version, theta, counters))  # coded once per version, for every peer
+        data, e_ms, e_cpu = timed(lambda: sender.encode(2, sender.owed(2).idx))
+        k = sender.last_entries
         _, d_ms, d_cpu = timed(lambda: receiver.decode(data, sender=1))
         sender.on_ack(cs.open(receiver.ack_for(1), sender=2))
-        lag_data = sender.encode(3, msg)
+        lag_data = sender.encode(3)
         lagging.decode(lag_data, sender=1)
         if version % lag == 0:
             sender.on_ack(cs.open(lagging.ack_for(1), sender=3))
         if i >= warmup:
             sizes.append(len(data))
+            entries.append(k)
             enc.append(e_ms), dec.append(d_ms), enc_cpu.append(e_cpu), dec_cpu.append(d_cpu)
-            if version % lag == 0:
+            if version % lag == 0:  # the shadow is at version - lag: everything since
                 lag_sizes.append(len(lag_data))
     snap, s_enc, s_enc_cpu = timed(sender.encode_snapshot)
     fresh = MapReceiver(Codec(cfg, KEY, 4), initial)  # a receiver that holds only the initial map
     _, s_dec, s_dec_cpu = timed(lambda: fresh.decode(snap, sender=1))
     return {
-        "delta": {"bytes": int(statistics.median(sizes)), "encode_ms": median(enc), "decode_ms": median(dec),
-                  "encode_cpu_ms": median(enc_cpu), "decode_cpu_ms": median(dec_cpu)},
-        f"delta_{lag}_versions_back": {"bytes": int(statistics.median(lag_sizes))},
+        "message": {"bytes": int(statistics.median(sizes)), "entries": int(statistics.median(entries)),
+                    "encode_ms": median(enc), "decode_ms": median(dec), "encode_cpu_ms": median(enc_cpu),
+                    "decode_cpu_ms": median(dec_cpu)},
+        f"message_{lag}_versions_since_ack": {"bytes": int(statistics.median(lag_sizes))} if lag_sizes else None,
         "snapshot": {"bytes": len(snap), "encode_ms": round(s_enc, 2), "decode_ms": round(s_dec, 2),
                      "encode_cpu_ms": round(s_enc_cpu, 2), "decode_cpu_ms": round(s_dec_cpu, 2)},
     }
 
 
 def measure_loss(grid: SyntheticGrid, versions: list, loss: float, seed: int) -> dict:
-    """One sender, one receiver; every map and every ack is lost with probability ``loss``; re-acks each round."""
+    """One sender, one receiver (default codec); every map and every ack is lost with probability ``loss``; the
+    receiver acks every round. Then one more version crosses, and its ack: what is still owed after that."""
     cfg = CodecConfig()
-    cs, cr = Codec(cfg, KEY, 1), Codec(cfg, KEY, 2)
-    initial = message(0, grid.theta0, np.zeros_like(grid.theta0, dtype=np.int32))
-    sender, receiver = MapSender(cs, initial), MapReceiver(cr, initial)
+    cs, sender, initial = pair(cfg, grid)
+    receiver = MapReceiver(Codec(cfg, KEY, 2), initial)
     rng = np.random.default_rng(seed)
-    sent = delivered = delta_base = 0
+    sent = entries = delivered = 0
     for version, theta, counters, _ in versions:
-        data = sender.encode(2, message(version, theta, counters))
-        sent += len(data)
-        delta_base += cs.open(data, sender=1).body["base"] > 0
+        sender.advance(message(version, theta, counters))
+        data = sender.encode(2)
+        sent, entries = sent + len(data), entries + sender.last_entries
         if rng.random() >= loss:
             receiver.decode(data, sender=1)
             delivered += 1
         ack = receiver.ack_for(1)
         if ack is not None and rng.random() >= loss:
             sender.on_ack(cs.open(ack, sender=2))
+    sender.advance(message(versions[-1][0] + 1, *versions[-1][1:3]))
+    receiver.decode(sender.encode(2), sender=1)
+    sender.on_ack(cs.open(receiver.ack_for(1), sender=2))
     n = len(versions)
     return {"loss": loss, "rounds": n, "delivered": delivered, "mean_bytes_sent": int(sent / n),
-            "share_of_deltas_against_a_recent_base": round(delta_base / n, 2)}
+            "mean_entries_sent": int(entries / n), "owed_after_one_delivered_round": int(sender.owed(2).idx.size),
+            "replica_equals_map_then": bool(np.array_equal(receiver.replica(1).theta.numpy().reshape(-1),
+                                                           sender.theta))}
 
 
 def main() -> None:
@@ -163,7 +180,7 @@ def main() -> None:
     parser.add_argument("--touch", type=float, default=0.10, help="share of rows one round touches")
     parser.add_argument("--rounds", type=int, default=10, help="rounds measured after the warm-up")
     parser.add_argument("--warmup", type=int, default=3)
-    parser.add_argument("--lag", type=int, default=5, help="acks every this many versions for the lagged delta")
+    parser.add_argument("--lag", type=int, default=5, help="the lagging peer acks every this many versions")
     parser.add_argument("--loss", type=float, nargs="*", default=[0.0, 0.5, 0.9], help="loss rates to simulate")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
@@ -179,11 +196,12 @@ def main() -> None:
     schemes: dict[str, dict] = {
         "raw": {"bytes": raw},
         "dense_zstd": {"bytes": len(dense_zstd), "encode_ms": round(z_ms, 2),
-                       "what": "theta + counters, byte planes, zstd level 1, no delta"},
+                       "what": "theta + counters, byte planes, zstd level 1, every entry"},
     }
-    for quantize, tag in (("none", "fp32"), ("fp16", "fp16")):
-        for name, result in measure_deltas(grid, versions, quantize, args.warmup, args.lag).items():
-            schemes[f"{name}_{tag}"] = result
+    for quantize, tag in (("none", "fp32"), ("fp16", "fp16"), ("lattice", "lattice")):
+        for name, result in measure_messages(grid, versions, quantize, args.warmup, args.lag).items():
+            if result is not None:
+                schemes[f"{name}_{tag}"] = result
     for result in schemes.values():
         result["ratio"] = round(raw / result["bytes"], 1)
     loss = [measure_loss(grid, versions, p, args.seed) for p in args.loss]

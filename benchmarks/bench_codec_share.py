@@ -1,7 +1,7 @@
 """The codec's share of an agent's iteration, next to the real mapping round; prints one JSON object.
 
 Run: ``.venv/bin/python benchmarks/bench_codec_share.py`` (cpu profile: ``--rays 512 -B 5``, the default; the
-issue's defaults: ``--rays 2048 -B 10``). About 2 minutes at the defaults (5 at 2048 rays) on one busy core.
+issue's defaults: ``--rays 2048 -B 10``). About 3 minutes at the defaults (6 at 2048 rays) on one busy core.
 
 Share (issue 5), per agent per round::
 
@@ -10,18 +10,17 @@ Share (issue 5), per agent per round::
 
 Agent 0 of a 3-agent team (complete graph, 2 peers) maps its share of the default synthetic room with the real
 :class:`Mapper` and :class:`UdonAgent` (default map: 16 levels, 2^16-row tables, 818688 x 2 parameters). Every
-round, as in ``udon sim``: its map is encoded for both peers (one ``MapSender``; peers on the same base share one
-message), each message crosses a link that delivers a share ``--success`` of what it is offered and the peer
-decodes it; each peer re-acks every round over a link of the same success rate. Deliveries are evenly spaced
-(every 1/success-th offer, the four links staggered) rather than drawn, so a window of a few dozen rounds already
-holds the long-run number of deliveries and bases. By symmetry the peers' decodes of agent 0's messages stand for
+round, as in ``udon sim``, through the peer protocol both drivers run (``udon_mesh.exchange.PeerProtocol``): its
+map is coded once and each peer gets the entries it is owed (with ``--budget``: the highest-priority ones that fit,
+Eq. 5 shares as for UDON), each message crosses a link that delivers a share ``--success`` of what it is offered
+and the peer decodes it; each peer acks every round over a link of the same success rate. Deliveries are evenly
+spaced (every 1/success-th offer, the four links staggered) rather than drawn, so a window of a few dozen rounds
+already holds the long-run number of deliveries. By symmetry the peers' decodes of agent 0's messages stand for
 what agent 0 decodes from them (same map sizes, same link), so "decode" sums the decodes of that round's delivered
-messages and "ack" the peers' two ``ack_for`` plus agent 0 opening the delivered acks. Rounds before
-``--warmup`` are not counted (early maps change few elements); shares are sums over the counted rounds (a round
-with a delivery costs more than the median round). CPU time is this process's (``time.process_time``) with
-``--threads`` torch threads (default 1, so mapping and codec are each one core's work); wall times and the load
-average are printed alongside.
-``--backend numpy`` measures the codec without its compiled kernels (CodecConfig.backend).
+messages and "ack" the peers' two acks plus agent 0 taking the delivered ones. Rounds before ``--warmup`` are not
+counted (early maps change few entries); shares are sums over the counted rounds (a round with a delivery costs
+more than the median round). CPU time is this process's (``time.process_time``) with ``--threads`` torch threads
+(default 1, so mapping and codec are each one core's work); wall times and the load average are printed alongside.
 """
 
 from __future__ import annotations
@@ -32,19 +31,19 @@ import os
 import platform
 import statistics
 import time
+from dataclasses import replace
 
 import numpy as np
 import torch
 
-from transport.codec import Codec, CodecConfig, MapReceiver, MapSender
-from dataclasses import replace
-
+from transport.codec import Codec, CodecConfig
 from udon_mesh.config import MapConfig
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import make_agent
 from transport.messages import MapMessage
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import SplitConfig, agent_frames
+from udon_mesh.exchange import CONTROL, MAP, PeerProtocol, Weights
 from udon_mesh.optim.mapper import Mapper
 
 KEY = b"benchmark-team-key-0123456789abcdef"
@@ -66,40 +65,39 @@ def timed(fn):
 
 
 class Team:
-    """Agent 0's ``MapSender`` and its two peers' ``MapReceiver`` for one quantize mode and link success rate."""
+    """Agent 0's peer protocol and its two peers' for one quantize mode, link success rate and budget."""
 
-    def __init__(self, quantize: str, success: float, initial: MapMessage, backend: str):
-        cfg = CodecConfig(quantize=quantize, backend=backend)
-        self.quantize, self.success = quantize, success
-        self.codec = Codec(cfg, KEY, 0)
-        self.sender = MapSender(self.codec, initial)
-        self.peers = {j: (Codec(cfg, KEY, j), MapReceiver(Codec(cfg, KEY, j), initial)) for j in PEERS}
+    def __init__(self, quantize: str, success: float, budget: int | None, initial: MapMessage, weights: Weights):
+        cfg = CodecConfig(quantize=quantize)
+        self.quantize, self.success, self.budget = quantize, success, budget
+        self.me = PeerProtocol(Codec(cfg, KEY, 0), initial, lambda peer: budget, weights)
+        self.peers = {j: PeerProtocol(Codec(cfg, KEY, j), initial) for j in PEERS}
         self.rows: list[dict] = []  # one per counted round
 
     def round(self, msg: MapMessage, delivered: dict, count: bool) -> None:
-        """Encode ``msg`` for both peers, deliver and decode, re-ack; ``delivered[(kind, j)]``: link draws."""
+        """Send ``msg`` to both peers, deliver and decode, ack; ``delivered[(kind, j)]``: link draws."""
         row = {"encode_cpu": 0.0, "decode_cpu": 0.0, "ack_cpu": 0.0, "encode_wall": 0.0, "decode_wall": 0.0,
-               "messages": 0, "decoded": 0, "bytes": []}
-        sent: dict[int, bytes] = {}
-        for j in PEERS:
-            data, cpu, wall = timed(lambda: self.sender.encode(j, msg))
-            row["encode_cpu"] += cpu
-            row["encode_wall"] += wall
-            row["messages"] += data not in sent.values()
-            row["bytes"].append(len(data))
-            sent[j] = data
-        for j in PEERS:
-            if delivered[("map", j)]:
-                _, cpu, wall = timed(lambda: self.peers[j][1].decode(sent[j], sender=0))
+               "decoded": 0, "bytes": [], "entries": [], "owed": []}
+        before = {j: self.me.peer(j).entries_sent for j in PEERS}
+        out, row["encode_cpu"], row["encode_wall"] = timed(lambda: self.me.maps(msg, PEERS))
+        for item in out:
+            stats = self.me.peer(item.peer)
+            row["bytes"].append(len(item.data))
+            row["entries"].append(stats.entries_sent - before[item.peer])
+            row["owed"].append(stats.entries_owed)
+            if delivered[("map", item.peer)]:
+                got, cpu, wall = timed(lambda: self.peers[item.peer].receive(0, MAP, item.data, 0.0))
+                assert got.message is not None, got.rejection
                 row["decode_cpu"] += cpu
                 row["decode_wall"] += wall
                 row["decoded"] += 1
-        for j in PEERS:  # every peer re-announces what it holds, every round
-            ack, cpu, _ = timed(lambda: self.peers[j][1].ack_for(0))
+        for j in PEERS:  # every peer acks what it holds, every round
+            acks, cpu, _ = timed(lambda: self.peers[j].acks([0]))
             row["ack_cpu"] += cpu
-            if ack is not None and delivered[("ack", j)]:
-                _, cpu, _ = timed(lambda: self.sender.on_ack(self.codec.open(ack, sender=j)))
-                row["ack_cpu"] += cpu
+            for ack in acks:
+                if delivered[("ack", j)]:
+                    _, cpu, _ = timed(lambda: self.me.receive(j, CONTROL, ack.data, 0.0))
+                    row["ack_cpu"] += cpu
         if count:
             self.rows.append(row)
 
@@ -110,6 +108,7 @@ class Team:
         return {
             "quantize": self.quantize,
             "success": self.success,
+            "budget_bytes": self.budget,
             "share": round(sum(codec) / sum(mapping_cpu), 4),
             "share_of_median_round": round(statistics.median(codec) / statistics.median(mapping_cpu), 4),
             "encode_cpu_ms_per_round": round(statistics.mean(r["encode_cpu"] for r in rows), 2),
@@ -117,9 +116,10 @@ class Team:
             "ack_cpu_ms_per_round": round(statistics.mean(r["ack_cpu"] for r in rows), 2),
             "encode_wall_ms_per_round": round(statistics.mean(r["encode_wall"] for r in rows), 2),
             "decode_cpu_ms_per_message": round(statistics.median(decodes), 2) if decodes else None,
-            "messages_per_round": round(statistics.mean(r["messages"] for r in rows), 2),
             "decoded_per_round": round(statistics.mean(r["decoded"] for r in rows), 2),
             "median_message_bytes": int(statistics.median(b for r in rows for b in r["bytes"])),
+            "median_entries_owed": int(statistics.median(o for r in rows for o in r["owed"])),
+            "median_entries_sent": int(statistics.median(e for r in rows for e in r["entries"])),
         }
 
 
@@ -130,9 +130,10 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=50, help="rounds run (agent 0 has 100 frames)")
     parser.add_argument("--warmup", type=int, default=30, help="first rounds not counted")
     parser.add_argument("--success", type=float, nargs="*", default=[0.05, 1.0], help="link success rates")
-    parser.add_argument("--modes", nargs="*", default=["none", "fp16", "lattice"], help="quantize modes")
+    parser.add_argument("--modes", nargs="*", default=["lattice", "none"], help="quantize modes")
+    parser.add_argument("--budget", type=int, nargs="*", default=[0, 64_000],
+                        help="bytes per map message (0: unlimited)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads of the mapping round")
-    parser.add_argument("--backend", default="auto", help="codec kernels: auto, cpp or numpy (CodecConfig.backend)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -141,7 +142,8 @@ def main() -> None:
     mapper = Mapper(replace(MapConfig(), mapper=replace(MapConfig().mapper, rays_per_step=args.rays)), dataset.bounds, grid_seed=0)
     agent = make_agent("udon", 0, mapper, ConsensusConfig(primal_steps=args.primal_steps))
     initial = MapMessage(0, 0, mapper.theta.detach().clone(), mapper.counters.clone())
-    teams = [Team(q, p, initial, args.backend) for p in args.success for q in args.modes]
+    weights = Weights(*agent.cfg.weight_bounds)  # UDON weighs by uncertainty: the budget's Eq. (5) priority
+    teams = [Team(q, p, b or None, initial, weights) for p in args.success for b in args.budget for q in args.modes]
     mapping_cpu, mapping_wall = [], []
     for r in range(args.rounds):
         count = r >= args.warmup
@@ -159,7 +161,6 @@ def main() -> None:
         "definition": "per agent per round: CPU(encode sent + decode received + acks) / CPU(local_step, B steps)",
         "map": {"rows": int(mapper.theta.shape[0]), "features": int(mapper.theta.shape[1])},
         "rays": args.rays, "B": args.primal_steps, "rounds": args.rounds, "warmup": args.warmup,
-        "codec_kernels": teams[0].sender._k.name if teams else None,  # "cpp" or "numpy"
         "mapping_cpu_ms_per_round": round(statistics.median(mapping_cpu), 1),
         "mapping_wall_ms_per_round": round(statistics.median(mapping_wall), 1),
         "results": [team.summary(mapping_cpu) for team in teams],

@@ -1,18 +1,21 @@
 """Map-message sizes of every codec scheme on real maps, and what the lossy schemes do to the map; prints JSON.
 
-Run: ``.venv/bin/python benchmarks/bench_compression.py`` (about 10 minutes on one busy core).
+Run: ``.venv/bin/python benchmarks/bench_compression.py`` (about 10 minutes on one busy core; the smallest run,
+``--frames 6 --steps-per-frame 1 --targets 6 --distances 1 5 --schemes none lattice:0.2:32 --eval-samples 20000``,
+takes about two).
 
 1. Train: one agent's share of the default synthetic room (agent 0 of 3, its first ``--frames`` frames) with the
    real :class:`Mapper`, ``--steps-per-frame`` primal steps per frame (one round = one frame, as in ``udon sim``),
    ``--rays`` rays per step, default grid. theta/counters are saved at the rounds the measurements need
    (cached in ``--cache``; a second run skips the training).
-2. Sizes: for every scheme, the encoded bytes of version T as a delta against version T - k (the receiver holds
-   T - k and acked it), for k in ``--distances``, and against version 0 (no ack ever arrived); encode and
-   decode wall-clock ms. ``raw`` = P * F * 4 bytes of theta + P * F * 4 bytes of counters (what RAMEN/UDON's
-   code sends); every ratio is raw / message bytes.
+2. Sizes: for every scheme, the encoded bytes of version T's unbudgeted message to a peer that holds version
+   T - k and acked it (the entries whose codes changed since), for k in ``--distances``, and of the whole-map
+   message to a peer that holds only the initial map (``vs_version_0``: no ack ever arrived); encode and decode
+   CPU ms. ``raw`` = P * F * 4 bytes of theta + P * F * 4 bytes of counters (what RAMEN/UDON's code sends);
+   every ratio is raw / message bytes.
 3. Quality: the map of the last round decoded through each lossy scheme, its error against the exact map (max,
    RMS, the documented bound), and the map meshed and scored like ``udon sim`` (Scorer on the agent's frames,
-   mesh voxel 0.04 m, 100000 samples) next to the exact map.
+   mesh voxel 0.04 m, ``--eval-samples`` samples) next to the exact map: ``completion_ratio_change``.
 """
 
 from __future__ import annotations
@@ -98,58 +101,19 @@ def cpu_ms(fn):
     return out, (time.process_time() - cpu) * 1e3, (time.perf_counter() - wall) * 1e3
 
 
-def measure_delta(cfg: CodecConfig, initial: MapMessage, base: tuple | None, target: tuple) -> dict:
-    """Bytes of ``target`` (version, theta, counters) as a delta against ``base`` (None: the receiver holds only
-    version 0), and the decoded map."""
+def measure_message(cfg: CodecConfig, initial: MapMessage, held: tuple | None, target: tuple) -> dict:
+    """Bytes of ``target``'s (version, theta, counters) unbudgeted message to a peer that holds ``held`` and acked
+    it (None: it holds only the initial map), the entries sent, CPU ms, and the map the peer then holds."""
     cs = Codec(cfg, KEY, 1)
     sender, receiver = MapSender(cs, initial), MapReceiver(Codec(cfg, KEY, 2), initial)
-    if base is not None:
-        receiver.decode(sender.encode(2, message(*base)), sender=1)
+    if held is not None:
+        sender.advance(message(*held))
+        receiver.decode(sender.encode(2), sender=1)
         sender.on_ack(cs.open(receiver.ack_for(1), sender=2))
-    data = sender.encode(2, message(*target))
-    return {"bytes": len(data), "nnz": cs.open(data, sender=1).body["nnz"], "decoded": receiver.decode(data, sender=1)}
-
-
-def measure_round(cfg: CodecConfig, initial: MapMessage, snaps: dict, versions: list[int], iterate) -> dict:
-    """One round of a sender with two peers in steady state, as in ``udon sim``: the newest of ``versions`` is
-    encoded for a peer that acked the previous one and for a peer that acked only the first (an older base, whose
-    full copy the sender built in an earlier round), after the earlier versions went out (so the undo log packs a
-    step, as every round); then each peer decodes its message. ``iterate()`` runs a round's B mapping steps; it is
-    timed right before the codec, and everything is the minimum CPU time of two repetitions (shared machine)."""
-    runs = []
-    for _ in range(2):
-        _, it_cpu, _ = cpu_ms(iterate)
-        cs = Codec(cfg, KEY, 1)
-        sender = MapSender(cs, initial)
-        near, far = MapReceiver(Codec(cfg, KEY, 2), initial), MapReceiver(Codec(cfg, KEY, 3), initial)
-        for v in versions[:-1]:
-            m = message(v, *snaps[v])
-            near.decode(sender.encode(2, m), sender=1)
-            far_data = sender.encode(3, m)
-            if v == versions[0]:
-                far.decode(far_data, sender=1)
-                sender.on_ack(cs.open(far.ack_for(1), sender=3))
-            sender.on_ack(cs.open(near.ack_for(1), sender=2))
-        msg = message(versions[-1], *snaps[versions[-1]])
-        (a, b), enc, _ = cpu_ms(lambda: (sender.encode(2, msg), sender.encode(3, msg)))
-        _, dec_near, _ = cpu_ms(lambda: near.decode(a, sender=1))
-        _, dec_far, _ = cpu_ms(lambda: far.decode(b, sender=1))
-        runs.append((it_cpu, enc, dec_near, dec_far))
-    it_cpu, enc, dec_near, dec_far = (min(r[i] for r in runs) for i in range(4))
-    return {"bases": [versions[-2], versions[0]], "iteration_cpu_ms": round(it_cpu, 1),
-            "encode_both_cpu_ms": round(enc, 1), "decode_near_cpu_ms": round(dec_near, 1),
-            "decode_far_cpu_ms": round(dec_far, 1),
-            # udon sim encodes for both peers every round; at 5% success each peer's map arrives 1 round in 20
-            "codec_share_of_iteration_at_5pct": round((enc + 0.1 * (dec_near + dec_far) / 2) / it_cpu, 3)}
-
-
-def iteration(dataset, frame: int, args: argparse.Namespace):
-    """A callable running one round's B primal steps on a mapper that has seen ``frame`` (after a warm-up)."""
-    mapper = Mapper(map_config(args.rays), dataset.bounds, grid_seed=0)
-    mapper.add_frame(dataset[frame])
-    for _ in range(3):
-        mapper.primal_step(None)
-    return lambda: [mapper.primal_step(None) for _ in range(args.steps_per_frame)]
+    data, enc, _ = cpu_ms(lambda: (sender.advance(message(*target)), sender.encode(2))[1])
+    decoded, dec, _ = cpu_ms(lambda: receiver.decode(data, sender=1))
+    return {"bytes": len(data), "nnz": sender.last_entries, "encode_cpu_ms": enc, "decode_cpu_ms": dec,
+            "decoded": decoded}
 
 
 def error_stats(name: str, cfg: CodecConfig, theta0: np.ndarray, exact: tuple, decoded: MapMessage) -> dict:
@@ -186,11 +150,13 @@ def main() -> None:
     parser.add_argument("--agents", type=int, default=3, help="the team size whose share of the room is used")
     parser.add_argument("--steps-per-frame", type=int, default=10, help="B, primal steps per round")
     parser.add_argument("--rays", type=int, default=512)
-    parser.add_argument("--distances", type=int, nargs="*", default=[1, 5, 20, 60], help="base distances k")
+    parser.add_argument("--distances", type=int, nargs="*", default=[1, 5, 20, 60],
+                        help="k: the peer holds (and acked) version T - k")
     parser.add_argument("--targets", type=int, nargs="*", default=[70, 100], help="versions T measured")
     parser.add_argument("--schemes", nargs="*", default=["none", "fp16", "lattice:0.05:1", "lattice:0.1:1",
                         "lattice:0.1:16", "lattice:0.2:16", "lattice:0.2:32", "lattice:0.3:32"],
                         help='"none", "fp16", "lattice:STEP[:COUNTER_STEP]"')
+    parser.add_argument("--eval-samples", type=int, default=100_000, help="Scorer samples of the meshed maps")
     parser.add_argument("--cache", default="/tmp/udon-bench-compression", help="folder for the trained maps")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
@@ -199,18 +165,16 @@ def main() -> None:
     dataset = open_dataset("synthetic-room")
     frames = agent_frames(len(dataset), args.agents, 0, SplitConfig())[: args.frames]
     last = max(args.targets)
-    round_versions = sorted({last - max(args.distances), last - 5, last - 1, last})  # see measure_round
-    bases = {t - k for t in args.targets for k in args.distances if t - k > 0}
-    rounds = sorted(bases | {*args.targets, *round_versions})
+    held = {t - k for t in args.targets for k in args.distances if t - k > 0}
+    rounds = sorted(held | set(args.targets))
     start = time.perf_counter()
     trained = train(args, dataset, frames, rounds)
     train_s = time.perf_counter() - start
     snaps, theta0 = trained["snapshots"], trained["theta0"]
     initial = MapMessage(1, 0, torch.from_numpy(theta0.copy()), torch.zeros(theta0.shape, dtype=torch.int32))
     raw = theta0.size * 8
-    iterate = iteration(dataset, frames[-1], args)
 
-    cfg_eval = EvalConfig(mesh_voxel=0.04, n_samples=100_000)
+    cfg_eval = EvalConfig(mesh_voxel=0.04, n_samples=args.eval_samples)
     scorer = Scorer(dataset, frames, cfg_eval)
     cfg_map = map_config(args.rays)
     grid_dim = cfg_map.grid.n_levels * cfg_map.grid.n_features
@@ -224,16 +188,20 @@ def main() -> None:
         for k in [*args.distances, 0]:
             per_target = []
             for t in args.targets:
-                base = None if k == 0 else (t - k, *snaps[t - k])
-                r = measure_delta(cfg, initial, base, (t, *snaps[t]))
-                per_target.append(r)
-                if k == 0 and t == last:
-                    decoded = r["decoded"]
+                if 0 < t - k:
+                    r = measure_message(cfg, initial, None if k == 0 else (t - k, *snaps[t - k]), (t, *snaps[t]))
+                    per_target.append(r)
+                    if k == 0 and t == last:
+                        decoded = r["decoded"]
+            if not per_target:
+                continue
             mean_bytes = statistics.mean(r["bytes"] for r in per_target)
             rows["vs_version_0" if k == 0 else f"k={k}"] = {
                 "bytes": [r["bytes"] for r in per_target], "ratio": round(raw / mean_bytes, 1),
-                "changed_share": [round(r["nnz"] / theta0.size, 3) for r in per_target]}
-        entry = {"deltas": rows, "round": measure_round(cfg, initial, snaps, round_versions, iterate)}
+                "changed_share": [round(r["nnz"] / theta0.size, 3) for r in per_target],
+                "encode_cpu_ms": [round(r["encode_cpu_ms"], 1) for r in per_target],
+                "decode_cpu_ms": [round(r["decode_cpu_ms"], 1) for r in per_target]}
+        entry = {"messages": rows}
         if cfg.quantize != "none":
             entry["error"] = error_stats(name, cfg, theta0, snaps[last], decoded)
             entry["scores"] = score(scorer, field, decoded.theta.numpy())
