@@ -36,6 +36,9 @@ def test_replays_stale_versions_and_a_new_epoch_that_restarts_from_the_initial_m
     assert same_bits(out.theta, want) and out.counters.reshape(-1).tolist() == [0, 0, 0, 2] + [0] * (N - 4)
     assert peek(r.ack_for(1))["body"]["held"] == [2] and r.version(1) == 2
     assert r.ack_for(4) is None and r.replica(4) is None and r.senders() == [1]
+    for v in range(3, 71):
+        r.decode(frame(body(idx=[v], values=[1], counters=[1], epoch=OTHER), version=v), sender=1)
+    assert peek(r.ack_for(1))["body"]["held"] == list(range(6, 71))  # the last 65 applied, oldest first
 
 
 def test_receiver_state_round_trip_with_and_without_the_same_life():
