@@ -303,7 +303,11 @@ def test_fuzzed_messages_raise_only_rejected():
             else:  # change the decompressed sections (random, zero or 0xFF bytes); a sound frame of the right size
                 raw = bytearray(zstandard.ZstdDecompressor().decompress(b["zstd"]))
                 for j in rng.integers(0, len(raw), int(rng.integers(1, 4))):
-                    raw[j] = int(rng.integers(0, 256)) if how == 3 else (0, 0xFF)[i // 5 % 2]
+                    if how == 3:
+                        raw[j] = int(rng.integers(0, 256))
+                    else:  # a run of zero or 0xFF bytes: gaps of 0, huge gaps, NaN exponents
+                        run = raw[j: j + int(rng.integers(1, 9))]
+                        raw[j: j + len(run)] = bytes([(0, 0xFF)[i // 5 % 2]]) * len(run)
                 b["zstd"] = zstd(bytes(raw))
             data = frame(b, env["version"])
         try:
