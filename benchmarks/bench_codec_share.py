@@ -37,10 +37,10 @@ import numpy as np
 import torch
 
 from transport.codec import Codec, CodecConfig
+from transport.messages import MapMessage
 from udon_mesh.config import MapConfig
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import make_agent
-from transport.messages import MapMessage
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import SplitConfig, agent_frames
 from udon_mesh.exchange import CONTROL, MAP, PeerProtocol, Weights

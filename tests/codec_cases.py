@@ -8,11 +8,11 @@ import itertools
 import numpy as np
 import pytest
 import torch
+from wire_doc import envelope, fingerprint, map_body
+from wire_doc import frame as doc_frame
 
 from transport.codec import Codec, CodecConfig, MapReceiver, Rejected
 from transport.messages import MapMessage
-from wire_doc import envelope, fingerprint, map_body
-from wire_doc import frame as doc_frame
 
 KEY = b"map-codec-test-key-0123456789abcdef"
 P, F = 64, 2

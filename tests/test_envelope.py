@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import msgpack
 import pytest
-
 from codec_cases import rejected
-from transport.codec import CONTROL_SCHEMAS, KINDS, Codec, CodecConfig, Rejected, RejectionLog, load_team_key
-from udon_common.errors import ConfigError
 from wire_doc import envelope, sign
 from wire_doc import frame as doc_frame
+
+from transport.codec import CONTROL_SCHEMAS, KINDS, Codec, CodecConfig, Rejected, RejectionLog, load_team_key
+from udon_common.errors import ConfigError
 
 pytestmark = pytest.mark.timeout(60)
 

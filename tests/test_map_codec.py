@@ -14,13 +14,41 @@ import numpy as np
 import pytest
 import torch
 import zstandard
+from codec_cases import (
+    EPOCH,
+    INIT,
+    KEY,
+    OTHER,
+    F,
+    N,
+    P,
+    body,
+    change,
+    frame,
+    initial,
+    message,
+    receiver,
+    rejected,
+    same_bits,
+    state,
+    theta0_of,
+)
+from wire_doc import (
+    counter_view,
+    fingerprint,
+    fp16_view,
+    lattice_codes,
+    lattice_view,
+    peek,
+    read_map,
+    rle,
+    sections,
+    unzigzag,
+    zstd,
+)
 
-from codec_cases import (EPOCH, INIT, KEY, N, OTHER, F, P, body, change, frame, initial, message, receiver, rejected,
-                         same_bits, state, theta0_of)
 from transport.codec import REASONS, Codec, CodecConfig, MapSender, Rejected
 from transport.messages import MapMessage
-from wire_doc import (counter_view, fingerprint, fp16_view, lattice_codes, lattice_view, peek, read_map, rle,
-                      sections, unzigzag, zstd)
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -10,12 +10,27 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from codec_cases import (
+    EPOCH,
+    KEY,
+    OTHER,
+    F,
+    N,
+    P,
+    body,
+    frame,
+    initial,
+    message,
+    receiver,
+    rejected,
+    same_bits,
+    state,
+    theta0_of,
+)
+from wire_doc import counter_view, peek, read_map
 
-from codec_cases import (EPOCH, KEY, N, OTHER, F, P, body, frame, initial, message, receiver, rejected, same_bits,
-                       state, theta0_of)
 from transport.codec import Codec, CodecConfig, MapReceiver, MapSender, Rejected
 from udon_common.errors import CheckpointError
-from wire_doc import counter_view, peek, read_map
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -211,7 +226,7 @@ def test_any_loss_reordering_or_duplication_never_corrupts_a_replica(name):
                 post(a, 1, now)
     # then a link that delivers: each peer's copy reaches the sender's coded map, and then nothing is owed
     for p, r in peers.items():
-        for extra in range(3 if share is None else 40):
+        for _ in range(3 if share is None else 40):
             tick[0] += 1.0
             version += 1
             sender.advance(message(version, theta, counters))

@@ -13,22 +13,22 @@ reason the agent must count it under; a message the agent would accept is never 
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Iterator
 
 import msgpack
 import numpy as np
 import torch
+from wire_doc import TAG, VALUE_BYTES, resign, rle, sections, sign, zstd
 
 from transport import keys
 from transport.codec import Codec, MapReceiver, MapSender, Rejected
 from transport.link import LinkTable
+from transport.messages import MapMessage
 from transport.node import BENIGN
 from udon_mesh.agent.config import TeamConfig
-from transport.messages import MapMessage
 from udon_mesh.errors import UdonError
 from udon_mesh.exchange import PeerProtocol
-from wire_doc import TAG, VALUE_BYTES, resign, rle, sections, sign, zstd
 
 AGENT = 0  # the agent under fuzz
 OPERATOR = keys.OPERATOR_ID  # link tables are signed (and their rejections booked) as udon-link
