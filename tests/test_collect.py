@@ -165,7 +165,7 @@ def test_dataset_without_ground_truth_skips_metrics_and_says_so(tmp_path):
     maps = [AgentMap(i, 5, 5, 1, mapper.theta.detach().clone(), mapper.counters.clone(), "test", time.time())
             for i in range(N_AGENTS)]
     collector = Collector(TeamView.from_team_config(team), NoGroundTruth(ds, range(len(ds)), name="no-gt"),
-                          tmp_path / "out", EvalConfig(mesh_voxel=0.1))
+                          tmp_path / "out", EvalConfig(protocol="fast", mesh_voxel=0.1))
     result = collector.write(maps, source="test")
     assert result.rows == {} and result.metrics["has_ground_truth"] is False and result.metrics["fused"] is None
     assert any("no ground-truth mesh: metrics skipped" in n for n in result.notes)

@@ -12,7 +12,8 @@ from PIL import Image
 
 from udon_mesh.data.frame import Intrinsics, SceneBounds
 from udon_mesh.errors import ConfigError, DataError
-from udon_mesh.evaluation.culling import cull_mesh, render_depth
+from udon_mesh.evaluation.culling import cull_mesh
+from udon_mesh.evaluation.zbuffer import render_depth
 from udon_mesh.evaluation.meshing import extract_mesh, grid_shape, save_ply
 from udon_mesh.evaluation.metrics import point_metrics, reconstruction_metrics, sample_surface
 from udon_mesh.evaluation.pictures import render_mesh_grid, render_mesh_picture

@@ -12,7 +12,7 @@ import trimesh
 from PIL import Image
 from rich.console import Console
 
-from udon_mesh.errors import DataError
+from udon_mesh.errors import ConfigError, DataError
 from udon_mesh.evaluation.plots import (
     auto_scale,
     bar_chart,
@@ -38,7 +38,7 @@ METHODS = ["none", "cadmm", "macim", "ramen", "udon", "centralized"]
 def table_rows(markdown: str) -> dict[str, list[str]]:
     """Markdown table -> {first cell: other cells}, header and rule lines dropped."""
     rows = {}
-    for line in markdown.splitlines()[2:]:
+    for line in (x for x in markdown.splitlines()[2:] if x.startswith("|")):
         cells = [c.strip() for c in re.split(r"(?<!\\)\|", line)[1:-1]]
         rows[cells[0]] = cells[1:]
     return rows
@@ -75,7 +75,9 @@ def test_metrics_markdown_bolds_best_per_column_and_formats_values():
         "udon": {"artifacts_cm": (2.0, 0.5), "holes_cm": None, "completion_ratio": 91.234},
         "none": {"artifacts_cm": None, "holes_cm": 9.5, "completion_ratio": 91.2349},
     }
-    md = metrics_markdown(rows)
+    md = metrics_markdown(rows, protocol="coslam")
+    table, caption = md.split("\n\n")
+    assert caption.startswith("Scored under the `coslam` protocol: Co-SLAM")
     header = md.splitlines()[0]
     assert "Artifacts (cm) ↓" in header and "Holes (cm) ↓" in header and "Completion ratio (%) ↑" in header
     cells = table_rows(md)
@@ -83,13 +85,13 @@ def test_metrics_markdown_bolds_best_per_column_and_formats_values():
     assert cells["udon"] == ["**2.00 ± 0.50**", "—", "**91.23**"]  # lowest artifacts, highest completion
     assert cells["none"] == ["—", "9.50", "**91.23**"]  # a tie as printed: both bold
     # every line has the same width, so the table also lines up in a plain text viewer
-    assert len({len(line) for line in md.splitlines()}) == 1
+    assert len({len(line) for line in table.splitlines()}) == 1
 
 
 def test_metrics_markdown_with_mean_std_rows_reports_missing_runs():
     runs = [{"artifacts_cm": a, "holes_cm": h, "completion_ratio": c}
             for a, h, c in ((1.0, 2.0, 50.0), (None, None, 0.0), (3.0, 4.0, 70.0))]
-    md = metrics_markdown({"udon": mean_std(runs), "single": {"artifacts_cm": 5.0}})
+    md = metrics_markdown({"udon": mean_std(runs), "single": {"artifacts_cm": 5.0}}, protocol="fast")
     cells = table_rows(md)
     assert cells["udon"][0] == "**2.00 ± 1.00** (1/3 missing)"
     assert cells["udon"][2] == "40.00 ± 29.44"  # the empty run's 0.0 counts; alone in its column: not bold
@@ -98,10 +100,12 @@ def test_metrics_markdown_with_mean_std_rows_reports_missing_runs():
 
 def test_metrics_table_without_competition_bolds_nothing_and_escapes_pipes():
     md = metrics_markdown({"agent|0": {"artifacts_cm": 1.0, "holes_cm": 2.0, "completion_ratio": 3.0}},
-                          name_header="Agent")
+                          name_header="Agent", protocol="nice-slam")
     assert "**" not in md and "agent\\|0" in md and md.startswith("| Agent")
     with pytest.raises(ValueError, match="unknown metric 'accuracy'"):
-        metrics_markdown({"a": {}}, keys=("accuracy",))
+        metrics_markdown({"a": {}}, keys=("accuracy",), protocol="coslam")
+    with pytest.raises(ConfigError, match="unknown evaluation protocol 'icp'; use one of: coslam, nice-slam, fast"):
+        metrics_markdown({"a": {}}, protocol="icp")
 
 
 def test_edges_markdown_and_rich_tables():
@@ -122,8 +126,11 @@ def test_edges_markdown_and_rich_tables():
 
     console = Console(width=200, record=True, color_system=None)
     console.print(edges_rich_table(edges, title="links"))
-    console.print(metrics_rich_table({"udon [bold]": {"artifacts_cm": 1.0}, "x": {"artifacts_cm": 2.0}}))
+    console.print(metrics_rich_table({"udon [bold]": {"artifacts_cm": 1.0}, "x": {"artifacts_cm": 2.0}},
+                                     protocol="fast"))
     text = console.export_text()
+    words = " ".join(text.split())  # the caption wraps at the table's width
+    assert "Scored under the `fast` protocol" in words and "not with published numbers" in words
     assert "links" in text and "1.23 MB" in text and "never" in text
     assert "udon [bold]" in text  # names are text, never rich markup
 
@@ -205,6 +212,7 @@ def test_write_report_sections_and_relative_images(tmp_path):
         title="Team run",
         metrics={"agent 0": {"artifacts_cm": 2.0, "holes_cm": 3.0, "completion_ratio": 70.0},
                  "fused": {"artifacts_cm": 1.0, "holes_cm": None, "completion_ratio": 90.0}},
+        protocol="coslam",
         edges=[{"src": 0, "dst": 1, "policy": "up p=1 unlimited 0ms", "offered": 3, "delivered": 3, "dropped": 0,
                 "rejected": 0, "bytes": 2048, "last_contact_s": 0.5}],
         losses={"agent 0": {"reconstruction": [1.0, 0.5, 0.2], "dual": [0.0, -1.0, -100.0], "l2": [1.0, 0.1, 0.01]}},
@@ -223,6 +231,7 @@ def test_write_report_sections_and_relative_images(tmp_path):
         assert section in lines, section
     assert re.search(r"^\| fused +\| +\*\*1\.00\*\* \| +— \| +\*\*90\.00\*\* \|$", text, re.M)
     assert "2.05 kB" in text
+    assert "Scored under the `coslam` protocol" in text
     assert "- two lines\n  of text" in text
 
     links = image_links(text)
@@ -243,10 +252,11 @@ def test_write_report_sections_and_relative_images(tmp_path):
 
 
 def test_write_report_minimal_and_bad_extra_image(tmp_path):
-    text = write_report(tmp_path, title="Empty", metrics={}, edges=[], losses=None, meshes=None).read_text()
+    text = write_report(tmp_path, title="Empty", metrics={}, protocol="fast", edges=[], losses=None,
+                        meshes=None).read_text()
     assert "No metrics." in text and "No edges." in text
     assert "## Loss curves" not in text and "## Meshes" not in text and image_links(text) == []
     assert not (tmp_path / "figures").exists()
     with pytest.raises(DataError, match="not a file"):
-        write_report(tmp_path, title="x", metrics={}, edges=None, losses=None, meshes=None,
+        write_report(tmp_path, title="x", metrics={}, protocol="fast", edges=None, losses=None, meshes=None,
                      extra_images={"missing": tmp_path / "nope.png"})

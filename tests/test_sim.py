@@ -37,7 +37,7 @@ def tiny(tmp_path_factory):
 
 def cfg_for(map_cfg, method, **kw):
     base = dict(method=method, n_agents=3, success_rate=0.5, seed=1, consensus=ConsensusConfig(primal_steps=1),
-                map=map_cfg, eval=EvalConfig(mesh_voxel=0.2, n_samples=2000, cull_stride=3))
+                map=map_cfg, eval=EvalConfig(protocol="fast", mesh_voxel=0.2, n_samples=2000, cull_stride=3))
     base.update(kw)
     return SimConfig(**base)
 

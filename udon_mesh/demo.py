@@ -406,7 +406,7 @@ def _collect(cfg: DemoConfig, team_cfg: TeamConfig, config: Path, dataset: RGBDD
     if not maps:
         raise NoAgentsError("no agent served a snapshot or wrote a checkpoint; see the agents' logs")
     section = load_collect_section(config)
-    eval_cfg = EvalConfig(mesh_voxel=section.mesh_voxel or EvalConfig.mesh_voxel,
+    eval_cfg = EvalConfig(protocol=section.protocol or EvalConfig.protocol, mesh_voxel=section.mesh_voxel,
                           n_samples=section.n_samples or EvalConfig.n_samples)
     collector = Collector(TeamView.from_team_config(team_cfg), dataset, config.parent, eval_cfg)
     line.say("udon demo: scoring the maps and writing the report")

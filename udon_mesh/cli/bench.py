@@ -12,6 +12,7 @@ from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
 from udon_mesh.consensus.config import SILENT_EDGES
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.errors import UdonError
+from udon_mesh.evaluation.protocols import check_protocol
 from udon_mesh.sim.experiments import EXPERIMENTS, PROFILES, run_experiment
 
 
@@ -28,6 +29,8 @@ def bench_command(
                                      "here: these are the paper's experiments) or anchor (our default elsewhere: a "
                                      "silent edge keeps its quadratic term towards the peer's last received map; "
                                      "udon sim --help). Use its own --out: the tables still say 'udon'."),
+    protocol: str = typer.Option(None, "--protocol", help="Evaluation protocol: coslam, nice-slam or fast (default: "
+                                 "the profile's: coslam, quick: fast; docs/evaluation.md)."),
     dataset: str = typer.Option("synthetic-room", "--dataset", "-d", help="Dataset (default: the built-in scene)."),
     out: Path = typer.Option(Path("runs/bench"), "--out", "-o", help="Output folder."),
     resume: bool = typer.Option(False, "--resume", help="Reuse runs already finished in the output folder with the "
@@ -50,7 +53,7 @@ def bench_command(
         prof = replace(prof, extra_rounds=extra_rounds)
     if silent_edges not in SILENT_EDGES:
         raise UdonError(f"--silent-edges must be one of {', '.join(SILENT_EDGES)}, got {silent_edges!r}")
-    prof = replace(prof, silent_edges=silent_edges)
+    prof = replace(prof, silent_edges=silent_edges, protocol=check_protocol(protocol or prof.protocol))
     ds = open_dataset(dataset, config_path=default_config_path(config),
                       synthetic_kwargs=prof.synthetic if dataset == "synthetic-room" else None)
     console = Console(stderr=True)

@@ -38,20 +38,23 @@ def collect_command(
         "Default: transport.connect plus the listen endpoints of every agents entry of agents.toml."),
     listen: list[str] = typer.Option(
         None, "--listen", "-l", help="Endpoint this collector listens on (repeatable). Default: tcp/127.0.0.1:0."),
-    mesh_voxel: float = typer.Option(None, "--mesh-voxel", help="Marching-cubes voxel size in metres (default 0.04)."),
+    protocol: str = typer.Option(None, "--protocol", help="Evaluation protocol: coslam, nice-slam or fast (default: "
+                                 "collect.protocol of agents.toml, else coslam; docs/evaluation.md)."),
+    mesh_voxel: float = typer.Option(None, "--mesh-voxel", help="Marching-cubes voxel size in metres (default: the protocol's)."),
     samples: int = typer.Option(None, "--samples", help="Surface samples per mesh for the metrics (default 200000)."),
     no_report: bool = typer.Option(False, "--no-report", help="Skip report.md and its pictures."),
 ) -> None:
     """Fetch every agent's map, write meshes/agent_<id>.ply, meshes/fused.ply, metrics.json and report.md."""
     team = load_team_config(default_config_path(config))
     cfg = CollectConfig(team=team, dataset=dataset, out=out, checkpoints=from_checkpoints, listen=tuple(listen or ()),
-                        connect=tuple(connect or ()), watch_s=watch, timeout_s=timeout, mesh_voxel=mesh_voxel,
+                        connect=tuple(connect or ()), watch_s=watch, timeout_s=timeout, protocol=protocol, mesh_voxel=mesh_voxel,
                         n_samples=samples, report=not no_report)
     console = Console()
 
     def show(result: CollectResult) -> None:
         if result.rows:
-            console.print(metrics_rich_table(result.rows, name_header="Map", title=f"team {result.metrics['team']}"))
+            console.print(metrics_rich_table(result.rows, name_header="Map", title=f"team {result.metrics['team']}",
+                                             protocol=result.metrics["protocol"]))
         for note in result.notes:
             eprint(f"note: {note}")
         console.print(f"meshes: {', '.join(str(p) for p in result.meshes.values())}\n"

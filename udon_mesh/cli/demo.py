@@ -39,7 +39,8 @@ def demo_command(
         c = result.collected
         if c.rows:
             console.print(metrics_rich_table(c.rows, name_header="Map", title=f"udon demo: {agents} agents, {method}, "
-                                             f"{100 * success_rate:g}% success, {cfg.mapping_s:g} s"))
+                                             f"{100 * success_rate:g}% success, {cfg.mapping_s:g} s",
+                                             protocol=c.metrics["protocol"]))
         for note in c.notes:
             eprint(f"note: {note}")
         console.print("meshes: " + ", ".join(str(p) for p in c.meshes.values()))

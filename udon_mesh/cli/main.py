@@ -10,6 +10,7 @@ from rich.console import Console
 from udon_mesh.cli import bench as bench_cli
 from udon_mesh.cli import data as data_cli
 from udon_mesh.cli import demo as demo_cli
+from udon_mesh.cli import eval as eval_cli
 from udon_mesh.cli import sim as sim_cli
 from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
 from udon_mesh.cli.map import MapRunConfig, run as run_map
@@ -26,6 +27,7 @@ app.add_typer(data_cli.app, name="data")
 sim_cli.register(app)
 bench_cli.register(app)
 demo_cli.register(app)
+eval_cli.register(app)
 
 
 @app.command("map")
@@ -38,7 +40,8 @@ def map_command(
     steps_per_frame: int = typer.Option(10, "--steps-per-frame", help="Primal steps per streamed frame."),
     final_steps: int = typer.Option(0, "--final-steps", help="Extra steps over the keyframe rays at the end."),
     rays: int = typer.Option(None, "--rays", help="Rays per step (default 2048, Co-SLAM)."),
-    mesh_voxel: float = typer.Option(0.04, "--mesh-voxel", help="Marching-cubes voxel size in metres."),
+    protocol: str = typer.Option("coslam", "--protocol", help="Evaluation protocol: coslam, nice-slam or fast."),
+    mesh_voxel: float = typer.Option(None, "--mesh-voxel", help="Marching-cubes voxel size in metres (default: the protocol's)."),
     no_cull: bool = typer.Option(False, "--no-cull", help="Score against the whole GT mesh (no frustum/occlusion culling)."),
     kind: str = typer.Option(None, "--kind", help="Layout of a dataset folder (default: detected)."),
     downscale: float = typer.Option(None, "--downscale", help="Shrink images and intrinsics (e.g. 4 for real data on CPU)."),
@@ -54,7 +57,7 @@ def map_command(
     cfg = MapRunConfig(
         dataset=dataset, out=str(out), frames=frames, stride=stride, steps_per_frame=steps_per_frame,
         final_steps=final_steps, threads=threads, config_path=str(config_path) if config_path else None, kind=kind,
-        downscale=downscale, map=map_cfg, eval=EvalConfig(mesh_voxel=mesh_voxel, cull_gt="none" if no_cull else "frustum+occlusion"),
+        downscale=downscale, map=map_cfg, eval=EvalConfig(protocol=protocol, mesh_voxel=mesh_voxel, cull_gt=not no_cull),
     )
     ds = open_dataset(dataset, config_path=config_path, kind=kind, downscale=downscale)
     result = run_map(cfg, ds)
@@ -62,7 +65,7 @@ def map_command(
     if result["has_ground_truth"]:
         console.print(
             f"artifacts {result['artifacts_cm']:.2f} cm | holes {result['holes_cm']:.2f} cm | "
-            f"completion {result['completion_ratio']:.1f} % | {result['iterations']} iterations in {result['wall_s']:.0f} s"
+            f"completion {result['completion_ratio']:.1f} % ({protocol} protocol) | {result['iterations']} iterations in {result['wall_s']:.0f} s"
         )
     else:
         console.print(f"no ground-truth mesh for {dataset}: wrote the mesh only ({result['iterations']} iterations)")

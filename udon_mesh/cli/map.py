@@ -86,6 +86,7 @@ def run(cfg: MapRunConfig, dataset: RGBDDataset, progress: bool = True) -> dict:
         "train_s": round(train_s, 2),
         "ms_per_iteration": round(1000 * train_s / max(1, mapper.steps), 2),
         "has_ground_truth": metrics is not None,
+        "protocol": cfg.eval.protocol,
     }
     (out / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
     (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")

@@ -86,7 +86,9 @@ def sim_command(
                                        "which steps it took; a step the peer did not take is undone). Needs "
                                        "--schedule synchronous."),
     rays: int = typer.Option(None, "--rays", help="Rays per primal step (default 2048)."),
-    mesh_voxel: float = typer.Option(0.04, "--mesh-voxel", help="Marching-cubes voxel size in metres."),
+    protocol: str = typer.Option("coslam", "--protocol", help="Evaluation protocol: coslam, nice-slam or fast "
+                                 "(docs/evaluation.md)."),
+    mesh_voxel: float = typer.Option(None, "--mesh-voxel", help="Marching-cubes voxel size in metres (default: the protocol's)."),
     decoders: Path = typer.Option(None, "--decoders", help="Decoder file (default: packaged)."),
     out: Path = typer.Option(Path("runs/sim"), "--out", "-o", help="Output folder."),
     no_report: bool = typer.Option(False, "--no-report", help="Skip report.md and its pictures."),
@@ -107,7 +109,7 @@ def sim_command(
         extra_rounds=extra_rounds, seed=seed, quantize=quantize,
         consensus=ConsensusConfig(rho=rho, primal_steps=primal_steps, silent_edges=silent_edges,
                                   matched_steps=matched_steps), map=map_cfg,
-        eval=EvalConfig(mesh_voxel=mesh_voxel),
+        eval=EvalConfig(protocol=protocol, mesh_voxel=mesh_voxel),
     )
     ds = open_dataset(dataset, config_path=config_path, downscale=downscale)
     if frames is not None or stride != 1:
@@ -118,7 +120,8 @@ def sim_command(
     rows["mean"] = metrics["mean"]
     if agents > 1 and method != "centralized":
         rows["fused"] = metrics["fused"]
-    Console().print(metrics_rich_table(rows, name_header="Map", title=f"{method}, {agents} agents, {100 * success_rate:g}% success"))
+    Console().print(metrics_rich_table(rows, name_header="Map", title=f"{method}, {agents} agents, {100 * success_rate:g}% success",
+                                       protocol=cfg.eval.protocol))
     Console().print(
         f"messages {metrics['messages_delivered']}/{metrics['messages_sent']} delivered, "
         f"{metrics['bytes_sent'] / 1e6:.2f} MB sent ({metrics['compression_vs_raw_fp32']}x smaller than raw fp32)\n"

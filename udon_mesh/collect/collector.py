@@ -46,6 +46,7 @@ from udon_mesh.errors import ConfigError
 from udon_mesh.evaluation.evaluate import EvalConfig, Scorer
 from udon_mesh.evaluation.meshing import save_ply
 from udon_mesh.evaluation.plots import atomic_output
+from udon_mesh.evaluation.protocols import PROTOCOLS, check_protocol
 from udon_mesh.evaluation.report import write_report
 from udon_mesh.evaluation.tables import mean_std
 from udon_mesh.map.decoders import Decoders, load_decoders
@@ -201,6 +202,7 @@ class Collector:
         metrics = {
             "team": self.view.name, "method": self.view.method, "n_agents": self.view.n_agents,
             "dataset": self.dataset.name, "source": source, "collected_at": time.time(),
+            "protocol": self.eval_cfg.protocol,
             "has_ground_truth": has_gt, "agents": per_agent,
             "mean": {k: stats[k].mean for k in METRICS} if has_gt else None,
             "std": {k: stats[k].std for k in METRICS} if has_gt else None,
@@ -228,7 +230,8 @@ class Collector:
             say("writing the report")
             title = title or (f"udon-collect: team {self.view.name}, {self.view.method}, {len(maps)} of "
                               f"{self.view.n_agents} agents ({source})")
-            report = write_report(self.out, title=title, metrics=rows, edges=edges, losses=losses, meshes=meshes,
+            report = write_report(self.out, title=title, metrics=rows, protocol=self.eval_cfg.protocol, edges=edges,
+                                  losses=losses, meshes=meshes,
                                   trajectories=self._trajectories(maps), notes=[_progress_note(maps)] + notes)
         return CollectResult(metrics, rows, paths, metrics_path, report, notes)
 
@@ -284,12 +287,15 @@ class CollectSection:
     out: str | None = None  # output folder (relative to agents.toml); None: runs/<team>/collect
     dataset: str | None = None  # dataset the agents map; None: the checkpoints' dataset, else synthetic-room
     timeout_s: float = 10.0  # seconds to wait for agents and for each snapshot answer
-    mesh_voxel: float | None = None  # marching-cubes voxel in metres; None: EvalConfig's 0.04
+    protocol: str | None = None  # evaluation protocol (docs/evaluation.md); None: EvalConfig's coslam
+    mesh_voxel: float | None = None  # marching-cubes voxel in metres; None: the protocol's (coslam 0.02)
     n_samples: int | None = None  # surface samples per mesh for the metrics; None: EvalConfig's 200000
 
     def __post_init__(self) -> None:
         if not self.timeout_s > 0:
             raise ValueError(f"timeout_s must be > 0 seconds, got {self.timeout_s}")
+        if self.protocol is not None and self.protocol not in PROTOCOLS:
+            raise ValueError(f"unknown protocol {self.protocol!r}; use one of: {', '.join(PROTOCOLS)}")
         if self.mesh_voxel is not None and not self.mesh_voxel > 0:
             raise ValueError(f"mesh_voxel must be > 0 metres, got {self.mesh_voxel}")
         if self.n_samples is not None and self.n_samples < 1:
@@ -324,13 +330,16 @@ class CollectConfig:
     connect: tuple[str, ...] = ()  # endpoints of running agents; () = transport.connect + [[agents]] listen
     watch_s: float | None = None  # refresh every this many seconds until interrupted; None: collect once
     timeout_s: float | None = None  # seconds to wait for agents to appear and to answer a snapshot query
-    mesh_voxel: float | None = None  # marching-cubes voxel, metres (EvalConfig: 0.04)
+    protocol: str | None = None  # evaluation protocol; else [collect] protocol, else EvalConfig's coslam
+    mesh_voxel: float | None = None  # marching-cubes voxel, metres (default: the protocol's)
     n_samples: int | None = None  # surface samples per mesh for the metrics (EvalConfig: 200000)
     report: bool = True  # write report.md and its pictures
 
     def __post_init__(self) -> None:
         if self.watch_s is not None and not self.watch_s > 0:
             raise ConfigError(f"--watch must be a positive number of seconds, got {self.watch_s}")
+        if self.protocol is not None:
+            check_protocol(self.protocol)
         if self.timeout_s is not None and not self.timeout_s > 0:
             raise ConfigError(f"--timeout must be a positive number of seconds, got {self.timeout_s}")
         if self.mesh_voxel is not None and not self.mesh_voxel > 0:
@@ -355,7 +364,8 @@ def _resolve(cfg: CollectConfig, team: TeamConfig) -> _Resolved:
     base = EvalConfig()
     out = cfg.out or (Path(section.out) if section.out else Path("runs") / team.name / "collect")
     return _Resolved(team, cfg.dataset or section.dataset, Path(out), cfg.timeout_s or section.timeout_s,
-                     replace(base, mesh_voxel=cfg.mesh_voxel or section.mesh_voxel or base.mesh_voxel,
+                     replace(base, protocol=cfg.protocol or section.protocol or base.protocol,
+                             mesh_voxel=cfg.mesh_voxel or section.mesh_voxel or base.mesh_voxel,
                              n_samples=cfg.n_samples or section.n_samples or base.n_samples))
 
 

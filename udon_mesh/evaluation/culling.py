@@ -1,20 +1,21 @@
-"""Cull a ground-truth mesh to the part a trajectory could observe, before scoring (as Co-SLAM evaluates).
+"""Culling rules: the part of a mesh a trajectory could observe, kept before scoring.
 
-Method (``mode="frustum+occlusion"``):
+Three rules, one per evaluation protocol (``protocols.py``):
 
-1. Large faces are bisected until every edge is at most ``max_edge`` metres (``trimesh.remesh.subdivide_to_size``)
-   so that culling is fine-grained on big walls; vertex colours are interpolated onto the new vertices.
-2. For every ``stride``-th pose, each vertex is projected with the pinhole ``intrinsics`` (OpenCV axes). It is
-   *in the frustum* when ``near < z < max_depth`` and its projection falls on the image (pixel centres at
-   integer coordinates, so ``-0.5 <= u < W - 0.5``).
-3. With occlusion, an in-frustum vertex is *observed* only when ``z <= depth[v, u] + eps`` at its nearest pixel.
-   ``depth`` is the frame's depth map (``depth_fn(i)``, where a missing measurement, 0, observes nothing) or,
-   when ``depth_fn`` is None, a z-buffer of the input mesh itself rendered from that pose by
-   :func:`render_depth` (double-sided, exact perspective depth, triangles clipped at the near plane).
-4. A face is kept when at least one of its three vertices is observed in at least one frame (the Co-SLAM
-   convention, ``obs1 | obs2 | obs3``); unreferenced vertices are dropped.
-
-``mode="frustum"`` skips step 3; ``mode="none"`` returns the input mesh unchanged.
+- :func:`cull_mesh` (the ``fast`` protocol's GT culling): vertices observed by the frames' *sensor depth*.
+  1. Large faces are bisected until every edge is at most ``max_edge`` metres
+     (``trimesh.remesh.subdivide_to_size``), vertex colours interpolated onto the new vertices.
+  2. For every ``stride``-th pose, a vertex is *in the frustum* when ``near < z < max_depth`` and its projection
+     falls on the image (pixel centres at integer coordinates, so ``-0.5 <= u < W - 0.5``).
+  3. With occlusion, an in-frustum vertex is *observed* only when ``z <= depth[v, u] + eps`` at its nearest
+     pixel; ``depth`` is the frame's depth map (``depth_fn(i)``; 0 observes nothing) or, when ``depth_fn`` is
+     None, a z-buffer of the mesh itself (:func:`zbuffer.render_depth`).
+  4. A face is kept when at least one of its vertices is observed in at least one frame.
+- :func:`coslam_cull` (Co-SLAM / neural_slam_eval ``cull_mesh.py --remove_occlusion --virtual_cameras``): the
+  mesh's *own rendered depth* from the cameras and from extra virtual cameras, 3 cm tolerance; a face is kept
+  when some vertex is in a real camera's frustum and some vertex is observed (real or virtual camera).
+- :func:`frustum_cull` (NICE-SLAM ``src/tools/cull_mesh.py``, and the frustum test of its mesher): a face is
+  kept when some vertex projects strictly inside some camera's image in front of it; no occlusion test.
 """
 
 from __future__ import annotations
@@ -27,112 +28,12 @@ import trimesh
 
 from udon_mesh.data.frame import Intrinsics
 from udon_mesh.errors import ConfigError, DataError
+from udon_mesh.evaluation.zbuffer import FAR_M, NEAR_M, camera_coords, render_depth
 
 CullMode = Literal["frustum+occlusion", "frustum", "none"]
-NEAR_M = 0.01  # near plane of the frustum and of the z-buffer, metres (Co-SLAM renders with znear=0.01)
 
 
-def _to_camera_rows(coords: np.ndarray, c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """World coordinates as rows [3, N] -> camera x, y, z [N] each, OpenCV axes of camera-to-world ``c2w``.
-
-    Written per axis: several times faster than an [N, 3] @ [3, 3] matmul."""
-    r, t = c2w[:3, :3], c2w[:3, 3]
-    d = [coords[k] - t[k] for k in range(3)]  # X - t, per axis
-    x, y, z = (r[0, k] * d[0] + r[1, k] * d[1] + r[2, k] * d[2] for k in range(3))  # R^T (X - t)
-    return x, y, z
-
-
-def _clip_near(tri: np.ndarray, near: float) -> np.ndarray:
-    """Clip camera-space triangles [T, 3, 3] against the plane z = near; returns [T', 3, 3] with z >= near."""
-    inside = tri[:, :, 2] >= near  # [T, 3]
-    n_in = inside.sum(axis=1)  # [T]
-    out = [tri[n_in == 3]]
-    rows = np.arange(3)
-
-    def cut(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """Point of segment a -> b [K, 3] on the near plane (a inside, b outside)."""
-        t = (near - a[:, 2]) / (b[:, 2] - a[:, 2])  # [K]
-        return a + t[:, None] * (b - a)
-
-    one = tri[n_in == 1]  # one vertex in front: a smaller triangle
-    if len(one):
-        k = np.argmax(inside[n_in == 1], axis=1)  # [K] the inside vertex
-        order = (k[:, None] + rows) % 3  # [K, 3] rolled so that it comes first
-        a, b, c = (one[np.arange(len(one)), order[:, i]] for i in range(3))
-        out.append(np.stack([a, cut(a, b), cut(a, c)], axis=1))
-    two = tri[n_in == 2]  # two vertices in front: a quad, split into two triangles
-    if len(two):
-        k = np.argmin(inside[n_in == 2], axis=1)  # [K] the outside vertex
-        order = (k[:, None] + rows) % 3  # [K, 3] rolled so that it comes first
-        c, a, b = (two[np.arange(len(two)), order[:, i]] for i in range(3))
-        a2, b2 = cut(a, c), cut(b, c)
-        out.append(np.stack([a, b, b2], axis=1))
-        out.append(np.stack([a, b2, a2], axis=1))
-    return np.concatenate(out, axis=0)
-
-
-def render_depth(
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    c2w: np.ndarray,
-    intrinsics: Intrinsics,
-    near: float = NEAR_M,
-    far: float = 10.0,
-) -> np.ndarray:
-    """Z-buffer of the mesh (``vertices`` [V, 3] world, ``faces`` [F, 3]) seen from ``c2w`` [4, 4].
-
-    Returns [H, W] float64: the camera z (metres, not ray length) of the nearest surface at each pixel centre,
-    ``inf`` where no face lies between ``near`` and ``far``. Faces are double-sided.
-    """
-    w, h = intrinsics.width, intrinsics.height
-    zbuf = np.full(h * w, np.inf)  # [H * W]
-    coords = np.asarray(vertices, dtype=np.float64).T  # [3, V]
-    cam = np.stack(_to_camera_rows(coords, np.asarray(c2w, dtype=np.float64)), axis=1)  # [V, 3]
-    tri = cam[faces]  # [F, 3, 3]
-    tri = tri[(tri[:, :, 2] < far).any(axis=1)]
-    tri = _clip_near(tri, near)  # [T, 3, 3]
-    if len(tri) == 0:
-        return zbuf.reshape(h, w)
-    z = tri[:, :, 2]  # [T, 3]
-    u = intrinsics.fx * tri[:, :, 0] / z + intrinsics.cx  # [T, 3] pixel coordinates
-    v = intrinsics.fy * tri[:, :, 1] / z + intrinsics.cy  # [T, 3]
-    u0, v0 = u[:, 0], v[:, 0]
-    e1u, e1v, e2u, e2v = u[:, 1] - u0, v[:, 1] - v0, u[:, 2] - u0, v[:, 2] - v0  # [T] screen edges
-    det = e1u * e2v - e2u * e1v  # [T] twice the signed screen area
-    umin = np.maximum(np.ceil(u.min(axis=1)), 0).astype(np.int64)  # [T] pixel bounding boxes
-    umax = np.minimum(np.floor(u.max(axis=1)), w - 1).astype(np.int64)
-    vmin = np.maximum(np.ceil(v.min(axis=1)), 0).astype(np.int64)
-    vmax = np.minimum(np.floor(v.max(axis=1)), h - 1).astype(np.int64)
-    ok = (umin <= umax) & (vmin <= vmax) & (np.abs(det) > 1e-12)
-    if not ok.any():
-        return zbuf.reshape(h, w)
-    # Barycentrics (b1, b2) and 1/z are affine in (u, v) on a planar triangle: coefficients per triangle.
-    inv = 1.0 / det[ok]
-    cu1, cv1 = e2v[ok] * inv, -e2u[ok] * inv  # b1 = cu1 (u - u0) + cv1 (v - v0)
-    cu2, cv2 = -e1v[ok] * inv, e1u[ok] * inv  # b2 = cu2 (u - u0) + cv2 (v - v0)
-    iz = 1.0 / z[ok]  # [T, 3]
-    d1, d2 = iz[:, 1] - iz[:, 0], iz[:, 2] - iz[:, 0]  # 1/z = iz0 + b1 d1 + b2 d2
-    coef = np.stack([u0[ok], v0[ok], cu1, cv1, cu2, cv2, iz[:, 0], d1, d2], axis=1)  # [T, 9]
-    bw = umax[ok] - umin[ok] + 1  # [T] bounding box widths
-    count = bw * (vmax[ok] - vmin[ok] + 1)  # [T] pixels per bounding box
-    start = np.cumsum(count) - count  # [T]
-    local = np.arange(count.sum()) - np.repeat(start, count)  # [N] pixel index inside its box
-    bw_n = np.repeat(bw, count)  # [N]
-    pu = np.repeat(umin[ok], count) + local % bw_n  # [N] candidate pixel columns
-    pv = np.repeat(vmin[ok], count) + local // bw_n  # [N] candidate pixel rows
-    c = np.repeat(coef, count, axis=0)  # [N, 9]
-    du, dv = pu - c[:, 0], pv - c[:, 1]  # [N]
-    b1 = c[:, 2] * du + c[:, 3] * dv
-    b2 = c[:, 4] * du + c[:, 5] * dv
-    tol = -1e-9  # pixel centres on a shared edge belong to both triangles: no cracks
-    hit = (b1 >= tol) & (b2 >= tol) & (1.0 - b1 - b2 >= tol)  # [N]
-    invz = c[:, 6] + b1 * c[:, 7] + b2 * c[:, 8]  # [N]
-    hit &= invz * far >= 1.0  # in front of the far plane (and positive)
-    np.minimum.at(zbuf, (pv * w + pu)[hit], 1.0 / invz[hit])
-    return zbuf.reshape(h, w)
-
-
-def _subdivide(mesh: trimesh.Trimesh, max_edge: float) -> trimesh.Trimesh:
+def subdivide(mesh: trimesh.Trimesh, max_edge: float) -> trimesh.Trimesh:
     """``mesh`` with every edge at most ``max_edge`` metres, vertex colours interpolated (when it has them)."""
     vertices, faces, source = trimesh.remesh.subdivide_to_size(
         mesh.vertices, mesh.faces, max_edge=max_edge, max_iter=10, return_index=True
@@ -188,7 +89,7 @@ def cull_mesh(
         raise ConfigError(f"culling stride must be >= 1, got {stride}")
     if len(mesh.faces) == 0:
         return mesh
-    fine = _subdivide(mesh, max_edge)
+    fine = subdivide(mesh, max_edge)
     coords = np.ascontiguousarray(np.asarray(fine.vertices, dtype=np.float64).T)  # [3, V] x, y, z rows
     observed = np.zeros(coords.shape[1], dtype=bool)  # [V]
     w, h = intrinsics.width, intrinsics.height
@@ -196,7 +97,7 @@ def cull_mesh(
         todo = np.flatnonzero(~observed)  # [P] vertices not yet observed
         if len(todo) == 0:
             break
-        x, y, z = _to_camera_rows(coords[:, todo], poses[i])  # [P] each
+        x, y, z = camera_coords(coords[:, todo], poses[i])  # [P] each
         with np.errstate(divide="ignore", invalid="ignore"):
             u = intrinsics.fx * x / z + intrinsics.cx  # [P]
             v = intrinsics.fy * y / z + intrinsics.cy
@@ -217,9 +118,98 @@ def cull_mesh(
             d = depth[pv, pu]  # [S] surface depth at each vertex's pixel
             seen[idx] = (d > 0) & (z[idx] <= d + eps)
         observed[todo[seen]] = True
-    keep = observed[fine.faces].any(axis=1)  # [F'] at least one observed vertex (Co-SLAM)
-    out = trimesh.Trimesh(fine.vertices, fine.faces[keep], process=False)
-    if fine.visual.kind == "vertex":
-        out.visual.vertex_colors = fine.visual.vertex_colors
+    return keep_faces(fine, observed[fine.faces].any(axis=1))  # at least one observed vertex (Co-SLAM)
+
+
+def keep_faces(mesh: trimesh.Trimesh, keep: np.ndarray) -> trimesh.Trimesh:
+    """``mesh`` with only the faces where ``keep`` [F] is True, vertex colours kept, unused vertices dropped."""
+    out = trimesh.Trimesh(mesh.vertices, mesh.faces[keep], process=False)
+    if mesh.visual.kind == "vertex":
+        out.visual.vertex_colors = mesh.visual.vertex_colors
     out.remove_unreferenced_vertices()
     return out
+
+
+def _check_poses(poses: np.ndarray, what: str) -> np.ndarray:
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4) if np.size(poses) else np.zeros((0, 4, 4))
+    if not np.isfinite(poses).all():
+        raise DataError(f"{what} contain non-finite values; check the dataset's poses")
+    return poses
+
+
+def coslam_cull(
+    mesh: trimesh.Trimesh,
+    poses: np.ndarray,
+    intrinsics: Intrinsics,
+    virtual_poses: np.ndarray | None = None,
+    eps: float = 0.03,
+    max_edge: float | None = None,
+) -> trimesh.Trimesh:
+    """Co-SLAM's culling (neural_slam_eval ``cull_mesh.py``, frustum + occlusion + virtual cameras) of ``mesh``.
+
+    For every camera (``poses`` [n, 4, 4], then ``virtual_poses`` [m, 4, 4], camera-to-world, OpenCV axes):
+
+    1. ``mesh`` is rendered from the camera (double-sided, near 0.01 m, far 10 m) with samples at OpenGL's pixel
+       centres (u, v) = (i + 0.5, j + 0.5); a pixel without a surface reads depth 0.
+    2. Each vertex is projected, ``px = (fx x + cx z) / (z + 1e-8)`` (likewise ``py``, ``pz = z + 1e-8``). It is
+       *in the frustum* when ``0 <= px <= W - 1``, ``0 <= py <= H - 1`` and ``pz > 0``, and *observed* when also
+       ``pz < depth[int(py), int(px)] + eps`` (the pixel containing the projection).
+    3. A face is kept when one of its vertices is in the frustum of a real camera (virtual cameras do not count
+       here) and one of its vertices (the same or another) is observed by a real or virtual camera.
+
+    ``max_edge``: when given, faces are first bisected to edges of at most ``max_edge`` metres (the reference
+    does not; its meshes are dense already), so that a large GT face is culled in parts. The rendering uses the
+    unsubdivided mesh (the same surface). Returns the kept faces (vertex colours kept, unused vertices dropped).
+    """
+    poses = _check_poses(poses, "culling poses")
+    virtual = _check_poses(virtual_poses if virtual_poses is not None else np.zeros((0, 4, 4)), "virtual cameras")
+    if len(mesh.faces) == 0:
+        return mesh
+    fine = subdivide(mesh, max_edge) if max_edge is not None else mesh
+    k = intrinsics
+    at_centres = Intrinsics(k.fx, k.fy, k.cx - 0.5, k.cy - 0.5, k.width, k.height)  # samples at (i+.5, j+.5)
+    coords = np.ascontiguousarray(np.asarray(fine.vertices, dtype=np.float64).T)  # [3, V]
+    in_frustum = np.zeros(coords.shape[1], dtype=bool)  # [V] in some real camera's frustum
+    observed = np.zeros(coords.shape[1], dtype=bool)  # [V] observed by some camera
+    for i, c2w in enumerate(np.concatenate([poses, virtual])):
+        todo = np.flatnonzero(~observed)  # [P] an observed vertex is in a real frustum too (real cameras first)
+        x, y, z = camera_coords(coords[:, todo], c2w)  # [P] each
+        pz = z + 1e-8
+        with np.errstate(divide="ignore", invalid="ignore"):
+            px, py = (k.fx * x + k.cx * z) / pz, (k.fy * y + k.cy * z) / pz
+        inside = (px >= 0) & (px <= k.width - 1) & (py >= 0) & (py <= k.height - 1) & (pz > 0)  # [P]
+        if i < len(poses):  # virtual cameras only observe: they add no frustum
+            in_frustum[todo[inside]] = True
+        look = np.flatnonzero(inside)  # [S] in view, not yet observed
+        if len(look) == 0:
+            continue
+        depth = render_depth(mesh.vertices, mesh.faces, c2w, at_centres, NEAR_M, FAR_M)  # [H, W], inf: none
+        depth[~np.isfinite(depth)] = 0.0  # pyrender reads 0 where nothing was drawn
+        d = depth[py[look].astype(np.int64), px[look].astype(np.int64)]  # [S] truncation = int() of a px >= 0
+        observed[todo[look[pz[look] < d + eps]]] = True
+    keep = in_frustum[fine.faces].any(axis=1) & observed[fine.faces].any(axis=1)  # [F']
+    return keep_faces(fine, keep)
+
+
+def frustum_cull(mesh: trimesh.Trimesh, poses: np.ndarray, intrinsics: Intrinsics) -> trimesh.Trimesh:
+    """NICE-SLAM's frustum culling (``src/tools/cull_mesh.py``) of ``mesh`` with the cameras ``poses`` [n, 4, 4].
+
+    A vertex is seen by a camera when ``0 < u < W`` and ``0 < v < H`` (strict, no margin) with
+    ``u = (fx x + cx z) / (z - 1e-5)`` and likewise v, and ``z >= 1e-5`` (in front); a face is kept when one of
+    its vertices is seen by some camera (NICE-SLAM removes the faces whose three vertices no camera sees).
+    """
+    poses = _check_poses(poses, "culling poses")
+    if len(mesh.faces) == 0:
+        return mesh
+    k = intrinsics
+    coords = np.ascontiguousarray(np.asarray(mesh.vertices, dtype=np.float64).T)  # [3, V]
+    seen = np.zeros(coords.shape[1], dtype=bool)  # [V]
+    for c2w in poses:
+        todo = np.flatnonzero(~seen)  # [P]
+        if len(todo) == 0:
+            break
+        x, y, z = camera_coords(coords[:, todo], c2w)  # [P] each
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u, v = (k.fx * x + k.cx * z) / (z - 1e-5), (k.fy * y + k.cy * z) / (z - 1e-5)
+        seen[todo[(z >= 1e-5) & (u > 0) & (u < k.width) & (v > 0) & (v < k.height)]] = True
+    return keep_faces(mesh, seen[mesh.faces].any(axis=1))

@@ -1,115 +1,113 @@
-"""Mesh a field and score it the paper's way (Artifacts, Holes, Completion ratio) against a culled GT mesh.
+"""Mesh a field (or take any mesh) and score it the paper's way (Artifacts, Holes, Completion ratio) against the
+ground truth, under a named evaluation protocol (``protocols.py``, docs/evaluation.md).
 
-What is compared:
-- The reconstruction is meshed by marching cubes over the scene bounds at ``mesh_voxel``. With
-  ``mask_unobserved`` (default), a grid point is valid only if some frame of the evaluated trajectory saw it:
-  inside that frame's frustum and in front of (or at most ``mask_margin`` behind) the depth it measured there.
-  Surfaces the field makes where no camera looked (behind walls, inside furniture) are dropped, as Co-SLAM
-  culls its meshes; floaters in observed free space still count as artifacts.
-- The ground truth is culled to what the evaluated trajectory could observe (frustum + occlusion from the
-  frames' depth maps, every ``cull_stride``-th frame; ``cull_gt="none"`` switches it off).
-For several agents, "the evaluated trajectory" is the whole team's trajectory: every agent's map is scored
-against the scene the team observed, as in the paper's tables.
+The protocol decides what is compared: how the field is meshed and which parts of the reconstruction and of the
+GT mesh are culled to what the evaluated trajectory could observe. For several agents, "the evaluated
+trajectory" is the whole team's trajectory: every agent's map is scored against the scene the team observed, as
+in the paper's tables. The culled GT, the virtual cameras and the masks are computed once per :class:`Scorer`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Sequence
 
 import numpy as np
-import torch
 import trimesh
 
-from udon_mesh.data.frame import Intrinsics, RGBDDataset, SceneBounds
-from udon_mesh.evaluation.culling import cull_mesh
-from udon_mesh.evaluation.meshing import extract_mesh
+from udon_mesh.data.frame import RGBDDataset
+from udon_mesh.errors import ConfigError
+from udon_mesh.evaluation.icp import IcpResult, icp
 from udon_mesh.evaluation.metrics import reconstruction_metrics
+from udon_mesh.evaluation.protocols import check_protocol, make_protocol
 from udon_mesh.map.field import NeuralField
 
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """How meshes are extracted and scored."""
+    """How meshes are extracted, culled and scored (docs/evaluation.md)."""
 
-    mesh_voxel: float = 0.04  # marching-cubes spacing, metres (Co-SLAM meshes at 0.02-0.04 on GPU)
-    n_samples: int = 200_000  # surface samples per mesh (NICE-SLAM eval_recon.py)
-    threshold: float = 0.05  # completion-ratio distance, metres (paper: 5 cm)
-    cull_gt: str = "frustum+occlusion"  # "frustum+occlusion" | "frustum" | "none"
-    cull_stride: int = 5  # every k-th frame of the trajectory is used for culling and masking
-    mask_unobserved: bool = True  # drop reconstruction in space no frame observed (frustum + occlusion)
-    mask_margin: float = 0.15  # metres behind a measured surface that still count as observed
+    protocol: str = "coslam"  # "coslam" | "nice-slam" | "fast": the culling rules and defaults (protocols.py)
+    # marching-cubes spacing, metres; None: the protocol's (coslam 0.02, Co-SLAM mesh.voxel_final; nice-slam
+    # 256 points along the longest side, NICE-SLAM meshing.resolution; fast 0.04)
+    mesh_voxel: float | None = None
+    n_samples: int = 200_000  # surface samples per mesh (NICE-SLAM / neural_slam_eval eval_recon.py)
+    threshold: float = 0.05  # completion-ratio distance, metres (paper and eval_recon.py: 5 cm)
+    cull_gt: bool = True  # cull the GT by the protocol's rule; False: score against the whole GT mesh
+    # every k-th frame of the trajectory culls; None: the protocol's (coslam 2, neural_slam_eval cull_mesh.py
+    # --skip; nice-slam 1, every frame as NICE-SLAM; fast 5)
+    cull_stride: int | None = None
+    # ICP-align the culled reconstruction to the culled GT before scoring (eval_recon.py does by default; our
+    # maps are made with GT poses, where alignment can only hide errors, hence off)
+    align: bool = False
+    virtual_cameras: int = 8  # coslam: automatically placed virtual camera positions, 5 views each; 0: none
+    # coslam: folder of <k>.txt virtual camera poses (neural_slam_eval's eval_data); replaces the automatic ones
+    virtual_camera_dir: str | None = None
+    occlusion_eps: float = 0.03  # coslam: metres behind the rendered surface still observed (cull_mesh.py --eps)
+    # every protocol: GT faces are bisected to edges of at most this many metres before culling, so a large face
+    # is culled in parts (no effect on dense GT meshes such as Replica's, which the reference culls as they are)
+    gt_max_edge: float = 0.05
+    mask_unobserved: bool = True  # fast: mask the reconstruction by what the frames' sensor depth observed
+    mask_margin: float = 0.15  # fast: metres behind a measured surface that still count as observed
     seed: int = 0  # surface-sampling seed
 
-
-def observed_mask_fn(
-    poses: np.ndarray, intrinsics: Intrinsics, depths: list[np.ndarray], margin: float
-) -> Callable[[torch.Tensor], torch.Tensor]:
-    """Points [N, 3] -> bool [N]: seen by at least one frame, i.e. inside its frustum and in front of (or at most
-    ``margin`` behind) the surface its depth map measured at that pixel. Pixels without depth see nothing.
-
-    This is the reconstruction-side counterpart of the GT culling (frustum + occlusion).
-    """
-    w2c = torch.as_tensor(np.linalg.inv(poses), dtype=torch.float32)  # [n, 4, 4]
-    depth_maps = torch.as_tensor(np.stack(depths), dtype=torch.float32)  # [n, H, W]
-    k = intrinsics
-
-    def mask(points: torch.Tensor) -> torch.Tensor:
-        pts = points.to(torch.float32).cpu()
-        seen = torch.zeros(pts.shape[0], dtype=torch.bool)
-        for m, depth in zip(w2c, depth_maps):
-            cam = pts @ m[:3, :3].T + m[:3, 3]  # [N, 3]
-            z = cam[:, 2]
-            zc = z.clamp_min(1e-6)
-            u = torch.round(cam[:, 0] / zc * k.fx + k.cx)
-            v = torch.round(cam[:, 1] / zc * k.fy + k.cy)
-            inside = (z > 0) & (u >= 0) & (u <= k.width - 1) & (v >= 0) & (v <= k.height - 1)
-            d = torch.zeros_like(z)
-            d[inside] = depth[v[inside].long(), u[inside].long()]
-            seen |= inside & (d > 0) & (z <= d + margin)
-        return seen.to(points.device)
-
-    return mask
-
-
-def mesh_field(field: NeuralField, bounds: SceneBounds, voxel: float, mask_fn=None) -> trimesh.Trimesh:
-    """Marching cubes of the field's zero level with vertex colours from the colour decoder."""
-    device = field.grid.table.device
-    return extract_mesh(field.sdf_metres, bounds, voxel, color_fn=field.color, mask_fn=mask_fn, device=device)
+    def __post_init__(self) -> None:
+        check_protocol(self.protocol)
+        positive = {"mesh_voxel": self.mesh_voxel, "threshold": self.threshold, "gt_max_edge": self.gt_max_edge,
+                    "occlusion_eps": self.occlusion_eps}
+        bad = [k for k, v in positive.items() if v is not None and not v > 0]
+        if bad:
+            raise ConfigError(f"evaluation setting {bad[0]} must be > 0 metres, got {positive[bad[0]]}")
+        if self.n_samples < 1:
+            raise ConfigError(f"n_samples (--samples) must be >= 1, got {self.n_samples}")
+        if self.cull_stride is not None and self.cull_stride < 1:
+            raise ConfigError(f"cull_stride must be >= 1 (every k-th frame culls), got {self.cull_stride}")
+        if self.virtual_cameras < 0:
+            raise ConfigError(f"virtual_cameras must be >= 0 positions, got {self.virtual_cameras}")
 
 
 class Scorer:
-    """Scores fields against one dataset and trajectory; the culled GT and the mask are computed once.
+    """Scores meshes and fields against one dataset and trajectory under ``cfg.protocol``.
 
-    ``indices``: the evaluated trajectory (frames of the dataset). Metrics are None without a GT mesh.
+    ``indices``: the evaluated trajectory (frames of the dataset). ``gt``: the ground-truth mesh (default: the
+    dataset's). Metrics are None without a GT mesh.
     """
 
-    def __init__(self, dataset: RGBDDataset, indices: Sequence[int], cfg: EvalConfig) -> None:
+    def __init__(self, dataset: RGBDDataset, indices: Sequence[int], cfg: EvalConfig,
+                 gt: trimesh.Trimesh | None = None) -> None:
         self.dataset, self.cfg = dataset, cfg
-        self.used = list(indices)[:: cfg.cull_stride]  # frames used for masking and culling
-        poses = dataset.poses()[self.used]
-        self.mask_fn = None
-        if cfg.mask_unobserved:
-            depths = [dataset[i].depth for i in self.used]
-            self.mask_fn = observed_mask_fn(poses, dataset.intrinsics, depths, cfg.mask_margin)
-        gt = dataset.gt_mesh()
+        self.protocol = make_protocol(cfg, dataset, indices)
+        gt = gt if gt is not None else dataset.gt_mesh()
         self.gt = None
         if gt is not None:
-            self.gt = gt if cfg.cull_gt == "none" else cull_mesh(
-                gt, poses, dataset.intrinsics, depth_fn=lambda j: dataset[self.used[j]].depth, mode=cfg.cull_gt
-            )
+            self.gt = self.protocol.cull_gt(gt) if cfg.cull_gt else gt
 
     def mesh(self, field: NeuralField) -> trimesh.Trimesh:
-        return mesh_field(field, self.dataset.bounds, self.cfg.mesh_voxel, self.mask_fn)
+        """The protocol's mesh of ``field``, culled."""
+        return self.protocol.mesh(field)
+
+    def cull(self, mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+        """The protocol's culling of a finished mesh (from a file, this project's or another system's)."""
+        return self.protocol.cull_reconstruction(mesh)
+
+    def evaluate(self, mesh: trimesh.Trimesh) -> tuple[dict | None, IcpResult | None]:
+        """(metrics, ICP result) of an already culled ``mesh``; the ICP result is None unless ``cfg.align``."""
+        if self.gt is None:
+            return None, None
+        c = self.cfg
+        found = None
+        if c.align and len(mesh.faces):
+            found = icp(np.asarray(mesh.vertices), np.asarray(self.gt.vertices))
+            mesh = mesh.copy()
+            mesh.apply_transform(found.transform)
+        return reconstruction_metrics(mesh, self.gt, n_samples=c.n_samples, threshold=c.threshold, seed=c.seed), found
 
     def metrics(self, mesh: trimesh.Trimesh) -> dict | None:
-        if self.gt is None:
-            return None
-        c = self.cfg
-        return reconstruction_metrics(mesh, self.gt, n_samples=c.n_samples, threshold=c.threshold, seed=c.seed)
+        """Metrics of an already culled ``mesh`` (see :meth:`evaluate`)."""
+        return self.evaluate(mesh)[0]
 
     def score(self, field: NeuralField) -> tuple[trimesh.Trimesh, dict | None]:
-        """(mesh, metrics or None) of ``field``."""
+        """(culled mesh, metrics or None) of ``field``."""
         mesh = self.mesh(field)
         return mesh, self.metrics(mesh)
 

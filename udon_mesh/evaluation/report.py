@@ -99,6 +99,7 @@ def write_report(
     *,
     title: str,
     metrics: Mapping[str, Mapping[str, Any]],
+    protocol: str,
     edges: Sequence[Mapping[str, Any]] | None,
     losses: Mapping[str, Mapping[str, Sequence[float]]] | None,
     meshes: Mapping[str, trimesh.Trimesh] | None,
@@ -108,7 +109,8 @@ def write_report(
 ) -> Path:
     """Write ``out_dir/report.md`` (figures under ``out_dir/figures/``) and return its path.
 
-    ``metrics[name]``: metric values as in ``tables.metrics_markdown`` (floats, None, (mean, std), MeanStd).
+    ``metrics[name]``: metric values as in ``tables.metrics_markdown`` (floats, None, (mean, std), MeanStd);
+    ``protocol``: the evaluation protocol that scored them (named under the table).
     ``edges``: edge dicts as in ``tables.edges_markdown``. ``losses``: as in ``plots.plot_losses``.
     ``meshes[name]``: a mesh per agent (and "fused"); empty meshes draw as "empty mesh".
     ``trajectories``: [n, 3] world positions per agent, drawn on the top views.
@@ -122,7 +124,7 @@ def write_report(
 
     lines += ["## Reconstruction metrics", ""]
     legend = textwrap.fill(METRICS_LEGEND, width=110)  # one paragraph on GitHub, readable in a text viewer
-    lines += [metrics_markdown(metrics), "", legend, ""] if metrics else ["No metrics.", ""]
+    lines += [metrics_markdown(metrics, protocol=protocol), "", legend, ""] if metrics else ["No metrics.", ""]
     if edges is not None:
         lines += ["## Communication", ""]
         lines += [edges_markdown(edges), ""] if edges else ["No edges.", ""]

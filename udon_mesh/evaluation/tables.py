@@ -1,5 +1,8 @@
 """Tables of plain data: reconstruction metrics (like the paper's Table I) and per-edge communication counters.
 
+A metrics table always names the evaluation protocol that scored it (a line under it, the caption in a
+terminal): scores of different protocols are not comparable.
+
 Every table is built once as rows of :class:`Cell` and then written either as GitHub markdown (aligned, so it
 also reads in a plain text viewer) or as a ``rich`` table for terminals.
 
@@ -22,6 +25,8 @@ from typing import Any, NamedTuple
 
 from rich.table import Table
 from rich.text import Text
+
+from udon_mesh.evaluation.protocols import protocol_caption
 
 MISSING = "—"
 DECIMALS = 2  # metric values are printed and compared with two decimals, as in the paper's tables
@@ -194,9 +199,10 @@ def to_markdown(headers: Sequence[str], cells: Sequence[Sequence[Cell]], left: i
     return "\n".join([line(headers), rule] + [line(r) for r in texts])
 
 
-def to_rich(headers: Sequence[str], cells: Sequence[Sequence[Cell]], title: str | None = None, left: int = 1) -> Table:
+def to_rich(headers: Sequence[str], cells: Sequence[Sequence[Cell]], title: str | None = None, left: int = 1,
+            caption: str | None = None) -> Table:
     """The same table for a terminal (bold cells in bold green); cell text is never read as rich markup."""
-    table = Table(title=title)
+    table = Table(title=title, caption=Text(caption) if caption else None)
     for j, h in enumerate(headers):
         table.add_column(h, justify="left" if j < left else "right")
     for row in cells:
@@ -206,10 +212,12 @@ def to_rich(headers: Sequence[str], cells: Sequence[Sequence[Cell]], title: str 
 
 
 def metrics_markdown(
-    rows: Mapping[str, Mapping[str, Any]], keys: Sequence[str] = METRIC_KEYS, name_header: str = "Method"
+    rows: Mapping[str, Mapping[str, Any]], keys: Sequence[str] = METRIC_KEYS, name_header: str = "Method", *,
+    protocol: str,
 ) -> str:
-    """Markdown metrics table, one row per name (method or agent); see the module docstring for values."""
-    return to_markdown(*metric_cells(rows, keys, name_header))
+    """Markdown metrics table, one row per name (method or agent), then a line naming the evaluation
+    ``protocol`` that scored them (``protocols.protocol_caption``); see the module docstring for values."""
+    return to_markdown(*metric_cells(rows, keys, name_header)) + "\n\n" + protocol_caption(protocol)
 
 
 def metrics_rich_table(
@@ -217,9 +225,11 @@ def metrics_rich_table(
     keys: Sequence[str] = METRIC_KEYS,
     name_header: str = "Method",
     title: str | None = None,
+    *,
+    protocol: str,
 ) -> Table:
-    """:func:`metrics_markdown` as a ``rich`` table."""
-    return to_rich(*metric_cells(rows, keys, name_header), title=title)
+    """:func:`metrics_markdown` as a ``rich`` table (the protocol line as its caption)."""
+    return to_rich(*metric_cells(rows, keys, name_header), title=title, caption=protocol_caption(protocol))
 
 
 def edges_markdown(edges: Sequence[Mapping[str, Any]]) -> str:

@@ -42,18 +42,20 @@ class Profile:
     log2_table_size: int
     extra_rounds: int
     trials: int
-    mesh_voxel: float
+    mesh_voxel: float | None  # None: the protocol's
     n_samples: int
     silent_edges: str = "drop"  # UDON's ConsensusConfig.silent_edges (the paper: drop)
+    protocol: str = "coslam"  # evaluation protocol (docs/evaluation.md); quick: fast, labelled in its tables
 
 
 PROFILES = {
     # checks the machinery in seconds (tests, CI): tiny scene, tiny grid, few steps; not a quality result
-    "quick": Profile("quick", {"n_frames": 24, "width": 48, "height": 36}, 96, 2, 12, 0, 1, 0.1, 20_000),
+    "quick": Profile("quick", {"n_frames": 24, "width": 48, "height": 36}, 96, 2, 12, 0, 1, 0.1, 20_000,
+                     protocol="fast"),
     # what fits a 2-core CPU: the default scene, a smaller batch and B
-    "cpu": Profile("cpu", {}, 512, 5, 16, 0, 3, 0.04, 200_000),
+    "cpu": Profile("cpu", {}, 512, 5, 16, 0, 3, None, 200_000),
     # the paper's settings on the default scene (B = 10, 2048 rays): hours on 2 cores
-    "paper": Profile("paper", {}, 2048, 10, 16, 0, 3, 0.04, 200_000),
+    "paper": Profile("paper", {}, 2048, 10, 16, 0, 3, None, 200_000),
 }
 
 
@@ -67,7 +69,7 @@ def base_config(profile: Profile, method: str, n_agents: int, success: float, se
         method=method, n_agents=n_agents, success_rate=success, seed=seed,
         extra_rounds=profile.extra_rounds + extra_rounds,
         consensus=ConsensusConfig(primal_steps=profile.primal_steps, silent_edges=profile.silent_edges), map=map_cfg,
-        eval=EvalConfig(mesh_voxel=profile.mesh_voxel, n_samples=profile.n_samples),
+        eval=EvalConfig(protocol=profile.protocol, mesh_voxel=profile.mesh_voxel, n_samples=profile.n_samples),
     )
 
 
@@ -148,19 +150,19 @@ def run_experiment(
     summary = summarize(experiment, profile, results)
     (folder / "results.json").write_text(json.dumps({"profile": profile.__dict__, "summary": summary,
                                                      "runs": results}, indent=2, default=str) + "\n")
-    write_tables_and_plots(experiment, folder, summary, results)
+    write_tables_and_plots(experiment, folder, summary, results, profile.protocol)
     return summary
 
 
 def summarize(experiment: str, profile: Profile, results: list[dict]) -> dict:
-    """(group, method) -> mean/std over trials of each agent-mean metric, plus communication totals."""
+    """(group, method) -> mean and pooled std over every agent of every trial (the paper's ±), plus
+    communication totals."""
     cells: dict[str, dict] = {}
     for key in sorted({(r["group"], r["method"]) for r in results}, key=str):
-        rows = [r["metrics"]["mean"] for r in results if (r["group"], r["method"]) == key]
-        stats = mean_std(rows, METRICS)
         ms = [r["metrics"] for r in results if (r["group"], r["method"]) == key]
+        stats = mean_std([a for m in ms for a in m["per_agent"]], METRICS)
         cells[f"{key[0]}|{key[1]}"] = {
-            "group": key[0], "method": key[1], "trials": len(rows),
+            "group": key[0], "method": key[1], "trials": len(ms), "maps": sum(len(m["per_agent"]) for m in ms),
             **{k: {"mean": stats[k].mean, "std": stats[k].std} for k in METRICS},
             "bytes_sent": sum(m["bytes_sent"] for m in ms) / len(ms),
             "messages_delivered": sum(m["messages_delivered"] for m in ms) / len(ms),
@@ -168,19 +170,20 @@ def summarize(experiment: str, profile: Profile, results: list[dict]) -> dict:
     return cells
 
 
-def write_tables_and_plots(experiment: str, folder: Path, summary: dict, results: list[dict]) -> None:
+def write_tables_and_plots(experiment: str, folder: Path, summary: dict, results: list[dict], protocol: str) -> None:
     groups = list(dict.fromkeys(c["group"] for c in summary.values()))
     methods = list(dict.fromkeys(c["method"] for c in summary.values()))
     lines = [f"# udon bench {experiment}", ""]
     for g in groups:
         rows = {c["method"]: {k: (c[k]["mean"], c[k]["std"]) if c[k]["mean"] is not None else None for k in METRICS}
                 for c in summary.values() if c["group"] == g}
-        lines += [f"## {g}", "", metrics_markdown(rows), ""]
+        lines += [f"## {g}", "", metrics_markdown(rows, protocol=protocol), ""]
     (folder / "table.md").write_text("\n".join(lines))
     if experiment in ("rates", "agents", "table1"):
         values = {(c["group"], c["method"]): {k: (c[k]["mean"], c[k]["std"]) if c[k]["mean"] is not None else None
                                               for k in METRICS} for c in summary.values()}
-        bar_charts_all_metrics(groups, methods, values, folder / "bars.png", title=f"udon bench {experiment}")
+        bar_charts_all_metrics(groups, methods, values, folder / "bars.png",
+                               title=f"udon bench {experiment} ({protocol} protocol)")
     if experiment == "losses":
         import csv
 

@@ -66,6 +66,7 @@ def simulate(
         "n_agents": cfg.n_agents,
         "success_rate": cfg.success_rate,
         "seed": cfg.seed,
+        "protocol": cfg.eval.protocol,
         "per_agent": per_agent,
         "mean": {k: stats[k].mean for k in METRICS},
         "std": {k: stats[k].std for k in METRICS},
@@ -135,4 +136,4 @@ def write_outputs(out: Path, cfg: SimConfig, metrics: dict, result: SimResult, m
             for k in series:
                 series[k].append(row[k])
         write_report(out, title=f"udon sim: {cfg.method}, {cfg.n_agents} agents, {100 * cfg.success_rate:g}% success",
-                     metrics=rows, edges=edges, losses=losses, meshes=meshes)
+                     metrics=rows, protocol=cfg.eval.protocol, edges=edges, losses=losses, meshes=meshes)
