@@ -69,6 +69,9 @@ class Profile:
     n_samples: int  # surface samples per mesh for the metrics (NICE-SLAM: 200000)
     duration_s: float  # default mapping time once every agent is up
     checkpoint_every: int  # rounds between checkpoints
+    # evaluation protocol of the final collection: fast, labelled in the tables, so scoring stays within the
+    # demo's minutes (coslam costs about 6x more per map on the synthetic room, docs/evaluation.md)
+    protocol: str = "fast"
 
 
 PROFILES = {
@@ -192,6 +195,7 @@ height = {p.height}
 [collect]
 dataset = "{dataset}"
 out = "."
+protocol = "{p.protocol}"
 mesh_voxel = {p.mesh_voxel!r}
 n_samples = {p.n_samples}
 """

@@ -13,7 +13,8 @@ camera-to-world matrix in OpenCV axes. :func:`load_virtual_cameras` reads such a
    did not have);
 3. five views per position, with the frames' intrinsics: towards the centroid of the measured surface and at
    90, 180 and 270 degrees from it around the up axis, all pitched 35 degrees down, and one straight down.
-   "Up" is the mean up vector (-y of the OpenCV camera) of the trajectory's cameras.
+   "Up" is the direction orthogonal to the cameras' x axes (cameras rarely roll), on the side of their up
+   vectors (-y of the OpenCV camera).
 
 A virtual camera only ever sees what a real camera could have seen from observed free space: a surface behind a
 wall stays hidden behind the wall.
@@ -89,6 +90,20 @@ def _views(position: np.ndarray, centroid: np.ndarray, up: np.ndarray) -> list[n
     return views
 
 
+def _up(poses: np.ndarray) -> np.ndarray:
+    """[3] unit "up" of a trajectory: the direction orthogonal to every camera's x axis (cameras rarely roll),
+    signed like the mean of the cameras' up vectors; that mean itself when the x axes are all parallel."""
+    rights = poses[:, :3, 0]  # [n, 3]
+    ups = -poses[:, :3, 1]  # [n, 3] OpenCV y points down in the image
+    vals, vecs = np.linalg.eigh(rights.T @ rights)  # ascending eigenvalues
+    up = vecs[:, 0] if vals[1] > 1e-3 * len(poses) else ups.mean(axis=0)
+    up = up * (1.0 if up @ ups.mean(axis=0) >= 0 else -1.0)
+    if np.linalg.norm(up) < 1e-6:
+        raise DataError("the cameras' up vectors cancel out; cannot orient virtual cameras (pass a folder of "
+                        "virtual camera poses instead)")
+    return up / np.linalg.norm(up)
+
+
 def place_virtual_cameras(
     poses: np.ndarray,
     intrinsics: Intrinsics,
@@ -123,11 +138,7 @@ def place_virtual_cameras(
         j = int(np.argmax(dist))
         chosen.append(grid[j])
         dist = np.minimum(dist, np.linalg.norm(grid - grid[j], axis=1))
-    up = -poses[:, :3, 1].mean(axis=0)  # [3] OpenCV y points down in the image
-    if np.linalg.norm(up) < 1e-6:
-        raise DataError("the cameras' up vectors cancel out; cannot orient virtual cameras (pass a folder of "
-                        "virtual camera poses instead)")
-    up = up / np.linalg.norm(up)
+    up = _up(poses)
     centroid = surface.mean(axis=0)
     views = [v for p in chosen for v in _views(p, centroid, up)]
     return np.stack(views) if views else np.zeros((0, 4, 4))

@@ -67,14 +67,14 @@ def _visible_triangles(cam: np.ndarray, faces: np.ndarray, k: Intrinsics, near: 
     """Camera-space triangles [T, 3, 3] that can cover a sample point: not wholly behind the near plane, beyond
     the far plane, or outside one side plane of the frustum (planes through the camera centre, one pixel wide
     of the image). ``cam`` [V, 3] camera-space vertices, ``faces`` [F, 3]."""
-    x, y, z = cam[:, 0], cam[:, 1], cam[:, 2]
+    x, y, z = (cam[:, i].astype(np.float32) for i in range(3))  # float32: a one-pixel margin hides rounding
     out = np.zeros(len(cam), dtype=np.uint8)  # [V] bit per half-space the vertex lies outside of
-    out |= (z < near).astype(np.uint8)
-    out |= (z > far).astype(np.uint8) << 1
-    out |= (k.fx * x < (-1.0 - k.cx) * z).astype(np.uint8) << 2  # left of u = -1
-    out |= (k.fx * x > (k.width - k.cx) * z).astype(np.uint8) << 3  # right of u = W
-    out |= (k.fy * y < (-1.0 - k.cy) * z).astype(np.uint8) << 4  # above v = -1
-    out |= (k.fy * y > (k.height - k.cy) * z).astype(np.uint8) << 5  # below v = H
+    for bit, outside in enumerate((z < near, z > far,
+                                   k.fx * x < (-1.0 - k.cx) * z,  # left of u = -1
+                                   k.fx * x > (k.width - k.cx) * z,  # right of u = W
+                                   k.fy * y < (-1.0 - k.cy) * z,  # above v = -1
+                                   k.fy * y > (k.height - k.cy) * z)):  # below v = H
+        out |= outside.view(np.uint8) << bit
     f = out[faces]  # [F, 3]
     keep = (f[:, 0] & f[:, 1] & f[:, 2]) == 0  # no half-space holds all three corners
     return cam[faces[keep]]  # [T, 3, 3]
@@ -107,10 +107,12 @@ def render_depth(
     u0, v0 = u[:, 0], v[:, 0]
     e1u, e1v, e2u, e2v = u[:, 1] - u0, v[:, 1] - v0, u[:, 2] - u0, v[:, 2] - v0  # [T] screen edges
     det = e1u * e2v - e2u * e1v  # [T] twice the signed screen area
-    umin = np.maximum(np.ceil(u.min(axis=1)), 0).astype(np.int64)  # [T] pixel bounding boxes
-    umax = np.minimum(np.floor(u.max(axis=1)), w - 1).astype(np.int64)
-    vmin = np.maximum(np.ceil(v.min(axis=1)), 0).astype(np.int64)
-    vmax = np.minimum(np.floor(v.max(axis=1)), h - 1).astype(np.int64)
+    lo_u, hi_u = np.minimum(np.minimum(u0, u[:, 1]), u[:, 2]), np.maximum(np.maximum(u0, u[:, 1]), u[:, 2])
+    lo_v, hi_v = np.minimum(np.minimum(v0, v[:, 1]), v[:, 2]), np.maximum(np.maximum(v0, v[:, 1]), v[:, 2])
+    umin = np.maximum(np.ceil(lo_u), 0).astype(np.int64)  # [T] pixel bounding boxes
+    umax = np.minimum(np.floor(hi_u), w - 1).astype(np.int64)
+    vmin = np.maximum(np.ceil(lo_v), 0).astype(np.int64)
+    vmax = np.minimum(np.floor(hi_v), h - 1).astype(np.int64)
     ok = (umin <= umax) & (vmin <= vmax) & (np.abs(det) > 1e-12)
     if not ok.any():
         return zbuf.reshape(h, w)
