@@ -210,9 +210,11 @@ def files(tmp_path_factory, room: TinyRoom) -> dict:
 
 
 def udon_eval(files: dict, name: str, *args: str) -> dict:
-    out = files["root"] / f"{name}{'_'.join(args).replace('-', '')}.json"
-    res = CliRunner().invoke(app, ["eval", str(files[name]), "--gt", str(files["gt"]), "--dataset",
-                                   str(files["root"] / "scene"), "--out", str(out), *args])
+    """``udon eval`` of mesh ``name`` against the fine GT file (unless ``args`` give another --gt)."""
+    out = files["root"] / f"{name}_{abs(hash(args))}.json"
+    gt = () if "--gt" in args else ("--gt", str(files["gt"]))
+    res = CliRunner().invoke(app, ["eval", str(files[name]), *gt, "--dataset", str(files["root"] / "scene"),
+                                   "--out", str(out), *args])
     assert res.exit_code == 0, res.output
     return json.loads(out.read_text())
 
@@ -380,3 +382,10 @@ def test_udon_eval_smoke_with_the_dataset_gt_and_every_protocol(files: dict) -> 
         got = json.loads(out.read_text())
         assert got["protocol"] == protocol and got["n_samples"] == 5000 and got["gt"].endswith("(built in)")
         assert 1.0 < got["artifacts_cm"] < 6.0 and got["completion_ratio"] > 60.0  # 5000 samples: ~8 cm apart
+    # a GT culled already (here: the one just written) is scored as it is with --gt-culled
+    culled = files["root"] / "culled"
+    first = udon_eval(files, "shifted", "--samples", "5000", "--save-culled", str(culled))
+    again = udon_eval(files, "shifted", "--samples", "5000", "--gt", str(culled / "gt_culled.ply"), "--gt-culled")
+    assert again["gt_faces_scored"] == first["gt_faces_scored"] == len(trimesh.load(culled / "gt_culled.ply").faces)
+    for key in ("artifacts_cm", "holes_cm", "completion_ratio"):
+        assert again[key] == pytest.approx(first[key], abs=1e-6)

@@ -99,6 +99,8 @@ def run(cfg: EvalRunConfig, dataset: RGBDDataset) -> dict:
 def eval_command(
     mesh: Path = typer.Argument(..., help="Mesh file to score (PLY, OBJ, ...), from this project or any other system."),
     gt: Path = typer.Option(None, "--gt", help="Ground-truth mesh file (default: the dataset's own, e.g. synthetic-room's)."),
+    gt_culled: bool = typer.Option(False, "--gt-culled", help="The GT is culled already (e.g. neural_slam_eval's "
+                                   "gt_mesh_cull_virt_cams.ply): score against it as it is."),
     dataset: str = typer.Option("synthetic-room", "--dataset", "-d", help="Dataset whose poses and intrinsics cull: "
                                 "name in agents.toml, folder, or synthetic-room."),
     protocol: str = typer.Option("coslam", "--protocol", help=f"Evaluation protocol: {', '.join(PROTOCOLS)} "
@@ -122,7 +124,8 @@ def eval_command(
         mesh=str(mesh), gt=str(gt) if gt is not None else None, dataset=dataset, frames=frames,
         out=str(out) if out is not None else None, save_culled=str(save_culled) if save_culled else None,
         config_path=str(config_path) if config_path else None, kind=kind, downscale=downscale,
-        eval=EvalConfig(protocol=protocol, n_samples=samples, cull_stride=cull_stride, align=align, seed=seed,
+        eval=EvalConfig(protocol=protocol, n_samples=samples, cull_gt=not gt_culled, cull_stride=cull_stride,
+                        align=align, seed=seed,
                         virtual_camera_dir=str(virtual_cameras) if virtual_cameras else None),
     )
     ds = open_dataset(dataset, config_path=config_path, kind=kind, downscale=downscale)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 import trimesh
-from scipy.spatial import ConvexHull, QhullError
+from scipy.spatial import ConvexHull, Delaunay, QhullError
 
 from udon_mesh.errors import DataError
 
@@ -36,14 +36,14 @@ class SceneHull:
         except (QhullError, ValueError) as err:
             raise DataError(f"cannot build the scene hull from {len(points)} camera and depth points ({err}); "
                             "the frames need valid depth") from None
-        self.equations = hull.equations  # [K, 4] outward normal n and offset b: n . p + b <= 0 inside
-        self.center = points[hull.vertices].mean(axis=0)  # [3] (Open3D's get_center of the hull mesh)
-        self.scale = float(scale)
+        corners = points[hull.vertices]  # [K, 3]
+        center = corners.mean(axis=0)  # [3] (Open3D's get_center of the hull mesh: the mean of its vertices)
+        self.corners = center + (corners - center) * float(scale)  # [K, 3] vertices of the scaled hull
+        self._cells = Delaunay(self.corners)  # tetrahedra filling the scaled hull: point location in O(log K)
 
     def contains(self, pts: np.ndarray) -> np.ndarray:
-        """[N] bool: ``pts`` [N, 3] inside the scaled hull (or on it)."""
-        q = self.center + (np.asarray(pts, dtype=np.float64) - self.center) / self.scale  # [N, 3] unscaled
-        return (q @ self.equations[:, :3].T + self.equations[:, 3] <= 1e-9).all(axis=1)
+        """[N] bool: ``pts`` [N, 3] inside the scaled hull (or on it, to rounding)."""
+        return self._cells.find_simplex(np.asarray(pts, dtype=np.float64).reshape(-1, 3)) >= 0
 
 
 def faces_in_hull(mesh: trimesh.Trimesh, hull: SceneHull) -> np.ndarray:
