@@ -144,8 +144,9 @@ def ref_metrics(rec: trimesh.Trimesh, gt: trimesh.Trimesh, seed: int, n: int = 2
     """eval_recon.py's calc_3d_metric (accuracy, completion, completion ratio at 5 cm), without alignment."""
     rec_pts = trimesh.sample.sample_surface(rec, n, seed=seed)[0]
     gt_pts = trimesh.sample.sample_surface(gt, n, seed=seed + 1)[0]
-    acc = cKDTree(gt_pts).query(rec_pts)[0]
-    comp = cKDTree(rec_pts).query(gt_pts)[0]
+    tree = lambda pts: cKDTree(pts, balanced_tree=False, compact_nodes=False)  # noqa: E731  (same answers, faster)
+    acc = tree(gt_pts).query(rec_pts, workers=-1)[0]
+    comp = tree(rec_pts).query(gt_pts, workers=-1)[0]
     return {"artifacts_cm": acc.mean() * 100, "holes_cm": comp.mean() * 100,
             "completion_ratio": (comp < 0.05).mean() * 100}
 
@@ -319,9 +320,9 @@ def test_icp_recovers_a_rigid_motion_and_align_undoes_a_shift(files: dict) -> No
     source = target @ motion[:3, :3].T + motion[:3, 3]
     found = icp(source, target)
     assert np.allclose(found.transform, np.linalg.inv(motion), atol=1e-6) and found.fitness == 1.0
-    plain = udon_eval(files, "gt", "--virtual-cameras", str(files["root"] / "virtual"), "--cull-stride", "1")
-    aligned = udon_eval(files, "shifted", "--align", "--virtual-cameras", str(files["root"] / "virtual"),
-                        "--cull-stride", "1")
+    common = ("--virtual-cameras", str(files["root"] / "virtual"), "--cull-stride", "1", "--samples", "20000")
+    plain = udon_eval(files, "gt", *common)
+    aligned = udon_eval(files, "shifted", "--align", *common)
     assert np.allclose(np.asarray(aligned["icp"]["transform"])[:3, 3], -SHIFT, atol=3e-3)
     assert aligned["artifacts_cm"] == pytest.approx(plain["artifacts_cm"], abs=0.1)
 
@@ -372,20 +373,23 @@ def test_udon_eval_user_errors(files: dict, tmp_path) -> None:
 
 def test_udon_eval_smoke_with_the_dataset_gt_and_every_protocol(files: dict) -> None:
     """The dataset's own GT mesh (the Replica folder's mesh.ply), a table on stdout, the JSON fields."""
+    culled = files["root"] / "culled"
     for protocol in ("coslam", "nice-slam", "fast"):
         out = files["root"] / f"smoke_{protocol}.json"
         res = CliRunner().invoke(app, ["eval", str(files["shifted"]), "--dataset", str(files["root"] / "scene"),
-                                       "--protocol", protocol, "--samples", "5000", "--out", str(out)])
+                                       "--protocol", protocol, "--samples", "5000", "--out", str(out),
+                                       "--save-culled", str(culled / protocol)])
         assert res.exit_code == 0, res.output
         words = " ".join(res.output.split())
         assert f"Scored under the `{protocol}` protocol" in words and "shifted.ply" in words
         got = json.loads(out.read_text())
         assert got["protocol"] == protocol and got["n_samples"] == 5000 and got["gt"].endswith("(built in)")
         assert 1.0 < got["artifacts_cm"] < 6.0 and got["completion_ratio"] > 60.0  # 5000 samples: ~8 cm apart
-    # a GT culled already (here: the one just written) is scored as it is with --gt-culled
-    culled = files["root"] / "culled"
-    first = udon_eval(files, "shifted", "--samples", "5000", "--save-culled", str(culled))
-    again = udon_eval(files, "shifted", "--samples", "5000", "--gt", str(culled / "gt_culled.ply"), "--gt-culled")
-    assert again["gt_faces_scored"] == first["gt_faces_scored"] == len(trimesh.load(culled / "gt_culled.ply").faces)
+    # a GT culled already (here: the one coslam just wrote) is scored as it is with --gt-culled
+    first = json.loads((files["root"] / "smoke_coslam.json").read_text())
+    again = udon_eval(files, "shifted", "--samples", "5000", "--gt", str(culled / "coslam" / "gt_culled.ply"),
+                      "--gt-culled")
+    assert again["gt_faces_scored"] == first["gt_faces_scored"] == len(
+        trimesh.load(culled / "coslam" / "gt_culled.ply").faces)
     for key in ("artifacts_cm", "holes_cm", "completion_ratio"):
         assert again[key] == pytest.approx(first[key], abs=1e-6)

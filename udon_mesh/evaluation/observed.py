@@ -64,24 +64,23 @@ def observed_mask_fn(
     ``margin`` behind) the surface its depth map measured at that pixel. Pixels without depth see nothing.
 
     The ``fast`` protocol's mask of the reconstruction (the counterpart of its GT culling, frustum + occlusion).
+    Computed in numpy (one core): elementwise work that torch's thread pool only slows down on a busy machine.
     """
-    w2c = torch.as_tensor(np.linalg.inv(poses), dtype=torch.float32)  # [n, 4, 4]
-    depth_maps = torch.as_tensor(np.stack(depths), dtype=torch.float32)  # [n, H, W]
+    poses = np.asarray(poses, dtype=np.float64)
+    depth_maps = [np.asarray(d, dtype=np.float32) for d in depths]  # [H, W] each
     k = intrinsics
 
     def mask(points: torch.Tensor) -> torch.Tensor:
-        pts = points.to(torch.float32).cpu()
-        seen = torch.zeros(pts.shape[0], dtype=torch.bool)
-        for m, depth in zip(w2c, depth_maps):
-            cam = pts @ m[:3, :3].T + m[:3, 3]  # [N, 3]
-            z = cam[:, 2]
-            zc = z.clamp_min(1e-6)
-            u = torch.round(cam[:, 0] / zc * k.fx + k.cx)
-            v = torch.round(cam[:, 1] / zc * k.fy + k.cy)
-            inside = (z > 0) & (u >= 0) & (u <= k.width - 1) & (v >= 0) & (v <= k.height - 1)
-            d = torch.zeros_like(z)
-            d[inside] = depth[v[inside].long(), u[inside].long()]
-            seen |= inside & (d > 0) & (z <= d + margin)
-        return seen.to(points.device)
+        coords = np.ascontiguousarray(points.detach().to("cpu", torch.float64).numpy().T)  # [3, N]
+        seen = np.zeros(coords.shape[1], dtype=bool)
+        for c2w, depth in zip(poses, depth_maps):
+            x, y, z = camera_coords(coords, c2w)  # [N] each
+            zc = np.maximum(z, 1e-6)
+            u = np.round(x / zc * k.fx + k.cx)
+            v = np.round(y / zc * k.fy + k.cy)
+            idx = np.flatnonzero((z > 0) & (u >= 0) & (u <= k.width - 1) & (v >= 0) & (v <= k.height - 1))
+            d = depth[v[idx].astype(np.int64), u[idx].astype(np.int64)]  # [S]
+            seen[idx[(d > 0) & (z[idx] <= d + margin)]] = True
+        return torch.from_numpy(seen).to(points.device)
 
     return mask
