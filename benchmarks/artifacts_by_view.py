@@ -8,7 +8,7 @@ Artifacts (paper; NICE-SLAM accuracy) is the mean distance from samples of an ag
 ground-truth sample. This script redoes that computation as ``evaluation.metrics.reconstruction_metrics`` does
 (the run's EvalConfig: the GT culled to the team's trajectory, the same sample counts and seeds, the saved mesh)
 and splits the mean into two additive parts by where each mesh sample lies: inside the space the agent's *own*
-frames observed (frustum + occlusion, ``evaluation.evaluate.observed_mask_fn``, every ``cull_stride``-th own
+frames observed (frustum + occlusion, ``evaluation.observed.observed_mask_fn``, every ``cull_stride``-th own
 frame) or only in space its peers' frames observed. ``artifacts_cm`` = ``own_cm`` + ``peer_only_cm``. Also the
 share of samples more than 5 cm from the GT in each part. ``check_artifacts_cm`` is metrics.json's value for
 the agent: the two differ only by the PLY round trip of the mesh.
@@ -28,7 +28,8 @@ import trimesh
 
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import SplitConfig, agent_frames
-from udon_mesh.evaluation.evaluate import EvalConfig, Scorer, observed_mask_fn
+from udon_mesh.evaluation.evaluate import EvalConfig, Scorer
+from udon_mesh.evaluation.observed import observed_mask_fn
 from udon_mesh.evaluation.metrics import nearest_distances, sample_surface
 
 FAR_M = 0.05  # "far" samples: beyond the completion tolerance
@@ -37,7 +38,8 @@ FAR_M = 0.05  # "far" samples: beyond the completion tolerance
 def split_run(run: Path, dataset_name: str) -> dict:
     cfg = json.loads((run / "config.json").read_text())
     metrics = json.loads((run / "metrics.json").read_text())
-    ev = EvalConfig(**cfg["eval"])
+    saved = cfg["eval"]  # runs from before the protocols were scored the fast way, cull_gt a mode string
+    ev = EvalConfig(**{"protocol": "fast", **saved, "cull_gt": saved.get("cull_gt", True) not in ("none", False)})
     split = SplitConfig(mode=cfg["split"]["mode"], ranges=tuple(tuple(r) for r in cfg["split"]["ranges"]),
                         stride=cfg["split"]["stride"])
     ds = open_dataset(dataset_name)
@@ -47,7 +49,7 @@ def split_run(run: Path, dataset_name: str) -> dict:
     n = cfg["n_agents"]
     agents = []
     for a in range(n):
-        own = agent_frames(len(ds), n, a, split)[:: ev.cull_stride]
+        own = agent_frames(len(ds), n, a, split)[:: ev.cull_stride or scorer.protocol.default_stride]
         seen = observed_mask_fn(ds.poses()[own], ds.intrinsics, [ds[i].depth for i in own], ev.mask_margin)
         mesh = trimesh.load(run / "meshes" / f"agent_{a}.ply", process=False)
         rec_rng = np.random.default_rng(np.random.SeedSequence(ev.seed).spawn(2)[0])

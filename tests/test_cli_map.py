@@ -63,6 +63,7 @@ def test_udon_bench_quick_runs_the_machinery(cache):
     assert {r["method"] for r in results["runs"]} == {"cadmm", "ramen", "udon"}
     assert (out / "losses" / "losses.png").stat().st_size > 0
     assert "udon" in (out / "losses" / "table.md").read_text()
+    assert "Scored under the `fast` protocol" in (out / "losses" / "table.md").read_text()  # the quick profile's
     bad = runner.invoke(app, ["bench", "table9", "--quick", "--out", str(out)])
     assert bad.exit_code == 2 and "unknown experiment" in bad.output
     # --resume takes the finished runs as they are (same config and dataset), and simulates a changed one again

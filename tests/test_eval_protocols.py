@@ -31,6 +31,7 @@ from udon_mesh.evaluation.culling import coslam_cull, frustum_cull
 from udon_mesh.evaluation.evaluate import EvalConfig, Scorer
 from udon_mesh.evaluation.icp import icp
 from udon_mesh.evaluation.virtual_cameras import CLEARANCE_M, load_virtual_cameras, place_virtual_cameras
+from udon_mesh.sim.experiments import PROFILES, summarize
 
 K = Intrinsics(fx=40.0, fy=40.0, cx=31.5, cy=23.5, width=64, height=48)
 HALF, HEIGHT = 1.25, 2.0  # the room spans [-HALF, HALF]^2 x [0, HEIGHT] metres
@@ -393,3 +394,18 @@ def test_udon_eval_smoke_with_the_dataset_gt_and_every_protocol(files: dict) -> 
         trimesh.load(culled / "coslam" / "gt_culled.ply").faces)
     for key in ("artifacts_cm", "holes_cm", "completion_ratio"):
         assert again[key] == pytest.approx(first[key], abs=1e-6)
+
+
+def test_bench_pools_the_std_over_agents_and_trials() -> None:
+    """Two trials of three agents: mean and std over the six values, not over the two trial means."""
+    trials = [[1.0, 2.0, 3.0], [5.0, 5.0, 5.0]]
+    results = [{"group": "1%", "method": "udon", "metrics": {
+        "per_agent": [{"artifacts_cm": a, "holes_cm": None, "completion_ratio": 90.0} for a in agents],
+        "mean": {"artifacts_cm": sum(agents) / 3}, "bytes_sent": 0, "messages_delivered": 0}} for agents in trials]
+    cell = summarize("table1", PROFILES["quick"], results)["1%|udon"]
+    values = [a for agents in trials for a in agents]
+    assert cell["trials"] == 2 and cell["maps"] == 6
+    assert cell["artifacts_cm"]["mean"] == pytest.approx(np.mean(values))
+    assert cell["artifacts_cm"]["std"] == pytest.approx(np.std(values))  # 1.61; the trial means' std: 1.50
+    assert cell["holes_cm"] == {"mean": None, "std": None} and cell["completion_ratio"]["std"] == 0.0
+    assert PROFILES["quick"].protocol == "fast" and PROFILES["cpu"].protocol == PROFILES["paper"].protocol == "coslam"
