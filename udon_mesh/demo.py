@@ -70,7 +70,7 @@ class Profile:
     duration_s: float  # default mapping time once every agent is up
     checkpoint_every: int  # rounds between checkpoints
     # evaluation protocol of the final collection: fast, labelled in the tables, so scoring stays within the
-    # demo's minutes (coslam costs about 6x more per map on the synthetic room, docs/evaluation.md)
+    # demo's minutes (coslam costs about 10x more per map on the synthetic room, docs/evaluation.md)
     protocol: str = "fast"
 
 
