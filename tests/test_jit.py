@@ -1,4 +1,4 @@
-"""udon_mesh.jit: the build-lock handling around torch's JIT builds (no compiler run here)."""
+"""udon_common.jit: the build-lock handling around torch's JIT builds (no compiler run here)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from torch.utils import cpp_extension
 
-from udon_mesh.jit import STALE_LOCK_FACTOR, JitExtension, KernelBuildError
+from udon_common.jit import STALE_LOCK_FACTOR, JitExtension, KernelBuildError
 from udon_mesh.map import hashgrid
 
 

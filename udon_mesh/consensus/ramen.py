@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 
 from udon_mesh.consensus.cadmm import CadmmAgent
-from udon_mesh.consensus.messages import MapMessage
+from transport.messages import MapMessage
 from udon_mesh.consensus.udon import weighted_edge
 
 
@@ -21,6 +21,7 @@ class RamenAgent(CadmmAgent):
     """RAMEN: the aggregate dual of C-ADMM with UDON's uncertainty-weighted edge terms."""
 
     name = "ramen"
+    weighs_uncertainty = True
 
     def _edge_update(
         self, dual: torch.Tensor, theta: torch.Tensor, msg: MapMessage

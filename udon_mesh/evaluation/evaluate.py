@@ -27,7 +27,7 @@ from udon_mesh.map.field import NeuralField
 class EvalConfig:
     """How meshes are extracted, culled and scored (docs/evaluation.md)."""
 
-    protocol: str = "coslam"  # "coslam" | "nice-slam" | "fast": the culling rules and defaults (protocols.py)
+    protocol: str = "coslam"  # evaluation protocol: "coslam", "nice-slam" or "fast" (docs/evaluation.md)
     # marching-cubes spacing, metres; None: the protocol's (coslam 0.02, Co-SLAM mesh.voxel_final; nice-slam
     # 256 points along the longest side, NICE-SLAM meshing.resolution; fast 0.04)
     mesh_voxel: float | None = None
