@@ -29,8 +29,8 @@ import trimesh
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import SplitConfig, agent_frames
 from udon_mesh.evaluation.evaluate import EvalConfig, Scorer
-from udon_mesh.evaluation.observed import observed_mask_fn
 from udon_mesh.evaluation.metrics import nearest_distances, sample_surface
+from udon_mesh.evaluation.observed import observed_mask_fn
 
 FAR_M = 0.05  # "far" samples: beyond the completion tolerance
 

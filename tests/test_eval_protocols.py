@@ -401,7 +401,8 @@ def test_bench_pools_the_std_over_agents_and_trials() -> None:
     trials = [[1.0, 2.0, 3.0], [5.0, 5.0, 5.0]]
     results = [{"group": "1%", "method": "udon", "metrics": {
         "per_agent": [{"artifacts_cm": a, "holes_cm": None, "completion_ratio": 90.0} for a in agents],
-        "mean": {"artifacts_cm": sum(agents) / 3}, "bytes_sent": 0, "messages_delivered": 0}} for agents in trials]
+        "mean": {"artifacts_cm": sum(agents) / 3}, "fused": {"completion_ratio": 90.0}, "bytes_sent": 0,
+        "messages_delivered": 0, "bytes_per_delivered_message": None}} for agents in trials]
     cell = summarize("table1", PROFILES["quick"], results)["1%|udon"]
     values = [a for agents in trials for a in agents]
     assert cell["trials"] == 2 and cell["maps"] == 6

@@ -9,8 +9,8 @@ in the paper's tables. The culled GT, the virtual cameras and the masks are comp
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import trimesh

@@ -74,7 +74,8 @@ def icp(
     pts = source.copy()
     si, ti, fitness, rmse = _match(tree, pts, max_distance)
     steps = 0
-    for steps in range(1, max_iteration + 1):
+    while steps < max_iteration:
+        steps += 1
         update = rigid_fit(pts[si], target[ti]) if len(si) >= 3 else np.eye(4)
         transform = update @ transform
         pts = pts @ update[:3, :3].T + update[:3, 3]
