@@ -13,6 +13,7 @@ from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
 from udon_mesh.consensus.config import SILENT_EDGES
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.errors import UdonError
+from udon_mesh.evaluation.protocols import check_protocol
 from udon_mesh.sim.experiments import BUDGETS, EXPERIMENTS, PROFILES, run_experiment
 
 
@@ -29,6 +30,8 @@ def bench_command(
                                      "here: these are the paper's experiments) or anchor (our default elsewhere: a "
                                      "silent edge keeps its quadratic term towards the peer's last received map; "
                                      "udon sim --help). Use its own --out: the tables still say 'udon'."),
+    protocol: str = typer.Option(None, "--protocol", help="Evaluation protocol: coslam, nice-slam or fast (default: "
+                                 "the profile's: coslam, quick: fast; docs/evaluation.md)."),
     schedule: str = typer.Option("synchronous", "--schedule", help="synchronous (the authors' driver: every map of a "
                                  "round exchanged before anyone steps) or asynchronous (the daemons' rounds)."),
     draws: str = typer.Option("edge", "--draws", help="edge: one success draw per undirected edge and round (the "
@@ -61,7 +64,8 @@ def bench_command(
         raise UdonError(f"--silent-edges must be one of {', '.join(SILENT_EDGES)}, got {silent_edges!r}")
     if draws not in ("edge", "direction"):
         raise UdonError(f"--draws must be edge or direction, got {draws!r}")
-    prof = replace(prof, silent_edges=silent_edges, schedule=schedule, symmetric_links=draws == "edge")
+    prof = replace(prof, silent_edges=silent_edges, schedule=schedule, symmetric_links=draws == "edge",
+                   protocol=check_protocol(protocol or prof.protocol))
     ds = open_dataset(dataset, config_path=default_config_path(config),
                       synthetic_kwargs=prof.synthetic if dataset == "synthetic-room" else None)
     console = Console(stderr=True)

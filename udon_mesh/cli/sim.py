@@ -78,6 +78,7 @@ SIM_OPTIONS = ConfigOptions(SimConfig, {
     "consensus.silent_edges": Opt("--silent-edges"),
     "map.mapper.rays_per_step": Opt("--rays"),
     "map.decoder.path": Opt("--decoders"),
+    "eval.protocol": Opt("--protocol"),
     "eval.mesh_voxel": Opt("--mesh-voxel"),
 })
 
@@ -106,7 +107,8 @@ def sim_command(
     rows["mean"] = metrics["mean"]
     if agents > 1 and method != "centralized":
         rows["fused"] = metrics["fused"]
-    Console().print(metrics_rich_table(rows, name_header="Map", title=f"{method}, {agents} agents, {100 * success_rate:g}% success"))
+    Console().print(metrics_rich_table(rows, name_header="Map", title=f"{method}, {agents} agents, {100 * success_rate:g}% success",
+                                       protocol=cfg.eval.protocol))
     Console().print(
         f"messages {metrics['messages_delivered']}/{metrics['messages_sent']} delivered, "
         f"{metrics['bytes_sent'] / 1e6:.2f} MB sent ({metrics['compression_vs_raw_fp32']}x smaller than raw fp32)\n"
