@@ -79,6 +79,9 @@ class Profile:
     n_samples: int  # surface samples per mesh for the metrics (NICE-SLAM: 200000)
     duration_s: float  # default mapping time once every agent is up
     checkpoint_every: int  # rounds between checkpoints
+    # evaluation protocol of the final collection: fast, labelled in the tables, so scoring stays within the
+    # demo's minutes (coslam costs about 10x more per map on the synthetic room, docs/evaluation.md)
+    protocol: str = "fast"
 
 
 PROFILES = {
@@ -175,7 +178,8 @@ def team_sections(cfg: DemoConfig, team: str) -> dict:
         "links": {"default": {"success": cfg.success_rate}},
         "datasets": {DATASET: {"kind": "synthetic-room", "n_frames": p.n_frames, "width": p.width,
                                "height": p.height}},
-        "collect": {"dataset": DATASET, "out": ".", "mesh_voxel": p.mesh_voxel, "n_samples": p.n_samples},
+        "collect": {"dataset": DATASET, "out": ".", "protocol": p.protocol, "mesh_voxel": p.mesh_voxel,
+                    "n_samples": p.n_samples},
     }
 
 
@@ -408,7 +412,7 @@ def _collect(cfg: DemoConfig, team_cfg: TeamConfig, config: Path, dataset: RGBDD
 def _eval_config(config: Path) -> EvalConfig:
     """Meshing and scoring sizes of the run's [collect] table."""
     section = load_collect_section(config)
-    return EvalConfig(mesh_voxel=section.mesh_voxel or EvalConfig.mesh_voxel,
+    return EvalConfig(protocol=section.protocol or EvalConfig.protocol, mesh_voxel=section.mesh_voxel,
                       n_samples=section.n_samples or EvalConfig.n_samples)
 
 

@@ -26,6 +26,7 @@ from scipy.spatial.transform import Rotation
 
 from udon_mesh.data.bounds import up_axis
 from udon_mesh.errors import ConfigError, UdonError
+from udon_mesh.evaluation.protocols import protocol_caption
 from udon_mesh.evaluation.report import FUSED
 
 if TYPE_CHECKING:  # the collector opens the viewer: a run-time import would be circular
@@ -114,7 +115,8 @@ class MapViewer:
         self._status.content = (f"**team {m['team']}** ({m['method']}, {len(result.trajectories)} of "
                                 f"{m['n_agents']} agents; {m['source']}), refreshed {time.strftime('%H:%M:%S')}")
         self._links.content = links_markdown(m.get("edges") or [])
-        self._metrics.content = metrics_markdown(result.rows, m.get("has_ground_truth", False), result.notes)
+        self._metrics.content = metrics_markdown(result.rows, m.get("has_ground_truth", False), result.notes,
+                                                 m["protocol"])
         self.shown += 1
 
     def set_visible(self, layer: str, visible: bool) -> None:
@@ -185,14 +187,15 @@ def links_markdown(edges: list[dict]) -> str:
     return "\n".join(rows)
 
 
-def metrics_markdown(rows: dict[str, dict], has_ground_truth: bool, notes: list[str]) -> str:
-    """The metrics table (artifacts and holes in cm, completion in %), or why there is none."""
+def metrics_markdown(rows: dict[str, dict], has_ground_truth: bool, notes: list[str], protocol: str) -> str:
+    """The metrics table (artifacts and holes in cm, completion in %) and the protocol that scored it, or why
+    there is none."""
     if not has_ground_truth:
         return "no ground-truth mesh for this dataset: no metrics"
     lines = ["| map | " + " | ".join(METRIC_LABELS.values()) + " |", "|---" * (len(METRIC_LABELS) + 1) + "|"]
     for name, row in rows.items():
         lines.append(f"| {name} | " + " | ".join(_metric(row.get(k)) for k in METRIC_LABELS) + " |")
-    return "\n".join(lines + [f"\n{n}" for n in notes])
+    return "\n".join(lines + [f"\n{protocol_caption(protocol)}"] + [f"\n{n}" for n in notes])
 
 
 def _metric(value: Any) -> str:
