@@ -2,7 +2,8 @@
 
 Zenoh callbacks only enqueue (bounded queues, drop-oldest with a counter); the owner drains them with
 :meth:`ZenohBus.poll` on its own thread and does all decoding there. Payloads are opaque bytes (the codec
-makes them); this module knows keys and QoS, nothing about their content.
+makes them); this module knows keys and QoS, nothing about their content. Besides the team's keys a bus may
+subscribe to foreign key expressions (a robot's ROS 2 topics, transport/stream.py) whose payloads go to sinks.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from transport.config import TransportConfig, short_zenoh_error
 from udon_common.errors import UdonError
 
 Provider = Callable[[], "bytes | None"]  # returns pre-encoded bytes; called on a Zenoh thread, must be cheap
+Sink = Callable[[bytes], None]  # takes a foreign stream's payload on a Zenoh thread: it must only enqueue
 
 RECEIVABLE = ("map", "ack", "status", "ctl_link")
 AGENT_RECEIVES = ("map", "ack", "ctl_link")
@@ -71,7 +73,7 @@ class ZenohBus:
 
     def __init__(self, cfg: TransportConfig, agent_id: int | None, *, receive: Iterable[str] = AGENT_RECEIVES,
                  snapshot_provider: Provider | None = None, policy_provider: Provider | None = None,
-                 queue_sizes: dict[str, int] | None = None):
+                 queue_sizes: dict[str, int] | None = None, streams: dict[str, Sink] | None = None):
         self.cfg = cfg
         self.me = None if agent_id is None else keys.check_id(agent_id)
         self.team = cfg.team
@@ -82,6 +84,7 @@ class ZenohBus:
         if self.me is None and ({"map", "ack"} & set(self._receive) or snapshot_provider):
             raise ValueError("an observer bus (agent_id=None) cannot receive map/ack or serve snapshots")
         self._snapshot_provider = snapshot_provider
+        self._streams = dict(streams or {})  # foreign key expression -> sink of its payloads
         self._policy_provider = policy_provider
         sizes = {**QUEUE_SIZES, **(queue_sizes or {})}
         queued = (*self._receive, "policy")  # and the replies to ask_policy()
@@ -109,7 +112,7 @@ class ZenohBus:
         try:
             self._session = zenoh.open(conf)
         except zenoh.ZError as err:
-            raise TransportError(_open_error(self.cfg, err)) from None
+            raise TransportError(open_error(self.cfg, err)) from None
         try:
             self._declare_all()
         except BaseException:
@@ -120,12 +123,12 @@ class ZenohBus:
     def close(self) -> None:
         """Undeclare everything (token last-declared first), then close the session. Idempotent."""
         for pub in self._publishers.values():
-            _quietly(pub.undeclare)
+            quietly(pub.undeclare)
         self._publishers.clear()
         while self._declared:
-            _quietly(self._declared.pop().undeclare)
+            quietly(self._declared.pop().undeclare)
         if self._session is not None:
-            _quietly(self._session.close)
+            quietly(self._session.close)
             self._session = None
 
     def _declare_all(self) -> None:
@@ -139,6 +142,12 @@ class ZenohBus:
         }
         for kind in self._receive:
             self._declared.append(s.declare_subscriber(subs[kind](), self._on_sample_of(kind)))
+        for expr, sink in self._streams.items():
+            try:
+                self._declared.append(s.declare_subscriber(expr, lambda sample, sink=sink: sink(sample.payload.to_bytes())))
+            except zenoh.ZError as err:
+                raise TransportError(f"cannot subscribe to {expr!r}: {short_zenoh_error(err)}; write keys as "
+                                     "a/b/c (no leading '/', no empty parts; * and ** as whole parts)") from None
         if self._snapshot_provider is not None:
             key = keys.snapshot(team, self.me)
             self._declared.append(s.declare_queryable(key, self._on_query_of(key, self._snapshot_provider)))
@@ -323,7 +332,7 @@ class ZenohBus:
         return self._session
 
 
-def _open_error(cfg: TransportConfig, err: Exception) -> str:
+def open_error(cfg: TransportConfig, err: Exception) -> str:
     text = short_zenoh_error(err)
     endpoints = ", ".join(cfg.listen) or "the default listen endpoint"
     if "Address already in use" in str(err) or "address already in use" in str(err).lower():
@@ -338,7 +347,7 @@ def _open_error(cfg: TransportConfig, err: Exception) -> str:
             "check the endpoints and transport.zenoh_config")
 
 
-def _quietly(fn: Callable[[], object]) -> None:
+def quietly(fn: Callable[[], object]) -> None:
     try:
         fn()
     except zenoh.ZError:

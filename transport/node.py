@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from transport import keys
-from transport.bus import PeerEvent, Provider, Received, ZenohBus
+from transport.bus import PeerEvent, Provider, Received, Sink, ZenohBus
 from transport.codec import Codec, Rejected, RejectionLog
 from transport.codec.errors import MAX_TRACKED_PEERS, OTHER_PEERS
 from transport.config import TransportConfig
@@ -50,7 +50,8 @@ class Node:
     """The daemon's view of the network. Use from ONE thread (the agent's); Zenoh callbacks only enqueue."""
 
     def __init__(self, cfg: TransportConfig, agent_id: int, codec: Codec, *, table: LinkTable | None = None,
-                 seed: int = 0, snapshot_provider: Provider | None = None, status_period_s: float = 1.0):
+                 seed: int = 0, snapshot_provider: Provider | None = None, status_period_s: float = 1.0,
+                 streams: dict[str, Sink] | None = None):
         keys.check_id(agent_id)
         if codec.cfg.team != cfg.team:
             raise ConfigError(f"the codec's team {codec.cfg.team!r} differs from transport.team {cfg.team!r}; "
@@ -72,7 +73,7 @@ class Node:
         self._bytes_out = 0
         self._policy_bytes = self._encode_table()
         self.bus = ZenohBus(cfg, agent_id, snapshot_provider=snapshot_provider,
-                            policy_provider=lambda: self._policy_bytes)
+                            policy_provider=lambda: self._policy_bytes, streams=streams)
 
     # -- lifetime --------------------------------------------------------------------------------------------
     def __enter__(self) -> Node:

@@ -10,6 +10,7 @@ Sections (full schema with every key, default and source: docs/agents-toml.md)::
     [daemon]      threads, pacing, status/log periods, ...    -> DaemonSection
     [[agents]]    id, listen, connect, device, frame_rate     -> AgentEntry (one per robot, all optional)
     [datasets.*]  udon_mesh.data.registry.DatasetEntry
+    [live]        keys, frames, bounds of a live stream       -> udon_mesh.data.live.LiveConfig (--source live)
     [transport]   transport.config.TransportConfig
     [links]       transport.link.LinkTable (initial link policy)
 
@@ -35,6 +36,8 @@ from udon_mesh.agent.checkpoint import checkpoint_path
 from udon_mesh.config import MapConfig
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import METHODS
+from udon_mesh.data.frame import SceneBounds
+from udon_mesh.data.live import LiveConfig, namespace_of
 from udon_mesh.data.registry import DatasetEntry, load_dataset_entries
 from udon_mesh.data.splits import SplitConfig
 from udon_mesh.errors import ConfigError
@@ -111,6 +114,7 @@ class AgentEntry:
     connect: tuple[str, ...] = ()  # endpoints it connects to; () = transport.connect
     device: str = "cpu"  # "cpu", "cuda" or "cuda:N"
     frame_rate: float | None = None  # camera frames per second; None: one new frame per round (as fast as it maps)
+    namespace: str | None = None  # --source live: this robot's key namespace; None: [live].namespace, {id} filled in
 
     def __post_init__(self) -> None:
         _value_error(keys.check_id, self.id)
@@ -131,6 +135,7 @@ class TeamConfig:
     daemon: DaemonSection = field(default_factory=DaemonSection)
     agents: tuple[AgentEntry, ...] = ()
     datasets: dict[str, DatasetEntry] = field(default_factory=dict)
+    live: LiveConfig = field(default_factory=LiveConfig)  # the Zenoh keys of each robot's camera (--source live)
     transport: TransportConfig = field(default_factory=TransportConfig)  # its team is the team name
     links: LinkTable = field(default_factory=LinkTable)
     file: str | None = None  # the agents.toml it came from (None: built-in defaults)
@@ -144,6 +149,19 @@ class TeamConfig:
         """Agent ``agent_id``'s ``[[agents]]`` entry (defaults when it has none); ConfigError when out of range."""
         check_agent_id(agent_id, self)
         return next((a for a in self.agents if a.id == agent_id), AgentEntry(id=agent_id))
+
+    def namespace(self, agent_id: int) -> str:
+        """Agent ``agent_id``'s live-stream key namespace ([[agents]] namespace, else [live].namespace)."""
+        return namespace_of(self.live, agent_id, self.entry(agent_id).namespace)
+
+    def live_bounds(self) -> SceneBounds:
+        """[live] bounds; ConfigError when absent (a live agent knows no trajectory to derive them from)."""
+        bounds = self.live.scene_bounds()
+        if bounds is None:
+            raise ConfigError(f"{self.file or 'agents.toml'}: --source live needs `bounds = [[x_lo, y_lo, z_lo], "
+                              "[x_hi, y_hi, z_hi]]` (metres) in [live]: no trajectory is known in advance to derive "
+                              "them from; every agent of the team must use the same box")
+        return bounds
 
     def map_config(self, agent_id: int, device: str = "cpu") -> MapConfig:
         """Agent ``agent_id``'s MapConfig: [map] with the ray seed team.seed * 1000 + id (as the simulator) and
@@ -176,8 +194,9 @@ class DaemonConfig:
 
     team: TeamConfig
     agent_id: int
-    dataset: str  # a [datasets.NAME] of agents.toml, the built-in synthetic-room, or a folder
+    dataset: str  # a [datasets.NAME] of agents.toml, the built-in synthetic-room, or a folder (source "dataset")
     transport: TransportConfig  # team name and this robot's endpoints applied
+    source: str = "dataset"  # "dataset": its share of `dataset`; "live": frames as they arrive on the [live] keys
     device: str = "cpu"
     frame_rate: float | None = None  # frames per second; None: one frame per round
     checkpoint_path: Path = Path("agent.ckpt")
@@ -189,9 +208,14 @@ class DaemonConfig:
 def daemon_config(team: TeamConfig, agent_id: int, dataset: str, *, listen: list[str] | None = None,
                   connect: list[str] | None = None, device: str | None = None, frame_rate: float | None = None,
                   rounds: int | None = None, duration_s: float | None = None,
-                  checkpoint_dir: str | Path | None = None, log_json: bool = False) -> DaemonConfig:
+                  checkpoint_dir: str | Path | None = None, log_json: bool = False,
+                  source: str = "dataset") -> DaemonConfig:
     """Agent ``agent_id``'s run config; command-line values (not None) override agents.toml."""
     entry = team.entry(agent_id)
+    if source not in SOURCES:
+        raise ConfigError(f"--source must be one of {', '.join(SOURCES)}, got {source!r}")
+    if source == "live":
+        team.live_bounds()
     transport = team.transport.with_endpoints(
         listen=listen if listen else (entry.listen or None), connect=connect if connect else (entry.connect or None))
     device = check_device(device) if device is not None else entry.device
@@ -208,12 +232,14 @@ def daemon_config(team: TeamConfig, agent_id: int, dataset: str, *, listen: list
         checkpoint_path=checkpoint_path(folder, agent_id),
         rounds=rounds if rounds is not None else team.daemon.rounds,
         duration_s=duration_s if duration_s is not None else team.daemon.duration_s,
-        log_json=log_json,
+        log_json=log_json, source=source,
     )
 
 
 # -- parsing ---------------------------------------------------------------------------------------------------
-_SECTIONS = ("team", "map", "consensus", "codec", "checkpoint", "daemon", "agents", "datasets", "transport", "links")
+_SECTIONS = ("team", "map", "consensus", "codec", "checkpoint", "daemon", "agents", "datasets", "live", "transport",
+             "links")
+SOURCES = ("dataset", "live")  # where an agent's frames come from (udon-agent --source)
 DRIVER_SET = {"seed": "the ray seed is team.seed * 1000 + the agent id", "device": "set [[agents]] device or --device"}
 
 
@@ -262,7 +288,8 @@ def team_config_from_dict(doc: dict[str, Any], *, file: str | Path) -> TeamConfi
         transport = replace(transport, team=team.name)
     return TeamConfig(
         team=team, map=map_cfg, consensus=consensus, codec=replace(codec, team=transport.team), checkpoint=checkpoint, daemon=daemon,
-        agents=agents, datasets=load_dataset_entries(doc, Path(file)), transport=transport,
+        agents=agents, datasets=load_dataset_entries(doc, Path(file)),
+        live=parse_dataclass(LiveConfig, doc.get("live", {}), where="live", file=file), transport=transport,
         links=load_link_table(file), file=str(file),
     )
 

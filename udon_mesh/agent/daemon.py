@@ -6,6 +6,11 @@ round as the in-process simulator: every round it sends Theta_i, u_i to every li
 when one is due, and runs ``agent.local_step()``; after its frames it keeps mapping its keyframes. On top: a
 snapshot for the queryable every few rounds, status messages, log lines and checkpoints.
 
+Its frames come from its share of a dataset, or (``source = "live"``) from a robot's ROS 2 camera stream on the
+[live] keys: the team session subscribes to them, the Zenoh callbacks only enqueue into a
+:class:`udon_mesh.data.live.LiveStream`, and every round takes the newest frame that arrived (none: it maps its
+keyframes on); it waits up to [live] wait_s for the first one.
+
 Two threads. The agent thread (the caller of :meth:`AgentDaemon.run`) owns the member; the network thread owns
 the :class:`transport.node.Node` (with its own codec for status and policy messages) and only moves bytes, so
 link shaping, udon-link policy changes and status messages keep their timing however long a round takes. They
@@ -14,6 +19,7 @@ talk through queues.
 
 from __future__ import annotations
 
+import functools
 import math
 import queue
 import signal
@@ -32,16 +38,18 @@ from udon_mesh.agent.network import Network
 from udon_mesh.agent.status import RoundRow, StatusLog, format_bytes
 from udon_mesh.consensus.base import ConsensusAgent, RoundStats
 from udon_mesh.consensus.factory import make_agent
-from udon_mesh.data.frame import RGBDDataset, SceneBounds
+from udon_mesh.data.frame import Frame, RGBDDataset, SceneBounds
+from udon_mesh.data.live import LiveStream
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import agent_frames
-from udon_mesh.errors import CheckpointError, ConfigError, UdonError
+from udon_mesh.errors import CheckpointError, ConfigError, DataError, UdonError
 from udon_mesh.exchange import CONTROL, MAP, Arrival, Outgoing, PeerProtocol, TeamMember
 from udon_mesh.exchange import initial_map as team_initial_map
 from udon_mesh.exchange.budget import edge_budget
 from udon_mesh.map.decoders import Decoders, load_decoders
 from udon_mesh.optim.mapper import Mapper
 
+WAIT_POLL_S = 0.1  # seconds between looks at a live stream while waiting for its first frame
 BENIGN = ("replay", "stale")  # a duplicate or an older map than the one we hold: not worth a log line
 ABORT_AFTER_S = 1.0  # a second SIGINT/SIGTERM this long after the first aborts without the final checkpoint
 
@@ -57,19 +65,25 @@ class AgentDaemon:
         self.method = team.team.method
         self.log = log or StatusLog(self.me, json_lines=cfg.log_json, period_s=team.daemon.log_period_s)
         check_device(cfg.device)
-        self.dataset = dataset if dataset is not None else open_dataset(
-            cfg.dataset, config_path=None if team.file is None else team.file)
-        n = len(self.dataset)
-        split = team.team.split
-        if self.method == "centralized":  # the oracle: one agent streams every agent's frames in order
-            self.frames = sorted(f for a in range(team.team.n_agents) for f in agent_frames(n, team.team.n_agents, a, split))
+        self.live: LiveStream | None = None  # source "live": the stream the frames come from
+        self.dataset: RGBDDataset | None = None
+        if cfg.source == "live":
+            self.live = LiveStream(team.live, team.namespace(self.me))
+            self.frames: list[int] = []
+            self.bounds = team.live_bounds()
+            self.source_name = f"live:{team.namespace(self.me)}"  # what checkpoints and the status name
         else:
-            self.frames = agent_frames(n, team.team.n_agents, self.me, split)
+            self.dataset = dataset if dataset is not None else open_dataset(
+                cfg.dataset, config_path=None if team.file is None else team.file)
+            self.frames = self._share(len(self.dataset))
+            self.bounds = self.dataset.bounds
+            self.source_name = cfg.dataset
+        self._first: Frame | None = None  # a live source's first frame, taken while waiting for it
         self.map_cfg = team.map_config(self.me, cfg.device)
         grid_dim = self.map_cfg.grid.n_levels * self.map_cfg.grid.n_features
         self.decoders = decoders if decoders is not None else load_decoders(self.map_cfg.decoder, grid_dim)
         self.key = cfg.transport.team_key()
-        self.initial = initial_map(team, self.dataset.bounds)
+        self.initial = initial_map(team, self.bounds)
         self._build()
         if not torch.equal(self.initial.theta, self.mapper.theta.detach().cpu()):
             raise RuntimeError("the Mapper's grid does not start from initial_map(); they must build it alike")
@@ -82,9 +96,16 @@ class AgentDaemon:
         self._round_s = max(cfg.team.daemon.round_period_s, 0.1)  # seconds per round (moving average): budgets
         self._check_budget()
 
+    def _share(self, n: int) -> list[int]:
+        """This agent's frames of a dataset of ``n``: its split share (centralized: every agent's, in order)."""
+        team = self.cfg.team.team
+        if self.method == "centralized":  # the oracle: one agent streams every agent's frames in order
+            return sorted(f for a in range(team.n_agents) for f in agent_frames(n, team.n_agents, a, team.split))
+        return agent_frames(n, team.n_agents, self.me, team.split)
+
     def _build(self) -> None:
         """A fresh team member: mapper, consensus agent, peer protocol (also after a rejected checkpoint)."""
-        mapper = Mapper(self.map_cfg, self.dataset.bounds, self.decoders, grid_seed=self.cfg.team.team.seed)
+        mapper = Mapper(self.map_cfg, self.bounds, self.decoders, grid_seed=self.cfg.team.team.seed)
         agent: ConsensusAgent = make_agent(self.method, self.me, mapper, self.cfg.team.consensus_config())
         codec = Codec(self.cfg.team.codec, self.key, self.me)
         protocol = PeerProtocol.for_agent(codec, self.initial, agent, self.budget)
@@ -135,7 +156,7 @@ class AgentDaemon:
         self._stream_cursor = self.cursor
         node = Node(self.cfg.transport, self.me, Codec(self.cfg.team.codec, self.key, self.me),
                     table=self.cfg.team.links, seed=self.cfg.team.team.seed, snapshot_provider=lambda: self._snapshot,
-                    status_period_s=self.cfg.team.daemon.status_period_s)
+                    status_period_s=self.cfg.team.daemon.status_period_s, streams=self._streams())
         with node:
             self._net = Network(node)
             self._net.start()
@@ -143,6 +164,9 @@ class AgentDaemon:
                 self._send(self.protocol.acks(self.protocol.receiver.senders()))  # after a resume: our bases
                 while not self._should_stop(start):
                     began = time.monotonic()
+                    if self._waiting_for_stream(start):
+                        self._wait(WAIT_POLL_S)
+                        continue
                     self.round()
                     self._wait(self.cfg.team.daemon.round_period_s - (time.monotonic() - began))
             finally:
@@ -189,7 +213,11 @@ class AgentDaemon:
         self._send(m.send(peers))  # 1. Theta_i^t, u_i^t (the Node's links shape them and may drop them)
         arrivals = [a for item in net.take() if (a := self._arrival(item)) is not None]
         self._send(m.receive(arrivals, sorted(net.peers()), time.monotonic()))  # 2. what arrived, 3. acks
-        stats = m.step(self.dataset, frame_due=self._frame_due())  # 4. a frame when due, 5. the consensus round
+        if self.live is None:
+            stats = m.step(self.dataset, frame_due=self._frame_due())  # 4. a frame when due, 5. the consensus round
+        else:  # 4. the newest frame that arrived (if any), 5. the consensus round
+            stats = m.step_with(self._first or self.live.take(time.time()))
+            self._first = None
         if self.agent.round == 1 or self.agent.round % self.cfg.team.daemon.snapshot_every_rounds == 0:
             self._snapshot = self.protocol.sender.encode_snapshot(self._current_message())
         round_s = time.monotonic() - began
@@ -213,6 +241,45 @@ class AgentDaemon:
             self._on_peer(item)
             return None
         return Arrival(item.sender, MAP if item.kind == "map" else CONTROL, item.payload)
+
+    # -- a live source -----------------------------------------------------------------------------------------------
+    def _streams(self) -> dict[str, Any]:
+        """{key: sink} of the live source's keys (none for a dataset): the Zenoh callbacks only enqueue."""
+        if self.live is None:
+            return {}
+        return {key: functools.partial(self._put, role) for role, key in self.live.keys.items()}
+
+    def _put(self, role: str, payload: bytes) -> None:
+        assert self.live is not None
+        self.live.put(role, payload, time.time())
+
+    def _waiting_for_stream(self, start: float) -> bool:
+        """True while a live agent has no frame to map yet (it takes the first one here); DataError after wait_s."""
+        if self.live is None or self.mapper.current is not None or self._first is not None:
+            return False
+        self._first = self.live.take(time.time())
+        if self._first is not None:
+            return False
+        waited = time.monotonic() - start
+        if waited > self.cfg.team.live.wait_s:
+            raise DataError(f"agent {self.me}: no frame came on its live stream in {waited:.0f} s "
+                            f"([live] wait_s); {self.live.waiting_for()}. Check that the robot (or udon-feed) "
+                            "publishes on these keys and reaches this agent's endpoints (--listen / --connect)")
+        assert self._net is not None
+        self._net.set_status(self.agent.round, self.cursor, {}, {"method": self.method, "state": "waiting",
+                                                                 **self._live_status()})
+        return True
+
+    def _live_status(self) -> dict[str, Any]:
+        """The live source's fields of the status message: frames received, dropped and unpaired, lag."""
+        assert self.live is not None
+        c = self.live.counters
+        rounded = {k: None if v is None else round(v, 3) for k, v in (("source_lag_s", c.lag_s),
+                                                                      ("source_age_s", c.age_s))}
+        return {"source": "live", "keys": dict(self.live.keys), "frames_received": c.frames_received,
+                "frames_dropped": c.frames_dropped, "frames_unpaired": c.frames_unpaired, **rounded,
+                "messages": dict(c.messages), "messages_bad": c.messages_bad, "messages_dropped": c.messages_dropped,
+                "stream_restarts": c.restarts, "source_problem": c.problem}
 
     def _frame_due(self) -> bool:
         rate = self.cfg.frame_rate
@@ -252,9 +319,9 @@ class AgentDaemon:
         rejected = sum(st.rejected for _, st in per_peer)
         extra = {
             "method": self.method,
-            "dataset": self.cfg.dataset,
-            "frames_total": len(self.frames),
-            "state": "streaming" if self.cursor < len(self.frames) else "mapping",
+            "dataset": self.source_name,
+            "frames_total": len(self.frames) if self.live is None else self.cursor,
+            "state": "live" if self.live is not None else "streaming" if self.cursor < len(self.frames) else "mapping",
             "round_s": round(round_s, 4),
             "heard": list(stats.heard),
             "maps_applied": {str(p): st.maps_applied for p, st in per_peer if st.maps_applied},
@@ -265,10 +332,11 @@ class AgentDaemon:
             "rejected": rejected,
             "checkpoint_round": self.checkpoint_round,
             "device": self.cfg.device,
+            **({} if self.live is None else self._live_status()),
         }
         net.set_status(stats.round + 1, self.cursor, losses, extra)
         self.log.round(RoundRow(
-            round=stats.round + 1, frames=self.cursor, frames_total=len(self.frames), losses=losses,
+            round=stats.round + 1, frames=self.cursor, frames_total=extra["frames_total"], losses=losses,
             peers=tuple(sorted(net.peers())), heard=stats.heard,
             maps_applied=sum(st.maps_applied for _, st in per_peer),
             bytes_in=net.bytes_in, bytes_out=net.bytes_out, round_s=round_s, rejected=rejected,
@@ -277,10 +345,12 @@ class AgentDaemon:
     def _log_start(self) -> None:
         t = self.cfg.transport
         frames = f"frames {self.frames[0]}..{self.frames[-1]} ({len(self.frames)})" if self.frames else "no frames"
+        if self.live is not None:
+            frames = f"the newest frame of {', '.join(self.live.keys.values())}"
         self.log.event(
             "start",
             f"team '{t.team}' ({self._method_label()}, {self.cfg.team.team.n_agents} agents) | dataset "
-            f"{self.cfg.dataset}: {frames} | map {list(self.mapper.theta.shape)} on {self.cfg.device} | listen "
+            f"{self.source_name}: {frames} | map {list(self.mapper.theta.shape)} on {self.cfg.device} | listen "
             f"{list(t.listen) or ['tcp/127.0.0.1:0']} connect {list(t.connect)} | checkpoint {self.cfg.checkpoint_path}",
             team=t.team, method=self.method, silent_edges=self.agent.cfg.silent_edges, frames=len(self.frames),
             listen=list(t.listen), connect=list(t.connect), checkpoint=str(self.cfg.checkpoint_path))
@@ -301,7 +371,7 @@ class AgentDaemon:
             "agent_id": self.me,
             "team": self.cfg.transport.team,
             "method": self.method,
-            "dataset": self.cfg.dataset,
+            "dataset": self.source_name,
             "round": self.agent.round,
             "frames_mapped": self.cursor,
             "written_at": time.time(),
@@ -322,7 +392,7 @@ class AgentDaemon:
         """Load the checkpoint if there is one; a corrupt or mismatched one is reported, set aside, not used."""
         path = self.cfg.checkpoint_path
         expect = {"agent_id": self.me, "team": self.cfg.transport.team, "method": self.method,
-                  "dataset": self.cfg.dataset, "shape": tuple(self.mapper.theta.shape)}
+                  "dataset": self.source_name, "shape": tuple(self.mapper.theta.shape)}
         try:
             data = load_checkpoint(path, expect=expect)
             if list(data["frames"]) != list(self.frames):

@@ -3,6 +3,7 @@
     udon-agent --id 2 --dataset scene0000 --config agents.toml
     udon-agent --id 0 --listen tcp/127.0.0.1:7447 --rounds 500 --log-json
     udon-agent --id 1 --listen tcp/127.0.0.1:7448 --connect tcp/127.0.0.1:7447 --device cuda
+    udon-agent --id 2 --source live --config agents.toml --listen tcp/0.0.0.0:7449
 """
 
 from __future__ import annotations
@@ -25,8 +26,12 @@ app = typer.Typer(add_completion=False)
 @user_errors
 def agent_command(
     agent_id: int = typer.Option(..., "--id", "-i", help="This robot's agent id (0..team.n_agents-1)."),
-    dataset: str = typer.Option("synthetic-room", "--dataset", "-d",
-                                help="Dataset name (agents.toml \\[datasets.NAME]), folder, or synthetic-room."),
+    dataset: str = typer.Option(None, "--dataset", "-d",
+                                help="Dataset name (agents.toml \\[datasets.NAME]), folder, or synthetic-room "
+                                     "(the default)."),
+    source: str = typer.Option("dataset", "--source",
+                               help="dataset: its share of --dataset; live: the frames of its robot's ROS 2 camera "
+                                    "stream on the agents.toml \\[live] keys (docs/live.md)."),
     config: Path = CONFIG_OPTION,
     listen: list[str] = LISTEN_OPTION,
     connect: list[str] = CONNECT_OPTION,
@@ -42,8 +47,10 @@ def agent_command(
     """Run one robot of the team until SIGINT/SIGTERM (then write a checkpoint), --rounds or --duration.
 
     Restarting the same command resumes from its checkpoint."""
+    if source == "live" and dataset is not None:
+        raise UdonError("--dataset and --source live exclude each other: a live agent maps its robot's stream")
     team = load_team_config(default_config_path(config))
-    cfg = daemon_config(team, agent_id, dataset, listen=listen, connect=connect, device=device, frame_rate=frame_rate,
+    cfg = daemon_config(team, agent_id, dataset or "synthetic-room", source=source, listen=listen, connect=connect, device=device, frame_rate=frame_rate,
                         rounds=rounds, duration_s=parse_seconds(duration), checkpoint_dir=checkpoint_dir,
                         log_json=log_json)
     run(cfg)

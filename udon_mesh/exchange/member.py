@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 from transport.codec import Rejected
 from udon_mesh.consensus.base import ConsensusAgent, RoundStats
-from udon_mesh.data.frame import RGBDDataset
+from udon_mesh.data.frame import Frame, RGBDDataset
 from udon_mesh.exchange.protocol import Outgoing, PeerProtocol
 from udon_mesh.optim.mapper import Mapper
 
@@ -37,12 +37,12 @@ class TeamMember:
     """Agent ``agent_id``: streams ``frames`` of a dataset into its mapper and exchanges maps with its peers."""
 
     agent_id: int
-    frames: Sequence[int]  # dataset indices of this member's share of the trajectory, in order
+    frames: Sequence[int]  # dataset indices of this member's share of the trajectory, in order (live: none)
     mapper: Mapper
     agent: ConsensusAgent
     protocol: PeerProtocol
     communicates: bool = True  # False for methods that never exchange maps (none, centralized)
-    cursor: int = 0  # frames of ``frames`` streamed in so far
+    cursor: int = 0  # frames streamed in so far (of ``frames``; live: every frame taken)
     # called for each refused message: (peer, the rejection, first of its peer and reason); the daemon logs them
     on_rejected: Callable[[int, Rejected, bool], None] | None = None
 
@@ -77,8 +77,13 @@ class TeamMember:
     def step(self, dataset: RGBDDataset, *, frame_due: bool = True) -> RoundStats:
         """Stream in the next frame (if any is left and one is due), then dual updates for the peers heard (Eq. 6),
         B primal steps (Eq. 7) and the counters (Eq. 4)."""
-        if self.cursor < len(self.frames) and frame_due:
-            self.mapper.add_frame(dataset[self.frames[self.cursor]])
+        due = self.cursor < len(self.frames) and frame_due
+        return self.step_with(dataset[self.frames[self.cursor]] if due else None)
+
+    def step_with(self, frame: Frame | None) -> RoundStats:
+        """:meth:`step` with a frame from elsewhere (a live stream's newest; None: no new frame this round)."""
+        if frame is not None:
+            self.mapper.add_frame(frame)
             self.cursor += 1
         return self.agent.local_step()
 

@@ -1,0 +1,102 @@
+"""StreamPublisher: a Zenoh session that publishes a robot's sensor stream on foreign keys (what udon-feed plays).
+
+The keys are a robot's ROS 2 topics as rmw_zenoh / zenoh-bridge-ros2dds name them (``robot2/camera/color/image_raw``),
+not the team's ``udon/<team>/...`` layout; the payloads are opaque bytes (ROS 2 CDR, made by the caller). An agent
+subscribes to them on its own team session (``ZenohBus(streams=...)``). Sensor data is published as a camera driver
+does: congestion control DROP (a slow subscriber loses frames, the publisher never waits), reliable otherwise.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Iterable
+
+import zenoh
+
+from transport.bus import TransportError, open_error, quietly
+from transport.config import TransportConfig, short_zenoh_error
+from udon_common.errors import ConfigError
+
+WILDCARDS = ("*", "$*")
+
+
+def check_concrete(key: str) -> str:
+    """``key`` if a publisher can use it (no wildcard part, no empty part, no leading '/'), else ConfigError."""
+    parts = key.split("/")
+    if not key or any(not p for p in parts) or any(w in p for p in parts for w in WILDCARDS):
+        raise ConfigError(f"cannot publish on {key!r}: a key to publish on is a/b/c, without a leading '/', empty "
+                          "parts or wildcards (* and ** only select keys to subscribe to)")
+    return key
+
+
+class StreamPublisher:
+    """Publishers on ``keys`` in one Zenoh session opened from ``cfg`` (its endpoints; the team name is unused)."""
+
+    def __init__(self, cfg: TransportConfig, keys: Iterable[str]) -> None:
+        self.cfg = cfg
+        self.keys = tuple(check_concrete(k) for k in keys)
+        self._session: zenoh.Session | None = None
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self.bytes_out = 0  # payload bytes handed to Zenoh
+
+    def __enter__(self) -> StreamPublisher:
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def open(self) -> StreamPublisher:
+        try:
+            self._session = zenoh.open(self.cfg.zenoh_config_object())
+        except zenoh.ZError as err:
+            raise TransportError(open_error(self.cfg, err)) from None
+        try:
+            for key in self.keys:
+                self._publishers[key] = self._session.declare_publisher(
+                    key, congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA,
+                    reliability=zenoh.Reliability.RELIABLE)
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def close(self) -> None:
+        """Undeclare the publishers, then close the session. Idempotent."""
+        for pub in self._publishers.values():
+            quietly(pub.undeclare)
+        self._publishers.clear()
+        if self._session is not None:
+            quietly(self._session.close)
+            self._session = None
+
+    def put(self, key: str, payload: bytes) -> None:
+        pub = self._publishers.get(key)
+        if pub is None:
+            raise TransportError(f"no publisher on {key!r}; open the StreamPublisher with that key")
+        try:
+            pub.put(payload)
+        except zenoh.ZError as err:
+            raise TransportError(f"cannot publish on {key}: {short_zenoh_error(err)}") from None
+        self.bytes_out += len(payload)
+
+    def matched(self, key: str) -> bool:
+        """Whether a subscriber to ``key`` is reachable now."""
+        pub = self._publishers.get(key)
+        return pub is not None and pub.matching_status.matching
+
+    def wait_for_subscriber(self, key: str, timeout: float, stop: Callable[[], bool] = lambda: False) -> bool:
+        """Block until a subscriber to ``key`` is reachable (True), ``timeout`` seconds pass or ``stop()`` (False)."""
+        pub = self._publishers[key]
+        matched = threading.Event()
+        listener = pub.declare_matching_listener(lambda status: matched.set() if status.matching else None)
+        try:
+            deadline = time.monotonic() + timeout
+            while not (pub.matching_status.matching or matched.is_set()):
+                left = deadline - time.monotonic()
+                if left <= 0 or stop():
+                    return False
+                matched.wait(min(0.2, left))
+            return True
+        finally:
+            quietly(listener.undeclare)
