@@ -169,3 +169,17 @@ def test_bad_settings_are_config_errors():
         parse_dataclass(LiveConfig, {"bounds": [[0, 0], [1, 1]]}, where="live")
     with pytest.raises(ConfigError, match="buffer_frames"):
         parse_dataclass(LiveConfig, {"buffer_frames": 0}, where="live")
+
+
+def test_agents_toml_live_section_and_namespaces():
+    from udon_mesh.agent.config import team_config_from_dict
+
+    doc = {"team": {"n_agents": 3}, "agents": [{"id": 1, "namespace": "/scout"}],
+           "live": {"bounds": [[-1, -1, -1], [1, 1, 1]], "poses": "slam/pose", "time_tolerance": 0.02}}
+    team = team_config_from_dict(doc, file="agents.toml")
+    assert (team.namespace(0), team.namespace(1), team.namespace(2)) == ("robot0", "scout", "robot2")
+    assert team.live_bounds().hi == (1, 1, 1) and team.live.keys("scout")["pose"] == "scout/slam/pose"
+    with pytest.raises(ConfigError, match="needs `bounds"):
+        team_config_from_dict({}, file="agents.toml").live_bounds()
+    with pytest.raises(ConfigError, match="unknown key 'live.topic'"):
+        team_config_from_dict({"live": {"topic": "x"}}, file="agents.toml")

@@ -10,11 +10,12 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from udon_mesh.cli import agent, collect, link, main
+from udon_mesh.cli import agent, collect, feed, link, main
 
 REPO = Path(__file__).resolve().parents[1]
 README = (REPO / "README.md").read_text()
-APPS = {"udon": main.app, "udon-agent": agent.app, "udon-link": link.app, "udon-collect": collect.app}
+APPS = {"udon": main.app, "udon-agent": agent.app, "udon-link": link.app, "udon-collect": collect.app,
+        "udon-feed": feed.app}
 RUN_BY_CI = ("pip", "python", "python3", "ruff")  # .ci/run runs the install, the tests and the linter itself
 
 

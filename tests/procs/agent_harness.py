@@ -18,8 +18,10 @@ from udon_mesh.map.decoders import Decoders, save_decoders
 KEY = "agent-test-team-key-0123456789abcdef"
 WATCHER_ID = 900  # the test's own codec id (it only reads status messages)
 
-def write_team(folder: Path, team: str, *, n_agents: int = 3, every: int = 5, period: float = 0.15) -> Path:
-    """agents.toml of a tiny team (4096-entry grid, 128 rays, B = 2) and random decoders next to it."""
+def write_team(folder: Path, team: str, *, n_agents: int = 3, every: int = 5, period: float = 0.15,
+               extra: dict | None = None) -> Path:
+    """agents.toml of a tiny team (4096-entry grid, 128 rays, B = 2) and random decoders next to it; ``extra``
+    sections are added (e.g. [live])."""
     grid = GridConfig()
     torch.manual_seed(0)
     save_decoders(Decoders(DecoderConfig(), grid.n_levels * grid.n_features), folder / "decoders.pt",
@@ -34,7 +36,7 @@ def write_team(folder: Path, team: str, *, n_agents: int = 3, every: int = 5, pe
                    "snapshot_every_rounds": 2},
         "datasets": {"tiny": {"kind": "synthetic-room", "n_frames": 30, "width": 64, "height": 48}},
     }
-    return Path(write_team_file(folder, sections, key=False).file)
+    return Path(write_team_file(folder, {**sections, **(extra or {})}, key=False).file)
 
 
 def start_agent(kids: Children, config: Path, agent: int, listen: str, *connect: str, extra: tuple[str, ...] = ()):

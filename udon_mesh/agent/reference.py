@@ -22,6 +22,7 @@ from udon_mesh.agent.config import DRIVER_SET, AgentEntry, CheckpointSection, Da
 from udon_mesh.config import DecoderConfig, GridConfig, LossConfig, MapperConfig, RenderConfig
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.data.images import IntrinsicsConfig
+from udon_mesh.data.live import LiveConfig
 from udon_mesh.data.registry import DatasetEntry
 from udon_mesh.data.rosbag import RosbagConfig
 from udon_mesh.data.splits import SplitConfig
@@ -43,6 +44,8 @@ SECTIONS: tuple[tuple[str, type, tuple[str, ...]], ...] = (
     ("[datasets.NAME]", DatasetEntry, ()),
     ("[datasets.NAME.intrinsics]", IntrinsicsConfig, ()),
     ("[datasets.NAME.bag]", RosbagConfig, ()),
+    ("[live]", LiveConfig, ()),
+    ("[live.intrinsics]", IntrinsicsConfig, ()),
     ("[transport]", TransportConfig, ()),
     ("[links.default], [[links.edges]]", LinkPolicy, ()),
 )
