@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import tomli_w
 
 from udon_mesh.data import ros_cdr
 from udon_mesh.data import ros_messages as rm
@@ -171,15 +172,18 @@ def test_bad_settings_are_config_errors():
         parse_dataclass(LiveConfig, {"buffer_frames": 0}, where="live")
 
 
-def test_agents_toml_live_section_and_namespaces():
-    from udon_mesh.agent.config import team_config_from_dict
+def test_agents_toml_live_section_and_namespaces(tmp_path):
+    from udon_mesh.agent.config import load_team_config
 
-    doc = {"team": {"n_agents": 3}, "agents": [{"id": 1, "namespace": "/scout"}],
-           "live": {"bounds": [[-1, -1, -1], [1, 1, 1]], "poses": "slam/pose", "time_tolerance": 0.02}}
-    team = team_config_from_dict(doc, file="agents.toml")
-    assert (team.namespace(0), team.namespace(1), team.namespace(2)) == ("robot0", "scout", "robot2")
-    assert team.live_bounds().hi == (1, 1, 1) and team.live.keys("scout")["pose"] == "scout/slam/pose"
+    def team(doc: dict):
+        (tmp_path / "agents.toml").write_text(tomli_w.dumps(doc))
+        return load_team_config(tmp_path / "agents.toml")
+
+    t = team({"team": {"n_agents": 3}, "agents": [{"id": 1, "namespace": "/scout"}],
+              "live": {"bounds": [[-1, -1, -1], [1, 1, 1]], "poses": "slam/pose", "time_tolerance": 0.02}})
+    assert (t.namespace(0), t.namespace(1), t.namespace(2)) == ("robot0", "scout", "robot2")
+    assert t.live_bounds().hi == (1, 1, 1) and t.live.keys("scout")["pose"] == "scout/slam/pose"
     with pytest.raises(ConfigError, match="needs `bounds"):
-        team_config_from_dict({}, file="agents.toml").live_bounds()
+        team({}).live_bounds()
     with pytest.raises(ConfigError, match="unknown key 'live.topic'"):
-        team_config_from_dict({"live": {"topic": "x"}}, file="agents.toml")
+        team({"live": {"topic": "x"}})

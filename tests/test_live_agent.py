@@ -7,6 +7,8 @@ pauses (the feed is killed) and starts again (a new feed process), and the agent
 
 from __future__ import annotations
 
+import signal
+
 import pytest
 from procs.agent_harness import KEY, StatusWatcher, events, write_team
 from procs.harness import Children, child_env, endpoint, free_port, wait_until
@@ -66,15 +68,19 @@ def test_a_live_agent_maps_a_feed_through_a_pause_and_a_publisher_restart(tmp_pa
         kids.kill("feed1")  # the stream pauses: the agent maps on with its keyframes
         watcher.poll(0.5)
         paused_at, rounds = status("frames_received"), watcher.round(0)
-        wait(lambda: watcher.round(0) >= rounds + 5, 120, "rounds to go on while the stream is paused")
+        wait(lambda: watcher.round(0) >= rounds + 5 and status("source_silent_s") > 1.0, 120,
+             "rounds to go on while the stream is paused")
         assert status("frames_received") <= paused_at + 10  # at most what was in flight
 
         start_feed(kids, "feed2", config, ep)  # the publisher starts again
         wait(lambda: status("frames_received") >= paused_at + 5, 180, f"frames after the restart\n{kids.logs()}")
         assert watcher.bus.get_snapshot(0, timeout=20) is not None  # the map it serves
-        assert kids.stop("agent0") == 0
+        agent = kids.procs.pop("agent0")
+        agent.send_signal(signal.SIGTERM)  # a final checkpoint, exit 0
+        assert agent.wait(timeout=60) == 0
+        agent.stdin.close()
         stop = events(kids, 0, "stop")
-        assert stop and stop[-1]["frames"] >= 2
+        assert stop and stop[-1]["frames"] >= 2 and stop[-1]["frames_received"] >= paused_at + 5
     finally:
         kids.close()
         watcher.close()

@@ -173,9 +173,13 @@ class AgentDaemon:
                 self._net.stop()
         error, self._net = self._net.error, None
         path, size, seconds = self.checkpoint(clean=True)
+        live = {} if self.live is None else self._live_status()
+        frames = (f"{self.cursor}/{len(self.frames)} frames" if self.live is None else
+                  f"{self.cursor} live frames mapped of {live['frames_received']} received ({live['frames_dropped']} "
+                  f"dropped, {live['frames_unpaired']} unpaired, lag {live['source_lag_s']} s)")
         self.log.event("stop", f"stopped ({self._stop_reason or 'network error'}) at round {self.agent.round}, "
-                       f"{self.cursor}/{len(self.frames)} frames; checkpoint {path} ({format_bytes(size)} in "
-                       f"{seconds:.2f} s)", reason=self._stop_reason, round=self.agent.round, frames=self.cursor)
+                       f"{frames}; checkpoint {path} ({format_bytes(size)} in {seconds:.2f} s)",
+                       reason=self._stop_reason, round=self.agent.round, frames=self.cursor, **live)
         if error is not None:
             raise UdonError(f"the network thread failed: {error}") from error
         return {"round": self.agent.round, "frames": self.cursor, "reason": self._stop_reason,
@@ -274,8 +278,10 @@ class AgentDaemon:
         """The live source's fields of the status message: frames received, dropped and unpaired, lag."""
         assert self.live is not None
         c = self.live.counters
+        silent = None if c.last_arrival is None else time.time() - c.last_arrival
         rounded = {k: None if v is None else round(v, 3) for k, v in (("source_lag_s", c.lag_s),
-                                                                      ("source_age_s", c.age_s))}
+                                                                      ("source_age_s", c.age_s),
+                                                                      ("source_silent_s", silent))}
         return {"source": "live", "keys": dict(self.live.keys), "frames_received": c.frames_received,
                 "frames_dropped": c.frames_dropped, "frames_unpaired": c.frames_unpaired, **rounded,
                 "messages": dict(c.messages), "messages_bad": c.messages_bad, "messages_dropped": c.messages_dropped,

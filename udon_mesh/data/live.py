@@ -152,6 +152,7 @@ class LiveCounters:
     restarts: int = 0  # times the colour stamps jumped back (the publisher started again)
     lag_s: float | None = None  # last taken frame: seconds from its last part's arrival to take()
     age_s: float | None = None  # last taken frame: seconds from its stamp to take() (needs synchronised clocks)
+    last_arrival: float | None = None  # when the newest payload of any key arrived
     problem: str | None = None  # why the last message or frame was skipped
 
 
@@ -183,6 +184,7 @@ class LiveStream:
                 self.counters.messages_dropped += 1
             box.append((payload, arrival))
             self.counters.messages[role] += 1
+            self.counters.last_arrival = arrival
 
     # -- the driver's thread ---------------------------------------------------------------------------------------
     def take(self, now: float) -> Frame | None:

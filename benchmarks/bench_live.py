@@ -1,0 +1,137 @@
+"""Live input against disk: a team fed by udon-feed processes reaches the fused completion of the same team reading
+its frames from disk, in the same wall time (issue 20's target: within 1 point, 3 agents, 5 frames/s).
+
+Two runs of the same agents.toml (3 udon-agent processes on loopback, the synthetic room, UDON at 100 % success):
+
+- disk: each agent streams its share from disk at ``--fps`` ([[agents]] frame_rate);
+- live: each agent runs ``--source live`` and one ``udon-feed --id i --fps FPS`` per agent plays that share over
+  Zenoh as ROS 2 CDR messages; the agents take the newest frame each round.
+
+Each agent runs ``--duration SECONDS``, then udon-collect scores the checkpoints. Prints JSON: the fused (and mean)
+completion of both runs, their difference in points, and each live agent's frames received, mapped, dropped and
+its last lag (from its stop event).
+
+    python benchmarks/bench_live.py --seconds 90 --frames 60 --fps 5
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from udon_mesh import processes
+from udon_mesh.agent.status import read_events
+from udon_mesh.agent.team_file import write_team_file
+from udon_mesh.data.registry import open_dataset
+from udon_mesh.map.hashgrid import KernelBuildError, load_cpu_kernel
+
+DATASET = "room"
+TEAM = "benchlive"
+
+
+def sections(args: argparse.Namespace, listen: list[str], bounds) -> dict:
+    """The agents.toml of both runs (the live run reads [live]; the disk run ignores it)."""
+    return {
+        "team": {"name": TEAM, "n_agents": args.agents, "method": "udon", "seed": 0},
+        "map": {"mapper": {"rays_per_step": args.rays}, "grid": {"log2_table_size": args.log2_table_size}},
+        "consensus": {"primal_steps": 10},
+        "checkpoint": {"dir": "checkpoints", "every_rounds": 0},
+        "daemon": {"threads": 1, "round_period_s": args.round_period, "status_period_s": 1.0, "log_period_s": 10.0},
+        "datasets": {DATASET: {"kind": "synthetic-room", "n_frames": args.frames, "width": args.width,
+                               "height": args.height}},
+        "live": {"bounds": [list(bounds.lo), list(bounds.hi)], "wait_s": 120.0},
+        "agents": [{"id": i, "listen": [ep], "connect": [e for e in listen if e != ep], "frame_rate": args.fps}
+                   for i, ep in enumerate(listen)],
+    }
+
+
+def env() -> dict[str, str]:
+    out = dict(os.environ)
+    root = str(Path(__file__).resolve().parents[1])
+    out["PYTHONPATH"] = os.pathsep.join(p for p in (root, out.get("PYTHONPATH")) if p)
+    out.update(PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", COLUMNS="200")
+    return out
+
+
+def start(cmd: list[str], log: Path, cwd: Path) -> subprocess.Popen:
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "ab") as f:
+        return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT, env=env(),
+                                cwd=cwd, start_new_session=True)
+
+
+def run_team(folder: Path, args: argparse.Namespace, live: bool) -> dict:
+    """One run: the agents (and feeds) until their --duration, then udon-collect on the checkpoints."""
+    config, n = folder / "agents.toml", args.agents
+    py = sys.executable
+    agents = []
+    for i in range(n):
+        source = ["--source", "live"] if live else ["--dataset", DATASET]
+        agents.append(start([py, "-m", "udon_mesh.cli.agent", "--id", str(i), "--config", str(config), *source,
+                             "--duration", str(args.seconds), "--log-json"], folder / "logs" / f"agent_{i}.log", folder))
+    feeds = [start([py, "-m", "udon_mesh.cli.feed", "--id", str(i), "--dataset", DATASET, "--config", str(config),
+                    "--fps", str(args.fps), "--wait", "300"], folder / "logs" / f"feed_{i}.log", folder)
+             for i in range(n)] if live else []
+    began = time.monotonic()
+    codes = [p.wait(timeout=args.seconds + 600) for p in agents]
+    wall = time.monotonic() - began
+    for f in feeds:
+        if f.poll() is None:
+            f.terminate()
+        f.wait(timeout=30)
+    if any(codes):
+        raise SystemExit(f"an agent failed ({codes}); see {folder / 'logs'}")
+    out = folder / "collect"
+    subprocess.run([py, "-m", "udon_mesh.cli.collect", "--config", str(config), "--from-checkpoints",
+                    str(folder / "checkpoints"), "--dataset", DATASET, "--out", str(out), "--no-report",
+                    "--protocol", args.protocol], check=True, env=env(), cwd=folder, stdout=subprocess.DEVNULL)
+    metrics = json.loads((out / "metrics.json").read_text())
+    stops = [read_events(folder / "logs" / f"agent_{i}.log", "stop")[-1] for i in range(n)]
+    keep = ("frames", "round", "frames_received", "frames_dropped", "frames_unpaired", "source_lag_s",
+            "source_age_s", "messages_bad", "stream_restarts")
+    return {"wall_s": round(wall, 1), "fused": metrics["fused"], "mean": metrics["mean"],
+            "agents": [{k: s[k] for k in keep if k in s} for s in stops]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--agents", type=int, default=3)
+    ap.add_argument("--frames", type=int, default=60, help="frames of the synthetic room (split among the agents)")
+    ap.add_argument("--width", type=int, default=64)
+    ap.add_argument("--height", type=int, default=48)
+    ap.add_argument("--fps", type=float, default=5.0, help="camera frames per second (disk: frame_rate; live: feeds)")
+    ap.add_argument("--seconds", type=float, default=90.0, help="wall time of each agent (--duration)")
+    ap.add_argument("--rays", type=int, default=256)
+    ap.add_argument("--log2-table-size", type=int, default=12)
+    ap.add_argument("--round-period", type=float, default=0.2)
+    ap.add_argument("--protocol", default="fast")
+    ap.add_argument("--out", type=Path, default=Path("runs/bench_live"))
+    args = ap.parse_args()
+    try:
+        load_cpu_kernel()  # built once here, not by every agent
+    except KernelBuildError:
+        pass
+    results = {}
+    for name, live in (("disk", False), ("live", True)):
+        folder = (args.out / f"{time.strftime('%Y%m%d-%H%M%S')}-{name}").resolve()
+        listen = processes.endpoints(processes.free_ports(args.agents))
+        bounds = open_dataset("synthetic-room", synthetic_kwargs={"n_frames": args.frames, "width": args.width,
+                                                                  "height": args.height}).bounds
+        write_team_file(folder, sections(args, listen, bounds), key=True)
+        results[name] = run_team(folder, args, live)
+    fused = {k: results[k]["fused"]["completion_ratio"] for k in results}
+    print(json.dumps({
+        "settings": vars(args) | {"out": str(args.out)},
+        "fused_completion_ratio": fused,
+        "difference_points": round(100 * (fused["live"] - fused["disk"]), 2),
+        "runs": results,
+    }, indent=2, default=str))
+
+
+if __name__ == "__main__":
+    main()
