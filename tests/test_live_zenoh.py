@@ -51,20 +51,21 @@ def publish(pub: StreamPublisher, cfg: LiveConfig, namespace: str, ks: range) ->
             pub.put(key, payload)
 
 
-def open_publisher(cfg: LiveConfig, namespace: str, port: int) -> StreamPublisher:
+def send_and_take(rx: Receiver, cfg: LiveConfig, namespace: str, port: int, n: int):
+    """Publish frames 0..n-1 on ``cfg``'s keys once ``rx`` subscribes; the frame ``rx`` then takes."""
     keys = [k for r, k in cfg.keys(namespace).items() if r != "tf_static"]
-    return StreamPublisher(TransportConfig(team="feed", connect=(endpoint(port),)), keys).open()
+    with StreamPublisher(TransportConfig(team="feed", connect=(endpoint(port),)), keys) as pub:
+        assert pub.wait_for_subscriber(cfg.keys(namespace)["colour"], timeout=30)
+        publish(pub, cfg, namespace, range(n))
+        assert rx.wait_colours(n, timeout=20)
+        return rx.stream.take(time.time())
 
 
 def test_frames_cross_zenoh_as_cdr_and_the_newest_is_taken():
     port, cfg = free_port(), LiveConfig()
     rx = Receiver(cfg, "robot0", port)
     try:
-        with open_publisher(cfg, "robot0", port) as pub:
-            assert pub.wait_for_subscriber(cfg.keys("robot0")["colour"], timeout=30)
-            publish(pub, cfg, "robot0", range(3))
-            assert rx.wait_colours(3, timeout=20)
-            got = rx.stream.take(time.time())
+        got = send_and_take(rx, cfg, "robot0", port, 3)
         assert got is not None
         np.testing.assert_allclose(got.c2w, frame(2).c2w, atol=1e-9)
         np.testing.assert_allclose(got.depth, frame(2).depth, atol=0.0005 + 1e-6)
@@ -83,11 +84,7 @@ def test_a_wildcard_key_takes_rmw_zenoh_style_keys_with_the_type_after_the_topic
     pub_cfg = LiveConfig(namespace="0/robot{id}", colour=f"camera/color/image_raw/{suffix}", poses="camera/pose/x")
     rx = Receiver(sub, "0/robot1", port)
     try:
-        with open_publisher(pub_cfg, "0/robot1", port) as pub:
-            assert pub.wait_for_subscriber(pub_cfg.keys("0/robot1")["colour"], timeout=30)
-            publish(pub, pub_cfg, "0/robot1", range(1))
-            assert rx.wait_colours(1, timeout=20)
-            got = rx.stream.take(time.time())
+        got = send_and_take(rx, pub_cfg, "0/robot1", port, 1)
         assert got is not None and rx.stream.counters.frames_received == 1
     finally:
         rx.bus.close()

@@ -108,11 +108,7 @@ class ZenohBus:
         self.close()
 
     def open(self) -> ZenohBus:
-        conf = self.cfg.zenoh_config_object()
-        try:
-            self._session = zenoh.open(conf)
-        except zenoh.ZError as err:
-            raise TransportError(open_error(self.cfg, err)) from None
+        self._session = open_session(self.cfg)
         try:
             self._declare_all()
         except BaseException:
@@ -330,6 +326,14 @@ class ZenohBus:
         if self._session is None:
             raise TransportError("the Zenoh session is closed; use the bus inside its `with` block")
         return self._session
+
+
+def open_session(cfg: TransportConfig) -> zenoh.Session:
+    """A Zenoh session on ``cfg``'s endpoints; TransportError saying what to change when it cannot open."""
+    try:
+        return zenoh.open(cfg.zenoh_config_object())
+    except zenoh.ZError as err:
+        raise TransportError(open_error(cfg, err)) from None
 
 
 def open_error(cfg: TransportConfig, err: Exception) -> str:

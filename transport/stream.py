@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterable
 
 import zenoh
 
-from transport.bus import TransportError, open_error, quietly
+from transport.bus import TransportError, open_session, quietly
 from transport.config import TransportConfig, short_zenoh_error
 from udon_common.errors import ConfigError
 
@@ -47,15 +47,11 @@ class StreamPublisher:
         self.close()
 
     def open(self) -> StreamPublisher:
+        session = self._session = open_session(self.cfg)
         try:
-            self._session = zenoh.open(self.cfg.zenoh_config_object())
-        except zenoh.ZError as err:
-            raise TransportError(open_error(self.cfg, err)) from None
-        try:
-            for key in self.keys:
-                self._publishers[key] = self._session.declare_publisher(
-                    key, congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA,
-                    reliability=zenoh.Reliability.RELIABLE)
+            self._publishers = {key: session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
+                                                               priority=zenoh.Priority.DATA)
+                                for key in self.keys}  # reliable (Zenoh's default), never blocking the camera
         except BaseException:
             self.close()
             raise
