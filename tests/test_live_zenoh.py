@@ -17,6 +17,8 @@ from test_live import frame
 from transport.bus import TransportError, ZenohBus
 from transport.config import TransportConfig
 from transport.stream import StreamPublisher, check_concrete
+from udon_mesh.data import ros_cdr
+from udon_mesh.data import ros_messages as rm
 from udon_mesh.data.live import LiveConfig, LiveStream, encode_frame
 from udon_mesh.errors import ConfigError
 
@@ -25,24 +27,26 @@ TEAM = "livetest"
 
 
 class Receiver:
-    """A bus (agent 0) whose stream subscriptions feed a LiveStream; ``arrived`` counts colour payloads."""
+    """A bus (agent 0) whose stream subscriptions feed a LiveStream; ``arrived`` counts the payloads per role."""
 
-    def __init__(self, cfg: LiveConfig, namespace: str, port: int):
+    def __init__(self, cfg: LiveConfig, namespace: str, port: int, *, connect: bool = False):
         self.stream = LiveStream(cfg, namespace)
-        self.colours = 0
+        self.arrived: dict[str, int] = {}
         self.cond = threading.Condition()
         sinks = {key: (lambda payload, role=role: self._put(role, payload)) for role, key in self.stream.keys.items()}
-        self.bus = ZenohBus(TransportConfig(team=TEAM, listen=(endpoint(port),)), 0, receive=(), streams=sinks).open()
+        where = {"connect" if connect else "listen": (endpoint(port),)}
+        history = [self.stream.keys["tf_static"]] if "tf_static" in self.stream.keys else []
+        self.bus = ZenohBus(TransportConfig(team=TEAM, **where), 0, receive=(), streams=sinks, history=history).open()
 
     def _put(self, role: str, payload: bytes) -> None:
         self.stream.put(role, payload, time.time())
         with self.cond:
-            self.colours += role == "colour"
+            self.arrived[role] = self.arrived.get(role, 0) + 1
             self.cond.notify_all()
 
-    def wait_colours(self, n: int, timeout: float) -> bool:
+    def wait(self, role: str, n: int, timeout: float) -> bool:
         with self.cond:
-            return self.cond.wait_for(lambda: self.colours >= n, timeout)
+            return self.cond.wait_for(lambda: self.arrived.get(role, 0) >= n, timeout)
 
 
 def publish(pub: StreamPublisher, cfg: LiveConfig, namespace: str, ks: range) -> None:
@@ -53,11 +57,12 @@ def publish(pub: StreamPublisher, cfg: LiveConfig, namespace: str, ks: range) ->
 
 def send_and_take(rx: Receiver, cfg: LiveConfig, namespace: str, port: int, n: int):
     """Publish frames 0..n-1 on ``cfg``'s keys once ``rx`` subscribes; the frame ``rx`` then takes."""
-    keys = [k for r, k in cfg.keys(namespace).items() if r != "tf_static"]
-    with StreamPublisher(TransportConfig(team="feed", connect=(endpoint(port),)), keys) as pub:
-        assert pub.wait_for_subscriber(cfg.keys(namespace)["colour"], timeout=30)
+    roles = {r: k for r, k in cfg.keys(namespace).items() if r != "tf_static"}
+    with StreamPublisher(TransportConfig(team="feed", connect=(endpoint(port),)), roles.values()) as pub:
+        assert pub.wait_for_subscribers(roles.values(), timeout=30)
         publish(pub, cfg, namespace, range(n))
-        assert rx.wait_colours(n, timeout=20)
+        for role in roles:  # keys are independent routes: wait for every one, whatever order they come in
+            assert rx.wait(role, n, timeout=20), (role, rx.arrived)
         return rx.stream.take(time.time())
 
 
@@ -85,9 +90,34 @@ def test_a_wildcard_key_takes_rmw_zenoh_style_keys_with_the_type_after_the_topic
     rx = Receiver(sub, "0/robot1", port)
     try:
         got = send_and_take(rx, pub_cfg, "0/robot1", port, 1)
-        assert got is not None and rx.stream.counters.frames_received == 1
+        assert got is not None and rx.stream.counters.frames_received == 1, rx.stream.waiting_for()
     finally:
         rx.bus.close()
+
+
+def test_a_static_transform_published_before_the_agent_subscribed_still_reaches_it():
+    """tf_static is transient local: published once, with a cache, long before a late subscriber comes."""
+    port, cfg = free_port(), LiveConfig(camera_frame="optical")
+    mount = np.eye(4)
+    mount[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]  # camera_link -> optical axes (REP 103 -> OpenCV)
+    keys = cfg.keys("robot0")
+    moving = LiveConfig(camera_frame="camera_link")  # the same keys; tf gives map -> camera_link
+    static = ros_cdr.encode(rm.tf_message(ros_cdr.CDR_TYPES, [("camera_link", "optical", mount)], 0))
+    with StreamPublisher(TransportConfig(team="feed", listen=(endpoint(port),)),
+                         [k for r, k in keys.items() if r != "tf_static"], cached=[keys["tf_static"]]) as pub:
+        pub.put(keys["tf_static"], static)  # nobody subscribes yet
+        rx = Receiver(cfg, "robot0", port, connect=True)
+        try:
+            assert rx.wait("tf_static", 1, timeout=20)  # from the publisher's cache
+            assert pub.wait_for_subscribers([k for r, k in keys.items() if r != "tf_static"], timeout=30)
+            publish(pub, moving, "robot0", range(1))
+            for role in ("colour", "depth", "tf", "camera_info"):
+                assert rx.wait(role, 1, timeout=20), (role, rx.arrived)
+            got = rx.stream.take(time.time())
+            assert got is not None, rx.stream.waiting_for()
+            np.testing.assert_allclose(got.c2w, frame(0).c2w @ mount, atol=1e-9)
+        finally:
+            rx.bus.close()
 
 
 def test_a_publisher_needs_concrete_keys():

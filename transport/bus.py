@@ -3,7 +3,9 @@
 Zenoh callbacks only enqueue (bounded queues, drop-oldest with a counter); the owner drains them with
 :meth:`ZenohBus.poll` on its own thread and does all decoding there. Payloads are opaque bytes (the codec
 makes them); this module knows keys and QoS, nothing about their content. Besides the team's keys a bus may
-subscribe to foreign key expressions (a robot's ROS 2 topics, transport/stream.py) whose payloads go to sinks.
+subscribe to foreign key expressions (a robot's ROS 2 topics, transport/stream.py) whose payloads go to sinks;
+those in ``history`` also fetch what their publishers cached before (transient-local topics such as tf_static, which
+rmw_zenoh publishes with a cache: zenoh-ext's advanced subscriber).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import zenoh
+import zenoh.ext
 
 from transport import keys
 from transport.config import TransportConfig, short_zenoh_error
@@ -73,7 +76,8 @@ class ZenohBus:
 
     def __init__(self, cfg: TransportConfig, agent_id: int | None, *, receive: Iterable[str] = AGENT_RECEIVES,
                  snapshot_provider: Provider | None = None, policy_provider: Provider | None = None,
-                 queue_sizes: dict[str, int] | None = None, streams: dict[str, Sink] | None = None):
+                 queue_sizes: dict[str, int] | None = None, streams: dict[str, Sink] | None = None,
+                 history: Iterable[str] = ()):
         self.cfg = cfg
         self.me = None if agent_id is None else keys.check_id(agent_id)
         self.team = cfg.team
@@ -85,6 +89,7 @@ class ZenohBus:
             raise ValueError("an observer bus (agent_id=None) cannot receive map/ack or serve snapshots")
         self._snapshot_provider = snapshot_provider
         self._streams = dict(streams or {})  # foreign key expression -> sink of its payloads
+        self._history = set(history)  # those of the streams that also take their publishers' cached samples
         self._policy_provider = policy_provider
         sizes = {**QUEUE_SIZES, **(queue_sizes or {})}
         queued = (*self._receive, "policy")  # and the replies to ask_policy()
@@ -139,8 +144,13 @@ class ZenohBus:
         for kind in self._receive:
             self._declared.append(s.declare_subscriber(subs[kind](), self._on_sample_of(kind)))
         for expr, sink in self._streams.items():
+            on_sample = lambda sample, sink=sink: sink(sample.payload.to_bytes())
             try:
-                self._declared.append(s.declare_subscriber(expr, lambda sample, sink=sink: sink(sample.payload.to_bytes())))
+                if expr in self._history:
+                    history = zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=1)
+                    self._declared.append(zenoh.ext.declare_advanced_subscriber(s, expr, on_sample, history=history))
+                else:
+                    self._declared.append(s.declare_subscriber(expr, on_sample))
             except zenoh.ZError as err:
                 raise TransportError(f"cannot subscribe to {expr!r}: {short_zenoh_error(err)}; write keys as "
                                      "a/b/c (no leading '/', no empty parts; * and ** as whole parts)") from None
@@ -328,10 +338,14 @@ class ZenohBus:
         return self._session
 
 
-def open_session(cfg: TransportConfig) -> zenoh.Session:
-    """A Zenoh session on ``cfg``'s endpoints; TransportError saying what to change when it cannot open."""
+def open_session(cfg: TransportConfig, *, timestamping: bool = False) -> zenoh.Session:
+    """A Zenoh session on ``cfg``'s endpoints (``timestamping``: samples get HLC timestamps, which a publisher with
+    a cache needs); TransportError saying what to change when it cannot open."""
+    conf = cfg.zenoh_config_object()
+    if timestamping:
+        conf.insert_json5("timestamping/enabled", "true")
     try:
-        return zenoh.open(cfg.zenoh_config_object())
+        return zenoh.open(conf)
     except zenoh.ZError as err:
         raise TransportError(open_error(cfg, err)) from None
 

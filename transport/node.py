@@ -51,7 +51,7 @@ class Node:
 
     def __init__(self, cfg: TransportConfig, agent_id: int, codec: Codec, *, table: LinkTable | None = None,
                  seed: int = 0, snapshot_provider: Provider | None = None, status_period_s: float = 1.0,
-                 streams: dict[str, Sink] | None = None):
+                 streams: dict[str, Sink] | None = None, history: tuple[str, ...] = ()):
         keys.check_id(agent_id)
         if codec.cfg.team != cfg.team:
             raise ConfigError(f"the codec's team {codec.cfg.team!r} differs from transport.team {cfg.team!r}; "
@@ -73,7 +73,7 @@ class Node:
         self._bytes_out = 0
         self._policy_bytes = self._encode_table()
         self.bus = ZenohBus(cfg, agent_id, snapshot_provider=snapshot_provider,
-                            policy_provider=lambda: self._policy_bytes, streams=streams)
+                            policy_provider=lambda: self._policy_bytes, streams=streams, history=history)
 
     # -- lifetime --------------------------------------------------------------------------------------------
     def __enter__(self) -> Node:

@@ -35,7 +35,7 @@ class FeedConfig:
     fps: float = 5.0  # frames per second published (the camera's rate)
     loop: bool = False  # after the last frame start again at the first (the stamps keep following the wall clock)
     depth_encoding: str = "16UC1"  # "16UC1" (millimetres, as RealSense and Kinect drivers publish) or "32FC1" (metres)
-    wait_s: float = 60.0  # seconds to wait for a subscriber to the colour key before the first frame (0: do not wait)
+    wait_s: float = 60.0  # seconds to wait for a subscriber to every key before the first frame (0: do not wait)
 
     def __post_init__(self) -> None:
         if not self.fps > 0:
@@ -73,9 +73,9 @@ def run(cfg: FeedConfig, team: TeamConfig, agent_id: int, dataset: str, transpor
         f"(listen {list(transport.listen) or ['tcp/127.0.0.1:0']}, connect {list(transport.connect)})")
     sent, began = 0, time.monotonic()
     with StreamPublisher(transport, used) as pub:
-        if cfg.wait_s > 0 and not pub.wait_for_subscriber(keys["colour"], cfg.wait_s, stop.is_set):
+        if cfg.wait_s > 0 and not pub.wait_for_subscribers(used, cfg.wait_s, stop.is_set):
             if not stop.is_set():
-                log(f"udon-feed: no subscriber to {keys['colour']} after {cfg.wait_s:g} s; publishing anyway")
+                log(f"udon-feed: not every key has a subscriber after {cfg.wait_s:g} s; publishing anyway")
         began = next_at = last_log = time.monotonic()
         while not stop.is_set():
             if sent >= len(frames) and not cfg.loop:

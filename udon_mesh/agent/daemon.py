@@ -156,7 +156,8 @@ class AgentDaemon:
         self._stream_cursor = self.cursor
         node = Node(self.cfg.transport, self.me, Codec(self.cfg.team.codec, self.key, self.me),
                     table=self.cfg.team.links, seed=self.cfg.team.team.seed, snapshot_provider=lambda: self._snapshot,
-                    status_period_s=self.cfg.team.daemon.status_period_s, streams=self._streams())
+                    status_period_s=self.cfg.team.daemon.status_period_s, streams=self._streams(),
+                    history=self._latched())
         with node:
             self._net = Network(node)
             self._net.start()
@@ -252,6 +253,13 @@ class AgentDaemon:
         if self.live is None:
             return {}
         return {key: functools.partial(self._put, role) for role, key in self.live.keys.items()}
+
+    def _latched(self) -> tuple[str, ...]:
+        """The live keys whose publishers' cached last sample is fetched at start (published once, transient
+        local: tf_static, and camera info where a driver latches it)."""
+        if self.live is None:
+            return ()
+        return tuple(self.live.keys[r] for r in ("tf_static", "camera_info") if r in self.live.keys)
 
     def _put(self, role: str, payload: bytes) -> None:
         assert self.live is not None
