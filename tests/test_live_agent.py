@@ -16,6 +16,7 @@ from typer.testing import CliRunner
 
 from udon_mesh.cli.agent import app as agent_app
 from udon_mesh.cli.feed import app as feed_app
+from udon_mesh.cli.link import app as link_app
 from udon_mesh.data.registry import open_dataset
 
 TEAM = "livetest"
@@ -64,6 +65,9 @@ def test_a_live_agent_maps_a_feed_through_a_pause_and_a_publisher_restart(tmp_pa
         assert status("source_lag_s", None) is not None and 0 <= status("source_lag_s") < 30
         assert status("frames_dropped", None) is not None and status("messages_bad") == 0
         assert status("frames") >= 1  # frames mapped (the newest of those received)
+        res = CliRunner().invoke(link_app, ["status", "--once", "--config", config, "--connect", ep],
+                                 env={"COLUMNS": "200", "UDON_TEAM_KEY": KEY})
+        assert res.exit_code == 0 and "received," in res.output and "dropped, lag" in res.output, res.output
 
         kids.kill("feed1")  # the stream pauses: the agent maps on with its keyframes
         watcher.poll(0.5)

@@ -158,13 +158,17 @@ class LinkController:
         return f"; their answers were refused ({reasons}){hint}"
 
 
+LIVE_FIELDS = ("source", "frames_received", "frames_dropped", "source_lag_s")  # of an agent mapping a live stream
+
+
 def status_rows(status: dict[int, dict[str, Any]], alive: set[int]) -> dict[str, Any]:
     """Plain rows: agents and directed edges, merging the sender's and the receiver's view of each edge."""
     now = time.time()
     agents = [{"agent": a, "alive": a in alive, "round": st.get("round"), "frames": st.get("frames"),
                "policy_version": st.get("policy_version"), "peers": st.get("peers", []),
                "bytes_in": st.get("bytes_in"), "bytes_out": st.get("bytes_out"),
-               "age_s": now - st["_received"] if st else None}
+               "age_s": now - st["_received"] if st else None,
+               **{k: st[k] for k in LIVE_FIELDS if k in st}}
               for a, st in sorted({**{a: {} for a in alive}, **status}.items())]
     edges: dict[tuple[int, int], dict[str, Any]] = {}
     for a, st in status.items():

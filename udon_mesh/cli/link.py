@@ -209,7 +209,11 @@ def render_status(status: dict[int, dict[str, Any]], alive: set[int], rejected: 
     for col in ("agent", "alive", "round", "frames", "policy", "peers", "bytes in", "bytes out", "status age"):
         agents.add_column(col)
     for a in data["agents"]:
-        agents.add_row(str(a["agent"]), "yes" if a["alive"] else "[red]no[/]", _opt(a["round"]), _opt(a["frames"]),
+        frames = _opt(a["frames"])
+        if a.get("source") == "live":  # mapped of received, dropped, lag
+            frames += (f" live: {a.get('frames_received')} received, {a.get('frames_dropped')} dropped, lag "
+                       f"{_opt(a.get('source_lag_s'))}s")
+        agents.add_row(str(a["agent"]), "yes" if a["alive"] else "[red]no[/]", _opt(a["round"]), frames,
                        _opt(a["policy_version"], "v"), ",".join(map(str, a["peers"])), _bytes(a["bytes_in"]),
                        _bytes(a["bytes_out"]), "-" if a["age_s"] is None else f"{a['age_s']:.1f}s")
     edges = Table(title="edges (sender's policy and counters; receiver's received / blocked / rejected)")
