@@ -35,7 +35,7 @@ from udon_mesh.collect.sources import LiveSource
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.data.registry import open_dataset
-from udon_mesh.map.hashgrid import KernelBuildError, load_cpu_kernel
+from udon_mesh.map.kernels import prepare_cpu_kernels
 
 
 @dataclass(frozen=True)
@@ -93,11 +93,9 @@ def write_team(folder: Path, settings: TeamSettings, prefix: str) -> TeamConfig:
 
 
 def prepare(team: TeamConfig) -> RGBDDataset:
-    """Build the hash-grid kernel and render the room once here, so that N agents starting together do neither."""
-    try:
-        load_cpu_kernel()
-    except KernelBuildError as err:
-        say(f"{err}; the agents use the slower pure-PyTorch path")
+    """Build the map's kernels and render the room once here, so that N agents starting together do neither."""
+    for reason in prepare_cpu_kernels():
+        say(f"{reason}; the agents use the slower pure-PyTorch path there")
     return open_dataset(demo.DATASET, config_path=Path(team.file))
 
 

@@ -53,7 +53,7 @@ from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import agent_frames
 from udon_mesh.errors import ConfigError
 from udon_mesh.evaluation.evaluate import EvalConfig
-from udon_mesh.map.hashgrid import KernelBuildError, load_cpu_kernel
+from udon_mesh.map.kernels import prepare_cpu_kernels
 from udon_mesh.processes import AgentFailed, Team, endpoints, free_ports, handling_signals
 
 EXIT_OK = 0  # the run finished and the report is written
@@ -325,16 +325,13 @@ def _stop(team: Team, grace_s: float) -> dict[int, int]:
 
 
 def _prepare_kernel(line: ProgressLine) -> None:
-    """Build the hash-grid CPU kernel once here, so that N agents do not all compile it on a fresh machine."""
-    line.say("udon demo: loading the hash-grid CPU kernel (compiled once per machine, ~30 s the first time)")
+    """Build the map's CPU kernels once here, so that N agents do not all compile them on a fresh machine."""
+    line.say("udon demo: loading the map's CPU kernels (compiled once per machine, ~1 min the first time)")
     began = time.monotonic()
-    try:
-        load_cpu_kernel()
-    except KernelBuildError as err:
-        line.say(f"udon demo: {err}; the agents use the slower pure-PyTorch path")
-        return
+    for reason in prepare_cpu_kernels():
+        line.say(f"udon demo: {reason}; the agents use the slower pure-PyTorch path there")
     if time.monotonic() - began > 5:
-        line.say(f"udon demo: kernel built in {time.monotonic() - began:.0f} s")
+        line.say(f"udon demo: kernels built in {time.monotonic() - began:.0f} s")
 
 
 def _observe(cfg: DemoConfig, team_cfg: TeamConfig, dataset: RGBDDataset, team: Team, book: StatusBook,

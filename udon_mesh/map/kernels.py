@@ -1,0 +1,22 @@
+"""The map's compiled CPU kernels (hash-grid encoding; one-blob + decoders), built together ahead of use.
+
+A driver that starts N agent processes calls :func:`prepare_cpu_kernels` once first, so the agents load the
+kernels from the build cache (``~/.cache/torch_extensions``) instead of each compiling them on a fresh machine.
+"""
+
+from __future__ import annotations
+
+from udon_common.jit import KernelBuildError
+from udon_mesh.map import decoders, hashgrid
+
+
+def prepare_cpu_kernels() -> list[str]:
+    """Build (or load) every compiled CPU kernel of the map; the reasons of those that cannot be built (their
+    callers then use the pure-PyTorch path)."""
+    failures = []
+    for module in (hashgrid, decoders):
+        try:
+            module.load_cpu_kernel()
+        except KernelBuildError as err:
+            failures.append(str(err))
+    return failures
