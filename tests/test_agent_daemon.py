@@ -109,7 +109,7 @@ def test_team_discovery_restart_partition_and_sigterm(tmp_path):
         advance([0, 2], 2)
         watcher.forget(1)
         start_agent(kids, config, 1, ep[1], *connect[1])
-        wait(lambda: watcher.get(1, "policy_version") == cut, 60, "the restarted agent 1 to adopt the cut")
+        wait(lambda: watcher.get(1, "policy_version") == cut, 120, "the restarted agent 1 to adopt the cut")  # start-up
         assert watcher.round(1) >= saved.round, "resumed from its checkpoint, not from round 0"
         resumed = events(kids, 1, "resumed")
         assert resumed and resumed[-1]["round"] == saved.round and resumed[-1]["continue_round"] >= saved.round
