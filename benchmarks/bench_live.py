@@ -28,7 +28,7 @@ from udon_mesh import processes
 from udon_mesh.agent.status import read_events
 from udon_mesh.agent.team_file import write_team_file
 from udon_mesh.data.registry import open_dataset
-from udon_mesh.map.hashgrid import KernelBuildError, load_cpu_kernel
+from udon_mesh.map.kernels import prepare_cpu_kernels
 
 DATASET = "room"
 TEAM = "benchlive"
@@ -112,10 +112,7 @@ def main() -> None:
     ap.add_argument("--protocol", default="fast")
     ap.add_argument("--out", type=Path, default=Path("runs/bench_live"))
     args = ap.parse_args()
-    try:
-        load_cpu_kernel()  # built once here, not by every agent
-    except KernelBuildError:
-        pass
+    prepare_cpu_kernels()  # built once here, not by every agent
     results = {}
     for name, live in (("disk", False), ("live", True)):
         folder = (args.out / f"{time.strftime('%Y%m%d-%H%M%S')}-{name}").resolve()
