@@ -17,9 +17,14 @@ from test_live import frame
 from transport.bus import TransportError, ZenohBus
 from transport.config import TransportConfig
 from transport.stream import StreamPublisher, check_concrete
+from udon_mesh import feed
+from udon_mesh.agent.config import TeamConfig, TeamSection
 from udon_mesh.data import ros_cdr
 from udon_mesh.data import ros_messages as rm
 from udon_mesh.data.live import LiveConfig, LiveStream, encode_frame
+from udon_mesh.data.registry import open_dataset
+from udon_mesh.data.rosbag_writer import write_bag
+from udon_mesh.data.synthetic import SyntheticRoom
 from udon_mesh.errors import ConfigError
 
 pytestmark = pytest.mark.timeout(60)
@@ -118,6 +123,28 @@ def test_a_static_transform_published_before_the_agent_subscribed_still_reaches_
             np.testing.assert_allclose(got.c2w, frame(0).c2w @ mount, atol=1e-9)
         finally:
             rx.bus.close()
+
+
+def test_udon_feed_plays_a_bag_as_the_robot_would(tmp_path):
+    """feed.run (what udon-feed runs) publishes a ROS 1 bag's frames; what arrives is the bag's last frame."""
+    bag = write_bag(SyntheticRoom(n_frames=4, width=32, height=24, cache_dir=tmp_path), tmp_path / "room.bag")
+    want = open_dataset(str(bag))[3]
+    team, port = TeamConfig(team=TeamSection(n_agents=1)), free_port()
+    rx = Receiver(team.live, team.namespace(0), port)
+    try:
+        out = feed.run(feed.FeedConfig(fps=20.0, wait_s=30.0), team, 0, str(bag),
+                       TransportConfig(connect=(endpoint(port),)), log=lambda line: None)
+        assert out["frames"] == 4
+        for role in ("colour", "depth", "tf", "camera_info"):
+            assert rx.wait(role, 4, timeout=20), (role, rx.arrived)
+        got = rx.stream.take(time.time())
+    finally:
+        rx.bus.close()
+    assert got is not None and rx.stream.counters.frames_received == 4, rx.stream.waiting_for()
+    np.testing.assert_allclose(got.c2w, want.c2w, atol=1e-6)
+    np.testing.assert_allclose(got.depth, want.depth, atol=0.0005 + 1e-6)
+    np.testing.assert_allclose(got.rgb, want.rgb, atol=0.5 / 255 + 1e-6)
+    assert got.intrinsics == want.intrinsics
 
 
 def test_a_publisher_needs_concrete_keys():
