@@ -15,6 +15,7 @@ from procs.harness import Children, child_env, endpoint, free_port, wait_until
 from typer.testing import CliRunner
 
 from udon_mesh.cli.agent import app as agent_app
+from udon_mesh.cli.collect import app as collect_app
 from udon_mesh.cli.feed import app as feed_app
 from udon_mesh.cli.link import app as link_app
 from udon_mesh.data.registry import open_dataset
@@ -85,6 +86,14 @@ def test_a_live_agent_maps_a_feed_through_a_pause_and_a_publisher_restart(tmp_pa
         agent.stdin.close()
         stop = events(kids, 0, "stop")
         assert stop and stop[-1]["frames"] >= 2 and stop[-1]["frames_received"] >= paused_at + 5
+        ckpt = str(tmp_path / "checkpoints")
+        res = CliRunner().invoke(collect_app, ["--config", config, "--from-checkpoints", ckpt, "--out",
+                                               str(tmp_path / "out")], env={"UDON_TEAM_KEY": KEY})
+        assert res.exit_code == 2 and "agents mapped live streams (live:robot0); pass --dataset" in res.output
+        res = CliRunner().invoke(collect_app, ["--config", config, "--from-checkpoints", ckpt, "--out",
+                                               str(tmp_path / "out"), "--dataset", "tiny", "--no-report",
+                                               "--protocol", "fast"], env={"UDON_TEAM_KEY": KEY})
+        assert res.exit_code == 0 and (tmp_path / "out" / "meshes" / "agent_0.ply").is_file(), res.output
     finally:
         kids.close()
         watcher.close()

@@ -44,7 +44,7 @@ from udon_mesh.consensus.fusion import fuse_maps
 from udon_mesh.data.frame import RGBDDataset, SceneBounds
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import SplitConfig, agent_frames
-from udon_mesh.errors import ConfigError
+from udon_mesh.errors import ConfigError, DataError
 from udon_mesh.evaluation.evaluate import EvalConfig, Scorer
 from udon_mesh.evaluation.meshing import save_ply
 from udon_mesh.evaluation.plots import atomic_output
@@ -410,6 +410,9 @@ def run(cfg: CollectConfig, on_result: Callable[[CollectResult], None] | None = 
 
 def _dataset(name: str, team: TeamConfig) -> RGBDDataset:
     """The dataset ``name`` as the agents open it (a [datasets.NAME] of their agents.toml, synthetic-room, a path)."""
+    if name.startswith("live:"):  # what an agent on a live stream names as its dataset (docs/live.md)
+        raise DataError(f"the agents mapped live streams ({name}); pass --dataset with the scene they saw, whose "
+                        "box is their [live] bounds (meshes and metrics need its frames and ground truth)")
     return open_dataset(name, config_path=None if team.file is None else Path(team.file))
 
 
