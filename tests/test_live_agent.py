@@ -105,6 +105,8 @@ def test_a_live_agent_without_bounds_or_stream_stops_with_one_error_line(tmp_pat
     assert res.exit_code == 2 and "needs `bounds = [[x_lo" in res.output and "Traceback" not in res.output
     res = CliRunner().invoke(agent_app, ["--id", "0", "--source", "live", "--dataset", "tiny", "--config", str(bare)])
     assert res.exit_code == 2 and "exclude each other" in res.output
+    res = CliRunner().invoke(agent_app, ["--id", "0", "--source", "camera", "--config", str(bare)])
+    assert res.exit_code == 2 and "--source must be one of dataset, live" in res.output
     config = live_team(tmp_path / "quiet", wait_s=1.0)
     res = CliRunner().invoke(agent_app, ["--id", "0", "--source", "live", "--config", config,
                                          "--listen", endpoint(free_port()), "--checkpoint-dir", str(tmp_path)])
