@@ -151,8 +151,9 @@ def test_keys_and_namespaces():
     assert namespace_of(LiveConfig(), 2) == "robot2" and namespace_of(LiveConfig(), 2, "/scout/") == "scout"
 
 
-def test_compressed_colour_on_an_image_transport_key():
-    cfg = LiveConfig(colour="camera/color/image_raw/compressed")
+@pytest.mark.parametrize("key", ["camera/color/image_raw/compressed", "camera/color/image_raw/compressed/**"])
+def test_compressed_colour_on_an_image_transport_key(key):
+    cfg = LiveConfig(colour=key)
     stream = LiveStream(cfg, NS)
     f = frame(0)
     msgs = [m for m in encode_frame(f, int(T0 * 1e9), cfg, NS) if m[0] != stream.keys["colour"]]

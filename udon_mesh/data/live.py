@@ -237,9 +237,9 @@ class LiveStream:
             self._bad(f"{role} message on {self.keys[role]}: {err}")
 
     def _message(self, role: str, payload: bytes) -> Any:
-        """The message of ``payload``: its role's type; an image key whose last part starts with "compressed"
+        """The message of ``payload``: its role's type; an image key with a part that starts with "compressed"
         (image_transport's ``image_raw/compressed``, ``compressedDepth``) carries a CompressedImage."""
-        compressed = role in ("colour", "depth") and self.keys[role].rsplit("/", 1)[-1].startswith("compressed")
+        compressed = role in ("colour", "depth") and any(p.startswith("compressed") for p in self.keys[role].split("/"))
         return ros_cdr.decode(payload, rm.COMPRESSED if compressed else MESSAGE_TYPES[role])
 
     def _add_tf(self, tr: Any, arrival: float, static: bool) -> None:
