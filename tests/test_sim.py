@@ -95,6 +95,7 @@ def test_graphs():
         (dict(graph="star"), "unknown graph"),
         (dict(graph="edges"), "needs an edge list"),
         (dict(speeds=(1.0,)), "needs 3 positive"),
+        (dict(frames_per_round=0), "frames-per-round"),
     ],
 )
 def test_bad_config_is_a_clear_error(kwargs, match):
@@ -206,3 +207,14 @@ def test_the_default_driver_is_the_authors_and_a_collapsing_combination_is_refus
         cfg_for(map_cfg, "udon", consensus=anchor)  # synchronous + anchor on lossy links
     cfg_for(map_cfg, "udon", consensus=anchor, schedule="asynchronous")  # the daemons' rounds: fine
     cfg_for(map_cfg, "udon", consensus=anchor, success_rate=1.0)  # anchor is drop when every edge is heard
+
+
+def test_the_authors_cadence_maps_every_kth_frame_and_gives_the_first_round_more_steps(tiny):
+    """frames_per_round = 2 over 3 frames per agent: 2 rounds (frames 2 + 1), the first of 4 steps, then B = 1."""
+    ds, map_cfg, _, _ = tiny
+    result = Simulator(cfg_for(map_cfg, "udon", frames_per_round=2, first_round_steps=4), ds).run()
+    for a in result.agents:
+        assert a.agent.round == 2 and a.cursor == 3 and a.mapper.frames_seen == 3
+        assert a.mapper.steps == 4 + 1
+    rounds = [row["round"] for row in result.losses if row["agent"] == 0]
+    assert rounds == [0, 1]

@@ -71,6 +71,8 @@ SIM_OPTIONS = ConfigOptions(SimConfig, {
                       "seconds (1 round = 1 s), comma-separated."),
     "speeds": Opt("--speeds", parse=parse_speeds, help="Rounds per simulated second per agent, e.g. 1,1,0.5."),
     "extra_rounds": Opt("--extra-rounds"),
+    "frames_per_round": Opt("--frames-per-round"),
+    "first_round_steps": Opt("--first-round-steps"),
     "seed": Opt("--seed"),
     "quantize": Opt("--quantize"),
     "consensus.rho": Opt("--rho"),

@@ -204,12 +204,13 @@ class ConsensusAgent(ABC):
             )
 
     # -- one round of Algorithm 1 --------------------------------------------------------------------
-    def local_step(self) -> RoundStats:
-        """One round: dual updates for the peers heard (``_begin_round``), then B primal steps, round += 1."""
+    def local_step(self, steps: int | None = None) -> RoundStats:
+        """One round: dual updates for the peers heard (``_begin_round``), then ``steps`` primal steps (None: B),
+        round += 1."""
         inbox = dict(sorted(self._inbox.items()))  # ascending peer id: a fixed summation order
         term = self._begin_round(inbox)
         sums: dict[str, float] = {"reconstruction": 0.0, "dual": 0.0, "l2": 0.0}
-        steps = self.cfg.primal_steps
+        steps = self.cfg.primal_steps if steps is None else steps
         for _ in range(steps):
             for key, value in self.problem.primal_step(term).items():
                 sums[key] = sums.get(key, 0.0) + float(value)

@@ -74,13 +74,16 @@ class TeamMember:
         return out
 
     # -- 4. a new frame, 5. the consensus round --------------------------------------------------------------
-    def step(self, dataset: RGBDDataset, *, frame_due: bool = True) -> RoundStats:
-        """Stream in the next frame (if any is left and one is due), then dual updates for the peers heard (Eq. 6),
-        B primal steps (Eq. 7) and the counters (Eq. 4)."""
-        if self.cursor < len(self.frames) and frame_due:
+    def step(self, dataset: RGBDDataset, *, frame_due: bool = True, frames: int = 1,
+             steps: int | None = None) -> RoundStats:
+        """Stream in the next ``frames`` frames (those left, if one is due), then dual updates for the peers heard
+        (Eq. 6), ``steps`` primal steps (Eq. 7; None: B) and the counters (Eq. 4)."""
+        for _ in range(frames if frame_due else 0):
+            if self.cursor >= len(self.frames):
+                break
             self.mapper.add_frame(dataset[self.frames[self.cursor]])
             self.cursor += 1
-        return self.agent.local_step()
+        return self.agent.local_step(steps)
 
     @property
     def streaming(self) -> bool:

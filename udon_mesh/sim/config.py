@@ -51,6 +51,10 @@ class SimConfig:
     partitions: tuple[Partition, ...] = ()  # scheduled cut-offs
     speeds: tuple[float, ...] = ()  # rounds per simulated second per agent (default 1.0 each)
     extra_rounds: int = 0  # rounds after an agent's last frame (mapping continues over its keyframes)
+    # frames each agent streams in per round: a round maps and communicates every k-th frame (the authors' driver:
+    # 5 on Replica, 1 on ScanNet)
+    frames_per_round: int = 1
+    first_round_steps: int = 0  # primal steps of each agent's first round; 0: B (Co-SLAM first_iters: Replica 200)
     split: SplitConfig = field(default_factory=SplitConfig)  # how the trajectory is divided among agents
     seed: int = 0  # one seed for the links, ray sampling and the common initial map
     quantize: str = "lattice"  # map values on the wire: lattice, fp16 or none (exact float32; CodecConfig.quantize)
@@ -88,6 +92,9 @@ class SimConfig:
             raise ConfigError(f"--speeds needs {self.n_agents} positive values (rounds per simulated second)")
         if self.map_budget is not None and self.map_budget < 1:
             raise ConfigError(f"--budget must be a positive number of bytes (e.g. 64kB), got {self.map_budget}")
+        if self.frames_per_round < 1 or self.first_round_steps < 0:
+            raise ConfigError(f"--frames-per-round must be >= 1 and --first-round-steps >= 0, got "
+                              f"{self.frames_per_round} and {self.first_round_steps}")
         if self.extra_rounds < 0:
             raise ConfigError(f"--extra-rounds must be >= 0, got {self.extra_rounds}")
         for p in self.partitions:

@@ -51,6 +51,8 @@ class Profile:
     schedule: str = SimConfig.schedule  # the authors' driver: synchronous rounds
     symmetric_links: bool = SimConfig.symmetric_links  # the authors' driver: one success draw per undirected edge
     protocol: str = "coslam"  # evaluation protocol (docs/evaluation.md); quick: fast, labelled in its tables
+    frames_per_round: int = 1  # a round maps and communicates every k-th frame (SimConfig.frames_per_round)
+    first_round_steps: int = 0  # primal steps of the first round (0: B; SimConfig.first_round_steps)
 
 
 PROFILES = {
@@ -59,8 +61,9 @@ PROFILES = {
                      protocol="fast"),
     # what fits a 2-core CPU: the default scene, a smaller batch and B
     "cpu": Profile("cpu", {}, 512, 5, 16, 0, 3, None, 200_000),
-    # the paper's settings on the default scene (B = 10, 2048 rays): hours on 2 cores
-    "paper": Profile("paper", {}, 2048, 10, 16, 0, 3, None, 200_000),
+    # the authors' Replica driver on the default scene: B = 10 at 2048 rays, a round every 5 frames, 200 steps on the
+    # first (Co-SLAM's Replica config: map_every 5, first_iters 200); hours on 2 cores
+    "paper": Profile("paper", {}, 2048, 10, 16, 0, 3, None, 200_000, frames_per_round=5, first_round_steps=200),
 }
 
 
@@ -75,6 +78,7 @@ def base_config(profile: Profile, method: str, n_agents: int, success: float, se
         method=method, n_agents=n_agents, success_rate=success, seed=seed,
         extra_rounds=profile.extra_rounds + extra_rounds, map_budget=budget, quantize=quantize,
         schedule=profile.schedule, symmetric_links=profile.symmetric_links,
+        frames_per_round=profile.frames_per_round, first_round_steps=profile.first_round_steps,
         consensus=ConsensusConfig(primal_steps=profile.primal_steps, silent_edges=profile.silent_edges), map=map_cfg,
         eval=EvalConfig(protocol=profile.protocol, mesh_voxel=profile.mesh_voxel, n_samples=profile.n_samples),
     )

@@ -104,7 +104,7 @@ class Simulator:
                 raise ConfigError(f"a map budget of {budget()} bytes (--budget, or 80 % of --rate per round) holds no "
                                   f"map message: the smallest works with {protocol.smallest_message()} bytes")
             sa = SimAgent(i, frames, mapper, agent, protocol, communicates=bool(self.graph[i]), speed=speed,
-                          rounds_total=len(frames) + cfg.extra_rounds)
+                          rounds_total=-(-len(frames) // cfg.frames_per_round) + cfg.extra_rounds)
             self.agents.append(sa)
         base = LinkPolicy(success=cfg.success_rate, rate_bytes_per_s=cfg.rate_bytes_per_s, latency_s=cfg.latency_s)
         self.base_policy = base
@@ -151,7 +151,8 @@ class Simulator:
         self._offer(a.agent_id, a.receive(arrivals, peers, now), now)
         self.codec_s += time.perf_counter() - t0
         t1 = time.perf_counter()
-        stats = a.step(self.dataset)
+        first = self.cfg.first_round_steps if a.agent.round == 0 and self.cfg.first_round_steps else None
+        stats = a.step(self.dataset, frames=self.cfg.frames_per_round, steps=first)
         self.mapping_s += time.perf_counter() - t1
         self.losses.append(
             {"agent": a.agent_id, "round": stats.round, "time_s": round(now, 6), "reconstruction": stats.reconstruction,
