@@ -74,18 +74,25 @@ class TeamMember:
         return out
 
     # -- 4. a new frame, 5. the consensus round --------------------------------------------------------------
-    def step(self, dataset: RGBDDataset, *, frame_due: bool = True) -> RoundStats:
-        """Stream in the next frame (if any is left and one is due), then dual updates for the peers heard (Eq. 6),
-        B primal steps (Eq. 7) and the counters (Eq. 4)."""
-        due = self.cursor < len(self.frames) and frame_due
-        return self.step_with(dataset[self.frames[self.cursor]] if due else None)
+    def step(self, dataset: RGBDDataset, *, frame_due: bool = True, frames: int = 1,
+             steps: int | None = None) -> RoundStats:
+        """Stream in the next ``frames`` frames (those left, if one is due), then dual updates for the peers heard
+        (Eq. 6), ``steps`` primal steps (Eq. 7; None: B) and the counters (Eq. 4)."""
+        for _ in range(frames if frame_due else 0):
+            if self.cursor >= len(self.frames):
+                break
+            self._add(dataset[self.frames[self.cursor]])
+        return self.agent.local_step(steps)
 
-    def step_with(self, frame: Frame | None) -> RoundStats:
+    def step_with(self, frame: Frame | None, steps: int | None = None) -> RoundStats:
         """:meth:`step` with a frame from elsewhere (a live stream's newest; None: no new frame this round)."""
         if frame is not None:
-            self.mapper.add_frame(frame)
-            self.cursor += 1
-        return self.agent.local_step()
+            self._add(frame)
+        return self.agent.local_step(steps)
+
+    def _add(self, frame: Frame) -> None:
+        self.mapper.add_frame(frame)
+        self.cursor += 1
 
     @property
     def streaming(self) -> bool:
