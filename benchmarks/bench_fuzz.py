@@ -47,6 +47,7 @@ import zenoh
 from transport import keys
 from transport.codec import REASONS, Codec, Rejected
 from transport.config import TransportConfig
+from transport.parts import Part, encode_part
 from udon_mesh.agent.checkpoint import CheckpointMap, read_checkpoint_map
 from udon_mesh.agent.config import TeamConfig, load_team_config
 from udon_mesh.agent.team_file import write_team_file
@@ -97,6 +98,7 @@ class Wire:
         self._inbox: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         self._codec = Codec(team.codec, key, 900)  # reads status messages only
         self._pubs: dict[str, zenoh.Publisher] = {}
+        self._parts: dict[str, int] = {}  # map key -> the number of the last message sent on it
         self._declared = [
             self.session.declare_subscriber(keys.status(self.team, AGENT), self._on_status),
             self.session.liveliness().declare_subscriber(keys.alive(self.team, AGENT), self._on_alive, history=True),
@@ -110,10 +112,14 @@ class Wire:
 
     def send(self, msg: Msg) -> None:
         pub = self._pubs.get(msg.key)
-        if pub is None:  # reliable and BLOCK, as the agents' own map publishers: nothing is lost on our side
+        if pub is None:  # reliable and BLOCK: nothing is lost on our side
             pub = self._pubs[msg.key] = self.session.declare_publisher(
                 msg.key, reliability=zenoh.Reliability.RELIABLE, congestion_control=zenoh.CongestionControl.BLOCK)
-        pub.put(msg.payload)
+        payload = msg.payload
+        if msg.channel == "map":  # maps travel in parts (transport/parts.py): each bad message is one whole part
+            number = self._parts[msg.key] = self._parts.get(msg.key, 0) + 1
+            payload = encode_part(Part(stream=1, message=number, offset=0, total=len(payload), data=payload))
+        pub.put(payload)
 
     def poll(self, timeout: float) -> None:
         """Wait up to ``timeout`` seconds for status messages; keep the newest."""

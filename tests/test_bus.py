@@ -1,4 +1,4 @@
-"""ZenohBus over real Zenoh sessions on loopback: keys, config, discovery, large payloads, snapshots, errors.
+"""ZenohBus over real Zenoh sessions on loopback: keys, config, discovery, map parts, snapshots, errors.
 
 Peers are separate processes (tests/procs/bus_peer.py) that report their state as JSON on their status key;
 the test listens with its own bus and waits on liveliness and those status messages, never on bare sleeps.
@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import signal
+import time
 
 import numpy as np
 import pytest
@@ -16,13 +17,13 @@ import zenoh
 
 from procs.harness import Children, endpoint, free_port, wait_until
 from transport import keys
-from transport.bus import TransportError, ZenohBus
-from transport.config import TransportConfig, load_transport_config
+from transport.bus import CLOSE_TIMEOUT_S, TransportError, ZenohBus
+from transport.config import TransportConfig, load_transport_config, transport_config_from_dict
 from udon_mesh.errors import ConfigError
 
 pytestmark = pytest.mark.timeout(60)
 TEAM = "bustest"
-BIG = 8_000_000  # bytes: fragmented by Zenoh; must arrive intact with congestion control BLOCK
+PART = 8_000  # bytes: one map part (transport/parts.py; 8 MB maps in parts: tests/test_transfer.py)
 
 
 class Observer:
@@ -85,7 +86,7 @@ def test_keys_round_trip():
 
 
 def test_transport_config_toml_and_zenoh_config(tmp_path):
-    (tmp_path / "z.json5").write_text('{ transport: { link: { tx: { lease: 3000 } } } }')
+    (tmp_path / "z.json5").write_text('{ transport: { link: { tx: { lease: 3000 }, rx: { buffer_size: 32768 } } } }')
     (tmp_path / "agents.toml").write_text(
         '[transport]\nteam = "lab"\nlisten = ["tcp/127.0.0.1:7700"]\nzenoh_config = "z.json5"\n'
         'key_file = "team.key"\n[other]\nx = 1\n')
@@ -98,7 +99,16 @@ def test_transport_config_toml_and_zenoh_config(tmp_path):
 
     assert get("listen/endpoints") == ["tcp/127.0.0.1:7700"]
     assert get("scouting/multicast/enabled") is False and get("scouting/gossip/enabled") is True
-    assert get("transport/link/tx/lease") == 3000
+    assert get("transport/link/rx/buffer_size") == 32768  # the file's options come through ...
+    assert get("transport/link/tx/lease") == 5000 and get("transport/link/tx/keep_alive") == 4  # ... lease_s wins
+    assert get("transport/shared_memory/enabled") is False  # every byte over TCP unless shared_memory = true
+    shm = TransportConfig(shared_memory=True, lease_s=2.5).zenoh_config_object()
+    assert json.loads(shm.get_json("transport/shared_memory/enabled")) is True
+    assert json.loads(shm.get_json("transport/link/tx/lease")) == 2500
+    with pytest.raises(ConfigError, match="lease_s must be in"):
+        transport_config_from_dict({"lease_s": 0.1})
+    with pytest.raises(ConfigError, match="part_bytes must be in"):
+        transport_config_from_dict({"part_bytes": 10**6})
     with pytest.raises(ConfigError, match="team key file"):
         cfg.team_key()
     (tmp_path / "team.key").write_text("0123456789abcdef0123\n")
@@ -130,16 +140,16 @@ def test_open_errors_name_the_endpoint_and_the_fix():
 
 
 # -- processes --------------------------------------------------------------------------------------------------
-def test_two_peers_discover_each_other_and_exchange_8_mb(net):
+def test_two_peers_discover_each_other_and_exchange_a_map_part(net):
     obs, kids, obs_ep = net
     ep2 = start_peer(kids, 2, obs_ep)
-    start_peer(kids, 1, obs_ep, ep2, send_to=2, size=BIG)  # sends once it sees 2 alive
-    want = hashlib.sha256(np.random.default_rng(1).bytes(BIG)).hexdigest()
+    start_peer(kids, 1, obs_ep, ep2, send_to=2, size=PART)  # sends once it sees 2 alive
+    want = hashlib.sha256(np.random.default_rng(1).bytes(PART)).hexdigest()
     try:
         assert obs.bus.wait_for_peers({1, 2}, timeout=20), "peers did not appear via liveliness"
         got = wait_until(lambda: [m for m in obs.of(2).get("maps", []) if m[0] == 1], 30, "peer 2 to get the map",
                          obs.poll)
-        assert got == [[1, BIG, want]]
+        assert got == [[1, PART, want]]
         assert obs.of(1)["sent"] == want and 2 in obs.of(1)["peers"] and 1 in obs.of(2)["peers"]
         # the snapshot queryable answers
         assert obs.bus.get_snapshot(2, timeout=5) == b"snapshot of 2"
@@ -171,3 +181,31 @@ def test_late_joiner_is_discovered_and_a_leaver_is_noticed(net):
     except AssertionError:
         print(kids.logs())
         raise
+
+
+def test_a_peer_whose_link_is_down_does_not_hold_up_the_exit(net):
+    """Zenoh's session close waits (up to 10 s) to flush what is queued for a peer whose link is down: ZenohBus.close
+    gives up after CLOSE_TIMEOUT_S and the process ends anyway (finish_process), with exit status 0."""
+    obs, kids, obs_ep = net
+    ep2 = start_peer(kids, 2, obs_ep, lease_s=60)  # peer 1 closes the link only after peer 2's lease: not here
+    sender = kids.start("peer1", "bus_peer.py", "--team", TEAM, "--id", "1", "--listen", endpoint(free_port()),
+                        "--connect", obs_ep, ep2, "--send-to", "2", "--size", "60000", "--flood", "--lease-s", "60")
+    try:
+        wait_until(lambda: obs.of(1).get("flooded", 0) > 0, 30, "peer 1 to send to peer 2", obs.poll)
+        kids.procs["peer2"].send_signal(signal.SIGSTOP)  # its sockets stay open; it reads nothing (a dead link)
+        flooded = obs.of(1)["flooded"]
+        wait_until(lambda: obs.of(1)["flooded"] > flooded + 30_000_000, 60,  # beyond any socket buffer
+                   "peer 1 to queue 30 MB for the frozen peer (its puts never wait)", obs.poll)
+        kids.procs.pop("peer1")
+        sender.stdin.close()
+        began = time.monotonic()
+        assert sender.wait(timeout=30) == 0
+        took = time.monotonic() - began
+        log = (kids.logdir / "peer1.log").read_text()
+        assert "closed in time: False" in log, log  # Zenoh was still flushing: the case this is about
+        assert took < CLOSE_TIMEOUT_S + 3, f"the exit took {took:.1f} s"
+    except AssertionError:
+        print(kids.logs())
+        raise
+    finally:
+        kids.procs["peer2"].send_signal(signal.SIGCONT)

@@ -1,14 +1,18 @@
 """ZenohBus: one Zenoh session of a team member, with liveliness discovery and byte-level queues.
 
 Zenoh callbacks only enqueue (bounded queues, drop-oldest with a counter); the owner drains them with
-:meth:`ZenohBus.poll` on its own thread and does all decoding there. Payloads are opaque bytes (the codec
-makes them); this module knows keys and QoS, nothing about their content.
+:meth:`ZenohBus.poll` on its own thread and does all decoding there. Payloads are opaque bytes (the codec and
+transport.parts make them); this module knows keys and QoS, nothing about their content. No put ever waits on a
+full queue (congestion control DROP) except udon-link's link tables; map messages travel as parts of at most a
+few kB (transport/parts.py), so Zenoh never fragments them.
 """
 
 from __future__ import annotations
 
 import itertools
+import os
 import re
+import sys
 import threading
 import time
 from collections import deque
@@ -23,20 +27,25 @@ from udon_common.errors import UdonError
 
 Provider = Callable[[], "bytes | None"]  # returns pre-encoded bytes; called on a Zenoh thread, must be cheap
 
-RECEIVABLE = ("map", "ack", "status", "ctl_link")
-AGENT_RECEIVES = ("map", "ack", "ctl_link")
-QUEUE_SIZES = {  # items per queue (map messages can be MBs each)
-    "map": 32, "ack": 1024, "status": 1024, "ctl_link": 256, "policy": 256,
+RECEIVABLE = ("map", "receipt", "ack", "status", "ctl_link")
+AGENT_RECEIVES = ("map", "receipt", "ack", "ctl_link")
+QUEUE_SIZES = {  # items per queue (map parts are <= 8 kB from our senders; a forged one can be larger)
+    "map": 256, "receipt": 1024, "ack": 1024, "status": 1024, "ctl_link": 256, "policy": 256,
 }
+CLOSE_TIMEOUT_S = 2.0  # ZenohBus.close waits this long for Zenoh's session close (docs/network.md, "Stopping")
 
-# QoS per kind. Map messages are large and fragmented: DROP would silently lose them under load, so BLOCK.
-# Small control traffic runs at a higher priority so it never waits behind map fragments.
+# QoS per kind (docs/keys.md). A put with DROP never waits: when a link's queue is full the message is dropped, and
+# everything here is re-sent when lost (map parts after a timeout, acks every round, status every period). Small
+# control traffic runs at a higher priority so it leaves before queued map parts. udon-link's link tables are rare
+# and must get through: BLOCK.
 _QOS = {
-    "map": dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA),
-    "ack": dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.INTERACTIVE_HIGH),
+    "map": dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA),
+    "receipt": dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.INTERACTIVE_HIGH),
+    "ack": dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.INTERACTIVE_HIGH),
     "ctl_link": dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.INTERACTIVE_HIGH),
     "status": dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA_HIGH),
 }
+_LEFT_OPEN: list[threading.Thread] = []  # session closes that outlived CLOSE_TIMEOUT_S (see finish_process)
 
 
 class TransportError(UdonError):
@@ -47,7 +56,7 @@ class TransportError(UdonError):
 class Received:
     """One message taken off a subscriber queue."""
 
-    kind: str  # "map" | "ack" | "status" | "ctl_link" | "policy" (a reply to ask_policy)
+    kind: str  # "map" (a part) | "receipt" | "ack" | "status" | "ctl_link" | "policy" (a reply to ask_policy)
     key: keys.Key  # parsed key: key.sender is the agent it comes from (the edge source for ctl_link)
     payload: bytes
     time: float  # time.monotonic() when the callback enqueued it
@@ -79,8 +88,8 @@ class ZenohBus:
         unknown = set(self._receive) - set(RECEIVABLE)
         if unknown:
             raise ValueError(f"cannot receive {sorted(unknown)}; choose from {RECEIVABLE}")
-        if self.me is None and ({"map", "ack"} & set(self._receive) or snapshot_provider):
-            raise ValueError("an observer bus (agent_id=None) cannot receive map/ack or serve snapshots")
+        if self.me is None and ({"map", "receipt", "ack"} & set(self._receive) or snapshot_provider):
+            raise ValueError("an observer bus (agent_id=None) cannot receive map/receipt/ack or serve snapshots")
         self._snapshot_provider = snapshot_provider
         self._policy_provider = policy_provider
         sizes = {**QUEUE_SIZES, **(queue_sizes or {})}
@@ -117,22 +126,39 @@ class ZenohBus:
             raise
         return self
 
-    def close(self) -> None:
-        """Undeclare everything (token last-declared first), then close the session. Idempotent."""
-        for pub in self._publishers.values():
-            _quietly(pub.undeclare)
-        self._publishers.clear()
-        while self._declared:
-            _quietly(self._declared.pop().undeclare)
-        if self._session is not None:
-            _quietly(self._session.close)
-            self._session = None
+    def close(self, timeout_s: float = CLOSE_TIMEOUT_S) -> bool:
+        """Undeclare everything (token last-declared first), then close the session; idempotent. Whatever Zenoh
+        raises is swallowed (it may say the object is in use by another thread, or already closed).
+
+        True when it is done within ``timeout_s``. Zenoh's close waits (up to 10 s) to flush what is queued for a
+        peer whose link is down; then the close goes on on a helper thread and this returns False: end such a
+        process with :func:`finish_process`, which does not wait for it."""
+        pubs, self._publishers = list(self._publishers.values()), {}
+        declared, self._declared = self._declared[::-1], []
+        session, self._session = self._session, None
+        if not pubs and not declared and session is None:
+            return True
+
+        def teardown() -> None:
+            for obj in (*pubs, *declared):
+                _quietly(obj.undeclare)
+            if session is not None:
+                _quietly(session.close)
+
+        thread = threading.Thread(target=teardown, name="zenoh-close", daemon=True)
+        thread.start()
+        thread.join(timeout_s)
+        if thread.is_alive():
+            _LEFT_OPEN.append(thread)
+            return False
+        return True
 
     def _declare_all(self) -> None:
         s, team = self._session, self.team
         assert s is not None
         subs = {
             "map": lambda: keys.map_for(team, self.me),
+            "receipt": lambda: keys.receipt_for(team, self.me),
             "ack": lambda: keys.ack_for(team, self.me),
             "status": lambda: keys.status_all(team),
             "ctl_link": lambda: keys.ctl_link_all(team),
@@ -249,8 +275,13 @@ class ZenohBus:
 
     # -- sending ---------------------------------------------------------------------------------------------
     def publish_map(self, to: int, payload: bytes) -> None:
-        """Send a map message to agent ``to`` (reliable, BLOCK: may wait while the TX queue is full)."""
+        """Send a map part to agent ``to`` (reliable, DROP: lost rather than waiting when the link's queue is full;
+        transport.parts sends it again)."""
         self._put("map", keys.map_msg(self.team, to, self._sender()), payload)
+
+    def publish_receipt(self, to: int, payload: bytes) -> None:
+        """Tell agent ``to`` how much of its current map message arrived (transport.parts)."""
+        self._put("receipt", keys.receipt(self.team, to, self._sender()), payload)
 
     def publish_ack(self, to: int, payload: bytes) -> None:
         self._put("ack", keys.ack(self.team, to, self._sender()), payload)
@@ -341,5 +372,26 @@ def _open_error(cfg: TransportConfig, err: Exception) -> str:
 def _quietly(fn: Callable[[], object]) -> None:
     try:
         fn()
-    except zenoh.ZError:
-        pass  # already undeclared, or the session is gone
+    except Exception:  # noqa: BLE001 - closing: ZError (already undeclared, session gone, close timed out) or
+        pass  # RuntimeError "Already borrowed" (another thread is inside a call on it); nothing left to do either way
+
+
+def sessions_left_open() -> int:
+    """Zenoh sessions of this process whose close is still running on a helper thread (ZenohBus.close)."""
+    return sum(thread.is_alive() for thread in _LEFT_OPEN)
+
+
+def finish_process(code: int) -> None:
+    """End this process with exit status ``code``. With a Zenoh session still closing (a peer's link was down),
+    the interpreter's shutdown would abort on that thread, so the process ends at once (stdio flushed, os._exit):
+    checkpoints and logs are written before this is called."""
+    if sessions_left_open():
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
+def enable_zenoh_log(level: str = "error") -> None:
+    """Zenoh's own log lines on stderr at ``level`` (RUST_LOG overrides), e.g. a transport it closes."""
+    zenoh.init_log_from_env_or(level)

@@ -14,6 +14,7 @@ import zenoh
 from transport import keys
 from transport.codec import load_team_key
 from transport.link import LinkTable
+from transport.parts import PartConfig
 from udon_common.conf import parse_dataclass
 from udon_common.errors import ConfigError
 
@@ -33,6 +34,15 @@ class TransportConfig:
     zenoh_config: str | None = None  # JSON5 Zenoh config merged first (TLS, user/password, routers, ...)
     key_file: str | None = None  # file holding the team key that signs every message
     key_env: str = "UDON_TEAM_KEY"  # environment variable holding the team key when key_file is not set
+    # Zenoh's shared-memory transport between processes of one machine. Off: every byte crosses the network stack
+    # (TCP), as between robots, so local tests and benchmarks measure what a radio carries (docs/network.md)
+    shared_memory: bool = False
+    # seconds without hearing a peer after which Zenoh closes its link and its liveliness token goes (departure
+    # detection of a peer that vanished without closing its sockets); keep-alives go every lease_s / 4.
+    # Zenoh's default is 10 s; measured departures with 5 s: docs/network.md
+    lease_s: float = 5.0
+    part_bytes: int = PartConfig.part_bytes  # map messages travel in parts of this many bytes (transport/parts.py)
+    target_delay_s: float = PartConfig.target_delay_s  # queueing delay each edge's send window aims at (LEDBAT)
 
     def __post_init__(self) -> None:
         keys.check_team(self.team)
@@ -40,6 +50,13 @@ class TransportConfig:
             raise ValueError(f"mode must be 'peer' or 'client', got {self.mode!r}")
         if self.mode == "client" and not self.connect and self.zenoh_config is None:
             raise ValueError("mode 'client' needs the router's endpoint in 'connect' (or a zenoh_config file)")
+        if not 1.0 <= self.lease_s <= 600.0:
+            raise ValueError(f"lease_s must be in [1, 600] seconds, got {self.lease_s}")
+        self.parts()  # the part settings are checked there
+
+    def parts(self) -> PartConfig:
+        """How map messages are cut into parts and paced (transport.parts)."""
+        return PartConfig(part_bytes=self.part_bytes, target_delay_s=self.target_delay_s)
 
     def with_endpoints(self, listen: Sequence[str] | None = None, connect: Sequence[str] | None = None,
                        team: str | None = None) -> TransportConfig:
@@ -55,7 +72,7 @@ class TransportConfig:
         """The :class:`zenoh.Config`: the JSON5 file (if any), then this config's fields on top.
 
         ``listen`` / ``connect`` override the file's endpoints only when non-empty; with neither set the session
-        listens on loopback only. Scouting and mode always come from here.
+        listens on loopback only. Scouting, mode, shared memory and the lease always come from here.
         """
         if self.zenoh_config is not None:
             path = Path(self.zenoh_config)
@@ -77,6 +94,9 @@ class TransportConfig:
             _insert(conf, "connect/endpoints", list(self.connect), what="connect endpoint")
         _insert(conf, "scouting/multicast/enabled", self.multicast_scouting)
         _insert(conf, "scouting/gossip/enabled", self.gossip)
+        _insert(conf, "transport/shared_memory/enabled", self.shared_memory)
+        _insert(conf, "transport/link/tx/lease", int(round(self.lease_s * 1000)))
+        _insert(conf, "transport/link/tx/keep_alive", 4)
         return conf
 
     def team_key(self) -> bytes:

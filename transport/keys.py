@@ -50,8 +50,13 @@ def alive(team: str, agent: int) -> str:
 
 
 def map_msg(team: str, to: int, frm: int) -> str:
-    """Map message (full or delta) from ``frm`` to ``to``."""
+    """A part of a map message (full or delta) from ``frm`` to ``to`` (transport.parts)."""
     return _k(team, "map", check_id(to), check_id(frm))
+
+
+def receipt(team: str, to: int, frm: int) -> str:
+    """Receipt from ``frm`` to ``to``: how much of ``to``'s current map message ``frm`` holds (transport.parts)."""
+    return _k(team, "receipt", check_id(to), check_id(frm))
 
 
 def ack(team: str, to: int, frm: int) -> str:
@@ -88,6 +93,10 @@ def map_for(team: str, to: int) -> str:
     return _k(team, "map", check_id(to), "*")
 
 
+def receipt_for(team: str, to: int) -> str:
+    return _k(team, "receipt", check_id(to), "*")
+
+
 def ack_for(team: str, to: int) -> str:
     return _k(team, "ack", check_id(to), "*")
 
@@ -111,13 +120,13 @@ class Key:
     addressed keys (map, ack) and control keys (the edge's destination, None for 'all edges of sender')."""
 
     team: str
-    kind: str  # alive | map | ack | status | snapshot | policy | ctl_link
+    kind: str  # alive | map | receipt | ack | status | snapshot | policy | ctl_link
     sender: int
     recipient: int | None = None
 
 
 _SINGLE = ("alive", "status", "snapshot", "policy")
-_ADDRESSED = ("map", "ack")
+_ADDRESSED = ("map", "receipt", "ack")
 
 
 def parse(key: str) -> Key:

@@ -5,6 +5,11 @@ Outgoing map and ack messages pass through one :class:`transport.link.Link` per 
 Receivers also drop what arrives on an edge that their table marks down, so a partition holds even against a
 peer that still runs an older policy.
 
+What the link model lets through goes on the wire: an ack as one message; a map into the edge's
+:class:`transport.parts.PartSender` (one slot per peer, the newest map replacing a waiting one), which sends it
+in parts paced by the peer's receipts, so nothing here waits on a slow or dead link. Arriving parts are put
+back together (:class:`transport.parts.PartReceiver`) and answered with a receipt; poll() hands out whole maps.
+
 Policy: every agent keeps the newest :class:`LinkTable` it has seen (ordered by version, then digest) and
 serves it on ``udon/<team>/policy/<me>``; udon-link publishes whole tables on ``udon/<team>/ctl/link/...``; a
 starting agent asks each peer it sees join for its table and adopts the newest, and every agent asks all live
@@ -28,6 +33,7 @@ from transport.codec import Codec, Rejected, RejectionLog
 from transport.codec.errors import MAX_TRACKED_PEERS, OTHER_PEERS
 from transport.config import TransportConfig
 from transport.link import Link, LinkPolicy, LinkTable
+from transport.parts import BadPart, PartReceiver, PartSender, Receipt, decode_receipt, encode_receipt
 from udon_common.errors import ConfigError, UdonError
 
 BENIGN = ("replay", "stale")  # the same or an older table again: nothing to do, not a fault
@@ -67,6 +73,10 @@ class Node:
         self._last_status = -float("inf")
         self._last_policy_ask = time.monotonic()
         self._links: dict[tuple[int, str], Link] = {}  # (peer, "map" | "ack") -> outgoing link
+        self._parts = cfg.parts()
+        self._senders: dict[int, PartSender] = {}  # peer -> its map transfers
+        self._receiver = PartReceiver(codec.cfg.max_message_bytes)
+        self.bad_parts = 0  # map parts or receipts that are not in the layout (docs/wire-format.md, "Map parts")
         self._incoming: dict[int, IncomingStats] = {}
         self._events: deque[PeerEvent] = deque(maxlen=4096)
         self._bytes_out = 0
@@ -85,12 +95,14 @@ class Node:
         self.bus.open()
         return self
 
-    def close(self) -> None:
-        self.bus.close()
+    def close(self) -> bool:
+        """Close the bus (bounded: ZenohBus.close); True when Zenoh's session closed in time."""
+        return self.bus.close()
 
     # -- sending ---------------------------------------------------------------------------------------------
     def send_map(self, peer: int, payload: bytes) -> None:
-        """Offer a map message to edge me -> ``peer`` (it may be delayed, replaced by a newer one, or lost)."""
+        """Offer a map message to edge me -> ``peer`` (it may be delayed, replaced by a newer one, or lost); never
+        waits for the network."""
         now = time.monotonic()
         self._link(peer, "map", now).offer(payload, now)
         self._flush(now)
@@ -140,28 +152,36 @@ class Node:
             if event.joined:
                 self._contact(event.agent, 0)
                 self.bus.ask_policy(event.agent)
+            elif event.agent in self._senders:
+                self._senders[event.agent].drop()  # its transfer cannot finish; it gets our newest map when back
         if time.monotonic() - self._last_policy_ask >= POLICY_REFRESH_S:  # a change we missed (we were down, or
             self._last_policy_ask = time.monotonic()  # its publication was lost) reaches us from any peer
             if self.peers():
                 self.bus.ask_policy(None)
-        out = []
+        out: list[Received] = []
+        receipts: dict[int, Receipt] = {}
         for item in self.bus.poll():
             if item.kind == "ctl_link":
                 self._on_table(item.payload, keys.OPERATOR_ID)
             elif item.kind == "policy":
                 if item.sender != self.me:  # policy/* also reaches our own queryable
                     self._on_table(item.payload, item.sender)
+            elif item.kind == "receipt":
+                self._on_receipt(item)
             elif item.kind in DELIVERABLE:
                 if not self.table.policy(item.sender, self.me).up:
                     self._in(item.sender).blocked += 1
                     continue
-                stats = self._in(item.sender)
-                if item.kind == "map":
-                    stats.maps += 1
-                else:
-                    stats.acks += 1
                 self._contact(item.sender, len(item.payload))
-                out.append(item)
+                if item.kind == "ack":
+                    self._in(item.sender).acks += 1
+                    out.append(item)
+                elif (whole := self._on_part(item, receipts)) is not None:
+                    self._in(item.sender).maps += 1
+                    out.append(whole)
+        for peer, receipt in receipts.items():  # one receipt per sender and poll: the newest, gap if any said so
+            self.bus.publish_receipt(peer, encode_receipt(receipt))
+        self._flush(time.monotonic())  # the parts that receipts let go
         return out
 
     def peers(self) -> set[int]:
@@ -179,9 +199,15 @@ class Node:
         return self.rejections.first_time(peer, reason)
 
     def next_send_time(self) -> float | None:
-        """Monotonic time of the next delivery a link holds back (None: nothing pending)."""
+        """Monotonic time of the next delivery a link holds back or the next retransmission timeout (None: none)."""
         times = [t for link in self._links.values() if (t := link.next_event_time()) is not None]
+        times += [t for sender in self._senders.values() if (t := sender.next_event_time()) is not None]
         return min(times) if times else None
+
+    def achieved_rate(self, peer: int) -> float | None:
+        """Map bytes per second ``peer`` confirmed over the last 10 s (None: nothing sent to it yet)."""
+        sender = self._senders.get(peer)
+        return None if sender is None else sender.rate(time.monotonic())
 
     # -- stats -----------------------------------------------------------------------------------------------
     def status_body(self, round_no: int, frames: int = 0, losses: dict[str, float] | None = None,
@@ -191,18 +217,29 @@ class Node:
         Every message that reached this agent and was not used shows in one of: ``rejections`` (per peer and
         reason), ``ignored`` (link tables it had already seen: replays and older versions, which peers re-serve
         in normal operation), ``malformed_keys`` (samples on keys outside the layout, whose sender is unknown) or
-        ``queue_overflow`` (per kind: dropped because the agent's thread fell behind).
+        ``queue_overflow`` (per kind: dropped because the agent's thread fell behind) or ``bad_parts`` (map parts
+        and receipts outside the layout).
+
+        Per outgoing edge: the link model's counters (offered ... bytes_delivered: what it let through), and the
+        transfers of transport.parts: ``queued_bytes`` (handed to the edge, not sent yet: the model's queued map,
+        the slot's map and the rest of the transfer), ``in_flight_bytes``, ``window_bytes``, ``rate_bytes_per_s``
+        (confirmed by the receiver, last 10 s), ``maps_delivered`` (confirmed whole), ``maps_superseded``,
+        ``newest_map_age_s`` (how long ago the newest map the receiver confirmed was offered), ``delivery_s`` (offer
+        to confirmation of that map), ``wire_s_mean``, ``rtt_s``, ``bytes_sent``, ``retransmitted_bytes``,
+        ``timeouts``.
         """
         now, wall = time.monotonic(), time.time()
         out_edges = []
         for peer in sorted({p for p, _ in self._links}):
             link, ack = self._links.get((peer, "map")), self._links.get((peer, "ack"))
             s = link.stats if link else None
+            wire = self._senders[peer].to_dict(now) if peer in self._senders else {}
             out_edges.append({
                 "dst": peer,
                 "policy": self.table.policy(self.me, peer).to_dict(),
                 **({k: v for k, v in s.to_dict().items() if k != "last_delivery_time"} if s else {}),
-                "queued_bytes": link.queued_bytes if link else 0,
+                **wire,
+                "queued_bytes": (link.queued_bytes if link else 0) + wire.get("queued_bytes", 0),
                 "in_flight": link.in_flight if link else 0,
                 "last_sent_age_s": None if s is None or s.last_delivery_time is None
                 else max(0.0, now - s.last_delivery_time),
@@ -224,6 +261,7 @@ class Node:
             "rejections": self.rejections.as_dict(),
             "ignored": self.ignored.as_dict(),
             "malformed_keys": self.bus.malformed,
+            "bad_parts": self.bad_parts,
             "queue_overflow": {k: n for k, n in sorted(self.bus.overflow.items()) if n},
             "policy_version": self.table.version,
             "peers": sorted(self.peers()),
@@ -249,10 +287,49 @@ class Node:
         return pol if kind == "map" else dataclasses.replace(pol, rate_bytes_per_s=None)
 
     def _flush(self, now: float) -> None:
+        """Publish what the link models let through by ``now``: acks at once, maps into their edge's sender, and
+        the parts each sender's window allows."""
         for (peer, kind), link in self._links.items():
             for payload in link.poll(now):
-                (self.bus.publish_map if kind == "map" else self.bus.publish_ack)(peer, payload)
-                self._bytes_out += len(payload)
+                if kind == "map":
+                    self._sender(peer).offer(payload, now)
+                else:
+                    self.bus.publish_ack(peer, payload)
+                    self._bytes_out += len(payload)
+        for peer, sender in self._senders.items():
+            for frame in sender.poll(now):
+                self.bus.publish_map(peer, frame)
+                self._bytes_out += len(frame)
+
+    def _sender(self, peer: int) -> PartSender:
+        sender = self._senders.get(peer)
+        if sender is None:
+            sender = self._senders[peer] = PartSender(self._parts)
+        return sender
+
+    def _on_part(self, item: Received, receipts: dict[int, Receipt]) -> Received | None:
+        """The whole map if part ``item`` completed one; the receipt to send back goes into ``receipts``."""
+        try:
+            whole, receipt = self._receiver.on_part(item.sender, item.payload)
+        except BadPart:
+            self.bad_parts += 1
+            return None
+        if receipt is not None:
+            prev = receipts.get(item.sender)
+            same = prev is not None and (prev.stream, prev.message) == (receipt.stream, receipt.message)
+            receipts[item.sender] = Receipt(receipt.stream, receipt.message, receipt.held,
+                                            receipt.gap or (same and prev.gap))
+        return None if whole is None else Received("map", item.key, whole, item.time)
+
+    def _on_receipt(self, item: Received) -> None:
+        sender = self._senders.get(item.sender)
+        try:
+            receipt = decode_receipt(item.payload)
+        except BadPart:
+            self.bad_parts += 1
+            return
+        if sender is not None:
+            sender.on_receipt(receipt, time.monotonic())
 
     def _in(self, peer: int) -> IncomingStats:
         """``peer``'s stats; peers beyond the first MAX_TRACKED_PEERS share one entry, OTHER_PEERS (key ids are

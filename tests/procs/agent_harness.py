@@ -79,6 +79,10 @@ class StatusWatcher:
         got = self.get(agent, "maps_applied", {})
         return sum(got.values()) if peer is None else got.get(str(peer), 0)
 
+    def edge(self, src: int, dst: int) -> dict:
+        """Agent ``src``'s figures of its edge to ``dst`` (``edges_out`` of its status; {} before the first)."""
+        return next((e for e in self.get(src, "edges_out", []) if e["dst"] == dst), {})
+
     def forget(self, agent: int) -> None:
         self.status.pop(agent, None)
 

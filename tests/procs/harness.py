@@ -104,6 +104,11 @@ def wait_until(fn: Callable[[], T], timeout: float, what: str, poll: Callable[[f
         poll(min(0.2, left))
 
 
+def dummy_map(agent: int, rnd: int, size: int) -> bytes:
+    """The deterministic ``size`` bytes node_loop.py's agent ``agent`` sends in round ``rnd``."""
+    return rnd.to_bytes(8, "big") * (size // 8) + bytes([agent]) * (size % 8)
+
+
 def peer_args(doc: str | None) -> argparse.ArgumentParser:
     """The options every peer script takes: team, id, listen endpoint, connect endpoints, lifetime."""
     ap = argparse.ArgumentParser(description=doc)

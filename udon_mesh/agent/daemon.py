@@ -118,7 +118,8 @@ class AgentDaemon:
         node = Node(self.cfg.transport, self.me, Codec(self.cfg.team.codec, self.key, self.me),
                     table=self.cfg.team.links, seed=self.cfg.team.team.seed, snapshot_provider=lambda: self._snapshot,
                     status_period_s=self.cfg.team.daemon.status_period_s)
-        with node:
+        node.open()
+        try:
             self._net = Network(node)
             self._net.start()
             try:
@@ -127,17 +128,21 @@ class AgentDaemon:
                     began = time.monotonic()
                     self.round()
                     self._wait(self.cfg.team.daemon.round_period_s - (time.monotonic() - began))
+                # the stop: 1. the final checkpoint, 2. the network thread, 3. Zenoh (each bounded: docs/network.md)
+                path, size, seconds = self.checkpoint(clean=True)
             finally:
                 self._net.stop()
+        finally:
+            closed = node.close()
         error, self._net = self._net.error, None
-        path, size, seconds = self.checkpoint(clean=True)
         self.log.event("stop", f"stopped ({self._stop_reason or 'network error'}) at round {self.agent.round}, "
                        f"{self.cursor}/{len(self.frames)} frames; checkpoint {path} ({format_bytes(size)} in "
-                       f"{seconds:.2f} s)", reason=self._stop_reason, round=self.agent.round, frames=self.cursor)
+                       f"{seconds:.2f} s){'' if closed else '; Zenoh still closing (a link is down): not waited for'}",
+                       reason=self._stop_reason, round=self.agent.round, frames=self.cursor, zenoh_closed=closed)
         if error is not None:
             raise UdonError(f"the network thread failed: {error}") from error
         return {"round": self.agent.round, "frames": self.cursor, "reason": self._stop_reason,
-                "checkpoint": str(path), "maps_applied": self._maps_applied()}
+                "checkpoint": str(path), "maps_applied": self._maps_applied(), "zenoh_closed": closed}
 
     def _should_stop(self, start: float) -> bool:
         try:

@@ -14,6 +14,8 @@ from typing import Any
 from transport.bus import PeerEvent, Received
 from transport.node import Node
 
+STOP_TIMEOUT_S = 2.0  # Network.stop waits this long for the thread (it never waits on the network itself)
+
 
 class Network(threading.Thread):
     """The network thread: owns the Node; the agent thread hands it bytes and reads what arrived."""
@@ -65,11 +67,13 @@ class Network(threading.Thread):
             self._maps.clear()
         return out
 
-    def stop(self) -> None:
-        """Send what is queued, publish a last status, and end the thread."""
+    def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> bool:
+        """Hand what is queued to the edges' send slots, publish a last status and end the thread (none of it waits
+        for the network; maps still on their way are not waited for). True when the thread ended in ``timeout_s``."""
         self._halt.set()
         if self.is_alive():
-            self.join(timeout=10)
+            self.join(timeout=timeout_s)
+        return not self.is_alive()
 
     # -- network thread ------------------------------------------------------------------------------------------
     def run(self) -> None:

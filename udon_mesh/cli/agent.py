@@ -11,6 +11,7 @@ from pathlib import Path
 
 import typer
 
+from transport.bus import enable_zenoh_log, finish_process
 from transport.link import parse_duration
 from udon_mesh.agent.config import daemon_config, load_team_config
 from udon_mesh.agent.daemon import run
@@ -64,7 +65,14 @@ def parse_seconds(text: str | None) -> float | None:
 
 
 def entrypoint() -> None:
-    app()
+    """The udon-agent console script: Zenoh's errors (e.g. a transport it closes) in the log, and an exit that does
+    not wait for a Zenoh session still closing after the final checkpoint (transport.bus.finish_process)."""
+    enable_zenoh_log()
+    try:
+        app()
+    except SystemExit as done:
+        finish_process(done.code if isinstance(done.code, int) else int(done.code is not None))
+    finish_process(0)
 
 
 if __name__ == "__main__":
