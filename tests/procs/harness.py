@@ -48,9 +48,10 @@ class Children:
         self.env = env or child_env()
         self.procs: dict[str, subprocess.Popen] = {}
 
-    def start(self, name: str, script: str, *args: str) -> subprocess.Popen:
+    def start(self, name: str, script: str, *args: str, prefix: tuple[str, ...] = ()) -> subprocess.Popen:
+        """Run ``script`` (a file of tests/procs) with ``args``, after ``prefix`` (e.g. ``ip netns exec NS``)."""
         log = open(self.logdir / f"{name}.log", "ab")
-        proc = subprocess.Popen([sys.executable, str(PROCS / script), *args], stdin=subprocess.PIPE, stdout=log,
+        proc = subprocess.Popen([*prefix, sys.executable, str(PROCS / script), *args], stdin=subprocess.PIPE, stdout=log,
                                 stderr=subprocess.STDOUT, env=self.env, cwd=REPO)
         log.close()
         self.procs[name] = proc

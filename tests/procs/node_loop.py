@@ -3,18 +3,21 @@
 Each round it offers a map-sized payload to every live peer (the n-th to a peer is ``dummy_map(me, n, size)``; only
 ``--send-rounds`` of them when set), acks what it receives, handles control (inside Node.poll) and publishes a status message whose extra
 fields count the maps received per sender (``maps_from``) and, with ``--hash``, name the SHA-256 of the last one
-(``last_map_sha``), until its stdin closes or ``--max-s`` passes.
+(``last_map_sha``), until its stdin closes or ``--max-s`` passes. With ``--status-file`` each status body is also
+written to a file.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import time
+from pathlib import Path
 
 from harness import dummy_map, peer_args, stdin_closed_flag
 
-from transport.bus import finish_process
+from transport.bus import enable_zenoh_log, finish_process
 from transport.codec import Codec, CodecConfig
 from transport.config import TransportConfig
 from transport.node import Node
@@ -27,7 +30,10 @@ def main() -> None:
     ap.add_argument("--send-rounds", type=int, default=None, help="send each peer N maps only (its first N rounds)")
     ap.add_argument("--hash", action="store_true", help="report the SHA-256 of the last map of each sender")
     ap.add_argument("--no-gossip", action="store_true", help="connect only to the --connect endpoints")
+    ap.add_argument("--status-file", type=Path, help="also write each status body here (JSON), for a test that "
+                    "cannot reach the node's network (another network namespace)")
     args = ap.parse_args()
+    enable_zenoh_log()  # a transport Zenoh closes shows in the log
     done = stdin_closed_flag()
     cfg = TransportConfig(team=args.team, listen=(args.listen,), connect=tuple(args.connect), gossip=not args.no_gossip)
     codec = Codec(CodecConfig(team=args.team), cfg.team_key(), args.id)
@@ -52,7 +58,11 @@ def main() -> None:
                         maps_from[str(item.sender)] = maps_from.get(str(item.sender), 0) + 1
                         if args.hash:
                             last_sha[str(item.sender)] = hashlib.sha256(item.payload).hexdigest()
-            node.publish_status(rnd, frames=rnd, extra={"maps_from": maps_from, "last_map_sha": last_sha})
+            extra = {"maps_from": maps_from, "last_map_sha": last_sha}
+            if node.publish_status(rnd, frames=rnd, extra=extra) and args.status_file:
+                tmp = args.status_file.with_suffix(".tmp")
+                tmp.write_text(json.dumps(node.status_body(rnd, rnd, extra=extra)))
+                tmp.replace(args.status_file)
     finish_process(0)
 
 
