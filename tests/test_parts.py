@@ -96,11 +96,12 @@ def test_a_dead_link_times_out_and_the_newer_map_goes_instead_of_the_stalled_one
     old, new = payload(5000, 1), payload(5000, 2)
     sender.offer(old, 0.0)
     assert len(sender.poll(0.0)) == 2  # into a dead link: no receipts come
+    sender.offer(new, 0.5)
     assert sender.poll(1.0) == [] and sender.next_event_time() == pytest.approx(CFG.initial_rto_s)
-    again = sender.poll(CFG.initial_rto_s)  # the timeout: nothing newer waits, so the same parts again
+    again = sender.poll(CFG.initial_rto_s)  # the first timeout: a stall, maybe; the same parts again
     assert sender.stats.timeouts == 1 and [decode_part(f).offset for f in again] == [0, 1000]
-    sender.offer(new, 2.5)
-    t = CFG.initial_rto_s + sender.window.rto  # the next timeout (doubled): the stalled map is given up
+    assert {decode_part(f).message for f in again} == {1} and sender.stats.retransmitted == 2000
+    t = CFG.initial_rto_s + sender.window.rto  # the second in a row (doubled): the stalled map is given up
     frames = sender.poll(t)
     assert sender.stats.superseded == 1 and {decode_part(f).message for f in frames} == {2}
     got = []

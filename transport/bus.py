@@ -45,7 +45,6 @@ _QOS = {
     "ctl_link": dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.INTERACTIVE_HIGH),
     "status": dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA_HIGH),
 }
-_LEFT_OPEN: list[threading.Thread] = []  # session closes that outlived CLOSE_TIMEOUT_S (see finish_process)
 
 
 class TransportError(UdonError):
@@ -148,10 +147,7 @@ class ZenohBus:
         thread = threading.Thread(target=teardown, name="zenoh-close", daemon=True)
         thread.start()
         thread.join(timeout_s)
-        if thread.is_alive():
-            _LEFT_OPEN.append(thread)
-            return False
-        return True
+        return not thread.is_alive()
 
     def _declare_all(self) -> None:
         s, team = self._session, self.team
@@ -376,20 +372,16 @@ def _quietly(fn: Callable[[], object]) -> None:
         pass  # RuntimeError "Already borrowed" (another thread is inside a call on it); nothing left to do either way
 
 
-def sessions_left_open() -> int:
-    """Zenoh sessions of this process whose close is still running on a helper thread (ZenohBus.close)."""
-    return sum(thread.is_alive() for thread in _LEFT_OPEN)
-
-
 def finish_process(code: int) -> None:
-    """End this process with exit status ``code``. With a Zenoh session still closing (a peer's link was down),
-    the interpreter's shutdown would abort on that thread, so the process ends at once (stdio flushed, os._exit):
-    checkpoints and logs are written before this is called."""
-    if sessions_left_open():
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(code)
-    sys.exit(code)
+    """End this process now with exit status ``code``, stdio flushed, skipping the interpreter's shutdown.
+
+    For a daemon whose state is on disk by then (udon-agent: final checkpoint, logs). The shutdown does nothing for
+    it and is slow: 3.1-3.6 s of module teardown after the last line of an agent (torch and Zenoh loaded; measured on
+    2 busy cores), and with a Zenoh session still closing (ZenohBus.close returned False: a peer's link was down)
+    it would abort on that thread (exit status 134, measured)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def enable_zenoh_log(level: str = "error") -> None:

@@ -12,10 +12,11 @@ a link that stays blocked for 5 s, losing what was half sent (issue 17). Here in
   RFC 6817), so what a link cannot carry waits in the sender's slot for that peer, not in a socket or Zenoh queue
   shared with the other peers, the acks and the status messages;
 * one slot per peer: the newest map replaces a map still waiting there (counted as superseded). The transfer under
-  way finishes, unless it makes no progress for a retransmission timeout while a newer map waits: then the newer
-  one goes instead (a cut link resumes with the newest map, not the one it was cut in);
-* a part that was lost (a full queue dropped it, the link was cut) is sent again after that timeout, or at once when
-  a receipt says the receiver is missing one.
+  way finishes, unless it makes no progress for two retransmission timeouts in a row while a newer map waits: then
+  the newer one goes instead (a cut link resumes with the newest map, not the one it was cut in);
+* a part that was lost (a full queue dropped it, the receiver restarted) is sent again at once when a receipt says
+  the receiver is missing one, or after a timeout without progress (a lost last part; a stalled link, where the
+  parts sent again are a window's floor, two parts).
 
 I/O-free like transport.link: the caller passes the clock and publishes the bytes that come back.
 """
@@ -252,12 +253,13 @@ class PartSender:
         cur = self._cur
         if cur is not None and cur.sent > cur.acked and now - cur.progress_at >= self.window.rto:
             self.stats.timeouts += 1
+            again = self.window.backoff > 1  # the second timeout in a row: a cut link more likely than a slow one
             self.window.on_timeout()
-            if self._slot is not None:  # stalled while a newer map waits: the newer one goes instead
+            if again and self._slot is not None:  # the newer map waiting goes instead
                 self.stats.superseded += 1
                 self._cur = None
                 self._start(now)
-            else:
+            else:  # the first: send the first part not confirmed again (the window is back at its floor)
                 self._go_back(cur, now)
         return self._send(now)
 

@@ -65,8 +65,8 @@ def parse_seconds(text: str | None) -> float | None:
 
 
 def entrypoint() -> None:
-    """The udon-agent console script: Zenoh's errors (e.g. a transport it closes) in the log, and an exit that does
-    not wait for a Zenoh session still closing after the final checkpoint (transport.bus.finish_process)."""
+    """The udon-agent console script: Zenoh's errors (e.g. a transport it closes) in the log, and an exit right after
+    the final checkpoint and the last log line (transport.bus.finish_process: no interpreter shutdown)."""
     enable_zenoh_log()
     try:
         app()
