@@ -38,10 +38,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
-
 from live_team import TeamSettings, prepare, say, usage
-from netns import Testbed, TBF_BURST, TBF_LATENCY, available, cleaning_up_on_signals
+from netns import TBF_BURST, TBF_LATENCY, Testbed, available, cleaning_up_on_signals
 from netns_team import NetnsTeam, StatusReader, status_row, stop_team, write_netns_team
+
 from transport.bus import ZenohBus, finish_process
 from transport.codec import Codec, Rejected
 from udon_mesh.agent.config import load_team_config

@@ -32,9 +32,9 @@ import shutil
 import signal
 import subprocess
 import sys
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator, Sequence
 
 SUBNET = "10.77.0"
 OBSERVER = 250  # the observer's host number in SUBNET

@@ -21,6 +21,7 @@ from typing import Any
 
 from live_team import TeamSettings, team_sections
 from netns import Testbed
+
 from udon_mesh import demo, processes
 from udon_mesh.agent.checkpoint import read_checkpoint_map
 from udon_mesh.agent.config import TeamConfig
@@ -147,7 +148,7 @@ def stop_team(team: NetnsTeam, ckpt_dir: Path, wait_s: float) -> list[dict[str, 
             if i not in exited and proc.poll() is not None:
                 exited[i] = time.time()
         time.sleep(0.02)
-    for i, proc in procs.items():
+    for i in procs:
         exited.setdefault(i, time.time())
     team.close()
     return [stop_record(team, i, procs[i].poll(), requested.get(i), exited[i], ckpt_dir) for i in sorted(procs)]

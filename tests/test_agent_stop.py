@@ -13,9 +13,9 @@ import time
 from pathlib import Path
 
 import pytest
-
 from procs.agent_harness import KEY, StatusWatcher, events, start_agent, write_team
 from procs.harness import Children, child_env, endpoint, free_port, wait_until
+
 from udon_mesh.agent.checkpoint import read_checkpoint_map
 
 TEAM = "stoptest"

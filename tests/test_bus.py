@@ -14,8 +14,8 @@ import time
 import numpy as np
 import pytest
 import zenoh
-
 from procs.harness import Children, endpoint, free_port, wait_until
+
 from transport import keys
 from transport.bus import CLOSE_TIMEOUT_S, TransportError, ZenohBus
 from transport.config import TransportConfig, load_transport_config, transport_config_from_dict

@@ -1,4 +1,4 @@
-"""udon_mesh.jit: the build-lock handling around torch's JIT builds (no compiler run here)."""
+"""udon_common.jit: the build-lock handling around torch's JIT builds (no compiler run here)."""
 
 from __future__ import annotations
 

@@ -15,7 +15,6 @@ import sys
 import time
 
 import pytest
-
 from procs.harness import REPO, Children, child_env, wait_until
 
 sys.path.insert(0, str(REPO / "benchmarks"))
@@ -68,10 +67,10 @@ def test_hosts_talk_over_their_links_which_caps_and_cuts_change(tmp_path):
 
 
 def test_the_testbed_is_removed_on_an_exception_and_on_sigint_or_sigterm():
-    with pytest.raises(ZeroDivisionError):
+    with pytest.raises(RuntimeError, match="inside the testbed"):
         with Testbed(1) as net:
             prefix = net.prefix
-            1 / 0
+            raise RuntimeError("an error inside the testbed")
     assert namespaces(prefix) == []
     for sig in (signal.SIGINT, signal.SIGTERM):
         holder = subprocess.Popen([sys.executable, str(REPO / "benchmarks" / "netns.py"), "--hold", "2"],

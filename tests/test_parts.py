@@ -7,8 +7,19 @@ import heapq
 import numpy as np
 import pytest
 
-from transport.parts import (PART, BadPart, Part, PartConfig, PartReceiver, PartSender, Receipt, decode_part,
-                             decode_receipt, encode_part, encode_receipt)
+from transport.parts import (
+    PART,
+    BadPart,
+    Part,
+    PartConfig,
+    PartReceiver,
+    PartSender,
+    Receipt,
+    decode_part,
+    decode_receipt,
+    encode_part,
+    encode_receipt,
+)
 
 CFG = PartConfig(part_bytes=1000)
 

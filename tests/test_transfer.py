@@ -12,7 +12,6 @@ import hashlib
 import signal
 
 import pytest
-
 from procs.agent_harness import KEY, StatusWatcher
 from procs.harness import Children, child_env, dummy_map, endpoint, free_port, wait_until
 from procs.tcp_relay import CountingRelay

@@ -5,15 +5,15 @@ from __future__ import annotations
 import dataclasses
 import json
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import zenoh
 
 from transport import keys
 from transport.codec import load_team_key
-from transport.link import LinkTable
+from transport.link import LinkTable, parse_size
 from transport.parts import PartConfig
 from udon_common.conf import parse_dataclass
 from udon_common.errors import ConfigError
@@ -43,9 +43,17 @@ class TransportConfig:
     lease_s: float = 5.0
     part_bytes: int = PartConfig.part_bytes  # map messages travel in parts of this many bytes (transport/parts.py)
     target_delay_s: float = PartConfig.target_delay_s  # queueing delay each edge's send window aims at (LEDBAT)
+    # bytes per map message on every edge, e.g. "64kB", the most useful entries first (per edge: [links] budget_bytes);
+    # unset: 80 % of what the edge's declared rate carries in a round, else unlimited
+    map_budget: str | None = None
 
     def __post_init__(self) -> None:
         keys.check_team(self.team)
+        if self.map_budget is not None:
+            try:
+                parse_size(self.map_budget)
+            except ConfigError as err:
+                raise ValueError(f"map_budget: {err}") from None
         if self.mode not in ("peer", "client"):
             raise ValueError(f"mode must be 'peer' or 'client', got {self.mode!r}")
         if self.mode == "client" and not self.connect and self.zenoh_config is None:
@@ -57,6 +65,11 @@ class TransportConfig:
     def parts(self) -> PartConfig:
         """How map messages are cut into parts and paced (transport.parts)."""
         return PartConfig(part_bytes=self.part_bytes, target_delay_s=self.target_delay_s)
+
+    @property
+    def map_budget_bytes(self) -> int | None:
+        """``map_budget`` in bytes (None: unset)."""
+        return None if self.map_budget is None else parse_size(self.map_budget)
 
     def with_endpoints(self, listen: Sequence[str] | None = None, connect: Sequence[str] | None = None,
                        team: str | None = None) -> TransportConfig:

@@ -20,9 +20,10 @@ import os
 import time
 import tomllib
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import psutil
@@ -31,24 +32,26 @@ import trimesh
 
 from transport.codec import CodecConfig
 from transport.config import TransportConfig
+from transport.messages import MapMessage
+from udon_common.conf import parse_dataclass
 from udon_mesh.agent.checkpoint import CheckpointMap
 from udon_mesh.agent.config import TeamConfig, load_team_config
 from udon_mesh.collect.sources import AgentMap, CheckpointSource, LiveSource, NoAgentsError, StatusBook
-from udon_common.conf import parse_dataclass
+from udon_mesh.collect.viewer import MapViewer, ViewerConfig
 from udon_mesh.config import MapConfig
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.fusion import fuse_maps
-from transport.messages import MapMessage
-from udon_mesh.exchange import initial_map as team_initial_map
-from udon_mesh.data.frame import RGBDDataset
+from udon_mesh.data.frame import RGBDDataset, SceneBounds
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import SplitConfig, agent_frames
 from udon_mesh.errors import ConfigError
 from udon_mesh.evaluation.evaluate import EvalConfig, Scorer
 from udon_mesh.evaluation.meshing import save_ply
 from udon_mesh.evaluation.plots import atomic_output
+from udon_mesh.evaluation.protocols import PROTOCOLS, check_protocol
 from udon_mesh.evaluation.report import write_report
 from udon_mesh.evaluation.tables import mean_std
+from udon_mesh.exchange import initial_map as team_initial_map
 from udon_mesh.map.decoders import Decoders, load_decoders
 from udon_mesh.map.field import NeuralField
 
@@ -107,6 +110,9 @@ class CollectResult:
     metrics_path: Path
     report_path: Path | None
     notes: list[str]
+    surfaces: dict[str, trimesh.Trimesh]  # name -> the mesh itself (what the PLY files hold), for the viewer
+    trajectories: dict[int, np.ndarray]  # agent -> [n, 4, 4] camera-to-world of the frames it has mapped
+    bounds: SceneBounds  # the world box the maps cover
 
 
 def idle_cores(sample_s: float = 0.5) -> int:
@@ -202,6 +208,7 @@ class Collector:
         metrics = {
             "team": self.view.name, "method": self.view.method, "n_agents": self.view.n_agents,
             "dataset": self.dataset.name, "source": source, "collected_at": time.time(),
+            "protocol": self.eval_cfg.protocol,
             "has_ground_truth": has_gt, "agents": per_agent,
             "mean": {k: stats[k].mean for k in METRICS} if has_gt else None,
             "std": {k: stats[k].std for k in METRICS} if has_gt else None,
@@ -224,14 +231,17 @@ class Collector:
             if len(maps) > 1:
                 rows["mean"] = {k: stats[k] for k in METRICS}
                 rows[FUSED] = metrics["fused"]
+        trajectories = self.trajectories(maps)
         report = None
         if self.report:
             say("writing the report")
             title = title or (f"udon-collect: team {self.view.name}, {self.view.method}, {len(maps)} of "
                               f"{self.view.n_agents} agents ({source})")
-            report = write_report(self.out, title=title, metrics=rows, edges=edges, losses=losses, meshes=meshes,
-                                  trajectories=self._trajectories(maps), notes=[_progress_note(maps)] + notes)
-        return CollectResult(metrics, rows, paths, metrics_path, report, notes)
+            report = write_report(self.out, title=title, metrics=rows, protocol=self.eval_cfg.protocol, edges=edges,
+                                  losses=losses, meshes=meshes, trajectories=[p[:, :3, 3] for p in trajectories.values()],
+                                  notes=[_progress_note(maps)] + notes)
+        return CollectResult(metrics, rows, paths, metrics_path, report, notes, meshes, trajectories,
+                             self.dataset.bounds)
 
     def score(self, theta: torch.Tensor) -> tuple[trimesh.Trimesh, dict | None]:
         """The mesh of map ``theta`` [P, F] and its metrics against the culled GT (None: the dataset has none)."""
@@ -240,17 +250,17 @@ class Collector:
             mesh = self.scorer.mesh(self._field_of(theta))
         return mesh, self.scorer.metrics(mesh)
 
-    def _trajectories(self, maps: list[AgentMap]) -> list[np.ndarray]:
-        """Camera positions [n, 3] of the frames each agent has mapped so far (all of its share when unknown)."""
+    def trajectories(self, maps: list[AgentMap]) -> dict[int, np.ndarray]:
+        """Agent -> camera poses [n, 4, 4] of the frames it has mapped so far (all of its share when unknown)."""
         poses, n = self.dataset.poses(), len(self.dataset)
-        out = []
+        out = {}
         for m in maps:
             if m.agent_id >= self.view.n_agents:
                 continue
             share = agent_frames(n, self.view.n_agents, m.agent_id, self.view.split)
             share = share[: m.frames] if m.frames is not None else share
             if share:
-                out.append(poses[share, :3, 3])
+                out[m.agent_id] = poses[share]
         return out
 
 
@@ -285,12 +295,15 @@ class CollectSection:
     out: str | None = None  # output folder (relative to agents.toml); None: runs/<team>/collect
     dataset: str | None = None  # dataset the agents map; None: the checkpoints' dataset, else synthetic-room
     timeout_s: float = 10.0  # seconds to wait for agents and for each snapshot answer
-    mesh_voxel: float | None = None  # marching-cubes voxel in metres; None: EvalConfig's 0.04
+    protocol: str | None = None  # evaluation protocol (docs/evaluation.md); None: EvalConfig's coslam
+    mesh_voxel: float | None = None  # marching-cubes voxel in metres; None: the protocol's (coslam 0.02)
     n_samples: int | None = None  # surface samples per mesh for the metrics; None: EvalConfig's 200000
 
     def __post_init__(self) -> None:
         if not self.timeout_s > 0:
             raise ValueError(f"timeout_s must be > 0 seconds, got {self.timeout_s}")
+        if self.protocol is not None and self.protocol not in PROTOCOLS:
+            raise ValueError(f"unknown protocol {self.protocol!r}; use one of: {', '.join(PROTOCOLS)}")
         if self.mesh_voxel is not None and not self.mesh_voxel > 0:
             raise ValueError(f"mesh_voxel must be > 0 metres, got {self.mesh_voxel}")
         if self.n_samples is not None and self.n_samples < 1:
@@ -325,13 +338,17 @@ class CollectConfig:
     connect: tuple[str, ...] = ()  # endpoints of running agents; () = transport.connect + [[agents]] listen
     watch_s: float | None = None  # refresh every this many seconds until interrupted; None: collect once
     timeout_s: float | None = None  # seconds to wait for agents to appear and to answer a snapshot query
-    mesh_voxel: float | None = None  # marching-cubes voxel, metres (EvalConfig: 0.04)
+    protocol: str | None = None  # evaluation protocol; else [collect] protocol, else EvalConfig's coslam
+    mesh_voxel: float | None = None  # marching-cubes voxel, metres (default: the protocol's)
     n_samples: int | None = None  # surface samples per mesh for the metrics (EvalConfig: 200000)
     report: bool = True  # write report.md and its pictures
+    viewer: ViewerConfig | None = None  # serve the live viewer page (collection.viewer); None: no page
 
     def __post_init__(self) -> None:
         if self.watch_s is not None and not self.watch_s > 0:
             raise ConfigError(f"--watch must be a positive number of seconds, got {self.watch_s}")
+        if self.protocol is not None:
+            check_protocol(self.protocol)
         if self.timeout_s is not None and not self.timeout_s > 0:
             raise ConfigError(f"--timeout must be a positive number of seconds, got {self.timeout_s}")
         if self.mesh_voxel is not None and not self.mesh_voxel > 0:
@@ -356,7 +373,8 @@ def _resolve(cfg: CollectConfig, team: TeamConfig) -> _Resolved:
     base = EvalConfig()
     out = cfg.out or (Path(section.out) if section.out else Path("runs") / team.name / "collect")
     return _Resolved(team, cfg.dataset or section.dataset, Path(out), cfg.timeout_s or section.timeout_s,
-                     replace(base, mesh_voxel=cfg.mesh_voxel or section.mesh_voxel or base.mesh_voxel,
+                     replace(base, protocol=cfg.protocol or section.protocol or base.protocol,
+                             mesh_voxel=cfg.mesh_voxel or section.mesh_voxel or base.mesh_voxel,
                              n_samples=cfg.n_samples or section.n_samples or base.n_samples))
 
 
@@ -376,9 +394,18 @@ def run(cfg: CollectConfig, on_result: Callable[[CollectResult], None] | None = 
     """
     say = say or (lambda _msg: None)
     torch.set_num_threads(idle_cores())
-    if cfg.checkpoints is not None:
-        return _run_checkpoints(cfg, on_result, say)
-    return _run_live(cfg, on_result, say)
+    collect = _run_checkpoints if cfg.checkpoints is not None else _run_live
+    if cfg.viewer is None:
+        return collect(cfg, on_result, say)
+    with MapViewer(cfg.viewer, title="udon-collect") as viewer:
+        say(f"viewer at {viewer.url}")
+
+        def show(result: CollectResult) -> None:
+            viewer.show(result)
+            if on_result:
+                on_result(result)
+
+        return collect(replace(cfg, watch_s=cfg.watch_s or cfg.viewer.refresh_s), show, say)
 
 
 def _dataset(name: str, team: TeamConfig) -> RGBDDataset:

@@ -11,7 +11,6 @@ from dataclasses import dataclass
 
 from udon_mesh.errors import ConfigError
 
-
 SILENT_EDGES = ("anchor", "drop")  # UDON's rules for an edge not heard this round (consensus/silent_edges.py)
 
 
@@ -19,7 +18,7 @@ class ConsensusConfigError(ConfigError, ValueError):
     """A ``ConsensusConfig`` field is out of range.
 
     It is a :class:`ConfigError` (printed without traceback) and a ``ValueError``, so
-    ``conf_parse.parse_dataclass`` can prefix the file and key it came from.
+    ``udon_common.conf.parse_dataclass`` can prefix the file and key it came from.
     """
 
 

@@ -19,9 +19,9 @@ from typing import NamedTuple
 
 import torch
 
+from transport.messages import MapMessage
 from udon_mesh.consensus.base import ConsensusAgent, QuadraticTerm, message_state, sum_diagonals
 from udon_mesh.consensus.config import ConsensusConfig
-from transport.messages import MapMessage
 from udon_mesh.consensus.silent_edges import make_silent_edge_rule
 from udon_mesh.consensus.weights import uncertainty_weights
 from udon_mesh.optim.problem import LocalProblem
@@ -58,6 +58,7 @@ class UdonAgent(ConsensusAgent):
     """
 
     name = "udon"
+    weighs_uncertainty = True
 
     def __init__(self, agent_id: int, problem: LocalProblem, cfg: ConsensusConfig) -> None:
         super().__init__(agent_id, problem, cfg)

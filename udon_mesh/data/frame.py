@@ -3,7 +3,8 @@
 Conventions (all loaders convert to these):
 - ``rgb``: float32 [H, W, 3] in [0, 1].
 - ``depth``: float32 [H, W] in metres; 0 means "no measurement".
-- ``c2w``: float64 [4, 4] camera-to-world, OpenCV camera axes (x right, y down, z forward), metres.
+- ``c2w``: float64 [4, 4] camera-to-world, OpenCV camera axes (x right, y down, z forward), metres; rigid (its
+  3x3 part a rotation: :func:`rigid` replaces a nearly orthonormal one read from a file by the nearest rotation).
 - pixel (u, v) centre maps to the camera ray ((u - cx) / fx, (v - cy) / fy, 1).
 """
 
@@ -13,6 +14,18 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
+
+
+def rigid(c2w: np.ndarray) -> np.ndarray:
+    """[..., 4, 4] poses with each 3x3 part replaced by its nearest rotation (polar factor, U V^T of its SVD).
+
+    Pose files print rotations that are orthonormal only to ~1e-4 (7-Scenes: 1.5e-4), which scales and shears
+    the rays; a unit quaternion (a tf transform in a bag) can carry only the rigid pose. Expects det > 0.
+    """
+    out = np.array(c2w, dtype=np.float64)
+    u, _, vt = np.linalg.svd(out[..., :3, :3])
+    out[..., :3, :3] = u @ vt
+    return out
 
 
 @dataclass(frozen=True)
@@ -26,7 +39,7 @@ class Intrinsics:
     width: int
     height: int
 
-    def scaled(self, factor: float) -> "Intrinsics":
+    def scaled(self, factor: float) -> Intrinsics:
         """Intrinsics of the image downscaled by ``factor`` (e.g. 4 -> a quarter of the width)."""
         w, h = int(round(self.width / factor)), int(round(self.height / factor))
         sx, sy = w / self.width, h / self.height
@@ -45,7 +58,7 @@ class SceneBounds:
     hi: tuple[float, float, float]
 
     def __post_init__(self) -> None:
-        if len(self.lo) != 3 or len(self.hi) != 3 or any(h <= l for l, h in zip(self.lo, self.hi)):
+        if len(self.lo) != 3 or len(self.hi) != 3 or any(hi <= lo for lo, hi in zip(self.lo, self.hi)):
             raise ValueError(f"scene bounds need lo < hi on every axis, got lo={self.lo} hi={self.hi}")
 
     @property

@@ -1,4 +1,5 @@
-"""The paper's experiments on the simulator (``udon bench ...``): Table I, Fig. 3 (rates), Fig. 4 (agents), Fig. 6 (losses).
+"""The experiments on the simulator (``udon bench ...``): the paper's Table I, Fig. 3 (rates), Fig. 4 (agents), Fig. 6
+(losses), and ``bandwidth`` (map quality against bytes per message under per-message byte budgets).
 
 Each experiment is a list of simulator runs with the same map, data and compute budget for every method
 (same rounds, same B primal steps per round, same rays per step); only the algorithm differs. In ``agents`` the
@@ -10,21 +11,23 @@ Results go to ``out/<experiment>/``: results.json (every run's metrics), table.m
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Callable
 
 from udon_mesh.config import MapConfig
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.errors import UdonError
 from udon_mesh.evaluation.evaluate import EvalConfig
-from udon_mesh.evaluation.plots import bar_charts_all_metrics, plot_losses
+from udon_mesh.evaluation.plots import bar_charts_all_metrics, plot_losses, plot_rate_quality
+from udon_mesh.evaluation.protocols import protocol_caption
 from udon_mesh.evaluation.tables import mean_std, metrics_markdown
 from udon_mesh.sim.config import SimConfig
 from udon_mesh.sim.run import simulate
 
-EXPERIMENTS = ("table1", "rates", "agents", "losses")
+EXPERIMENTS = ("table1", "rates", "agents", "losses", "bandwidth")
+BUDGETS = (4_000, 16_000, 64_000, 256_000, 1_000_000, None)  # bandwidth: bytes per map message (None: unlimited)
 BASELINES = ("none", "cadmm", "macim", "ramen", "udon")
 METRICS = ("artifacts_cm", "holes_cm", "completion_ratio")
 REFERENCE_TEAM = 3  # agents in Table I; the agents experiment gives every team size that team's rounds per agent
@@ -42,32 +45,38 @@ class Profile:
     log2_table_size: int
     extra_rounds: int
     trials: int
-    mesh_voxel: float
+    mesh_voxel: float | None  # None: the protocol's
     n_samples: int
     silent_edges: str = "drop"  # UDON's ConsensusConfig.silent_edges (the paper: drop)
+    schedule: str = SimConfig.schedule  # the authors' driver: synchronous rounds
+    symmetric_links: bool = SimConfig.symmetric_links  # the authors' driver: one success draw per undirected edge
+    protocol: str = "coslam"  # evaluation protocol (docs/evaluation.md); quick: fast, labelled in its tables
 
 
 PROFILES = {
     # checks the machinery in seconds (tests, CI): tiny scene, tiny grid, few steps; not a quality result
-    "quick": Profile("quick", {"n_frames": 24, "width": 48, "height": 36}, 96, 2, 12, 0, 1, 0.1, 20_000),
+    "quick": Profile("quick", {"n_frames": 24, "width": 48, "height": 36}, 96, 2, 12, 0, 1, 0.1, 20_000,
+                     protocol="fast"),
     # what fits a 2-core CPU: the default scene, a smaller batch and B
-    "cpu": Profile("cpu", {}, 512, 5, 16, 0, 3, 0.04, 200_000),
+    "cpu": Profile("cpu", {}, 512, 5, 16, 0, 3, None, 200_000),
     # the paper's settings on the default scene (B = 10, 2048 rays): hours on 2 cores
-    "paper": Profile("paper", {}, 2048, 10, 16, 0, 3, 0.04, 200_000),
+    "paper": Profile("paper", {}, 2048, 10, 16, 0, 3, None, 200_000),
 }
 
 
 def base_config(profile: Profile, method: str, n_agents: int, success: float, seed: int,
-                extra_rounds: int = 0) -> SimConfig:
-    """The simulator config of one run: the profile's budget; ``extra_rounds`` on top of the profile's."""
+                extra_rounds: int = 0, budget: int | None = None, quantize: str = SimConfig.quantize) -> SimConfig:
+    """The simulator config of one run: the profile's compute budget; ``extra_rounds`` on top of the profile's;
+    ``budget`` bytes per map message (None: unlimited) and the codec's value coding."""
     m = MapConfig()
     map_cfg = replace(m, grid=replace(m.grid, log2_table_size=profile.log2_table_size),
                       mapper=replace(m.mapper, rays_per_step=profile.rays_per_step))
     return SimConfig(
         method=method, n_agents=n_agents, success_rate=success, seed=seed,
-        extra_rounds=profile.extra_rounds + extra_rounds,
+        extra_rounds=profile.extra_rounds + extra_rounds, map_budget=budget, quantize=quantize,
+        schedule=profile.schedule, symmetric_links=profile.symmetric_links,
         consensus=ConsensusConfig(primal_steps=profile.primal_steps, silent_edges=profile.silent_edges), map=map_cfg,
-        eval=EvalConfig(mesh_voxel=profile.mesh_voxel, n_samples=profile.n_samples),
+        eval=EvalConfig(protocol=profile.protocol, mesh_voxel=profile.mesh_voxel, n_samples=profile.n_samples),
     )
 
 
@@ -78,8 +87,10 @@ def equal_rounds_extra(n_frames: int, n_agents: int) -> int:
     return max(0, -(-n_frames // REFERENCE_TEAM) - n_frames // n_agents)
 
 
-def plan(experiment: str, profile: Profile, methods: tuple[str, ...] | None = None) -> list[dict]:
-    """The runs of ``experiment``: dicts with group, method, n_agents, success, seed."""
+def plan(experiment: str, profile: Profile, methods: tuple[str, ...] | None = None,
+         budgets: tuple[int | None, ...] = BUDGETS, rates: tuple[float, ...] | None = None) -> list[dict]:
+    """The runs of ``experiment``: dicts with group, method, n_agents, success, seed (bandwidth: and budget).
+    ``rates``: the success rates of ``rates`` and ``bandwidth`` (default: the paper's / 5 % and 1 %)."""
     trials = range(profile.trials)
     if experiment == "table1":
         ms = methods or (*BASELINES, "centralized")
@@ -87,7 +98,7 @@ def plan(experiment: str, profile: Profile, methods: tuple[str, ...] | None = No
     if experiment == "rates":
         ms = methods or BASELINES
         return [dict(group=f"{r:.0%}", method=m, n_agents=3, success=r, seed=s)
-                for r in (0.2, 0.1, 0.05, 0.01) for m in ms for s in trials]
+                for r in rates or (0.2, 0.1, 0.05, 0.01) for m in ms for s in trials]
     if experiment == "agents":
         ms = methods or ("macim", "udon")
         return [dict(group=f"{n} agents", method=m, n_agents=n, success=0.05, seed=s)
@@ -95,7 +106,31 @@ def plan(experiment: str, profile: Profile, methods: tuple[str, ...] | None = No
     if experiment == "losses":
         ms = methods or ("cadmm", "ramen", "udon")
         return [dict(group="1%", method=m, n_agents=3, success=0.01, seed=0) for m in ms]
+    if experiment == "bandwidth":
+        return bandwidth_plan(methods or ("udon", "macim"), trials, budgets, rates or (0.05, 0.01))
     raise UdonError(f"unknown experiment {experiment!r}; choose one of: {', '.join(EXPERIMENTS)}")
+
+
+def bandwidth_plan(methods: tuple[str, ...], trials: range, budgets: tuple[int | None, ...],
+                   rates: tuple[float, ...]) -> list[dict]:
+    """Every method at every budget and success rate; references: no communication and exact-float32 UDON without
+    a budget (the paper's message)."""
+    runs = []
+    for rate in rates:
+        for s in trials:
+            for b in budgets:
+                runs += [dict(group=f"{rate:.0%} {_size(b)}", method=m, n_agents=3, success=rate, seed=s, budget=b)
+                         for m in methods]
+            runs.append(dict(group=f"{rate:.0%} none", method="none", n_agents=3, success=rate, seed=s))
+            runs.append(dict(group=f"{rate:.0%} exact", method="udon", n_agents=3, success=rate, seed=s,
+                             quantize="none", label="udon-exact-fp32"))
+    return runs
+
+
+def _size(budget: int | None) -> str:
+    if budget is None:
+        return "unlimited"
+    return f"{budget // 1000} kB" if budget < 1_000_000 else f"{budget // 1_000_000} MB"
 
 
 def run_stamp(cfg: SimConfig, dataset: RGBDDataset) -> dict:
@@ -119,7 +154,7 @@ def finished_run(run_dir: Path, stamp: dict) -> dict | None:
 def run_experiment(
     experiment: str, profile: Profile, dataset: RGBDDataset, out: Path,
     methods: tuple[str, ...] | None = None, on_run: Callable[[int, int, dict], None] | None = None,
-    resume: bool = False,
+    resume: bool = False, budgets: tuple[int | None, ...] = BUDGETS, rates: tuple[float, ...] | None = None,
 ) -> dict:
     """Run every planned simulation, then write results.json, table.md and plots into ``out/experiment``.
 
@@ -127,14 +162,16 @@ def run_experiment(
     (``STAMP_FILE``) is taken as it is instead of simulated again: the simulator is deterministic for a config,
     so this only saves time; it cannot tell whether the code changed since (delete the folder then).
     """
-    runs = plan(experiment, profile, methods)
+    runs = plan(experiment, profile, methods, budgets, rates)
     folder = out / experiment
     folder.mkdir(parents=True, exist_ok=True)
     results = []
     for k, r in enumerate(runs):
         cfg = base_config(profile, r["method"], r["n_agents"], r["success"], r["seed"],
-                          equal_rounds_extra(len(dataset), r["n_agents"]) if experiment == "agents" else 0)
-        run_dir = folder / "runs" / f"{r['group'].replace(' ', '_').replace('%', 'pct')}_{r['method']}_seed{r['seed']}"
+                          equal_rounds_extra(len(dataset), r["n_agents"]) if experiment == "agents" else 0,
+                          budget=r.get("budget"), quantize=r.get("quantize", SimConfig.quantize))
+        name = f"{r['group']}_{r.get('label', r['method'])}_seed{r['seed']}"
+        run_dir = folder / "runs" / name.replace(" ", "_").replace("%", "pct")
         stamp = run_stamp(cfg, dataset)
         metrics = finished_run(run_dir, stamp) if resume else None
         reused = metrics is not None
@@ -146,41 +183,85 @@ def run_experiment(
         if on_run is not None:
             on_run(k + 1, len(runs), results[-1])
     summary = summarize(experiment, profile, results)
-    (folder / "results.json").write_text(json.dumps({"profile": profile.__dict__, "summary": summary,
-                                                     "runs": results}, indent=2, default=str) + "\n")
-    write_tables_and_plots(experiment, folder, summary, results)
+    doc = {"profile": profile.__dict__, "summary": summary, "runs": results}
+    if experiment == "bandwidth":
+        doc["rows"] = bandwidth_rows(results)
+    (folder / "results.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
+    write_tables_and_plots(experiment, folder, summary, results, profile.protocol)
     return summary
 
 
+def bandwidth_rows(results: list[dict]) -> list[dict]:
+    """One row per run: method, success rate, budget, bytes per delivered message, mean and fused metrics, seed."""
+    return [{"method": r.get("label", r["method"]), "success_rate": r["success"], "budget_bytes": r.get("budget"),
+             "bytes_per_delivered_message": r["metrics"]["bytes_per_delivered_message"],
+             "mean": r["metrics"]["mean"], "fused": r["metrics"]["fused"], "seed": r["seed"]} for r in results]
+
+
 def summarize(experiment: str, profile: Profile, results: list[dict]) -> dict:
-    """(group, method) -> mean/std over trials of each agent-mean metric, plus communication totals."""
+    """(group, method) -> mean and pooled std over every agent of every trial (the paper's ±), plus
+    communication totals."""
     cells: dict[str, dict] = {}
     for key in sorted({(r["group"], r["method"]) for r in results}, key=str):
-        rows = [r["metrics"]["mean"] for r in results if (r["group"], r["method"]) == key]
-        stats = mean_std(rows, METRICS)
         ms = [r["metrics"] for r in results if (r["group"], r["method"]) == key]
+        stats = mean_std([a for m in ms for a in m["per_agent"]], METRICS)
         cells[f"{key[0]}|{key[1]}"] = {
-            "group": key[0], "method": key[1], "trials": len(rows),
+            "group": key[0], "method": key[1], "trials": len(ms), "maps": sum(len(m["per_agent"]) for m in ms),
             **{k: {"mean": stats[k].mean, "std": stats[k].std} for k in METRICS},
             "bytes_sent": sum(m["bytes_sent"] for m in ms) / len(ms),
             "messages_delivered": sum(m["messages_delivered"] for m in ms) / len(ms),
+            "bytes_per_delivered_message": _mean([m["bytes_per_delivered_message"] for m in ms]),
+            "fused_completion": _mean([m["fused"]["completion_ratio"] for m in ms]),
         }
     return cells
 
 
-def write_tables_and_plots(experiment: str, folder: Path, summary: dict, results: list[dict]) -> None:
+def write_bandwidth(folder: Path, summary: dict, protocol: str) -> None:
+    """bandwidth.png: mean completion against bytes per delivered message, per method and success rate; the
+    references (no communication, exact-float32 UDON) as dashed lines; and a bytes column in table.md."""
+    series: dict[str, list[tuple[float, float]]] = {}
+    refs: dict[str, float] = {}
+    for c in summary.values():
+        rate, what = c["group"].split(" ", 1)
+        value = c["completion_ratio"]["mean"]
+        if what in ("none", "exact"):
+            refs[f"{'no communication' if what == 'none' else 'UDON exact fp32, unlimited'} @ {rate}"] = value
+        else:
+            series.setdefault(f"{c['method']} @ {rate}", []).append((c["bytes_per_delivered_message"], value))
+    plot_rate_quality(series, refs, folder / "bandwidth.png",
+                      title=f"Completion against bytes per message ({protocol} protocol)")
+    lines = ["", "## bytes per delivered message", "", "| group | method | bytes | mean completion | fused completion |",
+             "| --- | --- | ---: | ---: | ---: |"]
+    for c in summary.values():
+        b, m, f = c["bytes_per_delivered_message"], c["completion_ratio"]["mean"], c["fused_completion"]
+        lines.append(f"| {c['group']} | {c['method']} | {'-' if b is None else f'{b:,.0f}'} | "
+                     f"{'-' if m is None else f'{m:.2f}'} | {'-' if f is None else f'{f:.2f}'} |")
+    lines += ["", protocol_caption(protocol)]
+    with open(folder / "table.md", "a") as out:
+        out.write("\n".join(lines) + "\n")
+
+
+def _mean(values: list) -> float | None:
+    values = [v for v in values if v is not None]
+    return sum(values) / len(values) if values else None
+
+
+def write_tables_and_plots(experiment: str, folder: Path, summary: dict, results: list[dict], protocol: str) -> None:
     groups = list(dict.fromkeys(c["group"] for c in summary.values()))
     methods = list(dict.fromkeys(c["method"] for c in summary.values()))
     lines = [f"# udon bench {experiment}", ""]
     for g in groups:
         rows = {c["method"]: {k: (c[k]["mean"], c[k]["std"]) if c[k]["mean"] is not None else None for k in METRICS}
                 for c in summary.values() if c["group"] == g}
-        lines += [f"## {g}", "", metrics_markdown(rows), ""]
+        lines += [f"## {g}", "", metrics_markdown(rows, protocol=protocol), ""]
     (folder / "table.md").write_text("\n".join(lines))
     if experiment in ("rates", "agents", "table1"):
         values = {(c["group"], c["method"]): {k: (c[k]["mean"], c[k]["std"]) if c[k]["mean"] is not None else None
                                               for k in METRICS} for c in summary.values()}
-        bar_charts_all_metrics(groups, methods, values, folder / "bars.png", title=f"udon bench {experiment}")
+        bar_charts_all_metrics(groups, methods, values, folder / "bars.png",
+                               title=f"udon bench {experiment} ({protocol} protocol)")
+    if experiment == "bandwidth":
+        write_bandwidth(folder, summary, protocol)
     if experiment == "losses":
         import csv
 
