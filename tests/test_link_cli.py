@@ -15,6 +15,7 @@ import time
 
 import pytest
 from procs.harness import REPO, Children, child_env, endpoint, free_port, wait_until
+from rich.console import Console
 from typer.testing import CliRunner
 
 from transport import keys
@@ -24,7 +25,7 @@ from transport.codec import Codec, CodecConfig, Rejected
 from transport.config import TransportConfig
 from transport.link import LinkPolicy, LinkTable
 from transport.node import Node
-from udon_mesh.cli.link import app, build_config
+from udon_mesh.cli.link import app, build_config, render_status
 from udon_mesh.errors import UdonError
 
 pytestmark = pytest.mark.timeout(90)
@@ -209,3 +210,21 @@ def test_partition_knows_the_team_from_agents_toml_not_only_the_agents_seen(tmp_
     config.write_text('[team]\nn_agents = "four"\n')
     with pytest.raises(UdonError, match="team.n_agents"):
         build_config(config, None, ["tcp/127.0.0.1:1"], 5.0)
+
+
+def test_the_status_table_shows_each_edges_transfer():
+    status = {0: {"_received": time.time(), "round": 7, "edges_out": [
+        {"dst": 1, "queued_bytes": 12_000, "rate_bytes_per_s": 31_250.0, "maps_superseded": 3,
+         "newest_map_age_s": 0.84},
+        {"dst": 2}]}}  # an edge that confirmed nothing yet
+    console = Console(width=400, record=True)
+    console.print(render_status(status, {0}, {}))
+    rows = {}
+    for line in console.export_text().splitlines():
+        cells = [c.strip() for c in line.replace("┃", "│").strip("│ ").split("│")]
+        if "->" in cells[0] or cells[0] == "edge":
+            rows[cells[0]] = cells
+    transfer = {col: rows["0 -> 1"][i] for i, col in enumerate(rows["edge"])}
+    assert [transfer[c] for c in ("queued", "rate", "superseded", "newest map")] == \
+        ["12.0kB", "31.2kB/s", "3", "0.8s old"]
+    assert rows["0 -> 2"][-4:] == ["-"] * 4

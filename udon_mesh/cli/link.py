@@ -181,8 +181,9 @@ def status(
     connect: list[str] | None = CONNECT_OPTION,
     timeout: float = TIMEOUT_OPTION,
 ) -> None:
-    """Edges (policy, messages offered / delivered / dropped / rejected, bytes, last contact) and agents
-    (alive, round, frames mapped), from the agents' status messages."""
+    """Edges (policy, messages offered / delivered / dropped / rejected, bytes, last contact; the transfers: bytes
+    queued, bytes per second confirmed, maps superseded, age of the newest map delivered) and agents (alive, round,
+    frames mapped), from the agents' status messages."""
     cfg = build_config(config, team, connect, timeout)
     console = Console()
     with LinkController(cfg, statuses=True) as ctl:
@@ -214,14 +215,16 @@ def render_status(status: dict[int, dict[str, Any]], alive: set[int], rejected: 
                        _bytes(a["bytes_out"]), "-" if a["age_s"] is None else f"{a['age_s']:.1f}s")
     edges = Table(title="edges (sender's policy and counters; receiver's received / blocked / rejected)")
     for col in ("edge", "policy", "offered", "delivered", "dropped", "replaced", "received", "blocked", "rejected",
-                "bytes sent", "last contact"):
+                "bytes sent", "last contact", "queued", "rate", "superseded", "newest map"):
         edges.add_column(col)
     for e in data["edges"]:
         pol = LinkPolicy.from_dict(e["policy"]).describe() if "policy" in e else "?"
         age = e.get("last_contact_age_s")
         edges.add_row(f"{e['src']} -> {e['dst']}", pol, *(str(e.get(k, "-")) for k in (
             "offered", "delivered", "dropped", "replaced", "received", "blocked", "rejected")),
-            _bytes(e.get("bytes_delivered")), "-" if age is None else f"{age:.1f}s ago")
+            _bytes(e.get("bytes_delivered")), "-" if age is None else f"{age:.1f}s ago",
+            _bytes(e.get("queued_bytes")), _rate(e.get("rate_bytes_per_s")), _opt(e.get("maps_superseded")),
+            _age(e.get("newest_map_age_s")))
     parts: list[Any] = [agents, edges]
     if rejected:
         parts.append(f"[yellow]refused by udon-link: {rejected}[/]")
@@ -239,6 +242,14 @@ def _bytes(n: Any) -> str:
         if n >= scale:
             return f"{n / scale:.1f}{unit}"
     return f"{n}B"
+
+
+def _rate(bytes_per_s: Any) -> str:
+    return "-" if bytes_per_s is None else f"{_bytes(round(bytes_per_s))}/s"
+
+
+def _age(seconds: Any) -> str:
+    return "-" if seconds is None else f"{seconds:.1f}s old"
 
 
 def _edge_names(edges: list[tuple[int, int]]) -> str:
