@@ -1,14 +1,15 @@
 """Three udon-agents as separate hosts on capped radio-like links (Linux network namespaces, tbf); prints one JSON.
 
-Run as root: ``.venv/bin/python benchmarks/bench_netns.py`` (2 codings x 4 scenarios, ~15 min on 2 busy cores),
-or a subset: ``--codings lattice --scenarios uncapped,256kbit --run-s 40``.
+Run as root: ``.venv/bin/python benchmarks/bench_netns.py`` (4 scenarios, ~10 min on 2 busy cores), or a subset:
+``--scenarios uncapped,256kbit --run-s 40``; ``--codings lattice,none`` adds exact float32 teams.
 
 The testbed (benchmarks/netns.py): one namespace per robot (one IP each, 10.77.0.<i+1>), joined by veth links
 through a bridge in a namespace of its own, an observer namespace for the status reader; addresses exist only in
 those namespaces, and every namespace, link and process is removed at the end, also on an exception, SIGINT or
 SIGTERM. The team (benchmarks/live_team.py's settings, udon demo's quick profile): the 30-frame 64 x 48 synthetic
 room, a 4096-entry grid, 128 rays, B = 10, rounds of at least 0.5 s, 1 torch thread per agent, status every 1 s,
-``[codec] quantize`` per coding ("none": exact float32, today's default; "lattice").
+``[codec] quantize`` per coding (the default coding, "lattice"; "none": exact float32), ``[transport] map_budget``
+from ``--map-budget`` (unset: unlimited, as the testbed declares no link rate to the agents).
 
 Scenarios, each a fresh team: ``uncapped``; ``2mbit`` and ``256kbit`` (tbf on both ends of every robot's link);
 ``cut`` (2 Mbit/s links; robot 2's link goes down with ``ip link set eth0 down`` for ``--cut-s`` seconds, then up).
@@ -43,13 +44,13 @@ from netns import TBF_BURST, TBF_LATENCY, Testbed, available, cleaning_up_on_sig
 from netns_team import NetnsTeam, StatusReader, status_row, stop_team, write_netns_team
 
 from transport.bus import ZenohBus, finish_process
-from transport.codec import Codec, Rejected
+from transport.codec import Codec, CodecConfig, Rejected
 from udon_mesh.agent.config import load_team_config
 from udon_mesh.collect.collector import CollectConfig, observer_transport
 from udon_mesh.collect.collector import run as collect
 
 SCENARIOS = ("uncapped", "2mbit", "256kbit", "cut")
-CODINGS = ("none", "lattice")
+CODINGS = (CodecConfig().quantize,)  # the default coding; "none" (exact float32) on request
 MONITOR_ID = 900  # the status reader's codec id (it decodes, never signs)
 MB = 1e6
 
@@ -59,6 +60,7 @@ class NetnsConfig:
     """One benchmark run."""
 
     codings: tuple[str, ...] = CODINGS  # [codec] quantize of each team
+    map_budget: str | None = None  # [transport] map_budget of every team, e.g. "16kB" (None: unset)
     scenarios: tuple[str, ...] = SCENARIOS
     run_s: float = 60.0  # measured seconds of a scenario without a cut
     warmup_s: float = 10.0  # after every agent applied a map of every peer, before the measurement
@@ -86,7 +88,7 @@ def run_scenario(cfg: NetnsConfig, scenario: str, coding: str, folder: Path) -> 
     with ExitStack() as stack:  # processes, then the testbed, whatever happens
         net = stack.enter_context(Testbed(s.n_agents, shm_root=folder / "shm"))
         net.cap(cfg.rate(scenario))
-        team_cfg = write_netns_team(folder, s, net, coding)
+        team_cfg = write_netns_team(folder, s, net, coding, cfg.map_budget)
         prepare(team_cfg)
         reader = StatusReader(team_cfg, net, folder / "monitor.log")
         stack.callback(reader.close)
@@ -349,6 +351,7 @@ def main() -> None:
     for name in ("run_s", "warmup_s", "cut_at_s", "cut_s", "after_s", "startup_s"):
         ap.add_argument(f"--{name.replace('_', '-')}", type=float, default=getattr(d, name))
     ap.add_argument("--cut-rate", default=d.cut_rate)
+    ap.add_argument("--map-budget", default=None, help='[transport] map_budget, e.g. "16kB" (default: unset)')
     ap.add_argument("--out", type=Path, default=None, help="run folder (default: a temporary one, kept)")
     ap.add_argument("--monitor", type=Path, help=argparse.SUPPRESS)  # the status reader, inside the observer's namespace
     args = ap.parse_args()
@@ -362,6 +365,7 @@ def main() -> None:
         ap.error(f"cannot make network namespaces here: {why}")
     torch.set_num_threads(1)  # the agents have the cores
     cfg = replace(d, codings=tuple(args.codings.split(",")), scenarios=scenarios, cut_rate=args.cut_rate,
+                  map_budget=args.map_budget,
                   out=args.out, **{k: getattr(args, k) for k in ("run_s", "warmup_s", "cut_at_s", "cut_s",
                                                                  "after_s", "startup_s")})
     with cleaning_up_on_signals():  # SIGTERM / SIGHUP unwind like SIGINT: every process and namespace goes

@@ -36,10 +36,14 @@ EDGE_FIELDS = ("maps_delivered", "maps_superseded", "newest_map_age_s", "deliver
                "retransmitted_bytes", "timeouts")
 
 
-def write_netns_team(folder: Path, settings: TeamSettings, net: Testbed, quantize: str) -> TeamConfig:
-    """agents.toml and team.key for the testbed's robots (a run-unique team name) with ``[codec] quantize``."""
+def write_netns_team(folder: Path, settings: TeamSettings, net: Testbed, quantize: str,
+                     map_budget: str | None = None) -> TeamConfig:
+    """agents.toml and team.key for the testbed's robots (a run-unique team name) with ``[codec] quantize`` and
+    ``[transport] map_budget`` (None: unset)."""
     sections = team_sections(settings, demo.run_name().replace("demo", "netns", 1))
     sections["codec"] = {"quantize": quantize}
+    if map_budget is not None:
+        sections["transport"] = {**sections.get("transport", {}), "map_budget": map_budget}
     listen = [f"tcp/{net.address(i)}:{PORT}" for i in range(settings.n_agents)]
     header = "Written by benchmarks/bench_netns.py: robots in network namespaces (benchmarks/netns.py)."
     return write_team_file(folder, sections, listen=listen, header=header)
