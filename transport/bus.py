@@ -44,10 +44,10 @@ _QOS = {
     "ack": dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.INTERACTIVE_HIGH),
     "ctl_link": dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.INTERACTIVE_HIGH),
     "status": dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA_HIGH),
-    # an agent asks every peer for its link table every POLICY_REFRESH_S on its network thread, and answers such
-    # questions on Zenoh's. With Zenoh's default for queries (BLOCK), a question or an answer to a peer whose link was
-    # just cut waited on that link's full queue, and the survivors' mapping with it (bench_netns.py's cut: 26 rounds
-    # per minute during the cut against 43 before; with DROP 39 against 39). A lost one is asked again.
+    # an agent asks every peer for its link table every POLICY_REFRESH_S on its network thread (the answers take the
+    # question's QoS: Zenoh ignores a reply's own). With Zenoh's default for queries (BLOCK), a question to a peer
+    # whose link was just cut waited on that link's full queue, and the survivors' mapping with it (bench_netns.py's
+    # cut: 26 rounds per minute during the cut against 43 before; with DROP 39 against 39). A lost one is asked again.
     "policy": dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.INTERACTIVE_HIGH),
 }
 
@@ -171,8 +171,7 @@ class ZenohBus:
             self._declared.append(s.declare_queryable(key, self._on_query_of(key, self._snapshot_provider)))
         if self._policy_provider is not None and self.me is not None:
             key = keys.policy(team, self.me)
-            self._declared.append(s.declare_queryable(key, self._on_query_of(key, self._policy_provider,
-                                                                             **_QOS["policy"])))
+            self._declared.append(s.declare_queryable(key, self._on_query_of(key, self._policy_provider)))
         self._declared.append(s.liveliness().declare_subscriber(keys.alive_all(team), self._on_alive, history=True))
         if self.me is not None:  # declared last: a peer that sees the token already sees our subscribers
             self._declared.append(s.liveliness().declare_token(keys.alive(team, self.me)))
@@ -213,16 +212,15 @@ class ZenohBus:
             q.append((next(self._seq), item))
             self._cond.notify_all()
 
-    def _on_query_of(self, key: str, provider: Provider, **qos: object) -> Callable[[zenoh.Query], None]:
-        """Reply with ``provider()`` (pre-encoded bytes, sent with ``qos``: Zenoh's defaults when none), or an error
-        reply while there is nothing to serve."""
+    def _on_query_of(self, key: str, provider: Provider) -> Callable[[zenoh.Query], None]:
+        """Reply with ``provider()`` (pre-encoded bytes), or an error reply while there is nothing to serve."""
 
         def on_query(query: zenoh.Query) -> None:
             payload = provider()
             if payload is None:
                 query.reply_err(b"not available yet")
             else:
-                query.reply(key, payload, **qos)  # our concrete key, also for wildcard queries
+                query.reply(key, payload)  # our concrete key, also for wildcard queries
 
         return on_query
 
