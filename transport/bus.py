@@ -1,17 +1,21 @@
 """ZenohBus: one Zenoh session of a team member, with liveliness discovery and byte-level queues.
 
 Zenoh callbacks only enqueue (bounded queues, drop-oldest with a counter); the owner drains them with
-:meth:`ZenohBus.poll` on its own thread and does all decoding there. Payloads are opaque bytes (the codec
-makes them); this module knows keys and QoS, nothing about their content. Besides the team's keys a bus may
-subscribe to foreign key expressions (a robot's ROS 2 topics, transport/stream.py) whose payloads go to sinks;
-those in ``history`` also fetch what their publishers cached before (transient-local topics such as tf_static, which
-rmw_zenoh publishes with a cache: zenoh-ext's advanced subscriber).
+:meth:`ZenohBus.poll` on its own thread and does all decoding there. Payloads are opaque bytes (the codec and
+transport.parts make them); this module knows keys and QoS, nothing about their content. No put ever waits on a
+full queue (congestion control DROP) except udon-link's link tables; map messages travel as parts of at most a
+few kB (transport/parts.py), so Zenoh never fragments them. Besides the team's keys a bus may subscribe to foreign
+key expressions (a robot's ROS 2 topics, transport/stream.py) whose payloads go to sinks; those in ``history`` also
+fetch what their publishers cached before (transient-local topics such as tf_static, which rmw_zenoh publishes with
+a cache: zenoh-ext's advanced subscriber).
 """
 
 from __future__ import annotations
 
 import itertools
+import os
 import re
+import sys
 import threading
 import time
 from collections import deque
@@ -28,19 +32,28 @@ from udon_common.errors import UdonError
 Provider = Callable[[], "bytes | None"]  # returns pre-encoded bytes; called on a Zenoh thread, must be cheap
 Sink = Callable[[bytes], None]  # takes a foreign stream's payload on a Zenoh thread: it must only enqueue
 
-RECEIVABLE = ("map", "ack", "status", "ctl_link")
-AGENT_RECEIVES = ("map", "ack", "ctl_link")
-QUEUE_SIZES = {  # items per queue (map messages can be MBs each)
-    "map": 32, "ack": 1024, "status": 1024, "ctl_link": 256, "policy": 256,
+RECEIVABLE = ("map", "receipt", "ack", "status", "ctl_link")
+AGENT_RECEIVES = ("map", "receipt", "ack", "ctl_link")
+QUEUE_SIZES = {  # items per queue (map parts are <= 8 kB from our senders; a forged one can be larger)
+    "map": 256, "receipt": 1024, "ack": 1024, "status": 1024, "ctl_link": 256, "policy": 256,
 }
+CLOSE_TIMEOUT_S = 2.0  # ZenohBus.close waits this long for Zenoh's session close (docs/network.md, "Stopping")
 
-# QoS per kind. Map messages are large and fragmented: DROP would silently lose them under load, so BLOCK.
-# Small control traffic runs at a higher priority so it never waits behind map fragments.
+# QoS per kind (docs/keys.md). A put with DROP never waits: when a link's queue is full the message is dropped, and
+# everything here is re-sent when lost (map parts after a timeout, acks every round, status every period). Small
+# control traffic runs at a higher priority so it leaves before queued map parts. udon-link's link tables are rare
+# and must get through: BLOCK.
 _QOS = {
-    "map": dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA),
-    "ack": dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.INTERACTIVE_HIGH),
+    "map": dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA),
+    "receipt": dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.INTERACTIVE_HIGH),
+    "ack": dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.INTERACTIVE_HIGH),
     "ctl_link": dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.INTERACTIVE_HIGH),
     "status": dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA_HIGH),
+    # an agent asks every peer for its link table every POLICY_REFRESH_S on its network thread (the answers take the
+    # question's QoS: Zenoh ignores a reply's own). With Zenoh's default for queries (BLOCK), a question to a peer
+    # whose link was just cut waited on that link's full queue, and the survivors' mapping with it (bench_netns.py's
+    # cut: 26 rounds per minute during the cut against 43 before; with DROP 39 against 39). A lost one is asked again.
+    "policy": dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.INTERACTIVE_HIGH),
 }
 
 
@@ -52,7 +65,7 @@ class TransportError(UdonError):
 class Received:
     """One message taken off a subscriber queue."""
 
-    kind: str  # "map" | "ack" | "status" | "ctl_link" | "policy" (a reply to ask_policy)
+    kind: str  # "map" (a part) | "receipt" | "ack" | "status" | "ctl_link" | "policy" (a reply to ask_policy)
     key: keys.Key  # parsed key: key.sender is the agent it comes from (the edge source for ctl_link)
     payload: bytes
     time: float  # time.monotonic() when the callback enqueued it
@@ -85,8 +98,8 @@ class ZenohBus:
         unknown = set(self._receive) - set(RECEIVABLE)
         if unknown:
             raise ValueError(f"cannot receive {sorted(unknown)}; choose from {RECEIVABLE}")
-        if self.me is None and ({"map", "ack"} & set(self._receive) or snapshot_provider):
-            raise ValueError("an observer bus (agent_id=None) cannot receive map/ack or serve snapshots")
+        if self.me is None and ({"map", "receipt", "ack"} & set(self._receive) or snapshot_provider):
+            raise ValueError("an observer bus (agent_id=None) cannot receive map/receipt/ack or serve snapshots")
         self._snapshot_provider = snapshot_provider
         self._streams = dict(streams or {})  # foreign key expression -> sink of its payloads
         self._history = set(history)  # those of the streams that also take their publishers' cached samples
@@ -121,22 +134,36 @@ class ZenohBus:
             raise
         return self
 
-    def close(self) -> None:
-        """Undeclare everything (token last-declared first), then close the session. Idempotent."""
-        for pub in self._publishers.values():
-            quietly(pub.undeclare)
-        self._publishers.clear()
-        while self._declared:
-            quietly(self._declared.pop().undeclare)
-        if self._session is not None:
-            quietly(self._session.close)
-            self._session = None
+    def close(self, timeout_s: float = CLOSE_TIMEOUT_S) -> bool:
+        """Undeclare everything (token last-declared first), then close the session; idempotent. Whatever Zenoh
+        raises is swallowed (it may say the object is in use by another thread, or already closed).
+
+        True when it is done within ``timeout_s``. Zenoh's close waits (up to 10 s) to flush what is queued for a
+        peer whose link is down; then the close goes on on a helper thread and this returns False: end such a
+        process with :func:`finish_process`, which does not wait for it."""
+        pubs, self._publishers = list(self._publishers.values()), {}
+        declared, self._declared = self._declared[::-1], []
+        session, self._session = self._session, None
+        if not pubs and not declared and session is None:
+            return True
+
+        def teardown() -> None:
+            for obj in (*pubs, *declared):
+                quietly(obj.undeclare)
+            if session is not None:
+                quietly(session.close)
+
+        thread = threading.Thread(target=teardown, name="zenoh-close", daemon=True)
+        thread.start()
+        thread.join(timeout_s)
+        return not thread.is_alive()
 
     def _declare_all(self) -> None:
         s, team = self._session, self.team
         assert s is not None
         subs = {
             "map": lambda: keys.map_for(team, self.me),
+            "receipt": lambda: keys.receipt_for(team, self.me),
             "ack": lambda: keys.ack_for(team, self.me),
             "status": lambda: keys.status_all(team),
             "ctl_link": lambda: keys.ctl_link_all(team),
@@ -264,8 +291,13 @@ class ZenohBus:
 
     # -- sending ---------------------------------------------------------------------------------------------
     def publish_map(self, to: int, payload: bytes) -> None:
-        """Send a map message to agent ``to`` (reliable, BLOCK: may wait while the TX queue is full)."""
+        """Send a map part to agent ``to`` (reliable, DROP: lost rather than waiting when the link's queue is full;
+        transport.parts sends it again)."""
         self._put("map", keys.map_msg(self.team, to, self._sender()), payload)
+
+    def publish_receipt(self, to: int, payload: bytes) -> None:
+        """Tell agent ``to`` how much of its current map message arrived (transport.parts)."""
+        self._put("receipt", keys.receipt(self.team, to, self._sender()), payload)
 
     def publish_ack(self, to: int, payload: bytes) -> None:
         self._put("ack", keys.ack(self.team, to, self._sender()), payload)
@@ -305,7 +337,7 @@ class ZenohBus:
         as ``Received(kind="policy")``."""
         selector = keys.policy_all(self.team) if peer is None else keys.policy(self.team, peer)
         try:
-            self._open_session().get(selector, self._on_policy_reply, timeout=timeout,
+            self._open_session().get(selector, self._on_policy_reply, timeout=timeout, **_QOS["policy"],
                                      target=zenoh.QueryTarget.ALL,
                                      consolidation=zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE))
         except zenoh.ZError as err:
@@ -368,5 +400,22 @@ def open_error(cfg: TransportConfig, err: Exception) -> str:
 def quietly(fn: Callable[[], object]) -> None:
     try:
         fn()
-    except zenoh.ZError:
-        pass  # already undeclared, or the session is gone
+    except Exception:  # noqa: BLE001 - closing: ZError (already undeclared, session gone, close timed out) or
+        pass  # RuntimeError "Already borrowed" (another thread is inside a call on it); nothing left to do either way
+
+
+def finish_process(code: int) -> None:
+    """End this process now with exit status ``code``, stdio flushed, skipping the interpreter's shutdown.
+
+    For a daemon whose state is on disk by then (udon-agent: final checkpoint, logs). The shutdown does nothing for
+    it and is slow: 3.1-3.6 s of module teardown after the last line of an agent (torch and Zenoh loaded; measured on
+    2 busy cores), and with a Zenoh session still closing (ZenohBus.close returned False: a peer's link was down)
+    it would abort on that thread (exit status 134, measured)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+def enable_zenoh_log(level: str = "error") -> None:
+    """Zenoh's own log lines on stderr at ``level`` (RUST_LOG overrides), e.g. a transport it closes."""
+    zenoh.init_log_from_env_or(level)

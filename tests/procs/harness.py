@@ -49,9 +49,10 @@ class Children:
         self.env = env or child_env()
         self.procs: dict[str, subprocess.Popen] = {}
 
-    def start(self, name: str, script: str, *args: str) -> subprocess.Popen:
+    def start(self, name: str, script: str, *args: str, prefix: tuple[str, ...] = ()) -> subprocess.Popen:
+        """Run ``script`` (a file of tests/procs) with ``args``, after ``prefix`` (e.g. ``ip netns exec NS``)."""
         log = open(self.logdir / f"{name}.log", "ab")
-        proc = subprocess.Popen([sys.executable, str(PROCS / script), *args], stdin=subprocess.PIPE, stdout=log,
+        proc = subprocess.Popen([*prefix, sys.executable, str(PROCS / script), *args], stdin=subprocess.PIPE, stdout=log,
                                 stderr=subprocess.STDOUT, env=self.env, cwd=REPO)
         log.close()
         self.procs[name] = proc
@@ -103,6 +104,11 @@ def wait_until(fn: Callable[[], T], timeout: float, what: str, poll: Callable[[f
         if left <= 0:
             raise AssertionError(f"timed out after {timeout}s waiting for {what}")
         poll(min(0.2, left))
+
+
+def dummy_map(agent: int, rnd: int, size: int) -> bytes:
+    """The deterministic ``size`` bytes node_loop.py's agent ``agent`` sends in round ``rnd``."""
+    return rnd.to_bytes(8, "big") * (size // 8) + bytes([agent]) * (size % 8)
 
 
 def peer_args(doc: str | None) -> argparse.ArgumentParser:

@@ -158,7 +158,8 @@ class AgentDaemon:
                     table=self.cfg.team.links, seed=self.cfg.team.team.seed, snapshot_provider=lambda: self._snapshot,
                     status_period_s=self.cfg.team.daemon.status_period_s, streams=self._streams(),
                     history=self._latched())
-        with node:
+        node.open()
+        try:
             self._net = Network(node)
             self._net.start()
             try:
@@ -170,21 +171,26 @@ class AgentDaemon:
                         continue
                     self.round()
                     self._wait(self.cfg.team.daemon.round_period_s - (time.monotonic() - began))
+                # the stop: 1. the final checkpoint, 2. the network thread, 3. Zenoh (each bounded: docs/network.md)
+                path, size, seconds = self.checkpoint(clean=True)
             finally:
                 self._net.stop()
+        finally:
+            closed = node.close()
         error, self._net = self._net.error, None
-        path, size, seconds = self.checkpoint(clean=True)
         live = {} if self.live is None else self._live_status()
         frames = (f"{self.cursor}/{len(self.frames)} frames" if self.live is None else
                   f"{self.cursor} live frames mapped of {live['frames_received']} received ({live['frames_dropped']} "
                   f"dropped, {live['frames_unpaired']} unpaired, lag {live['source_lag_s']} s)")
         self.log.event("stop", f"stopped ({self._stop_reason or 'network error'}) at round {self.agent.round}, "
-                       f"{frames}; checkpoint {path} ({format_bytes(size)} in {seconds:.2f} s)",
-                       reason=self._stop_reason, round=self.agent.round, frames=self.cursor, **live)
+                       f"{frames}; checkpoint {path} ({format_bytes(size)} in {seconds:.2f} s)"
+                       f"{'' if closed else '; Zenoh still closing (a link is down): not waited for'}",
+                       reason=self._stop_reason, round=self.agent.round, frames=self.cursor, zenoh_closed=closed,
+                       **live)
         if error is not None:
             raise UdonError(f"the network thread failed: {error}") from error
         return {"round": self.agent.round, "frames": self.cursor, "reason": self._stop_reason,
-                "checkpoint": str(path), "maps_applied": self._maps_applied()}
+                "checkpoint": str(path), "maps_applied": self._maps_applied(), "zenoh_closed": closed}
 
     def _should_stop(self, start: float) -> bool:
         try:
