@@ -125,7 +125,7 @@ def main() -> None:
     print(json.dumps({
         "settings": vars(args) | {"out": str(args.out)},
         "fused_completion_ratio": fused,
-        "difference_points": round(100 * (fused["live"] - fused["disk"]), 2),
+        "difference_points": round(fused["live"] - fused["disk"], 2),  # both in percent
         "runs": results,
     }, indent=2, default=str))
 
