@@ -32,6 +32,11 @@ def feed(stream: LiveStream, msgs: list[tuple[str, bytes]], arrival: float, skip
             stream.put(roles[key], payload, arrival)
 
 
+def newest(frames: list) -> object:
+    """The newest of the frames a take returned (None: it returned none)."""
+    return frames[-1] if frames else None
+
+
 def publish(stream: LiveStream, k: int, t: float, skip: tuple[str, ...] = (), **kw) -> None:
     feed(stream, encode_frame(frame(k), int(t * 1e9), stream.cfg, NS, **kw), t + 0.01, skip)
 
@@ -40,7 +45,7 @@ def publish(stream: LiveStream, k: int, t: float, skip: tuple[str, ...] = (), **
 def test_a_frame_survives_the_round_trip(poses, depth):
     stream = LiveStream(LiveConfig(poses=poses), NS)
     publish(stream, 3, T0, depth_encoding=depth)
-    got = stream.take(T0 + 0.05)
+    got = newest(stream.take(T0 + 0.05))
     want = frame(3)
     assert got is not None and got.intrinsics == want.intrinsics
     np.testing.assert_allclose(got.rgb, want.rgb, atol=0.5 / 255 + 1e-6)
@@ -49,16 +54,17 @@ def test_a_frame_survives_the_round_trip(poses, depth):
     c = stream.counters
     assert (c.frames_received, c.frames_dropped, c.messages_bad) == (1, 0, 0)
     assert c.lag_s == pytest.approx(0.04) and c.age_s == pytest.approx(0.05)
-    assert stream.take(T0 + 0.1) is None  # taken once
+    assert stream.take(T0 + 0.1) == []  # taken once
 
 
-def test_the_newest_frame_is_kept_and_the_others_counted_dropped():
-    stream = LiveStream(LiveConfig(), NS)
+def test_the_newest_frames_are_kept_and_the_others_counted_dropped():
+    stream = LiveStream(LiveConfig(frames_per_round=3), NS)
     for k in range(5):
         publish(stream, k, T0 + 0.2 * k)
     got = stream.take(T0 + 1.0)
-    assert got is not None and got.c2w[0, 3] == pytest.approx(0.4)  # frame 4
-    assert (stream.counters.frames_received, stream.counters.frames_dropped) == (5, 4)
+    assert [f.c2w[0, 3] for f in got] == pytest.approx([0.2, 0.3, 0.4])  # frames 2, 3, 4, oldest first
+    assert (stream.counters.frames_received, stream.counters.frames_dropped) == (5, 2)
+    assert stream.take(T0 + 1.1) == []
 
 
 def test_pairing_takes_the_nearest_depth_within_the_tolerance():
@@ -67,30 +73,30 @@ def test_pairing_takes_the_nearest_depth_within_the_tolerance():
     depth_only = [m for m in encode_frame(frame(1), int((T0 + 0.03) * 1e9), stream.cfg, NS)
                   if m[0] == stream.keys["depth"]]
     feed(stream, depth_only, T0 + 0.04)
-    assert stream.take(T0 + 0.1) is not None  # depth 30 ms away: paired (the depth stream has passed T0)
+    assert stream.take(T0 + 0.1)  # depth 30 ms away: paired (the depth stream has passed T0)
     publish(stream, 2, T0 + 1.0, skip=("depth",))
     far = [m for m in encode_frame(frame(2), int((T0 + 1.2) * 1e9), stream.cfg, NS) if m[0] == stream.keys["depth"]]
     feed(stream, far, T0 + 1.2)
-    assert stream.take(T0 + 1.3) is None
+    assert stream.take(T0 + 1.3) == []
     assert stream.counters.frames_unpaired == 1  # 200 ms from the nearest depth image
 
 
 def test_a_colour_image_waits_for_its_depth_and_pose():
     stream = LiveStream(LiveConfig(), NS)
     publish(stream, 0, T0, skip=("depth", "tf"))
-    assert stream.take(T0 + 0.1) is None and stream.counters.frames_unpaired == 0  # still waiting
+    assert stream.take(T0 + 0.1) == [] and stream.counters.frames_unpaired == 0  # still waiting
     publish(stream, 0, T0, skip=("colour",))
-    assert stream.take(T0 + 0.2) is not None
+    assert stream.take(T0 + 0.2)
 
 
 def test_a_pause_yields_nothing_and_the_stream_then_goes_on():
     stream = LiveStream(LiveConfig(), NS)
     publish(stream, 0, T0)
-    assert stream.take(T0 + 0.1) is not None
+    assert stream.take(T0 + 0.1)
     for dt in (1.0, 5.0, 30.0):
-        assert stream.take(T0 + dt) is None
+        assert stream.take(T0 + dt) == []
     publish(stream, 1, T0 + 31.0)
-    assert stream.take(T0 + 31.1) is not None
+    assert stream.take(T0 + 31.1)
     assert stream.counters.frames_received == 2 and stream.counters.restarts == 0
 
 
@@ -98,10 +104,10 @@ def test_a_publisher_that_starts_again_with_older_stamps_is_followed():
     stream = LiveStream(LiveConfig(), NS)
     for k in range(3):
         publish(stream, k, T0 + 100 + k)
-    assert stream.take(T0 + 103) is not None
+    assert stream.take(T0 + 103)
     for k in range(2):  # the bag plays again from its start
         publish(stream, k, T0 + k)
-        got = stream.take(T0 + k + 0.1)
+        got = newest(stream.take(T0 + k + 0.1))
         assert got is not None and got.c2w[0, 3] == pytest.approx(0.1 * k)
     assert stream.counters.restarts == 1
 
@@ -111,18 +117,18 @@ def test_corrupt_messages_are_counted_and_skipped():
     stream.put("colour", b"\x00\x01garbage", T0)
     stream.put("tf", b"", T0)
     publish(stream, 0, T0 + 0.5)
-    assert stream.take(T0 + 1) is not None
+    assert stream.take(T0 + 1)
     assert stream.counters.messages_bad == 2 and "colour" in stream.counters.problem
 
 
 def test_intrinsics_come_from_camera_info_unless_configured():
     stream = LiveStream(LiveConfig(intrinsics=IntrinsicsConfig(30.0, 31.0, 8.0, 6.0)), NS)
     publish(stream, 0, T0, skip=("camera_info",))
-    got = stream.take(T0 + 0.1)
+    got = newest(stream.take(T0 + 0.1))
     assert got is not None and got.intrinsics == Intrinsics(30.0, 31.0, 8.0, 6.0, 16, 12)
     bare = LiveStream(LiveConfig(), NS)
     publish(bare, 0, T0, skip=("camera_info",))
-    assert bare.take(T0 + 0.1) is None and bare.counters.messages_bad == 1
+    assert bare.take(T0 + 0.1) == [] and bare.counters.messages_bad == 1
     text = bare.waiting_for()
     assert "missing: camera info on robot0/camera/color/camera_info" in text
     assert "colour robot0/camera/color/image_raw: 1 messages" in text
@@ -131,7 +137,7 @@ def test_intrinsics_come_from_camera_info_unless_configured():
 def test_a_downscaled_stream_shrinks_images_and_intrinsics():
     stream = LiveStream(LiveConfig(downscale=2.0), NS)
     publish(stream, 0, T0)
-    got = stream.take(T0 + 0.1)
+    got = newest(stream.take(T0 + 0.1))
     assert got.rgb.shape == (6, 8, 3) and got.depth.shape == (6, 8) and got.intrinsics.width == 8
 
 
@@ -159,7 +165,7 @@ def test_compressed_colour_on_an_image_transport_key(key):
     msgs = [m for m in encode_frame(f, int(T0 * 1e9), cfg, NS) if m[0] != stream.keys["colour"]]
     png = rm.compressed_message(ros_cdr.CDR_TYPES, np.round(f.rgb * 255).astype(np.uint8), "png", int(T0 * 1e9), "c")
     feed(stream, msgs + [(stream.keys["colour"], ros_cdr.encode(png))], T0)
-    got = stream.take(T0 + 0.1)
+    got = newest(stream.take(T0 + 0.1))
     assert got is not None
     np.testing.assert_allclose(got.rgb, f.rgb, atol=0.5 / 255 + 1e-6)
 

@@ -68,11 +68,12 @@ def send_and_take(rx: Receiver, cfg: LiveConfig, namespace: str, port: int, n: i
         publish(pub, cfg, namespace, range(n))
         for role in roles:  # keys are independent routes: wait for every one, whatever order they come in
             assert rx.wait(role, n, timeout=20), (role, rx.arrived)
-        return rx.stream.take(time.time())
+        frames = rx.stream.take(time.time())
+        return frames[-1] if frames else None
 
 
 def test_frames_cross_zenoh_as_cdr_and_the_newest_is_taken():
-    port, cfg = free_port(), LiveConfig()
+    port, cfg = free_port(), LiveConfig(frames_per_round=1)
     rx = Receiver(cfg, "robot0", port)
     try:
         got = send_and_take(rx, cfg, "robot0", port, 3)
@@ -118,7 +119,7 @@ def test_a_static_transform_published_before_the_agent_subscribed_still_reaches_
             publish(pub, moving, "robot0", range(1))
             for role in ("colour", "depth", "tf", "camera_info"):
                 assert rx.wait(role, 1, timeout=20), (role, rx.arrived)
-            got = rx.stream.take(time.time())
+            got = (rx.stream.take(time.time()) or [None])[-1]
             assert got is not None, rx.stream.waiting_for()
             np.testing.assert_allclose(got.c2w, frame(0).c2w @ mount, atol=1e-9)
         finally:
@@ -137,7 +138,7 @@ def test_udon_feed_plays_a_bag_as_the_robot_would(tmp_path):
         assert out["frames"] == 4
         for role in ("colour", "depth", "tf", "camera_info"):
             assert rx.wait(role, 4, timeout=20), (role, rx.arrived)
-        got = rx.stream.take(time.time())
+        got = (rx.stream.take(time.time()) or [None])[-1]
     finally:
         rx.bus.close()
     assert got is not None and rx.stream.counters.frames_received == 4, rx.stream.waiting_for()

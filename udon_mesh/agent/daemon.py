@@ -8,8 +8,8 @@ snapshot for the queryable every few rounds, status messages, log lines and chec
 
 Its frames come from its share of a dataset, or (``source = "live"``) from a robot's ROS 2 camera stream on the
 [live] keys: the team session subscribes to them, the Zenoh callbacks only enqueue into a
-:class:`udon_mesh.data.live.LiveStream`, and every round takes the newest frame that arrived (none: it maps its
-keyframes on); it waits up to [live] wait_s for the first one.
+:class:`udon_mesh.data.live.LiveStream`, and every round takes the frames that arrived (the newest [live] frames_per_round;
+none: it maps its keyframes on); it waits up to [live] wait_s for the first one.
 
 Two threads. The agent thread (the caller of :meth:`AgentDaemon.run`) owns the member; the network thread owns
 the :class:`transport.node.Node` (with its own codec for status and policy messages) and only moves bytes, so
@@ -78,7 +78,7 @@ class AgentDaemon:
             self.frames = self._share(len(self.dataset))
             self.bounds = self.dataset.bounds
             self.source_name = cfg.dataset
-        self._first: Frame | None = None  # a live source's first frame, taken while waiting for it
+        self._first: list[Frame] = []  # a live source's first frames, taken while waiting for them
         self.map_cfg = team.map_config(self.me, cfg.device)
         grid_dim = self.map_cfg.grid.n_levels * self.map_cfg.grid.n_features
         self.decoders = decoders if decoders is not None else load_decoders(self.map_cfg.decoder, grid_dim)
@@ -226,9 +226,9 @@ class AgentDaemon:
         self._send(m.receive(arrivals, sorted(net.peers()), time.monotonic()))  # 2. what arrived, 3. acks
         if self.live is None:
             stats = m.step(self.dataset, frame_due=self._frame_due())  # 4. a frame when due, 5. the consensus round
-        else:  # 4. the newest frame that arrived (if any), 5. the consensus round
+        else:  # 4. the frames that arrived (the newest few), 5. the consensus round
             stats = m.step_with(self._first or self.live.take(time.time()))
-            self._first = None
+            self._first = []
         if self.agent.round == 1 or self.agent.round % self.cfg.team.daemon.snapshot_every_rounds == 0:
             self._snapshot = self.protocol.sender.encode_snapshot(self._current_message())
         round_s = time.monotonic() - began
@@ -273,10 +273,10 @@ class AgentDaemon:
 
     def _waiting_for_stream(self, start: float) -> bool:
         """True while a live agent has no frame to map yet (it takes the first one here); DataError after wait_s."""
-        if self.live is None or self.mapper.current is not None or self._first is not None:
+        if self.live is None or self.mapper.current is not None or self._first:
             return False
         self._first = self.live.take(time.time())
-        if self._first is not None:
+        if self._first:
             return False
         waited = time.monotonic() - start
         if waited > self.cfg.team.live.wait_s:

@@ -5,13 +5,13 @@ agents.toml): ``sensor_msgs/Image`` or ``CompressedImage`` colour and depth, ``C
 ``intrinsics`` is given), and the camera's pose from a ``PoseStamped`` key or from tf (the chain ``world_frame`` ->
 ``camera_frame`` of the ``tf`` and ``tf_static`` keys). A driver hands every payload to :meth:`LiveStream.put`
 (any thread: it only enqueues) and calls :meth:`LiveStream.take` on its own thread, which decodes what arrived,
-pairs it and returns the newest complete frame not taken yet.
+pairs it and returns the complete frames not taken yet (the newest ``frames_per_round``).
 
 Pairing is the TUM / rosbag rule: a colour image is paired with the nearest depth image and the pose at its header
 stamp, both within ``time_tolerance``. A colour image waits (at most ``buffer_frames`` of them) until the depth
 and pose streams have passed its stamp, so the nearest ones have arrived; then it becomes a frame, or is counted
-unpaired. Only the newest frame is kept for the driver: one it did not take before a newer one came is counted
-dropped. A message that does not decode is counted and skipped. A stamp more than ``RESTART_JUMP_S`` older than
+unpaired. Only the newest ``frames_per_round`` frames are kept for the driver: one pushed out by newer ones
+before the driver took it is counted dropped. A message that does not decode is counted and skipped. A stamp more than ``RESTART_JUMP_S`` older than
 the newest of its key means the publisher restarted (a bag played again): that key's buffer starts afresh.
 
 Times are seconds of the wall clock (``time.time()``, the clock of the header stamps).
@@ -57,6 +57,9 @@ class LiveConfig:
     # [[x_lo, y_lo, z_lo], [x_hi, y_hi, z_hi]] metres the map covers: required (no trajectory is known in advance)
     bounds: tuple[tuple[float, ...], ...] | None = None
     buffer_frames: int = 8  # colour images waiting for their depth and pose; the oldest beyond this are unpaired
+    # frames a round takes at most, the newest (older ones are dropped, counted): a round slower than the camera
+    # still maps every frame of a burst, and the keyframe rule picks among them as it does for a dataset
+    frames_per_round: int = 4
     wait_s: float = 30.0  # seconds an agent waits for its first frame before it stops with what arrived
 
     def __post_init__(self) -> None:
@@ -66,8 +69,9 @@ class LiveConfig:
             raise ValueError(f"depth_scale must be > 0 raw units per metre, got {self.depth_scale}")
         if not self.downscale >= 1.0:
             raise ValueError(f"downscale must be >= 1 (e.g. 4 for CPU runs), got {self.downscale}")
-        if self.buffer_frames < 1:
-            raise ValueError(f"buffer_frames must be >= 1, got {self.buffer_frames}")
+        if self.buffer_frames < 1 or self.frames_per_round < 1:
+            raise ValueError(f"buffer_frames and frames_per_round must be >= 1, got {self.buffer_frames} and "
+                             f"{self.frames_per_round}")
         if not self.wait_s > 0:
             raise ValueError(f"wait_s must be > 0 seconds, got {self.wait_s}")
         for name in ("colour", "depth", "camera_info", "poses"):
@@ -171,7 +175,7 @@ class LiveStream:
         self._tf: dict[tuple[str, str], deque[_Timed]] = {}  # moving edges
         self._tf_static: dict[tuple[str, str], np.ndarray] = {}
         self._camera: tuple[float, float, float, float, int, int] | None = None  # newest CameraInfo
-        self._ready: tuple[_Timed, _Timed, np.ndarray, float] | None = None  # colour, depth, pose, newest arrival
+        self._ready: list[tuple[_Timed, _Timed, np.ndarray, float]] = []  # (colour, depth, pose, newest arrival)
         self._newest: dict[str, float] = {}  # newest stamp per role (restart detection)
 
     # -- any thread ----------------------------------------------------------------------------------------------
@@ -187,8 +191,9 @@ class LiveStream:
             self.counters.last_arrival = arrival
 
     # -- the driver's thread ---------------------------------------------------------------------------------------
-    def take(self, now: float) -> Frame | None:
-        """The newest complete frame that arrived since the last call (None: none), decoded and converted."""
+    def take(self, now: float) -> list[Frame]:
+        """The complete frames that arrived since the last call, oldest first (at most the newest
+        ``frames_per_round``; none: []), decoded and converted."""
         with self._lock:
             arrived = {role: list(box) for role, box in self._inbox.items()}
             for box in self._inbox.values():
@@ -197,14 +202,14 @@ class LiveStream:
             for payload, arrival in arrived.get(role, ()):
                 self._decode(role, payload, arrival)
         self._pair()
-        if self._ready is None:
-            return None
-        colour, depth, c2w, last = self._ready
-        self._ready = None
-        frame = self._frame(colour, depth, c2w)
-        if frame is not None:
-            self.counters.lag_s, self.counters.age_s = max(now - last, 0.0), now - colour.stamp
-        return frame
+        ready, self._ready = self._ready, []
+        frames = []
+        for colour, depth, c2w, last in ready:
+            frame = self._frame(colour, depth, c2w)
+            if frame is not None:
+                frames.append(frame)
+                self.counters.lag_s, self.counters.age_s = max(now - last, 0.0), now - colour.stamp
+        return frames
 
     def waiting_for(self) -> str:
         """What has arrived on each key and what is missing, for the error when no frame ever came."""
@@ -261,9 +266,8 @@ class LiveStream:
             {"colour": self._colour, "depth": self._depth, "pose": self._poses}[role].clear()
             if role == "colour":
                 self.counters.restarts += 1
-                if self._ready is not None:
-                    self.counters.frames_dropped += 1
-                    self._ready = None
+                self.counters.frames_dropped += len(self._ready)
+                self._ready = []
             newest = None
         self._newest[role] = stamp if newest is None else max(newest, stamp)
 
@@ -273,7 +277,7 @@ class LiveStream:
 
     # -- pairing ---------------------------------------------------------------------------------------------------
     def _pair(self) -> None:
-        """Turn the waiting colour images whose depth and pose have arrived into frames (the newest is kept)."""
+        """Turn the waiting colour images whose depth and pose have arrived into frames (the newest are kept)."""
         tol = self.cfg.time_tolerance
         tree = self._tree() if self.cfg.poses == TF else None
         while len(self._colour) > self.cfg.buffer_frames:
@@ -294,9 +298,10 @@ class LiveStream:
                 self.counters.frames_unpaired += 1
                 continue
             self.counters.frames_received += 1
-            if self._ready is not None:
+            self._ready.append((colour, depth, c2w, max(colour.arrival, depth.arrival, pose_arrival)))
+            if len(self._ready) > self.cfg.frames_per_round:
+                self._ready.pop(0)
                 self.counters.frames_dropped += 1
-            self._ready = (colour, depth, c2w, max(colour.arrival, depth.arrival, pose_arrival))
 
     def _pose_at(self, t: float, tree: TfTree | None) -> tuple[np.ndarray | None, float] | None:
         """(pose at ``t`` or None when none lies within the tolerance, its arrival); None while it may still come."""

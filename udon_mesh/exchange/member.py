@@ -84,9 +84,9 @@ class TeamMember:
             self._add(dataset[self.frames[self.cursor]])
         return self.agent.local_step(steps)
 
-    def step_with(self, frame: Frame | None, steps: int | None = None) -> RoundStats:
-        """:meth:`step` with a frame from elsewhere (a live stream's newest; None: no new frame this round)."""
-        if frame is not None:
+    def step_with(self, frames: Sequence[Frame], steps: int | None = None) -> RoundStats:
+        """:meth:`step` with frames from elsewhere (a live stream's newest, oldest first; none this round: [])."""
+        for frame in frames:
             self._add(frame)
         return self.agent.local_step(steps)
 
