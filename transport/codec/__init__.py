@@ -2,7 +2,7 @@
 
 Typical use by a driver (the in-process simulator or the Zenoh daemon), for local agent ``i``::
 
-    codec = Codec(cfg, load_team_key(key_file, key_env), agent_id=i)
+    codec = Codec(cfg, team_key, agent_id=i, keyring=Keyring.from_folder(keys, cfg.team, i))  # None: shared mode
     sender, receiver = MapSender(codec, initial), MapReceiver(codec, initial)
     sender.advance(agent.make_message(peer))
     bus.put(peer, sender.encode(peer, sender.owed(peer).idx))        # bytes out: the entries the peer lacks
@@ -15,23 +15,33 @@ Byte layout and the base-selection protocol: docs/wire-format.md.
 """
 
 from transport.codec.config import CodecConfig, load_team_key
-from transport.codec.envelope import CONTROL_SCHEMAS, KINDS, MAP_KINDS, Codec, Envelope
+from transport.codec.envelope import CONTROL_SCHEMAS, DIRECTED, KINDS, MAP_KINDS, MAX_VERSION, Codec, Envelope
 from transport.codec.errors import REASONS, Rejected, RejectionLog
-from transport.codec.receiver import MapReceiver
+from transport.codec.identity import Keyring, Roster
+from transport.codec.receiver import MapReceiver, Proposal, Screen, Screened
+from transport.codec.seal import TeamSeal
 from transport.codec.sender import MapSender, Owed
 
 __all__ = [
     "CONTROL_SCHEMAS",
+    "DIRECTED",
     "KINDS",
     "MAP_KINDS",
+    "MAX_VERSION",
     "REASONS",
     "Codec",
     "CodecConfig",
     "Envelope",
+    "Keyring",
     "MapReceiver",
     "MapSender",
     "Owed",
+    "Proposal",
     "Rejected",
     "RejectionLog",
+    "Roster",
+    "Screen",
+    "Screened",
+    "TeamSeal",
     "load_team_key",
 ]

@@ -50,7 +50,8 @@ class Zstd:
 
     def decompress(self, blob: bytes, size: int) -> np.ndarray:
         """Exactly ``size`` bytes (uint8 [size]) from one frame. ``size`` must already be within the limits:
-        a frame whose header states another size, no size, or a huge window is refused before allocating."""
+        a frame whose header states another size, no size, no checksum or a huge window is refused before
+        allocating."""
         try:
             params = zstandard.get_frame_parameters(blob)
         except zstandard.ZstdError as err:
@@ -58,6 +59,8 @@ class Zstd:
         if params.content_size != size:
             stated = "no size" if params.content_size >= zstandard.CONTENTSIZE_ERROR else params.content_size
             raise Rejected("bad_compression", f"zstd frame header states {stated}, the payload declares {size} bytes")
+        if not params.has_checksum:
+            raise Rejected("bad_compression", "the zstd frame carries no checksum (the format requires one)")
         if params.window_size > MAX_WINDOW_BYTES:
             raise Rejected("bad_compression", f"zstd window of {params.window_size} bytes > {MAX_WINDOW_BYTES}")
         if size == 0:

@@ -1,13 +1,14 @@
 """Signed msgpack envelopes: :class:`Codec` seals and opens every message; control-message schemas.
 
-Frame = ``envelope ‖ tag``: ``envelope`` is one msgpack map, ``tag`` is HMAC-SHA256(team key, envelope), 32 bytes.
-The tag is checked before a single byte of the envelope is parsed. Layout: docs/wire-format.md.
+Frame = ``envelope ‖ signature``: ``envelope`` is one msgpack map, ``signature`` the sender's Ed25519 signature
+(64 bytes) of ``SIGN_DOMAIN ‖ SHA-256(envelope)``, made with its own key (transport/codec/identity.py). The
+signature is checked against the roster's key of the sender the Zenoh key names before a single byte of the
+envelope is parsed; the parser is bounded in objects, not only in bytes. Layout: docs/wire-format.md.
 """
 
 from __future__ import annotations
 
 import hashlib
-import hmac
 import math
 import time
 from dataclasses import dataclass
@@ -17,12 +18,18 @@ import msgpack
 
 from transport.codec.config import CodecConfig
 from transport.codec.errors import Rejected
+from transport.codec.identity import OPERATOR_ID, SIGNATURE_BYTES, Keyring
 
-TAG_BYTES = 32
+SIGN_DOMAIN = b"udon-envelope/3\x00"  # what is signed: SIGN_DOMAIN ‖ SHA-256(envelope)
 MAP_KINDS = ("map", "snapshot")  # bodies are map payloads, checked by MapReceiver
-MAX_AGENT_ID = 10**9 - 1  # as in transport/keys.py
+DIRECTED = ("map", "ack")  # kinds whose envelope names one recipient ("to"); the others name none (nil)
+UNORDERED = ("link_table",)  # control kinds ordered by their version (agents forward the operator's), not by seq
+MAX_AGENT_ID = OPERATOR_ID  # as in transport/keys.py (agents 0 .. OPERATOR_ID - 1, and the operator)
 MAX_HELD = 65  # versions listed in an ack: the ones a receiver applied last, newest included
-_ENVELOPE_KEYS = {"schema", "team", "sender", "kind", "version", "seq", "ts", "body"}
+MAX_VERSION = 2**40  # a map version (a round) beyond this is implausible: 3,500 years at 10 rounds per second
+MAX_CONTAINERS = 1 << 14  # msgpack maps and arrays per envelope (a status of 256 peers needs ~1,000)
+MAX_ELEMENTS = 1 << 18  # array items plus map pairs per envelope
+_ENVELOPE_KEYS = {"schema", "team", "sender", "to", "kind", "version", "seq", "ts", "body"}
 
 
 @dataclass(frozen=True)
@@ -31,11 +38,12 @@ class Envelope:
 
     kind: str
     sender: int  # agent ID, equal to the sender named by the Zenoh key
-    version: int  # map/snapshot: the map version; ack: the newest version applied; else 0
+    version: int  # map/snapshot: the map version; ack: the newest version applied; link_table: its version; else 0
     seq: int  # strictly increasing per sending codec (microseconds since the epoch, bumped when needed)
     timestamp: float  # sender's wall clock, seconds since the epoch (informational)
     body: dict
     nbytes: int  # length of the whole message on the wire
+    to: int | None = None  # the recipient of a directed kind (map, ack); None for the others
 
 
 # ---- control-message schemas: field -> (check(value) -> error text or None, required) -------------------------
@@ -162,45 +170,90 @@ def _check_body(schema: dict, body: Any, *, closed: bool) -> str | None:
     return None
 
 
-class Codec:
-    """Signs and checks the envelopes of one local agent (``agent_id``) with the team ``key``.
+class _Bounded:
+    """msgpack hooks that count containers and their elements, and stop the parser past the limits: an 8 MiB
+    envelope of empty maps would otherwise cost ~500 MB of Python objects before any field is checked."""
 
-    Keeps, per (sender, control kind), the newest accepted sequence number so replays are refused.
-    Not thread-safe: use it from the agent's own thread.
+    def __init__(self) -> None:
+        self.containers = self.elements = 0
+
+    def _count(self, n: int) -> None:
+        self.containers += 1
+        self.elements += n
+        if self.containers > MAX_CONTAINERS or self.elements > MAX_ELEMENTS:
+            raise ValueError(f"more than {MAX_CONTAINERS} containers or {MAX_ELEMENTS} elements")
+
+    def on_list(self, items: list) -> list:
+        self._count(len(items))
+        return items
+
+    def on_map(self, pairs: list) -> dict:
+        self._count(len(pairs))
+        return dict(pairs)
+
+
+def _unpack(packed: memoryview, cfg: CodecConfig) -> Any:
+    hooks = _Bounded()
+    return msgpack.unpackb(
+        packed, raw=False, strict_map_key=True, use_list=True, list_hook=hooks.on_list,
+        object_pairs_hook=hooks.on_map, max_bin_len=cfg.max_message_bytes, max_str_len=1 << 16,
+        max_array_len=1 << 16, max_map_len=1 << 12, max_ext_len=0)
+
+
+def signed_digest(packed: bytes | memoryview) -> bytes:
+    """What a signature covers: SIGN_DOMAIN ‖ SHA-256(envelope)."""
+    return SIGN_DOMAIN + hashlib.sha256(packed).digest()
+
+
+class Codec:
+    """Signs and checks the envelopes of one local agent (``agent_id``).
+
+    ``keyring``: the private key it signs with and the team's public keys (transport/codec/identity.py); None:
+    shared mode, every key derived from the team ``key``. Keeps, per (sender, control kind), the newest accepted
+    sequence number so replays are refused. Not thread-safe: use it from one thread.
     """
 
-    def __init__(self, cfg: CodecConfig, key: bytes, agent_id: int, *, clock: Callable[[], float] = time.time):
-        if not isinstance(key, bytes) or len(key) < 16:
-            raise ValueError("the team key must be at least 16 bytes (see load_team_key)")
+    def __init__(self, cfg: CodecConfig, key: bytes | None, agent_id: int, *, keyring: Keyring | None = None,
+                 clock: Callable[[], float] = time.time):
         if _AGENT(agent_id):
             raise ValueError(f"agent_id must be in [0, {MAX_AGENT_ID}], got {agent_id!r}")
+        if keyring is None:
+            if not isinstance(key, bytes) or len(key) < 16:
+                raise ValueError("the team key must be at least 16 bytes (see load_team_key)")
+            keyring = Keyring.shared(key, cfg.team, agent_id)
+        elif keyring.agent_id != agent_id:
+            raise ValueError(f"the keyring is agent {keyring.agent_id}'s, the codec agent {agent_id}'s")
         self.cfg = cfg
         self.agent_id = agent_id
-        self._key = key
+        self.keyring = keyring
         self._clock = clock
         self._seq = 0  # last sequence number written
         self._seen: dict[tuple[int, str], int] = {}  # (sender, control kind) -> newest accepted seq
 
     # ---- writing --------------------------------------------------------------------------------------------
 
-    def encode_control(self, kind: str, body: dict, *, version: int = 0) -> bytes:
+    def encode_control(self, kind: str, body: dict, *, version: int = 0, to: int | None = None) -> bytes:
         """A signed control message (any kind of ``CONTROL_SCHEMAS``); raises ValueError on a bad body."""
         if kind not in CONTROL_SCHEMAS:
             raise ValueError(f"unknown control kind {kind!r}; known: {', '.join(CONTROL_SCHEMAS)}")
         schema, closed = CONTROL_SCHEMAS[kind]
         if err := _check_body(schema, body, closed=closed):
             raise ValueError(f"{kind} message: {err}")
-        return self.seal(kind, body, version=version)
+        return self.seal(kind, body, version=version, to=to)
 
-    def seal(self, kind: str, body: dict, *, version: int) -> bytes:
-        """Low level (MapSender uses it): wrap ``body`` in an envelope from this agent and sign it."""
+    def seal(self, kind: str, body: dict, *, version: int, to: int | None = None) -> bytes:
+        """Low level (MapSender uses it): wrap ``body`` in an envelope from this agent (for ``to``: required by
+        the directed kinds, refused by the others) and sign it."""
         if kind not in KINDS:
             raise ValueError(f"unknown kind {kind!r}; known: {', '.join(KINDS)}")
+        if (kind in DIRECTED) != (to is not None) or (to is not None and _AGENT(to)):
+            raise ValueError(f"a {kind} message {'needs' if kind in DIRECTED else 'takes no'} recipient, got {to!r}")
         self._seq = max(self._seq + 1, int(self._clock() * 1e6))
         envelope = {
             "schema": self.cfg.schema_version,
             "team": self.cfg.team,
             "sender": self.agent_id,
+            "to": to,
             "kind": kind,
             "version": int(version),
             "seq": self._seq,
@@ -208,7 +261,7 @@ class Codec:
             "body": body,
         }
         packed = msgpack.packb(envelope, use_bin_type=True)
-        return packed + hmac.new(self._key, packed, hashlib.sha256).digest()
+        return packed + self.keyring.sign(signed_digest(packed))
 
     # ---- reading --------------------------------------------------------------------------------------------
 
@@ -225,25 +278,20 @@ class Codec:
         view = memoryview(data)
         if view.nbytes > cfg.max_message_bytes:
             raise Rejected("oversize", f"{view.nbytes} bytes > max_message_bytes {cfg.max_message_bytes}")
-        if view.nbytes <= TAG_BYTES:
+        if view.nbytes <= SIGNATURE_BYTES:
             raise Rejected("truncated", f"{view.nbytes} bytes")
-        packed, tag = view[:-TAG_BYTES], view[-TAG_BYTES:]
-        if not hmac.compare_digest(hmac.new(self._key, packed, hashlib.sha256).digest(), tag):
-            raise Rejected("bad_signature", f"{view.nbytes}-byte message claimed to be from agent {sender}")
+        if sender == self.agent_id and sender != OPERATOR_ID:  # the operator reads its own tables back
+            raise Rejected("self_sender", f"a message on a key naming agent {sender}, which is this agent")
+        if not self.keyring.knows(sender):
+            raise Rejected("unknown_signer", f"agent {sender} has no key in the roster"
+                           + ("" if self.keyring.roster is None else f" (version {self.keyring.roster.version})"))
+        packed, signature = view[:-SIGNATURE_BYTES], view[-SIGNATURE_BYTES:]
+        if not self.keyring.verify(sender, bytes(signature), signed_digest(packed)):
+            raise Rejected("bad_signature", f"{view.nbytes}-byte message is not signed by agent {sender}'s key")
         try:
-            env = msgpack.unpackb(
-                packed,
-                raw=False,
-                strict_map_key=True,
-                use_list=True,
-                max_bin_len=cfg.max_message_bytes,
-                max_str_len=1 << 16,
-                max_array_len=1 << 16,
-                max_map_len=1 << 12,
-                max_ext_len=0,
-            )
+            env = _unpack(packed, cfg)
         except Exception as err:  # untrusted bytes: msgpack raises many types (ValueError, ExtraData, StackError ...)
-            raise Rejected("bad_envelope", f"not msgpack: {type(err).__name__}") from None
+            raise Rejected("bad_envelope", f"not msgpack within the limits: {type(err).__name__}") from None
         if not isinstance(env, dict):
             raise Rejected("bad_envelope", f"the envelope is a {type(env).__name__}, not a map")
         schema = env.get("schema")
@@ -254,8 +302,8 @@ class Codec:
         for name, typ in (("team", str), ("kind", str), ("sender", int), ("version", int), ("seq", int)):
             if not isinstance(env[name], typ) or isinstance(env[name], bool):
                 raise Rejected("bad_envelope", f"field {name!r} is a {type(env[name]).__name__}")
-        if not isinstance(env["ts"], float) or not isinstance(env["body"], dict):
-            raise Rejected("bad_envelope", "field 'ts' must be a float and 'body' a map")
+        if not isinstance(env["ts"], float) or not math.isfinite(env["ts"]) or not isinstance(env["body"], dict):
+            raise Rejected("bad_envelope", "field 'ts' must be a finite float and 'body' a map")
         if env["team"] != cfg.team:
             raise Rejected("wrong_team", f"team {env['team']!r}; we are {cfg.team!r}")
         kind = env["kind"]
@@ -263,21 +311,29 @@ class Codec:
             raise Rejected("unknown_kind", f"kind {kind[:40]!r}; known: {', '.join(KINDS)}")
         if env["sender"] != sender:
             raise Rejected("wrong_sender", f"envelope says agent {env['sender']}, the key says agent {sender}")
+        to = env["to"]
+        if kind in DIRECTED:
+            if isinstance(to, bool) or not isinstance(to, int) or to != self.agent_id:
+                raise Rejected("wrong_recipient", f"a {kind} for {to!r}; this is agent {self.agent_id}")
+        elif to is not None:
+            raise Rejected("bad_envelope", f"a {kind} message names no recipient, got 'to' = {to!r}")
         if kind not in kinds:
             raise Rejected("wrong_kind", f"a {kind} message where {', '.join(kinds)} was expected")
         if not (0 <= env["version"] < 2**63 and 0 <= env["seq"] < 2**63):
             raise Rejected("bad_envelope", "version and seq must be in [0, 2**63)")
+        if env["version"] > MAX_VERSION:
+            raise Rejected("implausible", f"version {env['version']} > {MAX_VERSION}")
         if kind not in MAP_KINDS:
             schema_, closed = CONTROL_SCHEMAS[kind]
             if err := _check_body(schema_, env["body"], closed=closed):
                 raise Rejected("bad_body", f"{kind}: {err}")
-            last = self._seen.get((sender, kind), -1)
-            if env["seq"] <= last:
-                raise Rejected(
-                    "replay" if env["seq"] == last else "stale", f"{kind} seq {env['seq']} <= accepted seq {last}"
-                )
-            self._seen[(sender, kind)] = env["seq"]
-        return Envelope(kind, sender, env["version"], env["seq"], env["ts"], env["body"], view.nbytes)
+            if kind not in UNORDERED:
+                last = self._seen.get((sender, kind), -1)
+                if env["seq"] <= last:
+                    raise Rejected("replay" if env["seq"] == last else "stale",
+                                   f"{kind} seq {env['seq']} <= accepted seq {last}")
+                self._seen[(sender, kind)] = env["seq"]
+        return Envelope(kind, sender, env["version"], env["seq"], env["ts"], env["body"], view.nbytes, to)
 
     def decode_control(self, data: bytes, *, sender: int, kind: str | None = None) -> Envelope:
         """``open`` for control messages only (of ``kind``, when given); map kinds are ``wrong_kind``."""

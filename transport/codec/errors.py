@@ -7,14 +7,18 @@ from collections import Counter
 # Every reason code a ``Rejected`` can carry, with what it means (docs/wire-format.md, "Rejections").
 REASONS: dict[str, str] = {
     "oversize": "the message is longer than CodecConfig.max_message_bytes",
-    "truncated": "the message is too short to hold an envelope and its 32-byte signature",
-    "bad_signature": "the HMAC-SHA256 tag does not match (wrong team key, or the bytes were altered)",
+    "truncated": "the payload is too short to hold its team seal, or an envelope and its 64-byte signature",
+    "bad_tag": "the team seal does not match: not sealed with the team key, altered, or moved to another Zenoh key",
+    "self_sender": "the message claims to come from the receiving agent itself",
+    "unknown_signer": "the sender has no public key in the roster (never listed, or revoked)",
+    "bad_signature": "the sender's Ed25519 signature does not match (signed with another key, or altered)",
     "bad_envelope": "the signed bytes are not a msgpack envelope with the documented fields and types",
     "unknown_schema": "the envelope's schema version is not one this codec speaks",
     "wrong_team": "the envelope names another team",
     "unknown_kind": "the envelope's kind is not a known message kind",
     "wrong_kind": "a known kind, but not the one the caller asked to decode",
     "wrong_sender": "the envelope's sender differs from the sender in the Zenoh key",
+    "wrong_recipient": "a directed message (map, ack) names another recipient than the receiving agent",
     "replay": "the same message (map version, or control sequence number) was already accepted",
     "stale": "older than what was already accepted from this sender",
     "bad_body": "a control message body does not match its kind's schema",
@@ -27,6 +31,7 @@ REASONS: dict[str, str] = {
     "index_range": "an entry index lies outside the [P, F] map",
     "index_order": "entry indices are not strictly increasing",
     "non_finite": "a NaN or Inf parameter value",
+    "implausible": "beyond the plausibility bounds: |theta|, counters, or a version that jumps too far",
 }
 
 
@@ -81,4 +86,15 @@ class RejectionLog:
         out: dict[str, dict[str, int]] = {}
         for (p, r), n in sorted(self._counts.items()):
             out.setdefault("other" if p == OTHER_PEERS else str(p), {})[r] = n
+        return out
+
+    def merged(self, other: RejectionLog) -> dict[str, dict[str, int]]:
+        """:meth:`as_dict` of both logs' counts added up."""
+        both = RejectionLog()
+        both._counts = self._counts + other._counts
+        return both.as_dict()
+
+    def copy(self) -> RejectionLog:
+        out = RejectionLog(self._max_peers)
+        out._counts, out._peers = Counter(self._counts), set(self._peers)
         return out

@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import secrets
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
-from transport.codec.envelope import MAP_KINDS, MAX_HELD, Codec, Envelope
+from transport.codec.envelope import MAP_KINDS, MAX_HELD, MAX_VERSION, Codec, Envelope
 from transport.codec.errors import Rejected
 from transport.codec.maps import (
     COUNTER_CODINGS, LATTICE_FIELDS, PAYLOAD_KEYS, VALUE_DTYPES, EntryCoding, MapEnd, entry_bytes, flat, unpack,
@@ -34,6 +35,37 @@ class _Replica:
     applied: deque = field(default_factory=lambda: deque(maxlen=MAX_HELD))  # versions applied, oldest first
 
 
+@dataclass(frozen=True)
+class Proposal:
+    """What a checked map message would write into a replica, for a plausibility screen (``MapReceiver.receive``).
+
+    The arrays are [K], at the message's entries ``idx``; ``old_*`` is what the replica holds there now (the initial
+    map when the message starts a replica: a new sender, or a new epoch of it, ``old_version`` 0)."""
+
+    sender: int
+    old_version: int
+    version: int
+    idx: np.ndarray  # int64 [K]
+    old_theta: np.ndarray  # float32 [K]
+    theta: np.ndarray  # float32 [K]
+    old_counters: np.ndarray  # int32 [K]
+    counters: np.ndarray  # int32 [K]
+    body: dict  # the checked payload fields (values / counters codings, step, counter_step)
+
+
+@dataclass(frozen=True)
+class Screened:
+    """A screen's verdict: the values to write and whether they are the message's own (False: some were clipped;
+    the version is then not listed as held, so the sender keeps those entries owed and sends them again)."""
+
+    theta: np.ndarray  # float32 [K]
+    counters: np.ndarray  # int32 [K]
+    exact: bool
+
+
+Screen = Callable[[Proposal], Screened]  # may raise Rejected (then nothing is applied)
+
+
 class MapReceiver(MapEnd):
     """Holds one local agent's replicas of its peers' maps, and applies their map messages to them.
 
@@ -51,8 +83,9 @@ class MapReceiver(MapEnd):
         Raises :class:`Rejected`, and then changes nothing. The returned tensors are the caller's own copies."""
         return self.receive(self._codec.open(data, sender=sender, kinds=MAP_KINDS))
 
-    def receive(self, env: Envelope) -> MapMessage:
-        """``decode`` for an envelope already opened with ``Codec.open``."""
+    def receive(self, env: Envelope, screen: Screen | None = None) -> MapMessage:
+        """``decode`` for an envelope already opened with ``Codec.open``; ``screen``: the plausibility bounds the
+        entries pass before they are written (udon_mesh/exchange/bounds.py)."""
         if env.kind not in MAP_KINDS:
             raise Rejected("wrong_kind", f"a {env.kind} message given to MapReceiver")
         body = self._check(env)
@@ -68,12 +101,20 @@ class MapReceiver(MapEnd):
         if not np.isfinite(values).all():
             raise Rejected("non_finite", f"{int((~np.isfinite(values)).sum())} NaN/Inf values")
         counts = coding.counts(ccodes)
+        fresh = r is None or r.epoch != body["epoch"]  # a new sender, or a new life of it: from the initial map
+        exact = True
+        if screen is not None:
+            old_t, old_c = (self._t0[idx], self._c0[idx]) if fresh else (r.theta[idx], r.counters[idx])
+            verdict = screen(Proposal(env.sender, 0 if fresh else r.version, env.version, idx, old_t, values, old_c,
+                                      counts, body))
+            values, counts, exact = verdict.theta, verdict.counters, verdict.exact
         # ---- every check passed: commit ----
-        if r is None or r.epoch != body["epoch"]:  # a new sender, or a new life of it: start from the initial map
+        if fresh:
             r = self._replicas[env.sender] = _Replica(body["epoch"], 0, self._t0.copy(), self._c0.copy())
         r.theta[idx], r.counters[idx] = values, counts
         r.version = env.version
-        r.applied.append(env.version)
+        if exact:  # a clipped message is not acked as held: its entries stay owed
+            r.applied.append(env.version)
         return self._message(env.sender, r)
 
     def senders(self) -> list[int]:
@@ -86,7 +127,7 @@ class MapReceiver(MapEnd):
         if r is None:
             return None
         body = {"target": sender, "epoch": r.epoch, "life": self.life, "version": r.version, "held": list(r.applied)}
-        return self._codec.encode_control("ack", body, version=r.version)
+        return self._codec.encode_control("ack", body, version=r.version, to=sender)
 
     def replica(self, sender: int) -> MapMessage | None:
         """A copy of our replica of ``sender``'s map; None before any of its maps was applied."""
@@ -116,8 +157,8 @@ class MapReceiver(MapEnd):
     def load_state_dict(self, state: dict, *, same_life: bool = True) -> None:
         """Restore what ``state_dict`` saved. ``same_life``: keep the saved life (a clean stop: we hold all we
         acked); else a new one, and no replicas (we may lack entries we acked: the senders start afresh)."""
-        if not same_life:
-            self._replicas = {}
+        if not same_life or any(not 0 <= int(d["version"]) <= MAX_VERSION for d in state["replicas"].values()):
+            self._replicas = {}  # (an implausible version, from before the bound, must not outlive a restart)
             return
         replicas = {}
         for s, d in state["replicas"].items():

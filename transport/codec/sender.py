@@ -14,7 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from transport.codec.envelope import MAX_HELD, Codec, Envelope
+from transport.codec.envelope import MAX_AGENT_ID, MAX_HELD, MAX_VERSION, Codec, Envelope
+from transport.codec.errors import Rejected
 from transport.codec.maps import PAYLOAD_KEYS, MapEnd, flat, pack
 from transport.messages import MapMessage
 
@@ -109,7 +110,7 @@ class MapSender(MapEnd):
         s.pending_bytes += 16 * idx.size - (16 * s.pending[self._version][0].size if self._version in s.pending else 0)
         s.pending[self._version] = entry
         self._trim(s)
-        return self._seal("map", *entry)
+        return self._seal("map", *entry, to=peer)
 
     def encode_snapshot(self, msg: MapMessage | None = None) -> bytes:
         """Kind "snapshot": every entry of ``msg`` (default: the current version) that differs from the initial
@@ -119,21 +120,26 @@ class MapSender(MapEnd):
         if self._version == 0:
             raise ValueError("no map version >= 1 was encoded yet; there is nothing to snapshot")
         idx = np.flatnonzero((self._values != self._initial_values) | (self._counts != self._initial_counts))
-        return self._seal("snapshot", idx, self._values[idx], self._counts[idx])
+        return self._seal("snapshot", idx, self._values[idx], self._counts[idx], to=None)
 
     def empty_message_bytes(self) -> int:
         """Length of a map message with no entries at the largest version: no budget can be smaller."""
         saved = self._version
-        self._version = 2**63 - 1
+        self._version = MAX_VERSION
         try:
-            return len(self._seal("map", np.empty(0, np.int64), np.empty(0, np.uint32), np.empty(0, np.int32)))
+            return len(self._seal("map", np.empty(0, np.int64), np.empty(0, np.uint32), np.empty(0, np.int32),
+                                  to=MAX_AGENT_ID - 1))
         finally:
             self._version = saved
 
     def on_ack(self, env: Envelope) -> bool:
-        """Learn what ``env.sender`` holds from an "ack" envelope; False if it is not about us or not newer."""
+        """Learn what ``env.sender`` holds from an "ack" envelope; False if it is not about us or not newer.
+        :class:`Rejected` (``implausible``) for an ack of our epoch naming a version we never coded."""
         if env.kind != "ack" or env.body["target"] != self._codec.agent_id:
             return False
+        if env.body["epoch"] == self.epoch and max([env.body["version"], *env.body["held"]]) > self._version:
+            raise Rejected("implausible", f"an ack of version {env.body['version']} (held {env.body['held'][-3:]}); "
+                                          f"our newest is {self._version}")
         s = self._shadow(env.sender)
         if env.seq <= s.ack_seq:
             return False
@@ -179,10 +185,10 @@ class MapSender(MapEnd):
             _, (idx, _, _) = s.pending.popitem(last=False)
             s.pending_bytes -= 16 * idx.size
 
-    def _seal(self, kind: str, idx: np.ndarray, values: np.ndarray, counts: np.ndarray) -> bytes:
+    def _seal(self, kind: str, idx: np.ndarray, values: np.ndarray, counts: np.ndarray, *, to: int | None) -> bytes:
         c = self._coding
         raw = pack(idx, values, counts, c.coding, self._shape[1])
         body = {"epoch": self.epoch, "init": self._init, "shape": list(self._shape), **c.body_fields(),
                 "nnz": int(idx.size), "zstd": self._zstd.compress(raw)}
         assert PAYLOAD_KEYS <= set(body)
-        return self._codec.seal(kind, body, version=self._version)
+        return self._codec.seal(kind, body, version=self._version, to=to)

@@ -11,6 +11,7 @@ from rich.console import Console
 from udon_mesh.cli import bench as bench_cli
 from udon_mesh.cli import data as data_cli
 from udon_mesh.cli import demo as demo_cli
+from udon_mesh.cli import keys as keys_cli
 from udon_mesh.cli import sim as sim_cli
 from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
 from udon_mesh.cli.map import MapRunConfig, run as run_map
@@ -26,6 +27,7 @@ app.add_typer(data_cli.app, name="data")
 sim_cli.register(app)
 bench_cli.register(app)
 demo_cli.register(app)
+keys_cli.register(app)
 
 
 MAP_OPTIONS = ConfigOptions(MapRunConfig, {

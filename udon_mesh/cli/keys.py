@@ -1,0 +1,69 @@
+"""`udon keys`: the team's key folder (team key, operator key, one Ed25519 key per robot, the signed roster)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from transport.codec import Roster
+from transport.codec.identity import OPERATOR_FILE, ROSTER_FILE, TEAM_KEY_FILE, add_agents, agent_key_file, \
+    init_folder, revoke_agents
+from transport.config import load_transport_config
+from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
+
+app = typer.Typer(help="Create and change the team's keys (docs/keys.md, docs/security.md).", no_args_is_help=True,
+                  add_completion=False)
+DIR_OPTION = typer.Option(Path("keys"), "--dir", "-d", help="The key folder (transport.keys in agents.toml).")
+AGENT_OPTION = typer.Option(..., "--agent", "-a", help="Agent id (repeatable).")
+
+
+def register(parent: typer.Typer) -> None:
+    parent.add_typer(app, name="keys")
+
+
+@app.command("init")
+@user_errors
+def init_command(
+    agents: int = typer.Option(..., "--agents", "-n", min=1, help="Robots of the team: keys for ids 0..N-1."),
+    out: Path = typer.Option(Path("keys"), "--out", "-o", help="Folder to create (refused if it holds a roster)."),
+    team: str | None = typer.Option(None, "--team", help="Team name (default: transport.team of --config, else "
+                                    "'udon')."),
+    config: Path | None = CONFIG_OPTION,
+) -> None:
+    """Write a new key folder: team.key, operator.key and agent_<id>.key (mode 0600) and roster.toml."""
+    name = team or load_transport_config(default_config_path(config)).team
+    roster = init_folder(out, name, list(range(agents)))
+    _summary(out, roster, f"team {name!r}: {agents} robot keys, the operator key and the team key")
+
+
+@app.command("add")
+@user_errors
+def add_command(folder: Path = DIR_OPTION, agent: list[int] = AGENT_OPTION) -> None:
+    """New keys for robots joining the team; the roster goes one version up (copy it to every robot)."""
+    _summary(folder, add_agents(folder, agent), f"added agents {agent}")
+
+
+@app.command("revoke")
+@user_errors
+def revoke_command(folder: Path = DIR_OPTION, agent: list[int] = AGENT_OPTION) -> None:
+    """Remove robots' keys from the roster (a lost or compromised robot): every agent that reads the new roster
+    refuses their messages (unknown_signer). Copy roster.toml to every robot and restart its agent."""
+    _summary(folder, revoke_agents(folder, agent), f"revoked agents {agent}")
+
+
+@app.command("show")
+@user_errors
+def show_command(folder: Path = DIR_OPTION) -> None:
+    """Print the roster (checked against the operator's signature) and which private keys this folder holds."""
+    roster = Roster.load(folder / ROSTER_FILE)
+    _summary(folder, roster, f"team {roster.team!r}")
+
+
+def _summary(folder: Path, roster: Roster, what: str) -> None:
+    here = [agent_key_file(a) for a in sorted(roster.agents) if (folder / agent_key_file(a)).exists()]
+    here += [f for f in (OPERATOR_FILE, TEAM_KEY_FILE) if (folder / f).exists()]
+    typer.echo(f"{what}; roster version {roster.version} in {folder / ROSTER_FILE}")
+    typer.echo(f"  robots {sorted(roster.agents)}" + (f", revoked {sorted(roster.revoked)}" if roster.revoked else ""))
+    typer.echo(f"  private files here (mode 0600): {', '.join(here) or 'none'}")
+    typer.echo("  a robot needs team.key, roster.toml and its own agent_<id>.key; udon-link needs operator.key")
