@@ -102,6 +102,9 @@ def test_transport_config_toml_and_zenoh_config(tmp_path):
     with pytest.raises(ConfigError, match="team key file"):
         cfg.team_key()
     (tmp_path / "team.key").write_text("0123456789abcdef0123\n")
+    with pytest.raises(ConfigError, match=r"open to group or others \(mode 0644\).*chmod 600"):
+        cfg.team_key()  # a key file others may read is refused, with the fix
+    (tmp_path / "team.key").chmod(0o600)
     assert cfg.team_key() == b"0123456789abcdef0123"
     default = TransportConfig().zenoh_config_object()
     assert json.loads(default.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]

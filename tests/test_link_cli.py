@@ -19,7 +19,7 @@ from typer.testing import CliRunner
 from procs.harness import REPO, Children, child_env, endpoint, free_port, wait_until
 from transport import keys
 from transport.bus import ZenohBus
-from transport.codec import Codec, CodecConfig, Rejected
+from transport.codec import Codec, CodecConfig, Rejected, TeamSeal
 from transport.config import TransportConfig
 from transport.link import LinkPolicy, LinkTable
 from udon_mesh.cli.link import app, build_config
@@ -41,7 +41,8 @@ class Watcher:
     """The test's observer: sees liveliness and decodes the agents' status messages."""
 
     def __init__(self, port: int):
-        self.bus = ZenohBus(TransportConfig(team=TEAM, listen=(endpoint(port),)), None, receive=("status",)).open()
+        self.bus = ZenohBus(TransportConfig(team=TEAM, listen=(endpoint(port),)), None, receive=("status",),
+                            seal=TeamSeal(KEY.encode())).open()
         self.codec = Codec(CodecConfig(team=TEAM), KEY.encode(), 100)
         self.status: dict[int, dict] = {}
 

@@ -1,8 +1,12 @@
 """ZenohBus: one Zenoh session of a team member, with liveliness discovery and byte-level queues.
 
-Zenoh callbacks only enqueue (bounded queues, drop-oldest with a counter); the owner drains them with
-:meth:`ZenohBus.poll` on its own thread and does all decoding there. Payloads are opaque bytes (the codec
-makes them); this module knows keys and QoS, nothing about their content.
+Zenoh callbacks only check and enqueue; the owner drains the queues with :meth:`ZenohBus.poll` on its own thread
+and does all decoding there. Payloads are opaque bytes (the codec makes them); this module knows keys and QoS,
+nothing about their content. The gate of every callback, before anything is copied or queued (docs/security.md):
+a key outside the layout, a directed message claiming to come from us, a sender outside the team, a payload longer
+than its kind's limit (by its length) or one without the team seal (``TeamSeal``) is dropped and counted in
+:attr:`ZenohBus.rejections`; what passes goes into per-sender queues bounded in items and bytes
+(transport/inbox.py).
 """
 
 from __future__ import annotations
@@ -18,16 +22,22 @@ from typing import Callable, Iterable
 import zenoh
 
 from transport import keys
+from transport.codec import Rejected, RejectionLog, TeamSeal
 from transport.config import TransportConfig, short_zenoh_error
+from transport.inbox import Inbox
 from udon_common.errors import UdonError
 
 Provider = Callable[[], "bytes | None"]  # returns pre-encoded bytes; called on a Zenoh thread, must be cheap
 
 RECEIVABLE = ("map", "ack", "status", "ctl_link")
 AGENT_RECEIVES = ("map", "ack", "ctl_link")
-QUEUE_SIZES = {  # items per queue (map messages can be MBs each)
+DIRECTED_KEYS = ("map", "ack")  # keys naming one recipient: a sample claiming to come from us is refused
+QUEUE_SIZES = {  # items per sender and queue (map messages can be MBs each)
     "map": 32, "ack": 1024, "status": 1024, "ctl_link": 256, "policy": 256,
 }
+MAP_LIMIT, CONTROL_LIMIT = 32 * 2**20, 2**20  # payload bytes per kind (CodecConfig max_message/control_bytes)
+SENDER_SHARE, KIND_SHARE = 2, 4  # a sender may queue this many payloads of the limit, a kind in all this many
+QUERY_MARK = b"udon-query/3"  # the sealed payload of a query: a queryable answers only queries carrying it
 
 # QoS per kind. Map messages are large and fragmented: DROP would silently lose them under load, so BLOCK.
 # Small control traffic runs at a higher priority so it never waits behind map fragments.
@@ -71,7 +81,11 @@ class ZenohBus:
 
     def __init__(self, cfg: TransportConfig, agent_id: int | None, *, receive: Iterable[str] = AGENT_RECEIVES,
                  snapshot_provider: Provider | None = None, policy_provider: Provider | None = None,
-                 queue_sizes: dict[str, int] | None = None):
+                 queue_sizes: dict[str, int] | None = None, seal: TeamSeal | None = None,
+                 limits: tuple[int, int] = (MAP_LIMIT, CONTROL_LIMIT), senders: frozenset[int] | None = None):
+        """``seal``: the team seal put on every payload and required of every payload received (None: raw bytes,
+        tests only); ``limits``: the longest map and control payloads accepted, seal excluded; ``senders``: the
+        only agent ids whose map / ack / status / policy samples are accepted (None: any)."""
         self.cfg = cfg
         self.me = None if agent_id is None else keys.check_id(agent_id)
         self.team = cfg.team
@@ -85,10 +99,17 @@ class ZenohBus:
         self._policy_provider = policy_provider
         sizes = {**QUEUE_SIZES, **(queue_sizes or {})}
         queued = (*self._receive, "policy")  # and the replies to ask_policy()
-        self._queues: dict[str, deque[tuple[int, Received]]] = {k: deque() for k in queued}
-        self._sizes = {k: sizes[k] for k in queued}
+        self._seal = seal
+        overhead = 0 if seal is None else seal.overhead
+        self._limits = {k: (limits[0] if k in ("map", "snapshot") else limits[1]) + overhead
+                        for k in (*RECEIVABLE, "snapshot", "policy")}
+        self._senders = senders
+        self._queues = {k: Inbox(sizes[k], SENDER_SHARE * self._limits[k], KIND_SHARE * self._limits[k])
+                        for k in queued}
         self.overflow = {k: 0 for k in queued}  # items dropped because a queue was full
         self.malformed = 0  # samples whose key is not in the layout
+        self.rejections = RejectionLog()  # samples the gate dropped, per (key's sender, reason); under _cond
+        self.queries_refused = 0  # queries without a valid sealed payload, not answered
         self._events: deque[PeerEvent] = deque(maxlen=4096)
         self._peers: set[int] = set()
         self._seq = itertools.count()
@@ -105,7 +126,7 @@ class ZenohBus:
         self.close()
 
     def open(self) -> ZenohBus:
-        conf = self.cfg.zenoh_config_object()
+        conf = self.cfg.zenoh_config_object(max_message_bytes=max(self._limits.values()) + 1024)
         try:
             self._session = zenoh.open(conf)
         except zenoh.ZError as err:
@@ -152,17 +173,43 @@ class ZenohBus:
     # -- callbacks (Zenoh threads: enqueue only) -------------------------------------------------------------
     def _on_sample_of(self, kind: str) -> Callable[[zenoh.Sample], None]:
         def on_sample(sample: zenoh.Sample) -> None:
-            key = self._key_of(sample, kind)
-            if key is not None:
-                self._enqueue(Received(kind, key, sample.payload.to_bytes(), time.monotonic()))
+            self._admit(sample, kind)
 
         return on_sample
 
     def _on_policy_reply(self, reply: zenoh.Reply) -> None:
-        sample = reply.ok
-        key = None if sample is None else self._key_of(sample, "policy")
-        if key is not None:
-            self._enqueue(Received("policy", key, sample.payload.to_bytes(), time.monotonic()))
+        if reply.ok is not None:
+            self._admit(reply.ok, "policy")
+
+    def _admit(self, sample: zenoh.Sample, kind: str) -> None:
+        """The gate: queue ``sample`` if its key, sender, length and seal pass, else count why not."""
+        key = self._key_of(sample, kind)
+        if key is None:
+            return
+        payload = self._gate(sample, kind, key)
+        if payload is not None:
+            self._enqueue(Received(kind, key, payload, time.monotonic()))
+
+    def _gate(self, sample: zenoh.Sample, kind: str, key: keys.Key) -> bytes | None:
+        """The payload without its seal, or None (counted) when the sample must not be queued."""
+        reason = None
+        if kind in DIRECTED_KEYS and key.sender == self.me:
+            reason = "self_sender"
+        elif kind != "ctl_link" and self._senders is not None and key.sender not in self._senders:
+            reason = "unknown_signer"
+        elif len(sample.payload) > self._limits[kind]:
+            reason = "oversize"  # by its length: nothing copied
+        if reason is None:
+            payload = sample.payload.to_bytes()
+            if self._seal is None:
+                return payload
+            try:
+                return self._seal.open(str(sample.key_expr), payload)
+            except Rejected as err:
+                reason = err.reason_code
+        with self._cond:
+            self.rejections.first_time(key.sender, reason)
+        return None
 
     def _key_of(self, sample: zenoh.Sample, kind: str) -> keys.Key | None:
         """The sample's parsed key if it is a ``kind`` key of the layout, else None (counted as malformed)."""
@@ -178,24 +225,39 @@ class ZenohBus:
 
     def _enqueue(self, item: Received) -> None:
         with self._cond:
-            q = self._queues[item.kind]
-            if len(q) >= self._sizes[item.kind]:
-                q.popleft()
-                self.overflow[item.kind] += 1
-            q.append((next(self._seq), item))
+            self.overflow[item.kind] += self._queues[item.kind].push(item.sender, next(self._seq), item,
+                                                                      len(item.payload))
             self._cond.notify_all()
 
     def _on_query_of(self, key: str, provider: Provider) -> Callable[[zenoh.Query], None]:
-        """Reply with ``provider()`` (pre-encoded bytes), or an error reply while there is nothing to serve."""
+        """Reply with ``provider()`` (pre-encoded bytes, sealed), or an error reply while there is nothing to serve;
+        with a seal, a query whose payload is not our sealed query mark gets no answer at all (counted)."""
 
         def on_query(query: zenoh.Query) -> None:
+            if self._seal is not None and not self._sealed_query(query):
+                with self._cond:
+                    self.queries_refused += 1
+                return
             payload = provider()
             if payload is None:
                 query.reply_err(b"not available yet")
             else:
-                query.reply(key, payload)  # our concrete key, also for wildcard queries
+                query.reply(key, self._sealed(key, payload))  # our concrete key, also for wildcard queries
 
         return on_query
+
+    def _sealed_query(self, query: zenoh.Query) -> bool:
+        assert self._seal is not None
+        payload = query.payload
+        if payload is None or len(payload) > len(QUERY_MARK) + self._seal.overhead:
+            return False
+        try:
+            return self._seal.open(str(query.key_expr), payload.to_bytes()) == QUERY_MARK
+        except Rejected:
+            return False
+
+    def _sealed(self, key: str, payload: bytes) -> bytes:
+        return payload if self._seal is None else self._seal.seal(key, payload)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         try:
@@ -213,6 +275,11 @@ class ZenohBus:
             self._cond.notify_all()
 
     # -- receiving (owner's thread) --------------------------------------------------------------------------
+    def gate_rejections(self) -> RejectionLog:
+        """A copy of what the gate dropped so far, per (key's sender, reason)."""
+        with self._cond:
+            return self.rejections.copy()
+
     def peers(self) -> set[int]:
         """Team members whose liveliness token is currently visible (self excluded)."""
         with self._cond:
@@ -228,9 +295,7 @@ class ZenohBus:
     def poll(self) -> list[Received]:
         """Every queued message, in arrival order."""
         with self._cond:
-            items = [it for q in self._queues.values() for it in q]
-            for q in self._queues.values():
-                q.clear()
+            items = [it for q in self._queues.values() for it in q.drain()]
         return [item for _, item in sorted(items, key=lambda it: it[0])]
 
     def wait(self, timeout: float) -> bool:
@@ -273,7 +338,7 @@ class ZenohBus:
             pub = self._open_session().declare_publisher(key, reliability=zenoh.Reliability.RELIABLE, **_QOS[kind])
             self._publishers[key] = pub
         try:
-            pub.put(payload)
+            pub.put(self._sealed(key, payload))
         except zenoh.ZError as err:
             raise TransportError(f"cannot publish on {key}: {short_zenoh_error(err)}") from None
 
@@ -290,7 +355,7 @@ class ZenohBus:
         as ``Received(kind="policy")``."""
         selector = keys.policy_all(self.team) if peer is None else keys.policy(self.team, peer)
         try:
-            self._open_session().get(selector, self._on_policy_reply, timeout=timeout,
+            self._open_session().get(selector, self._on_policy_reply, timeout=timeout, **self._query_payload(selector),
                                      target=zenoh.QueryTarget.ALL,
                                      consolidation=zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE))
         except zenoh.ZError as err:
@@ -308,14 +373,19 @@ class ZenohBus:
                          consolidation=zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE))
         out = []
         try:
-            for reply in self._open_session().get(selector, timeout=timeout, **extra):
+            for reply in self._open_session().get(selector, timeout=timeout, **self._query_payload(selector), **extra):
                 sample = reply.ok
                 key = None if sample is None else self._key_of(sample, kind)
-                if key is not None:
-                    out.append((key.sender, sample.payload.to_bytes()))
+                payload = None if key is None else self._gate(sample, kind, key)
+                if payload is not None:
+                    out.append((key.sender, payload))
         except zenoh.ZError as err:
             raise TransportError(f"query {selector} failed: {short_zenoh_error(err)}") from None
         return out
+
+    def _query_payload(self, selector: str) -> dict:
+        """The payload of our queries: the sealed query mark (a sealed queryable answers nothing else)."""
+        return {} if self._seal is None else {"payload": self._seal.seal(selector, QUERY_MARK)}
 
     def _open_session(self) -> zenoh.Session:
         if self._session is None:

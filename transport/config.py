@@ -12,7 +12,8 @@ from typing import Sequence
 import zenoh
 
 from transport import keys
-from transport.codec import load_team_key
+from transport.codec import Keyring, TeamSeal, load_team_key
+from transport.codec.identity import TEAM_KEY_FILE
 from transport.link import parse_size, LinkTable
 from udon_common.conf import parse_dataclass
 from udon_common.errors import ConfigError
@@ -31,8 +32,14 @@ class TransportConfig:
     multicast_scouting: bool = False  # UDP multicast discovery on the LAN (off: explicit endpoints only)
     gossip: bool = True  # peers tell each other the endpoints they know (one connect endpoint is enough)
     zenoh_config: str | None = None  # JSON5 Zenoh config merged first (TLS, user/password, routers, ...)
-    key_file: str | None = None  # file holding the team key that signs every message
-    key_env: str = "UDON_TEAM_KEY"  # environment variable holding the team key when key_file is not set
+    # folder written by `udon keys init`: team.key, roster.toml and this robot's agent_<id>.key (udon-link:
+    # operator.key). Unset: shared mode, every robot's key derived from the team key (docs/security.md)
+    keys: str | None = None
+    key_file: str | None = None  # file holding the team key (default with `keys`: <keys>/team.key)
+    key_env: str = "UDON_TEAM_KEY"  # environment variable holding the team key when neither is set
+    # seal every Zenoh payload with ChaCha20-Poly1305 under the team key instead of HMAC-SHA256: nobody without the
+    # team key reads maps, snapshots, statuses or link tables (docs/security.md); every member must agree
+    encrypt: bool = False
     # bytes per map message on every edge, e.g. "64kB", the most useful entries first (per edge: [links] budget_bytes);
     # unset: 80 % of what the edge's declared rate carries in a round, else unlimited
     map_budget: str | None = None
@@ -64,11 +71,12 @@ class TransportConfig:
             team=self.team if team is None else team,
         )
 
-    def zenoh_config_object(self) -> zenoh.Config:
+    def zenoh_config_object(self, *, max_message_bytes: int | None = None) -> zenoh.Config:
         """The :class:`zenoh.Config`: the JSON5 file (if any), then this config's fields on top.
 
         ``listen`` / ``connect`` override the file's endpoints only when non-empty; with neither set the session
-        listens on loopback only. Scouting and mode always come from here.
+        listens on loopback only. Scouting and mode always come from here; ``max_message_bytes``: the longest
+        message Zenoh itself reassembles (its default is 1 GiB), from the bus's limits.
         """
         if self.zenoh_config is not None:
             path = Path(self.zenoh_config)
@@ -90,17 +98,32 @@ class TransportConfig:
             _insert(conf, "connect/endpoints", list(self.connect), what="connect endpoint")
         _insert(conf, "scouting/multicast/enabled", self.multicast_scouting)
         _insert(conf, "scouting/gossip/enabled", self.gossip)
+        if max_message_bytes is not None:
+            _insert(conf, "transport/link/rx/max_message_size", int(max_message_bytes))
         return conf
 
     def team_key(self) -> bytes:
-        """The team key that signs every message: the bytes of ``key_file`` if set, else of ``key_env``."""
-        return load_team_key(self.key_file, None if self.key_file else self.key_env)
+        """The team key that seals every payload: the bytes of ``key_file`` if set, else of ``<keys>/team.key``,
+        else of ``key_env``."""
+        key_file = self.key_file or (str(Path(self.keys) / TEAM_KEY_FILE) if self.keys else None)
+        return load_team_key(key_file, None if key_file else self.key_env)
+
+    def team_seal(self) -> TeamSeal:
+        """The outer layer of every Zenoh payload of the team (HMAC, or with ``encrypt`` ChaCha20-Poly1305)."""
+        return TeamSeal(self.team_key(), encrypt=self.encrypt)
+
+    def keyring(self, agent_id: int, *, sign: bool = True) -> Keyring:
+        """What ``agent_id`` signs with and the team's public keys: from the ``keys`` folder, else derived from
+        the team key (shared mode). ``sign=False``: a reader (udon-collect), no private key needed."""
+        if self.keys is None:
+            return Keyring.shared(self.team_key(), self.team, agent_id)
+        return Keyring.from_folder(Path(self.keys), self.team, agent_id, sign=sign)
 
 
 def load_transport_config(path: str | Path | None) -> TransportConfig:
     """The ``[transport]`` table of an agents.toml (defaults when ``path`` is None or the table is absent).
 
-    Relative ``zenoh_config`` / ``key_file`` paths are resolved against the file's folder. When the file names
+    Relative ``zenoh_config`` / ``key_file`` / ``keys`` paths are resolved against the file's folder. When the file names
     its team only in ``[team] name`` (as ``udon demo`` writes it), that is the transport team too.
     """
     if path is None:
@@ -158,6 +181,7 @@ def transport_config_from_dict(data: dict, *, file: str | Path | None = None) ->
         cfg,
         zenoh_config=None if cfg.zenoh_config is None else str(base / cfg.zenoh_config),
         key_file=None if cfg.key_file is None else str(base / cfg.key_file),
+        keys=None if cfg.keys is None else str(base / cfg.keys),
     )
 
 

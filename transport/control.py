@@ -1,5 +1,5 @@
 """The operator's end of the control protocol (what udon-link runs): read and change the team's link tables, read
-status messages, over an observer bus with a codec that signs as ``keys.OPERATOR_ID``.
+status messages, over an observer bus with a codec that signs as ``keys.OPERATOR_ID`` with the operator key.
 
 A change reads the newest link table from the live agents (their policy queryables), edits it, publishes it with
 a bumped version on ``udon/<team>/ctl/link/<from>/<to>`` and waits until every live agent serves the new version.
@@ -17,6 +17,7 @@ from transport.bus import ZenohBus
 from transport.codec import Codec, CodecConfig, Rejected
 from transport.config import TransportConfig
 from transport.link import LinkPolicy, LinkTable
+from transport.node import decode_table
 from udon_common.errors import UdonError
 
 SETTLE_S = 0.3  # after the first agent appears, wait until no new one appeared for this long (gossip fills in)
@@ -37,8 +38,9 @@ class LinkController:
 
     def __init__(self, cfg: ControlConfig, *, statuses: bool = False):
         self.cfg = cfg
-        self.codec = Codec(CodecConfig(team=cfg.transport.team), cfg.transport.team_key(), keys.OPERATOR_ID)
-        self.bus = ZenohBus(cfg.transport, None, receive=("status",) if statuses else ())
+        t = cfg.transport
+        self.codec = Codec(CodecConfig(team=t.team), None, keys.OPERATOR_ID, keyring=t.keyring(keys.OPERATOR_ID))
+        self.bus = ZenohBus(t, None, receive=("status",) if statuses else (), seal=t.team_seal())
         self.tables: dict[int, LinkTable] = {}  # latest table decoded from each agent
         self.status: dict[int, dict[str, Any]] = {}  # latest status body of each agent
         self.rejected: dict[str, int] = {}  # reason code -> messages refused by our codec
@@ -80,12 +82,9 @@ class LinkController:
         """Every live agent's current table (an unchanged table comes back as a replay: the cached copy)."""
         for agent, payload in self.bus.query_policies(timeout=min(2.0, self.cfg.timeout_s)).items():
             try:
-                env = self.codec.decode_control(payload, sender=agent, kind="link_table")
+                self.tables[agent], _ = decode_table(self.codec, payload, agent, self.cfg.default)
             except Rejected as err:
-                if err.reason_code not in ("replay", "stale"):
-                    self._reject(err)
-                continue
-            self.tables[agent] = LinkTable.from_edges(env.body["edges"], default=self.cfg.default, version=env.version)
+                self._reject(err)
         return self.tables
 
     def read_all(self, agents: AbstractSet[int]) -> dict[int, LinkTable]:
@@ -149,11 +148,20 @@ class LinkController:
         self.rejected[err.reason_code] = self.rejected.get(err.reason_code, 0) + 1
 
     def _why(self) -> str:
-        if not self.rejected:
+        refused = dict(self.rejected)
+        for reason in ("bad_tag", "truncated"):  # dropped at the bus's gate: another team key, or no seal
+            if n := self.bus.gate_rejections().count(reason=reason):
+                refused[reason] = refused.get(reason, 0) + n
+        if not refused:
             return f" within {self.cfg.timeout_s:g}s; try a longer --timeout"
-        reasons = ", ".join(f"{r} x{n}" for r, n in sorted(self.rejected.items()))
-        hint = (": udon-link's team key differs from the agents' (set the same key: transport.key_file or "
-                f"${self.cfg.transport.key_env})") if "bad_signature" in self.rejected else ""
+        reasons = ", ".join(f"{r} x{n}" for r, n in sorted(refused.items()))
+        if "bad_tag" in refused or "truncated" in refused:
+            hint = (": udon-link's team key or encryption setting differs from the agents' (use the same "
+                    f"transport.keys / key_file / ${self.cfg.transport.key_env} and transport.encrypt)")
+        elif "bad_signature" in refused or "unknown_signer" in refused:
+            hint = ": the agents do not know udon-link's operator key (use the team's key folder: transport.keys)"
+        else:
+            hint = ""
         return f"; their answers were refused ({reasons}){hint}"
 
 

@@ -5,11 +5,13 @@ Outgoing map and ack messages pass through one :class:`transport.link.Link` per 
 Receivers also drop what arrives on an edge that their table marks down, so a partition holds even against a
 peer that still runs an older policy.
 
-Policy: every agent keeps the newest :class:`LinkTable` it has seen (ordered by version, then digest) and
-serves it on ``udon/<team>/policy/<me>``; udon-link publishes whole tables on ``udon/<team>/ctl/link/...``; a
-starting agent asks each peer it sees join for its table and adopts the newest, and every agent asks all live
-peers again every POLICY_REFRESH_S, so a change it missed reaches it anyway. All of it is signed by the codec
-(kind ``link_table``; udon-link signs as ``keys.OPERATOR_ID``).
+Policy: udon-link publishes whole tables on ``udon/<team>/ctl/link/...``, signed with the operator key (kind
+``link_table``, sender ``keys.OPERATOR_ID``). Every agent keeps the newest operator table it has seen (ordered by
+version, then digest) and serves the operator's signed bytes as they are on ``udon/<team>/policy/<me>`` (until it
+holds one: its agents.toml table, version 0, signed by itself, which tells udon-link the base); a starting agent asks each peer it sees join for its table and adopts the
+newest, and every agent asks all live peers again every POLICY_REFRESH_S, so a change it missed reaches it anyway.
+Only the operator's signature makes a table count, so no robot's key can set the team's policy; the daemon keeps
+the table in its checkpoints (:attr:`Node.policy_frame`), so after a restart a replayed older table is ignored.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import numpy as np
 
 from transport import keys
 from transport.bus import PeerEvent, Provider, Received, ZenohBus
-from transport.codec import Codec, Rejected, RejectionLog
+from transport.codec import Codec, Rejected, RejectionLog, TeamSeal
 from transport.codec.errors import MAX_TRACKED_PEERS, OTHER_PEERS
 from transport.config import TransportConfig
 from transport.link import Link, LinkPolicy, LinkTable
@@ -50,7 +52,10 @@ class Node:
     """The daemon's view of the network. Use from ONE thread (the agent's); Zenoh callbacks only enqueue."""
 
     def __init__(self, cfg: TransportConfig, agent_id: int, codec: Codec, *, table: LinkTable | None = None,
-                 seed: int = 0, snapshot_provider: Provider | None = None, status_period_s: float = 1.0):
+                 seed: int = 0, snapshot_provider: Provider | None = None, status_period_s: float = 1.0,
+                 seal: TeamSeal | None = None, team: frozenset[int] | None = None, policy_frame: bytes | None = None):
+        """``seal``: the team seal (default: ``cfg.team_seal()``); ``team``: the agent ids whose messages the bus
+        lets in (None: any); ``policy_frame``: an operator table kept from before a restart (a checkpoint)."""
         keys.check_id(agent_id)
         if codec.cfg.team != cfg.team:
             raise ConfigError(f"the codec's team {codec.cfg.team!r} differs from transport.team {cfg.team!r}; "
@@ -70,9 +75,13 @@ class Node:
         self._incoming: dict[int, IncomingStats] = {}
         self._events: deque[PeerEvent] = deque(maxlen=4096)
         self._bytes_out = 0
-        self._policy_bytes = self._encode_table()
-        self.bus = ZenohBus(cfg, agent_id, snapshot_provider=snapshot_provider,
-                            policy_provider=lambda: self._policy_bytes)
+        self.policy_frame: bytes | None = None  # the operator's signed table we hold (served as is); None: initial
+        self._initial_frame = codec.encode_control("link_table", {"edges": self.table.edges()}, version=0)
+        if policy_frame is not None:
+            self._on_table(policy_frame, keys.OPERATOR_ID)
+        limits = (codec.cfg.max_message_bytes, codec.cfg.max_control_bytes)
+        self.bus = ZenohBus(cfg, agent_id, snapshot_provider=snapshot_provider, policy_provider=self._served_table,
+                            seal=cfg.team_seal() if seal is None else seal, limits=limits, senders=team)
 
     # -- lifetime --------------------------------------------------------------------------------------------
     def __enter__(self) -> Node:
@@ -194,6 +203,7 @@ class Node:
         ``queue_overflow`` (per kind: dropped because the agent's thread fell behind).
         """
         now, wall = time.monotonic(), time.time()
+        gate = self.bus.gate_rejections()
         out_edges = []
         for peer in sorted({p for p, _ in self._links}):
             link, ack = self._links.get((peer, "map")), self._links.get((peer, "ack"))
@@ -212,7 +222,7 @@ class Node:
         in_edges = [{
             "src": peer, "received": st.maps, "acks_received": st.acks,
             "bytes_received": st.bytes_received, "blocked": st.blocked,
-            "rejected": self.rejections.count(peer),
+            "rejected": self.rejections.count(peer) + gate.count(peer),
             "last_contact_age_s": None if st.last_contact is None else max(0.0, wall - st.last_contact),
         } for peer, st in sorted(self._incoming.items())]
         body = {
@@ -221,9 +231,10 @@ class Node:
             "last_contact": {str(p): st.last_contact for p, st in self._incoming.items() if st.last_contact},
             "bytes_in": sum(st.bytes_received for st in self._incoming.values()),
             "bytes_out": self._bytes_out,
-            "rejections": self.rejections.as_dict(),
+            "rejections": self.rejections.merged(gate),
             "ignored": self.ignored.as_dict(),
             "malformed_keys": self.bus.malformed,
+            "queries_refused": self.bus.queries_refused,
             "queue_overflow": {k: n for k, n in sorted(self.bus.overflow.items()) if n},
             "policy_version": self.table.version,
             "peers": sorted(self.peers()),
@@ -269,25 +280,46 @@ class Node:
         stats.bytes_received += nbytes
         stats.last_contact = time.time()
 
-    def _encode_table(self) -> bytes:
-        return self.codec.encode_control("link_table", {"edges": self.table.edges()}, version=self.table.version)
+    def _served_table(self) -> bytes:
+        return self.policy_frame or self._initial_frame
 
-    def _on_table(self, payload: bytes, sender: int) -> None:
+    def _on_table(self, payload: bytes, via: int) -> None:
+        """A link table that came from ``via`` (the agent serving it, or OPERATOR_ID for udon-link's key): only
+        the operator's signature makes one count; newer than ours is adopted, the same or older (also a peer's
+        initial table) is counted as ignored."""
         try:
-            env = self.codec.decode_control(payload, sender=sender, kind="link_table")
-            table = LinkTable.from_edges(env.body["edges"], default=self.table.default, version=env.version)
+            table, operator = decode_table(self.codec, payload, via, self.table.default)
         except Rejected as err:
-            (self.ignored if err.reason_code in BENIGN else self.rejections).first_time(sender, err.reason_code)
+            self.rejections.first_time(via, err.reason_code)
             return
-        except UdonError:  # a signed table with an impossible policy (e.g. success > 1)
-            self.rejections.first_time(sender, "bad_body")
-            return
-        if table.newer_than(self.table):
-            self._adopt(table)
+        if operator and table.newer_than(self.table):
+            self._adopt(table, bytes(payload))
+        else:
+            same = (table.version, table.digest()) == (self.table.version, self.table.digest())
+            self.ignored.first_time(via, "replay" if same else "stale")
 
-    def _adopt(self, table: LinkTable) -> None:
+    def _adopt(self, table: LinkTable, frame: bytes) -> None:
         now = time.monotonic()
         self.table = table
-        self._policy_bytes = self._encode_table()
+        self.policy_frame = frame
         for (peer, kind), link in self._links.items():
             link.set_policy(self._shape(peer, kind), now)
+
+
+def decode_table(codec: Codec, payload: bytes, via: int, default: LinkPolicy) -> tuple[LinkTable, bool]:
+    """The link table in ``payload`` and whether the operator signed it (else it is agent ``via``'s initial
+    table, version 0, which informs udon-link and is never adopted). :class:`Rejected` for anything else: a table
+    of a higher version signed by an agent is ``bad_signature``, a policy no link can have ``bad_body``."""
+    try:
+        env, operator = codec.decode_control(payload, sender=keys.OPERATOR_ID, kind="link_table"), True
+    except Rejected as err:
+        if err.reason_code != "bad_signature" or via == keys.OPERATOR_ID:
+            raise
+        env, operator = codec.decode_control(payload, sender=via, kind="link_table"), False
+        if env.version != 0:
+            raise Rejected("bad_signature", f"agent {via} signed a link table of version {env.version}; only the "
+                                            "operator's key may") from None
+    try:
+        return LinkTable.from_edges(env.body["edges"], default=default, version=env.version), operator
+    except (UdonError, ValueError, TypeError) as err:  # a signed table with an impossible policy (success > 1)
+        raise Rejected("bad_body", f"link table: {err}") from None

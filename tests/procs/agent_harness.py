@@ -8,7 +8,7 @@ import torch
 
 from procs.harness import Children, endpoint
 from transport.bus import ZenohBus
-from transport.codec import Codec, CodecConfig, Rejected
+from transport.codec import Codec, CodecConfig, Rejected, TeamSeal
 from transport.config import TransportConfig
 from udon_mesh.agent.status import read_events
 from udon_mesh.agent.team_file import write_team_file
@@ -55,7 +55,8 @@ class StatusWatcher:
     """The test's observer on the team network: liveliness and the agents' signed status messages."""
 
     def __init__(self, team: str, port: int):
-        self.bus = ZenohBus(TransportConfig(team=team, listen=(endpoint(port),)), None, receive=("status",)).open()
+        self.bus = ZenohBus(TransportConfig(team=team, listen=(endpoint(port),)), None, receive=("status",),
+                            seal=TeamSeal(KEY.encode())).open()
         self.codec = Codec(CodecConfig(team=team), KEY.encode(), WATCHER_ID)
         self.status: dict[int, dict] = {}
 

@@ -19,7 +19,7 @@ from typing import Any
 import torch
 
 from transport.bus import ZenohBus
-from transport.codec import Codec, CodecConfig, MapReceiver, Rejected
+from transport.codec import Codec, CodecConfig, MapReceiver, Rejected, TeamSeal
 from transport.config import TransportConfig
 from transport.keys import OPERATOR_ID
 from transport.link import LinkPolicy
@@ -215,10 +215,11 @@ class LiveSource:
     def __init__(self, transport: TransportConfig, codec_cfg: CodecConfig, key: bytes,
                  initial: MapMessage | None = None, book: StatusBook | None = None):
         self.transport = transport
-        self.codec = Codec(codec_cfg, key, OPERATOR_ID)  # signs nothing; decodes statuses and snapshots
+        keyring = transport.keyring(OPERATOR_ID, sign=False) if transport.keys else None  # None: shared mode
+        self.codec = Codec(codec_cfg, key, OPERATOR_ID, keyring=keyring)  # signs nothing; decodes statuses, snapshots
         self.initial = initial
         self.book = book if book is not None else StatusBook()
-        self.bus = ZenohBus(transport, None, receive=("status",))
+        self.bus = ZenohBus(transport, None, receive=("status",), seal=TeamSeal(key, encrypt=transport.encrypt))
         self.rejected: dict[str, int] = {}  # reason code -> messages our codec refused
         self.notes: list[str] = []  # per fetch: agents that did not answer, refused snapshots
         self._receivers: dict[int, MapReceiver] = {}
