@@ -10,6 +10,7 @@ Sections (full schema with every key, default and source: docs/agents-toml.md)::
     [daemon]      threads, pacing, status/log periods, ...    -> DaemonSection
     [[agents]]    id, listen, connect, device, frame_rate     -> AgentEntry (one per robot, all optional)
     [datasets.*]  udon_mesh.data.registry.DatasetEntry
+    [bounds]      udon_mesh.exchange.bounds.BoundsConfig (plausibility of received maps)
     [transport]   transport.config.TransportConfig
     [links]       transport.link.LinkTable (initial link policy)
 
@@ -38,6 +39,7 @@ from udon_mesh.consensus.factory import METHODS
 from udon_mesh.data.registry import DatasetEntry, load_dataset_entries
 from udon_mesh.data.splits import SplitConfig
 from udon_mesh.errors import ConfigError
+from udon_mesh.exchange.bounds import BoundsConfig
 
 # sections read by other tools from the same file; parsed there, skipped here
 FOREIGN_SECTIONS = ("collect",)
@@ -127,6 +129,7 @@ class TeamConfig:
     map: MapConfig = field(default_factory=MapConfig)  # the map and its training (ray seed and device per robot)
     consensus: ConsensusConfig = field(default_factory=ConsensusConfig)
     codec: CodecConfig = field(default_factory=CodecConfig)  # its team is the team name
+    bounds: BoundsConfig = field(default_factory=BoundsConfig)  # what a received map may claim (docs/security.md)
     checkpoint: CheckpointSection = field(default_factory=CheckpointSection)
     daemon: DaemonSection = field(default_factory=DaemonSection)
     agents: tuple[AgentEntry, ...] = ()
@@ -213,7 +216,8 @@ def daemon_config(team: TeamConfig, agent_id: int, dataset: str, *, listen: list
 
 
 # -- parsing ---------------------------------------------------------------------------------------------------
-_SECTIONS = ("team", "map", "consensus", "codec", "checkpoint", "daemon", "agents", "datasets", "transport", "links")
+_SECTIONS = ("team", "map", "consensus", "codec", "bounds", "checkpoint", "daemon", "agents", "datasets", "transport",
+             "links")
 DRIVER_SET = {"seed": "the ray seed is team.seed * 1000 + the agent id", "device": "set [[agents]] device or --device"}
 
 
@@ -250,6 +254,7 @@ def team_config_from_dict(doc: dict[str, Any], *, file: str | Path) -> TeamConfi
         raise ConfigError(f"{file}: 'codec.team' is not a setting: the codec signs with the team name "
                           "(team.name or transport.team); remove it")
     codec = parse_dataclass(CodecConfig, codec_table, where="codec", file=file)
+    bounds = parse_dataclass(BoundsConfig, doc.get("bounds", {}), where="bounds", file=file)
     checkpoint = parse_dataclass(CheckpointSection, doc.get("checkpoint", {}), where="checkpoint", file=file)
     daemon = parse_dataclass(DaemonSection, doc.get("daemon", {}), where="daemon", file=file)
     agents = _agent_entries(doc.get("agents", []), team, file)
@@ -261,7 +266,8 @@ def team_config_from_dict(doc: dict[str, Any], *, file: str | Path) -> TeamConfi
                               "they name the same thing: keep one of them (or make them equal)")
         transport = replace(transport, team=team.name)
     return TeamConfig(
-        team=team, map=map_cfg, consensus=consensus, codec=replace(codec, team=transport.team), checkpoint=checkpoint, daemon=daemon,
+        team=team, map=map_cfg, consensus=consensus, codec=replace(codec, team=transport.team), bounds=bounds,
+        checkpoint=checkpoint, daemon=daemon,
         agents=agents, datasets=load_dataset_entries(doc, Path(file)), transport=transport,
         links=load_link_table(file), file=str(file),
     )

@@ -38,6 +38,7 @@ from udon_mesh.data.splits import agent_frames
 from udon_mesh.errors import CheckpointError, ConfigError, UdonError
 from udon_mesh.exchange import CONTROL, MAP, Arrival, Outgoing, PeerProtocol, TeamMember
 from udon_mesh.exchange import initial_map as team_initial_map
+from udon_mesh.exchange.bounds import Bounds
 from udon_mesh.exchange.budget import edge_budget
 from udon_mesh.map.decoders import Decoders, load_decoders
 from udon_mesh.optim.mapper import Mapper
@@ -69,6 +70,9 @@ class AgentDaemon:
         grid_dim = self.map_cfg.grid.n_levels * self.map_cfg.grid.n_features
         self.decoders = decoders if decoders is not None else load_decoders(self.map_cfg.decoder, grid_dim)
         self.key = cfg.transport.team_key()
+        self.keyring = cfg.transport.keyring(self.me)  # ConfigError naming the key file when it is missing or open
+        roster = self.keyring.roster
+        self.team_ids = frozenset(range(team.team.n_agents) if roster is None else roster.agents) - {self.me}
         self.initial = initial_map(team, self.dataset.bounds)
         self._build()
         if not torch.equal(self.initial.theta, self.mapper.theta.detach().cpu()):
@@ -79,6 +83,7 @@ class AgentDaemon:
         self._stop_reason: str | None = None
         self._net: Network | None = None
         self._stream_start, self._stream_cursor = 0.0, 0  # when (monotonic) and at which cursor streaming began
+        self._policy_frame: bytes | None = None  # the operator's link table of the checkpoint resumed from
         self._round_s = max(cfg.team.daemon.round_period_s, 0.1)  # seconds per round (moving average): budgets
         self._check_budget()
 
@@ -86,8 +91,11 @@ class AgentDaemon:
         """A fresh team member: mapper, consensus agent, peer protocol (also after a rejected checkpoint)."""
         mapper = Mapper(self.map_cfg, self.dataset.bounds, self.decoders, grid_seed=self.cfg.team.team.seed)
         agent: ConsensusAgent = make_agent(self.method, self.me, mapper, self.cfg.team.consensus_config())
-        codec = Codec(self.cfg.team.codec, self.key, self.me)
-        protocol = PeerProtocol.for_agent(codec, self.initial, agent, self.budget)
+        codec = Codec(self.cfg.team.codec, self.key, self.me, keyring=self.cfg.transport.keyring(self.me))
+        m = self.map_cfg.mapper
+        bounds = Bounds.for_optimiser(self.cfg.team.bounds, lr=m.lr, betas=m.betas,
+                                      primal_steps=self.cfg.team.consensus.primal_steps)
+        protocol = PeerProtocol.for_agent(codec, self.initial, agent, self.budget, bounds)
         self.member = TeamMember(self.me, self.frames, mapper, agent, protocol,
                                  communicates=self.method not in SILENT_METHODS, on_rejected=self._rejected)
 
@@ -133,9 +141,10 @@ class AgentDaemon:
         self.resume()
         start = self._stream_start = time.monotonic()
         self._stream_cursor = self.cursor
-        node = Node(self.cfg.transport, self.me, Codec(self.cfg.team.codec, self.key, self.me),
+        node = Node(self.cfg.transport, self.me, Codec(self.cfg.team.codec, self.key, self.me, keyring=self.keyring),
                     table=self.cfg.team.links, seed=self.cfg.team.team.seed, snapshot_provider=lambda: self._snapshot,
-                    status_period_s=self.cfg.team.daemon.status_period_s)
+                    status_period_s=self.cfg.team.daemon.status_period_s, team=self.team_ids,
+                    policy_frame=self._policy_frame)
         with node:
             self._net = Network(node)
             self._net.start()
@@ -148,6 +157,7 @@ class AgentDaemon:
             finally:
                 self._net.stop()
         error, self._net = self._net.error, None
+        self._policy_frame = node.policy_frame
         path, size, seconds = self.checkpoint(clean=True)
         self.log.event("stop", f"stopped ({self._stop_reason or 'network error'}) at round {self.agent.round}, "
                        f"{self.cursor}/{len(self.frames)} frames; checkpoint {path} ({format_bytes(size)} in "
@@ -284,6 +294,10 @@ class AgentDaemon:
             f"{list(t.listen) or ['tcp/127.0.0.1:0']} connect {list(t.connect)} | checkpoint {self.cfg.checkpoint_path}",
             team=t.team, method=self.method, silent_edges=self.agent.cfg.silent_edges, frames=len(self.frames),
             listen=list(t.listen), connect=list(t.connect), checkpoint=str(self.cfg.checkpoint_path))
+        if self.keyring.shared_mode:
+            self.log.event("shared_keys", "no key folder (transport.keys): every robot's key is derived from the team "
+                           "key, so any holder of it can sign as any robot or as the operator; run `udon keys init` "
+                           "(docs/security.md)")
 
     def _method_label(self) -> str:
         """The method as the logs name it: UDON with its silent-edge rule (anchor or the paper's drop)."""
@@ -313,6 +327,7 @@ class AgentDaemon:
             "frames": list(self.frames),
             "cursor": self.cursor,
             "clean": clean,
+            "policy": self._net.node.policy_frame if self._net is not None else self._policy_frame,
         }
         size = save_checkpoint(self.cfg.checkpoint_path, payload)
         self.checkpoint_round = self.agent.round
@@ -353,6 +368,8 @@ class AgentDaemon:
         self.protocol.load_state_dict(data["protocol"], clean=bool(data["clean"]))
         self.member.cursor = int(data["cursor"])
         self.checkpoint_round = int(data["round"])
+        policy = data.get("policy")  # the operator's table (Node checks its signature again)
+        self._policy_frame = policy if isinstance(policy, bytes) else None
 
 
 def initial_map(team: TeamConfig, bounds: SceneBounds) -> MapMessage:

@@ -25,6 +25,7 @@ from udon_mesh.data.images import IntrinsicsConfig
 from udon_mesh.data.registry import DatasetEntry
 from udon_mesh.data.rosbag import RosbagConfig
 from udon_mesh.data.splits import SplitConfig
+from udon_mesh.exchange.bounds import BoundsConfig
 
 # (table as written in agents.toml, its dataclass, fields the file cannot set)
 SECTIONS: tuple[tuple[str, type, tuple[str, ...]], ...] = (
@@ -37,6 +38,7 @@ SECTIONS: tuple[tuple[str, type, tuple[str, ...]], ...] = (
     ("[map.mapper]", MapperConfig, tuple(DRIVER_SET)),
     ("[consensus]", ConsensusConfig, ()),
     ("[codec]", CodecConfig, ("team",)),
+    ("[bounds]", BoundsConfig, ()),
     ("[checkpoint]", CheckpointSection, ()),
     ("[daemon]", DaemonSection, ()),
     ("[[agents]]", AgentEntry, ()),

@@ -11,17 +11,20 @@ Per round of Algorithm 1 a driver (the simulator or the Zenoh daemon) does::
 and moves the returned bytes over its transport. A map message carries the entries the peer is owed (where our map
 differs from what its acks say it holds), the most useful first when the edge has a byte budget (``budget.py``);
 what does not fit stays owed. A receiver that restarted starts with a new life, and its senders start its shadow
-afresh from the initial map (docs/wire-format.md, "Map payload").
+afresh from the initial map (docs/wire-format.md, "Map payload"). What arrives passes the plausibility bounds
+(``bounds.py``) before the agent sees it.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 
 from transport.codec import MAP_KINDS, Codec, MapReceiver, MapSender, Rejected, RejectionLog
 from transport.messages import MapMessage
 from udon_mesh.consensus.base import ConsensusAgent
+from udon_mesh.exchange.bounds import Bounds
 from udon_mesh.exchange.budget import Weights, fill, priority
 
 MAP, CONTROL = "map", "control"  # the two channels of an edge
@@ -69,12 +72,14 @@ class PeerProtocol:
     """One member's end of the exchange with all its peers: a MapSender, a MapReceiver and per-peer state.
 
     ``budget``: bytes per map message for each peer (None: unlimited); ``weights``: the Eq. (5) range when the
-    method weighs by uncertainty (the budget's priority, ``budget.py``), None for largest change first."""
+    method weighs by uncertainty (the budget's priority, ``budget.py``), None for largest change first; ``bounds``:
+    the plausibility screen of what arrives (None: none, for tests of the codec path alone)."""
 
     codec: Codec
     initial: MapMessage  # version 0, the common initial map
     budget: Budget = lambda peer: None
     weights: Weights | None = None
+    bounds: Bounds | None = None
     sender: MapSender = field(init=False)
     receiver: MapReceiver = field(init=False)
     rejections: RejectionLog = field(init=False, default_factory=RejectionLog)  # per peer and reason
@@ -85,10 +90,11 @@ class PeerProtocol:
         self.receiver = MapReceiver(self.codec, self.initial)
 
     @classmethod
-    def for_agent(cls, codec: Codec, initial: MapMessage, agent: ConsensusAgent, budget: Budget) -> PeerProtocol:
+    def for_agent(cls, codec: Codec, initial: MapMessage, agent: ConsensusAgent, budget: Budget,
+                  bounds: Bounds | None) -> PeerProtocol:
         """The protocol of ``agent``'s member: the budget's priority weighs by uncertainty if the method does."""
         weights = Weights(*agent.cfg.weight_bounds) if agent.weighs_uncertainty else None
-        return cls(codec, initial, budget, weights)
+        return cls(codec, initial, budget, weights, bounds)
 
     def smallest_message(self) -> int:
         """Bytes of a map message without entries: the smallest budget that works."""
@@ -122,7 +128,8 @@ class PeerProtocol:
         """Handle one message of ``peer`` (named by the transport) that arrived on ``channel`` at ``now``."""
         try:
             if channel == MAP:
-                message = self.receiver.receive(self.codec.open(data, sender=peer, kinds=MAP_KINDS))
+                screen = None if self.bounds is None else functools.partial(self.bounds.screen, now=now)
+                message = self.receiver.receive(self.codec.open(data, sender=peer, kinds=MAP_KINDS), screen)
             else:
                 self.sender.on_ack(self.codec.open(data, sender=peer, kinds=CONTROL_KINDS))
                 return Incoming()

@@ -10,6 +10,7 @@ from udon_mesh.consensus.factory import METHODS
 from udon_mesh.data.splits import SplitConfig
 from udon_mesh.errors import ConfigError
 from udon_mesh.evaluation.evaluate import EvalConfig
+from udon_mesh.exchange.bounds import BoundsConfig
 
 GRAPHS = ("complete", "ring", "line", "edges")
 SCHEDULES = ("asynchronous", "synchronous")  # what rounds at the same simulated time do (simulator.py)
@@ -54,7 +55,8 @@ class SimConfig:
     split: SplitConfig = field(default_factory=SplitConfig)  # how the trajectory is divided among agents
     seed: int = 0  # one seed for the links, ray sampling and the common initial map
     quantize: str = "lattice"  # map values on the wire: lattice, fp16 or none (exact float32; CodecConfig.quantize)
-    team_key: str = "udon-sim-team-key-0123456789abcdef"  # HMAC key of the simulated team (>= 16 bytes)
+    team_key: str = "udon-sim-team-key-0123456789abcdef"  # the simulated team's key (shared mode, >= 16 bytes)
+    bounds: BoundsConfig = field(default_factory=BoundsConfig)  # what a received map may claim (as the daemons)
     consensus_distance_every: int = 10  # rounds between consensus-distance samples (0: never)
     consensus: ConsensusConfig = field(default_factory=lambda: ConsensusConfig(silent_edges="drop"))  # the updates
     map: MapConfig = field(default_factory=MapConfig)  # every agent's map and its training

@@ -28,6 +28,7 @@ from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.errors import ConfigError
 from udon_mesh.data.splits import agent_frames
 from udon_mesh.exchange import CONTROL, MAP, Arrival, Outgoing, PeerProtocol, TeamMember
+from udon_mesh.exchange.bounds import Bounds
 from udon_mesh.exchange.budget import edge_budget
 from udon_mesh.map.decoders import Decoders, load_decoders
 from udon_mesh.optim.mapper import Mapper
@@ -99,7 +100,9 @@ class Simulator:
             codec = Codec(codec_cfg, key, i, clock=lambda: 0.0)  # deterministic bytes
             speed = cfg.speeds[i] if cfg.speeds else 1.0
             budget = functools.partial(edge_budget, cfg.map_budget, cfg.rate_bytes_per_s, 1.0 / speed)
-            protocol = PeerProtocol.for_agent(codec, initial, agent, lambda peer, b=budget: b())
+            bounds = Bounds.for_optimiser(cfg.bounds, lr=map_cfg.mapper.lr, betas=map_cfg.mapper.betas,
+                                          primal_steps=cfg.consensus.primal_steps)
+            protocol = PeerProtocol.for_agent(codec, initial, agent, lambda peer, b=budget: b(), bounds)
             if budget() is not None and budget() < protocol.smallest_message():
                 raise ConfigError(f"a map budget of {budget()} bytes (--budget, or 80 % of --rate per round) holds no "
                                   f"map message: the smallest works with {protocol.smallest_message()} bytes")

@@ -1,0 +1,119 @@
+"""Plausibility bounds: how far a peer's map message may move our replica of its map, checked before the consensus
+agent sees it (no I/O). A member holding one robot's key can then move a victim's map only as fast as an honest
+optimiser could, never with absurd values (docs/security.md).
+
+An honest map changes only by Adam steps, B (``primal_steps``) per round, and Adam moves an entry by at most
+``lr * R`` per step, ``R = max_t |m_hat_t / sqrt(v_hat_t)|`` (:func:`adam_step_ratio`; 10.5 for Co-SLAM's betas
+(0.9, 0.99)); its counters (Eq. 4) grow by at most 1 per step. So a message of version v written over a replica at
+version v0 (0: the initial map, for a new sender or a new epoch of it) may
+
+* move an entry by at most ``margin * (v - v0) * B * lr * R`` plus its coding's error (the lattice step, float16);
+  an entry beyond is **clipped** to that distance, and the version is then not acked as held, so the sender sends
+  the entry again (an honest map still converges; a forged one crawls);
+* raise a counter by at most ``(v - v0) * B`` plus the counter step (beyond: clipped), never lower it (rejected);
+
+and the whole message is **rejected** (``implausible``) when a value has |theta| > ``theta_limit`` or its version runs
+further ahead of the sender's last accepted one than ``version_slack + rounds_per_s * seconds since``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from transport.codec import Proposal, Rejected, Screened
+
+FP16_ERROR = 2.0**-10  # relative error of a float16 value of theta - theta0 (docs/wire-format.md, twice the bound)
+
+
+@dataclass(frozen=True)
+class BoundsConfig:
+    """``[bounds]`` of agents.toml (and SimConfig.bounds): what a received map may claim. The defaults never touch an
+    honest run (measured: docs/security.md)."""
+
+    theta_limit: float = 100.0  # |theta| of a received entry beyond this rejects the message (honest maps: < 5)
+    margin: float = 2.0  # times the optimiser's bound on an entry's change per round (Adam's R * lr * B)
+    version_slack: int = 256  # a map version may run this many rounds ahead of the sender's last accepted one ...
+    rounds_per_s: float = 100.0  # ... plus this many per second since that one arrived (driver clock)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.theta_limit) and self.theta_limit > 0):
+            raise ValueError(f"theta_limit must be a finite number > 0, got {self.theta_limit}")
+        if not (math.isfinite(self.margin) and self.margin >= 1.0):
+            raise ValueError(f"margin must be a finite number >= 1 (1: Adam's exact bound), got {self.margin}")
+        if isinstance(self.version_slack, bool) or not 1 <= self.version_slack <= 2**40:
+            raise ValueError(f"version_slack must be an integer in [1, 2**40], got {self.version_slack}")
+        if not (math.isfinite(self.rounds_per_s) and self.rounds_per_s > 0):
+            raise ValueError(f"rounds_per_s must be a finite number > 0, got {self.rounds_per_s}")
+
+
+def adam_step_ratio(beta1: float, beta2: float, steps: int = 100_000) -> float:
+    """The largest |m_hat / sqrt(v_hat)| Adam can produce (its step over lr), for any gradients.
+
+    For the uncorrected moments |m_t| <= (1 - b1) sum_k b1^k |g_(t-k)| and v_t >= (1 - b2) b2^k g_(t-k)^2 for each k,
+    so |m_t| / sqrt(v_t) <= (1 - b1) / sqrt(1 - b2) * sum_k (b1 / sqrt(b2))^k; bias correction multiplies by
+    sqrt(1 - b2^t) / (1 - b1^t), at most its largest value over t. Infinite when b1 >= sqrt(b2)."""
+    q = beta1 / math.sqrt(beta2)
+    if q >= 1.0:
+        return math.inf
+    t = np.arange(1, steps + 1, dtype=np.float64)
+    correction = float(np.max(np.sqrt(1.0 - beta2**t) / (1.0 - beta1**t)))
+    return (1.0 - beta1) / math.sqrt(1.0 - beta2) / (1.0 - q) * max(correction, 1.0)
+
+
+class Bounds:
+    """The screen one member's receiver applies to every map message (``MapReceiver.receive(env, screen)``).
+
+    ``step``: the largest honest change of an entry per round of the sender (margin * B * lr * R); ``counts``: the
+    largest honest counter growth per round (B). Keeps the version and driver time of each sender's last accepted
+    message (one entry per authenticated sender)."""
+
+    def __init__(self, cfg: BoundsConfig, *, step: float, counts: int):
+        self.cfg, self.step, self.counts = cfg, float(step), int(counts)
+        self._last: dict[int, tuple[int, float]] = {}  # sender -> (version, driver time) of its last accepted map
+
+    @classmethod
+    def for_optimiser(cls, cfg: BoundsConfig, *, lr: float, betas: tuple[float, float], primal_steps: int) -> Bounds:
+        """The bounds of a team whose maps are trained by Adam(lr, betas) with ``primal_steps`` steps per round."""
+        return cls(cfg, step=cfg.margin * primal_steps * lr * adam_step_ratio(*betas), counts=primal_steps)
+
+    def screen(self, p: Proposal, now: float) -> Screened:
+        """The values ``p`` may write: clipped to the bounds, or :class:`Rejected` (``implausible``)."""
+        cfg = self.cfg
+        last = self._last.get(p.sender)
+        if last is not None:
+            allowed = last[0] + cfg.version_slack + cfg.rounds_per_s * max(0.0, now - last[1])
+            if p.version > allowed:
+                raise Rejected("implausible", f"agent {p.sender}'s map version {p.version} runs ahead of its last "
+                                              f"one ({last[0]}) by more than {allowed - last[0]:.0f} rounds")
+        if p.idx.size and float(np.abs(p.theta).max()) > cfg.theta_limit:
+            raise Rejected("implausible", f"|theta| up to {float(np.abs(p.theta).max()):.3g} > theta_limit "
+                                          f"{cfg.theta_limit:g}")
+        if p.idx.size and (int(p.counters.min()) < 0 or bool((p.counters < p.old_counters).any())):
+            raise Rejected("implausible", "a counter below zero or below the one we hold (counters only grow)")
+        rounds = max(p.version - p.old_version, 1)
+        theta, exact_t = self._clip_theta(p, rounds)
+        cstep = int(p.body.get("counter_step", 1))
+        top = np.minimum(p.old_counters.astype(np.int64) + rounds * self.counts + cstep, 2**31 - 1)
+        exact_c = bool((p.counters <= top).all())
+        counters = p.counters if exact_c else np.minimum(p.counters, top).astype(np.int32)
+        self._last[p.sender] = (p.version, now)
+        return Screened(theta, counters, exact_t and exact_c)
+
+    def _clip_theta(self, p: Proposal, rounds: int) -> tuple[np.ndarray, bool]:
+        """theta moved by at most ``rounds * step`` plus the coding's error from what we hold; exact or not."""
+        if not math.isfinite(self.step):
+            return p.theta, True
+        coding = p.body.get("values")
+        error = float(p.body["step"]) if coding == "lat" else 0.0
+        distance = rounds * self.step + error + 1e-6  # scalar
+        delta = p.theta.astype(np.float64) - p.old_theta
+        if coding == "f16d":
+            allowed = distance + FP16_ERROR * (np.abs(p.theta) + np.abs(p.old_theta))  # [K]
+        else:
+            allowed = distance
+        if bool((np.abs(delta) <= allowed).all()):
+            return p.theta, True
+        return (p.old_theta + np.clip(delta, -allowed, allowed)).astype(np.float32), False
