@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from procs.quick_team import N_AGENTS, train_checkpoints, write_team
 from typer.testing import CliRunner
 
 from udon_mesh.agent.checkpoint import checkpoint_path
@@ -26,12 +27,10 @@ from udon_mesh.collect.collector import Collector, TeamView, observer_transport
 from udon_mesh.collect.sources import AgentMap, LiveSource, StatusBook
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import FrameSubset
-from udon_mesh.evaluation.evaluate import EvalConfig
 from udon_mesh.demo import DATASET
+from udon_mesh.evaluation.evaluate import EvalConfig
 from udon_mesh.optim.mapper import Mapper
 from udon_mesh.processes import Team
-
-from procs.quick_team import N_AGENTS, train_checkpoints, write_team
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -141,7 +140,7 @@ def test_dataset_without_ground_truth_skips_metrics_and_says_so(tmp_path):
     maps = [AgentMap(i, 5, 5, 1, mapper.theta.detach().clone(), mapper.counters.clone(), "test", time.time())
             for i in range(N_AGENTS)]
     collector = Collector(TeamView.from_team_config(team), NoGroundTruth(ds, range(len(ds)), name="no-gt"),
-                          tmp_path / "out", EvalConfig(mesh_voxel=0.1))
+                          tmp_path / "out", EvalConfig(protocol="fast", mesh_voxel=0.1))
     result = collector.write(maps, source="test")
     assert result.rows == {} and result.metrics["has_ground_truth"] is False and result.metrics["fused"] is None
     assert any("no ground-truth mesh: metrics skipped" in n for n in result.notes)

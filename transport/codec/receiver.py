@@ -18,7 +18,15 @@ import torch
 from transport.codec.envelope import MAP_KINDS, MAX_HELD, MAX_VERSION, Codec, Envelope
 from transport.codec.errors import Rejected
 from transport.codec.maps import (
-    COUNTER_CODINGS, LATTICE_FIELDS, PAYLOAD_KEYS, VALUE_DTYPES, EntryCoding, MapEnd, entry_bytes, flat, unpack,
+    COUNTER_CODINGS,
+    LATTICE_FIELDS,
+    PAYLOAD_KEYS,
+    VALUE_DTYPES,
+    EntryCoding,
+    MapEnd,
+    entry_bytes,
+    flat,
+    unpack,
 )
 from transport.messages import MapMessage
 from udon_common.errors import CheckpointError
@@ -157,8 +165,9 @@ class MapReceiver(MapEnd):
     def load_state_dict(self, state: dict, *, same_life: bool = True) -> None:
         """Restore what ``state_dict`` saved. ``same_life``: keep the saved life (a clean stop: we hold all we
         acked); else a new one, and no replicas (we may lack entries we acked: the senders start afresh)."""
+        # an implausible version (saved before the bound existed) must not outlive a restart: start afresh
         if not same_life or any(not 0 <= int(d["version"]) <= MAX_VERSION for d in state["replicas"].values()):
-            self._replicas = {}  # (an implausible version, from before the bound, must not outlive a restart)
+            self._replicas, self.life = {}, secrets.randbits(62) + 1
             return
         replicas = {}
         for s, d in state["replicas"].items():
@@ -182,7 +191,8 @@ class MapReceiver(MapEnd):
             raise Rejected("bad_payload", "epoch and nnz must be integers in [0, 2**63)")
         if not isinstance(b["init"], bytes) or not isinstance(b["zstd"], bytes):
             raise Rejected("bad_payload", "init and zstd must be binary")
-        if b["shape"] != list(self._shape):
+        shape = b["shape"]
+        if not isinstance(shape, list) or any(type(n) is not int for n in shape) or shape != list(self._shape):
             raise Rejected("bad_shape", f"map shape {b['shape']!r}; ours is {list(self._shape)}")
         if b["init"] != self._init:
             raise Rejected("wrong_initial", "the sender's initial map differs; check the team seed and grid config")

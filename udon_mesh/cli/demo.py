@@ -15,7 +15,6 @@ from udon_mesh.consensus.factory import METHODS
 from udon_mesh.demo import EXIT_OK, PROFILES, DemoConfig, run_demo
 from udon_mesh.evaluation.tables import metrics_rich_table
 
-
 DEMO_OPTIONS = ConfigOptions(DemoConfig, {
     "n_agents": Opt("--agents", "-n"),
     "success_rate": Opt("--success-rate", "-s"),
@@ -50,7 +49,8 @@ def demo_command(
         c = result.collected
         if c.rows:
             console.print(metrics_rich_table(c.rows, name_header="Map", title=f"udon demo: {agents} agents, {method}, "
-                                             f"{100 * success_rate:g}% success, {cfg.mapping_s:g} s"))
+                                             f"{100 * success_rate:g}% success, {cfg.mapping_s:g} s",
+                                             protocol=c.metrics["protocol"]))
         for note in c.notes:
             eprint(f"note: {note}")
         console.print("meshes: " + ", ".join(str(p) for p in c.meshes.values()))

@@ -7,8 +7,15 @@ from pathlib import Path
 import typer
 
 from transport.codec import Roster
-from transport.codec.identity import OPERATOR_FILE, ROSTER_FILE, TEAM_KEY_FILE, add_agents, agent_key_file, \
-    init_folder, revoke_agents
+from transport.codec.identity import (
+    OPERATOR_FILE,
+    ROSTER_FILE,
+    TEAM_KEY_FILE,
+    add_agents,
+    agent_key_file,
+    init_folder,
+    revoke_agents,
+)
 from transport.config import load_transport_config
 from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
 

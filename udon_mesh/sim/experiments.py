@@ -11,9 +11,9 @@ Results go to ``out/<experiment>/``: results.json (every run's metrics), table.m
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Callable
 
 from udon_mesh.config import MapConfig
 from udon_mesh.consensus.config import ConsensusConfig
@@ -21,6 +21,7 @@ from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.errors import UdonError
 from udon_mesh.evaluation.evaluate import EvalConfig
 from udon_mesh.evaluation.plots import bar_charts_all_metrics, plot_losses, plot_rate_quality
+from udon_mesh.evaluation.protocols import protocol_caption
 from udon_mesh.evaluation.tables import mean_std, metrics_markdown
 from udon_mesh.sim.config import SimConfig
 from udon_mesh.sim.run import simulate
@@ -44,20 +45,22 @@ class Profile:
     log2_table_size: int
     extra_rounds: int
     trials: int
-    mesh_voxel: float
+    mesh_voxel: float | None  # None: the protocol's
     n_samples: int
     silent_edges: str = "drop"  # UDON's ConsensusConfig.silent_edges (the paper: drop)
     schedule: str = SimConfig.schedule  # the authors' driver: synchronous rounds
     symmetric_links: bool = SimConfig.symmetric_links  # the authors' driver: one success draw per undirected edge
+    protocol: str = "coslam"  # evaluation protocol (docs/evaluation.md); quick: fast, labelled in its tables
 
 
 PROFILES = {
     # checks the machinery in seconds (tests, CI): tiny scene, tiny grid, few steps; not a quality result
-    "quick": Profile("quick", {"n_frames": 24, "width": 48, "height": 36}, 96, 2, 12, 0, 1, 0.1, 20_000),
+    "quick": Profile("quick", {"n_frames": 24, "width": 48, "height": 36}, 96, 2, 12, 0, 1, 0.1, 20_000,
+                     protocol="fast"),
     # what fits a 2-core CPU: the default scene, a smaller batch and B
-    "cpu": Profile("cpu", {}, 512, 5, 16, 0, 3, 0.04, 200_000),
+    "cpu": Profile("cpu", {}, 512, 5, 16, 0, 3, None, 200_000),
     # the paper's settings on the default scene (B = 10, 2048 rays): hours on 2 cores
-    "paper": Profile("paper", {}, 2048, 10, 16, 0, 3, 0.04, 200_000),
+    "paper": Profile("paper", {}, 2048, 10, 16, 0, 3, None, 200_000),
 }
 
 
@@ -73,7 +76,7 @@ def base_config(profile: Profile, method: str, n_agents: int, success: float, se
         extra_rounds=profile.extra_rounds + extra_rounds, map_budget=budget, quantize=quantize,
         schedule=profile.schedule, symmetric_links=profile.symmetric_links,
         consensus=ConsensusConfig(primal_steps=profile.primal_steps, silent_edges=profile.silent_edges), map=map_cfg,
-        eval=EvalConfig(mesh_voxel=profile.mesh_voxel, n_samples=profile.n_samples),
+        eval=EvalConfig(protocol=profile.protocol, mesh_voxel=profile.mesh_voxel, n_samples=profile.n_samples),
     )
 
 
@@ -84,8 +87,10 @@ def equal_rounds_extra(n_frames: int, n_agents: int) -> int:
     return max(0, -(-n_frames // REFERENCE_TEAM) - n_frames // n_agents)
 
 
-def plan(experiment: str, profile: Profile, methods: tuple[str, ...] | None = None) -> list[dict]:
-    """The runs of ``experiment``: dicts with group, method, n_agents, success, seed."""
+def plan(experiment: str, profile: Profile, methods: tuple[str, ...] | None = None,
+         budgets: tuple[int | None, ...] = BUDGETS, rates: tuple[float, ...] | None = None) -> list[dict]:
+    """The runs of ``experiment``: dicts with group, method, n_agents, success, seed (bandwidth: and budget).
+    ``rates``: the success rates of ``rates`` and ``bandwidth`` (default: the paper's / 5 % and 1 %)."""
     trials = range(profile.trials)
     if experiment == "table1":
         ms = methods or (*BASELINES, "centralized")
@@ -93,7 +98,7 @@ def plan(experiment: str, profile: Profile, methods: tuple[str, ...] | None = No
     if experiment == "rates":
         ms = methods or BASELINES
         return [dict(group=f"{r:.0%}", method=m, n_agents=3, success=r, seed=s)
-                for r in (0.2, 0.1, 0.05, 0.01) for m in ms for s in trials]
+                for r in rates or (0.2, 0.1, 0.05, 0.01) for m in ms for s in trials]
     if experiment == "agents":
         ms = methods or ("macim", "udon")
         return [dict(group=f"{n} agents", method=m, n_agents=n, success=0.05, seed=s)
@@ -102,17 +107,18 @@ def plan(experiment: str, profile: Profile, methods: tuple[str, ...] | None = No
         ms = methods or ("cadmm", "ramen", "udon")
         return [dict(group="1%", method=m, n_agents=3, success=0.01, seed=0) for m in ms]
     if experiment == "bandwidth":
-        return bandwidth_plan(methods or ("udon", "macim"), trials)
+        return bandwidth_plan(methods or ("udon", "macim"), trials, budgets, rates or (0.05, 0.01))
     raise UdonError(f"unknown experiment {experiment!r}; choose one of: {', '.join(EXPERIMENTS)}")
 
 
-def bandwidth_plan(methods: tuple[str, ...], trials: range) -> list[dict]:
-    """Every method at every budget, at 5 % and 1 % success; references: no communication and exact-float32 UDON
-    without a budget (the paper's message)."""
+def bandwidth_plan(methods: tuple[str, ...], trials: range, budgets: tuple[int | None, ...],
+                   rates: tuple[float, ...]) -> list[dict]:
+    """Every method at every budget and success rate; references: no communication and exact-float32 UDON without
+    a budget (the paper's message)."""
     runs = []
-    for rate in (0.05, 0.01):
+    for rate in rates:
         for s in trials:
-            for b in BUDGETS:
+            for b in budgets:
                 runs += [dict(group=f"{rate:.0%} {_size(b)}", method=m, n_agents=3, success=rate, seed=s, budget=b)
                          for m in methods]
             runs.append(dict(group=f"{rate:.0%} none", method="none", n_agents=3, success=rate, seed=s))
@@ -148,7 +154,7 @@ def finished_run(run_dir: Path, stamp: dict) -> dict | None:
 def run_experiment(
     experiment: str, profile: Profile, dataset: RGBDDataset, out: Path,
     methods: tuple[str, ...] | None = None, on_run: Callable[[int, int, dict], None] | None = None,
-    resume: bool = False,
+    resume: bool = False, budgets: tuple[int | None, ...] = BUDGETS, rates: tuple[float, ...] | None = None,
 ) -> dict:
     """Run every planned simulation, then write results.json, table.md and plots into ``out/experiment``.
 
@@ -156,7 +162,7 @@ def run_experiment(
     (``STAMP_FILE``) is taken as it is instead of simulated again: the simulator is deterministic for a config,
     so this only saves time; it cannot tell whether the code changed since (delete the folder then).
     """
-    runs = plan(experiment, profile, methods)
+    runs = plan(experiment, profile, methods, budgets, rates)
     folder = out / experiment
     folder.mkdir(parents=True, exist_ok=True)
     results = []
@@ -181,7 +187,7 @@ def run_experiment(
     if experiment == "bandwidth":
         doc["rows"] = bandwidth_rows(results)
     (folder / "results.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
-    write_tables_and_plots(experiment, folder, summary, results)
+    write_tables_and_plots(experiment, folder, summary, results, profile.protocol)
     return summary
 
 
@@ -193,14 +199,14 @@ def bandwidth_rows(results: list[dict]) -> list[dict]:
 
 
 def summarize(experiment: str, profile: Profile, results: list[dict]) -> dict:
-    """(group, method) -> mean/std over trials of each agent-mean metric, plus communication totals."""
+    """(group, method) -> mean and pooled std over every agent of every trial (the paper's ±), plus
+    communication totals."""
     cells: dict[str, dict] = {}
     for key in sorted({(r["group"], r["method"]) for r in results}, key=str):
-        rows = [r["metrics"]["mean"] for r in results if (r["group"], r["method"]) == key]
-        stats = mean_std(rows, METRICS)
         ms = [r["metrics"] for r in results if (r["group"], r["method"]) == key]
+        stats = mean_std([a for m in ms for a in m["per_agent"]], METRICS)
         cells[f"{key[0]}|{key[1]}"] = {
-            "group": key[0], "method": key[1], "trials": len(rows),
+            "group": key[0], "method": key[1], "trials": len(ms), "maps": sum(len(m["per_agent"]) for m in ms),
             **{k: {"mean": stats[k].mean, "std": stats[k].std} for k in METRICS},
             "bytes_sent": sum(m["bytes_sent"] for m in ms) / len(ms),
             "messages_delivered": sum(m["messages_delivered"] for m in ms) / len(ms),
@@ -210,7 +216,7 @@ def summarize(experiment: str, profile: Profile, results: list[dict]) -> dict:
     return cells
 
 
-def write_bandwidth(folder: Path, summary: dict) -> None:
+def write_bandwidth(folder: Path, summary: dict, protocol: str) -> None:
     """bandwidth.png: mean completion against bytes per delivered message, per method and success rate; the
     references (no communication, exact-float32 UDON) as dashed lines; and a bytes column in table.md."""
     series: dict[str, list[tuple[float, float]]] = {}
@@ -222,13 +228,15 @@ def write_bandwidth(folder: Path, summary: dict) -> None:
             refs[f"{'no communication' if what == 'none' else 'UDON exact fp32, unlimited'} @ {rate}"] = value
         else:
             series.setdefault(f"{c['method']} @ {rate}", []).append((c["bytes_per_delivered_message"], value))
-    plot_rate_quality(series, refs, folder / "bandwidth.png", title="Completion against bytes per message")
+    plot_rate_quality(series, refs, folder / "bandwidth.png",
+                      title=f"Completion against bytes per message ({protocol} protocol)")
     lines = ["", "## bytes per delivered message", "", "| group | method | bytes | mean completion | fused completion |",
              "| --- | --- | ---: | ---: | ---: |"]
     for c in summary.values():
         b, m, f = c["bytes_per_delivered_message"], c["completion_ratio"]["mean"], c["fused_completion"]
         lines.append(f"| {c['group']} | {c['method']} | {'-' if b is None else f'{b:,.0f}'} | "
                      f"{'-' if m is None else f'{m:.2f}'} | {'-' if f is None else f'{f:.2f}'} |")
+    lines += ["", protocol_caption(protocol)]
     with open(folder / "table.md", "a") as out:
         out.write("\n".join(lines) + "\n")
 
@@ -238,21 +246,22 @@ def _mean(values: list) -> float | None:
     return sum(values) / len(values) if values else None
 
 
-def write_tables_and_plots(experiment: str, folder: Path, summary: dict, results: list[dict]) -> None:
+def write_tables_and_plots(experiment: str, folder: Path, summary: dict, results: list[dict], protocol: str) -> None:
     groups = list(dict.fromkeys(c["group"] for c in summary.values()))
     methods = list(dict.fromkeys(c["method"] for c in summary.values()))
     lines = [f"# udon bench {experiment}", ""]
     for g in groups:
         rows = {c["method"]: {k: (c[k]["mean"], c[k]["std"]) if c[k]["mean"] is not None else None for k in METRICS}
                 for c in summary.values() if c["group"] == g}
-        lines += [f"## {g}", "", metrics_markdown(rows), ""]
+        lines += [f"## {g}", "", metrics_markdown(rows, protocol=protocol), ""]
     (folder / "table.md").write_text("\n".join(lines))
     if experiment in ("rates", "agents", "table1"):
         values = {(c["group"], c["method"]): {k: (c[k]["mean"], c[k]["std"]) if c[k]["mean"] is not None else None
                                               for k in METRICS} for c in summary.values()}
-        bar_charts_all_metrics(groups, methods, values, folder / "bars.png", title=f"udon bench {experiment}")
+        bar_charts_all_metrics(groups, methods, values, folder / "bars.png",
+                               title=f"udon bench {experiment} ({protocol} protocol)")
     if experiment == "bandwidth":
-        write_bandwidth(folder, summary)
+        write_bandwidth(folder, summary, protocol)
     if experiment == "losses":
         import csv
 
