@@ -1,0 +1,91 @@
+"""Plausibility bounds of received maps (udon_mesh/exchange/bounds.py, docs/security.md): what a member holding one
+robot's key can make a victim's replica of its map do."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+import torch
+from codec_cases import KEY, body, frame, initial, rejected
+from wire_doc import peek
+
+from transport.codec import MAP_KINDS, Codec, CodecConfig, MapReceiver
+from udon_mesh.exchange.bounds import Bounds, BoundsConfig, adam_step_ratio
+
+pytestmark = pytest.mark.timeout(60)
+STEP = 0.01  # the largest honest change of an entry per round in these tests
+IDX = (1, 2, 6)
+
+
+def test_adams_step_ratio_bounds_every_step_adam_takes():
+    ratio = adam_step_ratio(0.9, 0.99)
+    assert 10.0 < ratio < 11.0 and adam_step_ratio(0.9, 0.999) > ratio and adam_step_ratio(0.99, 0.9) == np.inf
+    torch.manual_seed(0)
+    worst = 0.0
+    for scale in ("normal", "spikes", "sign"):  # gradients built to push |m / sqrt(v)| up
+        p = torch.zeros(256, requires_grad=True)
+        opt = torch.optim.Adam([p], lr=1e-3, betas=(0.9, 0.99), eps=0.0)
+        for t in range(300):
+            g = {"normal": torch.randn(256), "spikes": torch.randn(256) * (1e3 if t % 50 == 0 else 1e-3),
+                 "sign": torch.full((256,), 1e-6 if t > 3 else 1e3)}[scale]
+            before = p.detach().clone()
+            p.grad = g
+            opt.step()
+            worst = max(worst, float((p.detach() - before).abs().max()) / 1e-3)
+    assert 1.0 < worst <= ratio * (1 + 1e-5), (worst, ratio)
+
+
+def screened(cfg: BoundsConfig = BoundsConfig()):
+    """A receiver of agent 1's map (agent 2) and the screen its protocol passes, at a driver time."""
+    codec = Codec(CodecConfig(), KEY, 2)
+    r, bounds = MapReceiver(codec, initial()), Bounds(cfg, step=STEP, counts=2)
+
+    def receive(data: bytes, now: float = 0.0):
+        return r.receive(codec.open(data, sender=1, kinds=MAP_KINDS), functools.partial(bounds.screen, now=now))
+
+    return r, receive
+
+
+def test_absurd_values_and_falling_counters_are_rejected_and_change_nothing():
+    r, receive = screened()
+    receive(frame(body(values=(0.001, -0.001, 0.002), counters=(1, 1, 1)), version=1))
+    before = r.replica(1)
+    for values in ((1e10, 0, 0), (0, -1e30, 0), (0, 0, 101.0)):  # |theta| > theta_limit 100
+        rejected("implausible", receive, frame(body(values=values), version=2))
+    rejected("implausible", receive, frame(body(values=(0.001, -0.001, 0.002), counters=(0, 1, 1)), version=2))
+    rejected("implausible", receive, frame(body(counters=(-5, 1, 1)), version=2))
+    after = r.replica(1)
+    assert torch.equal(after.theta, before.theta) and after.version == before.version == 1
+
+
+def test_a_large_move_is_clipped_to_the_bound_and_not_acked_as_held():
+    r, receive = screened()
+    msg = receive(frame(body(values=(50.0, -50.0, 0.004), counters=(90, 1, 1)), version=3))  # 3 rounds
+    theta, counters = msg.theta.reshape(-1), msg.counters.reshape(-1)
+    theta0 = initial().theta.reshape(-1)
+    moved = (theta[list(IDX)] - theta0[list(IDX)]).abs()
+    assert torch.all(moved[:2] <= 3 * STEP + 1e-5) and theta[6] == pytest.approx(0.004, abs=1e-7)  # within: as is
+    assert counters[1] == 3 * 2 + 1  # grown by at most B per round plus the counter step
+    assert 3 not in peek(r.ack_for(1))["body"]["held"]  # so the sender sends those entries again
+    honest = receive(frame(body(values=(0.02, -0.02, 0.004), counters=(9, 1, 1)), version=4))
+    assert honest.theta.reshape(-1)[1] == pytest.approx(0.02, abs=1e-6)
+
+
+def test_versions_may_run_ahead_only_by_the_slack_and_the_elapsed_rounds():
+    cfg = BoundsConfig(version_slack=10, rounds_per_s=5.0)
+    r, receive = screened(cfg)
+    receive(frame(body(), version=100), now=0.0)  # a first message may start anywhere below 2^40
+    rejected("implausible", receive, frame(body(), version=111), now=0.0)
+    assert receive(frame(body(), version=110), now=0.0).version == 110
+    rejected("implausible", receive, frame(body(), version=2**40), now=1.0)  # stale forever otherwise
+    assert receive(frame(body(), version=110 + 10 + 50), now=10.0).version == 170  # 10 s: 50 rounds more
+    rejected("implausible", receive, frame(body(), version=2**40 + 1), now=1e9)  # the codec's own bound
+
+
+def test_bounds_config_is_checked():
+    for bad in (dict(theta_limit=0.0), dict(theta_limit=float("inf")), dict(margin=0.5), dict(version_slack=0),
+                dict(rounds_per_s=float("nan"))):
+        with pytest.raises(ValueError):
+            BoundsConfig(**bad)
