@@ -74,9 +74,11 @@ def test_the_gate_drops_bad_samples_by_length_seal_and_sender_before_queuing():
     seal = TeamSeal(KEY)
     cfg = TransportConfig(team=TEAM, listen=(endpoint(port),))
     bus = ZenohBus(cfg, 0, seal=seal, limits=(MAP_LIMIT, CONTROL_LIMIT), senders=frozenset({1, 2})).open()
-    outsider = Outsider(port)
+    stranger = Outsider(port, agent=9)  # a token of an id outside the team: never a peer (no maps sent to it)
+    outsider = Outsider(port, agent=1)  # anyone can declare a member's token, though
     try:
-        wait_until(lambda: 9 in bus.peers(), 20, "the outsider's liveliness", bus.wait)
+        wait_until(lambda: 1 in bus.peers() and bus.unknown_tokens, 20, "the outsiders' liveliness", bus.wait)
+        assert bus.peers() == {1} and bus.unknown_tokens == 1
         genuine = seal.seal(keys.map_msg(TEAM, 0, 2), b"genuine map of 2")
         outsider.put(keys.map_msg(TEAM, 0, 2), genuine)  # (a member would send this; the seal is what counts)
         sent = {
@@ -115,6 +117,7 @@ def test_the_gate_drops_bad_samples_by_length_seal_and_sender_before_queuing():
         assert log.count() == sum(want.values()), log.as_dict()
     finally:
         outsider.close()
+        stranger.close()
         bus.close()
 
 

@@ -169,7 +169,9 @@ def test_a_policy_change_an_agent_missed_reaches_it_through_the_refresh(monkeypa
         assert n2.table.version == 0
         newer = LinkTable(version=7)
         newer.drop(1, 2)
-        n1._adopt(newer)  # served on policy/1 from now on; published nowhere
+        operator = Codec(CodecConfig(team=TEAM), KEY.encode(), keys.OPERATOR_ID)
+        n1._on_table(operator.encode_control("link_table", {"edges": newer.edges()}, version=7), keys.OPERATOR_ID)
+        assert n1.table.version == 7  # served on policy/1 from now on; published nowhere
         wait_until(lambda: n2.table.version == 7, 10, "node 2 to adopt version 7", n2.poll)
         assert not n2.table.policy(1, 2).up and n2.status_body(0)["policy_version"] == 7
 

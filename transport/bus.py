@@ -110,6 +110,7 @@ class ZenohBus:
         self.malformed = 0  # samples whose key is not in the layout
         self.rejections = RejectionLog()  # samples the gate dropped, per (key's sender, reason); under _cond
         self.queries_refused = 0  # queries without a valid sealed payload, not answered
+        self.unknown_tokens = 0  # liveliness tokens of ids outside ``senders``, ignored
         self._events: deque[PeerEvent] = deque(maxlen=4096)
         self._peers: set[int] = set()
         self._seq = itertools.count()
@@ -265,6 +266,10 @@ class ZenohBus:
         except keys.BadKey:
             return
         if key.sender == self.me:
+            return
+        if self._senders is not None and key.sender not in self._senders:
+            with self._cond:  # anyone can declare a token: one of an id outside the team is no peer of ours
+                self.unknown_tokens += sample.kind == zenoh.SampleKind.PUT
             return
         joined = sample.kind == zenoh.SampleKind.PUT
         with self._cond:

@@ -159,8 +159,11 @@ class LinkController:
         if "bad_tag" in refused or "truncated" in refused:
             hint = (": udon-link's team key or encryption setting differs from the agents' (use the same "
                     f"transport.keys / key_file / ${self.cfg.transport.key_env} and transport.encrypt)")
+        elif ("bad_signature" in refused or "unknown_signer" in refused) and self.cfg.transport.keys is None:
+            hint = (": udon-link's team key differs from the agents' signing keys (shared mode: set the same key, "
+                    f"transport.key_file or ${self.cfg.transport.key_env}, or use the team's folder: transport.keys)")
         elif "bad_signature" in refused or "unknown_signer" in refused:
-            hint = ": the agents do not know udon-link's operator key (use the team's key folder: transport.keys)"
+            hint = ": the agents' roster does not match udon-link's (use the same key folder: transport.keys)"
         else:
             hint = ""
         return f"; their answers were refused ({reasons}){hint}"

@@ -235,6 +235,7 @@ class Node:
             "ignored": self.ignored.as_dict(),
             "malformed_keys": self.bus.malformed,
             "queries_refused": self.bus.queries_refused,
+            "unknown_tokens": self.bus.unknown_tokens,
             "queue_overflow": {k: n for k, n in sorted(self.bus.overflow.items()) if n},
             "policy_version": self.table.version,
             "peers": sorted(self.peers()),
