@@ -89,3 +89,28 @@ def test_bounds_config_is_checked():
                 dict(rounds_per_s=float("nan"))):
         with pytest.raises(ValueError):
             BoundsConfig(**bad)
+
+
+def test_a_peer_whose_signed_messages_keep_failing_is_quarantined_for_a_while():
+    from udon_mesh.exchange import PeerProtocol
+
+    cfg = BoundsConfig(quarantine_after=3, quarantine_window_s=10.0, quarantine_s=30.0)
+    protocol = PeerProtocol(Codec(CodecConfig(), KEY, 2), initial(), bounds=Bounds(cfg, step=STEP, counts=2))
+    q = protocol.bounds.quarantine
+    good = frame(body(values=(0.001, 0.0, 0.0)), version=1)
+    for i in range(5):  # unsigned or harmless rejections never count: nobody can get agent 1 quarantined
+        assert protocol.receive(1, "map", good[:-1] + b"x", now=i).rejection.reason_code == "bad_signature"
+        assert protocol.receive(1, "map", good[:40], now=i).rejection.reason_code == "truncated"
+    assert protocol.receive(1, "map", good, now=5.0).message is not None
+    for _ in range(3):
+        assert protocol.receive(1, "map", good, now=5.0).rejection.reason_code == "replay"  # harmless
+    assert not q.holds(1, 5.0)
+    for t in (6.0, 7.0, 8.0):  # three signed, implausible messages within the window
+        assert protocol.receive(1, "map", frame(body(values=(1e9, 0, 0)), version=2), now=t).rejection is not None
+    assert q.peers(8.0) == [1]
+    late = frame(body(values=(0.002, 0.0, 0.0)), version=2)
+    assert protocol.receive(1, "map", late, now=20.0).rejection.reason_code == "quarantined"
+    assert protocol.receive(1, "map", late, now=38.5).message is not None  # 30 s later: read again
+    assert q.peers(38.5) == []
+    with pytest.raises(ValueError):
+        BoundsConfig(quarantine_s=0.0)

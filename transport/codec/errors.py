@@ -32,6 +32,7 @@ REASONS: dict[str, str] = {
     "index_order": "entry indices are not strictly increasing",
     "non_finite": "a NaN or Inf parameter value",
     "implausible": "beyond the plausibility bounds: |theta|, counters, or a version that jumps too far",
+    "quarantined": "the peer is in quarantine after repeated rejections: its messages are refused unread",
 }
 
 

@@ -273,6 +273,7 @@ class AgentDaemon:
             "entries_owed": {str(p): st.entries_owed for p, st in per_peer if st.maps_sent},
             "maps_superseded": net.superseded,
             "rejected": rejected,
+            "quarantined": self.protocol.bounds.quarantine.peers(time.monotonic()) if self.protocol.bounds else [],
             "checkpoint_round": self.checkpoint_round,
             "device": self.cfg.device,
         }

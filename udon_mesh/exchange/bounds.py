@@ -14,11 +14,17 @@ version v0 (0: the initial map, for a new sender or a new epoch of it) may
 
 and the whole message is **rejected** (``implausible``) when a value has |theta| > ``theta_limit`` or its version runs
 further ahead of the sender's last accepted one than ``version_slack + rounds_per_s * seconds since``.
+
+A peer that signed ``quarantine_after`` rejected messages within ``quarantine_window_s`` (:class:`Quarantine`) is
+quarantined for ``quarantine_s``: its messages are refused unread (``quarantined``). Only rejections of messages
+that carry the peer's valid signature count (so nobody can get another member quarantined), and replays and stale
+copies, which lossy links produce, do not.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,6 +43,9 @@ class BoundsConfig:
     margin: float = 2.0  # times the optimiser's bound on an entry's change per round (Adam's R * lr * B)
     version_slack: int = 256  # a map version may run this many rounds ahead of the sender's last accepted one ...
     rounds_per_s: float = 100.0  # ... plus this many per second since that one arrived (driver clock)
+    quarantine_after: int = 50  # signed messages of one peer rejected within quarantine_window_s (0: never) ...
+    quarantine_window_s: float = 10.0
+    quarantine_s: float = 60.0  # ... put it in quarantine this long (driver clock): its messages are refused unread
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.theta_limit) and self.theta_limit > 0):
@@ -47,6 +56,11 @@ class BoundsConfig:
             raise ValueError(f"version_slack must be an integer in [1, 2**40], got {self.version_slack}")
         if not (math.isfinite(self.rounds_per_s) and self.rounds_per_s > 0):
             raise ValueError(f"rounds_per_s must be a finite number > 0, got {self.rounds_per_s}")
+        if isinstance(self.quarantine_after, bool) or not 0 <= self.quarantine_after <= 10**6:
+            raise ValueError(f"quarantine_after must be an integer in [0, 10**6], got {self.quarantine_after}")
+        for name in ("quarantine_window_s", "quarantine_s"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"{name} must be a finite number of seconds > 0, got {getattr(self, name)}")
 
 
 def adam_step_ratio(beta1: float, beta2: float, steps: int = 100_000) -> float:
@@ -73,6 +87,7 @@ class Bounds:
     def __init__(self, cfg: BoundsConfig, *, step: float, counts: int):
         self.cfg, self.step, self.counts = cfg, float(step), int(counts)
         self._last: dict[int, tuple[int, float]] = {}  # sender -> (version, driver time) of its last accepted map
+        self.quarantine = Quarantine(cfg)
 
     @classmethod
     def for_optimiser(cls, cfg: BoundsConfig, *, lr: float, betas: tuple[float, float], primal_steps: int) -> Bounds:
@@ -117,3 +132,44 @@ class Bounds:
         if bool((np.abs(delta) <= allowed).all()):
             return p.theta, True
         return (p.old_theta + np.clip(delta, -allowed, allowed)).astype(np.float32), False
+
+
+UNSIGNED = ("oversize", "truncated", "bad_tag", "self_sender", "unknown_signer", "bad_signature")  # not the peer's
+HARMLESS = ("replay", "stale", "quarantined")  # duplicates and late copies: what a lossy link delivers
+
+
+class Quarantine:
+    """Which peers are quarantined (``BoundsConfig.quarantine_*``), on the driver's clock. Keyed by authenticated
+    senders only (rejections of unsigned messages are not counted), so its memory is bounded by the team."""
+
+    def __init__(self, cfg: BoundsConfig):
+        self.cfg = cfg
+        self._recent: dict[int, deque[float]] = {}  # peer -> driver times of its counted rejections
+        self._until: dict[int, float] = {}  # peer -> end of its quarantine
+
+    def holds(self, peer: int, now: float) -> bool:
+        """Whether ``peer`` is in quarantine at ``now``."""
+        until = self._until.get(peer)
+        if until is not None and now >= until:
+            del self._until[peer]
+            until = None
+        return until is not None
+
+    def count(self, peer: int, reason: str, now: float) -> bool:
+        """Count a rejection of ``peer``'s message; True when it puts the peer in quarantine."""
+        cfg = self.cfg
+        if cfg.quarantine_after == 0 or reason in UNSIGNED or reason in HARMLESS:
+            return False
+        recent = self._recent.setdefault(peer, deque())
+        recent.append(now)
+        while recent and recent[0] < now - cfg.quarantine_window_s:
+            recent.popleft()
+        if len(recent) < cfg.quarantine_after:
+            return False
+        recent.clear()
+        self._until[peer] = now + cfg.quarantine_s
+        return True
+
+    def peers(self, now: float) -> list[int]:
+        """The peers in quarantine at ``now``."""
+        return sorted(p for p in list(self._until) if self.holds(p, now))

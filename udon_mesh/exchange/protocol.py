@@ -125,8 +125,11 @@ class PeerProtocol:
 
     # -- 2. receive ------------------------------------------------------------------------------------------
     def receive(self, peer: int, channel: str, data: bytes, now: float) -> Incoming:
-        """Handle one message of ``peer`` (named by the transport) that arrived on ``channel`` at ``now``."""
+        """Handle one message of ``peer`` (named by the transport) that arrived on ``channel`` at ``now``; a peer
+        in quarantine (``bounds.py``) has its messages refused unread."""
         try:
+            if self.bounds is not None and self.bounds.quarantine.holds(peer, now):
+                raise Rejected("quarantined", f"agent {peer} is in quarantine after repeated rejections")
             if channel == MAP:
                 screen = None if self.bounds is None else functools.partial(self.bounds.screen, now=now)
                 message = self.receiver.receive(self.codec.open(data, sender=peer, kinds=MAP_KINDS), screen)
@@ -135,6 +138,8 @@ class PeerProtocol:
                 return Incoming()
         except Rejected as err:
             self.peer(peer).rejected += 1
+            if self.bounds is not None:
+                self.bounds.quarantine.count(peer, err.reason_code, now)
             return Incoming(rejection=err, first=self.rejections.first_time(peer, err.reason_code))
         stats = self.peer(peer)
         stats.maps_applied += 1
