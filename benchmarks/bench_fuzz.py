@@ -44,7 +44,7 @@ import torch
 import zenoh
 
 from transport import keys
-from transport.codec import REASONS, Codec, Rejected
+from transport.codec import REASONS, Codec, Rejected, TeamSeal
 from transport.config import TransportConfig
 from udon_mesh.agent.checkpoint import CheckpointMap, read_checkpoint_map
 from udon_mesh.agent.config import TeamConfig, load_team_config
@@ -61,13 +61,16 @@ TEAM = "fuzz"
 
 TEAM_SECTIONS = {
     "transport": {"team": TEAM},
-    "team": {"n_agents": 2, "method": "udon", "seed": 7},
+    # 33 members (shared mode: ids 0..32 pass the bus's gate), so that fuzzed maps can come from 32 key senders
+    "team": {"n_agents": 33, "method": "udon", "seed": 7},
     "map": {"mapper": {"rays_per_step": 64}, "grid": {"log2_table_size": 12}},
     "consensus": {"primal_steps": 2},
     "codec": {"max_message_bytes": 4194304},  # a dense snapshot of this map is ~1 MB; an oversize message 4 MiB
     "checkpoint": {"every_rounds": 0},  # only the final one
     "daemon": {"threads": 1, "status_period_s": 0.05, "log_period_s": 2.0},  # paced on the status messages
-    "datasets": {"tiny": {"kind": "synthetic-room", "n_frames": 12, "width": 48, "height": 36}},
+    "datasets": {"tiny": {"kind": "synthetic-room", "n_frames": 132, "width": 48, "height": 36}},  # 4 per agent
+    # version bounds that do not depend on the clock (the shadow has none), and no quarantine: every message is read
+    "bounds": {"rounds_per_s": 1e-9, "quarantine_after": 0},
 }
 
 
@@ -95,6 +98,7 @@ class Wire:
         self.status: dict = {}  # the newest status body of agent 0
         self._inbox: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         self._codec = Codec(team.codec, key, 900)  # reads status messages only
+        self._seal = TeamSeal(key)  # the fuzzer holds the team key: every payload passes the gate's seal check
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._declared = [
             self.session.declare_subscriber(keys.status(self.team, AGENT), self._on_status),
@@ -102,7 +106,10 @@ class Wire:
         ]
 
     def _on_status(self, sample: zenoh.Sample) -> None:
-        self._inbox.put(sample.payload.to_bytes())
+        try:
+            self._inbox.put(self._seal.open(str(sample.key_expr), sample.payload.to_bytes()))
+        except Rejected:
+            pass
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         (self.alive.set if sample.kind == zenoh.SampleKind.PUT else self.alive.clear)()
@@ -112,7 +119,7 @@ class Wire:
         if pub is None:  # reliable and BLOCK, as the agents' own map publishers: nothing is lost on our side
             pub = self._pubs[msg.key] = self.session.declare_publisher(
                 msg.key, reliability=zenoh.Reliability.RELIABLE, congestion_control=zenoh.CongestionControl.BLOCK)
-        pub.put(msg.payload)
+        pub.put(self._seal.seal(msg.key, msg.payload))
 
     def poll(self, timeout: float) -> None:
         """Wait up to ``timeout`` seconds for status messages; keep the newest."""
@@ -196,10 +203,12 @@ def fuzz_agent(wire: Wire, forger: Forger, agent: AgentProcess, cfg: FuzzConfig)
         if agent.proc.poll() is not None or time.monotonic() > deadline:
             raise RuntimeError(f"the fuzzed agent did not come up (exit {agent.proc.poll()}):\n{agent.tail()}")
         wire.poll(0.2)
-    for msg in (primers := forger.make_primers()):
-        wire.send(msg)
     expected: Counter = Counter()  # (peer, reason) the agent must count
     ignored, labels, channels = Counter(), Counter(), Counter()  # (peer, reason) of old link tables
+    for msg in (primers := forger.make_primers()):
+        wire.send(msg)
+        if msg.outcome.startswith("ignored:"):  # the link-table primer: the agent's own table again
+            ignored[(msg.peer, msg.outcome.split(":", 1)[1])] += 1
     malformed = 0  # probes on keys outside the layout
     sent, batches, stalls, stopped_early = 0, 0, [], False
     began, first_round = time.monotonic(), wire.status["round"]
@@ -229,6 +238,7 @@ def fuzz_agent(wire: Wire, forger: Forger, agent: AgentProcess, cfg: FuzzConfig)
             break
     return {"sent": sent, "expected": expected, "ignored": ignored, "malformed": malformed, "labels": labels, "channels": channels,
             "batches": batches, "stalls": stalls, "stopped_early": stopped_early, "primers": len(primers),
+            "primers_ignored": sum(m.outcome.startswith("ignored:") for m in primers),
             "fuzz_s": time.monotonic() - began, "agent_rounds": (first_round, wire.status["round"])}
 
 
@@ -292,7 +302,8 @@ def run(cfg: FuzzConfig) -> dict:
         "ignored": sum(ignored.values()),
         "malformed_keys": malformed,
         "dropped_by_queue": dropped,
-        "every_message_accounted": rejected + sum(ignored.values()) + malformed + dropped == stats["sent"],
+        "every_message_accounted": (rejected + sum(ignored.values()) + malformed + dropped
+                                    == stats["sent"] + stats["primers_ignored"]),
         "counted_as_expected": counted == stats["expected"],
         "ignored_as_expected": ignored == stats["ignored"],
         "malformed_as_expected": malformed == stats["malformed"],

@@ -50,12 +50,12 @@ def frame(env: dict, key: bytes, signer: int | None = None, team: str = "udon") 
     return sign(msgpack.packb(env, use_bin_type=True), key, who, team)
 
 
-def resign(data: bytes, mutate, key: bytes, signer: int | None = None) -> bytes:
-    """``data`` with its envelope changed by ``mutate(env)`` and signed again (by ``signer``, default the changed
-    envelope's sender), as a holder of the team key could in shared mode."""
+def resign(data: bytes, mutate, key: bytes, signer: int | None = None, team: str = "udon") -> bytes:
+    """``data`` with its envelope changed by ``mutate(env)`` and signed again (by ``signer`` of ``team``, default
+    the changed envelope's sender), as a holder of the team key could in shared mode."""
     env = msgpack.unpackb(data[:-TAG], raw=False)
     mutate(env)
-    return frame(env, key, signer)
+    return frame(env, key, signer, team)
 
 
 def peek(data: bytes) -> dict:

@@ -12,6 +12,7 @@ reason the agent must count it under; a message the agent would accept is never 
 
 from __future__ import annotations
 
+import copy
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -23,12 +24,11 @@ from wire_doc import TAG, VALUE_BYTES, resign, rle, sections, sign, zstd
 
 from transport import keys
 from transport.codec import Codec, MapReceiver, MapSender, Rejected
-from transport.link import LinkTable
 from transport.messages import MapMessage
-from transport.node import BENIGN
+from transport.node import decode_table
 from udon_mesh.agent.config import TeamConfig
-from udon_mesh.errors import UdonError
 from udon_mesh.exchange import PeerProtocol
+from udon_mesh.exchange.bounds import Bounds
 
 AGENT = 0  # the agent under fuzz
 OPERATOR = keys.OPERATOR_ID  # link tables are signed (and their rejections booked) as udon-link
@@ -80,18 +80,25 @@ class Shadow:
 
     def __init__(self, team: TeamConfig, key: bytes, initial: MapMessage):
         self._initial, self._codec_cfg, self._key = initial, team.codec, key
-        self.protocol = PeerProtocol(Codec(team.codec, key, AGENT), initial)  # AgentDaemon's member.protocol
+        m = team.map.mapper
+        self._bounds = Bounds.for_optimiser(team.bounds, lr=m.lr, betas=m.betas,
+                                            primal_steps=team.consensus.primal_steps)  # as AgentDaemon's
+        self.protocol = self._protocol(self._bounds)  # AgentDaemon's member.protocol
         self.node_codec = Codec(team.codec, key, AGENT)  # Node.codec
         self.table = team.links.copy()
+        self.members = frozenset(range(team.team.n_agents)) - {AGENT}  # the bus's senders (shared mode)
+
+    def _protocol(self, bounds: Bounds) -> PeerProtocol:
+        return PeerProtocol(Codec(self._codec_cfg, self._key, AGENT), self._initial, bounds=bounds)
 
     def outcome(self, channel: str, peer: int, data: bytes, *, commit: bool = False) -> str:
         """A REASONS code (rejected, counted in status ``rejections``), "ignored:<reason>" (a link table seen before,
         status ``ignored``), "malformed" (a key outside the layout, status ``malformed_keys``), "accepted" or
         "adopted" (a newer link table); the last two change nothing here unless ``commit``."""
-        saved = self.protocol.state_dict(), self.node_codec.state_dict()
+        saved = self.protocol.state_dict(), self.node_codec.state_dict(), copy.deepcopy(self.protocol.bounds)
         out = self._outcome(channel, peer, data)
         if out in SENDABLE_NOT and not commit:
-            self.protocol = PeerProtocol(Codec(self._codec_cfg, self._key, AGENT), self._initial)
+            self.protocol = self._protocol(saved[2])
             self.protocol.load_state_dict(saved[0])
             self.node_codec.load_state_dict(saved[1])
         return out
@@ -99,20 +106,24 @@ class Shadow:
     def _outcome(self, channel: str, peer: int, data: bytes) -> str:
         if channel == "badkey":
             return "malformed"  # ZenohBus.malformed, status "malformed_keys"
+        limit = self._codec_cfg.max_message_bytes if channel == "map" else self._codec_cfg.max_control_bytes
+        if len(data) > limit:  # ZenohBus's gate, by the length (the fuzzer seals everything with the team key)
+            return "oversize"
+        if channel in ("map", "ack") and peer not in self.members:
+            return "unknown_signer"
         if channel in ("map", "ack"):  # AgentDaemon: the member's protocol
             incoming = self.protocol.receive(peer, "map" if channel == "map" else "control", data, 0.0)
             if incoming.rejection is not None:
                 return incoming.rejection.reason_code
             return "accepted"
         try:  # Node._on_table
-            env = self.node_codec.decode_control(data, sender=OPERATOR, kind="link_table")
+            table, operator = decode_table(self.node_codec, data, OPERATOR, self.table.default)
         except Rejected as err:
-            return f"ignored:{err.reason_code}" if err.reason_code in BENIGN else err.reason_code  # Node.ignored
-        try:
-            table = LinkTable.from_edges(env.body["edges"], default=self.table.default, version=env.version)
-        except UdonError:  # as Node: booked bad_body, though the codec already took its seq
-            return "bad_body"
-        return "adopted" if table.newer_than(self.table) else "accepted"
+            return err.reason_code
+        if operator and table.newer_than(self.table):
+            return "adopted"
+        same = (table.version, table.digest()) == (self.table.version, self.table.digest())
+        return "ignored:replay" if same else "ignored:stale"  # Node.ignored
 
 
 # -- bad messages ---------------------------------------------------------------------------------------------------
@@ -130,6 +141,7 @@ class Forger:
         self._as: dict[tuple[int, int], bytes] = {}  # (map index, sender) -> that map re-signed as the sender
         self.primers: dict[tuple[str, int], bytes] = {}  # (channel, peer) -> accepted control message
         self.made = 0  # bad messages made
+        self._peer = 1  # the key's sender of the message being made
         self.probes = 0  # probes made
         self.filtered: Counter[str] = Counter()  # "channel:label->outcome" made but not sent
         generic = ("truncate_short", "truncate", "bitflip", "extend", "wrong_key", "garbage", "forged_sender",
@@ -140,6 +152,12 @@ class Forger:
                 "ack": ("control_body", "replay", "stale"),
                 "ctl": ("table_body", "table_edge", "table_signer")}
         self.labels = {ch: generic + extra for ch, extra in body.items()}
+
+    def _resign(self, data: bytes, mutate, key: bytes, signer: int | None = None) -> bytes:
+        return resign(data, mutate, key, signer, self.team)  # signed by a key of this team (shared mode)
+
+    def _sign(self, packed: bytes, key: bytes, signer: int) -> bytes:
+        return sign(packed, key, signer, self.team)
 
     def codec(self, agent: int) -> Codec:
         if agent not in self._codecs:
@@ -161,10 +179,10 @@ class Forger:
         if channel == "map":
             i = int(self.rng.integers(len(self._maps)))
             if (i, peer) not in self._as:
-                self._as[(i, peer)] = resign(self._maps[i], lambda e: e.update(sender=peer), self.key)
+                self._as[(i, peer)] = self._resign(self._maps[i], lambda e: e.update(sender=peer), self.key)
             return self._as[(i, peer)]
         if channel == "ack":
-            return self.codec(peer).encode_control("ack", self.held(), version=3)
+            return self.codec(peer).encode_control("ack", self.held(), version=3, to=AGENT)
         edge = {"src": 1, "dst": AGENT, "success": 0.5, "rate_bytes_per_s": 1e6, "latency_s": 0.01, "up": True}
         version = int(self.rng.integers(1, 99))  # newer than the agent's table: never sent as it is
         return self.codec(OPERATOR).encode_control("link_table", {"edges": [edge]}, version=version)
@@ -176,16 +194,16 @@ class Forger:
 
     def make_primers(self) -> list[Msg]:
         """One accepted control message per control channel and sender, so that their replays exist. A link
-        table of version 0 without edges is the agent's own table again: accepted, not adopted."""
+        table of version 0 without edges is the agent's own table again: ignored (a replay), not adopted."""
         out = []
         for channel, kind in (("ack", "ack"), ("ctl", "link_table")):
             for peer in SENDERS[channel]:
                 if channel == "ctl":
                     data = self.codec(OPERATOR).encode_control("link_table", {"edges": []}, version=0)
                 else:
-                    data = self.codec(peer).encode_control(kind, self.held(), version=3)
+                    data = self.codec(peer).encode_control(kind, self.held(), version=3, to=AGENT)
                 outcome = self.shadow.outcome(channel, peer, data, commit=True)
-                assert outcome == "accepted", (channel, outcome)
+                assert outcome == ("accepted" if channel == "ack" else "ignored:replay"), (channel, outcome)
                 self.primers[(channel, peer)] = data
                 out.append(Msg(channel, self.key_of(channel, peer), peer, data, "primer", outcome))
         return out
@@ -197,6 +215,7 @@ class Forger:
             label = "oversize" if self.made % OVERSIZE_EVERY == 0 else self.pick(self.labels[channel])
             if label in ("replay", "stale") and (channel, peer) not in self.primers:
                 continue
+            self._peer = peer  # the signer of what _body re-signs
             data = getattr(self, f"_m_{label}")(self.valid(channel, peer), channel, peer)
             outcome = self.shadow.outcome(channel, peer, data)
             if outcome not in SENDABLE_NOT:
@@ -211,7 +230,7 @@ class Forger:
         self.probes += 1
         if what in ("ctl_replay", "ctl_stale"):
             primer = self.primers[("ctl", OPERATOR)]
-            data = primer if what == "ctl_replay" else resign(primer, lambda e: e.update(
+            data = primer if what == "ctl_replay" else self._resign(primer, lambda e: e.update(
                 seq=e["seq"] - int(self.rng.integers(1, 10**6))), self.key)
             return Msg("ctl", self.key_of("ctl", OPERATOR), OPERATOR, data, what,
                        self.shadow.outcome("ctl", OPERATOR, data))
@@ -252,23 +271,26 @@ class Forger:
         return src + bytes(self.cfg.max_message_bytes - len(src) + int(self.rng.integers(1, 1025)))
 
     def _m_wrong_key(self, src, ch, peer):
-        return resign(src, lambda e: None, WRONG_KEY)
+        return self._resign(src, lambda e: None, WRONG_KEY, peer)
 
     def _m_garbage(self, src, ch, peer):
         return self.rng.bytes(int(self.rng.integers(1, 4096)))
 
     def _m_forged_sender(self, src, ch, peer):  # the key names one sender, the envelope another
         other = self.pick([a for a in (AGENT, 1, 2, 5, 99, OPERATOR) if a != peer])
-        return resign(src, lambda e: e.update(sender=other), self.key)
+        return self._resign(src, lambda e: e.update(sender=other), self.key, peer)  # signed by the key's sender
 
     def _m_schema(self, src, ch, peer):
-        return resign(src, lambda e: e.update(schema=self.pick((0, 1, 3, 99, 2**40, "2", None, -1, 2.0))), self.key)
+        schema = self.pick((0, 1, 2, 99, 2**40, "3", None, -1, 3.0))
+        return self._resign(src, lambda e: e.update(schema=schema), self.key, peer)
 
     def _m_team(self, src, ch, peer):
-        return resign(src, lambda e: e.update(team=self.pick(("rivals", "", self.team.upper(), 7, None))), self.key)
+        team = self.pick(("rivals", "", self.team.upper(), 7, None))
+        return self._resign(src, lambda e: e.update(team=team), self.key, peer)
 
     def _m_kind(self, src, ch, peer):
-        return resign(src, lambda e: e.update(kind=self.pick(("bogus", "MAP", "", "ack ", "k" * 300))), self.key)
+        kind = self.pick(("bogus", "MAP", "", "ack ", "k" * 300))
+        return self._resign(src, lambda e: e.update(kind=kind), self.key, peer)
 
     def _m_envelope(self, src, ch, peer):
         env = msgpack.unpackb(src[:-TAG], raw=False)
@@ -282,41 +304,41 @@ class Forger:
         elif choice == 3:
             env["body"] = self.pick(([1, 2], "body", None, b"\0"))
         elif choice == 4:
-            return sign(b"\xc1" + src[1:-TAG], self.key)  # 0xc1: a byte msgpack never uses
+            return self._sign(b"\xc1" + src[1:-TAG], self.key, peer)  # 0xc1: a byte msgpack never uses
         elif choice == 5:
-            return sign(msgpack.packb(list(env.values()), use_bin_type=True), self.key)  # not a map
+            return self._sign(msgpack.packb(list(env.values()), use_bin_type=True), self.key, peer)  # not a map
         elif choice == 6:
-            return sign(src[:-TAG] + b"\x00", self.key)  # trailing data
+            return self._sign(src[:-TAG] + b"\x00", self.key, peer)  # trailing data
         elif choice == 7:
-            return sign(b"\x91" * 5000 + b"\xc0", self.key)  # 5000 nested arrays
+            return self._sign(b"\x91" * 5000 + b"\xc0", self.key, peer)  # 5000 nested arrays
         else:
-            return sign(b"\xdf\xff\xff\xff\xff", self.key)  # a map header claiming 2^32 - 1 entries
-        return sign(msgpack.packb(env, use_bin_type=True), self.key)
+            return self._sign(b"\xdf\xff\xff\xff\xff", self.key, peer)  # a map header claiming 2^32 - 1 entries
+        return self._sign(msgpack.packb(env, use_bin_type=True), self.key, peer)
 
     def _m_junk(self, src, ch, peer):  # as tests/test_codec.py's fuzz loop: one field of envelope or body := junk
         def mutate(env):
             where = env["body"] if self.rng.random() < 0.6 and env["body"] else env
             where[self.pick(sorted(where))] = self.pick(JUNK)
 
-        return resign(src, mutate, self.key)
+        return self._resign(src, mutate, self.key, peer)
 
     def _m_wrong_kind(self, src, ch, peer):  # a real message of a kind this key does not carry, from the peer
         signer = self.codec(peer)
         if ch == "map":
-            return self.pick((lambda: signer.encode_control("ack", self.held(), version=3),
+            return self.pick((lambda: signer.encode_control("ack", self.held(), version=3, to=AGENT),
                               lambda: signer.encode_control("status", {"round": 3, "frames": 1}),
                               lambda: signer.encode_control("link_query", {"src": 1})))()
         if ch == "ctl":
-            return self.pick((lambda: resign(self._maps[0], lambda e: e.update(sender=OPERATOR), self.key),
+            return self.pick((lambda: self._resign(self._maps[0], lambda e: e.update(sender=OPERATOR), self.key),
                               lambda: signer.encode_control("link_ctl", {"src": 1, "dst": None, "up": False}),
                               lambda: signer.encode_control("status", {"round": 3})))()
-        return self.pick((lambda: resign(self._maps[0], lambda e: e.update(sender=peer), self.key),
+        return self.pick((lambda: self._resign(self._maps[0], lambda e: e.update(sender=peer), self.key),
                           lambda: signer.encode_control("status", {"round": 3}),
                           lambda: signer.encode_control("link_table", {"edges": []})))()
 
     # map payloads (docs/wire-format.md, "Map payload"); the agent holds no replica of the key senders' maps
     def _body(self, src, mutate):
-        return resign(src, lambda e: mutate(e["body"], e), self.key)
+        return self._resign(src, lambda e: mutate(e["body"], e), self.key, self._peer)
 
     def _m_body_keys(self, src, ch, peer):
         return self._body(src, lambda b, e: b.pop(self.pick(sorted(b))) if self.rng.random() < 0.5
@@ -426,8 +448,8 @@ class Forger:
         return self.primers[(ch, peer)]
 
     def _m_stale(self, src, ch, peer):
-        return resign(self.primers[(ch, peer)], lambda e: e.update(seq=e["seq"] - int(self.rng.integers(1, 10**6))),
-                      self.key)
+        return self._resign(self.primers[(ch, peer)], lambda e: e.update(seq=e["seq"] - int(self.rng.integers(1, 10**6))),
+                      self.key, peer)
 
     def _m_table_body(self, src, ch, peer):
         edges = self.pick(("x", [1], None, [{"src": 1}], [{"src": 1, "dst": 0, "extra": 1}] * 2,
