@@ -18,14 +18,16 @@ from udon_mesh.map.decoders import Decoders, save_decoders
 KEY = "agent-test-team-key-0123456789abcdef"
 WATCHER_ID = 900  # the test's own codec id (it only reads status messages)
 
-def write_team(folder: Path, team: str, *, n_agents: int = 3, every: int = 5, period: float = 0.15) -> Path:
-    """agents.toml of a tiny team (4096-entry grid, 128 rays, B = 2) and random decoders next to it."""
+def write_team(folder: Path, team: str, *, n_agents: int = 3, every: int = 5, period: float = 0.15,
+               transport: dict | None = None) -> Path:
+    """agents.toml of a tiny team (4096-entry grid, 128 rays, B = 2) and random decoders next to it; ``transport``:
+    more [transport] keys (a key folder, encryption)."""
     grid = GridConfig()
     torch.manual_seed(0)
     save_decoders(Decoders(DecoderConfig(), grid.n_levels * grid.n_features), folder / "decoders.pt",
                   meta={"note": "random decoders for tests"})
     sections = {
-        "transport": {"team": team},
+        "transport": {"team": team, **(transport or {})},
         "team": {"n_agents": n_agents, "method": "udon", "seed": 3},
         "map": {"mapper": {"rays_per_step": 128}, "grid": {"log2_table_size": 12}, "decoder": {"path": "decoders.pt"}},
         "consensus": {"primal_steps": 2},
@@ -54,10 +56,15 @@ def events(kids: Children, agent: int, name: str) -> list[dict]:
 class StatusWatcher:
     """The test's observer on the team network: liveliness and the agents' signed status messages."""
 
-    def __init__(self, team: str, port: int):
+    def __init__(self, team: str, port: int, transport: TransportConfig | None = None):
+        """``transport``: the team's keys (a key folder, encryption); None: shared mode with KEY."""
+        if transport is None:
+            seal, keyring = TeamSeal(KEY.encode()), None
+        else:
+            seal, keyring = transport.team_seal(), transport.keyring(WATCHER_ID, sign=False)
         self.bus = ZenohBus(TransportConfig(team=team, listen=(endpoint(port),)), None, receive=("status",),
-                            seal=TeamSeal(KEY.encode())).open()
-        self.codec = Codec(CodecConfig(team=team), KEY.encode(), WATCHER_ID)
+                            seal=seal).open()
+        self.codec = Codec(CodecConfig(team=team), KEY.encode(), WATCHER_ID, keyring=keyring)
         self.status: dict[int, dict] = {}
 
     def poll(self, timeout: float) -> None:
