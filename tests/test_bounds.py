@@ -37,13 +37,16 @@ def test_adams_step_ratio_bounds_every_step_adam_takes():
     assert 1.0 < worst <= ratio * (1 + 1e-5), (worst, ratio)
 
 
-def screened(cfg: BoundsConfig = BoundsConfig()):
-    """A receiver of agent 1's map (agent 2) and the screen its protocol passes, at a driver time."""
+def screened(cfg: BoundsConfig = BoundsConfig(), bounds: list | None = None):
+    """A receiver of agent 1's map (agent 2) and the screen its protocol passes, at a driver time (``bounds``:
+    gets the Bounds object appended)."""
     codec = Codec(CodecConfig(), KEY, 2)
-    r, bounds = MapReceiver(codec, initial()), Bounds(cfg, step=STEP, counts=2)
+    r, b = MapReceiver(codec, initial()), Bounds(cfg, step=STEP, counts=2)
+    if bounds is not None:
+        bounds.append(b)
 
     def receive(data: bytes, now: float = 0.0):
-        return r.receive(codec.open(data, sender=1, kinds=MAP_KINDS), functools.partial(bounds.screen, now=now))
+        return r.receive(codec.open(data, sender=1, kinds=MAP_KINDS), functools.partial(b.screen, now=now))
 
     return r, receive
 
@@ -61,7 +64,8 @@ def test_absurd_values_and_falling_counters_are_rejected_and_change_nothing():
 
 
 def test_a_large_move_is_clipped_to_the_bound_and_not_acked_as_held():
-    r, receive = screened()
+    got: list = []
+    r, receive = screened(bounds=got)
     msg = receive(frame(body(values=(50.0, -50.0, 0.004), counters=(90, 1, 1)), version=3))  # 3 rounds
     theta, counters = msg.theta.reshape(-1), msg.counters.reshape(-1)
     theta0 = initial().theta.reshape(-1)
@@ -69,6 +73,7 @@ def test_a_large_move_is_clipped_to_the_bound_and_not_acked_as_held():
     assert torch.all(moved[:2] <= 3 * STEP + 1e-5) and theta[6] == pytest.approx(0.004, abs=1e-7)  # within: as is
     assert counters[1] == 3 * 2 + 1  # grown by at most B per round plus the counter step
     assert 3 not in peek(r.ack_for(1))["body"]["held"]  # so the sender sends those entries again
+    assert (got[0].clipped, got[0].clipped_entries) == (1, 2)  # entries 1 and 2 (entry 6 moved within it)
     honest = receive(frame(body(values=(0.02, -0.02, 0.004), counters=(9, 1, 1)), version=4))
     assert honest.theta.reshape(-1)[1] == pytest.approx(0.02, abs=1e-6)
 
@@ -114,3 +119,15 @@ def test_a_peer_whose_signed_messages_keep_failing_is_quarantined_for_a_while():
     assert q.peers(38.5) == []
     with pytest.raises(ValueError):
         BoundsConfig(quarantine_s=0.0)
+
+
+def test_an_entry_left_unsent_for_many_versions_may_move_by_all_of_them():
+    """Under a budget an entry can go unsent while others are: its bound counts the rounds since it was written."""
+    got: list = []
+    r, receive = screened(bounds=got)
+    receive(frame(body(idx=(1, 2), values=(0.0, 0.0), counters=(0, 0)), version=1))
+    for v in range(2, 11):  # entry 2 moves every round, entry 1 is not sent
+        receive(frame(body(idx=(2,), values=(0.5 * STEP * v,), counters=(v,)), version=v))
+    msg = receive(frame(body(idx=(1,), values=(9.5 * STEP,), counters=(18,)), version=11))  # 10 rounds of moves
+    assert msg.theta.reshape(-1)[1] == pytest.approx(9.5 * STEP, abs=1e-7) and got[0].clipped == 0
+    assert 11 in peek(r.ack_for(1))["body"]["held"]

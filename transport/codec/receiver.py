@@ -41,6 +41,7 @@ class _Replica:
     theta: np.ndarray  # float32 [P * F]
     counters: np.ndarray  # int32 [P * F]
     applied: deque = field(default_factory=lambda: deque(maxlen=MAX_HELD))  # versions applied, oldest first
+    written: np.ndarray | None = None  # int64 [P * F]: the version that last wrote each entry (0: initial or unknown)
 
 
 @dataclass(frozen=True)
@@ -48,12 +49,14 @@ class Proposal:
     """What a checked map message would write into a replica, for a plausibility screen (``MapReceiver.receive``).
 
     The arrays are [K], at the message's entries ``idx``; ``old_*`` is what the replica holds there now (the initial
-    map when the message starts a replica: a new sender, or a new epoch of it, ``old_version`` 0)."""
+    map when the message starts a replica: a new sender, or a new epoch of it, ``old_version`` 0); ``old_written``
+    the version that wrote each of those entries (0: the initial map, or written before a restart)."""
 
     sender: int
     old_version: int
     version: int
     idx: np.ndarray  # int64 [K]
+    old_written: np.ndarray  # int64 [K]
     old_theta: np.ndarray  # float32 [K]
     theta: np.ndarray  # float32 [K]
     old_counters: np.ndarray  # int32 [K]
@@ -113,13 +116,18 @@ class MapReceiver(MapEnd):
         exact = True
         if screen is not None:
             old_t, old_c = (self._t0[idx], self._c0[idx]) if fresh else (r.theta[idx], r.counters[idx])
-            verdict = screen(Proposal(env.sender, 0 if fresh else r.version, env.version, idx, old_t, values, old_c,
-                                      counts, body))
+            old_w = np.zeros(idx.size, np.int64) if fresh or r.written is None else r.written[idx]
+            verdict = screen(Proposal(env.sender, 0 if fresh else r.version, env.version, idx, old_w, old_t, values,
+                                      old_c, counts, body))
             values, counts, exact = verdict.theta, verdict.counters, verdict.exact
         # ---- every check passed: commit ----
         if fresh:
             r = self._replicas[env.sender] = _Replica(body["epoch"], 0, self._t0.copy(), self._c0.copy())
         r.theta[idx], r.counters[idx] = values, counts
+        if screen is not None:
+            if r.written is None:
+                r.written = np.zeros(self.size, np.int64)
+            r.written[idx] = env.version
         r.version = env.version
         if exact:  # a clipped message is not acked as held: its entries stay owed
             r.applied.append(env.version)

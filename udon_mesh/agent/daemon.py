@@ -274,6 +274,7 @@ class AgentDaemon:
             "maps_superseded": net.superseded,
             "rejected": rejected,
             "quarantined": self.protocol.bounds.quarantine.peers(time.monotonic()) if self.protocol.bounds else [],
+            "clipped": self.protocol.bounds.clipped if self.protocol.bounds else 0,  # maps beyond the bounds
             "checkpoint_round": self.checkpoint_round,
             "device": self.cfg.device,
         }

@@ -4,13 +4,14 @@ optimiser could, never with absurd values (docs/security.md).
 
 An honest map changes only by Adam steps, B (``primal_steps``) per round, and Adam moves an entry by at most
 ``lr * R`` per step, ``R = max_t |m_hat_t / sqrt(v_hat_t)|`` (:func:`adam_step_ratio`; 10.5 for Co-SLAM's betas
-(0.9, 0.99)); its counters (Eq. 4) grow by at most 1 per step. So a message of version v written over a replica at
-version v0 (0: the initial map, for a new sender or a new epoch of it) may
+(0.9, 0.99)); its counters (Eq. 4) grow by at most 1 per step. So a message of version v may
 
-* move an entry by at most ``margin * (v - v0) * B * lr * R`` plus its coding's error (the lattice step, float16);
+* move an entry by at most ``margin * (v - v0) * B * lr * R`` plus its coding's error (the lattice step, float16),
+  v0 the version that last wrote that entry (under a budget an entry can go unsent for many versions);
   an entry beyond is **clipped** to that distance, and the version is then not acked as held, so the sender sends
   the entry again (an honest map still converges; a forged one crawls);
-* raise a counter by at most ``(v - v0) * B`` plus the counter step (beyond: clipped), never lower it (rejected);
+* raise a counter by at most ``(v - v0) * B`` plus the counter step (beyond: clipped), never lower it (rejected)
+  (v0 = 0 for the initial map: a new sender, a new epoch of it, or entries written before our restart);
 
 and the whole message is **rejected** (``implausible``) when a value has |theta| > ``theta_limit`` or its version runs
 further ahead of the sender's last accepted one than ``version_slack + rounds_per_s * seconds since``.
@@ -88,6 +89,7 @@ class Bounds:
         self.cfg, self.step, self.counts = cfg, float(step), int(counts)
         self._last: dict[int, tuple[int, float]] = {}  # sender -> (version, driver time) of its last accepted map
         self.quarantine = Quarantine(cfg)
+        self.clipped = self.clipped_entries = 0  # messages with an entry clipped, and such entries (an honest run: 0)
 
     @classmethod
     def for_optimiser(cls, cfg: BoundsConfig, *, lr: float, betas: tuple[float, float], primal_steps: int) -> Bounds:
@@ -108,22 +110,25 @@ class Bounds:
                                           f"{cfg.theta_limit:g}")
         if p.idx.size and (int(p.counters.min()) < 0 or bool((p.counters < p.old_counters).any())):
             raise Rejected("implausible", "a counter below zero or below the one we hold (counters only grow)")
-        rounds = max(p.version - p.old_version, 1)
+        rounds = np.maximum(p.version - p.old_written, 1)  # int64 [K]: the sender's rounds since each entry was written
         theta, exact_t = self._clip_theta(p, rounds)
         cstep = int(p.body.get("counter_step", 1))
         top = np.minimum(p.old_counters.astype(np.int64) + rounds * self.counts + cstep, 2**31 - 1)
         exact_c = bool((p.counters <= top).all())
         counters = p.counters if exact_c else np.minimum(p.counters, top).astype(np.int32)
+        if not (exact_t and exact_c):
+            self.clipped += 1
+            self.clipped_entries += int(((theta != p.theta) | (counters != p.counters)).sum())
         self._last[p.sender] = (p.version, now)
         return Screened(theta, counters, exact_t and exact_c)
 
-    def _clip_theta(self, p: Proposal, rounds: int) -> tuple[np.ndarray, bool]:
+    def _clip_theta(self, p: Proposal, rounds: np.ndarray) -> tuple[np.ndarray, bool]:
         """theta moved by at most ``rounds * step`` plus the coding's error from what we hold; exact or not."""
         if not math.isfinite(self.step):
             return p.theta, True
         coding = p.body.get("values")
         error = float(p.body["step"]) if coding == "lat" else 0.0
-        distance = rounds * self.step + error + 1e-6  # scalar
+        distance = rounds * self.step + error + 1e-6  # [K]
         delta = p.theta.astype(np.float64) - p.old_theta
         if coding == "f16d":
             allowed = distance + FP16_ERROR * (np.abs(p.theta) + np.abs(p.old_theta))  # [K]
