@@ -55,6 +55,9 @@ def test_every_method_runs(tiny, method):
     else:
         assert result.messages_sent > 0 and 0 < result.messages_delivered <= result.messages_sent
         assert result.bytes_sent > 0 and result.bytes_raw_fp32 > result.bytes_sent
+        # the plausibility bounds' defaults never touch an honest run (docs/security.md)
+        assert all(a.protocol.bounds.clipped == 0 and a.protocol.rejections.count(reason="implausible") == 0
+                   for a in result.agents)
 
 
 def test_same_seed_same_numbers_bit_for_bit(tiny):
