@@ -15,6 +15,7 @@ from transport import keys
 from transport.codec import Keyring, TeamSeal, load_team_key
 from transport.codec.identity import TEAM_KEY_FILE
 from transport.link import LinkTable, parse_size
+from transport.parts import PartConfig
 from udon_common.conf import parse_dataclass
 from udon_common.errors import ConfigError
 
@@ -40,6 +41,15 @@ class TransportConfig:
     # seal every Zenoh payload with ChaCha20-Poly1305 under the team key instead of HMAC-SHA256: nobody without the
     # team key reads maps, snapshots, statuses or link tables (docs/security.md); every member must agree
     encrypt: bool = False
+    # Zenoh's shared-memory transport between processes of one machine. Off: every byte crosses the network stack
+    # (TCP), as between robots, so local tests and benchmarks measure what a radio carries (docs/network.md)
+    shared_memory: bool = False
+    # seconds without hearing a peer after which Zenoh closes its link and its liveliness token goes (departure
+    # detection of a peer that vanished without closing its sockets); keep-alives go every lease_s / 4.
+    # Zenoh's default is 10 s; measured departures with 5 s: docs/network.md
+    lease_s: float = 5.0
+    part_bytes: int = PartConfig.part_bytes  # map messages travel in parts of this many bytes (transport/parts.py)
+    target_delay_s: float = PartConfig.target_delay_s  # queueing delay each edge's send window aims at (LEDBAT)
     # bytes per map message on every edge, e.g. "64kB", the most useful entries first (per edge: [links] budget_bytes);
     # unset: 80 % of what the edge's declared rate carries in a round, else unlimited
     map_budget: str | None = None
@@ -55,6 +65,13 @@ class TransportConfig:
             raise ValueError(f"mode must be 'peer' or 'client', got {self.mode!r}")
         if self.mode == "client" and not self.connect and self.zenoh_config is None:
             raise ValueError("mode 'client' needs the router's endpoint in 'connect' (or a zenoh_config file)")
+        if not 1.0 <= self.lease_s <= 600.0:
+            raise ValueError(f"lease_s must be in [1, 600] seconds, got {self.lease_s}")
+        self.parts()  # the part settings are checked there
+
+    def parts(self) -> PartConfig:
+        """How map messages are cut into parts and paced (transport.parts)."""
+        return PartConfig(part_bytes=self.part_bytes, target_delay_s=self.target_delay_s)
 
     @property
     def map_budget_bytes(self) -> int | None:
@@ -75,8 +92,9 @@ class TransportConfig:
         """The :class:`zenoh.Config`: the JSON5 file (if any), then this config's fields on top.
 
         ``listen`` / ``connect`` override the file's endpoints only when non-empty; with neither set the session
-        listens on loopback only. Scouting and mode always come from here; ``max_message_bytes``: the longest
-        message Zenoh itself reassembles (its default is 1 GiB), from the bus's limits.
+        listens on loopback only. Scouting, mode, shared memory and the lease always come from here;
+        ``max_message_bytes``: the longest message Zenoh itself reassembles (its default is 1 GiB), from the bus's
+        limits.
         """
         if self.zenoh_config is not None:
             path = Path(self.zenoh_config)
@@ -98,6 +116,9 @@ class TransportConfig:
             _insert(conf, "connect/endpoints", list(self.connect), what="connect endpoint")
         _insert(conf, "scouting/multicast/enabled", self.multicast_scouting)
         _insert(conf, "scouting/gossip/enabled", self.gossip)
+        _insert(conf, "transport/shared_memory/enabled", self.shared_memory)
+        _insert(conf, "transport/link/tx/lease", int(round(self.lease_s * 1000)))
+        _insert(conf, "transport/link/tx/keep_alive", 4)
         if max_message_bytes is not None:
             _insert(conf, "transport/link/rx/max_message_size", int(max_message_bytes))
         return conf
