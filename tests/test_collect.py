@@ -114,6 +114,10 @@ def test_status_book_edges_and_history_survive_a_restart(tmp_path):
     assert edge["policy"] == "up p=0.05 unlimited 0ms" and (edge["offered"], edge["dropped"], edge["bytes"]) == \
         (10, 8, 4000)
     assert (edge["delivered"], edge["rejected"]) == (2, 1)  # what the receiver says arrived and refused
+    other = StatusBook(tmp_path / "other.jsonl", "t")
+    other.add(0, {"round": 1, "frames": 1, "edges_out": [out0]}, now)
+    other.add(1, {"round": 1, "frames": 1, "edges_in": [in1], "quarantined": [0]}, now)
+    assert other.edges(now)[0]["rejected"] == "1 (quarantined)"  # agent 1 holds agent 0 in quarantine
     assert edge["last_contact_s"] == pytest.approx(3.5)  # its age in the receiver's status, plus that status's age
     assert book.progress() == {0: (3, 3), 1: (1, 1)}
     history.write_text(history.read_text() + '{"team": "t", "agent": 0, "rou')  # a collector killed mid-line

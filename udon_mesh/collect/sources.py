@@ -165,13 +165,16 @@ class StatusBook:
 
         offered, dropped and bytes come from the sender's status (what its shaped link did; bytes = delivered
         bytes); delivered, rejected and the last contact from the receiver's status when it has one (what really
-        arrived and what its codec refused), else from the sender's.
+        arrived and what its codec refused; "N (quarantined)" while the receiver holds the sender in quarantine,
+        docs/security.md), else from the sender's.
         """
         now = time.time() if now is None else now
         inbound: dict[tuple[int, int], tuple[dict, float]] = {}
+        quarantined = set()  # (src, dst): dst holds src in quarantine
         for dst, entry in self.latest.items():
             for e in entry.body.get("edges_in", []):
                 inbound[(int(e["src"]), dst)] = (e, now - entry.received)
+            quarantined |= {(p, dst) for p in entry.body.get("quarantined", []) if isinstance(p, int)}
         rows = []
         for src, entry in sorted(self.latest.items()):
             for out in sorted(entry.body.get("edges_out", []), key=lambda e: e["dst"]):
@@ -187,7 +190,8 @@ class StatusBook:
                     "offered": out.get("offered"),
                     "delivered": got["received"] if got is not None else out.get("delivered"),
                     "dropped": out.get("dropped"),
-                    "rejected": got.get("rejected") if got is not None else None,
+                    "rejected": (got.get("rejected") if (src, dst) not in quarantined
+                                 else f"{got.get('rejected')} (quarantined)") if got is not None else None,
                     "bytes": out.get("bytes_delivered"),
                     "last_contact_s": last,
                 })
