@@ -8,6 +8,9 @@ fragments them. The gate of every callback, before anything is copied or queued 
 the layout, a directed message claiming to come from us, a sender outside the team, a payload longer than its
 kind's limit (by its length) or one without the team seal (``TeamSeal``) is dropped and counted in
 :attr:`ZenohBus.rejections`; what passes goes into per-sender queues bounded in items and bytes (transport/inbox.py).
+Besides the team's keys a bus may subscribe to foreign key expressions (a robot's ROS 2 topics, transport/stream.py)
+whose payloads go to sinks, unsealed; those in ``history`` also fetch what their publishers cached before
+(transient-local topics such as tf_static, which rmw_zenoh publishes with a cache: zenoh-ext's advanced subscriber).
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import zenoh
+import zenoh.ext
 
 from transport import keys
 from transport.codec import Rejected, RejectionLog, TeamSeal
@@ -31,6 +35,7 @@ from transport.inbox import Inbox
 from udon_common.errors import UdonError
 
 Provider = Callable[[], "bytes | None"]  # returns pre-encoded bytes; called on a Zenoh thread, must be cheap
+Sink = Callable[[bytes], None]  # takes a foreign stream's payload on a Zenoh thread: it must only enqueue
 
 RECEIVABLE = ("map", "receipt", "ack", "status", "ctl_link")
 AGENT_RECEIVES = ("map", "receipt", "ack", "ctl_link")
@@ -93,7 +98,8 @@ class ZenohBus:
 
     def __init__(self, cfg: TransportConfig, agent_id: int | None, *, receive: Iterable[str] = AGENT_RECEIVES,
                  snapshot_provider: Provider | None = None, policy_provider: Provider | None = None,
-                 queue_sizes: dict[str, int] | None = None, seal: TeamSeal | None = None,
+                 queue_sizes: dict[str, int] | None = None, streams: dict[str, Sink] | None = None,
+                 history: Iterable[str] = (), seal: TeamSeal | None = None,
                  limits: tuple[int, int] = (MAP_LIMIT, CONTROL_LIMIT), senders: frozenset[int] | None = None):
         """``seal``: the team seal put on every payload and required of every payload received (None: raw bytes,
         tests only); ``limits``: the longest map and control payloads accepted, seal excluded; ``senders``: the
@@ -108,6 +114,8 @@ class ZenohBus:
         if self.me is None and ({"map", "receipt", "ack"} & set(self._receive) or snapshot_provider):
             raise ValueError("an observer bus (agent_id=None) cannot receive map/receipt/ack or serve snapshots")
         self._snapshot_provider = snapshot_provider
+        self._streams = dict(streams or {})  # foreign key expression -> sink of its payloads
+        self._history = set(history)  # those of the streams that also take their publishers' cached samples
         self._policy_provider = policy_provider
         sizes = {**QUEUE_SIZES, **(queue_sizes or {})}
         queued = (*self._receive, "policy")  # and the replies to ask_policy()
@@ -139,11 +147,7 @@ class ZenohBus:
         self.close()
 
     def open(self) -> ZenohBus:
-        conf = self.cfg.zenoh_config_object(max_message_bytes=max(self._limits.values()) + 1024)
-        try:
-            self._session = zenoh.open(conf)
-        except zenoh.ZError as err:
-            raise TransportError(_open_error(self.cfg, err)) from None
+        self._session = open_session(self.cfg, max_message_bytes=max(self._limits.values()) + 1024)
         try:
             self._declare_all()
         except BaseException:
@@ -166,9 +170,9 @@ class ZenohBus:
 
         def teardown() -> None:
             for obj in (*pubs, *declared):
-                _quietly(obj.undeclare)
+                quietly(obj.undeclare)
             if session is not None:
-                _quietly(session.close)
+                quietly(session.close)
 
         thread = threading.Thread(target=teardown, name="zenoh-close", daemon=True)
         thread.start()
@@ -187,6 +191,17 @@ class ZenohBus:
         }
         for kind in self._receive:
             self._declared.append(s.declare_subscriber(subs[kind](), self._on_sample_of(kind)))
+        for expr, sink in self._streams.items():
+            on_sample = lambda sample, sink=sink: sink(sample.payload.to_bytes())
+            try:
+                if expr in self._history:
+                    history = zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=1)
+                    self._declared.append(zenoh.ext.declare_advanced_subscriber(s, expr, on_sample, history=history))
+                else:
+                    self._declared.append(s.declare_subscriber(expr, on_sample))
+            except zenoh.ZError as err:
+                raise TransportError(f"cannot subscribe to {expr!r}: {short_zenoh_error(err)}; write keys as "
+                                     "a/b/c (no leading '/', no empty parts; * and ** as whole parts)") from None
         if self._snapshot_provider is not None:
             key = keys.snapshot(team, self.me)
             self._declared.append(s.declare_queryable(key, self._on_query_of(key, self._snapshot_provider)))
@@ -430,7 +445,21 @@ class ZenohBus:
         return self._session
 
 
-def _open_error(cfg: TransportConfig, err: Exception) -> str:
+def open_session(cfg: TransportConfig, *, timestamping: bool = False,
+                 max_message_bytes: int | None = None) -> zenoh.Session:
+    """A Zenoh session on ``cfg``'s endpoints (``timestamping``: samples get HLC timestamps, which a publisher with
+    a cache needs; ``max_message_bytes``: the longest message Zenoh reassembles); TransportError saying what to
+    change when it cannot open."""
+    conf = cfg.zenoh_config_object(max_message_bytes=max_message_bytes)
+    if timestamping:
+        conf.insert_json5("timestamping/enabled", "true")
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as err:
+        raise TransportError(open_error(cfg, err)) from None
+
+
+def open_error(cfg: TransportConfig, err: Exception) -> str:
     text = short_zenoh_error(err)
     endpoints = ", ".join(cfg.listen) or "the default listen endpoint"
     if "Address already in use" in str(err) or "address already in use" in str(err).lower():
@@ -445,7 +474,7 @@ def _open_error(cfg: TransportConfig, err: Exception) -> str:
             "check the endpoints and transport.zenoh_config")
 
 
-def _quietly(fn: Callable[[], object]) -> None:
+def quietly(fn: Callable[[], object]) -> None:
     try:
         fn()
     except Exception:  # noqa: BLE001 - closing: ZError (already undeclared, session gone, close timed out) or

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from transport import keys
-from transport.bus import PeerEvent, Provider, Received, ZenohBus
+from transport.bus import PeerEvent, Provider, Received, Sink, ZenohBus
 from transport.codec import Codec, Rejected, RejectionLog, TeamSeal
 from transport.codec.errors import MAX_TRACKED_PEERS, OTHER_PEERS
 from transport.config import TransportConfig
@@ -60,9 +60,11 @@ class Node:
 
     def __init__(self, cfg: TransportConfig, agent_id: int, codec: Codec, *, table: LinkTable | None = None,
                  seed: int = 0, snapshot_provider: Provider | None = None, status_period_s: float = 1.0,
+                 streams: dict[str, Sink] | None = None, history: tuple[str, ...] = (),
                  seal: TeamSeal | None = None, team: frozenset[int] | None = None, policy_frame: bytes | None = None):
-        """``seal``: the team seal (default: ``cfg.team_seal()``); ``team``: the agent ids whose messages the bus
-        lets in (None: any); ``policy_frame``: an operator table kept from before a restart (a checkpoint)."""
+        """``streams`` / ``history``: foreign keys for the bus (transport/stream.py); ``seal``: the team seal
+        (default: ``cfg.team_seal()``); ``team``: the agent ids whose messages the bus lets in (None: any);
+        ``policy_frame``: an operator table kept from before a restart (a checkpoint)."""
         keys.check_id(agent_id)
         if codec.cfg.team != cfg.team:
             raise ConfigError(f"the codec's team {codec.cfg.team!r} differs from transport.team {cfg.team!r}; "
@@ -92,7 +94,8 @@ class Node:
             self._on_table(policy_frame, keys.OPERATOR_ID)
         limits = (codec.cfg.max_message_bytes, codec.cfg.max_control_bytes)
         self.bus = ZenohBus(cfg, agent_id, snapshot_provider=snapshot_provider, policy_provider=self._served_table,
-                            seal=cfg.team_seal() if seal is None else seal, limits=limits, senders=team)
+                            streams=streams, history=history, seal=cfg.team_seal() if seal is None else seal,
+                            limits=limits, senders=team)
 
     # -- lifetime --------------------------------------------------------------------------------------------
     def __enter__(self) -> Node:

@@ -80,9 +80,7 @@ class Shadow:
 
     def __init__(self, team: TeamConfig, key: bytes, initial: MapMessage):
         self._initial, self._codec_cfg, self._key = initial, team.codec, key
-        m = team.map.mapper
-        self._bounds = Bounds.for_optimiser(team.bounds, lr=m.lr, betas=m.betas,
-                                            primal_steps=team.consensus.primal_steps)  # as AgentDaemon's
+        self._bounds = Bounds.for_optimiser(team.bounds, team.map.mapper, team.consensus.primal_steps)  # as the daemon
         self.protocol = self._protocol(self._bounds)  # AgentDaemon's member.protocol
         self.node_codec = Codec(team.codec, key, AGENT)  # Node.codec
         self.table = team.links.copy()

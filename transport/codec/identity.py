@@ -226,6 +226,10 @@ class Keyring:
                                   "`udon keys add`")
         return cls(agent_id, private, roster=roster)
 
+    def members(self, n_agents: int) -> frozenset[int]:
+        """The team's agent ids: the roster's, or in shared mode 0 .. n_agents - 1."""
+        return frozenset(range(n_agents) if self.roster is None else self.roster.agents)
+
     @property
     def shared_mode(self) -> bool:
         return self.roster is None

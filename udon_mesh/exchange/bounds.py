@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -92,9 +93,15 @@ class Bounds:
         self.clipped = self.clipped_entries = 0  # messages with an entry clipped, and such entries (an honest run: 0)
 
     @classmethod
-    def for_optimiser(cls, cfg: BoundsConfig, *, lr: float, betas: tuple[float, float], primal_steps: int) -> Bounds:
-        """The bounds of a team whose maps are trained by Adam(lr, betas) with ``primal_steps`` steps per round."""
-        return cls(cfg, step=cfg.margin * primal_steps * lr * adam_step_ratio(*betas), counts=primal_steps)
+    def for_optimiser(cls, cfg: BoundsConfig, mapper: Any, primal_steps: int) -> Bounds:
+        """The bounds of a team whose maps are trained by Adam(``mapper.lr``, ``mapper.betas``) (a MapperConfig)
+        with ``primal_steps`` steps per round."""
+        step = cfg.margin * primal_steps * mapper.lr * adam_step_ratio(*mapper.betas)
+        return cls(cfg, step=step, counts=primal_steps)
+
+    def status(self, now: float) -> dict[str, Any]:
+        """For an agent's status: the peers in quarantine and how many maps were clipped."""
+        return {"quarantined": self.quarantine.peers(now), "clipped": self.clipped}
 
     def screen(self, p: Proposal, now: float) -> Screened:
         """The values ``p`` may write: clipped to the bounds, or :class:`Rejected` (``implausible``)."""

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 from transport.codec import Rejected
 from udon_mesh.consensus.base import ConsensusAgent, RoundStats
-from udon_mesh.data.frame import RGBDDataset
+from udon_mesh.data.frame import Frame, RGBDDataset
 from udon_mesh.exchange.protocol import Outgoing, PeerProtocol
 from udon_mesh.optim.mapper import Mapper
 
@@ -37,12 +37,12 @@ class TeamMember:
     """Agent ``agent_id``: streams ``frames`` of a dataset into its mapper and exchanges maps with its peers."""
 
     agent_id: int
-    frames: Sequence[int]  # dataset indices of this member's share of the trajectory, in order
+    frames: Sequence[int]  # dataset indices of this member's share of the trajectory, in order (live: none)
     mapper: Mapper
     agent: ConsensusAgent
     protocol: PeerProtocol
     communicates: bool = True  # False for methods that never exchange maps (none, centralized)
-    cursor: int = 0  # frames of ``frames`` streamed in so far
+    cursor: int = 0  # frames streamed in so far (of ``frames``; live: every frame taken)
     # called for each refused message: (peer, the rejection, first of its peer and reason); the daemon logs them
     on_rejected: Callable[[int, Rejected, bool], None] | None = None
 
@@ -81,9 +81,18 @@ class TeamMember:
         for _ in range(frames if frame_due else 0):
             if self.cursor >= len(self.frames):
                 break
-            self.mapper.add_frame(dataset[self.frames[self.cursor]])
-            self.cursor += 1
+            self._add(dataset[self.frames[self.cursor]])
         return self.agent.local_step(steps)
+
+    def step_with(self, frame: Frame | None, steps: int | None = None) -> RoundStats:
+        """:meth:`step` with a frame from elsewhere (a live stream's newest; None: no new frame this round)."""
+        if frame is not None:
+            self._add(frame)
+        return self.agent.local_step(steps)
+
+    def _add(self, frame: Frame) -> None:
+        self.mapper.add_frame(frame)
+        self.cursor += 1
 
     @property
     def streaming(self) -> bool:

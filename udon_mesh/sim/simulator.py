@@ -100,8 +100,7 @@ class Simulator:
             codec = Codec(codec_cfg, key, i, clock=lambda: 0.0)  # deterministic bytes
             speed = cfg.speeds[i] if cfg.speeds else 1.0
             budget = functools.partial(edge_budget, cfg.map_budget, cfg.rate_bytes_per_s, 1.0 / speed)
-            bounds = Bounds.for_optimiser(cfg.bounds, lr=map_cfg.mapper.lr, betas=map_cfg.mapper.betas,
-                                          primal_steps=cfg.consensus.primal_steps)
+            bounds = Bounds.for_optimiser(cfg.bounds, map_cfg.mapper, cfg.consensus.primal_steps)
             protocol = PeerProtocol.for_agent(codec, initial, agent, lambda peer, b=budget: b(), bounds)
             if budget() is not None and budget() < protocol.smallest_message():
                 raise ConfigError(f"a map budget of {budget()} bytes (--budget, or 80 % of --rate per round) holds no "
