@@ -44,8 +44,10 @@ def change(**fields) -> dict:
     return {**body(), **fields}
 
 
-def frame(b: dict, version: int, kind: str = "map", sender: int = 1) -> bytes:
-    return doc_frame(envelope(kind, b, sender=sender, version=version, seq=next(SEQ)), KEY)
+def frame(b: dict, version: int, kind: str = "map", sender: int = 1, to: int | None | str = "default",
+          signer: int | None = None) -> bytes:
+    """A frame of ``sender`` (signed by ``signer``, default the sender) for agent 2 (``to``)."""
+    return doc_frame(envelope(kind, b, sender=sender, to=to, version=version, seq=next(SEQ)), KEY, signer)
 
 
 def same_bits(a, b) -> bool:

@@ -1,8 +1,9 @@
-"""The codec's envelopes and control messages (schema 2): signatures, limits, bodies, replays, rejection log, keys.
+"""The codec's envelopes and control messages (schema 3): signatures, limits, bodies, replays, rejection log, keys.
 
 Messages are forged here from docs/wire-format.md ("Frame", "Envelope", "Control bodies"): a msgpack map of the
-documented keys in the documented order, packed with use_bin_type=True, followed by HMAC-SHA256 of it under the
-team key, never with the codec's own helpers, so these tests also check the documentation.
+documented keys in the documented order, packed with use_bin_type=True, followed by the sender's Ed25519 signature
+(shared mode: its key derived from the team key), never with the codec's own helpers, so these tests also check the
+documentation.
 """
 
 from __future__ import annotations
@@ -37,8 +38,8 @@ def codec(agent: int, cfg: CodecConfig = CodecConfig(), key: bytes = KEY) -> Cod
     return Codec(cfg, key, agent, clock=clock())
 
 
-def frame(env: dict, key: bytes = KEY) -> bytes:
-    return doc_frame(env, key)
+def frame(env: dict, key: bytes = KEY, signer: int | None = None) -> bytes:
+    return doc_frame(env, key, signer)
 
 
 def signed(packed: bytes) -> bytes:
@@ -72,19 +73,22 @@ CONTROL_BODIES = {
 def test_the_documented_ack_is_what_the_codec_writes_byte_for_byte():
     key = b"example-team-key-0123456789"
     body = {"target": 1, "epoch": 5, "life": 9, "version": 7, "held": [3, 7]}
-    env = envelope("ack", body, sender=2, version=7, seq=1700000000250000, ts=1700000000.25)
+    env = envelope("ack", body, sender=2, to=1, version=7, seq=1700000000250000, ts=1700000000.25)
     forged = frame(env, key)
     doc_envelope = bytes.fromhex(  # docs/wire-format.md, "Envelope": the example, line by line
-        "88" "a6736368656d6102" "a47465616da475646f6e" "a673656e64657202" "a46b696e64a361636b" "a776657273696f6e07"
-        "a3736571cf00060a2418221090" "a27473cb41d954fc40100000" "a4626f647985" "a674617267657401"
-        "a565706f636805" "a46c69666509" "a776657273696f6e07" "a468656c64920307")
-    doc_tag = bytes.fromhex("0e726daf2e48cd29834a0ce20b0d027d4535dc3ab3846ae336e2745268f7ff33")
-    assert forged == doc_envelope + doc_tag and len(forged) == 146
-    written = Codec(CodecConfig(), key, 2, clock=lambda: 1700000000.25).encode_control("ack", body, version=7)
-    assert written == forged
+        "89" "a6736368656d6103" "a47465616da475646f6e" "a673656e64657202" "a2746f01" "a46b696e64a361636b"
+        "a776657273696f6e07" "a3736571cf00060a2418221090" "a27473cb41d954fc40100000" "a4626f647985"
+        "a674617267657401" "a565706f636805" "a46c69666509" "a776657273696f6e07" "a468656c64920307")
+    doc_signature = bytes.fromhex("23d8141e857eb53a70d8549e6862dfabd621cb9ba5ee119b3b8c6280fc67f189"
+                                  "6aa59fd21f5902b6ee35a3739e2f5cf1f19fb6796ef53b65e317a60ecef0f50b")
+    assert forged == doc_envelope + doc_signature and len(forged) == 182
+    written = Codec(CodecConfig(), key, 2, clock=lambda: 1700000000.25).encode_control("ack", body, version=7, to=1)
+    assert written == forged  # Ed25519 signatures are deterministic
     env = Codec(CodecConfig(), key, 1).open(forged, sender=2)
-    assert (env.kind, env.sender, env.version, env.seq, env.timestamp) == ("ack", 2, 7, 1700000000250000, 1700000000.25)
-    assert env.body == body and env.nbytes == 146
+    assert (env.kind, env.sender, env.to, env.version, env.seq, env.timestamp) == (
+        "ack", 2, 1, 7, 1700000000250000, 1700000000.25)
+    assert env.body == body and env.nbytes == 182
+    rejected("wrong_recipient", Codec(CodecConfig(), key, 3).open, forged, sender=2)  # an ack for agent 1 only
 
 
 # ---- control kinds ---------------------------------------------------------------------------------------------
@@ -94,7 +98,7 @@ def test_every_control_kind_round_trips():
     assert set(CONTROL_BODIES) == set(CONTROL_SCHEMAS) and set(KINDS) == {"map", "snapshot", *CONTROL_SCHEMAS}
     a, b = codec(1), codec(2)
     for kind, body in CONTROL_BODIES.items():
-        data = a.encode_control(kind, body, version=5)
+        data = a.encode_control(kind, body, version=5, to=2 if kind == "ack" else None)
         env = b.decode_control(data, sender=1, kind=kind)
         assert (env.kind, env.sender, env.version, env.body, env.nbytes) == (kind, 1, 5, body, len(data))
         forged = frame(envelope(kind, body, version=5, seq=env.seq + 1))  # the doc's layout opens the same way
@@ -142,7 +146,7 @@ def test_bad_control_bodies_are_refused_on_both_ends():
     for kind, body in [("link_ctl", {"src": 1, "dst": 2, "budget_bytes": 1}),  # the bounds themselves are fine
                        ("link_ctl", {"src": 1, "dst": 2, "budget_bytes": None, "latency_s": 3600.0}),
                        ("ack", {**ACK, "life": 2**63 - 1, "held": list(range(65))})]:
-        assert b.open(a.encode_control(kind, body), sender=1).body == body
+        assert b.open(a.encode_control(kind, body, to=2 if kind == "ack" else None), sender=1).body == body
     seq = 2_000_000_000_000_000
     for i, (kind, body) in enumerate(BAD_BODIES):
         with pytest.raises(ValueError):
@@ -157,7 +161,7 @@ def test_bad_control_bodies_are_refused_on_both_ends():
 
 def test_control_replays_and_older_sequence_numbers_are_refused():
     a, b = codec(1), codec(2)
-    first, second = (a.encode_control("ack", {**ACK, "version": v}) for v in (1, 2))
+    first, second = (a.encode_control("ack", {**ACK, "version": v}, to=2) for v in (1, 2))
     b.open(second, sender=1)
     rejected("replay", b.open, second, sender=1)
     rejected("stale", b.open, first, sender=1)
@@ -168,10 +172,10 @@ def test_control_replays_and_older_sequence_numbers_are_refused():
     restored.load_state_dict(state)
     rejected("replay", restored.open, second, sender=1)
     rejected("stale", restored.open, frame(envelope("ack", ACK, sender=3, seq=4)), sender=3)
-    assert restored.open(a.encode_control("ack", ACK), sender=1).kind == "ack"
+    assert restored.open(a.encode_control("ack", ACK, to=2), sender=1).kind == "ack"
     # the writer's seq: max(previous + 1, microseconds of its clock), strictly increasing even for a stuck clock
     stuck = Codec(CodecConfig(), KEY, 1, clock=lambda: NOW)
-    seqs = [msgpack.unpackb(stuck.encode_control("status", {"round": 1})[:-32])["seq"] for _ in range(3)]
+    seqs = [msgpack.unpackb(stuck.encode_control("status", {"round": 1})[:-64])["seq"] for _ in range(3)]
     assert seqs == [int(NOW * 1e6), int(NOW * 1e6) + 1, int(NOW * 1e6) + 2]
 
 
@@ -185,9 +189,11 @@ def test_envelope_field_rejections_in_the_documented_order():
     cfg_small = CodecConfig(max_message_bytes=1024)
     rejected("oversize", codec(2, cfg_small).open, ok + bytes(1025 - len(ok)), sender=1)
     rejected("oversize", codec(2, cfg_small).open, frame(good_status()) + bytes(2000), sender=1)
-    rejected("truncated", b.open, ok[:32], sender=1)
+    rejected("truncated", b.open, ok[:64], sender=1)
     rejected("truncated", b.open, b"", sender=1)
-    rejected("bad_signature", b.open, ok[:33], sender=1)
+    rejected("self_sender", b.open, frame(good_status(sender=2)), sender=2)  # a key naming the receiver itself
+    rejected("bad_signature", b.open, ok[:65], sender=1)
+    rejected("bad_signature", b.open, ok, sender=3)  # agent 1's signature on a key naming agent 3
     rejected("bad_signature", codec(2, cfg_small).open, ok + bytes(1024 - len(ok)), sender=1)  # 1024: not oversize
     rejected("bad_signature", b.open, ok[1:], sender=1)
     rejected("bad_signature", b.open, frame(good_status(), b"another-key-0123456789"), sender=1)
@@ -215,18 +221,28 @@ def test_envelope_field_rejections_in_the_documented_order():
             signed(b"\x91" * 5000 + b"\xc0"),  # nested 5000 deep
             signed(b"\xdf\xff\xff\xff\xff"),  # a map header claiming 2^32 - 1 entries
             signed(msgpack.packb({**env, "body": {"round": 1, "x": {1: 2}}})),  # map keys are str
+            signed(msgpack.packb({**env, "body": {"round": 1, "x": [{}] * 20_000}})),  # > 16384 containers
+            signed(msgpack.packb({**env, "body": {"round": 1, "x": [[0] * 60_000] * 5}})),  # > 2^18 elements
+            signed(msgpack.packb({k: v for k, v in env.items() if k != "to"})),
+            signed(msgpack.packb({**env, "to": 2})),  # a status names no recipient
+            signed(msgpack.packb({**env, "ts": float("inf")})),  # ts is finite
         ],
-        "unknown_schema": [frame(good_status(schema=s)) for s in (1, 3, "2", None, True, 2.0)]
-        + [signed(msgpack.packb({k: v for k, v in good_status(schema=3).items() if k != "ts"}))],  # schema first
+        "unknown_schema": [frame(good_status(schema=s)) for s in (1, 2, 4, "3", None, True, 3.0)]
+        + [signed(msgpack.packb({k: v for k, v in good_status(schema=4).items() if k != "ts"}))],  # schema first
         "wrong_team": [frame(good_status(team="other")), frame({**good_status(team="other"), "kind": "teleport"})],
         "unknown_kind": [frame(envelope(k, {"round": 1})) for k in ("teleport", "MAP", "", "snapshot_request")]
-        + [frame(envelope("teleport", {"round": 1}, sender=4))],  # unknown_kind before wrong_sender
+        + [frame(envelope("teleport", {"round": 1}, sender=4), signer=1)],  # unknown_kind before wrong_sender
     }
     for reason, frames in cases.items():
         for data in frames:
             rejected(reason, b.open, data, sender=1)
-    rejected("wrong_sender", b.open, ok, sender=4)
-    rejected("wrong_sender", b.decode_control, ok, sender=4, kind="ack")  # wrong_sender before wrong_kind
+    rejected("wrong_sender", b.open, frame(good_status(), signer=4), sender=4)  # 4 signs "I am 1"
+    rejected("wrong_sender", b.decode_control, frame(good_status(), signer=4), sender=4, kind="ack")  # before kind
+    ack = envelope("ack", ACK, seq=1_700_000_000_600_000)
+    rejected("wrong_recipient", b.open, frame({**ack, "to": 3}), sender=1)
+    rejected("wrong_recipient", b.open, frame({**ack, "to": None}), sender=1)
+    rejected("wrong_recipient", b.open, frame({**ack, "to": "2"}), sender=1)
+    rejected("implausible", b.open, frame(good_status(version=2**40 + 1)), sender=1)  # versions <= 2^40
     rejected("wrong_kind", b.decode_control, ok, sender=1, kind="ack")
     rejected("wrong_kind", b.open, ok, sender=1, kinds=("map", "snapshot"))
     assert b.open(ok, sender=1).kind == "status"  # none of the rejections above took its sequence number
@@ -236,7 +252,7 @@ def test_envelope_field_rejections_in_the_documented_order():
 
 def test_flipping_any_byte_breaks_the_signature():
     a, b = codec(1), codec(2)
-    data = a.encode_control("ack", ACK)
+    data = a.encode_control("ack", ACK, to=2)
     for i in range(len(data)):
         for bit in (0x01, 0x80):
             flipped = bytearray(data)
@@ -274,6 +290,11 @@ def test_rejection_log_stays_bounded_under_made_up_peer_ids():
 def test_load_team_key(tmp_path, monkeypatch):
     path = tmp_path / "team.key"
     path.write_text("s3cret-s3cret-s3cret\n")
+    for mode in (0o644, 0o640, 0o604, 0o660):  # readable by group or others: refused, with the fix
+        path.chmod(mode)
+        with pytest.raises(ConfigError, match=f"mode {mode:04o}.*chmod 600"):
+            load_team_key(str(path), None)
+    path.chmod(0o600)
     assert load_team_key(str(path), None) == b"s3cret-s3cret-s3cret"
     path.write_bytes(b" \t\x00binary-key-bytes\xff\r\n")  # bytes as they are, ASCII whitespace stripped
     assert load_team_key(str(path), None) == b"\x00binary-key-bytes\xff"
@@ -296,9 +317,9 @@ def test_load_team_key(tmp_path, monkeypatch):
 
 
 def test_config_validation():
-    for bad in (dict(quantize="int8"), dict(schema_version=1), dict(schema_version=3), dict(zstd_level=0),
+    for bad in (dict(quantize="int8"), dict(schema_version=2), dict(schema_version=4), dict(zstd_level=0),
                 dict(zstd_level=20), dict(team=""), dict(team="a/b"), dict(team="\u00e9quipe"),
-                dict(max_message_bytes=1023), dict(max_decompressed_bytes=10), dict(lattice_step=float("nan")),
+                dict(max_message_bytes=1023), dict(max_decompressed_bytes=10), dict(max_control_bytes=1023), dict(lattice_step=float("nan")),
                 dict(lattice_step=0.0), dict(lattice_step=2.0**-61), dict(lattice_step=1.5),
                 dict(lattice_step=float("inf")), dict(counter_step=0), dict(counter_step=2**20 + 1),
                 dict(pending_versions=0), dict(pending_versions=65), dict(pending_maps=-1.0),

@@ -187,10 +187,12 @@ def test_empty_message_bytes_is_the_length_of_a_message_without_entries():
         sender = MapSender(Codec(cfg, KEY, 1), initial())
         sender.advance(message(1, theta0_of() + 1, np.ones(N)))
         b = peek(sender.encode(2, np.empty(0, np.int64)))["body"]
-        forged = frame({**b, "nnz": 0, "zstd": zstd(b"")}, version=2**63 - 1)  # the largest version
-        assert sender.empty_message_bytes() == len(forged) < 256  # wire-format.md: about 210-240 bytes
+        empty = {**b, "nnz": 0, "zstd": zstd(b"")}
+        largest = frame(empty, version=2**40, to=10**9 - 2)  # the largest version and recipient
+        assert sender.empty_message_bytes() == len(largest) < 300  # wire-format.md: about 250-290 bytes
         assert len(sender.encode(2, [])) <= sender.empty_message_bytes() and sender.version == 1
-        assert receiver(cfg).decode(forged, sender=1).version == 2**63 - 1  # an empty message applies
+        assert receiver(cfg).decode(frame(empty, version=2**40), sender=1).version == 2**40  # an empty one applies
+        rejected("implausible", receiver(cfg).decode, frame(empty, version=2**40 + 1), sender=1)
 
 
 # ---- the receiver's checks ---------------------------------------------------------------------------------------
@@ -224,7 +226,9 @@ CASES = {  # docs/wire-format.md "Receiver checks", in order; each a body for ve
                         body(blob=zstd(RAW3, write_content_size=False)), body(blob=zstd(RAW3) + b"\0"),
                         body(blob=zstd(RAW3)[:-1] + bytes([zstd(RAW3)[-1] ^ 1])),  # the checksum
                         body(blob=rle(36, 36, window_log=26)),  # a window beyond 32 MiB
-                        body(blob=rle(2**20, 36)), body(blob=rle(2**30, 2**30)), body(blob=rle(2**30, None))],
+                        body(blob=rle(2**20, 36)), body(blob=rle(2**30, 2**30)), body(blob=rle(2**30, None)),
+                        body(blob=rle(36, 36, checksum=False)),  # a frame without a checksum
+                        body(blob=zstd(RAW3, write_checksum=False))],
     "index_order": [body(idx=[1, 1, 6]), body(idx=[-1, 2, 6]), body(blob=rle(36, 36))],  # a gap of 0
     "index_range": [body(idx=[1, 2, N]), body(idx=[0, N + 2**20], values=[0, 0], counters=[0, 0]),
                     body(idx=[1, 2, 2**32 - 2]), body(idx=[5, 2, 6])],  # a gap "below 0" wraps past N
@@ -245,8 +249,12 @@ def test_each_receiver_check_has_its_reason_and_changes_nothing():
     rejected("replay", r.decode, frame(body(values=[9, 9, 9]), version=3), sender=1)
     rejected("stale", r.decode, frame(body(), version=2), sender=1)
     rejected("wrong_kind", r.decode, frame({"round": 1}, version=0, kind="status"), sender=1)
-    rejected("wrong_sender", r.decode, frame(body(), version=4), sender=5)
-    rejected("wrong_sender", r.decode, frame(change(shape=None), version=4), sender=5)  # the envelope first
+    rejected("bad_signature", r.decode, frame(body(), version=4), sender=5)  # agent 1's signature, key names 5
+    rejected("wrong_sender", r.decode, frame(body(), version=4, signer=5), sender=5)  # 5 signs "I am 1"
+    rejected("wrong_sender", r.decode, frame(change(shape=None), version=4, signer=5), sender=5)  # envelope first
+    rejected("wrong_recipient", r.decode, frame(body(), version=4, to=3), sender=1)  # a map for agent 3
+    rejected("wrong_recipient", r.decode, frame(body(), version=4, to=None), sender=1)
+    rejected("self_sender", r.decode, frame(body(), version=4, sender=2), sender=2)  # claims to be the receiver
     assert state(r) == before
     assert r.decode(frame(body(values=[7, 8, 9]), version=4), sender=1).theta.reshape(-1)[[1, 2, 6]].tolist() == [7, 8, 9]
 

@@ -1,7 +1,8 @@
-"""docs/wire-format.md (schema 2) written down once more, without the codec: frames, envelopes, map payloads.
+"""docs/wire-format.md (schema 3) written down once more, without the codec: frames, envelopes, map payloads.
 
 tests/test_envelope.py, tests/test_map_codec.py and tests/procs/fuzz_messages.py forge messages with these helpers
 and read the codec's own messages back with them, so the codec and its documentation cannot drift apart silently.
+Signing keys are those of a team in shared mode (docs/wire-format.md, "Frame"): derived from the team key.
 """
 
 from __future__ import annotations
@@ -13,35 +14,48 @@ import struct
 import msgpack
 import numpy as np
 import zstandard
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
-TAG = 32  # HMAC-SHA256 tag bytes
-ENVELOPE_KEYS = ("schema", "team", "sender", "kind", "version", "seq", "ts", "body")  # in the documented order
+TAG = 64  # Ed25519 signature bytes
+ENVELOPE_KEYS = ("schema", "team", "sender", "to", "kind", "version", "seq", "ts", "body")  # in the documented order
+DIRECTED = ("map", "ack")  # kinds whose "to" names the recipient
 VALUE_BYTES = {"f32": 4, "f16d": 2, "lat": 4}  # s, bytes of one entry's value section
 
 
 # ---- frames and envelopes ----------------------------------------------------------------------------------------
 
 
-def sign(packed: bytes, key: bytes) -> bytes:
-    """frame = envelope ‖ HMAC-SHA256(team key, envelope)."""
-    return packed + hmac.new(key, packed, hashlib.sha256).digest()
+def shared_key(key: bytes, signer: int, team: str = "udon") -> Ed25519PrivateKey:
+    """Shared mode: agent ``signer``'s Ed25519 seed = HMAC-SHA256(team key, "udon-shared-identity/1\\0" team \\0 id)."""
+    seed = hmac.new(key, b"udon-shared-identity/1\x00" + f"{team}\x00{signer}".encode(), hashlib.sha256).digest()
+    return Ed25519PrivateKey.from_private_bytes(seed)
 
 
-def envelope(kind: str, body, *, sender: int = 1, version: int = 0, seq: int = 1_700_000_000_500_000,
-             ts: float = 1.7e9, schema=2, team="udon") -> dict:
-    """The envelope map, keys in the documented order."""
-    return dict(zip(ENVELOPE_KEYS, (schema, team, sender, kind, version, seq, ts, body)))
+def sign(packed: bytes, key: bytes, signer: int = 1, team: str = "udon") -> bytes:
+    """frame = envelope ‖ Ed25519(signer's key, "udon-envelope/3\\0" ‖ SHA-256(envelope))."""
+    return packed + shared_key(key, signer, team).sign(b"udon-envelope/3\x00" + hashlib.sha256(packed).digest())
 
 
-def frame(env: dict, key: bytes) -> bytes:
-    return sign(msgpack.packb(env, use_bin_type=True), key)
+def envelope(kind: str, body, *, sender: int = 1, to: int | None | str = "default", version: int = 0,
+             seq: int = 1_700_000_000_500_000, ts: float = 1.7e9, schema=3, team="udon") -> dict:
+    """The envelope map, keys in the documented order; ``to`` defaults to agent 2 for directed kinds, else nil."""
+    if to == "default":
+        to = 2 if kind in DIRECTED else None
+    return dict(zip(ENVELOPE_KEYS, (schema, team, sender, to, kind, version, seq, ts, body)))
 
 
-def resign(data: bytes, mutate, key: bytes) -> bytes:
-    """``data`` with its envelope changed by ``mutate(env)`` and signed again, as a team member could."""
+def frame(env: dict, key: bytes, signer: int | None = None, team: str = "udon") -> bytes:
+    """The envelope packed and signed by ``signer`` (default: its own sender) of ``team`` (whatever it says)."""
+    who = env["sender"] if signer is None and isinstance(env.get("sender"), int) else (signer or 1)
+    return sign(msgpack.packb(env, use_bin_type=True), key, who, team)
+
+
+def resign(data: bytes, mutate, key: bytes, signer: int | None = None, team: str = "udon") -> bytes:
+    """``data`` with its envelope changed by ``mutate(env)`` and signed again (by ``signer`` of ``team``, default
+    the changed envelope's sender), as a holder of the team key could in shared mode."""
     env = msgpack.unpackb(data[:-TAG], raw=False)
     mutate(env)
-    return frame(env, key)
+    return frame(env, key, signer, team)
 
 
 def peek(data: bytes) -> dict:
@@ -108,20 +122,24 @@ def sections(idx, values, u, features: int, coding: str = "f32") -> bytes:
 
 
 def zstd(raw: bytes, **kw) -> bytes:
-    """One zstd frame with content size and checksum in its header."""
-    return zstandard.ZstdCompressor(write_checksum=True, **kw).compress(raw)
+    """One zstd frame with content size and checksum in its header (unless ``kw`` says otherwise)."""
+    return zstandard.ZstdCompressor(**{"write_checksum": True, **kw}).compress(raw)
 
 
-def rle(total: int, stated: int | None, window_log: int = 20) -> bytes:
-    """A valid zstd frame (RFC 8878) of ``total`` zero bytes in RLE blocks (4 bytes per 128 KiB) whose header
-    states ``stated`` bytes (None: no size) and a window of 2^window_log bytes."""
+def rle(total: int, stated: int | None, window_log: int = 20, checksum: bool = True) -> bytes:
+    """A zstd frame (RFC 8878) of ``total`` zero bytes in RLE blocks (4 bytes per 128 KiB) whose header states
+    ``stated`` bytes (None: no size) and a window of 2^window_log bytes; with ``checksum`` its content checksum
+    (the right one up to 1 MiB; beyond, four zero bytes: a receiver must refuse such a frame before reading it)."""
     block = min(1 << 17, 1 << window_log, total) or 1
-    out = bytearray(struct.pack("<I", 0xFD2FB528) + bytes([0x00 if stated is None else 0xC0, (window_log - 10) << 3]))
+    descriptor = (0x00 if stated is None else 0xC0) | (0x04 if checksum else 0x00)
+    out = bytearray(struct.pack("<I", 0xFD2FB528) + bytes([descriptor, (window_log - 10) << 3]))
     out += b"" if stated is None else struct.pack("<Q", stated)
     n = max(1, -(-total // block))
     for i in range(n):
         size = min(block, total - i * block) if total else 0
         out += struct.pack("<I", (size << 3) | (1 << 1) | int(i == n - 1))[:3] + b"\0"
+    if checksum:  # XXH64 of the content, low 4 bytes: what zstd itself writes for the same content
+        out += zstd(bytes(total))[-4:] if total <= 1 << 20 else bytes(4)
     return bytes(out)
 
 

@@ -8,7 +8,7 @@ import torch
 
 from procs.harness import Children, endpoint
 from transport.bus import ZenohBus
-from transport.codec import Codec, CodecConfig, Rejected
+from transport.codec import Codec, CodecConfig, Rejected, TeamSeal
 from transport.config import TransportConfig
 from udon_mesh.agent.status import read_events
 from udon_mesh.agent.team_file import write_team_file
@@ -19,15 +19,15 @@ KEY = "agent-test-team-key-0123456789abcdef"
 WATCHER_ID = 900  # the test's own codec id (it only reads status messages)
 
 def write_team(folder: Path, team: str, *, n_agents: int = 3, every: int = 5, period: float = 0.15,
-               extra: dict | None = None) -> Path:
-    """agents.toml of a tiny team (4096-entry grid, 128 rays, B = 2) and random decoders next to it; ``extra``
-    sections are added (e.g. [live])."""
+               transport: dict | None = None, extra: dict | None = None) -> Path:
+    """agents.toml of a tiny team (4096-entry grid, 128 rays, B = 2) and random decoders next to it; ``transport``:
+    more [transport] keys (a key folder, encryption); ``extra`` sections are added (e.g. [live])."""
     grid = GridConfig()
     torch.manual_seed(0)
     save_decoders(Decoders(DecoderConfig(), grid.n_levels * grid.n_features), folder / "decoders.pt",
                   meta={"note": "random decoders for tests"})
     sections = {
-        "transport": {"team": team},
+        "transport": {"team": team, **(transport or {})},
         "team": {"n_agents": n_agents, "method": "udon", "seed": 3},
         "map": {"mapper": {"rays_per_step": 128}, "grid": {"log2_table_size": 12}, "decoder": {"path": "decoders.pt"}},
         "consensus": {"primal_steps": 2},
@@ -56,9 +56,15 @@ def events(kids: Children, agent: int, name: str) -> list[dict]:
 class StatusWatcher:
     """The test's observer on the team network: liveliness and the agents' signed status messages."""
 
-    def __init__(self, team: str, port: int):
-        self.bus = ZenohBus(TransportConfig(team=team, listen=(endpoint(port),)), None, receive=("status",)).open()
-        self.codec = Codec(CodecConfig(team=team), KEY.encode(), WATCHER_ID)
+    def __init__(self, team: str, port: int, transport: TransportConfig | None = None):
+        """``transport``: the team's keys (a key folder, encryption); None: shared mode with KEY."""
+        if transport is None:
+            seal, keyring = TeamSeal(KEY.encode()), None
+        else:
+            seal, keyring = transport.team_seal(), transport.keyring(WATCHER_ID, sign=False)
+        self.bus = ZenohBus(TransportConfig(team=team, listen=(endpoint(port),)), None, receive=("status",),
+                            seal=seal).open()
+        self.codec = Codec(CodecConfig(team=team), KEY.encode(), WATCHER_ID, keyring=keyring)
         self.status: dict[int, dict] = {}
 
     def poll(self, timeout: float) -> None:

@@ -43,7 +43,7 @@ from udon_mesh.data.live import LiveStream
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import agent_frames
 from udon_mesh.errors import CheckpointError, ConfigError, DataError, UdonError
-from udon_mesh.exchange import CONTROL, MAP, Arrival, Outgoing, PeerProtocol, TeamMember
+from udon_mesh.exchange import CONTROL, MAP, Arrival, Bounds, Outgoing, PeerProtocol, TeamMember
 from udon_mesh.exchange import initial_map as team_initial_map
 from udon_mesh.exchange.budget import edge_budget
 from udon_mesh.map.decoders import Decoders, load_decoders
@@ -83,6 +83,8 @@ class AgentDaemon:
         grid_dim = self.map_cfg.grid.n_levels * self.map_cfg.grid.n_features
         self.decoders = decoders if decoders is not None else load_decoders(self.map_cfg.decoder, grid_dim)
         self.key = cfg.transport.team_key()
+        self.keyring = cfg.transport.keyring(self.me)  # ConfigError naming the key file when it is missing or open
+        self.team_ids = self.keyring.members(team.team.n_agents) - {self.me}  # whose messages the bus lets in
         self.initial = initial_map(team, self.bounds)
         self._build()
         if not torch.equal(self.initial.theta, self.mapper.theta.detach().cpu()):
@@ -93,6 +95,7 @@ class AgentDaemon:
         self._stop_reason: str | None = None
         self._net: Network | None = None
         self._stream_start, self._stream_cursor = 0.0, 0  # when (monotonic) and at which cursor streaming began
+        self._policy_frame: bytes | None = None  # the operator's link table of the checkpoint resumed from
         self._round_s = max(cfg.team.daemon.round_period_s, 0.1)  # seconds per round (moving average): budgets
         self._check_budget()
 
@@ -107,8 +110,9 @@ class AgentDaemon:
         """A fresh team member: mapper, consensus agent, peer protocol (also after a rejected checkpoint)."""
         mapper = Mapper(self.map_cfg, self.bounds, self.decoders, grid_seed=self.cfg.team.team.seed)
         agent: ConsensusAgent = make_agent(self.method, self.me, mapper, self.cfg.team.consensus_config())
-        codec = Codec(self.cfg.team.codec, self.key, self.me)
-        protocol = PeerProtocol.for_agent(codec, self.initial, agent, self.budget)
+        codec = Codec(self.cfg.team.codec, self.key, self.me, keyring=self.keyring)
+        bounds = Bounds.for_optimiser(self.cfg.team.bounds, self.map_cfg.mapper, self.cfg.team.consensus.primal_steps)
+        protocol = PeerProtocol.for_agent(codec, self.initial, agent, self.budget, bounds)
         self.member = TeamMember(self.me, self.frames, mapper, agent, protocol,
                                  communicates=self.method not in SILENT_METHODS, on_rejected=self._rejected)
 
@@ -154,10 +158,10 @@ class AgentDaemon:
         self.resume()
         start = self._stream_start = time.monotonic()
         self._stream_cursor = self.cursor
-        node = Node(self.cfg.transport, self.me, Codec(self.cfg.team.codec, self.key, self.me),
+        node = Node(self.cfg.transport, self.me, Codec(self.cfg.team.codec, self.key, self.me, keyring=self.keyring),
                     table=self.cfg.team.links, seed=self.cfg.team.team.seed, snapshot_provider=lambda: self._snapshot,
                     status_period_s=self.cfg.team.daemon.status_period_s, streams=self._streams(),
-                    history=self._latched())
+                    history=self._latched(), team=self.team_ids, policy_frame=self._policy_frame)
         node.open()
         try:
             self._net = Network(node)
@@ -350,6 +354,7 @@ class AgentDaemon:
             "entries_owed": {str(p): st.entries_owed for p, st in per_peer if st.maps_sent},
             "maps_superseded": net.superseded,
             "rejected": rejected,
+            **self.protocol.bounds.status(time.monotonic()),  # quarantined peers, clipped maps
             "checkpoint_round": self.checkpoint_round,
             "device": self.cfg.device,
             **({} if self.live is None else self._live_status()),
@@ -367,13 +372,15 @@ class AgentDaemon:
         frames = f"frames {self.frames[0]}..{self.frames[-1]} ({len(self.frames)})" if self.frames else "no frames"
         if self.live is not None:
             frames = f"the newest frame of {', '.join(self.live.keys.values())}"
+        shared = self.keyring.shared_mode  # no key folder: every robot's key derived from the team key
         self.log.event(
             "start",
             f"team '{t.team}' ({self._method_label()}, {self.cfg.team.team.n_agents} agents) | dataset "
             f"{self.source_name}: {frames} | map {list(self.mapper.theta.shape)} on {self.cfg.device} | listen "
-            f"{list(t.listen) or ['tcp/127.0.0.1:0']} connect {list(t.connect)} | checkpoint {self.cfg.checkpoint_path}",
+            f"{list(t.listen) or ['tcp/127.0.0.1:0']} connect {list(t.connect)} | checkpoint {self.cfg.checkpoint_path}"
+            f" | keys {'shared: any team-key holder signs as anyone (docs/security.md)' if shared else 'per robot'}",
             team=t.team, method=self.method, silent_edges=self.agent.cfg.silent_edges, frames=len(self.frames),
-            listen=list(t.listen), connect=list(t.connect), checkpoint=str(self.cfg.checkpoint_path))
+            listen=list(t.listen), connect=list(t.connect), checkpoint=str(self.cfg.checkpoint_path), shared_keys=shared)
 
     def _method_label(self) -> str:
         """The method as the logs name it: UDON with its silent-edge rule (anchor or the paper's drop)."""
@@ -403,6 +410,7 @@ class AgentDaemon:
             "frames": list(self.frames),
             "cursor": self.cursor,
             "clean": clean,
+            "policy": self._net.node.policy_frame if self._net is not None else self._policy_frame,
         }
         size = save_checkpoint(self.cfg.checkpoint_path, payload)
         self.checkpoint_round = self.agent.round
@@ -443,6 +451,7 @@ class AgentDaemon:
         self.protocol.load_state_dict(data["protocol"], clean=bool(data["clean"]))
         self.member.cursor = int(data["cursor"])
         self.checkpoint_round = int(data["round"])
+        self._policy_frame = data["policy"] if isinstance(data.get("policy"), bytes) else None  # Node checks it again
 
 
 def initial_map(team: TeamConfig, bounds: SceneBounds) -> MapMessage:

@@ -12,6 +12,7 @@ from udon_mesh.cli import bench as bench_cli
 from udon_mesh.cli import data as data_cli
 from udon_mesh.cli import demo as demo_cli
 from udon_mesh.cli import eval as eval_cli
+from udon_mesh.cli import keys as keys_cli
 from udon_mesh.cli import sim as sim_cli
 from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
 from udon_mesh.cli.map import MapRunConfig
@@ -29,6 +30,7 @@ sim_cli.register(app)
 bench_cli.register(app)
 demo_cli.register(app)
 eval_cli.register(app)
+keys_cli.register(app)
 
 
 MAP_OPTIONS = ConfigOptions(MapRunConfig, {

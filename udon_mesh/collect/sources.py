@@ -19,7 +19,7 @@ from typing import Any
 import torch
 
 from transport.bus import ZenohBus
-from transport.codec import Codec, CodecConfig, MapReceiver, Rejected
+from transport.codec import Codec, CodecConfig, MapReceiver, Rejected, TeamSeal
 from transport.config import TransportConfig
 from transport.keys import OPERATOR_ID
 from transport.link import LinkPolicy
@@ -165,13 +165,16 @@ class StatusBook:
 
         offered, dropped and bytes come from the sender's status (what its shaped link did; bytes = delivered
         bytes); delivered, rejected and the last contact from the receiver's status when it has one (what really
-        arrived and what its codec refused), else from the sender's.
+        arrived and what its codec refused; "N (quarantined)" while the receiver holds the sender in quarantine,
+        docs/security.md), else from the sender's.
         """
         now = time.time() if now is None else now
         inbound: dict[tuple[int, int], tuple[dict, float]] = {}
+        quarantined = set()  # (src, dst): dst holds src in quarantine
         for dst, entry in self.latest.items():
             for e in entry.body.get("edges_in", []):
                 inbound[(int(e["src"]), dst)] = (e, now - entry.received)
+            quarantined |= {(p, dst) for p in entry.body.get("quarantined", []) if isinstance(p, int)}
         rows = []
         for src, entry in sorted(self.latest.items()):
             for out in sorted(entry.body.get("edges_out", []), key=lambda e: e["dst"]):
@@ -187,7 +190,8 @@ class StatusBook:
                     "offered": out.get("offered"),
                     "delivered": got["received"] if got is not None else out.get("delivered"),
                     "dropped": out.get("dropped"),
-                    "rejected": got.get("rejected") if got is not None else None,
+                    "rejected": (got.get("rejected") if (src, dst) not in quarantined
+                                 else f"{got.get('rejected')} (quarantined)") if got is not None else None,
                     "bytes": out.get("bytes_delivered"),
                     "last_contact_s": last,
                 })
@@ -215,10 +219,11 @@ class LiveSource:
     def __init__(self, transport: TransportConfig, codec_cfg: CodecConfig, key: bytes,
                  initial: MapMessage | None = None, book: StatusBook | None = None):
         self.transport = transport
-        self.codec = Codec(codec_cfg, key, OPERATOR_ID)  # signs nothing; decodes statuses and snapshots
+        keyring = transport.keyring(OPERATOR_ID, sign=False) if transport.keys else None  # None: shared mode
+        self.codec = Codec(codec_cfg, key, OPERATOR_ID, keyring=keyring)  # signs nothing; decodes statuses, snapshots
         self.initial = initial
         self.book = book if book is not None else StatusBook()
-        self.bus = ZenohBus(transport, None, receive=("status",))
+        self.bus = ZenohBus(transport, None, receive=("status",), seal=TeamSeal(key, encrypt=transport.encrypt))
         self.rejected: dict[str, int] = {}  # reason code -> messages our codec refused
         self.notes: list[str] = []  # per fetch: agents that did not answer, refused snapshots
         self._receivers: dict[int, MapReceiver] = {}
