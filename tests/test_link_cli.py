@@ -111,9 +111,15 @@ def test_set_status_restart_and_partition(tmp_path):
         watcher.status.pop(2, None)
         wait_until(lambda: watcher.status.get(2, {}).get("policy_version") == 1, 30,
                    "the restarted node 2 to adopt policy version 1", watcher.poll)
-        res = run_cli("show", "--json", "--team", TEAM, "--connect", ep1)
-        assert res.exit_code == 0, res.output
-        shown = json.loads(res.output)
+        def show() -> dict:
+            res = run_cli("show", "--json", "--team", TEAM, "--connect", ep1)
+            assert res.exit_code == 0, res.output
+            return json.loads(res.output)
+
+        # the restarted node's table queryable may take a moment to be routed to ep1 under load
+        wait_until(lambda: show()["agents"] == {"1": 1, "2": 1}, 30, "udon-link show to list both nodes at version 1",
+                   watcher.poll)
+        shown = show()
         assert shown["version"] == 1 and shown["agents"] == {"1": 1, "2": 1}
         assert shown["edges"] == [{"src": 1, "dst": 2, **want}]
 

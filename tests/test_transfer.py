@@ -16,7 +16,7 @@ from procs.agent_harness import KEY, StatusWatcher
 from procs.harness import Children, child_env, dummy_map, endpoint, free_port, wait_until
 from procs.tcp_relay import CountingRelay
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = pytest.mark.timeout(240)
 TEAM = "transfertest"
 MAP_BYTES = 500_000  # per round (50 ms) and peer, so a sender that blocked would fill the socket buffers of a frozen
 # peer within the test's window (checked: with the puts of old, congestion control BLOCK and no parts, node 1
@@ -51,7 +51,7 @@ def test_an_8_mb_map_crosses_tcp_in_parts_with_shared_memory_off(net):
         try:
             assert watcher.bus.wait_for_peers({1, 2}, timeout=30), kids.logs()
             want = hashlib.sha256(dummy_map(1, 1, big)).hexdigest()
-            wait_until(lambda: watcher.get(2, "last_map_sha", {}).get("1") == want, 60,
+            wait_until(lambda: watcher.get(2, "last_map_sha", {}).get("1") == want, 120,  # 60 s failed at load 5
                        "node 2 to receive node 1's map whole", watcher.poll)
             assert relay.forward >= big, f"only {relay.forward} bytes crossed TCP: shared memory carried the rest?"
             wait_until(lambda: watcher.edge(1, 2).get("maps_delivered") == 1, 10, "node 2's receipt to reach node 1",
