@@ -46,6 +46,7 @@ def link(*args: str):
 
 
 @pytest.mark.timeout(420)
+@pytest.mark.slow
 def test_team_discovery_restart_partition_and_sigterm(tmp_path):
     config = write_team(tmp_path, TEAM, n_agents=3, every=5)
     watch_port = free_port()

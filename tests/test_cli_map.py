@@ -55,6 +55,7 @@ def test_udon_map_refuses_mismatched_decoders(cache):
     assert res.exit_code == 2 and "does not match the map config" in res.output and "hidden" in res.output
 
 
+@pytest.mark.slow
 def test_udon_bench_quick_runs_the_machinery(cache):
     out = cache / "bench"
     res = runner.invoke(app, ["bench", "losses", "--quick", "--out", str(out)])
@@ -86,6 +87,7 @@ def test_udon_bench_quick_runs_the_machinery(cache):
     assert bad.exit_code == 2 and "--extra-rounds must be >= 0" in bad.output
 
 
+@pytest.mark.slow
 def test_udon_bench_bandwidth_quick_writes_rows_table_and_plot(cache):
     out = cache / "bw"
     res = runner.invoke(app, ["bench", "bandwidth", "--quick", "--methods", "udon", "--budgets", "16kB",

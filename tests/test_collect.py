@@ -170,6 +170,7 @@ def start_collector(config: Path, out: Path, log: Path, *args: str) -> subproces
 
 
 @pytest.mark.timeout(240)
+@pytest.mark.slow
 def test_live_collection_survives_collector_sigkill_and_restart(tmp_path):
     config = write_team(tmp_path / "run")
     team_cfg = load_team_config(config)

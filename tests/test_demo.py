@@ -100,6 +100,7 @@ def leftovers(out: Path) -> list[str]:
 
 
 @pytest.mark.timeout(300)
+@pytest.mark.slow
 def test_two_quick_demos_at_once_finish_with_a_table_and_do_not_collide(tmp_path):
     demos = [Demo(tmp_path, f"run{i}", "--duration", "8") for i in range(2)]
     try:
@@ -124,6 +125,7 @@ def test_two_quick_demos_at_once_finish_with_a_table_and_do_not_collide(tmp_path
 
 
 @pytest.mark.timeout(200)
+@pytest.mark.slow
 def test_agent_crash_stops_everything_with_status_1(tmp_path):
     demo = Demo(tmp_path, "crash", "--duration", "120")
     try:
@@ -141,6 +143,7 @@ def test_agent_crash_stops_everything_with_status_1(tmp_path):
 
 
 @pytest.mark.timeout(120)
+@pytest.mark.slow
 def test_ctrl_c_stops_everything_with_status_130(tmp_path):
     demo = Demo(tmp_path, "sigint", "--duration", "120")
     try:

@@ -43,6 +43,7 @@ def start_feed(kids: Children, name: str, config: str, ep: str):
 
 
 @pytest.mark.timeout(480)
+@pytest.mark.slow
 def test_a_live_agent_maps_a_feed_through_a_pause_and_a_publisher_restart(tmp_path):
     config = live_team(tmp_path)
     watch_port = free_port()

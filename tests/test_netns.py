@@ -134,6 +134,7 @@ class Nodes:
         self.kids.close()
 
 
+@pytest.mark.slow
 def test_a_tbf_capped_link_slows_neither_the_senders_rounds_nor_its_other_edge(tmp_path):
     """Node 0 sends 100 kB maps every 50 ms round to nodes 1 and 2; then robot 2's link is capped to 256 kbit/s
     (tbf, both directions): node 0 keeps its pace and its edge to node 1, and still gets maps through to node 2."""
@@ -168,6 +169,7 @@ def test_a_tbf_capped_link_slows_neither_the_senders_rounds_nor_its_other_edge(t
             nodes.close()
 
 
+@pytest.mark.slow
 def test_a_cut_robot_leaves_after_its_lease_and_the_others_go_on(tmp_path):
     """Three nodes, each connected to the others (as udon-agents are), send 20 kB maps every 50 ms round on 2 Mbit/s
     links. Robot 2's link goes down: nodes 0 and 1 see it leave after the lease (5 s), their maps to each other keep

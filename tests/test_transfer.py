@@ -62,6 +62,7 @@ def test_an_8_mb_map_crosses_tcp_in_parts_with_shared_memory_off(net):
             raise
 
 
+@pytest.mark.slow
 def test_a_frozen_peer_slows_neither_the_senders_rounds_nor_its_other_edge(net):
     watcher, kids, wep = net
     ep1 = endpoint(free_port())

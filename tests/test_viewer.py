@@ -124,6 +124,7 @@ def test_fused_mesh_is_on_screen_within_10_s_of_the_first_snapshot(team, tmp_pat
     assert first_mesh_s < budget, f"{first_mesh_s:.1f} s > {budget:.1f} s (10 s at load {os.getloadavg()[0]:.1f})"
 
 
+@pytest.mark.slow
 def test_udon_collect_viewer_serves_the_team(team, tmp_path):
     """`udon-collect --from-checkpoints --viewer`: the page lists the layers and the tables, and refreshes."""
     port = free_port()
