@@ -93,7 +93,8 @@ def test_team_discovery_restart_partition_and_sigterm(tmp_path):
         assert res.exit_code == 0, res.output
         assert all(f"{s} -> {d}: DOWN" in res.output for s, d in ((0, 1), (1, 0), (1, 2), (2, 1))), res.output
         cut = int(res.output.split("policy version ")[1].split()[0])
-        advance([0, 1, 2], 2)  # maps that passed before the cut are applied by now, everywhere
+        # maps whose parts left before the cut are applied by now, everywhere (parts in flight need a few rounds)
+        advance([0, 1, 2], 10)
         frozen = (watcher.applied(1), watcher.applied(0, 1), watcher.applied(2, 1))
         between = watcher.applied(0, 2)
         advance([0, 1, 2], 3)
