@@ -19,6 +19,7 @@ import math
 import numpy as np
 import pytest
 import trimesh
+from room_layouts import look_at
 from scipy.spatial import cKDTree
 from typer.testing import CliRunner
 
@@ -69,18 +70,6 @@ HIDDEN = open_box((-0.1, 0.4, 0.0), (0.1, 0.6, 0.3))  # in the pillar's shadow f
 BEHIND = quad([(HALF + 0.1, -HALF, 0.0), (HALF + 0.1, HALF, 0.0), (HALF + 0.1, HALF, HEIGHT), (HALF + 0.1, -HALF, HEIGHT)])
 FLOATER = quad([(-0.1, 0.4, 0.45), (0.1, 0.4, 0.45), (0.1, 0.6, 0.45), (-0.1, 0.6, 0.45)])  # in the shadow too
 SHIFT = np.array([0.03, -0.02, 0.01])
-
-
-def look_at(position, target) -> np.ndarray:
-    """[4, 4] camera-to-world (OpenCV axes) at ``position`` looking at ``target``, z up."""
-    z = np.asarray(target, float) - position
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    pose = np.eye(4)
-    pose[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
-    pose[:3, 3] = position
-    return pose
 
 
 POSES = np.stack([look_at(np.array([x, -0.9, z]), (0.6 * (-1) ** i, HALF, 0.8))
