@@ -51,7 +51,7 @@ def test_an_8_mb_map_crosses_tcp_in_parts_with_shared_memory_off(net):
         try:
             assert watcher.bus.wait_for_peers({1, 2}, timeout=30), kids.logs()
             want = hashlib.sha256(dummy_map(1, 1, big)).hexdigest()
-            wait_until(lambda: watcher.get(2, "last_map_sha", {}).get("1") == want, 120,  # 60 s failed at load 5
+            wait_until(lambda: watcher.get(2, "last_map_sha", {}).get("1") == want, 120,
                        "node 2 to receive node 1's map whole", watcher.poll)
             assert relay.forward >= big, f"only {relay.forward} bytes crossed TCP: shared memory carried the rest?"
             wait_until(lambda: watcher.edge(1, 2).get("maps_delivered") == 1, 10, "node 2's receipt to reach node 1",
