@@ -66,9 +66,10 @@ def receiver(cfg: CodecConfig = CodecConfig(), init: MapMessage | None = None, a
 
 
 def state(r: MapReceiver) -> tuple:
+    """Everything a receiver holds: its life and, per sender, epoch, version, versions applied and the replica."""
     st = r.state_dict()
-    return st["life"], {s: (d["epoch"], d["version"], d["applied"], d["theta"].numpy().tobytes(),
-                            d["counters"].numpy().tobytes()) for s, d in st["replicas"].items()}
+    return st["life"], {s: (d["epoch"], d["version"], d["applied"], r.replica(s).theta.numpy().tobytes(),
+                            r.replica(s).counters.numpy().tobytes()) for s, d in st["replicas"].items()}
 
 
 def message(version: int, theta: np.ndarray, counters: np.ndarray, shape=(P, F)) -> MapMessage:

@@ -376,18 +376,25 @@ def test_state_dict_round_trip_continues_identically(method, silent):
 
     agents = team(method, targets, masks, [None] * 3, cfg)
     run_rounds(agents, 3, link)
+    replicas: dict[int, dict[int, MapMessage]] = {i: {} for i in agents}  # what a receiver beside each agent holds
     for i in agents:  # deliver round 3's messages, then checkpoint mid-round (pending inbox included)
         for j in agents:
             if i != j and link(3, i, j):
                 agents[j].receive(i, agents[i].make_message(j))
+                replicas[j][i] = agents[i].make_message(j)
     buffers = {}
     for i, a in agents.items():
         buffers[i] = io.BytesIO()
-        torch.save(a.state_dict(), buffers[i])
+        saved = a.state_dict(held=replicas[i].get)  # a message equal to the held replica is saved as a reference
+        assert all(m.get("held") and "theta" not in m for m in saved["inbox"].values()) and saved["inbox"]
+        torch.save(saved, buffers[i])
+    with pytest.raises(CheckpointError):  # a reference and nothing held beside it
+        buffers[0].seek(0)
+        team(method, targets, masks, [None] * 3, cfg)[0].load_state_dict(torch.load(buffers[0], weights_only=False))
     clones = team(method, targets, masks, [None] * 3, cfg)
     for i, a in clones.items():
         buffers[i].seek(0)
-        a.load_state_dict(torch.load(buffers[i], weights_only=False))
+        a.load_state_dict(torch.load(buffers[i], weights_only=False), held=replicas[i].get)
     for system in (agents, clones):
         for a in system.values():
             a.local_step()

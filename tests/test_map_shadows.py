@@ -16,7 +16,6 @@ from codec_cases import (
     OTHER,
     F,
     N,
-    P,
     body,
     frame,
     initial,
@@ -30,6 +29,10 @@ from codec_cases import (
 from wire_doc import counter_view, peek, read_map
 
 from transport.codec import Codec, CodecConfig, MapReceiver, MapSender, Rejected
+from transport.codec.arrays import Zstd
+from transport.codec.quantize import lattice_values
+from transport.codec.stored import restore_counters, restore_values, store_counters, store_values
+from transport.messages import MapMessage
 from udon_common.errors import CheckpointError
 
 pytestmark = pytest.mark.timeout(60)
@@ -87,9 +90,49 @@ def test_receiver_state_round_trip_with_and_without_the_same_life():
     sender.advance(message(4, theta, np.ones(N)))
     killed.decode(sender.encode(2), sender=1)
     assert same_bits(killed.replica(1).theta, theta)
-    bad = {**saved, "replicas": {1: {**saved["replicas"][1], "theta": torch.zeros(P + 1, F)}}}
+    bad = {**saved, "replicas": {1: {**saved["replicas"][1], "values": {"raw": bytes(4 * (N + 1))}}}}
     with pytest.raises(CheckpointError):
         receiver(cfg).load_state_dict(bad)
+
+
+@pytest.mark.parametrize("quantize", ["lattice", "fp16", "none"])
+def test_a_stored_replica_is_exact_and_small_on_the_lattice(quantize):
+    """A checkpoint keeps replicas as lattice codes (transport/codec/stored.py): bit for bit, whatever the coding
+    that wrote them, and a lattice replica of a large map in a fraction of its float32 bytes."""
+    rows = 4096
+    t0 = np.random.default_rng(5).normal(0, 1e-2, (rows, F)).astype(np.float32)
+    init = MapMessage(1, 0, torch.from_numpy(t0.copy()), torch.zeros((rows, F), dtype=torch.int32))
+    cfg = CodecConfig(quantize=quantize)
+    cs = Codec(cfg, KEY, 1)
+    sender, r = MapSender(cs, init), receiver(cfg, init)
+    theta, counts = t0.copy(), np.zeros((rows, F), np.int32)
+    rng = np.random.default_rng(6)
+    for v in (1, 2, 3):
+        hit = rng.choice(rows, rows // 3, replace=False)
+        theta[hit] += rng.normal(0, 0.5, (hit.size, F)).astype(np.float32)
+        counts[hit] += rng.integers(1, 200, (hit.size, F), dtype=np.int32)
+        sender.advance(message(v, theta, counts, shape=(rows, F)))
+        r.decode(sender.encode(2), sender=1)
+        sender.on_ack(cs.open(r.ack_for(1), sender=2))
+    saved = r.state_dict()
+    restored = receiver(cfg, init)
+    restored.load_state_dict(saved)
+    assert state(restored) == state(r)
+    assert same_bits(restored.stored_replica(saved, 1).theta, r.replica(1).theta)
+    stored = saved["replicas"][1]
+    size = len(stored["counters"]) + sum(len(v) for v in stored["values"].values() if isinstance(v, bytes))
+    if quantize == "lattice":
+        assert stored["values"]["n_off"] == 0 and size < 0.15 * 8 * rows * F  # float32 theta + int32 counters
+    damaged = {**stored, "values": {**stored["values"], "codes" if quantize == "lattice" else "raw": b"\0" * 9}}
+    if quantize != "lattice" and "raw" not in stored["values"]:
+        damaged = {**stored, "values": {**stored["values"], "off_values": b"\0" * 9}}
+    with pytest.raises(CheckpointError):
+        receiver(cfg, init).load_state_dict({**saved, "replicas": {1: damaged}})
+    legacy = {**saved, "replicas": {1: {k: v for k, v in stored.items() if k not in ("values", "counters")}
+                                    | {"theta": r.replica(1).theta, "counters": r.replica(1).counters}}}
+    old = receiver(cfg, init)
+    old.load_state_dict(legacy)  # checkpoint version 1 kept float32 tensors
+    assert state(old) == state(r)
 
 
 def pair(cfg: CodecConfig) -> tuple[Codec, MapSender, MapReceiver]:
@@ -242,3 +285,23 @@ def test_any_loss_reordering_or_duplication_never_corrupts_a_replica(name):
         assert np.array_equal(rep.counters.numpy().reshape(-1), counter_view(counters, s))
 
 
+
+
+def test_stored_values_keep_the_few_entries_off_the_lattice_as_float32():
+    zstd = Zstd(3)
+    t0 = np.random.default_rng(7).normal(0, 1e-2, 10_000).astype(np.float32)
+    step = np.float32(0.2)
+    codes = np.random.default_rng(8).integers(-3, 4, t0.size).astype(np.int32)
+    theta = lattice_values(t0, codes, step)
+    theta[[3, 500, 9_999]] = [0.123, -7.5, 1e-30]  # a bound clipped them, or an fp16 sender wrote them
+    record = store_values(t0, theta, step, zstd)
+    assert record["n_off"] == 3 and same_bits(restore_values(record, t0, zstd), theta)
+    theta[:4000] += 0.01  # mostly off the lattice: the float32 array as it is
+    assert "raw" in store_values(t0, theta, step, zstd) and same_bits(
+        restore_values(store_values(t0, theta, step, zstd), t0, zstd), theta)
+    counts = np.random.default_rng(9).integers(0, 5000, t0.size).astype(np.int32)
+    assert np.array_equal(restore_counters(store_counters(counts, zstd), t0.size, zstd), counts)
+    with pytest.raises(CheckpointError):
+        restore_values({**record, "off_idx": zstd.compress(np.full(3, 10_000, "<u4").tobytes())}, t0, zstd)
+    with pytest.raises(CheckpointError):
+        restore_counters(store_counters(counts, zstd), t0.size + 1, zstd)

@@ -28,6 +28,7 @@ from transport.codec.maps import (
     flat,
     unpack,
 )
+from transport.codec.stored import restore_counters, restore_values, store_counters, store_values
 from transport.messages import MapMessage
 from udon_common.errors import CheckpointError
 
@@ -166,9 +167,7 @@ class MapReceiver(MapEnd):
 
     def state_dict(self) -> dict:
         """Replicas and our life, for a checkpoint."""
-        return {"life": self.life, "replicas": {
-            s: {"epoch": r.epoch, "version": r.version, "applied": list(r.applied), **self._tensors(r)}
-            for s, r in self._replicas.items()}}
+        return {"life": self.life, "replicas": {s: self._stored(r) for s, r in self._replicas.items()}}
 
     def load_state_dict(self, state: dict, *, same_life: bool = True) -> None:
         """Restore what ``state_dict`` saved. ``same_life``: keep the saved life (a clean stop: we hold all we
@@ -177,16 +176,13 @@ class MapReceiver(MapEnd):
         if not same_life or any(not 0 <= int(d["version"]) <= MAX_VERSION for d in state["replicas"].values()):
             self._replicas, self.life = {}, secrets.randbits(62) + 1
             return
-        replicas = {}
-        for s, d in state["replicas"].items():
-            msg = MapMessage(int(s), int(d["version"]), d["theta"], d["counters"])
-            try:
-                t, c = flat(msg, f"checkpointed replica of agent {s}", self._shape)
-            except ValueError as err:
-                raise CheckpointError(f"{err}; the checkpoint does not match this map configuration") from None
-            applied = deque((int(v) for v in d["applied"]), maxlen=MAX_HELD)
-            replicas[int(s)] = _Replica(int(d["epoch"]), msg.version, t.copy(), c.copy(), applied)
-        self._replicas, self.life = replicas, int(state["life"])
+        self._replicas = {int(s): self._restored(int(s), d) for s, d in state["replicas"].items()}
+        self.life = int(state["life"])
+
+    def stored_replica(self, state: dict, sender: int) -> MapMessage | None:
+        """Our replica of ``sender``'s map as ``state`` (a ``state_dict``) saved it; None when it holds none."""
+        d = state["replicas"].get(sender)
+        return None if d is None else self._message(sender, self._restored(sender, d))
 
     # ---- internals --------------------------------------------------------------------------------------------
     def _check(self, env: Envelope) -> dict:
@@ -218,6 +214,27 @@ class MapReceiver(MapEnd):
         if nnz > self.size:
             raise Rejected("bad_payload", f"{nnz} entries in a map of {self.size}")
         return b
+
+    def _stored(self, r: _Replica) -> dict:
+        """A replica for a checkpoint: lattice codes and zstd (transport/codec/stored.py), exact."""
+        step = np.float32(self._codec.cfg.lattice_step)
+        return {"epoch": r.epoch, "version": r.version, "applied": list(r.applied),
+                "values": store_values(self._t0, r.theta, step, self._zstd),
+                "counters": store_counters(r.counters, self._zstd)}
+
+    def _restored(self, sender: int, d: dict) -> _Replica:
+        """Inverse of ``_stored`` (also reads the float32 tensors that checkpoint version 1 stored)."""
+        if "values" in d:
+            t, c = restore_values(d["values"], self._t0, self._zstd), restore_counters(d["counters"], self.size,
+                                                                                        self._zstd)
+        else:
+            msg = MapMessage(sender, int(d["version"]), d["theta"], d["counters"])
+            try:
+                t, c = (a.copy() for a in flat(msg, f"checkpointed replica of agent {sender}", self._shape))
+            except ValueError as err:
+                raise CheckpointError(f"{err}; the checkpoint does not match this map configuration") from None
+        applied = deque((int(v) for v in d["applied"]), maxlen=MAX_HELD)
+        return _Replica(int(d["epoch"]), int(d["version"]), t, c, applied)
 
     def _tensors(self, r: _Replica) -> dict[str, torch.Tensor]:
         return {"theta": torch.from_numpy(r.theta.reshape(self._shape).copy()),

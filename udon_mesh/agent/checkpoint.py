@@ -3,13 +3,15 @@
 File ``<checkpoint_dir>/agent_<id>.ckpt``: ``torch.save`` of a dict whose TOP-LEVEL keys any reader can rely on
 without knowing the rest (:data:`HEADER_KEYS`)::
 
-    format "udon-agent-checkpoint", version 1, agent_id, team, method, dataset, round, frames_mapped,
+    format "udon-agent-checkpoint", version 2, agent_id, team, method, dataset, round, frames_mapped,
     written_at (unix time), theta (float32 [P, F] cpu), counters (int32 [P, F] cpu), config (plain dict)
 
-followed by the daemon's own keys ("agent": ConsensusAgent.state_dict(), "codec": codec / receiver state,
-"cursor": frames consumed, ...). Writes go to a temporary file in the same folder, are fsync'ed and renamed over
-the old file (then the folder is fsync'ed), so a crash at any moment leaves either the old or the new
-checkpoint, never a torn one. Reads use ``weights_only`` unpickling (tensors and plain values only).
+followed by the daemon's own keys ("agent": ConsensusAgent.state_dict(), "protocol": codec / receiver state,
+"cursor": frames consumed, ...). Version 2 stores each peer's map once, in the receiver's state as lattice codes
+(transport/codec/stored.py), where version 1 stored float32 copies beside the agent's; both are read.
+
+Writes go to a temporary file in the same folder, are fsync'ed and renamed over the old file (then the folder is
+fsync'ed), so a crash at any moment leaves either the old or the new checkpoint, never a torn one. Reads use ``weights_only`` unpickling (tensors and plain values only).
 """
 
 from __future__ import annotations
@@ -26,7 +28,8 @@ import torch
 from udon_mesh.errors import CheckpointError
 
 FORMAT = "udon-agent-checkpoint"
-VERSION = 1
+VERSION = 2
+READABLE = (1, 2)  # versions this code resumes from (the header is the same in both)
 HEADER_KEYS: dict[str, type | tuple[type, ...]] = {  # top-level key -> type every checkpoint carries
     "format": str,
     "version": int,
@@ -150,9 +153,9 @@ def _read(path: Path, *, mmap: bool = False) -> dict[str, Any]:
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         what = data.get("format") if isinstance(data, dict) else type(data).__name__
         raise CheckpointError(f"{path} is not an udon-agent checkpoint (format {what!r}, expected {FORMAT!r})")
-    if data.get("version") != VERSION:
+    if data.get("version") not in READABLE:
         raise CheckpointError(f"checkpoint {path} has version {data.get('version')!r}; this udon-agent reads "
-                              f"version {VERSION}")
+                              f"versions {', '.join(map(str, READABLE))}")
     problem = _header_problem(data)
     if problem:
         raise CheckpointError(f"checkpoint {path} is damaged: {problem}")

@@ -16,7 +16,7 @@ written in Eqs. (2) and (7); we do not reproduce that.)
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -26,6 +26,8 @@ from transport.messages import MapMessage
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.errors import CheckpointError, UdonError
 from udon_mesh.optim.problem import ConsensusTerm, LocalProblem
+
+Held = Callable[[int], MapMessage | None]  # peer -> the caller's copy of its map (ConsensusAgent.state_dict)
 
 
 @dataclass(frozen=True)
@@ -238,19 +240,23 @@ class ConsensusAgent(ABC):
         return 0.0
 
     # -- state ---------------------------------------------------------------------------------------
-    def state_dict(self) -> dict:
-        """Everything needed to continue identically: round, versions, pending messages, duals/maps, problem."""
+    def state_dict(self, held: Held | None = None) -> dict:
+        """Everything needed to continue identically: round, versions, pending messages, duals/maps, problem.
+
+        ``held``: the caller's own copy of a peer's map (the receiver's replica, which its checkpoint stores); a
+        kept message equal to it is saved as a reference, {"version", "held": True}, not twice."""
         return {
             "method": self.name,
             "agent_id": self.agent_id,
             "round": self._round,
             "last_version": dict(self._last_version),
-            "inbox": {peer: message_state(m) for peer, m in self._inbox.items()},
-            "algorithm": self._algorithm_state(),
+            "inbox": {peer: message_state(m, held) for peer, m in self._inbox.items()},
+            "algorithm": self._algorithm_state(held),
             "problem": self.problem.state_dict(),
         }
 
-    def load_state_dict(self, state: dict) -> None:
+    def load_state_dict(self, state: dict, held: Held | None = None) -> None:
+        """Continue from ``state_dict(held)``; ``held`` must give back the same maps it gave then."""
         if state.get("method") != self.name:
             raise CheckpointError(
                 f"checkpoint holds consensus method {state.get('method')!r}, this agent runs {self.name!r}; "
@@ -264,14 +270,14 @@ class ConsensusAgent(ABC):
         self.problem.load_state_dict(state["problem"])
         self._round = int(state["round"])
         self._last_version = {int(p): int(v) for p, v in state["last_version"].items()}
-        self._inbox = {int(peer): self._own_message(int(peer), m) for peer, m in state["inbox"].items()}
+        self._inbox = {int(peer): self._own_message(int(peer), m, held) for peer, m in state["inbox"].items()}
         self._message = None
-        self._load_algorithm_state(state["algorithm"])
+        self._load_algorithm_state(state["algorithm"], held)
 
-    def _algorithm_state(self) -> dict:
+    def _algorithm_state(self, held: Held | None) -> dict:
         return {}
 
-    def _load_algorithm_state(self, state: dict) -> None:
+    def _load_algorithm_state(self, state: dict, held: Held | None) -> None:
         return None
 
     def _own(self, tensor: torch.Tensor) -> torch.Tensor:
@@ -279,12 +285,24 @@ class ConsensusAgent(ABC):
         theta = self.problem.theta
         return tensor.to(device=theta.device, dtype=theta.dtype, copy=True)
 
-    def _own_message(self, peer: int, state: dict) -> MapMessage:
+    def _own_message(self, peer: int, state: dict, held: Held | None) -> MapMessage:
         """The message of ``peer`` saved by :func:`message_state`, as private copies on the map's device."""
+        version = int(state["version"])
+        if state.get("held"):
+            msg = held(peer) if held is not None else None
+            if msg is None or msg.version != version:
+                raise CheckpointError(f"the checkpoint refers to agent {peer}'s map version {version} as held "
+                                      f"beside it, and it holds {'none' if msg is None else msg.version}")
+            state = {"theta": msg.theta, "counters": msg.counters}
         counters = state["counters"].to(self.problem.theta.device, copy=True)
-        return MapMessage(peer, int(state["version"]), self._own(state["theta"]), counters)
+        return MapMessage(peer, version, self._own(state["theta"]), counters)
 
 
-def message_state(msg: MapMessage) -> dict:
-    """A received message for a checkpoint: {"version", "theta", "counters"} (copies; the sender is the key)."""
+def message_state(msg: MapMessage, held: Held | None = None) -> dict:
+    """A received message for a checkpoint: {"version", "theta", "counters"} (copies; the sender is the key), or
+    {"version", "held": True} when ``held`` gives the same map."""
+    same = held(msg.sender) if held is not None else None
+    if same is not None and same.version == msg.version and torch.equal(same.theta.cpu(), msg.theta.cpu()) \
+            and torch.equal(same.counters.cpu(), msg.counters.cpu()):
+        return {"version": msg.version, "held": True}
     return {"version": msg.version, "theta": msg.theta.clone(), "counters": msg.counters.clone()}

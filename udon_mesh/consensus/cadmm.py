@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 
 from transport.messages import MapMessage
-from udon_mesh.consensus.base import ConsensusAgent, QuadraticTerm
+from udon_mesh.consensus.base import ConsensusAgent, Held, QuadraticTerm
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.optim.problem import LocalProblem
 
@@ -53,8 +53,8 @@ class CadmmAgent(ConsensusAgent):
     def _dual_norm(self) -> float:
         return 0.0 if self._dual is None else float(torch.linalg.vector_norm(self._dual))
 
-    def _algorithm_state(self) -> dict:
+    def _algorithm_state(self, held: Held | None) -> dict:
         return {"dual": None if self._dual is None else self._dual.clone()}
 
-    def _load_algorithm_state(self, state: dict) -> None:
+    def _load_algorithm_state(self, state: dict, held: Held | None) -> None:
         self._dual = None if state["dual"] is None else self._own(state["dual"])

@@ -20,7 +20,7 @@ from typing import NamedTuple
 import torch
 
 from transport.messages import MapMessage
-from udon_mesh.consensus.base import ConsensusAgent, QuadraticTerm, message_state, sum_diagonals
+from udon_mesh.consensus.base import ConsensusAgent, Held, QuadraticTerm, message_state, sum_diagonals
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.silent_edges import make_silent_edge_rule
 from udon_mesh.consensus.weights import uncertainty_weights
@@ -93,13 +93,14 @@ class UdonAgent(ConsensusAgent):
     def _dual_norm(self) -> float:
         return float(sum(float(torch.linalg.vector_norm(p)) ** 2 for p in self._duals.values()) ** 0.5)
 
-    def _algorithm_state(self) -> dict:
+    def _algorithm_state(self, held: Held | None) -> dict:
         return {"duals": {peer: p.clone() for peer, p in self._duals.items()},
-                "last": {peer: message_state(m) for peer, m in self._rule.state_dict().items()}}
+                "last": {peer: message_state(m, held) for peer, m in self._rule.state_dict().items()}}
 
-    def _load_algorithm_state(self, state: dict) -> None:
+    def _load_algorithm_state(self, state: dict, held: Held | None) -> None:
         self._duals = {int(peer): self._own(p) for peer, p in state["duals"].items()}
-        self._rule.load_state_dict({int(peer): self._own_message(int(peer), m) for peer, m in state["last"].items()})
+        self._rule.load_state_dict({int(peer): self._own_message(int(peer), m, held)
+                                    for peer, m in state["last"].items()})
 
 
 def edge_dual_balance(duals: Mapping[int, Mapping[int, torch.Tensor]]) -> list[dict]:

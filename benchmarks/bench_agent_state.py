@@ -1,0 +1,117 @@
+"""What an agent holds: checkpoint bytes per item and resident memory of the agents of one ``udon demo`` run.
+
+Run: ``.venv/bin/python benchmarks/bench_agent_state.py`` (the demo's default profile and map, 3 agents, 100 %
+success so that every agent holds both peers' maps, 60 s of mapping; ~2 minutes) or ``--checkpoint FILE`` to
+break down one existing checkpoint. Prints one JSON object: per agent the checkpoint's size, its bytes per item
+(docs/architecture.md, "What an agent holds") and as a multiple of the map (theta's float32 bytes), and the peak
+and last resident set size of each agent process (sampled every second with psutil).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import psutil
+import torch
+
+from udon_mesh.demo import PROFILES, DemoConfig, ProgressLine, run_demo
+
+MB = 1e6
+ITEMS = {  # checkpoint path prefix -> item (the first match names a tensor's or a blob's bytes)
+    "/theta": "map theta", "/counters": "map counters",
+    "/agent/problem/optimizer": "Adam moments", "/agent/problem/keyframes": "keyframe rays",
+    "/agent/problem/current": "current frame rays", "/agent/algorithm/duals": "duals (one per edge)",
+    "/agent/algorithm/dual": "duals (one per edge)", "/agent/algorithm/last": "peers' last maps (anchor rule)",
+    "/agent/inbox": "messages not yet used", "/protocol/receiver": "replicas of the peers' maps",
+}
+
+
+def breakdown(path: Path) -> dict:
+    """Bytes per item of the checkpoint at ``path`` (tensors sharing storage counted once)."""
+    data = torch.load(path, map_location="cpu", weights_only=True)
+    seen: set[int] = set()
+    items: dict[str, int] = {}
+
+    def add(where: str, n: int) -> None:
+        item = next((name for prefix, name in ITEMS.items() if where.startswith(prefix)), "other")
+        items[item] = items.get(item, 0) + n
+
+    def walk(x, where: str) -> None:
+        if isinstance(x, torch.Tensor):
+            key = x.untyped_storage().data_ptr()
+            if key not in seen:
+                seen.add(key)
+                add(where, x.untyped_storage().nbytes())
+        elif isinstance(x, (bytes, bytearray)):
+            add(where, len(x))
+        elif isinstance(x, dict):
+            for k, v in x.items():
+                walk(v, f"{where}/{k}")
+        elif isinstance(x, (list, tuple)):
+            for v in x:
+                walk(v, where)
+
+    walk(data, "")
+    theta_bytes = data["theta"].numel() * 4
+    size = path.stat().st_size
+    return {"file_mb": round(size / MB, 2), "x_map": round(size / theta_bytes, 2),
+            "map_mb": round(theta_bytes / MB, 2), "version": data["version"],
+            "items_mb": {k: round(v / MB, 2) for k, v in sorted(items.items(), key=lambda kv: -kv[1])}}
+
+
+def sample_rss(stop: threading.Event, samples: dict[int, list[int]]) -> None:
+    """Resident bytes of every ``udon-agent`` process below this one, every second until ``stop``."""
+    me = psutil.Process()
+    while not stop.wait(1.0):
+        for p in me.children(recursive=True):
+            try:
+                cmd = p.cmdline()
+                if any("udon-agent" in c or "udon_mesh.agent" in c for c in cmd) and "--id" in cmd:
+                    samples.setdefault(int(cmd[cmd.index("--id") + 1]), []).append(p.memory_info().rss)
+            except (psutil.Error, ValueError, IndexError):
+                pass
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", type=Path, help="only break down this checkpoint file")
+    ap.add_argument("--profile", default="default", choices=sorted(PROFILES))
+    ap.add_argument("--agents", type=int, default=3)
+    ap.add_argument("--success-rate", type=float, default=1.0)
+    ap.add_argument("--duration", type=float, default=60.0, help="mapping seconds")
+    ap.add_argument("--out", type=Path, default=None, help="run folder (default: a temporary one, kept)")
+    args = ap.parse_args()
+    if args.checkpoint:
+        print(json.dumps(breakdown(args.checkpoint), indent=2))
+        return
+    out = args.out or Path(tempfile.mkdtemp(prefix="bench_agent_state_"))
+    cfg = DemoConfig(n_agents=args.agents, success_rate=args.success_rate, profile=args.profile,
+                     duration_s=args.duration, out=out)
+    stop, samples = threading.Event(), {}
+    sampler = threading.Thread(target=sample_rss, args=(stop, samples), daemon=True)
+    sampler.start()
+    began = time.monotonic()
+    res = run_demo(cfg, progress=ProgressLine(period_s=30.0))
+    stop.set()
+    sampler.join()
+    agents = {}
+    for a in range(args.agents):
+        ckpt = out / "checkpoints" / f"agent_{a}.ckpt"
+        rss = samples.get(a, [])
+        agents[str(a)] = {"checkpoint": breakdown(ckpt) if ckpt.exists() else None,
+                          "rss_peak_mb": round(max(rss) / MB, 1) if rss else None,
+                          "rss_last_mb": round(rss[-1] / MB, 1) if rss else None}
+    print(json.dumps({"config": {"profile": args.profile, "agents": args.agents, "success_rate": args.success_rate,
+                                 "mapping_s": args.duration},
+                      "exit_code": res.exit_code, "elapsed_s": round(time.monotonic() - began, 1),
+                      "load": [round(x, 2) for x in os.getloadavg()], "agents": agents, "run": str(out)}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
