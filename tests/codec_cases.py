@@ -4,6 +4,7 @@ docs/wire-format.md (tests/wire_doc.py)."""
 from __future__ import annotations
 
 import itertools
+import time
 
 import numpy as np
 import pytest
@@ -18,7 +19,8 @@ KEY = b"map-codec-test-key-0123456789abcdef"
 P, F = 64, 2
 N = P * F
 EPOCH, OTHER = 1234567, 7654321  # sender epochs of forged messages
-SEQ = itertools.count(1_700_000_000_000_000)
+SEQ = itertools.count(int(time.time() * 1e6) + 10**12)  # forged frames are sealed after any real codec's (seq orders
+# a sender's epochs: a frame of another epoch sealed before the newest applied is stale)
 
 
 def theta0_of(rows: int = P, features: int = F) -> np.ndarray:

@@ -213,17 +213,18 @@ def test_any_loss_reordering_or_duplication_never_corrupts_a_replica(name):
 
     def apply(p: int, data: bytes) -> None:
         epoch, v, idx, vals, cnts = sent[data]
-        m = model[p]
+        seq, m = peek(data)["seq"], model[p]
+        older = m is not None and (v <= m[1] if m[0] == epoch else seq <= m[4])  # another epoch: by seq
         try:
             out = peers[p].decode(data, sender=1)
         except Rejected as err:
-            assert m is not None and m[0] == epoch and v <= m[1], str(err)
-            assert err.reason_code == ("replay" if v == m[1] else "stale")
+            assert older, str(err)
+            assert err.reason_code == ("replay" if m[0] == epoch and v == m[1] else "stale")
             return
-        assert not (m is not None and m[0] == epoch and v <= m[1])
+        assert not older
         if m is None or m[0] != epoch:  # a new epoch: from the initial map
-            m = model[p] = [epoch, v, t0.copy(), np.zeros(N, np.int32)]
-        m[1], m[2][idx], m[3][idx] = v, vals, cnts
+            m = model[p] = [epoch, v, t0.copy(), np.zeros(N, np.int32), seq]
+        m[1], m[2][idx], m[3][idx], m[4] = v, vals, cnts, seq
         assert same_bits(out.theta, m[2]) and np.array_equal(out.counters.numpy().reshape(-1), m[3])
 
     def send(p: int, idx: np.ndarray) -> bytes:
@@ -305,3 +306,19 @@ def test_stored_values_keep_the_few_entries_off_the_lattice_as_float32():
         restore_values({**record, "off_idx": zstd.compress(np.full(3, 10_000, "<u4").tobytes())}, t0, zstd)
     with pytest.raises(CheckpointError):
         restore_counters(store_counters(counts, zstd), t0.size + 1, zstd)
+
+
+def test_a_map_of_a_previous_epoch_is_stale():
+    """A captured map of a sender's previous process (another epoch, sealed before the newest map applied) must not
+    restart the replica from it; a new epoch sealed later does (wire-format.md, receiver check 3)."""
+    r = receiver()
+    old = frame(body(idx=[0], values=[1.0], counters=[1]), version=9)  # epoch EPOCH, sealed first
+    r.decode(old, sender=1)
+    r.decode(frame(body(idx=[1], values=[2.0], counters=[1], epoch=OTHER), version=1), sender=1)  # it restarted
+    rejected("stale", r.decode, old, sender=1)
+    restored = receiver()
+    restored.load_state_dict(r.state_dict())  # the order survives a checkpoint
+    rejected("stale", restored.decode, old, sender=1)
+    assert restored.version(1) == 1 and restored.replica(1).theta.reshape(-1)[1] == 2.0
+    r.decode(frame(body(idx=[2], values=[3.0], counters=[1], epoch=EPOCH + 1), version=1), sender=1)  # restarted again
+    assert r.version(1) == 1 and r.replica(1).theta.reshape(-1).tolist()[:3][2] == 3.0

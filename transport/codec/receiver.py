@@ -2,7 +2,9 @@
 
 Every check of docs/wire-format.md ("Map payload") happens before anything is applied; a replica takes a message's
 entries in one step, or not at all. Messages of a sender apply in increasing version order (an older or repeated
-one is refused as ``stale`` / ``replay``); a sender's new epoch (it restarted) starts its replica afresh.
+one is refused as ``stale`` / ``replay``); a sender's new epoch (it restarted) starts its replica afresh, if
+sealed after the newest message applied (envelope ``seq``, which grows with the sender's clock across restarts):
+a map of a previous process of the sender, or a replay of one, is ``stale``.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ class _Replica:
     counters: np.ndarray  # int32 [P * F]
     applied: deque = field(default_factory=lambda: deque(maxlen=MAX_HELD))  # versions applied, oldest first
     written: np.ndarray | None = None  # int64 [P * F]: the version that last wrote each entry (0: initial or unknown)
+    seq: int = 0  # envelope sequence number of the newest message applied: orders the sender's epochs
 
 
 @dataclass(frozen=True)
@@ -105,6 +108,9 @@ class MapReceiver(MapEnd):
         if r is not None and r.epoch == body["epoch"] and env.version <= r.version:
             what = "replay" if env.version == r.version else "stale"
             raise Rejected(what, f"agent {env.sender}'s map version {env.version}; we hold version {r.version}")
+        if r is not None and r.epoch != body["epoch"] and env.seq <= r.seq:
+            raise Rejected("stale", f"a map of another epoch of agent {env.sender} sealed before the one we hold "
+                                    f"(seq {env.seq} <= {r.seq}): a previous process of it, or a replay")
         k, coding = body["nnz"], body["values"]
         raw = self._zstd.decompress(body["zstd"], k * entry_bytes(coding))
         idx, vcodes, ccodes = unpack(raw, k, coding, self._shape[1], self.size)
@@ -129,7 +135,7 @@ class MapReceiver(MapEnd):
             if r.written is None:
                 r.written = np.zeros(self.size, np.int64)
             r.written[idx] = env.version
-        r.version = env.version
+        r.version, r.seq = env.version, env.seq
         if exact:  # a clipped message is not acked as held: its entries stay owed
             r.applied.append(env.version)
         return self._message(env.sender, r)
@@ -218,7 +224,7 @@ class MapReceiver(MapEnd):
     def _stored(self, r: _Replica) -> dict:
         """A replica for a checkpoint: lattice codes and zstd (transport/codec/stored.py), exact."""
         step = np.float32(self._codec.cfg.lattice_step)
-        return {"epoch": r.epoch, "version": r.version, "applied": list(r.applied),
+        return {"epoch": r.epoch, "version": r.version, "seq": r.seq, "applied": list(r.applied),
                 "values": store_values(self._t0, r.theta, step, self._zstd),
                 "counters": store_counters(r.counters, self._zstd)}
 
@@ -234,7 +240,7 @@ class MapReceiver(MapEnd):
             except ValueError as err:
                 raise CheckpointError(f"{err}; the checkpoint does not match this map configuration") from None
         applied = deque((int(v) for v in d["applied"]), maxlen=MAX_HELD)
-        return _Replica(int(d["epoch"]), int(d["version"]), t, c, applied)
+        return _Replica(int(d["epoch"]), int(d["version"]), t, c, applied, seq=int(d.get("seq", 0)))
 
     def _tensors(self, r: _Replica) -> dict[str, torch.Tensor]:
         return {"theta": torch.from_numpy(r.theta.reshape(self._shape).copy()),
