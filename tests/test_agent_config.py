@@ -11,6 +11,7 @@ import torch
 
 from udon_mesh.agent.checkpoint import (
     FORMAT,
+    VERSION,
     CheckpointMap,
     checkpoint_path,
     load_checkpoint,
@@ -200,7 +201,7 @@ def test_checkpoint_round_trip_and_map_view(tmp_path):
     assert size == path.stat().st_size and not list(path.parent.glob(".*tmp*"))  # no temporary file left
     data = load_checkpoint(path, expect={"agent_id": 2, "team": "lab", "method": "udon", "dataset": "tiny",
                                          "shape": (64, 2)})
-    assert data["format"] == FORMAT and data["version"] == 1
+    assert data["format"] == FORMAT and data["version"] == VERSION
     assert torch.equal(data["theta"], payload["theta"]) and torch.equal(data["agent"]["duals"][1], torch.ones(64, 2))
     view = read_checkpoint_map(path)
     assert isinstance(view, CheckpointMap)
@@ -233,10 +234,10 @@ def test_damaged_or_foreign_checkpoints_are_refused(tmp_path):
     torch.save({"format": "udon-decoders"}, path)
     with pytest.raises(CheckpointError, match="not an udon-agent checkpoint"):
         read_checkpoint_map(path)
-    torch.save({**header(), "format": FORMAT, "version": 2}, path)
-    with pytest.raises(CheckpointError, match="version 2"):
+    torch.save({**header(), "format": FORMAT, "version": VERSION + 1}, path)
+    with pytest.raises(CheckpointError, match=f"version {VERSION + 1}"):
         read_checkpoint_map(path)
-    torch.save({**header(counters=torch.zeros(64, 2)), "format": FORMAT, "version": 1}, path)
+    torch.save({**header(counters=torch.zeros(64, 2)), "format": FORMAT, "version": VERSION}, path)
     with pytest.raises(CheckpointError, match="damaged: theta must be float32 and counters int32"):
         read_checkpoint_map(path)
     aside = set_aside(path)
