@@ -83,14 +83,24 @@ def test_weights_peak_at_surface_and_render_depth():
     assert torch.allclose((w * z).sum(1), depth, atol=0.01)
 
 
-def test_sample_depths_sorted_and_near_surface():
+def test_sample_depths_are_co_slams_perturbed_samples():
+    """Co-SLAM render_rays: n_stratified depths over [near, far] and n_surface within +-range of the depth (over
+    [near, far] without depth), sorted, each moved inside the interval between the midpoints to its neighbours."""
     cfg = MapConfig().render
     d = torch.tensor([1.0, 0.0, 3.0])
     z = sample_depths(d, cfg, torch.Generator().manual_seed(0))
     assert z.shape == (3, cfg.n_stratified + cfg.n_surface)
     assert bool((z[:, 1:] >= z[:, :-1]).all())
-    near = ((z[0] - 1.0).abs() <= cfg.surface_range + 1e-6).sum()
-    assert int(near) >= cfg.n_surface
+    for ray, depth in enumerate(d.tolist()):
+        strat = np.linspace(cfg.near, cfg.far, cfg.n_stratified)
+        surf = depth + np.linspace(-cfg.surface_range, cfg.surface_range, cfg.n_surface) if depth > 0 else \
+            np.linspace(cfg.near, cfg.far, cfg.n_surface)
+        z0 = np.sort(np.concatenate([strat, surf]))
+        mids = (z0[1:] + z0[:-1]) / 2
+        lower, upper = np.concatenate([z0[:1], mids]), np.concatenate([mids, z0[-1:]])
+        got = z[ray].numpy()
+        assert np.all(got >= lower - 1e-6) and np.all(got <= upper + 1e-6)
+        assert not np.allclose(got, z0)  # perturbed
 
 
 class OnesTerm:

@@ -40,8 +40,8 @@ class RenderConfig:
     n_surface: int = 11  # samples near the measured depth (Co-SLAM n_importance)
     surface_range: float = 0.1  # metres either side of the depth for the surface samples (Co-SLAM range_d)
     truncation: float = 0.1  # metres (Co-SLAM training.trunc)
-    near: float = 0.0  # metres; stratified samples start here
-    far_margin: float = 0.3  # metres beyond the max depth of the batch for rays without depth
+    near: float = 0.0  # metres; the stratified samples span [near, far] (Co-SLAM cam.near 0)
+    far: float = 5.0  # metres (Co-SLAM Replica cam.far 5; ScanNet 8)
 
 
 @dataclass(frozen=True)
@@ -53,10 +53,13 @@ class LossConfig:
     sdf: float = 1000.0  # SDF loss weight near the surface (Co-SLAM sdf_weight)
     free_space: float = 10.0  # free-space loss weight (Co-SLAM fs_weight)
     smooth: float = 1e-6  # smoothness (TV) loss weight (Co-SLAM smooth_weight)
-    smooth_points: int = 16  # samples per side of the random TV sub-cube (Co-SLAM smooth_pts 32; 16 on CPU)
+    smooth_points: int = 32  # samples per side of the random TV sub-cube (Co-SLAM smooth_pts 32)
     smooth_spacing: float = 0.1  # metres between sub-cube samples (Co-SLAM smooth_vox 0.1)
+    smooth_margin: float = 0.05  # metres the sub-cube keeps from the scene bounds (Co-SLAM smooth_margin 0.05)
     smooth_every: int = 1  # apply the smoothness term every k-th step
-    rgb_missing_depth: float = 0.1  # relative rgb weight for pixels without depth
+    # rgb weight of pixels without depth, inside the squared error. Co-SLAM's configs say 0.05 (Replica) or 0.0
+    # (ScanNet), but its code writes that into a boolean mask, where it becomes 1: every pixel counts fully
+    rgb_missing_depth: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -67,21 +70,21 @@ class MapperConfig:
     betas: tuple[float, float] = (0.9, 0.99)  # Adam betas (Co-SLAM)
     eps: float = 1e-15  # Adam epsilon (Co-SLAM)
     rays_per_step: int = 2048  # rays per primal step (Co-SLAM n_rays_h)
-    current_frame_fraction: float = 0.25  # share of each batch drawn from the newest frame
+    min_current_rays: int = 100  # a step adds max(rays_per_step // keyframes, this) newest-frame rays to its
+    # rays_per_step keyframe rays (Co-SLAM mapping.min_pixels_cur); before the first keyframe: rays_per_step of it
     keyframe_every: int = 5  # every k-th frame becomes a keyframe (Co-SLAM: 5)
     keyframe_pixel_fraction: float = 0.05  # share of a keyframe's pixels kept (Co-SLAM: 5 %)
     seed: int = 0  # ray-sampling seed (set by the drivers: team seed * 1000 + agent id)
     device: str = "cpu"  # torch device of the map (set by the drivers: --device)
 
     def __post_init__(self) -> None:
-        for name in ("rays_per_step", "keyframe_every"):
+        for name in ("rays_per_step", "keyframe_every", "min_current_rays"):
             if isinstance(getattr(self, name), bool) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0 (Co-SLAM 0.01), got {self.lr}")
-        for name in ("keyframe_pixel_fraction", "current_frame_fraction"):
-            if not 0.0 < getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must be in (0, 1], got {getattr(self, name)}")
+        if not 0.0 < self.keyframe_pixel_fraction <= 1.0:
+            raise ValueError(f"keyframe_pixel_fraction must be in (0, 1], got {self.keyframe_pixel_fraction}")
 
 
 @dataclass(frozen=True)

@@ -69,18 +69,16 @@ class Mapper:
         self.frames_seen += 1
 
     def sample_batch(self) -> RayBatch:
-        """``rays_per_step`` rays: a share from the current frame, the rest from all keyframe rays."""
+        """Co-SLAM's mapping batch: ``rays_per_step`` rays from all keyframes' rays plus max(rays_per_step //
+        keyframes, ``min_current_rays``) from the current frame (only ``rays_per_step`` of it before any keyframe)."""
         if self.current is None:
             raise RuntimeError("Mapper.primal_step called before any frame was added")
         m = self.cfg.mapper
-        n_kf = len(self.keyframes)
-        n_cur = m.rays_per_step if n_kf == 0 else int(round(m.rays_per_step * m.current_frame_fraction))
+        n_kf = self.keyframes.n_keyframes
+        n_cur = m.rays_per_step if n_kf == 0 else max(m.rays_per_step // n_kf, m.min_current_rays)
         cur_idx = torch.randint(len(self.current), (n_cur,), generator=self.generator).to(self.device)
-        parts = [self.current.index(cur_idx)]
-        kf = self.keyframes.sample(m.rays_per_step - n_cur, self.generator)
-        if kf is not None:
-            parts.append(kf)
-        return RayBatch.cat(parts)
+        kf = self.keyframes.sample(m.rays_per_step, self.generator) if n_kf else None
+        return RayBatch.cat([kf, self.current.index(cur_idx)] if kf is not None else [self.current.index(cur_idx)])
 
     # -- the training loop ---------------------------------------------------------------------------
     def objective(self, rays: RayBatch) -> dict[str, torch.Tensor]:

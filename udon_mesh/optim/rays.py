@@ -48,24 +48,19 @@ def frame_rays(frame: Frame, device: torch.device | str = "cpu") -> RayBatch:
 
 
 def sample_depths(depth: torch.Tensor, cfg: RenderConfig, generator: torch.Generator | None = None) -> torch.Tensor:
-    """Sorted sample depths [R, S] with S = n_stratified + n_surface.
+    """Sorted sample depths [R, S] with S = n_stratified + n_surface (Co-SLAM ``render_rays``, perturb on).
 
-    ``n_stratified`` jittered samples between ``near`` and the batch's far plane (max depth + margin), plus
-    ``n_surface`` evenly spaced samples within +-``surface_range`` of the measured depth; rays without depth get
-    their surface samples spread over [near, far] instead (Co-SLAM ``render_rays``).
+    ``n_stratified`` evenly spaced depths over [near, far] and ``n_surface`` evenly spaced within
+    +-``surface_range`` of the measured depth (rays without depth: over [near, far] too), sorted; then every sample
+    moves to a uniform point of its interval between the midpoints to its neighbours.
     """
     n_rays, device = depth.shape[0], depth.device
-    valid = depth > 0
-    far = (depth.max() if bool(valid.any()) else torch.tensor(1.0, device=device)) + cfg.far_margin
-    near = torch.tensor(cfg.near, device=device)
-    bins = torch.linspace(0.0, 1.0, cfg.n_stratified + 1, device=device)  # [S1 + 1]
-    lo, hi = bins[:-1], bins[1:]
-    jitter = torch.rand(n_rays, cfg.n_stratified, device=device, generator=generator)  # [R, S1]
-    t = lo + (hi - lo) * jitter  # [R, S1] in [0, 1)
-    z_strat = near + (far - near) * t  # [R, S1]
+    span = torch.linspace(cfg.near, cfg.far, cfg.n_surface, device=device)  # [S2]
     offsets = torch.linspace(-cfg.surface_range, cfg.surface_range, cfg.n_surface, device=device)  # [S2]
-    z_surf = depth[:, None] + offsets  # [R, S2]
-    spread = torch.linspace(float(cfg.near), 1.0, cfg.n_surface, device=device) * far
-    z_surf = torch.where(valid[:, None], z_surf, spread.expand(n_rays, -1)).clamp_min(cfg.near)
+    z_surf = torch.where((depth > 0)[:, None], depth[:, None] + offsets, span)  # [R, S2]
+    z_strat = torch.linspace(cfg.near, cfg.far, cfg.n_stratified, device=device).expand(n_rays, -1)  # [R, S1]
     z, _ = torch.sort(torch.cat([z_strat, z_surf], dim=1), dim=1)  # [R, S]
-    return z
+    mids = 0.5 * (z[:, 1:] + z[:, :-1])  # [R, S-1]
+    lower = torch.cat([z[:, :1], mids], dim=1)
+    upper = torch.cat([mids, z[:, -1:]], dim=1)
+    return lower + (upper - lower) * torch.rand(z.shape, device=device, generator=generator)
