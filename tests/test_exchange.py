@@ -9,7 +9,7 @@ import torch
 from transport.codec import Codec, CodecConfig
 from transport.messages import MapMessage
 from udon_mesh.exchange import CONTROL, MAP, Outgoing, PeerProtocol, Weights
-from udon_mesh.exchange.budget import edge_budget
+from udon_mesh.exchange.budget import edge_budget, entry_volumes
 
 KEY = b"exchange-test-key-0123456789abcdef"
 SHAPE = (512, 2)
@@ -102,6 +102,23 @@ def test_the_budget_sends_first_where_the_receiver_is_uncertain_and_the_sender_i
     [got] = deliver(b, 0, sent)
     changed = np.flatnonzero((got.message.theta != init.theta).any(dim=1).numpy())
     assert changed.size > 0 and (changed >= 256).mean() > 0.9  # rows b is uncertain about come first
+
+
+def test_entries_that_cover_more_of_the_scene_go_first():
+    """v_e = 1 / (rows of its level), 1 at the smallest level: an entry of a 64-row level covers 7x the scene of one
+    of a 448-row level, so with equal changes and counters the budget sends the coarse level first."""
+    assert entry_volumes([2, 4], 2).tolist() == [1, 1, 1, 1, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5]
+    with pytest.raises(ValueError):
+        entry_volumes([0, 4], 2)
+    init = initial()
+    codec = Codec(CodecConfig(), KEY, 0)
+    a = PeerProtocol(codec, init, lambda peer: 400, volume=entry_volumes([64, 448], SHAPE[1]))
+    b = protocol(1, init)
+    signs = torch.randint(0, 2, SHAPE, generator=torch.Generator().manual_seed(3)) * 2 - 1
+    theta = init.theta + 0.4 * signs  # every entry moves as far (two lattice steps), in random directions
+    [got] = deliver(b, 0, a.maps(MapMessage(0, 1, theta, torch.full(SHAPE, 100, dtype=torch.int32)), [1]))
+    changed = set(np.flatnonzero((got.message.theta != init.theta).any(dim=1).numpy()).tolist())
+    assert 0 < len(changed) < SHAPE[0] and (max(changed) < 64 or set(range(64)) <= changed)  # the 64-row level first
 
 
 def test_a_restarted_receiver_gets_the_whole_map_again():

@@ -7,9 +7,8 @@ when one is due, and runs ``agent.local_step()``; after its frames it keeps mapp
 snapshot for the queryable every few rounds, status messages, log lines and checkpoints.
 
 Its frames come from its share of a dataset, or (``source = "live"``) from a robot's ROS 2 camera stream on the
-[live] keys: the team session subscribes to them, the Zenoh callbacks only enqueue into a
-:class:`udon_mesh.data.live.LiveStream`, and every round takes the frames that arrived (the newest [live] frames_per_round;
-none: it maps its keyframes on); it waits up to [live] wait_s for the first one.
+[live] keys: the Zenoh callbacks only enqueue into a :class:`udon_mesh.data.live.LiveStream`, and every round takes
+the newest [live] frames_per_round that arrived (none: it maps on); it waits up to [live] wait_s for the first.
 
 Two threads. The agent thread (the caller of :meth:`AgentDaemon.run`) owns the member; the network thread owns
 the :class:`transport.node.Node` (with its own codec for status and policy messages) and only moves bytes, so
@@ -112,7 +111,8 @@ class AgentDaemon:
         agent: ConsensusAgent = make_agent(self.method, self.me, mapper, self.cfg.team.consensus_config())
         codec = Codec(self.cfg.team.codec, self.key, self.me, keyring=self.keyring)
         bounds = Bounds.for_optimiser(self.cfg.team.bounds, self.map_cfg.mapper, self.cfg.team.consensus.primal_steps)
-        protocol = PeerProtocol.for_agent(codec, self.initial, agent, self.budget, bounds)
+        rows = mapper.field.grid.level_rows()
+        protocol = PeerProtocol.for_agent(codec, self.initial, agent, self.budget, bounds, rows)
         self.member = TeamMember(self.me, self.frames, mapper, agent, protocol,
                                  communicates=self.method not in SILENT_METHODS, on_rejected=self._rejected)
 

@@ -4,15 +4,18 @@ A peer is owed every entry where our map differs from what it holds (``MapSender
 entries go in order of priority until the encoded message would exceed it; the rest stay owed and go later
 (error feedback), so on a link that delivers, the peer's copy reaches our map. Priority of entry e:
 
-    share_e * |theta_e - theta_peer_e|,   share_e = W_ij,e / (W_ij,e + W_ji,e)   (Eq. 5, our u_i, the peer's u_j)
+    share_e * |theta_e - theta_peer_e| * v_e,   share_e = W_ij,e / (W_ij,e + W_ji,e)   (Eq. 5: our u_i, its u_j)
 
-i.e. how far the peer's Eq. (7) target for our edge would move: large where we are certain and it is not, and
-where its copy is far from ours. Methods without uncertainty weights (C-ADMM, MACIM) use share = 1: largest
-change first.
+i.e. how far the peer's Eq. (7) target for our edge would move, integrated over the scene: large where we are
+certain and it is not, where its copy is far from ours, and where one entry shapes much of the field. v_e is the
+share of the scene entry e covers, 1 / (rows of its level), scaled to 1 at the coarsest: a dense level's row is one
+grid vertex of a cell, a hashed level's row is shared by the vertices of V / T. Methods without uncertainty
+weights (C-ADMM, MACIM) use share = 1.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,17 +46,28 @@ def edge_budget(explicit: int | None, rate_bytes_per_s: float | None, round_s: f
     return None
 
 
-def priority(owed: Owed, ours: np.ndarray, theirs: np.ndarray | None, weights: Weights | None) -> np.ndarray:
+def entry_volumes(level_rows: Sequence[int], features: int) -> np.ndarray:
+    """v_e of every entry (float32 [P * F]): 1 / (rows of its level), 1 at the level with the fewest rows."""
+    rows = np.asarray(level_rows, np.int64)
+    if rows.ndim != 1 or rows.size == 0 or (rows < 1).any() or features < 1:
+        raise ValueError(f"level rows must be positive counts and features >= 1, got {list(rows)} and {features}")
+    return np.repeat((rows.min() / rows).astype(np.float32), rows * features)
+
+
+def priority(owed: Owed, ours: np.ndarray, theirs: np.ndarray | None, weights: Weights | None,
+             volume: np.ndarray | None = None) -> np.ndarray:
     """float32 [K] priority of the owed entries. ``ours``/``theirs``: int32 [P * F] counters (theirs: our replica
-    of the peer's map, None before we heard it: it observed nothing we know of)."""
+    of the peer's map, None before we heard it: it observed nothing we know of); ``volume``: v_e [P * F]
+    (:func:`entry_volumes`; None: 1 everywhere)."""
+    prio = owed.distance if volume is None else owed.distance * volume[owed.idx]
     if weights is None:
-        return owed.distance
+        return prio
     u_i = torch.from_numpy(ours)
     u_j = torch.zeros_like(u_i) if theirs is None else torch.from_numpy(np.array(theirs))  # a writable copy
     w_ij, w_ji = uncertainty_weights(u_i, u_j, weights.beta_l, weights.beta_u)
     idx = torch.from_numpy(owed.idx)
     share = (w_ij[idx] / (w_ij[idx] + w_ji[idx])).numpy()
-    return owed.distance * share
+    return prio * share
 
 
 def fill(sender: MapSender, peer: int, owed: Owed, prio: np.ndarray | None, budget: int | None,

@@ -18,14 +18,16 @@ afresh from the initial map (docs/wire-format.md, "Map payload"). What arrives p
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
+
+import numpy as np
 
 from transport.codec import MAP_KINDS, Codec, MapReceiver, MapSender, Rejected, RejectionLog
 from transport.messages import MapMessage
 from udon_mesh.consensus.base import ConsensusAgent
 from udon_mesh.exchange.bounds import Bounds
-from udon_mesh.exchange.budget import Weights, fill, priority
+from udon_mesh.exchange.budget import Weights, entry_volumes, fill, priority
 
 MAP, CONTROL = "map", "control"  # the two channels of an edge
 CONTROL_KINDS = ("ack",)  # envelope kinds on the control channel
@@ -73,13 +75,15 @@ class PeerProtocol:
 
     ``budget``: bytes per map message for each peer (None: unlimited); ``weights``: the Eq. (5) range when the
     method weighs by uncertainty (the budget's priority, ``budget.py``), None for largest change first; ``bounds``:
-    the plausibility screen of what arrives (None: none, for tests of the codec path alone)."""
+    the plausibility screen of what arrives (None: none, for tests of the codec path alone); ``volume``: the share
+    of the scene each entry covers (``budget.entry_volumes``; None: equal)."""
 
     codec: Codec
     initial: MapMessage  # version 0, the common initial map
     budget: Budget = lambda peer: None
     weights: Weights | None = None
     bounds: Bounds | None = None
+    volume: np.ndarray | None = None  # float32 [P * F]
     sender: MapSender = field(init=False)
     receiver: MapReceiver = field(init=False)
     rejections: RejectionLog = field(init=False, default_factory=RejectionLog)  # per peer and reason
@@ -91,10 +95,13 @@ class PeerProtocol:
 
     @classmethod
     def for_agent(cls, codec: Codec, initial: MapMessage, agent: ConsensusAgent, budget: Budget,
-                  bounds: Bounds | None) -> PeerProtocol:
-        """The protocol of ``agent``'s member: the budget's priority weighs by uncertainty if the method does."""
+                  bounds: Bounds | None, level_rows: Sequence[int] | None = None) -> PeerProtocol:
+        """The protocol of ``agent``'s member: the budget's priority weighs by uncertainty if the method does, and
+        by the scene volume of an entry given the map's ``level_rows`` (rows of each level, ``HashGrid``)."""
         weights = Weights(*agent.cfg.weight_bounds) if agent.weighs_uncertainty else None
-        return cls(codec, initial, budget, weights, bounds)
+        features = initial.theta.shape[1]
+        volume = None if level_rows is None else entry_volumes(level_rows, features)
+        return cls(codec, initial, budget, weights, bounds, volume)
 
     def smallest_message(self) -> int:
         """Bytes of a map message without entries: the smallest budget that works."""
@@ -112,7 +119,8 @@ class PeerProtocol:
         for peer in peers:
             owed = self.sender.owed(peer)
             budget = self.budget(peer)
-            prio = None if budget is None else priority(owed, ours, self.receiver.counters(peer), self.weights)
+            prio = None if budget is None else priority(owed, ours, self.receiver.counters(peer), self.weights,
+                                                        self.volume)
             stats = self.peer(peer)
             guess = stats.bytes_sent / max(stats.entries_sent, 1) if stats.entries_sent else 4.0
             data = fill(self.sender, peer, owed, prio, budget, guess)

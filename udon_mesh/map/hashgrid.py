@@ -214,6 +214,10 @@ class HashGrid(nn.Module):
         if self.backend == "cpp":
             load_cpu_kernel()  # fail now, with the reason, rather than at the first step
 
+    def level_rows(self) -> list[int]:
+        """Rows of each level's part of ``table`` (L ints)."""
+        return self.level_offsets.diff().tolist()
+
     def backend_for(self, device: torch.device | str) -> str:
         """The backend that ``forward`` uses for tensors on ``device``: ``"cpp"`` or ``"torch"``."""
         device = torch.device(device)

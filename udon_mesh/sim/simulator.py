@@ -101,7 +101,8 @@ class Simulator:
             speed = cfg.speeds[i] if cfg.speeds else 1.0
             budget = functools.partial(edge_budget, cfg.map_budget, cfg.rate_bytes_per_s, 1.0 / speed)
             bounds = Bounds.for_optimiser(cfg.bounds, map_cfg.mapper, cfg.consensus.primal_steps)
-            protocol = PeerProtocol.for_agent(codec, initial, agent, lambda peer, b=budget: b(), bounds)
+            protocol = PeerProtocol.for_agent(codec, initial, agent, lambda peer, b=budget: b(), bounds,
+                                              mapper.field.grid.level_rows())
             if budget() is not None and budget() < protocol.smallest_message():
                 raise ConfigError(f"a map budget of {budget()} bytes (--budget, or 80 % of --rate per round) holds no "
                                   f"map message: the smallest works with {protocol.smallest_message()} bytes")
