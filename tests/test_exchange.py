@@ -5,11 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from quadratic_problem import QuadraticProblem
 
 from transport.codec import Codec, CodecConfig
 from transport.messages import MapMessage
+from udon_mesh.consensus.config import ConsensusConfig
+from udon_mesh.consensus.factory import make_agent
 from udon_mesh.exchange import CONTROL, MAP, Outgoing, PeerProtocol, Weights
 from udon_mesh.exchange.budget import edge_budget, entry_volumes
+from udon_mesh.exchange.member import Arrival, TeamMember
 
 KEY = b"exchange-test-key-0123456789abcdef"
 SHAPE = (512, 2)
@@ -166,3 +170,21 @@ def test_edge_budget_comes_from_the_config_else_the_rate():
     assert edge_budget(64_000, 1e6, 1.0) == 64_000
     assert edge_budget(None, 32_000, 0.5) == 12_800  # 80 % of 16 kB
     assert edge_budget(None, None, 1.0) is None
+
+
+def test_a_peer_restarted_without_its_checkpoint_is_heard_at_once():
+    """A peer whose new process counts its versions from 1 again (a new epoch, no checkpoint) must reach the
+    consensus agent at once, not after its versions pass the old process's (TeamMember.receive)."""
+    init = initial()
+    agent = make_agent("udon", 0, QuadraticProblem(torch.zeros(SHAPE), torch.ones(SHAPE), init.theta),
+                       ConsensusConfig(primal_steps=1))
+    member = TeamMember(0, [], None, agent, protocol(0, init))
+
+    def hear(sender: PeerProtocol, version: int) -> tuple[int, ...]:
+        msg = MapMessage(1, version, init.theta + 0.1 * version, torch.full(SHAPE, version, dtype=torch.int32))
+        member.receive([Arrival(1, out.channel, out.data) for out in sender.maps(msg, [0])], [1], 0.0)
+        return agent.local_step().heard
+
+    old = protocol(1, init)
+    assert hear(old, 50) == (1,) and hear(old, 50) == ()  # the same version again is not news
+    assert hear(protocol(1, init), 1) == (1,)  # its next process: version 1 of a new epoch

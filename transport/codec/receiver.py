@@ -166,6 +166,11 @@ class MapReceiver(MapEnd):
         view.flags.writeable = False
         return view
 
+    def epoch(self, sender: int) -> int | None:
+        """The epoch of ``sender``'s map we hold (None: no replica of it)."""
+        r = self._replicas.get(sender)
+        return r.epoch if r else None
+
     def version(self, sender: int) -> int:
         """The version of ``sender``'s map we hold (0: only the initial map)."""
         r = self._replicas.get(sender)

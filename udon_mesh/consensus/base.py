@@ -176,6 +176,10 @@ class ConsensusAgent(ABC):
         self._inbox[peer] = msg
         self._last_version[peer] = msg.version
 
+    def forget_versions(self, peer: int) -> None:
+        """Take ``peer``'s next message whatever its version (it restarted: a new epoch counts from 1 again)."""
+        self._last_version.pop(int(peer), None)
+
     def make_message(self, peer: int) -> MapMessage:
         """Theta_i and u_i at version = round: detached copies, made once per round and shared by all peers."""
         if int(peer) == self.agent_id:

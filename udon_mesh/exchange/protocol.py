@@ -46,11 +46,13 @@ class Outgoing:
 @dataclass(frozen=True)
 class Incoming:
     """What one arrived message did: ``message`` for the consensus agent (a map applied to our replica of the
-    peer's), or ``rejection`` (``first``: the first of its peer and reason)."""
+    peer's; ``restarted``: it began a new epoch of a peer we held, whose versions count afresh), or ``rejection``
+    (``first``: the first of its peer and reason)."""
 
     message: MapMessage | None = None
     rejection: Rejected | None = None
     first: bool = False
+    restarted: bool = False
 
 
 @dataclass
@@ -140,6 +142,7 @@ class PeerProtocol:
                 raise Rejected("quarantined", f"agent {peer} is in quarantine after repeated rejections")
             if channel == MAP:
                 screen = None if self.bounds is None else functools.partial(self.bounds.screen, now=now)
+                epoch = self.receiver.epoch(peer)
                 message = self.receiver.receive(self.codec.open(data, sender=peer, kinds=MAP_KINDS), screen)
             else:
                 self.sender.on_ack(self.codec.open(data, sender=peer, kinds=CONTROL_KINDS))
@@ -153,7 +156,7 @@ class PeerProtocol:
         stats.maps_applied += 1
         stats.bytes_applied += len(data)
         stats.last_applied = now
-        return Incoming(message=message)
+        return Incoming(message=message, restarted=epoch not in (None, self.receiver.epoch(peer)))
 
     # -- 3. re-announce --------------------------------------------------------------------------------------
     def acks(self, peers: Iterable[int]) -> list[Outgoing]:
