@@ -49,7 +49,7 @@ def restore_values(record: dict, theta0: np.ndarray, zstd: Zstd) -> np.ndarray:
         if k == 0:
             return theta
         off = planes_decode(zstd.decompress(record["off_idx"], 4 * k), "<u4", k).astype(np.int64)
-        if k and int(off.max()) >= n:
+        if int(off.max()) >= n:
             raise CheckpointError(f"a stored replica names entry {int(off.max())} of a map of {n}")
         theta[off] = _exact(np.frombuffer(record["off_values"], "<f4"), k, "off-lattice values")
         return theta

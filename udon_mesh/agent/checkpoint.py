@@ -11,7 +11,8 @@ followed by the daemon's own keys ("agent": ConsensusAgent.state_dict(), "protoc
 (transport/codec/stored.py), where version 1 stored float32 copies beside the agent's; both are read.
 
 Writes go to a temporary file in the same folder, are fsync'ed and renamed over the old file (then the folder is
-fsync'ed), so a crash at any moment leaves either the old or the new checkpoint, never a torn one. Reads use ``weights_only`` unpickling (tensors and plain values only).
+fsync'ed), so a crash at any moment leaves either the old or the new checkpoint, never a torn one. Reads use
+``weights_only`` unpickling (tensors and plain values only).
 """
 
 from __future__ import annotations

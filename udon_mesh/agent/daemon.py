@@ -392,7 +392,7 @@ class AgentDaemon:
     def checkpoint(self, *, clean: bool) -> tuple[str, int, float]:
         """Write the checkpoint (``clean``: on exit, every map version sent is in it); (path, bytes, seconds)."""
         began = time.perf_counter()
-        agent_state = self.agent.state_dict(held=self.protocol.replica)  # peers' maps once: in the receiver's state
+        agent_state = self.agent.state_dict(held=self.protocol.receiver.replica)  # peers' maps once: the receiver's
         problem = agent_state["problem"]  # the Mapper's state: theta / counters are cpu copies (saved once)
         payload = {
             "agent_id": self.me,
@@ -447,7 +447,7 @@ class AgentDaemon:
             # killed without a final checkpoint: versions up to round + K - 1 may have reached peers, which ignore
             # versions they already hold; continue past them so peers take our next map at once
             agent_state = {**agent_state, "round": int(agent_state["round"]) + self.cfg.team.checkpoint.every_rounds}
-        self.agent.load_state_dict(agent_state, held=lambda peer: self.protocol.stored_replica(data["protocol"], peer))
+        self.agent.load_state_dict(agent_state, held=functools.partial(self.protocol.stored_replica, data["protocol"]))
         self.protocol.load_state_dict(data["protocol"], clean=bool(data["clean"]))
         self.member.cursor = int(data["cursor"])
         self.checkpoint_round = int(data["round"])

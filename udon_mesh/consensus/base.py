@@ -15,6 +15,7 @@ written in Eqs. (2) and (7); we do not reproduce that.)
 
 from __future__ import annotations
 
+import functools
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -248,7 +249,8 @@ class ConsensusAgent(ABC):
         """Everything needed to continue identically: round, versions, pending messages, duals/maps, problem.
 
         ``held``: the caller's own copy of a peer's map (the receiver's replica, which its checkpoint stores); a
-        kept message equal to it is saved as a reference, {"version", "held": True}, not twice."""
+        kept message equal to it is saved as a reference, {"version", "held": True}, not twice (asked once per peer)."""
+        held = None if held is None else functools.cache(held)
         return {
             "method": self.name,
             "agent_id": self.agent_id,
@@ -260,7 +262,9 @@ class ConsensusAgent(ABC):
         }
 
     def load_state_dict(self, state: dict, held: Held | None = None) -> None:
-        """Continue from ``state_dict(held)``; ``held`` must give back the same maps it gave then."""
+        """Continue from ``state_dict(held)``; ``held`` must give back the same maps it gave then (asked once per
+        peer)."""
+        held = None if held is None else functools.cache(held)
         if state.get("method") != self.name:
             raise CheckpointError(
                 f"checkpoint holds consensus method {state.get('method')!r}, this agent runs {self.name!r}; "

@@ -67,7 +67,7 @@ class TeamMember:
         for item in arrivals:
             incoming = self.protocol.receive(item.peer, item.channel, item.data, now)
             if incoming.message is not None:
-                if incoming.restarted:  # the peer restarted without its checkpoint: its versions start over
+                if incoming.restarted:  # a new process of the peer: without a checkpoint its versions start over
                     self.agent.forget_versions(item.peer)
                 self.agent.receive(item.peer, incoming.message)
             elif incoming.rejection is not None and self.on_rejected is not None:

@@ -179,10 +179,6 @@ class PeerProtocol:
         return {"codec": self.codec.state_dict(), "receiver": self.receiver.state_dict(),
                 "stats": {peer: asdict(st) for peer, st in self.stats.items()}}
 
-    def replica(self, peer: int) -> MapMessage | None:
-        """Our replica of ``peer``'s map now (a copy); None before any of its maps was applied."""
-        return self.receiver.replica(peer)
-
     def stored_replica(self, state: dict, peer: int) -> MapMessage | None:
         """Our replica of ``peer``'s map as ``state`` (a ``state_dict``) holds it; None when it holds none."""
         return self.receiver.stored_replica(state["receiver"], peer)

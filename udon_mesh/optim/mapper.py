@@ -77,8 +77,8 @@ class Mapper:
         n_kf = self.keyframes.n_keyframes
         n_cur = m.rays_per_step if n_kf == 0 else max(m.rays_per_step // n_kf, m.min_current_rays)
         cur_idx = torch.randint(len(self.current), (n_cur,), generator=self.generator).to(self.device)
-        kf = self.keyframes.sample(m.rays_per_step, self.generator) if n_kf else None
-        return RayBatch.cat([kf, self.current.index(cur_idx)] if kf is not None else [self.current.index(cur_idx)])
+        parts = [self.keyframes.sample(m.rays_per_step, self.generator)] if n_kf else []
+        return RayBatch.cat([*parts, self.current.index(cur_idx)])
 
     # -- the training loop ---------------------------------------------------------------------------
     def objective(self, rays: RayBatch) -> dict[str, torch.Tensor]:
