@@ -43,11 +43,12 @@ from live_team import TeamSettings, prepare, say, usage
 from netns import TBF_BURST, TBF_LATENCY, Testbed, available, cleaning_up_on_signals
 from netns_team import NetnsTeam, StatusReader, status_row, stop_team, write_netns_team
 
-from transport.bus import ZenohBus, finish_process
+from transport.bus import ZenohBus
 from transport.codec import Codec, CodecConfig, Rejected
+from transport.session import finish_process
 from udon_mesh.agent.config import load_team_config
-from udon_mesh.collect.collector import CollectConfig, observer_transport
-from udon_mesh.collect.collector import run as collect
+from udon_mesh.collect.job import CollectConfig, observer_transport
+from udon_mesh.collect.job import run as collect
 
 SCENARIOS = ("uncapped", "2mbit", "256kbit", "cut")
 CODINGS = (CodecConfig().quantize,)  # the default coding; "none" (exact float32) on request

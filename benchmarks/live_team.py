@@ -30,7 +30,8 @@ from udon_mesh import demo, processes
 from udon_mesh.agent.config import TeamConfig
 from udon_mesh.agent.status import read_events
 from udon_mesh.agent.team_file import write_team_file
-from udon_mesh.collect.collector import TeamView, initial_map, observer_transport
+from udon_mesh.collect.collector import TeamView, initial_map
+from udon_mesh.collect.job import observer_transport
 from udon_mesh.collect.sources import LiveSource
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.data.frame import RGBDDataset

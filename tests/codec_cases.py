@@ -35,8 +35,9 @@ def initial(theta0: np.ndarray | None = None) -> MapMessage:
 INIT = fingerprint(theta0_of())
 
 
-def body(idx=(1, 2, 6), values=(0.5, -2.0, 1.0), counters=(3, 1, 1), *, epoch=EPOCH, init=INIT, shape=(P, F),
-         **kw) -> dict:
+def body(
+    idx=(1, 2, 6), values=(0.5, -2.0, 1.0), counters=(3, 1, 1), *, epoch=EPOCH, init=INIT, shape=(P, F), **kw
+) -> dict:
     """A map body of agent 1's map (default: three f32 entries)."""
     return map_body(idx, values, counters, epoch=epoch, init=init, shape=shape, **kw)
 
@@ -46,8 +47,14 @@ def change(**fields) -> dict:
     return {**body(), **fields}
 
 
-def frame(b: dict, version: int, kind: str = "map", sender: int = 1, to: int | None | str = "default",
-          signer: int | None = None) -> bytes:
+def frame(
+    b: dict,
+    version: int,
+    kind: str = "map",
+    sender: int = 1,
+    to: int | None | str = "default",
+    signer: int | None = None,
+) -> bytes:
     """A frame of ``sender`` (signed by ``signer``, default the sender) for agent 2 (``to``)."""
     return doc_frame(envelope(kind, b, sender=sender, to=to, version=version, seq=next(SEQ)), KEY, signer)
 
@@ -70,10 +77,22 @@ def receiver(cfg: CodecConfig = CodecConfig(), init: MapMessage | None = None, a
 def state(r: MapReceiver) -> tuple:
     """Everything a receiver holds: its life and, per sender, epoch, version, versions applied and the replica."""
     st = r.state_dict()
-    return st["life"], {s: (d["epoch"], d["version"], d["applied"], r.replica(s).theta.numpy().tobytes(),
-                            r.replica(s).counters.numpy().tobytes()) for s, d in st["replicas"].items()}
+    return st["life"], {
+        s: (
+            d["epoch"],
+            d["version"],
+            d["applied"],
+            r.replica(s).theta.numpy().tobytes(),
+            r.replica(s).counters.numpy().tobytes(),
+        )
+        for s, d in st["replicas"].items()
+    }
 
 
 def message(version: int, theta: np.ndarray, counters: np.ndarray, shape=(P, F)) -> MapMessage:
-    return MapMessage(1, version, torch.from_numpy(np.array(theta, np.float32).reshape(shape)),
-                      torch.from_numpy(np.array(counters, np.int32).reshape(shape)))
+    return MapMessage(
+        1,
+        version,
+        torch.from_numpy(np.array(theta, np.float32).reshape(shape)),
+        torch.from_numpy(np.array(counters, np.int32).reshape(shape)),
+    )

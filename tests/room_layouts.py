@@ -29,8 +29,9 @@ ROOM_HI = np.array([2.0, 1.5, 2.5])
 W, H = 40, 30
 INTR = Intrinsics(fx=30.0, fy=30.0, cx=19.5, cy=14.5, width=W, height=H)
 N_FRAMES = 6
-WALL_COLOURS = np.array([[0.8, 0.2, 0.2], [0.2, 0.8, 0.2], [0.2, 0.2, 0.8], [0.8, 0.8, 0.2], [0.2, 0.8, 0.8],
-                         [0.6, 0.6, 0.6]])
+WALL_COLOURS = np.array(
+    [[0.8, 0.2, 0.2], [0.2, 0.8, 0.2], [0.2, 0.2, 0.8], [0.8, 0.8, 0.2], [0.2, 0.8, 0.8], [0.6, 0.6, 0.6]]
+)
 
 
 def look_at(eye, target) -> np.ndarray:
@@ -105,8 +106,15 @@ def write_replica(root: Path, frames, intr: Intrinsics = INTR) -> Path:
         save_depth(root / "results" / f"depth{k:06d}.png", depth, 6553.5)
         lines.append(" ".join(f"{x:.9f}" for x in c2w.ravel()))
     (root / "traj.txt").write_text("\n".join(lines) + "\n")
-    cam = {"w": intr.width, "h": intr.height, "fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy,
-           "scale": 6553.5}
+    cam = {
+        "w": intr.width,
+        "h": intr.height,
+        "fx": intr.fx,
+        "fy": intr.fy,
+        "cx": intr.cx,
+        "cy": intr.cy,
+        "scale": 6553.5,
+    }
     (root / "cam_params.json").write_text(json.dumps({"camera": cam}))
     return root
 

@@ -127,8 +127,17 @@ def test_daemon_config_command_line_beats_agents_toml(tmp_path):
     d = daemon_config(cfg, 2, "tiny")
     assert d.transport.connect == ("tcp/192.168.1.11:7447",) and d.device == "cuda:0" and d.frame_rate == 5.0
     assert d.rounds == 300 and d.checkpoint_path == tmp_path / "ckpt" / "agent_2.ckpt"
-    d = daemon_config(cfg, 2, "tiny", listen=["tcp/127.0.0.1:9000"], connect=["tcp/127.0.0.1:9001"], device="cpu",
-                      frame_rate=1.0, rounds=5, checkpoint_dir="elsewhere")
+    d = daemon_config(
+        cfg,
+        2,
+        "tiny",
+        listen=["tcp/127.0.0.1:9000"],
+        connect=["tcp/127.0.0.1:9001"],
+        device="cpu",
+        frame_rate=1.0,
+        rounds=5,
+        checkpoint_dir="elsewhere",
+    )
     assert d.transport.listen == ("tcp/127.0.0.1:9000",) and d.transport.connect == ("tcp/127.0.0.1:9001",)
     assert (d.device, d.frame_rate, d.rounds, d.checkpoint_path) == ("cpu", 1.0, 5, Path("elsewhere/agent_2.ckpt"))
     assert daemon_config(cfg, 0, "tiny").transport.listen == ("tcp/0.0.0.0:7447",)
@@ -138,34 +147,37 @@ def test_daemon_config_command_line_beats_agents_toml(tmp_path):
         daemon_config(cfg, 1, "tiny", device="gpu")
 
 
-@pytest.mark.parametrize("text, match", [
-    ("[mappnig]\n", r"unknown section \[mappnig\]"),
-    ("[team]\nn_agent = 3\n", r"unknown key 'team.n_agent'; known keys are: method, n_agents"),
-    ("[team]\nmethod = \"admm\"\n", r"'team': unknown method 'admm'; choose one of: udon"),
-    ("[team]\nn_agents = \"3\"\n", r"'team.n_agents' must be an integer"),
-    ("[team]\nname = \"a/b\"\n", r"team name 'a/b' must be 1-64 letters"),
-    ("[consensus]\nrho = -1.0\n", r"'consensus': rho must be a positive finite number"),
-    ("[consensus]\nprimal_steps = 1.5\n", r"'consensus.primal_steps' must be an integer"),
-    ("[map.grid]\nlog2_table_sise = 12\n", r"unknown key 'map.grid.log2_table_sise'"),
-    ("[map.mapper]\nlr = 0.0\n", r"'map.mapper': lr must be > 0"),
-    ("[map.mapper]\nseed = 3\n", r"'map.mapper.seed' is not a setting of the file: the ray seed is team.seed"),
-    ("[mapping]\nrho = 1e-4\n", r"\[mapping\] is now \[map.mapper\]"),
-    ("[codec]\nteam = \"x\"\n", r"'codec.team' is not a setting"),
-    ("[codec]\nquantize = \"int8\"\n", r"'codec': quantize must be one of"),
-    ("[checkpoint]\nevery_rounds = -1\n", r"'checkpoint': every_rounds must be >= 0"),
-    ("[daemon]\nthreads = 0\n", r"'daemon': threads must be >= 1"),
-    ("agents = 3\n", r"'agents' must be an array of tables"),
-    ("[[agents]]\nlisten = []\n", r"'agents\[0\]'.*id"),
-    ("[[agents]]\nid = 1\ndevice = \"tpu\"\n", r"'agents\[0\]': device 'tpu' is not supported"),
-    ("[[agents]]\nid = 1\n[[agents]]\nid = 1\n", r"'agents\[1\].id' = 1 appears twice"),
-    ("[[agents]]\nid = 5\n", r"'agents\[0\].id' = 5 is out of range for team.n_agents = 3"),
-    ("[[agents]]\nid = 0\nframe_rate = 0.0\n", r"frame_rate must be > 0"),
-    ("[team]\nname = \"a\"\n[transport]\nteam = \"b\"\n", r"team.name = 'a' but transport.team = 'b'"),
-    ("[transport]\nmode = \"router\"\n", r"'transport': mode must be 'peer' or 'client'"),
-    ("[links]\ndefault = { success = 2.0 }\n", r"success must be a probability"),
-    ("[datasets.x]\nkind = \"replica\"\n", r"'datasets.x': kind = 'replica' needs `path`"),
-    ("[team\n", r"is not valid TOML"),
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("[mappnig]\n", r"unknown section \[mappnig\]"),
+        ("[team]\nn_agent = 3\n", r"unknown key 'team.n_agent'; known keys are: method, n_agents"),
+        ('[team]\nmethod = "admm"\n', r"'team': unknown method 'admm'; choose one of: udon"),
+        ('[team]\nn_agents = "3"\n', r"'team.n_agents' must be an integer"),
+        ('[team]\nname = "a/b"\n', r"team name 'a/b' must be 1-64 letters"),
+        ("[consensus]\nrho = -1.0\n", r"'consensus': rho must be a positive finite number"),
+        ("[consensus]\nprimal_steps = 1.5\n", r"'consensus.primal_steps' must be an integer"),
+        ("[map.grid]\nlog2_table_sise = 12\n", r"unknown key 'map.grid.log2_table_sise'"),
+        ("[map.mapper]\nlr = 0.0\n", r"'map.mapper': lr must be > 0"),
+        ("[map.mapper]\nseed = 3\n", r"'map.mapper.seed' is not a setting of the file: the ray seed is team.seed"),
+        ("[mapping]\nrho = 1e-4\n", r"\[mapping\] is now \[map.mapper\]"),
+        ('[codec]\nteam = "x"\n', r"'codec.team' is not a setting"),
+        ('[codec]\nquantize = "int8"\n', r"'codec': quantize must be one of"),
+        ("[checkpoint]\nevery_rounds = -1\n", r"'checkpoint': every_rounds must be >= 0"),
+        ("[daemon]\nthreads = 0\n", r"'daemon': threads must be >= 1"),
+        ("agents = 3\n", r"'agents' must be an array of tables"),
+        ("[[agents]]\nlisten = []\n", r"'agents\[0\]'.*id"),
+        ('[[agents]]\nid = 1\ndevice = "tpu"\n', r"'agents\[0\]': device 'tpu' is not supported"),
+        ("[[agents]]\nid = 1\n[[agents]]\nid = 1\n", r"'agents\[1\].id' = 1 appears twice"),
+        ("[[agents]]\nid = 5\n", r"'agents\[0\].id' = 5 is out of range for team.n_agents = 3"),
+        ("[[agents]]\nid = 0\nframe_rate = 0.0\n", r"frame_rate must be > 0"),
+        ('[team]\nname = "a"\n[transport]\nteam = "b"\n', r"team.name = 'a' but transport.team = 'b'"),
+        ('[transport]\nmode = "router"\n', r"'transport': mode must be 'peer' or 'client'"),
+        ("[links]\ndefault = { success = 2.0 }\n", r"success must be a probability"),
+        ('[datasets.x]\nkind = "replica"\n', r"'datasets.x': kind = 'replica' needs `path`"),
+        ("[team\n", r"is not valid TOML"),
+    ],
+)
 def test_mistakes_name_the_key_and_the_file(tmp_path, text, match):
     path = write(tmp_path, text)
     with pytest.raises(ConfigError, match=match) as err:
@@ -187,9 +199,18 @@ def test_missing_file_is_a_config_error(tmp_path):
 # -- checkpoint format -------------------------------------------------------------------------------------------
 def header(**over) -> dict:
     theta = torch.randn(64, 2)
-    base = dict(agent_id=2, team="lab", method="udon", dataset="tiny", round=40, frames_mapped=12,
-                written_at=time.time(), theta=theta, counters=torch.arange(128, dtype=torch.int32).reshape(64, 2),
-                config={"map": {"grid": {"log2_table_size": 12}}, "betas": (0.9, 0.99)})
+    base = dict(
+        agent_id=2,
+        team="lab",
+        method="udon",
+        dataset="tiny",
+        round=40,
+        frames_mapped=12,
+        written_at=time.time(),
+        theta=theta,
+        counters=torch.arange(128, dtype=torch.int32).reshape(64, 2),
+        config={"map": {"grid": {"log2_table_size": 12}}, "betas": (0.9, 0.99)},
+    )
     return {**base, **over}
 
 
@@ -199,20 +220,28 @@ def test_checkpoint_round_trip_and_map_view(tmp_path):
     payload = header(agent={"round": 40, "duals": {1: torch.ones(64, 2)}}, codec={"seq": 5})
     size = save_checkpoint(path, payload)
     assert size == path.stat().st_size and not list(path.parent.glob(".*tmp*"))  # no temporary file left
-    data = load_checkpoint(path, expect={"agent_id": 2, "team": "lab", "method": "udon", "dataset": "tiny",
-                                         "shape": (64, 2)})
+    data = load_checkpoint(
+        path, expect={"agent_id": 2, "team": "lab", "method": "udon", "dataset": "tiny", "shape": (64, 2)}
+    )
     assert data["format"] == FORMAT and data["version"] == VERSION
     assert torch.equal(data["theta"], payload["theta"]) and torch.equal(data["agent"]["duals"][1], torch.ones(64, 2))
     view = read_checkpoint_map(path)
     assert isinstance(view, CheckpointMap)
-    assert (view.agent_id, view.team, view.method, view.dataset, view.round, view.frames_mapped) == \
-        (2, "lab", "udon", "tiny", 40, 12)
+    assert (view.agent_id, view.team, view.method, view.dataset, view.round, view.frames_mapped) == (
+        2,
+        "lab",
+        "udon",
+        "tiny",
+        40,
+        12,
+    )
     assert torch.equal(view.theta, payload["theta"]) and view.counters.dtype == torch.int32
     assert view.config["betas"] == (0.9, 0.99) and view.written_at == payload["written_at"]
 
 
-@pytest.mark.parametrize("key, value", [("agent_id", 3), ("team", "other"), ("method", "ramen"),
-                                        ("dataset", "room1"), ("shape", (65, 2))])
+@pytest.mark.parametrize(
+    "key, value", [("agent_id", 3), ("team", "other"), ("method", "ramen"), ("dataset", "room1"), ("shape", (65, 2))]
+)
 def test_checkpoint_mismatch_is_named(tmp_path, key, value):
     path = tmp_path / "agent_2.ckpt"
     save_checkpoint(path, header())
@@ -245,8 +274,11 @@ def test_damaged_or_foreign_checkpoints_are_refused(tmp_path):
 
 
 def test_save_refuses_what_the_collector_could_not_read(tmp_path):
-    for broken in (header(round="40"), {k: v for k, v in header().items() if k != "config"},
-                   header(theta=torch.full((64, 2), float("nan")))):
+    for broken in (
+        header(round="40"),
+        {k: v for k, v in header().items() if k != "config"},
+        header(theta=torch.full((64, 2), float("nan"))),
+    ):
         with pytest.raises(ValueError, match="refusing to write checkpoint"):
             save_checkpoint(tmp_path / "agent_2.ckpt", broken)
     assert not list(tmp_path.iterdir())

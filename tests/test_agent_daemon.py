@@ -63,8 +63,11 @@ def test_team_discovery_restart_partition_and_sigterm(tmp_path):
         """Wait until each of ``agents`` has completed ``n`` more rounds (counted from their newest status)."""
         watcher.poll(0.0)  # statuses queued while the test did something else: start from the newest
         start = {a: watcher.round(a) for a in agents}
-        wait(lambda: all(watcher.round(a) >= start[a] + n for a in agents), timeout,
-             f"agents {agents} to complete {n} more rounds")
+        wait(
+            lambda: all(watcher.round(a) >= start[a] + n for a in agents),
+            timeout,
+            f"agents {agents} to complete {n} more rounds",
+        )
 
     try:
         # 1. two agents discover each other and exchange maps
@@ -85,8 +88,16 @@ def test_team_discovery_restart_partition_and_sigterm(tmp_path):
         # 2. a late joiner is discovered by both and starts receiving
         start_agent(kids, config, 2, ep[2], *connect[2])
         assert watcher.bus.wait_for_peers({2}, timeout=120), kids.logs()  # start-up (imports) can be slow on busy cores
-        wait(lambda: watcher.applied(2, 0) > 0 and watcher.applied(2, 1) > 0 and watcher.applied(0, 2) > 0
-             and watcher.applied(1, 2) > 0, 60, "the late joiner 2 to exchange maps with 0 and 1")
+        wait(
+            lambda: (
+                watcher.applied(2, 0) > 0
+                and watcher.applied(2, 1) > 0
+                and watcher.applied(0, 2) > 0
+                and watcher.applied(1, 2) > 0
+            ),
+            60,
+            "the late joiner 2 to exchange maps with 0 and 1",
+        )
 
         # 3. udon-link partition 1 cuts it off: its deliveries stop growing, the others' go on
         res = link("partition", "1", "--config", str(config), "--connect", ep[0], "--timeout", "15")
@@ -123,9 +134,17 @@ def test_team_discovery_restart_partition_and_sigterm(tmp_path):
         res = link("heal", "1", "--config", str(config), "--connect", ep[0], "--timeout", "15")
         assert res.exit_code == 0, res.output
         sent_to = (watcher.applied(0, 1), watcher.applied(2, 1))
-        wait(lambda: watcher.applied(1, 0) and watcher.applied(1, 2) and watcher.applied(1) > frozen + 2
-             and watcher.applied(0, 1) > sent_to[0] and watcher.applied(2, 1) > sent_to[1], 40,
-             "agent 1 and its peers to exchange maps again after heal")
+        wait(
+            lambda: (
+                watcher.applied(1, 0)
+                and watcher.applied(1, 2)
+                and watcher.applied(1) > frozen + 2
+                and watcher.applied(0, 1) > sent_to[0]
+                and watcher.applied(2, 1) > sent_to[1]
+            ),
+            40,
+            "agent 1 and its peers to exchange maps again after heal",
+        )
 
         # 6. SIGTERM: the current round ends, a final checkpoint of it is written, exit 0; a second SIGTERM at
         #    once (what a dying multi-threaded parent's PR_SET_PDEATHSIG sends) does not abort that
@@ -155,8 +174,22 @@ def test_corrupt_checkpoint_is_set_aside_with_a_clear_message(tmp_path):
     ckpt = tmp_path / "checkpoints" / "agent_1.ckpt"
     ckpt.parent.mkdir()
     ckpt.write_bytes(b"PK\x03\x04 not really a checkpoint")
-    res = CliRunner().invoke(agent_app, ["--id", "1", "-d", "tiny", "-c", str(config), "--listen",
-                                         endpoint(free_port()), "--rounds", "3", "--log-json"])
+    res = CliRunner().invoke(
+        agent_app,
+        [
+            "--id",
+            "1",
+            "-d",
+            "tiny",
+            "-c",
+            str(config),
+            "--listen",
+            endpoint(free_port()),
+            "--rounds",
+            "3",
+            "--log-json",
+        ],
+    )
     assert res.exit_code == 0, res.output
     lines = [json.loads(line) for line in res.stdout.splitlines() if line.startswith("{")]
     rejected = [e for e in lines if e["event"] == "checkpoint_rejected"]
@@ -180,7 +213,10 @@ def test_resume_restores_the_whole_state_in_process(tmp_path):
     assert again.resume()
     assert again.agent.round == 4 and again.cursor == 4 and again.mapper.steps == first.mapper.steps
     assert (again.mapper.theta.detach() == saved.theta).all() and (again.mapper.counters == saved.counters).all()
-    assert again.mapper.optimizer.state_dict()["state"][0]["step"] == first.mapper.optimizer.state_dict()["state"][0]["step"]
+    assert (
+        again.mapper.optimizer.state_dict()["state"][0]["step"]
+        == first.mapper.optimizer.state_dict()["state"][0]["step"]
+    )
 
     # a periodic checkpoint (the process was killed after it) continues K rounds later: peers may hold those
     # versions already
@@ -202,13 +238,16 @@ def test_frame_rate_paces_the_stream_and_mapping_goes_on(tmp_path):
     assert [(e["round"], e["frames"], e["frames_total"]) for e in rounds] == [(1, 1, 15), (2, 1, 15), (3, 1, 15)]
 
 
-@pytest.mark.parametrize("args, match", [
-    (["-d", "nope"], "dataset 'nope' is neither a dataset name"),
-    (["--id", "7"], "agent id 7 is out of range: the team has 2 agents"),
-    (["--device", "cuda"], "CUDA is not available|device"),
-    (["--duration", "soon"], "--duration must be seconds"),
-    (["--frame-rate", "-1"], "--frame-rate must be > 0"),
-])
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["-d", "nope"], "dataset 'nope' is neither a dataset name"),
+        (["--id", "7"], "agent id 7 is out of range: the team has 2 agents"),
+        (["--device", "cuda"], "CUDA is not available|device"),
+        (["--duration", "soon"], "--duration must be seconds"),
+        (["--frame-rate", "-1"], "--frame-rate must be > 0"),
+    ],
+)
 def test_user_mistakes_are_one_line_errors(tmp_path, args, match):
     config = write_team(tmp_path, TEAM, n_agents=2)
     base = ["--id", "1", "-d", "tiny", "-c", str(config), "--listen", endpoint(free_port()), "--rounds", "1"]
@@ -226,17 +265,18 @@ def test_port_in_use_is_a_clear_error(tmp_path):
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         port = busy.getsockname()[1]
-        res = CliRunner().invoke(agent_app, ["--id", "0", "-d", "tiny", "-c", str(config), "--listen",
-                                             endpoint(port), "--rounds", "1"])
+        res = CliRunner().invoke(
+            agent_app, ["--id", "0", "-d", "tiny", "-c", str(config), "--listen", endpoint(port), "--rounds", "1"]
+        )
     assert res.exit_code == 2 and "already in use" in res.output and "Traceback" not in res.output, res.output
 
 
 def test_read_events_skips_human_lines_and_a_line_cut_short(tmp_path):
     log = tmp_path / "agent.log"
-    log.write_text('agent 1 | round 3\n{"event": "start", "round": 0}\n[1, 2]\n{"event": "round", "round": 1}\n'
-                   '{"event": "stop", "rou')
+    log.write_text(
+        'agent 1 | round 3\n{"event": "start", "round": 0}\n[1, 2]\n{"event": "round", "round": 1}\n'
+        '{"event": "stop", "rou'
+    )
     assert [e["event"] for e in read_events(log)] == ["start", "round"]
     assert read_events(log, "round") == [{"event": "round", "round": 1}]
     assert read_events(tmp_path / "missing.log") == []
-
-

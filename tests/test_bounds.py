@@ -28,8 +28,11 @@ def test_adams_step_ratio_bounds_every_step_adam_takes():
         p = torch.zeros(256, requires_grad=True)
         opt = torch.optim.Adam([p], lr=1e-3, betas=(0.9, 0.99), eps=0.0)
         for t in range(300):
-            g = {"normal": torch.randn(256), "spikes": torch.randn(256) * (1e3 if t % 50 == 0 else 1e-3),
-                 "sign": torch.full((256,), 1e-6 if t > 3 else 1e3)}[scale]
+            g = {
+                "normal": torch.randn(256),
+                "spikes": torch.randn(256) * (1e3 if t % 50 == 0 else 1e-3),
+                "sign": torch.full((256,), 1e-6 if t > 3 else 1e3),
+            }[scale]
             before = p.detach().clone()
             p.grad = g
             opt.step()
@@ -90,8 +93,13 @@ def test_versions_may_run_ahead_only_by_the_slack_and_the_elapsed_rounds():
 
 
 def test_bounds_config_is_checked():
-    for bad in (dict(theta_limit=0.0), dict(theta_limit=float("inf")), dict(margin=0.5), dict(version_slack=0),
-                dict(rounds_per_s=float("nan"))):
+    for bad in (
+        dict(theta_limit=0.0),
+        dict(theta_limit=float("inf")),
+        dict(margin=0.5),
+        dict(version_slack=0),
+        dict(rounds_per_s=float("nan")),
+    ):
         with pytest.raises(ValueError):
             BoundsConfig(**bad)
 

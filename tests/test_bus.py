@@ -17,8 +17,9 @@ import zenoh
 from procs.harness import Children, endpoint, free_port, wait_until
 
 from transport import keys
-from transport.bus import CLOSE_TIMEOUT_S, TransportError, ZenohBus
+from transport.bus import CLOSE_TIMEOUT_S, ZenohBus
 from transport.config import TransportConfig, load_transport_config, transport_config_from_dict
+from transport.session import TransportError
 from udon_mesh.errors import ConfigError
 
 pytestmark = pytest.mark.timeout(60)
@@ -59,8 +60,9 @@ def net(tmp_path):
 def start_peer(kids: Children, agent: int, *connect: str, **opts) -> str:
     ep = endpoint(free_port())
     extra = [x for k, v in opts.items() for x in (f"--{k.replace('_', '-')}", str(v))]
-    kids.start(f"peer{agent}", "bus_peer.py", "--team", TEAM, "--id", str(agent), "--listen", ep,
-               "--connect", *connect, *extra)
+    kids.start(
+        f"peer{agent}", "bus_peer.py", "--team", TEAM, "--id", str(agent), "--listen", ep, "--connect", *connect, *extra
+    )
     return ep
 
 
@@ -75,8 +77,14 @@ def test_keys_round_trip():
     assert keys.parse(keys.policy("t", 7)).kind == "policy"
     assert zenoh.KeyExpr(keys.ctl_link_all("t")).intersects(keys.ctl_link("t", 1, None))
     assert zenoh.KeyExpr(keys.map_for("t", 2)).includes(keys.map_msg("t", 2, 9))
-    for bad in ("udon/t/map/2", "udon/t/map/x/1", "other/t/alive/1", "udon/t/alive/01", "udon/t/alive/1000000000",
-                "udon/t/nope/1"):
+    for bad in (
+        "udon/t/map/2",
+        "udon/t/map/x/1",
+        "other/t/alive/1",
+        "udon/t/alive/01",
+        "udon/t/alive/1000000000",
+        "udon/t/nope/1",
+    ):
         with pytest.raises(keys.BadKey):
             keys.parse(bad)
     with pytest.raises(ConfigError, match="team name"):
@@ -86,10 +94,11 @@ def test_keys_round_trip():
 
 
 def test_transport_config_toml_and_zenoh_config(tmp_path):
-    (tmp_path / "z.json5").write_text('{ transport: { link: { tx: { lease: 3000 }, rx: { buffer_size: 32768 } } } }')
+    (tmp_path / "z.json5").write_text("{ transport: { link: { tx: { lease: 3000 }, rx: { buffer_size: 32768 } } } }")
     (tmp_path / "agents.toml").write_text(
         '[transport]\nteam = "lab"\nlisten = ["tcp/127.0.0.1:7700"]\nzenoh_config = "z.json5"\n'
-        'key_file = "team.key"\n[other]\nx = 1\n')
+        'key_file = "team.key"\n[other]\nx = 1\n'
+    )
     cfg = load_transport_config(tmp_path / "agents.toml")
     assert cfg.team == "lab" and cfg.zenoh_config == str(tmp_path / "z.json5")
     conf = cfg.zenoh_config_object()
@@ -124,7 +133,7 @@ def test_transport_config_toml_and_zenoh_config(tmp_path):
     (tmp_path / "bad.toml").write_text('[transport]\nlisten = "tcp/127.0.0.1:1"\n')
     with pytest.raises(ConfigError, match=r"'transport.listen' must be an array"):
         load_transport_config(tmp_path / "bad.toml")
-    (tmp_path / "bad2.toml").write_text('[transport]\nmulticast = true\n')
+    (tmp_path / "bad2.toml").write_text("[transport]\nmulticast = true\n")
     with pytest.raises(ConfigError, match=r"unknown key 'transport.multicast'"):
         load_transport_config(tmp_path / "bad2.toml")
     with pytest.raises(ConfigError, match="bad listen endpoint"):
@@ -135,8 +144,11 @@ def test_open_errors_name_the_endpoint_and_the_fix():
     port = free_port()
     cfg = TransportConfig(team=TEAM, listen=(endpoint(port),))
     with ZenohBus(cfg, 1):
-        with pytest.raises(TransportError, match=rf"cannot listen on tcp/127.0.0.1:{port}: the port is already in "
-                                                 r"use.*--listen"):
+        with pytest.raises(
+            TransportError,
+            match=rf"cannot listen on tcp/127.0.0.1:{port}: the port is already in "
+            r"use.*--listen",
+        ):
             ZenohBus(cfg, 2).open()
     with pytest.raises(TransportError, match="tcp/<ip>:<port>|check the endpoints"):
         ZenohBus(TransportConfig(team=TEAM, listen=("tcp/localhost:notaport",)), 1).open()
@@ -150,8 +162,9 @@ def test_two_peers_discover_each_other_and_exchange_a_map_part(net):
     want = hashlib.sha256(np.random.default_rng(1).bytes(PART)).hexdigest()
     try:
         assert obs.bus.wait_for_peers({1, 2}, timeout=20), "peers did not appear via liveliness"
-        got = wait_until(lambda: [m for m in obs.of(2).get("maps", []) if m[0] == 1], 30, "peer 2 to get the map",
-                         obs.poll)
+        got = wait_until(
+            lambda: [m for m in obs.of(2).get("maps", []) if m[0] == 1], 30, "peer 2 to get the map", obs.poll
+        )
         assert got == [[1, PART, want]]
         assert obs.of(1)["sent"] == want and 2 in obs.of(1)["peers"] and 1 in obs.of(2)["peers"]
         # the snapshot queryable answers
@@ -167,16 +180,25 @@ def test_late_joiner_is_discovered_and_a_leaver_is_noticed(net):
     ep1 = start_peer(kids, 1, obs_ep)
     ep2 = start_peer(kids, 2, obs_ep, ep1)
     try:
-        wait_until(lambda: 2 in obs.of(1).get("peers", []) and 1 in obs.of(2).get("peers", []), 20,
-                   "peers 1 and 2 to see each other", obs.poll)
+        wait_until(
+            lambda: 2 in obs.of(1).get("peers", []) and 1 in obs.of(2).get("peers", []),
+            20,
+            "peers 1 and 2 to see each other",
+            obs.poll,
+        )
         start_peer(kids, 3, ep2)  # knows only peer 2: gossip introduces it to the others
         for agent in (1, 2):
-            wait_until(lambda a=agent: 3 in obs.of(a).get("peers", []), 20, f"peer {agent} to see the late joiner",
-                       obs.poll)
+            wait_until(
+                lambda a=agent: 3 in obs.of(a).get("peers", []), 20, f"peer {agent} to see the late joiner", obs.poll
+            )
         kids.kill("peer3", signal.SIGKILL)  # a crash: no clean undeclare, the TCP links just close
         for agent in (1, 2):
-            wait_until(lambda a=agent: ["left", 3] in obs.of(a).get("events", []), 20,
-                       f"peer {agent} to notice that 3 left", obs.poll)
+            wait_until(
+                lambda a=agent: ["left", 3] in obs.of(a).get("events", []),
+                20,
+                f"peer {agent} to notice that 3 left",
+                obs.poll,
+            )
             assert 3 not in obs.of(agent)["peers"]
         assert 3 not in obs.bus.peers()
         kids.stop("peer2")  # a clean exit
@@ -191,14 +213,36 @@ def test_a_peer_whose_link_is_down_does_not_hold_up_the_exit(net):
     gives up after CLOSE_TIMEOUT_S and the process ends anyway (finish_process), with exit status 0."""
     obs, kids, obs_ep = net
     ep2 = start_peer(kids, 2, obs_ep, lease_s=60)  # peer 1 closes the link only after peer 2's lease: not here
-    sender = kids.start("peer1", "bus_peer.py", "--team", TEAM, "--id", "1", "--listen", endpoint(free_port()),
-                        "--connect", obs_ep, ep2, "--send-to", "2", "--size", "60000", "--flood", "--lease-s", "60")
+    sender = kids.start(
+        "peer1",
+        "bus_peer.py",
+        "--team",
+        TEAM,
+        "--id",
+        "1",
+        "--listen",
+        endpoint(free_port()),
+        "--connect",
+        obs_ep,
+        ep2,
+        "--send-to",
+        "2",
+        "--size",
+        "60000",
+        "--flood",
+        "--lease-s",
+        "60",
+    )
     try:
         wait_until(lambda: obs.of(1).get("flooded", 0) > 0, 30, "peer 1 to send to peer 2", obs.poll)
         kids.procs["peer2"].send_signal(signal.SIGSTOP)  # its sockets stay open; it reads nothing (a dead link)
         flooded = obs.of(1)["flooded"]
-        wait_until(lambda: obs.of(1)["flooded"] > flooded + 30_000_000, 60,  # beyond any socket buffer
-                   "peer 1 to queue 30 MB for the frozen peer (its puts never wait)", obs.poll)
+        wait_until(
+            lambda: obs.of(1)["flooded"] > flooded + 30_000_000,
+            60,  # beyond any socket buffer
+            "peer 1 to queue 30 MB for the frozen peer (its puts never wait)",
+            obs.poll,
+        )
         kids.procs.pop("peer1")
         sender.stdin.close()
         began = time.monotonic()

@@ -21,8 +21,22 @@ def cache(tmp_path, monkeypatch):
 
 def test_udon_map_smoke_writes_mesh_and_metrics(cache):
     out = cache / "map"
-    res = runner.invoke(app, ["map", "--frames", "0:3", "--steps-per-frame", "3", "--rays", "128",
-                              "--mesh-voxel", "0.15", "--out", str(out)])
+    res = runner.invoke(
+        app,
+        [
+            "map",
+            "--frames",
+            "0:3",
+            "--steps-per-frame",
+            "3",
+            "--rays",
+            "128",
+            "--mesh-voxel",
+            "0.15",
+            "--out",
+            str(out),
+        ],
+    )
     assert res.exit_code == 0, res.output
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["iterations"] == 9 and metrics["frames"] == 3
@@ -78,8 +92,9 @@ def test_udon_bench_quick_runs_the_machinery(cache):
     assert reused == {"cadmm": True, "ramen": True, "udon": False}
     assert json.loads(stamp.read_text())["config"]["seed"] == 0
     # --extra-rounds is a larger budget for every method: a new config, so nothing is reused
-    longer = runner.invoke(app, ["bench", "losses", "--quick", "--extra-rounds", "2", "--methods", "udon",
-                                 "--resume", "--out", str(out)])
+    longer = runner.invoke(
+        app, ["bench", "losses", "--quick", "--extra-rounds", "2", "--methods", "udon", "--resume", "--out", str(out)]
+    )
     assert longer.exit_code == 0, longer.output
     (run,) = json.loads((out / "losses" / "results.json").read_text())["runs"]
     assert not run["reused"] and run["metrics"]["rounds"] == [8 + 2] * 3  # 24 frames / 3 agents, + 2
@@ -90,11 +105,29 @@ def test_udon_bench_quick_runs_the_machinery(cache):
 @pytest.mark.slow
 def test_udon_bench_bandwidth_quick_writes_rows_table_and_plot(cache):
     out = cache / "bw"
-    res = runner.invoke(app, ["bench", "bandwidth", "--quick", "--methods", "udon", "--budgets", "16kB",
-                              "--rates", "0.5", "--out", str(out)])
+    res = runner.invoke(
+        app,
+        [
+            "bench",
+            "bandwidth",
+            "--quick",
+            "--methods",
+            "udon",
+            "--budgets",
+            "16kB",
+            "--rates",
+            "0.5",
+            "--out",
+            str(out),
+        ],
+    )
     assert res.exit_code == 0, res.output
     rows = json.loads((out / "bandwidth" / "results.json").read_text())["rows"]
-    assert {(r["method"], r["budget_bytes"]) for r in rows} == {("udon", 16000), ("none", None), ("udon-exact-fp32", None)}
+    assert {(r["method"], r["budget_bytes"]) for r in rows} == {
+        ("udon", 16000),
+        ("none", None),
+        ("udon-exact-fp32", None),
+    }
     assert all({"bytes_per_delivered_message", "mean", "fused", "seed", "success_rate"} <= r.keys() for r in rows)
     budgeted = next(r for r in rows if r["budget_bytes"] == 16000)
     assert budgeted["bytes_per_delivered_message"] is not None and budgeted["bytes_per_delivered_message"] <= 16000

@@ -23,7 +23,8 @@ from typer.testing import CliRunner
 from udon_mesh.agent.checkpoint import checkpoint_path
 from udon_mesh.agent.config import load_team_config
 from udon_mesh.cli.collect import app
-from udon_mesh.collect.collector import Collector, TeamView, observer_transport
+from udon_mesh.collect.collector import Collector, TeamView
+from udon_mesh.collect.job import observer_transport
 from udon_mesh.collect.sources import AgentMap, LiveSource, StatusBook
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import FrameSubset
@@ -101,18 +102,36 @@ def test_status_book_edges_and_history_survive_a_restart(tmp_path):
     history = tmp_path / "status.jsonl"
     book = StatusBook(history, "t")
     policy = {"success": 0.05, "rate_bytes_per_s": None, "latency_s": 0.0, "up": True}
-    out0 = {"dst": 1, "policy": policy, "offered": 10, "delivered": 2, "dropped": 8, "bytes_delivered": 4000,
-            "last_sent_age_s": 3.0}
+    out0 = {
+        "dst": 1,
+        "policy": policy,
+        "offered": 10,
+        "delivered": 2,
+        "dropped": 8,
+        "bytes_delivered": 4000,
+        "last_sent_age_s": 3.0,
+    }
     in1 = {"src": 0, "received": 2, "rejected": 1, "last_contact_age_s": 1.5}
     now = time.time()
     for rnd in (1, 2, 2, 3):  # a repeated round is recorded once
-        book.add(0, {"round": rnd, "frames": rnd, "losses": {"reconstruction": 1.0 / rnd, "dual": 0.0, "l2": 0.0,
-                                                            "dual_norm": 5.0}, "edges_out": [out0]}, now)
+        book.add(
+            0,
+            {
+                "round": rnd,
+                "frames": rnd,
+                "losses": {"reconstruction": 1.0 / rnd, "dual": 0.0, "l2": 0.0, "dual_norm": 5.0},
+                "edges_out": [out0],
+            },
+            now,
+        )
     book.add(1, {"round": 1, "frames": 1, "edges_in": [in1]}, now - 2.0)
     assert book.losses() == {"agent 0": {"reconstruction": [1.0, 0.5, 1 / 3], "dual": [0.0] * 3, "l2": [0.0] * 3}}
     [edge] = book.edges(now)
-    assert edge["policy"] == "up p=0.05 unlimited 0ms" and (edge["offered"], edge["dropped"], edge["bytes"]) == \
-        (10, 8, 4000)
+    assert edge["policy"] == "up p=0.05 unlimited 0ms" and (edge["offered"], edge["dropped"], edge["bytes"]) == (
+        10,
+        8,
+        4000,
+    )
     assert (edge["delivered"], edge["rejected"]) == (2, 1)  # what the receiver says arrived and refused
     other = StatusBook(tmp_path / "other.jsonl", "t")
     other.add(0, {"round": 1, "frames": 1, "edges_out": [out0]}, now)
@@ -141,10 +160,16 @@ def test_dataset_without_ground_truth_skips_metrics_and_says_so(tmp_path):
     mapper.add_frame(ds[0])
     for _ in range(5):
         mapper.primal_step()
-    maps = [AgentMap(i, 5, 5, 1, mapper.theta.detach().clone(), mapper.counters.clone(), "test", time.time())
-            for i in range(N_AGENTS)]
-    collector = Collector(TeamView.from_team_config(team), NoGroundTruth(ds, range(len(ds)), name="no-gt"),
-                          tmp_path / "out", EvalConfig(protocol="fast", mesh_voxel=0.1))
+    maps = [
+        AgentMap(i, 5, 5, 1, mapper.theta.detach().clone(), mapper.counters.clone(), "test", time.time())
+        for i in range(N_AGENTS)
+    ]
+    collector = Collector(
+        TeamView.from_team_config(team),
+        NoGroundTruth(ds, range(len(ds)), name="no-gt"),
+        tmp_path / "out",
+        EvalConfig(protocol="fast", mesh_voxel=0.1),
+    )
     result = collector.write(maps, source="test")
     assert result.rows == {} and result.metrics["has_ground_truth"] is False and result.metrics["fused"] is None
     assert any("no ground-truth mesh: metrics skipped" in n for n in result.notes)
@@ -164,9 +189,24 @@ def test_no_agents_within_timeout_says_how_to_connect(tmp_path):
 def start_collector(config: Path, out: Path, log: Path, *args: str) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(REPO), "COLUMNS": "200"}
     with open(log, "ab") as f:
-        return subprocess.Popen([sys.executable, "-m", "udon_mesh.cli.collect", "--config", str(config), "--out",
-                                 str(out), "--timeout", "60", *args], stdout=f, stderr=subprocess.STDOUT, env=env,
-                                start_new_session=True)
+        return subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "udon_mesh.cli.collect",
+                "--config",
+                str(config),
+                "--out",
+                str(out),
+                "--timeout",
+                "60",
+                *args,
+            ],
+            stdout=f,
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+        )
 
 
 @pytest.mark.timeout(240)
@@ -196,8 +236,11 @@ def test_live_collection_survives_collector_sigkill_and_restart(tmp_path):
             team.start()
             wait(lambda: len(rounds()) == N_AGENTS and min(rounds().values()) >= 3, 90, "both agents to map")
             collector = start_collector(config, out, tmp_path / "collector.log", "--watch", "1")
-            wait(lambda: (out / "report.md").is_file() or collector.poll() is not None, 120,
-                 "the collector's first collection")
+            wait(
+                lambda: (out / "report.md").is_file() or collector.poll() is not None,
+                120,
+                "the collector's first collection",
+            )
             assert collector.poll() is None, (tmp_path / "collector.log").read_text()
             assert_outputs(out, [0, 1])
             collector.kill()  # SIGKILL, mid-watch

@@ -197,8 +197,7 @@ def test_udon_term_built_by_the_agent_is_eq7_over_heard_peers():
     problem.counters.copy_(torch.randint(0, 9, (5, 2), generator=g, dtype=torch.int32))
     agent = make_agent("udon", 0, problem, cfg)
     msgs = {
-        j: MapMessage(j, 0, torch.randn(5, 2, generator=g), torch.randint(0, 9, (5, 2), generator=g))
-        for j in (1, 2)
+        j: MapMessage(j, 0, torch.randn(5, 2, generator=g), torch.randint(0, 9, (5, 2), generator=g)) for j in (1, 2)
     }
     theta_0, u_0 = theta(agent).clone(), problem.counters.clone()
     for j, m in msgs.items():
@@ -334,8 +333,14 @@ def test_config_validation_and_defaults():
     assert ConsensusConfig().weight_bounds == pytest.approx((1e-7, 1e-4))
     assert ConsensusConfig(rho=1e-2, beta_l=1e-3).weight_bounds == pytest.approx((1e-3, 1e-2))
     assert ConsensusConfig().silent_edges == "anchor"  # ours; "drop" is the paper's
-    for bad in (dict(rho=0.0), dict(rho=float("nan")), dict(beta_l=2e-4), dict(primal_steps=0), dict(beta_u=-1.0),
-                dict(silent_edges="hold")):
+    for bad in (
+        dict(rho=0.0),
+        dict(rho=float("nan")),
+        dict(beta_l=2e-4),
+        dict(primal_steps=0),
+        dict(beta_u=-1.0),
+        dict(silent_edges="hold"),
+    ):
         with pytest.raises(ConfigError):
             ConsensusConfig(**bad)
 
@@ -363,8 +368,9 @@ def test_receive_keeps_the_newest_version_and_messages_are_cached_copies():
         agent.receive(1, MapMessage(1, 5, torch.ones(3, 2), torch.zeros(3, 2, dtype=torch.int32)))
 
 
-@pytest.mark.parametrize("method,silent", [("udon", "drop"), ("udon", "anchor"), ("ramen", "drop"),
-                                           ("cadmm", "drop"), ("macim", "drop")])
+@pytest.mark.parametrize(
+    "method,silent", [("udon", "drop"), ("udon", "anchor"), ("ramen", "drop"), ("cadmm", "drop"), ("macim", "drop")]
+)
 def test_state_dict_round_trip_continues_identically(method, silent):
     cfg = ConsensusConfig(rho=0.5, beta_l=BL, beta_u=BU, primal_steps=2, silent_edges=silent)
     g = torch.Generator().manual_seed(8)
@@ -422,8 +428,6 @@ def edge_sums(agents) -> list[float]:
     """|p_(i,j) + p_(j,i)| / |p_(i,j)| for every edge."""
     rows = edge_dual_balance({i: a.duals for i, a in agents.items()})
     return [r["norm_sum"] / r["norm_ij"] for r in rows if r["norm_ij"] > 0]
-
-
 
 
 def test_macim_pulls_only_towards_the_peers_heard_this_round():

@@ -37,13 +37,16 @@ from udon_mesh.errors import ConfigError, DataError
 
 def test_named_dataset_with_relative_path(tmp_path, monkeypatch):
     make(tmp_path / "conf" / "data", "replica")
-    cfg = write_config(tmp_path, """
+    cfg = write_config(
+        tmp_path,
+        """
 [datasets.room]
 kind = "replica"
 path = "data/replica"
 downscale = 2
 bounds = [[-3, -2, -0.5], [3, 2, 3]]
-""")
+""",
+    )
     monkeypatch.chdir(tmp_path)  # relative to agents.toml, not to the working directory
     ds = open_dataset("room", config_path=cfg)
     assert isinstance(ds, ReplicaDataset) and ds.name == "room" and len(ds) == N_FRAMES
@@ -75,8 +78,11 @@ def test_bad_entries_name_key_and_file(tmp_path, body, message):
 
 def test_missing_path_names_key_file_and_resolved_folder(tmp_path):
     cfg = write_config(tmp_path, '[datasets.scene0000]\nkind = "scannet"\npath = "data/scannet/scene0000_00"\n')
-    with pytest.raises(DataError, match=r"agents\.toml: 'datasets\.scene0000\.path' = 'data/scannet/scene0000_00' "
-                                        r"does not exist \(resolved to .*conf/data/scannet/scene0000_00\)"):
+    with pytest.raises(
+        DataError,
+        match=r"agents\.toml: 'datasets\.scene0000\.path' = 'data/scannet/scene0000_00' "
+        r"does not exist \(resolved to .*conf/data/scannet/scene0000_00\)",
+    ):
         open_dataset("scene0000", config_path=cfg)
 
 
@@ -132,8 +138,11 @@ def test_synthetic_room_opens_without_config(tmp_path):
 
 @pytest.mark.skipif(not HAVE_SYNTHETIC, reason="udon_mesh.data.synthetic (SyntheticRoom) is not in the tree yet")
 def test_named_synthetic_variant(tmp_path):
-    cfg = write_config(tmp_path, '[datasets.small-room]\nkind = "synthetic-room"\nseed = 3\nsize = [4.0, 3.5, 2.5]\n'
-                                 "n_frames = 5\nwidth = 32\nheight = 24\n")
+    cfg = write_config(
+        tmp_path,
+        '[datasets.small-room]\nkind = "synthetic-room"\nseed = 3\nsize = [4.0, 3.5, 2.5]\n'
+        "n_frames = 5\nwidth = 32\nheight = 24\n",
+    )
     ds = open_dataset("small-room", config_path=cfg, synthetic_kwargs={"cache_dir": tmp_path})
     assert ds.name == "small-room" and len(ds) == 5 and ds.intrinsics.width == 32
     assert ds.seed == 3 and ds.size == (4.0, 3.5, 2.5)
@@ -161,8 +170,10 @@ def test_synthetic_room_saved_in_every_layout(tmp_path, kind):
         assert np.abs(a.rgb - b.rgb).mean() < RGB_TOLERANCE[kind]
 
 
-@pytest.mark.skipif(not (HAVE_SYNTHETIC and HAVE_REPLICA_WRITER),
-                    reason="udon_mesh.data.synthetic / replica_writer are not in the tree yet")
+@pytest.mark.skipif(
+    not (HAVE_SYNTHETIC and HAVE_REPLICA_WRITER),
+    reason="udon_mesh.data.synthetic / replica_writer are not in the tree yet",
+)
 def test_synthetic_room_saved_as_replica_round_trips(tmp_path):
     from udon_mesh.data.replica_writer import write_replica_layout
     from udon_mesh.data.synthetic import SyntheticRoom

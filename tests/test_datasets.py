@@ -49,8 +49,11 @@ def test_every_layout_loads_the_room(tmp_path, kind):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         if kind == "tum":  # TUM has no intrinsics file: give them in agents.toml
-            cfg = write_config(tmp_path, f'[datasets.desk]\nkind = "tum"\npath = "{path}"\n'
-                                         "intrinsics = { fx = 30.0, fy = 30.0, cx = 19.5, cy = 14.5 }\n")
+            cfg = write_config(
+                tmp_path,
+                f'[datasets.desk]\nkind = "tum"\npath = "{path}"\n'
+                "intrinsics = { fx = 30.0, fy = 30.0, cx = 19.5, cy = 14.5 }\n",
+            )
             ds = open_dataset("desk", config_path=cfg)
         else:
             ds = open_dataset(str(path))
@@ -238,7 +241,9 @@ def test_scannet_without_intrinsics_says_where_to_give_them(tmp_path):
 def test_replica_ground_truth_mesh_next_to_the_scene(tmp_path):
     root = make(tmp_path, "replica")
     assert ReplicaDataset(root).gt_mesh() is None
-    trimesh.creation.box(extents=ROOM_HI - ROOM_LO).export(tmp_path / "replica_mesh.ply")  # NICE-SLAM: ../room0_mesh.ply
+    trimesh.creation.box(extents=ROOM_HI - ROOM_LO).export(
+        tmp_path / "replica_mesh.ply"
+    )  # NICE-SLAM: ../room0_mesh.ply
     mesh = ReplicaDataset(root).gt_mesh()
     np.testing.assert_allclose(mesh.bounds, [-(ROOM_HI - ROOM_LO) / 2, (ROOM_HI - ROOM_LO) / 2])
 

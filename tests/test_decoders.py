@@ -62,7 +62,10 @@ def test_values_and_feature_gradients_match_torch(shape, with_color):
     grad_sdf[::3], grad_rgb[::3] = 0.0, 0.0  # points without a gradient: an exactly zero row
     grad_rgb[1::3] = 0.0
     grad_rgb = grad_rgb if with_color else None
-    want, got = run(ref, xn, feats, grad_sdf, grad_rgb, with_color), run(fast, xn, feats, grad_sdf, grad_rgb, with_color)
+    want, got = (
+        run(ref, xn, feats, grad_sdf, grad_rgb, with_color),
+        run(fast, xn, feats, grad_sdf, grad_rgb, with_color),
+    )
     assert got[0].shape == (1000,) and (got[1] is None) == (not with_color) and got[2].shape == (1000, dim)
     for a, b in zip(want, got):
         if a is not None:

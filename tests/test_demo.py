@@ -21,7 +21,8 @@ import pytest
 
 from udon_mesh.agent.config import load_team_config
 from udon_mesh.cli import main as udon_main
-from udon_mesh.collect.collector import TeamView, observer_transport
+from udon_mesh.collect.collector import TeamView
+from udon_mesh.collect.job import observer_transport
 from udon_mesh.collect.sources import LiveSource, StatusBook
 from udon_mesh.demo import EXIT_FAILED, EXIT_INTERRUPTED
 
@@ -45,8 +46,14 @@ class Demo:
         self.stdout, self.stderr = tmp / f"{name}.out", tmp / f"{name}.err"
         env = {**os.environ, "PYTHONPATH": str(REPO), "COLUMNS": "200", "UDON_CACHE": str(tmp / "cache")}
         with open(self.stdout, "wb") as out, open(self.stderr, "wb") as err:
-            self.proc = subprocess.Popen([*demo_command(), *QUICK, "--out", str(self.out), *args], stdout=out,
-                                         stderr=err, env=env, cwd=tmp, start_new_session=True)
+            self.proc = subprocess.Popen(
+                [*demo_command(), *QUICK, "--out", str(self.out), *args],
+                stdout=out,
+                stderr=err,
+                env=env,
+                cwd=tmp,
+                start_new_session=True,
+            )
 
     def wait(self, timeout: float) -> int:
         try:
@@ -81,8 +88,9 @@ class Demo:
         transport, book = observer_transport(team), StatusBook()
         view = TeamView.from_team_config(team)
         with LiveSource(transport, view.codec, transport.team_key(), book=book) as live:
-            while not (len(book.progress()) == team.team.n_agents and
-                       min(r for r, _ in book.progress().values()) >= rounds):
+            while not (
+                len(book.progress()) == team.team.n_agents and min(r for r, _ in book.progress().values()) >= rounds
+            ):
                 assert self.proc.poll() is None, self.output()
                 assert time.monotonic() < deadline, f"the agents did not reach round {rounds}\n{self.output()}"
                 live.pump(0.5)

@@ -59,11 +59,22 @@ CONTROL_BODIES = {
         "method": "udon",  # extra plain fields
         "nested": {"a": [[[1]]], "b": None, "c": True, "d": -2.5},
     },
-    "link_ctl": {"src": 1, "dst": None, "success": 0.1, "rate_bytes_per_s": 2e5, "latency_s": 0.05, "up": True,
-                 "budget_bytes": 4096},
+    "link_ctl": {
+        "src": 1,
+        "dst": None,
+        "success": 0.1,
+        "rate_bytes_per_s": 2e5,
+        "latency_s": 0.05,
+        "up": True,
+        "budget_bytes": 4096,
+    },
     "link_query": {"src": 1},
-    "link_table": {"edges": [{"src": 1, "dst": 2, "success": 1.0, "rate_bytes_per_s": None, "budget_bytes": None},
-                             {"src": 2, "dst": None, "up": False}]},
+    "link_table": {
+        "edges": [
+            {"src": 1, "dst": 2, "success": 1.0, "rate_bytes_per_s": None, "budget_bytes": None},
+            {"src": 2, "dst": None, "up": False},
+        ]
+    },
 }
 
 
@@ -76,17 +87,38 @@ def test_the_documented_ack_is_what_the_codec_writes_byte_for_byte():
     env = envelope("ack", body, sender=2, to=1, version=7, seq=1700000000250000, ts=1700000000.25)
     forged = frame(env, key)
     doc_envelope = bytes.fromhex(  # docs/wire-format.md, "Envelope": the example, line by line
-        "89" "a6736368656d6103" "a47465616da475646f6e" "a673656e64657202" "a2746f01" "a46b696e64a361636b"
-        "a776657273696f6e07" "a3736571cf00060a2418221090" "a27473cb41d954fc40100000" "a4626f647985"
-        "a674617267657401" "a565706f636805" "a46c69666509" "a776657273696f6e07" "a468656c64920307")
-    doc_signature = bytes.fromhex("23d8141e857eb53a70d8549e6862dfabd621cb9ba5ee119b3b8c6280fc67f189"
-                                  "6aa59fd21f5902b6ee35a3739e2f5cf1f19fb6796ef53b65e317a60ecef0f50b")
+        "89"
+        "a6736368656d6103"
+        "a47465616da475646f6e"
+        "a673656e64657202"
+        "a2746f01"
+        "a46b696e64a361636b"
+        "a776657273696f6e07"
+        "a3736571cf00060a2418221090"
+        "a27473cb41d954fc40100000"
+        "a4626f647985"
+        "a674617267657401"
+        "a565706f636805"
+        "a46c69666509"
+        "a776657273696f6e07"
+        "a468656c64920307"
+    )
+    doc_signature = bytes.fromhex(
+        "23d8141e857eb53a70d8549e6862dfabd621cb9ba5ee119b3b8c6280fc67f189"
+        "6aa59fd21f5902b6ee35a3739e2f5cf1f19fb6796ef53b65e317a60ecef0f50b"
+    )
     assert forged == doc_envelope + doc_signature and len(forged) == 182
     written = Codec(CodecConfig(), key, 2, clock=lambda: 1700000000.25).encode_control("ack", body, version=7, to=1)
     assert written == forged  # Ed25519 signatures are deterministic
     env = Codec(CodecConfig(), key, 1).open(forged, sender=2)
     assert (env.kind, env.sender, env.to, env.version, env.seq, env.timestamp) == (
-        "ack", 2, 1, 7, 1700000000250000, 1700000000.25)
+        "ack",
+        2,
+        1,
+        7,
+        1700000000250000,
+        1700000000.25,
+    )
     assert env.body == body and env.nbytes == 182
     rejected("wrong_recipient", Codec(CodecConfig(), key, 3).open, forged, sender=2)  # an ack for agent 1 only
 
@@ -143,9 +175,11 @@ BAD_BODIES = [
 
 def test_bad_control_bodies_are_refused_on_both_ends():
     a, b = codec(1), codec(2)
-    for kind, body in [("link_ctl", {"src": 1, "dst": 2, "budget_bytes": 1}),  # the bounds themselves are fine
-                       ("link_ctl", {"src": 1, "dst": 2, "budget_bytes": None, "latency_s": 3600.0}),
-                       ("ack", {**ACK, "life": 2**63 - 1, "held": list(range(65))})]:
+    for kind, body in [
+        ("link_ctl", {"src": 1, "dst": 2, "budget_bytes": 1}),  # the bounds themselves are fine
+        ("link_ctl", {"src": 1, "dst": 2, "budget_bytes": None, "latency_s": 3600.0}),
+        ("ack", {**ACK, "life": 2**63 - 1, "held": list(range(65))}),
+    ]:
         assert b.open(a.encode_control(kind, body, to=2 if kind == "ack" else None), sender=1).body == body
     seq = 2_000_000_000_000_000
     for i, (kind, body) in enumerate(BAD_BODIES):
@@ -283,8 +317,12 @@ def test_rejection_log_stays_bounded_under_made_up_peer_ids():
     assert log.first_time(999, "truncated")  # ... but not this one
     log.first_time(1, "replay")  # a peer counted one by one stays so
     assert log.count() == 1003 and log.count(peer=1) == 2
-    assert log.as_dict() == {"0": {"bad_signature": 1}, "1": {"bad_signature": 1, "replay": 1},
-                             "2": {"bad_signature": 1}, "other": {"bad_signature": 998, "truncated": 1}}
+    assert log.as_dict() == {
+        "0": {"bad_signature": 1},
+        "1": {"bad_signature": 1, "replay": 1},
+        "2": {"bad_signature": 1},
+        "other": {"bad_signature": 998, "truncated": 1},
+    }
 
 
 def test_load_team_key(tmp_path, monkeypatch):
@@ -317,18 +355,44 @@ def test_load_team_key(tmp_path, monkeypatch):
 
 
 def test_config_validation():
-    for bad in (dict(quantize="int8"), dict(schema_version=2), dict(schema_version=4), dict(zstd_level=0),
-                dict(zstd_level=20), dict(team=""), dict(team="a/b"), dict(team="\u00e9quipe"),
-                dict(max_message_bytes=1023), dict(max_decompressed_bytes=10), dict(max_control_bytes=1023), dict(lattice_step=float("nan")),
-                dict(lattice_step=0.0), dict(lattice_step=2.0**-61), dict(lattice_step=1.5),
-                dict(lattice_step=float("inf")), dict(counter_step=0), dict(counter_step=2**20 + 1),
-                dict(pending_versions=0), dict(pending_versions=65), dict(pending_maps=-1.0),
-                dict(pending_maps=float("nan"))):
+    for bad in (
+        dict(quantize="int8"),
+        dict(schema_version=2),
+        dict(schema_version=4),
+        dict(zstd_level=0),
+        dict(zstd_level=20),
+        dict(team=""),
+        dict(team="a/b"),
+        dict(team="\u00e9quipe"),
+        dict(max_message_bytes=1023),
+        dict(max_decompressed_bytes=10),
+        dict(max_control_bytes=1023),
+        dict(lattice_step=float("nan")),
+        dict(lattice_step=0.0),
+        dict(lattice_step=2.0**-61),
+        dict(lattice_step=1.5),
+        dict(lattice_step=float("inf")),
+        dict(counter_step=0),
+        dict(counter_step=2**20 + 1),
+        dict(pending_versions=0),
+        dict(pending_versions=65),
+        dict(pending_maps=-1.0),
+        dict(pending_maps=float("nan")),
+    ):
         with pytest.raises(ValueError):
             CodecConfig(**bad)
-    for fine in (dict(lattice_step=2.0**-60), dict(lattice_step=1.0), dict(counter_step=1), dict(counter_step=2**20),
-                 dict(zstd_level=19), dict(pending_versions=64), dict(pending_maps=0.0), dict(quantize="none"),
-                 dict(quantize="fp16"), dict(max_message_bytes=1024)):
+    for fine in (
+        dict(lattice_step=2.0**-60),
+        dict(lattice_step=1.0),
+        dict(counter_step=1),
+        dict(counter_step=2**20),
+        dict(zstd_level=19),
+        dict(pending_versions=64),
+        dict(pending_maps=0.0),
+        dict(quantize="none"),
+        dict(quantize="fp16"),
+        dict(max_message_bytes=1024),
+    ):
         CodecConfig(**fine)
     assert CodecConfig().quantize == "lattice" and CodecConfig().pending_cap(1000) == 2 * 1000 * 16
     with pytest.raises(ValueError, match="16 bytes"):

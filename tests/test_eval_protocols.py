@@ -50,30 +50,41 @@ def quad(corners) -> trimesh.Trimesh:
 def open_box(lo, hi, bottom: bool = False) -> trimesh.Trimesh:
     """The four sides and the top (and the bottom) of an axis-aligned box."""
     (x0, y0, z0), (x1, y1, z1) = lo, hi
-    sides = [quad([(x0, y0, z0), (x1, y0, z0), (x1, y0, z1), (x0, y0, z1)]),
-             quad([(x1, y0, z0), (x1, y1, z0), (x1, y1, z1), (x1, y0, z1)]),
-             quad([(x1, y1, z0), (x0, y1, z0), (x0, y1, z1), (x1, y1, z1)]),
-             quad([(x0, y1, z0), (x0, y0, z0), (x0, y0, z1), (x0, y1, z1)]),
-             quad([(x0, y0, z1), (x1, y0, z1), (x1, y1, z1), (x0, y1, z1)])]
+    sides = [
+        quad([(x0, y0, z0), (x1, y0, z0), (x1, y0, z1), (x0, y0, z1)]),
+        quad([(x1, y0, z0), (x1, y1, z0), (x1, y1, z1), (x1, y0, z1)]),
+        quad([(x1, y1, z0), (x0, y1, z0), (x0, y1, z1), (x1, y1, z1)]),
+        quad([(x0, y1, z0), (x0, y0, z0), (x0, y0, z1), (x0, y1, z1)]),
+        quad([(x0, y0, z1), (x1, y0, z1), (x1, y1, z1), (x0, y1, z1)]),
+    ]
     if bottom:
         sides.append(quad([(x0, y0, z0), (x0, y1, z0), (x1, y1, z0), (x1, y0, z0)]))
     return trimesh.util.concatenate(sides)
 
 
 ROOM = open_box((-HALF, -HALF, 0.0), (HALF, HALF, HEIGHT), bottom=True)
-PILLAR = trimesh.util.concatenate([  # the four sides of a full-height pillar
-    quad([(-0.15, 0.05, 0), (0.15, 0.05, 0), (0.15, 0.05, HEIGHT), (-0.15, 0.05, HEIGHT)]),
-    quad([(0.15, 0.05, 0), (0.15, 0.35, 0), (0.15, 0.35, HEIGHT), (0.15, 0.05, HEIGHT)]),
-    quad([(0.15, 0.35, 0), (-0.15, 0.35, 0), (-0.15, 0.35, HEIGHT), (0.15, 0.35, HEIGHT)]),
-    quad([(-0.15, 0.35, 0), (-0.15, 0.05, 0), (-0.15, 0.05, HEIGHT), (-0.15, 0.35, HEIGHT)])])
+PILLAR = trimesh.util.concatenate(
+    [  # the four sides of a full-height pillar
+        quad([(-0.15, 0.05, 0), (0.15, 0.05, 0), (0.15, 0.05, HEIGHT), (-0.15, 0.05, HEIGHT)]),
+        quad([(0.15, 0.05, 0), (0.15, 0.35, 0), (0.15, 0.35, HEIGHT), (0.15, 0.05, HEIGHT)]),
+        quad([(0.15, 0.35, 0), (-0.15, 0.35, 0), (-0.15, 0.35, HEIGHT), (0.15, 0.35, HEIGHT)]),
+        quad([(-0.15, 0.35, 0), (-0.15, 0.05, 0), (-0.15, 0.05, HEIGHT), (-0.15, 0.35, HEIGHT)]),
+    ]
+)
 HIDDEN = open_box((-0.1, 0.4, 0.0), (0.1, 0.6, 0.3))  # in the pillar's shadow for every real camera
-BEHIND = quad([(HALF + 0.1, -HALF, 0.0), (HALF + 0.1, HALF, 0.0), (HALF + 0.1, HALF, HEIGHT), (HALF + 0.1, -HALF, HEIGHT)])
+BEHIND = quad(
+    [(HALF + 0.1, -HALF, 0.0), (HALF + 0.1, HALF, 0.0), (HALF + 0.1, HALF, HEIGHT), (HALF + 0.1, -HALF, HEIGHT)]
+)
 FLOATER = quad([(-0.1, 0.4, 0.45), (0.1, 0.4, 0.45), (0.1, 0.6, 0.45), (-0.1, 0.6, 0.45)])  # in the shadow too
 SHIFT = np.array([0.03, -0.02, 0.01])
 
 
-POSES = np.stack([look_at(np.array([x, -0.9, z]), (0.6 * (-1) ** i, HALF, 0.8))
-                  for i, (x, z) in enumerate((x, z) for x in np.linspace(-0.3, 0.3, 4) for z in (0.9, 1.5))])
+POSES = np.stack(
+    [
+        look_at(np.array([x, -0.9, z]), (0.6 * (-1) ** i, HALF, 0.8))
+        for i, (x, z) in enumerate((x, z) for x in np.linspace(-0.3, 0.3, 4) for z in (0.9, 1.5))
+    ]
+)
 VIRTUAL = look_at(np.array([0.9, 0.9, 1.7]), (0.0, 0.5, 0.15))[None]  # sees the shadowed box from above
 
 
@@ -105,8 +116,9 @@ def ref_depth(tris: np.ndarray, c2w: np.ndarray, offset: float, near: float = 0.
     return np.where(np.isfinite(z), z, 0.0).reshape(K.height, K.width)
 
 
-def ref_cull(mesh: trimesh.Trimesh, surface: trimesh.Trimesh, poses: np.ndarray, virtual: np.ndarray,
-             eps: float = 0.03) -> trimesh.Trimesh:
+def ref_cull(
+    mesh: trimesh.Trimesh, surface: trimesh.Trimesh, poses: np.ndarray, virtual: np.ndarray, eps: float = 0.03
+) -> trimesh.Trimesh:
     """neural_slam_eval's cull_one_mesh of ``mesh`` (``surface``: the same surface, fewer faces, to render)."""
     kmat = np.array([[K.fx, 0, K.cx], [0, K.fy, K.cy], [0, 0, 1.0]])
     pts = np.asarray(mesh.vertices)
@@ -137,8 +149,11 @@ def ref_metrics(rec: trimesh.Trimesh, gt: trimesh.Trimesh, seed: int, n: int = 2
     tree = lambda pts: cKDTree(pts, balanced_tree=False, compact_nodes=False)  # noqa: E731  (same answers, faster)
     acc = tree(gt_pts).query(rec_pts, workers=-1)[0]
     comp = tree(rec_pts).query(gt_pts, workers=-1)[0]
-    return {"artifacts_cm": acc.mean() * 100, "holes_cm": comp.mean() * 100,
-            "completion_ratio": (comp < 0.05).mean() * 100}
+    return {
+        "artifacts_cm": acc.mean() * 100,
+        "holes_cm": comp.mean() * 100,
+        "completion_ratio": (comp < 0.05).mean() * 100,
+    }
 
 
 # -- fixtures -------------------------------------------------------------------------------------------------
@@ -204,8 +219,9 @@ def udon_eval(files: dict, name: str, *args: str) -> dict:
     """``udon eval`` of mesh ``name`` against the fine GT file (unless ``args`` give another --gt)."""
     out = files["root"] / f"{name}_{abs(hash(args))}.json"
     gt = () if "--gt" in args else ("--gt", str(files["gt"]))
-    res = CliRunner().invoke(app, ["eval", str(files[name]), *gt, "--dataset", str(files["root"] / "scene"),
-                                   "--out", str(out), *args])
+    res = CliRunner().invoke(
+        app, ["eval", str(files[name]), *gt, "--dataset", str(files["root"] / "scene"), "--out", str(out), *args]
+    )
     assert res.exit_code == 0, res.output
     return json.loads(out.read_text())
 
@@ -213,8 +229,9 @@ def udon_eval(files: dict, name: str, *args: str) -> dict:
 # -- the target: udon eval under coslam == the reference --------------------------------------------------------
 @pytest.mark.parametrize("name", ["behind_wall", "occluded", "shifted"])
 def test_udon_eval_coslam_agrees_with_the_reference(files: dict, name: str) -> None:
-    got = udon_eval(files, name, "--protocol", "coslam", "--virtual-cameras", str(files["root"] / "virtual"),
-                    "--cull-stride", "1")
+    got = udon_eval(
+        files, name, "--protocol", "coslam", "--virtual-cameras", str(files["root"] / "virtual"), "--cull-stride", "1"
+    )
     load = lambda n: trimesh.load(files[n], process=False)  # noqa: E731  (the same files udon eval read)
     gt = ref_cull(load("gt"), files["coarse"]["gt"], POSES, VIRTUAL)
     rec = ref_cull(load(name), files["coarse"][name], POSES, VIRTUAL)
@@ -263,8 +280,9 @@ def kept_area(culled: trimesh.Trimesh, part: trimesh.Trimesh) -> float:
 def test_fast_keeps_a_surface_within_its_margin_behind_the_wall(room: TinyRoom) -> None:
     rec = fine(trimesh.util.concatenate([room.gt, BEHIND]))
     fast = Scorer(room, range(len(room)), EvalConfig(protocol="fast", cull_stride=1, n_samples=20_000))
-    coslam = Scorer(room, range(len(room)), EvalConfig(protocol="coslam", cull_stride=1, virtual_cameras=0,
-                                                       n_samples=20_000))
+    coslam = Scorer(
+        room, range(len(room)), EvalConfig(protocol="coslam", cull_stride=1, virtual_cameras=0, n_samples=20_000)
+    )
     assert kept_area(fast.cull(rec), BEHIND) > 0.3 * BEHIND.area  # 10 cm < 15 cm margin: observed for fast
     assert kept_area(coslam.cull(rec), BEHIND) == 0.0
     assert fast.metrics(fast.cull(rec))["artifacts_cm"] > coslam.metrics(coslam.cull(rec))["artifacts_cm"] + 0.5
@@ -290,13 +308,23 @@ def test_nice_slam_culls_by_frustum_hull_and_small_pieces(room: TinyRoom) -> Non
 
 def test_scene_hull_and_components() -> None:
     hull = SceneHull(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], float), scale=1.02)
-    assert hull.contains(np.array([[0.2, 0.2, 0.2], [1.005, 1.005, 1.005], [1.05, 1.05, 1.05]])).tolist() == \
-        [True, True, False]
-    pieces = trimesh.util.concatenate([fine(quad([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)])),
-                                       quad([(3, 0, 0), (3.3, 0, 0), (3.3, 0.3, 0), (3, 0.3, 0)])])
+    assert hull.contains(np.array([[0.2, 0.2, 0.2], [1.005, 1.005, 1.005], [1.05, 1.05, 1.05]])).tolist() == [
+        True,
+        True,
+        False,
+    ]
+    pieces = trimesh.util.concatenate(
+        [
+            fine(quad([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)])),
+            quad([(3, 0, 0), (3.3, 0, 0), (3.3, 0.3, 0), (3, 0.3, 0)]),
+        ]
+    )
     pieces = trimesh.Trimesh(pieces.vertices, pieces.faces, process=False)  # vertices repeated per face
-    keep = large_components(trimesh.Trimesh(pieces.vertices[pieces.faces.reshape(-1)],
-                                            np.arange(3 * len(pieces.faces)).reshape(-1, 3), process=False))
+    keep = large_components(
+        trimesh.Trimesh(
+            pieces.vertices[pieces.faces.reshape(-1)], np.arange(3 * len(pieces.faces)).reshape(-1, 3), process=False
+        )
+    )
     assert keep[:-2].all() and not keep[-2:].any()  # merged by position, the 1 m^2 piece stays, 0.09 m^2 goes
 
 
@@ -366,9 +394,23 @@ def test_udon_eval_smoke_with_the_dataset_gt_and_every_protocol(files: dict) -> 
     culled = files["root"] / "culled"
     for protocol in ("coslam", "nice-slam", "fast"):
         out = files["root"] / f"smoke_{protocol}.json"
-        res = CliRunner().invoke(app, ["eval", str(files["shifted"]), "--dataset", str(files["root"] / "scene"),
-                                       "--protocol", protocol, "--samples", "5000", "--out", str(out),
-                                       "--save-culled", str(culled / protocol)])
+        res = CliRunner().invoke(
+            app,
+            [
+                "eval",
+                str(files["shifted"]),
+                "--dataset",
+                str(files["root"] / "scene"),
+                "--protocol",
+                protocol,
+                "--samples",
+                "5000",
+                "--out",
+                str(out),
+                "--save-culled",
+                str(culled / protocol),
+            ],
+        )
         assert res.exit_code == 0, res.output
         words = " ".join(res.output.split())
         assert f"Scored under the `{protocol}` protocol" in words and "shifted.ply" in words
@@ -377,10 +419,14 @@ def test_udon_eval_smoke_with_the_dataset_gt_and_every_protocol(files: dict) -> 
         assert 1.0 < got["artifacts_cm"] < 6.0 and got["completion_ratio"] > 60.0  # 5000 samples: ~8 cm apart
     # a GT culled already (here: the one coslam just wrote) is scored as it is with --gt-culled
     first = json.loads((files["root"] / "smoke_coslam.json").read_text())
-    again = udon_eval(files, "shifted", "--samples", "5000", "--gt", str(culled / "coslam" / "gt_culled.ply"),
-                      "--gt-culled")
-    assert again["gt_faces_scored"] == first["gt_faces_scored"] == len(
-        trimesh.load(culled / "coslam" / "gt_culled.ply").faces)
+    again = udon_eval(
+        files, "shifted", "--samples", "5000", "--gt", str(culled / "coslam" / "gt_culled.ply"), "--gt-culled"
+    )
+    assert (
+        again["gt_faces_scored"]
+        == first["gt_faces_scored"]
+        == len(trimesh.load(culled / "coslam" / "gt_culled.ply").faces)
+    )
     for key in ("artifacts_cm", "holes_cm", "completion_ratio"):
         assert again[key] == pytest.approx(first[key], abs=1e-6)
 
@@ -388,10 +434,21 @@ def test_udon_eval_smoke_with_the_dataset_gt_and_every_protocol(files: dict) -> 
 def test_bench_pools_the_std_over_agents_and_trials() -> None:
     """Two trials of three agents: mean and std over the six values, not over the two trial means."""
     trials = [[1.0, 2.0, 3.0], [5.0, 5.0, 5.0]]
-    results = [{"group": "1%", "method": "udon", "metrics": {
-        "per_agent": [{"artifacts_cm": a, "holes_cm": None, "completion_ratio": 90.0} for a in agents],
-        "mean": {"artifacts_cm": sum(agents) / 3}, "fused": {"completion_ratio": 90.0}, "bytes_sent": 0,
-        "messages_delivered": 0, "bytes_per_delivered_message": None}} for agents in trials]
+    results = [
+        {
+            "group": "1%",
+            "method": "udon",
+            "metrics": {
+                "per_agent": [{"artifacts_cm": a, "holes_cm": None, "completion_ratio": 90.0} for a in agents],
+                "mean": {"artifacts_cm": sum(agents) / 3},
+                "fused": {"completion_ratio": 90.0},
+                "bytes_sent": 0,
+                "messages_delivered": 0,
+                "bytes_per_delivered_message": None,
+            },
+        }
+        for agents in trials
+    ]
     cell = summarize("table1", PROFILES["quick"], results)["1%|udon"]
     values = [a for agents in trials for a in agents]
     assert cell["trials"] == 2 and cell["maps"] == 6

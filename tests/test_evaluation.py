@@ -250,8 +250,9 @@ def test_picture_is_a_non_empty_png(sphere: trimesh.Trimesh, tmp_path) -> None:
     red = sphere.copy()
     red.visual.vertex_colors = np.tile([230, 20, 20, 255], (len(red.vertices), 1))
     track = np.stack([np.linspace(-0.5, 0.5, 20), np.zeros(20), np.zeros(20)], axis=1)
-    path = render_mesh_picture(red, tmp_path / "pics" / "sphere.png", title="sphere", trajectories=[track],
-                               max_faces=4000)
+    path = render_mesh_picture(
+        red, tmp_path / "pics" / "sphere.png", title="sphere", trajectories=[track], max_faces=4000
+    )
     img = np.asarray(Image.open(path).convert("RGB")).astype(int)
     assert img.shape == (600, 1200, 3)
     reddish = (img[:, :, 0] > 2 * img[:, :, 1] + 40) & (img[:, :, 0] > 2 * img[:, :, 2] + 40)

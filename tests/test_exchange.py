@@ -176,8 +176,9 @@ def test_a_peer_restarted_without_its_checkpoint_is_heard_at_once():
     """A peer whose new process counts its versions from 1 again (a new epoch, no checkpoint) must reach the
     consensus agent at once, not after its versions pass the old process's (TeamMember.receive)."""
     init = initial()
-    agent = make_agent("udon", 0, QuadraticProblem(torch.zeros(SHAPE), torch.ones(SHAPE), init.theta),
-                       ConsensusConfig(primal_steps=1))
+    agent = make_agent(
+        "udon", 0, QuadraticProblem(torch.zeros(SHAPE), torch.ones(SHAPE), init.theta), ConsensusConfig(primal_steps=1)
+    )
     member = TeamMember(0, [], None, agent, protocol(0, init))
 
     def hear(sender: PeerProtocol, version: int) -> tuple[int, ...]:

@@ -43,8 +43,22 @@ def test_agent_survives_with_the_reference_map_and_counts_each_rejection_under_i
     assert res["dropped_by_queue"] == 0
     # per (peer, reason) exactly what the codec says of each message
     assert res["counted_as_expected"], (res["by_reason"], res["expected_by_reason"])
-    deep = {"oversize", "truncated", "bad_signature", "wrong_sender", "replay", "stale", "bad_body", "bad_payload",
-            "bad_compression", "non_finite", "index_range", "index_order", "oversize_decompressed", "bad_shape"}
+    deep = {
+        "oversize",
+        "truncated",
+        "bad_signature",
+        "wrong_sender",
+        "replay",
+        "stale",
+        "bad_body",
+        "bad_payload",
+        "bad_compression",
+        "non_finite",
+        "index_range",
+        "index_order",
+        "oversize_decompressed",
+        "bad_shape",
+    }
     assert deep <= set(res["by_reason"]), sorted(deep - set(res["by_reason"]))
 
 
@@ -52,5 +66,10 @@ def test_every_message_shows_in_the_status_as_rejected_ignored_or_malformed(fuzz
     res = fuzzed
     assert res["ignored"] > 0 and res["malformed_keys"] > 0, "the probes (old link tables, bad keys) were not sent"
     assert res["ignored_as_expected"] and res["malformed_as_expected"], (res["ignored"], res["malformed_keys"])
-    assert res["every_message_accounted"], (res["sent"], res["rejected"], res["ignored"], res["malformed_keys"],
-                                            res["dropped_by_queue"])
+    assert res["every_message_accounted"], (
+        res["sent"],
+        res["rejected"],
+        res["ignored"],
+        res["malformed_keys"],
+        res["dropped_by_queue"],
+    )

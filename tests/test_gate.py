@@ -82,13 +82,21 @@ def test_the_gate_drops_bad_samples_by_length_seal_and_sender_before_queuing():
         genuine = seal.seal(keys.map_msg(TEAM, 0, 2), b"genuine map of 2")
         outsider.put(keys.map_msg(TEAM, 0, 2), genuine)  # (a member would send this; the seal is what counts)
         sent = {
-            "bad_tag": [(keys.map_msg(TEAM, 0, 1), b"junk without a seal" * 10),
-                        (keys.ack(TEAM, 0, 1), TeamSeal(b"not-our-team-key-0123456789abcdef").seal(
-                            keys.ack(TEAM, 0, 1), b"sealed by another team")),
-                        (keys.map_msg(TEAM, 0, 1), seal.seal(keys.map_msg(TEAM, 0, 2), b"moved from 2's key"))],
+            "bad_tag": [
+                (keys.map_msg(TEAM, 0, 1), b"junk without a seal" * 10),
+                (
+                    keys.ack(TEAM, 0, 1),
+                    TeamSeal(b"not-our-team-key-0123456789abcdef").seal(
+                        keys.ack(TEAM, 0, 1), b"sealed by another team"
+                    ),
+                ),
+                (keys.map_msg(TEAM, 0, 1), seal.seal(keys.map_msg(TEAM, 0, 2), b"moved from 2's key")),
+            ],
             "truncated": [(keys.ack(TEAM, 0, 2), b"short")],
-            "oversize": [(keys.map_msg(TEAM, 0, 1), bytes(MAP_LIMIT + seal.overhead + 1)),
-                         (keys.ack(TEAM, 0, 1), bytes(CONTROL_LIMIT + seal.overhead + 1))],
+            "oversize": [
+                (keys.map_msg(TEAM, 0, 1), bytes(MAP_LIMIT + seal.overhead + 1)),
+                (keys.ack(TEAM, 0, 1), bytes(CONTROL_LIMIT + seal.overhead + 1)),
+            ],
             "self_sender": [(keys.map_msg(TEAM, 0, 0), seal.seal(keys.map_msg(TEAM, 0, 0), b"my own snapshot"))],
             "unknown_signer": [(keys.map_msg(TEAM, 0, 7), seal.seal(keys.map_msg(TEAM, 0, 7), b"not a member"))],
         }
@@ -130,8 +138,9 @@ def test_an_encrypted_team_answers_snapshot_queries_only_of_members(encrypt):
     owner = ZenohBus(cfg, 0, seal=seal, snapshot_provider=lambda: snapshot).open()
     joined = TransportConfig(team=TEAM, connect=(endpoint(port),), listen=("tcp/127.0.0.1:0",))
     member = ZenohBus(joined, 1, seal=TeamSeal(KEY, encrypt=encrypt), receive=()).open()
-    stranger = ZenohBus(joined, 2, seal=TeamSeal(b"a-guessed-team-key-0123456789abcdef", encrypt=encrypt),
-                        receive=()).open()
+    stranger = ZenohBus(
+        joined, 2, seal=TeamSeal(b"a-guessed-team-key-0123456789abcdef", encrypt=encrypt), receive=()
+    ).open()
     outsider = Outsider(port)
     try:
         for bus in (member, stranger):
@@ -142,8 +151,11 @@ def test_an_encrypted_team_answers_snapshot_queries_only_of_members(encrypt):
         assert not [r for r in replies if r.ok is not None]
         assert owner.queries_refused >= 2
         # what a member's query did receive on the wire is ciphertext
-        raw = list(outsider.session.get(keys.snapshot(TEAM, 0), timeout=5.0,
-                                        payload=seal.seal(keys.snapshot(TEAM, 0), b"udon-query/3")))
+        raw = list(
+            outsider.session.get(
+                keys.snapshot(TEAM, 0), timeout=5.0, payload=seal.seal(keys.snapshot(TEAM, 0), b"udon-query/3")
+            )
+        )
         answers = [r.ok.payload.to_bytes() for r in raw if r.ok is not None]
         assert answers and all(snapshot not in a for a in answers)  # a replayed query gets only ciphertext
     finally:

@@ -240,9 +240,7 @@ def test_without_compiler_auto_falls_back_with_one_warning(tmp_path):
         """
     )
     env = dict(os.environ, CXX=str(tmp_path / "no-such-c++"), TORCH_EXTENSIONS_DIR=str(tmp_path / "ext"))
-    run = subprocess.run(
-        [sys.executable, "-c", script], env=env, cwd=REPO, capture_output=True, text=True, timeout=120
-    )
+    run = subprocess.run([sys.executable, "-c", script], env=env, cwd=REPO, capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
     assert "raised: no C++ compiler" in run.stdout
 

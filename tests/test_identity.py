@@ -127,8 +127,10 @@ def test_a_replayed_operator_table_is_ignored_after_a_restart(tmp_path):
     captured earlier and replayed after the restart is older, so it is ignored (status ``ignored``)."""
     init_folder(tmp_path, TEAM, [0, 1])
     operator = codec(tmp_path, OPERATOR_ID)
-    tables = {v: operator.encode_control("link_table", {"edges": [{"src": 0, "dst": 1, "success": v / 10}]},
-                                         version=v) for v in (3, 5)}
+    tables = {
+        v: operator.encode_control("link_table", {"edges": [{"src": 0, "dst": 1, "success": v / 10}]}, version=v)
+        for v in (3, 5)
+    }
     cfg = TransportConfig(team=TEAM, keys=str(tmp_path))
     before = Node(cfg, 1, codec(tmp_path, 1))
     before._on_table(tables[5], OPERATOR_ID)  # what udon-link published last

@@ -34,11 +34,14 @@ def test_a_built_library_is_imported_without_running_ninja(monkeypatch):
         built.load()
     except KernelBuildError:
         pytest.skip("the hash-grid kernel cannot be built here (no compiler): nothing to import")
-    fresh = JitExtension(built.prefix, built.source, built.cflags, built.ldflags, what="copy", hint="",
-                         compile_seconds=1)
+    fresh = JitExtension(
+        built.prefix, built.source, built.cflags, built.ldflags, what="copy", hint="", compile_seconds=1
+    )
     monkeypatch.setattr(cpp_extension, "load", lambda **_: pytest.fail("ninja ran for a library already built"))
     module = fresh.load()
-    assert module.__name__ == built.name() and module.__file__ == str(built.build_dir() / f"{built.name()}{cpp_extension.LIB_EXT}")
+    assert module.__name__ == built.name() and module.__file__ == str(
+        built.build_dir() / f"{built.name()}{cpp_extension.LIB_EXT}"
+    )
 
 
 def test_kernels_only_hands_the_pool_to_kernels_and_restores_it():

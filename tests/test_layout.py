@@ -29,16 +29,22 @@ def imported_modules(path: Path) -> set[str]:
 def test_lower_layers_import_nothing_from_the_layers_above():
     """udon_common imports neither transport nor udon_mesh; transport never imports udon_mesh."""
     above = {"udon_common": ("transport", "udon_mesh"), "transport": ("udon_mesh",)}
-    wrong = [f"{path.relative_to(REPO)} imports {name}"
-             for layer, forbidden in above.items() for path in sources(layer)
-             for name in imported_modules(path) if name.split(".")[0] in forbidden]
+    wrong = [
+        f"{path.relative_to(REPO)} imports {name}"
+        for layer, forbidden in above.items()
+        for path in sources(layer)
+        for name in imported_modules(path)
+        if name.split(".")[0] in forbidden
+    ]
     assert not wrong, wrong
 
 
 def test_no_file_over_500_lines():
-    long = [f"{p.relative_to(REPO)}: {n}" for p in sources(*PACKAGES, "tests", "benchmarks", "tools",
-                                                          suffixes=(".py", ".cpp"))
-            if (n := len(p.read_text().splitlines())) > MAX_FILE_LINES]
+    long = [
+        f"{p.relative_to(REPO)}: {n}"
+        for p in sources(*PACKAGES, "tests", "benchmarks", "tools", suffixes=(".py", ".cpp"))
+        if (n := len(p.read_text().splitlines())) > MAX_FILE_LINES
+    ]
     assert not long, long
 
 
@@ -55,6 +61,9 @@ def test_no_function_over_80_lines_outside_tests():
 
 def test_typer_apps_live_in_the_cli_package():
     """Every typer app and command is defined under udon_mesh/cli/ (the CLI lives in one place)."""
-    outside = [str(p.relative_to(REPO)) for p in sources(*PACKAGES)
-               if "typer" in {n.split(".")[0] for n in imported_modules(p)} and "udon_mesh/cli" not in str(p)]
+    outside = [
+        str(p.relative_to(REPO))
+        for p in sources(*PACKAGES)
+        if "typer" in {n.split(".")[0] for n in imported_modules(p)} and "udon_mesh/cli" not in str(p)
+    ]
     assert not outside, outside

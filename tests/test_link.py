@@ -178,10 +178,18 @@ def test_link_table_from_dict_errors_name_the_key():
         LinkTable().set(2, 2, up=False)
 
 
-@pytest.mark.parametrize("text,value", [
-    ("200kB/s", 2e5), ("1.5MB/s", 1.5e6), ("10B/s", 10.0), ("8kbit/s", 1000.0), ("2Mbit/s", 2.5e5),
-    ("1 KiB/s", 1024.0), ("1e3B/s", 1000.0),
-])
+@pytest.mark.parametrize(
+    "text,value",
+    [
+        ("200kB/s", 2e5),
+        ("1.5MB/s", 1.5e6),
+        ("10B/s", 10.0),
+        ("8kbit/s", 1000.0),
+        ("2Mbit/s", 2.5e5),
+        ("1 KiB/s", 1024.0),
+        ("1e3B/s", 1000.0),
+    ],
+)
 def test_parse_rate(text, value):
     assert parse_rate(text) == pytest.approx(value)
 
@@ -191,10 +199,16 @@ def test_parse_duration(text, value):
     assert parse_duration(text) == pytest.approx(value)
 
 
-@pytest.mark.parametrize("text,match", [
-    ("200", "number and a unit"), ("fast", "number and a unit"), ("200kb/s", "unknown rate unit"),
-    ("0kB/s", "must be > 0"), ("-5kB/s", "number and a unit"),
-])
+@pytest.mark.parametrize(
+    "text,match",
+    [
+        ("200", "number and a unit"),
+        ("fast", "number and a unit"),
+        ("200kb/s", "unknown rate unit"),
+        ("0kB/s", "must be > 0"),
+        ("-5kB/s", "number and a unit"),
+    ],
+)
 def test_parse_rate_errors(text, match):
     with pytest.raises(ConfigError, match=match):
         parse_rate(text)

@@ -42,8 +42,9 @@ class Watcher:
     """The test's observer: sees liveliness and decodes the agents' status messages."""
 
     def __init__(self, port: int):
-        self.bus = ZenohBus(TransportConfig(team=TEAM, listen=(endpoint(port),)), None, receive=("status",),
-                            seal=TeamSeal(KEY.encode())).open()
+        self.bus = ZenohBus(
+            TransportConfig(team=TEAM, listen=(endpoint(port),)), None, receive=("status",), seal=TeamSeal(KEY.encode())
+        ).open()
         self.codec = Codec(CodecConfig(team=TEAM), KEY.encode(), 100)
         self.status: dict[int, dict] = {}
 
@@ -51,8 +52,9 @@ class Watcher:
         self.bus.wait(timeout)
         for item in self.bus.poll():
             try:
-                self.status[item.sender] = self.codec.decode_control(item.payload, sender=item.sender,
-                                                                     kind="status").body
+                self.status[item.sender] = self.codec.decode_control(
+                    item.payload, sender=item.sender, kind="status"
+                ).body
             except Rejected:
                 pass
 
@@ -68,8 +70,9 @@ def run_cli(*args: str):
 
 
 def start_node(kids: Children, agent: int, listen: str, *connect: str) -> None:
-    kids.start(f"node{agent}", "node_loop.py", "--team", TEAM, "--id", str(agent), "--listen", listen,
-               "--connect", *connect)
+    kids.start(
+        f"node{agent}", "node_loop.py", "--team", TEAM, "--id", str(agent), "--listen", listen, "--connect", *connect
+    )
 
 
 def test_set_status_restart_and_partition(tmp_path):
@@ -81,15 +84,35 @@ def test_set_status_restart_and_partition(tmp_path):
         start_node(kids, 1, ep1, wep)
         start_node(kids, 2, ep2, wep, ep1)
         assert watcher.bus.wait_for_peers({1, 2}, timeout=30), kids.logs()
-        wait_until(lambda: watcher.edge(1, 2) and watcher.edge(2, 1), 20, "both nodes to report their edges",
-                   watcher.poll)
+        wait_until(
+            lambda: watcher.edge(1, 2) and watcher.edge(2, 1), 20, "both nodes to report their edges", watcher.poll
+        )
 
         # udon-link set, as a real process through the console entry point
         exe = shutil.which("udon-link", path=str(REPO / ".venv" / "bin")) or ""
         cmd = [exe] if exe else [sys.executable, "-m", "udon_mesh.cli.link"]
-        res = subprocess.run([*cmd, "set", "1", "2", "--success", "0.05", "--rate", "200kB/s", "--latency", "50ms",
-                              "--team", TEAM, "--connect", ep1], capture_output=True, text=True, timeout=40,
-                             env=child_env(UDON_TEAM_KEY=KEY))
+        res = subprocess.run(
+            [
+                *cmd,
+                "set",
+                "1",
+                "2",
+                "--success",
+                "0.05",
+                "--rate",
+                "200kB/s",
+                "--latency",
+                "50ms",
+                "--team",
+                TEAM,
+                "--connect",
+                ep1,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=40,
+            env=child_env(UDON_TEAM_KEY=KEY),
+        )
         assert res.returncode == 0, res.stdout + res.stderr
         assert "1 -> 2: up p=0.05 200kB/s 50ms" in res.stdout and "policy version 1" in res.stdout
         want = LinkPolicy(success=0.05, rate_bytes_per_s=2e5, latency_s=0.05).to_dict()
@@ -109,16 +132,25 @@ def test_set_status_restart_and_partition(tmp_path):
         assert watcher.bus.wait_for_peers({2}, timeout=30), kids.logs()
         watcher.poll(0)  # drain what the old node 2 sent; only the new one reports from here on
         watcher.status.pop(2, None)
-        wait_until(lambda: watcher.status.get(2, {}).get("policy_version") == 1, 30,
-                   "the restarted node 2 to adopt policy version 1", watcher.poll)
+        wait_until(
+            lambda: watcher.status.get(2, {}).get("policy_version") == 1,
+            30,
+            "the restarted node 2 to adopt policy version 1",
+            watcher.poll,
+        )
+
         def show() -> dict:
             res = run_cli("show", "--json", "--team", TEAM, "--connect", ep1)
             assert res.exit_code == 0, res.output
             return json.loads(res.output)
 
         # the restarted node's table queryable may take a moment to be routed to ep1 under load
-        wait_until(lambda: show()["agents"] == {"1": 1, "2": 1}, 30, "udon-link show to list both nodes at version 1",
-                   watcher.poll)
+        wait_until(
+            lambda: show()["agents"] == {"1": 1, "2": 1},
+            30,
+            "udon-link show to list both nodes at version 1",
+            watcher.poll,
+        )
         shown = show()
         assert shown["version"] == 1 and shown["agents"] == {"1": 1, "2": 1}
         assert shown["edges"] == [{"src": 1, "dst": 2, **want}]
@@ -126,11 +158,16 @@ def test_set_status_restart_and_partition(tmp_path):
         # partition: both directions go down at the senders, and nothing more arrives
         res = run_cli("partition", "2", "--team", TEAM, "--connect", ep1)
         assert res.exit_code == 0, res.output
-        wait_until(lambda: not watcher.edge(1, 2)["policy"]["up"] and not watcher.edge(2, 1)["policy"]["up"], 10,
-                   "the partition to reach both nodes", watcher.poll)
+        wait_until(
+            lambda: not watcher.edge(1, 2)["policy"]["up"] and not watcher.edge(2, 1)["policy"]["up"],
+            10,
+            "the partition to reach both nodes",
+            watcher.poll,
+        )
         dropped = watcher.edge(1, 2)["dropped"]
-        wait_until(lambda: watcher.edge(1, 2)["dropped"] > dropped + 3, 10, "node 1 to drop messages to 2",
-                   watcher.poll)
+        wait_until(
+            lambda: watcher.edge(1, 2)["dropped"] > dropped + 3, 10, "node 1 to drop messages to 2", watcher.poll
+        )
         res = run_cli("heal", "2", "--team", TEAM, "--connect", ep2)
         assert res.exit_code == 0 and "policy version 3" in res.output, res.output
         wait_until(lambda: watcher.edge(2, 1)["policy"]["up"], 10, "the heal to reach node 2", watcher.poll)
@@ -167,8 +204,10 @@ def test_a_policy_change_an_agent_missed_reaches_it_through_the_refresh(monkeypa
     monkeypatch.setattr(node_module, "POLICY_REFRESH_S", 0.5)
     ep1, ep2 = endpoint(free_port()), endpoint(free_port())
     c1, c2 = (Codec(CodecConfig(team=TEAM), KEY.encode(), i) for i in (1, 2))
-    with Node(TransportConfig(team=TEAM, listen=(ep1,)), 1, c1) as n1, \
-            Node(TransportConfig(team=TEAM, listen=(ep2,), connect=(ep1,)), 2, c2) as n2:
+    with (
+        Node(TransportConfig(team=TEAM, listen=(ep1,)), 1, c1) as n1,
+        Node(TransportConfig(team=TEAM, listen=(ep2,), connect=(ep1,)), 2, c2) as n2,
+    ):
         assert n1.bus.wait_for_peers({2}, 10) and n2.bus.wait_for_peers({1}, 10)
         settle = time.monotonic() + 1.0  # the join events, and the policy queries they start, are answered
         while time.monotonic() < settle:
@@ -222,10 +261,22 @@ def test_partition_knows_the_team_from_agents_toml_not_only_the_agents_seen(tmp_
 
 
 def test_the_status_table_shows_each_edges_transfer():
-    status = {0: {"_received": time.time(), "round": 7, "edges_out": [
-        {"dst": 1, "queued_bytes": 12_000, "rate_bytes_per_s": 31_250.0, "maps_superseded": 3,
-         "newest_map_age_s": 0.84},
-        {"dst": 2}]}}  # an edge that confirmed nothing yet
+    status = {
+        0: {
+            "_received": time.time(),
+            "round": 7,
+            "edges_out": [
+                {
+                    "dst": 1,
+                    "queued_bytes": 12_000,
+                    "rate_bytes_per_s": 31_250.0,
+                    "maps_superseded": 3,
+                    "newest_map_age_s": 0.84,
+                },
+                {"dst": 2},
+            ],
+        }
+    }  # an edge that confirmed nothing yet
     console = Console(width=400, record=True)
     console.print(render_status(status, {0}, {}))
     rows = {}
@@ -234,6 +285,10 @@ def test_the_status_table_shows_each_edges_transfer():
         if "->" in cells[0] or cells[0] == "edge":
             rows[cells[0]] = cells
     transfer = {col: rows["0 -> 1"][i] for i, col in enumerate(rows["edge"])}
-    assert [transfer[c] for c in ("queued", "rate", "superseded", "newest map")] == \
-        ["12.0kB", "31.2kB/s", "3", "0.8s old"]
+    assert [transfer[c] for c in ("queued", "rate", "superseded", "newest map")] == [
+        "12.0kB",
+        "31.2kB/s",
+        "3",
+        "0.8s old",
+    ]
     assert rows["0 -> 2"][-4:] == ["-"] * 4

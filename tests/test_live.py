@@ -21,8 +21,13 @@ def frame(k: int, w: int = 16, h: int = 12) -> Frame:
     rng = np.random.default_rng(k)
     c2w = np.eye(4)
     c2w[:3, 3] = (0.1 * k, 0.0, 1.0)
-    return Frame(k, rng.random((h, w, 3)).astype(np.float32), rng.uniform(0.5, 3.0, (h, w)).astype(np.float32),
-                 c2w, Intrinsics(20.0, 21.0, w / 2 - 0.5, h / 2 - 0.5, w, h))
+    return Frame(
+        k,
+        rng.random((h, w, 3)).astype(np.float32),
+        rng.uniform(0.5, 3.0, (h, w)).astype(np.float32),
+        c2w,
+        Intrinsics(20.0, 21.0, w / 2 - 0.5, h / 2 - 0.5, w, h),
+    )
 
 
 def feed(stream: LiveStream, msgs: list[tuple[str, bytes]], arrival: float, skip: tuple[str, ...] = ()) -> None:
@@ -70,8 +75,9 @@ def test_the_newest_frames_are_kept_and_the_others_counted_dropped():
 def test_pairing_takes_the_nearest_depth_within_the_tolerance():
     stream = LiveStream(LiveConfig(time_tolerance=0.05), NS)
     publish(stream, 0, T0, skip=("depth",))
-    depth_only = [m for m in encode_frame(frame(1), int((T0 + 0.03) * 1e9), stream.cfg, NS)
-                  if m[0] == stream.keys["depth"]]
+    depth_only = [
+        m for m in encode_frame(frame(1), int((T0 + 0.03) * 1e9), stream.cfg, NS) if m[0] == stream.keys["depth"]
+    ]
     feed(stream, depth_only, T0 + 0.04)
     assert stream.take(T0 + 0.1)  # depth 30 ms away: paired (the depth stream has passed T0)
     publish(stream, 2, T0 + 1.0, skip=("depth",))
@@ -150,9 +156,12 @@ def test_the_inbox_is_bounded():
 
 def test_keys_and_namespaces():
     cfg = LiveConfig(colour="/camera/color/image_raw/compressed", poses="/slam/pose")
-    assert cfg.keys("robot2") == {"colour": "robot2/camera/color/image_raw/compressed",
-                                  "depth": "robot2/camera/aligned_depth_to_color/image_raw",
-                                  "camera_info": "robot2/camera/color/camera_info", "pose": "robot2/slam/pose"}
+    assert cfg.keys("robot2") == {
+        "colour": "robot2/camera/color/image_raw/compressed",
+        "depth": "robot2/camera/aligned_depth_to_color/image_raw",
+        "camera_info": "robot2/camera/color/camera_info",
+        "pose": "robot2/slam/pose",
+    }
     assert LiveConfig().keys("")["tf"] == "tf"
     assert namespace_of(LiveConfig(), 2) == "robot2" and namespace_of(LiveConfig(), 2, "/scout/") == "scout"
 
@@ -186,8 +195,13 @@ def test_agents_toml_live_section_and_namespaces(tmp_path):
         (tmp_path / "agents.toml").write_text(tomli_w.dumps(doc))
         return load_team_config(tmp_path / "agents.toml")
 
-    t = team({"team": {"n_agents": 3}, "agents": [{"id": 1, "namespace": "/scout"}],
-              "live": {"bounds": [[-1, -1, -1], [1, 1, 1]], "poses": "slam/pose", "time_tolerance": 0.02}})
+    t = team(
+        {
+            "team": {"n_agents": 3},
+            "agents": [{"id": 1, "namespace": "/scout"}],
+            "live": {"bounds": [[-1, -1, -1], [1, 1, 1]], "poses": "slam/pose", "time_tolerance": 0.02},
+        }
+    )
     assert (t.namespace(0), t.namespace(1), t.namespace(2)) == ("robot0", "scout", "robot2")
     assert t.live_bounds().hi == (1, 1, 1) and t.live.keys("scout")["pose"] == "scout/slam/pose"
     with pytest.raises(ConfigError, match="needs `bounds"):

@@ -38,8 +38,23 @@ def live_team(folder, **live) -> str:
 
 
 def start_feed(kids: Children, name: str, config: str, ep: str):
-    return kids.start(name, "feed_cli.py", "--id", "0", "--dataset", "tiny", "--config", config, "--connect", ep,
-                      "--fps", "10", "--loop", "--wait", "120")
+    return kids.start(
+        name,
+        "feed_cli.py",
+        "--id",
+        "0",
+        "--dataset",
+        "tiny",
+        "--config",
+        config,
+        "--connect",
+        ep,
+        "--fps",
+        "10",
+        "--loop",
+        "--wait",
+        "120",
+    )
 
 
 @pytest.mark.timeout(480)
@@ -58,24 +73,48 @@ def test_a_live_agent_maps_a_feed_through_a_pause_and_a_publisher_restart(tmp_pa
         return wait_until(cond, timeout, what, watcher.poll)
 
     try:
-        kids.start("agent0", "agent_cli.py", "--id", "0", "--source", "live", "--config", config, "--listen", ep,
-                   "--connect", endpoint(watch_port), "--log-json", "--duration", "400")
+        kids.start(
+            "agent0",
+            "agent_cli.py",
+            "--id",
+            "0",
+            "--source",
+            "live",
+            "--config",
+            config,
+            "--listen",
+            ep,
+            "--connect",
+            endpoint(watch_port),
+            "--log-json",
+            "--duration",
+            "400",
+        )
         start_feed(kids, "feed1", config, ep)
-        wait(lambda: status("frames_received") >= 5 and status("state", "") == "live", 240,
-             f"the agent to map 5 live frames\n{kids.logs()}")
+        wait(
+            lambda: status("frames_received") >= 5 and status("state", "") == "live",
+            240,
+            f"the agent to map 5 live frames\n{kids.logs()}",
+        )
         assert status("source") == "live" and status("keys")["colour"] == "robot0/camera/color/image_raw"
         assert status("source_lag_s", None) is not None and 0 <= status("source_lag_s") < 30
         assert status("frames_dropped", None) is not None and status("messages_bad") == 0
         assert status("frames") >= 1  # frames mapped (the newest of those received)
-        res = CliRunner().invoke(link_app, ["status", "--once", "--config", config, "--connect", ep],
-                                 env={"COLUMNS": "200", "UDON_TEAM_KEY": KEY})
+        res = CliRunner().invoke(
+            link_app,
+            ["status", "--once", "--config", config, "--connect", ep],
+            env={"COLUMNS": "200", "UDON_TEAM_KEY": KEY},
+        )
         assert res.exit_code == 0 and "received," in res.output and "dropped, lag" in res.output, res.output
 
         kids.kill("feed1")  # the stream pauses: the agent maps on with its keyframes
         watcher.poll(0.5)
         paused_at, rounds = status("frames_received"), watcher.round(0)
-        wait(lambda: watcher.round(0) >= rounds + 5 and status("source_silent_s") > 1.0, 120,
-             "rounds to go on while the stream is paused")
+        wait(
+            lambda: watcher.round(0) >= rounds + 5 and status("source_silent_s") > 1.0,
+            120,
+            "rounds to go on while the stream is paused",
+        )
         assert status("frames_received") <= paused_at + 10  # at most what was in flight
 
         start_feed(kids, "feed2", config, ep)  # the publisher starts again
@@ -88,12 +127,29 @@ def test_a_live_agent_maps_a_feed_through_a_pause_and_a_publisher_restart(tmp_pa
         stop = events(kids, 0, "stop")
         assert stop and stop[-1]["frames"] >= 2 and stop[-1]["frames_received"] >= paused_at + 5
         ckpt = str(tmp_path / "checkpoints")
-        res = CliRunner().invoke(collect_app, ["--config", config, "--from-checkpoints", ckpt, "--out",
-                                               str(tmp_path / "out")], env={"UDON_TEAM_KEY": KEY})
+        res = CliRunner().invoke(
+            collect_app,
+            ["--config", config, "--from-checkpoints", ckpt, "--out", str(tmp_path / "out")],
+            env={"UDON_TEAM_KEY": KEY},
+        )
         assert res.exit_code == 2 and "agents mapped live streams (live:robot0); pass --dataset" in res.output
-        res = CliRunner().invoke(collect_app, ["--config", config, "--from-checkpoints", ckpt, "--out",
-                                               str(tmp_path / "out"), "--dataset", "tiny", "--no-report",
-                                               "--protocol", "fast"], env={"UDON_TEAM_KEY": KEY})
+        res = CliRunner().invoke(
+            collect_app,
+            [
+                "--config",
+                config,
+                "--from-checkpoints",
+                ckpt,
+                "--out",
+                str(tmp_path / "out"),
+                "--dataset",
+                "tiny",
+                "--no-report",
+                "--protocol",
+                "fast",
+            ],
+            env={"UDON_TEAM_KEY": KEY},
+        )
         assert res.exit_code == 0 and (tmp_path / "out" / "meshes" / "agent_0.ply").is_file(), res.output
     finally:
         kids.close()
@@ -109,8 +165,21 @@ def test_a_live_agent_without_bounds_or_stream_stops_with_one_error_line(tmp_pat
     res = CliRunner().invoke(agent_app, ["--id", "0", "--source", "camera", "--config", str(bare)])
     assert res.exit_code == 2 and "--source must be one of dataset, live" in res.output
     config = live_team(tmp_path / "quiet", wait_s=1.0)
-    res = CliRunner().invoke(agent_app, ["--id", "0", "--source", "live", "--config", config,
-                                         "--listen", endpoint(free_port()), "--checkpoint-dir", str(tmp_path)])
+    res = CliRunner().invoke(
+        agent_app,
+        [
+            "--id",
+            "0",
+            "--source",
+            "live",
+            "--config",
+            config,
+            "--listen",
+            endpoint(free_port()),
+            "--checkpoint-dir",
+            str(tmp_path),
+        ],
+    )
     assert res.exit_code == 2, res.output
     assert "no frame came on its live stream" in res.output
     assert "missing: camera info on robot0/camera/color/camera_info" in res.output
@@ -121,10 +190,12 @@ def test_udon_feed_help_and_bad_input(tmp_path):
     res = CliRunner().invoke(feed_app, ["--help"], env={"COLUMNS": "200"})
     assert res.exit_code == 0 and "--fps" in res.output and "--agent-id" in res.output
     config = live_team(tmp_path)
-    for args, text in ((["--id", "0", "--fps", "-1"], "fps must be > 0"),
-                       (["--id", "5", "--connect", "tcp/127.0.0.1:1"], "out of range"),
-                       (["--id", "0", "--depth-encoding", "8UC1", "--connect", "tcp/127.0.0.1:1"], "depth_encoding"),
-                       (["--id", "0"], "no fixed listen endpoint"),
-                       (["--id", "0", "--dataset", "nowhere", "--connect", "tcp/127.0.0.1:1"], "neither a dataset")):
+    for args, text in (
+        (["--id", "0", "--fps", "-1"], "fps must be > 0"),
+        (["--id", "5", "--connect", "tcp/127.0.0.1:1"], "out of range"),
+        (["--id", "0", "--depth-encoding", "8UC1", "--connect", "tcp/127.0.0.1:1"], "depth_encoding"),
+        (["--id", "0"], "no fixed listen endpoint"),
+        (["--id", "0", "--dataset", "nowhere", "--connect", "tcp/127.0.0.1:1"], "neither a dataset"),
+    ):
         res = CliRunner().invoke(feed_app, [*args, "--config", config])
         assert res.exit_code == 2 and text in res.output and "Traceback" not in res.output, (args, res.output)

@@ -14,8 +14,9 @@ import pytest
 from procs.harness import endpoint, free_port
 from test_live import frame
 
-from transport.bus import TransportError, ZenohBus
+from transport.bus import ZenohBus
 from transport.config import TransportConfig
+from transport.session import TransportError
 from transport.stream import StreamPublisher, check_concrete
 from udon_mesh import feed
 from udon_mesh.agent.config import TeamConfig, TeamSection
@@ -109,8 +110,11 @@ def test_a_static_transform_published_before_the_agent_subscribed_still_reaches_
     keys = cfg.keys("robot0")
     moving = LiveConfig(camera_frame="camera_link")  # the same keys; tf gives map -> camera_link
     static = ros_cdr.encode(rm.tf_message(ros_cdr.CDR_TYPES, [("camera_link", "optical", mount)], 0))
-    with StreamPublisher(TransportConfig(team="feed", listen=(endpoint(port),)),
-                         [k for r, k in keys.items() if r != "tf_static"], cached=[keys["tf_static"]]) as pub:
+    with StreamPublisher(
+        TransportConfig(team="feed", listen=(endpoint(port),)),
+        [k for r, k in keys.items() if r != "tf_static"],
+        cached=[keys["tf_static"]],
+    ) as pub:
         pub.put(keys["tf_static"], static)  # nobody subscribes yet
         rx = Receiver(cfg, "robot0", port, connect=True)
         try:
@@ -133,8 +137,14 @@ def test_udon_feed_plays_a_bag_as_the_robot_would(tmp_path):
     team, port = TeamConfig(team=TeamSection(n_agents=1)), free_port()
     rx = Receiver(team.live, team.namespace(0), port)
     try:
-        out = feed.run(feed.FeedConfig(fps=20.0, wait_s=30.0), team, 0, str(bag),
-                       TransportConfig(connect=(endpoint(port),)), log=lambda line: None)
+        out = feed.run(
+            feed.FeedConfig(fps=20.0, wait_s=30.0),
+            team,
+            0,
+            str(bag),
+            TransportConfig(connect=(endpoint(port),)),
+            log=lambda line: None,
+        )
         assert out["frames"] == 4
         for role in ("colour", "depth", "tf", "camera_info"):
             assert rx.wait(role, 4, timeout=20), (role, rx.arrived)
@@ -157,5 +167,9 @@ def test_a_publisher_needs_concrete_keys():
 
 def test_a_bad_subscription_key_is_a_clear_error():
     with pytest.raises(TransportError, match="cannot subscribe to 'robot0//camera'"):
-        ZenohBus(TransportConfig(team=TEAM, listen=(endpoint(free_port()),)), 0, receive=(),
-                 streams={"robot0//camera": lambda payload: None}).open()
+        ZenohBus(
+            TransportConfig(team=TEAM, listen=(endpoint(free_port()),)),
+            0,
+            receive=(),
+            streams={"robot0//camera": lambda payload: None},
+        ).open()

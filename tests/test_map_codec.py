@@ -56,9 +56,11 @@ pytestmark = pytest.mark.timeout(60)
 
 
 def test_the_worked_example_decodes_as_documented():
-    doc = bytes.fromhex("02 01 04 00 00 00 00 00 00 00 00 00"  # docs/wire-format.md, the worked example
-                        "00 00 00 00 00 00 00 00 80 3f c0 3f"
-                        "02 02 06 00 00 00 00 00 00 00 00 00")
+    doc = bytes.fromhex(
+        "02 01 04 00 00 00 00 00 00 00 00 00"  # docs/wire-format.md, the worked example
+        "00 00 00 00 00 00 00 00 80 3f c0 3f"
+        "02 02 06 00 00 00 00 00 00 00 00 00"
+    )
     assert sections([1, 2, 6], [0.5, -2.0, 1.0], [3, 1, 1], F) == doc
     zero = initial(np.zeros((4, 2), np.float32))
     r = receiver(CodecConfig(quantize="none"), zero)
@@ -74,9 +76,17 @@ def test_the_worked_example_decodes_as_documented():
     assert (written["values"], written["counters"], written["nnz"], written["shape"]) == ("f32", "i32z", 3, [4, 2])
 
 
-@pytest.mark.parametrize("quantize,cstep,shape", [("none", 32, (P, F)), ("fp16", 32, (P, F)), ("lattice", 1, (P, F)),
-                                                  ("lattice", 32, (P, F)), ("lattice", 5, (40, 3)),
-                                                  ("none", 32, (100, 1))])
+@pytest.mark.parametrize(
+    "quantize,cstep,shape",
+    [
+        ("none", 32, (P, F)),
+        ("fp16", 32, (P, F)),
+        ("lattice", 1, (P, F)),
+        ("lattice", 32, (P, F)),
+        ("lattice", 5, (40, 3)),
+        ("none", 32, (100, 1)),
+    ],
+)
 def test_round_trips_follow_the_documented_reconstruction(quantize, cstep, shape):
     rng = np.random.default_rng(7)
     cfg = CodecConfig(quantize=quantize, counter_step=cstep)
@@ -97,7 +107,10 @@ def test_round_trips_follow_the_documented_reconstruction(quantize, cstep, shape
         lat_counters = quantize == "lattice" and cstep > 1
         assert (b["values"], b["counters"]) == (coding, "lat" if lat_counters else "i32z")
         assert ("step" in b, b.get("step"), b.get("counter_step")) == (
-            coding == "lat", float(np.float32(0.2)) if coding == "lat" else None, cstep if lat_counters else None)
+            coding == "lat",
+            float(np.float32(0.2)) if coding == "lat" else None,
+            cstep if lat_counters else None,
+        )
         want = {"none": theta, "fp16": fp16_view(theta, t0), "lattice": lattice_view(theta, t0, 0.2)}[quantize]
         want_c = counter_view(counters, cstep if lat_counters else 1)
         out = r.decode(data, sender=1)
@@ -208,33 +221,68 @@ def held():
 RAW3 = sections([1, 2, 6], [0.5, -2.0, 1.0], [3, 1, 1], F)
 CASES = {  # docs/wire-format.md "Receiver checks", in order; each a body for version 4 (newer than held)
     "bad_payload": [{k: v for k, v in body().items() if k != key} for key in body()]
-    + [change(extra=1), body(epoch=-1), body(epoch=2**63), body(epoch=True), body(epoch=1.5), change(nnz=True),
-       change(nnz=-1), body(init="x" * 16), body(blob="zstd"), change(step=0.25), change(counter_step=4),
-       {k: v for k, v in body(coding="lat", values=[1, 2, 3]).items() if k != "step"},
-       {k: v for k, v in body(ccoding="lat").items() if k != "counter_step"}],
-    "bad_shape": [change(shape=s) for s in ([P, F + 1], [F, P], [P], "x", None, [P, F, 1], [P * 2, F],
-                                            [float(P), float(F)])],
+    + [
+        change(extra=1),
+        body(epoch=-1),
+        body(epoch=2**63),
+        body(epoch=True),
+        body(epoch=1.5),
+        change(nnz=True),
+        change(nnz=-1),
+        body(init="x" * 16),
+        body(blob="zstd"),
+        change(step=0.25),
+        change(counter_step=4),
+        {k: v for k, v in body(coding="lat", values=[1, 2, 3]).items() if k != "step"},
+        {k: v for k, v in body(ccoding="lat").items() if k != "counter_step"},
+    ],
+    "bad_shape": [
+        change(shape=s) for s in ([P, F + 1], [F, P], [P], "x", None, [P, F, 1], [P * 2, F], [float(P), float(F)])
+    ],
     "wrong_initial": [body(init=bytes(16)), body(init=fingerprint(theta0_of() + 1)), body(init=INIT[:15])],
-    "bad_dtype": [change(values="f64"), change(values=7), change(values=None), change(counters="i64"),
-                  change(counters=["i32z"])],
-    "bad_payload ": [body(coding="lat", values=[1, 2, 3], step=s) for s in
-                     (0.1, 2.0, 2.0**-61, float("nan"), float("inf"), -0.25, 1, None, "0.25")]
+    "bad_dtype": [
+        change(values="f64"),
+        change(values=7),
+        change(values=None),
+        change(counters="i64"),
+        change(counters=["i32z"]),
+    ],
+    "bad_payload ": [
+        body(coding="lat", values=[1, 2, 3], step=s)
+        for s in (0.1, 2.0, 2.0**-61, float("nan"), float("inf"), -0.25, 1, None, "0.25")
+    ]
     + [body(ccoding="lat", cstep=c) for c in (0, 2**20 + 1, True, 1.5, None, -4)],
     "oversize_decompressed": [change(nnz=10**9), change(nnz=2**62)],
     "bad_payload  ": [change(nnz=N + 1, zstd=rle((N + 1) * 12, (N + 1) * 12))],
-    "bad_compression": [body(blob=b""), body(blob=zstd(RAW3)[:-5]), body(blob=zstd(RAW3 + b"\0")),
-                        body(blob=zstd(RAW3, write_content_size=False)), body(blob=zstd(RAW3) + b"\0"),
-                        body(blob=zstd(RAW3)[:-1] + bytes([zstd(RAW3)[-1] ^ 1])),  # the checksum
-                        body(blob=rle(36, 36, window_log=26)),  # a window beyond 32 MiB
-                        body(blob=rle(2**20, 36)), body(blob=rle(2**30, 2**30)), body(blob=rle(2**30, None)),
-                        body(blob=rle(36, 36, checksum=False)),  # a frame without a checksum
-                        body(blob=zstd(RAW3, write_checksum=False))],
+    "bad_compression": [
+        body(blob=b""),
+        body(blob=zstd(RAW3)[:-5]),
+        body(blob=zstd(RAW3 + b"\0")),
+        body(blob=zstd(RAW3, write_content_size=False)),
+        body(blob=zstd(RAW3) + b"\0"),
+        body(blob=zstd(RAW3)[:-1] + bytes([zstd(RAW3)[-1] ^ 1])),  # the checksum
+        body(blob=rle(36, 36, window_log=26)),  # a window beyond 32 MiB
+        body(blob=rle(2**20, 36)),
+        body(blob=rle(2**30, 2**30)),
+        body(blob=rle(2**30, None)),
+        body(blob=rle(36, 36, checksum=False)),  # a frame without a checksum
+        body(blob=zstd(RAW3, write_checksum=False)),
+    ],
     "index_order": [body(idx=[1, 1, 6]), body(idx=[-1, 2, 6]), body(blob=rle(36, 36))],  # a gap of 0
-    "index_range": [body(idx=[1, 2, N]), body(idx=[0, N + 2**20], values=[0, 0], counters=[0, 0]),
-                    body(idx=[1, 2, 2**32 - 2]), body(idx=[5, 2, 6])],  # a gap "below 0" wraps past N
+    "index_range": [
+        body(idx=[1, 2, N]),
+        body(idx=[0, N + 2**20], values=[0, 0], counters=[0, 0]),
+        body(idx=[1, 2, 2**32 - 2]),
+        body(idx=[5, 2, 6]),
+    ],  # a gap "below 0" wraps past N
     "bad_payload   ": [body(coding="lat", values=[0, 2**21 + 1, 0]), body(coding="lat", values=[-(2**21) - 1, 1, 1])],
-    "non_finite": [body(values=[0.0, np.nan, 1.0]), body(values=[np.inf, 0, 0]), body(values=[0, 0, -np.inf]),
-                   body(coding="f16d", values=[np.inf, 0, 0]), body(coding="f16d", values=[0, np.nan, 0])],
+    "non_finite": [
+        body(values=[0.0, np.nan, 1.0]),
+        body(values=[np.inf, 0, 0]),
+        body(values=[0, 0, -np.inf]),
+        body(coding="f16d", values=[np.inf, 0, 0]),
+        body(coding="f16d", values=[0, np.nan, 0]),
+    ],
 }
 
 
@@ -256,7 +304,11 @@ def test_each_receiver_check_has_its_reason_and_changes_nothing():
     rejected("wrong_recipient", r.decode, frame(body(), version=4, to=None), sender=1)
     rejected("self_sender", r.decode, frame(body(), version=4, sender=2), sender=2)  # claims to be the receiver
     assert state(r) == before
-    assert r.decode(frame(body(values=[7, 8, 9]), version=4), sender=1).theta.reshape(-1)[[1, 2, 6]].tolist() == [7, 8, 9]
+    assert r.decode(frame(body(values=[7, 8, 9]), version=4), sender=1).theta.reshape(-1)[[1, 2, 6]].tolist() == [
+        7,
+        8,
+        9,
+    ]
 
 
 def test_the_checks_come_in_the_documented_order():
@@ -316,8 +368,12 @@ def test_fuzzed_messages_raise_only_rejected():
     rng = np.random.default_rng(11)
     theta = theta0_of().reshape(-1) + rng.normal(0, 0.1, N).astype(np.float32)
     sender.advance(message(1, theta, rng.integers(0, 100, N)))
-    genuine = [sender.encode(2), frame(body(), 1), frame(body(coding="f16d", values=[1, 2, 3]), 1),
-               frame(body(coding="lat", ccoding="lat", values=[1, -2, 3], counters=[1, 2, 3]), 1)]
+    genuine = [
+        sender.encode(2),
+        frame(body(), 1),
+        frame(body(coding="f16d", values=[1, 2, 3]), 1),
+        frame(body(coding="lat", ccoding="lat", values=[1, -2, 3], counters=[1, 2, 3]), 1),
+    ]
     junk = [None, -1, 0, 2**62, 2**64 - 1, "x", b"\0" * 16, [P, F], [1], {"a": 1}, 1.5, True, "f16d", "lat", 0.25]
     outcomes: dict[str, int] = {}
     for i in range(2000):
@@ -342,8 +398,8 @@ def test_fuzzed_messages_raise_only_rejected():
                     if how == 3:
                         raw[j] = int(rng.integers(0, 256))
                     else:  # a run of zero or 0xFF bytes: gaps of 0, huge gaps, NaN exponents
-                        run = raw[j: j + int(rng.integers(1, 9))]
-                        raw[j: j + len(run)] = bytes([(0, 0xFF)[i // 5 % 2]]) * len(run)
+                        run = raw[j : j + int(rng.integers(1, 9))]
+                        raw[j : j + len(run)] = bytes([(0, 0xFF)[i // 5 % 2]]) * len(run)
                 b["zstd"] = zstd(bytes(raw))
             data = frame(b, env["version"])
         try:

@@ -18,8 +18,9 @@ from udon_mesh.optim.render import sdf_to_weights
 
 BOUNDS = SceneBounds((-2.0, -2.0, -1.0), (2.0, 2.0, 3.0))
 SMALL = MapConfig()
-SMALL = replace(SMALL, grid=replace(SMALL.grid, log2_table_size=12, voxel_size=0.1),
-                mapper=replace(SMALL.mapper, rays_per_step=256))
+SMALL = replace(
+    SMALL, grid=replace(SMALL.grid, log2_table_size=12, voxel_size=0.1), mapper=replace(SMALL.mapper, rays_per_step=256)
+)
 
 
 def wall_frame(index=0, depth_m=2.0):
@@ -93,8 +94,11 @@ def test_sample_depths_are_co_slams_perturbed_samples():
     assert bool((z[:, 1:] >= z[:, :-1]).all())
     for ray, depth in enumerate(d.tolist()):
         strat = np.linspace(cfg.near, cfg.far, cfg.n_stratified)
-        surf = depth + np.linspace(-cfg.surface_range, cfg.surface_range, cfg.n_surface) if depth > 0 else \
-            np.linspace(cfg.near, cfg.far, cfg.n_surface)
+        surf = (
+            depth + np.linspace(-cfg.surface_range, cfg.surface_range, cfg.n_surface)
+            if depth > 0
+            else np.linspace(cfg.near, cfg.far, cfg.n_surface)
+        )
         z0 = np.sort(np.concatenate([strat, surf]))
         mids = (z0[1:] + z0[:-1]) / 2
         lower, upper = np.concatenate([z0[:1], mids]), np.concatenate([mids, z0[-1:]])
@@ -188,8 +192,9 @@ def test_keyframe_buffer_samples_exactly_the_float32_rays(eight_bit):
     back = KeyframeBuffer(0.05)
     back.load_state_dict(buf.state_dict())
     old_layout = KeyframeBuffer(0.05)  # a checkpoint written before the compact layout
-    old_layout.load_state_dict({"rays": {f: getattr(want, f) for f in ("origins", "dirs", "rgb", "depth")},
-                                "n_keyframes": 3})
+    old_layout.load_state_dict(
+        {"rays": {f: getattr(want, f) for f in ("origins", "dirs", "rgb", "depth")}, "n_keyframes": 3}
+    )
     for other in (back, old_layout):
         g1, g2 = torch.Generator().manual_seed(1), torch.Generator().manual_seed(1)
         assert len(other) == len(want) and _same_rays(other.sample(64, g1), buf.sample(64, g2))

@@ -65,7 +65,7 @@ def test_receiver_state_round_trip_with_and_without_the_same_life():
     cs = Codec(cfg, KEY, 1)
     theta = theta0_of().reshape(-1) + 1
     for v in (1, 2):
-        theta[v * 10: v * 10 + 20] += v
+        theta[v * 10 : v * 10 + 20] += v
         sender.advance(message(v, theta, np.ones(N)))
         r.decode(sender.encode(2), sender=1)
         sender.on_ack(cs.open(r.ack_for(1), sender=2))
@@ -128,8 +128,13 @@ def test_a_stored_replica_is_exact_and_small_on_the_lattice(quantize):
         damaged = {**stored, "values": {**stored["values"], "off_values": b"\0" * 9}}
     with pytest.raises(CheckpointError):
         receiver(cfg, init).load_state_dict({**saved, "replicas": {1: damaged}})
-    legacy = {**saved, "replicas": {1: {k: v for k, v in stored.items() if k not in ("values", "counters")}
-                                    | {"theta": r.replica(1).theta, "counters": r.replica(1).counters}}}
+    legacy = {
+        **saved,
+        "replicas": {
+            1: {k: v for k, v in stored.items() if k not in ("values", "counters")}
+            | {"theta": r.replica(1).theta, "counters": r.replica(1).counters}
+        },
+    }
     old = receiver(cfg, init)
     old.load_state_dict(legacy)  # checkpoint version 1 kept float32 tensors
     assert state(old) == state(r)
@@ -281,11 +286,11 @@ def test_any_loss_reordering_or_duplication_never_corrupts_a_replica(name):
             sender.on_ack(cs.open(r.ack_for(1), sender=p))
         assert owed.size == 0, (p, owed.size)
         rep = r.replica(1)
-        assert rep is not None and same_bits(rep.theta, sender.theta), (p, np.flatnonzero(
-            rep.theta.numpy().reshape(-1) != sender.theta))
+        assert rep is not None and same_bits(rep.theta, sender.theta), (
+            p,
+            np.flatnonzero(rep.theta.numpy().reshape(-1) != sender.theta),
+        )
         assert np.array_equal(rep.counters.numpy().reshape(-1), counter_view(counters, s))
-
-
 
 
 def test_stored_values_keep_the_few_entries_off_the_lattice_as_float32():
@@ -299,7 +304,8 @@ def test_stored_values_keep_the_few_entries_off_the_lattice_as_float32():
     assert record["n_off"] == 3 and same_bits(restore_values(record, t0, zstd), theta)
     theta[:4000] += 0.01  # mostly off the lattice: the float32 array as it is
     assert "raw" in store_values(t0, theta, step, zstd) and same_bits(
-        restore_values(store_values(t0, theta, step, zstd), t0, zstd), theta)
+        restore_values(store_values(t0, theta, step, zstd), t0, zstd), theta
+    )
     counts = np.random.default_rng(9).integers(0, 5000, t0.size).astype(np.int32)
     assert np.array_equal(restore_counters(store_counters(counts, zstd), t0.size, zstd), counts)
     with pytest.raises(CheckpointError):

@@ -24,10 +24,14 @@ WHY_NOT = available()
 pytestmark = [pytest.mark.timeout(180), pytest.mark.skipif(WHY_NOT is not None, reason=f"no namespaces: {WHY_NOT}")]
 KEY = "netns-test-team-key-0123456789abcdef"
 TEAM = "netnstest"
-ECHO = ("import socket,sys\ns=socket.create_server((sys.argv[1],7000))\n"
-        "while True:\n c,_=s.accept();c.sendall(c.recv(64));c.close()")
-CALL = ("import socket,sys\ntry:\n c=socket.create_connection((sys.argv[1],7000),timeout=2);c.sendall(b'hi');"
-        "print(c.recv(64).decode())\nexcept OSError as e: print(type(e).__name__)")
+ECHO = (
+    "import socket,sys\ns=socket.create_server((sys.argv[1],7000))\n"
+    "while True:\n c,_=s.accept();c.sendall(c.recv(64));c.close()"
+)
+CALL = (
+    "import socket,sys\ntry:\n c=socket.create_connection((sys.argv[1],7000),timeout=2);c.sendall(b'hi');"
+    "print(c.recv(64).decode())\nexcept OSError as e: print(type(e).__name__)"
+)
 
 
 def namespaces(prefix: str) -> list[str]:
@@ -36,8 +40,9 @@ def namespaces(prefix: str) -> list[str]:
 
 
 def call(net: Testbed, src: int, dst: int) -> str:
-    done = subprocess.run(net.command(src, [sys.executable, "-c", CALL, net.address(dst)]), capture_output=True,
-                          text=True, timeout=30)
+    done = subprocess.run(
+        net.command(src, [sys.executable, "-c", CALL, net.address(dst)]), capture_output=True, text=True, timeout=30
+    )
     return done.stdout.strip()
 
 
@@ -73,8 +78,9 @@ def test_the_testbed_is_removed_on_an_exception_and_on_sigint_or_sigterm():
             raise RuntimeError("an error inside the testbed")
     assert namespaces(prefix) == []
     for sig in (signal.SIGINT, signal.SIGTERM):
-        holder = subprocess.Popen([sys.executable, str(REPO / "benchmarks" / "netns.py"), "--hold", "2"],
-                                  stdout=subprocess.PIPE, text=True)
+        holder = subprocess.Popen(
+            [sys.executable, str(REPO / "benchmarks" / "netns.py"), "--hold", "2"], stdout=subprocess.PIPE, text=True
+        )
         try:
             line = holder.stdout.readline()
             assert line.startswith("ready "), line
@@ -99,9 +105,24 @@ class Nodes:
             connect = [e for e in eps if e != eps[i]] if connect_all else [] if i == 0 else [eps[0]]
             extra = ["--payload-bytes", str(payload[i])] if i in payload else []
             extra += ["--no-gossip"] if connect_all else []
-            self.kids.start(f"node{i}", "node_loop.py", "--team", TEAM, "--id", str(i), "--listen", eps[i],
-                            "--connect", *connect, "--status-file", str(self.files[i]), *extra, "--max-s", "170",
-                            prefix=tuple(net.command(i, [])))
+            self.kids.start(
+                f"node{i}",
+                "node_loop.py",
+                "--team",
+                TEAM,
+                "--id",
+                str(i),
+                "--listen",
+                eps[i],
+                "--connect",
+                *connect,
+                "--status-file",
+                str(self.files[i]),
+                *extra,
+                "--max-s",
+                "170",
+                prefix=tuple(net.command(i, [])),
+            )
 
     def status(self, i: int) -> dict:
         try:
@@ -118,6 +139,7 @@ class Nodes:
 
     def poll(self, timeout: float) -> None:
         """Until a node writes its next status (every 0.2 s) or ``timeout`` passes."""
+
         def stamps() -> list[int]:
             return [f.stat().st_mtime_ns if f.exists() else 0 for f in self.files.values()]
 
@@ -147,19 +169,26 @@ def test_a_tbf_capped_link_slows_neither_the_senders_rounds_nor_its_other_edge(t
             return nodes.status(0)["round"] - r0, nodes.got(1, 0) - m1
 
         try:
-            wait_until(lambda: nodes.got(1, 0) >= 5 and nodes.got(2, 0) >= 5, 90,
-                       "nodes 1 and 2 to receive node 0's maps", nodes.poll)
+            wait_until(
+                lambda: nodes.got(1, 0) >= 5 and nodes.got(2, 0) >= 5,
+                90,
+                "nodes 1 and 2 to receive node 0's maps",
+                nodes.poll,
+            )
             rounds, maps = progress(100)
             net.cap("256kbit", robots=[2])
             delivered, superseded = nodes.edge(0, 2)["maps_delivered"], nodes.edge(0, 2)["maps_superseded"]
             rounds_capped, maps_capped = progress(100)
-            assert maps > 10 and rounds_capped >= 0.6 * rounds and maps_capped >= 0.5 * maps, \
+            assert maps > 10 and rounds_capped >= 0.6 * rounds and maps_capped >= 0.5 * maps, (
                 f"capped: {rounds_capped} rounds, {maps_capped} maps; before: {rounds}, {maps}"
-            wait_until(lambda: nodes.edge(0, 2)["maps_delivered"] > delivered, 60, "a map to cross the capped link",
-                       nodes.poll)
+            )
+            wait_until(
+                lambda: nodes.edge(0, 2)["maps_delivered"] > delivered, 60, "a map to cross the capped link", nodes.poll
+            )
             assert nodes.edge(0, 2)["maps_superseded"] > superseded  # the newest map replaced waiting ones
-            wait_until(lambda: nodes.edge(0, 2)["rate_bytes_per_s"] < 40_000, 30, "the edge's rate to show the cap",
-                       nodes.poll)
+            wait_until(
+                lambda: nodes.edge(0, 2)["rate_bytes_per_s"] < 40_000, 30, "the edge's rate to show the cap", nodes.poll
+            )
             logs = nodes.kids.logs()
             assert "Closing transport" not in logs, logs
         except AssertionError:
@@ -181,12 +210,20 @@ def test_a_cut_robot_leaves_after_its_lease_and_the_others_go_on(tmp_path):
         net.cap("2mbit")
         nodes = Nodes(net, tmp_path, connect_all=True, payload={i: 20_000 for i in range(3)})
         try:
-            wait_until(lambda: all(nodes.got(i, j) >= 5 for i in range(3) for j in range(3) if i != j), 90,
-                       "every node to receive maps of every other", nodes.poll)
+            wait_until(
+                lambda: all(nodes.got(i, j) >= 5 for i in range(3) for j in range(3) if i != j),
+                90,
+                "every node to receive maps of every other",
+                nodes.poll,
+            )
             net.cut(2)
             cut = time.monotonic()
-            wait_until(lambda: 2 not in nodes.status(0)["peers"] and 2 not in nodes.status(1)["peers"], 30,
-                       "nodes 0 and 1 to see robot 2 leave", nodes.poll)
+            wait_until(
+                lambda: 2 not in nodes.status(0)["peers"] and 2 not in nodes.status(1)["peers"],
+                30,
+                "nodes 0 and 1 to see robot 2 leave",
+                nodes.poll,
+            )
             left_s = time.monotonic() - cut
             got = nodes.got(1, 0), nodes.got(0, 1)
             oldest = 0.0

@@ -34,8 +34,11 @@ def test_frames_round_trip_and_malformed_ones_are_refused():
     receipt = Receipt(7, 3, 2000, gap=True)
     assert decode_receipt(encode_receipt(receipt)) == receipt
     good = encode_part(part)
-    for bad, match in ((good[:PART.size], "more than"), (b"XX" + good[2:], "not a version-1 part"),
-                       (encode_part(Part(7, 3, 2000, 2500, b"y" * 501)), "beyond")):
+    for bad, match in (
+        (good[: PART.size], "more than"),
+        (b"XX" + good[2:], "not a version-1 part"),
+        (encode_part(Part(7, 3, 2000, 2500, b"y" * 501)), "beyond"),
+    ):
         with pytest.raises(BadPart, match=match):
             decode_part(bad)
     with pytest.raises(BadPart, match="a receipt is"):

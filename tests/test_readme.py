@@ -14,8 +14,13 @@ from udon_mesh.cli import agent, collect, feed, link, main
 
 REPO = Path(__file__).resolve().parents[1]
 README = (REPO / "README.md").read_text()
-APPS = {"udon": main.app, "udon-agent": agent.app, "udon-link": link.app, "udon-collect": collect.app,
-        "udon-feed": feed.app}
+APPS = {
+    "udon": main.app,
+    "udon-agent": agent.app,
+    "udon-link": link.app,
+    "udon-collect": collect.app,
+    "udon-feed": feed.app,
+}
 RUN_BY_CI = ("pip", "python", "python3", "ruff")  # .ci/run runs the install, the tests and the linter itself
 
 

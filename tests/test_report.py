@@ -89,8 +89,10 @@ def test_metrics_markdown_bolds_best_per_column_and_formats_values():
 
 
 def test_metrics_markdown_with_mean_std_rows_reports_missing_runs():
-    runs = [{"artifacts_cm": a, "holes_cm": h, "completion_ratio": c}
-            for a, h, c in ((1.0, 2.0, 50.0), (None, None, 0.0), (3.0, 4.0, 70.0))]
+    runs = [
+        {"artifacts_cm": a, "holes_cm": h, "completion_ratio": c}
+        for a, h, c in ((1.0, 2.0, 50.0), (None, None, 0.0), (3.0, 4.0, 70.0))
+    ]
     md = metrics_markdown({"udon": mean_std(runs), "single": {"artifacts_cm": 5.0}}, protocol="fast")
     cells = table_rows(md)
     assert cells["udon"][0] == "**2.00 ± 1.00** (1/3 missing)"
@@ -99,8 +101,11 @@ def test_metrics_markdown_with_mean_std_rows_reports_missing_runs():
 
 
 def test_metrics_table_without_competition_bolds_nothing_and_escapes_pipes():
-    md = metrics_markdown({"agent|0": {"artifacts_cm": 1.0, "holes_cm": 2.0, "completion_ratio": 3.0}},
-                          name_header="Agent", protocol="nice-slam")
+    md = metrics_markdown(
+        {"agent|0": {"artifacts_cm": 1.0, "holes_cm": 2.0, "completion_ratio": 3.0}},
+        name_header="Agent",
+        protocol="nice-slam",
+    )
     assert "**" not in md and "agent\\|0" in md and md.startswith("| Agent")
     with pytest.raises(ValueError, match="unknown metric 'accuracy'"):
         metrics_markdown({"a": {}}, keys=("accuracy",), protocol="coslam")
@@ -110,15 +115,44 @@ def test_metrics_table_without_competition_bolds_nothing_and_escapes_pipes():
 
 def test_edges_markdown_and_rich_tables():
     edges = [
-        {"src": 0, "dst": 1, "policy": "up p=0.05 unlimited 0ms", "offered": 40, "delivered": 2, "dropped": 38,
-         "rejected": 1, "bytes": 1_234_567, "last_contact_s": 3.25},
-        {"src": 1, "dst": 0, "policy": "DOWN", "offered": 5, "delivered": 0, "dropped": 5, "rejected": 0,
-         "bytes": 0, "last_contact_s": None},
+        {
+            "src": 0,
+            "dst": 1,
+            "policy": "up p=0.05 unlimited 0ms",
+            "offered": 40,
+            "delivered": 2,
+            "dropped": 38,
+            "rejected": 1,
+            "bytes": 1_234_567,
+            "last_contact_s": 3.25,
+        },
+        {
+            "src": 1,
+            "dst": 0,
+            "policy": "DOWN",
+            "offered": 5,
+            "delivered": 0,
+            "dropped": 5,
+            "rejected": 0,
+            "bytes": 0,
+            "last_contact_s": None,
+        },
     ]
     md = edges_markdown(edges)
     assert md.splitlines()[0].split("|")[1:-1] == [
-        f" {h} " for h in ("src", "dst", "policy                 ", "offered", "delivered", "dropped", "rejected",
-                          "  bytes", "last contact")]
+        f" {h} "
+        for h in (
+            "src",
+            "dst",
+            "policy                 ",
+            "offered",
+            "delivered",
+            "dropped",
+            "rejected",
+            "  bytes",
+            "last contact",
+        )
+    ]
     cells = table_rows(md)
     assert cells["0"] == ["1", "up p=0.05 unlimited 0ms", "40", "2", "38", "1", "1.23 MB", "3.2 s ago"]
     assert cells["1"][-2:] == ["0 B", "never"]
@@ -126,8 +160,9 @@ def test_edges_markdown_and_rich_tables():
 
     console = Console(width=200, record=True, color_system=None)
     console.print(edges_rich_table(edges, title="links"))
-    console.print(metrics_rich_table({"udon [bold]": {"artifacts_cm": 1.0}, "x": {"artifacts_cm": 2.0}},
-                                     protocol="fast"))
+    console.print(
+        metrics_rich_table({"udon [bold]": {"artifacts_cm": 1.0}, "x": {"artifacts_cm": 2.0}}, protocol="fast")
+    )
     text = console.export_text()
     words = " ".join(text.split())  # the caption wraps at the table's width
     assert "Scored under the `fast` protocol" in words and "not with published numbers" in words
@@ -148,8 +183,11 @@ def test_auto_scale_picks_linear_log_or_symlog():
 def test_plot_losses_writes_pngs_including_symlog_and_empty(tmp_path):
     it = np.arange(200)
     series = {
-        "udon": {"reconstruction": list(np.exp(-it / 40) + 0.01), "dual": list(-1e-3 * np.exp(it / 20)),
-                 "l2": list(np.exp(-it / 15))},
+        "udon": {
+            "reconstruction": list(np.exp(-it / 40) + 0.01),
+            "dual": list(-1e-3 * np.exp(it / 20)),
+            "l2": list(np.exp(-it / 15)),
+        },
         "none": {"reconstruction": list(np.exp(-it / 30) + 0.02)},  # no consensus terms
     }
     for log_y in ("auto", "linear", "symlog"):
@@ -172,9 +210,20 @@ def test_bar_charts_write_pngs(tmp_path):
     del values[("5%", "udon")]
     assert_png(bar_chart(GROUPS, METHODS, values, "Artifacts (cm) ↓", tmp_path / "bar.png", title="Fig. 3"))
 
-    runs = {(g, m): mean_std([{"artifacts_cm": float(rng.random()), "holes_cm": None if m == "none" else 1.0,
-                               "completion_ratio": float(rng.random() * 100)} for _ in range(3)])
-            for g in ("4 agents", "6 agents", "8 agents") for m in METHODS}
+    runs = {
+        (g, m): mean_std(
+            [
+                {
+                    "artifacts_cm": float(rng.random()),
+                    "holes_cm": None if m == "none" else 1.0,
+                    "completion_ratio": float(rng.random() * 100),
+                }
+                for _ in range(3)
+            ]
+        )
+        for g in ("4 agents", "6 agents", "8 agents")
+        for m in METHODS
+    }
     path = bar_charts_all_metrics(["4 agents", "6 agents", "8 agents"], METHODS, runs, tmp_path / "all.png")
     assert_png(path, min_size=(1200, 400))  # three panels side by side
 
@@ -210,11 +259,24 @@ def test_write_report_sections_and_relative_images(tmp_path):
     }
     kwargs = dict(
         title="Team run",
-        metrics={"agent 0": {"artifacts_cm": 2.0, "holes_cm": 3.0, "completion_ratio": 70.0},
-                 "fused": {"artifacts_cm": 1.0, "holes_cm": None, "completion_ratio": 90.0}},
+        metrics={
+            "agent 0": {"artifacts_cm": 2.0, "holes_cm": 3.0, "completion_ratio": 70.0},
+            "fused": {"artifacts_cm": 1.0, "holes_cm": None, "completion_ratio": 90.0},
+        },
         protocol="coslam",
-        edges=[{"src": 0, "dst": 1, "policy": "up p=1 unlimited 0ms", "offered": 3, "delivered": 3, "dropped": 0,
-                "rejected": 0, "bytes": 2048, "last_contact_s": 0.5}],
+        edges=[
+            {
+                "src": 0,
+                "dst": 1,
+                "policy": "up p=1 unlimited 0ms",
+                "offered": 3,
+                "delivered": 3,
+                "dropped": 0,
+                "rejected": 0,
+                "bytes": 2048,
+                "last_contact_s": 0.5,
+            }
+        ],
         losses={"agent 0": {"reconstruction": [1.0, 0.5, 0.2], "dual": [0.0, -1.0, -100.0], "l2": [1.0, 0.1, 0.01]}},
         meshes=meshes,
         trajectories=[np.array([[-0.5, -0.5, 0.0], [0.5, 0.5, 0.0]])],
@@ -226,8 +288,16 @@ def test_write_report_sections_and_relative_images(tmp_path):
     text = report.read_text(encoding="utf-8")
     lines = text.splitlines()
     assert lines[0] == "# Team run" and lines[2].startswith("Generated: ")
-    for section in ("## Reconstruction metrics", "## Communication", "## Loss curves", "## Meshes",
-                    "### Fused map", "## Figures", "### Consensus distance", "## Notes"):
+    for section in (
+        "## Reconstruction metrics",
+        "## Communication",
+        "## Loss curves",
+        "## Meshes",
+        "### Fused map",
+        "## Figures",
+        "### Consensus distance",
+        "## Notes",
+    ):
         assert section in lines, section
     assert re.search(r"^\| fused +\| +\*\*1\.00\*\* \| +— \| +\*\*90\.00\*\* \|$", text, re.M)
     assert "2.05 kB" in text
@@ -252,11 +322,20 @@ def test_write_report_sections_and_relative_images(tmp_path):
 
 
 def test_write_report_minimal_and_bad_extra_image(tmp_path):
-    text = write_report(tmp_path, title="Empty", metrics={}, protocol="fast", edges=[], losses=None,
-                        meshes=None).read_text()
+    text = write_report(
+        tmp_path, title="Empty", metrics={}, protocol="fast", edges=[], losses=None, meshes=None
+    ).read_text()
     assert "No metrics." in text and "No edges." in text
     assert "## Loss curves" not in text and "## Meshes" not in text and image_links(text) == []
     assert not (tmp_path / "figures").exists()
     with pytest.raises(DataError, match="not a file"):
-        write_report(tmp_path, title="x", metrics={}, protocol="fast", edges=None, losses=None, meshes=None,
-                     extra_images={"missing": tmp_path / "nope.png"})
+        write_report(
+            tmp_path,
+            title="x",
+            metrics={},
+            protocol="fast",
+            edges=None,
+            losses=None,
+            meshes=None,
+            extra_images={"missing": tmp_path / "nope.png"},
+        )

@@ -43,8 +43,9 @@ need_7scenes = pytest.mark.skipif(not REAL_7SCENES.is_dir(), reason=f"real 7-Sce
 def kitchen(tmp_path_factory) -> Path:
     """A 7-Scenes folder of the first frames of ../shared's redkitchen: symbolic links, the data is not copied."""
     folder = tmp_path_factory.mktemp("kitchen")
-    names = ["camera-intrinsics.txt"] + [f"frame-{i:06d}.{e}" for i in range(N_KITCHEN)
-                                         for e in ("color.jpg", "depth.png", "pose.txt")]
+    names = ["camera-intrinsics.txt"] + [
+        f"frame-{i:06d}.{e}" for i in range(N_KITCHEN) for e in ("color.jpg", "depth.png", "pose.txt")
+    ]
     for name in names:
         os.symlink(REAL_7SCENES / name, folder / name)
     return folder
@@ -62,11 +63,14 @@ def data(*args: str):
 
 # -- bags made from the real 7-Scenes frames ---------------------------------------------------------------------
 @need_7scenes
-@pytest.mark.parametrize("cfg, name", [
-    (BagWriteConfig(ros=1, colour="rgb8", depth="32FC1"), "kitchen.bag"),
-    (BagWriteConfig(ros=2, storage="sqlite3", colour="png", depth="16UC1"), "kitchen_db3"),
-    (BagWriteConfig(ros=2, storage="mcap", colour="bgr8", depth="32FC1"), "kitchen_mcap"),
-])
+@pytest.mark.parametrize(
+    "cfg, name",
+    [
+        (BagWriteConfig(ros=1, colour="rgb8", depth="32FC1"), "kitchen.bag"),
+        (BagWriteConfig(ros=2, storage="sqlite3", colour="png", depth="16UC1"), "kitchen_db3"),
+        (BagWriteConfig(ros=2, storage="mcap", colour="bgr8", depth="32FC1"), "kitchen_mcap"),
+    ],
+)
 def test_bag_of_7scenes_frames_reads_back_bit_identical(kitchen, tmp_path, cfg, name):
     folder = open_dataset(str(kitchen))
     bag = write_bag(folder, tmp_path / name, cfg=cfg)
@@ -88,8 +92,9 @@ def test_bag_of_7scenes_frames_maps_to_the_same_map(kitchen, tmp_path):
     mc = MapConfig(grid=GridConfig(log2_table_size=12), mapper=MapperConfig(rays_per_step=256))
     maps = {}
     for name, path in (("folder", kitchen), ("bag", bag)):
-        cfg = MapRunConfig(out=str(tmp_path / name), steps_per_frame=2, threads=1, map=mc,
-                           eval=EvalConfig(mesh_voxel=0.15))
+        cfg = MapRunConfig(
+            out=str(tmp_path / name), steps_per_frame=2, threads=1, map=mc, eval=EvalConfig(mesh_voxel=0.15)
+        )
         map_run(cfg, open_dataset(str(path), downscale=8), progress=False)
         maps[name] = torch.load(tmp_path / name / "map.pt", weights_only=True)
     assert torch.equal(maps["folder"]["counters"], maps["bag"]["counters"])
@@ -149,9 +154,15 @@ def _image(pixels, encoding, bigendian=False, pad=0):
     px = pixels.astype(pixels.dtype.newbyteorder(">" if bigendian else "<"))
     rows = px.reshape(px.shape[0], -1).view(np.uint8)
     rows = np.concatenate([rows, np.full((rows.shape[0], pad), 7, np.uint8)], axis=1)  # row padding
-    return ROS2.types[rm.IMAGE](header=rm.header(ROS2, 0, "cam"), height=px.shape[0], width=px.shape[1],
-                                encoding=encoding, is_bigendian=int(bigendian), step=rows.shape[1],
-                                data=rows.reshape(-1))
+    return ROS2.types[rm.IMAGE](
+        header=rm.header(ROS2, 0, "cam"),
+        height=px.shape[0],
+        width=px.shape[1],
+        encoding=encoding,
+        is_bigendian=int(bigendian),
+        step=rows.shape[1],
+        data=rows.reshape(-1),
+    )
 
 
 def test_colour_encodings_decode_to_rgb():
@@ -176,8 +187,11 @@ def test_depth_encodings_give_raw_values_and_units():
     assert scale == 1.0 and np.array_equal(raw, metres, equal_nan=True)
     buf = io.BytesIO()
     Image.fromarray(mm).save(buf, format="PNG")  # image_transport compressedDepth: 12-byte header, then PNG
-    msg = ROS2.types[rm.COMPRESSED](header=rm.header(ROS2, 0, "cam"), format="16UC1; compressedDepth png",
-                                    data=np.frombuffer(bytes(12) + buf.getvalue(), np.uint8))
+    msg = ROS2.types[rm.COMPRESSED](
+        header=rm.header(ROS2, 0, "cam"),
+        format="16UC1; compressedDepth png",
+        data=np.frombuffer(bytes(12) + buf.getvalue(), np.uint8),
+    )
     raw, scale = rm.depth_array(msg)
     assert scale == 1000.0 and np.array_equal(raw, mm.astype(np.float32))
     with pytest.raises(ValueError, match="depth encoding '8UC1' is not supported"):
@@ -187,8 +201,11 @@ def test_depth_encodings_give_raw_values_and_units():
 # -- timestamp pairing, pose topics, configuration ------------------------------------------------------------------
 def test_pairing_follows_the_tum_tolerance(room, tmp_path):
     bag = write_bag(room, tmp_path / "late.bag", cfg=BagWriteConfig(fps=5.0, depth_offset_s=0.09))
-    with pytest.raises(DataError, match=r"no colour image on /camera/rgb/image_color .* has a depth image on "
-                                        r"/camera/depth/image .* within 0.08 s"):
+    with pytest.raises(
+        DataError,
+        match=r"no colour image on /camera/rgb/image_color .* has a depth image on "
+        r"/camera/depth/image .* within 0.08 s",
+    ):
         RosbagDataset(bag)
     assert len(RosbagDataset(bag, time_tolerance=0.1)) == len(room)
 
@@ -200,8 +217,13 @@ def test_colour_frames_without_depth_are_skipped_with_a_warning(room, tmp_path):
     with sink.writer:  # frame 0 at 1 s; a second colour image at 1.5 s has no depth image near it
         sink.write("/tf", rm.tf_message(sink.types, [("/world", "/openni_rgb_optical_frame", frame.c2w)], 10**9), 10**9)
         for stamp in (10**9, 15 * 10**8):
-            sink.write("/camera/rgb/camera_info", rm.camera_info_message(
-                sink.types, intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height, stamp, "c"), stamp)
+            sink.write(
+                "/camera/rgb/camera_info",
+                rm.camera_info_message(
+                    sink.types, intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height, stamp, "c"
+                ),
+                stamp,
+            )
             rgb = (frame.rgb * 255).astype(np.uint8)
             sink.write("/camera/rgb/image_color", rm.image_message(sink.types, rgb, "rgb8", stamp, "c"), stamp)
             if stamp == 10**9:
@@ -214,11 +236,12 @@ def test_colour_frames_without_depth_are_skipped_with_a_warning(room, tmp_path):
 @pytest.mark.parametrize("ros", [1, 2])
 def test_poses_from_a_pose_topic_and_configured_topics(room, tmp_path, ros):
     topics = RosbagConfig(rgb="/cam/colour", depth="/cam/depth", camera_info="/cam/info", poses="/cam/pose")
-    bag = write_bag(room, tmp_path / ("posed.bag" if ros == 1 else "posed"), cfg=BagWriteConfig(ros=ros),
-                    topics=topics)
+    bag = write_bag(room, tmp_path / ("posed.bag" if ros == 1 else "posed"), cfg=BagWriteConfig(ros=ros), topics=topics)
     toml = tmp_path / "agents.toml"
-    toml.write_text(f'[datasets.posed]\nkind = "rosbag"\npath = "{bag.name}"\n\n[datasets.posed.bag]\n'
-                    'rgb = "/cam/colour"\ndepth = "/cam/depth"\ncamera_info = "/cam/info"\nposes = "/cam/pose"\n')
+    toml.write_text(
+        f'[datasets.posed]\nkind = "rosbag"\npath = "{bag.name}"\n\n[datasets.posed.bag]\n'
+        'rgb = "/cam/colour"\ndepth = "/cam/depth"\ncamera_info = "/cam/info"\nposes = "/cam/pose"\n'
+    )
     ds = open_dataset("posed", config_path=toml)
     assert len(ds) == len(room) and ds.name == "posed"
     np.testing.assert_allclose(ds.poses(), room.poses(), atol=1e-12)
@@ -231,8 +254,9 @@ def plain_bag(room, tmp_path_factory) -> Path:
     return write_bag(room, tmp_path_factory.mktemp("bags") / "room.bag")
 
 
-def _bag_without(room, path: Path, *, colour_encoding: str = "rgb8", camera_info: bool = True,
-                 pose_shift_s: float = 0.0) -> Path:
+def _bag_without(
+    room, path: Path, *, colour_encoding: str = "rgb8", camera_info: bool = True, pose_shift_s: float = 0.0
+) -> Path:
     """A hand-written bag of the room's first 3 frames: another colour encoding, no camera info, or poses
     stamped ``pose_shift_s`` away from the images."""
     sink = BagSink(path, BagWriteConfig())
@@ -240,16 +264,24 @@ def _bag_without(room, path: Path, *, colour_encoding: str = "rgb8", camera_info
         for i in range(3):
             frame, t = room[i], (100 + i) * 10**8
             t_pose = t + int(pose_shift_s * 1e9)
-            sink.write("/tf", rm.tf_message(sink.types, [("/world", "/openni_rgb_optical_frame", frame.c2w)], t_pose),
-                       min(t, t_pose))
+            sink.write(
+                "/tf",
+                rm.tf_message(sink.types, [("/world", "/openni_rgb_optical_frame", frame.c2w)], t_pose),
+                min(t, t_pose),
+            )
             rgb = (frame.rgb * 255).astype(np.uint8)
             rgb = rgb if colour_encoding == "rgb8" else rgb[..., :2].copy()
             sink.write("/camera/rgb/image_color", rm.image_message(sink.types, rgb, colour_encoding, t, "c"), t)
             sink.write("/camera/depth/image", rm.image_message(sink.types, frame.depth, "32FC1", t, "c"), t)
             if camera_info:
                 intr = room.intrinsics
-                sink.write("/camera/rgb/camera_info", rm.camera_info_message(
-                    sink.types, intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height, t, "c"), t)
+                sink.write(
+                    "/camera/rgb/camera_info",
+                    rm.camera_info_message(
+                        sink.types, intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height, t, "c"
+                    ),
+                    t,
+                )
     return path
 
 
@@ -295,8 +327,10 @@ def test_camera_info_can_be_replaced_by_intrinsics(room, tmp_path):
     bag = _bag_without(room, tmp_path / "noinfo.bag", camera_info=False)
     toml = tmp_path / "agents.toml"
     i = room.intrinsics
-    toml.write_text(f'[datasets.b]\nkind = "rosbag"\npath = "{bag.name}"\n'
-                    f'intrinsics = {{ fx = {i.fx}, fy = {i.fy}, cx = {i.cx}, cy = {i.cy} }}\n')
+    toml.write_text(
+        f'[datasets.b]\nkind = "rosbag"\npath = "{bag.name}"\n'
+        f"intrinsics = {{ fx = {i.fx}, fy = {i.fy}, cx = {i.cx}, cy = {i.cy} }}\n"
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         ds = open_dataset("b", config_path=toml)

@@ -19,8 +19,9 @@ def test_anchor_keeps_a_silent_edges_quadratic_term_from_its_last_message():
     problem = QuadraticProblem(torch.zeros(5, 2), torch.ones(5, 2), init=torch.randn(5, 2, generator=g))
     problem.counters.copy_(torch.randint(0, 9, (5, 2), generator=g, dtype=torch.int32))
     agent = make_agent("udon", 0, problem, cfg)
-    msgs = {j: MapMessage(j, 0, torch.randn(5, 2, generator=g), torch.randint(0, 9, (5, 2), generator=g))
-            for j in (1, 2)}
+    msgs = {
+        j: MapMessage(j, 0, torch.randn(5, 2, generator=g), torch.randint(0, 9, (5, 2), generator=g)) for j in (1, 2)
+    }
     for j, m in msgs.items():
         agent.receive(j, m)
     agent.local_step()
@@ -46,8 +47,9 @@ def test_anchor_keeps_a_silent_edges_quadratic_term_from_its_last_message():
     agent.local_step()
     assert problem.last_term is not None and problem.last_term.linear is None
     # both heard again: both duals take their Eq. (6) step and enter Eq. (7), as in the paper
-    back = {j: MapMessage(j, 2, torch.randn(5, 2, generator=g), torch.randint(0, 9, (5, 2), generator=g))
-            for j in (1, 2)}
+    back = {
+        j: MapMessage(j, 2, torch.randn(5, 2, generator=g), torch.randint(0, 9, (5, 2), generator=g)) for j in (1, 2)
+    }
     for j, m in back.items():
         agent.receive(j, m)
     theta_2, u_2 = theta(agent).clone(), problem.counters.clone()

@@ -29,15 +29,25 @@ def tiny(tmp_path_factory):
     save_decoders(Decoders(DecoderConfig(), 32), dec_path, meta={"train_scenes": ["random init, tests only"]})
     ds = SyntheticRoom(n_frames=9, width=32, height=24, cache_dir=root / "cache")
     m = MapConfig()
-    map_cfg = replace(m, grid=replace(m.grid, log2_table_size=11), decoder=replace(m.decoder, path=str(dec_path)),
-                      mapper=replace(m.mapper, rays_per_step=48))
+    map_cfg = replace(
+        m,
+        grid=replace(m.grid, log2_table_size=11),
+        decoder=replace(m.decoder, path=str(dec_path)),
+        mapper=replace(m.mapper, rays_per_step=48),
+    )
     return ds, map_cfg, dec_path, root
 
 
 def cfg_for(map_cfg, method, **kw):
-    base = dict(method=method, n_agents=3, success_rate=0.5, seed=1,
-                consensus=ConsensusConfig(primal_steps=1, silent_edges="drop"),
-                map=map_cfg, eval=EvalConfig(protocol="fast", mesh_voxel=0.2, n_samples=2000, cull_stride=3))
+    base = dict(
+        method=method,
+        n_agents=3,
+        success_rate=0.5,
+        seed=1,
+        consensus=ConsensusConfig(primal_steps=1, silent_edges="drop"),
+        map=map_cfg,
+        eval=EvalConfig(protocol="fast", mesh_voxel=0.2, n_samples=2000, cull_stride=3),
+    )
     base.update(kw)
     return SimConfig(**base)
 
@@ -56,8 +66,10 @@ def test_every_method_runs(tiny, method):
         assert result.messages_sent > 0 and 0 < result.messages_delivered <= result.messages_sent
         assert result.bytes_sent > 0 and result.bytes_raw_fp32 > result.bytes_sent
         # the plausibility bounds' defaults never touch an honest run (docs/security.md)
-        assert all(a.protocol.bounds.clipped == 0 and a.protocol.rejections.count(reason="implausible") == 0
-                   for a in result.agents)
+        assert all(
+            a.protocol.bounds.clipped == 0 and a.protocol.rejections.count(reason="implausible") == 0
+            for a in result.agents
+        )
 
 
 def test_same_seed_same_numbers_bit_for_bit(tiny):
@@ -143,9 +155,29 @@ def test_cli_sim_frames_picks_the_trajectory_the_team_shares_out(tiny, tmp_path,
     _, _, _, root = tiny
     monkeypatch.setenv("UDON_CACHE", str(root / "cli-cache"))
     out = tmp_path / "sim"
-    res = CliRunner().invoke(app, ["sim", "--frames", "0:12", "--stride", "2", "--agents", "2", "--rays", "32",
-                                   "-B", "1", "--success-rate", "1.0", "--mesh-voxel", "0.2", "--no-report",
-                                   "--out", str(out)])
+    res = CliRunner().invoke(
+        app,
+        [
+            "sim",
+            "--frames",
+            "0:12",
+            "--stride",
+            "2",
+            "--agents",
+            "2",
+            "--rays",
+            "32",
+            "-B",
+            "1",
+            "--success-rate",
+            "1.0",
+            "--mesh-voxel",
+            "0.2",
+            "--no-report",
+            "--out",
+            str(out),
+        ],
+    )
     assert res.exit_code == 0, res.output
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["rounds"] == [3, 3]  # frames 0, 2, ..., 10 split between two agents, one round per frame

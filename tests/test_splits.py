@@ -32,8 +32,9 @@ class CountingDataset(RGBDDataset):
         self.reads.append(i)
         c2w = np.eye(4)
         c2w[0, 3] = i
-        return Frame(i, np.full((4, 4, 3), i / self.n, np.float32), np.full((4, 4), 1.0 + i, np.float32), c2w,
-                     self._intr)
+        return Frame(
+            i, np.full((4, 4, 3), i / self.n, np.float32), np.full((4, 4), 1.0 + i, np.float32), c2w, self._intr
+        )
 
     @property
     def intrinsics(self) -> Intrinsics:

@@ -157,8 +157,9 @@ def coverage(tmp_path_factory):
         return d < 0.05
 
     n = len(ds)
-    return {agents: np.array([seen(a * n // agents, (a + 1) * n // agents) for a in range(agents)])
-            for agents in (3, 6)}
+    return {
+        agents: np.array([seen(a * n // agents, (a + 1) * n // agents) for a in range(agents)]) for agents in (3, 6)
+    }
 
 
 def test_three_way_split_sees_different_parts_of_the_room(coverage):
@@ -245,7 +246,13 @@ def test_replica_layout_round_trip(tmp_path):
     cam = json.loads((out / "cam_params.json").read_text())
     k = ds.intrinsics
     assert (cam["fx"], cam["fy"], cam["cx"], cam["cy"], cam["width"], cam["height"]) == (
-        k.fx, k.fy, k.cx, k.cy, k.width, k.height)
+        k.fx,
+        k.fy,
+        k.cx,
+        k.cy,
+        k.width,
+        k.height,
+    )
     assert cam["depth_scale"] == 6553.5 and cam["camera"]["scale"] == 6553.5
     mesh = trimesh.load(out / "mesh.ply", force="mesh")
     assert np.isclose(mesh.area, ds.gt_mesh().area)

@@ -34,8 +34,19 @@ def net(tmp_path):
 
 
 def start_node(kids: Children, agent: int, listen: str, *connect: str, extra: tuple[str, ...] = ()) -> None:
-    kids.start(f"node{agent}", "node_loop.py", "--team", TEAM, "--id", str(agent), "--listen", listen,
-               "--connect", *connect, *extra)
+    kids.start(
+        f"node{agent}",
+        "node_loop.py",
+        "--team",
+        TEAM,
+        "--id",
+        str(agent),
+        "--listen",
+        listen,
+        "--connect",
+        *connect,
+        *extra,
+    )
 
 
 def test_an_8_mb_map_crosses_tcp_in_parts_with_shared_memory_off(net):
@@ -46,16 +57,30 @@ def test_an_8_mb_map_crosses_tcp_in_parts_with_shared_memory_off(net):
     port2 = free_port()
     with CountingRelay(port2) as relay:
         start_node(kids, 2, endpoint(port2), wep, extra=("--hash", "--no-gossip"))
-        start_node(kids, 1, endpoint(free_port()), wep, endpoint(relay.port),
-                   extra=("--payload-bytes", str(big), "--send-rounds", "1", "--no-gossip"))
+        start_node(
+            kids,
+            1,
+            endpoint(free_port()),
+            wep,
+            endpoint(relay.port),
+            extra=("--payload-bytes", str(big), "--send-rounds", "1", "--no-gossip"),
+        )
         try:
             assert watcher.bus.wait_for_peers({1, 2}, timeout=30), kids.logs()
             want = hashlib.sha256(dummy_map(1, 1, big)).hexdigest()
-            wait_until(lambda: watcher.get(2, "last_map_sha", {}).get("1") == want, 120,
-                       "node 2 to receive node 1's map whole", watcher.poll)
+            wait_until(
+                lambda: watcher.get(2, "last_map_sha", {}).get("1") == want,
+                120,
+                "node 2 to receive node 1's map whole",
+                watcher.poll,
+            )
             assert relay.forward >= big, f"only {relay.forward} bytes crossed TCP: shared memory carried the rest?"
-            wait_until(lambda: watcher.edge(1, 2).get("maps_delivered") == 1, 10, "node 2's receipt to reach node 1",
-                       watcher.poll)
+            wait_until(
+                lambda: watcher.edge(1, 2).get("maps_delivered") == 1,
+                10,
+                "node 2's receipt to reach node 1",
+                watcher.poll,
+            )
             assert watcher.edge(1, 2)["bytes_sent"] >= big and relay.backward < big // 100  # receipts are small
         except AssertionError:
             print(kids.logs())
@@ -94,9 +119,10 @@ def test_a_frozen_peer_slows_neither_the_senders_rounds_nor_its_other_edge(net):
             wait(lambda: watcher.edge(1, 3)["timeouts"] > timeouts, 30, "node 1's transfer to node 3 to stall")
             delivered = watcher.edge(1, 3)["maps_delivered"]
             rounds_frozen, maps_frozen = progress(100)
-            assert maps > 10 and rounds_frozen >= 0.6 * rounds and maps_frozen >= 0.5 * maps, \
-                f"with node 3 frozen node 1 did {rounds_frozen} rounds and node 2 got {maps_frozen} maps, against " \
+            assert maps > 10 and rounds_frozen >= 0.6 * rounds and maps_frozen >= 0.5 * maps, (
+                f"with node 3 frozen node 1 did {rounds_frozen} rounds and node 2 got {maps_frozen} maps, against "
                 f"{rounds} and {maps} before"
+            )
             assert watcher.edge(1, 3)["maps_delivered"] == delivered and 2 in watcher.get(1, "peers")
             assert watcher.edge(1, 3)["queued_bytes"] <= 2 * MAP_BYTES  # one map waiting, the rest of one on its way
         finally:

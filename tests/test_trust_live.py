@@ -80,17 +80,25 @@ def test_an_encrypted_team_with_robot_keys_survives_outsiders_members_and_replay
         assert member.wait_for_peers({0}, 30)
         as_two = ZenohBus(member_cfg, 2, receive=(), seal=seal).open()  # the key names agent 2, agent 1 signs
         opened.append(as_two)
-        as_two.publish_ack(0, one.encode_control("ack", {"target": 0, "epoch": 1, "life": 1, "version": 0,
-                                                         "held": []}, to=0))
+        as_two.publish_ack(
+            0, one.encode_control("ack", {"target": 0, "epoch": 1, "life": 1, "version": 0, "held": []}, to=0)
+        )
         table = {"edges": [{"src": 0, "dst": 1, "up": False}]}
         member.publish_ctl(0, 1, one.encode_control("link_table", table, version=50))  # "as the operator"
         snapshot = member.get_snapshot(0, timeout=10.0)  # a member may read it ...
         assert snapshot is not None
         put(outsider, keys.map_msg(TEAM, 0, 0), seal.seal(keys.map_msg(TEAM, 0, 0), snapshot))  # ... and reflect it
-        wait(lambda: rejections(1).get("bad_tag") == 1 and rejections(2).get("bad_tag") == 1
-             and rejections(0).get("self_sender") == 2  # junk and the reflected snapshot, dropped by the key
-             and rejections(2).get("bad_signature") == 1 and rejections(OPERATOR).get("bad_signature") == 1,
-             30, "agent 0 to count every attack")
+        wait(
+            lambda: (
+                rejections(1).get("bad_tag") == 1
+                and rejections(2).get("bad_tag") == 1
+                and rejections(0).get("self_sender") == 2  # junk and the reflected snapshot, dropped by the key
+                and rejections(2).get("bad_signature") == 1
+                and rejections(OPERATOR).get("bad_signature") == 1
+            ),
+            30,
+            "agent 0 to count every attack",
+        )
         assert watcher.get(0, "policy_version") == 0 and watcher.get(0, "queries_refused", 0) >= 1
         r = watcher.round(0)
         wait(lambda: watcher.round(0) >= r + 3, 30, "agent 0 to map on")
@@ -110,8 +118,11 @@ def test_an_encrypted_team_with_robot_keys_survives_outsiders_members_and_replay
         watcher.forget(0)
         start_agent(kids, config, 0, ep0, endpoint(watch_port))
         # the new process's status: a fresh Node has counted nothing yet (the old one's last status may come late)
-        wait(lambda: events(kids, 0, "resumed") and watcher.round(0) >= 1 and watcher.get(0, "rejections") == {},
-             150, "agent 0 to resume")
+        wait(
+            lambda: events(kids, 0, "resumed") and watcher.round(0) >= 1 and watcher.get(0, "rejections") == {},
+            150,
+            "agent 0 to resume",
+        )
         assert watcher.get(0, "policy_version") == 2
         late = session(ep0)  # a fresh session: the old one lost its link to agent 0 when it stopped
         opened.append(late)
@@ -119,11 +130,15 @@ def test_an_encrypted_team_with_robot_keys_survives_outsiders_members_and_replay
         wait(lambda: 1 in watcher.get(0, "peers", []), 30, "agent 0 to see the late session")
         put(late, ctl, captured)  # the replay, after the restart
         try:
-            wait(lambda: watcher.get(0, "ignored", {}).get(str(OPERATOR), {}).get("stale") == 1, 30,
-                 "agent 0 to ignore the replayed table")
+            wait(
+                lambda: watcher.get(0, "ignored", {}).get(str(OPERATOR), {}).get("stale") == 1,
+                30,
+                "agent 0 to ignore the replayed table",
+            )
         except AssertionError:
-            raise AssertionError(str({k: watcher.get(0, k) for k in ("ignored", "rejections", "policy_version",
-                                                                      "peers", "round")})) from None
+            raise AssertionError(
+                str({k: watcher.get(0, k) for k in ("ignored", "rejections", "policy_version", "peers", "round")})
+            ) from None
         assert watcher.get(0, "policy_version") == 2
     except AssertionError:
         print(kids.logs())

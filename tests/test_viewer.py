@@ -32,12 +32,22 @@ try:
     from playwright.sync_api import sync_playwright
 except ImportError:  # the [test] extra brings it
     sync_playwright = None
-pytestmark = pytest.mark.skipif(CHROMIUM is None or sync_playwright is None,
-                                reason="no headless browser: apt-get install chromium, pip install playwright")
+pytestmark = pytest.mark.skipif(
+    CHROMIUM is None or sync_playwright is None,
+    reason="no headless browser: apt-get install chromium, pip install playwright",
+)
 # Headless Chromium as root on a closed network: no sandbox, no background fetches, WebGL in software.
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-                 "--disable-quic", "--no-first-run", "--disable-background-networking", "--disable-component-update",
-                 "--disable-sync"]
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 VIEW = (960, 640)  # viewport; viser's control panel covers the right ~330 px, the scene is measured left of it
 SCENE = (slice(170, 640), slice(0, 600))  # rows, columns of the screenshot compared (below the notification)
 MESH_PIXELS = 0.01  # the mesh must change at least 1 % of that region
@@ -102,9 +112,17 @@ def wait_for(page, path: Path, test, timeout: float) -> tuple[np.ndarray, float]
 def test_fused_mesh_is_on_screen_within_10_s_of_the_first_snapshot(team, tmp_path):
     cfg = load_team_config(team)
     source = CheckpointSource(cfg.checkpoint_dir(), team=cfg.name)
-    collector = Collector(TeamView.from_team_config(cfg), open_dataset(DATASET, config_path=team), tmp_path / "out",
-                          EvalConfig(mesh_voxel=0.1, n_samples=5000), report=False)
-    with MapViewer(ViewerConfig(port=free_port())) as viewer, browser_page(viewer.url, "waiting for the first snapshot") as page:
+    collector = Collector(
+        TeamView.from_team_config(cfg),
+        open_dataset(DATASET, config_path=team),
+        tmp_path / "out",
+        EvalConfig(mesh_voxel=0.1, n_samples=5000),
+        report=False,
+    )
+    with (
+        MapViewer(ViewerConfig(port=free_port())) as viewer,
+        browser_page(viewer.url, "waiting for the first snapshot") as page,
+    ):
         blank = shot(page, tmp_path / "0_blank.png")  # connected, nothing collected yet
         began = time.monotonic()
         result = collector.write(source.fetch(), source="checkpoints")  # the first snapshot: mesh it, show it
@@ -115,8 +133,10 @@ def test_fused_mesh_is_on_screen_within_10_s_of_the_first_snapshot(team, tmp_pat
         viewer.set_visible("fused", False)  # untick the fused layer: what is left is everything but the mesh
         hidden, _ = wait_for(page, tmp_path / "2_hidden.png", lambda img: changed(img, shown) > MESH_PIXELS, 30)
     mesh_share = changed(shown, hidden)
-    print(f"fused mesh on screen {first_mesh_s:.1f} s after the snapshot (meshing and scoring {meshed_s:.1f} s, "
-          f"the page {waited:.1f} s); it covers {100 * mesh_share:.1f} % of the scene region")
+    print(
+        f"fused mesh on screen {first_mesh_s:.1f} s after the snapshot (meshing and scoring {meshed_s:.1f} s, "
+        f"the page {waited:.1f} s); it covers {100 * mesh_share:.1f} % of the scene region"
+    )
     assert mesh_share > MESH_PIXELS and changed(hidden, blank) < mesh_share  # the pixels are the mesh's
     # Meshing and software WebGL share the cores with whatever else runs: at a 1-minute load average of L on
     # N cores the target's 10 s stretch by L / N (measured at load 5-8 on 2 cores: 8-14 s meshing, 9-15 s page).
@@ -129,9 +149,27 @@ def test_udon_collect_viewer_serves_the_team(team, tmp_path):
     """`udon-collect --from-checkpoints --viewer`: the page lists the layers and the tables, and refreshes."""
     port = free_port()
     cfg = load_team_config(team)
-    cmd = [sys.executable, "-m", "udon_mesh.cli.collect", "--config", str(team), "--from-checkpoints",
-           str(cfg.checkpoint_dir()), "--out", str(tmp_path / "out"), "--viewer", "--viewer-port", str(port),
-           "--mesh-voxel", "0.1", "--samples", "5000", "--no-report", "--watch", "2"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "udon_mesh.cli.collect",
+        "--config",
+        str(team),
+        "--from-checkpoints",
+        str(cfg.checkpoint_dir()),
+        "--out",
+        str(tmp_path / "out"),
+        "--viewer",
+        "--viewer-port",
+        str(port),
+        "--mesh-voxel",
+        "0.1",
+        "--samples",
+        "5000",
+        "--no-report",
+        "--watch",
+        "2",
+    ]
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
     try:
         line = ""
@@ -143,7 +181,9 @@ def test_udon_collect_viewer_serves_the_team(team, tmp_path):
         assert url == f"http://127.0.0.1:{port}"
         with browser_page(url, "refreshed") as page:
             for label in ("fused", "agent 0", "agent 1", "trajectories"):
-                assert page.get_by_role("checkbox", name=label, exact=True).is_checked() == (label not in ("agent 0", "agent 1"))
+                assert page.get_by_role("checkbox", name=label, exact=True).is_checked() == (
+                    label not in ("agent 0", "agent 1")
+                )
             assert page.get_by_text("no link counters").count() == 1  # checkpoints carry no status messages
             assert page.get_by_text("completion %").count() == 1  # the synthetic room has a ground-truth mesh
             shot(page, tmp_path / "cli.png")

@@ -36,8 +36,18 @@ def sign(packed: bytes, key: bytes, signer: int = 1, team: str = "udon") -> byte
     return packed + shared_key(key, signer, team).sign(b"udon-envelope/3\x00" + hashlib.sha256(packed).digest())
 
 
-def envelope(kind: str, body, *, sender: int = 1, to: int | None | str = "default", version: int = 0,
-             seq: int = 1_700_000_000_500_000, ts: float = 1.7e9, schema=3, team="udon") -> dict:
+def envelope(
+    kind: str,
+    body,
+    *,
+    sender: int = 1,
+    to: int | None | str = "default",
+    version: int = 0,
+    seq: int = 1_700_000_000_500_000,
+    ts: float = 1.7e9,
+    schema=3,
+    team="udon",
+) -> dict:
     """The envelope map, keys in the documented order; ``to`` defaults to agent 2 for directed kinds, else nil."""
     if to == "default":
         to = 2 if kind in DIRECTED else None
@@ -110,15 +120,19 @@ def residuals(idx: np.ndarray, u: np.ndarray, features: int) -> np.ndarray:
 def wire_values(values, coding: str) -> np.ndarray:
     """The value section's K values: float32 theta (f32), float16 codes (f16d), zigzag lattice codes (lat)."""
     return {"f32": lambda v: np.asarray(v, "<f4"), "f16d": lambda v: np.asarray(v, "<f2"), "lat": zigzag}[coding](
-        values)
+        values
+    )
 
 
 def sections(idx, values, u, features: int, coding: str = "f32") -> bytes:
     """The decompressed payload: gaps, values, counts. Forged indices may go backwards: their gaps wrap."""
     idx = np.asarray(idx, np.int64)
     gaps = (np.diff(idx, prepend=-1) & 0xFFFFFFFF).astype("<u4")
-    return planes(gaps) + planes(wire_values(values, coding)) + planes(zigzag(residuals(
-        idx, np.asarray(u, np.int64), features)))
+    return (
+        planes(gaps)
+        + planes(wire_values(values, coding))
+        + planes(zigzag(residuals(idx, np.asarray(u, np.int64), features)))
+    )
 
 
 def zstd(raw: bytes, **kw) -> bytes:
@@ -143,11 +157,30 @@ def rle(total: int, stated: int | None, window_log: int = 20, checksum: bool = T
     return bytes(out)
 
 
-def map_body(idx, values, counters, *, coding="f32", ccoding="i32z", step=0.25, cstep=4, epoch: int, init: bytes,
-             shape: tuple[int, int], blob: bytes | None = None) -> dict:
+def map_body(
+    idx,
+    values,
+    counters,
+    *,
+    coding="f32",
+    ccoding="i32z",
+    step=0.25,
+    cstep=4,
+    epoch: int,
+    init: bytes,
+    shape: tuple[int, int],
+    blob: bytes | None = None,
+) -> dict:
     """A map body of K entries: ``values`` as :func:`wire_values` takes them, ``counters`` the counter codes u."""
-    b = {"epoch": epoch, "init": init, "shape": list(shape), "values": coding, "counters": ccoding,
-         "nnz": len(idx), "zstd": zstd(sections(idx, values, counters, shape[1], coding)) if blob is None else blob}
+    b = {
+        "epoch": epoch,
+        "init": init,
+        "shape": list(shape),
+        "values": coding,
+        "counters": ccoding,
+        "nnz": len(idx),
+        "zstd": zstd(sections(idx, values, counters, shape[1], coding)) if blob is None else blob,
+    }
     if coding == "lat":
         b["step"] = step
     if ccoding == "lat":
@@ -163,13 +196,13 @@ def read_map(data: bytes) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray]:
     raw = zstandard.ZstdDecompressor().decompress(b["zstd"])
     assert len(raw) == k * (8 + s) and zstandard.get_frame_parameters(b["zstd"]).content_size == len(raw)
     idx = np.cumsum(unplanes(raw[: 4 * k], "<u4", k), dtype=np.int64) - 1
-    bits = unplanes(raw[4 * k: (4 + s) * k], f"<u{s}", k)
-    r = unzigzag(unplanes(raw[(4 + s) * k:], "<u4", k))
+    bits = unplanes(raw[4 * k : (4 + s) * k], f"<u{s}", k)
+    r = unzigzag(unplanes(raw[(4 + s) * k :], "<u4", k))
     first = idx % features == 0
     u = np.zeros(k, np.int64)
     u[first] = r[: first.sum()]
     head = dict(zip(idx[first].tolist(), u[first].tolist()))
-    u[~first] = wrap32([x + head.get(e - e % features, 0) for e, x in zip(idx[~first].tolist(), r[first.sum():])])
+    u[~first] = wrap32([x + head.get(e - e % features, 0) for e, x in zip(idx[~first].tolist(), r[first.sum() :])])
     return env, idx, bits, u
 
 

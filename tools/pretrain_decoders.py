@@ -43,8 +43,11 @@ def main(
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
     base = MapConfig()
-    cfg = replace(base, mapper=replace(base.mapper, seed=seed, rays_per_step=rays),
-                  grid=replace(base.grid, log2_table_size=log2_table))
+    cfg = replace(
+        base,
+        mapper=replace(base.mapper, seed=seed, rays_per_step=rays),
+        grid=replace(base.grid, log2_table_size=log2_table),
+    )
     decoders = Decoders(cfg.decoder, cfg.grid.n_levels * cfg.grid.n_features)
     start = time.time()
     log = []

@@ -16,9 +16,6 @@ whose payloads go to sinks, unsealed; those in ``history`` also fetch what their
 from __future__ import annotations
 
 import itertools
-import os
-import re
-import sys
 import threading
 import time
 from collections import deque
@@ -32,7 +29,7 @@ from transport import keys
 from transport.codec import Rejected, RejectionLog, TeamSeal
 from transport.config import TransportConfig, short_zenoh_error
 from transport.inbox import Inbox
-from udon_common.errors import UdonError
+from transport.session import TransportError, open_session, quietly
 
 Provider = Callable[[], "bytes | None"]  # returns pre-encoded bytes; called on a Zenoh thread, must be cheap
 Sink = Callable[[bytes], None]  # takes a foreign stream's payload on a Zenoh thread: it must only enqueue
@@ -41,7 +38,12 @@ RECEIVABLE = ("map", "receipt", "ack", "status", "ctl_link")
 AGENT_RECEIVES = ("map", "receipt", "ack", "ctl_link")
 DIRECTED_KEYS = ("map", "receipt", "ack")  # keys naming one recipient: a sample claiming to come from us is refused
 QUEUE_SIZES = {  # items per sender and queue (map parts are <= 8 kB from our senders; a forged one can be larger)
-    "map": 256, "receipt": 1024, "ack": 1024, "status": 1024, "ctl_link": 256, "policy": 256,
+    "map": 256,
+    "receipt": 1024,
+    "ack": 1024,
+    "status": 1024,
+    "ctl_link": 256,
+    "policy": 256,
 }
 MAP_LIMIT, CONTROL_LIMIT = 32 * 2**20, 2**20  # payload bytes per kind (CodecConfig max_message/control_bytes)
 SENDER_SHARE, KIND_SHARE = 2, 4  # a sender may queue this many payloads of the limit, a kind in all this many
@@ -64,10 +66,6 @@ _QOS = {
     # cut: 26 rounds per minute during the cut against 43 before; with DROP 39 against 39). A lost one is asked again.
     "policy": dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.INTERACTIVE_HIGH),
 }
-
-
-class TransportError(UdonError):
-    """The Zenoh session cannot be opened or used (endpoint in use, bad address, closed session)."""
 
 
 @dataclass(frozen=True)
@@ -96,11 +94,21 @@ class PeerEvent:
 class ZenohBus:
     """A Zenoh session for agent ``agent_id`` (None: an observer such as udon-link, with no token)."""
 
-    def __init__(self, cfg: TransportConfig, agent_id: int | None, *, receive: Iterable[str] = AGENT_RECEIVES,
-                 snapshot_provider: Provider | None = None, policy_provider: Provider | None = None,
-                 queue_sizes: dict[str, int] | None = None, streams: dict[str, Sink] | None = None,
-                 history: Iterable[str] = (), seal: TeamSeal | None = None,
-                 limits: tuple[int, int] = (MAP_LIMIT, CONTROL_LIMIT), senders: frozenset[int] | None = None):
+    def __init__(
+        self,
+        cfg: TransportConfig,
+        agent_id: int | None,
+        *,
+        receive: Iterable[str] = AGENT_RECEIVES,
+        snapshot_provider: Provider | None = None,
+        policy_provider: Provider | None = None,
+        queue_sizes: dict[str, int] | None = None,
+        streams: dict[str, Sink] | None = None,
+        history: Iterable[str] = (),
+        seal: TeamSeal | None = None,
+        limits: tuple[int, int] = (MAP_LIMIT, CONTROL_LIMIT),
+        senders: frozenset[int] | None = None,
+    ):
         """``seal``: the team seal put on every payload and required of every payload received (None: raw bytes,
         tests only); ``limits``: the longest map and control payloads accepted, seal excluded; ``senders``: the
         only agent ids whose map / ack / status / policy samples are accepted (None: any)."""
@@ -121,11 +129,14 @@ class ZenohBus:
         queued = (*self._receive, "policy")  # and the replies to ask_policy()
         self._seal = seal
         overhead = 0 if seal is None else seal.overhead
-        self._limits = {k: (limits[0] if k in ("map", "snapshot") else limits[1]) + overhead
-                        for k in (*RECEIVABLE, "snapshot", "policy")}
+        self._limits = {
+            k: (limits[0] if k in ("map", "snapshot") else limits[1]) + overhead
+            for k in (*RECEIVABLE, "snapshot", "policy")
+        }
         self._senders = senders
-        self._queues = {k: Inbox(sizes[k], SENDER_SHARE * self._limits[k], KIND_SHARE * self._limits[k])
-                        for k in queued}
+        self._queues = {
+            k: Inbox(sizes[k], SENDER_SHARE * self._limits[k], KIND_SHARE * self._limits[k]) for k in queued
+        }
         self.overflow = {k: 0 for k in queued}  # items dropped because a queue was full
         self.malformed = 0  # samples whose key is not in the layout
         self.rejections = RejectionLog()  # samples the gate dropped, per (key's sender, reason); under _cond
@@ -200,8 +211,10 @@ class ZenohBus:
                 else:
                     self._declared.append(s.declare_subscriber(expr, on_sample))
             except zenoh.ZError as err:
-                raise TransportError(f"cannot subscribe to {expr!r}: {short_zenoh_error(err)}; write keys as "
-                                     "a/b/c (no leading '/', no empty parts; * and ** as whole parts)") from None
+                raise TransportError(
+                    f"cannot subscribe to {expr!r}: {short_zenoh_error(err)}; write keys as "
+                    "a/b/c (no leading '/', no empty parts; * and ** as whole parts)"
+                ) from None
         if self._snapshot_provider is not None:
             key = keys.snapshot(team, self.me)
             self._declared.append(s.declare_queryable(key, self._on_query_of(key, self._snapshot_provider)))
@@ -267,8 +280,9 @@ class ZenohBus:
 
     def _enqueue(self, item: Received) -> None:
         with self._cond:
-            self.overflow[item.kind] += self._queues[item.kind].push(item.sender, next(self._seq), item,
-                                                                      len(item.payload))
+            self.overflow[item.kind] += self._queues[item.kind].push(
+                item.sender, next(self._seq), item, len(item.payload)
+            )
             self._cond.notify_all()
 
     def _on_query_of(self, key: str, provider: Provider) -> Callable[[zenoh.Query], None]:
@@ -406,10 +420,15 @@ class ZenohBus:
         as ``Received(kind="policy")``."""
         selector = keys.policy_all(self.team) if peer is None else keys.policy(self.team, peer)
         try:
-            self._open_session().get(selector, self._on_policy_reply, timeout=timeout, **_QOS["policy"],
-                                     **self._query_payload(selector),
-                                     target=zenoh.QueryTarget.ALL,
-                                     consolidation=zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE))
+            self._open_session().get(
+                selector,
+                self._on_policy_reply,
+                timeout=timeout,
+                **_QOS["policy"],
+                **self._query_payload(selector),
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE),
+            )
         except zenoh.ZError as err:
             raise TransportError(f"query {selector} failed: {short_zenoh_error(err)}") from None
 
@@ -421,8 +440,9 @@ class ZenohBus:
         """(agent, payload) of each reply to a ``get`` whose replies carry ``kind`` keys."""
         extra: dict = {}
         if everyone:
-            extra.update(target=zenoh.QueryTarget.ALL,
-                         consolidation=zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE))
+            extra.update(
+                target=zenoh.QueryTarget.ALL, consolidation=zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE)
+            )
         out = []
         try:
             for reply in self._open_session().get(selector, timeout=timeout, **self._query_payload(selector), **extra):
@@ -443,56 +463,3 @@ class ZenohBus:
         if self._session is None:
             raise TransportError("the Zenoh session is closed; use the bus inside its `with` block")
         return self._session
-
-
-def open_session(cfg: TransportConfig, *, timestamping: bool = False,
-                 max_message_bytes: int | None = None) -> zenoh.Session:
-    """A Zenoh session on ``cfg``'s endpoints (``timestamping``: samples get HLC timestamps, which a publisher with
-    a cache needs; ``max_message_bytes``: the longest message Zenoh reassembles); TransportError saying what to
-    change when it cannot open."""
-    conf = cfg.zenoh_config_object(max_message_bytes=max_message_bytes)
-    if timestamping:
-        conf.insert_json5("timestamping/enabled", "true")
-    try:
-        return zenoh.open(conf)
-    except zenoh.ZError as err:
-        raise TransportError(open_error(cfg, err)) from None
-
-
-def open_error(cfg: TransportConfig, err: Exception) -> str:
-    text = short_zenoh_error(err)
-    endpoints = ", ".join(cfg.listen) or "the default listen endpoint"
-    if "Address already in use" in str(err) or "address already in use" in str(err).lower():
-        match = re.search(r"bound to (\S+?):?\s*\[", str(err))
-        where = match.group(1) if match else endpoints
-        return (f"cannot listen on {where}: the port is already in use (is another agent with this endpoint "
-                "running?); stop it or pass another --listen, e.g. --listen tcp/127.0.0.1:0 for any free port")
-    if "invalid socket address" in str(err) or "Can not create a new TCP listener" in str(err):
-        return (f"cannot open a Zenoh session on listen={list(cfg.listen)} connect={list(cfg.connect)}: {text}; "
-                "write endpoints as tcp/<ip>:<port>, e.g. tcp/127.0.0.1:7447 (use an IP address, not a host name)")
-    return (f"cannot open the Zenoh session (listen={list(cfg.listen)}, connect={list(cfg.connect)}): {text}; "
-            "check the endpoints and transport.zenoh_config")
-
-
-def quietly(fn: Callable[[], object]) -> None:
-    try:
-        fn()
-    except Exception:  # noqa: BLE001 - closing: ZError (already undeclared, session gone, close timed out) or
-        pass  # RuntimeError "Already borrowed" (another thread is inside a call on it); nothing left to do either way
-
-
-def finish_process(code: int) -> None:
-    """End this process now with exit status ``code``, stdio flushed, skipping the interpreter's shutdown.
-
-    For a daemon whose state is on disk by then (udon-agent: final checkpoint, logs). The shutdown does nothing for
-    it and is slow: 3.1-3.6 s of module teardown after the last line of an agent (torch and Zenoh loaded; measured on
-    2 busy cores), and with a Zenoh session still closing (ZenohBus.close returned False: a peer's link was down)
-    it would abort on that thread (exit status 134, measured)."""
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(code)
-
-
-def enable_zenoh_log(level: str = "error") -> None:
-    """Zenoh's own log lines on stderr at ``level`` (RUST_LOG overrides), e.g. a transport it closes."""
-    zenoh.init_log_from_env_or(level)

@@ -78,8 +78,9 @@ class TransportConfig:
         """``map_budget`` in bytes (None: unset)."""
         return None if self.map_budget is None else parse_size(self.map_budget)
 
-    def with_endpoints(self, listen: Sequence[str] | None = None, connect: Sequence[str] | None = None,
-                       team: str | None = None) -> TransportConfig:
+    def with_endpoints(
+        self, listen: Sequence[str] | None = None, connect: Sequence[str] | None = None, team: str | None = None
+    ) -> TransportConfig:
         """A copy with command-line overrides applied (None keeps the configured value)."""
         return dataclasses.replace(
             self,
@@ -219,8 +220,10 @@ def _insert(conf: zenoh.Config, key: str, value: object, *, what: str | None = N
     except zenoh.ZError as err:
         if what is None:
             raise ConfigError(f"cannot set Zenoh option {key}={value!r}: {short_zenoh_error(err)}") from None
-        raise ConfigError(f"bad {what} in {value!r}: {short_zenoh_error(err)}; write <protocol>/<address>:<port>, "
-                          "e.g. tcp/127.0.0.1:7447 or tcp/[::1]:7447") from None
+        raise ConfigError(
+            f"bad {what} in {value!r}: {short_zenoh_error(err)}; write <protocol>/<address>:<port>, "
+            "e.g. tcp/127.0.0.1:7447 or tcp/[::1]:7447"
+        ) from None
 
 
 def short_zenoh_error(err: Exception) -> str:

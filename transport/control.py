@@ -58,9 +58,11 @@ class LinkController:
         deadline = time.monotonic() + self.cfg.timeout_s
         if not self._wait_any(deadline):
             t = self.cfg.transport
-            raise UdonError(f"no agent of team '{t.team}' reachable within {self.cfg.timeout_s:g}s "
-                            f"(connect={list(t.connect)}); pass --connect tcp/<host>:<port> with the listen endpoint "
-                            "of any running agent, and check --team / transport.team")
+            raise UdonError(
+                f"no agent of team '{t.team}' reachable within {self.cfg.timeout_s:g}s "
+                f"(connect={list(t.connect)}); pass --connect tcp/<host>:<port> with the listen endpoint "
+                "of any running agent, and check --team / transport.team"
+            )
         seen = self.bus.peers()
         while time.monotonic() < deadline:
             self.bus.wait(SETTLE_S)
@@ -105,7 +107,9 @@ class LinkController:
             raise UdonError("the agents are alive but none answered the policy query" + self._why())
         return max(tables.values(), key=lambda t: (t.version, t.digest()))
 
-    def change(self, edit: Callable[[LinkTable, set[int]], None], src: int, dst: int | None) -> tuple[LinkTable, set[int]]:
+    def change(
+        self, edit: Callable[[LinkTable, set[int]], None], src: int, dst: int | None
+    ) -> tuple[LinkTable, set[int]]:
         """Apply ``edit(table, known_agents)`` to the newest table, publish it, wait until the live agents serve
         it; returns the new table and the agents that did not confirm."""
         alive = self.agents()
@@ -157,11 +161,15 @@ class LinkController:
             return f" within {self.cfg.timeout_s:g}s; try a longer --timeout"
         reasons = ", ".join(f"{r} x{n}" for r, n in sorted(refused.items()))
         if "bad_tag" in refused or "truncated" in refused:
-            hint = (": udon-link's team key or encryption setting differs from the agents' (use the same "
-                    f"transport.keys / key_file / ${self.cfg.transport.key_env} and transport.encrypt)")
+            hint = (
+                ": udon-link's team key or encryption setting differs from the agents' (use the same "
+                f"transport.keys / key_file / ${self.cfg.transport.key_env} and transport.encrypt)"
+            )
         elif ("bad_signature" in refused or "unknown_signer" in refused) and self.cfg.transport.keys is None:
-            hint = (": udon-link's team key differs from the agents' signing keys (shared mode: set the same key, "
-                    f"transport.key_file or ${self.cfg.transport.key_env}, or use the team's folder: transport.keys)")
+            hint = (
+                ": udon-link's team key differs from the agents' signing keys (shared mode: set the same key, "
+                f"transport.key_file or ${self.cfg.transport.key_env}, or use the team's folder: transport.keys)"
+            )
         elif "bad_signature" in refused or "unknown_signer" in refused:
             hint = ": the agents' roster does not match udon-link's (use the same key folder: transport.keys)"
         else:
@@ -175,12 +183,21 @@ LIVE_FIELDS = ("source", "frames_received", "frames_dropped", "source_lag_s")  #
 def status_rows(status: dict[int, dict[str, Any]], alive: set[int]) -> dict[str, Any]:
     """Plain rows: agents and directed edges, merging the sender's and the receiver's view of each edge."""
     now = time.time()
-    agents = [{"agent": a, "alive": a in alive, "round": st.get("round"), "frames": st.get("frames"),
-               "policy_version": st.get("policy_version"), "peers": st.get("peers", []),
-               "bytes_in": st.get("bytes_in"), "bytes_out": st.get("bytes_out"),
-               "age_s": now - st["_received"] if st else None,
-               **{k: st[k] for k in LIVE_FIELDS if k in st}}
-              for a, st in sorted({**{a: {} for a in alive}, **status}.items())]
+    agents = [
+        {
+            "agent": a,
+            "alive": a in alive,
+            "round": st.get("round"),
+            "frames": st.get("frames"),
+            "policy_version": st.get("policy_version"),
+            "peers": st.get("peers", []),
+            "bytes_in": st.get("bytes_in"),
+            "bytes_out": st.get("bytes_out"),
+            "age_s": now - st["_received"] if st else None,
+            **{k: st[k] for k in LIVE_FIELDS if k in st},
+        }
+        for a, st in sorted({**{a: {} for a in alive}, **status}.items())
+    ]
     edges: dict[tuple[int, int], dict[str, Any]] = {}
     for a, st in status.items():
         for e in st.get("edges_out", []):

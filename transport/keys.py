@@ -27,8 +27,10 @@ class BadKey(ValueError):
 def check_team(team: str) -> str:
     """``team`` if it is usable inside a key (letters, digits, '-' and '_'), else :class:`ConfigError`."""
     if not isinstance(team, str) or not _TEAM.match(team):
-        raise ConfigError(f"team name {team!r} must be 1-64 letters, digits, '-' or '_' (it becomes part of every "
-                          "Zenoh key); set transport.team in agents.toml or pass --team")
+        raise ConfigError(
+            f"team name {team!r} must be 1-64 letters, digits, '-' or '_' (it becomes part of every "
+            "Zenoh key); set transport.team in agents.toml or pass --team"
+        )
     return team
 
 

@@ -41,7 +41,9 @@ class LinkPolicy:
     rate_bytes_per_s: float | None = None  # bandwidth cap in bytes/s; None = unlimited
     latency_s: float = 0.0  # seconds between leaving the bucket and arriving
     up: bool = True  # False: the edge drops every message (partition / cut link)
-    budget_bytes: int | None = None  # bytes per map message on this edge; unset: [transport] map_budget, else the rate's
+    budget_bytes: int | None = (
+        None  # bytes per map message on this edge; unset: [transport] map_budget, else the rate's
+    )
 
     def __post_init__(self) -> None:
         if self.budget_bytes is not None and not self.budget_bytes > 0:
@@ -89,8 +91,14 @@ class LinkStats:
 class Link:
     """One directed edge, deterministic given ``seed`` and the sequence of ``now`` values it is driven with."""
 
-    def __init__(self, policy: LinkPolicy | None = None, *, seed: int | np.random.Generator | None = 0,
-                 now: float = 0.0, burst_s: float = BURST_S):
+    def __init__(
+        self,
+        policy: LinkPolicy | None = None,
+        *,
+        seed: int | np.random.Generator | None = 0,
+        now: float = 0.0,
+        burst_s: float = BURST_S,
+    ):
         self.policy = policy or LinkPolicy()
         self.stats = LinkStats()
         self._rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
@@ -278,8 +286,9 @@ class LinkTable:
         return LinkTable(self.default, dict(self.overrides), self.version)
 
     @staticmethod
-    def from_edges(edges: Iterable[dict[str, Any]], *, default: LinkPolicy | None = None, version: int = 0,
-                   where: str = "edges") -> LinkTable:
+    def from_edges(
+        edges: Iterable[dict[str, Any]], *, default: LinkPolicy | None = None, version: int = 0, where: str = "edges"
+    ) -> LinkTable:
         """Inverse of :meth:`edges`; strict (errors name the entry). Fields absent from an entry take the
         default's value."""
         table = LinkTable(default=default or LinkPolicy(), version=version)
@@ -332,8 +341,17 @@ def _int(value: Any, where: str) -> int:
 
 # -- units -------------------------------------------------------------------------------------------------------
 _RATE_UNITS = {  # bytes per second per unit
-    "B/s": 1.0, "kB/s": 1e3, "KB/s": 1e3, "MB/s": 1e6, "GB/s": 1e9, "KiB/s": 1024.0, "MiB/s": 1024.0**2,
-    "bit/s": 1 / 8, "kbit/s": 1e3 / 8, "Mbit/s": 1e6 / 8, "Gbit/s": 1e9 / 8,
+    "B/s": 1.0,
+    "kB/s": 1e3,
+    "KB/s": 1e3,
+    "MB/s": 1e6,
+    "GB/s": 1e9,
+    "KiB/s": 1024.0,
+    "MiB/s": 1024.0**2,
+    "bit/s": 1 / 8,
+    "kbit/s": 1e3 / 8,
+    "Mbit/s": 1e6 / 8,
+    "Gbit/s": 1e9 / 8,
 }
 _DURATION_UNITS = {"us": 1e-6, "ms": 1e-3, "s": 1.0, "min": 60.0}
 _SIZE_UNITS = {"B": 1, "kB": 1000, "KB": 1000, "MB": 10**6, "GB": 10**9, "KiB": 1024, "MiB": 1024**2}

@@ -58,17 +58,31 @@ class IncomingStats:
 class Node:
     """The daemon's view of the network. Use from ONE thread (the agent's); Zenoh callbacks only enqueue."""
 
-    def __init__(self, cfg: TransportConfig, agent_id: int, codec: Codec, *, table: LinkTable | None = None,
-                 seed: int = 0, snapshot_provider: Provider | None = None, status_period_s: float = 1.0,
-                 streams: dict[str, Sink] | None = None, history: tuple[str, ...] = (),
-                 seal: TeamSeal | None = None, team: frozenset[int] | None = None, policy_frame: bytes | None = None):
+    def __init__(
+        self,
+        cfg: TransportConfig,
+        agent_id: int,
+        codec: Codec,
+        *,
+        table: LinkTable | None = None,
+        seed: int = 0,
+        snapshot_provider: Provider | None = None,
+        status_period_s: float = 1.0,
+        streams: dict[str, Sink] | None = None,
+        history: tuple[str, ...] = (),
+        seal: TeamSeal | None = None,
+        team: frozenset[int] | None = None,
+        policy_frame: bytes | None = None,
+    ):
         """``streams`` / ``history``: foreign keys for the bus (transport/stream.py); ``seal``: the team seal
         (default: ``cfg.team_seal()``); ``team``: the agent ids whose messages the bus lets in (None: any);
         ``policy_frame``: an operator table kept from before a restart (a checkpoint)."""
         keys.check_id(agent_id)
         if codec.cfg.team != cfg.team:
-            raise ConfigError(f"the codec's team {codec.cfg.team!r} differs from transport.team {cfg.team!r}; "
-                              "use one team name for both")
+            raise ConfigError(
+                f"the codec's team {codec.cfg.team!r} differs from transport.team {cfg.team!r}; "
+                "use one team name for both"
+            )
         if codec.agent_id != agent_id:
             raise ValueError(f"the codec signs as agent {codec.agent_id}, the node is agent {agent_id}")
         self.me = agent_id
@@ -93,9 +107,17 @@ class Node:
         if policy_frame is not None:
             self._on_table(policy_frame, keys.OPERATOR_ID)
         limits = (codec.cfg.max_message_bytes, codec.cfg.max_control_bytes)
-        self.bus = ZenohBus(cfg, agent_id, snapshot_provider=snapshot_provider, policy_provider=self._served_table,
-                            streams=streams, history=history, seal=cfg.team_seal() if seal is None else seal,
-                            limits=limits, senders=team)
+        self.bus = ZenohBus(
+            cfg,
+            agent_id,
+            snapshot_provider=snapshot_provider,
+            policy_provider=self._served_table,
+            streams=streams,
+            history=history,
+            seal=cfg.team_seal() if seal is None else seal,
+            limits=limits,
+            senders=team,
+        )
 
     # -- lifetime --------------------------------------------------------------------------------------------
     def __enter__(self) -> Node:
@@ -136,8 +158,15 @@ class Node:
             self._contact(peer, len(data))
         return data
 
-    def publish_status(self, round_no: int, frames: int = 0, *, losses: dict[str, float] | None = None,
-                       extra: dict[str, Any] | None = None, force: bool = False) -> bool:
+    def publish_status(
+        self,
+        round_no: int,
+        frames: int = 0,
+        *,
+        losses: dict[str, float] | None = None,
+        extra: dict[str, Any] | None = None,
+        force: bool = False,
+    ) -> bool:
         """Publish a status message (at most every ``status_period_s`` unless ``force``); True if sent."""
         now = time.monotonic()
         if not force and now - self._last_status < self._status_period_s:
@@ -223,8 +252,13 @@ class Node:
         return None if sender is None else sender.rate(time.monotonic())
 
     # -- stats -----------------------------------------------------------------------------------------------
-    def status_body(self, round_no: int, frames: int = 0, losses: dict[str, float] | None = None,
-                    extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    def status_body(
+        self,
+        round_no: int,
+        frames: int = 0,
+        losses: dict[str, float] | None = None,
+        extra: dict[str, Any] | None = None,
+    ) -> dict[str, Any]:
         """The body of a codec ``status`` message: the codec's fields plus ``edges_out`` / ``edges_in``.
 
         Every message that reached this agent and was not used shows in one of: ``rejections`` (per peer and
@@ -248,24 +282,33 @@ class Node:
             link, ack = self._links.get((peer, "map")), self._links.get((peer, "ack"))
             s = link.stats if link else None
             wire = self._senders[peer].to_dict(now) if peer in self._senders else {}
-            out_edges.append({
-                "dst": peer,
-                "policy": self.table.policy(self.me, peer).to_dict(),
-                **({k: v for k, v in s.to_dict().items() if k != "last_delivery_time"} if s else {}),
-                **wire,
-                "queued_bytes": (link.queued_bytes if link else 0) + wire.get("queued_bytes", 0),
-                "in_flight": link.in_flight if link else 0,
-                "last_sent_age_s": None if s is None or s.last_delivery_time is None
-                else max(0.0, now - s.last_delivery_time),
-                "acks_offered": ack.stats.offered if ack else 0,
-                "acks_dropped": ack.stats.dropped if ack else 0,
-            })
-        in_edges = [{
-            "src": peer, "received": st.maps, "acks_received": st.acks,
-            "bytes_received": st.bytes_received, "blocked": st.blocked,
-            "rejected": self.rejections.count(peer) + gate.count(peer),
-            "last_contact_age_s": None if st.last_contact is None else max(0.0, wall - st.last_contact),
-        } for peer, st in sorted(self._incoming.items())]
+            out_edges.append(
+                {
+                    "dst": peer,
+                    "policy": self.table.policy(self.me, peer).to_dict(),
+                    **({k: v for k, v in s.to_dict().items() if k != "last_delivery_time"} if s else {}),
+                    **wire,
+                    "queued_bytes": (link.queued_bytes if link else 0) + wire.get("queued_bytes", 0),
+                    "in_flight": link.in_flight if link else 0,
+                    "last_sent_age_s": None
+                    if s is None or s.last_delivery_time is None
+                    else max(0.0, now - s.last_delivery_time),
+                    "acks_offered": ack.stats.offered if ack else 0,
+                    "acks_dropped": ack.stats.dropped if ack else 0,
+                }
+            )
+        in_edges = [
+            {
+                "src": peer,
+                "received": st.maps,
+                "acks_received": st.acks,
+                "bytes_received": st.bytes_received,
+                "blocked": st.blocked,
+                "rejected": self.rejections.count(peer) + gate.count(peer),
+                "last_contact_age_s": None if st.last_contact is None else max(0.0, wall - st.last_contact),
+            }
+            for peer, st in sorted(self._incoming.items())
+        ]
         body = {
             "round": int(round_no),
             "frames": int(frames),
@@ -333,8 +376,9 @@ class Node:
         if receipt is not None:
             prev = receipts.get(item.sender)
             same = prev is not None and (prev.stream, prev.message) == (receipt.stream, receipt.message)
-            receipts[item.sender] = Receipt(receipt.stream, receipt.message, receipt.held,
-                                            receipt.gap or (same and prev.gap))
+            receipts[item.sender] = Receipt(
+                receipt.stream, receipt.message, receipt.held, receipt.gap or (same and prev.gap)
+            )
         return None if whole is None else Received("map", item.key, whole, item.time)
 
     def _on_receipt(self, item: Received) -> None:
@@ -399,8 +443,10 @@ def decode_table(codec: Codec, payload: bytes, via: int, default: LinkPolicy) ->
             raise
         env, operator = codec.decode_control(payload, sender=via, kind="link_table"), False
         if env.version != 0:
-            raise Rejected("bad_signature", f"agent {via} signed a link table of version {env.version}; only the "
-                                            "operator's key may") from None
+            raise Rejected(
+                "bad_signature",
+                f"agent {via} signed a link table of version {env.version}; only the operator's key may",
+            ) from None
     try:
         return LinkTable.from_edges(env.body["edges"], default=default, version=env.version), operator
     except (UdonError, ValueError, TypeError) as err:  # a signed table with an impossible policy (success > 1)

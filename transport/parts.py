@@ -59,8 +59,10 @@ class PartConfig:
         if not (math.isfinite(self.target_delay_s) and self.target_delay_s > 0):
             raise ValueError(f"target_delay_s must be > 0 seconds, got {self.target_delay_s}")
         if self.min_window_parts < 1 or self.max_window_bytes < self.min_window_parts * self.part_bytes:
-            raise ValueError("the window bounds must hold at least one part: min_window_parts >= 1 and "
-                             "max_window_bytes >= min_window_parts * part_bytes")
+            raise ValueError(
+                "the window bounds must hold at least one part: min_window_parts >= 1 and "
+                "max_window_bytes >= min_window_parts * part_bytes"
+            )
         if not 0 < self.min_rto_s <= self.initial_rto_s <= self.max_rto_s:
             raise ValueError("retransmission timeouts must satisfy 0 < min_rto_s <= initial_rto_s <= max_rto_s")
 
@@ -93,7 +95,7 @@ def decode_part(frame: bytes) -> Part:
     magic, version, _flags, stream, message, offset, total = PART.unpack_from(frame)
     if magic != b"UP" or version != VERSION:
         raise BadPart(f"not a version-{VERSION} part (magic {magic!r}, version {version})")
-    data = frame[PART.size:]
+    data = frame[PART.size :]
     if offset + len(data) > total:
         raise BadPart(f"part bytes {offset}..{offset + len(data)} lie beyond the message's {total} bytes")
     return Part(stream, message, offset, total, data)
@@ -183,8 +185,18 @@ class DelayWindow:
 class _Transfer:
     """The message being sent: how far it is sent and confirmed, and when each part left."""
 
-    __slots__ = ("message", "payload", "offered_at", "started_at", "sent", "acked", "high", "left", "progress_at",
-                 "back_at")
+    __slots__ = (
+        "message",
+        "payload",
+        "offered_at",
+        "started_at",
+        "sent",
+        "acked",
+        "high",
+        "left",
+        "progress_at",
+        "back_at",
+    )
 
     def __init__(self, message: int, payload: bytes, offered_at: float, now: float):
         self.message, self.payload, self.offered_at, self.started_at = message, payload, offered_at, now
@@ -295,14 +307,20 @@ class PartSender:
         """The edge's transfer figures for a status message."""
         st = self.stats
         return {
-            "queued_bytes": self.queued_bytes, "in_flight_bytes": self.in_flight_bytes,
-            "window_bytes": int(self.window.bytes), "rate_bytes_per_s": round(self.rate(now), 1),
-            "maps_delivered": st.delivered, "maps_superseded": st.superseded, "maps_dropped": st.dropped,
+            "queued_bytes": self.queued_bytes,
+            "in_flight_bytes": self.in_flight_bytes,
+            "window_bytes": int(self.window.bytes),
+            "rate_bytes_per_s": round(self.rate(now), 1),
+            "maps_delivered": st.delivered,
+            "maps_superseded": st.superseded,
+            "maps_dropped": st.dropped,
             "newest_map_age_s": None if st.newest_offered_at is None else round(now - st.newest_offered_at, 3),
             "delivery_s": None if st.delivery_s is None else round(st.delivery_s, 3),
             "wire_s_mean": round(st.wire_s / st.delivered, 3) if st.delivered else None,
             "rtt_s": None if self.window.srtt is None else round(self.window.srtt, 4),
-            "bytes_sent": st.bytes_sent, "retransmitted_bytes": st.retransmitted, "timeouts": st.timeouts,
+            "bytes_sent": st.bytes_sent,
+            "retransmitted_bytes": st.retransmitted,
+            "timeouts": st.timeouts,
         }
 
     # -- internals -------------------------------------------------------------------------------------------
@@ -322,8 +340,9 @@ class PartSender:
             if cur.sent > cur.acked and cur.sent - cur.acked + size > self.window.bytes:
                 break  # the window is full (one part may always be in flight)
             end = cur.sent + size
-            out.append(encode_part(Part(self.stream, cur.message, cur.sent, len(cur.payload),
-                                        cur.payload[cur.sent:end])))
+            out.append(
+                encode_part(Part(self.stream, cur.message, cur.sent, len(cur.payload), cur.payload[cur.sent : end]))
+            )
             retransmission = end <= cur.high
             if retransmission:
                 self.stats.retransmitted += size
@@ -398,7 +417,7 @@ class PartReceiver:
         held = len(asm.buf)
         if p.offset > held:
             return None, Receipt(p.stream, p.message, held, gap=True)
-        asm.buf += p.data[held - p.offset:]
+        asm.buf += p.data[held - p.offset :]
         return self._held(asm)
 
     def _begin(self, sender: int, p: Part) -> tuple[bytes | None, Receipt | None]:
@@ -423,7 +442,7 @@ class PartReceiver:
 
     def _bound(self) -> None:
         partial = [s for s, a in self._asm.items() if a.buf is not None]
-        for sender in partial[:max(0, len(partial) - self.max_partial)]:
+        for sender in partial[: max(0, len(partial) - self.max_partial)]:
             del self._asm[sender]
         while len(self._asm) > self.max_senders:
             self._asm.popitem(last=False)

@@ -17,8 +17,8 @@ from collections.abc import Callable, Iterable
 import zenoh
 import zenoh.ext
 
-from transport.bus import TransportError, open_session, quietly
 from transport.config import TransportConfig, short_zenoh_error
+from transport.session import TransportError, open_session, quietly
 from udon_common.errors import ConfigError
 
 WILDCARDS = ("*", "$*")
@@ -28,8 +28,10 @@ def check_concrete(key: str) -> str:
     """``key`` if a publisher can use it (no wildcard part, no empty part, no leading '/'), else ConfigError."""
     parts = key.split("/")
     if not key or any(not p for p in parts) or any(w in p for p in parts for w in WILDCARDS):
-        raise ConfigError(f"cannot publish on {key!r}: a key to publish on is a/b/c, without a leading '/', empty "
-                          "parts or wildcards (* and ** only select keys to subscribe to)")
+        raise ConfigError(
+            f"cannot publish on {key!r}: a key to publish on is a/b/c, without a leading '/', empty "
+            "parts or wildcards (* and ** only select keys to subscribe to)"
+        )
     return key
 
 
@@ -56,8 +58,14 @@ class StreamPublisher:
         try:
             self._publishers = {key: session.declare_publisher(key, **qos) for key in self.keys}
             cache = zenoh.ext.CacheConfig(max_samples=1)
-            self._publishers.update({key: zenoh.ext.declare_advanced_publisher(
-                session, key, cache=cache, publisher_detection=True, **qos) for key in self.cached})
+            self._publishers.update(
+                {
+                    key: zenoh.ext.declare_advanced_publisher(
+                        session, key, cache=cache, publisher_detection=True, **qos
+                    )
+                    for key in self.cached
+                }
+            )
         except BaseException:
             self.close()
             raise
@@ -87,7 +95,9 @@ class StreamPublisher:
         pub = self._publishers.get(key)
         return isinstance(pub, zenoh.Publisher) and pub.matching_status.matching
 
-    def wait_for_subscribers(self, keys: Iterable[str], timeout: float, stop: Callable[[], bool] = lambda: False) -> bool:
+    def wait_for_subscribers(
+        self, keys: Iterable[str], timeout: float, stop: Callable[[], bool] = lambda: False
+    ) -> bool:
         """Block until a subscriber to each of ``keys`` (not cached keys) is reachable (True), ``timeout`` seconds
         pass or ``stop()`` (False). Each key's route comes on its own: one matched key says nothing of the others."""
         pubs = [self._publishers[k] for k in keys]

@@ -71,7 +71,14 @@ class JitExtension:
     """One C++ source file built into a Python module the first time :meth:`load` is called."""
 
     def __init__(
-        self, prefix: str, source: Path, cflags: list[str], ldflags: list[str], *, what: str, hint: str,
+        self,
+        prefix: str,
+        source: Path,
+        cflags: list[str],
+        ldflags: list[str],
+        *,
+        what: str,
+        hint: str,
         compile_seconds: int,
     ) -> None:
         self.prefix, self.source = prefix, source  # module name prefix; the .cpp file
@@ -128,8 +135,10 @@ class JitExtension:
         except FileNotFoundError:
             return
         if age > STALE_LOCK_FACTOR * self.compile_seconds:
-            print(f"removing a stale build lock of the {self.what} ({age:.0f} s old, left by a killed build): {lock}",
-                  file=sys.stderr)
+            print(
+                f"removing a stale build lock of the {self.what} ({age:.0f} s old, left by a killed build): {lock}",
+                file=sys.stderr,
+            )
             lock.unlink(missing_ok=True)
 
     def _build(self) -> ModuleType:

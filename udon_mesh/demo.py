@@ -35,16 +35,8 @@ import torch
 
 from udon_mesh.agent.config import SILENT_METHODS, TeamConfig, load_team_config
 from udon_mesh.agent.team_file import write_team_file
-from udon_mesh.collect.collector import (
-    HISTORY_FILE,
-    Collector,
-    CollectResult,
-    TeamView,
-    idle_cores,
-    initial_map,
-    load_collect_section,
-    observer_transport,
-)
+from udon_mesh.collect.collector import Collector, CollectResult, TeamView, idle_cores, initial_map
+from udon_mesh.collect.job import HISTORY_FILE, load_collect_section, observer_transport
 from udon_mesh.collect.sources import AgentMap, CheckpointSource, LiveSource, NoAgentsError, StatusBook
 from udon_mesh.collect.viewer import MapViewer, ViewerConfig
 from udon_mesh.consensus.factory import METHODS
@@ -88,11 +80,31 @@ PROFILES = {
     # 3 agents x 1 torch thread, one new frame per round (10 steps of 2048 rays, 0.16 s each on a free core).
     # Measured on 2 cores shared with other jobs (load 12-15): 6-7 s per round, 35-39 of each agent's 50 frames
     # in 240 s, fused map 1.8 cm artifacts / 94 % completion, 5 min in all (start 11 s, scoring 46 s)
-    "default": Profile(n_frames=150, width=160, height=120, log2_table_size=16, rays_per_step=2048, primal_steps=10,
-                       mesh_voxel=0.04, n_samples=200_000, duration_s=240.0, checkpoint_every=25),
+    "default": Profile(
+        n_frames=150,
+        width=160,
+        height=120,
+        log2_table_size=16,
+        rays_per_step=2048,
+        primal_steps=10,
+        mesh_voxel=0.04,
+        n_samples=200_000,
+        duration_s=240.0,
+        checkpoint_every=25,
+    ),
     # seconds-long smoke runs (tests, CI): a tiny room and map
-    "quick": Profile(n_frames=30, width=64, height=48, log2_table_size=12, rays_per_step=256, primal_steps=3,
-                     mesh_voxel=0.1, n_samples=20_000, duration_s=20.0, checkpoint_every=10),
+    "quick": Profile(
+        n_frames=30,
+        width=64,
+        height=48,
+        log2_table_size=12,
+        rays_per_step=256,
+        primal_steps=3,
+        mesh_voxel=0.1,
+        n_samples=20_000,
+        duration_s=20.0,
+        checkpoint_every=10,
+    ),
 }
 
 
@@ -176,17 +188,23 @@ def team_sections(cfg: DemoConfig, team: str) -> dict:
         "checkpoint": {"dir": "checkpoints", "every_rounds": p.checkpoint_every},
         "daemon": {"threads": cfg.threads},
         "links": {"default": {"success": cfg.success_rate}},
-        "datasets": {DATASET: {"kind": "synthetic-room", "n_frames": p.n_frames, "width": p.width,
-                               "height": p.height}},
-        "collect": {"dataset": DATASET, "out": ".", "protocol": p.protocol, "mesh_voxel": p.mesh_voxel,
-                    "n_samples": p.n_samples},
+        "datasets": {DATASET: {"kind": "synthetic-room", "n_frames": p.n_frames, "width": p.width, "height": p.height}},
+        "collect": {
+            "dataset": DATASET,
+            "out": ".",
+            "protocol": p.protocol,
+            "mesh_voxel": p.mesh_voxel,
+            "n_samples": p.n_samples,
+        },
     }
 
 
 def write_run_files(cfg: DemoConfig, out: Path, team: str, listen: list[str]) -> Path:
     """agents.toml and team.key (a fresh random key, mode 0600) in ``out``; returns the agents.toml path."""
-    header = (f"Written by `udon demo` for run {team} ({dt.datetime.now():%Y-%m-%d %H:%M:%S}). To look at the run "
-              "again:\n  udon-collect --config THIS_FILE --from-checkpoints checkpoints")
+    header = (
+        f"Written by `udon demo` for run {team} ({dt.datetime.now():%Y-%m-%d %H:%M:%S}). To look at the run "
+        "again:\n  udon-collect --config THIS_FILE --from-checkpoints checkpoints"
+    )
     return Path(write_team_file(out, team_sections(cfg, team), listen=listen, header=header).file)
 
 
@@ -278,8 +296,16 @@ def _run_demo(cfg: DemoConfig, progress: ProgressLine | None, viewer: MapViewer 
     timings: dict[str, float] = {}
 
     def result(code: int, reason: str, collected: CollectResult | None = None) -> DemoResult:
-        res = DemoResult(code, reason, out, team_name, round(time.monotonic() - began, 1), book.progress(), collected,
-                         {k: round(v, 1) for k, v in timings.items()})
+        res = DemoResult(
+            code,
+            reason,
+            out,
+            team_name,
+            round(time.monotonic() - began, 1),
+            book.progress(),
+            collected,
+            {k: round(v, 1) for k, v in timings.items()},
+        )
         _write_summary(out, cfg, res, team.pids())
         return res
 
@@ -334,8 +360,16 @@ def _prepare_kernel(line: ProgressLine) -> None:
         line.say(f"udon demo: kernels built in {time.monotonic() - began:.0f} s")
 
 
-def _observe(cfg: DemoConfig, team_cfg: TeamConfig, dataset: RGBDDataset, team: Team, book: StatusBook,
-             line: ProgressLine, timings: dict[str, float], viewer: MapViewer | None) -> list[AgentMap]:
+def _observe(
+    cfg: DemoConfig,
+    team_cfg: TeamConfig,
+    dataset: RGBDDataset,
+    team: Team,
+    book: StatusBook,
+    line: ProgressLine,
+    timings: dict[str, float],
+    viewer: MapViewer | None,
+) -> list[AgentMap]:
     """Wait for the agents, show progress for the mapping time (and the maps in ``viewer`` every refresh_s),
     fetch their snapshots; AgentFailed on an exit.
 
@@ -345,23 +379,29 @@ def _observe(cfg: DemoConfig, team_cfg: TeamConfig, dataset: RGBDDataset, team: 
     transport = observer_transport(team_cfg)
     view = TeamView.from_team_config(team_cfg)
     with LiveSource(transport, view.codec, transport.team_key(), book=book) as live:
-        line.say(f"udon demo: team {team_cfg.name}, {n} agents ({cfg.method}, {100 * cfg.success_rate:g}% success), "
-                 f"logs in {team.logs}")
+        line.say(
+            f"udon demo: team {team_cfg.name}, {n} agents ({cfg.method}, {100 * cfg.success_rate:g}% success), "
+            f"logs in {team.logs}"
+        )
         start = time.monotonic()
         while live.agents() != set(range(n)):  # 1. every agent up (liveliness)
             team.check()
             if time.monotonic() - start > cfg.startup_timeout_s:
                 missing = sorted(set(range(n)) - live.agents())
-                raise AgentFailed(f"agent(s) {missing} did not come up within {cfg.startup_timeout_s:g} s; see "
-                                  f"{team.logs}")
+                raise AgentFailed(
+                    f"agent(s) {missing} did not come up within {cfg.startup_timeout_s:g} s; see {team.logs}"
+                )
             live.pump(0.5)
             line.show(f"demo starting {_clock(time.monotonic() - start)} | {len(live.agents())}/{n} agents up")
         timings["startup_s"] = time.monotonic() - start
         line.say(f"udon demo: all {n} agents up after {timings['startup_s']:.1f} s; mapping for {cfg.mapping_s:g} s")
         start = shown = time.monotonic()
         live.initial = initial_map(view, dataset)
-        collector = None if viewer is None else Collector(view, dataset, team.logs.parent / "live",
-                                                          _eval_config(team_cfg.file), report=False)
+        collector = (
+            None
+            if viewer is None
+            else Collector(view, dataset, team.logs.parent / "live", _eval_config(team_cfg.file), report=False)
+        )
         while (elapsed := time.monotonic() - start) < cfg.mapping_s:  # 2. map, showing progress
             team.check()
             live.pump(min(1.0, max(0.0, cfg.mapping_s - elapsed)))
@@ -382,8 +422,15 @@ def _observe(cfg: DemoConfig, team_cfg: TeamConfig, dataset: RGBDDataset, team: 
         return maps
 
 
-def _collect(cfg: DemoConfig, team_cfg: TeamConfig, config: Path, dataset: RGBDDataset, maps: list[AgentMap],
-             book: StatusBook, line: ProgressLine) -> CollectResult:
+def _collect(
+    cfg: DemoConfig,
+    team_cfg: TeamConfig,
+    config: Path,
+    dataset: RGBDDataset,
+    maps: list[AgentMap],
+    book: StatusBook,
+    line: ProgressLine,
+) -> CollectResult:
     """Score the fetched maps (an agent without a live snapshot is read from its final checkpoint)."""
     torch.set_num_threads(idle_cores())  # the agents are gone: use the cores nobody else uses
     have = {m.agent_id for m in maps}
@@ -400,28 +447,48 @@ def _collect(cfg: DemoConfig, team_cfg: TeamConfig, config: Path, dataset: RGBDD
         raise NoAgentsError("no agent served a snapshot or wrote a checkpoint; see the agents' logs")
     collector = Collector(TeamView.from_team_config(team_cfg), dataset, config.parent, _eval_config(config))
     line.say("udon demo: scoring the maps and writing the report")
-    title = (f"udon demo: {cfg.n_agents} agents, {cfg.method}, {100 * cfg.success_rate:g}% success, "
-             f"{cfg.mapping_s:g} s (team {team_cfg.name})")
-    return collector.write(maps, source="live", edges=book.edges(), losses=book.losses(), notes=notes, title=title,
-                           progress=lambda msg: line.say(f"udon demo: {msg}"))
+    title = (
+        f"udon demo: {cfg.n_agents} agents, {cfg.method}, {100 * cfg.success_rate:g}% success, "
+        f"{cfg.mapping_s:g} s (team {team_cfg.name})"
+    )
+    return collector.write(
+        maps,
+        source="live",
+        edges=book.edges(),
+        losses=book.losses(),
+        notes=notes,
+        title=title,
+        progress=lambda msg: line.say(f"udon demo: {msg}"),
+    )
 
 
 def _eval_config(config: Path) -> EvalConfig:
     """Meshing and scoring sizes of the run's [collect] table."""
     section = load_collect_section(config)
-    return EvalConfig(protocol=section.protocol or EvalConfig.protocol, mesh_voxel=section.mesh_voxel,
-                      n_samples=section.n_samples or EvalConfig.n_samples)
+    return EvalConfig(
+        protocol=section.protocol or EvalConfig.protocol,
+        mesh_voxel=section.mesh_voxel,
+        n_samples=section.n_samples or EvalConfig.n_samples,
+    )
 
 
 def _write_summary(out: Path, cfg: DemoConfig, res: DemoResult | None, pids: dict[int, int]) -> None:
     """``demo.json``: the run's config, process ids and (at the end) how it ended."""
-    summary = {"config": {**asdict(cfg), "out": str(cfg.out) if cfg.out else None}, "pid": os.getpid(),
-               "agents": {str(a): p for a, p in pids.items()}}
+    summary = {
+        "config": {**asdict(cfg), "out": str(cfg.out) if cfg.out else None},
+        "pid": os.getpid(),
+        "agents": {str(a): p for a, p in pids.items()},
+    }
     if res is not None:
-        summary.update(exit_code=res.exit_code, reason=res.reason, team=res.team, elapsed_s=res.elapsed_s,
-                       progress={str(a): {"round": r, "frames": f} for a, (r, f) in res.progress.items()},
-                       timings=res.timings,
-                       report=str(res.collected.report_path) if res.collected and res.collected.report_path else None)
+        summary.update(
+            exit_code=res.exit_code,
+            reason=res.reason,
+            team=res.team,
+            elapsed_s=res.elapsed_s,
+            progress={str(a): {"round": r, "frames": f} for a, (r, f) in res.progress.items()},
+            timings=res.timings,
+            report=str(res.collected.report_path) if res.collected and res.collected.report_path else None,
+        )
     tmp = out / ".demo.json.tmp"
     tmp.write_text(json.dumps(summary, indent=2) + "\n")
     os.replace(tmp, out / "demo.json")

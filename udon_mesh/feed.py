@@ -46,20 +46,31 @@ class FeedConfig:
             raise ValueError(f"wait_s must be >= 0 seconds, got {self.wait_s}")
 
 
-def feed_transport(team: TeamConfig, agent_id: int, listen: list[str] | None, connect: list[str] | None
-                   ) -> TransportConfig:
+def feed_transport(
+    team: TeamConfig, agent_id: int, listen: list[str] | None, connect: list[str] | None
+) -> TransportConfig:
     """The feed's endpoints: those given, else a connect to agent ``agent_id``'s listen endpoints in agents.toml."""
     if not listen and not connect:
         connect = list(team.entry(agent_id).listen or team.transport.listen)
         if not connect:
-            raise ConfigError(f"agent {agent_id} has no fixed listen endpoint in {team.file or 'agents.toml'} to "
-                              "connect to; pass --connect with the agent's --listen endpoint (or --listen with one "
-                              "the agent connects to)")
+            raise ConfigError(
+                f"agent {agent_id} has no fixed listen endpoint in {team.file or 'agents.toml'} to "
+                "connect to; pass --connect with the agent's --listen endpoint (or --listen with one "
+                "the agent connects to)"
+            )
     return team.transport.with_endpoints(listen=listen or None, connect=connect or None)
 
 
-def run(cfg: FeedConfig, team: TeamConfig, agent_id: int, dataset: str, transport: TransportConfig, *,
-        log: Callable[[str], None] = print, stop: threading.Event | None = None) -> dict[str, Any]:
+def run(
+    cfg: FeedConfig,
+    team: TeamConfig,
+    agent_id: int,
+    dataset: str,
+    transport: TransportConfig,
+    *,
+    log: Callable[[str], None] = print,
+    stop: threading.Event | None = None,
+) -> dict[str, Any]:
     """Publish agent ``agent_id``'s frames of ``dataset`` until they end (or for ever with ``loop``) or ``stop``;
     returns what was published."""
     stop = stop or threading.Event()
@@ -69,8 +80,10 @@ def run(cfg: FeedConfig, team: TeamConfig, agent_id: int, dataset: str, transpor
     namespace = team.namespace(agent_id)
     keys = team.live.keys(namespace)
     used = [keys[r] for r in ("tf" if team.live.poses == TF else "pose", "camera_info", "depth", "colour")]
-    log(f"udon-feed: agent {agent_id}'s {len(frames)} frames of {ds.name} at {cfg.fps:g} fps on {', '.join(used)} "
-        f"(listen {list(transport.listen) or ['tcp/127.0.0.1:0']}, connect {list(transport.connect)})")
+    log(
+        f"udon-feed: agent {agent_id}'s {len(frames)} frames of {ds.name} at {cfg.fps:g} fps on {', '.join(used)} "
+        f"(listen {list(transport.listen) or ['tcp/127.0.0.1:0']}, connect {list(transport.connect)})"
+    )
     sent, began = 0, time.monotonic()
     with StreamPublisher(transport, used) as pub:
         if cfg.wait_s > 0 and not pub.wait_for_subscribers(used, cfg.wait_s, stop.is_set):
@@ -91,14 +104,24 @@ def run(cfg: FeedConfig, team: TeamConfig, agent_id: int, dataset: str, transpor
             if now - last_log >= PROGRESS_EVERY_S:
                 log(f"udon-feed: {sent} frames published, {pub.bytes_out / 1e6:.1f} MB")
                 last_log = now
-        out = {"frames": sent, "seconds": round(time.monotonic() - began, 2), "bytes": pub.bytes_out,
-               "namespace": namespace}
+        out = {
+            "frames": sent,
+            "seconds": round(time.monotonic() - began, 2),
+            "bytes": pub.bytes_out,
+            "namespace": namespace,
+        }
     log(f"udon-feed: published {sent} frames in {out['seconds']:g} s ({out['bytes'] / 1e6:.1f} MB)")
     return out
 
 
-def run_until_signal(cfg: FeedConfig, team: TeamConfig, agent_id: int, dataset: str, transport: TransportConfig,
-                     log: Callable[[str], None] = print) -> dict[str, Any]:
+def run_until_signal(
+    cfg: FeedConfig,
+    team: TeamConfig,
+    agent_id: int,
+    dataset: str,
+    transport: TransportConfig,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
     """:func:`run`, stopped cleanly by SIGINT or SIGTERM."""
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}

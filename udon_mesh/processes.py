@@ -31,7 +31,6 @@ class AgentFailed(UdonError):
     """An agent process failed to start, crashed or exited before the demo stopped it."""
 
 
-
 def free_ports(n: int) -> list[int]:
     """``n`` distinct TCP ports on 127.0.0.1 that were free a moment ago (all held open until all are picked)."""
     socks = []
@@ -84,8 +83,9 @@ class Team:
     """A local team's agent processes: start, watch for early exits, stop (SIGTERM, grace, SIGKILL) every group;
     also start one agent again (the same command: it resumes from its checkpoint) or kill one."""
 
-    def __init__(self, config: Path, n_agents: int, logs: Path, threads: int, *, dataset: str,
-                 extra_args: tuple[str, ...] = ()):
+    def __init__(
+        self, config: Path, n_agents: int, logs: Path, threads: int, *, dataset: str, extra_args: tuple[str, ...] = ()
+    ):
         self.config, self.n_agents, self.logs, self.threads = config, n_agents, logs, threads
         self.dataset = dataset  # the [datasets.*] name every agent maps its share of
         self.extra_args = extra_args  # appended to every agent's command line (e.g. "--log-json")
@@ -105,15 +105,25 @@ class Team:
         env = dict(os.environ)
         package_root = str(Path(udon_mesh.__file__).resolve().parents[1])
         env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
-        env.update(PYTHONUNBUFFERED="1", OMP_NUM_THREADS=str(self.threads), MKL_NUM_THREADS=str(self.threads),
-                   COLUMNS="200")
+        env.update(
+            PYTHONUNBUFFERED="1", OMP_NUM_THREADS=str(self.threads), MKL_NUM_THREADS=str(self.threads), COLUMNS="200"
+        )
         log = self.logs / f"agent_{agent_id}.log"
         with open(log, "ab") as f:
-            proc = subprocess.Popen(self.command(agent_id), stdin=subprocess.DEVNULL, stdout=f,
-                                    stderr=subprocess.STDOUT, env=env, cwd=self.config.parent,
-                                    start_new_session=True, preexec_fn=_die_with_parent)
-        self.agents = sorted([a for a in self.agents if a.agent_id != agent_id] + [AgentProcess(agent_id, proc, log)],
-                             key=lambda a: a.agent_id)
+            proc = subprocess.Popen(
+                self.command(agent_id),
+                stdin=subprocess.DEVNULL,
+                stdout=f,
+                stderr=subprocess.STDOUT,
+                env=env,
+                cwd=self.config.parent,
+                start_new_session=True,
+                preexec_fn=_die_with_parent,
+            )
+        self.agents = sorted(
+            [a for a in self.agents if a.agent_id != agent_id] + [AgentProcess(agent_id, proc, log)],
+            key=lambda a: a.agent_id,
+        )
         return proc
 
     def process(self, agent_id: int) -> subprocess.Popen:
@@ -137,8 +147,9 @@ class Team:
             code = a.proc.poll()
             if code is not None:
                 how = f"was killed by {signal.Signals(-code).name}" if code < 0 else f"exited with status {code}"
-                raise AgentFailed(f"agent {a.agent_id} (pid {a.proc.pid}) {how}; the last lines of {a.log}:\n"
-                                  f"{a.log_tail()}")
+                raise AgentFailed(
+                    f"agent {a.agent_id} (pid {a.proc.pid}) {how}; the last lines of {a.log}:\n{a.log_tail()}"
+                )
 
     def stop(self, grace_s: float) -> dict[int, int]:
         """SIGTERM every process group, SIGKILL what is left after ``grace_s``; returns agent -> exit status.

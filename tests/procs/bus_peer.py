@@ -16,8 +16,9 @@ import time
 import numpy as np
 from harness import peer_args, stdin_closed_flag
 
-from transport.bus import ZenohBus, finish_process
+from transport.bus import ZenohBus
 from transport.config import TransportConfig
+from transport.session import finish_process
 
 
 def payload(agent: int, size: int) -> bytes:

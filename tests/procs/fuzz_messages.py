@@ -17,11 +17,11 @@ from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
 
-import msgpack
 import numpy as np
 import torch
-from wire_doc import TAG, VALUE_BYTES, resign, rle, sections, sign, zstd
+from wire_doc import resign, sign
 
+from procs.fuzz_mutations import AGENT, OPERATOR, Mutations
 from transport import keys
 from transport.codec import Codec, MapReceiver, MapSender, Rejected
 from transport.messages import MapMessage
@@ -30,13 +30,9 @@ from udon_mesh.agent.config import TeamConfig
 from udon_mesh.exchange import PeerProtocol
 from udon_mesh.exchange.bounds import Bounds
 
-AGENT = 0  # the agent under fuzz
-OPERATOR = keys.OPERATOR_ID  # link tables are signed (and their rejections booked) as udon-link
 SENDERS = {"map": tuple(range(1, 33)), "ack": tuple(range(1, 9)), "ctl": (OPERATOR,)}
 PER_BATCH = {"map": 32, "ack": 18, "ctl": 6}  # <= one map per key sender; 32 = ZenohBus map queue
 OVERSIZE_EVERY = 250  # every 250th message is 4 MiB + 1..1024 bytes
-WRONG_KEY = b"not-the-team-key-0123456789abcdef"
-JUNK = (None, -1, 0, 2**62, 2**64 - 1, "x", b"\0" * 16, [1], {"a": 1}, 1.5, True, float("nan"), float("inf"), "map")
 SENDABLE_NOT = ("accepted", "adopted")  # outcomes that would change the agent's state
 
 
@@ -125,7 +121,7 @@ class Shadow:
 
 
 # -- bad messages ---------------------------------------------------------------------------------------------------
-class Forger:
+class Forger(Mutations):
     """Bad messages for agent 0, each made from a real valid message of its channel (see the module docstring)."""
 
     def __init__(self, team: TeamConfig, key: bytes, initial: MapMessage, seed: int):
@@ -142,13 +138,43 @@ class Forger:
         self._peer = 1  # the key's sender of the message being made
         self.probes = 0  # probes made
         self.filtered: Counter[str] = Counter()  # "channel:label->outcome" made but not sent
-        generic = ("truncate_short", "truncate", "bitflip", "extend", "wrong_key", "garbage", "forged_sender",
-                   "schema", "team", "kind", "envelope", "junk", "wrong_kind")
-        body = {"map": ("body_keys", "body_types", "shape", "initial", "dtype", "lattice_step", "nnz_bomb",
-                        "nnz_over", "zstd_truncate", "zstd_flip", "zstd_bomb", "zstd_length", "non_finite",
-                        "index_range", "index_order", "lattice_code"),
-                "ack": ("control_body", "replay", "stale"),
-                "ctl": ("table_body", "table_edge", "table_signer")}
+        generic = (
+            "truncate_short",
+            "truncate",
+            "bitflip",
+            "extend",
+            "wrong_key",
+            "garbage",
+            "forged_sender",
+            "schema",
+            "team",
+            "kind",
+            "envelope",
+            "junk",
+            "wrong_kind",
+        )
+        body = {
+            "map": (
+                "body_keys",
+                "body_types",
+                "shape",
+                "initial",
+                "dtype",
+                "lattice_step",
+                "nnz_bomb",
+                "nnz_over",
+                "zstd_truncate",
+                "zstd_flip",
+                "zstd_bomb",
+                "zstd_length",
+                "non_finite",
+                "index_range",
+                "index_order",
+                "lattice_code",
+            ),
+            "ack": ("control_body", "replay", "stale"),
+            "ctl": ("table_body", "table_edge", "table_signer"),
+        }
         self.labels = {ch: generic + extra for ch, extra in body.items()}
 
     def _resign(self, data: bytes, mutate, key: bytes, signer: int | None = None) -> bytes:
@@ -187,8 +213,13 @@ class Forger:
 
     def held(self) -> dict:
         """An ack body for the agent's map (its sender's epoch is new to it: the ack only resets a shadow)."""
-        return {"target": AGENT, "epoch": int(self.rng.integers(0, 2**62)), "life": int(self.rng.integers(1, 2**62)),
-                "version": 3, "held": [1, 2, 3]}
+        return {
+            "target": AGENT,
+            "epoch": int(self.rng.integers(0, 2**62)),
+            "life": int(self.rng.integers(1, 2**62)),
+            "version": 3,
+            "held": [1, 2, 3],
+        }
 
     def make_primers(self) -> list[Msg]:
         """One accepted control message per control channel and sender, so that their replays exist. A link
@@ -228,10 +259,14 @@ class Forger:
         self.probes += 1
         if what in ("ctl_replay", "ctl_stale"):
             primer = self.primers[("ctl", OPERATOR)]
-            data = primer if what == "ctl_replay" else self._resign(primer, lambda e: e.update(
-                seq=e["seq"] - int(self.rng.integers(1, 10**6))), self.key)
-            return Msg("ctl", self.key_of("ctl", OPERATOR), OPERATOR, data, what,
-                       self.shadow.outcome("ctl", OPERATOR, data))
+            data = (
+                primer
+                if what == "ctl_replay"
+                else self._resign(primer, lambda e: e.update(seq=e["seq"] - int(self.rng.integers(1, 10**6))), self.key)
+            )
+            return Msg(
+                "ctl", self.key_of("ctl", OPERATOR), OPERATOR, data, what, self.shadow.outcome("ctl", OPERATOR, data)
+            )
         data = self.valid("map", 1)[: int(self.rng.integers(1, 200))]
         bad_id, kind = self.pick(("x", "01", "-1", str(OPERATOR), str(10**9))), self.pick(("map", "ack"))  # ids
         return Msg("badkey", f"udon/{self.team}/{kind}/{AGENT}/{bad_id}", -1, data, what, "malformed")  # keys refuses
@@ -248,217 +283,3 @@ class Forger:
                 batch.append(self.probe())
             made, b = made + len(batch), b + 1
             yield batch
-
-    # -- mutations: (a valid message of the channel, channel, peer) -> bad bytes ------------------------------------
-    def _m_truncate_short(self, src, ch, peer):
-        return src[: int(self.rng.integers(0, TAG + 1))]
-
-    def _m_truncate(self, src, ch, peer):
-        return src[: int(self.rng.integers(TAG + 1, len(src)))]
-
-    def _m_bitflip(self, src, ch, peer):
-        out = bytearray(src)
-        for i in self.rng.choice(len(out), int(self.rng.integers(1, 9)), replace=False):
-            out[i] ^= 1 << int(self.rng.integers(8))
-        return bytes(out)
-
-    def _m_extend(self, src, ch, peer):
-        return src + self.rng.bytes(int(self.rng.integers(1, 65)))
-
-    def _m_oversize(self, src, ch, peer):  # one byte to 1 KiB past max_message_bytes
-        return src + bytes(self.cfg.max_message_bytes - len(src) + int(self.rng.integers(1, 1025)))
-
-    def _m_wrong_key(self, src, ch, peer):
-        return self._resign(src, lambda e: None, WRONG_KEY, peer)
-
-    def _m_garbage(self, src, ch, peer):
-        return self.rng.bytes(int(self.rng.integers(1, 4096)))
-
-    def _m_forged_sender(self, src, ch, peer):  # the key names one sender, the envelope another
-        other = self.pick([a for a in (AGENT, 1, 2, 5, 99, OPERATOR) if a != peer])
-        return self._resign(src, lambda e: e.update(sender=other), self.key, peer)  # signed by the key's sender
-
-    def _m_schema(self, src, ch, peer):
-        schema = self.pick((0, 1, 2, 99, 2**40, "3", None, -1, 3.0))
-        return self._resign(src, lambda e: e.update(schema=schema), self.key, peer)
-
-    def _m_team(self, src, ch, peer):
-        team = self.pick(("rivals", "", self.team.upper(), 7, None))
-        return self._resign(src, lambda e: e.update(team=team), self.key, peer)
-
-    def _m_kind(self, src, ch, peer):
-        kind = self.pick(("bogus", "MAP", "", "ack ", "k" * 300))
-        return self._resign(src, lambda e: e.update(kind=kind), self.key, peer)
-
-    def _m_envelope(self, src, ch, peer):
-        env = msgpack.unpackb(src[:-TAG], raw=False)
-        choice = int(self.rng.integers(9))
-        if choice == 0:
-            env.pop(self.pick(sorted(env)))
-        elif choice == 1:
-            env["extra"] = 1
-        elif choice == 2:
-            env[self.pick(("ts", "seq", "version", "sender"))] = self.pick((-1, 2**63, 2**64 - 1, "1", 1.0, [1]))
-        elif choice == 3:
-            env["body"] = self.pick(([1, 2], "body", None, b"\0"))
-        elif choice == 4:
-            return self._sign(b"\xc1" + src[1:-TAG], self.key, peer)  # 0xc1: a byte msgpack never uses
-        elif choice == 5:
-            return self._sign(msgpack.packb(list(env.values()), use_bin_type=True), self.key, peer)  # not a map
-        elif choice == 6:
-            return self._sign(src[:-TAG] + b"\x00", self.key, peer)  # trailing data
-        elif choice == 7:
-            return self._sign(b"\x91" * 5000 + b"\xc0", self.key, peer)  # 5000 nested arrays
-        else:
-            return self._sign(b"\xdf\xff\xff\xff\xff", self.key, peer)  # a map header claiming 2^32 - 1 entries
-        return self._sign(msgpack.packb(env, use_bin_type=True), self.key, peer)
-
-    def _m_junk(self, src, ch, peer):  # as tests/test_codec.py's fuzz loop: one field of envelope or body := junk
-        def mutate(env):
-            where = env["body"] if self.rng.random() < 0.6 and env["body"] else env
-            where[self.pick(sorted(where))] = self.pick(JUNK)
-
-        return self._resign(src, mutate, self.key, peer)
-
-    def _m_wrong_kind(self, src, ch, peer):  # a real message of a kind this key does not carry, from the peer
-        signer = self.codec(peer)
-        if ch == "map":
-            return self.pick((lambda: signer.encode_control("ack", self.held(), version=3, to=AGENT),
-                              lambda: signer.encode_control("status", {"round": 3, "frames": 1}),
-                              lambda: signer.encode_control("link_query", {"src": 1})))()
-        if ch == "ctl":
-            return self.pick((lambda: self._resign(self._maps[0], lambda e: e.update(sender=OPERATOR), self.key),
-                              lambda: signer.encode_control("link_ctl", {"src": 1, "dst": None, "up": False}),
-                              lambda: signer.encode_control("status", {"round": 3})))()
-        return self.pick((lambda: self._resign(self._maps[0], lambda e: e.update(sender=peer), self.key),
-                          lambda: signer.encode_control("status", {"round": 3}),
-                          lambda: signer.encode_control("link_table", {"edges": []})))()
-
-    # map payloads (docs/wire-format.md, "Map payload"); the agent holds no replica of the key senders' maps
-    def _body(self, src, mutate):
-        return self._resign(src, lambda e: mutate(e["body"], e), self.key, self._peer)
-
-    def _m_body_keys(self, src, ch, peer):
-        return self._body(src, lambda b, e: b.pop(self.pick(sorted(b))) if self.rng.random() < 0.5
-                          else b.update(extra=self.pick(JUNK)))
-
-    def _m_body_types(self, src, ch, peer):
-        field, value = self.pick((("epoch", -1), ("epoch", 2**63), ("nnz", True), ("zstd", "x"), ("init", [1] * 16),
-                                  ("nnz", 1.5), ("nnz", -5), ("epoch", None), ("init", "x" * 16)))
-        return self._body(src, lambda b, e: b.update({field: value}))
-
-    def _m_shape(self, src, ch, peer):
-        p, f = self.shape
-        shape = self.pick(([p, f + 1], [f, p], [p], "x", [p, f, 1], [-p, f], [p * 2, f], None, [float(p), f]))
-        return self._body(src, lambda b, e: b.update(shape=shape))
-
-    def _m_initial(self, src, ch, peer):
-        return self._body(src, lambda b, e: b.update(init=self.rng.bytes(self.pick((16, 15, 0)))))
-
-    def _m_dtype(self, src, ch, peer):  # an unknown coding of one section (without that section's lattice step)
-        if self.rng.random() < 0.5:
-            return self._body(src, lambda b, e: (b.pop("step", None),
-                                                 b.update(values=self.pick(("f64", "i8", "F32", 7, None)))))
-        return self._body(src, lambda b, e: (b.pop("counter_step", None),
-                                             b.update(counters=self.pick(("i64", "", None, "I32Z", "i32zd")))))
-
-    def _m_lattice_step(self, src, ch, peer):
-        step = self.pick((2.0, 0.0, -0.5, float("nan"), float("inf"), 1e-30, 0.1, "0.2"))
-        return self._body(src, lambda b, e: b.update(values="lat", step=step))
-
-    def _m_nnz_bomb(self, src, ch, peer):
-        return self._body(src, lambda b, e: b.update(nnz=self.pick((10**9, 2**62, self.n * 1000))))
-
-    def _m_nnz_over(self, src, ch, peer):
-        return self._body(src, lambda b, e: b.update(nnz=self.n + int(self.rng.integers(1, 1000))))
-
-    def _m_zstd_truncate(self, src, ch, peer):
-        return self._body(src, lambda b, e: b.update(zstd=b["zstd"][: int(self.rng.integers(0, len(b["zstd"])))]))
-
-    def _m_zstd_flip(self, src, ch, peer):
-        def mutate(b, e):
-            z = bytearray(b["zstd"])
-            z[int(self.rng.integers(len(z)))] ^= 1 << int(self.rng.integers(8))
-            b["zstd"] = bytes(z)
-        return self._body(src, mutate)
-
-    def _m_zstd_bomb(self, src, ch, peer):  # 1 GiB of zeros in ~32 kB; the header states 1 GiB, nothing, or the truth
-        def mutate(b, e):
-            b["zstd"] = rle(2**30, self.pick((2**30, None, b["nnz"] * (8 + VALUE_BYTES[b["values"]]))))
-        return self._body(src, mutate)
-
-    def _m_zstd_length(self, src, ch, peer):  # a sound frame of the wrong length
-        def mutate(b, e):
-            size = b["nnz"] * (8 + VALUE_BYTES[b["values"]]) + int(self.pick((-12, -1, 1, 12, 4096)))
-            b["zstd"] = zstd(bytes(max(0, size)))
-        return self._body(src, mutate)
-
-    def forge(self, src, idx, values, counters, coding="f32", step=0.25) -> bytes:
-        """``src`` with its payload replaced by entries ``idx`` [K] (gaps may be 0), their values (``coding``) and
-        counter codes, as the doc's sections in one zstd frame (a ``step`` with lattice values, else none)."""
-        raw = sections(idx, values, counters, self.shape[1], coding)
-
-        def mutate(b, e):
-            b.update(nnz=len(idx), values=coding, zstd=zstd(raw))
-            b.pop("step", None)
-            b.update({"step": step} if coding == "lat" else {})
-        return self._body(src, mutate)
-
-    def _some_idx(self, k: int) -> np.ndarray:
-        return np.sort(self.rng.choice(self.n, k, replace=False))
-
-    def _m_non_finite(self, src, ch, peer):
-        k = int(self.rng.integers(1, 64))
-        values = self.rng.normal(0, 1e-2, k)
-        values[int(self.rng.integers(k))] = self.pick((np.nan, np.inf, -np.inf))
-        return self.forge(src, self._some_idx(k), values, np.ones(k, np.int32), self.pick(("f32", "f16d")))
-
-    def _m_index_range(self, src, ch, peer):
-        k = int(self.rng.integers(1, 64))
-        idx = self._some_idx(k)
-        idx[-1] = self.n + int(self.rng.integers(0, 2**20))
-        return self.forge(src, idx, np.zeros(k), np.ones(k, np.int32))
-
-    def _m_index_order(self, src, ch, peer):  # an index listed twice: a gap of 0
-        k = int(self.rng.integers(2, 64))
-        idx = self._some_idx(k)
-        j = int(self.rng.integers(1, k))
-        idx[j] = idx[j - 1]
-        return self.forge(src, idx, np.zeros(k), np.ones(k, np.int32))
-
-    def _m_lattice_code(self, src, ch, peer):  # lattice codes beyond +-2^21 steps
-        k = int(self.rng.integers(1, 64))
-        codes = np.full(k, 2**21 + int(self.rng.integers(1, 2**20)), np.int64) * self.pick((1, -1))
-        return self.forge(src, self._some_idx(k), codes, np.ones(k, np.int32), "lat")
-
-    # control bodies (ack, link_table)
-    def _m_control_body(self, src, ch, peer):
-        def mutate(b, e):
-            field = self.pick(sorted(b) + ["extra"])
-            if self.rng.random() < 0.3:
-                b.pop(field, None)
-            else:
-                b[field] = self.pick((-1, 10**9, "0", None, float("nan"), float("inf"), 1.5, list(range(66)),
-                                      ["a"], [-1], {"a": [[[[[1]]]]]}))
-        return self._body(src, mutate)
-
-    def _m_replay(self, src, ch, peer):
-        return self.primers[(ch, peer)]
-
-    def _m_stale(self, src, ch, peer):
-        return self._resign(self.primers[(ch, peer)], lambda e: e.update(seq=e["seq"] - int(self.rng.integers(1, 10**6))),
-                      self.key, peer)
-
-    def _m_table_body(self, src, ch, peer):
-        edges = self.pick(("x", [1], None, [{"src": 1}], [{"src": 1, "dst": 0, "extra": 1}] * 2,
-                           [{"src": 1, "dst": 0}] * 4097))
-        return self._body(src, lambda b, e: b.update(edges=edges))
-
-    def _m_table_edge(self, src, ch, peer):  # one edge field out of range (the schema), or an edge LinkTable refuses
-        field, value = self.pick((("success", 2.0), ("success", float("nan")), ("latency_s", -1.0),
-                                  ("latency_s", 1e9), ("rate_bytes_per_s", -5.0), ("rate_bytes_per_s", 0.0),
-                                  ("up", "yes"), ("src", -1), ("dst", 1), ("dst", None), ("src", 10**9)))
-        return self._body(src, lambda b, e: b["edges"][0].update({field: value}))
-
-    def _m_table_signer(self, src, ch, peer):  # a link table signed by an agent, not by udon-link
-        return self.codec(self.pick((AGENT, 1, 2))).encode_control("link_table", {"edges": []}, version=9)

@@ -52,8 +52,14 @@ class Children:
     def start(self, name: str, script: str, *args: str, prefix: tuple[str, ...] = ()) -> subprocess.Popen:
         """Run ``script`` (a file of tests/procs) with ``args``, after ``prefix`` (e.g. ``ip netns exec NS``)."""
         log = open(self.logdir / f"{name}.log", "ab")
-        proc = subprocess.Popen([*prefix, sys.executable, str(PROCS / script), *args], stdin=subprocess.PIPE, stdout=log,
-                                stderr=subprocess.STDOUT, env=self.env, cwd=REPO)
+        proc = subprocess.Popen(
+            [*prefix, sys.executable, str(PROCS / script), *args],
+            stdin=subprocess.PIPE,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=self.env,
+            cwd=REPO,
+        )
         log.close()
         self.procs[name] = proc
         return proc
@@ -71,7 +77,9 @@ class Children:
         return _end(proc)
 
     def logs(self) -> str:
-        return "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-3000:]}" for p in sorted(self.logdir.glob("*.log")))
+        return "\n".join(
+            f"--- {p.name}\n{p.read_text(errors='replace')[-3000:]}" for p in sorted(self.logdir.glob("*.log"))
+        )
 
     def close(self) -> None:
         for name in list(self.procs):

@@ -17,10 +17,10 @@ from pathlib import Path
 
 from harness import dummy_map, peer_args, stdin_closed_flag
 
-from transport.bus import enable_zenoh_log, finish_process
 from transport.codec import Codec, CodecConfig
 from transport.config import TransportConfig
 from transport.node import Node
+from transport.session import enable_zenoh_log, finish_process
 
 
 def main() -> None:
@@ -30,8 +30,12 @@ def main() -> None:
     ap.add_argument("--send-rounds", type=int, default=None, help="send each peer N maps only (its first N rounds)")
     ap.add_argument("--hash", action="store_true", help="report the SHA-256 of the last map of each sender")
     ap.add_argument("--no-gossip", action="store_true", help="connect only to the --connect endpoints")
-    ap.add_argument("--status-file", type=Path, help="also write each status body here (JSON), for a test that "
-                    "cannot reach the node's network (another network namespace)")
+    ap.add_argument(
+        "--status-file",
+        type=Path,
+        help="also write each status body here (JSON), for a test that "
+        "cannot reach the node's network (another network namespace)",
+    )
     args = ap.parse_args()
     enable_zenoh_log()  # a transport Zenoh closes shows in the log
     done = stdin_closed_flag()

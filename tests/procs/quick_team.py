@@ -38,7 +38,18 @@ def train_checkpoints(config: Path, steps_per_frame: int = 3) -> None:
             mapper.add_frame(ds[f])
             for _ in range(steps_per_frame):
                 mapper.primal_step()
-        save_checkpoint(checkpoint_path(team.checkpoint_dir(), i), {
-            "agent_id": i, "team": team.name, "method": team.team.method, "dataset": DATASET, "round": len(frames),
-            "frames_mapped": len(frames), "written_at": time.time(), "theta": mapper.theta.detach().clone(),
-            "counters": mapper.counters.clone(), "config": team.describe(i)})
+        save_checkpoint(
+            checkpoint_path(team.checkpoint_dir(), i),
+            {
+                "agent_id": i,
+                "team": team.name,
+                "method": team.team.method,
+                "dataset": DATASET,
+                "round": len(frames),
+                "frames_mapped": len(frames),
+                "written_at": time.time(),
+                "theta": mapper.theta.detach().clone(),
+                "counters": mapper.counters.clone(),
+                "config": team.describe(i),
+            },
+        )

@@ -111,8 +111,13 @@ def _map_of(check_value: Callable[[Any], str | None]) -> Callable[[Any], str | N
 
 _AGENT = _int(0, MAX_AGENT_ID)
 _COUNT = _int(0, 2**63 - 1)
-_ACK_SCHEMA = {"target": (_AGENT, True), "epoch": (_COUNT, True), "life": (_COUNT, True), "version": (_COUNT, True),
-               "held": (_versions, True)}
+_ACK_SCHEMA = {
+    "target": (_AGENT, True),
+    "epoch": (_COUNT, True),
+    "life": (_COUNT, True),
+    "version": (_COUNT, True),
+    "held": (_versions, True),
+}
 _LINK_SCHEMA = {
     "src": (_AGENT, True),  # edge src -> dst (agent IDs)
     "dst": (lambda v: None if v is None else _AGENT(v), True),  # None: every edge to and from src
@@ -196,9 +201,18 @@ class _Bounded:
 def _unpack(packed: memoryview, cfg: CodecConfig) -> Any:
     hooks = _Bounded()
     return msgpack.unpackb(
-        packed, raw=False, strict_map_key=True, use_list=True, list_hook=hooks.on_list,
-        object_pairs_hook=hooks.on_map, max_bin_len=cfg.max_message_bytes, max_str_len=1 << 16,
-        max_array_len=1 << 16, max_map_len=1 << 12, max_ext_len=0)
+        packed,
+        raw=False,
+        strict_map_key=True,
+        use_list=True,
+        list_hook=hooks.on_list,
+        object_pairs_hook=hooks.on_map,
+        max_bin_len=cfg.max_message_bytes,
+        max_str_len=1 << 16,
+        max_array_len=1 << 16,
+        max_map_len=1 << 12,
+        max_ext_len=0,
+    )
 
 
 def signed_digest(packed: bytes | memoryview) -> bytes:
@@ -214,8 +228,15 @@ class Codec:
     sequence number so replays are refused. Not thread-safe: use it from one thread.
     """
 
-    def __init__(self, cfg: CodecConfig, key: bytes | None, agent_id: int, *, keyring: Keyring | None = None,
-                 clock: Callable[[], float] = time.time):
+    def __init__(
+        self,
+        cfg: CodecConfig,
+        key: bytes | None,
+        agent_id: int,
+        *,
+        keyring: Keyring | None = None,
+        clock: Callable[[], float] = time.time,
+    ):
         if _AGENT(agent_id):
             raise ValueError(f"agent_id must be in [0, {MAX_AGENT_ID}], got {agent_id!r}")
         if keyring is None:
@@ -284,8 +305,11 @@ class Codec:
         if sender == self.agent_id and sender != OPERATOR_ID:  # the operator reads its own tables back
             raise Rejected("self_sender", f"a message on a key naming agent {sender}, which is this agent")
         if not self.keyring.knows(sender):
-            raise Rejected("unknown_signer", f"agent {sender} has no key in the roster"
-                           + ("" if self.keyring.roster is None else f" (version {self.keyring.roster.version})"))
+            raise Rejected(
+                "unknown_signer",
+                f"agent {sender} has no key in the roster"
+                + ("" if self.keyring.roster is None else f" (version {self.keyring.roster.version})"),
+            )
         packed, signature = view[:-SIGNATURE_BYTES], view[-SIGNATURE_BYTES:]
         if not self.keyring.verify(sender, bytes(signature), signed_digest(packed)):
             raise Rejected("bad_signature", f"{view.nbytes}-byte message is not signed by agent {sender}'s key")
@@ -331,8 +355,9 @@ class Codec:
             if kind not in UNORDERED:
                 last = self._seen.get((sender, kind), -1)
                 if env["seq"] <= last:
-                    raise Rejected("replay" if env["seq"] == last else "stale",
-                                   f"{kind} seq {env['seq']} <= accepted seq {last}")
+                    raise Rejected(
+                        "replay" if env["seq"] == last else "stale", f"{kind} seq {env['seq']} <= accepted seq {last}"
+                    )
                 self._seen[(sender, kind)] = env["seq"]
         return Envelope(kind, sender, env["version"], env["seq"], env["ts"], env["body"], view.nbytes, to)
 

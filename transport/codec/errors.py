@@ -77,9 +77,7 @@ class RejectionLog:
     def count(self, peer: int | None = None, reason: str | None = None) -> int:
         """How many rejections were counted, optionally only for one peer and/or one reason."""
         return sum(
-            n
-            for (p, r), n in self._counts.items()
-            if (peer is None or p == peer) and (reason is None or r == reason)
+            n for (p, r), n in self._counts.items() if (peer is None or p == peer) and (reason is None or r == reason)
         )
 
     def as_dict(self) -> dict[str, dict[str, int]]:

@@ -54,8 +54,10 @@ def check_private_mode(path: Path, what: str) -> None:
     """ConfigError when group or others have any access to ``path`` (a key must be 0600, like an ssh key)."""
     mode = stat.S_IMODE(path.stat().st_mode)
     if mode & 0o077:
-        raise ConfigError(f"{what} {str(path)!r} is open to group or others (mode {mode:04o}); a key file must be "
-                          f"private: run `chmod 600 {path}`")
+        raise ConfigError(
+            f"{what} {str(path)!r} is open to group or others (mode {mode:04o}); a key file must be "
+            f"private: run `chmod 600 {path}`"
+        )
 
 
 def write_private(path: Path, data: bytes) -> None:
@@ -84,8 +86,9 @@ def new_private_key() -> Ed25519PrivateKey:
 
 
 def private_pem(key: Ed25519PrivateKey) -> bytes:
-    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                             serialization.NoEncryption())
+    return key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
 
 
 def load_private_key(path: Path, what: str = "private key file") -> Ed25519PrivateKey:
@@ -125,8 +128,13 @@ class Roster:
 
     def signed_bytes(self) -> bytes:
         """What the operator signs: ROSTER_DOMAIN then compact JSON with sorted keys (docs/keys.md)."""
-        doc = {"team": self.team, "version": self.version, "operator": self.operator.hex(),
-               "agents": {str(a): k.hex() for a, k in sorted(self.agents.items())}, "revoked": sorted(self.revoked)}
+        doc = {
+            "team": self.team,
+            "version": self.version,
+            "operator": self.operator.hex(),
+            "agents": {str(a): k.hex() for a, k in sorted(self.agents.items())},
+            "revoked": sorted(self.revoked),
+        }
         return ROSTER_DOMAIN + json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()
 
     def signed(self, operator_key: Ed25519PrivateKey) -> Roster:
@@ -139,16 +147,25 @@ class Roster:
         try:
             Ed25519PublicKey.from_public_bytes(self.operator).verify(self.signature, self.signed_bytes())
         except (InvalidSignature, ValueError):
-            raise ConfigError(f"{where}: the operator's signature does not match the roster (edited by hand, or "
-                              "damaged); write it again with `udon keys`") from None
+            raise ConfigError(
+                f"{where}: the operator's signature does not match the roster (edited by hand, or "
+                "damaged); write it again with `udon keys`"
+            ) from None
         return self
 
     def to_toml(self) -> str:
-        doc = {"team": self.team, "version": self.version, "operator": self.operator.hex(),
-               "revoked": sorted(self.revoked), "signature": self.signature.hex(),
-               "agents": {str(a): k.hex() for a, k in sorted(self.agents.items())}}
-        return (f"# The public keys of team {self.team!r}, signed by its operator (written by `udon keys`).\n"
-                "# Every robot and udon-link needs this file; it holds no secret.\n" + tomli_w.dumps(doc))
+        doc = {
+            "team": self.team,
+            "version": self.version,
+            "operator": self.operator.hex(),
+            "revoked": sorted(self.revoked),
+            "signature": self.signature.hex(),
+            "agents": {str(a): k.hex() for a, k in sorted(self.agents.items())},
+        }
+        return (
+            f"# The public keys of team {self.team!r}, signed by its operator (written by `udon keys`).\n"
+            "# Every robot and udon-link needs this file; it holds no secret.\n" + tomli_w.dumps(doc)
+        )
 
     @classmethod
     def load(cls, path: Path) -> Roster:
@@ -156,16 +173,22 @@ class Roster:
         try:
             doc = tomllib.loads(path.read_text())
         except FileNotFoundError:
-            raise ConfigError(f"roster {str(path)!r} does not exist; create the team's keys with `udon keys init`") \
-                from None
+            raise ConfigError(
+                f"roster {str(path)!r} does not exist; create the team's keys with `udon keys init`"
+            ) from None
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
             raise ConfigError(f"roster {str(path)!r} is not valid TOML: {err}") from None
         where = f"roster {str(path)!r}"
         try:
             agents = {_agent_id(a): _public(k) for a, k in doc["agents"].items()}
-            roster = cls(team=str(doc["team"]), version=int(doc["version"]), operator=_public(doc["operator"]),
-                         agents=agents, revoked=frozenset(_agent_id(a) for a in doc["revoked"]),
-                         signature=bytes.fromhex(doc["signature"]))
+            roster = cls(
+                team=str(doc["team"]),
+                version=int(doc["version"]),
+                operator=_public(doc["operator"]),
+                agents=agents,
+                revoked=frozenset(_agent_id(a) for a in doc["revoked"]),
+                signature=bytes.fromhex(doc["signature"]),
+            )
         except KeyError as err:
             raise ConfigError(f"{where} lacks the field {err.args[0]!r}; write it again with `udon keys`") from None
         except (ValueError, TypeError, AttributeError) as err:
@@ -193,8 +216,15 @@ class Keyring:
 
     Not thread-safe (its cache): one per codec, like the codec itself."""
 
-    def __init__(self, agent_id: int, private: Ed25519PrivateKey | None, *, roster: Roster | None = None,
-                 shared_key: bytes | None = None, team: str = ""):
+    def __init__(
+        self,
+        agent_id: int,
+        private: Ed25519PrivateKey | None,
+        *,
+        roster: Roster | None = None,
+        shared_key: bytes | None = None,
+        team: str = "",
+    ):
         if (roster is None) == (shared_key is None):
             raise ValueError("a Keyring needs exactly one of roster (per-robot keys) or shared_key (shared mode)")
         self.agent_id = agent_id
@@ -219,11 +249,18 @@ class Keyring:
             path = folder / agent_key_file(agent_id)
             private = load_private_key(path)
             if roster.public_key(agent_id) != public_bytes(private):
-                state = "revoked" if agent_id in roster.revoked else "listed with another key" \
-                    if agent_id in roster.agents or agent_id == OPERATOR_ID else "not listed"
-                raise ConfigError(f"{path} does not match {folder / ROSTER_FILE} (version {roster.version}): id "
-                                  f"{agent_id} is {state} there; use this robot's own key file, or add it with "
-                                  "`udon keys add`")
+                state = (
+                    "revoked"
+                    if agent_id in roster.revoked
+                    else "listed with another key"
+                    if agent_id in roster.agents or agent_id == OPERATOR_ID
+                    else "not listed"
+                )
+                raise ConfigError(
+                    f"{path} does not match {folder / ROSTER_FILE} (version {roster.version}): id "
+                    f"{agent_id} is {state} there; use this robot's own key file, or add it with "
+                    "`udon keys add`"
+                )
         return cls(agent_id, private, roster=roster)
 
     def members(self, n_agents: int) -> frozenset[int]:
@@ -286,8 +323,10 @@ def init_folder(folder: Path, team: str, agents: list[int]) -> Roster:
     folder that already holds a roster (``udon keys add`` / ``revoke`` change one)."""
     folder.mkdir(parents=True, exist_ok=True)
     if (folder / ROSTER_FILE).exists():
-        raise ConfigError(f"{folder / ROSTER_FILE} exists; change that team with `udon keys add` / `udon keys "
-                          "revoke`, or choose another --out folder")
+        raise ConfigError(
+            f"{folder / ROSTER_FILE} exists; change that team with `udon keys add` / `udon keys "
+            "revoke`, or choose another --out folder"
+        )
     write_private(folder / TEAM_KEY_FILE, (os.urandom(32).hex() + "\n").encode())
     operator = new_private_key()
     write_private(folder / OPERATOR_FILE, private_pem(operator))
@@ -295,8 +334,9 @@ def init_folder(folder: Path, team: str, agents: list[int]) -> Roster:
     return add_agents(folder, agents, roster=roster, operator=operator)
 
 
-def add_agents(folder: Path, agents: list[int], *, roster: Roster | None = None,
-               operator: Ed25519PrivateKey | None = None) -> Roster:
+def add_agents(
+    folder: Path, agents: list[int], *, roster: Roster | None = None, operator: Ed25519PrivateKey | None = None
+) -> Roster:
     """New keys for ``agents`` (refused when one is listed or revoked), and the roster one version up (the first
     call of a new folder keeps version 1)."""
     fresh = roster is not None
@@ -304,8 +344,10 @@ def add_agents(folder: Path, agents: list[int], *, roster: Roster | None = None,
     operator = operator or load_private_key(folder / OPERATOR_FILE, "operator key file")
     taken = sorted(set(agents) & (set(roster.agents) | roster.revoked))
     if taken:
-        raise ConfigError(f"agent ids {taken} are already listed or revoked in {folder / ROSTER_FILE}; revoked ids "
-                          "are never reused (choose new ones)")
+        raise ConfigError(
+            f"agent ids {taken} are already listed or revoked in {folder / ROSTER_FILE}; revoked ids "
+            "are never reused (choose new ones)"
+        )
     keys = dict(roster.agents)
     for agent in agents:
         private = new_private_key()
@@ -322,8 +364,9 @@ def revoke_agents(folder: Path, agents: list[int]) -> Roster:
         raise ConfigError(f"agent ids {unknown} are not listed in {folder / ROSTER_FILE}")
     operator = load_private_key(folder / OPERATOR_FILE, "operator key file")
     keys = {a: k for a, k in roster.agents.items() if a not in agents}
-    return _write_roster(folder, replace(roster, version=roster.version + 1, agents=keys,
-                                         revoked=roster.revoked | set(agents)), operator)
+    return _write_roster(
+        folder, replace(roster, version=roster.version + 1, agents=keys, revoked=roster.revoked | set(agents)), operator
+    )
 
 
 def _write_roster(folder: Path, roster: Roster, operator: Ed25519PrivateKey) -> Roster:

@@ -157,8 +157,8 @@ def unpack(raw: np.ndarray, k: int, coding: str, features: int, size: int) -> tu
     idx = np.cumsum(gaps, dtype=np.int64) - 1
     if k and int(idx[-1]) >= size:
         raise Rejected("index_range", f"entry {int(idx[-1])} of a map of {size}")
-    values = planes_decode(raw[INDEX_BYTES * k: (INDEX_BYTES + vbytes) * k], f"<u{vbytes}", k)  # the raw bits
-    counts = planes_decode(raw[(INDEX_BYTES + vbytes) * k:], "<u4", k)
+    values = planes_decode(raw[INDEX_BYTES * k : (INDEX_BYTES + vbytes) * k], f"<u{vbytes}", k)  # the raw bits
+    counts = planes_decode(raw[(INDEX_BYTES + vbytes) * k :], "<u4", k)
     ccodes = rows_unpredict(idx, zigzag_decode(counts), features)
     if coding == "lat":
         codes = zigzag_decode(values)

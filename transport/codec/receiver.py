@@ -109,8 +109,11 @@ class MapReceiver(MapEnd):
             what = "replay" if env.version == r.version else "stale"
             raise Rejected(what, f"agent {env.sender}'s map version {env.version}; we hold version {r.version}")
         if r is not None and r.epoch != body["epoch"] and env.seq <= r.seq:
-            raise Rejected("stale", f"a map of another epoch of agent {env.sender} sealed before the one we hold "
-                                    f"(seq {env.seq} <= {r.seq}): a previous process of it, or a replay")
+            raise Rejected(
+                "stale",
+                f"a map of another epoch of agent {env.sender} sealed before the one we hold "
+                f"(seq {env.seq} <= {r.seq}): a previous process of it, or a replay",
+            )
         k, coding = body["nnz"], body["values"]
         raw = self._zstd.decompress(body["zstd"], k * entry_bytes(coding))
         idx, vcodes, ccodes = unpack(raw, k, coding, self._shape[1], self.size)
@@ -124,8 +127,11 @@ class MapReceiver(MapEnd):
         if screen is not None:
             old_t, old_c = (self._t0[idx], self._c0[idx]) if fresh else (r.theta[idx], r.counters[idx])
             old_w = np.zeros(idx.size, np.int64) if fresh or r.written is None else r.written[idx]
-            verdict = screen(Proposal(env.sender, 0 if fresh else r.version, env.version, idx, old_w, old_t, values,
-                                      old_c, counts, body))
+            verdict = screen(
+                Proposal(
+                    env.sender, 0 if fresh else r.version, env.version, idx, old_w, old_t, values, old_c, counts, body
+                )
+            )
             values, counts, exact = verdict.theta, verdict.counters, verdict.exact
         # ---- every check passed: commit ----
         if fresh:
@@ -214,8 +220,9 @@ class MapReceiver(MapEnd):
         if not (isinstance(b["values"], str) and b["values"] in VALUE_DTYPES and b["counters"] in COUNTER_CODINGS):
             raise Rejected("bad_dtype", f"values {b['values']!r}, counters {b['counters']!r}")
         step, cstep = b.get("step"), b.get("counter_step", 1)  # present exactly with "lat" (keys checked above)
-        if b["values"] == "lat" and (not isinstance(step, float) or not 2**-60 <= step <= 1.0
-                                     or float(np.float32(step)) != step):
+        if b["values"] == "lat" and (
+            not isinstance(step, float) or not 2**-60 <= step <= 1.0 or float(np.float32(step)) != step
+        ):
             raise Rejected("bad_payload", f"lattice step {step!r}: must be a float32 value in [2**-60, 1]")
         if isinstance(cstep, bool) or not isinstance(cstep, int) or not 1 <= cstep <= 2**20:
             raise Rejected("bad_payload", f"counter_step {cstep!r}: must be an integer in [1, 2**20]")
@@ -229,15 +236,22 @@ class MapReceiver(MapEnd):
     def _stored(self, r: _Replica) -> dict:
         """A replica for a checkpoint: lattice codes and zstd (transport/codec/stored.py), exact."""
         step = np.float32(self._codec.cfg.lattice_step)
-        return {"epoch": r.epoch, "version": r.version, "seq": r.seq, "applied": list(r.applied),
-                "values": store_values(self._t0, r.theta, step, self._zstd),
-                "counters": store_counters(r.counters, self._zstd)}
+        return {
+            "epoch": r.epoch,
+            "version": r.version,
+            "seq": r.seq,
+            "applied": list(r.applied),
+            "values": store_values(self._t0, r.theta, step, self._zstd),
+            "counters": store_counters(r.counters, self._zstd),
+        }
 
     def _restored(self, sender: int, d: dict) -> _Replica:
         """Inverse of ``_stored`` (also reads the float32 tensors that checkpoint version 1 stored)."""
         if "values" in d:
-            t, c = restore_values(d["values"], self._t0, self._zstd), restore_counters(d["counters"], self.size,
-                                                                                        self._zstd)
+            t, c = (
+                restore_values(d["values"], self._t0, self._zstd),
+                restore_counters(d["counters"], self.size, self._zstd),
+            )
         else:
             msg = MapMessage(sender, int(d["version"]), d["theta"], d["counters"])
             try:
@@ -248,8 +262,10 @@ class MapReceiver(MapEnd):
         return _Replica(int(d["epoch"]), int(d["version"]), t, c, applied, seq=int(d.get("seq", 0)))
 
     def _tensors(self, r: _Replica) -> dict[str, torch.Tensor]:
-        return {"theta": torch.from_numpy(r.theta.reshape(self._shape).copy()),
-                "counters": torch.from_numpy(r.counters.reshape(self._shape).copy())}
+        return {
+            "theta": torch.from_numpy(r.theta.reshape(self._shape).copy()),
+            "counters": torch.from_numpy(r.counters.reshape(self._shape).copy()),
+        }
 
     def _message(self, sender: int, r: _Replica) -> MapMessage:
         return MapMessage(sender, r.version, **self._tensors(r))

@@ -54,13 +54,18 @@ class TeamSeal:
             try:
                 return self._aead.decrypt(nonce, bytes(payload[NONCE_BYTES:]), DOMAIN + key_expr.encode())
             except InvalidTag:
-                raise Rejected("bad_tag", f"{len(payload)}-byte payload on {key_expr[:80]} is not sealed with the "
-                                          "team key (ChaCha20-Poly1305)") from None
+                raise Rejected(
+                    "bad_tag",
+                    f"{len(payload)}-byte payload on {key_expr[:80]} is not sealed with the "
+                    "team key (ChaCha20-Poly1305)",
+                ) from None
         view = memoryview(payload)
         inner, tag = view[:-MAC_BYTES], view[-MAC_BYTES:]
         if not hmac.compare_digest(self._mac(key_expr, inner), tag):
-            raise Rejected("bad_tag", f"{len(payload)}-byte payload on {key_expr[:80]} is not sealed with the team key "
-                                      "(HMAC-SHA256)")
+            raise Rejected(
+                "bad_tag",
+                f"{len(payload)}-byte payload on {key_expr[:80]} is not sealed with the team key (HMAC-SHA256)",
+            )
         return bytes(inner)
 
     def _mac(self, key_expr: str, inner: bytes | memoryview) -> bytes:

@@ -133,8 +133,11 @@ class MapSender(MapEnd):
         saved = self._version
         self._version = MAX_VERSION
         try:
-            return len(self._seal("map", np.empty(0, np.int64), np.empty(0, np.uint32), np.empty(0, np.int32),
-                                  to=MAX_AGENT_ID - 1))
+            return len(
+                self._seal(
+                    "map", np.empty(0, np.int64), np.empty(0, np.uint32), np.empty(0, np.int32), to=MAX_AGENT_ID - 1
+                )
+            )
         finally:
             self._version = saved
 
@@ -144,8 +147,11 @@ class MapSender(MapEnd):
         if env.kind != "ack" or env.body["target"] != self._codec.agent_id:
             return False
         if env.body["epoch"] == self.epoch and max([env.body["version"], *env.body["held"]]) > self._version:
-            raise Rejected("implausible", f"an ack of version {env.body['version']} (held {env.body['held'][-3:]}); "
-                                          f"our newest is {self._version}")
+            raise Rejected(
+                "implausible",
+                f"an ack of version {env.body['version']} (held {env.body['held'][-3:]}); "
+                f"our newest is {self._version}",
+            )
         s = self._shadow(env.sender)
         if env.seq <= s.ack_seq:
             return False
@@ -186,8 +192,7 @@ class MapSender(MapEnd):
 
     def _fresh_shadow(self, life: int) -> _Shadow:
         none = np.zeros(self.size, bool)
-        return _Shadow(life, self._initial_values.copy(), self._initial_counts.copy(), OrderedDict(), none,
-                       none.copy())
+        return _Shadow(life, self._initial_values.copy(), self._initial_counts.copy(), OrderedDict(), none, none.copy())
 
     def _trim(self, s: _Shadow) -> None:
         """Forget the oldest unacked messages beyond the window; their entries stay owed (re-sent) until an acked
@@ -202,7 +207,13 @@ class MapSender(MapEnd):
     def _seal(self, kind: str, idx: np.ndarray, values: np.ndarray, counts: np.ndarray, *, to: int | None) -> bytes:
         c = self._coding
         raw = pack(idx, values, counts, c.coding, self._shape[1])
-        body = {"epoch": self.epoch, "init": self._init, "shape": list(self._shape), **c.body_fields(),
-                "nnz": int(idx.size), "zstd": self._zstd.compress(raw)}
+        body = {
+            "epoch": self.epoch,
+            "init": self._init,
+            "shape": list(self._shape),
+            **c.body_fields(),
+            "nnz": int(idx.size),
+            "zstd": self._zstd.compress(raw),
+        }
         assert PAYLOAD_KEYS <= set(body)
         return self._codec.seal(kind, body, version=self._version, to=to)

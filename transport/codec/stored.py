@@ -32,8 +32,10 @@ def store_values(theta0: np.ndarray, theta: np.ndarray, step: np.float32, zstd: 
     codes[off] = 0
     record = {"step": float(step), "codes": zstd.compress(planes_encode(zigzag_encode(codes))), "n_off": int(off.size)}
     if off.size:  # (torch.save's pickle cannot give back an empty bytes object under weights_only)
-        record |= {"off_idx": zstd.compress(planes_encode(off.astype(np.uint32))),
-                   "off_values": theta[off].astype("<f4").tobytes()}
+        record |= {
+            "off_idx": zstd.compress(planes_encode(off.astype(np.uint32))),
+            "off_values": theta[off].astype("<f4").tobytes(),
+        }
     return record
 
 

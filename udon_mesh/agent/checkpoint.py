@@ -109,8 +109,9 @@ def load_checkpoint(path: str | Path, *, expect: dict[str, Any]) -> dict[str, An
         have = tuple(data["theta"].shape) if key == "shape" else data[key]
         want = tuple(want) if key == "shape" else want
         if have != want:
-            raise CheckpointError(f"checkpoint {path} was written with {key} = {_show(have)}, this agent runs "
-                                  f"{key} = {_show(want)}")
+            raise CheckpointError(
+                f"checkpoint {path} was written with {key} = {_show(have)}, this agent runs {key} = {_show(want)}"
+            )
     return data
 
 
@@ -119,9 +120,16 @@ def read_checkpoint_map(path: str | Path) -> CheckpointMap:
     corrupt or not an agent checkpoint. Loads the file memory-mapped, copying only theta and counters."""
     data = _read(Path(path), mmap=True)
     return CheckpointMap(
-        agent_id=data["agent_id"], team=data["team"], method=data["method"], dataset=data["dataset"],
-        round=data["round"], frames_mapped=data["frames_mapped"], written_at=float(data["written_at"]),
-        theta=data["theta"].clone(), counters=data["counters"].clone(), config=data["config"],
+        agent_id=data["agent_id"],
+        team=data["team"],
+        method=data["method"],
+        dataset=data["dataset"],
+        round=data["round"],
+        frames_mapped=data["frames_mapped"],
+        written_at=float(data["written_at"]),
+        theta=data["theta"].clone(),
+        counters=data["counters"].clone(),
+        config=data["config"],
     )
 
 
@@ -142,8 +150,9 @@ def _read(path: Path, *, mmap: bool = False) -> dict[str, Any]:
     with open(path, "rb") as f:  # FileNotFoundError passes through: no checkpoint yet
         magic = f.read(4)
     if magic != ZIP_MAGIC:
-        raise CheckpointError(f"checkpoint {path} is unreadable (not a torch.save archive: empty, truncated or "
-                              "overwritten)")
+        raise CheckpointError(
+            f"checkpoint {path} is unreadable (not a torch.save archive: empty, truncated or overwritten)"
+        )
     try:
         data = torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
     except FileNotFoundError:
@@ -155,8 +164,10 @@ def _read(path: Path, *, mmap: bool = False) -> dict[str, Any]:
         what = data.get("format") if isinstance(data, dict) else type(data).__name__
         raise CheckpointError(f"{path} is not an udon-agent checkpoint (format {what!r}, expected {FORMAT!r})")
     if data.get("version") not in READABLE:
-        raise CheckpointError(f"checkpoint {path} has version {data.get('version')!r}; this udon-agent reads "
-                              f"versions {', '.join(map(str, READABLE))}")
+        raise CheckpointError(
+            f"checkpoint {path} has version {data.get('version')!r}; this udon-agent reads "
+            f"versions {', '.join(map(str, READABLE))}"
+        )
     problem = _header_problem(data)
     if problem:
         raise CheckpointError(f"checkpoint {path} is damaged: {problem}")

@@ -161,9 +161,11 @@ class TeamConfig:
         """[live] bounds; ConfigError when absent (a live agent knows no trajectory to derive them from)."""
         bounds = self.live.scene_bounds()
         if bounds is None:
-            raise ConfigError(f"{self.file or 'agents.toml'}: --source live needs `bounds = [[x_lo, y_lo, z_lo], "
-                              "[x_hi, y_hi, z_hi]]` (metres) in [live]: no trajectory is known in advance to derive "
-                              "them from; every agent of the team must use the same box")
+            raise ConfigError(
+                f"{self.file or 'agents.toml'}: --source live needs `bounds = [[x_lo, y_lo, z_lo], "
+                "[x_hi, y_hi, z_hi]]` (metres) in [live]: no trajectory is known in advance to derive "
+                "them from; every agent of the team must use the same box"
+            )
         return bounds
 
     def map_config(self, agent_id: int, device: str = "cpu") -> MapConfig:
@@ -208,11 +210,21 @@ class DaemonConfig:
     log_json: bool = False  # one JSON object per line on stdout instead of human lines on stderr
 
 
-def daemon_config(team: TeamConfig, agent_id: int, dataset: str, *, listen: list[str] | None = None,
-                  connect: list[str] | None = None, device: str | None = None, frame_rate: float | None = None,
-                  rounds: int | None = None, duration_s: float | None = None,
-                  checkpoint_dir: str | Path | None = None, log_json: bool = False,
-                  source: str = "dataset") -> DaemonConfig:
+def daemon_config(
+    team: TeamConfig,
+    agent_id: int,
+    dataset: str,
+    *,
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    device: str | None = None,
+    frame_rate: float | None = None,
+    rounds: int | None = None,
+    duration_s: float | None = None,
+    checkpoint_dir: str | Path | None = None,
+    log_json: bool = False,
+    source: str = "dataset",
+) -> DaemonConfig:
     """Agent ``agent_id``'s run config; command-line values (not None) override agents.toml."""
     entry = team.entry(agent_id)
     if source not in SOURCES:
@@ -220,7 +232,8 @@ def daemon_config(team: TeamConfig, agent_id: int, dataset: str, *, listen: list
     if source == "live":
         team.live_bounds()
     transport = team.transport.with_endpoints(
-        listen=listen if listen else (entry.listen or None), connect=connect if connect else (entry.connect or None))
+        listen=listen if listen else (entry.listen or None), connect=connect if connect else (entry.connect or None)
+    )
     device = check_device(device) if device is not None else entry.device
     if frame_rate is not None and not frame_rate > 0:
         raise ConfigError(f"--frame-rate must be > 0 frames per second, got {frame_rate}")
@@ -230,18 +243,35 @@ def daemon_config(team: TeamConfig, agent_id: int, dataset: str, *, listen: list
         raise ConfigError(f"--duration must be > 0 seconds, got {duration_s}")
     folder = Path(checkpoint_dir) if checkpoint_dir is not None else team.checkpoint_dir()
     return DaemonConfig(
-        team=team, agent_id=agent_id, dataset=dataset, transport=transport, device=device,
+        team=team,
+        agent_id=agent_id,
+        dataset=dataset,
+        transport=transport,
+        device=device,
         frame_rate=frame_rate if frame_rate is not None else entry.frame_rate,
         checkpoint_path=checkpoint_path(folder, agent_id),
         rounds=rounds if rounds is not None else team.daemon.rounds,
         duration_s=duration_s if duration_s is not None else team.daemon.duration_s,
-        log_json=log_json, source=source,
+        log_json=log_json,
+        source=source,
     )
 
 
 # -- parsing ---------------------------------------------------------------------------------------------------
-_SECTIONS = ("team", "map", "consensus", "codec", "bounds", "checkpoint", "daemon", "agents", "datasets", "live",
-             "transport", "links")
+_SECTIONS = (
+    "team",
+    "map",
+    "consensus",
+    "codec",
+    "bounds",
+    "checkpoint",
+    "daemon",
+    "agents",
+    "datasets",
+    "live",
+    "transport",
+    "links",
+)
 SOURCES = ("dataset", "live")  # where an agent's frames come from (udon-agent --source)
 DRIVER_SET = {"seed": "the ray seed is team.seed * 1000 + the agent id", "device": "set [[agents]] device or --device"}
 
@@ -266,18 +296,23 @@ def team_config_from_dict(doc: dict[str, Any], *, file: str | Path) -> TeamConfi
     """:func:`load_team_config` for a document already read (``file`` names it in errors, anchors paths)."""
     unknown = sorted(set(doc) - set(_SECTIONS) - set(FOREIGN_SECTIONS))
     if "mapping" in unknown:
-        raise ConfigError(f"{file}: [mapping] is now [map.mapper] (rays_per_step, lr, keyframes...), [map.grid] and "
-                          "[consensus] (rho, primal_steps, silent_edges); see docs/agents-toml.md")
+        raise ConfigError(
+            f"{file}: [mapping] is now [map.mapper] (rays_per_step, lr, keyframes...), [map.grid] and "
+            "[consensus] (rho, primal_steps, silent_edges); see docs/agents-toml.md"
+        )
     if unknown:
-        raise ConfigError(f"{file}: unknown section [{unknown[0]}]; known sections are: {', '.join(_SECTIONS)} "
-                          "(docs/agents-toml.md)")
+        raise ConfigError(
+            f"{file}: unknown section [{unknown[0]}]; known sections are: {', '.join(_SECTIONS)} (docs/agents-toml.md)"
+        )
     team = parse_dataclass(TeamSection, doc.get("team", {}), where="team", file=file)
     map_cfg = _map_section(doc.get("map", {}), file)
     consensus = parse_dataclass(ConsensusConfig, doc.get("consensus", {}), where="consensus", file=file)
     codec_table = doc.get("codec", {})
     if isinstance(codec_table, dict) and "team" in codec_table:
-        raise ConfigError(f"{file}: 'codec.team' is not a setting: the codec signs with the team name "
-                          "(team.name or transport.team); remove it")
+        raise ConfigError(
+            f"{file}: 'codec.team' is not a setting: the codec signs with the team name "
+            "(team.name or transport.team); remove it"
+        )
     codec = parse_dataclass(CodecConfig, codec_table, where="codec", file=file)
     bounds = parse_dataclass(BoundsConfig, doc.get("bounds", {}), where="bounds", file=file)
     checkpoint = parse_dataclass(CheckpointSection, doc.get("checkpoint", {}), where="checkpoint", file=file)
@@ -287,14 +322,25 @@ def team_config_from_dict(doc: dict[str, Any], *, file: str | Path) -> TeamConfi
     transport = transport_config_from_dict(transport_table, file=file)
     if team.name is not None:
         if isinstance(transport_table, dict) and "team" in transport_table and transport.team != team.name:
-            raise ConfigError(f"{file}: team.name = {team.name!r} but transport.team = {transport.team!r}; "
-                              "they name the same thing: keep one of them (or make them equal)")
+            raise ConfigError(
+                f"{file}: team.name = {team.name!r} but transport.team = {transport.team!r}; "
+                "they name the same thing: keep one of them (or make them equal)"
+            )
         transport = replace(transport, team=team.name)
     return TeamConfig(
-        team=team, map=map_cfg, consensus=consensus, codec=replace(codec, team=transport.team), bounds=bounds,
-        checkpoint=checkpoint, daemon=daemon, agents=agents, datasets=load_dataset_entries(doc, Path(file)),
-        live=parse_dataclass(LiveConfig, doc.get("live", {}), where="live", file=file), transport=transport,
-        links=load_link_table(file), file=str(file),
+        team=team,
+        map=map_cfg,
+        consensus=consensus,
+        codec=replace(codec, team=transport.team),
+        bounds=bounds,
+        checkpoint=checkpoint,
+        daemon=daemon,
+        agents=agents,
+        datasets=load_dataset_entries(doc, Path(file)),
+        live=parse_dataclass(LiveConfig, doc.get("live", {}), where="live", file=file),
+        transport=transport,
+        links=load_link_table(file),
+        file=str(file),
     )
 
 
@@ -320,8 +366,10 @@ def _agent_entries(value: Any, team: TeamSection, file: str | Path) -> tuple[Age
             raise ConfigError(f"{file}: 'agents[{i}].id' = {entry.id} appears twice; give every robot its own id")
         seen.add(entry.id)
         if entry.id >= team.n_agents:
-            raise ConfigError(f"{file}: 'agents[{i}].id' = {entry.id} is out of range for team.n_agents = "
-                              f"{team.n_agents} (ids 0..{team.n_agents - 1}); raise team.n_agents or fix the id")
+            raise ConfigError(
+                f"{file}: 'agents[{i}].id' = {entry.id} is out of range for team.n_agents = "
+                f"{team.n_agents} (ids 0..{team.n_agents - 1}); raise team.n_agents or fix the id"
+            )
     return entries
 
 
@@ -331,8 +379,10 @@ def check_agent_id(agent_id: int, team: TeamConfig) -> int:
     n = team.team.n_agents
     if agent_id >= n:
         where = f"team.n_agents in {team.file}" if team.file else "the default team.n_agents (no agents.toml)"
-        raise ConfigError(f"agent id {agent_id} is out of range: the team has {n} agents (ids 0..{n - 1}, "
-                          f"{where}); pick another --id or raise team.n_agents")
+        raise ConfigError(
+            f"agent id {agent_id} is out of range: the team has {n} agents (ids 0..{n - 1}, "
+            f"{where}); pick another --id or raise team.n_agents"
+        )
     return agent_id
 
 
@@ -341,6 +391,24 @@ def check_device(device: str) -> str:
     if not isinstance(device, str) or not _DEVICE.match(device):
         raise ConfigError(f"device {device!r} is not supported; use cpu, cuda or cuda:N")
     return device
+
+
+def check_device_available(device: str) -> None:
+    """ConfigError when ``device`` asks for CUDA on a machine without it (or without that many devices)."""
+    import torch  # only the daemon asks, after it has imported torch anyway
+
+    if device.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ConfigError(
+                f"--device {device}: CUDA is not available here (torch {torch.__version__}, "
+                f"built for CUDA {torch.version.cuda or 'none'}); use --device cpu"
+            )
+        index = torch.device(device).index
+        if index is not None and index >= torch.cuda.device_count():
+            raise ConfigError(
+                f"--device {device}: this machine has {torch.cuda.device_count()} CUDA device(s); "
+                "use cuda:0 .. cuda:N-1"
+            )
 
 
 def _value_error(check, value: Any) -> None:

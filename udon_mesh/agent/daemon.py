@@ -19,7 +19,6 @@ talk through queues.
 from __future__ import annotations
 
 import functools
-import math
 import queue
 import signal
 import time
@@ -32,9 +31,10 @@ from transport.codec import Codec, Rejected
 from transport.messages import MapMessage
 from transport.node import Node
 from udon_mesh.agent.checkpoint import load_checkpoint, save_checkpoint, set_aside
-from udon_mesh.agent.config import SILENT_METHODS, DaemonConfig, TeamConfig
+from udon_mesh.agent.config import SILENT_METHODS, DaemonConfig, TeamConfig, check_device_available
 from udon_mesh.agent.network import Network
-from udon_mesh.agent.status import RoundRow, StatusLog, format_bytes
+from udon_mesh.agent.report import live_fields, log_start, report_round
+from udon_mesh.agent.status import StatusLog, format_bytes
 from udon_mesh.consensus.base import ConsensusAgent, RoundStats
 from udon_mesh.consensus.factory import make_agent
 from udon_mesh.data.frame import Frame, RGBDDataset, SceneBounds
@@ -56,14 +56,20 @@ ABORT_AFTER_S = 1.0  # a second SIGINT/SIGTERM this long after the first aborts 
 class AgentDaemon:
     """One robot of the team (``cfg.agent_id``): its share of the dataset, its map, its consensus agent."""
 
-    def __init__(self, cfg: DaemonConfig, *, log: StatusLog | None = None, dataset: RGBDDataset | None = None,
-                 decoders: Decoders | None = None) -> None:
+    def __init__(
+        self,
+        cfg: DaemonConfig,
+        *,
+        log: StatusLog | None = None,
+        dataset: RGBDDataset | None = None,
+        decoders: Decoders | None = None,
+    ) -> None:
         team = cfg.team
         self.cfg = cfg
         self.me = cfg.agent_id
         self.method = team.team.method
         self.log = log or StatusLog(self.me, json_lines=cfg.log_json, period_s=team.daemon.log_period_s)
-        check_device(cfg.device)
+        check_device_available(cfg.device)
         self.live: LiveStream | None = None  # source "live": the stream the frames come from
         self.dataset: RGBDDataset | None = None
         if cfg.source == "live":
@@ -72,8 +78,11 @@ class AgentDaemon:
             self.bounds = team.live_bounds()
             self.source_name = f"live:{team.namespace(self.me)}"  # what checkpoints and the status name
         else:
-            self.dataset = dataset if dataset is not None else open_dataset(
-                cfg.dataset, config_path=None if team.file is None else team.file)
+            self.dataset = (
+                dataset
+                if dataset is not None
+                else open_dataset(cfg.dataset, config_path=None if team.file is None else team.file)
+            )
             self.frames = self._share(len(self.dataset))
             self.bounds = self.dataset.bounds
             self.source_name = cfg.dataset
@@ -113,8 +122,15 @@ class AgentDaemon:
         bounds = Bounds.for_optimiser(self.cfg.team.bounds, self.map_cfg.mapper, self.cfg.team.consensus.primal_steps)
         rows = mapper.field.grid.level_rows()
         protocol = PeerProtocol.for_agent(codec, self.initial, agent, self.budget, bounds, rows)
-        self.member = TeamMember(self.me, self.frames, mapper, agent, protocol,
-                                 communicates=self.method not in SILENT_METHODS, on_rejected=self._rejected)
+        self.member = TeamMember(
+            self.me,
+            self.frames,
+            mapper,
+            agent,
+            protocol,
+            communicates=self.method not in SILENT_METHODS,
+            on_rejected=self._rejected,
+        )
 
     def budget(self, peer: int) -> int | None:
         """Bytes per map message to ``peer``: its edge's budget_bytes, else [transport] map_budget, else 80 % of what
@@ -126,9 +142,11 @@ class AgentDaemon:
     def _check_budget(self) -> None:
         smallest, budget = self.protocol.smallest_message(), self.cfg.transport.map_budget_bytes
         if budget is not None and budget < smallest:
-            raise ConfigError(f"{self.cfg.team.file or 'agents.toml'}: [transport] map_budget = "
-                              f"{self.cfg.transport.map_budget!r} holds no map message; the smallest budget that "
-                              f"works is {smallest} bytes")
+            raise ConfigError(
+                f"{self.cfg.team.file or 'agents.toml'}: [transport] map_budget = "
+                f"{self.cfg.transport.map_budget!r} holds no map message; the smallest budget that "
+                f"works is {smallest} bytes"
+            )
 
     @property
     def mapper(self) -> Mapper:
@@ -147,6 +165,12 @@ class AgentDaemon:
         """Frames of this agent's share streamed in so far."""
         return self.member.cursor
 
+    @property
+    def net(self) -> Network:
+        """The network thread (while :meth:`run` runs)."""
+        assert self._net is not None
+        return self._net
+
     # -- lifetime ----------------------------------------------------------------------------------------------
     def request_stop(self, reason: str) -> None:
         """Finish the current round, write a checkpoint and return from run() (callable from a signal handler)."""
@@ -154,14 +178,23 @@ class AgentDaemon:
 
     def run(self) -> dict[str, Any]:
         """Map until stopped (request_stop), ``cfg.rounds`` or ``cfg.duration_s``; returns a summary."""
-        self._log_start()
+        log_start(self)
         self.resume()
         start = self._stream_start = time.monotonic()
         self._stream_cursor = self.cursor
-        node = Node(self.cfg.transport, self.me, Codec(self.cfg.team.codec, self.key, self.me, keyring=self.keyring),
-                    table=self.cfg.team.links, seed=self.cfg.team.team.seed, snapshot_provider=lambda: self._snapshot,
-                    status_period_s=self.cfg.team.daemon.status_period_s, streams=self._streams(),
-                    history=self._latched(), team=self.team_ids, policy_frame=self._policy_frame)
+        node = Node(
+            self.cfg.transport,
+            self.me,
+            Codec(self.cfg.team.codec, self.key, self.me, keyring=self.keyring),
+            table=self.cfg.team.links,
+            seed=self.cfg.team.team.seed,
+            snapshot_provider=lambda: self._snapshot,
+            status_period_s=self.cfg.team.daemon.status_period_s,
+            streams=self._streams(),
+            history=self._latched(),
+            team=self.team_ids,
+            policy_frame=self._policy_frame,
+        )
         node.open()
         try:
             self._net = Network(node)
@@ -182,19 +215,34 @@ class AgentDaemon:
         finally:
             closed = node.close()
         error, self._net = self._net.error, None
-        live = {} if self.live is None else self._live_status()
-        frames = (f"{self.cursor}/{len(self.frames)} frames" if self.live is None else
-                  f"{self.cursor} live frames mapped of {live['frames_received']} received ({live['frames_dropped']} "
-                  f"dropped, {live['frames_unpaired']} unpaired, lag {live['source_lag_s']} s)")
-        self.log.event("stop", f"stopped ({self._stop_reason or 'network error'}) at round {self.agent.round}, "
-                       f"{frames}; checkpoint {path} ({format_bytes(size)} in {seconds:.2f} s)"
-                       f"{'' if closed else '; Zenoh still closing (a link is down): not waited for'}",
-                       reason=self._stop_reason, round=self.agent.round, frames=self.cursor, zenoh_closed=closed,
-                       **live)
+        live = {} if self.live is None else live_fields(self.live)
+        frames = (
+            f"{self.cursor}/{len(self.frames)} frames"
+            if self.live is None
+            else f"{self.cursor} live frames mapped of {live['frames_received']} received ({live['frames_dropped']} "
+            f"dropped, {live['frames_unpaired']} unpaired, lag {live['source_lag_s']} s)"
+        )
+        self.log.event(
+            "stop",
+            f"stopped ({self._stop_reason or 'network error'}) at round {self.agent.round}, "
+            f"{frames}; checkpoint {path} ({format_bytes(size)} in {seconds:.2f} s)"
+            f"{'' if closed else '; Zenoh still closing (a link is down): not waited for'}",
+            reason=self._stop_reason,
+            round=self.agent.round,
+            frames=self.cursor,
+            zenoh_closed=closed,
+            **live,
+        )
         if error is not None:
             raise UdonError(f"the network thread failed: {error}") from error
-        return {"round": self.agent.round, "frames": self.cursor, "reason": self._stop_reason,
-                "checkpoint": str(path), "maps_applied": self._maps_applied(), "zenoh_closed": closed}
+        return {
+            "round": self.agent.round,
+            "frames": self.cursor,
+            "reason": self._stop_reason,
+            "checkpoint": str(path),
+            "maps_applied": self._maps_applied(),
+            "zenoh_closed": closed,
+        }
 
     def _should_stop(self, start: float) -> bool:
         try:
@@ -237,12 +285,18 @@ class AgentDaemon:
             self._snapshot = self.protocol.sender.encode_snapshot(self._current_message())
         round_s = time.monotonic() - began
         self._round_s = 0.9 * self._round_s + 0.1 * max(round_s, self.cfg.team.daemon.round_period_s)
-        self._report(stats, round_s)
+        report_round(self, stats, round_s)
         every = self.cfg.team.checkpoint.every_rounds
         if every and self.agent.round % every == 0:
             path, size, seconds = self.checkpoint(clean=False)
-            self.log.event("checkpoint", f"checkpoint round {self.agent.round} -> {path} ({format_bytes(size)} in "
-                           f"{seconds:.2f} s)", round=self.agent.round, path=str(path), bytes=size, seconds=seconds)
+            self.log.event(
+                "checkpoint",
+                f"checkpoint round {self.agent.round} -> {path} ({format_bytes(size)} in {seconds:.2f} s)",
+                round=self.agent.round,
+                path=str(path),
+                bytes=size,
+                seconds=seconds,
+            )
         return stats
 
     def _send(self, items: list[Outgoing]) -> None:
@@ -284,26 +338,16 @@ class AgentDaemon:
             return False
         waited = time.monotonic() - start
         if waited > self.cfg.team.live.wait_s:
-            raise DataError(f"agent {self.me}: no frame came on its live stream in {waited:.0f} s "
-                            f"([live] wait_s); {self.live.waiting_for()}. Check that the robot (or udon-feed) "
-                            "publishes on these keys and reaches this agent's endpoints (--listen / --connect)")
+            raise DataError(
+                f"agent {self.me}: no frame came on its live stream in {waited:.0f} s "
+                f"([live] wait_s); {self.live.waiting_for()}. Check that the robot (or udon-feed) "
+                "publishes on these keys and reaches this agent's endpoints (--listen / --connect)"
+            )
         assert self._net is not None
-        self._net.set_status(self.agent.round, self.cursor, {}, {"method": self.method, "state": "waiting",
-                                                                 **self._live_status()})
+        self._net.set_status(
+            self.agent.round, self.cursor, {}, {"method": self.method, "state": "waiting", **live_fields(self.live)}
+        )
         return True
-
-    def _live_status(self) -> dict[str, Any]:
-        """The live source's fields of the status message: frames received, dropped and unpaired, lag."""
-        assert self.live is not None
-        c = self.live.counters
-        silent = None if c.last_arrival is None else time.time() - c.last_arrival
-        rounded = {k: None if v is None else round(v, 3) for k, v in (("source_lag_s", c.lag_s),
-                                                                      ("source_age_s", c.age_s),
-                                                                      ("source_silent_s", silent))}
-        return {"source": "live", "keys": dict(self.live.keys), "frames_received": c.frames_received,
-                "frames_dropped": c.frames_dropped, "frames_unpaired": c.frames_unpaired, **rounded,
-                "messages": dict(c.messages), "messages_bad": c.messages_bad, "messages_dropped": c.messages_dropped,
-                "stream_restarts": c.restarts, "source_problem": c.problem}
 
     def _frame_due(self) -> bool:
         rate = self.cfg.frame_rate
@@ -321,72 +365,21 @@ class AgentDaemon:
             if self.member.communicates:  # tell it what we hold of its map (after our restart)
                 self._send(self.protocol.acks([event.agent]))
         else:
-            self.log.event("peer_left", f"peer {event.agent} left (its duals and replica are kept)",
-                           peer=event.agent)
+            self.log.event("peer_left", f"peer {event.agent} left (its duals and replica are kept)", peer=event.agent)
 
     def _rejected(self, peer: int, err: Rejected, first: bool) -> None:
         assert self._net is not None
         self._net.note_rejected(peer, err.reason_code)
         if first and err.reason_code not in BENIGN:
-            self.log.event("rejected", f"rejected a message of peer {peer}: {err} (reported once per peer and reason)",
-                           peer=peer, reason=err.reason_code)
+            self.log.event(
+                "rejected",
+                f"rejected a message of peer {peer}: {err} (reported once per peer and reason)",
+                peer=peer,
+                reason=err.reason_code,
+            )
 
     def _maps_applied(self) -> dict[int, int]:
         return {p: s.maps_applied for p, s in sorted(self.protocol.stats.items()) if s.maps_applied}
-
-    # -- reporting -----------------------------------------------------------------------------------------------
-    def _report(self, stats: RoundStats, round_s: float) -> None:
-        net = self._net
-        losses = {k: v for k, v in (("reconstruction", stats.reconstruction), ("dual", stats.dual),
-                                    ("l2", stats.l2), ("dual_norm", stats.dual_norm)) if math.isfinite(v)}
-        per_peer = sorted(self.protocol.stats.items())
-        rejected = sum(st.rejected for _, st in per_peer)
-        extra = {
-            "method": self.method,
-            "dataset": self.source_name,
-            "frames_total": len(self.frames) if self.live is None else self.cursor,
-            "state": "live" if self.live is not None else "streaming" if self.cursor < len(self.frames) else "mapping",
-            "round_s": round(round_s, 4),
-            "heard": list(stats.heard),
-            "maps_applied": {str(p): st.maps_applied for p, st in per_peer if st.maps_applied},
-            "maps_sent": {str(p): st.maps_sent for p, st in per_peer if st.maps_sent},
-            "map_budget": {str(p): self.budget(p) for p, st in per_peer if st.maps_sent},  # bytes per message
-            "entries_owed": {str(p): st.entries_owed for p, st in per_peer if st.maps_sent},
-            "maps_superseded": net.superseded,
-            "rejected": rejected,
-            **self.protocol.bounds.status(time.monotonic()),  # quarantined peers, clipped maps
-            "checkpoint_round": self.checkpoint_round,
-            "device": self.cfg.device,
-            **({} if self.live is None else self._live_status()),
-        }
-        net.set_status(stats.round + 1, self.cursor, losses, extra)
-        self.log.round(RoundRow(
-            round=stats.round + 1, frames=self.cursor, frames_total=extra["frames_total"], losses=losses,
-            peers=tuple(sorted(net.peers())), heard=stats.heard,
-            maps_applied=sum(st.maps_applied for _, st in per_peer),
-            bytes_in=net.bytes_in, bytes_out=net.bytes_out, round_s=round_s, rejected=rejected,
-        ))
-
-    def _log_start(self) -> None:
-        t = self.cfg.transport
-        frames = f"frames {self.frames[0]}..{self.frames[-1]} ({len(self.frames)})" if self.frames else "no frames"
-        if self.live is not None:
-            frames = f"the newest frame of {', '.join(self.live.keys.values())}"
-        shared = self.keyring.shared_mode  # no key folder: every robot's key derived from the team key
-        self.log.event(
-            "start",
-            f"team '{t.team}' ({self._method_label()}, {self.cfg.team.team.n_agents} agents) | dataset "
-            f"{self.source_name}: {frames} | map {list(self.mapper.theta.shape)} on {self.cfg.device} | listen "
-            f"{list(t.listen) or ['tcp/127.0.0.1:0']} connect {list(t.connect)} | checkpoint {self.cfg.checkpoint_path}"
-            f" | keys {'shared: any team-key holder signs as anyone (docs/security.md)' if shared else 'per robot'}",
-            team=t.team, method=self.method, silent_edges=self.agent.cfg.silent_edges, frames=len(self.frames),
-            listen=list(t.listen), connect=list(t.connect), checkpoint=str(self.cfg.checkpoint_path), shared_keys=shared)
-
-    def _method_label(self) -> str:
-        """The method as the logs name it: UDON with its silent-edge rule (anchor or the paper's drop)."""
-        if self.method != "udon":
-            return self.method
-        return f"udon, silent edges: {self.agent.cfg.silent_edges}"
 
     # -- checkpoints ---------------------------------------------------------------------------------------------
     def checkpoint(self, *, clean: bool) -> tuple[str, int, float]:
@@ -419,26 +412,43 @@ class AgentDaemon:
     def resume(self) -> bool:
         """Load the checkpoint if there is one; a corrupt or mismatched one is reported, set aside, not used."""
         path = self.cfg.checkpoint_path
-        expect = {"agent_id": self.me, "team": self.cfg.transport.team, "method": self.method,
-                  "dataset": self.source_name, "shape": tuple(self.mapper.theta.shape)}
+        expect = {
+            "agent_id": self.me,
+            "team": self.cfg.transport.team,
+            "method": self.method,
+            "dataset": self.source_name,
+            "shape": tuple(self.mapper.theta.shape),
+        }
         try:
             data = load_checkpoint(path, expect=expect)
             if list(data["frames"]) != list(self.frames):
-                raise CheckpointError(f"checkpoint {path} holds another frame list (the dataset's length or "
-                                      "team.split / team.n_agents changed)")
+                raise CheckpointError(
+                    f"checkpoint {path} holds another frame list (the dataset's length or "
+                    "team.split / team.n_agents changed)"
+                )
             self._load(data)
         except FileNotFoundError:
             return False
         except (CheckpointError, KeyError, TypeError, ValueError, RuntimeError) as err:
             aside = set_aside(path)
-            self.log.event("checkpoint_rejected", f"not resuming: {err}; moved it to {aside}, starting fresh",
-                           reason=str(err), moved_to=str(aside))
+            self.log.event(
+                "checkpoint_rejected",
+                f"not resuming: {err}; moved it to {aside}, starting fresh",
+                reason=str(err),
+                moved_to=str(aside),
+            )
             self._build()  # loading may have changed part of the state
             return False
-        self.log.event("resumed", f"resumed from {path} at round {data['round']}"
-                       f"{'' if data['clean'] else f' (continuing at round {self.agent.round})'}, "
-                       f"{self.cursor}/{len(self.frames)} frames", round=data["round"], continue_round=self.agent.round,
-                       frames=self.cursor, path=str(path))
+        self.log.event(
+            "resumed",
+            f"resumed from {path} at round {data['round']}"
+            f"{'' if data['clean'] else f' (continuing at round {self.agent.round})'}, "
+            f"{self.cursor}/{len(self.frames)} frames",
+            round=data["round"],
+            continue_round=self.agent.round,
+            frames=self.cursor,
+            path=str(path),
+        )
         return True
 
     def _load(self, data: dict[str, Any]) -> None:
@@ -458,18 +468,6 @@ def initial_map(team: TeamConfig, bounds: SceneBounds) -> MapMessage:
     """Theta_initial (version 0, counters 0): every agent of ``team`` starts from it (Algorithm 1), and every
     reader of its map messages and snapshots (MapReceiver) needs it; drawn from the team seed and the grid."""
     return team_initial_map(team.map.grid, bounds, team.team.seed)
-
-
-def check_device(device: str) -> None:
-    """UdonError when ``device`` asks for CUDA on a machine without it."""
-    if device.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise UdonError(f"--device {device}: CUDA is not available here (torch {torch.__version__}, "
-                            f"built for CUDA {torch.version.cuda or 'none'}); use --device cpu")
-        index = torch.device(device).index
-        if index is not None and index >= torch.cuda.device_count():
-            raise UdonError(f"--device {device}: this machine has {torch.cuda.device_count()} CUDA device(s); "
-                            "use cuda:0 .. cuda:N-1")
 
 
 def run(cfg: DaemonConfig, *, handle_signals: bool = True) -> dict[str, Any]:

@@ -40,8 +40,9 @@ class RoundRow:
 class StatusLog:
     """Event and round output of one agent (human lines on stderr, or JSON lines on stdout)."""
 
-    def __init__(self, agent_id: int, *, json_lines: bool = False, period_s: float = 1.0,
-                 stream: TextIO | None = None) -> None:
+    def __init__(
+        self, agent_id: int, *, json_lines: bool = False, period_s: float = 1.0, stream: TextIO | None = None
+    ) -> None:
         self.agent_id = agent_id
         self.json_lines = json_lines
         self.period_s = period_s
@@ -57,8 +58,12 @@ class StatusLog:
     def event(self, name: str, message: str, **fields: Any) -> None:
         """An event line (never throttled)."""
         if self.json_lines:
-            self._write(json.dumps({"event": name, "agent": self.agent_id, "time": time.time(), "message": message,
-                                    **fields}, default=str))
+            self._write(
+                json.dumps(
+                    {"event": name, "agent": self.agent_id, "time": time.time(), "message": message, **fields},
+                    default=str,
+                )
+            )
         else:
             self._write(f"agent {self.agent_id} | {message}")
 
@@ -88,8 +93,9 @@ def format_round(agent_id: int, row: RoundRow) -> str:
         f"agent {agent_id}",
         f"round {row.round}",
         f"frames {row.frames}/{row.frames_total}",
-        "loss -" if loss is None else
-        f"loss {loss:.4f} dual {row.losses.get('dual', 0.0):.2g} l2 {row.losses.get('l2', 0.0):.2g}",
+        "loss -"
+        if loss is None
+        else f"loss {loss:.4f} dual {row.losses.get('dual', 0.0):.2g} l2 {row.losses.get('l2', 0.0):.2g}",
         f"peers {','.join(map(str, row.peers)) or '-'} heard {','.join(map(str, row.heard)) or '-'}",
         f"in {format_bytes(row.bytes_in)} out {format_bytes(row.bytes_out)}",
         f"{row.round_s:.2f} s/round",

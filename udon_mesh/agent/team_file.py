@@ -18,8 +18,9 @@ from udon_mesh.agent.config import TeamConfig, team_config_from_dict
 KEY_FILE = "team.key"
 
 
-def write_team_file(folder: Path, sections: dict[str, Any], *, listen: list[str] | None = None,
-                    header: str = "", key: bool = True) -> TeamConfig:
+def write_team_file(
+    folder: Path, sections: dict[str, Any], *, listen: list[str] | None = None, header: str = "", key: bool = True
+) -> TeamConfig:
     """Write ``folder/agents.toml`` from ``sections`` (section -> table, as in the file) and return it parsed.
 
     ``listen``: one endpoint per robot (robot i listens on listen[i] and connects to every other one);
@@ -27,8 +28,9 @@ def write_team_file(folder: Path, sections: dict[str, Any], *, listen: list[str]
     folder.mkdir(parents=True, exist_ok=True)
     doc = {name: dict(table) if isinstance(table, dict) else table for name, table in sections.items()}
     if listen is not None:
-        doc["agents"] = [{"id": i, "listen": [ep], "connect": [e for e in listen if e != ep]}
-                         for i, ep in enumerate(listen)]
+        doc["agents"] = [
+            {"id": i, "listen": [ep], "connect": [e for e in listen if e != ep]} for i, ep in enumerate(listen)
+        ]
     if key:
         fd = os.open(folder / KEY_FILE, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
         with os.fdopen(fd, "w") as f:

@@ -14,41 +14,111 @@ from udon_mesh.consensus.config import SILENT_EDGES
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.errors import UdonError
 from udon_mesh.evaluation.protocols import check_protocol
-from udon_mesh.sim.experiments import BUDGETS, EXPERIMENTS, PROFILES, run_experiment
+from udon_mesh.sim.experiments import BUDGETS, EXPERIMENTS, PROFILES, Profile, run_experiment
+
+EXTRA_ROUNDS_OPTION = typer.Option(
+    None,
+    "--extra-rounds",
+    help="Rounds every agent maps on after its last frame, "
+    "the same for every method (default: the profile's, 0): a larger compute "
+    "budget, e.g. 200 gives a 3-agent team 300 rounds per agent.",
+)
+SILENT_EDGES_OPTION = typer.Option(
+    "drop",
+    "--silent-edges",
+    help="UDON only: drop (the paper's Eq. 7, the default "
+    "here: these are the paper's experiments) or anchor (our default elsewhere: a "
+    "silent edge keeps its quadratic term towards the peer's last received map; "
+    "udon sim --help). Use its own --out: the tables still say 'udon'.",
+)
+RESUME_OPTION = typer.Option(
+    False,
+    "--resume",
+    help="Reuse runs already finished in the output folder with the "
+    "same config and dataset (after an interruption, or more --trials); the simulator "
+    "is deterministic, but code changes since are not detected.",
+)
 
 
 def bench_command(
     experiment: str = typer.Argument(..., help=f"One of: {', '.join(EXPERIMENTS)} (Table I, Fig. 3, Fig. 4, Fig. 6)."),
     profile: str = typer.Option("cpu", "--profile", help=f"Compute budget: {', '.join(PROFILES)}."),
-    quick: bool = typer.Option(False, "--quick", help="Same as --profile quick: tiny scene, checks the machinery only."),
+    quick: bool = typer.Option(
+        False, "--quick", help="Same as --profile quick: tiny scene, checks the machinery only."
+    ),
     methods: str = typer.Option(None, "--methods", help="Comma-separated subset of methods (default: the paper's)."),
     trials: int = typer.Option(None, "--trials", help="Trials per setting (default: the profile's)."),
-    extra_rounds: int = typer.Option(None, "--extra-rounds", help="Rounds every agent maps on after its last frame, "
-                                     "the same for every method (default: the profile's, 0): a larger compute "
-                                     "budget, e.g. 200 gives a 3-agent team 300 rounds per agent."),
-    silent_edges: str = typer.Option("drop", "--silent-edges", help="UDON only: drop (the paper's Eq. 7, the default "
-                                     "here: these are the paper's experiments) or anchor (our default elsewhere: a "
-                                     "silent edge keeps its quadratic term towards the peer's last received map; "
-                                     "udon sim --help). Use its own --out: the tables still say 'udon'."),
-    protocol: str = typer.Option(None, "--protocol", help="Evaluation protocol: coslam, nice-slam or fast (default: "
-                                 "the profile's: coslam, quick: fast; docs/evaluation.md)."),
-    schedule: str = typer.Option("synchronous", "--schedule", help="synchronous (the authors' driver: every map of a "
-                                 "round exchanged before anyone steps) or asynchronous (the daemons' rounds)."),
-    draws: str = typer.Option("edge", "--draws", help="edge: one success draw per undirected edge and round (the "
-                              "authors' driver); direction: each direction of an edge drawn on its own."),
-    budgets: str = typer.Option(None, "--budgets", help="bandwidth only: comma-separated bytes per map message, e.g. "
-                                "16kB,64kB,unlimited (default: 4kB,16kB,64kB,256kB,1MB,unlimited)."),
-    rates: str = typer.Option(None, "--rates", help="rates and bandwidth: comma-separated success rates, e.g. "
-                              "0.05,0.01 (default: the experiment's)."),
+    extra_rounds: int = EXTRA_ROUNDS_OPTION,
+    silent_edges: str = SILENT_EDGES_OPTION,
+    protocol: str = typer.Option(
+        None,
+        "--protocol",
+        help="Evaluation protocol: coslam, nice-slam or fast (default: "
+        "the profile's: coslam, quick: fast; docs/evaluation.md).",
+    ),
+    schedule: str = typer.Option(
+        "synchronous",
+        "--schedule",
+        help="synchronous (the authors' driver: every map of a "
+        "round exchanged before anyone steps) or asynchronous (the daemons' rounds).",
+    ),
+    draws: str = typer.Option(
+        "edge",
+        "--draws",
+        help="edge: one success draw per undirected edge and round (the "
+        "authors' driver); direction: each direction of an edge drawn on its own.",
+    ),
+    budgets: str = typer.Option(
+        None,
+        "--budgets",
+        help="bandwidth only: comma-separated bytes per map message, e.g. "
+        "16kB,64kB,unlimited (default: 4kB,16kB,64kB,256kB,1MB,unlimited).",
+    ),
+    rates: str = typer.Option(
+        None,
+        "--rates",
+        help="rates and bandwidth: comma-separated success rates, e.g. 0.05,0.01 (default: the experiment's).",
+    ),
     dataset: str = typer.Option("synthetic-room", "--dataset", "-d", help="Dataset (default: the built-in scene)."),
     out: Path = typer.Option(Path("runs/bench"), "--out", "-o", help="Output folder."),
-    resume: bool = typer.Option(False, "--resume", help="Reuse runs already finished in the output folder with the "
-                                "same config and dataset (after an interruption, or more --trials); the simulator "
-                                "is deterministic, but code changes since are not detected."),
+    resume: bool = RESUME_OPTION,
     config: Path = CONFIG_OPTION,
 ) -> None:
     """Run one of the paper's experiments with the same map, data and compute budget for every method."""
-    name = "quick" if quick else profile
+    prof = bench_profile(
+        "quick" if quick else profile,
+        trials,
+        extra_rounds,
+        silent_edges,
+        schedule=schedule,
+        draws=draws,
+        protocol=protocol,
+    )
+    ds = open_dataset(
+        dataset,
+        config_path=default_config_path(config),
+        synthetic_kwargs=prof.synthetic if dataset == "synthetic-room" else None,
+    )
+    ms = tuple(x.strip() for x in methods.split(",")) if methods else None
+    run_experiment(
+        experiment, prof, ds, out, ms, on_run, resume=resume, budgets=parse_budgets(budgets), rates=parse_rates(rates)
+    )
+    folder = out / experiment
+    Console().print((folder / "table.md").read_text())
+    Console().print(f"results: {folder / 'results.json'}\ntable: {folder / 'table.md'}")
+
+
+def bench_profile(
+    name: str,
+    trials: int | None,
+    extra_rounds: int | None,
+    silent_edges: str,
+    *,
+    schedule: str,
+    draws: str,
+    protocol: str | None,
+) -> Profile:
+    """The profile ``name`` with the command line's changes, each checked (UdonError naming the option)."""
     if name not in PROFILES:
         raise UdonError(f"unknown profile {name!r}; choose one of: {', '.join(PROFILES)}")
     prof = PROFILES[name]
@@ -64,24 +134,23 @@ def bench_command(
         raise UdonError(f"--silent-edges must be one of {', '.join(SILENT_EDGES)}, got {silent_edges!r}")
     if draws not in ("edge", "direction"):
         raise UdonError(f"--draws must be edge or direction, got {draws!r}")
-    prof = replace(prof, silent_edges=silent_edges, schedule=schedule, symmetric_links=draws == "edge",
-                   protocol=check_protocol(protocol or prof.protocol))
-    ds = open_dataset(dataset, config_path=default_config_path(config),
-                      synthetic_kwargs=prof.synthetic if dataset == "synthetic-room" else None)
-    console = Console(stderr=True)
+    return replace(
+        prof,
+        silent_edges=silent_edges,
+        schedule=schedule,
+        symmetric_links=draws == "edge",
+        protocol=check_protocol(protocol or prof.protocol),
+    )
 
-    def on_run(k: int, n: int, r: dict) -> None:
-        m = r["metrics"]["mean"]
-        console.print(f"[{k}/{n}] {r['group']} {r['method']} seed {r['seed']}: completion "
-                      f"{m['completion_ratio']:.1f}% artifacts {m['artifacts_cm'] or float('nan'):.2f} cm "
-                      f"({'reused' if r['reused'] else format(r['metrics']['wall_s'], '.0f') + ' s'})")
 
-    ms = tuple(x.strip() for x in methods.split(",")) if methods else None
-    run_experiment(experiment, prof, ds, out, ms, on_run, resume=resume, budgets=parse_budgets(budgets),
-                   rates=parse_rates(rates))
-    folder = out / experiment
-    Console().print((folder / "table.md").read_text())
-    Console().print(f"results: {folder / 'results.json'}\ntable: {folder / 'table.md'}")
+def on_run(k: int, n: int, r: dict) -> None:
+    """One finished (or reused) run of the experiment, as a progress line on stderr."""
+    m = r["metrics"]["mean"]
+    Console(stderr=True).print(
+        f"[{k}/{n}] {r['group']} {r['method']} seed {r['seed']}: completion "
+        f"{m['completion_ratio']:.1f}% artifacts {m['artifacts_cm'] or float('nan'):.2f} cm "
+        f"({'reused' if r['reused'] else format(r['metrics']['wall_s'], '.0f') + ' s'})"
+    )
 
 
 def parse_budgets(text: str | None) -> tuple[int | None, ...]:

@@ -25,8 +25,9 @@ from udon_mesh.errors import UdonError
 N_STATS_FRAMES = 8  # frames read for the depth statistics of `info`
 AXES = "xyz"
 
-app = typer.Typer(help="Inspect datasets: frames, depth, bounds, the agents' split, a preview image.",
-                  no_args_is_help=True)
+app = typer.Typer(
+    help="Inspect datasets: frames, depth, bounds, the agents' split, a preview image.", no_args_is_help=True
+)
 
 DATASET_ARG = typer.Argument(..., help="A [datasets.NAME] of agents.toml, 'synthetic-room', or a dataset folder.")
 KIND_OPTION = typer.Option(None, "--kind", help=f"Layout of a dataset folder ({', '.join(KINDS)}); default: detected.")
@@ -94,19 +95,27 @@ def print_info(ds: RGBDDataset, agent_frames: list[list[int]], split: SplitConfi
     table.add_column(style="bold")
     table.add_column()
     table.add_row("frames", str(len(ds)))
-    table.add_row("resolution", f"{intr.width} x {intr.height} px, fx {intr.fx:.2f} fy {intr.fy:.2f} "
-                                f"cx {intr.cx:.2f} cy {intr.cy:.2f}")
+    table.add_row(
+        "resolution",
+        f"{intr.width} x {intr.height} px, fx {intr.fx:.2f} fy {intr.fy:.2f} cx {intr.cx:.2f} cy {intr.cy:.2f}",
+    )
     n_stats = min(len(ds), N_STATS_FRAMES)
     if valid.size:
         p1, p50, p99 = np.percentile(valid, [1, 50, 99])
-        table.add_row("depth", f"{valid.min():.2f} .. {valid.max():.2f} m (1% {p1:.2f}, median {p50:.2f}, "
-                               f"99% {p99:.2f}); {100 * valid.size / depth.size:.0f}% of pixels valid "
-                               f"in {n_stats} sampled frames")
+        table.add_row(
+            "depth",
+            f"{valid.min():.2f} .. {valid.max():.2f} m (1% {p1:.2f}, median {p50:.2f}, "
+            f"99% {p99:.2f}); {100 * valid.size / depth.size:.0f}% of pixels valid "
+            f"in {n_stats} sampled frames",
+        )
     else:
         table.add_row("depth", f"no valid depth in {n_stats} sampled frames")
     table.add_row("bounds", f"lo {_vec(b.lo)}  hi {_vec(b.hi)}  extent {_vec(b.extent)} m")
-    table.add_row("trajectory", f"{_path_length(poses):.2f} m, camera centres in "
-                                f"{_vec(poses[:, :3, 3].min(0))} .. {_vec(poses[:, :3, 3].max(0))}")
+    table.add_row(
+        "trajectory",
+        f"{_path_length(poses):.2f} m, camera centres in "
+        f"{_vec(poses[:, :3, 3].min(0))} .. {_vec(poses[:, :3, 3].max(0))}",
+    )
     console.print(table)
     how = "equal chunks" if split.mode == "chunks" else "explicit ranges"
     agents = Table(title=f"split: {len(agent_frames)} agents, {how}, stride {split.stride}", title_justify="left")
@@ -139,14 +148,14 @@ def write_preview(ds: RGBDDataset, agent_frames: list[list[int]], out: Path, n_f
         ax.set_facecolor("black")
         ax.set_xticks([])
         ax.set_yticks([])
-    fig.colorbar(im, ax=[fig.axes[2 * c + 1] for c in range(len(frames))], label="depth [m] (black: none)",
-                 shrink=0.8)
-    ax = fig.add_subplot(grid[:, len(frames):])
+    fig.colorbar(im, ax=[fig.axes[2 * c + 1] for c in range(len(frames))], label="depth [m] (black: none)", shrink=0.8)
+    ax = fig.add_subplot(grid[:, len(frames) :])
     poses = ds.poses()  # [n, 4, 4]
     (a0, a1), up = _top_view_axes(poses)
     b = ds.bounds
-    ax.add_patch(Rectangle((b.lo[a0], b.lo[a1]), b.extent[a0], b.extent[a1], fill=False, ls="--", ec="0.5",
-                           label="bounds"))
+    ax.add_patch(
+        Rectangle((b.lo[a0], b.lo[a1]), b.extent[a0], b.extent[a1], fill=False, ls="--", ec="0.5", label="bounds")
+    )
     for a, idx in enumerate(agent_frames):
         xy = poses[idx][:, [a0, a1], 3]  # [m, 2]
         ax.plot(xy[:, 0], xy[:, 1], color=colours[a], lw=1.5, label=f"agent {a} ({len(idx)} frames)")

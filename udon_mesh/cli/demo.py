@@ -15,26 +15,40 @@ from udon_mesh.consensus.factory import METHODS
 from udon_mesh.demo import EXIT_OK, PROFILES, DemoConfig, run_demo
 from udon_mesh.evaluation.tables import metrics_rich_table
 
-DEMO_OPTIONS = ConfigOptions(DemoConfig, {
-    "n_agents": Opt("--agents", "-n"),
-    "success_rate": Opt("--success-rate", "-s"),
-    "method": Opt("--method", "-m", help=f"Consensus method: {', '.join(METHODS)}."),
-    "duration_s": Opt("--duration", "-t", help="Seconds of mapping once every agent is up (default: "
-                      f"{', '.join(f'{k} {p.duration_s:g}' for k, p in PROFILES.items())})."),
-    "out": Opt("--out", "-o", parse=Path, help="Output folder (default: runs/demo/<run name>)."),
-    "profile": Opt("--profile", "-p", help=f"Scene and map sizes: {', '.join(PROFILES)} (quick: a tiny room and "
-                   "map, seconds per run)."),
-    "seed": Opt("--seed"),
-    "threads": Opt("--threads"),
-    "startup_timeout_s": Opt("--startup-timeout"),
-})
+DEMO_OPTIONS = ConfigOptions(
+    DemoConfig,
+    {
+        "n_agents": Opt("--agents", "-n"),
+        "success_rate": Opt("--success-rate", "-s"),
+        "method": Opt("--method", "-m", help=f"Consensus method: {', '.join(METHODS)}."),
+        "duration_s": Opt(
+            "--duration",
+            "-t",
+            help="Seconds of mapping once every agent is up (default: "
+            f"{', '.join(f'{k} {p.duration_s:g}' for k, p in PROFILES.items())}).",
+        ),
+        "out": Opt("--out", "-o", parse=Path, help="Output folder (default: runs/demo/<run name>)."),
+        "profile": Opt(
+            "--profile",
+            "-p",
+            help=f"Scene and map sizes: {', '.join(PROFILES)} (quick: a tiny room and map, seconds per run).",
+        ),
+        "seed": Opt("--seed"),
+        "threads": Opt("--threads"),
+        "startup_timeout_s": Opt("--startup-timeout"),
+    },
+)
 
 
 @DEMO_OPTIONS.command
 def demo_command(
     cfg: DemoConfig,
-    viewer: bool = typer.Option(False, "--viewer", help="Serve a live web page of the maps at --viewer-port while "
-                                "the agents map; it stays open after the report until Ctrl-C."),
+    viewer: bool = typer.Option(
+        False,
+        "--viewer",
+        help="Serve a live web page of the maps at --viewer-port while "
+        "the agents map; it stays open after the report until Ctrl-C.",
+    ),
     viewer_port: int = typer.Option(8080, "--viewer-port", help="Port of the viewer page (on 127.0.0.1)."),
 ) -> None:
     """Start a team of agents on loopback (the built-in synthetic room, lossy links), map, then score and report.
@@ -48,9 +62,14 @@ def demo_command(
     if result.collected is not None:
         c = result.collected
         if c.rows:
-            console.print(metrics_rich_table(c.rows, name_header="Map", title=f"udon demo: {agents} agents, {method}, "
-                                             f"{100 * success_rate:g}% success, {cfg.mapping_s:g} s",
-                                             protocol=c.metrics["protocol"]))
+            console.print(
+                metrics_rich_table(
+                    c.rows,
+                    name_header="Map",
+                    title=f"udon demo: {agents} agents, {method}, {100 * success_rate:g}% success, {cfg.mapping_s:g} s",
+                    protocol=c.metrics["protocol"],
+                )
+            )
         for note in c.notes:
             eprint(f"note: {note}")
         console.print("meshes: " + ", ".join(str(p) for p in c.meshes.values()))

@@ -50,8 +50,9 @@ def load_mesh(path: str | Path, what: str) -> trimesh.Trimesh:
     except Exception as err:  # trimesh raises ValueError, KeyError, IndexError, ... for malformed files
         raise DataError(f"cannot read {what} file {path} ({type(err).__name__}: {err}); is it a mesh?") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise DataError(f"{what} file {path} has no faces (a point cloud or an empty mesh?); udon eval scores "
-                        "triangle meshes")
+        raise DataError(
+            f"{what} file {path} has no faces (a point cloud or an empty mesh?); udon eval scores triangle meshes"
+        )
     return mesh
 
 
@@ -76,8 +77,14 @@ def run(cfg: EvalRunConfig, dataset: RGBDDataset) -> dict:
         "protocol": cfg.eval.protocol,
         "n_samples": cfg.eval.n_samples,
         "align": cfg.eval.align,
-        "icp": None if found is None else {"transform": found.transform.round(6).tolist(), "fitness": found.fitness,
-                                           "rmse_m": found.rmse, "iterations": found.iterations},
+        "icp": None
+        if found is None
+        else {
+            "transform": found.transform.round(6).tolist(),
+            "fitness": found.fitness,
+            "rmse_m": found.rmse,
+            "iterations": found.iterations,
+        },
         "mesh": str(cfg.mesh),
         "gt": str(cfg.gt) if cfg.gt is not None else f"{dataset.name} (built in)",
         "dataset": dataset.name,
@@ -98,20 +105,37 @@ def run(cfg: EvalRunConfig, dataset: RGBDDataset) -> dict:
 
 def eval_command(
     mesh: Path = typer.Argument(..., help="Mesh file to score (PLY, OBJ, ...), from this project or any other system."),
-    gt: Path = typer.Option(None, "--gt", help="Ground-truth mesh file (default: the dataset's own, e.g. synthetic-room's)."),
-    gt_culled: bool = typer.Option(False, "--gt-culled", help="The GT is culled already (e.g. neural_slam_eval's "
-                                   "gt_mesh_cull_virt_cams.ply): score against it as it is."),
-    dataset: str = typer.Option("synthetic-room", "--dataset", "-d", help="Dataset whose poses and intrinsics cull: "
-                                "name in agents.toml, folder, or synthetic-room."),
-    protocol: str = typer.Option("coslam", "--protocol", help=f"Evaluation protocol: {', '.join(PROTOCOLS)} "
-                                 "(docs/evaluation.md)."),
-    align: bool = typer.Option(False, "--align", help="ICP-align the culled mesh to the culled GT first (as eval_recon.py)."),
+    gt: Path = typer.Option(
+        None, "--gt", help="Ground-truth mesh file (default: the dataset's own, e.g. synthetic-room's)."
+    ),
+    gt_culled: bool = typer.Option(
+        False,
+        "--gt-culled",
+        help="The GT is culled already (e.g. neural_slam_eval's "
+        "gt_mesh_cull_virt_cams.ply): score against it as it is.",
+    ),
+    dataset: str = typer.Option(
+        "synthetic-room",
+        "--dataset",
+        "-d",
+        help="Dataset whose poses and intrinsics cull: name in agents.toml, folder, or synthetic-room.",
+    ),
+    protocol: str = typer.Option(
+        "coslam", "--protocol", help=f"Evaluation protocol: {', '.join(PROTOCOLS)} (docs/evaluation.md)."
+    ),
+    align: bool = typer.Option(
+        False, "--align", help="ICP-align the culled mesh to the culled GT first (as eval_recon.py)."
+    ),
     out: Path = typer.Option(None, "--out", "-o", help="Write the metrics as JSON to this file."),
     frames: str = typer.Option(None, "--frames", help="Frame range A:B of the trajectory to cull with (default: all)."),
     cull_stride: int = typer.Option(None, "--cull-stride", help="Every k-th frame culls (default: the protocol's)."),
     samples: int = typer.Option(200_000, "--samples", help="Surface samples per mesh."),
-    virtual_cameras: Path = typer.Option(None, "--virtual-cameras", help="coslam: folder of <k>.txt camera-to-world "
-                                         "poses (OpenCV), e.g. neural_slam_eval's; default: placed automatically."),
+    virtual_cameras: Path = typer.Option(
+        None,
+        "--virtual-cameras",
+        help="coslam: folder of <k>.txt camera-to-world "
+        "poses (OpenCV), e.g. neural_slam_eval's; default: placed automatically.",
+    ),
     save_culled: Path = typer.Option(None, "--save-culled", help="Write rec_culled.ply and gt_culled.ply here."),
     kind: str = typer.Option(None, "--kind", help="Layout of a dataset folder (default: detected)."),
     downscale: float = typer.Option(None, "--downscale", help="Shrink the dataset's images and intrinsics."),
@@ -121,21 +145,40 @@ def eval_command(
     """Score MESH against a GT mesh under a named protocol, culling with a dataset's poses; prints a table."""
     config_path = default_config_path(config)
     cfg = EvalRunConfig(
-        mesh=str(mesh), gt=str(gt) if gt is not None else None, dataset=dataset, frames=frames,
-        out=str(out) if out is not None else None, save_culled=str(save_culled) if save_culled else None,
-        config_path=str(config_path) if config_path else None, kind=kind, downscale=downscale,
-        eval=EvalConfig(protocol=protocol, n_samples=samples, cull_gt=not gt_culled, cull_stride=cull_stride,
-                        align=align, seed=seed,
-                        virtual_camera_dir=str(virtual_cameras) if virtual_cameras else None),
+        mesh=str(mesh),
+        gt=str(gt) if gt is not None else None,
+        dataset=dataset,
+        frames=frames,
+        out=str(out) if out is not None else None,
+        save_culled=str(save_culled) if save_culled else None,
+        config_path=str(config_path) if config_path else None,
+        kind=kind,
+        downscale=downscale,
+        eval=EvalConfig(
+            protocol=protocol,
+            n_samples=samples,
+            cull_gt=not gt_culled,
+            cull_stride=cull_stride,
+            align=align,
+            seed=seed,
+            virtual_camera_dir=str(virtual_cameras) if virtual_cameras else None,
+        ),
     )
     ds = open_dataset(dataset, config_path=config_path, kind=kind, downscale=downscale)
     result = run(cfg, ds)
-    Console().print(metrics_rich_table({mesh.name: result}, name_header="Mesh", protocol=protocol,
-                                       title=f"udon eval against {result['gt']}, {result['culling_frames']} culling "
-                                             f"frames of {ds.name}"))
-    Console().print(f"{result['mesh_faces_scored']} of {result['mesh_faces']} faces scored, "
-                    f"{result['n_samples']} samples per mesh, {result['wall_s']:.0f} s"
-                    + (f"\nmetrics: {out}" if out is not None else ""))
+    Console().print(
+        metrics_rich_table(
+            {mesh.name: result},
+            name_header="Mesh",
+            protocol=protocol,
+            title=f"udon eval against {result['gt']}, {result['culling_frames']} culling frames of {ds.name}",
+        )
+    )
+    Console().print(
+        f"{result['mesh_faces_scored']} of {result['mesh_faces']} faces scored, "
+        f"{result['n_samples']} samples per mesh, {result['wall_s']:.0f} s"
+        + (f"\nmetrics: {out}" if out is not None else "")
+    )
 
 
 def register(app: typer.Typer) -> None:

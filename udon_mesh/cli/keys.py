@@ -19,8 +19,11 @@ from transport.codec.identity import (
 from transport.config import load_transport_config
 from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
 
-app = typer.Typer(help="Create and change the team's keys (docs/keys.md, docs/security.md).", no_args_is_help=True,
-                  add_completion=False)
+app = typer.Typer(
+    help="Create and change the team's keys (docs/keys.md, docs/security.md).",
+    no_args_is_help=True,
+    add_completion=False,
+)
 DIR_OPTION = typer.Option(Path("keys"), "--dir", "-d", help="The key folder (transport.keys in agents.toml).")
 AGENT_OPTION = typer.Option(..., "--agent", "-a", help="Agent id (repeatable).")
 
@@ -34,8 +37,9 @@ def register(parent: typer.Typer) -> None:
 def init_command(
     agents: int = typer.Option(..., "--agents", "-n", min=1, help="Robots of the team: keys for ids 0..N-1."),
     out: Path = typer.Option(Path("keys"), "--out", "-o", help="Folder to create (refused if it holds a roster)."),
-    team: str | None = typer.Option(None, "--team", help="Team name (default: transport.team of --config, else "
-                                    "'udon')."),
+    team: str | None = typer.Option(
+        None, "--team", help="Team name (default: transport.team of --config, else 'udon')."
+    ),
     config: Path | None = CONFIG_OPTION,
 ) -> None:
     """Write a new key folder: team.key, operator.key and agent_<id>.key (mode 0600) and roster.toml."""

@@ -21,8 +21,10 @@ from transport.link import LinkPolicy, LinkTable, parse_duration, parse_rate, pa
 from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
 from udon_mesh.errors import UdonError
 
-app = typer.Typer(help="Shape the links between running agents (success, bandwidth, latency, cuts) and watch them.",
-                  no_args_is_help=True)
+app = typer.Typer(
+    help="Shape the links between running agents (success, bandwidth, latency, cuts) and watch them.",
+    no_args_is_help=True,
+)
 
 TEAM_OPTION = typer.Option(None, "--team", help="Team name (default: transport.team of agents.toml, else 'udon').")
 CONNECT_OPTION = typer.Option(
@@ -41,15 +43,23 @@ def build_config(config: Path | None, team: str | None, connect: list[str] | Non
     path = default_config_path(config)
     transport = load_transport_config(path).with_endpoints(connect=connect or None, team=team)
     if not transport.connect and not transport.multicast_scouting and transport.zenoh_config is None:
-        raise UdonError("udon-link does not know where the agents are: pass --connect tcp/<host>:<port> (the listen "
-                        "endpoint of any running agent) or set transport.connect in agents.toml")
+        raise UdonError(
+            "udon-link does not know where the agents are: pass --connect tcp/<host>:<port> (the listen "
+            "endpoint of any running agent) or set transport.connect in agents.toml"
+        )
     if timeout <= 0:
         raise UdonError(f"--timeout must be > 0 seconds, got {timeout}")
     return ControlConfig(transport, load_link_table(path).default, timeout, load_team_agents(path))
 
 
-def run_change(cfg: ControlConfig, edit: Callable[[LinkTable, set[int]], None], src: int, dst: int | None,
-               what: str, console: Console) -> None:
+def run_change(
+    cfg: ControlConfig,
+    edit: Callable[[LinkTable, set[int]], None],
+    src: int,
+    dst: int | None,
+    what: str,
+    console: Console,
+) -> None:
     """Apply ``edit`` through the agents, then print the policy of every edge touching ``src`` (and ``dst``)."""
     with LinkController(cfg) as ctl:
         new, missing = ctl.change(edit, src, dst)
@@ -58,8 +68,10 @@ def run_change(cfg: ControlConfig, edit: Callable[[LinkTable, set[int]], None], 
         if {s, d} == {src, dst} or (dst is None and src in (s, d)):
             console.print(f"  {s} -> {d}: {pol.describe()}")
     if missing:
-        raise UdonError(f"agents {sorted(missing)} did not confirm version {new.version} within {cfg.timeout_s:g}s; "
-                        "they adopt it when they next hear from udon-link or a peer (re-run `udon-link show`)")
+        raise UdonError(
+            f"agents {sorted(missing)} did not confirm version {new.version} within {cfg.timeout_s:g}s; "
+            "they adopt it when they next hear from udon-link or a peer (re-run `udon-link show`)"
+        )
 
 
 def _edges(src: int, dst: int, both: bool) -> list[tuple[int, int]]:
@@ -78,8 +90,12 @@ def set_cmd(
     success: float | None = typer.Option(None, "--success", "-p", help="Delivery probability per message, 0..1."),
     rate: str | None = typer.Option(None, "--rate", "-r", help="Bandwidth, e.g. 200kB/s, 2Mbit/s, or 'unlimited'."),
     latency: str | None = typer.Option(None, "--latency", "-l", help="One-way latency, e.g. 50ms."),
-    budget: str | None = typer.Option(None, "--budget", help="Bytes per map message on the edge, e.g. 16kB, or "
-                                      "'team' for the team's (\\[transport] map_budget, else from the rate)."),
+    budget: str | None = typer.Option(
+        None,
+        "--budget",
+        help="Bytes per map message on the edge, e.g. 16kB, or "
+        "'team' for the team's (\\[transport] map_budget, else from the rate).",
+    ),
     both: bool = BOTH_OPTION,
     config: Path | None = CONFIG_OPTION,
     team: str | None = TEAM_OPTION,
@@ -114,17 +130,24 @@ def set_cmd(
 def _edge_command(name: str, doc: str, apply: Callable[[LinkTable, int, int], None]) -> None:
     @app.command(name, help=doc)
     @user_errors
-    def command(src: int = SRC_ARG, dst: int = DST_ARG, both: bool = BOTH_OPTION,
-                config: Path | None = CONFIG_OPTION, team: str | None = TEAM_OPTION,
-                connect: list[str] | None = CONNECT_OPTION, timeout: float = TIMEOUT_OPTION) -> None:
+    def command(
+        src: int = SRC_ARG,
+        dst: int = DST_ARG,
+        both: bool = BOTH_OPTION,
+        config: Path | None = CONFIG_OPTION,
+        team: str | None = TEAM_OPTION,
+        connect: list[str] | None = CONNECT_OPTION,
+        timeout: float = TIMEOUT_OPTION,
+    ) -> None:
         edges = _edges(src, dst, both)
 
         def edit(table: LinkTable, _agents: set[int]) -> None:
             for s, d in edges:
                 apply(table, s, d)
 
-        run_change(build_config(config, team, connect, timeout), edit, src, dst, f"{_edge_names(edges)} {name}",
-                   Console())
+        run_change(
+            build_config(config, team, connect, timeout), edit, src, dst, f"{_edge_names(edges)} {name}", Console()
+        )
 
 
 _edge_command("drop", "Cut edge SRC->DST (every message is lost).", LinkTable.drop)
@@ -135,24 +158,46 @@ _edge_command("reset", "Forget the overrides of edge SRC->DST (back to the defau
 def _agent_command(name: str, doc: str, apply: Callable[[LinkTable, int, set[int]], None]) -> None:
     @app.command(name, help=doc)
     @user_errors
-    def command(agent: int = AGENT_ARG, config: Path | None = CONFIG_OPTION, team: str | None = TEAM_OPTION,
-                connect: list[str] | None = CONNECT_OPTION, timeout: float = TIMEOUT_OPTION) -> None:
+    def command(
+        agent: int = AGENT_ARG,
+        config: Path | None = CONFIG_OPTION,
+        team: str | None = TEAM_OPTION,
+        connect: list[str] | None = CONNECT_OPTION,
+        timeout: float = TIMEOUT_OPTION,
+    ) -> None:
         keys.check_id(agent)
-        run_change(build_config(config, team, connect, timeout), lambda t, others: apply(t, agent, others), agent,
-                   None, f"agent {agent} {name}", Console())
+        run_change(
+            build_config(config, team, connect, timeout),
+            lambda t, others: apply(t, agent, others),
+            agent,
+            None,
+            f"agent {agent} {name}",
+            Console(),
+        )
 
 
-_agent_command("partition", "Cut AGENT off: every edge between it and every other agent goes down (the agents.toml's team.n_agents ids "
-               "and any other agent seen alive or named in the current policy).",
-               LinkTable.partition)
-_agent_command("heal", "Undo `partition AGENT`: every edge between it and the other agents (as for partition) comes back up.",
-               LinkTable.heal)
+_agent_command(
+    "partition",
+    "Cut AGENT off: every edge between it and every other agent goes down (the agents.toml's team.n_agents ids "
+    "and any other agent seen alive or named in the current policy).",
+    LinkTable.partition,
+)
+_agent_command(
+    "heal",
+    "Undo `partition AGENT`: every edge between it and the other agents (as for partition) comes back up.",
+    LinkTable.heal,
+)
 
 
 @app.command()
 @user_errors
-def show(as_json: bool = JSON_OPTION, config: Path | None = CONFIG_OPTION, team: str | None = TEAM_OPTION,
-         connect: list[str] | None = CONNECT_OPTION, timeout: float = TIMEOUT_OPTION) -> None:
+def show(
+    as_json: bool = JSON_OPTION,
+    config: Path | None = CONFIG_OPTION,
+    team: str | None = TEAM_OPTION,
+    connect: list[str] | None = CONNECT_OPTION,
+    timeout: float = TIMEOUT_OPTION,
+) -> None:
     """Print the current policy table (the newest any live agent holds) and each agent's version."""
     with LinkController(build_config(config, team, connect, timeout)) as ctl:
         table = ctl.newest(ctl.agents())
@@ -196,8 +241,9 @@ def status(
         elif not watch:
             console.print(render_status(ctl.status, ctl.bus.peers(), ctl.rejected))
         else:
-            with Live(render_status(ctl.status, ctl.bus.peers(), ctl.rejected), console=console,
-                      auto_refresh=False) as live:
+            with Live(
+                render_status(ctl.status, ctl.bus.peers(), ctl.rejected), console=console, auto_refresh=False
+            ) as live:
                 while True:
                     ctl.collect_status(interval, early=False)
                     live.update(render_status(ctl.status, ctl.bus.peers(), ctl.rejected), refresh=True)
@@ -212,23 +258,57 @@ def render_status(status: dict[int, dict[str, Any]], alive: set[int], rejected: 
     for a in data["agents"]:
         frames = _opt(a["frames"])
         if a.get("source") == "live":  # mapped of received, dropped, lag
-            frames += (f" live: {a.get('frames_received')} received, {a.get('frames_dropped')} dropped, lag "
-                       f"{_opt(a.get('source_lag_s'))}s")
-        agents.add_row(str(a["agent"]), "yes" if a["alive"] else "[red]no[/]", _opt(a["round"]), frames,
-                       _opt(a["policy_version"], "v"), ",".join(map(str, a["peers"])), _bytes(a["bytes_in"]),
-                       _bytes(a["bytes_out"]), "-" if a["age_s"] is None else f"{a['age_s']:.1f}s")
+            frames += (
+                f" live: {a.get('frames_received')} received, {a.get('frames_dropped')} dropped, lag "
+                f"{_opt(a.get('source_lag_s'))}s"
+            )
+        agents.add_row(
+            str(a["agent"]),
+            "yes" if a["alive"] else "[red]no[/]",
+            _opt(a["round"]),
+            frames,
+            _opt(a["policy_version"], "v"),
+            ",".join(map(str, a["peers"])),
+            _bytes(a["bytes_in"]),
+            _bytes(a["bytes_out"]),
+            "-" if a["age_s"] is None else f"{a['age_s']:.1f}s",
+        )
     edges = Table(title="edges (sender's policy and counters; receiver's received / blocked / rejected)")
-    for col in ("edge", "policy", "offered", "delivered", "dropped", "replaced", "received", "blocked", "rejected",
-                "bytes sent", "last contact", "queued", "rate", "superseded", "newest map"):
+    for col in (
+        "edge",
+        "policy",
+        "offered",
+        "delivered",
+        "dropped",
+        "replaced",
+        "received",
+        "blocked",
+        "rejected",
+        "bytes sent",
+        "last contact",
+        "queued",
+        "rate",
+        "superseded",
+        "newest map",
+    ):
         edges.add_column(col)
     for e in data["edges"]:
         pol = LinkPolicy.from_dict(e["policy"]).describe() if "policy" in e else "?"
         age = e.get("last_contact_age_s")
-        edges.add_row(f"{e['src']} -> {e['dst']}", pol, *(str(e.get(k, "-")) for k in (
-            "offered", "delivered", "dropped", "replaced", "received", "blocked", "rejected")),
-            _bytes(e.get("bytes_delivered")), "-" if age is None else f"{age:.1f}s ago",
-            _bytes(e.get("queued_bytes")), _rate(e.get("rate_bytes_per_s")), _opt(e.get("maps_superseded")),
-            _age(e.get("newest_map_age_s")))
+        edges.add_row(
+            f"{e['src']} -> {e['dst']}",
+            pol,
+            *(
+                str(e.get(k, "-"))
+                for k in ("offered", "delivered", "dropped", "replaced", "received", "blocked", "rejected")
+            ),
+            _bytes(e.get("bytes_delivered")),
+            "-" if age is None else f"{age:.1f}s ago",
+            _bytes(e.get("queued_bytes")),
+            _rate(e.get("rate_bytes_per_s")),
+            _opt(e.get("maps_superseded")),
+            _age(e.get("newest_map_age_s")),
+        )
     parts: list[Any] = [agents, edges]
     if rejected:
         parts.append(f"[yellow]refused by udon-link: {rejected}[/]")

@@ -33,23 +33,26 @@ eval_cli.register(app)
 keys_cli.register(app)
 
 
-MAP_OPTIONS = ConfigOptions(MapRunConfig, {
-    "dataset": Opt("--dataset", "-d"),
-    "out": Opt("--out", "-o"),
-    "frames": Opt("--frames"),
-    "stride": Opt("--stride"),
-    "steps_per_frame": Opt("--steps-per-frame"),
-    "final_steps": Opt("--final-steps"),
-    "map.mapper.rays_per_step": Opt("--rays"),
-    "eval.protocol": Opt("--protocol"),
-    "eval.mesh_voxel": Opt("--mesh-voxel"),
-    "kind": Opt("--kind"),
-    "downscale": Opt("--downscale"),
-    "map.decoder.path": Opt("--decoders"),
-    "map.mapper.device": Opt("--device"),
-    "threads": Opt("--threads"),
-    "map.mapper.seed": Opt("--seed", help="Seed of grid initialisation and ray sampling."),
-})
+MAP_OPTIONS = ConfigOptions(
+    MapRunConfig,
+    {
+        "dataset": Opt("--dataset", "-d"),
+        "out": Opt("--out", "-o"),
+        "frames": Opt("--frames"),
+        "stride": Opt("--stride"),
+        "steps_per_frame": Opt("--steps-per-frame"),
+        "final_steps": Opt("--final-steps"),
+        "map.mapper.rays_per_step": Opt("--rays"),
+        "eval.protocol": Opt("--protocol"),
+        "eval.mesh_voxel": Opt("--mesh-voxel"),
+        "kind": Opt("--kind"),
+        "downscale": Opt("--downscale"),
+        "map.decoder.path": Opt("--decoders"),
+        "map.mapper.device": Opt("--device"),
+        "threads": Opt("--threads"),
+        "map.mapper.seed": Opt("--seed", help="Seed of grid initialisation and ray sampling."),
+    },
+)
 
 
 @app.command("map")
@@ -57,13 +60,18 @@ MAP_OPTIONS = ConfigOptions(MapRunConfig, {
 @MAP_OPTIONS.command
 def map_command(
     cfg: MapRunConfig,
-    no_cull: bool = typer.Option(False, "--no-cull", help="Score against the whole GT mesh (no frustum/occlusion culling)."),
+    no_cull: bool = typer.Option(
+        False, "--no-cull", help="Score against the whole GT mesh (no frustum/occlusion culling)."
+    ),
     config: Path = CONFIG_OPTION,
 ) -> None:
     """Train one agent's map (the centralized reference when given every frame); write mesh.ply and metrics.json."""
     config_path = default_config_path(config)
-    cfg = replace(cfg, config_path=str(config_path) if config_path else None,
-                  eval=replace(cfg.eval, cull_gt=cfg.eval.cull_gt and not no_cull))
+    cfg = replace(
+        cfg,
+        config_path=str(config_path) if config_path else None,
+        eval=replace(cfg.eval, cull_gt=cfg.eval.cull_gt and not no_cull),
+    )
     dataset, out = cfg.dataset, Path(cfg.out)
     ds = open_dataset(dataset, config_path=config_path, kind=cfg.kind, downscale=cfg.downscale)
     result = run_map(cfg, ds)

@@ -30,14 +30,18 @@ from udon_common.conf import field_docs
 from udon_common.errors import ConfigError
 
 LISTEN_OPTION = typer.Option(
-    None, "--listen", "-l",
+    None,
+    "--listen",
+    "-l",
     help="Endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable). Default: \\[\\[agents]].listen, else "
-         "transport.listen, else tcp/127.0.0.1:0.",
+    "transport.listen, else tcp/127.0.0.1:0.",
 )
 CONNECT_OPTION = typer.Option(
-    None, "--connect", "-e",
+    None,
+    "--connect",
+    "-e",
     help="Endpoint of another agent or router, e.g. tcp/192.168.1.12:7447 (repeatable). Default: "
-         "\\[\\[agents]].connect, else transport.connect.",
+    "\\[\\[agents]].connect, else transport.connect.",
 )
 
 
@@ -69,10 +73,18 @@ class ConfigOptions:
         long = opt.name if hint is not bool or "/" in opt.name else f"{opt.name}/--no-{opt.name[2:]}"  # on and off
         names = [long] + ([opt.short] if opt.short else [])
         if opt.parse is not None:  # given as text; None keeps the default
-            return inspect.Parameter(_param_name(path), inspect.Parameter.KEYWORD_ONLY, annotation=str | None,
-                                     default=typer.Option(None, *names, help=_help(doc, default)))
-        return inspect.Parameter(_param_name(path), inspect.Parameter.KEYWORD_ONLY, annotation=_cli_type(hint),
-                                 default=typer.Option(default, *names, help=_help(doc)))
+            return inspect.Parameter(
+                _param_name(path),
+                inspect.Parameter.KEYWORD_ONLY,
+                annotation=str | None,
+                default=typer.Option(None, *names, help=_help(doc, default)),
+            )
+        return inspect.Parameter(
+            _param_name(path),
+            inspect.Parameter.KEYWORD_ONLY,
+            annotation=_cli_type(hint),
+            default=typer.Option(default, *names, help=_help(doc)),
+        )
 
     def build(self, values: dict[str, Any]) -> Any:
         """The base config with the given option values (by parameter name) applied."""
@@ -95,8 +107,9 @@ class ConfigOptions:
         """``fn(cfg, **rest)`` as a typer command taking ``rest`` and one option per config field."""
         sig = inspect.signature(fn)
         hints = typing.get_type_hints(fn)  # fn's annotations may be strings (postponed evaluation)
-        rest = [p.replace(annotation=hints.get(name, p.annotation)) for name, p in sig.parameters.items()
-                if name != "cfg"]
+        rest = [
+            p.replace(annotation=hints.get(name, p.annotation)) for name, p in sig.parameters.items() if name != "cfg"
+        ]
         generated = set(map(_param_name, self.fields))
 
         @functools.wraps(fn)

@@ -53,44 +53,63 @@ def parse_speeds(text: str) -> tuple[float, ...]:
         raise UdonError(f"--speeds must be comma-separated numbers, got {text!r}") from None
 
 
-SIM_OPTIONS = ConfigOptions(SimConfig, {
-    "method": Opt("--method", "-m", help=f"Consensus method: {', '.join(METHODS)}."),
-    "n_agents": Opt("--agents", "-n"),
-    "success_rate": Opt("--success-rate", "-s"),
-    "rate_bytes_per_s": Opt("--rate", parse=parse_rate, help="Bandwidth cap per edge, e.g. 200kB/s (per simulated "
-                            "second; default unlimited)."),
-    "latency_s": Opt("--latency", parse=parse_duration, help="Added latency per message, e.g. 50ms."),
-    "map_budget": Opt("--budget", parse=parse_size, help="Bytes per map message on every edge, e.g. 64kB, filled with "
-                      "the most useful entries first (default: 80 % of what --rate carries in a round, else "
-                      "unlimited)."),
-    "symmetric_links": Opt("--symmetric-links"),
-    "schedule": Opt("--schedule"),
-    "graph": Opt("--graph"),
-    "edges": Opt("--edges", parse=parse_edges, help="Undirected edges for --graph edges, e.g. 0-1,1-2."),
-    "partitions": Opt("--partition", parse=parse_partitions, help="Scheduled cut-offs AGENT@START:END in simulated "
-                      "seconds (1 round = 1 s), comma-separated."),
-    "speeds": Opt("--speeds", parse=parse_speeds, help="Rounds per simulated second per agent, e.g. 1,1,0.5."),
-    "extra_rounds": Opt("--extra-rounds"),
-    "frames_per_round": Opt("--frames-per-round"),
-    "first_round_steps": Opt("--first-round-steps"),
-    "seed": Opt("--seed"),
-    "quantize": Opt("--quantize"),
-    "consensus.rho": Opt("--rho"),
-    "consensus.primal_steps": Opt("--primal-steps", "-B"),
-    "consensus.silent_edges": Opt("--silent-edges"),
-    "map.mapper.rays_per_step": Opt("--rays"),
-    "map.decoder.path": Opt("--decoders"),
-    "eval.protocol": Opt("--protocol"),
-    "eval.mesh_voxel": Opt("--mesh-voxel"),
-})
+SIM_OPTIONS = ConfigOptions(
+    SimConfig,
+    {
+        "method": Opt("--method", "-m", help=f"Consensus method: {', '.join(METHODS)}."),
+        "n_agents": Opt("--agents", "-n"),
+        "success_rate": Opt("--success-rate", "-s"),
+        "rate_bytes_per_s": Opt(
+            "--rate",
+            parse=parse_rate,
+            help="Bandwidth cap per edge, e.g. 200kB/s (per simulated second; default unlimited).",
+        ),
+        "latency_s": Opt("--latency", parse=parse_duration, help="Added latency per message, e.g. 50ms."),
+        "map_budget": Opt(
+            "--budget",
+            parse=parse_size,
+            help="Bytes per map message on every edge, e.g. 64kB, filled with "
+            "the most useful entries first (default: 80 % of what --rate carries in a round, else "
+            "unlimited).",
+        ),
+        "symmetric_links": Opt("--symmetric-links"),
+        "schedule": Opt("--schedule"),
+        "graph": Opt("--graph"),
+        "edges": Opt("--edges", parse=parse_edges, help="Undirected edges for --graph edges, e.g. 0-1,1-2."),
+        "partitions": Opt(
+            "--partition",
+            parse=parse_partitions,
+            help="Scheduled cut-offs AGENT@START:END in simulated seconds (1 round = 1 s), comma-separated.",
+        ),
+        "speeds": Opt("--speeds", parse=parse_speeds, help="Rounds per simulated second per agent, e.g. 1,1,0.5."),
+        "extra_rounds": Opt("--extra-rounds"),
+        "frames_per_round": Opt("--frames-per-round"),
+        "first_round_steps": Opt("--first-round-steps"),
+        "seed": Opt("--seed"),
+        "quantize": Opt("--quantize"),
+        "consensus.rho": Opt("--rho"),
+        "consensus.primal_steps": Opt("--primal-steps", "-B"),
+        "consensus.silent_edges": Opt("--silent-edges"),
+        "map.mapper.rays_per_step": Opt("--rays"),
+        "map.decoder.path": Opt("--decoders"),
+        "eval.protocol": Opt("--protocol"),
+        "eval.mesh_voxel": Opt("--mesh-voxel"),
+    },
+)
 
 
 @SIM_OPTIONS.command
 def sim_command(
     cfg: SimConfig,
-    dataset: str = typer.Option("synthetic-room", "--dataset", "-d", help="Dataset name (agents.toml), folder, or synthetic-room."),
-    frames: str = typer.Option(None, "--frames", help="Frame range A:B of the dataset (B exclusive) that the team "
-                               "shares out and is scored on. Default: every frame."),
+    dataset: str = typer.Option(
+        "synthetic-room", "--dataset", "-d", help="Dataset name (agents.toml), folder, or synthetic-room."
+    ),
+    frames: str = typer.Option(
+        None,
+        "--frames",
+        help="Frame range A:B of the dataset (B exclusive) that the team "
+        "shares out and is scored on. Default: every frame.",
+    ),
     stride: int = typer.Option(1, "--stride", help="Use every k-th frame of the range."),
     downscale: float = typer.Option(None, "--downscale", help="Shrink images (e.g. 4 for real data on CPU)."),
     out: Path = typer.Option(Path("runs/sim"), "--out", "-o", help="Output folder."),
@@ -109,8 +128,14 @@ def sim_command(
     rows["mean"] = metrics["mean"]
     if agents > 1 and method != "centralized":
         rows["fused"] = metrics["fused"]
-    Console().print(metrics_rich_table(rows, name_header="Map", title=f"{method}, {agents} agents, {100 * success_rate:g}% success",
-                                       protocol=cfg.eval.protocol))
+    Console().print(
+        metrics_rich_table(
+            rows,
+            name_header="Map",
+            title=f"{method}, {agents} agents, {100 * success_rate:g}% success",
+            protocol=cfg.eval.protocol,
+        )
+    )
     Console().print(
         f"messages {metrics['messages_delivered']}/{metrics['messages_sent']} delivered, "
         f"{metrics['bytes_sent'] / 1e6:.2f} MB sent ({metrics['compression_vs_raw_fp32']}x smaller than raw fp32)\n"

@@ -18,10 +18,9 @@ from __future__ import annotations
 import json
 import os
 import time
-import tomllib
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,24 +30,20 @@ import torch
 import trimesh
 
 from transport.codec import CodecConfig
-from transport.config import TransportConfig
 from transport.messages import MapMessage
 from udon_common.conf import parse_dataclass
 from udon_mesh.agent.checkpoint import CheckpointMap
-from udon_mesh.agent.config import TeamConfig, load_team_config
-from udon_mesh.collect.sources import AgentMap, CheckpointSource, LiveSource, NoAgentsError, StatusBook
-from udon_mesh.collect.viewer import MapViewer, ViewerConfig
+from udon_mesh.agent.config import TeamConfig
+from udon_mesh.collect.sources import AgentMap, NoAgentsError
 from udon_mesh.config import MapConfig
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.fusion import fuse_maps
 from udon_mesh.data.frame import RGBDDataset, SceneBounds
-from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import SplitConfig, agent_frames
-from udon_mesh.errors import ConfigError, DataError
+from udon_mesh.errors import ConfigError
 from udon_mesh.evaluation.evaluate import EvalConfig, Scorer
 from udon_mesh.evaluation.meshing import save_ply
 from udon_mesh.evaluation.plots import atomic_output
-from udon_mesh.evaluation.protocols import PROTOCOLS, check_protocol
 from udon_mesh.evaluation.report import write_report
 from udon_mesh.evaluation.tables import mean_std
 from udon_mesh.exchange import initial_map as team_initial_map
@@ -57,9 +52,6 @@ from udon_mesh.map.field import NeuralField
 
 METRICS = ("artifacts_cm", "holes_cm", "completion_ratio")
 FUSED = "fused"
-HISTORY_FILE = "status.jsonl"
-OBSERVER_LISTEN = "tcp/127.0.0.1:0"  # the collector listens on loopback, any free port (override: --listen)
-STATUS_WAIT_S = 5.0  # how long a collection waits for a status message of each live agent
 
 
 @dataclass(frozen=True)
@@ -77,8 +69,16 @@ class TeamView:
 
     @staticmethod
     def from_team_config(team: TeamConfig) -> TeamView:
-        return TeamView(team.name, team.team.method, team.team.n_agents, team.team.seed, team.team.split,
-                        team.map_config(0), team.consensus_config().weight_bounds, team.codec)
+        return TeamView(
+            team.name,
+            team.team.method,
+            team.team.n_agents,
+            team.team.seed,
+            team.team.split,
+            team.map_config(0),
+            team.consensus_config().weight_bounds,
+            team.codec,
+        )
 
     @staticmethod
     def from_checkpoint(ck: CheckpointMap) -> TeamView:
@@ -88,12 +88,21 @@ class TeamView:
             t = d["team"]
             consensus = parse_dataclass(ConsensusConfig, d["consensus"], where="config.consensus")
             codec = parse_dataclass(CodecConfig, d["codec"], where="config.codec")
-            return TeamView(t["name"], t["method"], int(t["n_agents"]), int(t["seed"]),
-                            parse_dataclass(SplitConfig, t["split"], where="config.team.split"),
-                            parse_dataclass(MapConfig, d["map"], where="config.map"), consensus.weight_bounds, codec)
+            return TeamView(
+                t["name"],
+                t["method"],
+                int(t["n_agents"]),
+                int(t["seed"]),
+                parse_dataclass(SplitConfig, t["split"], where="config.team.split"),
+                parse_dataclass(MapConfig, d["map"], where="config.map"),
+                consensus.weight_bounds,
+                codec,
+            )
         except (KeyError, TypeError, ConfigError) as err:
-            raise ConfigError(f"the checkpoint of agent {ck.agent_id} does not describe its team ({err}); pass "
-                              "--config with the agents.toml the agents ran with") from None
+            raise ConfigError(
+                f"the checkpoint of agent {ck.agent_id} does not describe its team ({err}); pass "
+                "--config with the agents.toml the agents ran with"
+            ) from None
 
     def team_frames(self, n_frames: int) -> list[int]:
         """The whole team's trajectory: every frame some agent reads, in order."""
@@ -138,8 +147,15 @@ class Collector:
     refresh.
     """
 
-    def __init__(self, view: TeamView, dataset: RGBDDataset, out: str | Path, eval_cfg: EvalConfig = EvalConfig(),
-                 decoders: Decoders | None = None, report: bool = True):
+    def __init__(
+        self,
+        view: TeamView,
+        dataset: RGBDDataset,
+        out: str | Path,
+        eval_cfg: EvalConfig = EvalConfig(),
+        decoders: Decoders | None = None,
+        report: bool = True,
+    ):
         self.view, self.dataset, self.out, self.eval_cfg, self.report = view, dataset, Path(out), eval_cfg, report
         grid_dim = view.map.grid.n_levels * view.map.grid.n_features
         self.decoders = decoders if decoders is not None else load_decoders(view.map.decoder, grid_dim)
@@ -164,7 +180,8 @@ class Collector:
         if tuple(theta.shape) != tuple(table.shape):
             raise ConfigError(
                 f"a collected map has shape {list(theta.shape)} but the config gives {list(table.shape)}; collect "
-                "with the agents.toml the agents run with ([map.grid] and the dataset bounds must match)")
+                "with the agents.toml the agents run with ([map.grid] and the dataset bounds must match)"
+            )
         with torch.no_grad():
             table.copy_(theta)
         return self._field
@@ -174,9 +191,17 @@ class Collector:
         beta_l, beta_u = self.view.weight_bounds
         return fuse_maps([m.theta for m in maps], [m.counters for m in maps], beta_l, beta_u)
 
-    def write(self, maps: list[AgentMap], *, source: str, edges: list[dict] | None = None,
-              losses: dict | None = None, notes: list[str] | None = None, title: str | None = None,
-              progress: Callable[[str], None] | None = None) -> CollectResult:
+    def write(
+        self,
+        maps: list[AgentMap],
+        *,
+        source: str,
+        edges: list[dict] | None = None,
+        losses: dict | None = None,
+        notes: list[str] | None = None,
+        title: str | None = None,
+        progress: Callable[[str], None] | None = None,
+    ) -> CollectResult:
         """Mesh and score ``maps`` (and their fusion when there are several), write every output file.
 
         ``source``: where the maps came from (metrics.json, report title); ``edges``: rows of the communication
@@ -187,44 +212,28 @@ class Collector:
         say = progress or (lambda _msg: None)
         notes = list(notes or [])
         maps = sorted(maps, key=lambda m: m.agent_id)
-        meshes: dict[str, trimesh.Trimesh] = {}
-        scores: dict[str, dict | None] = {}
-        for m in maps:
-            say(f"meshing agent {m.agent_id}")
-            meshes[f"agent {m.agent_id}"], scores[f"agent {m.agent_id}"] = self.score(m.theta)
-        if len(maps) > 1:
-            say("meshing the fused map")
-            meshes[FUSED], scores[FUSED] = self.score(self.fused_theta(maps))
-        missing = sorted(set(range(self.view.n_agents)) - {m.agent_id for m in maps})
-        if missing:
-            notes.append(f"no map from agent(s) {', '.join(map(str, missing))} of {self.view.n_agents}; the fused map "
-                         "combines the others only")
+        meshes, scores = self._mesh_and_score(maps, say)
+        notes += self._gaps(maps)
         has_gt = self.has_ground_truth
-        if not has_gt:
-            notes.append(f"dataset {self.dataset.name!r} has no ground-truth mesh: metrics skipped (meshes and "
-                         "this report are still written)")
         per_agent = {str(m.agent_id): _agent_row(m, scores[f"agent {m.agent_id}"]) for m in maps}
         stats = mean_std([scores[f"agent {m.agent_id}"] or {} for m in maps], METRICS)
         metrics = {
-            "team": self.view.name, "method": self.view.method, "n_agents": self.view.n_agents,
-            "dataset": self.dataset.name, "source": source, "collected_at": time.time(),
+            "team": self.view.name,
+            "method": self.view.method,
+            "n_agents": self.view.n_agents,
+            "dataset": self.dataset.name,
+            "source": source,
+            "collected_at": time.time(),
             "protocol": self.eval_cfg.protocol,
-            "has_ground_truth": has_gt, "agents": per_agent,
+            "has_ground_truth": has_gt,
+            "agents": per_agent,
             "mean": {k: stats[k].mean for k in METRICS} if has_gt else None,
             "std": {k: stats[k].std for k in METRICS} if has_gt else None,
             "fused": _pick(scores.get(FUSED)) if FUSED in scores else None,
-            "edges": edges or [], "notes": notes,
+            "edges": edges or [],
+            "notes": notes,
         }
-        self.out.mkdir(parents=True, exist_ok=True)
-        paths = {}
-        for name, mesh in meshes.items():
-            paths[name] = self.out / "meshes" / f"{name.replace(' ', '_')}.ply"
-            with atomic_output(paths[name]) as tmp:
-                save_ply(mesh, tmp)
-        metrics["meshes"] = {name: str(p) for name, p in paths.items()}
-        metrics_path = self.out / "metrics.json"
-        with atomic_output(metrics_path) as tmp:
-            tmp.write_text(json.dumps(metrics, indent=2, default=_plain) + "\n")
+        paths, metrics_path = self._write_files(meshes, metrics)
         rows: dict[str, dict[str, Any]] = {}
         if has_gt:
             rows = {f"agent {m.agent_id}": _pick(scores[f"agent {m.agent_id}"]) for m in maps}
@@ -235,13 +244,68 @@ class Collector:
         report = None
         if self.report:
             say("writing the report")
-            title = title or (f"udon-collect: team {self.view.name}, {self.view.method}, {len(maps)} of "
-                              f"{self.view.n_agents} agents ({source})")
-            report = write_report(self.out, title=title, metrics=rows, protocol=self.eval_cfg.protocol, edges=edges,
-                                  losses=losses, meshes=meshes, trajectories=[p[:, :3, 3] for p in trajectories.values()],
-                                  notes=[_progress_note(maps)] + notes)
-        return CollectResult(metrics, rows, paths, metrics_path, report, notes, meshes, trajectories,
-                             self.dataset.bounds)
+            title = title or (
+                f"udon-collect: team {self.view.name}, {self.view.method}, {len(maps)} of "
+                f"{self.view.n_agents} agents ({source})"
+            )
+            report = write_report(
+                self.out,
+                title=title,
+                metrics=rows,
+                protocol=self.eval_cfg.protocol,
+                edges=edges,
+                losses=losses,
+                meshes=meshes,
+                trajectories=[p[:, :3, 3] for p in trajectories.values()],
+                notes=[_progress_note(maps)] + notes,
+            )
+        return CollectResult(
+            metrics, rows, paths, metrics_path, report, notes, meshes, trajectories, self.dataset.bounds
+        )
+
+    def _gaps(self, maps: list[AgentMap]) -> list[str]:
+        """Report notes on what this collection lacks: agents without a map, a dataset without ground truth."""
+        notes = []
+        missing = sorted(set(range(self.view.n_agents)) - {m.agent_id for m in maps})
+        if missing:
+            notes.append(
+                f"no map from agent(s) {', '.join(map(str, missing))} of {self.view.n_agents}; the fused map "
+                "combines the others only"
+            )
+        if not self.has_ground_truth:
+            notes.append(
+                f"dataset {self.dataset.name!r} has no ground-truth mesh: metrics skipped (meshes and "
+                "this report are still written)"
+            )
+        return notes
+
+    def _mesh_and_score(
+        self, maps: list[AgentMap], say: Callable[[str], None]
+    ) -> tuple[dict[str, trimesh.Trimesh], dict[str, dict | None]]:
+        """The mesh and scores of every map ("agent <id>") and of their fusion (FUSED) when there are several."""
+        meshes: dict[str, trimesh.Trimesh] = {}
+        scores: dict[str, dict | None] = {}
+        for m in maps:
+            say(f"meshing agent {m.agent_id}")
+            meshes[f"agent {m.agent_id}"], scores[f"agent {m.agent_id}"] = self.score(m.theta)
+        if len(maps) > 1:
+            say("meshing the fused map")
+            meshes[FUSED], scores[FUSED] = self.score(self.fused_theta(maps))
+        return meshes, scores
+
+    def _write_files(self, meshes: dict[str, trimesh.Trimesh], metrics: dict) -> tuple[dict[str, Path], Path]:
+        """meshes/*.ply and metrics.json (which lists the mesh files), each replaced atomically."""
+        self.out.mkdir(parents=True, exist_ok=True)
+        paths = {}
+        for name, mesh in meshes.items():
+            paths[name] = self.out / "meshes" / f"{name.replace(' ', '_')}.ply"
+            with atomic_output(paths[name]) as tmp:
+                save_ply(mesh, tmp)
+        metrics["meshes"] = {name: str(p) for name, p in paths.items()}
+        metrics_path = self.out / "metrics.json"
+        with atomic_output(metrics_path) as tmp:
+            tmp.write_text(json.dumps(metrics, indent=2, default=_plain) + "\n")
+        return paths, metrics_path
 
     def score(self, theta: torch.Tensor) -> tuple[trimesh.Trimesh, dict | None]:
         """The mesh of map ``theta`` [P, F] and its metrics against the culled GT (None: the dataset has none)."""
@@ -269,13 +333,22 @@ def _pick(scores: dict | None) -> dict[str, float | None] | None:
 
 
 def _agent_row(m: AgentMap, scores: dict | None) -> dict[str, Any]:
-    return {"round": m.round, "frames": m.frames, "version": m.version, "source": m.source,
-            "age_s": round(max(0.0, time.time() - m.time), 1), **(_pick(scores) or {})}
+    return {
+        "round": m.round,
+        "frames": m.frames,
+        "version": m.version,
+        "source": m.source,
+        "age_s": round(max(0.0, time.time() - m.time), 1),
+        **(_pick(scores) or {}),
+    }
 
 
 def _progress_note(maps: list[AgentMap]) -> str:
-    parts = [f"agent {m.agent_id}: round {m.round if m.round is not None else '?'}, "
-             f"{m.frames if m.frames is not None else '?'} frames" for m in maps]
+    parts = [
+        f"agent {m.agent_id}: round {m.round if m.round is not None else '?'}, "
+        f"{m.frames if m.frames is not None else '?'} frames"
+        for m in maps
+    ]
     return "Collected " + "; ".join(parts) + "."
 
 
@@ -285,196 +358,3 @@ def _plain(value: Any) -> Any:
     if hasattr(value, "_asdict"):
         return value._asdict()
     raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
-
-
-# -- the udon-collect run --------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class CollectSection:
-    """``[collect]`` of agents.toml: defaults of udon-collect (command-line options win)."""
-
-    out: str | None = None  # output folder (relative to agents.toml); None: runs/<team>/collect
-    dataset: str | None = None  # dataset the agents map; None: the checkpoints' dataset, else synthetic-room
-    timeout_s: float = 10.0  # seconds to wait for agents and for each snapshot answer
-    protocol: str | None = None  # evaluation protocol (docs/evaluation.md); None: EvalConfig's coslam
-    mesh_voxel: float | None = None  # marching-cubes voxel in metres; None: the protocol's (coslam 0.02)
-    n_samples: int | None = None  # surface samples per mesh for the metrics; None: EvalConfig's 200000
-
-    def __post_init__(self) -> None:
-        if not self.timeout_s > 0:
-            raise ValueError(f"timeout_s must be > 0 seconds, got {self.timeout_s}")
-        if self.protocol is not None and self.protocol not in PROTOCOLS:
-            raise ValueError(f"unknown protocol {self.protocol!r}; use one of: {', '.join(PROTOCOLS)}")
-        if self.mesh_voxel is not None and not self.mesh_voxel > 0:
-            raise ValueError(f"mesh_voxel must be > 0 metres, got {self.mesh_voxel}")
-        if self.n_samples is not None and self.n_samples < 1:
-            raise ValueError(f"n_samples must be >= 1, got {self.n_samples}")
-
-
-def load_collect_section(path: str | Path | None) -> CollectSection:
-    """The ``[collect]`` table of the agents.toml at ``path`` (defaults when None or absent); ``out`` is made
-    relative to the file's folder."""
-    if path is None:
-        return CollectSection()
-    try:
-        doc = tomllib.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
-        raise ConfigError(f"cannot read {path} ({err})") from None
-    section = parse_dataclass(CollectSection, doc.get("collect", {}), where="collect", file=path)
-    if section.out is not None and not Path(section.out).expanduser().is_absolute():
-        section = replace(section, out=str(Path(path).parent / Path(section.out).expanduser()))
-    return section
-
-
-@dataclass(frozen=True)
-class CollectConfig:
-    """One udon-collect invocation, built by the CLI. None: the ``[collect]`` value of the team's agents.toml,
-    else the default."""
-
-    team: TeamConfig  # the team's agents.toml, parsed (built-in defaults when none was given)
-    dataset: str | None = None  # dataset the agents map; else [collect], the agents' own word, synthetic-room
-    out: Path | None = None  # output folder; else [collect] out, else runs/<team>/collect
-    checkpoints: Path | None = None  # read agent_<id>.ckpt files from this folder instead of collecting live
-    listen: tuple[str, ...] = ()  # the observer's listen endpoints; () = tcp/127.0.0.1:0
-    connect: tuple[str, ...] = ()  # endpoints of running agents; () = transport.connect + [[agents]] listen
-    watch_s: float | None = None  # refresh every this many seconds until interrupted; None: collect once
-    timeout_s: float | None = None  # seconds to wait for agents to appear and to answer a snapshot query
-    protocol: str | None = None  # evaluation protocol; else [collect] protocol, else EvalConfig's coslam
-    mesh_voxel: float | None = None  # marching-cubes voxel, metres (default: the protocol's)
-    n_samples: int | None = None  # surface samples per mesh for the metrics (EvalConfig: 200000)
-    report: bool = True  # write report.md and its pictures
-    viewer: ViewerConfig | None = None  # serve the live viewer page (collection.viewer); None: no page
-
-    def __post_init__(self) -> None:
-        if self.watch_s is not None and not self.watch_s > 0:
-            raise ConfigError(f"--watch must be a positive number of seconds, got {self.watch_s}")
-        if self.protocol is not None:
-            check_protocol(self.protocol)
-        if self.timeout_s is not None and not self.timeout_s > 0:
-            raise ConfigError(f"--timeout must be a positive number of seconds, got {self.timeout_s}")
-        if self.mesh_voxel is not None and not self.mesh_voxel > 0:
-            raise ConfigError(f"--mesh-voxel must be a positive number of metres, got {self.mesh_voxel}")
-        if self.n_samples is not None and self.n_samples < 1:
-            raise ConfigError(f"--samples must be >= 1, got {self.n_samples}")
-
-
-@dataclass(frozen=True)
-class _Resolved:
-    """A CollectConfig with the [collect] section and the defaults applied."""
-
-    team: TeamConfig
-    dataset: str | None
-    out: Path
-    timeout_s: float
-    eval: EvalConfig
-
-
-def _resolve(cfg: CollectConfig, team: TeamConfig) -> _Resolved:
-    section = load_collect_section(team.file)
-    base = EvalConfig()
-    out = cfg.out or (Path(section.out) if section.out else Path("runs") / team.name / "collect")
-    return _Resolved(team, cfg.dataset or section.dataset, Path(out), cfg.timeout_s or section.timeout_s,
-                     replace(base, protocol=cfg.protocol or section.protocol or base.protocol,
-                             mesh_voxel=cfg.mesh_voxel or section.mesh_voxel or base.mesh_voxel,
-                             n_samples=cfg.n_samples or section.n_samples or base.n_samples))
-
-
-def observer_transport(team: TeamConfig) -> TransportConfig:
-    """The collector's transport: the team's, listening on a free loopback port (never on an agent's port) and
-    connecting to transport.connect plus every endpoint the [[agents]] tables listen on."""
-    t = team.transport
-    listed = [e for a in team.agents for e in a.listen if not e.endswith(":0") and e not in t.connect]
-    return t.with_endpoints(listen=[OBSERVER_LISTEN], connect=[*t.connect, *dict.fromkeys(listed)])
-
-
-def run(cfg: CollectConfig, on_result: Callable[[CollectResult], None] | None = None,
-        say: Callable[[str], None] | None = None) -> CollectResult:
-    """Collect once (or every ``watch_s`` seconds until KeyboardInterrupt); returns the last result.
-
-    ``on_result`` is called with every result as it is written; ``say`` with one-line progress messages.
-    """
-    say = say or (lambda _msg: None)
-    torch.set_num_threads(idle_cores())
-    collect = _run_checkpoints if cfg.checkpoints is not None else _run_live
-    if cfg.viewer is None:
-        return collect(cfg, on_result, say)
-    with MapViewer(cfg.viewer, title="udon-collect") as viewer:
-        say(f"viewer at {viewer.url}")
-
-        def show(result: CollectResult) -> None:
-            viewer.show(result)
-            if on_result:
-                on_result(result)
-
-        return collect(replace(cfg, watch_s=cfg.watch_s or cfg.viewer.refresh_s), show, say)
-
-
-def _dataset(name: str, team: TeamConfig) -> RGBDDataset:
-    """The dataset ``name`` as the agents open it (a [datasets.NAME] of their agents.toml, synthetic-room, a path)."""
-    if name.startswith("live:"):  # what an agent on a live stream names as its dataset (docs/live.md)
-        raise DataError(f"the agents mapped live streams ({name}); pass --dataset with the scene they saw, whose "
-                        "box is their [live] bounds (meshes and metrics need its frames and ground truth)")
-    return open_dataset(name, config_path=None if team.file is None else Path(team.file))
-
-
-def _run_checkpoints(cfg: CollectConfig, on_result, say) -> CollectResult:
-    team = cfg.team
-    source = CheckpointSource(cfg.checkpoints, team=None if team.file is None else team.name)
-    maps = source.fetch()
-    first = source.headers[maps[0].agent_id]
-    view = None
-    if team.file is None:  # no agents.toml given: the one the checkpoints were written with, else their headers
-        written_with = first.config.get("file")
-        if written_with and Path(written_with).is_file():
-            team = load_team_config(written_with)
-        else:
-            view = TeamView.from_checkpoint(first)
-    r = _resolve(cfg, team)
-    collector = Collector(view or TeamView.from_team_config(team), _dataset(r.dataset or first.dataset, team), r.out,
-                          r.eval, report=cfg.report)
-    while True:
-        result = collector.write(maps, source=f"checkpoints in {cfg.checkpoints}", notes=source.notes, progress=say)
-        if on_result:
-            on_result(result)
-        if cfg.watch_s is None:
-            return result
-        _sleep_until(time.monotonic() + cfg.watch_s)
-        maps = source.fetch()
-
-
-def _run_live(cfg: CollectConfig, on_result, say) -> CollectResult:
-    r = _resolve(cfg, cfg.team)
-    view = TeamView.from_team_config(r.team)
-    transport = observer_transport(r.team)
-    if cfg.listen or cfg.connect:
-        transport = transport.with_endpoints(listen=cfg.listen or None, connect=cfg.connect or None)
-    book = StatusBook(r.out / HISTORY_FILE, r.team.name)
-    with LiveSource(transport, view.codec, transport.team_key(), book=book) as live:
-        say("waiting for agents")
-        agents = live.wait_for_agents(r.timeout_s, expected=set(range(view.n_agents)))
-        live.wait_for_status(min(r.timeout_s, STATUS_WAIT_S))  # progress and edges (about one a second each)
-        name = r.dataset or book.common_value("dataset") or "synthetic-room"
-        collector = Collector(view, _dataset(name, r.team), r.out, r.eval, report=cfg.report)
-        live.initial = initial_map(view, collector.dataset)
-        while True:
-            say(f"fetching the snapshots of agents {', '.join(map(str, sorted(agents)))}")
-            maps = live.fetch(r.timeout_s)
-            if not maps:
-                raise NoAgentsError(f"agents {sorted(agents)} are alive but none answered the snapshot query within "
-                                    f"{r.timeout_s:g} s ({'; '.join(live.notes)}); an agent serves its snapshot "
-                                    "after its first round: retry in a moment or raise --timeout")
-            result = collector.write(maps, source="live", edges=book.edges(), losses=book.losses(),
-                                     notes=live.notes, progress=say)
-            if on_result:
-                on_result(result)
-            if cfg.watch_s is None:
-                return result
-            deadline = time.monotonic() + cfg.watch_s
-            while (left := deadline - time.monotonic()) > 0:
-                live.pump(min(left, 1.0))
-            agents = live.agents()
-
-
-def _sleep_until(deadline: float) -> None:
-    while (left := deadline - time.monotonic()) > 0:
-        time.sleep(min(left, 1.0))
-

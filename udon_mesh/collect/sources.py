@@ -63,8 +63,10 @@ class CheckpointSource:
     def fetch(self) -> list[AgentMap]:
         """Every readable checkpoint of the folder, by agent id; :class:`NoAgentsError` when there is none."""
         if not self.folder.is_dir():
-            raise NoAgentsError(f"checkpoint folder {self.folder} does not exist; pass --from-checkpoints DIR with "
-                                "the agents' checkpoint_dir (default runs/<team>/checkpoints)")
+            raise NoAgentsError(
+                f"checkpoint folder {self.folder} does not exist; pass --from-checkpoints DIR with "
+                "the agents' checkpoint_dir (default runs/<team>/checkpoints)"
+            )
         self.notes = []
         maps = []
         for path in sorted(self.folder.glob(CHECKPOINT_GLOB)):
@@ -79,12 +81,17 @@ class CheckpointSource:
                 self.notes.append(f"skipped {path.name}: written by team {ck.team!r}, not {self.team!r}")
                 continue
             self.headers[ck.agent_id] = ck
-            maps.append(AgentMap(ck.agent_id, ck.round, ck.round, ck.frames_mapped, ck.theta, ck.counters,
-                                 str(path), ck.written_at))
+            maps.append(
+                AgentMap(
+                    ck.agent_id, ck.round, ck.round, ck.frames_mapped, ck.theta, ck.counters, str(path), ck.written_at
+                )
+            )
         if not maps:
             why = f" ({'; '.join(self.notes)})" if self.notes else ""
-            raise NoAgentsError(f"no agent checkpoint ({CHECKPOINT_GLOB}) in {self.folder}{why}; agents write them "
-                                "every [checkpoint] interval, or collect live instead (drop --from-checkpoints)")
+            raise NoAgentsError(
+                f"no agent checkpoint ({CHECKPOINT_GLOB}) in {self.folder}{why}; agents write them "
+                "every [checkpoint] interval, or collect live instead (drop --from-checkpoints)"
+            )
         return sorted(maps, key=lambda m: m.agent_id)
 
 
@@ -128,8 +135,14 @@ class StatusBook:
         losses = {k: float(v) for k, v in (body.get("losses") or {}).items() if k in LOSS_KEYS}
         if self._remember(agent, int(body["round"]), losses) and self.history_file is not None:
             self.history_file.parent.mkdir(parents=True, exist_ok=True)
-            row = {"team": self.team, "agent": agent, "time": round(received, 3), "round": int(body["round"]),
-                   "frames": int(body.get("frames", 0)), "losses": losses}
+            row = {
+                "team": self.team,
+                "agent": agent,
+                "time": round(received, 3),
+                "round": int(body["round"]),
+                "frames": int(body.get("frames", 0)),
+                "losses": losses,
+            }
             with open(self.history_file, "a") as f:
                 f.write(json.dumps(row) + "\n")
 
@@ -185,16 +198,25 @@ class StatusBook:
                     last = float(got["last_contact_age_s"]) + age
                 elif got is None and out.get("last_sent_age_s") is not None:
                     last = float(out["last_sent_age_s"]) + (now - entry.received)
-                rows.append({
-                    "src": src, "dst": dst, "policy": _policy_text(out.get("policy")),
-                    "offered": out.get("offered"),
-                    "delivered": got["received"] if got is not None else out.get("delivered"),
-                    "dropped": out.get("dropped"),
-                    "rejected": (got.get("rejected") if (src, dst) not in quarantined
-                                 else f"{got.get('rejected')} (quarantined)") if got is not None else None,
-                    "bytes": out.get("bytes_delivered"),
-                    "last_contact_s": last,
-                })
+                rows.append(
+                    {
+                        "src": src,
+                        "dst": dst,
+                        "policy": _policy_text(out.get("policy")),
+                        "offered": out.get("offered"),
+                        "delivered": got["received"] if got is not None else out.get("delivered"),
+                        "dropped": out.get("dropped"),
+                        "rejected": (
+                            got.get("rejected")
+                            if (src, dst) not in quarantined
+                            else f"{got.get('rejected')} (quarantined)"
+                        )
+                        if got is not None
+                        else None,
+                        "bytes": out.get("bytes_delivered"),
+                        "last_contact_s": last,
+                    }
+                )
         return rows
 
 
@@ -216,8 +238,14 @@ class LiveSource:
     Use in a ``with`` block (the Zenoh session is closed on exit).
     """
 
-    def __init__(self, transport: TransportConfig, codec_cfg: CodecConfig, key: bytes,
-                 initial: MapMessage | None = None, book: StatusBook | None = None):
+    def __init__(
+        self,
+        transport: TransportConfig,
+        codec_cfg: CodecConfig,
+        key: bytes,
+        initial: MapMessage | None = None,
+        book: StatusBook | None = None,
+    ):
         self.transport = transport
         keyring = transport.keyring(OPERATOR_ID, sign=False) if transport.keys else None  # None: shared mode
         self.codec = Codec(codec_cfg, key, OPERATOR_ID, keyring=keyring)  # signs nothing; decodes statuses, snapshots
@@ -257,7 +285,8 @@ class LiveSource:
             raise NoAgentsError(
                 f"no agent of team {t.team!r} found within {timeout:g} s (connect={list(t.connect)}); pass "
                 "--connect tcp/<host>:<port> with the listen endpoint of any running agent (or list the agents' "
-                "endpoints in agents.toml), check the team name and key, or raise --timeout")
+                "endpoints in agents.toml), check the team name and key, or raise --timeout"
+            )
         if expected is None:
             seen = self.agents()
             while time.monotonic() < deadline:
@@ -320,7 +349,8 @@ class LiveSource:
                     raise UdonError(
                         f"agent {agent}'s map starts from another initial map than the one built from this config; "
                         "collect with the agents.toml the agents run with (same [team] seed, [map.grid] and "
-                        "dataset)") from None
+                        "dataset)"
+                    ) from None
                 self.notes.append(f"agent {agent}'s snapshot was refused ({err})")
         return maps
 

@@ -61,7 +61,9 @@ class MapViewer:
         try:
             self.server = viser.ViserServer(host=cfg.host, port=cfg.port, label=title, verbose=False)
         except OSError as err:
-            raise UdonError(f"cannot serve the viewer on {cfg.host}:{cfg.port} ({err}); pick another --viewer-port") from None
+            raise UdonError(
+                f"cannot serve the viewer on {cfg.host}:{cfg.port} ({err}); pick another --viewer-port"
+            ) from None
         gui = self.server.gui
         self._status = gui.add_markdown(f"**{title}**: waiting for the first snapshot")
         self._folder = gui.add_folder("Layers")  # a checkbox per map (and the trajectories) as they arrive
@@ -79,10 +81,13 @@ class MapViewer:
         speck = trimesh.creation.icosphere(subdivisions=1, radius=1e-3)
         speck.visual.vertex_colors = np.full((len(speck.vertices), 4), 255, dtype=np.uint8)
         scene = self.server.scene
-        self._warm_up = [scene.add_mesh_trimesh(f"{WARM_UP}/mesh", speck, cast_shadow=False, receive_shadow=False),
-                         scene.add_line_segments(f"{WARM_UP}/lines", np.array([[[0, 0, 0], [1e-3, 0, 0]]]),
-                                                 (255, 255, 255), thickness=1e-4),
-                         scene.add_camera_frustum(f"{WARM_UP}/frustum", FRUSTUM_FOV, 4 / 3, scale=1e-3)]
+        self._warm_up = [
+            scene.add_mesh_trimesh(f"{WARM_UP}/mesh", speck, cast_shadow=False, receive_shadow=False),
+            scene.add_line_segments(
+                f"{WARM_UP}/lines", np.array([[[0, 0, 0], [1e-3, 0, 0]]]), (255, 255, 255), thickness=1e-4
+            ),
+            scene.add_camera_frustum(f"{WARM_UP}/frustum", FRUSTUM_FOV, 4 / 3, scale=1e-3),
+        ]
 
     @property
     def url(self) -> str:
@@ -107,16 +112,25 @@ class MapViewer:
         with self.server.atomic():
             for name, mesh in meshes.items():
                 self._layer(name, default=name == FUSED or len(meshes) == 1)
-                self._set_nodes(name, [self.server.scene.add_mesh_trimesh(
-                    f"/maps/{name.replace(' ', '_')}", mesh, cast_shadow=False, receive_shadow=False)])
+                self._set_nodes(
+                    name,
+                    [
+                        self.server.scene.add_mesh_trimesh(
+                            f"/maps/{name.replace(' ', '_')}", mesh, cast_shadow=False, receive_shadow=False
+                        )
+                    ],
+                )
             self._layer(TRAJECTORIES, default=True)
             self._set_nodes(TRAJECTORIES, self._trajectory_nodes(result.trajectories))
         m = result.metrics
-        self._status.content = (f"**team {m['team']}** ({m['method']}, {len(result.trajectories)} of "
-                                f"{m['n_agents']} agents; {m['source']}), refreshed {time.strftime('%H:%M:%S')}")
+        self._status.content = (
+            f"**team {m['team']}** ({m['method']}, {len(result.trajectories)} of "
+            f"{m['n_agents']} agents; {m['source']}), refreshed {time.strftime('%H:%M:%S')}"
+        )
         self._links.content = links_markdown(m.get("edges") or [])
-        self._metrics.content = metrics_markdown(result.rows, m.get("has_ground_truth", False), result.notes,
-                                                 m["protocol"])
+        self._metrics.content = metrics_markdown(
+            result.rows, m.get("has_ground_truth", False), result.notes, m["protocol"]
+        )
         self.shown += 1
 
     def set_visible(self, layer: str, visible: bool) -> None:
@@ -156,8 +170,17 @@ class MapViewer:
                 nodes.append(scene.add_line_segments(f"/trajectories/agent_{agent}", segments, colour, thickness=0.01))
             last = poses[-1]
             wxyz = np.roll(Rotation.from_matrix(last[:3, :3]).as_quat(), 1)  # scipy x, y, z, w -> w, x, y, z
-            nodes.append(scene.add_camera_frustum(f"/trajectories/agent_{agent}_now", FRUSTUM_FOV, 4 / 3, scale=0.15,
-                                                  color=colour, wxyz=wxyz, position=last[:3, 3]))  # OpenCV axes
+            nodes.append(
+                scene.add_camera_frustum(
+                    f"/trajectories/agent_{agent}_now",
+                    FRUSTUM_FOV,
+                    4 / 3,
+                    scale=0.15,
+                    color=colour,
+                    wxyz=wxyz,
+                    position=last[:3, 3],
+                )
+            )  # OpenCV axes
         return nodes
 
     def _place_camera(self, result: CollectResult) -> None:
@@ -182,8 +205,10 @@ def links_markdown(edges: list[dict]) -> str:
     rows = ["| edge | delivered | dropped | bytes | last contact |", "|---|---|---|---|---|"]
     for e in edges:
         last = "—" if e.get("last_contact_s") is None else f"{e['last_contact_s']:.0f} s ago"
-        rows.append(f"| {e['src']} → {e['dst']} | {_count(e.get('delivered'))} / {_count(e.get('offered'))} | "
-                    f"{_count(e.get('dropped'))} | {_bytes(e.get('bytes'))} | {last} |")
+        rows.append(
+            f"| {e['src']} → {e['dst']} | {_count(e.get('delivered'))} / {_count(e.get('offered'))} | "
+            f"{_count(e.get('dropped'))} | {_bytes(e.get('bytes'))} | {last} |"
+        )
     return "\n".join(rows)
 
 

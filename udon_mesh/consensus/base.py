@@ -272,8 +272,7 @@ class ConsensusAgent(ABC):
             )
         if int(state["agent_id"]) != self.agent_id:
             raise CheckpointError(
-                f"checkpoint belongs to agent {state['agent_id']}, not agent {self.agent_id}; "
-                "load that agent's file"
+                f"checkpoint belongs to agent {state['agent_id']}, not agent {self.agent_id}; load that agent's file"
             )
         self.problem.load_state_dict(state["problem"])
         self._round = int(state["round"])
@@ -299,8 +298,10 @@ class ConsensusAgent(ABC):
         if state.get("held"):
             msg = held(peer) if held is not None else None
             if msg is None or msg.version != version:
-                raise CheckpointError(f"the checkpoint refers to agent {peer}'s map version {version} as held "
-                                      f"beside it, and it holds {'none' if msg is None else msg.version}")
+                raise CheckpointError(
+                    f"the checkpoint refers to agent {peer}'s map version {version} as held "
+                    f"beside it, and it holds {'none' if msg is None else msg.version}"
+                )
             state = {"theta": msg.theta, "counters": msg.counters}
         counters = state["counters"].to(self.problem.theta.device, copy=True)
         return MapMessage(peer, version, self._own(state["theta"]), counters)
@@ -310,7 +311,11 @@ def message_state(msg: MapMessage, held: Held | None = None) -> dict:
     """A received message for a checkpoint: {"version", "theta", "counters"} (copies; the sender is the key), or
     {"version", "held": True} when ``held`` gives the same map."""
     same = held(msg.sender) if held is not None else None
-    if same is not None and same.version == msg.version and torch.equal(same.theta.cpu(), msg.theta.cpu()) \
-            and torch.equal(same.counters.cpu(), msg.counters.cpu()):
+    if (
+        same is not None
+        and same.version == msg.version
+        and torch.equal(same.theta.cpu(), msg.theta.cpu())
+        and torch.equal(same.counters.cpu(), msg.counters.cpu())
+    ):
         return {"version": msg.version, "held": True}
     return {"version": msg.version, "theta": msg.theta.clone(), "counters": msg.counters.clone()}

@@ -94,13 +94,16 @@ class UdonAgent(ConsensusAgent):
         return float(sum(float(torch.linalg.vector_norm(p)) ** 2 for p in self._duals.values()) ** 0.5)
 
     def _algorithm_state(self, held: Held | None) -> dict:
-        return {"duals": {peer: p.clone() for peer, p in self._duals.items()},
-                "last": {peer: message_state(m, held) for peer, m in self._rule.state_dict().items()}}
+        return {
+            "duals": {peer: p.clone() for peer, p in self._duals.items()},
+            "last": {peer: message_state(m, held) for peer, m in self._rule.state_dict().items()},
+        }
 
     def _load_algorithm_state(self, state: dict, held: Held | None) -> None:
         self._duals = {int(peer): self._own(p) for peer, p in state["duals"].items()}
-        self._rule.load_state_dict({int(peer): self._own_message(int(peer), m, held)
-                                    for peer, m in state["last"].items()})
+        self._rule.load_state_dict(
+            {int(peer): self._own_message(int(peer), m, held) for peer, m in state["last"].items()}
+        )
 
 
 def edge_dual_balance(duals: Mapping[int, Mapping[int, torch.Tensor]]) -> list[dict]:
@@ -115,7 +118,12 @@ def edge_dual_balance(duals: Mapping[int, Mapping[int, torch.Tensor]]) -> list[d
         for j in sorted(duals[i]):
             if i < j and i in duals.get(j, {}):
                 p_ij, p_ji = duals[i][j], duals[j][i]
-                rows.append({"edge": [i, j], "norm_ij": float(torch.linalg.vector_norm(p_ij)),
-                             "norm_ji": float(torch.linalg.vector_norm(p_ji)),
-                             "norm_sum": float(torch.linalg.vector_norm(p_ij + p_ji))})
+                rows.append(
+                    {
+                        "edge": [i, j],
+                        "norm_ij": float(torch.linalg.vector_norm(p_ij)),
+                        "norm_ji": float(torch.linalg.vector_norm(p_ji)),
+                        "norm_sum": float(torch.linalg.vector_norm(p_ij + p_ji)),
+                    }
+                )
     return rows

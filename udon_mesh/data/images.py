@@ -396,7 +396,10 @@ class PosedImageDataset(RGBDDataset):
             idx = sample_indices(len(self), N_BOUNDS_FRAMES)
             samples = ((self.depth(i), self._poses[i]) for i in idx)
             self._bounds = bounds_from_depth(
-                samples, self._intrinsics, margin=self._bounds_margin, pixel_stride=BOUNDS_PIXEL_STRIDE,
+                samples,
+                self._intrinsics,
+                margin=self._bounds_margin,
+                pixel_stride=BOUNDS_PIXEL_STRIDE,
                 name=self.name,
             )
         return self._bounds

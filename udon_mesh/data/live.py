@@ -70,8 +70,9 @@ class LiveConfig:
         if not self.downscale >= 1.0:
             raise ValueError(f"downscale must be >= 1 (e.g. 4 for CPU runs), got {self.downscale}")
         if self.buffer_frames < 1 or self.frames_per_round < 1:
-            raise ValueError(f"buffer_frames and frames_per_round must be >= 1, got {self.buffer_frames} and "
-                             f"{self.frames_per_round}")
+            raise ValueError(
+                f"buffer_frames and frames_per_round must be >= 1, got {self.buffer_frames} and {self.frames_per_round}"
+            )
         if not self.wait_s > 0:
             raise ValueError(f"wait_s must be > 0 seconds, got {self.wait_s}")
         for name in ("colour", "depth", "camera_info", "poses"):
@@ -85,8 +86,10 @@ class LiveConfig:
         if self.bounds is None:
             return None
         if len(self.bounds) != 2 or any(len(row) != 3 for row in self.bounds):
-            raise ValueError(f"`bounds` must be [[x_lo, y_lo, z_lo], [x_hi, y_hi, z_hi]] in metres, got "
-                             f"{[list(r) for r in self.bounds]}")
+            raise ValueError(
+                f"`bounds` must be [[x_lo, y_lo, z_lo], [x_hi, y_hi, z_hi]] in metres, got "
+                f"{[list(r) for r in self.bounds]}"
+            )
         return SceneBounds(tuple(self.bounds[0]), tuple(self.bounds[1]))
 
     def keys(self, namespace: str) -> dict[str, str]:
@@ -105,20 +108,30 @@ def namespace_of(cfg: LiveConfig, agent_id: int, override: str | None = None) ->
     return (override if override is not None else cfg.namespace.replace("{id}", str(agent_id))).strip("/")
 
 
-MESSAGE_TYPES = {"colour": rm.IMAGE, "depth": rm.IMAGE, "camera_info": rm.CAMERA_INFO, "pose": rm.POSE_TYPES[0],
-                 "tf": rm.TF_TYPES[0], "tf_static": rm.TF_TYPES[0]}  # what each role carries (images: or compressed)
+MESSAGE_TYPES = {
+    "colour": rm.IMAGE,
+    "depth": rm.IMAGE,
+    "camera_info": rm.CAMERA_INFO,
+    "pose": rm.POSE_TYPES[0],
+    "tf": rm.TF_TYPES[0],
+    "tf_static": rm.TF_TYPES[0],
+}  # what each role carries (images: or compressed)
 
 
-def encode_frame(frame: Frame, stamp_ns: int, cfg: LiveConfig, namespace: str,
-                 depth_encoding: str = "16UC1") -> list[tuple[str, bytes]]:
+def encode_frame(
+    frame: Frame, stamp_ns: int, cfg: LiveConfig, namespace: str, depth_encoding: str = "16UC1"
+) -> list[tuple[str, bytes]]:
     """The (key, CDR bytes) a robot publishes for ``frame`` at ``stamp_ns``: pose or tf, camera info, depth, colour
     (rgb8; depth 16UC1 millimetres or 32FC1 metres)."""
     keys, t = cfg.keys(namespace), ros_cdr.CDR_TYPES
     k = frame.intrinsics
     if depth_encoding not in ("16UC1", "32FC1"):
         raise ValueError(f"depth encoding {depth_encoding!r}: use 16UC1 (millimetres) or 32FC1 (metres)")
-    depth = (np.round(frame.depth * 1000.0).clip(0, 65535).astype(np.uint16) if depth_encoding == "16UC1"
-             else frame.depth.astype(np.float32))  # [H, W]
+    depth = (
+        np.round(frame.depth * 1000.0).clip(0, 65535).astype(np.uint16)
+        if depth_encoding == "16UC1"
+        else frame.depth.astype(np.float32)
+    )  # [H, W]
     rgb = np.round(frame.rgb * 255.0).clip(0, 255).astype(np.uint8)  # [H, W, 3]
     out = []
     if cfg.poses == TF:
@@ -126,8 +139,10 @@ def encode_frame(frame: Frame, stamp_ns: int, cfg: LiveConfig, namespace: str,
     else:
         out.append((keys["pose"], rm.pose_stamped_message(t, frame.c2w, stamp_ns, cfg.world_frame)))
     out += [
-        (keys["camera_info"], rm.camera_info_message(t, k.fx, k.fy, k.cx, k.cy, k.width, k.height, stamp_ns,
-                                                     cfg.camera_frame)),
+        (
+            keys["camera_info"],
+            rm.camera_info_message(t, k.fx, k.fy, k.cx, k.cy, k.width, k.height, stamp_ns, cfg.camera_frame),
+        ),
         (keys["depth"], rm.image_message(t, depth, depth_encoding, stamp_ns, cfg.camera_frame)),
         (keys["colour"], rm.image_message(t, rgb, "rgb8", stamp_ns, cfg.camera_frame)),
     ]
@@ -218,8 +233,11 @@ class LiveStream:
         missing = []
         if self.cfg.intrinsics is None and self._camera is None:
             missing.append(f"camera info on {self.keys['camera_info']} (or give [live] intrinsics)")
-        missing += [f"{role} on {self.keys[role]}" for role in ("colour", "depth", "pose", "tf")
-                    if role in self.keys and not c.messages[role]]
+        missing += [
+            f"{role} on {self.keys[role]}"
+            for role in ("colour", "depth", "pose", "tf")
+            if role in self.keys and not c.messages[role]
+        ]
         text = f"missing: {', '.join(missing)}; " if missing else ""
         why = f"; last problem: {c.problem}" if c.problem else ""
         return f"{text}received: {', '.join(parts)}; {c.frames_unpaired} colour images unpaired{why}"
@@ -352,13 +370,15 @@ class LiveStream:
             return None
         problem = pose_problem(c2w)
         if (intr.width, intr.height) != (w, h) or rgb.shape[:2] != (h, w) or problem is not None:
-            self._bad(f"pose at {colour.stamp:.3f} s: {problem}" if problem else
-                      f"colour {rgb.shape[1]}x{rgb.shape[0]}, depth {w}x{h} and intrinsics {intr.width}x"
-                      f"{intr.height} differ; publish registered depth or set [live] intrinsics")
+            self._bad(
+                f"pose at {colour.stamp:.3f} s: {problem}"
+                if problem
+                else f"colour {rgb.shape[1]}x{rgb.shape[0]}, depth {w}x{h} and intrinsics {intr.width}x"
+                f"{intr.height} differ; publish registered depth or set [live] intrinsics"
+            )
             return None
         depth_m = depth_to_metres(raw, cfg.depth_scale or units)  # [H, W] metres, 0 = missing
         if cfg.downscale != 1.0:
             intr = intr.scaled(cfg.downscale)
             rgb, depth_m = resize_rgb(rgb, intr.width, intr.height), resize_depth(depth_m, intr.width, intr.height)
-        return Frame(index=self.counters.frames_received - 1, rgb=rgb, depth=depth_m, c2w=rigid(c2w),
-                     intrinsics=intr)
+        return Frame(index=self.counters.frames_received - 1, rgb=rgb, depth=depth_m, c2w=rigid(c2w), intrinsics=intr)

@@ -24,8 +24,13 @@ from udon_mesh.data.tum import TUMDataset
 from udon_mesh.errors import ConfigError, DataError
 
 SYNTHETIC = "synthetic-room"
-FILE_KINDS = {"replica": ReplicaDataset, "scannet": ScanNetDataset, "tum": TUMDataset, "7scenes": SevenScenesDataset,
-              "rosbag": RosbagDataset}
+FILE_KINDS = {
+    "replica": ReplicaDataset,
+    "scannet": ScanNetDataset,
+    "tum": TUMDataset,
+    "7scenes": SevenScenesDataset,
+    "rosbag": RosbagDataset,
+}
 KINDS = (*FILE_KINDS, SYNTHETIC)
 _SYNTHETIC_KEYS = ("seed", "size", "n_frames", "width", "height", "depth_noise")  # SyntheticRoom options
 _MESH_KINDS = ("replica", "scannet")  # formats that come with a ground-truth mesh
@@ -122,8 +127,10 @@ def detect_kind(path: Path) -> str:
     if is_bag(path):
         return "rosbag"
     if path.is_file():
-        raise DataError(f"cannot tell what {path} holds: a dataset file must be a bag ({', '.join(BAG_SUFFIXES)}); "
-                        "other formats are folders")
+        raise DataError(
+            f"cannot tell what {path} holds: a dataset file must be a bag ({', '.join(BAG_SUFFIXES)}); "
+            "other formats are folders"
+        )
     if not path.is_dir():
         raise DataError(f"dataset folder {path} does not exist")
     if (path / "results").is_dir() and (path / "traj.txt").is_file():
@@ -210,8 +217,12 @@ def open_dataset(
                 "drop --kind or change `kind` in agents.toml"
             )
         return open_entry(
-            name_or_path, entry, base_dir=Path(config_path).parent, config_file=Path(config_path),
-            downscale=downscale, synthetic_kwargs=synthetic_kwargs,
+            name_or_path,
+            entry,
+            base_dir=Path(config_path).parent,
+            config_file=Path(config_path),
+            downscale=downscale,
+            synthetic_kwargs=synthetic_kwargs,
         )
     if name_or_path == SYNTHETIC or kind == SYNTHETIC:
         if name_or_path != SYNTHETIC:

@@ -74,9 +74,7 @@ class ReplicaDataset(PosedImageDataset):
                 f"Replica scene {path}: traj.txt has {len(poses)} poses but results/ has {len(numbers)} frames; "
                 "traj.txt needs one line (16 numbers) per frame"
             )
-        sources = [
-            FrameSource(colour[k], depth[k], poses[k], f"{path / 'traj.txt'} line {lines[k]}") for k in numbers
-        ]
+        sources = [FrameSource(colour[k], depth[k], poses[k], f"{path / 'traj.txt'} line {lines[k]}") for k in numbers]
         cam = _read_cam_params(path)
         if mesh is None:
             mesh = next((p for p in (path.parent / f"{path.name}_mesh.ply", path / "mesh.ply") if p.is_file()), None)

@@ -48,10 +48,16 @@ def write_replica_layout(dataset: RGBDDataset, out_dir: str | Path) -> Path:
         rows.append(" ".join(repr(float(v)) for v in np.asarray(frame.c2w, dtype=np.float64).reshape(16)))
     (out / "traj.txt").write_text("\n".join(rows) + "\n")
     k = dataset.intrinsics
-    params = {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": k.width, "height": k.height,
-              "depth_scale": DEPTH_SCALE,
-              "camera": {"w": k.width, "h": k.height, "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy,
-                         "scale": DEPTH_SCALE}}
+    params = {
+        "fx": k.fx,
+        "fy": k.fy,
+        "cx": k.cx,
+        "cy": k.cy,
+        "width": k.width,
+        "height": k.height,
+        "depth_scale": DEPTH_SCALE,
+        "camera": {"w": k.width, "h": k.height, "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "scale": DEPTH_SCALE},
+    }
     (out / "cam_params.json").write_text(json.dumps(params, indent=2) + "\n")
     mesh = dataset.gt_mesh()
     if mesh is not None:

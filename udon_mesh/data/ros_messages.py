@@ -41,8 +41,10 @@ def _pixels(msg: Any, dtype: str, channels: int) -> np.ndarray:
     row = msg.width * channels * dt.itemsize
     data = np.asarray(msg.data, dtype=np.uint8)
     if msg.step < row or data.size < msg.step * msg.height:
-        raise ValueError(f"image of {msg.width}x{msg.height} {msg.encoding} has step {msg.step} and {data.size} "
-                         f"bytes; it needs a step >= {row} and {row * msg.height} bytes")
+        raise ValueError(
+            f"image of {msg.width}x{msg.height} {msg.encoding} has step {msg.step} and {data.size} "
+            f"bytes; it needs a step >= {row} and {row * msg.height} bytes"
+        )
     rows = data[: msg.step * msg.height].reshape(msg.height, msg.step)[:, :row]  # [H, row bytes]
     return np.ascontiguousarray(rows).view(dt).reshape(msg.height, msg.width, channels).astype(dt.newbyteorder("="))
 
@@ -57,8 +59,10 @@ def colour_array(msg: Any) -> np.ndarray:
             raise ValueError(f"compressed image (format {msg.format!r}) does not decode ({err})") from None
     enc = msg.encoding
     if enc not in COLOUR_ENCODINGS:
-        raise ValueError(f"colour encoding {enc!r} is not supported; use one of {', '.join(COLOUR_ENCODINGS)} "
-                         "or a JPEG/PNG CompressedImage")
+        raise ValueError(
+            f"colour encoding {enc!r} is not supported; use one of {', '.join(COLOUR_ENCODINGS)} "
+            "or a JPEG/PNG CompressedImage"
+        )
     if enc == "mono8":
         return np.repeat(_pixels(msg, "u1", 1), 3, axis=2)
     px = _pixels(msg, "u1", 4 if enc.endswith("a8") else 3)[..., :3]
@@ -83,10 +87,12 @@ def _compressed_depth(msg: Any) -> tuple[np.ndarray, float]:
     data = bytes(msg.data)
     fmt = msg.format.split(";")[0].strip()
     header = data[:_COMPRESSED_DEPTH_HEADER] if data[_COMPRESSED_DEPTH_HEADER:][:8] == _PNG else b""
-    if not data[len(header):].startswith(_PNG):
-        raise ValueError(f"compressed depth (format {msg.format!r}) is not PNG; only PNG compressedDepth and "
-                         "16-bit PNG depth are supported")
-    with Image.open(io.BytesIO(data[len(header):])) as im:
+    if not data[len(header) :].startswith(_PNG):
+        raise ValueError(
+            f"compressed depth (format {msg.format!r}) is not PNG; only PNG compressedDepth and "
+            "16-bit PNG depth are supported"
+        )
+    with Image.open(io.BytesIO(data[len(header) :])) as im:
         raw = np.asarray(im).astype(np.float32)  # [H, W]
     if raw.ndim != 2:
         raise ValueError(f"compressed depth (format {msg.format!r}) decodes to {raw.shape}, not one channel")
@@ -98,8 +104,7 @@ def _compressed_depth(msg: Any) -> tuple[np.ndarray, float]:
             metres = np.where(raw > 0, a / (raw - b), 0.0).astype(np.float32)
         return metres, 1.0
     if fmt not in ("16UC1", "mono16", "png", ""):
-        raise ValueError(f"compressed depth format {msg.format!r} is not supported; use 16UC1 or 32FC1 "
-                         "compressedDepth")
+        raise ValueError(f"compressed depth format {msg.format!r} is not supported; use 16UC1 or 32FC1 compressedDepth")
     return raw, 1000.0
 
 
@@ -149,30 +154,46 @@ def image_message(types: Any, pixels: np.ndarray, encoding: str, stamp: int, fra
     """sensor_msgs/Image of ``pixels`` [H, W] or [H, W, C] (uint8 / uint16 / float32) in ``encoding``."""
     px = np.ascontiguousarray(pixels.astype(pixels.dtype.newbyteorder("<")))
     h, w = px.shape[:2]
-    return types.types[IMAGE](header=header(types, stamp, frame_id), height=h, width=w, encoding=encoding,
-                              is_bigendian=0, step=px.nbytes // h, data=px.reshape(-1).view(np.uint8))
+    return types.types[IMAGE](
+        header=header(types, stamp, frame_id),
+        height=h,
+        width=w,
+        encoding=encoding,
+        is_bigendian=0,
+        step=px.nbytes // h,
+        data=px.reshape(-1).view(np.uint8),
+    )
 
 
 def compressed_message(types: Any, pixels: np.ndarray, fmt: str, stamp: int, frame_id: str) -> Any:
     """sensor_msgs/CompressedImage: ``pixels`` (uint8 RGB or uint16 depth) as "jpeg" or "png"."""
     buf = io.BytesIO()
     Image.fromarray(pixels).save(buf, format=fmt.upper())
-    return types.types[COMPRESSED](header=header(types, stamp, frame_id), format=fmt,
-                                   data=np.frombuffer(buf.getvalue(), dtype=np.uint8))
+    return types.types[COMPRESSED](
+        header=header(types, stamp, frame_id), format=fmt, data=np.frombuffer(buf.getvalue(), dtype=np.uint8)
+    )
 
 
-def camera_info_message(types: Any, fx: float, fy: float, cx: float, cy: float, width: int, height: int,
-                        stamp: int, frame_id: str) -> Any:
+def camera_info_message(
+    types: Any, fx: float, fy: float, cx: float, cy: float, width: int, height: int, stamp: int, frame_id: str
+) -> Any:
     """sensor_msgs/CameraInfo of a pinhole camera without distortion."""
     cls = types.types[CAMERA_INFO]
     ros1 = "K" in cls.__dataclass_fields__
     k = np.array([fx, 0, cx, 0, fy, cy, 0, 0, 1], dtype=np.float64)
     p = np.array([fx, 0, cx, 0, 0, fy, cy, 0, 0, 0, 1, 0], dtype=np.float64)
-    mats = dict(zip(("D", "K", "R", "P") if ros1 else ("d", "k", "r", "p"),
-                    (np.zeros(5), k, np.eye(3).reshape(-1), p)))
+    mats = dict(zip(("D", "K", "R", "P") if ros1 else ("d", "k", "r", "p"), (np.zeros(5), k, np.eye(3).reshape(-1), p)))
     roi = types.types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
-    return cls(header=header(types, stamp, frame_id), height=height, width=width, distortion_model="plumb_bob",
-               **mats, binning_x=0, binning_y=0, roi=roi)
+    return cls(
+        header=header(types, stamp, frame_id),
+        height=height,
+        width=width,
+        distortion_model="plumb_bob",
+        **mats,
+        binning_x=0,
+        binning_y=0,
+        roi=roi,
+    )
 
 
 def _vector_quaternion(types: Any, matrix: np.ndarray, point: bool) -> tuple[Any, Any]:
@@ -187,8 +208,10 @@ def pose_stamped_message(types: Any, matrix: np.ndarray, stamp: int, frame_id: s
     """geometry_msgs/PoseStamped of the [4, 4] pose ``matrix`` in frame ``frame_id``."""
     t = types.types
     position, orientation = _vector_quaternion(types, matrix, point=True)
-    return t[POSE_TYPES[0]](header=header(types, stamp, frame_id),
-                            pose=t["geometry_msgs/msg/Pose"](position=position, orientation=orientation))
+    return t[POSE_TYPES[0]](
+        header=header(types, stamp, frame_id),
+        pose=t["geometry_msgs/msg/Pose"](position=position, orientation=orientation),
+    )
 
 
 def tf_message(types: Any, transforms: list[tuple[str, str, np.ndarray]], stamp: int) -> Any:
@@ -198,7 +221,11 @@ def tf_message(types: Any, transforms: list[tuple[str, str, np.ndarray]], stamp:
     stamped = []
     for parent, child, matrix in transforms:
         translation, rotation = _vector_quaternion(types, matrix, point=False)
-        stamped.append(t["geometry_msgs/msg/TransformStamped"](
-            header=header(types, stamp, parent), child_frame_id=child,
-            transform=t["geometry_msgs/msg/Transform"](translation=translation, rotation=rotation)))
+        stamped.append(
+            t["geometry_msgs/msg/TransformStamped"](
+                header=header(types, stamp, parent),
+                child_frame_id=child,
+                transform=t["geometry_msgs/msg/Transform"](translation=translation, rotation=rotation),
+            )
+        )
     return t[next(k for k in TF_TYPES if k in t)](transforms=stamped)

@@ -122,18 +122,28 @@ class RosbagDataset(PosedImageDataset):
         poses, pose_ok, pose_span, what = self._poses(found, t_rgb, tol)
         ok = depth_ok & pose_ok
         if not depth_ok.any():
-            raise DataError(f"bag {self.path}: no colour image on {self.topics.rgb} ({_span(t_rgb)}) has a depth image "
-                            f"on {self.topics.depth} ({_span(t_depth)}) within {tol} s; check the topics or raise "
-                            f"`time_tolerance` in [datasets.{name}] of agents.toml")
+            raise DataError(
+                f"bag {self.path}: no colour image on {self.topics.rgb} ({_span(t_rgb)}) has a depth image "
+                f"on {self.topics.depth} ({_span(t_depth)}) within {tol} s; check the topics or raise "
+                f"`time_tolerance` in [datasets.{name}] of agents.toml"
+            )
         if not ok.any():
-            raise DataError(f"bag {self.path}: the poses ({what}, {pose_span}) never overlap the colour images on "
-                            f"{self.topics.rgb} ({_span(t_rgb)}) within {tol} s; record the poses with the images, "
-                            f"or raise `time_tolerance` in [datasets.{name}] of agents.toml")
+            raise DataError(
+                f"bag {self.path}: the poses ({what}, {pose_span}) never overlap the colour images on "
+                f"{self.topics.rgb} ({_span(t_rgb)}) within {tol} s; record the poses with the images, "
+                f"or raise `time_tolerance` in [datasets.{name}] of agents.toml"
+            )
         if not ok.all():
-            warnings.warn(f"dataset '{name}': {int((~ok).sum())} of {len(t_rgb)} colour images have no depth image or "
-                          f"pose within {tol} s and are skipped", DataWarning, stacklevel=3)
-        return [FrameSource(found.rgb[i], found.depth[j[i]], poses[i], f"{self.path}: {what} at {t_rgb[i]:.6f} s")
-                for i in np.flatnonzero(ok)]
+            warnings.warn(
+                f"dataset '{name}': {int((~ok).sum())} of {len(t_rgb)} colour images have no depth image or "
+                f"pose within {tol} s and are skipped",
+                DataWarning,
+                stacklevel=3,
+            )
+        return [
+            FrameSource(found.rgb[i], found.depth[j[i]], poses[i], f"{self.path}: {what} at {t_rgb[i]:.6f} s")
+            for i in np.flatnonzero(ok)
+        ]
 
     def _poses(self, found: _Stamps, t_rgb: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray, str, str]:
         """(poses [n, 4, 4], ok [n], time span of the poses, what they are) at the colour stamps ``t_rgb``."""
@@ -141,15 +151,20 @@ class RosbagDataset(PosedImageDataset):
         if cfg.poses != TF_TOPIC:
             t_pose = np.array(found.pose_times)  # [m] sorted
             k = nearest_index(t_pose, t_rgb)
-            return (np.stack(found.pose_matrices)[k], np.abs(t_pose[k] - t_rgb) <= tol, _span(t_pose),
-                    f"topic {cfg.poses}")
+            return (
+                np.stack(found.pose_matrices)[k],
+                np.abs(t_pose[k] - t_rgb) <= tol,
+                _span(t_pose),
+                f"topic {cfg.poses}",
+            )
         what = f"tf {frame_name(cfg.world_frame)} -> {frame_name(cfg.camera_frame)}"
         try:
             poses, ok = found.tf.lookup(cfg.world_frame, cfg.camera_frame, t_rgb, tol)
             span = found.tf.span(cfg.world_frame, cfg.camera_frame)
         except ValueError as err:
-            raise DataError(f"bag {self.path}: {err}; set `world_frame` and `camera_frame` in [datasets.NAME.bag] "
-                            "of agents.toml") from None
+            raise DataError(
+                f"bag {self.path}: {err}; set `world_frame` and `camera_frame` in [datasets.NAME.bag] of agents.toml"
+            ) from None
         return poses, ok, "static" if span is None else _span(np.array(span)), what
 
     # --- PosedImageDataset: images are messages, not files ---------------------------------------------------
@@ -192,8 +207,10 @@ def _depth_scale(encodings: set[str], topic: str, path: Path) -> float:
         raise DataError(f"bag {path}: depth topic {topic} mixes encodings {sorted(encodings)}; use one")
     enc = next(iter(encodings)).split(";")[0].strip()
     if enc not in (*rm.DEPTH_ENCODINGS, "png"):
-        raise DataError(f"bag {path}: depth topic {topic} has encoding {enc!r}; supported: "
-                        f"{', '.join(rm.DEPTH_ENCODINGS)} (Image) or compressedDepth / 16-bit PNG (CompressedImage)")
+        raise DataError(
+            f"bag {path}: depth topic {topic} has encoding {enc!r}; supported: "
+            f"{', '.join(rm.DEPTH_ENCODINGS)} (Image) or compressedDepth / 16-bit PNG (CompressedImage)"
+        )
     return rm.DEPTH_ENCODINGS.get(enc, 1000.0)
 
 
@@ -211,15 +228,19 @@ def _scan(path: Path, cfg: RosbagConfig, need_camera_info: bool) -> _Stamps:
                 except DataError as err:
                     raise DataError(f"bag {path}: {err}") from None
     except AnyReaderError as err:
-        raise DataError(f"cannot read bag {path} ({err}); is it a ROS 1 .bag, a ROS 2 .db3 / .mcap or a ROS 2 bag "
-                        "folder?") from None
+        raise DataError(
+            f"cannot read bag {path} ({err}); is it a ROS 1 .bag, a ROS 2 .db3 / .mcap or a ROS 2 bag folder?"
+        ) from None
     if need_camera_info and found.camera is None:
-        raise DataError(f"bag {path}: camera info topic {cfg.camera_info} has no message; give `intrinsics` in "
-                        "[datasets.NAME] of agents.toml")
+        raise DataError(
+            f"bag {path}: camera info topic {cfg.camera_info} has no message; give `intrinsics` in "
+            "[datasets.NAME] of agents.toml"
+        )
     for kind, refs in (("colour", found.rgb), ("depth", found.depth)):
         if not refs:
-            raise DataError(f"bag {path}: {kind} topic {getattr(cfg, 'rgb' if kind == 'colour' else 'depth')} has "
-                            "no message")
+            raise DataError(
+                f"bag {path}: {kind} topic {getattr(cfg, 'rgb' if kind == 'colour' else 'depth')} has no message"
+            )
     if cfg.poses != TF_TOPIC and not found.pose_times:
         raise DataError(f"bag {path}: pose topic {cfg.poses} has no message")
     found.rgb.sort(key=lambda m: m.stamp)
@@ -240,11 +261,15 @@ def _check_topics(path: Path, types: dict[str, str], cfg: RosbagConfig, need_cam
     for key, topic, allowed in checks:
         if topic not in types:
             fix = " or give `intrinsics`" if key == "camera_info" else ""
-            raise DataError(f"bag {path} has no topic {topic} (the `{key}` topic); its topics are: {listing}. Set "
-                            f"`{key}` in [datasets.NAME.bag] of agents.toml{fix}")
+            raise DataError(
+                f"bag {path} has no topic {topic} (the `{key}` topic); its topics are: {listing}. Set "
+                f"`{key}` in [datasets.NAME.bag] of agents.toml{fix}"
+            )
         if types[topic] not in allowed:
-            raise DataError(f"bag {path}: topic {topic} (the `{key}` topic) carries {types[topic]}, not "
-                            f"{' or '.join(allowed)}; its topics are: {listing}")
+            raise DataError(
+                f"bag {path}: topic {topic} (the `{key}` topic) carries {types[topic]}, not "
+                f"{' or '.join(allowed)}; its topics are: {listing}"
+            )
     wanted = {cfg.rgb, cfg.depth, cfg.poses} | ({cfg.camera_info} if need_camera_info else set())
     if cfg.poses == TF_TOPIC and types.get(TF_STATIC_TOPIC) in rm.TF_TYPES:
         wanted.add(TF_STATIC_TOPIC)
@@ -255,8 +280,10 @@ def _take(found: _Stamps, cfg: RosbagConfig, topic: str, log_time: int, msg: Any
     """Record one message of the scan (a topic may serve several roles, e.g. colour and depth on one topic)."""
     if topic == cfg.rgb:
         if msg.__msgtype__ == rm.IMAGE and msg.encoding not in rm.COLOUR_ENCODINGS:
-            raise DataError(f"colour topic {topic} has encoding {msg.encoding!r}; supported: "
-                            f"{', '.join(rm.COLOUR_ENCODINGS)} (Image) or JPEG / PNG (CompressedImage)")
+            raise DataError(
+                f"colour topic {topic} has encoding {msg.encoding!r}; supported: "
+                f"{', '.join(rm.COLOUR_ENCODINGS)} (Image) or JPEG / PNG (CompressedImage)"
+            )
         found.rgb.append(BagImage(topic, log_time, rm.stamp_ns(msg.header)))
     if topic == cfg.depth:
         found.depth.append(BagImage(topic, log_time, rm.stamp_ns(msg.header)))
@@ -268,8 +295,13 @@ def _take(found: _Stamps, cfg: RosbagConfig, topic: str, log_time: int, msg: Any
             raise DataError(f"camera info on {topic}: {err}") from None
     if topic in (TF_TOPIC, TF_STATIC_TOPIC) and cfg.poses == TF_TOPIC:
         for tr in msg.transforms:
-            found.tf.add(tr.header.frame_id, tr.child_frame_id, rm.stamp_ns(tr.header) / 1e9,
-                         rm.transform_of(tr.transform), static=topic == TF_STATIC_TOPIC)
+            found.tf.add(
+                tr.header.frame_id,
+                tr.child_frame_id,
+                rm.stamp_ns(tr.header) / 1e9,
+                rm.transform_of(tr.transform),
+                static=topic == TF_STATIC_TOPIC,
+            )
     elif topic == cfg.poses:
         found.pose_times.append(rm.stamp_ns(msg.header) / 1e9)
         found.pose_matrices.append(rm.pose_of(msg))

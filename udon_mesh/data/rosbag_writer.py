@@ -45,9 +45,11 @@ def _mount(rotation: np.ndarray | None = None, translation=(0.0, 0.0, 0.0)) -> n
 
 
 # The fixed part of the TUM chain: (parent, child, pose of child in parent); the last child is the camera frame.
-TUM_MOUNT = (("/kinect", "/openni_camera", _mount(translation=(0.0, 0.0, 0.03))),
-             ("/openni_camera", "/openni_rgb_frame", _mount(translation=(0.0, -0.0125, 0.0))),
-             ("/openni_rgb_frame", None, _mount(_OPTICAL)))
+TUM_MOUNT = (
+    ("/kinect", "/openni_camera", _mount(translation=(0.0, 0.0, 0.03))),
+    ("/openni_camera", "/openni_rgb_frame", _mount(translation=(0.0, -0.0125, 0.0))),
+    ("/openni_rgb_frame", None, _mount(_OPTICAL)),
+)
 
 
 @dataclass(frozen=True)
@@ -85,8 +87,7 @@ class BagSink:
         self.types = get_typestore(Stores.ROS1_NOETIC if self.ros1 else Stores.ROS2_HUMBLE)
         if self.ros1:  # ROS 1 tf's message, as in TUM's bags (the noetic store lacks tf messages)
             self.types.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", rm.TF_TYPES[1]))
-        self.writer = Ros1Writer(out) if self.ros1 else Ros2Writer(out, version=9,
-                                                                    storage_plugin=STORAGES[cfg.storage])
+        self.writer = Ros1Writer(out) if self.ros1 else Ros2Writer(out, version=9, storage_plugin=STORAGES[cfg.storage])
         self.conns: dict[str, object] = {}
 
     def write(self, topic: str, msg, stamp: int) -> None:
@@ -97,8 +98,13 @@ class BagSink:
         self.writer.write(self.conns[topic], stamp, data)
 
 
-def write_bag(dataset: RGBDDataset, out: str | Path, frames: Sequence[int] | None = None,
-              cfg: BagWriteConfig = BagWriteConfig(), topics: RosbagConfig = RosbagConfig()) -> Path:
+def write_bag(
+    dataset: RGBDDataset,
+    out: str | Path,
+    frames: Sequence[int] | None = None,
+    cfg: BagWriteConfig = BagWriteConfig(),
+    topics: RosbagConfig = RosbagConfig(),
+) -> Path:
     """Write ``frames`` of ``dataset`` (default: all) to the bag ``out`` (see the module docstring); returns it."""
     out = Path(out)
     if out.exists():
@@ -120,12 +126,17 @@ def write_bag(dataset: RGBDDataset, out: str | Path, frames: Sequence[int] | Non
                 tf = rm.tf_message(sink.types, moving + (mount if sink.ros1 else []), t_pose)
                 sink.write(TF_TOPIC, tf, t_pose)
             else:
-                sink.write(topics.poses, rm.pose_stamped_message(sink.types, frame.c2w, t_pose, topics.world_frame),
-                           t_pose)
+                sink.write(
+                    topics.poses, rm.pose_stamped_message(sink.types, frame.c2w, t_pose, topics.world_frame), t_pose
+                )
             rgb = np.round(frame.rgb * 255.0).astype(np.uint8)  # [H, W, 3]
-            sink.write(topics.camera_info, rm.camera_info_message(sink.types, intr.fx, intr.fy, intr.cx, intr.cy,
-                                                                  intr.width, intr.height, _ns(t),
-                                                                  topics.camera_frame), _ns(t))
+            sink.write(
+                topics.camera_info,
+                rm.camera_info_message(
+                    sink.types, intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height, _ns(t), topics.camera_frame
+                ),
+                _ns(t),
+            )
             sink.write(topics.rgb, _colour(sink, rgb, cfg.colour, _ns(t), topics.camera_frame), _ns(t))
             sink.write(topics.depth, _depth(sink, frame.depth, cfg.depth, t_depth, topics.camera_frame), t_depth)
     return out

@@ -66,8 +66,10 @@ class SyntheticRoom(RGBDDataset):
         if len(size) != 3 or any(s < m for s, m in zip(size, MIN_SIZE)):
             raise ConfigError(f"synthetic room size {size} is too small; use at least {MIN_SIZE} metres (x, y, z)")
         if n_frames < 2 or width < 8 or height < 8:
-            raise ConfigError(f"synthetic room needs n_frames >= 2 and at least 8 x 8 pixels, got {n_frames} "
-                              f"frames of {width} x {height}")
+            raise ConfigError(
+                f"synthetic room needs n_frames >= 2 and at least 8 x 8 pixels, got {n_frames} "
+                f"frames of {width} x {height}"
+            )
         if depth_noise < 0:
             raise ConfigError(f"depth_noise must be >= 0 metres, got {depth_noise}")
         self.seed, self.size, self.n_frames, self.depth_noise = int(seed), size, int(n_frames), float(depth_noise)
@@ -85,12 +87,21 @@ class SyntheticRoom(RGBDDataset):
     @property
     def cache_key(self) -> str:
         """Folder name of this configuration's cache: readable fields plus a hash of all of them."""
-        params = dict(version=GENERATOR_VERSION, seed=self.seed, size=self.size, n_frames=self.n_frames,
-                      width=self.intrinsics.width, height=self.intrinsics.height, depth_noise=self.depth_noise)
+        params = dict(
+            version=GENERATOR_VERSION,
+            seed=self.seed,
+            size=self.size,
+            n_frames=self.n_frames,
+            width=self.intrinsics.width,
+            height=self.intrinsics.height,
+            depth_noise=self.depth_noise,
+        )
         digest = hashlib.sha1(json.dumps(params, sort_keys=True).encode()).hexdigest()[:10]
         dims = "x".join(f"{s:g}" for s in self.size)
-        return f"v{GENERATOR_VERSION}-seed{self.seed}-{dims}-n{self.n_frames}-" \
-               f"{self.intrinsics.width}x{self.intrinsics.height}-{digest}"
+        return (
+            f"v{GENERATOR_VERSION}-seed{self.seed}-{dims}-n{self.n_frames}-"
+            f"{self.intrinsics.width}x{self.intrinsics.height}-{digest}"
+        )
 
     def __len__(self) -> int:
         return self.n_frames
@@ -150,8 +161,11 @@ class SyntheticRoom(RGBDDataset):
                 _atomic_savez(file, rgb=rgb8, depth=depth)
             except OSError as err:
                 self._cache_ok = False
-                warnings.warn(f"cannot write the synthetic-room cache at {self.cache_path} ({err}); frames will be "
-                              f"rendered on every access. Set UDON_CACHE to a writable folder.", stacklevel=3)
+                warnings.warn(
+                    f"cannot write the synthetic-room cache at {self.cache_path} ({err}); frames will be "
+                    f"rendered on every access. Set UDON_CACHE to a writable folder.",
+                    stacklevel=3,
+                )
         return rgb8, depth
 
 

@@ -14,9 +14,20 @@ import numpy as np
 from udon_mesh.data.synthetic_scene import Material, Scene, Solid, box, cylinder
 
 PALETTE = (
-    (0.80, 0.25, 0.20), (0.20, 0.45, 0.75), (0.25, 0.60, 0.30), (0.90, 0.75, 0.20), (0.55, 0.30, 0.65),
-    (0.95, 0.55, 0.15), (0.15, 0.65, 0.65), (0.70, 0.70, 0.72), (0.45, 0.30, 0.20), (0.85, 0.45, 0.60),
-    (0.35, 0.35, 0.40), (0.60, 0.75, 0.35), (0.30, 0.25, 0.60), (0.75, 0.60, 0.45),
+    (0.80, 0.25, 0.20),
+    (0.20, 0.45, 0.75),
+    (0.25, 0.60, 0.30),
+    (0.90, 0.75, 0.20),
+    (0.55, 0.30, 0.65),
+    (0.95, 0.55, 0.15),
+    (0.15, 0.65, 0.65),
+    (0.70, 0.70, 0.72),
+    (0.45, 0.30, 0.20),
+    (0.85, 0.45, 0.60),
+    (0.35, 0.35, 0.40),
+    (0.60, 0.75, 0.35),
+    (0.30, 0.25, 0.60),
+    (0.75, 0.60, 0.45),
 )
 DARK = Material((0.15, 0.13, 0.12), (0.15, 0.13, 0.12))  # legs and frames
 
@@ -43,8 +54,11 @@ def _room_materials(rng: np.random.Generator) -> tuple[Material, ...]:
 
 
 def _legs(w: float, d: float, z1: float, side: float = 0.05, inset: float = 0.04) -> list:
-    return [("box", (x, y, 0.0), (x + side, y + side, z1), DARK)
-            for x in (inset, w - inset - side) for y in (inset, d - inset - side)]
+    return [
+        ("box", (x, y, 0.0), (x + side, y + side, z1), DARK)
+        for x in (inset, w - inset - side)
+        for y in (inset, d - inset - side)
+    ]
 
 
 def _table(rng, w, d, h) -> list:
@@ -63,24 +77,37 @@ def _furniture(kind: str, rng: np.random.Generator, height: float) -> list:
         return _table(rng, rng.uniform(0.8, 1.1), rng.uniform(0.45, 0.6), rng.uniform(0.4, 0.45))
     if kind == "chair":
         s, m = 0.44, mat()
-        return [("box", (0, 0, 0.42), (s, s, 0.46), m), ("box", (0, 0, 0.46), (s, 0.04, rng.uniform(0.85, 0.95)), m),
-                *_legs(s, s, 0.42, 0.04, 0.0)]
+        return [
+            ("box", (0, 0, 0.42), (s, s, 0.46), m),
+            ("box", (0, 0, 0.46), (s, 0.04, rng.uniform(0.85, 0.95)), m),
+            *_legs(s, s, 0.42, 0.04, 0.0),
+        ]
     if kind == "bed":
         length, w, m = rng.uniform(1.9, 2.1), rng.uniform(1.2, 1.6), mat()
-        return [("box", (0, 0, 0), (0.06, w, 0.95), DARK), ("box", (0.06, 0, 0), (length, w, 0.3), m),
-                ("box", (0.08, 0.03, 0.3), (length - 0.03, w - 0.03, 0.52), mat()),
-                ("box", (0.12, 0.2, 0.52), (0.5, w - 0.2, 0.64), mat())]
+        return [
+            ("box", (0, 0, 0), (0.06, w, 0.95), DARK),
+            ("box", (0.06, 0, 0), (length, w, 0.3), m),
+            ("box", (0.08, 0.03, 0.3), (length - 0.03, w - 0.03, 0.52), mat()),
+            ("box", (0.12, 0.2, 0.52), (0.5, w - 0.2, 0.64), mat()),
+        ]
     if kind == "sofa":
         w, d, m = rng.uniform(1.6, 2.2), rng.uniform(0.8, 0.95), mat()
         half = w / 2
-        return [("box", (0, 0, 0), (w, 0.2, 0.8), m), ("box", (0, 0.2, 0), (0.15, d, 0.6), m),
-                ("box", (w - 0.15, 0.2, 0), (w, d, 0.6), m), ("box", (0.15, 0.2, 0), (w - 0.15, d, 0.42), mat()),
-                ("box", (0.15, 0.2, 0.42), (half, 0.35, 0.72), mat()),  # two back cushions
-                ("box", (half, 0.2, 0.42), (w - 0.15, 0.35, 0.72), mat())]
+        return [
+            ("box", (0, 0, 0), (w, 0.2, 0.8), m),
+            ("box", (0, 0.2, 0), (0.15, d, 0.6), m),
+            ("box", (w - 0.15, 0.2, 0), (w, d, 0.6), m),
+            ("box", (0.15, 0.2, 0), (w - 0.15, d, 0.42), mat()),
+            ("box", (0.15, 0.2, 0.42), (half, 0.35, 0.72), mat()),  # two back cushions
+            ("box", (half, 0.2, 0.42), (w - 0.15, 0.35, 0.72), mat()),
+        ]
     if kind == "shelf":
         w, d, h, t, m = rng.uniform(0.8, 1.4), 0.35, min(rng.uniform(1.6, 2.0), height - 0.3), 0.03, mat()
-        parts = [("box", (0, 0, 0), (t, d, h), m), ("box", (w - t, 0, 0), (w, d, h), m),
-                 ("box", (t, 0, 0), (w - t, 0.02, h), DARK)]
+        parts = [
+            ("box", (0, 0, 0), (t, d, h), m),
+            ("box", (w - t, 0, 0), (w, d, h), m),
+            ("box", (t, 0, 0), (w - t, 0.02, h), DARK),
+        ]
         levels = 4
         gap = (h - t) / levels
         for i in range(levels + 1):
@@ -90,15 +117,22 @@ def _furniture(kind: str, rng: np.random.Generator, height: float) -> list:
                 x0 = rng.uniform(t, w / 2)
                 x1 = min(w - t, x0 + rng.uniform(0.2, w / 2))
                 top = z + t + rng.uniform(0.5, 0.85) * (gap - t)
-                block = Material(PALETTE[rng.integers(len(PALETTE))], PALETTE[rng.integers(len(PALETTE))],
-                                 "stripes_u", float(rng.uniform(0.06, 0.1)))
+                block = Material(
+                    PALETTE[rng.integers(len(PALETTE))],
+                    PALETTE[rng.integers(len(PALETTE))],
+                    "stripes_u",
+                    float(rng.uniform(0.06, 0.1)),
+                )
                 parts.append(("box", (x0, 0.02, z + t), (x1, rng.uniform(0.2, d), top), block))
         return parts
     if kind == "cabinet":
         w, d, h = rng.uniform(0.6, 1.2), rng.uniform(0.4, 0.55), rng.uniform(0.7, 1.0)
         r = rng.uniform(0.05, 0.1)  # a vase on top
-        return [("box", (0.04, 0, 0), (w - 0.04, d - 0.05, 0.08), DARK), ("box", (0, 0, 0.08), (w, d, h), mat()),
-                ("cyl", (rng.uniform(r, w - r), rng.uniform(r, d - r)), r, h, h + rng.uniform(0.2, 0.35), mat())]
+        return [
+            ("box", (0.04, 0, 0), (w - 0.04, d - 0.05, 0.08), DARK),
+            ("box", (0, 0, 0.08), (w, d, h), mat()),
+            ("cyl", (rng.uniform(r, w - r), rng.uniform(r, d - r)), r, h, h + rng.uniform(0.2, 0.35), mat()),
+        ]
     if kind == "column":
         r = rng.uniform(0.12, 0.2)
         return [("cyl", (r, r), r, 0.0, height, mat())]
@@ -119,6 +153,7 @@ def _rotate(k: int, x: float, y: float) -> tuple[float, float]:
 
 def _place(parts: list, k: int, offset: np.ndarray, name: str, lo: np.ndarray, hi: np.ndarray) -> list[Solid]:
     """Turn local ``parts`` by k * 90 degrees, shift by ``offset`` [2]; coordinates within 1e-9 of a wall snap to it."""
+
     def snap(v: float, axis: int) -> float:
         return lo[axis] if abs(v - lo[axis]) < 1e-9 else hi[axis] if abs(v - hi[axis]) < 1e-9 else v
 
@@ -137,17 +172,28 @@ def _place(parts: list, k: int, offset: np.ndarray, name: str, lo: np.ndarray, h
 
 # (kind, x-fraction range of its centre, against a wall?) in placement order; zone A ~ 0.2, B ~ 0.5, C ~ 0.8
 LAYOUT = (
-    ("bed|sofa", (0.0, 0.42), True), ("shelf", (0.3, 0.7), True), ("sofa|bed", (0.58, 1.0), True),
-    ("shelf", (0.6, 1.0), True), ("cabinet", (0.3, 0.7), True), ("cabinet", (0.55, 1.0), True),
-    ("cabinet", (0.0, 0.4), True), ("table", (0.05, 0.4), False), ("table", (0.3, 0.7), False),
-    ("coffee_table", (0.6, 0.95), False), ("chair", (0.05, 0.4), False), ("chair", (0.3, 0.7), False),
-    ("column", (0.35, 0.65), False), ("bin", (0.0, 0.4), False), ("bin", (0.6, 1.0), False),
+    ("bed|sofa", (0.0, 0.42), True),
+    ("shelf", (0.3, 0.7), True),
+    ("sofa|bed", (0.58, 1.0), True),
+    ("shelf", (0.6, 1.0), True),
+    ("cabinet", (0.3, 0.7), True),
+    ("cabinet", (0.55, 1.0), True),
+    ("cabinet", (0.0, 0.4), True),
+    ("table", (0.05, 0.4), False),
+    ("table", (0.3, 0.7), False),
+    ("coffee_table", (0.6, 0.95), False),
+    ("chair", (0.05, 0.4), False),
+    ("chair", (0.3, 0.7), False),
+    ("column", (0.35, 0.65), False),
+    ("bin", (0.0, 0.4), False),
+    ("bin", (0.6, 1.0), False),
     ("crates", (0.6, 1.0), False),
 )
 
 
-def furnished_room(seed: int, size: tuple[float, float, float], keep_clear: np.ndarray, clearance: float = 0.35,
-                   tries: int = 200) -> Scene:
+def furnished_room(
+    seed: int, size: tuple[float, float, float], keep_clear: np.ndarray, clearance: float = 0.35, tries: int = 200
+) -> Scene:
     """A seeded room of ``size`` (x, y, z metres) furnished after LAYOUT, every footprint at least ``clearance``
     (in x, y) from the points ``keep_clear`` [K, 3] (the camera path, which nobody walks through furniture on);
     furniture that finds no place in ``tries`` is left out."""

@@ -57,7 +57,7 @@ class TfTree:
         return sorted({f for edge in self._edges for f in edge})
 
     def describe(self) -> str:
-        """"parent -> child" of every edge, for messages."""
+        """ "parent -> child" of every edge, for messages."""
         return ", ".join(f"{p} -> {c}" for p, c in sorted(self._edges)) or "no transforms"
 
     def path(self, source: str, target: str) -> list[tuple[str, str, bool]]:
@@ -110,8 +110,11 @@ class TfTree:
 
     def span(self, source: str, target: str) -> tuple[float, float] | None:
         """(first, last) stamp, seconds, at which every moving edge of the chain has samples; None if all static."""
-        spans = [(min(e.times), max(e.times)) for p, c, _ in self.path(source, target)
-                 if not (e := self._edges[(p, c)]).is_static()]
+        spans = [
+            (min(e.times), max(e.times))
+            for p, c, _ in self.path(source, target)
+            if not (e := self._edges[(p, c)]).is_static()
+        ]
         if not spans:
             return None
         return max(s[0] for s in spans), min(s[1] for s in spans)

@@ -74,7 +74,9 @@ class TUMDataset(PosedImageDataset):
             )
         sources = [
             FrameSource(
-                rgb_files[i], depth_files[j[i]], _pose_matrix(pose_rows[k[i]]),
+                rgb_files[i],
+                depth_files[j[i]],
+                _pose_matrix(pose_rows[k[i]]),
                 f"{path / 'groundtruth.txt'} line {pose_lines[k[i]]}",
             )
             for i in np.flatnonzero(ok)

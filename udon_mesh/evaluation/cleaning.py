@@ -34,8 +34,10 @@ class SceneHull:
         try:
             hull = ConvexHull(points)
         except (QhullError, ValueError) as err:
-            raise DataError(f"cannot build the scene hull from {len(points)} camera and depth points ({err}); "
-                            "the frames need valid depth") from None
+            raise DataError(
+                f"cannot build the scene hull from {len(points)} camera and depth points ({err}); "
+                "the frames need valid depth"
+            ) from None
         corners = points[hull.vertices]  # [K, 3]
         center = corners.mean(axis=0)  # [3] (Open3D's get_center of the hull mesh: the mean of its vertices)
         self.corners = center + (corners - center) * float(scale)  # [K, 3] vertices of the scaled hull

@@ -53,8 +53,12 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         check_protocol(self.protocol)
-        positive = {"mesh_voxel": self.mesh_voxel, "threshold": self.threshold, "gt_max_edge": self.gt_max_edge,
-                    "occlusion_eps": self.occlusion_eps}
+        positive = {
+            "mesh_voxel": self.mesh_voxel,
+            "threshold": self.threshold,
+            "gt_max_edge": self.gt_max_edge,
+            "occlusion_eps": self.occlusion_eps,
+        }
         bad = [k for k, v in positive.items() if v is not None and not v > 0]
         if bad:
             raise ConfigError(f"evaluation setting {bad[0]} must be > 0 metres, got {positive[bad[0]]}")
@@ -73,8 +77,9 @@ class Scorer:
     dataset's). Metrics are None without a GT mesh.
     """
 
-    def __init__(self, dataset: RGBDDataset, indices: Sequence[int], cfg: EvalConfig,
-                 gt: trimesh.Trimesh | None = None) -> None:
+    def __init__(
+        self, dataset: RGBDDataset, indices: Sequence[int], cfg: EvalConfig, gt: trimesh.Trimesh | None = None
+    ) -> None:
         self.dataset, self.cfg = dataset, cfg
         self.protocol = make_protocol(cfg, dataset, indices)
         gt = gt if gt is not None else dataset.gt_mesh()

@@ -26,7 +26,7 @@ def depth_points(
     pixel in both directions); pixels without depth give none."""
     k = intrinsics
     step = max(1, math.ceil(math.sqrt(k.width * k.height / per_frame)))
-    vs, us = np.mgrid[0:k.height:step, 0:k.width:step]  # [h, w] pixel grid
+    vs, us = np.mgrid[0 : k.height : step, 0 : k.width : step]  # [h, w] pixel grid
     rays = np.stack([(us - k.cx) / k.fx, (vs - k.cy) / k.fy, np.ones(us.shape)], -1).reshape(-1, 3)  # [P, 3]
     out = []
     for c2w, depth in zip(poses, depths):

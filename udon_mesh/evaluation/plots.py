@@ -124,8 +124,9 @@ def plot_losses(
     for name, components in series.items():
         unknown = set(components) - known
         if unknown:
-            raise ValueError(f"unknown loss component(s) {sorted(unknown)} for {name!r}; "
-                             f"use {', '.join(sorted(known))}")
+            raise ValueError(
+                f"unknown loss component(s) {sorted(unknown)} for {name!r}; use {', '.join(sorted(known))}"
+            )
     colors = colors_for(list(series))
     fig = Figure(figsize=(8, 9), dpi=DPI)
     axes = fig.subplots(len(LOSS_PANELS), 1, sharex=True)
@@ -173,8 +174,16 @@ def _draw_bars(
         means, errs = zip(*(_mean_err(values.get((g, method))) for g in groups)) if groups else ((), ())
         heights = [np.nan if m is None or not math.isfinite(m) else m for m in means]
         yerr = [0.0 if e is None or not math.isfinite(e) else e for e in errs]
-        ax.bar(xs, heights, width, yerr=yerr, capsize=3, color=colors[method], label=str(method),
-               error_kw={"elinewidth": 1.0})
+        ax.bar(
+            xs,
+            heights,
+            width,
+            yerr=yerr,
+            capsize=3,
+            color=colors[method],
+            label=str(method),
+            error_kw={"elinewidth": 1.0},
+        )
         for xi, h in zip(xs, heights):
             if np.isnan(h):
                 ax.text(xi, 0, "n/a", rotation=90, ha="center", va="bottom", fontsize=7, color="0.4")
@@ -268,8 +277,17 @@ def plot_consensus_distance(
     for when, text in events or ():
         ax.axvline(when, color="0.3", linestyle="--", linewidth=0.9)
         # x in data units, y in axes units: the label sits at the top of the marker whatever the y scale
-        ax.text(when, 0.98, f" {text}", transform=ax.get_xaxis_transform(), rotation=90, ha="left", va="top",
-                fontsize=8, color="0.2")
+        ax.text(
+            when,
+            0.98,
+            f" {text}",
+            transform=ax.get_xaxis_transform(),
+            rotation=90,
+            ha="left",
+            va="top",
+            fontsize=8,
+            color="0.2",
+        )
     ax.set_xlabel("time (s)")
     ax.set_ylabel(ylabel)
     ax.grid(True, alpha=0.3)

@@ -95,8 +95,10 @@ class Protocol(ABC):
 
 class CoSlamProtocol(Protocol):
     name = "coslam"
-    caption = ("Co-SLAM / neural_slam_eval culling of reconstruction and GT (camera frusta, each mesh's own "
-               "rendered depth within 3 cm, virtual cameras; a face kept if any vertex is observed)")
+    caption = (
+        "Co-SLAM / neural_slam_eval culling of reconstruction and GT (camera frusta, each mesh's own "
+        "rendered depth within 3 cm, virtual cameras; a face kept if any vertex is observed)"
+    )
     default_stride = 2  # neural_slam_eval cull_mesh.py --skip 2
 
     @cached_property
@@ -104,15 +106,17 @@ class CoSlamProtocol(Protocol):
         """[m, 4, 4] virtual cameras: EvalConfig.virtual_camera_dir's, else placed automatically."""
         if self.cfg.virtual_camera_dir is not None:
             return load_virtual_cameras(self.cfg.virtual_camera_dir)
-        return place_virtual_cameras(self.poses, self.intrinsics, self.depths, self.dataset.bounds,
-                                     self.cfg.virtual_cameras)
+        return place_virtual_cameras(
+            self.poses, self.intrinsics, self.depths, self.dataset.bounds, self.cfg.virtual_cameras
+        )
 
     def default_voxel(self) -> float:
         return 0.02  # Co-SLAM configs: mesh.voxel_final
 
     def cull_gt(self, gt: trimesh.Trimesh) -> trimesh.Trimesh:
-        return coslam_cull(gt, self.poses, self.intrinsics, self.virtual_poses, self.cfg.occlusion_eps,
-                           max_edge=self.cfg.gt_max_edge)
+        return coslam_cull(
+            gt, self.poses, self.intrinsics, self.virtual_poses, self.cfg.occlusion_eps, max_edge=self.cfg.gt_max_edge
+        )
 
     def cull_reconstruction(self, mesh: trimesh.Trimesh) -> trimesh.Trimesh:
         return coslam_cull(mesh, self.poses, self.intrinsics, self.virtual_poses, self.cfg.occlusion_eps)
@@ -120,8 +124,10 @@ class CoSlamProtocol(Protocol):
 
 class NiceSlamProtocol(Protocol):
     name = "nice-slam"
-    caption = ("NICE-SLAM culling (GT: camera frusta; reconstruction: scene hull, camera frusta and pieces under "
-               "0.2 m² removed; no occlusion test)")
+    caption = (
+        "NICE-SLAM culling (GT: camera frusta; reconstruction: scene hull, camera frusta and pieces under "
+        "0.2 m² removed; no occlusion test)"
+    )
     default_stride = 1  # NICE-SLAM culls with every frame of the trajectory
 
     @cached_property
@@ -145,8 +151,10 @@ class NiceSlamProtocol(Protocol):
 
 class FastProtocol(Protocol):
     name = "fast"
-    caption = ("udon-mesh's quick masking (reconstruction masked at marching cubes by sensor depth + 15 cm, GT "
-               "culled by sensor depth); comparable only with other `fast` scores, not with published numbers")
+    caption = (
+        "udon-mesh's quick masking (reconstruction masked at marching cubes by sensor depth + 15 cm, GT "
+        "culled by sensor depth); comparable only with other `fast` scores, not with published numbers"
+    )
     default_stride = 5
 
     @cached_property
@@ -160,8 +168,14 @@ class FastProtocol(Protocol):
         return 0.04
 
     def cull_gt(self, gt: trimesh.Trimesh) -> trimesh.Trimesh:
-        return cull_mesh(gt, self.poses, self.intrinsics, depth_fn=lambda j: self.depths[j],
-                         mode="frustum+occlusion", max_edge=self.cfg.gt_max_edge)
+        return cull_mesh(
+            gt,
+            self.poses,
+            self.intrinsics,
+            depth_fn=lambda j: self.depths[j],
+            mode="frustum+occlusion",
+            max_edge=self.cfg.gt_max_edge,
+        )
 
     def mesh(self, field: NeuralField) -> trimesh.Trimesh:
         """Marching cubes masked on the grid: a face is kept only if both grid ends of its vertices' edges are."""
@@ -182,8 +196,9 @@ PROTOCOLS = tuple(PROTOCOL_CLASSES)  # ("coslam", "nice-slam", "fast")
 def check_protocol(name: str) -> str:
     """``name`` if it names a protocol, else a ConfigError listing them."""
     if name not in PROTOCOL_CLASSES:
-        raise ConfigError(f"unknown evaluation protocol {name!r}; use one of: {', '.join(PROTOCOLS)} "
-                          "(docs/evaluation.md)")
+        raise ConfigError(
+            f"unknown evaluation protocol {name!r}; use one of: {', '.join(PROTOCOLS)} (docs/evaluation.md)"
+        )
     return name
 
 

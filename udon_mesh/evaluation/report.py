@@ -76,8 +76,12 @@ def _mesh_section(
     lines = ["## Meshes", ""]
     with atomic_output(figures / "meshes_top.png") as tmp:
         render_mesh_grid(dict(meshes), tmp, views=("top",), trajectories=trajectories)
-    lines += [f"Top view of every map ({', '.join(map(str, meshes))}), same axes; ceilings cut away.", "",
-              _image(out_dir, "Meshes, top view", figures / "meshes_top.png"), ""]
+    lines += [
+        f"Top view of every map ({', '.join(map(str, meshes))}), same axes; ceilings cut away.",
+        "",
+        _image(out_dir, "Meshes, top view", figures / "meshes_top.png"),
+        "",
+    ]
     if FUSED in meshes:
         with atomic_output(figures / "fused.png") as tmp:
             render_mesh_picture(meshes[FUSED], tmp, title="Fused map", trajectories=trajectories)

@@ -136,8 +136,9 @@ def metric_cells(
     names = list(rows)
     best = {}
     for key, col in zip(keys, columns):
-        ranked = [round(c, DECIMALS) for c in (_center(rows[n].get(key)) for n in names)
-                  if c is not None and math.isfinite(c)]
+        ranked = [
+            round(c, DECIMALS) for c in (_center(rows[n].get(key)) for n in names) if c is not None and math.isfinite(c)
+        ]
         if len(ranked) >= 2:
             best[key] = min(ranked) if col.lower_is_better else max(ranked)
     cells = []
@@ -194,25 +195,35 @@ def to_markdown(headers: Sequence[str], cells: Sequence[Sequence[Cell]], left: i
         padded = [s.ljust(w) if j < left else s.rjust(w) for j, (s, w) in enumerate(zip(items, widths))]
         return "| " + " | ".join(padded) + " |"
 
-    rule = "|" + "|".join(("-" * (w + 1) + ":") if j >= left else (":" + "-" * (w + 1))
-                          for j, w in enumerate(widths)) + "|"
+    rule = (
+        "|"
+        + "|".join(("-" * (w + 1) + ":") if j >= left else (":" + "-" * (w + 1)) for j, w in enumerate(widths))
+        + "|"
+    )
     return "\n".join([line(headers), rule] + [line(r) for r in texts])
 
 
-def to_rich(headers: Sequence[str], cells: Sequence[Sequence[Cell]], title: str | None = None, left: int = 1,
-            caption: str | None = None) -> Table:
+def to_rich(
+    headers: Sequence[str],
+    cells: Sequence[Sequence[Cell]],
+    title: str | None = None,
+    left: int = 1,
+    caption: str | None = None,
+) -> Table:
     """The same table for a terminal (bold cells in bold green); cell text is never read as rich markup."""
     table = Table(title=title, caption=Text(caption) if caption else None)
     for j, h in enumerate(headers):
         table.add_column(h, justify="left" if j < left else "right")
     for row in cells:
-        table.add_row(*(Text(c.text, style="bold green" if c.bold else "") + Text(c.suffix, style="dim")
-                        for c in row))
+        table.add_row(*(Text(c.text, style="bold green" if c.bold else "") + Text(c.suffix, style="dim") for c in row))
     return table
 
 
 def metrics_markdown(
-    rows: Mapping[str, Mapping[str, Any]], keys: Sequence[str] = METRIC_KEYS, name_header: str = "Method", *,
+    rows: Mapping[str, Mapping[str, Any]],
+    keys: Sequence[str] = METRIC_KEYS,
+    name_header: str = "Method",
+    *,
     protocol: str,
 ) -> str:
     """Markdown metrics table, one row per name (method or agent), then a line naming the evaluation

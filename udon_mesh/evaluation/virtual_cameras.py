@@ -44,8 +44,10 @@ def load_virtual_cameras(folder: str | Path) -> np.ndarray:
     neural_slam_eval stores them (its ``.png`` previews are ignored)."""
     folder = Path(folder)
     if not folder.is_dir():
-        raise DataError(f"virtual camera folder {folder} does not exist; pass a folder of <k>.txt poses "
-                        "(neural_slam_eval's eval_data/<scene>/virtual_cameras) or leave it out")
+        raise DataError(
+            f"virtual camera folder {folder} does not exist; pass a folder of <k>.txt poses "
+            "(neural_slam_eval's eval_data/<scene>/virtual_cameras) or leave it out"
+        )
     files = [p for p in folder.glob("*.txt") if p.stem.isdigit()]
     if not files:
         raise DataError(f"{folder} holds no <k>.txt pose files (4 x 4 camera-to-world matrices, OpenCV axes)")
@@ -99,8 +101,10 @@ def _up(poses: np.ndarray) -> np.ndarray:
     up = vecs[:, 0] if vals[1] > 1e-3 * len(poses) else ups.mean(axis=0)
     up = up * (1.0 if up @ ups.mean(axis=0) >= 0 else -1.0)
     if np.linalg.norm(up) < 1e-6:
-        raise DataError("the cameras' up vectors cancel out; cannot orient virtual cameras (pass a folder of "
-                        "virtual camera poses instead)")
+        raise DataError(
+            "the cameras' up vectors cancel out; cannot orient virtual cameras (pass a folder of "
+            "virtual camera poses instead)"
+        )
     return up / np.linalg.norm(up)
 
 

@@ -69,11 +69,16 @@ def _visible_triangles(cam: np.ndarray, faces: np.ndarray, k: Intrinsics, near: 
     of the image). ``cam`` [V, 3] camera-space vertices, ``faces`` [F, 3]."""
     x, y, z = (cam[:, i].astype(np.float32) for i in range(3))  # float32: a one-pixel margin hides rounding
     out = np.zeros(len(cam), dtype=np.uint8)  # [V] bit per half-space the vertex lies outside of
-    for bit, outside in enumerate((z < near, z > far,
-                                   k.fx * x < (-1.0 - k.cx) * z,  # left of u = -1
-                                   k.fx * x > (k.width - k.cx) * z,  # right of u = W
-                                   k.fy * y < (-1.0 - k.cy) * z,  # above v = -1
-                                   k.fy * y > (k.height - k.cy) * z)):  # below v = H
+    for bit, outside in enumerate(
+        (
+            z < near,
+            z > far,
+            k.fx * x < (-1.0 - k.cx) * z,  # left of u = -1
+            k.fx * x > (k.width - k.cx) * z,  # right of u = W
+            k.fy * y < (-1.0 - k.cy) * z,  # above v = -1
+            k.fy * y > (k.height - k.cy) * z,
+        )
+    ):  # below v = H
         out |= outside.view(np.uint8) << bit
     f = out[faces]  # [F, 3]
     keep = (f[:, 0] & f[:, 1] & f[:, 2]) == 0  # no half-space holds all three corners

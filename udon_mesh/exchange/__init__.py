@@ -6,5 +6,17 @@ from udon_mesh.exchange.initial import initial_map
 from udon_mesh.exchange.member import Arrival, TeamMember
 from udon_mesh.exchange.protocol import CONTROL, MAP, Incoming, Outgoing, PeerProtocol, PeerStats
 
-__all__ = ["CONTROL", "MAP", "Arrival", "Bounds", "BoundsConfig", "Incoming", "Outgoing", "PeerProtocol", "PeerStats", "TeamMember",
-           "Weights", "initial_map"]
+__all__ = [
+    "CONTROL",
+    "MAP",
+    "Arrival",
+    "Bounds",
+    "BoundsConfig",
+    "Incoming",
+    "Outgoing",
+    "PeerProtocol",
+    "PeerStats",
+    "TeamMember",
+    "Weights",
+    "initial_map",
+]

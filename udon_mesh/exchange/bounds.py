@@ -110,11 +110,15 @@ class Bounds:
         if last is not None:
             allowed = last[0] + cfg.version_slack + cfg.rounds_per_s * max(0.0, now - last[1])
             if p.version > allowed:
-                raise Rejected("implausible", f"agent {p.sender}'s map version {p.version} runs ahead of its last "
-                                              f"one ({last[0]}) by more than {allowed - last[0]:.0f} rounds")
+                raise Rejected(
+                    "implausible",
+                    f"agent {p.sender}'s map version {p.version} runs ahead of its last "
+                    f"one ({last[0]}) by more than {allowed - last[0]:.0f} rounds",
+                )
         if p.idx.size and float(np.abs(p.theta).max()) > cfg.theta_limit:
-            raise Rejected("implausible", f"|theta| up to {float(np.abs(p.theta).max()):.3g} > theta_limit "
-                                          f"{cfg.theta_limit:g}")
+            raise Rejected(
+                "implausible", f"|theta| up to {float(np.abs(p.theta).max()):.3g} > theta_limit {cfg.theta_limit:g}"
+            )
         if p.idx.size and (int(p.counters.min()) < 0 or bool((p.counters < p.old_counters).any())):
             raise Rejected("implausible", "a counter below zero or below the one we hold (counters only grow)")
         rounds = np.maximum(p.version - p.old_written, 1)  # int64 [K]: the sender's rounds since each entry was written

@@ -54,8 +54,9 @@ def entry_volumes(level_rows: Sequence[int], features: int) -> np.ndarray:
     return np.repeat((rows.min() / rows).astype(np.float32), rows * features)
 
 
-def priority(owed: Owed, ours: np.ndarray, theirs: np.ndarray | None, weights: Weights | None,
-             volume: np.ndarray | None = None) -> np.ndarray:
+def priority(
+    owed: Owed, ours: np.ndarray, theirs: np.ndarray | None, weights: Weights | None, volume: np.ndarray | None = None
+) -> np.ndarray:
     """float32 [K] priority of the owed entries. ``ours``/``theirs``: int32 [P * F] counters (theirs: our replica
     of the peer's map, None before we heard it: it observed nothing we know of); ``volume``: v_e [P * F]
     (:func:`entry_volumes`; None: 1 everywhere)."""
@@ -70,8 +71,7 @@ def priority(owed: Owed, ours: np.ndarray, theirs: np.ndarray | None, weights: W
     return prio * share
 
 
-def fill(sender: MapSender, peer: int, owed: Owed, prio: np.ndarray | None, budget: int | None,
-         guess: float) -> bytes:
+def fill(sender: MapSender, peer: int, owed: Owed, prio: np.ndarray | None, budget: int | None, guess: float) -> bytes:
     """The map message for ``peer``: every owed entry without a budget, else the highest-priority ones whose
     message fits ``budget`` bytes, as many as a few encodes find. ``guess``: bytes per entry of the last message
     (the first size tried)."""

@@ -76,8 +76,9 @@ class TeamMember:
         return out
 
     # -- 4. a new frame, 5. the consensus round --------------------------------------------------------------
-    def step(self, dataset: RGBDDataset, *, frame_due: bool = True, frames: int = 1,
-             steps: int | None = None) -> RoundStats:
+    def step(
+        self, dataset: RGBDDataset, *, frame_due: bool = True, frames: int = 1, steps: int | None = None
+    ) -> RoundStats:
         """Stream in the next ``frames`` frames (those left, if one is due), then dual updates for the peers heard
         (Eq. 6), ``steps`` primal steps (Eq. 7; None: B) and the counters (Eq. 4)."""
         for _ in range(frames if frame_due else 0):

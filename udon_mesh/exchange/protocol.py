@@ -96,8 +96,15 @@ class PeerProtocol:
         self.receiver = MapReceiver(self.codec, self.initial)
 
     @classmethod
-    def for_agent(cls, codec: Codec, initial: MapMessage, agent: ConsensusAgent, budget: Budget,
-                  bounds: Bounds | None, level_rows: Sequence[int] | None = None) -> PeerProtocol:
+    def for_agent(
+        cls,
+        codec: Codec,
+        initial: MapMessage,
+        agent: ConsensusAgent,
+        budget: Budget,
+        bounds: Bounds | None,
+        level_rows: Sequence[int] | None = None,
+    ) -> PeerProtocol:
         """The protocol of ``agent``'s member: the budget's priority weighs by uncertainty if the method does, and
         by the scene volume of an entry given the map's ``level_rows`` (rows of each level, ``HashGrid``)."""
         weights = Weights(*agent.cfg.weight_bounds) if agent.weighs_uncertainty else None
@@ -121,8 +128,11 @@ class PeerProtocol:
         for peer in peers:
             owed = self.sender.owed(peer)
             budget = self.budget(peer)
-            prio = None if budget is None else priority(owed, ours, self.receiver.counters(peer), self.weights,
-                                                        self.volume)
+            prio = (
+                None
+                if budget is None
+                else priority(owed, ours, self.receiver.counters(peer), self.weights, self.volume)
+            )
             stats = self.peer(peer)
             guess = stats.bytes_sent / max(stats.entries_sent, 1) if stats.entries_sent else 4.0
             data = fill(self.sender, peer, owed, prio, budget, guess)
@@ -176,8 +186,11 @@ class PeerProtocol:
     def state_dict(self) -> dict:
         """What a resume needs: the codec's sequence state, our replicas of the peers' maps and the counters (the
         sender starts a new epoch in every process, so its shadows are not saved)."""
-        return {"codec": self.codec.state_dict(), "receiver": self.receiver.state_dict(),
-                "stats": {peer: asdict(st) for peer, st in self.stats.items()}}
+        return {
+            "codec": self.codec.state_dict(),
+            "receiver": self.receiver.state_dict(),
+            "stats": {peer: asdict(st) for peer, st in self.stats.items()},
+        }
 
     def stored_replica(self, state: dict, peer: int) -> MapMessage | None:
         """Our replica of ``peer``'s map as ``state`` (a ``state_dict``) holds it; None when it holds none."""

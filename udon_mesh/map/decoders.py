@@ -34,8 +34,12 @@ FILE_VERSION = 1
 BACKENDS = ("auto", "cpp", "torch")
 
 _EXTENSION = JitExtension(
-    "udon_decoders_cpu", Path(__file__).with_name("decoders_cpu.cpp"), ["-O3", "-fopenmp", "-ffp-contract=fast"],
-    ["-fopenmp"], what="decoder CPU kernel", hint="check the compiler, or set decoder.backend = 'torch'",
+    "udon_decoders_cpu",
+    Path(__file__).with_name("decoders_cpu.cpp"),
+    ["-O3", "-fopenmp", "-ffp-contract=fast"],
+    ["-fopenmp"],
+    what="decoder CPU kernel",
+    hint="check the compiler, or set decoder.backend = 'torch'",
     compile_seconds=90,  # CPU time of the build on the 2-core machine (19 min of wall time at load 13)
 )
 
@@ -50,8 +54,9 @@ class _CppDecode(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, xn, feats, weights: tuple, bins: int, with_color: bool, kernel: ModuleType):
-        sdf, rgb, masks = kernel.forward(xn.contiguous(), feats.contiguous(), *weights, bins, with_color,
-                                         kernel_threads())
+        sdf, rgb, masks = kernel.forward(
+            xn.contiguous(), feats.contiguous(), *weights, bins, with_color, kernel_threads()
+        )
         ctx.save_for_backward(rgb, masks)
         ctx.weights, ctx.bins, ctx.dim, ctx.kernel = weights, bins, feats.shape[1], kernel
         ctx.set_materialize_grads(False)  # an unused output's gradient stays None: the kernel skips its work
@@ -69,7 +74,9 @@ class _CppDecode(torch.autograd.Function):
 
 
 def _mlp(n_in: int, hidden: int, n_out: int) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(n_in, hidden, bias=False), nn.ReLU(inplace=True), nn.Linear(hidden, n_out, bias=False))
+    return nn.Sequential(
+        nn.Linear(n_in, hidden, bias=False), nn.ReLU(inplace=True), nn.Linear(hidden, n_out, bias=False)
+    )
 
 
 class Decoders(nn.Module):

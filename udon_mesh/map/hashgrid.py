@@ -83,8 +83,13 @@ def _check_config(cfg: GridConfig) -> None:
 # ------------------------------------------------------------------------------------------- compiled kernel
 
 _EXTENSION = JitExtension(
-    "udon_hashgrid_cpu", _KERNEL_SOURCE, _KERNEL_CFLAGS, _KERNEL_LDFLAGS, what="hash-grid CPU kernel",
-    hint="check the compiler, or set grid.backend = 'torch'", compile_seconds=_COMPILE_SECONDS,
+    "udon_hashgrid_cpu",
+    _KERNEL_SOURCE,
+    _KERNEL_CFLAGS,
+    _KERNEL_LDFLAGS,
+    what="hash-grid CPU kernel",
+    hint="check the compiler, or set grid.backend = 'torch'",
+    compile_seconds=_COMPILE_SECONDS,
 )
 
 

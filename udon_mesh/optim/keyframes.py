@@ -49,8 +49,11 @@ def _cat(parts: list[_Rays]) -> _Rays:
     for p in parts:
         keyframes.append(p.keyframe + shift)
         shift += p.origins.shape[0]
-    return _Rays(torch.cat([p.origins for p in parts]), torch.cat(keyframes),
-                 *(torch.cat([getattr(p, f) for p in parts]) for f in ("dirs", "rgb", "depth")))
+    return _Rays(
+        torch.cat([p.origins for p in parts]),
+        torch.cat(keyframes),
+        *(torch.cat([getattr(p, f) for p in parts]) for f in ("dirs", "rgb", "depth")),
+    )
 
 
 class KeyframeBuffer:
@@ -100,6 +103,8 @@ class KeyframeBuffer:
         if fields and "keyframe" not in fields:  # older layout: one origin per ray, in runs of one keyframe each
             origins, keyframe = torch.unique_consecutive(fields["origins"], dim=0, return_inverse=True)
             codes = _colour_codes(fields["rgb"])
-            fields.update(origins=origins, keyframe=keyframe.to(torch.int32), rgb=fields["rgb"] if codes is None else codes)
+            fields.update(
+                origins=origins, keyframe=keyframe.to(torch.int32), rgb=fields["rgb"] if codes is None else codes
+            )
         self._parts = [_Rays(**fields)] if fields else []
         self.n_keyframes = int(state["n_keyframes"])

@@ -129,7 +129,9 @@ class Mapper:
             "optimizer": copy.deepcopy(self.optimizer.state_dict()),  # detached from live Adam moments
             "generator": self.generator.get_state(),
             "keyframes": self.keyframes.state_dict(),
-            "current": None if self.current is None else {f: getattr(self.current, f).cpu() for f in ("origins", "dirs", "rgb", "depth")},
+            "current": None
+            if self.current is None
+            else {f: getattr(self.current, f).cpu() for f in ("origins", "dirs", "rgb", "depth")},
             "frames_seen": self.frames_seen,
             "steps": self.steps,
         }

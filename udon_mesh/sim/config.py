@@ -74,15 +74,19 @@ class SimConfig:
         if self.method not in ("centralized", "none") and self.n_agents < 2:
             raise ConfigError(f"method {self.method!r} needs at least 2 agents (got {self.n_agents})")
         if not 0.0 <= self.success_rate <= 1.0:
-            raise ConfigError(f"--success-rate must be a probability in [0, 1] (e.g. 0.01 for 1%), got {self.success_rate}")
+            raise ConfigError(
+                f"--success-rate must be a probability in [0, 1] (e.g. 0.01 for 1%), got {self.success_rate}"
+            )
         if self.schedule not in SCHEDULES:
             raise ConfigError(f"unknown schedule {self.schedule!r}; choose one of: {', '.join(SCHEDULES)}")
         anchor = self.method == "udon" and self.consensus.silent_edges == "anchor"
         if anchor and self.schedule == "synchronous" and 0.0 < self.success_rate < 1.0:
-            raise ConfigError("UDON's anchor rule on the synchronous schedule is measured to collapse on lossy links "
-                              "(artifacts ~20 cm at 90 % success: one end of an edge freezes its dual while the other "
-                              "steps; docs/design/dual-pairing.md): use --silent-edges drop (the paper's) or "
-                              "--schedule asynchronous (the daemons' rounds)")
+            raise ConfigError(
+                "UDON's anchor rule on the synchronous schedule is measured to collapse on lossy links "
+                "(artifacts ~20 cm at 90 % success: one end of an edge freezes its dual while the other "
+                "steps; docs/design/dual-pairing.md): use --silent-edges drop (the paper's) or "
+                "--schedule asynchronous (the daemons' rounds)"
+            )
         if self.graph not in GRAPHS:
             raise ConfigError(f"unknown graph {self.graph!r}; choose one of: {', '.join(GRAPHS)}")
         if self.graph == "edges" and not self.edges:
@@ -95,8 +99,10 @@ class SimConfig:
         if self.map_budget is not None and self.map_budget < 1:
             raise ConfigError(f"--budget must be a positive number of bytes (e.g. 64kB), got {self.map_budget}")
         if self.frames_per_round < 1 or self.first_round_steps < 0:
-            raise ConfigError(f"--frames-per-round must be >= 1 and --first-round-steps >= 0, got "
-                              f"{self.frames_per_round} and {self.first_round_steps}")
+            raise ConfigError(
+                f"--frames-per-round must be >= 1 and --first-round-steps >= 0, got "
+                f"{self.frames_per_round} and {self.first_round_steps}"
+            )
         if self.extra_rounds < 0:
             raise ConfigError(f"--extra-rounds must be >= 0, got {self.extra_rounds}")
         for p in self.partitions:

@@ -57,8 +57,9 @@ class Profile:
 
 PROFILES = {
     # checks the machinery in seconds (tests, CI): tiny scene, tiny grid, few steps; not a quality result
-    "quick": Profile("quick", {"n_frames": 24, "width": 48, "height": 36}, 96, 2, 12, 0, 1, 0.1, 20_000,
-                     protocol="fast"),
+    "quick": Profile(
+        "quick", {"n_frames": 24, "width": 48, "height": 36}, 96, 2, 12, 0, 1, 0.1, 20_000, protocol="fast"
+    ),
     # what fits a 2-core CPU: the default scene, a smaller batch and B
     "cpu": Profile("cpu", {}, 512, 5, 16, 0, 3, None, 200_000),
     # the authors' Replica driver on the default scene: B = 10 at 2048 rays, a round every 5 frames, 200 steps on the
@@ -67,19 +68,38 @@ PROFILES = {
 }
 
 
-def base_config(profile: Profile, method: str, n_agents: int, success: float, seed: int,
-                extra_rounds: int = 0, budget: int | None = None, quantize: str = SimConfig.quantize) -> SimConfig:
+def base_config(
+    profile: Profile,
+    method: str,
+    n_agents: int,
+    success: float,
+    seed: int,
+    extra_rounds: int = 0,
+    budget: int | None = None,
+    quantize: str = SimConfig.quantize,
+) -> SimConfig:
     """The simulator config of one run: the profile's compute budget; ``extra_rounds`` on top of the profile's;
     ``budget`` bytes per map message (None: unlimited) and the codec's value coding."""
     m = MapConfig()
-    map_cfg = replace(m, grid=replace(m.grid, log2_table_size=profile.log2_table_size),
-                      mapper=replace(m.mapper, rays_per_step=profile.rays_per_step))
+    map_cfg = replace(
+        m,
+        grid=replace(m.grid, log2_table_size=profile.log2_table_size),
+        mapper=replace(m.mapper, rays_per_step=profile.rays_per_step),
+    )
     return SimConfig(
-        method=method, n_agents=n_agents, success_rate=success, seed=seed,
-        extra_rounds=profile.extra_rounds + extra_rounds, map_budget=budget, quantize=quantize,
-        schedule=profile.schedule, symmetric_links=profile.symmetric_links,
-        frames_per_round=profile.frames_per_round, first_round_steps=profile.first_round_steps,
-        consensus=ConsensusConfig(primal_steps=profile.primal_steps, silent_edges=profile.silent_edges), map=map_cfg,
+        method=method,
+        n_agents=n_agents,
+        success_rate=success,
+        seed=seed,
+        extra_rounds=profile.extra_rounds + extra_rounds,
+        map_budget=budget,
+        quantize=quantize,
+        schedule=profile.schedule,
+        symmetric_links=profile.symmetric_links,
+        frames_per_round=profile.frames_per_round,
+        first_round_steps=profile.first_round_steps,
+        consensus=ConsensusConfig(primal_steps=profile.primal_steps, silent_edges=profile.silent_edges),
+        map=map_cfg,
         eval=EvalConfig(protocol=profile.protocol, mesh_voxel=profile.mesh_voxel, n_samples=profile.n_samples),
     )
 
@@ -91,8 +111,13 @@ def equal_rounds_extra(n_frames: int, n_agents: int) -> int:
     return max(0, -(-n_frames // REFERENCE_TEAM) - n_frames // n_agents)
 
 
-def plan(experiment: str, profile: Profile, methods: tuple[str, ...] | None = None,
-         budgets: tuple[int | None, ...] = BUDGETS, rates: tuple[float, ...] | None = None) -> list[dict]:
+def plan(
+    experiment: str,
+    profile: Profile,
+    methods: tuple[str, ...] | None = None,
+    budgets: tuple[int | None, ...] = BUDGETS,
+    rates: tuple[float, ...] | None = None,
+) -> list[dict]:
     """The runs of ``experiment``: dicts with group, method, n_agents, success, seed (bandwidth: and budget).
     ``rates``: the success rates of ``rates`` and ``bandwidth`` (default: the paper's / 5 % and 1 %)."""
     trials = range(profile.trials)
@@ -101,12 +126,20 @@ def plan(experiment: str, profile: Profile, methods: tuple[str, ...] | None = No
         return [dict(group="1%", method=m, n_agents=3, success=0.01, seed=s) for m in ms for s in trials]
     if experiment == "rates":
         ms = methods or BASELINES
-        return [dict(group=f"{r:.0%}", method=m, n_agents=3, success=r, seed=s)
-                for r in rates or (0.2, 0.1, 0.05, 0.01) for m in ms for s in trials]
+        return [
+            dict(group=f"{r:.0%}", method=m, n_agents=3, success=r, seed=s)
+            for r in rates or (0.2, 0.1, 0.05, 0.01)
+            for m in ms
+            for s in trials
+        ]
     if experiment == "agents":
         ms = methods or ("macim", "udon")
-        return [dict(group=f"{n} agents", method=m, n_agents=n, success=0.05, seed=s)
-                for n in (4, 6, 8) for m in ms for s in trials]
+        return [
+            dict(group=f"{n} agents", method=m, n_agents=n, success=0.05, seed=s)
+            for n in (4, 6, 8)
+            for m in ms
+            for s in trials
+        ]
     if experiment == "losses":
         ms = methods or ("cadmm", "ramen", "udon")
         return [dict(group="1%", method=m, n_agents=3, success=0.01, seed=0) for m in ms]
@@ -115,19 +148,31 @@ def plan(experiment: str, profile: Profile, methods: tuple[str, ...] | None = No
     raise UdonError(f"unknown experiment {experiment!r}; choose one of: {', '.join(EXPERIMENTS)}")
 
 
-def bandwidth_plan(methods: tuple[str, ...], trials: range, budgets: tuple[int | None, ...],
-                   rates: tuple[float, ...]) -> list[dict]:
+def bandwidth_plan(
+    methods: tuple[str, ...], trials: range, budgets: tuple[int | None, ...], rates: tuple[float, ...]
+) -> list[dict]:
     """Every method at every budget and success rate; references: no communication and exact-float32 UDON without
     a budget (the paper's message)."""
     runs = []
     for rate in rates:
         for s in trials:
             for b in budgets:
-                runs += [dict(group=f"{rate:.0%} {_size(b)}", method=m, n_agents=3, success=rate, seed=s, budget=b)
-                         for m in methods]
+                runs += [
+                    dict(group=f"{rate:.0%} {_size(b)}", method=m, n_agents=3, success=rate, seed=s, budget=b)
+                    for m in methods
+                ]
             runs.append(dict(group=f"{rate:.0%} none", method="none", n_agents=3, success=rate, seed=s))
-            runs.append(dict(group=f"{rate:.0%} exact", method="udon", n_agents=3, success=rate, seed=s,
-                             quantize="none", label="udon-exact-fp32"))
+            runs.append(
+                dict(
+                    group=f"{rate:.0%} exact",
+                    method="udon",
+                    n_agents=3,
+                    success=rate,
+                    seed=s,
+                    quantize="none",
+                    label="udon-exact-fp32",
+                )
+            )
     return runs
 
 
@@ -140,9 +185,14 @@ def _size(budget: int | None) -> str:
 def run_stamp(cfg: SimConfig, dataset: RGBDDataset) -> dict:
     """What identifies a run for ``resume``: the whole simulator config and the dataset (name, frames, bounds)."""
     b = dataset.bounds
-    return {"config": json.loads(json.dumps(asdict(cfg), default=str)),
-            "dataset": {"name": dataset.name, "frames": len(dataset),
-                        "bounds": [[float(v) for v in b.lo], [float(v) for v in b.hi]]}}
+    return {
+        "config": json.loads(json.dumps(asdict(cfg), default=str)),
+        "dataset": {
+            "name": dataset.name,
+            "frames": len(dataset),
+            "bounds": [[float(v) for v in b.lo], [float(v) for v in b.hi]],
+        },
+    }
 
 
 def finished_run(run_dir: Path, stamp: dict) -> dict | None:
@@ -156,9 +206,15 @@ def finished_run(run_dir: Path, stamp: dict) -> dict | None:
 
 
 def run_experiment(
-    experiment: str, profile: Profile, dataset: RGBDDataset, out: Path,
-    methods: tuple[str, ...] | None = None, on_run: Callable[[int, int, dict], None] | None = None,
-    resume: bool = False, budgets: tuple[int | None, ...] = BUDGETS, rates: tuple[float, ...] | None = None,
+    experiment: str,
+    profile: Profile,
+    dataset: RGBDDataset,
+    out: Path,
+    methods: tuple[str, ...] | None = None,
+    on_run: Callable[[int, int, dict], None] | None = None,
+    resume: bool = False,
+    budgets: tuple[int | None, ...] = BUDGETS,
+    rates: tuple[float, ...] | None = None,
 ) -> dict:
     """Run every planned simulation, then write results.json, table.md and plots into ``out/experiment``.
 
@@ -171,9 +227,16 @@ def run_experiment(
     folder.mkdir(parents=True, exist_ok=True)
     results = []
     for k, r in enumerate(runs):
-        cfg = base_config(profile, r["method"], r["n_agents"], r["success"], r["seed"],
-                          equal_rounds_extra(len(dataset), r["n_agents"]) if experiment == "agents" else 0,
-                          budget=r.get("budget"), quantize=r.get("quantize", SimConfig.quantize))
+        cfg = base_config(
+            profile,
+            r["method"],
+            r["n_agents"],
+            r["success"],
+            r["seed"],
+            equal_rounds_extra(len(dataset), r["n_agents"]) if experiment == "agents" else 0,
+            budget=r.get("budget"),
+            quantize=r.get("quantize", SimConfig.quantize),
+        )
         name = f"{r['group']}_{r.get('label', r['method'])}_seed{r['seed']}"
         run_dir = folder / "runs" / name.replace(" ", "_").replace("%", "pct")
         stamp = run_stamp(cfg, dataset)
@@ -197,9 +260,18 @@ def run_experiment(
 
 def bandwidth_rows(results: list[dict]) -> list[dict]:
     """One row per run: method, success rate, budget, bytes per delivered message, mean and fused metrics, seed."""
-    return [{"method": r.get("label", r["method"]), "success_rate": r["success"], "budget_bytes": r.get("budget"),
-             "bytes_per_delivered_message": r["metrics"]["bytes_per_delivered_message"],
-             "mean": r["metrics"]["mean"], "fused": r["metrics"]["fused"], "seed": r["seed"]} for r in results]
+    return [
+        {
+            "method": r.get("label", r["method"]),
+            "success_rate": r["success"],
+            "budget_bytes": r.get("budget"),
+            "bytes_per_delivered_message": r["metrics"]["bytes_per_delivered_message"],
+            "mean": r["metrics"]["mean"],
+            "fused": r["metrics"]["fused"],
+            "seed": r["seed"],
+        }
+        for r in results
+    ]
 
 
 def summarize(experiment: str, profile: Profile, results: list[dict]) -> dict:
@@ -210,7 +282,10 @@ def summarize(experiment: str, profile: Profile, results: list[dict]) -> dict:
         ms = [r["metrics"] for r in results if (r["group"], r["method"]) == key]
         stats = mean_std([a for m in ms for a in m["per_agent"]], METRICS)
         cells[f"{key[0]}|{key[1]}"] = {
-            "group": key[0], "method": key[1], "trials": len(ms), "maps": sum(len(m["per_agent"]) for m in ms),
+            "group": key[0],
+            "method": key[1],
+            "trials": len(ms),
+            "maps": sum(len(m["per_agent"]) for m in ms),
             **{k: {"mean": stats[k].mean, "std": stats[k].std} for k in METRICS},
             "bytes_sent": sum(m["bytes_sent"] for m in ms) / len(ms),
             "messages_delivered": sum(m["messages_delivered"] for m in ms) / len(ms),
@@ -232,14 +307,22 @@ def write_bandwidth(folder: Path, summary: dict, protocol: str) -> None:
             refs[f"{'no communication' if what == 'none' else 'UDON exact fp32, unlimited'} @ {rate}"] = value
         else:
             series.setdefault(f"{c['method']} @ {rate}", []).append((c["bytes_per_delivered_message"], value))
-    plot_rate_quality(series, refs, folder / "bandwidth.png",
-                      title=f"Completion against bytes per message ({protocol} protocol)")
-    lines = ["", "## bytes per delivered message", "", "| group | method | bytes | mean completion | fused completion |",
-             "| --- | --- | ---: | ---: | ---: |"]
+    plot_rate_quality(
+        series, refs, folder / "bandwidth.png", title=f"Completion against bytes per message ({protocol} protocol)"
+    )
+    lines = [
+        "",
+        "## bytes per delivered message",
+        "",
+        "| group | method | bytes | mean completion | fused completion |",
+        "| --- | --- | ---: | ---: | ---: |",
+    ]
     for c in summary.values():
         b, m, f = c["bytes_per_delivered_message"], c["completion_ratio"]["mean"], c["fused_completion"]
-        lines.append(f"| {c['group']} | {c['method']} | {'-' if b is None else f'{b:,.0f}'} | "
-                     f"{'-' if m is None else f'{m:.2f}'} | {'-' if f is None else f'{f:.2f}'} |")
+        lines.append(
+            f"| {c['group']} | {c['method']} | {'-' if b is None else f'{b:,.0f}'} | "
+            f"{'-' if m is None else f'{m:.2f}'} | {'-' if f is None else f'{f:.2f}'} |"
+        )
     lines += ["", protocol_caption(protocol)]
     with open(folder / "table.md", "a") as out:
         out.write("\n".join(lines) + "\n")
@@ -255,15 +338,23 @@ def write_tables_and_plots(experiment: str, folder: Path, summary: dict, results
     methods = list(dict.fromkeys(c["method"] for c in summary.values()))
     lines = [f"# udon bench {experiment}", ""]
     for g in groups:
-        rows = {c["method"]: {k: (c[k]["mean"], c[k]["std"]) if c[k]["mean"] is not None else None for k in METRICS}
-                for c in summary.values() if c["group"] == g}
+        rows = {
+            c["method"]: {k: (c[k]["mean"], c[k]["std"]) if c[k]["mean"] is not None else None for k in METRICS}
+            for c in summary.values()
+            if c["group"] == g
+        }
         lines += [f"## {g}", "", metrics_markdown(rows, protocol=protocol), ""]
     (folder / "table.md").write_text("\n".join(lines))
     if experiment in ("rates", "agents", "table1"):
-        values = {(c["group"], c["method"]): {k: (c[k]["mean"], c[k]["std"]) if c[k]["mean"] is not None else None
-                                              for k in METRICS} for c in summary.values()}
-        bar_charts_all_metrics(groups, methods, values, folder / "bars.png",
-                               title=f"udon bench {experiment} ({protocol} protocol)")
+        values = {
+            (c["group"], c["method"]): {
+                k: (c[k]["mean"], c[k]["std"]) if c[k]["mean"] is not None else None for k in METRICS
+            }
+            for c in summary.values()
+        }
+        bar_charts_all_metrics(
+            groups, methods, values, folder / "bars.png", title=f"udon bench {experiment} ({protocol} protocol)"
+        )
     if experiment == "bandwidth":
         write_bandwidth(folder, summary, protocol)
     if experiment == "losses":

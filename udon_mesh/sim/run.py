@@ -31,8 +31,9 @@ METRICS = ("artifacts_cm", "holes_cm", "completion_ratio")
 def fused_field(result: SimResult, cfg: SimConfig) -> NeuralField:
     """A field holding the uncertainty-weighted fusion of every agent's map (Eq. 7's target, N agents)."""
     beta_l, beta_u = cfg.consensus.weight_bounds
-    theta = fuse_maps([a.mapper.theta.detach() for a in result.agents], [a.mapper.counters for a in result.agents],
-                      beta_l, beta_u)
+    theta = fuse_maps(
+        [a.mapper.theta.detach() for a in result.agents], [a.mapper.counters for a in result.agents], beta_l, beta_u
+    )
     field = result.agents[0].mapper.field
     fused = NeuralField(field.cfg, field.bounds, field.decoders).to(theta.device)
     with torch.no_grad():
@@ -41,7 +42,10 @@ def fused_field(result: SimResult, cfg: SimConfig) -> NeuralField:
 
 
 def simulate(
-    cfg: SimConfig, dataset: RGBDDataset, out: Path | None = None, progress: Callable[[int, int], None] | None = None,
+    cfg: SimConfig,
+    dataset: RGBDDataset,
+    out: Path | None = None,
+    progress: Callable[[int, int], None] | None = None,
     write_report: bool = True,
 ) -> dict:
     """Run the team, score it and (when ``out`` is given) write every output. Returns the metrics dict."""
@@ -77,15 +81,17 @@ def simulate(
         "messages_sent": result.messages_sent,
         "messages_delivered": result.messages_delivered,
         "bytes_per_sent_message": _per(result.bytes_sent, result.messages_sent),
-        "bytes_per_delivered_message": _per(sum(e.bytes_delivered for e in result.edges.values()),
-                                            result.messages_delivered),
+        "bytes_per_delivered_message": _per(
+            sum(e.bytes_delivered for e in result.edges.values()), result.messages_delivered
+        ),
         "raw_bytes_per_message": result.bytes_raw_fp32 // max(1, result.messages_sent),
         "compression_vs_raw_fp32": _per(result.bytes_raw_fp32, result.bytes_sent),
         "rounds": [a.agent.round for a in result.agents],
         "theta_norm": [round(float(torch.linalg.vector_norm(a.mapper.theta.detach())), 3) for a in result.agents],
         # UDON: |p_ij|, |p_ji|, |p_ij + p_ji| per edge (they cancel when both ends step on the same two maps)
-        "edge_duals": edge_dual_balance({a.agent_id: a.agent.duals for a in result.agents
-                                         if isinstance(a.agent, UdonAgent)}),
+        "edge_duals": edge_dual_balance(
+            {a.agent_id: a.agent.duals for a in result.agents if isinstance(a.agent, UdonAgent)}
+        ),
         "primal_steps": [a.mapper.steps for a in result.agents],
         "codec_s": round(result.codec_s, 3),
         "mapping_s": round(result.mapping_s, 3),
@@ -124,10 +130,19 @@ def write_outputs(out: Path, cfg: SimConfig, metrics: dict, result: SimResult, m
         if len(result.agents) > 1:
             rows["fused"] = metrics["fused"]
         edges = [
-            {"src": e.src, "dst": e.dst, "policy": f"success {cfg.success_rate:g}", "offered": e.offered,
-             "delivered": e.delivered, "dropped": e.offered - e.delivered - e.rejected, "rejected": e.rejected,
-             "bytes": e.bytes_offered, "last_contact_s": None if e.last_delivery_s is None else
-             max(0.0, result.losses[-1]["time_s"] - e.last_delivery_s)}
+            {
+                "src": e.src,
+                "dst": e.dst,
+                "policy": f"success {cfg.success_rate:g}",
+                "offered": e.offered,
+                "delivered": e.delivered,
+                "dropped": e.offered - e.delivered - e.rejected,
+                "rejected": e.rejected,
+                "bytes": e.bytes_offered,
+                "last_contact_s": None
+                if e.last_delivery_s is None
+                else max(0.0, result.losses[-1]["time_s"] - e.last_delivery_s),
+            }
             for e in result.edges.values()
         ]
         losses: dict[str, dict[str, list[float]]] = {}
@@ -135,5 +150,12 @@ def write_outputs(out: Path, cfg: SimConfig, metrics: dict, result: SimResult, m
             series = losses.setdefault(f"agent {row['agent']}", {"reconstruction": [], "dual": [], "l2": []})
             for k in series:
                 series[k].append(row[k])
-        write_report(out, title=f"udon sim: {cfg.method}, {cfg.n_agents} agents, {100 * cfg.success_rate:g}% success",
-                     metrics=rows, protocol=cfg.eval.protocol, edges=edges, losses=losses, meshes=meshes)
+        write_report(
+            out,
+            title=f"udon sim: {cfg.method}, {cfg.n_agents} agents, {100 * cfg.success_rate:g}% success",
+            metrics=rows,
+            protocol=cfg.eval.protocol,
+            edges=edges,
+            losses=losses,
+            meshes=meshes,
+        )

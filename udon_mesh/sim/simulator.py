@@ -81,7 +81,9 @@ class Simulator:
         self.cfg, self.dataset = cfg, dataset
         grid_dim = cfg.map.grid.n_levels * cfg.map.grid.n_features
         self.decoders = decoders if decoders is not None else load_decoders(cfg.map.decoder, grid_dim)
-        self.graph = neighbours(cfg) if cfg.method not in ("centralized", "none") else {i: [] for i in range(cfg.n_agents)}
+        self.graph = (
+            neighbours(cfg) if cfg.method not in ("centralized", "none") else {i: [] for i in range(cfg.n_agents)}
+        )
         codec_cfg = CodecConfig(team="sim", quantize=cfg.quantize)
         key = cfg.team_key.encode()
         n = len(dataset)
@@ -101,13 +103,24 @@ class Simulator:
             speed = cfg.speeds[i] if cfg.speeds else 1.0
             budget = functools.partial(edge_budget, cfg.map_budget, cfg.rate_bytes_per_s, 1.0 / speed)
             bounds = Bounds.for_optimiser(cfg.bounds, map_cfg.mapper, cfg.consensus.primal_steps)
-            protocol = PeerProtocol.for_agent(codec, initial, agent, lambda peer, b=budget: b(), bounds,
-                                              mapper.field.grid.level_rows())
+            protocol = PeerProtocol.for_agent(
+                codec, initial, agent, lambda peer, b=budget: b(), bounds, mapper.field.grid.level_rows()
+            )
             if budget() is not None and budget() < protocol.smallest_message():
-                raise ConfigError(f"a map budget of {budget()} bytes (--budget, or 80 % of --rate per round) holds no "
-                                  f"map message: the smallest works with {protocol.smallest_message()} bytes")
-            sa = SimAgent(i, frames, mapper, agent, protocol, communicates=bool(self.graph[i]), speed=speed,
-                          rounds_total=-(-len(frames) // cfg.frames_per_round) + cfg.extra_rounds)
+                raise ConfigError(
+                    f"a map budget of {budget()} bytes (--budget, or 80 % of --rate per round) holds no "
+                    f"map message: the smallest works with {protocol.smallest_message()} bytes"
+                )
+            sa = SimAgent(
+                i,
+                frames,
+                mapper,
+                agent,
+                protocol,
+                communicates=bool(self.graph[i]),
+                speed=speed,
+                rounds_total=-(-len(frames) // cfg.frames_per_round) + cfg.extra_rounds,
+            )
             self.agents.append(sa)
         base = LinkPolicy(success=cfg.success_rate, rate_bytes_per_s=cfg.rate_bytes_per_s, latency_s=cfg.latency_s)
         self.base_policy = base
@@ -149,8 +162,12 @@ class Simulator:
         we hold, a new frame, the consensus round."""
         peers = self.graph[a.agent_id]
         t0 = time.perf_counter()
-        arrivals = [Arrival(j, channel, data) for j in peers for channel in (CONTROL, MAP)
-                    for data in self.links[(j, a.agent_id, channel)].poll(now)]
+        arrivals = [
+            Arrival(j, channel, data)
+            for j in peers
+            for channel in (CONTROL, MAP)
+            for data in self.links[(j, a.agent_id, channel)].poll(now)
+        ]
         self._offer(a.agent_id, a.receive(arrivals, peers, now), now)
         self.codec_s += time.perf_counter() - t0
         t1 = time.perf_counter()
@@ -158,19 +175,35 @@ class Simulator:
         stats = a.step(self.dataset, frames=self.cfg.frames_per_round, steps=first)
         self.mapping_s += time.perf_counter() - t1
         self.losses.append(
-            {"agent": a.agent_id, "round": stats.round, "time_s": round(now, 6), "reconstruction": stats.reconstruction,
-             "dual": stats.dual, "l2": stats.l2, "dual_norm": stats.dual_norm, "heard": len(stats.heard)}
+            {
+                "agent": a.agent_id,
+                "round": stats.round,
+                "time_s": round(now, 6),
+                "reconstruction": stats.reconstruction,
+                "dual": stats.dual,
+                "l2": stats.l2,
+                "dual_norm": stats.dual_norm,
+                "heard": len(stats.heard),
+            }
         )
         return stats
 
     def edge_stats(self) -> dict[tuple[int, int], EdgeStats]:
         """What crossed every directed edge, from both ends' protocol counters."""
         out = {}
-        for (i, j, channel) in self.links:
+        for i, j, channel in self.links:
             if channel == MAP:
                 sent, got = self.agents[i].protocol.peer(j), self.agents[j].protocol.peer(i)
-                out[(i, j)] = EdgeStats(i, j, sent.maps_sent, got.maps_applied, got.rejected, sent.bytes_sent,
-                                        got.bytes_applied, got.last_applied)
+                out[(i, j)] = EdgeStats(
+                    i,
+                    j,
+                    sent.maps_sent,
+                    got.maps_applied,
+                    got.rejected,
+                    sent.bytes_sent,
+                    got.bytes_applied,
+                    got.last_applied,
+                )
         return out
 
     # -- the run -------------------------------------------------------------------------------------
@@ -179,8 +212,11 @@ class Simulator:
         thetas = [a.mapper.theta.detach() for a in self.agents]
         if len(thetas) < 2:
             return 0.0
-        d = [float(torch.sqrt(torch.mean((thetas[i] - thetas[j]) ** 2)))
-             for i in range(len(thetas)) for j in range(i + 1, len(thetas))]
+        d = [
+            float(torch.sqrt(torch.mean((thetas[i] - thetas[j]) ** 2)))
+            for i in range(len(thetas))
+            for j in range(i + 1, len(thetas))
+        ]
         return sum(d) / len(d)
 
     def run(self, progress: ProgressFn | None = None) -> SimResult:
@@ -211,9 +247,15 @@ class Simulator:
         sides = [s for a in self.agents for s in a.protocol.stats.values()]
         sent = sum(s.maps_sent for s in sides)
         return SimResult(
-            agents=self.agents, edges=edges, losses=self.losses, consensus_distance=self.distance,
-            messages_sent=sent, messages_delivered=sum(s.maps_applied for s in sides),
-            bytes_sent=sum(s.bytes_sent for s in sides), bytes_control=sum(s.control_bytes for s in sides),
-            bytes_raw_fp32=sent * self.raw_message_bytes, codec_s=self.codec_s, mapping_s=self.mapping_s,
+            agents=self.agents,
+            edges=edges,
+            losses=self.losses,
+            consensus_distance=self.distance,
+            messages_sent=sent,
+            messages_delivered=sum(s.maps_applied for s in sides),
+            bytes_sent=sum(s.bytes_sent for s in sides),
+            bytes_control=sum(s.control_bytes for s in sides),
+            bytes_raw_fp32=sent * self.raw_message_bytes,
+            codec_s=self.codec_s,
+            mapping_s=self.mapping_s,
         )
-
