@@ -16,7 +16,6 @@ the agent: the two differ only by the PLY round trip of the mesh.
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import sys
@@ -25,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import trimesh
+import typer
 
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import SplitConfig, agent_frames
@@ -40,8 +40,9 @@ def split_run(run: Path, dataset_name: str) -> dict:
     metrics = json.loads((run / "metrics.json").read_text())
     saved = cfg["eval"]  # runs from before the protocols were scored the fast way, cull_gt a mode string
     ev = EvalConfig(**{"protocol": "fast", **saved, "cull_gt": saved.get("cull_gt", True) not in ("none", False)})
-    split = SplitConfig(mode=cfg["split"]["mode"], ranges=tuple(tuple(r) for r in cfg["split"]["ranges"]),
-                        stride=cfg["split"]["stride"])
+    split = SplitConfig(
+        mode=cfg["split"]["mode"], ranges=tuple(tuple(r) for r in cfg["split"]["ranges"]), stride=cfg["split"]["stride"]
+    )
     ds = open_dataset(dataset_name)
     scorer = Scorer(ds, range(len(ds)), ev)  # the simulator's: the whole team's trajectory
     gt_rng = np.random.default_rng(np.random.SeedSequence(ev.seed).spawn(2)[1])
@@ -56,35 +57,49 @@ def split_run(run: Path, dataset_name: str) -> dict:
         pts = sample_surface(mesh, ev.n_samples, rec_rng)  # [n, 3]
         d = nearest_distances(pts, gt_pts)  # [n] metres
         in_own = seen(torch.as_tensor(pts)).numpy()  # [n] bool
-        agents.append({
-            "agent": a, "artifacts_cm": float(d.mean() * 100), "own_cm": float((d * in_own).mean() * 100),
-            "peer_only_cm": float((d * ~in_own).mean() * 100), "own_share": float(in_own.mean()),
-            "far_own_pct": float(np.mean((d > FAR_M) & in_own) * 100),
-            "far_peer_only_pct": float(np.mean((d > FAR_M) & ~in_own) * 100),
-            "check_artifacts_cm": metrics["per_agent"][a]["artifacts_cm"],
-        })
+        agents.append(
+            {
+                "agent": a,
+                "artifacts_cm": float(d.mean() * 100),
+                "own_cm": float((d * in_own).mean() * 100),
+                "peer_only_cm": float((d * ~in_own).mean() * 100),
+                "own_share": float(in_own.mean()),
+                "far_own_pct": float(np.mean((d > FAR_M) & in_own) * 100),
+                "far_peer_only_pct": float(np.mean((d > FAR_M) & ~in_own) * 100),
+                "check_artifacts_cm": metrics["per_agent"][a]["artifacts_cm"],
+            }
+        )
     keys = [k for k in agents[0] if k != "agent"]
-    return {"run": str(run), "method": cfg["method"], "seed": cfg["seed"], "rounds": metrics.get("rounds"),
-            "messages_delivered": metrics.get("messages_delivered"), "agents": agents,
-            "mean": {k: statistics.fmean(x[k] for x in agents) for k in keys}}
+    return {
+        "run": str(run),
+        "method": cfg["method"],
+        "seed": cfg["seed"],
+        "rounds": metrics.get("rounds"),
+        "messages_delivered": metrics.get("messages_delivered"),
+        "agents": agents,
+        "mean": {k: statistics.fmean(x[k] for x in agents) for k in keys},
+    }
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("runs", nargs="+", type=Path, help="udon sim run folders")
-    ap.add_argument("--dataset", default="synthetic-room", help="the runs' dataset (default: the built-in scene)")
-    args = ap.parse_args()
-    missing = [str(r) for r in args.runs if not (r / "config.json").is_file() or not (r / "meshes").is_dir()]
+def main(
+    runs: list[Path] = typer.Argument(..., help="udon sim run folders"),
+    dataset: str = typer.Option("synthetic-room", "--dataset", help="the runs' dataset (default: the built-in scene)"),
+) -> None:
+    """Split each run's Artifacts into own-view and peer-only parts (module doc)."""
+    missing = [str(r) for r in runs if not (r / "config.json").is_file() or not (r / "meshes").is_dir()]
     if missing:
         sys.exit(f"not a finished udon sim run folder (config.json, meshes/): {', '.join(missing)}")
-    out = [split_run(r, args.dataset) for r in args.runs]
+    out = [split_run(r, dataset) for r in runs]
     for r in out:
         m = r["mean"]
-        print(f"{Path(r['run']).name:28s} artifacts {m['artifacts_cm']:5.2f} cm = own view {m['own_cm']:.2f} + "
-              f"peer-only {m['peer_only_cm']:.2f} | > 5 cm: own {m['far_own_pct']:.1f} %, peer-only "
-              f"{m['far_peer_only_pct']:.1f} % (metrics.json {m['check_artifacts_cm']:.2f})", file=sys.stderr)
+        print(
+            f"{Path(r['run']).name:28s} artifacts {m['artifacts_cm']:5.2f} cm = own view {m['own_cm']:.2f} + "
+            f"peer-only {m['peer_only_cm']:.2f} | > 5 cm: own {m['far_own_pct']:.1f} %, peer-only "
+            f"{m['far_peer_only_pct']:.1f} % (metrics.json {m['check_artifacts_cm']:.2f})",
+            file=sys.stderr,
+        )
     print(json.dumps(out, indent=2))
 
 
 if __name__ == "__main__":
-    main()
+    typer.run(main)

@@ -9,27 +9,34 @@ and last resident set size of each agent process (sampled every second with psut
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Literal
 
 import psutil
 import torch
+import typer
 
 from udon_mesh.demo import PROFILES, DemoConfig, ProgressLine, run_demo
 
 MB = 1e6
 ITEMS = {  # checkpoint path prefix -> item (the first match names a tensor's or a blob's bytes)
-    "/theta": "map theta", "/counters": "map counters",
-    "/agent/problem/optimizer": "Adam moments", "/agent/problem/keyframes": "keyframe rays",
-    "/agent/problem/current": "current frame rays", "/agent/algorithm/duals": "duals (one per edge)",
-    "/agent/algorithm/dual": "duals (one per edge)", "/agent/algorithm/last": "peers' last maps (anchor rule)",
-    "/agent/inbox": "messages not yet used", "/protocol/receiver": "replicas of the peers' maps",
+    "/theta": "map theta",
+    "/counters": "map counters",
+    "/agent/problem/optimizer": "Adam moments",
+    "/agent/problem/keyframes": "keyframe rays",
+    "/agent/problem/current": "current frame rays",
+    "/agent/algorithm/duals": "duals (one per edge)",
+    "/agent/algorithm/dual": "duals (one per edge)",
+    "/agent/algorithm/last": "peers' last maps (anchor rule)",
+    "/agent/inbox": "messages not yet used",
+    "/protocol/receiver": "replicas of the peers' maps",
 }
+Profile = Literal[tuple(sorted(PROFILES))]
 
 
 def breakdown(path: Path) -> dict:
@@ -60,9 +67,13 @@ def breakdown(path: Path) -> dict:
     walk(data, "")
     theta_bytes = data["theta"].numel() * 4
     size = path.stat().st_size
-    return {"file_mb": round(size / MB, 2), "x_map": round(size / theta_bytes, 2),
-            "map_mb": round(theta_bytes / MB, 2), "version": data["version"],
-            "items_mb": {k: round(v / MB, 2) for k, v in sorted(items.items(), key=lambda kv: -kv[1])}}
+    return {
+        "file_mb": round(size / MB, 2),
+        "x_map": round(size / theta_bytes, 2),
+        "map_mb": round(theta_bytes / MB, 2),
+        "version": data["version"],
+        "items_mb": {k: round(v / MB, 2) for k, v in sorted(items.items(), key=lambda kv: -kv[1])},
+    }
 
 
 def sample_rss(stop: threading.Event, samples: dict[int, list[int]]) -> None:
@@ -78,21 +89,20 @@ def sample_rss(stop: threading.Event, samples: dict[int, list[int]]) -> None:
                 pass
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoint", type=Path, help="only break down this checkpoint file")
-    ap.add_argument("--profile", default="default", choices=sorted(PROFILES))
-    ap.add_argument("--agents", type=int, default=3)
-    ap.add_argument("--success-rate", type=float, default=1.0)
-    ap.add_argument("--duration", type=float, default=60.0, help="mapping seconds")
-    ap.add_argument("--out", type=Path, default=None, help="run folder (default: a temporary one, kept)")
-    args = ap.parse_args()
-    if args.checkpoint:
-        print(json.dumps(breakdown(args.checkpoint), indent=2))
+def main(
+    checkpoint: Path | None = typer.Option(None, "--checkpoint", help="only break down this checkpoint file"),
+    profile: Profile = typer.Option("default", "--profile"),
+    agents: int = typer.Option(3, "--agents"),
+    success_rate: float = typer.Option(1.0, "--success-rate"),
+    duration: float = typer.Option(60.0, "--duration", help="mapping seconds"),
+    out: Path | None = typer.Option(None, "--out", help="run folder (default: a temporary one, kept)"),
+) -> None:
+    """Checkpoint bytes per item and resident memory of the agents of one demo run (module doc)."""
+    if checkpoint:
+        print(json.dumps(breakdown(checkpoint), indent=2))
         return
-    out = args.out or Path(tempfile.mkdtemp(prefix="bench_agent_state_"))
-    cfg = DemoConfig(n_agents=args.agents, success_rate=args.success_rate, profile=args.profile,
-                     duration_s=args.duration, out=out)
+    out = out or Path(tempfile.mkdtemp(prefix="bench_agent_state_"))
+    cfg = DemoConfig(n_agents=agents, success_rate=success_rate, profile=profile, duration_s=duration, out=out)
     stop, samples = threading.Event(), {}
     sampler = threading.Thread(target=sample_rss, args=(stop, samples), daemon=True)
     sampler.start()
@@ -100,18 +110,29 @@ def main() -> None:
     res = run_demo(cfg, progress=ProgressLine(period_s=30.0))
     stop.set()
     sampler.join()
-    agents = {}
-    for a in range(args.agents):
+    held = {}
+    for a in range(agents):
         ckpt = out / "checkpoints" / f"agent_{a}.ckpt"
         rss = samples.get(a, [])
-        agents[str(a)] = {"checkpoint": breakdown(ckpt) if ckpt.exists() else None,
-                          "rss_peak_mb": round(max(rss) / MB, 1) if rss else None,
-                          "rss_last_mb": round(rss[-1] / MB, 1) if rss else None}
-    print(json.dumps({"config": {"profile": args.profile, "agents": args.agents, "success_rate": args.success_rate,
-                                 "mapping_s": args.duration},
-                      "exit_code": res.exit_code, "elapsed_s": round(time.monotonic() - began, 1),
-                      "load": [round(x, 2) for x in os.getloadavg()], "agents": agents, "run": str(out)}, indent=2))
+        held[str(a)] = {
+            "checkpoint": breakdown(ckpt) if ckpt.exists() else None,
+            "rss_peak_mb": round(max(rss) / MB, 1) if rss else None,
+            "rss_last_mb": round(rss[-1] / MB, 1) if rss else None,
+        }
+    print(
+        json.dumps(
+            {
+                "config": {"profile": profile, "agents": agents, "success_rate": success_rate, "mapping_s": duration},
+                "exit_code": res.exit_code,
+                "elapsed_s": round(time.monotonic() - began, 1),
+                "load": [round(x, 2) for x in os.getloadavg()],
+                "agents": held,
+                "run": str(out),
+            },
+            indent=2,
+        )
+    )
 
 
 if __name__ == "__main__":
-    main()
+    typer.run(main)

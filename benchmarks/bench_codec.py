@@ -14,7 +14,6 @@ on a shared machine). The loss simulation drops every map and every ack with the
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -23,6 +22,7 @@ import time
 
 import numpy as np
 import torch
+import typer
 import zstandard
 
 from transport.codec import Codec, CodecConfig, MapReceiver, MapSender
@@ -136,12 +136,22 @@ def measure_messages(grid: SyntheticGrid, versions: list, quantize: str, warmup:
     fresh = MapReceiver(Codec(cfg, KEY, 4), initial)  # a receiver that holds only the initial map
     _, s_dec, s_dec_cpu = timed(lambda: fresh.decode(snap, sender=1))
     return {
-        "message": {"bytes": int(statistics.median(sizes)), "entries": int(statistics.median(entries)),
-                    "encode_ms": median(enc), "decode_ms": median(dec), "encode_cpu_ms": median(enc_cpu),
-                    "decode_cpu_ms": median(dec_cpu)},
+        "message": {
+            "bytes": int(statistics.median(sizes)),
+            "entries": int(statistics.median(entries)),
+            "encode_ms": median(enc),
+            "decode_ms": median(dec),
+            "encode_cpu_ms": median(enc_cpu),
+            "decode_cpu_ms": median(dec_cpu),
+        },
         f"message_{lag}_versions_since_ack": {"bytes": int(statistics.median(lag_sizes))} if lag_sizes else None,
-        "snapshot": {"bytes": len(snap), "encode_ms": round(s_enc, 2), "decode_ms": round(s_dec, 2),
-                     "encode_cpu_ms": round(s_enc_cpu, 2), "decode_cpu_ms": round(s_dec_cpu, 2)},
+        "snapshot": {
+            "bytes": len(snap),
+            "encode_ms": round(s_enc, 2),
+            "decode_ms": round(s_dec, 2),
+            "encode_cpu_ms": round(s_enc_cpu, 2),
+            "decode_cpu_ms": round(s_dec_cpu, 2),
+        },
     }
 
 
@@ -167,54 +177,74 @@ def measure_loss(grid: SyntheticGrid, versions: list, loss: float, seed: int) ->
     receiver.decode(sender.encode(2), sender=1)
     sender.on_ack(cs.open(receiver.ack_for(1), sender=2))
     n = len(versions)
-    return {"loss": loss, "rounds": n, "delivered": delivered, "mean_bytes_sent": int(sent / n),
-            "mean_entries_sent": int(entries / n), "owed_after_one_delivered_round": int(sender.owed(2).idx.size),
-            "replica_equals_map_then": bool(np.array_equal(receiver.replica(1).theta.numpy().reshape(-1),
-                                                           sender.theta))}
+    return {
+        "loss": loss,
+        "rounds": n,
+        "delivered": delivered,
+        "mean_bytes_sent": int(sent / n),
+        "mean_entries_sent": int(entries / n),
+        "owed_after_one_delivered_round": int(sender.owed(2).idx.size),
+        "replica_equals_map_then": bool(np.array_equal(receiver.replica(1).theta.numpy().reshape(-1), sender.theta)),
+    }
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--rows", type=int, default=1_900_000, help="P, rows of the table (x 2 features)")
-    parser.add_argument("--log2-table-size", type=int, default=17, help="rows of each hashed level, log2")
-    parser.add_argument("--touch", type=float, default=0.10, help="share of rows one round touches")
-    parser.add_argument("--rounds", type=int, default=10, help="rounds measured after the warm-up")
-    parser.add_argument("--warmup", type=int, default=3)
-    parser.add_argument("--lag", type=int, default=5, help="the lagging peer acks every this many versions")
-    parser.add_argument("--loss", type=float, nargs="*", default=[0.0, 0.5, 0.9], help="loss rates to simulate")
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
-
-    grid = SyntheticGrid(args.rows, args.log2_table_size, args.seed)
-    side = grid.side_for(args.touch)
-    versions = list(grid.rounds(args.warmup + args.rounds, side))
+def main(
+    rows: int = typer.Option(1_900_000, "--rows", help="P, rows of the table (x 2 features)"),
+    log2_table_size: int = typer.Option(17, "--log2-table-size", help="rows of each hashed level, log2"),
+    touch: float = typer.Option(0.10, "--touch", help="share of rows one round touches"),
+    rounds: int = typer.Option(10, "--rounds", help="rounds measured after the warm-up"),
+    warmup: int = typer.Option(3, "--warmup"),
+    lag: int = typer.Option(5, "--lag", help="the lagging peer acks every this many versions"),
+    loss: list[float] = typer.Option([0.0, 0.5, 0.9], "--loss", help="loss rates to simulate (repeatable)"),
+    seed: int = typer.Option(0, "--seed"),
+) -> None:
+    """Map-message sizes and codec speed on a synthetic hash grid (module doc)."""
+    grid = SyntheticGrid(rows, log2_table_size, seed)
+    side = grid.side_for(touch)
+    versions = list(grid.rounds(warmup + rounds, side))
     raw = grid.rows * 2 * 8
     _, theta, counters, _ = versions[-1]
-    dense = np.concatenate([theta.reshape(-1).view(np.uint8).reshape(-1, 4).T.reshape(-1),
-                            counters.reshape(-1).view(np.uint8).reshape(-1, 4).T.reshape(-1)]).tobytes()
+    dense = np.concatenate(
+        [
+            theta.reshape(-1).view(np.uint8).reshape(-1, 4).T.reshape(-1),
+            counters.reshape(-1).view(np.uint8).reshape(-1, 4).T.reshape(-1),
+        ]
+    ).tobytes()
     dense_zstd, z_ms, _ = timed(lambda: zstandard.ZstdCompressor(level=1).compress(dense))
     schemes: dict[str, dict] = {
         "raw": {"bytes": raw},
-        "dense_zstd": {"bytes": len(dense_zstd), "encode_ms": round(z_ms, 2),
-                       "what": "theta + counters, byte planes, zstd level 1, every entry"},
+        "dense_zstd": {
+            "bytes": len(dense_zstd),
+            "encode_ms": round(z_ms, 2),
+            "what": "theta + counters, byte planes, zstd level 1, every entry",
+        },
     }
     for quantize, tag in (("none", "fp32"), ("fp16", "fp16"), ("lattice", "lattice")):
-        for name, result in measure_messages(grid, versions, quantize, args.warmup, args.lag).items():
+        for name, result in measure_messages(grid, versions, quantize, warmup, lag).items():
             if result is not None:
                 schemes[f"{name}_{tag}"] = result
     for result in schemes.values():
         result["ratio"] = round(raw / result["bytes"], 1)
-    loss = [measure_loss(grid, versions, p, args.seed) for p in args.loss]
-    print(json.dumps({
-        "rows": grid.rows,
-        "features": 2,
-        "levels": len(grid.levels),
-        "touched_share_per_round": round(statistics.mean(v[3] for v in versions), 3),
-        "schemes": schemes,
-        "loss_simulation": loss,
-        "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "load_1min": os.getloadavg()[0]},
-    }, indent=1))
+    simulated = [measure_loss(grid, versions, p, seed) for p in loss]
+    print(
+        json.dumps(
+            {
+                "rows": grid.rows,
+                "features": 2,
+                "levels": len(grid.levels),
+                "touched_share_per_round": round(statistics.mean(v[3] for v in versions), 3),
+                "schemes": schemes,
+                "loss_simulation": simulated,
+                "machine": {
+                    "cpu_count": os.cpu_count(),
+                    "platform": platform.platform(),
+                    "load_1min": os.getloadavg()[0],
+                },
+            },
+            indent=1,
+        )
+    )
 
 
 if __name__ == "__main__":
-    main()
+    typer.run(main)

@@ -25,7 +25,6 @@ more than the median round). CPU time is this process's (``time.process_time``) 
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -35,6 +34,7 @@ from dataclasses import replace
 
 import numpy as np
 import torch
+import typer
 
 from transport.codec import Codec, CodecConfig
 from transport.messages import MapMessage
@@ -76,8 +76,17 @@ class Team:
 
     def round(self, msg: MapMessage, delivered: dict, count: bool) -> None:
         """Send ``msg`` to both peers, deliver and decode, ack; ``delivered[(kind, j)]``: link draws."""
-        row = {"encode_cpu": 0.0, "decode_cpu": 0.0, "ack_cpu": 0.0, "encode_wall": 0.0, "decode_wall": 0.0,
-               "decoded": 0, "bytes": [], "entries": [], "owed": []}
+        row = {
+            "encode_cpu": 0.0,
+            "decode_cpu": 0.0,
+            "ack_cpu": 0.0,
+            "encode_wall": 0.0,
+            "decode_wall": 0.0,
+            "decoded": 0,
+            "bytes": [],
+            "entries": [],
+            "owed": [],
+        }
         before = {j: self.me.peer(j).entries_sent for j in PEERS}
         out, row["encode_cpu"], row["encode_wall"] = timed(lambda: self.me.maps(msg, PEERS))
         for item in out:
@@ -123,51 +132,65 @@ class Team:
         }
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--rays", type=int, default=512, help="rays per primal step (cpu profile; the default: 2048)")
-    parser.add_argument("-B", "--primal-steps", type=int, default=5, help="B, primal steps per round")
-    parser.add_argument("--rounds", type=int, default=50, help="rounds run (agent 0 has 100 frames)")
-    parser.add_argument("--warmup", type=int, default=30, help="first rounds not counted")
-    parser.add_argument("--success", type=float, nargs="*", default=[0.05, 1.0], help="link success rates")
-    parser.add_argument("--modes", nargs="*", default=["lattice", "none"], help="quantize modes")
-    parser.add_argument("--budget", type=int, nargs="*", default=[0, 64_000],
-                        help="bytes per map message (0: unlimited)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads of the mapping round")
-    args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+def main(
+    rays: int = typer.Option(512, "--rays", help="rays per primal step (cpu profile; the default: 2048)"),
+    primal_steps: int = typer.Option(5, "-B", "--primal-steps", help="B, primal steps per round"),
+    rounds: int = typer.Option(50, "--rounds", help="rounds run (agent 0 has 100 frames)"),
+    warmup: int = typer.Option(30, "--warmup", help="first rounds not counted"),
+    success: list[float] = typer.Option([0.05, 1.0], "--success", help="link success rates (repeatable)"),
+    modes: list[str] = typer.Option(["lattice", "none"], "--modes", help="quantize modes (repeatable)"),
+    budget: list[int] = typer.Option([0, 64_000], "--budget", help="bytes per map message (0: unlimited; repeatable)"),
+    threads: int = typer.Option(1, "--threads", help="torch threads of the mapping round"),
+) -> None:
+    """The codec's share of an agent's iteration, next to the real mapping round (module doc)."""
+    torch.set_num_threads(threads)
 
     dataset = open_dataset("synthetic-room")
     frames = agent_frames(len(dataset), 3, 0, SplitConfig())
-    mapper = Mapper(replace(MapConfig(), mapper=replace(MapConfig().mapper, rays_per_step=args.rays)), dataset.bounds, grid_seed=0)
-    agent = make_agent("udon", 0, mapper, ConsensusConfig(primal_steps=args.primal_steps))
+    mapper = Mapper(
+        replace(MapConfig(), mapper=replace(MapConfig().mapper, rays_per_step=rays)), dataset.bounds, grid_seed=0
+    )
+    agent = make_agent("udon", 0, mapper, ConsensusConfig(primal_steps=primal_steps))
     initial = MapMessage(0, 0, mapper.theta.detach().clone(), mapper.counters.clone())
     weights = Weights(*agent.cfg.weight_bounds)  # UDON weighs by uncertainty: the budget's Eq. (5) priority
-    teams = [Team(q, p, b or None, initial, weights) for p in args.success for b in args.budget for q in args.modes]
+    teams = [Team(q, p, b or None, initial, weights) for p in success for b in budget for q in modes]
     mapping_cpu, mapping_wall = [], []
-    for r in range(args.rounds):
-        count = r >= args.warmup
+    for r in range(rounds):
+        count = r >= warmup
         if r > 0:  # round 0: the map is still the initial one, which every peer holds (as udon sim)
             msg = agent.make_message(PEERS[0])
             for team in teams:
-                team.round(msg, {(kind, j): delivers(team.success, r, phase) for (kind, j), phase in PHASES.items()},
-                           count)
+                team.round(
+                    msg, {(kind, j): delivers(team.success, r, phase) for (kind, j), phase in PHASES.items()}, count
+                )
         mapper.add_frame(dataset[frames[r % len(frames)]])
         _, cpu, wall = timed(agent.local_step)
         if count:
             mapping_cpu.append(cpu)
             mapping_wall.append(wall)
-    print(json.dumps({
-        "definition": "per agent per round: CPU(encode sent + decode received + acks) / CPU(local_step, B steps)",
-        "map": {"rows": int(mapper.theta.shape[0]), "features": int(mapper.theta.shape[1])},
-        "rays": args.rays, "B": args.primal_steps, "rounds": args.rounds, "warmup": args.warmup,
-        "mapping_cpu_ms_per_round": round(statistics.median(mapping_cpu), 1),
-        "mapping_wall_ms_per_round": round(statistics.median(mapping_wall), 1),
-        "results": [team.summary(mapping_cpu) for team in teams],
-        "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
-                    "load_average": [round(x, 2) for x in os.getloadavg()], "threads": args.threads},
-    }, indent=1))
+    print(
+        json.dumps(
+            {
+                "definition": "per agent per round: CPU(encode sent + decode received + acks) / CPU(local_step, B steps)",
+                "map": {"rows": int(mapper.theta.shape[0]), "features": int(mapper.theta.shape[1])},
+                "rays": rays,
+                "B": primal_steps,
+                "rounds": rounds,
+                "warmup": warmup,
+                "mapping_cpu_ms_per_round": round(statistics.median(mapping_cpu), 1),
+                "mapping_wall_ms_per_round": round(statistics.median(mapping_wall), 1),
+                "results": [team.summary(mapping_cpu) for team in teams],
+                "machine": {
+                    "cpu_count": os.cpu_count(),
+                    "platform": platform.platform(),
+                    "load_average": [round(x, 2) for x in os.getloadavg()],
+                    "threads": threads,
+                },
+            },
+            indent=1,
+        )
+    )
 
 
 if __name__ == "__main__":
-    main()
+    typer.run(main)

@@ -1,8 +1,8 @@
 """Map-message sizes of every codec scheme on real maps, and what the lossy schemes do to the map; prints JSON.
 
 Run: ``.venv/bin/python benchmarks/bench_compression.py`` (about 10 minutes on one busy core; the smallest run,
-``--frames 6 --steps-per-frame 1 --targets 6 --distances 1 5 --schemes none lattice:0.2:32 --eval-samples 20000``,
-takes about two).
+``--frames 6 --steps-per-frame 1 --targets 6 --distances 1 --distances 5 --schemes none --schemes lattice:0.2:32
+--eval-samples 20000``, takes about two; the list options take one value each and repeat).
 
 1. Train: one agent's share of the default synthetic room (agent 0 of 3, its first ``--frames`` frames) with the
    real :class:`Mapper`, ``--steps-per-frame`` primal steps per frame (one round = one frame, as in ``udon sim``),
@@ -20,7 +20,6 @@ takes about two).
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import os
@@ -32,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import typer
 
 from transport.codec import Codec, CodecConfig, MapReceiver, MapSender
 from transport.messages import MapMessage
@@ -45,6 +45,16 @@ from udon_mesh.optim.mapper import Mapper
 
 KEY = b"benchmark-team-key-0123456789abcdef"
 METRICS = ("artifacts_cm", "holes_cm", "completion_ratio")
+SCHEMES = [  # the default --schemes: codings, lattice steps and counter steps
+    "none",
+    "fp16",
+    "lattice:0.05:1",
+    "lattice:0.1:1",
+    "lattice:0.1:16",
+    "lattice:0.2:16",
+    "lattice:0.2:32",
+    "lattice:0.3:32",
+]
 
 
 def map_config(rays: int) -> MapConfig:
@@ -52,26 +62,33 @@ def map_config(rays: int) -> MapConfig:
     return replace(base, mapper=replace(base.mapper, rays_per_step=rays))
 
 
-def train(args: argparse.Namespace, dataset, frames: list[int], rounds: list[int]) -> dict:
+def train(dataset, frames: list[int], rounds: list[int], steps_per_frame: int, rays: int, cache: Path) -> dict:
     """Train and return ``{"snapshots": {round: (theta, counters)}, "theta0", "step_ms", ...}`` (cached)."""
-    key = json.dumps({"frames": frames, "B": args.steps_per_frame, "rays": args.rays,
-                      "decoders": hashlib.sha1(default_decoder_path().read_bytes()).hexdigest()}, sort_keys=True)
-    path = Path(args.cache) / f"maps-{hashlib.sha1(key.encode()).hexdigest()[:12]}.npz"
+    key = json.dumps(
+        {
+            "frames": frames,
+            "B": steps_per_frame,
+            "rays": rays,
+            "decoders": hashlib.sha1(default_decoder_path().read_bytes()).hexdigest(),
+        },
+        sort_keys=True,
+    )
+    path = Path(cache) / f"maps-{hashlib.sha1(key.encode()).hexdigest()[:12]}.npz"
     if path.is_file():
         z = np.load(path)
         if all(f"theta_{r}" in z for r in rounds):
             snaps = {r: (z[f"theta_{r}"], z[f"counters_{r}"]) for r in rounds}
             return {"snapshots": snaps, "theta0": z["theta0"], "step_ms": float(z["step_ms"]), "cached": str(path)}
-    mapper = Mapper(map_config(args.rays), dataset.bounds, grid_seed=0)  # the team's common initial map
+    mapper = Mapper(map_config(rays), dataset.bounds, grid_seed=0)  # the team's common initial map
     theta0 = mapper.theta.detach().numpy().copy()
     snaps, spent, steps = {}, 0.0, 0
     for r, frame in enumerate(frames, start=1):
         mapper.add_frame(dataset[frame])
         start = time.perf_counter()
-        for _ in range(args.steps_per_frame):
+        for _ in range(steps_per_frame):
             mapper.primal_step(None)
         spent += time.perf_counter() - start
-        steps += args.steps_per_frame
+        steps += steps_per_frame
         if r in rounds:
             snaps[r] = (mapper.theta.detach().numpy().copy(), mapper.counters.numpy().copy())
     step_ms = 1e3 * spent / steps
@@ -82,7 +99,7 @@ def train(args: argparse.Namespace, dataset, frames: list[int], rounds: list[int
 
 
 def parse_scheme(text: str) -> tuple[str, CodecConfig]:
-    """"none" | "fp16" | "lattice:STEP[:COUNTER_STEP]" (counter step 1 = exact counters)."""
+    """ "none" | "fp16" | "lattice:STEP[:COUNTER_STEP]" (counter step 1 = exact counters)."""
     mode, *params = text.split(":")
     if mode != "lattice":
         return text, CodecConfig(quantize=mode)
@@ -112,8 +129,13 @@ def measure_message(cfg: CodecConfig, initial: MapMessage, held: tuple | None, t
         sender.on_ack(cs.open(receiver.ack_for(1), sender=2))
     data, enc, _ = cpu_ms(lambda: (sender.advance(message(*target)), sender.encode(2))[1])
     decoded, dec, _ = cpu_ms(lambda: receiver.decode(data, sender=1))
-    return {"bytes": len(data), "nnz": sender.last_entries, "encode_cpu_ms": enc, "decode_cpu_ms": dec,
-            "decoded": decoded}
+    return {
+        "bytes": len(data),
+        "nnz": sender.last_entries,
+        "encode_cpu_ms": enc,
+        "decode_cpu_ms": dec,
+        "decoded": decoded,
+    }
 
 
 def error_stats(name: str, cfg: CodecConfig, theta0: np.ndarray, exact: tuple, decoded: MapMessage) -> dict:
@@ -121,8 +143,11 @@ def error_stats(name: str, cfg: CodecConfig, theta0: np.ndarray, exact: tuple, d
     t, c = exact
     q, qc = decoded.theta.numpy().astype(np.float64), decoded.counters.numpy().astype(np.int64)
     err = np.abs(q - t)
-    out = {"theta_max_abs_error": float(err.max()), "theta_rms_error": float(np.sqrt(np.mean(err**2))),
-           "counters_max_abs_error": int(np.abs(qc - c).max())}
+    out = {
+        "theta_max_abs_error": float(err.max()),
+        "theta_rms_error": float(np.sqrt(np.mean(err**2))),
+        "counters_max_abs_error": int(np.abs(qc - c).max()),
+    }
     d, t0 = np.abs(t.astype(np.float64) - theta0), np.abs(theta0.astype(np.float64))
     if cfg.quantize == "lattice":
         s = float(np.float32(cfg.lattice_step))
@@ -144,63 +169,74 @@ def score(scorer: Scorer, field: NeuralField, theta: np.ndarray) -> dict:
     return {k: round(float(m[k]), 3) for k in METRICS}
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=100, help="frames (= rounds) of agent 0's share to train on")
-    parser.add_argument("--agents", type=int, default=3, help="the team size whose share of the room is used")
-    parser.add_argument("--steps-per-frame", type=int, default=10, help="B, primal steps per round")
-    parser.add_argument("--rays", type=int, default=512)
-    parser.add_argument("--distances", type=int, nargs="*", default=[1, 5, 20, 60],
-                        help="k: the peer holds (and acked) version T - k")
-    parser.add_argument("--targets", type=int, nargs="*", default=[70, 100], help="versions T measured")
-    parser.add_argument("--schemes", nargs="*", default=["none", "fp16", "lattice:0.05:1", "lattice:0.1:1",
-                        "lattice:0.1:16", "lattice:0.2:16", "lattice:0.2:32", "lattice:0.3:32"],
-                        help='"none", "fp16", "lattice:STEP[:COUNTER_STEP]"')
-    parser.add_argument("--eval-samples", type=int, default=100_000, help="Scorer samples of the meshed maps")
-    parser.add_argument("--cache", default="/tmp/udon-bench-compression", help="folder for the trained maps")
-    parser.add_argument("--threads", type=int, default=1)
-    args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+def message_sizes(
+    cfg: CodecConfig, initial: MapMessage, snaps: dict, targets: list[int], distances: list[int], raw: int
+) -> tuple[dict, MapMessage]:
+    """Per distance ("k=K", and "vs_version_0" for the whole-map message) the bytes, ratio, changed share and CPU
+    ms of each target version's message; and the last target's whole map as the peer decodes it."""
+    size, last = snaps[max(targets)][0].size, max(targets)
+    rows, decoded = {}, None
+    for k in [*distances, 0]:
+        per_target = []
+        for t in targets:
+            if 0 < t - k:
+                r = measure_message(cfg, initial, None if k == 0 else (t - k, *snaps[t - k]), (t, *snaps[t]))
+                per_target.append(r)
+                if k == 0 and t == last:
+                    decoded = r["decoded"]
+        if not per_target:
+            continue
+        mean_bytes = statistics.mean(r["bytes"] for r in per_target)
+        rows["vs_version_0" if k == 0 else f"k={k}"] = {
+            "bytes": [r["bytes"] for r in per_target],
+            "ratio": round(raw / mean_bytes, 1),
+            "changed_share": [round(r["nnz"] / size, 3) for r in per_target],
+            "encode_cpu_ms": [round(r["encode_cpu_ms"], 1) for r in per_target],
+            "decode_cpu_ms": [round(r["decode_cpu_ms"], 1) for r in per_target],
+        }
+    return rows, decoded
 
+
+def main(
+    frames: int = typer.Option(100, "--frames", help="frames (= rounds) of agent 0's share to train on"),
+    agents: int = typer.Option(3, "--agents", help="the team size whose share of the room is used"),
+    steps_per_frame: int = typer.Option(10, "--steps-per-frame", help="B, primal steps per round"),
+    rays: int = typer.Option(512, "--rays"),
+    distances: list[int] = typer.Option(
+        [1, 5, 20, 60], "--distances", help="k: the peer holds (and acked) version T - k (repeatable)"
+    ),
+    targets: list[int] = typer.Option([70, 100], "--targets", help="versions T measured (repeatable)"),
+    scheme_texts: list[str] = typer.Option(
+        SCHEMES, "--schemes", help='"none", "fp16", "lattice:STEP[:COUNTER_STEP]" (repeatable)'
+    ),
+    eval_samples: int = typer.Option(100_000, "--eval-samples", help="Scorer samples of the meshed maps"),
+    cache: Path = typer.Option(Path("/tmp/udon-bench-compression"), "--cache", help="folder for the trained maps"),
+    threads: int = typer.Option(1, "--threads"),
+) -> None:
+    """Map-message sizes of every codec scheme on real maps, and what the lossy schemes do (module doc)."""
+    torch.set_num_threads(threads)
     dataset = open_dataset("synthetic-room")
-    frames = agent_frames(len(dataset), args.agents, 0, SplitConfig())[: args.frames]
-    last = max(args.targets)
-    held = {t - k for t in args.targets for k in args.distances if t - k > 0}
-    rounds = sorted(held | set(args.targets))
+    share = agent_frames(len(dataset), agents, 0, SplitConfig())[:frames]
+    last = max(targets)
+    held = {t - k for t in targets for k in distances if t - k > 0}
     start = time.perf_counter()
-    trained = train(args, dataset, frames, rounds)
+    trained = train(dataset, share, sorted(held | set(targets)), steps_per_frame, rays, cache)
     train_s = time.perf_counter() - start
     snaps, theta0 = trained["snapshots"], trained["theta0"]
     initial = MapMessage(1, 0, torch.from_numpy(theta0.copy()), torch.zeros(theta0.shape, dtype=torch.int32))
     raw = theta0.size * 8
 
-    cfg_eval = EvalConfig(mesh_voxel=0.04, n_samples=args.eval_samples)
-    scorer = Scorer(dataset, frames, cfg_eval)
-    cfg_map = map_config(args.rays)
+    cfg_eval = EvalConfig(mesh_voxel=0.04, n_samples=eval_samples)
+    scorer = Scorer(dataset, share, cfg_eval)
+    cfg_map = map_config(rays)
     grid_dim = cfg_map.grid.n_levels * cfg_map.grid.n_features
     field = NeuralField(cfg_map, dataset.bounds, load_decoders(cfg_map.decoder, grid_dim))
     exact_scores = score(scorer, field, snaps[last][0])
 
     schemes = {}
-    for text in args.schemes:
+    for text in scheme_texts:
         name, cfg = parse_scheme(text)
-        rows = {}
-        for k in [*args.distances, 0]:
-            per_target = []
-            for t in args.targets:
-                if 0 < t - k:
-                    r = measure_message(cfg, initial, None if k == 0 else (t - k, *snaps[t - k]), (t, *snaps[t]))
-                    per_target.append(r)
-                    if k == 0 and t == last:
-                        decoded = r["decoded"]
-            if not per_target:
-                continue
-            mean_bytes = statistics.mean(r["bytes"] for r in per_target)
-            rows["vs_version_0" if k == 0 else f"k={k}"] = {
-                "bytes": [r["bytes"] for r in per_target], "ratio": round(raw / mean_bytes, 1),
-                "changed_share": [round(r["nnz"] / theta0.size, 3) for r in per_target],
-                "encode_cpu_ms": [round(r["encode_cpu_ms"], 1) for r in per_target],
-                "decode_cpu_ms": [round(r["decode_cpu_ms"], 1) for r in per_target]}
+        rows, decoded = message_sizes(cfg, initial, snaps, targets, distances, raw)
         entry = {"messages": rows}
         if cfg.quantize != "none":
             entry["error"] = error_stats(name, cfg, theta0, snaps[last], decoded)
@@ -210,19 +246,33 @@ def main() -> None:
         schemes[name] = entry
         print(json.dumps({name: {k: v["ratio"] for k, v in rows.items()}}), flush=True)
 
-    print(json.dumps({
-        "map": {"rows": int(theta0.shape[0]), "features": int(theta0.shape[1]), "raw_bytes": raw},
-        "training": {"frames": len(frames), "steps_per_frame": args.steps_per_frame, "rays": args.rays,
-                     "wall_ms_per_primal_step": round(trained["step_ms"], 1),
-                     "wall_s": round(train_s, 1), "cached": trained["cached"]},
-        "targets": args.targets,
-        "exact_map_scores": exact_scores,
-        "schemes": schemes,
-        "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "load_1min": os.getloadavg()[0],
-                    "threads": args.threads},
-        "config": {"eval": asdict(cfg_eval)},
-    }, indent=1))
+    print(
+        json.dumps(
+            {
+                "map": {"rows": int(theta0.shape[0]), "features": int(theta0.shape[1]), "raw_bytes": raw},
+                "training": {
+                    "frames": len(share),
+                    "steps_per_frame": steps_per_frame,
+                    "rays": rays,
+                    "wall_ms_per_primal_step": round(trained["step_ms"], 1),
+                    "wall_s": round(train_s, 1),
+                    "cached": trained["cached"],
+                },
+                "targets": targets,
+                "exact_map_scores": exact_scores,
+                "schemes": schemes,
+                "machine": {
+                    "cpu_count": os.cpu_count(),
+                    "platform": platform.platform(),
+                    "load_1min": os.getloadavg()[0],
+                    "threads": threads,
+                },
+                "config": {"eval": asdict(cfg_eval)},
+            },
+            indent=1,
+        )
+    )
 
 
 if __name__ == "__main__":
-    main()
+    typer.run(main)

@@ -12,13 +12,13 @@ round time minus the step alone; a round of UDON's B = 10 steps pays it once. Pr
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
 import time
 
 import torch
+import typer
 
 from transport.messages import MapMessage
 from udon_mesh.config import MapConfig
@@ -28,13 +28,19 @@ from udon_mesh.data.synthetic import SyntheticRoom
 from udon_mesh.optim.mapper import Mapper
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--peers", default="2,7", help="peer counts to time (3 and 8 agents: 2,7)")
-    p.add_argument("--rounds", type=int, default=5, help="timed rounds per case (median reported)")
-    p.add_argument("--threads", type=int, default=2)
-    args = p.parse_args()
-    torch.set_num_threads(args.threads)
+def main(
+    peers: str = typer.Option("2,7", "--peers", help="peer counts to time (3 and 8 agents: 2,7)"),
+    rounds: int = typer.Option(5, "--rounds", help="timed rounds per case (median reported)"),
+    threads: int = typer.Option(2, "--threads"),
+) -> None:
+    """Milliseconds per round of UDON's consensus terms, by silent_edges and peers (module doc)."""
+    try:
+        peer_counts = [int(x) for x in peers.split(",")]
+    except ValueError:
+        raise typer.BadParameter(
+            f"comma-separated peer counts, e.g. 2,7; got {peers!r}", param_hint="--peers"
+        ) from None
+    torch.set_num_threads(threads)
     ds = SyntheticRoom()
     cfg = MapConfig()
     mapper = Mapper(cfg, ds.bounds)
@@ -51,19 +57,22 @@ def main() -> None:
 
     def timed(agent, deliver) -> float:
         times = []
-        for _ in range(args.rounds):
+        for _ in range(rounds):
             deliver(agent)
             t = time.perf_counter()
             agent.local_step()
             times.append(1000 * (time.perf_counter() - t))
         return statistics.median(times)
 
-    out: dict = {"rows": [], "grid_rows": int(theta0.shape[0]), "rays_per_step": cfg.mapper.rays_per_step,
-                 "threads": args.threads}
-    alone = timed(make_agent("udon", 0, mapper, ConsensusConfig(primal_steps=1, silent_edges="drop")),
-                  lambda a: None)
+    out: dict = {
+        "rows": [],
+        "grid_rows": int(theta0.shape[0]),
+        "rays_per_step": cfg.mapper.rays_per_step,
+        "threads": threads,
+    }
+    alone = timed(make_agent("udon", 0, mapper, ConsensusConfig(primal_steps=1, silent_edges="drop")), lambda a: None)
     out["step_alone_ms"] = round(alone, 1)
-    for n in (int(x) for x in args.peers.split(",")):
+    for n in peer_counts:
         msgs = [peer_message(j, 1) for j in range(1, n + 1)]
         row = {"peers": n}
         for mode in ("drop", "anchor"):
@@ -86,4 +95,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    typer.run(main)

@@ -11,14 +11,14 @@ to mesh the field, to cull the reconstruction and to compute the metrics; face c
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
 
 import torch
+import typer
 
-from udon_mesh.conf_parse import parse_dataclass
+from udon_common.conf import parse_dataclass
 from udon_mesh.config import MapConfig
 from udon_mesh.data.synthetic import SyntheticRoom
 from udon_mesh.evaluation.evaluate import EvalConfig, Scorer
@@ -47,25 +47,35 @@ def measure(protocol: str, field: NeuralField, dataset: SyntheticRoom) -> dict:
     t3 = time.perf_counter()
     metrics = scorer.metrics(mesh)
     t4 = time.perf_counter()
-    return {"protocol": protocol, "mesh_voxel": p.mesh_voxel, "culling_frames": len(p.frames),
-            "virtual_cameras": len(getattr(p, "virtual_poses", ())), "setup_s": round(t1 - t0, 1),
-            "mesh_s": round(t2 - t1, 1), "cull_s": round(t3 - t2, 1), "metrics_s": round(t4 - t3, 1),
-            "per_map_s": round(t4 - t1, 1), "faces_meshed": len(raw.faces), "faces_scored": len(mesh.faces),
-            "gt_faces_scored": len(scorer.gt.faces), **{k: round(v, 3) for k, v in metrics.items()}}
+    return {
+        "protocol": protocol,
+        "mesh_voxel": p.mesh_voxel,
+        "culling_frames": len(p.frames),
+        "virtual_cameras": len(getattr(p, "virtual_poses", ())),
+        "setup_s": round(t1 - t0, 1),
+        "mesh_s": round(t2 - t1, 1),
+        "cull_s": round(t3 - t2, 1),
+        "metrics_s": round(t4 - t3, 1),
+        "per_map_s": round(t4 - t1, 1),
+        "faces_meshed": len(raw.faces),
+        "faces_scored": len(mesh.faces),
+        "gt_faces_scored": len(scorer.gt.faces),
+        **{k: round(v, 3) for k, v in metrics.items()},
+    }
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("run", type=Path, help="udon map output folder (map.pt, config.json)")
-    ap.add_argument("--protocols", default="fast,nice-slam,coslam")
-    ap.add_argument("--threads", type=int, default=2)
-    args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+def main(
+    run: Path = typer.Argument(..., help="udon map output folder (map.pt, config.json)"),
+    protocols: str = typer.Option("fast,nice-slam,coslam", "--protocols"),
+    threads: int = typer.Option(2, "--threads"),
+) -> None:
+    """CPU cost and scores of the evaluation protocols on one trained map (module doc)."""
+    torch.set_num_threads(threads)
     dataset = SyntheticRoom()
-    field = load_field(args.run, dataset)
-    for protocol in args.protocols.split(","):
+    field = load_field(run, dataset)
+    for protocol in protocols.split(","):
         print(json.dumps(measure(protocol.strip(), field, dataset)), flush=True)
 
 
 if __name__ == "__main__":
-    main()
+    typer.run(main)

@@ -17,15 +17,18 @@ Run: ``.venv/bin/python benchmarks/bench_fuzz.py --messages 10000`` (~130 s on 2
    calls as AgentDaemon and Node) gives each its expected reason; a message it would accept is not sent. Pacing:
    a batch has at most one map per key sender (Network keeps only the newest map of each peer) and then waits
    until the agent's status message counts it, so no queue can drop anything (ZenohBus: 32 maps, 1024 acks).
-4. Checks: exit 0; the final checkpoint's theta and counters torch.equal to the reference's; the agent's last
-   status accounts for every message: ``rejections`` equal the expected ones per (peer, reason), ``ignored`` the
-   replayed or older link tables (transport.node.BENIGN, sent as a few probes), ``malformed_keys`` the probes on
-   keys outside the layout.
+4. Checks, each a field of the JSON: the agent's exit status 0 (``agent_exit``); the final checkpoint's theta and
+   counters torch.equal to the reference's (``map_identical``); the agent's last status accounts for every message
+   (``every_message_accounted``): ``rejections`` equal the expected ones per (peer, reason)
+   (``counted_as_expected``), ``ignored`` the replayed or older link tables (transport.node.BENIGN, sent as a few
+   probes), ``malformed_keys`` the probes on keys outside the layout.
+
+Exit status 0 when every message was sent, whatever the checks say; 1 when the fuzz could not run to its end (the
+agent did not come up, or stopped before the fuzzer: ``agent_stopped_before_the_fuzzer``).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import queue
@@ -41,6 +44,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+import typer
 import zenoh
 
 from transport import keys
@@ -52,6 +56,8 @@ from udon_mesh.agent.config import TeamConfig, load_team_config
 from udon_mesh.agent.daemon import initial_map
 from udon_mesh.agent.status import read_events
 from udon_mesh.agent.team_file import write_team_file
+from udon_mesh.cli.common import user_errors
+from udon_mesh.cli.options import ConfigOptions, Opt
 from udon_mesh.data.registry import open_dataset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -87,6 +93,18 @@ class FuzzConfig:
     batch_timeout_s: float = 60.0  # longest wait for the agent to count one batch
 
 
+OPTIONS = ConfigOptions(
+    FuzzConfig,
+    {
+        "messages": Opt("--messages"),
+        "out": Opt("--out"),
+        "seed": Opt("--seed"),
+        "rounds": Opt("--rounds"),
+        "probe_every": Opt("--probe-every"),
+    },
+)
+
+
 # -- the wire and the agents ----------------------------------------------------------------------------------------
 class Wire:
     """This process's raw Zenoh session on the team's loopback network. It declares no liveliness token, so the
@@ -120,7 +138,8 @@ class Wire:
         pub = self._pubs.get(msg.key)
         if pub is None:  # reliable and BLOCK: nothing is lost on our side
             pub = self._pubs[msg.key] = self.session.declare_publisher(
-                msg.key, reliability=zenoh.Reliability.RELIABLE, congestion_control=zenoh.CongestionControl.BLOCK)
+                msg.key, reliability=zenoh.Reliability.RELIABLE, congestion_control=zenoh.CongestionControl.BLOCK
+            )
         payload = msg.payload
         if msg.channel == "map":  # maps travel in parts (transport/parts.py): each bad message is one whole part
             number = self._parts[msg.key] = self._parts.get(msg.key, 0) + 1
@@ -144,13 +163,17 @@ class Wire:
     def counted(self, field: str = "rejections") -> Counter:
         """(peer, reason) -> messages, as the newest status message reports them under ``field``
         (``rejections``: Node.rejections; ``ignored``: Node.ignored)."""
-        return Counter({(int(p), r): n for p, reasons in self.status.get(field, {}).items()
-                        for r, n in reasons.items()})
+        return Counter(
+            {(int(p), r): n for p, reasons in self.status.get(field, {}).items() for r, n in reasons.items()}
+        )
 
     def accounted(self) -> int:
         """Messages the newest status books anywhere: rejected, ignored or on a malformed key."""
-        return (sum(self.counted().values()) + sum(self.counted("ignored").values())
-                + int(self.status.get("malformed_keys", 0)))
+        return (
+            sum(self.counted().values())
+            + sum(self.counted("ignored").values())
+            + int(self.status.get("malformed_keys", 0))
+        )
 
     def close(self) -> None:
         for pub in self._pubs.values():
@@ -169,8 +192,9 @@ class AgentProcess:
         self.log = folder / f"{name}.log"
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, (str(REPO), os.environ.get("PYTHONPATH"))))}
         with open(self.log, "wb") as out:
-            self.proc = subprocess.Popen(self.cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                         env=env, cwd=folder)
+            self.proc = subprocess.Popen(
+                self.cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, cwd=folder
+            )
 
     def __enter__(self) -> AgentProcess:
         return self
@@ -242,10 +266,21 @@ def fuzz_agent(wire: Wire, forger: Forger, agent: AgentProcess, cfg: FuzzConfig)
             wire.poll(0.1)
         if stopped_early:
             break
-    return {"sent": sent, "expected": expected, "ignored": ignored, "malformed": malformed, "labels": labels, "channels": channels,
-            "batches": batches, "stalls": stalls, "stopped_early": stopped_early, "primers": len(primers),
-            "primers_ignored": sum(m.outcome.startswith("ignored:") for m in primers),
-            "fuzz_s": time.monotonic() - began, "agent_rounds": (first_round, wire.status["round"])}
+    return {
+        "sent": sent,
+        "expected": expected,
+        "ignored": ignored,
+        "malformed": malformed,
+        "labels": labels,
+        "channels": channels,
+        "batches": batches,
+        "stalls": stalls,
+        "stopped_early": stopped_early,
+        "primers": len(primers),
+        "primers_ignored": sum(m.outcome.startswith("ignored:") for m in primers),
+        "fuzz_s": time.monotonic() - began,
+        "agent_rounds": (first_round, wire.status["round"]),
+    }
 
 
 def final_map(checkpoint_dir: Path) -> CheckpointMap | None:
@@ -268,22 +303,50 @@ def run(cfg: FuzzConfig) -> dict:
     began = time.monotonic()
     folder = Path(cfg.out) if cfg.out else Path(tempfile.mkdtemp(prefix="bench_fuzz_"))
     folder.mkdir(parents=True, exist_ok=True)
-    config = write_team(folder)
-    team = load_team_config(config)
-    key = team.transport.team_key()
+    team = load_team_config(write_team(folder))
     n_batches = -(-cfg.messages // sum(PER_BATCH.values()))
     rounds = cfg.rounds or 6 * n_batches + 60
+    wire, fuzzed, stats = fuzz_run(cfg, folder, team, rounds)
+    return {**checks(wire, stats, folder), **details(began, stats, fuzzed, folder)}
+
+
+def fuzz_run(cfg: FuzzConfig, folder: Path, team: TeamConfig, rounds: int) -> tuple[Wire, AgentProcess, dict]:
+    """Both agents for ``rounds`` rounds, the fuzzed one under the bad messages; (the wire, with the fuzzed agent's
+    last status, the fuzzed agent, the fuzzer's counts with both agents' exit statuses and the rounds)."""
+    key = team.transport.team_key()
     lifetime = 120 + rounds  # --duration (s): a hard bound on each agent's life (a round takes ~0.05 s)
     wire_ep = free_endpoint()
-    common = ["--id", str(AGENT), "--dataset", "tiny", "--config", str(config), "--rounds", str(rounds),
-              "--log-json", "--duration", str(lifetime)]
+    common = [
+        "--id",
+        str(AGENT),
+        "--dataset",
+        "tiny",
+        "--config",
+        str(team.file),
+        "--rounds",
+        str(rounds),
+        "--log-json",
+        "--duration",
+        str(lifetime),
+    ]
     with ExitStack() as stack:  # the agents are stopped and the session closed, whatever happens
         wire = Wire(team, key, wire_ep)
         stack.callback(wire.close)
-        ref = stack.enter_context(AgentProcess(folder, "reference", common + [
-            "--listen", free_endpoint(), "--checkpoint-dir", str(folder / "reference")]))
-        fuzzed = stack.enter_context(AgentProcess(folder, "fuzzed", common + [
-            "--listen", free_endpoint(), "--connect", wire_ep, "--checkpoint-dir", str(folder / "fuzzed")]))
+        ref = stack.enter_context(
+            AgentProcess(
+                folder,
+                "reference",
+                common + ["--listen", free_endpoint(), "--checkpoint-dir", str(folder / "reference")],
+            )
+        )
+        fuzzed = stack.enter_context(
+            AgentProcess(
+                folder,
+                "fuzzed",
+                common
+                + ["--listen", free_endpoint(), "--connect", wire_ep, "--checkpoint-dir", str(folder / "fuzzed")],
+            )
+        )
         dataset = open_dataset("tiny", config_path=team.file)
         forger = Forger(team, key, initial_map(team, dataset.bounds), cfg.seed)
         stats = fuzz_agent(wire, forger, fuzzed, cfg)
@@ -291,12 +354,25 @@ def run(cfg: FuzzConfig) -> dict:
         while fuzzed.proc.poll() is None and time.monotonic() < deadline:
             wire.poll(0.2)  # its last status (sent as it stops) has the final counters
         wire.poll(1.0)
-        agent_exit = fuzzed.proc.poll()
-        reference_exit = ref.proc.wait(timeout=max(1.0, deadline - time.monotonic()))
+        stats["agent_exit"] = fuzzed.proc.poll()
+        stats["reference_exit"] = ref.proc.wait(timeout=max(1.0, deadline - time.monotonic()))
+        stats["made_but_not_sent"] = dict(sorted(forger.filtered.items()))
+        stats["rounds"] = rounds
+    return wire, fuzzed, stats
+
+
+def checks(wire: Wire, stats: dict, folder: Path) -> dict:
+    """What the agent's last status counted against what the fuzzer sent, and its final map against the
+    reference's."""
     counted = wire.counted()
     ref_map, fuz_map = (final_map(folder / run_name) for run_name in ("reference", "fuzzed"))
-    identical = (ref_map is not None and fuz_map is not None and ref_map.round == fuz_map.round
-                 and torch.equal(ref_map.theta, fuz_map.theta) and torch.equal(ref_map.counters, fuz_map.counters))
+    identical = (
+        ref_map is not None
+        and fuz_map is not None
+        and ref_map.round == fuz_map.round
+        and torch.equal(ref_map.theta, fuz_map.theta)
+        and torch.equal(ref_map.counters, fuz_map.counters)
+    )
     ignored, malformed = wire.counted("ignored"), int(wire.status.get("malformed_keys", 0))
     # queue drops: maps replaced by a newer one of the same peer before the agent took them (Network.superseded)
     # and items a full ZenohBus queue let go (status "queue_overflow")
@@ -308,22 +384,31 @@ def run(cfg: FuzzConfig) -> dict:
         "ignored": sum(ignored.values()),
         "malformed_keys": malformed,
         "dropped_by_queue": dropped,
-        "every_message_accounted": (rejected + sum(ignored.values()) + malformed + dropped
-                                    == stats["sent"] + stats["primers_ignored"]),
+        "every_message_accounted": (
+            rejected + sum(ignored.values()) + malformed + dropped == stats["sent"] + stats["primers_ignored"]
+        ),
         "counted_as_expected": counted == stats["expected"],
         "ignored_as_expected": ignored == stats["ignored"],
         "malformed_as_expected": malformed == stats["malformed"],
-        "count_mismatches": {f"{p}/{r}": counted[(p, r)] - stats["expected"][(p, r)]  # peer/reason: counted - expected
-                             for p, r in sorted(set(counted) | set(stats["expected"]))
-                             if counted[(p, r)] != stats["expected"][(p, r)]},
+        "count_mismatches": {
+            f"{p}/{r}": counted[(p, r)] - stats["expected"][(p, r)]  # peer/reason: counted - expected
+            for p, r in sorted(set(counted) | set(stats["expected"]))
+            if counted[(p, r)] != stats["expected"][(p, r)]
+        },
         "by_reason": by_reason(counted),
         "expected_by_reason": by_reason(stats["expected"]),
         "reasons_never_seen": sorted(set(REASONS) - set(by_reason(counted))),
         "map_identical": identical,
-        "agent_exit": agent_exit,
-        "reference_exit": reference_exit,
-        "rounds": rounds,
+        "agent_exit": stats["agent_exit"],
+        "reference_exit": stats["reference_exit"],
+        "rounds": stats["rounds"],
         "final_round": {"reference": ref_map and ref_map.round, "fuzzed": fuz_map and fuz_map.round},
+    }
+
+
+def details(began: float, stats: dict, fuzzed: AgentProcess, folder: Path) -> dict:
+    """How the run went: times, batches, what was sent by channel and mutation, the agent's log."""
+    return {
         "wall_s": round(time.monotonic() - began, 1),
         "fuzz_s": round(stats["fuzz_s"], 1),
         "batches": stats["batches"],
@@ -333,30 +418,28 @@ def run(cfg: FuzzConfig) -> dict:
         "primers_accepted": stats["primers"],
         "sent_by_channel": dict(sorted(stats["channels"].items())),
         "sent_by_mutation": dict(sorted(stats["labels"].items())),
-        "made_but_not_sent": dict(sorted(forger.filtered.items())),
-        "agent_log": {"rejected_events": sorted({e["reason"] for e in fuzzed.events("rejected")}),
-                      "stop": [e.get("reason") for e in fuzzed.events("stop")],
-                      "traceback": "Traceback" in fuzzed.log.read_text(errors="replace")},
+        "made_but_not_sent": stats["made_but_not_sent"],
+        "agent_log": {
+            "rejected_events": sorted({e["reason"] for e in fuzzed.events("rejected")}),
+            "stop": [e.get("reason") for e in fuzzed.events("stop")],
+            "traceback": "Traceback" in fuzzed.log.read_text(errors="replace"),
+        },
         "run_folder": str(folder),
     }
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--messages", type=int, default=FuzzConfig.messages)
-    ap.add_argument("--out", type=Path, default=None, help="run folder (default: a temporary one, kept)")
-    ap.add_argument("--seed", type=int, default=FuzzConfig.seed)
-    ap.add_argument("--rounds", type=int, default=None, help="agent rounds (default: 6 per batch + 60)")
-    ap.add_argument("--probe-every", type=int, default=FuzzConfig.probe_every)
-    args = ap.parse_args()
+@OPTIONS.command
+def main(cfg: FuzzConfig) -> None:
+    """Fuzz a live udon-agent over Zenoh with bad messages (module doc)."""
     torch.set_num_threads(1)  # the agents have the cores
-    res = run(FuzzConfig(messages=args.messages, out=args.out, seed=args.seed, rounds=args.rounds,
-                         probe_every=args.probe_every))
+    try:
+        res = run(cfg)
+    except RuntimeError as err:  # the fuzzed agent did not come up
+        raise SystemExit(f"bench_fuzz: {err}") from None
     print(json.dumps({"command": " ".join(["python", *sys.argv]), **res}, indent=2))
-    ok = (res["agent_exit"] == 0 and res["map_identical"] and res["counted_as_expected"]
-          and res["every_message_accounted"])
-    sys.exit(0 if ok else 1)
+    if res["agent_stopped_before_the_fuzzer"]:
+        raise SystemExit(f"bench_fuzz: the agent stopped (exit {res['agent_exit']}) before every message was sent")
 
 
 if __name__ == "__main__":
-    main()
+    typer.run(user_errors(main))

@@ -8,7 +8,6 @@ processes hits every variant alike.
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import sys
@@ -17,6 +16,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import torch
+import typer
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -43,16 +43,16 @@ def seconds(grid: torch.nn.Module, x: torch.Tensor, grad_out: torch.Tensor) -> f
     return time.perf_counter() - start
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--rays", type=int, default=2048)
-    parser.add_argument("--samples", type=int, default=43, help="samples per ray (32 stratified + 11 surface)")
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--repeats", type=int, default=7)
-    parser.add_argument("--warmup", type=int, default=2)
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+def main(
+    rays: int = typer.Option(2048, "--rays"),
+    samples: int = typer.Option(43, "--samples", help="samples per ray (32 stratified + 11 surface)"),
+    threads: int = typer.Option(2, "--threads"),
+    repeats: int = typer.Option(7, "--repeats"),
+    warmup: int = typer.Option(2, "--warmup"),
+    seed: int = typer.Option(0, "--seed"),
+) -> None:
+    """Hash-grid encoding speed: the map's HashGrid vs the per-level reference (module doc)."""
+    torch.set_num_threads(threads)
 
     start = time.perf_counter()
     try:
@@ -62,14 +62,14 @@ def main() -> None:
     kernel_load_s = time.perf_counter() - start  # the compile time when this run built the kernel
 
     cfg = GridConfig()
-    fast = HashGrid(cfg, ROOM, seed=args.seed)  # backend "auto"
-    torch_grid = HashGrid(replace(cfg, backend="torch"), ROOM, seed=args.seed)
-    ref = ReferenceHashGrid(cfg, ROOM, seed=args.seed)
+    fast = HashGrid(cfg, ROOM, seed=seed)  # backend "auto"
+    torch_grid = HashGrid(replace(cfg, backend="torch"), ROOM, seed=seed)
+    ref = ReferenceHashGrid(cfg, ROOM, seed=seed)
     ref.load_state_dict(fast.state_dict())
     torch_grid.load_state_dict(fast.state_dict())
 
-    gen = torch.Generator().manual_seed(args.seed)
-    n = args.rays * args.samples
+    gen = torch.Generator().manual_seed(seed)
+    n = rays * samples
     lo, hi = torch.tensor(ROOM.lo), torch.tensor(ROOM.hi)
     x = lo + torch.rand(n, 3, generator=gen) * (hi - lo)  # [N, 3] world points in the room
     grad_out = torch.randn(n, fast.output_dim, generator=gen)  # [N, L*F] upstream gradient
@@ -79,10 +79,10 @@ def main() -> None:
 
     grids = {"reference": ref, "fast": fast, "torch": torch_grid}
     times: dict[str, list[float]] = {name: [] for name in grids}
-    for rep in range(args.warmup + args.repeats):
+    for rep in range(warmup + repeats):
         for name, grid in grids.items():
             t = seconds(grid, x, grad_out)
-            if rep >= args.warmup:
+            if rep >= warmup:
                 times[name].append(t)
     pts = {name: n / statistics.median(ts) for name, ts in times.items()}
 
@@ -90,7 +90,7 @@ def main() -> None:
         json.dumps(
             {
                 "points": n,
-                "threads": args.threads,
+                "threads": threads,
                 "backend": fast.backend_for(x.device),
                 "reference_pts_per_s": round(pts["reference"]),
                 "fast_pts_per_s": round(pts["fast"]),
@@ -107,4 +107,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    typer.run(main)

@@ -12,7 +12,6 @@ every slower one, and the machine's load average before and after.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
@@ -20,6 +19,7 @@ import time
 from dataclasses import replace
 
 import torch
+import typer
 
 from udon_mesh.config import MapConfig
 from udon_mesh.data.synthetic import SyntheticRoom
@@ -32,7 +32,9 @@ def make_mapper(variant: str, rays: int, ds: SyntheticRoom) -> Mapper:
     grid_backend, decoder_backend = VARIANTS[variant]
     base = MapConfig()
     cfg = replace(
-        base, grid=replace(base.grid, backend=grid_backend), decoder=replace(base.decoder, backend=decoder_backend),
+        base,
+        grid=replace(base.grid, backend=grid_backend),
+        decoder=replace(base.decoder, backend=decoder_backend),
         mapper=replace(base.mapper, rays_per_step=rays),
     )
     mapper = Mapper(cfg, ds.bounds)
@@ -43,38 +45,49 @@ def make_mapper(variant: str, rays: int, ds: SyntheticRoom) -> Mapper:
     return mapper
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--rays", type=int, default=2048)
-    p.add_argument("--steps", type=int, default=30, help="timed steps per variant")
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--variants", default="cpp,grid-cpp,torch", help=f"comma-separated, of {', '.join(VARIANTS)}")
-    args = p.parse_args()
-    variants = args.variants.split(",")
-    unknown = [v for v in variants if v not in VARIANTS]
+def main(
+    rays: int = typer.Option(2048, "--rays"),
+    steps: int = typer.Option(30, "--steps", help="timed steps per variant"),
+    threads: int = typer.Option(2, "--threads"),
+    variants: str = typer.Option("cpp,grid-cpp,torch", "--variants", help=f"comma-separated, of {', '.join(VARIANTS)}"),
+) -> None:
+    """Milliseconds per primal step of one agent, per backend variant (module doc)."""
+    names = variants.split(",")
+    unknown = [v for v in names if v not in VARIANTS]
     if unknown:
-        p.error(f"unknown variant(s) {', '.join(unknown)}; choose from {', '.join(VARIANTS)}")
-    torch.set_num_threads(args.threads)
+        raise typer.BadParameter(
+            f"unknown variant(s) {', '.join(unknown)}; choose from {', '.join(VARIANTS)}", param_hint="--variants"
+        )
+    torch.set_num_threads(threads)
     load_before = os.getloadavg()[0]
     ds = SyntheticRoom()
-    mappers = {v: make_mapper(v, args.rays, ds) for v in variants}
-    times: dict[str, list[float]] = {v: [] for v in variants}
-    for _ in range(args.steps):
+    mappers = {v: make_mapper(v, rays, ds) for v in names}
+    times: dict[str, list[float]] = {v: [] for v in names}
+    for _ in range(steps):
         for v, mapper in mappers.items():
             t = time.perf_counter()
             mapper.primal_step(None)
             times[v].append(1000 * (time.perf_counter() - t))
     ms = {v: statistics.median(t) for v, t in times.items()}
     render = MapConfig().render
-    print(json.dumps({
-        "ms_per_step": {v: round(x, 1) for v, x in ms.items()},
-        "ms_per_step_quartiles": {v: [round(q, 1) for q in statistics.quantiles(t, n=4)] for v, t in times.items()},
-        "ratio": {f"{a}/{b}": round(ms[a] / ms[b], 3) for a in ms for b in ms if ms[a] < ms[b]},
-        "rays_per_step": args.rays, "points_per_step": args.rays * (render.n_stratified + render.n_surface),
-        "threads": args.threads, "grid_rows": next(iter(mappers.values())).theta.shape[0],
-        "load_average_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],
-    }, indent=2))
+    print(
+        json.dumps(
+            {
+                "ms_per_step": {v: round(x, 1) for v, x in ms.items()},
+                "ms_per_step_quartiles": {
+                    v: [round(q, 1) for q in statistics.quantiles(t, n=4)] for v, t in times.items()
+                },
+                "ratio": {f"{a}/{b}": round(ms[a] / ms[b], 3) for a in ms for b in ms if ms[a] < ms[b]},
+                "rays_per_step": rays,
+                "points_per_step": rays * (render.n_stratified + render.n_surface),
+                "threads": threads,
+                "grid_rows": next(iter(mappers.values())).theta.shape[0],
+                "load_average_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],
+            },
+            indent=2,
+        )
+    )
 
 
 if __name__ == "__main__":
-    main()
+    typer.run(main)

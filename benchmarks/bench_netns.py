@@ -25,7 +25,6 @@ shared-memory files left; the scored maps. Then the targets of issue 17 per codi
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
@@ -39,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import typer
 from live_team import TeamSettings, prepare, say, usage
 from netns import TBF_BURST, TBF_LATENCY, Testbed, available, cleaning_up_on_signals
 from netns_team import NetnsTeam, StatusReader, status_row, stop_team, write_netns_team
@@ -106,13 +106,30 @@ def run_scenario(cfg: NetnsConfig, scenario: str, coding: str, folder: Path) -> 
         departures = cut_events(team, marks) if scenario == "cut" else None
     shm_left = sorted(str(p.relative_to(folder)) for p in (folder / "shm").rglob("*") if p.is_file())
     say(f"{coding}/{scenario}: scoring the final checkpoints")
-    scores = collect(CollectConfig(team=team_cfg, checkpoints=team_cfg.checkpoint_dir(), out=folder / "collect",
-                                   report=False, mesh_voxel=0.1, n_samples=20_000)).metrics
+    scores = collect(
+        CollectConfig(
+            team=team_cfg,
+            checkpoints=team_cfg.checkpoint_dir(),
+            out=folder / "collect",
+            report=False,
+            mesh_voxel=0.1,
+            n_samples=20_000,
+        )
+    ).metrics
     out = summarize(rows, marks, s.n_agents, scenario)
-    out.update({"marks_s": {k: round(v - marks["t0"], 1) for k, v in marks.items()},
-                "rate": cfg.rate(scenario) or "uncapped", "startup_s": round(marks["up"] - min(team.started.values()), 1),
-                "zenoh_transport_closes": closes, "rss_mb": rss_series(samples, marks["t0"]), "stops": stops,
-                "shared_memory_files_left": shm_left, "mean": scores["mean"], "fused": scores["fused"]})
+    out.update(
+        {
+            "marks_s": {k: round(v - marks["t0"], 1) for k, v in marks.items()},
+            "rate": cfg.rate(scenario) or "uncapped",
+            "startup_s": round(marks["up"] - min(team.started.values()), 1),
+            "zenoh_transport_closes": closes,
+            "rss_mb": rss_series(samples, marks["t0"]),
+            "stops": stops,
+            "shared_memory_files_left": shm_left,
+            "mean": scores["mean"],
+            "fused": scores["fused"],
+        }
+    )
     if departures is not None:
         out["cut"] = {**departures, **phases(rows, marks, s.n_agents)}
     return out
@@ -129,13 +146,23 @@ def wait_up(reader: StatusReader, team: NetnsTeam, n: int, timeout: float) -> fl
     return time.time()
 
 
-def sample(cfg: NetnsConfig, scenario: str, net: Testbed, team: NetnsTeam, reader: StatusReader,
-           marks: dict[str, float], measured: float) -> list[dict[str, Any]]:
+def sample(
+    cfg: NetnsConfig,
+    scenario: str,
+    net: Testbed,
+    team: NetnsTeam,
+    reader: StatusReader,
+    marks: dict[str, float],
+    measured: float,
+) -> list[dict[str, Any]]:
     """RSS every ``sample_s`` until the measurement ends; the cut and the restore on time."""
     samples: list[dict[str, Any]] = []
     end = marks["t0"] + measured
-    plan = [("cut", marks["t0"] + cfg.cut_at_s), ("restore", marks["t0"] + cfg.cut_at_s + cfg.cut_s)] \
-        if scenario == "cut" else []
+    plan = (
+        [("cut", marks["t0"] + cfg.cut_at_s), ("restore", marks["t0"] + cfg.cut_at_s + cfg.cut_s)]
+        if scenario == "cut"
+        else []
+    )
     next_say = time.time()
     while (now := time.time()) < end:
         for what, at in plan:
@@ -150,8 +177,10 @@ def sample(cfg: NetnsConfig, scenario: str, net: Testbed, team: NetnsTeam, reade
                 row["rss"][a.agent_id] = got[0]
         samples.append(row)
         if now >= next_say:
-            say(f"{scenario}: {now - marks['t0']:.0f}/{measured:g} s, rounds "
-                f"{[reader.round(i) for i in range(cfg.settings.n_agents)]}")
+            say(
+                f"{scenario}: {now - marks['t0']:.0f}/{measured:g} s, rounds "
+                f"{[reader.round(i) for i in range(cfg.settings.n_agents)]}"
+            )
             next_say = now + 20
         for a in team.agents:  # agent 0 may end by its --duration a little early; nobody else may
             if a.agent_id != 0 and a.proc.poll() is not None:
@@ -164,10 +193,16 @@ def cut_events(team: NetnsTeam, marks: dict[str, float]) -> dict[str, Any]:
     """Seconds from the cut to each survivor's peer_left of robot 2, and from the restore to its peer_joined."""
     out: dict[str, Any] = {"departure_noticed_s": {}, "return_noticed_s": {}}
     for a in (0, 1):
-        left = [e["time"] - marks["cut"] for e in team.events(a, "peer_left") if e.get("peer") == 2
-                and e["time"] >= marks["cut"]]
-        back = [e["time"] - marks["restore"] for e in team.events(a, "peer_joined") if e.get("peer") == 2
-                and e["time"] >= marks["restore"]]
+        left = [
+            e["time"] - marks["cut"]
+            for e in team.events(a, "peer_left")
+            if e.get("peer") == 2 and e["time"] >= marks["cut"]
+        ]
+        back = [
+            e["time"] - marks["restore"]
+            for e in team.events(a, "peer_joined")
+            if e.get("peer") == 2 and e["time"] >= marks["restore"]
+        ]
         out["departure_noticed_s"][str(a)] = round(left[0], 2) if left else None
         out["return_noticed_s"][str(a)] = round(back[0], 2) if back else None
     return out
@@ -188,18 +223,23 @@ def edge_figures(rows: list[dict[str, Any]], src: int, dst: int, t0: float, t1: 
         return (b.get(key) or 0) - (a.get(key) or 0)
 
     ages = [e["newest_map_age_s"] for _, e in seen if e.get("newest_map_age_s") is not None]
-    oldest = max(((e["newest_map_age_s"], t) for t, e in seen if e.get("newest_map_age_s") is not None),
-                 default=(None, None))
+    oldest = max(
+        ((e["newest_map_age_s"], t) for t, e in seen if e.get("newest_map_age_s") is not None), default=(None, None)
+    )
     delivery = [e["delivery_s"] for _, e in seen if e.get("delivery_s") is not None]
     return {
         "maps_delivered_per_min": round(60 * delta("maps_delivered") / (tb - ta), 1),
         "bytes_per_message": round(delta("bytes_offered") / delta("offered")) if delta("offered") else None,
         "wire_s_mean": b.get("wire_s_mean"),
         "delivery_s": {"median": _median(delivery), "max": max(delivery, default=None)},
-        "newest_map_age_s": {"median": _median(ages), "max": oldest[0],
-                             "max_at_s": None if oldest[1] is None else round(oldest[1] - t0, 1)},
+        "newest_map_age_s": {
+            "median": _median(ages),
+            "max": oldest[0],
+            "max_at_s": None if oldest[1] is None else round(oldest[1] - t0, 1),
+        },
         "rate_bytes_per_s_median": _median([e["rate_bytes_per_s"] for _, e in seen if e.get("rate_bytes_per_s")]),
-        "maps_superseded": int(delta("maps_superseded")), "timeouts": int(delta("timeouts")),
+        "maps_superseded": int(delta("maps_superseded")),
+        "timeouts": int(delta("timeouts")),
         "retransmitted_bytes": int(delta("retransmitted_bytes")),
         "queued_bytes_max": max((e.get("queued_bytes") or 0 for _, e in seen), default=0),
     }
@@ -210,37 +250,61 @@ def summarize(rows: list[dict[str, Any]], marks: dict[str, float], n: int, scena
     rounds = {}
     for a in range(n):
         w = window(rows, a, t0, t1)
-        rounds[str(a)] = round(60 * (w[-1]["round"] - w[0]["round"]) / (w[-1]["t"] - w[0]["t"]), 1) \
-            if len(w) > 1 else None
+        rounds[str(a)] = (
+            round(60 * (w[-1]["round"] - w[0]["round"]) / (w[-1]["t"] - w[0]["t"]), 1) if len(w) > 1 else None
+        )
     edges = {f"{i}->{j}": edge_figures(rows, i, j, t0, t1) for i in range(n) for j in range(n) if i != j}
     if scenario == "cut":  # the age of robot 2's maps during its cut says nothing about the transport
         ages = [e["newest_map_age_s"]["max"] for k, e in edges.items() if e and "2" not in k]
     else:
         ages = [e["newest_map_age_s"]["max"] for e in edges.values() if e]
-    return {"measured_s": round(t1 - t0, 1), "rounds_per_min": rounds,
-            "rounds_per_min_mean": _mean([v for v in rounds.values() if v is not None]),
-            "max_newest_map_age_s": max((a for a in ages if a is not None), default=None), "edges": edges}
+    return {
+        "measured_s": round(t1 - t0, 1),
+        "rounds_per_min": rounds,
+        "rounds_per_min_mean": _mean([v for v in rounds.values() if v is not None]),
+        "max_newest_map_age_s": max((a for a in ages if a is not None), default=None),
+        "edges": edges,
+    }
 
 
 def phases(rows: list[dict[str, Any]], marks: dict[str, float], n: int) -> dict[str, Any]:
     """Maps delivered per minute on each edge before, during and after robot 2's cut."""
-    spans = {"before": (marks["t0"], marks["cut"]), "during": (marks["cut"], marks["restore"]),
-             "after": (marks["restore"], marks["t_end"])}
+    spans = {
+        "before": (marks["t0"], marks["cut"]),
+        "during": (marks["cut"], marks["restore"]),
+        "after": (marks["restore"], marks["t_end"]),
+    }
     out: dict[str, Any] = {}
     for i in range(n):
         for j in range(n):
             if i != j:
-                out[f"{i}->{j}"] = {p: (edge_figures(rows, i, j, a, b) or {}).get("maps_delivered_per_min")
-                                    for p, (a, b) in spans.items()}
+                out[f"{i}->{j}"] = {
+                    p: (edge_figures(rows, i, j, a, b) or {}).get("maps_delivered_per_min")
+                    for p, (a, b) in spans.items()
+                }
     return {"delivered_per_min_by_phase": out, "exchange_resumed_s": resumed_after(rows, marks["restore"])}
 
 
 def resumed_after(rows: list[dict[str, Any]], restore: float) -> float | None:
     """Seconds from the restore to the first status of agent 0 or 1 showing a new map delivered to robot 2."""
-    before = {a: max(((r["edges"].get("2") or {}).get("maps_delivered") or 0 for r in rows
-                      if r["agent"] == a and r["t"] <= restore), default=0) for a in (0, 1)}
-    later = [r["t"] - restore for r in rows if r["agent"] in (0, 1) and r["t"] > restore
-             and ((r["edges"].get("2") or {}).get("maps_delivered") or 0) > before[r["agent"]]]
+    before = {
+        a: max(
+            (
+                (r["edges"].get("2") or {}).get("maps_delivered") or 0
+                for r in rows
+                if r["agent"] == a and r["t"] <= restore
+            ),
+            default=0,
+        )
+        for a in (0, 1)
+    }
+    later = [
+        r["t"] - restore
+        for r in rows
+        if r["agent"] in (0, 1)
+        and r["t"] > restore
+        and ((r["edges"].get("2") or {}).get("maps_delivered") or 0) > before[r["agent"]]
+    ]
     return round(min(later), 1) if later else None
 
 
@@ -249,13 +313,20 @@ def rss_series(samples: list[dict[str, Any]], t0: float) -> dict[str, Any]:
     for agent in sorted({a for s in samples for a in s["rss"]}):
         series = [(round(s["t"] - t0, 1), round(s["rss"][agent] / MB, 1)) for s in samples if agent in s["rss"]]
         mbs = [mb for _, mb in series]
-        half = series[len(series) // 2:]
-        slope = statistics.linear_regression([t for t, _ in half], [mb for _, mb in half]).slope * 60 \
-            if len(half) > 2 else None
-        out[str(agent)] = {"first_mb": mbs[0], "max_mb": max(mbs), "last_mb": mbs[-1],
-                           "growth_pct": round(100 * (max(mbs) - mbs[0]) / mbs[0], 1),
-                           "second_half_slope_mb_per_min": None if slope is None else round(slope, 2),
-                           "every_10s": series[:: max(1, int(10 / max(0.1, _step(series))))]}
+        half = series[len(series) // 2 :]
+        slope = (
+            statistics.linear_regression([t for t, _ in half], [mb for _, mb in half]).slope * 60
+            if len(half) > 2
+            else None
+        )
+        out[str(agent)] = {
+            "first_mb": mbs[0],
+            "max_mb": max(mbs),
+            "last_mb": mbs[-1],
+            "growth_pct": round(100 * (max(mbs) - mbs[0]) / mbs[0], 1),
+            "second_half_slope_mb_per_min": None if slope is None else round(slope, 2),
+            "every_10s": series[:: max(1, int(10 / max(0.1, _step(series))))],
+        }
     return out
 
 
@@ -280,33 +351,52 @@ def targets(runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
         if name == "uncapped":
             continue
         rpm = r["rounds_per_min_mean"]
-        ratio = None if not base or not base["rounds_per_min_mean"] or rpm is None \
+        ratio = (
+            None
+            if not base or not base["rounds_per_min_mean"] or rpm is None
             else round(rpm / base["rounds_per_min_mean"], 3)
-        comp = None if not base or not base["fused"] or not r["fused"] else round(  # percentage points
-            r["fused"]["completion_ratio"] - base["fused"]["completion_ratio"], 2)
+        )
+        comp = (
+            None
+            if not base or not base["fused"] or not r["fused"]
+            else round(  # percentage points
+                r["fused"]["completion_ratio"] - base["fused"]["completion_ratio"], 2
+            )
+        )
         growth = max((v["growth_pct"] for v in r["rss_mb"].values()), default=None)
         age = r["max_newest_map_age_s"]
         out[name] = {
             "zero_transport_closes": sum(r["zenoh_transport_closes"].values()) == 0,
-            "newest_map_at_most_10s_old": age is not None and age <= 10.0, "max_newest_map_age_s": age,
-            "rounds_per_min_vs_uncapped": ratio, "rounds_within_10pct": ratio is not None and ratio >= 0.9,
-            "fused_completion_points_vs_uncapped": comp, "fused_within_1_point": comp is not None and comp >= -1.0,
+            "newest_map_at_most_10s_old": age is not None and age <= 10.0,
+            "max_newest_map_age_s": age,
+            "rounds_per_min_vs_uncapped": ratio,
+            "rounds_within_10pct": ratio is not None and ratio >= 0.9,
+            "fused_completion_points_vs_uncapped": comp,
+            "fused_within_1_point": comp is not None and comp >= -1.0,
             "max_rss_growth_pct": growth,
         }
         if name == "cut":
             ph = r["cut"]["delivered_per_min_by_phase"]
             out[name]["other_edges_during_vs_before"] = {
-                e: round(ph[e]["during"] / ph[e]["before"], 3) if ph[e]["before"] and ph[e]["during"] is not None
-                else None for e in ("0->1", "1->0")}
+                e: round(ph[e]["during"] / ph[e]["before"], 3)
+                if ph[e]["before"] and ph[e]["during"] is not None
+                else None
+                for e in ("0->1", "1->0")
+            }
     return out
 
 
 def run(cfg: NetnsConfig) -> dict[str, Any]:
     began = time.monotonic()
     folder = Path(cfg.out) if cfg.out else Path(tempfile.mkdtemp(prefix="bench_netns_"))
-    out: dict[str, Any] = {"config": {**asdict(cfg), "out": str(folder)}, "team": cfg.settings.describe(),
-                           "tbf": {"burst": TBF_BURST, "latency": TBF_LATENCY, "both_directions": True},
-                           "load_before": [round(x, 2) for x in os.getloadavg()], "runs": {}, "targets": {}}
+    out: dict[str, Any] = {
+        "config": {**asdict(cfg), "out": str(folder)},
+        "team": cfg.settings.describe(),
+        "tbf": {"burst": TBF_BURST, "latency": TBF_LATENCY, "both_directions": True},
+        "load_before": [round(x, 2) for x in os.getloadavg()],
+        "runs": {},
+        "targets": {},
+    }
     for coding in cfg.codings:
         runs = out["runs"][coding] = {}
         for scenario in cfg.scenarios:
@@ -314,12 +404,21 @@ def run(cfg: NetnsConfig) -> dict[str, Any]:
             runs[scenario] = run_scenario(cfg, scenario, coding, folder / coding / scenario)
         out["targets"][coding] = targets(runs)
     stops = [st for runs in out["runs"].values() for r in runs.values() for st in r["stops"]]
-    out["stops"] = {"clean_with_final_checkpoint": sum(st["clean_with_final_checkpoint"] for st in stops),
-                    "of": len(stops), "max_stop_s": max((st["stop_s"] or 0 for st in stops), default=None),
-                    "shared_memory_files_left": sum(len(r["shared_memory_files_left"]) for runs in
-                                                    out["runs"].values() for r in runs.values())}
-    out.update({"load_after": [round(x, 2) for x in os.getloadavg()], "run_folder": str(folder),
-                "wall_s": round(time.monotonic() - began, 1)})
+    out["stops"] = {
+        "clean_with_final_checkpoint": sum(st["clean_with_final_checkpoint"] for st in stops),
+        "of": len(stops),
+        "max_stop_s": max((st["stop_s"] or 0 for st in stops), default=None),
+        "shared_memory_files_left": sum(
+            len(r["shared_memory_files_left"]) for runs in out["runs"].values() for r in runs.values()
+        ),
+    }
+    out.update(
+        {
+            "load_after": [round(x, 2) for x in os.getloadavg()],
+            "run_folder": str(folder),
+            "wall_s": round(time.monotonic() - began, 1),
+        }
+    )
     return out
 
 
@@ -343,35 +442,55 @@ def monitor(config: Path) -> None:
     finish_process(0)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    d = NetnsConfig()
-    ap.add_argument("--codings", default=",".join(d.codings), help="comma-separated [codec] quantize values")
-    ap.add_argument("--scenarios", default=",".join(d.scenarios), help=f"comma-separated, of {', '.join(SCENARIOS)}")
-    for name in ("run_s", "warmup_s", "cut_at_s", "cut_s", "after_s", "startup_s"):
-        ap.add_argument(f"--{name.replace('_', '-')}", type=float, default=getattr(d, name))
-    ap.add_argument("--cut-rate", default=d.cut_rate)
-    ap.add_argument("--map-budget", default=None, help='[transport] map_budget, e.g. "16kB" (default: unset)')
-    ap.add_argument("--out", type=Path, default=None, help="run folder (default: a temporary one, kept)")
-    ap.add_argument("--monitor", type=Path, help=argparse.SUPPRESS)  # the status reader, inside the observer's namespace
-    args = ap.parse_args()
-    if args.monitor:
-        return monitor(args.monitor)
-    scenarios = tuple(args.scenarios.split(","))
-    if set(scenarios) - set(SCENARIOS):
-        ap.error(f"--scenarios: choose from {', '.join(SCENARIOS)}")
+D = NetnsConfig()
+
+
+def main(
+    codings: str = typer.Option(",".join(D.codings), "--codings", help="comma-separated [codec] quantize values"),
+    scenarios: str = typer.Option(
+        ",".join(D.scenarios), "--scenarios", help=f"comma-separated, of {', '.join(SCENARIOS)}"
+    ),
+    run_s: float = typer.Option(D.run_s, "--run-s"),
+    warmup_s: float = typer.Option(D.warmup_s, "--warmup-s"),
+    cut_at_s: float = typer.Option(D.cut_at_s, "--cut-at-s"),
+    cut_s: float = typer.Option(D.cut_s, "--cut-s"),
+    after_s: float = typer.Option(D.after_s, "--after-s"),
+    startup_s: float = typer.Option(D.startup_s, "--startup-s"),
+    cut_rate: str = typer.Option(D.cut_rate, "--cut-rate"),
+    map_budget: str | None = typer.Option(
+        None, "--map-budget", help='[transport] map_budget, e.g. "16kB" (default: unset)'
+    ),
+    out: Path | None = typer.Option(None, "--out", help="run folder (default: a temporary one, kept)"),
+    monitor_config: Path | None = typer.Option(None, "--monitor", hidden=True),  # the status reader (observer's netns)
+) -> None:
+    """Three udon-agents as separate hosts on capped radio-like links (module doc)."""
+    if monitor_config:
+        return monitor(monitor_config)
+    chosen = tuple(scenarios.split(","))
+    if set(chosen) - set(SCENARIOS):
+        raise typer.BadParameter(f"choose from {', '.join(SCENARIOS)}", param_hint="--scenarios")
     why = available()
     if why is not None:
-        ap.error(f"cannot make network namespaces here: {why}")
+        raise SystemExit(f"cannot make network namespaces here: {why}")
     torch.set_num_threads(1)  # the agents have the cores
-    cfg = replace(d, codings=tuple(args.codings.split(",")), scenarios=scenarios, cut_rate=args.cut_rate,
-                  map_budget=args.map_budget,
-                  out=args.out, **{k: getattr(args, k) for k in ("run_s", "warmup_s", "cut_at_s", "cut_s",
-                                                                 "after_s", "startup_s")})
+    cfg = replace(
+        D,
+        codings=tuple(codings.split(",")),
+        scenarios=chosen,
+        cut_rate=cut_rate,
+        map_budget=map_budget,
+        out=out,
+        run_s=run_s,
+        warmup_s=warmup_s,
+        cut_at_s=cut_at_s,
+        cut_s=cut_s,
+        after_s=after_s,
+        startup_s=startup_s,
+    )
     with cleaning_up_on_signals():  # SIGTERM / SIGHUP unwind like SIGINT: every process and namespace goes
         res = run(cfg)
     print(json.dumps({"command": " ".join(["python", *sys.argv]), **res}, indent=2))
 
 
 if __name__ == "__main__":
-    main()
+    typer.run(main)

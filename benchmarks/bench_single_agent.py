@@ -9,30 +9,44 @@ Prints one JSON object (metrics, wall time, whether each target was met).
 
 from __future__ import annotations
 
-import argparse
 import json
 from dataclasses import replace
+
+import typer
 
 from udon_mesh.cli.map import MapRunConfig, run
 from udon_mesh.config import MapConfig
 from udon_mesh.data.synthetic import SyntheticRoom
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--steps-per-frame", type=int, default=10)
-    p.add_argument("--final-steps", type=int, default=300)
-    p.add_argument("--rays", type=int, default=2048)
-    p.add_argument("--stride", type=int, default=1)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2, help="torch threads (the target is for 2)")
-    p.add_argument("--out", default="runs/bench_single")
-    args = p.parse_args()
+def main(
+    steps_per_frame: int = typer.Option(10, "--steps-per-frame"),
+    final_steps: int = typer.Option(300, "--final-steps"),
+    rays: int = typer.Option(2048, "--rays"),
+    stride: int = typer.Option(1, "--stride"),
+    seed: int = typer.Option(0, "--seed"),
+    threads: int = typer.Option(2, "--threads", help="torch threads (the target is for 2)"),
+    out: str = typer.Option("runs/bench_single", "--out"),
+) -> None:
+    """The centralized agent over the whole default synthetic trajectory, against the targets (module doc)."""
+    settings = {
+        "steps_per_frame": steps_per_frame,
+        "final_steps": final_steps,
+        "rays": rays,
+        "stride": stride,
+        "seed": seed,
+        "threads": threads,
+        "out": out,
+    }
     base = MapConfig()
     cfg = MapRunConfig(
-        dataset="synthetic-room", out=args.out, stride=args.stride, steps_per_frame=args.steps_per_frame,
-        final_steps=args.final_steps, threads=args.threads,
-        map=replace(base, mapper=replace(base.mapper, rays_per_step=args.rays, seed=args.seed)),
+        dataset="synthetic-room",
+        out=out,
+        stride=stride,
+        steps_per_frame=steps_per_frame,
+        final_steps=final_steps,
+        threads=threads,
+        map=replace(base, mapper=replace(base.mapper, rays_per_step=rays, seed=seed)),
     )
     result = run(cfg, SyntheticRoom())  # progress lines on stderr
     result["targets"] = {
@@ -41,9 +55,9 @@ def main() -> None:
         "holes_cm<=3": result["holes_cm"] <= 3.0,
         "wall_s<=600": result["wall_s"] <= 600.0,
     }
-    result["settings"] = vars(args)
+    result["settings"] = settings
     print(json.dumps(result, indent=2))
 
 
 if __name__ == "__main__":
-    main()
+    typer.run(main)

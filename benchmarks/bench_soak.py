@@ -15,14 +15,15 @@ warm-up (``--warmup`` of the duration, 20 % by default) it reports per agent the
 the max after it, the growth in percent and a least-squares slope (MB/min), and the team-wide max growth. Then
 every agent gets SIGTERM (it finishes its round and writes its final checkpoint).
 
-Checks (exit status 1 when one fails): every agent alive until the end, exit 0 after SIGTERM, each final
-checkpoint (written after the SIGTERM) readable with finite theta and non-negative counters, and max growth
-under ``--growth-limit`` percent (10). The RSS samples go to ``rss.csv`` in the run folder, with a PNG.
+Checks, each a true/false field of the JSON: every agent alive until the end (``all_alive``), exit 0 after SIGTERM
+(``all_exit_zero``), each final checkpoint (written after the SIGTERM) readable with finite theta and non-negative
+counters (``all_maps_finite``), and max growth under ``--growth-limit`` percent, 10 (``growth_under_10pct``). The
+RSS samples go to ``rss.csv`` in the run folder, with a PNG. Exit status 0 when the soak ran to its end, whatever
+the checks say; 1 when it stopped early (``failure``: an agent failed, or the team did not come up).
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
@@ -38,10 +39,13 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import typer
 from live_team import Monitor, Team, TeamSettings, prepare, say, usage, write_team
 
 from udon_mesh.agent.checkpoint import checkpoint_path, read_checkpoint_map
-from udon_mesh.errors import CheckpointError
+from udon_mesh.cli.common import user_errors
+from udon_mesh.cli.options import ConfigOptions, Opt
+from udon_mesh.errors import CheckpointError, ConfigError
 from udon_mesh.evaluation.plots import plot_consensus_distance
 from udon_mesh.processes import AgentFailed
 
@@ -53,26 +57,56 @@ class SoakConfig:
     """One soak run (the team's settings: live_team.TeamSettings, with the overrides in :func:`settings`)."""
 
     agents: int = 8
-    duration_s: float = 600.0  # soak time, counted once every agent is up and has heard every peer
+    duration_s: float = 600.0  # soak seconds, counted once every agent is up and has heard every peer
     warmup: float = 0.2  # fraction of the duration before the RSS reference is taken
     sample_period_s: float = 5.0  # seconds between RSS samples
     round_period_s: float = 1.0  # minimum seconds per agent round
-    success_rate: float = 1.0  # every edge
-    growth_limit_pct: float = 10.0  # max RSS growth after the warm-up that passes
+    success_rate: float = 1.0  # link success rate of every edge
+    growth_limit_pct: float = 10.0  # max RSS growth after the warm-up that passes (percent)
     startup_timeout_s: float = 600.0  # for every agent to come up and hear every peer (torch import on busy cores)
     out: Path | None = None  # run folder; None: a new temporary one (kept)
 
+    def __post_init__(self) -> None:
+        if self.agents < 2 or not 0 <= self.warmup < 1 or self.duration_s <= 0:
+            raise ConfigError("--agents must be >= 2, --warmup in [0, 1), --duration > 0")
+
     def settings(self) -> TeamSettings:
-        return TeamSettings(n_agents=self.agents, success=self.success_rate, n_frames=6 * self.agents,
-                            rays_per_step=64, round_period_s=self.round_period_s, checkpoint_every=25,
-                            status_period_s=1.0, snapshot_every_rounds=5)
+        return TeamSettings(
+            n_agents=self.agents,
+            success=self.success_rate,
+            n_frames=6 * self.agents,
+            rays_per_step=64,
+            round_period_s=self.round_period_s,
+            checkpoint_every=25,
+            status_period_s=1.0,
+            snapshot_every_rounds=5,
+        )
+
+
+OPTIONS = ConfigOptions(
+    SoakConfig,
+    {
+        "agents": Opt("--agents"),
+        "duration_s": Opt("--duration"),
+        "warmup": Opt("--warmup"),
+        "sample_period_s": Opt("--sample-period"),
+        "round_period_s": Opt("--round-period"),
+        "success_rate": Opt("--success-rate"),
+        "growth_limit_pct": Opt("--growth-limit"),
+        "out": Opt("--out"),
+    },
+)
 
 
 def wait_for_team(mon: Monitor, team: Team, n: int, timeout: float) -> float:
     """Every agent alive and applying maps of every peer; returns the seconds it took."""
     edges = [(i, j) for i in range(n) for j in range(n) if i != j]
-    return mon.wait(lambda: mon.alive() == set(range(n)) and all(mon.applied(i, j) > 0 for i, j in edges), timeout,
-                    f"all {n} agents alive and applying maps of every peer", team.check)
+    return mon.wait(
+        lambda: mon.alive() == set(range(n)) and all(mon.applied(i, j) > 0 for i, j in edges),
+        timeout,
+        f"all {n} agents alive and applying maps of every peer",
+        team.check,
+    )
 
 
 def soak(mon: Monitor, team: Team, cfg: SoakConfig) -> tuple[list[dict[str, Any]], str | None]:
@@ -90,8 +124,10 @@ def soak(mon: Monitor, team: Team, cfg: SoakConfig) -> tuple[list[dict[str, Any]
         samples.append(row)
         if time.monotonic() >= next_report:
             rounds = [mon.round(i) for i in range(cfg.agents)]
-            say(f"soak {t:.0f}/{cfg.duration_s:g} s | rounds {min(rounds)}..{max(rounds)} | RSS "
-                f"{min(row['rss'].values(), default=0) / MB:.0f}..{max(row['rss'].values(), default=0) / MB:.0f} MB")
+            say(
+                f"soak {t:.0f}/{cfg.duration_s:g} s | rounds {min(rounds)}..{max(rounds)} | RSS "
+                f"{min(row['rss'].values(), default=0) / MB:.0f}..{max(row['rss'].values(), default=0) / MB:.0f} MB"
+            )
             next_report += 60.0
         if t >= cfg.duration_s:
             return samples, None
@@ -115,10 +151,15 @@ def rss_summary(samples: list[dict[str, Any]], agent: int, warmup_s: float) -> d
     if len(after) > 2:
         ts, ms = [t for t, _ in after], [mb for _, mb in after]
         slope = statistics.linear_regression(ts, ms).slope * 60.0
-    return {"samples": len(series), "first_mb": round(series[0][1], 1), "at_warmup_mb": round(ref, 1),
-            "max_after_mb": round(peak, 1), "last_mb": round(series[-1][1], 1),
-            "growth_pct": round(100.0 * (peak - ref) / ref, 2),
-            "slope_mb_per_min": None if slope is None else round(slope, 3)}
+    return {
+        "samples": len(series),
+        "first_mb": round(series[0][1], 1),
+        "at_warmup_mb": round(ref, 1),
+        "max_after_mb": round(peak, 1),
+        "last_mb": round(series[-1][1], 1),
+        "growth_pct": round(100.0 * (peak - ref) / ref, 2),
+        "slope_mb_per_min": None if slope is None else round(slope, 3),
+    }
 
 
 def final_maps(ckpt_dir: Path, n: int, signalled: float) -> dict[str, dict[str, Any]]:
@@ -131,10 +172,14 @@ def final_maps(ckpt_dir: Path, n: int, signalled: float) -> dict[str, dict[str, 
             out[str(i)] = {"finite": False, "error": str(err)}
             continue
         finite = bool(torch.isfinite(ck.theta).all()) and bool((ck.counters >= 0).all())
-        out[str(i)] = {"round": ck.round, "frames": ck.frames_mapped,
-                       "written_after_sigterm": ck.written_at >= signalled, "finite": finite,
-                       "theta_rms": round(math.sqrt(float(ck.theta.double().pow(2).mean())), 5),
-                       "counters_max": int(ck.counters.max())}
+        out[str(i)] = {
+            "round": ck.round,
+            "frames": ck.frames_mapped,
+            "written_after_sigterm": ck.written_at >= signalled,
+            "finite": finite,
+            "theta_rms": round(math.sqrt(float(ck.theta.double().pow(2).mean())), 5),
+            "counters_max": int(ck.counters.max()),
+        }
     return out
 
 
@@ -148,9 +193,15 @@ def write_series(folder: Path, samples: list[dict[str, Any]], n: int, warmup_s: 
             for a in sorted(s["rss"]):
                 w.writerow([s["t"], a, round(s["rss"][a] / MB, 2), round(s["cpu"][a], 2)])
     lines = {f"agent {a}": [s["rss"][a] / MB if a in s["rss"] else None for s in samples] for a in range(n)}
-    png = plot_consensus_distance([s["t"] for s in samples], lines, folder / "rss.png",
-                                  events=[(warmup_s, "warm-up end")], ylabel="resident memory (MB)",
-                                  title="bench_soak: RSS per agent", log_y="linear")
+    png = plot_consensus_distance(
+        [s["t"] for s in samples],
+        lines,
+        folder / "rss.png",
+        events=[(warmup_s, "warm-up end")],
+        ylabel="resident memory (MB)",
+        title="bench_soak: RSS per agent",
+        log_y="linear",
+    )
     return path, png
 
 
@@ -163,8 +214,13 @@ def run(cfg: SoakConfig) -> dict[str, Any]:
     dataset = prepare(team_cfg)
     n, warmup_s = cfg.agents, cfg.warmup * cfg.duration_s
     load_before = os.getloadavg()
-    out: dict[str, Any] = {"agents": n, "duration_s": cfg.duration_s, "warmup_s": warmup_s,
-                           "config": {**asdict(cfg), "out": str(folder)}, "team": settings.describe()}
+    out: dict[str, Any] = {
+        "agents": n,
+        "duration_s": cfg.duration_s,
+        "warmup_s": warmup_s,
+        "config": {**asdict(cfg), "out": str(folder)},
+        "team": settings.describe(),
+    }
     samples: list[dict[str, Any]] = []
     failure = None
     with ExitStack() as stack:  # the agents are stopped and the observer closed, whatever happens
@@ -183,8 +239,9 @@ def run(cfg: SoakConfig) -> dict[str, Any]:
         mon.pump(1.0)
         out["rounds"] = {str(i): mon.round(i) for i in range(n)}
         out["maps_applied"] = {str(i): mon.applied(i) for i in range(n)}
-        out["min_maps_applied_per_edge"] = min((mon.applied(i, j) for i in range(n) for j in range(n) if i != j),
-                                               default=0)
+        out["min_maps_applied_per_edge"] = min(
+            (mon.applied(i, j) for i in range(n) for j in range(n) if i != j), default=0
+        )
         out["rejected"] = {str(i): mon.status(i).get("rejected", 0) for i in range(n)}
         say("stopping the agents (SIGTERM: final checkpoints)")
         signalled = time.time()
@@ -194,49 +251,41 @@ def run(cfg: SoakConfig) -> dict[str, Any]:
     maps = final_maps(team_cfg.checkpoint_dir(), n, signalled)
     csv_path, png = write_series(folder, samples, n, warmup_s) if samples else (None, None)
     last = samples[-1] if samples else {"cpu": {}, "t": 0}
-    out.update({
-        "rss_mb": rss,
-        "max_growth_pct": max(growth, default=None),
-        "growth_under_10pct": bool(growth) and len(growth) == n and max(growth) < cfg.growth_limit_pct,
-        "growth_limit_pct": cfg.growth_limit_pct,  # the limit "growth_under_10pct" checks (--growth-limit)
-        "all_alive": failure is None and alive == set(range(n)),
-        "exit_codes": {str(a): c for a, c in codes.items()},
-        "all_exit_zero": len(codes) == n and all(c == 0 for c in codes.values()),
-        "all_maps_finite": all(m["finite"] for m in maps.values()),
-        "final_checkpoints": maps,
-        "cpu_share": {str(a): round(c / last["t"], 3) for a, c in sorted(last["cpu"].items())} if last["t"] else {},
-        "soaked_s": last["t"],
-        "failure": failure,
-        "load_before": [round(x, 2) for x in load_before], "load_after": [round(x, 2) for x in os.getloadavg()],
-        "rss_csv": str(csv_path) if csv_path else None, "rss_png": str(png) if png else None,
-        "run_folder": str(folder), "wall_s": round(time.monotonic() - began, 1),
-    })
+    out.update(
+        {
+            "rss_mb": rss,
+            "max_growth_pct": max(growth, default=None),
+            "growth_under_10pct": bool(growth) and len(growth) == n and max(growth) < cfg.growth_limit_pct,
+            "growth_limit_pct": cfg.growth_limit_pct,  # the limit "growth_under_10pct" checks (--growth-limit)
+            "all_alive": failure is None and alive == set(range(n)),
+            "exit_codes": {str(a): c for a, c in codes.items()},
+            "all_exit_zero": len(codes) == n and all(c == 0 for c in codes.values()),
+            "all_maps_finite": all(m["finite"] for m in maps.values()),
+            "final_checkpoints": maps,
+            "cpu_share": {str(a): round(c / last["t"], 3) for a, c in sorted(last["cpu"].items())} if last["t"] else {},
+            "soaked_s": last["t"],
+            "failure": failure,
+            "load_before": [round(x, 2) for x in load_before],
+            "load_after": [round(x, 2) for x in os.getloadavg()],
+            "rss_csv": str(csv_path) if csv_path else None,
+            "rss_png": str(png) if png else None,
+            "run_folder": str(folder),
+            "wall_s": round(time.monotonic() - began, 1),
+        }
+    )
     return out
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    d = SoakConfig()
-    ap.add_argument("--agents", type=int, default=d.agents)
-    ap.add_argument("--duration", type=float, default=d.duration_s, help="soak seconds (once every agent is up)")
-    ap.add_argument("--warmup", type=float, default=d.warmup, help="fraction of the duration before the reference")
-    ap.add_argument("--sample-period", type=float, default=d.sample_period_s)
-    ap.add_argument("--round-period", type=float, default=d.round_period_s)
-    ap.add_argument("--success-rate", type=float, default=d.success_rate)
-    ap.add_argument("--growth-limit", type=float, default=d.growth_limit_pct, help="percent")
-    ap.add_argument("--out", type=Path, default=None, help="run folder (default: a temporary one, kept)")
-    args = ap.parse_args()
-    if args.agents < 2 or not 0 <= args.warmup < 1 or args.duration <= 0:
-        ap.error("--agents must be >= 2, --warmup in [0, 1), --duration > 0")
+@OPTIONS.command
+def main(cfg: SoakConfig) -> None:
+    """Soak: N udon-agent processes of one team for a long run (module doc)."""
     torch.set_num_threads(1)  # the agents have the cores
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # through the ExitStack: the agents are stopped
-    res = run(SoakConfig(agents=args.agents, duration_s=args.duration, warmup=args.warmup,
-                         sample_period_s=args.sample_period, round_period_s=args.round_period,
-                         success_rate=args.success_rate, growth_limit_pct=args.growth_limit, out=args.out))
+    res = run(cfg)
     print(json.dumps({"command": " ".join(["python", *sys.argv]), **res}, indent=2))
-    ok = res["growth_under_10pct"] and res["all_alive"] and res["all_exit_zero"] and res["all_maps_finite"]
-    sys.exit(0 if ok else 1)
+    if res["failure"] is not None:
+        raise SystemExit(f"bench_soak: the soak stopped early: {res['failure']}")
 
 
 if __name__ == "__main__":
-    main()
+    typer.run(user_errors(main))

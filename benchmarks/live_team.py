@@ -60,12 +60,19 @@ class TeamSettings:
 
     def describe(self) -> dict[str, Any]:
         """The settings as the JSON reports them."""
-        return {"agents": self.n_agents, "success_rate": self.success, "scene": f"synthetic room, {self.n_frames} "
-                f"frames of {self.width} x {self.height} ({self.n_frames // self.n_agents} per agent)",
-                "grid_entries_per_level": 2 ** self.log2_table_size, "rays_per_step": self.rays_per_step,
-                "primal_steps": self.primal_steps, "round_period_s": self.round_period_s,
-                "checkpoint_every_rounds": self.checkpoint_every, "torch_threads_per_agent": self.threads,
-                "silent_edges": self.silent_edges}
+        return {
+            "agents": self.n_agents,
+            "success_rate": self.success,
+            "scene": f"synthetic room, {self.n_frames} "
+            f"frames of {self.width} x {self.height} ({self.n_frames // self.n_agents} per agent)",
+            "grid_entries_per_level": 2**self.log2_table_size,
+            "rays_per_step": self.rays_per_step,
+            "primal_steps": self.primal_steps,
+            "round_period_s": self.round_period_s,
+            "checkpoint_every_rounds": self.checkpoint_every,
+            "torch_threads_per_agent": self.threads,
+            "silent_edges": self.silent_edges,
+        }
 
 
 def team_sections(s: TeamSettings, team: str) -> dict:
@@ -75,11 +82,17 @@ def team_sections(s: TeamSettings, team: str) -> dict:
         "map": {"mapper": {"rays_per_step": s.rays_per_step}, "grid": {"log2_table_size": s.log2_table_size}},
         "consensus": {"primal_steps": s.primal_steps, "silent_edges": s.silent_edges},
         "checkpoint": {"dir": "checkpoints", "every_rounds": s.checkpoint_every},
-        "daemon": {"threads": s.threads, "round_period_s": s.round_period_s, "status_period_s": s.status_period_s,
-                   "log_period_s": 10.0, "snapshot_every_rounds": s.snapshot_every_rounds},
+        "daemon": {
+            "threads": s.threads,
+            "round_period_s": s.round_period_s,
+            "status_period_s": s.status_period_s,
+            "log_period_s": 10.0,
+            "snapshot_every_rounds": s.snapshot_every_rounds,
+        },
         "links": {"default": {"success": s.success}},
-        "datasets": {demo.DATASET: {"kind": "synthetic-room", "n_frames": s.n_frames, "width": s.width,
-                                    "height": s.height}},
+        "datasets": {
+            demo.DATASET: {"kind": "synthetic-room", "n_frames": s.n_frames, "width": s.width, "height": s.height}
+        },
     }
 
 
@@ -105,8 +118,14 @@ class Team(processes.Team):
 
     def __init__(self, team: TeamConfig, threads: int):
         config = Path(team.file).resolve()
-        super().__init__(config, team.team.n_agents, config.parent / "logs", threads, dataset=demo.DATASET,
-                         extra_args=("--log-json",))
+        super().__init__(
+            config,
+            team.team.n_agents,
+            config.parent / "logs",
+            threads,
+            dataset=demo.DATASET,
+            extra_args=("--log-json",),
+        )
 
     def events(self, agent_id: int, name: str) -> list[dict]:
         """The JSON events ``name`` of agent ``agent_id``'s log so far (every run of it: the log is appended)."""
@@ -168,10 +187,17 @@ class Monitor:
     def loss(self, agent: int, after_round: int, last_round: int) -> dict[str, Any]:
         """Mean reconstruction loss of ``agent`` over its rounds in (after_round, last_round] that a status
         message reported (one per status period: about one per round here)."""
-        rows = [v["reconstruction"] for r, v in self.live.book.history.get(agent, {}).items()
-                if after_round < r <= last_round and "reconstruction" in v]
-        return {"mean": statistics.fmean(rows) if rows else None, "rounds": len(rows),
-                "from_round": after_round + 1, "to_round": last_round}
+        rows = [
+            v["reconstruction"]
+            for r, v in self.live.book.history.get(agent, {}).items()
+            if after_round < r <= last_round and "reconstruction" in v
+        ]
+        return {
+            "mean": statistics.fmean(rows) if rows else None,
+            "rounds": len(rows),
+            "from_round": after_round + 1,
+            "to_round": last_round,
+        }
 
     def forget(self, agent: int) -> None:
         """Drop ``agent``'s newest status (it restarts: wait for the new process's)."""
@@ -197,8 +223,11 @@ def pairwise_rms(thetas: dict[int, torch.Tensor]) -> dict[tuple[int, int], float
     """RMS(Theta_i - Theta_j) = sqrt(mean over every [P, F] table entry of the squared difference), for each pair
     i < j of ``thetas`` (Simulator.consensus_distance's terms, here between live agents' snapshots)."""
     ids = sorted(thetas)
-    return {(i, j): math.sqrt(float(((thetas[i].double() - thetas[j].double()) ** 2).mean()))
-            for n, i in enumerate(ids) for j in ids[n + 1:]}
+    return {
+        (i, j): math.sqrt(float(((thetas[i].double() - thetas[j].double()) ** 2).mean()))
+        for n, i in enumerate(ids)
+        for j in ids[n + 1 :]
+    }
 
 
 def consensus_distance(pairs: dict[tuple[int, int], float]) -> float | None:
@@ -247,11 +276,15 @@ class Timeline:
         live = self.monitor.alive()
         thetas = self.monitor.thetas(live, timeout=2.0) if live else {}
         pairs = pairwise_rms(thetas)
-        row = {"t": self.now(), "distance": consensus_distance(pairs), "live": sorted(thetas),
-               "event": ", ".join(self._pending) or None,
-               "rounds": {str(a): self.monitor.round(a) for a in sorted(thetas)},
-               "pairs": {f"{i}-{j}": round(d, 6) for (i, j), d in pairs.items()},
-               "to_others": {str(a): round(d, 6) for a, d in distance_to_others(pairs).items()}}
+        row = {
+            "t": self.now(),
+            "distance": consensus_distance(pairs),
+            "live": sorted(thetas),
+            "event": ", ".join(self._pending) or None,
+            "rounds": {str(a): self.monitor.round(a) for a in sorted(thetas)},
+            "pairs": {f"{i}-{j}": round(d, 6) for (i, j), d in pairs.items()},
+            "to_others": {str(a): round(d, 6) for a, d in distance_to_others(pairs).items()},
+        }
         self._pending = []
         self.samples.append(row)
         return row
@@ -301,5 +334,10 @@ def first_after(tl: Timeline, t0: float, done: Callable[[dict[str, Any]], bool])
 
 def tool_env() -> dict[str, str]:
     """The environment of udon-link: this repository on PYTHONPATH, wide lines (its edge list is parsed)."""
-    return {**os.environ, "COLUMNS": "200", "PYTHONPATH": os.pathsep.join(
-        filter(None, (str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH"))))}
+    return {
+        **os.environ,
+        "COLUMNS": "200",
+        "PYTHONPATH": os.pathsep.join(
+            filter(None, (str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH")))
+        ),
+    }

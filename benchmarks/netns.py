@@ -24,17 +24,17 @@ the namespaces of testbeds whose process is gone (killed with SIGKILL).
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import os
 import re
 import shutil
 import signal
 import subprocess
-import sys
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
+
+import typer
 
 SUBNET = "10.77.0"
 OBSERVER = 250  # the observer's host number in SUBNET
@@ -150,8 +150,25 @@ class Testbed:
                 if rate is None:
                     subprocess.run(["tc", "-n", ns, "qdisc", "del", "dev", dev, "root"], capture_output=True)
                 else:
-                    _run(["tc", "-n", ns, "qdisc", "replace", "dev", dev, "root", "tbf", "rate", rate, "burst",
-                          TBF_BURST, "latency", TBF_LATENCY])
+                    _run(
+                        [
+                            "tc",
+                            "-n",
+                            ns,
+                            "qdisc",
+                            "replace",
+                            "dev",
+                            dev,
+                            "root",
+                            "tbf",
+                            "rate",
+                            rate,
+                            "burst",
+                            TBF_BURST,
+                            "latency",
+                            TBF_LATENCY,
+                        ]
+                    )
             self.caps[i] = rate
 
     def qdisc(self, i: int) -> str:
@@ -186,6 +203,7 @@ def _run(argv: list[str]) -> str:
 def cleaning_up_on_signals() -> Iterator[None]:
     """Within the block SIGTERM and SIGHUP raise SystemExit (SIGINT raises KeyboardInterrupt anyway), so ``with``
     blocks inside it (a Testbed, the processes) unwind and clean up. Main thread only."""
+
     def leave(signum: int, _frame) -> None:
         raise SystemExit(128 + signum)
 
@@ -204,18 +222,22 @@ def stale_namespaces() -> list[str]:
     return [n for n in names if (m := _PREFIX.match(n)) and not Path(f"/proc/{m.group(1)}").exists()]
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--clean", action="store_true", help="delete the namespaces of testbeds whose process is gone")
-    ap.add_argument("--hold", type=int, metavar="ROBOTS",
-                    help="make a testbed, print its prefix, wait for a signal (tests of the clean-up use it)")
-    args = ap.parse_args()
-    if args.clean:
+def main(
+    clean: bool = typer.Option(False, "--clean", help="delete the namespaces of testbeds whose process is gone"),
+    hold: int | None = typer.Option(
+        None,
+        "--hold",
+        metavar="ROBOTS",
+        help="make a testbed, print its prefix, wait for a signal (tests of the clean-up use it)",
+    ),
+) -> None:
+    """Network-namespace testbeds: delete stale ones, or hold one (module doc)."""
+    if clean:
         for ns in stale_namespaces():
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
             print(f"deleted {ns}")
-    elif args.hold:
-        with cleaning_up_on_signals(), Testbed(args.hold) as net:
+    elif hold:
+        with cleaning_up_on_signals(), Testbed(hold) as net:
             net.cap("2mbit")
             print(f"ready {net.prefix}", flush=True)
             while True:
@@ -223,4 +245,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    typer.run(main)

@@ -31,13 +31,27 @@ from udon_mesh.errors import CheckpointError
 
 PORT = 7447  # every robot listens on its own address, same port
 STOP_KINDS = ("duration", "SIGINT", "SIGTERM")  # agent 0, agent 1, the others
-EDGE_FIELDS = ("maps_delivered", "maps_superseded", "newest_map_age_s", "delivery_s", "wire_s_mean",
-               "rate_bytes_per_s", "queued_bytes", "window_bytes", "rtt_s", "offered", "bytes_offered", "bytes_sent",
-               "retransmitted_bytes", "timeouts")
+EDGE_FIELDS = (
+    "maps_delivered",
+    "maps_superseded",
+    "newest_map_age_s",
+    "delivery_s",
+    "wire_s_mean",
+    "rate_bytes_per_s",
+    "queued_bytes",
+    "window_bytes",
+    "rtt_s",
+    "offered",
+    "bytes_offered",
+    "bytes_sent",
+    "retransmitted_bytes",
+    "timeouts",
+)
 
 
-def write_netns_team(folder: Path, settings: TeamSettings, net: Testbed, quantize: str,
-                     map_budget: str | None = None) -> TeamConfig:
+def write_netns_team(
+    folder: Path, settings: TeamSettings, net: Testbed, quantize: str, map_budget: str | None = None
+) -> TeamConfig:
     """agents.toml and team.key for the testbed's robots (a run-unique team name) with ``[codec] quantize`` and
     ``[transport] map_budget`` (None: unset)."""
     sections = team_sections(settings, demo.run_name().replace("demo", "netns", 1))
@@ -54,8 +68,14 @@ class NetnsTeam(processes.Team):
 
     def __init__(self, team: TeamConfig, net: Testbed, threads: int, duration_s: float):
         config = Path(team.file).resolve()
-        super().__init__(config, team.team.n_agents, config.parent / "logs", threads, dataset=demo.DATASET,
-                         extra_args=("--log-json",))
+        super().__init__(
+            config,
+            team.team.n_agents,
+            config.parent / "logs",
+            threads,
+            dataset=demo.DATASET,
+            extra_args=("--log-json",),
+        )
         self.net, self.duration_s = net, duration_s
         self.started: dict[int, float] = {}
 
@@ -88,11 +108,18 @@ class StatusReader:
 
     def __init__(self, team: TeamConfig, net: Testbed, log: Path):
         script = Path(__file__).resolve().with_name("bench_netns.py")
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, (str(script.parents[1]),
-                                                                         os.environ.get("PYTHONPATH"))))}
+        env = {
+            **os.environ,
+            "PYTHONPATH": os.pathsep.join(filter(None, (str(script.parents[1]), os.environ.get("PYTHONPATH")))),
+        }
         self._log = open(log, "ab")
-        self.proc = subprocess.Popen(net.command(None, [sys.executable, str(script), "--monitor", str(team.file)]),
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._log, env=env)
+        self.proc = subprocess.Popen(
+            net.command(None, [sys.executable, str(script), "--monitor", str(team.file)]),
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=self._log,
+            env=env,
+        )
         self.rows: list[dict[str, Any]] = []  # {"t", "agent", "round", "peers", "maps_applied", "edges": {dst: {}}}
         self.latest: dict[int, dict[str, Any]] = {}
         self._lock = threading.Lock()
@@ -127,9 +154,15 @@ class StatusReader:
 
 def status_row(agent: int, body: dict[str, Any]) -> dict[str, Any]:
     """What the benchmark keeps of a status body (the monitor prints it)."""
-    return {"t": round(time.time(), 3), "agent": agent, "round": body.get("round"), "peers": body.get("peers"),
-            "maps_applied": body.get("maps_applied", {}), "bytes_out": body.get("bytes_out"),
-            "edges": {str(e["dst"]): {k: e.get(k) for k in EDGE_FIELDS} for e in body.get("edges_out", [])}}
+    return {
+        "t": round(time.time(), 3),
+        "agent": agent,
+        "round": body.get("round"),
+        "peers": body.get("peers"),
+        "maps_applied": body.get("maps_applied", {}),
+        "bytes_out": body.get("bytes_out"),
+        "edges": {str(e["dst"]): {k: e.get(k) for k in EDGE_FIELDS} for e in body.get("edges_out", [])},
+    }
 
 
 def stop_team(team: NetnsTeam, ckpt_dir: Path, wait_s: float) -> list[dict[str, Any]]:
@@ -158,8 +191,9 @@ def stop_team(team: NetnsTeam, ckpt_dir: Path, wait_s: float) -> list[dict[str, 
     return [stop_record(team, i, procs[i].poll(), requested.get(i), exited[i], ckpt_dir) for i in sorted(procs)]
 
 
-def stop_record(team: NetnsTeam, agent: int, code: int | None, requested: float | None, exited: float,
-                ckpt_dir: Path) -> dict[str, Any]:
+def stop_record(
+    team: NetnsTeam, agent: int, code: int | None, requested: float | None, exited: float, ckpt_dir: Path
+) -> dict[str, Any]:
     stops = team.events(agent, "stop")
     start = team.events(agent, "start")
     stop = stops[-1] if stops else {}
@@ -170,13 +204,23 @@ def stop_record(team: NetnsTeam, agent: int, code: int | None, requested: float 
         ckpt = {"round": final.round, "written_at": final.written_at}
     except (FileNotFoundError, CheckpointError) as err:
         ckpt = {"error": str(err)}
-    clean = (code == 0 and bool(stop) and ckpt.get("round") == stop.get("round")
-             and "Traceback" not in team.log_text(agent))
+    clean = (
+        code == 0 and bool(stop) and ckpt.get("round") == stop.get("round") and "Traceback" not in team.log_text(agent)
+    )
+
     def after(t: float | None) -> float | None:
         return None if requested is None or t is None else round(t - requested, 2)
 
-    return {"agent": agent, "how": stop_kind(agent), "exit_code": code, "reason": stop.get("reason"),
-            "stop_s": after(exited), "checkpoint_written_s": after(ckpt.get("written_at")),
-            "stop_logged_s": after(stop.get("time")),
-            "stop_round": stop.get("round"), "checkpoint": ckpt, "zenoh_closed": stop.get("zenoh_closed"),
-            "clean_with_final_checkpoint": clean}
+    return {
+        "agent": agent,
+        "how": stop_kind(agent),
+        "exit_code": code,
+        "reason": stop.get("reason"),
+        "stop_s": after(exited),
+        "checkpoint_written_s": after(ckpt.get("written_at")),
+        "stop_logged_s": after(stop.get("time")),
+        "stop_round": stop.get("round"),
+        "checkpoint": ckpt,
+        "zenoh_closed": stop.get("zenoh_closed"),
+        "clean_with_final_checkpoint": clean,
+    }
