@@ -258,12 +258,31 @@ def plot(tl: Timeline, threshold: float | None, reference: Callable[[dict], floa
     )
 
 
+def outcomes(res: dict[str, Any]) -> dict[str, bool | None]:
+    """What a reader checks first, gathered from the phases (None: the phase did not get that far). The run exits
+    0 whatever they say: they are measures to read, not a verdict (reconvergence after heal is only reported)."""
+    kill, part = res.get("kill", {}), res.get("partition", {})
+    which = "_vs_control" if "control" in res else ""  # without a control: the pre-crash threshold
+    return {
+        "all_alive": res.get("all_alive"),
+        "all_exit_zero": res.get("all_exit_zero"),
+        "recovered_after_kill": kill.get("recovered" + which),
+        "resumed_from_last_checkpoint": kill.get("resumed_from_last_checkpoint"),
+        "others_kept_mapping_while_dead": kill.get("others_kept_mapping"),
+        "agrees_or_shrinks_after_heal": part.get("agrees_after_heal", part.get("shrinks_after_heal")),
+        "all_kept_mapping_while_cut": part.get("all_kept_mapping"),
+        "no_map_degraded_while_cut": part.get("no_map_degraded_while_cut"),
+        "exchange_with_cut_agent_stopped": part.get("exchange_with_cut_agent_stopped"),
+    }
+
+
 @OPTIONS.command
 def main(cfg: RecoveryConfig) -> None:
     """How a live team survives a late join, a partition and its heal, a kill -9 and the restart (module doc)."""
     torch.set_num_threads(1)  # the agents have the cores
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # through the ExitStack: the agents are stopped
     res = run(cfg)
+    res["outcomes"] = outcomes(res)
     print(json.dumps({"command": " ".join(["python", *sys.argv]), **res}, indent=2))
     if "error" in res:  # a phase could not go on: the measures of the phases after it are missing
         raise SystemExit(f"bench_recovery: the run stopped early: {res['error']}")
