@@ -172,7 +172,7 @@ def test_compressed_colour_on_an_image_transport_key(key):
     stream = LiveStream(cfg, NS)
     f = frame(0)
     msgs = [m for m in encode_frame(f, int(T0 * 1e9), cfg, NS) if m[0] != stream.keys["colour"]]
-    png = rm.compressed_message(ros_cdr.CDR_TYPES, np.round(f.rgb * 255).astype(np.uint8), "png", int(T0 * 1e9), "c")
+    png = rm.compressed_message(ros_cdr.cdr_types(), np.round(f.rgb * 255).astype(np.uint8), "png", int(T0 * 1e9), "c")
     feed(stream, msgs + [(stream.keys["colour"], ros_cdr.encode(png))], T0)
     got = newest(stream.take(T0 + 0.1))
     assert got is not None

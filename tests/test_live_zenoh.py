@@ -109,7 +109,7 @@ def test_a_static_transform_published_before_the_agent_subscribed_still_reaches_
     mount[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]  # camera_link -> optical axes (REP 103 -> OpenCV)
     keys = cfg.keys("robot0")
     moving = LiveConfig(camera_frame="camera_link")  # the same keys; tf gives map -> camera_link
-    static = ros_cdr.encode(rm.tf_message(ros_cdr.CDR_TYPES, [("camera_link", "optical", mount)], 0))
+    static = ros_cdr.encode(rm.tf_message(ros_cdr.cdr_types(), [("camera_link", "optical", mount)], 0))
     with StreamPublisher(
         TransportConfig(team="feed", listen=(endpoint(port),)),
         [k for r, k in keys.items() if r != "tf_static"],

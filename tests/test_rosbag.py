@@ -23,8 +23,7 @@ from udon_mesh.config import GridConfig, MapConfig, MapperConfig
 from udon_mesh.data import ros_messages as rm
 from udon_mesh.data.images import DataWarning
 from udon_mesh.data.registry import detect_kind, open_dataset
-from udon_mesh.data.ros_cdr import CDR_TYPES as T
-from udon_mesh.data.ros_cdr import decode, encode
+from udon_mesh.data.ros_cdr import cdr_types, decode, encode
 from udon_mesh.data.rosbag import RosbagConfig, RosbagDataset
 from udon_mesh.data.rosbag_writer import BagSink, BagWriteConfig, write_bag
 from udon_mesh.data.synthetic import SyntheticRoom
@@ -348,6 +347,7 @@ def test_bag_keys_belong_to_rosbag_entries(tmp_path):
 def test_cdr_round_trips_the_live_messages():
     rgb = np.random.default_rng(1).integers(0, 256, (4, 6, 3), dtype=np.uint8)
     pose = _pose([0.2, -0.1, 0.4], [1.0, 2.0, 3.0])
+    T = cdr_types()
     image = rm.image_message(T, rgb, "rgb8", 5 * 10**9 + 7, "cam")
     back = decode(encode(image), rm.IMAGE)
     assert rm.stamp_ns(back.header) == 5 * 10**9 + 7 and np.array_equal(rm.colour_array(back), rgb)

@@ -20,12 +20,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import trimesh
 from PIL import Image
 
+from udon_common.lazy import lazy
 from udon_mesh.data.bounds import bounds_from_depth, sample_indices
 from udon_mesh.data.frame import Frame, Intrinsics, RGBDDataset, SceneBounds, rigid
 from udon_mesh.errors import ConfigError, DataError
+
+trimesh = lazy("trimesh")  # only for a ground-truth mesh
 
 MIN_MEDIAN_DEPTH = 0.05  # metres; a smaller median depth means the depth scale is wrong
 MAX_MEDIAN_DEPTH = 50.0  # metres; a larger median depth means the depth scale is wrong

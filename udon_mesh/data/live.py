@@ -123,7 +123,7 @@ def encode_frame(
 ) -> list[tuple[str, bytes]]:
     """The (key, CDR bytes) a robot publishes for ``frame`` at ``stamp_ns``: pose or tf, camera info, depth, colour
     (rgb8; depth 16UC1 millimetres or 32FC1 metres)."""
-    keys, t = cfg.keys(namespace), ros_cdr.CDR_TYPES
+    keys, t = cfg.keys(namespace), ros_cdr.cdr_types()
     k = frame.intrinsics
     if depth_encoding not in ("16UC1", "32FC1"):
         raise ValueError(f"depth encoding {depth_encoding!r}: use 16UC1 (millimetres) or 32FC1 (metres)")

@@ -16,7 +16,10 @@ from typing import Any
 
 import numpy as np
 from PIL import Image
-from scipy.spatial.transform import Rotation
+
+from udon_common.lazy import lazy
+
+transform = lazy("scipy.spatial.transform")  # Rotation, for a pose or transform message
 
 COLOUR_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8")
 DEPTH_ENCODINGS = {"16UC1": 1000.0, "mono16": 1000.0, "32FC1": 1.0}  # encoding -> raw units per metre (REP 118)
@@ -125,7 +128,7 @@ def pose_matrix(position: Any, orientation: Any) -> np.ndarray:
     norm = float(np.linalg.norm(q))
     if np.isfinite(q).all() and np.isfinite(t).all() and norm > 1e-9:
         out = np.eye(4)
-        out[:3, :3] = Rotation.from_quat(q / norm).as_matrix()
+        out[:3, :3] = transform.Rotation.from_quat(q / norm).as_matrix()
         out[:3, 3] = t
     return out
 
@@ -199,7 +202,7 @@ def camera_info_message(
 def _vector_quaternion(types: Any, matrix: np.ndarray, point: bool) -> tuple[Any, Any]:
     t = types.types
     x, y, z = (float(v) for v in matrix[:3, 3])
-    qx, qy, qz, qw = (float(v) for v in Rotation.from_matrix(matrix[:3, :3]).as_quat())
+    qx, qy, qz, qw = (float(v) for v in transform.Rotation.from_matrix(matrix[:3, :3]).as_quat())
     vec = t["geometry_msgs/msg/Point" if point else "geometry_msgs/msg/Vector3"](x=x, y=y, z=z)
     return vec, t["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw)
 

@@ -19,15 +19,15 @@ reads its two images back by their record times.
 
 from __future__ import annotations
 
+import functools
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from rosbags.highlevel import AnyReader, AnyReaderError
-from rosbags.typesys import Stores, get_typestore
 
+from udon_common.lazy import lazy
 from udon_mesh.data import ros_messages as rm
 from udon_mesh.data.frame import Intrinsics
 from udon_mesh.data.images import DataWarning, FrameSource, ImageOptions, PosedImageDataset
@@ -35,10 +35,12 @@ from udon_mesh.data.tf_tree import TfTree, frame_name
 from udon_mesh.data.tum import TUM_TIME_TOLERANCE, nearest_index
 from udon_mesh.errors import DataError
 
+highlevel = lazy("rosbags.highlevel")  # AnyReader, once a bag is opened
+typesys = lazy("rosbags.typesys")
+
 BAG_SUFFIXES = (".bag", ".db3", ".mcap")  # ROS 1 bag; ROS 2 sqlite3 and MCAP storage files
 TF_TOPIC, TF_STATIC_TOPIC = "/tf", "/tf_static"
 IMAGE_TYPES = (rm.IMAGE, rm.COMPRESSED)
-ROS2_TYPES = get_typestore(Stores.LATEST)  # message definitions for ROS 2 bags that do not store their own
 
 
 @dataclass(frozen=True)
@@ -170,13 +172,13 @@ class RosbagDataset(PosedImageDataset):
     # --- PosedImageDataset: images are messages, not files ---------------------------------------------------
     def _message(self, ref: BagImage) -> Any:
         try:
-            with AnyReader([self.path], default_typestore=ROS2_TYPES) as reader:
+            with highlevel.AnyReader([self.path], default_typestore=_ros2_types()) as reader:
                 conns = [c for c in reader.connections if c.topic == ref.topic]
                 for conn, _t, raw in reader.messages(connections=conns, start=ref.log_time, stop=ref.log_time + 1):
                     msg = reader.deserialize(raw, conn.msgtype)
                     if rm.stamp_ns(msg.header) == ref.stamp:
                         return msg
-        except (AnyReaderError, OSError, ValueError, KeyError) as err:
+        except (highlevel.AnyReaderError, OSError, ValueError, KeyError) as err:
             raise DataError(f"cannot read {ref} from bag {self.path} ({err})") from None
         raise DataError(f"bag {self.path} no longer holds the {ref}; was the bag rewritten after it was opened?")
 
@@ -195,6 +197,12 @@ class RosbagDataset(PosedImageDataset):
     def _image_size(self, ref: BagImage) -> tuple[int, int]:
         depth = self._read_depth_raw(ref)
         return depth.shape[1], depth.shape[0]
+
+
+@functools.cache
+def _ros2_types() -> Any:
+    """Message definitions for ROS 2 bags that do not store their own (rosbags' newest distribution)."""
+    return typesys.get_typestore(typesys.Stores.LATEST)
 
 
 def _span(t: np.ndarray) -> str:
@@ -217,7 +225,7 @@ def _depth_scale(encodings: set[str], topic: str, path: Path) -> float:
 def _scan(path: Path, cfg: RosbagConfig, need_camera_info: bool) -> _Stamps:
     """One pass over the bag: check the topics and their types, gather stamps, camera info and poses."""
     try:
-        with AnyReader([path], default_typestore=ROS2_TYPES) as reader:
+        with highlevel.AnyReader([path], default_typestore=_ros2_types()) as reader:
             types = {c.topic: c.msgtype for c in reader.connections}
             wanted = _check_topics(path, types, cfg, need_camera_info)
             found = _Stamps([], [], set(), None, [], [], TfTree())
@@ -227,7 +235,7 @@ def _scan(path: Path, cfg: RosbagConfig, need_camera_info: bool) -> _Stamps:
                     _take(found, cfg, conn.topic, log_time, reader.deserialize(raw, conn.msgtype))
                 except DataError as err:
                     raise DataError(f"bag {path}: {err}") from None
-    except AnyReaderError as err:
+    except highlevel.AnyReaderError as err:
         raise DataError(
             f"cannot read bag {path} ({err}); is it a ROS 1 .bag, a ROS 2 .db3 / .mcap or a ROS 2 bag folder?"
         ) from None

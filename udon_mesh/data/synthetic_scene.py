@@ -15,9 +15,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import trimesh
 
+from udon_common.lazy import lazy
 from udon_mesh.data.frame import Intrinsics
+
+trimesh = lazy("trimesh")  # only for the ground-truth mesh: rendering a frame needs none
 
 CYLINDER_SEGMENTS = 64  # sides of the prism that stands for a cylinder, in the ray caster and the mesh
 LIGHT = np.array([0.3, 0.5, 1.0]) / np.linalg.norm([0.3, 0.5, 1.0])  # fixed light direction of the lambert term

@@ -20,11 +20,13 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
+from udon_common.lazy import lazy
 from udon_mesh.data.frame import Intrinsics
 from udon_mesh.data.images import DataWarning, FrameSource, ImageOptions, PosedImageDataset, require_folder
 from udon_mesh.errors import DataError
+
+transform = lazy("scipy.spatial.transform")  # Rotation, once the poses are read
 
 TUM_DEPTH_SCALE = 5000.0  # TUM RGB-D file formats page: depth images are scaled by a factor of 5000
 TUM_TIME_TOLERANCE = 0.08  # seconds; NICE-SLAM / Co-SLAM associate_frames max_dt
@@ -157,6 +159,6 @@ def _pose_matrix(row: np.ndarray) -> np.ndarray:
     norm = float(np.linalg.norm(q))
     if np.isfinite(row).all() and norm > 1e-6:
         c2w = np.eye(4)
-        c2w[:3, :3] = Rotation.from_quat(q / norm).as_matrix()  # scipy order: x, y, z, w (as TUM)
+        c2w[:3, :3] = transform.Rotation.from_quat(q / norm).as_matrix()  # scipy order: x, y, z, w (as TUM)
         c2w[:3, 3] = row[:3]
     return c2w
