@@ -162,3 +162,22 @@ def test_an_encrypted_team_answers_snapshot_queries_only_of_members(encrypt):
         outsider.close()
         for bus in (stranger, member, owner):
             bus.close()
+
+
+def test_an_agent_asking_every_table_does_not_count_its_own_answer_as_a_rejection():
+    port = free_port()
+    seal = TeamSeal(KEY)
+    cfg = TransportConfig(team=TEAM, listen=(endpoint(port),))
+    joined = TransportConfig(team=TEAM, connect=(endpoint(port),), listen=("tcp/127.0.0.1:0",))
+    me = ZenohBus(cfg, 0, seal=seal, policy_provider=lambda: b"table of 0", senders=frozenset({1})).open()
+    peer = ZenohBus(joined, 1, seal=seal, policy_provider=lambda: b"table of 1", receive=()).open()
+    try:
+        wait_until(lambda: 1 in me.peers(), 20, "agent 1's liveliness", me.wait)
+        assert me.query_policies(timeout=3.0) == {1: b"table of 1"}
+        me.ask_policy(None, timeout=3.0)
+        wait_until(lambda: any(it.kind == "policy" for it in me.poll()), 10, "agent 1's answer", me.wait)
+        time.sleep(0.5)  # our own answer comes in the same moment
+        assert me.gate_rejections().count() == 0, me.gate_rejections().as_dict()
+    finally:
+        peer.close()
+        me.close()

@@ -125,6 +125,7 @@ class ZenohBus:
         self._streams = dict(streams or {})  # foreign key expression -> sink of its payloads
         self._history = set(history)  # those of the streams that also take their publishers' cached samples
         self._policy_provider = policy_provider
+        self._own_policy_key = None if self.me is None else keys.policy(self.team, self.me)
         sizes = {**QUEUE_SIZES, **(queue_sizes or {})}
         queued = (*self._receive, "policy")  # and the replies to ask_policy()
         self._seal = seal
@@ -233,7 +234,7 @@ class ZenohBus:
         return on_sample
 
     def _on_policy_reply(self, reply: zenoh.Reply) -> None:
-        if reply.ok is not None:
+        if reply.ok is not None and not self._own_reply(reply.ok):
             self._admit(reply.ok, "policy")
 
     def _admit(self, sample: zenoh.Sample, kind: str) -> None:
@@ -447,13 +448,19 @@ class ZenohBus:
         try:
             for reply in self._open_session().get(selector, timeout=timeout, **self._query_payload(selector), **extra):
                 sample = reply.ok
-                key = None if sample is None else self._key_of(sample, kind)
+                if sample is None or self._own_reply(sample):
+                    continue
+                key = self._key_of(sample, kind)
                 payload = None if key is None else self._gate(sample, kind, key)
                 if payload is not None:
                     out.append((key.sender, payload))
         except zenoh.ZError as err:
             raise TransportError(f"query {selector} failed: {short_zenoh_error(err)}") from None
         return out
+
+    def _own_reply(self, sample: zenoh.Sample) -> bool:
+        """Our own policy queryable answering a query of every agent's table: not a message to us (not counted)."""
+        return str(sample.key_expr) == self._own_policy_key
 
     def _query_payload(self, selector: str) -> dict:
         """The payload of our queries: the sealed query mark (a sealed queryable answers nothing else)."""
