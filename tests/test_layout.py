@@ -67,3 +67,22 @@ def test_typer_apps_live_in_the_cli_package():
         if "typer" in {n.split(".")[0] for n in imported_modules(p)} and "udon_mesh/cli" not in str(p)
     ]
     assert not outside, outside
+
+
+def _is_main_guard(node: ast.stmt) -> bool:
+    return (
+        isinstance(node, ast.If)
+        and isinstance(node.test, ast.Compare)
+        and isinstance(node.test.left, ast.Name)
+        and node.test.left.id == "__name__"
+    )
+
+
+def test_a_main_guard_is_the_last_statement_of_its_module():
+    """``python -m module`` runs the guard as it reaches it: whatever the module defines below it does not exist
+    yet (udon_mesh.cli.collect's ``show`` did not, and ``python -m udon_mesh.cli.collect`` failed)."""
+    early = []
+    for path in sources(*PACKAGES, "benchmarks", "tools"):
+        body = ast.parse(path.read_text()).body
+        early += [f"{path.relative_to(REPO)}:{n.lineno}" for n in body[:-1] if _is_main_guard(n)]
+    assert not early, early

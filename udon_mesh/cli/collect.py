@@ -108,10 +108,6 @@ def entrypoint() -> None:
     app()
 
 
-if __name__ == "__main__":
-    entrypoint()
-
-
 def show(result: CollectResult) -> None:
     """One collection on the terminal: the metrics table, the notes, where the files went."""
     console = Console()
@@ -130,3 +126,7 @@ def show(result: CollectResult) -> None:
         f"meshes: {', '.join(str(p) for p in result.meshes.values())}\n"
         f"metrics: {result.metrics_path}" + (f"\nreport: {result.report_path}" if result.report_path else "")
     )
+
+
+if __name__ == "__main__":
+    entrypoint()

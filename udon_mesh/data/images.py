@@ -28,7 +28,6 @@ from udon_mesh.data.frame import Frame, Intrinsics, RGBDDataset, SceneBounds, ri
 from udon_mesh.errors import ConfigError, DataError
 
 trimesh = lazy("trimesh")  # only for a ground-truth mesh
-
 MIN_MEDIAN_DEPTH = 0.05  # metres; a smaller median depth means the depth scale is wrong
 MAX_MEDIAN_DEPTH = 50.0  # metres; a larger median depth means the depth scale is wrong
 N_SCALE_CHECK_FRAMES = 3  # frames read when a dataset opens to check the depth scale (first, middle, last)
@@ -407,10 +406,8 @@ class PosedImageDataset(RGBDDataset):
         return self._bounds
 
     def gt_mesh(self):  # -> trimesh.Trimesh | None
-        if self._mesh_path is None:
-            return None
         try:
-            return trimesh.load(self._mesh_path, force="mesh", process=False)
+            return None if self._mesh_path is None else trimesh.load(self._mesh_path, force="mesh", process=False)
         except Exception as err:  # trimesh raises many types for a bad file
             raise DataError(
                 f"cannot read ground-truth mesh {self._mesh_path} ({err}); {config_hint(self.name, 'mesh')}"
