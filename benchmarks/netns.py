@@ -201,13 +201,15 @@ def _run(argv: list[str]) -> str:
 
 @contextmanager
 def cleaning_up_on_signals() -> Iterator[None]:
-    """Within the block SIGTERM and SIGHUP raise SystemExit (SIGINT raises KeyboardInterrupt anyway), so ``with``
-    blocks inside it (a Testbed, the processes) unwind and clean up. Main thread only."""
+    """Within the block SIGTERM and SIGHUP raise SystemExit and SIGINT KeyboardInterrupt (also in a process started
+    with SIGINT ignored, as a shell's background job is), so ``with`` blocks inside it (a Testbed, the processes)
+    unwind and clean up. Main thread only."""
 
     def leave(signum: int, _frame) -> None:
         raise SystemExit(128 + signum)
 
     previous = {s: signal.signal(s, leave) for s in (signal.SIGTERM, signal.SIGHUP)}
+    previous[signal.SIGINT] = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         yield
     finally:

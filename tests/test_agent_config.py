@@ -294,3 +294,18 @@ def test_docs_agents_toml_is_generated_from_the_config_dataclasses():
     for _, cls, hidden in SECTIONS:
         missing = [f.name for f in dataclasses.fields(cls) if f.name not in hidden and f"| `{f.name}` |" not in doc]
         assert not missing, f"{cls.__name__} keys missing from docs/agents-toml.md: {missing}"
+
+
+def test_every_key_of_agents_toml_has_a_one_line_doc():
+    """Each field's doc is the comment at the end of its line (udon_common.conf.field_docs); a default the formatter
+    wrapped onto its own line loses it, and the reference would show an empty cell."""
+    from udon_common.conf import field_docs
+    from udon_mesh.agent.reference import SECTIONS
+
+    undocumented = [
+        f"{table} {f.name}"
+        for table, cls, hidden in SECTIONS
+        for f in dataclasses.fields(cls)
+        if f.name not in hidden and not field_docs(cls).get(f.name)
+    ]
+    assert not undocumented, undocumented

@@ -41,9 +41,7 @@ class LinkPolicy:
     rate_bytes_per_s: float | None = None  # bandwidth cap in bytes/s; None = unlimited
     latency_s: float = 0.0  # seconds between leaving the bucket and arriving
     up: bool = True  # False: the edge drops every message (partition / cut link)
-    budget_bytes: int | None = (
-        None  # bytes per map message on this edge; unset: [transport] map_budget, else the rate's
-    )
+    budget_bytes: int | None = None  # bytes per map message on this edge; unset: [transport] map_budget, or the rate's
 
     def __post_init__(self) -> None:
         if self.budget_bytes is not None and not self.budget_bytes > 0:

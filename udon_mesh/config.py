@@ -29,9 +29,7 @@ class DecoderConfig:
     hidden: int = 32  # hidden units of both decoders (Co-SLAM hidden_dim: 32)
     geo_features: int = 15  # geometry features passed to the colour decoder (Co-SLAM geo_feat_dim: 15)
     path: str | None = None  # decoder file (tools/pretrain_decoders.py); unset: the packaged assets/decoders.pt
-    backend: str = (
-        "auto"  # auto (fused compiled CPU kernel for frozen decoders), cpp (that kernel) or torch (any device; trains)
-    )
+    backend: str = "auto"  # auto (the fused CPU kernel for frozen decoders), cpp (that kernel) or torch (any; trains)
 
 
 @dataclass(frozen=True)
