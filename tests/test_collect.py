@@ -15,6 +15,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from procs.quick_team import N_AGENTS, train_checkpoints, write_team
@@ -27,6 +28,7 @@ from udon_mesh.collect.collector import Collector, TeamView
 from udon_mesh.collect.job import observer_transport
 from udon_mesh.collect.sources import AgentMap, LiveSource, StatusBook
 from udon_mesh.data.registry import open_dataset
+from udon_mesh.data.scene_box import SceneBox
 from udon_mesh.data.splits import FrameSubset
 from udon_mesh.demo import DATASET
 from udon_mesh.evaluation.evaluate import EvalConfig
@@ -151,8 +153,8 @@ class NoGroundTruth(FrameSubset):
         return None
 
 
-@pytest.mark.timeout(60)
-def test_dataset_without_ground_truth_skips_metrics_and_says_so(tmp_path):
+def trained_maps(tmp_path: Path):
+    """(team, dataset, N_AGENTS equal maps after 5 primal steps on the first frame)."""
     config = write_team(tmp_path / "run")
     team = load_team_config(config)
     ds = open_dataset(DATASET, config_path=config)
@@ -164,6 +166,12 @@ def test_dataset_without_ground_truth_skips_metrics_and_says_so(tmp_path):
         AgentMap(i, 5, 5, 1, mapper.theta.detach().clone(), mapper.counters.clone(), "test", time.time())
         for i in range(N_AGENTS)
     ]
+    return team, ds, maps
+
+
+@pytest.mark.timeout(60)
+def test_dataset_without_ground_truth_skips_metrics_and_says_so(tmp_path):
+    team, ds, maps = trained_maps(tmp_path)
     collector = Collector(
         TeamView.from_team_config(team),
         NoGroundTruth(ds, range(len(ds)), name="no-gt"),
@@ -176,6 +184,22 @@ def test_dataset_without_ground_truth_skips_metrics_and_says_so(tmp_path):
     report = (tmp_path / "out" / "report.md").read_text()
     assert "No metrics." in report and "metrics skipped" in report
     assert (tmp_path / "out" / "meshes" / "fused.ply").is_file()
+
+
+@pytest.mark.timeout(60)
+def test_a_live_team_without_a_recording_is_meshed_over_its_box_unscored(tmp_path):
+    team, ds, maps = trained_maps(tmp_path)
+    box = SceneBox("live:robot0", ds.bounds)
+    result = Collector(TeamView.from_team_config(team), box, tmp_path / "out", EvalConfig(mesh_voxel=0.1)).write(
+        maps, source="test"
+    )
+    assert result.metrics["dataset"] == "live:robot0" and result.metrics["has_ground_truth"] is False
+    assert result.rows == {} and result.trajectories == {}
+    assert any("mapped live streams" in n and "uncut and unscored" in n for n in result.notes)
+    fused = result.surfaces["fused"]
+    lo, hi = np.array(ds.bounds.lo), np.array(ds.bounds.hi)
+    assert len(fused.faces) > 0 and (fused.vertices >= lo - 0.1).all() and (fused.vertices <= hi + 0.1).all()
+    assert "mapped live streams" in (tmp_path / "out" / "report.md").read_text()
 
 
 @pytest.mark.timeout(30)

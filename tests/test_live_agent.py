@@ -7,13 +7,17 @@ pauses (the feed is killed) and starts again (a new feed process), and the agent
 
 from __future__ import annotations
 
+import json
 import signal
 
+import numpy as np
 import pytest
+import trimesh
 from procs.agent_harness import KEY, StatusWatcher, events, write_team
 from procs.harness import Children, child_env, endpoint, free_port, wait_until
 from typer.testing import CliRunner
 
+from udon_mesh.agent.config import load_team_config
 from udon_mesh.cli.agent import app as agent_app
 from udon_mesh.cli.collect import app as collect_app
 from udon_mesh.cli.feed import app as feed_app
@@ -127,12 +131,18 @@ def test_a_live_agent_maps_a_feed_through_a_pause_and_a_publisher_restart(tmp_pa
         stop = events(kids, 0, "stop")
         assert stop and stop[-1]["frames"] >= 2 and stop[-1]["frames_received"] >= paused_at + 5
         ckpt = str(tmp_path / "checkpoints")
-        res = CliRunner().invoke(
+        res = CliRunner().invoke(  # no recording of the scene: the map meshed over the [live] box, unscored
             collect_app,
-            ["--config", config, "--from-checkpoints", ckpt, "--out", str(tmp_path / "out")],
-            env={"UDON_TEAM_KEY": KEY},
+            ["--config", config, "--from-checkpoints", ckpt, "--out", str(tmp_path / "box"), "--no-report"],
+            env={"UDON_TEAM_KEY": KEY, "COLUMNS": "200"},
         )
-        assert res.exit_code == 2 and "agents mapped live streams (live:robot0); pass --dataset" in res.output
+        assert res.exit_code == 0 and "live:robot0: the agents mapped live streams" in res.output, res.output
+        box = json.loads((tmp_path / "box" / "metrics.json").read_text())
+        assert box["dataset"] == "live:robot0" and not box["has_ground_truth"] and box["mean"] is None
+        mesh = trimesh.load(tmp_path / "box" / "meshes" / "agent_0.ply")
+        box_bounds = load_team_config(config).live_bounds()
+        lo, hi = np.array(box_bounds.lo), np.array(box_bounds.hi)
+        assert len(mesh.faces) > 0 and (mesh.vertices >= lo - 0.05).all() and (mesh.vertices <= hi + 0.05).all()
         res = CliRunner().invoke(
             collect_app,
             [

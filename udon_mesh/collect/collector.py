@@ -10,7 +10,8 @@ Writes into ``out``::
 Every file is replaced atomically, so a refresh never leaves a half-written mesh or report behind. The fused map
 is the uncertainty-weighted fusion of every collected map (``consensus.fusion.fuse_maps``, the N-agent form of
 the Eq. (7) consensus target). Maps are scored over the whole team trajectory (``evaluation.evaluate.Scorer``);
-a dataset without a ground-truth mesh gets meshes and a report without metrics.
+a dataset without a ground-truth mesh gets meshes and a report without metrics, and a live team's scene box
+(``data.scene_box``: no frames) whole meshes over its bounds.
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ from udon_mesh.errors import ConfigError
 from udon_mesh.evaluation.evaluate import EvalConfig, Scorer
 from udon_mesh.evaluation.meshing import save_ply
 from udon_mesh.evaluation.plots import atomic_output
+from udon_mesh.evaluation.protocols import FAST_VOXEL, mesh_field
 from udon_mesh.evaluation.report import write_report
 from udon_mesh.evaluation.tables import mean_std
 from udon_mesh.exchange import initial_map as team_initial_map
@@ -159,7 +161,7 @@ class Collector:
         self.view, self.dataset, self.out, self.eval_cfg, self.report = view, dataset, Path(out), eval_cfg, report
         grid_dim = view.map.grid.n_levels * view.map.grid.n_features
         self.decoders = decoders if decoders is not None else load_decoders(view.map.decoder, grid_dim)
-        self.frames = view.team_frames(len(dataset))
+        self.frames = view.team_frames(len(dataset)) if len(dataset) else []  # a scene box has none
         self._scorer: Scorer | None = None
         self._field: NeuralField | None = None
 
@@ -171,7 +173,12 @@ class Collector:
 
     @property
     def has_ground_truth(self) -> bool:
-        return self.scorer.gt is not None
+        return not self.frameless and self.scorer.gt is not None
+
+    @property
+    def frameless(self) -> bool:
+        """The dataset is only a box (a live team's, data.scene_box): meshes over it, uncut and unscored."""
+        return len(self.dataset) == 0
 
     def _field_of(self, theta: torch.Tensor) -> NeuralField:
         if self._field is None:
@@ -272,7 +279,12 @@ class Collector:
                 f"no map from agent(s) {', '.join(map(str, missing))} of {self.view.n_agents}; the fused map "
                 "combines the others only"
             )
-        if not self.has_ground_truth:
+        if self.frameless:
+            notes.append(
+                f"{self.dataset.name}: the agents mapped live streams and no recording of the scene was given "
+                "(--dataset): the meshes cover their [live] bounds, uncut and unscored"
+            )
+        elif not self.has_ground_truth:
             notes.append(
                 f"dataset {self.dataset.name!r} has no ground-truth mesh: metrics skipped (meshes and "
                 "this report are still written)"
@@ -311,14 +323,17 @@ class Collector:
         """The mesh of map ``theta`` [P, F] and its metrics against the culled GT (None: the dataset has none)."""
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=".*empty mesh.*")  # an untrained map meshes to nothing
+            if self.frameless:  # no frames to cull by: the whole box at the fast protocol's spacing
+                voxel = self.eval_cfg.mesh_voxel or FAST_VOXEL
+                return mesh_field(self._field_of(theta), self.dataset.bounds, voxel), None
             mesh = self.scorer.mesh(self._field_of(theta))
         return mesh, self.scorer.metrics(mesh)
 
     def trajectories(self, maps: list[AgentMap]) -> dict[int, np.ndarray]:
         """Agent -> camera poses [n, 4, 4] of the frames it has mapped so far (all of its share when unknown)."""
         poses, n = self.dataset.poses(), len(self.dataset)
-        out = {}
-        for m in maps:
+        out: dict[int, np.ndarray] = {}
+        for m in maps if n else []:
             if m.agent_id >= self.view.n_agents:
                 continue
             share = agent_frames(n, self.view.n_agents, m.agent_id, self.view.split)

@@ -23,7 +23,8 @@ from udon_mesh.collect.sources import CheckpointSource, LiveSource, NoAgentsErro
 from udon_mesh.collect.viewer import MapViewer, ViewerConfig
 from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.data.registry import open_dataset
-from udon_mesh.errors import ConfigError, DataError
+from udon_mesh.data.scene_box import SceneBox
+from udon_mesh.errors import ConfigError
 from udon_mesh.evaluation.evaluate import EvalConfig
 from udon_mesh.evaluation.protocols import PROTOCOLS, check_protocol
 
@@ -166,10 +167,7 @@ def run(
 def _dataset(name: str, team: TeamConfig) -> RGBDDataset:
     """The dataset ``name`` as the agents open it (a [datasets.NAME] of their agents.toml, synthetic-room, a path)."""
     if name.startswith("live:"):  # what an agent on a live stream names as its dataset (docs/live.md)
-        raise DataError(
-            f"the agents mapped live streams ({name}); pass --dataset with the scene they saw, whose "
-            "box is their [live] bounds (meshes and metrics need its frames and ground truth)"
-        )
+        return SceneBox(name, team.live_bounds())  # meshes only; --dataset with the scene they saw scores them
     return open_dataset(name, config_path=None if team.file is None else Path(team.file))
 
 

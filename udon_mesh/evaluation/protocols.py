@@ -43,6 +43,7 @@ if TYPE_CHECKING:
 NICE_SLAM_RESOLUTION = 256  # grid points along the longest side (NICE-SLAM meshing.resolution)
 NICE_SLAM_PADDING_M = 0.05  # NICE-SLAM pads the marching-cubes bounds by 5 cm on every side
 HULL_POINTS_PER_FRAME = 1024  # depth points per frame for NICE-SLAM's scene hull (it is convex: few suffice)
+FAST_VOXEL = 0.04  # metres: the fast protocol's marching-cubes spacing (also of frame-less meshes)
 
 
 def mesh_field(field: NeuralField, bounds, voxel: float, mask_fn: MaskFn | None = None) -> trimesh.Trimesh:
@@ -165,7 +166,7 @@ class FastProtocol(Protocol):
         return observed_mask_fn(self.poses, self.intrinsics, self.depths, self.cfg.mask_margin)
 
     def default_voxel(self) -> float:
-        return 0.04
+        return FAST_VOXEL
 
     def cull_gt(self, gt: trimesh.Trimesh) -> trimesh.Trimesh:
         return cull_mesh(
