@@ -54,6 +54,13 @@ def flat(msg: MapMessage, what: str, shape: tuple[int, int] | None) -> tuple[np.
     return t, c
 
 
+def _read_only(a: np.ndarray) -> np.ndarray:
+    """A view of ``a`` that cannot be written through (the initial map every end of an agent shares)."""
+    v = a.view()
+    v.flags.writeable = False
+    return v
+
+
 def fingerprint(theta: np.ndarray, counters: np.ndarray, shape: tuple[int, int]) -> bytes:
     """16-byte BLAKE2b of the initial map, so agents built from different seeds or grids notice."""
     h = hashlib.blake2b(digest_size=16)
@@ -182,7 +189,7 @@ class MapEnd:
         self._codec = codec
         self._shape: tuple[int, int] = tuple(initial.theta.shape)  # type: ignore[assignment]
         t0, c0 = flat(initial, "initial map", None)
-        self._t0, self._c0 = t0.copy(), c0.copy()  # [P * F]
+        self._t0, self._c0 = _read_only(t0), _read_only(c0)  # [P * F], views of ``initial``'s (one copy per agent)
         self._init = fingerprint(self._t0, self._c0, self._shape)
         self._zstd = Zstd(codec.cfg.zstd_level)
         cfg = codec.cfg
