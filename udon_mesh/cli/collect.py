@@ -108,15 +108,16 @@ def entrypoint() -> None:
     app()
 
 
-def show(result: CollectResult) -> None:
-    """One collection on the terminal: the metrics table, the notes, where the files went."""
+def show(result: CollectResult, title: str | None = None) -> None:
+    """One collection on the terminal: the metrics table (``title``: default the team's name), the notes, where the
+    files went (udon-collect and udon demo)."""
     console = Console()
     if result.rows:
         console.print(
             metrics_rich_table(
                 result.rows,
                 name_header="Map",
-                title=f"team {result.metrics['team']}",
+                title=title or f"team {result.metrics['team']}",
                 protocol=result.metrics["protocol"],
             )
         )

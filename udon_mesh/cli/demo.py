@@ -6,14 +6,13 @@ from dataclasses import replace
 from pathlib import Path
 
 import typer
-from rich.console import Console
 
+from udon_mesh.cli.collect import show
 from udon_mesh.cli.common import eprint, user_errors
 from udon_mesh.cli.options import ConfigOptions, Opt
 from udon_mesh.collect.viewer import ViewerConfig
 from udon_mesh.consensus.factory import METHODS
 from udon_mesh.demo import EXIT_OK, PROFILES, DemoConfig, run_demo
-from udon_mesh.evaluation.tables import metrics_rich_table
 
 DEMO_OPTIONS = ConfigOptions(
     DemoConfig,
@@ -58,24 +57,11 @@ def demo_command(
     agents, method, success_rate = cfg.n_agents, cfg.method, cfg.success_rate
     cfg = replace(cfg, viewer=ViewerConfig(port=viewer_port) if viewer else None)
     result = run_demo(cfg)
-    console = Console()
     if result.collected is not None:
-        c = result.collected
-        if c.rows:
-            console.print(
-                metrics_rich_table(
-                    c.rows,
-                    name_header="Map",
-                    title=f"udon demo: {agents} agents, {method}, {100 * success_rate:g}% success, {cfg.mapping_s:g} s",
-                    protocol=c.metrics["protocol"],
-                )
-            )
-        for note in c.notes:
-            eprint(f"note: {note}")
-        console.print("meshes: " + ", ".join(str(p) for p in c.meshes.values()))
-        console.print(f"metrics: {c.metrics_path}")
-        if c.report_path is not None:
-            console.print(f"report: {c.report_path}")
+        show(
+            result.collected,
+            title=f"udon demo: {agents} agents, {method}, {100 * success_rate:g}% success, {cfg.mapping_s:g} s",
+        )
     eprint(f"udon demo: {result.reason} ({result.elapsed_s:.0f} s in all; run folder {result.out})")
     if result.exit_code != EXIT_OK:
         raise typer.Exit(result.exit_code)
