@@ -30,8 +30,8 @@ agent did not come up, or stopped before the fuzzer: ``agent_stopped_before_the_
 from __future__ import annotations
 
 import json
-import os
 import queue
+import signal
 import socket
 import subprocess
 import sys
@@ -59,6 +59,7 @@ from udon_mesh.agent.team_file import write_team_file
 from udon_mesh.cli.common import user_errors
 from udon_mesh.cli.options import ConfigOptions, Opt
 from udon_mesh.data.registry import open_dataset
+from udon_mesh.processes import signal_group, spawn, udon_agent
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
@@ -184,28 +185,23 @@ class Wire:
 
 
 class AgentProcess:
-    """``udon-agent ARGS`` as a child process, its output in ``<folder>/<name>.log``; killed if still running."""
+    """``udon-agent ARGS`` as its own process group (udon_mesh.processes.spawn), its output in
+    ``<folder>/<name>.log``; SIGTERM, then SIGKILL after 15 s, if still running at the end of the block."""
 
     def __init__(self, folder: Path, name: str, args: list[str]):
-        exe = Path(sys.executable).with_name("udon-agent")
-        self.cmd = ([str(exe)] if exe.exists() else [sys.executable, "-m", "udon_mesh.cli.agent"]) + args
         self.log = folder / f"{name}.log"
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, (str(REPO), os.environ.get("PYTHONPATH"))))}
-        with open(self.log, "wb") as out:
-            self.proc = subprocess.Popen(
-                self.cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, cwd=folder
-            )
+        self.proc = spawn(udon_agent(*args), self.log, folder)
 
     def __enter__(self) -> AgentProcess:
         return self
 
     def __exit__(self, *exc) -> None:
         if self.proc.poll() is None:
-            self.proc.terminate()
+            signal_group(self.proc, signal.SIGTERM)
             try:
                 self.proc.wait(timeout=15)
             except subprocess.TimeoutExpired:
-                self.proc.kill()
+                signal_group(self.proc, signal.SIGKILL)
                 self.proc.wait()
 
     def events(self, name: str) -> list[dict]:

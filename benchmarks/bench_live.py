@@ -104,17 +104,8 @@ def env() -> dict[str, str]:
 
 
 def start(cmd: list[str], log: Path, cwd: Path) -> subprocess.Popen:
-    log.parent.mkdir(parents=True, exist_ok=True)
-    with open(log, "ab") as f:
-        return subprocess.Popen(
-            cmd,
-            stdin=subprocess.DEVNULL,
-            stdout=f,
-            stderr=subprocess.STDOUT,
-            env=env(),
-            cwd=cwd,
-            start_new_session=True,
-        )
+    """An agent or feed process of the run (its own process group, dies with this one), one torch thread."""
+    return processes.spawn(cmd, log, cwd, threads=1)
 
 
 def run_team(folder: Path, cfg: LiveBenchConfig, live: bool) -> dict:

@@ -1,6 +1,6 @@
 """A local team's udon-agent processes: free loopback ports, one process group per agent, clean stops.
 
-Used by ``udon demo``, the survival benchmarks (benchmarks/live_team.py) and the collector's tests. Each agent is
+Used by ``udon demo``, the benchmarks (live_team.py, bench_fuzz, bench_live: :func:`spawn`) and the tests. Each agent is
 the leader of its own process group and session (so a stop also reaches whatever it started, e.g. a compiler)
 and gets SIGTERM from the kernel if its parent dies (PR_SET_PDEATHSIG on Linux). :meth:`Team.stop` sends SIGTERM
 (each agent writes its final checkpoint), waits a grace period, then SIGKILLs every group.
@@ -50,12 +50,39 @@ def endpoints(ports: list[int]) -> list[str]:
 
 
 def agent_command(agent_id: int, config: Path, dataset: str) -> list[str]:
-    """The udon-agent command line of one robot (the console script next to this Python, else its module)."""
+    """The udon-agent command line of one robot."""
+    return udon_agent("--id", str(agent_id), "--config", str(config), "--dataset", dataset)
+
+
+def udon_agent(*args: str) -> list[str]:
+    """``udon-agent ARGS``: the console script next to this Python, else its module."""
     script = Path(sys.executable).with_name("udon-agent")
-    args = ["--id", str(agent_id), "--config", str(config), "--dataset", dataset]
     if script.is_file() and os.access(script, os.X_OK):
         return [str(script), *args]
     return [sys.executable, "-m", "udon_mesh.cli.agent", *args]
+
+
+def spawn(cmd: list[str], log: Path, cwd: Path, threads: int | None = None) -> subprocess.Popen:
+    """``cmd`` (an agent) as the leader of its own process group that dies with this process, this checkout on its
+    PYTHONPATH, output appended to ``log``; ``threads``: its OpenMP / MKL threads."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ)
+    package_root = str(Path(udon_mesh.__file__).resolve().parents[1])
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
+    env.update(PYTHONUNBUFFERED="1", COLUMNS="200")
+    if threads is not None:
+        env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+    with open(log, "ab") as f:
+        return subprocess.Popen(
+            cmd,
+            stdin=subprocess.DEVNULL,
+            stdout=f,
+            stderr=subprocess.STDOUT,
+            env=env,
+            cwd=cwd,
+            start_new_session=True,
+            preexec_fn=_die_with_parent,
+        )
 
 
 def _die_with_parent() -> None:  # runs in the child between fork and exec
@@ -101,25 +128,8 @@ class Team:
 
     def start_agent(self, agent_id: int) -> subprocess.Popen:
         """Spawn agent ``agent_id`` in its own process group, output appended to logs/agent_<id>.log."""
-        self.logs.mkdir(parents=True, exist_ok=True)
-        env = dict(os.environ)
-        package_root = str(Path(udon_mesh.__file__).resolve().parents[1])
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
-        env.update(
-            PYTHONUNBUFFERED="1", OMP_NUM_THREADS=str(self.threads), MKL_NUM_THREADS=str(self.threads), COLUMNS="200"
-        )
         log = self.logs / f"agent_{agent_id}.log"
-        with open(log, "ab") as f:
-            proc = subprocess.Popen(
-                self.command(agent_id),
-                stdin=subprocess.DEVNULL,
-                stdout=f,
-                stderr=subprocess.STDOUT,
-                env=env,
-                cwd=self.config.parent,
-                start_new_session=True,
-                preexec_fn=_die_with_parent,
-            )
+        proc = spawn(self.command(agent_id), log, self.config.parent, self.threads)
         self.agents = sorted(
             [a for a in self.agents if a.agent_id != agent_id] + [AgentProcess(agent_id, proc, log)],
             key=lambda a: a.agent_id,
