@@ -27,9 +27,13 @@ from udon_mesh.agent.config import TeamConfig
 from udon_mesh.cli.common import user_errors
 from udon_mesh.cli.options import ConfigOptions, Opt
 from udon_mesh.collect.collector import Collector, TeamView
+from udon_mesh.evaluation.evaluate import EvalConfig
 from udon_mesh.evaluation.plots import plot_consensus_distance
 from udon_mesh.processes import AgentFailed
 
+# the map-quality probes (every 10 s in the warm-up, at cut, heal and the end): the fast protocol, as the runs of
+# docs/design/survival.md were scored; coslam's culling takes minutes per probe on 2 cores the agents keep busy
+PROBE_PROTOCOL = "fast"
 OPTIONS = ConfigOptions(
     RecoveryConfig,
     {
@@ -77,7 +81,8 @@ def team_run(cfg: RecoveryConfig, folder: Path, prefix: str) -> Iterator[tuple[T
         for i in range(cfg.agents if cfg.late_join_s <= 0 else cfg.agents - 1):
             team.start_agent(i)
         tl = Timeline(mon, team, cfg.sample_period_s)
-        collector = Collector(TeamView.from_team_config(team_cfg), dataset, folder / "collect", report=False)
+        view, out = TeamView.from_team_config(team_cfg), folder / "collect"
+        collector = Collector(view, dataset, out, EvalConfig(protocol=PROBE_PROTOCOL), report=False)
         try:
             yield tl, team_cfg, collector, ended
         finally:
