@@ -32,7 +32,6 @@ from __future__ import annotations
 import json
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -59,7 +58,7 @@ from udon_mesh.agent.team_file import write_team_file
 from udon_mesh.cli.common import user_errors
 from udon_mesh.cli.options import ConfigOptions, Opt
 from udon_mesh.data.registry import open_dataset
-from udon_mesh.processes import signal_group, spawn, udon_agent
+from udon_mesh.processes import endpoints, free_ports, signal_group, spawn, udon_agent
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
@@ -212,9 +211,7 @@ class AgentProcess:
 
 
 def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    return endpoints(free_ports(1))[0]
 
 
 def write_team(folder: Path) -> Path:

@@ -19,13 +19,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-from live_team import TeamSettings, team_sections
+from live_team import Team, TeamSettings, team_sections
 from netns import Testbed
 
-from udon_mesh import demo, processes
+from udon_mesh import demo
 from udon_mesh.agent.checkpoint import read_checkpoint_map
 from udon_mesh.agent.config import TeamConfig
-from udon_mesh.agent.status import read_events
 from udon_mesh.agent.team_file import write_team_file
 from udon_mesh.errors import CheckpointError
 
@@ -63,19 +62,11 @@ def write_netns_team(
     return write_team_file(folder, sections, listen=listen, header=header)
 
 
-class NetnsTeam(processes.Team):
-    """The agents, each in its robot's namespace (udon_mesh.processes.Team: process groups, logs, kill)."""
+class NetnsTeam(Team):
+    """The agents, each in its robot's namespace (live_team.Team: process groups, logs, kill, events)."""
 
     def __init__(self, team: TeamConfig, net: Testbed, threads: int, duration_s: float):
-        config = Path(team.file).resolve()
-        super().__init__(
-            config,
-            team.team.n_agents,
-            config.parent / "logs",
-            threads,
-            dataset=demo.DATASET,
-            extra_args=("--log-json",),
-        )
+        super().__init__(team, threads)
         self.net, self.duration_s = net, duration_s
         self.started: dict[int, float] = {}
 
@@ -87,16 +78,8 @@ class NetnsTeam(processes.Team):
         self.started[agent_id] = time.time()
         return super().start_agent(agent_id)
 
-    def events(self, agent_id: int, name: str) -> list[dict]:
-        return read_events(self.logs / f"agent_{agent_id}.log", name)
-
     def log_text(self, agent_id: int) -> str:
         return (self.logs / f"agent_{agent_id}.log").read_text(errors="replace")
-
-    def close(self) -> None:
-        """Whatever still runs: SIGTERM, 15 s, SIGKILL (the ExitStack callback)."""
-        if any(a.proc.poll() is None for a in self.agents):
-            self.stop(15.0)
 
 
 def stop_kind(agent_id: int) -> str:

@@ -161,7 +161,7 @@ class Collector:
         self.view, self.dataset, self.out, self.eval_cfg, self.report = view, dataset, Path(out), eval_cfg, report
         grid_dim = view.map.grid.n_levels * view.map.grid.n_features
         self.decoders = decoders if decoders is not None else load_decoders(view.map.decoder, grid_dim)
-        self.frames = view.team_frames(len(dataset)) if len(dataset) else []  # a scene box has none
+        self.frames = [] if self.frameless else view.team_frames(len(dataset))
         self._scorer: Scorer | None = None
         self._field: NeuralField | None = None
 
@@ -331,9 +331,11 @@ class Collector:
 
     def trajectories(self, maps: list[AgentMap]) -> dict[int, np.ndarray]:
         """Agent -> camera poses [n, 4, 4] of the frames it has mapped so far (all of its share when unknown)."""
+        if self.frameless:
+            return {}
         poses, n = self.dataset.poses(), len(self.dataset)
-        out: dict[int, np.ndarray] = {}
-        for m in maps if n else []:
+        out = {}
+        for m in maps:
             if m.agent_id >= self.view.n_agents:
                 continue
             share = agent_frames(n, self.view.n_agents, m.agent_id, self.view.split)
