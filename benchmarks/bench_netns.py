@@ -431,7 +431,7 @@ def monitor(config: Path) -> None:
     codec = Codec(team.codec, transport.team_key(), MONITOR_ID)
     done = threading.Event()
     threading.Thread(target=lambda: (sys.stdin.buffer.read(), done.set()), daemon=True).start()
-    with ZenohBus(transport, None, receive=("status",)) as bus:
+    with ZenohBus(transport, None, receive=("status",), seal=transport.team_seal()) as bus:
         while not done.is_set():
             bus.wait(0.5)
             for item in bus.poll():
