@@ -105,6 +105,31 @@ def test_a_lost_part_is_sent_again_at_once_when_a_receipt_shows_the_gap():
     assert lost and got == [msg] and sender.stats.retransmitted > 0 and sender.stats.timeouts == 0
 
 
+def test_a_lost_tail_is_probed_after_two_round_trips_not_a_timeout_and_halves_the_window():
+    """A burst cut short at its end (the sender's Zenoh queue was full) shows the receiver no gap: the last part
+    goes again after two round trips, its receipt shows the gap, and the rest follows; the window halves."""
+    sender, receiver = PartSender(CFG, stream=1), PartReceiver(10**6)
+    warm = payload(20_000, 1)
+    sender.offer(warm, 0.0)
+    frames, t, got = sender.poll(0.0), 0.0, []
+    while not got:  # a first message on a good link: RTT samples of 10 ms, the window grows in slow start
+        t += 0.01
+        got += deliver(frames, receiver, sender, t)
+        frames = sender.poll(t)
+    before = sender.window.bytes
+    msg = payload(8000, 2)
+    sender.offer(msg, t)
+    frames = sender.poll(t)
+    assert len(frames) == 8  # the whole message in one burst (within the window) ...
+    frames, cut_at, got = frames[:5], t, []  # ... of which the last three parts are lost
+    while not got and t < cut_at + CFG.min_rto_s:
+        t += 0.01
+        got += deliver(frames, receiver, sender, t)
+        frames = sender.poll(t)
+    assert got == [msg] and sender.stats.timeouts == 0 and sender.stats.probes == 1
+    assert t - cut_at < 0.1 and sender.window.ssthresh < before and sender.window.bytes < before
+
+
 def test_a_dead_link_times_out_and_the_newer_map_goes_instead_of_the_stalled_one():
     sender, receiver = PartSender(CFG, stream=1), PartReceiver(10**6)
     old, new = payload(5000, 1), payload(5000, 2)

@@ -15,8 +15,11 @@ a link that stays blocked for 5 s, losing what was half sent (issue 17). Here in
   way finishes, unless it makes no progress for two retransmission timeouts in a row while a newer map waits: then
   the newer one goes instead (a cut link resumes with the newest map, not the one it was cut in);
 * a part that was lost (a full queue dropped it, the receiver restarted) is sent again at once when a receipt says
-  the receiver is missing one, or after a timeout without progress (a lost last part; a stalled link, where the
-  parts sent again are a window's floor, two parts).
+  the receiver is missing one, or after a timeout without progress (a stalled link, where the parts sent again are a
+  window's floor, two parts). A lost last part shows no gap: two round trips without a receipt send the last part
+  again, a probe the receiver answers (RFC 8985's tail-loss probe), so a burst the sender's Zenoh queue cut short
+  costs a round trip, not a timeout. A loss halves the window, at most once per round trip (RFC 6817 reacts to loss
+  as TCP does), and a timeout remembers half the window as the end of slow start.
 
 I/O-free like transport.link: the caller passes the clock and publishes the bytes that come back.
 """
@@ -29,12 +32,12 @@ import struct
 from collections import OrderedDict, deque
 from dataclasses import dataclass
 
+from transport.window import DelayWindow
+
 PART = struct.Struct("<2sBBIIII")  # magic b"UP", version, flags (0), stream, message, offset, total; then the bytes
 RECEIPT = struct.Struct("<2sBBIII")  # magic b"UR", version, flags (1: gap), stream, message, held
 VERSION = 1
 GAP = 1  # receipt flag: a part arrived beyond the bytes held (one was lost): send again from ``held``
-BASE_BUCKET_S = 10.0  # the smallest RTT is kept per bucket of this many seconds ...
-BASE_BUCKETS = 6  # ... for this many buckets: the base delay is the smallest RTT of the last minute (LEDBAT)
 
 
 class BadPart(ValueError):
@@ -52,6 +55,7 @@ class PartConfig:
     initial_rto_s: float = 2.0  # retransmission timeout before the first RTT sample
     min_rto_s: float = 1.0  # bounds of the retransmission timeout (RFC 6298: srtt + 4 rttvar, doubled per timeout)
     max_rto_s: float = 8.0
+    min_probe_s: float = 0.01  # the tail-loss probe waits 2 srtt, at least this (RFC 8985's timer granularity)
 
     def __post_init__(self) -> None:
         if not 256 <= self.part_bytes <= 60_000:
@@ -65,6 +69,8 @@ class PartConfig:
             )
         if not 0 < self.min_rto_s <= self.initial_rto_s <= self.max_rto_s:
             raise ValueError("retransmission timeouts must satisfy 0 < min_rto_s <= initial_rto_s <= max_rto_s")
+        if not 0 < self.min_probe_s <= self.min_rto_s:
+            raise ValueError(f"min_probe_s must be in (0, min_rto_s], got {self.min_probe_s}")
 
 
 # -- the two frames --------------------------------------------------------------------------------------------
@@ -115,73 +121,6 @@ def decode_receipt(frame: bytes) -> Receipt:
 
 
 # -- sending ---------------------------------------------------------------------------------------------------
-class DelayWindow:
-    """The bytes one edge may have unacknowledged: LEDBAT's controller (RFC 6817) plus a slow start.
-
-    Slow start doubles the window every round trip until the queueing delay (RTT minus the base delay, the smallest
-    RTT of the last minute) passes the target; then the window halves once and moves by at most one part per round
-    trip, up while the delay is below the target and down while it is above. A timeout restarts from the minimum.
-    """
-
-    def __init__(self, cfg: PartConfig):
-        self.cfg = cfg
-        self.bytes = float(self.floor)
-        self.slow_start = True
-        self.srtt: float | None = None
-        self.rttvar = 0.0
-        self.backoff = 1
-        self._base: deque[list[float]] = deque(maxlen=BASE_BUCKETS)  # [bucket start, smallest RTT in it]
-
-    @property
-    def floor(self) -> int:
-        return self.cfg.min_window_parts * self.cfg.part_bytes
-
-    @property
-    def base_delay(self) -> float | None:
-        return min(rtt for _, rtt in self._base) if self._base else None
-
-    @property
-    def rto(self) -> float:
-        """Seconds without progress after which the unacknowledged parts are sent again (RFC 6298)."""
-        rto = self.cfg.initial_rto_s if self.srtt is None else self.srtt + 4 * self.rttvar
-        return min(self.cfg.max_rto_s, max(self.cfg.min_rto_s, rto) * self.backoff)
-
-    def on_ack(self, newly: int, rtt: float | None, now: float) -> None:
-        """``newly`` bytes were confirmed; ``rtt``: the round trip of the part that confirmed them (None when
-        that part was a retransmission: Karn's rule)."""
-        self.backoff = 1
-        if rtt is None:
-            return
-        self._sample(rtt, now)
-        delay = rtt - (self.base_delay or rtt)
-        target = self.cfg.target_delay_s
-        if self.slow_start and delay <= target:
-            self.bytes += newly
-        else:
-            if self.slow_start:
-                self.slow_start = False
-                self.bytes /= 2
-            off_target = max(-1.0, min(1.0, (target - delay) / target))
-            self.bytes += off_target * newly * self.cfg.part_bytes / self.bytes
-        self.bytes = max(float(self.floor), min(float(self.cfg.max_window_bytes), self.bytes))
-
-    def on_timeout(self) -> None:
-        self.bytes = float(self.floor)
-        self.slow_start = True
-        self.backoff = min(self.backoff * 2, 64)
-
-    def _sample(self, rtt: float, now: float) -> None:
-        if self.srtt is None:
-            self.srtt, self.rttvar = rtt, rtt / 2
-        else:
-            self.rttvar = 0.75 * self.rttvar + 0.25 * abs(self.srtt - rtt)
-            self.srtt = 0.875 * self.srtt + 0.125 * rtt
-        if self._base and now - self._base[-1][0] < BASE_BUCKET_S:
-            self._base[-1][1] = min(self._base[-1][1], rtt)
-        else:
-            self._base.append([now, rtt])
-
-
 class _Transfer:
     """The message being sent: how far it is sent and confirmed, and when each part left."""
 
@@ -196,6 +135,7 @@ class _Transfer:
         "left",
         "progress_at",
         "back_at",
+        "probed",
     )
 
     def __init__(self, message: int, payload: bytes, offered_at: float, now: float):
@@ -205,6 +145,7 @@ class _Transfer:
         self.left: deque[tuple[int, float, bool]] = deque()  # (end offset, time sent, retransmission) per part
         self.progress_at = now  # when the receiver last confirmed new bytes (or the transfer began / went back)
         self.back_at = -math.inf  # when it last went back to the bytes confirmed
+        self.probed = False  # the last part went again since the last progress (one probe per stall)
 
 
 @dataclass
@@ -219,6 +160,7 @@ class SendStats:
     bytes_acked: int = 0  # message bytes the receiver confirmed
     retransmitted: int = 0  # message bytes sent again
     timeouts: int = 0  # retransmission timeouts
+    probes: int = 0  # tail-loss probes (the last part sent again after two round trips without a receipt)
     wire_s: float = 0.0  # sum over delivered maps of first part sent -> whole message confirmed
     delivery_s: float | None = None  # offered -> confirmed, of the newest map delivered
     newest_offered_at: float | None = None  # when the newest map delivered was offered
@@ -258,7 +200,9 @@ class PartSender:
         if held > cur.acked:
             self._confirm(cur, held, now)
         if self._cur is cur and receipt.gap and cur.acked < cur.sent and now - cur.back_at > (self.window.srtt or 0):
+            self.window.on_loss(now)
             self._go_back(cur, now)  # the receiver is missing a part: send from what it holds (once per round trip)
+            cur.probed = False  # it answers: a tail lost again may be probed again
 
     def poll(self, now: float) -> list[bytes]:
         """The part frames to publish now (what the window allows; again what timed out)."""
@@ -273,6 +217,8 @@ class PartSender:
                 self._start(now)
             else:  # the first: send the first part not confirmed again (the window is back at its floor)
                 self._go_back(cur, now)
+        elif cur is not None and (probe_at := self._probe_at(cur)) is not None and now >= probe_at:
+            return [*self._send(now), self._probe(cur, now)]
         return self._send(now)
 
     def drop(self) -> None:
@@ -285,7 +231,9 @@ class PartSender:
         cur = self._cur
         if cur is None or cur.sent <= cur.acked:
             return None
-        return cur.progress_at + self.window.rto
+        rto_at = cur.progress_at + self.window.rto
+        probe_at = self._probe_at(cur)
+        return rto_at if probe_at is None else min(probe_at, rto_at)
 
     # -- inspection ------------------------------------------------------------------------------------------
     @property
@@ -321,6 +269,7 @@ class PartSender:
             "bytes_sent": st.bytes_sent,
             "retransmitted_bytes": st.retransmitted,
             "timeouts": st.timeouts,
+            "probes": st.probes,
         }
 
     # -- internals -------------------------------------------------------------------------------------------
@@ -357,7 +306,7 @@ class PartSender:
         while cur.left and cur.left[0][0] <= held:
             _, sent_at, retransmission = cur.left.popleft()
             rtt = None if retransmission else now - sent_at
-        cur.acked, cur.progress_at = held, now
+        cur.acked, cur.progress_at, cur.probed = held, now, False
         cur.sent = max(cur.sent, held)
         self.window.on_ack(newly, rtt, now)
         self.stats.bytes_acked += newly
@@ -369,6 +318,24 @@ class PartSender:
             st.delivery_s, st.newest_offered_at = now - cur.offered_at, cur.offered_at
             self._cur = None
             self._start(now)
+
+    def _probe_at(self, cur: _Transfer) -> float | None:
+        """When the tail-loss probe goes (None: sent already in this stall, or no RTT sample yet)."""
+        probe_s = self.window.probe_s
+        if cur.probed or probe_s is None or cur.sent <= cur.acked or not cur.left:
+            return None
+        return max(cur.progress_at, cur.left[-1][1]) + probe_s
+
+    def _probe(self, cur: _Transfer, now: float) -> bytes:
+        """The last part sent, again: its receipt confirms the tail, or shows the gap before it."""
+        cur.probed = True
+        self.stats.probes += 1
+        end = cur.sent
+        start = max(cur.acked, end - self.cfg.part_bytes)
+        self.stats.retransmitted += end - start
+        self.stats.bytes_sent += end - start + PART.size
+        cur.left.append((end, now, True))
+        return encode_part(Part(self.stream, cur.message, start, len(cur.payload), cur.payload[start:end]))
 
     def _go_back(self, cur: _Transfer, now: float) -> None:
         cur.sent = cur.acked
