@@ -72,6 +72,15 @@ def test_the_newest_frames_are_kept_and_the_others_counted_dropped():
     assert stream.take(T0 + 1.1) == []
 
 
+def test_a_burst_longer_than_the_buffer_pairs_whole_between_two_takes():
+    """A round slower than the camera: 12 frames (more than buffer_frames, 8) arrive before one take; all pair."""
+    stream = LiveStream(LiveConfig(frames_per_round=16), NS)
+    for k in range(12):
+        publish(stream, k, T0 + 0.2 * k)
+    got = stream.take(T0 + 3.0)
+    assert len(got) == 12 and (stream.counters.frames_received, stream.counters.frames_unpaired) == (12, 0)
+
+
 def test_pairing_takes_the_nearest_depth_within_the_tolerance():
     stream = LiveStream(LiveConfig(time_tolerance=0.05), NS)
     publish(stream, 0, T0, skip=("depth",))

@@ -198,3 +198,18 @@ def test_keyframe_buffer_samples_exactly_the_float32_rays(eight_bit):
     for other in (back, old_layout):
         g1, g2 = torch.Generator().manual_seed(1), torch.Generator().manual_seed(1)
         assert len(other) == len(want) and _same_rays(other.sample(64, g1), buf.sample(64, g2))
+
+
+def test_a_burst_of_frames_is_one_current_frame_drawn_from_all_and_feeds_the_keyframe_rule():
+    """Mapper.add_frames (a live round slower than the camera): the current rays come from every frame of the
+    burst, as many as one frame has; each frame counts for the keyframe rule; one frame is add_frame exactly."""
+    one, burst = _mapper(), _mapper()  # both have seen frame 0 (a keyframe)
+    frames = [wall_frame(i, depth_m=d) for i, d in ((1, 1.5), (2, 2.0), (3, 2.5))]
+    one.add_frame(frames[-1])
+    burst.add_frames(frames)
+    assert len(burst.current) == len(one.current) == 64 * 48
+    assert sorted(torch.unique(burst.current.depth).tolist()) == [0.0, 1.5, 2.0, 2.5]  # rays of all three
+    assert burst.frames_seen == 4 and one.frames_seen == 2 and burst.keyframes.n_keyframes == 1
+    single = _mapper()
+    single.add_frames([frames[-1]])
+    assert torch.equal(single.current.depth, one.current.depth) and torch.equal(single.current.dirs, one.current.dirs)

@@ -8,7 +8,8 @@ snapshot for the queryable every few rounds, status messages, log lines and chec
 
 Its frames come from its share of a dataset, or (``source = "live"``) from a robot's ROS 2 camera stream on the
 [live] keys: the Zenoh callbacks only enqueue into a :class:`udon_mesh.data.live.LiveStream`, and every round takes
-the newest [live] frames_per_round that arrived (none: it maps on); it waits up to [live] wait_s for the first.
+the newest [live] frames_per_round that arrived, mapped as one burst (none: it maps on); it waits up to [live]
+wait_s for the first.
 
 Two threads. The agent thread (the caller of :meth:`AgentDaemon.run`) owns the member; the network thread owns
 the :class:`transport.node.Node` (with its own codec for status and policy messages) and only moves bytes, so

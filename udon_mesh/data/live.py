@@ -5,14 +5,16 @@ agents.toml): ``sensor_msgs/Image`` or ``CompressedImage`` colour and depth, ``C
 ``intrinsics`` is given), and the camera's pose from a ``PoseStamped`` key or from tf (the chain ``world_frame`` ->
 ``camera_frame`` of the ``tf`` and ``tf_static`` keys). A driver hands every payload to :meth:`LiveStream.put`
 (any thread: it only enqueues) and calls :meth:`LiveStream.take` on its own thread, which decodes what arrived,
-pairs it and returns the complete frames not taken yet (the newest ``frames_per_round``).
+pairs it and returns the complete frames not taken yet (the newest ``frames_per_round``; the driver maps them as
+one burst, :meth:`udon_mesh.optim.mapper.Mapper.add_frames`).
 
 Pairing is the TUM / rosbag rule: a colour image is paired with the nearest depth image and the pose at its header
-stamp, both within ``time_tolerance``. A colour image waits (at most ``buffer_frames`` of them) until the depth
-and pose streams have passed its stamp, so the nearest ones have arrived; then it becomes a frame, or is counted
-unpaired. Only the newest ``frames_per_round`` frames are kept for the driver: one pushed out by newer ones
-before the driver took it is counted dropped. A message that does not decode is counted and skipped. A stamp more than ``RESTART_JUMP_S`` older than
-the newest of its key means the publisher restarted (a bag played again): that key's buffer starts afresh.
+stamp, both within ``time_tolerance``. A colour image waits until the depth and pose streams have passed its
+stamp, so the nearest ones have arrived; then it becomes a frame, or is counted unpaired. What arrived between two
+takes pairs whole; then at most ``buffer_frames`` colour images keep waiting. Only the newest ``frames_per_round``
+frames are kept for the driver: one pushed out by newer ones before the driver took it is counted dropped. A
+message that does not decode is counted and skipped. A stamp more than ``RESTART_JUMP_S`` older than the newest of
+its key means the publisher restarted (a bag played again): that key's buffer starts afresh.
 
 Times are seconds of the wall clock (``time.time()``, the clock of the header stamps).
 """
@@ -58,8 +60,8 @@ class LiveConfig:
     bounds: tuple[tuple[float, ...], ...] | None = None
     buffer_frames: int = 8  # colour images waiting for their depth and pose; the oldest beyond this are unpaired
     # frames a round takes at most, the newest (older ones are dropped, counted): a round slower than the camera
-    # still maps every frame of a burst, and the keyframe rule picks among them as it does for a dataset
-    frames_per_round: int = 4
+    # maps the whole burst (its current rays come from all of them) and the keyframe rule picks among them
+    frames_per_round: int = 16
     wait_s: float = 30.0  # seconds an agent waits for its first frame before it stops with what arrived
 
     def __post_init__(self) -> None:
@@ -185,7 +187,7 @@ class LiveStream:
         self._lock = threading.Lock()
         self._inbox: dict[str, deque[tuple[bytes, float]]] = {role: deque() for role in self.keys}
         self._colour: deque[_Timed] = deque()  # waiting for depth and pose, oldest first
-        self._depth: deque[_Timed] = deque(maxlen=2 * cfg.buffer_frames + 2)
+        self._depth: deque[_Timed] = deque()  # bounded after each pairing (_bound_waiting)
         self._poses: deque[_Timed] = deque(maxlen=POSE_HISTORY)
         self._tf: dict[tuple[str, str], deque[_Timed]] = {}  # moving edges
         self._tf_static: dict[tuple[str, str], np.ndarray] = {}
@@ -298,17 +300,14 @@ class LiveStream:
         """Turn the waiting colour images whose depth and pose have arrived into frames (the newest are kept)."""
         tol = self.cfg.time_tolerance
         tree = self._tree() if self.cfg.poses == TF else None
-        while len(self._colour) > self.cfg.buffer_frames:
-            self._colour.popleft()
-            self.counters.frames_unpaired += 1
         while self._colour:
             colour = self._colour[0]
             t = colour.stamp
             if not self._depth or self._depth[-1].stamp < t:
-                return  # the depth stream has not passed t yet: its nearest image may still come
+                break  # the depth stream has not passed t yet: its nearest image may still come
             pose = self._pose_at(t, tree)
             if pose is None:
-                return
+                break
             self._colour.popleft()
             depth = min(self._depth, key=lambda d: abs(d.stamp - t))  # the nearest depth image
             c2w, pose_arrival = pose
@@ -320,6 +319,21 @@ class LiveStream:
             if len(self._ready) > self.cfg.frames_per_round:
                 self._ready.pop(0)
                 self.counters.frames_dropped += 1
+        self._bound_waiting()
+
+    def _bound_waiting(self) -> None:
+        """After pairing (so a burst that arrived between two rounds pairs whole): at most ``buffer_frames`` colour
+        images keep waiting (the oldest are unpaired), and the depth images that could still be the nearest one."""
+        while len(self._colour) > self.cfg.buffer_frames:
+            self._colour.popleft()
+            self.counters.frames_unpaired += 1
+        if self._depth:
+            oldest = self._colour[0].stamp if self._colour else self._depth[-1].stamp
+            keep = 2 * self.cfg.buffer_frames + 2
+            while len(self._depth) > 1 and (
+                len(self._depth) > keep or self._depth[0].stamp < oldest - self.cfg.time_tolerance
+            ):
+                self._depth.popleft()
 
     def _pose_at(self, t: float, tree: TfTree | None) -> tuple[np.ndarray | None, float] | None:
         """(pose at ``t`` or None when none lies within the tolerance, its arrival); None while it may still come."""

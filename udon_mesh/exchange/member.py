@@ -88,9 +88,11 @@ class TeamMember:
         return self.agent.local_step(steps)
 
     def step_with(self, frames: Sequence[Frame], steps: int | None = None) -> RoundStats:
-        """:meth:`step` with frames from elsewhere (a live stream's newest, oldest first; none this round: [])."""
-        for frame in frames:
-            self._add(frame)
+        """:meth:`step` with frames from elsewhere (a live stream's newest, oldest first; none this round: []):
+        all of them are this round's current frame (Mapper.add_frames)."""
+        if frames:
+            self.mapper.add_frames(frames)
+            self.cursor += len(frames)
         return self.agent.local_step(steps)
 
     def _add(self, frame: Frame) -> None:

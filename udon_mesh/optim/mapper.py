@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+from collections.abc import Sequence
 
 import torch
 
@@ -62,11 +63,25 @@ class Mapper:
     # -- data ---------------------------------------------------------------------------------------
     def add_frame(self, frame: Frame) -> None:
         """Make ``frame`` the current frame; every ``keyframe_every``-th frame also feeds the keyframe buffer."""
-        rays = frame_rays(frame, self.device)
-        self.current = rays
-        if self.frames_seen % self.cfg.mapper.keyframe_every == 0:
-            self.keyframes.add(rays, self.generator)
-        self.frames_seen += 1
+        self.add_frames([frame])
+
+    def add_frames(self, frames: Sequence[Frame]) -> None:
+        """Frames that arrived together (a live round slower than the camera), oldest first: each feeds the
+        keyframe rule as :meth:`add_frame` does, and the current rays are drawn from all of them (as many as the
+        newest frame has), so each frame of the burst is mapped in this round rather than only the newest."""
+        burst = []
+        for frame in frames:
+            rays = frame_rays(frame, self.device)
+            burst.append(rays)
+            if self.frames_seen % self.cfg.mapper.keyframe_every == 0:
+                self.keyframes.add(rays, self.generator)
+            self.frames_seen += 1
+        if len(burst) == 1:
+            self.current = burst[0]
+        elif burst:
+            pool = RayBatch.cat(burst)
+            keep = torch.randperm(len(pool), generator=self.generator)[: len(burst[-1])].to(self.device)
+            self.current = pool.index(keep)
 
     def sample_batch(self) -> RayBatch:
         """Co-SLAM's mapping batch: ``rays_per_step`` rays from all keyframes' rays plus max(rays_per_step //
