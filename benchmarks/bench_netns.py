@@ -242,6 +242,9 @@ def edge_figures(rows: list[dict[str, Any]], src: int, dst: int, t0: float, t1: 
         "maps_superseded": int(delta("maps_superseded")),
         "timeouts": int(delta("timeouts")),
         "retransmitted_bytes": int(delta("retransmitted_bytes")),
+        "probes": int(delta("probes")),
+        "rtt_s_median": _median([e["rtt_s"] for _, e in seen if e.get("rtt_s")]),
+        "window_bytes_median": _median([e["window_bytes"] for _, e in seen if e.get("window_bytes")]),
         "queued_bytes_max": max((e.get("queued_bytes") or 0 for _, e in seen), default=0),
     }
 

@@ -45,6 +45,7 @@ EDGE_FIELDS = (
     "bytes_sent",
     "retransmitted_bytes",
     "timeouts",
+    "probes",
 )
 
 

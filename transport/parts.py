@@ -16,8 +16,8 @@ a link that stays blocked for 5 s, losing what was half sent (issue 17). Here in
   the newer one goes instead (a cut link resumes with the newest map, not the one it was cut in);
 * a part that was lost (a full queue dropped it, the receiver restarted) is sent again at once when a receipt says
   the receiver is missing one, or after a timeout without progress (a stalled link, where the parts sent again are a
-  window's floor, two parts). A lost last part shows no gap: two round trips without a receipt send the last part
-  again, a probe the receiver answers (RFC 8985's tail-loss probe), so a burst the sender's Zenoh queue cut short
+  window's floor, two parts). A lost last part shows no gap: two round trips without a receipt (more where the round trip
+  varies: srtt + 4 rttvar) send the last part again, a probe the receiver answers (RFC 8985's tail-loss probe), so a burst the sender's Zenoh queue cut short
   costs a round trip, not a timeout. A loss halves the window, at most once per round trip (RFC 6817 reacts to loss
   as TCP does), and a timeout remembers half the window as the end of slow start.
 
@@ -55,7 +55,7 @@ class PartConfig:
     initial_rto_s: float = 2.0  # retransmission timeout before the first RTT sample
     min_rto_s: float = 1.0  # bounds of the retransmission timeout (RFC 6298: srtt + 4 rttvar, doubled per timeout)
     max_rto_s: float = 8.0
-    min_probe_s: float = 0.01  # the tail-loss probe waits 2 srtt, at least this (RFC 8985's timer granularity)
+    min_probe_s: float = 0.01  # the tail-loss probe waits max(2 srtt, srtt + 4 rttvar), at least this
 
     def __post_init__(self) -> None:
         if not 256 <= self.part_bytes <= 60_000:
@@ -160,7 +160,7 @@ class SendStats:
     bytes_acked: int = 0  # message bytes the receiver confirmed
     retransmitted: int = 0  # message bytes sent again
     timeouts: int = 0  # retransmission timeouts
-    probes: int = 0  # tail-loss probes (the last part sent again after two round trips without a receipt)
+    probes: int = 0  # tail-loss probes (the last part sent again after a probe timeout without a receipt)
     wire_s: float = 0.0  # sum over delivered maps of first part sent -> whole message confirmed
     delivery_s: float | None = None  # offered -> confirmed, of the newest map delivered
     newest_offered_at: float | None = None  # when the newest map delivered was offered

@@ -3,7 +3,7 @@
 LEDBAT (RFC 6817) with a slow start: the window aims at ``target_delay_s`` of queueing delay (the round trip minus
 the smallest one of the last minute), halves on a loss at most once per round trip, and restarts from its floor
 after a retransmission timeout (RFC 6298's timer, doubled per timeout in a row). The tail-loss probe's timer (RFC
-8985: two round trips) is here too. I/O-free: the caller passes the clock (transport.parts.PartSender).
+8985's two round trips, or srtt + 4 rttvar where the round trip varies) is here too. I/O-free: the caller passes the clock (transport.parts.PartSender).
 """
 
 from __future__ import annotations
@@ -50,10 +50,12 @@ class DelayWindow:
 
     @property
     def probe_s(self) -> float | None:
-        """Seconds without a receipt after which the last part is sent again (None before the first RTT sample)."""
+        """Seconds without a receipt after which the last part is sent again (None before the first RTT sample):
+        two round trips, longer where the round trip varies (a probe on a slow, busy link that is merely late
+        costs a part of its capacity), never longer than the retransmission timeout."""
         if self.srtt is None:
             return None
-        return min(self.rto, max(self.cfg.min_probe_s, 2 * self.srtt))
+        return min(self.rto, max(self.cfg.min_probe_s, 2 * self.srtt, self.srtt + 4 * self.rttvar))
 
     @property
     def rto(self) -> float:
