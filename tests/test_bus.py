@@ -37,6 +37,7 @@ class Observer:
 
     def poll(self, timeout: float) -> None:
         self.bus.wait(timeout)
+        self.bus.events()  # drained: left queued, they would wake every wait at once
         for item in self.bus.poll():
             self.state[item.sender] = json.loads(item.payload)
 

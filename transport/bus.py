@@ -360,7 +360,8 @@ class ZenohBus:
         return [item for _, item in sorted(items, key=lambda it: it[0])]
 
     def wait(self, timeout: float) -> bool:
-        """Block until a message or a peer event is queued (True) or ``timeout`` seconds pass (False)."""
+        """Block until a message or a peer event is queued (True) or ``timeout`` seconds pass (False). A caller
+        that does not use peer events still drains them (:meth:`events`): queued, they end every wait at once."""
         with self._cond:
             return self._cond.wait_for(self._pending, timeout)
 
