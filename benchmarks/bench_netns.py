@@ -243,8 +243,7 @@ def edge_figures(rows: list[dict[str, Any]], src: int, dst: int, t0: float, t1: 
         "timeouts": int(delta("timeouts")),
         "retransmitted_bytes": int(delta("retransmitted_bytes")),
         "probes": int(delta("probes")),
-        "rtt_s_median": _median([e["rtt_s"] for _, e in seen if e.get("rtt_s")]),
-        "window_bytes_median": _median([e["window_bytes"] for _, e in seen if e.get("window_bytes")]),
+        **{f"{k}_median": _median([e[k] for _, e in seen if e.get(k)]) for k in ("rtt_s", "window_bytes")},
         "queued_bytes_max": max((e.get("queued_bytes") or 0 for _, e in seen), default=0),
     }
 
