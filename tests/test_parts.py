@@ -154,6 +154,25 @@ def test_a_dead_link_times_out_and_the_newer_map_goes_instead_of_the_stalled_one
     assert sender.stats.dropped == 1 and sender.poll(t + 10) == [] and sender.queued_bytes == 0
 
 
+def test_a_link_back_from_a_few_dead_seconds_is_found_by_a_nudge_not_the_doubled_timeout():
+    """Dead from t = 0.01 to 5.0 s (Zenoh re-routing after a peer left): the timeouts back off (2, then 4 s), but a
+    nudge of a few bytes goes every min_rto_s; the first receipt after the link is back ends the backoff and the
+    message follows at once, not at the next doubled timeout (t = 6 s)."""
+    sender, receiver = PartSender(CFG, stream=1), PartReceiver(10**6)
+    msg = payload(6000, 3)
+    sender.offer(msg, 0.0)
+    frames, t, got = sender.poll(0.0), 0.0, []
+    while t < 8.0 and not got:
+        if not 0.01 <= t < 5.0:  # the link carries what was sent now
+            got += deliver(frames, receiver, sender, t)
+        t = round(t + 0.01, 2)
+        frames = sender.poll(t)
+    assert got == [msg] and sender.stats.timeouts >= 2 and sender.stats.probes >= 1
+    assert t <= 5.0 + CFG.min_rto_s + 0.05, f"delivered at {t} s"
+    nudges = [decode_part(f) for f in frames if len(decode_part(f).data) < CFG.part_bytes]
+    assert sender.window.backoff == 1 and not nudges  # back to normal sending
+
+
 def test_the_receiver_keeps_each_senders_newest_message_and_bounded_state():
     receiver = PartReceiver(5000, max_partial=2, max_senders=3)
     a1 = encode_part(Part(1, 1, 0, 3000, b"a" * 1000))

@@ -20,6 +20,10 @@ a link that stays blocked for 5 s, losing what was half sent (issue 17). Here in
   varies: srtt + 4 rttvar) send the last part again, a probe the receiver answers (RFC 8985's tail-loss probe), so a burst the sender's Zenoh queue cut short
   costs a round trip, not a timeout. A loss halves the window, at most once per round trip (RFC 6817 reacts to loss
   as TCP does), and a timeout remembers half the window as the end of slow start.
+* while a timeout backs off (1, 2, 4, 8 s), a nudge of ``NUDGE_BYTES`` from the first unconfirmed byte goes every
+  ``min_rto_s``; the receipt that confirms it ends the backoff and the transfer goes on from what the receiver
+  holds, so a link that was dead for a few seconds (Zenoh re-routing after a peer left) costs about a second more,
+  not the rest of a doubled timeout.
 
 I/O-free like transport.link: the caller passes the clock and publishes the bytes that come back.
 """
@@ -38,6 +42,7 @@ PART = struct.Struct("<2sBBIIII")  # magic b"UP", version, flags (0), stream, me
 RECEIPT = struct.Struct("<2sBBIII")  # magic b"UR", version, flags (1: gap), stream, message, held
 VERSION = 1
 GAP = 1  # receipt flag: a part arrived beyond the bytes held (one was lost): send again from ``held``
+NUDGE_BYTES = 64  # bytes of message in a nudge (a part sent while a retransmission timeout backs off)
 
 
 class BadPart(ValueError):
@@ -136,6 +141,7 @@ class _Transfer:
         "progress_at",
         "back_at",
         "probed",
+        "nudged_at",
     )
 
     def __init__(self, message: int, payload: bytes, offered_at: float, now: float):
@@ -146,6 +152,7 @@ class _Transfer:
         self.progress_at = now  # when the receiver last confirmed new bytes (or the transfer began / went back)
         self.back_at = -math.inf  # when it last went back to the bytes confirmed
         self.probed = False  # the last part went again since the last progress (one probe per stall)
+        self.nudged_at = -math.inf  # when the last nudge went (a few bytes while a timeout backs off)
 
 
 @dataclass
@@ -160,7 +167,7 @@ class SendStats:
     bytes_acked: int = 0  # message bytes the receiver confirmed
     retransmitted: int = 0  # message bytes sent again
     timeouts: int = 0  # retransmission timeouts
-    probes: int = 0  # tail-loss probes (the last part sent again after a probe timeout without a receipt)
+    probes: int = 0  # tail-loss probes (the last part again) and nudges (a few bytes while a timeout backs off)
     wire_s: float = 0.0  # sum over delivered maps of first part sent -> whole message confirmed
     delivery_s: float | None = None  # offered -> confirmed, of the newest map delivered
     newest_offered_at: float | None = None  # when the newest map delivered was offered
@@ -198,7 +205,10 @@ class PartSender:
             return
         held = min(receipt.held, len(cur.payload))
         if held > cur.acked:
+            recovering = self.window.backoff > 1  # progress after a timeout: the link is back
             self._confirm(cur, held, now)
+            if recovering and self._cur is cur and cur.acked < cur.sent:
+                self._go_back(cur, now)  # what went into the dead link since is lost: from what it holds, at once
         if self._cur is cur and receipt.gap and cur.acked < cur.sent and now - cur.back_at > (self.window.srtt or 0):
             self.window.on_loss(now)
             self._go_back(cur, now)  # the receiver is missing a part: send from what it holds (once per round trip)
@@ -219,6 +229,8 @@ class PartSender:
                 self._go_back(cur, now)
         elif cur is not None and (probe_at := self._probe_at(cur)) is not None and now >= probe_at:
             return [*self._send(now), self._probe(cur, now)]
+        elif cur is not None and (nudge_at := self._nudge_at(cur)) is not None and now >= nudge_at:
+            return [*self._send(now), self._nudge(cur, now)]
         return self._send(now)
 
     def drop(self) -> None:
@@ -231,9 +243,8 @@ class PartSender:
         cur = self._cur
         if cur is None or cur.sent <= cur.acked:
             return None
-        rto_at = cur.progress_at + self.window.rto
-        probe_at = self._probe_at(cur)
-        return rto_at if probe_at is None else min(probe_at, rto_at)
+        times = [cur.progress_at + self.window.rto, self._probe_at(cur), self._nudge_at(cur)]
+        return min(t for t in times if t is not None)
 
     # -- inspection ------------------------------------------------------------------------------------------
     @property
@@ -336,6 +347,23 @@ class PartSender:
         self.stats.bytes_sent += end - start + PART.size
         cur.left.append((end, now, True))
         return encode_part(Part(self.stream, cur.message, start, len(cur.payload), cur.payload[start:end]))
+
+    def _nudge_at(self, cur: _Transfer) -> float | None:
+        """While a timeout backs off (no progress since): when the next nudge goes, ``min_rto_s`` after the last
+        progress, retransmission or nudge (None: no timeout pending)."""
+        if self.window.backoff <= 1 or cur.sent <= cur.acked:
+            return None
+        return max(cur.progress_at, cur.nudged_at) + self.cfg.min_rto_s
+
+    def _nudge(self, cur: _Transfer, now: float) -> bytes:
+        """A few bytes from the first unconfirmed one: a receipt that confirms them ends the backoff at once, for
+        ``NUDGE_BYTES`` + a header per ``min_rto_s`` on a link that stays dead."""
+        cur.nudged_at = now
+        self.stats.probes += 1
+        end = min(cur.acked + NUDGE_BYTES, len(cur.payload))
+        self.stats.retransmitted += end - cur.acked
+        self.stats.bytes_sent += end - cur.acked + PART.size
+        return encode_part(Part(self.stream, cur.message, cur.acked, len(cur.payload), cur.payload[cur.acked : end]))
 
     def _go_back(self, cur: _Transfer, now: float) -> None:
         cur.sent = cur.acked
