@@ -436,7 +436,6 @@ def monitor(config: Path) -> None:
     with ZenohBus(transport, None, receive=("status",), seal=transport.team_seal()) as bus:
         while not done.is_set():
             bus.wait(0.5)
-            bus.events()  # not used; left queued, they would wake every wait at once (a busy loop)
             for item in bus.poll():
                 try:
                     body = codec.decode_control(item.payload, sender=item.sender, kind="status").body

@@ -37,7 +37,6 @@ class Observer:
 
     def poll(self, timeout: float) -> None:
         self.bus.wait(timeout)
-        self.bus.events()  # drained: left queued, they would wake every wait at once
         for item in self.bus.poll():
             self.state[item.sender] = json.loads(item.payload)
 
@@ -153,6 +152,21 @@ def test_open_errors_name_the_endpoint_and_the_fix():
             ZenohBus(cfg, 2).open()
     with pytest.raises(TransportError, match="tcp/<ip>:<port>|check the endpoints"):
         ZenohBus(TransportConfig(team=TEAM, listen=("tcp/localhost:notaport",)), 1).open()
+
+
+def test_a_peer_event_nobody_takes_wakes_one_wait_not_every_one():
+    """A status reader never takes peer events (events()); a join wakes its next wait once, and later waits sleep
+    their timeout instead of returning at once (a reader that spun a core beside the agents, c5e45e9)."""
+    port = free_port()
+    reader = ZenohBus(TransportConfig(team=TEAM, listen=(endpoint(port),)), None, receive=("status",)).open()
+    joined = TransportConfig(team=TEAM, connect=(endpoint(port),), listen=("tcp/127.0.0.1:0",))
+    try:
+        with ZenohBus(joined, 3, receive=()):
+            wait_until(lambda: 3 in reader.peers(), 20, "agent 3's liveliness", reader.wait)
+            began = time.monotonic()
+            assert reader.wait(0.3) is False and time.monotonic() - began >= 0.25
+    finally:
+        reader.close()
 
 
 # -- processes --------------------------------------------------------------------------------------------------

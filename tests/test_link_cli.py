@@ -50,7 +50,6 @@ class Watcher:
 
     def poll(self, timeout: float) -> None:
         self.bus.wait(timeout)
-        self.bus.events()  # drained: left queued, they would wake every wait at once
         for item in self.bus.poll():
             try:
                 self.status[item.sender] = self.codec.decode_control(

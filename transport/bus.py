@@ -143,7 +143,8 @@ class ZenohBus:
         self.rejections = RejectionLog()  # samples the gate dropped, per (key's sender, reason); under _cond
         self.queries_refused = 0  # queries without a valid sealed payload, not answered
         self.unknown_tokens = 0  # liveliness tokens of ids outside ``senders``, ignored
-        self._events: deque[PeerEvent] = deque(maxlen=4096)
+        self._events: deque[PeerEvent] = deque(maxlen=4096)  # for events(); bounded, as an owner may never take them
+        self._event_count = self._events_waited = 0  # peer events so far; how many of them a wait() has returned on
         self._peers: set[int] = set()
         self._seq = itertools.count()
         self._cond = threading.Condition()
@@ -333,6 +334,7 @@ class ZenohBus:
                 return  # duplicate (history replay racing a live event)
             (self._peers.add if joined else self._peers.discard)(key.sender)
             self._events.append(PeerEvent(key.sender, joined, time.monotonic()))
+            self._event_count += 1
             self._cond.notify_all()
 
     # -- receiving (owner's thread) --------------------------------------------------------------------------
@@ -360,13 +362,15 @@ class ZenohBus:
         return [item for _, item in sorted(items, key=lambda it: it[0])]
 
     def wait(self, timeout: float) -> bool:
-        """Block until a message or a peer event is queued (True) or ``timeout`` seconds pass (False). A caller
-        that does not use peer events still drains them (:meth:`events`): queued, they end every wait at once."""
+        """Block until a message is queued or a peer joined or left since the last wait (True), or ``timeout``
+        seconds pass (False). Events a caller does not take (:meth:`events`) wake one wait, not every one."""
         with self._cond:
-            return self._cond.wait_for(self._pending, timeout)
+            woke = self._cond.wait_for(self._pending, timeout)
+            self._events_waited = self._event_count
+            return woke
 
     def _pending(self) -> bool:
-        return bool(self._events) or any(self._queues.values())
+        return self._event_count > self._events_waited or any(self._queues.values())
 
     def wait_for_peers(self, agents: Iterable[int], timeout: float) -> bool:
         """Block until every agent in ``agents`` is alive (True) or ``timeout`` passes (False)."""

@@ -66,7 +66,6 @@ class LinkController:
         seen = self.bus.peers()
         while time.monotonic() < deadline:
             self.bus.wait(SETTLE_S)
-            self.bus.events()
             if self.bus.peers() == seen:
                 break
             seen = self.bus.peers()
@@ -78,7 +77,6 @@ class LinkController:
             if left <= 0:
                 return False
             self.bus.wait(left)
-            self.bus.events()
         return True
 
     def read_tables(self) -> dict[int, LinkTable]:
@@ -140,7 +138,6 @@ class LinkController:
             self.bus.wait(min(left, 0.2))
 
     def poll_status(self) -> None:
-        self.bus.events()
         for item in self.bus.poll():
             try:
                 env = self.codec.decode_control(item.payload, sender=item.sender, kind="status")

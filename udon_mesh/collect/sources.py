@@ -311,7 +311,6 @@ class LiveSource:
     def pump(self, timeout: float) -> int:
         """Wait up to ``timeout`` for traffic, then decode every queued status message; returns how many."""
         self.bus.wait(timeout)
-        self.bus.events()
         n = 0
         for item in self.bus.poll():
             if item.kind != "status":
