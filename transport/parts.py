@@ -16,10 +16,11 @@ a link that stays blocked for 5 s, losing what was half sent (issue 17). Here in
   the newer one goes instead (a cut link resumes with the newest map, not the one it was cut in);
 * a part that was lost (a full queue dropped it, the receiver restarted) is sent again at once when a receipt says
   the receiver is missing one, or after a timeout without progress (a stalled link, where the parts sent again are a
-  window's floor, two parts). A lost last part shows no gap: two round trips without a receipt (more where the round trip
-  varies: srtt + 4 rttvar) send the last part again, a probe the receiver answers (RFC 8985's tail-loss probe), so a burst the sender's Zenoh queue cut short
-  costs a round trip, not a timeout. A loss halves the window, at most once per round trip (RFC 6817 reacts to loss
-  as TCP does), and a timeout remembers half the window as the end of slow start.
+  window's floor, two parts). A lost last part shows no gap: two round trips without a receipt (more where the
+  round trip varies: srtt + 4 rttvar) send the last part again, a probe the receiver answers (RFC 8985's tail-loss
+  probe), so a burst the sender's Zenoh queue cut short costs a round trip, not a timeout. A loss halves the
+  window, at most once per round trip (RFC 6817 reacts to loss as TCP does), and a timeout remembers half the
+  window as the end of slow start.
 * while a timeout backs off (1, 2, 4, 8 s), a nudge of ``NUDGE_BYTES`` from the first unconfirmed byte goes every
   ``min_rto_s``; the receipt that confirms it ends the backoff and the transfer goes on from what the receiver
   holds, so a link that was dead for a few seconds (Zenoh re-routing after a peer left) costs about a second more,
@@ -340,13 +341,8 @@ class PartSender:
     def _probe(self, cur: _Transfer, now: float) -> bytes:
         """The last part sent, again: its receipt confirms the tail, or shows the gap before it."""
         cur.probed = True
-        self.stats.probes += 1
-        end = cur.sent
-        start = max(cur.acked, end - self.cfg.part_bytes)
-        self.stats.retransmitted += end - start
-        self.stats.bytes_sent += end - start + PART.size
-        cur.left.append((end, now, True))
-        return encode_part(Part(self.stream, cur.message, start, len(cur.payload), cur.payload[start:end]))
+        cur.left.append((cur.sent, now, True))
+        return self._resend(cur, max(cur.acked, cur.sent - self.cfg.part_bytes), cur.sent)
 
     def _nudge_at(self, cur: _Transfer) -> float | None:
         """While a timeout backs off (no progress since): when the next nudge goes, ``min_rto_s`` after the last
@@ -359,11 +355,14 @@ class PartSender:
         """A few bytes from the first unconfirmed one: a receipt that confirms them ends the backoff at once, for
         ``NUDGE_BYTES`` + a header per ``min_rto_s`` on a link that stays dead."""
         cur.nudged_at = now
+        return self._resend(cur, cur.acked, min(cur.acked + NUDGE_BYTES, len(cur.payload)))
+
+    def _resend(self, cur: _Transfer, start: int, end: int) -> bytes:
+        """Message bytes ``start:end`` again, as one part outside the window (a probe or a nudge), counted."""
         self.stats.probes += 1
-        end = min(cur.acked + NUDGE_BYTES, len(cur.payload))
-        self.stats.retransmitted += end - cur.acked
-        self.stats.bytes_sent += end - cur.acked + PART.size
-        return encode_part(Part(self.stream, cur.message, cur.acked, len(cur.payload), cur.payload[cur.acked : end]))
+        self.stats.retransmitted += end - start
+        self.stats.bytes_sent += end - start + PART.size
+        return encode_part(Part(self.stream, cur.message, start, len(cur.payload), cur.payload[start:end]))
 
     def _go_back(self, cur: _Transfer, now: float) -> None:
         cur.sent = cur.acked

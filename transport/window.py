@@ -3,7 +3,8 @@
 LEDBAT (RFC 6817) with a slow start: the window aims at ``target_delay_s`` of queueing delay (the round trip minus
 the smallest one of the last minute), halves on a loss at most once per round trip, and restarts from its floor
 after a retransmission timeout (RFC 6298's timer, doubled per timeout in a row). The tail-loss probe's timer (RFC
-8985's two round trips, or srtt + 4 rttvar where the round trip varies) is here too. I/O-free: the caller passes the clock (transport.parts.PartSender).
+8985's two round trips, or srtt + 4 rttvar where the round trip varies) is here too. I/O-free: the caller passes
+the clock (transport.parts.PartSender).
 """
 
 from __future__ import annotations
