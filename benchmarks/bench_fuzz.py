@@ -52,7 +52,6 @@ from transport.config import TransportConfig
 from transport.parts import Part, encode_part
 from udon_mesh.agent.checkpoint import CheckpointMap, read_checkpoint_map
 from udon_mesh.agent.config import TeamConfig, load_team_config
-from udon_mesh.agent.daemon import initial_map
 from udon_mesh.agent.status import read_events
 from udon_mesh.agent.team_file import write_team_file
 from udon_mesh.cli.common import user_errors
@@ -341,7 +340,7 @@ def fuzz_run(cfg: FuzzConfig, folder: Path, team: TeamConfig, rounds: int) -> tu
             )
         )
         dataset = open_dataset("tiny", config_path=team.file)
-        forger = Forger(team, key, initial_map(team, dataset.bounds), cfg.seed)
+        forger = Forger(team, key, team.initial_map(dataset.bounds), cfg.seed)
         stats = fuzz_agent(wire, forger, fuzzed, cfg)
         deadline = time.monotonic() + lifetime
         while fuzzed.proc.poll() is None and time.monotonic() < deadline:

@@ -69,6 +69,13 @@ CONTROL_BODIES = {
         "budget_bytes": 4096,
     },
     "link_query": {"src": 1},
+    "roster": {
+        "team": "t",
+        "operator": bytes(range(32)),
+        "agents": {"0": bytes(32), "7": b"\x07" * 32},
+        "revoked": [3],
+        "signature": b"s" * 64,
+    },
     "link_table": {
         "edges": [
             {"src": 1, "dst": 2, "success": 1.0, "rate_bytes_per_s": None, "budget_bytes": None},
@@ -137,7 +144,7 @@ def test_every_control_kind_round_trips():
         assert b.open(forged, sender=1).body == body
 
 
-ACK = CONTROL_BODIES["ack"]
+ACK, ROSTER = CONTROL_BODIES["ack"], CONTROL_BODIES["roster"]
 BAD_BODIES = [
     ("ack", {k: v for k, v in ACK.items() if k != "life"}),  # every field is required
     ("ack", {k: v for k, v in ACK.items() if k != "held"}),
@@ -165,6 +172,12 @@ BAD_BODIES = [
     ("link_query", {"src": 1, "extra": 2}),
     ("link_table", {"edges": [{"src": 1, "dst": 2, "budget_bytes": 0}]}),
     ("link_table", {"edges": [{"src": 1, "dst": 2}] * 4097}),
+    ("roster", {**ROSTER, "operator": bytes(31)}),  # 32 raw bytes
+    ("roster", {**ROSTER, "agents": {"x": bytes(32)}}),
+    ("roster", {**ROSTER, "agents": {str(10**9 - 1): bytes(32)}}),  # the operator's id is no agent's
+    ("roster", {**ROSTER, "revoked": [-1]}),
+    ("roster", {**ROSTER, "signature": "s" * 64}),
+    ("roster", {k: v for k, v in ROSTER.items() if k != "revoked"}),
     ("status", {"round": True}),
     ("status", {"frames": 1}),  # round is required
     ("status", {"round": 1, "x": float("inf")}),

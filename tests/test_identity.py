@@ -4,6 +4,7 @@ and what one robot's key can and cannot sign."""
 from __future__ import annotations
 
 import stat
+from dataclasses import replace
 
 import pytest
 from codec_cases import rejected
@@ -11,6 +12,7 @@ from typer.testing import CliRunner
 
 from transport import keys
 from transport.codec import Codec, CodecConfig, Keyring, Roster
+from transport.codec.envelope import signed_digest
 from transport.codec.identity import OPERATOR_ID, ROSTER_FILE, add_agents, init_folder, revoke_agents
 from transport.config import TransportConfig
 from transport.link import LinkPolicy, LinkTable
@@ -143,3 +145,29 @@ def test_a_replayed_operator_table_is_ignored_after_a_restart(tmp_path):
     fresh = Node(cfg, 1, codec(tmp_path, 1))  # without a checkpoint the replay would be adopted
     fresh._on_table(tables[3], OPERATOR_ID)
     assert fresh.table.version == 3
+
+
+def test_a_roster_update_replaces_the_keys_only_when_the_operator_signed_a_successor(tmp_path):
+    init_folder(tmp_path, TEAM, [0, 1, 2])
+    first = Roster.load(tmp_path / ROSTER_FILE)
+    ring = Keyring.from_folder(tmp_path, TEAM, 0)
+    a1, operator = codec(tmp_path, 1), codec(tmp_path, OPERATOR_ID)
+    revoked = revoke_agents(tmp_path, [1])
+    added = add_agents(tmp_path, [3])
+    message = operator.encode_control("roster", added.to_body(), version=added.version)
+    env = codec(tmp_path, 2).decode_control(message, sender=OPERATOR_ID, kind="roster")
+    assert Roster.from_body(env.body, env.version) == added  # a body round trip keeps the operator's signature
+    assert added.succeeds(first) is None and revoked.succeeds(first) is None
+    assert "not newer" in first.succeeds(added)
+    assert "lifts the revocation" in replace(added, version=9, revoked=frozenset()).succeeds(revoked)
+    assert "another operator" in replace(added, version=9, operator=first.agents[2]).succeeds(first)
+    assert "team" in replace(added, team="other").succeeds(first)
+    with pytest.raises(ConfigError, match="signature does not match"):  # its own signature covers the version
+        replace(added, version=9).check("update")
+    status = a1.encode_control("status", {"round": 1})
+    assert ring.verify(1, status[-64:], signed_digest(status[:-64])) and not ring.knows(3)
+    ring.adopt(added)
+    assert ring.roster == added and not ring.knows(1) and ring.knows(3)
+    rejected("unknown_signer", Codec(CFG, None, 0, keyring=ring).open, status, sender=1)
+    with pytest.raises(ValueError, match="shared-mode"):
+        Keyring.shared(b"k" * 32, TEAM, 0).adopt(added)

@@ -98,3 +98,21 @@ def test_anchor_keeps_what_a_silent_peer_taught():
 
 
 # -- factory, messages, state ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("rule", ["anchor", "drop"])
+def test_a_forgotten_peer_leaves_no_dual_anchor_or_version_behind(rule):
+    cfg = ConsensusConfig(rho=1.0, beta_l=BL, beta_u=BU, primal_steps=1, silent_edges=rule)
+    g = torch.Generator().manual_seed(5)
+    problem = QuadraticProblem(torch.zeros(4, 2), torch.ones(4, 2), init=torch.randn(4, 2, generator=g))
+    agent = make_agent("udon", 0, problem, cfg)
+    for j in (1, 2):
+        agent.receive(j, MapMessage(j, 3, torch.randn(4, 2, generator=g), torch.randint(1, 9, (4, 2), generator=g)))
+    agent.local_step()
+    assert sorted(agent.duals) == [1, 2]
+    agent.forget_peer(2)  # a roster update revoked it
+    assert sorted(agent.duals) == [1]
+    agent.local_step()  # nobody heard: under "anchor" only peer 1's last map still pulls
+    assert agent.state_dict()["algorithm"]["last"].keys() <= {1}
+    agent.receive(2, MapMessage(2, 1, torch.randn(4, 2, generator=g), torch.randint(1, 9, (4, 2), generator=g)))
+    assert agent.local_step().heard == (2,)  # its versions were forgotten too (were it ever listed again)

@@ -29,43 +29,25 @@ from transport import keys
 from transport.codec import Rejected, RejectionLog, TeamSeal
 from transport.config import TransportConfig, short_zenoh_error
 from transport.inbox import Inbox
+from transport.qos import (
+    AGENT_RECEIVES,
+    CONTROL_LIMIT,
+    DIRECTED_KEYS,
+    FOREIGN_TOKENS,
+    KIND_SHARE,
+    MAP_LIMIT,
+    OPERATOR_KINDS,
+    QOS,
+    QUEUE_SIZES,
+    RECEIVABLE,
+    SENDER_SHARE,
+)
 from transport.session import TransportError, open_session, quietly
 
 Provider = Callable[[], "bytes | None"]  # returns pre-encoded bytes; called on a Zenoh thread, must be cheap
 Sink = Callable[[bytes], None]  # takes a foreign stream's payload on a Zenoh thread: it must only enqueue
-
-RECEIVABLE = ("map", "receipt", "ack", "status", "ctl_link")
-AGENT_RECEIVES = ("map", "receipt", "ack", "ctl_link")
-DIRECTED_KEYS = ("map", "receipt", "ack")  # keys naming one recipient: a sample claiming to come from us is refused
-QUEUE_SIZES = {  # items per sender and queue (map parts are <= 8 kB from our senders; a forged one can be larger)
-    "map": 256,
-    "receipt": 1024,
-    "ack": 1024,
-    "status": 1024,
-    "ctl_link": 256,
-    "policy": 256,
-}
-MAP_LIMIT, CONTROL_LIMIT = 32 * 2**20, 2**20  # payload bytes per kind (CodecConfig max_message/control_bytes)
-SENDER_SHARE, KIND_SHARE = 2, 4  # a sender may queue this many payloads of the limit, a kind in all this many
 QUERY_MARK = b"udon-query/3"  # the sealed payload of a query: a queryable answers only queries carrying it
 CLOSE_TIMEOUT_S = 2.0  # ZenohBus.close waits this long for Zenoh's session close (docs/network.md, "Stopping")
-
-# QoS per kind (docs/keys.md). A put with DROP never waits: when a link's queue is full the message is dropped, and
-# everything here is re-sent when lost (map parts after a timeout, acks every round, status every period). Small
-# control traffic runs at a higher priority so it leaves before queued map parts. udon-link's link tables are rare
-# and must get through: BLOCK.
-_QOS = {
-    "map": dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA),
-    "receipt": dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.INTERACTIVE_HIGH),
-    "ack": dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.INTERACTIVE_HIGH),
-    "ctl_link": dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.INTERACTIVE_HIGH),
-    "status": dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA_HIGH),
-    # an agent asks every peer for its link table every POLICY_REFRESH_S on its network thread (the answers take the
-    # question's QoS: Zenoh ignores a reply's own). With Zenoh's default for queries (BLOCK), a question to a peer
-    # whose link was just cut waited on that link's full queue, and the survivors' mapping with it (bench_netns.py's
-    # cut: 26 rounds per minute during the cut against 43 before; with DROP 39 against 39). A lost one is asked again.
-    "policy": dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.INTERACTIVE_HIGH),
-}
 
 
 @dataclass(frozen=True)
@@ -143,6 +125,7 @@ class ZenohBus:
         self.rejections = RejectionLog()  # samples the gate dropped, per (key's sender, reason); under _cond
         self.queries_refused = 0  # queries without a valid sealed payload, not answered
         self.unknown_tokens = 0  # liveliness tokens of ids outside ``senders``, ignored
+        self._foreign: set[int] = set()  # ids outside ``senders`` whose token is there (at most FOREIGN_TOKENS)
         self._events: deque[PeerEvent] = deque(maxlen=4096)  # for events(); bounded, as an owner may never take them
         self._event_count = self._events_waited = 0  # peer events so far; how many of them a wait() has returned on
         self._peers: set[int] = set()
@@ -201,6 +184,7 @@ class ZenohBus:
             "ack": lambda: keys.ack_for(team, self.me),
             "status": lambda: keys.status_all(team),
             "ctl_link": lambda: keys.ctl_link_all(team),
+            "ctl_roster": lambda: keys.ctl_roster_all(team),
         }
         for kind in self._receive:
             self._declared.append(s.declare_subscriber(subs[kind](), self._on_sample_of(kind)))
@@ -252,7 +236,7 @@ class ZenohBus:
         reason = None
         if kind in DIRECTED_KEYS and key.sender == self.me:
             reason = "self_sender"
-        elif kind != "ctl_link" and self._senders is not None and key.sender not in self._senders:
+        elif kind not in OPERATOR_KINDS and self._senders is not None and key.sender not in self._senders:
             reason = "unknown_signer"
         elif len(sample.payload) > self._limits[kind]:
             reason = "oversize"  # by its length: nothing copied
@@ -324,18 +308,38 @@ class ZenohBus:
             return
         if key.sender == self.me:
             return
-        if self._senders is not None and key.sender not in self._senders:
-            with self._cond:  # anyone can declare a token: one of an id outside the team is no peer of ours
-                self.unknown_tokens += sample.kind == zenoh.SampleKind.PUT
-            return
         joined = sample.kind == zenoh.SampleKind.PUT
         with self._cond:
-            if joined == (key.sender in self._peers):
-                return  # duplicate (history replay racing a live event)
-            (self._peers.add if joined else self._peers.discard)(key.sender)
-            self._events.append(PeerEvent(key.sender, joined, time.monotonic()))
-            self._event_count += 1
-            self._cond.notify_all()
+            if self._senders is not None and key.sender not in self._senders:
+                # anyone can declare a token: one of an id outside the team is no peer of ours (until a roster
+                # update lists it: set_senders)
+                self.unknown_tokens += joined
+                if joined and len(self._foreign) < FOREIGN_TOKENS:
+                    self._foreign.add(key.sender)
+                elif not joined:
+                    self._foreign.discard(key.sender)
+                return
+            self._peer_event(key.sender, joined)
+
+    def _peer_event(self, agent: int, joined: bool) -> None:  # under _cond
+        if joined == (agent in self._peers):
+            return  # duplicate (history replay racing a live event)
+        (self._peers.add if joined else self._peers.discard)(agent)
+        self._events.append(PeerEvent(agent, joined, time.monotonic()))
+        self._event_count += 1
+        self._cond.notify_all()
+
+    def set_senders(self, senders: frozenset[int]) -> None:
+        """Accept messages and tokens of ``senders`` only from now on (a roster update): a listed id whose token is
+        already there joins, a peer no longer listed leaves (each a PeerEvent)."""
+        with self._cond:
+            self._senders = frozenset(senders) - ({self.me} if self.me is not None else set())
+            for agent in sorted(self._foreign & self._senders):
+                self._foreign.discard(agent)
+                self._peer_event(agent, True)
+            for agent in sorted(self._peers - self._senders):
+                self._foreign.add(agent)
+                self._peer_event(agent, False)
 
     # -- receiving (owner's thread) --------------------------------------------------------------------------
     def gate_rejections(self) -> RejectionLog:
@@ -398,6 +402,10 @@ class ZenohBus:
         """A link-policy update about edge ``src -> dst`` (``dst=None``: every edge of ``src``)."""
         self._put("ctl_link", keys.ctl_link(self.team, src, dst), payload)
 
+    def publish_roster(self, payload: bytes) -> None:
+        """The operator's signed roster message, as the operator (an observer bus) or an agent passing it on."""
+        self._put("ctl_roster", keys.ctl_roster(self.team, keys.OPERATOR_ID if self.me is None else self.me), payload)
+
     def _sender(self) -> int:
         if self.me is None:
             raise ValueError("an observer bus (agent_id=None) cannot publish agent messages")
@@ -406,7 +414,7 @@ class ZenohBus:
     def _put(self, kind: str, key: str, payload: bytes) -> None:
         pub = self._publishers.get(key)
         if pub is None:
-            pub = self._open_session().declare_publisher(key, reliability=zenoh.Reliability.RELIABLE, **_QOS[kind])
+            pub = self._open_session().declare_publisher(key, reliability=zenoh.Reliability.RELIABLE, **QOS[kind])
             self._publishers[key] = pub
         try:
             pub.put(self._sealed(key, payload))
@@ -430,7 +438,7 @@ class ZenohBus:
                 selector,
                 self._on_policy_reply,
                 timeout=timeout,
-                **_QOS["policy"],
+                **QOS["policy"],
                 **self._query_payload(selector),
                 target=zenoh.QueryTarget.ALL,
                 consolidation=zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE),

@@ -1,5 +1,6 @@
-"""The operator's end of the control protocol (what udon-link runs): read and change the team's link tables, read
-status messages, over an observer bus with a codec that signs as ``keys.OPERATOR_ID`` with the operator key.
+"""The operator's end of the control protocol (what udon-link and ``udon keys push`` run): read and change the team's
+link tables, push a new roster, read status messages, over an observer bus with a codec that signs as
+``keys.OPERATOR_ID`` with the operator key.
 
 A change reads the newest link table from the live agents (their policy queryables), edits it, publishes it with
 a bumped version on ``udon/<team>/ctl/link/<from>/<to>`` and waits until every live agent serves the new version.
@@ -15,13 +16,14 @@ from typing import Any
 
 from transport import keys
 from transport.bus import ZenohBus
-from transport.codec import Codec, CodecConfig, Rejected
+from transport.codec import Codec, CodecConfig, Rejected, Roster
 from transport.config import TransportConfig
 from transport.link import LinkPolicy, LinkTable
 from transport.node import decode_table
 from udon_common.errors import UdonError
 
 SETTLE_S = 0.3  # after the first agent appears, wait until no new one appeared for this long (gossip fills in)
+ROSTER_RESEND_S = 1.0  # push_roster publishes the roster again this often until every live agent confirms
 
 
 @dataclass(frozen=True)
@@ -125,6 +127,27 @@ class LinkController:
                 return new, missing
             self.bus.wait(0.2)
 
+    def push_roster(self) -> tuple[Roster, dict[int, int | None]]:
+        """Publish the roster of our key folder (udon keys add / revoke wrote it) to the team, again every
+        ROSTER_RESEND_S, until every live agent it does not revoke reports its version in its status (needs
+        ``statuses``); returns the roster and the agents that did not confirm, with the version each reported."""
+        roster = self.codec.keyring.roster
+        if roster is None:
+            raise UdonError("a team without a key folder (shared mode) has no roster to push: set transport.keys")
+        self.agents()
+        payload = self.codec.encode_control("roster", roster.to_body(), version=roster.version)
+        deadline, resend = time.monotonic() + self.cfg.timeout_s, 0.0
+        while True:
+            if time.monotonic() >= resend:
+                self.bus.publish_roster(payload)  # agents ignore the replays
+                resend = time.monotonic() + ROSTER_RESEND_S
+            self.poll_status()
+            versions = {a: self.status.get(a, {}).get("roster_version") for a in self.bus.peers() - roster.revoked}
+            missing = {a: v for a, v in versions.items() if v is None or v < roster.version}
+            if not missing or time.monotonic() > deadline:
+                return roster, missing
+            self.bus.wait(0.2)
+
     def collect_status(self, wait_s: float, *, early: bool = True) -> dict[int, dict[str, Any]]:
         """Read status messages for ``wait_s`` seconds (with ``early``: until every live agent has reported)."""
         deadline = time.monotonic() + wait_s
@@ -187,6 +210,7 @@ def status_rows(status: dict[int, dict[str, Any]], alive: set[int]) -> dict[str,
             "round": st.get("round"),
             "frames": st.get("frames"),
             "policy_version": st.get("policy_version"),
+            "roster_version": st.get("roster_version"),
             "peers": st.get("peers", []),
             "bytes_in": st.get("bytes_in"),
             "bytes_out": st.get("bytes_out"),

@@ -86,6 +86,12 @@ def ctl_link(team: str, src: int, dst: int | None) -> str:
     return _k(team, "ctl", "link", check_id(src), ALL if dst is None else check_id(dst))
 
 
+def ctl_roster(team: str, frm: int) -> str:
+    """A roster update (the operator's signed message) as ``frm`` publishes it: the operator, or an agent passing
+    on the newest one it holds to a peer that joined."""
+    return _k(team, "ctl", "roster", frm if frm == OPERATOR_ID else check_id(frm))
+
+
 # -- wildcards (what is subscribed / queried) --------------------------------------------------------------------
 def alive_all(team: str) -> str:
     return _k(team, "alive", "*")
@@ -115,6 +121,10 @@ def ctl_link_all(team: str) -> str:
     return _k(team, "ctl", "link", "*", "*")
 
 
+def ctl_roster_all(team: str) -> str:
+    return _k(team, "ctl", "roster", "*")
+
+
 # -- parsing -----------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Key:
@@ -122,7 +132,7 @@ class Key:
     addressed keys (map, ack) and control keys (the edge's destination, None for 'all edges of sender')."""
 
     team: str
-    kind: str  # alive | map | receipt | ack | status | snapshot | policy | ctl_link
+    kind: str  # alive | map | receipt | ack | status | snapshot | policy | ctl_link | ctl_roster
     sender: int
     recipient: int | None = None
 
@@ -144,6 +154,8 @@ def parse(key: str) -> Key:
     if kind == "ctl" and len(rest) == 3 and rest[0] == "link":
         dst = None if rest[2] == ALL else _parse_id(rest[2], key)
         return Key(team, "ctl_link", sender=_parse_id(rest[1], key), recipient=dst)
+    if kind == "ctl" and len(rest) == 2 and rest[0] == "roster":
+        return Key(team, "ctl_roster", sender=OPERATOR_ID if rest[1] == str(OPERATOR_ID) else _parse_id(rest[1], key))
     raise BadKey(f"unknown udon key layout: {key!r} (see docs/keys.md)")
 
 

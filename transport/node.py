@@ -17,7 +17,10 @@ holds one: its agents.toml table, version 0, signed by itself, which tells udon-
 asks each peer it sees join for its table and adopts the newest, and every agent asks all live peers again every
 POLICY_REFRESH_S, so a change it missed reaches it anyway. Only the operator's signature makes a table count, so no
 robot's key can set the team's policy; the daemon keeps the table in its checkpoints (:attr:`Node.policy_frame`),
-so after a restart a replayed older table is ignored.
+so after a restart a replayed older table is ignored. Roster updates (``udon keys push``) arrive on
+``udon/<team>/ctl/roster/...`` the same way: the newest operator-signed one is adopted (transport/roster.py), passed
+on as it is to each peer that joins, kept in the checkpoints (:attr:`Node.roster_frame`) and reported to the daemon
+(:meth:`Node.roster_changes`), which drops what it held of the revoked robots.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from transport.codec.errors import MAX_TRACKED_PEERS, OTHER_PEERS
 from transport.config import TransportConfig
 from transport.link import Link, LinkPolicy, LinkTable
 from transport.parts import BadPart, PartReceiver, PartSender, Receipt, decode_receipt, encode_receipt
+from transport.roster import RosterChange, check_update
 from udon_common.errors import ConfigError, UdonError
 
 BENIGN = ("replay", "stale")  # the same or an older table again: nothing to do, not a fault
@@ -73,10 +77,12 @@ class Node:
         seal: TeamSeal | None = None,
         team: frozenset[int] | None = None,
         policy_frame: bytes | None = None,
+        roster_frame: bytes | None = None,
     ):
         """``streams`` / ``history``: foreign keys for the bus (transport/stream.py); ``seal``: the team seal
         (default: ``cfg.team_seal()``); ``team``: the agent ids whose messages the bus lets in (None: any);
-        ``policy_frame``: an operator table kept from before a restart (a checkpoint)."""
+        ``policy_frame``, ``roster_frame``: an operator table and roster update kept from before a restart (a
+        checkpoint)."""
         keys.check_id(agent_id)
         if codec.cfg.team != cfg.team:
             raise ConfigError(
@@ -106,6 +112,8 @@ class Node:
         self._initial_frame = codec.encode_control("link_table", {"edges": self.table.edges()}, version=0)
         if policy_frame is not None:
             self._on_table(policy_frame, keys.OPERATOR_ID)
+        self.roster_frame: bytes | None = None  # the newest operator roster update adopted (passed on as is)
+        self._roster_changes: list[RosterChange] = []  # adopted, not taken yet (roster_changes())
         limits = (codec.cfg.max_message_bytes, codec.cfg.max_control_bytes)
         self.bus = ZenohBus(
             cfg,
@@ -118,6 +126,9 @@ class Node:
             limits=limits,
             senders=team,
         )
+        if roster_frame is not None:
+            self._on_roster(roster_frame, keys.OPERATOR_ID)
+            self._roster_changes.clear()  # the checkpoint's state already reflects it
 
     # -- lifetime --------------------------------------------------------------------------------------------
     def __enter__(self) -> Node:
@@ -194,6 +205,8 @@ class Node:
             if event.joined:
                 self._contact(event.agent, 0)
                 self.bus.ask_policy(event.agent)
+                if self.roster_frame is not None:  # a peer that starts from an older roster.toml catches up
+                    self.bus.publish_roster(self.roster_frame)
             elif event.agent in self._senders:
                 self._senders[event.agent].drop()  # its transfer cannot finish; it gets our newest map when back
         if time.monotonic() - self._last_policy_ask >= POLICY_REFRESH_S:  # a change we missed (we were down, or
@@ -205,6 +218,8 @@ class Node:
         for item in self.bus.poll():
             if item.kind == "ctl_link":
                 self._on_table(item.payload, keys.OPERATOR_ID)
+            elif item.kind == "ctl_roster":
+                self._on_roster(item.payload, item.sender)
             elif item.kind == "policy":
                 if item.sender != self.me:  # policy/* also reaches our own queryable
                     self._on_table(item.payload, item.sender)
@@ -234,6 +249,11 @@ class Node:
         """Join/leave events seen by poll() since the last call."""
         out = list(self._events)
         self._events.clear()
+        return out
+
+    def roster_changes(self) -> list[RosterChange]:
+        """Roster updates adopted since the last call."""
+        out, self._roster_changes = self._roster_changes, []
         return out
 
     def note_rejected(self, peer: int, reason: str) -> bool:
@@ -323,6 +343,7 @@ class Node:
             "bad_parts": self.bad_parts,
             "queue_overflow": {k: n for k, n in sorted(self.bus.overflow.items()) if n},
             "policy_version": self.table.version,
+            "roster_version": None if (r := self.codec.keyring.roster) is None else r.version,
             "peers": sorted(self.peers()),
             "edges_out": out_edges,
             "edges_in": in_edges,
@@ -423,6 +444,26 @@ class Node:
         else:
             same = (table.version, table.digest()) == (self.table.version, self.table.digest())
             self.ignored.first_time(via, "replay" if same else "stale")
+
+    def _on_roster(self, payload: bytes, via: int) -> None:
+        """A roster update passed on by ``via`` (the operator, or an agent): adopted when it may succeed ours
+        (transport/roster.py), the same or older counted as ignored; the bus then admits the new roster's ids."""
+        keyring = self.codec.keyring
+        try:
+            roster, version = check_update(self.codec, payload)
+        except Rejected as err:
+            self.rejections.first_time(via, err.reason_code)
+            return
+        if roster is None:
+            self.ignored.first_time(via, "replay" if version == keyring.roster.version else "stale")
+            return
+        change = RosterChange.between(keyring.roster, roster)
+        keyring.adopt(roster)
+        self.roster_frame = bytes(payload)
+        self._roster_changes.append(change)
+        self.bus.set_senders(frozenset(roster.agents))
+        for agent in change.revoked & set(self._senders):
+            self._senders.pop(agent).drop()
 
     def _adopt(self, table: LinkTable, frame: bytes) -> None:
         now = time.monotonic()

@@ -24,7 +24,7 @@ from transport.codec.identity import OPERATOR_ID, SIGNATURE_BYTES, Keyring
 SIGN_DOMAIN = b"udon-envelope/3\x00"  # what is signed: SIGN_DOMAIN ‖ SHA-256(envelope)
 MAP_KINDS = ("map", "snapshot")  # bodies are map payloads, checked by MapReceiver
 DIRECTED = ("map", "ack")  # kinds whose envelope names one recipient ("to"); the others name none (nil)
-UNORDERED = ("link_table",)  # control kinds ordered by their version (agents forward the operator's), not by seq
+UNORDERED = ("link_table", "roster")  # kinds ordered by their version (agents forward the operator's), not by seq
 MAX_AGENT_ID = OPERATOR_ID  # as in transport/keys.py (agents 0 .. OPERATOR_ID - 1, and the operator)
 MAX_HELD = 65  # versions listed in an ack: the ones a receiver applied last, newest included
 MAX_VERSION = 2**40  # a map version (a round) beyond this is implausible: 3,500 years at 10 rounds per second
@@ -39,7 +39,7 @@ class Envelope:
 
     kind: str
     sender: int  # agent ID, equal to the sender named by the Zenoh key
-    version: int  # map/snapshot: the map version; ack: the newest version applied; link_table: its version; else 0
+    version: int  # map/snapshot: the map version; ack: the newest applied; link_table, roster: its version; else 0
     seq: int  # strictly increasing per sending codec (microseconds since the epoch, bumped when needed)
     timestamp: float  # sender's wall clock, seconds since the epoch (informational)
     body: dict
@@ -129,6 +129,30 @@ _LINK_SCHEMA = {
 }
 
 
+def _raw(n: int) -> Callable[[Any], str | None]:
+    def check(v: Any) -> str | None:
+        return None if isinstance(v, bytes) and len(v) == n else f"must be {n} raw bytes"
+
+    return check
+
+
+def _agent_keys(v: Any) -> str | None:
+    if not isinstance(v, dict) or len(v) > 4096:
+        return "must be a map of at most 4096 agents"
+    for a, k in v.items():
+        if not isinstance(a, str) or not a.isdigit() or _AGENT(int(a)) or int(a) == MAX_AGENT_ID:
+            return f"has the agent id {str(a)[:12]!r}"
+        if err := _raw(32)(k):
+            return f"[{a}] {err}"
+    return None
+
+
+def _agent_list(v: Any) -> str | None:
+    if not isinstance(v, list) or len(v) > 4096:
+        return "must be a list of at most 4096 agent ids"
+    return next((f"[{i}] {e}" for i, x in enumerate(v) if (e := _int(0, MAX_AGENT_ID - 1)(x))), None)
+
+
 def _edges(v: Any) -> str | None:
     if not isinstance(v, list) or len(v) > 4096:
         return "must be a list of at most 4096 edges"
@@ -155,6 +179,17 @@ CONTROL_SCHEMAS: dict[str, tuple[dict[str, tuple[Callable[[Any], str | None], bo
     "link_ctl": (_LINK_SCHEMA, True),  # a policy update for one edge; absent fields stay as they are
     "link_query": ({"src": (_AGENT, False), "dst": (_AGENT, False)}, True),  # ask for the policy table
     "link_table": ({"edges": (_edges, True)}, True),  # the policy table: full link_ctl entries
+    # the team's roster as the operator signed it (identity.Roster; the envelope's version is its version)
+    "roster": (
+        {
+            "team": (lambda v: None if isinstance(v, str) and len(v) <= 64 else "must be a team name", True),
+            "operator": (_raw(32), True),
+            "agents": (_agent_keys, True),
+            "revoked": (_agent_list, True),
+            "signature": (_raw(64), True),
+        },
+        True,
+    ),
 }
 KINDS = MAP_KINDS + tuple(CONTROL_SCHEMAS)
 

@@ -32,6 +32,8 @@ REASONS: dict[str, str] = {
     "index_order": "entry indices are not strictly increasing",
     "non_finite": "a NaN or Inf parameter value",
     "implausible": "beyond the plausibility bounds: |theta|, counters, or a version that jumps too far",
+    "bad_roster": "a roster update that may not replace the roster in force: another team or operator key, a "
+    "revocation lifted, or the roster's own operator signature fails",
     "quarantined": "the peer is in quarantine after repeated rejections: its messages are refused unread",
 }
 

@@ -167,6 +167,41 @@ class Roster:
             "# Every robot and udon-link needs this file; it holds no secret.\n" + tomli_w.dumps(doc)
         )
 
+    def to_body(self) -> dict:
+        """The body of a ``roster`` control message (its version goes in the envelope)."""
+        return {
+            "team": self.team,
+            "operator": self.operator,
+            "agents": {str(a): k for a, k in sorted(self.agents.items())},
+            "revoked": sorted(self.revoked),
+            "signature": self.signature,
+        }
+
+    @classmethod
+    def from_body(cls, body: dict, version: int) -> Roster:
+        """The roster a checked ``roster`` message carries (its own signature is not checked here: :meth:`check`)."""
+        return cls(
+            team=body["team"],
+            version=int(version),
+            operator=bytes(body["operator"]),
+            agents={int(a): bytes(k) for a, k in body["agents"].items()},
+            revoked=frozenset(int(a) for a in body["revoked"]),
+            signature=bytes(body["signature"]),
+        )
+
+    def succeeds(self, current: Roster) -> str | None:
+        """None when this roster may replace ``current``: the same team and operator, a higher version, and every
+        id revoked there still revoked here; else why not."""
+        if self.team != current.team:
+            return f"it is the roster of team {self.team!r}, not {current.team!r}"
+        if self.operator != current.operator:
+            return "it names another operator key (the operator key cannot change while the team runs)"
+        if self.version <= current.version:
+            return f"version {self.version} is not newer than {current.version}"
+        if not current.revoked <= self.revoked:
+            return f"it lifts the revocation of {sorted(current.revoked - self.revoked)}"
+        return None
+
     @classmethod
     def load(cls, path: Path) -> Roster:
         """Read and check ``roster.toml``; ConfigError naming the file and the field on anything wrong."""
@@ -228,10 +263,22 @@ class Keyring:
         if (roster is None) == (shared_key is None):
             raise ValueError("a Keyring needs exactly one of roster (per-robot keys) or shared_key (shared mode)")
         self.agent_id = agent_id
-        self.roster = roster
         self._private = private
         self._shared_key, self._team = shared_key, team
-        self._cache: OrderedDict[int, Ed25519PublicKey | None] = OrderedDict()
+        # the roster and its key cache, swapped as one (adopt() may run on another thread than verify())
+        self._state: tuple[Roster | None, OrderedDict[int, Ed25519PublicKey | None]] = (roster, OrderedDict())
+
+    @property
+    def roster(self) -> Roster | None:
+        """The roster in force (None: shared mode)."""
+        return self._state[0]
+
+    def adopt(self, roster: Roster) -> None:
+        """Replace the roster by ``roster`` (checked by the caller: signed by the operator, :meth:`Roster.succeeds`):
+        from the next message on, its keys are the ones accepted."""
+        if self.roster is None:
+            raise ValueError("a shared-mode keyring has no roster to replace")
+        self._state = (roster, OrderedDict())
 
     @classmethod
     def shared(cls, team_key: bytes, team: str, agent_id: int) -> Keyring:
@@ -295,20 +342,21 @@ class Keyring:
         return True
 
     def _public(self, agent_id: int) -> Ed25519PublicKey | None:
-        if agent_id in self._cache:
-            self._cache.move_to_end(agent_id)
-            return self._cache[agent_id]
+        roster, cache = self._state
+        if agent_id in cache:
+            cache.move_to_end(agent_id)
+            return cache[agent_id]
         if not 0 <= agent_id <= OPERATOR_ID:
             return None
-        if self.roster is not None:
-            raw = self.roster.public_key(agent_id)
+        if roster is not None:
+            raw = roster.public_key(agent_id)
             key = None if raw is None else Ed25519PublicKey.from_public_bytes(raw)
         else:
             assert self._shared_key is not None
             key = _derive(self._shared_key, self._team, agent_id).public_key()
-        self._cache[agent_id] = key
-        if len(self._cache) > SHARED_CACHE:
-            self._cache.popitem(last=False)
+        cache[agent_id] = key
+        if len(cache) > SHARED_CACHE:
+            cache.popitem(last=False)
         return key
 
 

@@ -150,6 +150,10 @@ class MapReceiver(MapEnd):
         """The agents whose map we hold a replica of."""
         return sorted(self._replicas)
 
+    def forget(self, sender: int) -> None:
+        """Drop our replica of ``sender``'s map (its key was revoked)."""
+        self._replicas.pop(sender, None)
+
     def ack_for(self, sender: int) -> bytes | None:
         """An "ack" telling ``sender`` which of its versions we applied; None before any of its maps was."""
         r = self._replicas.get(sender)

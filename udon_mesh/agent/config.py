@@ -32,6 +32,7 @@ from transport import keys
 from transport.codec import CodecConfig
 from transport.config import TransportConfig, load_link_table, transport_config_from_dict
 from transport.link import LinkTable
+from transport.messages import MapMessage
 from udon_common.conf import parse_dataclass
 from udon_mesh.agent.checkpoint import checkpoint_path
 from udon_mesh.config import MapConfig
@@ -43,6 +44,7 @@ from udon_mesh.data.registry import DatasetEntry, load_dataset_entries
 from udon_mesh.data.splits import SplitConfig
 from udon_mesh.errors import ConfigError
 from udon_mesh.exchange.bounds import BoundsConfig
+from udon_mesh.exchange.initial import initial_map as team_initial_map
 
 # sections read by other tools from the same file; parsed there, skipped here
 FOREIGN_SECTIONS = ("collect",)
@@ -175,6 +177,11 @@ class TeamConfig:
 
     def consensus_config(self) -> ConsensusConfig:
         return self.consensus
+
+    def initial_map(self, bounds: SceneBounds) -> MapMessage:
+        """Theta_initial (version 0, counters 0): every agent of the team starts from it (Algorithm 1), and every
+        reader of its map messages and snapshots (MapReceiver) needs it; drawn from the team seed and the grid."""
+        return team_initial_map(self.map.grid, bounds, self.team.seed)
 
     def checkpoint_dir(self) -> Path:
         """[checkpoint].dir (relative to agents.toml), else runs/<team>/checkpoints in the current folder."""

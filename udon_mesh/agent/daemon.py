@@ -31,20 +31,20 @@ from transport.bus import PeerEvent, Received
 from transport.codec import Codec, Rejected
 from transport.messages import MapMessage
 from transport.node import Node
+from transport.roster import RosterChange
 from udon_mesh.agent.checkpoint import load_checkpoint, save_checkpoint, set_aside
-from udon_mesh.agent.config import SILENT_METHODS, DaemonConfig, TeamConfig, check_device_available
+from udon_mesh.agent.config import SILENT_METHODS, DaemonConfig, check_device_available
 from udon_mesh.agent.network import Network
 from udon_mesh.agent.report import live_fields, log_start, report_round
 from udon_mesh.agent.status import StatusLog, format_bytes
 from udon_mesh.consensus.base import ConsensusAgent, RoundStats
 from udon_mesh.consensus.factory import make_agent
-from udon_mesh.data.frame import Frame, RGBDDataset, SceneBounds
+from udon_mesh.data.frame import Frame, RGBDDataset
 from udon_mesh.data.live import LiveStream
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import agent_frames
 from udon_mesh.errors import CheckpointError, ConfigError, DataError, UdonError
 from udon_mesh.exchange import CONTROL, MAP, Arrival, Bounds, Outgoing, PeerProtocol, TeamMember
-from udon_mesh.exchange import initial_map as team_initial_map
 from udon_mesh.exchange.budget import edge_budget
 from udon_mesh.map.decoders import Decoders, load_decoders
 from udon_mesh.optim.mapper import Mapper
@@ -93,8 +93,7 @@ class AgentDaemon:
         self.decoders = decoders if decoders is not None else load_decoders(self.map_cfg.decoder, grid_dim)
         self.key = cfg.transport.team_key()
         self.keyring = cfg.transport.keyring(self.me)  # ConfigError naming the key file when it is missing or open
-        self.team_ids = self.keyring.members(team.team.n_agents) - {self.me}  # whose messages the bus lets in
-        self.initial = initial_map(team, self.bounds)
+        self.initial = team.initial_map(self.bounds)
         self._build()
         if not torch.equal(self.initial.theta, self.mapper.theta.detach().cpu()):
             raise RuntimeError("the Mapper's grid does not start from initial_map(); they must build it alike")
@@ -105,6 +104,7 @@ class AgentDaemon:
         self._net: Network | None = None
         self._stream_start, self._stream_cursor = 0.0, 0  # when (monotonic) and at which cursor streaming began
         self._policy_frame: bytes | None = None  # the operator's link table of the checkpoint resumed from
+        self._roster_frame: bytes | None = None  # and its roster update (docs/security.md, "Roster updates")
         self._round_s = max(cfg.team.daemon.round_period_s, 0.1)  # seconds per round (moving average): budgets
         self._check_budget()
 
@@ -193,8 +193,9 @@ class AgentDaemon:
             status_period_s=self.cfg.team.daemon.status_period_s,
             streams=self._streams(),
             history=self._latched(),
-            team=self.team_ids,
+            team=self.keyring.members(self.cfg.team.team.n_agents) - {self.me},  # whose messages the bus lets in
             policy_frame=self._policy_frame,
+            roster_frame=self._roster_frame,
         )
         node.open()
         try:
@@ -307,7 +308,7 @@ class AgentDaemon:
 
     def _arrival(self, item: Received | PeerEvent) -> Arrival | None:
         """A map or control message for the member; peers joining and leaving are handled here."""
-        if isinstance(item, PeerEvent):
+        if isinstance(item, (PeerEvent, RosterChange)):
             self._on_peer(item)
             return None
         return Arrival(item.sender, MAP if item.kind == "map" else CONTROL, item.payload)
@@ -360,8 +361,12 @@ class AgentDaemon:
         """Theta_i, u_i at version = round (what make_message gives every peer this round)."""
         return MapMessage(self.me, self.agent.round, self.mapper.theta.detach().clone(), self.mapper.counters.clone())
 
-    def _on_peer(self, event: PeerEvent) -> None:
-        if event.joined:
+    def _on_peer(self, event: PeerEvent | RosterChange) -> None:
+        if isinstance(event, RosterChange):  # a revoked peer's maps, duals and replica go: it may not shape ours
+            self.member.forget(*sorted(event.revoked))
+            said = f"revoked {sorted(event.revoked) or 'none'}, added {sorted(event.added) or 'none'}"
+            self.log.event("roster", f"roster version {event.version} adopted: {said}", version=event.version)
+        elif event.joined:
             self.log.event("peer_joined", f"peer {event.agent} joined", peer=event.agent)
             if self.member.communicates:  # tell it what we hold of its map (after our restart)
                 self._send(self.protocol.acks([event.agent]))
@@ -405,6 +410,7 @@ class AgentDaemon:
             "cursor": self.cursor,
             "clean": clean,
             "policy": self._net.node.policy_frame if self._net is not None else self._policy_frame,
+            "roster": self._net.node.roster_frame if self._net is not None else self._roster_frame,
         }
         size = save_checkpoint(self.cfg.checkpoint_path, payload)
         self.checkpoint_round = self.agent.round
@@ -462,13 +468,8 @@ class AgentDaemon:
         self.protocol.load_state_dict(data["protocol"], clean=bool(data["clean"]))
         self.member.cursor = int(data["cursor"])
         self.checkpoint_round = int(data["round"])
-        self._policy_frame = data["policy"] if isinstance(data.get("policy"), bytes) else None  # Node checks it again
-
-
-def initial_map(team: TeamConfig, bounds: SceneBounds) -> MapMessage:
-    """Theta_initial (version 0, counters 0): every agent of ``team`` starts from it (Algorithm 1), and every
-    reader of its map messages and snapshots (MapReceiver) needs it; drawn from the team seed and the grid."""
-    return team_initial_map(team.map.grid, bounds, team.team.seed)
+        self._policy_frame = data["policy"] if isinstance(data.get("policy"), bytes) else None  # Node checks them again
+        self._roster_frame = data["roster"] if isinstance(data.get("roster"), bytes) else None
 
 
 def run(cfg: DaemonConfig, *, handle_signals: bool = True) -> dict[str, Any]:

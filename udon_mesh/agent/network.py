@@ -13,6 +13,7 @@ from typing import Any
 
 from transport.bus import PeerEvent, Received
 from transport.node import Node
+from transport.roster import RosterChange
 
 STOP_TIMEOUT_S = 2.0  # Network.stop waits this long for the thread (it never waits on the network itself)
 
@@ -27,7 +28,7 @@ class Network(threading.Thread):
         self.bytes_in = self.bytes_out = 0  # Node's totals, refreshed with every status message
         self._poll_s = poll_s
         self._out: queue.SimpleQueue = queue.SimpleQueue()  # (action, peer, payload) from the agent thread
-        self._in: queue.SimpleQueue = queue.SimpleQueue()  # control messages and PeerEvents
+        self._in: queue.SimpleQueue = queue.SimpleQueue()  # control messages, PeerEvents, RosterChanges
         self._maps: dict[int, Received] = {}  # the newest map of each peer not taken yet (older ones are useless)
         self._maps_lock = threading.Lock()
         self.superseded = 0  # maps replaced by a newer one of the same peer before the agent took them
@@ -51,7 +52,7 @@ class Network(threading.Thread):
     def peers(self) -> set[int]:
         return self.node.peers()  # the bus guards its peer set with a lock
 
-    def take(self) -> list[Received | PeerEvent]:
+    def take(self) -> list[Received | PeerEvent | RosterChange]:
         """What arrived since the last call, in arrival order, then the newest map of each peer.
 
         Only a peer's newest map matters (the agent keeps the newest per peer, and the sender deltas against
@@ -87,7 +88,7 @@ class Network(threading.Thread):
                             self._maps[item.sender] = item
                     else:
                         self._in.put(item)
-                for event in self.node.events():
+                for event in (*self.node.roster_changes(), *self.node.events()):  # a revoked peer leaves after
                     self._in.put(event)
                 self._publish_status(force=False)
             self._send_queued()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import typer
@@ -17,7 +18,10 @@ from transport.codec.identity import (
     revoke_agents,
 )
 from transport.config import load_transport_config
+from transport.control import LinkController
 from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
+from udon_mesh.cli.link import build_config
+from udon_mesh.errors import UdonError
 
 app = typer.Typer(
     help="Create and change the team's keys (docs/keys.md, docs/security.md).",
@@ -51,7 +55,8 @@ def init_command(
 @app.command("add")
 @user_errors
 def add_command(folder: Path = DIR_OPTION, agent: list[int] = AGENT_OPTION) -> None:
-    """New keys for robots joining the team; the roster goes one version up (copy it to every robot)."""
+    """New keys for robots joining the team; the roster goes one version up (`udon keys push` it to the running
+    team; copy it and the robot's key to the new robot)."""
     _summary(folder, add_agents(folder, agent), f"added agents {agent}")
 
 
@@ -59,8 +64,40 @@ def add_command(folder: Path = DIR_OPTION, agent: list[int] = AGENT_OPTION) -> N
 @user_errors
 def revoke_command(folder: Path = DIR_OPTION, agent: list[int] = AGENT_OPTION) -> None:
     """Remove robots' keys from the roster (a lost or compromised robot): every agent that reads the new roster
-    refuses their messages (unknown_signer). Copy roster.toml to every robot and restart its agent."""
+    refuses their messages (unknown_signer). Then `udon keys push` it to the running team."""
     _summary(folder, revoke_agents(folder, agent), f"revoked agents {agent}")
+
+
+@app.command("push")
+@user_errors
+def push_command(
+    config: Path | None = CONFIG_OPTION,
+    folder: Path | None = typer.Option(
+        None, "--dir", "-d", help="The key folder whose roster to push (default: transport.keys of --config)."
+    ),
+    connect: list[str] | None = typer.Option(
+        None, "--connect", "-e", help="Endpoint of any running agent, e.g. tcp/127.0.0.1:7447 (repeatable)."
+    ),
+    timeout: float = typer.Option(10.0, "--timeout", help="Seconds to wait for every live agent to confirm."),
+) -> None:
+    """Send the roster (after `udon keys add` / `revoke`) to the running team, signed with the operator key: every
+    agent adopts it at once, refuses the revoked robots' messages and drops what it held of them, passes it on to
+    peers that join later and keeps it in its checkpoint. Copy roster.toml to the robots too, for fresh starts."""
+    cfg = build_config(config, None, connect, timeout)
+    if folder is not None:
+        cfg = replace(cfg, transport=replace(cfg.transport, keys=str(folder)))
+    if cfg.transport.keys is None:
+        raise UdonError("no key folder: pass --dir or set transport.keys in agents.toml (shared mode has no roster)")
+    with LinkController(cfg, statuses=True) as ctl:
+        roster, missing = ctl.push_roster()
+    typer.echo(f"roster version {roster.version} of team {roster.team!r} pushed: robots {sorted(roster.agents)}")
+    if missing:
+        said = ", ".join(f"{a} (version {v})" for a, v in sorted(missing.items()))
+        raise UdonError(
+            f"agents did not confirm version {roster.version} within {timeout:g} s: {said}; they adopt it from "
+            "a peer when they next (re)join, or run `udon keys push` again"
+        )
+    typer.echo("  every live agent confirmed it")
 
 
 @app.command("show")

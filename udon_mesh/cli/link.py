@@ -253,7 +253,18 @@ def status(
 def render_status(status: dict[int, dict[str, Any]], alive: set[int], rejected: dict[str, int]) -> Group:
     data = status_rows(status, alive)
     agents = Table(title="agents")
-    for col in ("agent", "alive", "round", "frames", "policy", "peers", "bytes in", "bytes out", "status age"):
+    for col in (
+        "agent",
+        "alive",
+        "round",
+        "frames",
+        "policy",
+        "roster",
+        "peers",
+        "bytes in",
+        "bytes out",
+        "status age",
+    ):
         agents.add_column(col)
     for a in data["agents"]:
         frames = _opt(a["frames"])
@@ -268,6 +279,7 @@ def render_status(status: dict[int, dict[str, Any]], alive: set[int], rejected: 
             _opt(a["round"]),
             frames,
             _opt(a["policy_version"], "v"),
+            _opt(a.get("roster_version"), "v"),  # None: shared mode (no roster)
             ",".join(map(str, a["peers"])),
             _bytes(a["bytes_in"]),
             _bytes(a["bytes_out"]),

@@ -181,6 +181,12 @@ class ConsensusAgent(ABC):
         """Take ``peer``'s next message whatever its version (it restarted: a new epoch counts from 1 again)."""
         self._last_version.pop(int(peer), None)
 
+    def forget_peer(self, peer: int) -> None:
+        """Drop everything held of ``peer`` (its key was revoked: nothing it sent may shape the map any more); an
+        aggregate dual (C-ADMM's p_i) cannot shed one peer's share and keeps it."""
+        self._inbox.pop(int(peer), None)
+        self._last_version.pop(int(peer), None)
+
     def make_message(self, peer: int) -> MapMessage:
         """Theta_i and u_i at version = round: detached copies, made once per round and shared by all peers."""
         if int(peer) == self.agent_id:

@@ -33,6 +33,10 @@ class SilentEdgeRule(ABC):
     def load_state_dict(self, last: dict[int, MapMessage]) -> None:
         return None
 
+    def forget(self, peer: int) -> None:
+        """Drop what is kept of ``peer`` (ConsensusAgent.forget_peer)."""
+        return None
+
 
 class DropSilentEdges(SilentEdgeRule):
     """The paper's Eq. (7): only the edges heard this round."""
@@ -60,6 +64,9 @@ class AnchorSilentEdges(SilentEdgeRule):
 
     def load_state_dict(self, last: dict[int, MapMessage]) -> None:
         self._last = dict(last)
+
+    def forget(self, peer: int) -> None:
+        self._last.pop(peer, None)
 
 
 _RULES: dict[str, type[SilentEdgeRule]] = {cls.name: cls for cls in (AnchorSilentEdges, DropSilentEdges)}

@@ -90,6 +90,11 @@ class UdonAgent(ConsensusAgent):
             targets.append((edge.weight, edge.target))
         return QuadraticTerm.from_targets(sum_diagonals(duals) if duals else None, targets)  # Eq. (7)
 
+    def forget_peer(self, peer: int) -> None:
+        super().forget_peer(peer)
+        self._duals.pop(int(peer), None)
+        self._rule.forget(int(peer))
+
     def _dual_norm(self) -> float:
         return float(sum(float(torch.linalg.vector_norm(p)) ** 2 for p in self._duals.values()) ** 0.5)
 

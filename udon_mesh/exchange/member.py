@@ -75,6 +75,12 @@ class TeamMember:
         out.extend(self.protocol.acks(peers))
         return out
 
+    def forget(self, *peers: int) -> None:
+        """Drop everything held of ``peers`` (a roster update revoked their keys): replicas, duals and last maps."""
+        for peer in peers:
+            self.protocol.receiver.forget(peer)
+            self.agent.forget_peer(peer)
+
     # -- 4. a new frame, 5. the consensus round --------------------------------------------------------------
     def step(
         self, dataset: RGBDDataset, *, frame_due: bool = True, frames: int = 1, steps: int | None = None
