@@ -1,9 +1,9 @@
 """Roster updates while a team runs (docs/security.md, "Roster updates"): `udon keys revoke` / `add`, then
 `udon keys push` to a live udon-agent over loopback Zenoh, no restart.
 
-Agent 0 runs from its own copy of the key folder (the robot's: team.key, roster.toml version 1, agent_0.key); the
-operator changes its folder and pushes. The test checks that the agent adopts each version (its status), refuses
-the revoked robot from then on, admits the added one, ignores or refuses what would bring robot 1 back (a replay of version 1, a version 9 the revoked robot signed), and after a restart from its version-1
+Agents 0 and 1 run from their own copy of the key folder (the robots': team.key, roster.toml version 1, their keys);
+the operator changes its folder and pushes. The test checks that agent 0 adopts each version (its status), refuses
+robot 1 from then on and drops its replica, duals and anchor map (the checkpoint), admits the added robot 3, ignores or refuses what would bring robot 1 back (a replay of version 1, a version 9 the revoked robot signed), and after a restart from its version-1
 roster.toml keeps the pushed roster (its checkpoint).
 """
 
@@ -23,6 +23,7 @@ from transport.bus import ZenohBus
 from transport.codec import Codec, CodecConfig
 from transport.codec.identity import ROSTER_FILE, Keyring, Roster, load_private_key
 from transport.config import TransportConfig
+from udon_mesh.agent.checkpoint import load_checkpoint
 from udon_mesh.cli.main import app
 
 TEAM = "rosterlive"
@@ -46,11 +47,11 @@ def test_a_pushed_roster_revokes_and_admits_robots_without_a_restart(tmp_path):
     ops, robot = tmp_path / "keys", tmp_path / "robot"
     cli("keys", "init", "--agents", "3", "--out", str(ops), "--team", TEAM)
     robot.mkdir()
-    for name in ("team.key", ROSTER_FILE, "agent_0.key"):
+    for name in ("team.key", ROSTER_FILE, "agent_0.key", "agent_1.key"):  # two robots on this host
         shutil.copy2(ops / name, robot / name)
     config = write_team(tmp_path, TEAM, n_agents=3, every=5, transport={"keys": "robot"})
     t = TransportConfig(team=TEAM, keys=str(ops))
-    watch_port, ep0 = free_port(), endpoint(free_port())
+    watch_port, ep0, ep1 = free_port(), endpoint(free_port()), endpoint(free_port())
     watcher = StatusWatcher(TEAM, watch_port, t)
     kids = Children(tmp_path, child_env())
     opened: list[ZenohBus] = []
@@ -73,11 +74,12 @@ def test_a_pushed_roster_revokes_and_admits_robots_without_a_restart(tmp_path):
 
     try:
         start_agent(kids, config, 0, ep0, endpoint(watch_port))
-        assert watcher.bus.wait_for_peers({0}, timeout=150), kids.logs()
-        wait(lambda: watcher.round(0) >= 2 and watcher.get(0, "roster_version") == 1, 60, "agent 0 to map")
-        one = member(1)
-        wait(lambda: 1 in watcher.get(0, "peers", []), 30, "agent 0 to see robot 1")
-        ack(*one)
+        start_agent(kids, config, 1, ep1, ep0, endpoint(watch_port))
+        assert watcher.bus.wait_for_peers({0, 1}, timeout=150), kids.logs()
+        wait(
+            lambda: watcher.applied(0, 1) >= 2 and watcher.get(0, "roster_version") == 1, 90, "agent 0 to use 1's maps"
+        )
+        one = member(1)  # robot 1's key in other hands as well
 
         # robot 1 is lost: revoked and pushed; agent 0 drops it as a peer and refuses it from then on
         cli("keys", "revoke", "--dir", str(ops), "--agent", "1")
@@ -87,7 +89,9 @@ def test_a_pushed_roster_revokes_and_admits_robots_without_a_restart(tmp_path):
         wait(lambda: 1 not in watcher.get(0, "peers", [1]), 30, "agent 0 to drop robot 1")
         ack(*one)
         wait(lambda: rejected(1).get("unknown_signer", 0) >= 1, 30, "agent 0 to refuse robot 1")
+        applied = watcher.applied(0, 1)
         assert [e["version"] for e in events(kids, 0, "roster")] == [2]
+        wait(lambda: watcher.get(1, "roster_version") == 2, 30, "agent 1 to adopt it too")  # and to map on alone
         assert rejected(1).get("bad_tag") is None  # it still holds the team key: rotation is not done (docs)
 
         # the version-1 roster again (a replay, e.g. by the revoked robot): ignored, robot 1 stays out
@@ -115,6 +119,10 @@ def test_a_pushed_roster_revokes_and_admits_robots_without_a_restart(tmp_path):
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=60) == 0, kids.logs()
         proc.stdin.close()
+        assert kids.procs["agent1"].poll() is None and watcher.applied(0, 1) == applied  # nothing of 1 since
+        state = load_checkpoint(tmp_path / "checkpoints" / "agent_0.ckpt", expect={"agent_id": 0})
+        assert 1 not in state["agent"]["algorithm"]["duals"] and 1 not in state["agent"]["algorithm"]["last"]
+        assert 1 not in state["protocol"]["receiver"]["replicas"]  # its replica, duals and anchor map: gone
         watcher.forget(0)
         start_agent(kids, config, 0, ep0, endpoint(watch_port))
         wait(lambda: events(kids, 0, "resumed") and watcher.round(0) >= 1, 150, "agent 0 to resume")
