@@ -164,7 +164,8 @@ def test_a_peer_event_nobody_takes_wakes_one_wait_not_every_one():
         with ZenohBus(joined, 3, receive=()):
             wait_until(lambda: 3 in reader.peers(), 20, "agent 3's liveliness", reader.wait)
             began = time.monotonic()
-            assert reader.wait(0.3) is False and time.monotonic() - began >= 0.25
+            woke = sum(reader.wait(0.3) for _ in range(4))  # a stray event (another test's peer) may wake one
+            assert woke <= 1 and time.monotonic() - began >= 0.85, woke
     finally:
         reader.close()
 

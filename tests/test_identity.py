@@ -11,12 +11,21 @@ from codec_cases import rejected
 from typer.testing import CliRunner
 
 from transport import keys
-from transport.codec import Codec, CodecConfig, Keyring, Roster
+from transport.codec import Codec, CodecConfig, Keyring, Roster, TeamSeal
 from transport.codec.envelope import signed_digest
-from transport.codec.identity import OPERATOR_ID, ROSTER_FILE, add_agents, init_folder, revoke_agents
+from transport.codec.identity import (
+    OPERATOR_ID,
+    ROSTER_FILE,
+    add_agents,
+    init_folder,
+    load_private_key,
+    revoke_agents,
+)
+from transport.codec.team_key import PREVIOUS_KEY_FILE, open_box, rotate_team_key, team_key_of
 from transport.config import TransportConfig
 from transport.link import LinkPolicy, LinkTable
-from transport.node import Node, decode_table
+from transport.node import Node
+from transport.operator import decode_table
 from udon_common.errors import ConfigError
 from udon_mesh.cli.main import app
 
@@ -171,3 +180,37 @@ def test_a_roster_update_replaces_the_keys_only_when_the_operator_signed_a_succe
     rejected("unknown_signer", Codec(CFG, None, 0, keyring=ring).open, status, sender=1)
     with pytest.raises(ValueError, match="shared-mode"):
         Keyring.shared(b"k" * 32, TEAM, 0).adopt(added)
+
+
+def test_a_rotated_team_key_reaches_the_listed_robots_only_and_the_old_seal_expires(tmp_path, monkeypatch):
+    init_folder(tmp_path, TEAM, [0, 1, 2])
+    old_key = (tmp_path / "team.key").read_bytes().strip()
+    revoke_agents(tmp_path, [1])
+    roster = rotate_team_key(tmp_path)
+    new_key = (tmp_path / "team.key").read_bytes().strip()
+    assert new_key != old_key and (tmp_path / PREVIOUS_KEY_FILE).read_bytes() == old_key + b"\n"
+    for name in ("team.key", PREVIOUS_KEY_FILE):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o600, name
+    assert (roster.version, roster.key_epoch, sorted(roster.team_keys)) == (3, 1, [0, 2])
+    assert Roster.load(tmp_path / ROSTER_FILE) == roster  # the boxes are signed with the rest
+    for agent in (0, 2):
+        private = Keyring.from_folder(tmp_path, TEAM, agent).signing_key
+        assert team_key_of(roster, agent, private) == new_key
+    one = load_private_key(tmp_path / "agent_1.key")
+    assert team_key_of(roster, 1, one) is None and open_box(one, roster.team_keys[0]) is None  # not its box
+    text = (tmp_path / ROSTER_FILE).read_text()
+    (tmp_path / ROSTER_FILE).write_text(text.replace(roster.team_keys[0].hex(), roster.team_keys[2].hex()))
+    with pytest.raises(ConfigError, match="signature does not match"):  # a box swapped by hand
+        Roster.load(tmp_path / ROSTER_FILE)
+    assert "goes back" in replace(roster, version=9, key_epoch=0).succeeds(roster)
+    # the seal: the new key seals; the old key's payloads open during the grace period only
+    clock = [100.0]
+    monkeypatch.setattr("transport.codec.seal.time.monotonic", lambda: clock[0])
+    before = TeamSeal(old_key, encrypt=True)
+    after = before.rotated(new_key, 60.0)
+    assert after.holds(new_key) and before.rotated(old_key, 60.0) is before
+    key = "udon/idteam/status/0"
+    assert after.open(key, before.seal(key, b"hello")) == b"hello"
+    rejected("bad_tag", before.open, key, after.seal(key, b"hi"))
+    clock[0] = 161.0
+    rejected("bad_tag", after.open, key, before.seal(key, b"late"))

@@ -20,7 +20,7 @@ from typer.testing import CliRunner
 
 from transport import keys
 from transport.bus import ZenohBus
-from transport.codec import Codec, CodecConfig
+from transport.codec import Codec, CodecConfig, TeamSeal
 from transport.codec.identity import ROSTER_FILE, Keyring, Roster, load_private_key
 from transport.config import TransportConfig
 from udon_mesh.agent.checkpoint import load_checkpoint
@@ -49,8 +49,8 @@ def test_a_pushed_roster_revokes_and_admits_robots_without_a_restart(tmp_path):
     robot.mkdir()
     for name in ("team.key", ROSTER_FILE, "agent_0.key", "agent_1.key"):  # two robots on this host
         shutil.copy2(ops / name, robot / name)
-    config = write_team(tmp_path, TEAM, n_agents=3, every=5, transport={"keys": "robot"})
-    t = TransportConfig(team=TEAM, keys=str(ops))
+    config = write_team(tmp_path, TEAM, n_agents=3, every=5, transport={"keys": "robot", "encrypt": True})
+    t = TransportConfig(team=TEAM, keys=str(ops), encrypt=True)
     watch_port, ep0, ep1 = free_port(), endpoint(free_port()), endpoint(free_port())
     watcher = StatusWatcher(TEAM, watch_port, t)
     kids = Children(tmp_path, child_env())
@@ -60,7 +60,7 @@ def test_a_pushed_roster_revokes_and_admits_robots_without_a_restart(tmp_path):
         return wait_until(cond, timeout, what, watcher.poll)
 
     def member(agent: int) -> tuple[ZenohBus, Codec]:
-        cfg = TransportConfig(team=TEAM, keys=str(ops), connect=(ep0,), listen=("tcp/127.0.0.1:0",))
+        cfg = TransportConfig(team=TEAM, keys=str(ops), encrypt=True, connect=(ep0,), listen=("tcp/127.0.0.1:0",))
         bus = ZenohBus(cfg, agent, receive=(), seal=cfg.team_seal()).open()
         opened.append(bus)
         return bus, Codec(CodecConfig(team=TEAM), None, agent, keyring=cfg.keyring(agent))
@@ -106,10 +106,24 @@ def test_a_pushed_roster_revokes_and_admits_robots_without_a_restart(tmp_path):
         wait(lambda: rejected(1).get("bad_signature", 0) >= 1, 30, "the forged roster to be refused")
         assert watcher.get(0, "roster_version") == 2 and 1 not in watcher.get(0, "peers", [])
 
+        # the team key is rotated: agent 0 opens its box and seals with the new key; robot 1 got no box, so its old
+        # key no longer reads agent 0's (encrypted) traffic
+        old_key = (ops / "team.key").read_bytes().strip()
+        cli("keys", "rotate", "--dir", str(ops))
+        watcher.bus.set_seal(watcher.bus.seal.rotated((ops / "team.key").read_bytes().strip(), 600))  # reads both
+        cli("keys", "push", "--config", str(config), "--dir", str(ops), "--connect", ep0, "--timeout", "30")
+        wait(lambda: watcher.get(0, "roster_version") == 3, 30, "agent 0 to report roster version 3")
+        spy_cfg = TransportConfig(team=TEAM, connect=(ep0,), listen=("tcp/127.0.0.1:0",))
+        spy = ZenohBus(spy_cfg, None, receive=("status",), seal=TeamSeal(old_key, encrypt=True)).open()
+        opened.append(spy)
+        wait(lambda: spy.gate_rejections().count(0, "bad_tag") >= 3, 30, "agent 0's statuses to be sealed anew")
+        assert not [item for item in spy.poll() if item.sender == 0]
+        assert events(kids, 0, "roster")[-1]["version"] == 3
+
         # robot 3 joins: added and pushed, its token is admitted without a restart of agent 0
         cli("keys", "add", "--dir", str(ops), "--agent", "3")
         cli("keys", "push", "--config", str(config), "--dir", str(ops), "--connect", ep0, "--timeout", "30")
-        wait(lambda: watcher.get(0, "roster_version") == 3, 30, "agent 0 to report roster version 3")
+        wait(lambda: watcher.get(0, "roster_version") == 4, 30, "agent 0 to report roster version 4")
         three = member(3)
         wait(lambda: 3 in watcher.get(0, "peers", []), 30, "agent 0 to admit robot 3")
         ack(*three)
@@ -126,7 +140,11 @@ def test_a_pushed_roster_revokes_and_admits_robots_without_a_restart(tmp_path):
         watcher.forget(0)
         start_agent(kids, config, 0, ep0, endpoint(watch_port))
         wait(lambda: events(kids, 0, "resumed") and watcher.round(0) >= 1, 150, "agent 0 to resume")
-        assert watcher.get(0, "roster_version") == 3
+        assert watcher.get(0, "roster_version") == 4
+        spy.poll()
+        sealed_anew = spy.gate_rejections().count(0, "bad_tag")
+        wait(lambda: spy.gate_rejections().count(0, "bad_tag") > sealed_anew + 2, 60, "the new process's new seal")
+        assert not [item for item in spy.poll() if item.sender == 0]  # its team.key file is still the old one
         wait(lambda: 3 in watcher.get(0, "peers", []) and 1 not in watcher.get(0, "peers", [1]), 30, "the peers")
         assert rejected(3) == {}, watcher.get(0, "rejections")
     except AssertionError:

@@ -402,22 +402,32 @@ class ZenohBus:
         """A link-policy update about edge ``src -> dst`` (``dst=None``: every edge of ``src``)."""
         self._put("ctl_link", keys.ctl_link(self.team, src, dst), payload)
 
-    def publish_roster(self, payload: bytes) -> None:
-        """The operator's signed roster message, as the operator (an observer bus) or an agent passing it on."""
-        self._put("ctl_roster", keys.ctl_roster(self.team, keys.OPERATOR_ID if self.me is None else self.me), payload)
+    def publish_roster(self, payload: bytes, seal: TeamSeal | None = None) -> None:
+        """The operator's signed roster message, as the operator (an observer bus) or an agent passing it on;
+        ``seal``: another seal than the bus's (the key before a rotation, for peers that have not switched)."""
+        key = keys.ctl_roster(self.team, keys.OPERATOR_ID if self.me is None else self.me)
+        self._put("ctl_roster", key, payload, seal)
+
+    @property
+    def seal(self) -> TeamSeal | None:
+        return self._seal
+
+    def set_seal(self, seal: TeamSeal) -> None:
+        """Seal with ``seal`` from now on, and open with it (a team key rotation: ``TeamSeal.rotated``)."""
+        self._seal = seal  # one reference: the callbacks see the old seal or the new one, never a mix
 
     def _sender(self) -> int:
         if self.me is None:
             raise ValueError("an observer bus (agent_id=None) cannot publish agent messages")
         return self.me
 
-    def _put(self, kind: str, key: str, payload: bytes) -> None:
+    def _put(self, kind: str, key: str, payload: bytes, seal: TeamSeal | None = None) -> None:
         pub = self._publishers.get(key)
         if pub is None:
             pub = self._open_session().declare_publisher(key, reliability=zenoh.Reliability.RELIABLE, **QOS[kind])
             self._publishers[key] = pub
         try:
-            pub.put(self._sealed(key, payload))
+            pub.put(self._sealed(key, payload) if seal is None else seal.seal(key, payload))
         except zenoh.ZError as err:
             raise TransportError(f"cannot publish on {key}: {short_zenoh_error(err)}") from None
 

@@ -16,10 +16,10 @@ from typing import Any
 
 from transport import keys
 from transport.bus import ZenohBus
-from transport.codec import Codec, CodecConfig, Rejected, Roster
+from transport.codec import Codec, CodecConfig, Rejected, Roster, TeamSeal
 from transport.config import TransportConfig
 from transport.link import LinkPolicy, LinkTable
-from transport.node import decode_table
+from transport.operator import decode_table
 from udon_common.errors import UdonError
 
 SETTLE_S = 0.3  # after the first agent appears, wait until no new one appeared for this long (gossip fills in)
@@ -39,11 +39,12 @@ class ControlConfig:
 class LinkController:
     """udon-link's end of the control protocol: an observer bus and a codec that signs as the operator."""
 
-    def __init__(self, cfg: ControlConfig, *, statuses: bool = False):
+    def __init__(self, cfg: ControlConfig, *, statuses: bool = False, seal: TeamSeal | None = None):
+        """``seal``: another seal than the team key's (``udon keys push`` after a rotation: the key before)."""
         self.cfg = cfg
         t = cfg.transport
         self.codec = Codec(CodecConfig(team=t.team), None, keys.OPERATOR_ID, keyring=t.keyring(keys.OPERATOR_ID))
-        self.bus = ZenohBus(t, None, receive=("status",) if statuses else (), seal=t.team_seal())
+        self.bus = ZenohBus(t, None, receive=("status",) if statuses else (), seal=seal or t.team_seal())
         self.tables: dict[int, LinkTable] = {}  # latest table decoded from each agent
         self.status: dict[int, dict[str, Any]] = {}  # latest status body of each agent
         self.rejected: dict[str, int] = {}  # reason code -> messages refused by our codec
@@ -140,6 +141,8 @@ class LinkController:
         while True:
             if time.monotonic() >= resend:
                 self.bus.publish_roster(payload)  # agents ignore the replays
+                if self.bus.seal is not None and self.bus.seal.previous is not None:  # a rotation: also on the old key
+                    self.bus.publish_roster(payload, self.bus.seal.previous)
                 resend = time.monotonic() + ROSTER_RESEND_S
             self.poll_status()
             versions = {a: self.status.get(a, {}).get("roster_version") for a in self.bus.peers() - roster.revoked}

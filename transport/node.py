@@ -18,7 +18,7 @@ asks each peer it sees join for its table and adopts the newest, and every agent
 POLICY_REFRESH_S, so a change it missed reaches it anyway. Only the operator's signature makes a table count, so no
 robot's key can set the team's policy; the daemon keeps the table in its checkpoints (:attr:`Node.policy_frame`),
 so after a restart a replayed older table is ignored. Roster updates (``udon keys push``) arrive on
-``udon/<team>/ctl/roster/...`` the same way: the newest operator-signed one is adopted (transport/roster.py), passed
+``udon/<team>/ctl/roster/...`` the same way: the newest operator-signed one is adopted (transport/operator.py), passed
 on as it is to each peer that joins, kept in the checkpoints (:attr:`Node.roster_frame`) and reported to the daemon
 (:meth:`Node.roster_changes`), which drops what it held of the revoked robots.
 """
@@ -39,9 +39,9 @@ from transport.codec import Codec, Rejected, RejectionLog, TeamSeal
 from transport.codec.errors import MAX_TRACKED_PEERS, OTHER_PEERS
 from transport.config import TransportConfig
 from transport.link import Link, LinkPolicy, LinkTable
+from transport.operator import RosterChange, check_update, decode_table, seal_for
 from transport.parts import BadPart, PartReceiver, PartSender, Receipt, decode_receipt, encode_receipt
-from transport.roster import RosterChange, check_update
-from udon_common.errors import ConfigError, UdonError
+from udon_common.errors import ConfigError
 
 BENIGN = ("replay", "stale")  # the same or an older table again: nothing to do, not a fault
 POLICY_REFRESH_S = 10.0  # ask every live peer for its table this often, so a missed udon-link change is repaired
@@ -129,6 +129,7 @@ class Node:
         if roster_frame is not None:
             self._on_roster(roster_frame, keys.OPERATOR_ID)
             self._roster_changes.clear()  # the checkpoint's state already reflects it
+        self._follow_team_key()
 
     # -- lifetime --------------------------------------------------------------------------------------------
     def __enter__(self) -> Node:
@@ -207,6 +208,8 @@ class Node:
                 self.bus.ask_policy(event.agent)
                 if self.roster_frame is not None:  # a peer that starts from an older roster.toml catches up
                     self.bus.publish_roster(self.roster_frame)
+                    if (seal := self.bus.seal) is not None and seal.previous is not None:  # also on the old key
+                        self.bus.publish_roster(self.roster_frame, seal.previous)
             elif event.agent in self._senders:
                 self._senders[event.agent].drop()  # its transfer cannot finish; it gets our newest map when back
         if time.monotonic() - self._last_policy_ask >= POLICY_REFRESH_S:  # a change we missed (we were down, or
@@ -447,7 +450,7 @@ class Node:
 
     def _on_roster(self, payload: bytes, via: int) -> None:
         """A roster update passed on by ``via`` (the operator, or an agent): adopted when it may succeed ours
-        (transport/roster.py), the same or older counted as ignored; the bus then admits the new roster's ids."""
+        (transport/operator.py), the same or older counted as ignored; the bus then admits the new roster's ids."""
         keyring = self.codec.keyring
         try:
             roster, version = check_update(self.codec, payload)
@@ -462,8 +465,14 @@ class Node:
         self.roster_frame = bytes(payload)
         self._roster_changes.append(change)
         self.bus.set_senders(frozenset(roster.agents))
+        self._follow_team_key()
         for agent in change.revoked & set(self._senders):
             self._senders.pop(agent).drop()
+
+    def _follow_team_key(self) -> None:
+        """Seal with the team key the roster in force delivers to us, if it names one (a rotation)."""
+        if (seal := seal_for(self.codec.keyring, self.me, self.bus.seal)) is not None:
+            self.bus.set_seal(seal)
 
     def _adopt(self, table: LinkTable, frame: bytes) -> None:
         now = time.monotonic()
@@ -471,24 +480,3 @@ class Node:
         self.policy_frame = frame
         for (peer, kind), link in self._links.items():
             link.set_policy(self._shape(peer, kind), now)
-
-
-def decode_table(codec: Codec, payload: bytes, via: int, default: LinkPolicy) -> tuple[LinkTable, bool]:
-    """The link table in ``payload`` and whether the operator signed it (else it is agent ``via``'s initial
-    table, version 0, which informs udon-link and is never adopted). :class:`Rejected` for anything else: a table
-    of a higher version signed by an agent is ``bad_signature``, a policy no link can have ``bad_body``."""
-    try:
-        env, operator = codec.decode_control(payload, sender=keys.OPERATOR_ID, kind="link_table"), True
-    except Rejected as err:
-        if err.reason_code != "bad_signature" or via == keys.OPERATOR_ID:
-            raise
-        env, operator = codec.decode_control(payload, sender=via, kind="link_table"), False
-        if env.version != 0:
-            raise Rejected(
-                "bad_signature",
-                f"agent {via} signed a link table of version {env.version}; only the operator's key may",
-            ) from None
-    try:
-        return LinkTable.from_edges(env.body["edges"], default=default, version=env.version), operator
-    except (UdonError, ValueError, TypeError) as err:  # a signed table with an impossible policy (success > 1)
-        raise Rejected("bad_body", f"link table: {err}") from None

@@ -25,7 +25,7 @@ from procs.fuzz_mutations import AGENT, OPERATOR, Mutations
 from transport import keys
 from transport.codec import Codec, MapReceiver, MapSender, Rejected
 from transport.messages import MapMessage
-from transport.node import decode_table
+from transport.operator import decode_table
 from udon_mesh.agent.config import TeamConfig
 from udon_mesh.exchange import PeerProtocol
 from udon_mesh.exchange.bounds import Bounds

@@ -147,6 +147,15 @@ def _agent_keys(v: Any) -> str | None:
     return None
 
 
+def _boxes(v: Any) -> str | None:
+    if not isinstance(v, dict) or len(v) > 4096:
+        return "must be a map of at most 4096 agents"
+    bad = [
+        a for a, k in v.items() if not (isinstance(a, str) and a.isdigit() and isinstance(k, bytes) and len(k) <= 256)
+    ]
+    return f"has malformed entries {[str(a)[:12] for a in bad[:3]]}" if bad else None
+
+
 def _agent_list(v: Any) -> str | None:
     if not isinstance(v, list) or len(v) > 4096:
         return "must be a list of at most 4096 agent ids"
@@ -187,6 +196,8 @@ CONTROL_SCHEMAS: dict[str, tuple[dict[str, tuple[Callable[[Any], str | None], bo
             "agents": (_agent_keys, True),
             "revoked": (_agent_list, True),
             "signature": (_raw(64), True),
+            "key_epoch": (_COUNT, False),
+            "team_keys": (_boxes, False),
         },
         True,
     ),

@@ -119,6 +119,8 @@ class Roster:
     agents: dict[int, bytes] = field(default_factory=dict)  # agent id -> public key
     revoked: frozenset[int] = frozenset()  # ids revoked in this or an earlier version
     signature: bytes = b""  # Ed25519 signature of signed_bytes() by the operator key
+    key_epoch: int = 0  # team key rotations so far (udon keys rotate; transport/codec/team_key.py)
+    team_keys: dict[int, bytes] = field(default_factory=dict)  # agent id -> the epoch's team key sealed to its key
 
     def public_key(self, agent_id: int) -> bytes | None:
         """The key ``agent_id`` signs with (the operator's for OPERATOR_ID); None when unknown or revoked."""
@@ -134,8 +136,15 @@ class Roster:
             "operator": self.operator.hex(),
             "agents": {str(a): k.hex() for a, k in sorted(self.agents.items())},
             "revoked": sorted(self.revoked),
+            **self._rotation(),
         }
         return ROSTER_DOMAIN + json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()
+
+    def _rotation(self) -> dict:
+        """The rotation fields, only once the team key was rotated (a roster of epoch 0 signs as before)."""
+        if not self.key_epoch:
+            return {}
+        return {"key_epoch": self.key_epoch, "team_keys": {str(a): k.hex() for a, k in sorted(self.team_keys.items())}}
 
     def signed(self, operator_key: Ed25519PrivateKey) -> Roster:
         if public_bytes(operator_key) != self.operator:
@@ -161,6 +170,7 @@ class Roster:
             "revoked": sorted(self.revoked),
             "signature": self.signature.hex(),
             "agents": {str(a): k.hex() for a, k in sorted(self.agents.items())},
+            **self._rotation(),
         }
         return (
             f"# The public keys of team {self.team!r}, signed by its operator (written by `udon keys`).\n"
@@ -175,6 +185,8 @@ class Roster:
             "agents": {str(a): k for a, k in sorted(self.agents.items())},
             "revoked": sorted(self.revoked),
             "signature": self.signature,
+            "key_epoch": self.key_epoch,
+            "team_keys": {str(a): k for a, k in sorted(self.team_keys.items())},
         }
 
     @classmethod
@@ -187,6 +199,8 @@ class Roster:
             agents={int(a): bytes(k) for a, k in body["agents"].items()},
             revoked=frozenset(int(a) for a in body["revoked"]),
             signature=bytes(body["signature"]),
+            key_epoch=int(body.get("key_epoch", 0)),
+            team_keys={int(a): bytes(k) for a, k in body.get("team_keys", {}).items()},
         )
 
     def succeeds(self, current: Roster) -> str | None:
@@ -200,6 +214,8 @@ class Roster:
             return f"version {self.version} is not newer than {current.version}"
         if not current.revoked <= self.revoked:
             return f"it lifts the revocation of {sorted(current.revoked - self.revoked)}"
+        if self.key_epoch < current.key_epoch:
+            return f"it goes back to team key epoch {self.key_epoch} from {current.key_epoch}"
         return None
 
     @classmethod
@@ -223,6 +239,8 @@ class Roster:
                 agents=agents,
                 revoked=frozenset(_agent_id(a) for a in doc["revoked"]),
                 signature=bytes.fromhex(doc["signature"]),
+                key_epoch=int(doc.get("key_epoch", 0)),
+                team_keys={_agent_id(a): bytes.fromhex(k) for a, k in doc.get("team_keys", {}).items()},
             )
         except KeyError as err:
             raise ConfigError(f"{where} lacks the field {err.args[0]!r}; write it again with `udon keys`") from None
@@ -319,6 +337,11 @@ class Keyring:
         return self.roster is None
 
     @property
+    def signing_key(self) -> Ed25519PrivateKey | None:
+        """The private key this id signs with (None: a reader); it also opens the team key a rotation seals to it."""
+        return self._private
+
+    @property
     def can_sign(self) -> bool:
         return self._private is not None
 
@@ -401,7 +424,7 @@ def add_agents(
         private = new_private_key()
         write_private(folder / agent_key_file(agent), private_pem(private))
         keys[agent] = public_bytes(private)
-    return _write_roster(folder, replace(roster, version=roster.version + (0 if fresh else 1), agents=keys), operator)
+    return write_roster(folder, replace(roster, version=roster.version + (0 if fresh else 1), agents=keys), operator)
 
 
 def revoke_agents(folder: Path, agents: list[int]) -> Roster:
@@ -412,12 +435,12 @@ def revoke_agents(folder: Path, agents: list[int]) -> Roster:
         raise ConfigError(f"agent ids {unknown} are not listed in {folder / ROSTER_FILE}")
     operator = load_private_key(folder / OPERATOR_FILE, "operator key file")
     keys = {a: k for a, k in roster.agents.items() if a not in agents}
-    return _write_roster(
+    return write_roster(
         folder, replace(roster, version=roster.version + 1, agents=keys, revoked=roster.revoked | set(agents)), operator
     )
 
 
-def _write_roster(folder: Path, roster: Roster, operator: Ed25519PrivateKey) -> Roster:
+def write_roster(folder: Path, roster: Roster, operator: Ed25519PrivateKey) -> Roster:
     roster = roster.signed(operator)
     tmp = folder / f".{ROSTER_FILE}.tmp"
     tmp.write_text(roster.to_toml())

@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import os
+import time
 
 from cryptography.exceptions import InvalidTag
 from cryptography.hazmat.primitives.ciphers.aead import ChaCha20Poly1305
@@ -27,15 +28,36 @@ MAC_BYTES, NONCE_BYTES, AEAD_TAG_BYTES = 32, 12, 16
 
 
 class TeamSeal:
-    """Seals and opens payloads with the team key (``encrypt``: ChaCha20-Poly1305, else HMAC-SHA256). Thread-safe."""
+    """Seals and opens payloads with the team key (``encrypt``: ChaCha20-Poly1305, else HMAC-SHA256). Thread-safe.
 
-    def __init__(self, team_key: bytes, *, encrypt: bool = False):
+    After a key rotation (:meth:`rotated`) it seals with the new key and still opens what the previous key sealed
+    until ``previous_until`` (``time.monotonic()``), so that peers that have not switched yet are heard meanwhile."""
+
+    def __init__(
+        self, team_key: bytes, *, encrypt: bool = False, previous: TeamSeal | None = None, previous_until: float = 0.0
+    ):
         if not isinstance(team_key, bytes) or len(team_key) < 16:
             raise ValueError("the team key must be at least 16 bytes (see load_team_key)")
         self.encrypt = encrypt
+        self._key = team_key
         self._mac_key = hmac.new(team_key, b"udon-seal-mac/3", hashlib.sha256).digest()
         self._aead = ChaCha20Poly1305(hmac.new(team_key, b"udon-seal-aead/3", hashlib.sha256).digest())
         self.overhead = NONCE_BYTES + AEAD_TAG_BYTES if encrypt else MAC_BYTES
+        self.previous = None if previous is None else previous.alone()  # the seal of the key before (one back)
+        self._previous_until = previous_until
+
+    def alone(self) -> TeamSeal:
+        """This key's seal without a previous one."""
+        return self if self.previous is None else TeamSeal(self._key, encrypt=self.encrypt)
+
+    def rotated(self, team_key: bytes, grace_s: float) -> TeamSeal:
+        """The seal of ``team_key`` that also opens this key's payloads for ``grace_s`` seconds."""
+        if team_key == self._key:
+            return self
+        return TeamSeal(team_key, encrypt=self.encrypt, previous=self, previous_until=time.monotonic() + grace_s)
+
+    def holds(self, team_key: bytes) -> bool:
+        return team_key == self._key
 
     def seal(self, key_expr: str, inner: bytes) -> bytes:
         """``inner`` sealed for key expression ``key_expr`` (the concrete key it is put on or replied with)."""
@@ -46,7 +68,15 @@ class TeamSeal:
 
     def open(self, key_expr: str, payload: bytes) -> bytes:
         """The inner bytes of ``payload`` received on ``key_expr``; :class:`Rejected` (``truncated``, ``bad_tag``)
-        when it was not sealed with our team key for that key."""
+        when it was not sealed with our team key (or, in the grace period, the previous one) for that key."""
+        try:
+            return self._open(key_expr, payload)
+        except Rejected as err:
+            if err.reason_code != "bad_tag" or self.previous is None or time.monotonic() > self._previous_until:
+                raise
+            return self.previous._open(key_expr, payload)
+
+    def _open(self, key_expr: str, payload: bytes) -> bytes:
         if len(payload) <= self.overhead:
             raise Rejected("truncated", f"{len(payload)} bytes hold no sealed payload ({self.overhead} bytes of seal)")
         if self.encrypt:

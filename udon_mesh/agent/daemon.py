@@ -31,7 +31,7 @@ from transport.bus import PeerEvent, Received
 from transport.codec import Codec, Rejected
 from transport.messages import MapMessage
 from transport.node import Node
-from transport.roster import RosterChange
+from transport.operator import RosterChange
 from udon_mesh.agent.checkpoint import load_checkpoint, save_checkpoint, set_aside
 from udon_mesh.agent.config import SILENT_METHODS, DaemonConfig, check_device_available
 from udon_mesh.agent.network import Network

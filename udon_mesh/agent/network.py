@@ -13,7 +13,7 @@ from typing import Any
 
 from transport.bus import PeerEvent, Received
 from transport.node import Node
-from transport.roster import RosterChange
+from transport.operator import RosterChange
 
 STOP_TIMEOUT_S = 2.0  # Network.stop waits this long for the thread (it never waits on the network itself)
 

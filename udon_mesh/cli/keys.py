@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from transport.codec import Roster
+from transport.codec import Roster, TeamSeal
 from transport.codec.identity import (
     OPERATOR_FILE,
     ROSTER_FILE,
@@ -15,10 +15,13 @@ from transport.codec.identity import (
     add_agents,
     agent_key_file,
     init_folder,
+    read_private,
     revoke_agents,
 )
-from transport.config import load_transport_config
+from transport.codec.team_key import PREVIOUS_KEY_FILE, rotate_team_key
+from transport.config import TransportConfig, load_transport_config
 from transport.control import LinkController
+from transport.operator import ROTATION_GRACE_S
 from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
 from udon_mesh.cli.link import build_config
 from udon_mesh.errors import UdonError
@@ -80,15 +83,16 @@ def push_command(
     ),
     timeout: float = typer.Option(10.0, "--timeout", help="Seconds to wait for every live agent to confirm."),
 ) -> None:
-    """Send the roster (after `udon keys add` / `revoke`) to the running team, signed with the operator key: every
-    agent adopts it at once, refuses the revoked robots' messages and drops what it held of them, passes it on to
+    """Send the roster to the running team (after add, revoke or rotate); no restart.
+
+    Signed with the operator key: every agent adopts it at once, refuses the revoked robots' messages and drops what it held of them, passes it on to
     peers that join later and keeps it in its checkpoint. Copy roster.toml to the robots too, for fresh starts."""
     cfg = build_config(config, None, connect, timeout)
     if folder is not None:
         cfg = replace(cfg, transport=replace(cfg.transport, keys=str(folder)))
     if cfg.transport.keys is None:
         raise UdonError("no key folder: pass --dir or set transport.keys in agents.toml (shared mode has no roster)")
-    with LinkController(cfg, statuses=True) as ctl:
+    with LinkController(cfg, statuses=True, seal=push_seal(cfg.transport)) as ctl:
         roster, missing = ctl.push_roster()
     typer.echo(f"roster version {roster.version} of team {roster.team!r} pushed: robots {sorted(roster.agents)}")
     if missing:
@@ -98,6 +102,27 @@ def push_command(
             "a peer when they next (re)join, or run `udon keys push` again"
         )
     typer.echo("  every live agent confirmed it")
+
+
+def push_seal(t: TransportConfig) -> TeamSeal | None:
+    """After `udon keys rotate`: the team key's seal that also opens the key before; the roster then goes out under
+    both (agents that have not adopted the rotation hold only the old one). None: no rotation in the folder."""
+    prev = Path(t.keys or "") / PREVIOUS_KEY_FILE
+    if t.keys is None or not prev.exists():
+        return None
+    old = read_private(prev, "previous team key file", "run `udon keys rotate` again").strip()
+    return TeamSeal(old, encrypt=t.encrypt).rotated(t.team_key(), ROTATION_GRACE_S)
+
+
+@app.command("rotate")
+@user_errors
+def rotate_command(folder: Path = DIR_OPTION) -> None:
+    """Replace the team key; the new one reaches the listed robots only, inside the roster.
+
+    After `revoke`, a lost robot still holds the old key and reads an encrypted team's traffic with it. The roster goes one version up carrying the new key sealed to each listed robot's own key;
+    `udon keys push` it at once: each agent switches to the new key as it adopts it (the old one is kept as
+    team.key.prev for that push). udon-collect and udon-link then need the new team.key."""
+    _summary(folder, rotate_team_key(folder), "rotated the team key")
 
 
 @app.command("show")
