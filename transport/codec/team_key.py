@@ -4,7 +4,8 @@ robots only (docs/security.md, "Team key rotation").
 ``udon keys rotate`` draws a new key, seals it to each listed robot's own Ed25519 public key (converted to X25519:
 libsodium's sealed box, pynacl) and writes the roster one version and one ``key_epoch`` up with those boxes
 (``Roster.team_keys``, signed by the operator like the rest). The folder keeps the key before as
-``team.key.prev``: ``udon keys push`` seals the update with it, since the agents do not hold the new key yet. An
+``team.key.prev``: ``udon keys push`` sends the update under both keys, since the agents hold only the old one
+until they adopt it, and agents pass it on under both to peers that join. An
 agent that adopts the roster opens its own box with its private key and seals with the new key from then on
 (``TeamSeal.rotated``); a revoked robot gets no box, so once every agent has switched it can neither read an
 encrypted team's traffic nor pass the seal.
@@ -34,7 +35,7 @@ from transport.codec.identity import (
     write_roster,
 )
 
-PREVIOUS_KEY_FILE = TEAM_KEY_FILE + ".prev"  # the key before the last rotation (udon keys push seals with it)
+PREVIOUS_KEY_FILE = TEAM_KEY_FILE + ".prev"  # the key before the last rotation (udon keys push also seals with it)
 
 
 def seal_to(public: bytes, secret: bytes) -> bytes:
