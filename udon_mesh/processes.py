@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -31,11 +32,30 @@ class AgentFailed(UdonError):
     """An agent process failed to start, crashed or exited before the demo stopped it."""
 
 
+LISTEN_PORTS_FROM = 20000  # free_ports draws below the kernel's ephemeral range, from here up
+PORT_TRIES = 200
+
+
 def free_ports(n: int) -> list[int]:
-    """``n`` distinct TCP ports on 127.0.0.1 that were free a moment ago (all held open until all are picked)."""
-    socks = []
+    """``n`` distinct TCP ports on 127.0.0.1 that were free a moment ago (all held open until all are picked).
+
+    Drawn at random below the kernel's ephemeral range (net.ipv4.ip_local_port_range): a port from that range,
+    free when picked, may be taken by any process's outgoing connection or listen-on-0 before the agent that is
+    to listen on it has started (two demos at once failed that way), one below it only by another such draw."""
+    low = _ephemeral_low()
+    socks: list[socket.socket] = []
     try:
-        for _ in range(n):
+        for _ in range(PORT_TRIES if low > LISTEN_PORTS_FROM + 4 * n else 0):
+            if len(socks) == n:
+                break
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            try:
+                s.bind(("127.0.0.1", secrets.randbelow(low - LISTEN_PORTS_FROM) + LISTEN_PORTS_FROM))
+            except OSError:
+                s.close()
+                continue
+            socks.append(s)
+        while len(socks) < n:  # no room below the ephemeral range: the kernel's choice
             s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
             s.bind(("127.0.0.1", 0))
             socks.append(s)
@@ -43,6 +63,13 @@ def free_ports(n: int) -> list[int]:
     finally:
         for s in socks:
             s.close()
+
+
+def _ephemeral_low() -> int:
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768  # Linux's default; elsewhere a guess
 
 
 def endpoints(ports: list[int]) -> list[str]:

@@ -8,7 +8,6 @@ from __future__ import annotations
 import argparse
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -17,16 +16,16 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
 
+from udon_mesh.processes import free_ports
+
 REPO = Path(__file__).resolve().parents[2]
 PROCS = Path(__file__).resolve().parent
 T = TypeVar("T")
 
 
 def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago (the OS hands out ephemeral ports in turn)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A TCP port on 127.0.0.1 that was free a moment ago, below the ephemeral range (processes.free_ports)."""
+    return free_ports(1)[0]
 
 
 def endpoint(port: int) -> str:
