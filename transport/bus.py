@@ -402,11 +402,14 @@ class ZenohBus:
         """A link-policy update about edge ``src -> dst`` (``dst=None``: every edge of ``src``)."""
         self._put("ctl_link", keys.ctl_link(self.team, src, dst), payload)
 
-    def publish_roster(self, payload: bytes, seal: TeamSeal | None = None) -> None:
-        """The operator's signed roster message, as the operator (an observer bus) or an agent passing it on;
-        ``seal``: another seal than the bus's (the key before a rotation, for peers that have not switched)."""
+    def publish_roster(self, payload: bytes) -> None:
+        """The operator's signed roster message, as the operator (an observer bus) or an agent passing it on; after
+        a team key rotation also under the key before (``TeamSeal.previous``), which peers that have not adopted
+        the rotation still hold (the roster carries only public keys and sealed boxes)."""
         key = keys.ctl_roster(self.team, keys.OPERATOR_ID if self.me is None else self.me)
-        self._put("ctl_roster", key, payload, seal)
+        self._put("ctl_roster", key, payload)
+        if self._seal is not None and self._seal.previous is not None:
+            self._put("ctl_roster", key, payload, self._seal.previous)
 
     @property
     def seal(self) -> TeamSeal | None:

@@ -40,7 +40,8 @@ class LinkController:
     """udon-link's end of the control protocol: an observer bus and a codec that signs as the operator."""
 
     def __init__(self, cfg: ControlConfig, *, statuses: bool = False, seal: TeamSeal | None = None):
-        """``seal``: another seal than the team key's (``udon keys push`` after a rotation: the key before)."""
+        """``seal``: another seal than the team key's (``udon keys push`` after a rotation: one that also holds the
+        key before, so the roster also goes out under it and the agents not yet switched are heard)."""
         self.cfg = cfg
         t = cfg.transport
         self.codec = Codec(CodecConfig(team=t.team), None, keys.OPERATOR_ID, keyring=t.keyring(keys.OPERATOR_ID))
@@ -140,9 +141,7 @@ class LinkController:
         deadline, resend = time.monotonic() + self.cfg.timeout_s, 0.0
         while True:
             if time.monotonic() >= resend:
-                self.bus.publish_roster(payload)  # agents ignore the replays
-                if self.bus.seal is not None and self.bus.seal.previous is not None:  # a rotation: also on the old key
-                    self.bus.publish_roster(payload, self.bus.seal.previous)
+                self.bus.publish_roster(payload)  # agents ignore the replays; after a rotation also on the old key
                 resend = time.monotonic() + ROSTER_RESEND_S
             self.poll_status()
             versions = {a: self.status.get(a, {}).get("roster_version") for a in self.bus.peers() - roster.revoked}

@@ -208,8 +208,6 @@ class Node:
                 self.bus.ask_policy(event.agent)
                 if self.roster_frame is not None:  # a peer that starts from an older roster.toml catches up
                     self.bus.publish_roster(self.roster_frame)
-                    if (seal := self.bus.seal) is not None and seal.previous is not None:  # also on the old key
-                        self.bus.publish_roster(self.roster_frame, seal.previous)
             elif event.agent in self._senders:
                 self._senders[event.agent].drop()  # its transfer cannot finish; it gets our newest map when back
         if time.monotonic() - self._last_policy_ask >= POLICY_REFRESH_S:  # a change we missed (we were down, or

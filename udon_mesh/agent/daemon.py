@@ -306,10 +306,10 @@ class AgentDaemon:
         for out in items:
             (self._net.send_map if out.channel == MAP else self._net.send_ack)(out.peer, out.data)
 
-    def _arrival(self, item: Received | PeerEvent) -> Arrival | None:
-        """A map or control message for the member; peers joining and leaving are handled here."""
+    def _arrival(self, item: Received | PeerEvent | RosterChange) -> Arrival | None:
+        """A map or control message for the member; peers joining and leaving and roster updates are handled here."""
         if isinstance(item, (PeerEvent, RosterChange)):
-            self._on_peer(item)
+            self._on_event(item)
             return None
         return Arrival(item.sender, MAP if item.kind == "map" else CONTROL, item.payload)
 
@@ -361,7 +361,7 @@ class AgentDaemon:
         """Theta_i, u_i at version = round (what make_message gives every peer this round)."""
         return MapMessage(self.me, self.agent.round, self.mapper.theta.detach().clone(), self.mapper.counters.clone())
 
-    def _on_peer(self, event: PeerEvent | RosterChange) -> None:
+    def _on_event(self, event: PeerEvent | RosterChange) -> None:
         if isinstance(event, RosterChange):  # a revoked peer's maps, duals and replica go: it may not shape ours
             self.member.forget(*sorted(event.revoked))
             said = f"revoked {sorted(event.revoked) or 'none'}, added {sorted(event.added) or 'none'}"
