@@ -407,7 +407,7 @@ def test_config_validation():
         dict(max_message_bytes=1024),
     ):
         CodecConfig(**fine)
-    assert CodecConfig().quantize == "lattice" and CodecConfig().pending_cap(1000) == 2 * 1000 * 16
+    assert CodecConfig().quantize == "lattice" and CodecConfig().pending_cap(1000) == 2 * 1000 * 12
     with pytest.raises(ValueError, match="16 bytes"):
         Codec(CodecConfig(), b"short", 1)
     with pytest.raises(ValueError, match="agent_id"):

@@ -195,6 +195,26 @@ def test_the_sender_refuses_what_it_cannot_code_and_changes_nothing():
         sender.advance(MapMessage(1, 3, torch.zeros(P, F, dtype=torch.float64), torch.zeros(P, F, dtype=torch.int32)))
 
 
+def test_owed_distances_are_those_of_the_coded_values_for_few_and_many_entries():
+    # |theta - theta_peer| of what each side holds (wire-format.md's lattice rule), whether a few entries are
+    # owed (gathered) or most of the map (whole-map passes): the same numbers either way
+    step = np.float32(CodecConfig().lattice_step)
+    t0 = theta0_of().reshape(-1)
+    rng = np.random.default_rng(7)
+    for owed_share in (0.1, 0.9):
+        sender = MapSender(Codec(CodecConfig(), KEY, 1), initial())
+        theta = t0.copy()
+        moved = rng.random(N) < owed_share
+        theta[moved] += rng.uniform(-50, 50, int(moved.sum())).astype(np.float32) * step
+        sender.advance(message(1, theta, np.zeros(N)))
+        owed = sender.owed(2)
+        assert np.array_equal(owed.idx, np.flatnonzero(lattice_codes(theta, t0, step) != 0))
+        ours = lattice_view(theta, t0, step)
+        assert same_bits(owed.distance, np.abs(ours - t0)[owed.idx])  # the peer holds the initial map
+        bare = sender.owed(2, distance=False)
+        assert bare.distance is None and np.array_equal(bare.idx, owed.idx)
+
+
 def test_empty_message_bytes_is_the_length_of_a_message_without_entries():
     for cfg in (CodecConfig(), CodecConfig(quantize="none"), CodecConfig(quantize="fp16")):
         sender = MapSender(Codec(cfg, KEY, 1), initial())

@@ -32,6 +32,15 @@ def planes_encode(a: np.ndarray) -> bytes:
     return a.view(np.uint8).reshape(a.size, a.itemsize).T.tobytes()
 
 
+def planes_into(out: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Write ``a``'s byte planes (as :func:`planes_encode`) at the start of uint8 ``out``; returns the rest of
+    ``out`` (sections written one after another into one buffer, without joining copies)."""
+    a = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<"))
+    n = a.size * a.itemsize
+    out[:n].reshape(a.itemsize, a.size)[:] = a.view(np.uint8).reshape(a.size, a.itemsize).T
+    return out[n:]
+
+
 def planes_decode(buf: np.ndarray, dtype: str, count: int) -> np.ndarray:
     """Inverse of :func:`planes_encode`: ``count`` values of little-endian ``dtype`` from uint8 ``buf``."""
     dt = np.dtype(dtype)
@@ -78,37 +87,39 @@ def rows_predict(idx: np.ndarray, d: np.ndarray, features: int) -> np.ndarray:
     """Counter differences ``d`` (int32 [K], element order) -> residuals (int32 [K], wrapping) in two blocks:
     first the elements of feature 0 as they are, then the others minus the difference of their row's feature 0
     (0 when that element is not listed). The F features of a row are touched together, so the second block is
-    mostly zeros (docs/wire-format.md, "Map payload")."""
+    mostly zeros (docs/wire-format.md, "Map payload"). ``idx``: sorted flat indices (any integer dtype)."""
     feature = _feature(idx, features)
     first = feature == 0
     with np.errstate(over="ignore"):
         res = d - _row_heads(idx, feature, d, features)
-    return np.concatenate([res[first], res[~first]])
+    return np.concatenate([np.compress(first, res), np.compress(~first, res)])
 
 
 def rows_unpredict(idx: np.ndarray, res: np.ndarray, features: int) -> np.ndarray:
     """Inverse of :func:`rows_predict`: the counter differences (int32 [K]) in element order."""
     feature = _feature(idx, features)
     first = feature == 0
-    n_first = int(first.sum())
+    at_first, at_rest = np.flatnonzero(first), np.flatnonzero(~first)
     d = np.zeros(idx.size, np.int32)
-    d[first] = res[:n_first]  # the others stay 0 here, so _row_heads reads only feature-0 differences
-    rest = ~first
+    d[at_first] = res[: at_first.size]  # the others stay 0 here, so _row_heads reads only feature-0 differences
     with np.errstate(over="ignore"):
-        d[rest] = res[n_first:] + _row_heads(idx, feature, d, features)[rest]
+        d[at_rest] = res[at_first.size :] + _row_heads(idx, feature, d, features)[at_rest]
     return d
 
 
 def _feature(idx: np.ndarray, features: int) -> np.ndarray:
-    return idx & (features - 1) if features & (features - 1) == 0 else idx % features
+    if features & (features - 1) == 0:
+        return idx & idx.dtype.type(features - 1)
+    return idx % idx.dtype.type(features)
 
 
 def _row_heads(idx: np.ndarray, feature: np.ndarray, d: np.ndarray, features: int) -> np.ndarray:
     """int32 [K]: ``d`` of each element's row's feature-0 element when that one is listed and is not the element
-    itself, else 0. Sorted indices put it at most ``features - 1`` places before: shifts, no search."""
+    itself, else 0. Sorted indices put it at most ``features - 1`` places before: shifts, no search. An element's
+    row head sits at one shift at most, so the shifts' hits add up to it."""
     heads = idx - feature
     out = np.zeros(idx.size, np.int32)
     for back in range(1, min(features, idx.size)):
         hit = idx[:-back] == heads[back:]  # [K - back]: element k - back is element k's row head
-        out[back:] = np.where(hit, d[:-back], out[back:])
+        out[back:] += hit * d[:-back]
     return out

@@ -15,6 +15,8 @@ QUANTIZE_MODES = ("none", "fp16", "lattice")
 MAX_LATTICE_CODE = 2**21  # |theta - theta0| / lattice_step beyond this cannot be sent on the lattice (wire-format.md)
 MIN_KEY_BYTES = 16  # HMAC-SHA256 keys shorter than this are refused (RFC 2104 advises >= the 32-byte output)
 
+PENDING_ENTRY_BYTES = 12  # an unacknowledged entry as the sender keeps it: uint32 index, value code, counter code
+
 
 @dataclass(frozen=True)
 class CodecConfig:
@@ -34,12 +36,12 @@ class CodecConfig:
     max_control_bytes: int = 2**20
     zstd_level: int = 1  # same ratio as level 3 on the byte-planed sections (bench_codec), about twice as fast
     pending_versions: int = 64  # per peer, unacknowledged messages kept to learn from its acks (older: re-sent)
-    # ... as long as they hold at most this many raw maps of entries (16 bytes each): memory per peer
+    # ... as long as they hold at most this many maps' worth of entries (PENDING_ENTRY_BYTES each): memory per peer
     pending_maps: float = 2.0
 
     def pending_cap(self, elements: int) -> int:
         """Bytes a sender keeps of unacknowledged messages per peer, for a map of ``elements`` (P * F) values."""
-        return int(self.pending_maps * elements * 16)
+        return int(self.pending_maps * elements * PENDING_ENTRY_BYTES)
 
     def __post_init__(self) -> None:
         if not self.team or not self.team.isascii() or "/" in self.team:

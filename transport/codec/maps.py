@@ -20,7 +20,7 @@ import torch
 from transport.codec.arrays import (
     Zstd,
     planes_decode,
-    planes_encode,
+    planes_into,
     rows_predict,
     rows_unpredict,
     zigzag_decode,
@@ -142,9 +142,11 @@ class EntryCoding:
         return out
 
 
-def pack(idx: np.ndarray, vcodes: np.ndarray, ccodes: np.ndarray, coding: str, features: int) -> bytes:
-    """The K entries (sorted int64 indices, their value and counter codes) as the payload's three sections."""
-    gaps = np.diff(idx, prepend=-1).astype(np.uint32)  # all >= 1
+def pack(idx: np.ndarray, vcodes: np.ndarray, ccodes: np.ndarray, coding: str, features: int) -> np.ndarray:
+    """The K entries (sorted int64 indices, their value and counter codes) as the payload's three sections
+    (uint8 [K * entry_bytes(coding)])."""
+    idx = idx.astype(np.uint32)  # < 2**32 (``flat``); uint32 arithmetic halves the passes' memory traffic
+    gaps = np.diff(idx, prepend=np.uint32(0xFFFFFFFF))  # all >= 1 (the first one wraps: idx[0] + 1)
     if coding == "f16d":
         values = vcodes.astype(np.uint16)
     elif coding == "lat":
@@ -152,7 +154,9 @@ def pack(idx: np.ndarray, vcodes: np.ndarray, ccodes: np.ndarray, coding: str, f
     else:
         values = vcodes.astype(np.uint32)
     counts = zigzag_encode(rows_predict(idx, ccodes.astype(np.int32), features))
-    return planes_encode(gaps) + planes_encode(values) + planes_encode(counts)
+    raw = np.empty(idx.size * entry_bytes(coding), np.uint8)
+    planes_into(planes_into(planes_into(raw, gaps), values), counts)
+    return raw
 
 
 def unpack(raw: np.ndarray, k: int, coding: str, features: int, size: int) -> tuple[np.ndarray, ...]:

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from transport.codec.config import PENDING_ENTRY_BYTES
 from transport.codec.envelope import MAX_AGENT_ID, MAX_HELD, MAX_VERSION, Codec, Envelope
 from transport.codec.errors import Rejected
 from transport.codec.maps import PAYLOAD_KEYS, MapEnd, flat, pack
@@ -23,10 +24,10 @@ from transport.messages import MapMessage
 @dataclass(frozen=True)
 class Owed:
     """What one peer lacks of our map: the entries (sorted int64 [K]) and how far its copy is from ours there
-    (float32 [K], |theta - theta_peer| of the coded values)."""
+    (float32 [K], |theta - theta_peer| of the coded values; None when not asked for)."""
 
     idx: np.ndarray
-    distance: np.ndarray
+    distance: np.ndarray | None
 
 
 @dataclass
@@ -36,7 +37,8 @@ class _Shadow:
     life: int  # the peer's receiver life the shadow counts from (0: none heard yet)
     values: np.ndarray  # uint32 [P * F] value codes
     counts: np.ndarray  # int32 [P * F] counter codes
-    pending: OrderedDict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]  # version -> (idx, value codes, counters)
+    # version -> (idx uint32, value codes, counter codes) [K] each: PENDING_ENTRY_BYTES per entry
+    pending: OrderedDict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]
     # bool [P * F]: entries of messages whose fate we no longer track: the peer may have applied one without our
     # knowing (forgotten while unacknowledged, or its copy reaches a new life of the peer), so they stay owed until
     # an acknowledged message carries them
@@ -59,7 +61,6 @@ class MapSender(MapEnd):
         self._version = 0
         self._values = self._coding.value_codes(self._t0)  # uint32 [P * F], the current version's codes
         self._counts = self._coding.counter_codes(self._c0)  # int32 [P * F]
-        self._initial_values, self._initial_counts = self._values.copy(), self._counts.copy()
         self._theta = self._coding.values(self._values)  # float32 [P * F], as receivers rebuild it
         self._peers: dict[int, _Shadow] = {}
         self.last_entries = 0  # entries in the last message encoded
@@ -96,12 +97,19 @@ class MapSender(MapEnd):
         return view
 
     # -- per peer ---------------------------------------------------------------------------------------------
-    def owed(self, peer: int) -> Owed:
-        """The entries ``peer`` lacks of the current version, and how far its copy is from ours there."""
+    def owed(self, peer: int, *, distance: bool = True) -> Owed:
+        """The entries ``peer`` lacks of the current version, and (``distance``) how far its copy is from ours
+        there."""
         s = self._shadow(peer)
-        idx = np.flatnonzero((self._values != s.values) | (self._counts != s.counts) | s.unsure)
-        theirs = self._coding.values(s.values[idx], idx)
-        return Owed(idx, np.abs(self._theta[idx] - theirs))
+        owed = self._values != s.values
+        owed |= self._counts != s.counts
+        owed |= s.unsure
+        idx = np.flatnonzero(owed)
+        if not distance:
+            return Owed(idx, None)
+        if 4 * idx.size > self.size:  # most of the map: whole-map passes beat gathering three arrays
+            return Owed(idx, np.abs(self._theta - self._coding.values(s.values))[idx])
+        return Owed(idx, np.abs(self._theta[idx] - self._coding.values(s.values[idx], idx)))
 
     def encode(self, peer: int, idx: np.ndarray | None = None) -> bytes:
         """Kind "map": the current version's entries ``idx`` (sorted int64; None: every owed entry) for ``peer``.
@@ -111,9 +119,10 @@ class MapSender(MapEnd):
             raise ValueError("no map version >= 1 was given yet (advance); there is nothing to send")
         idx = self.owed(peer).idx if idx is None else np.asarray(idx, np.int64)
         s = self._shadow(peer)
-        entry = (idx, self._values[idx], self._counts[idx])
+        entry = (idx.astype(np.uint32), self._values[idx], self._counts[idx])  # idx < 2**32 (``flat``)
         self.last_entries = int(idx.size)
-        s.pending_bytes += 16 * idx.size - (16 * s.pending[self._version][0].size if self._version in s.pending else 0)
+        replaced = s.pending[self._version][0].size if self._version in s.pending else 0
+        s.pending_bytes += PENDING_ENTRY_BYTES * (idx.size - replaced)
         s.pending[self._version] = entry
         self._trim(s)
         return self._seal("map", *entry, to=peer)
@@ -125,7 +134,8 @@ class MapSender(MapEnd):
             self.advance(msg)
         if self._version == 0:
             raise ValueError("no map version >= 1 was encoded yet; there is nothing to snapshot")
-        idx = np.flatnonzero((self._values != self._initial_values) | (self._counts != self._initial_counts))
+        values, counts = self._initial_codes()
+        idx = np.flatnonzero((self._values != values) | (self._counts != counts))
         return self._seal("snapshot", idx, self._values[idx], self._counts[idx], to=None)
 
     def empty_message_bytes(self) -> int:
@@ -162,7 +172,7 @@ class MapSender(MapEnd):
             # copy is the initial map plus whichever of our pending messages its acks list from now on, plus maybe
             # a late copy of one that left ``pending`` (so those entries are owed until an acked message has them)
             s.life = body["life"]
-            s.values, s.counts = self._initial_values.copy(), self._initial_counts.copy()
+            s.values, s.counts = self._initial_codes()
             s.unsure |= s.settled
             s.acked = 0
             if body["epoch"] != self.epoch:
@@ -170,7 +180,7 @@ class MapSender(MapEnd):
         held = set(body["held"])
         for v in [v for v in s.pending if v <= body["version"]]:  # ascending: the order the peer applied them
             idx, values, counts = s.pending.pop(v)
-            s.pending_bytes -= 16 * idx.size
+            s.pending_bytes -= PENDING_ENTRY_BYTES * idx.size
             s.settled[idx] = True
             if v in held:
                 s.values[idx], s.counts[idx] = values, counts
@@ -192,7 +202,12 @@ class MapSender(MapEnd):
 
     def _fresh_shadow(self, life: int) -> _Shadow:
         none = np.zeros(self.size, bool)
-        return _Shadow(life, self._initial_values.copy(), self._initial_counts.copy(), OrderedDict(), none, none.copy())
+        return _Shadow(life, *self._initial_codes(), OrderedDict(), none, none.copy())
+
+    def _initial_codes(self) -> tuple[np.ndarray, np.ndarray]:
+        """New arrays of version 0's value codes (uint32 [P * F]) and counter codes (int32 [P * F]): coded again
+        when needed (a new shadow, a snapshot) rather than kept, two maps less per agent."""
+        return self._coding.value_codes(self._t0), self._coding.counter_codes(self._c0)
 
     def _trim(self, s: _Shadow) -> None:
         """Forget the oldest unacked messages beyond the window; their entries stay owed (re-sent) until an acked
@@ -201,7 +216,7 @@ class MapSender(MapEnd):
         cap = cfg.pending_cap(self.size)
         while s.pending and (len(s.pending) > min(cfg.pending_versions, MAX_HELD - 1) or s.pending_bytes > cap):
             _, (idx, _, _) = s.pending.popitem(last=False)
-            s.pending_bytes -= 16 * idx.size
+            s.pending_bytes -= PENDING_ENTRY_BYTES * idx.size
             s.unsure[idx] = s.settled[idx] = True
 
     def _seal(self, kind: str, idx: np.ndarray, values: np.ndarray, counts: np.ndarray, *, to: int | None) -> bytes:

@@ -60,15 +60,16 @@ def priority(
     """float32 [K] priority of the owed entries. ``ours``/``theirs``: int32 [P * F] counters (theirs: our replica
     of the peer's map, None before we heard it: it observed nothing we know of); ``volume``: v_e [P * F]
     (:func:`entry_volumes`; None: 1 everywhere)."""
+    if owed.distance is None:
+        raise ValueError("a priority needs the owed entries' distances: owed(peer, distance=True)")
     prio = owed.distance if volume is None else owed.distance * volume[owed.idx]
     if weights is None:
         return prio
     u_i = torch.from_numpy(ours)
     u_j = torch.zeros_like(u_i) if theirs is None else torch.from_numpy(np.array(theirs))  # a writable copy
     w_ij, w_ji = uncertainty_weights(u_i, u_j, weights.beta_l, weights.beta_u)
-    idx = torch.from_numpy(owed.idx)
-    share = (w_ij[idx] / (w_ij[idx] + w_ji[idx])).numpy()
-    return prio * share
+    share = (w_ij / (w_ij + w_ji)).numpy()  # whole-map passes, then one gather: cheaper than three gathers
+    return prio * share[owed.idx]
 
 
 def fill(sender: MapSender, peer: int, owed: Owed, prio: np.ndarray | None, budget: int | None, guess: float) -> bytes:

@@ -126,8 +126,8 @@ class PeerProtocol:
         ours = message.counters.detach().cpu().numpy().reshape(-1)
         out = []
         for peer in peers:
-            owed = self.sender.owed(peer)
             budget = self.budget(peer)
+            owed = self.sender.owed(peer, distance=budget is not None)
             prio = (
                 None
                 if budget is None
