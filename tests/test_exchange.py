@@ -12,7 +12,7 @@ from transport.messages import MapMessage
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import make_agent
 from udon_mesh.exchange import CONTROL, MAP, Outgoing, PeerProtocol, Weights
-from udon_mesh.exchange.budget import edge_budget, entry_volumes
+from udon_mesh.exchange.budget import GROWTH, MeasuredBudget, edge_budget, entry_volumes
 from udon_mesh.exchange.member import Arrival, TeamMember
 
 KEY = b"exchange-test-key-0123456789abcdef"
@@ -164,6 +164,19 @@ def test_state_dict_round_trip_keeps_replicas_and_counters():
     killed = protocol(1, init)
     killed.load_state_dict(b.state_dict(), clean=False)  # it may lack what it acked: a new life, no replicas
     assert killed.receiver.life != b.receiver.life and killed.receiver.senders() == []
+
+
+def test_a_measured_budget_follows_what_the_edge_carries():
+    edge = MeasuredBudget(floor=300, ceiling=100_000)
+    assert edge.next(0, 0.0, 1.0) is None and edge.next(0, 5_000.0, 1.0) is None  # keeping up: unlimited
+    assert edge.next(1, 0.0, 1.0) is None  # behind, but nothing confirmed yet (a cut link): no rate to go by
+    assert edge.next(2, 32_000.0, 0.5) == 12_800  # behind: 80 % of what the confirmed rate carries in a round
+    assert edge.next(3, 32_000.0, 0.5) == int(0.7 * 12_800)  # still behind at that size: at least 30 % less
+    sizes = [edge.next(3, 32_000.0, 0.5) for _ in range(3)]  # keeping up again: it grows to find the link's rate
+    assert sizes == sorted(sizes) and sizes[0] == int(0.7 * 12_800 * GROWTH) + 1
+    assert edge.next(4, 1.0, 0.5) == 300  # never below the smallest message
+    while (b := edge.next(4, 1.0, 0.5)) is not None:  # a link that keeps up for long is unlimited again
+        assert b <= 100_000
 
 
 def test_edge_budget_comes_from_the_config_else_the_rate():

@@ -51,7 +51,8 @@ class TransportConfig:
     part_bytes: int = PartConfig.part_bytes  # map messages travel in parts of this many bytes (transport/parts.py)
     target_delay_s: float = PartConfig.target_delay_s  # queueing delay each edge's send window aims at (LEDBAT)
     # bytes per map message on every edge, e.g. "64kB", the most useful entries first (per edge: [links] budget_bytes);
-    # unset: 80 % of what the edge's declared rate carries in a round, else unlimited
+    # unset: 80 % of what the edge's declared rate carries in a round, else unlimited until the edge falls behind,
+    # then 80 % of the rate its receiver confirms (docs/network.md, "Map budget")
     map_budget: str | None = None
 
     def __post_init__(self) -> None:

@@ -267,10 +267,10 @@ class Node:
         times += [t for sender in self._senders.values() if (t := sender.next_event_time()) is not None]
         return min(times) if times else None
 
-    def achieved_rate(self, peer: int) -> float | None:
-        """Map bytes per second ``peer`` confirmed over the last 10 s (None: nothing sent to it yet)."""
-        sender = self._senders.get(peer)
-        return None if sender is None else sender.rate(time.monotonic())
+    def map_edges(self) -> dict[int, tuple[int, float]]:
+        """Per peer we sent maps to: (maps superseded so far, map bytes per second it confirmed over the last 10 s)."""
+        now = time.monotonic()
+        return {peer: (sender.stats.superseded, sender.rate(now)) for peer, sender in self._senders.items()}
 
     # -- stats -----------------------------------------------------------------------------------------------
     def status_body(

@@ -216,6 +216,15 @@ class DaemonConfig:
     duration_s: float | None = None  # stop after this many seconds of this process
     log_json: bool = False  # one JSON object per line on stdout instead of human lines on stderr
 
+    def check_map_budget(self, smallest: int) -> None:
+        """ConfigError when [transport] map_budget cannot hold a map message of ``smallest`` bytes (the smallest)."""
+        budget = self.transport.map_budget_bytes
+        if budget is not None and budget < smallest:
+            raise ConfigError(
+                f"{self.team.file or 'agents.toml'}: [transport] map_budget = {self.transport.map_budget!r} holds "
+                f"no map message; the smallest budget that works is {smallest} bytes"
+            )
+
 
 def daemon_config(
     team: TeamConfig,

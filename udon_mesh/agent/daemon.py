@@ -43,9 +43,9 @@ from udon_mesh.data.frame import Frame, RGBDDataset
 from udon_mesh.data.live import LiveStream
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import agent_frames
-from udon_mesh.errors import CheckpointError, ConfigError, DataError, UdonError
+from udon_mesh.errors import CheckpointError, DataError, UdonError
 from udon_mesh.exchange import CONTROL, MAP, Arrival, Bounds, Outgoing, PeerProtocol, TeamMember
-from udon_mesh.exchange.budget import edge_budget
+from udon_mesh.exchange.budget import MeasuredBudget, edge_budget
 from udon_mesh.map.decoders import Decoders, load_decoders
 from udon_mesh.optim.mapper import Mapper
 
@@ -106,7 +106,8 @@ class AgentDaemon:
         self._policy_frame: bytes | None = None  # the operator's link table of the checkpoint resumed from
         self._roster_frame: bytes | None = None  # and its roster update (docs/security.md, "Roster updates")
         self._round_s = max(cfg.team.daemon.round_period_s, 0.1)  # seconds per round (moving average): budgets
-        self._check_budget()
+        self._measured: dict[int, MeasuredBudget] = {}  # per peer: the budget of an edge without a declared one
+        self.cfg.check_map_budget(self.protocol.smallest_message())
 
     def _share(self, n: int) -> list[int]:
         """This agent's frames of a dataset of ``n``: its split share (centralized: every agent's, in order)."""
@@ -135,19 +136,16 @@ class AgentDaemon:
 
     def budget(self, peer: int) -> int | None:
         """Bytes per map message to ``peer``: its edge's budget_bytes, else [transport] map_budget, else 80 % of what
-        the edge's rate carries in a round (exchange/budget.py), else unlimited."""
+        the edge's declared rate carries in a round, else what it carries as measured (exchange/budget.py)."""
         policy = (self.cfg.team.links if self._net is None else self._net.node.table).policy(self.me, peer)
         explicit = policy.budget_bytes if policy.budget_bytes is not None else self.cfg.transport.map_budget_bytes
-        return edge_budget(explicit, policy.rate_bytes_per_s, self._round_s)
-
-    def _check_budget(self) -> None:
-        smallest, budget = self.protocol.smallest_message(), self.cfg.transport.map_budget_bytes
-        if budget is not None and budget < smallest:
-            raise ConfigError(
-                f"{self.cfg.team.file or 'agents.toml'}: [transport] map_budget = "
-                f"{self.cfg.transport.map_budget!r} holds no map message; the smallest budget that "
-                f"works is {smallest} bytes"
+        if explicit is not None or policy.rate_bytes_per_s is not None or self._net is None:
+            return edge_budget(explicit, policy.rate_bytes_per_s, self._round_s)
+        if peer not in self._measured:
+            self._measured[peer] = MeasuredBudget(
+                self.protocol.smallest_message(), self.cfg.team.codec.max_message_bytes
             )
+        return self._measured[peer].next(*self._net.map_edges.get(peer, (0, 0.0)), self._round_s)
 
     @property
     def mapper(self) -> Mapper:

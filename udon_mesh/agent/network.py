@@ -32,6 +32,7 @@ class Network(threading.Thread):
         self._maps: dict[int, Received] = {}  # the newest map of each peer not taken yet (older ones are useless)
         self._maps_lock = threading.Lock()
         self.superseded = 0  # maps replaced by a newer one of the same peer before the agent took them
+        self.map_edges: dict[int, tuple[int, float]] = {}  # Node.map_edges as of the last poll (replaced whole)
         self._status: tuple[int, int, dict, dict] | None = None  # (round, frames, losses, extra), newest only
         self._halt = threading.Event()
 
@@ -90,6 +91,7 @@ class Network(threading.Thread):
                         self._in.put(item)
                 for event in (*self.node.roster_changes(), *self.node.events()):  # a revoked peer leaves after
                     self._in.put(event)
+                self.map_edges = self.node.map_edges()
                 self._publish_status(force=False)
             self._send_queued()
             self._publish_status(force=True)

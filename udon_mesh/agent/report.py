@@ -42,7 +42,7 @@ def report_round(d: AgentDaemon, stats: RoundStats, round_s: float) -> None:
         "heard": list(stats.heard),
         "maps_applied": {str(p): st.maps_applied for p, st in per_peer if st.maps_applied},
         "maps_sent": {str(p): st.maps_sent for p, st in per_peer if st.maps_sent},
-        "map_budget": {str(p): d.budget(p) for p, st in per_peer if st.maps_sent},  # bytes per message
+        "map_budget": {str(p): st.budget for p, st in per_peer if st.maps_sent},  # of the last message (bytes)
         "entries_owed": {str(p): st.entries_owed for p, st in per_peer if st.maps_sent},
         "maps_superseded": net.superseded,
         "rejected": rejected,

@@ -25,7 +25,9 @@ from transport.codec import MapSender, Owed
 from udon_mesh.consensus.weights import uncertainty_weights
 
 MAX_TRIES = 6  # encodes per message to land under the budget (the first guess usually does)
-RATE_SHARE = 0.8  # of a link's rate x round time: the budget derived from a declared rate leaves room for acks
+RATE_SHARE = 0.8  # of a link's rate x round time: the budget derived from a link's rate leaves room for acks
+BEHIND_CUT = 0.7  # a measured budget that still falls behind shrinks at least by this factor
+GROWTH = 1.25  # ... and grows by this per message while its edge keeps up (so it finds a faster link again)
 
 
 @dataclass(frozen=True)
@@ -44,6 +46,33 @@ def edge_budget(explicit: int | None, rate_bytes_per_s: float | None, round_s: f
     if rate_bytes_per_s is not None and round_s > 0:
         return int(RATE_SHARE * rate_bytes_per_s * round_s)
     return None
+
+
+@dataclass
+class MeasuredBudget:
+    """The budget of one edge without a declared budget or rate, from what the edge carries (the daemons' links).
+
+    None (unlimited) while the edge keeps up with our maps. Once a newer map had to replace one still waiting for
+    the link (``superseded`` went up), RATE_SHARE of the rate the receiver confirmed times the round time (at
+    most BEHIND_CUT of the budget that fell behind); then GROWTH per message while the edge keeps up, unlimited
+    again beyond ``ceiling``. Never below ``floor`` (the smallest map message). One call of :meth:`next` per
+    message made for the edge; no I/O."""
+
+    floor: int
+    ceiling: int
+    bytes: int | None = None  # the current budget (None: unlimited)
+    superseded: int = 0  # the edge's count of replaced maps at the last call
+
+    def next(self, superseded: int, rate_bytes_per_s: float, round_s: float) -> int | None:
+        """The budget of the next message, given the edge's replaced maps so far and its confirmed rate."""
+        behind, self.superseded = superseded > self.superseded, superseded
+        if behind and rate_bytes_per_s > 0:
+            fits = int(RATE_SHARE * rate_bytes_per_s * round_s)
+            self.bytes = max(self.floor, fits if self.bytes is None else min(fits, int(BEHIND_CUT * self.bytes)))
+        elif self.bytes is not None and not behind:
+            grown = int(self.bytes * GROWTH) + 1
+            self.bytes = None if grown > self.ceiling else grown
+        return self.bytes
 
 
 def entry_volumes(level_rows: Sequence[int], features: int) -> np.ndarray:

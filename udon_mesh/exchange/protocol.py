@@ -63,6 +63,7 @@ class PeerStats:
     bytes_sent: int = 0
     entries_sent: int = 0  # map entries in them
     entries_owed: int = 0  # entries the peer lacked when the last message was made (sent or not)
+    budget: int | None = None  # bytes the last message was allowed (None: unlimited)
     control_sent: int = 0  # acks for the peer
     control_bytes: int = 0
     maps_applied: int = 0  # the peer's map messages decoded and handed to the agent
@@ -139,7 +140,7 @@ class PeerProtocol:
             stats.maps_sent += 1
             stats.bytes_sent += len(data)
             stats.entries_sent += self.sender.last_entries
-            stats.entries_owed = int(owed.idx.size)
+            stats.entries_owed, stats.budget = int(owed.idx.size), budget
             out.append(Outgoing(peer, MAP, data))
         return out
 
