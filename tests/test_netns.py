@@ -204,8 +204,9 @@ def test_a_cut_robot_leaves_after_its_lease_and_the_others_go_on(tmp_path):
     links. Robot 2's link goes down: nodes 0 and 1 see it leave after the lease (5 s), their maps to each other keep
     coming through the 400 rounds after that, and no transport is closed for a blocked queue.
 
-    Known: once the lease ran out, the survivors' maps stopped for about 10 s (their newest map 9.6-11.1 s old) in 9
-    of 10 runs on capped links, none of 1 uncapped (docs/network.md, "Known problems"); hence the bound of 15 s."""
+    Closing the dead link holds one of Zenoh's RX threads in the kernel for 10 s (SO_LINGER); with Zenoh's default
+    two RX threads the survivors' maps to each other stopped for those 10 s (newest map 9.6-11.1 s old in 9 of 10
+    runs). transport.session gives Zenoh more RX threads, so the maps must keep coming (docs/network.md)."""
     with Testbed(3) as net:
         net.cap("2mbit")
         nodes = Nodes(net, tmp_path, connect_all=True, payload={i: 20_000 for i in range(3)})
@@ -232,7 +233,7 @@ def test_a_cut_robot_leaves_after_its_lease_and_the_others_go_on(tmp_path):
                 nodes.poll(0.2)
                 oldest = max(oldest, *(nodes.edge(a, b).get("newest_map_age_s") or 0.0 for a, b in ((0, 1), (1, 0))))
             assert 4.0 <= left_s <= 12.0, f"robot 2 left {left_s:.1f} s after the cut (lease 5 s)"
-            assert oldest < 15.0, f"the maps between nodes 0 and 1 were {oldest:.1f} s old after robot 2 left"
+            assert oldest < 5.0, f"the maps between nodes 0 and 1 were {oldest:.1f} s old after robot 2 left"
             assert nodes.got(1, 0) - got[0] > 50 and nodes.got(0, 1) - got[1] > 50
             assert nodes.edge(0, 1)["newest_map_age_s"] < 3.0 and nodes.edge(1, 0)["newest_map_age_s"] < 3.0
             logs = nodes.kids.logs()

@@ -14,6 +14,14 @@ import zenoh
 from transport.config import TransportConfig, short_zenoh_error
 from udon_common.errors import UdonError
 
+# Zenoh's TCP links close with SO_LINGER = 10 s (compiled in): closing the link of a peer whose radio went down,
+# with bytes still unsent, holds the closing thread in the kernel for those 10 s. Zenoh closes links on its RX
+# runtime, whose default 2 worker threads both blocked on one departure (it closes two), so no other peer's
+# messages were read for 10 s (docs/network.md, "Departures"). 16 RX workers keep the other links served while up
+# to 7 peers leave at once; idle ones cost nothing. A ZENOH_RUNTIME already in the environment is left as it is
+# (Zenoh reads it once, when the process's first session opens).
+ZENOH_RUNTIME = "(rx: (worker_threads: 16))"
+
 
 class TransportError(UdonError):
     """The Zenoh session cannot be opened or used (endpoint in use, bad address, closed session)."""
@@ -25,6 +33,7 @@ def open_session(
     """A Zenoh session on ``cfg``'s endpoints (``timestamping``: samples get HLC timestamps, which a publisher with
     a cache needs; ``max_message_bytes``: the longest message Zenoh reassembles); TransportError saying what to
     change when it cannot open."""
+    os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
     conf = cfg.zenoh_config_object(max_message_bytes=max_message_bytes)
     if timestamping:
         conf.insert_json5("timestamping/enabled", "true")
