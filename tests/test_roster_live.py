@@ -92,6 +92,7 @@ def test_a_pushed_roster_revokes_and_admits_robots_without_a_restart(tmp_path):
         applied = watcher.applied(0, 1)
         assert [e["version"] for e in events(kids, 0, "roster")] == [2]
         wait(lambda: watcher.get(1, "roster_version") == 2, 30, "agent 1 to adopt it too")  # and to map on alone
+        wait(lambda: events(kids, 1, "revoked"), 30, "agent 1 to say it is revoked")
         assert rejected(1).get("bad_tag") is None  # it still holds the team key: rotation is not done (docs)
 
         # the version-1 roster again (a replay, e.g. by the revoked robot): ignored, robot 1 stays out

@@ -364,6 +364,8 @@ class AgentDaemon:
             self.member.forget(*sorted(event.revoked))
             said = f"revoked {sorted(event.revoked) or 'none'}, added {sorted(event.added) or 'none'}"
             self.log.event("roster", f"roster version {event.version} adopted: {said}", version=event.version)
+            if self.me in event.revoked:  # the team refuses us from now on: say so loudly, map on alone (security.md)
+                self.log.event("revoked", f"this robot ({self.me}) is revoked: no peer accepts its messages any more")
         elif event.joined:
             self.log.event("peer_joined", f"peer {event.agent} joined", peer=event.agent)
             if self.member.communicates:  # tell it what we hold of its map (after our restart)
