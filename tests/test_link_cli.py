@@ -144,14 +144,16 @@ def test_set_status_restart_and_partition(tmp_path):
             assert res.exit_code == 0, res.output
             return json.loads(res.output)
 
-        # the restarted node's table queryable may take a moment to be routed to ep1 under load
-        wait_until(
-            lambda: show()["agents"] == {"1": 1, "2": 1},
-            30,
-            "udon-link show to list both nodes at version 1",
-            watcher.poll,
-        )
-        shown = show()
+        # the restarted node's token and table queryable may take a moment to be routed to ep1 under load, so a
+        # fresh udon-link session can miss it (a clean-clone CI run did right after one that listed it): the
+        # listing that shows both is the one checked
+        shown: dict = {}
+
+        def both_listed() -> bool:
+            shown.update(show())
+            return shown["agents"] == {"1": 1, "2": 1}
+
+        wait_until(both_listed, 30, "udon-link show to list both nodes at version 1", watcher.poll)
         assert shown["version"] == 1 and shown["agents"] == {"1": 1, "2": 1}
         assert shown["edges"] == [{"src": 1, "dst": 2, **want}]
 
