@@ -145,7 +145,7 @@ class EntryCoding:
 def pack(idx: np.ndarray, vcodes: np.ndarray, ccodes: np.ndarray, coding: str, features: int) -> np.ndarray:
     """The K entries (sorted int64 indices, their value and counter codes) as the payload's three sections
     (uint8 [K * entry_bytes(coding)])."""
-    idx = idx.astype(np.uint32)  # < 2**32 (``flat``); uint32 arithmetic halves the passes' memory traffic
+    idx = idx.astype(np.uint32, copy=False)  # < 2**32 (``flat``); uint32 halves the passes' memory traffic
     gaps = np.diff(idx, prepend=np.uint32(0xFFFFFFFF))  # all >= 1 (the first one wraps: idx[0] + 1)
     if coding == "f16d":
         values = vcodes.astype(np.uint16)

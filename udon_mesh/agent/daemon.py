@@ -106,8 +106,9 @@ class AgentDaemon:
         self._policy_frame: bytes | None = None  # the operator's link table of the checkpoint resumed from
         self._roster_frame: bytes | None = None  # and its roster update (docs/security.md, "Roster updates")
         self._round_s = max(cfg.team.daemon.round_period_s, 0.1)  # seconds per round (moving average): budgets
+        self._smallest = self.protocol.smallest_message()  # bytes of a map message without entries: no budget below
         self._measured: dict[int, MeasuredBudget] = {}  # per peer: the budget of an edge without a declared one
-        self.cfg.check_map_budget(self.protocol.smallest_message())
+        self.cfg.check_map_budget(self._smallest)
 
     def _share(self, n: int) -> list[int]:
         """This agent's frames of a dataset of ``n``: its split share (centralized: every agent's, in order)."""
@@ -141,11 +142,8 @@ class AgentDaemon:
         explicit = policy.budget_bytes if policy.budget_bytes is not None else self.cfg.transport.map_budget_bytes
         if explicit is not None or policy.rate_bytes_per_s is not None or self._net is None:
             return edge_budget(explicit, policy.rate_bytes_per_s, self._round_s)
-        if peer not in self._measured:
-            self._measured[peer] = MeasuredBudget(
-                self.protocol.smallest_message(), self.cfg.team.codec.max_message_bytes
-            )
-        return self._measured[peer].next(*self._net.map_edges.get(peer, (0, 0.0)), self._round_s)
+        edge = self._measured.setdefault(peer, MeasuredBudget(self._smallest, self.cfg.team.codec.max_message_bytes))
+        return edge.next(*self._net.map_edges.get(peer, (0, 0.0)), self._round_s)
 
     @property
     def mapper(self) -> Mapper:
