@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict
@@ -49,7 +50,8 @@ def simulate(
     write_report: bool = True,
 ) -> dict:
     """Run the team, score it and (when ``out`` is given) write every output. Returns the metrics dict."""
-    torch.set_num_threads(2)
+    if "OMP_NUM_THREADS" not in os.environ:  # two threads unless told: more do not pay at these batch sizes
+        torch.set_num_threads(2)
     start = time.time()
     result = Simulator(cfg, dataset).run(progress)
     sim_s = time.time() - start
