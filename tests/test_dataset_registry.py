@@ -234,6 +234,19 @@ def test_cli_preview_writes_a_png(tmp_path):
         assert im.size[0] > 400 and im.size[1] > 200
 
 
+def test_cli_export_writes_a_replica_folder_that_reads_back(tmp_path):
+    root = make(tmp_path, "7scenes")
+    out = tmp_path / "exported"
+    res = runner.invoke(app, ["export", str(root), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "wrote 6 frames" in res.output
+    src, back = open_dataset(str(root)), open_dataset(str(out))
+    assert isinstance(back, ReplicaDataset) and len(back) == len(src)
+    for i in (0, len(src) - 1):
+        np.testing.assert_allclose(back[i].c2w, src[i].c2w, atol=1e-9)
+        np.testing.assert_allclose(back[i].depth, src[i].depth, atol=1.0 / 6553.5)
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
@@ -243,6 +256,8 @@ def test_cli_preview_writes_a_png(tmp_path):
         (["info", "{root}", "--ranges", "0:3,3:9", "--agents", "2"], "ends after the last frame"),
         (["info", "{root}", "--kind", "scannet"], "has no color/ folder"),
         (["preview", "{root}", "--out", "{root}/missing/p.png"], "does not exist"),
+        (["export", "{root}", "--out", "{root}"], "is not an empty folder"),
+        (["export", "{root}", "--out", "{root}/new", "--layout", "tum"], "layouts written are: replica"),
     ],
 )
 def test_cli_bad_input_is_one_error_line(tmp_path, args, message):

@@ -11,6 +11,7 @@ import typer
 from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 from rich.console import Console
+from rich.progress import Progress
 from rich.table import Table
 
 from udon_common.conf import parse_dataclass
@@ -19,6 +20,7 @@ from udon_mesh.data.bounds import sample_indices, up_axis
 from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.data.images import DataWarning
 from udon_mesh.data.registry import KINDS, open_dataset
+from udon_mesh.data.replica_writer import write_replica_layout
 from udon_mesh.data.splits import SplitConfig, all_agent_frames, parse_ranges
 from udon_mesh.errors import UdonError
 
@@ -26,7 +28,8 @@ N_STATS_FRAMES = 8  # frames read for the depth statistics of `info`
 AXES = "xyz"
 
 app = typer.Typer(
-    help="Inspect datasets: frames, depth, bounds, the agents' split, a preview image.", no_args_is_help=True
+    help="Inspect datasets (frames, depth, bounds, the agents' split, a preview image) and export them.",
+    no_args_is_help=True,
 )
 
 DATASET_ARG = typer.Argument(..., help="A [datasets.NAME] of agents.toml, 'synthetic-room', or a dataset folder.")
@@ -82,6 +85,34 @@ def preview(
         frames = all_agent_frames(len(ds), agents, split)
         write_preview(ds, frames, out, n_frames)
     typer.echo(f"wrote {out}")
+
+
+@app.command()
+@user_errors
+def export(
+    dataset: str = DATASET_ARG,
+    out: Path = typer.Option(..., "--out", "-o", help="Folder to write (created; must be empty if it exists)."),
+    layout: str = typer.Option("replica", "--layout", help="Layout to write: replica (NICE-SLAM / Co-SLAM)."),
+    config: Path | None = CONFIG_OPTION,
+    kind: str | None = KIND_OPTION,
+    downscale: float | None = DOWNSCALE_OPTION,
+) -> None:
+    """Write a dataset in another system's layout: RGB, depth, poses, intrinsics and the GT mesh.
+
+    `udon data export synthetic-room --out runs/room-replica` gives the built-in scene as a Replica folder that
+    Co-SLAM, NICE-SLAM or MACIM read, and that every udon command takes as a dataset path
+    (results/frameNNNNNN.jpg, results/depthNNNNNN.png at 6553.5 units per metre, traj.txt, cam_params.json,
+    mesh.ply)."""
+    if layout != "replica":
+        raise UdonError(f"--layout {layout!r}: the layouts written are: replica")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise UdonError(f"{out} exists and is not an empty folder; choose a new --out")
+    with _data_warnings():
+        ds = open_dataset(dataset, config_path=default_config_path(config), kind=kind, downscale=downscale)
+        with Progress(console=Console(stderr=True), transient=True) as bar:
+            task = bar.add_task(f"writing {len(ds)} frames", total=len(ds))
+            write_replica_layout(ds, out, progress=lambda done, total: bar.update(task, completed=done))
+    typer.echo(f"wrote {len(ds)} frames of {ds.name} in the {layout} layout to {out}")
 
 
 def print_info(ds: RGBDDataset, agent_frames: list[list[int]], split: SplitConfig, console: Console) -> None:

@@ -14,6 +14,7 @@ Layout under ``out_dir``::
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -26,8 +27,11 @@ DEPTH_SCALE = 6553.5  # Replica / NICE-SLAM png_depth_scale: uint16 units per me
 JPEG_QUALITY = 95
 
 
-def write_replica_layout(dataset: RGBDDataset, out_dir: str | Path) -> Path:
+def write_replica_layout(
+    dataset: RGBDDataset, out_dir: str | Path, progress: Callable[[int, int], None] | None = None
+) -> Path:
     """Write every frame, the poses, the intrinsics and the GT mesh (if any) of ``dataset``; returns ``out_dir``.
+    ``progress(done, total)`` is called after each frame.
 
     Depths beyond what uint16 holds (65535 / 6553.5 = 10 m) are written as 0, i.e. as missing.
     """
@@ -46,6 +50,8 @@ def write_replica_layout(dataset: RGBDDataset, out_dir: str | Path) -> Path:
         units[~np.isfinite(units) | (units > np.iinfo(np.uint16).max) | (units < 0)] = 0
         Image.fromarray(units.astype(np.uint16)).save(results / f"depth{i:06d}.png")
         rows.append(" ".join(repr(float(v)) for v in np.asarray(frame.c2w, dtype=np.float64).reshape(16)))
+        if progress is not None:
+            progress(i + 1, len(dataset))
     (out / "traj.txt").write_text("\n".join(rows) + "\n")
     k = dataset.intrinsics
     params = {
