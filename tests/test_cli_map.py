@@ -78,6 +78,7 @@ def test_udon_bench_quick_runs_the_machinery(cache):
     assert {r["method"] for r in results["runs"]} == {"cadmm", "ramen", "udon"}
     assert (out / "losses" / "losses.png").stat().st_size > 0
     assert "udon" in (out / "losses" / "table.md").read_text()
+    assert (out / "losses" / "table.md").read_text().startswith("# udon bench losses (synthetic-room, quick profile)")
     assert "Scored under the `fast` protocol" in (out / "losses" / "table.md").read_text()  # the quick profile's
     bad = runner.invoke(app, ["bench", "table9", "--quick", "--out", str(out)])
     assert bad.exit_code == 2 and "unknown experiment" in bad.output

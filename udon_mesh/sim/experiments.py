@@ -250,11 +250,11 @@ def run_experiment(
         if on_run is not None:
             on_run(k + 1, len(runs), results[-1])
     summary = summarize(experiment, profile, results)
-    doc = {"profile": profile.__dict__, "summary": summary, "runs": results}
+    doc = {"profile": profile.__dict__, "dataset": dataset.name, "summary": summary, "runs": results}
     if experiment == "bandwidth":
         doc["rows"] = bandwidth_rows(results)
     (folder / "results.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
-    write_tables_and_plots(experiment, folder, summary, results, profile.protocol)
+    write_tables_and_plots(experiment, folder, summary, results, profile.protocol, f"{dataset.name}, {profile.name}")
     return summary
 
 
@@ -333,10 +333,13 @@ def _mean(values: list) -> float | None:
     return sum(values) / len(values) if values else None
 
 
-def write_tables_and_plots(experiment: str, folder: Path, summary: dict, results: list[dict], protocol: str) -> None:
+def write_tables_and_plots(
+    experiment: str, folder: Path, summary: dict, results: list[dict], protocol: str, setting: str
+) -> None:
+    """table.md (one table per group) and the plots; ``setting`` (dataset and profile) goes in the title."""
     groups = list(dict.fromkeys(c["group"] for c in summary.values()))
     methods = list(dict.fromkeys(c["method"] for c in summary.values()))
-    lines = [f"# udon bench {experiment}", ""]
+    lines = [f"# udon bench {experiment} ({setting} profile)", ""]
     for g in groups:
         rows = {
             c["method"]: {k: (c[k]["mean"], c[k]["std"]) if c[k]["mean"] is not None else None for k in METRICS}
