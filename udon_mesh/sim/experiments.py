@@ -275,10 +275,10 @@ def bandwidth_rows(results: list[dict]) -> list[dict]:
 
 
 def summarize(experiment: str, profile: Profile, results: list[dict]) -> dict:
-    """(group, method) -> mean and pooled std over every agent of every trial (the paper's ±), plus
+    """(group, method), in the plan's order -> mean and pooled std over every agent of every trial (the paper's ±), plus
     communication totals."""
     cells: dict[str, dict] = {}
-    for key in sorted({(r["group"], r["method"]) for r in results}, key=str):
+    for key in dict.fromkeys((r["group"], r["method"]) for r in results):  # the plan's order
         ms = [r["metrics"] for r in results if (r["group"], r["method"]) == key]
         stats = mean_std([a for m in ms for a in m["per_agent"]], METRICS)
         cells[f"{key[0]}|{key[1]}"] = {
@@ -356,7 +356,11 @@ def write_tables_and_plots(
             for c in summary.values()
         }
         bar_charts_all_metrics(
-            groups, methods, values, folder / "bars.png", title=f"udon bench {experiment} ({protocol} protocol)"
+            groups,
+            methods,
+            values,
+            folder / "bars.png",
+            title=f"udon bench {experiment} ({setting} profile, {protocol} protocol)",
         )
     if experiment == "bandwidth":
         write_bandwidth(folder, summary, protocol)
