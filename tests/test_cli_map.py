@@ -82,6 +82,16 @@ def test_udon_bench_quick_runs_the_machinery(cache):
     assert "Scored under the `fast` protocol" in (out / "losses" / "table.md").read_text()  # the quick profile's
     bad = runner.invoke(app, ["bench", "table9", "--quick", "--out", str(out)])
     assert bad.exit_code == 2 and "unknown experiment" in bad.output
+    # --jobs 2: the same runs in two worker processes give the same metrics
+    apart = runner.invoke(app, ["bench", "losses", "--quick", "--jobs", "2", "--out", str(cache / "jobs")])
+    assert apart.exit_code == 0, apart.output
+    par = json.loads((cache / "jobs" / "losses" / "results.json").read_text())["runs"]
+    assert [r["method"] for r in par] == [r["method"] for r in results["runs"]] and not any(r["reused"] for r in par)
+    for one, two in zip(results["runs"], par):
+        assert two["metrics"]["per_agent"] == one["metrics"]["per_agent"], one["method"]
+        assert two["metrics"]["fused"] == one["metrics"]["fused"], one["method"]
+    bad = runner.invoke(app, ["bench", "losses", "--quick", "--jobs", "0", "--out", str(out)])
+    assert bad.exit_code == 2 and "--jobs must be >= 1" in bad.output
     # --resume takes the finished runs as they are (same config and dataset), and simulates a changed one again
     stamp = out / "losses" / "runs" / "1pct_udon_seed0" / "experiment_run.json"
     doctored = json.loads(stamp.read_text())

@@ -38,6 +38,13 @@ RESUME_OPTION = typer.Option(
     "same config and dataset (after an interruption, or more --trials); the simulator "
     "is deterministic, but code changes since are not detected.",
 )
+JOBS_OPTION = typer.Option(
+    1,
+    "--jobs",
+    "-j",
+    help="Runs simulated at once, each in its own process with its share of the cores (at most 2 torch "
+    "threads each, or OMP_NUM_THREADS); the results are the same as one at a time.",
+)
 
 
 def bench_command(
@@ -82,9 +89,12 @@ def bench_command(
     dataset: str = typer.Option("synthetic-room", "--dataset", "-d", help="Dataset (default: the built-in scene)."),
     out: Path = typer.Option(Path("runs/bench"), "--out", "-o", help="Output folder."),
     resume: bool = RESUME_OPTION,
+    jobs: int = JOBS_OPTION,
     config: Path = CONFIG_OPTION,
 ) -> None:
     """Run one of the paper's experiments with the same map, data and compute budget for every method."""
+    if jobs < 1:
+        raise UdonError(f"--jobs must be >= 1, got {jobs}")
     prof = bench_profile(
         "quick" if quick else profile,
         trials,
@@ -100,9 +110,8 @@ def bench_command(
         synthetic_kwargs=prof.synthetic if dataset == "synthetic-room" else None,
     )
     ms = tuple(x.strip() for x in methods.split(",")) if methods else None
-    run_experiment(
-        experiment, prof, ds, out, ms, on_run, resume=resume, budgets=parse_budgets(budgets), rates=parse_rates(rates)
-    )
+    rs, bs = parse_rates(rates), parse_budgets(budgets)
+    run_experiment(experiment, prof, ds, out, ms, on_run, resume=resume, budgets=bs, rates=rs, jobs=jobs)
     folder = out / experiment
     Console().print((folder / "table.md").read_text())
     Console().print(f"results: {folder / 'results.json'}\ntable: {folder / 'table.md'}")

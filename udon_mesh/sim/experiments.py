@@ -5,15 +5,21 @@ Each experiment is a list of simulator runs with the same map, data and compute 
 (same rounds, same B primal steps per round, same rays per step); only the algorithm differs. In ``agents`` the
 trajectory is split among more agents, so each team size also gets the rounds per agent of Table I's 3-agent
 team (extra rounds over its keyframes after its last frame): team sizes differ in agents, not in time.
-Results go to ``out/<experiment>/``: results.json (every run's metrics), table.md, and PNG plots.
+Results go to ``out/<experiment>/``: results.json (every run's metrics), table.md, and PNG plots. With ``jobs``
+> 1 the runs go to that many worker processes; the simulator is deterministic, so the results are the same.
 """
 
 from __future__ import annotations
 
 import json
+import multiprocessing
+import os
 from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+
+import torch
 
 from udon_mesh.config import MapConfig
 from udon_mesh.consensus.config import ConsensusConfig
@@ -23,6 +29,7 @@ from udon_mesh.evaluation.evaluate import EvalConfig
 from udon_mesh.evaluation.plots import bar_charts_all_metrics, plot_losses, plot_rate_quality
 from udon_mesh.evaluation.protocols import protocol_caption
 from udon_mesh.evaluation.tables import mean_std, metrics_markdown
+from udon_mesh.map.kernels import prepare_cpu_kernels
 from udon_mesh.sim.config import SimConfig
 from udon_mesh.sim.run import simulate
 
@@ -215,8 +222,10 @@ def run_experiment(
     resume: bool = False,
     budgets: tuple[int | None, ...] = BUDGETS,
     rates: tuple[float, ...] | None = None,
+    jobs: int = 1,
 ) -> dict:
-    """Run every planned simulation, then write results.json, table.md and plots into ``out/experiment``.
+    """Run every planned simulation (``jobs`` at a time, each in its own process when > 1), then write
+    results.json, table.md and plots into ``out/experiment``. ``on_run(k, n, result)`` as each run finishes.
 
     With ``resume``, a run whose folder holds the metrics of a finished run with the same config and dataset
     (``STAMP_FILE``) is taken as it is instead of simulated again: the simulator is deterministic for a config,
@@ -225,7 +234,17 @@ def run_experiment(
     runs = plan(experiment, profile, methods, budgets, rates)
     folder = out / experiment
     folder.mkdir(parents=True, exist_ok=True)
-    results = []
+    results: list[dict | None] = [None] * len(runs)
+    todo = []  # (position, config, run folder, stamp) of the runs to simulate
+    done = 0
+
+    def finished(k: int, metrics: dict, reused: bool, run_dir: Path) -> None:
+        nonlocal done
+        results[k] = {**runs[k], "metrics": metrics, "dir": str(run_dir), "reused": reused}
+        done += 1
+        if on_run is not None:
+            on_run(done, len(runs), results[k])
+
     for k, r in enumerate(runs):
         cfg = base_config(
             profile,
@@ -241,14 +260,15 @@ def run_experiment(
         run_dir = folder / "runs" / name.replace(" ", "_").replace("%", "pct")
         stamp = run_stamp(cfg, dataset)
         metrics = finished_run(run_dir, stamp) if resume else None
-        reused = metrics is not None
-        if metrics is None:
-            (run_dir / STAMP_FILE).unlink(missing_ok=True)
-            metrics = simulate(cfg, dataset, run_dir, write_report=False)
-            (run_dir / STAMP_FILE).write_text(json.dumps(stamp, indent=2) + "\n")
-        results.append({**r, "metrics": metrics, "dir": str(run_dir), "reused": reused})
-        if on_run is not None:
-            on_run(k + 1, len(runs), results[-1])
+        if metrics is not None:
+            finished(k, metrics, True, run_dir)
+        else:
+            todo.append((k, cfg, run_dir, stamp))
+    if jobs <= 1 or len(todo) <= 1:
+        for k, cfg, run_dir, stamp in todo:
+            finished(k, simulate_run(cfg, dataset, run_dir, stamp), False, run_dir)
+    else:
+        _simulate_in_workers(todo, dataset, jobs, finished)
     summary = summarize(experiment, profile, results)
     doc = {"profile": profile.__dict__, "dataset": dataset.name, "summary": summary, "runs": results}
     if experiment == "bandwidth":
@@ -256,6 +276,38 @@ def run_experiment(
     (folder / "results.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
     write_tables_and_plots(experiment, folder, summary, results, profile.protocol, f"{dataset.name}, {profile.name}")
     return summary
+
+
+def simulate_run(cfg: SimConfig, dataset: RGBDDataset, run_dir: Path, stamp: dict, threads: int | None = None) -> dict:
+    """One run of an experiment: simulate and score into ``run_dir``, then stamp it as finished; its metrics.
+    ``threads``: torch threads for it (None: ``simulate``'s own choice)."""
+    if threads is not None:
+        os.environ["OMP_NUM_THREADS"] = str(threads)  # simulate() keeps the threads it is told
+        torch.set_num_threads(threads)
+    (run_dir / STAMP_FILE).unlink(missing_ok=True)
+    metrics = simulate(cfg, dataset, run_dir, write_report=False)
+    (run_dir / STAMP_FILE).write_text(json.dumps(stamp, indent=2) + "\n")
+    return metrics
+
+
+def _simulate_in_workers(todo: list, dataset: RGBDDataset, jobs: int, finished: Callable) -> None:
+    """``todo``'s runs in ``jobs`` worker processes, each with its share of the cores' torch threads (at most 2,
+    ``simulate``'s default; OMP_NUM_THREADS when set)."""
+    prepare_cpu_kernels()  # built once here, loaded from the cache by every worker
+    told = os.environ.get("OMP_NUM_THREADS")
+    threads = int(told) if told else max(1, min(2, (os.cpu_count() or 1) // jobs))
+    pool = ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=multiprocessing.get_context("spawn"))
+    pending: dict[Future, tuple[int, Path]] = {}
+    try:
+        for k, cfg, run_dir, stamp in todo:
+            pending[pool.submit(simulate_run, cfg, dataset, run_dir, stamp, threads)] = (k, run_dir)
+        while pending:
+            ready, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for future in ready:
+                k, run_dir = pending.pop(future)
+                finished(k, future.result(), False, run_dir)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def bandwidth_rows(results: list[dict]) -> list[dict]:
