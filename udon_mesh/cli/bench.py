@@ -90,11 +90,16 @@ def bench_command(
     out: Path = typer.Option(Path("runs/bench"), "--out", "-o", help="Output folder."),
     resume: bool = RESUME_OPTION,
     jobs: int = JOBS_OPTION,
+    rho: float = typer.Option(
+        None, "--rho", help="Every method's consensus coupling rho (default 1e-4, the authors'); use its own --out."
+    ),
     config: Path = CONFIG_OPTION,
 ) -> None:
     """Run one of the paper's experiments with the same map, data and compute budget for every method."""
     if jobs < 1:
         raise UdonError(f"--jobs must be >= 1, got {jobs}")
+    if rho is not None and not rho > 0:
+        raise UdonError(f"--rho must be a positive number, got {rho}")
     prof = bench_profile(
         "quick" if quick else profile,
         trials,
@@ -110,6 +115,7 @@ def bench_command(
         synthetic_kwargs=prof.synthetic if dataset == "synthetic-room" else None,
     )
     ms = tuple(x.strip() for x in methods.split(",")) if methods else None
+    prof = prof if rho is None else replace(prof, rho=rho)
     rs, bs = parse_rates(rates), parse_budgets(budgets)
     run_experiment(experiment, prof, ds, out, ms, on_run, resume=resume, budgets=bs, rates=rs, jobs=jobs)
     folder = out / experiment

@@ -60,6 +60,7 @@ class Profile:
     protocol: str = "coslam"  # evaluation protocol (docs/evaluation.md); quick: fast, labelled in its tables
     frames_per_round: int = 1  # a round maps and communicates every k-th frame (SimConfig.frames_per_round)
     first_round_steps: int = 0  # primal steps of the first round (0: B; SimConfig.first_round_steps)
+    rho: float = ConsensusConfig.rho  # every method's coupling (the authors' configs: 1e-4)
 
 
 PROFILES = {
@@ -105,7 +106,9 @@ def base_config(
         symmetric_links=profile.symmetric_links,
         frames_per_round=profile.frames_per_round,
         first_round_steps=profile.first_round_steps,
-        consensus=ConsensusConfig(primal_steps=profile.primal_steps, silent_edges=profile.silent_edges),
+        consensus=ConsensusConfig(
+            primal_steps=profile.primal_steps, silent_edges=profile.silent_edges, rho=profile.rho
+        ),
         map=map_cfg,
         eval=EvalConfig(protocol=profile.protocol, mesh_voxel=profile.mesh_voxel, n_samples=profile.n_samples),
     )
