@@ -92,6 +92,8 @@ def test_udon_bench_quick_runs_the_machinery(cache):
         assert two["metrics"]["fused"] == one["metrics"]["fused"], one["method"]
     bad = runner.invoke(app, ["bench", "losses", "--quick", "--jobs", "0", "--out", str(out)])
     assert bad.exit_code == 2 and "--jobs must be >= 1" in bad.output
+    bad = runner.invoke(app, ["bench", "losses", "--quick", "--rho", "-1", "--out", str(out)])
+    assert bad.exit_code == 2 and "--rho must be a positive number" in bad.output
     # --resume takes the finished runs as they are (same config and dataset), and simulates a changed one again
     stamp = out / "losses" / "runs" / "1pct_udon_seed0" / "experiment_run.json"
     doctored = json.loads(stamp.read_text())

@@ -141,6 +141,12 @@ def test_agents_experiment_gives_every_team_size_the_rounds_per_agent_of_table_o
     assert cfg.extra_rounds == 63 and cfg.consensus.primal_steps == PROFILES["cpu"].primal_steps
 
 
+def test_a_profiles_rho_reaches_every_methods_consensus_and_defaults_to_the_authors():
+    assert base_config(PROFILES["cpu"], "cadmm", 3, 0.2, 0).consensus.rho == ConsensusConfig().rho == 1e-4
+    weaker = replace(PROFILES["cpu"], rho=1e-5)
+    assert {base_config(weaker, m, 3, 0.2, 0).consensus.rho for m in ("cadmm", "ramen", "udon")} == {1e-5}
+
+
 def test_simulate_reports_each_edges_duals_and_the_map_norms(tiny):
     ds, map_cfg, _, _ = tiny
     metrics = simulate(cfg_for(map_cfg, "udon", success_rate=1.0), ds)
