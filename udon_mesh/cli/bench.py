@@ -98,8 +98,6 @@ def bench_command(
     """Run one of the paper's experiments with the same map, data and compute budget for every method."""
     if jobs < 1:
         raise UdonError(f"--jobs must be >= 1, got {jobs}")
-    if rho is not None and not rho > 0:
-        raise UdonError(f"--rho must be a positive number, got {rho}")
     prof = bench_profile(
         "quick" if quick else profile,
         trials,
@@ -108,6 +106,7 @@ def bench_command(
         schedule=schedule,
         draws=draws,
         protocol=protocol,
+        rho=rho,
     )
     ds = open_dataset(
         dataset,
@@ -115,7 +114,6 @@ def bench_command(
         synthetic_kwargs=prof.synthetic if dataset == "synthetic-room" else None,
     )
     ms = tuple(x.strip() for x in methods.split(",")) if methods else None
-    prof = prof if rho is None else replace(prof, rho=rho)
     rs, bs = parse_rates(rates), parse_budgets(budgets)
     run_experiment(experiment, prof, ds, out, ms, on_run, resume=resume, budgets=bs, rates=rs, jobs=jobs)
     folder = out / experiment
@@ -132,6 +130,7 @@ def bench_profile(
     schedule: str,
     draws: str,
     protocol: str | None,
+    rho: float | None = None,
 ) -> Profile:
     """The profile ``name`` with the command line's changes, each checked (UdonError naming the option)."""
     if name not in PROFILES:
@@ -149,6 +148,10 @@ def bench_profile(
         raise UdonError(f"--silent-edges must be one of {', '.join(SILENT_EDGES)}, got {silent_edges!r}")
     if draws not in ("edge", "direction"):
         raise UdonError(f"--draws must be edge or direction, got {draws!r}")
+    if rho is not None:
+        if not rho > 0:
+            raise UdonError(f"--rho must be a positive number, got {rho}")
+        prof = replace(prof, rho=rho)
     return replace(
         prof,
         silent_edges=silent_edges,

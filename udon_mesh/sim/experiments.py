@@ -19,8 +19,6 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-import torch
-
 from udon_mesh.config import MapConfig
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.data.frame import RGBDDataset
@@ -284,21 +282,17 @@ def run_experiment(
 def simulate_run(cfg: SimConfig, dataset: RGBDDataset, run_dir: Path, stamp: dict, threads: int | None = None) -> dict:
     """One run of an experiment: simulate and score into ``run_dir``, then stamp it as finished; its metrics.
     ``threads``: torch threads for it (None: ``simulate``'s own choice)."""
-    if threads is not None:
-        os.environ["OMP_NUM_THREADS"] = str(threads)  # simulate() keeps the threads it is told
-        torch.set_num_threads(threads)
     (run_dir / STAMP_FILE).unlink(missing_ok=True)
-    metrics = simulate(cfg, dataset, run_dir, write_report=False)
+    metrics = simulate(cfg, dataset, run_dir, write_report=False, threads=threads)
     (run_dir / STAMP_FILE).write_text(json.dumps(stamp, indent=2) + "\n")
     return metrics
 
 
 def _simulate_in_workers(todo: list, dataset: RGBDDataset, jobs: int, finished: Callable) -> None:
     """``todo``'s runs in ``jobs`` worker processes, each with its share of the cores' torch threads (at most 2,
-    ``simulate``'s default; OMP_NUM_THREADS when set)."""
+    ``simulate``'s default; OMP_NUM_THREADS when set, which the workers inherit)."""
     prepare_cpu_kernels()  # built once here, loaded from the cache by every worker
-    told = os.environ.get("OMP_NUM_THREADS")
-    threads = int(told) if told else max(1, min(2, (os.cpu_count() or 1) // jobs))
+    threads = None if "OMP_NUM_THREADS" in os.environ else max(1, min(2, (os.cpu_count() or 1) // jobs))
     pool = ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=multiprocessing.get_context("spawn"))
     pending: dict[Future, tuple[int, Path]] = {}
     try:

@@ -48,9 +48,13 @@ def simulate(
     out: Path | None = None,
     progress: Callable[[int, int], None] | None = None,
     write_report: bool = True,
+    threads: int | None = None,
 ) -> dict:
-    """Run the team, score it and (when ``out`` is given) write every output. Returns the metrics dict."""
-    if "OMP_NUM_THREADS" not in os.environ:  # two threads unless told: more do not pay at these batch sizes
+    """Run the team, score it and (when ``out`` is given) write every output. Returns the metrics dict.
+    ``threads``: torch threads (None: OMP_NUM_THREADS when set, else 2: more do not pay at these batch sizes)."""
+    if threads is not None:
+        torch.set_num_threads(threads)
+    elif "OMP_NUM_THREADS" not in os.environ:
         torch.set_num_threads(2)
     start = time.time()
     result = Simulator(cfg, dataset).run(progress)
