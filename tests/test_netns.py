@@ -81,6 +81,7 @@ def test_the_testbed_is_removed_on_an_exception_and_on_sigint_or_sigterm():
         holder = subprocess.Popen(
             [sys.executable, str(REPO / "benchmarks" / "netns.py"), "--hold", "2"], stdout=subprocess.PIPE, text=True
         )
+        prefix = None
         try:
             line = holder.stdout.readline()
             assert line.startswith("ready "), line
@@ -89,8 +90,11 @@ def test_the_testbed_is_removed_on_an_exception_and_on_sigint_or_sigterm():
             holder.send_signal(sig)
             holder.wait(timeout=30)
         finally:
-            if holder.poll() is None:
+            if holder.poll() is None:  # only on a failure above: kill it and delete what its clean-up did not
                 holder.kill()
+                holder.wait()
+                for ns in namespaces(prefix) if prefix else []:
+                    subprocess.run(["ip", "netns", "del", ns], capture_output=True)
         assert namespaces(prefix) == [], f"{signal.Signals(sig).name} left {namespaces(prefix)}"
 
 
