@@ -139,3 +139,22 @@ def test_an_entry_left_unsent_for_many_versions_may_move_by_all_of_them():
     msg = receive(frame(body(idx=(1,), values=(9.5 * STEP,), counters=(18,)), version=11))  # 10 rounds of moves
     assert msg.theta.reshape(-1)[1] == pytest.approx(9.5 * STEP, abs=1e-7) and got[0].clipped == 0
     assert 11 in peek(r.ack_for(1))["body"]["held"]
+
+
+def test_a_restart_from_a_checkpoint_keeps_each_entrys_bound():
+    """The version that last wrote each entry is checkpointed: after a resume an entry written one version ago may
+    move by one round's bound, not by every round since the initial map."""
+    got: list = []
+    r, receive = screened(bounds=got)
+    receive(frame(body(idx=(1, 2), values=(0.0, 0.0), counters=(0, 0)), version=1))
+    for v in range(2, 11):
+        receive(frame(body(idx=(1, 2), values=(0.5 * STEP * v, 0.0), counters=(v, v)), version=v))
+    state = r.state_dict()
+    codec, b = Codec(CodecConfig(), KEY, 2), Bounds(BoundsConfig(), step=STEP, counts=2)
+    resumed = MapReceiver(codec, initial())
+    resumed.load_state_dict(state)
+    held = 0.5 * STEP * 10  # entry 1 as version 10 wrote it
+    jump = frame(body(idx=(1,), values=(held + 6 * STEP,), counters=(12,)), version=11)  # 6 rounds' worth in one
+    msg = resumed.receive(codec.open(jump, sender=1, kinds=MAP_KINDS), functools.partial(b.screen, now=0.0))
+    assert msg.theta.reshape(-1)[1] == pytest.approx(held + STEP, abs=1e-5)  # one round's move, the rest clipped
+    assert b.clipped == 1 and 11 not in peek(resumed.ack_for(1))["body"]["held"]

@@ -31,7 +31,14 @@ from wire_doc import counter_view, peek, read_map
 from transport.codec import Codec, CodecConfig, MapReceiver, MapSender, Rejected
 from transport.codec.arrays import Zstd
 from transport.codec.quantize import lattice_values
-from transport.codec.stored import restore_counters, restore_values, store_counters, store_values
+from transport.codec.stored import (
+    restore_counters,
+    restore_values,
+    restore_written,
+    store_counters,
+    store_values,
+    store_written,
+)
 from transport.messages import MapMessage
 from udon_common.errors import CheckpointError
 
@@ -312,6 +319,10 @@ def test_stored_values_keep_the_few_entries_off_the_lattice_as_float32():
         restore_values({**record, "off_idx": zstd.compress(np.full(3, 10_000, "<u4").tobytes())}, t0, zstd)
     with pytest.raises(CheckpointError):
         restore_counters(store_counters(counts, zstd), t0.size + 1, zstd)
+    written = np.random.default_rng(10).integers(0, 2**40, t0.size)  # write versions up to the largest allowed
+    assert np.array_equal(restore_written(store_written(written, zstd), t0.size, 2**40, zstd), written)
+    with pytest.raises(CheckpointError, match="written after its version"):
+        restore_written(store_written(written, zstd), t0.size, 2**39, zstd)
 
 
 def test_a_map_of_a_previous_epoch_is_stale():

@@ -30,7 +30,14 @@ from transport.codec.maps import (
     flat,
     unpack,
 )
-from transport.codec.stored import restore_counters, restore_values, store_counters, store_values
+from transport.codec.stored import (
+    restore_counters,
+    restore_values,
+    restore_written,
+    store_counters,
+    store_values,
+    store_written,
+)
 from transport.messages import MapMessage
 from udon_common.errors import CheckpointError
 
@@ -54,7 +61,7 @@ class Proposal:
 
     The arrays are [K], at the message's entries ``idx``; ``old_*`` is what the replica holds there now (the initial
     map when the message starts a replica: a new sender, or a new epoch of it, ``old_version`` 0); ``old_written``
-    the version that wrote each of those entries (0: the initial map, or written before a restart)."""
+    the version that wrote each of those entries (0: the initial map; checkpoints keep it across a restart)."""
 
     sender: int
     old_version: int
@@ -247,7 +254,7 @@ class MapReceiver(MapEnd):
             "applied": list(r.applied),
             "values": store_values(self._t0, r.theta, step, self._zstd),
             "counters": store_counters(r.counters, self._zstd),
-        }
+        } | ({} if r.written is None else {"written": store_written(r.written, self._zstd)})
 
     def _restored(self, sender: int, d: dict) -> _Replica:
         """Inverse of ``_stored`` (also reads the float32 tensors that checkpoint version 1 stored)."""
@@ -263,7 +270,9 @@ class MapReceiver(MapEnd):
             except ValueError as err:
                 raise CheckpointError(f"{err}; the checkpoint does not match this map configuration") from None
         applied = deque((int(v) for v in d["applied"]), maxlen=MAX_HELD)
-        return _Replica(int(d["epoch"]), int(d["version"]), t, c, applied, seq=int(d.get("seq", 0)))
+        version = int(d["version"])
+        written = restore_written(d["written"], self.size, version, self._zstd) if "written" in d else None
+        return _Replica(int(d["epoch"]), version, t, c, applied, written, seq=int(d.get("seq", 0)))
 
     def _tensors(self, r: _Replica) -> dict[str, torch.Tensor]:
         return {

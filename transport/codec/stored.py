@@ -6,7 +6,9 @@ A replica of a peer's map is the initial map where that peer never wrote, and la
 * values: the lattice codes of every entry (zigzag uint32 byte planes, zstd), plus the entries the lattice does
   not reproduce bit for bit (sent as fp16 or float32, clipped by a bound, another step) as int32 indices and their
   float32 values; when those are more than a third of the map the float32 array is stored as it is;
-* counters: uint32 byte planes, zstd.
+* counters: uint32 byte planes, zstd;
+* write versions (the version that last wrote each entry, which the plausibility bounds count from): uint64
+  byte planes, zstd.
 
 ``restore_*`` gives back the arrays bit for bit; a damaged record raises :class:`CheckpointError`.
 """
@@ -72,6 +74,23 @@ def restore_counters(blob: bytes, n: int, zstd: Zstd) -> np.ndarray:
         return planes_decode(zstd.decompress(blob, 4 * n), "<u4", n).view(np.int32).copy()
     except (Rejected, TypeError, ValueError) as err:
         raise CheckpointError(f"stored replica counters are damaged: {err}") from None
+
+
+def store_written(written: np.ndarray, zstd: Zstd) -> bytes:
+    """int64 [N] versions that last wrote each entry (0 <= v <= 2^40) -> zstd of their uint64 byte planes (the
+    high planes are zeros, which zstd removes)."""
+    return zstd.compress(planes_encode(written.astype("<u8")))
+
+
+def restore_written(blob: bytes, n: int, version: int, zstd: Zstd) -> np.ndarray:
+    """Inverse of :func:`store_written`: int64 [n], each at most the replica's ``version``."""
+    try:
+        written = planes_decode(zstd.decompress(blob, 8 * n), "<u8", n).astype(np.int64)
+    except (Rejected, TypeError, ValueError) as err:
+        raise CheckpointError(f"stored replica write versions are damaged: {err}") from None
+    if n and not 0 <= int(written.min()) <= int(written.max()) <= version:
+        raise CheckpointError(f"a stored replica names entries written after its version {version}")
+    return written
 
 
 def _exact(a: np.ndarray, n: int, what: str) -> np.ndarray:

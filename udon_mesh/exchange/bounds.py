@@ -11,7 +11,7 @@ An honest map changes only by Adam steps, B (``primal_steps``) per round, and Ad
   an entry beyond is **clipped** to that distance, and the version is then not acked as held, so the sender sends
   the entry again (an honest map still converges; a forged one crawls);
 * raise a counter by at most ``(v - v0) * B`` plus the counter step (beyond: clipped), never lower it (rejected)
-  (v0 = 0 for the initial map: a new sender, a new epoch of it, or entries written before our restart);
+  (v0 = 0 for the initial map: a new sender or a new epoch of it; checkpoints keep v0 across our restarts);
 
 and the whole message is **rejected** (``implausible``) when a value has |theta| > ``theta_limit`` or its version runs
 further ahead of the sender's last accepted one than ``version_slack + rounds_per_s * seconds since``.
