@@ -237,6 +237,8 @@ def test_a_byte_budget_caps_every_map_message_and_the_rest_comes_later(tiny):
     lonely = Simulator(cfg_for(map_cfg, "none", success_rate=1.0, extra_rounds=4), ds).run()
     assert not torch.equal(result.agents[0].mapper.theta, lonely.agents[0].mapper.theta)
     assert max(map_sizes) > 0.8 * budget  # the budget bound: the first messages left entries out for later
+    sides = [s for a in result.agents for s in a.protocol.stats.values()]
+    assert result.entries_sent == sum(s.entries_sent for s in sides) > 0
 
 
 def test_the_default_driver_is_the_authors_and_a_collapsing_combination_is_refused(tiny):

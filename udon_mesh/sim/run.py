@@ -91,6 +91,7 @@ def simulate(
             sum(e.bytes_delivered for e in result.edges.values()), result.messages_delivered
         ),
         "raw_bytes_per_message": result.bytes_raw_fp32 // max(1, result.messages_sent),
+        "entries_per_sent_message": _per(result.entries_sent, result.messages_sent),
         "compression_vs_raw_fp32": _per(result.bytes_raw_fp32, result.bytes_sent),
         "rounds": [a.agent.round for a in result.agents],
         "theta_norm": [round(float(torch.linalg.vector_norm(a.mapper.theta.detach())), 3) for a in result.agents],

@@ -68,6 +68,7 @@ class SimResult:
     messages_sent: int
     messages_delivered: int
     bytes_sent: int
+    entries_sent: int  # map entries in the messages sent
     bytes_control: int
     bytes_raw_fp32: int
     codec_s: float  # wall time spent encoding and decoding
@@ -254,6 +255,7 @@ class Simulator:
             messages_sent=sent,
             messages_delivered=sum(s.maps_applied for s in sides),
             bytes_sent=sum(s.bytes_sent for s in sides),
+            entries_sent=sum(s.entries_sent for s in sides),
             bytes_control=sum(s.control_bytes for s in sides),
             bytes_raw_fp32=sent * self.raw_message_bytes,
             codec_s=self.codec_s,
