@@ -34,8 +34,8 @@ SILENT_EDGES_OPTION = typer.Option(
 RESUME_OPTION = typer.Option(
     False,
     "--resume",
-    help="Reuse runs already finished in the output folder with the "
-    "same config and dataset (after an interruption, or more --trials); the simulator "
+    help="Reuse runs already finished under OUT/EXPERIMENT/runs/ (a folder per run, e.g. 1pct_udon_seed0) "
+    "with the same config and dataset (after an interruption, or more --trials); the simulator "
     "is deterministic, but code changes since are not detected.",
 )
 JOBS_OPTION = typer.Option(
