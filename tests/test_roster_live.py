@@ -90,6 +90,9 @@ def test_a_pushed_roster_revokes_and_admits_robots_without_a_restart(tmp_path):
         ack(*one)
         wait(lambda: rejected(1).get("unknown_signer", 0) >= 1, 30, "agent 0 to refuse robot 1")
         applied = watcher.applied(0, 1)
+        # the status (network thread) says version 2 as soon as the node adopts it; the log line comes from the
+        # agent's thread at its next round boundary
+        wait(lambda: events(kids, 0, "roster"), 30, "agent 0 to log the roster it adopted")
         assert [e["version"] for e in events(kids, 0, "roster")] == [2]
         wait(lambda: watcher.get(1, "roster_version") == 2, 30, "agent 1 to adopt it too")  # and to map on alone
         wait(lambda: events(kids, 1, "revoked"), 30, "agent 1 to say it is revoked")
@@ -119,7 +122,7 @@ def test_a_pushed_roster_revokes_and_admits_robots_without_a_restart(tmp_path):
         opened.append(spy)
         wait(lambda: spy.gate_rejections().count(0, "bad_tag") >= 3, 30, "agent 0's statuses to be sealed anew")
         assert not [item for item in spy.poll() if item.sender == 0]
-        assert events(kids, 0, "roster")[-1]["version"] == 3
+        wait(lambda: events(kids, 0, "roster")[-1]["version"] == 3, 30, "agent 0 to log roster version 3")
 
         # robot 3 joins: added and pushed, its token is admitted without a restart of agent 0
         cli("keys", "add", "--dir", str(ops), "--agent", "3")
