@@ -12,7 +12,7 @@ from transport.messages import MapMessage
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import make_agent
 from udon_mesh.exchange import CONTROL, MAP, Outgoing, PeerProtocol, Weights
-from udon_mesh.exchange.budget import GROWTH, MeasuredBudget, edge_budget, entry_volumes
+from udon_mesh.exchange.budget import GROWTH, MeasuredBudget, edge_budget, entry_volumes, kth_largest, top
 from udon_mesh.exchange.member import Arrival, TeamMember
 
 KEY = b"exchange-test-key-0123456789abcdef"
@@ -123,6 +123,28 @@ def test_entries_that_cover_more_of_the_scene_go_first():
     [got] = deliver(b, 0, a.maps(MapMessage(0, 1, theta, torch.full(SHAPE, 100, dtype=torch.int32)), [1]))
     changed = set(np.flatnonzero((got.message.theta != init.theta).any(dim=1).numpy()).tolist())
     assert 0 < len(changed) < SHAPE[0] and (max(changed) < 64 or set(range(64)) <= changed)  # the 64-row level first
+
+
+def test_top_takes_the_highest_priorities_and_breaks_ties_by_the_lower_index():
+    rng = np.random.default_rng(5)
+    idx = np.sort(rng.choice(10_000, 3_000, replace=False)).astype(np.int64)
+    prio = rng.integers(0, 7, idx.size).astype(np.float32) * np.float32(0.2)  # few distinct values: many ties
+    ranked = np.lexsort((idx, -prio))  # the reference: priority descending, then index ascending
+    for k in (0, 1, 2, 17, 431, 1_500, 2_999, 3_000, 4_000):
+        assert top(idx, prio, k).tolist() == np.sort(idx[ranked[:k]]).tolist(), k
+    assert top(idx, None, 5).tolist() == idx[:5].tolist()  # no priority: in index order
+
+
+def test_the_kth_largest_priority_is_exact_whichever_way_its_guess_falls():
+    rng = np.random.default_rng(6)
+    n = 300_000  # above the sample size: the guess comes from every 4th entry
+    smooth = rng.random(n).astype(np.float32)  # distinct values: the guess lies below, a small partition
+    tied = rng.integers(0, 5, n).astype(np.float32)  # few values: the guess is the answer
+    skewed = np.zeros(n, np.float32)
+    skewed[::4] = 1.0  # the sample sees only ones: a guess above the answer, the full partition
+    for prio in (smooth, tied, skewed):
+        for k in (1, 2, 1_000, 75_000, 75_001, 200_000, n):
+            assert kth_largest(prio, k) == np.sort(prio)[n - k], k
 
 
 def test_a_restarted_receiver_gets_the_whole_map_again():

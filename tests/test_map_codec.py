@@ -48,6 +48,7 @@ from wire_doc import (
 )
 
 from transport.codec import REASONS, Codec, CodecConfig, MapSender, Rejected
+from transport.codec.quantize import counter_codes
 from transport.messages import MapMessage
 
 pytestmark = pytest.mark.timeout(60)
@@ -161,6 +162,13 @@ def test_lattice_codes_at_the_documented_limits():
     for v, step in ((5, 2.0**-60), (6, 1.0)):  # the ends of the step range
         out = r.decode(frame(body(idx=[9], values=[1], counters=[0], coding="lat", step=step), version=v), sender=1)
         assert same_bits(out.theta.reshape(-1)[9], t0[9] + np.float32(step))
+
+
+def test_counter_codes_are_the_documented_ones_at_every_int32():
+    u = np.random.default_rng(8).integers(-(2**31), 2**31, 100_000).astype(np.int32)
+    u[:8] = [2**31 - 1, -(2**31), -17, -16, -15, 15, 16, 0]
+    for step in (32, 2, 3, 1000):  # powers of two shift in int32; the others divide in int64
+        assert (step * counter_codes(u, step)).tolist() == counter_view(u, step).tolist(), step
 
 
 def test_the_sender_refuses_what_it_cannot_code_and_changes_nothing():

@@ -117,7 +117,7 @@ class EntryCoding:
         """int32 [K] counter codes (the counters, or their counter-lattice codes)."""
         if self.cstep == 1:
             return counters.astype(np.int32, copy=True)
-        return counter_codes(counters, self.cstep).astype(np.int32)
+        return counter_codes(counters, self.cstep)
 
     def values(self, codes: np.ndarray, idx: np.ndarray | None = None) -> np.ndarray:
         """float32 [K] theta a receiver holds for uint32 ``codes`` (at ``idx``; None: all)."""

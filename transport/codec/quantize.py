@@ -45,10 +45,19 @@ def lattice_recover(theta0: np.ndarray, q: np.ndarray, step: np.float32) -> np.n
 
 
 def counter_codes(counters: np.ndarray, step: int) -> np.ndarray:
-    """Nearest counter-lattice codes floor((u + step // 2) / step), int64 [K], clipped to +-MAX // step
-    (MAX = 2**31 - 1, so code * step is an int32 and code differences fit an int32)."""
+    """Nearest counter-lattice codes floor((u + step // 2) / step) of int32 counters, int32 [K], clipped to
+    +-MAX // step (MAX = 2**31 - 1, so code * step is an int32 and code differences fit an int32). A power-of-two
+    step shifts in int32: u >> k plus the carry of (u mod step) + step // 2, the same codes at half the passes."""
     lim = (2**31 - 1) // step
-    return np.clip((counters.astype(np.int64) + step // 2) // step, -lim, lim)
+    u = counters.astype(np.int32, copy=False)
+    if step & (step - 1) == 0:
+        k = step.bit_length() - 1
+        codes = u >> k
+        codes += ((u & np.int32(step - 1)) + np.int32(step // 2)) >> k
+    else:
+        codes = ((u.astype(np.int64) + step // 2) // step).astype(np.int32)
+    np.minimum(codes, lim, out=codes)
+    return np.maximum(codes, -lim, out=codes)
 
 
 def counter_values(codes: np.ndarray, step: int) -> np.ndarray:

@@ -126,10 +126,35 @@ def fill(sender: MapSender, peer: int, owed: Owed, prio: np.ndarray | None, budg
 
 
 def top(idx: np.ndarray, prio: np.ndarray | None, k: int) -> np.ndarray:
-    """The ``k`` entries of ``idx`` with the highest priority (ties: lower index), sorted by index."""
-    if k >= idx.size:
+    """The ``k`` entries of ``idx`` (sorted) with the highest priority, ties broken by the lower index, sorted by
+    index: everything above the k-th largest priority, then the first of the entries equal to it."""
+    n = idx.size
+    if k >= n:
         return idx
     if prio is None:
         return idx[:k]
-    chosen = np.argpartition(-prio, k - 1)[:k] if k > 0 else np.empty(0, np.int64)
-    return np.sort(idx[chosen])
+    if k <= 0:
+        return idx[:0]
+    kth = kth_largest(prio, k)
+    chosen = prio > kth  # fewer than k entries
+    ties = np.flatnonzero(prio == kth)[: k - int(np.count_nonzero(chosen))]
+    chosen[ties] = True
+    return idx[chosen]
+
+
+def kth_largest(prio: np.ndarray, k: int, samples: int = 1 << 16) -> np.float32:
+    """The k-th largest of ``prio`` (float32 [K], 1 <= k <= K), exactly. A guess from every K // ``samples``-th
+    entry, a little below the true value, is checked with two comparisons: priorities take few distinct values
+    (lattice steps times level volumes), so it is usually the answer; else the answer is among the few entries
+    above it (one small partition), and only a guess above the answer costs a partition of them all."""
+    n = prio.size
+    stride = max(1, n // samples)
+    sample = prio[::stride]
+    rank = min(sample.size - 1, int(1.05 * k / stride + 3 * np.sqrt(k / stride)))  # 0: the largest
+    guess = np.partition(sample, sample.size - 1 - rank)[sample.size - 1 - rank]
+    above = int(np.count_nonzero(prio > guess))
+    if above < k <= above + int(np.count_nonzero(prio == guess)):
+        return guess
+    if above >= k:  # the guess is below the k-th largest: it is among the entries above the guess
+        return np.partition(prio[prio > guess], above - k)[above - k]
+    return np.partition(prio, n - k)[n - k]
