@@ -83,8 +83,9 @@ def test_udon_bench_quick_runs_the_machinery(cache):
     bad = runner.invoke(app, ["bench", "table9", "--quick", "--out", str(out)])
     assert bad.exit_code == 2 and "unknown experiment" in bad.output
     # --jobs 2: the same runs in two worker processes give the same metrics
-    apart = runner.invoke(app, ["bench", "losses", "--quick", "--jobs", "2", "--out", str(cache / "jobs")])
+    apart = runner.invoke(app, ["bench", "losses", "--quick", "--jobs", "2", "--resume", "--out", str(cache / "jobs")])
     assert apart.exit_code == 0, apart.output
+    assert "--resume: no finished runs under" in apart.output and "reused 0 of 3 runs" in apart.output
     par = json.loads((cache / "jobs" / "losses" / "results.json").read_text())["runs"]
     assert [r["method"] for r in par] == [r["method"] for r in results["runs"]] and not any(r["reused"] for r in par)
     for one, two in zip(results["runs"], par):
@@ -102,7 +103,7 @@ def test_udon_bench_quick_runs_the_machinery(cache):
     again = runner.invoke(app, ["bench", "losses", "--quick", "--resume", "--out", str(out)])
     assert again.exit_code == 0, again.output
     reused = {r["method"]: r["reused"] for r in json.loads((out / "losses" / "results.json").read_text())["runs"]}
-    assert reused == {"cadmm": True, "ramen": True, "udon": False}
+    assert reused == {"cadmm": True, "ramen": True, "udon": False} and "--resume: reused 2 of 3 runs" in again.output
     assert json.loads(stamp.read_text())["config"]["seed"] == 0
     # --extra-rounds is a larger budget for every method: a new config, so nothing is reused
     longer = runner.invoke(

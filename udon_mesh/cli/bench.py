@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -115,8 +116,16 @@ def bench_command(
     )
     ms = tuple(x.strip() for x in methods.split(",")) if methods else None
     rs, bs = parse_rates(rates), parse_budgets(budgets)
-    run_experiment(experiment, prof, ds, out, ms, on_run, resume=resume, budgets=bs, rates=rs, jobs=jobs)
     folder = out / experiment
+    if resume and not any((folder / "runs").glob("*/metrics.json")):
+        Console(stderr=True).print(f"--resume: no finished runs under {folder / 'runs'}; every run is simulated")
+    run_experiment(experiment, prof, ds, out, ms, on_run, resume=resume, budgets=bs, rates=rs, jobs=jobs)
+    if resume:
+        runs = json.loads((folder / "results.json").read_text())["runs"]
+        Console(stderr=True).print(
+            f"--resume: reused {sum(r['reused'] for r in runs)} of {len(runs)} runs (a run folder is reused "
+            "when its config and dataset are this command's)"
+        )
     Console().print((folder / "table.md").read_text())
     Console().print(f"results: {folder / 'results.json'}\ntable: {folder / 'table.md'}")
 
