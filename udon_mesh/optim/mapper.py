@@ -18,6 +18,7 @@ from udon_mesh.config import MapConfig
 from udon_mesh.data.frame import Frame, SceneBounds
 from udon_mesh.map.decoders import Decoders, load_decoders
 from udon_mesh.map.field import NeuralField
+from udon_mesh.optim.adam import Adam
 from udon_mesh.optim.keyframes import KeyframeBuffer
 from udon_mesh.optim.losses import reconstruction_losses, smoothness_loss
 from udon_mesh.optim.problem import ConsensusTerm
@@ -48,12 +49,9 @@ class Mapper:
         self.field.decoders.requires_grad_(train_decoders)
         self.theta = self.field.grid.table  # [P, F] the learned map
         self.counters = torch.zeros(self.theta.shape, dtype=torch.int32, device=self.device)  # u_i, Eq. (4)
-        params = [{"params": [self.theta]}]
-        if train_decoders:
-            params.append({"params": list(self.field.decoders.parameters())})
+        params = [self.theta, *(self.field.decoders.parameters() if train_decoders else ())]
         m = cfg.mapper
-        fused = self.device.type in ("cpu", "cuda")  # one pass over Theta per step instead of about eight
-        self.optimizer = torch.optim.Adam(params, lr=m.lr, betas=m.betas, eps=m.eps, fused=fused)
+        self.optimizer = Adam(params, lr=m.lr, betas=m.betas, eps=m.eps)  # one fused pass over Theta per step
         self.generator = torch.Generator().manual_seed(m.seed)
         self.keyframes = KeyframeBuffer(m.keyframe_pixel_fraction, self.device)
         self.current: RayBatch | None = None
@@ -112,7 +110,7 @@ class Mapper:
         The objective is differentiated once by autograd; the consensus term's gradient is closed-form and is
         added to it, so the step sees grad L_obj + grad consensus exactly once each.
         """
-        self.optimizer.zero_grad(set_to_none=True)  # backward then hands its table gradient over without a copy
+        self.optimizer.zero_grad()  # backward then hands its table gradient over without a copy
         # with the field in compiled kernels, torch's remaining (small) ops run on this thread: the kernels get the pool
         with kernels_only() if self.field.compiled(self.device) else contextlib.nullcontext():
             # 1. sample rays and evaluate the reconstruction objective
