@@ -177,28 +177,6 @@ def test_an_applied_message_that_the_sender_forgot_is_sent_again():
     assert same_bits(r.replica(1).theta, sender.theta) and sender.owed(2).idx.size == 0
 
 
-def test_entries_in_flight_are_counted_with_their_codes_and_the_delivered_share_measured():
-    cs, sender, r = pair(CodecConfig(quantize="none", pending_versions=2))
-    x = theta0_of().reshape(-1)
-    x[[0, 1]] = 1.0
-    sender.advance(message(1, x, np.zeros(N)))
-    sender.encode(2)  # lost
-    x[1] = 2.0  # entry 1 changes: the copy in flight no longer counts for it
-    sender.advance(message(2, x, np.zeros(N)))
-    sender.encode(2)  # lost
-    sent, share = sender.in_flight(2, np.array([0, 1, 2]))
-    assert sent.tolist() == [2, 1, 0] and share == 0.0  # nothing left the window yet
-    exchange(sender, cs, r, 3, x)  # delivered and acked: versions 1 and 2 leave, unheld
-    sent, share = sender.in_flight(2, np.array([0, 1, 2]))
-    assert sent.tolist() == [0, 0, 0] and share == 1 / 3
-    x[5] = 4.0
-    for v in (4, 5, 6):  # lost, and the window of 2 forgets version 4
-        sender.advance(message(v, x, np.zeros(N)))
-        sender.encode(2)
-    sent, share = sender.in_flight(2, np.array([5]))
-    assert sent.tolist() == [2] and share == 1 / 4
-
-
 def test_a_late_copy_that_reaches_a_restarted_receiver_first_is_corrected():
     cfg = CodecConfig(quantize="none")
     cs, sender, r = pair(cfg)

@@ -45,8 +45,6 @@ class _Shadow:
     unsure: np.ndarray
     settled: np.ndarray  # bool [P * F]: entries of messages that left ``pending`` (acknowledged or forgotten)
     pending_bytes: int = 0
-    left: int = 0  # messages that left ``pending`` (acknowledged or forgotten) ...
-    held: int = 0  # ... and of them, those the peer's acks list as applied
     acked: int = 0  # newest version its acks say it holds
     ack_seq: int = -1  # sequence number of the newest ack taken
 
@@ -112,18 +110,6 @@ class MapSender(MapEnd):
         if 4 * idx.size > self.size:  # most of the map: whole-map passes beat gathering three arrays
             return Owed(idx, np.abs(self._theta - self._coding.values(s.values))[idx])
         return Owed(idx, np.abs(self._theta[idx] - self._coding.values(s.values[idx], idx)))
-
-    def in_flight(self, peer: int, idx: np.ndarray) -> tuple[np.ndarray, float]:
-        """For the owed entries ``idx``: how many of our unacknowledged messages to ``peer`` carried each with its
-        current codes (uint8 [K]), and the share of our messages to it that its acks listed as applied (0 before
-        any left the window): an entry sent n times already is with the peer with probability 1 - (1 - share)^n."""
-        s = self._shadow(peer)
-        sent = np.zeros(self.size, np.uint8)
-        for v_idx, values, counts in s.pending.values():
-            same = (self._values[v_idx] == values) & (self._counts[v_idx] == counts)
-            hit = v_idx[same]
-            sent[hit] = np.minimum(sent[hit], 254) + 1
-        return sent[idx], s.held / s.left if s.left else 0.0
 
     def encode(self, peer: int, idx: np.ndarray | None = None) -> bytes:
         """Kind "map": the current version's entries ``idx`` (sorted int64; None: every owed entry) for ``peer``.
@@ -196,8 +182,6 @@ class MapSender(MapEnd):
             idx, values, counts = s.pending.pop(v)
             s.pending_bytes -= PENDING_ENTRY_BYTES * idx.size
             s.settled[idx] = True
-            s.left += 1
-            s.held += v in held
             if v in held:
                 s.values[idx], s.counts[idx] = values, counts
                 s.unsure[idx] = False
@@ -233,7 +217,6 @@ class MapSender(MapEnd):
         while s.pending and (len(s.pending) > min(cfg.pending_versions, MAX_HELD - 1) or s.pending_bytes > cap):
             _, (idx, _, _) = s.pending.popitem(last=False)
             s.pending_bytes -= PENDING_ENTRY_BYTES * idx.size
-            s.left += 1
             s.unsure[idx] = s.settled[idx] = True
 
     def _seal(self, kind: str, idx: np.ndarray, values: np.ndarray, counts: np.ndarray, *, to: int | None) -> bytes:

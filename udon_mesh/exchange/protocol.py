@@ -129,11 +129,11 @@ class PeerProtocol:
         for peer in peers:
             budget = self.budget(peer)
             owed = self.sender.owed(peer, distance=budget is not None)
-            prio = None
-            if budget is not None:
-                prio = priority(owed, ours, self.receiver.counters(peer), self.weights, self.volume)
-                sent, share = self.sender.in_flight(peer, owed.idx)
-                prio = prio * np.float32(1.0 - share) ** sent  # what it likely holds already is worth less
+            prio = (
+                None
+                if budget is None
+                else priority(owed, ours, self.receiver.counters(peer), self.weights, self.volume)
+            )
             stats = self.peer(peer)
             guess = stats.bytes_sent / max(stats.entries_sent, 1) if stats.entries_sent else 4.0
             data = fill(self.sender, peer, owed, prio, budget, guess)
