@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -14,6 +16,7 @@ from udon_mesh.data.frame import Frame, Intrinsics, RGBDDataset, SceneBounds
 from udon_mesh.data.replica_writer import DEPTH_SCALE, write_replica_layout
 from udon_mesh.data.synthetic import MAX_DEPTH, SyntheticRoom
 from udon_mesh.data.synthetic_scene import Material, Scene
+from udon_mesh.data.synthetic_trajectory import room_path
 from udon_mesh.errors import ConfigError
 
 SMALL = dict(n_frames=40, width=64, height=48)
@@ -210,6 +213,25 @@ def test_second_instance_reads_the_cache(tmp_path):
     assert np.array_equal(c[0].rgb, frames_a[0].rgb) and c.n_rendered == 1
     other = SyntheticRoom(seed=4, cache_dir=tmp_path, n_frames=41, width=64, height=48)
     assert other.cache_path != a.cache_path and other.cache_path.parent == a.cache_path.parent
+
+
+def test_the_camera_path_is_cached_exactly_and_read_without_scipy(tmp_path):
+    a = SyntheticRoom(seed=4, cache_dir=tmp_path, **SMALL)
+    assert (a.cache_path / "path.npz").is_file()
+    assert np.array_equal(a.poses(), room_path(a.size).poses(SMALL["n_frames"]))  # as computed, float64
+    b = SyntheticRoom(seed=4, cache_dir=tmp_path, **SMALL)  # from the cache: the same poses, scene and bounds
+    assert np.array_equal(b.poses(), a.poses()) and b.bounds == a.bounds and np.array_equal(b[3].rgb, a[3].rgb)
+    (a.cache_path / "path.npz").write_bytes(b"not an npz")  # a damaged file is computed again
+    assert np.array_equal(SyntheticRoom(seed=4, cache_dir=tmp_path, **SMALL).poses(), a.poses())
+    code = (
+        "import sys\n"
+        "from udon_mesh.data.synthetic import SyntheticRoom\n"
+        f"room = SyntheticRoom(seed=4, cache_dir={str(tmp_path)!r}, n_frames=40, width=64, height=48)\n"
+        "room[0]\n"
+        "print(sorted(m for m in sys.modules if m.startswith('scipy.interpolate')))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr
 
 
 def test_depth_noise_is_seeded_and_off_by_default(tmp_path):

@@ -11,6 +11,7 @@ bit-identical.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import operator
@@ -75,14 +76,13 @@ class SyntheticRoom(RGBDDataset):
         self.seed, self.size, self.n_frames, self.depth_noise = int(seed), size, int(n_frames), float(depth_noise)
         f = FOCAL_PER_WIDTH * width
         self._intrinsics = Intrinsics(f, f, (width - 1) / 2, (height - 1) / 2, int(width), int(height))
-        self.path: CameraPath = room_path(size)
-        self._poses = self.path.poses(self.n_frames)  # [n, 4, 4]
-        self.scene: Scene = furnished_room(self.seed, size, self.path.positions())
         self.cache_path = Path(cache_dir) if cache_dir is not None else default_cache_root()
         self.cache_path = self.cache_path / self.cache_key
         self.n_rendered = 0  # frames this instance rendered (the others came from the cache)
         self._cache_ok = True
         self._mesh = None
+        self._poses, positions = self._camera_path()  # [n, 4, 4] poses, [m, 3] camera centres along the path
+        self.scene: Scene = furnished_room(self.seed, size, positions)
 
     @property
     def cache_key(self) -> str:
@@ -142,6 +142,24 @@ class SyntheticRoom(RGBDDataset):
             depth = np.where(depth > 0, np.maximum(depth + self.depth_noise * depth**2 * noise, 1e-3), 0.0)
             depth = depth.astype(np.float32)
         return np.round(rgb * 255.0).astype(np.uint8), depth
+
+    def _camera_path(self) -> tuple[np.ndarray, np.ndarray]:
+        """Frame poses [n, 4, 4] and dense camera centres [m, 3] of :func:`room_path`, from the cache (``path.npz``,
+        float64 as computed) when there, else computed and cached: building the path imports scipy's
+        interpolation (~40 MB in every process that reads the room)."""
+        file = self.cache_path / "path.npz"
+        try:
+            with np.load(file) as z:
+                poses, positions = z["poses"], z["positions"]
+            if poses.shape == (self.n_frames, 4, 4) and positions.ndim == 2 and positions.shape[1] == 3:
+                return poses, positions
+        except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+            pass
+        path: CameraPath = room_path(self.size)
+        poses, positions = path.poses(self.n_frames), path.positions()
+        with contextlib.suppress(OSError):  # an unwritable cache is reported once, by the first frame (_load)
+            _atomic_savez(file, poses=poses, positions=positions)
+        return poses, positions
 
     def _load(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Frame i from the cache, rendering (and caching) it when it is missing or unreadable."""

@@ -23,7 +23,10 @@ Poses depend only on the room size and the frame count (not on the scene seed).
 from __future__ import annotations
 
 import numpy as np
-from scipy.interpolate import PchipInterpolator
+
+from udon_common.lazy import lazy
+
+interpolate = lazy("scipy.interpolate")  # PCHIP, only when a path is built (SyntheticRoom caches its poses)
 
 KAPPA = 0.5  # metres of effort per radian of rotation (1 rad of turning costs as much as 0.5 m of travel)
 GROUND_HEIGHT = 0.4  # metres: camera height of the ground-robot segments
@@ -52,7 +55,7 @@ class CameraPath:
     def __init__(self, waypoints: np.ndarray):
         self.waypoints = np.asarray(waypoints, dtype=np.float64)  # [K, 6]
         knots = np.concatenate([[0.0], np.cumsum(_effort(np.diff(self.waypoints, axis=0)))])  # [K] chord effort
-        self._curve = PchipInterpolator(knots, self.waypoints, axis=0)
+        self._curve = interpolate.PchipInterpolator(knots, self.waypoints, axis=0)
         self._u = np.linspace(0.0, knots[-1], 200 * len(knots))  # dense curve parameter
         dense = self._curve(self._u)  # [D, 6]
         self._s = np.concatenate([[0.0], np.cumsum(_effort(np.diff(dense, axis=0)))])  # [D] effort along curve
