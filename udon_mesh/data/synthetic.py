@@ -6,7 +6,7 @@ Frames are rendered on first access and cached as compressed npz files, one per 
 ``<cache root>/<cache key>/``; the cache root is ``cache_dir``, else ``$UDON_CACHE/synthetic``, else
 ``~/.cache/udon-mesh/synthetic``. Files are written to a temporary name and renamed, so concurrent processes
 can share a cache. Colour is quantised to 8 bits, exactly as stored, so a rendered and a cached frame are
-bit-identical.
+bit-identical. The camera path's poses are cached there too (``path.npz``, float64 as computed).
 """
 
 from __future__ import annotations
