@@ -3,8 +3,9 @@
 Run: ``.venv/bin/python benchmarks/bench_agent_state.py`` (the demo's default profile and map, 3 agents, 100 %
 success so that every agent holds both peers' maps, 60 s of mapping; ~2 minutes) or ``--checkpoint FILE`` to
 break down one existing checkpoint. Prints one JSON object: per agent the checkpoint's size, its bytes per item
-(docs/architecture.md, "What an agent holds") and as a multiple of the map (theta's float32 bytes), and the peak
-and last resident set size of each agent process (sampled every second with psutil).
+(docs/architecture.md, "What an agent holds") and as a multiple of the map (theta's float32 bytes), the peak and
+last resident set size of each agent process, and its peak unique (USS) and proportional (PSS) set sizes (sampled
+every second with psutil).
 """
 
 from __future__ import annotations
@@ -76,15 +77,18 @@ def breakdown(path: Path) -> dict:
     }
 
 
-def sample_rss(stop: threading.Event, samples: dict[int, list[int]]) -> None:
-    """Resident bytes of every ``udon-agent`` process below this one, every second until ``stop``."""
+def sample_rss(stop: threading.Event, samples: dict[int, list[tuple[int, int, int]]]) -> None:
+    """(resident, unique, proportional) bytes of every ``udon-agent`` process below this one, every second until
+    ``stop``. Resident counts the shared libraries (torch's) in every process; unique (USS) is what the process
+    alone holds, proportional (PSS) splits each shared page among the processes that map it (psutil, smaps)."""
     me = psutil.Process()
     while not stop.wait(1.0):
         for p in me.children(recursive=True):
             try:
                 cmd = p.cmdline()
                 if any("udon-agent" in c or "udon_mesh.agent" in c for c in cmd) and "--id" in cmd:
-                    samples.setdefault(int(cmd[cmd.index("--id") + 1]), []).append(p.memory_info().rss)
+                    m = p.memory_full_info()
+                    samples.setdefault(int(cmd[cmd.index("--id") + 1]), []).append((m.rss, m.uss, m.pss))
             except (psutil.Error, ValueError, IndexError):
                 pass
 
@@ -116,8 +120,10 @@ def main(
         rss = samples.get(a, [])
         held[str(a)] = {
             "checkpoint": breakdown(ckpt) if ckpt.exists() else None,
-            "rss_peak_mb": round(max(rss) / MB, 1) if rss else None,
-            "rss_last_mb": round(rss[-1] / MB, 1) if rss else None,
+            "rss_peak_mb": round(max(r for r, _, _ in rss) / MB, 1) if rss else None,
+            "rss_last_mb": round(rss[-1][0] / MB, 1) if rss else None,
+            "uss_peak_mb": round(max(u for _, u, _ in rss) / MB, 1) if rss else None,
+            "pss_peak_mb": round(max(q for _, _, q in rss) / MB, 1) if rss else None,
         }
     print(
         json.dumps(
