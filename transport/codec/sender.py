@@ -218,14 +218,8 @@ class MapSender(MapEnd):
         while s.pending and (len(s.pending) > min(cfg.pending_versions, MAX_HELD - 1) or s.pending_bytes > cap):
             _, (idx, _, _) = s.pending.popitem(last=False)
             s.pending_bytes -= PENDING_ENTRY_BYTES * idx.size
-            if 8 * idx.size > self.size:  # one scatter and two whole-map ORs beat two scatters of many entries
-                forgotten = np.zeros(self.size, bool)
-                forgotten[idx] = True
-                s.unsure |= forgotten
-                s.settled |= forgotten
-            else:
-                idx = idx.astype(np.intp)  # uint32 in ``pending``: numpy would convert it for each write
-                s.unsure[idx] = s.settled[idx] = True
+            idx = idx.astype(np.intp)  # uint32 in ``pending``: numpy would convert it for each write
+            s.unsure[idx] = s.settled[idx] = True
 
     def _seal(self, kind: str, idx: np.ndarray, values: np.ndarray, counts: np.ndarray, *, to: int | None) -> bytes:
         c = self._coding
