@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -12,6 +11,7 @@ from rich.console import Console
 from transport.link import parse_size
 from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
 from udon_mesh.consensus.config import SILENT_EDGES
+from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.errors import UdonError
 from udon_mesh.evaluation.protocols import check_protocol
@@ -116,16 +116,8 @@ def bench_command(
     )
     ms = tuple(x.strip() for x in methods.split(",")) if methods else None
     rs, bs = parse_rates(rates), parse_budgets(budgets)
+    run_with_progress(experiment, prof, ds, out, ms, resume=resume, budgets=bs, rates=rs, jobs=jobs)
     folder = out / experiment
-    if resume and not any((folder / "runs").glob("*/metrics.json")):
-        Console(stderr=True).print(f"--resume: no finished runs under {folder / 'runs'}; every run is simulated")
-    run_experiment(experiment, prof, ds, out, ms, on_run, resume=resume, budgets=bs, rates=rs, jobs=jobs)
-    if resume:
-        runs = json.loads((folder / "results.json").read_text())["runs"]
-        Console(stderr=True).print(
-            f"--resume: reused {sum(r['reused'] for r in runs)} of {len(runs)} runs (a run folder is reused "
-            "when its config and dataset are this command's)"
-        )
     Console().print((folder / "table.md").read_text())
     Console().print(f"results: {folder / 'results.json'}\ntable: {folder / 'table.md'}")
 
@@ -168,6 +160,27 @@ def bench_profile(
         symmetric_links=draws == "edge",
         protocol=check_protocol(protocol or prof.protocol),
     )
+
+
+def run_with_progress(
+    experiment: str, prof: Profile, ds: RGBDDataset, out: Path, ms: tuple[str, ...] | None, *, resume: bool, **kwargs
+) -> None:
+    """``run_experiment`` with a progress line per run; with ``resume``, also what it found and reused."""
+    runs = out / experiment / "runs"
+    if resume and not any(runs.glob("*/metrics.json")):
+        Console(stderr=True).print(f"--resume: no finished runs under {runs}; every run is simulated")
+    reused = []
+
+    def progress(k: int, n: int, r: dict) -> None:
+        reused.append(r["reused"])
+        on_run(k, n, r)
+
+    run_experiment(experiment, prof, ds, out, ms, progress, resume=resume, **kwargs)
+    if resume:
+        Console(stderr=True).print(
+            f"--resume: reused {sum(reused)} of {len(reused)} runs (a run folder is reused "
+            "when its config and dataset are this command's)"
+        )
 
 
 def on_run(k: int, n: int, r: dict) -> None:
