@@ -355,7 +355,7 @@ def _prepare_kernel(line: ProgressLine) -> None:
     line.say("udon demo: loading the map's CPU kernels (compiled once per machine, ~1 min the first time)")
     began = time.monotonic()
     for reason in prepare_cpu_kernels():
-        line.say(f"udon demo: {reason}; the agents use the slower pure-PyTorch path there")
+        line.say(f"udon demo: {reason}; the agents use the slower pure-PyTorch or numpy path there")
     if time.monotonic() - began > 5:
         line.say(f"udon demo: kernels built in {time.monotonic() - began:.0f} s")
 

@@ -8,11 +8,17 @@ entry was sent with, and a message that got lost costs nothing but the entries i
 peer, the state that peer holds as far as its acks tell (the *shadow*), and owes it every entry where its map
 differs from that shadow; which of them fill the next message's byte budget is the caller's choice
 (``udon_mesh.exchange``). Layout: docs/wire-format.md, "Map payload".
+
+Backends (``BACKENDS``) of the whole-map and whole-message passes (:func:`pack`, :func:`unpack`,
+:meth:`EntryCoding.code`): ``"numpy"`` is the reference, ``"cpp"`` the same arithmetic in one pass per section
+(entries_cpu.cpp, compiled on first use, the GIL released), ``"auto"`` the kernel where it builds. Same bits.
 """
 
 from __future__ import annotations
 
 import hashlib
+from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 import torch
@@ -31,6 +37,7 @@ from transport.codec.envelope import Codec
 from transport.codec.errors import Rejected
 from transport.codec.quantize import counter_codes, counter_values, dequantize_fp16, lattice_codes, lattice_values
 from transport.messages import MapMessage
+from udon_common.jit import JitExtension
 
 PAYLOAD_KEYS = {"epoch", "init", "shape", "values", "counters", "nnz", "zstd"}
 # value codings: exact float32 | float16 of (theta - theta0) | zigzag of the absolute lattice code
@@ -39,6 +46,33 @@ COUNTER_CODINGS = ("i32z", "lat")  # zigzag of the absolute counter | of its cou
 LATTICE_FIELDS = {"step": "values", "counter_step": "counters"}  # body key present iff that section is "lat"
 INDEX_BYTES = COUNTER_BYTES = 4
 CODINGS = {"none": "f32", "fp16": "f16d", "lattice": "lat"}  # CodecConfig.quantize -> value coding
+_NOT_FINITE = "theta holds NaN or Inf; refusing to send it"
+_BEYOND_LATTICE = f"theta lies beyond {MAX_LATTICE_CODE} lattice steps of theta0; raise lattice_step"
+BACKENDS = ("auto", "cpp", "numpy")  # of pack / unpack: "cpp" = entries_cpu.cpp, "auto" = it when it builds
+_KERNEL = JitExtension(
+    "udon_codec_cpu",
+    Path(__file__).with_name("entries_cpu.cpp"),
+    ["-O3", "-ffp-contract=off"],  # no FMA contraction: the lattice rounds exactly as the numpy path
+    [],
+    what="map payload kernel",
+    hint="check the compiler; map payloads are packed with numpy meanwhile (slower, same bytes)",
+    compile_seconds=15,
+)
+
+
+def load_cpu_kernel() -> ModuleType:
+    """The compiled pack / unpack kernel (built on first call per machine); raises KernelBuildError."""
+    return _KERNEL.load()
+
+
+def entries_kernel(backend: str) -> ModuleType | None:
+    """The compiled kernel for ``backend`` (BACKENDS), None for the numpy path; "cpp" raises KernelBuildError
+    where it cannot be built, "auto" warns once and gives None."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose one of {BACKENDS}")
+    if backend == "numpy":
+        return None
+    return _KERNEL.load() if backend == "cpp" else _KERNEL.load_or_none("map payloads are packed with numpy")
 
 
 def flat(msg: MapMessage, what: str, shape: tuple[int, int] | None) -> tuple[np.ndarray, np.ndarray]:
@@ -94,12 +128,33 @@ class EntryCoding:
         """The coding a (checked) map body declares."""
         return cls(body["values"], body["counters"], body.get("step", 1.0), body.get("counter_step", 1), theta0)
 
+    def code(self, theta: np.ndarray, counters: np.ndarray, backend: str = "auto") -> tuple[np.ndarray, ...]:
+        """A whole map version, theta float32 [P * F] and counters int32 [P * F], as (value codes uint32, counter
+        codes int32, the theta receivers rebuild float32): ``value_codes``, ``counter_codes`` and ``values`` in
+        one pass of the kernel for the lattice coding (``backend``: BACKENDS). ValueError as ``value_codes``."""
+        kernel = entries_kernel(backend) if self.coding == "lat" else None
+        if kernel is None:
+            codes = self.value_codes(theta)
+            return codes, self.counter_codes(counters), self.values(codes)
+        codes, theta_q, ccodes = (
+            np.empty(theta.size, np.int32),
+            np.empty(theta.size, np.float32),
+            np.empty(theta.size, np.int32),
+        )
+        inverse = float(np.float32(1.0 / float(self.step)))  # the numpy path's float32 factor
+        failed = kernel.code_version(
+            theta, self.t0, float(self.step), inverse, MAX_LATTICE_CODE, counters, self.cstep, codes, theta_q, ccodes
+        )
+        if failed:
+            raise ValueError(_NOT_FINITE if failed == 1 else _BEYOND_LATTICE)
+        return codes.view(np.uint32), ccodes, theta_q
+
     def value_codes(self, theta: np.ndarray, idx: np.ndarray | None = None) -> np.ndarray:
         """uint32 [K] codes of ``theta`` (at ``idx`` of the map; None: all). ValueError for NaN/Inf or a value the
         coding cannot hold (beyond 2^21 lattice steps, or a float16 overflow)."""
         t0 = self.t0 if idx is None else self.t0[idx]
         if not np.isfinite(theta).all():
-            raise ValueError("theta holds NaN or Inf; refusing to send it")
+            raise ValueError(_NOT_FINITE)
         if self.coding == "f32":
             return theta.astype(np.float32, copy=True).view(np.uint32)
         if self.coding == "f16d":
@@ -110,7 +165,7 @@ class EntryCoding:
             return h.view(np.uint16).astype(np.uint32)
         codes = lattice_codes(t0, theta, self.step)
         if codes is None:
-            raise ValueError(f"theta lies beyond {MAX_LATTICE_CODE} lattice steps of theta0; raise lattice_step")
+            raise ValueError(_BEYOND_LATTICE)
         return codes.view(np.uint32)
 
     def counter_codes(self, counters: np.ndarray) -> np.ndarray:
@@ -142,10 +197,18 @@ class EntryCoding:
         return out
 
 
-def pack(idx: np.ndarray, vcodes: np.ndarray, ccodes: np.ndarray, coding: str, features: int) -> np.ndarray:
-    """The K entries (sorted int64 indices, their value and counter codes) as the payload's three sections
-    (uint8 [K * entry_bytes(coding)])."""
+def pack(
+    idx: np.ndarray, vcodes: np.ndarray, ccodes: np.ndarray, coding: str, features: int, backend: str = "auto"
+) -> np.ndarray:
+    """The K entries (sorted indices, their value and counter codes) as the payload's three sections
+    (uint8 [K * entry_bytes(coding)]). ``backend``: BACKENDS; both write the same bytes."""
     idx = idx.astype(np.uint32, copy=False)  # < 2**32 (``flat``); uint32 halves the passes' memory traffic
+    raw = np.empty(idx.size * entry_bytes(coding), np.uint8)
+    kernel = entries_kernel(backend)
+    if kernel is not None:
+        values, counts = vcodes.astype(np.uint32, copy=False), ccodes.astype(np.int32, copy=False)
+        kernel.pack(idx, values, counts, features, _value_bytes(coding), coding == "lat", raw)  # f16d: low 16 bits
+        return raw
     gaps = np.diff(idx, prepend=np.uint32(0xFFFFFFFF))  # all >= 1 (the first one wraps: idx[0] + 1)
     if coding == "f16d":
         values = vcodes.astype(np.uint16)
@@ -154,14 +217,26 @@ def pack(idx: np.ndarray, vcodes: np.ndarray, ccodes: np.ndarray, coding: str, f
     else:
         values = vcodes.astype(np.uint32)
     counts = zigzag_encode(rows_predict(idx, ccodes.astype(np.int32), features))
-    raw = np.empty(idx.size * entry_bytes(coding), np.uint8)
     planes_into(planes_into(planes_into(raw, gaps), values), counts)
     return raw
 
 
-def unpack(raw: np.ndarray, k: int, coding: str, features: int, size: int) -> tuple[np.ndarray, ...]:
+def unpack(
+    raw: np.ndarray, k: int, coding: str, features: int, size: int, backend: str = "auto"
+) -> tuple[np.ndarray, ...]:
     """Inverse of :func:`pack`, checked: (idx int64 [K], value codes uint32 [K], counter codes int32 [K])."""
-    vbytes = np.dtype(VALUE_DTYPES[coding]).itemsize
+    kernel = entries_kernel(backend)
+    if kernel is not None:
+        out = np.empty(k, np.int64), np.empty(k, np.uint32), np.empty(k, np.int32)
+        failed = kernel.unpack(raw, features, _value_bytes(coding), coding == "lat", size, MAX_LATTICE_CODE, *out)
+        if failed == 1:
+            raise Rejected("index_order", "an index gap of 0: indices must be strictly increasing")
+        if failed == 2:
+            raise Rejected("index_range", f"entry {int(out[0][-1])} of a map of {size}")
+        if failed == 3:
+            raise Rejected("bad_payload", f"a lattice code beyond +-{MAX_LATTICE_CODE}")
+        return out
+    vbytes = _value_bytes(coding)
     gaps = planes_decode(raw[: INDEX_BYTES * k], "<u4", k)
     if k and int(gaps.min()) == 0:
         raise Rejected("index_order", "an index gap of 0: indices must be strictly increasing")
@@ -179,18 +254,23 @@ def unpack(raw: np.ndarray, k: int, coding: str, features: int, size: int) -> tu
     return idx, values.astype(np.uint32), ccodes
 
 
+def _value_bytes(coding: str) -> int:
+    return np.dtype(VALUE_DTYPES[coding]).itemsize
+
+
 def entry_bytes(coding: str) -> int:
     """Decompressed bytes per entry of a payload in ``coding``."""
-    return INDEX_BYTES + np.dtype(VALUE_DTYPES[coding]).itemsize + COUNTER_BYTES
+    return INDEX_BYTES + _value_bytes(coding) + COUNTER_BYTES
 
 
 class MapEnd:
     """What both ends of map messages share: the codec, the common initial map (version 0), the entry coding."""
 
-    def __init__(self, codec: Codec, initial: MapMessage):
+    def __init__(self, codec: Codec, initial: MapMessage, backend: str = "auto"):
         if initial.version != 0:
             raise ValueError(f"the initial map must be version 0, got {initial.version}")
-        self._codec = codec
+        entries_kernel(backend)  # a bad name fails here
+        self._codec, self._backend = codec, backend  # backend: BACKENDS, of every whole-map or whole-message pass
         self._shape: tuple[int, int] = tuple(initial.theta.shape)  # type: ignore[assignment]
         t0, c0 = flat(initial, "initial map", None)
         self._t0, self._c0 = _read_only(t0), _read_only(c0)  # [P * F], views of ``initial``'s (one copy per agent)

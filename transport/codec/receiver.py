@@ -92,10 +92,11 @@ class MapReceiver(MapEnd):
     """Holds one local agent's replicas of its peers' maps, and applies their map messages to them.
 
     ``life`` names this receiver's state in its acks: a sender whose shadow of us counts from another life starts
-    it afresh (we restarted and may lack what we had acked). Not thread-safe: use it from the agent's thread."""
+    it afresh (we restarted and may lack what we had acked); ``backend``: maps.BACKENDS. Not thread-safe: use it
+    from the agent's thread."""
 
-    def __init__(self, codec: Codec, initial: MapMessage):
-        super().__init__(codec, initial)
+    def __init__(self, codec: Codec, initial: MapMessage, backend: str = "auto"):
+        super().__init__(codec, initial, backend)
         self.life = secrets.randbits(62) + 1
         self._replicas: dict[int, _Replica] = {}
 
@@ -123,7 +124,7 @@ class MapReceiver(MapEnd):
             )
         k, coding = body["nnz"], body["values"]
         raw = self._zstd.decompress(body["zstd"], k * entry_bytes(coding))
-        idx, vcodes, ccodes = unpack(raw, k, coding, self._shape[1], self.size)
+        idx, vcodes, ccodes = unpack(raw, k, coding, self._shape[1], self.size, self._backend)
         coding = EntryCoding.from_body(body, self._t0)
         values = coding.values(vcodes, idx)
         if not np.isfinite(values).all():

@@ -17,7 +17,7 @@ import numpy as np
 from transport.codec.config import PENDING_ENTRY_BYTES
 from transport.codec.envelope import MAX_AGENT_ID, MAX_HELD, MAX_VERSION, Codec, Envelope
 from transport.codec.errors import Rejected
-from transport.codec.maps import PAYLOAD_KEYS, MapEnd, flat, pack
+from transport.codec.maps import PAYLOAD_KEYS, MapEnd, entries_kernel, flat, pack
 from transport.messages import MapMessage
 
 
@@ -52,16 +52,16 @@ class _Shadow:
 class MapSender(MapEnd):
     """Encodes one local agent's map for each of its peers.
 
-    ``initial``: the common version-0 map (every agent builds the same one from the team seed). Not thread-safe:
-    use it from the agent's thread."""
+    ``initial``: the common version-0 map (every agent builds the same one from the team seed); ``backend``:
+    maps.BACKENDS. Not thread-safe: use it from the agent's thread."""
 
-    def __init__(self, codec: Codec, initial: MapMessage):
-        super().__init__(codec, initial)
+    def __init__(self, codec: Codec, initial: MapMessage, backend: str = "auto"):
+        super().__init__(codec, initial, backend)
         self.epoch = secrets.randbits(63)  # names this sender's versions; a restarted sender gets a new one
         self._version = 0
-        self._values = self._coding.value_codes(self._t0)  # uint32 [P * F], the current version's codes
-        self._counts = self._coding.counter_codes(self._c0)  # int32 [P * F]
-        self._theta = self._coding.values(self._values)  # float32 [P * F], as receivers rebuild it
+        # the current version's value codes uint32 [P * F], counter codes int32 [P * F], and its theta float32
+        # [P * F] as receivers rebuild it
+        self._values, self._counts, self._theta = self._coding.code(self._t0, self._c0, backend)
         self._peers: dict[int, _Shadow] = {}
         self.last_entries = 0  # entries in the last message encoded
 
@@ -82,11 +82,9 @@ class MapSender(MapEnd):
             raise ValueError(f"map version {msg.version} after version {self._version}: versions must increase")
         t, c = flat(msg, f"map version {msg.version}", self._shape)
         try:
-            values = self._coding.value_codes(t)
+            self._values, self._counts, self._theta = self._coding.code(t, c, self._backend)
         except ValueError as err:
             raise ValueError(f"map version {msg.version}: {err}") from None
-        self._values, self._counts = values, self._coding.counter_codes(c)
-        self._theta = self._coding.values(values)
         self._version = msg.version
 
     @property
@@ -101,6 +99,14 @@ class MapSender(MapEnd):
         """The entries ``peer`` lacks of the current version, and (``distance``) how far its copy is from ours
         there."""
         s = self._shadow(peer)
+        kernel = entries_kernel(self._backend)
+        if kernel is not None and (self._coding.coding == "lat" or not distance):
+            idx = np.empty(self.size, np.int64)
+            dist = np.empty(self.size if distance else 0, np.float32)
+            step = float(self._coding.step or 0.0)
+            args = (self._values, self._counts, s.values, s.counts, s.unsure, distance, self._theta, self._t0, step)
+            k = kernel.owed(*args, idx, dist)
+            return Owed(idx[:k], dist[:k] if distance else None)
         owed = self._values != s.values
         owed |= self._counts != s.counts
         owed |= s.unsure
@@ -218,12 +224,16 @@ class MapSender(MapEnd):
         while s.pending and (len(s.pending) > min(cfg.pending_versions, MAX_HELD - 1) or s.pending_bytes > cap):
             _, (idx, _, _) = s.pending.popitem(last=False)
             s.pending_bytes -= PENDING_ENTRY_BYTES * idx.size
+            kernel = entries_kernel(self._backend)
+            if kernel is not None:
+                kernel.mark(idx, s.unsure, s.settled)
+                continue
             idx = idx.astype(np.intp)  # uint32 in ``pending``: numpy would convert it for each write
             s.unsure[idx] = s.settled[idx] = True
 
     def _seal(self, kind: str, idx: np.ndarray, values: np.ndarray, counts: np.ndarray, *, to: int | None) -> bytes:
         c = self._coding
-        raw = pack(idx, values, counts, c.coding, self._shape[1])
+        raw = pack(idx, values, counts, c.coding, self._shape[1], self._backend)
         body = {
             "epoch": self.epoch,
             "init": self._init,

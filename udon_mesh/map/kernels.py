@@ -1,4 +1,4 @@
-"""The map's compiled CPU kernels (hash-grid encoding; one-blob + decoders), built together ahead of use.
+"""The compiled CPU kernels (hash-grid encoding; one-blob + decoders; map payloads), built together ahead of use.
 
 A driver that starts N agent processes calls :func:`prepare_cpu_kernels` once first, so the agents load the
 kernels from the build cache (``~/.cache/torch_extensions``) instead of each compiling them on a fresh machine.
@@ -6,15 +6,16 @@ kernels from the build cache (``~/.cache/torch_extensions``) instead of each com
 
 from __future__ import annotations
 
+from transport.codec import maps
 from udon_common.jit import KernelBuildError
 from udon_mesh.map import decoders, hashgrid
 
 
 def prepare_cpu_kernels() -> list[str]:
-    """Build (or load) every compiled CPU kernel of the map; the reasons of those that cannot be built (their
-    callers then use the pure-PyTorch path)."""
+    """Build (or load) every compiled CPU kernel; the reasons of those that cannot be built (their callers then
+    use the pure-PyTorch or numpy path)."""
     failures = []
-    for module in (hashgrid, decoders):
+    for module in (hashgrid, decoders, maps):
         try:
             module.load_cpu_kernel()
         except KernelBuildError as err:

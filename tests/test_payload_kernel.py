@@ -1,0 +1,170 @@
+"""The compiled map payload kernel (transport/codec/entries_cpu.cpp) against the numpy path, bit for bit.
+
+The numpy path is the reference (tests/test_map_codec.py checks the codec's bytes against docs/wire-format.md);
+here both backends pack the same entries and must write the same bytes, read them back to the same arrays and
+refuse the same malformed payloads with the same reason, and code a map version to the same lattice codes.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from codec_cases import KEY, initial, message, rejected, theta0_of
+
+from transport.codec import Codec, CodecConfig, MapReceiver, MapSender
+from transport.codec.config import MAX_LATTICE_CODE
+from transport.codec.maps import EntryCoding, entry_bytes, load_cpu_kernel, pack, unpack
+
+pytestmark = pytest.mark.skipif(shutil.which(os.environ.get("CXX", "c++")) is None, reason="no C++ compiler")
+CODINGS = ("lat", "f16d", "f32")
+
+
+def entries(rng: np.random.Generator, size: int, k: int, coding: str) -> tuple[np.ndarray, ...]:
+    """k sorted unique indices of a map of ``size`` entries, value codes of ``coding`` and counter codes that
+    span the int32 range (row residuals wrap)."""
+    idx = np.sort(rng.choice(size, k, replace=False)).astype(np.int64)
+    if coding == "lat":
+        values = rng.integers(-MAX_LATTICE_CODE, MAX_LATTICE_CODE + 1, k).astype(np.int32).view(np.uint32)
+    elif coding == "f16d":
+        values = rng.integers(0, 2**16, k).astype(np.uint32)
+    else:
+        values = rng.integers(0, 2**32, k, dtype=np.uint64).astype(np.uint32)
+    counts = rng.integers(-(2**31), 2**31, k, dtype=np.int64).astype(np.int32)
+    return idx, values, counts
+
+
+@pytest.mark.parametrize("coding", CODINGS)
+@pytest.mark.parametrize("features", [1, 2, 3, 4, 7])
+def test_both_backends_write_and_read_the_same_bytes(coding, features):
+    rng = np.random.default_rng(features)
+    for rows in (1, 5, 300, 20_000):  # blocks of 256 entries: short, one, several with a partial last block
+        size = rows * features
+        for k in {0, 1, size // 3, size}:  # none, one, sparse (row heads often absent), dense (all present)
+            idx, values, counts = entries(rng, size, k, coding)
+            raw = pack(idx, values, counts, coding, features, backend="numpy")
+            assert raw.size == k * entry_bytes(coding)
+            assert np.array_equal(pack(idx, values, counts, coding, features, backend="cpp"), raw)
+            for backend in ("numpy", "cpp"):
+                got = unpack(raw, k, coding, features, size, backend=backend)
+                assert [a.dtype for a in got] == [np.int64, np.uint32, np.int32]
+                assert all(np.array_equal(a, b) for a, b in zip(got, (idx, values, counts), strict=True))
+
+
+def test_the_largest_gap_and_the_last_index_of_a_2_pow_32_map():
+    idx = np.array([0, 2**32 - 2], np.int64)  # the gap 2**32 - 2 needs all four bytes
+    values, counts = np.array([1, 2], np.uint32), np.array([2**31 - 1, -(2**31)], np.int32)
+    raw = pack(idx, values, counts, "f32", 2, backend="numpy")
+    assert np.array_equal(pack(idx, values, counts, "f32", 2, backend="cpp"), raw)
+    got = unpack(raw, 2, "f32", 2, 2**32 - 1, backend="cpp")
+    assert all(np.array_equal(a, b) for a, b in zip(got, (idx, values, counts), strict=True))
+
+
+def forged(gaps, values, residuals) -> np.ndarray:
+    """A lattice payload written section by section as byte planes (uint32 each)."""
+    planes = [np.asarray(a, "<u4").view(np.uint8).reshape(len(a), 4).T.ravel() for a in (gaps, values, residuals)]
+    return np.concatenate(planes)
+
+
+@pytest.mark.parametrize(
+    ("gaps", "values", "reason"),
+    [
+        ([1, 0, 1], [0, 0, 0], "index_order"),  # a gap of 0: an index listed twice
+        ([1, 1, 200], [0, 0, 0], "index_range"),  # entry 201 of a map of 128
+        ([1, 0, 200], [0, 0, 0], "index_order"),  # both: the order check comes first, as in the numpy path
+        ([1, 1, 1], [0, 2 * MAX_LATTICE_CODE + 1, 0], "bad_payload"),  # zigzag of -(MAX + 1)
+        ([1, 1, 1], [0, 2 * MAX_LATTICE_CODE + 2, 0], "bad_payload"),  # zigzag of MAX + 1
+        ([1, 1, 300], [0, 2**32 - 1, 0], "index_range"),  # range before the lattice check
+    ],
+)
+def test_both_backends_refuse_a_malformed_payload_for_the_same_reason(gaps, values, reason):
+    raw = forged(gaps, values, [0, 0, 0])
+    for backend in ("numpy", "cpp"):
+        rejected(reason, unpack, raw, 3, "lat", 2, 128, backend=backend)
+
+
+def test_the_largest_lattice_codes_are_accepted_by_both_backends():
+    raw = forged([1, 1], [2 * MAX_LATTICE_CODE, 2 * MAX_LATTICE_CODE - 1], [0, 0])  # +MAX and -MAX
+    for backend in ("numpy", "cpp"):
+        codes = unpack(raw, 2, "lat", 2, 128, backend=backend)[1].view(np.int32)
+        assert codes.tolist() == [MAX_LATTICE_CODE, -MAX_LATTICE_CODE]
+
+
+def test_the_kernel_is_built_once_and_a_wrong_buffer_is_a_clear_error():
+    kernel = load_cpu_kernel()
+    assert load_cpu_kernel() is kernel
+    idx, values, counts = np.arange(4, dtype=np.uint32), np.zeros(4, np.uint32), np.zeros(4, np.int32)
+    with pytest.raises(ValueError, match="wrong length"):
+        kernel.pack(idx, values, counts, 2, 4, True, np.empty(5, np.uint8))
+    with pytest.raises(ValueError, match="backend"):
+        pack(idx, values, counts, "lat", 2, backend="fortran")
+
+
+@pytest.mark.parametrize("counter_step", [1, 3, 32, 2**20])
+def test_both_backends_code_a_version_to_the_same_bits(counter_step):
+    rng = np.random.default_rng(counter_step)
+    n, step = 50_000, np.float32(0.2)
+    theta0 = rng.uniform(-1e-4, 1e-4, n).astype(np.float32)
+    theta0[:3] = -0.0  # code 0 keeps theta0's bits (here -0.0, which theta0 + 0.0 would not)
+    theta = theta0 + rng.normal(0, [1e-3, 1.0, 3e4][counter_step % 3], n).astype(np.float32)
+    theta[3:8] = theta0[3:8] + step * np.float32([0.5, 1.5, -0.5, -2.5, 4.5])  # half-way: rounds to even
+    theta[8:10] = theta0[8:10] + step * np.float32(MAX_LATTICE_CODE)  # the largest code (or one short)
+    counters = rng.integers(-(2**31), 2**31, n, dtype=np.int64).astype(np.int32)
+    counters[:4] = [2**31 - 1, -(2**31), 0, -1]
+    coding = EntryCoding("lat", "lat" if counter_step > 1 else "i32z", float(step), counter_step, theta0)
+    numpy_out, cpp_out = coding.code(theta, counters, "numpy"), coding.code(theta, counters, "cpp")
+    for a, b in zip(numpy_out, cpp_out, strict=True):
+        assert a.dtype == b.dtype and np.array_equal(a.view(np.uint32), b.view(np.uint32))
+
+
+def test_both_backends_refuse_a_version_off_the_lattice_or_not_finite():
+    theta0 = np.zeros(600, np.float32)
+    coding = EntryCoding("lat", "lat", 0.2, 32, theta0)
+    counters = np.zeros(600, np.int32)
+    beyond, nan = np.zeros(600, np.float32), np.zeros(600, np.float32)
+    beyond[300] = 0.2 * (MAX_LATTICE_CODE + 2)
+    nan[[10, 300]] = [np.nan, 0.2 * (MAX_LATTICE_CODE + 2)]  # NaN is named even where a code is also too large
+    for backend in ("numpy", "cpp"):
+        with pytest.raises(ValueError, match="lattice steps"):
+            coding.code(beyond, counters, backend)
+        with pytest.raises(ValueError, match="NaN or Inf"):
+            coding.code(nan, counters, backend)
+
+
+@pytest.mark.parametrize("quantize", ["lattice", "none"])
+def test_senders_and_receivers_of_both_backends_owe_send_and_hold_the_same(quantize):
+    """A sender and a receiver per backend take the same versions over a lossy link with a short window of
+    unacknowledged messages (forgotten ones are marked by the kernel): same owed entries and distances, same
+    entries sent, same replicas."""
+    rng = np.random.default_rng(3)
+    rows, features = 700, 2
+    cfg = CodecConfig(quantize=quantize, pending_versions=2)
+    t0 = theta0_of(rows, features)
+    ends = {
+        b: (MapSender(Codec(cfg, KEY, 1), initial(t0), b), MapReceiver(Codec(cfg, KEY, 2), initial(t0), b))
+        for b in ("numpy", "cpp")
+    }
+    acks = Codec(cfg, KEY, 1)
+    theta, counters = t0.reshape(-1).copy(), np.zeros(t0.size, np.int64)
+    for v in range(1, 16):
+        moved = rng.random(theta.size) < 0.2
+        theta[moved] += rng.normal(0, 0.5, moved.sum()).astype(np.float32)
+        counters[moved] += rng.integers(1, 100, moved.sum())
+        got = {}
+        for b, (sender, r) in ends.items():
+            sender.advance(message(v, theta, counters, (rows, features)))
+            owed = sender.owed(2)
+            data = sender.encode(2, owed.idx[: max(1, owed.idx.size // 2)])  # half of them: the rest stays owed
+            if v % 3 == 0:  # delivered; every other delivery acknowledged
+                r.decode(data, sender=1)
+                if v % 6 == 0:
+                    sender.on_ack(acks.open(r.ack_for(1), sender=2))
+            replica = r.replica(1)
+            got[b] = (owed.idx, owed.distance, sender.last_entries, None if replica is None else replica.theta)
+        (idx, dist, sent, held), (idx2, dist2, sent2, held2) = got["numpy"], got["cpp"]
+        assert np.array_equal(idx, idx2) and sent == sent2
+        assert np.array_equal(dist.view(np.uint32), dist2.view(np.uint32))
+        assert (held is None and held2 is None) or torch.equal(held, held2)

@@ -1,0 +1,362 @@
+// The entry sections of a map payload in one pass each: pack (sender) and unpack (receiver, checked).
+//
+// Compiled on first use by transport/codec/maps.py (udon_common/jit.py), which keeps the numpy path as the
+// reference: both write and read exactly the bytes of docs/wire-format.md, "Map payload", for K entries:
+//   - index gaps g_i = idx_i - idx_{i-1} (uint32, idx_{-1} = 0xFFFFFFFF so g_0 = idx_0 + 1), 4 byte planes;
+//   - value codes, `value_bytes` (2 or 4) byte planes, zigzag-coded first when `zig` (the lattice coding);
+//   - counter codes as row residuals: those of feature-0 entries as they are, then the others minus their row's
+//     feature-0 code when that entry is listed (else minus 0), int32 wrapping, zigzag, 4 byte planes.
+// A byte plane holds byte p of every value of a section: out[p * K + i] = (v_i >> 8p) & 0xFF.
+// The GIL is released while the loops run (a daemon's mapping thread keeps going meanwhile).
+
+#include <pybind11/numpy.h>
+#include <pybind11/pybind11.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <string>
+#include <vector>
+#include <stdexcept>
+
+namespace py = pybind11;
+
+#if defined(__x86_64__) && defined(__has_attribute)
+#if __has_attribute(target_clones)
+#define UDON_CLONES __attribute__((target_clones("avx2", "default")))
+#endif
+#endif
+#ifndef UDON_CLONES
+#define UDON_CLONES
+#endif
+
+namespace {
+
+template <typename T>
+using Array = py::array_t<T, py::array::c_style>;  // exact dtype and layout: the caller converts
+
+constexpr int64_t kBlock = 256;  // entries per block: its values go through small arrays in loops that vectorise
+
+inline uint32_t zigzag(uint32_t u) { return (u << 1) ^ (0u - (u >> 31)); }
+inline uint32_t unzigzag(uint32_t z) { return (z >> 1) ^ (0u - (z & 1u)); }
+
+struct Features {
+  uint32_t n, mask;  // features per row; n - 1 when n is a power of two (0 for n = 1), else 0
+  explicit Features(uint32_t features) : n(features), mask((features & (features - 1)) == 0 ? features - 1 : 0) {}
+  bool pow2() const { return (n & (n - 1)) == 0; }
+};
+
+// f[i] = the feature of entry i0 + i (its index modulo F), i < m.
+UDON_CLONES void features_of(const uint32_t* __restrict idx, int64_t i0, int64_t m, const Features& feat,
+                             uint32_t* __restrict f) {
+  if (feat.pow2())
+    for (int64_t i = 0; i < m; ++i) f[i] = idx[i0 + i] & feat.mask;
+  else
+    for (int64_t i = 0; i < m; ++i) f[i] = idx[i0 + i] % feat.n;
+}
+
+// h[i] = code[j] of the entry j < i0 + i at flat index idx[i0 + i] - f[i] (its row's feature 0), 0 when that
+// entry is not listed or is the entry itself. Sorted unique indices put it at most F - 1 places back, and at one
+// distance only, so the hits of the distances add up to it.
+template <typename Index>
+UDON_CLONES void row_heads(const Index* __restrict idx, const uint32_t* __restrict code, int64_t i0, int64_t m,
+                           const uint32_t* __restrict f, uint32_t features, uint32_t* __restrict h) {
+  for (int64_t i = 0; i < m; ++i) h[i] = 0;
+  for (int64_t back = 1; back < features; ++back) {
+    for (int64_t i = std::max<int64_t>(0, back - i0); i < m; ++i) {
+      const int64_t e = i0 + i;
+      const bool hit = static_cast<int64_t>(idx[e - back]) == static_cast<int64_t>(idx[e]) - f[i];
+      h[i] += hit ? code[e - back] : 0u;
+    }
+  }
+}
+
+// Byte planes of v[0..m) at out[p * k + i0 + i], p < n_bytes.
+UDON_CLONES void put_planes(const uint32_t* __restrict v, int64_t m, uint8_t* __restrict out, int64_t k, int64_t i0,
+                            int n_bytes) {
+  for (int p = 0; p < n_bytes; ++p) {
+    uint8_t* __restrict plane = out + p * k + i0;
+    const int shift = 8 * p;
+    for (int64_t i = 0; i < m; ++i) plane[i] = static_cast<uint8_t>(v[i] >> shift);
+  }
+}
+
+// v[i] = value i0 + i from its byte planes in `in` (the inverse of put_planes).
+UDON_CLONES void get_planes(const uint8_t* __restrict in, int64_t k, int64_t i0, int64_t m, int n_bytes,
+                            uint32_t* __restrict v) {
+  for (int64_t i = 0; i < m; ++i) v[i] = in[i0 + i];
+  for (int p = 1; p < n_bytes; ++p) {
+    const uint8_t* __restrict plane = in + p * k + i0;
+    const int shift = 8 * p;
+    for (int64_t i = 0; i < m; ++i) v[i] |= static_cast<uint32_t>(plane[i]) << shift;
+  }
+}
+
+int64_t count_first(const uint32_t* idx, int64_t k, const Features& feat) {
+  uint32_t f[kBlock];
+  int64_t n = 0;
+  for (int64_t b = 0; b < k; b += kBlock) {
+    const int64_t m = std::min(kBlock, k - b);
+    features_of(idx, b, m, feat, f);
+    for (int64_t i = 0; i < m; ++i) n += f[i] == 0;
+  }
+  return n;
+}
+
+// The value lattice of n entries (code_version); 0, 1 (NaN / Inf in theta) or 2 (a code beyond max_code).
+UDON_CLONES int lattice(const float* __restrict theta, const float* __restrict theta0, int64_t n, float step,
+                        float inv_step, float max_code, int32_t* __restrict codes, float* __restrict theta_q) {
+  uint32_t bad = 0, far = 0;
+  for (int64_t i = 0; i < n; ++i) {
+    const float r = std::nearbyint((theta[i] - theta0[i]) * inv_step);
+    const bool out_of_range = !(std::fabs(r) <= max_code);  // also NaN
+    bad |= !std::isfinite(theta[i]);
+    far |= out_of_range;
+    const int32_t c = out_of_range ? 0 : static_cast<int32_t>(r);
+    codes[i] = c;
+    theta_q[i] = c == 0 ? theta0[i] : theta0[i] + static_cast<float>(c) * step;
+  }
+  return bad ? 1 : far ? 2 : 0;
+}
+
+// Counter-lattice codes of n counters (code_version; a power-of-two step shifts, as quantize.counter_codes).
+UDON_CLONES void counter_lattice(const int32_t* __restrict u, int64_t n, int64_t step, int32_t* __restrict out) {
+  if (step == 1) {  // counters as they are (no lattice: no clipping either)
+    std::copy(u, u + n, out);
+    return;
+  }
+  const int32_t lim = static_cast<int32_t>((int64_t{2147483647}) / step);
+  if ((step & (step - 1)) == 0) {
+    int k = 0;
+    while ((int64_t{1} << k) < step) ++k;
+    const int32_t low = static_cast<int32_t>(step - 1), half = static_cast<int32_t>(step / 2);
+    for (int64_t i = 0; i < n; ++i) {
+      const int32_t c = (u[i] >> k) + (((u[i] & low) + half) >> k);
+      out[i] = std::max(-lim, std::min(lim, c));
+    }
+    return;
+  }
+  for (int64_t i = 0; i < n; ++i) {
+    const int64_t a = int64_t{u[i]} + step / 2;
+    const int64_t q = a / step - ((a % step != 0) && (a < 0));  // floor division
+    out[i] = static_cast<int32_t>(std::max<int64_t>(-lim, std::min<int64_t>(lim, q)));
+  }
+}
+
+void check(const py::array& a, int64_t k, const char* what) {
+  if (a.size() != k) throw std::invalid_argument(std::string(what) + " has the wrong length");
+}
+
+void check_coding(uint32_t features, int value_bytes) {
+  if (features < 1 || (value_bytes != 2 && value_bytes != 4))
+    throw std::invalid_argument("features must be >= 1 and value_bytes 2 or 4");
+}
+
+// Writes the three sections of K entries into `out` (uint8 [K * (8 + value_bytes)]); idx sorted, unique.
+void pack(Array<uint32_t> idx_a, Array<uint32_t> values_a, Array<int32_t> counts_a, uint32_t features,
+          int value_bytes, bool zig, Array<uint8_t> out_a) {
+  const int64_t k = idx_a.size();
+  check(values_a, k, "values");
+  check(counts_a, k, "counters");
+  check(out_a, k * (8 + value_bytes), "the output buffer");
+  check_coding(features, value_bytes);
+  const uint32_t* idx = idx_a.data();
+  const uint32_t* values = values_a.data();
+  const uint32_t* counts = reinterpret_cast<const uint32_t*>(counts_a.data());  // int32 wrapping arithmetic
+  uint8_t* out = out_a.mutable_data();
+  py::gil_scoped_release nogil;
+  const Features feat(features);
+  uint8_t* vals = out + 4 * k;
+  uint8_t* cnts = vals + value_bytes * k;
+  int64_t first = 0, rest = count_first(idx, k, feat);  // write cursors of the residuals: feature 0, the others
+  uint32_t g[kBlock], v[kBlock], f[kBlock], h[kBlock], r0[kBlock], r1[kBlock];
+  for (int64_t b = 0; b < k; b += kBlock) {
+    const int64_t m = std::min(kBlock, k - b);
+    g[0] = idx[b] - (b ? idx[b - 1] : 0xFFFFFFFFu);
+    for (int64_t i = 1; i < m; ++i) g[i] = idx[b + i] - idx[b + i - 1];
+    for (int64_t i = 0; i < m; ++i) v[i] = zig ? zigzag(values[b + i]) : values[b + i];
+    features_of(idx, b, m, feat, f);
+    row_heads(idx, counts, b, m, f, features, h);
+    int64_t m0 = 0, m1 = 0;
+    for (int64_t i = 0; i < m; ++i) {  // written to both blocks, kept in one: no branch to mispredict
+      r0[m0] = r1[m1] = zigzag(counts[b + i] - h[i]);
+      m0 += f[i] == 0;
+      m1 += f[i] != 0;
+    }
+    put_planes(g, m, out, k, b, 4);
+    put_planes(v, m, vals, k, b, value_bytes);
+    put_planes(r0, m0, cnts, k, first, 4);
+    put_planes(r1, m1, cnts, k, rest, 4);
+    first += m0;
+    rest += m1;
+  }
+}
+
+// Reads K entries from `raw` into idx (int64), codes (uint32: the value codes, zigzag undone when `zig`) and
+// ccodes (int32 counter codes). Returns 0, or the first check that fails, in the numpy path's order:
+// 1 an index gap of 0, 2 an index >= size (idx[K-1] holds the last index), 3 a lattice code beyond max_code.
+int unpack(Array<uint8_t> raw_a, uint32_t features, int value_bytes, bool zig, int64_t size, int64_t max_code,
+           Array<int64_t> idx_a, Array<uint32_t> codes_a, Array<int32_t> ccodes_a) {
+  const int64_t k = idx_a.size();
+  check(codes_a, k, "codes");
+  check(ccodes_a, k, "counter codes");
+  check(raw_a, k * (8 + value_bytes), "the payload");
+  check_coding(features, value_bytes);
+  const uint8_t* raw = raw_a.data();
+  int64_t* idx = idx_a.mutable_data();
+  uint32_t* codes = codes_a.mutable_data();
+  uint32_t* ccodes = reinterpret_cast<uint32_t*>(ccodes_a.mutable_data());
+  py::gil_scoped_release nogil;
+  const Features feat(features);
+  const uint8_t* vals = raw + 4 * k;
+  const uint8_t* cnts = vals + value_bytes * k;
+  uint32_t g[kBlock], f[kBlock], h[kBlock];
+  int64_t at = -1;
+  uint32_t zero_gap = 0;
+  for (int64_t b = 0; b < k; b += kBlock) {
+    const int64_t m = std::min(kBlock, k - b);
+    get_planes(raw, k, b, m, 4, g);
+    for (int64_t i = 0; i < m; ++i) {
+      zero_gap |= g[i] == 0;
+      at += g[i];
+      idx[b + i] = at;
+    }
+  }
+  if (zero_gap) return 1;
+  if (k > 0 && idx[k - 1] >= size) return 2;
+  uint32_t widest = 0;  // largest |code| of the lattice codes
+  for (int64_t b = 0; b < k; b += kBlock) {
+    const int64_t m = std::min(kBlock, k - b);
+    uint32_t* c = codes + b;
+    get_planes(vals, k, b, m, value_bytes, c);
+    if (zig)
+      for (int64_t i = 0; i < m; ++i) {
+        widest = std::max(widest, (c[i] >> 1) + (c[i] & 1u));  // |code| of zigzag z
+        c[i] = unzigzag(c[i]);
+      }
+  }
+  if (zig && widest > max_code) return 3;
+  // Residuals back in element order, block by block, then each block's row heads added: a head is a feature-0
+  // entry, whose residual is its code, so the heads read are the codes the sender subtracted. Indices < 2**32.
+  std::vector<uint32_t> idx32(k);
+  for (int64_t i = 0; i < k; ++i) idx32[i] = static_cast<uint32_t>(idx[i]);
+  int64_t n_first = count_first(idx32.data(), k, feat);
+  int64_t first = 0, rest = n_first;  // read cursors of the two residual blocks
+  uint32_t r0[kBlock], r1[kBlock];
+  int64_t n0 = 0, n1 = 0, at0 = 0, at1 = 0;  // residuals read into r0 / r1, and taken from them
+  for (int64_t b = 0; b < k; b += kBlock) {
+    const int64_t m = std::min(kBlock, k - b);
+    features_of(idx32.data(), b, m, feat, f);
+    for (int64_t i = 0; i < m; ++i) {
+      if (at0 == n0 && f[i] == 0) {
+        n0 = std::min(kBlock, n_first - first), at0 = 0;
+        get_planes(cnts, k, first, n0, 4, r0);
+        first += n0;
+      } else if (at1 == n1 && f[i] != 0) {
+        n1 = std::min(kBlock, k - rest), at1 = 0;
+        get_planes(cnts, k, rest, n1, 4, r1);
+        rest += n1;
+      }
+      ccodes[b + i] = unzigzag(f[i] == 0 ? r0[at0] : r1[at1]);
+      at0 += f[i] == 0;
+      at1 += f[i] != 0;
+    }
+    row_heads(idx32.data(), ccodes, b, m, f, features, h);  // heads: feature-0 entries, never changed here
+    for (int64_t i = 0; i < m; ++i) ccodes[b + i] += h[i];
+  }
+  return 0;
+}
+
+// One map version on the lattices (maps.py EntryCoding, lattice values and counters), the numpy path's float32
+// arithmetic step for step (no FMA contraction): code = rint(float32(theta - theta0) * inv_step) (half to even),
+// theta_q = theta0 + float32(code) * step (exactly theta0 for code 0), counter code = floor((u + cstep / 2) /
+// cstep) clipped to +-(2**31 - 1) / cstep (cstep 1: the counter itself). Returns 0, 1 when theta holds NaN or Inf, 2 when a code would pass
+// max_code (outputs then undefined).
+int code_version(Array<float> theta_a, Array<float> theta0_a, float step, float inv_step, int64_t max_code,
+                 Array<int32_t> counts_a, int64_t cstep, Array<int32_t> codes_a, Array<float> theta_q_a,
+                 Array<int32_t> ccodes_a) {
+  const int64_t n = theta_a.size();
+  check(theta0_a, n, "theta0");
+  check(counts_a, n, "counters");
+  check(codes_a, n, "codes");
+  check(theta_q_a, n, "theta_q");
+  check(ccodes_a, n, "counter codes");
+  if (cstep < 1 || cstep > (1 << 20)) throw std::invalid_argument("counter step must be in [1, 2**20]");
+  const float* theta = theta_a.data();
+  const float* theta0 = theta0_a.data();
+  const int32_t* counts = counts_a.data();
+  int32_t* codes = codes_a.mutable_data();
+  float* theta_q = theta_q_a.mutable_data();
+  int32_t* ccodes = ccodes_a.mutable_data();
+  py::gil_scoped_release nogil;
+  const int failed = lattice(theta, theta0, n, step, inv_step, static_cast<float>(max_code), codes, theta_q);
+  if (failed == 0) counter_lattice(counts, n, cstep, ccodes);
+  return failed;
+}
+
+// The entries a peer is owed (sender.py): e where codes[e] != shadow_codes[e], ccodes[e] != shadow_ccodes[e] or
+// unsure[e], in order, into idx (int64); with `distance`, also dist[k] = |theta[e] - theta_q(shadow_codes[e])|
+// for each of them (the lattice's theta_q of code_version, from theta0 and step). Returns how many.
+int64_t owed(Array<uint32_t> codes_a, Array<int32_t> ccodes_a, Array<uint32_t> shadow_codes_a,
+             Array<int32_t> shadow_ccodes_a, Array<bool> unsure_a, bool distance, Array<float> theta_a,
+             Array<float> theta0_a, float step, Array<int64_t> idx_a, Array<float> dist_a) {
+  const int64_t n = codes_a.size();
+  check(ccodes_a, n, "counter codes");
+  check(shadow_codes_a, n, "the shadow's codes");
+  check(shadow_ccodes_a, n, "the shadow's counter codes");
+  check(unsure_a, n, "unsure");
+  check(idx_a, n, "idx");
+  if (distance) {
+    check(theta_a, n, "theta");
+    check(theta0_a, n, "theta0");
+    check(dist_a, n, "dist");
+  }
+  const uint32_t* codes = codes_a.data();
+  const int32_t* ccodes = ccodes_a.data();
+  const uint32_t* shadow = shadow_codes_a.data();
+  const int32_t* shadow_c = shadow_ccodes_a.data();
+  const bool* unsure = unsure_a.data();
+  int64_t* idx = idx_a.mutable_data();
+  py::gil_scoped_release nogil;
+  int64_t k = 0;
+  for (int64_t e = 0; e < n; ++e) {  // branch-free: most entries are owed at low success, few at high
+    idx[k] = e;
+    k += (codes[e] != shadow[e]) | (ccodes[e] != shadow_c[e]) | unsure[e];
+  }
+  if (distance) {
+    const float* theta = theta_a.data();
+    const float* theta0 = theta0_a.data();
+    float* dist = dist_a.mutable_data();
+    for (int64_t j = 0; j < k; ++j) {
+      const int64_t e = idx[j];
+      const int32_t c = static_cast<int32_t>(shadow[e]);
+      const float q = c == 0 ? theta0[e] : theta0[e] + static_cast<float>(c) * step;
+      dist[j] = std::fabs(theta[e] - q);
+    }
+  }
+  return k;
+}
+
+// a[idx] = b[idx] = true (the sender's bookkeeping of a message it forgets).
+void mark(Array<uint32_t> idx_a, Array<bool> a_a, Array<bool> b_a) {
+  const int64_t k = idx_a.size(), n = a_a.size();
+  check(b_a, n, "the second mask");
+  const uint32_t* idx = idx_a.data();
+  bool* a = a_a.mutable_data();
+  bool* b = b_a.mutable_data();
+  py::gil_scoped_release nogil;
+  for (int64_t j = 0; j < k; ++j)
+    if (idx[j] >= n) throw std::out_of_range("an index beyond the masks");
+  for (int64_t j = 0; j < k; ++j) a[idx[j]] = b[idx[j]] = true;
+}
+
+}  // namespace
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.doc() = "map payload entry sections (transport/codec/maps.py)";
+  m.def("pack", &pack, "write K entries' sections into a buffer");
+  m.def("unpack", &unpack, "read K entries' sections; 0 or the number of the failed check");
+  m.def("code_version", &code_version, "a map version on the value and counter lattices; 0 or what failed");
+  m.def("owed", &owed, "the entries a peer is owed (and how far its copy is there); how many");
+  m.def("mark", &mark, "set two masks at the indices");
+}
