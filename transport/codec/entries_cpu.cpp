@@ -15,6 +15,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <limits>
 #include <string>
 #include <vector>
 #include <stdexcept>
@@ -107,12 +108,12 @@ int64_t count_first(const uint32_t* idx, int64_t k, const Features& feat) {
 UDON_CLONES int lattice(const float* __restrict theta, const float* __restrict theta0, int64_t n, float step,
                         float inv_step, float max_code, int32_t* __restrict codes, float* __restrict theta_q) {
   uint32_t bad = 0, far = 0;
-  for (int64_t i = 0; i < n; ++i) {
+  for (int64_t i = 0; i < n; ++i) {  // selects, no branches: the compiler vectorises it
     const float r = std::nearbyint((theta[i] - theta0[i]) * inv_step);
-    const bool out_of_range = !(std::fabs(r) <= max_code);  // also NaN
-    bad |= !std::isfinite(theta[i]);
-    far |= out_of_range;
-    const int32_t c = out_of_range ? 0 : static_cast<int32_t>(r);
+    const bool in_range = r >= -max_code && r <= max_code;  // false for NaN
+    bad |= !(std::fabs(theta[i]) <= std::numeric_limits<float>::max());
+    far |= !in_range;
+    const int32_t c = static_cast<int32_t>(in_range ? r : 0.0f);
     codes[i] = c;
     theta_q[i] = c == 0 ? theta0[i] : theta0[i] + static_cast<float>(c) * step;
   }

@@ -52,7 +52,8 @@ BACKENDS = ("auto", "cpp", "numpy")  # of pack / unpack: "cpp" = entries_cpu.cpp
 _KERNEL = JitExtension(
     "udon_codec_cpu",
     Path(__file__).with_name("entries_cpu.cpp"),
-    ["-O3", "-ffp-contract=off"],  # no FMA contraction: the lattice rounds exactly as the numpy path
+    # no FMA contraction: the lattice rounds exactly as the numpy path; no FP traps assumed (lets loops vectorise)
+    ["-O3", "-ffp-contract=off", "-fno-trapping-math"],
     [],
     what="map payload kernel",
     hint="check the compiler; map payloads are packed with numpy meanwhile (slower, same bytes)",
