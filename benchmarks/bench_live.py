@@ -32,7 +32,7 @@ from udon_mesh.agent.team_file import write_team_file
 from udon_mesh.cli.common import user_errors
 from udon_mesh.cli.options import ConfigOptions, Opt
 from udon_mesh.data.registry import open_dataset
-from udon_mesh.map.kernels import prepare_cpu_kernels
+from udon_mesh.kernels import prepare_cpu_kernels
 
 DATASET = "room"
 TEAM = "benchlive"

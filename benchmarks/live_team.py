@@ -36,7 +36,7 @@ from udon_mesh.collect.sources import LiveSource
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.data.registry import open_dataset
-from udon_mesh.map.kernels import prepare_cpu_kernels
+from udon_mesh.kernels import prepare_cpu_kernels
 
 
 @dataclass(frozen=True)

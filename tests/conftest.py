@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from udon_mesh.map.kernels import prepare_cpu_kernels
+from udon_mesh.kernels import prepare_cpu_kernels
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -7,13 +7,23 @@ import pytest
 import torch
 from quadratic_problem import QuadraticProblem
 
-from transport.codec import Codec, CodecConfig
+from transport.codec import Codec, CodecConfig, Owed
 from transport.messages import MapMessage
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import make_agent
 from udon_mesh.exchange import CONTROL, MAP, Outgoing, PeerProtocol, Weights
-from udon_mesh.exchange.budget import GROWTH, MeasuredBudget, edge_budget, entry_volumes, kth_largest, top
+from udon_mesh.exchange.budget import (
+    GROWTH,
+    MeasuredBudget,
+    edge_budget,
+    entry_volumes,
+    kth_largest,
+    priority,
+    top,
+)
 from udon_mesh.exchange.member import Arrival, TeamMember
+
+BACKENDS = ["numpy", "cpp"]  # of the budget's passes (budget.BACKENDS): each must pick the same entries
 
 KEY = b"exchange-test-key-0123456789abcdef"
 SHAPE = (512, 2)
@@ -125,17 +135,35 @@ def test_entries_that_cover_more_of_the_scene_go_first():
     assert 0 < len(changed) < SHAPE[0] and (max(changed) < 64 or set(range(64)) <= changed)  # the 64-row level first
 
 
-def test_top_takes_the_highest_priorities_and_breaks_ties_by_the_lower_index():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_top_takes_the_highest_priorities_and_breaks_ties_by_the_lower_index(backend):
     rng = np.random.default_rng(5)
     idx = np.sort(rng.choice(10_000, 3_000, replace=False)).astype(np.int64)
     prio = rng.integers(0, 7, idx.size).astype(np.float32) * np.float32(0.2)  # few distinct values: many ties
     ranked = np.lexsort((idx, -prio))  # the reference: priority descending, then index ascending
     for k in (0, 1, 2, 17, 431, 1_500, 2_999, 3_000, 4_000):
-        assert top(idx, prio, k).tolist() == np.sort(idx[ranked[:k]]).tolist(), k
-    assert top(idx, None, 5).tolist() == idx[:5].tolist()  # no priority: in index order
+        assert top(idx, prio, k, backend).tolist() == np.sort(idx[ranked[:k]]).tolist(), k
+    assert top(idx, None, 5, backend).tolist() == idx[:5].tolist()  # no priority: in index order
 
 
-def test_the_kth_largest_priority_is_exact_whichever_way_its_guess_falls():
+@pytest.mark.parametrize("heard", [True, False])
+@pytest.mark.parametrize("weighs", [True, False])
+@pytest.mark.parametrize("scaled", [True, False])
+def test_both_backends_give_the_same_priorities(heard, weighs, scaled):
+    rng = np.random.default_rng(7)
+    n = 40_000
+    idx = np.sort(rng.choice(n, n // 3, replace=False)).astype(np.int64)
+    owed = Owed(idx, rng.integers(0, 40, idx.size).astype(np.float32) * np.float32(0.2))
+    ours = rng.integers(0, 5_000, n).astype(np.int32)
+    theirs = rng.integers(0, 300, n).astype(np.int32) if heard else None
+    volume = entry_volumes([4920, 35000, 5085], 2)[:n] if scaled else None
+    weights = Weights(0.1, 1.0) if weighs else None
+    got = [priority(owed, ours, theirs, weights, volume, backend) for backend in ("numpy", "cpp")]
+    assert got[0].dtype == got[1].dtype == np.float32 and np.array_equal(got[0].view(np.uint32), got[1].view(np.uint32))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_the_kth_largest_priority_is_exact_whichever_way_its_guess_falls(backend):
     rng = np.random.default_rng(6)
     n = 300_000  # above the sample size: the guess comes from every 4th entry
     smooth = rng.random(n).astype(np.float32)  # distinct values: the guess lies below, a small partition
@@ -144,7 +172,7 @@ def test_the_kth_largest_priority_is_exact_whichever_way_its_guess_falls():
     skewed[::4] = 1.0  # the sample sees only ones: a guess above the answer, the full partition
     for prio in (smooth, tied, skewed):
         for k in (1, 2, 1_000, 75_000, 75_001, 200_000, n):
-            assert kth_largest(prio, k) == np.sort(prio)[n - k], k
+            assert kth_largest(prio, k, backend=backend) == np.sort(prio)[n - k], k
 
 
 def test_a_restarted_receiver_gets_the_whole_map_again():

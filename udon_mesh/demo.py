@@ -45,7 +45,7 @@ from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import agent_frames
 from udon_mesh.errors import ConfigError
 from udon_mesh.evaluation.evaluate import EvalConfig
-from udon_mesh.map.kernels import prepare_cpu_kernels
+from udon_mesh.kernels import prepare_cpu_kernels
 from udon_mesh.processes import AgentFailed, Team, endpoints, free_ports, handling_signals
 
 EXIT_OK = 0  # the run finished and the report is written

@@ -23,7 +23,11 @@ def weight_scale(u_sum: torch.Tensor, beta_l: float, beta_u: float) -> tuple[flo
     if u_sum.numel() == 0:
         return 0.0, float(beta_l)
     lo_t, hi_t = torch.aminmax(u_sum)
-    lo, hi = float(lo_t), float(hi_t)
+    return scale_of_range(float(lo_t), float(hi_t), beta_l, beta_u)
+
+
+def scale_of_range(lo: float, hi: float, beta_l: float, beta_u: float) -> tuple[float, float]:
+    """:func:`weight_scale` given the smallest and largest summed counter."""
     if hi > lo:
         eps = (beta_u - beta_l) / (hi - lo)
         return eps, beta_l - eps * lo

@@ -11,18 +11,37 @@ certain and it is not, where its copy is far from ours, and where one entry shap
 share of the scene entry e covers, 1 / (rows of its level), scaled to 1 at the coarsest: a dense level's row is one
 grid vertex of a cell, a hashed level's row is shared by the vertices of V / T. Methods without uncertainty
 weights (C-ADMM, MACIM) use share = 1.
+
+The whole-map passes (:func:`priority`, :func:`top`, :func:`kth_largest`) have a ``backend`` (BACKENDS): numpy and
+torch are the reference, ``"cpp"`` the same float32 arithmetic in one pass each (budget_cpu.cpp, compiled on first
+use), ``"auto"`` the kernel where it builds. Both pick the same entries.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 import torch
 
 from transport.codec import MapSender, Owed
-from udon_mesh.consensus.weights import uncertainty_weights
+from udon_common.jit import JitExtension
+from udon_mesh.consensus.weights import scale_of_range, uncertainty_weights
+
+BACKENDS = ("auto", "cpp", "numpy")  # of priority / top / kth_largest: "cpp" = budget_cpu.cpp (same bits)
+_KERNEL = JitExtension(
+    "udon_budget_cpu",
+    Path(__file__).with_name("budget_cpu.cpp"),
+    ["-O3", "-ffp-contract=off", "-fno-trapping-math"],  # float32 rounding as torch's; no FP traps assumed
+    [],
+    what="budget kernel",
+    hint="check the compiler; budgets are filled with numpy meanwhile (slower, the same entries)",
+    compile_seconds=10,
+)
+_EMPTY_I32, _EMPTY_F32 = np.empty(0, np.int32), np.empty(0, np.float32)  # "none given" for the kernel
 
 MAX_TRIES = 6  # encodes per message to land under the budget (the first guess usually does)
 RATE_SHARE = 0.8  # of a link's rate x round time: the budget derived from a link's rate leaves room for acks
@@ -84,13 +103,38 @@ def entry_volumes(level_rows: Sequence[int], features: int) -> np.ndarray:
 
 
 def priority(
-    owed: Owed, ours: np.ndarray, theirs: np.ndarray | None, weights: Weights | None, volume: np.ndarray | None = None
+    owed: Owed,
+    ours: np.ndarray,
+    theirs: np.ndarray | None,
+    weights: Weights | None,
+    volume: np.ndarray | None = None,
+    backend: str = "auto",
 ) -> np.ndarray:
     """float32 [K] priority of the owed entries. ``ours``/``theirs``: int32 [P * F] counters (theirs: our replica
     of the peer's map, None before we heard it: it observed nothing we know of); ``volume``: v_e [P * F]
-    (:func:`entry_volumes`; None: 1 everywhere)."""
+    (:func:`entry_volumes`; None: 1 everywhere); ``backend``: BACKENDS."""
     if owed.distance is None:
         raise ValueError("a priority needs the owed entries' distances: owed(peer, distance=True)")
+    kernel = budget_kernel(backend)
+    if kernel is not None and owed.idx.size and ours.size:
+        eps = zeta = 0.0
+        if weights is not None:
+            lo, hi = kernel.span(ours, _EMPTY_I32 if theirs is None else theirs)
+            eps, zeta = scale_of_range(lo, hi, weights.beta_l, weights.beta_u)
+        prio = np.empty(owed.idx.size, np.float32)
+        kernel.priority_of(
+            owed.idx,
+            owed.distance,
+            _EMPTY_F32 if volume is None else volume,
+            weights is not None,
+            ours,
+            _EMPTY_I32 if theirs is None else theirs,
+            eps,
+            zeta,
+            *((weights.beta_l, weights.beta_u) if weights is not None else (0.0, 0.0)),
+            prio,
+        )
+        return prio
     prio = owed.distance if volume is None else owed.distance * volume[owed.idx]
     if weights is None:
         return prio
@@ -125,7 +169,7 @@ def fill(sender: MapSender, peer: int, owed: Owed, prio: np.ndarray | None, budg
     return best
 
 
-def top(idx: np.ndarray, prio: np.ndarray | None, k: int) -> np.ndarray:
+def top(idx: np.ndarray, prio: np.ndarray | None, k: int, backend: str = "auto") -> np.ndarray:
     """The ``k`` entries of ``idx`` (sorted) with the highest priority, ties broken by the lower index, sorted by
     index: everything above the k-th largest priority, then the first of the entries equal to it."""
     n = idx.size
@@ -135,14 +179,20 @@ def top(idx: np.ndarray, prio: np.ndarray | None, k: int) -> np.ndarray:
         return idx[:k]
     if k <= 0:
         return idx[:0]
-    kth = kth_largest(prio, k)
+    kernel = budget_kernel(backend)
+    kth = kth_largest(prio, k, backend=backend)
+    if kernel is not None:
+        above, _ = kernel.count_around(prio, kth)
+        out = np.empty(k, np.int64)
+        kernel.choose(idx.astype(np.int64, copy=False), prio, kth, k - above, out)
+        return out
     chosen = prio > kth  # fewer than k entries
     ties = np.flatnonzero(prio == kth)[: k - int(np.count_nonzero(chosen))]
     chosen[ties] = True
     return idx[chosen]
 
 
-def kth_largest(prio: np.ndarray, k: int, samples: int = 1 << 16) -> np.float32:
+def kth_largest(prio: np.ndarray, k: int, samples: int = 1 << 16, backend: str = "auto") -> np.float32:
     """The k-th largest of ``prio`` (float32 [K], 1 <= k <= K), exactly. A guess from every K // ``samples``-th
     entry, a little below the true value, is checked with two comparisons: priorities take few distinct values
     (lattice steps times level volumes), so it is usually the answer; else the answer is among the few entries
@@ -152,9 +202,28 @@ def kth_largest(prio: np.ndarray, k: int, samples: int = 1 << 16) -> np.float32:
     sample = prio[::stride]
     rank = min(sample.size - 1, int(1.05 * k / stride + 3 * np.sqrt(k / stride)))  # 0: the largest
     guess = np.partition(sample, sample.size - 1 - rank)[sample.size - 1 - rank]
-    above = int(np.count_nonzero(prio > guess))
-    if above < k <= above + int(np.count_nonzero(prio == guess)):
+    kernel = budget_kernel(backend)
+    if kernel is not None:
+        above, equal = kernel.count_around(prio, guess)
+    else:
+        above, equal = int(np.count_nonzero(prio > guess)), int(np.count_nonzero(prio == guess))
+    if above < k <= above + equal:
         return guess
     if above >= k:  # the guess is below the k-th largest: it is among the entries above the guess
         return np.partition(prio[prio > guess], above - k)[above - k]
     return np.partition(prio, n - k)[n - k]
+
+
+def budget_kernel(backend: str) -> ModuleType | None:
+    """The compiled kernel for ``backend`` (BACKENDS), None for the numpy path; "cpp" raises KernelBuildError
+    where it cannot be built, "auto" warns once and gives None."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose one of {BACKENDS}")
+    if backend == "numpy":
+        return None
+    return _KERNEL.load() if backend == "cpp" else _KERNEL.load_or_none("budgets are filled with numpy")
+
+
+def load_cpu_kernel() -> ModuleType:
+    """The compiled budget kernel (built on first call per machine); raises KernelBuildError."""
+    return _KERNEL.load()

@@ -27,7 +27,7 @@ from udon_mesh.evaluation.evaluate import EvalConfig
 from udon_mesh.evaluation.plots import bar_charts_all_metrics, plot_losses, plot_rate_quality
 from udon_mesh.evaluation.protocols import protocol_caption
 from udon_mesh.evaluation.tables import mean_std, metrics_markdown
-from udon_mesh.map.kernels import prepare_cpu_kernels
+from udon_mesh.kernels import prepare_cpu_kernels
 from udon_mesh.sim.config import SimConfig
 from udon_mesh.sim.run import simulate
 
