@@ -15,6 +15,7 @@ from udon_mesh.exchange import CONTROL, MAP, Outgoing, PeerProtocol, Weights
 from udon_mesh.exchange.budget import (
     GROWTH,
     MeasuredBudget,
+    PeerView,
     edge_budget,
     entry_volumes,
     kth_largest,
@@ -153,13 +154,42 @@ def test_both_backends_give_the_same_priorities(heard, weighs, scaled):
     rng = np.random.default_rng(7)
     n = 40_000
     idx = np.sort(rng.choice(n, n // 3, replace=False)).astype(np.int64)
-    owed = Owed(idx, rng.integers(0, 40, idx.size).astype(np.float32) * np.float32(0.2))
+    step = np.float32(0.2)
+    theta = rng.integers(-30, 30, n).astype(np.float32) * step  # ours now
+    held = theta[idx] - rng.integers(-3, 4, idx.size).astype(np.float32) * step  # what the peer holds of ours
+    owed = Owed(idx, np.abs(theta[idx] - held), held)
     ours = rng.integers(0, 5_000, n).astype(np.int32)
-    theirs = rng.integers(0, 300, n).astype(np.int32) if heard else None
+    view = PeerView(
+        ours,
+        theta,
+        np.maximum(ours - rng.integers(0, 500, n), 0).astype(np.int32),  # our counters as the peer holds them
+        rng.integers(0, 300, n).astype(np.int32) if heard else None,
+        rng.normal(0, 1, n).astype(np.float32),  # the peer's map
+    )
     volume = entry_volumes([4920, 35000, 5085], 2)[:n] if scaled else None
     weights = Weights(0.1, 1.0) if weighs else None
-    got = [priority(owed, ours, theirs, weights, volume, backend) for backend in ("numpy", "cpp")]
+    got = [priority(owed, weights, view, volume, backend) for backend in ("numpy", "cpp")]
     assert got[0].dtype == got[1].dtype == np.float32 and np.array_equal(got[0].view(np.uint32), got[1].view(np.uint32))
+    assert (got[0] > 0).mean() > 0.5  # not a degenerate case
+
+
+def test_the_priority_is_how_far_the_peers_target_moves():
+    """Eq. (7) at the peer: c = s theta_ours + (1 - s) theta_peer with s = W_ji / (W_ij + W_ji) of our counters as
+    it holds them; an entry's priority is how far c moves when the peer takes our value and counter there."""
+    beta = Weights(0.1, 1.0)
+    idx = np.array([0, 1, 2], np.int64)
+    theta = np.array([1.0, 0.0, 1.0], np.float32)  # ours now
+    held = np.array([1.0, 0.0, 0.0], np.float32)  # the peer holds: entry 0 same value, 1 same, 2 older value
+    ours = np.array([10, 10, 10, 0], np.int32)  # we observed entries 0-2 ten times
+    held_u = np.array([0, 10, 10, 0], np.int32)  # ... it knows that for entries 1 and 2 only
+    theirs = np.zeros(4, np.int32)  # it observed nothing
+    peer = np.array([0.0, 0.0, 0.0, 0.0], np.float32)  # its map is 0 everywhere
+    view = PeerView(ours, np.array([1.0, 0.0, 1.0, 0.0], np.float32), held_u, theirs, peer)
+    owed = Owed(idx, np.abs(theta - held), held)
+    for backend in BACKENDS:
+        p = priority(owed, beta, view, None, backend)
+        s_full, s_half = 1.0 / 1.1, 0.5  # shares of u = 10 against 0 (eps from the extremes 0 and 10), 0 against 0
+        assert np.allclose(p, [s_full - s_half, 0.0, s_full], atol=1e-6), backend  # counter only; nothing; value
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -170,9 +200,12 @@ def test_the_kth_largest_priority_is_exact_whichever_way_its_guess_falls(backend
     tied = rng.integers(0, 5, n).astype(np.float32)  # few values: the guess is the answer
     skewed = np.zeros(n, np.float32)
     skewed[::4] = 1.0  # the sample sees only ones: a guess above the answer, the full partition
+    idx = np.arange(n, dtype=np.int64) * 3
     for prio in (smooth, tied, skewed):
+        ranked = np.lexsort((idx, -prio))
         for k in (1, 2, 1_000, 75_000, 75_001, 200_000, n):
             assert kth_largest(prio, k, backend=backend) == np.sort(prio)[n - k], k
+            assert np.array_equal(top(idx, prio, k, backend), np.sort(idx[ranked[:k]])), k  # each way, the top k
 
 
 def test_a_restarted_receiver_gets_the_whole_map_again():

@@ -296,11 +296,12 @@ int code_version(Array<float> theta_a, Array<float> theta0_a, float step, float 
 }
 
 // The entries a peer is owed (sender.py): e where codes[e] != shadow_codes[e], ccodes[e] != shadow_ccodes[e] or
-// unsure[e], in order, into idx (int64); with `distance`, also dist[k] = |theta[e] - theta_q(shadow_codes[e])|
-// for each of them (the lattice's theta_q of code_version, from theta0 and step). Returns how many.
+// unsure[e], in order, into idx (int64); with `distance`, also what the peer holds there, held[k] =
+// theta_q(shadow_codes[e]) (the lattice's theta_q of code_version, from theta0 and step), and dist[k] =
+// |theta[e] - held[k]|. Returns how many.
 int64_t owed(Array<uint32_t> codes_a, Array<int32_t> ccodes_a, Array<uint32_t> shadow_codes_a,
              Array<int32_t> shadow_ccodes_a, Array<bool> unsure_a, bool distance, Array<float> theta_a,
-             Array<float> theta0_a, float step, Array<int64_t> idx_a, Array<float> dist_a) {
+             Array<float> theta0_a, float step, Array<int64_t> idx_a, Array<float> dist_a, Array<float> held_a) {
   const int64_t n = codes_a.size();
   check(ccodes_a, n, "counter codes");
   check(shadow_codes_a, n, "the shadow's codes");
@@ -311,6 +312,7 @@ int64_t owed(Array<uint32_t> codes_a, Array<int32_t> ccodes_a, Array<uint32_t> s
     check(theta_a, n, "theta");
     check(theta0_a, n, "theta0");
     check(dist_a, n, "dist");
+    check(held_a, n, "held");
   }
   const uint32_t* codes = codes_a.data();
   const int32_t* ccodes = ccodes_a.data();
@@ -328,10 +330,12 @@ int64_t owed(Array<uint32_t> codes_a, Array<int32_t> ccodes_a, Array<uint32_t> s
     const float* theta = theta_a.data();
     const float* theta0 = theta0_a.data();
     float* dist = dist_a.mutable_data();
+    float* held = held_a.mutable_data();
     for (int64_t j = 0; j < k; ++j) {
       const int64_t e = idx[j];
       const int32_t c = static_cast<int32_t>(shadow[e]);
       const float q = c == 0 ? theta0[e] : theta0[e] + static_cast<float>(c) * step;
+      held[j] = q;
       dist[j] = std::fabs(theta[e] - q);
     }
   }

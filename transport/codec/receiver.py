@@ -175,6 +175,15 @@ class MapReceiver(MapEnd):
         r = self._replicas.get(sender)
         return self._message(sender, r) if r else None
 
+    def theta(self, sender: int) -> np.ndarray | None:
+        """Our replica of ``sender``'s theta (float32 [P * F], read-only view); None before any of its maps."""
+        r = self._replicas.get(sender)
+        if r is None:
+            return None
+        view = r.theta.view()
+        view.flags.writeable = False
+        return view
+
     def counters(self, sender: int) -> np.ndarray | None:
         """Our replica of ``sender``'s counters (int32 [P * F], read-only view); None before any of its maps."""
         r = self._replicas.get(sender)

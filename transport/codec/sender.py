@@ -23,11 +23,13 @@ from transport.messages import MapMessage
 
 @dataclass(frozen=True)
 class Owed:
-    """What one peer lacks of our map: the entries (sorted int64 [K]) and how far its copy is from ours there
-    (float32 [K], |theta - theta_peer| of the coded values; None when not asked for)."""
+    """What one peer lacks of our map: the entries (sorted int64 [K]), the values its copy holds there (float32
+    [K], as receivers rebuild them) and how far they are from ours (float32 [K], |theta - held|); None when not
+    asked for."""
 
     idx: np.ndarray
     distance: np.ndarray | None
+    held: np.ndarray | None = None
 
 
 @dataclass
@@ -102,11 +104,11 @@ class MapSender(MapEnd):
         kernel = entries_kernel(self._backend)
         if kernel is not None and (self._coding.coding == "lat" or not distance):
             idx = np.empty(self.size, np.int64)
-            dist = np.empty(self.size if distance else 0, np.float32)
+            dist, held = (np.empty(self.size if distance else 0, np.float32) for _ in range(2))
             step = float(self._coding.step or 0.0)
             args = (self._values, self._counts, s.values, s.counts, s.unsure, distance, self._theta, self._t0, step)
-            k = kernel.owed(*args, idx, dist)
-            return Owed(idx[:k], dist[:k] if distance else None)
+            k = kernel.owed(*args, idx, dist, held)
+            return Owed(idx[:k], dist[:k], held[:k]) if distance else Owed(idx[:k], None)
         owed = self._values != s.values
         owed |= self._counts != s.counts
         owed |= s.unsure
@@ -114,8 +116,14 @@ class MapSender(MapEnd):
         if not distance:
             return Owed(idx, None)
         if 4 * idx.size > self.size:  # most of the map: whole-map passes beat gathering three arrays
-            return Owed(idx, np.abs(self._theta - self._coding.values(s.values))[idx])
-        return Owed(idx, np.abs(self._theta[idx] - self._coding.values(s.values[idx], idx)))
+            held = self._coding.values(s.values)[idx]
+        else:
+            held = self._coding.values(s.values[idx], idx)
+        return Owed(idx, np.abs(self._theta[idx] - held), held)
+
+    def held_counters(self, peer: int) -> np.ndarray:
+        """int32 [P * F]: our counters as ``peer`` holds them, as far as its acks say."""
+        return self._coding.counts(self._shadow(peer).counts)
 
     def encode(self, peer: int, idx: np.ndarray | None = None) -> bytes:
         """Kind "map": the current version's entries ``idx`` (sorted int64; None: every owed entry) for ``peer``.

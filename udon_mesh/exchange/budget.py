@@ -102,47 +102,87 @@ def entry_volumes(level_rows: Sequence[int], features: int) -> np.ndarray:
     return np.repeat((rows.min() / rows).astype(np.float32), rows * features)
 
 
+@dataclass(frozen=True)
+class PeerView:
+    """What the sender knows of one peer, for the Eq. (7) target it builds from our map (all [P * F])."""
+
+    ours: np.ndarray  # int32: our counters u_i now
+    theta: np.ndarray  # float32: our map now (as receivers rebuild it)
+    held: np.ndarray  # int32: our counters as the peer holds them (its acks)
+    theirs: np.ndarray | None  # int32: the peer's counters u_j as we hold them; None: not heard (it observed nothing)
+    peer_theta: np.ndarray  # float32: the peer's map as we hold it (the initial map before we heard it)
+
+
 def priority(
     owed: Owed,
-    ours: np.ndarray,
-    theirs: np.ndarray | None,
     weights: Weights | None,
+    view: PeerView | None = None,
     volume: np.ndarray | None = None,
     backend: str = "auto",
 ) -> np.ndarray:
-    """float32 [K] priority of the owed entries. ``ours``/``theirs``: int32 [P * F] counters (theirs: our replica
-    of the peer's map, None before we heard it: it observed nothing we know of); ``volume``: v_e [P * F]
-    (:func:`entry_volumes`; None: 1 everywhere); ``backend``: BACKENDS."""
-    if owed.distance is None:
+    """float32 [K] priority of the owed entries (module docstring): ``|c_new - c_old| * v_e``, how far the peer's
+    Eq. (7) target for our edge moves when it takes the entry; without ``weights`` (share 1) that is the distance.
+    ``view``: needed with ``weights``; ``volume``: v_e [P * F] (:func:`entry_volumes`; None: 1 everywhere);
+    ``backend``: BACKENDS."""
+    if owed.distance is None or owed.held is None:
         raise ValueError("a priority needs the owed entries' distances: owed(peer, distance=True)")
+    if weights is not None and view is None:
+        raise ValueError("a priority with uncertainty weights needs the PeerView of the peer")
     kernel = budget_kernel(backend)
-    if kernel is not None and owed.idx.size and ours.size:
-        eps = zeta = 0.0
-        if weights is not None:
-            lo, hi = kernel.span(ours, _EMPTY_I32 if theirs is None else theirs)
-            eps, zeta = scale_of_range(lo, hi, weights.beta_l, weights.beta_u)
-        prio = np.empty(owed.idx.size, np.float32)
+    if kernel is not None and owed.idx.size:
+        return _kernel_priority(kernel, owed, weights, view, volume)
+    if weights is None:
+        return owed.distance if volume is None else owed.distance * volume[owed.idx]
+    assert view is not None
+    u_j = (
+        torch.zeros(view.ours.size, dtype=torch.int32)
+        if view.theirs is None
+        else torch.from_numpy(np.array(view.theirs))
+    )
+    idx = owed.idx
+    s_new, s_old = (_share(u, u_j, weights)[idx] for u in (view.ours, view.held))  # [K] each
+    t_j = view.peer_theta[idx]  # [K]
+    prio = np.abs(s_new * (view.theta[idx] - t_j) - s_old * (owed.held - t_j))
+    return prio if volume is None else prio * volume[idx]
+
+
+def _share(u_i: np.ndarray, u_j: torch.Tensor, weights: Weights) -> np.ndarray:
+    """float32 [P * F]: W_ij / (W_ij + W_ji) of Eq. (5) (whole-map passes, then the caller's one gather)."""
+    w_ij, w_ji = uncertainty_weights(torch.from_numpy(np.array(u_i)), u_j, weights.beta_l, weights.beta_u)
+    return (w_ij / (w_ij + w_ji)).numpy()
+
+
+def _kernel_priority(
+    kernel: ModuleType, owed: Owed, weights: Weights | None, view: PeerView | None, volume: np.ndarray | None
+) -> np.ndarray:
+    """:func:`priority` in budget_cpu.cpp: the scales of Eq. (5) from two spans, then one pass over the owed."""
+    prio = np.empty(owed.idx.size, np.float32)
+    if weights is None or view is None:
+        none = (_EMPTY_I32, _EMPTY_F32, _EMPTY_I32, _EMPTY_I32, _EMPTY_F32, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         kernel.priority_of(
-            owed.idx,
-            owed.distance,
-            _EMPTY_F32 if volume is None else volume,
-            weights is not None,
-            ours,
-            _EMPTY_I32 if theirs is None else theirs,
-            eps,
-            zeta,
-            *((weights.beta_l, weights.beta_u) if weights is not None else (0.0, 0.0)),
-            prio,
+            owed.idx, owed.distance, owed.held, _EMPTY_F32 if volume is None else volume, False, *none, prio
         )
         return prio
-    prio = owed.distance if volume is None else owed.distance * volume[owed.idx]
-    if weights is None:
-        return prio
-    u_i = torch.from_numpy(ours)
-    u_j = torch.zeros_like(u_i) if theirs is None else torch.from_numpy(np.array(theirs))  # a writable copy
-    w_ij, w_ji = uncertainty_weights(u_i, u_j, weights.beta_l, weights.beta_u)
-    share = (w_ij / (w_ij + w_ji)).numpy()  # whole-map passes, then one gather: cheaper than three gathers
-    return prio * share[owed.idx]
+    theirs = _EMPTY_I32 if view.theirs is None else view.theirs
+    scales = [scale_of_range(*kernel.span(u, theirs), weights.beta_l, weights.beta_u) for u in (view.ours, view.held)]
+    kernel.priority_of(
+        owed.idx,
+        owed.distance,
+        owed.held,
+        _EMPTY_F32 if volume is None else volume,
+        True,
+        view.ours,
+        view.theta,
+        view.held,
+        theirs,
+        view.peer_theta,
+        *scales[0],
+        *scales[1],
+        weights.beta_l,
+        weights.beta_u,
+        prio,
+    )
+    return prio
 
 
 def fill(sender: MapSender, peer: int, owed: Owed, prio: np.ndarray | None, budget: int | None, guess: float) -> bytes:
@@ -180,9 +220,8 @@ def top(idx: np.ndarray, prio: np.ndarray | None, k: int, backend: str = "auto")
     if k <= 0:
         return idx[:0]
     kernel = budget_kernel(backend)
-    kth = kth_largest(prio, k, backend=backend)
+    kth, above = _kth_and_above(prio, k, 1 << 16, backend)
     if kernel is not None:
-        above, _ = kernel.count_around(prio, kth)
         out = np.empty(k, np.int64)
         kernel.choose(idx.astype(np.int64, copy=False), prio, kth, k - above, out)
         return out
@@ -197,6 +236,11 @@ def kth_largest(prio: np.ndarray, k: int, samples: int = 1 << 16, backend: str =
     entry, a little below the true value, is checked with two comparisons: priorities take few distinct values
     (lattice steps times level volumes), so it is usually the answer; else the answer is among the few entries
     above it (one small partition), and only a guess above the answer costs a partition of them all."""
+    return _kth_and_above(prio, k, samples, backend)[0]
+
+
+def _kth_and_above(prio: np.ndarray, k: int, samples: int, backend: str) -> tuple[np.float32, int]:
+    """:func:`kth_largest`, and how many priorities lie above it (known already when the guess is the answer)."""
     n = prio.size
     stride = max(1, n // samples)
     sample = prio[::stride]
@@ -208,10 +252,12 @@ def kth_largest(prio: np.ndarray, k: int, samples: int = 1 << 16, backend: str =
     else:
         above, equal = int(np.count_nonzero(prio > guess)), int(np.count_nonzero(prio == guess))
     if above < k <= above + equal:
-        return guess
+        return guess, above
     if above >= k:  # the guess is below the k-th largest: it is among the entries above the guess
-        return np.partition(prio[prio > guess], above - k)[above - k]
-    return np.partition(prio, n - k)[n - k]
+        kth = np.partition(prio[prio > guess], above - k)[above - k]
+    else:
+        kth = np.partition(prio, n - k)[n - k]
+    return kth, int(kernel.count_around(prio, kth)[0]) if kernel is not None else int(np.count_nonzero(prio > kth))
 
 
 def budget_kernel(backend: str) -> ModuleType | None:

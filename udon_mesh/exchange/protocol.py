@@ -27,7 +27,7 @@ from transport.codec import MAP_KINDS, Codec, MapReceiver, MapSender, Rejected, 
 from transport.messages import MapMessage
 from udon_mesh.consensus.base import ConsensusAgent
 from udon_mesh.exchange.bounds import Bounds
-from udon_mesh.exchange.budget import Weights, entry_volumes, fill, priority
+from udon_mesh.exchange.budget import PeerView, Weights, entry_volumes, fill, priority
 
 MAP, CONTROL = "map", "control"  # the two channels of an edge
 CONTROL_KINDS = ("ack",)  # envelope kinds on the control channel
@@ -129,11 +129,7 @@ class PeerProtocol:
         for peer in peers:
             budget = self.budget(peer)
             owed = self.sender.owed(peer, distance=budget is not None)
-            prio = (
-                None
-                if budget is None
-                else priority(owed, ours, self.receiver.counters(peer), self.weights, self.volume)
-            )
+            prio = None if budget is None else priority(owed, self.weights, self._view(peer, ours), self.volume)
             stats = self.peer(peer)
             guess = stats.bytes_sent / max(stats.entries_sent, 1) if stats.entries_sent else 4.0
             data = fill(self.sender, peer, owed, prio, budget, guess)
@@ -143,6 +139,16 @@ class PeerProtocol:
             stats.entries_owed, stats.budget = int(owed.idx.size), budget
             out.append(Outgoing(peer, MAP, data))
         return out
+
+    def _view(self, peer: int, ours: np.ndarray) -> PeerView | None:
+        """What we know of ``peer`` for its Eq. (7) target (None for a method without uncertainty weights)."""
+        if self.weights is None:
+            return None
+        theirs, theta = self.receiver.counters(peer), self.receiver.theta(peer)
+        initial = self.initial.theta.detach().cpu().numpy().reshape(-1)
+        return PeerView(
+            ours, self.sender.theta, self.sender.held_counters(peer), theirs, initial if theta is None else theta
+        )
 
     # -- 2. receive ------------------------------------------------------------------------------------------
     def receive(self, peer: int, channel: str, data: bytes, now: float) -> Incoming:
