@@ -4,13 +4,16 @@ A peer is owed every entry where our map differs from what it holds (``MapSender
 entries go in order of priority until the encoded message would exceed it; the rest stay owed and go later
 (error feedback), so on a link that delivers, the peer's copy reaches our map. Priority of entry e:
 
-    share_e * |theta_e - theta_peer_e| * v_e,   share_e = W_ij,e / (W_ij,e + W_ji,e)   (Eq. 5: our u_i, its u_j)
+    |c_new,e - c_old,e| * v_e,   c = s theta_ours + (1 - s) theta_j,   s = W_ij / (W_ij + W_ji)   (Eqs. 5, 7)
 
-i.e. how far the peer's Eq. (7) target for our edge would move, integrated over the scene: large where we are
-certain and it is not, where its copy is far from ours, and where one entry shapes much of the field. v_e is the
-share of the scene entry e covers, 1 / (rows of its level), scaled to 1 at the coarsest: a dense level's row is one
-grid vertex of a cell, a hashed level's row is shared by the vertices of V / T. Methods without uncertainty
-weights (C-ADMM, MACIM) use share = 1.
+i.e. how far the peer's Eq. (7) target for our edge moves when it takes the entry, integrated over the scene:
+c_old from the value ``held`` and counter the peer holds of ours (its acks), c_new from our map and counters now,
+theta_j the peer's own map as we hold it (the initial map before we heard it), W_ji from its counters u_j. Large
+where we are certain and it is not, where its copy is far from ours, where our counters moved its weighting
+(an entry owed for its counter only), and where one entry shapes much of the field. v_e is the share of the scene
+entry e covers, 1 / (rows of its level), scaled to 1 at the coarsest: a dense level's row is one grid vertex of a
+cell, a hashed level's row is shared by the vertices of V / T. Methods without uncertainty weights (C-ADMM,
+MACIM) have s = 1: the priority is |theta_e - held_e| * v_e.
 
 The whole-map passes (:func:`priority`, :func:`top`, :func:`kth_largest`) have a ``backend`` (BACKENDS): numpy and
 torch are the reference, ``"cpp"`` the same float32 arithmetic in one pass each (budget_cpu.cpp, compiled on first
