@@ -163,8 +163,15 @@ def test_senders_and_receivers_of_both_backends_owe_send_and_hold_the_same(quant
                 if v % 6 == 0:
                     sender.on_ack(acks.open(r.ack_for(1), sender=2))
             replica = r.replica(1)
-            got[b] = (owed.idx, owed.distance, sender.last_entries, None if replica is None else replica.theta)
-        (idx, dist, sent, held), (idx2, dist2, sent2, held2) = got["numpy"], got["cpp"]
+            got[b] = (
+                owed.idx,
+                owed.distance,
+                owed.held,
+                sender.last_entries,
+                None if replica is None else replica.theta,
+            )
+        (idx, dist, was, sent, held), (idx2, dist2, was2, sent2, held2) = got["numpy"], got["cpp"]
         assert np.array_equal(idx, idx2) and sent == sent2
         assert np.array_equal(dist.view(np.uint32), dist2.view(np.uint32))
+        assert np.array_equal(was.view(np.uint32), was2.view(np.uint32))
         assert (held is None and held2 is None) or torch.equal(held, held2)

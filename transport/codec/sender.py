@@ -98,8 +98,8 @@ class MapSender(MapEnd):
 
     # -- per peer ---------------------------------------------------------------------------------------------
     def owed(self, peer: int, *, distance: bool = True) -> Owed:
-        """The entries ``peer`` lacks of the current version, and (``distance``) how far its copy is from ours
-        there."""
+        """The entries ``peer`` lacks of the current version, and (``distance``) the values its copy holds there
+        and how far they are from ours."""
         s = self._shadow(peer)
         kernel = entries_kernel(self._backend)
         if kernel is not None and (self._coding.coding == "lat" or not distance):
