@@ -130,6 +130,16 @@ class JitExtension:
                 warnings.warn(f"{fallback}: {err}", RuntimeWarning, stacklevel=3)
             return None
 
+    def for_backend(self, backend: str, backends: tuple[str, ...], fallback: str) -> ModuleType | None:
+        """The module for a backend switch ``backends`` = ("auto", "cpp", <the pure path>): "cpp" loads it (or
+        raises KernelBuildError), "auto" too or warns once "``fallback``: <why>" and gives None, the pure path None.
+        ValueError for a name not in ``backends``."""
+        if backend not in backends:
+            raise ValueError(f"unknown backend {backend!r}; choose one of {backends}")
+        if backend == "cpp":
+            return self.load()
+        return self.load_or_none(fallback) if backend == "auto" else None
+
     def _clear_stale_lock(self, lock: Path) -> None:
         try:
             age = time.time() - lock.stat().st_mtime

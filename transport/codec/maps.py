@@ -69,11 +69,7 @@ def load_cpu_kernel() -> ModuleType:
 def entries_kernel(backend: str) -> ModuleType | None:
     """The compiled kernel for ``backend`` (BACKENDS), None for the numpy path; "cpp" raises KernelBuildError
     where it cannot be built, "auto" warns once and gives None."""
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown backend {backend!r}; choose one of {BACKENDS}")
-    if backend == "numpy":
-        return None
-    return _KERNEL.load() if backend == "cpp" else _KERNEL.load_or_none("map payloads are packed with numpy")
+    return _KERNEL.for_backend(backend, BACKENDS, "map payloads are packed with numpy")
 
 
 def flat(msg: MapMessage, what: str, shape: tuple[int, int] | None) -> tuple[np.ndarray, np.ndarray]:
@@ -89,8 +85,8 @@ def flat(msg: MapMessage, what: str, shape: tuple[int, int] | None) -> tuple[np.
     return t, c
 
 
-def _read_only(a: np.ndarray) -> np.ndarray:
-    """A view of ``a`` that cannot be written through (the initial map every end of an agent shares)."""
+def read_only(a: np.ndarray) -> np.ndarray:
+    """A view of ``a`` that cannot be written through (the initial map, replicas and the coded map we lend out)."""
     v = a.view()
     v.flags.writeable = False
     return v
@@ -274,7 +270,7 @@ class MapEnd:
         self._codec, self._backend = codec, backend  # backend: BACKENDS, of every whole-map or whole-message pass
         self._shape: tuple[int, int] = tuple(initial.theta.shape)  # type: ignore[assignment]
         t0, c0 = flat(initial, "initial map", None)
-        self._t0, self._c0 = _read_only(t0), _read_only(c0)  # [P * F], views of ``initial``'s (one copy per agent)
+        self._t0, self._c0 = read_only(t0), read_only(c0)  # [P * F], views of ``initial``'s (one copy per agent)
         self._init = fingerprint(self._t0, self._c0, self._shape)
         self._zstd = Zstd(codec.cfg.zstd_level)
         cfg = codec.cfg

@@ -28,6 +28,7 @@ from transport.codec.maps import (
     MapEnd,
     entry_bytes,
     flat,
+    read_only,
     unpack,
 )
 from transport.codec.stored import (
@@ -178,20 +179,12 @@ class MapReceiver(MapEnd):
     def theta(self, sender: int) -> np.ndarray | None:
         """Our replica of ``sender``'s theta (float32 [P * F], read-only view); None before any of its maps."""
         r = self._replicas.get(sender)
-        if r is None:
-            return None
-        view = r.theta.view()
-        view.flags.writeable = False
-        return view
+        return None if r is None else read_only(r.theta)
 
     def counters(self, sender: int) -> np.ndarray | None:
         """Our replica of ``sender``'s counters (int32 [P * F], read-only view); None before any of its maps."""
         r = self._replicas.get(sender)
-        if r is None:
-            return None
-        view = r.counters.view()
-        view.flags.writeable = False
-        return view
+        return None if r is None else read_only(r.counters)
 
     def epoch(self, sender: int) -> int | None:
         """The epoch of ``sender``'s map we hold (None: no replica of it)."""

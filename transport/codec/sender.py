@@ -17,7 +17,7 @@ import numpy as np
 from transport.codec.config import PENDING_ENTRY_BYTES
 from transport.codec.envelope import MAX_AGENT_ID, MAX_HELD, MAX_VERSION, Codec, Envelope
 from transport.codec.errors import Rejected
-from transport.codec.maps import PAYLOAD_KEYS, MapEnd, entries_kernel, flat, pack
+from transport.codec.maps import PAYLOAD_KEYS, MapEnd, entries_kernel, flat, pack, read_only
 from transport.messages import MapMessage
 
 
@@ -92,9 +92,7 @@ class MapSender(MapEnd):
     @property
     def theta(self) -> np.ndarray:
         """float32 [P * F]: the current version as receivers rebuild it (read-only view)."""
-        view = self._theta.view()
-        view.flags.writeable = False
-        return view
+        return read_only(self._theta)
 
     # -- per peer ---------------------------------------------------------------------------------------------
     def owed(self, peer: int, *, distance: bool = True) -> Owed:

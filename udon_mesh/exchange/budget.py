@@ -266,11 +266,7 @@ def _kth_and_above(prio: np.ndarray, k: int, samples: int, backend: str) -> tupl
 def budget_kernel(backend: str) -> ModuleType | None:
     """The compiled kernel for ``backend`` (BACKENDS), None for the numpy path; "cpp" raises KernelBuildError
     where it cannot be built, "auto" warns once and gives None."""
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown backend {backend!r}; choose one of {BACKENDS}")
-    if backend == "numpy":
-        return None
-    return _KERNEL.load() if backend == "cpp" else _KERNEL.load_or_none("budgets are filled with numpy")
+    return _KERNEL.for_backend(backend, BACKENDS, "budgets are filled with numpy")
 
 
 def load_cpu_kernel() -> ModuleType:
