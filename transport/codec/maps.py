@@ -227,28 +227,40 @@ def unpack(
         out = np.empty(k, np.int64), np.empty(k, np.uint32), np.empty(k, np.int32)
         failed = kernel.unpack(raw, features, _value_bytes(coding), coding == "lat", size, MAX_LATTICE_CODE, *out)
         if failed == 1:
-            raise Rejected("index_order", "an index gap of 0: indices must be strictly increasing")
+            raise _zero_gap()
         if failed == 2:
-            raise Rejected("index_range", f"entry {int(out[0][-1])} of a map of {size}")
+            raise _beyond_map(int(out[0][-1]), size)
         if failed == 3:
-            raise Rejected("bad_payload", f"a lattice code beyond +-{MAX_LATTICE_CODE}")
+            raise _beyond_lattice_code()
         return out
     vbytes = _value_bytes(coding)
     gaps = planes_decode(raw[: INDEX_BYTES * k], "<u4", k)
     if k and int(gaps.min()) == 0:
-        raise Rejected("index_order", "an index gap of 0: indices must be strictly increasing")
+        raise _zero_gap()
     idx = np.cumsum(gaps, dtype=np.int64) - 1
     if k and int(idx[-1]) >= size:
-        raise Rejected("index_range", f"entry {int(idx[-1])} of a map of {size}")
+        raise _beyond_map(int(idx[-1]), size)
     values = planes_decode(raw[INDEX_BYTES * k : (INDEX_BYTES + vbytes) * k], f"<u{vbytes}", k)  # the raw bits
     counts = planes_decode(raw[(INDEX_BYTES + vbytes) * k :], "<u4", k)
     ccodes = rows_unpredict(idx, zigzag_decode(counts), features)
     if coding == "lat":
         codes = zigzag_decode(values)
         if k and int(np.abs(codes.astype(np.int64)).max()) > MAX_LATTICE_CODE:
-            raise Rejected("bad_payload", f"a lattice code beyond +-{MAX_LATTICE_CODE}")
+            raise _beyond_lattice_code()
         return idx, codes.view(np.uint32), ccodes
     return idx, values.astype(np.uint32), ccodes
+
+
+def _zero_gap() -> Rejected:  # unpack's checks, in the order both backends apply them
+    return Rejected("index_order", "an index gap of 0: indices must be strictly increasing")
+
+
+def _beyond_map(last: int, size: int) -> Rejected:
+    return Rejected("index_range", f"entry {last} of a map of {size}")
+
+
+def _beyond_lattice_code() -> Rejected:
+    return Rejected("bad_payload", f"a lattice code beyond +-{MAX_LATTICE_CODE}")
 
 
 def _value_bytes(coding: str) -> int:

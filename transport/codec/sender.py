@@ -227,10 +227,10 @@ class MapSender(MapEnd):
         message carries them, since the peer may have applied a forgotten one."""
         cfg = self._codec.cfg
         cap = cfg.pending_cap(self.size)
+        kernel = entries_kernel(self._backend)
         while s.pending and (len(s.pending) > min(cfg.pending_versions, MAX_HELD - 1) or s.pending_bytes > cap):
             _, (idx, _, _) = s.pending.popitem(last=False)
             s.pending_bytes -= PENDING_ENTRY_BYTES * idx.size
-            kernel = entries_kernel(self._backend)
             if kernel is not None:
                 kernel.mark(idx, s.unsure, s.settled)
                 continue

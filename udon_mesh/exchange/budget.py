@@ -46,6 +46,7 @@ _KERNEL = JitExtension(
 )
 _EMPTY_I32, _EMPTY_F32 = np.empty(0, np.int32), np.empty(0, np.float32)  # "none given" for the kernel
 
+SAMPLES = 1 << 16  # priorities kth_largest's guess is taken from
 MAX_TRIES = 6  # encodes per message to land under the budget (the first guess usually does)
 RATE_SHARE = 0.8  # of a link's rate x round time: the budget derived from a link's rate leaves room for acks
 BEHIND_CUT = 0.7  # a measured budget that still falls behind shrinks at least by this factor
@@ -223,7 +224,7 @@ def top(idx: np.ndarray, prio: np.ndarray | None, k: int, backend: str = "auto")
     if k <= 0:
         return idx[:0]
     kernel = budget_kernel(backend)
-    kth, above = _kth_and_above(prio, k, 1 << 16, backend)
+    kth, above = _kth_and_above(prio, k, SAMPLES, backend)
     if kernel is not None:
         out = np.empty(k, np.int64)
         kernel.choose(idx.astype(np.int64, copy=False), prio, kth, k - above, out)
@@ -234,7 +235,7 @@ def top(idx: np.ndarray, prio: np.ndarray | None, k: int, backend: str = "auto")
     return idx[chosen]
 
 
-def kth_largest(prio: np.ndarray, k: int, samples: int = 1 << 16, backend: str = "auto") -> np.float32:
+def kth_largest(prio: np.ndarray, k: int, samples: int = SAMPLES, backend: str = "auto") -> np.float32:
     """The k-th largest of ``prio`` (float32 [K], 1 <= k <= K), exactly. A guess from every K // ``samples``-th
     entry, a little below the true value, is checked with two comparisons: priorities take few distinct values
     (lattice steps times level volumes), so it is usually the answer; else the answer is among the few entries
