@@ -15,8 +15,8 @@
 // Points go in batches of kBatch: `normalise` writes the normalised coordinates structure-of-arrays (once per
 // point for all levels) and `locate` computes the corners of a batch from them, both in loops the compiler
 // vectorises (built for AVX-512, AVX2 and baseline x86-64, picked at load time by target_clones, so one build
-// runs on any x86-64 CPU); `gather` / `scatter` then run scalar per point (vectorised gathers are emulated and
-// slower), the forward prefetching the next batch's corners. No FMA contraction (-ffp-contract=off): positions
+// runs on any x86-64 CPU); `gather` / `scatter` then run per point (vectorised gathers are emulated and slower;
+// for F = 2 one SSE2 pair per corner), the forward prefetching the next batch's corners. No FMA contraction (-ffp-contract=off): positions
 // and weights round exactly as in the PyTorch path.
 //
 // Forward splits points over threads. Backward first drops the points that add nothing (an all-zero gradient
@@ -28,6 +28,8 @@
 #include <torch/extension.h>
 
 #include <omp.h>
+
+#include <emmintrin.h>
 
 #include <algorithm>
 #include <cstdint>
@@ -148,6 +150,23 @@ UDON_SCALAR void gather(const Cells& cells, int m, const float* __restrict table
   }
 }
 
+// F = 2: both features of a corner in one 64-bit load, multiplied and summed as a pair (SSE2, which every x86-64
+// CPU has); the same operations in the same order as the scalar loop, so the same bits (so for scatter<2>).
+#if defined(__SSE2__)
+template <>
+UDON_SCALAR void gather<2>(const Cells& cells, int m, const float* __restrict table, int, float* __restrict out,
+                           int64_t row_len) {
+  for (int i = 0; i < m; ++i) {
+    __m128 acc = _mm_setzero_ps();
+    for (int k = 0; k < 8; ++k) {
+      const __m128 t = _mm_castpd_ps(_mm_load_sd(reinterpret_cast<const double*>(table + cells.elem[k][i])));
+      acc = _mm_add_ps(acc, _mm_mul_ps(_mm_set1_ps(cells.w[k][i]), t));
+    }
+    _mm_store_sd(reinterpret_cast<double*>(out + i * row_len), _mm_castps_pd(acc));
+  }
+}
+#endif
+
 // grad_table[corner k] += w_k * grad_out[idx[i], l*F + f] for the m points of a batch, in point order
 // (grad_out already points at level l's columns).
 template <int kF>
@@ -164,9 +183,26 @@ UDON_SCALAR void scatter(const Cells& cells, int m, const int32_t* __restrict id
   }
 }
 
-// Asks the cache for the corner rows of a batch (measured: forward 10 % faster; the backward is not faster).
+#if defined(__SSE2__)
+template <>
+UDON_SCALAR void scatter<2>(const Cells& cells, int m, const int32_t* __restrict idx, const float* __restrict grad_out,
+                            int, int64_t row_len, float* __restrict grad_table) {
+  for (int i = 0; i < m; ++i) {
+    const __m128 g = _mm_castpd_ps(_mm_load_sd(reinterpret_cast<const double*>(grad_out + idx[i] * row_len)));
+    for (int k = 0; k < 8; ++k) {
+      double* t = reinterpret_cast<double*>(grad_table + cells.elem[k][i]);
+      const __m128 v = _mm_add_ps(_mm_castpd_ps(_mm_load_sd(t)), _mm_mul_ps(_mm_set1_ps(cells.w[k][i]), g));
+      _mm_store_sd(t, _mm_castps_pd(v));
+    }
+  }
+}
+#endif
+
+// Asks the cache for the corner rows of a batch (measured: forward 10 % faster; the backward is not faster). Even
+// corners only: corner x + 1 mostly shares the cache line of corner x (hash prime 1 on x), and 4 prefetches per
+// point cost less than the misses they leave (measured: forward 6 % faster than with all 8).
 void prefetch(const Cells& cells, int m, const float* table) {
-  for (int k = 0; k < 8; ++k)
+  for (int k = 0; k < 8; k += 2)
     for (int i = 0; i < m; ++i) __builtin_prefetch(table + cells.elem[k][i]);
 }
 
