@@ -1,14 +1,74 @@
-"""Terms of the local objective L_obj (Co-SLAM ``get_sdf_loss`` and friends), with Co-SLAM's weights."""
+"""Terms of the local objective L_obj (Co-SLAM ``get_sdf_loss`` and friends), with Co-SLAM's weights.
+
+Rendering losses and total variation have a backend switch (``udon_mesh.optim.kernel``): the PyTorch code here is
+the reference, the compiled kernel gives the same terms and gradients up to rounding, and the same exact zeros.
+The smoothness term follows the grid's backend: the kernel where the grid runs its own.
+"""
 
 from __future__ import annotations
 
-import torch
+from types import ModuleType
 
+import torch
+from torch.autograd.function import once_differentiable
+
+from udon_common.jit import kernel_threads
 from udon_mesh.config import LossConfig
 from udon_mesh.data.frame import SceneBounds
 from udon_mesh.map.hashgrid import HashGrid
+from udon_mesh.optim.kernel import kernel_for
 from udon_mesh.optim.rays import RayBatch
-from udon_mesh.optim.render import Rendered
+from udon_mesh.optim.render import Rendered, integrate
+
+
+class _CppRenderLosses(torch.autograd.Function):
+    """The kernel's four unweighted rendering losses [4]; backward recomputes each ray's weights (no saved [R, S])."""
+
+    @staticmethod
+    def forward(ctx, sdf, rgb, z, ray_rgb, depth, truncation: float, rgb_missing: float, kernel: ModuleType):
+        terms, counts = kernel.render_losses_forward(
+            sdf, rgb, z, ray_rgb, depth, truncation, rgb_missing, kernel_threads()
+        )
+        ctx.save_for_backward(sdf, rgb, z, ray_rgb, depth, counts)
+        ctx.kernel, ctx.consts = kernel, (truncation, rgb_missing)
+        return terms
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_terms):
+        sdf, rgb, z, ray_rgb, depth, counts = ctx.saved_tensors
+        d_sdf, d_rgb = ctx.kernel.render_losses_backward(
+            sdf, rgb, z, ray_rgb, depth, *ctx.consts, counts, grad_terms.tolist(), kernel_threads()
+        )
+        return d_sdf, d_rgb, None, None, None, None, None, None
+
+
+class _CppTotalVariation(torch.autograd.Function):
+    """The kernel's total variation of a feature cube; its backward is closed-form from the saved features."""
+
+    @staticmethod
+    def forward(ctx, feats, kernel: ModuleType):
+        ctx.save_for_backward(feats)
+        ctx.kernel = kernel
+        return kernel.tv_forward(feats, kernel_threads())
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):
+        (feats,) = ctx.saved_tensors
+        return ctx.kernel.tv_backward(feats, float(grad_out), kernel_threads()), None
+
+
+def total_variation(feats: torch.Tensor, backend: str = "auto") -> torch.Tensor:
+    """feats [n, n, n, C] -> sum over the three axes of squared differences of neighbours (a scalar tensor)."""
+    kernel = kernel_for(backend, "total variation")
+    if kernel is not None and feats.device.type == "cpu" and feats.dtype == torch.float32:
+        return _CppTotalVariation.apply(feats.contiguous(), kernel)
+    return (
+        ((feats[1:] - feats[:-1]) ** 2).sum()
+        + ((feats[:, 1:] - feats[:, :-1]) ** 2).sum()
+        + ((feats[:, :, 1:] - feats[:, :, :-1]) ** 2).sum()
+    )
 
 
 def reconstruction_losses(out: Rendered, rays: RayBatch, cfg: LossConfig, truncation: float) -> dict[str, torch.Tensor]:
@@ -43,6 +103,28 @@ def reconstruction_losses(out: Rendered, rays: RayBatch, cfg: LossConfig, trunca
     }
 
 
+def rendering_losses(
+    sdf: torch.Tensor,
+    rgb: torch.Tensor,
+    z: torch.Tensor,
+    rays: RayBatch,
+    cfg: LossConfig,
+    truncation: float,
+    backend: str = "auto",
+) -> dict[str, torch.Tensor]:
+    """The rays' samples sdf [R, S], rgb [R, S, 3] at depths z [R, S], rendered (``render.integrate``) and compared
+    (:func:`reconstruction_losses`): the same four weighted terms, from the kernel when ``backend`` picks it."""
+    kernel = kernel_for(backend, "rendering losses")
+    if kernel is None or sdf.device.type != "cpu":
+        return reconstruction_losses(integrate(sdf, rgb, z, truncation), rays, cfg, truncation)
+    parts = (sdf, rgb, z, rays.rgb, rays.depth)
+    terms = _CppRenderLosses.apply(
+        *(t.to(torch.float32).contiguous() for t in parts), truncation, cfg.rgb_missing_depth, kernel
+    )  # [4]: rgb, depth, sdf band, free space
+    weights = (cfg.rgb, cfg.depth, cfg.sdf, cfg.free_space)
+    return {name: w * t for name, w, t in zip(("rgb", "depth", "sdf", "free_space"), weights, terms.unbind())}
+
+
 def smoothness_loss(grid: HashGrid, bounds: SceneBounds, cfg: LossConfig, generator: torch.Generator) -> torch.Tensor:
     """Total variation of grid features on a random axis-aligned sub-cube of the scene (Co-SLAM ``smoothness``).
 
@@ -62,9 +144,5 @@ def smoothness_loss(grid: HashGrid, bounds: SceneBounds, cfg: LossConfig, genera
     pts = corner + jitter + torch.stack([gx, gy, gz], -1).reshape(-1, 3)  # [n^3, 3]
     pts = torch.minimum(pts, lo + extent)  # a scene smaller than the cube: stay inside
     feats = grid(pts).reshape(n, n, n, -1)  # [n, n, n, L*F]
-    tv = (
-        ((feats[1:] - feats[:-1]) ** 2).sum()
-        + ((feats[:, 1:] - feats[:, :-1]) ** 2).sum()
-        + ((feats[:, :, 1:] - feats[:, :, :-1]) ** 2).sum()
-    )
-    return cfg.smooth * tv / n**3
+    backend = "auto" if grid.backend_for(device) == "cpp" else "torch"  # the kernel where the grid runs its own
+    return cfg.smooth * total_variation(feats, backend) / n**3

@@ -20,10 +20,10 @@ from udon_mesh.map.decoders import Decoders, load_decoders
 from udon_mesh.map.field import NeuralField
 from udon_mesh.optim.adam import Adam
 from udon_mesh.optim.keyframes import KeyframeBuffer
-from udon_mesh.optim.losses import reconstruction_losses, smoothness_loss
+from udon_mesh.optim.losses import rendering_losses, smoothness_loss
 from udon_mesh.optim.problem import ConsensusTerm
 from udon_mesh.optim.rays import RayBatch, frame_rays, sample_depths
-from udon_mesh.optim.render import render_rays
+from udon_mesh.optim.render import sample_field
 
 
 class Mapper:
@@ -97,9 +97,10 @@ class Mapper:
     def objective(self, rays: RayBatch) -> dict[str, torch.Tensor]:
         """L_obj terms on a batch: render and compare (plus the smoothness term)."""
         r = self.cfg.render
-        z = sample_depths(rays.depth, r, self.generator)  # [R, S]
-        out = render_rays(self.field, rays, z)
-        terms = reconstruction_losses(out, rays, self.cfg.loss, r.truncation)
+        backend = "auto" if self.field.compiled(self.device) else "torch"  # the kernel beside the field's own
+        z = sample_depths(rays.depth, r, self.generator, backend)  # [R, S]
+        sdf, rgb = sample_field(self.field, rays, z)  # [R, S], [R, S, 3]
+        terms = rendering_losses(sdf, rgb, z, rays, self.cfg.loss, r.truncation, backend)
         if self.cfg.loss.smooth > 0 and self.steps % self.cfg.loss.smooth_every == 0:
             terms["smooth"] = smoothness_loss(self.field.grid, self.field.bounds, self.cfg.loss, self.generator)
         return terms

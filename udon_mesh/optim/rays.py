@@ -7,8 +7,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from udon_common.jit import kernel_threads
 from udon_mesh.config import RenderConfig
 from udon_mesh.data.frame import Frame
+from udon_mesh.optim.kernel import kernel_for
 
 
 @dataclass
@@ -47,19 +49,26 @@ def frame_rays(frame: Frame, device: torch.device | str = "cpu") -> RayBatch:
     )
 
 
-def sample_depths(depth: torch.Tensor, cfg: RenderConfig, generator: torch.Generator | None = None) -> torch.Tensor:
+def sample_depths(
+    depth: torch.Tensor, cfg: RenderConfig, generator: torch.Generator | None = None, backend: str = "auto"
+) -> torch.Tensor:
     """Sorted sample depths [R, S] with S = n_stratified + n_surface (Co-SLAM ``render_rays``, perturb on).
 
     ``n_stratified`` evenly spaced depths over [near, far] and ``n_surface`` evenly spaced within
     +-``surface_range`` of the measured depth (rays without depth: over [near, far] too), sorted; then every sample
-    moves to a uniform point of its interval between the midpoints to its neighbours.
+    moves to a uniform point of its interval between the midpoints to its neighbours. ``backend``
+    (``udon_mesh.optim.kernel``): the kernel gives the same bits from the same random numbers.
     """
     n_rays, device = depth.shape[0], depth.device
     span = torch.linspace(cfg.near, cfg.far, cfg.n_surface, device=device)  # [S2]
     offsets = torch.linspace(-cfg.surface_range, cfg.surface_range, cfg.n_surface, device=device)  # [S2]
+    strat = torch.linspace(cfg.near, cfg.far, cfg.n_stratified, device=device)  # [S1]
+    kernel = kernel_for(backend, "sample depths")
+    if kernel is not None and device.type == "cpu" and depth.dtype == torch.float32:
+        u = torch.rand(n_rays, cfg.n_stratified + cfg.n_surface, generator=generator)  # [R, S]
+        return kernel.sample_depths(depth.contiguous(), strat, offsets, span, u, kernel_threads())
     z_surf = torch.where((depth > 0)[:, None], depth[:, None] + offsets, span)  # [R, S2]
-    z_strat = torch.linspace(cfg.near, cfg.far, cfg.n_stratified, device=device).expand(n_rays, -1)  # [R, S1]
-    z, _ = torch.sort(torch.cat([z_strat, z_surf], dim=1), dim=1)  # [R, S]
+    z, _ = torch.sort(torch.cat([strat.expand(n_rays, -1), z_surf], dim=1), dim=1)  # [R, S]
     mids = 0.5 * (z[:, 1:] + z[:, :-1])  # [R, S-1]
     lower = torch.cat([z[:, :1], mids], dim=1)
     upper = torch.cat([mids, z[:, -1:]], dim=1)

@@ -31,12 +31,20 @@ def sdf_to_weights(sdf: torch.Tensor, z: torch.Tensor, truncation: float) -> tor
     return w / (w.sum(dim=1, keepdim=True) + 1e-8)
 
 
-def render_rays(field: NeuralField, rays: RayBatch, z: torch.Tensor) -> Rendered:
-    """Query the field at every sample and integrate colour and depth along each ray."""
+def sample_field(field: NeuralField, rays: RayBatch, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The field at every sample: z [R, S] -> (sdf [R, S] in truncation units, rgb [R, S, 3])."""
     n_rays, n_samples = z.shape
     pts = rays.origins[:, None, :] + rays.dirs[:, None, :] * z[..., None]  # [R, S, 3]
     sdf, rgb = field(pts.reshape(-1, 3))  # [R*S], [R*S, 3]
-    sdf = sdf.reshape(n_rays, n_samples)
-    rgb = rgb.reshape(n_rays, n_samples, 3)
-    w = sdf_to_weights(sdf, z, field.truncation)  # [R, S]
+    return sdf.reshape(n_rays, n_samples), rgb.reshape(n_rays, n_samples, 3)
+
+
+def integrate(sdf: torch.Tensor, rgb: torch.Tensor, z: torch.Tensor, truncation: float) -> Rendered:
+    """Colour and depth of each ray from its samples: sdf [R, S], rgb [R, S, 3], z [R, S]."""
+    w = sdf_to_weights(sdf, z, truncation)  # [R, S]
     return Rendered(rgb=(w[..., None] * rgb).sum(1), depth=(w * z).sum(1), sdf=sdf, z=z)
+
+
+def render_rays(field: NeuralField, rays: RayBatch, z: torch.Tensor) -> Rendered:
+    """Query the field at every sample and integrate colour and depth along each ray."""
+    return integrate(*sample_field(field, rays, z), z, field.truncation)
