@@ -93,6 +93,13 @@ def test_total_variation_matches_the_reference():
     assert float(total_variation(torch.ones(3, 3, 3, 2), "cpp")) == 0.0
 
 
+def test_counters_count_non_zero_gradients_in_place():
+    grad = torch.tensor([[0.0, -0.0], [1e-40, float("nan")], [-3.0, float("inf")]])
+    counters = torch.tensor([[5, 0], [1, 2], [0, 7]], dtype=torch.int32)
+    load_cpu_kernel().count_nonzero(counters, grad, 2)
+    assert counters.tolist() == [[5, 0], [2, 3], [1, 8]]  # what counters.add_(grad != 0) gives
+
+
 def test_kernel_refuses_wrong_shapes_clearly():
     kernel = load_cpu_kernel()
     with pytest.raises(RuntimeError, match=r"\[n, n, n, C\]"):
@@ -101,6 +108,8 @@ def test_kernel_refuses_wrong_shapes_clearly():
         kernel.render_losses_forward(
             torch.zeros(4, 5), torch.zeros(4, 5, 3), torch.zeros(4, 6), torch.zeros(4, 3), torch.zeros(4), 0.1, 1.0, 1
         )
+    with pytest.raises(RuntimeError, match="one shape"):
+        kernel.count_nonzero(torch.zeros(4, 2, dtype=torch.int32), torch.zeros(4, 3), 1)
     with pytest.raises(ValueError, match="unknown backend"):
         total_variation(torch.zeros(2, 2, 2, 1), "gpu-magic")
 

@@ -237,13 +237,18 @@ void forward_all(const float* x, int64_t n, const Box& box, const std::vector<Le
 
 // The points of block b (kBlock points from b * kBlock) that add to the gradient, into idx; their count. A point
 // adds nothing when its gradient row is all zero, unless a coordinate is NaN (NaN weights * 0 = NaN, as in torch).
-int64_t active_points(const float* x, const float* grad_out, int64_t n, int64_t row_len, int64_t b, int32_t* idx) {
+// The row test ORs the bits below the sign of every value (non-zero for any value but +-0, NaN included), a loop
+// the compiler vectorises.
+UDON_CLONES int64_t active_points(const float* x, const float* grad_out, int64_t n, int64_t row_len, int64_t b,
+                                  int32_t* idx) {
+  typedef uint32_t __attribute__((may_alias)) Bits;  // a float's bits, read in place
   int64_t count = 0;
   for (int64_t i = b * kBlock; i < std::min(n, (b + 1) * kBlock); ++i) {
-    const float* g = grad_out + i * row_len;
-    bool any = x[3 * i] != x[3 * i] || x[3 * i + 1] != x[3 * i + 1] || x[3 * i + 2] != x[3 * i + 2];
-    for (int64_t f = 0; f < row_len; ++f) any |= g[f] != 0.0f;  // NaN counts as non-zero
-    if (any) idx[count++] = static_cast<int32_t>(i);
+    const Bits* g = reinterpret_cast<const Bits*>(grad_out + i * row_len);
+    uint32_t bits = 0;
+    for (int64_t f = 0; f < row_len; ++f) bits |= g[f] << 1;
+    const bool nan = x[3 * i] != x[3 * i] || x[3 * i + 1] != x[3 * i + 1] || x[3 * i + 2] != x[3 * i + 2];
+    if (bits != 0 || nan) idx[count++] = static_cast<int32_t>(i);
   }
   return count;
 }

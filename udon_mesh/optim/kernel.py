@@ -1,4 +1,4 @@
-"""The compiled kernel of a primal step's element-wise parts: sample depths, rendering losses, smoothness.
+"""The compiled kernel of a primal step's element-wise parts: sample depths, rendering losses, smoothness, counters.
 
 ``objective_cpu.cpp`` (OpenMP), JIT-compiled once per machine. Each part has one switch, ``BACKENDS``: ``"torch"``
 is the reference and runs on any device, ``"cpp"`` the kernel (CPU tensors), ``"auto"`` the kernel when it builds

@@ -13,17 +13,27 @@ from collections.abc import Sequence
 
 import torch
 
-from udon_common.jit import kernels_only
+from udon_common.jit import kernel_threads, kernels_only
 from udon_mesh.config import MapConfig
 from udon_mesh.data.frame import Frame, SceneBounds
 from udon_mesh.map.decoders import Decoders, load_decoders
 from udon_mesh.map.field import NeuralField
 from udon_mesh.optim.adam import Adam
+from udon_mesh.optim.kernel import kernel_for
 from udon_mesh.optim.keyframes import KeyframeBuffer
 from udon_mesh.optim.losses import rendering_losses, smoothness_loss
 from udon_mesh.optim.problem import ConsensusTerm
 from udon_mesh.optim.rays import RayBatch, frame_rays, sample_depths
 from udon_mesh.optim.render import sample_field
+
+
+def _count_nonzero(counters: torch.Tensor, grad: torch.Tensor, backend: str) -> None:
+    """counters [P, F] int32 += (grad [P, F] != 0), in place (Eq. 4), by the kernel where ``backend`` picks it."""
+    kernel = kernel_for(backend, "counters")
+    if kernel is not None and grad.device.type == "cpu":
+        kernel.count_nonzero(counters, grad.contiguous(), kernel_threads())
+    else:
+        counters.add_(grad != 0)
 
 
 class Mapper:
@@ -122,7 +132,7 @@ class Mapper:
             loss.backward()
         grad = self.theta.grad  # [P, F]
         # 3. uncertainty counters, Eq. (4): +1 where the objective gradient is non-zero
-        self.counters.add_(grad != 0)
+        _count_nonzero(self.counters, grad, "auto" if self.field.compiled(self.device) else "torch")
         # 4. consensus terms (closed form): add their gradient
         stats = {"reconstruction": float(loss.detach()), "dual": 0.0, "l2": 0.0}
         stats.update({k: float(v.detach()) for k, v in terms.items()})

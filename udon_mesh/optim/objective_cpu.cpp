@@ -1,5 +1,6 @@
 // The element-wise parts of a primal step on the CPU (OpenMP), compiled on first use by udon_mesh/optim/kernel.py;
 // each follows the PyTorch path it replaces (the reference):
+//   - the uncertainty counters of Eq. 4: u += (dL/dtheta != 0), in place (NaN counts, -0 does not, as in torch);
 //   - the sample depths of R rays (rays.sample_depths): per ray the stratified and the surface depths merged in
 //     order (what torch.sort gives), then each moved to lower + (upper - lower) u within the midpoints to its
 //     neighbours, u drawn by torch; the same float operations, so the same bits;
@@ -338,10 +339,28 @@ torch::Tensor sample_depths(torch::Tensor depth, torch::Tensor strat, torch::Ten
   return z;
 }
 
+// ------------------------------------------------------------------------------------------------ counters
+
+// counters [P, F] int32 += (grad [P, F] float32 != 0), in place.
+void count_nonzero(torch::Tensor counters, torch::Tensor grad, int64_t threads) {
+  TORCH_CHECK(threads >= 1, "threads must be >= 1");
+  TORCH_CHECK(counters.device().is_cpu() && counters.dtype() == torch::kInt32 && counters.is_contiguous() &&
+                  grad.device().is_cpu() && grad.dtype() == torch::kFloat32 && grad.is_contiguous() &&
+                  counters.sizes() == grad.sizes(),
+              "counters must be contiguous int32 and grad contiguous float32 CPU tensors of one shape");
+  int32_t* c = counters.data_ptr<int32_t>();
+  const float* g = grad.data_ptr<float>();
+  const int64_t n = grad.numel();
+#pragma omp parallel for schedule(static) num_threads(static_cast<int>(threads))
+  for (int64_t i = 0; i < n; ++i) c[i] += g[i] != 0.0f;
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "udon-mesh element-wise parts of a primal step, CPU kernel";
+  m.def("count_nonzero", &count_nonzero, "counters += grad != 0, in place", py::arg("counters"), py::arg("grad"),
+        py::arg("threads"), py::call_guard<py::gil_scoped_release>());
   m.def("sample_depths", &sample_depths, "perturbed sample depths [R, S]", py::arg("depth"), py::arg("strat"),
         py::arg("offsets"), py::arg("span"), py::arg("u"), py::arg("threads"), py::call_guard<py::gil_scoped_release>());
   m.def("tv_forward", &tv_forward, "total variation of a feature cube", py::arg("feats"), py::arg("threads"),
