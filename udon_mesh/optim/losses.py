@@ -1,7 +1,8 @@
 """Terms of the local objective L_obj (Co-SLAM ``get_sdf_loss`` and friends), with Co-SLAM's weights.
 
 Rendering losses and total variation have a backend switch (``udon_mesh.optim.kernel``): the PyTorch code here is
-the reference, the compiled kernel gives the same terms and gradients up to rounding, and the same exact zeros.
+the reference, the compiled kernel gives the same terms and gradients up to rounding, and exact zeros where a
+sample is ignored.
 The smoothness term follows the grid's backend: the kernel where the grid runs its own.
 """
 
