@@ -12,9 +12,10 @@ from udon_mesh.errors import DecoderFileError
 from udon_mesh.map.decoders import Decoders, load_decoders, save_decoders
 from udon_mesh.map.oneblob import OneBlob
 from udon_mesh.optim.keyframes import KeyframeBuffer
+from udon_mesh.optim.losses import rendering_losses
 from udon_mesh.optim.mapper import Mapper
 from udon_mesh.optim.rays import RayBatch, frame_rays, sample_depths
-from udon_mesh.optim.render import sdf_to_weights
+from udon_mesh.optim.render import sample_field, sample_field_needed, sdf_to_weights
 
 BOUNDS = SceneBounds((-2.0, -2.0, -1.0), (2.0, 2.0, 3.0))
 SMALL = MapConfig()
@@ -213,3 +214,35 @@ def test_a_burst_of_frames_is_one_current_frame_drawn_from_all_and_feeds_the_key
     single = _mapper()
     single.add_frames([frames[-1]])
     assert torch.equal(single.current.depth, one.current.depth) and torch.equal(single.current.dirs, one.current.dirs)
+
+
+@pytest.mark.parametrize("backend", ["torch", "auto"])
+def test_samples_left_out_change_no_loss_and_no_gradient(backend):
+    """sample_field_needed against every sample evaluated: the same loss terms to the bit, the same gradient up
+    to the order of its sums, zero in the same entries; on a fresh map (no surface: every ray needs a second
+    pass) and after some mapping (most rays settled by the first), rays without depth included."""
+    cfg = replace(SMALL, grid=replace(SMALL.grid, backend=backend), decoder=replace(SMALL.decoder, backend=backend))
+    mapper = Mapper(cfg, BOUNDS)
+    tr = cfg.render.truncation
+    for frame in range(4):
+        mapper.add_frame(wall_frame(frame, depth_m=1.5 + 0.2 * frame))
+        for _ in range(15 if frame else 0):
+            mapper.primal_step(None)
+        rays = mapper.sample_batch()
+        z = sample_depths(rays.depth, cfg.render, mapper.generator)
+        results = []
+        for evaluate in (
+            lambda: sample_field(mapper.field, rays, z),
+            lambda: sample_field_needed(mapper.field, rays, z, tr),
+        ):
+            mapper.theta.grad = None
+            sdf, rgb = evaluate()
+            terms = rendering_losses(sdf, rgb, z, rays, cfg.loss, tr, "auto" if backend == "auto" else "torch")
+            torch.stack(list(terms.values())).sum().backward()
+            results.append(({k: float(v.detach()) for k, v in terms.items()}, mapper.theta.grad.clone(), sdf.detach()))
+        (all_terms, all_grad, all_sdf), (needed_terms, needed_grad, needed_sdf) = results
+        left_out = float(((needed_sdf == 0) & (all_sdf != 0)).float().mean())
+        assert left_out == 0.0 if frame == 0 else left_out > 0.2  # a fresh map has no surface: all evaluated
+        assert needed_terms == all_terms
+        torch.testing.assert_close(needed_grad, all_grad, rtol=1e-5, atol=1e-6 * float(all_grad.abs().max()))
+        assert torch.equal(needed_grad != 0, all_grad != 0) and bool((all_grad != 0).any())

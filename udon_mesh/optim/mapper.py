@@ -24,7 +24,7 @@ from udon_mesh.optim.keyframes import KeyframeBuffer
 from udon_mesh.optim.losses import rendering_losses, smoothness_loss
 from udon_mesh.optim.problem import ConsensusTerm
 from udon_mesh.optim.rays import RayBatch, frame_rays, sample_depths
-from udon_mesh.optim.render import sample_field
+from udon_mesh.optim.render import sample_field_needed
 
 
 def _count_nonzero(counters: torch.Tensor, grad: torch.Tensor, backend: str) -> None:
@@ -109,7 +109,7 @@ class Mapper:
         r = self.cfg.render
         backend = "auto" if self.field.compiled(self.device) else "torch"  # the kernel beside the field's own
         z = sample_depths(rays.depth, r, self.generator, backend)  # [R, S]
-        sdf, rgb = sample_field(self.field, rays, z)  # [R, S], [R, S, 3]
+        sdf, rgb = sample_field_needed(self.field, rays, z, r.truncation)  # [R, S], [R, S, 3]; 0 where unused
         terms = rendering_losses(sdf, rgb, z, rays, self.cfg.loss, r.truncation, backend)
         if self.cfg.loss.smooth > 0 and self.steps % self.cfg.loss.smooth_every == 0:
             terms["smooth"] = smoothness_loss(self.field.grid, self.field.bounds, self.cfg.loss, self.generator)
