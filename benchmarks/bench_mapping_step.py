@@ -70,6 +70,7 @@ def main(
             times[v].append(1000 * (time.perf_counter() - t))
     ms = {v: statistics.median(t) for v, t in times.items()}
     render = MapConfig().render
+    batch = len(next(iter(mappers.values())).sample_batch())  # keyframe rays + the current frame's (after timing)
     print(
         json.dumps(
             {
@@ -79,7 +80,8 @@ def main(
                 },
                 "ratio": {f"{a}/{b}": round(ms[a] / ms[b], 3) for a in ms for b in ms if ms[a] < ms[b]},
                 "rays_per_step": rays,
-                "points_per_step": rays * (render.n_stratified + render.n_surface),
+                "batch_rays": batch,
+                "samples_per_step": batch * (render.n_stratified + render.n_surface),  # before those left out
                 "threads": threads,
                 "grid_rows": next(iter(mappers.values())).theta.shape[0],
                 "load_average_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],
