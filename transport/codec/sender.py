@@ -46,10 +46,7 @@ class _Shadow:
     # an acknowledged message carries them
     unsure: np.ndarray
     settled: np.ndarray  # bool [P * F]: entries of messages that left ``pending`` (acknowledged or forgotten)
-    in_flight: np.ndarray  # uint8 [P * F]: how many messages in ``pending`` carry each entry
     pending_bytes: int = 0
-    resolved: int = 0  # messages an ack settled (it lists whether the peer holds them) ...
-    delivered: int = 0  # ... and of those, the ones it holds
     acked: int = 0  # newest version its acks say it holds
     ack_seq: int = -1  # sequence number of the newest ack taken
 
@@ -136,10 +133,8 @@ class MapSender(MapEnd):
         s = self._shadow(peer)
         entry = (idx.astype(np.uint32), self._values[idx], self._counts[idx])  # idx < 2**32 (``flat``)
         self.last_entries = int(idx.size)
-        replaced = s.pending[self._version][0] if self._version in s.pending else np.empty(0, np.uint32)
-        s.in_flight[replaced] -= 1
-        s.in_flight[idx] += 1
-        s.pending_bytes += PENDING_ENTRY_BYTES * (idx.size - replaced.size)
+        replaced = s.pending[self._version][0].size if self._version in s.pending else 0
+        s.pending_bytes += PENDING_ENTRY_BYTES * (idx.size - replaced)
         s.pending[self._version] = entry
         self._trim(s)
         return self._seal("map", *entry, to=peer)
@@ -200,20 +195,11 @@ class MapSender(MapEnd):
             s.pending_bytes -= PENDING_ENTRY_BYTES * idx.size
             idx = idx.astype(np.intp)  # uint32 in ``pending``: numpy would convert it for every write below
             s.settled[idx] = True
-            s.in_flight[idx] -= 1
-            s.resolved += 1
-            s.delivered += v in held
             if v in held:
                 s.values[idx], s.counts[idx] = values, counts
                 s.unsure[idx] = False
         s.acked = max(s.acked, body["version"])
         return True
-
-    def in_flight(self, peer: int) -> tuple[np.ndarray, float]:
-        """uint8 [P * F]: how many of our unacknowledged messages to ``peer`` carry each entry; and the share of
-        our messages its acks say it got, (held + 1) / (settled + 2) (a uniform prior before any ack)."""
-        s = self._shadow(peer)
-        return read_only(s.in_flight), (s.delivered + 1) / (s.resolved + 2)
 
     def acked_version(self, peer: int) -> int:
         """The newest of our versions ``peer``'s acks say it holds (0: none)."""
@@ -229,7 +215,7 @@ class MapSender(MapEnd):
 
     def _fresh_shadow(self, life: int) -> _Shadow:
         none = np.zeros(self.size, bool)
-        return _Shadow(life, *self._initial_codes(), OrderedDict(), none, none.copy(), np.zeros(self.size, np.uint8))
+        return _Shadow(life, *self._initial_codes(), OrderedDict(), none, none.copy())
 
     def _initial_codes(self) -> tuple[np.ndarray, np.ndarray]:
         """New arrays of version 0's value codes (uint32 [P * F]) and counter codes (int32 [P * F]): coded again
@@ -245,7 +231,6 @@ class MapSender(MapEnd):
         while s.pending and (len(s.pending) > min(cfg.pending_versions, MAX_HELD - 1) or s.pending_bytes > cap):
             _, (idx, _, _) = s.pending.popitem(last=False)
             s.pending_bytes -= PENDING_ENTRY_BYTES * idx.size
-            s.in_flight[idx] -= 1
             if kernel is not None:
                 kernel.mark(idx, s.unsure, s.settled)
                 continue

@@ -189,15 +189,6 @@ def _kernel_priority(
     return prio
 
 
-def resend_discount(prio: np.ndarray, owed: Owed, in_flight: np.ndarray, delivery: float) -> np.ndarray:
-    """float32 [K]: ``prio`` times the chance that the peer still lacks each owed entry although we sent it,
-    (1 - delivery) ** k for an entry k of our unacknowledged messages carry (``MapSender.in_flight``): on a lossy
-    link whose acks are lost too, the next message should not repeat one that may have arrived."""
-    miss = np.float32(1.0) - np.float32(min(max(delivery, 0.0), 1.0))
-    factor = miss ** np.arange(256, dtype=np.float32)  # [256], by the count of messages that carried it
-    return prio * factor[in_flight[owed.idx]]
-
-
 def fill(sender: MapSender, peer: int, owed: Owed, prio: np.ndarray | None, budget: int | None, guess: float) -> bytes:
     """The map message for ``peer``: every owed entry without a budget, else the highest-priority ones whose
     message fits ``budget`` bytes, as many as a few encodes find. ``guess``: bytes per entry of the last message

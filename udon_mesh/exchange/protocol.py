@@ -27,7 +27,7 @@ from transport.codec import MAP_KINDS, Codec, MapReceiver, MapSender, Rejected, 
 from transport.messages import MapMessage
 from udon_mesh.consensus.base import ConsensusAgent
 from udon_mesh.exchange.bounds import Bounds
-from udon_mesh.exchange.budget import PeerView, Weights, entry_volumes, fill, priority, resend_discount
+from udon_mesh.exchange.budget import PeerView, Weights, entry_volumes, fill, priority
 
 MAP, CONTROL = "map", "control"  # the two channels of an edge
 CONTROL_KINDS = ("ack",)  # envelope kinds on the control channel
@@ -129,10 +129,7 @@ class PeerProtocol:
         for peer in peers:
             budget = self.budget(peer)
             owed = self.sender.owed(peer, distance=budget is not None)
-            prio = None
-            if budget is not None:
-                prio = priority(owed, self.weights, self._view(peer, ours), self.volume)
-                prio = resend_discount(prio, owed, *self.sender.in_flight(peer))
+            prio = None if budget is None else priority(owed, self.weights, self._view(peer, ours), self.volume)
             stats = self.peer(peer)
             guess = stats.bytes_sent / max(stats.entries_sent, 1) if stats.entries_sent else 4.0
             data = fill(self.sender, peer, owed, prio, budget, guess)
