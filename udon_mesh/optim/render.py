@@ -91,8 +91,3 @@ def integrate(sdf: torch.Tensor, rgb: torch.Tensor, z: torch.Tensor, truncation:
     """Colour and depth of each ray from its samples: sdf [R, S], rgb [R, S, 3], z [R, S]."""
     w = sdf_to_weights(sdf, z, truncation)  # [R, S]
     return Rendered(rgb=(w[..., None] * rgb).sum(1), depth=(w * z).sum(1), sdf=sdf, z=z)
-
-
-def render_rays(field: NeuralField, rays: RayBatch, z: torch.Tensor) -> Rendered:
-    """Query the field at every sample and integrate colour and depth along each ray."""
-    return integrate(*sample_field(field, rays, z), z, field.truncation)
