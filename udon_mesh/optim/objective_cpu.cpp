@@ -25,7 +25,7 @@
 
 #include <omp.h>
 
-#include <array>
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <vector>
