@@ -222,7 +222,8 @@ def test_samples_left_out_change_no_loss_and_no_gradient(backend):
     to the order of its sums, zero in the same entries; on a fresh map (no surface: every ray needs a second
     pass) and after some mapping (most rays settled by the first), rays without depth included."""
     cfg = replace(SMALL, grid=replace(SMALL.grid, backend=backend), decoder=replace(SMALL.decoder, backend=backend))
-    cfg = replace(cfg, loss=replace(cfg.loss, smooth_points=8))  # the 32^3 cube is most of a pure-PyTorch step
+    # a small cube and batch: the pure-PyTorch step is slow and neither is what this tests
+    cfg = replace(cfg, loss=replace(cfg.loss, smooth_points=8), mapper=replace(cfg.mapper, rays_per_step=128))
     mapper = Mapper(cfg, BOUNDS)
     tr = cfg.render.truncation
     for frame in range(4):

@@ -126,6 +126,7 @@ def test_mapping_steps_with_every_kernel_follow_the_pure_pytorch_mapper():
             grid=replace(CFG.grid, backend=backend),
             decoder=replace(CFG.decoder, backend=backend),
             mapper=replace(CFG.mapper, rays_per_step=256),
+            loss=replace(CFG.loss, smooth_points=8),  # the 32^3 cube is most of a pure-PyTorch step
         )
         mapper = Mapper(cfg, ds.bounds)
         for i in range(0, 12, 3):
