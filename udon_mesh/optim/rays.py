@@ -72,4 +72,5 @@ def sample_depths(
     mids = 0.5 * (z[:, 1:] + z[:, :-1])  # [R, S-1]
     lower = torch.cat([z[:, :1], mids], dim=1)
     upper = torch.cat([mids, z[:, -1:]], dim=1)
-    return lower + (upper - lower) * torch.rand(z.shape, device=device, generator=generator)
+    u = torch.rand(z.shape, generator=generator).to(device)  # drawn on the CPU: a CPU generator on any device
+    return lower + (upper - lower) * u
