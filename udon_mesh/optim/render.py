@@ -31,11 +31,17 @@ def sdf_to_weights(sdf: torch.Tensor, z: torch.Tensor, truncation: float) -> tor
     w = sigmoid(s / tr) * sigmoid(-s / tr), cut after the first sign change + one truncation, normalised.
     """
     w = torch.sigmoid(sdf / truncation) * torch.sigmoid(-sdf / truncation)  # [R, S]
-    sign_change = (sdf[:, 1:] * sdf[:, :-1] < 0).to(torch.uint8)  # [R, S-1]
-    first = torch.argmax(sign_change, dim=1, keepdim=True)  # [R, 1] (0 when no change)
-    z_first = torch.gather(z, 1, first)  # [R, 1]
-    w = w * (z < z_first + truncation).to(w.dtype)
+    cut, _ = weight_cut(sdf, z, truncation)  # [R, 1]
+    w = w * (z < cut).to(w.dtype)
     return w / (w.sum(dim=1, keepdim=True) + 1e-8)
+
+
+def weight_cut(sdf: torch.Tensor, z: torch.Tensor, truncation: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """sdf, z [R, S] -> (cut [R, 1]: only samples at z < cut are weighted, z of the first sign change + tr (of the
+    first sample when there is none); found [R] bool: a sign change exists)."""
+    change = sdf[:, 1:] * sdf[:, :-1] < 0  # [R, S-1]
+    first = torch.argmax(change.to(torch.uint8), dim=1, keepdim=True)  # [R, 1] (0 when no change)
+    return torch.gather(z, 1, first) + truncation, change.any(dim=1)
 
 
 def sample_field(field: NeuralField, rays: RayBatch, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -62,12 +68,10 @@ def sample_field_needed(
     with torch.no_grad():
         seen = torch.zeros(n_rays * n_samples, dtype=z.dtype, device=z.device).index_copy_(0, picked[0], sdf)
         seen = seen.reshape(n_rays, n_samples)
-        change = seen[:, 1:] * seen[:, :-1] < 0  # [R, S-1]; none involves a sample left out (its sdf is 0)
-        first = torch.argmax(change.to(torch.uint8), dim=1, keepdim=True)  # [R, 1]
-        cut = torch.gather(z, 1, first)[:, 0] + truncation  # [R], as sdf_to_weights forms it
+        cut, found = weight_cut(seen, z, truncation)  # no sign change involves a sample left out (its sdf is 0)
         n_first = first_pass.sum(dim=1, keepdim=True)  # [R, 1]
-        beyond = torch.gather(z, 1, n_first.clamp(max=n_samples - 1))[:, 0]  # [R] first sample left out
-        settled = change.any(dim=1) & ((n_first[:, 0] == n_samples) | (beyond >= cut))
+        beyond = torch.gather(z, 1, n_first.clamp(max=n_samples - 1))  # [R, 1] first sample left out
+        settled = found & ((n_first == n_samples) | (beyond >= cut))[:, 0]
         second_pass = (~settled[:, None] & ~first_pass).reshape(-1).nonzero()[:, 0]  # the unsettled rays' rest
     if second_pass.numel() > 0:
         more_sdf, more_rgb = _field_at(field, rays, z, second_pass)
