@@ -2,8 +2,7 @@
 
 Rendering losses and total variation have a backend switch (``udon_mesh.optim.kernel``): the PyTorch code here is
 the reference, the compiled kernel gives the same terms and gradients up to rounding, and exact zeros where a
-sample is ignored.
-The smoothness term follows the grid's backend: the kernel where the grid runs its own.
+sample is ignored. The caller picks the backend (the mapper: the kernel where its field runs compiled kernels).
 """
 
 from __future__ import annotations
@@ -126,12 +125,15 @@ def rendering_losses(
     return {name: w * t for name, w, t in zip(("rgb", "depth", "sdf", "free_space"), weights, terms.unbind())}
 
 
-def smoothness_loss(grid: HashGrid, bounds: SceneBounds, cfg: LossConfig, generator: torch.Generator) -> torch.Tensor:
+def smoothness_loss(
+    grid: HashGrid, bounds: SceneBounds, cfg: LossConfig, generator: torch.Generator, backend: str = "auto"
+) -> torch.Tensor:
     """Total variation of grid features on a random axis-aligned sub-cube of the scene (Co-SLAM ``smoothness``).
 
     The cube has n = ``smooth_points`` samples per side spaced h = ``smooth_spacing`` metres, lies at least
     ``smooth_margin`` inside the bounds at a uniform offset, shifted by a uniform fraction of h. Returns the weight
-    times the sum over the three axes of squared differences of neighbouring features, divided by n^3.
+    times the sum over the three axes of squared differences of neighbouring features, divided by n^3 (its
+    :func:`total_variation` on ``backend``).
     """
     device = grid.table.device
     n, h, margin = cfg.smooth_points, cfg.smooth_spacing, cfg.smooth_margin
@@ -145,5 +147,4 @@ def smoothness_loss(grid: HashGrid, bounds: SceneBounds, cfg: LossConfig, genera
     pts = corner + jitter + torch.stack([gx, gy, gz], -1).reshape(-1, 3)  # [n^3, 3]
     pts = torch.minimum(pts, lo + extent)  # a scene smaller than the cube: stay inside
     feats = grid(pts).reshape(n, n, n, -1)  # [n, n, n, L*F]
-    backend = "auto" if grid.backend_for(device) == "cpp" else "torch"  # the kernel where the grid runs its own
     return cfg.smooth * total_variation(feats, backend) / n**3

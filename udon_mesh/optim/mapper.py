@@ -106,14 +106,19 @@ class Mapper:
     # -- the training loop ---------------------------------------------------------------------------
     def objective(self, rays: RayBatch) -> dict[str, torch.Tensor]:
         """L_obj terms on a batch: render and compare (plus the smoothness term)."""
-        r = self.cfg.render
-        backend = "auto" if self.field.compiled(self.device) else "torch"  # the kernel beside the field's own
+        r, backend = self.cfg.render, self._step_backend()
         z = sample_depths(rays.depth, r, self.generator, backend)  # [R, S]
         sdf, rgb = sample_field_needed(self.field, rays, z, r.truncation)  # [R, S], [R, S, 3]; 0 where unused
         terms = rendering_losses(sdf, rgb, z, rays, self.cfg.loss, r.truncation, backend)
         if self.cfg.loss.smooth > 0 and self.steps % self.cfg.loss.smooth_every == 0:
-            terms["smooth"] = smoothness_loss(self.field.grid, self.field.bounds, self.cfg.loss, self.generator)
+            grid, bounds = self.field.grid, self.field.bounds
+            terms["smooth"] = smoothness_loss(grid, bounds, self.cfg.loss, self.generator, backend)
         return terms
+
+    def _step_backend(self) -> str:
+        """The backend of the step's element-wise parts (udon_mesh.optim.kernel): the kernel where the field runs
+        compiled kernels, else the PyTorch reference."""
+        return "auto" if self.field.compiled(self.device) else "torch"
 
     def primal_step(self, consensus: ConsensusTerm | None = None) -> dict[str, float]:
         """One Adam step on L_obj + consensus (the contract of ``LocalProblem.primal_step``).
@@ -132,7 +137,7 @@ class Mapper:
             loss.backward()
         grad = self.theta.grad  # [P, F]
         # 3. uncertainty counters, Eq. (4): +1 where the objective gradient is non-zero
-        _count_nonzero(self.counters, grad, "auto" if self.field.compiled(self.device) else "torch")
+        _count_nonzero(self.counters, grad, self._step_backend())
         # 4. consensus terms (closed form): add their gradient
         stats = {"reconstruction": float(loss.detach()), "dual": 0.0, "l2": 0.0}
         stats.update({k: float(v.detach()) for k, v in terms.items()})
