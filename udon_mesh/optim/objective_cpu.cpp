@@ -122,6 +122,12 @@ struct RayInputs {
 
 inline float sigmoid(float x) { return 1.0f / (1.0f + std::exp(-x)); }
 
+// The two SDF terms' masks of a sample at z on a ray with depth d > 0 (losses.reconstruction_losses), and the band
+// term's residual (metres): free space in front of the band, the band within one truncation of the depth.
+inline bool in_free_space(float z, float d, float tr) { return z < d - tr; }
+inline bool in_band(float z, float d, float tr) { return std::fabs(z - d) <= tr; }
+inline float band_residual(float z, float s, float d, float tr) { return (z + s * tr) - d; }
+
 // One ray rendered: normalised weights wn [S] (into w), the cut mask [S] (into mask), colour and depth; with
 // slope != nullptr also d w_s / d sdf_s before the normalisation, sigmoid(a) sigmoid(-a) (sigmoid(-a) - sigmoid(a))
 // / tr, for the samples inside the cut (the backward's; it needs the same two exponentials).
@@ -213,12 +219,12 @@ std::vector<torch::Tensor> render_losses_forward(torch::Tensor sdf, torch::Tenso
         const float* s = in.sdf + r * n;
         const float* zz = in.z + r * n;
         for (int64_t i = 0; i < n; ++i) {
-          if (zz[i] < d - in.tr) {
+          if (in_free_space(zz[i], d, in.tr)) {
             acc.free += (s[i] - 1.0f) * (s[i] - 1.0f);
             ++acc.n_free;
           }
-          if (std::fabs(zz[i] - d) <= in.tr) {
-            const float e = (zz[i] + s[i] * in.tr) - d;
+          if (in_band(zz[i], d, in.tr)) {
+            const float e = band_residual(zz[i], s[i], d, in.tr);
             acc.band += e * e;
             ++acc.n_band;
           }
@@ -292,8 +298,8 @@ std::vector<torch::Tensor> render_losses_backward(torch::Tensor sdf, torch::Tens
       }
       for (int64_t i = 0; i < n; ++i) {
         float g = mask[i] ? (ds[i] / out.inv + q_mean) * slope[i] : 0.0f;
-        if (valid && zz[i] < d - in.tr) g += k_free * (s[i] - 1.0f);
-        if (valid && std::fabs(zz[i] - d) <= in.tr) g += k_band * ((zz[i] + s[i] * in.tr) - d) * in.tr;
+        if (valid && in_free_space(zz[i], d, in.tr)) g += k_free * (s[i] - 1.0f);
+        if (valid && in_band(zz[i], d, in.tr)) g += k_band * band_residual(zz[i], s[i], d, in.tr) * in.tr;
         ds[i] = g;
         for (int k = 0; k < 3; ++k) dc[3 * i + k] = w[i] * g_rgb[k];
       }
