@@ -63,14 +63,14 @@ def sample_depths(
     span = torch.linspace(cfg.near, cfg.far, cfg.n_surface, device=device)  # [S2]
     offsets = torch.linspace(-cfg.surface_range, cfg.surface_range, cfg.n_surface, device=device)  # [S2]
     strat = torch.linspace(cfg.near, cfg.far, cfg.n_stratified, device=device)  # [S1]
+    u = torch.rand(n_rays, cfg.n_stratified + cfg.n_surface, generator=generator)  # [R, S] on the CPU: the
+    # generator is a CPU one whatever the device, so every device and backend gets the same numbers
     kernel = kernel_for(backend, "sample depths")
     if kernel is not None and device.type == "cpu" and depth.dtype == torch.float32:
-        u = torch.rand(n_rays, cfg.n_stratified + cfg.n_surface, generator=generator)  # [R, S]
         return kernel.sample_depths(depth.contiguous(), strat, offsets, span, u, kernel_threads())
     z_surf = torch.where((depth > 0)[:, None], depth[:, None] + offsets, span)  # [R, S2]
     z, _ = torch.sort(torch.cat([strat.expand(n_rays, -1), z_surf], dim=1), dim=1)  # [R, S]
     mids = 0.5 * (z[:, 1:] + z[:, :-1])  # [R, S-1]
     lower = torch.cat([z[:, :1], mids], dim=1)
     upper = torch.cat([mids, z[:, -1:]], dim=1)
-    u = torch.rand(z.shape, generator=generator).to(device)  # drawn on the CPU: a CPU generator on any device
-    return lower + (upper - lower) * u
+    return lower + (upper - lower) * u.to(device)
