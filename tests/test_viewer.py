@@ -1,57 +1,24 @@
 """The live viewer in a real browser: headless Chromium (Debian's `chromium`, driven by playwright) opens the page
-that the collector serves for a tiny team's checkpoints, and the screenshots must show the fused mesh."""
+that the collector serves for a tiny team's checkpoints, and the screenshots must show the fused mesh. How soon
+the mesh is on screen is a benchmark's figure (benchmarks/bench_viewer_first_mesh.py), not this test's."""
 
 from __future__ import annotations
 
-import contextlib
-import io
 import os
-import shutil
 import subprocess
 import sys
 import time
-from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
-from PIL import Image
+from procs.browser import MESH_PIXELS, MISSING, available, browser_page, shot
+from procs.first_mesh import show_first_snapshot
 from procs.harness import free_port
 from procs.quick_team import train_checkpoints, write_team
 
 from udon_mesh.agent.config import load_team_config
-from udon_mesh.collect.collector import Collector, TeamView
-from udon_mesh.collect.sources import CheckpointSource
-from udon_mesh.collect.viewer import MapViewer, ViewerConfig
-from udon_mesh.data.registry import open_dataset
-from udon_mesh.demo import DATASET
-from udon_mesh.evaluation.evaluate import EvalConfig
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-try:
-    from playwright.sync_api import sync_playwright
-except ImportError:  # the [test] extra brings it
-    sync_playwright = None
-pytestmark = pytest.mark.skipif(
-    CHROMIUM is None or sync_playwright is None,
-    reason="no headless browser: apt-get install chromium, pip install playwright",
-)
-# Headless Chromium as root on a closed network: no sandbox, no background fetches, WebGL in software.
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
-VIEW = (960, 640)  # viewport; viser's control panel covers the right ~330 px, the scene is measured left of it
-SCENE = (slice(170, 640), slice(0, 600))  # rows, columns of the screenshot compared (below the notification)
-MESH_PIXELS = 0.01  # the mesh must change at least 1 % of that region
-FIRST_MESH_S = 10.0  # the target: the fused mesh on screen within 10 s of the first snapshot, on an idle machine
+pytestmark = pytest.mark.skipif(not available(), reason=MISSING)
 
 
 @pytest.fixture(scope="module")
@@ -71,77 +38,14 @@ def team(tmp_path_factory):
         os.environ["UDON_CACHE"] = old
 
 
-@contextlib.contextmanager
-def browser_page(url: str, ready: str):
-    """A page of headless Chromium at ``url`` once it shows the text ``ready`` (playwright gives the browser a
-    fresh profile)."""
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
-        try:
-            page = browser.new_page(viewport={"width": VIEW[0], "height": VIEW[1]})
-            page.goto(url)
-            page.get_by_text(ready).wait_for(timeout=90_000)
-            yield page
-        finally:
-            browser.close()
-
-
-def shot(page, path: Path) -> np.ndarray:
-    """A screenshot [H, W, 3] int (also saved at ``path`` to look at when a test fails)."""
-    png = page.screenshot(timeout=180_000)  # the first frame with a new kind of node can take long in software
-    path.write_bytes(png)
-    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
-
-
-def changed(a: np.ndarray, b: np.ndarray) -> float:
-    """Share of the scene region whose colour differs by more than 30 levels in some channel."""
-    return float((np.abs(a[SCENE] - b[SCENE]).max(axis=-1) > 30).mean())
-
-
-def wait_for(page, path: Path, test, timeout: float) -> tuple[np.ndarray, float]:
-    """Screenshots until ``test(image)`` holds; (the image, seconds it took); fails after ``timeout``."""
-    start = time.monotonic()
-    while True:
-        img = shot(page, path)
-        if test(img):
-            return img, time.monotonic() - start
-        assert time.monotonic() - start < timeout, f"the page did not change as expected within {timeout} s ({path})"
-        time.sleep(0.2)
-
-
-def test_fused_mesh_is_on_screen_within_10_s_of_the_first_snapshot(team, tmp_path):
-    cfg = load_team_config(team)
-    source = CheckpointSource(cfg.checkpoint_dir(), team=cfg.name)
-    collector = Collector(
-        TeamView.from_team_config(cfg),
-        open_dataset(DATASET, config_path=team),
-        tmp_path / "out",
-        EvalConfig(mesh_voxel=0.1, n_samples=5000),
-        report=False,
-    )
-    with (
-        MapViewer(ViewerConfig(port=free_port())) as viewer,
-        browser_page(viewer.url, "waiting for the first snapshot") as page,
-    ):
-        blank = shot(page, tmp_path / "0_blank.png")  # connected, nothing collected yet
-        began = time.monotonic()
-        result = collector.write(source.fetch(), source="checkpoints")  # the first snapshot: mesh it, show it
-        meshed_s = time.monotonic() - began
-        viewer.show(result)
-        shown, waited = wait_for(page, tmp_path / "1_shown.png", lambda img: changed(img, blank) > MESH_PIXELS, 60)
-        first_mesh_s = time.monotonic() - began
-        viewer.set_visible("fused", False)  # untick the fused layer: what is left is everything but the mesh
-        hidden, _ = wait_for(page, tmp_path / "2_hidden.png", lambda img: changed(img, shown) > MESH_PIXELS, 30)
-    mesh_share = changed(shown, hidden)
+def test_fused_mesh_is_on_screen_after_the_first_snapshot(team, tmp_path):
+    seen = show_first_snapshot(team, tmp_path)
     print(
-        f"fused mesh on screen {first_mesh_s:.1f} s after the snapshot (meshing and scoring {meshed_s:.1f} s, "
-        f"the page {waited:.1f} s); it covers {100 * mesh_share:.1f} % of the scene region"
+        f"fused mesh on screen {seen.on_screen_s:.1f} s after the snapshot (meshing and scoring {seen.meshed_s:.1f} "
+        f"s, the page {seen.page_s:.1f} s); it covers {100 * seen.mesh_share:.1f} % of the scene region"
     )
-    assert mesh_share > MESH_PIXELS and changed(hidden, blank) < mesh_share  # the pixels are the mesh's
-    # Meshing and software WebGL share the cores with whatever else runs: at a 1-minute load average of L on
-    # N cores the target's 10 s stretch by L / N (measured at load 5-8 on 2 cores: 8-14 s meshing, 9-15 s page).
-    budget = FIRST_MESH_S * max(1.0, os.getloadavg()[0] / (os.cpu_count() or 1))
-    assert first_mesh_s < budget, f"{first_mesh_s:.1f} s > {budget:.1f} s (10 s at load {os.getloadavg()[0]:.1f})"
+    assert seen.mesh_share > MESH_PIXELS  # unticking the fused layer takes pixels away: the mesh was drawn
+    assert seen.rest_share < seen.mesh_share  # and with it gone the page is (nearly) the blank one again
 
 
 @pytest.mark.slow
