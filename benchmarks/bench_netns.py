@@ -1,7 +1,8 @@
 """Three udon-agents as separate hosts on capped radio-like links (Linux network namespaces, tbf); prints one JSON.
 
-Run as root: ``.venv/bin/python benchmarks/bench_netns.py`` (4 scenarios, ~10 min on 2 busy cores), or a subset:
-``--scenarios uncapped,256kbit --run-s 40``; ``--codings lattice,none`` adds exact float32 teams.
+Run as root: ``.venv/bin/python benchmarks/bench_netns.py`` (4 scenarios and the uncapped team again, ~12 min on 2
+busy cores), or a subset: ``--scenarios uncapped,256kbit --run-s 40``; ``--codings lattice,none`` adds exact float32
+teams.
 
 The testbed (benchmarks/netns.py): one namespace per robot (one IP each, 10.77.0.<i+1>), joined by veth links
 through a bridge in a namespace of its own, an observer namespace for the status reader; addresses exist only in
@@ -13,6 +14,8 @@ from ``--map-budget`` (unset: unlimited, as the testbed declares no link rate to
 
 Scenarios, each a fresh team: ``uncapped``; ``2mbit`` and ``256kbit`` (tbf on both ends of every robot's link);
 ``cut`` (2 Mbit/s links; robot 2's link goes down with ``ip link set eth0 down`` for ``--cut-s`` seconds, then up).
+With capped scenarios the uncapped team runs first and once more last (``uncapped_again``): the targets compare each
+capped scenario with the mean of the two, and ``uncapped_drift`` says how far the machine moved in between.
 Measured from ``--warmup-s`` after every agent applied a map of every peer, for ``--run-s`` seconds (the cut
 scenario: ``--cut-at-s`` + ``--cut-s`` + ``--after-s``). Stops: agent 0 by its ``--duration``, agent 1 by SIGINT,
 agent 2 by SIGTERM (benchmarks/netns_team.py). Then udon-collect scores the final checkpoints (mean and fused).
@@ -51,6 +54,7 @@ from udon_mesh.collect.job import CollectConfig, observer_transport
 from udon_mesh.collect.job import run as collect
 
 SCENARIOS = ("uncapped", "2mbit", "256kbit", "cut")
+REFERENCES = ("uncapped", "uncapped_again")  # the uncapped team first and, with capped scenarios, last
 CODINGS = (CodecConfig().quantize,)  # the default coding; "none" (exact float32) on request
 MONITOR_ID = 900  # the status reader's codec id (it decodes, never signs)
 MB = 1e6
@@ -76,6 +80,16 @@ class NetnsConfig:
 
     def measured_s(self, scenario: str) -> float:
         return self.cut_at_s + self.cut_s + self.after_s if scenario == "cut" else self.run_s
+
+    def order(self) -> list[tuple[str, str]]:
+        """(name, scenario) in running order: with capped scenarios, the uncapped team runs first and again last
+        ("uncapped_again"), so that each capped run is compared with references on both sides of it in time."""
+        order = [(s, s) for s in self.scenarios]
+        if "uncapped" in self.scenarios and len(self.scenarios) > 1:
+            order = (
+                [("uncapped", "uncapped")] + [o for o in order if o[0] != "uncapped"] + [("uncapped_again", "uncapped")]
+            )
+        return order
 
     def rate(self, scenario: str) -> str | None:
         return None if scenario == "uncapped" else self.cut_rate if scenario == "cut" else scenario
@@ -347,25 +361,25 @@ def _mean(values: list[float]) -> float | None:
 
 # -- the targets of issue 17 -------------------------------------------------------------------------------------
 def targets(runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
-    """Per capped scenario of one coding, against its uncapped run: issue 17's targets with the numbers."""
-    base = runs.get("uncapped")
+    """Per capped scenario of one coding, against its uncapped runs (the mean of the first and the last, which
+    bracket the capped ones in time): issue 17's targets with the numbers."""
+    bases = [r for name, r in runs.items() if name in REFERENCES]
+    base_rpm = _mean([r["rounds_per_min_mean"] for r in bases if r["rounds_per_min_mean"]])
+    fused = [r["fused"]["completion_ratio"] for r in bases if r["fused"]]
+    base_fused = statistics.fmean(fused) if fused else None
     out: dict[str, Any] = {}
+    if len(bases) == 2:  # how far the machine drifted over the run: the yardstick of the rounds ratios
+        first, last = (r["rounds_per_min_mean"] for r in bases)
+        out["uncapped_drift"] = {
+            "rounds_per_min": [first, last],
+            "last_vs_first": round(last / first, 3) if first and last else None,
+        }
     for name, r in runs.items():
-        if name == "uncapped":
+        if name in REFERENCES:
             continue
         rpm = r["rounds_per_min_mean"]
-        ratio = (
-            None
-            if not base or not base["rounds_per_min_mean"] or rpm is None
-            else round(rpm / base["rounds_per_min_mean"], 3)
-        )
-        comp = (
-            None
-            if not base or not base["fused"] or not r["fused"]
-            else round(  # percentage points
-                r["fused"]["completion_ratio"] - base["fused"]["completion_ratio"], 2
-            )
-        )
+        ratio = None if not base_rpm or rpm is None else round(rpm / base_rpm, 3)
+        comp = None if base_fused is None or not r["fused"] else round(r["fused"]["completion_ratio"] - base_fused, 2)
         growth = max((v["growth_pct"] for v in r["rss_mb"].values()), default=None)
         age = r["max_newest_map_age_s"]
         out[name] = {
@@ -402,9 +416,9 @@ def run(cfg: NetnsConfig) -> dict[str, Any]:
     }
     for coding in cfg.codings:
         runs = out["runs"][coding] = {}
-        for scenario in cfg.scenarios:
-            say(f"{coding}/{scenario}: starting")
-            runs[scenario] = run_scenario(cfg, scenario, coding, folder / coding / scenario)
+        for name, scenario in cfg.order():
+            say(f"{coding}/{name}: starting")
+            runs[name] = run_scenario(cfg, scenario, coding, folder / coding / name)
         out["targets"][coding] = targets(runs)
     stops = [st for runs in out["runs"].values() for r in runs.values() for st in r["stops"]]
     out["stops"] = {
