@@ -6,9 +6,9 @@
 
 Variants (the field's backends): ``cpp`` = compiled grid and fused decoder kernels (the default config),
 ``grid-cpp`` = compiled grid, PyTorch decoders, ``torch`` = pure PyTorch (the reference, and the only one on a
-GPU: ``--device cuda`` times it there, synchronising the device around each step, and names the GPU). Every variant maps the
-same frames with the same seeds in this one process, one step each in turn, so bursts of load from other
-processes hit them alike. Prints JSON: ms per step (median over steps) per variant, each variant's ratio to
+GPU: ``--device cuda`` times it there, synchronising the device around each step, and names the GPU). Every
+variant maps the same frames with the same seeds in this one process, one step each in turn, so bursts of load
+from other processes hit them alike. Prints JSON: ms per step (median over steps) per variant, each variant's ratio to
 every slower one, and the machine's load average before and after.
 """
 

@@ -44,7 +44,7 @@ import torch
 import typer
 from live_team import TeamSettings, prepare, say, usage
 from netns import TBF_BURST, TBF_LATENCY, Testbed, available, cleaning_up_on_signals
-from netns_targets import targets
+from netns_targets import REFERENCES, targets
 from netns_team import NetnsTeam, StatusReader, status_row, stop_team, write_netns_team
 
 from transport.bus import ZenohBus
@@ -83,12 +83,11 @@ class NetnsConfig:
 
     def order(self) -> list[tuple[str, str]]:
         """(name, scenario) in running order: with capped scenarios, the uncapped team runs first and again last
-        ("uncapped_again"), so that each capped run is compared with references on both sides of it in time."""
+        (``REFERENCES``), so that each capped run is compared with references on both sides of it in time."""
         order = [(s, s) for s in self.scenarios]
         if "uncapped" in self.scenarios and len(self.scenarios) > 1:
-            order = (
-                [("uncapped", "uncapped")] + [o for o in order if o[0] != "uncapped"] + [("uncapped_again", "uncapped")]
-            )
+            first, last = ((name, "uncapped") for name in REFERENCES)
+            order = [first] + [o for o in order if o[0] != "uncapped"] + [last]
         return order
 
     def rate(self, scenario: str) -> str | None:

@@ -10,17 +10,13 @@ from typing import Any
 REFERENCES = ("uncapped", "uncapped_again")  # the uncapped team first and, with capped scenarios, last
 
 
-def _mean(values: list[float]) -> float | None:
-    return round(statistics.fmean(values), 1) if values else None
-
-
 def targets(runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """Per capped scenario of one coding, against its uncapped runs (the mean of the first and the last, which
     bracket the capped ones in time): issue 17's targets with the numbers."""
     bases = [r for name, r in runs.items() if name in REFERENCES]
-    base_rpm = _mean([r["rounds_per_min_mean"] for r in bases if r["rounds_per_min_mean"]])
+    rpm = [r["rounds_per_min_mean"] for r in bases if r["rounds_per_min_mean"]]
     fused = [r["fused"]["completion_ratio"] for r in bases if r["fused"]]
-    base_fused = statistics.fmean(fused) if fused else None
+    base_rpm, base_fused = (statistics.fmean(v) if v else None for v in (rpm, fused))
     out: dict[str, Any] = {}
     if len(bases) == 2:  # how far the machine drifted over the run: the yardstick of the rounds ratios
         first, last = (r["rounds_per_min_mean"] for r in bases)

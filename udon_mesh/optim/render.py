@@ -63,10 +63,10 @@ def sample_field_needed(
     n_rays, n_samples = z.shape
     d = rays.depth[:, None]  # [R, 1]
     first_pass = (z <= d + PREFIX_TRUNCATIONS * truncation) | (d <= 0)  # [R, S], a prefix of each ray
-    picked = [first_pass.reshape(-1).nonzero()[:, 0]]  # [n1] flat sample indices, ray by ray
-    sdf, rgb = _field_at(field, rays, z, picked[0])
+    flat = first_pass.reshape(-1).nonzero()[:, 0]  # [n1] flat sample indices, ray by ray
+    sdf, rgb = _field_at(field, rays, z, flat)
     with torch.no_grad():
-        seen = torch.zeros(n_rays * n_samples, dtype=z.dtype, device=z.device).index_copy_(0, picked[0], sdf)
+        seen = torch.zeros(n_rays * n_samples, dtype=z.dtype, device=z.device).index_copy_(0, flat, sdf)
         seen = seen.reshape(n_rays, n_samples)
         cut, found = weight_cut(seen, z, truncation)  # no sign change involves a sample left out (its sdf is 0)
         n_first = first_pass.sum(dim=1, keepdim=True)  # [R, 1]
@@ -75,9 +75,7 @@ def sample_field_needed(
         second_pass = (~settled[:, None] & ~first_pass).reshape(-1).nonzero()[:, 0]  # the unsettled rays' rest
     if second_pass.numel() > 0:
         more_sdf, more_rgb = _field_at(field, rays, z, second_pass)
-        picked.append(second_pass)
-        sdf, rgb = torch.cat([sdf, more_sdf]), torch.cat([rgb, more_rgb])
-    flat = torch.cat(picked) if len(picked) > 1 else picked[0]
+        flat, sdf, rgb = torch.cat([flat, second_pass]), torch.cat([sdf, more_sdf]), torch.cat([rgb, more_rgb])
     sdf = torch.zeros(n_rays * n_samples, dtype=z.dtype, device=z.device).index_copy(0, flat, sdf)
     rgb = torch.zeros(n_rays * n_samples, 3, dtype=z.dtype, device=z.device).index_copy(0, flat, rgb)
     return sdf.reshape(n_rays, n_samples), rgb.reshape(n_rays, n_samples, 3)
