@@ -17,9 +17,11 @@ from udon_mesh.exchange.budget import (
     MeasuredBudget,
     PeerView,
     edge_budget,
+    entries_of,
     entry_volumes,
     kth_largest,
     priority,
+    rows_of,
     top,
 )
 from udon_mesh.exchange.member import Arrival, TeamMember
@@ -134,6 +136,25 @@ def test_entries_that_cover_more_of_the_scene_go_first():
     [got] = deliver(b, 0, a.maps(MapMessage(0, 1, theta, torch.full(SHAPE, 100, dtype=torch.int32)), [1]))
     changed = set(np.flatnonzero((got.message.theta != init.theta).any(dim=1).numpy()).tolist())
     assert 0 < len(changed) < SHAPE[0] and (max(changed) < 64 or set(range(64)) <= changed)  # the 64-row level first
+
+
+def test_a_budget_sends_whole_rows_ranked_by_their_entries_summed_priorities():
+    idx = np.array([0, 1, 2, 5, 6, 7], np.int64)  # rows 0 (both), 1 (feature 0), 2 (feature 1), 3 (both)
+    rows, prio = rows_of(idx, np.array([1, 2, 4, 3, 0.5, 0.5], np.float32), 2)
+    assert rows.tolist() == [0, 1, 2, 3] and prio.tolist() == [3, 4, 3, 1]
+    assert rows_of(idx, None, 2)[1] is None and rows_of(idx, None, 1)[0].tolist() == idx.tolist()
+    assert entries_of(top(rows, prio, 2), 2).tolist() == [0, 1, 2, 3]  # rows 1 and 0 (the tie to the lower row)
+    init = initial()
+    a, b = protocol(0, init, budget=400), protocol(1, init)
+    theta = init.theta.clone()
+    theta[:, 0] += 0.6  # only feature 0 moves: a row goes whole all the same, so both entries share its index gap
+    [got] = deliver(b, 0, a.maps(MapMessage(0, 1, theta, torch.full(SHAPE, 100, dtype=torch.int32)), [1]))
+    deliver(a, 1, b.acks([0]))
+    held = a.sender.owed(1, distance=False).idx  # still owed: every entry of the rows that did not fit
+    sent = np.setdiff1d(np.arange(init.theta.numel()), held)
+    assert 0 < sent.size < init.theta.numel() and np.array_equal(sent[0::2] + 1, sent[1::2])  # pairs of a row
+    counters = got.message.counters.numpy().reshape(-1)
+    assert (counters[sent] > 0).all() and not counters[held].any()  # the receiver holds exactly those rows
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
