@@ -1,7 +1,8 @@
 """Which owed entries fill a map message's byte budget: the most useful to the receiver first (no I/O).
 
-A peer is owed every entry where our map differs from what it holds (``MapSender.owed``). With a budget, the
-entries go in order of priority until the encoded message would exceed it; the rest stay owed and go later
+A peer is owed every entry where our map differs from what it holds (``MapSender.owed``). With a budget, whole
+rows of the [P, F] map go (their F entries share an index gap and a counter in the payload), in order of the sum
+of their owed entries' priorities, until the encoded message would exceed it; the rest stay owed and go later
 (error feedback), so on a link that delivers, the peer's copy reaches our map. Priority of entry e:
 
     |c_new,e - c_old,e| * v_e,   c = s theta_ours + (1 - s) theta_j,   s = W_ij / (W_ij + W_ji)   (Eqs. 5, 7)
