@@ -118,7 +118,7 @@ def measure_messages(grid: SyntheticGrid, versions: list, quantize: str, warmup:
     sizes, entries, lag_sizes, enc, dec, enc_cpu, dec_cpu = [], [], [], [], [], [], []
     for i, (version, theta, counters, _) in enumerate(versions):
         sender.advance(message(version, theta, counters))  # coded once per version, for every peer
-        data, e_ms, e_cpu = timed(lambda: sender.encode(2, sender.owed(2).idx))
+        data, e_ms, e_cpu = timed(lambda: sender.encode(2))
         k = sender.last_entries
         _, d_ms, d_cpu = timed(lambda: receiver.decode(data, sender=1))
         sender.on_ack(cs.open(receiver.ack_for(1), sender=2))

@@ -36,10 +36,34 @@ INIT = fingerprint(theta0_of())
 
 
 def body(
-    idx=(1, 2, 6), values=(0.5, -2.0, 1.0), counters=(3, 1, 1), *, epoch=EPOCH, init=INIT, shape=(P, F), **kw
+    idx=(1, 2, 6),
+    values=(0.5, -2.0, 1.0),
+    counters=(3, 1, 1),
+    *,
+    rows=None,
+    epoch=EPOCH,
+    init=INIT,
+    shape=(P, F),
+    **kw,
 ) -> dict:
-    """A map body of agent 1's map (default: three f32 entries)."""
-    return map_body(idx, values, counters, epoch=epoch, init=init, shape=shape, **kw)
+    """A map body of agent 1's map that changes the entries ``idx`` (default: three f32 entries): a message lists
+    whole rows, so the other entries of those rows go with the initial map's value and counter 0. ``rows``: the
+    listed rows exactly as given (forged ones too), ``values`` and ``counters`` then for all their entries."""
+    if rows is not None:
+        return map_body(rows, values, counters, epoch=epoch, init=init, shape=shape, **kw)
+    idx = np.asarray(idx, np.int64)
+    features, coding = shape[1], kw.get("coding", "f32")
+    rows = np.unique(idx // features)
+    entries = (rows[:, None] * features + np.arange(features)).reshape(-1)
+    at = {int(e): i for i, e in enumerate(idx.tolist())}
+    t0 = theta0_of().reshape(-1)
+
+    def fill(e: int) -> float:  # the initial map in the body's coding (forged entries beyond the map: 0)
+        return float(t0[e]) if coding == "f32" and 0 <= e < t0.size else 0.0
+
+    vals = [values[at[e]] if e in at else fill(e) for e in entries.tolist()]
+    cnts = [counters[at[e]] if e in at else 0 for e in entries.tolist()]
+    return map_body(rows, vals, cnts, epoch=epoch, init=init, shape=shape, **kw)
 
 
 def change(**fields) -> dict:

@@ -58,23 +58,23 @@ pytestmark = pytest.mark.timeout(60)
 
 def test_the_worked_example_decodes_as_documented():
     doc = bytes.fromhex(
-        "02 01 04 00 00 00 00 00 00 00 00 00"  # docs/wire-format.md, the worked example
-        "00 00 00 00 00 00 00 00 80 3f c0 3f"
-        "02 02 06 00 00 00 00 00 00 00 00 00"
+        "01 03 00 00 00 00 00 00"  # docs/wire-format.md, the worked example
+        "00 00 00 00 00 00 00 00 00 00 80 80 3f c0 3f 3e"
+        "06 02 02 00 00 00 00 00 00 00 00 00 00 00 00 00"
     )
-    assert sections([1, 2, 6], [0.5, -2.0, 1.0], [3, 1, 1], F) == doc
+    assert sections([0, 3], [0.5, -2.0, 1.0, 0.25], [3, 4, 1, 1], F) == doc
     zero = initial(np.zeros((4, 2), np.float32))
     r = receiver(CodecConfig(quantize="none"), zero)
-    b = body(init=fingerprint(np.zeros((4, 2), np.float32)), shape=(4, 2), blob=zstd(doc))
+    b = {**body(init=fingerprint(np.zeros((4, 2), np.float32)), shape=(4, 2), blob=zstd(doc)), "rows": 2}
     out = r.decode(frame(b, version=1), sender=1)
-    assert out.theta.reshape(-1).tolist() == [0, 0.5, -2.0, 0, 0, 0, 1.0, 0]
-    assert out.counters.reshape(-1).tolist() == [0, 3, 1, 0, 0, 0, 1, 0] and out.version == 1
+    assert out.theta.reshape(-1).tolist() == [0.5, -2.0, 0, 0, 0, 0, 1.0, 0.25]
+    assert out.counters.reshape(-1).tolist() == [3, 4, 0, 0, 0, 0, 1, 1] and out.version == 1
     sender = MapSender(Codec(CodecConfig(quantize="none"), KEY, 1), zero)  # the codec writes the same bytes
     sender.advance(MapMessage(1, 1, out.theta, out.counters))
     written = peek(sender.encode(2))["body"]
     assert zstandard.ZstdDecompressor().decompress(written["zstd"]) == doc
-    assert list(written) == ["epoch", "init", "shape", "values", "counters", "nnz", "zstd"]
-    assert (written["values"], written["counters"], written["nnz"], written["shape"]) == ("f32", "i32z", 3, [4, 2])
+    assert list(written) == ["epoch", "init", "shape", "values", "counters", "rows", "zstd"]
+    assert (written["values"], written["counters"], written["rows"], written["shape"]) == ("f32", "i32z", 2, [4, 2])
 
 
 @pytest.mark.parametrize(
@@ -228,12 +228,24 @@ def test_empty_message_bytes_is_the_length_of_a_message_without_entries():
         sender = MapSender(Codec(cfg, KEY, 1), initial())
         sender.advance(message(1, theta0_of() + 1, np.ones(N)))
         b = peek(sender.encode(2, np.empty(0, np.int64)))["body"]
-        empty = {**b, "nnz": 0, "zstd": zstd(b"")}
+        empty = {**b, "rows": 0, "zstd": zstd(b"")}
         largest = frame(empty, version=2**40, to=10**9 - 2)  # the largest version and recipient
         assert sender.empty_message_bytes() == len(largest) < 300  # wire-format.md: about 250-290 bytes
         assert len(sender.encode(2, [])) <= sender.empty_message_bytes() and sender.version == 1
         assert receiver(cfg).decode(frame(empty, version=2**40), sender=1).version == 2**40  # an empty one applies
         rejected("implausible", receiver(cfg).decode, frame(empty, version=2**40 + 1), sender=1)
+
+
+def test_a_message_lists_whole_rows_and_refuses_rows_outside_the_map():
+    sender = MapSender(Codec(CodecConfig(), KEY, 1), initial())
+    theta = theta0_of().reshape(-1).copy()
+    theta[[3, 10]] += 1  # one entry of rows 1 and 5
+    sender.advance(message(1, theta, np.zeros(N)))
+    env, idx, _, _ = read_map(sender.encode(2))
+    assert env["body"]["rows"] == 2 and idx.tolist() == [2, 3, 10, 11]  # both rows, whole
+    for bad in ([P], [-1, 0], [[0, 1]]):
+        with pytest.raises(ValueError, match="rows must be"):
+            sender.encode(2, np.array(bad))
 
 
 # ---- the receiver's checks ---------------------------------------------------------------------------------------
@@ -246,7 +258,8 @@ def held():
     return r, state(r)
 
 
-RAW3 = sections([1, 2, 6], [0.5, -2.0, 1.0], [3, 1, 1], F)
+RAW3 = zstandard.ZstdDecompressor().decompress(body()["zstd"])  # rows 0, 1, 3: 60 bytes
+ZEROS = rle(len(RAW3), len(RAW3))  # every row gap 0
 CASES = {  # docs/wire-format.md "Receiver checks", in order; each a body for version 4 (newer than held)
     "bad_payload": [{k: v for k, v in body().items() if k != key} for key in body()]
     + [
@@ -255,8 +268,8 @@ CASES = {  # docs/wire-format.md "Receiver checks", in order; each a body for ve
         body(epoch=2**63),
         body(epoch=True),
         body(epoch=1.5),
-        change(nnz=True),
-        change(nnz=-1),
+        change(rows=True),
+        change(rows=-1),
         body(init="x" * 16),
         body(blob="zstd"),
         change(step=0.25),
@@ -280,8 +293,8 @@ CASES = {  # docs/wire-format.md "Receiver checks", in order; each a body for ve
         for s in (0.1, 2.0, 2.0**-61, float("nan"), float("inf"), -0.25, 1, None, "0.25")
     ]
     + [body(ccoding="lat", cstep=c) for c in (0, 2**20 + 1, True, 1.5, None, -4)],
-    "oversize_decompressed": [change(nnz=10**9), change(nnz=2**62)],
-    "bad_payload  ": [change(nnz=N + 1, zstd=rle((N + 1) * 12, (N + 1) * 12))],
+    "oversize_decompressed": [change(rows=10**9), change(rows=2**62)],
+    "bad_payload  ": [change(rows=P + 1, zstd=rle((P + 1) * (4 + 8 * F), (P + 1) * (4 + 8 * F)))],
     "bad_compression": [
         body(blob=b""),
         body(blob=zstd(RAW3)[:-5]),
@@ -289,20 +302,24 @@ CASES = {  # docs/wire-format.md "Receiver checks", in order; each a body for ve
         body(blob=zstd(RAW3, write_content_size=False)),
         body(blob=zstd(RAW3) + b"\0"),
         body(blob=zstd(RAW3)[:-1] + bytes([zstd(RAW3)[-1] ^ 1])),  # the checksum
-        body(blob=rle(36, 36, window_log=26)),  # a window beyond 32 MiB
-        body(blob=rle(2**20, 36)),
+        body(blob=rle(len(RAW3), len(RAW3), window_log=26)),  # a window beyond 32 MiB
+        body(blob=rle(2**20, len(RAW3))),
         body(blob=rle(2**30, 2**30)),
         body(blob=rle(2**30, None)),
-        body(blob=rle(36, 36, checksum=False)),  # a frame without a checksum
+        body(blob=rle(len(RAW3), len(RAW3), checksum=False)),  # a frame without a checksum
         body(blob=zstd(RAW3, write_checksum=False)),
     ],
-    "index_order": [body(idx=[1, 1, 6]), body(idx=[-1, 2, 6]), body(blob=rle(36, 36))],  # a gap of 0
+    "index_order": [
+        body(rows=[0, 0, 3], values=[0] * 6, counters=[0] * 6),
+        body(rows=[-1, 1, 3], values=[0] * 6, counters=[0] * 6),
+        body(blob=ZEROS),
+    ],  # a gap of 0
     "index_range": [
         body(idx=[1, 2, N]),
         body(idx=[0, N + 2**20], values=[0, 0], counters=[0, 0]),
         body(idx=[1, 2, 2**32 - 2]),
-        body(idx=[5, 2, 6]),
-    ],  # a gap "below 0" wraps past N
+        body(rows=[2, 1, 3], values=[0] * 6, counters=[0] * 6),
+    ],  # a gap "below 0" wraps past P
     "bad_payload   ": [body(coding="lat", values=[0, 2**21 + 1, 0]), body(coding="lat", values=[-(2**21) - 1, 1, 1])],
     "non_finite": [
         body(values=[0.0, np.nan, 1.0]),
@@ -346,13 +363,13 @@ def test_the_checks_come_in_the_documented_order():
         ("bad_shape", change(shape=[1, 1], init=bytes(16)), 4),
         ("wrong_initial", change(init=bytes(16), values="f64"), 4),
         ("bad_dtype", {**body(coding="lat", values=[1, 2, 3], step=2.0), "counters": "i64"}, 4),
-        ("bad_payload", {**body(coding="lat", values=[1, 2, 3], step=2.0), "nnz": 10**9}, 4),
-        ("oversize_decompressed", change(nnz=10**9), 2),
-        ("bad_payload", change(nnz=N + 1, zstd=rle((N + 1) * 12, (N + 1) * 12)), 2),
+        ("bad_payload", {**body(coding="lat", values=[1, 2, 3], step=2.0), "rows": 10**9}, 4),
+        ("oversize_decompressed", change(rows=10**9), 2),
+        ("bad_payload", change(rows=P + 1, zstd=rle((P + 1) * (4 + 8 * F), (P + 1) * (4 + 8 * F))), 2),
         ("replay", body(blob=b"junk"), 3),
-        ("stale", body(idx=[1, 1, N]), 2),
-        ("bad_compression", body(idx=[1, 1, N], blob=zstd(sections([1, 1, N], [0] * 3, [0] * 3, F))[:-1]), 4),
-        ("index_order", body(idx=[1, 1, N], values=[0, np.nan, 0]), 4),
+        ("stale", body(rows=[0, 0, P], values=[0] * 6, counters=[0] * 6), 2),
+        ("bad_compression", body(blob=zstd(sections([0, 0, P], [0] * 6, [0] * 6, F))[:-1]), 4),
+        ("index_order", body(rows=[0, 0, P], values=[0, np.nan] + [0] * 4, counters=[0] * 6), 4),
         ("index_range", body(idx=[1, 2, N], coding="lat", values=[0, 2**22, 0]), 4),
         ("index_range", body(idx=[1, 2, N], values=[np.nan, 0, 0]), 4),
     ]
@@ -362,16 +379,17 @@ def test_the_checks_come_in_the_documented_order():
 
 
 def test_the_decompressed_size_limits_are_exact():
-    cfg = CodecConfig(max_decompressed_bytes=1200)
-    for coding, per_entry, vals in (("f32", 12, np.zeros), ("f16d", 10, np.zeros), ("lat", 12, np.zeros)):
-        k = 1200 // per_entry  # K * (8 + s) == the limit: accepted; one more entry: refused before decompressing
-        idx = np.arange(k)
-        r = receiver(cfg)
-        assert r.decode(frame(body(idx=idx, values=vals(k), counters=idx, coding=coding), 1), sender=1).version == 1
-        over = body(idx=np.arange(k + 1), values=vals(k + 1), counters=np.zeros(k + 1), coding=coding)
+    for coding, per_row, limit in (("f32", 4 + 8 * F, 1200), ("f16d", 4 + 6 * F, 1024), ("lat", 4 + 8 * F, 1200)):
+        r_max = limit // per_row  # 4 R + K * (s + 4) == the limit: accepted; one more row: refused before decompressing
+        assert r_max * per_row == limit and r_max <= P
+        r = receiver(CodecConfig(max_decompressed_bytes=limit))
+        k = r_max * F
+        ok = body(rows=np.arange(r_max), values=np.zeros(k), counters=np.arange(k), coding=coding)
+        assert r.decode(frame(ok, 1), sender=1).version == 1
+        over = body(rows=np.arange(r_max + 1), values=np.zeros(k + F), counters=np.zeros(k + F), coding=coding)
         rejected("oversize_decompressed", r.decode, frame(over, 2), sender=1)
     whole = receiver().decode(frame(body(idx=np.arange(N), values=np.ones(N), counters=np.ones(N)), 1), sender=1)
-    assert (whole.theta == 1).all()  # K == N is fine
+    assert (whole.theta == 1).all()  # R == P is fine
 
 
 def test_a_zstd_bomb_is_refused_quickly_without_allocating():

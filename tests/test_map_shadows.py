@@ -30,6 +30,7 @@ from wire_doc import counter_view, peek, read_map
 
 from transport.codec import Codec, CodecConfig, MapReceiver, MapSender, Rejected
 from transport.codec.arrays import Zstd
+from transport.codec.maps import entries_of, rows_of
 from transport.codec.quantize import lattice_values
 from transport.codec.stored import (
     restore_counters,
@@ -83,7 +84,8 @@ def test_receiver_state_round_trip_with_and_without_the_same_life():
     theta[:5] = 9
     sender.advance(message(3, theta, np.ones(N)))
     data = sender.encode(2)
-    assert read_map(data)[1].tolist() == [0, 1, 2, 3, 4]  # what the acks said it holds is not sent again...
+    assert read_map(data)[1].tolist() == [0, 1, 2, 3, 4, 5]  # rows 0-2 only: what the acks said it holds is not
+    # sent again...
     assert same_bits(kept.decode(data, sender=1).theta, theta)  # ... and the restored replica has it
     rejected("replay", kept.decode, data, sender=1)
     killed = receiver(cfg)
@@ -91,9 +93,9 @@ def test_receiver_state_round_trip_with_and_without_the_same_life():
     assert killed.life != saved["life"] and killed.senders() == [] and killed.version(1) == 0
     r.load_state_dict(saved, same_life=False)  # also on an object that was used: a new life
     assert r.life != saved["life"] and r.senders() == []
-    killed.decode(sender.encode(2, np.array([0])), sender=1)  # it holds entry 0 only; its ack names its life
+    killed.decode(sender.encode(2, np.array([0])), sender=1)  # it holds row 0 only; its ack names its life
     sender.on_ack(cs.open(killed.ack_for(1), sender=2))
-    assert sender.owed(2).idx.size == N - 1  # every entry but 0 differs from the initial map
+    assert sender.owed(2).idx.size == N - F  # every entry but row 0's differs from the initial map
     sender.advance(message(4, theta, np.ones(N)))
     killed.decode(sender.encode(2), sender=1)
     assert same_bits(killed.replica(1).theta, theta)
@@ -188,7 +190,7 @@ def test_a_late_copy_that_reaches_a_restarted_receiver_first_is_corrected():
     fresh = receiver(cfg)  # the peer restarts without its replica, and a late copy of version 1 comes first
     fresh.decode(late, sender=1)
     assert sender.on_ack(cs.open(fresh.ack_for(1), sender=2))  # a new life: its shadow is the initial map ...
-    assert sender.owed(2).idx.tolist() == [0]  # ... which is our map, but the late copy may have reached it
+    assert sender.owed(2).idx.tolist() == [0, 1]  # ... our map there, but the late copy (row 0) may have reached it
     exchange(sender, cs, fresh, 3, t0)
     assert same_bits(fresh.replica(1).theta, t0) and sender.owed(2).idx.size == 0
 
@@ -239,8 +241,10 @@ def test_any_loss_reordering_or_duplication_never_corrupts_a_replica(name):
         m[1], m[2][idx], m[3][idx], m[4] = v, vals, cnts, seq
         assert same_bits(out.theta, m[2]) and np.array_equal(out.counters.numpy().reshape(-1), m[3])
 
-    def send(p: int, idx: np.ndarray) -> bytes:
-        data = sender.encode(p, idx)
+    def send(p: int, owed: np.ndarray) -> bytes:  # the rows holding ``owed``, whole
+        rows = rows_of(owed, F)[0]
+        data = sender.encode(p, rows)
+        idx = entries_of(rows, F)
         assert np.array_equal(read_map(data)[1], idx)
         sent[data] = (sender.epoch, sender.version, idx, sender.theta[idx].copy(), counter_view(counters, s)[idx])
         return data

@@ -17,16 +17,26 @@ from codec_cases import KEY, initial, message, rejected, theta0_of
 
 from transport.codec import Codec, CodecConfig, MapReceiver, MapSender
 from transport.codec.config import MAX_LATTICE_CODE
-from transport.codec.maps import EntryCoding, entry_bytes, load_cpu_kernel, pack, unpack
+from transport.codec.maps import (
+    EntryCoding,
+    entries_of,
+    gather_rows,
+    load_cpu_kernel,
+    pack,
+    payload_bytes,
+    rows_of,
+    unpack,
+)
 
 pytestmark = pytest.mark.skipif(shutil.which(os.environ.get("CXX", "c++")) is None, reason="no C++ compiler")
 CODINGS = ("lat", "f16d", "f32")
 
 
-def entries(rng: np.random.Generator, size: int, k: int, coding: str) -> tuple[np.ndarray, ...]:
-    """k sorted unique indices of a map of ``size`` entries, value codes of ``coding`` and counter codes that
-    span the int32 range (row residuals wrap)."""
-    idx = np.sort(rng.choice(size, k, replace=False)).astype(np.int64)
+def entries(rng: np.random.Generator, n_rows: int, r: int, features: int, coding: str) -> tuple[np.ndarray, ...]:
+    """r sorted unique rows of a map of ``n_rows``, value codes of ``coding`` for their entries and counter codes
+    that span the int32 range (row residuals wrap)."""
+    rows = np.sort(rng.choice(n_rows, r, replace=False)).astype(np.int64)
+    k = r * features
     if coding == "lat":
         values = rng.integers(-MAX_LATTICE_CODE, MAX_LATTICE_CODE + 1, k).astype(np.int32).view(np.uint32)
     elif coding == "f16d":
@@ -34,33 +44,59 @@ def entries(rng: np.random.Generator, size: int, k: int, coding: str) -> tuple[n
     else:
         values = rng.integers(0, 2**32, k, dtype=np.uint64).astype(np.uint32)
     counts = rng.integers(-(2**31), 2**31, k, dtype=np.int64).astype(np.int32)
-    return idx, values, counts
+    return rows, values, counts
 
 
 @pytest.mark.parametrize("coding", CODINGS)
 @pytest.mark.parametrize("features", [1, 2, 3, 4, 7])
 def test_both_backends_write_and_read_the_same_bytes(coding, features):
     rng = np.random.default_rng(features)
-    for rows in (1, 5, 300, 20_000):  # blocks of 256 entries: short, one, several with a partial last block
-        size = rows * features
-        for k in {0, 1, size // 3, size}:  # none, one, sparse (row heads often absent), dense (all present)
-            idx, values, counts = entries(rng, size, k, coding)
-            raw = pack(idx, values, counts, coding, features, backend="numpy")
-            assert raw.size == k * entry_bytes(coding)
-            assert np.array_equal(pack(idx, values, counts, coding, features, backend="cpp"), raw)
+    for n_rows in (1, 5, 300, 20_000):  # blocks of 256: short, one, several with a partial last block
+        for r in {0, 1, n_rows // 3, n_rows}:  # none, one, sparse, every row
+            rows, values, counts = entries(rng, n_rows, r, features, coding)
+            raw = pack(rows, values, counts, coding, features, backend="numpy")
+            assert raw.size == payload_bytes(coding, features, r)
+            assert np.array_equal(pack(rows, values, counts, coding, features, backend="cpp"), raw)
             for backend in ("numpy", "cpp"):
-                got = unpack(raw, k, coding, features, size, backend=backend)
+                got = unpack(raw, r, coding, features, n_rows, backend=backend)
                 assert [a.dtype for a in got] == [np.int64, np.uint32, np.int32]
-                assert all(np.array_equal(a, b) for a, b in zip(got, (idx, values, counts), strict=True))
+                want = (entries_of(rows, features), values, counts)
+                assert all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
 
 
-def test_the_largest_gap_and_the_last_index_of_a_2_pow_32_map():
-    idx = np.array([0, 2**32 - 2], np.int64)  # the gap 2**32 - 2 needs all four bytes
-    values, counts = np.array([1, 2], np.uint32), np.array([2**31 - 1, -(2**31)], np.int32)
-    raw = pack(idx, values, counts, "f32", 2, backend="numpy")
-    assert np.array_equal(pack(idx, values, counts, "f32", 2, backend="cpp"), raw)
-    got = unpack(raw, 2, "f32", 2, 2**32 - 1, backend="cpp")
-    assert all(np.array_equal(a, b) for a, b in zip(got, (idx, values, counts), strict=True))
+def test_the_largest_gap_and_the_last_row_of_a_2_pow_32_map():
+    rows = np.array([0, 2**31 - 1], np.int64)  # F = 2: the last row of a map of 2**32 - 2 entries
+    values, counts = np.array([1, 2, 3, 4], np.uint32), np.array([2**31 - 1, -(2**31), 5, -6], np.int32)
+    raw = pack(rows, values, counts, "f32", 2, backend="numpy")
+    assert np.array_equal(pack(rows, values, counts, "f32", 2, backend="cpp"), raw)
+    got = unpack(raw, 2, "f32", 2, 2**31, backend="cpp")
+    want = (entries_of(rows, 2), values, counts)
+    assert all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
+
+
+@pytest.mark.parametrize("features", [1, 2, 3, 4, 7])
+def test_both_backends_find_the_same_rows_sums_and_gathered_entries(features):
+    rng = np.random.default_rng(10 + features)
+    n_rows = 3000
+    size = n_rows * features
+    vcodes = rng.integers(0, 2**32, size, dtype=np.uint64).astype(np.uint32)
+    ccodes = rng.integers(-(2**31), 2**31, size, dtype=np.int64).astype(np.int32)
+    for k in (0, 1, 700, size):
+        idx = np.sort(rng.choice(size, k, replace=False)).astype(np.int64)
+        weights = rng.random(k).astype(np.float32)
+        got = {b: (rows_of(idx, features, None, b), rows_of(idx, features, weights, b)) for b in ("numpy", "cpp")}
+        (rows, none), (same, sums) = got["numpy"]
+        assert none is None and np.array_equal(rows, same) and np.array_equal(rows, np.unique(idx // features))
+        assert got["cpp"][0][1] is None and np.array_equal(got["cpp"][0][0], rows)
+        assert np.array_equal(got["cpp"][1][0], rows) and np.array_equal(got["cpp"][1][1], sums)  # bit for bit
+        assert np.allclose(sums, [weights[idx // features == r].sum() for r in rows[:50]] + list(sums[50:]))
+        gathered = {b: gather_rows(rows, features, vcodes, ccodes, b) for b in ("numpy", "cpp")}
+        want = entries_of(rows, features)
+        for b, (i, v, c) in gathered.items():
+            assert i.dtype == np.uint32 and np.array_equal(i, want), b
+            assert np.array_equal(v, vcodes[want]) and np.array_equal(c, ccodes[want]), b
+    with pytest.raises(IndexError):
+        gather_rows(np.array([n_rows]), features, vcodes, ccodes, "cpp")
 
 
 def forged(gaps, values, residuals) -> np.ndarray:
@@ -72,35 +108,37 @@ def forged(gaps, values, residuals) -> np.ndarray:
 @pytest.mark.parametrize(
     ("gaps", "values", "reason"),
     [
-        ([1, 0, 1], [0, 0, 0], "index_order"),  # a gap of 0: an index listed twice
-        ([1, 1, 200], [0, 0, 0], "index_range"),  # entry 201 of a map of 128
-        ([1, 0, 200], [0, 0, 0], "index_order"),  # both: the order check comes first, as in the numpy path
-        ([1, 1, 1], [0, 2 * MAX_LATTICE_CODE + 1, 0], "bad_payload"),  # zigzag of -(MAX + 1)
-        ([1, 1, 1], [0, 2 * MAX_LATTICE_CODE + 2, 0], "bad_payload"),  # zigzag of MAX + 1
-        ([1, 1, 300], [0, 2**32 - 1, 0], "index_range"),  # range before the lattice check
+        ([1, 0, 1], [0] * 6, "index_order"),  # a gap of 0: a row listed twice
+        ([1, 1, 200], [0] * 6, "index_range"),  # row 201 of a map of 128 rows
+        ([1, 0, 200], [0] * 6, "index_order"),  # both: the order check comes first, as in the numpy path
+        ([1, 1, 1], [0, 0, 2 * MAX_LATTICE_CODE + 1, 0, 0, 0], "bad_payload"),  # zigzag of -(MAX + 1)
+        ([1, 1, 1], [0, 0, 0, 2 * MAX_LATTICE_CODE + 2, 0, 0], "bad_payload"),  # zigzag of MAX + 1
+        ([1, 1, 300], [0, 2**32 - 1, 0, 0, 0, 0], "index_range"),  # range before the lattice check
     ],
 )
 def test_both_backends_refuse_a_malformed_payload_for_the_same_reason(gaps, values, reason):
-    raw = forged(gaps, values, [0, 0, 0])
+    raw = forged(gaps, values, [0] * 6)  # three rows of two entries
     for backend in ("numpy", "cpp"):
         rejected(reason, unpack, raw, 3, "lat", 2, 128, backend=backend)
 
 
 def test_the_largest_lattice_codes_are_accepted_by_both_backends():
-    raw = forged([1, 1], [2 * MAX_LATTICE_CODE, 2 * MAX_LATTICE_CODE - 1], [0, 0])  # +MAX and -MAX
+    raw = forged([1], [2 * MAX_LATTICE_CODE, 2 * MAX_LATTICE_CODE - 1], [0, 0])  # +MAX and -MAX: one row
     for backend in ("numpy", "cpp"):
-        codes = unpack(raw, 2, "lat", 2, 128, backend=backend)[1].view(np.int32)
+        codes = unpack(raw, 1, "lat", 2, 128, backend=backend)[1].view(np.int32)
         assert codes.tolist() == [MAX_LATTICE_CODE, -MAX_LATTICE_CODE]
 
 
 def test_the_kernel_is_built_once_and_a_wrong_buffer_is_a_clear_error():
     kernel = load_cpu_kernel()
     assert load_cpu_kernel() is kernel
-    idx, values, counts = np.arange(4, dtype=np.uint32), np.zeros(4, np.uint32), np.zeros(4, np.int32)
+    rows, values, counts = np.arange(2, dtype=np.uint32), np.zeros(4, np.uint32), np.zeros(4, np.int32)
     with pytest.raises(ValueError, match="wrong length"):
-        kernel.pack(idx, values, counts, 2, 4, True, np.empty(5, np.uint8))
+        kernel.pack(rows, values, counts, 2, 4, True, np.empty(5, np.uint8))
+    with pytest.raises(ValueError, match="codes"):
+        pack(rows, values[:3], counts, "lat", 2)  # a row short of its entries
     with pytest.raises(ValueError, match="backend"):
-        pack(idx, values, counts, "lat", 2, backend="fortran")
+        pack(rows, values, counts, "lat", 2, backend="fortran")
 
 
 @pytest.mark.parametrize("counter_step", [1, 3, 32, 2**20])
@@ -157,7 +195,8 @@ def test_senders_and_receivers_of_both_backends_owe_send_and_hold_the_same(quant
         for b, (sender, r) in ends.items():
             sender.advance(message(v, theta, counters, (rows, features)))
             owed = sender.owed(2)
-            data = sender.encode(2, owed.idx[: max(1, owed.idx.size // 2)])  # half of them: the rest stays owed
+            owed_rows = rows_of(owed.idx, features)[0]
+            data = sender.encode(2, owed_rows[: max(1, owed_rows.size // 2)])  # half: the rest stays owed
             if v % 3 == 0:  # delivered; every other delivery acknowledged
                 r.decode(data, sender=1)
                 if v % 6 == 0:

@@ -1,4 +1,4 @@
-"""docs/wire-format.md (schema 3) written down once more, without the codec: frames, envelopes, map payloads.
+"""docs/wire-format.md (schema 4) written down once more, without the codec: frames, envelopes, map payloads.
 
 tests/test_envelope.py, tests/test_map_codec.py and tests/procs/fuzz_messages.py forge messages with these helpers
 and read the codec's own messages back with them, so the codec and its documentation cannot drift apart silently.
@@ -45,7 +45,7 @@ def envelope(
     version: int = 0,
     seq: int = 1_700_000_000_500_000,
     ts: float = 1.7e9,
-    schema=3,
+    schema=4,
     team="udon",
 ) -> dict:
     """The envelope map, keys in the documented order; ``to`` defaults to agent 2 for directed kinds, else nil."""
@@ -109,12 +109,11 @@ def wrap32(x) -> np.ndarray:
     return (np.asarray(x, np.int64) + 2**31) % 2**32 - 2**31
 
 
-def residuals(idx: np.ndarray, u: np.ndarray, features: int) -> np.ndarray:
-    """Row residuals: feature-0 entries' u in index order, then the others' u - u_head (0: head not listed)."""
-    first = idx % features == 0
-    head = dict(zip(idx[first].tolist(), u[first].tolist()))
-    rest = [x - head.get(e - e % features, 0) for e, x in zip(idx[~first].tolist(), u[~first].tolist())]
-    return wrap32([*u[first].tolist(), *rest])
+def residuals(u: np.ndarray, features: int) -> np.ndarray:
+    """Row residuals of whole rows' counter codes u [R * F]: every row's feature-0 u, then the other entries' u
+    minus their row's feature-0 u, in entry order."""
+    u = np.asarray(u, np.int64).reshape(-1, features)
+    return wrap32([*u[:, 0].tolist(), *(u[:, 1:] - u[:, :1]).reshape(-1).tolist()])
 
 
 def wire_values(values, coding: str) -> np.ndarray:
@@ -124,15 +123,12 @@ def wire_values(values, coding: str) -> np.ndarray:
     )
 
 
-def sections(idx, values, u, features: int, coding: str = "f32") -> bytes:
-    """The decompressed payload: gaps, values, counts. Forged indices may go backwards: their gaps wrap."""
-    idx = np.asarray(idx, np.int64)
-    gaps = (np.diff(idx, prepend=-1) & 0xFFFFFFFF).astype("<u4")
-    return (
-        planes(gaps)
-        + planes(wire_values(values, coding))
-        + planes(zigzag(residuals(idx, np.asarray(u, np.int64), features)))
-    )
+def sections(rows, values, u, features: int, coding: str = "f32") -> bytes:
+    """The decompressed payload of whole rows: row gaps, values, counts (values and u: R * F each, entry order).
+    Forged rows may go backwards: their gaps wrap."""
+    rows = np.asarray(rows, np.int64)
+    gaps = (np.diff(rows, prepend=-1) & 0xFFFFFFFF).astype("<u4")
+    return planes(gaps) + planes(wire_values(values, coding)) + planes(zigzag(residuals(u, features)))
 
 
 def zstd(raw: bytes, **kw) -> bytes:
@@ -158,7 +154,7 @@ def rle(total: int, stated: int | None, window_log: int = 20, checksum: bool = T
 
 
 def map_body(
-    idx,
+    rows,
     values,
     counters,
     *,
@@ -171,15 +167,16 @@ def map_body(
     shape: tuple[int, int],
     blob: bytes | None = None,
 ) -> dict:
-    """A map body of K entries: ``values`` as :func:`wire_values` takes them, ``counters`` the counter codes u."""
+    """A map body of R whole rows: ``values`` (R * F, entry order) as :func:`wire_values` takes them,
+    ``counters`` the counter codes u (R * F)."""
     b = {
         "epoch": epoch,
         "init": init,
         "shape": list(shape),
         "values": coding,
         "counters": ccoding,
-        "nnz": len(idx),
-        "zstd": zstd(sections(idx, values, counters, shape[1], coding)) if blob is None else blob,
+        "rows": len(rows),
+        "zstd": zstd(sections(rows, values, counters, shape[1], coding)) if blob is None else blob,
     }
     if coding == "lat":
         b["step"] = step
@@ -189,21 +186,22 @@ def map_body(
 
 
 def read_map(data: bytes) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray]:
-    """A map frame parsed by the doc: (envelope, indices int64 [K], raw value bits [K], counter codes u [K])."""
+    """A map frame parsed by the doc: (envelope, entries int64 [K], raw value bits [K], counter codes u [K]) of
+    its R rows, K = R * F."""
     env = peek(data)
     b = env["body"]
-    k, s, features = b["nnz"], VALUE_BYTES[b["values"]], b["shape"][1]
+    r, s, features = b["rows"], VALUE_BYTES[b["values"]], b["shape"][1]
+    k = r * features
     raw = zstandard.ZstdDecompressor().decompress(b["zstd"])
-    assert len(raw) == k * (8 + s) and zstandard.get_frame_parameters(b["zstd"]).content_size == len(raw)
-    idx = np.cumsum(unplanes(raw[: 4 * k], "<u4", k), dtype=np.int64) - 1
-    bits = unplanes(raw[4 * k : (4 + s) * k], f"<u{s}", k)
-    r = unzigzag(unplanes(raw[(4 + s) * k :], "<u4", k))
-    first = idx % features == 0
-    u = np.zeros(k, np.int64)
-    u[first] = r[: first.sum()]
-    head = dict(zip(idx[first].tolist(), u[first].tolist()))
-    u[~first] = wrap32([x + head.get(e - e % features, 0) for e, x in zip(idx[~first].tolist(), r[first.sum() :])])
-    return env, idx, bits, u
+    assert len(raw) == 4 * r + k * (4 + s) and zstandard.get_frame_parameters(b["zstd"]).content_size == len(raw)
+    rows = np.cumsum(unplanes(raw[: 4 * r], "<u4", r), dtype=np.int64) - 1
+    idx = (rows[:, None] * features + np.arange(features)).reshape(-1)
+    bits = unplanes(raw[4 * r : 4 * r + s * k], f"<u{s}", k)
+    res = unzigzag(unplanes(raw[4 * r + s * k :], "<u4", k))
+    u = np.empty((r, features), np.int64)
+    u[:, 0] = res[:r]
+    u[:, 1:] = wrap32(res[r:].reshape(r, features - 1) + res[:r, None])
+    return env, idx, bits, u.reshape(-1)
 
 
 # ---- what a receiver holds ---------------------------------------------------------------------------------------

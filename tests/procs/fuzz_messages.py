@@ -128,7 +128,6 @@ class Forger(Mutations):
         self.team, self.key, self.cfg = team.name, key, team.codec
         self.rng = np.random.default_rng(seed)
         self.shape = tuple(initial.theta.shape)  # [P, F]
-        self.n = initial.theta.numel()
         self.shadow = Shadow(team, key, initial)
         self._codecs: dict[int, Codec] = {}
         self._maps = real_maps(team, key, initial, self.rng)
@@ -161,8 +160,8 @@ class Forger(Mutations):
                 "initial",
                 "dtype",
                 "lattice_step",
-                "nnz_bomb",
-                "nnz_over",
+                "rows_bomb",
+                "rows_over",
                 "zstd_truncate",
                 "zstd_flip",
                 "zstd_bomb",

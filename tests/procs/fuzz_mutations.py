@@ -133,11 +133,11 @@ class Mutations:
             (
                 ("epoch", -1),
                 ("epoch", 2**63),
-                ("nnz", True),
+                ("rows", True),
                 ("zstd", "x"),
                 ("init", [1] * 16),
-                ("nnz", 1.5),
-                ("nnz", -5),
+                ("rows", 1.5),
+                ("rows", -5),
                 ("epoch", None),
                 ("init", "x" * 16),
             )
@@ -169,11 +169,11 @@ class Mutations:
         step = self.pick((2.0, 0.0, -0.5, float("nan"), float("inf"), 1e-30, 0.1, "0.2"))
         return self._body(src, lambda b, e: b.update(values="lat", step=step))
 
-    def _m_nnz_bomb(self, src, ch, peer):
-        return self._body(src, lambda b, e: b.update(nnz=self.pick((10**9, 2**62, self.n * 1000))))
+    def _m_rows_bomb(self, src, ch, peer):
+        return self._body(src, lambda b, e: b.update(rows=self.pick((10**9, 2**62, self.shape[0] * 1000))))
 
-    def _m_nnz_over(self, src, ch, peer):
-        return self._body(src, lambda b, e: b.update(nnz=self.n + int(self.rng.integers(1, 1000))))
+    def _m_rows_over(self, src, ch, peer):
+        return self._body(src, lambda b, e: b.update(rows=self.shape[0] + int(self.rng.integers(1, 1000))))
 
     def _m_zstd_truncate(self, src, ch, peer):
         return self._body(src, lambda b, e: b.update(zstd=b["zstd"][: int(self.rng.integers(0, len(b["zstd"])))]))
@@ -188,55 +188,60 @@ class Mutations:
 
     def _m_zstd_bomb(self, src, ch, peer):  # 1 GiB of zeros in ~32 kB; the header states 1 GiB, nothing, or the truth
         def mutate(b, e):
-            b["zstd"] = rle(2**30, self.pick((2**30, None, b["nnz"] * (8 + VALUE_BYTES[b["values"]]))))
+            b["zstd"] = rle(2**30, self.pick((2**30, None, self._payload_bytes(b))))
 
         return self._body(src, mutate)
 
     def _m_zstd_length(self, src, ch, peer):  # a sound frame of the wrong length
         def mutate(b, e):
-            size = b["nnz"] * (8 + VALUE_BYTES[b["values"]]) + int(self.pick((-12, -1, 1, 12, 4096)))
+            size = self._payload_bytes(b) + int(self.pick((-12, -1, 1, 12, 4096)))
             b["zstd"] = zstd(bytes(max(0, size)))
 
         return self._body(src, mutate)
 
-    def forge(self, src, idx, values, counters, coding="f32", step=0.25) -> bytes:
-        """``src`` with its payload replaced by entries ``idx`` [K] (gaps may be 0), their values (``coding``) and
-        counter codes, as the doc's sections in one zstd frame (a ``step`` with lattice values, else none)."""
-        raw = sections(idx, values, counters, self.shape[1], coding)
+    def _payload_bytes(self, b: dict) -> int:
+        """The decompressed size a map body's ``rows`` and coding state (docs/wire-format.md)."""
+        return b["rows"] * (4 + self.shape[1] * (4 + VALUE_BYTES[b["values"]]))
+
+    def forge(self, src, rows, values, counters, coding="f32", step=0.25) -> bytes:
+        """``src`` with its payload replaced by ``rows`` [R] (gaps may be 0), their entries' values (``coding``)
+        and counter codes [R * F], as the doc's sections in one zstd frame (a ``step`` with lattice values, else
+        none)."""
+        raw = sections(rows, values, counters, self.shape[1], coding)
 
         def mutate(b, e):
-            b.update(nnz=len(idx), values=coding, zstd=zstd(raw))
+            b.update(rows=len(rows), values=coding, zstd=zstd(raw))
             b.pop("step", None)
             b.update({"step": step} if coding == "lat" else {})
 
         return self._body(src, mutate)
 
-    def _some_idx(self, k: int) -> np.ndarray:
-        return np.sort(self.rng.choice(self.n, k, replace=False))
+    def _some_rows(self, k: int) -> np.ndarray:
+        return np.sort(self.rng.choice(self.shape[0], k, replace=False))
 
     def _m_non_finite(self, src, ch, peer):
-        k = int(self.rng.integers(1, 64))
-        values = self.rng.normal(0, 1e-2, k)
-        values[int(self.rng.integers(k))] = self.pick((np.nan, np.inf, -np.inf))
-        return self.forge(src, self._some_idx(k), values, np.ones(k, np.int32), self.pick(("f32", "f16d")))
+        k, f = int(self.rng.integers(1, 64)), self.shape[1]
+        values = self.rng.normal(0, 1e-2, k * f)
+        values[int(self.rng.integers(k * f))] = self.pick((np.nan, np.inf, -np.inf))
+        return self.forge(src, self._some_rows(k), values, np.ones(k * f, np.int32), self.pick(("f32", "f16d")))
 
     def _m_index_range(self, src, ch, peer):
-        k = int(self.rng.integers(1, 64))
-        idx = self._some_idx(k)
-        idx[-1] = self.n + int(self.rng.integers(0, 2**20))
-        return self.forge(src, idx, np.zeros(k), np.ones(k, np.int32))
+        k, f = int(self.rng.integers(1, 64)), self.shape[1]
+        rows = self._some_rows(k)
+        rows[-1] = self.shape[0] + int(self.rng.integers(0, 2**20))
+        return self.forge(src, rows, np.zeros(k * f), np.ones(k * f, np.int32))
 
-    def _m_index_order(self, src, ch, peer):  # an index listed twice: a gap of 0
-        k = int(self.rng.integers(2, 64))
-        idx = self._some_idx(k)
+    def _m_index_order(self, src, ch, peer):  # a row listed twice: a gap of 0
+        k, f = int(self.rng.integers(2, 64)), self.shape[1]
+        rows = self._some_rows(k)
         j = int(self.rng.integers(1, k))
-        idx[j] = idx[j - 1]
-        return self.forge(src, idx, np.zeros(k), np.ones(k, np.int32))
+        rows[j] = rows[j - 1]
+        return self.forge(src, rows, np.zeros(k * f), np.ones(k * f, np.int32))
 
     def _m_lattice_code(self, src, ch, peer):  # lattice codes beyond +-2^21 steps
-        k = int(self.rng.integers(1, 64))
-        codes = np.full(k, 2**21 + int(self.rng.integers(1, 2**20)), np.int64) * self.pick((1, -1))
-        return self.forge(src, self._some_idx(k), codes, np.ones(k, np.int32), "lat")
+        k, f = int(self.rng.integers(1, 64)), self.shape[1]
+        codes = np.full(k * f, 2**21 + int(self.rng.integers(1, 2**20)), np.int64) * self.pick((1, -1))
+        return self.forge(src, self._some_rows(k), codes, np.ones(k * f, np.int32), "lat")
 
     # control bodies (ack, link_table)
     def _m_control_body(self, src, ch, peer):

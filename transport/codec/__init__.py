@@ -5,7 +5,7 @@ Typical use by a driver (the in-process simulator or the Zenoh daemon), for loca
     codec = Codec(cfg, team_key, agent_id=i, keyring=Keyring.from_folder(keys, cfg.team, i))  # None: shared mode
     sender, receiver = MapSender(codec, initial), MapReceiver(codec, initial)
     sender.advance(agent.make_message(peer))
-    bus.put(peer, sender.encode(peer, sender.owed(peer).idx))        # bytes out: the entries the peer lacks
+    bus.put(peer, sender.encode(peer))                                # bytes out: the rows holding what it lacks
     env = codec.open(data, sender=peer_from_key)                      # bytes in: Rejected on anything wrong
     if env.kind in MAP_KINDS:     agent.receive(peer, receiver.receive(env)); bus.put(receiver.ack_for(peer))
     elif env.kind == "ack":       sender.on_ack(env)

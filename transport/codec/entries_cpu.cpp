@@ -1,12 +1,14 @@
 // The entry sections of a map payload in one pass each: pack (sender) and unpack (receiver, checked).
 //
 // Compiled on first use by transport/codec/maps.py (udon_common/jit.py), which keeps the numpy path as the
-// reference: both write and read exactly the bytes of docs/wire-format.md, "Map payload", for K entries:
-//   - index gaps g_i = idx_i - idx_{i-1} (uint32, idx_{-1} = 0xFFFFFFFF so g_0 = idx_0 + 1), 4 byte planes;
-//   - value codes, `value_bytes` (2 or 4) byte planes, zigzag-coded first when `zig` (the lattice coding);
-//   - counter codes as row residuals: those of feature-0 entries as they are, then the others minus their row's
-//     feature-0 code when that entry is listed (else minus 0), int32 wrapping, zigzag, 4 byte planes.
-// A byte plane holds byte p of every value of a section: out[p * K + i] = (v_i >> 8p) & 0xFF.
+// reference: both write and read exactly the bytes of docs/wire-format.md, "Map payload", for R whole rows of F
+// entries (K = R * F, entry e = row * F + feature):
+//   - row gaps g_i = row_i - row_{i-1} (uint32, row_{-1} = 0xFFFFFFFF so g_0 = row_0 + 1), 4 byte planes;
+//   - the K value codes in entry order, `value_bytes` (2 or 4) byte planes, zigzag-coded first when `zig` (the
+//     lattice coding);
+//   - counter codes as row residuals: the R feature-0 codes as they are, then the others in entry order minus
+//     their row's feature-0 code, int32 wrapping, zigzag, 4 byte planes.
+// A byte plane holds byte p of every value of a section: out[p * N + i] = (v_i >> 8p) & 0xFF.
 // The GIL is released while the loops run (a daemon's mapping thread keeps going meanwhile).
 
 #include <pybind11/numpy.h>
@@ -17,7 +19,6 @@
 #include <cstdint>
 #include <limits>
 #include <string>
-#include <vector>
 #include <stdexcept>
 
 namespace py = pybind11;
@@ -41,37 +42,6 @@ constexpr int64_t kBlock = 256;  // entries per block: its values go through sma
 inline uint32_t zigzag(uint32_t u) { return (u << 1) ^ (0u - (u >> 31)); }
 inline uint32_t unzigzag(uint32_t z) { return (z >> 1) ^ (0u - (z & 1u)); }
 
-struct Features {
-  uint32_t n, mask;  // features per row; n - 1 when n is a power of two (0 for n = 1), else 0
-  explicit Features(uint32_t features) : n(features), mask((features & (features - 1)) == 0 ? features - 1 : 0) {}
-  bool pow2() const { return (n & (n - 1)) == 0; }
-};
-
-// f[i] = the feature of entry i0 + i (its index modulo F), i < m.
-UDON_CLONES void features_of(const uint32_t* __restrict idx, int64_t i0, int64_t m, const Features& feat,
-                             uint32_t* __restrict f) {
-  if (feat.pow2())
-    for (int64_t i = 0; i < m; ++i) f[i] = idx[i0 + i] & feat.mask;
-  else
-    for (int64_t i = 0; i < m; ++i) f[i] = idx[i0 + i] % feat.n;
-}
-
-// h[i] = code[j] of the entry j < i0 + i at flat index idx[i0 + i] - f[i] (its row's feature 0), 0 when that
-// entry is not listed or is the entry itself. Sorted unique indices put it at most F - 1 places back, and at one
-// distance only, so the hits of the distances add up to it.
-template <typename Index>
-UDON_CLONES void row_heads(const Index* __restrict idx, const uint32_t* __restrict code, int64_t i0, int64_t m,
-                           const uint32_t* __restrict f, uint32_t features, uint32_t* __restrict h) {
-  for (int64_t i = 0; i < m; ++i) h[i] = 0;
-  for (int64_t back = 1; back < features; ++back) {
-    for (int64_t i = std::max<int64_t>(0, back - i0); i < m; ++i) {
-      const int64_t e = i0 + i;
-      const bool hit = static_cast<int64_t>(idx[e - back]) == static_cast<int64_t>(idx[e]) - f[i];
-      h[i] += hit ? code[e - back] : 0u;
-    }
-  }
-}
-
 // Byte planes of v[0..m) at out[p * k + i0 + i], p < n_bytes.
 UDON_CLONES void put_planes(const uint32_t* __restrict v, int64_t m, uint8_t* __restrict out, int64_t k, int64_t i0,
                             int n_bytes) {
@@ -91,17 +61,6 @@ UDON_CLONES void get_planes(const uint8_t* __restrict in, int64_t k, int64_t i0,
     const int shift = 8 * p;
     for (int64_t i = 0; i < m; ++i) v[i] |= static_cast<uint32_t>(plane[i]) << shift;
   }
-}
-
-int64_t count_first(const uint32_t* idx, int64_t k, const Features& feat) {
-  uint32_t f[kBlock];
-  int64_t n = 0;
-  for (int64_t b = 0; b < k; b += kBlock) {
-    const int64_t m = std::min(kBlock, k - b);
-    features_of(idx, b, m, feat, f);
-    for (int64_t i = 0; i < m; ++i) n += f[i] == 0;
-  }
-  return n;
 }
 
 // The value lattice of n entries (code_version); 0, 1 (NaN / Inf in theta) or 2 (a code beyond max_code).
@@ -153,78 +112,83 @@ void check_coding(uint32_t features, int value_bytes) {
     throw std::invalid_argument("features must be >= 1 and value_bytes 2 or 4");
 }
 
-// Writes the three sections of K entries into `out` (uint8 [K * (8 + value_bytes)]); idx sorted, unique.
-void pack(Array<uint32_t> idx_a, Array<uint32_t> values_a, Array<int32_t> counts_a, uint32_t features,
+// Writes the three sections of R rows (K = R * features entries) into `out` (uint8 [4 R + K (4 + value_bytes)]);
+// rows sorted, unique; values and counts in entry order.
+void pack(Array<uint32_t> rows_a, Array<uint32_t> values_a, Array<int32_t> counts_a, uint32_t features,
           int value_bytes, bool zig, Array<uint8_t> out_a) {
-  const int64_t k = idx_a.size();
+  check_coding(features, value_bytes);
+  const int64_t r = rows_a.size(), k = r * features;
   check(values_a, k, "values");
   check(counts_a, k, "counters");
-  check(out_a, k * (8 + value_bytes), "the output buffer");
-  check_coding(features, value_bytes);
-  const uint32_t* idx = idx_a.data();
+  check(out_a, 4 * r + k * (4 + value_bytes), "the output buffer");
+  const uint32_t* rows = rows_a.data();
   const uint32_t* values = values_a.data();
   const uint32_t* counts = reinterpret_cast<const uint32_t*>(counts_a.data());  // int32 wrapping arithmetic
   uint8_t* out = out_a.mutable_data();
   py::gil_scoped_release nogil;
-  const Features feat(features);
-  uint8_t* vals = out + 4 * k;
+  uint8_t* vals = out + 4 * r;
   uint8_t* cnts = vals + value_bytes * k;
-  int64_t first = 0, rest = count_first(idx, k, feat);  // write cursors of the residuals: feature 0, the others
-  uint32_t g[kBlock], v[kBlock], f[kBlock], h[kBlock], r0[kBlock], r1[kBlock];
+  const int64_t f = features;
+  uint32_t g[kBlock], v[kBlock];
+  for (int64_t b = 0; b < r; b += kBlock) {  // row gaps and the feature-0 residuals (the codes themselves)
+    const int64_t m = std::min(kBlock, r - b);
+    g[0] = rows[b] - (b ? rows[b - 1] : 0xFFFFFFFFu);
+    for (int64_t i = 1; i < m; ++i) g[i] = rows[b + i] - rows[b + i - 1];
+    put_planes(g, m, out, r, b, 4);
+    for (int64_t i = 0; i < m; ++i) v[i] = zigzag(counts[(b + i) * f]);
+    put_planes(v, m, cnts, k, b, 4);
+  }
   for (int64_t b = 0; b < k; b += kBlock) {
     const int64_t m = std::min(kBlock, k - b);
-    g[0] = idx[b] - (b ? idx[b - 1] : 0xFFFFFFFFu);
-    for (int64_t i = 1; i < m; ++i) g[i] = idx[b + i] - idx[b + i - 1];
     for (int64_t i = 0; i < m; ++i) v[i] = zig ? zigzag(values[b + i]) : values[b + i];
-    features_of(idx, b, m, feat, f);
-    row_heads(idx, counts, b, m, f, features, h);
-    int64_t m0 = 0, m1 = 0;
-    for (int64_t i = 0; i < m; ++i) {  // written to both blocks, kept in one: no branch to mispredict
-      r0[m0] = r1[m1] = zigzag(counts[b + i] - h[i]);
-      m0 += f[i] == 0;
-      m1 += f[i] != 0;
-    }
-    put_planes(g, m, out, k, b, 4);
     put_planes(v, m, vals, k, b, value_bytes);
-    put_planes(r0, m0, cnts, k, first, 4);
-    put_planes(r1, m1, cnts, k, rest, 4);
-    first += m0;
-    rest += m1;
   }
+  int64_t m = 0, at = r;  // the other features, minus their row's feature 0, in entry order
+  for (int64_t row = 0; row < r && f > 1; ++row) {
+    const uint32_t head = counts[row * f];
+    for (int64_t j = 1; j < f; ++j) {
+      v[m++] = zigzag(counts[row * f + j] - head);
+      if (m == kBlock) {
+        put_planes(v, m, cnts, k, at, 4);
+        at += m, m = 0;
+      }
+    }
+  }
+  if (m) put_planes(v, m, cnts, k, at, 4);
 }
 
-// Reads K entries from `raw` into idx (int64), codes (uint32: the value codes, zigzag undone when `zig`) and
-// ccodes (int32 counter codes). Returns 0, or the first check that fails, in the numpy path's order:
-// 1 an index gap of 0, 2 an index >= size (idx[K-1] holds the last index), 3 a lattice code beyond max_code.
-int unpack(Array<uint8_t> raw_a, uint32_t features, int value_bytes, bool zig, int64_t size, int64_t max_code,
+// Reads R = K / features rows from `raw` into idx (int64 [K], the entries of the rows), codes (uint32: the value
+// codes, zigzag undone when `zig`) and ccodes (int32 counter codes). Returns 0, or the first check that fails, in
+// the numpy path's order: 1 a row gap of 0, 2 a row >= n_rows, 3 a lattice code beyond max_code.
+int unpack(Array<uint8_t> raw_a, uint32_t features, int value_bytes, bool zig, int64_t n_rows, int64_t max_code,
            Array<int64_t> idx_a, Array<uint32_t> codes_a, Array<int32_t> ccodes_a) {
-  const int64_t k = idx_a.size();
+  check_coding(features, value_bytes);
+  const int64_t k = idx_a.size(), f = features, r = k / f, rest = k - r;
+  if (k % f) throw std::invalid_argument("idx must hold whole rows");
   check(codes_a, k, "codes");
   check(ccodes_a, k, "counter codes");
-  check(raw_a, k * (8 + value_bytes), "the payload");
-  check_coding(features, value_bytes);
+  check(raw_a, 4 * r + k * (4 + value_bytes), "the payload");
   const uint8_t* raw = raw_a.data();
   int64_t* idx = idx_a.mutable_data();
   uint32_t* codes = codes_a.mutable_data();
   uint32_t* ccodes = reinterpret_cast<uint32_t*>(ccodes_a.mutable_data());
   py::gil_scoped_release nogil;
-  const Features feat(features);
-  const uint8_t* vals = raw + 4 * k;
+  const uint8_t* vals = raw + 4 * r;
   const uint8_t* cnts = vals + value_bytes * k;
-  uint32_t g[kBlock], f[kBlock], h[kBlock];
+  uint32_t g[kBlock];
   int64_t at = -1;
   uint32_t zero_gap = 0;
-  for (int64_t b = 0; b < k; b += kBlock) {
-    const int64_t m = std::min(kBlock, k - b);
-    get_planes(raw, k, b, m, 4, g);
+  for (int64_t b = 0; b < r; b += kBlock) {
+    const int64_t m = std::min(kBlock, r - b);
+    get_planes(raw, r, b, m, 4, g);
     for (int64_t i = 0; i < m; ++i) {
       zero_gap |= g[i] == 0;
       at += g[i];
-      idx[b + i] = at;
+      for (int64_t j = 0; j < f; ++j) idx[(b + i) * f + j] = at * f + j;
     }
   }
   if (zero_gap) return 1;
-  if (k > 0 && idx[k - 1] >= size) return 2;
+  if (r > 0 && at >= n_rows) return 2;
   uint32_t widest = 0;  // largest |code| of the lattice codes
   for (int64_t b = 0; b < k; b += kBlock) {
     const int64_t m = std::min(kBlock, k - b);
@@ -237,33 +201,19 @@ int unpack(Array<uint8_t> raw_a, uint32_t features, int value_bytes, bool zig, i
       }
   }
   if (zig && widest > max_code) return 3;
-  // Residuals back in element order, block by block, then each block's row heads added: a head is a feature-0
-  // entry, whose residual is its code, so the heads read are the codes the sender subtracted. Indices < 2**32.
-  std::vector<uint32_t> idx32(k);
-  for (int64_t i = 0; i < k; ++i) idx32[i] = static_cast<uint32_t>(idx[i]);
-  int64_t n_first = count_first(idx32.data(), k, feat);
-  int64_t first = 0, rest = n_first;  // read cursors of the two residual blocks
-  uint32_t r0[kBlock], r1[kBlock];
-  int64_t n0 = 0, n1 = 0, at0 = 0, at1 = 0;  // residuals read into r0 / r1, and taken from them
-  for (int64_t b = 0; b < k; b += kBlock) {
-    const int64_t m = std::min(kBlock, k - b);
-    features_of(idx32.data(), b, m, feat, f);
+  for (int64_t b = 0; b < r; b += kBlock) {  // feature 0 first: the heads the other residuals are taken from
+    const int64_t m = std::min(kBlock, r - b);
+    get_planes(cnts, k, b, m, 4, g);
+    for (int64_t i = 0; i < m; ++i) ccodes[(b + i) * f] = unzigzag(g[i]);
+  }
+  int64_t row = 0, j = 1;  // entry row * f + j takes the next residual of the second block
+  for (int64_t b = 0; b < rest; b += kBlock) {
+    const int64_t m = std::min(kBlock, rest - b);
+    get_planes(cnts, k, r + b, m, 4, g);
     for (int64_t i = 0; i < m; ++i) {
-      if (at0 == n0 && f[i] == 0) {
-        n0 = std::min(kBlock, n_first - first), at0 = 0;
-        get_planes(cnts, k, first, n0, 4, r0);
-        first += n0;
-      } else if (at1 == n1 && f[i] != 0) {
-        n1 = std::min(kBlock, k - rest), at1 = 0;
-        get_planes(cnts, k, rest, n1, 4, r1);
-        rest += n1;
-      }
-      ccodes[b + i] = unzigzag(f[i] == 0 ? r0[at0] : r1[at1]);
-      at0 += f[i] == 0;
-      at1 += f[i] != 0;
+      ccodes[row * f + j] = unzigzag(g[i]) + ccodes[row * f];
+      if (++j == f) ++row, j = 1;
     }
-    row_heads(idx32.data(), ccodes, b, m, f, features, h);  // heads: feature-0 entries, never changed here
-    for (int64_t i = 0; i < m; ++i) ccodes[b + i] += h[i];
   }
   return 0;
 }
@@ -342,6 +292,72 @@ int64_t owed(Array<uint32_t> codes_a, Array<int32_t> ccodes_a, Array<uint32_t> s
   return k;
 }
 
+// The rows of sorted entries idx (int64 [K]) of a map of `features` entries per row, into rows (int64, room for
+// K); with weights (float32 [K]; empty: none) also each row's sum of its entries' weights, added in index order,
+// into sums. Returns R. One division per row (a shift for a power of two).
+int64_t rows_of(Array<int64_t> idx_a, int64_t features, Array<float> w_a, Array<int64_t> rows_a, Array<float> sums_a) {
+  const int64_t k = idx_a.size();
+  const bool weighted = w_a.size() > 0;
+  if (features < 1) throw std::invalid_argument("features must be >= 1");
+  check(rows_a, k, "rows");
+  if (weighted) {
+    check(w_a, k, "weights");
+    check(sums_a, k, "sums");
+  }
+  const int64_t* idx = idx_a.data();
+  const float* w = w_a.data();
+  int64_t* rows = rows_a.mutable_data();
+  float* sums = sums_a.mutable_data();
+  py::gil_scoped_release nogil;
+  int shift = -1;
+  if ((features & (features - 1)) == 0)
+    for (shift = 0; (int64_t{1} << shift) < features;) ++shift;
+  int64_t n = 0, next = std::numeric_limits<int64_t>::min();  // next: the first entry of the row after the last
+  for (int64_t i = 0; i < k; ++i) {
+    const int64_t e = idx[i];
+    if (e >= next) {
+      const int64_t row = shift >= 0 ? e >> shift : e / features;
+      rows[n] = row;
+      next = (row + 1) * features;
+      if (weighted) sums[n] = w[i];
+      ++n;
+    } else if (weighted) {
+      sums[n - 1] += w[i];
+    }
+  }
+  return n;
+}
+
+// The entries of sorted rows (int64 [R]) of a map of n_rows rows: their flat indices (uint32 [R * features]),
+// value codes and counter codes gathered from the map's (uint32 / int32 [n_rows * features]). out_of_range for a
+// row outside the map.
+void gather_rows(Array<int64_t> rows_a, int64_t features, Array<uint32_t> values_a, Array<int32_t> counts_a,
+                 Array<uint32_t> idx_a, Array<uint32_t> v_a, Array<int32_t> c_a) {
+  const int64_t r = rows_a.size(), n = values_a.size();
+  if (features < 1 || n % features) throw std::invalid_argument("the map must hold whole rows");
+  check(counts_a, n, "counters");
+  check(idx_a, r * features, "idx");
+  check(v_a, r * features, "values out");
+  check(c_a, r * features, "counters out");
+  const int64_t* rows = rows_a.data();
+  const uint32_t* values = values_a.data();
+  const int32_t* counts = counts_a.data();
+  uint32_t* idx = idx_a.mutable_data();
+  uint32_t* v = v_a.mutable_data();
+  int32_t* c = c_a.mutable_data();
+  const int64_t n_rows = n / features;
+  for (int64_t i = 0; i < r; ++i)
+    if (rows[i] < 0 || rows[i] >= n_rows) throw std::out_of_range("a row beyond the map");
+  py::gil_scoped_release nogil;
+  for (int64_t i = 0, k = 0; i < r; ++i)
+    for (int64_t j = 0; j < features; ++j, ++k) {
+      const int64_t e = rows[i] * features + j;
+      idx[k] = static_cast<uint32_t>(e);
+      v[k] = values[e];
+      c[k] = counts[e];
+    }
+}
+
 // a[idx] = b[idx] = true (the sender's bookkeeping of a message it forgets).
 void mark(Array<uint32_t> idx_a, Array<bool> a_a, Array<bool> b_a) {
   const int64_t k = idx_a.size(), n = a_a.size();
@@ -359,9 +375,11 @@ void mark(Array<uint32_t> idx_a, Array<bool> a_a, Array<bool> b_a) {
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "map payload entry sections (transport/codec/maps.py)";
-  m.def("pack", &pack, "write K entries' sections into a buffer");
-  m.def("unpack", &unpack, "read K entries' sections; 0 or the number of the failed check");
+  m.def("pack", &pack, "write R rows' sections into a buffer");
+  m.def("unpack", &unpack, "read R rows' sections; 0 or the number of the failed check");
   m.def("code_version", &code_version, "a map version on the value and counter lattices; 0 or what failed");
   m.def("owed", &owed, "the entries a peer is owed (and how far its copy is there); how many");
   m.def("mark", &mark, "set two masks at the indices");
+  m.def("rows_of", &rows_of, "the rows of sorted entries (and each row's sum of their weights); how many");
+  m.def("gather_rows", &gather_rows, "the entries of rows and their codes");
 }

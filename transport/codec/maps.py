@@ -1,13 +1,15 @@
 """Map messages as sparse sets of entries: what :class:`MapSender` (sender.py) and :class:`MapReceiver`
 (receiver.py) share — the entry coding, the payload sections, the initial map (version 0).
 
-A map message lists K entries e (flat index into the [P, F] map) with their *absolute* value code and counter,
-never a difference: applying it overwrites those entries of the receiver's replica, whatever else the replica
-holds. A receiver applies a sender's messages in increasing version order, so its replica is the last value each
-entry was sent with, and a message that got lost costs nothing but the entries it carried. The sender keeps, per
-peer, the state that peer holds as far as its acks tell (the *shadow*), and owes it every entry where its map
-differs from that shadow; which of them fill the next message's byte budget is the caller's choice
-(``udon_mesh.exchange``). Layout: docs/wire-format.md, "Map payload".
+A map message lists R whole rows of the [P, F] map: their K = R * F entries e (flat index row * F + feature) with
+their *absolute* value code and counter, never a difference: applying it overwrites those entries of the
+receiver's replica, whatever else the replica holds. A receiver applies a sender's messages in increasing
+version order, so its replica is the last value each entry was sent with, and a message that got lost costs
+nothing but the entries it carried. The sender keeps, per peer, the state that peer holds as far as its acks tell
+(the *shadow*), and owes it every entry where its map differs from that shadow, and so every row holding one;
+which of those rows fill the next message's byte budget is the caller's choice (``udon_mesh.exchange``). Whole
+rows: the F entries of a row share one index gap and, as row residuals, one counter. Layout: docs/wire-format.md,
+"Map payload".
 
 Backends (``BACKENDS``) of the whole-map and whole-message passes (:func:`pack`, :func:`unpack`,
 :meth:`EntryCoding.code`): ``"numpy"`` is the reference, ``"cpp"`` the same arithmetic in one pass per section
@@ -27,8 +29,6 @@ from transport.codec.arrays import (
     Zstd,
     planes_decode,
     planes_into,
-    rows_predict,
-    rows_unpredict,
     zigzag_decode,
     zigzag_encode,
 )
@@ -39,7 +39,7 @@ from transport.codec.quantize import counter_codes, counter_values, dequantize_f
 from transport.messages import MapMessage
 from udon_common.jit import JitExtension
 
-PAYLOAD_KEYS = {"epoch", "init", "shape", "values", "counters", "nnz", "zstd"}
+PAYLOAD_KEYS = {"epoch", "init", "shape", "values", "counters", "rows", "zstd"}
 # value codings: exact float32 | float16 of (theta - theta0) | zigzag of the absolute lattice code
 VALUE_DTYPES = {"f32": "<f4", "f16d": "<f2", "lat": "<u4"}
 COUNTER_CODINGS = ("i32z", "lat")  # zigzag of the absolute counter | of its counter-lattice code (row residuals)
@@ -194,55 +194,117 @@ class EntryCoding:
         return out
 
 
+def rows_of(
+    idx: np.ndarray, features: int, weights: np.ndarray | None = None, backend: str = "auto"
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """The rows (int64 [R], sorted, unique) holding the entries ``idx`` (sorted flat indices of a [P, F] map) and,
+    with ``weights`` (float32 [K]), each row's sum of its entries' weights (float32 [R], added in index order;
+    else None). ``backend``: BACKENDS."""
+    idx = np.asarray(idx, np.int64)
+    kernel = entries_kernel(backend)
+    if kernel is not None:
+        rows, sums = np.empty(idx.size, np.int64), np.empty(0 if weights is None else idx.size, np.float32)
+        w = np.empty(0, np.float32) if weights is None else np.ascontiguousarray(weights, np.float32)
+        n = kernel.rows_of(idx, features, w, rows, sums)
+        return rows[:n], None if weights is None else sums[:n]
+    rows = idx // features
+    if features == 1:
+        return rows, weights
+    starts = np.flatnonzero(np.diff(rows, prepend=-1))
+    if weights is None:
+        return rows[starts], None
+    w = np.asarray(weights, np.float32)
+    sums, ends = w[starts], np.append(starts[1:], idx.size)
+    for j in range(1, features):  # in index order, as the kernel adds them
+        more = np.flatnonzero(starts + j < ends)
+        sums[more] += w[starts[more] + j]
+    return rows[starts], sums
+
+
+def entries_of(rows: np.ndarray, features: int) -> np.ndarray:
+    """Every entry of ``rows`` (sorted): int64 [R * F], sorted."""
+    rows = np.asarray(rows, np.int64)
+    return rows if features == 1 else (rows[:, None] * features + np.arange(features)).reshape(-1)
+
+
+def gather_rows(
+    rows: np.ndarray, features: int, vcodes: np.ndarray, ccodes: np.ndarray, backend: str = "auto"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The entries of ``rows`` (sorted int64 [R], within the map) as (idx uint32 [R * F], their value codes uint32,
+    their counter codes int32) from a whole map's codes ([P * F] each)."""
+    kernel = entries_kernel(backend)
+    if kernel is not None:
+        k = rows.size * features
+        out = np.empty(k, np.uint32), np.empty(k, np.uint32), np.empty(k, np.int32)
+        kernel.gather_rows(np.asarray(rows, np.int64), features, vcodes, ccodes, *out)
+        return out
+    idx = entries_of(rows, features)
+    return idx.astype(np.uint32), vcodes[idx], ccodes[idx]
+
+
 def pack(
-    idx: np.ndarray, vcodes: np.ndarray, ccodes: np.ndarray, coding: str, features: int, backend: str = "auto"
+    rows: np.ndarray, vcodes: np.ndarray, ccodes: np.ndarray, coding: str, features: int, backend: str = "auto"
 ) -> np.ndarray:
-    """The K entries (sorted indices, their value and counter codes) as the payload's three sections
-    (uint8 [K * entry_bytes(coding)]). ``backend``: BACKENDS; both write the same bytes."""
-    idx = idx.astype(np.uint32, copy=False)  # < 2**32 (``flat``); uint32 halves the passes' memory traffic
-    raw = np.empty(idx.size * entry_bytes(coding), np.uint8)
+    """R whole rows (sorted row indices [R]; their entries' value and counter codes [R * F], entry order) as the
+    payload's three sections (uint8 [payload_bytes(coding, features, R)]). ``backend``: BACKENDS; both write the
+    same bytes."""
+    rows = rows.astype(np.uint32, copy=False)  # < 2**32 (``flat``); uint32 halves the passes' memory traffic
+    k = rows.size * features
+    if vcodes.size != k or ccodes.size != k:
+        raise ValueError(f"{rows.size} rows of {features} need {k} codes, got {vcodes.size} and {ccodes.size}")
+    raw = np.empty(payload_bytes(coding, features, rows.size), np.uint8)
     kernel = entries_kernel(backend)
     if kernel is not None:
         values, counts = vcodes.astype(np.uint32, copy=False), ccodes.astype(np.int32, copy=False)
-        kernel.pack(idx, values, counts, features, _value_bytes(coding), coding == "lat", raw)  # f16d: low 16 bits
+        kernel.pack(rows, values, counts, features, _value_bytes(coding), coding == "lat", raw)  # f16d: low 16 bits
         return raw
-    gaps = np.diff(idx, prepend=np.uint32(0xFFFFFFFF))  # all >= 1 (the first one wraps: idx[0] + 1)
+    gaps = np.diff(rows, prepend=np.uint32(0xFFFFFFFF))  # all >= 1 (the first one wraps: rows[0] + 1)
     if coding == "f16d":
         values = vcodes.astype(np.uint16)
     elif coding == "lat":
         values = zigzag_encode(vcodes.view(np.int32))
     else:
         values = vcodes.astype(np.uint32)
-    counts = zigzag_encode(rows_predict(idx, ccodes.astype(np.int32), features))
+    u = ccodes.astype(np.int32).reshape(rows.size, features)
+    with np.errstate(over="ignore"):
+        rest = (u[:, 1:] - u[:, :1]).reshape(-1)  # int32, wrapping
+    counts = zigzag_encode(np.concatenate([u[:, 0], rest]))
     planes_into(planes_into(planes_into(raw, gaps), values), counts)
     return raw
 
 
 def unpack(
-    raw: np.ndarray, k: int, coding: str, features: int, size: int, backend: str = "auto"
+    raw: np.ndarray, r: int, coding: str, features: int, n_rows: int, backend: str = "auto"
 ) -> tuple[np.ndarray, ...]:
-    """Inverse of :func:`pack`, checked: (idx int64 [K], value codes uint32 [K], counter codes int32 [K])."""
+    """Inverse of :func:`pack`, checked (rows of a map of ``n_rows``): the entries of the R rows (idx int64
+    [R * F]), their value codes (uint32 [R * F]) and counter codes (int32 [R * F])."""
+    k = r * features
     kernel = entries_kernel(backend)
     if kernel is not None:
         out = np.empty(k, np.int64), np.empty(k, np.uint32), np.empty(k, np.int32)
-        failed = kernel.unpack(raw, features, _value_bytes(coding), coding == "lat", size, MAX_LATTICE_CODE, *out)
+        failed = kernel.unpack(raw, features, _value_bytes(coding), coding == "lat", n_rows, MAX_LATTICE_CODE, *out)
         if failed == 1:
             raise _zero_gap()
         if failed == 2:
-            raise _beyond_map(int(out[0][-1]), size)
+            raise _beyond_map(int(out[0][-1]) // features, n_rows)
         if failed == 3:
             raise _beyond_lattice_code()
         return out
     vbytes = _value_bytes(coding)
-    gaps = planes_decode(raw[: INDEX_BYTES * k], "<u4", k)
-    if k and int(gaps.min()) == 0:
+    gaps = planes_decode(raw[: INDEX_BYTES * r], "<u4", r)
+    if r and int(gaps.min()) == 0:
         raise _zero_gap()
-    idx = np.cumsum(gaps, dtype=np.int64) - 1
-    if k and int(idx[-1]) >= size:
-        raise _beyond_map(int(idx[-1]), size)
-    values = planes_decode(raw[INDEX_BYTES * k : (INDEX_BYTES + vbytes) * k], f"<u{vbytes}", k)  # the raw bits
-    counts = planes_decode(raw[(INDEX_BYTES + vbytes) * k :], "<u4", k)
-    ccodes = rows_unpredict(idx, zigzag_decode(counts), features)
+    rows = np.cumsum(gaps, dtype=np.int64) - 1
+    if r and int(rows[-1]) >= n_rows:
+        raise _beyond_map(int(rows[-1]), n_rows)
+    at = INDEX_BYTES * r
+    values = planes_decode(raw[at : at + vbytes * k], f"<u{vbytes}", k)  # the raw bits
+    res = zigzag_decode(planes_decode(raw[at + vbytes * k :], "<u4", k))
+    u = np.empty((r, features), np.int32)
+    u[:, 0] = res[:r]
+    with np.errstate(over="ignore"):
+        u[:, 1:] = res[r:].reshape(r, features - 1) + res[:r, None]  # int32, wrapping
+    idx, ccodes = entries_of(rows, features), u.reshape(-1)
     if coding == "lat":
         codes = zigzag_decode(values)
         if k and int(np.abs(codes.astype(np.int64)).max()) > MAX_LATTICE_CODE:
@@ -252,11 +314,11 @@ def unpack(
 
 
 def _zero_gap() -> Rejected:  # unpack's checks, in the order both backends apply them
-    return Rejected("index_order", "an index gap of 0: indices must be strictly increasing")
+    return Rejected("index_order", "a row gap of 0: rows must be strictly increasing")
 
 
-def _beyond_map(last: int, size: int) -> Rejected:
-    return Rejected("index_range", f"entry {last} of a map of {size}")
+def _beyond_map(last: int, n_rows: int) -> Rejected:
+    return Rejected("index_range", f"row {last} of a map of {n_rows} rows")
 
 
 def _beyond_lattice_code() -> Rejected:
@@ -267,9 +329,9 @@ def _value_bytes(coding: str) -> int:
     return np.dtype(VALUE_DTYPES[coding]).itemsize
 
 
-def entry_bytes(coding: str) -> int:
-    """Decompressed bytes per entry of a payload in ``coding``."""
-    return INDEX_BYTES + _value_bytes(coding) + COUNTER_BYTES
+def payload_bytes(coding: str, features: int, rows: int) -> int:
+    """Decompressed bytes of a payload of ``rows`` whole rows of ``features`` entries in ``coding``."""
+    return rows * (INDEX_BYTES + features * (_value_bytes(coding) + COUNTER_BYTES))
 
 
 class MapEnd:

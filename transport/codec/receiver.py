@@ -26,8 +26,8 @@ from transport.codec.maps import (
     VALUE_DTYPES,
     EntryCoding,
     MapEnd,
-    entry_bytes,
     flat,
+    payload_bytes,
     read_only,
     unpack,
 )
@@ -123,9 +123,9 @@ class MapReceiver(MapEnd):
                 f"a map of another epoch of agent {env.sender} sealed before the one we hold "
                 f"(seq {env.seq} <= {r.seq}): a previous process of it, or a replay",
             )
-        k, coding = body["nnz"], body["values"]
-        raw = self._zstd.decompress(body["zstd"], k * entry_bytes(coding))
-        idx, vcodes, ccodes = unpack(raw, k, coding, self._shape[1], self.size, self._backend)
+        rows, coding, f = body["rows"], body["values"], self._shape[1]
+        raw = self._zstd.decompress(body["zstd"], payload_bytes(coding, f, rows))
+        idx, vcodes, ccodes = unpack(raw, rows, coding, f, self._shape[0], self._backend)
         coding = EntryCoding.from_body(body, self._t0)
         values = coding.values(vcodes, idx)
         if not np.isfinite(values).all():
@@ -222,8 +222,8 @@ class MapReceiver(MapEnd):
         keys = PAYLOAD_KEYS | {k for k, coding in LATTICE_FIELDS.items() if b.get(coding) == "lat"}
         if set(b) != keys:
             raise Rejected("bad_payload", f"fields {sorted(b)[:12]}; expected {sorted(keys)}")
-        if any(isinstance(b[k], bool) or not isinstance(b[k], int) or not 0 <= b[k] < 2**63 for k in ("epoch", "nnz")):
-            raise Rejected("bad_payload", "epoch and nnz must be integers in [0, 2**63)")
+        if any(isinstance(b[k], bool) or not isinstance(b[k], int) or not 0 <= b[k] < 2**63 for k in ("epoch", "rows")):
+            raise Rejected("bad_payload", "epoch and rows must be integers in [0, 2**63)")
         if not isinstance(b["init"], bytes) or not isinstance(b["zstd"], bytes):
             raise Rejected("bad_payload", "init and zstd must be binary")
         shape = b["shape"]
@@ -240,11 +240,11 @@ class MapReceiver(MapEnd):
             raise Rejected("bad_payload", f"lattice step {step!r}: must be a float32 value in [2**-60, 1]")
         if isinstance(cstep, bool) or not isinstance(cstep, int) or not 1 <= cstep <= 2**20:
             raise Rejected("bad_payload", f"counter_step {cstep!r}: must be an integer in [1, 2**20]")
-        nnz, limit = b["nnz"], self._codec.cfg.max_decompressed_bytes
-        if nnz * entry_bytes(b["values"]) > limit:
-            raise Rejected("oversize_decompressed", f"{nnz} entries need more than {limit} bytes")
-        if nnz > self.size:
-            raise Rejected("bad_payload", f"{nnz} entries in a map of {self.size}")
+        rows, limit = b["rows"], self._codec.cfg.max_decompressed_bytes
+        if payload_bytes(b["values"], self._shape[1], rows) > limit:
+            raise Rejected("oversize_decompressed", f"{rows} rows need more than {limit} bytes")
+        if rows > self._shape[0]:
+            raise Rejected("bad_payload", f"{rows} rows in a map of {self._shape[0]}")
         return b
 
     def _stored(self, r: _Replica) -> dict:

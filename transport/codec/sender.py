@@ -2,8 +2,9 @@
 
 It codes its newest map once per version and keeps, per peer, the shadow of what that peer holds (the initial
 map, then every message the peer's acks list, applied in version order) and the messages still unacknowledged.
-What a peer is owed is where the map's codes differ from its shadow; the caller picks which owed entries go into
-the next message (a byte budget), and whatever it leaves out stays owed (error feedback). docs/wire-format.md.
+What a peer is owed is where the map's codes differ from its shadow; a message carries whole rows, and the caller
+picks which rows holding owed entries go into the next one (a byte budget); whatever it leaves out stays owed
+(error feedback). docs/wire-format.md.
 """
 
 from __future__ import annotations
@@ -17,7 +18,17 @@ import numpy as np
 from transport.codec.config import PENDING_ENTRY_BYTES
 from transport.codec.envelope import MAX_AGENT_ID, MAX_HELD, MAX_VERSION, Codec, Envelope
 from transport.codec.errors import Rejected
-from transport.codec.maps import PAYLOAD_KEYS, MapEnd, entries_kernel, flat, pack, read_only
+from transport.codec.maps import (
+    PAYLOAD_KEYS,
+    MapEnd,
+    entries_kernel,
+    entries_of,
+    flat,
+    gather_rows,
+    pack,
+    read_only,
+    rows_of,
+)
 from transport.messages import MapMessage
 
 
@@ -123,32 +134,43 @@ class MapSender(MapEnd):
         """int32 [P * F]: our counters as ``peer`` holds them, as far as its acks say."""
         return self._coding.counts(self._shadow(peer).counts)
 
-    def encode(self, peer: int, idx: np.ndarray | None = None) -> bytes:
-        """Kind "map": the current version's entries ``idx`` (sorted int64; None: every owed entry) for ``peer``.
-        They stay owed until the peer's ack lists this version. Send only the last message encoded for a peer at a
-        version (a budget's tries re-encode it): the peer's ack of the version is taken to mean that one."""
+    def encode(self, peer: int, rows: np.ndarray | None = None) -> bytes:
+        """Kind "map": every entry of the current version's ``rows`` (sorted int64; None: every row holding an
+        owed entry) for ``peer``. They stay owed until the peer's ack lists this version. Send only the last
+        message encoded for a peer at a version (a budget's tries re-encode it): the peer's ack of the version is
+        taken to mean that one."""
         if self._version == 0:
             raise ValueError("no map version >= 1 was given yet (advance); there is nothing to send")
-        idx = self.owed(peer).idx if idx is None else np.asarray(idx, np.int64)
+        n_rows, f = self._shape
+        rows = (
+            rows_of(self.owed(peer, distance=False).idx, f, backend=self._backend)[0]
+            if rows is None
+            else np.asarray(rows, np.int64)
+        )
+        if rows.ndim != 1 or (rows.size and (rows[0] < 0 or rows[-1] >= n_rows)):  # sorted: the caller's part
+            raise ValueError(f"rows must be sorted, unique and in [0, {n_rows}): the rows of the map to send")
         s = self._shadow(peer)
-        entry = (idx.astype(np.uint32), self._values[idx], self._counts[idx])  # idx < 2**32 (``flat``)
+        entry = gather_rows(rows, f, self._values, self._counts, self._backend)  # idx < 2**32 (``flat``)
+        idx = entry[0]
         self.last_entries = int(idx.size)
         replaced = s.pending[self._version][0].size if self._version in s.pending else 0
         s.pending_bytes += PENDING_ENTRY_BYTES * (idx.size - replaced)
         s.pending[self._version] = entry
         self._trim(s)
-        return self._seal("map", *entry, to=peer)
+        return self._seal("map", rows, entry[1], entry[2], to=peer)
 
     def encode_snapshot(self, msg: MapMessage | None = None) -> bytes:
-        """Kind "snapshot": every entry of ``msg`` (default: the current version) that differs from the initial
+        """Kind "snapshot": every row of ``msg`` (default: the current version) that differs from the initial
         map; any receiver applies it to a fresh replica (udon-collect's queries)."""
         if msg is not None:
             self.advance(msg)
         if self._version == 0:
             raise ValueError("no map version >= 1 was encoded yet; there is nothing to snapshot")
         values, counts = self._initial_codes()
-        idx = np.flatnonzero((self._values != values) | (self._counts != counts))
-        return self._seal("snapshot", idx, self._values[idx], self._counts[idx], to=None)
+        f = self._shape[1]
+        rows = rows_of(np.flatnonzero((self._values != values) | (self._counts != counts)), f, backend=self._backend)[0]
+        idx = entries_of(rows, f)
+        return self._seal("snapshot", rows, self._values[idx], self._counts[idx], to=None)
 
     def empty_message_bytes(self) -> int:
         """Length of a map message with no entries at the largest version: no budget can be smaller."""
@@ -237,15 +259,15 @@ class MapSender(MapEnd):
             idx = idx.astype(np.intp)  # uint32 in ``pending``: numpy would convert it for each write
             s.unsure[idx] = s.settled[idx] = True
 
-    def _seal(self, kind: str, idx: np.ndarray, values: np.ndarray, counts: np.ndarray, *, to: int | None) -> bytes:
+    def _seal(self, kind: str, rows: np.ndarray, values: np.ndarray, counts: np.ndarray, *, to: int | None) -> bytes:
         c = self._coding
-        raw = pack(idx, values, counts, c.coding, self._shape[1], self._backend)
+        raw = pack(rows, values, counts, c.coding, self._shape[1], self._backend)
         body = {
             "epoch": self.epoch,
             "init": self._init,
             "shape": list(self._shape),
             **c.body_fields(),
-            "nnz": int(idx.size),
+            "rows": int(rows.size),
             "zstd": self._zstd.compress(raw),
         }
         assert PAYLOAD_KEYS <= set(body)

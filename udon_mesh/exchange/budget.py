@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from transport.codec import MapSender, Owed
+from transport.codec.maps import rows_of
 from udon_common.jit import JitExtension
 from udon_mesh.consensus.weights import scale_of_range, uncertainty_weights
 
@@ -199,21 +200,16 @@ def fill(
     guess: float,
     features: int = 1,
 ) -> bytes:
-    """The map message for ``peer``: every owed entry without a budget, else the highest-priority rows (of
-    ``features`` entries each, ranked by :func:`rows_of`) whose message fits ``budget`` bytes, as many as a few
-    encodes find; a chosen row goes whole, so its entries share one index gap and one counter. ``guess``: bytes
-    per entry of the last message (the first size tried)."""
-    if budget is None or owed.idx.size == 0:
-        return sender.encode(peer, owed.idx)
-    rows, rprio = rows_of(owed.idx, prio, features)
+    """The map message for ``peer``: every row holding an owed entry without a budget, else the highest-priority
+    rows (of ``features`` entries, ranked by :func:`row_priorities`) whose message fits ``budget`` bytes, as many as a few
+    encodes find. ``guess``: bytes per entry of the last message (the first size tried)."""
+    rows, rprio = row_priorities(owed.idx, prio, features)
     n = rows.size
-
-    def chosen(k: int) -> np.ndarray:
-        return entries_of(top(rows, rprio, k), features)
-
+    if budget is None or n == 0:
+        return sender.encode(peer, rows)
     fits, k, best = 0, max(1, min(n, int(budget / (features * max(guess, 0.5))))), None
     for attempt in range(MAX_TRIES + 64):
-        data = sender.encode(peer, chosen(k))
+        data = sender.encode(peer, top(rows, rprio, k))
         if len(data) <= budget:
             fits, best = k, data
             if k == n or len(data) > 0.95 * budget or attempt >= MAX_TRIES:
@@ -224,23 +220,17 @@ def fill(
             if k == fits and best is not None:
                 break
     if best is None or sender.last_entries != features * fits:  # the last encode was not the one kept: again
-        best = sender.encode(peer, chosen(fits))
+        best = sender.encode(peer, top(rows, rprio, fits))
     return best
 
 
-def rows_of(idx: np.ndarray, prio: np.ndarray | None, features: int) -> tuple[np.ndarray, np.ndarray | None]:
+def row_priorities(
+    idx: np.ndarray, prio: np.ndarray | None, features: int, backend: str = "auto"
+) -> tuple[np.ndarray, np.ndarray | None]:
     """The rows (int64 [R], sorted) holding the owed entries ``idx`` (sorted flat indices of a [P, F] map) and
-    each row's priority, the sum of its owed entries' (float32 [R]; None without ``prio``)."""
-    rows = idx // features
-    if features == 1:
-        return rows, prio
-    starts = np.flatnonzero(np.diff(rows, prepend=-1))
-    return rows[starts], None if prio is None or rows.size == 0 else np.add.reduceat(prio, starts)
-
-
-def entries_of(rows: np.ndarray, features: int) -> np.ndarray:
-    """Every entry of ``rows`` (sorted): int64 [R * F], sorted."""
-    return (rows[:, None] * features + np.arange(features)).reshape(-1)
+    each row's priority, the sum of its owed entries' (float32 [R]; None without ``prio``). ``backend``: the
+    codec's BACKENDS (``rows_of``)."""
+    return rows_of(idx, features, prio, backend)
 
 
 def top(idx: np.ndarray, prio: np.ndarray | None, k: int, backend: str = "auto") -> np.ndarray:
