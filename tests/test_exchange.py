@@ -8,7 +8,7 @@ import torch
 from quadratic_problem import QuadraticProblem
 
 from transport.codec import Codec, CodecConfig, Owed
-from transport.codec.maps import entries_of
+from transport.codec.maps import entries_of, rows_of
 from transport.messages import MapMessage
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import make_agent
@@ -21,7 +21,6 @@ from udon_mesh.exchange.budget import (
     entry_volumes,
     kth_largest,
     priority,
-    row_priorities,
     top,
 )
 from udon_mesh.exchange.member import Arrival, TeamMember
@@ -140,9 +139,9 @@ def test_entries_that_cover_more_of_the_scene_go_first():
 
 def test_a_budget_sends_whole_rows_ranked_by_their_entries_summed_priorities():
     idx = np.array([0, 1, 2, 5, 6, 7], np.int64)  # rows 0 (both), 1 (feature 0), 2 (feature 1), 3 (both)
-    rows, prio = row_priorities(idx, np.array([1, 2, 4, 3, 0.5, 0.5], np.float32), 2)
+    rows, prio = rows_of(idx, 2, np.array([1, 2, 4, 3, 0.5, 0.5], np.float32))
     assert rows.tolist() == [0, 1, 2, 3] and prio.tolist() == [3, 4, 3, 1]
-    assert row_priorities(idx, None, 2)[1] is None and row_priorities(idx, None, 1)[0].tolist() == idx.tolist()
+    assert rows_of(idx, 2)[1] is None and rows_of(idx, 1)[0].tolist() == idx.tolist()
     assert entries_of(top(rows, prio, 2), 2).tolist() == [0, 1, 2, 3]  # rows 1 and 0 (the tie to the lower row)
     init = initial()
     a, b = protocol(0, init, budget=400), protocol(1, init)

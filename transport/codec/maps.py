@@ -354,3 +354,8 @@ class MapEnd:
     def size(self) -> int:
         """Entries of the map (P * F)."""
         return self._t0.size
+
+    @property
+    def features(self) -> int:
+        """Entries per row of the map (F): a message lists whole rows."""
+        return self._shape[1]

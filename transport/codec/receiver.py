@@ -123,7 +123,7 @@ class MapReceiver(MapEnd):
                 f"a map of another epoch of agent {env.sender} sealed before the one we hold "
                 f"(seq {env.seq} <= {r.seq}): a previous process of it, or a replay",
             )
-        rows, coding, f = body["rows"], body["values"], self._shape[1]
+        rows, coding, f = body["rows"], body["values"], self.features
         raw = self._zstd.decompress(body["zstd"], payload_bytes(coding, f, rows))
         idx, vcodes, ccodes = unpack(raw, rows, coding, f, self._shape[0], self._backend)
         coding = EntryCoding.from_body(body, self._t0)
@@ -241,7 +241,7 @@ class MapReceiver(MapEnd):
         if isinstance(cstep, bool) or not isinstance(cstep, int) or not 1 <= cstep <= 2**20:
             raise Rejected("bad_payload", f"counter_step {cstep!r}: must be an integer in [1, 2**20]")
         rows, limit = b["rows"], self._codec.cfg.max_decompressed_bytes
-        if payload_bytes(b["values"], self._shape[1], rows) > limit:
+        if payload_bytes(b["values"], self.features, rows) > limit:
             raise Rejected("oversize_decompressed", f"{rows} rows need more than {limit} bytes")
         if rows > self._shape[0]:
             raise Rejected("bad_payload", f"{rows} rows in a map of {self._shape[0]}")

@@ -22,7 +22,6 @@ from transport.codec.maps import (
     PAYLOAD_KEYS,
     MapEnd,
     entries_kernel,
-    entries_of,
     flat,
     gather_rows,
     pack,
@@ -167,10 +166,10 @@ class MapSender(MapEnd):
         if self._version == 0:
             raise ValueError("no map version >= 1 was encoded yet; there is nothing to snapshot")
         values, counts = self._initial_codes()
-        f = self._shape[1]
-        rows = rows_of(np.flatnonzero((self._values != values) | (self._counts != counts)), f, backend=self._backend)[0]
-        idx = entries_of(rows, f)
-        return self._seal("snapshot", rows, self._values[idx], self._counts[idx], to=None)
+        differs = np.flatnonzero((self._values != values) | (self._counts != counts))
+        rows = rows_of(differs, self.features, backend=self._backend)[0]
+        _, vcodes, ccodes = gather_rows(rows, self.features, self._values, self._counts, self._backend)
+        return self._seal("snapshot", rows, vcodes, ccodes, to=None)
 
     def empty_message_bytes(self) -> int:
         """Length of a map message with no entries at the largest version: no budget can be smaller."""
@@ -261,7 +260,7 @@ class MapSender(MapEnd):
 
     def _seal(self, kind: str, rows: np.ndarray, values: np.ndarray, counts: np.ndarray, *, to: int | None) -> bytes:
         c = self._coding
-        raw = pack(rows, values, counts, c.coding, self._shape[1], self._backend)
+        raw = pack(rows, values, counts, c.coding, self.features, self._backend)
         body = {
             "epoch": self.epoch,
             "init": self._init,

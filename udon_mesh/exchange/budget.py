@@ -191,19 +191,12 @@ def _kernel_priority(
     return prio
 
 
-def fill(
-    sender: MapSender,
-    peer: int,
-    owed: Owed,
-    prio: np.ndarray | None,
-    budget: int | None,
-    guess: float,
-    features: int = 1,
-) -> bytes:
+def fill(sender: MapSender, peer: int, owed: Owed, prio: np.ndarray | None, budget: int | None, guess: float) -> bytes:
     """The map message for ``peer``: every row holding an owed entry without a budget, else the highest-priority
-    rows (of ``features`` entries, ranked by :func:`row_priorities`) whose message fits ``budget`` bytes, as many as a few
-    encodes find. ``guess``: bytes per entry of the last message (the first size tried)."""
-    rows, rprio = row_priorities(owed.idx, prio, features)
+    rows (a row's priority: the sum of its owed entries', ``rows_of``) whose message fits ``budget`` bytes, as many
+    as a few encodes find. ``guess``: bytes per entry of the last message (the first size tried)."""
+    features = sender.features
+    rows, rprio = rows_of(owed.idx, features, prio)
     n = rows.size
     if budget is None or n == 0:
         return sender.encode(peer, rows)
@@ -222,15 +215,6 @@ def fill(
     if best is None or sender.last_entries != features * fits:  # the last encode was not the one kept: again
         best = sender.encode(peer, top(rows, rprio, fits))
     return best
-
-
-def row_priorities(
-    idx: np.ndarray, prio: np.ndarray | None, features: int, backend: str = "auto"
-) -> tuple[np.ndarray, np.ndarray | None]:
-    """The rows (int64 [R], sorted) holding the owed entries ``idx`` (sorted flat indices of a [P, F] map) and
-    each row's priority, the sum of its owed entries' (float32 [R]; None without ``prio``). ``backend``: the
-    codec's BACKENDS (``rows_of``)."""
-    return rows_of(idx, features, prio, backend)
 
 
 def top(idx: np.ndarray, prio: np.ndarray | None, k: int, backend: str = "auto") -> np.ndarray:

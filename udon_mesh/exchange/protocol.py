@@ -132,7 +132,7 @@ class PeerProtocol:
             prio = None if budget is None else priority(owed, self.weights, self._view(peer, ours), self.volume)
             stats = self.peer(peer)
             guess = stats.bytes_sent / max(stats.entries_sent, 1) if stats.entries_sent else 4.0
-            data = fill(self.sender, peer, owed, prio, budget, guess, self.initial.theta.shape[1])
+            data = fill(self.sender, peer, owed, prio, budget, guess)
             stats.maps_sent += 1
             stats.bytes_sent += len(data)
             stats.entries_sent += self.sender.last_entries
