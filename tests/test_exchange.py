@@ -18,7 +18,6 @@ from udon_mesh.exchange.budget import (
     GROWTH,
     MeasuredBudget,
     PeerView,
-    Reciprocity,
     edge_budget,
     entry_volumes,
     kth_largest,
@@ -158,47 +157,6 @@ def test_a_budget_sends_blocks_of_whole_rows_ranked_by_their_entries_summed_prio
     assert (rows_per_block == BLOCK).all()  # every row of a chosen block
     counters = got.message.counters.numpy().reshape(-1)
     assert (counters[sent] > 0).all() and not counters[held].any()  # the receiver holds exactly those rows
-
-
-def carried_rows(init: MapMessage, items: list[Outgoing]) -> set[int]:
-    """The rows a map message lists, read by a receiver that holds only the initial map."""
-    [got] = deliver(protocol(1, init), 0, items)
-    return set(np.flatnonzero(got.message.counters.numpy().any(axis=1)).tolist())
-
-
-def test_reciprocity_counts_a_message_as_delivered_only_once_an_ack_confirms_it():
-    rec = Reciprocity()
-    rec.heard(3)  # the peer's map arrived after our version 3 went out
-    rec.acked(2, {1, 2})  # an older ack: version 3 is still waiting
-    assert (rec.tries, rec.waiting, rec.chance) == (0, [3], 0.0)
-    rec.acked(4, {4})  # it applied 4, not 3: that link lost our message while carrying the peer's
-    rec.heard(5)
-    rec.acked(5, {5})
-    assert (rec.hits, rec.tries, rec.waiting, rec.chance) == (1, 2, [], 1 / 3)
-
-
-def test_a_message_sent_when_the_peer_was_heard_gives_way_to_the_next_entries():
-    """The peer's map arrived in a round our message to it went out; once its acks showed such messages arrive,
-    the next message carries other rows instead of repeating that one's before an ack confirms it."""
-    init = initial()
-    a, b = protocol(0, init, budget=400), protocol(1, init)
-    target = version(init, 0, 1)
-    rows = []
-    for v in range(1, 4):
-        sent = a.maps(MapMessage(0, v, target.theta, target.counters), [1])
-        rows.append(carried_rows(init, sent))
-        deliver(b, 0, sent)  # the link carries both ways: a hears b in the same round
-        deliver(a, 1, b.maps(version(init, 1, v), [0]))
-        if v == 1:
-            deliver(a, 1, b.acks([0]))  # confirms version 1: a's maps arrive when b's do
-    assert a.reciprocity[1].chance == 0.5 and a.reciprocity[1].waiting == [2, 3]
-    assert len(rows[1] & rows[0]) == 0  # version 1 was acknowledged: its rows are no longer owed
-    assert len(rows[2] & rows[1]) < 0.5 * len(rows[1])  # version 2 is only presumed delivered: mostly other rows
-    lossy = protocol(0, init, budget=400)  # no ack ever confirmed a delivery: the same top rows again
-    first, again = (
-        carried_rows(init, lossy.maps(MapMessage(0, v, target.theta, target.counters), [1])) for v in (1, 2)
-    )
-    assert first <= again
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

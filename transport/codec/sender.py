@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import secrets
 from collections import OrderedDict
-from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -129,22 +128,6 @@ class MapSender(MapEnd):
         else:
             held = self._coding.values(s.values[idx], idx)
         return Owed(idx, np.abs(self._theta[idx] - held), held)
-
-    def carried(self, peer: int, versions: Iterable[int], idx: np.ndarray) -> np.ndarray:
-        """bool [K]: which of the entries ``idx`` (int64, e.g. the owed ones) one of our unacknowledged messages
-        ``versions`` to ``peer`` carried with the codes they have now (the peer holds them if it applied that
-        message). Versions acknowledged or forgotten already carry nothing."""
-        s = self._shadow(peer)
-        mask = None
-        for v in versions:
-            if v not in s.pending:
-                continue
-            pidx, values, counts = s.pending[v]
-            pidx = pidx.astype(np.intp)
-            same = (self._values[pidx] == values) & (self._counts[pidx] == counts)
-            mask = np.zeros(self.size, bool) if mask is None else mask
-            mask[pidx[same]] = True
-        return np.zeros(idx.size, bool) if mask is None else mask[idx]
 
     def held_counters(self, peer: int) -> np.ndarray:
         """int32 [P * F]: our counters as ``peer`` holds them, as far as its acks say."""

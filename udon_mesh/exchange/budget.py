@@ -25,7 +25,7 @@ use), ``"auto"`` the kernel where it builds. Both pick the same entries.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
 
@@ -100,46 +100,6 @@ class MeasuredBudget:
             grown = int(self.bytes * GROWTH) + 1
             self.bytes = None if grown > self.ceiling else grown
         return self.bytes
-
-
-@dataclass
-class Reciprocity:
-    """Whether a peer got our map message of a round in which we got its (a link that carries one way often
-    carries the other), learnt from the peer's acks; no I/O.
-
-    Acks cross a lossy link too, so a sender hears of a delivered message rounds late and meanwhile fills its next
-    messages with the entries the delivered one carried. When the peer's map arrives, our last message to it is
-    taken as maybe delivered (:meth:`heard`); an ack that covers that version tells whether it was (:meth:`acked`).
-    The entries it carried with their current codes have their priority scaled by ``1 - chance`` (:meth:`discount`),
-    ``chance`` = hits / (tries + 1): none before the first confirmation, near 1 on links that carry both ways or
-    neither, near the link's success rate where the directions lose independently."""
-
-    hits: int = 0
-    tries: int = 0
-    waiting: list[int] = field(default_factory=list)  # our versions sent when we last heard the peer, unconfirmed
-
-    @property
-    def chance(self) -> float:
-        return self.hits / (self.tries + 1)
-
-    def heard(self, version: int | None) -> None:
-        """The peer's map arrived; ``version``: our last map message to it (None: none sent)."""
-        if version is not None and version not in self.waiting:
-            self.waiting.append(version)
-
-    def acked(self, newest: int, held: set[int]) -> None:
-        """An ack of our epoch: the peer's newest version of ours is ``newest``, ``held`` the versions it applied."""
-        for v in [v for v in self.waiting if v <= newest]:
-            self.waiting.remove(v)
-            self.tries += 1
-            self.hits += v in held
-
-    def discount(self, sender: MapSender, peer: int, owed: Owed, prio: np.ndarray) -> np.ndarray:
-        """``prio`` [K] of ``owed``, the entries a waiting message carried with their current codes scaled."""
-        if not self.waiting or self.hits == 0:
-            return prio
-        carried = sender.carried(peer, self.waiting, owed.idx)
-        return np.where(carried, prio * np.float32(1.0 - self.chance), prio).astype(np.float32, copy=False)
 
 
 def entry_volumes(level_rows: Sequence[int], features: int) -> np.ndarray:

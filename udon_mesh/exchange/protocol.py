@@ -27,7 +27,7 @@ from transport.codec import MAP_KINDS, Codec, MapReceiver, MapSender, Rejected, 
 from transport.messages import MapMessage
 from udon_mesh.consensus.base import ConsensusAgent
 from udon_mesh.exchange.bounds import Bounds
-from udon_mesh.exchange.budget import PeerView, Reciprocity, Weights, entry_volumes, fill, priority
+from udon_mesh.exchange.budget import PeerView, Weights, entry_volumes, fill, priority
 
 MAP, CONTROL = "map", "control"  # the two channels of an edge
 CONTROL_KINDS = ("ack",)  # envelope kinds on the control channel
@@ -91,8 +91,6 @@ class PeerProtocol:
     receiver: MapReceiver = field(init=False)
     rejections: RejectionLog = field(init=False, default_factory=RejectionLog)  # per peer and reason
     stats: dict[int, PeerStats] = field(init=False, default_factory=dict)
-    reciprocity: dict[int, Reciprocity] = field(init=False, default_factory=dict)  # per peer (budget.py)
-    _last_sent: dict[int, int] = field(init=False, default_factory=dict)  # peer -> our version last made for it
 
     def __post_init__(self) -> None:
         self.sender = MapSender(self.codec, self.initial)  # a new epoch per process: peers start our replica afresh
@@ -131,10 +129,7 @@ class PeerProtocol:
         for peer in peers:
             budget = self.budget(peer)
             owed = self.sender.owed(peer, distance=budget is not None)
-            prio = None
-            if budget is not None:
-                prio = priority(owed, self.weights, self._view(peer, ours), self.volume)
-                prio = self.reciprocity.setdefault(peer, Reciprocity()).discount(self.sender, peer, owed, prio)
+            prio = None if budget is None else priority(owed, self.weights, self._view(peer, ours), self.volume)
             stats = self.peer(peer)
             guess = stats.bytes_sent / max(stats.entries_sent, 1) if stats.entries_sent else 4.0
             data = fill(self.sender, peer, owed, prio, budget, guess)
@@ -142,7 +137,6 @@ class PeerProtocol:
             stats.bytes_sent += len(data)
             stats.entries_sent += self.sender.last_entries
             stats.entries_owed, stats.budget = int(owed.idx.size), budget
-            self._last_sent[peer] = self.sender.version
             out.append(Outgoing(peer, MAP, data))
         return out
 
@@ -168,17 +162,13 @@ class PeerProtocol:
                 epoch = self.receiver.epoch(peer)
                 message = self.receiver.receive(self.codec.open(data, sender=peer, kinds=MAP_KINDS), screen)
             else:
-                env = self.codec.open(data, sender=peer, kinds=CONTROL_KINDS)
-                if self.sender.on_ack(env) and env.body["epoch"] == self.sender.epoch:
-                    rec = self.reciprocity.setdefault(peer, Reciprocity())
-                    rec.acked(env.body["version"], set(env.body["held"]))
+                self.sender.on_ack(self.codec.open(data, sender=peer, kinds=CONTROL_KINDS))
                 return Incoming()
         except Rejected as err:
             self.peer(peer).rejected += 1
             if self.bounds is not None:
                 self.bounds.quarantine.count(peer, err.reason_code, now)
             return Incoming(rejection=err, first=self.rejections.first_time(peer, err.reason_code))
-        self.reciprocity.setdefault(peer, Reciprocity()).heard(self._last_sent.get(peer))
         stats = self.peer(peer)
         stats.maps_applied += 1
         stats.bytes_applied += len(data)
