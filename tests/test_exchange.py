@@ -14,7 +14,6 @@ from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import make_agent
 from udon_mesh.exchange import CONTROL, MAP, Outgoing, PeerProtocol, Weights
 from udon_mesh.exchange.budget import (
-    BLOCK,
     GROWTH,
     MeasuredBudget,
     PeerView,
@@ -138,7 +137,7 @@ def test_entries_that_cover_more_of_the_scene_go_first():
     assert 0 < len(changed) < SHAPE[0] and (max(changed) < 64 or set(range(64)) <= changed)  # the 64-row level first
 
 
-def test_a_budget_sends_blocks_of_whole_rows_ranked_by_their_entries_summed_priorities():
+def test_a_budget_sends_whole_rows_ranked_by_their_entries_summed_priorities():
     idx = np.array([0, 1, 2, 5, 6, 7], np.int64)  # rows 0 (both), 1 (feature 0), 2 (feature 1), 3 (both)
     rows, prio = rows_of(idx, 2, np.array([1, 2, 4, 3, 0.5, 0.5], np.float32))
     assert rows.tolist() == [0, 1, 2, 3] and prio.tolist() == [3, 4, 3, 1]
@@ -153,8 +152,6 @@ def test_a_budget_sends_blocks_of_whole_rows_ranked_by_their_entries_summed_prio
     held = a.sender.owed(1, distance=False).idx  # still owed: every entry of the rows that did not fit
     sent = np.setdiff1d(np.arange(init.theta.numel()), held)
     assert 0 < sent.size < init.theta.numel() and np.array_equal(sent[0::2] + 1, sent[1::2])  # pairs of a row
-    blocks, rows_per_block = np.unique(sent[0::2] // 2 // BLOCK, return_counts=True)
-    assert (rows_per_block == BLOCK).all()  # every row of a chosen block
     counters = got.message.counters.numpy().reshape(-1)
     assert (counters[sent] > 0).all() and not counters[held].any()  # the receiver holds exactly those rows
 

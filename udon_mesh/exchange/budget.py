@@ -1,10 +1,9 @@
 """Which owed entries fill a map message's byte budget: the most useful to the receiver first (no I/O).
 
-A peer is owed every entry where our map differs from what it holds (``MapSender.owed``). With a budget, blocks
-of BLOCK consecutive whole rows of the [P, F] map go (a row's F entries share an index gap and a counter in the
-payload, the rows of a block cost an index gap of 1 each), in order of the sum of their owed entries' priorities,
-until the encoded message would exceed it; the rest stay owed and go later (error feedback), so on a link that
-delivers, the peer's copy reaches our map. Priority of entry e:
+A peer is owed every entry where our map differs from what it holds (``MapSender.owed``). With a budget, whole
+rows of the [P, F] map go (their F entries share an index gap and a counter in the payload), in order of the sum
+of their owed entries' priorities, until the encoded message would exceed it; the rest stay owed and go later
+(error feedback), so on a link that delivers, the peer's copy reaches our map. Priority of entry e:
 
     |c_new,e - c_old,e| * v_e,   c = s theta_ours + (1 - s) theta_j,   s = W_ij / (W_ij + W_ji)   (Eqs. 5, 7)
 
@@ -33,7 +32,7 @@ import numpy as np
 import torch
 
 from transport.codec import MapSender, Owed
-from transport.codec.maps import entries_of, rows_of
+from transport.codec.maps import rows_of
 from udon_common.jit import JitExtension
 from udon_mesh.consensus.weights import scale_of_range, uncertainty_weights
 
@@ -51,7 +50,6 @@ _EMPTY_I32, _EMPTY_F32 = np.empty(0, np.int32), np.empty(0, np.float32)  # "none
 
 SAMPLES = 1 << 16  # priorities kth_largest's guess is taken from
 MAX_TRIES = 6  # encodes per message to land under the budget (the first guess usually does)
-BLOCK = 4  # consecutive rows a budget takes together (aligned: row // BLOCK; design/map-exchange.md)
 RATE_SHARE = 0.8  # of a link's rate x round time: the budget derived from a link's rate leaves room for acks
 BEHIND_CUT = 0.7  # a measured budget that still falls behind shrinks at least by this factor
 GROWTH = 1.25  # ... and grows by this per message while its edge keeps up (so it finds a faster link again)
@@ -195,23 +193,16 @@ def _kernel_priority(
 
 def fill(sender: MapSender, peer: int, owed: Owed, prio: np.ndarray | None, budget: int | None, guess: float) -> bytes:
     """The map message for ``peer``: every row holding an owed entry without a budget, else the highest-priority
-    blocks of BLOCK rows (row // BLOCK; a block's priority: the sum of its owed entries', ``rows_of``) whose
-    message fits ``budget`` bytes, as many as a few encodes find; a block's rows all go, owed or not.
-    ``guess``: bytes per entry of the last message (the first size tried)."""
+    rows (a row's priority: the sum of its owed entries', ``rows_of``) whose message fits ``budget`` bytes, as many
+    as a few encodes find. ``guess``: bytes per entry of the last message (the first size tried)."""
     features = sender.features
     rows, rprio = rows_of(owed.idx, features, prio)
-    if budget is None or rows.size == 0:
+    n = rows.size
+    if budget is None or n == 0:
         return sender.encode(peer, rows)
-    blocks, bprio = rows_of(rows, BLOCK, rprio)
-    n, n_rows = blocks.size, sender.size // features
-
-    def rows_in(k: int) -> np.ndarray:  # every row of the k best blocks, sorted
-        chosen = entries_of(top(blocks, bprio, k), BLOCK)
-        return chosen[chosen < n_rows]
-
-    fits, k, best = 0, max(1, min(n, int(budget / (BLOCK * features * max(guess, 0.5))))), None
+    fits, k, best = 0, max(1, min(n, int(budget / (features * max(guess, 0.5))))), None
     for attempt in range(MAX_TRIES + 64):
-        data = sender.encode(peer, rows_in(k))
+        data = sender.encode(peer, top(rows, rprio, k))
         if len(data) <= budget:
             fits, best = k, data
             if k == n or len(data) > 0.95 * budget or attempt >= MAX_TRIES:
@@ -221,9 +212,8 @@ def fill(sender: MapSender, peer: int, owed: Owed, prio: np.ndarray | None, budg
             k = max(fits, int(k * budget / len(data) * 0.97) - 1) if attempt < MAX_TRIES else (fits + k) // 2
             if k == fits and best is not None:
                 break
-    last = rows_in(fits)
-    if best is None or sender.last_entries != features * last.size:  # the last encode was not the one kept: again
-        best = sender.encode(peer, last)
+    if best is None or sender.last_entries != features * fits:  # the last encode was not the one kept: again
+        best = sender.encode(peer, top(rows, rprio, fits))
     return best
 
 
