@@ -84,8 +84,8 @@ def test_receiver_state_round_trip_with_and_without_the_same_life():
     theta[:5] = 9
     sender.advance(message(3, theta, np.ones(N)))
     data = sender.encode(2)
-    assert read_map(data)[1].tolist() == [0, 1, 2, 3, 4, 5]  # rows 0-2 only: what the acks said it holds is not
-    # sent again...
+    # rows 0-2 only (entries 0-4 changed, row 2 goes whole): what the acks said it holds is not sent again...
+    assert read_map(data)[1].tolist() == [0, 1, 2, 3, 4, 5]
     assert same_bits(kept.decode(data, sender=1).theta, theta)  # ... and the restored replica has it
     rejected("replay", kept.decode, data, sender=1)
     killed = receiver(cfg)
