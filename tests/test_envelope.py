@@ -1,4 +1,4 @@
-"""The codec's envelopes and control messages (schema 4): signatures, limits, bodies, replays, rejection log, keys.
+"""The codec's envelopes and control messages (schema 5): signatures, limits, bodies, replays, rejection log, keys.
 
 Messages are forged here from docs/wire-format.md ("Frame", "Envelope", "Control bodies"): a msgpack map of the
 documented keys in the documented order, packed with use_bin_type=True, followed by the sender's Ed25519 signature
@@ -95,7 +95,7 @@ def test_the_documented_ack_is_what_the_codec_writes_byte_for_byte():
     forged = frame(env, key)
     doc_envelope = bytes.fromhex(  # docs/wire-format.md, "Envelope": the example, line by line
         "89"
-        "a6736368656d6104"
+        "a6736368656d6105"
         "a47465616da475646f6e"
         "a673656e64657202"
         "a2746f01"
@@ -111,8 +111,8 @@ def test_the_documented_ack_is_what_the_codec_writes_byte_for_byte():
         "a468656c64920307"
     )
     doc_signature = bytes.fromhex(
-        "6a40e33f3f6e7dafdec03574ce04e817e45f7cd02b9b4b6915200dd47f0dfbfe"
-        "c1324e8a61c850f8d1885d8bb01aee4e8fd8ae8d4cb7e4a687247fb7dd5d5c03"
+        "ba37f293daed943f3df1898fd7efd967a3906999825b3dfd658ebb29a25cbdfa"
+        "65057f8efa67c05c667d95b78eeb72aa20df29a2c727469a83d7dec61f415a05"
     )
     assert forged == doc_envelope + doc_signature and len(forged) == 182
     written = Codec(CodecConfig(), key, 2, clock=lambda: 1700000000.25).encode_control("ack", body, version=7, to=1)
@@ -274,8 +274,8 @@ def test_envelope_field_rejections_in_the_documented_order():
             signed(msgpack.packb({**env, "to": 2})),  # a status names no recipient
             signed(msgpack.packb({**env, "ts": float("inf")})),  # ts is finite
         ],
-        "unknown_schema": [frame(good_status(schema=s)) for s in (1, 2, 3, 5, "4", None, True, 4.0)]
-        + [signed(msgpack.packb({k: v for k, v in good_status(schema=5).items() if k != "ts"}))],  # schema first
+        "unknown_schema": [frame(good_status(schema=s)) for s in (1, 2, 3, 4, 6, "5", None, True, 5.0)]
+        + [signed(msgpack.packb({k: v for k, v in good_status(schema=6).items() if k != "ts"}))],  # schema first
         "wrong_team": [frame(good_status(team="other")), frame({**good_status(team="other"), "kind": "teleport"})],
         "unknown_kind": [frame(envelope(k, {"round": 1})) for k in ("teleport", "MAP", "", "snapshot_request")]
         + [frame(envelope("teleport", {"round": 1}, sender=4), signer=1)],  # unknown_kind before wrong_sender
@@ -370,8 +370,8 @@ def test_load_team_key(tmp_path, monkeypatch):
 def test_config_validation():
     for bad in (
         dict(quantize="int8"),
-        dict(schema_version=3),
-        dict(schema_version=5),
+        dict(schema_version=4),
+        dict(schema_version=6),
         dict(zstd_level=0),
         dict(zstd_level=20),
         dict(team=""),

@@ -1,6 +1,6 @@
-"""The map payload of schema 2: K entries with absolute values, the receiver's checks, shadows under loss.
+"""The map payload (schema 5): whole rows with absolute values, the receiver's checks, shadows under loss.
 
-Messages are forged here from docs/wire-format.md ("Map payload": body keys, byte planes, row residuals, zstd,
+Messages are forged here from docs/wire-format.md ("Map payload": body keys, section widths, row residuals, zstd,
 the initial map's BLAKE2b, the value rules), never with the codec's helpers, and what the codec writes is read back
 the same way, so these tests also check the documentation. Maps are small ([64, 2]) and every run is seeded.
 """
@@ -39,10 +39,12 @@ from wire_doc import (
     fp16_view,
     lattice_codes,
     lattice_view,
+    packed,
     peek,
     read_map,
     rle,
     sections,
+    unpacked,
     unzigzag,
     zstd,
 )
@@ -57,24 +59,35 @@ pytestmark = pytest.mark.timeout(60)
 
 
 def test_the_worked_example_decodes_as_documented():
-    doc = bytes.fromhex(
-        "01 03 00 00 00 00 00 00"  # docs/wire-format.md, the worked example
-        "00 00 00 00 00 00 00 00 00 00 80 80 3f c0 3f 3e"
-        "06 02 02 00 00 00 00 00 00 00 00 00 00 00 00 00"
-    )
-    assert sections([0, 3], [0.5, -2.0, 1.0, 0.25], [3, 4, 1, 1], F) == doc
+    doc = [  # docs/wire-format.md, the worked example: widths 2, 32, 4, 2
+        bytes.fromhex("0d"),
+        bytes.fromhex("00 00 00 00  00 00 00 00  00 00 80 80  3f c0 3f 3e"),
+        bytes.fromhex("26"),
+        bytes.fromhex("02"),
+    ]
+    assert sections([0, 3], [0.5, -2.0, 1.0, 0.25], [3, 4, 1, 1], F) == ([2, 32, 4, 2], doc)
     zero = initial(np.zeros((4, 2), np.float32))
     r = receiver(CodecConfig(quantize="none"), zero)
-    b = {**body(init=fingerprint(np.zeros((4, 2), np.float32)), shape=(4, 2), blob=zstd(doc)), "rows": 2}
+    b = {**body(init=fingerprint(np.zeros((4, 2), np.float32)), shape=(4, 2)), "rows": 2}
+    b |= {"widths": [2, 32, 4, 2], "zstd": [zstd(d) for d in doc]}
     out = r.decode(frame(b, version=1), sender=1)
     assert out.theta.reshape(-1).tolist() == [0.5, -2.0, 0, 0, 0, 0, 1.0, 0.25]
     assert out.counters.reshape(-1).tolist() == [3, 4, 0, 0, 0, 0, 1, 1] and out.version == 1
     sender = MapSender(Codec(CodecConfig(quantize="none"), KEY, 1), zero)  # the codec writes the same bytes
     sender.advance(MapMessage(1, 1, out.theta, out.counters))
     written = peek(sender.encode(2))["body"]
-    assert zstandard.ZstdDecompressor().decompress(written["zstd"]) == doc
-    assert list(written) == ["epoch", "init", "shape", "values", "counters", "rows", "zstd"]
+    assert [zstandard.ZstdDecompressor().decompress(z) for z in written["zstd"]] == doc
+    assert list(written) == ["epoch", "init", "shape", "values", "counters", "rows", "widths", "zstd"]
     assert (written["values"], written["counters"], written["rows"], written["shape"]) == ("f32", "i32z", 2, [4, 2])
+    assert written["widths"] == [2, 32, 4, 2]
+
+
+def test_a_section_of_small_items_packs_several_a_byte():
+    rows = np.arange(9)  # gaps 1: width 1, eight a byte; lattice codes 0, -1, 1 zigzag to 0, 1, 2: width 2
+    widths, blobs = sections(rows, [0, -1, 1] * 6, [5] * 18, F, "lat")
+    assert widths == [1, 2, 4, 0] and blobs[0] == bytes([0xFF, 0x01]) and blobs[3] == b""
+    assert blobs[1][:2] == bytes([0b00_10_01_00, 0b01_00_10_01])  # items 0, 1, 2, 0 | 1, 2, 0, 1 from the low bits
+    assert blobs[2] == bytes([0xAA] * 4 + [0x0A])  # zigzag(5) = 10 = 0xA, two a byte
 
 
 @pytest.mark.parametrize(
@@ -228,7 +241,7 @@ def test_empty_message_bytes_is_the_length_of_a_message_without_entries():
         sender = MapSender(Codec(cfg, KEY, 1), initial())
         sender.advance(message(1, theta0_of() + 1, np.ones(N)))
         b = peek(sender.encode(2, np.empty(0, np.int64)))["body"]
-        empty = {**b, "rows": 0, "zstd": zstd(b"")}
+        empty = {**b, "rows": 0, "widths": [0] * 4, "zstd": [b""] * 4}
         largest = frame(empty, version=2**40, to=10**9 - 2)  # the largest version and recipient
         assert sender.empty_message_bytes() == len(largest) < 300  # wire-format.md: about 250-290 bytes
         assert len(sender.encode(2, [])) <= sender.empty_message_bytes() and sender.version == 1
@@ -258,8 +271,17 @@ def held():
     return r, state(r)
 
 
-RAW3 = zstandard.ZstdDecompressor().decompress(body()["zstd"])  # rows 0, 1, 3: 60 bytes
-ZEROS = rle(len(RAW3), len(RAW3))  # every row gap 0
+RAW3 = zstandard.ZstdDecompressor().decompress(body()["zstd"][1])  # rows 0, 1, 3: their six f32 values, 24 bytes
+ZEROS = rle(1, 1)  # the gaps section of rows 0, 1, 3 (width 2, one byte) all zero: every row gap 0
+
+
+def sized(rows: int, widths=(32, 32, 32, 32)) -> list[bytes]:
+    """Sound frames (of zeros) of the sizes ``rows`` rows of F in ``widths`` state."""
+    sizes = [-(-n * w // 8) for n, w in zip((rows, rows * F, rows, rows * (F - 1)), widths, strict=True)]
+    return [rle(n, n) if n else b"" for n in sizes]
+
+
+OVER = change(rows=P + 1, widths=[32] * 4, zstd=sized(P + 1))  # one row more than the map holds
 CASES = {  # docs/wire-format.md "Receiver checks", in order; each a body for version 4 (newer than held)
     "bad_payload": [{k: v for k, v in body().items() if k != key} for key in body()]
     + [
@@ -272,6 +294,15 @@ CASES = {  # docs/wire-format.md "Receiver checks", in order; each a body for ve
         change(rows=-1),
         body(init="x" * 16),
         body(blob="zstd"),
+        change(zstd=body()["zstd"][:3]),
+        change(zstd=b"".join(body()["zstd"])),
+        change(widths=[32] * 3),
+        change(widths=[3, 32, 32, 32]),
+        change(widths=[32, 64, 32, 32]),
+        change(widths=[32.0] * 4),
+        change(widths=[True, 32, 32, 32]),
+        change(widths="x"),
+        {**body(coding="f16d", values=[1, 2, 3]), "widths": [2, 24, 2, 2]},  # float16 bits fit 16
         change(step=0.25),
         change(counter_step=4),
         {k: v for k, v in body(coding="lat", values=[1, 2, 3]).items() if k != "step"},
@@ -294,7 +325,7 @@ CASES = {  # docs/wire-format.md "Receiver checks", in order; each a body for ve
     ]
     + [body(ccoding="lat", cstep=c) for c in (0, 2**20 + 1, True, 1.5, None, -4)],
     "oversize_decompressed": [change(rows=10**9), change(rows=2**62)],
-    "bad_payload  ": [change(rows=P + 1, zstd=rle((P + 1) * (4 + 8 * F), (P + 1) * (4 + 8 * F)))],
+    "bad_payload  ": [OVER],
     "bad_compression": [
         body(blob=b""),
         body(blob=zstd(RAW3)[:-5]),
@@ -308,11 +339,13 @@ CASES = {  # docs/wire-format.md "Receiver checks", in order; each a body for ve
         body(blob=rle(2**30, None)),
         body(blob=rle(len(RAW3), len(RAW3), checksum=False)),  # a frame without a checksum
         body(blob=zstd(RAW3, write_checksum=False)),
+        {**body(counters=(0, 0, 0)), "zstd": body(counters=(0, 0, 0))["zstd"][:3] + [zstd(b"")]},  # w 0: b""
+        change(widths=[2, 32, 32, 32]),  # sound frames, of the widths the sender chose, not of these
     ],
     "index_order": [
         body(rows=[0, 0, 3], values=[0] * 6, counters=[0] * 6),
         body(rows=[-1, 1, 3], values=[0] * 6, counters=[0] * 6),
-        body(blob=ZEROS),
+        body(gaps_blob=ZEROS),
     ],  # a gap of 0
     "index_range": [
         body(idx=[1, 2, N]),
@@ -365,10 +398,10 @@ def test_the_checks_come_in_the_documented_order():
         ("bad_dtype", {**body(coding="lat", values=[1, 2, 3], step=2.0), "counters": "i64"}, 4),
         ("bad_payload", {**body(coding="lat", values=[1, 2, 3], step=2.0), "rows": 10**9}, 4),
         ("oversize_decompressed", change(rows=10**9), 2),
-        ("bad_payload", change(rows=P + 1, zstd=rle((P + 1) * (4 + 8 * F), (P + 1) * (4 + 8 * F))), 2),
+        ("bad_payload", OVER, 2),
         ("replay", body(blob=b"junk"), 3),
         ("stale", body(rows=[0, 0, P], values=[0] * 6, counters=[0] * 6), 2),
-        ("bad_compression", body(blob=zstd(sections([0, 0, P], [0] * 6, [0] * 6, F))[:-1]), 4),
+        ("bad_compression", body(rows=[0, 0, P], values=[0] * 6, counters=[0] * 6, gaps_blob=zstd(b"\1\0\x40")[:-1]), 4),
         ("index_order", body(rows=[0, 0, P], values=[0, np.nan] + [0] * 4, counters=[0] * 6), 4),
         ("index_range", body(idx=[1, 2, N], coding="lat", values=[0, 2**22, 0]), 4),
         ("index_range", body(idx=[1, 2, N], values=[np.nan, 0, 0]), 4),
@@ -379,15 +412,23 @@ def test_the_checks_come_in_the_documented_order():
 
 
 def test_the_decompressed_size_limits_are_exact():
-    for coding, per_row, limit in (("f32", 4 + 8 * F, 1200), ("f16d", 4 + 6 * F, 1024), ("lat", 4 + 8 * F, 1200)):
-        r_max = limit // per_row  # 4 R + K * (s + 4) == the limit: accepted; one more row: refused before decompressing
-        assert r_max * per_row == limit and r_max <= P
-        r = receiver(CodecConfig(max_decompressed_bytes=limit))
-        k = r_max * F
-        ok = body(rows=np.arange(r_max), values=np.zeros(k), counters=np.arange(k), coding=coding)
-        assert r.decode(frame(ok, 1), sender=1).version == 1
-        over = body(rows=np.arange(r_max + 1), values=np.zeros(k + F), counters=np.zeros(k + F), coding=coding)
-        rejected("oversize_decompressed", r.decode, frame(over, 2), sender=1)
+    rng = np.random.default_rng(5)
+    for coding in ("f32", "f16d", "lat"):  # the sections' sizes as the widths state: at the limit accepted,
+        r = 110  # one row more refused before decompressing
+        k = r * F
+        values = {"f32": rng.normal(0, 1, k + F), "f16d": rng.normal(0, 1, k + F), "lat": rng.integers(-9, 9, k + F)}
+        counts = rng.integers(-(2**31), 2**31, k + F)
+        ok = body(rows=np.arange(r), values=values[coding][:k], counters=counts[:k], coding=coding)
+        limit = sum(-(-n * w // 8) for n, w in zip((r, k, r, k - r), ok["widths"], strict=True))
+        assert limit >= 1024 and ok["widths"][2:] == [32, 32]
+        shape = (r + 1, F)
+        t0 = np.zeros(shape, np.float32)
+        rec = receiver(CodecConfig(max_decompressed_bytes=limit), initial(t0))
+        ok |= {"init": fingerprint(t0), "shape": list(shape)}
+        assert rec.decode(frame(ok, 1), sender=1).version == 1
+        over = body(rows=np.arange(r + 1), values=values[coding], counters=counts, coding=coding)
+        over |= {"init": fingerprint(t0), "shape": list(shape), "zstd": [b"junk"] * 4}
+        rejected("oversize_decompressed", rec.decode, frame(over, 2), sender=1)
     whole = receiver().decode(frame(body(idx=np.arange(N), values=np.ones(N), counters=np.ones(N)), 1), sender=1)
     assert (whole.theta == 1).all()  # R == P is fine
 
@@ -434,19 +475,24 @@ def test_fuzzed_messages_raise_only_rejected():
         else:
             if how == 1:  # one field := junk
                 b[list(b)[int(rng.integers(len(b)))]] = junk[int(rng.integers(len(junk)))]
-            elif how == 2:  # flip or cut the zstd frame
-                z = bytearray(b["zstd"])
+            elif how == 2:  # flip or cut one section's zstd frame
+                s = int(rng.choice([j for j, z in enumerate(b["zstd"]) if z]))
+                z = bytearray(b["zstd"][s])
                 z[int(rng.integers(len(z)))] ^= int(rng.integers(1, 256))
-                b["zstd"] = bytes(z[: len(z) - int(rng.integers(0, 2))])
-            else:  # change the decompressed sections (random, zero or 0xFF bytes); a sound frame of the right size
-                raw = bytearray(zstandard.ZstdDecompressor().decompress(b["zstd"]))
+                b["zstd"][s] = bytes(z[: len(z) - int(rng.integers(0, 2))])
+            else:  # change a decompressed section (random, zero or 0xFF bytes); a sound frame of the right size
+                s = int(rng.choice([j for j, z in enumerate(b["zstd"]) if z]))
+                raw = bytearray(zstandard.ZstdDecompressor().decompress(b["zstd"][s]))
+                if s == 0 and b["widths"][0] < 8 and rng.random() < 0.5:  # room for gaps beyond the map
+                    raw = bytearray(packed(unpacked(bytes(raw), b["widths"][0], b["rows"]), 8))
+                    b["widths"][0] = 8
                 for j in rng.integers(0, len(raw), int(rng.integers(1, 4))):
                     if how == 3:
                         raw[j] = int(rng.integers(0, 256))
                     else:  # a run of zero or 0xFF bytes: gaps of 0, huge gaps, NaN exponents
                         run = raw[j : j + int(rng.integers(1, 9))]
                         raw[j : j + len(run)] = bytes([(0, 0xFF)[i // 5 % 2]]) * len(run)
-                b["zstd"] = zstd(bytes(raw))
+                b["zstd"][s] = zstd(bytes(raw))
             data = frame(b, env["version"])
         try:
             out = r.decode(data, sender=1)

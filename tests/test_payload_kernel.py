@@ -16,6 +16,7 @@ import torch
 from codec_cases import KEY, initial, message, rejected, theta0_of
 
 from transport.codec import Codec, CodecConfig, MapReceiver, MapSender
+from transport.codec.arrays import item_width
 from transport.codec.config import MAX_LATTICE_CODE
 from transport.codec.maps import (
     EntryCoding,
@@ -47,18 +48,35 @@ def entries(rng: np.random.Generator, n_rows: int, r: int, features: int, coding
     return rows, values, counts
 
 
+def items(rows, values, counts, features, coding) -> list[np.ndarray]:
+    """The four sections' items as docs/wire-format.md defines them (uint32 each)."""
+    gaps = np.diff(rows.astype(np.int64), prepend=-1).astype(np.uint32)
+    u = counts.astype(np.int64).reshape(rows.size, features)
+    zig = lambda a: ((a << 1) ^ (a >> 63)).astype(np.uint32)  # noqa: E731 (int64 in int32 range -> zigzag)
+    wrap = lambda a: (a + 2**31) % 2**32 - 2**31  # noqa: E731
+    values = zig(values.view(np.int32).astype(np.int64)) if coding == "lat" else values
+    return [gaps, values, zig(u[:, 0]), zig(wrap(u[:, 1:] - u[:, :1]).reshape(-1))]
+
+
+@pytest.mark.parametrize("small", [False, True])
 @pytest.mark.parametrize("coding", CODINGS)
 @pytest.mark.parametrize("features", [1, 2, 3, 4, 7])
-def test_both_backends_write_and_read_the_same_bytes(coding, features):
+def test_both_backends_write_and_read_the_same_bytes(coding, features, small):
+    """``small``: codes of a few bits, so the sections take every width (packed items and byte planes)."""
     rng = np.random.default_rng(features)
     for n_rows in (1, 5, 300, 20_000):  # blocks of 256: short, one, several with a partial last block
         for r in {0, 1, n_rows // 3, n_rows}:  # none, one, sparse, every row
             rows, values, counts = entries(rng, n_rows, r, features, coding)
-            raw = pack(rows, values, counts, coding, features, backend="numpy")
-            assert raw.size == payload_bytes(coding, features, r)
-            assert np.array_equal(pack(rows, values, counts, coding, features, backend="cpp"), raw)
+            if small:
+                bits = int(rng.integers(0, 9))
+                values, counts = values >> np.uint32(32 - bits) if bits else values * 0, counts >> (31 - bits)
+            widths, sections = pack(rows, values, counts, coding, features, backend="numpy")
+            assert sum(s.size for s in sections) == payload_bytes(widths, features, r)
+            assert widths == [item_width(a) for a in items(rows, values, counts, features, coding)]
+            same_widths, same = pack(rows, values, counts, coding, features, backend="cpp")
+            assert same_widths == widths and all(np.array_equal(a, b) for a, b in zip(same, sections, strict=True))
             for backend in ("numpy", "cpp"):
-                got = unpack(raw, r, coding, features, n_rows, backend=backend)
+                got = unpack(sections, widths, r, coding, features, n_rows, backend=backend)
                 assert [a.dtype for a in got] == [np.int64, np.uint32, np.int32]
                 want = (entries_of(rows, features), values, counts)
                 assert all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
@@ -67,9 +85,10 @@ def test_both_backends_write_and_read_the_same_bytes(coding, features):
 def test_the_largest_gap_and_the_last_row_of_a_2_pow_32_map():
     rows = np.array([0, 2**31 - 1], np.int64)  # F = 2: the last row of a map of 2**32 - 2 entries
     values, counts = np.array([1, 2, 3, 4], np.uint32), np.array([2**31 - 1, -(2**31), 5, -6], np.int32)
-    raw = pack(rows, values, counts, "f32", 2, backend="numpy")
-    assert np.array_equal(pack(rows, values, counts, "f32", 2, backend="cpp"), raw)
-    got = unpack(raw, 2, "f32", 2, 2**31, backend="cpp")
+    widths, sections = pack(rows, values, counts, "f32", 2, backend="numpy")
+    assert widths == [32, 4, 32, 8]  # residuals -(2**31) - (2**31 - 1) = 1 (wrapping) and -11
+    assert all(np.array_equal(a, b) for a, b in zip(pack(rows, values, counts, "f32", 2, backend="cpp")[1], sections))
+    got = unpack(sections, widths, 2, "f32", 2, 2**31, backend="cpp")
     want = (entries_of(rows, 2), values, counts)
     assert all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
 
@@ -99,10 +118,10 @@ def test_both_backends_find_the_same_rows_sums_and_gathered_entries(features):
         gather_rows(np.array([n_rows]), features, vcodes, ccodes, "cpp")
 
 
-def forged(gaps, values, residuals) -> np.ndarray:
-    """A lattice payload written section by section as byte planes (uint32 each)."""
-    planes = [np.asarray(a, "<u4").view(np.uint8).reshape(len(a), 4).T.ravel() for a in (gaps, values, residuals)]
-    return np.concatenate(planes)
+def forged(gaps, values, heads, residuals) -> tuple[list[np.ndarray], list[int]]:
+    """A lattice payload written section by section as 32-bit byte planes (uint32 items each)."""
+    planes = [np.asarray(a, "<u4").view(np.uint8).reshape(len(a), 4).T.ravel() for a in (gaps, values, heads, residuals)]
+    return planes, [32] * 4
 
 
 @pytest.mark.parametrize(
@@ -117,15 +136,15 @@ def forged(gaps, values, residuals) -> np.ndarray:
     ],
 )
 def test_both_backends_refuse_a_malformed_payload_for_the_same_reason(gaps, values, reason):
-    raw = forged(gaps, values, [0] * 6)  # three rows of two entries
+    sections, widths = forged(gaps, values, [0] * 3, [0] * 3)  # three rows of two entries
     for backend in ("numpy", "cpp"):
-        rejected(reason, unpack, raw, 3, "lat", 2, 128, backend=backend)
+        rejected(reason, unpack, sections, widths, 3, "lat", 2, 128, backend=backend)
 
 
 def test_the_largest_lattice_codes_are_accepted_by_both_backends():
-    raw = forged([1], [2 * MAX_LATTICE_CODE, 2 * MAX_LATTICE_CODE - 1], [0, 0])  # +MAX and -MAX: one row
+    sections, widths = forged([1], [2 * MAX_LATTICE_CODE, 2 * MAX_LATTICE_CODE - 1], [0], [0])  # +MAX, -MAX
     for backend in ("numpy", "cpp"):
-        codes = unpack(raw, 1, "lat", 2, 128, backend=backend)[1].view(np.int32)
+        codes = unpack(sections, widths, 1, "lat", 2, 128, backend=backend)[1].view(np.int32)
         assert codes.tolist() == [MAX_LATTICE_CODE, -MAX_LATTICE_CODE]
 
 
@@ -134,7 +153,9 @@ def test_the_kernel_is_built_once_and_a_wrong_buffer_is_a_clear_error():
     assert load_cpu_kernel() is kernel
     rows, values, counts = np.arange(2, dtype=np.uint32), np.zeros(4, np.uint32), np.zeros(4, np.int32)
     with pytest.raises(ValueError, match="wrong length"):
-        kernel.pack(rows, values, counts, 2, 4, True, np.empty(5, np.uint8))
+        kernel.pack(rows, values, counts, 2, True, [2, 0, 0, 0], np.empty(5, np.uint8), *[np.empty(0, np.uint8)] * 3)
+    with pytest.raises(ValueError, match="width"):
+        kernel.pack(rows, values, counts, 2, True, [3, 0, 0, 0], *[np.empty(0, np.uint8)] * 4)
     with pytest.raises(ValueError, match="codes"):
         pack(rows, values[:3], counts, "lat", 2)  # a row short of its entries
     with pytest.raises(ValueError, match="backend"):

@@ -1,4 +1,4 @@
-"""docs/wire-format.md (schema 4) written down once more, without the codec: frames, envelopes, map payloads.
+"""docs/wire-format.md (schema 5) written down once more, without the codec: frames, envelopes, map payloads.
 
 tests/test_envelope.py, tests/test_map_codec.py and tests/procs/fuzz_messages.py forge messages with these helpers
 and read the codec's own messages back with them, so the codec and its documentation cannot drift apart silently.
@@ -19,7 +19,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 TAG = 64  # Ed25519 signature bytes
 ENVELOPE_KEYS = ("schema", "team", "sender", "to", "kind", "version", "seq", "ts", "body")  # in the documented order
 DIRECTED = ("map", "ack")  # kinds whose "to" names the recipient
-VALUE_BYTES = {"f32": 4, "f16d": 2, "lat": 4}  # s, bytes of one entry's value section
+WIDTHS = (0, 1, 2, 4, 8, 16, 24, 32)  # bits per item of a payload section
 
 
 # ---- frames and envelopes ----------------------------------------------------------------------------------------
@@ -45,7 +45,7 @@ def envelope(
     version: int = 0,
     seq: int = 1_700_000_000_500_000,
     ts: float = 1.7e9,
-    schema=4,
+    schema=5,
     team="udon",
 ) -> dict:
     """The envelope map, keys in the documented order; ``to`` defaults to agent 2 for directed kinds, else nil."""
@@ -85,15 +85,6 @@ def fingerprint(theta0: np.ndarray, counters0: np.ndarray | None = None) -> byte
     return h.digest()
 
 
-def planes(a: np.ndarray) -> bytes:
-    """Little-endian values cut into their bytes, written plane by plane."""
-    return a.view(np.uint8).reshape(a.size, a.itemsize).T.tobytes()
-
-
-def unplanes(buf: bytes, dtype: str, k: int) -> np.ndarray:
-    return np.frombuffer(buf, np.uint8).reshape(np.dtype(dtype).itemsize, k).T.copy().view(dtype).reshape(k)
-
-
 def zigzag(x) -> np.ndarray:
     d = np.asarray(x, np.int64)
     return (((d << 1) ^ (d >> 63)) & 0xFFFFFFFF).astype("<u4")
@@ -109,26 +100,58 @@ def wrap32(x) -> np.ndarray:
     return (np.asarray(x, np.int64) + 2**31) % 2**32 - 2**31
 
 
-def residuals(u: np.ndarray, features: int) -> np.ndarray:
-    """Row residuals of whole rows' counter codes u [R * F]: every row's feature-0 u, then the other entries' u
-    minus their row's feature-0 u, in entry order."""
-    u = np.asarray(u, np.int64).reshape(-1, features)
-    return wrap32([*u[:, 0].tolist(), *(u[:, 1:] - u[:, :1]).reshape(-1).tolist()])
-
-
 def wire_values(values, coding: str) -> np.ndarray:
-    """The value section's K values: float32 theta (f32), float16 codes (f16d), zigzag lattice codes (lat)."""
-    return {"f32": lambda v: np.asarray(v, "<f4"), "f16d": lambda v: np.asarray(v, "<f2"), "lat": zigzag}[coding](
-        values
-    )
+    """The value section's K items: float32 theta bits (f32), float16 bits (f16d), zigzag lattice codes (lat)."""
+    if coding == "lat":
+        return zigzag(values)
+    return np.asarray(values, {"f32": "<f4", "f16d": "<f2"}[coding]).view({"f32": "<u4", "f16d": "<u2"}[coding])
 
 
-def sections(rows, values, u, features: int, coding: str = "f32") -> bytes:
-    """The decompressed payload of whole rows: row gaps, values, counts (values and u: R * F each, entry order).
-    Forged rows may go backwards: their gaps wrap."""
+def width(items) -> int:
+    """The smallest of WIDTHS that holds every item."""
+    top = int(np.max(items)) if len(items) else 0
+    return next(w for w in WIDTHS if top < 2**w)
+
+
+def packed(items, w: int) -> bytes:
+    """A section's items in ``w`` bits: w < 8 packs 8 / w items a byte, the first in the lowest bits; w >= 8 writes
+    w / 8 byte planes (all first bytes, then all second bytes, ...)."""
+    a = np.asarray(items, np.uint64)
+    if w >= 8:
+        return b"".join(((a >> np.uint64(8 * p)) & np.uint64(0xFF)).astype(np.uint8).tobytes() for p in range(w // 8))
+    out = np.zeros(-(-a.size * w // 8), np.uint64)
+    if w == 0:
+        return b""
+    at = np.arange(a.size, dtype=np.uint64) * np.uint64(w)
+    np.add.at(out, (at // np.uint64(8)).astype(np.int64), a << (at % np.uint64(8)))
+    return out.astype(np.uint8).tobytes()
+
+
+def unpacked(buf: bytes, w: int, n: int) -> np.ndarray:
+    """Inverse of :func:`packed`: ``n`` items (int64)."""
+    b = np.frombuffer(buf, np.uint8).astype(np.int64)
+    assert len(buf) == -(-n * w // 8), (len(buf), n, w)
+    if w >= 8:
+        return sum(b[p * n : (p + 1) * n] << (8 * p) for p in range(w // 8)) if n else np.zeros(0, np.int64)
+    at = np.arange(n) * w
+    return (b[at // 8] >> (at % 8)) & (2**w - 1) if w else np.zeros(n, np.int64)
+
+
+def sections(rows, values, u, features: int, coding: str = "f32") -> tuple[list[int], list[bytes]]:
+    """The four sections of whole rows (values and u: R * F each, entry order) as (widths, bytes): row gaps,
+    values, the feature-0 counter codes, the other counter codes minus their row's feature-0 code. Forged rows may
+    go backwards: their gaps wrap."""
     rows = np.asarray(rows, np.int64)
-    gaps = (np.diff(rows, prepend=-1) & 0xFFFFFFFF).astype("<u4")
-    return planes(gaps) + planes(wire_values(values, coding)) + planes(zigzag(residuals(u, features)))
+    gaps = np.diff(rows, prepend=-1) & 0xFFFFFFFF
+    u = np.asarray(u, np.int64).reshape(-1, features)
+    items = [gaps, wire_values(values, coding), zigzag(u[:, 0]), zigzag(wrap32(u[:, 1:] - u[:, :1]).reshape(-1))]
+    widths = [width(a) for a in items]
+    return widths, [packed(a, w) for a, w in zip(items, widths)]
+
+
+def frames(blobs: list[bytes]) -> list[bytes]:
+    """The ``zstd`` field: one frame per section, none (b"") for a section of no bytes."""
+    return [zstd(b) if b else b"" for b in blobs]
 
 
 def zstd(raw: bytes, **kw) -> bytes:
@@ -166,9 +189,14 @@ def map_body(
     init: bytes,
     shape: tuple[int, int],
     blob: bytes | None = None,
+    gaps_blob: bytes | None = None,
 ) -> dict:
     """A map body of R whole rows: ``values`` (R * F, entry order) as :func:`wire_values` takes them,
-    ``counters`` the counter codes u (R * F)."""
+    ``counters`` the counter codes u (R * F); ``blob`` / ``gaps_blob``: the values / gaps section's frame as given."""
+    widths, blobs = sections(rows, values, counters, shape[1], coding)
+    z = frames(blobs)
+    z[1] = z[1] if blob is None else blob
+    z[0] = z[0] if gaps_blob is None else gaps_blob
     b = {
         "epoch": epoch,
         "init": init,
@@ -176,7 +204,8 @@ def map_body(
         "values": coding,
         "counters": ccoding,
         "rows": len(rows),
-        "zstd": zstd(sections(rows, values, counters, shape[1], coding)) if blob is None else blob,
+        "widths": widths,
+        "zstd": z,
     }
     if coding == "lat":
         b["step"] = step
@@ -190,17 +219,22 @@ def read_map(data: bytes) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray]:
     its R rows, K = R * F."""
     env = peek(data)
     b = env["body"]
-    r, s, features = b["rows"], VALUE_BYTES[b["values"]], b["shape"][1]
+    r, features = b["rows"], b["shape"][1]
     k = r * features
-    raw = zstandard.ZstdDecompressor().decompress(b["zstd"])
-    assert len(raw) == 4 * r + k * (4 + s) and zstandard.get_frame_parameters(b["zstd"]).content_size == len(raw)
-    rows = np.cumsum(unplanes(raw[: 4 * r], "<u4", r), dtype=np.int64) - 1
+    raws = []
+    for blob, w, n in zip(b["zstd"], b["widths"], (r, k, r, k - r), strict=True):
+        raw = zstandard.ZstdDecompressor().decompress(blob) if blob else b""
+        assert len(raw) == -(-n * w // 8) and (
+            not blob or zstandard.get_frame_parameters(blob).content_size == len(raw)
+        )
+        raws.append(unpacked(raw, w, n))
+    gaps, bits, heads, rest = raws
+    bits = bits.astype("<u2" if b["values"] == "f16d" else "<u4")
+    rows = np.cumsum(gaps, dtype=np.int64) - 1
     idx = (rows[:, None] * features + np.arange(features)).reshape(-1)
-    bits = unplanes(raw[4 * r : 4 * r + s * k], f"<u{s}", k)
-    res = unzigzag(unplanes(raw[4 * r + s * k :], "<u4", k))
     u = np.empty((r, features), np.int64)
-    u[:, 0] = res[:r]
-    u[:, 1:] = wrap32(res[r:].reshape(r, features - 1) + res[:r, None])
+    u[:, 0] = unzigzag(heads)
+    u[:, 1:] = wrap32(unzigzag(rest).reshape(r, features - 1) + u[:, :1])
     return env, idx, bits, u.reshape(-1)
 
 

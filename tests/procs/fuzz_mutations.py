@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import msgpack
 import numpy as np
-from wire_doc import TAG, VALUE_BYTES, rle, sections, zstd
+from wire_doc import TAG, frames, rle, sections, zstd
 
 from transport import keys
 
@@ -176,41 +176,55 @@ class Mutations:
         return self._body(src, lambda b, e: b.update(rows=self.shape[0] + int(self.rng.integers(1, 1000))))
 
     def _m_zstd_truncate(self, src, ch, peer):
-        return self._body(src, lambda b, e: b.update(zstd=b["zstd"][: int(self.rng.integers(0, len(b["zstd"])))]))
+        def mutate(b, e):
+            i = self._largest(b)
+            b["zstd"][i] = b["zstd"][i][: int(self.rng.integers(0, len(b["zstd"][i])))]
+
+        return self._body(src, mutate)
 
     def _m_zstd_flip(self, src, ch, peer):
         def mutate(b, e):
-            z = bytearray(b["zstd"])
+            i = self._largest(b)
+            z = bytearray(b["zstd"][i])
             z[int(self.rng.integers(len(z)))] ^= 1 << int(self.rng.integers(8))
-            b["zstd"] = bytes(z)
+            b["zstd"][i] = bytes(z)
 
         return self._body(src, mutate)
 
     def _m_zstd_bomb(self, src, ch, peer):  # 1 GiB of zeros in ~32 kB; the header states 1 GiB, nothing, or the truth
         def mutate(b, e):
-            b["zstd"] = rle(2**30, self.pick((2**30, None, self._payload_bytes(b))))
+            i = self._largest(b)
+            b["zstd"][i] = rle(2**30, self.pick((2**30, None, self._section_bytes(b, i))))
 
         return self._body(src, mutate)
 
     def _m_zstd_length(self, src, ch, peer):  # a sound frame of the wrong length
         def mutate(b, e):
-            size = self._payload_bytes(b) + int(self.pick((-12, -1, 1, 12, 4096)))
-            b["zstd"] = zstd(bytes(max(0, size)))
+            i = self._largest(b)
+            size = self._section_bytes(b, i) + int(self.pick((-12, -1, 1, 12, 4096)))
+            b["zstd"][i] = zstd(bytes(max(0, size)))
 
         return self._body(src, mutate)
 
-    def _payload_bytes(self, b: dict) -> int:
-        """The decompressed size a map body's ``rows`` and coding state (docs/wire-format.md)."""
-        return b["rows"] * (4 + self.shape[1] * (4 + VALUE_BYTES[b["values"]]))
+    @staticmethod
+    def _largest(b: dict) -> int:
+        """The section of a map body with the longest frame (the one a zstd mutation hits)."""
+        return max(range(len(b["zstd"])), key=lambda i: len(b["zstd"][i]))
+
+    def _section_bytes(self, b: dict, i: int) -> int:
+        """The decompressed size of section ``i`` that a map body's ``rows`` and ``widths`` state
+        (docs/wire-format.md)."""
+        r, f = b["rows"], self.shape[1]
+        return -(-(r, r * f, r, r * (f - 1))[i] * b["widths"][i] // 8)
 
     def forge(self, src, rows, values, counters, coding="f32", step=0.25) -> bytes:
         """``src`` with its payload replaced by ``rows`` [R] (gaps may be 0), their entries' values (``coding``)
-        and counter codes [R * F], as the doc's sections in one zstd frame (a ``step`` with lattice values, else
+        and counter codes [R * F], as the doc's sections, a zstd frame each (a ``step`` with lattice values, else
         none)."""
-        raw = sections(rows, values, counters, self.shape[1], coding)
+        widths, blobs = sections(rows, values, counters, self.shape[1], coding)
 
         def mutate(b, e):
-            b.update(rows=len(rows), values=coding, zstd=zstd(raw))
+            b.update(rows=len(rows), values=coding, widths=widths, zstd=frames(blobs))
             b.pop("step", None)
             b.update({"step": step} if coding == "lat" else {})
 

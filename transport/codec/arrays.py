@@ -1,8 +1,10 @@
-"""Array sections of a map payload: zigzag integers, byte planes, and zstd with hard output limits.
+"""Array sections of a map payload: zigzag integers, packed items, byte planes, and zstd with hard output limits.
 
-Integers are written as little-endian uint32 byte planes (all low bytes, then all second bytes, ...): for small
-values (index gaps, counter increments) the upper planes are runs of zeros that zstd removes, which gives the
-same compressed size as LEB128 varints at a tenth of the encode time. All vectorised with numpy.
+A section of N uint32 items is written in a width w of ``WIDTHS``, the smallest that holds its largest item
+(:func:`item_width`): w = 0 writes nothing (every item 0); w = 1, 2, 4 packs 8 / w items a byte, the first in the
+lowest bits; w = 8 .. 32 writes w / 8 little-endian byte planes (all low bytes, then all second bytes, ...). Small
+integers so cost no zero planes, and a byte holding two 4-bit items lets zstd's byte-wise entropy coder spend
+less than one bit on the common item. Checkpoints (stored.py) keep uint32 byte planes. All vectorised with numpy.
 """
 
 from __future__ import annotations
@@ -24,6 +26,50 @@ def zigzag_encode(d: np.ndarray) -> np.ndarray:
 def zigzag_decode(z: np.ndarray) -> np.ndarray:
     """uint32 [N] -> int32 [N], inverse of :func:`zigzag_encode`."""
     return (z >> np.uint32(1)).view(np.int32) ^ -(z & np.uint32(1)).view(np.int32)
+
+
+WIDTHS = (0, 1, 2, 4, 8, 16, 24, 32)  # bits per item of a section
+
+
+def item_width(items: np.ndarray) -> int:
+    """The smallest of ``WIDTHS`` that holds every one of the uint32 ``items``."""
+    top = int(np.bitwise_or.reduce(items, initial=0)) if items.size else 0
+    return next(w for w in WIDTHS if top < (1 << w))
+
+
+def width_bytes(items: int, width: int) -> int:
+    """Bytes of a section of ``items`` items in ``width`` bits each."""
+    return -(-items * width // 8)
+
+
+def items_encode(items: np.ndarray, width: int) -> np.ndarray:
+    """uint32 [N] ``items`` (each < 2**width) as a section of ``width`` bits (uint8 [width_bytes(N, width)])."""
+    items = np.ascontiguousarray(items, "<u4")
+    if width >= 8:  # the low width / 8 byte planes
+        return np.ascontiguousarray(items.view(np.uint8).reshape(items.size, 4)[:, : width // 8].T).reshape(-1)
+    out = np.zeros(width_bytes(items.size, width), np.uint8)
+    if width == 0:
+        return out
+    per = 8 // width
+    padded = np.zeros(out.size * per, np.uint32)
+    padded[: items.size] = items
+    shifts = np.arange(per, dtype=np.uint32) * np.uint32(width)
+    out[:] = (padded.reshape(-1, per) << shifts).sum(axis=1, dtype=np.uint32).astype(np.uint8)
+    return out
+
+
+def items_decode(buf: np.ndarray, width: int, count: int) -> np.ndarray:
+    """Inverse of :func:`items_encode`: ``count`` uint32 items from uint8 ``buf`` (width_bytes(count, width))."""
+    if width >= 8:
+        out = np.zeros((count, 4), np.uint8)
+        out[:, : width // 8] = np.asarray(buf, np.uint8).reshape(width // 8, count).T
+        return out.view("<u4").reshape(count).astype(np.uint32)
+    if width == 0:
+        return np.zeros(count, np.uint32)
+    per = 8 // width
+    shifts = np.arange(per, dtype=np.uint32) * np.uint32(width)
+    mask = np.uint32((1 << width) - 1)
+    return ((np.asarray(buf, np.uint8).astype(np.uint32)[:, None] >> shifts) & mask).reshape(-1)[:count]
 
 
 def planes_encode(a: np.ndarray) -> bytes:

@@ -10,7 +10,7 @@ from pathlib import Path
 from transport.codec.identity import read_private
 from udon_common.errors import ConfigError
 
-SCHEMA_VERSIONS = (4,)  # envelope schema versions this codec speaks (docs/wire-format.md)
+SCHEMA_VERSIONS = (5,)  # envelope schema versions this codec speaks (docs/wire-format.md)
 QUANTIZE_MODES = ("none", "fp16", "lattice")
 MAX_LATTICE_CODE = 2**21  # |theta - theta0| / lattice_step beyond this cannot be sent on the lattice (wire-format.md)
 MIN_KEY_BYTES = 16  # HMAC-SHA256 keys shorter than this are refused (RFC 2104 advises >= the 32-byte output)
@@ -23,7 +23,7 @@ class CodecConfig:
     """How one team encodes its messages; every agent of a team must use the same values."""
 
     team: str = "udon"  # team name, in every envelope; messages of other teams are rejected
-    schema_version: int = 4  # envelope schema written (and the only one read); see SCHEMA_VERSIONS
+    schema_version: int = 5  # envelope schema written (and the only one read); see SCHEMA_VERSIONS
     # map values on the wire: "lattice" (theta rounded to Theta_initial + lattice_step x integer: error <=
     # lattice_step / 2, never accumulating), "fp16" (float16 of theta - Theta_initial) or "none" (exact float32)
     quantize: str = "lattice"

@@ -27,8 +27,10 @@ import torch
 
 from transport.codec.arrays import (
     Zstd,
-    planes_decode,
-    planes_into,
+    item_width,
+    items_decode,
+    items_encode,
+    width_bytes,
     zigzag_decode,
     zigzag_encode,
 )
@@ -39,12 +41,12 @@ from transport.codec.quantize import counter_codes, counter_values, dequantize_f
 from transport.messages import MapMessage
 from udon_common.jit import JitExtension
 
-PAYLOAD_KEYS = {"epoch", "init", "shape", "values", "counters", "rows", "zstd"}
+PAYLOAD_KEYS = {"epoch", "init", "shape", "values", "counters", "rows", "widths", "zstd"}
+SECTIONS = ("gaps", "values", "heads", "residuals")  # of a map payload, in body order (docs/wire-format.md)
 # value codings: exact float32 | float16 of (theta - theta0) | zigzag of the absolute lattice code
 VALUE_DTYPES = {"f32": "<f4", "f16d": "<f2", "lat": "<u4"}
 COUNTER_CODINGS = ("i32z", "lat")  # zigzag of the absolute counter | of its counter-lattice code (row residuals)
 LATTICE_FIELDS = {"step": "values", "counter_step": "counters"}  # body key present iff that section is "lat"
-INDEX_BYTES = COUNTER_BYTES = 4
 CODINGS = {"none": "f32", "fp16": "f16d", "lattice": "lat"}  # CodecConfig.quantize -> value coding
 _NOT_FINITE = "theta holds NaN or Inf; refusing to send it"
 _BEYOND_LATTICE = f"theta lies beyond {MAX_LATTICE_CODE} lattice steps of theta0; raise lattice_step"
@@ -242,47 +244,61 @@ def gather_rows(
     return idx.astype(np.uint32), vcodes[idx], ccodes[idx]
 
 
+def section_items(rows: int, features: int) -> tuple[int, int, int, int]:
+    """Items of each of the four sections (SECTIONS) of a payload of ``rows`` whole rows of ``features``."""
+    return rows, rows * features, rows, rows * (features - 1)
+
+
+def widest(coding: str) -> tuple[int, int, int, int]:
+    """The largest width each section may have in ``coding`` (float16 bits fit 16)."""
+    return 32, 8 * _value_bytes(coding), 32, 32
+
+
 def pack(
     rows: np.ndarray, vcodes: np.ndarray, ccodes: np.ndarray, coding: str, features: int, backend: str = "auto"
-) -> np.ndarray:
+) -> tuple[list[int], list[np.ndarray]]:
     """R whole rows (sorted row indices [R]; their entries' value and counter codes [R * F], entry order) as the
-    payload's three sections (uint8 [payload_bytes(coding, features, R)]). ``backend``: BACKENDS; both write the
-    same bytes."""
+    payload's four sections: their widths (arrays.WIDTHS, the smallest that holds each) and bytes (uint8 each,
+    ``width_bytes``). ``backend``: BACKENDS; both write the same bytes."""
     rows = rows.astype(np.uint32, copy=False)  # < 2**32 (``flat``); uint32 halves the passes' memory traffic
     k = rows.size * features
     if vcodes.size != k or ccodes.size != k:
         raise ValueError(f"{rows.size} rows of {features} need {k} codes, got {vcodes.size} and {ccodes.size}")
-    raw = np.empty(payload_bytes(coding, features, rows.size), np.uint8)
     kernel = entries_kernel(backend)
     if kernel is not None:
         values, counts = vcodes.astype(np.uint32, copy=False), ccodes.astype(np.int32, copy=False)
-        kernel.pack(rows, values, counts, features, _value_bytes(coding), coding == "lat", raw)  # f16d: low 16 bits
-        return raw
+        zig = coding == "lat"
+        widths = list(kernel.widths(rows, values, counts, features, zig))
+        out = [np.empty(width_bytes(n, w), np.uint8) for n, w in zip(section_items(rows.size, features), widths)]
+        kernel.pack(rows, values, counts, features, zig, widths, *out)
+        return widths, out
     gaps = np.diff(rows, prepend=np.uint32(0xFFFFFFFF))  # all >= 1 (the first one wraps: rows[0] + 1)
-    if coding == "f16d":
-        values = vcodes.astype(np.uint16)
-    elif coding == "lat":
-        values = zigzag_encode(vcodes.view(np.int32))
-    else:
-        values = vcodes.astype(np.uint32)
+    values = zigzag_encode(vcodes.view(np.int32)) if coding == "lat" else vcodes.astype(np.uint32)
     u = ccodes.astype(np.int32).reshape(rows.size, features)
     with np.errstate(over="ignore"):
         rest = (u[:, 1:] - u[:, :1]).reshape(-1)  # int32, wrapping
-    counts = zigzag_encode(np.concatenate([u[:, 0], rest]))
-    planes_into(planes_into(planes_into(raw, gaps), values), counts)
-    return raw
+    items = [gaps, values, zigzag_encode(u[:, 0]), zigzag_encode(rest)]
+    widths = [item_width(a) for a in items]
+    return widths, [items_encode(a, w) for a, w in zip(items, widths)]
 
 
 def unpack(
-    raw: np.ndarray, r: int, coding: str, features: int, n_rows: int, backend: str = "auto"
+    sections: list[np.ndarray],
+    widths: list[int],
+    r: int,
+    coding: str,
+    features: int,
+    n_rows: int,
+    backend: str = "auto",
 ) -> tuple[np.ndarray, ...]:
-    """Inverse of :func:`pack`, checked (rows of a map of ``n_rows``): the entries of the R rows (idx int64
-    [R * F]), their value codes (uint32 [R * F]) and counter codes (int32 [R * F])."""
+    """Inverse of :func:`pack`, checked (rows of a map of ``n_rows``; ``sections`` of the sizes ``widths`` give):
+    the entries of the R rows (idx int64 [R * F]), their value codes (uint32 [R * F]) and counter codes (int32
+    [R * F])."""
     k = r * features
     kernel = entries_kernel(backend)
     if kernel is not None:
         out = np.empty(k, np.int64), np.empty(k, np.uint32), np.empty(k, np.int32)
-        failed = kernel.unpack(raw, features, _value_bytes(coding), coding == "lat", n_rows, MAX_LATTICE_CODE, *out)
+        failed = kernel.unpack(*sections, list(widths), features, coding == "lat", n_rows, MAX_LATTICE_CODE, *out)
         if failed == 1:
             raise _zero_gap()
         if failed == 2:
@@ -290,27 +306,25 @@ def unpack(
         if failed == 3:
             raise _beyond_lattice_code()
         return out
-    vbytes = _value_bytes(coding)
-    gaps = planes_decode(raw[: INDEX_BYTES * r], "<u4", r)
+    gaps, values, heads, res = (
+        items_decode(s, w, n) for s, w, n in zip(sections, widths, section_items(r, features), strict=True)
+    )
     if r and int(gaps.min()) == 0:
         raise _zero_gap()
     rows = np.cumsum(gaps, dtype=np.int64) - 1
     if r and int(rows[-1]) >= n_rows:
         raise _beyond_map(int(rows[-1]), n_rows)
-    at = INDEX_BYTES * r
-    values = planes_decode(raw[at : at + vbytes * k], f"<u{vbytes}", k)  # the raw bits
-    res = zigzag_decode(planes_decode(raw[at + vbytes * k :], "<u4", k))
     u = np.empty((r, features), np.int32)
-    u[:, 0] = res[:r]
+    u[:, 0] = zigzag_decode(heads)
     with np.errstate(over="ignore"):
-        u[:, 1:] = res[r:].reshape(r, features - 1) + res[:r, None]  # int32, wrapping
+        u[:, 1:] = zigzag_decode(res).reshape(r, features - 1) + u[:, :1]  # int32, wrapping
     idx, ccodes = entries_of(rows, features), u.reshape(-1)
     if coding == "lat":
         codes = zigzag_decode(values)
         if k and int(np.abs(codes.astype(np.int64)).max()) > MAX_LATTICE_CODE:
             raise _beyond_lattice_code()
         return idx, codes.view(np.uint32), ccodes
-    return idx, values.astype(np.uint32), ccodes
+    return idx, values, ccodes
 
 
 def _zero_gap() -> Rejected:  # unpack's checks, in the order both backends apply them
@@ -329,9 +343,9 @@ def _value_bytes(coding: str) -> int:
     return np.dtype(VALUE_DTYPES[coding]).itemsize
 
 
-def payload_bytes(coding: str, features: int, rows: int) -> int:
-    """Decompressed bytes of a payload of ``rows`` whole rows of ``features`` entries in ``coding``."""
-    return rows * (INDEX_BYTES + features * (_value_bytes(coding) + COUNTER_BYTES))
+def payload_bytes(widths: list[int], features: int, rows: int) -> int:
+    """Decompressed bytes of a payload of ``rows`` whole rows of ``features`` entries in sections of ``widths``."""
+    return sum(width_bytes(n, w) for n, w in zip(section_items(rows, features), widths, strict=True))
 
 
 class MapEnd:

@@ -17,19 +17,23 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from transport.codec.arrays import WIDTHS, width_bytes
 from transport.codec.envelope import MAP_KINDS, MAX_HELD, MAX_VERSION, Codec, Envelope
 from transport.codec.errors import Rejected
 from transport.codec.maps import (
     COUNTER_CODINGS,
     LATTICE_FIELDS,
     PAYLOAD_KEYS,
+    SECTIONS,
     VALUE_DTYPES,
     EntryCoding,
     MapEnd,
     flat,
     payload_bytes,
     read_only,
+    section_items,
     unpack,
+    widest,
 )
 from transport.codec.stored import (
     restore_counters,
@@ -124,8 +128,9 @@ class MapReceiver(MapEnd):
                 f"(seq {env.seq} <= {r.seq}): a previous process of it, or a replay",
             )
         rows, coding, f = body["rows"], body["values"], self.features
-        raw = self._zstd.decompress(body["zstd"], payload_bytes(coding, f, rows))
-        idx, vcodes, ccodes = unpack(raw, rows, coding, f, self._shape[0], self._backend)
+        sizes = (width_bytes(n, w) for n, w in zip(section_items(rows, f), body["widths"], strict=True))
+        sections = [self._section(blob, n) for blob, n in zip(body["zstd"], sizes, strict=True)]
+        idx, vcodes, ccodes = unpack(sections, body["widths"], rows, coding, f, self._shape[0], self._backend)
         coding = EntryCoding.from_body(body, self._t0)
         values = coding.values(vcodes, idx)
         if not np.isfinite(values).all():
@@ -224,8 +229,13 @@ class MapReceiver(MapEnd):
             raise Rejected("bad_payload", f"fields {sorted(b)[:12]}; expected {sorted(keys)}")
         if any(isinstance(b[k], bool) or not isinstance(b[k], int) or not 0 <= b[k] < 2**63 for k in ("epoch", "rows")):
             raise Rejected("bad_payload", "epoch and rows must be integers in [0, 2**63)")
-        if not isinstance(b["init"], bytes) or not isinstance(b["zstd"], bytes):
-            raise Rejected("bad_payload", "init and zstd must be binary")
+        if not isinstance(b["init"], bytes):
+            raise Rejected("bad_payload", "init must be binary")
+        blobs, widths = b["zstd"], b["widths"]
+        if not isinstance(blobs, list) or len(blobs) != len(SECTIONS) or not all(isinstance(z, bytes) for z in blobs):
+            raise Rejected("bad_payload", f"zstd must be a list of {len(SECTIONS)} binaries, one per section")
+        if not isinstance(widths, list) or len(widths) != len(SECTIONS) or not all(type(w) is int for w in widths):
+            raise Rejected("bad_payload", f"widths must be a list of {len(SECTIONS)} integers, one per section")
         shape = b["shape"]
         if not isinstance(shape, list) or any(type(n) is not int for n in shape) or shape != list(self._shape):
             raise Rejected("bad_shape", f"map shape {b['shape']!r}; ours is {list(self._shape)}")
@@ -240,12 +250,22 @@ class MapReceiver(MapEnd):
             raise Rejected("bad_payload", f"lattice step {step!r}: must be a float32 value in [2**-60, 1]")
         if isinstance(cstep, bool) or not isinstance(cstep, int) or not 1 <= cstep <= 2**20:
             raise Rejected("bad_payload", f"counter_step {cstep!r}: must be an integer in [1, 2**20]")
+        if any(w not in WIDTHS or w > most for w, most in zip(widths, widest(b["values"]), strict=True)):
+            raise Rejected("bad_payload", f"section widths {widths}: each one of {WIDTHS}, values in f16d at most 16")
         rows, limit = b["rows"], self._codec.cfg.max_decompressed_bytes
-        if payload_bytes(b["values"], self.features, rows) > limit:
+        if payload_bytes(widths, self.features, rows) > limit:
             raise Rejected("oversize_decompressed", f"{rows} rows need more than {limit} bytes")
         if rows > self._shape[0]:
             raise Rejected("bad_payload", f"{rows} rows in a map of {self._shape[0]}")
         return b
+
+    def _section(self, blob: bytes, size: int) -> np.ndarray:
+        """One section's ``size`` bytes from its frame (b"" and no frame for a section of no bytes)."""
+        if size == 0 and blob == b"":
+            return np.empty(0, np.uint8)
+        if size == 0:
+            raise Rejected("bad_compression", "a section of no bytes must come as b'', not a frame")
+        return self._zstd.decompress(blob, size)
 
     def _stored(self, r: _Replica) -> dict:
         """A replica for a checkpoint: lattice codes and zstd (transport/codec/stored.py), exact."""

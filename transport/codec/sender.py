@@ -260,14 +260,15 @@ class MapSender(MapEnd):
 
     def _seal(self, kind: str, rows: np.ndarray, values: np.ndarray, counts: np.ndarray, *, to: int | None) -> bytes:
         c = self._coding
-        raw = pack(rows, values, counts, c.coding, self.features, self._backend)
+        widths, sections = pack(rows, values, counts, c.coding, self.features, self._backend)
         body = {
             "epoch": self.epoch,
             "init": self._init,
             "shape": list(self._shape),
             **c.body_fields(),
             "rows": int(rows.size),
-            "zstd": self._zstd.compress(raw),
+            "widths": widths,
+            "zstd": [self._zstd.compress(s) if s.size else b"" for s in sections],
         }
         assert PAYLOAD_KEYS <= set(body)
         return self._codec.seal(kind, body, version=self._version, to=to)
