@@ -7,7 +7,7 @@ import pytest
 import torch
 from quadratic_problem import QuadraticProblem
 
-from transport.codec import Codec, CodecConfig, Owed
+from transport.codec import Codec, CodecConfig, MapSender, Owed
 from transport.codec.maps import entries_of, rows_of
 from transport.messages import MapMessage
 from udon_mesh.consensus.config import ConsensusConfig
@@ -21,6 +21,7 @@ from udon_mesh.exchange.budget import (
     entry_volumes,
     kth_largest,
     priority,
+    row_priorities,
     top,
 )
 from udon_mesh.exchange.member import Arrival, TeamMember
@@ -191,6 +192,45 @@ def test_both_backends_give_the_same_priorities(heard, weighs, scaled):
     got = [priority(owed, weights, view, volume, backend) for backend in ("numpy", "cpp")]
     assert got[0].dtype == got[1].dtype == np.float32 and np.array_equal(got[0].view(np.uint32), got[1].view(np.uint32))
     assert (got[0] > 0).mean() > 0.5  # not a degenerate case
+
+
+@pytest.mark.parametrize("heard", [True, False])
+@pytest.mark.parametrize("weighs", [True, False])
+@pytest.mark.parametrize("quantize", ["lattice", "none"])
+def test_the_one_pass_row_priorities_are_the_owed_entries_priorities_summed(heard, weighs, quantize):
+    """row_priorities (budget_cpu.cpp, one pass, lattice values) against owed -> priority -> rows_of (numpy), bit
+    for bit, with part of the map acked, entries of forgotten messages unsure, and an fp32 sender (the reference)."""
+    rng = np.random.default_rng(11)
+    init = initial()
+    sender = MapSender(Codec(CodecConfig(quantize=quantize, pending_versions=1), KEY, 0), init)
+    peer = PeerProtocol(Codec(CodecConfig(quantize=quantize), KEY, 1), init)
+    acks = Codec(CodecConfig(quantize=quantize), KEY, 0)
+    targets = [version(init, 0, v) for v in (1, 2, 3)]
+    for target in targets:
+        target.counters[rng.random(SHAPE) < 0.3] = 0
+    still = torch.from_numpy(rng.random(SHAPE[0]) < 0.7)  # a third of the rows move on from v2 to v3
+    targets[2].theta[still], targets[2].counters[still] = targets[1].theta[still], targets[1].counters[still]
+    for v, target in enumerate(targets, 1):  # v1 is forgotten unacked (window 1): its entries unsure; v2 acked
+        sender.advance(target)
+        if v < 3:
+            data = sender.encode(1, np.sort(rng.choice(SHAPE[0], 200, replace=False)))
+            if v == 2:
+                peer.receive(0, MAP, data, 0.0)
+                sender.on_ack(acks.open(peer.acks([0])[0].data, sender=1))
+    ours = target.counters.numpy().reshape(-1)
+    view = PeerView(
+        ours,
+        sender.theta,
+        sender.held_counters(1),
+        rng.integers(0, 300, ours.size).astype(np.int32) if heard else None,
+        rng.normal(0, 0.1, ours.size).astype(np.float32),
+    )
+    weights, volume = (Weights(0.1, 1.0) if weighs else None), entry_volumes([128, 384], SHAPE[1])
+    rows, prio, n = row_priorities(sender, 1, weights, view, volume, "cpp")
+    owed = sender.owed(1)
+    want_rows, want = rows_of(owed.idx, SHAPE[1], priority(owed, weights, view, volume, "numpy"), "numpy")
+    assert n == owed.idx.size and 0 < rows.size < SHAPE[0] and np.array_equal(rows, want_rows)
+    assert prio.dtype == np.float32 and np.array_equal(prio.view(np.uint32), want.view(np.uint32))
 
 
 def test_the_priority_is_how_far_the_peers_target_moves():

@@ -43,7 +43,6 @@ from wire_doc import (
     peek,
     read_map,
     rle,
-    sections,
     unpacked,
     unzigzag,
     zstd,
@@ -56,38 +55,6 @@ from transport.messages import MapMessage
 pytestmark = pytest.mark.timeout(60)
 
 # ---- the format ------------------------------------------------------------------------------------------------
-
-
-def test_the_worked_example_decodes_as_documented():
-    doc = [  # docs/wire-format.md, the worked example: widths 2, 32, 4, 2
-        bytes.fromhex("0d"),
-        bytes.fromhex("00 00 00 00  00 00 00 00  00 00 80 80  3f c0 3f 3e"),
-        bytes.fromhex("26"),
-        bytes.fromhex("02"),
-    ]
-    assert sections([0, 3], [0.5, -2.0, 1.0, 0.25], [3, 4, 1, 1], F) == ([2, 32, 4, 2], doc)
-    zero = initial(np.zeros((4, 2), np.float32))
-    r = receiver(CodecConfig(quantize="none"), zero)
-    b = {**body(init=fingerprint(np.zeros((4, 2), np.float32)), shape=(4, 2)), "rows": 2}
-    b |= {"widths": [2, 32, 4, 2], "zstd": [zstd(d) for d in doc]}
-    out = r.decode(frame(b, version=1), sender=1)
-    assert out.theta.reshape(-1).tolist() == [0.5, -2.0, 0, 0, 0, 0, 1.0, 0.25]
-    assert out.counters.reshape(-1).tolist() == [3, 4, 0, 0, 0, 0, 1, 1] and out.version == 1
-    sender = MapSender(Codec(CodecConfig(quantize="none"), KEY, 1), zero)  # the codec writes the same bytes
-    sender.advance(MapMessage(1, 1, out.theta, out.counters))
-    written = peek(sender.encode(2))["body"]
-    assert [zstandard.ZstdDecompressor().decompress(z) for z in written["zstd"]] == doc
-    assert list(written) == ["epoch", "init", "shape", "values", "counters", "rows", "widths", "zstd"]
-    assert (written["values"], written["counters"], written["rows"], written["shape"]) == ("f32", "i32z", 2, [4, 2])
-    assert written["widths"] == [2, 32, 4, 2]
-
-
-def test_a_section_of_small_items_packs_several_a_byte():
-    rows = np.arange(9)  # gaps 1: width 1, eight a byte; lattice codes 0, -1, 1 zigzag to 0, 1, 2: width 2
-    widths, blobs = sections(rows, [0, -1, 1] * 6, [5] * 18, F, "lat")
-    assert widths == [1, 2, 4, 0] and blobs[0] == bytes([0xFF, 0x01]) and blobs[3] == b""
-    assert blobs[1][:2] == bytes([0b00_10_01_00, 0b01_00_10_01])  # items 0, 1, 2, 0 | 1, 2, 0, 1 from the low bits
-    assert blobs[2] == bytes([0xAA] * 4 + [0x0A])  # zigzag(5) = 10 = 0xA, two a byte
 
 
 @pytest.mark.parametrize(
@@ -261,6 +228,26 @@ def test_a_message_lists_whole_rows_and_refuses_rows_outside_the_map():
             sender.encode(2, np.array(bad))
 
 
+def test_peers_owed_the_same_rows_get_the_same_payload_and_each_their_own_envelope():
+    sender = MapSender(Codec(CodecConfig(), KEY, 1), initial())
+    rng = np.random.default_rng(2)
+    theta = theta0_of().reshape(-1) + rng.normal(0, 0.5, N).astype(np.float32)
+    sender.advance(message(1, theta, rng.integers(0, 100, N)))
+    rows, entries = sender.owed_rows(2)
+    assert rows.size == P and entries == sender.owed(2).idx.size > N - 8  # nothing acked: (almost) all
+    to2, to3 = peek(sender.encode(2, rows)), peek(sender.encode(3, rows.copy()))
+    assert to2["body"] == to3["body"] and (to2["to"], to3["to"]) == (2, 3)
+    fewer = peek(sender.encode(3, rows[:5]))["body"]  # another set of rows: its own payload
+    assert fewer["rows"] == 5 and fewer["zstd"] != to2["body"]["zstd"]
+    sender.advance(message(2, theta + 1, rng.integers(100, 200, N)))  # a new version: coded afresh
+    assert peek(sender.encode(2, rows))["body"]["zstd"] != to2["body"]["zstd"]
+    r = receiver()  # and each peer's copy decodes to the same map
+    assert same_bits(
+        r.decode(sender.encode(2, rows), sender=1).theta,
+        receiver(agent=3).decode(sender.encode(3, rows), sender=1).theta,
+    )
+
+
 # ---- the receiver's checks ---------------------------------------------------------------------------------------
 
 
@@ -401,7 +388,11 @@ def test_the_checks_come_in_the_documented_order():
         ("bad_payload", OVER, 2),
         ("replay", body(blob=b"junk"), 3),
         ("stale", body(rows=[0, 0, P], values=[0] * 6, counters=[0] * 6), 2),
-        ("bad_compression", body(rows=[0, 0, P], values=[0] * 6, counters=[0] * 6, gaps_blob=zstd(b"\1\0\x40")[:-1]), 4),
+        (
+            "bad_compression",
+            body(rows=[0, 0, P], values=[0] * 6, counters=[0] * 6, gaps_blob=zstd(b"\1\0\x40")[:-1]),
+            4,
+        ),
         ("index_order", body(rows=[0, 0, P], values=[0, np.nan] + [0] * 4, counters=[0] * 6), 4),
         ("index_range", body(idx=[1, 2, N], coding="lat", values=[0, 2**22, 0]), 4),
         ("index_range", body(idx=[1, 2, N], values=[np.nan, 0, 0]), 4),
@@ -409,28 +400,6 @@ def test_the_checks_come_in_the_documented_order():
     for reason, b, version in pairs:
         rejected(reason, r.decode, frame(b, version=version), sender=1)
     assert state(r) == before
-
-
-def test_the_decompressed_size_limits_are_exact():
-    rng = np.random.default_rng(5)
-    for coding in ("f32", "f16d", "lat"):  # the sections' sizes as the widths state: at the limit accepted,
-        r = 110  # one row more refused before decompressing
-        k = r * F
-        values = {"f32": rng.normal(0, 1, k + F), "f16d": rng.normal(0, 1, k + F), "lat": rng.integers(-9, 9, k + F)}
-        counts = rng.integers(-(2**31), 2**31, k + F)
-        ok = body(rows=np.arange(r), values=values[coding][:k], counters=counts[:k], coding=coding)
-        limit = sum(-(-n * w // 8) for n, w in zip((r, k, r, k - r), ok["widths"], strict=True))
-        assert limit >= 1024 and ok["widths"][2:] == [32, 32]
-        shape = (r + 1, F)
-        t0 = np.zeros(shape, np.float32)
-        rec = receiver(CodecConfig(max_decompressed_bytes=limit), initial(t0))
-        ok |= {"init": fingerprint(t0), "shape": list(shape)}
-        assert rec.decode(frame(ok, 1), sender=1).version == 1
-        over = body(rows=np.arange(r + 1), values=values[coding], counters=counts, coding=coding)
-        over |= {"init": fingerprint(t0), "shape": list(shape), "zstd": [b"junk"] * 4}
-        rejected("oversize_decompressed", rec.decode, frame(over, 2), sender=1)
-    whole = receiver().decode(frame(body(idx=np.arange(N), values=np.ones(N), counters=np.ones(N)), 1), sender=1)
-    assert (whole.theta == 1).all()  # R == P is fine
 
 
 def test_a_zstd_bomb_is_refused_quickly_without_allocating():

@@ -1,4 +1,4 @@
-"""The compiled map payload kernel (transport/codec/entries_cpu.cpp) against the numpy path, bit for bit.
+"""The compiled map kernels (transport/codec/sections_cpu.cpp, entries_cpu.cpp) against numpy, bit for bit.
 
 The numpy path is the reference (tests/test_map_codec.py checks the codec's bytes against docs/wire-format.md);
 here both backends pack the same entries and must write the same bytes, read them back to the same arrays and
@@ -23,6 +23,7 @@ from transport.codec.maps import (
     entries_of,
     gather_rows,
     load_cpu_kernel,
+    load_sections_kernel,
     pack,
     payload_bytes,
     rows_of,
@@ -120,7 +121,9 @@ def test_both_backends_find_the_same_rows_sums_and_gathered_entries(features):
 
 def forged(gaps, values, heads, residuals) -> tuple[list[np.ndarray], list[int]]:
     """A lattice payload written section by section as 32-bit byte planes (uint32 items each)."""
-    planes = [np.asarray(a, "<u4").view(np.uint8).reshape(len(a), 4).T.ravel() for a in (gaps, values, heads, residuals)]
+    planes = [
+        np.asarray(a, "<u4").view(np.uint8).reshape(len(a), 4).T.ravel() for a in (gaps, values, heads, residuals)
+    ]
     return planes, [32] * 4
 
 
@@ -149,8 +152,8 @@ def test_the_largest_lattice_codes_are_accepted_by_both_backends():
 
 
 def test_the_kernel_is_built_once_and_a_wrong_buffer_is_a_clear_error():
-    kernel = load_cpu_kernel()
-    assert load_cpu_kernel() is kernel
+    kernel = load_sections_kernel()
+    assert load_sections_kernel() is kernel and load_cpu_kernel() is load_cpu_kernel()
     rows, values, counts = np.arange(2, dtype=np.uint32), np.zeros(4, np.uint32), np.zeros(4, np.int32)
     with pytest.raises(ValueError, match="wrong length"):
         kernel.pack(rows, values, counts, 2, True, [2, 0, 0, 0], np.empty(5, np.uint8), *[np.empty(0, np.uint8)] * 3)
@@ -217,6 +220,8 @@ def test_senders_and_receivers_of_both_backends_owe_send_and_hold_the_same(quant
             sender.advance(message(v, theta, counters, (rows, features)))
             owed = sender.owed(2)
             owed_rows = rows_of(owed.idx, features)[0]
+            fast_rows, entries = sender.owed_rows(2)  # one pass, the same rows
+            assert np.array_equal(fast_rows, owed_rows) and entries == owed.idx.size
             data = sender.encode(2, owed_rows[: max(1, owed_rows.size // 2)])  # half: the rest stays owed
             if v % 3 == 0:  # delivered; every other delivery acknowledged
                 r.decode(data, sender=1)

@@ -1,4 +1,4 @@
-"""The codec: the one place where message bytes appear (envelopes, sparse zstd map deltas, signatures, limits).
+"""The codec: the one place where message bytes appear (envelopes, sparse zstd map messages, signatures, limits).
 
 Typical use by a driver (the in-process simulator or the Zenoh daemon), for local agent ``i``::
 
@@ -20,7 +20,7 @@ from transport.codec.errors import REASONS, Rejected, RejectionLog
 from transport.codec.identity import Keyring, Roster
 from transport.codec.receiver import MapReceiver, Proposal, Screen, Screened
 from transport.codec.seal import TeamSeal
-from transport.codec.sender import MapSender, Owed
+from transport.codec.sender import MapSender, Owed, OwedState
 
 __all__ = [
     "CONTROL_SCHEMAS",
@@ -36,6 +36,7 @@ __all__ = [
     "MapReceiver",
     "MapSender",
     "Owed",
+    "OwedState",
     "Proposal",
     "Rejected",
     "RejectionLog",

@@ -1,29 +1,20 @@
-// The entry sections of a map payload in one pass each: pack (sender) and unpack (receiver, checked).
+// A map's whole-map passes in one pass each: a version's lattice codes, the entries and rows a peer is owed, the
+// entries of rows, the bookkeeping of forgotten messages.
 //
 // Compiled on first use by transport/codec/maps.py (udon_common/jit.py), which keeps the numpy path as the
-// reference: both write and read exactly the bytes of docs/wire-format.md, "Map payload", for R whole rows of F
-// entries (K = R * F, entry e = row * F + feature), four sections of uint32 items:
-//   - gaps: row gaps g_i = row_i - row_{i-1} (row_{-1} = 0xFFFFFFFF so g_0 = row_0 + 1), R items;
-//   - values: the K value codes in entry order, zigzag-coded first when `zig` (the lattice coding);
-//   - heads: the R feature-0 counter codes, zigzag;
-//   - residuals: the other K - R counter codes in entry order minus their row's feature-0 code (int32 wrapping),
-//     zigzag.
-// A section of N items in width w (0, 1, 2, 4, 8, 16, 24 or 32 bits, the smallest holding its largest item:
-// `widths`) takes ceil(N w / 8) bytes: w < 8 packs 8 / w items a byte, item i at bits (i mod 8/w) w of byte
-// i / (8/w); w >= 8 writes w / 8 byte planes, out[p * N + i] = (v_i >> 8p) & 0xFF.
-// The GIL is released while the loops run (a daemon's mapping thread keeps going meanwhile).
+// reference (same results bit for bit); the payload's sections are sections_cpu.cpp's. The GIL is released while
+// the loops run (a daemon's mapping thread keeps going meanwhile).
 
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
-#include <pybind11/stl.h>
 
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <limits>
-#include <string>
 #include <stdexcept>
-#include <vector>
+#include <string>
+#include <utility>
 
 namespace py = pybind11;
 
@@ -40,65 +31,6 @@ namespace {
 
 template <typename T>
 using Array = py::array_t<T, py::array::c_style>;  // exact dtype and layout: the caller converts
-
-constexpr int64_t kBlock = 256;  // entries per block: its values go through small arrays in loops that vectorise
-
-inline uint32_t zigzag(uint32_t u) { return (u << 1) ^ (0u - (u >> 31)); }
-inline uint32_t unzigzag(uint32_t z) { return (z >> 1) ^ (0u - (z & 1u)); }
-
-// Byte planes of v[0..m) at out[p * k + i0 + i], p < n_bytes.
-UDON_CLONES void put_planes(const uint32_t* __restrict v, int64_t m, uint8_t* __restrict out, int64_t k, int64_t i0,
-                            int n_bytes) {
-  for (int p = 0; p < n_bytes; ++p) {
-    uint8_t* __restrict plane = out + p * k + i0;
-    const int shift = 8 * p;
-    for (int64_t i = 0; i < m; ++i) plane[i] = static_cast<uint8_t>(v[i] >> shift);
-  }
-}
-
-// v[i] = value i0 + i from its byte planes in `in` (the inverse of put_planes).
-UDON_CLONES void get_planes(const uint8_t* __restrict in, int64_t k, int64_t i0, int64_t m, int n_bytes,
-                            uint32_t* __restrict v) {
-  for (int64_t i = 0; i < m; ++i) v[i] = in[i0 + i];
-  for (int p = 1; p < n_bytes; ++p) {
-    const uint8_t* __restrict plane = in + p * k + i0;
-    const int shift = 8 * p;
-    for (int64_t i = 0; i < m; ++i) v[i] |= static_cast<uint32_t>(plane[i]) << shift;
-  }
-}
-
-// Items v[0..m) at item i0 of a section of k items in `width` bits (i0 a multiple of 8 / width when width < 8).
-void put_items(const uint32_t* __restrict v, int64_t m, uint8_t* __restrict out, int64_t k, int64_t i0, int width) {
-  if (width >= 8) return put_planes(v, m, out, k, i0, width / 8);
-  if (width == 0) return;
-  const int per = 8 / width;
-  uint8_t* __restrict o = out + i0 / per;
-  for (int64_t j = 0; j * per < m; ++j) {
-    uint32_t b = 0;
-    for (int q = 0; q < per && j * per + q < m; ++q) b |= v[j * per + q] << (q * width);
-    o[j] = static_cast<uint8_t>(b);
-  }
-}
-
-// v[i] = item i0 + i of a section written by put_items (the inverse).
-void get_items(const uint8_t* __restrict in, int64_t k, int64_t i0, int64_t m, int width, uint32_t* __restrict v) {
-  if (width >= 8) return get_planes(in, k, i0, m, width / 8, v);
-  if (width == 0) return std::fill(v, v + m, 0u);
-  const int per = 8 / width;
-  const uint32_t mask = (1u << width) - 1u;
-  const uint8_t* __restrict b = in + i0 / per;
-  for (int64_t i = 0; i < m; ++i) v[i] = (b[i / per] >> ((i % per) * width)) & mask;
-}
-
-// The smallest section width holding `top` (the OR of its items).
-int width_of(uint32_t top) {
-  for (int w : {0, 1, 2, 4, 8, 16, 24}) if (top < (uint32_t{1} << w)) return w;
-  return 32;
-}
-
-bool known_width(int w) { return w == 0 || w == 1 || w == 2 || w == 4 || w == 8 || w == 16 || w == 24 || w == 32; }
-
-int64_t width_bytes(int64_t items, int w) { return (items * w + 7) / 8; }
 
 // The value lattice of n entries (code_version); 0, 1 (NaN / Inf in theta) or 2 (a code beyond max_code).
 UDON_CLONES int lattice(const float* __restrict theta, const float* __restrict theta0, int64_t n, float step,
@@ -142,153 +74,6 @@ UDON_CLONES void counter_lattice(const int32_t* __restrict u, int64_t n, int64_t
 
 void check(const py::array& a, int64_t k, const char* what) {
   if (a.size() != k) throw std::invalid_argument(std::string(what) + " has the wrong length");
-}
-
-void check_widths(uint32_t features, const std::vector<int>& widths) {
-  if (features < 1) throw std::invalid_argument("features must be >= 1");
-  if (widths.size() != 4) throw std::invalid_argument("four section widths");
-  for (int w : widths)
-    if (!known_width(w)) throw std::invalid_argument("a section width must be 0, 1, 2, 4, 8, 16, 24 or 32");
-}
-
-// The widths of the four sections of R rows (K = R * features entries): the smallest holding each one's items.
-std::vector<int> widths(Array<uint32_t> rows_a, Array<uint32_t> values_a, Array<int32_t> counts_a, uint32_t features,
-                        bool zig) {
-  const int64_t r = rows_a.size(), f = features, k = r * f;
-  if (features < 1) throw std::invalid_argument("features must be >= 1");
-  check(values_a, k, "values");
-  check(counts_a, k, "counters");
-  const uint32_t* rows = rows_a.data();
-  const uint32_t* values = values_a.data();
-  const uint32_t* counts = reinterpret_cast<const uint32_t*>(counts_a.data());  // int32 wrapping arithmetic
-  uint32_t gaps = 0, vals = 0, heads = 0, rest = 0;
-  {
-    py::gil_scoped_release nogil;
-    for (int64_t i = 0; i < r; ++i) gaps |= rows[i] - (i ? rows[i - 1] : 0xFFFFFFFFu);
-    for (int64_t e = 0; e < k; ++e) vals |= zig ? zigzag(values[e]) : values[e];
-    for (int64_t i = 0; i < r; ++i) {
-      const uint32_t head = counts[i * f];
-      heads |= zigzag(head);
-      for (int64_t j = 1; j < f; ++j) rest |= zigzag(counts[i * f + j] - head);
-    }
-  }
-  return {width_of(gaps), width_of(vals), width_of(heads), width_of(rest)};
-}
-
-// Writes the four sections of R rows (K = R * features entries) in `widths` into their buffers (uint8 [ceil(N w /
-// 8)] each); rows sorted, unique; values and counts in entry order; every item must fit its section's width.
-void pack(Array<uint32_t> rows_a, Array<uint32_t> values_a, Array<int32_t> counts_a, uint32_t features, bool zig,
-          std::vector<int> w, Array<uint8_t> gaps_a, Array<uint8_t> vals_a, Array<uint8_t> heads_a,
-          Array<uint8_t> rest_a) {
-  check_widths(features, w);
-  const int64_t r = rows_a.size(), f = features, k = r * f, n_rest = k - r;
-  check(values_a, k, "values");
-  check(counts_a, k, "counters");
-  check(gaps_a, width_bytes(r, w[0]), "the gaps buffer");
-  check(vals_a, width_bytes(k, w[1]), "the values buffer");
-  check(heads_a, width_bytes(r, w[2]), "the heads buffer");
-  check(rest_a, width_bytes(n_rest, w[3]), "the residuals buffer");
-  const uint32_t* rows = rows_a.data();
-  const uint32_t* values = values_a.data();
-  const uint32_t* counts = reinterpret_cast<const uint32_t*>(counts_a.data());  // int32 wrapping arithmetic
-  uint8_t* gaps = gaps_a.mutable_data();
-  uint8_t* vals = vals_a.mutable_data();
-  uint8_t* heads = heads_a.mutable_data();
-  uint8_t* rest = rest_a.mutable_data();
-  py::gil_scoped_release nogil;
-  uint32_t g[kBlock], v[kBlock];
-  for (int64_t b = 0; b < r; b += kBlock) {  // row gaps and the feature-0 counter codes
-    const int64_t m = std::min(kBlock, r - b);
-    g[0] = rows[b] - (b ? rows[b - 1] : 0xFFFFFFFFu);
-    for (int64_t i = 1; i < m; ++i) g[i] = rows[b + i] - rows[b + i - 1];
-    put_items(g, m, gaps, r, b, w[0]);
-    for (int64_t i = 0; i < m; ++i) v[i] = zigzag(counts[(b + i) * f]);
-    put_items(v, m, heads, r, b, w[2]);
-  }
-  for (int64_t b = 0; b < k; b += kBlock) {
-    const int64_t m = std::min(kBlock, k - b);
-    for (int64_t i = 0; i < m; ++i) v[i] = zig ? zigzag(values[b + i]) : values[b + i];
-    put_items(v, m, vals, k, b, w[1]);
-  }
-  int64_t m = 0, at = 0;  // the other features, minus their row's feature 0, in entry order
-  for (int64_t row = 0; row < r && f > 1; ++row) {
-    const uint32_t head = counts[row * f];
-    for (int64_t j = 1; j < f; ++j) {
-      v[m++] = zigzag(counts[row * f + j] - head);
-      if (m == kBlock) {
-        put_items(v, m, rest, n_rest, at, w[3]);
-        at += m, m = 0;
-      }
-    }
-  }
-  if (m) put_items(v, m, rest, n_rest, at, w[3]);
-}
-
-// Reads R = K / features rows from the four sections in `widths` into idx (int64 [K], the entries of the rows),
-// codes (uint32: the value codes, zigzag undone when `zig`) and ccodes (int32 counter codes). Returns 0, or the
-// first check that fails, in the numpy path's order: 1 a row gap of 0, 2 a row >= n_rows, 3 a lattice code beyond
-// max_code.
-int unpack(Array<uint8_t> gaps_a, Array<uint8_t> vals_a, Array<uint8_t> heads_a, Array<uint8_t> rest_a,
-           std::vector<int> w, uint32_t features, bool zig, int64_t n_rows, int64_t max_code, Array<int64_t> idx_a,
-           Array<uint32_t> codes_a, Array<int32_t> ccodes_a) {
-  check_widths(features, w);
-  const int64_t k = idx_a.size(), f = features, r = k / f, rest = k - r;
-  if (k % f) throw std::invalid_argument("idx must hold whole rows");
-  check(codes_a, k, "codes");
-  check(ccodes_a, k, "counter codes");
-  check(gaps_a, width_bytes(r, w[0]), "the gaps section");
-  check(vals_a, width_bytes(k, w[1]), "the values section");
-  check(heads_a, width_bytes(r, w[2]), "the heads section");
-  check(rest_a, width_bytes(rest, w[3]), "the residuals section");
-  const uint8_t* gaps = gaps_a.data();
-  const uint8_t* vals = vals_a.data();
-  const uint8_t* heads = heads_a.data();
-  const uint8_t* res = rest_a.data();
-  int64_t* idx = idx_a.mutable_data();
-  uint32_t* codes = codes_a.mutable_data();
-  uint32_t* ccodes = reinterpret_cast<uint32_t*>(ccodes_a.mutable_data());
-  py::gil_scoped_release nogil;
-  uint32_t g[kBlock];
-  int64_t at = -1;
-  uint32_t zero_gap = 0;
-  for (int64_t b = 0; b < r; b += kBlock) {
-    const int64_t m = std::min(kBlock, r - b);
-    get_items(gaps, r, b, m, w[0], g);
-    for (int64_t i = 0; i < m; ++i) {
-      zero_gap |= g[i] == 0;
-      at += g[i];
-      for (int64_t j = 0; j < f; ++j) idx[(b + i) * f + j] = at * f + j;
-    }
-  }
-  if (zero_gap) return 1;
-  if (r > 0 && at >= n_rows) return 2;
-  uint32_t widest = 0;  // largest |code| of the lattice codes
-  for (int64_t b = 0; b < k; b += kBlock) {
-    const int64_t m = std::min(kBlock, k - b);
-    uint32_t* c = codes + b;
-    get_items(vals, k, b, m, w[1], c);
-    if (zig)
-      for (int64_t i = 0; i < m; ++i) {
-        widest = std::max(widest, (c[i] >> 1) + (c[i] & 1u));  // |code| of zigzag z
-        c[i] = unzigzag(c[i]);
-      }
-  }
-  if (zig && widest > max_code) return 3;
-  for (int64_t b = 0; b < r; b += kBlock) {  // feature 0 first: the heads the other residuals are taken from
-    const int64_t m = std::min(kBlock, r - b);
-    get_items(heads, r, b, m, w[2], g);
-    for (int64_t i = 0; i < m; ++i) ccodes[(b + i) * f] = unzigzag(g[i]);
-  }
-  int64_t row = 0, j = 1;  // entry row * f + j takes the next residual
-  for (int64_t b = 0; b < rest; b += kBlock) {
-    const int64_t m = std::min(kBlock, rest - b);
-    get_items(res, rest, b, m, w[3], g);
-    for (int64_t i = 0; i < m; ++i) {
-      ccodes[row * f + j] = unzigzag(g[i]) + ccodes[row * f];
-      if (++j == f) ++row, j = 1;
-    }
-  }
-  return 0;
 }
 
 // One map version on the lattices (maps.py EntryCoding, lattice values and counters), the numpy path's float32
@@ -365,6 +150,37 @@ int64_t owed(Array<uint32_t> codes_a, Array<int32_t> ccodes_a, Array<uint32_t> s
   return k;
 }
 
+// The rows holding an entry a peer is owed (as `owed`), in order, into rows (int64, room for n / features); returns
+// (how many rows, how many owed entries). One pass over the map, no list of entries.
+std::pair<int64_t, int64_t> owed_rows(Array<uint32_t> codes_a, Array<int32_t> ccodes_a, Array<uint32_t> shadow_codes_a,
+                                      Array<int32_t> shadow_ccodes_a, Array<bool> unsure_a, int64_t features,
+                                      Array<int64_t> rows_a) {
+  const int64_t n = codes_a.size();
+  if (features < 1 || n % features) throw std::invalid_argument("the map must hold whole rows");
+  check(ccodes_a, n, "counter codes");
+  check(shadow_codes_a, n, "the shadow's codes");
+  check(shadow_ccodes_a, n, "the shadow's counter codes");
+  check(unsure_a, n, "unsure");
+  check(rows_a, n / features, "rows");
+  const uint32_t* codes = codes_a.data();
+  const int32_t* ccodes = ccodes_a.data();
+  const uint32_t* shadow = shadow_codes_a.data();
+  const int32_t* shadow_c = shadow_ccodes_a.data();
+  const bool* unsure = unsure_a.data();
+  int64_t* rows = rows_a.mutable_data();
+  py::gil_scoped_release nogil;
+  int64_t r = 0, k = 0;
+  for (int64_t row = 0, e = 0; row < n / features; ++row) {
+    int64_t here = 0;
+    for (int64_t j = 0; j < features; ++j, ++e)
+      here += (codes[e] != shadow[e]) | (ccodes[e] != shadow_c[e]) | unsure[e];
+    rows[r] = row;
+    r += here > 0;
+    k += here;
+  }
+  return {r, k};
+}
+
 // The rows of sorted entries idx (int64 [K]) of a map of `features` entries per row, into rows (int64, room for
 // K); with weights (float32 [K]; empty: none) also each row's sum of its entries' weights, added in index order,
 // into sums. Returns R. One division per row (a shift for a power of two).
@@ -401,6 +217,27 @@ int64_t rows_of(Array<int64_t> idx_a, int64_t features, Array<float> w_a, Array<
   return n;
 }
 
+UDON_CLONES void gather(const int64_t* __restrict rows, int64_t r, int64_t f, const uint32_t* __restrict values,
+                        const int32_t* __restrict counts, uint32_t* __restrict idx, uint32_t* __restrict v,
+                        int32_t* __restrict c) {
+  if (f == 2) {  // the map's rows: one load of both entries
+    for (int64_t i = 0; i < r; ++i) {
+      const int64_t e = rows[i] * 2;
+      idx[2 * i] = static_cast<uint32_t>(e), idx[2 * i + 1] = static_cast<uint32_t>(e + 1);
+      v[2 * i] = values[e], v[2 * i + 1] = values[e + 1];
+      c[2 * i] = counts[e], c[2 * i + 1] = counts[e + 1];
+    }
+    return;
+  }
+  for (int64_t i = 0, k = 0; i < r; ++i)
+    for (int64_t j = 0; j < f; ++j, ++k) {
+      const int64_t e = rows[i] * f + j;
+      idx[k] = static_cast<uint32_t>(e);
+      v[k] = values[e];
+      c[k] = counts[e];
+    }
+}
+
 // The entries of sorted rows (int64 [R]) of a map of n_rows rows: their flat indices (uint32 [R * features]),
 // value codes and counter codes gathered from the map's (uint32 / int32 [n_rows * features]). out_of_range for a
 // row outside the map.
@@ -422,13 +259,14 @@ void gather_rows(Array<int64_t> rows_a, int64_t features, Array<uint32_t> values
   for (int64_t i = 0; i < r; ++i)
     if (rows[i] < 0 || rows[i] >= n_rows) throw std::out_of_range("a row beyond the map");
   py::gil_scoped_release nogil;
-  for (int64_t i = 0, k = 0; i < r; ++i)
-    for (int64_t j = 0; j < features; ++j, ++k) {
-      const int64_t e = rows[i] * features + j;
-      idx[k] = static_cast<uint32_t>(e);
-      v[k] = values[e];
-      c[k] = counts[e];
-    }
+  gather(rows, r, features, values, counts, idx, v, c);
+}
+
+UDON_CLONES void mark_masks(const uint32_t* __restrict idx, int64_t k, bool* __restrict a, bool* __restrict b) {
+  for (int64_t j = 0; j < k; ++j) {
+    a[idx[j]] = true;
+    b[idx[j]] = true;
+  }
 }
 
 // a[idx] = b[idx] = true (the sender's bookkeeping of a message it forgets).
@@ -438,21 +276,20 @@ void mark(Array<uint32_t> idx_a, Array<bool> a_a, Array<bool> b_a) {
   const uint32_t* idx = idx_a.data();
   bool* a = a_a.mutable_data();
   bool* b = b_a.mutable_data();
+  uint32_t top = 0;
+  for (int64_t j = 0; j < k; ++j) top = std::max(top, idx[j]);
+  if (k && int64_t{top} >= n) throw std::out_of_range("an index beyond the masks");
   py::gil_scoped_release nogil;
-  for (int64_t j = 0; j < k; ++j)
-    if (idx[j] >= n) throw std::out_of_range("an index beyond the masks");
-  for (int64_t j = 0; j < k; ++j) a[idx[j]] = b[idx[j]] = true;
+  mark_masks(idx, k, a, b);
 }
 
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.doc() = "map payload entry sections (transport/codec/maps.py)";
-  m.def("widths", &widths, "the four section widths of R rows");
-  m.def("pack", &pack, "write R rows' four sections into their buffers");
-  m.def("unpack", &unpack, "read R rows' sections; 0 or the number of the failed check");
+  m.doc() = "map whole-map passes (transport/codec/maps.py)";
   m.def("code_version", &code_version, "a map version on the value and counter lattices; 0 or what failed");
   m.def("owed", &owed, "the entries a peer is owed (and how far its copy is there); how many");
+  m.def("owed_rows", &owed_rows, "the rows holding an owed entry; how many, and how many entries");
   m.def("mark", &mark, "set two masks at the indices");
   m.def("rows_of", &rows_of, "the rows of sorted entries (and each row's sum of their weights); how many");
   m.def("gather_rows", &gather_rows, "the entries of rows and their codes");

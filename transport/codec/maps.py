@@ -12,8 +12,9 @@ rows: the F entries of a row share one index gap and, as row residuals, one coun
 "Map payload".
 
 Backends (``BACKENDS``) of the whole-map and whole-message passes (:func:`pack`, :func:`unpack`,
-:meth:`EntryCoding.code`): ``"numpy"`` is the reference, ``"cpp"`` the same arithmetic in one pass per section
-(entries_cpu.cpp, compiled on first use, the GIL released), ``"auto"`` the kernel where it builds. Same bits.
+:meth:`EntryCoding.code`, :func:`rows_of`, :func:`gather_rows`): ``"numpy"`` is the reference, ``"cpp"`` the same
+arithmetic in one pass each (sections_cpu.cpp: the payload's sections; entries_cpu.cpp: the rest; compiled on
+first use, the GIL released), ``"auto"`` the kernels where they build. Same bits.
 """
 
 from __future__ import annotations
@@ -50,28 +51,50 @@ LATTICE_FIELDS = {"step": "values", "counter_step": "counters"}  # body key pres
 CODINGS = {"none": "f32", "fp16": "f16d", "lattice": "lat"}  # CodecConfig.quantize -> value coding
 _NOT_FINITE = "theta holds NaN or Inf; refusing to send it"
 _BEYOND_LATTICE = f"theta lies beyond {MAX_LATTICE_CODE} lattice steps of theta0; raise lattice_step"
-BACKENDS = ("auto", "cpp", "numpy")  # of pack / unpack: "cpp" = entries_cpu.cpp, "auto" = it when it builds
+BACKENDS = ("auto", "cpp", "numpy")  # of the passes below: "cpp" = the compiled kernels, "auto" = them where they build
+_FLAGS = ["-O3", "-ffp-contract=off", "-fno-trapping-math"]  # no FMA contraction: the lattice rounds as numpy does;
+# no FP traps assumed (lets loops vectorise)
 _KERNEL = JitExtension(
     "udon_codec_cpu",
     Path(__file__).with_name("entries_cpu.cpp"),
-    # no FMA contraction: the lattice rounds exactly as the numpy path; no FP traps assumed (lets loops vectorise)
-    ["-O3", "-ffp-contract=off", "-fno-trapping-math"],
+    _FLAGS,
     [],
-    what="map payload kernel",
-    hint="check the compiler; map payloads are packed with numpy meanwhile (slower, same bytes)",
+    what="map entries kernel",
+    hint="check the compiler; map messages are coded with numpy meanwhile (slower, same bytes)",
     compile_seconds=15,
+)
+_SECTIONS = JitExtension(
+    "udon_sections_cpu",
+    Path(__file__).with_name("sections_cpu.cpp"),
+    _FLAGS,
+    [],
+    what="map payload sections kernel",
+    hint="check the compiler; map payloads are packed with numpy meanwhile (slower, same bytes)",
+    compile_seconds=10,
 )
 
 
 def load_cpu_kernel() -> ModuleType:
-    """The compiled pack / unpack kernel (built on first call per machine); raises KernelBuildError."""
+    """The compiled whole-map kernel, with the sections kernel built too (on first call per machine); raises
+    KernelBuildError."""
+    _SECTIONS.load()
     return _KERNEL.load()
+
+
+def load_sections_kernel() -> ModuleType:
+    """The compiled pack / unpack kernel (built on first call per machine); raises KernelBuildError."""
+    return _SECTIONS.load()
 
 
 def entries_kernel(backend: str) -> ModuleType | None:
     """The compiled kernel for ``backend`` (BACKENDS), None for the numpy path; "cpp" raises KernelBuildError
     where it cannot be built, "auto" warns once and gives None."""
-    return _KERNEL.for_backend(backend, BACKENDS, "map payloads are packed with numpy")
+    return _KERNEL.for_backend(backend, BACKENDS, "map messages are coded with numpy")
+
+
+def sections_kernel(backend: str) -> ModuleType | None:
+    """:func:`entries_kernel` for the payload sections (pack, unpack)."""
+    return _SECTIONS.for_backend(backend, BACKENDS, "map payloads are packed with numpy")
 
 
 def flat(msg: MapMessage, what: str, shape: tuple[int, int] | None) -> tuple[np.ndarray, np.ndarray]:
@@ -264,7 +287,7 @@ def pack(
     k = rows.size * features
     if vcodes.size != k or ccodes.size != k:
         raise ValueError(f"{rows.size} rows of {features} need {k} codes, got {vcodes.size} and {ccodes.size}")
-    kernel = entries_kernel(backend)
+    kernel = sections_kernel(backend)
     if kernel is not None:
         values, counts = vcodes.astype(np.uint32, copy=False), ccodes.astype(np.int32, copy=False)
         zig = coding == "lat"
@@ -295,7 +318,7 @@ def unpack(
     the entries of the R rows (idx int64 [R * F]), their value codes (uint32 [R * F]) and counter codes (int32
     [R * F])."""
     k = r * features
-    kernel = entries_kernel(backend)
+    kernel = sections_kernel(backend)
     if kernel is not None:
         out = np.empty(k, np.int64), np.empty(k, np.uint32), np.empty(k, np.int32)
         failed = kernel.unpack(*sections, list(widths), features, coding == "lat", n_rows, MAX_LATTICE_CODE, *out)
@@ -355,6 +378,7 @@ class MapEnd:
         if initial.version != 0:
             raise ValueError(f"the initial map must be version 0, got {initial.version}")
         entries_kernel(backend)  # a bad name fails here
+        sections_kernel(backend)
         self._codec, self._backend = codec, backend  # backend: BACKENDS, of every whole-map or whole-message pass
         self._shape: tuple[int, int] = tuple(initial.theta.shape)  # type: ignore[assignment]
         t0, c0 = flat(initial, "initial map", None)

@@ -42,6 +42,33 @@ class Owed:
     held: np.ndarray | None = None
 
 
+@dataclass(frozen=True)
+class OwedState:
+    """What decides which entries one peer is owed, for a caller that ranks them in one pass of its own (all
+    [P * F], read-only): our value and counter codes now and the peer's shadow of them, the entries still unsure,
+    our theta as receivers rebuild it, the initial map, and the lattice step (None unless values are "lat")."""
+
+    values: np.ndarray  # uint32
+    counts: np.ndarray  # int32
+    shadow_values: np.ndarray  # uint32
+    shadow_counts: np.ndarray  # int32
+    unsure: np.ndarray  # bool
+    theta: np.ndarray  # float32
+    theta0: np.ndarray  # float32
+    step: float | None
+
+
+@dataclass(frozen=True)
+class _Payload:
+    """The last map payload made: its version, rows (int64 [R]), their entries (idx uint32, value codes, counter
+    codes [R * F]) and payload fields; a peer sent the same rows of the same version gets the same bytes."""
+
+    version: int
+    rows: np.ndarray
+    entry: tuple[np.ndarray, np.ndarray, np.ndarray]
+    fields: dict
+
+
 @dataclass
 class _Shadow:
     """What one peer holds of our map as far as its acks say, and our messages to it it has not acked yet."""
@@ -75,6 +102,7 @@ class MapSender(MapEnd):
         # [P * F] as receivers rebuild it
         self._values, self._counts, self._theta = self._coding.code(self._t0, self._c0, backend)
         self._peers: dict[int, _Shadow] = {}
+        self._made: _Payload | None = None
         self.last_entries = 0  # entries in the last message encoded
 
     @property
@@ -129,6 +157,25 @@ class MapSender(MapEnd):
             held = self._coding.values(s.values[idx], idx)
         return Owed(idx, np.abs(self._theta[idx] - held), held)
 
+    def owed_rows(self, peer: int) -> tuple[np.ndarray, int]:
+        """The rows holding an entry ``peer`` is owed (sorted int64 [R]) and how many entries it is owed: what an
+        unlimited message to it carries (one pass, without the entries' list)."""
+        s = self._shadow(peer)
+        kernel = entries_kernel(self._backend)
+        if kernel is None:
+            idx = self.owed(peer, distance=False).idx
+            return rows_of(idx, self.features, backend=self._backend)[0], int(idx.size)
+        rows = np.empty(self.size // self.features, np.int64)
+        r, k = kernel.owed_rows(self._values, self._counts, s.values, s.counts, s.unsure, self.features, rows)
+        return rows[:r], int(k)
+
+    def owed_state(self, peer: int) -> OwedState:
+        """The arrays ``owed(peer)`` compares, as read-only views (for a budget's one-pass ranking)."""
+        s = self._shadow(peer)
+        step = float(self._coding.step) if self._coding.coding == "lat" else None
+        arrays = (self._values, self._counts, s.values, s.counts, s.unsure, self._theta, self._t0)
+        return OwedState(*(read_only(a) for a in arrays), step)
+
     def held_counters(self, peer: int) -> np.ndarray:
         """int32 [P * F]: our counters as ``peer`` holds them, as far as its acks say."""
         return self._coding.counts(self._shadow(peer).counts)
@@ -141,22 +188,21 @@ class MapSender(MapEnd):
         if self._version == 0:
             raise ValueError("no map version >= 1 was given yet (advance); there is nothing to send")
         n_rows, f = self._shape
-        rows = (
-            rows_of(self.owed(peer, distance=False).idx, f, backend=self._backend)[0]
-            if rows is None
-            else np.asarray(rows, np.int64)
-        )
+        rows = self.owed_rows(peer)[0] if rows is None else np.asarray(rows, np.int64)
         if rows.ndim != 1 or (rows.size and (rows[0] < 0 or rows[-1] >= n_rows)):  # sorted: the caller's part
             raise ValueError(f"rows must be sorted, unique and in [0, {n_rows}): the rows of the map to send")
         s = self._shadow(peer)
-        entry = gather_rows(rows, f, self._values, self._counts, self._backend)  # idx < 2**32 (``flat``)
-        idx = entry[0]
+        made = self._made
+        if made is None or made.version != self._version or not np.array_equal(made.rows, rows):
+            entry = gather_rows(rows, f, self._values, self._counts, self._backend)  # idx < 2**32 (``flat``)
+            made = self._made = _Payload(self._version, rows.copy(), entry, self._payload(rows, entry[1], entry[2]))
+        idx = made.entry[0]
         self.last_entries = int(idx.size)
         replaced = s.pending[self._version][0].size if self._version in s.pending else 0
         s.pending_bytes += PENDING_ENTRY_BYTES * (idx.size - replaced)
-        s.pending[self._version] = entry
+        s.pending[self._version] = made.entry  # shared with the other peers sent the same rows (read only)
         self._trim(s)
-        return self._seal("map", rows, entry[1], entry[2], to=peer)
+        return self._seal("map", made.fields, to=peer)
 
     def encode_snapshot(self, msg: MapMessage | None = None) -> bytes:
         """Kind "snapshot": every row of ``msg`` (default: the current version) that differs from the initial
@@ -169,7 +215,7 @@ class MapSender(MapEnd):
         differs = np.flatnonzero((self._values != values) | (self._counts != counts))
         rows = rows_of(differs, self.features, backend=self._backend)[0]
         _, vcodes, ccodes = gather_rows(rows, self.features, self._values, self._counts, self._backend)
-        return self._seal("snapshot", rows, vcodes, ccodes, to=None)
+        return self._seal("snapshot", self._payload(rows, vcodes, ccodes), to=None)
 
     def empty_message_bytes(self) -> int:
         """Length of a map message with no entries at the largest version: no budget can be smaller."""
@@ -178,7 +224,9 @@ class MapSender(MapEnd):
         try:
             return len(
                 self._seal(
-                    "map", np.empty(0, np.int64), np.empty(0, np.uint32), np.empty(0, np.int32), to=MAX_AGENT_ID - 1
+                    "map",
+                    self._payload(np.empty(0, np.int64), np.empty(0, np.uint32), np.empty(0, np.int32)),
+                    to=MAX_AGENT_ID - 1,
                 )
             )
         finally:
@@ -258,17 +306,19 @@ class MapSender(MapEnd):
             idx = idx.astype(np.intp)  # uint32 in ``pending``: numpy would convert it for each write
             s.unsure[idx] = s.settled[idx] = True
 
-    def _seal(self, kind: str, rows: np.ndarray, values: np.ndarray, counts: np.ndarray, *, to: int | None) -> bytes:
-        c = self._coding
-        widths, sections = pack(rows, values, counts, c.coding, self.features, self._backend)
+    def _payload(self, rows: np.ndarray, values: np.ndarray, counts: np.ndarray) -> dict:
+        """The payload fields of whole ``rows`` with their entries' codes: row count, section widths and frames."""
+        widths, sections = pack(rows, values, counts, self._coding.coding, self.features, self._backend)
+        frames = [self._zstd.compress(section) if section.size else b"" for section in sections]
+        return {"rows": int(rows.size), "widths": widths, "zstd": frames}
+
+    def _seal(self, kind: str, payload: dict, *, to: int | None) -> bytes:
         body = {
             "epoch": self.epoch,
             "init": self._init,
             "shape": list(self._shape),
-            **c.body_fields(),
-            "rows": int(rows.size),
-            "widths": widths,
-            "zstd": [self._zstd.compress(s) if s.size else b"" for s in sections],
+            **self._coding.body_fields(),
+            **payload,
         }
         assert PAYLOAD_KEYS <= set(body)
         return self._codec.seal(kind, body, version=self._version, to=to)

@@ -16,9 +16,10 @@ entry e covers, 1 / (rows of its level), scaled to 1 at the coarsest: a dense le
 cell, a hashed level's row is shared by the vertices of V / T. Methods without uncertainty weights (C-ADMM,
 MACIM) have s = 1: the priority is |theta_e - held_e| * v_e.
 
-The whole-map passes (:func:`priority`, :func:`top`, :func:`kth_largest`) have a ``backend`` (BACKENDS): numpy and
-torch are the reference, ``"cpp"`` the same float32 arithmetic in one pass each (budget_cpu.cpp, compiled on first
-use), ``"auto"`` the kernel where it builds. Both pick the same entries.
+The whole-map passes (:func:`row_priorities`, :func:`priority`, :func:`top`, :func:`kth_largest`) have a
+``backend`` (BACKENDS): numpy and torch are the reference, ``"cpp"`` the same float32 arithmetic in one pass each
+(budget_cpu.cpp, compiled on first use; ``row_priorities`` finds the owed entries, their priorities and the rows'
+sums in a single pass over the map), ``"auto"`` the kernel where it builds. Both pick the same entries.
 """
 
 from __future__ import annotations
@@ -191,12 +192,53 @@ def _kernel_priority(
     return prio
 
 
-def fill(sender: MapSender, peer: int, owed: Owed, prio: np.ndarray | None, budget: int | None, guess: float) -> bytes:
-    """The map message for ``peer``: every row holding an owed entry without a budget, else the highest-priority
-    rows (a row's priority: the sum of its owed entries', ``rows_of``) whose message fits ``budget`` bytes, as many
-    as a few encodes find. ``guess``: bytes per entry of the last message (the first size tried)."""
+def row_priorities(
+    sender: MapSender,
+    peer: int,
+    weights: Weights | None,
+    view: PeerView | None = None,
+    volume: np.ndarray | None = None,
+    backend: str = "auto",
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """The rows holding an entry ``peer`` is owed (sorted int64 [R]), each row's priority (float32 [R]: the sum of
+    its owed entries' :func:`priority`, in index order, as ``rows_of``) and how many entries it is owed. One pass
+    over the map in budget_cpu.cpp for lattice values, else ``owed`` -> ``priority`` -> ``rows_of`` (the reference,
+    same bits)."""
+    if weights is not None and view is None:
+        raise ValueError("a priority with uncertainty weights needs the PeerView of the peer")
+    kernel = budget_kernel(backend)
+    state = sender.owed_state(peer)
+    if kernel is None or state.step is None:
+        owed = sender.owed(peer)
+        rows, rprio = rows_of(owed.idx, sender.features, priority(owed, weights, view, volume, backend), backend)
+        assert rprio is not None
+        return rows, rprio, int(owed.idx.size)
+    n = sender.size // sender.features
+    rows, sums = np.empty(n, np.int64), np.empty(n, np.float32)
+    weighs = weights is not None and view is not None
+    if weighs:
+        assert weights is not None and view is not None
+        theirs = _EMPTY_I32 if view.theirs is None else view.theirs
+        spans = [
+            scale_of_range(*kernel.span(u, theirs), weights.beta_l, weights.beta_u) for u in (view.ours, view.held)
+        ]
+        counters = (view.ours, view.held, theirs, view.peer_theta, *spans[0], *spans[1], weights.beta_l, weights.beta_u)
+    else:
+        counters = (_EMPTY_I32, _EMPTY_I32, _EMPTY_I32, _EMPTY_F32, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    arrays = (state.values, state.counts, state.shadow_values, state.shadow_counts, state.unsure, state.theta)
+    r, k = kernel.row_priorities(
+        *arrays, state.theta0, state.step, sender.features, _EMPTY_F32 if volume is None else volume, weighs,
+        *counters, rows, sums,
+    )  # fmt: skip
+    return rows[:r], sums[:r], int(k)
+
+
+def fill(sender: MapSender, peer: int, rows: np.ndarray, rprio: np.ndarray, budget: int | None, guess: float) -> bytes:
+    """The map message for ``peer`` from the ``rows`` holding an entry it is owed (sorted) and their priorities
+    (:func:`row_priorities`): every row without a budget, else the highest-priority rows whose message fits
+    ``budget`` bytes, as many as a few encodes find. ``guess``: bytes per entry of the last message (the first size
+    tried)."""
     features = sender.features
-    rows, rprio = rows_of(owed.idx, features, prio)
     n = rows.size
     if budget is None or n == 0:
         return sender.encode(peer, rows)

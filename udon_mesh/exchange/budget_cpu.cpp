@@ -8,6 +8,8 @@
 //     when given; without weights p_k = dist_k * v_e), e = idx[k], s = W_ij / (W_ij + W_ji) with W =
 //     clamp(float32(u) * eps + zeta, beta_l, beta_u) for our counters now (s_new) and as the peer holds them
 //     (s_old), each pair with its own eps, zeta;
+//   - row_priorities: the owed entries (entries_cpu.cpp's `owed`), their priority_of and rows_of's per-row sums
+//     in one pass over the map (lattice values), without a list of the owed entries;
 //   - count_around: how many priorities lie above a value and how many equal it (kth_largest's check);
 //   - choose: the entries above the k-th largest priority, then the first `ties` equal to it, in index order.
 // The GIL is released while the loops run.
@@ -23,6 +25,15 @@
 #include <utility>
 
 namespace py = pybind11;
+
+#if defined(__x86_64__) && defined(__has_attribute)
+#if __has_attribute(target_clones)
+#define UDON_CLONES __attribute__((target_clones("avx2", "default")))
+#endif
+#endif
+#ifndef UDON_CLONES
+#define UDON_CLONES
+#endif
 
 namespace {
 
@@ -100,6 +111,128 @@ void priority_of(Array<int64_t> idx_a, Array<float> dist_a, Array<float> held_th
   }
 }
 
+struct Priorities {  // row_priorities' inputs (see there)
+  const uint32_t* codes;
+  const int32_t* ccodes;
+  const uint32_t* shadow;
+  const int32_t* shadow_c;
+  const bool* unsure;
+  const float* theta;
+  const float* theta0;
+  const float* volume;
+  const int32_t* ours;
+  const int32_t* held;
+  const int32_t* theirs;
+  const float* peer_theta;
+  float step, eps_new, zeta_new, eps_old, zeta_old, beta_l, beta_u;
+};
+
+struct Ranked {  // row_priorities' outputs
+  int64_t* rows;
+  float* sums;
+  int64_t r, k;
+};
+
+// Entry e's priority (priority_of), 0 where it is not owed; *owed: whether it is.
+template <bool kWeighs, bool kHeard, bool kScaled>
+inline float entry_priority(const Priorities& in, int64_t e, bool* owed) {
+  *owed = (in.codes[e] != in.shadow[e]) | (in.ccodes[e] != in.shadow_c[e]) | in.unsure[e];
+  const int32_t c = static_cast<int32_t>(in.shadow[e]);
+  const float q = c == 0 ? in.theta0[e] : in.theta0[e] + static_cast<float>(c) * in.step;  // what the peer holds
+  float p = std::fabs(in.theta[e] - q);
+  if (kWeighs) {
+    const float u_j = kHeard ? static_cast<float>(in.theirs[e]) : 0.0f;
+    const float s_new = share(static_cast<float>(in.ours[e]), u_j, in.eps_new, in.zeta_new, in.beta_l, in.beta_u);
+    const float s_old = share(static_cast<float>(in.held[e]), u_j, in.eps_old, in.zeta_old, in.beta_l, in.beta_u);
+    const float t_j = in.peer_theta[e];
+    p = std::fabs(s_new * (in.theta[e] - t_j) - s_old * (q - t_j));
+  }
+  if (kScaled) p = p * in.volume[e];
+  return *owed ? p : 0.0f;
+}
+
+// Every row's summed priority from 0 (0 + p == p, so the sums are rows_of's), the rows with an owed entry kept.
+template <bool kWeighs, bool kHeard, bool kScaled>
+UDON_CLONES void rank_rows(const Priorities& in, int64_t n, int64_t features, Ranked& out) {
+  int64_t r = 0, k = 0;
+  for (int64_t row = 0, e = 0; row < n / features; ++row) {
+    int64_t here = 0;
+    float sum = 0.0f;
+    for (int64_t j = 0; j < features; ++j, ++e) {
+      bool owed;
+      sum += entry_priority<kWeighs, kHeard, kScaled>(in, e, &owed);
+      here += owed;
+    }
+    out.rows[r] = row;
+    out.sums[r] = sum;
+    r += here > 0;
+    k += here;
+  }
+  out.r = r, out.k = k;
+}
+
+// rows_of(owed, priority_of(...)) in one pass over the map, for the lattice coding: the entries a peer is owed
+// (codes[e] != shadow[e], ccodes[e] != shadow_c[e] or unsure[e], as entries_cpu.cpp's `owed`), each one's
+// priority as priority_of from held = theta_q(shadow[e]) and dist = |theta[e] - held|, summed per row in index
+// order into sums, the rows holding one into rows (room for n / features each). Returns (rows, owed entries).
+std::pair<int64_t, int64_t> row_priorities(Array<uint32_t> codes_a, Array<int32_t> ccodes_a, Array<uint32_t> shadow_a,
+                                           Array<int32_t> shadow_c_a, Array<bool> unsure_a, Array<float> theta_a,
+                                           Array<float> theta0_a, float step, int64_t features, Array<float> volume_a,
+                                           bool weighs, Array<int32_t> ours_a, Array<int32_t> held_a,
+                                           Array<int32_t> theirs_a, Array<float> peer_theta_a, float eps_new,
+                                           float zeta_new, float eps_old, float zeta_old, float beta_l, float beta_u,
+                                           Array<int64_t> rows_a, Array<float> sums_a) {
+  const int64_t n = codes_a.size();
+  if (features < 1 || n % features) throw std::invalid_argument("the map must hold whole rows");
+  check(ccodes_a, n, "counter codes");
+  check(shadow_a, n, "the shadow's codes");
+  check(shadow_c_a, n, "the shadow's counter codes");
+  check(unsure_a, n, "unsure");
+  check(theta_a, n, "theta");
+  check(theta0_a, n, "theta0");
+  check(rows_a, n / features, "rows");
+  check(sums_a, n / features, "sums");
+  const bool scaled = volume_a.size() > 0, heard = theirs_a.size() > 0;
+  if (scaled) check(volume_a, n, "volumes");
+  if (weighs) {
+    check(ours_a, n, "our counters");
+    check(held_a, n, "held counters");
+    check(peer_theta_a, n, "the peer's theta");
+    if (heard) check(theirs_a, n, "their counters");
+  }
+  const uint32_t* codes = codes_a.data();
+  const int32_t* ccodes = ccodes_a.data();
+  const uint32_t* shadow = shadow_a.data();
+  const int32_t* shadow_c = shadow_c_a.data();
+  const bool* unsure = unsure_a.data();
+  const float* theta = theta_a.data();
+  const float* theta0 = theta0_a.data();
+  const float* volume = volume_a.data();
+  const int32_t* ours = ours_a.data();
+  const int32_t* held = held_a.data();
+  const int32_t* theirs = theirs_a.data();
+  const float* peer_theta = peer_theta_a.data();
+  int64_t* rows = rows_a.mutable_data();
+  float* sums = sums_a.mutable_data();
+  py::gil_scoped_release nogil;
+  Ranked out{rows, sums, 0, 0};
+  const Priorities in{codes, ccodes, shadow, shadow_c, unsure, theta, theta0, volume, ours, held, theirs, peer_theta,
+                      step, eps_new, zeta_new, eps_old, zeta_old, beta_l, beta_u};
+  if (weighs && heard && scaled)
+    rank_rows<true, true, true>(in, n, features, out);
+  else if (weighs && heard)
+    rank_rows<true, true, false>(in, n, features, out);
+  else if (weighs && scaled)
+    rank_rows<true, false, true>(in, n, features, out);
+  else if (weighs)
+    rank_rows<true, false, false>(in, n, features, out);
+  else if (scaled)
+    rank_rows<false, false, true>(in, n, features, out);
+  else
+    rank_rows<false, false, false>(in, n, features, out);
+  return {out.r, out.k};
+}
+
 std::pair<int64_t, int64_t> count_around(Array<float> prio_a, float value) {
   const int64_t k = prio_a.size();
   const float* prio = prio_a.data();
@@ -139,6 +272,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "the byte budget's priority and selection (udon_mesh/exchange/budget.py)";
   m.def("span", &span, "smallest and largest summed counter");
   m.def("priority_of", &priority_of, "the owed entries' priorities");
+  m.def("row_priorities", &row_priorities, "the owed rows and their summed priorities; how many, and entries");
   m.def("count_around", &count_around, "priorities above and equal to a value");
   m.def("choose", &choose, "the entries above the k-th largest priority and the first ties equal to it");
 }

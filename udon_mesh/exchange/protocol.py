@@ -27,7 +27,7 @@ from transport.codec import MAP_KINDS, Codec, MapReceiver, MapSender, Rejected, 
 from transport.messages import MapMessage
 from udon_mesh.consensus.base import ConsensusAgent
 from udon_mesh.exchange.bounds import Bounds
-from udon_mesh.exchange.budget import PeerView, Weights, entry_volumes, fill, priority
+from udon_mesh.exchange.budget import PeerView, Weights, entry_volumes, fill, row_priorities
 
 MAP, CONTROL = "map", "control"  # the two channels of an edge
 CONTROL_KINDS = ("ack",)  # envelope kinds on the control channel
@@ -128,15 +128,18 @@ class PeerProtocol:
         out = []
         for peer in peers:
             budget = self.budget(peer)
-            owed = self.sender.owed(peer, distance=budget is not None)
-            prio = None if budget is None else priority(owed, self.weights, self._view(peer, ours), self.volume)
             stats = self.peer(peer)
-            guess = stats.bytes_sent / max(stats.entries_sent, 1) if stats.entries_sent else 4.0
-            data = fill(self.sender, peer, owed, prio, budget, guess)
+            if budget is None:  # every row holding an owed entry (peers owed the same rows share the payload)
+                rows, owed = self.sender.owed_rows(peer)
+                data = self.sender.encode(peer, rows)
+            else:
+                rows, prio, owed = row_priorities(self.sender, peer, self.weights, self._view(peer, ours), self.volume)
+                guess = stats.bytes_sent / max(stats.entries_sent, 1) if stats.entries_sent else 4.0
+                data = fill(self.sender, peer, rows, prio, budget, guess)
             stats.maps_sent += 1
             stats.bytes_sent += len(data)
             stats.entries_sent += self.sender.last_entries
-            stats.entries_owed, stats.budget = int(owed.idx.size), budget
+            stats.entries_owed, stats.budget = owed, budget
             out.append(Outgoing(peer, MAP, data))
         return out
 
