@@ -182,6 +182,21 @@ def test_both_backends_code_a_version_to_the_same_bits(counter_step):
         assert a.dtype == b.dtype and np.array_equal(a.view(np.uint32), b.view(np.uint32))
 
 
+def test_both_backends_give_a_receiver_the_same_values_of_lattice_codes():
+    rng = np.random.default_rng(4)
+    n, step = 30_000, np.float32(0.2)
+    theta0 = rng.uniform(-1e-4, 1e-4, n).astype(np.float32)
+    theta0[:3] = -0.0  # code 0 keeps theta0's bits
+    idx = np.sort(rng.choice(n, n // 2, replace=False)).astype(np.int64)
+    codes = rng.integers(-MAX_LATTICE_CODE, MAX_LATTICE_CODE + 1, idx.size).astype(np.int32)
+    codes[rng.random(idx.size) < 0.5] = 0
+    coding = EntryCoding("lat", "lat", float(step), 32, theta0)
+    got = [coding.values(codes.view(np.uint32), idx, b) for b in ("numpy", "cpp")]
+    assert got[0].dtype == got[1].dtype == np.float32 and np.array_equal(got[0].view(np.uint32), got[1].view(np.uint32))
+    with pytest.raises(IndexError):
+        coding.values(codes[:1].view(np.uint32), np.array([n]), "cpp")
+
+
 def test_both_backends_refuse_a_version_off_the_lattice_or_not_finite():
     theta0 = np.zeros(600, np.float32)
     coding = EntryCoding("lat", "lat", 0.2, 32, theta0)

@@ -103,6 +103,25 @@ int code_version(Array<float> theta_a, Array<float> theta0_a, float step, float 
   return failed;
 }
 
+// The lattice's theta_q (code_version's rule) of codes at entries idx: out[j] = theta0[idx[j]] for code 0, else
+// theta0[idx[j]] + float32(code) * step (a receiver's values of a message). out_of_range for an entry beyond theta0.
+void lattice_at(Array<uint32_t> codes_a, Array<int64_t> idx_a, Array<float> theta0_a, float step, Array<float> out_a) {
+  const int64_t k = idx_a.size(), n = theta0_a.size();
+  check(codes_a, k, "codes");
+  check(out_a, k, "the output");
+  const int32_t* codes = reinterpret_cast<const int32_t*>(codes_a.data());
+  const int64_t* idx = idx_a.data();
+  const float* theta0 = theta0_a.data();
+  float* out = out_a.mutable_data();
+  for (int64_t j = 0; j < k; ++j)
+    if (idx[j] < 0 || idx[j] >= n) throw std::out_of_range("an entry beyond the map");
+  py::gil_scoped_release nogil;
+  for (int64_t j = 0; j < k; ++j) {
+    const float t0 = theta0[idx[j]];
+    out[j] = codes[j] == 0 ? t0 : t0 + static_cast<float>(codes[j]) * step;
+  }
+}
+
 // The entries a peer is owed (sender.py): e where codes[e] != shadow_codes[e], ccodes[e] != shadow_ccodes[e] or
 // unsure[e], in order, into idx (int64); with `distance`, also what the peer holds there, held[k] =
 // theta_q(shadow_codes[e]) (the lattice's theta_q of code_version, from theta0 and step), and dist[k] =
@@ -288,6 +307,7 @@ void mark(Array<uint32_t> idx_a, Array<bool> a_a, Array<bool> b_a) {
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "map whole-map passes (transport/codec/maps.py)";
   m.def("code_version", &code_version, "a map version on the value and counter lattices; 0 or what failed");
+  m.def("lattice_at", &lattice_at, "a receiver's values of lattice codes at entries");
   m.def("owed", &owed, "the entries a peer is owed (and how far its copy is there); how many");
   m.def("owed_rows", &owed_rows, "the rows holding an owed entry; how many, and how many entries");
   m.def("mark", &mark, "set two masks at the indices");

@@ -196,8 +196,14 @@ class EntryCoding:
             return counters.astype(np.int32, copy=True)
         return counter_codes(counters, self.cstep)
 
-    def values(self, codes: np.ndarray, idx: np.ndarray | None = None) -> np.ndarray:
-        """float32 [K] theta a receiver holds for uint32 ``codes`` (at ``idx``; None: all)."""
+    def values(self, codes: np.ndarray, idx: np.ndarray | None = None, backend: str = "numpy") -> np.ndarray:
+        """float32 [K] theta a receiver holds for uint32 ``codes`` (at ``idx``, int64; None: all); ``backend``:
+        BACKENDS (the lattice at ``idx`` in one pass of the kernel)."""
+        kernel = entries_kernel(backend) if self.coding == "lat" and idx is not None else None
+        if kernel is not None:
+            out = np.empty(codes.size, np.float32)
+            kernel.lattice_at(codes, np.asarray(idx, np.int64), self.t0, float(self.step), out)
+            return out
         t0 = self.t0 if idx is None else self.t0[idx]
         if self.coding == "f32":
             return codes.view(np.float32).copy()

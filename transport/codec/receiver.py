@@ -132,7 +132,7 @@ class MapReceiver(MapEnd):
         sections = [self._section(blob, n) for blob, n in zip(body["zstd"], sizes, strict=True)]
         idx, vcodes, ccodes = unpack(sections, body["widths"], rows, coding, f, self._shape[0], self._backend)
         coding = EntryCoding.from_body(body, self._t0)
-        values = coding.values(vcodes, idx)
+        values = coding.values(vcodes, idx, self._backend)
         if not np.isfinite(values).all():
             raise Rejected("non_finite", f"{int((~np.isfinite(values)).sum())} NaN/Inf values")
         counts = coding.counts(ccodes)
