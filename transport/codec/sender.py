@@ -4,7 +4,8 @@ It codes its newest map once per version and keeps, per peer, the shadow of what
 map, then every message the peer's acks list, applied in version order) and the messages still unacknowledged.
 What a peer is owed is where the map's codes differ from its shadow; a message carries whole rows, and the caller
 picks which rows holding owed entries go into the next one (a byte budget); whatever it leaves out stays owed
-(error feedback). docs/wire-format.md.
+(error feedback). Peers owed the same rows of a version get the same payload, made once, each in an envelope of its
+own. docs/wire-format.md.
 """
 
 from __future__ import annotations
