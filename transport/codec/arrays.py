@@ -33,7 +33,7 @@ WIDTHS = (0, 1, 2, 4, 8, 16, 24, 32)  # bits per item of a section
 
 def item_width(items: np.ndarray) -> int:
     """The smallest of ``WIDTHS`` that holds every one of the uint32 ``items``."""
-    top = int(np.bitwise_or.reduce(items, initial=0)) if items.size else 0
+    top = int(np.bitwise_or.reduce(items, initial=0))
     return next(w for w in WIDTHS if top < (1 << w))
 
 

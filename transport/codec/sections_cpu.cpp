@@ -138,6 +138,13 @@ void check_widths(uint32_t features, const std::vector<int>& widths) {
     if (!known_width(w)) throw std::invalid_argument("a section width must be 0, 1, 2, 4, 8, 16, 24 or 32");
 }
 
+// The four sections of R rows of `features` hold exactly ceil(N w / 8) bytes each (N: R, K, R, K - R items).
+void check_sections(const std::vector<int>& w, int64_t r, int64_t features, std::vector<const py::array*> sections) {
+  const int64_t k = r * features, items[4] = {r, k, r, k - r};
+  const char* names[4] = {"the gaps section", "the values section", "the heads section", "the residuals section"};
+  for (int i = 0; i < 4; ++i) check(*sections[i], width_bytes(items[i], w[i]), names[i]);
+}
+
 // The OR of each section's items (widths): loops the compiler vectorises.
 UDON_CLONES void section_tops(const uint32_t* __restrict rows, const uint32_t* __restrict values,
                               const uint32_t* __restrict counts, int64_t r, int64_t f, bool zig, uint32_t* top) {
@@ -190,10 +197,7 @@ void pack(Array<uint32_t> rows_a, Array<uint32_t> values_a, Array<int32_t> count
   const int64_t r = rows_a.size(), f = features, k = r * f, n_rest = k - r;
   check(values_a, k, "values");
   check(counts_a, k, "counters");
-  check(gaps_a, width_bytes(r, w[0]), "the gaps buffer");
-  check(vals_a, width_bytes(k, w[1]), "the values buffer");
-  check(heads_a, width_bytes(r, w[2]), "the heads buffer");
-  check(rest_a, width_bytes(n_rest, w[3]), "the residuals buffer");
+  check_sections(w, r, f, {&gaps_a, &vals_a, &heads_a, &rest_a});
   const uint32_t* rows = rows_a.data();
   const uint32_t* values = values_a.data();
   const uint32_t* counts = reinterpret_cast<const uint32_t*>(counts_a.data());  // int32 wrapping arithmetic
@@ -242,10 +246,7 @@ int unpack(Array<uint8_t> gaps_a, Array<uint8_t> vals_a, Array<uint8_t> heads_a,
   if (k % f) throw std::invalid_argument("idx must hold whole rows");
   check(codes_a, k, "codes");
   check(ccodes_a, k, "counter codes");
-  check(gaps_a, width_bytes(r, w[0]), "the gaps section");
-  check(vals_a, width_bytes(k, w[1]), "the values section");
-  check(heads_a, width_bytes(r, w[2]), "the heads section");
-  check(rest_a, width_bytes(rest, w[3]), "the residuals section");
+  check_sections(w, r, f, {&gaps_a, &vals_a, &heads_a, &rest_a});
   const uint8_t* gaps = gaps_a.data();
   const uint8_t* vals = vals_a.data();
   const uint8_t* heads = heads_a.data();

@@ -170,8 +170,7 @@ def _kernel_priority(
             owed.idx, owed.distance, owed.held, _EMPTY_F32 if volume is None else volume, False, *none, prio
         )
         return prio
-    theirs = _EMPTY_I32 if view.theirs is None else view.theirs
-    scales = [scale_of_range(*kernel.span(u, theirs), weights.beta_l, weights.beta_u) for u in (view.ours, view.held)]
+    theirs, scales = _eq5_scales(kernel, weights, view)
     kernel.priority_of(
         owed.idx,
         owed.distance,
@@ -183,13 +182,18 @@ def _kernel_priority(
         view.held,
         theirs,
         view.peer_theta,
-        *scales[0],
-        *scales[1],
-        weights.beta_l,
-        weights.beta_u,
+        *scales,
         prio,
     )
     return prio
+
+
+def _eq5_scales(kernel: ModuleType, weights: Weights, view: PeerView) -> tuple[np.ndarray, tuple[float, ...]]:
+    """The peer's counters for the kernel (empty: not heard) and Eq. (5)'s scales of our counters now and as the
+    peer holds them, from the two spans: (eps_new, zeta_new, eps_old, zeta_old, beta_l, beta_u)."""
+    theirs = _EMPTY_I32 if view.theirs is None else view.theirs
+    new, old = (scale_of_range(*kernel.span(u, theirs), weights.beta_l, weights.beta_u) for u in (view.ours, view.held))
+    return theirs, (*new, *old, weights.beta_l, weights.beta_u)
 
 
 def row_priorities(
@@ -215,20 +219,15 @@ def row_priorities(
         return rows, rprio, int(owed.idx.size)
     n = sender.size // sender.features
     rows, sums = np.empty(n, np.int64), np.empty(n, np.float32)
-    weighs = weights is not None and view is not None
-    if weighs:
-        assert weights is not None and view is not None
-        theirs = _EMPTY_I32 if view.theirs is None else view.theirs
-        spans = [
-            scale_of_range(*kernel.span(u, theirs), weights.beta_l, weights.beta_u) for u in (view.ours, view.held)
-        ]
-        counters = (view.ours, view.held, theirs, view.peer_theta, *spans[0], *spans[1], weights.beta_l, weights.beta_u)
+    if weights is not None and view is not None:
+        theirs, scales = _eq5_scales(kernel, weights, view)
+        counters = (view.ours, view.held, theirs, view.peer_theta, *scales)
     else:
         counters = (_EMPTY_I32, _EMPTY_I32, _EMPTY_I32, _EMPTY_F32, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     arrays = (state.values, state.counts, state.shadow_values, state.shadow_counts, state.unsure, state.theta)
     r, k = kernel.row_priorities(
-        *arrays, state.theta0, state.step, sender.features, _EMPTY_F32 if volume is None else volume, weighs,
-        *counters, rows, sums,
+        *arrays, state.theta0, state.step, sender.features, _EMPTY_F32 if volume is None else volume,
+        weights is not None, *counters, rows, sums,
     )  # fmt: skip
     return rows[:r], sums[:r], int(k)
 

@@ -67,6 +67,15 @@ inline float share(float u_i, float u_j, float eps, float zeta, float beta_l, fl
   return w_ij / (w_ij + w_ji);
 }
 
+// How far the peer's Eq. (7) target c = s theta + (1 - s) t_j moves when it takes our theta and counter u_i in place
+// of the q and u_h it holds of ours (u_j, t_j: its own counter and theta); the shares' scales of u_i and u_h apart.
+inline float target_move(float theta, float q, float u_i, float u_h, float u_j, float t_j, float eps_new,
+                         float zeta_new, float eps_old, float zeta_old, float beta_l, float beta_u) {
+  const float s_new = share(u_i, u_j, eps_new, zeta_new, beta_l, beta_u);
+  const float s_old = share(u_h, u_j, eps_old, zeta_old, beta_l, beta_u);
+  return std::fabs(s_new * (theta - t_j) - s_old * (q - t_j));
+}
+
 void priority_of(Array<int64_t> idx_a, Array<float> dist_a, Array<float> held_theta_a, Array<float> volume_a,
                  bool weighs, Array<int32_t> ours_a, Array<float> theta_a, Array<int32_t> held_a,
                  Array<int32_t> theirs_a, Array<float> peer_theta_a, float eps_new, float zeta_new, float eps_old,
@@ -100,13 +109,10 @@ void priority_of(Array<int64_t> idx_a, Array<float> dist_a, Array<float> held_th
   for (int64_t j = 0; j < k; ++j) {
     const int64_t e = idx[j];
     float p = dist[j];
-    if (weighs) {
-      const float u_j = heard ? static_cast<float>(theirs[e]) : 0.0f;
-      const float s_new = share(static_cast<float>(ours[e]), u_j, eps_new, zeta_new, beta_l, beta_u);
-      const float s_old = share(static_cast<float>(held[e]), u_j, eps_old, zeta_old, beta_l, beta_u);
-      const float t_j = peer_theta[e];
-      p = std::fabs(s_new * (theta[e] - t_j) - s_old * (held_theta[j] - t_j));
-    }
+    if (weighs)
+      p = target_move(theta[e], held_theta[j], static_cast<float>(ours[e]), static_cast<float>(held[e]),
+                      heard ? static_cast<float>(theirs[e]) : 0.0f, peer_theta[e], eps_new, zeta_new, eps_old,
+                      zeta_old, beta_l, beta_u);
     out[j] = scaled ? p * volume[e] : p;
   }
 }
@@ -140,13 +146,10 @@ inline float entry_priority(const Priorities& in, int64_t e, bool* owed) {
   const int32_t c = static_cast<int32_t>(in.shadow[e]);
   const float q = c == 0 ? in.theta0[e] : in.theta0[e] + static_cast<float>(c) * in.step;  // what the peer holds
   float p = std::fabs(in.theta[e] - q);
-  if (kWeighs) {
-    const float u_j = kHeard ? static_cast<float>(in.theirs[e]) : 0.0f;
-    const float s_new = share(static_cast<float>(in.ours[e]), u_j, in.eps_new, in.zeta_new, in.beta_l, in.beta_u);
-    const float s_old = share(static_cast<float>(in.held[e]), u_j, in.eps_old, in.zeta_old, in.beta_l, in.beta_u);
-    const float t_j = in.peer_theta[e];
-    p = std::fabs(s_new * (in.theta[e] - t_j) - s_old * (q - t_j));
-  }
+  if (kWeighs)
+    p = target_move(in.theta[e], q, static_cast<float>(in.ours[e]), static_cast<float>(in.held[e]),
+                    kHeard ? static_cast<float>(in.theirs[e]) : 0.0f, in.peer_theta[e], in.eps_new, in.zeta_new,
+                    in.eps_old, in.zeta_old, in.beta_l, in.beta_u);
   if (kScaled) p = p * in.volume[e];
   return *owed ? p : 0.0f;
 }
