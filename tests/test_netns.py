@@ -210,7 +210,9 @@ def test_a_cut_robot_leaves_after_its_lease_and_the_others_go_on(tmp_path):
 
     Closing the dead link holds one of Zenoh's RX threads in the kernel for 10 s (SO_LINGER); with Zenoh's default
     two RX threads the survivors' maps to each other stopped for those 10 s (newest map 9.6-11.1 s old in 9 of 10
-    runs). transport.session gives Zenoh more RX threads, so the maps must keep coming (docs/network.md)."""
+    runs); with 16 RX threads, a close that ran on Zenoh's net runtime (2 threads) instead still stopped them for
+    6.0-10.4 s in 4 of 26 runs. transport.session gives Zenoh 16 RX and 8 net threads, so the maps must keep coming
+    (docs/network.md, "Departures")."""
     with Testbed(3) as net:
         net.cap("2mbit")
         nodes = Nodes(net, tmp_path, connect_all=True, payload={i: 20_000 for i in range(3)})

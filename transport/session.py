@@ -17,10 +17,11 @@ from udon_common.errors import UdonError
 # Zenoh's TCP links close with SO_LINGER = 10 s (compiled in): closing the link of a peer whose radio went down,
 # with bytes still unsent, holds the closing thread in the kernel for those 10 s. Zenoh closes links on its RX
 # runtime, whose default 2 worker threads both blocked on one departure (it closes two), so no other peer's
-# messages were read for 10 s (docs/network.md, "Departures"). 16 RX workers keep the other links served while up
-# to 7 peers leave at once; idle ones cost nothing. A ZENOH_RUNTIME already in the environment is left as it is
-# (Zenoh reads it once, when the process's first session opens).
-ZENOH_RUNTIME = "(rx: (worker_threads: 16))"
+# messages were read for 10 s, and sometimes one of them on its net runtime (2 workers), which then stopped the
+# other links for ~6 s (docs/network.md, "Departures"). 16 RX and 8 net workers keep the other links served while
+# peers leave; idle ones cost nothing. A ZENOH_RUNTIME already in the environment is left as it is (Zenoh reads it
+# once, when the process's first session opens).
+ZENOH_RUNTIME = "(rx: (worker_threads: 16), net: (worker_threads: 8))"
 
 
 class TransportError(UdonError):
