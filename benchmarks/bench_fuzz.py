@@ -21,7 +21,8 @@ Run: ``.venv/bin/python benchmarks/bench_fuzz.py --messages 10000`` (~130 s on 2
    counters torch.equal to the reference's (``map_identical``); the agent's last status accounts for every message
    (``every_message_accounted``): ``rejections`` equal the expected ones per (peer, reason)
    (``counted_as_expected``), ``ignored`` the replayed or older link tables (transport.node.BENIGN, sent as a few
-   probes), ``malformed_keys`` the probes on keys outside the layout.
+   probes), ``malformed_keys`` the probes on keys outside the layout, ``bad_parts`` the map messages cut to 0 bytes
+   (a map part carries at least one byte, transport/parts.py, so these never reach the codec).
 
 Exit status 0 when every message was sent, whatever the checks say; 1 when the fuzz could not run to its end (the
 agent did not come up, or stopped before the fuzzer: ``agent_stopped_before_the_fuzzer``).
@@ -61,9 +62,10 @@ from udon_mesh.processes import endpoints, free_ports, signal_group, spawn, udon
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
-from procs.fuzz_messages import AGENT, PER_BATCH, Forger, Msg  # noqa: E402
+from procs.fuzz_messages import AGENT, PER_BATCH, STATUS_COUNTS, Forger, Msg  # noqa: E402
 
 TEAM = "fuzz"
+ROUNDS_PER_BATCH = 3  # 0.75 s of 0.25 s rounds ([daemon] round_period_s below); a batch took 0.26 s
 
 TEAM_SECTIONS = {
     "transport": {"team": TEAM},
@@ -73,7 +75,9 @@ TEAM_SECTIONS = {
     "consensus": {"primal_steps": 2},
     "codec": {"max_message_bytes": 4194304},  # a dense snapshot of this map is ~1 MB; an oversize message 4 MiB
     "checkpoint": {"every_rounds": 0},  # only the final one
-    "daemon": {"threads": 1, "status_period_s": 0.05, "log_period_s": 2.0},  # paced on the status messages
+    # rounds of at least 0.25 s: the fuzzer must finish before the agent's rounds do, and beside an agent mapping
+    # back to back it made a batch in 19 rounds (1.4 s); the status messages pace the batches
+    "daemon": {"threads": 1, "round_period_s": 0.25, "status_period_s": 0.05, "log_period_s": 2.0},
     "datasets": {"tiny": {"kind": "synthetic-room", "n_frames": 132, "width": 48, "height": 36}},  # 4 per agent
     # version bounds that do not depend on the clock (the shadow has none), and no quarantine: every message is read
     "bounds": {"rounds_per_s": 1e-9, "quarantine_after": 0},
@@ -87,7 +91,7 @@ class FuzzConfig:
     messages: int = 10_000  # bad messages to publish, the probes (old link tables, bad keys) included
     out: Path | None = None  # run folder (agents.toml, key, logs, checkpoints); None: a new temporary one (kept)
     seed: int = 0  # the fuzzer's seed (the agents' seeds are in agents.toml)
-    rounds: int | None = None  # agent rounds; None: 6 per batch + 60 (a paced batch takes ~3 rounds)
+    rounds: int | None = None  # agent rounds; None: ROUNDS_PER_BATCH per batch + 60
     probe_every: int = 2  # one probe (old link table or bad key) every this many batches (0: none)
     batch_timeout_s: float = 60.0  # longest wait for the agent to count one batch
 
@@ -167,11 +171,11 @@ class Wire:
         )
 
     def accounted(self) -> int:
-        """Messages the newest status books anywhere: rejected, ignored or on a malformed key."""
+        """Messages the newest status books anywhere: rejected, ignored, on a malformed key or in a bad part."""
         return (
             sum(self.counted().values())
             + sum(self.counted("ignored").values())
-            + int(self.status.get("malformed_keys", 0))
+            + sum(int(self.status.get(field, 0)) for field in STATUS_COUNTS.values())
         )
 
     def close(self) -> None:
@@ -231,7 +235,7 @@ def fuzz_agent(wire: Wire, forger: Forger, agent: AgentProcess, cfg: FuzzConfig)
         wire.send(msg)
         if msg.outcome.startswith("ignored:"):  # the link-table primer: the agent's own table again
             ignored[(msg.peer, msg.outcome.split(":", 1)[1])] += 1
-    malformed = 0  # probes on keys outside the layout
+    plain: Counter = Counter()  # STATUS_COUNTS outcome -> messages: probes on keys outside the layout, empty maps
     sent, batches, stalls, stopped_early = 0, 0, [], False
     began, first_round = time.monotonic(), wire.status["round"]
     for batch in forger.batches(cfg.messages, cfg.probe_every):
@@ -242,12 +246,13 @@ def fuzz_agent(wire: Wire, forger: Forger, agent: AgentProcess, cfg: FuzzConfig)
             channels[msg.channel] += 1
             if msg.outcome.startswith("ignored:"):
                 ignored[(msg.peer, msg.outcome.split(":", 1)[1])] += 1
-            elif msg.outcome == "malformed":
-                malformed += 1
+            elif msg.outcome in STATUS_COUNTS:
+                plain[msg.outcome] += 1
             else:
                 expected[(msg.peer, msg.outcome)] += 1
         batches += 1
-        want, limit = sum(expected.values()) + sum(ignored.values()) + malformed, time.monotonic() + cfg.batch_timeout_s
+        want = sum(expected.values()) + sum(ignored.values()) + sum(plain.values())
+        limit = time.monotonic() + cfg.batch_timeout_s
         while wire.accounted() < want:
             if agent.proc.poll() is not None:
                 stopped_early = True
@@ -262,7 +267,8 @@ def fuzz_agent(wire: Wire, forger: Forger, agent: AgentProcess, cfg: FuzzConfig)
         "sent": sent,
         "expected": expected,
         "ignored": ignored,
-        "malformed": malformed,
+        "malformed": plain["malformed"],
+        "bad_parts": plain["bad_part"],
         "labels": labels,
         "channels": channels,
         "batches": batches,
@@ -297,7 +303,7 @@ def run(cfg: FuzzConfig) -> dict:
     folder.mkdir(parents=True, exist_ok=True)
     team = load_team_config(write_team(folder))
     n_batches = -(-cfg.messages // sum(PER_BATCH.values()))
-    rounds = cfg.rounds or 6 * n_batches + 60
+    rounds = cfg.rounds or ROUNDS_PER_BATCH * n_batches + 60
     wire, fuzzed, stats = fuzz_run(cfg, folder, team, rounds)
     return {**checks(wire, stats, folder), **details(began, stats, fuzzed, folder)}
 
@@ -366,6 +372,7 @@ def checks(wire: Wire, stats: dict, folder: Path) -> dict:
         and torch.equal(ref_map.counters, fuz_map.counters)
     )
     ignored, malformed = wire.counted("ignored"), int(wire.status.get("malformed_keys", 0))
+    bad_parts = int(wire.status.get("bad_parts", 0))
     # queue drops: maps replaced by a newer one of the same peer before the agent took them (Network.superseded)
     # and items a full ZenohBus queue let go (status "queue_overflow")
     dropped = int(wire.status.get("maps_superseded", 0)) + sum(wire.status.get("queue_overflow", {}).values())
@@ -375,13 +382,16 @@ def checks(wire: Wire, stats: dict, folder: Path) -> dict:
         "rejected": rejected,
         "ignored": sum(ignored.values()),
         "malformed_keys": malformed,
+        "bad_parts": bad_parts,
         "dropped_by_queue": dropped,
         "every_message_accounted": (
-            rejected + sum(ignored.values()) + malformed + dropped == stats["sent"] + stats["primers_ignored"]
+            rejected + sum(ignored.values()) + malformed + bad_parts + dropped
+            == stats["sent"] + stats["primers_ignored"]
         ),
         "counted_as_expected": counted == stats["expected"],
         "ignored_as_expected": ignored == stats["ignored"],
         "malformed_as_expected": malformed == stats["malformed"],
+        "bad_parts_as_expected": bad_parts == stats["bad_parts"],
         "count_mismatches": {
             f"{p}/{r}": counted[(p, r)] - stats["expected"][(p, r)]  # peer/reason: counted - expected
             for p, r in sorted(set(counted) | set(stats["expected"]))

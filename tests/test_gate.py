@@ -96,6 +96,7 @@ def test_the_gate_drops_bad_samples_by_length_seal_and_sender_before_queuing():
             "oversize": [
                 (keys.map_msg(TEAM, 0, 1), bytes(MAP_LIMIT + seal.overhead + 1)),
                 (keys.ack(TEAM, 0, 1), bytes(CONTROL_LIMIT + seal.overhead + 1)),
+                (keys.ctl_link(TEAM, 0, 1), bytes(CONTROL_LIMIT + seal.overhead + 1)),  # booked under udon-link
             ],
             "self_sender": [(keys.map_msg(TEAM, 0, 0), seal.seal(keys.map_msg(TEAM, 0, 0), b"my own snapshot"))],
             "unknown_signer": [(keys.map_msg(TEAM, 0, 7), seal.seal(keys.map_msg(TEAM, 0, 7), b"not a member"))],
@@ -123,6 +124,7 @@ def test_the_gate_drops_bad_samples_by_length_seal_and_sender_before_queuing():
         assert len(ones) == 2 and ones[-1].payload[0] == (flood - 1) % 256  # the flood's newest, within 2 x limit
         log = bus.gate_rejections()
         assert log.count() == sum(want.values()), log.as_dict()
+        assert log.count(peer=keys.OPERATOR_ID) == 1 and log.count(peer=0) == 1  # the table; our own map key
     finally:
         outsider.close()
         stranger.close()

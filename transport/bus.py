@@ -248,8 +248,10 @@ class ZenohBus:
                 return self._seal.open(str(sample.key_expr), payload)
             except Rejected as err:
                 reason = err.reason_code
+        # a link table's key names the edge it sets, not who put it: booked under udon-link, as Node books the rest
+        who = keys.OPERATOR_ID if kind == "ctl_link" else key.sender
         with self._cond:
-            self.rejections.first_time(key.sender, reason)
+            self.rejections.first_time(who, reason)
         return None
 
     def _key_of(self, sample: zenoh.Sample, kind: str) -> keys.Key | None:

@@ -34,6 +34,7 @@ SENDERS = {"map": tuple(range(1, 33)), "ack": tuple(range(1, 9)), "ctl": (OPERAT
 PER_BATCH = {"map": 32, "ack": 18, "ctl": 6}  # <= one map per key sender; 32 = ZenohBus map queue
 OVERSIZE_EVERY = 250  # every 250th message is 4 MiB + 1..1024 bytes
 SENDABLE_NOT = ("accepted", "adopted")  # outcomes that would change the agent's state
+STATUS_COUNTS = {"malformed": "malformed_keys", "bad_part": "bad_parts"}  # outcome -> the status field counting it
 
 
 @dataclass(frozen=True)
@@ -45,7 +46,8 @@ class Msg:
     peer: int  # who the agent books a rejection under (the key's sender; link tables: OPERATOR)
     payload: bytes
     label: str  # the mutation
-    outcome: str  # a REASONS code (status "rejections"), "ignored:<reason>" (status "ignored") or "malformed"
+    outcome: str  # a REASONS code (status "rejections"), "ignored:<reason>" (status "ignored"), or a field of
+    # STATUS_COUNTS: "malformed" (status "malformed_keys") or "bad_part" (status "bad_parts")
 
 
 def real_maps(team: TeamConfig, key: bytes, initial: MapMessage, rng: np.random.Generator) -> list[bytes]:
@@ -87,7 +89,8 @@ class Shadow:
 
     def outcome(self, channel: str, peer: int, data: bytes, *, commit: bool = False) -> str:
         """A REASONS code (rejected, counted in status ``rejections``), "ignored:<reason>" (a link table seen before,
-        status ``ignored``), "malformed" (a key outside the layout, status ``malformed_keys``), "accepted" or
+        status ``ignored``), "malformed" (a key outside the layout, status ``malformed_keys``), "bad_part" (an empty
+        map message: no part carries it, status ``bad_parts``), "accepted" or
         "adopted" (a newer link table); the last two change nothing here unless ``commit``."""
         saved = self.protocol.state_dict(), self.node_codec.state_dict(), copy.deepcopy(self.protocol.bounds)
         out = self._outcome(channel, peer, data)
@@ -100,6 +103,8 @@ class Shadow:
     def _outcome(self, channel: str, peer: int, data: bytes) -> str:
         if channel == "badkey":
             return "malformed"  # ZenohBus.malformed, status "malformed_keys"
+        if channel == "map" and not data:  # a part carries at least one byte (transport/parts.py): Node.bad_parts
+            return "bad_part"
         limit = self._codec_cfg.max_message_bytes if channel == "map" else self._codec_cfg.max_control_bytes
         if len(data) > limit:  # ZenohBus's gate, by the length (the fuzzer seals everything with the team key)
             return "oversize"

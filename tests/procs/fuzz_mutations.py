@@ -37,8 +37,10 @@ class Mutations:
     def _m_extend(self, src, ch, peer):
         return src + self.rng.bytes(int(self.rng.integers(1, 65)))
 
-    def _m_oversize(self, src, ch, peer):  # one byte to 1 KiB past max_message_bytes
-        return src + bytes(self.cfg.max_message_bytes - len(src) + int(self.rng.integers(1, 1025)))
+    def _m_oversize(self, src, ch, peer):  # 1 to 512 bytes past max_message_bytes
+        # Zenoh itself drops a sample over the bus's limits + 1 KiB (transport/bus.py), before the gate can count it;
+        # the map part's header, the seal and Zenoh's own message header ride on top of these bytes
+        return src + bytes(self.cfg.max_message_bytes - len(src) + int(self.rng.integers(1, 513)))
 
     def _m_wrong_key(self, src, ch, peer):
         return self._resign(src, lambda e: None, WRONG_KEY, peer)
