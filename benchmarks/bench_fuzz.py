@@ -1,6 +1,6 @@
 """Fuzz a live udon-agent over Zenoh with bad messages; prints one JSON object.
 
-Run: ``.venv/bin/python benchmarks/bench_fuzz.py --messages 10000`` (~130 s on 2 busy cores; --messages 300: ~30 s).
+Run: ``.venv/bin/python benchmarks/bench_fuzz.py --messages 10000`` (~155 s on 2 cores; --messages 300: ~30 s).
 
 1. A tiny team in a run folder (agents.toml: 2 agents, a 48 x 36 synthetic room of 12 frames, a 4096-entry grid,
    64 rays, B = 2, a team key file). A reference ``udon-agent --id 0 --rounds R`` runs with no peers; at the same
