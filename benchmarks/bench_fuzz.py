@@ -2,8 +2,9 @@
 
 Run: ``.venv/bin/python benchmarks/bench_fuzz.py --messages 10000`` (~155 s on 2 cores; --messages 300: ~30 s).
 
-1. A tiny team in a run folder (agents.toml: 2 agents, a 48 x 36 synthetic room of 12 frames, a 4096-entry grid,
-   64 rays, B = 2, a team key file). A reference ``udon-agent --id 0 --rounds R`` runs with no peers; at the same
+1. A tiny team in a run folder (agents.toml: 33 members, so that maps can come from 32 key senders, a 48 x 36
+   synthetic room of 132 frames, 4 per agent, a 4096-entry grid, 64 rays, B = 2, rounds of at least 0.25 s, a team
+   key file). A reference ``udon-agent --id 0 --rounds R`` (R: 3 a batch + 60) runs with no peers; at the same
    time (they never see each other: explicit loopback endpoints, multicast off) the same agent runs again with a
    fresh checkpoint folder, connected to this process's raw Zenoh session.
 2. This process publishes ``--messages`` bad messages to it: on map/0/<k>, ack/0/<k> and ctl/link/<a>/<b>. Each
