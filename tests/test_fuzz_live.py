@@ -15,7 +15,12 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
-from bench_fuzz import FuzzConfig, run  # noqa: E402
+from bench_fuzz import FuzzConfig, run, write_team  # noqa: E402
+from procs.fuzz_messages import Shadow  # noqa: E402
+
+from transport.parts import BadPart, Part, PartReceiver, encode_part  # noqa: E402
+from udon_mesh.agent.config import load_team_config  # noqa: E402
+from udon_mesh.data.registry import open_dataset  # noqa: E402
 
 pytestmark = pytest.mark.timeout(180)
 MESSAGES = 300  # >= procs.fuzz_messages.OVERSIZE_EVERY, so one oversize message is among them
@@ -66,6 +71,7 @@ def test_every_message_shows_in_the_status_as_rejected_ignored_or_malformed(fuzz
     res = fuzzed
     assert res["ignored"] > 0 and res["malformed_keys"] > 0, "the probes (old link tables, bad keys) were not sent"
     assert res["ignored_as_expected"] and res["malformed_as_expected"], (res["ignored"], res["malformed_keys"])
+    assert res["bad_parts_as_expected"], res["bad_parts"]
     assert res["every_message_accounted"], (
         res["sent"],
         res["rejected"],
@@ -73,3 +79,16 @@ def test_every_message_shows_in_the_status_as_rejected_ignored_or_malformed(fuzz
         res["malformed_keys"],
         res["dropped_by_queue"],
     )
+
+
+def test_a_map_cut_to_nothing_is_a_bad_part_to_the_agent_and_to_the_fuzzer(tmp_path):
+    """No part carries an empty message (a part holds at least one byte), so Node counts a 0-byte map in
+    ``bad_parts`` before the codec sees it; the fuzzer's shadow must expect just that (bench_fuzz once waited for a
+    "truncated" that never came)."""
+    with pytest.raises(BadPart):
+        PartReceiver(1024).on_part(1, encode_part(Part(stream=1, message=1, offset=0, total=0, data=b"")))
+    team = load_team_config(write_team(tmp_path))
+    initial = team.initial_map(open_dataset("tiny", config_path=team.file).bounds)
+    shadow = Shadow(team, team.transport.team_key(), initial)
+    assert shadow.outcome("map", 1, b"") == "bad_part"
+    assert shadow.outcome("map", 1, b"x") == "truncated"
