@@ -87,6 +87,7 @@ class _Shadow:
     pending_bytes: int = 0
     acked: int = 0  # newest version its acks say it holds
     ack_seq: int = -1  # sequence number of the newest ack taken
+    held: np.ndarray | None = None  # int32 [P * F]: ``counts`` decoded (held_counters); None until asked, or changed
 
 
 class MapSender(MapEnd):
@@ -178,8 +179,12 @@ class MapSender(MapEnd):
         return OwedState(*(read_only(a) for a in arrays), step)
 
     def held_counters(self, peer: int) -> np.ndarray:
-        """int32 [P * F]: our counters as ``peer`` holds them, as far as its acks say."""
-        return self._coding.counts(self._shadow(peer).counts)
+        """int32 [P * F]: our counters as ``peer`` holds them, as far as its acks say (read-only; decoded once per
+        ack, not per message)."""
+        s = self._shadow(peer)
+        if s.held is None:
+            s.held = read_only(self._coding.counts(s.counts))
+        return s.held
 
     def encode(self, peer: int, rows: np.ndarray | None = None) -> bytes:
         """Kind "map": every entry of the current version's ``rows`` (sorted int64; None: every row holding an
@@ -248,6 +253,7 @@ class MapSender(MapEnd):
         if env.seq <= s.ack_seq:
             return False
         s.ack_seq = env.seq
+        s.held = None  # its counter codes may change below
         body = env.body
         if body["epoch"] != self.epoch or body["life"] != s.life:
             # it holds another life of ours (it will start afresh with our next message), or it restarted: its
