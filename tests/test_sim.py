@@ -16,7 +16,7 @@ from udon_mesh.errors import ConfigError
 from udon_mesh.evaluation.evaluate import EvalConfig
 from udon_mesh.map.decoders import Decoders, save_decoders
 from udon_mesh.sim.config import Partition, SimConfig, neighbours
-from udon_mesh.sim.experiments import PROFILES, base_config, equal_rounds_extra
+from udon_mesh.sim.experiments import PROFILES, base_config, equal_rounds_extra, summarize, write_bandwidth
 from udon_mesh.sim.run import simulate
 from udon_mesh.sim.simulator import Simulator
 
@@ -261,3 +261,29 @@ def test_the_authors_cadence_maps_every_kth_frame_and_gives_the_first_round_more
         assert a.mapper.steps == 4 + 1
     rounds = [row["round"] for row in result.losses if row["agent"] == 0]
     assert rounds == [0, 1]
+
+
+def _bandwidth_run(group: str, method: str, delivered: int) -> dict:
+    metrics = {"artifacts_cm": 5.0, "holes_cm": 7.0, "completion_ratio": 31.0}
+    return {
+        "group": group,
+        "method": method,
+        "metrics": {
+            "per_agent": [metrics] * 3,
+            "fused": {"completion_ratio": 31.5},
+            "bytes_sent": 9000 * delivered,
+            "messages_delivered": delivered,
+            "bytes_per_delivered_message": 9000 if delivered else None,
+        },
+    }
+
+
+@pytest.mark.parametrize("delivered", [0, 4])
+def test_the_bandwidth_table_says_when_no_map_message_got_through(tmp_path, delivered):
+    """A tiny run at 5 % (``--quick``) may deliver nothing: its rows are no communication's, and table.md says so
+    rather than print the same numbers for every budget."""
+    results = [_bandwidth_run("5% 16 kB", "udon", delivered), _bandwidth_run("5% none", "none", 0)]
+    write_bandwidth(tmp_path, summarize("bandwidth", PROFILES["quick"], results), "fast")
+    table = (tmp_path / "table.md").read_text()
+    assert ("1 of 1 communicating rows delivered no map message" in table) is (delivered == 0)
+    assert ("| 5% 16 kB | udon | 9,000 |" in table) is (delivered > 0)

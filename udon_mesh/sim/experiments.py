@@ -372,6 +372,15 @@ def write_bandwidth(folder: Path, summary: dict, protocol: str) -> None:
             f"| {c['group']} | {c['method']} | {'-' if b is None else f'{b:,.0f}'} | "
             f"{'-' if m is None else f'{m:.2f}'} | {'-' if f is None else f'{f:.2f}'} |"
         )
+    silent = [c for c in summary.values() if c["method"] != "none" and not c["messages_delivered"]]
+    if silent:  # e.g. --quick at 5 %: a handful of rounds, and no link drew a success
+        talking = sum(c["method"] != "none" for c in summary.values())
+        lines += [
+            "",
+            f"**{len(silent)} of {talking} communicating rows delivered no map message** (first: {silent[0]['group']} "
+            f"{silent[0]['method']}): they show no communication, not their budget. Give the links more chances: "
+            "a higher success rate (`--rates`) or a longer profile.",
+        ]
     lines += ["", protocol_caption(protocol)]
     with open(folder / "table.md", "a") as out:
         out.write("\n".join(lines) + "\n")
