@@ -14,6 +14,7 @@ from transport import keys
 from transport.codec import Codec, CodecConfig, Keyring, Roster, TeamSeal
 from transport.codec.envelope import signed_digest
 from transport.codec.identity import (
+    OPERATOR_FILE,
     OPERATOR_ID,
     ROSTER_FILE,
     add_agents,
@@ -25,7 +26,7 @@ from transport.codec.team_key import PREVIOUS_KEY_FILE, open_box, rotate_team_ke
 from transport.config import TransportConfig
 from transport.link import LinkPolicy, LinkTable
 from transport.node import Node
-from transport.operator import decode_table
+from transport.operator import check_update, decode_table
 from udon_common.errors import ConfigError
 from udon_mesh.cli.main import app
 
@@ -180,6 +181,32 @@ def test_a_roster_update_replaces_the_keys_only_when_the_operator_signed_a_succe
     rejected("unknown_signer", Codec(CFG, None, 0, keyring=ring).open, status, sender=1)
     with pytest.raises(ValueError, match="shared-mode"):
         Keyring.shared(b"k" * 32, TEAM, 0).adopt(added)
+
+
+def test_a_pushed_roster_is_taken_ignored_when_not_newer_or_refused_as_bad_roster(tmp_path):
+    """transport.operator.check_update, which every agent runs on a roster pushed to it (``udon keys``): an operator-
+    signed successor is taken, a replay or an older one passed on is ignored, and a signed roster that lifts a
+    revocation, a roster whose own signature fails, or any roster for a team in shared mode is ``bad_roster``."""
+    first = init_folder(tmp_path, TEAM, [0, 1, 2])
+    operator, agent = codec(tmp_path, OPERATOR_ID), codec(tmp_path, 0)
+    key = load_private_key(tmp_path / OPERATOR_FILE)
+
+    def pushed(roster: Roster) -> bytes:
+        return operator.encode_control("roster", roster.to_body(), version=roster.version)
+
+    revoked = revoke_agents(tmp_path, [1])
+    assert check_update(agent, pushed(revoked)) == (revoked, 2)
+    agent.keyring.adopt(revoked)
+    assert check_update(agent, pushed(revoked)) == (None, 2)  # the same one again, passed on by a peer
+    lifted = replace(revoked, version=3, revoked=frozenset(), agents={**revoked.agents, 1: first.agents[1]})
+    rejected("bad_roster", check_update, agent, pushed(lifted.signed(key)))  # signed, but lifts a revocation
+    rejected("bad_roster", check_update, agent, pushed(replace(revoked, version=3)))  # its signature covers v2
+    rejected("bad_signature", check_update, agent, codec(tmp_path, 2).encode_control("roster", revoked.to_body()))
+    shared, shared_operator = (
+        Codec(CFG, None, i, keyring=Keyring.shared(b"k" * 32, TEAM, i)) for i in (0, OPERATOR_ID)
+    )
+    message = shared_operator.encode_control("roster", revoked.to_body(), version=revoked.version)
+    rejected("bad_roster", check_update, shared, message)  # no roster to replace
 
 
 def test_a_rotated_team_key_reaches_the_listed_robots_only_and_the_old_seal_expires(tmp_path, monkeypatch):
