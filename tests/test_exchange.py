@@ -17,6 +17,7 @@ from udon_mesh.exchange.budget import (
     GROWTH,
     MeasuredBudget,
     PeerView,
+    counter_span,
     edge_budget,
     entry_volumes,
     kth_largest,
@@ -105,6 +106,28 @@ def test_lost_messages_and_lost_acks_only_delay_convergence():
         if rng.random() < 0.3:
             deliver(a, 1, b.acks([0]))
     assert np.array_equal(b.receiver.replica(0).theta.numpy(), coded(a))
+
+
+def test_the_kept_span_of_what_a_peer_holds_follows_its_acks_and_its_maps():
+    """Eq. 5's span for our counters as the peer holds them is kept between messages (PeerProtocol._held_spans):
+    after every lost or delivered map and ack, in either direction, it must be the span of the arrays now."""
+    init, weights = initial(), Weights(1e-7, 1e-4)
+    a, b = protocol(0, init, budget=600, weights=weights), protocol(1, init, budget=600, weights=weights)
+    rng, spans = np.random.default_rng(3), set()
+    for v in range(1, 60):
+        mine, theirs = version(init, 0, v), version(init, 1, v)
+        theirs.counters[: 8 * v] += 7 * v  # the peer's counters grow unevenly, so their span moves
+        for src, dst, msg in ((a, b, mine), (b, a, theirs)):
+            now = counter_span(a.sender.held_counters(1), a.receiver.counters(1))  # what a's next message must use
+            sent = src.maps(MapMessage(msg.sender, v, msg.theta, msg.counters), [1 - msg.sender])
+            if src is a:
+                assert a._held_spans[1][2] == now, v
+                spans.add(now)
+            if rng.random() < 0.5:
+                deliver(dst, msg.sender, sent)
+            if rng.random() < 0.5:
+                deliver(src, 1 - msg.sender, dst.acks([msg.sender]))
+    assert len(spans) > 10  # acks and maps did move it
 
 
 def test_the_budget_sends_first_where_the_receiver_is_uncertain_and_the_sender_is_not():

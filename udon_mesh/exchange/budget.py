@@ -118,6 +118,9 @@ class PeerView:
     held: np.ndarray  # int32: our counters as the peer holds them (its acks)
     theirs: np.ndarray | None  # int32: the peer's counters u_j as we hold them; None: not heard (it observed nothing)
     peer_theta: np.ndarray  # float32: the peer's map as we hold it (the initial map before we heard it)
+    # (lowest, highest) of held + theirs (Eq. 5's extremes as the peer holds our counters; counter_span), when the
+    # caller keeps it between an ack and a map of the peer; None: computed here
+    held_span: tuple[float, float] | None = None
 
 
 def priority(
@@ -192,8 +195,17 @@ def _eq5_scales(kernel: ModuleType, weights: Weights, view: PeerView) -> tuple[n
     """The peer's counters for the kernel (empty: not heard) and Eq. (5)'s scales of our counters now and as the
     peer holds them, from the two spans: (eps_new, zeta_new, eps_old, zeta_old, beta_l, beta_u)."""
     theirs = _EMPTY_I32 if view.theirs is None else view.theirs
-    new, old = (scale_of_range(*kernel.span(u, theirs), weights.beta_l, weights.beta_u) for u in (view.ours, view.held))
+    spans = kernel.span(view.ours, theirs), view.held_span or kernel.span(view.held, theirs)
+    new, old = (scale_of_range(*span, weights.beta_l, weights.beta_u) for span in spans)
     return theirs, (*new, *old, weights.beta_l, weights.beta_u)
+
+
+def counter_span(ours: np.ndarray, theirs: np.ndarray | None, backend: str = "auto") -> tuple[float, float] | None:
+    """(lowest, highest) of ``ours + theirs`` (int32 [P * F] each; None: not heard, 0) as budget_cpu.cpp's span,
+    for a caller to keep in ``PeerView.held_span``; None where the kernel is not built (the numpy path computes its
+    own)."""
+    kernel = budget_kernel(backend)
+    return None if kernel is None else kernel.span(ours, _EMPTY_I32 if theirs is None else theirs)
 
 
 def row_priorities(

@@ -27,7 +27,7 @@ from transport.codec import MAP_KINDS, Codec, MapReceiver, MapSender, Rejected, 
 from transport.messages import MapMessage
 from udon_mesh.consensus.base import ConsensusAgent
 from udon_mesh.exchange.bounds import Bounds
-from udon_mesh.exchange.budget import PeerView, Weights, entry_volumes, fill, row_priorities
+from udon_mesh.exchange.budget import PeerView, Weights, counter_span, entry_volumes, fill, row_priorities
 
 MAP, CONTROL = "map", "control"  # the two channels of an edge
 CONTROL_KINDS = ("ack",)  # envelope kinds on the control channel
@@ -91,6 +91,9 @@ class PeerProtocol:
     receiver: MapReceiver = field(init=False)
     rejections: RejectionLog = field(init=False, default_factory=RejectionLog)  # per peer and reason
     stats: dict[int, PeerStats] = field(init=False, default_factory=dict)
+    # peer -> (our counters as it holds them, (epoch, version) of our replica of its map, their span): the span of
+    # Eq. 5 for what the peer holds changes only with one of the two
+    _held_spans: dict[int, tuple] = field(init=False, default_factory=dict)
 
     def __post_init__(self) -> None:
         self.sender = MapSender(self.codec, self.initial)  # a new epoch per process: peers start our replica afresh
@@ -147,11 +150,13 @@ class PeerProtocol:
         """What we know of ``peer`` for its Eq. (7) target (None for a method without uncertainty weights)."""
         if self.weights is None:
             return None
-        theirs, theta = self.receiver.counters(peer), self.receiver.theta(peer)
+        theirs, theta, held = self.receiver.counters(peer), self.receiver.theta(peer), self.sender.held_counters(peer)
         initial = self.initial.theta.detach().cpu().numpy().reshape(-1)
-        return PeerView(
-            ours, self.sender.theta, self.sender.held_counters(peer), theirs, initial if theta is None else theta
-        )
+        heard = self.receiver.epoch(peer), self.receiver.version(peer)
+        kept = self._held_spans.get(peer)
+        if kept is None or kept[0] is not held or kept[1] != heard:
+            kept = self._held_spans[peer] = (held, heard, counter_span(held, theirs))
+        return PeerView(ours, self.sender.theta, held, theirs, initial if theta is None else theta, kept[2])
 
     # -- 2. receive ------------------------------------------------------------------------------------------
     def receive(self, peer: int, channel: str, data: bytes, now: float) -> Incoming:
@@ -210,5 +215,6 @@ class PeerProtocol:
         """``clean``: the state was saved on a clean stop (we hold everything we acked), else our receiver starts
         a new life (the peers send us their maps afresh)."""
         self.receiver.load_state_dict(state["receiver"], same_life=clean)
+        self._held_spans.clear()
         self.codec.load_state_dict(state["codec"])
         self.stats = {int(peer): PeerStats(**st) for peer, st in state["stats"].items()}
