@@ -27,6 +27,16 @@ def test_a_lock_left_by_a_killed_build_is_removed_and_a_fresh_one_kept(tmp_path,
     ext._clear_stale_lock(lock)  # no lock: nothing to do
 
 
+def test_a_change_to_an_included_header_names_a_new_build(tmp_path):
+    source, header = tmp_path / "k.cpp", tmp_path / "shared.h"
+    source.write_text('#include "shared.h"\n')
+    header.write_text("// one\n")
+    ext = JitExtension("t", source, [], [], what="test kernel", hint="", compile_seconds=3, headers=(header,))
+    before = ext.name()
+    header.write_text("// two\n")
+    assert ext.name() != before  # a stale build of the old header is never imported
+
+
 def test_a_built_library_is_imported_without_running_ninja(monkeypatch):
     """Another checkout (another source path) must not make ninja rebuild, and hold the lock, for everyone."""
     built = hashgrid._EXTENSION

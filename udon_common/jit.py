@@ -33,6 +33,7 @@ from torch.utils import cpp_extension
 
 from udon_common.errors import UdonError
 
+PYBIND_KERNEL_HEADER = Path(__file__).with_name("pybind_kernel.h")  # what the pybind11 kernels share
 STALE_LOCK_FACTOR = 20  # a build lock older than this many expected build times was left by a killed build
 _POOL = threading.local()  # .threads: the pool size held by kernels_only on this thread (0 or absent: none)
 
@@ -70,7 +71,8 @@ class KernelBuildError(UdonError):
 
 
 class JitExtension:
-    """One C++ source file built into a Python module the first time :meth:`load` is called."""
+    """One C++ source file built into a Python module the first time :meth:`load` is called; ``headers``: the
+    project headers it includes by name (their folders go on the include path, their bytes into :meth:`name`)."""
 
     def __init__(
         self,
@@ -82,8 +84,9 @@ class JitExtension:
         what: str,
         hint: str,
         compile_seconds: int,
+        headers: tuple[Path, ...] = (),
     ) -> None:
-        self.prefix, self.source = prefix, source  # module name prefix; the .cpp file
+        self.prefix, self.source, self.headers = prefix, source, tuple(headers)  # name prefix; the .cpp; its .h
         self.cflags, self.ldflags = list(cflags), list(ldflags)  # our own copies: see _build
         self.what = what  # "hash-grid CPU kernel": named in messages
         self.hint = hint  # what to do when the build fails ("check the compiler, or set ...")
@@ -94,8 +97,11 @@ class JitExtension:
         self._warned = False
 
     def name(self) -> str:
-        """Extension name: changes with the source, the flags, torch and python, so builds never go stale."""
+        """Extension name: changes with the source, its headers, the flags, torch and python, so builds never go
+        stale."""
         key = hashlib.sha256(self.source.read_bytes())
+        for header in self.headers:
+            key.update(header.read_bytes())
         key.update(repr((self.cflags, self.ldflags, torch.__version__, sys.version, platform.machine())).encode())
         return f"{self.prefix}_{key.hexdigest()[:12]}"
 
@@ -181,6 +187,7 @@ class JitExtension:
         return cpp_extension.load(
             name=name,
             sources=[str(self.source)],
+            extra_include_paths=sorted({str(h.parent) for h in self.headers}),
             extra_cflags=list(self.cflags),  # copies: torch appends its own flags to these lists, which would
             extra_ldflags=list(self.ldflags),  # change name() (and so the build folder) after a build
             build_directory=str(build_dir),

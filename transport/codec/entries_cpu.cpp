@@ -5,8 +5,7 @@
 // reference (same results bit for bit); the payload's sections are sections_cpu.cpp's. The GIL is released while
 // the loops run (a daemon's mapping thread keeps going meanwhile).
 
-#include <pybind11/numpy.h>
-#include <pybind11/pybind11.h>
+#include "pybind_kernel.h"
 
 #include <algorithm>
 #include <cmath>
@@ -16,21 +15,7 @@
 #include <string>
 #include <utility>
 
-namespace py = pybind11;
-
-#if defined(__x86_64__) && defined(__has_attribute)
-#if __has_attribute(target_clones)
-#define UDON_CLONES __attribute__((target_clones("avx2", "default")))
-#endif
-#endif
-#ifndef UDON_CLONES
-#define UDON_CLONES
-#endif
-
 namespace {
-
-template <typename T>
-using Array = py::array_t<T, py::array::c_style>;  // exact dtype and layout: the caller converts
 
 // The value lattice of n entries (code_version); 0, 1 (NaN / Inf in theta) or 2 (a code beyond max_code).
 UDON_CLONES int lattice(const float* __restrict theta, const float* __restrict theta0, int64_t n, float step,
@@ -70,10 +55,6 @@ UDON_CLONES void counter_lattice(const int32_t* __restrict u, int64_t n, int64_t
     const int64_t q = a / step - ((a % step != 0) && (a < 0));  // floor division
     out[i] = static_cast<int32_t>(std::max<int64_t>(-lim, std::min<int64_t>(lim, q)));
   }
-}
-
-void check(const py::array& a, int64_t k, const char* what) {
-  if (a.size() != k) throw std::invalid_argument(std::string(what) + " has the wrong length");
 }
 
 // One map version on the lattices (maps.py EntryCoding, lattice values and counters), the numpy path's float32

@@ -40,7 +40,7 @@ from transport.codec.envelope import Codec
 from transport.codec.errors import Rejected
 from transport.codec.quantize import counter_codes, counter_values, dequantize_fp16, lattice_codes, lattice_values
 from transport.messages import MapMessage
-from udon_common.jit import JitExtension
+from udon_common.jit import PYBIND_KERNEL_HEADER, JitExtension
 
 PAYLOAD_KEYS = {"epoch", "init", "shape", "values", "counters", "rows", "widths", "zstd"}
 SECTIONS = ("gaps", "values", "heads", "residuals")  # of a map payload, in body order (docs/wire-format.md)
@@ -62,6 +62,7 @@ _KERNEL = JitExtension(
     what="map entries kernel",
     hint="check the compiler; map messages are coded with numpy meanwhile (slower, same bytes)",
     compile_seconds=15,
+    headers=(PYBIND_KERNEL_HEADER,),
 )
 _SECTIONS = JitExtension(
     "udon_sections_cpu",
@@ -71,6 +72,7 @@ _SECTIONS = JitExtension(
     what="map payload sections kernel",
     hint="check the compiler; map payloads are packed with numpy meanwhile (slower, same bytes)",
     compile_seconds=10,
+    headers=(PYBIND_KERNEL_HEADER,),
 )
 
 

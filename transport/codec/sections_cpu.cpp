@@ -13,8 +13,8 @@
 // i / (8/w); w >= 8 writes w / 8 byte planes, out[p * N + i] = (v_i >> 8p) & 0xFF.
 // The GIL is released while the loops run (a daemon's mapping thread keeps going meanwhile).
 
-#include <pybind11/numpy.h>
-#include <pybind11/pybind11.h>
+#include "pybind_kernel.h"
+
 #include <pybind11/stl.h>
 
 #include <algorithm>
@@ -25,21 +25,8 @@
 #include <stdexcept>
 #include <utility>
 #include <vector>
-namespace py = pybind11;
-
-#if defined(__x86_64__) && defined(__has_attribute)
-#if __has_attribute(target_clones)
-#define UDON_CLONES __attribute__((target_clones("avx2", "default")))
-#endif
-#endif
-#ifndef UDON_CLONES
-#define UDON_CLONES
-#endif
 
 namespace {
-
-template <typename T>
-using Array = py::array_t<T, py::array::c_style>;  // exact dtype and layout: the caller converts
 
 constexpr int64_t kBlock = 256;  // entries per block: its values go through small arrays in loops that vectorise
 
@@ -126,10 +113,6 @@ int width_of(uint32_t top) {
 bool known_width(int w) { return w == 0 || w == 1 || w == 2 || w == 4 || w == 8 || w == 16 || w == 24 || w == 32; }
 
 int64_t width_bytes(int64_t items, int w) { return (items * w + 7) / 8; }
-
-void check(const py::array& a, int64_t k, const char* what) {
-  if (a.size() != k) throw std::invalid_argument(std::string(what) + " has the wrong length");
-}
 
 void check_widths(uint32_t features, const std::vector<int>& widths) {
   if (features < 1) throw std::invalid_argument("features must be >= 1");

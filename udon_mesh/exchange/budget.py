@@ -34,7 +34,7 @@ import torch
 
 from transport.codec import MapSender, Owed
 from transport.codec.maps import rows_of
-from udon_common.jit import JitExtension
+from udon_common.jit import PYBIND_KERNEL_HEADER, JitExtension
 from udon_mesh.consensus.weights import scale_of_range, uncertainty_weights
 
 BACKENDS = ("auto", "cpp", "numpy")  # of priority / top / kth_largest: "cpp" = budget_cpu.cpp (same bits)
@@ -46,6 +46,7 @@ _KERNEL = JitExtension(
     what="budget kernel",
     hint="check the compiler; budgets are filled with numpy meanwhile (slower, the same entries)",
     compile_seconds=10,
+    headers=(PYBIND_KERNEL_HEADER,),
 )
 _EMPTY_I32, _EMPTY_F32 = np.empty(0, np.int32), np.empty(0, np.float32)  # "none given" for the kernel
 

@@ -14,8 +14,7 @@
 //   - choose: the entries above the k-th largest priority, then the first `ties` equal to it, in index order.
 // The GIL is released while the loops run.
 
-#include <pybind11/numpy.h>
-#include <pybind11/pybind11.h>
+#include "pybind_kernel.h"
 
 #include <algorithm>
 #include <cmath>
@@ -24,25 +23,7 @@
 #include <string>
 #include <utility>
 
-namespace py = pybind11;
-
-#if defined(__x86_64__) && defined(__has_attribute)
-#if __has_attribute(target_clones)
-#define UDON_CLONES __attribute__((target_clones("avx2", "default")))
-#endif
-#endif
-#ifndef UDON_CLONES
-#define UDON_CLONES
-#endif
-
 namespace {
-
-template <typename T>
-using Array = py::array_t<T, py::array::c_style>;  // exact dtype and layout: the caller converts
-
-void check(const py::array& a, int64_t n, const char* what) {
-  if (a.size() != n) throw std::invalid_argument(std::string(what) + " has the wrong length");
-}
 
 std::pair<float, float> span(Array<int32_t> ours_a, Array<int32_t> theirs_a) {
   const int64_t n = ours_a.size();
