@@ -245,14 +245,14 @@ def row_priorities(
     return rows[:r], sums[:r], int(k)
 
 
-def fill(sender: MapSender, peer: int, rows: np.ndarray, rprio: np.ndarray, budget: int | None, guess: float) -> bytes:
+def fill(sender: MapSender, peer: int, rows: np.ndarray, rprio: np.ndarray, budget: int, guess: float) -> bytes:
     """The map message for ``peer`` from the ``rows`` holding an entry it is owed (sorted) and their priorities
-    (:func:`row_priorities`): every row without a budget, else the highest-priority rows whose message fits
-    ``budget`` bytes, as many as a few encodes find. ``guess``: bytes per entry of the last message (the first size
-    tried)."""
+    (:func:`row_priorities`): the highest-priority rows whose message fits ``budget`` bytes, as many as a few
+    encodes find (a message without a budget is ``sender.encode(peer)``: every owed row). ``guess``: bytes per
+    entry of the last message (the first size tried)."""
     features = sender.features
     n = rows.size
-    if budget is None or n == 0:
+    if n == 0:
         return sender.encode(peer, rows)
     fits, k, best = 0, max(1, min(n, int(budget / (features * max(guess, 0.5))))), None
     for attempt in range(MAX_TRIES + 64):
