@@ -41,6 +41,7 @@ from transport.qos import (
     QUEUE_SIZES,
     RECEIVABLE,
     SENDER_SHARE,
+    ZENOH_SLACK,
 )
 from transport.session import TransportError, open_session, quietly
 
@@ -143,7 +144,7 @@ class ZenohBus:
         self.close()
 
     def open(self) -> ZenohBus:
-        self._session = open_session(self.cfg, max_message_bytes=max(self._limits.values()) + 1024)
+        self._session = open_session(self.cfg, max_message_bytes=max(self._limits.values()) + ZENOH_SLACK)
         try:
             self._declare_all()
         except BaseException:
@@ -248,8 +249,7 @@ class ZenohBus:
                 return self._seal.open(str(sample.key_expr), payload)
             except Rejected as err:
                 reason = err.reason_code
-        # a link table's key names the edge it sets, not who put it: booked under udon-link, as Node books the rest
-        who = keys.OPERATOR_ID if kind == "ctl_link" else key.sender
+        who = keys.OPERATOR_ID if kind == "ctl_link" else key.sender  # a link table's key names an edge, not its author
         with self._cond:
             self.rejections.first_time(who, reason)
         return None

@@ -19,6 +19,7 @@ QUEUE_SIZES = {  # items per sender and queue (map parts are <= 8 kB from our se
     "policy": 256,
 }
 MAP_LIMIT, CONTROL_LIMIT = 32 * 2**20, 2**20  # payload bytes per kind (CodecConfig max_message/control_bytes)
+ZENOH_SLACK = 1024  # Zenoh itself reassembles samples up to the largest limit + this; longer ones it drops, uncounted
 SENDER_SHARE, KIND_SHARE = 2, 4  # a sender may queue this many payloads of the limit, a kind in all this many
 FOREIGN_TOKENS = 4096  # tokens of ids outside the team remembered (so that a roster update can admit them)
 

@@ -11,6 +11,7 @@ import numpy as np
 from wire_doc import TAG, frames, rle, sections, zstd
 
 from transport import keys
+from transport.qos import ZENOH_SLACK
 
 AGENT = 0  # the agent under fuzz
 OPERATOR = keys.OPERATOR_ID  # link tables are signed (and their rejections booked) as udon-link
@@ -37,10 +38,11 @@ class Mutations:
     def _m_extend(self, src, ch, peer):
         return src + self.rng.bytes(int(self.rng.integers(1, 65)))
 
-    def _m_oversize(self, src, ch, peer):  # 1 to 512 bytes past max_message_bytes
-        # Zenoh itself drops a sample over the bus's limits + 1 KiB (transport/bus.py), before the gate can count it;
-        # the map part's header, the seal and Zenoh's own message header ride on top of these bytes
-        return src + bytes(self.cfg.max_message_bytes - len(src) + int(self.rng.integers(1, 513)))
+    def _m_oversize(self, src, ch, peer):  # 1 to ZENOH_SLACK / 2 bytes past max_message_bytes
+        # Zenoh itself drops a sample over the bus's limits + ZENOH_SLACK, before the gate can count it; the map
+        # part's header, the seal and Zenoh's own message header ride on top of these bytes
+        over = int(self.rng.integers(1, ZENOH_SLACK // 2 + 1))
+        return src + bytes(self.cfg.max_message_bytes - len(src) + over)
 
     def _m_wrong_key(self, src, ch, peer):
         return self._resign(src, lambda e: None, WRONG_KEY, peer)
