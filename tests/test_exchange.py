@@ -94,6 +94,25 @@ def test_a_budget_is_respected_to_the_byte_and_what_is_left_out_comes_later():
     assert np.array_equal(b.receiver.replica(0).theta.numpy(), coded(a))  # converged to the sender's map
 
 
+def test_budgeted_messages_of_a_steady_map_take_one_encode_each_and_fill_their_budget():
+    budget = 3000
+    g = torch.Generator().manual_seed(1)
+    shape = (16384, 2)  # a map far larger than the budget, so that every message is cut to it
+    init = MapMessage(0, 0, torch.randn(*shape, generator=g) * 0.1, torch.zeros(*shape, dtype=torch.int32))
+    a = protocol(0, init, budget=budget)
+    encodes, encode = [0], a.sender.encode
+    a.sender.encode = lambda peer, rows=None: encodes.__setitem__(-1, encodes[-1] + 1) or encode(peer, rows)
+    sizes = []
+    moved = torch.rand(shape, generator=g) < 0.1  # the same tenth of the entries moves in each version:
+    for v in range(1, 7):  # under 0.5 bytes an entry, owed afresh (nothing is acked)
+        theta = init.theta + 0.3 * torch.randn(shape, generator=g) * moved
+        [out] = a.maps(MapMessage(0, v, theta, torch.full(shape, 40 * v, dtype=torch.int32)), [1])
+        sizes.append(len(out.data))
+        encodes.append(0)
+    assert encodes[0] > 1 and encodes[3:6] == [1, 1, 1]  # sized by the message before
+    assert all(0.95 * budget <= size <= budget for size in sizes)
+
+
 def test_lost_messages_and_lost_acks_only_delay_convergence():
     init = initial()
     a, b = protocol(0, init, budget=400), protocol(1, init)
@@ -170,7 +189,8 @@ def test_a_budget_sends_whole_rows_ranked_by_their_entries_summed_priorities():
     init = initial()
     a, b = protocol(0, init, budget=400), protocol(1, init)
     theta = init.theta.clone()
-    theta[:, 0] += 0.6  # only feature 0 moves: a row goes whole all the same, so both entries share its index gap
+    theta[:, 0] += 0.6 + torch.rand(SHAPE[0], generator=torch.Generator().manual_seed(0))  # only feature 0
+    # moves (by amounts zstd cannot fold into a few bytes): a row goes whole all the same, its entries share a gap
     [got] = deliver(b, 0, a.maps(MapMessage(0, 1, theta, torch.full(SHAPE, 100, dtype=torch.int32)), [1]))
     deliver(a, 1, b.acks([0]))
     held = a.sender.owed(1, distance=False).idx  # still owed: every entry of the rows that did not fit

@@ -52,6 +52,8 @@ _EMPTY_I32, _EMPTY_F32 = np.empty(0, np.int32), np.empty(0, np.float32)  # "none
 
 SAMPLES = 1 << 16  # priorities kth_largest's guess is taken from
 MAX_TRIES = 6  # encodes per message to land under the budget (the first guess usually does)
+FILL_AIM = 0.98  # of the budget: the size each try of ``fill`` aims at ...
+FILL_ENOUGH = 0.95  # ... and a message that fits and is at least this full is taken
 RATE_SHARE = 0.8  # of a link's rate x round time: the budget derived from a link's rate leaves room for acks
 BEHIND_CUT = 0.7  # a measured budget that still falls behind shrinks at least by this factor
 GROWTH = 1.25  # ... and grows by this per message while its edge keeps up (so it finds a faster link again)
@@ -249,26 +251,41 @@ def fill(sender: MapSender, peer: int, rows: np.ndarray, rprio: np.ndarray, budg
     """The map message for ``peer`` from the ``rows`` holding an entry it is owed (sorted) and their priorities
     (:func:`row_priorities`): the highest-priority rows whose message fits ``budget`` bytes, as many as a few
     encodes find (a message without a budget is ``sender.encode(peer)``: every owed row). ``guess``: bytes per
-    entry of the last message (the first size tried)."""
+    entry of the peer's last message (the first size tried aims at FILL_AIM of the budget with it); each further
+    try aims there along the line through the last two sizes (through the first size and zero before)."""
     features = sender.features
     n = rows.size
     if n == 0:
         return sender.encode(peer, rows)
-    fits, k, best = 0, max(1, min(n, int(budget / (features * max(guess, 0.5))))), None
+    aim = FILL_AIM * budget
+    fits, over, best = 0, n + 1, None  # most rows known to fit, fewest known not to
+    k = max(1, min(n, int(aim / (features * max(guess, 1e-3)))))
+    tried: list[tuple[int, int]] = []  # (rows, bytes) of each encode
     for attempt in range(MAX_TRIES + 64):
         data = sender.encode(peer, top(rows, rprio, k))
+        tried.append((k, len(data)))
         if len(data) <= budget:
             fits, best = k, data
-            if k == n or len(data) > 0.95 * budget or attempt >= MAX_TRIES:
+            if k == n or len(data) > FILL_ENOUGH * budget or attempt >= MAX_TRIES:
                 break
-            k = min(n, max(k + 1, int(k * budget / len(data) * 0.97)))  # room left: take more
-        else:  # shrink by the overshoot (a few tries), then halve; k = 0 fits any budget holding an empty message
-            k = max(fits, int(k * budget / len(data) * 0.97) - 1) if attempt < MAX_TRIES else (fits + k) // 2
-            if k == fits and best is not None:
-                break
+        else:
+            over = k
+        k = _next_rows(tried, aim) if attempt < MAX_TRIES else (fits + over) // 2  # then bisect
+        k = min(max(k, fits + 1), over - 1, n)
+        if k <= fits:  # no row count left between one that fits and one that does not
+            break
     if best is None or sender.last_entries != features * fits:  # the last encode was not the one kept: again
         best = sender.encode(peer, top(rows, rprio, fits))
     return best
+
+
+def _next_rows(tried: list[tuple[int, int]], aim: float) -> int:
+    """The row count whose message would be ``aim`` bytes, on the line through the last two (rows, bytes) tried
+    (through the origin and the one tried so far)."""
+    k2, b2 = tried[-1]
+    k1, b1 = tried[-2] if len(tried) > 1 and tried[-2][0] != k2 else (0, 0)
+    slope = (b2 - b1) / (k2 - k1)
+    return int(k2 + (aim - b2) / slope) if slope > 0 else k2 // 2
 
 
 def top(idx: np.ndarray, prio: np.ndarray | None, k: int, backend: str = "auto") -> np.ndarray:

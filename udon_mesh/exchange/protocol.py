@@ -94,6 +94,7 @@ class PeerProtocol:
     # peer -> (our counters as it holds them, (epoch, version) of our replica of its map, their span): the span of
     # Eq. 5 for what the peer holds changes only with one of the two
     _held_spans: dict[int, tuple] = field(init=False, default_factory=dict)
+    _bytes_per_entry: dict[int, float] = field(init=False, default_factory=dict)  # of its last budgeted message
 
     def __post_init__(self) -> None:
         self.sender = MapSender(self.codec, self.initial)  # a new epoch per process: peers start our replica afresh
@@ -137,8 +138,9 @@ class PeerProtocol:
                 data = self.sender.encode(peer, rows)
             else:
                 rows, prio, owed = row_priorities(self.sender, peer, self.weights, self._view(peer, ours), self.volume)
-                guess = stats.bytes_sent / max(stats.entries_sent, 1) if stats.entries_sent else 4.0
-                data = fill(self.sender, peer, rows, prio, budget, guess)
+                data = fill(self.sender, peer, rows, prio, budget, self._bytes_per_entry.get(peer, 4.0))
+                if self.sender.last_entries:
+                    self._bytes_per_entry[peer] = len(data) / self.sender.last_entries
             stats.maps_sent += 1
             stats.bytes_sent += len(data)
             stats.entries_sent += self.sender.last_entries
