@@ -22,6 +22,7 @@
 #include <stdexcept>
 #include <string>
 #include <utility>
+#include <vector>
 
 namespace {
 
@@ -120,37 +121,64 @@ struct Ranked {  // row_priorities' outputs
   int64_t r, k;
 };
 
-// Entry e's priority (priority_of), 0 where it is not owed; *owed: whether it is.
+// Entries [start, start + len)'s priority (priority_of) into p, 0 where not owed, and whether each is owed: one
+// branch-free loop, so that the compiler can run it on vector lanes.
 template <bool kWeighs, bool kHeard, bool kScaled>
-inline float entry_priority(const Priorities& in, int64_t e, bool* owed) {
-  *owed = (in.codes[e] != in.shadow[e]) | (in.ccodes[e] != in.shadow_c[e]) | in.unsure[e];
-  const int32_t c = static_cast<int32_t>(in.shadow[e]);
-  const float q = c == 0 ? in.theta0[e] : in.theta0[e] + static_cast<float>(c) * in.step;  // what the peer holds
-  float p = std::fabs(in.theta[e] - q);
-  if (kWeighs)
-    p = target_move(in.theta[e], q, static_cast<float>(in.ours[e]), static_cast<float>(in.held[e]),
-                    kHeard ? static_cast<float>(in.theirs[e]) : 0.0f, in.peer_theta[e], in.eps_new, in.zeta_new,
-                    in.eps_old, in.zeta_old, in.beta_l, in.beta_u);
-  if (kScaled) p = p * in.volume[e];
-  return *owed ? p : 0.0f;
+inline void entry_priorities(const Priorities& in, int64_t start, int64_t len, float* __restrict p,
+                             uint8_t* __restrict owed) {
+  const uint32_t* __restrict codes = in.codes + start;
+  const int32_t* __restrict ccodes = in.ccodes + start;
+  const uint32_t* __restrict shadow = in.shadow + start;
+  const int32_t* __restrict shadow_c = in.shadow_c + start;
+  const uint8_t* __restrict unsure = reinterpret_cast<const uint8_t*>(in.unsure) + start;
+  const float* __restrict theta = in.theta + start;
+  const float* __restrict theta0 = in.theta0 + start;
+  const float* __restrict volume = kScaled ? in.volume + start : nullptr;  // arrays not given are empty
+  const int32_t* __restrict ours = kWeighs ? in.ours + start : nullptr;
+  const int32_t* __restrict held = kWeighs ? in.held + start : nullptr;
+  const int32_t* __restrict theirs = kHeard ? in.theirs + start : nullptr;
+  const float* __restrict peer_theta = kWeighs ? in.peer_theta + start : nullptr;
+  const float step = in.step, eps_new = in.eps_new, zeta_new = in.zeta_new, eps_old = in.eps_old,
+              zeta_old = in.zeta_old, beta_l = in.beta_l, beta_u = in.beta_u;
+  for (int64_t j = 0; j < len; ++j) {
+    const uint8_t o = (codes[j] != shadow[j]) | (ccodes[j] != shadow_c[j]) | (unsure[j] != 0);
+    const int32_t c = static_cast<int32_t>(shadow[j]);
+    const float moved = theta0[j] + static_cast<float>(c) * step;
+    const float q = c == 0 ? theta0[j] : moved;  // what the peer holds
+    float v = std::fabs(theta[j] - q);
+    if (kWeighs)
+      v = target_move(theta[j], q, static_cast<float>(ours[j]), static_cast<float>(held[j]),
+                      kHeard ? static_cast<float>(theirs[j]) : 0.0f, peer_theta[j], eps_new, zeta_new, eps_old,
+                      zeta_old, beta_l, beta_u);
+    if (kScaled) v = v * volume[j];
+    p[j] = o ? v : 0.0f;
+    owed[j] = o;
+  }
 }
 
-// Every row's summed priority from 0 (0 + p == p, so the sums are rows_of's), the rows with an owed entry kept.
+// Every row's summed priority from 0 (0 + p == p, so the sums are rows_of's), the rows with an owed entry kept; the
+// entries' priorities a block of rows at a time.
 template <bool kWeighs, bool kHeard, bool kScaled>
 UDON_CLONES void rank_rows(const Priorities& in, int64_t n, int64_t features, Ranked& out) {
+  const int64_t block = std::max<int64_t>(1, 2048 / features) * features;
+  std::vector<float> p(block);
+  std::vector<uint8_t> owed(block);
   int64_t r = 0, k = 0;
-  for (int64_t row = 0, e = 0; row < n / features; ++row) {
-    int64_t here = 0;
-    float sum = 0.0f;
-    for (int64_t j = 0; j < features; ++j, ++e) {
-      bool owed;
-      sum += entry_priority<kWeighs, kHeard, kScaled>(in, e, &owed);
-      here += owed;
+  for (int64_t start = 0; start < n; start += block) {
+    const int64_t len = std::min(block, n - start);
+    entry_priorities<kWeighs, kHeard, kScaled>(in, start, len, p.data(), owed.data());
+    for (int64_t row = start / features, e = 0; e < len; ++row) {
+      int64_t here = 0;
+      float sum = 0.0f;
+      for (int64_t j = 0; j < features; ++j, ++e) {
+        sum += p[e];
+        here += owed[e];
+      }
+      out.rows[r] = row;
+      out.sums[r] = sum;
+      r += here > 0;
+      k += here;
     }
-    out.rows[r] = row;
-    out.sums[r] = sum;
-    r += here > 0;
-    k += here;
   }
   out.r = r, out.k = k;
 }
