@@ -14,6 +14,7 @@
 #include <stdexcept>
 #include <string>
 #include <utility>
+#include <vector>
 
 namespace {
 
@@ -152,6 +153,37 @@ int64_t owed(Array<uint32_t> codes_a, Array<int32_t> ccodes_a, Array<uint32_t> s
 
 // The rows holding an entry a peer is owed (as `owed`), in order, into rows (int64, room for n / features); returns
 // (how many rows, how many owed entries). One pass over the map, no list of entries.
+// Whether each of entries [0, len) is owed (owed_rows), in one branch-free loop the compiler vectorises.
+inline void owed_flags(const uint32_t* __restrict codes, const int32_t* __restrict ccodes,
+                       const uint32_t* __restrict shadow, const int32_t* __restrict shadow_c,
+                       const uint8_t* __restrict unsure, int64_t len, uint8_t* __restrict owed) {
+  for (int64_t j = 0; j < len; ++j)
+    owed[j] = (codes[j] != shadow[j]) | (ccodes[j] != shadow_c[j]) | (unsure[j] != 0);
+}
+
+// owed_rows' loop: the entries' flags a block of rows at a time, then the rows holding one.
+UDON_CLONES std::pair<int64_t, int64_t> owed_row_list(const uint32_t* codes, const int32_t* ccodes,
+                                                      const uint32_t* shadow, const int32_t* shadow_c,
+                                                      const uint8_t* unsure, int64_t n, int64_t features,
+                                                      int64_t* rows) {
+  const int64_t block = std::max<int64_t>(1, 4096 / features) * features;
+  std::vector<uint8_t> owed(block);
+  int64_t r = 0, k = 0;
+  for (int64_t start = 0; start < n; start += block) {
+    const int64_t len = std::min(block, n - start);
+    owed_flags(codes + start, ccodes + start, shadow + start, shadow_c + start, unsure + start, len, owed.data());
+    for (int64_t row = start / features, e = 0; e < len; ++row, e += features) {
+      int64_t here = features == 2 ? owed[e] + owed[e + 1] : 0;  // the map's rows: no inner loop
+      if (features != 2)
+        for (int64_t j = 0; j < features; ++j) here += owed[e + j];
+      rows[r] = row;
+      r += here > 0;
+      k += here;
+    }
+  }
+  return {r, k};
+}
+
 std::pair<int64_t, int64_t> owed_rows(Array<uint32_t> codes_a, Array<int32_t> ccodes_a, Array<uint32_t> shadow_codes_a,
                                       Array<int32_t> shadow_ccodes_a, Array<bool> unsure_a, int64_t features,
                                       Array<int64_t> rows_a) {
@@ -169,16 +201,7 @@ std::pair<int64_t, int64_t> owed_rows(Array<uint32_t> codes_a, Array<int32_t> cc
   const bool* unsure = unsure_a.data();
   int64_t* rows = rows_a.mutable_data();
   py::gil_scoped_release nogil;
-  int64_t r = 0, k = 0;
-  for (int64_t row = 0, e = 0; row < n / features; ++row) {
-    int64_t here = 0;
-    for (int64_t j = 0; j < features; ++j, ++e)
-      here += (codes[e] != shadow[e]) | (ccodes[e] != shadow_c[e]) | unsure[e];
-    rows[r] = row;
-    r += here > 0;
-    k += here;
-  }
-  return {r, k};
+  return owed_row_list(codes, ccodes, shadow, shadow_c, reinterpret_cast<const uint8_t*>(unsure), n, features, rows);
 }
 
 // The rows of sorted entries idx (int64 [K]) of a map of `features` entries per row, into rows (int64, room for
