@@ -15,6 +15,7 @@ from udon_mesh.consensus.factory import make_agent
 from udon_mesh.exchange import CONTROL, MAP, Outgoing, PeerProtocol, Weights
 from udon_mesh.exchange.budget import (
     GROWTH,
+    SAMPLES,
     MeasuredBudget,
     PeerView,
     counter_span,
@@ -298,11 +299,12 @@ def test_the_priority_is_how_far_the_peers_target_moves():
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_the_kth_largest_priority_is_exact_whichever_way_its_guess_falls(backend):
     rng = np.random.default_rng(6)
-    n = 300_000  # above the sample size: the guess comes from every 4th entry
+    n = 300_000  # above the sample size: the guess comes from every stride-th entry
+    stride = n // SAMPLES
     smooth = rng.random(n).astype(np.float32)  # distinct values: the guess lies below, a small partition
     tied = rng.integers(0, 5, n).astype(np.float32)  # few values: the guess is the answer
     skewed = np.zeros(n, np.float32)
-    skewed[::4] = 1.0  # the sample sees only ones: a guess above the answer, the full partition
+    skewed[::stride] = 1.0  # the sample sees only ones: a guess above the answer, the full partition
     idx = np.arange(n, dtype=np.int64) * 3
     for prio in (smooth, tied, skewed):
         ranked = np.lexsort((idx, -prio))

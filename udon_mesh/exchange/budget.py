@@ -50,7 +50,7 @@ _KERNEL = JitExtension(
 )
 _EMPTY_I32, _EMPTY_F32 = np.empty(0, np.int32), np.empty(0, np.float32)  # "none given" for the kernel
 
-SAMPLES = 1 << 16  # priorities kth_largest's guess is taken from
+SAMPLES = 1 << 12  # priorities kth_largest's guess is taken from (a partition of 2^16 took 0.8 ms)
 MAX_TRIES = 6  # encodes per message to land under the budget (the first guess usually does)
 FILL_AIM = 0.98  # of the budget: the size each try of ``fill`` aims at ...
 FILL_ENOUGH = 0.95  # ... and a message that fits and is at least this full is taken
@@ -299,11 +299,11 @@ def top(idx: np.ndarray, prio: np.ndarray | None, k: int, backend: str = "auto")
     if k <= 0:
         return idx[:0]
     kernel = budget_kernel(backend)
-    kth, above = _kth_and_above(prio, k, SAMPLES, backend)
-    if kernel is not None:
+    if kernel is not None:  # the same, in one call
         out = np.empty(k, np.int64)
-        kernel.choose(idx.astype(np.int64, copy=False), prio, kth, k - above, out)
+        kernel.top(idx.astype(np.int64, copy=False), prio, k, SAMPLES, out)
         return out
+    kth, above = _kth_and_above(prio, k, SAMPLES, "numpy")
     chosen = prio > kth  # fewer than k entries
     ties = np.flatnonzero(prio == kth)[: k - int(np.count_nonzero(chosen))]
     chosen[ties] = True
@@ -320,23 +320,23 @@ def kth_largest(prio: np.ndarray, k: int, samples: int = SAMPLES, backend: str =
 
 def _kth_and_above(prio: np.ndarray, k: int, samples: int, backend: str) -> tuple[np.float32, int]:
     """:func:`kth_largest`, and how many priorities lie above it (known already when the guess is the answer)."""
+    kernel = budget_kernel(backend)
+    if kernel is not None:
+        kth, above = kernel.kth_largest(prio, k, samples)
+        return np.float32(kth), int(above)
     n = prio.size
     stride = max(1, n // samples)
     sample = prio[::stride]
     rank = min(sample.size - 1, int(1.05 * k / stride + 3 * np.sqrt(k / stride)))  # 0: the largest
     guess = np.partition(sample, sample.size - 1 - rank)[sample.size - 1 - rank]
-    kernel = budget_kernel(backend)
-    if kernel is not None:
-        above, equal = kernel.count_around(prio, guess)
-    else:
-        above, equal = int(np.count_nonzero(prio > guess)), int(np.count_nonzero(prio == guess))
+    above, equal = int(np.count_nonzero(prio > guess)), int(np.count_nonzero(prio == guess))
     if above < k <= above + equal:
         return guess, above
     if above >= k:  # the guess is below the k-th largest: it is among the entries above the guess
         kth = np.partition(prio[prio > guess], above - k)[above - k]
     else:
         kth = np.partition(prio, n - k)[n - k]
-    return kth, int(kernel.count_around(prio, kth)[0]) if kernel is not None else int(np.count_nonzero(prio > kth))
+    return kth, int(np.count_nonzero(prio > kth))
 
 
 def budget_kernel(backend: str) -> ModuleType | None:

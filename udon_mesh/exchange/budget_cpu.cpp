@@ -10,8 +10,9 @@
 //     (s_old), each pair with its own eps, zeta;
 //   - row_priorities: the owed entries (entries_cpu.cpp's `owed`), their priority_of and rows_of's per-row sums
 //     in one pass over the map (lattice values), without a list of the owed entries;
-//   - count_around: how many priorities lie above a value and how many equal it (kth_largest's check);
-//   - choose: the entries above the k-th largest priority, then the first `ties` equal to it, in index order.
+//   - kth_largest: the k-th largest priority, exactly, and how many lie above it (budget.py's _kth_and_above);
+//   - top: the k entries of the highest priority (above the k-th largest, then the first equal to it), in index
+//     order.
 // The GIL is released while the loops run.
 
 #include "pybind_kernel.h"
@@ -245,37 +246,71 @@ std::pair<int64_t, int64_t> row_priorities(Array<uint32_t> codes_a, Array<int32_
   return {out.r, out.k};
 }
 
-std::pair<int64_t, int64_t> count_around(Array<float> prio_a, float value) {
-  const int64_t k = prio_a.size();
-  const float* prio = prio_a.data();
-  py::gil_scoped_release nogil;
+// The k-th largest of prio[0, n) (1 <= k <= n) and how many lie above it, as budget.py's _kth_and_above: a guess
+// from every (n / samples)-th priority, a little below the answer, checked with one count; else the partition of the
+// few above it (the guess was below the answer) or of them all (above it).
+UDON_CLONES std::pair<float, int64_t> kth_above(const float* prio, int64_t n, int64_t k, int64_t samples) {
+  const int64_t stride = std::max<int64_t>(1, n / std::max<int64_t>(samples, 1));
+  const int64_t m = (n + stride - 1) / stride;
+  std::vector<float> pool(static_cast<size_t>(m));
+  for (int64_t i = 0; i < m; ++i) pool[i] = prio[i * stride];
+  const double per = static_cast<double>(k) / static_cast<double>(stride);
+  const int64_t rank = std::min<int64_t>(m - 1, static_cast<int64_t>(1.05 * per + 3.0 * std::sqrt(per)));
+  std::nth_element(pool.begin(), pool.begin() + (m - 1 - rank), pool.end());
+  const float guess = pool[m - 1 - rank];
   int64_t above = 0, equal = 0;
-  for (int64_t j = 0; j < k; ++j) {
-    above += prio[j] > value;
-    equal += prio[j] == value;
+  for (int64_t j = 0; j < n; ++j) {
+    above += prio[j] > guess;
+    equal += prio[j] == guess;
   }
-  return {above, equal};
+  if (above < k && k <= above + equal) return {guess, above};
+  pool.clear();
+  int64_t at = n - k;  // the answer's place in ascending order among the pool
+  if (above >= k) {    // among the entries above the guess
+    for (int64_t j = 0; j < n; ++j)
+      if (prio[j] > guess) pool.push_back(prio[j]);
+    at = above - k;
+  } else {
+    pool.assign(prio, prio + n);
+  }
+  std::nth_element(pool.begin(), pool.begin() + at, pool.end());
+  const float kth = pool[at];
+  int64_t over = 0;
+  for (int64_t j = 0; j < n; ++j) over += prio[j] > kth;
+  return {kth, over};
 }
 
-int64_t choose(Array<int64_t> idx_a, Array<float> prio_a, float kth, int64_t ties, Array<int64_t> out_a) {
-  const int64_t k = idx_a.size(), room = out_a.size();
-  check(prio_a, k, "priorities");
+std::pair<float, int64_t> kth_largest(Array<float> prio_a, int64_t k, int64_t samples) {
+  const int64_t n = prio_a.size();
+  if (k < 1 || k > n) throw std::invalid_argument("k must be in [1, the number of priorities]");
+  const float* prio = prio_a.data();
+  py::gil_scoped_release nogil;
+  return kth_above(prio, n, k, samples);
+}
+
+// The k entries of idx (sorted int64 [K], 1 <= k < K) with the highest prio, ties to the lower index, in index
+// order, into out (int64 [k]): those above the k-th largest, then the first equal to it.
+void top(Array<int64_t> idx_a, Array<float> prio_a, int64_t k, int64_t samples, Array<int64_t> out_a) {
+  const int64_t n = idx_a.size();
+  check(prio_a, n, "priorities");
+  check(out_a, k, "the output");
+  if (k < 1 || k >= n) throw std::invalid_argument("k must be in [1, the number of entries)");
   const int64_t* idx = idx_a.data();
   const float* prio = prio_a.data();
   int64_t* out = out_a.mutable_data();
   py::gil_scoped_release nogil;
-  int64_t m = 0, j = 0;
-  for (; j < k && m < room && ties > 0; ++j) {  // while ties are still taken
+  const auto [kth, above] = kth_above(prio, n, k, samples);
+  int64_t ties = k - above, m = 0, j = 0;
+  for (; j < n && m < k && ties > 0; ++j) {  // while ties are still taken (no branches)
     const bool tie = prio[j] == kth;
     ties -= tie;
     out[m] = idx[j];
     m += (prio[j] > kth) | tie;
   }
-  for (; j < k && m < room; ++j) {  // then only the entries above
+  for (; j < n && m < k; ++j) {  // then only the entries above
     out[m] = idx[j];
     m += prio[j] > kth;
   }
-  return m;
 }
 
 }  // namespace
@@ -285,6 +320,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("span", &span, "smallest and largest summed counter");
   m.def("priority_of", &priority_of, "the owed entries' priorities");
   m.def("row_priorities", &row_priorities, "the owed rows and their summed priorities; how many, and entries");
-  m.def("count_around", &count_around, "priorities above and equal to a value");
-  m.def("choose", &choose, "the entries above the k-th largest priority and the first ties equal to it");
+  m.def("kth_largest", &kth_largest, "the k-th largest priority and how many lie above it");
+  m.def("top", &top, "the k entries of the highest priority, ties to the lower index, in index order");
 }
