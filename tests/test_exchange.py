@@ -296,6 +296,17 @@ def test_the_priority_is_how_far_the_peers_target_moves():
         assert np.allclose(p, [s_full - s_half, 0.0, s_full], atol=1e-6), backend  # counter only; nothing; value
 
 
+@pytest.mark.parametrize("top", [200, 2**23 - 1, 2**23 + 1, 2**30])
+def test_the_span_of_summed_counters_is_the_float32_sums_range(top):
+    rng = np.random.default_rng(7)
+    ours, theirs = (rng.integers(0, top, 100_003).astype(np.int32) for _ in range(2))  # an odd length: a tail
+    ours[5], theirs[9] = top - 1, top - 1  # where float32 rounds the sums (from 2^24 up), the range is of the sums
+    for mine, other in ((ours, theirs), (ours, None), (-ours, theirs)):  # unheard: zeros; negative: the float pass
+        sums = torch.from_numpy(mine).float() + (0 if other is None else torch.from_numpy(other).float())
+        lo, hi = torch.aminmax(sums)
+        assert counter_span(mine, other, backend="cpp") == (float(lo), float(hi))
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_the_kth_largest_priority_is_exact_whichever_way_its_guess_falls(backend):
     rng = np.random.default_rng(6)

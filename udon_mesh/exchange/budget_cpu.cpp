@@ -3,7 +3,8 @@
 // Compiled on first use by udon_mesh/exchange/budget.py (udon_common/jit.py), which keeps the numpy/torch path as
 // the reference and documents the formulas; this file follows its float32 arithmetic step for step (no FMA
 // contraction), so both give the same bits:
-//   - span: the smallest and largest u_sum_e = float32(u_i,e) + float32(u_j,e) over the map (Eq. 5's extremes);
+//   - span: the smallest and largest u_sum_e = float32(u_i,e) + float32(u_j,e) over the map (Eq. 5's extremes), in
+//     int32 where every counter is below 2^23 (the float sums are then exact);
 //   - priority_of: p_k = |s_new (theta_e - theta_j,e) - s_old (held_k - theta_j,e)| * v_e (v: the level volumes,
 //     when given; without weights p_k = dist_k * v_e), e = idx[k], s = W_ij / (W_ij + W_ji) with W =
 //     clamp(float32(u) * eps + zeta, beta_l, beta_u) for our counters now (s_new) and as the peer holds them
@@ -19,6 +20,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <limits>
 #include <cstdint>
 #include <stdexcept>
 #include <string>
@@ -27,14 +29,34 @@
 
 namespace {
 
+// span's pass in int32 (vectorised), exact where every counter lies in [0, 2^23): the sums are then below 2^24, so
+// their float32 values are the ints' and so is their range. *exact: whether they all did.
+UDON_CLONES std::pair<int32_t, int32_t> int_range(const int32_t* __restrict ours, const int32_t* __restrict theirs,
+                                                  int64_t n, bool* exact) {
+  int32_t lo = std::numeric_limits<int32_t>::max(), hi = std::numeric_limits<int32_t>::min();
+  uint32_t bits = 0;  // any counter outside [0, 2^23) sets a bit from 2^23 up (a negative one, the sign)
+  for (int64_t e = 0; e < n; ++e) {
+    const uint32_t a = static_cast<uint32_t>(ours[e]), b = theirs ? static_cast<uint32_t>(theirs[e]) : 0u;
+    bits |= a | b;
+    const int32_t s = static_cast<int32_t>(a + b);
+    lo = std::min(lo, s);
+    hi = std::max(hi, s);
+  }
+  *exact = bits < (1u << 23);
+  return {lo, hi};
+}
+
 std::pair<float, float> span(Array<int32_t> ours_a, Array<int32_t> theirs_a) {
   const int64_t n = ours_a.size();
   const bool heard = theirs_a.size() > 0;  // empty: the peer observed nothing we know of (u_j = 0)
   if (heard) check(theirs_a, n, "their counters");
   if (n == 0) throw std::invalid_argument("no counters");
   const int32_t* ours = ours_a.data();
-  const int32_t* theirs = theirs_a.data();
+  const int32_t* theirs = heard ? theirs_a.data() : nullptr;
   py::gil_scoped_release nogil;
+  bool exact = false;
+  const auto [lo_i, hi_i] = int_range(ours, theirs, n, &exact);
+  if (exact) return {static_cast<float>(lo_i), static_cast<float>(hi_i)};
   float lo = static_cast<float>(ours[0]) + (heard ? static_cast<float>(theirs[0]) : 0.0f), hi = lo;
   for (int64_t e = 0; e < n; ++e) {
     const float s = static_cast<float>(ours[e]) + (heard ? static_cast<float>(theirs[e]) : 0.0f);
