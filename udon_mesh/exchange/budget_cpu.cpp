@@ -286,11 +286,14 @@ UDON_CLONES std::pair<float, int64_t> kth_above(const float* prio, int64_t n, in
     equal += prio[j] == guess;
   }
   if (above < k && k <= above + equal) return {guess, above};
-  pool.clear();
   int64_t at = n - k;  // the answer's place in ascending order among the pool
-  if (above >= k) {    // among the entries above the guess
-    for (int64_t j = 0; j < n; ++j)
-      if (prio[j] > guess) pool.push_back(prio[j]);
+  if (above >= k) {    // among the entries above the guess (collected without branches)
+    pool.resize(static_cast<size_t>(above + 1));
+    for (int64_t j = 0, m = 0; j < n; ++j) {
+      pool[m] = prio[j];
+      m += prio[j] > guess;
+    }
+    pool.resize(static_cast<size_t>(above));
     at = above - k;
   } else {
     pool.assign(prio, prio + n);
