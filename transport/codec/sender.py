@@ -47,16 +47,17 @@ class Owed:
 class OwedState:
     """What decides which entries one peer is owed, for a caller that ranks them in one pass of its own (all
     [P * F], read-only): our value and counter codes now and the peer's shadow of them, the entries still unsure,
-    our theta as receivers rebuild it, the initial map, and the lattice step (None unless values are "lat")."""
+    the initial map, the lattice step (None unless values are "lat") and the counter step (counters are codes x
+    it; 1 without a counter lattice)."""
 
     values: np.ndarray  # uint32
     counts: np.ndarray  # int32
     shadow_values: np.ndarray  # uint32
     shadow_counts: np.ndarray  # int32
     unsure: np.ndarray  # bool
-    theta: np.ndarray  # float32
     theta0: np.ndarray  # float32
     step: float | None
+    counter_step: int
 
 
 @dataclass(frozen=True)
@@ -175,8 +176,8 @@ class MapSender(MapEnd):
         """The arrays ``owed(peer)`` compares, as read-only views (for a budget's one-pass ranking)."""
         s = self._shadow(peer)
         step = float(self._coding.step) if self._coding.coding == "lat" else None
-        arrays = (self._values, self._counts, s.values, s.counts, s.unsure, self._theta, self._t0)
-        return OwedState(*(read_only(a) for a in arrays), step)
+        arrays = (self._values, self._counts, s.values, s.counts, s.unsure, self._t0)
+        return OwedState(*(read_only(a) for a in arrays), step, self._coding.cstep)
 
     def held_counters(self, peer: int) -> np.ndarray:
         """int32 [P * F]: our counters as ``peer`` holds them, as far as its acks say (read-only; decoded once per

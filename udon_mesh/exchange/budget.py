@@ -236,12 +236,12 @@ def row_priorities(
     rows, sums = np.empty(n, np.int64), np.empty(n, np.float32)
     if weights is not None and view is not None:
         theirs, scales = _eq5_scales(kernel, weights, view)
-        counters = (view.ours, view.held, theirs, view.peer_theta, *scales)
+        counters = (view.ours, theirs, view.peer_theta, *scales)
     else:
-        counters = (_EMPTY_I32, _EMPTY_I32, _EMPTY_I32, _EMPTY_F32, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-    arrays = (state.values, state.counts, state.shadow_values, state.shadow_counts, state.unsure, state.theta)
+        counters = (_EMPTY_I32, _EMPTY_I32, _EMPTY_F32, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    arrays = (state.values, state.counts, state.shadow_values, state.shadow_counts, state.unsure, state.theta0)
     r, k = kernel.row_priorities(
-        *arrays, state.theta0, state.step, sender.features, _EMPTY_F32 if volume is None else volume,
+        *arrays, state.step, state.counter_step, sender.features, _EMPTY_F32 if volume is None else volume,
         weights is not None, *counters, rows, sums,
     )  # fmt: skip
     return rows[:r], sums[:r], int(k)

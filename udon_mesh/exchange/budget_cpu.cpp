@@ -20,8 +20,8 @@
 
 #include <algorithm>
 #include <cmath>
-#include <limits>
 #include <cstdint>
+#include <limits>
 #include <stdexcept>
 #include <string>
 #include <utility>
@@ -128,14 +128,14 @@ struct Priorities {  // row_priorities' inputs (see there)
   const uint32_t* shadow;
   const int32_t* shadow_c;
   const bool* unsure;
-  const float* theta;
   const float* theta0;
   const float* volume;
   const int32_t* ours;
-  const int32_t* held;
   const int32_t* theirs;
   const float* peer_theta;
-  float step, eps_new, zeta_new, eps_old, zeta_old, beta_l, beta_u;
+  float step;
+  int64_t counter_step;
+  float eps_new, zeta_new, eps_old, zeta_old, beta_l, beta_u;
 };
 
 struct Ranked {  // row_priorities' outputs
@@ -154,25 +154,27 @@ inline void entry_priorities(const Priorities& in, int64_t start, int64_t len, f
   const uint32_t* __restrict shadow = in.shadow + start;
   const int32_t* __restrict shadow_c = in.shadow_c + start;
   const uint8_t* __restrict unsure = reinterpret_cast<const uint8_t*>(in.unsure) + start;
-  const float* __restrict theta = in.theta + start;
   const float* __restrict theta0 = in.theta0 + start;
   const float* __restrict volume = kScaled ? in.volume + start : nullptr;  // arrays not given are empty
   const int32_t* __restrict ours = kWeighs ? in.ours + start : nullptr;
-  const int32_t* __restrict held = kWeighs ? in.held + start : nullptr;
   const int32_t* __restrict theirs = kHeard ? in.theirs + start : nullptr;
   const float* __restrict peer_theta = kWeighs ? in.peer_theta + start : nullptr;
   const float step = in.step, eps_new = in.eps_new, zeta_new = in.zeta_new, eps_old = in.eps_old,
               zeta_old = in.zeta_old, beta_l = in.beta_l, beta_u = in.beta_u;
+  const int64_t cstep = in.counter_step;
   for (int64_t j = 0; j < len; ++j) {
     const uint8_t o = (codes[j] != shadow[j]) | (ccodes[j] != shadow_c[j]) | (unsure[j] != 0);
-    const int32_t c = static_cast<int32_t>(shadow[j]);
-    const float moved = theta0[j] + static_cast<float>(c) * step;
-    const float q = c == 0 ? theta0[j] : moved;  // what the peer holds
-    float v = std::fabs(theta[j] - q);
-    if (kWeighs)
-      v = target_move(theta[j], q, static_cast<float>(ours[j]), static_cast<float>(held[j]),
-                      kHeard ? static_cast<float>(theirs[j]) : 0.0f, peer_theta[j], eps_new, zeta_new, eps_old,
-                      zeta_old, beta_l, beta_u);
+    const int32_t ours_c = static_cast<int32_t>(codes[j]), held_c = static_cast<int32_t>(shadow[j]);
+    const float ours_q = theta0[j] + static_cast<float>(ours_c) * step;
+    const float held_q = theta0[j] + static_cast<float>(held_c) * step;
+    const float theta = ours_c == 0 ? theta0[j] : ours_q;  // our value as receivers rebuild it (entries_cpu.cpp)
+    const float q = held_c == 0 ? theta0[j] : held_q;      // what the peer holds
+    float v = std::fabs(theta - q);
+    if (kWeighs) {
+      const float u_h = static_cast<float>(static_cast<int32_t>(shadow_c[j] * cstep));  // counters it holds
+      v = target_move(theta, q, static_cast<float>(ours[j]), u_h, kHeard ? static_cast<float>(theirs[j]) : 0.0f,
+                      peer_theta[j], eps_new, zeta_new, eps_old, zeta_old, beta_l, beta_u);
+    }
     if (kScaled) v = v * volume[j];
     p[j] = o ? v : 0.0f;
     owed[j] = o;
@@ -208,22 +210,24 @@ UDON_CLONES void rank_rows(const Priorities& in, int64_t n, int64_t features, Ra
 
 // rows_of(owed, priority_of(...)) in one pass over the map, for the lattice coding: the entries a peer is owed
 // (codes[e] != shadow[e], ccodes[e] != shadow_c[e] or unsure[e], as entries_cpu.cpp's `owed`), each one's
-// priority as priority_of from held = theta_q(shadow[e]) and dist = |theta[e] - held|, summed per row in index
-// order into sums, the rows holding one into rows (room for n / features each). Returns (rows, owed entries).
+// priority as priority_of with theta and held rebuilt from the codes (theta0 + code x step, as the receivers do),
+// the counters the peer holds from its counter codes (x counter_step) and dist = |theta[e] - held|, summed per row
+// in index order into sums, the rows holding one into rows (room for n / features each). Returns (rows, owed
+// entries).
 std::pair<int64_t, int64_t> row_priorities(Array<uint32_t> codes_a, Array<int32_t> ccodes_a, Array<uint32_t> shadow_a,
-                                           Array<int32_t> shadow_c_a, Array<bool> unsure_a, Array<float> theta_a,
-                                           Array<float> theta0_a, float step, int64_t features, Array<float> volume_a,
-                                           bool weighs, Array<int32_t> ours_a, Array<int32_t> held_a,
-                                           Array<int32_t> theirs_a, Array<float> peer_theta_a, float eps_new,
-                                           float zeta_new, float eps_old, float zeta_old, float beta_l, float beta_u,
-                                           Array<int64_t> rows_a, Array<float> sums_a) {
+                                           Array<int32_t> shadow_c_a, Array<bool> unsure_a, Array<float> theta0_a,
+                                           float step, int64_t counter_step, int64_t features, Array<float> volume_a,
+                                           bool weighs, Array<int32_t> ours_a, Array<int32_t> theirs_a,
+                                           Array<float> peer_theta_a, float eps_new, float zeta_new, float eps_old,
+                                           float zeta_old, float beta_l, float beta_u, Array<int64_t> rows_a,
+                                           Array<float> sums_a) {
   const int64_t n = codes_a.size();
   if (features < 1 || n % features) throw std::invalid_argument("the map must hold whole rows");
+  if (counter_step < 1) throw std::invalid_argument("the counter step must be >= 1");
   check(ccodes_a, n, "counter codes");
   check(shadow_a, n, "the shadow's codes");
   check(shadow_c_a, n, "the shadow's counter codes");
   check(unsure_a, n, "unsure");
-  check(theta_a, n, "theta");
   check(theta0_a, n, "theta0");
   check(rows_a, n / features, "rows");
   check(sums_a, n / features, "sums");
@@ -231,28 +235,17 @@ std::pair<int64_t, int64_t> row_priorities(Array<uint32_t> codes_a, Array<int32_
   if (scaled) check(volume_a, n, "volumes");
   if (weighs) {
     check(ours_a, n, "our counters");
-    check(held_a, n, "held counters");
     check(peer_theta_a, n, "the peer's theta");
     if (heard) check(theirs_a, n, "their counters");
   }
-  const uint32_t* codes = codes_a.data();
-  const int32_t* ccodes = ccodes_a.data();
-  const uint32_t* shadow = shadow_a.data();
-  const int32_t* shadow_c = shadow_c_a.data();
-  const bool* unsure = unsure_a.data();
-  const float* theta = theta_a.data();
-  const float* theta0 = theta0_a.data();
-  const float* volume = volume_a.data();
-  const int32_t* ours = ours_a.data();
-  const int32_t* held = held_a.data();
-  const int32_t* theirs = theirs_a.data();
-  const float* peer_theta = peer_theta_a.data();
   int64_t* rows = rows_a.mutable_data();
   float* sums = sums_a.mutable_data();
+  const Priorities in{codes_a.data(),  ccodes_a.data(), shadow_a.data(), shadow_c_a.data(), unsure_a.data(),
+                      theta0_a.data(), volume_a.data(), ours_a.data(),   theirs_a.data(),   peer_theta_a.data(),
+                      step,            counter_step,    eps_new,         zeta_new,          eps_old,
+                      zeta_old,        beta_l,          beta_u};
   py::gil_scoped_release nogil;
   Ranked out{rows, sums, 0, 0};
-  const Priorities in{codes, ccodes, shadow, shadow_c, unsure, theta, theta0, volume, ours, held, theirs, peer_theta,
-                      step, eps_new, zeta_new, eps_old, zeta_old, beta_l, beta_u};
   if (weighs && heard && scaled)
     rank_rows<true, true, true>(in, n, features, out);
   else if (weighs && heard)
