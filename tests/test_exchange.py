@@ -13,11 +13,14 @@ from transport.messages import MapMessage
 from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import make_agent
 from udon_mesh.exchange import CONTROL, MAP, Outgoing, PeerProtocol, Weights
+from udon_mesh.exchange import protocol as exchange_protocol
 from udon_mesh.exchange.budget import (
     GROWTH,
+    RANKED_MESSAGES,
     SAMPLES,
     MeasuredBudget,
     PeerView,
+    best_rows,
     counter_span,
     edge_budget,
     entry_volumes,
@@ -95,7 +98,7 @@ def test_a_budget_is_respected_to_the_byte_and_what_is_left_out_comes_later():
     assert np.array_equal(b.receiver.replica(0).theta.numpy(), coded(a))  # converged to the sender's map
 
 
-def test_budgeted_messages_of_a_steady_map_take_one_encode_each_and_fill_their_budget():
+def test_budgeted_messages_of_a_steady_map_take_about_one_encode_each_and_fill_their_budget():
     budget = 3000
     g = torch.Generator().manual_seed(1)
     shape = (16384, 2)  # a map far larger than the budget, so that every message is cut to it
@@ -110,8 +113,8 @@ def test_budgeted_messages_of_a_steady_map_take_one_encode_each_and_fill_their_b
         [out] = a.maps(MapMessage(0, v, theta, torch.full(shape, 40 * v, dtype=torch.int32)), [1])
         sizes.append(len(out.data))
         encodes.append(0)
-    assert encodes[0] > 1 and encodes[3:6] == [1, 1, 1]  # sized by the message before
-    assert all(0.95 * budget <= size <= budget for size in sizes)
+    assert encodes[0] > 1 and sum(encodes[1:6]) <= 8  # sized by the message before: one encode, now and then two
+    assert all(0.95 * budget <= size <= budget for size in sizes), (sizes, encodes)
 
 
 def test_lost_messages_and_lost_acks_only_delay_convergence():
@@ -126,6 +129,44 @@ def test_lost_messages_and_lost_acks_only_delay_convergence():
         if rng.random() < 0.3:
             deliver(a, 1, b.acks([0]))
     assert np.array_equal(b.receiver.replica(0).theta.numpy(), coded(a))
+
+
+def test_a_ranking_serves_a_few_messages_until_either_side_hears_the_other(monkeypatch):
+    init = initial()
+    weights = Weights(*ConsensusConfig().weight_bounds)
+    a, b = protocol(0, init, budget=400, weights=weights), protocol(1, init)
+    ranked = []
+    monkeypatch.setattr(exchange_protocol, "row_priorities", lambda *args: ranked.append(1) or row_priorities(*args))
+    v = 0
+
+    def send() -> list[Outgoing]:
+        nonlocal v
+        v += 1
+        return a.maps(version(init, 0, v), [1])
+
+    for _ in range(RANKED_MESSAGES + 1):  # nothing heard: a ranking per RANKED_MESSAGES messages
+        sent = send()
+    assert len(ranked) == 2
+    deliver(b, 0, sent)
+    send()  # b's map is as before, and a has not heard b's ack yet: the same ranking
+    assert len(ranked) == 2
+    deliver(a, 1, b.acks([0]))  # what b holds changed: ranked afresh
+    send()
+    assert len(ranked) == 3
+    deliver(a, 1, b.maps(version(init, 1, 1), [0]))  # a new map of b: its weights and target moved
+    send()
+    assert len(ranked) == 4
+
+
+def test_the_best_rows_of_a_ranking_hold_the_top_rows_of_all_whatever_the_ties():
+    rng = np.random.default_rng(3)
+    rows = np.sort(rng.choice(10_000, 4_000, replace=False)).astype(np.int64)
+    prio = rng.integers(0, 6, rows.size).astype(np.float32)  # few values: many ties at any cut
+    for keep in (1, 50, 700, 3_999, 4_000):
+        best = best_rows(rows, prio, 0, keep)
+        assert keep <= best.rows.size and np.isin(best.rows, rows).all()
+        for k in {1, keep // 2, keep}:
+            assert np.array_equal(top(best.rows, best.prio, max(k, 1)), top(rows, prio, max(k, 1)))
 
 
 def test_the_kept_span_of_what_a_peer_holds_follows_its_acks_and_its_maps():

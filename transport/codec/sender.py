@@ -89,6 +89,7 @@ class _Shadow:
     acked: int = 0  # newest version its acks say it holds
     ack_seq: int = -1  # sequence number of the newest ack taken
     held: np.ndarray | None = None  # int32 [P * F]: ``counts`` decoded (held_counters); None until asked, or changed
+    changes: int = 0  # acks that changed the shadow (shadow_changes)
 
 
 class MapSender(MapEnd):
@@ -261,13 +262,16 @@ class MapSender(MapEnd):
             # copy is the initial map plus whichever of our pending messages its acks list from now on, plus maybe
             # a late copy of one that left ``pending`` (so those entries are owed until an acked message has them)
             s.life = body["life"]
+            s.changes += 1
             s.values, s.counts = self._initial_codes()
             s.unsure |= s.settled
             s.acked = 0
             if body["epoch"] != self.epoch:
                 return True
         held = set(body["held"])
-        for v in [v for v in s.pending if v <= body["version"]]:  # ascending: the order the peer applied them
+        taken = [v for v in s.pending if v <= body["version"]]
+        s.changes += bool(taken)
+        for v in taken:  # ascending: the order the peer applied them
             idx, values, counts = s.pending.pop(v)
             s.pending_bytes -= PENDING_ENTRY_BYTES * idx.size
             idx = idx.astype(np.intp)  # uint32 in ``pending``: numpy would convert it for every write below
@@ -277,6 +281,11 @@ class MapSender(MapEnd):
                 s.unsure[idx] = False
         s.acked = max(s.acked, body["version"])
         return True
+
+    def shadow_changes(self, peer: int) -> int:
+        """How many of ``peer``'s acks changed what we take it to hold (a caller's key for work on the shadow)."""
+        s = self._peers.get(peer)
+        return s.changes if s else 0
 
     def acked_version(self, peer: int) -> int:
         """The newest of our versions ``peer``'s acks say it holds (0: none)."""

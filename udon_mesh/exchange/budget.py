@@ -54,6 +54,8 @@ SAMPLES = 1 << 12  # priorities kth_largest's guess is taken from (a partition o
 MAX_TRIES = 6  # encodes per message to land under the budget (the first guess usually does)
 FILL_AIM = 0.98  # of the budget: the size each try of ``fill`` aims at ...
 FILL_ENOUGH = 0.95  # ... and a message that fits and is at least this full is taken
+RANKED_MESSAGES = 4  # messages one ranking of a peer's rows serves while neither side's copy of the other changed
+CANDIDATES = 2.0  # rows a kept ranking holds: this many times what the peer's budget took at the last message
 RATE_SHARE = 0.8  # of a link's rate x round time: the budget derived from a link's rate leaves room for acks
 BEHIND_CUT = 0.7  # a measured budget that still falls behind shrinks at least by this factor
 GROWTH = 1.25  # ... and grows by this per message while its edge keeps up (so it finds a faster link again)
@@ -245,6 +247,26 @@ def row_priorities(
         weights is not None, *counters, rows, sums,
     )  # fmt: skip
     return rows[:r], sums[:r], int(k)
+
+
+@dataclass(frozen=True)
+class Ranking:
+    """The best of the rows a peer is owed (sorted int64 [C]) and their priorities (float32 [C]), from
+    :func:`row_priorities`: every row whose priority reaches the ``keep``-th largest (:func:`best_rows`), so the top
+    k of them, k <= keep, are the top k of all. ``owed``: entries the peer was owed when it was ranked."""
+
+    rows: np.ndarray
+    prio: np.ndarray
+    owed: int
+
+
+def best_rows(rows: np.ndarray, prio: np.ndarray, owed: int, keep: int, backend: str = "auto") -> Ranking:
+    """The :class:`Ranking` of ``rows`` (sorted) with priorities ``prio`` that keeps at least ``keep`` of them:
+    all those at or above the ``keep``-th largest priority (ties included)."""
+    if keep >= rows.size:
+        return Ranking(rows, prio, owed)
+    chosen = prio >= kth_largest(prio, max(keep, 1), backend=backend)
+    return Ranking(rows[chosen], prio[chosen], owed)
 
 
 def fill(sender: MapSender, peer: int, rows: np.ndarray, rprio: np.ndarray, budget: int, guess: float) -> bytes:

@@ -27,7 +27,19 @@ from transport.codec import MAP_KINDS, Codec, MapReceiver, MapSender, Rejected, 
 from transport.messages import MapMessage
 from udon_mesh.consensus.base import ConsensusAgent
 from udon_mesh.exchange.bounds import Bounds
-from udon_mesh.exchange.budget import PeerView, Weights, counter_span, entry_volumes, fill, row_priorities
+from udon_mesh.exchange.budget import (
+    CANDIDATES,
+    FILL_ENOUGH,
+    RANKED_MESSAGES,
+    PeerView,
+    Ranking,
+    Weights,
+    best_rows,
+    counter_span,
+    entry_volumes,
+    fill,
+    row_priorities,
+)
 
 MAP, CONTROL = "map", "control"  # the two channels of an edge
 CONTROL_KINDS = ("ack",)  # envelope kinds on the control channel
@@ -73,6 +85,17 @@ class PeerStats:
 
 
 @dataclass
+class _Kept:
+    """A peer's last :class:`Ranking`, what it was made from (``key``: the peer's shadow changes, our replica's
+    epoch and version of its map) and for which budget, and how many messages it served."""
+
+    ranking: Ranking
+    key: tuple
+    budget: int
+    uses: int = 0
+
+
+@dataclass
 class PeerProtocol:
     """One member's end of the exchange with all its peers: a MapSender, a MapReceiver and per-peer state.
 
@@ -95,6 +118,7 @@ class PeerProtocol:
     # Eq. 5 for what the peer holds changes only with one of the two
     _held_spans: dict[int, tuple] = field(init=False, default_factory=dict)
     _bytes_per_entry: dict[int, float] = field(init=False, default_factory=dict)  # of its last budgeted message
+    _rankings: dict[int, _Kept] = field(init=False, default_factory=dict)  # peer -> its last ranking
 
     def __post_init__(self) -> None:
         self.sender = MapSender(self.codec, self.initial)  # a new epoch per process: peers start our replica afresh
@@ -137,16 +161,37 @@ class PeerProtocol:
                 rows, owed = self.sender.owed_rows(peer)
                 data = self.sender.encode(peer, rows)
             else:
-                rows, prio, owed = row_priorities(self.sender, peer, self.weights, self._view(peer, ours), self.volume)
-                data = fill(self.sender, peer, rows, prio, budget, self._bytes_per_entry.get(peer, 4.0))
+                kept = self._ranking(peer, ours, budget)
+                owed = kept.ranking.owed
+                data = fill(self.sender, peer, kept.ranking.rows, kept.ranking.prio, budget, self._guess(peer))
                 if self.sender.last_entries:
                     self._bytes_per_entry[peer] = len(data) / self.sender.last_entries
+                if self.sender.last_entries == self.sender.features * kept.ranking.rows.size:
+                    kept.uses = RANKED_MESSAGES if len(data) < FILL_ENOUGH * budget else kept.uses  # too few kept
             stats.maps_sent += 1
             stats.bytes_sent += len(data)
             stats.entries_sent += self.sender.last_entries
             stats.entries_owed, stats.budget = owed, budget
             out.append(Outgoing(peer, MAP, data))
         return out
+
+    def _ranking(self, peer: int, ours: np.ndarray, budget: int) -> _Kept:
+        """The ranking of the rows ``peer`` is owed for its next message: made afresh when what it holds of ours
+        (its acks) or what we hold of it (its maps) changed, when the budget grew, and every RANKED_MESSAGES
+        messages; in between the last one's best rows go again with their values now (``budget.py``)."""
+        key = (self.sender.shadow_changes(peer), self.receiver.epoch(peer), self.receiver.version(peer))
+        kept = self._rankings.get(peer)
+        if kept is None or kept.key != key or kept.uses >= RANKED_MESSAGES or budget > kept.budget:
+            rows, prio, owed = row_priorities(self.sender, peer, self.weights, self._view(peer, ours), self.volume)
+            per_row = self.sender.features * self._bytes_per_entry.get(peer, 0.0)  # 0: no message yet, keep all
+            keep = int(CANDIDATES * budget / per_row) + 1 if per_row > 0 else rows.size
+            kept = self._rankings[peer] = _Kept(best_rows(rows, prio, owed, keep), key, budget)
+        kept.uses += 1
+        return kept
+
+    def _guess(self, peer: int) -> float:
+        """Bytes per entry of the last budgeted message to ``peer`` (4 before the first)."""
+        return self._bytes_per_entry.get(peer, 4.0)
 
     def _view(self, peer: int, ours: np.ndarray) -> PeerView | None:
         """What we know of ``peer`` for its Eq. (7) target (None for a method without uncertainty weights)."""
@@ -218,5 +263,6 @@ class PeerProtocol:
         a new life (the peers send us their maps afresh)."""
         self.receiver.load_state_dict(state["receiver"], same_life=clean)
         self._held_spans.clear()
+        self._rankings.clear()
         self.codec.load_state_dict(state["codec"])
         self.stats = {int(peer): PeerStats(**st) for peer, st in state["stats"].items()}
