@@ -158,13 +158,15 @@ def test_a_ranking_serves_a_few_messages_until_either_side_hears_the_other(monke
     assert len(ranked) == 4
 
 
-def test_the_best_rows_of_a_ranking_hold_the_top_rows_of_all_whatever_the_ties():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_the_best_rows_of_a_ranking_hold_the_top_rows_of_all_whatever_the_ties(backend):
     rng = np.random.default_rng(3)
     rows = np.sort(rng.choice(10_000, 4_000, replace=False)).astype(np.int64)
     prio = rng.integers(0, 6, rows.size).astype(np.float32)  # few values: many ties at any cut
     for keep in (1, 50, 700, 3_999, 4_000):
-        best = best_rows(rows, prio, 0, keep)
+        best = best_rows(rows, prio, 0, keep, backend)
         assert keep <= best.rows.size and np.isin(best.rows, rows).all()
+        assert np.array_equal(best.prio, prio[np.isin(rows, best.rows)])  # each row's own priority, in order
         for k in {1, keep // 2, keep}:
             assert np.array_equal(top(best.rows, best.prio, max(k, 1)), top(rows, prio, max(k, 1)))
 

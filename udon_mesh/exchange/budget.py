@@ -16,6 +16,11 @@ entry e covers, 1 / (rows of its level), scaled to 1 at the coarsest: a dense le
 cell, a hashed level's row is shared by the vertices of V / T. Methods without uncertainty weights (C-ADMM,
 MACIM) have s = 1: the priority is |theta_e - held_e| * v_e.
 
+A ranking of a peer's rows (:class:`Ranking`, the best rows of :func:`row_priorities`) serves its next messages
+while neither side heard the other (no ack changed what the peer holds, no new map of it arrived) for up to
+RANKED_MESSAGES messages (the caller's choice, ``PeerProtocol``): only our own map moved meanwhile, and the rows
+ranked highest are still owed. :func:`fill` sizes each message from the last one's bytes per entry.
+
 The whole-map passes (:func:`row_priorities`, :func:`priority`, :func:`top`, :func:`kth_largest`) have a
 ``backend`` (BACKENDS): numpy and torch are the reference, ``"cpp"`` the same float32 arithmetic in one pass each
 (budget_cpu.cpp, compiled on first use; ``row_priorities`` finds the owed entries, their priorities and the rows'
@@ -265,8 +270,14 @@ def best_rows(rows: np.ndarray, prio: np.ndarray, owed: int, keep: int, backend:
     all those at or above the ``keep``-th largest priority (ties included)."""
     if keep >= rows.size:
         return Ranking(rows, prio, owed)
-    chosen = prio >= kth_largest(prio, max(keep, 1), backend=backend)
-    return Ranking(rows[chosen], prio[chosen], owed)
+    cut = kth_largest(prio, max(keep, 1), backend=backend)
+    kernel = budget_kernel(backend)
+    if kernel is None:
+        chosen = prio >= cut
+        return Ranking(rows[chosen], prio[chosen], owed)
+    out_rows, out_prio = np.empty_like(rows), np.empty_like(prio)
+    m = kernel.at_least(rows, prio, cut, out_rows, out_prio)
+    return Ranking(out_rows[:m].copy(), out_prio[:m].copy(), owed)
 
 
 def fill(sender: MapSender, peer: int, rows: np.ndarray, rprio: np.ndarray, budget: int, guess: float) -> bytes:

@@ -12,6 +12,7 @@
 //   - row_priorities: the owed entries (entries_cpu.cpp's `owed`), their priority_of and rows_of's per-row sums
 //     in one pass over the map (lattice values), without a list of the owed entries;
 //   - kth_largest: the k-th largest priority, exactly, and how many lie above it (budget.py's _kth_and_above);
+//   - at_least: the entries whose priority reaches a value, with it (a kept ranking's rows);
 //   - top: the k entries of the highest priority (above the k-th largest, then the first equal to it), in index
 //     order.
 // The GIL is released while the loops run.
@@ -331,6 +332,28 @@ void top(Array<int64_t> idx_a, Array<float> prio_a, int64_t k, int64_t samples, 
   }
 }
 
+// The entries of idx (int64 [K]) whose prio (float32 [K]) is at least `value`, with their priorities, in order, into
+// out_idx and out_prio (room for K); returns how many (best_rows' cut, ties included).
+int64_t at_least(Array<int64_t> idx_a, Array<float> prio_a, float value, Array<int64_t> out_idx_a,
+                 Array<float> out_prio_a) {
+  const int64_t n = idx_a.size();
+  check(prio_a, n, "priorities");
+  check(out_idx_a, n, "the output's entries");
+  check(out_prio_a, n, "the output's priorities");
+  const int64_t* idx = idx_a.data();
+  const float* prio = prio_a.data();
+  int64_t* out_idx = out_idx_a.mutable_data();
+  float* out_prio = out_prio_a.mutable_data();
+  py::gil_scoped_release nogil;
+  int64_t m = 0;
+  for (int64_t j = 0; j < n; ++j) {  // no branches: each written, kept by advancing past it
+    out_idx[m] = idx[j];
+    out_prio[m] = prio[j];
+    m += prio[j] >= value;
+  }
+  return m;
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -339,5 +362,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("priority_of", &priority_of, "the owed entries' priorities");
   m.def("row_priorities", &row_priorities, "the owed rows and their summed priorities; how many, and entries");
   m.def("kth_largest", &kth_largest, "the k-th largest priority and how many lie above it");
+  m.def("at_least", &at_least, "the entries whose priority is at least a value, with their priorities");
   m.def("top", &top, "the k entries of the highest priority, ties to the lower index, in index order");
 }
