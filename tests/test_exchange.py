@@ -158,6 +158,22 @@ def test_a_ranking_serves_a_few_messages_until_either_side_hears_the_other(monke
     assert len(ranked) == 4
 
 
+def test_a_message_that_runs_out_of_kept_rows_is_ranked_again_at_once():
+    g = torch.Generator().manual_seed(2)
+    shape = (16384, 2)
+    init = MapMessage(0, 0, torch.randn(*shape, generator=g) * 0.1, torch.zeros(*shape, dtype=torch.int32))
+    a = protocol(0, init, budget=3000)
+    counters = torch.full(shape, 40, dtype=torch.int32)
+    kept = []
+    for v in range(1, RANKED_MESSAGES + 2):  # random moves; the first ranking keeps every row, the next a cut
+        a.maps(MapMessage(0, v, init.theta + 0.5 * torch.randn(shape, generator=g), counters), [1])
+        kept.append(a._rankings[1].ranking.rows.size)
+    assert kept[0] == shape[0] and kept[-1] < shape[0] / 4
+    step = CodecConfig().lattice_step  # every entry one lattice step off: far more rows fit the budget now
+    [out] = a.maps(MapMessage(0, RANKED_MESSAGES + 2, init.theta + step, counters), [1])
+    assert a.sender.last_entries > 2 * 2 * kept[-1] and 0.95 * 3000 <= len(out.data) <= 3000  # not the kept rows
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_the_best_rows_of_a_ranking_hold_the_top_rows_of_all_whatever_the_ties(backend):
     rng = np.random.default_rng(3)

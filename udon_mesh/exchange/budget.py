@@ -258,26 +258,28 @@ def row_priorities(
 class Ranking:
     """The best of the rows a peer is owed (sorted int64 [C]) and their priorities (float32 [C]), from
     :func:`row_priorities`: every row whose priority reaches the ``keep``-th largest (:func:`best_rows`), so the top
-    k of them, k <= keep, are the top k of all. ``owed``: entries the peer was owed when it was ranked."""
+    k of them, k <= keep, are the top k of all. ``owed``: entries the peer was owed when it was ranked; ``ranked``:
+    the rows ranked (C of them kept)."""
 
     rows: np.ndarray
     prio: np.ndarray
     owed: int
+    ranked: int
 
 
 def best_rows(rows: np.ndarray, prio: np.ndarray, owed: int, keep: int, backend: str = "auto") -> Ranking:
     """The :class:`Ranking` of ``rows`` (sorted) with priorities ``prio`` that keeps at least ``keep`` of them:
     all those at or above the ``keep``-th largest priority (ties included)."""
     if keep >= rows.size:
-        return Ranking(rows, prio, owed)
+        return Ranking(rows, prio, owed, rows.size)
     cut = kth_largest(prio, max(keep, 1), backend=backend)
     kernel = budget_kernel(backend)
     if kernel is None:
         chosen = prio >= cut
-        return Ranking(rows[chosen], prio[chosen], owed)
+        return Ranking(rows[chosen], prio[chosen], owed, rows.size)
     out_rows, out_prio = np.empty_like(rows), np.empty_like(prio)
     m = kernel.at_least(rows, prio, cut, out_rows, out_prio)
-    return Ranking(out_rows[:m].copy(), out_prio[:m].copy(), owed)
+    return Ranking(out_rows[:m].copy(), out_prio[:m].copy(), owed, rows.size)
 
 
 def fill(sender: MapSender, peer: int, rows: np.ndarray, rprio: np.ndarray, budget: int, guess: float) -> bytes:

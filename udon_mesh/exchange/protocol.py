@@ -74,7 +74,7 @@ class PeerStats:
     maps_sent: int = 0  # map messages handed to the transport for the peer
     bytes_sent: int = 0
     entries_sent: int = 0  # map entries in them
-    entries_owed: int = 0  # entries the peer lacked when the last message was made (sent or not)
+    entries_owed: int = 0  # entries the peer lacked when the last message was made (budgeted: when last ranked)
     budget: int | None = None  # bytes the last message was allowed (None: unlimited)
     control_sent: int = 0  # acks for the peer
     control_bytes: int = 0
@@ -161,13 +161,7 @@ class PeerProtocol:
                 rows, owed = self.sender.owed_rows(peer)
                 data = self.sender.encode(peer, rows)
             else:
-                kept = self._ranking(peer, ours, budget)
-                owed = kept.ranking.owed
-                data = fill(self.sender, peer, kept.ranking.rows, kept.ranking.prio, budget, self._guess(peer))
-                if self.sender.last_entries:
-                    self._bytes_per_entry[peer] = len(data) / self.sender.last_entries
-                if self.sender.last_entries == self.sender.features * kept.ranking.rows.size:
-                    kept.uses = RANKED_MESSAGES if len(data) < FILL_ENOUGH * budget else kept.uses  # too few kept
+                data, owed = self._budgeted(peer, ours, budget)
             stats.maps_sent += 1
             stats.bytes_sent += len(data)
             stats.entries_sent += self.sender.last_entries
@@ -175,16 +169,34 @@ class PeerProtocol:
             out.append(Outgoing(peer, MAP, data))
         return out
 
-    def _ranking(self, peer: int, ours: np.ndarray, budget: int) -> _Kept:
+    def _budgeted(self, peer: int, ours: np.ndarray, budget: int) -> tuple[bytes, int]:
+        """The map message for ``peer`` within ``budget`` and the entries it was owed when last ranked: from the
+        kept ranking; ranked again at once, keeping every row, when the message took all the kept rows and still
+        fell short of its budget while more were ranked."""
+        kept = self._ranking(peer, ours, budget)
+        data = fill(self.sender, peer, kept.ranking.rows, kept.ranking.prio, budget, self._guess(peer))
+        ranking = kept.ranking
+        if (
+            self.sender.last_entries == self.sender.features * ranking.rows.size < self.sender.features * ranking.ranked
+            and len(data) < FILL_ENOUGH * budget
+        ):
+            kept = self._ranking(peer, ours, budget, afresh=True)
+            data = fill(self.sender, peer, kept.ranking.rows, kept.ranking.prio, budget, self._guess(peer))
+        if self.sender.last_entries:
+            self._bytes_per_entry[peer] = len(data) / self.sender.last_entries
+        return data, kept.ranking.owed
+
+    def _ranking(self, peer: int, ours: np.ndarray, budget: int, *, afresh: bool = False) -> _Kept:
         """The ranking of the rows ``peer`` is owed for its next message: made afresh when what it holds of ours
-        (its acks) or what we hold of it (its maps) changed, when the budget grew, and every RANKED_MESSAGES
-        messages; in between the last one's best rows go again with their values now (``budget.py``)."""
+        (its acks) or what we hold of it (its maps) changed, when the budget grew, every RANKED_MESSAGES messages
+        and when asked (``afresh``: every row kept); in between the last one's best rows go again with their values
+        now (``budget.py``)."""
         key = (self.sender.shadow_changes(peer), self.receiver.epoch(peer), self.receiver.version(peer))
         kept = self._rankings.get(peer)
-        if kept is None or kept.key != key or kept.uses >= RANKED_MESSAGES or budget > kept.budget:
+        if afresh or kept is None or kept.key != key or kept.uses >= RANKED_MESSAGES or budget > kept.budget:
             rows, prio, owed = row_priorities(self.sender, peer, self.weights, self._view(peer, ours), self.volume)
             per_row = self.sender.features * self._bytes_per_entry.get(peer, 0.0)  # 0: no message yet, keep all
-            keep = int(CANDIDATES * budget / per_row) + 1 if per_row > 0 else rows.size
+            keep = int(CANDIDATES * budget / per_row) + 1 if per_row > 0 and not afresh else rows.size
             kept = self._rankings[peer] = _Kept(best_rows(rows, prio, owed, keep), key, budget)
         kept.uses += 1
         return kept
