@@ -175,11 +175,9 @@ class PeerProtocol:
         fell short of its budget while more were ranked."""
         kept = self._ranking(peer, ours, budget)
         data = fill(self.sender, peer, kept.ranking.rows, kept.ranking.prio, budget, self._guess(peer))
-        ranking = kept.ranking
-        if (
-            self.sender.last_entries == self.sender.features * ranking.rows.size < self.sender.features * ranking.ranked
-            and len(data) < FILL_ENOUGH * budget
-        ):
+        kept_rows = kept.ranking.rows.size
+        took_all = self.sender.last_entries == self.sender.features * kept_rows
+        if took_all and kept_rows < kept.ranking.ranked and len(data) < FILL_ENOUGH * budget:
             kept = self._ranking(peer, ours, budget, afresh=True)
             data = fill(self.sender, peer, kept.ranking.rows, kept.ranking.prio, budget, self._guess(peer))
         if self.sender.last_entries:
