@@ -158,6 +158,16 @@ def test_a_ranking_serves_a_few_messages_until_either_side_hears_the_other(monke
     assert len(ranked) == 4
 
 
+def test_a_kept_ranking_of_a_peer_owed_little_gives_way_when_it_is_owed_more():
+    init = initial()
+    a = protocol(0, init, budget=400)
+    theta = init.theta.clone()
+    theta[:3] += 0.6  # three rows owed: a message far below its budget
+    a.maps(MapMessage(0, 1, theta, init.counters), [1])
+    [out] = a.maps(version(init, 0, 2), [1])  # every row owed now: the kept three would leave it nearly empty
+    assert a.sender.last_entries > 2 * 3 and 0.95 * 400 <= len(out.data) <= 400
+
+
 def test_a_message_that_runs_out_of_kept_rows_is_ranked_again_at_once():
     g = torch.Generator().manual_seed(2)
     shape = (16384, 2)

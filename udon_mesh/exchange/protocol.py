@@ -171,18 +171,26 @@ class PeerProtocol:
 
     def _budgeted(self, peer: int, ours: np.ndarray, budget: int) -> tuple[bytes, int]:
         """The map message for ``peer`` within ``budget`` and the entries it was owed when last ranked: from the
-        kept ranking; ranked again at once, keeping every row, when the message took all the kept rows and still
-        fell short of its budget while more were ranked."""
+        kept ranking; ranked again at once, keeping every row, when the message took every kept row and still fell
+        short of its budget (the rows left out, or owed since, may fill it); when even that fell short (all it is
+        owed fits), its next message ranks afresh."""
         kept = self._ranking(peer, ours, budget)
         data = fill(self.sender, peer, kept.ranking.rows, kept.ranking.prio, budget, self._guess(peer))
-        kept_rows = kept.ranking.rows.size
-        took_all = self.sender.last_entries == self.sender.features * kept_rows
-        if took_all and kept_rows < kept.ranking.ranked and len(data) < FILL_ENOUGH * budget:
+        fresh = kept.uses == 1 and kept.ranking.rows.size == kept.ranking.ranked  # nothing another ranking adds
+        if not fresh and self._short(kept, data, budget):
             kept = self._ranking(peer, ours, budget, afresh=True)
             data = fill(self.sender, peer, kept.ranking.rows, kept.ranking.prio, budget, self._guess(peer))
+        if self._short(kept, data, budget):
+            kept.uses = RANKED_MESSAGES
         if self.sender.last_entries:
             self._bytes_per_entry[peer] = len(data) / self.sender.last_entries
         return data, kept.ranking.owed
+
+    def _short(self, kept: _Kept, data: bytes, budget: int) -> bool:
+        """Whether the message just encoded took every row of ``kept`` and is below FILL_ENOUGH of ``budget``."""
+        return self.sender.last_entries == self.sender.features * kept.ranking.rows.size and (
+            len(data) < FILL_ENOUGH * budget
+        )
 
     def _ranking(self, peer: int, ours: np.ndarray, budget: int, *, afresh: bool = False) -> _Kept:
         """The ranking of the rows ``peer`` is owed for its next message: made afresh when what it holds of ours
