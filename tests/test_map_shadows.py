@@ -179,6 +179,21 @@ def test_an_applied_message_that_the_sender_forgot_is_sent_again():
     assert same_bits(r.replica(1).theta, sender.theta) and sender.owed(2).idx.size == 0
 
 
+def test_shadow_changes_count_only_the_acks_that_change_what_a_peer_holds():
+    cs, sender, r = pair(CodecConfig())
+    x = theta0_of().reshape(-1)
+    x[0] = 1.0
+    assert sender.shadow_changes(2) == 0  # a peer never heard
+    exchange(sender, cs, r, 1, x)  # its first ack: the peer's life, then version 1 taken
+    first = sender.shadow_changes(2)
+    assert first > 0
+    sender.on_ack(cs.open(r.ack_for(1), sender=2))  # the same ack again: nothing left to take
+    assert sender.shadow_changes(2) == first
+    x[1] = 2.0
+    exchange(sender, cs, r, 2, x)
+    assert sender.shadow_changes(2) == first + 1
+
+
 def test_a_late_copy_that_reaches_a_restarted_receiver_first_is_corrected():
     cfg = CodecConfig(quantize="none")
     cs, sender, r = pair(cfg)
