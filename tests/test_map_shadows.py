@@ -219,8 +219,9 @@ SCHEDULES = {  # quantize, lattice step, counter step, pending versions, budget 
 }
 
 
+@pytest.mark.parametrize("backend", ["numpy", "cpp"])  # the sender's passes: numpy, or entries_cpu.cpp's
 @pytest.mark.parametrize("name", SCHEDULES)
-def test_any_loss_reordering_or_duplication_never_corrupts_a_replica(name):
+def test_any_loss_reordering_or_duplication_never_corrupts_a_replica(name, backend):
     quantize, step, cstep, pending, share = SCHEDULES[name]
     cfg = CodecConfig(quantize=quantize, lattice_step=step, counter_step=cstep, pending_versions=pending)
     rng = np.random.default_rng(sorted(SCHEDULES).index(name))
@@ -228,7 +229,7 @@ def test_any_loss_reordering_or_duplication_never_corrupts_a_replica(name):
     clock = lambda: tick[0]  # noqa: E731 - a shared simulated clock: restarted codecs keep seq increasing
     t0 = theta0_of().reshape(-1)
     cs = Codec(cfg, KEY, 1, clock=clock)
-    sender = MapSender(cs, initial())
+    sender = MapSender(cs, initial(), backend=backend)
     peers = {p: MapReceiver(Codec(cfg, KEY, p, clock=clock), initial()) for p in (2, 3)}
     model: dict[int, list | None] = dict.fromkeys(peers)  # what each replica must be: [epoch, version, theta, u]
     sent, flight, history = {}, [], [t0.copy(), t0.copy()]
@@ -281,7 +282,7 @@ def test_any_loss_reordering_or_duplication_never_corrupts_a_replica(name):
             post(send(p, idx), p, now)
         if now == 30:  # the sender restarts: a new epoch; its versions go on
             cs = Codec(cfg, KEY, 1, clock=clock)
-            sender = MapSender(cs, initial())
+            sender = MapSender(cs, initial(), backend=backend)
         if rng.random() < 0.05:  # a receiver restarts without its replicas: a new life
             p = int(rng.choice(list(peers)))
             peers[p], model[p] = MapReceiver(Codec(cfg, KEY, p, clock=clock), initial()), None

@@ -1,5 +1,5 @@
 // A map's whole-map passes in one pass each: a version's lattice codes, the entries and rows a peer is owed, the
-// entries of rows, the bookkeeping of forgotten messages.
+// entries of rows, the bookkeeping of acknowledged and forgotten messages.
 //
 // Compiled on first use by transport/codec/maps.py (udon_common/jit.py), which keeps the numpy path as the
 // reference (same results bit for bit); the payload's sections are sections_cpu.cpp's. The GIL is released while
@@ -306,6 +306,38 @@ void mark(Array<uint32_t> idx_a, Array<bool> a_a, Array<bool> b_a) {
   mark_masks(idx, k, a, b);
 }
 
+// What an ack takes of one pending message (sender.py's on_ack): settled[idx] = true and, when the peer applied it
+// (`held`), its codes into the shadow and unsure[idx] = false.
+void settle(Array<uint32_t> idx_a, Array<uint32_t> values_a, Array<int32_t> counts_a, bool held,
+            Array<uint32_t> shadow_a, Array<int32_t> shadow_c_a, Array<bool> unsure_a, Array<bool> settled_a) {
+  const int64_t k = idx_a.size(), n = shadow_a.size();
+  check(values_a, k, "the message's codes");
+  check(counts_a, k, "the message's counter codes");
+  check(shadow_c_a, n, "the shadow's counter codes");
+  check(unsure_a, n, "unsure");
+  check(settled_a, n, "settled");
+  const uint32_t* idx = idx_a.data();
+  const uint32_t* values = values_a.data();
+  const int32_t* counts = counts_a.data();
+  uint32_t* shadow = shadow_a.mutable_data();
+  int32_t* shadow_c = shadow_c_a.mutable_data();
+  bool* unsure = unsure_a.mutable_data();
+  bool* settled = settled_a.mutable_data();
+  uint32_t top = 0;
+  for (int64_t j = 0; j < k; ++j) top = std::max(top, idx[j]);
+  if (k && int64_t{top} >= n) throw std::out_of_range("an index beyond the shadow");
+  py::gil_scoped_release nogil;
+  for (int64_t j = 0; j < k; ++j) {
+    const uint32_t e = idx[j];
+    settled[e] = true;
+    if (held) {
+      shadow[e] = values[j];
+      shadow_c[e] = counts[j];
+      unsure[e] = false;
+    }
+  }
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -315,6 +347,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("owed", &owed, "the entries a peer is owed (and how far its copy is there); how many");
   m.def("owed_rows", &owed_rows, "the rows holding an owed entry; how many, and how many entries");
   m.def("mark", &mark, "set two masks at the indices");
+  m.def("settle", &settle, "what an ack takes of one pending message into the shadow");
   m.def("rows_of", &rows_of, "the rows of sorted entries (and each row's sum of their weights); how many");
   m.def("gather_rows", &gather_rows, "the entries of rows and their codes");
 }

@@ -271,9 +271,13 @@ class MapSender(MapEnd):
         held = set(body["held"])
         taken = [v for v in s.pending if v <= body["version"]]
         s.changes += bool(taken)
+        kernel = entries_kernel(self._backend)
         for v in taken:  # ascending: the order the peer applied them
             idx, values, counts = s.pending.pop(v)
             s.pending_bytes -= PENDING_ENTRY_BYTES * idx.size
+            if kernel is not None:
+                kernel.settle(idx, values, counts, v in held, s.values, s.counts, s.unsure, s.settled)
+                continue
             idx = idx.astype(np.intp)  # uint32 in ``pending``: numpy would convert it for every write below
             s.settled[idx] = True
             if v in held:
