@@ -255,3 +255,28 @@ def test_senders_and_receivers_of_both_backends_owe_send_and_hold_the_same(quant
         assert np.array_equal(dist.view(np.uint32), dist2.view(np.uint32))
         assert np.array_equal(was.view(np.uint32), was2.view(np.uint32))
         assert (held is None and held2 is None) or torch.equal(held, held2)
+
+
+@pytest.mark.parametrize("features", [1, 2, 3])
+def test_the_kernel_marks_and_settles_the_entries_numpy_would(features):
+    kernel, rng = load_cpu_kernel(), np.random.default_rng(11)
+    n = 30_000 * features
+    rows = np.sort(rng.choice(30_000, 20_000, replace=False)).astype(np.int64)
+    whole = entries_of(rows, features).astype(np.uint32)  # a message's entries: whole rows
+    loose = np.sort(rng.choice(n, 5_001, replace=False)).astype(np.uint32)  # any sorted entries, an odd count
+    for idx in (whole, loose, whole[:1], whole[:0]):
+        a, b = rng.random(n) < 0.3, rng.random(n) < 0.3
+        want_a, want_b = a.copy(), b.copy()
+        want_a[idx], want_b[idx] = True, True
+        kernel.mark(idx, a, b)
+        assert np.array_equal(a, want_a) and np.array_equal(b, want_b)
+        for held in (False, True):
+            values, counts = rng.integers(0, 2**32, idx.size).astype(np.uint32), rng.integers(-9, 9, idx.size)
+            shadow, shadow_c = rng.integers(0, 2**32, n).astype(np.uint32), rng.integers(-9, 9, n).astype(np.int32)
+            unsure, settled = rng.random(n) < 0.5, rng.random(n) < 0.5
+            want = [x.copy() for x in (shadow, shadow_c, unsure, settled)]
+            want[3][idx] = True
+            if held:
+                want[0][idx], want[1][idx], want[2][idx] = values, counts, False
+            kernel.settle(idx, values, counts.astype(np.int32), held, shadow, shadow_c, unsure, settled)
+            assert all(np.array_equal(x, w) for x, w in zip((shadow, shadow_c, unsure, settled), want, strict=True))

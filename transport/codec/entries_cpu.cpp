@@ -10,6 +10,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <limits>
 #include <stdexcept>
 #include <string>
@@ -285,11 +286,22 @@ void gather_rows(Array<int64_t> rows_a, int64_t features, Array<uint32_t> values
   gather(rows, r, features, values, counts, idx, v, c);
 }
 
+// a[idx] = b[idx] = true, two neighbouring entries (a map row's two features) with one two-byte store each.
 UDON_CLONES void mark_masks(const uint32_t* __restrict idx, int64_t k, bool* __restrict a, bool* __restrict b) {
-  for (int64_t j = 0; j < k; ++j) {
-    a[idx[j]] = true;
-    b[idx[j]] = true;
+  const uint8_t both[2] = {1, 1};
+  int64_t j = 0;
+  while (j + 1 < k) {
+    const uint32_t e = idx[j];
+    if (idx[j + 1] == e + 1) {
+      std::memcpy(a + e, both, 2);
+      std::memcpy(b + e, both, 2);
+      j += 2;
+    } else {
+      a[e] = b[e] = true;
+      j += 1;
+    }
   }
+  for (; j < k; ++j) a[idx[j]] = b[idx[j]] = true;
 }
 
 // a[idx] = b[idx] = true (the sender's bookkeeping of a message it forgets).
