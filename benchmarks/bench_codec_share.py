@@ -1,7 +1,7 @@
 """The codec's share of an agent's iteration, next to the real mapping round; prints one JSON object.
 
 Run: ``.venv/bin/python benchmarks/bench_codec_share.py`` (cpu profile: ``--rays 512 -B 5``, the default; the
-issue's defaults: ``--rays 2048 -B 10``). About 3 minutes at the defaults (6 at 2048 rays) on one busy core.
+issue's defaults: ``--rays 2048 -B 10``). About 30 s at the defaults on a 2-core machine (8 settings, 50 rounds).
 
 Share (issue 5), per agent per round::
 
