@@ -286,6 +286,13 @@ void gather_rows(Array<int64_t> rows_a, int64_t features, Array<uint32_t> values
   gather(rows, r, features, values, counts, idx, v, c);
 }
 
+// out_of_range(what) unless every one of the k indices is below n (mark's and settle's scatters).
+void check_below(const uint32_t* idx, int64_t k, int64_t n, const char* what) {
+  uint32_t top = 0;
+  for (int64_t j = 0; j < k; ++j) top = std::max(top, idx[j]);
+  if (k && int64_t{top} >= n) throw std::out_of_range(what);
+}
+
 // a[idx] = b[idx] = true, two neighbouring entries (a map row's two features) with one two-byte store each.
 UDON_CLONES void mark_masks(const uint32_t* __restrict idx, int64_t k, bool* __restrict a, bool* __restrict b) {
   const uint8_t both[2] = {1, 1};
@@ -311,9 +318,7 @@ void mark(Array<uint32_t> idx_a, Array<bool> a_a, Array<bool> b_a) {
   const uint32_t* idx = idx_a.data();
   bool* a = a_a.mutable_data();
   bool* b = b_a.mutable_data();
-  uint32_t top = 0;
-  for (int64_t j = 0; j < k; ++j) top = std::max(top, idx[j]);
-  if (k && int64_t{top} >= n) throw std::out_of_range("an index beyond the masks");
+  check_below(idx, k, n, "an index beyond the masks");
   py::gil_scoped_release nogil;
   mark_masks(idx, k, a, b);
 }
@@ -335,9 +340,7 @@ void settle(Array<uint32_t> idx_a, Array<uint32_t> values_a, Array<int32_t> coun
   int32_t* shadow_c = shadow_c_a.mutable_data();
   bool* unsure = unsure_a.mutable_data();
   bool* settled = settled_a.mutable_data();
-  uint32_t top = 0;
-  for (int64_t j = 0; j < k; ++j) top = std::max(top, idx[j]);
-  if (k && int64_t{top} >= n) throw std::out_of_range("an index beyond the shadow");
+  check_below(idx, k, n, "an index beyond the shadow");
   py::gil_scoped_release nogil;
   for (int64_t j = 0; j < k; ++j) {
     const uint32_t e = idx[j];

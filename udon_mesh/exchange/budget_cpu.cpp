@@ -283,9 +283,9 @@ UDON_CLONES std::pair<float, int64_t> kth_above(const float* prio, int64_t n, in
   int64_t at = n - k;  // the answer's place in ascending order among the pool
   if (above >= k) {    // among the entries above the guess (collected without branches)
     pool.resize(static_cast<size_t>(above + 1));
-    for (int64_t j = 0, m = 0; j < n; ++j) {
-      pool[m] = prio[j];
-      m += prio[j] > guess;
+    for (int64_t j = 0, kept = 0; j < n; ++j) {
+      pool[kept] = prio[j];
+      kept += prio[j] > guess;
     }
     pool.resize(static_cast<size_t>(above));
     at = above - k;

@@ -86,8 +86,8 @@ class PeerStats:
 
 @dataclass
 class _Kept:
-    """A peer's last :class:`Ranking`, what it was made from (``key``: the peer's shadow changes, our replica's
-    epoch and version of its map) and for which budget, and how many messages it served."""
+    """A peer's last :class:`Ranking`, what it was made from (``key``: ``PeerProtocol._heard``) and for which
+    budget, and how many messages it served."""
 
     ranking: Ranking
     key: tuple
@@ -114,8 +114,7 @@ class PeerProtocol:
     receiver: MapReceiver = field(init=False)
     rejections: RejectionLog = field(init=False, default_factory=RejectionLog)  # per peer and reason
     stats: dict[int, PeerStats] = field(init=False, default_factory=dict)
-    # peer -> (our counters as it holds them, (epoch, version) of our replica of its map, their span): the span of
-    # Eq. 5 for what the peer holds changes only with one of the two
+    # peer -> (*what we heard of it (_heard), the span of Eq. 5 for what it holds): that span changes only with it
     _held_spans: dict[int, tuple] = field(init=False, default_factory=dict)
     _bytes_per_entry: dict[int, float] = field(init=False, default_factory=dict)  # of its last budgeted message
     _rankings: dict[int, _Kept] = field(init=False, default_factory=dict)  # peer -> its last ranking
@@ -197,7 +196,7 @@ class PeerProtocol:
         (its acks) or what we hold of it (its maps) changed, when the budget grew, every RANKED_MESSAGES messages
         and when asked (``afresh``: every row kept); in between the last one's best rows go again with their values
         now (``budget.py``)."""
-        key = (self.sender.shadow_changes(peer), self.receiver.epoch(peer), self.receiver.version(peer))
+        key = self._heard(peer)
         kept = self._rankings.get(peer)
         if afresh or kept is None or kept.key != key or kept.uses >= RANKED_MESSAGES or budget > kept.budget:
             rows, prio, owed = row_priorities(self.sender, peer, self.weights, self._view(peer, ours), self.volume)
@@ -206,6 +205,11 @@ class PeerProtocol:
             kept = self._rankings[peer] = _Kept(best_rows(rows, prio, owed, keep), key, budget)
         kept.uses += 1
         return kept
+
+    def _heard(self, peer: int) -> tuple[int, tuple]:
+        """What we last heard of ``peer``, which its kept span and ranking are made from: the acks that changed what
+        it holds of ours (``MapSender.shadow_changes``), and the (epoch, version) of our replica of its map."""
+        return self.sender.shadow_changes(peer), (self.receiver.epoch(peer), self.receiver.version(peer))
 
     def _guess(self, peer: int) -> float:
         """Bytes per entry of the last budgeted message to ``peer`` (4 before the first)."""
@@ -217,10 +221,10 @@ class PeerProtocol:
             return None
         theirs, theta, held = self.receiver.counters(peer), self.receiver.theta(peer), self.sender.held_counters(peer)
         initial = self.initial.theta.detach().cpu().numpy().reshape(-1)
-        heard = self.receiver.epoch(peer), self.receiver.version(peer)
+        heard = self._heard(peer)
         kept = self._held_spans.get(peer)
-        if kept is None or kept[0] is not held or kept[1] != heard:
-            kept = self._held_spans[peer] = (held, heard, counter_span(held, theirs))
+        if kept is None or kept[:2] != heard:
+            kept = self._held_spans[peer] = (*heard, counter_span(held, theirs))
         return PeerView(ours, self.sender.theta, held, theirs, initial if theta is None else theta, kept[2])
 
     # -- 2. receive ------------------------------------------------------------------------------------------
