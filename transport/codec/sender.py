@@ -89,7 +89,7 @@ class _Shadow:
     acked: int = 0  # newest version its acks say it holds
     ack_seq: int = -1  # sequence number of the newest ack taken
     held: np.ndarray | None = None  # int32 [P * F]: ``counts`` decoded (held_counters); None until asked, or changed
-    changes: int = 0  # acks that changed the shadow (shadow_changes)
+    changes: int = 0  # acks that changed the shadow (shadow_changes; each drops ``held``)
 
 
 class MapSender(MapEnd):
@@ -255,14 +255,13 @@ class MapSender(MapEnd):
         if env.seq <= s.ack_seq:
             return False
         s.ack_seq = env.seq
-        s.held = None  # its counter codes may change below
         body = env.body
         if body["epoch"] != self.epoch or body["life"] != s.life:
             # it holds another life of ours (it will start afresh with our next message), or it restarted: its
             # copy is the initial map plus whichever of our pending messages its acks list from now on, plus maybe
             # a late copy of one that left ``pending`` (so those entries are owed until an acked message has them)
             s.life = body["life"]
-            s.changes += 1
+            s.changes, s.held = s.changes + 1, None
             s.values, s.counts = self._initial_codes()
             s.unsure |= s.settled
             s.acked = 0
@@ -270,7 +269,8 @@ class MapSender(MapEnd):
                 return True
         held = set(body["held"])
         taken = [v for v in s.pending if v <= body["version"]]
-        s.changes += bool(taken)
+        if taken:  # its counter codes may change below
+            s.changes, s.held = s.changes + 1, None
         kernel = entries_kernel(self._backend)
         for v in taken:  # ascending: the order the peer applied them
             idx, values, counts = s.pending.pop(v)
