@@ -385,8 +385,10 @@ def test_the_kth_largest_priority_is_exact_whichever_way_its_guess_falls(backend
     tied = rng.integers(0, 5, n).astype(np.float32)  # few values: the guess is the answer
     skewed = np.zeros(n, np.float32)
     skewed[::stride] = 1.0  # the sample sees only ones: a guess above the answer, the full partition
+    hidden = np.zeros(n, np.float32)
+    hidden[1::stride] = 1.0  # the sample sees only zeros: both guesses below the answer, the entries above them
     idx = np.arange(n, dtype=np.int64) * 3
-    for prio in (smooth, tied, skewed):
+    for prio in (smooth, tied, skewed, hidden):
         ranked = np.lexsort((idx, -prio))
         for k in (1, 2, 1_000, 75_000, 75_001, 200_000, n):
             assert kth_largest(prio, k, backend=backend) == np.sort(prio)[n - k], k

@@ -349,7 +349,9 @@ def kth_largest(prio: np.ndarray, k: int, samples: int = SAMPLES, backend: str =
     """The k-th largest of ``prio`` (float32 [K], 1 <= k <= K), exactly. A guess from every K // ``samples``-th
     entry, a little below the true value, is checked with two comparisons: priorities take few distinct values
     (lattice steps times level volumes), so it is usually the answer; else the answer is among the few entries
-    above it (one small partition), and only a guess above the answer costs a partition of them all."""
+    above it (one small partition), and only a guess above the answer costs a partition of them all. The kernel
+    also guesses a little above the answer and counts both in one pass, so the partition it may need is of the few
+    entries between the two."""
     return _kth_and_above(prio, k, samples, backend)[0]
 
 

@@ -262,40 +262,77 @@ std::pair<int64_t, int64_t> row_priorities(Array<uint32_t> codes_a, Array<int32_
   return {out.r, out.k};
 }
 
-// The k-th largest of prio[0, n) (1 <= k <= n) and how many lie above it, as budget.py's _kth_and_above: a guess
-// from every (n / samples)-th priority, a little below the answer, checked with one count; else the partition of the
-// few above it (the guess was below the answer) or of them all (above it).
+// Appends to out the entries of prio[0, n) that `keep` holds: a chunk at a time into a small buffer without a branch
+// per entry (priorities are scattered: a branch mispredicts), so only what is kept touches new memory.
+template <class Keep>
+void collect(const float* prio, int64_t n, Keep keep, std::vector<float>& out) {
+  constexpr int64_t chunk = 4096;
+  float buffer[chunk + 1];
+  for (int64_t start = 0; start < n; start += chunk) {
+    const int64_t end = std::min(n, start + chunk);
+    int64_t kept = 0;
+    for (int64_t j = start; j < end; ++j) {
+      buffer[kept] = prio[j];
+      kept += keep(prio[j]);
+    }
+    out.insert(out.end(), buffer, buffer + kept);
+  }
+}
+
+// The k-th largest of prio[0, n) (1 <= k <= n) and how many lie above it, as budget.py's _kth_and_above, from two
+// guesses taken from every (n / samples)-th priority: `lo` a little below the answer, `hi` a little above it. One
+// count of both answers most calls (priorities take few values, so a guess is often the answer); else the answer is
+// among the few entries between them (partitioned alone), above `hi`, or (a guess far off) below `lo`.
 UDON_CLONES std::pair<float, int64_t> kth_above(const float* prio, int64_t n, int64_t k, int64_t samples) {
   const int64_t stride = std::max<int64_t>(1, n / std::max<int64_t>(samples, 1));
   const int64_t m = (n + stride - 1) / stride;
   std::vector<float> pool(static_cast<size_t>(m));
   for (int64_t i = 0; i < m; ++i) pool[i] = prio[i * stride];
   const double per = static_cast<double>(k) / static_cast<double>(stride);
-  const int64_t rank = std::min<int64_t>(m - 1, static_cast<int64_t>(1.05 * per + 3.0 * std::sqrt(per)));
-  std::nth_element(pool.begin(), pool.begin() + (m - 1 - rank), pool.end());
-  const float guess = pool[m - 1 - rank];
-  int64_t above = 0, equal = 0;
-  for (int64_t j = 0; j < n; ++j) {
-    above += prio[j] > guess;
-    equal += prio[j] == guess;
-  }
-  if (above < k && k <= above + equal) return {guess, above};
-  int64_t at = n - k;  // the answer's place in ascending order among the pool
-  if (above >= k) {    // among the entries above the guess (collected without branches)
-    pool.resize(static_cast<size_t>(above + 1));
-    for (int64_t j = 0, kept = 0; j < n; ++j) {
-      pool[kept] = prio[j];
-      kept += prio[j] > guess;
+  const int64_t rank_lo = std::min<int64_t>(m - 1, static_cast<int64_t>(1.05 * per + 3.0 * std::sqrt(per)));
+  const int64_t rank_hi = std::clamp<int64_t>(static_cast<int64_t>(0.95 * per - 3.0 * std::sqrt(per)), 0, rank_lo);
+  const auto at_lo = pool.begin() + (m - 1 - rank_lo), at_hi = pool.begin() + (m - 1 - rank_hi);
+  std::nth_element(pool.begin(), at_lo, pool.end());
+  const float lo = *at_lo;
+  std::nth_element(at_lo, at_hi, pool.end());  // what follows at_lo is >= lo: hi's place among them is its place
+  const float hi = *at_hi;
+  int64_t above_lo = 0, equal_lo = 0, above_hi = 0, equal_hi = 0;
+  for (int64_t start = 0; start < n; start += int64_t{1} << 24) {  // int32 counts a block: eight vector lanes
+    const int64_t end = std::min(n, start + (int64_t{1} << 24));
+    int32_t a_lo = 0, e_lo = 0, a_hi = 0, e_hi = 0;
+    for (int64_t j = start; j < end; ++j) {
+      a_lo += prio[j] > lo;
+      e_lo += prio[j] == lo;
+      a_hi += prio[j] > hi;
+      e_hi += prio[j] == hi;
     }
-    pool.resize(static_cast<size_t>(above));
-    at = above - k;
-  } else {
+    above_lo += a_lo, equal_lo += e_lo, above_hi += a_hi, equal_hi += e_hi;
+  }
+  if (above_hi < k && k <= above_hi + equal_hi) return {hi, above_hi};
+  if (above_lo < k && k <= above_lo + equal_lo) return {lo, above_lo};
+  int64_t base = 0, at = n - k;  // entries above the pool, and the answer's place in ascending order within it
+  pool.clear();
+  if (k <= above_hi) {  // above hi
+    pool.reserve(static_cast<size_t>(above_hi));
+    collect(prio, n, [hi](float p) { return p > hi; }, pool);
+    at = above_hi - k;
+  } else if (k <= above_lo) {  // strictly between lo and hi: usually a few entries
+    base = above_hi + equal_hi;
+    pool.reserve(static_cast<size_t>(above_lo - base));
+    collect(prio, n, [lo, hi](float p) { return (p > lo) & (p < hi); }, pool);
+    at = static_cast<int64_t>(pool.size()) - (k - base);
+  } else {  // below lo: the guess was far off; all of them
     pool.assign(prio, prio + n);
+    std::nth_element(pool.begin(), pool.begin() + at, pool.end());
+    const float kth = pool[at];
+    int64_t over = 0;
+    for (int64_t j = 0; j < n; ++j) over += prio[j] > kth;
+    return {kth, over};
   }
   std::nth_element(pool.begin(), pool.begin() + at, pool.end());
   const float kth = pool[at];
-  int64_t over = 0;
-  for (int64_t j = 0; j < n; ++j) over += prio[j] > kth;
+  int64_t over = base;  // the pool holds every entry above kth that is not counted in base
+  for (const float p : pool) over += p > kth;
   return {kth, over};
 }
 
