@@ -323,15 +323,10 @@ UDON_CLONES std::pair<float, int64_t> kth_above(const float* prio, int64_t n, in
     at = static_cast<int64_t>(pool.size()) - (k - base);
   } else {  // below lo: the guess was far off; all of them
     pool.assign(prio, prio + n);
-    std::nth_element(pool.begin(), pool.begin() + at, pool.end());
-    const float kth = pool[at];
-    int64_t over = 0;
-    for (int64_t j = 0; j < n; ++j) over += prio[j] > kth;
-    return {kth, over};
   }
   std::nth_element(pool.begin(), pool.begin() + at, pool.end());
   const float kth = pool[at];
-  int64_t over = base;  // the pool holds every entry above kth that is not counted in base
+  int64_t over = base;  // the pool holds every entry above kth that base does not count
   for (const float p : pool) over += p > kth;
   return {kth, over};
 }
