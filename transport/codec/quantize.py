@@ -61,5 +61,6 @@ def counter_codes(counters: np.ndarray, step: int) -> np.ndarray:
 
 
 def counter_values(codes: np.ndarray, step: int) -> np.ndarray:
-    """int32 [K] counters ``code * step`` of codes within :func:`counter_codes`' range."""
-    return (codes * step).astype(np.int32)
+    """int32 [K] counters ``code * step`` of codes within :func:`counter_codes`' range (where the product is an
+    int32: one pass, no int64 temporary)."""
+    return np.multiply(codes, np.int32(step), dtype=np.int32, casting="unsafe")
