@@ -310,20 +310,19 @@ UDON_CLONES std::pair<float, int64_t> kth_above(const float* prio, int64_t n, in
   }
   if (above_hi < k && k <= above_hi + equal_hi) return {hi, above_hi};
   if (above_lo < k && k <= above_lo + equal_lo) return {lo, above_lo};
-  int64_t base = 0, at = n - k;  // entries above the pool, and the answer's place in ascending order within it
+  int64_t base = 0;  // entries above the pool: the answer is the (k - base)-th largest in it
   pool.clear();
   if (k <= above_hi) {  // above hi
     pool.reserve(static_cast<size_t>(above_hi));
     collect(prio, n, [hi](float p) { return p > hi; }, pool);
-    at = above_hi - k;
   } else if (k <= above_lo) {  // strictly between lo and hi: usually a few entries
     base = above_hi + equal_hi;
     pool.reserve(static_cast<size_t>(above_lo - base));
     collect(prio, n, [lo, hi](float p) { return (p > lo) & (p < hi); }, pool);
-    at = static_cast<int64_t>(pool.size()) - (k - base);
   } else {  // below lo: the guess was far off; all of them
     pool.assign(prio, prio + n);
   }
+  const int64_t at = static_cast<int64_t>(pool.size()) - (k - base);  // its place in ascending order
   std::nth_element(pool.begin(), pool.begin() + at, pool.end());
   const float kth = pool[at];
   int64_t over = base;  // the pool holds every entry above kth that base does not count
