@@ -13,14 +13,15 @@ Agent 0 of a 3-agent team (complete graph, 2 peers) maps its share of the defaul
 round, as in ``udon sim``, through the peer protocol both drivers run (``udon_mesh.exchange.PeerProtocol``): its
 map is coded once and each peer gets the entries it is owed (with ``--budget``: the highest-priority ones that fit,
 Eq. 5 shares as for UDON), each message crosses a link that delivers a share ``--success`` of what it is offered
-and the peer decodes it; each peer acks every round over a link of the same success rate. Deliveries are evenly
-spaced (every 1/success-th offer, the four links staggered) rather than drawn, so a window of a few dozen rounds
-already holds the long-run number of deliveries. By symmetry the peers' decodes of agent 0's messages stand for
-what agent 0 decodes from them (same map sizes, same link), so "decode" sums the decodes of that round's delivered
-messages and "ack" the peers' two acks plus agent 0 taking the delivered ones. Rounds before ``--warmup`` are not
-counted (early maps change few entries); shares are sums over the counted rounds (a round with a delivery costs
-more than the median round). CPU time is this process's (``time.process_time``) with ``--threads`` torch threads
-(default 1, so mapping and codec are each one core's work); wall times and the load average are printed alongside.
+and the peer decodes it through the plausibility screen both drivers apply (``Bounds``, the default ``[bounds]``);
+each peer acks every round over a link of the same success rate. Deliveries are evenly spaced (every
+1/success-th offer, the four links staggered) rather than drawn, so a window of a few dozen rounds already holds
+the long-run number of deliveries. By symmetry the peers' decodes of agent 0's messages stand for what agent 0
+decodes from them (same map sizes, same link), so "decode" sums the decodes of that round's delivered messages and
+"ack" the peers' two acks plus agent 0 taking the delivered ones. Rounds before ``--warmup`` are not counted
+(early maps change few entries); shares are sums over the counted rounds (a round with a delivery costs more than
+the median round). CPU time is this process's (``time.process_time``) with ``--threads`` torch threads (default 1,
+so mapping and codec are each one core's work); wall times and the load average are printed alongside.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ import os
 import platform
 import statistics
 import time
+from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
@@ -43,7 +45,8 @@ from udon_mesh.consensus.config import ConsensusConfig
 from udon_mesh.consensus.factory import make_agent
 from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import SplitConfig, agent_frames
-from udon_mesh.exchange import CONTROL, MAP, PeerProtocol, Weights
+from udon_mesh.exchange import CONTROL, MAP, Bounds, PeerProtocol, Weights
+from udon_mesh.exchange.bounds import BoundsConfig
 from udon_mesh.optim.mapper import Mapper
 
 KEY = b"benchmark-team-key-0123456789abcdef"
@@ -67,11 +70,19 @@ def timed(fn):
 class Team:
     """Agent 0's peer protocol and its two peers' for one quantize mode, link success rate and budget."""
 
-    def __init__(self, quantize: str, success: float, budget: int | None, initial: MapMessage, weights: Weights):
+    def __init__(
+        self,
+        quantize: str,
+        success: float,
+        budget: int | None,
+        initial: MapMessage,
+        weights: Weights,
+        bounds: Callable[[], Bounds],
+    ):
         cfg = CodecConfig(quantize=quantize)
         self.quantize, self.success, self.budget = quantize, success, budget
-        self.me = PeerProtocol(Codec(cfg, KEY, 0), initial, lambda peer: budget, weights)
-        self.peers = {j: PeerProtocol(Codec(cfg, KEY, j), initial) for j in PEERS}
+        self.me = PeerProtocol(Codec(cfg, KEY, 0), initial, lambda peer: budget, weights, bounds())
+        self.peers = {j: PeerProtocol(Codec(cfg, KEY, j), initial, bounds=bounds()) for j in PEERS}
         self.rows: list[dict] = []  # one per counted round
 
     def round(self, msg: MapMessage, delivered: dict, count: bool) -> None:
@@ -153,7 +164,11 @@ def main(
     agent = make_agent("udon", 0, mapper, ConsensusConfig(primal_steps=primal_steps))
     initial = MapMessage(0, 0, mapper.theta.detach().clone(), mapper.counters.clone())
     weights = Weights(*agent.cfg.weight_bounds)  # UDON weighs by uncertainty: the budget's Eq. (5) priority
-    teams = [Team(q, p, b or None, initial, weights) for p in success for b in budget for q in modes]
+
+    def bounds() -> Bounds:  # what both drivers screen every arriving map with (udon sim, udon-agent)
+        return Bounds.for_optimiser(BoundsConfig(), mapper.cfg.mapper, primal_steps)
+
+    teams = [Team(q, p, b or None, initial, weights, bounds) for p in success for b in budget for q in modes]
     mapping_cpu, mapping_wall = [], []
     for r in range(rounds):
         count = r >= warmup

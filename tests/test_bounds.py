@@ -11,7 +11,7 @@ import torch
 from codec_cases import KEY, body, frame, initial, rejected
 from wire_doc import peek
 
-from transport.codec import MAP_KINDS, Codec, CodecConfig, MapReceiver
+from transport.codec import MAP_KINDS, Codec, CodecConfig, MapReceiver, Proposal, Rejected
 from udon_mesh.exchange.bounds import Bounds, BoundsConfig, adam_step_ratio
 
 pytestmark = pytest.mark.timeout(60)
@@ -158,3 +158,56 @@ def test_a_restart_from_a_checkpoint_keeps_each_entrys_bound():
     msg = resumed.receive(codec.open(jump, sender=1, kinds=MAP_KINDS), functools.partial(b.screen, now=0.0))
     assert msg.theta.reshape(-1)[1] == pytest.approx(held + STEP, abs=1e-5)  # one round's move, the rest clipped
     assert b.clipped == 1 and 11 not in peek(resumed.ack_for(1))["body"]["held"]
+
+
+def proposals(seed: int):
+    """Random proposals for each coding, most within the bounds, some entries just beside a bound, some beyond."""
+    rng = np.random.default_rng(seed)
+    k, version = 4096, 40
+    for coding, near in (("lat", 0), ("lat", 1), ("f16d", 1), ("f32", 1), ("lat", 2), ("lat", 3), ("lat", 4)):
+        written = rng.integers(0, version, k).astype(np.int64)
+        rounds = np.maximum(version - written, 1)
+        old_theta = rng.normal(0, 0.3, k).astype(np.float32)
+        old_counters = rng.integers(0, 200, k).astype(np.int32)
+        error = 0.2 if coding == "lat" else 0.0
+        allowed = rounds * STEP + error + 1e-6
+        move = rng.uniform(-0.9, 0.9, k) * allowed
+        grow = rng.integers(0, rounds * 2 + 1)
+        if near == 1:  # a share of the entries within a float32 ulp or two of the bound, either side
+            edge, sign = rng.random(k) < 0.3, np.sign(rng.normal(size=k))
+            if coding == "f16d":  # its bound grows with |theta| + |old|
+                allowed = allowed + 2.0**-10 * (np.abs(old_theta + sign * allowed) + np.abs(old_theta))
+            move[edge] = (sign * allowed * (1 + rng.uniform(-1e-7, 1e-7, k)))[edge]
+        theta = (old_theta + move).astype(np.float32)
+        counters = (old_counters + grow).astype(np.int32)
+        if near == 2:  # counters beyond their bound, and a few at it
+            counters[:40] += 50
+            counters[40:80] = old_counters[40:80] + rounds[40:80] * 2 + 1
+        if near == 3:  # a counter that fell: rejected
+            counters[7] = old_counters[7] - 1
+        if near == 4:  # |theta| beyond theta_limit: rejected
+            theta[9] = 101.0
+        body = {"values": coding, "counter_step": 1} | ({"step": error} if coding == "lat" else {})
+        idx = np.arange(k, dtype=np.int64)
+        yield Proposal(1, version - 1, version, idx, written, old_theta, theta, old_counters, counters, body)
+
+
+@pytest.mark.parametrize("step", [STEP, float("inf")])
+def test_the_compiled_screen_reaches_the_numpy_screens_verdicts(step):
+    """Same rejections, same clipped values and counts, to the bit: the kernel only decides, numpy clips."""
+    clipped = 0
+    for seed in range(3):
+        for p in proposals(seed):
+            out = []
+            for backend in ("cpp", "numpy"):
+                b = Bounds(BoundsConfig(), step=step, counts=2, backend=backend)
+                try:
+                    s = b.screen(p, 0.0)
+                    out.append((s.theta.tobytes(), s.counters.tobytes(), s.exact, b.clipped, b.clipped_entries))
+                except Rejected as err:
+                    out.append(str(err))
+            assert out[0] == out[1]
+            clipped += not isinstance(out[0], str) and not out[0][2]
+    assert clipped == (12 if step == STEP else 3)  # beside and beyond a bound (without a step: counters only)
+    with pytest.raises(ValueError, match="backend"):
+        Bounds(BoundsConfig(), step=STEP, counts=2, backend="fast")

@@ -2,8 +2,8 @@
 
 The hash grid (``udon_mesh/map/hashgrid_cpu.cpp``), the decoders (``udon_mesh/map/decoders_cpu.cpp``), a primal
 step's element-wise parts (``udon_mesh/optim/objective_cpu.cpp``), the map payloads' sections and whole-map
-passes (``transport/codec/sections_cpu.cpp``, ``entries_cpu.cpp``) and the budgets
-(``udon_mesh/exchange/budget_cpu.cpp``) each have one :class:`JitExtension`. Its name changes with the source, the flags, torch, python and the machine, so a
+passes (``transport/codec/sections_cpu.cpp``, ``entries_cpu.cpp``), the budgets and the plausibility screen
+(``udon_mesh/exchange/budget_cpu.cpp``, ``bounds_cpu.cpp``) each have one :class:`JitExtension`. Its name changes with the source, the flags, torch, python and the machine, so a
 build never goes stale; it lives in ``$TORCH_EXTENSIONS_DIR`` (or torch's default root) / udon_mesh / <name>.
 Callers that have a pure Python path use :meth:`JitExtension.load_or_none`, which warns once and returns None
 when the build fails (no compiler, no ninja, ...).

@@ -1,8 +1,8 @@
 // What the pybind11 kernels share (transport/codec/entries_cpu.cpp and sections_cpu.cpp,
-// udon_mesh/exchange/budget_cpu.cpp): pybind11, `Array` (exact dtype and layout: the caller converts), `check` of
-// an array's length, and UDON_CLONES, an AVX2 clone of a function beside the default one where the compiler makes
-// them. A JitExtension given PYBIND_KERNEL_HEADER (udon_common/jit.py) hashes this file with its source, so a
-// change here rebuilds every kernel that includes it.
+// udon_mesh/exchange/budget_cpu.cpp and bounds_cpu.cpp): pybind11, `Array` (exact dtype and layout: the caller
+// converts), `check` of an array's length, and UDON_CLONES, an AVX2 clone of a function beside the default one
+// where the compiler makes them. A JitExtension given PYBIND_KERNEL_HEADER (udon_common/jit.py) hashes this file
+// with its source, so a change here rebuilds every kernel that includes it.
 #pragma once
 
 #include <pybind11/numpy.h>

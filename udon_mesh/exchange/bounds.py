@@ -27,13 +27,27 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import numpy as np
 
 from transport.codec import Proposal, Rejected, Screened
+from udon_common.jit import PYBIND_KERNEL_HEADER, JitExtension
 
 FP16_ERROR = 2.0**-10  # relative error of a float16 value of theta - theta0 (docs/wire-format.md, twice the bound)
+BACKENDS = ("auto", "cpp", "numpy")  # of Bounds.screen's checks: "cpp" = bounds_cpu.cpp (the same verdicts)
+_KERNEL = JitExtension(
+    "udon_bounds_cpu",
+    Path(__file__).with_name("bounds_cpu.cpp"),
+    ["-O3", "-ffp-contract=off", "-fno-trapping-math"],  # float64 rounding as numpy's; no FP traps assumed
+    [],
+    what="plausibility screen kernel",
+    hint="check the compiler; maps are screened with numpy meanwhile (slower, the same verdicts)",
+    compile_seconds=5,
+    headers=(PYBIND_KERNEL_HEADER,),
+)
 
 
 @dataclass(frozen=True)
@@ -84,10 +98,12 @@ class Bounds:
 
     ``step``: the largest honest change of an entry per round of the sender (margin * B * lr * R); ``counts``: the
     largest honest counter growth per round (B). Keeps the version and driver time of each sender's last accepted
-    message (one entry per authenticated sender)."""
+    message (one entry per authenticated sender). ``backend``: BACKENDS."""
 
-    def __init__(self, cfg: BoundsConfig, *, step: float, counts: int):
-        self.cfg, self.step, self.counts = cfg, float(step), int(counts)
+    def __init__(self, cfg: BoundsConfig, *, step: float, counts: int, backend: str = "auto"):
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown backend {backend!r}; choose one of {BACKENDS}")
+        self.cfg, self.step, self.counts, self.backend = cfg, float(step), int(counts), backend
         self._last: dict[int, tuple[int, float]] = {}  # sender -> (version, driver time) of its last accepted map
         self.quarantine = Quarantine(cfg)
         self.clipped = self.clipped_entries = 0  # messages with an entry clipped, and such entries (an honest run: 0)
@@ -115,12 +131,20 @@ class Bounds:
                     f"agent {p.sender}'s map version {p.version} runs ahead of its last "
                     f"one ({last[0]}) by more than {allowed - last[0]:.0f} rounds",
                 )
-        if p.idx.size and float(np.abs(p.theta).max()) > cfg.theta_limit:
-            raise Rejected(
-                "implausible", f"|theta| up to {float(np.abs(p.theta).max()):.3g} > theta_limit {cfg.theta_limit:g}"
-            )
-        if p.idx.size and (int(p.counters.min()) < 0 or bool((p.counters < p.old_counters).any())):
+        kernel = _KERNEL.for_backend(self.backend, BACKENDS, "maps are screened with numpy")
+        if kernel is not None and p.idx.size:  # one pass; the numpy path below clips what it finds beyond
+            largest, below, exact_t, exact_c = kernel.verdict(*self._kernel_args(p))
+        else:
+            largest = float(np.abs(p.theta).max()) if p.idx.size else 0.0
+            below = bool(p.idx.size and (int(p.counters.min()) < 0 or bool((p.counters < p.old_counters).any())))
+            exact_t = exact_c = False  # not known yet
+        if largest > cfg.theta_limit:
+            raise Rejected("implausible", f"|theta| up to {largest:.3g} > theta_limit {cfg.theta_limit:g}")
+        if below:
             raise Rejected("implausible", "a counter below zero or below the one we hold (counters only grow)")
+        if exact_t and exact_c:
+            self._last[p.sender] = (p.version, now)
+            return Screened(p.theta, p.counters, True)
         rounds = np.maximum(p.version - p.old_written, 1)  # int64 [K]: the sender's rounds since each entry was written
         theta, exact_t = self._clip_theta(p, rounds)
         cstep = int(p.body.get("counter_step", 1))
@@ -132,6 +156,20 @@ class Bounds:
             self.clipped_entries += int(((theta != p.theta) | (counters != p.counters)).sum())
         self._last[p.sender] = (p.version, now)
         return Screened(theta, counters, exact_t and exact_c)
+
+    def _kernel_args(self, p: Proposal) -> tuple:
+        """``p``'s arrays and this screen's limits for bounds_cpu.cpp's ``verdict`` (the dtypes it takes)."""
+        coding = p.body.get("values")
+        error = float(p.body["step"]) if coding == "lat" else 0.0
+        arrays = (
+            np.ascontiguousarray(p.theta, np.float32),
+            np.ascontiguousarray(p.old_theta, np.float32),
+            np.ascontiguousarray(p.counters, np.int32),
+            np.ascontiguousarray(p.old_counters, np.int32),
+            np.ascontiguousarray(p.old_written, np.int64),
+        )
+        cstep = int(p.body.get("counter_step", 1))
+        return (*arrays, int(p.version), self.step, error, coding == "f16d", FP16_ERROR, self.counts, cstep)
 
     def _clip_theta(self, p: Proposal, rounds: np.ndarray) -> tuple[np.ndarray, bool]:
         """theta moved by at most ``rounds * step`` plus the coding's error from what we hold; exact or not."""
@@ -189,3 +227,8 @@ class Quarantine:
     def peers(self, now: float) -> list[int]:
         """The peers in quarantine at ``now``."""
         return sorted(p for p in list(self._until) if self.holds(p, now))
+
+
+def load_cpu_kernel() -> ModuleType:
+    """The compiled screen kernel (built on first call per machine); raises KernelBuildError."""
+    return _KERNEL.load()
