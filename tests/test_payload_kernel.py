@@ -15,7 +15,7 @@ import pytest
 import torch
 from codec_cases import KEY, initial, message, rejected, theta0_of
 
-from transport.codec import Codec, CodecConfig, MapReceiver, MapSender
+from transport.codec import Codec, CodecConfig, MapReceiver, MapSender, Screened
 from transport.codec.arrays import item_width
 from transport.codec.config import MAX_LATTICE_CODE
 from transport.codec.maps import (
@@ -238,8 +238,8 @@ def test_senders_and_receivers_of_both_backends_owe_send_and_hold_the_same(quant
             fast_rows, entries = sender.owed_rows(2)  # one pass, the same rows
             assert np.array_equal(fast_rows, owed_rows) and entries == owed.idx.size
             data = sender.encode(2, owed_rows[: max(1, owed_rows.size // 2)])  # half: the rest stays owed
-            if v % 3 == 0:  # delivered; every other delivery acknowledged
-                r.decode(data, sender=1)
+            if v % 3 == 0:  # delivered (through a screen that passes all: the replica keeps who wrote what)
+                r.receive(Codec(cfg, KEY, 2).open(data, sender=1), lambda p: Screened(p.theta, p.counters, True))
                 if v % 6 == 0:
                     sender.on_ack(acks.open(r.ack_for(1), sender=2))
             replica = r.replica(1)
@@ -249,8 +249,13 @@ def test_senders_and_receivers_of_both_backends_owe_send_and_hold_the_same(quant
                 owed.held,
                 sender.last_entries,
                 None if replica is None else replica.theta,
+                None if replica is None else replica.counters,
+                r._replicas[1].written if replica is not None else None,
             )
-        (idx, dist, was, sent, held), (idx2, dist2, was2, sent2, held2) = got["numpy"], got["cpp"]
+        (idx, dist, was, sent, held, *rest), (idx2, dist2, was2, sent2, held2, *rest2) = got["numpy"], got["cpp"]
+        assert all(
+            (a is None and b is None) or np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(rest, rest2)
+        )
         assert np.array_equal(idx, idx2) and sent == sent2
         assert np.array_equal(dist.view(np.uint32), dist2.view(np.uint32))
         assert np.array_equal(was.view(np.uint32), was2.view(np.uint32))
@@ -280,3 +285,27 @@ def test_the_kernel_marks_and_settles_the_entries_numpy_would(features):
                 want[0][idx], want[1][idx], want[2][idx] = values, counts, False
             kernel.settle(idx, values, counts.astype(np.int32), held, shadow, shadow_c, unsure, settled)
             assert all(np.array_equal(x, w) for x, w in zip((shadow, shadow_c, unsure, settled), want, strict=True))
+
+
+def test_the_kernel_reads_and_writes_a_replica_at_entries_as_numpy_would():
+    kernel, rng = load_cpu_kernel(), np.random.default_rng(12)
+    n = 40_000
+    for idx in (np.sort(rng.choice(n, 9_001, replace=False)), np.arange(n), np.empty(0, np.int64)):
+        idx = idx.astype(np.int64)
+        theta, counters = rng.random(n).astype(np.float32), rng.integers(-9, 9, n).astype(np.int32)
+        written = rng.integers(0, 2**40, n)
+        for kept in (written, np.empty(0, np.int64)):
+            out = np.empty(idx.size, np.float32), np.empty(idx.size, np.int32), np.empty(idx.size, np.int64)
+            kernel.held_at(idx, theta, counters, kept, *out)
+            want_w = written[idx] if kept.size else np.zeros(idx.size, np.int64)
+            assert all(np.array_equal(a, b) for a, b in zip(out, (theta[idx], counters[idx], want_w), strict=True))
+            t, c = rng.random(idx.size).astype(np.float32), rng.integers(0, 99, idx.size).astype(np.int32)
+            want = [a.copy() for a in (theta, counters, kept)]
+            want[0][idx], want[1][idx] = t, c
+            if kept.size:
+                want[2][idx] = 7
+            kernel.commit(idx, t, c, 7, theta, counters, kept)
+            assert all(np.array_equal(a, b) for a, b in zip((theta, counters, kept), want, strict=True))
+    beyond = np.array([0, n], np.int64)
+    with pytest.raises(IndexError, match="beyond the replica"):
+        kernel.commit(beyond, np.zeros(2, np.float32), np.zeros(2, np.int32), 1, theta, counters, written)

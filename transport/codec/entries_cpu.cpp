@@ -353,6 +353,62 @@ void settle(Array<uint32_t> idx_a, Array<uint32_t> values_a, Array<int32_t> coun
   }
 }
 
+// What a replica holds at a message's entries (receiver.py's screen): old_t[j] = theta[idx[j]], old_c[j] =
+// counters[idx[j]] and old_w[j] = written[idx[j]] (0 without `written`), one pass. out_of_range for an entry beyond.
+void held_at(Array<int64_t> idx_a, Array<float> theta_a, Array<int32_t> counters_a, Array<int64_t> written_a,
+             Array<float> old_t_a, Array<int32_t> old_c_a, Array<int64_t> old_w_a) {
+  const int64_t k = idx_a.size(), n = theta_a.size();
+  const bool has_written = written_a.size() > 0;
+  check(counters_a, n, "counters");
+  if (has_written) check(written_a, n, "written");
+  check(old_t_a, k, "old theta");
+  check(old_c_a, k, "old counters");
+  check(old_w_a, k, "old written");
+  const int64_t* idx = idx_a.data();
+  const float* theta = theta_a.data();
+  const int32_t* counters = counters_a.data();
+  const int64_t* written = has_written ? written_a.data() : nullptr;
+  float* old_t = old_t_a.mutable_data();
+  int32_t* old_c = old_c_a.mutable_data();
+  int64_t* old_w = old_w_a.mutable_data();
+  for (int64_t j = 0; j < k; ++j)
+    if (idx[j] < 0 || idx[j] >= n) throw std::out_of_range("an entry beyond the replica");
+  py::gil_scoped_release nogil;
+  for (int64_t j = 0; j < k; ++j) {
+    const int64_t e = idx[j];
+    old_t[j] = theta[e];
+    old_c[j] = counters[e];
+    old_w[j] = written ? written[e] : 0;
+  }
+}
+
+// A message's entries into a replica (receiver.py's commit): theta[idx[j]] = t[j], counters[idx[j]] = c[j] and,
+// with `written`, written[idx[j]] = version, one pass. out_of_range for an entry beyond.
+void commit(Array<int64_t> idx_a, Array<float> t_a, Array<int32_t> c_a, int64_t version, Array<float> theta_a,
+            Array<int32_t> counters_a, Array<int64_t> written_a) {
+  const int64_t k = idx_a.size(), n = theta_a.size();
+  const bool has_written = written_a.size() > 0;
+  check(t_a, k, "theta");
+  check(c_a, k, "counters");
+  check(counters_a, n, "the replica's counters");
+  if (has_written) check(written_a, n, "written");
+  const int64_t* idx = idx_a.data();
+  const float* t = t_a.data();
+  const int32_t* c = c_a.data();
+  float* theta = theta_a.mutable_data();
+  int32_t* counters = counters_a.mutable_data();
+  int64_t* written = has_written ? written_a.mutable_data() : nullptr;
+  for (int64_t j = 0; j < k; ++j)
+    if (idx[j] < 0 || idx[j] >= n) throw std::out_of_range("an entry beyond the replica");
+  py::gil_scoped_release nogil;
+  for (int64_t j = 0; j < k; ++j) {
+    const int64_t e = idx[j];
+    theta[e] = t[j];
+    counters[e] = c[j];
+    if (written) written[e] = version;
+  }
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -365,4 +421,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("settle", &settle, "what an ack takes of one pending message into the shadow");
   m.def("rows_of", &rows_of, "the rows of sorted entries (and each row's sum of their weights); how many");
   m.def("gather_rows", &gather_rows, "the entries of rows and their codes");
+  m.def("held_at", &held_at, "what a replica holds at entries");
+  m.def("commit", &commit, "entries into a replica");
 }

@@ -28,6 +28,7 @@ from transport.codec.maps import (
     VALUE_DTYPES,
     EntryCoding,
     MapEnd,
+    entries_kernel,
     flat,
     payload_bytes,
     read_only,
@@ -45,6 +46,8 @@ from transport.codec.stored import (
 )
 from transport.messages import MapMessage
 from udon_common.errors import CheckpointError
+
+_EMPTY_I64 = np.empty(0, np.int64)  # "none kept" for the kernels
 
 
 @dataclass
@@ -139,8 +142,7 @@ class MapReceiver(MapEnd):
         fresh = r is None or r.epoch != body["epoch"]  # a new sender, or a new life of it: from the initial map
         exact = True
         if screen is not None:
-            old_t, old_c = (self._t0[idx], self._c0[idx]) if fresh else (r.theta[idx], r.counters[idx])
-            old_w = np.zeros(idx.size, np.int64) if fresh or r.written is None else r.written[idx]
+            old_t, old_c, old_w = self._held_at(idx, None if fresh else r)
             verdict = screen(
                 Proposal(
                     env.sender, 0 if fresh else r.version, env.version, idx, old_w, old_t, values, old_c, counts, body
@@ -150,11 +152,9 @@ class MapReceiver(MapEnd):
         # ---- every check passed: commit ----
         if fresh:
             r = self._replicas[env.sender] = _Replica(body["epoch"], 0, self._t0.copy(), self._c0.copy())
-        r.theta[idx], r.counters[idx] = values, counts
-        if screen is not None:
-            if r.written is None:
-                r.written = np.zeros(self.size, np.int64)
-            r.written[idx] = env.version
+        if screen is not None and r.written is None:
+            r.written = np.zeros(self.size, np.int64)
+        self._commit(r, idx, values, counts, env.version if screen is not None else None)
         r.version, r.seq = env.version, env.seq
         if exact:  # a clipped message is not acked as held: its entries stay owed
             r.applied.append(env.version)
@@ -296,6 +296,30 @@ class MapReceiver(MapEnd):
         version = int(d["version"])
         written = restore_written(d["written"], self.size, version, self._zstd) if "written" in d else None
         return _Replica(int(d["epoch"]), version, t, c, applied, written, seq=int(d.get("seq", 0)))
+
+    def _held_at(self, idx: np.ndarray, r: _Replica | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What replica ``r`` (None: the initial map) holds at entries ``idx``: theta (float32 [K]), counters (int32
+        [K]) and the version that wrote each (int64 [K]; 0 where none is kept)."""
+        theta, counters = (self._t0, self._c0) if r is None else (r.theta, r.counters)
+        written = None if r is None else r.written
+        kernel = entries_kernel(self._backend)
+        if kernel is None:
+            return theta[idx], counters[idx], np.zeros(idx.size, np.int64) if written is None else written[idx]
+        out = np.empty(idx.size, np.float32), np.empty(idx.size, np.int32), np.empty(idx.size, np.int64)
+        kernel.held_at(idx, theta, counters, _EMPTY_I64 if written is None else written, *out)
+        return out
+
+    def _commit(self, r: _Replica, idx: np.ndarray, theta: np.ndarray, counters: np.ndarray, version: int | None):
+        """Write a message's entries into ``r`` (and, with ``version``, which version wrote them)."""
+        kernel = entries_kernel(self._backend)
+        if kernel is None:
+            r.theta[idx], r.counters[idx] = theta, counters
+            if version is not None:
+                r.written[idx] = version
+            return
+        written = _EMPTY_I64 if version is None else r.written
+        theta, counters = np.ascontiguousarray(theta, np.float32), np.ascontiguousarray(counters, np.int32)
+        kernel.commit(idx, theta, counters, version or 0, r.theta, r.counters, written)
 
     def _tensors(self, r: _Replica) -> dict[str, torch.Tensor]:
         return {
