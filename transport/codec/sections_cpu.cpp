@@ -171,13 +171,58 @@ std::vector<int> widths(Array<uint32_t> rows_a, Array<uint32_t> values_a, Array<
   return {width_of(top[0]), width_of(top[1]), width_of(top[2]), width_of(top[3])};
 }
 
+// pack's row sections: the row gaps, the feature-0 counter codes and (when given a width) the other features'
+// residuals, a block of rows at a time.
+UDON_CLONES void pack_rows(const uint32_t* __restrict rows, const uint32_t* __restrict counts, int64_t r, int64_t f,
+                           const std::vector<int>& w, uint8_t* gaps, uint8_t* heads, uint8_t* rest) {
+  uint32_t g[kBlock], h[kBlock], v[kBlock];
+  const int64_t n_rest = r * (f - 1);
+  for (int64_t b = 0; b < r; b += kBlock) {
+    const int64_t m = std::min(kBlock, r - b);
+    g[0] = rows[b] - (b ? rows[b - 1] : 0xFFFFFFFFu);
+    for (int64_t i = 1; i < m; ++i) g[i] = rows[b + i] - rows[b + i - 1];
+    put_items(g, m, gaps, r, b, w[0]);
+    const uint32_t* c = counts + b * f;
+    if (f == 2) {
+      for (int64_t i = 0; i < m; ++i) h[i] = zigzag(c[2 * i]);
+      put_items(h, m, heads, r, b, w[2]);
+      if (w[3] == 0) continue;  // every residual 0: nothing to write
+      for (int64_t i = 0; i < m; ++i) v[i] = zigzag(c[2 * i + 1] - c[2 * i]);
+      put_items(v, m, rest, n_rest, b, w[3]);
+      continue;
+    }
+    for (int64_t i = 0; i < m; ++i) h[i] = zigzag(c[i * f]);
+    put_items(h, m, heads, r, b, w[2]);
+    const int64_t per = f - 1, items = m * per;  // this block's residuals, in entry order
+    for (int64_t i0 = 0; i0 < items && w[3] != 0; i0 += kBlock) {
+      const int64_t q = std::min(kBlock, items - i0);
+      for (int64_t i = 0; i < q; ++i) {
+        const int64_t row = (i0 + i) / per, col = (i0 + i) % per + 1;
+        v[i] = zigzag(c[row * f + col] - c[row * f]);
+      }
+      put_items(v, q, rest, n_rest, b * per + i0, w[3]);
+    }
+  }
+}
+
+// pack's values section, a block at a time (zigzag-coded first for the lattice).
+template <bool kZig>
+UDON_CLONES void pack_values(const uint32_t* __restrict values, int64_t k, int width, uint8_t* vals) {
+  uint32_t v[kBlock];
+  for (int64_t b = 0; b < k; b += kBlock) {
+    const int64_t m = std::min(kBlock, k - b);
+    for (int64_t i = 0; i < m; ++i) v[i] = kZig ? zigzag(values[b + i]) : values[b + i];
+    put_items(v, m, vals, k, b, width);
+  }
+}
+
 // Writes the four sections of R rows (K = R * features entries) in `widths` into their buffers (uint8 [ceil(N w /
 // 8)] each); rows sorted, unique; values and counts in entry order; every item must fit its section's width.
 void pack(Array<uint32_t> rows_a, Array<uint32_t> values_a, Array<int32_t> counts_a, uint32_t features, bool zig,
           std::vector<int> w, Array<uint8_t> gaps_a, Array<uint8_t> vals_a, Array<uint8_t> heads_a,
           Array<uint8_t> rest_a) {
   check_widths(features, w);
-  const int64_t r = rows_a.size(), f = features, k = r * f, n_rest = k - r;
+  const int64_t r = rows_a.size(), f = features, k = r * f;
   check(values_a, k, "values");
   check(counts_a, k, "counters");
   check_sections(w, r, f, {&gaps_a, &vals_a, &heads_a, &rest_a});
@@ -189,32 +234,11 @@ void pack(Array<uint32_t> rows_a, Array<uint32_t> values_a, Array<int32_t> count
   uint8_t* heads = heads_a.mutable_data();
   uint8_t* rest = rest_a.mutable_data();
   py::gil_scoped_release nogil;
-  uint32_t g[kBlock], v[kBlock];
-  for (int64_t b = 0; b < r; b += kBlock) {  // row gaps and the feature-0 counter codes
-    const int64_t m = std::min(kBlock, r - b);
-    g[0] = rows[b] - (b ? rows[b - 1] : 0xFFFFFFFFu);
-    for (int64_t i = 1; i < m; ++i) g[i] = rows[b + i] - rows[b + i - 1];
-    put_items(g, m, gaps, r, b, w[0]);
-    for (int64_t i = 0; i < m; ++i) v[i] = zigzag(counts[(b + i) * f]);
-    put_items(v, m, heads, r, b, w[2]);
-  }
-  for (int64_t b = 0; b < k; b += kBlock) {
-    const int64_t m = std::min(kBlock, k - b);
-    for (int64_t i = 0; i < m; ++i) v[i] = zig ? zigzag(values[b + i]) : values[b + i];
-    put_items(v, m, vals, k, b, w[1]);
-  }
-  int64_t m = 0, at = 0;  // the other features, minus their row's feature 0, in entry order
-  for (int64_t row = 0; row < r && f > 1; ++row) {
-    const uint32_t head = counts[row * f];
-    for (int64_t j = 1; j < f; ++j) {
-      v[m++] = zigzag(counts[row * f + j] - head);
-      if (m == kBlock) {
-        put_items(v, m, rest, n_rest, at, w[3]);
-        at += m, m = 0;
-      }
-    }
-  }
-  if (m) put_items(v, m, rest, n_rest, at, w[3]);
+  pack_rows(rows, counts, r, f, w, gaps, heads, rest);
+  if (zig)
+    pack_values<true>(values, k, w[1], vals);
+  else
+    pack_values<false>(values, k, w[1], vals);
 }
 
 // Reads R = K / features rows from the four sections in `widths` into idx (int64 [K], the entries of the rows),
