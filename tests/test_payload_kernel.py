@@ -306,6 +306,9 @@ def test_the_kernel_reads_and_writes_a_replica_at_entries_as_numpy_would():
                 want[2][idx] = 7
             kernel.commit(idx, t, c, 7, theta, counters, kept)
             assert all(np.array_equal(a, b) for a, b in zip((theta, counters, kept), want, strict=True))
-    beyond = np.array([0, n], np.int64)
-    with pytest.raises(IndexError, match="beyond the replica"):
-        kernel.commit(beyond, np.zeros(2, np.float32), np.zeros(2, np.int32), 1, theta, counters, written)
+    for beyond in (np.array([0, n], np.int64), np.array([-1, 3], np.int64)):
+        with pytest.raises(IndexError, match="beyond the replica"):
+            kernel.commit(beyond, np.zeros(2, np.float32), np.zeros(2, np.int32), 1, theta, counters, written)
+        out = np.empty(2, np.float32), np.empty(2, np.int32), np.empty(2, np.int64)
+        with pytest.raises(IndexError, match="beyond the replica"):
+            kernel.held_at(beyond, theta, counters, written, *out)

@@ -86,6 +86,13 @@ int code_version(Array<float> theta_a, Array<float> theta0_a, float step, float 
   return failed;
 }
 
+// Whether every one of the k indices lies in [0, n): one unsigned compare each, in a loop that vectorises.
+UDON_CLONES bool all_below(const int64_t* __restrict idx, int64_t k, int64_t n) {
+  uint64_t beyond = 0;
+  for (int64_t j = 0; j < k; ++j) beyond |= static_cast<uint64_t>(idx[j]) >= static_cast<uint64_t>(n);
+  return beyond == 0;
+}
+
 // The lattice's theta_q (code_version's rule) of codes at entries idx: out[j] = theta0[idx[j]] for code 0, else
 // theta0[idx[j]] + float32(code) * step (a receiver's values of a message). out_of_range for an entry beyond theta0.
 void lattice_at(Array<uint32_t> codes_a, Array<int64_t> idx_a, Array<float> theta0_a, float step, Array<float> out_a) {
@@ -96,8 +103,7 @@ void lattice_at(Array<uint32_t> codes_a, Array<int64_t> idx_a, Array<float> thet
   const int64_t* idx = idx_a.data();
   const float* theta0 = theta0_a.data();
   float* out = out_a.mutable_data();
-  for (int64_t j = 0; j < k; ++j)
-    if (idx[j] < 0 || idx[j] >= n) throw std::out_of_range("an entry beyond the map");
+  if (!all_below(idx, k, n)) throw std::out_of_range("an entry beyond the map");
   py::gil_scoped_release nogil;
   for (int64_t j = 0; j < k; ++j) {
     const float t0 = theta0[idx[j]];
@@ -280,8 +286,7 @@ void gather_rows(Array<int64_t> rows_a, int64_t features, Array<uint32_t> values
   uint32_t* v = v_a.mutable_data();
   int32_t* c = c_a.mutable_data();
   const int64_t n_rows = n / features;
-  for (int64_t i = 0; i < r; ++i)
-    if (rows[i] < 0 || rows[i] >= n_rows) throw std::out_of_range("a row beyond the map");
+  if (!all_below(rows, r, n_rows)) throw std::out_of_range("a row beyond the map");
   py::gil_scoped_release nogil;
   gather(rows, r, features, values, counts, idx, v, c);
 }
@@ -371,8 +376,7 @@ void held_at(Array<int64_t> idx_a, Array<float> theta_a, Array<int32_t> counters
   float* old_t = old_t_a.mutable_data();
   int32_t* old_c = old_c_a.mutable_data();
   int64_t* old_w = old_w_a.mutable_data();
-  for (int64_t j = 0; j < k; ++j)
-    if (idx[j] < 0 || idx[j] >= n) throw std::out_of_range("an entry beyond the replica");
+  if (!all_below(idx, k, n)) throw std::out_of_range("an entry beyond the replica");
   py::gil_scoped_release nogil;
   for (int64_t j = 0; j < k; ++j) {
     const int64_t e = idx[j];
@@ -398,8 +402,7 @@ void commit(Array<int64_t> idx_a, Array<float> t_a, Array<int32_t> c_a, int64_t 
   float* theta = theta_a.mutable_data();
   int32_t* counters = counters_a.mutable_data();
   int64_t* written = has_written ? written_a.mutable_data() : nullptr;
-  for (int64_t j = 0; j < k; ++j)
-    if (idx[j] < 0 || idx[j] >= n) throw std::out_of_range("an entry beyond the replica");
+  if (!all_below(idx, k, n)) throw std::out_of_range("an entry beyond the replica");
   py::gil_scoped_release nogil;
   for (int64_t j = 0; j < k; ++j) {
     const int64_t e = idx[j];
