@@ -309,7 +309,9 @@ class MapReceiver(MapEnd):
         kernel.held_at(idx, theta, counters, _EMPTY_I64 if written is None else written, *out)
         return out
 
-    def _commit(self, r: _Replica, idx: np.ndarray, theta: np.ndarray, counters: np.ndarray, version: int | None):
+    def _commit(
+        self, r: _Replica, idx: np.ndarray, theta: np.ndarray, counters: np.ndarray, version: int | None
+    ) -> None:
         """Write a message's entries into ``r`` (and, with ``version``, which version wrote them)."""
         kernel = entries_kernel(self._backend)
         if kernel is None:

@@ -20,6 +20,9 @@ A peer that signed ``quarantine_after`` rejected messages within ``quarantine_wi
 quarantined for ``quarantine_s``: its messages are refused unread (``quarantined``). Only rejections of messages
 that carry the peer's valid signature count (so nobody can get another member quarantined), and replays and stale
 copies, which lossy links produce, do not.
+
+The checks run in one compiled pass over a message's entries (``bounds_cpu.cpp``, ``backend``); numpy is the
+reference, and clips the rare message that needs it.
 """
 
 from __future__ import annotations
