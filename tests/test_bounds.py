@@ -185,8 +185,9 @@ def proposals(seed: int):
             counters[40:80] = old_counters[40:80] + rounds[40:80] * 2 + 1
         if near == 3:  # a counter that fell: rejected
             counters[7] = old_counters[7] - 1
-        if near == 4:  # |theta| beyond theta_limit: rejected
+        if near == 4:  # |theta| beyond theta_limit: rejected, unless a NaN makes numpy's largest NaN too
             theta[9] = 101.0
+            theta[11] = np.nan if seed == 2 else theta[11]
         body = {"values": coding, "counter_step": 1} | ({"step": error} if coding == "lat" else {})
         idx = np.arange(k, dtype=np.int64)
         yield Proposal(1, version - 1, version, idx, written, old_theta, theta, old_counters, counters, body)
@@ -208,6 +209,6 @@ def test_the_compiled_screen_reaches_the_numpy_screens_verdicts(step):
                     out.append(str(err))
             assert out[0] == out[1]
             clipped += not isinstance(out[0], str) and not out[0][2]
-    assert clipped == (12 if step == STEP else 3)  # beside and beyond a bound (without a step: counters only)
+    assert clipped == (13 if step == STEP else 3)  # beside and beyond a bound, and a NaN (without a step: counters)
     with pytest.raises(ValueError, match="backend"):
         Bounds(BoundsConfig(), step=STEP, counts=2, backend="fast")

@@ -3,7 +3,7 @@
 // Compiled on first use by udon_mesh/exchange/bounds.py (udon_common/jit.py), which keeps the numpy path as the
 // reference (and as the path that clips, which an honest map never needs); this file follows its float64
 // arithmetic step for step (no FMA contraction), so both reach the same verdicts:
-//   - the largest |theta_k| (float32; NaN is not a maximum here, nor above theta_limit there);
+//   - the largest |theta_k| (float32; NaN once any is NaN, as numpy's max, and NaN is not above theta_limit);
 //   - below: a counter below zero or below the one we hold (a rejection);
 //   - exact_t: every |theta_k - old_k| <= r_k * step + error + 1e-6 (r_k = max(version - written_k, 1), float64),
 //     plus 2^-10 (|theta_k| + |old_k|) in float32 for float16 values; always true without a finite step;
@@ -39,8 +39,8 @@ UDON_CLONES Verdict scan(const float* __restrict theta, const float* __restrict 
   Verdict v;
   constexpr int64_t kMaxCounter = 2147483647;
   for (int64_t i = 0; i < k; ++i) {
-    const float t = theta[i], o = old_theta[i];
-    v.top = std::max(v.top, std::fabs(t));
+    const float t = theta[i], o = old_theta[i], a = std::fabs(t);
+    v.top = (a > v.top || std::isnan(a)) ? a : v.top;  // a NaN stays the maximum, as numpy's max
     const int32_t c = counters[i], oc = old_counters[i];
     v.below |= (c < 0) | (c < oc);
     const int64_t r = std::max<int64_t>(lim.version - written[i], 1);
