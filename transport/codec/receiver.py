@@ -152,8 +152,6 @@ class MapReceiver(MapEnd):
         # ---- every check passed: commit ----
         if fresh:
             r = self._replicas[env.sender] = _Replica(body["epoch"], 0, self._t0.copy(), self._c0.copy())
-        if screen is not None and r.written is None:
-            r.written = np.zeros(self.size, np.int64)
         self._commit(r, idx, values, counts, env.version if screen is not None else None)
         r.version, r.seq = env.version, env.seq
         if exact:  # a clipped message is not acked as held: its entries stay owed
@@ -312,7 +310,10 @@ class MapReceiver(MapEnd):
     def _commit(
         self, r: _Replica, idx: np.ndarray, theta: np.ndarray, counters: np.ndarray, version: int | None
     ) -> None:
-        """Write a message's entries into ``r`` (and, with ``version``, which version wrote them)."""
+        """Write a message's entries into ``r`` (and, with ``version``, which version wrote them: ``r.written``,
+        kept from the first screened message on)."""
+        if version is not None and r.written is None:
+            r.written = np.zeros(self.size, np.int64)
         kernel = entries_kernel(self._backend)
         if kernel is None:
             r.theta[idx], r.counters[idx] = theta, counters

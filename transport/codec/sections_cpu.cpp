@@ -183,18 +183,16 @@ UDON_CLONES void pack_rows(const uint32_t* __restrict rows, const uint32_t* __re
     for (int64_t i = 1; i < m; ++i) g[i] = rows[b + i] - rows[b + i - 1];
     put_items(g, m, gaps, r, b, w[0]);
     const uint32_t* c = counts + b * f;
-    if (f == 2) {
-      for (int64_t i = 0; i < m; ++i) h[i] = zigzag(c[2 * i]);
-      put_items(h, m, heads, r, b, w[2]);
-      if (w[3] == 0) continue;  // every residual 0: nothing to write
+    for (int64_t i = 0; i < m; ++i) h[i] = zigzag(c[i * f]);
+    put_items(h, m, heads, r, b, w[2]);
+    if (w[3] == 0) continue;  // every residual 0 (or no other feature): nothing to write
+    if (f == 2) {  // the map's rows: one residual each
       for (int64_t i = 0; i < m; ++i) v[i] = zigzag(c[2 * i + 1] - c[2 * i]);
       put_items(v, m, rest, n_rest, b, w[3]);
       continue;
     }
-    for (int64_t i = 0; i < m; ++i) h[i] = zigzag(c[i * f]);
-    put_items(h, m, heads, r, b, w[2]);
     const int64_t per = f - 1, items = m * per;  // this block's residuals, in entry order
-    for (int64_t i0 = 0; i0 < items && w[3] != 0; i0 += kBlock) {
+    for (int64_t i0 = 0; i0 < items; i0 += kBlock) {
       const int64_t q = std::min(kBlock, items - i0);
       for (int64_t i = 0; i < q; ++i) {
         const int64_t row = (i0 + i) / per, col = (i0 + i) % per + 1;

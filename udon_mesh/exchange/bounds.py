@@ -150,7 +150,7 @@ class Bounds:
             return Screened(p.theta, p.counters, True)
         rounds = np.maximum(p.version - p.old_written, 1)  # int64 [K]: the sender's rounds since each entry was written
         theta, exact_t = self._clip_theta(p, rounds)
-        cstep = int(p.body.get("counter_step", 1))
+        cstep = _slack(p)[1]
         top = np.minimum(p.old_counters.astype(np.int64) + rounds * self.counts + cstep, 2**31 - 1)
         exact_c = bool((p.counters <= top).all())
         counters = p.counters if exact_c else np.minimum(p.counters, top).astype(np.int32)
@@ -162,8 +162,6 @@ class Bounds:
 
     def _kernel_args(self, p: Proposal) -> tuple:
         """``p``'s arrays and this screen's limits for bounds_cpu.cpp's ``verdict`` (the dtypes it takes)."""
-        coding = p.body.get("values")
-        error = float(p.body["step"]) if coding == "lat" else 0.0
         arrays = (
             np.ascontiguousarray(p.theta, np.float32),
             np.ascontiguousarray(p.old_theta, np.float32),
@@ -171,24 +169,30 @@ class Bounds:
             np.ascontiguousarray(p.old_counters, np.int32),
             np.ascontiguousarray(p.old_written, np.int64),
         )
-        cstep = int(p.body.get("counter_step", 1))
-        return (*arrays, int(p.version), self.step, error, coding == "f16d", FP16_ERROR, self.counts, cstep)
+        error, cstep = _slack(p)
+        f16 = p.body.get("values") == "f16d"
+        return (*arrays, int(p.version), self.step, error, f16, FP16_ERROR, self.counts, cstep)
 
     def _clip_theta(self, p: Proposal, rounds: np.ndarray) -> tuple[np.ndarray, bool]:
         """theta moved by at most ``rounds * step`` plus the coding's error from what we hold; exact or not."""
         if not math.isfinite(self.step):
             return p.theta, True
-        coding = p.body.get("values")
-        error = float(p.body["step"]) if coding == "lat" else 0.0
-        distance = rounds * self.step + error + 1e-6  # [K]
+        distance = rounds * self.step + _slack(p)[0] + 1e-6  # [K]
         delta = p.theta.astype(np.float64) - p.old_theta
-        if coding == "f16d":
+        if p.body.get("values") == "f16d":
             allowed = distance + FP16_ERROR * (np.abs(p.theta) + np.abs(p.old_theta))  # [K]
         else:
             allowed = distance
         if bool((np.abs(delta) <= allowed).all()):
             return p.theta, True
         return (p.old_theta + np.clip(delta, -allowed, allowed)).astype(np.float32), False
+
+
+def _slack(p: Proposal) -> tuple[float, int]:
+    """What ``p``'s coding adds to the bounds: the error of a value (the lattice step; 0 otherwise) and the counter
+    step (1 without a counter lattice)."""
+    error = float(p.body["step"]) if p.body.get("values") == "lat" else 0.0
+    return error, int(p.body.get("counter_step", 1))
 
 
 UNSIGNED = ("oversize", "truncated", "bad_tag", "self_sender", "unknown_signer", "bad_signature")  # not the peer's
