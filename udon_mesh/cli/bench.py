@@ -28,9 +28,10 @@ SILENT_EDGES_OPTION = typer.Option(
     "drop",
     "--silent-edges",
     help="UDON only: drop (the paper's Eq. 7, the default "
-    "here: these are the paper's experiments) or anchor (our default elsewhere: a "
-    "silent edge keeps its quadratic term towards the peer's last received map; "
-    "udon sim --help). Use its own --out: the tables still say 'udon'.",
+    "here: these are the paper's experiments) or anchor (the daemons' default: a "
+    "silent edge keeps its quadratic term towards the peer's last received map; on lossy "
+    "links only with --schedule asynchronous, the daemons' rounds). "
+    "Use its own --out: the tables still say 'udon'.",
 )
 RESUME_OPTION = typer.Option(
     False,
