@@ -16,7 +16,14 @@ from udon_mesh.errors import ConfigError
 from udon_mesh.evaluation.evaluate import EvalConfig
 from udon_mesh.map.decoders import Decoders, save_decoders
 from udon_mesh.sim.config import Partition, SimConfig, neighbours
-from udon_mesh.sim.experiments import PROFILES, base_config, equal_rounds_extra, summarize, write_bandwidth
+from udon_mesh.sim.experiments import (
+    PROFILES,
+    base_config,
+    equal_rounds_extra,
+    setting,
+    summarize,
+    write_bandwidth,
+)
 from udon_mesh.sim.run import simulate
 from udon_mesh.sim.simulator import Simulator
 
@@ -250,6 +257,14 @@ def test_the_default_driver_is_the_authors_and_a_collapsing_combination_is_refus
         cfg_for(map_cfg, "udon", consensus=anchor)  # synchronous + anchor on lossy links
     cfg_for(map_cfg, "udon", consensus=anchor, schedule="asynchronous")  # the daemons' rounds: fine
     cfg_for(map_cfg, "udon", consensus=anchor, success_rate=1.0)  # anchor is drop when every edge is heard
+
+
+def test_a_table_title_names_a_driver_other_than_the_authors():
+    cpu = PROFILES["cpu"]
+    assert setting("synthetic-room", cpu) == "synthetic-room, cpu profile"
+    daemons = replace(cpu, schedule="asynchronous", silent_edges="anchor")
+    assert setting("room", daemons) == "room, cpu profile; asynchronous rounds, UDON silent edges anchor"
+    assert setting("room", replace(cpu, symmetric_links=False)) == "room, cpu profile; a draw per direction"
 
 
 def test_the_authors_cadence_maps_every_kth_frame_and_gives_the_first_round_more_steps(tiny):

@@ -275,8 +275,17 @@ def run_experiment(
     if experiment == "bandwidth":
         doc["rows"] = bandwidth_rows(results)
     (folder / "results.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
-    write_tables_and_plots(experiment, folder, summary, results, profile.protocol, f"{dataset.name}, {profile.name}")
+    write_tables_and_plots(experiment, folder, summary, results, profile.protocol, setting(dataset.name, profile))
     return summary
+
+
+def setting(dataset: str, profile: Profile) -> str:
+    """A table's title: the dataset and profile, and the driver where it is not the authors' (synchronous rounds,
+    UDON's silent edges dropped), so a table of another driver says so."""
+    driver = [f"{profile.schedule} rounds"] if profile.schedule != Profile.schedule else []
+    driver += [f"UDON silent edges {profile.silent_edges}"] if profile.silent_edges != Profile.silent_edges else []
+    driver += ["a draw per direction"] if profile.symmetric_links != Profile.symmetric_links else []
+    return f"{dataset}, {profile.name} profile" + (f"; {', '.join(driver)}" if driver else "")
 
 
 def simulate_run(cfg: SimConfig, dataset: RGBDDataset, run_dir: Path, stamp: dict, threads: int | None = None) -> dict:
@@ -394,10 +403,11 @@ def _mean(values: list) -> float | None:
 def write_tables_and_plots(
     experiment: str, folder: Path, summary: dict, results: list[dict], protocol: str, setting: str
 ) -> None:
-    """table.md (one table per group) and the plots; ``setting`` (dataset and profile) goes in the title."""
+    """table.md (one table per group) and the plots; ``setting`` (dataset, profile, driver: :func:`setting`) goes in
+    the title."""
     groups = list(dict.fromkeys(c["group"] for c in summary.values()))
     methods = list(dict.fromkeys(c["method"] for c in summary.values()))
-    lines = [f"# udon bench {experiment} ({setting} profile)", ""]
+    lines = [f"# udon bench {experiment} ({setting})", ""]
     for g in groups:
         rows = {
             c["method"]: {k: (c[k]["mean"], c[k]["std"]) if c[k]["mean"] is not None else None for k in METRICS}
@@ -418,7 +428,7 @@ def write_tables_and_plots(
             methods,
             values,
             folder / "bars.png",
-            title=f"udon bench {experiment} ({setting} profile, {protocol} protocol)",
+            title=f"udon bench {experiment} ({setting}; {protocol} protocol)",
         )
     if experiment == "bandwidth":
         write_bandwidth(folder, summary, protocol)
