@@ -31,7 +31,7 @@ SILENT_EDGES_OPTION = typer.Option(
     "here: these are the paper's experiments) or anchor (the daemons' default: a "
     "silent edge keeps its quadratic term towards the peer's last received map; on lossy "
     "links only with --schedule asynchronous, the daemons' rounds). "
-    "Use its own --out: the tables still say 'udon'.",
+    "Use its own --out: run folders and the method column still say 'udon' (the title names the rule).",
 )
 RESUME_OPTION = typer.Option(
     False,
