@@ -281,7 +281,7 @@ def run_experiment(
 
 def setting(dataset: str, profile: Profile) -> str:
     """A table's title: the dataset and profile, and the driver where it is not the authors' (synchronous rounds,
-    UDON's silent edges dropped), so a table of another driver says so."""
+    UDON's silent edges dropped, one success draw per edge), so a table of another driver says so."""
     driver = [f"{profile.schedule} rounds"] if profile.schedule != Profile.schedule else []
     driver += [f"UDON silent edges {profile.silent_edges}"] if profile.silent_edges != Profile.silent_edges else []
     driver += ["a draw per direction"] if profile.symmetric_links != Profile.symmetric_links else []
