@@ -20,7 +20,7 @@ from udon_mesh.sim.experiments import (
     PROFILES,
     base_config,
     equal_rounds_extra,
-    setting,
+    setting_title,
     summarize,
     write_bandwidth,
 )
@@ -261,10 +261,10 @@ def test_the_default_driver_is_the_authors_and_a_collapsing_combination_is_refus
 
 def test_a_table_title_names_a_driver_other_than_the_authors():
     cpu = PROFILES["cpu"]
-    assert setting("synthetic-room", cpu) == "synthetic-room, cpu profile"
+    assert setting_title("synthetic-room", cpu) == "synthetic-room, cpu profile"
     daemons = replace(cpu, schedule="asynchronous", silent_edges="anchor")
-    assert setting("room", daemons) == "room, cpu profile; asynchronous rounds, UDON silent edges anchor"
-    assert setting("room", replace(cpu, symmetric_links=False)) == "room, cpu profile; a draw per direction"
+    assert setting_title("room", daemons) == "room, cpu profile; asynchronous rounds, UDON silent edges anchor"
+    assert setting_title("room", replace(cpu, symmetric_links=False)) == "room, cpu profile; a draw per direction"
 
 
 def test_the_authors_cadence_maps_every_kth_frame_and_gives_the_first_round_more_steps(tiny):

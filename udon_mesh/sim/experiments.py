@@ -275,11 +275,11 @@ def run_experiment(
     if experiment == "bandwidth":
         doc["rows"] = bandwidth_rows(results)
     (folder / "results.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
-    write_tables_and_plots(experiment, folder, summary, results, profile.protocol, setting(dataset.name, profile))
+    write_tables_and_plots(experiment, folder, summary, results, profile.protocol, setting_title(dataset.name, profile))
     return summary
 
 
-def setting(dataset: str, profile: Profile) -> str:
+def setting_title(dataset: str, profile: Profile) -> str:
     """A table's title: the dataset and profile, and the driver where it is not the authors' (synchronous rounds,
     UDON's silent edges dropped, one success draw per edge), so a table of another driver says so."""
     driver = [f"{profile.schedule} rounds"] if profile.schedule != Profile.schedule else []
@@ -403,8 +403,8 @@ def _mean(values: list) -> float | None:
 def write_tables_and_plots(
     experiment: str, folder: Path, summary: dict, results: list[dict], protocol: str, setting: str
 ) -> None:
-    """table.md (one table per group) and the plots; ``setting`` (dataset, profile, driver: :func:`setting`) goes in
-    the title."""
+    """table.md (one table per group) and the plots; ``setting`` (dataset, profile, driver: :func:`setting_title`)
+    goes in the title."""
     groups = list(dict.fromkeys(c["group"] for c in summary.values()))
     methods = list(dict.fromkeys(c["method"] for c in summary.values()))
     lines = [f"# udon bench {experiment} ({setting})", ""]
