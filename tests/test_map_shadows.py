@@ -184,9 +184,9 @@ def test_shadow_changes_count_only_the_acks_that_change_what_a_peer_holds():
     x = theta0_of().reshape(-1)
     x[0] = 1.0
     assert sender.shadow_changes(2) == 0  # a peer never heard
-    exchange(sender, cs, r, 1, x)  # its first ack: the peer's life, then version 1 taken
+    exchange(sender, cs, r, 1, x)  # its first ack: the peer's life adopted, version 1 taken
     first = sender.shadow_changes(2)
-    assert first > 0
+    assert first == 1  # one change (version 1), not a new life as well
     sender.on_ack(cs.open(r.ack_for(1), sender=2))  # the same ack again: nothing left to take
     assert sender.shadow_changes(2) == first
     x[1] = 2.0

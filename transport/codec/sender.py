@@ -256,6 +256,8 @@ class MapSender(MapEnd):
             return False
         s.ack_seq = env.seq
         body = env.body
+        if s.life == 0 and body["epoch"] == self.epoch:  # its first ack: the shadow (version 0 plus nothing acked,
+            s.life = body["life"]  # forgotten entries unsure) is what its copy of this epoch started from
         if body["epoch"] != self.epoch or body["life"] != s.life:
             # it holds another life of ours (it will start afresh with our next message), or it restarted: its
             # copy is the initial map plus whichever of our pending messages its acks list from now on, plus maybe
