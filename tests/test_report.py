@@ -121,7 +121,8 @@ def test_edges_markdown_and_rich_tables():
             "policy": "up p=0.05 unlimited 0ms",
             "offered": 40,
             "delivered": 2,
-            "dropped": 38,
+            "dropped": 37,
+            "replaced": 1,
             "rejected": 1,
             "bytes": 1_234_567,
             "last_contact_s": 3.25,
@@ -148,13 +149,14 @@ def test_edges_markdown_and_rich_tables():
             "offered",
             "delivered",
             "dropped",
+            "replaced",
             "rejected",
             "  bytes",
             "last contact",
         )
     ]
     cells = table_rows(md)
-    assert cells["0"] == ["1", "up p=0.05 unlimited 0ms", "40", "2", "38", "1", "1.23 MB", "3.2 s ago"]
+    assert cells["0"] == ["1", "up p=0.05 unlimited 0ms", "40", "2", "37", "1", "1", "1.23 MB", "3.2 s ago"]
     assert cells["1"][-2:] == ["0 B", "never"]
     assert [format_bytes(n) for n in (999, 12_345, 5.5e7, 2e9)] == ["999 B", "12.3 kB", "55.0 MB", "2.00 GB"]
 

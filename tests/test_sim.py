@@ -248,6 +248,21 @@ def test_a_byte_budget_caps_every_map_message_and_the_rest_comes_later(tiny):
     assert result.entries_sent == sum(s.entries_sent for s in sides) > 0
 
 
+def test_a_budget_beyond_what_the_rate_carries_in_a_round_is_named_in_the_report(tiny, tmp_path):
+    """A link whose declared rate carries a fifth of a message a round keeps only the newest map: the report's edge
+    table counts the replaced maps and a note names the edge, what a message needs and what the rate carries; the
+    same budget on an unlimited link gets no note."""
+    ds, map_cfg, _, _ = tiny
+    kw = dict(success_rate=1.0, map_budget=3000, extra_rounds=4, quantize="none")
+    metrics = simulate(cfg_for(map_cfg, "udon", rate_bytes_per_s=600.0, **kw), ds, tmp_path / "slow")
+    assert len(metrics["link_notes"]) == 6 + 1  # every directed edge of the 3-agent team, then what to do
+    assert "edge 0 -> 1 did not carry its maps" in metrics["link_notes"][0]
+    assert "its declared rate is 600 B/s" in metrics["link_notes"][0] and "--budget" in metrics["link_notes"][-1]
+    report = (tmp_path / "slow" / "report.md").read_text()
+    assert "| replaced |" in report.replace("  ", " ") and "did not carry its maps" in report
+    assert simulate(cfg_for(map_cfg, "udon", **kw), ds)["link_notes"] == []
+
+
 def test_the_default_driver_is_the_authors_and_a_collapsing_combination_is_refused(tiny):
     ds, map_cfg, _, _ = tiny
     cfg = SimConfig()

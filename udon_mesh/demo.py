@@ -456,7 +456,7 @@ def _collect(
         source="live",
         edges=book.edges(),
         losses=book.losses(),
-        notes=notes,
+        notes=notes + book.link_notes(),
         title=title,
         progress=lambda msg: line.say(f"udon demo: {msg}"),
     )

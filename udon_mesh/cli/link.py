@@ -12,6 +12,7 @@ from typing import Any
 import typer
 from rich.console import Console, Group
 from rich.live import Live
+from rich.markup import escape
 from rich.table import Table
 
 from transport import keys
@@ -20,6 +21,7 @@ from transport.control import ControlConfig, LinkController, status_rows
 from transport.link import LinkPolicy, LinkTable, parse_duration, parse_rate, parse_size
 from udon_mesh.cli.common import CONFIG_OPTION, default_config_path, user_errors
 from udon_mesh.errors import UdonError
+from udon_mesh.exchange.carried import status_link_notes
 
 app = typer.Typer(
     help="Shape the links between running agents (success, bandwidth, latency, cuts) and watch them.",
@@ -322,6 +324,7 @@ def render_status(status: dict[int, dict[str, Any]], alive: set[int], rejected: 
             _age(e.get("newest_map_age_s")),
         )
     parts: list[Any] = [agents, edges]
+    parts += [f"[yellow]note:[/] {escape(note)}" for note in status_link_notes(status)]
     if rejected:
         parts.append(f"[yellow]refused by udon-link: {rejected}[/]")
     return Group(*parts)

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from transport.link import parse_duration, parse_rate, parse_size
 from udon_mesh.cli.common import CONFIG_OPTION, ProgressLog, default_config_path, user_errors
@@ -141,6 +142,8 @@ def sim_command(
         f"{metrics['bytes_sent'] / 1e6:.2f} MB sent ({metrics['compression_vs_raw_fp32']}x smaller than raw fp32)\n"
         f"results: {out / 'metrics.json'}"
     )
+    for note in metrics["link_notes"]:
+        Console().print(f"[yellow]note:[/] {escape(note)}")
 
 
 def register(app: typer.Typer) -> None:

@@ -225,7 +225,12 @@ def _run_live(cfg: CollectConfig, on_result, say) -> CollectResult:
                     "after its first round: retry in a moment or raise --timeout"
                 )
             result = collector.write(
-                maps, source="live", edges=book.edges(), losses=book.losses(), notes=live.notes, progress=say
+                maps,
+                source="live",
+                edges=book.edges(),
+                losses=book.losses(),
+                notes=live.notes + book.link_notes(),
+                progress=say,
             )
             if on_result:
                 on_result(result)

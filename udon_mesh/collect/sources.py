@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,6 +27,7 @@ from transport.link import LinkPolicy
 from transport.messages import MapMessage
 from udon_mesh.agent.checkpoint import CheckpointMap, read_checkpoint_map
 from udon_mesh.errors import CheckpointError, UdonError
+from udon_mesh.exchange.carried import status_link_notes
 
 LOSS_KEYS = ("reconstruction", "dual", "l2")  # the loss components the report plots (plots.LOSS_PANELS)
 SETTLE_S = 0.5  # after an agent appears, wait until no new one appeared for this long (gossip fills in)
@@ -206,6 +208,7 @@ class StatusBook:
                         "offered": out.get("offered"),
                         "delivered": got["received"] if got is not None else out.get("delivered"),
                         "dropped": out.get("dropped"),
+                        "replaced": _replaced(out),
                         "rejected": (
                             got.get("rejected")
                             if (src, dst) not in quarantined
@@ -218,6 +221,18 @@ class StatusBook:
                     }
                 )
         return rows
+
+    def link_notes(self) -> list[str]:
+        """A note per edge whose link did not carry its maps (udon_mesh/exchange/carried.py), from the senders'
+        newest statuses: for reports and ``udon-link status``."""
+        return status_link_notes({agent: e.body for agent, e in self.latest.items()})
+
+
+def _replaced(out: Mapping[str, Any]) -> int | None:
+    """Maps of an outgoing edge replaced by a newer one before its link took them: in the link model's bucket and
+    in the send slot (None when the status has neither count)."""
+    counts = [out[k] for k in ("replaced", "maps_superseded") if isinstance(out.get(k), int)]
+    return sum(counts) if counts else None
 
 
 def _policy_text(policy: dict | None) -> str:

@@ -12,8 +12,10 @@ many runs had no value). The best value of each column is bold: lowest Artifacts
 ratio, compared as printed (two decimals), so ties are all bold.
 
 An edge is a dict with keys ``src``, ``dst``, ``policy`` (text, e.g. ``"up p=0.05 unlimited 0ms"``),
-``offered``, ``delivered``, ``dropped``, ``rejected`` (message counts), ``bytes`` (bytes delivered) and
-``last_contact_s`` (seconds since the last delivered message; ``None`` = never). Missing counters print "—".
+``offered``, ``delivered``, ``dropped`` (lost to the loss draw or a link down), ``replaced`` (replaced by a newer
+map before the link took them: udon_mesh/exchange/carried.py), ``rejected`` (message counts), ``bytes`` (bytes
+delivered) and ``last_contact_s`` (seconds since the last delivered message; ``None`` = never). Missing counters
+print "—".
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ EDGE_COLUMNS = (  # (dict key, header)
     ("offered", "offered"),
     ("delivered", "delivered"),
     ("dropped", "dropped"),
+    ("replaced", "replaced"),
     ("rejected", "rejected"),
     ("bytes", "bytes"),
     ("last_contact_s", "last contact"),

@@ -16,15 +16,17 @@ from pathlib import Path
 
 import torch
 
+from transport.link import format_rate
 from udon_mesh.consensus.fusion import fuse_maps
 from udon_mesh.consensus.udon import UdonAgent, edge_dual_balance
 from udon_mesh.data.frame import RGBDDataset
 from udon_mesh.evaluation.evaluate import Scorer
 from udon_mesh.evaluation.meshing import save_ply
 from udon_mesh.evaluation.tables import mean_std
+from udon_mesh.exchange.carried import starved_notes
 from udon_mesh.map.field import NeuralField
 from udon_mesh.sim.config import SimConfig
-from udon_mesh.sim.simulator import SimResult, Simulator
+from udon_mesh.sim.simulator import EdgeStats, SimResult, Simulator
 
 METRICS = ("artifacts_cm", "holes_cm", "completion_ratio")
 
@@ -104,6 +106,8 @@ def simulate(
         "mapping_s": round(result.mapping_s, 3),
         "wall_s": round(time.time() - start, 2),
         "sim_wall_s": round(sim_s, 2),
+        # edges whose link did not carry their maps (carried.py): a budget beyond what --rate carries in a round
+        "link_notes": starved_notes(e.carried for e in result.edges.values() if e.carried),
     }
     if out is not None:
         write_outputs(out, cfg, metrics, result, meshes, write_report)
@@ -136,22 +140,7 @@ def write_outputs(out: Path, cfg: SimConfig, metrics: dict, result: SimResult, m
         rows = {f"agent {i}": m for i, m in enumerate(metrics["per_agent"])}
         if len(result.agents) > 1:
             rows["fused"] = metrics["fused"]
-        edges = [
-            {
-                "src": e.src,
-                "dst": e.dst,
-                "policy": f"success {cfg.success_rate:g}",
-                "offered": e.offered,
-                "delivered": e.delivered,
-                "dropped": e.offered - e.delivered - e.rejected,
-                "rejected": e.rejected,
-                "bytes": e.bytes_offered,
-                "last_contact_s": None
-                if e.last_delivery_s is None
-                else max(0.0, result.losses[-1]["time_s"] - e.last_delivery_s),
-            }
-            for e in result.edges.values()
-        ]
+        edges = [_edge_row(cfg, e, result.losses[-1]["time_s"]) for e in result.edges.values()]
         losses: dict[str, dict[str, list[float]]] = {}
         for row in result.losses:
             series = losses.setdefault(f"agent {row['agent']}", {"reconstruction": [], "dual": [], "l2": []})
@@ -165,4 +154,28 @@ def write_outputs(out: Path, cfg: SimConfig, metrics: dict, result: SimResult, m
             edges=edges,
             losses=losses,
             meshes=meshes,
+            notes=metrics["link_notes"],
         )
+
+
+def _edge_row(cfg: SimConfig, e: EdgeStats, end_s: float) -> dict:
+    """One row of the report's edge table (udon_mesh.evaluation.tables); ``end_s``: the run's last simulated time."""
+    return {
+        "src": e.src,
+        "dst": e.dst,
+        "policy": _policy_text(cfg),
+        "offered": e.offered,
+        "delivered": e.delivered,
+        "dropped": e.dropped,
+        "replaced": e.carried.replaced if e.carried else 0,
+        "rejected": e.rejected,
+        "bytes": e.bytes_delivered,
+        "last_contact_s": None if e.last_delivery_s is None else max(0.0, end_s - e.last_delivery_s),
+    }
+
+
+def _policy_text(cfg: SimConfig) -> str:
+    """Every map link's policy in the report's edge table: success, and the declared rate and budget if any."""
+    rate = "" if cfg.rate_bytes_per_s is None else f", {format_rate(cfg.rate_bytes_per_s)}"
+    budget = "" if cfg.map_budget is None else f", {cfg.map_budget} B a message"
+    return f"success {cfg.success_rate:g}{rate}{budget}"

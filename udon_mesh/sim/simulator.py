@@ -30,6 +30,7 @@ from udon_mesh.errors import ConfigError
 from udon_mesh.exchange import CONTROL, MAP, Arrival, Outgoing, PeerProtocol, TeamMember
 from udon_mesh.exchange.bounds import Bounds
 from udon_mesh.exchange.budget import edge_budget
+from udon_mesh.exchange.carried import Carried
 from udon_mesh.map.decoders import Decoders, load_decoders
 from udon_mesh.optim.mapper import Mapper
 from udon_mesh.sim.config import SimConfig, neighbours
@@ -49,6 +50,8 @@ class EdgeStats:
     bytes_offered: int = 0
     bytes_delivered: int = 0
     last_delivery_s: float | None = None
+    carried: Carried | None = None  # what the link model did with the maps (replaced while waiting for its rate)
+    dropped: int = 0  # lost to the link model's loss draw or a partition
 
 
 @dataclass
@@ -195,6 +198,16 @@ class Simulator:
         for i, j, channel in self.links:
             if channel == MAP:
                 sent, got = self.agents[i].protocol.peer(j), self.agents[j].protocol.peer(i)
+                link = self.links[(i, j, MAP)]
+                carried = Carried(
+                    i,
+                    j,
+                    link.stats.offered,
+                    link.stats.replaced,
+                    message_bytes=sent.bytes_sent // sent.maps_sent if sent.maps_sent else None,
+                    round_s=1.0 / self.agents[i].speed,
+                    declared_rate=link.policy.rate_bytes_per_s,
+                )
                 out[(i, j)] = EdgeStats(
                     i,
                     j,
@@ -204,6 +217,8 @@ class Simulator:
                     sent.bytes_sent,
                     got.bytes_applied,
                     got.last_applied,
+                    carried,
+                    link.stats.dropped,
                 )
         return out
 
