@@ -1,6 +1,6 @@
 """Which edges reports name as starved (udon_mesh/exchange/carried.py): the rule, its wording, odd statuses."""
 
-from udon_mesh.exchange.carried import ADVICE, STARVED_MIN, Carried, status_link_notes
+from udon_mesh.exchange.carried import ADVICE, STARVED_MIN, Carried, budget_warning, status_link_notes
 
 
 def test_an_edge_is_starved_when_half_the_maps_reaching_a_stage_were_replaced_there():
@@ -34,3 +34,11 @@ def test_status_notes_read_the_senders_edges_and_skip_what_they_cannot_read():
     assert "needs" not in status_link_notes({3: unknown})[0]
     odd = {0: {"edges_out": [{"dst": "x"}, 3]}, 1: {"edges_out": 5}, 2: {"round_s": "x", "edges_out": [{"dst": 1}]}}
     assert status_link_notes(odd) == [] and status_link_notes({1: healthy}) == []
+
+
+def test_a_budget_beyond_what_the_declared_rate_carries_in_a_round_is_warned_of_before_a_run():
+    warning = budget_warning(64_000, 8_000.0, 1.0)
+    assert warning is not None and "8.0 kB/s carries in a round of 1 s (8000 B)" in warning
+    assert "6400 B fits" in warning  # the budget a rate gives when none is set (80 % of a round's bytes)
+    assert budget_warning(8_000, 8_000.0, 1.0) is None  # exactly a round's bytes: no wait
+    assert budget_warning(None, 8_000.0, 1.0) is None and budget_warning(64_000, None, 1.0) is None

@@ -17,6 +17,7 @@ from udon_mesh.data.registry import open_dataset
 from udon_mesh.data.splits import FrameSubset
 from udon_mesh.errors import UdonError
 from udon_mesh.evaluation.tables import metrics_rich_table
+from udon_mesh.exchange.carried import budget_warning
 from udon_mesh.sim.config import Partition, SimConfig
 from udon_mesh.sim.run import simulate
 
@@ -123,6 +124,9 @@ def sim_command(
     if frames is not None or stride != 1:
         ds = FrameSubset(ds, parse_frames(frames, len(ds), stride))
     method, agents, success_rate = cfg.method, cfg.n_agents, cfg.success_rate
+    fastest = max(cfg.speeds or (1.0,))  # the shortest round carries the least
+    if warning := budget_warning(cfg.map_budget, cfg.rate_bytes_per_s, 1.0 / fastest):
+        Console(stderr=True).print(f"[yellow]warning:[/] {escape(warning)}")
     with ProgressLog(f"sim {method}") as bar:
         metrics = simulate(cfg, ds, out, progress=lambda d, t: bar.update(d, t, "rounds"), write_report=not no_report)
     rows = {f"agent {i}": m for i, m in enumerate(metrics["per_agent"])}

@@ -15,6 +15,8 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from udon_mesh.exchange.budget import edge_budget
+
 STARVED_SHARE = 0.5  # of the maps that reached a stage (the rate's bucket, the send slot) replaced there: starved
 STARVED_MIN = 4  # maps that reached a stage before it is judged at all
 ADVICE = (
@@ -69,6 +71,19 @@ def starved_notes(edges: Iterable[Carried]) -> list[str]:
     """The notes of the starved ``edges``, then once what to do about them (no notes: none starved)."""
     notes = [n for e in edges if (n := e.note())]
     return notes + [ADVICE] if notes else []
+
+
+def budget_warning(budget: int | None, rate_bytes_per_s: float | None, round_s: float) -> str | None:
+    """Before a run: a warning when a fixed ``budget`` is more than the declared rate carries in a round of
+    ``round_s`` seconds (its maps would wait and be replaced by newer ones), None when it fits or either is unset."""
+    if budget is None or rate_bytes_per_s is None or budget <= rate_bytes_per_s * round_s:
+        return None
+    carries, fits = int(rate_bytes_per_s * round_s), edge_budget(None, rate_bytes_per_s, round_s)
+    return (
+        f"a map budget of {budget} B is more than {_kb(rate_bytes_per_s)}/s carries in a round of {round_s:g} s "
+        f"({carries} B): most maps will wait and be replaced by newer ones; {fits} B fits (leave the budget unset "
+        "for it)"
+    )
 
 
 def _starved(replaced: int, reached: int) -> bool:
