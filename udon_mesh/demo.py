@@ -409,7 +409,7 @@ def _observe(
             if viewer is not None and time.monotonic() - shown >= cfg.viewer.refresh_s:
                 shown = time.monotonic()
                 if snapshots := live.fetch(VIEWER_FETCH_S):  # none until the agents' first rounds
-                    viewer.show(collector.write(snapshots, source="live", edges=book.edges()))
+                    viewer.show(collector.write(snapshots, source="live", edges=book.edges(), notes=book.link_notes()))
         team.check()
         line.show(progress_text(cfg.mapping_s, cfg.mapping_s, book, shares, live.agents()), force=True)
         timings["mapping_s"] = time.monotonic() - start

@@ -199,15 +199,16 @@ class MapViewer:
 
 
 def links_markdown(edges: list[dict]) -> str:
-    """The per-edge table: delivered of offered, dropped, bytes delivered, seconds since the last contact."""
+    """The per-edge table: delivered of offered, dropped, replaced (by a newer map before the link took them),
+    bytes delivered, seconds since the last contact."""
     if not edges:
         return "no link counters (checkpoints carry none; live, they come with the agents' status messages)"
-    rows = ["| edge | delivered | dropped | bytes | last contact |", "|---|---|---|---|---|"]
+    rows = ["| edge | delivered | dropped | replaced | bytes | last contact |", "|---|---|---|---|---|---|"]
     for e in edges:
         last = "—" if e.get("last_contact_s") is None else f"{e['last_contact_s']:.0f} s ago"
         rows.append(
             f"| {e['src']} → {e['dst']} | {_count(e.get('delivered'))} / {_count(e.get('offered'))} | "
-            f"{_count(e.get('dropped'))} | {_bytes(e.get('bytes'))} | {last} |"
+            f"{_count(e.get('dropped'))} | {_count(e.get('replaced'))} | {_bytes(e.get('bytes'))} | {last} |"
         )
     return "\n".join(rows)
 
