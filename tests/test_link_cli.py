@@ -119,7 +119,7 @@ def test_set_status_restart_and_partition(tmp_path):
         wait_until(lambda: watcher.edge(1, 2)["policy"] == want, 10, "node 1 to apply the policy", watcher.poll)
         assert watcher.edge(2, 1)["policy"] == LinkPolicy().to_dict()  # the other direction is untouched
 
-        res = run_cli("status", "--once", "--team", TEAM, "--connect", ep2)
+        res = run_cli("status", "--team", TEAM, "--connect", ep2)  # not a terminal: one table, as with --once
         assert res.exit_code == 0, res.output
         row = next(line for line in res.output.splitlines() if "1 -> 2" in line)
         assert "up p=0.05 200kB/s 50ms" in row

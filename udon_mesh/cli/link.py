@@ -220,7 +220,11 @@ def show(
 @app.command()
 @user_errors
 def status(
-    watch: bool = typer.Option(True, "--watch/--once", help="Refresh a live table (default) or print one and exit."),
+    watch: bool | None = typer.Option(
+        None,
+        "--watch/--once",
+        help="Refresh a live table, or print one and exit (default: --watch on a terminal, else --once).",
+    ),
     interval: float = typer.Option(1.0, "--interval", help="Seconds between refreshes with --watch."),
     as_json: bool = JSON_OPTION,
     config: Path | None = CONFIG_OPTION,
@@ -233,6 +237,7 @@ def status(
     frames mapped), from the agents' status messages."""
     cfg = build_config(config, team, connect, timeout)
     console = Console()
+    watch = console.is_terminal if watch is None else watch  # a script or a pipe gets one table, not a hang
     with LinkController(cfg, statuses=True) as ctl:
         ctl.agents()
         ctl.collect_status(cfg.timeout_s)
