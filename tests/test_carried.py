@@ -32,7 +32,12 @@ def test_status_notes_read_the_senders_edges_and_skip_what_they_cannot_read():
     assert advice == ADVICE and "map_budget" in advice and "--budget" in advice
     unknown = {"edges_out": [edge]}  # neither the round time nor the messages' bytes: the counts only
     assert "needs" not in status_link_notes({3: unknown})[0]
-    odd = {0: {"edges_out": [{"dst": "x"}, 3]}, 1: {"edges_out": 5}, 2: {"round_s": "x", "edges_out": [{"dst": 1}]}}
+    odd = {
+        0: {"edges_out": [{"dst": "x"}, 3]},
+        1: {"edges_out": 5},
+        2: {"round_s": "x", "edges_out": [{"dst": 1}]},
+        3: {"edges_out": [{"dst": 1, "offered": 10, "replaced": 9, "policy": {"rate_bytes_per_s": "fast"}}]},
+    }
     assert status_link_notes(odd) == [] and status_link_notes({1: healthy}) == []
 
 

@@ -86,14 +86,6 @@ def budget_warning(budget: int | None, rate_bytes_per_s: float | None, round_s: 
     )
 
 
-def _starved(replaced: int, reached: int) -> bool:
-    return reached >= STARVED_MIN and replaced >= STARVED_SHARE * reached
-
-
-def _kb(n: float) -> str:
-    return f"{n / 1e3:.1f} kB" if n >= 1000 else f"{n:.0f} B"
-
-
 def status_link_notes(bodies: Mapping[int, Mapping[str, Any]]) -> list[str]:
     """A note per edge whose link did not carry its maps, from each agent's newest status body (agent -> body:
     ``transport.node.Node.status_body`` with the daemon's ``round_s``); a body it cannot read
@@ -115,10 +107,23 @@ def status_link_notes(bodies: Mapping[int, Mapping[str, Any]]) -> list[str]:
                     superseded=int(out.get("maps_superseded", 0)),
                     message_bytes=size,
                     round_s=float(round_s) if round_s else None,
-                    declared_rate=(out.get("policy") or {}).get("rate_bytes_per_s"),
-                    confirmed_rate=out.get("rate_bytes_per_s"),
+                    declared_rate=_rate((out.get("policy") or {}).get("rate_bytes_per_s")),
+                    confirmed_rate=_rate(out.get("rate_bytes_per_s")),
                 )
             except (KeyError, TypeError, ValueError, AttributeError):
                 continue  # a status of another version: no note rather than a wrong one
             edges.append(carried)
     return starved_notes(edges)
+
+
+def _starved(replaced: int, reached: int) -> bool:
+    return reached >= STARVED_MIN and replaced >= STARVED_SHARE * reached
+
+
+def _kb(n: float) -> str:
+    return f"{n / 1e3:.1f} kB" if n >= 1000 else f"{n:.0f} B"
+
+
+def _rate(value: Any) -> float | None:
+    """A status's bytes per second as a float (None stays None; anything else raises ValueError/TypeError)."""
+    return None if value is None else float(value)
