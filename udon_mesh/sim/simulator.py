@@ -195,10 +195,9 @@ class Simulator:
     def edge_stats(self) -> dict[tuple[int, int], EdgeStats]:
         """What crossed every directed edge, from both ends' protocol counters."""
         out = {}
-        for i, j, channel in self.links:
+        for (i, j, channel), link in self.links.items():
             if channel == MAP:
                 sent, got = self.agents[i].protocol.peer(j), self.agents[j].protocol.peer(i)
-                link = self.links[(i, j, MAP)]
                 carried = Carried(
                     i,
                     j,
